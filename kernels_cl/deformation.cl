@@ -1,0 +1,160 @@
+/* deformation.cl -- deformation gradient, Frobenius weights and clamp radii (SPEC §4; thesis Eq. 3.1-3.3).
+ *
+ * Warp twin: wvp/kernels/deformation.py (triangle Q, ||Q||_F, per-vertex mean, min-max complement).
+ *
+ * triangle_dg: 2D NDRange [frames, tp]. Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
+ *   v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)   (likewise w4; Sumner & Popovic 2004)
+ *   V = [v2-v1, v3-v1, v4-v1] (columns), W likewise, Q = W V^-1 (Eq. 3.1), DG_t = ||Q||_F (Eq. 3.2).
+ *   V^-1 by rows: (e2 x e3, e3 x e1, e1 x e2) / det V, det V = |e1 x e2|^(3/2).
+ *   A degenerate reference triangle (|e1 x e2| <= degenerate_area) has no Q: identity, DG = sqrt(3).
+ *   Buffers: reference float4 [Fr, vp] read at frame f * ref_frame_stride (0: one shared reference,
+ *   1: one reference per frame, e.g. the previous input frame); points float4 [F, vp]; tri int [3 * tp];
+ *   tri_shell int [tp] (-1 padding); dg float [F, tp].
+ *
+ * vertex_setup: 2D NDRange [frames, vp], local [1, WVP_BLOCK], on the INPUT frame.
+ *   radius_v = max_step_fraction * shortest edge incident to v (edges of its incident triangles).
+ *   deformation: DGV_v = sum_{t containing v} DG_t / |T_v| (Eq. 3.3), and per tile the (min, max) of
+ *   DGV over real vertices with at least one triangle -> minmax_partials float2 [F, vp / WVP_BLOCK].
+ * frame_minmax: NDRange [frames]; reduces the tiles to minmax float2 [F].
+ * vertex_weights: 2D NDRange [frames, vp]. global: w_v = mask_v. deformation: w_v = mask_v * (1 - (DGV_v -
+ *   min) / (max - min)); a constant field (max == min) normalises to 0, so w_v = mask_v.
+ *   Computed once per frame from the input frame, never per iteration.
+ */
+
+kernel void triangle_dg(global const float4* reference,
+                        int ref_frame_stride,
+                        global const float4* points,
+                        global const int* tri,
+                        global const int* tri_shell,
+                        int vp,
+                        int tp,
+                        float degenerate_area,
+                        global float* dg)
+{
+    int f = get_global_id(0);
+    int t = get_global_id(1);
+    if (tri_shell[t] < 0)
+        return;
+    global const float4* r = reference + (size_t)f * ref_frame_stride * vp;
+    global const float4* p = points + (size_t)f * vp;
+    int i0 = tri[3 * t], i1 = tri[3 * t + 1], i2 = tri[3 * t + 2];
+    float3 e1 = r[i1].xyz - r[i0].xyz, e2 = r[i2].xyz - r[i0].xyz;
+    float3 c = cross(e1, e2);
+    float clen = length(c);
+    float value;
+    if (!(clen > degenerate_area)) {
+        value = sqrt(3.0f);
+    } else {
+        float3 e3 = c / sqrt(clen);
+        float inv_det = 1.0f / dot(e3, c);
+        float3 r0 = cross(e2, e3) * inv_det, r1 = cross(e3, e1) * inv_det, r2 = c * inv_det;
+        float3 d1 = p[i1].xyz - p[i0].xyz, d2 = p[i2].xyz - p[i0].xyz;
+        float3 dc = cross(d1, d2);
+        float dlen = length(dc);
+        float3 d3 = dlen > 0.0f ? dc / sqrt(dlen) : (float3)(0.0f);
+        /* Q = d1 r0^T + d2 r1^T + d3 r2^T; rows of Q: */
+        float3 q0 = d1.x * r0 + d2.x * r1 + d3.x * r2;
+        float3 q1 = d1.y * r0 + d2.y * r1 + d3.y * r2;
+        float3 q2 = d1.z * r0 + d2.z * r1 + d3.z * r2;
+        value = sqrt(dot(q0, q0) + dot(q1, q1) + dot(q2, q2));
+    }
+    dg[(size_t)f * tp + t] = value;
+}
+
+kernel void vertex_setup(global const float4* points,
+                         global const int* tri,
+                         global const int* vt_offsets,
+                         global const int* vt_triangles,
+                         global const int* vertex_shell,
+                         global const float* dg,
+                         int vp,
+                         int tp,
+                         int deformation,
+                         float max_step_fraction,
+                         global float* radius,
+                         global float* dgv,
+                         global float2* minmax_partials)
+{
+    local float lo[WVP_BLOCK];
+    local float hi[WVP_BLOCK];
+    int f = get_global_id(0);
+    int v = get_global_id(1);
+    int lid = get_local_id(1);
+    size_t fv = (size_t)f * vp + v;
+    float vmin = INFINITY, vmax = -INFINITY;
+    if (vertex_shell[v] >= 0) {
+        global const float4* p = points + (size_t)f * vp;
+        float3 pv = p[v].xyz;
+        float shortest = INFINITY, dsum = 0.0f;
+        int begin = vt_offsets[v], end = vt_offsets[v + 1];
+        for (int k = begin; k < end; ++k) {
+            int t = vt_triangles[k];
+            for (int j = 0; j < 3; ++j) {
+                int w = tri[3 * t + j];
+                if (w != v)
+                    shortest = fmin(shortest, distance(pv, p[w].xyz));
+            }
+            if (deformation)
+                dsum += dg[(size_t)f * tp + t];
+        }
+        radius[fv] = end > begin ? max_step_fraction * shortest : 0.0f;
+        if (deformation) {
+            float mean = end > begin ? dsum / (float)(end - begin) : 0.0f;
+            dgv[fv] = mean;
+            if (end > begin) {
+                vmin = mean;
+                vmax = mean;
+            }
+        }
+    }
+    if (!deformation)
+        return; /* uniform across the work-group: no barrier follows for anyone */
+    lo[lid] = vmin;
+    hi[lid] = vmax;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int s = WVP_BLOCK / 2; s > 0; s >>= 1) {
+        if (lid < s) {
+            lo[lid] = fmin(lo[lid], lo[lid + s]);
+            hi[lid] = fmax(hi[lid], hi[lid + s]);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0)
+        minmax_partials[(size_t)f * (vp / WVP_BLOCK) + get_group_id(1)] = (float2)(lo[0], hi[0]);
+}
+
+kernel void frame_minmax(global const float2* minmax_partials, int tile_count, global float2* minmax)
+{
+    int f = get_global_id(0);
+    float2 m = (float2)(INFINITY, -INFINITY);
+    for (int j = 0; j < tile_count; ++j) {
+        float2 x = minmax_partials[(size_t)f * tile_count + j];
+        m = (float2)(fmin(m.x, x.x), fmax(m.y, x.y));
+    }
+    minmax[f] = m;
+}
+
+kernel void vertex_weights(global const float* dgv,
+                           global const float2* minmax,
+                           global const float* mask,
+                           global const int* vertex_shell,
+                           int vp,
+                           int deformation,
+                           global float* weight)
+{
+    int f = get_global_id(0);
+    int v = get_global_id(1);
+    size_t fv = (size_t)f * vp + v;
+    if (vertex_shell[v] < 0) {
+        weight[fv] = 0.0f;
+        return;
+    }
+    float w = mask[v];
+    if (deformation) {
+        float2 m = minmax[f];
+        float range = m.y - m.x;
+        float normalised = range > 0.0f ? (dgv[fv] - m.x) / range : 0.0f;
+        w *= 1.0f - normalised;
+    }
+    weight[fv] = w;
+}
