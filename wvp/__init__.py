@@ -1,3 +1,33 @@
-"""wvp: restore lost volume in animated meshes (deformation-based volume preservation)."""
+"""wvp: restore lost volume in animated meshes (deformation-based volume preservation).
+
+The public API. Importing wvp touches neither ``pxr`` nor ``pyopencl``: the USD functions load
+``wvp.pipeline`` (and usd-core) on first use, the OpenCL backend loads ``pyopencl`` when asked for.
+"""
+
+from .correction import CorrectionResult, VolumeCorrector, correct_points
+from .geometry import deformation_gradients, signed_volume
+from .mesh import Topology
+from .tolerances import tol
 
 __version__ = "0.1.0"
+
+_PIPELINE_NAMES = ("read_usd", "correct", "write_usd", "correct_stage", "AnimatedMesh", "Report")
+
+__all__ = [
+    "Topology",
+    "signed_volume",
+    "deformation_gradients",
+    "correct_points",
+    "CorrectionResult",
+    "VolumeCorrector",
+    "tol",
+    *_PIPELINE_NAMES,
+]
+
+
+def __getattr__(name):
+    if name in _PIPELINE_NAMES:
+        from . import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module 'wvp' has no attribute {name!r}")

@@ -1,0 +1,398 @@
+"""Global and deformation-weighted volume correction (thesis Ch. 2–3): orchestration of the Warp kernels.
+
+:class:`VolumeCorrector` allocates every buffer once for a chunk of frames, keeps the data on the device
+across iterations and chunks, and launches one batched kernel per step for all frames of a chunk; the stop
+test runs on the device too (``step_control``), so the iteration loop has no host round trip.
+:func:`correct_points` is the convenience entry point for NumPy or Warp data.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .geometry import DeviceTopology, as_frames, device_topology, min_triangle_area, resolve_device
+from .kernels import correction as ck
+from .kernels import deformation as dk
+from .kernels import normals as nk
+from .kernels import volume as vk
+from .mesh import Topology
+from .tolerances import BLOCK_DIM, tol
+
+__all__ = ["CorrectionResult", "VolumeCorrector", "correct_points", "METHODS", "MODES"]
+
+METHODS = ("global", "deformation")
+MODES = ("wvp", "paper")
+MEASURES = ("frobenius", "strain")
+WEIGHTINGS = ("complement", "direct")
+
+
+@dataclass
+class CorrectionResult:
+    """What :func:`correct_points` returns.
+
+    Attributes:
+        points: float32 [F, point_count, 3], corrected, input point order (welded copies move together).
+        volume_before: float64 [F, shells], volume of the input frames.
+        volume_after: float64 [F, shells], volume after correction.
+        target_volume: float64 [shells], the rest-pose volume each shell is restored to.
+        iterations: int32 [F], correction steps taken per frame.
+        open_shells: shells closed virtually (boundary loops fanned to their centroids) for the volume.
+        degenerate_triangles: reference triangles without a deformation gradient (identity used).
+        timings: seconds per stage (``upload``, ``setup``, ``iterate``, ``download``).
+    """
+
+    points: np.ndarray
+    volume_before: np.ndarray
+    volume_after: np.ndarray
+    target_volume: np.ndarray
+    iterations: np.ndarray
+    open_shells: list = field(default_factory=list)
+    degenerate_triangles: int = 0
+    timings: dict = field(default_factory=dict)
+    method: str = "global"
+    mode: str = "wvp"
+    device: str = "cpu"
+
+    @property
+    def relative_error_before(self) -> np.ndarray:
+        """|V - V⁰| / |V⁰| of the input, float64 [F, shells]."""
+        return np.abs(self.volume_before - self.target_volume) / np.abs(self.target_volume)
+
+    @property
+    def relative_error(self) -> np.ndarray:
+        """|V - V⁰| / |V⁰| after correction, float64 [F, shells]."""
+        return np.abs(self.volume_after - self.target_volume) / np.abs(self.target_volume)
+
+
+def _check_options(method, mode, reference, iterations, tolerance, measure, weighting):
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if not (reference in ("rest", "previous") or (isinstance(reference, (int, np.integer)) and not isinstance(reference, bool))):
+        raise ValueError(f"reference must be 'rest', 'previous' or a frame index, got {reference!r}")
+    if int(iterations) < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    if not (float(tolerance) >= 0.0):
+        raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+    if measure not in MEASURES:
+        raise ValueError(f"deformation_measure must be one of {MEASURES}, got {measure!r}")
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"deformation_weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+
+
+class VolumeCorrector:
+    """Corrects chunks of frames of one mesh on one Warp device; buffers are allocated once.
+
+    Args:
+        topo: mesh topology.
+        rest_points: float [point_count, 3], the pose whose shell volumes are the targets (and the DG
+            reference for ``reference="rest"``).
+        method: ``"global"`` (along normals, Ch. 2) or ``"deformation"`` (DG-weighted, Ch. 3).
+        reference: ``"rest"``, ``"previous"`` (pose-to-pose) or ``"frame"`` with ``reference_points``.
+        reference_points: [point_count, 3] DG reference for a fixed frame index.
+        mode: ``"wvp"`` (exact weighted Lagrange step, clamped, stops when the error stops falling) or
+            ``"paper"`` (the thesis equations literally: prism volume, Eq. 2.3 / 3.4).
+        iterations: maximum correction steps per frame.
+        tolerance: relative volume error at which a shell stops.
+        mask: optional float [point_count] in [0, 1]: each vertex's share (0 = pinned).
+        device: Warp device string.
+        max_frames: frames per chunk (buffer size).
+        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F).
+        deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV).
+    """
+
+    def __init__(
+        self,
+        topo: Topology,
+        rest_points,
+        *,
+        method: str = "global",
+        reference="rest",
+        reference_points=None,
+        mode: str = "wvp",
+        iterations: int = 8,
+        tolerance: float = 1e-7,
+        mask=None,
+        device: str = "cpu",
+        max_frames: int = 64,
+        deformation_measure: str = "frobenius",
+        deformation_weighting: str = "complement",
+    ):
+        self.topo = topo
+        self.method, self.mode, self.reference = method, mode, reference
+        self.iterations, self.tolerance = int(iterations), float(tolerance)
+        self.device = device
+        self.max_frames = int(max_frames)
+        self.measure = dk.MEASURE_STRAIN if deformation_measure == "strain" else dk.MEASURE_FROBENIUS
+        self.complement = 1 if deformation_weighting == "complement" else 0
+        dt = self.dt = device_topology(topo, device)
+        lay = dt.layout
+        rest = as_frames(rest_points, topo.point_count, name="rest_points")[0]
+        self.rest_slots = dt.upload(rest[None])
+        self.origin = wp.array(dt.shell_centroids(rest), dtype=wp.vec3d, device=device)
+        form = vk.FORM_PRISM if mode == "paper" else vk.FORM_CONE
+        self.target_volume = dt.shell_volumes(self.rest_slots, self.origin, form=form)[0]
+        if np.any(self.target_volume == 0.0):
+            bad = int(np.flatnonzero(self.target_volume == 0.0)[0])
+            raise ValueError(f"shell {bad} has zero rest volume: nothing to preserve")
+        self.target = wp.array(self.target_volume, dtype=wp.float64, device=device)
+        self.min_area = min_triangle_area(topo, rest)
+        if reference == "frame":
+            ref = as_frames(reference_points, topo.point_count, name="reference_points")
+            self.reference_slots = dt.upload(ref)
+        else:
+            self.reference_slots = self.rest_slots
+        self.degenerate_triangles = 0
+        if method == "deformation" and reference != "previous":
+            self.degenerate_triangles = _count_degenerate(topo, as_frames(
+                reference_points if reference == "frame" else rest, topo.point_count)[0], self.min_area)
+
+        mask_slots = np.ones(lay.slot_count, dtype=np.float32)
+        if mask is not None:
+            m = np.asarray(mask, dtype=np.float32).reshape(-1)
+            if m.shape[0] != topo.point_count or not np.all(np.isfinite(m)) or m.min() < 0 or m.max() > 1:
+                raise ValueError(f"mask must be {topo.point_count} values in [0, 1]")
+            mask_slots = np.where(dt.point_of_slot >= 0, m[np.maximum(dt.point_of_slot, 0)], 0.0).astype(np.float32)
+        self.mask = wp.array(mask_slots, dtype=wp.float32, device=device)
+        self.mask2d = self.mask.reshape((1, lay.slot_count))
+
+        F, S, shells = self.max_frames, lay.slot_count, topo.shell_count
+        loops = max(topo.loop_count, 1)
+        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=device)  # noqa: E731
+        self.p_a, self.p_b = z((F, S), wp.vec3), z((F, S), wp.vec3)
+        self.g_a, self.g_b = z((F, S), wp.vec3), z((F, S), wp.vec3)
+        self.radius = z((F, S), wp.float32)
+        self.ndg = z((F, S), wp.float32)
+        self.weight = z((F, S), wp.float32) if method == "deformation" else None
+        self.dg = z((F, lay.triangle_slot_count), wp.float32) if method == "deformation" else None
+        self.frame_min, self.frame_max = z(F, wp.float32), z(F, wp.float32)
+        self.degenerate_count = z(1, wp.int32)
+        cells = F * shells
+        self.volume_sum, self.denominator = z(cells, wp.float64), z(cells, wp.float64)
+        self.coefficient, self.previous_error = z(cells, wp.float64), z(cells, wp.float64)
+        self.active = z(cells, wp.int32)
+        self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
+        self.iteration_count = z(F, wp.int32)
+        self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
+        self.centroids = z((F, loops), wp.vec3)
+
+    # -- per chunk ---------------------------------------------------------------------------------------
+
+    def _weights(self, x: wp.array, first_reference: wp.array) -> wp.array:
+        """[1 or F, slots] step weights: the mask, times the DG weights for the deformation method."""
+        if self.method != "deformation":
+            return self.mask2d
+        F, dt, dev = x.shape[0], self.dt, self.device
+        lay = dt.layout
+        previous = 1 if self.reference == "previous" else 0
+        wp.launch(dk.triangle_deformation, dim=(F, lay.triangle_slot_count),
+                  inputs=[self.reference_slots, first_reference, x, previous, dt.triangle_slots,
+                          dt.triangle_of_slot, self.min_area, self.measure],
+                  outputs=[self.dg[:F], self.degenerate_count], device=dev)
+        self.frame_min.fill_(1.0e30)
+        self.frame_max.fill_(-1.0e30)
+        wp.launch(dk.vertex_deformation, dim=(F, lay.slot_count),
+                  inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
+                  outputs=[self.ndg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM, device=dev)
+        wp.launch(dk.deformation_weights, dim=(F, lay.slot_count),
+                  inputs=[self.ndg[:F], self.frame_min, self.frame_max, self.complement, self.mask],
+                  outputs=[self.weight[:F]], device=dev)
+        return self.weight[:F]
+
+    def _control(self, F: int, k: int, *, volume_scale: float, use_loop_sums: int):
+        shells = self.topo.shell_count
+        dt = self.dt
+        wp.launch(ck.step_control, dim=(F, shells),
+                  inputs=[self.volume_sum, self.denominator, volume_scale, self.loop_sum, self.loop_cross,
+                          dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, use_loop_sums, self.target,
+                          self.tolerance, 1 if self.mode == "wvp" else 0, k, 1 if k == self.iterations else 0,
+                          shells],
+                  outputs=[self.active, self.previous_error, self.coefficient, self.volume_now,
+                           self.volume_first, self.iteration_count], device=self.device)
+
+    def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None) -> wp.array:
+        """Correct a chunk already on the device in slot layout.
+
+        Args:
+            x: vec3 [F, slots], F ≤ max_frames; left unchanged.
+            first_reference: vec3 [1, slots], the DG reference of the chunk's first frame for
+                ``reference="previous"`` (default: the rest pose).
+
+        Returns:
+            vec3 [F, slots] view of the corrected points (valid until the next call). Volumes and
+            iteration counts are in ``volume_first``, ``volume_now``, ``iteration_count`` (first F rows).
+        """
+        F = x.shape[0]
+        if F > self.max_frames:
+            raise ValueError(f"chunk of {F} frames exceeds max_frames={self.max_frames}")
+        dt, dev, shells = self.dt, self.device, self.topo.shell_count
+        self.coefficient.zero_()
+        self.volume_sum.zero_()
+        self.denominator.zero_()
+        self.loop_sum.zero_()
+        self.loop_cross.zero_()
+        self.active.fill_(1)
+        self.iteration_count.zero_()
+        self.previous_error.fill_(np.inf)
+        weight = self._weights(x, first_reference if first_reference is not None else self.rest_slots)
+        lay = dt.layout
+        if self.mode == "wvp":
+            buffers = ((self.p_a[:F], self.g_a[:F]), (self.p_b[:F], self.g_b[:F]))
+            p_in, g_in = x, self.g_b[:F]
+            for k in range(self.iterations + 1):
+                p_out, g_out = buffers[k % 2]
+                wp.launch(ck.fused_volume_step, dim=(F, lay.slot_count),
+                          inputs=[p_in, g_in, self.coefficient, weight, self.radius[:F], 1, 1 if k == 0 else 0,
+                                  tol.max_step_fraction, dt.incidence_offsets, dt.incidence_pairs,
+                                  dt.block_shell, self.origin, dt.loop_next, dt.slot_loop, shells],
+                          outputs=[p_out, g_out, self.volume_sum, self.denominator, self.loop_sum,
+                                   self.loop_cross],
+                          block_dim=BLOCK_DIM, device=dev)
+                self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
+                p_in, g_in = p_out, g_out
+            return p_in
+        points = self.p_a[:F]
+        wp.copy(points, x)
+        for k in range(self.iterations + 1):
+            if self.topo.loop_count:
+                wp.launch(vk.loop_centroids, dim=(F, self.topo.loop_count),
+                          inputs=[points, dt.loop_offsets, dt.loop_members], outputs=[self.centroids[:F]],
+                          device=dev)
+            wp.launch(vk.shell_volume_sums, dim=(F, lay.triangle_slot_count),
+                      inputs=[points, self.centroids[:F], dt.triangle_slots, dt.triangle_block_shell,
+                              self.origin, vk.FORM_PRISM, shells],
+                      outputs=[self.volume_sum], block_dim=BLOCK_DIM, device=dev)
+            wp.launch(nk.paper_normals, dim=(F, lay.slot_count),
+                      inputs=[points, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, shells],
+                      outputs=[self.g_a[:F], self.ndg[:F], self.denominator], block_dim=BLOCK_DIM, device=dev)
+            self._control(F, k, volume_scale=1.0, use_loop_sums=0)
+            if k < self.iterations:
+                wp.launch(ck.paper_update, dim=(F, lay.slot_count),
+                          inputs=[points, self.g_a[:F], self.ndg[:F], weight, self.coefficient, dt.slot_shell,
+                                  shells], device=dev)
+        return points
+
+    def results(self, F: int):
+        """Host copies of the last chunk's (volume_before [F, shells], volume_after, iterations [F])."""
+        shells = self.topo.shell_count
+        return (
+            self.volume_first.numpy()[: F * shells].reshape(F, shells),
+            self.volume_now.numpy()[: F * shells].reshape(F, shells),
+            self.iteration_count.numpy()[:F].copy(),
+        )
+
+
+def _count_degenerate(topo: Topology, reference: np.ndarray, min_area: float) -> int:
+    ref = np.asarray(reference, dtype=np.float64)[topo.weld_representative]
+    a, b, c = (ref[topo.triangles[:, k]] for k in range(3))
+    return int(np.count_nonzero(np.linalg.norm(np.cross(b - a, c - a), axis=1) <= min_area))
+
+
+def correct_points(
+    points,
+    topo: Topology,
+    *,
+    method: str = "global",
+    reference="rest",
+    rest_points=None,
+    mode: str = "wvp",
+    iterations: int = 8,
+    tolerance: float = 1e-7,
+    mask=None,
+    device=None,
+    deformation_measure: str = "frobenius",
+    deformation_weighting: str = "complement",
+    chunk_frames: int | None = None,
+    progress=None,
+) -> CorrectionResult:
+    """Restore every shell's rest volume in every frame.
+
+    Args:
+        points: [V, 3] or [F, V, 3] float positions (NumPy or Warp), input point order.
+        topo: the mesh topology (:meth:`wvp.Topology.from_faces`).
+        method: ``"global"`` (normals, thesis Ch. 2) or ``"deformation"`` (DG-weighted, Ch. 3).
+        reference: DG reference pose: ``"rest"``, ``"previous"`` (pose-to-pose) or a frame index. The volume
+            target is always the rest volume.
+        rest_points: [V, 3] rest pose (default: the first frame).
+        mode: ``"wvp"`` (defaults of SPEC.md) or ``"paper"`` (the thesis equations literally).
+        iterations: maximum correction steps per frame.
+        tolerance: stop a shell once ``|V - V⁰| / |V⁰| ≤ tolerance``.
+        mask: optional [V] weights in [0, 1] (0 = pinned).
+        device: ``"cpu"``, ``"cuda[:N]"``, ``"opencl[:P:D]"``; default: the data's device, else cpu.
+        deformation_measure, deformation_weighting: see :class:`VolumeCorrector`.
+        chunk_frames: frames per batched launch (default 64 on the CPU, 256 on CUDA).
+        progress: optional callable ``progress(frames_done, frames_total)``.
+
+    Returns:
+        :class:`CorrectionResult`.
+
+    Raises:
+        ValueError: bad shapes, NaN/Inf (naming the frame), bad options, a reference frame out of range.
+    """
+    _check_options(method, mode, reference, iterations, tolerance, deformation_measure, deformation_weighting)
+    if isinstance(device, str) and device.startswith("opencl"):
+        from . import cl
+
+        return cl.correct_points(
+            points, topo, method=method, reference=reference, rest_points=rest_points, mode=mode,
+            iterations=iterations, tolerance=tolerance, mask=mask, device=device,
+            deformation_measure=deformation_measure, deformation_weighting=deformation_weighting,
+            progress=progress,
+        )
+    dev = resolve_device(device, points)
+    t0 = time.perf_counter()
+    frames = as_frames(points, topo.point_count)
+    rest = frames[0] if rest_points is None else as_frames(rest_points, topo.point_count, name="rest_points")[0]
+    F = frames.shape[0]
+    ref_kind, ref_points = reference, None
+    if not isinstance(reference, str):
+        if not 0 <= int(reference) < F:
+            raise ValueError(f"reference frame {reference} is outside the {F} frames given")
+        ref_kind, ref_points = "frame", frames[int(reference)]
+    chunk = int(chunk_frames or (256 if dev.startswith("cuda") else 64))
+    chunk = max(1, min(chunk, F))
+    corrector = VolumeCorrector(
+        topo, rest, method=method, reference=ref_kind, reference_points=ref_points, mode=mode,
+        iterations=iterations, tolerance=tolerance, mask=mask, device=dev, max_frames=chunk,
+        deformation_measure=deformation_measure, deformation_weighting=deformation_weighting,
+    )
+    dt: DeviceTopology = corrector.dt
+    timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
+    out = frames.copy()
+    before = np.empty((F, topo.shell_count))
+    after = np.empty((F, topo.shell_count))
+    iters = np.zeros(F, dtype=np.int32)
+    moved = dt.slot_of_point >= 0
+    first_ref = None
+    for start in range(0, F, chunk):
+        stop = min(start + chunk, F)
+        t = time.perf_counter()
+        x = dt.upload(frames[start:stop])
+        wp.synchronize_device(dev)
+        timings["upload"] += time.perf_counter() - t
+        t = time.perf_counter()
+        result = corrector.correct_slots(x, first_reference=first_ref)
+        wp.synchronize_device(dev)
+        timings["iterate"] += time.perf_counter() - t
+        t = time.perf_counter()
+        disp = result.numpy() - x.numpy()
+        out[start:stop, moved] += disp[:, dt.slot_of_point[moved]]
+        b, a, it = corrector.results(stop - start)
+        before[start:stop], after[start:stop], iters[start:stop] = b, a, it
+        if reference == "previous":
+            first_ref = x[stop - start - 1 : stop - start]
+            first_ref = wp.clone(first_ref)
+        timings["download"] += time.perf_counter() - t
+        if progress is not None:
+            progress(stop, F)
+    degenerate = corrector.degenerate_triangles + int(corrector.degenerate_count.numpy()[0])
+    return CorrectionResult(
+        points=out, volume_before=before, volume_after=after, target_volume=corrector.target_volume.copy(),
+        iterations=iters, open_shells=topo.open_shells, degenerate_triangles=degenerate, timings=timings,
+        method=method, mode=mode, device=dev,
+    )

@@ -1,0 +1,171 @@
+"""Deformation-gradient kernels and the Frobenius weights (thesis §3.2–3.4, Eq. 3.1–3.3).
+
+Per triangle, reference ``v1, v2, v3`` and deformed ``ṽ1, ṽ2, ṽ3``; a fourth vertex off the plane,
+``v4 = v1 + (v2 - v1) × (v3 - v1) / sqrt(|(v2 - v1) × (v3 - v1)|)`` (Sumner & Popović 2004), gives the
+frames ``V = [v2 - v1, v3 - v1, v4 - v1]`` (columns) and ``Ṽ`` likewise, and ``Q = Ṽ V⁻¹`` (Eq. 3.1).
+A reference triangle with doubled area ≤ ``min_area`` has no ``Q``: the identity is used and counted.
+Measures: ``‖Q‖_F`` (Eq. 3.2, paper) or the rotation-free strain ``‖QᵀQ - I‖_F`` (0 for rigid motion).
+Vertex value: the mean over incident triangles (Eq. 3.3); weights: min–max over the frame's vertices,
+then the complement ``1 - DGV`` ("maximum deformation → minimum participation") or the direct value.
+"""
+
+import warp as wp
+
+MEASURE_FROBENIUS = wp.constant(0)
+MEASURE_STRAIN = wp.constant(1)
+
+
+@wp.func
+def triangle_frame(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.mat33:
+    """``[b - a, c - a, v4 - a]`` as columns, ``v4`` the Sumner–Popović fourth vertex (zero if degenerate)."""
+    e1 = b - a
+    e2 = c - a
+    n = wp.cross(e1, e2)
+    length = wp.length(n)
+    e3 = wp.vec3()
+    if length > 0.0:
+        e3 = n / wp.sqrt(length)
+    return wp.matrix_from_cols(e1, e2, e3)
+
+
+@wp.func
+def triangle_gradient(
+    reference: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    fr: int,
+    f: int,
+    tri: wp.vec3i,
+    min_area: float,
+) -> wp.mat33:
+    """``Q = Ṽ V⁻¹`` of one triangle (identity when the reference triangle is degenerate)."""
+    ra = reference[fr, tri[0]]
+    rb = reference[fr, tri[1]]
+    rc = reference[fr, tri[2]]
+    if wp.length(wp.cross(rb - ra, rc - ra)) <= min_area:
+        return wp.identity(n=3, dtype=float)
+    v = triangle_frame(ra, rb, rc)
+    vt = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]])
+    return vt * wp.inverse(v)
+
+
+@wp.func
+def deformation_measure(q: wp.mat33, measure: int) -> float:
+    """``‖Q‖_F`` or ``‖QᵀQ - I‖_F``."""
+    if measure == MEASURE_STRAIN:
+        e = wp.transpose(q) * q - wp.identity(n=3, dtype=float)
+        return wp.sqrt(wp.ddot(e, e))
+    return wp.sqrt(wp.ddot(q, q))
+
+
+@wp.kernel
+def triangle_gradients(
+    reference: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
+    min_area: float,
+    gradients: wp.array2d(dtype=wp.mat33),
+):
+    """gradients[f, triangle] = Q for every real triangle. ``reference`` is [1 or frames, slots].
+    Launch [frames, triangle_slots]."""
+    f, t = wp.tid()
+    out = triangle_of_slot[t]
+    if out < 0:
+        return
+    fr = 0
+    if reference.shape[0] > 1:
+        fr = f
+    gradients[f, out] = triangle_gradient(reference, points, fr, f, triangle_slots[t], min_area)
+
+
+@wp.kernel
+def triangle_deformation(
+    reference: wp.array2d(dtype=wp.vec3),
+    first_reference: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    previous: int,
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
+    min_area: float,
+    measure: int,
+    deformation: wp.array2d(dtype=wp.float32),
+    degenerate_count: wp.array(dtype=wp.int32),
+):
+    """deformation[f, t] = DG_t (Eq. 3.2) for real triangle slots (0 elsewhere). Launch [frames, triangle_slots].
+
+    Reference pose: ``reference[0]`` (rest or a fixed frame), or with ``previous`` the previous input frame
+    ``points[f - 1]`` (pose-to-pose), ``first_reference[0]`` for the chunk's first frame.
+    """
+    f, t = wp.tid()
+    if triangle_of_slot[t] < 0:
+        deformation[f, t] = 0.0
+        return
+    tri = triangle_slots[t]
+    q = wp.identity(n=3, dtype=float)
+    if previous != 0:
+        if f > 0:
+            q = triangle_gradient(points, points, f - 1, f, tri, min_area)
+            ra = points[f - 1, tri[0]]
+            if wp.length(wp.cross(points[f - 1, tri[1]] - ra, points[f - 1, tri[2]] - ra)) <= min_area:
+                wp.atomic_add(degenerate_count, 0, 1)
+        else:
+            q = triangle_gradient(first_reference, points, 0, f, tri, min_area)
+            ra = first_reference[0, tri[0]]
+            if wp.length(wp.cross(first_reference[0, tri[1]] - ra, first_reference[0, tri[2]] - ra)) <= min_area:
+                wp.atomic_add(degenerate_count, 0, 1)
+    else:
+        q = triangle_gradient(reference, points, 0, f, tri, min_area)
+    deformation[f, t] = deformation_measure(q, measure)
+
+
+@wp.kernel
+def vertex_deformation(
+    deformation: wp.array2d(dtype=wp.float32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    vertex_value: wp.array2d(dtype=wp.float32),
+    frame_min: wp.array(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+):
+    """DGV_v = mean of DG_t over the triangles of v (Eq. 3.3), and its per-frame min and max (block-reduced;
+    one atomic per block). Launch [frames, slots], block_dim BLOCK_DIM; frame_min/max start at ±1e30."""
+    f, i = wp.tid()
+    begin = incidence_offsets[i]
+    end = incidence_offsets[i + 1]
+    lo = float(1.0e30)
+    hi = float(-1.0e30)
+    if end > begin:
+        acc = float(0.0)
+        for k in range(begin, end):
+            acc += deformation[f, incidence_triangle[k]]
+        mean = acc / float(end - begin)
+        vertex_value[f, i] = mean
+        lo = mean
+        hi = mean
+    tmin = wp.tile_min(wp.tile(lo))
+    tmax = wp.tile_max(wp.tile(hi))
+    if i % wp.block_dim() == 0:
+        wp.atomic_min(frame_min, f, tmin[0])
+        wp.atomic_max(frame_max, f, tmax[0])
+
+
+@wp.kernel
+def deformation_weights(
+    vertex_value: wp.array2d(dtype=wp.float32),
+    frame_min: wp.array(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+    complement: int,
+    mask: wp.array(dtype=wp.float32),
+    weight: wp.array2d(dtype=wp.float32),
+):
+    """weight[f, v] = mask_v · (1 - x) (complement) or mask_v · x, x = min–max normalised DGV_v
+    (a constant field gives x = 0). Launch [frames, slots]."""
+    f, i = wp.tid()
+    lo = frame_min[f]
+    hi = frame_max[f]
+    x = float(0.0)
+    if hi > lo:
+        x = wp.clamp((vertex_value[f, i] - lo) / (hi - lo), 0.0, 1.0)
+    if complement != 0:
+        x = 1.0 - x
+    weight[f, i] = x * mask[i]

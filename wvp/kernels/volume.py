@@ -1,0 +1,91 @@
+"""Signed volume kernels: per-triangle volume (thesis prism form and divergence form) and per-shell sums.
+
+Winding: a triangle ``(a, b, c)`` is counter-clockwise seen from outside, so a closed shell has positive
+volume. Open shells are closed virtually by cap triangles ``(centroid, loop[i+1], loop[i])`` whose first
+slot is encoded as ``-(loop + 2)`` (see :class:`wvp.mesh.BlockLayout`).
+"""
+
+import warp as wp
+
+from ..tolerances import BLOCK_DIM
+
+BLOCK = wp.constant(BLOCK_DIM)
+FORM_PRISM = wp.constant(0)
+FORM_CONE = wp.constant(1)
+
+
+@wp.func
+def prism_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> wp.float64:
+    """Thesis Eq. 2.1: the prism between the triangle and the xy plane,
+    ``1/6 (a_z + b_z + c_z) [(b_x - a_x)(c_y - a_y) - (c_x - a_x)(b_y - a_y)]``. Summed over a closed
+    surface it is the enclosed volume."""
+    return (
+        (a[2] + b[2] + c[2])
+        * ((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]))
+        / wp.float64(6.0)
+    )
+
+
+@wp.func
+def cone_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d) -> wp.float64:
+    """Divergence form: the signed tetrahedron ``1/6 (a-o)·((b-o)×(c-o))`` with apex ``o`` (a shell centroid,
+    so the float32 inputs keep their digits far from the world origin)."""
+    return wp.dot(a - o, wp.cross(b - o, c - o)) / wp.float64(6.0)
+
+
+@wp.func
+def slot_point(points: wp.array2d(dtype=wp.vec3), centroids: wp.array2d(dtype=wp.vec3), f: int, s: int) -> wp.vec3d:
+    """Point of slot ``s`` in frame ``f``; a negative slot ``-(loop + 2)`` is that loop's centroid."""
+    if s >= 0:
+        return wp.vec3d(points[f, s])
+    return wp.vec3d(centroids[f, -s - 2])
+
+
+@wp.kernel
+def loop_centroids(
+    points: wp.array2d(dtype=wp.vec3),
+    loop_offsets: wp.array(dtype=wp.int32),
+    loop_members: wp.array(dtype=wp.int32),
+    centroids: wp.array2d(dtype=wp.vec3),
+):
+    """centroids[f, l] = mean of the points of boundary loop ``l`` (launch ``[frames, loops]``)."""
+    f, l = wp.tid()
+    begin = loop_offsets[l]
+    end = loop_offsets[l + 1]
+    acc = wp.vec3d()
+    for k in range(begin, end):
+        acc += wp.vec3d(points[f, loop_members[k]])
+    centroids[f, l] = wp.vec3(acc / wp.float64(end - begin))
+
+
+@wp.kernel
+def shell_volume_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    centroids: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    form: int,
+    shell_count: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """volume[f * shell_count + s] += Σ_t vol(t) over the (real and cap) triangles of shell s.
+
+    Launch ``[frames, triangle_slots]`` with ``block_dim = BLOCK_DIM``; padding rows add zero. ``form`` is
+    ``FORM_PRISM`` (Eq. 2.1) or ``FORM_CONE`` (apex ``origin[s]``). Terms are evaluated in float64 and
+    reduced per block (``tile_sum``), one atomic per block.
+    """
+    f, t = wp.tid()
+    tri = triangle_slots[t]
+    shell = triangle_block_shell[t // BLOCK]
+    v = wp.float64(0.0)
+    if tri[1] >= 0:
+        a = slot_point(points, centroids, f, tri[0])
+        b = wp.vec3d(points[f, tri[1]])
+        c = wp.vec3d(points[f, tri[2]])
+        if form == FORM_PRISM:
+            v = prism_volume(a, b, c)
+        else:
+            v = cone_volume(a, b, c, origin[shell])
+    total = wp.tile_sum(wp.tile(v))
+    wp.tile_atomic_add(volume, total, offset=f * shell_count + shell)

@@ -1,0 +1,436 @@
+"""Host-side mesh topology: triangulation, welding, edges, incidence, shells and boundary loops (NumPy).
+
+A :class:`Topology` is built once per mesh from USD-style face data and never changes; every derived
+array is computed at construction. Vertex ids in the derived arrays are *welded* vertex ids: points that
+coincide on the reference pose (UV/normal seams of glTF meshes) are one vertex, so a seam-split mesh is
+seen as the closed surface it is. :func:`block_layout` maps that topology onto the padded, shell-sorted
+slot layout the Warp kernels reduce over.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .tolerances import BLOCK_DIM, tol
+
+__all__ = ["Topology", "BlockLayout", "block_layout"]
+
+
+def _as_int_array(values, name: str) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.ndim != 1:
+        arr = arr.reshape(-1)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        if not np.all(np.equal(np.mod(arr, 1), 0)):
+            raise ValueError(f"{name} must hold integers")
+    return arr.astype(np.int64)
+
+
+def _weld_map(points: np.ndarray, used: np.ndarray, tolerance: float) -> np.ndarray:
+    """Group coincident points; returns the group id of every point, groups numbered by lowest member."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(points)
+    idx = np.flatnonzero(used)
+    pairs = cKDTree(points[idx]).query_pairs(r=tolerance, output_type="ndarray") if len(idx) else None
+    if pairs is None or len(pairs) == 0:
+        return np.arange(n, dtype=np.int64)
+    a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    # Renumber groups by their lowest member so welded ids keep the input order.
+    first = np.full(labels.max() + 1, n, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(n))
+    rep = first[labels]
+    return rep
+
+
+@dataclass(frozen=True, eq=False)
+class Topology:
+    """Fixed connectivity of an animated mesh, fan-triangulated, with welded seams.
+
+    Build it with :meth:`from_faces`. All arrays are NumPy; vertex ids are welded ids unless the name
+    says ``point``.
+
+    Attributes:
+        point_count: number of input points.
+        vertex_count: number of welded vertices.
+        weld_map: int32 [point_count], input point -> welded vertex.
+        weld_representative: int32 [vertex_count], the lowest input point of each welded vertex.
+        welded_point_count: input points merged into another point by welding.
+        face_count: number of input polygons.
+        triangles: int32 [T, 3], counter-clockwise seen from outside (``leftHanded`` already reversed).
+        triangle_face: int32 [T], source polygon of each triangle.
+        edges: int32 [E, 2], unique undirected edges, ``edges[:, 0] < edges[:, 1]``.
+        nonmanifold_edges: int32 [K, 2], edges with more than two incident triangles.
+        shell_count: number of connected components.
+        shell_of_vertex: int32 [vertex_count] (-1 for a vertex no triangle uses).
+        shell_of_triangle: int32 [T].
+        shell_closed: bool [shell_count], no boundary edge in the shell.
+        boundary_loops: list of int32 arrays; each follows the direction of its boundary edges in the
+            triangles, so the cap fan ``(centroid, loop[i+1], loop[i])`` faces outward.
+        loop_shell: int32 [loop_count].
+        vertex_triangle_offsets: int32 [vertex_count + 1], CSR row starts of vertex -> triangle.
+        vertex_triangle_indices: int32 [nnz], triangles incident to each vertex.
+    """
+
+    point_count: int
+    vertex_count: int
+    weld_map: np.ndarray
+    weld_representative: np.ndarray
+    welded_point_count: int
+    face_count: int
+    face_vertex_counts: np.ndarray
+    face_vertex_indices: np.ndarray
+    orientation: str
+    triangles: np.ndarray
+    triangle_face: np.ndarray
+    edges: np.ndarray
+    nonmanifold_edges: np.ndarray
+    shell_count: int
+    shell_of_vertex: np.ndarray
+    shell_of_triangle: np.ndarray
+    shell_closed: np.ndarray
+    boundary_loops: list
+    loop_shell: np.ndarray
+    vertex_triangle_offsets: np.ndarray
+    vertex_triangle_indices: np.ndarray
+
+    @property
+    def triangle_count(self) -> int:
+        return len(self.triangles)
+
+    @property
+    def loop_count(self) -> int:
+        return len(self.boundary_loops)
+
+    @property
+    def is_closed(self) -> bool:
+        """True when every shell is closed (no boundary edge anywhere)."""
+        return bool(np.all(self.shell_closed))
+
+    @property
+    def open_shells(self) -> list[int]:
+        return [int(s) for s in np.flatnonzero(~self.shell_closed)]
+
+    def weld(self, points):
+        """Points at the welded vertices: ``[..., point_count, 3] -> [..., vertex_count, 3]``."""
+        points = np.asarray(points)
+        if points.shape[-2] != self.point_count:
+            raise ValueError(f"expected {self.point_count} points, got {points.shape[-2]}")
+        return points[..., self.weld_representative, :]
+
+    @classmethod
+    def from_faces(
+        cls,
+        face_vertex_counts,
+        face_vertex_indices,
+        *,
+        orientation: str = "rightHanded",
+        weld_points=None,
+        point_count: int | None = None,
+    ) -> "Topology":
+        """Build the topology of a polygon mesh given as USD ``faceVertexCounts`` / ``faceVertexIndices``.
+
+        Args:
+            face_vertex_counts: int [face_count], vertices of each polygon (each ≥ 3).
+            face_vertex_indices: int [sum(face_vertex_counts)], point indices, polygon after polygon.
+            orientation: ``"rightHanded"`` (counter-clockwise faces) or ``"leftHanded"`` (reversed).
+            weld_points: optional [point_count, 3] reference positions; points closer than
+                ``tol.weld`` × bounding-box diagonal become one vertex.
+            point_count: number of points (default: ``len(weld_points)``, else ``max index + 1``).
+
+        Raises:
+            ValueError: empty mesh, a face with fewer than 3 vertices, counts that do not add up to the
+                number of indices, a negative index or one beyond the points given, bad orientation.
+        """
+        counts = _as_int_array(face_vertex_counts, "face_vertex_counts")
+        indices = _as_int_array(face_vertex_indices, "face_vertex_indices")
+        if orientation not in ("rightHanded", "leftHanded"):
+            raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
+        if counts.size == 0 or indices.size == 0:
+            raise ValueError("empty mesh: no faces")
+        bad = np.flatnonzero(counts < 3)
+        if bad.size:
+            raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
+        if counts.sum() != indices.size:
+            raise ValueError(
+                f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
+            )
+        if indices.min() < 0:
+            pos = int(np.argmin(indices))
+            raise ValueError(f"negative point index {indices[pos]} at faceVertexIndices[{pos}]")
+        if weld_points is not None:
+            weld_points = np.asarray(weld_points, dtype=np.float64)
+            if weld_points.ndim != 2 or weld_points.shape[1] != 3:
+                raise ValueError(f"weld_points must have shape [points, 3], got {weld_points.shape}")
+            if point_count is not None and point_count != len(weld_points):
+                raise ValueError(f"point_count {point_count} != len(weld_points) {len(weld_points)}")
+            point_count = len(weld_points)
+        if point_count is None:
+            point_count = int(indices.max()) + 1
+        if indices.max() >= point_count:
+            pos = int(np.argmax(indices))
+            raise ValueError(
+                f"point index {indices[pos]} at faceVertexIndices[{pos}] is beyond the {point_count} points given"
+            )
+
+        used = np.zeros(point_count, dtype=bool)
+        used[indices] = True
+
+        # Welding: coincident points -> one vertex, numbered in input order.
+        if weld_points is not None:
+            if not np.all(np.isfinite(weld_points[used])):
+                raise ValueError("weld_points contain NaN or Inf")
+            lo, hi = weld_points[used].min(axis=0), weld_points[used].max(axis=0)
+            diag = float(np.linalg.norm(hi - lo)) or 1.0
+            rep = _weld_map(weld_points, used, tol.weld * diag)
+        else:
+            rep = np.arange(point_count, dtype=np.int64)
+        reps, weld_map = np.unique(rep, return_inverse=True)
+        vertex_count = len(reps)
+        welded_point_count = int(used.sum()) - int(used[reps].sum())
+
+        # Fan triangulation: face k with vertices w0..w(n-1) -> (w0, wi, wi+1), i = 1..n-2.
+        tri_per_face = counts - 2
+        face_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        triangle_face = np.repeat(np.arange(len(counts)), tri_per_face)
+        local = np.arange(tri_per_face.sum()) - np.repeat(np.cumsum(tri_per_face) - tri_per_face, tri_per_face)
+        base = face_start[triangle_face]
+        corners = np.stack([base, base + local + 1, base + local + 2], axis=1)
+        triangles = weld_map[indices[corners]]
+        if orientation == "leftHanded":
+            triangles = triangles[:, [0, 2, 1]]
+        triangles = triangles.astype(np.int32)
+
+        # Edges, their multiplicity, non-manifold and boundary edges.
+        directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+        undirected = np.sort(directed, axis=1)
+        key = undirected[:, 0].astype(np.int64) * vertex_count + undirected[:, 1]
+        ukey, inverse, mult = np.unique(key, return_inverse=True, return_counts=True)
+        edges = np.stack([ukey // vertex_count, ukey % vertex_count], axis=1).astype(np.int32)
+        nonmanifold_edges = edges[mult > 2]
+        is_boundary = mult[inverse] == 1
+        # A collapsed (welded) triangle edge (a, a) is not a boundary.
+        is_boundary &= directed[:, 0] != directed[:, 1]
+        boundary_directed = directed[is_boundary]
+
+        # Shells: connected components over the triangles.
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        graph = coo_matrix(
+            (np.ones(len(directed)), (directed[:, 0], directed[:, 1])), shape=(vertex_count, vertex_count)
+        )
+        _, labels = connected_components(graph, directed=False)
+        vertex_used = np.zeros(vertex_count, dtype=bool)
+        vertex_used[triangles.ravel()] = True
+        # Renumber shells by their lowest vertex; unused vertices get -1.
+        used_labels = labels[vertex_used]
+        order = np.unique(used_labels, return_index=True)
+        first_vertex = np.flatnonzero(vertex_used)[order[1]]
+        shell_rank = np.argsort(np.argsort(first_vertex))
+        relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
+        relabel[order[0]] = shell_rank
+        shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
+        shell_count = int(len(order[0]))
+        shell_of_triangle = shell_of_vertex[triangles[:, 0]].astype(np.int32)
+
+        boundary_loops = _boundary_loops(boundary_directed)
+        loop_shell = np.array([shell_of_vertex[loop[0]] for loop in boundary_loops], dtype=np.int32)
+        shell_closed = np.ones(shell_count, dtype=bool)
+        shell_closed[loop_shell] = False
+
+        order_vt = np.argsort(triangles.ravel(), kind="stable")
+        vertex_triangle_indices = (order_vt // 3).astype(np.int32)
+        vertex_triangle_offsets = np.concatenate(
+            [[0], np.cumsum(np.bincount(triangles.ravel(), minlength=vertex_count))]
+        ).astype(np.int32)
+
+        return cls(
+            point_count=int(point_count),
+            vertex_count=int(vertex_count),
+            weld_map=weld_map.astype(np.int32),
+            weld_representative=reps.astype(np.int32),
+            welded_point_count=welded_point_count,
+            face_count=int(len(counts)),
+            face_vertex_counts=counts.astype(np.int32),
+            face_vertex_indices=indices.astype(np.int32),
+            orientation=orientation,
+            triangles=triangles,
+            triangle_face=triangle_face.astype(np.int32),
+            edges=edges,
+            nonmanifold_edges=nonmanifold_edges,
+            shell_count=shell_count,
+            shell_of_vertex=shell_of_vertex,
+            shell_of_triangle=shell_of_triangle,
+            shell_closed=shell_closed,
+            boundary_loops=boundary_loops,
+            loop_shell=loop_shell,
+            vertex_triangle_offsets=vertex_triangle_offsets,
+            vertex_triangle_indices=vertex_triangle_indices,
+        )
+
+
+def _boundary_loops(boundary_directed: np.ndarray) -> list:
+    """Chain directed boundary edges (a -> b, as they run in their triangles) into closed loops."""
+    if len(boundary_directed) == 0:
+        return []
+    outgoing: dict[int, list[int]] = {}
+    for a, b in boundary_directed.tolist():
+        outgoing.setdefault(a, []).append(b)
+    loops = []
+    for start in sorted(outgoing):
+        while outgoing.get(start):
+            loop = [start]
+            cur = outgoing[start].pop()
+            while cur != start:
+                loop.append(cur)
+                nxt = outgoing.get(cur)
+                if not nxt:  # an open chain (non-manifold boundary): close it where it ends
+                    break
+                cur = nxt.pop()
+            if len(loop) >= 3:
+                loops.append(np.asarray(loop, dtype=np.int32))
+    return loops
+
+
+@dataclass(frozen=True, eq=False)
+class BlockLayout:
+    """Shell-sorted, block-padded slot layout of a topology for the tiled Warp kernels.
+
+    Each shell's vertices occupy a run of slots whose length is a multiple of ``block_dim``; the same for
+    its triangles (real ones, then the virtual cap triangles of its boundary loops). So every block of a
+    launch ``[frames, slot_count]`` lies in one frame and one shell, and a block reduction adds into one
+    ``[frame, shell]`` cell. Padding slots hold vertex -1 and contribute zero.
+
+    Attributes:
+        slot_count, triangle_slot_count: padded sizes (multiples of ``block_dim``).
+        vertex_of_slot: int32 [slot_count], welded vertex or -1.
+        slot_of_vertex: int32 [vertex_count], slot or -1 (a vertex no triangle uses).
+        slot_shell: int32 [slot_count], shell of the slot (padding: the shell of its run).
+        block_shell: int32 [slot_count / block_dim]; triangle_block_shell likewise for triangles.
+        incidence_offsets: int32 [slot_count + 1]; incidence_pairs int32 [nnz, 2]: for the slot's vertex
+            ``a`` in triangle ``(a, b, c)`` the slots of ``(b, c)``, so ``(b - a) x (c - a)`` is the face
+            normal; incidence_triangle int32 [nnz], the triangle slot.
+        triangle_slots: int32 [triangle_slot_count, 3]: vertex slots; a virtual cap triangle has
+            ``-(loop + 2)`` in column 0 (its loop's centroid); padding rows are all -1.
+        triangle_of_slot: int32 [triangle_slot_count], index into ``Topology.triangles`` or -1.
+        loop_next: int32 [slot_count], slot of the next vertex along the slot's boundary loop, or -1.
+        slot_loop: int32 [slot_count], loop of the slot or -1.
+        loop_offsets: int32 [loop_count + 1], loop_members int32 [sum of loop lengths] (slots, in order).
+        shell_loop_offsets: int32 [shell_count + 1]: loops of shell s are ``loop_order[a:b]``.
+        loop_order: int32 [loop_count], loop ids sorted by shell.
+    """
+
+    block_dim: int
+    slot_count: int
+    triangle_slot_count: int
+    vertex_of_slot: np.ndarray
+    slot_of_vertex: np.ndarray
+    slot_shell: np.ndarray
+    block_shell: np.ndarray
+    incidence_offsets: np.ndarray
+    incidence_pairs: np.ndarray
+    incidence_triangle: np.ndarray
+    triangle_slots: np.ndarray
+    triangle_of_slot: np.ndarray
+    triangle_block_shell: np.ndarray
+    loop_next: np.ndarray
+    slot_loop: np.ndarray
+    loop_offsets: np.ndarray
+    loop_members: np.ndarray
+    shell_loop_offsets: np.ndarray
+    loop_order: np.ndarray
+
+
+def _padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
+    """Sort items by group and pad every group's run to a multiple of block_dim.
+
+    Returns (item_of_slot with -1 padding, slot_of_item, group_of_slot)."""
+    sizes = np.bincount(group_of_item, minlength=group_count)
+    padded = np.maximum(((sizes + block_dim - 1) // block_dim) * block_dim, block_dim)
+    starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
+    order = np.argsort(group_of_item, kind="stable")
+    rank = np.arange(len(order)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    slot_of_item = np.empty(len(group_of_item), dtype=np.int64)
+    slot_of_item[order] = starts[group_of_item[order]] + rank
+    total = int(padded.sum())
+    item_of_slot = np.full(total, -1, dtype=np.int64)
+    item_of_slot[slot_of_item] = np.arange(len(group_of_item))
+    group_of_slot = np.repeat(np.arange(group_count), padded)
+    return item_of_slot, slot_of_item, group_of_slot
+
+
+def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
+    """Map ``topo`` onto the padded slot layout used by every Warp kernel (see :class:`BlockLayout`)."""
+    used = np.flatnonzero(topo.shell_of_vertex >= 0)
+    vslot_items, vslot_of_item, slot_shell = _padded_runs(topo.shell_of_vertex[used], topo.shell_count, block_dim)
+    vertex_of_slot = np.where(vslot_items >= 0, used[np.maximum(vslot_items, 0)], -1).astype(np.int32)
+    slot_of_vertex = np.full(topo.vertex_count, -1, dtype=np.int64)
+    slot_of_vertex[used] = vslot_of_item
+
+    tri = topo.triangles
+    tri_s = slot_of_vertex[tri]  # [T, 3] vertex slots
+    # Virtual cap triangles: (centroid of loop, loop[i+1], loop[i]).
+    cap_rows, cap_shell = [], []
+    loop_next = np.full(len(vertex_of_slot), -1, dtype=np.int64)
+    slot_loop = np.full(len(vertex_of_slot), -1, dtype=np.int64)
+    members = []
+    for li, loop in enumerate(topo.boundary_loops):
+        s = slot_of_vertex[loop]
+        nxt = np.roll(s, -1)
+        loop_next[s] = nxt
+        slot_loop[s] = li
+        members.append(s)
+        cap_rows.append(np.stack([np.full(len(s), -(li + 2)), nxt, s], axis=1))
+        cap_shell.append(np.full(len(s), topo.loop_shell[li]))
+    if cap_rows:
+        all_rows = np.concatenate([tri_s, *cap_rows])
+        all_shell = np.concatenate([topo.shell_of_triangle, *cap_shell])
+    else:
+        all_rows, all_shell = tri_s, topo.shell_of_triangle
+    t_items, t_slot_of_item, t_slot_shell = _padded_runs(all_shell, topo.shell_count, block_dim)
+    triangle_slots = np.full((len(t_items), 3), -1, dtype=np.int64)
+    valid = t_items >= 0
+    triangle_slots[valid] = all_rows[t_items[valid]]
+    triangle_of_slot = np.where(valid & (t_items < len(tri)), t_items, -1)
+
+    # Incidence in slot space: for corner a of triangle (a, b, c) the pair (b, c).
+    rot = np.concatenate([tri_s, tri_s[:, [1, 2, 0]], tri_s[:, [2, 0, 1]]])
+    tri_slot_of_real = t_slot_of_item[: len(tri)]
+    rot_tri = np.tile(tri_slot_of_real, 3)
+    order = np.argsort(rot[:, 0], kind="stable")
+    counts = np.bincount(rot[:, 0], minlength=len(vertex_of_slot))
+    incidence_offsets = np.concatenate([[0], np.cumsum(counts)])
+
+    loop_order = np.argsort(topo.loop_shell, kind="stable")
+    shell_loop_offsets = np.concatenate(
+        [[0], np.cumsum(np.bincount(topo.loop_shell, minlength=topo.shell_count))]
+    )
+    loop_lengths = [len(m) for m in members]
+    return BlockLayout(
+        block_dim=block_dim,
+        slot_count=len(vertex_of_slot),
+        triangle_slot_count=len(t_items),
+        vertex_of_slot=vertex_of_slot,
+        slot_of_vertex=slot_of_vertex.astype(np.int32),
+        slot_shell=slot_shell.astype(np.int32),
+        block_shell=slot_shell[::block_dim].astype(np.int32),
+        incidence_offsets=incidence_offsets.astype(np.int32),
+        incidence_pairs=rot[order][:, 1:].astype(np.int32),
+        incidence_triangle=rot_tri[order].astype(np.int32),
+        triangle_slots=triangle_slots.astype(np.int32),
+        triangle_of_slot=triangle_of_slot.astype(np.int32),
+        triangle_block_shell=t_slot_shell[::block_dim].astype(np.int32),
+        loop_next=loop_next.astype(np.int32),
+        slot_loop=slot_loop.astype(np.int32),
+        loop_offsets=np.concatenate([[0], np.cumsum(loop_lengths, dtype=np.int64)]).astype(np.int32),
+        loop_members=(np.concatenate(members) if members else np.zeros(0)).astype(np.int32),
+        shell_loop_offsets=shell_loop_offsets.astype(np.int32),
+        loop_order=loop_order.astype(np.int32),
+    )

@@ -1,0 +1,32 @@
+"""The one place where wvp's numerical tolerances and defaults live (tests use these, not magic numbers)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Numerical tolerances and limits, all dimensionless unless stated.
+
+    Attributes:
+        weld: points closer than ``weld * bounding-box diagonal`` on the reference pose are one vertex.
+        volume: relative volume error the wvp defaults aim for (SPEC §3: every frame ≤ 1e-6).
+        max_step_fraction: one correction step moves a vertex at most this fraction of its shortest
+            incident edge (in the input frame), so a bad gradient cannot fold the surface.
+        degenerate_area: a reference triangle whose doubled area is below ``degenerate_area * L²``
+            (L = bounding-box diagonal) has no deformation gradient; the identity is used instead.
+        float32_points: relative precision to expect from float32 positions (tests compare against it).
+    """
+
+    weld: float = 1e-6
+    volume: float = 1e-6
+    max_step_fraction: float = 0.25
+    degenerate_area: float = 1e-12
+    float32_points: float = 2e-6
+
+
+tol = Tolerances()
+
+#: Threads per block in every tiled reduction; padded layouts round each shell up to a multiple of it.
+BLOCK_DIM = 256
