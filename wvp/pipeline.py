@@ -1,0 +1,575 @@
+"""The USD pipeline: read animated meshes from a stage, correct their volume, write a corrected layer.
+
+``correct_stage`` (what ``wvp correct`` runs) streams every mesh in chunks of frames — read, correct,
+write — so memory stays bounded on long caches, and overlaps reading the next chunk and writing the
+previous one with the correction of the current one. ``read_usd`` / ``correct`` / ``write_usd`` are the
+same steps on whole in-memory animations for Python users.
+
+This module does not import ``pxr`` at import time: USD access goes through :mod:`wvp.usd_io`, loaded on
+first use, so ``import wvp`` stays light.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "AnimatedMesh",
+    "MeshReport",
+    "Report",
+    "build_topology",
+    "compute_normals",
+    "correct",
+    "correct_stage",
+    "read_usd",
+    "write_usd",
+]
+
+#: Frames per streamed chunk in correct_stage (bounded memory: chunk · points · 12 bytes per buffer).
+DEFAULT_CHUNK_FRAMES = 64
+
+
+def _usd_io():
+    from . import usd_io  # pxr is imported here, on first use only
+
+    return usd_io
+
+
+def _core():
+    import wvp
+
+    return wvp
+
+
+@dataclass
+class AnimatedMesh:
+    """One animated mesh with fixed topology, as read from (and written back to) USD.
+
+    Attributes:
+        path: prim path on the stage, e.g. ``/Root/Mesh``.
+        face_vertex_counts, face_vertex_indices: int32 USD topology.
+        orientation: ``rightHanded`` or ``leftHanded``.
+        time_codes: float64 [F], exactly as authored.
+        points: float32 [F, point_count, 3], in the mesh's local space (skinned meshes: after skinning).
+        rest_points: float32 [point_count, 3] or None (UsdSkel bind pose / default ``points`` value);
+            None means the first frame is the rest pose.
+        rest_source: ``bind``, ``default`` or ``first-frame``.
+        skinned: points come from UsdSkel skinning.
+        source_file: the file the mesh was read from ("" when built in memory).
+        normals_interpolation: interpolation of authored normals, or None when none are authored.
+        correction: filled by :func:`correct`: volumes before/after/target, iterations, timings.
+    """
+
+    path: str
+    face_vertex_counts: np.ndarray
+    face_vertex_indices: np.ndarray
+    orientation: str
+    time_codes: np.ndarray
+    points: np.ndarray
+    rest_points: np.ndarray | None = None
+    rest_source: str = "first-frame"
+    skinned: bool = False
+    source_file: str = ""
+    normals_interpolation: str | None = None
+    correction: dict | None = None
+
+    @property
+    def point_count(self) -> int:
+        return int(self.points.shape[1])
+
+    @property
+    def frame_count(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def reference_points(self) -> np.ndarray:
+        """The rest pose: rest_points, else the first frame."""
+        return self.rest_points if self.rest_points is not None else self.points[0]
+
+
+@dataclass
+class MeshReport:
+    """What happened to one mesh: per-frame volumes (summed over shells), iterations and timings."""
+
+    path: str
+    status: str = "corrected"  # corrected | skipped
+    reason: str = ""
+    point_count: int = 0
+    face_count: int = 0
+    shell_count: int = 0
+    open_shells: list = field(default_factory=list)
+    welded_point_count: int = 0
+    degenerate_triangles: int = 0
+    rest_source: str = ""
+    skinned: bool = False
+    time_codes: list = field(default_factory=list)
+    volume_before: list = field(default_factory=list)
+    volume_after: list = field(default_factory=list)
+    volume_target: float = float("nan")
+    iterations: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+
+    def max_relative_error(self, which: str = "after") -> float:
+        """max |V_f - V_target| / |V_target| over the frames (``which``: ``before`` or ``after``)."""
+        values = np.asarray(self.volume_after if which == "after" else self.volume_before, dtype=np.float64)
+        if values.size == 0 or not np.isfinite(self.volume_target) or self.volume_target == 0:
+            return float("nan")
+        return float(np.max(np.abs(values - self.volume_target)) / abs(self.volume_target))
+
+    def to_dict(self) -> dict:
+        frames = [
+            {
+                "time_code": float(t),
+                "volume_before": float(b),
+                "volume_after": float(a),
+                "volume_target": float(self.volume_target),
+                "iterations": int(i),
+            }
+            for t, b, a, i in zip(self.time_codes, self.volume_before, self.volume_after, self.iterations)
+        ]
+        return {
+            "path": self.path,
+            "status": self.status,
+            "reason": self.reason,
+            "point_count": self.point_count,
+            "face_count": self.face_count,
+            "shell_count": self.shell_count,
+            "open_shells": [int(s) for s in self.open_shells],
+            "welded_point_count": self.welded_point_count,
+            "degenerate_triangles": self.degenerate_triangles,
+            "rest_source": self.rest_source,
+            "skinned": self.skinned,
+            "volume_target": float(self.volume_target),
+            "max_relative_error_before": self.max_relative_error("before"),
+            "max_relative_error_after": self.max_relative_error("after"),
+            "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
+            "frames": frames,
+        }
+
+
+@dataclass
+class Report:
+    """The result of :func:`correct_stage`: one MeshReport per mesh, the files written, stage timings."""
+
+    input: str
+    output: str
+    written: list = field(default_factory=list)
+    options: dict = field(default_factory=dict)
+    meshes: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def skipped(self) -> list:
+        return [m for m in self.meshes if m.status != "corrected"]
+
+    def to_dict(self) -> dict:
+        return {
+            "wvp_version": _version(),
+            "input": self.input,
+            "output": self.output,
+            "written": [str(p) for p in self.written],
+            "options": self.options,
+            "warnings": list(self.warnings),
+            "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
+            "meshes": [m.to_dict() for m in self.meshes],
+        }
+
+    def write_json(self, path) -> Path:
+        """Write the report as JSON (temporary file, then rename)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2, allow_nan=True) + "\n")
+        os.replace(tmp, path)
+        return path
+
+
+def _version() -> str:
+    return getattr(_core(), "__version__", "unknown")
+
+
+# ---- topology and normals -------------------------------------------------------------------------
+def build_topology(face_vertex_counts, face_vertex_indices, *, orientation="rightHanded", rest_points=None,
+                   weld: bool = True, point_count: int | None = None):
+    """wvp.Topology of a USD mesh; with ``weld`` coincident rest points (glTF seams) become one vertex."""
+    wvp = _core()
+    return wvp.Topology.from_faces(
+        face_vertex_counts,
+        face_vertex_indices,
+        orientation=orientation,
+        weld_points=rest_points if weld else None,
+        point_count=point_count,
+    )
+
+
+def compute_normals(points, face_vertex_counts, face_vertex_indices, *, interpolation="vertex",
+                    orientation="rightHanded", weld_map=None) -> np.ndarray:
+    """Area-weighted normals of polygon frames, in a USD normals interpolation.
+
+    Args:
+        points: float [F, V, 3] (or [V, 3]).
+        interpolation: ``vertex``/``varying`` -> [F, V, 3]; ``faceVarying`` -> [F, len(indices), 3] (the
+            smooth vertex normal at every face corner); ``uniform`` -> [F, face_count, 3];
+            ``constant`` -> [F, 1, 3].
+        weld_map: int [V] input point -> welded vertex; split copies of a vertex (UV seams) then share
+            one smooth normal, so seams do not show.
+    Returns float32 unit normals (zero where undefined); ``leftHanded`` flips the winding.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    single = pts.ndim == 2
+    if single:
+        pts = pts[None]
+    counts = np.asarray(face_vertex_counts, dtype=np.int64)
+    idx = np.asarray(face_vertex_indices, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    # fan triangles (first, k, k+1) of each polygon
+    tri_face = np.repeat(np.arange(len(counts)), np.maximum(counts - 2, 0))
+    offs = np.arange(len(tri_face)) - np.repeat(np.cumsum(np.maximum(counts - 2, 0)) - np.maximum(counts - 2, 0),
+                                                 np.maximum(counts - 2, 0))
+    a = idx[starts[tri_face]]
+    b = idx[starts[tri_face] + offs + 1]
+    c = idx[starts[tri_face] + offs + 2]
+    if orientation == "leftHanded":
+        b, c = c, b
+    point_count = pts.shape[1]
+    key = np.arange(point_count) if weld_map is None else np.asarray(weld_map, dtype=np.int64)
+    key_count = int(key.max()) + 1 if key.size else 0
+    out_frames = []
+    for frame in pts:
+        n_tri = np.cross(frame[b] - frame[a], frame[c] - frame[a])
+        face_n = np.zeros((len(counts), 3))
+        for k in range(3):
+            face_n[:, k] = np.bincount(tri_face, weights=n_tri[:, k], minlength=len(counts))
+        if interpolation == "uniform":
+            out = face_n
+        elif interpolation == "constant":
+            out = face_n.sum(axis=0, keepdims=True)
+        else:
+            vert_n = np.zeros((key_count, 3))
+            corner_face = np.repeat(np.arange(len(counts)), counts)
+            corner_key = key[idx]
+            for k in range(3):
+                vert_n[:, k] = np.bincount(corner_key, weights=face_n[corner_face, k], minlength=key_count)
+            out = vert_n[key] if interpolation in ("vertex", "varying") else vert_n[corner_key]
+        length = np.linalg.norm(out, axis=1, keepdims=True)
+        out = np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+        out_frames.append(out.astype(np.float32))
+    result = np.stack(out_frames)
+    return result[0] if single else result
+
+
+# ---- Python API -----------------------------------------------------------------------------------
+def _frames_arg(frames):
+    if frames is None:
+        return None
+    if isinstance(frames, str):
+        return _usd_io().parse_frame_spec(frames)
+    return np.asarray(frames, dtype=np.float64).ravel()
+
+
+def read_usd(path, *, mask=None, frames=None) -> list[AnimatedMesh]:
+    """Read every animated mesh of a USD file (or those in ``mask``) with all their frames.
+
+    Args:
+        path: ``.usd/.usda/.usdc/.usdz``.
+        mask: prim paths (list, or a comma-separated string); each must be an animated Mesh.
+        frames: a FrameSpec string (``1:100x2``) or time codes; default every authored time sample of the
+            mesh's points within the stage's time range (skinned meshes: after UsdSkel.BakeSkinning).
+    Returns a list of AnimatedMesh (points float32 [F, V, 3]).
+    Raises wvp.usd_io.UsdPipelineError naming file, prim and time code.
+    """
+    io = _usd_io()
+    reader = io.StageReader(path, mask=mask, frames=_frames_arg(frames))
+    meshes = []
+    for src in reader.meshes:
+        meshes.append(_animated_from_source(reader, src, reader.read(src, src.time_codes)))
+    return meshes
+
+
+def _animated_from_source(reader, src, points) -> AnimatedMesh:
+    return AnimatedMesh(
+        path=src.path,
+        face_vertex_counts=src.face_vertex_counts,
+        face_vertex_indices=src.face_vertex_indices,
+        orientation=src.orientation,
+        time_codes=np.asarray(src.time_codes, dtype=np.float64),
+        points=points,
+        rest_points=src.rest_points,
+        rest_source=src.rest_source,
+        skinned=src.skinned,
+        source_file=str(reader.path),
+        normals_interpolation=src.normals.interpolation if src.normals is not None else None,
+    )
+
+
+def _correct_options(options: dict) -> dict:
+    """Split user options into correct_points keyword arguments (None means: core default)."""
+    allowed = ("method", "reference", "mode", "iterations", "tolerance", "device", "mask")
+    unknown = set(options) - set(allowed) - {"weld", "strict", "progress"}
+    if unknown:
+        raise TypeError(f"unknown correction option(s): {', '.join(sorted(unknown))}")
+    return {k: options[k] for k in allowed if options.get(k) is not None}
+
+
+def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
+    """Volume-correct every frame of ``animated_mesh``; returns a new AnimatedMesh (input untouched).
+
+    Options (keyword-only): ``method`` (global|deformation), ``reference`` (rest|previous|frame index),
+    ``mode`` (wvp|paper), ``iterations``, ``tolerance``, ``device``, ``mask`` (per-point weights),
+    ``weld`` (default True), ``strict`` (open meshes are an error). The result's ``correction`` dict holds
+    ``volume_before``/``volume_after`` [F, shells], ``target_volume``, ``iterations``, ``timings``.
+    Raises ValueError when the mesh cannot be corrected (degenerate topology, NaN points, open + strict).
+    """
+    wvp = _core()
+    weld = options.get("weld", True)
+    m = animated_mesh
+    topo = build_topology(m.face_vertex_counts, m.face_vertex_indices, orientation=m.orientation,
+                          rest_points=m.reference_points, weld=weld, point_count=m.point_count)
+    if options.get("strict") and not topo.is_closed:
+        raise ValueError(f"{m.path}: open mesh ({len(topo.open_shells)} open shell(s)) and strict is set")
+    kwargs = _correct_options(options)
+    res = wvp.correct_points(m.points, topo, rest_points=m.reference_points, **kwargs)
+    corrected = replace(m, points=np.asarray(res.points, dtype=np.float32))
+    corrected.correction = {
+        "volume_before": np.asarray(res.volume_before),
+        "volume_after": np.asarray(res.volume_after),
+        "target_volume": np.asarray(res.target_volume),
+        "iterations": np.asarray(res.iterations),
+        "open_shells": list(res.open_shells),
+        "degenerate_triangles": int(res.degenerate_triangles),
+        "timings": dict(res.timings),
+        "welded_point_count": int(topo.welded_point_count),
+    }
+    return corrected
+
+
+def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str = "recompute") -> list[Path]:
+    """Write corrected meshes over ``source`` as ``OUT.wvp.usdc`` (over specs) + ``OUT.usda`` (or one
+    flattened file). Returns the paths written. Meshes must come from ``source`` (same prim paths)."""
+    io = _usd_io()
+    meshes = list(meshes)
+    reader = io.StageReader(source, mask=[m.path for m in meshes],
+                            frames=np.unique(np.concatenate([m.time_codes for m in meshes])))
+    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    try:
+        by_path = {s.path: s for s in reader.meshes}
+        for m in meshes:
+            src = by_path[m.path]
+            writer.begin_mesh(src)
+            nrm = _normals_for(src, m.points, normals, weld_map=None)
+            writer.write_frames(src, m.time_codes, m.points, nrm)
+        return writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
+
+
+def _normals_for(src, points, normals_mode, *, weld_map):
+    if src.normals is None or normals_mode != "recompute":
+        return None
+    return compute_normals(points, src.face_vertex_counts, src.face_vertex_indices,
+                           interpolation=src.normals.interpolation, orientation=src.orientation,
+                           weld_map=weld_map)
+
+
+# ---- the streamed stage correction ----------------------------------------------------------------
+ProgressCallback = Callable[[str, int, int], None]
+
+
+def correct_stage(in_path, out_path, *, mask=None, frames=None, method=None, reference="rest", mode=None,
+                  iterations=None, tolerance=None, device=None, weld: bool = True, normals: str = "recompute",
+                  flatten: bool = False, strict: bool = False, report_path=None,
+                  chunk_frames: int = DEFAULT_CHUNK_FRAMES, progress: ProgressCallback | None = None,
+                  log: Callable[[str], None] | None = None) -> Report:
+    """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
+
+    Frames stream through in chunks of ``chunk_frames``: the next chunk is read and the previous one
+    written on worker threads while the current one is corrected. ``reference``: ``rest``, ``previous``
+    or a time code (number) whose input frame is the deformation reference. A mesh that cannot be
+    corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path, done,
+    total)`` is called after each chunk. Returns a :class:`Report`; ``report_path`` also writes it as JSON.
+
+    Raises:
+        wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
+            over the input, changing point count ...), and with ``strict`` any mesh that cannot be corrected.
+    """
+    io = _usd_io()
+    t_start = time.perf_counter()
+    log = log or (lambda msg: None)
+    reader = io.StageReader(in_path, mask=mask, frames=_frames_arg(frames))
+    t_open = time.perf_counter() - t_start
+    if not reader.meshes:
+        raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
+    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    options = {"method": method, "reference": reference, "mode": mode, "iterations": iterations,
+               "tolerance": tolerance, "device": device, "weld": weld, "normals": normals,
+               "flatten": flatten, "strict": strict, "chunk_frames": chunk_frames}
+    report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
+    totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wvp-io")
+    try:
+        for src in reader.meshes:
+            mesh_report = _correct_mesh_streamed(
+                io, reader, writer, src, pool, totals, reference=reference, weld=weld, strict=strict,
+                normals=normals, chunk_frames=max(1, int(chunk_frames)), progress=progress,
+                core_options=_correct_options({"method": method, "mode": mode, "iterations": iterations,
+                                               "tolerance": tolerance, "device": device}),
+            )
+            report.meshes.append(mesh_report)
+            if mesh_report.status != "corrected":
+                msg = f"{in_path}: prim {src.path} skipped: {mesh_report.reason}"
+                report.warnings.append(msg)
+                log(msg)
+        if not any(m.status == "corrected" for m in report.meshes):
+            raise io.UsdPipelineError(f"{in_path}: no mesh could be corrected: "
+                                      + "; ".join(f"{m.path}: {m.reason}" for m in report.meshes))
+        t0 = time.perf_counter()
+        report.written = writer.commit()
+        totals["save"] = time.perf_counter() - t0
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+    totals["total"] = time.perf_counter() - t_start
+    report.timings = totals
+    if report_path is not None:
+        report.write_json(report_path)
+    return report
+
+
+def _correct_mesh_streamed(io, reader, writer, src, pool, totals, *, reference, weld, strict, normals,
+                           chunk_frames, progress, core_options) -> MeshReport:
+    wvp = _core()
+    times = np.asarray(src.time_codes, dtype=np.float64)
+    mr = MeshReport(path=src.path, point_count=src.point_count, face_count=len(src.face_vertex_counts),
+                    rest_source=src.rest_source, skinned=src.skinned)
+    timings = {"read": 0.0, "correct": 0.0, "write": 0.0, "normals": 0.0}
+    mr.timings = timings
+
+    def timed_read(tc):
+        t0 = time.perf_counter()
+        pts = reader.read(src, tc)
+        return pts, time.perf_counter() - t0
+
+    first, dt = timed_read(times[:1])
+    timings["read"] += dt
+    rest = src.rest_points if src.rest_points is not None else first[0]
+    try:
+        topo = build_topology(src.face_vertex_counts, src.face_vertex_indices, orientation=src.orientation,
+                              rest_points=rest, weld=weld, point_count=src.point_count)
+        if strict and not topo.is_closed:
+            raise ValueError(f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close "
+                             "open meshes virtually")
+    except ValueError as exc:
+        if strict:
+            raise io.UsdPipelineError(f"{reader.path}: prim {src.path} cannot be corrected: {exc}") from None
+        mr.status, mr.reason = "skipped", str(exc)
+        return mr
+    mr.shell_count = int(topo.shell_count)
+    mr.open_shells = list(topo.open_shells)
+    mr.welded_point_count = int(topo.welded_point_count)
+
+    # the deformation reference frame, when a time code was given
+    ref_frame = None
+    if reference not in (None, "rest", "previous"):
+        ref_frame, dt = timed_read([float(reference)])
+        timings["read"] += dt
+    core_reference = reference if reference in (None, "rest", "previous") else 0
+    weld_map = topo.weld_map if weld else None
+
+    chunks = [times[i:i + chunk_frames] for i in range(0, len(times), chunk_frames)]
+    written_frames = 0
+    pending_write = None
+    next_read = pool.submit(timed_read, chunks[0])
+    previous_last = None
+    before, after, iters = [], [], []
+    degenerate = 0
+    try:
+        for k, chunk in enumerate(chunks):
+            pts, dt = next_read.result()
+            timings["read"] += dt
+            if k + 1 < len(chunks):
+                next_read = pool.submit(timed_read, chunks[k + 1])
+            lead = None
+            if core_reference == "previous" and previous_last is not None:
+                lead = previous_last
+            elif ref_frame is not None:
+                lead = ref_frame[0]
+            batch = pts if lead is None else np.concatenate([lead[None], pts])
+            t0 = time.perf_counter()
+            try:
+                kwargs = dict(core_options)
+                if core_reference is not None:
+                    kwargs["reference"] = core_reference
+                res = wvp.correct_points(batch, topo, rest_points=rest, **kwargs)
+            except ValueError as exc:
+                if strict:
+                    raise io.UsdPipelineError(
+                        f"{reader.path}: prim {src.path} cannot be corrected near time code {chunk[0]!r}: {exc}"
+                    ) from None
+                mr.status, mr.reason = "skipped", f"time code {chunk[0]!r}: {exc}"
+                if pending_write is not None:
+                    pending_write.result()
+                    pending_write = None
+                writer.discard_mesh(src)
+                return mr
+            skip = 0 if lead is None else 1
+            out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
+            timings["correct"] += time.perf_counter() - t0
+            for name, value in getattr(res, "timings", {}).items():
+                timings["core_" + name] = timings.get("core_" + name, 0.0) + float(value)
+            before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
+            after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
+            iters.append(np.asarray(res.iterations)[skip:])
+            degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
+            mr.volume_target = float(np.sum(res.target_volume))
+            previous_last = pts[-1]
+            t0 = time.perf_counter()
+            nrm = _normals_for(src, out_pts, normals, weld_map=weld_map)
+            timings["normals"] += time.perf_counter() - t0
+            if pending_write is not None:
+                timings["write"] += pending_write.result()
+            if k == 0:
+                writer.begin_mesh(src)
+            pending_write = pool.submit(_timed_write, writer, src, chunk, out_pts, nrm)
+            written_frames += len(chunk)
+            if progress is not None:
+                progress(src.path, written_frames, len(times))
+        if pending_write is not None:
+            timings["write"] += pending_write.result()
+            pending_write = None
+    finally:
+        if pending_write is not None:
+            pending_write.result()
+    mr.time_codes = [float(t) for t in times]
+    mr.volume_before = [float(v) for v in np.concatenate(before)]
+    mr.volume_after = [float(v) for v in np.concatenate(after)]
+    mr.iterations = [int(i) for i in np.concatenate(iters)]
+    mr.degenerate_triangles = degenerate
+    for key in ("read", "correct", "write"):
+        totals[key] += timings[key]
+    return mr
+
+
+def _timed_write(writer, src, chunk, points, normals) -> float:
+    t0 = time.perf_counter()
+    writer.write_frames(src, chunk, points, normals)
+    return time.perf_counter() - t0
+
+
+def volume_summary(volumes, target) -> tuple[float, float]:
+    """(min, max) of ``volumes / target - 1``: the relative volume change across an animation."""
+    v = np.asarray(volumes, dtype=np.float64)
+    if v.size == 0 or target == 0:
+        return float("nan"), float("nan")
+    rel = v / target - 1.0
+    return float(rel.min()), float(rel.max())
