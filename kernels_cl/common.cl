@@ -19,8 +19,12 @@
 #if WVP_FP64
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 typedef double acc_t;
+typedef double3 acc3_t;
+#define wvp_acc3(v) convert_double3(v)
 #else
 typedef float acc_t;
+typedef float3 acc3_t;
+#define wvp_acc3(v) (v)
 #endif
 
 /* Tree reduction of one value per work-item over a work-group of WVP_BLOCK items (dimension 1).

@@ -7,7 +7,7 @@
  *   iteration count needs no atomics and the host reads back only one int (any_active) per iteration.
  *   Vol_s = sum of the shell's volume tiles + its caps (compensated sum), dV = V0_s - Vol_s,
  *   err = |dV| / |V0_s|. The shell stops for good when err <= tolerance or, wvp mode, when err >= the
- *   previous measurement's err. Active shells get coef_s = dV / S_s (0 when S_s == 0).
+ *   previous measurement's err, or when S_s <= 0 (every weight 0). Active shells get coef_s = dV / S_s.
  *   Buffers: vol_partials acc_t [F, tt]; caps acc_t [F, loop_count]; s_partials acc_t [F, vt];
  *   shell_ttile / shell_vtile int [shell_count + 1] (tile ranges of each shell); loop_shell int [L];
  *   target acc_t [shell_count]; volume acc_t [F, shell_count] (written: this measurement);
@@ -73,15 +73,19 @@ kernel void shell_step(global const acc_t* vol_partials,
         if (on && (err <= tolerance || (!paper && iteration > 0 && err >= prev_err[fs])))
             on = 0;
         prev_err[fs] = err;
-        active[fs] = on;
         float c = 0.0f;
         if (on) {
             acc_t sum = 0, carry = 0;
             for (int j = shell_vtile[s]; j < shell_vtile[s + 1]; ++j)
                 wvp_kahan_add(&sum, &carry, s_partials[(size_t)f * vt + j]);
-            c = sum != 0 ? (float)(dv / sum) : 0.0f;
-            stepped = 1;
+            if (sum > 0) {
+                c = (float)(dv / sum);
+                stepped = 1;
+            } else {
+                on = 0; /* nothing can move (all weights 0): the shell is done */
+            }
         }
+        active[fs] = on;
         coef[fs] = c;
     }
     if (stepped) {

@@ -6,7 +6,8 @@
  *   v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)   (likewise w4; Sumner & Popovic 2004)
  *   V = [v2-v1, v3-v1, v4-v1] (columns), W likewise, Q = W V^-1 (Eq. 3.1), DG_t = ||Q||_F (Eq. 3.2).
  *   V^-1 by rows: (e2 x e3, e3 x e1, e1 x e2) / det V, det V = |e1 x e2|^(3/2).
- *   A degenerate reference triangle (|e1 x e2| <= degenerate_area) has no Q: identity, DG = sqrt(3).
+ *   measure 0: ||Q||_F (Eq. 3.2, paper); measure 1: the rotation-free strain ||Q^T Q - I||_F (wvp).
+ *   A degenerate reference triangle (|e1 x e2| <= degenerate_area) has no Q: the identity is used.
  *   Buffers: reference float4 [Fr, vp] read at frame f * ref_frame_stride (0: one shared reference,
  *   1: one reference per frame, e.g. the previous input frame); points float4 [F, vp]; tri int [3 * tp];
  *   tri_shell int [tp] (-1 padding); dg float [F, tp].
@@ -16,8 +17,9 @@
  *   deformation: DGV_v = sum_{t containing v} DG_t / |T_v| (Eq. 3.3), and per tile the (min, max) of
  *   DGV over real vertices with at least one triangle -> minmax_partials float2 [F, vp / WVP_BLOCK].
  * frame_minmax: NDRange [frames]; reduces the tiles to minmax float2 [F].
- * vertex_weights: 2D NDRange [frames, vp]. global: w_v = mask_v. deformation: w_v = mask_v * (1 - (DGV_v -
- *   min) / (max - min)); a constant field (max == min) normalises to 0, so w_v = mask_v.
+ * vertex_weights: 2D NDRange [frames, vp]. global: w_v = mask_v. deformation: x = (DGV_v - min) / (max - min)
+ *   clamped to [0, 1] (a constant field, max == min, gives x = 0), w_v = mask_v * (1 - x) with complement
+ *   (the thesis: maximum deformation -> minimum participation), else mask_v * x.
  *   Computed once per frame from the input frame, never per iteration.
  */
 
@@ -29,6 +31,7 @@ kernel void triangle_dg(global const float4* reference,
                         int vp,
                         int tp,
                         float degenerate_area,
+                        int measure,
                         global float* dg)
 {
     int f = get_global_id(0);
@@ -41,10 +44,8 @@ kernel void triangle_dg(global const float4* reference,
     float3 e1 = r[i1].xyz - r[i0].xyz, e2 = r[i2].xyz - r[i0].xyz;
     float3 c = cross(e1, e2);
     float clen = length(c);
-    float value;
-    if (!(clen > degenerate_area)) {
-        value = sqrt(3.0f);
-    } else {
+    float3 q0 = (float3)(1.0f, 0.0f, 0.0f), q1 = (float3)(0.0f, 1.0f, 0.0f), q2 = (float3)(0.0f, 0.0f, 1.0f);
+    if (clen > degenerate_area) {
         float3 e3 = c / sqrt(clen);
         float inv_det = 1.0f / dot(e3, c);
         float3 r0 = cross(e2, e3) * inv_det, r1 = cross(e3, e1) * inv_det, r2 = c * inv_det;
@@ -53,9 +54,18 @@ kernel void triangle_dg(global const float4* reference,
         float dlen = length(dc);
         float3 d3 = dlen > 0.0f ? dc / sqrt(dlen) : (float3)(0.0f);
         /* Q = d1 r0^T + d2 r1^T + d3 r2^T; rows of Q: */
-        float3 q0 = d1.x * r0 + d2.x * r1 + d3.x * r2;
-        float3 q1 = d1.y * r0 + d2.y * r1 + d3.y * r2;
-        float3 q2 = d1.z * r0 + d2.z * r1 + d3.z * r2;
+        q0 = d1.x * r0 + d2.x * r1 + d3.x * r2;
+        q1 = d1.y * r0 + d2.y * r1 + d3.y * r2;
+        q2 = d1.z * r0 + d2.z * r1 + d3.z * r2;
+    }
+    float value;
+    if (measure == 1) {
+        /* E = Q^T Q - I; columns of Q are (q0.k, q1.k, q2.k) */
+        float3 c0 = (float3)(q0.x, q1.x, q2.x), c1 = (float3)(q0.y, q1.y, q2.y), c2 = (float3)(q0.z, q1.z, q2.z);
+        float e00 = dot(c0, c0) - 1.0f, e11 = dot(c1, c1) - 1.0f, e22 = dot(c2, c2) - 1.0f;
+        float e01 = dot(c0, c1), e02 = dot(c0, c2), e12 = dot(c1, c2);
+        value = sqrt(e00 * e00 + e11 * e11 + e22 * e22 + 2.0f * (e01 * e01 + e02 * e02 + e12 * e12));
+    } else {
         value = sqrt(dot(q0, q0) + dot(q1, q1) + dot(q2, q2));
     }
     dg[(size_t)f * tp + t] = value;
@@ -140,6 +150,7 @@ kernel void vertex_weights(global const float* dgv,
                            global const int* vertex_shell,
                            int vp,
                            int deformation,
+                           int complement,
                            global float* weight)
 {
     int f = get_global_id(0);
@@ -153,8 +164,8 @@ kernel void vertex_weights(global const float* dgv,
     if (deformation) {
         float2 m = minmax[f];
         float range = m.y - m.x;
-        float normalised = range > 0.0f ? (dgv[fv] - m.x) / range : 0.0f;
-        w *= 1.0f - normalised;
+        float x = range > 0.0f ? clamp((dgv[fv] - m.x) / range, 0.0f, 1.0f) : 0.0f;
+        w *= complement ? 1.0f - x : x;
     }
     weight[fv] = w;
 }

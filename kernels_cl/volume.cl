@@ -16,12 +16,14 @@
  *   2D NDRange [frames, padded triangles], local [1, WVP_BLOCK]. Triangles are grouped by shell and
  *   each shell's range is padded to a multiple of WVP_BLOCK (padding: tri = -1), so tile j belongs to
  *   exactly one shell. Each work-group writes one partial sum: partials[f * tile_count + j].
- *     wvp mode:   vol(t) = 1/6 (a-o).((b-o)x(c-o)), o = the shell's rest-pose centroid (origin[s]).
+ *     wvp mode:   vol(t) = 1/6 (a-o).((b-o)x(c-o)), o = the shell's rest-pose centroid (origin[s]);
+ *                 the terms are evaluated in acc_t from the float32 points.
  *     paper mode: vol(t) = Eq. 2.1, 1/6 (a_z+b_z+c_z)[(b_x-a_x)(c_y-a_y) - (c_x-a_x)(b_y-a_y)].
  *   Buffers: points float4 [F, vp]; tri int [3 * tp] (internal vertex ids); tri_shell int [tp]
  *   (-1 = padding); origin float4 [shell_count]; partials acc_t [F, tp / WVP_BLOCK].
- *   Caps (cap_volumes): for each boundary loop L of a shell, the virtual cap (1/3)(c_L - o).A_L,
- *   c_L = mean of the loop vertices, A_L = 1/2 sum_i b_{i+1} x b_i (the fan (c, loop[i+1], loop[i])).
+ *   Caps (cap_volumes): each boundary loop L of a shell is closed by the fan (c_L, loop[i+1], loop[i]),
+ *   c_L = mean of the loop vertices; wvp mode: its cone volume (1/3)(c_L - o).A_L, A_L = 1/2 sum_i
+ *   b_{i+1} x b_i; paper mode: the Eq. 2.1 prism of each fan triangle. Evaluated in acc_t.
  *   Global [F, loop_count]; one work-item walks one loop; caps acc_t [F, loop_count].
  */
 
@@ -89,12 +91,17 @@ kernel void Correction(long n,
 
 /* ---------------- Part 2: wvp ---------------- */
 
-inline float wvp_triangle_volume(float4 a, float4 b, float4 c, float4 o, int paper)
+/* Evaluated in acc_t (double with cl_khr_fp64) from the float32 points, like the Warp twin. */
+inline acc_t wvp_triangle_volume(float4 fa, float4 fb, float4 fc, float4 fo, int paper)
 {
+    acc_t ax = fa.x, ay = fa.y, az = fa.z, bx = fb.x, by = fb.y, bz = fb.z, cx = fc.x, cy = fc.y, cz = fc.z;
     if (paper)
-        return volume_computation(a, b, c);
-    float3 ra = a.xyz - o.xyz, rb = b.xyz - o.xyz, rc = c.xyz - o.xyz;
-    return (1.0f / 6.0f) * dot(ra, cross(rb, rc));
+        return (az + bz + cz) * ((bx - ax) * (cy - ay) - (cx - ax) * (by - ay)) / (acc_t)6;
+    acc_t ox = fo.x, oy = fo.y, oz = fo.z;
+    ax -= ox; ay -= oy; az -= oz;
+    bx -= ox; by -= oy; bz -= oz;
+    cx -= ox; cy -= oy; cz -= oz;
+    return (ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)) / (acc_t)6;
 }
 
 kernel void volume_partials(global const float4* points,
@@ -113,7 +120,7 @@ kernel void volume_partials(global const float4* points,
     acc_t value = 0;
     if (s >= 0) {
         global const float4* p = points + (size_t)f * vp;
-        value = (acc_t)wvp_triangle_volume(p[tri[3 * t]], p[tri[3 * t + 1]], p[tri[3 * t + 2]],
+        value = wvp_triangle_volume(p[tri[3 * t]], p[tri[3 * t + 1]], p[tri[3 * t + 2]],
                                            origin[s], paper);
     }
     acc_t total = wvp_group_sum(scratch, value);
@@ -128,6 +135,7 @@ kernel void cap_volumes(global const float4* points,
                         global const float4* origin,
                         int vp,
                         int loop_count,
+                        int paper,
                         global acc_t* caps)
 {
     int f = get_global_id(0);
@@ -135,20 +143,31 @@ kernel void cap_volumes(global const float4* points,
     if (l >= loop_count)
         return;
     global const float4* p = points + (size_t)f * vp;
-    float3 o = origin[loop_shell[l]].xyz;
+    acc3_t o = wvp_acc3(origin[loop_shell[l]].xyz);
     int begin = loop_offsets[l], end = loop_offsets[l + 1];
     int n = end - begin;
-    float3 centre = (float3)(0.0f);
+    acc3_t centre = (acc3_t)(0);
     for (int i = begin; i < end; ++i)
-        centre += p[loop_vertices[i]].xyz - o;
-    centre /= (float)n;
-    /* area vector relative to the loop centre (origin-free for a closed loop, smaller rounding) */
-    float3 area = (float3)(0.0f);
-    for (int i = 0; i < n; ++i) {
-        float3 bi = p[loop_vertices[begin + i]].xyz - o - centre;
-        float3 bn = p[loop_vertices[begin + (i + 1) % n]].xyz - o - centre;
-        area += cross(bn, bi);
+        centre += wvp_acc3(p[loop_vertices[i]].xyz);
+    centre /= (acc_t)n;
+    acc_t vol = 0;
+    if (paper) {
+        /* Eq. 2.1 prism of every fan triangle (c, loop[i+1], loop[i]) */
+        for (int i = 0; i < n; ++i) {
+            acc3_t b = wvp_acc3(p[loop_vertices[begin + (i + 1) % n]].xyz);
+            acc3_t c = wvp_acc3(p[loop_vertices[begin + i]].xyz);
+            vol += (centre.z + b.z + c.z) * ((b.x - centre.x) * (c.y - centre.y) - (c.x - centre.x) * (b.y - centre.y));
+        }
+        vol /= (acc_t)6;
+    } else {
+        /* (1/3)(c_L - o).A_L with A_L = 1/2 sum (b_{i+1} - o) x (b_i - o) */
+        acc3_t area = (acc3_t)(0);
+        for (int i = 0; i < n; ++i) {
+            acc3_t bi = wvp_acc3(p[loop_vertices[begin + i]].xyz) - o;
+            acc3_t bn = wvp_acc3(p[loop_vertices[begin + (i + 1) % n]].xyz) - o;
+            area += cross(bn, bi);
+        }
+        vol = dot(centre - o, area) / (acc_t)6;
     }
-    area *= 0.5f;
-    caps[(size_t)f * loop_count + l] = (acc_t)((1.0f / 3.0f) * dot(centre, area));
+    caps[(size_t)f * loop_count + l] = vol;
 }

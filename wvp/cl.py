@@ -31,7 +31,7 @@ import numpy as np
 
 from .tolerances import BLOCK_DIM, tol
 
-__all__ = ["correct_points", "thesis_correct_points", "devices", "kernel_source", "get_backend"]
+__all__ = ["correct_points", "devices", "get_backend", "kernel_source", "thesis_correct_points"]
 
 INSTALL_HINT = 'pip install "wvp[opencl]"'
 
@@ -65,7 +65,9 @@ def _kernels_dir():
             "wvp.kernels_cl", root / "__init__.py", submodule_search_locations=[str(root)]
         )
         if spec is None or not (root / "__init__.py").is_file():
-            raise RuntimeError(f"wvp's OpenCL kernels are missing (looked for the wvp.kernels_cl package and {root})")
+            raise RuntimeError(
+                f"wvp's OpenCL kernels are missing (looked for the wvp.kernels_cl package and {root})"
+            )
         module = importlib.util.module_from_spec(spec)
         sys.modules["wvp.kernels_cl"] = module
         spec.loader.exec_module(module)
@@ -89,7 +91,7 @@ def _all_devices():
     except cl.Error as exc:
         raise RuntimeError(
             f"no OpenCL platform found ({exc}); install a driver (NVIDIA, AMD, Intel) or pocl: "
-            f'{INSTALL_HINT} and, for a CPU runtime, pip install pocl-binary-distribution'
+            f"{INSTALL_HINT} and, for a CPU runtime, pip install pocl-binary-distribution"
         ) from exc
     found = []
     for p, platform in enumerate(platforms):
@@ -113,8 +115,14 @@ def devices() -> list[dict]:
     out = []
     for p, d, platform, dev in _all_devices():
         kind = "gpu" if dev.type & cl.device_type.GPU else "cpu" if dev.type & cl.device_type.CPU else "other"
-        out.append({"device": f"opencl:{p}:{d}", "platform": platform.name.strip(), "name": dev.name.strip(),
-                    "type": kind})
+        out.append(
+            {
+                "device": f"opencl:{p}:{d}",
+                "platform": platform.name.strip(),
+                "name": dev.name.strip(),
+                "type": kind,
+            }
+        )
     return out
 
 
@@ -153,7 +161,7 @@ class Backend:
         return np.float64 if self.fp64 else np.float32
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _backend(p: int, d: int, force_no_fp64: bool) -> Backend:
     cl = _pyopencl()
     dev = cl.get_platforms()[p].get_devices()[d]
@@ -188,6 +196,13 @@ def _result_class():
         return CorrectionResult
     except ImportError:
         return _CorrectionResult
+
+
+def _make_result(**values):
+    """A CorrectionResult with the fields the class has (method/mode/device are extras of the core's)."""
+    cls = _result_class()
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in values.items() if k in names})
 
 
 @dataclasses.dataclass
@@ -254,7 +269,9 @@ def _layout(topo, block: int) -> _Layout:
     vertex_shell[vslot] = shell_of_vertex[used]
 
     triangles = np.asarray(topo.triangles, dtype=np.int64).reshape(-1, 3)
-    tslot, tp, shell_ttile, _ = _padded_order(np.asarray(topo.shell_of_triangle, dtype=np.int64), shells, block)
+    tslot, tp, shell_ttile, _ = _padded_order(
+        np.asarray(topo.shell_of_triangle, dtype=np.int64), shells, block
+    )
     tri = np.zeros((tp, 3), dtype=np.int32)
     tri[tslot] = slot_of_vertex[triangles]
     tri_shell = np.full(tp, -1, dtype=np.int32)
@@ -269,14 +286,24 @@ def _layout(topo, block: int) -> _Layout:
 
     loops = [np.asarray(loop, dtype=np.int64) for loop in topo.boundary_loops]
     loop_offsets = np.concatenate([[0], np.cumsum([len(loop) for loop in loops])]).astype(np.int32)
-    loop_vertices = (np.concatenate([slot_of_vertex[loop] for loop in loops]) if loops else np.zeros(0)).astype(
-        np.int32
-    )
+    loop_vertices = (
+        np.concatenate([slot_of_vertex[loop] for loop in loops]) if loops else np.zeros(0)
+    ).astype(np.int32)
     return _Layout(
-        block=block, vp=vp, tp=tp, slot_of_vertex=slot_of_vertex, vertex_of_slot=vertex_of_slot,
-        vertex_shell=vertex_shell, tri=tri.ravel(), tri_shell=tri_shell, vt_offsets=vt_offsets,
-        vt_triangles=vt_triangles, shell_vtile=shell_vtile.astype(np.int32),
-        shell_ttile=shell_ttile.astype(np.int32), loop_offsets=loop_offsets, loop_vertices=loop_vertices,
+        block=block,
+        vp=vp,
+        tp=tp,
+        slot_of_vertex=slot_of_vertex,
+        vertex_of_slot=vertex_of_slot,
+        vertex_shell=vertex_shell,
+        tri=tri.ravel(),
+        tri_shell=tri_shell,
+        vt_offsets=vt_offsets,
+        vt_triangles=vt_triangles,
+        shell_vtile=shell_vtile.astype(np.int32),
+        shell_ttile=shell_ttile.astype(np.int32),
+        loop_offsets=loop_offsets,
+        loop_vertices=loop_vertices,
         loop_shell=np.asarray(topo.loop_shell, dtype=np.int32).reshape(-1),
     )
 
@@ -306,17 +333,33 @@ def _host_volumes(welded: np.ndarray, topo, origin: np.ndarray, paper: bool) -> 
     shell_t = np.asarray(topo.shell_of_triangle)
     a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
     if paper:
-        term = (a[:, 2] + b[:, 2] + c[:, 2]) * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
-                                                - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / 6.0
+        term = (
+            (a[:, 2] + b[:, 2] + c[:, 2])
+            * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1]))
+            / 6.0
+        )
     else:
         o = origin[shell_t]
         term = np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)) / 6.0
     vol = np.bincount(shell_t, weights=term, minlength=topo.shell_count)
     for loop, s in zip(topo.boundary_loops, np.asarray(topo.loop_shell).reshape(-1)):
-        ring = p[np.asarray(loop)] - origin[s]
+        ring = p[np.asarray(loop)]
         centre = ring.mean(axis=0)
-        area = 0.5 * np.cross(np.roll(ring, -1, axis=0) - centre, ring - centre).sum(axis=0)
-        vol[s] += np.dot(centre, area) / 3.0
+        nxt = np.roll(ring, -1, axis=0)
+        if paper:  # Eq. 2.1 prism of each fan triangle (c, loop[i+1], loop[i])
+            vol[s] += (
+                np.sum(
+                    (centre[2] + nxt[:, 2] + ring[:, 2])
+                    * (
+                        (nxt[:, 0] - centre[0]) * (ring[:, 1] - centre[1])
+                        - (ring[:, 0] - centre[0]) * (nxt[:, 1] - centre[1])
+                    )
+                )
+                / 6.0
+            )
+        else:
+            area = 0.5 * np.cross(nxt - origin[s], ring - origin[s]).sum(axis=0)
+            vol[s] += np.dot(centre - origin[s], area) / 3.0
     return vol
 
 
@@ -341,7 +384,9 @@ def _as_frames(points, topo) -> np.ndarray:
     if pts.ndim == 2:
         pts = pts[None]
     if pts.ndim != 3 or pts.shape[1:] != (topo.point_count, 3):
-        raise ValueError(f"points must be [frames, {topo.point_count}, 3] or [{topo.point_count}, 3], got {pts.shape}")
+        raise ValueError(
+            f"points must be [frames, {topo.point_count}, 3] or [{topo.point_count}, 3], got {pts.shape}"
+        )
     _check_finite(pts, "points")
     return np.ascontiguousarray(pts)
 
@@ -361,7 +406,9 @@ def _degenerate_count(reference_welded: np.ndarray, topo) -> int:
     count = 0
     for pose in ref:
         diag2 = float(np.sum((pose.max(axis=0) - pose.min(axis=0)) ** 2))
-        doubled = np.linalg.norm(np.cross(pose[tri[:, 1]] - pose[tri[:, 0]], pose[tri[:, 2]] - pose[tri[:, 0]]), axis=1)
+        doubled = np.linalg.norm(
+            np.cross(pose[tri[:, 1]] - pose[tri[:, 0]], pose[tri[:, 2]] - pose[tri[:, 0]]), axis=1
+        )
         count += int(np.sum(doubled <= tol.degenerate_area * diag2))
     return count
 
@@ -370,17 +417,32 @@ def _welded_mask(mask, topo) -> np.ndarray:
     if mask is None:
         return np.ones(topo.vertex_count, dtype=np.float32)
     m = np.asarray(mask, dtype=np.float32).reshape(-1)
-    if m.shape != (topo.point_count,):
-        raise ValueError(f"mask must hold one value per point ({topo.point_count}), got {m.shape}")
+    if m.shape != (topo.point_count,) or not np.all(np.isfinite(m)) or m.min() < 0 or m.max() > 1:
+        raise ValueError(f"mask must be {topo.point_count} values in [0, 1]")
     return m[np.asarray(topo.weld_representative)]
 
 
 # --------------------------------------------------------------------------- improved path
 
 
-def correct_points(points, topo, *, method: str = "global", reference="rest", rest_points=None,
-                   mode: str = "wvp", iterations: int = 8, tolerance: float = 1e-7, mask=None,
-                   device="opencl", progress=None, chunk_frames: int | None = None, force_no_fp64: bool = False):
+def correct_points(
+    points,
+    topo,
+    *,
+    method: str = "global",
+    reference="rest",
+    rest_points=None,
+    mode: str = "wvp",
+    iterations: int = 8,
+    tolerance: float = 1e-7,
+    mask=None,
+    device="opencl",
+    deformation_measure: str = "frobenius",
+    deformation_weighting: str = "complement",
+    chunk_frames: int | None = None,
+    progress=None,
+    force_no_fp64: bool = False,
+):
     """Restore the shell volumes of every frame on an OpenCL device (the contract's wvp/paper algorithm).
 
     Args:
@@ -394,8 +456,10 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
         iterations: maximum correction steps per frame. tolerance: relative volume error to stop at.
         mask: per-point weight in [0, 1], [point_count].
         device: ``"opencl"`` or ``"opencl:P:D"``.
-        progress: optional callable, called with the number of frames finished after each chunk.
+        deformation_measure: ``"frobenius"`` (||Q||_F, Eq. 3.2) or ``"strain"`` (||Q^T Q - I||_F).
+        deformation_weighting: ``"complement"`` (1 - x of the normalised measure, the thesis) or ``"direct"``.
         chunk_frames: frames per launch (default: as many as fit in ``CHUNK_BYTES``).
+        progress: optional callable ``progress(frames_done, frames_total)`` after each chunk.
         force_no_fp64: run the float fallback of devices without ``cl_khr_fp64`` (tests).
 
     Returns:
@@ -407,12 +471,24 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
         raise ValueError(f"method must be 'global' or 'deformation', got {method!r}")
     if mode not in ("wvp", "paper"):
         raise ValueError(f"mode must be 'wvp' or 'paper', got {mode!r}")
+    if deformation_measure not in ("frobenius", "strain"):
+        raise ValueError(f"deformation_measure must be 'frobenius' or 'strain', got {deformation_measure!r}")
+    if deformation_weighting not in ("complement", "direct"):
+        raise ValueError(
+            f"deformation_weighting must be 'complement' or 'direct', got {deformation_weighting!r}"
+        )
+    if int(iterations) < 0 or not float(tolerance) >= 0.0:
+        raise ValueError(f"iterations and tolerance must be >= 0, got {iterations}, {tolerance}")
     cl = _pyopencl()
     be = get_backend(device, force_no_fp64=force_no_fp64)
     t_start = time.perf_counter()
     pts = _as_frames(points, topo)
     frames = len(pts)
-    rest = pts[0] if rest_points is None else np.asarray(rest_points, dtype=np.float32).reshape(topo.point_count, 3)
+    rest = (
+        pts[0]
+        if rest_points is None
+        else np.asarray(rest_points, dtype=np.float32).reshape(topo.point_count, 3)
+    )
     if rest_points is not None:
         _check_finite(rest[None], "rest_points")
     layout = _cached_layout(topo, be.block)
@@ -422,6 +498,10 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
     welded_rest = rest[np.asarray(topo.weld_representative)]
     origin = _shell_origins(welded_rest, topo)
     target = _host_volumes(welded_rest, topo, origin, paper)
+    if np.any(target == 0.0):
+        raise ValueError(
+            f"shell {int(np.flatnonzero(target == 0.0)[0])} has zero rest volume: nothing to preserve"
+        )
 
     if deformation:
         if isinstance(reference, str) and reference == "rest":
@@ -431,7 +511,9 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
         elif isinstance(reference, (int, np.integer)) and -frames <= int(reference) < frames:
             ref_welded = welded[int(reference)][None]
         else:
-            raise ValueError(f"reference must be 'rest', 'previous' or a frame index < {frames}, got {reference!r}")
+            raise ValueError(
+                f"reference must be 'rest', 'previous' or a frame index < {frames}, got {reference!r}"
+            )
         degenerate = _degenerate_count(ref_welded, topo)
         diag2 = float(np.sum((welded_rest.max(axis=0) - welded_rest.min(axis=0)).astype(np.float64) ** 2))
         degenerate_area = np.float32(tol.degenerate_area * diag2)
@@ -463,7 +545,11 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
     b_tri, b_tri_shell, b_vshell = const(layout.tri), const(layout.tri_shell), const(layout.vertex_shell)
     b_vt_off, b_vt_tri = const(layout.vt_offsets), const(layout.vt_triangles)
     b_svt, b_stt = const(layout.shell_vtile), const(layout.shell_ttile)
-    b_loop_off, b_loop_v, b_loop_s = const(layout.loop_offsets), const(layout.loop_vertices), const(layout.loop_shell)
+    b_loop_off, b_loop_v, b_loop_s = (
+        const(layout.loop_offsets),
+        const(layout.loop_vertices),
+        const(layout.loop_shell),
+    )
     origin4 = np.zeros((shells, 4), dtype=np.float32)
     origin4[:, :3] = origin
     b_origin, b_target = const(origin4), const(target.astype(acc))
@@ -477,14 +563,24 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
     b_points = scratch(fc * vp * 4, np.float32)
     b_ref = scratch(fc * vp * 4, np.float32) if deformation and b_ref_shared is None else None
     b_grad = scratch(fc * vp * 4, np.float32)
-    b_weight, b_radius, b_dgv = scratch(fc * vp, np.float32), scratch(fc * vp, np.float32), scratch(fc * vp, np.float32)
+    b_weight, b_radius, b_dgv = (
+        scratch(fc * vp, np.float32),
+        scratch(fc * vp, np.float32),
+        scratch(fc * vp, np.float32),
+    )
     b_dg = scratch(fc * tp, np.float32) if deformation else scratch(1, np.float32)
     b_mm_part, b_mm = scratch(fc * vt * 2, np.float32), scratch(fc * 2, np.float32)
     b_vol_part, b_s_part = scratch(fc * tt, acc), scratch(fc * vt, acc)
     b_caps = scratch(fc * max(loops, 1), acc)
-    b_vol_part0, b_caps0 = (scratch(fc * tt, acc), scratch(fc * max(loops, 1), acc)) if not be.fp64 else (None, None)
+    b_vol_part0, b_caps0 = (
+        (scratch(fc * tt, acc), scratch(fc * max(loops, 1), acc)) if not be.fp64 else (None, None)
+    )
     b_volume, b_volume0 = scratch(fc * shells, acc), scratch(fc * shells, acc)
-    b_prev, b_active, b_coef = scratch(fc * shells, acc), scratch(fc * shells, np.int32), scratch(fc * shells, np.float32)
+    b_prev, b_active, b_coef = (
+        scratch(fc * shells, acc),
+        scratch(fc * shells, np.int32),
+        scratch(fc * shells, np.float32),
+    )
     b_iters, b_any = scratch(fc, np.int32), scratch(1, np.int32)
 
     out_points = np.empty_like(pts)
@@ -500,15 +596,62 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
     local2 = (1, block)
 
     def measure(n):
-        k_vol(queue, (n, tp), local2, b_points, b_tri, b_tri_shell, b_origin, i32(vp), i32(tp), i32(paper), b_vol_part)
+        k_vol(
+            queue,
+            (n, tp),
+            local2,
+            b_points,
+            b_tri,
+            b_tri_shell,
+            b_origin,
+            i32(vp),
+            i32(tp),
+            i32(paper),
+            b_vol_part,
+        )
         if loops:
-            k_caps(queue, (n, loops), None, b_points, b_loop_off, b_loop_v, b_loop_s, b_origin, i32(vp), i32(loops),
-                   b_caps)
+            k_caps(
+                queue,
+                (n, loops),
+                None,
+                b_points,
+                b_loop_off,
+                b_loop_v,
+                b_loop_s,
+                b_origin,
+                i32(vp),
+                i32(loops),
+                i32(paper),
+                b_caps,
+            )
 
     def step(n, k):
-        k_step(queue, (n,), None, b_vol_part, b_caps, b_s_part, b_stt, b_svt, b_loop_s, b_target, i32(shells),
-               i32(tt), i32(vt), i32(loops), i32(k), i32(paper), f32(tolerance), b_volume, b_volume0, b_prev,
-               b_active, b_coef, b_iters, b_any)
+        k_step(
+            queue,
+            (n,),
+            None,
+            b_vol_part,
+            b_caps,
+            b_s_part,
+            b_stt,
+            b_svt,
+            b_loop_s,
+            b_target,
+            i32(shells),
+            i32(tt),
+            i32(vt),
+            i32(loops),
+            i32(k),
+            i32(paper),
+            f32(tolerance),
+            b_volume,
+            b_volume0,
+            b_prev,
+            b_active,
+            b_coef,
+            b_iters,
+            b_any,
+        )
 
     def host_volumes(vol_part, caps_part, n):
         """Fallback without fp64: the float partials re-summed in float64 on the host."""
@@ -516,7 +659,9 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
         cl.enqueue_copy(queue, vp_h, vol_part)
         out = np.zeros((n, shells))
         for s in range(shells):
-            out[:, s] = vp_h[:, layout.shell_ttile[s]:layout.shell_ttile[s + 1]].astype(np.float64).sum(axis=1)
+            out[:, s] = (
+                vp_h[:, layout.shell_ttile[s] : layout.shell_ttile[s + 1]].astype(np.float64).sum(axis=1)
+            )
         if loops:
             caps_h = np.empty((n, loops), dtype=np.float32)
             cl.enqueue_copy(queue, caps_h, caps_part)
@@ -528,10 +673,10 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
     for start in range(0, frames, fc):
         n = min(fc, frames - start)
         t0 = time.perf_counter()
-        host_slots = _to_slots(welded[start:start + n], layout)
+        host_slots = _to_slots(welded[start : start + n], layout)
         cl.enqueue_copy(queue, b_points, host_slots)
         if b_ref is not None:
-            cl.enqueue_copy(queue, b_ref, _to_slots(ref_welded[start:start + n], layout))
+            cl.enqueue_copy(queue, b_ref, _to_slots(ref_welded[start : start + n], layout))
         cl.enqueue_copy(queue, b_active, np.ones(n * shells, dtype=np.int32))
         cl.enqueue_copy(queue, b_iters, np.zeros(n, dtype=np.int32))
         cl.enqueue_copy(queue, b_prev, np.zeros(n * shells, dtype=acc))
@@ -541,13 +686,54 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
 
         if deformation:
             ref_buf, ref_stride = (b_ref_shared, 0) if b_ref_shared is not None else (b_ref, 1)
-            prg.triangle_dg(queue, (n, tp), None, ref_buf, i32(ref_stride), b_points, b_tri, b_tri_shell, i32(vp),
-                            i32(tp), degenerate_area, b_dg)
-        prg.vertex_setup(queue, (n, vp), local2, b_points, b_tri, b_vt_off, b_vt_tri, b_vshell, b_dg, i32(vp),
-                         i32(tp), i32(deformation), f32(tol.max_step_fraction), b_radius, b_dgv, b_mm_part)
+            prg.triangle_dg(
+                queue,
+                (n, tp),
+                None,
+                ref_buf,
+                i32(ref_stride),
+                b_points,
+                b_tri,
+                b_tri_shell,
+                i32(vp),
+                i32(tp),
+                degenerate_area,
+                i32(deformation_measure == "strain"),
+                b_dg,
+            )
+        prg.vertex_setup(
+            queue,
+            (n, vp),
+            local2,
+            b_points,
+            b_tri,
+            b_vt_off,
+            b_vt_tri,
+            b_vshell,
+            b_dg,
+            i32(vp),
+            i32(tp),
+            i32(deformation),
+            f32(tol.max_step_fraction),
+            b_radius,
+            b_dgv,
+            b_mm_part,
+        )
         if deformation:
             prg.frame_minmax(queue, (n,), None, b_mm_part, i32(vt), b_mm)
-        prg.vertex_weights(queue, (n, vp), None, b_dgv, b_mm, b_mask, b_vshell, i32(vp), i32(deformation), b_weight)
+        prg.vertex_weights(
+            queue,
+            (n, vp),
+            None,
+            b_dgv,
+            b_mm,
+            b_mask,
+            b_vshell,
+            i32(vp),
+            i32(deformation),
+            i32(deformation_weighting == "complement"),
+            b_weight,
+        )
         queue.finish()
         t2 = time.perf_counter()
         timings["setup"] += t2 - t1
@@ -558,12 +744,39 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
                 cl.enqueue_copy(queue, b_vol_part0, b_vol_part, byte_count=n * tt * 4)
                 if loops:
                     cl.enqueue_copy(queue, b_caps0, b_caps, byte_count=n * loops * 4)
-            k_grad(queue, (n, vp), local2, b_points, b_tri, b_vt_off, b_vt_tri, b_vshell, b_weight, i32(vp),
-                   i32(paper), b_grad, b_s_part)
+            k_grad(
+                queue,
+                (n, vp),
+                local2,
+                b_points,
+                b_tri,
+                b_vt_off,
+                b_vt_tri,
+                b_vshell,
+                b_weight,
+                i32(vp),
+                i32(paper),
+                b_grad,
+                b_s_part,
+            )
             cl.enqueue_copy(queue, b_any, zero_int, is_blocking=False)
             step(n, k)
-            k_apply(queue, (n, vp), None, b_points, b_grad, b_weight, b_radius, b_vshell, b_coef, b_active,
-                    i32(shells), i32(vp), i32(paper), i32(not paper))
+            k_apply(
+                queue,
+                (n, vp),
+                None,
+                b_points,
+                b_grad,
+                b_weight,
+                b_radius,
+                b_vshell,
+                b_coef,
+                b_active,
+                i32(shells),
+                i32(vp),
+                i32(paper),
+                i32(not paper),
+            )
             cl.enqueue_copy(queue, any_host, b_any)  # the stop test's only read-back: one int
             if not any_host[0]:
                 break
@@ -585,22 +798,30 @@ def correct_points(points, topo, *, method: str = "global", reference="rest", re
             vol_first = host_volumes(b_vol_part0, b_caps0, n) if iterations > 0 else vol_after
         elif iterations <= 0:
             vol_first = vol_after
-        moved = host_slots[:, :, :3] - _to_slots(welded[start:start + n], layout)[:, :, :3]
+        moved = host_slots[:, :, :3] - _to_slots(welded[start : start + n], layout)[:, :, :3]
         disp = np.where((slot_of_point >= 0)[None, :, None], moved[:, np.maximum(slot_of_point, 0)], 0.0)
-        out_points[start:start + n] = pts[start:start + n] + disp
-        volume_before[start:start + n] = vol_first
-        volume_after[start:start + n] = vol_after
-        iteration_count[start:start + n] = iters
+        out_points[start : start + n] = pts[start : start + n] + disp
+        volume_before[start : start + n] = vol_first
+        volume_after[start : start + n] = vol_after
+        iteration_count[start : start + n] = iters
         timings["download"] += time.perf_counter() - t3
         done += n
         if progress is not None:
-            progress(n)
+            progress(done, frames)
 
     timings["total"] = time.perf_counter() - t_start
-    return _result_class()(
-        points=out_points, volume_before=volume_before, volume_after=volume_after, target_volume=target,
-        iterations=iteration_count, open_shells=[int(s) for s in np.flatnonzero(~np.asarray(topo.shell_closed))],
-        degenerate_triangles=int(degenerate), timings=timings,
+    return _make_result(
+        points=out_points,
+        volume_before=volume_before,
+        volume_after=volume_after,
+        target_volume=target,
+        iterations=iteration_count,
+        open_shells=[int(s) for s in np.flatnonzero(~np.asarray(topo.shell_closed))],
+        degenerate_triangles=int(degenerate),
+        timings=timings,
+        method=method,
+        mode=mode,
+        device=be.device_name,
     )
 
 
@@ -665,11 +886,15 @@ def thesis_correct_points(points, topo, *, iterations: int = 8, tolerance: float
                 break
             p = host[:, :3]
             nt = np.cross(p[ib] - p[ia], p[ic] - p[ia])
-            nsum = np.stack([np.bincount(tri.ravel(), weights=np.repeat(nt[:, k], 3), minlength=nv)
-                             for k in range(3)], axis=1).astype(np.float32)
+            nsum = np.stack(
+                [np.bincount(tri.ravel(), weights=np.repeat(nt[:, k], 3), minlength=nv) for k in range(3)],
+                axis=1,
+            ).astype(np.float32)
             g = nsum / np.float32(6.0)
             length = np.linalg.norm(nsum, axis=1)
-            n = np.where(length[:, None] > 0, nsum / np.where(length > 0, length, 1)[:, None], 0).astype(np.float32)
+            n = np.where(length[:, None] > 0, nsum / np.where(length > 0, length, 1)[:, None], 0).astype(
+                np.float32
+            )
             ng = np.einsum("ij,ij->i", n, g)
             denom = float(np.dot(ng.astype(np.float64), ng))
             pv = (dv * ng / denom) if denom > 0 else np.zeros(nv)
@@ -686,8 +911,16 @@ def thesis_correct_points(points, topo, *, iterations: int = 8, tolerance: float
         out[f] = pts[f] + (host[:, :3] - welded[f])[np.asarray(topo.weld_map)]
         timings["download"] += time.perf_counter() - t2
     timings["total"] = time.perf_counter() - t_start
-    return _result_class()(
-        points=out, volume_before=before, volume_after=after, target_volume=np.array([target]),
-        iterations=iters, open_shells=[int(s) for s in np.flatnonzero(~np.asarray(topo.shell_closed))],
-        degenerate_triangles=0, timings=timings,
+    return _make_result(
+        points=out,
+        volume_before=before,
+        volume_after=after,
+        target_volume=np.array([target]),
+        iterations=iters,
+        open_shells=[int(s) for s in np.flatnonzero(~np.asarray(topo.shell_closed))],
+        degenerate_triangles=0,
+        timings=timings,
+        method="global",
+        mode="paper",
+        device=be.device_name,
     )
