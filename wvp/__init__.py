@@ -5,7 +5,7 @@ The public API. Importing wvp touches neither ``pxr`` nor ``pyopencl``: the USD 
 """
 
 from .correction import CorrectionResult, VolumeCorrector, correct_points
-from .geometry import deformation_gradients, signed_volume
+from .geometry import deformation_gradients, deformation_weights, signed_volume, vertex_normals
 from .mesh import Topology
 from .tolerances import tol
 
@@ -17,6 +17,8 @@ __all__ = [
     "Topology",
     "signed_volume",
     "deformation_gradients",
+    "deformation_weights",
+    "vertex_normals",
     "correct_points",
     "CorrectionResult",
     "VolumeCorrector",

@@ -200,7 +200,7 @@ class VolumeCorrector:
                   inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
                   outputs=[self.ndg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM, device=dev)
         wp.launch(dk.deformation_weights, dim=(F, lay.slot_count),
-                  inputs=[self.ndg[:F], self.frame_min, self.frame_max, self.complement, self.mask],
+                  inputs=[self.ndg[:F], self.frame_min, self.frame_max, self.complement, tol.deformation_range, self.mask],
                   outputs=[self.weight[:F]], device=dev)
         return self.weight[:F]
 

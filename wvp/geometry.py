@@ -17,7 +17,15 @@ from .kernels import volume as vk
 from .mesh import BlockLayout, Topology, block_layout
 from .tolerances import BLOCK_DIM, tol
 
-__all__ = ["signed_volume", "deformation_gradients", "resolve_device", "as_frames", "DeviceTopology"]
+__all__ = [
+    "signed_volume",
+    "deformation_gradients",
+    "deformation_weights",
+    "vertex_normals",
+    "resolve_device",
+    "as_frames",
+    "DeviceTopology",
+]
 
 
 def resolve_device(device=None, data=None) -> str:
@@ -206,3 +214,72 @@ def min_triangle_area(topo: Topology, reference: np.ndarray) -> float:
     used = reference[topo.weld_representative]
     diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0))) or 1.0
     return float(tol.degenerate_area * diag * diag)
+
+
+def _welded_rows(dt: DeviceTopology, slots: np.ndarray) -> np.ndarray:
+    """[F, slots, ...] -> [F, vertex_count, ...] (vertices no triangle uses are zero)."""
+    topo, lay = dt.topo, dt.layout
+    out = np.zeros((slots.shape[0], topo.vertex_count) + slots.shape[2:], dtype=slots.dtype)
+    used = lay.slot_of_vertex >= 0
+    out[:, used] = slots[:, lay.slot_of_vertex[used]]
+    return out
+
+
+def vertex_normals(points, topo: Topology, *, device=None):
+    """Vertex normals and volume gradients (thesis §2.1.3, §2.3) at the welded vertices.
+
+    Returns:
+        ``(normals, gradients)``, float32 [F, vertex_count, 3] each: ``n_v = normalize(Σ n_t)`` and
+        ``g_v = ∂Vol/∂v = 1/6 Σ n_t`` (cubic units per unit length).
+    """
+    from .kernels import normals as nk
+
+    dev = resolve_device(device, points)
+    frames = as_frames(points, topo.point_count)
+    dt = device_topology(topo, dev)
+    x = dt.upload(frames)
+    n = wp.zeros(x.shape, dtype=wp.vec3, device=dev)
+    g = wp.zeros(x.shape, dtype=wp.vec3, device=dev)
+    wp.launch(nk.vertex_normals, dim=x.shape, inputs=[x, dt.incidence_offsets, dt.incidence_pairs],
+              outputs=[n, g], device=dev)
+    return _welded_rows(dt, n.numpy()), _welded_rows(dt, g.numpy())
+
+
+def deformation_weights(reference_points, points, topo: Topology, *, measure: str = "frobenius",
+                        weighting: str = "complement", device=None) -> np.ndarray:
+    """Per-vertex deformation weights DGV (thesis Eq. 3.2–3.3, min–max normalised, then complemented).
+
+    Args:
+        reference_points: [V, 3] reference pose.
+        points: [V, 3] or [F, V, 3] deformed frames.
+        measure: ``"frobenius"`` (‖Q‖_F) or ``"strain"`` (‖QᵀQ − I‖_F).
+        weighting: ``"complement"`` (1 − DGV) or ``"direct"`` (DGV).
+
+    Returns:
+        float32 [F, vertex_count] in [0, 1] (welded vertices; a vertex no triangle uses gets 0).
+    """
+    if measure not in ("frobenius", "strain") or weighting not in ("complement", "direct"):
+        raise ValueError(f"bad measure {measure!r} or weighting {weighting!r}")
+    dev = resolve_device(device, points)
+    frames = as_frames(points, topo.point_count)
+    ref = as_frames(reference_points, topo.point_count, name="reference_points")[:1]
+    dt = device_topology(topo, dev)
+    lay = dt.layout
+    x, r = dt.upload(frames), dt.upload(ref)
+    F = frames.shape[0]
+    dg = wp.zeros((F, lay.triangle_slot_count), dtype=wp.float32, device=dev)
+    count = wp.zeros(1, dtype=wp.int32, device=dev)
+    code = dk.MEASURE_STRAIN if measure == "strain" else dk.MEASURE_FROBENIUS
+    wp.launch(dk.triangle_deformation, dim=dg.shape,
+              inputs=[r, r, x, 0, dt.triangle_slots, dt.triangle_of_slot, min_triangle_area(topo, ref[0]), code],
+              outputs=[dg, count], device=dev)
+    value = wp.zeros((F, lay.slot_count), dtype=wp.float32, device=dev)
+    lo = wp.full(F, 1.0e30, dtype=wp.float32, device=dev)
+    hi = wp.full(F, -1.0e30, dtype=wp.float32, device=dev)
+    wp.launch(dk.vertex_deformation, dim=value.shape, inputs=[dg, dt.incidence_offsets, dt.incidence_triangle],
+              outputs=[value, lo, hi], block_dim=BLOCK_DIM, device=dev)
+    mask = wp.array((lay.vertex_of_slot >= 0).astype(np.float32), dtype=wp.float32, device=dev)
+    weight = wp.zeros_like(value)
+    wp.launch(dk.deformation_weights, dim=value.shape,
+              inputs=[value, lo, hi, 1 if weighting == "complement" else 0, tol.deformation_range, mask], outputs=[weight], device=dev)
+    return _welded_rows(dt, weight.numpy())

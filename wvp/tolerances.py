@@ -17,6 +17,8 @@ class Tolerances:
         degenerate_area: a reference triangle whose doubled area is below ``degenerate_area * L²``
             (L = bounding-box diagonal) has no deformation gradient; the identity is used instead.
         float32_points: relative precision to expect from float32 positions (tests compare against it).
+        deformation_range: a per-frame DG field (dimensionless) whose max − min is at most this is constant:
+            its min–max normalisation is 0 everywhere instead of amplified float32 noise.
     """
 
     weld: float = 1e-6
@@ -24,6 +26,7 @@ class Tolerances:
     max_step_fraction: float = 0.25
     degenerate_area: float = 1e-12
     float32_points: float = 2e-6
+    deformation_range: float = 1e-4
 
 
 tol = Tolerances()

@@ -155,16 +155,20 @@ def deformation_weights(
     frame_min: wp.array(dtype=wp.float32),
     frame_max: wp.array(dtype=wp.float32),
     complement: int,
+    min_range: float,
     mask: wp.array(dtype=wp.float32),
     weight: wp.array2d(dtype=wp.float32),
 ):
-    """weight[f, v] = mask_v · (1 - x) (complement) or mask_v · x, x = min–max normalised DGV_v
-    (a constant field gives x = 0). Launch [frames, slots]."""
+    """weight[f, v] = mask_v · (1 - x) (complement) or mask_v · x, x = min–max normalised DGV_v.
+
+    A field whose range is at most ``min_range`` (DG is dimensionless) counts as constant and gives x = 0:
+    otherwise min–max would blow float32 noise of a rigid frame up to the full [0, 1]. Launch [frames, slots].
+    """
     f, i = wp.tid()
     lo = frame_min[f]
     hi = frame_max[f]
     x = float(0.0)
-    if hi > lo:
+    if hi - lo > min_range:
         x = wp.clamp((vertex_value[f, i] - lo) / (hi - lo), 0.0, 1.0)
     if complement != 0:
         x = 1.0 - x

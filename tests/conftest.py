@@ -1,0 +1,42 @@
+"""Shared fixtures: the Warp devices to test on, the real assets in ../shared, small meshes."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import warp as wp
+
+wp.config.quiet = True
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+REAL = SHARED / "real"
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    """Every available Warp device: cpu always, cuda:0 when present."""
+    return request.param
+
+
+def real_asset(relative: str) -> Path:
+    """Path of a file under ../shared/real, or skip the test with the reason."""
+    path = REAL / relative
+    if not path.exists():
+        pytest.skip(f"real asset {path} not present")
+    return path
+
+
+def unit_cube():
+    """Unit cube [0,1]³ as 6 quads, counter-clockwise seen from outside: (points, counts, indices)."""
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    quads = [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]]
+    return pts, np.full(6, 4), np.array(quads).ravel()
+
+
+def numpy_triangle_volumes(points, tris):
+    """float64 oracle: divergence-form volume of each triangle, [F, T]."""
+    p = np.asarray(points, np.float64)
+    a, b, c = p[:, tris[:, 0]], p[:, tris[:, 1]], p[:, tris[:, 2]]
+    return np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0

@@ -1,0 +1,237 @@
+"""correct_points: the acceptance bend, thesis paper mode step by step, wvp invariants, shells, masks, errors."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import wvp
+from conftest import numpy_triangle_volumes
+from wvp.scenes import capped_cylinder, lbs_bend, lbs_twist, uv_sphere
+from wvp.tolerances import tol
+
+
+@pytest.fixture(scope="module")
+def bent_cylinder():
+    """A 32×100 capped cylinder bent 90° by two-bone linear blend skinning (classic elbow), 9 frames."""
+    pts, counts, idx = capped_cylinder(32, 100)
+    topo = wvp.Topology.from_faces(counts, idx)
+    return topo, pts, lbs_bend(pts, frames=9, angle=np.pi / 2, width=2.0, pivot="axis")
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_bend_restored_to_1e6_within_4_iterations(device, bent_cylinder, method):
+    """Every frame of the LBS 90° bend ends within 1e-6 of the rest volume in at most 4 iterations."""
+    topo, pts, frames = bent_cylinder
+    res = wvp.correct_points(frames, topo, method=method, mode="wvp", device=device)
+    assert res.relative_error_before.max() > 0.03, "the input should have lost volume"
+    assert res.relative_error.max() <= tol.volume, f"errors {res.relative_error.ravel()}"
+    assert res.iterations.max() <= 4, f"iterations {res.iterations}"
+    assert res.points.shape == frames.shape and res.points.dtype == np.float32
+    after = numpy_triangle_volumes(res.points, topo.triangles).sum(1)
+    np.testing.assert_allclose(after, res.target_volume[0], rtol=2 * tol.volume)
+
+
+def numpy_paper_step(rest, frame, tris, weights=None):
+    """The thesis's Eq. 2.1 / 2.3 / 3.4 transcribed in float64: one correction step of one frame."""
+    def prism(p):
+        a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
+        return ((a[:, 2] + b[:, 2] + c[:, 2]) * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / 6.0).sum()
+
+    dv = prism(rest) - prism(frame)
+    n_t = np.cross(frame[tris[:, 1]] - frame[tris[:, 0]], frame[tris[:, 2]] - frame[tris[:, 0]])
+    ring = np.zeros_like(frame)
+    for k in range(3):
+        np.add.at(ring, tris[:, k], n_t)
+    n_v = ring / np.linalg.norm(ring, axis=1, keepdims=True)
+    g_v = ring / 6.0
+    ndg = np.einsum("vi,vi->v", n_v, g_v)
+    w = np.ones(len(frame)) if weights is None else weights
+    p_v = w * dv * ndg / np.sum(ndg**2)
+    return frame + p_v[:, None] * n_v
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_paper_mode_is_the_thesis_step(device, bent_cylinder, method):
+    """mode='paper' with one iteration equals the NumPy transcription of Eq. 2.3 (global) / Eq. 3.4 (DG)."""
+    topo, pts, frames = bent_cylinder
+    frame = frames[6].astype(np.float64)
+    res = wvp.correct_points(frames[6], topo, rest_points=pts, method=method, mode="paper", iterations=1,
+                             tolerance=0.0, device=device)
+    weights = None
+    if method == "deformation":
+        weights = wvp.deformation_weights(pts, frame, topo)[0].astype(np.float64)
+    oracle = numpy_paper_step(pts, frame, topo.triangles, weights)
+    np.testing.assert_allclose(res.points[0], oracle, atol=1e-5)
+    assert res.iterations[0] == 1
+
+
+def test_paper_deformation_undershoots_and_wvp_is_exact(bent_cylinder):
+    """Eq. 3.4's unweighted denominator undershoots; the exact weighted Lagrange step meets the linearised
+    constraint Σ g·u = ΔV (the wvp default) and so needs fewer iterations."""
+    topo, pts, frames = bent_cylinder
+    paper = wvp.correct_points(frames, topo, method="deformation", mode="paper", iterations=4)
+    exact = wvp.correct_points(frames, topo, method="deformation", mode="wvp", iterations=4)
+    assert exact.relative_error.max() < 1e-6 < paper.relative_error.max()
+    one = wvp.correct_points(frames[2], topo, rest_points=pts, method="deformation", iterations=1, tolerance=0.0)
+    _, grads = wvp.vertex_normals(frames[2], topo)
+    u = one.points[0].astype(np.float64) - frames[2]
+    dv = one.target_volume[0] - one.volume_before[0, 0]
+    np.testing.assert_allclose(np.sum(grads[0] * u), dv, rtol=1e-3)
+
+
+def test_rest_frames_unchanged_and_ordered(bent_cylinder):
+    """The rest frame is left exactly as given (0 iterations) and the frame order is kept."""
+    topo, pts, frames = bent_cylinder
+    res = wvp.correct_points(frames[::-1], topo, rest_points=pts)
+    assert res.iterations[-1] == 0
+    np.testing.assert_array_equal(res.points[-1], frames[0])
+
+
+@settings(max_examples=8, deadline=None)
+@given(scale=st.floats(0.9, 1.1))
+def test_uniform_shrink_is_restored(scale):
+    """A uniformly scaled sphere (±10 %) is restored to its rest volume, its points moved back towards the
+    rest radius (the min-norm step is ∝ each vertex's area-weighted normal, so not a uniform rescale)."""
+    pts, counts, idx = uv_sphere(24, 16)
+    topo = wvp.Topology.from_faces(counts, idx)
+    res = wvp.correct_points(pts * scale, topo, rest_points=pts)
+    assert res.relative_error.max() <= tol.volume
+    radii = np.linalg.norm(res.points[0], axis=1)
+    assert abs(radii.mean() - 1.0) < 0.25 * abs(scale - 1.0) + 1e-6, (scale, radii.mean())
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    quat=st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
+    shift=st.lists(st.floats(-5, 5), min_size=3, max_size=3),
+    method=st.sampled_from(["global", "deformation"]),
+)
+def test_rigid_motion_changes_nothing(quat, shift, method):
+    """A rigidly moved mesh has its rest volume already: the correction leaves every point where it was."""
+    pts, counts, idx = capped_cylinder(12, 8)
+    topo = wvp.Topology.from_faces(counts, idx)
+    moved = (Rotation.from_quat(quat).apply(pts) + np.asarray(shift)).astype(np.float32)
+    res = wvp.correct_points(moved, topo, rest_points=pts, method=method)
+    np.testing.assert_array_equal(res.points[0], moved)
+    assert res.iterations[0] == 0
+
+
+def test_each_shell_keeps_its_own_volume():
+    """Two spheres, only one squashed: each returns to its own rest volume; the other does not move."""
+    pts, counts, idx = uv_sphere(16, 12)
+    topo = wvp.Topology.from_faces(np.r_[counts, counts], np.r_[idx, idx + len(pts)])
+    rest = np.vstack([pts, pts * 0.3 + 4.0])
+    frame = rest.copy()
+    frame[: len(pts), 2] *= 0.7
+    res = wvp.correct_points(frame, topo, rest_points=rest)
+    assert res.relative_error.max() <= tol.volume
+    np.testing.assert_array_equal(res.points[0, len(pts):], frame[len(pts):].astype(np.float32))
+
+
+def test_open_shell_corrected_and_reported():
+    """An uncapped bent tube is closed virtually, corrected to its rest volume, and reported open."""
+    pts, counts, idx = capped_cylinder(24, 40)
+    side = idx.reshape(-1, 3)[: 2 * 24 * 39]
+    topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
+    frames = lbs_bend(pts, frames=4, angle=np.pi / 2, width=2.0, pivot="axis")
+    res = wvp.correct_points(frames, topo, rest_points=pts)
+    assert res.open_shells == [0]
+    assert res.relative_error.max() <= tol.volume, res.relative_error
+    np.testing.assert_array_equal(res.points[:, -2:], frames[:, -2:])  # cap centres: in no triangle
+
+
+def test_mask_pins_vertices(bent_cylinder):
+    """Vertices with mask 0 do not move; the others still restore the volume."""
+    topo, pts, frames = bent_cylinder
+    mask = (pts[:, 2] > 4.0).astype(np.float32)
+    res = wvp.correct_points(frames, topo, mask=mask, method="global")
+    pinned = mask == 0
+    np.testing.assert_array_equal(res.points[:, pinned], frames[:, pinned])
+    assert res.relative_error.max() <= tol.volume
+
+
+def test_welded_copies_move_together():
+    """A cube split into 24 points (one per face corner, as glTF stores it) welds closed; every copy of a
+    corner gets the same displacement, so the seams stay shut."""
+    from conftest import unit_cube
+
+    pts, counts, idx = unit_cube()
+    split = pts[idx]
+    topo = wvp.Topology.from_faces(counts, np.arange(24), weld_points=split)
+    assert topo.is_closed
+    frame = (split * np.array([1.0, 1.0, 0.7])).astype(np.float32)
+    res = wvp.correct_points(frame, topo, rest_points=split)
+    assert res.relative_error.max() <= tol.volume
+    corrected = res.points[0]
+    for v in range(topo.vertex_count):
+        copies = corrected[topo.weld_map == v]
+        np.testing.assert_array_equal(copies, np.broadcast_to(copies[0], copies.shape))
+
+
+def test_chunks_and_previous_reference_are_seamless(bent_cylinder):
+    """Chunked processing gives the same result as one batch, pose-to-pose reference included."""
+    topo, pts, frames = bent_cylinder
+    for reference in ("previous", "rest", 3):
+        whole = wvp.correct_points(frames, topo, method="deformation", reference=reference)
+        parts = wvp.correct_points(frames, topo, method="deformation", reference=reference, chunk_frames=2)
+        np.testing.assert_array_equal(whole.points, parts.points)
+        np.testing.assert_array_equal(whole.iterations, parts.iterations)
+
+
+def test_twist_and_strain_options_converge():
+    """The 175° candy-wrapper twist (−17 % volume) converges with every DG measure / weighting option given
+    enough iterations (the step clamp spreads a large correction over several steps)."""
+    pts, counts, idx = capped_cylinder(32, 60)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_twist(pts, frames=5, width=2.0)
+    for measure in ("frobenius", "strain"):
+        for weighting in ("complement", "direct"):
+            res = wvp.correct_points(frames, topo, method="deformation", deformation_measure=measure,
+                                     deformation_weighting=weighting, iterations=16)
+            assert res.relative_error.max() <= tol.volume, (measure, weighting, res.relative_error.max())
+
+
+def test_warp_array_input():
+    """Warp arrays are accepted (their device is used) and give the NumPy result."""
+    import warp as wp
+
+    pts, counts, idx = capped_cylinder(12, 8)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=3, angle=1.0, pivot="axis")
+    res_np = wvp.correct_points(frames, topo)
+    res_wp = wvp.correct_points(wp.array(frames, dtype=wp.float32, device="cpu"), topo)
+    np.testing.assert_array_equal(res_np.points, res_wp.points)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"method": "magic"}, "method must be one of"),
+        ({"mode": "fast"}, "mode must be one of"),
+        ({"reference": "bind"}, "reference must be"),
+        ({"reference": 99}, "reference frame 99"),
+        ({"iterations": -1}, "iterations must be"),
+        ({"mask": np.full(5, 0.5)}, "mask must be"),
+    ],
+)
+def test_bad_options_raise(bent_cylinder, kwargs, message):
+    """Bad options raise ValueError saying what is wrong."""
+    topo, pts, frames = bent_cylinder
+    with pytest.raises(ValueError, match=message):
+        wvp.correct_points(frames, topo, **kwargs)
+
+
+def test_nan_input_names_the_frame(bent_cylinder):
+    """NaN or Inf in the input raises ValueError naming the first bad frame; the input is untouched."""
+    topo, pts, frames = bent_cylinder
+    bad = frames.copy()
+    bad[5, 10, 1] = np.nan
+    keep = bad.copy()
+    with pytest.raises(ValueError, match="frame 5"):
+        wvp.correct_points(bad, topo)
+    np.testing.assert_array_equal(bad, keep)
+    with pytest.raises(ValueError, match=r"shape"):
+        wvp.correct_points(frames[:, :10], topo)

@@ -1,0 +1,162 @@
+"""Warp geometry kernels against NumPy float64 oracles and analytic cases, on every available device."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import wvp
+from conftest import numpy_triangle_volumes, unit_cube
+from wvp.scenes import capped_cylinder, lbs_bend, uv_sphere
+from wvp.tolerances import tol
+
+RTOL = 10 * tol.float32_points  # float32 inputs, float64 sums
+
+
+@pytest.mark.parametrize("form", ["divergence", "prism"])
+def test_unit_cube_volume_is_one(device, form):
+    """The unit cube has volume 1 in both forms, and still 1 after a translation far from the origin."""
+    pts, counts, idx = unit_cube()
+    topo = wvp.Topology.from_faces(counts, idx)
+    np.testing.assert_allclose(wvp.signed_volume(pts, topo, form=form, device=device), [[1.0]], rtol=1e-12)
+    moved = pts + np.array([100.0, -50.0, 20.0])
+    np.testing.assert_allclose(wvp.signed_volume(moved, topo, form=form, device=device), [[1.0]], rtol=1e-5)
+
+
+def test_volume_matches_numpy_oracle_per_shell(device):
+    """Per-shell sums of LBS-bent frames of two cylinders equal the float64 NumPy per-triangle sums."""
+    pts, counts, idx = capped_cylinder(24, 40)
+    frames = lbs_bend(pts, frames=5, angle=1.4, pivot="axis")
+    second = frames * 0.5 + np.float32(3.0)
+    both = np.concatenate([frames, second], axis=1)
+    topo = wvp.Topology.from_faces(np.r_[counts, counts], np.r_[idx, idx + len(pts)])
+    vols = wvp.signed_volume(both, topo, device=device)
+    per_tri = numpy_triangle_volumes(both, topo.triangles)
+    oracle = np.stack([per_tri[:, topo.shell_of_triangle == s].sum(1) for s in range(2)], axis=1)
+    np.testing.assert_allclose(vols, oracle, rtol=RTOL)
+    prism = wvp.signed_volume(both, topo, form="prism", device=device)
+    np.testing.assert_allclose(prism, oracle, rtol=RTOL)
+
+
+def test_sphere_volume_converges_and_scales_cubically(device):
+    """A UV sphere's volume approaches 4/3 π r³ from below; scaling by s multiplies it by s³."""
+    pts, counts, idx = uv_sphere(128, 120, radius=2.0)
+    topo = wvp.Topology.from_faces(counts, idx)
+    vol = wvp.signed_volume(pts, topo, device=device)[0, 0]
+    exact = 4.0 / 3.0 * np.pi * 8.0
+    assert 0.998 * exact < vol < exact, f"sphere volume {vol} vs {exact}"
+    for s in (0.5, 1.7):
+        np.testing.assert_allclose(wvp.signed_volume(pts * s, topo, device=device)[0, 0], s**3 * vol, rtol=RTOL)
+
+
+def test_open_shell_is_closed_virtually(device):
+    """A cylinder without caps measures the same volume as the capped one (caps = fans to loop centroids)."""
+    pts, counts, idx = capped_cylinder(16, 6)
+    tris = idx.reshape(-1, 3)
+    side = tris[: 2 * 16 * 5]
+    closed = wvp.Topology.from_faces(counts, idx)
+    open_ = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
+    frames = lbs_bend(pts, frames=3, angle=0.8)
+    for form in ("divergence", "prism"):
+        np.testing.assert_allclose(
+            wvp.signed_volume(frames, open_, form=form, device=device),
+            wvp.signed_volume(frames, closed, form=form, device=device), rtol=RTOL)
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    quat=st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
+    shift=st.lists(st.floats(-10, 10), min_size=3, max_size=3),
+)
+def test_rigid_motion_keeps_volume(quat, shift):
+    """Any rotation plus translation leaves every shell's volume unchanged (cpu)."""
+    pts, counts, idx = capped_cylinder(12, 8)
+    topo = wvp.Topology.from_faces(counts, idx)
+    moved = Rotation.from_quat(quat).apply(pts) + np.asarray(shift)
+    np.testing.assert_allclose(wvp.signed_volume(moved, topo), wvp.signed_volume(pts, topo), rtol=RTOL)
+
+
+def numpy_ring_sums(points, tris, vertex_count):
+    n_t = np.cross(points[tris[:, 1]] - points[tris[:, 0]], points[tris[:, 2]] - points[tris[:, 0]])
+    acc = np.zeros((vertex_count, 3))
+    for k in range(3):
+        np.add.at(acc, tris[:, k], n_t)
+    return acc
+
+
+def test_normals_and_gradient_match_oracle_and_finite_differences(device):
+    """n_v = normalize(Σ n_t), g_v = 1/6 Σ n_t (oracle), and g_v is ∂Vol/∂v (central differences)."""
+    pts, counts, idx = capped_cylinder(10, 6)
+    frame = lbs_bend(pts, frames=2, angle=1.0, pivot="axis")[1].astype(np.float64)
+    topo = wvp.Topology.from_faces(counts, idx)
+    normals, grads = wvp.vertex_normals(frame, topo, device=device)
+    ring = numpy_ring_sums(frame, topo.triangles, topo.vertex_count)
+    np.testing.assert_allclose(grads[0], ring / 6.0, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(normals[0], ring / np.linalg.norm(ring, axis=1, keepdims=True), atol=1e-5)
+    h = 1e-4
+    vol = lambda p: numpy_triangle_volumes(p[None], topo.triangles).sum()  # noqa: E731
+    for v in (0, 17, len(pts) - 1):
+        for axis in range(3):
+            plus, minus = frame.copy(), frame.copy()
+            plus[v, axis] += h
+            minus[v, axis] -= h
+            fd = (vol(plus) - vol(minus)) / (2 * h)
+            assert abs(fd - grads[0, v, axis]) < 1e-4, f"vertex {v} axis {axis}: {fd} vs {grads[0, v, axis]}"
+
+
+def numpy_deformation_gradients(ref, pts, tris):
+    def frames(p):
+        e1 = p[tris[:, 1]] - p[tris[:, 0]]
+        e2 = p[tris[:, 2]] - p[tris[:, 0]]
+        n = np.cross(e1, e2)
+        e3 = n / np.sqrt(np.linalg.norm(n, axis=1))[:, None]
+        return np.stack([e1, e2, e3], axis=2)
+
+    return frames(pts) @ np.linalg.inv(frames(ref))
+
+
+def test_deformation_gradients_match_oracle(device):
+    """Q = Ṽ V⁻¹ (Eq. 3.1) equals the float64 NumPy transcription; rotation R gives Q = R; scale s gives sI."""
+    pts, counts, idx = capped_cylinder(12, 10)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=3, angle=1.2, pivot="axis")
+    q = wvp.deformation_gradients(pts, frames, topo, device=device)
+    assert q.shape == (3, topo.triangle_count, 3, 3)
+    for f in range(3):
+        oracle = numpy_deformation_gradients(pts, frames[f].astype(np.float64), topo.triangles)
+        np.testing.assert_allclose(q[f], oracle, atol=2e-4)
+    rot = Rotation.from_euler("xyz", [0.3, -0.7, 1.1]).as_matrix()
+    q = wvp.deformation_gradients(pts, [pts @ rot.T, 1.5 * pts], topo, device=device)
+    np.testing.assert_allclose(q[0], np.broadcast_to(rot, q[0].shape), atol=1e-4)
+    np.testing.assert_allclose(q[1], np.broadcast_to(1.5 * np.eye(3), q[1].shape), atol=1e-4)
+
+
+@pytest.mark.parametrize("measure", ["frobenius", "strain"])
+def test_deformation_weights_match_oracle(device, measure):
+    """DGV (Eq. 3.2–3.3): vertex mean of ‖Q‖_F (or ‖QᵀQ−I‖_F), min–max normalised, complemented."""
+    pts, counts, idx = capped_cylinder(12, 10)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frame = lbs_bend(pts, frames=2, angle=1.2, pivot="axis")[1]
+    w = wvp.deformation_weights(pts, frame, topo, measure=measure, device=device)[0]
+    q = numpy_deformation_gradients(pts, frame.astype(np.float64), topo.triangles)
+    if measure == "strain":
+        q = np.swapaxes(q, 1, 2) @ q - np.eye(3)
+    dg = np.linalg.norm(q, axis=(1, 2))
+    acc = np.zeros(topo.vertex_count)
+    np.add.at(acc, topo.triangles.ravel(), np.repeat(dg, 3))
+    dgv = acc / np.bincount(topo.triangles.ravel())
+    oracle = 1.0 - (dgv - dgv.min()) / (dgv.max() - dgv.min())
+    np.testing.assert_allclose(w, oracle, atol=1e-3)
+    assert w.min() == pytest.approx(0.0, abs=1e-6) and w.max() == pytest.approx(1.0, abs=1e-6)
+    rigid = wvp.deformation_weights(pts, pts + 1.0, topo, measure=measure, device=device)[0]
+    np.testing.assert_array_equal(rigid, np.ones_like(rigid))  # constant field -> 0, complement -> 1
+
+
+def test_degenerate_reference_triangle_gives_identity(device):
+    """A zero-area reference triangle has no Q: the identity is returned."""
+    pts = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], float)
+    topo = wvp.Topology.from_faces([3, 3], [0, 1, 2, 0, 1, 3])
+    q = wvp.deformation_gradients(pts, pts * 2.0, topo, device=device)
+    np.testing.assert_allclose(q[0, 0], np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(q[0, 1], 2.0 * np.eye(3), atol=1e-5)

@@ -1,0 +1,122 @@
+"""Topology: triangulation, winding, edges, shells, boundary loops, welding and bad input."""
+
+import numpy as np
+import pytest
+
+import wvp
+from conftest import real_asset, unit_cube
+from wvp.mesh import block_layout
+from wvp.scenes import capped_cylinder
+from wvp.tolerances import BLOCK_DIM
+
+
+def test_fan_triangulation_and_face_map():
+    """A quad and a pentagon fan from their first vertex; triangle_face names the source polygon."""
+    topo = wvp.Topology.from_faces([4, 5], [0, 1, 2, 3, 4, 5, 6, 7, 8])
+    np.testing.assert_array_equal(topo.triangles, [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7], [4, 7, 8]])
+    np.testing.assert_array_equal(topo.triangle_face, [0, 0, 1, 1, 1])
+
+
+def test_left_handed_reverses_winding():
+    """orientation='leftHanded' reverses every triangle, so the same cube still has volume +1."""
+    pts, counts, idx = unit_cube()
+    flipped = idx.reshape(6, 4)[:, ::-1].ravel()
+    topo = wvp.Topology.from_faces(counts, flipped, orientation="leftHanded")
+    assert wvp.signed_volume(pts, topo)[0, 0] == pytest.approx(1.0, rel=1e-12)
+
+
+def test_cube_edges_shells_closed():
+    """A triangulated cube has 18 edges, one closed shell, no boundary and no non-manifold edge."""
+    pts, counts, idx = unit_cube()
+    topo = wvp.Topology.from_faces(counts, idx)
+    assert len(topo.edges) == 18
+    assert topo.shell_count == 1 and topo.is_closed
+    assert topo.boundary_loops == [] and len(topo.nonmanifold_edges) == 0
+    assert topo.vertex_triangle_offsets[-1] == 3 * topo.triangle_count
+
+
+def test_two_shells_numbered_by_lowest_vertex():
+    """Two disjoint cubes are two shells, numbered in vertex order."""
+    pts, counts, idx = unit_cube()
+    topo = wvp.Topology.from_faces(np.r_[counts, counts], np.r_[idx + 8, idx])
+    assert topo.shell_count == 2
+    np.testing.assert_array_equal(topo.shell_of_vertex, [0] * 8 + [1] * 8)
+
+
+def test_open_cylinder_has_two_oriented_loops():
+    """A cylinder without caps has two boundary loops, each following its boundary edges' direction."""
+    pts, counts, idx = capped_cylinder(8, 3)
+    tris = idx.reshape(-1, 3)
+    side = tris[: 2 * 8 * 2]
+    topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel())
+    assert topo.loop_count == 2 and not topo.is_closed and topo.open_shells == [0]
+    directed = {tuple(e) for t in topo.triangles for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    for loop in topo.boundary_loops:
+        assert len(loop) == 8
+        for a, b in zip(loop, np.roll(loop, -1)):
+            assert (a, b) in directed, f"loop edge {a}->{b} does not run as in its triangle"
+
+
+def test_nonmanifold_edge_detected():
+    """Three triangles sharing one edge make that edge non-manifold."""
+    topo = wvp.Topology.from_faces([3, 3, 3], [0, 1, 2, 1, 0, 3, 0, 1, 4])
+    np.testing.assert_array_equal(topo.nonmanifold_edges, [[0, 1]])
+
+
+def test_welding_closes_split_cube_and_maps_copies():
+    """A cube whose six faces each own four points (24 points) welds to 8 vertices and a closed shell."""
+    pts, counts, idx = unit_cube()
+    split_pts = pts[idx]  # 24 points, one per face corner
+    topo = wvp.Topology.from_faces(counts, np.arange(24), weld_points=split_pts)
+    assert topo.vertex_count == 8 and topo.welded_point_count == 16 and topo.is_closed
+    np.testing.assert_array_equal(topo.weld(split_pts), split_pts[topo.weld_representative])
+    assert np.allclose(split_pts, topo.weld(split_pts)[topo.weld_map])
+    unwelded = wvp.Topology.from_faces(counts, np.arange(24))
+    assert unwelded.shell_count == 6 and not unwelded.is_closed
+
+
+@pytest.mark.parametrize(
+    "counts, indices, kwargs, message",
+    [
+        ([], [], {}, "empty mesh"),
+        ([3, 2], [0, 1, 2, 0, 1], {}, "face 1 has 2 vertices"),
+        ([3, 3], [0, 1, 2, 0, 1], {}, "add up to 6"),
+        ([3], [0, -1, 2], {}, "negative point index -1"),
+        ([3], [0, 1, 5], {"point_count": 4}, "point index 5"),
+        ([3], [0, 1, 2], {"orientation": "sideways"}, "orientation"),
+    ],
+)
+def test_bad_topology_raises(counts, indices, kwargs, message):
+    """Malformed face data raises ValueError naming what is wrong."""
+    with pytest.raises(ValueError, match=message):
+        wvp.Topology.from_faces(counts, indices, **kwargs)
+
+
+def test_block_layout_blocks_lie_in_one_shell():
+    """Every shell's slots and triangle slots are whole blocks; every vertex and triangle has a slot."""
+    pts, counts, idx = unit_cube()
+    big, bc, bi = capped_cylinder(32, 20)
+    topo = wvp.Topology.from_faces(np.r_[counts, bc], np.r_[idx, bi + 8])
+    lay = block_layout(topo)
+    assert lay.slot_count % BLOCK_DIM == 0 and lay.triangle_slot_count % BLOCK_DIM == 0
+    used = lay.vertex_of_slot >= 0
+    np.testing.assert_array_equal(np.sort(lay.vertex_of_slot[used]), np.arange(topo.vertex_count))
+    per_slot_shell = topo.shell_of_vertex[lay.vertex_of_slot[used]]
+    np.testing.assert_array_equal(per_slot_shell, lay.block_shell[np.flatnonzero(used) // BLOCK_DIM])
+    assert np.count_nonzero(lay.triangle_of_slot >= 0) == topo.triangle_count
+
+
+def test_cesium_man_is_closed_after_welding():
+    """CesiumMan (glTF, split at UV seams) is open as stored and closed once welded on its bind pose."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(real_asset("usdwg/CesiumMan.usdz")))
+    mesh = next(UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh))
+    pts = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
+    idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+    raw = wvp.Topology.from_faces(counts, idx, point_count=len(pts))
+    welded = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    assert not raw.is_closed
+    assert welded.is_closed, f"{welded.loop_count} boundary loops remain after welding"
+    assert welded.vertex_count < len(pts)
