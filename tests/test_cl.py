@@ -634,18 +634,21 @@ def test_nan_frame_is_named(backend, scene):
         cl.correct_points(bad, topo)
 
 
-def test_thesis_design_matches_improved_paper_path(backend):
-    """thesis_correct_points (per-frame host loop, appendix-B kernels) restores the volume of a closed
-    cylinder and lands on the improved path's paper/global result."""
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_thesis_design_matches_improved_paper_path(backend, method):
+    """thesis_correct_points (per-frame host loop, appendix-B kernels, host-side gradient and DG weights)
+    lands on the improved path's paper-mode result for a closed cylinder, and the global one restores the
+    volume."""
     from wvp import cl
 
     pts, tris = cylinder(32, 100)
     frames = bend(pts, 4)
     topo = topology(pts, tris)
-    thesis = cl.thesis_correct_points(frames, topo, iterations=4, tolerance=1e-6)
-    improved = cl.correct_points(frames, topo, mode="paper", iterations=4, tolerance=1e-6)
-    err = np.abs(thesis.volume_after[:, 0] / thesis.target_volume[0] - 1)
-    assert err.max() < 5e-6, err
+    thesis = cl.thesis_correct_points(frames, topo, method=method, iterations=4, tolerance=1e-6)
+    improved = cl.correct_points(frames, topo, method=method, mode="paper", iterations=4, tolerance=1e-6)
+    if method == "global":
+        err = np.abs(thesis.volume_after[:, 0] / thesis.target_volume[0] - 1)
+        assert err.max() < 5e-6, err
     np.testing.assert_allclose(thesis.points, improved.points, atol=1e-5 * bbox_diagonal(frames))
 
 

@@ -828,17 +828,57 @@ def correct_points(
 # --------------------------------------------------------------------------- thesis design
 
 
-def thesis_correct_points(points, topo, *, iterations: int = 8, tolerance: float = 1e-7, device="opencl"):
-    """The thesis's OpenCL design (appendix B), global method, paper mode: one frame at a time.
+def _host_dg_weights(reference: np.ndarray, frame: np.ndarray, topo) -> np.ndarray:
+    """Thesis Eq. 3.1-3.3 on the host (float32, like the thesis's C#): 1 - min-max normalised mean ||Q||_F."""
+    tri = np.asarray(topo.triangles).reshape(-1, 3)
+
+    def frames_of(p):
+        e1, e2 = p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]
+        n = np.cross(e1, e2)
+        length = np.linalg.norm(n, axis=1)
+        e3 = n / np.sqrt(np.where(length > 0, length, 1))[:, None]
+        return np.stack([e1, e2, e3], axis=2), length
+
+    v_ref, area2 = frames_of(reference.astype(np.float32))
+    v_def, _ = frames_of(frame.astype(np.float32))
+    diag = float(np.linalg.norm(reference.max(axis=0) - reference.min(axis=0))) or 1.0
+    ok = area2 > tol.degenerate_area * diag * diag
+    # V^-1 by rows (e2 x e3, e3 x e1, e1 x e2) / det, no LAPACK (its idle threads slow the OpenCL runtime)
+    e1, e2, e3 = v_ref[:, :, 0], v_ref[:, :, 1], v_ref[:, :, 2]
+    det = np.einsum("ij,ij->i", e1, np.cross(e2, e3))
+    inv = (
+        np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1)
+        / np.where(ok, det, 1)[:, None, None]
+    )
+    q = np.einsum("tik,tkj->tij", v_def, inv)
+    q[~ok] = np.eye(3, dtype=np.float32)
+    dg = np.sqrt((q * q).sum(axis=(1, 2)))
+    count = np.bincount(tri.ravel(), minlength=topo.vertex_count)
+    dgv = np.bincount(tri.ravel(), weights=np.repeat(dg, 3), minlength=topo.vertex_count) / np.maximum(
+        count, 1
+    )
+    lo, hi = dgv[count > 0].min(), dgv[count > 0].max()
+    x = np.clip((dgv - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(dgv)
+    return (1.0 - x).astype(np.float32)
+
+
+def thesis_correct_points(
+    points, topo, *, method: str = "global", iterations: int = 8, tolerance: float = 1e-7, device="opencl"
+):
+    """The thesis's OpenCL design (appendix B), paper mode: one frame at a time, a host loop.
 
     Per frame: upload the welded points; per iteration launch ``VolumeComputation`` (one work-group, Eq.
     2.1 prism volume of the whole mesh, float) and read the volume back; stop when ``|dV| / V0 <=
-    tolerance``; compute the gradient, normals and ``u_v = dV <n_v, g_v> n_v / sum <n_w, g_w>^2`` on the
-    host (NumPy, float32 like the thesis's C#) and launch ``Correction``; read the points back at the end.
-    The mesh is one volume (no shells, no caps): meant for the closed benchmark cylinders.
+    tolerance``; compute the gradient, normals and ``u_v = w_v dV <n_v, g_v> n_v / sum <n_w, g_w>^2`` on
+    the host (NumPy, float32 like the thesis's C#; ``w`` = 1, or for ``method="deformation"`` the Eq. 3.3
+    weights against the first frame, computed on the host once per frame) and launch ``Correction``;
+    read the points back at the end. The mesh is one volume (no shells, no caps): meant for the closed
+    benchmark cylinders. A negative ``tolerance`` never stops early (the benchmark's fixed work per frame).
 
     Returns the same result object as :func:`correct_points` (volumes as one column).
     """
+    if method not in ("global", "deformation"):
+        raise ValueError(f"method must be 'global' or 'deformation', got {method!r}")
     cl = _pyopencl()
     be = get_backend(device)
     t_start = time.perf_counter()
@@ -880,6 +920,7 @@ def thesis_correct_points(points, topo, *, iterations: int = 8, tolerance: float
         timings["upload"] += t1 - t0
         vol = volume()
         before[f, 0] = vol
+        w = _host_dg_weights(welded[0], welded[f], topo) if method == "deformation" else np.float32(1.0)
         for _ in range(int(iterations)):
             dv = target - vol
             if abs(dv) <= tolerance * abs(target):
@@ -897,7 +938,7 @@ def thesis_correct_points(points, topo, *, iterations: int = 8, tolerance: float
             )
             ng = np.einsum("ij,ij->i", n, g)
             denom = float(np.dot(ng.astype(np.float64), ng))
-            pv = (dv * ng / denom) if denom > 0 else np.zeros(nv)
+            pv = (w * dv * ng / denom) if denom > 0 else np.zeros(nv)
             u[:, :3] = pv[:, None] * n
             host[:, :3] += u[:, :3]
             cl.enqueue_copy(queue, b_u, u)
@@ -920,7 +961,7 @@ def thesis_correct_points(points, topo, *, iterations: int = 8, tolerance: float
         open_shells=[int(s) for s in np.flatnonzero(~np.asarray(topo.shell_closed))],
         degenerate_triangles=0,
         timings=timings,
-        method="global",
+        method=method,
         mode="paper",
         device=be.device_name,
     )
