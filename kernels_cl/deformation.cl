@@ -18,7 +18,8 @@
  *   DGV over real vertices with at least one triangle -> minmax_partials float2 [F, vp / WVP_BLOCK].
  * frame_minmax: NDRange [frames]; reduces the tiles to minmax float2 [F].
  * vertex_weights: 2D NDRange [frames, vp]. global: w_v = mask_v. deformation: x = (DGV_v - min) / (max - min)
- *   clamped to [0, 1] (a constant field, max == min, gives x = 0), w_v = mask_v * (1 - x) with complement
+ *   clamped to [0, 1]; a field with max - min <= min_range (tol.deformation_range) is constant and gives
+ *   x = 0 (min-max would blow a rigid frame's float32 noise up to [0, 1]); w_v = mask_v * (1 - x) with complement
  *   (the thesis: maximum deformation -> minimum participation), else mask_v * x.
  *   Computed once per frame from the input frame, never per iteration.
  */
@@ -151,6 +152,7 @@ kernel void vertex_weights(global const float* dgv,
                            int vp,
                            int deformation,
                            int complement,
+                           float min_range,
                            global float* weight)
 {
     int f = get_global_id(0);
@@ -164,7 +166,7 @@ kernel void vertex_weights(global const float* dgv,
     if (deformation) {
         float2 m = minmax[f];
         float range = m.y - m.x;
-        float x = range > 0.0f ? clamp((dgv[fv] - m.x) / range, 0.0f, 1.0f) : 0.0f;
+        float x = range > min_range ? clamp((dgv[fv] - m.x) / range, 0.0f, 1.0f) : 0.0f;
         w *= complement ? 1.0f - x : x;
     }
     weight[fv] = w;

@@ -198,7 +198,11 @@ def oracle_correct(points, topo, *, method, mode, iterations, tolerance, referen
                 np.add.at(dgv, tri[:, k], dg)
             dgv /= np.maximum(incident, 1)
             lo, hi = dgv[incident > 0].min(), dgv[incident > 0].max()
-            xn = np.clip((dgv - lo) / (hi - lo), 0, 1) if hi > lo else np.zeros_like(dgv)
+            xn = (
+                np.clip((dgv - lo) / (hi - lo), 0, 1)
+                if hi - lo > tol.deformation_range
+                else np.zeros_like(dgv)
+            )
             w = mask_w * (1 - xn)
         else:
             w = mask_w.copy()
@@ -621,6 +625,22 @@ def test_welded_copies_get_the_same_displacement(backend):
     moved = res_split.points - split_frames
     np.testing.assert_array_equal(moved[:, len(pts) :], moved[:, dup])
     np.testing.assert_allclose(res_split.points[:, : len(pts)], res.points, atol=1e-6 * bbox_diagonal(frames))
+
+
+def test_rigid_frame_deformation_weights_are_uniform(backend):
+    """A rigidly moved, uniformly shrunk frame has a constant DG field (range <= tol.deformation_range):
+    the deformation method then moves every vertex like the global method instead of amplifying float32
+    noise into [0, 1] weights."""
+    from wvp import cl
+
+    pts, tris = cylinder(16, 24)
+    topo = topology(pts, tris)
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    frames = np.stack([pts, 0.98 * pts @ rot.T + 1.5]).astype(np.float32)
+    dg = cl.correct_points(frames, topo, method="deformation", iterations=2, tolerance=1e-9)
+    gl = cl.correct_points(frames, topo, method="global", iterations=2, tolerance=1e-9)
+    np.testing.assert_allclose(dg.points, gl.points, atol=1e-6 * bbox_diagonal(frames))
+    assert np.abs(dg.volume_after[1] / dg.target_volume - 1).max() < 1e-6
 
 
 def test_nan_frame_is_named(backend, scene):

@@ -732,6 +732,7 @@ def correct_points(
             i32(vp),
             i32(deformation),
             i32(deformation_weighting == "complement"),
+            f32(tol.deformation_range),
             b_weight,
         )
         queue.finish()
@@ -858,7 +859,7 @@ def _host_dg_weights(reference: np.ndarray, frame: np.ndarray, topo) -> np.ndarr
         count, 1
     )
     lo, hi = dgv[count > 0].min(), dgv[count > 0].max()
-    x = np.clip((dgv - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(dgv)
+    x = np.clip((dgv - lo) / (hi - lo), 0.0, 1.0) if hi - lo > tol.deformation_range else np.zeros_like(dgv)
     return (1.0 - x).astype(np.float32)
 
 
