@@ -27,11 +27,11 @@ typedef float3 acc3_t;
 #define wvp_acc3(v) (v)
 #endif
 
-/* Tree reduction of one value per work-item over a work-group of WVP_BLOCK items (dimension 1).
+/* Tree reduction of one value per work-item over a work-group of WVP_BLOCK items (dimension 0).
  * Every work-item must call it (it holds barriers). Returns the group sum in work-item 0. */
 inline acc_t wvp_group_sum(local acc_t* scratch, acc_t value)
 {
-    int lid = get_local_id(1);
+    int lid = get_local_id(0);
     scratch[lid] = value;
     barrier(CLK_LOCAL_MEM_FENCE);
     for (int s = WVP_BLOCK / 2; s > 0; s >>= 1) {

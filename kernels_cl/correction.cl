@@ -15,7 +15,7 @@
  *   coef float [F, shell_count]; iterations int [F]; any_active int [1] (set to 1, never cleared here).
  *   iteration < 0 means "final measurement": volumes only, no stop test, no step.
  *
- * apply_correction: 2D NDRange [frames, vp].
+ * apply_correction: 2D NDRange (vp, frames).
  *   wvp mode:   u_v = coef_s w_v g_v, scaled down to length radius_v when longer.
  *   paper mode: p_v = w_v dV <n_v, g_v> / sum_w <n_w, g_w>^2, u_v = p_v n_v, no clamp.
  *   points float4 [F, vp] += u (real vertices of active shells only).
@@ -106,8 +106,8 @@ kernel void apply_correction(global float4* points,
                              int paper,
                              int clamp)
 {
-    int f = get_global_id(0);
-    int v = get_global_id(1);
+    int v = get_global_id(0);
+    int f = get_global_id(1);
     int s = vertex_shell[v];
     if (s < 0)
         return;

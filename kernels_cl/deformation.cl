@@ -2,7 +2,7 @@
  *
  * Warp twin: wvp/kernels/deformation.py (triangle Q, ||Q||_F, per-vertex mean, min-max complement).
  *
- * triangle_dg: 2D NDRange [frames, tp]. Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
+ * triangle_dg: 2D NDRange (tp, frames). Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
  *   v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)   (likewise w4; Sumner & Popovic 2004)
  *   V = [v2-v1, v3-v1, v4-v1] (columns), W likewise, Q = W V^-1 (Eq. 3.1), DG_t = ||Q||_F (Eq. 3.2).
  *   V^-1 by rows: (e2 x e3, e3 x e1, e1 x e2) / det V, det V = |e1 x e2|^(3/2).
@@ -12,12 +12,12 @@
  *   1: one reference per frame, e.g. the previous input frame); points float4 [F, vp]; tri int [3 * tp];
  *   tri_shell int [tp] (-1 padding); dg float [F, tp].
  *
- * vertex_setup: 2D NDRange [frames, vp], local [1, WVP_BLOCK], on the INPUT frame.
+ * vertex_setup: 2D NDRange (vp, frames), local (WVP_BLOCK, 1), on the INPUT frame.
  *   radius_v = max_step_fraction * shortest edge incident to v (edges of its incident triangles).
  *   deformation: DGV_v = sum_{t containing v} DG_t / |T_v| (Eq. 3.3), and per tile the (min, max) of
  *   DGV over real vertices with at least one triangle -> minmax_partials float2 [F, vp / WVP_BLOCK].
  * frame_minmax: NDRange [frames]; reduces the tiles to minmax float2 [F].
- * vertex_weights: 2D NDRange [frames, vp]. global: w_v = mask_v. deformation: x = (DGV_v - min) / (max - min)
+ * vertex_weights: 2D NDRange (vp, frames). global: w_v = mask_v. deformation: x = (DGV_v - min) / (max - min)
  *   clamped to [0, 1]; a field with max - min <= min_range (tol.deformation_range) is constant and gives
  *   x = 0 (min-max would blow a rigid frame's float32 noise up to [0, 1]); w_v = mask_v * (1 - x) with complement
  *   (the thesis: maximum deformation -> minimum participation), else mask_v * x.
@@ -35,8 +35,8 @@ kernel void triangle_dg(global const float4* reference,
                         int measure,
                         global float* dg)
 {
-    int f = get_global_id(0);
-    int t = get_global_id(1);
+    int t = get_global_id(0);
+    int f = get_global_id(1);
     if (tri_shell[t] < 0)
         return;
     global const float4* r = reference + (size_t)f * ref_frame_stride * vp;
@@ -88,9 +88,9 @@ kernel void vertex_setup(global const float4* points,
 {
     local float lo[WVP_BLOCK];
     local float hi[WVP_BLOCK];
-    int f = get_global_id(0);
-    int v = get_global_id(1);
-    int lid = get_local_id(1);
+    int v = get_global_id(0);
+    int f = get_global_id(1);
+    int lid = get_local_id(0);
     size_t fv = (size_t)f * vp + v;
     float vmin = INFINITY, vmax = -INFINITY;
     if (vertex_shell[v] >= 0) {
@@ -131,7 +131,7 @@ kernel void vertex_setup(global const float4* points,
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0)
-        minmax_partials[(size_t)f * (vp / WVP_BLOCK) + get_group_id(1)] = (float2)(lo[0], hi[0]);
+        minmax_partials[(size_t)f * (vp / WVP_BLOCK) + get_group_id(0)] = (float2)(lo[0], hi[0]);
 }
 
 kernel void frame_minmax(global const float2* minmax_partials, int tile_count, global float2* minmax)
@@ -155,8 +155,8 @@ kernel void vertex_weights(global const float* dgv,
                            float min_range,
                            global float* weight)
 {
-    int f = get_global_id(0);
-    int v = get_global_id(1);
+    int v = get_global_id(0);
+    int f = get_global_id(1);
     size_t fv = (size_t)f * vp + v;
     if (vertex_shell[v] < 0) {
         weight[fv] = 0.0f;

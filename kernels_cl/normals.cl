@@ -6,7 +6,7 @@
  *   g_v = 1/6 sum_{t containing v} n_t = dVol/dv
  *   n_v = normalize(sum n_t)          (0 when the sum vanishes), so <n_v, g_v> = |g_v|
  *
- * vertex_gradients: 2D NDRange [frames, vp], local [1, WVP_BLOCK]; vertices grouped by shell, each shell
+ * vertex_gradients: 2D NDRange (vp, frames), local (WVP_BLOCK, 1); vertices grouped by shell, each shell
  *   padded to a multiple of WVP_BLOCK (vertex_shell = -1 on padding).
  *   Buffers: points float4 [F, vp]; tri int [3 * tp]; vt_offsets int [vp + 1], vt_triangles int [nnz]
  *   (CSR vertex -> incident triangles); weight float [F, vp]; grad float4 [F, vp] (xyz = g_v,
@@ -27,8 +27,8 @@ kernel void vertex_gradients(global const float4* points,
                              global acc_t* partials)
 {
     local acc_t scratch[WVP_BLOCK];
-    int f = get_global_id(0);
-    int v = get_global_id(1);
+    int v = get_global_id(0);
+    int f = get_global_id(1);
     size_t fv = (size_t)f * vp + v;
     acc_t value = 0;
     if (vertex_shell[v] >= 0) {
@@ -47,6 +47,6 @@ kernel void vertex_gradients(global const float4* points,
         value = paper ? (acc_t)ng * (acc_t)ng : (acc_t)weight[fv] * (acc_t)dot(g, g);
     }
     acc_t total = wvp_group_sum(scratch, value);
-    if (get_local_id(1) == 0)
-        partials[(size_t)f * (vp / WVP_BLOCK) + get_group_id(1)] = total;
+    if (get_local_id(0) == 0)
+        partials[(size_t)f * (vp / WVP_BLOCK) + get_group_id(0)] = total;
 }

@@ -13,7 +13,7 @@
  *   Correction with global >= n, ver/u = float4[n].
  *
  * Part 2: wvp's multi-work-group reduction (Warp twin: wvp/kernels/volume.py, the tiled shell volume).
- *   2D NDRange [frames, padded triangles], local [1, WVP_BLOCK]. Triangles are grouped by shell and
+ *   2D NDRange (padded triangles, frames), local (WVP_BLOCK, 1). Triangles are grouped by shell and
  *   each shell's range is padded to a multiple of WVP_BLOCK (padding: tri = -1), so tile j belongs to
  *   exactly one shell. Each work-group writes one partial sum: partials[f * tile_count + j].
  *     wvp mode:   vol(t) = 1/6 (a-o).((b-o)x(c-o)), o = the shell's rest-pose centroid (origin[s]);
@@ -24,7 +24,7 @@
  *   Caps (cap_volumes): each boundary loop L of a shell is closed by the fan (c_L, loop[i+1], loop[i]),
  *   c_L = mean of the loop vertices; wvp mode: its cone volume (1/3)(c_L - o).A_L, A_L = 1/2 sum_i
  *   b_{i+1} x b_i; paper mode: the Eq. 2.1 prism of each fan triangle. Evaluated in acc_t.
- *   Global [F, loop_count]; one work-item walks one loop; caps acc_t [F, loop_count].
+ *   NDRange (loop_count, frames); one work-item walks one loop; caps acc_t [F, loop_count].
  */
 
 /* ---------------- Part 1: appendix B ---------------- */
@@ -114,8 +114,8 @@ kernel void volume_partials(global const float4* points,
                             global acc_t* partials)
 {
     local acc_t scratch[WVP_BLOCK];
-    int f = get_global_id(0);
-    int t = get_global_id(1);
+    int t = get_global_id(0);
+    int f = get_global_id(1);
     int s = tri_shell[t];
     acc_t value = 0;
     if (s >= 0) {
@@ -124,8 +124,8 @@ kernel void volume_partials(global const float4* points,
                                            origin[s], paper);
     }
     acc_t total = wvp_group_sum(scratch, value);
-    if (get_local_id(1) == 0)
-        partials[(size_t)f * (tp / WVP_BLOCK) + get_group_id(1)] = total;
+    if (get_local_id(0) == 0)
+        partials[(size_t)f * (tp / WVP_BLOCK) + get_group_id(0)] = total;
 }
 
 kernel void cap_volumes(global const float4* points,
@@ -138,8 +138,8 @@ kernel void cap_volumes(global const float4* points,
                         int paper,
                         global acc_t* caps)
 {
-    int f = get_global_id(0);
-    int l = get_global_id(1);
+    int l = get_global_id(0);
+    int f = get_global_id(1);
     if (l >= loop_count)
         return;
     global const float4* p = points + (size_t)f * vp;

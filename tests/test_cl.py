@@ -436,8 +436,8 @@ def test_vertex_gradient_kernel_matches_numpy(backend):
     for paper in (0, 1):
         backend.kernels["vertex_gradients"](
             queue,
-            (n, vp),
-            (1, backend.block),
+            (vp, n),
+            (backend.block, 1),
             buf(slots),
             buf(layout.tri),
             buf(layout.vt_offsets),
@@ -491,7 +491,7 @@ def test_triangle_dg_kernel_matches_numpy(backend, measure):
     diag2 = bbox_diagonal(pts) ** 2
     backend.kernels["triangle_dg"](
         queue,
-        (n, tp),
+        (tp, n),
         None,
         buf(ref),
         np.int32(0),

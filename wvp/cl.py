@@ -6,8 +6,8 @@ it. Devices are named ``"opencl"`` (the first GPU of any platform, else the firs
 
 Two drivers share one program (built once per device and cached):
 
-- :func:`correct_points` -- the improved path: every frame of a chunk in one launch (NDRange
-  ``[frames, padded vertices]``), data kept on the device across iterations, per-work-group partial sums
+- :func:`correct_points` -- the improved path: every frame of a chunk in one launch (2D NDRange
+  over padded vertices x frames), data kept on the device across iterations, per-work-group partial sums
   added in double by a tiny per-frame kernel that also runs the stop test, so the host reads back one int
   per iteration.
 - :func:`thesis_correct_points` -- the design of the thesis (appendix B): one frame at a time, the
@@ -167,7 +167,7 @@ def _backend(p: int, d: int, force_no_fp64: bool) -> Backend:
     dev = cl.get_platforms()[p].get_devices()[d]
     fp64 = ("cl_khr_fp64" in dev.extensions) and not force_no_fp64
     block = BLOCK_DIM
-    while block > dev.max_work_group_size:
+    while block > min(dev.max_work_group_size, dev.max_work_item_sizes[0]):
         block //= 2
     context = cl.Context([dev])
     queue = cl.CommandQueue(context)
@@ -588,17 +588,19 @@ def correct_points(
     volume_after = np.empty((frames, shells))
     iteration_count = np.zeros(frames, dtype=np.int32)
     slot_of_point = layout.slot_of_vertex[np.asarray(topo.weld_map)]
+    moved_points = np.flatnonzero(slot_of_point >= 0)
+    rep_of_point = np.asarray(topo.weld_representative)[np.asarray(topo.weld_map)]
     i32, f32 = np.int32, np.float32
     k_vol, k_caps, k_grad = prg.volume_partials, prg.cap_volumes, prg.vertex_gradients
     k_step, k_apply = prg.shell_step, prg.apply_correction
     zero_int = np.zeros(1, dtype=np.int32)
     any_host = np.zeros(1, dtype=np.int32)
-    local2 = (1, block)
+    local2 = (block, 1)  # dimension 0 = vertices/triangles: coalesced, and legal where dim 1 is 1 wide
 
     def measure(n):
         k_vol(
             queue,
-            (n, tp),
+            (tp, n),
             local2,
             b_points,
             b_tri,
@@ -612,7 +614,7 @@ def correct_points(
         if loops:
             k_caps(
                 queue,
-                (n, loops),
+                (loops, n),
                 None,
                 b_points,
                 b_loop_off,
@@ -688,7 +690,7 @@ def correct_points(
             ref_buf, ref_stride = (b_ref_shared, 0) if b_ref_shared is not None else (b_ref, 1)
             prg.triangle_dg(
                 queue,
-                (n, tp),
+                (tp, n),
                 None,
                 ref_buf,
                 i32(ref_stride),
@@ -703,7 +705,7 @@ def correct_points(
             )
         prg.vertex_setup(
             queue,
-            (n, vp),
+            (vp, n),
             local2,
             b_points,
             b_tri,
@@ -723,7 +725,7 @@ def correct_points(
             prg.frame_minmax(queue, (n,), None, b_mm_part, i32(vt), b_mm)
         prg.vertex_weights(
             queue,
-            (n, vp),
+            (vp, n),
             None,
             b_dgv,
             b_mm,
@@ -747,7 +749,7 @@ def correct_points(
                     cl.enqueue_copy(queue, b_caps0, b_caps, byte_count=n * loops * 4)
             k_grad(
                 queue,
-                (n, vp),
+                (vp, n),
                 local2,
                 b_points,
                 b_tri,
@@ -764,7 +766,7 @@ def correct_points(
             step(n, k)
             k_apply(
                 queue,
-                (n, vp),
+                (vp, n),
                 None,
                 b_points,
                 b_grad,
@@ -799,9 +801,13 @@ def correct_points(
             vol_first = host_volumes(b_vol_part0, b_caps0, n) if iterations > 0 else vol_after
         elif iterations <= 0:
             vol_first = vol_after
-        moved = host_slots[:, :, :3] - _to_slots(welded[start : start + n], layout)[:, :, :3]
-        disp = np.where((slot_of_point >= 0)[None, :, None], moved[:, np.maximum(slot_of_point, 0)], 0.0)
-        out_points[start : start + n] = pts[start : start + n] + disp
+        # every input point moves by its welded vertex's displacement (unused points stay)
+        chunk_out = out_points[start : start + n]
+        chunk_out[:] = pts[start : start + n]
+        chunk_out[:, moved_points] += (
+            host_slots[:, slot_of_point[moved_points], :3]
+            - pts[start : start + n][:, rep_of_point[moved_points]]
+        )
         volume_before[start : start + n] = vol_first
         volume_after[start : start + n] = vol_after
         iteration_count[start : start + n] = iters
