@@ -747,3 +747,20 @@ def test_core_dispatches_opencl_device(backend, scene):
     )
     np.testing.assert_array_equal(via_core.points, direct.points)
     assert seen[-1] == (len(frames), len(frames))
+
+
+def test_bench_opencl_runs_every_path(backend, tmp_path, capsys):
+    """`wvp bench opencl` (bench_cl.run) on a tiny cylinder times the thesis design, the improved path and
+    Warp on the CPU, writes JSON records with frames/s, and reports the improved/thesis speed-up."""
+    import json
+
+    pytest.importorskip("wvp.scenes")
+    from wvp import bench_cl
+
+    out = tmp_path / "bench.json"
+    argv = ["opencl", "--sizes", "16x8", "--frames", "3", "--iterations", "2", "--warp-devices", "cpu"]
+    assert bench_cl.run([*argv, "--json", str(out)]) == 0
+    records = json.loads(out.read_text())["records"]
+    assert {r["path"] for r in records} == {"thesis", "improved", "warp"}
+    assert all("error" not in r and r["fps"] > 0 and r["max_rel_error"] < 1e-5 for r in records), records
+    assert "improved/thesis" in capsys.readouterr().out
