@@ -3,11 +3,13 @@
 Builds the wheel from a copy of the sources (the checkout stays clean), installs it with ``--no-deps`` into a
 fresh virtual environment, and runs the backend from that environment (numpy, pyopencl, warp, ... come from
 the test's own environment, appended to ``sys.path`` after the fresh one so ``wvp`` resolves to the wheel).
-Needs no network: ``pip wheel --no-build-isolation`` uses the installed setuptools.
+Offline when setuptools and wheel are installed (``pip wheel --no-build-isolation``), else through
+``python -m build`` (the dev extra), which fetches the build requirements from the package index.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import site
@@ -27,10 +29,6 @@ SOURCES = ("pyproject.toml", "README.md", "LICENSE", "wvp", "kernels_cl")
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     """A wheel built from a copy of the repo's sources."""
-    pytest.importorskip("setuptools", reason="building the wheel needs setuptools")
-    pytest.importorskip(
-        "wheel", reason="pyproject's build-system needs the wheel package (pip install wheel)"
-    )
     src = tmp_path_factory.mktemp("src")
     for name in SOURCES:
         path = ROOT / name
@@ -39,18 +37,25 @@ def wheel(tmp_path_factory) -> Path:
         elif path.is_file():
             shutil.copy2(path, src / name)
     dist = tmp_path_factory.mktemp("dist")
-    cmd = [
-        sys.executable,
-        "-m",
-        "pip",
-        "wheel",
-        "--no-deps",
-        "--no-build-isolation",
-        "-q",
-        "-w",
-        str(dist),
-        str(src),
-    ]
+    if importlib.util.find_spec("setuptools") and importlib.util.find_spec("wheel"):
+        # offline: the installed setuptools + wheel (pyproject's build-system)
+        cmd = [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(dist),
+        ]
+        cmd.append(str(src))
+    elif importlib.util.find_spec("build"):
+        # the dev extra's `build`: an isolated build environment from the package index
+        cmd = [sys.executable, "-m", "build", "--wheel", "--outdir", str(dist), str(src)]
+    else:
+        pytest.skip("building the wheel needs setuptools + wheel, or build (pip install build)")
     proc = subprocess.run(cmd, check=False, capture_output=True, text=True)
     assert proc.returncode == 0, f"wheel build failed:\n{proc.stdout}\n{proc.stderr}"
     (found,) = dist.glob("wvp-*.whl")
