@@ -1,7 +1,8 @@
 /* correction.cl -- the stop test, the Lagrange coefficient and the weighted correction
  * (SPEC §3-4; thesis Eq. 2.2-2.3, 3.4; contract "The wvp-mode algorithm").
  *
- * Warp twin: wvp/kernels/correction.py (shell step + per-vertex displacement with the clamp).
+ * Warp twins: wvp/kernels/correction.py step_control (shell_step), stepped_point / fused_volume_step
+ * (wvp-mode update with the clamp) and paper_update (paper mode).
  *
  * shell_step: NDRange [frames]; one work-item per frame walks its shells (few), so the per-frame
  *   iteration count needs no atomics and the host reads back only one int (any_active) per iteration.

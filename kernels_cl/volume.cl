@@ -12,7 +12,9 @@
  *   float[local size], `size` = triangle count, `ind` = int[3 * size], `ver` = float4[V]; c = float[1].
  *   Correction with global >= n, ver/u = float4[n].
  *
- * Part 2: wvp's multi-work-group reduction (Warp twin: wvp/kernels/volume.py, the tiled shell volume).
+ * Part 2: wvp's multi-work-group reduction. Warp twins: wvp/kernels/volume.py shell_volume_sums
+ *   (prism_volume / cone_volume) and loop_centroids; wvp/kernels/baseline.py atomic_volume is the
+ *   one-address float atomic design this replaces.
  *   2D NDRange (padded triangles, frames), local (WVP_BLOCK, 1). Triangles are grouped by shell and
  *   each shell's range is padded to a multiple of WVP_BLOCK (padding: tri = -1), so tile j belongs to
  *   exactly one shell. Each work-group writes one partial sum: partials[f * tile_count + j].

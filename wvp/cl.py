@@ -882,7 +882,9 @@ def thesis_correct_points(
     read the points back at the end. The mesh is one volume (no shells, no caps): meant for the closed
     benchmark cylinders. A negative ``tolerance`` never stops early (the benchmark's fixed work per frame).
 
-    Returns the same result object as :func:`correct_points` (volumes as one column).
+    Returns the same result object as :func:`correct_points` (volumes as one column); ``timings`` also
+    splits ``iterate`` into ``iterate.volume`` / ``iterate.readback`` / ``iterate.host`` (gradient and
+    ``u`` on the host) / ``iterate.correction`` (upload of ``u`` + ``Correction``), as in Fig. 5.10.
     """
     if method not in ("global", "deformation"):
         raise ValueError(f"method must be 'global' or 'deformation', got {method!r}")
@@ -904,9 +906,16 @@ def thesis_correct_points(
     c_host = np.zeros(1, dtype=np.float32)
     welded = pts[:, np.asarray(topo.weld_representative)]
 
+    stages = {"volume": 0.0, "readback": 0.0, "host": 0.0, "correction": 0.0}  # Fig. 5.10's split
+
     def volume():
+        t0 = time.perf_counter()
         prg.VolumeComputation(queue, (local,), (local,), b_ver, b_ind, temp, size, b_c)
+        queue.finish()
+        t1 = time.perf_counter()
         cl.enqueue_copy(queue, c_host, b_c)  # the thesis's per-iteration read-back
+        stages["volume"] += t1 - t0
+        stages["readback"] += time.perf_counter() - t1
         return float(c_host[0])
 
     host = np.zeros((nv, 4), dtype=np.float32)
@@ -919,9 +928,16 @@ def thesis_correct_points(
     iters = np.zeros(frames, dtype=np.int32)
     u = np.zeros((nv, 4), dtype=np.float32)
     ia, ib, ic = tri[:, 0], tri[:, 1], tri[:, 2]
+    from scipy.sparse import csr_matrix  # vertex x triangle incidence: sum of face normals per vertex
+
+    incidence = csr_matrix(
+        (np.ones(tri.size, dtype=np.float32), (tri.ravel(), np.repeat(np.arange(len(tri)), 3))),
+        shape=(nv, len(tri)),
+    )
     for f in range(frames):
         t0 = time.perf_counter()
         host[:, :3] = welded[f]
+        hp = np.ascontiguousarray(welded[f], dtype=np.float32)  # the host's own copy (the thesis's C# side)
         cl.enqueue_copy(queue, b_ver, host)
         t1 = time.perf_counter()
         timings["upload"] += t1 - t0
@@ -932,12 +948,10 @@ def thesis_correct_points(
             dv = target - vol
             if abs(dv) <= tolerance * abs(target):
                 break
-            p = host[:, :3]
+            t_host = time.perf_counter()
+            p = hp
             nt = np.cross(p[ib] - p[ia], p[ic] - p[ia])
-            nsum = np.stack(
-                [np.bincount(tri.ravel(), weights=np.repeat(nt[:, k], 3), minlength=nv) for k in range(3)],
-                axis=1,
-            ).astype(np.float32)
+            nsum = np.asarray(incidence @ nt, dtype=np.float32)
             g = nsum / np.float32(6.0)
             length = np.linalg.norm(nsum, axis=1)
             n = np.where(length[:, None] > 0, nsum / np.where(length > 0, length, 1)[:, None], 0).astype(
@@ -947,9 +961,13 @@ def thesis_correct_points(
             denom = float(np.dot(ng.astype(np.float64), ng))
             pv = (w * dv * ng / denom) if denom > 0 else np.zeros(nv)
             u[:, :3] = pv[:, None] * n
-            host[:, :3] += u[:, :3]
+            hp += u[:, :3]
+            t_corr = time.perf_counter()
+            stages["host"] += t_corr - t_host
             cl.enqueue_copy(queue, b_u, u)
             prg.Correction(queue, (nv,), None, n64, b_ver, b_u)
+            queue.finish()
+            stages["correction"] += time.perf_counter() - t_corr
             iters[f] += 1
             vol = volume()
         after[f, 0] = vol
@@ -958,6 +976,7 @@ def thesis_correct_points(
         cl.enqueue_copy(queue, host, b_ver)
         out[f] = pts[f] + (host[:, :3] - welded[f])[np.asarray(topo.weld_map)]
         timings["download"] += time.perf_counter() - t2
+    timings.update({f"iterate.{k}": v for k, v in stages.items()})
     timings["total"] = time.perf_counter() - t_start
     return _make_result(
         points=out,
