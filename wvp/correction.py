@@ -18,6 +18,7 @@ from .geometry import DeviceTopology, as_frames, device_topology, min_triangle_a
 from .kernels import correction as ck
 from .kernels import deformation as dk
 from .kernels import normals as nk
+from .kernels import serial as sk
 from .kernels import volume as vk
 from .mesh import Topology
 from .tolerances import BLOCK_DIM, tol
@@ -104,6 +105,9 @@ class VolumeCorrector:
         max_frames: frames per chunk (buffer size).
         deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F).
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV).
+        fused: wvp mode only: one fused gather pass per iteration (default on CUDA), or the block-serial
+            step / scatter / sums passes of ``wvp.kernels.serial`` (default on the CPU); results agree to
+            float32 rounding.
     """
 
     def __init__(
@@ -122,8 +126,12 @@ class VolumeCorrector:
         max_frames: int = 64,
         deformation_measure: str = "frobenius",
         deformation_weighting: str = "complement",
+        fused: bool | None = None,
     ):
         self.topo = topo
+        # One fused pass per iteration pays on a GPU (memory bound); Warp runs CPU kernels serially, where
+        # block-serial passes that compute each face normal once are several times faster.
+        self.fused = device.startswith("cuda") if fused is None else bool(fused)
         self.method, self.mode, self.reference = method, mode, reference
         self.iterations, self.tolerance = int(iterations), float(tolerance)
         self.device = device
@@ -204,6 +212,41 @@ class VolumeCorrector:
                   outputs=[self.weight[:F]], device=dev)
         return self.weight[:F]
 
+    def _iterate_serial(self, x: wp.array, weight: wp.array) -> wp.array:
+        """The wvp iteration as block-serial step / scatter / vertex-sum passes (the CPU schedule)."""
+        dt, dev, shells, F = self.dt, self.device, self.topo.shell_count, x.shape[0]
+        lay = dt.layout
+        points, grads = self.p_a[:F], self.g_a[:F]
+        wp.copy(points, x)
+        grads.zero_()
+        blocks = (F, lay.slot_count // BLOCK_DIM)
+        for k in range(self.iterations + 1):
+            if k > 0:
+                wp.launch(sk.serial_step, dim=blocks,
+                          inputs=[points, grads, self.coefficient, weight, self.radius[:F], dt.block_shell, shells],
+                          device=dev)
+            wp.launch(sk.serial_scatter, dim=(F, lay.triangle_slot_count // BLOCK_DIM),
+                      inputs=[points, dt.triangle_slots, dt.triangle_block_shell, self.origin, shells],
+                      outputs=[grads, self.volume_sum], device=dev)
+            wp.launch(sk.serial_vertex_sums, dim=blocks,
+                      inputs=[points, grads, weight, 1 if k == 0 else 0, tol.max_step_fraction,
+                              dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, self.origin, dt.loop_next,
+                              dt.slot_loop, shells],
+                      outputs=[self.radius[:F], self.denominator, self.loop_sum, self.loop_cross], device=dev)
+            self._control(F, k, volume_scale=1.0, use_loop_sums=1)
+        return points
+
+    def _measure(self, p_in, g_in, coefficient, weight, p_out, g_out, k: int, *, write_points: int = 1):
+        """One ``fused_volume_step`` launch (stepping by ``coefficient`` on the fly) and its ``step_control``."""
+        dt, F = self.dt, p_in.shape[0]
+        wp.launch(ck.fused_volume_step, dim=(F, dt.slot_count),
+                  inputs=[p_in, g_in, coefficient, weight, self.radius[:F], 1, 1 if k == 0 else 0, write_points,
+                          tol.max_step_fraction, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell,
+                          self.origin, dt.loop_next, dt.slot_loop, self.topo.shell_count],
+                  outputs=[p_out, g_out, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],
+                  block_dim=BLOCK_DIM, device=self.device)
+        self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
+
     def _control(self, F: int, k: int, *, volume_scale: float, use_loop_sums: int):
         shells = self.topo.shell_count
         dt = self.dt
@@ -241,21 +284,16 @@ class VolumeCorrector:
         self.previous_error.fill_(np.inf)
         weight = self._weights(x, first_reference if first_reference is not None else self.rest_slots)
         lay = dt.layout
-        if self.mode == "wvp":
+        if self.mode == "wvp" and self.fused:
             buffers = ((self.p_a[:F], self.g_a[:F]), (self.p_b[:F], self.g_b[:F]))
             p_in, g_in = x, self.g_b[:F]
             for k in range(self.iterations + 1):
                 p_out, g_out = buffers[k % 2]
-                wp.launch(ck.fused_volume_step, dim=(F, lay.slot_count),
-                          inputs=[p_in, g_in, self.coefficient, weight, self.radius[:F], 1, 1 if k == 0 else 0,
-                                  tol.max_step_fraction, dt.incidence_offsets, dt.incidence_pairs,
-                                  dt.block_shell, self.origin, dt.loop_next, dt.slot_loop, shells],
-                          outputs=[p_out, g_out, self.volume_sum, self.denominator, self.loop_sum,
-                                   self.loop_cross],
-                          block_dim=BLOCK_DIM, device=dev)
-                self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
+                self._measure(p_in, g_in, self.coefficient, weight, p_out, g_out, k, write_points=1)
                 p_in, g_in = p_out, g_out
             return p_in
+        if self.mode == "wvp":
+            return self._iterate_serial(x, weight)
         points = self.p_a[:F]
         wp.copy(points, x)
         for k in range(self.iterations + 1):

@@ -54,6 +54,7 @@ def fused_volume_step(
     radius: wp.array2d(dtype=wp.float32),
     clamp: int,
     write_radius: int,
+    write_points: int,
     radius_fraction: float,
     incidence_offsets: wp.array(dtype=wp.int32),
     incidence_pairs: wp.array(dtype=wp.vec2i),
@@ -75,7 +76,8 @@ def fused_volume_step(
     first pass, which only measures). ``weight`` is ``[1 or frames, slots]``. Outputs: stepped points, their
     gradients ``g = 1/6 Σ n_t``, and per-[frame, shell] sums ``Σ (p - o)·g`` (= 3 Vol of the real triangles),
     ``Σ w |g|²``, and the per-[frame, loop] cap sums. With ``write_radius`` (first pass) it also stores
-    ``radius_fraction ×`` the shortest incident edge, the clamp radius of the later steps.
+    ``radius_fraction ×`` the shortest incident edge, the clamp radius of the later steps. With
+    ``write_points = 0`` the stepped points are not stored (measure only).
     """
     f, i = wp.tid()
     shell = block_shell[i // BLOCK]
@@ -94,10 +96,11 @@ def fused_volume_step(
         ec = stepped_point(points_in, gradients_in, weight, radius, f, wf, pair[1], c, clamp) - p
         n += wp.cross(wp.vec3d(eb), wp.vec3d(ec))
         if write_radius != 0:
-            shortest = wp.min(shortest, wp.min(wp.length(eb), wp.length(ec)))
+            shortest = wp.min(shortest, wp.min(wp.length_sq(eb), wp.length_sq(ec)))
     # The ring sum is accumulated in float64 so the Euler-identity volume is as exact as a triangle sum.
     g = n / wp.float64(6.0)
-    points_out[f, i] = p
+    if write_points != 0:
+        points_out[f, i] = p
     gradients_out[f, i] = wp.vec3(g)
     vol_term = wp.float64(0.0)
     den_term = wp.float64(0.0)
@@ -106,7 +109,7 @@ def fused_volume_step(
         vol_term = wp.dot(wp.vec3d(p) - o, g)
         den_term = wp.float64(weight[wf, i]) * wp.dot(g, g)
         if write_radius != 0:
-            radius[f, i] = radius_fraction * shortest
+            radius[f, i] = radius_fraction * wp.sqrt(shortest)
         nxt = loop_next[i]
         if nxt >= 0:
             pn = stepped_point(points_in, gradients_in, weight, radius, f, wf, nxt, c, clamp)
@@ -200,3 +203,4 @@ def paper_update(
         wf = f
     c = wp.float32(coefficient[f * shell_count + slot_shell[i]])
     points[f, i] = points[f, i] + (c * weight[wf, i] * normal_dot_gradient[f, i]) * normals[f, i]
+

@@ -1,0 +1,111 @@
+"""Correction kernels shaped for a serial CPU: one thread per block of ``BLOCK_DIM`` slots or triangles.
+
+Warp runs CPU kernels one thread after another, so a 2-D ``[frames, slots]`` launch pays its per-thread
+set-up ~80 k times per frame and a gather recomputes every face normal three times. Here each thread walks
+a whole block (one shell, one frame), face normals are computed once and scattered (plain adds are safe:
+nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the fused kernels
+(``correction.fused_volume_step``): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
+the caps ``1/3 (c_L - o)·A_L`` of open shells; step ``u = c w g`` clamped to ``radius``.
+Launch every kernel here as ``[frames, count / BLOCK_DIM]``.
+"""
+
+import warp as wp
+
+from .correction import stepped_point
+from .volume import BLOCK
+
+
+@wp.kernel
+def serial_step(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    coefficient: wp.array(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float32),
+    block_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+):
+    """In place ``p += u`` (clamped) for the block's slots, then clear ``g`` for the next scatter."""
+    f, b = wp.tid()
+    c = wp.float32(coefficient[f * shell_count + block_shell[b]])
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        points[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        gradients[f, i] = wp.vec3()
+
+
+@wp.kernel
+def serial_scatter(
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+    volume: wp.array(dtype=wp.float64),
+):
+    """``g_v += n_t / 6`` for the corners of the block's real triangles; one atomic adds their volume."""
+    f, b = wp.tid()
+    shell = triangle_block_shell[b]
+    o = wp.vec3(origin[shell])
+    acc = wp.float64(0.0)
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            pa = points[f, tri[0]]
+            n = wp.cross(points[f, tri[1]] - pa, points[f, tri[2]] - pa) / 6.0
+            gradients[f, tri[0]] = gradients[f, tri[0]] + n
+            gradients[f, tri[1]] = gradients[f, tri[1]] + n
+            gradients[f, tri[2]] = gradients[f, tri[2]] + n
+            # cone volume (a - o)·((b - a) × (c - a)) / 6, summed in float64
+            acc += wp.dot(wp.vec3d(pa - o), wp.vec3d(n))
+    wp.atomic_add(volume, f * shell_count + shell, acc)
+
+
+@wp.kernel
+def serial_vertex_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    write_radius: int,
+    radius_fraction: float,
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    loop_next: wp.array(dtype=wp.int32),
+    slot_loop: wp.array(dtype=wp.int32),
+    shell_count: int,
+    radius: wp.array2d(dtype=wp.float32),
+    denominator: wp.array(dtype=wp.float64),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+):
+    """Block sums of ``w |g|²``, the loop sums of boundary slots, and (first pass) the clamp radii."""
+    f, b = wp.tid()
+    shell = block_shell[b]
+    o = origin[shell]
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    acc = wp.float64(0.0)
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        g = gradients[f, i]
+        acc += wp.float64(weight[wf, i]) * wp.float64(wp.dot(g, g))
+        if write_radius != 0:
+            p = points[f, i]
+            shortest = float(1.0e30)
+            for k in range(incidence_offsets[i], incidence_offsets[i + 1]):
+                pair = incidence_pairs[k]
+                shortest = wp.min(shortest, wp.min(wp.length_sq(points[f, pair[0]] - p), wp.length_sq(points[f, pair[1]] - p)))
+            radius[f, i] = radius_fraction * wp.sqrt(shortest)
+        nxt = loop_next[i]
+        if nxt >= 0:
+            rel = wp.vec3d(points[f, i]) - o
+            loop = slot_loop[i]
+            loop_sum[f, loop] = loop_sum[f, loop] + rel
+            loop_cross[f, loop] = loop_cross[f, loop] + wp.cross(wp.vec3d(points[f, nxt]) - o, rel)
+    wp.atomic_add(denominator, f * shell_count + shell, acc)
