@@ -27,9 +27,10 @@ typedef float3 acc3_t;
 #define wvp_acc3(v) (v)
 #endif
 
-/* Tree reduction of one value per work-item over a work-group of WVP_BLOCK items (dimension 0).
+/* Plain functions (no `inline`/`static`: OpenCL 1.1 C has no storage classes, C99 inline may not link).
+ * Tree reduction of one value per work-item over a work-group of WVP_BLOCK items (dimension 0).
  * Every work-item must call it (it holds barriers). Returns the group sum in work-item 0. */
-inline acc_t wvp_group_sum(local acc_t* scratch, acc_t value)
+acc_t wvp_group_sum(local acc_t* scratch, acc_t value)
 {
     int lid = get_local_id(0);
     scratch[lid] = value;
@@ -43,7 +44,7 @@ inline acc_t wvp_group_sum(local acc_t* scratch, acc_t value)
 }
 
 /* Compensated (Kahan) accumulation: keeps float totals of many partials to ~1 ulp. */
-inline void wvp_kahan_add(acc_t* sum, acc_t* carry, acc_t value)
+void wvp_kahan_add(acc_t* sum, acc_t* carry, acc_t value)
 {
     acc_t y = value - *carry;
     acc_t t = *sum + y;

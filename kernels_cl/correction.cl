@@ -22,7 +22,7 @@
  *   points float4 [F, vp] += u (real vertices of active shells only).
  */
 
-inline acc_t wvp_shell_volume(global const acc_t* vol_partials, global const acc_t* caps,
+acc_t wvp_shell_volume(global const acc_t* vol_partials, global const acc_t* caps,
                               global const int* shell_ttile, global const int* loop_shell,
                               int f, int s, int tt, int loop_count)
 {

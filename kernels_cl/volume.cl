@@ -94,7 +94,7 @@ kernel void Correction(long n,
 /* ---------------- Part 2: wvp ---------------- */
 
 /* Evaluated in acc_t (double with cl_khr_fp64) from the float32 points, like the Warp twin. */
-inline acc_t wvp_triangle_volume(float4 fa, float4 fb, float4 fc, float4 fo, int paper)
+acc_t wvp_triangle_volume(float4 fa, float4 fb, float4 fc, float4 fo, int paper)
 {
     acc_t ax = fa.x, ay = fa.y, az = fa.z, bx = fb.x, by = fb.y, bz = fb.z, cx = fc.x, cy = fc.y, cz = fc.z;
     if (paper)
@@ -148,7 +148,7 @@ kernel void cap_volumes(global const float4* points,
     acc3_t o = wvp_acc3(origin[loop_shell[l]].xyz);
     int begin = loop_offsets[l], end = loop_offsets[l + 1];
     int n = end - begin;
-    acc3_t centre = (acc3_t)(0);
+    acc3_t centre = (acc3_t)((acc_t)0);
     for (int i = begin; i < end; ++i)
         centre += wvp_acc3(p[loop_vertices[i]].xyz);
     centre /= (acc_t)n;
@@ -163,7 +163,7 @@ kernel void cap_volumes(global const float4* points,
         vol /= (acc_t)6;
     } else {
         /* (1/3)(c_L - o).A_L with A_L = 1/2 sum (b_{i+1} - o) x (b_i - o) */
-        acc3_t area = (acc3_t)(0);
+        acc3_t area = (acc3_t)((acc_t)0);
         for (int i = 0; i < n; ++i) {
             acc3_t bi = wvp_acc3(p[loop_vertices[begin + i]].xyz) - o;
             acc3_t bn = wvp_acc3(p[loop_vertices[begin + (i + 1) % n]].xyz) - o;

@@ -320,6 +320,25 @@ def test_bad_device_strings_are_rejected(backend):
         cl.get_backend("opencl:99:0")
 
 
+@pytest.mark.parametrize("fp64", [0, 1])
+def test_program_is_opencl_1_1_c(backend, fp64):
+    """The whole program (thesis and wvp kernels, both precisions) builds as OpenCL 1.1 C, the thesis's
+    target (-cl-std=CL1.1)."""
+    import pyopencl as cl
+
+    from wvp import cl as wcl
+
+    if fp64 and not backend.fp64:
+        pytest.skip("the device has no cl_khr_fp64")
+    options = ["-cl-std=CL1.1", f"-DWVP_FP64={fp64}", f"-DWVP_BLOCK={backend.block}"]
+    program = cl.Program(backend.context, wcl.kernel_source()).build(options=options)
+    assert {k.function_name for k in program.all_kernels()} >= {
+        "VolumeComputation",
+        "Correction",
+        "shell_step",
+    }
+
+
 # --------------------------------------------------------------------------- thesis kernels (appendix B)
 
 
