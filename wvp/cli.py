@@ -53,7 +53,9 @@ def _reference(text: str):
     try:
         return float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected rest, previous or a frame (time code), got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected rest, previous or a frame (time code), got {text!r}"
+        ) from None
 
 
 def _positive_int(text: str) -> int:
@@ -83,14 +85,19 @@ class _Progress:
     def __call__(self, path: str, done: int, total: int) -> None:
         if self.log_lines:
             pct = 100.0 * done / max(total, 1)
-            print(f"wvp: {path}: {done}/{total} frames ({pct:.0f}%) {time.perf_counter() - self._t0:.1f} s",
-                  file=self.stream, flush=True)
+            print(
+                f"wvp: {path}: {done}/{total} frames ({pct:.0f}%) {time.perf_counter() - self._t0:.1f} s",
+                file=self.stream,
+                flush=True,
+            )
         elif self.use_bar:
             from tqdm import tqdm
 
             bar = self._bars.get(path)
             if bar is None:
-                bar = self._bars[path] = tqdm(total=total, desc=path, unit="frame", file=self.stream, leave=False)
+                bar = self._bars[path] = tqdm(
+                    total=total, desc=path, unit="frame", file=self.stream, leave=False
+                )
             bar.update(done - bar.n)
             if done >= total:
                 bar.close()
@@ -123,10 +130,23 @@ def _cmd_correct(args) -> int:
     progress = _Progress(log_lines=args.log_progress)
     try:
         report = pipeline.correct_stage(
-            args.input, args.output, mask=args.mask, frames=args.frames, method=args.method,
-            reference=args.reference, mode=args.mode, iterations=args.iterations, tolerance=args.tolerance,
-            device=device, weld=not args.no_weld, normals=args.normals, flatten=args.flatten,
-            strict=args.strict, report_path=args.report, chunk_frames=args.chunk_frames, progress=progress,
+            args.input,
+            args.output,
+            mask=args.mask,
+            frames=args.frames,
+            method=args.method,
+            reference=args.reference,
+            mode=args.mode,
+            iterations=args.iterations,
+            tolerance=args.tolerance,
+            device=device,
+            weld=not args.no_weld,
+            normals=args.normals,
+            flatten=args.flatten,
+            strict=args.strict,
+            report_path=args.report,
+            chunk_frames=args.chunk_frames,
+            progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
         )
     finally:
@@ -149,44 +169,91 @@ def _cmd_inspect(args) -> int:
 
     from . import pipeline, usd_io
 
-    reader = usd_io.StageReader(args.input, mask=args.mask,
-                                frames=None if args.frames is None else usd_io.parse_frame_spec(args.frames))
+    reader = usd_io.StageReader(
+        args.input,
+        mask=args.mask,
+        frames=None if args.frames is None else usd_io.parse_frame_spec(args.frames),
+    )
     stage = reader.stage
-    print(f"{args.input}: {len(reader.meshes)} animated mesh(es); time codes {stage.GetStartTimeCode():g}.."
-          f"{stage.GetEndTimeCode():g} at {stage.GetTimeCodesPerSecond():g} per second")
-    header = ("mesh", "kind", "points", "faces", "shells", "open", "loops", "welded", "frames", "time range",
-              "vol min", "vol max")
+    print(
+        f"{args.input}: {len(reader.meshes)} animated mesh(es); time codes {stage.GetStartTimeCode():g}.."
+        f"{stage.GetEndTimeCode():g} at {stage.GetTimeCodesPerSecond():g} per second"
+    )
+    header = (
+        "mesh",
+        "kind",
+        "points",
+        "faces",
+        "shells",
+        "open",
+        "loops",
+        "welded",
+        "frames",
+        "time range",
+        "vol min",
+        "vol max",
+    )
     rows = []
     for src in reader.meshes:
         first = reader.read(src, src.time_codes[:1])[0]
         rest = src.rest_points if src.rest_points is not None else first
         try:
-            topo = pipeline.build_topology(src.face_vertex_counts, src.face_vertex_indices,
-                                           orientation=src.orientation, rest_points=rest,
-                                           weld=not args.no_weld, point_count=src.point_count)
+            topo = pipeline.build_topology(
+                src.face_vertex_counts,
+                src.face_vertex_indices,
+                orientation=src.orientation,
+                rest_points=rest,
+                weld=not args.no_weld,
+                point_count=src.point_count,
+            )
         except ValueError as exc:
-            rows.append((src.path, "skel" if src.skinned else "cache", str(src.point_count),
-                         str(len(src.face_vertex_counts)), "-", "-", "-", "-", str(len(src.time_codes)),
-                         "-", "error", str(exc)))
+            rows.append(
+                (
+                    src.path,
+                    "skel" if src.skinned else "cache",
+                    str(src.point_count),
+                    str(len(src.face_vertex_counts)),
+                    "-",
+                    "-",
+                    "-",
+                    "-",
+                    str(len(src.time_codes)),
+                    "-",
+                    "error",
+                    str(exc),
+                )
+            )
             continue
         target = float(np.sum(wvp.signed_volume(rest, topo)))
         lo, hi = np.inf, -np.inf
         times = src.time_codes
         for i in range(0, len(times), 64):
-            vols = np.asarray(wvp.signed_volume(reader.read(src, times[i:i + 64]), topo)).sum(axis=1)
+            vols = np.asarray(wvp.signed_volume(reader.read(src, times[i : i + 64]), topo)).sum(axis=1)
             rel = vols / target - 1.0 if target else np.full_like(vols, np.nan)
             lo, hi = min(lo, float(np.min(rel))), max(hi, float(np.max(rel)))
-        rows.append((
-            src.path, ("skel" if src.skinned else "cache") + f"/{src.rest_source}", str(src.point_count),
-            str(topo.face_count), str(topo.shell_count), str(len(topo.open_shells)), str(topo.loop_count),
-            str(topo.welded_point_count), str(len(times)), f"{times[0]:.10g}..{times[-1]:.10g}",
-            f"{100 * lo:+.3f}%", f"{100 * hi:+.3f}%",
-        ))
+        rows.append(
+            (
+                src.path,
+                ("skel" if src.skinned else "cache") + f"/{src.rest_source}",
+                str(src.point_count),
+                str(topo.face_count),
+                str(topo.shell_count),
+                str(len(topo.open_shells)),
+                str(topo.loop_count),
+                str(topo.welded_point_count),
+                str(len(times)),
+                f"{times[0]:.10g}..{times[-1]:.10g}",
+                f"{100 * lo:+.3f}%",
+                f"{100 * hi:+.3f}%",
+            )
+        )
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
     print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
     for row in rows:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)))
-    print("(vol min/max: volume relative to the rest pose across the animation; welded: points merged at seams)")
+    print(
+        "(vol min/max: volume relative to the rest pose across the animation; welded: points merged at seams)"
+    )
     for w in reader.warnings:
         print(f"wvp: warning: {w}", file=sys.stderr)
     return 0
@@ -199,9 +266,10 @@ def _cmd_check(args) -> int:
     inherited = []
     if args.baseline:
         base_errors, _, _ = usd_io.validate_stage(args.baseline)
-        known = {_normalise(e, args.baseline) for e in base_errors}
-        inherited = [e for e in errors if _normalise(e, args.file) in known]
-        errors = [e for e in errors if _normalise(e, args.file) not in known]
+        paths = (args.file, args.baseline)
+        known = {_normalise(e, paths) for e in base_errors}
+        inherited = [e for e in errors if _normalise(e, paths) in known]
+        errors = [e for e in errors if _normalise(e, paths) not in known]
     for e in errors:
         print(f"ERROR {e}")
     for e in inherited:
@@ -209,18 +277,26 @@ def _cmd_check(args) -> int:
     for w in warnings:
         print(f"warning {w}")
     if filtered:
-        print(f"filtered {len(filtered)} UsdSkel binding error(s) that are expected on baked output "
-              "(SkelBindingAPI kept on meshes whose SkelRoot became an Xform, as UsdSkel.BakeSkinning leaves it):")
+        print(
+            f"filtered {len(filtered)} UsdSkel binding error(s) that are expected on baked output "
+            "(SkelBindingAPI kept on meshes whose SkelRoot became an Xform, as UsdSkel.BakeSkinning leaves it):"
+        )
         for f in filtered:
             print(f"  filtered {f}")
     status = "FAILED" if errors else "passed"
-    print(f"wvp check {args.file}: {status} ({len(errors)} error(s), {len(warnings)} warning(s)"
-          + (f", {len(inherited)} inherited" if args.baseline else "") + ")")
+    print(
+        f"wvp check {args.file}: {status} ({len(errors)} error(s), {len(warnings)} warning(s)"
+        + (f", {len(inherited)} inherited" if args.baseline else "")
+        + ")"
+    )
     return 1 if errors else 0
 
 
-def _normalise(message: str, path) -> str:
-    return message.replace(str(path), "<stage>").replace(os.path.realpath(path), "<stage>")
+def _normalise(message: str, paths) -> str:
+    """The message with the checked and the baseline file names replaced, so the two can be compared."""
+    for path in sorted({str(p) for p in paths} | {os.path.realpath(p) for p in paths}, key=len, reverse=True):
+        message = message.replace(path, "<stage>")
+    return message
 
 
 def demo_scene_path() -> Path | None:
@@ -259,7 +335,9 @@ def _cmd_demo(args) -> int:
     finally:
         progress.close()
     print(f"wvp demo: corrected {scene}")
-    print(f"  {'mesh':32s} {'frames':>6s} {'rest volume':>12s} {'before (worst)':>15s} {'after (worst)':>14s}")
+    print(
+        f"  {'mesh':32s} {'frames':>6s} {'rest volume':>12s} {'before (worst)':>15s} {'after (worst)':>14s}"
+    )
     for m in report.meshes:
         if m.status != "corrected":
             print(f"  {m.path:32s} skipped: {m.reason}")
@@ -269,10 +347,12 @@ def _cmd_demo(args) -> int:
         before = np.asarray(m.volume_before)
         after = np.asarray(m.volume_after)
         worst = int(np.argmax(np.abs(before - m.volume_target)))
-        print(f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} {before[worst]:15.6f} "
-              f"{after[worst]:14.6f}   (time code {m.time_codes[worst]:g}: "
-              f"{100 * (before[worst] / m.volume_target - 1):+.2f}% -> "
-              f"{100 * (after[worst] / m.volume_target - 1):+.1e}%)")
+        print(
+            f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} {before[worst]:15.6f} "
+            f"{after[worst]:14.6f}   (time code {m.time_codes[worst]:g}: "
+            f"{100 * (before[worst] / m.volume_target - 1):+.2f}% -> "
+            f"{100 * (after[worst] / m.volume_target - 1):+.1e}%)"
+        )
     print(f"wrote {out} (open this one: usdview {out})")
     for p in report.written[1:]:
         print(f"wrote {p} (the sparse corrected layer)")
@@ -289,35 +369,65 @@ def _cmd_bench(args, rest) -> int:
 # ---- parser -------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out).")
+        prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
+    )
     parser.add_argument("--version", action="version", version=f"wvp {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    c = sub.add_parser("correct", help="correct a USD stage and write a non-destructive corrected layer",
-                       description="Correct every animated mesh of IN; write OUT (sublayers OUT.wvp.usdc over "
-                                   "IN) or, with --flatten, one standalone file.")
+    c = sub.add_parser(
+        "correct",
+        help="correct a USD stage and write a non-destructive corrected layer",
+        description="Correct every animated mesh of IN; write OUT (sublayers OUT.wvp.usdc over "
+        "IN) or, with --flatten, one standalone file.",
+    )
     c.add_argument("input", metavar="IN")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
-    c.add_argument("--method", choices=("global", "deformation"), default=None,
-                   help="global (along normals) or deformation-weighted (default: the core's)")
-    c.add_argument("--reference", type=_reference, default="rest", metavar="rest|previous|FRAME",
-                   help="deformation reference: rest pose, previous frame, or a frame (time code)")
+    c.add_argument(
+        "--method",
+        choices=("global", "deformation"),
+        default=None,
+        help="global (along normals) or deformation-weighted (default: the core's)",
+    )
+    c.add_argument(
+        "--reference",
+        type=_reference,
+        default="rest",
+        metavar="rest|previous|FRAME",
+        help="deformation reference: rest pose, previous frame, or a frame (time code)",
+    )
     c.add_argument("--mode", choices=("wvp", "paper"), default=None)
-    c.add_argument("-f", "--frames", metavar="FRAMESPEC", default=None,
-                   help="frames to correct, e.g. 1:100x2 (default: every authored time sample)")
+    c.add_argument(
+        "-f",
+        "--frames",
+        metavar="FRAMESPEC",
+        default=None,
+        help="frames to correct, e.g. 1:100x2 (default: every authored time sample)",
+    )
     c.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths")
     c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default auto)")
     c.add_argument("--iterations", type=_positive_int, default=None)
     c.add_argument("--tolerance", type=_positive_float, default=None, help="relative volume error to stop at")
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file")
-    c.add_argument("--normals", choices=("recompute", "block", "keep"), default="recompute",
-                   help="what to do with authored normals (default recompute, same interpolation)")
+    c.add_argument(
+        "--normals",
+        choices=("recompute", "block", "keep"),
+        default="recompute",
+        help="what to do with authored normals (default recompute, same interpolation)",
+    )
     c.add_argument("--no-weld", action="store_true", help="do not weld coincident points (seams)")
     c.add_argument("--report", metavar="REPORT.json", default=None, help="write a JSON report")
-    c.add_argument("--strict", action="store_true",
-                   help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it")
-    c.add_argument("--chunk-frames", type=_positive_int, default=64, help="frames per streamed chunk")
+    c.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it",
+    )
+    c.add_argument(
+        "--chunk-frames",
+        type=_positive_int,
+        default=None,
+        help="frames per streamed chunk (default: about 1.5M point-frames, at most 64)",
+    )
     c.add_argument("--log-progress", action="store_true", help="plain progress lines (farm logs)")
 
     i = sub.add_parser("inspect", help="a table of the animated meshes of a stage")
@@ -328,16 +438,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser("check", help="validate a stage with UsdValidation (non-zero exit on errors)")
     k.add_argument("file", metavar="FILE")
-    k.add_argument("--baseline", metavar="IN", default=None,
-                   help="the input stage: errors it has already are reported as inherited, not failures")
+    k.add_argument(
+        "--baseline",
+        metavar="IN",
+        default=None,
+        help="the input stage: errors it has already are reported as inherited, not failures",
+    )
 
     d = sub.add_parser("demo", help="correct the bundled demo scene and write the result into a directory")
     d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="default ./wvp-demo-out")
     d.add_argument("--device", default="auto")
     d.add_argument("--log-progress", action="store_true")
 
-    sub.add_parser("bench", help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache)",
-                   add_help=False)
+    sub.add_parser(
+        "bench", help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache)", add_help=False
+    )
     return parser
 
 
@@ -349,6 +464,10 @@ def _version() -> str:
 
 def main(argv=None) -> int:
     """Run the ``wvp`` command line; returns the exit status."""
+    # usdc inputs are read with pread instead of mmap: a long cache streamed once would otherwise stay
+    # resident as mapped pages (RSS grows by the whole file). Takes effect when pxr is loaded by this
+    # process (a Python caller that already opened usdc files keeps its setting).
+    os.environ.setdefault("USDC_USE_PREAD", "1")
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] == "bench":

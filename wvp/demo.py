@@ -42,6 +42,16 @@ def make_demo(path) -> Path:
     tpoints, tcounts, tindices = scenes.capped_cylinder(16, 24, radius=0.5, length=4.0)
     twist = scenes.lbs_twist(tpoints, frames=24, angle=np.radians(175.0))
     return write_skinned_bend(
-        path, points, counts, indices, w2, motions, joint_z=joint + width, fps=24.0, root_name="Demo",
-        cache_frames=np.round(twist, 5), cache_counts=tcounts, cache_indices=tindices,
+        path,
+        points,
+        counts,
+        indices,
+        w2,
+        motions,
+        joint_z=joint + width,
+        fps=24.0,
+        root_name="Demo",
+        cache_frames=np.round(twist, 5),
+        cache_counts=tcounts,
+        cache_indices=tindices,
     )

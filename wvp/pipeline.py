@@ -33,8 +33,21 @@ __all__ = [
     "write_usd",
 ]
 
-#: Frames per streamed chunk in correct_stage (bounded memory: chunk · points · 12 bytes per buffer).
+#: A shell whose rest volume is below this fraction of (bounding-box diagonal)³ encloses nothing (a flat
+#: or open sheet such as a ground plane); preserving its "volume" would only push it around, so the mesh
+#: is reported and skipped. Real closed meshes sit at 1e-3 .. 0.2 (see tests/test_pipeline.py).
+FLAT_VOLUME_FRACTION = 1e-6
+
+#: Frames per streamed chunk in correct_stage at most; with ``chunk_frames=None`` a chunk holds about
+#: CHUNK_POINT_FRAMES point-frames, so memory stays bounded on dense meshes (the correction keeps a few
+#: hundred bytes per point-frame of a chunk on the device: 76,802 points -> 19 frames, ~0.3 GB).
 DEFAULT_CHUNK_FRAMES = 64
+CHUNK_POINT_FRAMES = 1_500_000
+
+
+def auto_chunk_frames(point_count: int) -> int:
+    """Frames per chunk for a mesh of ``point_count`` points (1 .. DEFAULT_CHUNK_FRAMES)."""
+    return int(max(1, min(DEFAULT_CHUNK_FRAMES, CHUNK_POINT_FRAMES // max(int(point_count), 1))))
 
 
 def _usd_io():
@@ -197,8 +210,15 @@ def _version() -> str:
 
 
 # ---- topology and normals -------------------------------------------------------------------------
-def build_topology(face_vertex_counts, face_vertex_indices, *, orientation="rightHanded", rest_points=None,
-                   weld: bool = True, point_count: int | None = None):
+def build_topology(
+    face_vertex_counts,
+    face_vertex_indices,
+    *,
+    orientation="rightHanded",
+    rest_points=None,
+    weld: bool = True,
+    point_count: int | None = None,
+):
     """wvp.Topology of a USD mesh; with ``weld`` coincident rest points (glTF seams) become one vertex."""
     wvp = _core()
     return wvp.Topology.from_faces(
@@ -210,8 +230,29 @@ def build_topology(face_vertex_counts, face_vertex_indices, *, orientation="righ
     )
 
 
-def compute_normals(points, face_vertex_counts, face_vertex_indices, *, interpolation="vertex",
-                    orientation="rightHanded", weld_map=None) -> np.ndarray:
+def check_encloses_volume(rest_points, topo) -> None:
+    """Raise ValueError when a shell of the rest pose encloses (almost) no volume (FLAT_VOLUME_FRACTION)."""
+    rest = np.asarray(rest_points, dtype=np.float64)
+    volumes = np.asarray(_core().signed_volume(rest, topo), dtype=np.float64).reshape(-1)
+    diag = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
+    flat = np.flatnonzero(np.abs(volumes) <= FLAT_VOLUME_FRACTION * diag**3)
+    if diag == 0.0 or flat.size:
+        shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
+        raise ValueError(
+            f"degenerate: shell(s) {shells} enclose no volume in the rest pose "
+            f"(< {FLAT_VOLUME_FRACTION:g} x bounding-box diagonal^3); nothing to preserve"
+        )
+
+
+def compute_normals(
+    points,
+    face_vertex_counts,
+    face_vertex_indices,
+    *,
+    interpolation="vertex",
+    orientation="rightHanded",
+    weld_map=None,
+) -> np.ndarray:
     """Area-weighted normals of polygon frames, in a USD normals interpolation.
 
     Args:
@@ -232,8 +273,9 @@ def compute_normals(points, face_vertex_counts, face_vertex_indices, *, interpol
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     # fan triangles (first, k, k+1) of each polygon
     tri_face = np.repeat(np.arange(len(counts)), np.maximum(counts - 2, 0))
-    offs = np.arange(len(tri_face)) - np.repeat(np.cumsum(np.maximum(counts - 2, 0)) - np.maximum(counts - 2, 0),
-                                                 np.maximum(counts - 2, 0))
+    offs = np.arange(len(tri_face)) - np.repeat(
+        np.cumsum(np.maximum(counts - 2, 0)) - np.maximum(counts - 2, 0), np.maximum(counts - 2, 0)
+    )
     a = idx[starts[tri_face]]
     b = idx[starts[tri_face] + offs + 1]
     c = idx[starts[tri_face] + offs + 2]
@@ -331,10 +373,17 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
     wvp = _core()
     weld = options.get("weld", True)
     m = animated_mesh
-    topo = build_topology(m.face_vertex_counts, m.face_vertex_indices, orientation=m.orientation,
-                          rest_points=m.reference_points, weld=weld, point_count=m.point_count)
+    topo = build_topology(
+        m.face_vertex_counts,
+        m.face_vertex_indices,
+        orientation=m.orientation,
+        rest_points=m.reference_points,
+        weld=weld,
+        point_count=m.point_count,
+    )
     if options.get("strict") and not topo.is_closed:
         raise ValueError(f"{m.path}: open mesh ({len(topo.open_shells)} open shell(s)) and strict is set")
+    check_encloses_volume(m.reference_points, topo)
     kwargs = _correct_options(options)
     res = wvp.correct_points(m.points, topo, rest_points=m.reference_points, **kwargs)
     corrected = replace(m, points=np.asarray(res.points, dtype=np.float32))
@@ -356,8 +405,11 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
     flattened file). Returns the paths written. Meshes must come from ``source`` (same prim paths)."""
     io = _usd_io()
     meshes = list(meshes)
-    reader = io.StageReader(source, mask=[m.path for m in meshes],
-                            frames=np.unique(np.concatenate([m.time_codes for m in meshes])))
+    reader = io.StageReader(
+        source,
+        mask=[m.path for m in meshes],
+        frames=np.unique(np.concatenate([m.time_codes for m in meshes])),
+    )
     writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
     try:
         by_path = {s.path: s for s in reader.meshes}
@@ -375,23 +427,44 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
 def _normals_for(src, points, normals_mode, *, weld_map):
     if src.normals is None or normals_mode != "recompute":
         return None
-    return compute_normals(points, src.face_vertex_counts, src.face_vertex_indices,
-                           interpolation=src.normals.interpolation, orientation=src.orientation,
-                           weld_map=weld_map)
+    return compute_normals(
+        points,
+        src.face_vertex_counts,
+        src.face_vertex_indices,
+        interpolation=src.normals.interpolation,
+        orientation=src.orientation,
+        weld_map=weld_map,
+    )
 
 
 # ---- the streamed stage correction ----------------------------------------------------------------
 ProgressCallback = Callable[[str, int, int], None]
 
 
-def correct_stage(in_path, out_path, *, mask=None, frames=None, method=None, reference="rest", mode=None,
-                  iterations=None, tolerance=None, device=None, weld: bool = True, normals: str = "recompute",
-                  flatten: bool = False, strict: bool = False, report_path=None,
-                  chunk_frames: int = DEFAULT_CHUNK_FRAMES, progress: ProgressCallback | None = None,
-                  log: Callable[[str], None] | None = None) -> Report:
+def correct_stage(
+    in_path,
+    out_path,
+    *,
+    mask=None,
+    frames=None,
+    method=None,
+    reference="rest",
+    mode=None,
+    iterations=None,
+    tolerance=None,
+    device=None,
+    weld: bool = True,
+    normals: str = "recompute",
+    flatten: bool = False,
+    strict: bool = False,
+    report_path=None,
+    chunk_frames: int | None = None,
+    progress: ProgressCallback | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Report:
     """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
 
-    Frames stream through in chunks of ``chunk_frames``: the next chunk is read and the previous one
+    Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): the next chunk is read and the previous one
     written on worker threads while the current one is corrected. ``reference``: ``rest``, ``previous``
     or a time code (number) whose input frame is the deformation reference. A mesh that cannot be
     corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path, done,
@@ -409,19 +482,48 @@ def correct_stage(in_path, out_path, *, mask=None, frames=None, method=None, ref
     if not reader.meshes:
         raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
     writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
-    options = {"method": method, "reference": reference, "mode": mode, "iterations": iterations,
-               "tolerance": tolerance, "device": device, "weld": weld, "normals": normals,
-               "flatten": flatten, "strict": strict, "chunk_frames": chunk_frames}
+    options = {
+        "method": method,
+        "reference": reference,
+        "mode": mode,
+        "iterations": iterations,
+        "tolerance": tolerance,
+        "device": device,
+        "weld": weld,
+        "normals": normals,
+        "flatten": flatten,
+        "strict": strict,
+        "chunk_frames": chunk_frames,
+    }
     report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wvp-io")
     try:
         for src in reader.meshes:
             mesh_report = _correct_mesh_streamed(
-                io, reader, writer, src, pool, totals, reference=reference, weld=weld, strict=strict,
-                normals=normals, chunk_frames=max(1, int(chunk_frames)), progress=progress,
-                core_options=_correct_options({"method": method, "mode": mode, "iterations": iterations,
-                                               "tolerance": tolerance, "device": device}),
+                io,
+                reader,
+                writer,
+                src,
+                pool,
+                totals,
+                reference=reference,
+                weld=weld,
+                strict=strict,
+                normals=normals,
+                progress=progress,
+                chunk_frames=auto_chunk_frames(src.point_count)
+                if chunk_frames is None
+                else max(1, int(chunk_frames)),
+                core_options=_correct_options(
+                    {
+                        "method": method,
+                        "mode": mode,
+                        "iterations": iterations,
+                        "tolerance": tolerance,
+                        "device": device,
+                    }
+                ),
             )
             report.meshes.append(mesh_report)
             if mesh_report.status != "corrected":
@@ -429,8 +531,10 @@ def correct_stage(in_path, out_path, *, mask=None, frames=None, method=None, ref
                 report.warnings.append(msg)
                 log(msg)
         if not any(m.status == "corrected" for m in report.meshes):
-            raise io.UsdPipelineError(f"{in_path}: no mesh could be corrected: "
-                                      + "; ".join(f"{m.path}: {m.reason}" for m in report.meshes))
+            raise io.UsdPipelineError(
+                f"{in_path}: no mesh could be corrected: "
+                + "; ".join(f"{m.path}: {m.reason}" for m in report.meshes)
+            )
         t0 = time.perf_counter()
         report.written = writer.commit()
         totals["save"] = time.perf_counter() - t0
@@ -446,12 +550,31 @@ def correct_stage(in_path, out_path, *, mask=None, frames=None, method=None, ref
     return report
 
 
-def _correct_mesh_streamed(io, reader, writer, src, pool, totals, *, reference, weld, strict, normals,
-                           chunk_frames, progress, core_options) -> MeshReport:
+def _correct_mesh_streamed(
+    io,
+    reader,
+    writer,
+    src,
+    pool,
+    totals,
+    *,
+    reference,
+    weld,
+    strict,
+    normals,
+    chunk_frames,
+    progress,
+    core_options,
+) -> MeshReport:
     wvp = _core()
     times = np.asarray(src.time_codes, dtype=np.float64)
-    mr = MeshReport(path=src.path, point_count=src.point_count, face_count=len(src.face_vertex_counts),
-                    rest_source=src.rest_source, skinned=src.skinned)
+    mr = MeshReport(
+        path=src.path,
+        point_count=src.point_count,
+        face_count=len(src.face_vertex_counts),
+        rest_source=src.rest_source,
+        skinned=src.skinned,
+    )
     timings = {"read": 0.0, "correct": 0.0, "write": 0.0, "normals": 0.0}
     mr.timings = timings
 
@@ -464,11 +587,20 @@ def _correct_mesh_streamed(io, reader, writer, src, pool, totals, *, reference, 
     timings["read"] += dt
     rest = src.rest_points if src.rest_points is not None else first[0]
     try:
-        topo = build_topology(src.face_vertex_counts, src.face_vertex_indices, orientation=src.orientation,
-                              rest_points=rest, weld=weld, point_count=src.point_count)
+        topo = build_topology(
+            src.face_vertex_counts,
+            src.face_vertex_indices,
+            orientation=src.orientation,
+            rest_points=rest,
+            weld=weld,
+            point_count=src.point_count,
+        )
         if strict and not topo.is_closed:
-            raise ValueError(f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close "
-                             "open meshes virtually")
+            raise ValueError(
+                f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close "
+                "open meshes virtually"
+            )
+        check_encloses_volume(rest, topo)
     except ValueError as exc:
         if strict:
             raise io.UsdPipelineError(f"{reader.path}: prim {src.path} cannot be corrected: {exc}") from None
@@ -486,7 +618,7 @@ def _correct_mesh_streamed(io, reader, writer, src, pool, totals, *, reference, 
     core_reference = reference if reference in (None, "rest", "previous") else 0
     weld_map = topo.weld_map if weld else None
 
-    chunks = [times[i:i + chunk_frames] for i in range(0, len(times), chunk_frames)]
+    chunks = [times[i : i + chunk_frames] for i in range(0, len(times), chunk_frames)]
     written_frames = 0
     pending_write = None
     next_read = pool.submit(timed_read, chunks[0])
@@ -514,9 +646,9 @@ def _correct_mesh_streamed(io, reader, writer, src, pool, totals, *, reference, 
             except ValueError as exc:
                 if strict:
                     raise io.UsdPipelineError(
-                        f"{reader.path}: prim {src.path} cannot be corrected near time code {chunk[0]!r}: {exc}"
+                        f"{reader.path}: prim {src.path} cannot be corrected near time code {float(chunk[0])!r}: {exc}"
                     ) from None
-                mr.status, mr.reason = "skipped", f"time code {chunk[0]!r}: {exc}"
+                mr.status, mr.reason = "skipped", f"time code {float(chunk[0])!r}: {exc}"
                 if pending_write is not None:
                     pending_write.result()
                     pending_write = None

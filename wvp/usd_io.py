@@ -138,7 +138,9 @@ class StageReader:
         if not self.path.is_file():
             raise UsdPipelineError(f"{self.path}: no such file")
         if self.path.suffix.lower() not in USD_EXTENSIONS:
-            raise UsdPipelineError(f"{self.path}: not a USD file (expected one of {', '.join(USD_EXTENSIONS)})")
+            raise UsdPipelineError(
+                f"{self.path}: not a USD file (expected one of {', '.join(USD_EXTENSIONS)})"
+            )
         try:
             self.stage = Usd.Stage.Open(str(self.path), Usd.Stage.LoadAll)
         except RuntimeError as exc:
@@ -240,8 +242,13 @@ class StageReader:
                 points = UsdGeom.Mesh(prim).GetPointsAttr()
                 if prim.GetPath() in self._skinned or points.GetNumTimeSamples() > 0:
                     prims.append(prim)
-                elif prim.HasAPI(UsdSkel.BindingAPI) and UsdSkel.BindingAPI(prim).GetSkeletonRel().HasAuthoredTargets():
-                    self.warnings.append(f"{prim.GetPath()}: bound to a skeleton but not skinned (no SkelRoot?)")
+                elif (
+                    prim.HasAPI(UsdSkel.BindingAPI)
+                    and UsdSkel.BindingAPI(prim).GetSkeletonRel().HasAuthoredTargets()
+                ):
+                    self.warnings.append(
+                        f"{prim.GetPath()}: bound to a skeleton but not skinned (no SkelRoot?)"
+                    )
         else:
             prims = [self.stage.GetPrimAtPath(p) for p in mask_paths]
         meshes = []
@@ -280,7 +287,7 @@ class StageReader:
         counts = mesh.GetFaceVertexCountsAttr().Get(t0)
         indices = mesh.GetFaceVertexIndicesAttr().Get(t0)
         if counts is None or indices is None or len(counts) == 0:
-            raise UsdPipelineError(f"{self.path}: prim {path} has no faces at time code {times[0]!r}")
+            raise UsdPipelineError(f"{self.path}: prim {path} has no faces at time code {float(times[0])!r}")
         counts = np.asarray(counts, dtype=np.int32)
         indices = np.asarray(indices, dtype=np.int32)
         rest = points_attr.Get(Usd.TimeCode.Default())
@@ -293,12 +300,12 @@ class StageReader:
         rest_np = _vt_to_numpy(rest) if rest is not None else None
         first = points_attr.Get(t0)
         if first is None:
-            raise UsdPipelineError(f"{self.path}: prim {path} has no points at time code {times[0]!r}")
+            raise UsdPipelineError(f"{self.path}: prim {path} has no points at time code {float(times[0])!r}")
         point_count = len(first)
         if rest_np is not None and len(rest_np) != point_count:
             raise UsdPipelineError(
                 f"{self.path}: prim {path}: rest pose has {len(rest_np)} points but time code "
-                f"{times[0]!r} has {point_count}"
+                f"{float(times[0])!r} has {point_count}"
             )
         if indices.size and (indices.max() >= point_count or indices.min() < 0):
             raise UsdPipelineError(
@@ -326,7 +333,9 @@ class StageReader:
             rest_points=rest_np,
             rest_source=rest_source,
             skinned=skinned,
-            skel_root=str(self._skinned[prim.GetPath()]) if skinned and self._skinned[prim.GetPath()] else None,
+            skel_root=str(self._skinned[prim.GetPath()])
+            if skinned and self._skinned[prim.GetPath()]
+            else None,
             normals=normals,
             has_velocities=has_vel,
         )
@@ -342,11 +351,13 @@ class StageReader:
         for i, t in enumerate(time_codes):
             value = attr.Get(Usd.TimeCode(float(t)))
             if value is None:
-                raise UsdPipelineError(f"{self.path}: prim {mesh.path} has no points at time code {t!r}")
+                raise UsdPipelineError(
+                    f"{self.path}: prim {mesh.path} has no points at time code {float(t)!r}"
+                )
             if len(value) != mesh.point_count:
                 raise UsdPipelineError(
                     f"{self.path}: prim {mesh.path}: point count changes over time ({mesh.point_count} "
-                    f"at time code {mesh.time_codes[0]!r}, {len(value)} at time code {t!r}); wvp needs a "
+                    f"at time code {float(mesh.time_codes[0])!r}, {len(value)} at time code {float(t)!r}); wvp needs a "
                     "fixed topology"
                 )
             out[i] = np.asarray(value, dtype=np.float32).reshape(-1, 3)
@@ -374,7 +385,9 @@ class OverrideWriter:
             authored normals), ``keep`` (leave them).
     """
 
-    def __init__(self, reader: StageReader, out_path, *, flatten: bool = False, normals_mode: str = "recompute"):
+    def __init__(
+        self, reader: StageReader, out_path, *, flatten: bool = False, normals_mode: str = "recompute"
+    ):
         if normals_mode not in ("recompute", "block", "keep"):
             raise ValueError(f"normals_mode must be recompute, block or keep, got {normals_mode!r}")
         self.reader = reader
@@ -382,7 +395,9 @@ class OverrideWriter:
         self.flatten = bool(flatten)
         self.normals_mode = normals_mode
         if self.out_path.suffix.lower() not in (".usd", ".usda", ".usdc"):
-            raise UsdPipelineError(f"{self.out_path}: output must end in .usda, .usdc or .usd (usdz is read-only)")
+            raise UsdPipelineError(
+                f"{self.out_path}: output must end in .usda, .usdc or .usd (usdz is read-only)"
+            )
         self.override_path = override_path_for(self.out_path)
         targets = [self.out_path] if self.flatten else [self.out_path, self.override_path]
         used = reader.used_layer_paths()
@@ -466,8 +481,10 @@ class OverrideWriter:
                 edit.Add(Sdf.NamespaceEdit.Remove(path))
                 self.layer.Apply(edit)
                 path = path.GetParentPath()
-        if mesh.skinned and mesh.skel_root and not any(
-            m.skel_root == mesh.skel_root for m in self._written.values()
+        if (
+            mesh.skinned
+            and mesh.skel_root
+            and not any(m.skel_root == mesh.skel_root for m in self._written.values())
         ):
             self._skel_roots.discard(mesh.skel_root)
 
@@ -486,7 +503,9 @@ class OverrideWriter:
                 self.layer.SetTimeSample(e_path, float(t), UsdGeom.PointBased.ComputeExtent(value))
                 if normals is not None and n_path is not None and self.normals_mode == "recompute":
                     self.layer.SetTimeSample(
-                        n_path, float(t), Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals[i], np.float32))
+                        n_path,
+                        float(t),
+                        Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals[i], np.float32)),
                     )
 
     def _copy_skel_overrides(self) -> None:
@@ -512,8 +531,11 @@ class OverrideWriter:
                 elif isinstance(src, Sdf.AttributeSpec):
                     if path in own:
                         continue
-                    if (self.normals_mode != "keep" and path.GetPrimPath() in written
-                            and path.name in ("normals", "primvars:normals")):
+                    if (
+                        self.normals_mode != "keep"
+                        and path.GetPrimPath() in written
+                        and path.name in ("normals", "primvars:normals")
+                    ):
                         continue
                     self._prim_spec(str(path.GetPrimPath()))
                     if not Sdf.CopySpec(session, path, self.layer, path):
@@ -555,6 +577,7 @@ class OverrideWriter:
             raise UsdPipelineError(f"{root_tmp}: cannot create layer")
         UsdUtils.CopyLayerMetadata(self.reader.stage.GetRootLayer(), root, True, True)
         self._default_prim(root)
+        self._fill_metadata(root)
         root.comment = "wvp: open this file; it layers the volume correction over the original"
         root.subLayerPaths.append("./" + self.override_path.name)
         root.subLayerPaths.append(self._source_asset_path(self.out_path.parent))
@@ -564,6 +587,14 @@ class OverrideWriter:
         os.replace(root_tmp, self.out_path)
         self._tmp_files.clear()
         return [self.out_path, self.override_path]
+
+    def _fill_metadata(self, layer) -> None:
+        """Author the fallbacks the stage resolves to anyway (metersPerUnit, upAxis) when the input leaves
+        them unauthored, so validators see explicit units; values are unchanged."""
+        if not layer.pseudoRoot.HasInfo("metersPerUnit"):
+            layer.pseudoRoot.SetInfo("metersPerUnit", UsdGeom.GetStageMetersPerUnit(self.reader.stage))
+        if not layer.pseudoRoot.HasInfo("upAxis"):
+            layer.pseudoRoot.SetInfo("upAxis", UsdGeom.GetStageUpAxis(self.reader.stage))
 
     def _default_prim(self, layer) -> None:
         """A stage without defaultPrim but with a single root prim gets that prim as default in the file
@@ -578,6 +609,7 @@ class OverrideWriter:
         composed = Sdf.Layer.CreateAnonymous("wvp-compose.usda")
         UsdUtils.CopyLayerMetadata(self.reader.stage.GetRootLayer(), composed, True, True)
         self._default_prim(composed)
+        self._fill_metadata(composed)
         composed.subLayerPaths.append(self.layer.identifier)
         composed.subLayerPaths.append(os.path.realpath(self.reader.path))
         stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
@@ -636,7 +668,9 @@ def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
 
 def _is_baked_skel_noise(validator_name: str, message: str) -> bool:
     name = validator_name.lower()
-    return "usdskel" in name and ("skelroot" in name.replace("_", "") or "skelbinding" in name.replace("_", ""))
+    return "usdskel" in name and (
+        "skelroot" in name.replace("_", "") or "skelbinding" in name.replace("_", "")
+    )
 
 
 # ---- scene authoring (demo scene, benchmark caches) -----------------------------------------------
@@ -659,8 +693,16 @@ def _mesh_spec(parent, name, counts, indices, *, doc=""):
     if doc:
         mesh.documentation = doc
     for attr_name, type_name, value in (
-        ("faceVertexCounts", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(np.asarray(counts, np.int32))),
-        ("faceVertexIndices", Sdf.ValueTypeNames.IntArray, Vt.IntArray.FromNumpy(np.asarray(indices, np.int32))),
+        (
+            "faceVertexCounts",
+            Sdf.ValueTypeNames.IntArray,
+            Vt.IntArray.FromNumpy(np.asarray(counts, np.int32)),
+        ),
+        (
+            "faceVertexIndices",
+            Sdf.ValueTypeNames.IntArray,
+            Vt.IntArray.FromNumpy(np.asarray(indices, np.int32)),
+        ),
         ("orientation", Sdf.ValueTypeNames.Token, "rightHanded"),
         ("subdivisionScheme", Sdf.ValueTypeNames.Token, "none"),
     ):
@@ -669,16 +711,37 @@ def _mesh_spec(parent, name, counts, indices, *, doc=""):
     return mesh
 
 
-def write_point_cache(path, frames, face_vertex_counts, face_vertex_indices, *, time_codes=None,
-                      fps: float = 24.0, prim_path: str = "/Root/Mesh", rest_points=None,
-                      up_axis: str = "Z", meters_per_unit: float = 1.0) -> Path:
+def write_point_cache(
+    path,
+    frames,
+    face_vertex_counts,
+    face_vertex_indices,
+    *,
+    time_codes=None,
+    fps: float = 24.0,
+    prim_path: str = "/Root/Mesh",
+    rest_points=None,
+    up_axis: str = "Z",
+    meters_per_unit: float = 1.0,
+) -> Path:
     """Write a ``UsdGeom.Mesh`` point cache: ``frames`` float32 [F, V, 3] as time-sampled ``points``
     (time codes ``1..F`` by default) and extents; ``rest_points`` as the default ``points`` value."""
     frames = np.asarray(frames, dtype=np.float32)
-    times = np.arange(1, len(frames) + 1, dtype=np.float64) if time_codes is None else np.asarray(time_codes, float)
+    times = (
+        np.arange(1, len(frames) + 1, dtype=np.float64)
+        if time_codes is None
+        else np.asarray(time_codes, float)
+    )
     root_name, mesh_name = Sdf.Path(prim_path).GetPrefixes()[0].name, Sdf.Path(prim_path).name
-    layer, tmp = _new_stage_layer(path, start=times[0], end=times[-1], fps=fps, up_axis=up_axis,
-                                  meters_per_unit=meters_per_unit, default_prim=root_name)
+    layer, tmp = _new_stage_layer(
+        path,
+        start=times[0],
+        end=times[-1],
+        fps=fps,
+        up_axis=up_axis,
+        meters_per_unit=meters_per_unit,
+        default_prim=root_name,
+    )
     with Sdf.ChangeBlock():
         root = Sdf.PrimSpec(layer, root_name, Sdf.SpecifierDef, "Xform")
         mesh = _mesh_spec(root, mesh_name, face_vertex_counts, face_vertex_indices)
@@ -696,9 +759,21 @@ def write_point_cache(path, frames, face_vertex_counts, face_vertex_indices, *, 
     return Path(path)
 
 
-def write_skinned_bend(path, rest_points, face_vertex_counts, face_vertex_indices, weights2, bone2_motions,
-                       *, joint_z: float, fps: float = 24.0, root_name: str = "Demo",
-                       cache_frames=None, cache_counts=None, cache_indices=None) -> Path:
+def write_skinned_bend(
+    path,
+    rest_points,
+    face_vertex_counts,
+    face_vertex_indices,
+    weights2,
+    bone2_motions,
+    *,
+    joint_z: float,
+    fps: float = 24.0,
+    root_name: str = "Demo",
+    cache_frames=None,
+    cache_counts=None,
+    cache_indices=None,
+) -> Path:
     """Write a two-joint UsdSkel rig (SkelRoot, Skeleton, SkelAnimation, skinned Mesh) and, optionally,
     a point-cache mesh beside it.
 
@@ -712,8 +787,9 @@ def write_skinned_bend(path, rest_points, face_vertex_counts, face_vertex_indice
     """
     frame_count = len(bone2_motions)
     end = max(frame_count, len(cache_frames) if cache_frames is not None else 0)
-    layer, tmp = _new_stage_layer(path, start=1, end=end, fps=fps, up_axis="Z", meters_per_unit=1.0,
-                                  default_prim=root_name)
+    layer, tmp = _new_stage_layer(
+        path, start=1, end=end, fps=fps, up_axis="Z", meters_per_unit=1.0, default_prim=root_name
+    )
     stage = Usd.Stage.Open(layer)
     root_prim = stage.DefinePrim(f"/{root_name}", "Xform")
     skel_root = UsdSkel.Root.Define(stage, f"/{root_name}/SkinnedBend")

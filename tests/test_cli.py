@@ -1,0 +1,233 @@
+"""The wvp command line: exit codes and messages of correct / inspect / check / demo / bench."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import numpy as np
+import pytest
+from usd_helpers import real, write_cache
+
+pytest.importorskip("pxr", reason="usd-core is not installed")
+from pxr import Usd, UsdGeom
+
+from wvp.cli import main
+
+
+def _run(capsys, *argv):
+    rc = main(list(map(str, argv)))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_correct_writes_layers_and_report(tmp_path, capsys):
+    """`wvp correct IN -o OUT --report R` exits 0, writes OUT, OUT.wvp.usdc and the JSON, and says where."""
+    path, _, _ = write_cache(tmp_path / "in.usdc", frames=4)
+    out = tmp_path / "out.usda"
+    rc, stdout, _ = _run(
+        capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "r.json"
+    )
+    assert rc == 0
+    assert out.exists() and (tmp_path / "out.wvp.usdc").exists()
+    assert f"wrote {out}" in stdout and "usdview" in stdout
+    assert json.loads((tmp_path / "r.json").read_text())["meshes"][0]["path"] == "/Root/Mesh"
+
+
+def test_log_progress_lines(tmp_path, capsys):
+    """--log-progress prints plain per-chunk progress lines on stderr (no bar when not a terminal)."""
+    path, _, _ = write_cache(tmp_path / "in.usdc", frames=5)
+    rc, _, err = _run(
+        capsys,
+        "correct",
+        path,
+        "-o",
+        tmp_path / "o.usda",
+        "--device",
+        "cpu",
+        "--log-progress",
+        "--chunk-frames",
+        "2",
+    )
+    assert rc == 0
+    lines = [ln for ln in err.splitlines() if ln.startswith("wvp: /Root/Mesh:")]
+    assert lines[0].startswith("wvp: /Root/Mesh: 2/5 frames") and lines[-1].startswith("wvp: /Root/Mesh: 5/5")
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--mask", "/Root/Nope"], "prim /Root/Nope not found"),
+        (["--mask", "/Root"], "prim /Root is a Xform, not a Mesh"),
+        (["-f", "bad"], "invalid frame spec 'bad'"),
+        (["-f", "1:4", "--strict"], "open mesh"),
+    ],
+    ids=["missing-prim", "non-mesh", "bad-framespec", "strict-open"],
+)
+def test_correct_errors_exit_1_with_message(tmp_path, capsys, extra, message):
+    """Each user error exits 1 and prints `wvp: error:` with file/prim context; nothing is written."""
+    if "--strict" in extra:
+        path = real("openusd/animated_top.usd")  # an open mesh
+    else:
+        path, _, _ = write_cache(tmp_path / "in.usda", frames=4)
+    out = tmp_path / "o.usda"
+    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", *extra)
+    assert rc == 1
+    assert "wvp: error:" in err and message in err, err
+    if "-f" not in extra or "--strict" in extra:
+        assert str(path) in err
+    assert not out.exists() and not (tmp_path / "o.wvp.usdc").exists()
+
+
+def test_correct_refuses_to_overwrite_input(tmp_path, capsys):
+    """-o naming the input exits 1 and leaves the input byte-identical."""
+    path, _, _ = write_cache(tmp_path / "in.usda", frames=3)
+    before = path.read_bytes()
+    rc, _, err = _run(capsys, "correct", path, "-o", path, "--device", "cpu", "--flatten")
+    assert rc == 1 and "refusing to write over an input file" in err
+    assert path.read_bytes() == before
+
+
+def test_missing_input_and_point_count_change(tmp_path, capsys):
+    """A missing file and a changing point count both exit 1, the latter naming prim and time code."""
+    rc, _, err = _run(capsys, "correct", tmp_path / "nope.usda", "-o", tmp_path / "o.usda", "--device", "cpu")
+    assert rc == 1 and "no such file" in err
+    path, frames, _ = write_cache(tmp_path / "in.usda", frames=3)
+    stage = Usd.Stage.Open(str(path))
+    UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh")).GetPointsAttr().Set(frames[1][:-2], 2.0)
+    stage.GetRootLayer().Save()
+    rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cpu")
+    assert (
+        rc == 1 and "point count changes over time" in err and "time code 2.0" in err and "/Root/Mesh" in err
+    )
+
+
+def test_empty_frame_range_exit_1(tmp_path, capsys):
+    """A mask whose mesh has no sample inside the stage range exits 1 (empty frame range)."""
+    from pxr import Sdf
+
+    path, _, _ = write_cache(tmp_path / "in.usda", frames=3)
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    layer.startTimeCode, layer.endTimeCode = 50.0, 60.0
+    layer.Save()
+    rc, _, err = _run(
+        capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cpu", "--mask", "/Root/Mesh"
+    )
+    assert rc == 1 and "empty frame range" in err
+
+
+def test_usage_errors_exit_2(tmp_path, capsys):
+    """argparse usage errors (missing -o, bad choice) exit with status 2."""
+    with pytest.raises(SystemExit) as exc:
+        main(["correct", str(tmp_path / "x.usda")])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["correct", "x.usda", "-o", "y.usda", "--normals", "nope"])
+    assert exc.value.code == 2
+
+
+def test_explicit_cuda_without_gpu_is_an_error(tmp_path, capsys):
+    """--device cuda on a machine without CUDA exits 1; --device auto falls back to cpu and says so once."""
+    import warp as wp
+
+    if wp.is_cuda_available():
+        pytest.skip("a CUDA device is present")
+    path, _, _ = write_cache(tmp_path / "in.usdc", frames=3)
+    rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cuda:0")
+    assert rc == 1 and "no CUDA device" in err
+    rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "auto")
+    assert rc == 0 and err.count("falling back to --device cpu") == 1
+
+
+def test_inspect_table(capsys):
+    """`wvp inspect` prints one row per mesh with points, faces, shells, welded seams, frames and volume range."""
+    path = real("usdwg/RiggedSimple.usdz")
+    rc, out, _ = _run(capsys, "inspect", path)
+    assert rc == 0
+    header = next(ln for ln in out.splitlines() if ln.startswith("mesh"))
+    for col in ("points", "faces", "shells", "loops", "welded", "frames", "time range", "vol min", "vol max"):
+        assert col in header
+    row = next(ln for ln in out.splitlines() if "Cylinder_2" in ln).split()
+    assert row[2] == "160" and row[7] == "64" and row[8] == "50"  # 160 points, 64 welded away, 50 frames
+    assert row[-2].startswith("-2.6") or row[-2].startswith("-2.7")
+
+
+def test_check_clean_output_and_broken_stage(tmp_path, capsys):
+    """`wvp check` exits 0 on corrected bend_twist output (filtered skel noise said so), 1 on a broken stage."""
+    path = real("openusd/bend_twist_lbs.usda")
+    out = tmp_path / "X.usda"
+    assert _run(capsys, "correct", path, "-o", out, "--device", "cpu")[0] == 0
+    rc, stdout, _ = _run(capsys, "check", out)
+    assert rc == 0 and "passed (0 error(s)" in stdout and "filtered" in stdout
+    broken = Usd.Stage.CreateNew(str(tmp_path / "broken.usda"))
+    broken.DefinePrim("/A").GetReferences().AddReference("./missing.usda")
+    broken.GetRootLayer().Save()
+    rc, stdout, _ = _run(capsys, "check", tmp_path / "broken.usda")
+    assert rc == 1 and "FAILED" in stdout and "missing.usda" in stdout
+
+
+def test_check_baseline_marks_inherited_errors(tmp_path, capsys):
+    """`wvp check OUT --baseline IN` reports errors the input already has as inherited, not failures."""
+    path, _, _ = write_cache(tmp_path / "in.usda", frames=3)
+    stage = Usd.Stage.Open(str(path))
+    stage.DefinePrim("/Other").GetReferences().AddReference("./missing.usda")
+    stage.GetRootLayer().Save()
+    out = tmp_path / "o.usda"
+    assert _run(capsys, "correct", path, "-o", out, "--device", "cpu")[0] == 0
+    assert _run(capsys, "check", out)[0] == 1
+    rc, stdout, _ = _run(capsys, "check", out, "--baseline", path)
+    assert rc == 0 and "inherited" in stdout
+
+
+def test_demo_from_any_cwd(tmp_path, capsys, monkeypatch):
+    """`wvp demo` run from an unrelated directory writes ./wvp-demo-out/{demo.usda, demo.wvp.usdc,
+    report.json}, prints before/after volumes per mesh and where the output is."""
+    monkeypatch.chdir(tmp_path)
+    rc, out, _ = _run(capsys, "demo", "--device", "cpu")
+    assert rc == 0
+    root = tmp_path / "wvp-demo-out"
+    assert (root / "demo.usda").exists() and (root / "demo.wvp.usdc").exists()
+    report = json.loads((root / "report.json").read_text())
+    assert {m["path"] for m in report["meshes"]} == {"/Demo/SkinnedBend/Mesh", "/Demo/TwistCache"}
+    for m in report["meshes"]:
+        assert m["max_relative_error_after"] <= 1e-5 < m["max_relative_error_before"]
+    assert "/Demo/TwistCache" in out and "wvp-demo-out" in out and "before" in out and "after" in out
+
+
+def test_demo_generates_scene_when_not_shipped(tmp_path, capsys, monkeypatch):
+    """Without the committed scene (a wheel without package data), demo generates the same stage."""
+    from wvp import cli
+
+    monkeypatch.setattr(cli, "demo_scene_path", lambda: None)
+    rc, out, _ = _run(capsys, "demo", "-o", tmp_path / "d", "--device", "cpu")
+    assert rc == 0 and "generated" in out
+    assert (tmp_path / "d" / "input" / "demo.usda").exists() and (tmp_path / "d" / "demo.usda").exists()
+
+
+def test_demo_scene_matches_generator(tmp_path):
+    """The committed scenes/demo.usda is what wvp.demo.make_demo writes (regenerate with scenes/make_scenes.py)."""
+    from wvp.cli import demo_scene_path
+    from wvp.demo import make_demo
+
+    committed = demo_scene_path()
+    assert committed is not None
+    fresh = make_demo(tmp_path / "demo.usda")
+    a, b = Usd.Stage.Open(str(committed)), Usd.Stage.Open(str(fresh))
+    for path in ("/Demo/SkinnedBend/Mesh", "/Demo/TwistCache"):
+        pa, pb = a.GetPrimAtPath(path).GetAttribute("points"), b.GetPrimAtPath(path).GetAttribute("points")
+        assert pa.GetTimeSamples() == pb.GetTimeSamples()
+        np.testing.assert_allclose(np.asarray(pa.Get(12.0)), np.asarray(pb.Get(12.0)), atol=1e-5)
+
+
+def test_bench_forwards_argv(monkeypatch):
+    """`wvp bench ...` hands the remaining argv to wvp.bench.main unchanged and returns its status."""
+    seen = {}
+    fake = types.ModuleType("wvp.bench")
+    fake.main = lambda argv: seen.setdefault("argv", argv) and 7
+    monkeypatch.setitem(sys.modules, "wvp.bench", fake)
+    import wvp
+
+    monkeypatch.setattr(wvp, "bench", fake, raising=False)
+    assert main(["bench", "usd", "--frames", "10", "--device", "cuda"]) == 7
+    assert seen["argv"] == ["usd", "--frames", "10", "--device", "cuda"]

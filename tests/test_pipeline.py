@@ -1,0 +1,226 @@
+"""wvp.pipeline: correct_stage on real assets (issue-4 acceptance), the Python API, streaming, reports."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from usd_helpers import REAL, digest, real, write_cache
+
+pytest.importorskip("pxr", reason="usd-core is not installed")
+from pxr import Sdf, Usd, UsdGeom, UsdSkel
+
+import wvp
+from wvp import pipeline, usd_io
+
+
+def _all_real_files():
+    return [p for p in REAL.rglob("*") if p.is_file()] if REAL.exists() else []
+
+
+def _composed_points(out, mesh, times):
+    stage = Usd.Stage.Open(str(out))
+    attr = stage.GetPrimAtPath(mesh.path).GetAttribute("points")
+    return np.stack([np.asarray(attr.Get(Usd.TimeCode(float(t))), dtype=np.float32) for t in times]), stage
+
+
+def _relative_volume_error(points, rest, mesh):
+    topo = pipeline.build_topology(
+        mesh.face_vertex_counts,
+        mesh.face_vertex_indices,
+        orientation=mesh.orientation,
+        rest_points=rest,
+        point_count=mesh.point_count,
+    )
+    v0 = float(np.sum(wvp.signed_volume(rest, topo)))
+    return np.abs(np.asarray(wvp.signed_volume(points, topo)).sum(axis=1) / v0 - 1.0)
+
+
+def _only_overs(layer_path) -> bool:
+    layer = Sdf.Layer.FindOrOpen(str(layer_path))
+    specs = []
+    layer.Traverse("/", lambda p: specs.append(layer.GetPrimAtPath(p).specifier) if p.IsPrimPath() else None)
+    return bool(specs) and all(s == Sdf.SpecifierOver for s in specs)
+
+
+ACCEPTANCE = [
+    # file, mask (None: all), meshes expected
+    ("openusd/bend_twist_lbs.usda", None, 1),
+    ("usdwg/RiggedSimple.usdz", None, 1),
+    ("usdwg/CesiumMan.usdz", None, 1),
+    ("fox/Fox_Run.lbs.usdc", None, 1),
+    ("fox/Fox_Walk.lbs.usdc", None, 1),
+    ("usdwg/SoC-ElephantWithMonochord.usdc", None, 2),
+]
+
+
+@pytest.mark.parametrize("relative,mask,count", ACCEPTANCE, ids=[a[0].split("/")[-1] for a in ACCEPTANCE])
+def test_correct_stage_acceptance(tmp_path, relative, mask, count):
+    """Issue 4 on real assets: every composed output frame within 1e-5 of the rest volume, time codes exactly
+    those of the input (the elephant's drifting ones included), no SkelRoot left above a skinned mesh (no
+    double skinning), an override layer of `over` specs only, no validation errors beyond the input's, and
+    every input file byte-identical afterwards."""
+    path = real(relative)
+    before = digest(_all_real_files())
+    out = tmp_path / "out.usda"
+    report = pipeline.correct_stage(path, out, mask=mask, device="cpu", report_path=tmp_path / "r.json")
+    assert [m.status for m in report.meshes] == ["corrected"] * count, report.warnings
+    reader = usd_io.StageReader(path, mask=mask)
+    for mesh in reader.meshes:
+        pin = reader.read(mesh, mesh.time_codes)
+        rest = mesh.rest_points if mesh.rest_points is not None else pin[0]
+        pout, stage = _composed_points(out, mesh, mesh.time_codes)
+        err = _relative_volume_error(pout, rest, mesh)
+        assert err.max() <= 1e-5, f"{mesh.path}: worst relative volume error {err.max():.3g}"
+        attr = stage.GetPrimAtPath(mesh.path).GetAttribute("points")
+        out_times = np.array([t for t in attr.GetTimeSamples() if t in set(mesh.time_codes.tolist())])
+        assert out_times.tolist() == mesh.time_codes.tolist()  # exactly, bit for bit
+        if mesh.skinned:
+            assert not UsdSkel.Root.Find(stage.GetPrimAtPath(mesh.path)), "SkelRoot left: would skin twice"
+    assert _only_overs(usd_io.override_path_for(out))
+    errors, _, _ = usd_io.validate_stage(out)
+    base_errors, _, _ = usd_io.validate_stage(path)
+    norm = lambda e, p: e.replace(str(p), "<stage>")
+    new = {norm(e, out) for e in errors} - {norm(e, path) for e in base_errors}
+    assert not new, new
+    assert digest(_all_real_files()) == before, "an input file changed"
+
+
+def test_bend_twist_rest_frames_unchanged_and_check_clean(tmp_path):
+    """bend_twist_lbs: frames 60 and 120 (rest pose) come out unchanged within 1e-6 and the output has no
+    validation error at all (skel binding noise of baked output is filtered, as documented)."""
+    path = real("openusd/bend_twist_lbs.usda")
+    out = tmp_path / "X.usda"
+    pipeline.correct_stage(path, out, device="cpu")
+    reader = usd_io.StageReader(path)
+    mesh = reader.meshes[0]
+    pin = reader.read(mesh, [60.0, 120.0])
+    pout, _ = _composed_points(out, mesh, [60.0, 120.0])
+    np.testing.assert_allclose(pout, pin, atol=1e-6, rtol=0)
+    errors, _, filtered = usd_io.validate_stage(out)
+    assert errors == []
+    assert all("SkelBindingApi" in f for f in filtered)
+
+
+def test_rigid_motion_comes_out_unchanged(tmp_path):
+    """animated_top (transform animation, rigid): the corrected points equal the input points."""
+    path = real("openusd/animated_top.usd")
+    out = tmp_path / "top.usda"
+    report = pipeline.correct_stage(path, out, device="cpu")
+    reader = usd_io.StageReader(path)
+    for mesh in reader.meshes:
+        pin = reader.read(mesh, mesh.time_codes)
+        pout, _ = _composed_points(out, mesh, mesh.time_codes)
+        np.testing.assert_allclose(pout, pin, atol=1e-6 * np.abs(pin).max(), rtol=0)
+    assert all(m.status == "corrected" for m in report.meshes)
+
+
+def test_degenerate_mesh_is_skipped_and_reported(tmp_path):
+    """A flat mesh (no enclosed volume) is skipped with a reason, the others still corrected; --strict fails."""
+    good, _, _ = write_cache(tmp_path / "good.usdc", frames=4)
+    stage = Usd.Stage.Open(str(good))
+    flat = stage.DefinePrim("/Root/Flat", "Mesh")
+    m = UsdGeom.Mesh(flat)
+    m.CreateFaceVertexCountsAttr([4, 4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 3, 2, 1, 0])
+    for t in (1.0, 2.0):
+        m.CreatePointsAttr().Set([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, t * 0.0)], t)
+    stage.GetRootLayer().Save()
+    report = pipeline.correct_stage(good, tmp_path / "o.usda", device="cpu")
+    status = {r.path: r.status for r in report.meshes}
+    assert status == {"/Root/Mesh": "corrected", "/Root/Flat": "skipped"}
+    assert "degenerate" in report.meshes[1].reason and any("/Root/Flat" in w for w in report.warnings)
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
+    assert layer.GetPrimAtPath("/Root/Flat") is None
+    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Flat"):
+        pipeline.correct_stage(good, tmp_path / "o2.usda", device="cpu", strict=True)
+    assert not (tmp_path / "o2.usda").exists() and not (tmp_path / "o2.wvp.usdc").exists()
+
+
+@pytest.mark.parametrize("reference", ["rest", "previous", 3.0])
+def test_streaming_chunks_match_one_batch(tmp_path, reference):
+    """Chunked streaming (chunk 2) gives the same points as one batch, for every deformation reference."""
+    path, _, _ = write_cache(tmp_path / "c.usdc", frames=7)
+    outs = []
+    for chunk in (2, 64):
+        out = tmp_path / f"o{chunk}.usda"
+        pipeline.correct_stage(
+            path, out, device="cpu", method="deformation", reference=reference, chunk_frames=chunk
+        )
+        mesh = usd_io.StageReader(path).meshes[0]
+        outs.append(_composed_points(out, mesh, mesh.time_codes)[0])
+    np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6, atol=1e-6)
+
+
+def test_python_api_round_trip(tmp_path):
+    """read_usd -> correct -> write_usd gives the same composed result as correct_stage."""
+    path = real("usdwg/RiggedSimple.usdz")
+    meshes = wvp.read_usd(path)
+    assert isinstance(meshes[0], wvp.AnimatedMesh) and meshes[0].points.dtype == np.float32
+    fixed = [wvp.correct(m, device="cpu") for m in meshes]
+    assert fixed[0].correction["volume_after"].shape == (50, 1)
+    assert meshes[0].correction is None  # input untouched
+    written = wvp.write_usd(fixed, tmp_path / "api.usda", source=path)
+    assert written[0].exists() and written[1].exists()
+    pipeline.correct_stage(path, tmp_path / "stage.usda", device="cpu")
+    a, _ = _composed_points(tmp_path / "api.usda", meshes[0], meshes[0].time_codes)
+    b, _ = _composed_points(tmp_path / "stage.usda", meshes[0], meshes[0].time_codes)
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a, fixed[0].points, rtol=1e-6, atol=1e-6)
+
+
+def test_read_usd_frame_spec_and_mask(tmp_path):
+    """read_usd accepts a FrameSpec string and a comma-separated mask."""
+    path, frames, _ = write_cache(tmp_path / "c.usdc", frames=6)
+    (mesh,) = wvp.read_usd(path, mask="/Root/Mesh", frames="2:6x2")
+    np.testing.assert_array_equal(mesh.time_codes, [2, 4, 6])
+    np.testing.assert_array_equal(mesh.points, frames[[1, 3, 5]])
+
+
+def test_report_json_per_frame(tmp_path):
+    """--report JSON: per mesh and frame volume before/after/target and iterations, and stage timings."""
+    path, _, _ = write_cache(tmp_path / "c.usdc", frames=5)
+    pipeline.correct_stage(path, tmp_path / "o.usda", device="cpu", report_path=tmp_path / "r.json")
+    data = json.loads((tmp_path / "r.json").read_text())
+    (mesh,) = data["meshes"]
+    assert len(mesh["frames"]) == 5
+    assert set(mesh["frames"][0]) == {
+        "time_code",
+        "volume_before",
+        "volume_after",
+        "volume_target",
+        "iterations",
+    }
+    assert mesh["max_relative_error_after"] <= 1e-5 < mesh["max_relative_error_before"]
+    assert {"read", "correct", "write", "total"} <= set(data["timings_s"])
+
+
+def test_recomputed_normals_keep_interpolation(tmp_path):
+    """Authored faceVarying normals are recomputed per face corner for every corrected frame (unit length)."""
+    path = real("openusd/bake_lbs.usda")
+    out = tmp_path / "o.usda"
+    pipeline.correct_stage(path, out, device="cpu", mask="/Root/MeshWithFaceVaryingNormals")
+    stage = Usd.Stage.Open(str(out))
+    attr = stage.GetPrimAtPath("/Root/MeshWithFaceVaryingNormals").GetAttribute("normals")
+    assert attr.GetMetadata("interpolation") == "faceVarying"
+    n = np.asarray(attr.Get(10.0))
+    counts = stage.GetPrimAtPath("/Root/MeshWithFaceVaryingNormals").GetAttribute("faceVertexIndices").Get()
+    assert n.shape == (len(counts), 3)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, rtol=1e-5)
+
+
+def test_compute_normals_cube():
+    """compute_normals: a unit cube's vertex normals point along the corner diagonals; uniform = face normals."""
+    pts = np.array(
+        [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
+    )
+    quads = np.array(
+        [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]]
+    ).ravel()
+    counts = np.full(6, 4)
+    vn = pipeline.compute_normals(pts, counts, quads, interpolation="vertex")
+    np.testing.assert_allclose(vn, (pts - 0.5) / np.linalg.norm(pts - 0.5, axis=1, keepdims=True), atol=1e-6)
+    fn = pipeline.compute_normals(pts, counts, quads, interpolation="uniform")
+    np.testing.assert_allclose(fn[0], [0, 0, -1], atol=1e-6)
+    assert pipeline.compute_normals(pts, counts, quads, interpolation="faceVarying").shape == (24, 3)
