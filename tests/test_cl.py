@@ -740,6 +740,26 @@ def test_parity_with_warp_cpu(backend, scene, method, mode, reference, shape):
     assert ocl.open_shells == warp.open_shells and ocl.degenerate_triangles == warp.degenerate_triangles
 
 
+def test_parity_with_warp_rest_points_and_mask(backend, scene):
+    """Separate rest points (the volume target and DG reference), a mask and a Warp array as input give
+    the same result through Warp ("cpu") and OpenCL."""
+    import warp as wp
+
+    from wvp import cl
+
+    correct = _warp_correct()
+    topo, frames = scene
+    rest = frames[0] * np.float32(1.01)
+    mask = np.linspace(0.0, 1.0, topo.point_count).astype(np.float32)
+    kw = {"method": "deformation", "rest_points": rest, "mask": mask}
+    warp = correct(frames, topo, device="cpu", **kw)
+    ocl = cl.correct_points(wp.array(frames, dtype=wp.vec3, device="cpu"), topo, **kw)
+    np.testing.assert_allclose(ocl.target_volume, warp.target_volume, rtol=1e-6)
+    np.testing.assert_allclose(ocl.volume_after, warp.volume_after, rtol=1e-6)
+    np.testing.assert_allclose(ocl.points, warp.points, atol=1e-5 * bbox_diagonal(frames))
+    assert np.abs(ocl.volume_after[:, 0] / ocl.target_volume[0] - 1).max() < 1e-6
+
+
 def test_core_dispatches_opencl_device(backend, scene):
     """wvp.correct_points(..., device="opencl:0:0") runs this backend (same result as wvp.cl.correct_points)."""
     from wvp import cl

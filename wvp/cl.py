@@ -379,7 +379,9 @@ def _check_finite(pts: np.ndarray, what: str):
         raise ValueError(f"{what} contain NaN or Inf at frame {int(np.flatnonzero(bad)[0])}")
 
 
-def _as_frames(points, topo) -> np.ndarray:
+def _as_frames(points, topo, name: str = "points") -> np.ndarray:
+    if hasattr(points, "numpy") and not isinstance(points, np.ndarray):  # a Warp array
+        points = points.numpy()
     pts = np.asarray(points, dtype=np.float32)
     if pts.ndim == 2:
         pts = pts[None]
@@ -484,13 +486,7 @@ def correct_points(
     t_start = time.perf_counter()
     pts = _as_frames(points, topo)
     frames = len(pts)
-    rest = (
-        pts[0]
-        if rest_points is None
-        else np.asarray(rest_points, dtype=np.float32).reshape(topo.point_count, 3)
-    )
-    if rest_points is not None:
-        _check_finite(rest[None], "rest_points")
+    rest = pts[0] if rest_points is None else _as_frames(rest_points, topo, "rest_points")[0]
     layout = _cached_layout(topo, be.block)
     paper = mode == "paper"
     deformation = method == "deformation"
