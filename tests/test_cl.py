@@ -310,6 +310,19 @@ def test_missing_pyopencl_names_the_install_extra(monkeypatch):
         cl.devices()
 
 
+def test_no_platform_names_the_install_extra(monkeypatch):
+    """pyopencl present but no OpenCL platform: RuntimeError naming pip install "wvp[opencl]" and pocl."""
+    pyopencl = pytest.importorskip("pyopencl", reason='pyopencl is not installed (pip install "wvp[opencl]")')
+    from wvp import cl
+
+    def no_platform():
+        raise pyopencl.LogicError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR")
+
+    monkeypatch.setattr(pyopencl, "get_platforms", no_platform)
+    with pytest.raises(RuntimeError, match=r'pip install "wvp\[opencl\]".*pocl'):
+        cl.correct_points(np.zeros((1, 3, 3), dtype=np.float32), None, device="opencl")
+
+
 def test_bad_device_strings_are_rejected(backend):
     """A malformed device string and an absent platform/device are ValueErrors that say what is present."""
     from wvp import cl
