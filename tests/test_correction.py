@@ -110,11 +110,14 @@ def test_uniform_shrink_is_restored(scale):
     method=st.sampled_from(["global", "deformation"]),
 )
 def test_rigid_motion_changes_nothing(quat, shift, method):
-    """A rigidly moved mesh has its rest volume already: the correction leaves every point where it was."""
+    """A rigidly moved mesh has its rest volume already: the correction leaves every point where it was.
+
+    Rounding the moved points to float32 changes this coarse mesh's volume by up to ~1e-7, so the test
+    stops at tol.volume (1e-6), above that representation noise."""
     pts, counts, idx = capped_cylinder(12, 8)
     topo = wvp.Topology.from_faces(counts, idx)
     moved = (Rotation.from_quat(quat).apply(pts) + np.asarray(shift)).astype(np.float32)
-    res = wvp.correct_points(moved, topo, rest_points=pts, method=method)
+    res = wvp.correct_points(moved, topo, rest_points=pts, method=method, tolerance=tol.volume)
     np.testing.assert_array_equal(res.points[0], moved)
     assert res.iterations[0] == 0
 
@@ -235,3 +238,21 @@ def test_nan_input_names_the_frame(bent_cylinder):
     np.testing.assert_array_equal(bad, keep)
     with pytest.raises(ValueError, match=r"shape"):
         wvp.correct_points(frames[:, :10], topo)
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_schedules_agree(device, bent_cylinder, method):
+    """The split, fused and block-serial launch schedules give the same correction (float32 rounding)."""
+    from wvp.correction import VolumeCorrector
+
+    topo, pts, frames = bent_cylinder
+    results = {}
+    for schedule in ("split", "fused", "serial"):
+        vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=len(frames), schedule=schedule)
+        x = vc.dt.upload(frames)
+        results[schedule] = (vc.correct_slots(x).numpy(), vc.results(len(frames)))
+    ref_points, (ref_before, ref_after, _) = results["split"]
+    for schedule, (points, (before, after, iters)) in results.items():
+        np.testing.assert_allclose(points, ref_points, atol=1e-5, err_msg=schedule)
+        np.testing.assert_allclose(before, ref_before, rtol=1e-9, err_msg=schedule)
+        assert np.abs(after - ref_after).max() / ref_after.max() <= tol.volume, schedule

@@ -112,7 +112,7 @@ class _AtomicBaseline:
 
 
 def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, baseline=True, use_graph=True,
-                  fused=None, out=sys.stdout):
+                  schedule=None, out=sys.stdout):
     """frames/s of the global and deformation methods, all frames batched, next to the atomic baseline.
 
     Returns a list of row dicts (also printed as a Markdown table)."""
@@ -134,7 +134,7 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
             base_fps = None
             for method in ("global", "deformation"):
                 vc = VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0, device=dev,
-                                     max_frames=F, fused=fused)
+                                     max_frames=F, schedule=schedule)
                 x = vc.dt.upload(bend)
                 run = _graph_or_plain(lambda: vc.correct_slots(x), dev, use_graph)
                 seconds = _time(run, repeat=repeat, device=dev)
@@ -142,7 +142,7 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                 err = float(np.max(np.abs(after - vc.target_volume) / np.abs(vc.target_volume)))
                 row = {"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
                        "vertices": len(pts), "triangles": topo.triangle_count, "frames": F, "method": method,
-                       "iterations": iterations, "fused": vc.fused, "seconds": seconds, "fps": F / seconds,
+                       "iterations": iterations, "schedule": vc.schedule, "seconds": seconds, "fps": F / seconds,
                        "max_rel_error": err}
                 if baseline and method == "global":
                     bl = _AtomicBaseline(vc, F)
@@ -159,15 +159,15 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
 
 
 def _table(rows) -> str:
-    lines = ["| device | model | vertices | triangles | frames | method | frames/s | atomic baseline frames/s | speed-up |",
-             "|---|---|---:|---:|---:|---|---:|---:|---:|"]
+    lines = ["| device | model | vertices | triangles | frames | method | schedule | frames/s | atomic baseline frames/s "
+             "| speed-up |", "|---|---|---:|---:|---:|---|---|---:|---:|---:|"]
     for r in rows:
         base = r.get("baseline_fps")
         base_text = "" if base is None else f"{base:,.0f}"
         speedup = "" if base is None else f"{r['fps'] / base:.1f}×"
         lines.append(
             f"| {r['device_name']} | {r['model']} | {r['vertices']:,} | {r['triangles']:,} | {r['frames']} | "
-            f"{r['method']} | {r['fps']:,.0f} | {base_text} | {speedup} |")
+            f"{r['method']} | {r['schedule']} | {r['fps']:,.0f} | {base_text} | {speedup} |")
     return "\n".join(lines)
 
 
@@ -247,8 +247,8 @@ def main(argv=None) -> int:
     k.add_argument("--repeat", type=int, default=5)
     k.add_argument("--no-baseline", action="store_true", help="skip the per-triangle-atomic baseline")
     k.add_argument("--no-cuda-graph", action="store_true", help="launch kernels one by one instead of a graph")
-    k.add_argument("--fused", choices=["auto", "on", "off"], default="auto",
-                   help="one fused pass per iteration (auto: on CUDA) or step + measure passes")
+    k.add_argument("--schedule", choices=["auto", "split", "fused", "serial"], default="auto",
+                   help="how the iteration is launched (auto: split on CUDA, serial on CPU)")
     k.add_argument("--json", default=None, help="also write the rows as JSON")
     m = sub.add_parser("methods", help="volume error, iterations and shape error per method and option")
     m.add_argument("--iterations", type=int, default=8)
@@ -271,7 +271,7 @@ def main(argv=None) -> int:
                              devices=args.devices.split(",") if args.devices else None,
                              iterations=args.iterations, repeat=args.repeat, baseline=not args.no_baseline,
                              use_graph=not args.no_cuda_graph,
-                             fused={"auto": None, "on": True, "off": False}[args.fused])
+                             schedule=None if args.schedule == "auto" else args.schedule)
     else:
         rows = bench_methods(iterations=args.iterations, device=args.device)
     if args.json:

@@ -28,6 +28,7 @@ __all__ = ["CorrectionResult", "VolumeCorrector", "correct_points", "METHODS", "
 METHODS = ("global", "deformation")
 MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
+SCHEDULES = ("split", "fused", "serial")
 WEIGHTINGS = ("complement", "direct")
 
 
@@ -105,9 +106,11 @@ class VolumeCorrector:
         max_frames: frames per chunk (buffer size).
         deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F).
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV).
-        fused: wvp mode only: one fused gather pass per iteration (default on CUDA), or the block-serial
-            step / scatter / sums passes of ``wvp.kernels.serial`` (default on the CPU); results agree to
-            float32 rounding.
+        schedule: how the wvp iteration is launched (results agree to float32 rounding): ``"split"`` (a step
+            pass, then a gather pass that measures volume and gradient; default on CUDA), ``"fused"`` (one
+            gather pass that also applies the step to the one-ring on the fly), ``"serial"`` (block-serial
+            step / scatter / sum passes of ``wvp.kernels.serial``; default on the CPU, where Warp runs one
+            thread at a time). ``wvp bench kernels --schedule`` compares them.
     """
 
     def __init__(
@@ -126,12 +129,14 @@ class VolumeCorrector:
         max_frames: int = 64,
         deformation_measure: str = "frobenius",
         deformation_weighting: str = "complement",
-        fused: bool | None = None,
+        schedule: str | None = None,
     ):
         self.topo = topo
-        # One fused pass per iteration pays on a GPU (memory bound); Warp runs CPU kernels serially, where
-        # block-serial passes that compute each face normal once are several times faster.
-        self.fused = device.startswith("cuda") if fused is None else bool(fused)
+        if schedule is None:
+            schedule = "split" if device.startswith("cuda") else "serial"
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        self.schedule = schedule
         self.method, self.mode, self.reference = method, mode, reference
         self.iterations, self.tolerance = int(iterations), float(tolerance)
         self.device = device
@@ -184,6 +189,7 @@ class VolumeCorrector:
         self.volume_sum, self.denominator = z(cells, wp.float64), z(cells, wp.float64)
         self.coefficient, self.previous_error = z(cells, wp.float64), z(cells, wp.float64)
         self.active = z(cells, wp.int32)
+        self.no_step = z(cells, wp.float64)  # zero coefficient: a gather pass that only measures
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
         self.iteration_count = z(F, wp.int32)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
@@ -284,14 +290,24 @@ class VolumeCorrector:
         self.previous_error.fill_(np.inf)
         weight = self._weights(x, first_reference if first_reference is not None else self.rest_slots)
         lay = dt.layout
-        if self.mode == "wvp" and self.fused:
+        if self.mode == "wvp" and self.schedule == "fused":
             buffers = ((self.p_a[:F], self.g_a[:F]), (self.p_b[:F], self.g_b[:F]))
             p_in, g_in = x, self.g_b[:F]
             for k in range(self.iterations + 1):
                 p_out, g_out = buffers[k % 2]
-                self._measure(p_in, g_in, self.coefficient, weight, p_out, g_out, k, write_points=1)
+                self._measure(p_in, g_in, self.coefficient, weight, p_out, g_out, k)
                 p_in, g_in = p_out, g_out
             return p_in
+        if self.mode == "wvp" and self.schedule == "split":
+            points, grads = self.p_a[:F], self.g_a[:F]
+            wp.copy(points, x)
+            for k in range(self.iterations + 1):
+                if k > 0:
+                    wp.launch(ck.apply_step, dim=(F, lay.slot_count),
+                              inputs=[points, grads, self.coefficient, weight, self.radius[:F], dt.block_shell,
+                                      shells], device=dev)
+                self._measure(points, grads, self.no_step, weight, points, grads, k, write_points=0)
+            return points
         if self.mode == "wvp":
             return self._iterate_serial(x, weight)
         points = self.p_a[:F]

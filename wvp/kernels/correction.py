@@ -204,3 +204,22 @@ def paper_update(
     c = wp.float32(coefficient[f * shell_count + slot_shell[i]])
     points[f, i] = points[f, i] + (c * weight[wf, i] * normal_dot_gradient[f, i]) * normals[f, i]
 
+
+@wp.kernel
+def apply_step(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    coefficient: wp.array(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float32),
+    block_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+):
+    """In place ``p += u``, ``u = c w g`` clamped: the step of ``fused_volume_step`` on its own (the split
+    schedule: step, then measure with a zero coefficient). Launch [frames, slots]."""
+    f, i = wp.tid()
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    c = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
+    points[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)

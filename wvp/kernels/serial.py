@@ -50,18 +50,20 @@ def serial_scatter(
     """``g_v += n_t / 6`` for the corners of the block's real triangles; one atomic adds their volume."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
-    o = wp.vec3(origin[shell])
+    o = origin[shell]
     acc = wp.float64(0.0)
     for t in range(b * BLOCK, (b + 1) * BLOCK):
         tri = triangle_slots[t]
         if tri[0] >= 0:
             pa = points[f, tri[0]]
-            n = wp.cross(points[f, tri[1]] - pa, points[f, tri[2]] - pa) / 6.0
+            # n_t / 6 in float64 (edges are exact in float32), so the cone volume
+            # (a - o)·((b - a) × (c - a)) / 6 keeps the digits the stop test needs.
+            nd = wp.cross(wp.vec3d(points[f, tri[1]] - pa), wp.vec3d(points[f, tri[2]] - pa)) / wp.float64(6.0)
+            n = wp.vec3(nd)
             gradients[f, tri[0]] = gradients[f, tri[0]] + n
             gradients[f, tri[1]] = gradients[f, tri[1]] + n
             gradients[f, tri[2]] = gradients[f, tri[2]] + n
-            # cone volume (a - o)·((b - a) × (c - a)) / 6, summed in float64
-            acc += wp.dot(wp.vec3d(pa - o), wp.vec3d(n))
+            acc += wp.dot(wp.vec3d(pa) - o, nd)
     wp.atomic_add(volume, f * shell_count + shell, acc)
 
 
