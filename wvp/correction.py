@@ -160,6 +160,12 @@ class VolumeCorrector:
             self.reference_slots = dt.upload(ref)
         else:
             self.reference_slots = self.rest_slots
+        self.reference_inverse = None
+        if method == "deformation" and reference != "previous":
+            self.reference_inverse = wp.zeros(lay.triangle_slot_count, dtype=wp.mat33, device=device)
+            wp.launch(dk.reference_inverses, dim=lay.triangle_slot_count,
+                      inputs=[self.reference_slots, dt.triangle_slots, dt.triangle_of_slot, self.min_area],
+                      outputs=[self.reference_inverse], device=device)
         self.degenerate_triangles = 0
         if method == "deformation" and reference != "previous":
             self.degenerate_triangles = _count_degenerate(topo, as_frames(
@@ -203,11 +209,15 @@ class VolumeCorrector:
             return self.mask2d
         F, dt, dev = x.shape[0], self.dt, self.device
         lay = dt.layout
-        previous = 1 if self.reference == "previous" else 0
-        wp.launch(dk.triangle_deformation, dim=(F, lay.triangle_slot_count),
-                  inputs=[self.reference_slots, first_reference, x, previous, dt.triangle_slots,
-                          dt.triangle_of_slot, self.min_area, self.measure],
-                  outputs=[self.dg[:F], self.degenerate_count], device=dev)
+        if self.reference == "previous":
+            wp.launch(dk.triangle_deformation, dim=(F, lay.triangle_slot_count),
+                      inputs=[self.reference_slots, first_reference, x, 1, dt.triangle_slots,
+                              dt.triangle_of_slot, self.min_area, self.measure],
+                      outputs=[self.dg[:F], self.degenerate_count], device=dev)
+        else:
+            wp.launch(dk.triangle_deformation_fixed, dim=(F, lay.triangle_slot_count),
+                      inputs=[x, dt.triangle_slots, dt.triangle_of_slot, self.reference_inverse, self.measure],
+                      outputs=[self.dg[:F]], device=dev)
         self.frame_min.fill_(1.0e30)
         self.frame_max.fill_(-1.0e30)
         wp.launch(dk.vertex_deformation, dim=(F, lay.slot_count),
@@ -299,13 +309,13 @@ class VolumeCorrector:
                 p_in, g_in = p_out, g_out
             return p_in
         if self.mode == "wvp" and self.schedule == "split":
-            points, grads = self.p_a[:F], self.g_a[:F]
-            wp.copy(points, x)
+            points, grads = x, self.g_a[:F]  # the first step writes p_a; x is never written
             for k in range(self.iterations + 1):
                 if k > 0:
                     wp.launch(ck.apply_step, dim=(F, lay.slot_count),
                               inputs=[points, grads, self.coefficient, weight, self.radius[:F], dt.block_shell,
-                                      shells], device=dev)
+                                      shells], outputs=[self.p_a[:F]], device=dev)
+                    points = self.p_a[:F]
                 self._measure(points, grads, self.no_step, weight, points, grads, k, write_points=0)
             return points
         if self.mode == "wvp":

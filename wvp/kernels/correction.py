@@ -214,12 +214,13 @@ def apply_step(
     radius: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    points_out: wp.array2d(dtype=wp.vec3),
 ):
-    """In place ``p += u``, ``u = c w g`` clamped: the step of ``fused_volume_step`` on its own (the split
-    schedule: step, then measure with a zero coefficient). Launch [frames, slots]."""
+    """``points_out = p + u``, ``u = c w g`` clamped (may be in place): the step of ``fused_volume_step`` on
+    its own (the split schedule: step, then measure with a zero coefficient). Launch [frames, slots]."""
     f, i = wp.tid()
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     c = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
-    points[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)
+    points_out[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)

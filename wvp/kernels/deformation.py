@@ -79,6 +79,51 @@ def triangle_gradients(
 
 
 @wp.kernel
+def reference_inverses(
+    reference: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
+    min_area: float,
+    inverse: wp.array(dtype=wp.mat33),
+):
+    """inverse[t] = V⁻¹ of the reference triangle (frame 0 of ``reference``), computed once; the zero
+    matrix marks a degenerate (or padding / cap) triangle, whose Q is the identity. Launch [triangle_slots]."""
+    t = wp.tid()
+    inverse[t] = wp.mat33()
+    if triangle_of_slot[t] < 0:
+        return
+    tri = triangle_slots[t]
+    ra = reference[0, tri[0]]
+    rb = reference[0, tri[1]]
+    rc = reference[0, tri[2]]
+    if wp.length(wp.cross(rb - ra, rc - ra)) > min_area:
+        inverse[t] = wp.inverse(triangle_frame(ra, rb, rc))
+
+
+@wp.kernel
+def triangle_deformation_fixed(
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
+    inverse: wp.array(dtype=wp.mat33),
+    measure: int,
+    deformation: wp.array2d(dtype=wp.float32),
+):
+    """deformation[f, t] = DG_t against a fixed reference whose ``V⁻¹`` is precomputed
+    (``reference_inverses``). Launch [frames, triangle_slots]."""
+    f, t = wp.tid()
+    if triangle_of_slot[t] < 0:
+        deformation[f, t] = 0.0
+        return
+    inv = inverse[t]
+    q = wp.identity(n=3, dtype=float)
+    if wp.ddot(inv, inv) > 0.0:
+        tri = triangle_slots[t]
+        q = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]]) * inv
+    deformation[f, t] = deformation_measure(q, measure)
+
+
+@wp.kernel
 def triangle_deformation(
     reference: wp.array2d(dtype=wp.vec3),
     first_reference: wp.array2d(dtype=wp.vec3),
