@@ -224,3 +224,38 @@ def test_compute_normals_cube():
     fn = pipeline.compute_normals(pts, counts, quads, interpolation="uniform")
     np.testing.assert_allclose(fn[0], [0, 0, -1], atol=1e-6)
     assert pipeline.compute_normals(pts, counts, quads, interpolation="faceVarying").shape == (24, 3)
+
+
+def test_concurrent_workers_match_serial(tmp_path):
+    """Two correction workers on small chunks give exactly the single-worker result, chunks in order."""
+    path, _, _ = write_cache(tmp_path / "c.usdc", frames=9)
+    mesh = usd_io.StageReader(path).meshes[0]
+    outs = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.usda"
+        report = pipeline.correct_stage(path, out, device="cpu", chunk_frames=2, workers=workers)
+        assert report.meshes[0].time_codes == mesh.time_codes.tolist()
+        outs.append(_composed_points(out, mesh, mesh.time_codes)[0])
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_bad_frame_mid_stream_skips_mesh_and_discards_partial_output(tmp_path):
+    """A NaN frame in a later chunk skips the mesh (reason names the time code) and removes what was
+    already authored for it; with strict it is an error."""
+    path, frames, _ = write_cache(tmp_path / "c.usda", frames=8)
+    write_cache(tmp_path / "other.usda", frames=8, prim_path="/Root/Good")
+    stage = Usd.Stage.Open(str(path))
+    stage.GetRootLayer().subLayerPaths.append("./other.usda")
+    bad = frames[6].copy()
+    bad[0] = np.nan
+    stage.GetPrimAtPath("/Root/Mesh").GetAttribute("points").Set(bad, 7.0)
+    stage.GetRootLayer().Save()
+    out = tmp_path / "o.usda"
+    report = pipeline.correct_stage(path, out, device="cpu", chunk_frames=2, workers=2)
+    status = {m.path: (m.status, m.reason) for m in report.meshes}
+    assert status["/Root/Good"][0] == "corrected"
+    assert status["/Root/Mesh"][0] == "skipped" and "time code" in status["/Root/Mesh"][1]
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
+    assert layer.GetPrimAtPath("/Root/Mesh") is None and layer.GetPrimAtPath("/Root/Good") is not None
+    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Mesh cannot be corrected near time code"):
+        pipeline.correct_stage(path, tmp_path / "s.usda", device="cpu", chunk_frames=2, strict=True)

@@ -146,6 +146,7 @@ def _cmd_correct(args) -> int:
             strict=args.strict,
             report_path=args.report,
             chunk_frames=args.chunk_frames,
+            workers=args.workers,
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
         )
@@ -427,6 +428,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         default=None,
         help="frames per streamed chunk (default: about 1.5M point-frames, at most 64)",
+    )
+    c.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
     c.add_argument("--log-progress", action="store_true", help="plain progress lines (farm logs)")
 

@@ -45,6 +45,15 @@ DEFAULT_CHUNK_FRAMES = 64
 CHUNK_POINT_FRAMES = 1_500_000
 
 
+def default_workers(device) -> int:
+    """Chunks corrected concurrently: on the CPU one per core (up to 4; Warp's CPU kernels are serial and
+    release the GIL), on a GPU or OpenCL device 1 (the device is shared; I/O overlaps anyway)."""
+    name = "cpu" if device is None else str(device)
+    if name.startswith("cpu"):
+        return int(max(1, min(4, os.cpu_count() or 1)))
+    return 1
+
+
 def auto_chunk_frames(point_count: int) -> int:
     """Frames per chunk for a mesh of ``point_count`` points (1 .. DEFAULT_CHUNK_FRAMES)."""
     return int(max(1, min(DEFAULT_CHUNK_FRAMES, CHUNK_POINT_FRAMES // max(int(point_count), 1))))
@@ -459,13 +468,15 @@ def correct_stage(
     strict: bool = False,
     report_path=None,
     chunk_frames: int | None = None,
+    workers: int | None = None,
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Report:
     """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
 
-    Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): the next chunk is read and the previous one
-    written on worker threads while the current one is corrected. ``reference``: ``rest``, ``previous``
+    Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
+    thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
+    one thread writes finished chunks in order. ``reference``: ``rest``, ``previous``
     or a time code (number) whose input frame is the deformation reference. A mesh that cannot be
     corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path, done,
     total)`` is called after each chunk. Returns a :class:`Report`; ``report_path`` also writes it as JSON.
@@ -497,7 +508,14 @@ def correct_stage(
     }
     report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
-    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="wvp-io")
+    workers = default_workers(device) if workers is None else max(1, int(workers))
+    pools = {
+        "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
+        "write": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-write"),
+        "correct": ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wvp-correct"),
+        "workers": workers,
+    }
+    options["workers"] = workers
     try:
         for src in reader.meshes:
             mesh_report = _correct_mesh_streamed(
@@ -505,7 +523,7 @@ def correct_stage(
                 reader,
                 writer,
                 src,
-                pool,
+                pools,
                 totals,
                 reference=reference,
                 weld=weld,
@@ -542,7 +560,8 @@ def correct_stage(
         writer.abort()
         raise
     finally:
-        pool.shutdown(wait=True)
+        for key in ("read", "write", "correct"):
+            pools[key].shutdown(wait=True)
     totals["total"] = time.perf_counter() - t_start
     report.timings = totals
     if report_path is not None:
@@ -555,7 +574,7 @@ def _correct_mesh_streamed(
     reader,
     writer,
     src,
-    pool,
+    pools,
     totals,
     *,
     reference,
@@ -619,69 +638,102 @@ def _correct_mesh_streamed(
     weld_map = topo.weld_map if weld else None
 
     chunks = [times[i : i + chunk_frames] for i in range(0, len(times), chunk_frames)]
-    written_frames = 0
+    kwargs = dict(core_options)
+    if core_reference is not None:
+        kwargs["reference"] = core_reference
+
+    def correct_chunk(pts, lead):
+        """Runs on a correction worker: correct one chunk (plus its lead frame) and its normals."""
+        t0 = time.perf_counter()
+        batch = pts if lead is None else np.concatenate([lead[None], pts])
+        res = wvp.correct_points(batch, topo, rest_points=rest, **kwargs)
+        skip = 0 if lead is None else 1
+        out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
+        t1 = time.perf_counter()
+        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map)
+        return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
+
+    # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
+    # concurrently (Warp CPU kernels release the GIL, so two chunks use two cores), one writer thread
+    # authors finished chunks in order. At most ~2 * workers chunks are in memory at once.
+    read_pool, write_pool = pools["read"], pools["write"]
+    correct_pool, workers = pools["correct"], pools["workers"]
+    reads = [read_pool.submit(timed_read, chunks[k]) for k in range(min(len(chunks), workers + 1))]
+    inflight: list = []  # (chunk, future) in chunk order
     pending_write = None
-    next_read = pool.submit(timed_read, chunks[0])
+    written_frames = 0
     previous_last = None
     before, after, iters = [], [], []
     degenerate = 0
+    begun = False
+
+    def finish_oldest():
+        nonlocal pending_write, written_frames, degenerate, begun
+        chunk, fut = inflight.pop(0)
+        res, skip, out_pts, nrm, dt_correct, dt_normals = fut.result()
+        timings["correct"] += dt_correct
+        timings["normals"] += dt_normals
+        for name, value in getattr(res, "timings", {}).items():
+            timings["core_" + name] = timings.get("core_" + name, 0.0) + float(value)
+        before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
+        after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
+        iters.append(np.asarray(res.iterations)[skip:])
+        degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
+        mr.volume_target = float(np.sum(res.target_volume))
+        if pending_write is not None:
+            timings["write"] += pending_write.result()
+        if not begun:
+            writer.begin_mesh(src)
+            begun = True
+        pending_write = write_pool.submit(_timed_write, writer, src, chunk, out_pts, nrm)
+        written_frames += len(chunk)
+        if progress is not None:
+            progress(src.path, written_frames, len(times))
+
     try:
-        for k, chunk in enumerate(chunks):
-            pts, dt = next_read.result()
-            timings["read"] += dt
-            if k + 1 < len(chunks):
-                next_read = pool.submit(timed_read, chunks[k + 1])
-            lead = None
-            if core_reference == "previous" and previous_last is not None:
-                lead = previous_last
-            elif ref_frame is not None:
-                lead = ref_frame[0]
-            batch = pts if lead is None else np.concatenate([lead[None], pts])
-            t0 = time.perf_counter()
-            try:
-                kwargs = dict(core_options)
-                if core_reference is not None:
-                    kwargs["reference"] = core_reference
-                res = wvp.correct_points(batch, topo, rest_points=rest, **kwargs)
-            except ValueError as exc:
-                if strict:
-                    raise io.UsdPipelineError(
-                        f"{reader.path}: prim {src.path} cannot be corrected near time code {float(chunk[0])!r}: {exc}"
-                    ) from None
-                mr.status, mr.reason = "skipped", f"time code {float(chunk[0])!r}: {exc}"
-                if pending_write is not None:
-                    pending_write.result()
-                    pending_write = None
-                writer.discard_mesh(src)
-                return mr
-            skip = 0 if lead is None else 1
-            out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
-            timings["correct"] += time.perf_counter() - t0
-            for name, value in getattr(res, "timings", {}).items():
-                timings["core_" + name] = timings.get("core_" + name, 0.0) + float(value)
-            before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
-            after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
-            iters.append(np.asarray(res.iterations)[skip:])
-            degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
-            mr.volume_target = float(np.sum(res.target_volume))
-            previous_last = pts[-1]
-            t0 = time.perf_counter()
-            nrm = _normals_for(src, out_pts, normals, weld_map=weld_map)
-            timings["normals"] += time.perf_counter() - t0
-            if pending_write is not None:
-                timings["write"] += pending_write.result()
-            if k == 0:
-                writer.begin_mesh(src)
-            pending_write = pool.submit(_timed_write, writer, src, chunk, out_pts, nrm)
-            written_frames += len(chunk)
-            if progress is not None:
-                progress(src.path, written_frames, len(times))
+        try:
+            for k, chunk in enumerate(chunks):
+                pts, dt = reads[k].result()
+                reads[k] = None  # release the buffer once handed on
+                timings["read"] += dt
+                if k + workers + 1 < len(chunks):
+                    reads.append(read_pool.submit(timed_read, chunks[k + workers + 1]))
+                lead = None
+                if core_reference == "previous" and previous_last is not None:
+                    lead = previous_last  # the previous INPUT frame: chunks stay independent
+                elif ref_frame is not None:
+                    lead = ref_frame[0]
+                previous_last = pts[-1]
+                inflight.append((chunk, correct_pool.submit(correct_chunk, pts, lead)))
+                while len(inflight) >= workers:
+                    finish_oldest()
+            while inflight:
+                finish_oldest()
+        except ValueError as exc:
+            first_bad = inflight[0][0][0] if inflight else times[0]
+            if strict:
+                raise io.UsdPipelineError(
+                    f"{reader.path}: prim {src.path} cannot be corrected near time code {float(first_bad)!r}: {exc}"
+                ) from None
+            mr.status, mr.reason = "skipped", f"time code {float(first_bad)!r}: {exc}"
         if pending_write is not None:
             timings["write"] += pending_write.result()
             pending_write = None
     finally:
+        for _, fut in inflight:  # an error: let running chunks end before the layer is touched again
+            fut.cancel()
+            try:
+                fut.result()
+            except (ValueError, RuntimeError):
+                pass
+        for fut in reads:
+            if fut is not None:
+                fut.cancel()
         if pending_write is not None:
             pending_write.result()
+    if mr.status != "corrected":
+        writer.discard_mesh(src)
+        return mr
     mr.time_codes = [float(t) for t in times]
     mr.volume_before = [float(v) for v in np.concatenate(before)]
     mr.volume_after = [float(v) for v in np.concatenate(after)]

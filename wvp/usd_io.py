@@ -41,6 +41,12 @@ __all__ = [
 USD_EXTENSIONS = (".usd", ".usda", ".usdc", ".usdz")
 
 
+#: The override layer is saved (appended to its temporary usdc file) whenever this many points have been
+#: authored since the last save: Sdf then drops the in-memory copies, so writing a long cache keeps
+#: about 100 MB of samples in memory instead of the whole animation.
+SAVE_EVERY_POINT_FRAMES = 8_000_000
+
+
 class UsdPipelineError(ValueError):
     """A USD input/output problem the user must fix; the message names the file, prim and time code."""
 
@@ -423,6 +429,7 @@ class OverrideWriter:
         self.layer.comment = f"wvp volume correction of {reader.path.name} (over specs only)"
         self._written: dict[str, MeshSource] = {}
         self._skel_roots: set[str] = set()
+        self._unsaved_point_frames = 0
 
     # ---- per-mesh authoring ----------------------------------------------------------------------
     def _prim_spec(self, path: str) -> Sdf.PrimSpec:
@@ -507,6 +514,12 @@ class OverrideWriter:
                         float(t),
                         Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals[i], np.float32)),
                     )
+        self._unsaved_point_frames += points.shape[0] * points.shape[1]
+        if not self.flatten and self._unsaved_point_frames >= SAVE_EVERY_POINT_FRAMES:
+            # incremental save of the temporary usdc: values move from memory to the file
+            if not self.layer.Save():
+                raise UsdPipelineError(f"{self.override_path}: cannot save layer")
+            self._unsaved_point_frames = 0
 
     def _copy_skel_overrides(self) -> None:
         """For every SkelRoot above a written mesh, carry over what BakeSkinning authored (SkelRoot ->
