@@ -259,3 +259,25 @@ def test_bad_frame_mid_stream_skips_mesh_and_discards_partial_output(tmp_path):
     assert layer.GetPrimAtPath("/Root/Mesh") is None and layer.GetPrimAtPath("/Root/Good") is not None
     with pytest.raises(usd_io.UsdPipelineError, match="/Root/Mesh cannot be corrected near time code"):
         pipeline.correct_stage(path, tmp_path / "s.usda", device="cpu", chunk_frames=2, strict=True)
+
+
+def test_mask_keeps_other_skinned_prims_baked(tmp_path):
+    """Masking one skinned mesh of a SkelRoot: the SkelRoot becomes an Xform, so the other skinned meshes
+    and rigidly bound prims get their baked (uncorrected) points and transforms: they still move as before."""
+    path = real("openusd/bake_lbs.usda")
+    out = tmp_path / "mask.usda"
+    pipeline.correct_stage(path, out, mask="/Root/Mesh", device="cpu")
+    reader = usd_io.StageReader(path)
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetPrimAtPath("/Root").GetTypeName() == "Xform"
+    for mesh in reader.meshes:
+        pin = reader.read(mesh, [10.0])[0]
+        pout = np.asarray(stage.GetPrimAtPath(mesh.path).GetAttribute("points").Get(10.0))
+        if mesh.path == "/Root/Mesh":
+            assert np.abs(pout - pin).max() > 1e-4  # corrected
+        else:
+            np.testing.assert_array_equal(pout, pin)  # baked, untouched
+    for path_ in ("/Root/Sphere", "/Root/Cube"):
+        a = UsdGeom.Xformable(reader.stage.GetPrimAtPath(path_)).ComputeLocalToWorldTransform(10.0)
+        b = UsdGeom.Xformable(stage.GetPrimAtPath(path_)).ComputeLocalToWorldTransform(10.0)
+        assert a == b

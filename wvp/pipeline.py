@@ -15,7 +15,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -512,7 +512,10 @@ def correct_stage(
     pools = {
         "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
         "write": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-write"),
-        "correct": ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wvp-correct"),
+        # one worker: correct on the calling thread (the thread that owns the CUDA context / ScopedDevice)
+        "correct": _CallerExecutor()
+        if workers == 1
+        else ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wvp-correct"),
         "workers": workers,
     }
     options["workers"] = workers
@@ -742,6 +745,21 @@ def _correct_mesh_streamed(
     for key in ("read", "correct", "write"):
         totals[key] += timings[key]
     return mr
+
+
+class _CallerExecutor:
+    """Executor interface that runs the call at once on the calling thread (futures come back done)."""
+
+    def submit(self, fn, *args, **kwargs) -> Future:
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except (ValueError, RuntimeError) as exc:  # handed to whoever reads the future; others propagate
+            fut.set_exception(exc)
+        return fut
+
+    def shutdown(self, wait: bool = True) -> None:
+        return None
 
 
 def _timed_write(writer, src, chunk, points, normals) -> float:
