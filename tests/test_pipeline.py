@@ -51,6 +51,8 @@ ACCEPTANCE = [
     ("usdwg/CesiumMan.usdz", None, 1),
     ("fox/Fox_Run.lbs.usdc", None, 1),
     ("fox/Fox_Walk.lbs.usdc", None, 1),
+    ("fox/Fox_Survey.lbs.usdc", None, 1),
+    ("openusd/bend_twist_dqs.usda", None, 1),
     ("usdwg/SoC-ElephantWithMonochord.usdc", None, 2),
 ]
 
