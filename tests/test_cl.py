@@ -7,6 +7,7 @@ session (module-scoped fixture; wvp.cl caches it per device).
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import types
@@ -19,17 +20,24 @@ from wvp.tolerances import tol
 # --------------------------------------------------------------------------- fixtures and scenes
 
 
+def _skip(reason: str):
+    """Skip with the reason, or fail where CI promises an OpenCL runtime (WVP_REQUIRE_OPENCL=1)."""
+    if os.environ.get("WVP_REQUIRE_OPENCL") == "1":
+        pytest.fail(f"WVP_REQUIRE_OPENCL=1 but {reason}")
+    pytest.skip(reason)
+
+
 def _opencl_or_skip():
     try:
         import pyopencl
     except ImportError:
-        pytest.skip('pyopencl is not installed (pip install "wvp[opencl]")')
+        _skip('pyopencl is not installed (pip install "wvp[opencl]")')
     try:
         platforms = pyopencl.get_platforms()
     except pyopencl.Error as exc:
-        pytest.skip(f"no OpenCL platform: {exc}")
+        _skip(f"no OpenCL platform: {exc}")
     if not any(p.get_devices() for p in platforms):
-        pytest.skip("an OpenCL platform is present but has no device")
+        _skip("an OpenCL platform is present but has no device")
     return pyopencl
 
 
@@ -86,8 +94,9 @@ def bend(points: np.ndarray, frames: int, angle: float = np.pi / 2) -> np.ndarra
 
 
 def topology(points, triangles):
-    """wvp.Topology of a triangle mesh (skips while the core's Topology is absent)."""
-    mesh = pytest.importorskip("wvp.mesh", reason="wvp.Topology (core) not available yet")
+    """wvp.Topology of a triangle mesh, welded on its points."""
+    from wvp import mesh
+
     return mesh.Topology.from_faces(np.full(len(triangles), 3), triangles.ravel(), weld_points=points)
 
 
@@ -710,10 +719,7 @@ def test_thesis_design_matches_improved_paper_path(backend, method):
 def _warp_correct():
     import wvp
 
-    fn = getattr(wvp, "correct_points", None)
-    if fn is None:
-        pytest.skip("wvp.correct_points (Warp core) not available yet")
-    return fn
+    return wvp.correct_points
 
 
 PARITY = [

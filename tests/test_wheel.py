@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SOURCES = ("pyproject.toml", "README.md", "LICENSE", "wvp", "kernels_cl")
+SOURCES = ("pyproject.toml", "README.md", "LICENSE", "wvp", "kernels_cl", "scenes")
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +70,11 @@ def test_wheel_contains_kernels_cl(wheel):
     }
     assert len(expected) > 1
     assert expected <= names, sorted(expected - names)
+
+
+def test_wheel_contains_demo_scene(wheel):
+    """The wheel ships the demo stage (scenes/demo.usda as wvp/demo_scenes), so `wvp demo` works installed."""
+    assert "wvp/demo_scenes/demo.usda" in set(zipfile.ZipFile(wheel).namelist())
 
 
 def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):

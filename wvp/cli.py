@@ -475,6 +475,10 @@ def main(argv=None) -> int:
     # resident as mapped pages (RSS grows by the whole file). Takes effect when pxr is loaded by this
     # process (a Python caller that already opened usdc files keeps its setting).
     os.environ.setdefault("USDC_USE_PREAD", "1")
+    import warp as wp
+
+    # Warp's start-up banner and per-module load lines are noise on a command line (WVP_VERBOSE=1 keeps them).
+    wp.config.quiet = os.environ.get("WVP_VERBOSE") != "1"
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] == "bench":

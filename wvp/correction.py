@@ -406,7 +406,7 @@ def correct_points(
             points, topo, method=method, reference=reference, rest_points=rest_points, mode=mode,
             iterations=iterations, tolerance=tolerance, mask=mask, device=device,
             deformation_measure=deformation_measure, deformation_weighting=deformation_weighting,
-            progress=progress,
+            chunk_frames=chunk_frames, progress=progress,
         )
     dev = resolve_device(device, points)
     t0 = time.perf_counter()

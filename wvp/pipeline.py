@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .tolerances import tol
+
 __all__ = [
     "AnimatedMesh",
     "MeshReport",
@@ -32,11 +34,6 @@ __all__ = [
     "read_usd",
     "write_usd",
 ]
-
-#: A shell whose rest volume is below this fraction of (bounding-box diagonal)³ encloses nothing (a flat
-#: or open sheet such as a ground plane); preserving its "volume" would only push it around, so the mesh
-#: is reported and skipped. Real closed meshes sit at 1e-3 .. 0.2 (see tests/test_pipeline.py).
-FLAT_VOLUME_FRACTION = 1e-6
 
 #: Frames per streamed chunk in correct_stage at most; with ``chunk_frames=None`` a chunk holds about
 #: CHUNK_POINT_FRAMES point-frames, so memory stays bounded on dense meshes (the correction keeps a few
@@ -240,16 +237,16 @@ def build_topology(
 
 
 def check_encloses_volume(rest_points, topo) -> None:
-    """Raise ValueError when a shell of the rest pose encloses (almost) no volume (FLAT_VOLUME_FRACTION)."""
+    """Raise ValueError when a shell of the rest pose encloses (almost) no volume (tol.flat_volume)."""
     rest = np.asarray(rest_points, dtype=np.float64)
     volumes = np.asarray(_core().signed_volume(rest, topo), dtype=np.float64).reshape(-1)
     diag = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
-    flat = np.flatnonzero(np.abs(volumes) <= FLAT_VOLUME_FRACTION * diag**3)
+    flat = np.flatnonzero(np.abs(volumes) <= tol.flat_volume * diag**3)
     if diag == 0.0 or flat.size:
         shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
         raise ValueError(
             f"degenerate: shell(s) {shells} enclose no volume in the rest pose "
-            f"(< {FLAT_VOLUME_FRACTION:g} x bounding-box diagonal^3); nothing to preserve"
+            f"(< {tol.flat_volume:g} x bounding-box diagonal^3); nothing to preserve"
         )
 
 

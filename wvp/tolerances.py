@@ -19,6 +19,8 @@ class Tolerances:
         float32_points: relative precision to expect from float32 positions (tests compare against it).
         deformation_range: a per-frame DG field (dimensionless) whose max − min is at most this is constant:
             its min–max normalisation is 0 everywhere instead of amplified float32 noise.
+        flat_volume: a shell whose rest volume is at most ``flat_volume × (bounding-box diagonal)³`` encloses
+            nothing to preserve (a ground plane, a card): the USD pipeline skips such a mesh.
     """
 
     weld: float = 1e-6
@@ -27,6 +29,7 @@ class Tolerances:
     degenerate_area: float = 1e-12
     float32_points: float = 2e-6
     deformation_range: float = 1e-4
+    flat_volume: float = 1e-6
 
 
 tol = Tolerances()
