@@ -21,7 +21,8 @@
  * frame_minmax: NDRange [frames]; reduces the tiles to minmax float2 [F].
  * vertex_weights: 2D NDRange (vp, frames). global: w_v = mask_v. deformation: x = (DGV_v - min) / (max - min)
  *   clamped to [0, 1]; a field with max - min <= min_range (tol.deformation_range) is constant and gives
- *   x = 0 (min-max would blow a rigid frame's float32 noise up to [0, 1]); w_v = mask_v * (1 - x) with complement
+ *   uniform weights w_v = mask_v (min-max would blow a rigid frame's float32 noise up to [0, 1]); else
+ *   w_v = mask_v * (1 - x) with complement
  *   (the thesis: maximum deformation -> minimum participation), else mask_v * x.
  *   Computed once per frame from the input frame, never per iteration.
  */
@@ -168,8 +169,10 @@ kernel void vertex_weights(global const float* dgv,
     if (deformation) {
         float2 m = minmax[f];
         float range = m.y - m.x;
-        float x = range > min_range ? clamp((dgv[fv] - m.x) / range, 0.0f, 1.0f) : 0.0f;
-        w *= complement ? 1.0f - x : x;
+        if (range > min_range) {
+            float x = clamp((dgv[fv] - m.x) / range, 0.0f, 1.0f);
+            w *= complement ? 1.0f - x : x;
+        }  /* a constant field carries no information: uniform weights (= mask), whatever the weighting */
     }
     weight[fv] = w;
 }

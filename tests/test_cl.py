@@ -181,8 +181,12 @@ def oracle_dg(ref, x, topo, measure="frobenius"):
     return np.sqrt((q**2).sum(axis=(1, 2)))
 
 
-def oracle_correct(points, topo, *, method, mode, iterations, tolerance, reference="rest", mask=None):
-    """The contract's wvp/paper algorithm in float64 (host loop per frame)."""
+def oracle_correct(points, topo, *, method, mode, iterations, tolerance, reference="rest", mask=None,
+                   measure=None, weighting=None):
+    """The contract's wvp/paper algorithm in float64 (host loop per frame); DG options default per mode."""
+    from wvp.correction import resolve_deformation_options
+
+    measure, weighting = resolve_deformation_options(mode, measure, weighting)
     paper = mode == "paper"
     pts = np.asarray(points, dtype=np.float64)
     welded = topo.weld(pts)
@@ -201,18 +205,17 @@ def oracle_correct(points, topo, *, method, mode, iterations, tolerance, referen
         x = welded[f].copy()
         if method == "deformation":
             ref = rest if reference == "rest" else (welded[f - 1] if f > 0 else rest)
-            dg = oracle_dg(ref, x, topo)
+            dg = oracle_dg(ref, x, topo, measure)
             dgv = np.zeros(topo.vertex_count)
             for k in range(3):
                 np.add.at(dgv, tri[:, k], dg)
             dgv /= np.maximum(incident, 1)
             lo, hi = dgv[incident > 0].min(), dgv[incident > 0].max()
-            xn = (
-                np.clip((dgv - lo) / (hi - lo), 0, 1)
-                if hi - lo > tol.deformation_range
-                else np.zeros_like(dgv)
-            )
-            w = mask_w * (1 - xn)
+            if hi - lo > tol.deformation_range:
+                xn = np.clip((dgv - lo) / (hi - lo), 0, 1)
+                w = mask_w * ((1 - xn) if weighting == "complement" else xn)
+            else:  # a constant field: uniform weights
+                w = mask_w.copy()
         else:
             w = mask_w.copy()
         edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])

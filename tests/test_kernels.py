@@ -149,8 +149,9 @@ def test_deformation_weights_match_oracle(device, measure):
     oracle = 1.0 - (dgv - dgv.min()) / (dgv.max() - dgv.min())
     np.testing.assert_allclose(w, oracle, atol=1e-3)
     assert w.min() == pytest.approx(0.0, abs=1e-6) and w.max() == pytest.approx(1.0, abs=1e-6)
-    rigid = wvp.deformation_weights(pts, pts + 1.0, topo, measure=measure, device=device)[0]
-    np.testing.assert_array_equal(rigid, np.ones_like(rigid))  # constant field -> 0, complement -> 1
+    for weighting in ("complement", "direct"):  # a constant field carries no information: uniform weights
+        rigid = wvp.deformation_weights(pts, pts + 1.0, topo, measure=measure, weighting=weighting, device=device)[0]
+        np.testing.assert_array_equal(rigid, np.ones_like(rigid), err_msg=weighting)
 
 
 def test_degenerate_reference_triangle_gives_identity(device):

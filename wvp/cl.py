@@ -439,8 +439,8 @@ def correct_points(
     tolerance: float = 1e-7,
     mask=None,
     device="opencl",
-    deformation_measure: str = "frobenius",
-    deformation_weighting: str = "complement",
+    deformation_measure: str | None = None,
+    deformation_weighting: str | None = None,
     chunk_frames: int | None = None,
     progress=None,
     force_no_fp64: bool = False,
@@ -469,16 +469,11 @@ def correct_points(
         float64 [F, shells], target_volume float64 [shells], iterations int32 [F], open_shells,
         degenerate_triangles, timings {"upload", "setup", "iterate", "download"} in seconds).
     """
-    if method not in ("global", "deformation"):
-        raise ValueError(f"method must be 'global' or 'deformation', got {method!r}")
-    if mode not in ("wvp", "paper"):
-        raise ValueError(f"mode must be 'wvp' or 'paper', got {mode!r}")
-    if deformation_measure not in ("frobenius", "strain"):
-        raise ValueError(f"deformation_measure must be 'frobenius' or 'strain', got {deformation_measure!r}")
-    if deformation_weighting not in ("complement", "direct"):
-        raise ValueError(
-            f"deformation_weighting must be 'complement' or 'direct', got {deformation_weighting!r}"
-        )
+    from .correction import _check_options, resolve_deformation_options
+
+    deformation_measure, deformation_weighting = resolve_deformation_options(
+        mode, deformation_measure, deformation_weighting)
+    _check_options(method, mode, reference, iterations, tolerance, deformation_measure, deformation_weighting)
     if int(iterations) < 0 or not float(tolerance) >= 0.0:
         raise ValueError(f"iterations and tolerance must be >= 0, got {iterations}, {tolerance}")
     cl = _pyopencl()

@@ -29,6 +29,18 @@ METHODS = ("global", "deformation")
 MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
 SCHEDULES = ("split", "fused", "serial")
+
+#: DG measure and weighting per mode when not given. paper: the thesis (‖Q‖_F, complement). wvp: the
+#: rotation-free strain, weighted directly — `wvp bench methods` shows it is the only option that puts the
+#: volume back where the mesh deformed instead of inflating everything else (motion away from the joint
+#: 1e-8 vs 1e-3 .. 3e-2), at the same volume error.
+DEFORMATION_DEFAULTS = {"wvp": ("strain", "direct"), "paper": ("frobenius", "complement")}
+
+
+def resolve_deformation_options(mode: str, measure: str | None, weighting: str | None) -> tuple[str, str]:
+    """The DG measure and weighting to use: the given ones, else the defaults of ``mode``."""
+    default_measure, default_weighting = DEFORMATION_DEFAULTS.get(mode, DEFORMATION_DEFAULTS["wvp"])
+    return measure or default_measure, weighting or default_weighting
 WEIGHTINGS = ("complement", "direct")
 
 
@@ -104,8 +116,9 @@ class VolumeCorrector:
         mask: optional float [point_count] in [0, 1]: each vertex's share (0 = pinned).
         device: Warp device string.
         max_frames: frames per chunk (buffer size).
-        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F).
-        deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV).
+        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); None: the
+            default of ``mode`` (``DEFORMATION_DEFAULTS``).
+        deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
         schedule: how the wvp iteration is launched (results agree to float32 rounding): ``"split"`` (a step
             pass, then a gather pass that measures volume and gradient; default on CUDA), ``"fused"`` (one
             gather pass that also applies the step to the one-ring on the fly), ``"serial"`` (block-serial
@@ -127,11 +140,13 @@ class VolumeCorrector:
         mask=None,
         device: str = "cpu",
         max_frames: int = 64,
-        deformation_measure: str = "frobenius",
-        deformation_weighting: str = "complement",
+        deformation_measure: str | None = None,
+        deformation_weighting: str | None = None,
         schedule: str | None = None,
     ):
         self.topo = topo
+        deformation_measure, deformation_weighting = resolve_deformation_options(
+            mode, deformation_measure, deformation_weighting)
         if schedule is None:
             schedule = "split" if device.startswith("cuda") else "serial"
         if schedule not in SCHEDULES:
@@ -369,8 +384,8 @@ def correct_points(
     tolerance: float = 1e-7,
     mask=None,
     device=None,
-    deformation_measure: str = "frobenius",
-    deformation_weighting: str = "complement",
+    deformation_measure: str | None = None,
+    deformation_weighting: str | None = None,
     chunk_frames: int | None = None,
     progress=None,
 ) -> CorrectionResult:
@@ -388,7 +403,10 @@ def correct_points(
         tolerance: stop a shell once ``|V - V⁰| / |V⁰| ≤ tolerance``.
         mask: optional [V] weights in [0, 1] (0 = pinned).
         device: ``"cpu"``, ``"cuda[:N]"``, ``"opencl[:P:D]"``; default: the data's device, else cpu.
-        deformation_measure, deformation_weighting: see :class:`VolumeCorrector`.
+        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); default
+            strain in wvp mode, frobenius in paper mode (``DEFORMATION_DEFAULTS``).
+        deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); default direct
+            in wvp mode, complement in paper mode.
         chunk_frames: frames per batched launch (default 64 on the CPU, 256 on CUDA).
         progress: optional callable ``progress(frames_done, frames_total)``.
 
@@ -398,6 +416,8 @@ def correct_points(
     Raises:
         ValueError: bad shapes, NaN/Inf (naming the frame), bad options, a reference frame out of range.
     """
+    deformation_measure, deformation_weighting = resolve_deformation_options(
+        mode, deformation_measure, deformation_weighting)
     _check_options(method, mode, reference, iterations, tolerance, deformation_measure, deformation_weighting)
     if isinstance(device, str) and device.startswith("opencl"):
         from . import cl

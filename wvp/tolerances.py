@@ -13,7 +13,8 @@ class Tolerances:
         weld: points closer than ``weld * bounding-box diagonal`` on the reference pose are one vertex.
         volume: relative volume error the wvp defaults aim for (SPEC §3: every frame ≤ 1e-6).
         max_step_fraction: one correction step moves a vertex at most this fraction of its shortest
-            incident edge (in the input frame), so a bad gradient cannot fold the surface.
+            incident edge (in the input frame), so a bad gradient cannot fold the surface. 0.5: at 0.25 the
+            strain-weighted method needs 5 steps on the 90° elbow and does not finish a 175° twist in 8.
         degenerate_area: a reference triangle whose doubled area is below ``degenerate_area * L²``
             (L = bounding-box diagonal) has no deformation gradient; the identity is used instead.
         float32_points: relative precision to expect from float32 positions (tests compare against it).
@@ -25,7 +26,7 @@ class Tolerances:
 
     weld: float = 1e-6
     volume: float = 1e-6
-    max_step_fraction: float = 0.25
+    max_step_fraction: float = 0.5
     degenerate_area: float = 1e-12
     float32_points: float = 2e-6
     deformation_range: float = 1e-4

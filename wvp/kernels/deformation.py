@@ -206,15 +206,19 @@ def deformation_weights(
 ):
     """weight[f, v] = mask_v · (1 - x) (complement) or mask_v · x, x = min–max normalised DGV_v.
 
-    A field whose range is at most ``min_range`` (DG is dimensionless) counts as constant and gives x = 0:
-    otherwise min–max would blow float32 noise of a rigid frame up to the full [0, 1]. Launch [frames, slots].
+
+    A field whose range is at most ``min_range`` (DG is dimensionless) counts as constant: it carries no
+    information and gives uniform weights (``mask_v``) with either weighting — the thesis's "constant field
+    gives zeros", complemented — where min–max would blow the float32 noise of a rigid frame up to the full
+    [0, 1]. Launch [frames, slots].
     """
     f, i = wp.tid()
     lo = frame_min[f]
     hi = frame_max[f]
-    x = float(0.0)
+    w = float(1.0)
     if hi - lo > min_range:
         x = wp.clamp((vertex_value[f, i] - lo) / (hi - lo), 0.0, 1.0)
-    if complement != 0:
-        x = 1.0 - x
-    weight[f, i] = x * mask[i]
+        w = x
+        if complement != 0:
+            w = 1.0 - x
+    weight[f, i] = w * mask[i]
