@@ -17,6 +17,7 @@ import warp as wp
 from .geometry import DeviceTopology, as_frames, device_topology, min_triangle_area, resolve_device
 from .kernels import correction as ck
 from .kernels import deformation as dk
+from .kernels import layout as lk
 from .kernels import normals as nk
 from .kernels import serial as sk
 from .kernels import volume as vk
@@ -447,26 +448,34 @@ def correct_points(
     )
     dt: DeviceTopology = corrector.dt
     timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
-    out = frames.copy()
+    out = np.empty_like(frames)
     before = np.empty((F, topo.shell_count))
     after = np.empty((F, topo.shell_count))
     iters = np.zeros(F, dtype=np.int32)
-    moved = dt.slot_of_point >= 0
     first_ref = None
+    # Device buffers for one chunk in input order; gather to / scatter from the slot layout on the device.
+    raw = wp.empty((chunk, topo.point_count), dtype=wp.vec3, device=dev)
+    slots = wp.empty((chunk, dt.slot_count), dtype=wp.vec3, device=dev)
+    fixed = wp.empty_like(raw)
     for start in range(0, F, chunk):
         stop = min(start + chunk, F)
+        n = stop - start
         t = time.perf_counter()
-        x = dt.upload(frames[start:stop])
+        raw_n, x, fixed_n = raw[:n], slots[:n], fixed[:n]
+        raw_n.assign(frames[start:stop])
+        wp.launch(lk.gather_slots, dim=(n, dt.slot_count), inputs=[raw_n, dt.point_of_slot_device], outputs=[x],
+                  device=dev)
         wp.synchronize_device(dev)
         timings["upload"] += time.perf_counter() - t
         t = time.perf_counter()
         result = corrector.correct_slots(x, first_reference=first_ref)
+        wp.launch(lk.scatter_displacement, dim=(n, topo.point_count),
+                  inputs=[raw_n, x, result, dt.slot_of_point_device], outputs=[fixed_n], device=dev)
         wp.synchronize_device(dev)
         timings["iterate"] += time.perf_counter() - t
         t = time.perf_counter()
-        disp = result.numpy() - x.numpy()
-        out[start:stop, moved] += disp[:, dt.slot_of_point[moved]]
-        b, a, it = corrector.results(stop - start)
+        out[start:stop] = fixed_n.numpy()
+        b, a, it = corrector.results(n)
         before[start:stop], after[start:stop], iters[start:stop] = b, a, it
         if reference == "previous":
             first_ref = x[stop - start - 1 : stop - start]

@@ -102,6 +102,8 @@ class DeviceTopology:
         self.loop_members = wp.array(lay.loop_members, dtype=wp.int32, device=dev)
         self.shell_loop_offsets = wp.array(lay.shell_loop_offsets, dtype=wp.int32, device=dev)
         self.loop_order = wp.array(lay.loop_order, dtype=wp.int32, device=dev)
+        self.point_of_slot_device = wp.array(self.point_of_slot.astype(np.int32), dtype=wp.int32, device=dev)
+        self.slot_of_point_device = wp.array(self.slot_of_point.astype(np.int32), dtype=wp.int32, device=dev)
 
     @property
     def slot_count(self) -> int:

@@ -1,0 +1,40 @@
+"""Kernels moving points between the input point order and the padded slot layout, on the device.
+
+``gather_slots``: ``slots[f, s] = points[f, point_of_slot[s]]`` (padding slots 0).
+``scatter_displacement``: ``out[f, p] = points[f, p] + corrected[f, slot(p)] - slots[f, slot(p)]``, so every
+copy of a welded vertex gets the same displacement; a point in no triangle (slot -1) is copied unchanged.
+"""
+
+import warp as wp
+
+
+@wp.kernel
+def gather_slots(
+    points: wp.array2d(dtype=wp.vec3),
+    point_of_slot: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+):
+    """Launch [frames, slots]."""
+    f, s = wp.tid()
+    p = point_of_slot[s]
+    if p >= 0:
+        slots[f, s] = points[f, p]
+    else:
+        slots[f, s] = wp.vec3()
+
+
+@wp.kernel
+def scatter_displacement(
+    points: wp.array2d(dtype=wp.vec3),
+    slots: wp.array2d(dtype=wp.vec3),
+    corrected: wp.array2d(dtype=wp.vec3),
+    slot_of_point: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """Launch [frames, points]."""
+    f, p = wp.tid()
+    s = slot_of_point[p]
+    if s >= 0:
+        out[f, p] = points[f, p] + (corrected[f, s] - slots[f, s])
+    else:
+        out[f, p] = points[f, p]
