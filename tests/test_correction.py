@@ -256,3 +256,14 @@ def test_schedules_agree(device, bent_cylinder, method):
         np.testing.assert_allclose(points, ref_points, atol=1e-5, err_msg=schedule)
         np.testing.assert_allclose(before, ref_before, rtol=1e-9, err_msg=schedule)
         assert np.abs(after - ref_after).max() / ref_after.max() <= tol.volume, schedule
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_fine_mesh_bend_restored_within_4_iterations(method):
+    """The same 90° elbow on the 128×600 cylinder (76,802 points): ≤ 1e-6 within 4 iterations, so the
+    per-step edge clamp does not stall the defaults on a fine mesh."""
+    pts, counts, idx = capped_cylinder(128, 600)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=3, angle=np.pi / 2, width=2.0, pivot="axis")
+    res = wvp.correct_points(frames, topo, method=method, iterations=4)
+    assert res.relative_error.max() <= tol.volume, res.relative_error.ravel()

@@ -200,6 +200,9 @@ def bench_methods(*, iterations=8, device="cpu", out=sys.stdout):
     truth = np.stack([scenes.analytic_bend(pts, t, width=2.0) for t in theta])
     elbow = scenes.lbs_bend(pts, frames=7, angle=np.pi / 2, width=2.0, pivot="axis")
     twist = scenes.lbs_twist(pts, frames=7, width=2.0)
+    fine_pts, fine_counts, fine_idx = scenes.capped_cylinder(128, 600)
+    fine_topo = Topology.from_faces(fine_counts, fine_idx)
+    fine_elbow = scenes.lbs_bend(fine_pts, frames=4, angle=np.pi / 2, width=2.0, pivot="axis")
     _, joint, width = scenes.bend_rig(pts, width=2.0)
     far = (pts[:, 2] < joint - 0.5) | (pts[:, 2] > joint + width + 0.5)
     rms = lambda a, b: float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))  # noqa: E731
@@ -216,10 +219,16 @@ def bench_methods(*, iterations=8, device="cpu", out=sys.stdout):
             if name == "arc":
                 row["arc_rms_to_analytic"] = rms(res.points, truth)
                 row["arc_rms_input"] = rms(arc, truth)
+        # The same elbow on the 128×600 cylinder, 4 iterations: does the method still converge when edges
+        # (and so the step clamp) are 6× shorter?
+        res = correct_points(fine_elbow, fine_topo, method=method, mode=mode, iterations=4,
+                             deformation_measure=measure, deformation_weighting=weighting, device=device)
+        row["fine_elbow_error"] = float(res.relative_error.max())
         rows.append(row)
     lines = ["| method | mode | DG measure | weighting | bend: vol. error | iters | RMS to analytic (LBS input) | "
-             "motion away from joint | elbow: vol. error | iters | twist: vol. error | iters | motion away |",
-             "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "motion away from joint | elbow: vol. error | iters | twist: vol. error | iters | motion away | "
+             "128×600 elbow, 4 iters: vol. error |",
+             "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         dg = r["method"] == "deformation"
         lines.append(
@@ -227,7 +236,7 @@ def bench_methods(*, iterations=8, device="cpu", out=sys.stdout):
             f"{r['arc_error']:.1e} | {r['arc_iterations']:.1f} | {r['arc_rms_to_analytic']:.4f} "
             f"({r['arc_rms_input']:.4f}) | {r['arc_far_motion']:.2e} | {r['elbow_error']:.1e} | "
             f"{r['elbow_iterations']:.1f} | {r['twist_error']:.1e} | {r['twist_iterations']:.1f} | "
-            f"{r['twist_far_motion']:.2e} |")
+            f"{r['twist_far_motion']:.2e} | {r['fine_elbow_error']:.1e} |")
     print(f"input volume loss: arc bend {rows[0]['arc_error_before']:.2%}, elbow {rows[0]['elbow_error_before']:.2%}, "
           f"twist {rows[0]['twist_error_before']:.2%}; 32x100 cylinder, 7 frames, {iterations} iterations max",
           file=out)

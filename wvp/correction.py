@@ -31,11 +31,11 @@ MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
 SCHEDULES = ("split", "fused", "serial")
 
-#: DG measure and weighting per mode when not given. paper: the thesis (‖Q‖_F, complement). wvp: the
-#: rotation-free strain, weighted directly — `wvp bench methods` shows it is the only option that puts the
-#: volume back where the mesh deformed instead of inflating everything else (motion away from the joint
-#: 1e-8 vs 1e-3 .. 3e-2), at the same volume error.
-DEFORMATION_DEFAULTS = {"wvp": ("strain", "direct"), "paper": ("frobenius", "complement")}
+#: DG measure and weighting per mode when not given: the thesis's ‖Q‖_F with complement weights in both
+#: modes. `wvp bench methods` shows the rotation-free strain weighted directly localises the correction
+#: (motion away from the joint 1e-8 instead of 1e-3 .. 3e-2) but, concentrated on few vertices, is held back
+#: by the step clamp on fine meshes (128×600 elbow: 1e-2 after 4 iterations), so it stays an option.
+DEFORMATION_DEFAULTS = {"wvp": ("frobenius", "complement"), "paper": ("frobenius", "complement")}
 
 
 def resolve_deformation_options(mode: str, measure: str | None, weighting: str | None) -> tuple[str, str]:
@@ -404,10 +404,9 @@ def correct_points(
         tolerance: stop a shell once ``|V - V⁰| / |V⁰| ≤ tolerance``.
         mask: optional [V] weights in [0, 1] (0 = pinned).
         device: ``"cpu"``, ``"cuda[:N]"``, ``"opencl[:P:D]"``; default: the data's device, else cpu.
-        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); default
-            strain in wvp mode, frobenius in paper mode (``DEFORMATION_DEFAULTS``).
-        deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); default direct
-            in wvp mode, complement in paper mode.
+        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2, default) or ``"strain"`` (‖QᵀQ − I‖_F).
+        deformation_weighting: ``"complement"`` (1 − DGV, the thesis, default) or ``"direct"`` (DGV).
+            Defaults: ``DEFORMATION_DEFAULTS``.
         chunk_frames: frames per batched launch (default 64 on the CPU, 256 on CUDA).
         progress: optional callable ``progress(frames_done, frames_total)``.
 
