@@ -267,3 +267,14 @@ def test_fine_mesh_bend_restored_within_4_iterations(method):
     frames = lbs_bend(pts, frames=3, angle=np.pi / 2, width=2.0, pivot="axis")
     res = wvp.correct_points(frames, topo, method=method, iterations=4)
     assert res.relative_error.max() <= tol.volume, res.relative_error.ravel()
+
+
+@pytest.mark.parametrize("method, reference", [("global", "rest"), ("deformation", "rest"), ("deformation", "previous")])
+def test_cpu_workers_give_the_single_thread_result(bent_cylinder, method, reference):
+    """CPU workers correcting chunks concurrently (threads=2) give bit-identical results to one thread."""
+    topo, pts, frames = bent_cylinder
+    one = wvp.correct_points(frames, topo, method=method, reference=reference, threads=1, chunk_frames=3)
+    two = wvp.correct_points(frames, topo, method=method, reference=reference, threads=2, chunk_frames=3)
+    np.testing.assert_array_equal(one.points, two.points)
+    np.testing.assert_array_equal(one.volume_after, two.volume_after)
+    np.testing.assert_array_equal(one.iterations, two.iterations)

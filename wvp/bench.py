@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -34,7 +36,7 @@ def _device_name(device: str) -> str:
 
     if device.startswith("cuda"):
         return wp.get_device(device).name
-    return f"{platform.processor() or platform.machine()} CPU (Warp, 1 thread)"
+    return f"{platform.processor() or platform.machine()} CPU, {os.cpu_count()} cores (Warp)"
 
 
 def _time(run, *, repeat: int, device: str) -> float:
@@ -112,8 +114,11 @@ class _AtomicBaseline:
 
 
 def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, baseline=True, use_graph=True,
-                  schedule=None, out=sys.stdout):
+                  schedule=None, threads=1, out=sys.stdout):
     """frames/s of the global and deformation methods, all frames batched, next to the atomic baseline.
+
+    On the CPU ``threads`` correctors run concurrently on their own batches (as ``correct_points`` does);
+    the baseline always runs on one thread.
 
     Returns a list of row dicts (also printed as a Markdown table)."""
     import warp as wp
@@ -137,12 +142,20 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                                      max_frames=F, schedule=schedule)
                 x = vc.dt.upload(bend)
                 run = _graph_or_plain(lambda: vc.correct_slots(x), dev, use_graph)
-                seconds = _time(run, repeat=repeat, device=dev)
+                workers = threads if dev == "cpu" else 1
+                if workers > 1:
+                    # as correct_points does on the CPU: one corrector per thread, each on its own batch
+                    extra = [VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0,
+                                             device=dev, max_frames=F, schedule=schedule) for _ in range(workers - 1)]
+                    batches = [(vc, x)] + [(c, c.dt.upload(bend)) for c in extra]
+                    pool = ThreadPoolExecutor(max_workers=workers)
+                    run = lambda: [f.result() for f in [pool.submit(c.correct_slots, b) for c, b in batches]]  # noqa: E731
+                seconds = _time(run, repeat=repeat, device=dev) / workers
                 _, after, _ = vc.results(F)
                 err = float(np.max(np.abs(after - vc.target_volume) / np.abs(vc.target_volume)))
                 row = {"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
                        "vertices": len(pts), "triangles": topo.triangle_count, "frames": F, "method": method,
-                       "iterations": iterations, "schedule": vc.schedule, "seconds": seconds, "fps": F / seconds,
+                       "iterations": iterations, "schedule": vc.schedule, "threads": threads if dev == "cpu" else 1, "seconds": seconds, "fps": F / seconds,
                        "max_rel_error": err}
                 if baseline and method == "global":
                     bl = _AtomicBaseline(vc, F)
@@ -159,15 +172,15 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
 
 
 def _table(rows) -> str:
-    lines = ["| device | model | vertices | triangles | frames | method | schedule | frames/s | atomic baseline frames/s "
-             "| speed-up |", "|---|---|---:|---:|---:|---|---|---:|---:|---:|"]
+    lines = ["| device | model | vertices | triangles | frames | method | schedule | threads | frames/s | "
+             "atomic baseline frames/s | speed-up |", "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|"]
     for r in rows:
         base = r.get("baseline_fps")
         base_text = "" if base is None else f"{base:,.0f}"
         speedup = "" if base is None else f"{r['fps'] / base:.1f}×"
         lines.append(
             f"| {r['device_name']} | {r['model']} | {r['vertices']:,} | {r['triangles']:,} | {r['frames']} | "
-            f"{r['method']} | {r['schedule']} | {r['fps']:,.0f} | {base_text} | {speedup} |")
+            f"{r['method']} | {r['schedule']} | {r['threads']} | {r['fps']:,.0f} | {base_text} | {speedup} |")
     return "\n".join(lines)
 
 
@@ -258,6 +271,8 @@ def main(argv=None) -> int:
     k.add_argument("--no-cuda-graph", action="store_true", help="launch kernels one by one instead of a graph")
     k.add_argument("--schedule", choices=["auto", "split", "fused", "serial"], default="auto",
                    help="how the iteration is launched (auto: split on CUDA, serial on CPU)")
+    k.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                   help="CPU: correctors running concurrently (default: one per core, as correct_points)")
     k.add_argument("--json", default=None, help="also write the rows as JSON")
     m = sub.add_parser("methods", help="volume error, iterations and shape error per method and option")
     m.add_argument("--iterations", type=int, default=8)
@@ -280,7 +295,7 @@ def main(argv=None) -> int:
                              devices=args.devices.split(",") if args.devices else None,
                              iterations=args.iterations, repeat=args.repeat, baseline=not args.no_baseline,
                              use_graph=not args.no_cuda_graph,
-                             schedule=None if args.schedule == "auto" else args.schedule)
+                             schedule=None if args.schedule == "auto" else args.schedule, threads=args.threads)
     else:
         rows = bench_methods(iterations=args.iterations, device=args.device)
     if args.json:

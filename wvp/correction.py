@@ -8,7 +8,10 @@ test runs on the device too (``step_control``), so the iteration loop has no hos
 
 from __future__ import annotations
 
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,7 +60,7 @@ class CorrectionResult:
         iterations: int32 [F], correction steps taken per frame.
         open_shells: shells closed virtually (boundary loops fanned to their centroids) for the volume.
         degenerate_triangles: reference triangles without a deformation gradient (identity used).
-        timings: seconds per stage (``upload``, ``setup``, ``iterate``, ``download``).
+        timings: seconds per stage (``upload``, ``setup``, ``iterate``, ``download``; summed over CPU workers).
     """
 
     points: np.ndarray
@@ -236,9 +239,14 @@ class VolumeCorrector:
                       outputs=[self.dg[:F]], device=dev)
         self.frame_min.fill_(1.0e30)
         self.frame_max.fill_(-1.0e30)
-        wp.launch(dk.vertex_deformation, dim=(F, lay.slot_count),
-                  inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
-                  outputs=[self.ndg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM, device=dev)
+        if self.schedule == "serial":
+            wp.launch(sk.serial_vertex_deformation, dim=(F, lay.slot_count // BLOCK_DIM),
+                      inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
+                      outputs=[self.ndg[:F], self.frame_min, self.frame_max], device=dev)
+        else:
+            wp.launch(dk.vertex_deformation, dim=(F, lay.slot_count),
+                      inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
+                      outputs=[self.ndg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM, device=dev)
         wp.launch(dk.deformation_weights, dim=(F, lay.slot_count),
                   inputs=[self.ndg[:F], self.frame_min, self.frame_max, self.complement, tol.deformation_range, self.mask],
                   outputs=[self.weight[:F]], device=dev)
@@ -388,6 +396,7 @@ def correct_points(
     deformation_measure: str | None = None,
     deformation_weighting: str | None = None,
     chunk_frames: int | None = None,
+    threads: int | None = None,
     progress=None,
 ) -> CorrectionResult:
     """Restore every shell's rest volume in every frame.
@@ -407,7 +416,10 @@ def correct_points(
         deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2, default) or ``"strain"`` (‖QᵀQ − I‖_F).
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis, default) or ``"direct"`` (DGV).
             Defaults: ``DEFORMATION_DEFAULTS``.
-        chunk_frames: frames per batched launch (default 64 on the CPU, 256 on CUDA).
+        chunk_frames: frames per batched launch (default 256 on CUDA; on the CPU 64, or fewer so that every
+            worker gets a chunk).
+        threads: CPU workers correcting different chunks at once (default: one per core; CUDA uses one).
+            Results do not depend on it. Pass 1 when the caller runs its own workers.
         progress: optional callable ``progress(frames_done, frames_total)``.
 
     Returns:
@@ -438,51 +450,76 @@ def correct_points(
         if not 0 <= int(reference) < F:
             raise ValueError(f"reference frame {reference} is outside the {F} frames given")
         ref_kind, ref_points = "frame", frames[int(reference)]
-    chunk = int(chunk_frames or (256 if dev.startswith("cuda") else 64))
+    cuda = dev.startswith("cuda")
+    # Warp runs CPU kernels on one thread but releases the GIL while they run: chunks are independent
+    # (the pose-to-pose reference of a chunk's first frame is the previous *input* frame), so CPU workers
+    # correct different chunks at once. One worker on CUDA, where one launch already fills the device.
+    # Paper mode's kernels use tile reductions, which Warp's CPU backend cannot run from two threads.
+    workers = 1 if cuda or mode == "paper" else int(threads or os.cpu_count() or 1)
+    workers = max(1, min(workers, F))
+    chunk = int(chunk_frames or min(256 if cuda else 64, -(-F // workers)))
     chunk = max(1, min(chunk, F))
-    corrector = VolumeCorrector(
-        topo, rest, method=method, reference=ref_kind, reference_points=ref_points, mode=mode,
-        iterations=iterations, tolerance=tolerance, mask=mask, device=dev, max_frames=chunk,
-        deformation_measure=deformation_measure, deformation_weighting=deformation_weighting,
-    )
+    starts = list(range(0, F, chunk))
+    workers = min(workers, len(starts))
+    options = dict(method=method, reference=ref_kind, reference_points=ref_points, mode=mode,
+                   iterations=iterations, tolerance=tolerance, mask=mask, device=dev, max_frames=chunk,
+                   deformation_measure=deformation_measure, deformation_weighting=deformation_weighting)
+    correctors = [VolumeCorrector(topo, rest, **options) for _ in range(workers)]
+    corrector = correctors[0]
     dt: DeviceTopology = corrector.dt
     timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(frames)
     before = np.empty((F, topo.shell_count))
     after = np.empty((F, topo.shell_count))
     iters = np.zeros(F, dtype=np.int32)
-    first_ref = None
-    # Device buffers for one chunk in input order; gather to / scatter from the slot layout on the device.
-    raw = wp.empty((chunk, topo.point_count), dtype=wp.vec3, device=dev)
-    slots = wp.empty((chunk, dt.slot_count), dtype=wp.vec3, device=dev)
-    fixed = wp.empty_like(raw)
-    for start in range(0, F, chunk):
-        stop = min(start + chunk, F)
-        n = stop - start
-        t = time.perf_counter()
-        raw_n, x, fixed_n = raw[:n], slots[:n], fixed[:n]
-        raw_n.assign(frames[start:stop])
-        wp.launch(lk.gather_slots, dim=(n, dt.slot_count), inputs=[raw_n, dt.point_of_slot_device], outputs=[x],
-                  device=dev)
-        wp.synchronize_device(dev)
-        timings["upload"] += time.perf_counter() - t
-        t = time.perf_counter()
-        result = corrector.correct_slots(x, first_reference=first_ref)
-        wp.launch(lk.scatter_displacement, dim=(n, topo.point_count),
-                  inputs=[raw_n, x, result, dt.slot_of_point_device], outputs=[fixed_n], device=dev)
-        wp.synchronize_device(dev)
-        timings["iterate"] += time.perf_counter() - t
-        t = time.perf_counter()
-        out[start:stop] = fixed_n.numpy()
-        b, a, it = corrector.results(n)
-        before[start:stop], after[start:stop], iters[start:stop] = b, a, it
-        if reference == "previous":
-            first_ref = x[stop - start - 1 : stop - start]
-            first_ref = wp.clone(first_ref)
-        timings["download"] += time.perf_counter() - t
-        if progress is not None:
-            progress(stop, F)
-    degenerate = corrector.degenerate_triangles + int(corrector.degenerate_count.numpy()[0])
+    lock = threading.Lock()
+    done = [0]
+
+    def run(worker: VolumeCorrector, chunk_starts):
+        # Device buffers for one chunk in input order; gather to / scatter from the slot layout on the device.
+        raw = wp.empty((chunk, topo.point_count), dtype=wp.vec3, device=dev)
+        slots = wp.empty((chunk, dt.slot_count), dtype=wp.vec3, device=dev)
+        fixed = wp.empty_like(raw)
+        spent = {"upload": 0.0, "iterate": 0.0, "download": 0.0}
+        for start in chunk_starts:
+            stop = min(start + chunk, F)
+            n = stop - start
+            t = time.perf_counter()
+            raw_n, x, fixed_n = raw[:n], slots[:n], fixed[:n]
+            raw_n.assign(frames[start:stop])
+            wp.launch(lk.gather_slots, dim=(n, dt.slot_count), inputs=[raw_n, dt.point_of_slot_device],
+                      outputs=[x], device=dev)
+            first_ref = dt.upload(frames[start - 1 : start]) if reference == "previous" and start > 0 else None
+            wp.synchronize_device(dev)
+            spent["upload"] += time.perf_counter() - t
+            t = time.perf_counter()
+            result = worker.correct_slots(x, first_reference=first_ref)
+            wp.launch(lk.scatter_displacement, dim=(n, topo.point_count),
+                      inputs=[raw_n, x, result, dt.slot_of_point_device], outputs=[fixed_n], device=dev)
+            wp.synchronize_device(dev)
+            spent["iterate"] += time.perf_counter() - t
+            t = time.perf_counter()
+            out[start:stop] = fixed_n.numpy()
+            before[start:stop], after[start:stop], iters[start:stop] = worker.results(n)
+            spent["download"] += time.perf_counter() - t
+            with lock:
+                done[0] += n
+                if progress is not None:
+                    progress(done[0], F)
+        with lock:
+            for key, value in spent.items():
+                timings[key] += value
+
+    if workers == 1:
+        run(corrector, starts)
+    else:
+        # Load every kernel module before the workers start, so no two threads load one module.
+        for module in (vk, nk, ck, sk, dk, lk):
+            wp.load_module(module, device=dev)
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for future in [pool.submit(run, c, starts[k::workers]) for k, c in enumerate(correctors)]:
+                future.result()
+    degenerate = corrector.degenerate_triangles + sum(int(c.degenerate_count.numpy()[0]) for c in correctors)
     return CorrectionResult(
         points=out, volume_before=before, volume_after=after, target_volume=corrector.target_volume.copy(),
         iterations=iters, open_shells=topo.open_shells, degenerate_triangles=degenerate, timings=timings,

@@ -646,7 +646,8 @@ def _correct_mesh_streamed(
         """Runs on a correction worker: correct one chunk (plus its lead frame) and its normals."""
         t0 = time.perf_counter()
         batch = pts if lead is None else np.concatenate([lead[None], pts])
-        res = wvp.correct_points(batch, topo, rest_points=rest, **kwargs)
+        # threads=1: the stage already runs one correction worker per core over chunks
+        res = wvp.correct_points(batch, topo, rest_points=rest, threads=1, **kwargs)
         skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()

@@ -6,7 +6,8 @@ a whole block (one shell, one frame), face normals are computed once and scatter
 nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the fused kernels
 (``correction.fused_volume_step``): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
 the caps ``1/3 (c_L - o)·A_L`` of open shells; step ``u = c w g`` clamped to ``radius``.
-Launch every kernel here as ``[frames, count / BLOCK_DIM]``.
+Launch every kernel here as ``[frames, count / BLOCK_DIM]``. None uses tile operations: Warp's CPU tiles
+are not safe to run from two threads at once, and these kernels are what concurrent CPU workers launch.
 """
 
 import warp as wp
@@ -111,3 +112,32 @@ def serial_vertex_sums(
             loop_sum[f, loop] = loop_sum[f, loop] + rel
             loop_cross[f, loop] = loop_cross[f, loop] + wp.cross(wp.vec3d(points[f, nxt]) - o, rel)
     wp.atomic_add(denominator, f * shell_count + shell, acc)
+
+
+@wp.kernel
+def serial_vertex_deformation(
+    deformation: wp.array2d(dtype=wp.float32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    vertex_value: wp.array2d(dtype=wp.float32),
+    frame_min: wp.array(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+):
+    """``deformation.vertex_deformation`` for the block's slots: DGV_v = mean DG_t (Eq. 3.3), and one
+    atomic min / max per block. No tile operations, so CPU workers may run it concurrently."""
+    f, b = wp.tid()
+    lo = float(1.0e30)
+    hi = float(-1.0e30)
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        begin = incidence_offsets[i]
+        end = incidence_offsets[i + 1]
+        if end > begin:
+            acc = float(0.0)
+            for k in range(begin, end):
+                acc += deformation[f, incidence_triangle[k]]
+            mean = acc / float(end - begin)
+            vertex_value[f, i] = mean
+            lo = wp.min(lo, mean)
+            hi = wp.max(hi, mean)
+    wp.atomic_min(frame_min, f, lo)
+    wp.atomic_max(frame_max, f, hi)
