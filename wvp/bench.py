@@ -84,6 +84,7 @@ class _AtomicBaseline:
         self.volume, self.den, self.coef = z(wp.float64), z(wp.float64), z(wp.float64)
         self.prev, self.now, self.first = z(wp.float64), z(wp.float64), z(wp.float64)
         self.active, self.iters = z(wp.int32), z(wp.int32)
+        self.flag = wp.zeros(1, dtype=wp.int32, device=dev)
 
     def __call__(self, x):
         import warp as wp
@@ -107,7 +108,8 @@ class _AtomicBaseline:
                       inputs=[self.volume, self.den, 1.0, c.loop_sum, c.loop_cross, dt.loop_offsets,
                               dt.shell_loop_offsets, dt.loop_order, 0, c.target, c.tolerance, 0, k,
                               1 if k == c.iterations else 0, 1],
-                      outputs=[self.active, self.prev, self.coef, self.now, self.first, self.iters], device=dev)
+                      outputs=[self.active, self.prev, self.coef, self.now, self.first, self.iters, self.flag],
+                      device=dev)
             wp.launch(bk.atomic_update, dim=(F, dt.slot_count), inputs=[self.points, self.grads, self.coef],
                       device=dev)
         return self.points
@@ -139,14 +141,15 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
             base_fps = None
             for method in ("global", "deformation"):
                 vc = VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0, device=dev,
-                                     max_frames=F, schedule=schedule)
+                                     max_frames=F, schedule=schedule, early_exit=False)
                 x = vc.dt.upload(bend)
                 run = _graph_or_plain(lambda: vc.correct_slots(x), dev, use_graph)
                 workers = threads if dev == "cpu" else 1
                 if workers > 1:
                     # as correct_points does on the CPU: one corrector per thread, each on its own batch
                     extra = [VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0,
-                                             device=dev, max_frames=F, schedule=schedule) for _ in range(workers - 1)]
+                                             device=dev, max_frames=F, schedule=schedule, early_exit=False)
+                             for _ in range(workers - 1)]
                     batches = [(vc, x)] + [(c, c.dt.upload(bend)) for c in extra]
                     pool = ThreadPoolExecutor(max_workers=workers)
                     run = lambda: [f.result() for f in [pool.submit(c.correct_slots, b) for c, b in batches]]  # noqa: E731

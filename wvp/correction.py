@@ -2,7 +2,8 @@
 
 :class:`VolumeCorrector` allocates every buffer once for a chunk of frames, keeps the data on the device
 across iterations and chunks, and launches one batched kernel per step for all frames of a chunk; the stop
-test runs on the device too (``step_control``), so the iteration loop has no host round trip.
+test runs on the device too (``step_control``): the only read-back in the loop is one int per pass, so the
+loop ends once every frame has converged (``early_exit``).
 :func:`correct_points` is the convenience entry point for NumPy or Warp data.
 """
 
@@ -128,6 +129,8 @@ class VolumeCorrector:
             gather pass that also applies the step to the one-ring on the fly), ``"serial"`` (block-serial
             step / scatter / sum passes of ``wvp.kernels.serial``; default on the CPU, where Warp runs one
             thread at a time). ``wvp bench kernels --schedule`` compares them.
+        early_exit: after each pass read back one flag and stop once no frame steps again (frames that
+            converge in 2 steps do not pay for ``iterations``); off for fixed-work timing and CUDA graphs.
     """
 
     def __init__(
@@ -147,8 +150,10 @@ class VolumeCorrector:
         deformation_measure: str | None = None,
         deformation_weighting: str | None = None,
         schedule: str | None = None,
+        early_exit: bool = True,
     ):
         self.topo = topo
+        self.early_exit = bool(early_exit)
         deformation_measure, deformation_weighting = resolve_deformation_options(
             mode, deformation_measure, deformation_weighting)
         if schedule is None:
@@ -215,6 +220,7 @@ class VolumeCorrector:
         self.coefficient, self.previous_error = z(cells, wp.float64), z(cells, wp.float64)
         self.active = z(cells, wp.int32)
         self.no_step = z(cells, wp.float64)  # zero coefficient: a gather pass that only measures
+        self.any_active = z(1, wp.int32)
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
         self.iteration_count = z(F, wp.int32)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
@@ -274,6 +280,8 @@ class VolumeCorrector:
                               dt.slot_loop, shells],
                       outputs=[self.radius[:F], self.denominator, self.loop_sum, self.loop_cross], device=dev)
             self._control(F, k, volume_scale=1.0, use_loop_sums=1)
+            if self._done():
+                break
         return points
 
     def _measure(self, p_in, g_in, coefficient, weight, p_out, g_out, k: int, *, write_points: int = 1):
@@ -287,16 +295,22 @@ class VolumeCorrector:
                   block_dim=BLOCK_DIM, device=self.device)
         self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
 
+    def _done(self) -> bool:
+        """True when the last ``step_control`` left no cell stepping (a 4-byte read-back; never when
+        ``early_exit`` is off, e.g. while a CUDA graph is captured)."""
+        return self.early_exit and int(self.any_active.numpy()[0]) == 0
+
     def _control(self, F: int, k: int, *, volume_scale: float, use_loop_sums: int):
         shells = self.topo.shell_count
         dt = self.dt
+        self.any_active.zero_()
         wp.launch(ck.step_control, dim=(F, shells),
                   inputs=[self.volume_sum, self.denominator, volume_scale, self.loop_sum, self.loop_cross,
                           dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, use_loop_sums, self.target,
                           self.tolerance, 1 if self.mode == "wvp" else 0, k, 1 if k == self.iterations else 0,
                           shells],
                   outputs=[self.active, self.previous_error, self.coefficient, self.volume_now,
-                           self.volume_first, self.iteration_count], device=self.device)
+                           self.volume_first, self.iteration_count, self.any_active], device=self.device)
 
     def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None) -> wp.array:
         """Correct a chunk already on the device in slot layout.
@@ -331,6 +345,8 @@ class VolumeCorrector:
                 p_out, g_out = buffers[k % 2]
                 self._measure(p_in, g_in, self.coefficient, weight, p_out, g_out, k)
                 p_in, g_in = p_out, g_out
+                if self._done():
+                    break
             return p_in
         if self.mode == "wvp" and self.schedule == "split":
             points, grads = x, self.g_a[:F]  # the first step writes p_a; x is never written
@@ -341,6 +357,8 @@ class VolumeCorrector:
                                       shells], outputs=[self.p_a[:F]], device=dev)
                     points = self.p_a[:F]
                 self._measure(points, grads, self.no_step, weight, points, grads, k, write_points=0)
+                if self._done():
+                    break
             return points
         if self.mode == "wvp":
             return self._iterate_serial(x, weight)
@@ -359,6 +377,8 @@ class VolumeCorrector:
                       inputs=[points, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, shells],
                       outputs=[self.g_a[:F], self.ndg[:F], self.denominator], block_dim=BLOCK_DIM, device=dev)
             self._control(F, k, volume_scale=1.0, use_loop_sums=0)
+            if self._done():
+                break
             if k < self.iterations:
                 wp.launch(ck.paper_update, dim=(F, lay.slot_count),
                           inputs=[points, self.g_a[:F], self.ndg[:F], weight, self.coefficient, dt.slot_shell,

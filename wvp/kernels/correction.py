@@ -145,13 +145,15 @@ def step_control(
     volume_now: wp.array(dtype=wp.float64),
     volume_first: wp.array(dtype=wp.float64),
     iterations: wp.array(dtype=wp.int32),
+    any_active: wp.array(dtype=wp.int32),
 ):
     """Per [frame, shell]: finish the volume, decide whether to step again, and set ``c = ΔV / denominator``.
 
     Launch ``[frames, shells]`` after each measuring pass ``k``. ``Vol = volume_scale · volume_sum`` plus, with
     ``use_loop_sums``, the cap volumes ``1/3 (Σ(b - o) / L) · (1/2 Σ b_{i+1} × b_i)``. A shell stops at
     ``|ΔV| / |V⁰| ≤ tolerance``, on the last pass, when the denominator vanishes, or (``stall_stop``) when
-    the error did not fall. It zeroes the accumulators it read, ready for the next pass.
+    the error did not fall. It zeroes the accumulators it read, ready for the next pass, and sets
+    ``any_active[0] = 1`` while some cell will step again (the host may stop iterating when it stays 0).
     """
     f, s = wp.tid()
     cell = f * shell_count + s
@@ -181,6 +183,7 @@ def step_control(
     if act != 0:
         c = dv / den
         wp.atomic_max(iterations, f, k + 1)
+        any_active[0] = 1
     coefficient[cell] = c
     active[cell] = act
     previous_error[cell] = err
