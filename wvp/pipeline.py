@@ -274,20 +274,15 @@ def compute_normals(
     single = pts.ndim == 2
     if single:
         pts = pts[None]
+    from .mesh import Topology
+
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     idx = np.asarray(face_vertex_indices, dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    # fan triangles (first, k, k+1) of each polygon
-    tri_face = np.repeat(np.arange(len(counts)), np.maximum(counts - 2, 0))
-    offs = np.arange(len(tri_face)) - np.repeat(
-        np.cumsum(np.maximum(counts - 2, 0)) - np.maximum(counts - 2, 0), np.maximum(counts - 2, 0)
-    )
-    a = idx[starts[tri_face]]
-    b = idx[starts[tri_face] + offs + 1]
-    c = idx[starts[tri_face] + offs + 2]
-    if orientation == "leftHanded":
-        b, c = c, b
     point_count = pts.shape[1]
+    # the same fan triangulation (and leftHanded reversal) as the correction; no welding: point ids
+    topo = Topology.from_faces(counts, idx, orientation=orientation, point_count=point_count)
+    a, b, c = topo.triangles.T
+    tri_face = topo.triangle_face
     key = np.arange(point_count) if weld_map is None else np.asarray(weld_map, dtype=np.int64)
     key_count = int(key.max()) + 1 if key.size else 0
     out_frames = []

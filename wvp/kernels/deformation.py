@@ -163,6 +163,23 @@ def triangle_deformation(
     deformation[f, t] = deformation_measure(q, measure)
 
 
+@wp.func
+def incident_mean(
+    deformation: wp.array2d(dtype=wp.float32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    f: int,
+    i: int,
+) -> float:
+    """Eq. 3.3: mean of DG_t over the triangles of slot ``i`` (which must have at least one)."""
+    begin = incidence_offsets[i]
+    end = incidence_offsets[i + 1]
+    acc = float(0.0)
+    for k in range(begin, end):
+        acc += deformation[f, incidence_triangle[k]]
+    return acc / float(end - begin)
+
+
 @wp.kernel
 def vertex_deformation(
     deformation: wp.array2d(dtype=wp.float32),
@@ -175,15 +192,10 @@ def vertex_deformation(
     """DGV_v = mean of DG_t over the triangles of v (Eq. 3.3), and its per-frame min and max (block-reduced;
     one atomic per block). Launch [frames, slots], block_dim BLOCK_DIM; frame_min/max start at ±1e30."""
     f, i = wp.tid()
-    begin = incidence_offsets[i]
-    end = incidence_offsets[i + 1]
     lo = float(1.0e30)
     hi = float(-1.0e30)
-    if end > begin:
-        acc = float(0.0)
-        for k in range(begin, end):
-            acc += deformation[f, incidence_triangle[k]]
-        mean = acc / float(end - begin)
+    if incidence_offsets[i + 1] > incidence_offsets[i]:
+        mean = incident_mean(deformation, incidence_offsets, incidence_triangle, f, i)
         vertex_value[f, i] = mean
         lo = mean
         hi = mean

@@ -13,6 +13,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 import warp as wp
 
 from .correction import stepped_point
+from .deformation import incident_mean
 from .volume import BLOCK
 
 
@@ -129,13 +130,8 @@ def serial_vertex_deformation(
     lo = float(1.0e30)
     hi = float(-1.0e30)
     for i in range(b * BLOCK, (b + 1) * BLOCK):
-        begin = incidence_offsets[i]
-        end = incidence_offsets[i + 1]
-        if end > begin:
-            acc = float(0.0)
-            for k in range(begin, end):
-                acc += deformation[f, incidence_triangle[k]]
-            mean = acc / float(end - begin)
+        if incidence_offsets[i + 1] > incidence_offsets[i]:
+            mean = incident_mean(deformation, incidence_offsets, incidence_triangle, f, i)
             vertex_value[f, i] = mean
             lo = wp.min(lo, mean)
             hi = wp.max(hi, mean)
