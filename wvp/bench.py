@@ -143,8 +143,9 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                 vc = VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0, device=dev,
                                      max_frames=F, schedule=schedule, early_exit=False)
                 x = vc.dt.upload(bend)
-                run = _graph_or_plain(lambda: vc.correct_slots(x), dev, use_graph)
+                run = _graph_or_plain(lambda vc=vc, x=x: vc.correct_slots(x), dev, use_graph)
                 workers = threads if dev == "cpu" else 1
+                pool = None
                 if workers > 1:
                     # as correct_points does on the CPU: one corrector per thread, each on its own batch
                     extra = [VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0,
@@ -154,15 +155,17 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                     pool = ThreadPoolExecutor(max_workers=workers)
                     run = lambda: [f.result() for f in [pool.submit(c.correct_slots, b) for c, b in batches]]  # noqa: E731
                 seconds = _time(run, repeat=repeat, device=dev) / workers
+                if pool is not None:
+                    pool.shutdown()
                 _, after, _ = vc.results(F)
                 err = float(np.max(np.abs(after - vc.target_volume) / np.abs(vc.target_volume)))
                 row = {"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
                        "vertices": len(pts), "triangles": topo.triangle_count, "frames": F, "method": method,
-                       "iterations": iterations, "schedule": vc.schedule, "threads": threads if dev == "cpu" else 1, "seconds": seconds, "fps": F / seconds,
-                       "max_rel_error": err}
+                       "iterations": iterations, "schedule": vc.schedule, "threads": workers, "seconds": seconds,
+                       "fps": F / seconds, "max_rel_error": err}
                 if baseline and method == "global":
                     bl = _AtomicBaseline(vc, F)
-                    brun = _graph_or_plain(lambda: bl(x), dev, use_graph)
+                    brun = _graph_or_plain(lambda bl=bl, x=x: bl(x), dev, use_graph)
                     base_fps = F / _time(brun, repeat=repeat, device=dev)
                     row["baseline_fps"] = base_fps
                 rows.append(row)

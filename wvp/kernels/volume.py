@@ -48,14 +48,14 @@ def loop_centroids(
     loop_members: wp.array(dtype=wp.int32),
     centroids: wp.array2d(dtype=wp.vec3),
 ):
-    """centroids[f, l] = mean of the points of boundary loop ``l`` (launch ``[frames, loops]``)."""
-    f, l = wp.tid()
-    begin = loop_offsets[l]
-    end = loop_offsets[l + 1]
+    """centroids[f, loop] = mean of the points of that boundary loop (launch ``[frames, loops]``)."""
+    f, loop = wp.tid()
+    begin = loop_offsets[loop]
+    end = loop_offsets[loop + 1]
     acc = wp.vec3d()
     for k in range(begin, end):
         acc += wp.vec3d(points[f, loop_members[k]])
-    centroids[f, l] = wp.vec3(acc / wp.float64(end - begin))
+    centroids[f, loop] = wp.vec3(acc / wp.float64(end - begin))
 
 
 @wp.kernel
