@@ -231,3 +231,11 @@ def test_bench_forwards_argv(monkeypatch):
     monkeypatch.setattr(wvp, "bench", fake, raising=False)
     assert main(["bench", "usd", "--frames", "10", "--device", "cuda"]) == 7
     assert seen["argv"] == ["usd", "--frames", "10", "--device", "cuda"]
+
+
+def test_check_missing_file_is_a_clean_error(tmp_path, capsys):
+    """`wvp check` on a file that does not exist exits 1 naming it (no traceback)."""
+    missing = tmp_path / "nowhere.usda"
+    rc, _, err = _run(capsys, "check", missing)
+    assert rc == 1
+    assert f"{missing}: no such file" in err

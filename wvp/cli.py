@@ -478,7 +478,9 @@ def main(argv=None) -> int:
     import warp as wp
 
     # Warp's start-up banner and per-module load lines are noise on a command line (WVP_VERBOSE=1 keeps them).
-    wp.config.quiet = os.environ.get("WVP_VERBOSE") != "1"
+    if os.environ.get("WVP_VERBOSE") != "1":
+        wp.config.quiet = True
+        wp.config.log_level = wp.LOG_WARNING
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] == "bench":

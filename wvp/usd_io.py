@@ -653,9 +653,14 @@ def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
     SkelBindingAPI after its SkelRoot became an Xform, which is exactly how UsdSkel.BakeSkinning leaves
     a stage) and are not counted as errors.
     """
-    from pxr import UsdValidation
+    from pxr import Tf, UsdValidation
 
-    stage = Usd.Stage.Open(str(path))
+    if not os.path.isfile(str(path)):
+        raise UsdPipelineError(f"{path}: no such file")
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Tf.ErrorException as exc:
+        raise UsdPipelineError(f"{path}: cannot open stage: {str(exc).strip()}") from None
     if stage is None:
         raise UsdPipelineError(f"{path}: cannot open stage")
     registry = UsdValidation.ValidationRegistry()
