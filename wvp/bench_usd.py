@@ -41,12 +41,7 @@ def generate_cache(
     from .usd_io import write_point_cache
 
     points, counts, indices = scenes.capped_cylinder(segments, rings)
-    w2, joint, width = scenes.bend_rig(points)
-    out = np.empty((frames, len(points), 3), dtype=np.float32)
-    for f, theta in enumerate(np.linspace(0.0, angle, frames)):
-        rot, trans = scenes._bone2_transform(float(theta), joint, width)
-        moved = points @ rot.T + trans
-        out[f] = (1.0 - w2)[:, None] * points + w2[:, None] * moved
+    out = scenes.lbs_bend(points, frames=frames, angle=angle)
     return write_point_cache(
         path, out, counts, indices, rest_points=points, fps=24.0, prim_path="/Bench/Cylinder"
     )
