@@ -239,3 +239,12 @@ def test_check_missing_file_is_a_clean_error(tmp_path, capsys):
     rc, _, err = _run(capsys, "check", missing)
     assert rc == 1
     assert f"{missing}: no such file" in err
+
+
+def test_bad_report_directory_fails_before_writing(tmp_path, capsys):
+    """`--report` into a directory that does not exist is refused before any output is written."""
+    path, _, _ = write_cache(tmp_path / "in.usda")
+    out = tmp_path / "out.usda"
+    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "no" / "r.json")
+    assert rc == 1 and "report directory does not exist" in err
+    assert not out.exists() and not (tmp_path / "out.wvp.usdc").exists()

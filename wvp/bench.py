@@ -144,7 +144,8 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                                      max_frames=F, schedule=schedule, early_exit=False)
                 x = vc.dt.upload(bend)
                 run = _graph_or_plain(lambda vc=vc, x=x: vc.correct_slots(x), dev, use_graph)
-                workers = threads if dev == "cpu" else 1
+                # tile reductions (split / fused) cannot run from two CPU threads: only serial is threaded
+                workers = threads if dev == "cpu" and vc.schedule == "serial" else 1
                 pool = None
                 if workers > 1:
                     # as correct_points does on the CPU: one corrector per thread, each on its own batch

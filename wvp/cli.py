@@ -126,6 +126,9 @@ def _cmd_correct(args) -> int:
 
     if args.iterations is not None and args.iterations < 1:
         raise CliError("--iterations must be >= 1")
+    if args.report and not os.path.isdir(os.path.dirname(os.path.abspath(args.report))):
+        # checked before any work, so a bad --report leaves no corrected stage behind
+        raise CliError(f"--report {args.report}: report directory does not exist")
     device = resolve_device(args.device)
     progress = _Progress(log_lines=args.log_progress)
     try:

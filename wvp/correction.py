@@ -38,7 +38,7 @@ SCHEDULES = ("split", "fused", "serial")
 #: DG measure and weighting per mode when not given: the thesis's ‖Q‖_F with complement weights in both
 #: modes. `wvp bench methods` shows the rotation-free strain weighted directly localises the correction
 #: (motion away from the joint 1e-8 instead of 1e-3 .. 3e-2) but, concentrated on few vertices, is held back
-#: by the step clamp on fine meshes (128×600 elbow: 1e-2 after 4 iterations), so it stays an option.
+#: by the step clamp on fine meshes (128×600 elbow: 2.4e-2 after 4 iterations), so it stays an option.
 DEFORMATION_DEFAULTS = {"wvp": ("frobenius", "complement"), "paper": ("frobenius", "complement")}
 
 
@@ -60,7 +60,8 @@ class CorrectionResult:
         target_volume: float64 [shells], the rest-pose volume each shell is restored to.
         iterations: int32 [F], correction steps taken per frame.
         open_shells: shells closed virtually (boundary loops fanned to their centroids) for the volume.
-        degenerate_triangles: reference triangles without a deformation gradient (identity used).
+        degenerate_triangles: reference triangles without a deformation gradient (identity used); with
+            ``reference="previous"`` counted once per frame in which the previous frame's triangle is degenerate.
         timings: seconds per stage (``upload``, ``setup``, ``iterate``, ``download``; summed over CPU workers).
     """
 
@@ -94,10 +95,10 @@ def _check_options(method, mode, reference, iterations, tolerance, measure, weig
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if not (reference in ("rest", "previous") or (isinstance(reference, (int, np.integer)) and not isinstance(reference, bool))):
         raise ValueError(f"reference must be 'rest', 'previous' or a frame index, got {reference!r}")
-    if int(iterations) < 0:
-        raise ValueError(f"iterations must be >= 0, got {iterations}")
-    if not (float(tolerance) >= 0.0):
-        raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+    if not isinstance(tolerance, (int, float, np.floating)) or not tolerance >= 0.0:
+        raise ValueError(f"tolerance must be a number >= 0, got {tolerance!r}")
     if measure not in MEASURES:
         raise ValueError(f"deformation_measure must be one of {MEASURES}, got {measure!r}")
     if weighting not in WEIGHTINGS:
@@ -438,8 +439,8 @@ def correct_points(
             Defaults: ``DEFORMATION_DEFAULTS``.
         chunk_frames: frames per batched launch (default 256 on CUDA; on the CPU 64, or fewer so that every
             worker gets a chunk).
-        threads: CPU workers correcting different chunks at once (default: one per core; CUDA uses one).
-            Results do not depend on it. Pass 1 when the caller runs its own workers.
+        threads: CPU workers correcting different chunks at once (default: one per core; CUDA and paper
+            mode use one). Results do not depend on it. Pass 1 when the caller runs its own workers.
         progress: optional callable ``progress(frames_done, frames_total)``.
 
     Returns:
@@ -460,6 +461,11 @@ def correct_points(
             deformation_measure=deformation_measure, deformation_weighting=deformation_weighting,
             chunk_frames=chunk_frames, progress=progress,
         )
+    if not isinstance(topo, Topology):
+        raise ValueError(f"topo must be a wvp.Topology, got {type(topo).__name__}")
+    for name, value in (("chunk_frames", chunk_frames), ("threads", threads)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     dev = resolve_device(device, points)
     t0 = time.perf_counter()
     frames = as_frames(points, topo.point_count)
