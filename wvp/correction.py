@@ -208,10 +208,15 @@ class VolumeCorrector:
         F, S, shells = self.max_frames, lay.slot_count, topo.shell_count
         loops = max(topo.loop_count, 1)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=device)  # noqa: E731
-        self.p_a, self.p_b = z((F, S), wp.vec3), z((F, S), wp.vec3)
-        self.g_a, self.g_b = z((F, S), wp.vec3), z((F, S), wp.vec3)
+        # Only what the chosen path uses: the fused schedule ping-pongs two point/gradient buffers; the
+        # paper path and the DG weights need one float per slot (⟨n, g⟩ or DGV).
+        ping_pong = mode == "wvp" and self.schedule == "fused"
+        self.p_a = z((F, S), wp.vec3)
+        self.g_a = z((F, S), wp.vec3)
+        self.p_b = z((F, S), wp.vec3) if ping_pong else None
+        self.g_b = z((F, S), wp.vec3) if ping_pong else None
         self.radius = z((F, S), wp.float32)
-        self.ndg = z((F, S), wp.float32)
+        self.ndg = z((F, S), wp.float32) if (mode == "paper" or method == "deformation") else None
         self.weight = z((F, S), wp.float32) if method == "deformation" else None
         self.dg = z((F, lay.triangle_slot_count), wp.float32) if method == "deformation" else None
         self.frame_min, self.frame_max = z(F, wp.float32), z(F, wp.float32)
