@@ -268,18 +268,18 @@ class VolumeCorrector:
         """The wvp iteration as block-serial step / scatter / vertex-sum passes (the CPU schedule)."""
         dt, dev, shells, F = self.dt, self.device, self.topo.shell_count, x.shape[0]
         lay = dt.layout
-        points, grads = self.p_a[:F], self.g_a[:F]
-        wp.copy(points, x)
-        grads.zero_()
+        points, grads, radius = self.p_a[:F], self.g_a[:F], self.radius[:F]
         blocks = (F, lay.slot_count // BLOCK_DIM)
         for k in range(self.iterations + 1):
-            if k > 0:
-                wp.launch(sk.serial_step, dim=blocks,
-                          inputs=[points, grads, self.coefficient, weight, self.radius[:F], dt.block_shell, shells],
-                          device=dev)
+            # k = 0 copies the input (zero coefficient) and clears g and the radii; later passes step in place
+            wp.launch(sk.serial_step, dim=blocks,
+                      inputs=[x if k == 0 else points, grads, self.no_step if k == 0 else self.coefficient, weight,
+                              radius, dt.block_shell, shells, 1 if k == 0 else 0],
+                      outputs=[points], device=dev)
             wp.launch(sk.serial_scatter, dim=(F, lay.triangle_slot_count // BLOCK_DIM),
-                      inputs=[points, dt.triangle_slots, dt.triangle_block_shell, self.origin, shells],
-                      outputs=[grads, self.volume_sum], device=dev)
+                      inputs=[points, dt.triangle_slots, dt.triangle_block_shell, self.origin, shells,
+                              1 if k == 0 else 0],
+                      outputs=[grads, self.volume_sum, radius], device=dev)
             wp.launch(sk.serial_vertex_sums, dim=blocks,
                       inputs=[points, grads, weight, 1 if k == 0 else 0, tol.max_step_fraction,
                               dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, self.origin, dt.loop_next,

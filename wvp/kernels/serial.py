@@ -26,17 +26,22 @@ def serial_step(
     radius: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    first: int,
+    points_out: wp.array2d(dtype=wp.vec3),
 ):
-    """In place ``p += u`` (clamped) for the block's slots, then clear ``g`` for the next scatter."""
+    """``points_out = p + u`` (clamped; may be in place) for the block's slots, then clear ``g`` for the
+    next scatter. ``first`` (a zero coefficient): the copy of the input, and the squared clamp radii set to
+    +inf for ``serial_scatter`` to lower."""
     f, b = wp.tid()
     c = wp.float32(coefficient[f * shell_count + block_shell[b]])
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     for i in range(b * BLOCK, (b + 1) * BLOCK):
-        points[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)
-    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        points_out[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)
         gradients[f, i] = wp.vec3()
+        if first != 0:
+            radius[f, i] = 1.0e30
 
 
 @wp.kernel
@@ -46,10 +51,13 @@ def serial_scatter(
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     shell_count: int,
+    write_radius: int,
     gradients: wp.array2d(dtype=wp.vec3),
     volume: wp.array(dtype=wp.float64),
+    radius: wp.array2d(dtype=wp.float32),
 ):
-    """``g_v += n_t / 6`` for the corners of the block's real triangles; one atomic adds their volume."""
+    """``g_v += n_t / 6`` for the corners of the block's real triangles; one atomic adds their volume.
+    With ``write_radius`` each corner's ``radius`` is lowered to its shortest squared incident edge."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
     o = origin[shell]
@@ -66,6 +74,15 @@ def serial_scatter(
             gradients[f, tri[1]] = gradients[f, tri[1]] + n
             gradients[f, tri[2]] = gradients[f, tri[2]] + n
             acc += wp.dot(wp.vec3d(pa) - o, nd)
+            if write_radius != 0:
+                pb = points[f, tri[1]]
+                pc = points[f, tri[2]]
+                ab = wp.length_sq(pb - pa)
+                bc = wp.length_sq(pc - pb)
+                ca = wp.length_sq(pa - pc)
+                radius[f, tri[0]] = wp.min(radius[f, tri[0]], wp.min(ab, ca))
+                radius[f, tri[1]] = wp.min(radius[f, tri[1]], wp.min(ab, bc))
+                radius[f, tri[2]] = wp.min(radius[f, tri[2]], wp.min(bc, ca))
     wp.atomic_add(volume, f * shell_count + shell, acc)
 
 
@@ -88,7 +105,8 @@ def serial_vertex_sums(
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
-    """Block sums of ``w |g|²``, the loop sums of boundary slots, and (first pass) the clamp radii."""
+    """Block sums of ``w |g|²``, the loop sums of boundary slots, and (first pass) the clamp radii from the
+    squared shortest edges ``serial_scatter`` found."""
     f, b = wp.tid()
     shell = block_shell[b]
     o = origin[shell]
@@ -99,13 +117,8 @@ def serial_vertex_sums(
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         g = gradients[f, i]
         acc += wp.float64(weight[wf, i]) * wp.float64(wp.dot(g, g))
-        if write_radius != 0:
-            p = points[f, i]
-            shortest = float(1.0e30)
-            for k in range(incidence_offsets[i], incidence_offsets[i + 1]):
-                pair = incidence_pairs[k]
-                shortest = wp.min(shortest, wp.min(wp.length_sq(points[f, pair[0]] - p), wp.length_sq(points[f, pair[1]] - p)))
-            radius[f, i] = radius_fraction * wp.sqrt(shortest)
+        if write_radius != 0:  # serial_scatter left the shortest squared incident edge here
+            radius[f, i] = radius_fraction * wp.sqrt(radius[f, i])
         nxt = loop_next[i]
         if nxt >= 0:
             rel = wp.vec3d(points[f, i]) - o
