@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .geometry import DeviceTopology, as_frames, device_topology, min_triangle_area, resolve_device
+from .geometry import as_frames, device_topology, min_triangle_area, resolve_device
 from .kernels import correction as ck
 from .kernels import deformation as dk
 from .kernels import layout as lk
@@ -157,6 +157,12 @@ class VolumeCorrector:
         self.early_exit = bool(early_exit)
         deformation_measure, deformation_weighting = resolve_deformation_options(
             mode, deformation_measure, deformation_weighting)
+        if reference not in ("rest", "previous", "frame"):
+            raise ValueError(f"reference must be 'rest', 'previous' or 'frame', got {reference!r}")
+        if reference == "frame" and reference_points is None:
+            raise ValueError("reference='frame' needs reference_points")
+        _check_options(method, mode, "rest", iterations, tolerance, deformation_measure, deformation_weighting)
+        device = resolve_device(device)
         if schedule is None:
             schedule = "split" if device.startswith("cuda") else "serial"
         if schedule not in SCHEDULES:
@@ -227,6 +233,7 @@ class VolumeCorrector:
         self.active = z(cells, wp.int32)
         self.no_step = z(cells, wp.float64)  # zero coefficient: a gather pass that only measures
         self.any_active = z(1, wp.int32)
+        self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
         self.iteration_count = z(F, wp.int32)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
@@ -400,6 +407,51 @@ class VolumeCorrector:
             self.iteration_count.numpy()[:F].copy(),
         )
 
+    def correct(self, frames: np.ndarray, *, previous_frame: np.ndarray | None = None) -> CorrectionResult:
+        """Correct one chunk given in input point order, reusing this corrector's device buffers.
+
+        Args:
+            frames: float32 [n, point_count, 3], n ≤ max_frames, finite (see :func:`wvp.geometry.as_frames`).
+            previous_frame: [point_count, 3], the input frame before ``frames[0]``: the pose-to-pose DG
+                reference of the chunk's first frame (default: the rest pose).
+
+        Returns:
+            :class:`CorrectionResult` of the chunk; ``timings`` holds this call's upload / iterate / download.
+        """
+        dt, dev, topo, n = self.dt, self.device, self.topo, frames.shape[0]
+        if n > self.max_frames:
+            raise ValueError(f"chunk of {n} frames exceeds max_frames={self.max_frames}")
+        if self._io is None:  # input-order buffers, allocated on first use
+            raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
+            self._io = (raw, wp.empty((self.max_frames, dt.slot_count), dtype=wp.vec3, device=dev),
+                        wp.empty_like(raw))
+        raw, slots, fixed = (a[:n] for a in self._io)
+        t = time.perf_counter()
+        raw.assign(frames)
+        wp.launch(lk.gather_slots, dim=(n, dt.slot_count), inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+                  device=dev)
+        first_ref = None
+        if self.reference == "previous" and previous_frame is not None:
+            first_ref = dt.upload(np.asarray(previous_frame, dtype=np.float32)[None])
+        wp.synchronize_device(dev)
+        timings = {"upload": time.perf_counter() - t}
+        t = time.perf_counter()
+        result = self.correct_slots(slots, first_reference=first_ref)
+        wp.launch(lk.scatter_displacement, dim=(n, topo.point_count),
+                  inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
+        wp.synchronize_device(dev)
+        timings["iterate"] = time.perf_counter() - t
+        t = time.perf_counter()
+        points = fixed.numpy()
+        before, after, iterations = self.results(n)
+        timings["download"] = time.perf_counter() - t
+        degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
+        return CorrectionResult(
+            points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
+            iterations=iterations, open_shells=topo.open_shells, degenerate_triangles=degenerate,
+            timings=timings, method=self.method, mode=self.mode, device=dev,
+        )
+
 
 def _count_degenerate(topo: Topology, reference: np.ndarray, min_area: float) -> int:
     ref = np.asarray(reference, dtype=np.float64)[topo.weld_representative]
@@ -497,7 +549,6 @@ def correct_points(
                    deformation_measure=deformation_measure, deformation_weighting=deformation_weighting)
     correctors = [VolumeCorrector(topo, rest, **options) for _ in range(workers)]
     corrector = correctors[0]
-    dt: DeviceTopology = corrector.dt
     timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(frames)
     before = np.empty((F, topo.shell_count))
@@ -507,34 +558,17 @@ def correct_points(
     done = [0]
 
     def run(worker: VolumeCorrector, chunk_starts):
-        # Device buffers for one chunk in input order; gather to / scatter from the slot layout on the device.
-        raw = wp.empty((chunk, topo.point_count), dtype=wp.vec3, device=dev)
-        slots = wp.empty((chunk, dt.slot_count), dtype=wp.vec3, device=dev)
-        fixed = wp.empty_like(raw)
         spent = {"upload": 0.0, "iterate": 0.0, "download": 0.0}
         for start in chunk_starts:
             stop = min(start + chunk, F)
-            n = stop - start
-            t = time.perf_counter()
-            raw_n, x, fixed_n = raw[:n], slots[:n], fixed[:n]
-            raw_n.assign(frames[start:stop])
-            wp.launch(lk.gather_slots, dim=(n, dt.slot_count), inputs=[raw_n, dt.point_of_slot_device],
-                      outputs=[x], device=dev)
-            first_ref = dt.upload(frames[start - 1 : start]) if reference == "previous" and start > 0 else None
-            wp.synchronize_device(dev)
-            spent["upload"] += time.perf_counter() - t
-            t = time.perf_counter()
-            result = worker.correct_slots(x, first_reference=first_ref)
-            wp.launch(lk.scatter_displacement, dim=(n, topo.point_count),
-                      inputs=[raw_n, x, result, dt.slot_of_point_device], outputs=[fixed_n], device=dev)
-            wp.synchronize_device(dev)
-            spent["iterate"] += time.perf_counter() - t
-            t = time.perf_counter()
-            out[start:stop] = fixed_n.numpy()
-            before[start:stop], after[start:stop], iters[start:stop] = worker.results(n)
-            spent["download"] += time.perf_counter() - t
+            part = worker.correct(frames[start:stop], previous_frame=frames[start - 1] if start > 0 else None)
+            out[start:stop] = part.points
+            before[start:stop], after[start:stop], iters[start:stop] = (
+                part.volume_before, part.volume_after, part.iterations)
             with lock:
-                done[0] += n
+                for key in spent:
+                    spent[key] += part.timings[key]
+                done[0] += stop - start
                 if progress is not None:
                     progress(done[0], F)
         with lock:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -501,6 +502,8 @@ def correct_stage(
     report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     workers = default_workers(device) if workers is None else max(1, int(workers))
+    if mode == "paper":
+        workers = 1  # paper mode's kernels use tile reductions, which Warp's CPU backend runs on one thread only
     pools = {
         "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
         "write": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-write"),
@@ -637,13 +640,34 @@ def _correct_mesh_streamed(
     if core_reference is not None:
         kwargs["reference"] = core_reference
 
+    # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
+    # once, reused chunk after chunk). OpenCL goes through correct_points with a lead frame.
+    warp_device = not str(kwargs.get("device") or "").startswith("opencl")
+    local = threading.local()
+
+    def worker_corrector():
+        corrector = getattr(local, "corrector", None)
+        if corrector is None:
+            options = {k: v for k, v in kwargs.items() if k != "reference"}
+            if ref_frame is not None:
+                options.update(reference="frame", reference_points=ref_frame[0])
+            else:
+                options["reference"] = core_reference or "rest"
+            corrector = local.corrector = wvp.VolumeCorrector(topo, rest, max_frames=chunk_frames, **options)
+        return corrector
+
     def correct_chunk(pts, lead):
-        """Runs on a correction worker: correct one chunk (plus its lead frame) and its normals."""
+        """Runs on a correction worker: correct one chunk (with the frame before it) and its normals."""
         t0 = time.perf_counter()
-        batch = pts if lead is None else np.concatenate([lead[None], pts])
-        # threads=1: the stage already runs one correction worker per core over chunks
-        res = wvp.correct_points(batch, topo, rest_points=rest, threads=1, **kwargs)
-        skip = 0 if lead is None else 1
+        if warp_device:
+            frames = wvp.geometry.as_frames(pts, topo.point_count)
+            res = worker_corrector().correct(frames, previous_frame=lead if core_reference == "previous" else None)
+            skip = 0
+        else:
+            batch = pts if lead is None else np.concatenate([lead[None], pts])
+            # threads=1: the stage already runs one correction worker per core over chunks
+            res = wvp.correct_points(batch, topo, rest_points=rest, threads=1, **kwargs)
+            skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()
         nrm = _normals_for(src, out_pts, normals, weld_map=weld_map)
