@@ -278,3 +278,17 @@ def test_cpu_workers_give_the_single_thread_result(bent_cylinder, method, refere
     np.testing.assert_array_equal(one.points, two.points)
     np.testing.assert_array_equal(one.volume_after, two.volume_after)
     np.testing.assert_array_equal(one.iterations, two.iterations)
+
+
+def test_corrector_results_survive_the_next_chunk(bent_cylinder):
+    """VolumeCorrector.correct returns copies: a later call on the same corrector (its buffers reused, as in
+    the streaming pipeline) leaves an earlier result as it was."""
+    topo, pts, frames = bent_cylinder
+    corrector = wvp.VolumeCorrector(topo, pts, max_frames=3)
+    first = corrector.correct(frames[6:9])
+    kept = (first.points.copy(), first.volume_before.copy(), first.volume_after.copy())
+    corrector.correct(frames[0:3])
+    np.testing.assert_array_equal(first.points, kept[0])
+    np.testing.assert_array_equal(first.volume_before, kept[1])
+    np.testing.assert_array_equal(first.volume_after, kept[2])
+    assert first.relative_error.max() <= tol.volume

@@ -163,6 +163,10 @@ class VolumeCorrector:
             raise ValueError("reference='frame' needs reference_points")
         _check_options(method, mode, "rest", iterations, tolerance, deformation_measure, deformation_weighting)
         device = resolve_device(device)
+        # Load every kernel module now, on the constructing thread: correctors may then run on worker
+        # threads, and two threads must never load one module (nor run a tiled kernel) at once.
+        for module in (vk, nk, ck, sk, dk, lk):
+            wp.load_module(module, device=device)
         if schedule is None:
             schedule = "split" if device.startswith("cuda") else "serial"
         if schedule not in SCHEDULES:
@@ -181,9 +185,7 @@ class VolumeCorrector:
         self.origin = wp.array(dt.shell_centroids(rest), dtype=wp.vec3d, device=device)
         form = vk.FORM_PRISM if mode == "paper" else vk.FORM_CONE
         self.target_volume = dt.shell_volumes(self.rest_slots, self.origin, form=form)[0]
-        if np.any(self.target_volume == 0.0):
-            bad = int(np.flatnonzero(self.target_volume == 0.0)[0])
-            raise ValueError(f"shell {bad} has zero rest volume: nothing to preserve")
+        check_encloses_volume(self.target_volume, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
         self.target = wp.array(self.target_volume, dtype=wp.float64, device=device)
         self.min_area = min_triangle_area(topo, rest)
         if reference == "frame":
@@ -399,11 +401,13 @@ class VolumeCorrector:
         return points
 
     def results(self, F: int):
-        """Host copies of the last chunk's (volume_before [F, shells], volume_after, iterations [F])."""
+        """Host copies of the last chunk's (volume_before [F, shells], volume_after, iterations [F]).
+
+        Copies, not views: on the CPU ``wp.array.numpy()`` aliases the buffer the next chunk overwrites."""
         shells = self.topo.shell_count
         return (
-            self.volume_first.numpy()[: F * shells].reshape(F, shells),
-            self.volume_now.numpy()[: F * shells].reshape(F, shells),
+            self.volume_first.numpy()[: F * shells].reshape(F, shells).copy(),
+            self.volume_now.numpy()[: F * shells].reshape(F, shells).copy(),
             self.iteration_count.numpy()[:F].copy(),
         )
 
@@ -411,13 +415,17 @@ class VolumeCorrector:
         """Correct one chunk given in input point order, reusing this corrector's device buffers.
 
         Args:
-            frames: float32 [n, point_count, 3], n ≤ max_frames, finite (see :func:`wvp.geometry.as_frames`).
+            frames: [n, point_count, 3] (or one frame [point_count, 3]), n ≤ max_frames.
             previous_frame: [point_count, 3], the input frame before ``frames[0]``: the pose-to-pose DG
                 reference of the chunk's first frame (default: the rest pose).
 
         Returns:
             :class:`CorrectionResult` of the chunk; ``timings`` holds this call's upload / iterate / download.
+
+        Raises:
+            ValueError: wrong shape, NaN/Inf (naming the frame of the chunk), more than ``max_frames``.
         """
+        frames = as_frames(frames, self.topo.point_count)  # shape and NaN/Inf check, naming the frame
         dt, dev, topo, n = self.dt, self.device, self.topo, frames.shape[0]
         if n > self.max_frames:
             raise ValueError(f"chunk of {n} frames exceeds max_frames={self.max_frames}")
@@ -442,7 +450,7 @@ class VolumeCorrector:
         wp.synchronize_device(dev)
         timings["iterate"] = time.perf_counter() - t
         t = time.perf_counter()
-        points = fixed.numpy()
+        points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
         before, after, iterations = self.results(n)
         timings["download"] = time.perf_counter() - t
         degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
@@ -450,6 +458,21 @@ class VolumeCorrector:
             points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
             iterations=iterations, open_shells=topo.open_shells, degenerate_triangles=degenerate,
             timings=timings, method=self.method, mode=self.mode, device=dev,
+        )
+
+
+def check_encloses_volume(volumes, points) -> None:
+    """Raise ValueError when a shell's rest volume is at most ``tol.flat_volume × (bounding-box diagonal)³``
+    of ``points`` [N, 3]: a ground plane or a card encloses nothing to preserve."""
+    volumes = np.asarray(volumes, dtype=np.float64).reshape(-1)
+    points = np.asarray(points, dtype=np.float64)
+    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
+    flat = np.flatnonzero(np.abs(volumes) <= tol.flat_volume * diag**3)
+    if diag == 0.0 or flat.size:
+        shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
+        raise ValueError(
+            f"degenerate: shell(s) {shells} enclose no volume in the rest pose "
+            f"(< {tol.flat_volume:g} x bounding-box diagonal^3); nothing to preserve"
         )
 
 
@@ -578,9 +601,6 @@ def correct_points(
     if workers == 1:
         run(corrector, starts)
     else:
-        # Load every kernel module before the workers start, so no two threads load one module.
-        for module in (vk, nk, ck, sk, dk, lk):
-            wp.load_module(module, device=dev)
         with ThreadPoolExecutor(max_workers=workers) as pool:
             for future in [pool.submit(run, c, starts[k::workers]) for k, c in enumerate(correctors)]:
                 future.result()

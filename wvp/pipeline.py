@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import os
-import threading
+import queue
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .tolerances import tol
 
 __all__ = [
     "AnimatedMesh",
@@ -239,16 +238,10 @@ def build_topology(
 
 def check_encloses_volume(rest_points, topo) -> None:
     """Raise ValueError when a shell of the rest pose encloses (almost) no volume (tol.flat_volume)."""
+    from .correction import check_encloses_volume as check
+
     rest = np.asarray(rest_points, dtype=np.float64)
-    volumes = np.asarray(_core().signed_volume(rest, topo), dtype=np.float64).reshape(-1)
-    diag = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if len(rest) else 0.0
-    flat = np.flatnonzero(np.abs(volumes) <= tol.flat_volume * diag**3)
-    if diag == 0.0 or flat.size:
-        shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
-        raise ValueError(
-            f"degenerate: shell(s) {shells} enclose no volume in the rest pose "
-            f"(< {tol.flat_volume:g} x bounding-box diagonal^3); nothing to preserve"
-        )
+    check(_core().signed_volume(rest, topo), rest)
 
 
 def compute_normals(
@@ -642,26 +635,28 @@ def _correct_mesh_streamed(
 
     # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
     # once, reused chunk after chunk). OpenCL goes through correct_points with a lead frame.
+    # They are built here, on the calling thread: their set-up launches tiled kernels, which Warp's CPU
+    # backend cannot run from two threads at once.
     warp_device = not str(kwargs.get("device") or "").startswith("opencl")
-    local = threading.local()
-
-    def worker_corrector():
-        corrector = getattr(local, "corrector", None)
-        if corrector is None:
-            options = {k: v for k, v in kwargs.items() if k != "reference"}
-            if ref_frame is not None:
-                options.update(reference="frame", reference_points=ref_frame[0])
-            else:
-                options["reference"] = core_reference or "rest"
-            corrector = local.corrector = wvp.VolumeCorrector(topo, rest, max_frames=chunk_frames, **options)
-        return corrector
+    free_correctors: queue.SimpleQueue = queue.SimpleQueue()
+    if warp_device:
+        options = {k: v for k, v in kwargs.items() if k != "reference"}
+        if ref_frame is not None:
+            options.update(reference="frame", reference_points=ref_frame[0])
+        else:
+            options["reference"] = core_reference or "rest"
+        for _ in range(pools["workers"]):
+            free_correctors.put(wvp.VolumeCorrector(topo, rest, max_frames=chunk_frames, **options))
 
     def correct_chunk(pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals."""
         t0 = time.perf_counter()
         if warp_device:
-            frames = wvp.geometry.as_frames(pts, topo.point_count)
-            res = worker_corrector().correct(frames, previous_frame=lead if core_reference == "previous" else None)
+            corrector = free_correctors.get()  # exclusive while this chunk runs
+            try:
+                res = corrector.correct(pts, previous_frame=lead if core_reference == "previous" else None)
+            finally:
+                free_correctors.put(corrector)
             skip = 0
         else:
             batch = pts if lead is None else np.concatenate([lead[None], pts])
