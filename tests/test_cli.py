@@ -248,3 +248,18 @@ def test_bad_report_directory_fails_before_writing(tmp_path, capsys):
     rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "no" / "r.json")
     assert rc == 1 and "report directory does not exist" in err
     assert not out.exists() and not (tmp_path / "out.wvp.usdc").exists()
+
+
+def test_deformation_options_reach_the_core(tmp_path, capsys):
+    """--deformation-measure strain --deformation-weighting direct runs and still restores the volume."""
+    path, _, _ = write_cache(tmp_path / "in.usda")
+    out = tmp_path / "out.usda"
+    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--method", "deformation",
+                      "--deformation-measure", "strain", "--deformation-weighting", "direct",
+                      "--report", tmp_path / "r.json")
+    assert rc == 0, err
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["meshes"][0]["status"] == "corrected"
+    with pytest.raises(SystemExit) as exc:
+        _run(capsys, "correct", path, "-o", tmp_path / "o2.usda", "--deformation-measure", "bogus")
+    assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err

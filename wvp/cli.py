@@ -143,6 +143,8 @@ def _cmd_correct(args) -> int:
             iterations=args.iterations,
             tolerance=args.tolerance,
             device=device,
+            deformation_measure=args.deformation_measure,
+            deformation_weighting=args.deformation_weighting,
             weld=not args.no_weld,
             normals=args.normals,
             flatten=args.flatten,
@@ -401,6 +403,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="deformation reference: rest pose, previous frame, or a frame (time code)",
     )
     c.add_argument("--mode", choices=("wvp", "paper"), default=None)
+    c.add_argument(
+        "--deformation-measure",
+        choices=("frobenius", "strain"),
+        default=None,
+        help="deformation method: ||Q||_F (thesis, default) or the rotation-free strain ||Q^T Q - I||_F",
+    )
+    c.add_argument(
+        "--deformation-weighting",
+        choices=("complement", "direct"),
+        default=None,
+        help="deformation method: 1 - DGV (thesis, default) or DGV (with strain: correct where it deformed)",
+    )
     c.add_argument(
         "-f",
         "--frames",

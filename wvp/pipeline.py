@@ -349,7 +349,8 @@ def _animated_from_source(reader, src, points) -> AnimatedMesh:
 
 def _correct_options(options: dict) -> dict:
     """Split user options into correct_points keyword arguments (None means: core default)."""
-    allowed = ("method", "reference", "mode", "iterations", "tolerance", "device", "mask")
+    allowed = ("method", "reference", "mode", "iterations", "tolerance", "device", "mask",
+               "deformation_measure", "deformation_weighting")
     unknown = set(options) - set(allowed) - {"weld", "strict", "progress"}
     if unknown:
         raise TypeError(f"unknown correction option(s): {', '.join(sorted(unknown))}")
@@ -448,6 +449,8 @@ def correct_stage(
     iterations=None,
     tolerance=None,
     device=None,
+    deformation_measure=None,
+    deformation_weighting=None,
     weld: bool = True,
     normals: str = "recompute",
     flatten: bool = False,
@@ -463,7 +466,9 @@ def correct_stage(
     Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
     thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
     one thread writes finished chunks in order. ``reference``: ``rest``, ``previous``
-    or a time code (number) whose input frame is the deformation reference. A mesh that cannot be
+    or a time code (number) whose input frame is the deformation reference. ``method``, ``mode``,
+    ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
+    those of :func:`wvp.correct_points` (None: its default). A mesh that cannot be
     corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path, done,
     total)`` is called after each chunk. Returns a :class:`Report`; ``report_path`` also writes it as JSON.
 
@@ -531,6 +536,8 @@ def correct_stage(
                         "iterations": iterations,
                         "tolerance": tolerance,
                         "device": device,
+                        "deformation_measure": deformation_measure,
+                        "deformation_weighting": deformation_weighting,
                     }
                 ),
             )
