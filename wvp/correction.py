@@ -291,8 +291,7 @@ class VolumeCorrector:
                       outputs=[grads, self.volume_sum, radius], device=dev)
             wp.launch(sk.serial_vertex_sums, dim=blocks,
                       inputs=[points, grads, weight, 1 if k == 0 else 0, tol.max_step_fraction,
-                              dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, self.origin, dt.loop_next,
-                              dt.slot_loop, shells],
+                              dt.block_shell, self.origin, dt.loop_next, dt.slot_loop, shells],
                       outputs=[self.radius[:F], self.denominator, self.loop_sum, self.loop_cross], device=dev)
             self._control(F, k, volume_scale=1.0, use_loop_sums=1)
             if self._done():

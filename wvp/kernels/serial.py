@@ -93,8 +93,6 @@ def serial_vertex_sums(
     weight: wp.array2d(dtype=wp.float32),
     write_radius: int,
     radius_fraction: float,
-    incidence_offsets: wp.array(dtype=wp.int32),
-    incidence_pairs: wp.array(dtype=wp.vec2i),
     block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     loop_next: wp.array(dtype=wp.int32),
