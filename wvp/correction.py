@@ -435,8 +435,11 @@ class VolumeCorrector:
         raw, slots, fixed = (a[:n] for a in self._io)
         t = time.perf_counter()
         raw.assign(frames)
-        wp.launch(lk.gather_slots, dim=(n, dt.slot_count), inputs=[raw, dt.point_of_slot_device], outputs=[slots],
-                  device=dev)
+        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
+        serial = self.schedule == "serial"
+        wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
+                  dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
+                  inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
         first_ref = None
         if self.reference == "previous" and previous_frame is not None:
             first_ref = dt.upload(np.asarray(previous_frame, dtype=np.float32)[None])
@@ -444,7 +447,8 @@ class VolumeCorrector:
         timings = {"upload": time.perf_counter() - t}
         t = time.perf_counter()
         result = self.correct_slots(slots, first_reference=first_ref)
-        wp.launch(lk.scatter_displacement, dim=(n, topo.point_count),
+        wp.launch(sk.serial_scatter_displacement if serial else lk.scatter_displacement,
+                  dim=(n, -(-topo.point_count // BLOCK_DIM)) if serial else (n, topo.point_count),
                   inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
         wp.synchronize_device(dev)
         timings["iterate"] = time.perf_counter() - t

@@ -148,3 +148,37 @@ def serial_vertex_deformation(
             hi = wp.max(hi, mean)
     wp.atomic_min(frame_min, f, lo)
     wp.atomic_max(frame_max, f, hi)
+
+
+@wp.kernel
+def serial_gather_slots(
+    points: wp.array2d(dtype=wp.vec3),
+    point_of_slot: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+):
+    """``layout.gather_slots`` for the block's slots (launch [frames, slots / BLOCK_DIM])."""
+    f, b = wp.tid()
+    for s in range(b * BLOCK, (b + 1) * BLOCK):
+        p = point_of_slot[s]
+        if p >= 0:
+            slots[f, s] = points[f, p]
+        else:
+            slots[f, s] = wp.vec3()
+
+
+@wp.kernel
+def serial_scatter_displacement(
+    points: wp.array2d(dtype=wp.vec3),
+    slots: wp.array2d(dtype=wp.vec3),
+    corrected: wp.array2d(dtype=wp.vec3),
+    slot_of_point: wp.array(dtype=wp.int32),
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """``layout.scatter_displacement`` for a block of points (launch [frames, ceil(points / BLOCK_DIM)])."""
+    f, b = wp.tid()
+    for p in range(b * BLOCK, wp.min((b + 1) * BLOCK, points.shape[1])):
+        s = slot_of_point[p]
+        if s >= 0:
+            out[f, p] = points[f, p] + (corrected[f, s] - slots[f, s])
+        else:
+            out[f, p] = points[f, p]
