@@ -292,3 +292,20 @@ def test_corrector_results_survive_the_next_chunk(bent_cylinder):
     np.testing.assert_array_equal(first.volume_before, kept[1])
     np.testing.assert_array_equal(first.volume_after, kept[2])
     assert first.relative_error.max() <= tol.volume
+
+
+def test_schedules_agree_on_an_open_shell(device):
+    """Split, fused and serial schedules agree on an uncapped tube too (the virtual cap sums of each)."""
+    from wvp.correction import VolumeCorrector
+
+    pts, counts, idx = capped_cylinder(24, 40)
+    side = idx.reshape(-1, 3)[: 2 * 24 * 39]
+    topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
+    frames = lbs_bend(pts, frames=4, angle=np.pi / 2, width=2.0, pivot="axis")
+    out = {}
+    for schedule in ("split", "fused", "serial"):
+        vc = VolumeCorrector(topo, pts, device=device, max_frames=len(frames), schedule=schedule)
+        out[schedule] = vc.correct(frames)
+    for schedule, res in out.items():
+        assert res.relative_error.max() <= tol.volume, schedule
+        np.testing.assert_allclose(res.points, out["split"].points, atol=1e-5, err_msg=schedule)

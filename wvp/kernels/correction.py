@@ -45,6 +45,23 @@ def stepped_point(
     return p + u
 
 
+@wp.func
+def add_cap_terms(
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+    f: int,
+    loop: int,
+    p: wp.vec3,
+    p_next: wp.vec3,
+    o: wp.vec3d,
+):
+    """Add boundary vertex ``p`` (``p_next`` after it along its loop) to the cap sums of ``loop``:
+    ``Σ (b - o)`` and ``Σ (b_{i+1} - o) × (b_i - o)``, from which ``step_control`` forms the cap volume."""
+    rel = wp.vec3d(p) - o
+    wp.atomic_add(loop_sum, f, loop, rel)
+    wp.atomic_add(loop_cross, f, loop, wp.cross(wp.vec3d(p_next) - o, rel))
+
+
 @wp.kernel
 def fused_volume_step(
     points_in: wp.array2d(dtype=wp.vec3),
@@ -113,10 +130,7 @@ def fused_volume_step(
         nxt = loop_next[i]
         if nxt >= 0:
             pn = stepped_point(points_in, gradients_in, weight, radius, f, wf, nxt, c, clamp)
-            rel = wp.vec3d(p) - o
-            loop = slot_loop[i]
-            wp.atomic_add(loop_sum, f, loop, rel)
-            wp.atomic_add(loop_cross, f, loop, wp.cross(wp.vec3d(pn) - o, rel))
+            add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], p, pn, o)
     cell = f * shell_count + shell
     wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(vol_term)), offset=cell)
     wp.tile_atomic_add(denominator, wp.tile_sum(wp.tile(den_term)), offset=cell)

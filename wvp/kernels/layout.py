@@ -8,6 +8,31 @@ copy of a welded vertex gets the same displacement; a point in no triangle (slot
 import warp as wp
 
 
+@wp.func
+def gathered_point(points: wp.array2d(dtype=wp.vec3), point_of_slot: wp.array(dtype=wp.int32), f: int, s: int):
+    """The input point of slot ``s`` in frame ``f`` (zero for a padding slot)."""
+    p = point_of_slot[s]
+    if p >= 0:
+        return points[f, p]
+    return wp.vec3()
+
+
+@wp.func
+def displaced_point(
+    points: wp.array2d(dtype=wp.vec3),
+    slots: wp.array2d(dtype=wp.vec3),
+    corrected: wp.array2d(dtype=wp.vec3),
+    slot_of_point: wp.array(dtype=wp.int32),
+    f: int,
+    p: int,
+):
+    """Input point ``p`` moved by its slot's displacement (unchanged when it is in no triangle)."""
+    s = slot_of_point[p]
+    if s >= 0:
+        return points[f, p] + (corrected[f, s] - slots[f, s])
+    return points[f, p]
+
+
 @wp.kernel
 def gather_slots(
     points: wp.array2d(dtype=wp.vec3),
@@ -16,11 +41,7 @@ def gather_slots(
 ):
     """Launch [frames, slots]."""
     f, s = wp.tid()
-    p = point_of_slot[s]
-    if p >= 0:
-        slots[f, s] = points[f, p]
-    else:
-        slots[f, s] = wp.vec3()
+    slots[f, s] = gathered_point(points, point_of_slot, f, s)
 
 
 @wp.kernel
@@ -33,8 +54,4 @@ def scatter_displacement(
 ):
     """Launch [frames, points]."""
     f, p = wp.tid()
-    s = slot_of_point[p]
-    if s >= 0:
-        out[f, p] = points[f, p] + (corrected[f, s] - slots[f, s])
-    else:
-        out[f, p] = points[f, p]
+    out[f, p] = displaced_point(points, slots, corrected, slot_of_point, f, p)

@@ -12,8 +12,9 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import stepped_point
+from .correction import add_cap_terms, stepped_point
 from .deformation import incident_mean
+from .layout import displaced_point, gathered_point
 from .volume import BLOCK
 
 
@@ -119,10 +120,7 @@ def serial_vertex_sums(
             radius[f, i] = radius_fraction * wp.sqrt(radius[f, i])
         nxt = loop_next[i]
         if nxt >= 0:
-            rel = wp.vec3d(points[f, i]) - o
-            loop = slot_loop[i]
-            loop_sum[f, loop] = loop_sum[f, loop] + rel
-            loop_cross[f, loop] = loop_cross[f, loop] + wp.cross(wp.vec3d(points[f, nxt]) - o, rel)
+            add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], points[f, i], points[f, nxt], o)
     wp.atomic_add(denominator, f * shell_count + shell, acc)
 
 
@@ -159,11 +157,7 @@ def serial_gather_slots(
     """``layout.gather_slots`` for the block's slots (launch [frames, slots / BLOCK_DIM])."""
     f, b = wp.tid()
     for s in range(b * BLOCK, (b + 1) * BLOCK):
-        p = point_of_slot[s]
-        if p >= 0:
-            slots[f, s] = points[f, p]
-        else:
-            slots[f, s] = wp.vec3()
+        slots[f, s] = gathered_point(points, point_of_slot, f, s)
 
 
 @wp.kernel
@@ -177,8 +171,4 @@ def serial_scatter_displacement(
     """``layout.scatter_displacement`` for a block of points (launch [frames, ceil(points / BLOCK_DIM)])."""
     f, b = wp.tid()
     for p in range(b * BLOCK, wp.min((b + 1) * BLOCK, points.shape[1])):
-        s = slot_of_point[p]
-        if s >= 0:
-            out[f, p] = points[f, p] + (corrected[f, s] - slots[f, s])
-        else:
-            out[f, p] = points[f, p]
+        out[f, p] = displaced_point(points, slots, corrected, slot_of_point, f, p)
