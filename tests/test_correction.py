@@ -242,19 +242,23 @@ def test_nan_input_names_the_frame(bent_cylinder):
 
 @pytest.mark.parametrize("method", ["global", "deformation"])
 def test_schedules_agree(device, bent_cylinder, method):
-    """The split, fused and block-serial launch schedules give the same correction (float32 rounding)."""
-    from wvp.correction import VolumeCorrector
+    """The vertex-major, split, fused and block-serial launch schedules give the same correction (float32
+    rounding)."""
+    from wvp.correction import SCHEDULES, VolumeCorrector
 
     topo, pts, frames = bent_cylinder
     results = {}
-    for schedule in ("split", "fused", "serial"):
+    for schedule in SCHEDULES:
         vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=len(frames), schedule=schedule)
-        x = vc.dt.upload(frames)
-        results[schedule] = (vc.correct_slots(x).numpy(), vc.results(len(frames)))
+        x = vc.upload(frames)
+        out = vc.correct_slots(x, frames=len(frames))
+        results[schedule] = (vc.download(out, len(frames)), vc.results(len(frames)))
     ref_points, (ref_before, ref_after, _) = results["split"]
     for schedule, (points, (before, after, iters)) in results.items():
         np.testing.assert_allclose(points, ref_points, atol=1e-5, err_msg=schedule)
-        np.testing.assert_allclose(before, ref_before, rtol=1e-9, err_msg=schedule)
+        # float64 ring sums agree to 1e-9; the vertex-major kernels sum float32 cross products
+        np.testing.assert_allclose(before, ref_before, rtol=tol.float32_volume if schedule == "vertex" else 1e-9,
+                                   err_msg=schedule)
         assert np.abs(after - ref_after).max() / ref_after.max() <= tol.volume, schedule
 
 
@@ -295,15 +299,15 @@ def test_corrector_results_survive_the_next_chunk(bent_cylinder):
 
 
 def test_schedules_agree_on_an_open_shell(device):
-    """Split, fused and serial schedules agree on an uncapped tube too (the virtual cap sums of each)."""
-    from wvp.correction import VolumeCorrector
+    """Every schedule agrees on an uncapped tube too (the virtual cap sums of each)."""
+    from wvp.correction import SCHEDULES, VolumeCorrector
 
     pts, counts, idx = capped_cylinder(24, 40)
     side = idx.reshape(-1, 3)[: 2 * 24 * 39]
     topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
     frames = lbs_bend(pts, frames=4, angle=np.pi / 2, width=2.0, pivot="axis")
     out = {}
-    for schedule in ("split", "fused", "serial"):
+    for schedule in SCHEDULES:
         vc = VolumeCorrector(topo, pts, device=device, max_frames=len(frames), schedule=schedule)
         out[schedule] = vc.correct(frames)
     for schedule, res in out.items():

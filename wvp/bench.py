@@ -142,8 +142,8 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
             for method in ("global", "deformation"):
                 vc = VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0, device=dev,
                                      max_frames=F, schedule=schedule, early_exit=False)
-                x = vc.dt.upload(bend)
-                run = _graph_or_plain(lambda vc=vc, x=x: vc.correct_slots(x), dev, use_graph)
+                x = vc.upload(bend)
+                run = _graph_or_plain(lambda vc=vc, x=x: vc.correct_slots(x, frames=F), dev, use_graph)
                 # tile reductions (split / fused) cannot run from two CPU threads: only serial is threaded
                 workers = threads if dev == "cpu" and vc.schedule == "serial" else 1
                 pool = None
@@ -152,9 +152,10 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                     extra = [VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0,
                                              device=dev, max_frames=F, schedule=schedule, early_exit=False)
                              for _ in range(workers - 1)]
-                    batches = [(vc, x)] + [(c, c.dt.upload(bend)) for c in extra]
+                    batches = [(vc, x)] + [(c, c.upload(bend)) for c in extra]
                     pool = ThreadPoolExecutor(max_workers=workers)
-                    run = lambda: [f.result() for f in [pool.submit(c.correct_slots, b) for c, b in batches]]  # noqa: E731
+                    run = lambda: [f.result() for f in [pool.submit(c.correct_slots, b, frames=F)  # noqa: E731
+                                                        for c, b in batches]]
                 seconds = _time(run, repeat=repeat, device=dev) / workers
                 if pool is not None:
                     pool.shutdown()
@@ -166,7 +167,8 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                        "fps": F / seconds, "max_rel_error": err}
                 if baseline and method == "global":
                     bl = _AtomicBaseline(vc, F)
-                    brun = _graph_or_plain(lambda bl=bl, x=x: bl(x), dev, use_graph)
+                    frame_major = vc.dt.upload(bend)  # the baseline reads [frames, slots]
+                    brun = _graph_or_plain(lambda bl=bl, x=frame_major: bl(x), dev, use_graph)
                     base_fps = F / _time(brun, repeat=repeat, device=dev)
                     row["baseline_fps"] = base_fps
                 rows.append(row)
@@ -276,8 +278,8 @@ def main(argv=None) -> int:
     k.add_argument("--repeat", type=int, default=5)
     k.add_argument("--no-baseline", action="store_true", help="skip the per-triangle-atomic baseline")
     k.add_argument("--no-cuda-graph", action="store_true", help="launch kernels one by one instead of a graph")
-    k.add_argument("--schedule", choices=["auto", "split", "fused", "serial"], default="auto",
-                   help="how the iteration is launched (auto: split on CUDA, serial on CPU)")
+    k.add_argument("--schedule", choices=["auto", "vertex", "split", "fused", "serial"], default="auto",
+                   help="how the iteration is launched (auto: vertex on CUDA, serial on CPU)")
     k.add_argument("--threads", type=int, default=os.cpu_count() or 1,
                    help="CPU: correctors running concurrently (default: one per core, as correct_points)")
     k.add_argument("--json", default=None, help="also write the rows as JSON")

@@ -24,6 +24,7 @@ from .kernels import deformation as dk
 from .kernels import layout as lk
 from .kernels import normals as nk
 from .kernels import serial as sk
+from .kernels import vertex_major as vm
 from .kernels import volume as vk
 from .mesh import Topology
 from .tolerances import BLOCK_DIM, tol
@@ -33,7 +34,7 @@ __all__ = ["CorrectionResult", "VolumeCorrector", "correct_points", "METHODS", "
 METHODS = ("global", "deformation")
 MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
-SCHEDULES = ("split", "fused", "serial")
+SCHEDULES = ("vertex", "split", "fused", "serial")
 
 #: DG measure and weighting per mode when not given: the thesis's ‖Q‖_F with complement weights in both
 #: modes. `wvp bench methods` shows the rotation-free strain weighted directly localises the correction
@@ -125,11 +126,13 @@ class VolumeCorrector:
         deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); None: the
             default of ``mode`` (``DEFORMATION_DEFAULTS``).
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
-        schedule: how the wvp iteration is launched (results agree to float32 rounding): ``"split"`` (a step
-            pass, then a gather pass that measures volume and gradient; default on CUDA), ``"fused"`` (one
-            gather pass that also applies the step to the one-ring on the fly), ``"serial"`` (block-serial
-            step / scatter / sum passes of ``wvp.kernels.serial``; default on the CPU, where Warp runs one
-            thread at a time). ``wvp bench kernels --schedule`` compares them.
+        schedule: how the wvp iteration is launched (results agree to float32 rounding): ``"vertex"``
+            (vertex-major ``[slots, frames]`` arrays, a warp is 32 frames of one vertex, each thread sums its
+            chunk in registers: ``wvp.kernels.vertex_major``; default on CUDA), ``"split"`` (frame-major: a
+            step pass, then a gather pass with block reductions that measures volume and gradient),
+            ``"fused"`` (one frame-major pass that also applies the step to the one-ring on the fly),
+            ``"serial"`` (block-serial step / scatter / sum passes of ``wvp.kernels.serial``; default on the
+            CPU, where Warp runs one thread at a time). ``wvp bench kernels --schedule`` compares them.
         early_exit: after each pass read back one flag and stop once no frame steps again (frames that
             converge in 2 steps do not pay for ``iterations``); off for fixed-work timing and CUDA graphs.
     """
@@ -165,10 +168,10 @@ class VolumeCorrector:
         device = resolve_device(device)
         # Load every kernel module now, on the constructing thread: correctors may then run on worker
         # threads, and two threads must never load one module (nor run a tiled kernel) at once.
-        for module in (vk, nk, ck, sk, dk, lk):
+        for module in (vk, nk, ck, sk, dk, lk, vm):
             wp.load_module(module, device=device)
         if schedule is None:
-            schedule = "split" if device.startswith("cuda") else "serial"
+            schedule = "vertex" if device.startswith("cuda") else "serial"
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         self.schedule = schedule
@@ -213,17 +216,27 @@ class VolumeCorrector:
         self.mask = wp.array(mask_slots, dtype=wp.float32, device=device)
         self.mask2d = self.mask.reshape((1, lay.slot_count))
 
-        F, S, shells = self.max_frames, lay.slot_count, topo.shell_count
+        S, shells = lay.slot_count, topo.shell_count
+        # Vertex-major arrays pad the frames to whole warps on CUDA (padding frames hold zeros and never step).
+        self.vertex_major = self.schedule == "vertex"
+        self.frame_pad = 32 if (self.vertex_major and device.startswith("cuda")) else 1
+        F = self.frame_capacity = -(-self.max_frames // self.frame_pad) * self.frame_pad
         loops = max(topo.loop_count, 1)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=device)  # noqa: E731
         # Only what the chosen path uses: the fused schedule ping-pongs two point/gradient buffers; the
         # paper path and the DG weights need one float per slot (⟨n, g⟩ or DGV).
         ping_pong = mode == "wvp" and self.schedule == "fused"
-        self.p_a = z((F, S), wp.vec3)
-        self.g_a = z((F, S), wp.vec3)
+        self.vertex_major = self.vertex_major and mode == "wvp"
+        # vertex-major buffers are flat and viewed as [slots, padded frames of the chunk] per call
+        shape = (F * S,) if self.vertex_major else (F, S)
+        self.p_a = z(shape, wp.vec3)
+        self.g_a = z(shape, wp.vec3)
         self.p_b = z((F, S), wp.vec3) if ping_pong else None
         self.g_b = z((F, S), wp.vec3) if ping_pong else None
-        self.radius = z((F, S), wp.float32)
+        self.radius = z(shape, wp.float32)
+        self.weight_vm = z(F * S, wp.float32) if self.vertex_major and method == "deformation" else None
+        self.frame_major = z((F, S), wp.vec3) if self.vertex_major and method == "deformation" else None
+        self.chunk_shell = wp.array(lay.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=device)
         self.ndg = z((F, S), wp.float32) if (mode == "paper" or method == "deformation") else None
         self.weight = z((F, S), wp.float32) if method == "deformation" else None
         self.dg = z((F, lay.triangle_slot_count), wp.float32) if method == "deformation" else None
@@ -272,6 +285,37 @@ class VolumeCorrector:
                   inputs=[self.ndg[:F], self.frame_min, self.frame_max, self.complement, tol.deformation_range, self.mask],
                   outputs=[self.weight[:F]], device=dev)
         return self.weight[:F]
+
+    def _iterate_vertex_major(self, x: wp.array, F: int, first_reference: wp.array) -> wp.array:
+        """The wvp iteration on [slots, padded frames] arrays (``wvp.kernels.vertex_major``): a measuring
+        pass, then per step one apply and one measuring pass; thread (chunk, frame) walks CHUNK slots."""
+        dt, dev, shells = self.dt, self.device, self.topo.shell_count
+        S, padded = dt.slot_count, x.shape[1]
+        points, grads, radius = x, self._view(self.g_a, padded), self._view(self.radius, padded)
+        stepped = self._view(self.p_a, padded)
+        weight = self.mask.reshape((S, 1))
+        if self.method == "deformation":
+            frame_major = self.frame_major[:F]
+            wp.launch(vm.frame_major_points, dim=(F, S), inputs=[x], outputs=[frame_major], device=dev)
+            weight = self._view(self.weight_vm, padded)
+            wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[self._weights(frame_major, first_reference)],
+                      outputs=[weight], device=dev)
+        chunks = (S // int(vm.CHUNK), padded)
+        for k in range(self.iterations + 1):
+            if k > 0:  # the first step reads x and writes the work buffer; later steps are in place
+                wp.launch(vm.apply_step, dim=chunks,
+                          inputs=[points, grads, self.coefficient, weight, radius, self.chunk_shell, shells],
+                          outputs=[stepped], device=dev)
+                points = stepped
+            wp.launch(vm.measure, dim=chunks,
+                      inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
+                              dt.slot_loop, shells, 1 if k == 0 else 0, tol.max_step_fraction],
+                      outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],
+                      device=dev)
+            self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
+            if self._done():
+                break
+        return points
 
     def _iterate_serial(self, x: wp.array, weight: wp.array) -> wp.array:
         """The wvp iteration as block-serial step / scatter / vertex-sum passes (the CPU schedule)."""
@@ -326,19 +370,45 @@ class VolumeCorrector:
                   outputs=[self.active, self.previous_error, self.coefficient, self.volume_now,
                            self.volume_first, self.iteration_count, self.any_active], device=self.device)
 
-    def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None) -> wp.array:
-        """Correct a chunk already on the device in slot layout.
+    def padded_frames(self, frames: int) -> int:
+        """Frames of a vertex-major chunk of ``frames`` frames once padded to whole warps."""
+        return -(-int(frames) // self.frame_pad) * self.frame_pad
+
+    def _view(self, flat: wp.array, padded: int) -> wp.array:
+        """A flat vertex-major buffer seen as [slots, padded]."""
+        S = self.dt.slot_count
+        return flat[: S * padded].reshape((S, padded))
+
+    def upload(self, frames) -> wp.array:
+        """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
+        [slots, padded F] for the vertex-major schedule."""
+        slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
+        if not self.vertex_major:
+            return wp.array(slots, dtype=wp.vec3, device=self.device)
+        padded = np.zeros((slots.shape[1], self.padded_frames(len(slots)), 3), dtype=np.float32)
+        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
+        return wp.array(padded, dtype=wp.vec3, device=self.device)
+
+    def download(self, points: wp.array, frames: int) -> np.ndarray:
+        """float32 [frames, slots, 3] host copy of a :meth:`correct_slots` result (either layout)."""
+        out = points.numpy()
+        return (out.transpose(1, 0, 2)[:frames] if self.vertex_major else out[:frames]).copy()
+
+    def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
+                      frames: int | None = None) -> wp.array:
+        """Correct a chunk already on the device in slot layout (see :meth:`upload`).
 
         Args:
-            x: vec3 [F, slots], F ≤ max_frames; left unchanged.
+            x: vec3 [F, slots] (vertex-major schedule: [slots, padded F]), F ≤ max_frames; left unchanged.
             first_reference: vec3 [1, slots], the DG reference of the chunk's first frame for
                 ``reference="previous"`` (default: the rest pose).
+            frames: the chunk's frame count F when ``x`` holds padding frames (vertex-major).
 
         Returns:
-            vec3 [F, slots] view of the corrected points (valid until the next call). Volumes and
-            iteration counts are in ``volume_first``, ``volume_now``, ``iteration_count`` (first F rows).
+            vec3 array shaped like ``x`` holding the corrected points (valid until the next call). Volumes
+            and iteration counts are in ``volume_first``, ``volume_now``, ``iteration_count`` (first F rows).
         """
-        F = x.shape[0]
+        F = int(frames) if frames is not None else x.shape[1 if self.vertex_major else 0]
         if F > self.max_frames:
             raise ValueError(f"chunk of {F} frames exceeds max_frames={self.max_frames}")
         dt, dev, shells = self.dt, self.device, self.topo.shell_count
@@ -350,7 +420,10 @@ class VolumeCorrector:
         self.active.fill_(1)
         self.iteration_count.zero_()
         self.previous_error.fill_(np.inf)
-        weight = self._weights(x, first_reference if first_reference is not None else self.rest_slots)
+        first_reference = first_reference if first_reference is not None else self.rest_slots
+        if self.vertex_major:
+            return self._iterate_vertex_major(x, F, first_reference)
+        weight = self._weights(x, first_reference)
         lay = dt.layout
         if self.mode == "wvp" and self.schedule == "fused":
             buffers = ((self.p_a[:F], self.g_a[:F]), (self.p_b[:F], self.g_b[:F]))
@@ -430,26 +503,36 @@ class VolumeCorrector:
             raise ValueError(f"chunk of {n} frames exceeds max_frames={self.max_frames}")
         if self._io is None:  # input-order buffers, allocated on first use
             raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
-            self._io = (raw, wp.empty((self.max_frames, dt.slot_count), dtype=wp.vec3, device=dev),
-                        wp.empty_like(raw))
-        raw, slots, fixed = (a[:n] for a in self._io)
+            shape = (self.frame_capacity * dt.slot_count,) if self.vertex_major else (self.max_frames, dt.slot_count)
+            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
+        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
         t = time.perf_counter()
         raw.assign(frames)
         # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
         serial = self.schedule == "serial"
-        wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
-                  dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
-                  inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
+        if self.vertex_major:
+            slots = self._view(slots, self.padded_frames(n))
+            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+                      device=dev)
+        else:
+            slots = slots[:n]
+            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
+                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
+                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
         first_ref = None
         if self.reference == "previous" and previous_frame is not None:
             first_ref = dt.upload(np.asarray(previous_frame, dtype=np.float32)[None])
         wp.synchronize_device(dev)
         timings = {"upload": time.perf_counter() - t}
         t = time.perf_counter()
-        result = self.correct_slots(slots, first_reference=first_ref)
-        wp.launch(sk.serial_scatter_displacement if serial else lk.scatter_displacement,
-                  dim=(n, -(-topo.point_count // BLOCK_DIM)) if serial else (n, topo.point_count),
-                  inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
+        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
+        if self.vertex_major:
+            scatter, dim = vm.scatter_displacement, (n, topo.point_count)
+        elif serial:
+            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
+        else:
+            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
+        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
         wp.synchronize_device(dev)
         timings["iterate"] = time.perf_counter() - t
         t = time.perf_counter()

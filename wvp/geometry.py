@@ -91,6 +91,8 @@ class DeviceTopology:
         self.incidence_offsets = wp.array(lay.incidence_offsets, dtype=wp.int32, device=dev)
         self.incidence_pairs = wp.array(lay.incidence_pairs, dtype=wp.vec2i, device=dev)
         self.incidence_triangle = wp.array(lay.incidence_triangle, dtype=wp.int32, device=dev)
+        self.ring_offsets = wp.array(lay.ring_offsets, dtype=wp.int32, device=dev)
+        self.ring = wp.array(lay.ring, dtype=wp.int32, device=dev)
         self.block_shell = wp.array(lay.block_shell, dtype=wp.int32, device=dev)
         self.slot_shell = wp.array(lay.slot_shell, dtype=wp.int32, device=dev)
         self.triangle_slots = wp.array(lay.triangle_slots, dtype=wp.vec3i, device=dev)

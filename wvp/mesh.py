@@ -340,12 +340,83 @@ class BlockLayout:
     triangle_slots: np.ndarray
     triangle_of_slot: np.ndarray
     triangle_block_shell: np.ndarray
+    ring_offsets: np.ndarray
+    ring: np.ndarray
     loop_next: np.ndarray
     slot_loop: np.ndarray
     loop_offsets: np.ndarray
     loop_members: np.ndarray
     shell_loop_offsets: np.ndarray
     loop_order: np.ndarray
+
+
+#: Flag of a fan's first entry in ``BlockLayout.ring`` (slot indices stay below it).
+RING_START = 1 << 30
+
+
+def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> dict:
+    """``ring_offsets`` and ``ring`` (see :class:`BlockLayout`) from the incidences ``(a; b, c)``.
+
+    Incidence ``(a; b, c)`` (triangle ``(a, b, c)``) is followed in its fan by ``(a; c, d)``. A directed
+    edge ``(a, b)`` used twice (non-manifold) leaves those incidences as fans of one triangle. Vectorised:
+    chains are walked from their heads all at once; a closed fan is cut at its smallest incidence, found by
+    pointer doubling."""
+    if slot_count >= RING_START:
+        raise ValueError(f"{slot_count} slots exceed the ring encoding ({RING_START})")
+    a, b, c = (np.asarray(x, dtype=np.int64) for x in (a, b, c))
+    n = len(a)
+    if n == 0:
+        return {"ring_offsets": np.zeros(slot_count + 1, dtype=np.int32), "ring": np.zeros(0, dtype=np.int32)}
+    key = a * slot_count + b
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    same = sorted_key[1:] == sorted_key[:-1]
+    ambiguous = np.zeros(n, dtype=bool)
+    ambiguous[order[1:][same]] = True
+    ambiguous[order[:-1][same]] = True
+    want = a * slot_count + c
+    pos = np.minimum(np.searchsorted(sorted_key, want), n - 1)
+    succ = np.where(sorted_key[pos] == want, order[pos], -1)
+    succ[ambiguous] = -1
+    succ[(succ >= 0) & ambiguous[np.maximum(succ, 0)]] = -1
+    pred = np.full(n, -1, dtype=np.int64)
+    linked = np.flatnonzero(succ >= 0)
+    pred[succ[linked]] = linked
+
+    head = np.full(n, -1, dtype=np.int64)
+    rank = np.zeros(n, dtype=np.int64)
+
+    def walk(starts):
+        front, heads, step = starts, starts, 0
+        while len(front):
+            head[front], rank[front] = heads, step
+            nxt = succ[front]
+            keep = (nxt >= 0) & (head[np.maximum(nxt, 0)] < 0)
+            front, heads, step = nxt[keep], heads[keep], step + 1
+
+    walk(np.flatnonzero(pred < 0))  # open fans (boundary vertices, lone triangles)
+    cyclic = np.flatnonzero(head < 0)  # the rest lie on closed fans
+    if len(cyclic):
+        label = np.arange(n)
+        jump = np.where(succ >= 0, succ, np.arange(n))
+        span = 1
+        while span < n:
+            label[cyclic] = np.minimum(label[cyclic], label[jump[cyclic]])
+            jump[cyclic] = jump[jump[cyclic]]
+            span *= 2
+        starts = cyclic[label[cyclic] == cyclic]
+        succ[pred[starts]] = -1
+        walk(starts)
+    sort = np.lexsort((rank, head, a))
+    first = rank[sort] == 0
+    counts = 1 + first.astype(np.int64)
+    pos = np.cumsum(counts) - 1  # where each incidence's c entry goes
+    ring = np.empty(int(counts.sum()), dtype=np.int64)
+    ring[pos] = c[sort]
+    ring[pos[first] - 1] = b[sort][first] | RING_START
+    per_slot = np.bincount(a[sort], weights=counts, minlength=slot_count).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(per_slot)])
+    return {"ring_offsets": offsets.astype(np.int32), "ring": ring.astype(np.int32)}
 
 
 def _padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
@@ -424,6 +495,7 @@ def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
         incidence_offsets=incidence_offsets.astype(np.int32),
         incidence_pairs=rot[order][:, 1:].astype(np.int32),
         incidence_triangle=rot_tri[order].astype(np.int32),
+        **_ring_fans(rot[:, 0], rot[:, 1], rot[:, 2], len(vertex_of_slot)),
         triangle_slots=triangle_slots.astype(np.int32),
         triangle_of_slot=triangle_of_slot.astype(np.int32),
         triangle_block_shell=t_slot_shell[::block_dim].astype(np.int32),

@@ -18,6 +18,8 @@ class Tolerances:
         degenerate_area: a reference triangle whose doubled area is below ``degenerate_area * L²``
             (L = bounding-box diagonal) has no deformation gradient; the identity is used instead.
         float32_points: relative precision to expect from float32 positions (tests compare against it).
+        float32_volume: relative accuracy of a volume summed from float32 cross products (the vertex-major
+            CUDA kernels; ≈ 5e-9 measured on the regular cylinders, whose repeated rings are the worst case).
         deformation_range: a per-frame DG field (dimensionless) whose max − min is at most this is constant:
             its min–max normalisation is 0 everywhere instead of amplified float32 noise.
         flat_volume: a shell whose rest volume is at most ``flat_volume × (bounding-box diagonal)³`` encloses
@@ -29,6 +31,7 @@ class Tolerances:
     max_step_fraction: float = 0.5
     degenerate_area: float = 1e-12
     float32_points: float = 2e-6
+    float32_volume: float = 1e-8
     deformation_range: float = 1e-4
     flat_volume: float = 1e-6
 
