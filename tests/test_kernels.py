@@ -105,6 +105,57 @@ def test_normals_and_gradient_match_oracle_and_finite_differences(device):
             assert abs(fd - grads[0, v, axis]) < 1e-4, f"vertex {v} axis {axis}: {fd} vs {grads[0, v, axis]}"
 
 
+def test_vertex_major_measure_matches_oracle(device):
+    """The vertex-major measuring pass (fans, per-thread chunk sums): g = 1/6 Σ n_t and each shell's volume
+    against the float64 oracle, on two shells (a cube and a bent 40-frame cylinder) with padding frames."""
+    import warp as wp
+
+    from wvp.correction import VolumeCorrector
+    from wvp.kernels import vertex_major as vm
+
+    cube, cube_counts, cube_idx = unit_cube()
+    pts, counts, idx = capped_cylinder(24, 30)
+    points = np.r_[cube, pts]
+    topo = wvp.Topology.from_faces(np.r_[cube_counts, counts], np.r_[cube_idx, idx + 8])
+    bend = lbs_bend(pts, frames=40, angle=np.pi / 2, width=2.0, pivot="axis")
+    frames = np.concatenate([np.broadcast_to(cube * 1.5, (40, 8, 3)), bend], axis=1).astype(np.float32)
+    vc = VolumeCorrector(topo, points, device=device, max_frames=40, schedule="vertex")
+    dt, S, shells = vc.dt, vc.dt.slot_count, topo.shell_count
+    x = vc.upload(frames)
+    padded = x.shape[1]
+    grads = wp.zeros_like(x)
+    radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
+    volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
+    denominator = wp.zeros_like(volume3)
+    loops = wp.zeros((padded, 1), dtype=wp.vec3d, device=device)
+    wp.launch(vm.measure_radius, dim=(S // int(vm.CHUNK), padded),
+              inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, dt.loop_next,
+                      dt.slot_loop, shells, 0.5],
+              outputs=[grads, radius, volume3, denominator, loops, wp.zeros_like(loops)], device=device)
+    g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex]  # [F, V, 3]
+    tris = topo.triangles
+    for f in (0, 17, 39):
+        ring = numpy_ring_sums(frames[f].astype(np.float64), tris, topo.vertex_count)
+        np.testing.assert_allclose(g[f], ring / 6.0, rtol=1e-5, atol=1e-6)
+    oracle = np.stack([np.bincount(topo.shell_of_triangle, weights=v, minlength=shells)
+                       for v in numpy_triangle_volumes(frames, tris)])
+    vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
+    np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)
+    den = denominator.numpy().reshape(padded, shells)[:40]
+    g64 = np.stack([numpy_ring_sums(fr.astype(np.float64), tris, topo.vertex_count) / 6.0 for fr in frames])
+    oracle_den = np.stack([np.bincount(topo.shell_of_vertex, weights=np.sum(gf**2, axis=1), minlength=shells)
+                           for gf in g64])
+    np.testing.assert_allclose(den, oracle_den, rtol=1e-5)
+    # clamp radius: 0.5 × the shortest incident edge of each vertex
+    r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex]
+    edges = frames[:, topo.edges[:, 0]] - frames[:, topo.edges[:, 1]]
+    length = np.linalg.norm(edges.astype(np.float64), axis=2)
+    shortest = np.full((40, topo.vertex_count), np.inf)
+    for k in range(2):
+        np.minimum.at(shortest, (slice(None), topo.edges[:, k]), length)
+    np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-5)
+
+
 def numpy_deformation_gradients(ref, pts, tris):
     def frames(p):
         e1 = p[tris[:, 1]] - p[tris[:, 0]]

@@ -120,3 +120,51 @@ def test_cesium_man_is_closed_after_welding():
     assert not raw.is_closed
     assert welded.is_closed, f"{welded.loop_count} boundary loops remain after welding"
     assert welded.vertex_count < len(pts)
+
+
+def _ring_triangles(lay):
+    """The (slot, q_k, q_k+1) triangles the ordered fans of ``lay.ring`` stand for, as a sorted list."""
+    from wvp.mesh import RING_START
+
+    out = []
+    for a in range(lay.slot_count):
+        prev = None
+        for e in lay.ring[lay.ring_offsets[a]: lay.ring_offsets[a + 1]]:
+            q = int(e) & (RING_START - 1)
+            if not int(e) & RING_START:
+                out.append((a, prev, q))
+            prev = q
+    return sorted(out)
+
+
+@pytest.mark.parametrize("case", ["cylinder", "open tube", "nonmanifold", "fan of an n-gon", "two shells"])
+def test_ring_fans_hold_every_incident_triangle_once(case):
+    """The ordered fans list each slot's incident triangles exactly once, with their winding, on closed,
+    open and non-manifold meshes; an interior vertex of a closed mesh is one closed fan (valence + 1
+    entries), so each neighbour is read once."""
+    from wvp.mesh import RING_START
+
+    if case == "cylinder":
+        _, counts, idx = capped_cylinder(16, 6)
+    elif case == "open tube":
+        _, counts, idx = capped_cylinder(16, 6)
+        idx = idx.reshape(-1, 3)[: 2 * 16 * 5].ravel()
+        counts = np.full(len(idx) // 3, 3)
+    elif case == "nonmanifold":
+        counts, idx = [3, 3, 3, 3], [0, 1, 2, 1, 0, 3, 0, 1, 4, 2, 1, 5]
+    elif case == "fan of an n-gon":
+        counts, idx = [40], np.arange(40)
+    else:
+        cube_pts, counts, idx = unit_cube()
+        _, cc, ci = capped_cylinder(8, 3)
+        counts, idx = np.r_[counts, cc], np.r_[idx, ci + 8]
+    topo = wvp.Topology.from_faces(counts, idx)
+    lay = block_layout(topo)
+    tri = lay.slot_of_vertex[topo.triangles]
+    corners = sorted((int(t[k]), int(t[(k + 1) % 3]), int(t[(k + 2) % 3])) for t in tri for k in range(3))
+    assert _ring_triangles(lay) == corners
+    if case == "cylinder":  # closed: one fan per vertex, first entry repeated at the end
+        starts = np.add.reduceat((lay.ring & RING_START) > 0, lay.ring_offsets[:-1][np.diff(lay.ring_offsets) > 0])
+        assert np.all(starts == 1)
+        used = np.diff(lay.ring_offsets) > 0
+        assert np.all(np.diff(lay.ring_offsets)[used] == np.diff(lay.incidence_offsets)[used] + 1)

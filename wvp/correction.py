@@ -135,6 +135,11 @@ class VolumeCorrector:
             CPU, where Warp runs one thread at a time). ``wvp bench kernels --schedule`` compares them.
         early_exit: after each pass read back one flag and stop once no frame steps again (frames that
             converge in 2 steps do not pay for ``iterations``); off for fixed-work timing and CUDA graphs.
+        cuda_graph: on CUDA, :meth:`correct` replays one captured graph per chunk size (gather, every pass
+            without early exit, scatter) instead of ~20 launches and read-backs: passes after convergence
+            step by zero, so the result is the same, and the host thread hands the GIL back and forth a few
+            times per chunk instead of dozens (what keeps it from stalling behind USD reader and writer
+            threads).
     """
 
     def __init__(
@@ -155,9 +160,12 @@ class VolumeCorrector:
         deformation_weighting: str | None = None,
         schedule: str | None = None,
         early_exit: bool = True,
+        cuda_graph: bool = True,
     ):
         self.topo = topo
         self.early_exit = bool(early_exit)
+        self._capturing = False
+        self._graphs: dict = {}  # (frames, has previous frame) -> CUDA graph of one correct() chunk
         deformation_measure, deformation_weighting = resolve_deformation_options(
             mode, deformation_measure, deformation_weighting)
         if reference not in ("rest", "previous", "frame"):
@@ -175,6 +183,7 @@ class VolumeCorrector:
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         self.schedule = schedule
+        self.cuda_graph = bool(cuda_graph) and device.startswith("cuda")
         self.method, self.mode, self.reference = method, mode, reference
         self.iterations, self.tolerance = int(iterations), float(tolerance)
         self.device = device
@@ -249,6 +258,7 @@ class VolumeCorrector:
         self.no_step = z(cells, wp.float64)  # zero coefficient: a gather pass that only measures
         self.any_active = z(1, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
+        self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
         self.iteration_count = z(F, wp.int32)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
@@ -307,9 +317,9 @@ class VolumeCorrector:
                           inputs=[points, grads, self.coefficient, weight, radius, self.chunk_shell, shells],
                           outputs=[stepped], device=dev)
                 points = stepped
-            wp.launch(vm.measure, dim=chunks,
+            wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=chunks,
                       inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
-                              dt.slot_loop, shells, 1 if k == 0 else 0, tol.max_step_fraction],
+                              dt.slot_loop, shells, tol.max_step_fraction],
                       outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],
                       device=dev)
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
@@ -356,7 +366,7 @@ class VolumeCorrector:
     def _done(self) -> bool:
         """True when the last ``step_control`` left no cell stepping (a 4-byte read-back; never when
         ``early_exit`` is off, e.g. while a CUDA graph is captured)."""
-        return self.early_exit and int(self.any_active.numpy()[0]) == 0
+        return self.early_exit and not self._capturing and int(self.any_active.numpy()[0]) == 0
 
     def _control(self, F: int, k: int, *, volume_scale: float, use_loop_sums: int):
         shells = self.topo.shell_count
@@ -390,9 +400,10 @@ class VolumeCorrector:
         return wp.array(padded, dtype=wp.vec3, device=self.device)
 
     def download(self, points: wp.array, frames: int) -> np.ndarray:
-        """float32 [frames, slots, 3] host copy of a :meth:`correct_slots` result (either layout)."""
+        """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
+        :meth:`correct_slots` returns)."""
         out = points.numpy()
-        return (out.transpose(1, 0, 2)[:frames] if self.vertex_major else out[:frames]).copy()
+        return (np.swapaxes(out, 0, 1)[:frames] if self.vertex_major else out[:frames]).copy()
 
     def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
                       frames: int | None = None) -> wp.array:
@@ -483,6 +494,31 @@ class VolumeCorrector:
             self.iteration_count.numpy()[:F].copy(),
         )
 
+    def _correct_chunk(self, n: int, first_ref) -> None:
+        """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
+        displacements back into input order (device work only: no read-back when capturing)."""
+        dt, dev, topo = self.dt, self.device, self.topo
+        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
+        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
+        serial = self.schedule == "serial"
+        if self.vertex_major:
+            slots = self._view(slots, self.padded_frames(n))
+            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+                      device=dev)
+        else:
+            slots = slots[:n]
+            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
+                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
+                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
+        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
+        if self.vertex_major:
+            scatter, dim = vm.scatter_displacement, (n, topo.point_count)
+        elif serial:
+            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
+        else:
+            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
+        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
+
     def correct(self, frames: np.ndarray, *, previous_frame: np.ndarray | None = None) -> CorrectionResult:
         """Correct one chunk given in input point order, reusing this corrector's device buffers.
 
@@ -505,34 +541,31 @@ class VolumeCorrector:
             raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
             shape = (self.frame_capacity * dt.slot_count,) if self.vertex_major else (self.max_frames, dt.slot_count)
             self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
-        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
+        raw, fixed = self._io[0][:n], self._io[2][:n]
         t = time.perf_counter()
         raw.assign(frames)
-        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
-        serial = self.schedule == "serial"
-        if self.vertex_major:
-            slots = self._view(slots, self.padded_frames(n))
-            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
-                      device=dev)
-        else:
-            slots = slots[:n]
-            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
-                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
-                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
         first_ref = None
         if self.reference == "previous" and previous_frame is not None:
-            first_ref = dt.upload(np.asarray(previous_frame, dtype=np.float32)[None])
+            if self._first_ref is None:
+                self._first_ref = wp.empty((1, dt.slot_count), dtype=wp.vec3, device=dev)
+            self._first_ref.assign(dt.to_slots(np.asarray(previous_frame, dtype=np.float32)[None]))
+            first_ref = self._first_ref
         wp.synchronize_device(dev)
         timings = {"upload": time.perf_counter() - t}
         t = time.perf_counter()
-        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
-        if self.vertex_major:
-            scatter, dim = vm.scatter_displacement, (n, topo.point_count)
-        elif serial:
-            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
+        if self.cuda_graph:
+            key = (n, first_ref is not None)
+            if key not in self._graphs:
+                self._capturing = True
+                try:
+                    with wp.ScopedCapture(device=dev) as capture:
+                        self._correct_chunk(n, first_ref)
+                finally:
+                    self._capturing = False
+                self._graphs[key] = capture.graph
+            wp.capture_launch(self._graphs[key])
         else:
-            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
-        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
+            self._correct_chunk(n, first_ref)
         wp.synchronize_device(dev)
         timings["iterate"] = time.perf_counter() - t
         t = time.perf_counter()

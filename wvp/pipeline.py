@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -39,6 +40,8 @@ __all__ = [
 #: CHUNK_POINT_FRAMES point-frames, so memory stays bounded on dense meshes (the correction keeps a few
 #: hundred bytes per point-frame of a chunk on the device: 76,802 points -> 19 frames, ~0.3 GB).
 DEFAULT_CHUNK_FRAMES = 64
+#: GIL switch interval while correct_stage runs (see there).
+SWITCH_INTERVAL_S = 5e-4
 CHUNK_POINT_FRAMES = 1_500_000
 
 
@@ -512,6 +515,11 @@ def correct_stage(
         "workers": workers,
     }
     options["workers"] = workers
+    # The reader and writer threads run long GIL-holding USD calls; the correction thread releases the GIL
+    # on every launch and copy. At Python's default 5 ms switch interval each of those hand-backs can wait
+    # 5 ms (a GPU chunk of 19 frames spent 46 ms so on an H200); 0.5 ms bounds the wait.
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch_interval, SWITCH_INTERVAL_S))
     try:
         for src in reader.meshes:
             mesh_report = _correct_mesh_streamed(
@@ -560,6 +568,7 @@ def correct_stage(
     finally:
         for key in ("read", "write", "correct"):
             pools[key].shutdown(wait=True)
+        sys.setswitchinterval(switch_interval)
     totals["total"] = time.perf_counter() - t_start
     report.timings = totals
     if report_path is not None:

@@ -80,80 +80,89 @@ def transpose_weights(
     out[s, f] = value
 
 
-@wp.kernel
-def measure(
-    points: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
-    ring_offsets: wp.array(dtype=wp.int32),
-    ring: wp.array(dtype=wp.int32),
-    chunk_shell: wp.array(dtype=wp.int32),
-    origin: wp.array(dtype=wp.vec3d),
-    loop_next: wp.array(dtype=wp.int32),
-    slot_loop: wp.array(dtype=wp.int32),
-    shell_count: int,
-    write_radius: int,
-    radius_fraction: float,
-    gradients: wp.array2d(dtype=wp.vec3),
-    radius: wp.array2d(dtype=wp.float32),
-    volume3: wp.array(dtype=wp.float64),
-    denominator: wp.array(dtype=wp.float64),
-    loop_sum: wp.array2d(dtype=wp.vec3d),
-    loop_cross: wp.array2d(dtype=wp.vec3d),
-):
-    """Gradients and the per-[frame, shell] sums of one measuring pass. Launch [slots / CHUNK, padded frames].
+def _measure_kernel(write_radius: bool):
+    """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
+    ring loop costs 14% of the pass on an H200)."""
 
-    ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-    Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``,
-    ``Σ w |g|²`` to ``denominator``, and the boundary vertices' cap sums to ``loop_sum`` / ``loop_cross``
-    ([padded frames, loops]). With ``write_radius`` it also stores ``radius_fraction ×`` the shortest edge.
-    """
-    c, f = wp.tid()
-    shell = chunk_shell[c]
-    o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
-    od = wp.vec3d(o)
-    wf = 0
-    if weight.shape[1] > 1:
-        wf = f
-    vol = wp.float64(0.0)
-    den = wp.float64(0.0)
-    start = c * CHUNK
-    for i in range(start, start + CHUNK):
-        begin = ring_offsets[i]
-        end = ring_offsets[i + 1]
-        if end > begin:
-            p = points[i, f]
-            po = p - o
-            n = wp.vec3()
-            prev = wp.vec3()
-            part = float(0.0)
-            error = float(0.0)
-            shortest = float(1.0e30)
-            for k in range(begin, end):
-                e = ring[k]
-                j = e & RING_INDEX
-                q = points[j, f] - p
-                if j == e:
-                    cr = wp.cross(prev, q)
-                    n += cr
-                    term = wp.dot(po, cr)
-                    total = part + term
-                    error += two_sum_error(part, term, total)
-                    part = total
-                prev = q
-                if write_radius != 0:
-                    shortest = wp.min(shortest, wp.length_sq(q))
-            vol += wp.float64(part) + wp.float64(error)
-            g = n * (1.0 / 6.0)
-            gradients[i, f] = g
-            den += wp.float64(weight[i, wf] * wp.dot(g, g))
-            if write_radius != 0:
-                radius[i, f] = radius_fraction * wp.sqrt(shortest)
-            nxt = loop_next[i]
-            if nxt >= 0:
-                add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], p, points[nxt, f], od)
-    cell = f * shell_count + shell
-    wp.atomic_add(volume3, cell, vol / wp.float64(6.0))
-    wp.atomic_add(denominator, cell, den)
+    def measure(
+        points: wp.array2d(dtype=wp.vec3),
+        weight: wp.array2d(dtype=wp.float32),
+        ring_offsets: wp.array(dtype=wp.int32),
+        ring: wp.array(dtype=wp.int32),
+        chunk_shell: wp.array(dtype=wp.int32),
+        origin: wp.array(dtype=wp.vec3d),
+        loop_next: wp.array(dtype=wp.int32),
+        slot_loop: wp.array(dtype=wp.int32),
+        shell_count: int,
+        radius_fraction: float,
+        gradients: wp.array2d(dtype=wp.vec3),
+        radius: wp.array2d(dtype=wp.float32),
+        volume3: wp.array(dtype=wp.float64),
+        denominator: wp.array(dtype=wp.float64),
+        loop_sum: wp.array2d(dtype=wp.vec3d),
+        loop_cross: wp.array2d(dtype=wp.vec3d),
+    ):
+        """Gradients and the per-[frame, shell] sums of one measuring pass. Launch [slots / CHUNK, padded frames].
+
+        ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
+        Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``,
+        ``Σ w |g|²`` to ``denominator``, and the boundary vertices' cap sums to ``loop_sum`` / ``loop_cross``
+        ([padded frames, loops]). ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the
+        shortest incident edge, the clamp radius of the later steps.
+        """
+        c, f = wp.tid()
+        shell = chunk_shell[c]
+        o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
+        od = wp.vec3d(o)
+        wf = 0
+        if weight.shape[1] > 1:
+            wf = f
+        vol = wp.float64(0.0)
+        den = wp.float64(0.0)
+        start = c * CHUNK
+        for i in range(start, start + CHUNK):
+            begin = ring_offsets[i]
+            end = ring_offsets[i + 1]
+            if end > begin:
+                p = points[i, f]
+                po = p - o
+                n = wp.vec3()
+                prev = wp.vec3()
+                part = float(0.0)
+                error = float(0.0)
+                shortest = float(1.0e30)
+                for k in range(begin, end):
+                    e = ring[k]
+                    j = e & RING_INDEX
+                    q = points[j, f] - p
+                    if j == e:
+                        cr = wp.cross(prev, q)
+                        n += cr
+                        term = wp.dot(po, cr)
+                        total = part + term
+                        error += two_sum_error(part, term, total)
+                        part = total
+                    prev = q
+                    if wp.static(write_radius):
+                        shortest = wp.min(shortest, wp.length_sq(q))
+                vol += wp.float64(part) + wp.float64(error)
+                g = n * (1.0 / 6.0)
+                gradients[i, f] = g
+                den += wp.float64(weight[i, wf] * wp.dot(g, g))
+                if wp.static(write_radius):
+                    radius[i, f] = radius_fraction * wp.sqrt(shortest)
+                nxt = loop_next[i]
+                if nxt >= 0:
+                    add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], p, points[nxt, f], od)
+        cell = f * shell_count + shell
+        wp.atomic_add(volume3, cell, vol / wp.float64(6.0))
+        wp.atomic_add(denominator, cell, den)
+
+    return wp.kernel(measure, name="measure_radius" if write_radius else "measure")
+
+
+measure = _measure_kernel(False)
+measure_radius = _measure_kernel(True)
 
 
 @wp.kernel
