@@ -35,6 +35,9 @@ METHODS = ("global", "deformation")
 MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
 SCHEDULES = ("vertex", "split", "fused", "serial")
+#: CUDA default: the vertex-major schedule from this many vertices on, the split one below (a small mesh
+#: gives too few [chunk, frame] threads: 32×100 cylinder, H200: split 0.9 M frames/s, vertex-major 0.69 M).
+VERTEX_MAJOR_MIN_VERTICES = 16384
 
 #: DG measure and weighting per mode when not given: the thesis's ‖Q‖_F with complement weights in both
 #: modes. `wvp bench methods` shows the rotation-free strain weighted directly localises the correction
@@ -128,8 +131,9 @@ class VolumeCorrector:
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
         schedule: how the wvp iteration is launched (results agree to float32 rounding): ``"vertex"``
             (vertex-major ``[slots, frames]`` arrays, a warp is 32 frames of one vertex, each thread sums its
-            chunk in registers: ``wvp.kernels.vertex_major``; default on CUDA), ``"split"`` (frame-major: a
-            step pass, then a gather pass with block reductions that measures volume and gradient),
+            chunk in registers: ``wvp.kernels.vertex_major``; default on CUDA from
+            ``VERTEX_MAJOR_MIN_VERTICES`` vertices), ``"split"`` (frame-major: a step pass, then a gather pass
+            with block reductions that measures volume and gradient; default on CUDA below),
             ``"fused"`` (one frame-major pass that also applies the step to the one-ring on the fly),
             ``"serial"`` (block-serial step / scatter / sum passes of ``wvp.kernels.serial``; default on the
             CPU, where Warp runs one thread at a time). ``wvp bench kernels --schedule`` compares them.
@@ -179,7 +183,10 @@ class VolumeCorrector:
         for module in (vk, nk, ck, sk, dk, lk, vm):
             wp.load_module(module, device=device)
         if schedule is None:
-            schedule = "vertex" if device.startswith("cuda") else "serial"
+            if device.startswith("cuda"):
+                schedule = "vertex" if topo.vertex_count >= VERTEX_MAJOR_MIN_VERTICES else "split"
+            else:
+                schedule = "serial"
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         self.schedule = schedule
@@ -259,6 +266,7 @@ class VolumeCorrector:
         self.any_active = z(1, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
+        self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count]
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
         self.iteration_count = z(F, wp.int32)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
@@ -542,8 +550,16 @@ class VolumeCorrector:
             shape = (self.frame_capacity * dt.slot_count,) if self.vertex_major else (self.max_frames, dt.slot_count)
             self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
         raw, fixed = self._io[0][:n], self._io[2][:n]
+        cuda = dev.startswith("cuda")
+        if cuda and self._pinned is None:  # page-locked staging: pageable copies ran at ~1 GB/s on an H200 host
+            self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
+                                          pinned=True) for _ in range(2))
         t = time.perf_counter()
-        raw.assign(frames)
+        if cuda:
+            np.copyto(self._pinned[0].numpy()[:n], frames)
+            wp.copy(raw, self._pinned[0][:n])
+        else:
+            raw.assign(frames)
         first_ref = None
         if self.reference == "previous" and previous_frame is not None:
             if self._first_ref is None:
@@ -569,6 +585,10 @@ class VolumeCorrector:
         wp.synchronize_device(dev)
         timings["iterate"] = time.perf_counter() - t
         t = time.perf_counter()
+        if cuda:
+            wp.copy(self._pinned[1][:n], fixed)
+            wp.synchronize_device(dev)
+            fixed = self._pinned[1][:n]
         points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
         before, after, iterations = self.results(n)
         timings["download"] = time.perf_counter() - t

@@ -399,11 +399,12 @@ def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> 
     if len(cyclic):
         label = np.arange(n)
         jump = np.where(succ >= 0, succ, np.arange(n))
-        span = 1
-        while span < n:
-            label[cyclic] = np.minimum(label[cyclic], label[jump[cyclic]])
+        while True:  # doubling: after round r each label is the minimum of 2^r successors
+            smaller = np.minimum(label[cyclic], label[jump[cyclic]])
+            if np.array_equal(smaller, label[cyclic]):
+                break  # unchanged -> constant on every cycle (its minimum)
+            label[cyclic] = smaller
             jump[cyclic] = jump[jump[cyclic]]
-            span *= 2
         starts = cyclic[label[cyclic] == cyclic]
         succ[pred[starts]] = -1
         walk(starts)

@@ -54,9 +54,12 @@ def default_workers(device) -> int:
     return 1
 
 
-def auto_chunk_frames(point_count: int) -> int:
-    """Frames per chunk for a mesh of ``point_count`` points (1 .. DEFAULT_CHUNK_FRAMES)."""
-    return int(max(1, min(DEFAULT_CHUNK_FRAMES, CHUNK_POINT_FRAMES // max(int(point_count), 1))))
+def auto_chunk_frames(point_count: int, device=None) -> int:
+    """Frames per chunk for a mesh of ``point_count`` points (1 .. DEFAULT_CHUNK_FRAMES); on CUDA 4× as many
+    point-frames (device memory is not the limit there, and each chunk costs a graph launch, copies and
+    read-backs: 19 -> 128 frames took the 1,000-frame 128×600 cache from 3.4 to 2.8 s on an H200)."""
+    budget = CHUNK_POINT_FRAMES * (4 if str(device or "").startswith("cuda") else 1)
+    return int(max(1, min(DEFAULT_CHUNK_FRAMES, budget // max(int(point_count), 1))))
 
 
 def _usd_io():
@@ -534,7 +537,7 @@ def correct_stage(
                 strict=strict,
                 normals=normals,
                 progress=progress,
-                chunk_frames=auto_chunk_frames(src.point_count)
+                chunk_frames=auto_chunk_frames(src.point_count, device)
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 core_options=_correct_options(
@@ -611,6 +614,11 @@ def _correct_mesh_streamed(
 
     first, dt = timed_read(times[:1])
     timings["read"] += dt
+    # Start reading ahead now: the reader works while the topology and the correctors are built (about
+    # 1.5 s on the 76,802-point cylinder). A skipped mesh just drops what was read.
+    read_pool, workers = pools["read"], pools["workers"]
+    chunks = [times[i : i + chunk_frames] for i in range(0, len(times), chunk_frames)]
+    reads = [read_pool.submit(timed_read, chunks[k]) for k in range(min(len(chunks), workers + 1))]
     rest = src.rest_points if src.rest_points is not None else first[0]
     try:
         topo = build_topology(
@@ -644,7 +652,6 @@ def _correct_mesh_streamed(
     core_reference = reference if reference in (None, "rest", "previous") else 0
     weld_map = topo.weld_map if weld else None
 
-    chunks = [times[i : i + chunk_frames] for i in range(0, len(times), chunk_frames)]
     kwargs = dict(core_options)
     if core_reference is not None:
         kwargs["reference"] = core_reference
@@ -687,9 +694,7 @@ def _correct_mesh_streamed(
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
     # concurrently (Warp CPU kernels release the GIL, so two chunks use two cores), one writer thread
     # authors finished chunks in order. At most ~2 * workers chunks are in memory at once.
-    read_pool, write_pool = pools["read"], pools["write"]
-    correct_pool, workers = pools["correct"], pools["workers"]
-    reads = [read_pool.submit(timed_read, chunks[k]) for k in range(min(len(chunks), workers + 1))]
+    write_pool, correct_pool = pools["write"], pools["correct"]
     inflight: list = []  # (chunk, future) in chunk order
     pending_write = None
     written_frames = 0
