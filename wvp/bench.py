@@ -279,7 +279,7 @@ def main(argv=None) -> int:
     k.add_argument("--no-baseline", action="store_true", help="skip the per-triangle-atomic baseline")
     k.add_argument("--no-cuda-graph", action="store_true", help="launch kernels one by one instead of a graph")
     k.add_argument("--schedule", choices=["auto", "vertex", "split", "fused", "serial"], default="auto",
-                   help="how the iteration is launched (auto: vertex on CUDA, serial on CPU)")
+                   help="how the iteration is launched (auto: vertex on CUDA from 16k vertices, else split; serial on CPU)")
     k.add_argument("--threads", type=int, default=os.cpu_count() or 1,
                    help="CPU: correctors running concurrently (default: one per core, as correct_points)")
     k.add_argument("--json", default=None, help="also write the rows as JSON")
