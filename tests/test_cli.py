@@ -62,8 +62,9 @@ def test_log_progress_lines(tmp_path, capsys):
         (["--mask", "/Root"], "prim /Root is a Xform, not a Mesh"),
         (["-f", "bad"], "invalid frame spec 'bad'"),
         (["-f", "1:4", "--strict"], "open mesh"),
+        (["--reference", "99"], "--reference time code 99.0 is outside"),
     ],
-    ids=["missing-prim", "non-mesh", "bad-framespec", "strict-open"],
+    ids=["missing-prim", "non-mesh", "bad-framespec", "strict-open", "reference-out-of-range"],
 )
 def test_correct_errors_exit_1_with_message(tmp_path, capsys, extra, message):
     """Each user error exits 1 and prints `wvp: error:` with file/prim context; nothing is written."""

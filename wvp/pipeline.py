@@ -647,6 +647,10 @@ def _correct_mesh_streamed(
     # the deformation reference frame, when a time code was given
     ref_frame = None
     if reference not in (None, "rest", "previous"):
+        if not times[0] <= float(reference) <= times[-1]:
+            raise io.UsdPipelineError(
+                f"{reader.path}: prim {src.path}: --reference time code {float(reference)!r} is outside the "
+                f"frames being corrected ({float(times[0])!r} .. {float(times[-1])!r})")
         ref_frame, dt = timed_read([float(reference)])
         timings["read"] += dt
     core_reference = reference if reference in (None, "rest", "previous") else 0
