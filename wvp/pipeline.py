@@ -40,6 +40,8 @@ __all__ = [
 #: CHUNK_POINT_FRAMES point-frames, so memory stays bounded on dense meshes (the correction keeps a few
 #: hundred bytes per point-frame of a chunk on the device: 76,802 points -> 19 frames, ~0.3 GB).
 DEFAULT_CHUNK_FRAMES = 64
+#: Extra chunks read ahead while a mesh's topology and correctors are built (then `workers + 1` ahead).
+SETUP_READ_AHEAD = 2
 #: GIL switch interval while correct_stage runs (see there).
 SWITCH_INTERVAL_S = 5e-4
 CHUNK_POINT_FRAMES = 1_500_000
@@ -618,7 +620,9 @@ def _correct_mesh_streamed(
     # 1.5 s on the 76,802-point cylinder). A skipped mesh just drops what was read.
     read_pool, workers = pools["read"], pools["workers"]
     chunks = [times[i : i + chunk_frames] for i in range(0, len(times), chunk_frames)]
-    reads = [read_pool.submit(timed_read, chunks[k]) for k in range(min(len(chunks), workers + 1))]
+    # Deeper while setting up (SETUP_READ_AHEAD more chunks), then `workers + 1` chunks ahead.
+    reads = [read_pool.submit(timed_read, chunks[k])
+             for k in range(min(len(chunks), workers + 1 + SETUP_READ_AHEAD))]
     rest = src.rest_points if src.rest_points is not None else first[0]
     try:
         topo = build_topology(
@@ -697,7 +701,7 @@ def _correct_mesh_streamed(
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
     # concurrently (Warp CPU kernels release the GIL, so two chunks use two cores), one writer thread
-    # authors finished chunks in order. At most ~2 * workers chunks are in memory at once.
+    # authors finished chunks in order. At most ~2 * workers + SETUP_READ_AHEAD chunks are in memory at once.
     write_pool, correct_pool = pools["write"], pools["correct"]
     inflight: list = []  # (chunk, future) in chunk order
     pending_write = None
@@ -736,8 +740,8 @@ def _correct_mesh_streamed(
                 pts, dt = reads[k].result()
                 reads[k] = None  # release the buffer once handed on
                 timings["read"] += dt
-                if k + workers + 1 < len(chunks):
-                    reads.append(read_pool.submit(timed_read, chunks[k + workers + 1]))
+                if len(reads) < len(chunks) and len(reads) <= k + workers + 1:
+                    reads.append(read_pool.submit(timed_read, chunks[len(reads)]))
                 lead = None
                 if core_reference == "previous" and previous_last is not None:
                     lead = previous_last  # the previous INPUT frame: chunks stay independent
