@@ -253,6 +253,8 @@ def test_schedules_agree(device, bent_cylinder, method):
         x = vc.upload(frames)
         out = vc.correct_slots(x, frames=len(frames))
         results[schedule] = (vc.download(out, len(frames)), vc.results(len(frames)))
+        with pytest.raises(ValueError, match="frames=.* must be between"):
+            vc.correct_slots(x, frames=x.shape[1 if vc.vertex_major else 0] + 1)
     ref_points, (ref_before, ref_after, _) = results["split"]
     for schedule, (points, (before, after, iters)) in results.items():
         np.testing.assert_allclose(points, ref_points, atol=1e-5, err_msg=schedule)

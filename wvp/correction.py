@@ -427,7 +427,10 @@ class VolumeCorrector:
             vec3 array shaped like ``x`` holding the corrected points (valid until the next call). Volumes
             and iteration counts are in ``volume_first``, ``volume_now``, ``iteration_count`` (first F rows).
         """
-        F = int(frames) if frames is not None else x.shape[1 if self.vertex_major else 0]
+        extent = x.shape[1 if self.vertex_major else 0]
+        F = int(frames) if frames is not None else extent
+        if not 1 <= F <= extent:
+            raise ValueError(f"frames={F} must be between 1 and the {extent} frames x holds")
         if F > self.max_frames:
             raise ValueError(f"chunk of {F} frames exceeds max_frames={self.max_frames}")
         dt, dev, shells = self.dt, self.device, self.topo.shell_count
@@ -519,9 +522,9 @@ class VolumeCorrector:
                       dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
                       inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
         result = self.correct_slots(slots, first_reference=first_ref, frames=n)
-        if self.vertex_major:
-            scatter, dim = vm.scatter_displacement, (n, topo.point_count)
-        elif serial:
+        if self.vertex_major:  # [slots, frames] seen as [frames, slots]
+            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
+        if serial:
             scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
         else:
             scatter, dim = lk.scatter_displacement, (n, topo.point_count)

@@ -21,6 +21,15 @@ assert BLOCK_DIM == 256
 
 
 @wp.func
+def clamped(u: wp.vec3, r: float) -> wp.vec3:
+    """``u`` shortened to length ``r`` when longer (the per-step clamp)."""
+    length = wp.length(u)
+    if length > r:
+        return u * (r / length)
+    return u
+
+
+@wp.func
 def stepped_point(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
@@ -38,10 +47,7 @@ def stepped_point(
         return p
     u = (c * weight[wf, j]) * gradients[f, j]
     if clamp != 0:
-        length = wp.length(u)
-        r = radius[f, j]
-        if length > r:
-            u = u * (r / length)
+        u = clamped(u, radius[f, j])
     return p + u
 
 

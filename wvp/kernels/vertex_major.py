@@ -19,7 +19,7 @@ pole by 1e-7; compensated, the error is that of the float32 cross products (≈ 
 import warp as wp
 
 from ..mesh import RING_START
-from .correction import add_cap_terms
+from .correction import add_cap_terms, clamped
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -47,24 +47,6 @@ def gather_points(
     if p >= 0 and f < points.shape[0]:
         value = points[f, p]
     slots[s, f] = value
-
-
-@wp.kernel
-def scatter_displacement(
-    points: wp.array2d(dtype=wp.vec3),
-    slots: wp.array2d(dtype=wp.vec3),
-    corrected: wp.array2d(dtype=wp.vec3),
-    slot_of_point: wp.array(dtype=wp.int32),
-    out: wp.array2d(dtype=wp.vec3),
-):
-    """``out[f, p] = points[f, p] + corrected[s, f] - slots[s, f]`` for ``s`` the slot of ``p`` (unchanged when
-    ``p`` is in no triangle), so every welded copy moves alike. Launch [frames, points]."""
-    f, p = wp.tid()
-    s = slot_of_point[p]
-    value = points[f, p]
-    if s >= 0:
-        value = value + (corrected[s, f] - slots[s, f])
-    out[f, p] = value
 
 
 @wp.kernel
@@ -187,13 +169,9 @@ def apply_step(
     for i in range(start, start + CHUNK):
         p = points[i, f]
         if step != 0.0:
-            u = (step * weight[i, wf]) * gradients[i, f]
-            length = wp.length(u)
-            r = radius[i, f]
-            if length > r:
-                u = u * (r / length)
-            p = p + u
+            p = p + clamped((step * weight[i, wf]) * gradients[i, f], radius[i, f])
         points_out[i, f] = p
+
 
 
 @wp.kernel
