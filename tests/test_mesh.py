@@ -128,10 +128,14 @@ def _ring_triangles(lay):
 
     out = []
     for a in range(lay.slot_count):
+        entries = [int(e) for e in lay.ring[lay.ring_offsets[a]: lay.ring_offsets[a + 1]]]
+        if entries and not entries[0] & RING_START:  # one closed fan q_0 .. q_{m-1}
+            out += [(a, entries[k - 1], entries[k]) for k in range(len(entries))]
+            continue
         prev = None
-        for e in lay.ring[lay.ring_offsets[a]: lay.ring_offsets[a + 1]]:
-            q = int(e) & (RING_START - 1)
-            if not int(e) & RING_START:
+        for e in entries:
+            q = e & (RING_START - 1)
+            if not e & RING_START:
                 out.append((a, prev, q))
             prev = q
     return sorted(out)
@@ -140,8 +144,8 @@ def _ring_triangles(lay):
 @pytest.mark.parametrize("case", ["cylinder", "open tube", "nonmanifold", "fan of an n-gon", "two shells"])
 def test_ring_fans_hold_every_incident_triangle_once(case):
     """The ordered fans list each slot's incident triangles exactly once, with their winding, on closed,
-    open and non-manifold meshes; an interior vertex of a closed mesh is one closed fan (valence + 1
-    entries), so each neighbour is read once."""
+    open and non-manifold meshes; an interior vertex of a closed mesh is one closed fan of valence
+    unflagged entries, so each neighbour is read once; other slots start with a flagged entry."""
     from wvp.mesh import RING_START
 
     if case == "cylinder":
@@ -163,8 +167,12 @@ def test_ring_fans_hold_every_incident_triangle_once(case):
     tri = lay.slot_of_vertex[topo.triangles]
     corners = sorted((int(t[k]), int(t[(k + 1) % 3]), int(t[(k + 2) % 3])) for t in tri for k in range(3))
     assert _ring_triangles(lay) == corners
-    if case == "cylinder":  # closed: one fan per vertex, first entry repeated at the end
-        starts = np.add.reduceat((lay.ring & RING_START) > 0, lay.ring_offsets[:-1][np.diff(lay.ring_offsets) > 0])
-        assert np.all(starts == 1)
-        used = np.diff(lay.ring_offsets) > 0
-        assert np.all(np.diff(lay.ring_offsets)[used] == np.diff(lay.incidence_offsets)[used] + 1)
+    used = np.diff(lay.ring_offsets) > 0
+    flagged = (lay.ring[lay.ring_offsets[:-1][used]] & RING_START) > 0
+    if case == "cylinder":  # closed: one unflagged fan per vertex, valence entries
+        assert not np.any(lay.ring & RING_START)
+        assert np.all(np.diff(lay.ring_offsets)[used] == np.diff(lay.incidence_offsets)[used])
+    elif case == "open tube":  # exactly the boundary-loop vertices are open fans
+        np.testing.assert_array_equal(flagged, lay.slot_loop[used] >= 0)
+    elif case in ("nonmanifold", "fan of an n-gon"):  # every slot here has a boundary edge
+        assert np.all(flagged)

@@ -233,16 +233,16 @@ class VolumeCorrector:
         self.mask2d = self.mask.reshape((1, lay.slot_count))
 
         S, shells = lay.slot_count, topo.shell_count
-        # Vertex-major arrays pad the frames to whole warps on CUDA (padding frames hold zeros and never step).
-        self.vertex_major = self.schedule == "vertex"
-        self.frame_pad = 32 if (self.vertex_major and device.startswith("cuda")) else 1
+        # Vertex-major arrays pad the frames to whole warps on CUDA, to pairs on the CPU (padding frames hold
+        # zeros and never step).
+        self.vertex_major = self.schedule == "vertex" and mode == "wvp"
+        self.frame_pad = (32 if device.startswith("cuda") else 2) if self.vertex_major else 1
         F = self.frame_capacity = -(-self.max_frames // self.frame_pad) * self.frame_pad
         loops = max(topo.loop_count, 1)
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=device)  # noqa: E731
         # Only what the chosen path uses: the fused schedule ping-pongs two point/gradient buffers; the
         # paper path and the DG weights need one float per slot (⟨n, g⟩ or DGV).
         ping_pong = mode == "wvp" and self.schedule == "fused"
-        self.vertex_major = self.vertex_major and mode == "wvp"
         # vertex-major buffers are flat and viewed as [slots, padded frames of the chunk] per call
         shape = (F * S,) if self.vertex_major else (F, S)
         self.p_a = z(shape, wp.vec3)
@@ -319,13 +319,14 @@ class VolumeCorrector:
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[self._weights(frame_major, first_reference)],
                       outputs=[weight], device=dev)
         chunks = (S // int(vm.CHUNK), padded)
+        pairs = (S // int(vm.CHUNK), padded // 2)  # the measuring pass runs two adjacent frames per thread
         for k in range(self.iterations + 1):
             if k > 0:  # the first step reads x and writes the work buffer; later steps are in place
                 wp.launch(vm.apply_step, dim=chunks,
                           inputs=[points, grads, self.coefficient, weight, radius, self.chunk_shell, shells],
                           outputs=[stepped], device=dev)
                 points = stepped
-            wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=chunks,
+            wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=pairs,
                       inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
                               dt.slot_loop, shells, tol.max_step_fraction],
                       outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],

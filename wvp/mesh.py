@@ -320,6 +320,11 @@ class BlockLayout:
         triangle_slots: int32 [triangle_slot_count, 3]: vertex slots; a virtual cap triangle has
             ``-(loop + 2)`` in column 0 (its loop's centroid); padding rows are all -1.
         triangle_of_slot: int32 [triangle_slot_count], index into ``Topology.triangles`` or -1.
+        ring_offsets: int32 [slot_count + 1]; ring int32 [entries]: the slot's one-ring as ordered fans,
+            each neighbour read once. A slot that is one closed fan lists its neighbours ``q_0 .. q_{m-1}``
+            (no flag; triangles ``(a, q_{k-1}, q_k)``, ``q_{-1} = q_{m-1}``). Any other slot (boundary,
+            non-manifold, several fans) lists each fan as ``q_0 | RING_START, q_1 .. q_m`` (triangles
+            ``(a, q_k, q_{k+1})``); so its first entry is flagged exactly when it is not one closed fan.
         loop_next: int32 [slot_count], slot of the next vertex along the slot's boundary loop, or -1.
         slot_loop: int32 [slot_count], loop of the slot or -1.
         loop_offsets: int32 [loop_count + 1], loop_members int32 [sum of loop lengths] (slots, in order).
@@ -360,7 +365,8 @@ def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> 
     Incidence ``(a; b, c)`` (triangle ``(a, b, c)``) is followed in its fan by ``(a; c, d)``. A directed
     edge ``(a, b)`` used twice (non-manifold) leaves those incidences as fans of one triangle. Vectorised:
     chains are walked from their heads all at once; a closed fan is cut at its smallest incidence, found by
-    pointer doubling."""
+    pointer doubling. A slot that is one closed fan (every interior vertex of a closed manifold) drops
+    the flag and the repeated first entry."""
     if slot_count >= RING_START:
         raise ValueError(f"{slot_count} slots exceed the ring encoding ({RING_START})")
     a, b, c = (np.asarray(x, dtype=np.int64) for x in (a, b, c))
@@ -396,6 +402,7 @@ def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> 
 
     walk(np.flatnonzero(pred < 0))  # open fans (boundary vertices, lone triangles)
     cyclic = np.flatnonzero(head < 0)  # the rest lie on closed fans
+    closed_head = np.zeros(n, dtype=bool)
     if len(cyclic):
         label = np.arange(n)
         jump = np.where(succ >= 0, succ, np.arange(n))
@@ -408,13 +415,20 @@ def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> 
         starts = cyclic[label[cyclic] == cyclic]
         succ[pred[starts]] = -1
         walk(starts)
+        closed_head[starts] = True
     sort = np.lexsort((rank, head, a))
     first = rank[sort] == 0
-    counts = 1 + first.astype(np.int64)
+    # A slot whose incidences form one closed fan lists q_0 .. q_{m-1} unflagged (q_{m-1} closes it);
+    # any other slot lists each fan as q_0 | RING_START, q_1 .. q_m.
+    fans = np.bincount(a[sort][first], minlength=slot_count)
+    closed = np.bincount(a[sort][first], weights=closed_head[head[sort][first]], minlength=slot_count)
+    simple = (fans == 1) & (closed == 1)
+    flagged = first & ~simple[a[sort]]
+    counts = 1 + flagged.astype(np.int64)
     pos = np.cumsum(counts) - 1  # where each incidence's c entry goes
     ring = np.empty(int(counts.sum()), dtype=np.int64)
     ring[pos] = c[sort]
-    ring[pos[first] - 1] = b[sort][first] | RING_START
+    ring[pos[flagged] - 1] = b[sort][flagged] | RING_START
     per_slot = np.bincount(a[sort], weights=counts, minlength=slot_count).astype(np.int64)
     offsets = np.concatenate([[0], np.cumsum(per_slot)])
     return {"ring_offsets": offsets.astype(np.int32), "ring": ring.astype(np.int32)}

@@ -1,19 +1,21 @@
 """Vertex-major correction kernels: the wvp iteration on ``[slots, frames]`` arrays (the CUDA schedule).
 
-Thread ``(c, f)`` walks the ``CHUNK`` slots of chunk ``c`` for frame ``f``, so the 32 threads of a warp
-are 32 frames of the same vertex: their one-ring loads are one broadcast, their point loads one coalesced
-run, their loops never diverge, and each thread sums its chunk's volume terms in registers — one float64
-atomic per thread and chunk into its ``[frame, shell]`` cell, no block reduction. A chunk never straddles
-two shells because every shell's slot run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`).
+Measuring thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for the adjacent frames ``2h`` and
+``2h + 1``, so a warp is 64 frames of the same vertex: its one-ring loads are one broadcast (and serve two
+frames), its point loads one coalesced run, its loops never diverge, and each thread sums its chunk's
+volume terms in registers — one float64 atomic per thread, chunk and frame into the ``[frame, shell]``
+cell, no block reduction. A chunk never straddles two shells because every shell's slot run is a multiple
+of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are even.
 
 The maths is that of :mod:`wvp.kernels.correction`: gradient ``g = 1/6 Σ_t n_t`` over the one-ring, volume
 by Euler's identity ``3 Vol = Σ_v (p_v - o) · g_v`` plus the virtual caps, step ``u = c w g`` clamped to
 the radius. The ring comes as ordered fans (``BlockLayout.ring``): each neighbour is read once and
-triangle ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``. Accuracy: edge vectors and cross
-products in float32; each vertex's volume term is summed in float32 with an error-free (TwoSum)
-compensation, then in float64 across vertices. Plain float32 sums of the six terms of a vertex err by
-1.8e-8 of the volume on the regular 32×100 cylinder (its rings repeat the same rounding), a 128-triangle
-pole by 1e-7; compensated, the error is that of the float32 cross products (≈ 5e-9).
+triangle ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an interior vertex of a closed
+mesh is one closed fan, read without flags. Accuracy: edge vectors, cross products and each triangle's
+term ``(a - o)·n`` in float32, summed in float64. Summing a vertex's terms in float32 errs by 1.8e-8 of
+the volume on the regular 32×100 cylinder (its rings repeat the same rounding), one float32 dot
+``(a - o)·Σn`` by 9e-8 on 128×600; float64 sums leave the error of the float32 terms (≈ 5e-9), as a
+TwoSum-compensated float32 sum does, at a third of its instructions.
 """
 
 import warp as wp
@@ -24,13 +26,6 @@ from .correction import add_cap_terms, clamped
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
 RING_INDEX = wp.constant(RING_START - 1)
-
-
-@wp.func
-def two_sum_error(total: float, term: float, sum: float):
-    """The rounding error of ``sum = total + term`` (Knuth's TwoSum, exact in float32 arithmetic)."""
-    back = sum - total
-    return (total - (sum - back)) + (term - back)
 
 
 @wp.kernel
@@ -62,6 +57,14 @@ def transpose_weights(
     out[s, f] = value
 
 
+@wp.func
+def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.vec3):
+    """Add the fan triangle with edge vectors ``prev``, ``q`` (from its vertex ``a``): its normal
+    ``prev × q`` to ``n`` and ``(a - o) · (prev × q)`` (6 × the volume of its tetrahedron) to ``vol``."""
+    cr = wp.cross(prev, q)
+    return n + cr, vol + wp.float64(wp.dot(po, cr))
+
+
 def _measure_kernel(write_radius: bool):
     """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
     ring loop costs 14% of the pass on an H200)."""
@@ -84,7 +87,8 @@ def _measure_kernel(write_radius: bool):
         loop_sum: wp.array2d(dtype=wp.vec3d),
         loop_cross: wp.array2d(dtype=wp.vec3d),
     ):
-        """Gradients and the per-[frame, shell] sums of one measuring pass. Launch [slots / CHUNK, padded frames].
+        """Gradients and the per-[frame, shell] sums of one measuring pass, two adjacent frames per thread.
+        Launch [slots / CHUNK, padded frames / 2].
 
         ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
         Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``,
@@ -92,53 +96,86 @@ def _measure_kernel(write_radius: bool):
         ([padded frames, loops]). ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the
         shortest incident edge, the clamp radius of the later steps.
         """
-        c, f = wp.tid()
+        c, h = wp.tid()
+        fa = 2 * h
+        fb = fa + 1
         shell = chunk_shell[c]
-        o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
-        od = wp.vec3d(o)
-        wf = 0
+        od = origin[shell]
+        o = wp.vec3(od)  # one origin for every term of the shell, caps included
+        wa = 0
+        wb = 0
         if weight.shape[1] > 1:
-            wf = f
-        vol = wp.float64(0.0)
-        den = wp.float64(0.0)
+            wa = fa
+            wb = fb
+        vol_a = wp.float64(0.0)
+        vol_b = wp.float64(0.0)
+        den_a = float(0.0)  # 64 terms of one chunk: float32 is ample for a step size
+        den_b = float(0.0)
         start = c * CHUNK
+        end = ring_offsets[start]
         for i in range(start, start + CHUNK):
-            begin = ring_offsets[i]
+            begin = end
             end = ring_offsets[i + 1]
-            if end > begin:
-                p = points[i, f]
-                po = p - o
-                n = wp.vec3()
-                prev = wp.vec3()
-                part = float(0.0)
-                error = float(0.0)
-                shortest = float(1.0e30)
-                for k in range(begin, end):
-                    e = ring[k]
-                    j = e & RING_INDEX
-                    q = points[j, f] - p
-                    if j == e:
-                        cr = wp.cross(prev, q)
-                        n += cr
-                        term = wp.dot(po, cr)
-                        total = part + term
-                        error += two_sum_error(part, term, total)
-                        part = total
-                    prev = q
-                    if wp.static(write_radius):
-                        shortest = wp.min(shortest, wp.length_sq(q))
-                vol += wp.float64(part) + wp.float64(error)
-                g = n * (1.0 / 6.0)
-                gradients[i, f] = g
-                den += wp.float64(weight[i, wf] * wp.dot(g, g))
-                if wp.static(write_radius):
-                    radius[i, f] = radius_fraction * wp.sqrt(shortest)
-                nxt = loop_next[i]
-                if nxt >= 0:
-                    add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], p, points[nxt, f], od)
-        cell = f * shell_count + shell
-        wp.atomic_add(volume3, cell, vol / wp.float64(6.0))
-        wp.atomic_add(denominator, cell, den)
+            pa = points[i, fa]
+            pb = points[i, fb]
+            po_a = pa - o
+            po_b = pb - o
+            na = wp.vec3()
+            nb = wp.vec3()
+            short_a = float(1.0e30)
+            short_b = float(1.0e30)
+            if begin < end:
+                if ring[begin] < RING_START:  # one closed fan q_0 .. q_{m-1}, closed by q_{m-1}
+                    last = ring[end - 1]
+                    prev_a = points[last, fa] - pa
+                    prev_b = points[last, fb] - pb
+                    for k in range(begin, end):
+                        j = ring[k]
+                        qa = points[j, fa] - pa
+                        qb = points[j, fb] - pb
+                        na, vol_a = fan_triangle(na, vol_a, prev_a, qa, po_a)
+                        nb, vol_b = fan_triangle(nb, vol_b, prev_b, qb, po_b)
+                        if wp.static(write_radius):
+                            short_a = wp.min(short_a, wp.length_sq(qa))
+                            short_b = wp.min(short_b, wp.length_sq(qb))
+                        prev_a = qa
+                        prev_b = qb
+                else:  # fans q_0 | RING_START, q_1 .. q_m
+                    prev_a = wp.vec3()
+                    prev_b = wp.vec3()
+                    for k in range(begin, end):
+                        e = ring[k]
+                        j = e & RING_INDEX
+                        qa = points[j, fa] - pa
+                        qb = points[j, fb] - pb
+                        if j == e:
+                            na, vol_a = fan_triangle(na, vol_a, prev_a, qa, po_a)
+                            nb, vol_b = fan_triangle(nb, vol_b, prev_b, qb, po_b)
+                        if wp.static(write_radius):
+                            short_a = wp.min(short_a, wp.length_sq(qa))
+                            short_b = wp.min(short_b, wp.length_sq(qb))
+                        prev_a = qa
+                        prev_b = qb
+            ga = na * (1.0 / 6.0)
+            gb = nb * (1.0 / 6.0)
+            gradients[i, fa] = ga
+            gradients[i, fb] = gb
+            den_a += weight[i, wa] * wp.dot(ga, ga)
+            den_b += weight[i, wb] * wp.dot(gb, gb)
+            if wp.static(write_radius):
+                radius[i, fa] = radius_fraction * wp.sqrt(short_a)
+                radius[i, fb] = radius_fraction * wp.sqrt(short_b)
+            nxt = loop_next[i]
+            if nxt >= 0:
+                loop = slot_loop[i]
+                add_cap_terms(loop_sum, loop_cross, fa, loop, pa, points[nxt, fa], od)
+                add_cap_terms(loop_sum, loop_cross, fb, loop, pb, points[nxt, fb], od)
+        cell = fa * shell_count + shell
+        wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
+        wp.atomic_add(denominator, cell, wp.float64(den_a))
+        cell += shell_count
+        wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
+        wp.atomic_add(denominator, cell, wp.float64(den_b))
 
     return wp.kernel(measure, name="measure_radius" if write_radius else "measure")
 
