@@ -137,6 +137,7 @@ def test_explicit_cuda_without_gpu_is_an_error(tmp_path, capsys):
     path, _, _ = write_cache(tmp_path / "in.usdc", frames=3)
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cuda:0")
     assert rc == 1 and "no CUDA device" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.usdc"]  # nothing written, not even a temp file
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "auto")
     assert rc == 0 and err.count("falling back to --device cpu") == 1
 

@@ -7,6 +7,7 @@ non-zero exit status on failure (2: bad usage, 1: the input or a mesh could not 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -22,6 +23,37 @@ class CliError(Exception):
 
 
 # ---- helpers ------------------------------------------------------------------------------------
+_warm_up_thread = None
+_warp_ready = None  # threading.Event, set once the warm-up thread's wp.init() returned (or failed)
+
+
+def _warm_up(init_warp: bool) -> None:
+    """What ``wvp correct`` needs before its first correction and nothing before: Warp's device start-up
+    (CUDA driver and context: native calls that run while USD opens the stage and reads the first frames)
+    and the SciPy modules the seam welding uses (~0.3 s of imports)."""
+    try:
+        if init_warp:
+            import warp as wp
+
+            wp.init()
+    finally:
+        _warp_ready.set()
+    import scipy.sparse.csgraph  # noqa: F401
+    import scipy.spatial  # noqa: F401
+
+
+def start_warm_up(*, init_warp: bool) -> None:
+    """Run :func:`_warm_up` on a background thread (once). With ``init_warp`` nothing else may start Warp
+    until :func:`resolve_device` returned (it waits for the thread's ``wp.init()``)."""
+    global _warm_up_thread, _warp_ready
+    if _warm_up_thread is None:
+        import threading
+
+        _warp_ready = threading.Event()
+        _warm_up_thread = threading.Thread(target=_warm_up, args=(init_warp,), name="wvp-warm-up", daemon=True)
+        _warm_up_thread.start()
+
+
 def resolve_device(text: str | None) -> str:
     """``auto`` -> ``cuda`` when Warp sees a CUDA device, else ``cpu`` (said once on stderr); an explicit
     ``cuda[:N]`` that is absent is an error; ``cpu`` and ``opencl[:P:D]`` pass through."""
@@ -31,7 +63,9 @@ def resolve_device(text: str | None) -> str:
     if text == "auto" or text.startswith("cuda"):
         import warp as wp
 
-        wp.init()
+        if _warp_ready is not None:
+            _warp_ready.wait()
+        wp.init()  # returns at once after the warm-up's; raises here if that one failed
         if text == "auto":
             if wp.is_cuda_available():
                 return "cuda"
@@ -129,7 +163,11 @@ def _cmd_correct(args) -> int:
     if args.report and not os.path.isdir(os.path.dirname(os.path.abspath(args.report))):
         # checked before any work, so a bad --report leaves no corrected stage behind
         raise CliError(f"--report {args.report}: report directory does not exist")
-    device = resolve_device(args.device)
+    text = (args.device or "auto").strip()
+    if text == "cpu" or text.startswith("opencl"):
+        device = resolve_device(text)
+    else:  # resolved once the stage is open, while CUDA starts up on the warm-up thread
+        device = functools.partial(resolve_device, text)
     progress = _Progress(log_lines=args.log_progress)
     try:
         report = pipeline.correct_stage(
@@ -157,7 +195,7 @@ def _cmd_correct(args) -> int:
         )
     finally:
         progress.close()
-    print(f"wvp: corrected {args.input} in {report.timings.get('total', 0.0):.2f} s (device {device})")
+    print(f"wvp: corrected {args.input} in {report.timings.get('total', 0.0):.2f} s (device {report.options['device']})")
     _print_correct_summary(report)
     for path in report.written:
         print(f"wrote {path}")
@@ -506,6 +544,8 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             return 130
     args = parser.parse_args(argv)
+    if args.command == "correct":  # device start-up and imports overlap pxr's import and the stage's opening
+        start_warm_up(init_warp=not (args.device == "cpu" or args.device.startswith("opencl")))
     from .usd_io import UsdPipelineError
 
     try:

@@ -476,9 +476,10 @@ def correct_stage(
     one thread writes finished chunks in order. ``reference``: ``rest``, ``previous``
     or a time code (number) whose input frame is the deformation reference. ``method``, ``mode``,
     ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
-    those of :func:`wvp.correct_points` (None: its default). A mesh that cannot be
-    corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path, done,
-    total)`` is called after each chunk. Returns a :class:`Report`; ``report_path`` also writes it as JSON.
+    those of :func:`wvp.correct_points` (None: its default); ``device`` may also be a callable returning
+    the device string, called once the stage is open (``wvp correct`` starts CUDA meanwhile). A mesh that
+    cannot be corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path,
+    done, total)`` is called after each chunk. Returns a :class:`Report`; ``report_path`` also writes it as JSON.
 
     Raises:
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
@@ -492,6 +493,12 @@ def correct_stage(
     if not reader.meshes:
         raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
     writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    if callable(device):
+        try:
+            device = device()
+        except BaseException:
+            writer.abort()
+            raise
     options = {
         "method": method,
         "reference": reference,
