@@ -544,9 +544,13 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             return 130
     args = parser.parse_args(argv)
-    if args.command == "correct":  # device start-up and imports overlap pxr's import and the stage's opening
-        start_warm_up(init_warp=not (args.device == "cpu" or args.device.startswith("opencl")))
     from .usd_io import UsdPipelineError
+
+    if args.command == "correct":  # device start-up and imports overlap the stage's opening and first reads
+        # Only after pxr is imported: its libraries' static initialisers take the GIL while the dynamic
+        # loader's lock is held, so another thread loading an extension module (which holds the GIL while
+        # it waits for that lock) at the same time deadlocks the process.
+        start_warm_up(init_warp=not (args.device == "cpu" or args.device.startswith("opencl")))
 
     try:
         if args.command == "correct":
