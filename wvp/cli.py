@@ -38,7 +38,7 @@ def _warm_up(init_warp: bool) -> None:
             wp.init()
     finally:
         _warp_ready.set()
-    import scipy.sparse.csgraph  # noqa: F401
+    import scipy.sparse.csgraph
     import scipy.spatial  # noqa: F401
 
 
