@@ -140,6 +140,33 @@ def test_degenerate_mesh_is_skipped_and_reported(tmp_path):
     assert not (tmp_path / "o2.usda").exists() and not (tmp_path / "o2.wvp.usdc").exists()
 
 
+def test_device_callable_resolved_after_first_topology(tmp_path):
+    """A device callable (what `wvp correct` passes while CUDA starts) is called once, after the first mesh's
+    topology is built, and gives the same result as the device string; a topology error of that first mesh
+    is still reported (strict: raised, nothing written)."""
+    good, _, _ = write_cache(tmp_path / "good.usdc", frames=4)
+    calls = []
+
+    def device():
+        calls.append(1)
+        return "cpu"
+
+    lazy = pipeline.correct_stage(good, tmp_path / "a.usda", device=device)
+    plain = pipeline.correct_stage(good, tmp_path / "b.usda", device="cpu")
+    assert calls == [1] and lazy.options["device"] == "cpu"
+    np.testing.assert_array_equal(lazy.meshes[0].volume_after, plain.meshes[0].volume_after)
+    stage = Usd.Stage.CreateNew(str(tmp_path / "open.usda"))
+    m = UsdGeom.Mesh.Define(stage, "/Root/Open")
+    m.CreateFaceVertexCountsAttr([4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    for t in (1.0, 2.0):
+        m.CreatePointsAttr().Set([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, t)], t)
+    stage.GetRootLayer().Save()
+    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Open.*open mesh"):
+        pipeline.correct_stage(tmp_path / "open.usda", tmp_path / "c.usda", device=device, strict=True)
+    assert not (tmp_path / "c.usda").exists() and not (tmp_path / "c.wvp.usdc").exists()
+
+
 @pytest.mark.parametrize("reference", ["rest", "previous", 3.0])
 def test_streaming_chunks_match_one_batch(tmp_path, reference):
     """Chunked streaming (chunk 2) gives the same points as one batch, for every deformation reference."""

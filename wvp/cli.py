@@ -27,30 +27,27 @@ _warm_up_thread = None
 _warp_ready = None  # threading.Event, set once the warm-up thread's wp.init() returned (or failed)
 
 
-def _warm_up(init_warp: bool) -> None:
-    """What ``wvp correct`` needs before its first correction and nothing before: Warp's device start-up
-    (CUDA driver and context: native calls that run while USD opens the stage and reads the first frames)
-    and the SciPy modules the seam welding uses (~0.3 s of imports)."""
+def _warm_up() -> None:
+    """Warp's device start-up (CUDA driver and context, ~0.3 s of mostly native calls), run while the main
+    thread opens the stage and builds the first mesh's topology."""
     try:
-        if init_warp:
-            import warp as wp
+        import warp as wp
 
-            wp.init()
+        wp.init()
     finally:
         _warp_ready.set()
-    import scipy.sparse.csgraph
-    import scipy.spatial  # noqa: F401
 
 
-def start_warm_up(*, init_warp: bool) -> None:
-    """Run :func:`_warm_up` on a background thread (once). With ``init_warp`` nothing else may start Warp
-    until :func:`resolve_device` returned (it waits for the thread's ``wp.init()``)."""
+def start_warm_up() -> None:
+    """Run :func:`_warm_up` on a background thread (once). Nothing else may start Warp until
+    :func:`resolve_device` returned (it waits for the thread's ``wp.init()``). Only Warp: the main thread
+    imports SciPy itself, as two threads importing one package can deadlock in importlib."""
     global _warm_up_thread, _warp_ready
     if _warm_up_thread is None:
         import threading
 
         _warp_ready = threading.Event()
-        _warm_up_thread = threading.Thread(target=_warm_up, args=(init_warp,), name="wvp-warm-up", daemon=True)
+        _warm_up_thread = threading.Thread(target=_warm_up, name="wvp-warm-up", daemon=True)
         _warm_up_thread.start()
 
 
@@ -546,11 +543,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from .usd_io import UsdPipelineError
 
-    if args.command == "correct":  # device start-up and imports overlap the stage's opening and first reads
-        # Only after pxr is imported: its libraries' static initialisers take the GIL while the dynamic
-        # loader's lock is held, so another thread loading an extension module (which holds the GIL while
-        # it waits for that lock) at the same time deadlocks the process.
-        start_warm_up(init_warp=not (args.device == "cpu" or args.device.startswith("opencl")))
+    # The device starts up while the stage opens and the topology is built. Only after pxr is imported:
+    # its libraries' static initialisers take the GIL while the dynamic loader's lock is held, so another
+    # thread loading an extension module (which holds the GIL while it waits for that lock) at the same
+    # time deadlocks the process.
+    if args.command == "correct" and not (args.device == "cpu" or args.device.startswith("opencl")):
+        start_warm_up()
 
     try:
         if args.command == "correct":

@@ -493,7 +493,18 @@ def correct_stage(
     if not reader.meshes:
         raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
     writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    prepared = {}
     if callable(device):
+        # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
+        src = reader.meshes[0]
+        t0 = time.perf_counter()
+        first = reader.read(src, np.asarray(src.time_codes[:1], dtype=np.float64))
+        read_s = time.perf_counter() - t0
+        try:
+            result = _mesh_topology(src, first, weld=weld, strict=strict)
+        except ValueError as exc:
+            result = exc
+        prepared[src.path] = ((first, read_s), result)
         try:
             device = device()
         except BaseException:
@@ -549,6 +560,7 @@ def correct_stage(
                 chunk_frames=auto_chunk_frames(src.point_count, device)
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
+                **_prepared_arguments(prepared.pop(src.path, None)),
                 core_options=_correct_options(
                     {
                         "method": method,
@@ -588,6 +600,40 @@ def correct_stage(
     return report
 
 
+def _prepared_arguments(entry) -> dict:
+    """``prepared`` / ``prepared_topology`` arguments of :func:`_correct_mesh_streamed` from a
+    ``((first, read_s), topology or ValueError)`` entry (None: nothing prepared)."""
+    if entry is None:
+        return {}
+    first_read, result = entry
+
+    def topology():
+        if isinstance(result, ValueError):
+            raise result
+        return result
+
+    return {"prepared": first_read, "prepared_topology": topology}
+
+
+def _mesh_topology(src, first, *, weld, strict):
+    """The topology of ``src`` (welded on its rest pose, else on ``first`` [1, V, 3]); NumPy and SciPy only,
+    no Warp. Raises ValueError for a mesh that cannot be corrected (``strict``: also an open one)."""
+    rest = src.rest_points if src.rest_points is not None else first[0]
+    topo = build_topology(
+        src.face_vertex_counts,
+        src.face_vertex_indices,
+        orientation=src.orientation,
+        rest_points=rest,
+        weld=weld,
+        point_count=src.point_count,
+    )
+    if strict and not topo.is_closed:
+        raise ValueError(
+            f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close open meshes virtually"
+        )
+    return topo
+
+
 def _correct_mesh_streamed(
     io,
     reader,
@@ -603,7 +649,11 @@ def _correct_mesh_streamed(
     chunk_frames,
     progress,
     core_options,
+    prepared=None,
+    prepared_topology=None,
 ) -> MeshReport:
+    """Correct one mesh chunk by chunk. ``prepared``: its first frame and read time, already read, with
+    ``prepared_topology()`` returning (or raising the ValueError of) :func:`_mesh_topology`."""
     wvp = _core()
     times = np.asarray(src.time_codes, dtype=np.float64)
     mr = MeshReport(
@@ -621,7 +671,10 @@ def _correct_mesh_streamed(
         pts = reader.read(src, tc)
         return pts, time.perf_counter() - t0
 
-    first, dt = timed_read(times[:1])
+    if prepared is None:
+        first, dt = timed_read(times[:1])
+    else:
+        first, dt = prepared
     timings["read"] += dt
     # Start reading ahead now: the reader works while the topology and the correctors are built (about
     # 1.5 s on the 76,802-point cylinder). A skipped mesh just drops what was read.
@@ -632,19 +685,7 @@ def _correct_mesh_streamed(
              for k in range(min(len(chunks), workers + 1 + SETUP_READ_AHEAD))]
     rest = src.rest_points if src.rest_points is not None else first[0]
     try:
-        topo = build_topology(
-            src.face_vertex_counts,
-            src.face_vertex_indices,
-            orientation=src.orientation,
-            rest_points=rest,
-            weld=weld,
-            point_count=src.point_count,
-        )
-        if strict and not topo.is_closed:
-            raise ValueError(
-                f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close "
-                "open meshes virtually"
-            )
+        topo = _mesh_topology(src, first, weld=weld, strict=strict) if prepared is None else prepared_topology()
         check_encloses_volume(rest, topo)
     except ValueError as exc:
         if strict:
