@@ -176,3 +176,49 @@ def test_ring_fans_hold_every_incident_triangle_once(case):
         np.testing.assert_array_equal(flagged, lay.slot_loop[used] >= 0)
     elif case in ("nonmanifold", "fan of an n-gon"):  # every slot here has a boundary edge
         assert np.all(flagged)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_components_match_scipy(seed):
+    """The NumPy connected components equal SciPy's (as lowest member of each component) on random graphs
+    with isolated nodes, long paths listed backwards, stars and self-loops."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from wvp.mesh import _components
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 400))
+    m = int(rng.integers(0, 2 * n))
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    if seed % 2:  # a path n-1 -> 0 in reverse order, the slowest case for naive label propagation
+        a, b = np.r_[a, np.arange(n - 1, 0, -1)], np.r_[b, np.arange(n - 2, -1, -1)]
+    _, ref = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+    lowest = np.full(ref.max() + 1, n)
+    np.minimum.at(lowest, ref, np.arange(n))
+    np.testing.assert_array_equal(_components(n, a, b), lowest[ref])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_weld_broad_phase_never_misses_a_pair(seed):
+    """The cell broad phase says "nothing to weld" only when the k-d tree finds no pair within the
+    tolerance: random clouds with planted pairs just inside and just outside it, per axis and diagonal."""
+    from scipy.spatial import cKDTree
+
+    from wvp.mesh import _may_have_close_pairs
+
+    rng = np.random.default_rng(seed)
+    pts = rng.random((500, 3)) * 10.0
+    tol_ = 1e-3
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    for scale in (0.999, 1.001, 1.9):
+        cloud = np.r_[pts, pts[:1] + scale * tol_ * direction]
+        found = len(cKDTree(cloud).query_pairs(r=tol_)) > 0
+        assert found == (scale < 1)
+        if found:
+            assert _may_have_close_pairs(cloud, tol_)
+    assert not _may_have_close_pairs(pts[:1], tol_)
+    spread, _, _ = capped_cylinder(32, 10)
+    assert not _may_have_close_pairs(spread, 1e-6 * 10.0)
+    assert _may_have_close_pairs(np.r_[spread, spread[5:6]], 1e-6)

@@ -28,25 +28,76 @@ def _as_int_array(values, name: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
+def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected components of the undirected graph on nodes ``0 .. n-1`` with edges ``(a[k], b[k])``: the
+    lowest node of every node's component, int64 [n].
+
+    Vectorised min-label hooking with pointer jumping: each round hooks every root to the smallest root
+    an edge leads to, then jumps every node to its root; edges inside one component are dropped. NumPy
+    only, so building a topology needs no SciPy import (0.3-0.5 s) unless seams are to be welded."""
+    label = np.arange(n, dtype=np.int64)
+    a, b = np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
+    while len(a):
+        la, lb = label[a], label[b]
+        cross = la != lb
+        a, b, la, lb = a[cross], b[cross], la[cross], lb[cross]
+        if not len(a):
+            break
+        np.minimum.at(label, np.maximum(la, lb), np.minimum(la, lb))  # la, lb are roots: hook them
+        while True:
+            jumped = label[label]
+            if np.array_equal(jumped, label):
+                break
+            label = jumped
+    return label
+
+
+#: Cells per axis the broad phase of :func:`_weld_map` can pack into one int64 key (21 bits each).
+_CELL_LIMIT = (1 << 21) - 3
+
+
+def _may_have_close_pairs(points: np.ndarray, tolerance: float) -> bool:
+    """False only when no two of ``points`` [N, 3] lie within ``tolerance`` of each other: two such points
+    share a cell of size ``tolerance`` or lie in neighbouring ones, so every point alone in its cell with
+    its 26 neighbour cells empty proves there is nothing to weld (then the k-d tree is not needed)."""
+    if len(points) < 2:
+        return False
+    if not tolerance > 0:
+        return True
+    cell = np.floor((points - points.min(axis=0)) / tolerance).astype(np.int64) + 1  # >= 1: room for -1
+    if cell.max() >= _CELL_LIMIT:
+        return True
+
+    def pack(c):
+        return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+    keys = np.sort(pack(cell))
+    if np.any(keys[1:] == keys[:-1]):
+        return True
+    # half of the 26 neighbour offsets suffice: a pair found through +d is also found through -d
+    offsets = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+               if (dx, dy, dz) > (0, 0, 0)]
+    for d in offsets:
+        probe = pack(cell + np.asarray(d, dtype=np.int64))
+        at = np.minimum(np.searchsorted(keys, probe), len(keys) - 1)
+        if np.any(keys[at] == probe):
+            return True
+    return False
+
+
 def _weld_map(points: np.ndarray, used: np.ndarray, tolerance: float) -> np.ndarray:
     """Group coincident points; returns the group id of every point, groups numbered by lowest member."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
     n = len(points)
     idx = np.flatnonzero(used)
-    pairs = cKDTree(points[idx]).query_pairs(r=tolerance, output_type="ndarray") if len(idx) else None
-    if pairs is None or len(pairs) == 0:
+    if not _may_have_close_pairs(points[idx], tolerance):
         return np.arange(n, dtype=np.int64)
-    a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    # Renumber groups by their lowest member so welded ids keep the input order.
-    first = np.full(labels.max() + 1, n, dtype=np.int64)
-    np.minimum.at(first, labels, np.arange(n))
-    rep = first[labels]
-    return rep
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points[idx]).query_pairs(r=tolerance, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.arange(n, dtype=np.int64)
+    # Groups are numbered by their lowest member so welded ids keep the input order.
+    return _components(n, idx[pairs[:, 0]], idx[pairs[:, 1]])
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,13 +271,7 @@ class Topology:
         boundary_directed = directed[is_boundary]
 
         # Shells: connected components over the triangles.
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
-        graph = coo_matrix(
-            (np.ones(len(directed)), (directed[:, 0], directed[:, 1])), shape=(vertex_count, vertex_count)
-        )
-        _, labels = connected_components(graph, directed=False)
+        labels = _components(vertex_count, directed[:, 0], directed[:, 1])
         vertex_used = np.zeros(vertex_count, dtype=bool)
         vertex_used[triangles.ravel()] = True
         # Renumber shells by their lowest vertex; unused vertices get -1.
