@@ -192,7 +192,8 @@ def _cmd_correct(args) -> int:
         )
     finally:
         progress.close()
-    print(f"wvp: corrected {args.input} in {report.timings.get('total', 0.0):.2f} s (device {report.options['device']})")
+    total, used = report.timings.get("total", 0.0), report.options["device"]
+    print(f"wvp: corrected {args.input} in {total:.2f} s (device {used})")
     _print_correct_summary(report)
     for path in report.written:
         print(f"wrote {path}")

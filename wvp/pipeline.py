@@ -477,9 +477,10 @@ def correct_stage(
     or a time code (number) whose input frame is the deformation reference. ``method``, ``mode``,
     ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
     those of :func:`wvp.correct_points` (None: its default); ``device`` may also be a callable returning
-    the device string, called once the stage is open (``wvp correct`` starts CUDA meanwhile). A mesh that
-    cannot be corrected is skipped and reported (``strict``: raised, nothing written). ``progress(path,
-    done, total)`` is called after each chunk. Returns a :class:`Report`; ``report_path`` also writes it as JSON.
+    the device string, called once the stage is open and the first mesh's topology built (``wvp correct``
+    starts CUDA meanwhile). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
+    nothing written). ``progress(path, done, total)`` is called after each chunk. Returns a
+    :class:`Report`; ``report_path`` also writes it as JSON.
 
     Raises:
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
@@ -504,7 +505,7 @@ def correct_stage(
             result = _mesh_topology(src, first, weld=weld, strict=strict)
         except ValueError as exc:
             result = exc
-        prepared[src.path] = ((first, read_s), result)
+        prepared[src.path] = (first, read_s, result)
         try:
             device = device()
         except BaseException:
@@ -560,7 +561,7 @@ def correct_stage(
                 chunk_frames=auto_chunk_frames(src.point_count, device)
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
-                **_prepared_arguments(prepared.pop(src.path, None)),
+                prepared=prepared.pop(src.path, None),
                 core_options=_correct_options(
                     {
                         "method": method,
@@ -600,24 +601,10 @@ def correct_stage(
     return report
 
 
-def _prepared_arguments(entry) -> dict:
-    """``prepared`` / ``prepared_topology`` arguments of :func:`_correct_mesh_streamed` from a
-    ``((first, read_s), topology or ValueError)`` entry (None: nothing prepared)."""
-    if entry is None:
-        return {}
-    first_read, result = entry
-
-    def topology():
-        if isinstance(result, ValueError):
-            raise result
-        return result
-
-    return {"prepared": first_read, "prepared_topology": topology}
-
-
 def _mesh_topology(src, first, *, weld, strict):
-    """The topology of ``src`` (welded on its rest pose, else on ``first`` [1, V, 3]); NumPy and SciPy only,
-    no Warp. Raises ValueError for a mesh that cannot be corrected (``strict``: also an open one)."""
+    """The topology of ``src`` (welded on its rest pose, else on ``first`` [1, V, 3]). NumPy only (SciPy's
+    k-d tree when there are seams to weld), no Warp. Raises ValueError for a mesh that cannot be corrected
+    (``strict``: also an open one)."""
     rest = src.rest_points if src.rest_points is not None else first[0]
     topo = build_topology(
         src.face_vertex_counts,
@@ -629,7 +616,8 @@ def _mesh_topology(src, first, *, weld, strict):
     )
     if strict and not topo.is_closed:
         raise ValueError(
-            f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close open meshes virtually"
+            f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close "
+            "open meshes virtually"
         )
     return topo
 
@@ -650,10 +638,9 @@ def _correct_mesh_streamed(
     progress,
     core_options,
     prepared=None,
-    prepared_topology=None,
 ) -> MeshReport:
-    """Correct one mesh chunk by chunk. ``prepared``: its first frame and read time, already read, with
-    ``prepared_topology()`` returning (or raising the ValueError of) :func:`_mesh_topology`."""
+    """Correct one mesh chunk by chunk. ``prepared``: ``(first frame, its read time, topology or the
+    ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them."""
     wvp = _core()
     times = np.asarray(src.time_codes, dtype=np.float64)
     mr = MeshReport(
@@ -674,10 +661,10 @@ def _correct_mesh_streamed(
     if prepared is None:
         first, dt = timed_read(times[:1])
     else:
-        first, dt = prepared
+        first, dt, prepared_topology = prepared
     timings["read"] += dt
-    # Start reading ahead now: the reader works while the topology and the correctors are built (about
-    # 1.5 s on the 76,802-point cylinder). A skipped mesh just drops what was read.
+    # Start reading ahead now: the reader works while the topology and the correctors are built. A skipped
+    # mesh just drops what was read.
     read_pool, workers = pools["read"], pools["workers"]
     chunks = [times[i : i + chunk_frames] for i in range(0, len(times), chunk_frames)]
     # Deeper while setting up (SETUP_READ_AHEAD more chunks), then `workers + 1` chunks ahead.
@@ -685,7 +672,9 @@ def _correct_mesh_streamed(
              for k in range(min(len(chunks), workers + 1 + SETUP_READ_AHEAD))]
     rest = src.rest_points if src.rest_points is not None else first[0]
     try:
-        topo = _mesh_topology(src, first, weld=weld, strict=strict) if prepared is None else prepared_topology()
+        topo = _mesh_topology(src, first, weld=weld, strict=strict) if prepared is None else prepared_topology
+        if isinstance(topo, ValueError):
+            raise topo
         check_encloses_volume(rest, topo)
     except ValueError as exc:
         if strict:
