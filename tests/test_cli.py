@@ -265,3 +265,18 @@ def test_deformation_options_reach_the_core(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         _run(capsys, "correct", path, "-o", tmp_path / "o2.usda", "--deformation-measure", "bogus")
     assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
+def test_bench_passes_times_each_vertex_major_pass(tmp_path, capsys):
+    """`wvp bench passes` times the three vertex-major passes on a small cylinder and writes JSON rows."""
+    import json
+
+    from wvp import bench
+
+    out = tmp_path / "passes.json"
+    assert bench.main(["passes", "--devices", "cpu", "--sizes", "16x8", "--frames", "4", "--repeat", "1",
+                       "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [r["pass"] for r in rows] == ["measure_radius", "measure", "apply_step"]
+    assert all(r["us_per_frame"] > 0 and r["frames"] == 4 for r in rows)
+    assert "| measure |" in capsys.readouterr().out

@@ -3,6 +3,7 @@
 Benchmarks measure and print; they never assert. Every table says the device it ran on.
 
     wvp bench kernels [--sizes 32x100,128x402,128x600] [--frames N] [--devices cpu,cuda] [--json OUT]
+    wvp bench passes [--sizes 128x600] [--devices …]   # µs per frame of each vertex-major pass
     wvp bench methods [--json OUT]       # volume error, iterations and shape error per method / option
     wvp bench opencl …                   # see wvp.bench_cl
     wvp bench usd …                      # see wvp.bench_usd
@@ -20,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-__all__ = ["main", "bench_kernels", "bench_methods"]
+__all__ = ["main", "bench_kernels", "bench_methods", "bench_passes"]
 
 
 def _parse_sizes(text: str):
@@ -193,6 +194,61 @@ def _table(rows) -> str:
     return "\n".join(lines)
 
 
+def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=sys.stdout):
+    """µs per frame of each pass of the vertex-major schedule (global method), launched one by one.
+
+    Three iterations are one ``measure_radius`` pass, three ``measure`` and three ``apply_step`` passes
+    (plus tiny ``step_control`` launches), so these explain ``wvp bench kernels``' figure for that schedule.
+    Returns a list of row dicts (also printed as a Markdown table)."""
+    import warp as wp
+
+    from . import scenes
+    from .correction import VolumeCorrector
+    from .kernels import vertex_major as vm
+    from .mesh import Topology
+    from .tolerances import tol
+
+    if devices is None:
+        devices = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+    rows = []
+    for dev in devices:
+        for seg, rings in sizes:
+            pts, counts, idx = scenes.capped_cylinder(seg, rings)
+            topo = Topology.from_faces(counts, idx)
+            F = frames or (512 if dev.startswith("cuda") else 8)
+            vc = VolumeCorrector(topo, pts, method="global", iterations=3, tolerance=0.0, device=dev,
+                                 max_frames=F, schedule="vertex", early_exit=False)
+            x = vc.upload(scenes.lbs_bend(pts, frames=F, angle=np.pi / 2, width=2.0, pivot="axis"))
+            dt, S, P = vc.dt, vc.dt.slot_count, x.shape[1]
+            grads, radius, stepped = vc._view(vc.g_a, P), vc._view(vc.radius, P), vc._view(vc.p_a, P)
+            weight = vc.mask.reshape((S, 1))
+            chunks = S // int(vm.CHUNK)
+
+            def measure(kernel):
+                return lambda: wp.launch(
+                    kernel, dim=(chunks, P // 2), device=dev,
+                    inputs=[x, weight, dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, dt.loop_next,
+                            dt.slot_loop, topo.shell_count, tol.max_step_fraction],
+                    outputs=[grads, radius, vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross])
+
+            passes = {"measure_radius": measure(vm.measure_radius), "measure": measure(vm.measure)}
+            passes["apply_step"] = lambda: wp.launch(
+                vm.apply_step, dim=(chunks, P), device=dev,
+                inputs=[x, grads, vc.coefficient, weight, radius, vc.chunk_shell, topo.shell_count],
+                outputs=[stepped])
+            vc.coefficient.fill_(1e-4)  # every cell steps
+            for name, run in passes.items():
+                us = _time(run, repeat=repeat, device=dev) * 1e6 / F
+                rows.append({"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
+                             "frames": F, "pass": name, "us_per_frame": us})
+            del vc, x
+    lines = ["| device | model | frames | pass | µs/frame |", "|---|---|---:|---|---:|"]
+    lines += [f"| {r['device_name']} | {r['model']} | {r['frames']} | {r['pass']} | {r['us_per_frame']:.2f} |"
+              for r in rows]
+    print("\n".join(lines), file=out)
+    return rows
+
+
 METHOD_CONFIGS = [
     ("global", "paper", "frobenius", "complement"),
     ("global", "wvp", "frobenius", "complement"),
@@ -287,6 +343,12 @@ def main(argv=None) -> int:
     m.add_argument("--iterations", type=int, default=8)
     m.add_argument("--device", default="cpu")
     m.add_argument("--json", default=None)
+    p = sub.add_parser("passes", help="µs per frame of each vertex-major pass (what limits `bench kernels`)")
+    p.add_argument("--sizes", default="128x600", help="capped cylinders SEGMENTSxRINGS,…")
+    p.add_argument("--frames", type=int, default=None, help="frames per batch (default 512 on CUDA, 8 on CPU)")
+    p.add_argument("--devices", default=None, help="comma-separated Warp devices (default: cpu and cuda:0)")
+    p.add_argument("--repeat", type=int, default=20)
+    p.add_argument("--json", default=None, help="also write the rows as JSON")
     sub.add_parser("opencl", help="OpenCL thesis design vs improved OpenCL vs Warp (see wvp.bench_cl)",
                    add_help=False)
     sub.add_parser("usd", help="end-to-end `wvp correct` on a generated 1,000-frame cache (see wvp.bench_usd)",
@@ -305,6 +367,9 @@ def main(argv=None) -> int:
                              iterations=args.iterations, repeat=args.repeat, baseline=not args.no_baseline,
                              use_graph=not args.no_cuda_graph,
                              schedule=None if args.schedule == "auto" else args.schedule, threads=args.threads)
+    elif args.suite == "passes":
+        rows = bench_passes(sizes=_parse_sizes(args.sizes), frames=args.frames, repeat=args.repeat,
+                            devices=args.devices.split(",") if args.devices else None)
     else:
         rows = bench_methods(iterations=args.iterations, device=args.device)
     if args.json:
