@@ -40,6 +40,27 @@ def _device_name(device: str) -> str:
     return f"{platform.processor() or platform.machine()} CPU, {os.cpu_count()} cores (Warp)"
 
 
+def _devices(devices) -> list:
+    """The Warp devices to benchmark: ``devices``, else the CPU and ``cuda:0`` when there is one."""
+    import warp as wp
+
+    if devices is not None:
+        return list(devices)
+    return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+def _bent_cylinder(segments: int, rings: int, frames, device: str):
+    """The benchmark scene: ``(rest points, topology, frames)`` of a capped cylinder bent 90° by two-bone
+    LBS over ``frames`` frames (None: 512 on CUDA, 8 on the CPU)."""
+    from . import scenes
+    from .mesh import Topology
+
+    pts, counts, idx = scenes.capped_cylinder(segments, rings)
+    count = frames or (512 if device.startswith("cuda") else 8)
+    bend = scenes.lbs_bend(pts, frames=count, angle=np.pi / 2, width=2.0, pivot="axis")
+    return pts, Topology.from_faces(counts, idx), bend
+
+
 def _time(run, *, repeat: int, device: str) -> float:
     """Median seconds of ``run()`` over ``repeat`` calls, synchronised."""
     import warp as wp
@@ -124,21 +145,13 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
     the baseline always runs on one thread.
 
     Returns a list of row dicts (also printed as a Markdown table)."""
-    import warp as wp
-
-    from . import scenes
     from .correction import VolumeCorrector
-    from .mesh import Topology
 
-    if devices is None:
-        devices = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
     rows = []
-    for dev in devices:
+    for dev in _devices(devices):
         for seg, rings in sizes:
-            pts, counts, idx = scenes.capped_cylinder(seg, rings)
-            topo = Topology.from_faces(counts, idx)
-            F = frames or (512 if dev.startswith("cuda") else 8)
-            bend = scenes.lbs_bend(pts, frames=F, angle=np.pi / 2, width=2.0, pivot="axis")
+            pts, topo, bend = _bent_cylinder(seg, rings, frames, dev)
+            F = len(bend)
             base_fps = None
             for method in ("global", "deformation"):
                 vc = VolumeCorrector(topo, pts, method=method, iterations=iterations, tolerance=0.0, device=dev,
@@ -202,23 +215,18 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
     Returns a list of row dicts (also printed as a Markdown table)."""
     import warp as wp
 
-    from . import scenes
     from .correction import VolumeCorrector
     from .kernels import vertex_major as vm
-    from .mesh import Topology
     from .tolerances import tol
 
-    if devices is None:
-        devices = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
     rows = []
-    for dev in devices:
+    for dev in _devices(devices):
         for seg, rings in sizes:
-            pts, counts, idx = scenes.capped_cylinder(seg, rings)
-            topo = Topology.from_faces(counts, idx)
-            F = frames or (512 if dev.startswith("cuda") else 8)
+            pts, topo, bend = _bent_cylinder(seg, rings, frames, dev)
+            F = len(bend)
             vc = VolumeCorrector(topo, pts, method="global", iterations=3, tolerance=0.0, device=dev,
                                  max_frames=F, schedule="vertex", early_exit=False)
-            x = vc.upload(scenes.lbs_bend(pts, frames=F, angle=np.pi / 2, width=2.0, pivot="axis"))
+            x = vc.upload(bend)
             dt, S, P = vc.dt, vc.dt.slot_count, x.shape[1]
             grads, radius, stepped = vc._view(vc.g_a, P), vc._view(vc.radius, P), vc._view(vc.p_a, P)
             weight = vc.mask.reshape((S, 1))

@@ -498,9 +498,7 @@ def correct_stage(
     if callable(device):
         # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
         src = reader.meshes[0]
-        t0 = time.perf_counter()
-        first = reader.read(src, np.asarray(src.time_codes[:1], dtype=np.float64))
-        read_s = time.perf_counter() - t0
+        first, read_s = _timed_read(reader, src, np.asarray(src.time_codes[:1], dtype=np.float64))
         try:
             result = _mesh_topology(src, first, weld=weld, strict=strict)
         except ValueError as exc:
@@ -601,6 +599,13 @@ def correct_stage(
     return report
 
 
+def _timed_read(reader, src, time_codes):
+    """``reader.read(src, time_codes)`` and the seconds it took."""
+    t0 = time.perf_counter()
+    points = reader.read(src, time_codes)
+    return points, time.perf_counter() - t0
+
+
 def _mesh_topology(src, first, *, weld, strict):
     """The topology of ``src`` (welded on its rest pose, else on ``first`` [1, V, 3]). NumPy only (SciPy's
     k-d tree when there are seams to weld), no Warp. Raises ValueError for a mesh that cannot be corrected
@@ -654,9 +659,7 @@ def _correct_mesh_streamed(
     mr.timings = timings
 
     def timed_read(tc):
-        t0 = time.perf_counter()
-        pts = reader.read(src, tc)
-        return pts, time.perf_counter() - t0
+        return _timed_read(reader, src, tc)
 
     if prepared is None:
         first, dt = timed_read(times[:1])
