@@ -123,37 +123,42 @@ def test_vertex_major_measure_matches_oracle(device):
     dt, S, shells = vc.dt, vc.dt.slot_count, topo.shell_count
     x = vc.upload(frames)
     padded = x.shape[1]
-    grads = wp.zeros_like(x)
-    radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
-    volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
-    denominator = wp.zeros_like(volume3)
-    loops = wp.zeros((padded, 1), dtype=wp.vec3d, device=device)
-    wp.launch(vm.measure_radius, dim=(S // int(vm.CHUNK), padded // 2),
-              inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, dt.loop_next,
-                      dt.slot_loop, shells, 0.5],
-              outputs=[grads, radius, volume3, denominator, loops, wp.zeros_like(loops)], device=device)
-    g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex]  # [F, V, 3]
     tris = topo.triangles
-    for f in (0, 17, 39):
-        ring = numpy_ring_sums(frames[f].astype(np.float64), tris, topo.vertex_count)
-        np.testing.assert_allclose(g[f], ring / 6.0, rtol=1e-5, atol=1e-6)
     oracle = np.stack([np.bincount(topo.shell_of_triangle, weights=v, minlength=shells)
                        for v in numpy_triangle_volumes(frames, tris)])
-    vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
-    np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)
-    den = denominator.numpy().reshape(padded, shells)[:40]
     g64 = np.stack([numpy_ring_sums(fr.astype(np.float64), tris, topo.vertex_count) / 6.0 for fr in frames])
     oracle_den = np.stack([np.bincount(topo.shell_of_vertex, weights=np.sum(gf**2, axis=1), minlength=shells)
                            for gf in g64])
-    np.testing.assert_allclose(den, oracle_den, rtol=1e-5)
-    # clamp radius: 0.5 × the shortest incident edge of each vertex
-    r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex]
     edges = frames[:, topo.edges[:, 0]] - frames[:, topo.edges[:, 1]]
     length = np.linalg.norm(edges.astype(np.float64), axis=2)
     shortest = np.full((40, topo.vertex_count), np.inf)
     for k in range(2):
         np.minimum.at(shortest, (slice(None), topo.edges[:, k]), length)
-    np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-5)
+    # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
+    for kernel, shift in [(vm.measure_radius, vc.pair_shift(padded)), (vm.measure_radius, 2),
+                          (vm.measure_volume, 2)]:
+        grads = wp.zeros_like(x)
+        radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
+        volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
+        denominator = wp.zeros_like(volume3)
+        loops = wp.zeros((padded, 1), dtype=wp.vec3d, device=device)
+        wp.launch(kernel, dim=(S // int(vm.CHUNK), padded // 2),
+                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin,
+                          dt.loop_next, dt.slot_loop, shells, 0.5, shift],
+                  outputs=[grads, radius, volume3, denominator, loops, wp.zeros_like(loops)], device=device)
+        vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
+        np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)
+        den = denominator.numpy().reshape(padded, shells)[:40]
+        np.testing.assert_allclose(den, oracle_den, rtol=1e-5)
+        g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex]  # [F, V, 3]
+        if kernel is vm.measure_volume:  # measures only: the gradients are left untouched
+            assert not np.any(g) and not np.any(radius.numpy())
+            continue
+        for f in (0, 17, 39):
+            np.testing.assert_allclose(g[f], g64[f], rtol=1e-5, atol=1e-6)
+        # clamp radius: 0.5 × the shortest incident edge of each vertex
+        r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex]
+        np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-5)
 
 
 def numpy_deformation_gradients(ref, pts, tris):

@@ -319,16 +319,17 @@ class VolumeCorrector:
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[self._weights(frame_major, first_reference)],
                       outputs=[weight], device=dev)
         chunks = (S // int(vm.CHUNK), padded)
-        pairs = (S // int(vm.CHUNK), padded // 2)  # the measuring pass runs two adjacent frames per thread
+        pairs = (S // int(vm.CHUNK), padded // 2)  # the measuring pass runs two frames per thread
         for k in range(self.iterations + 1):
             if k > 0:  # the first step reads x and writes the work buffer; later steps are in place
                 wp.launch(vm.apply_step, dim=chunks,
                           inputs=[points, grads, self.coefficient, weight, radius, self.chunk_shell, shells],
                           outputs=[stepped], device=dev)
                 points = stepped
-            wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=pairs,
+            kernel = vm.measure_radius if k == 0 else (vm.measure_volume if k == self.iterations else vm.measure)
+            wp.launch(kernel, dim=pairs,
                       inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
-                              dt.slot_loop, shells, tol.max_step_fraction],
+                              dt.slot_loop, shells, tol.max_step_fraction, self.pair_shift(padded)],
                       outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],
                       device=dev)
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
@@ -388,6 +389,14 @@ class VolumeCorrector:
                           shells],
                   outputs=[self.active, self.previous_error, self.coefficient, self.volume_now,
                            self.volume_first, self.iteration_count, self.any_active], device=self.device)
+
+    def pair_shift(self, padded: int) -> int:
+        """``log2`` of the distance between the two frames of a measuring thread (``vm.frame_pair``) for
+        ``padded`` frames: 32 frames apart on CUDA (16 when ``padded`` is an odd number of warps), so each
+        point load of a warp is 32 consecutive ``vec3``; adjacent frames on the CPU."""
+        if not self.device.startswith("cuda"):
+            return 0
+        return 5 if padded % 64 == 0 else 4
 
     def padded_frames(self, frames: int) -> int:
         """Frames of a vertex-major chunk of ``frames`` frames once padded to whole warps."""

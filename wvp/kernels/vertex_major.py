@@ -1,8 +1,10 @@
 """Vertex-major correction kernels: the wvp iteration on ``[slots, frames]`` arrays (the CUDA schedule).
 
-Measuring thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for the adjacent frames ``2h`` and
-``2h + 1``, so a warp is 64 frames of the same vertex: its one-ring loads are one broadcast (and serve two
-frames), its point loads one coalesced run, its loops never diverge, and each thread sums its chunk's
+Measuring thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for two frames ``s`` apart, ``fa`` and
+``fa + s`` with ``s = 2**pair_shift`` (:func:`frame_pair`): on CUDA ``s = 32``, so a warp is 64 frames of the
+same vertex, its one-ring loads are one broadcast (and serve two frames), and each of its point loads reads
+32 consecutive ``vec3`` (three cache lines; adjacent frame pairs would spread every load over six), its
+loops never diverge, and each thread sums its chunk's
 volume terms in registers — one float64 atomic per thread, chunk and frame into the ``[frame, shell]``
 cell, no block reduction. A chunk never straddles two shells because every shell's slot run is a multiple
 of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are even.
@@ -58,6 +60,13 @@ def transpose_weights(
 
 
 @wp.func
+def frame_pair(h: int, pair_shift: int):
+    """The first frame of pair ``h``: pairs ``(fa, fa + s)``, ``s = 2**pair_shift``, tile the frames in runs
+    of ``2 s`` (padded frame counts are multiples of ``2 s``)."""
+    return ((h >> pair_shift) << (pair_shift + 1)) + (h & ((1 << pair_shift) - 1))
+
+
+@wp.func
 def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.vec3):
     """Add the fan triangle with edge vectors ``prev``, ``q`` (from its vertex ``a``): its normal
     ``prev × q`` to ``n`` and ``(a - o) · (prev × q)`` (6 × the volume of its tetrahedron) to ``vol``."""
@@ -65,9 +74,10 @@ def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.
     return n + cr, vol + wp.float64(wp.dot(po, cr))
 
 
-def _measure_kernel(write_radius: bool):
+def _measure_kernel(write_radius: bool, write_gradients: bool = True):
     """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
-    ring loop costs 14% of the pass on an H200)."""
+    ring loop costs 14% of the pass on an H200) and the gradients (the last pass of an iteration only
+    measures)."""
 
     def measure(
         points: wp.array2d(dtype=wp.vec3),
@@ -80,6 +90,7 @@ def _measure_kernel(write_radius: bool):
         slot_loop: wp.array(dtype=wp.int32),
         shell_count: int,
         radius_fraction: float,
+        pair_shift: int,
         gradients: wp.array2d(dtype=wp.vec3),
         radius: wp.array2d(dtype=wp.float32),
         volume3: wp.array(dtype=wp.float64),
@@ -87,8 +98,8 @@ def _measure_kernel(write_radius: bool):
         loop_sum: wp.array2d(dtype=wp.vec3d),
         loop_cross: wp.array2d(dtype=wp.vec3d),
     ):
-        """Gradients and the per-[frame, shell] sums of one measuring pass, two adjacent frames per thread.
-        Launch [slots / CHUNK, padded frames / 2].
+        """Gradients and the per-[frame, shell] sums of one measuring pass, two frames ``2**pair_shift``
+        apart per thread (:func:`frame_pair`). Launch [slots / CHUNK, padded frames / 2].
 
         ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
         Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``,
@@ -97,8 +108,8 @@ def _measure_kernel(write_radius: bool):
         shortest incident edge, the clamp radius of the later steps.
         """
         c, h = wp.tid()
-        fa = 2 * h
-        fb = fa + 1
+        fa = frame_pair(h, pair_shift)
+        fb = fa + (1 << pair_shift)
         shell = chunk_shell[c]
         od = origin[shell]
         o = wp.vec3(od)  # one origin for every term of the shell, caps included
@@ -158,8 +169,9 @@ def _measure_kernel(write_radius: bool):
                         prev_b = qb
             ga = na * (1.0 / 6.0)
             gb = nb * (1.0 / 6.0)
-            gradients[i, fa] = ga
-            gradients[i, fb] = gb
+            if wp.static(write_gradients):
+                gradients[i, fa] = ga
+                gradients[i, fb] = gb
             den_a += weight[i, wa] * wp.dot(ga, ga)
             den_b += weight[i, wb] * wp.dot(gb, gb)
             if wp.static(write_radius):
@@ -173,15 +185,18 @@ def _measure_kernel(write_radius: bool):
         cell = fa * shell_count + shell
         wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_a))
-        cell += shell_count
+        cell = fb * shell_count + shell
         wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
-    return wp.kernel(measure, name="measure_radius" if write_radius else "measure")
+    name = "measure_radius" if write_radius else ("measure" if write_gradients else "measure_volume")
+    return wp.kernel(measure, name=name)
 
 
 measure = _measure_kernel(False)
 measure_radius = _measure_kernel(True)
+#: The last measuring pass: volumes and denominators only (no step follows it).
+measure_volume = _measure_kernel(False, write_gradients=False)
 
 
 @wp.kernel
