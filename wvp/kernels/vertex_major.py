@@ -59,6 +59,31 @@ def transpose_weights(
     out[s, f] = value
 
 
+# Point and ring reads of the measuring pass's inner loop. Warp's own ``a[i, j]`` wraps negative indices and
+# widens each index to 64 bits on its own (about ten integer instructions per vec3 on sm_90, a third of the
+# ring loop); these take indices that are non-negative by construction, so a read is one 32×32→64-bit
+# multiply-add of the row plus the thread's column offset.
+_COLUMN = """
+    const char* row = reinterpret_cast<const char*>(points.data) + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
+    return *reinterpret_cast<const wp::vec3*>(row + size_t(unsigned(f)) * size_t(unsigned(points.strides[1])));
+"""
+_ENTRY = """
+    return *reinterpret_cast<const int*>(reinterpret_cast<const char*>(values.data) + size_t(unsigned(k)) * size_t(unsigned(values.strides[0])));
+"""
+
+
+@wp.func_native(_COLUMN)
+def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
+    """``points[j, f]`` for ``j, f ≥ 0`` (no negative-index wrap)."""
+    ...
+
+
+@wp.func_native(_ENTRY)
+def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
+    """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
+    ...
+
+
 @wp.func
 def frame_pair(h: int, pair_shift: int):
     """The first frame of pair ``h``: pairs ``(fa, fa + s)``, ``s = 2**pair_shift``, tile the frames in runs
@@ -126,9 +151,9 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True):
         end = ring_offsets[start]
         for i in range(start, start + CHUNK):
             begin = end
-            end = ring_offsets[i + 1]
-            pa = points[i, fa]
-            pb = points[i, fb]
+            end = entry(ring_offsets, i + 1)
+            pa = column(points, i, fa)
+            pb = column(points, i, fb)
             po_a = pa - o
             po_b = pb - o
             na = wp.vec3()
@@ -136,14 +161,14 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True):
             short_a = float(1.0e30)
             short_b = float(1.0e30)
             if begin < end:
-                if ring[begin] < RING_START:  # one closed fan q_0 .. q_{m-1}, closed by q_{m-1}
-                    last = ring[end - 1]
-                    prev_a = points[last, fa] - pa
-                    prev_b = points[last, fb] - pb
+                if entry(ring, begin) < RING_START:  # one closed fan q_0 .. q_{m-1}, closed by q_{m-1}
+                    last = entry(ring, end - 1)
+                    prev_a = column(points, last, fa) - pa
+                    prev_b = column(points, last, fb) - pb
                     for k in range(begin, end):
-                        j = ring[k]
-                        qa = points[j, fa] - pa
-                        qb = points[j, fb] - pb
+                        j = entry(ring, k)
+                        qa = column(points, j, fa) - pa
+                        qb = column(points, j, fb) - pb
                         na, vol_a = fan_triangle(na, vol_a, prev_a, qa, po_a)
                         nb, vol_b = fan_triangle(nb, vol_b, prev_b, qb, po_b)
                         if wp.static(write_radius):
@@ -155,10 +180,10 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True):
                     prev_a = wp.vec3()
                     prev_b = wp.vec3()
                     for k in range(begin, end):
-                        e = ring[k]
+                        e = entry(ring, k)
                         j = e & RING_INDEX
-                        qa = points[j, fa] - pa
-                        qb = points[j, fb] - pb
+                        qa = column(points, j, fa) - pa
+                        qb = column(points, j, fb) - pb
                         if j == e:
                             na, vol_a = fan_triangle(na, vol_a, prev_a, qa, po_a)
                             nb, vol_b = fan_triangle(nb, vol_b, prev_b, qb, po_b)
