@@ -234,7 +234,7 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
 
             def measure(kernel):
                 return lambda: wp.launch(
-                    kernel, dim=(chunks, P // 2), device=dev,
+                    kernel, dim=(chunks, P // 2), block_dim=vm.MEASURE_BLOCK_DIM, device=dev,
                     inputs=[x, weight, dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, dt.loop_next,
                             dt.slot_loop, topo.shell_count, tol.max_step_fraction, vc.pair_shift(P)],
                     outputs=[grads, radius, vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross])

@@ -331,7 +331,7 @@ class VolumeCorrector:
                       inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
                               dt.slot_loop, shells, tol.max_step_fraction, self.pair_shift(padded)],
                       outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],
-                      device=dev)
+                      block_dim=vm.MEASURE_BLOCK_DIM, device=dev)
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
             if self._done():
                 break

@@ -99,7 +99,7 @@ def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.
     return n + cr, vol + wp.float64(wp.dot(po, cr))
 
 
-def _measure_kernel(write_radius: bool, write_gradients: bool = True):
+def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int = 64, **options):
     """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
     ring loop costs 14% of the pass on an H200) and the gradients (the last pass of an iteration only
     measures)."""
@@ -147,9 +147,9 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True):
         vol_b = wp.float64(0.0)
         den_a = float(0.0)  # 64 terms of one chunk: float32 is ample for a step size
         den_b = float(0.0)
-        start = c * CHUNK
+        start = c * wp.static(chunk)
         end = ring_offsets[start]
-        for i in range(start, start + CHUNK):
+        for i in range(start, start + wp.static(chunk)):
             begin = end
             end = entry(ring_offsets, i + 1)
             pa = column(points, i, fa)
@@ -215,8 +215,11 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True):
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
     name = "measure_radius" if write_radius else ("measure" if write_gradients else "measure_volume")
-    return wp.kernel(measure, name=name)
+    return wp.kernel(measure, name=name, **options)
 
+
+#: Threads per block of the measuring passes.
+MEASURE_BLOCK_DIM = 256
 
 measure = _measure_kernel(False)
 measure_radius = _measure_kernel(True)
