@@ -84,6 +84,44 @@ def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
     ...
 
 
+# Prefetch of the rows a later slot of the chunk will read (CUDA only; nothing on the CPU). ``ring_offsets`` and
+# ``ring`` are contiguous int32 arrays (BlockLayout's), ``level`` a PTX prefetch level.
+def _prefetch_snippet(level: str) -> str:
+    return f"""
+#if defined(__CUDA_ARCH__)
+    const int* off = reinterpret_cast<const int*>(ring_offsets.data);
+    const int* entries = reinterpret_cast<const int*>(ring.data);
+    const char* base = reinterpret_cast<const char*>(points.data);
+    const size_t row_bytes = size_t(unsigned(points.strides[0]));
+    const size_t col_a = size_t(unsigned(fa)) * size_t(unsigned(points.strides[1]));
+    const size_t col_b = size_t(unsigned(fb)) * size_t(unsigned(points.strides[1]));
+    const char* row = base + size_t(unsigned(s)) * row_bytes;
+    asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_a));
+    asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_b));
+    const int end = off[s + 1];
+    for (int k = off[s]; k < end; ++k) {{
+        row = base + size_t(unsigned(entries[k] & {RING_START - 1})) * row_bytes;
+        asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_a));
+        asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_b));
+    }}
+#endif
+"""
+
+
+def _prefetch_func(level: str):
+    def prefetch_slot(points: wp.array2d(dtype=wp.vec3), ring_offsets: wp.array(dtype=wp.int32),
+                      ring: wp.array(dtype=wp.int32), s: int, fa: int, fb: int):
+        """Prefetch slot ``s``'s own and one-ring rows at frames ``fa``, ``fb`` (CUDA; a no-op on the CPU)."""
+        ...
+
+    prefetch_slot.__name__ = f"prefetch_slot_{level}"
+    return wp.func_native(_prefetch_snippet(level))(prefetch_slot)
+
+
+prefetch_l1 = _prefetch_func("L1")
+prefetch_l2 = _prefetch_func("L2")
+
+
 @wp.func
 def frame_pair(h: int, pair_shift: int):
     """The first frame of pair ``h``: pairs ``(fa, fa + s)``, ``s = 2**pair_shift``, tile the frames in runs
@@ -99,7 +137,8 @@ def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.
     return n + cr, vol + wp.float64(wp.dot(po, cr))
 
 
-def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int = 64, **options):
+def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int = 64, prefetch: int = 0,
+                    prefetch_level: str = "L1", **options):
     """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
     ring loop costs 14% of the pass on an H200) and the gradients (the last pass of an iteration only
     measures)."""
@@ -152,6 +191,10 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int
         for i in range(start, start + wp.static(chunk)):
             begin = end
             end = entry(ring_offsets, i + 1)
+            if wp.static(prefetch > 0):
+                if i + wp.static(prefetch) < start + wp.static(chunk):
+                    wp.static(prefetch_l1 if prefetch_level == "L1" else prefetch_l2)(
+                        points, ring_offsets, ring, i + wp.static(prefetch), fa, fb)
             pa = column(points, i, fa)
             pb = column(points, i, fb)
             po_a = pa - o
