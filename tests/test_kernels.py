@@ -107,7 +107,8 @@ def test_normals_and_gradient_match_oracle_and_finite_differences(device):
 
 def test_vertex_major_measure_matches_oracle(device):
     """The vertex-major measuring pass (fans, per-thread chunk sums): g = 1/6 Σ n_t and each shell's volume
-    against the float64 oracle, on two shells (a cube and a bent 40-frame cylinder) with padding frames."""
+    against the float64 oracle, on two shells (a cube and a bent 40-frame cylinder) with padding frames, for
+    the device's frame pairing and for pairs 4 frames apart (the CUDA pairing's shape, 32 apart, on any device)."""
     import warp as wp
 
     from wvp.correction import VolumeCorrector
@@ -135,14 +136,13 @@ def test_vertex_major_measure_matches_oracle(device):
     for k in range(2):
         np.minimum.at(shortest, (slice(None), topo.edges[:, k]), length)
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
-    for kernel, shift in [(vm.measure_radius, vc.pair_shift(padded)), (vm.measure_radius, 2),
-                          (vm.measure_volume, 2)]:
+    for shift in sorted({vc.pair_shift(padded), 2}):
         grads = wp.zeros_like(x)
         radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
         loops = wp.zeros((padded, 1), dtype=wp.vec3d, device=device)
-        wp.launch(kernel, dim=(S // int(vm.CHUNK), padded // 2),
+        wp.launch(vm.measure_radius, dim=(S // int(vm.CHUNK), padded // 2),
                   inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin,
                           dt.loop_next, dt.slot_loop, shells, 0.5, shift],
                   outputs=[grads, radius, volume3, denominator, loops, wp.zeros_like(loops)], device=device)
@@ -151,9 +151,6 @@ def test_vertex_major_measure_matches_oracle(device):
         den = denominator.numpy().reshape(padded, shells)[:40]
         np.testing.assert_allclose(den, oracle_den, rtol=1e-5)
         g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex]  # [F, V, 3]
-        if kernel is vm.measure_volume:  # measures only: the gradients are left untouched
-            assert not np.any(g) and not np.any(radius.numpy())
-            continue
         for f in (0, 17, 39):
             np.testing.assert_allclose(g[f], g64[f], rtol=1e-5, atol=1e-6)
         # clamp radius: 0.5 × the shortest incident edge of each vertex

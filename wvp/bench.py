@@ -210,8 +210,8 @@ def _table(rows) -> str:
 def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=sys.stdout):
     """µs per frame of each pass of the vertex-major schedule (global method), launched one by one.
 
-    Three iterations are one ``measure_radius`` pass, two ``measure`` passes, one ``measure_volume`` (the
-    last, no gradients) and three ``apply_step`` passes (plus tiny ``step_control`` launches), so these explain ``wvp bench kernels``' figure for that schedule.
+    Three iterations are one ``measure_radius`` pass, three ``measure`` and three ``apply_step`` passes
+    (plus tiny ``step_control`` launches), so these explain ``wvp bench kernels``' figure for that schedule.
     Returns a list of row dicts (also printed as a Markdown table)."""
     import warp as wp
 
@@ -239,8 +239,7 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
                             dt.slot_loop, topo.shell_count, tol.max_step_fraction, vc.pair_shift(P)],
                     outputs=[grads, radius, vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross])
 
-            passes = {"measure_radius": measure(vm.measure_radius), "measure": measure(vm.measure),
-                      "measure_volume": measure(vm.measure_volume)}
+            passes = {"measure_radius": measure(vm.measure_radius), "measure": measure(vm.measure)}
             passes["apply_step"] = lambda: wp.launch(
                 vm.apply_step, dim=(chunks, P), device=dev,
                 inputs=[x, grads, vc.coefficient, weight, radius, vc.chunk_shell, topo.shell_count],

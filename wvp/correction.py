@@ -326,8 +326,7 @@ class VolumeCorrector:
                           inputs=[points, grads, self.coefficient, weight, radius, self.chunk_shell, shells],
                           outputs=[stepped], device=dev)
                 points = stepped
-            kernel = vm.measure_radius if k == 0 else (vm.measure_volume if k == self.iterations else vm.measure)
-            wp.launch(kernel, dim=pairs,
+            wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=pairs,
                       inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
                               dt.slot_loop, shells, tol.max_step_fraction, self.pair_shift(padded)],
                       outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],

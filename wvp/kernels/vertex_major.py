@@ -2,12 +2,19 @@
 
 Measuring thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for two frames ``s`` apart, ``fa`` and
 ``fa + s`` with ``s = 2**pair_shift`` (:func:`frame_pair`): on CUDA ``s = 32``, so a warp is 64 frames of the
-same vertex, its one-ring loads are one broadcast (and serve two frames), and each of its point loads reads
-32 consecutive ``vec3`` (three cache lines; adjacent frame pairs would spread every load over six), its
-loops never diverge, and each thread sums its chunk's
-volume terms in registers — one float64 atomic per thread, chunk and frame into the ``[frame, shell]``
-cell, no block reduction. A chunk never straddles two shells because every shell's slot run is a multiple
-of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are even.
+same vertex, its one-ring loads are one broadcast (and serve two frames), each of its point loads reads 32
+consecutive ``vec3`` (three cache lines; adjacent frame pairs spread every load over six and, by Nsight
+Compute on an H100, kept the L1 twice as busy for the same time), its loops never diverge, and each thread
+sums its chunk's volume terms in registers — one float64 atomic per thread, chunk and frame into the
+``[frame, shell]`` cell, no block reduction. A chunk never straddles two shells because every shell's slot
+run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are even.
+
+What bounds the pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue. It holds
+124 registers a thread, so 16 warps an SM (25 % occupancy); half their stalls wait on loads (L1 hit rate
+84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the
+points read and gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
+a thread, a ``[slots, 3, frames]`` layout and software prefetch of later slots' rows were each slower or no
+faster on an H100 or H200 (see the README).
 
 The maths is that of :mod:`wvp.kernels.correction`: gradient ``g = 1/6 Σ_t n_t`` over the one-ring, volume
 by Euler's identity ``3 Vol = Σ_v (p_v - o) · g_v`` plus the virtual caps, step ``u = c w g`` clamped to
@@ -60,15 +67,18 @@ def transpose_weights(
 
 
 # Point and ring reads of the measuring pass's inner loop. Warp's own ``a[i, j]`` wraps negative indices and
-# widens each index to 64 bits on its own (about ten integer instructions per vec3 on sm_90, a third of the
-# ring loop); these take indices that are non-negative by construction, so a read is one 32×32→64-bit
-# multiply-add of the row plus the thread's column offset.
+# widens each index to 64 bits on its own; these take indices that are non-negative by construction, so a read
+# is one 32×32→64-bit multiply-add of the row plus the thread's column offset (sm_90 SASS: 25 instead of 43
+# integer instructions in the 130 of two closed-fan neighbours).
 _COLUMN = """
-    const char* row = reinterpret_cast<const char*>(points.data) + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
-    return *reinterpret_cast<const wp::vec3*>(row + size_t(unsigned(f)) * size_t(unsigned(points.strides[1])));
+    const char* row = reinterpret_cast<const char*>(points.data)
+                      + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
+    const size_t col = size_t(unsigned(f)) * size_t(unsigned(points.strides[1]));
+    return *reinterpret_cast<const wp::vec3*>(row + col);
 """
 _ENTRY = """
-    return *reinterpret_cast<const int*>(reinterpret_cast<const char*>(values.data) + size_t(unsigned(k)) * size_t(unsigned(values.strides[0])));
+    const char* base = reinterpret_cast<const char*>(values.data);
+    return *reinterpret_cast<const int*>(base + size_t(unsigned(k)) * size_t(unsigned(values.strides[0])));
 """
 
 
@@ -82,44 +92,6 @@ def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
 def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
     """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
     ...
-
-
-# Prefetch of the rows a later slot of the chunk will read (CUDA only; nothing on the CPU). ``ring_offsets`` and
-# ``ring`` are contiguous int32 arrays (BlockLayout's), ``level`` a PTX prefetch level.
-def _prefetch_snippet(level: str) -> str:
-    return f"""
-#if defined(__CUDA_ARCH__)
-    const int* off = reinterpret_cast<const int*>(ring_offsets.data);
-    const int* entries = reinterpret_cast<const int*>(ring.data);
-    const char* base = reinterpret_cast<const char*>(points.data);
-    const size_t row_bytes = size_t(unsigned(points.strides[0]));
-    const size_t col_a = size_t(unsigned(fa)) * size_t(unsigned(points.strides[1]));
-    const size_t col_b = size_t(unsigned(fb)) * size_t(unsigned(points.strides[1]));
-    const char* row = base + size_t(unsigned(s)) * row_bytes;
-    asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_a));
-    asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_b));
-    const int end = off[s + 1];
-    for (int k = off[s]; k < end; ++k) {{
-        row = base + size_t(unsigned(entries[k] & {RING_START - 1})) * row_bytes;
-        asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_a));
-        asm volatile("prefetch.global.{level} [%0];" :: "l"(row + col_b));
-    }}
-#endif
-"""
-
-
-def _prefetch_func(level: str):
-    def prefetch_slot(points: wp.array2d(dtype=wp.vec3), ring_offsets: wp.array(dtype=wp.int32),
-                      ring: wp.array(dtype=wp.int32), s: int, fa: int, fb: int):
-        """Prefetch slot ``s``'s own and one-ring rows at frames ``fa``, ``fb`` (CUDA; a no-op on the CPU)."""
-        ...
-
-    prefetch_slot.__name__ = f"prefetch_slot_{level}"
-    return wp.func_native(_prefetch_snippet(level))(prefetch_slot)
-
-
-prefetch_l1 = _prefetch_func("L1")
-prefetch_l2 = _prefetch_func("L2")
 
 
 @wp.func
@@ -137,11 +109,9 @@ def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.
     return n + cr, vol + wp.float64(wp.dot(po, cr))
 
 
-def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int = 64, prefetch: int = 0,
-                    prefetch_level: str = "L1", **options):
+def _measure_kernel(write_radius: bool):
     """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
-    ring loop costs 14% of the pass on an H200) and the gradients (the last pass of an iteration only
-    measures)."""
+    ring loop costs 14% of the pass on an H200)."""
 
     def measure(
         points: wp.array2d(dtype=wp.vec3),
@@ -186,15 +156,11 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int
         vol_b = wp.float64(0.0)
         den_a = float(0.0)  # 64 terms of one chunk: float32 is ample for a step size
         den_b = float(0.0)
-        start = c * wp.static(chunk)
+        start = c * CHUNK
         end = ring_offsets[start]
-        for i in range(start, start + wp.static(chunk)):
+        for i in range(start, start + CHUNK):
             begin = end
             end = entry(ring_offsets, i + 1)
-            if wp.static(prefetch > 0):
-                if i + wp.static(prefetch) < start + wp.static(chunk):
-                    wp.static(prefetch_l1 if prefetch_level == "L1" else prefetch_l2)(
-                        points, ring_offsets, ring, i + wp.static(prefetch), fa, fb)
             pa = column(points, i, fa)
             pb = column(points, i, fb)
             po_a = pa - o
@@ -237,9 +203,8 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int
                         prev_b = qb
             ga = na * (1.0 / 6.0)
             gb = nb * (1.0 / 6.0)
-            if wp.static(write_gradients):
-                gradients[i, fa] = ga
-                gradients[i, fb] = gb
+            gradients[i, fa] = ga
+            gradients[i, fb] = gb
             den_a += weight[i, wa] * wp.dot(ga, ga)
             den_b += weight[i, wb] * wp.dot(gb, gb)
             if wp.static(write_radius):
@@ -257,17 +222,14 @@ def _measure_kernel(write_radius: bool, write_gradients: bool = True, chunk: int
         wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
-    name = "measure_radius" if write_radius else ("measure" if write_gradients else "measure_volume")
-    return wp.kernel(measure, name=name, **options)
+    return wp.kernel(measure, name="measure_radius" if write_radius else "measure")
 
 
-#: Threads per block of the measuring passes.
-MEASURE_BLOCK_DIM = 256
+#: Threads per block of the measuring passes (128: 3 % faster than 256 on an H200, finer tail of the grid).
+MEASURE_BLOCK_DIM = 128
 
 measure = _measure_kernel(False)
 measure_radius = _measure_kernel(True)
-#: The last measuring pass: volumes and denominators only (no step follows it).
-measure_volume = _measure_kernel(False, write_gradients=False)
 
 
 @wp.kernel
