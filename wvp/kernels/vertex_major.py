@@ -7,12 +7,12 @@ consecutive ``vec3`` (three cache lines; adjacent frame pairs spread every load 
 Compute on an H100, kept the L1 twice as busy for the same time), its loops never diverge, and each thread
 sums its chunk's volume terms in registers — one float64 atomic per thread, chunk and frame into the
 ``[frame, shell]`` cell, no block reduction. A chunk never straddles two shells because every shell's slot
-run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are even.
+run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are multiples of ``2 s``.
 
 What bounds the pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue. It holds
 124 registers a thread, so 16 warps an SM (25 % occupancy); half their stalls wait on loads (L1 hit rate
-84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the
-points read and gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
+84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the points read and the
+gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
 a thread, a ``[slots, 3, frames]`` layout and software prefetch of later slots' rows were each slower or no
 faster on an H100 or H200 (see the README).
 
@@ -23,7 +23,7 @@ triangle ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an int
 mesh is one closed fan, read without flags. Accuracy: edge vectors, cross products and each triangle's
 term ``(a - o)·n`` in float32, summed in float64. Summing a vertex's terms in float32 errs by 1.8e-8 of
 the volume on the regular 32×100 cylinder (its rings repeat the same rounding), one float32 dot
-``(a - o)·Σn`` by 9e-8 on 128×600; float64 sums leave the error of the float32 terms (≈ 5e-9), as a
+``(a - o)·Σn`` by 9e-8 on 128×600 (1.1e-7 in float64: the float32 sum ``Σn`` errs); float64 sums leave the error of the float32 terms (≈ 5e-9), as a
 TwoSum-compensated float32 sum does, at a third of its instructions.
 """
 
