@@ -23,8 +23,9 @@ triangle ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an int
 mesh is one closed fan, read without flags. Accuracy: edge vectors, cross products and each triangle's
 term ``(a - o)·n`` in float32, summed in float64. Summing a vertex's terms in float32 errs by 1.8e-8 of
 the volume on the regular 32×100 cylinder (its rings repeat the same rounding), one float32 dot
-``(a - o)·Σn`` by 9e-8 on 128×600 (1.1e-7 in float64: the float32 sum ``Σn`` errs); float64 sums leave the error of the float32 terms (≈ 5e-9), as a
-TwoSum-compensated float32 sum does, at a third of its instructions.
+``(a - o)·Σn`` by 9e-8 on 128×600 (1.1e-7 in float64: the float32 sum ``Σn`` errs); float64 sums
+leave the error of the float32 terms (≈ 5e-9), as a TwoSum-compensated float32 sum does, at a third of
+its instructions.
 """
 
 import warp as wp
