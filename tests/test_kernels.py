@@ -141,11 +141,10 @@ def test_vertex_major_measure_matches_oracle(device):
         radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
-        loops = wp.zeros((padded, 1), dtype=wp.vec3d, device=device)
         wp.launch(vm.measure_radius, dim=(S // int(vm.CHUNK), padded // 2),
-                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin,
-                          dt.loop_next, dt.slot_loop, shells, 0.5, shift],
-                  outputs=[grads, radius, volume3, denominator, loops, wp.zeros_like(loops)], device=device)
+                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, shells,
+                          0.5, shift],
+                  outputs=[grads, radius, volume3, denominator], device=device)
         vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
         np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)
         den = denominator.numpy().reshape(padded, shells)[:40]

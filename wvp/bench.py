@@ -235,9 +235,9 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             def measure(kernel):
                 return lambda: wp.launch(
                     kernel, dim=(chunks, P // 2), block_dim=vm.MEASURE_BLOCK_DIM, device=dev,
-                    inputs=[x, weight, dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, dt.loop_next,
-                            dt.slot_loop, topo.shell_count, tol.max_step_fraction, vc.pair_shift(P)],
-                    outputs=[grads, radius, vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross])
+                    inputs=[x, weight, dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, topo.shell_count,
+                            tol.max_step_fraction, vc.pair_shift(P)],
+                    outputs=[grads, radius, vc.volume_sum, vc.denominator])
 
             passes = {"measure_radius": measure(vm.measure_radius), "measure": measure(vm.measure)}
             passes["apply_step"] = lambda: wp.launch(

@@ -253,6 +253,9 @@ class VolumeCorrector:
         self.weight_vm = z(F * S, wp.float32) if self.vertex_major and method == "deformation" else None
         self.frame_major = z((F, S), wp.vec3) if self.vertex_major and method == "deformation" else None
         self.chunk_shell = wp.array(lay.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=device)
+        boundary = np.flatnonzero(lay.loop_next >= 0).astype(np.int32)  # slots on a boundary loop
+        self.cap_slots = (wp.array(boundary, dtype=wp.int32, device=device)
+                          if self.vertex_major and len(boundary) else None)
         self.ndg = z((F, S), wp.float32) if (mode == "paper" or method == "deformation") else None
         self.weight = z((F, S), wp.float32) if method == "deformation" else None
         self.dg = z((F, lay.triangle_slot_count), wp.float32) if method == "deformation" else None
@@ -327,10 +330,14 @@ class VolumeCorrector:
                           outputs=[stepped], device=dev)
                 points = stepped
             wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=pairs,
-                      inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, dt.loop_next,
-                              dt.slot_loop, shells, tol.max_step_fraction, self.pair_shift(padded)],
-                      outputs=[grads, radius, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross],
+                      inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, shells,
+                              tol.max_step_fraction, self.pair_shift(padded)],
+                      outputs=[grads, radius, self.volume_sum, self.denominator],
                       block_dim=vm.MEASURE_BLOCK_DIM, device=dev)
+            if self.cap_slots is not None:
+                wp.launch(vm.cap_terms, dim=(self.cap_slots.shape[0], F),
+                          inputs=[points, self.cap_slots, dt.loop_next, dt.slot_loop, self.chunk_shell, self.origin],
+                          outputs=[self.loop_sum, self.loop_cross], device=dev)
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
             if self._done():
                 break

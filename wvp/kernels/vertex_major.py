@@ -121,8 +121,6 @@ def _measure_kernel(write_radius: bool):
         ring: wp.array(dtype=wp.int32),
         chunk_shell: wp.array(dtype=wp.int32),
         origin: wp.array(dtype=wp.vec3d),
-        loop_next: wp.array(dtype=wp.int32),
-        slot_loop: wp.array(dtype=wp.int32),
         shell_count: int,
         radius_fraction: float,
         pair_shift: int,
@@ -130,24 +128,20 @@ def _measure_kernel(write_radius: bool):
         radius: wp.array2d(dtype=wp.float32),
         volume3: wp.array(dtype=wp.float64),
         denominator: wp.array(dtype=wp.float64),
-        loop_sum: wp.array2d(dtype=wp.vec3d),
-        loop_cross: wp.array2d(dtype=wp.vec3d),
     ):
         """Gradients and the per-[frame, shell] sums of one measuring pass, two frames ``2**pair_shift``
         apart per thread (:func:`frame_pair`). Launch [slots / CHUNK, padded frames / 2].
 
         ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-        Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``,
-        ``Σ w |g|²`` to ``denominator``, and the boundary vertices' cap sums to ``loop_sum`` / ``loop_cross``
-        ([padded frames, loops]). ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the
+        Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
+        and ``Σ w |g|²`` to ``denominator`` (the virtual caps' sums are :func:`cap_terms`'). ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the
         shortest incident edge, the clamp radius of the later steps.
         """
         c, h = wp.tid()
         fa = frame_pair(h, pair_shift)
         fb = fa + (1 << pair_shift)
         shell = chunk_shell[c]
-        od = origin[shell]
-        o = wp.vec3(od)  # one origin for every term of the shell, caps included
+        o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
         wa = 0
         wb = 0
         if weight.shape[1] > 1:
@@ -211,11 +205,6 @@ def _measure_kernel(write_radius: bool):
             if wp.static(write_radius):
                 radius[i, fa] = radius_fraction * wp.sqrt(short_a)
                 radius[i, fb] = radius_fraction * wp.sqrt(short_b)
-            nxt = loop_next[i]
-            if nxt >= 0:
-                loop = slot_loop[i]
-                add_cap_terms(loop_sum, loop_cross, fa, loop, pa, points[nxt, fa], od)
-                add_cap_terms(loop_sum, loop_cross, fb, loop, pb, points[nxt, fb], od)
         cell = fa * shell_count + shell
         wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_a))
@@ -224,6 +213,28 @@ def _measure_kernel(write_radius: bool):
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
     return wp.kernel(measure, name="measure_radius" if write_radius else "measure")
+
+
+@wp.kernel
+def cap_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    cap_slots: wp.array(dtype=wp.int32),
+    loop_next: wp.array(dtype=wp.int32),
+    slot_loop: wp.array(dtype=wp.int32),
+    chunk_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+):
+    """The virtual caps' sums of a measuring pass: boundary slot ``cap_slots[b]`` adds its terms to
+    ``loop_sum`` / ``loop_cross`` ([frames, loops]) at frame ``f``. Launch [boundary slots, frames].
+
+    A kernel of its own, not a branch of :func:`measure`: the float64 cap sums there held 28 more registers
+    for every thread of every mesh (124 instead of 96 on sm_90), boundary or not."""
+    b, f = wp.tid()
+    s = cap_slots[b]
+    add_cap_terms(loop_sum, loop_cross, f, slot_loop[s], points[s, f], points[loop_next[s], f],
+                  origin[chunk_shell[s // CHUNK]])
 
 
 #: Threads per block of the measuring passes (128: 3 % faster than 256 on an H200, finer tail of the grid).
