@@ -9,8 +9,9 @@ sums its chunk's volume terms in registers — one float64 atomic per thread, ch
 ``[frame, shell]`` cell, no block reduction. A chunk never straddles two shells because every shell's slot
 run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are multiples of ``2 s``.
 
-What bounds the pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue. It holds
-124 registers a thread, so 16 warps an SM (25 % occupancy); half their stalls wait on loads (L1 hit rate
+What bounds the pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue. It held
+124 registers a thread, so 16 warps an SM (25 % occupancy; 96 registers since the cap sums moved to
+:func:`cap_terms`, not yet timed on a GPU); half their stalls wait on loads (L1 hit rate
 84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the points read and the
 gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
 a thread, a ``[slots, 3, frames]`` layout and software prefetch of later slots' rows were each slower or no
@@ -133,9 +134,10 @@ def _measure_kernel(write_radius: bool):
         apart per thread (:func:`frame_pair`). Launch [slots / CHUNK, padded frames / 2].
 
         ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-        Writes ``g``; adds ``Σ (p - o)·g`` (= 3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
-        and ``Σ w |g|²`` to ``denominator`` (the virtual caps' sums are :func:`cap_terms`'). ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the
-        shortest incident edge, the clamp radius of the later steps.
+        Writes ``g``; adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
+        and ``Σ w |g|²`` to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
+        ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge, the
+        clamp radius of the later steps.
         """
         c, h = wp.tid()
         fa = frame_pair(h, pair_shift)
