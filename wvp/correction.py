@@ -130,7 +130,7 @@ class VolumeCorrector:
             default of ``mode`` (``DEFORMATION_DEFAULTS``).
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
         schedule: how the wvp iteration is launched (results agree to float32 rounding): ``"vertex"``
-            (vertex-major ``[slots, frames]`` arrays, a warp is 32 frames of one vertex, each thread sums its
+            (vertex-major ``[slots, frames]`` arrays, a warp is 64 frames of one vertex, each thread sums its
             chunk in registers: ``wvp.kernels.vertex_major``; default on CUDA from
             ``VERTEX_MAJOR_MIN_VERTICES`` vertices), ``"split"`` (frame-major: a step pass, then a gather pass
             with block reductions that measures volume and gradient; default on CUDA below),
@@ -253,9 +253,10 @@ class VolumeCorrector:
         self.weight_vm = z(F * S, wp.float32) if self.vertex_major and method == "deformation" else None
         self.frame_major = z((F, S), wp.vec3) if self.vertex_major and method == "deformation" else None
         self.chunk_shell = wp.array(lay.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=device)
-        boundary = np.flatnonzero(lay.loop_next >= 0).astype(np.int32)  # slots on a boundary loop
-        self.cap_slots = (wp.array(boundary, dtype=wp.int32, device=device)
-                          if self.vertex_major and len(boundary) else None)
+        self.cap_slots = None  # vertex-major: the slots on a boundary loop (their cap sums are a kernel apart)
+        if self.vertex_major and topo.loop_count:
+            self.cap_slots = wp.array(np.flatnonzero(lay.loop_next >= 0).astype(np.int32), dtype=wp.int32,
+                                      device=device)
         self.ndg = z((F, S), wp.float32) if (mode == "paper" or method == "deformation") else None
         self.weight = z((F, S), wp.float32) if method == "deformation" else None
         self.dg = z((F, lay.triangle_slot_count), wp.float32) if method == "deformation" else None

@@ -272,7 +272,6 @@ def apply_step(
         points_out[i, f] = p
 
 
-
 @wp.kernel
 def frame_major_points(
     slots: wp.array2d(dtype=wp.vec3),
