@@ -141,7 +141,7 @@ def test_vertex_major_measure_matches_oracle(device):
         radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
-        wp.launch(vm.measure_radius, dim=(S // int(vm.CHUNK), padded // 2),
+        wp.launch(vm.measure_radius, dim=vc.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
                   inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, shells,
                           0.5, shift],
                   outputs=[grads, radius, volume3, denominator], device=device)

@@ -18,6 +18,7 @@ import platform
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 
 import numpy as np
 
@@ -213,11 +214,8 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
     Three iterations are one ``measure_radius`` pass, three ``measure`` and three ``apply_step`` passes
     (plus tiny ``step_control`` launches), so these explain ``wvp bench kernels``' figure for that schedule.
     Returns a list of row dicts (also printed as a Markdown table)."""
-    import warp as wp
 
     from .correction import VolumeCorrector
-    from .kernels import vertex_major as vm
-    from .tolerances import tol
 
     rows = []
     for dev in _devices(devices):
@@ -227,23 +225,10 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             vc = VolumeCorrector(topo, pts, method="global", iterations=3, tolerance=0.0, device=dev,
                                  max_frames=F, schedule="vertex", early_exit=False)
             x = vc.upload(bend)
-            dt, S, P = vc.dt, vc.dt.slot_count, x.shape[1]
-            grads, radius, stepped = vc._view(vc.g_a, P), vc._view(vc.radius, P), vc._view(vc.p_a, P)
-            weight = vc.mask.reshape((S, 1))
-            chunks = S // int(vm.CHUNK)
-
-            def measure(kernel):
-                return lambda: wp.launch(
-                    kernel, dim=(chunks, P // 2), block_dim=vm.MEASURE_BLOCK_DIM, device=dev,
-                    inputs=[x, weight, dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, topo.shell_count,
-                            tol.max_step_fraction, vc.pair_shift(P)],
-                    outputs=[grads, radius, vc.volume_sum, vc.denominator])
-
-            passes = {"measure_radius": measure(vm.measure_radius), "measure": measure(vm.measure)}
-            passes["apply_step"] = lambda: wp.launch(
-                vm.apply_step, dim=(chunks, P), device=dev,
-                inputs=[x, grads, vc.coefficient, weight, radius, vc.chunk_shell, topo.shell_count],
-                outputs=[stepped])
+            weight, stepped = vc.mask.reshape((vc.dt.slot_count, 1)), vc._view(vc.p_a, x.shape[1])
+            passes = {"measure_radius": partial(vc.launch_measure, x, weight, first=True),
+                      "measure": partial(vc.launch_measure, x, weight, first=False),
+                      "apply_step": partial(vc.launch_apply, x, weight, stepped)}
             vc.coefficient.fill_(1e-4)  # every cell steps
             for name, run in passes.items():
                 us = _time(run, repeat=repeat, device=dev) * 1e6 / F

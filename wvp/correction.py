@@ -310,11 +310,10 @@ class VolumeCorrector:
 
     def _iterate_vertex_major(self, x: wp.array, F: int, first_reference: wp.array) -> wp.array:
         """The wvp iteration on [slots, padded frames] arrays (``wvp.kernels.vertex_major``): a measuring
-        pass, then per step one apply and one measuring pass; thread (chunk, frame) walks CHUNK slots."""
-        dt, dev, shells = self.dt, self.device, self.topo.shell_count
+        pass, then per step one apply and one measuring pass."""
+        dt, dev = self.dt, self.device
         S, padded = dt.slot_count, x.shape[1]
-        points, grads, radius = x, self._view(self.g_a, padded), self._view(self.radius, padded)
-        stepped = self._view(self.p_a, padded)
+        points, stepped = x, self._view(self.p_a, padded)
         weight = self.mask.reshape((S, 1))
         if self.method == "deformation":
             frame_major = self.frame_major[:F]
@@ -322,19 +321,11 @@ class VolumeCorrector:
             weight = self._view(self.weight_vm, padded)
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[self._weights(frame_major, first_reference)],
                       outputs=[weight], device=dev)
-        chunks = (S // int(vm.CHUNK), padded)
-        pairs = (S // int(vm.CHUNK), padded // 2)  # the measuring pass runs two frames per thread
         for k in range(self.iterations + 1):
             if k > 0:  # the first step reads x and writes the work buffer; later steps are in place
-                wp.launch(vm.apply_step, dim=chunks,
-                          inputs=[points, grads, self.coefficient, weight, radius, self.chunk_shell, shells],
-                          outputs=[stepped], device=dev)
+                self.launch_apply(points, weight, stepped)
                 points = stepped
-            wp.launch(vm.measure_radius if k == 0 else vm.measure, dim=pairs,
-                      inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin, shells,
-                              tol.max_step_fraction, self.pair_shift(padded)],
-                      outputs=[grads, radius, self.volume_sum, self.denominator],
-                      block_dim=vm.MEASURE_BLOCK_DIM, device=dev)
+            self.launch_measure(points, weight, first=k == 0)
             if self.cap_slots is not None:
                 wp.launch(vm.cap_terms, dim=(self.cap_slots.shape[0], F),
                           inputs=[points, self.cap_slots, dt.loop_next, dt.slot_loop, self.chunk_shell, self.origin],
@@ -404,6 +395,31 @@ class VolumeCorrector:
         if not self.device.startswith("cuda"):
             return 0
         return 5 if padded % 64 == 0 else 4
+
+    def launch_measure(self, points: wp.array, weight: wp.array, *, first: bool) -> None:
+        """One vertex-major measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32
+        [slots, 1 or padded]): the gradients into the work buffer, on the ``first`` pass the clamp radii too,
+        and the [frame, shell] sums."""
+        padded = points.shape[1]
+        wp.launch(vm.measure_radius if first else vm.measure, dim=self.measure_threads(padded),
+                  inputs=[points, weight, self.dt.ring_offsets, self.dt.ring, self.chunk_shell, self.origin,
+                          self.topo.shell_count, tol.max_step_fraction, self.pair_shift(padded)],
+                  outputs=[self._view(self.g_a, padded), self._view(self.radius, padded), self.volume_sum,
+                           self.denominator], block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
+
+    def launch_apply(self, points: wp.array, weight: wp.array, out: wp.array) -> None:
+        """One vertex-major step ``out = points + clamp(c w g)`` (arrays as in :meth:`launch_measure`; ``out``
+        may be ``points``)."""
+        padded = points.shape[1]
+        wp.launch(vm.apply_step, dim=points.shape,
+                  inputs=[points, self._view(self.g_a, padded), self.coefficient, weight,
+                          self._view(self.radius, padded), self.chunk_shell, self.topo.shell_count],
+                  outputs=[out], device=self.device)
+
+    def measure_threads(self, padded: int) -> int:
+        """Threads of a vertex-major measuring launch over ``padded`` frames (``vm.chunk_and_pair``): two
+        frames a thread, 32 frame pairs a warp, one warp per chunk of 64 slots."""
+        return self.dt.slot_count // 2 * (-(-(padded // 2) // 32))
 
     def padded_frames(self, frames: int) -> int:
         """Frames of a vertex-major chunk of ``frames`` frames once padded to whole warps."""

@@ -8,14 +8,18 @@ Compute on an H100, kept the L1 twice as busy for the same time), its loops neve
 sums its chunk's volume terms in registers — one float64 atomic per thread, chunk and frame into the
 ``[frame, shell]`` cell, no block reduction. A chunk never straddles two shells because every shell's slot
 run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are multiples of ``2 s``.
+A block of :data:`MEASURE_BLOCK_DIM` threads is the four chunks of one 256-slot layout block for the same 64
+frames (:func:`chunk_and_pair`): neighbouring chunks read many of the same point rows at about the same
+time, so those reads hit the SM's L1 (4 % faster than a block of two halves of one chunk on an H200).
 
 What bounds the pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue. It held
 124 registers a thread, so 16 warps an SM (25 % occupancy; 96 registers since the cap sums moved to
-:func:`cap_terms`, not yet timed on a GPU); half their stalls wait on loads (L1 hit rate
+:func:`cap_terms`: 20 warps, 13 % faster on an H200); half their stalls wait on loads (L1 hit rate
 84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the points read and the
 gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
-a thread, a ``[slots, 3, frames]`` layout and software prefetch of later slots' rows were each slower or no
-faster on an H100 or H200 (see the README).
+a thread, a ``[slots, 3, frames]`` layout, software prefetch of later slots' rows and a closed-fan-only
+twin at 84 registers (6 blocks an SM: more L1 misses) were each slower or no faster on an H100 or H200
+(see the README).
 
 The maths is that of :mod:`wvp.kernels.correction`: gradient ``g = 1/6 Σ_t n_t`` over the one-ring, volume
 by Euler's identity ``3 Vol = Σ_v (p_v - o) · g_v`` plus the virtual caps, step ``u = c w g`` clamped to
@@ -104,6 +108,19 @@ def frame_pair(h: int, pair_shift: int):
 
 
 @wp.func
+def chunk_and_pair(t: int, pairs: int):
+    """Chunk ``c`` and frame pair ``h`` of measuring thread ``t`` of a 1-D launch of
+    ``slots / 2 × ceil(pairs / 32)`` threads (``VolumeCorrector.measure_threads``): each group of four warps is the four
+    chunks of one 256-slot block for the same 32 pairs; consecutive groups step through the pairs, then the
+    blocks. ``h ≥ pairs`` past the last pair."""
+    warp = t >> 5
+    groups = (pairs + 31) >> 5
+    group = warp >> 2
+    block = group / groups
+    return (block << 2) + (warp & 3), ((group - block * groups) << 5) + (t & 31)
+
+
+@wp.func
 def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.vec3):
     """Add the fan triangle with edge vectors ``prev``, ``q`` (from its vertex ``a``): its normal
     ``prev × q`` to ``n`` and ``(a - o) · (prev × q)`` (6 × the volume of its tetrahedron) to ``vol``."""
@@ -131,7 +148,8 @@ def _measure_kernel(write_radius: bool):
         denominator: wp.array(dtype=wp.float64),
     ):
         """Gradients and the per-[frame, shell] sums of one measuring pass, two frames ``2**pair_shift``
-        apart per thread (:func:`frame_pair`). Launch [slots / CHUNK, padded frames / 2].
+        apart per thread (:func:`frame_pair`). Launch 1-D, ``VolumeCorrector.measure_threads`` threads, block_dim
+        :data:`MEASURE_BLOCK_DIM`.
 
         ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
         Writes ``g``; adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
@@ -139,7 +157,10 @@ def _measure_kernel(write_radius: bool):
         ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge, the
         clamp radius of the later steps.
         """
-        c, h = wp.tid()
+        pairs = points.shape[1] >> 1
+        c, h = chunk_and_pair(wp.tid(), pairs)
+        if h >= pairs:
+            return
         fa = frame_pair(h, pair_shift)
         fb = fa + (1 << pair_shift)
         shell = chunk_shell[c]
@@ -239,7 +260,8 @@ def cap_terms(
                   origin[chunk_shell[s // CHUNK]])
 
 
-#: Threads per block of the measuring passes (128: 3 % faster than 256 on an H200, finer tail of the grid).
+#: Threads per block of the measuring passes: four warps, the four chunks of one 256-slot block
+#: (:func:`chunk_and_pair`).
 MEASURE_BLOCK_DIM = 128
 
 measure = _measure_kernel(False)
@@ -258,18 +280,17 @@ def apply_step(
     points_out: wp.array2d(dtype=wp.vec3),
 ):
     """``points_out = p + u``, ``u = c w g`` with ``|u|`` clamped to the radius (may be in place).
-    Launch [slots / CHUNK, padded frames]; arrays as in :func:`measure`."""
-    c, f = wp.tid()
-    step = wp.float32(coefficient[f * shell_count + chunk_shell[c]])
+    Launch [slots, padded frames], one element a thread (10 % faster on an H200 than a thread walking a
+    chunk's 64 slots); arrays as in :func:`measure`."""
+    i, f = wp.tid()
+    step = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]])
     wf = 0
     if weight.shape[1] > 1:
         wf = f
-    start = c * CHUNK
-    for i in range(start, start + CHUNK):
-        p = points[i, f]
-        if step != 0.0:
-            p = p + clamped((step * weight[i, wf]) * gradients[i, f], radius[i, f])
-        points_out[i, f] = p
+    p = points[i, f]
+    if step != 0.0:
+        p = p + clamped((step * weight[i, wf]) * gradients[i, f], radius[i, f])
+    points_out[i, f] = p
 
 
 @wp.kernel
