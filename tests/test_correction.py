@@ -265,6 +265,45 @@ def test_schedules_agree(device, bent_cylinder, method):
 
 
 @pytest.mark.parametrize("method", ["global", "deformation"])
+@pytest.mark.parametrize("shell", ["closed", "open"])
+def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypatch):
+    """160 frames run as two pipelined halves (128 + 32 frames, each half's step launched with the other's
+    measuring pass) give the plain launch order's points, volumes and iteration counts; on a closed and an
+    open shell (cap sums per half), and for a batch that needs no step (the early exit after the first
+    pass copies the second half's frames)."""
+    from wvp.correction import VolumeCorrector
+
+    pts, counts, idx = capped_cylinder(24, 30)
+    if shell == "open":
+        side = idx.reshape(-1, 3)[: 2 * 24 * 29]
+        topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
+    else:
+        topo = wvp.Topology.from_faces(counts, idx)
+    bend = lbs_bend(pts, frames=160, angle=np.pi / 2, width=2.0, pivot="axis").astype(np.float32)
+    rest = np.broadcast_to(pts, bend.shape).astype(np.float32)
+    for frames in (bend, rest):
+        out = {}
+        for pipelined in (True, False):
+            vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=160, schedule="vertex")
+            x = vc.upload(frames)
+            assert vc.pipeline_split(x.shape[1], 160) == 128
+            if not pipelined:
+                monkeypatch.setattr(vc, "pipeline_split", lambda padded, count: 0)
+            points = vc.download(vc.correct_slots(x, frames=160), 160)
+            out[pipelined] = (points, *vc.results(160))
+        (p1, before1, after1, it1), (p0, before0, after0, it0) = out[True], out[False]
+        np.testing.assert_allclose(p1, p0, atol=1e-6)
+        np.testing.assert_allclose(before1, before0, rtol=1e-12)
+        np.testing.assert_allclose(after1, after0, rtol=1e-9)
+        np.testing.assert_array_equal(it1, it0)
+        if frames is rest:
+            assert not it1.any()
+            np.testing.assert_array_equal(p1, vc.dt.to_slots(rest))
+        else:
+            assert it1[1:].min() >= 1  # frame 0 of the bend is the rest pose
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
 def test_fine_mesh_bend_restored_within_4_iterations(method):
     """The same 90° elbow on the 128×600 cylinder (76,802 points): ≤ 1e-6 within 4 iterations, so the
     per-step edge clamp does not stall the defaults on a fine mesh."""

@@ -143,7 +143,7 @@ def test_vertex_major_measure_matches_oracle(device):
         denominator = wp.zeros_like(volume3)
         wp.launch(vm.measure_radius, dim=vc.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
                   inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, shells,
-                          0.5, shift],
+                          0.5, 0, padded, shift],
                   outputs=[grads, radius, volume3, denominator], device=device)
         vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
         np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)

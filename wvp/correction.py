@@ -321,19 +321,55 @@ class VolumeCorrector:
             weight = self._view(self.weight_vm, padded)
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[self._weights(frame_major, first_reference)],
                       outputs=[weight], device=dev)
+        half = self.pipeline_split(padded, F)
+        if half:
+            return self._iterate_pipelined(x, stepped, weight, F, half)
         for k in range(self.iterations + 1):
             if k > 0:  # the first step reads x and writes the work buffer; later steps are in place
                 self.launch_apply(points, weight, stepped)
                 points = stepped
             self.launch_measure(points, weight, first=k == 0)
-            if self.cap_slots is not None:
-                wp.launch(vm.cap_terms, dim=(self.cap_slots.shape[0], F),
-                          inputs=[points, self.cap_slots, dt.loop_next, dt.slot_loop, self.chunk_shell, self.origin],
-                          outputs=[self.loop_sum, self.loop_cross], device=dev)
+            self._cap_terms(points, (0, F))
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
             if self._done():
                 break
         return points
+
+    def _iterate_pipelined(self, x: wp.array, stepped: wp.array, weight: wp.array, F: int, half: int) -> wp.array:
+        """The vertex-major iteration on two halves of the frames, A = ``[0, half)`` and B = the rest, each
+        half's step launched with the other half's measuring pass (``vm.measure_and_step``): A's pass k, then
+        B's pass k with A's step k + 1, then A's pass k + 1 with B's step k + 1, … The same launches, kernels
+        and results as the plain order, frame for frame; the measuring pass (latency-bound) and the step
+        (bandwidth-bound) share the SMs."""
+        padded = x.shape[1]
+        a, b = (0, half), (half, padded - half)
+        real_a, real_b = (0, half), (half, F - half)  # step_control skips the padding frames
+        last = self.iterations
+
+        def measure(points, frames, real, k, *, step=None):
+            self.launch_measure(points, weight, first=k == 0, frames=frames, step=step)
+            self._cap_terms(points, real)
+            self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1, frames=real, clear_flag=frames is a)
+
+        measure(x, a, real_a, 0)
+        measure(x, b, real_b, 0, step=(x, stepped, a))
+        if self._done():  # B's frames are still only in x
+            self.launch_apply(x, weight, stepped, frames=b)
+            return stepped
+        for k in range(1, last + 1):
+            measure(stepped, a, real_a, k, step=(x if k == 1 else stepped, stepped, b))
+            measure(stepped, b, real_b, k, step=(stepped, stepped, a) if k < last else None)
+            if self._done():  # A's last step, launched with B's pass, moved nothing
+                break
+        return stepped
+
+    def _cap_terms(self, points: wp.array, frames: tuple[int, int]) -> None:
+        """The virtual caps' sums of frames ``frames = (first, count)`` (open shells only)."""
+        if self.cap_slots is not None and frames[1] > 0:
+            wp.launch(vm.cap_terms, dim=(self.cap_slots.shape[0], frames[1]),
+                      inputs=[points, self.cap_slots, self.dt.loop_next, self.dt.slot_loop, self.chunk_shell,
+                              self.origin, frames[0]],
+                      outputs=[self.loop_sum, self.loop_cross], device=self.device)
 
     def _iterate_serial(self, x: wp.array, weight: wp.array) -> wp.array:
         """The wvp iteration as block-serial step / scatter / vertex-sum passes (the CPU schedule)."""
@@ -376,17 +412,34 @@ class VolumeCorrector:
         ``early_exit`` is off, e.g. while a CUDA graph is captured)."""
         return self.early_exit and not self._capturing and int(self.any_active.numpy()[0]) == 0
 
-    def _control(self, F: int, k: int, *, volume_scale: float, use_loop_sums: int):
+    def _control(self, F: int, k: int, *, volume_scale: float, use_loop_sums: int,
+                 frames: tuple[int, int] | None = None, clear_flag: bool = True):
+        """``step_control`` after measuring pass ``k`` of the frames ``frames = (first, count)`` (default all
+        ``F``); ``clear_flag=False`` keeps ``any_active`` set by an earlier call (the other half's)."""
         shells = self.topo.shell_count
         dt = self.dt
-        self.any_active.zero_()
-        wp.launch(ck.step_control, dim=(F, shells),
-                  inputs=[self.volume_sum, self.denominator, volume_scale, self.loop_sum, self.loop_cross,
-                          dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, use_loop_sums, self.target,
-                          self.tolerance, 1 if self.mode == "wvp" else 0, k, 1 if k == self.iterations else 0,
-                          shells],
-                  outputs=[self.active, self.previous_error, self.coefficient, self.volume_now,
-                           self.volume_first, self.iteration_count, self.any_active], device=self.device)
+        f0, n = frames if frames is not None else (0, F)
+        if clear_flag:
+            self.any_active.zero_()
+        cells = slice(f0 * shells, (f0 + n) * shells)
+        rows = slice(f0, f0 + n)
+        wp.launch(ck.step_control, dim=(n, shells),
+                  inputs=[self.volume_sum[cells], self.denominator[cells], volume_scale, self.loop_sum[rows],
+                          self.loop_cross[rows], dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order,
+                          use_loop_sums, self.target, self.tolerance, 1 if self.mode == "wvp" else 0, k,
+                          1 if k == self.iterations else 0, shells],
+                  outputs=[self.active[cells], self.previous_error[cells], self.coefficient[cells],
+                           self.volume_now[cells], self.volume_first[cells], self.iteration_count[rows],
+                           self.any_active], device=self.device)
+
+    def pipeline_split(self, padded: int, frames: int) -> int:
+        """First frame of the second half when a vertex-major batch of ``frames`` real frames (``padded`` in
+        all) runs as two pipelined halves (``_iterate_pipelined``), else 0: from 128 padded frames, in whole
+        warps, when both halves hold real frames."""
+        if padded < 128 or padded % 32:
+            return 0
+        half = 64 * -(-padded // 128)
+        return half if frames > half else 0
 
     def pair_shift(self, padded: int) -> int:
         """``log2`` of the distance between the two frames of a measuring thread (``vm.frame_pair``) for
@@ -396,30 +449,50 @@ class VolumeCorrector:
             return 0
         return 5 if padded % 64 == 0 else 4
 
-    def launch_measure(self, points: wp.array, weight: wp.array, *, first: bool) -> None:
+    def launch_measure(self, points: wp.array, weight: wp.array, *, first: bool,
+                       frames: tuple[int, int] | None = None, step: tuple | None = None) -> None:
         """One vertex-major measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32
         [slots, 1 or padded]): the gradients into the work buffer, on the ``first`` pass the clamp radii too,
-        and the [frame, shell] sums."""
-        padded = points.shape[1]
-        wp.launch(vm.measure_radius if first else vm.measure, dim=self.measure_threads(padded),
-                  inputs=[points, weight, self.dt.ring_offsets, self.dt.ring, self.chunk_shell, self.origin,
-                          self.topo.shell_count, tol.max_step_fraction, self.pair_shift(padded)],
-                  outputs=[self._view(self.g_a, padded), self._view(self.radius, padded), self.volume_sum,
-                           self.denominator], block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
+        and the [frame, shell] sums, of the frames ``frames = (first frame, count)`` (default: all).
 
-    def launch_apply(self, points: wp.array, weight: wp.array, out: wp.array) -> None:
-        """One vertex-major step ``out = points + clamp(c w g)`` (arrays as in :meth:`launch_measure`; ``out``
-        may be ``points``)."""
+        ``step = (source, out, (first frame, count))`` also steps those other frames, ``out = source +
+        clamp(c w g)``, in the same launch (``vm.measure_and_step``; counts in whole warps)."""
         padded = points.shape[1]
+        f0, n = frames if frames is not None else (0, padded)
+        inputs = [points, weight, self.dt.ring_offsets, self.dt.ring, self.chunk_shell, self.origin,
+                  self.topo.shell_count, tol.max_step_fraction, f0, n, self.pair_shift(n)]
+        outputs = [self._view(self.g_a, padded), self._view(self.radius, padded), self.volume_sum,
+                   self.denominator]
+        threads = self.measure_threads(n)
+        if step is None:
+            wp.launch(vm.measure_radius if first else vm.measure, dim=threads, inputs=inputs, outputs=outputs,
+                      block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
+            return
+        source, out, (s0, sn) = step
+        measure_blocks = threads // vm.MEASURE_BLOCK_DIM
+        step_blocks = self.dt.slot_count * sn // (vm.MEASURE_BLOCK_DIM * int(vm.STEP_ROWS))
+        wp.launch(vm.measure_radius_and_step if first else vm.measure_and_step,
+                  dim=(measure_blocks + step_blocks) * vm.MEASURE_BLOCK_DIM,
+                  inputs=[*inputs, source, self.coefficient, s0, sn, measure_blocks, step_blocks],
+                  outputs=[*outputs, out], block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
+
+    def launch_apply(self, points: wp.array, weight: wp.array, out: wp.array,
+                     frames: tuple[int, int] | None = None) -> None:
+        """One vertex-major step ``out = points + clamp(c w g)`` (arrays as in :meth:`launch_measure`; ``out``
+        may be ``points``) of all frames, or of ``frames = (first frame, count)`` (a count in whole warps)."""
+        padded = points.shape[1]
+        if frames is not None:  # a fused launch with no measuring blocks
+            self.launch_measure(points, weight, first=False, frames=(0, 0), step=(points, out, frames))
+            return
         wp.launch(vm.apply_step, dim=points.shape,
                   inputs=[points, self._view(self.g_a, padded), self.coefficient, weight,
                           self._view(self.radius, padded), self.chunk_shell, self.topo.shell_count],
                   outputs=[out], device=self.device)
 
-    def measure_threads(self, padded: int) -> int:
-        """Threads of a vertex-major measuring launch over ``padded`` frames (``vm.chunk_and_pair``): two
+    def measure_threads(self, frames: int) -> int:
+        """Threads of a vertex-major measuring launch over ``frames`` frames (``vm.chunk_and_pair``): two
         frames a thread, 32 frame pairs a warp, one warp per chunk of 64 slots."""
-        return self.dt.slot_count // 2 * (-(-(padded // 2) // 32))
+        return self.dt.slot_count // 2 * (-(-(frames // 2) // 32))
 
     def padded_frames(self, frames: int) -> int:
         """Frames of a vertex-major chunk of ``frames`` frames once padded to whole warps."""

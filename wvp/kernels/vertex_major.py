@@ -128,11 +128,64 @@ def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.
     return n + cr, vol + wp.float64(wp.dot(po, cr))
 
 
-def _measure_kernel(write_radius: bool):
-    """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
-    ring loop costs 14% of the pass on an H200)."""
+#: Slots a step thread of :func:`measure_and_step` moves (:func:`step_rows`).
+STEP_ROWS = wp.constant(4)
 
-    def measure(
+
+@wp.func
+def step_rows(
+    i0: int,
+    f: int,
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    coefficient: wp.array(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float32),
+    chunk_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """:func:`apply_step` of slots ``i0 … i0 + 3`` (one chunk) at frame ``f``, every load before the first
+    store so that the four rows' reads are in flight together."""
+    step = wp.float32(coefficient[f * shell_count + chunk_shell[i0 // CHUNK]])
+    wf = 0
+    if weight.shape[1] > 1:
+        wf = f
+    p0 = column(points, i0 + 0, f)
+    g0 = column(gradients, i0 + 0, f)
+    r0 = radius[i0 + 0, f]
+    w0 = weight[i0 + 0, wf]
+    p1 = column(points, i0 + 1, f)
+    g1 = column(gradients, i0 + 1, f)
+    r1 = radius[i0 + 1, f]
+    w1 = weight[i0 + 1, wf]
+    p2 = column(points, i0 + 2, f)
+    g2 = column(gradients, i0 + 2, f)
+    r2 = radius[i0 + 2, f]
+    w2 = weight[i0 + 2, wf]
+    p3 = column(points, i0 + 3, f)
+    g3 = column(gradients, i0 + 3, f)
+    r3 = radius[i0 + 3, f]
+    w3 = weight[i0 + 3, wf]
+    if step != 0.0:
+        p0 = p0 + clamped((step * w0) * g0, r0)
+        p1 = p1 + clamped((step * w1) * g1, r1)
+        p2 = p2 + clamped((step * w2) * g2, r2)
+        p3 = p3 + clamped((step * w3) * g3, r3)
+    out[i0, f] = p0
+    out[i0 + 1, f] = p1
+    out[i0 + 2, f] = p2
+    out[i0 + 3, f] = p3
+
+
+def _measure_kernels(write_radius: bool):
+    """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
+    ring loop costs 14% of the pass on an H200): the pass alone, and the pass fused with a step."""
+
+    def measure_pair(
+        c: int,
+        fa: int,
+        fb: int,
         points: wp.array2d(dtype=wp.vec3),
         weight: wp.array2d(dtype=wp.float32),
         ring_offsets: wp.array(dtype=wp.int32),
@@ -141,35 +194,19 @@ def _measure_kernel(write_radius: bool):
         origin: wp.array(dtype=wp.vec3d),
         shell_count: int,
         radius_fraction: float,
-        pair_shift: int,
         gradients: wp.array2d(dtype=wp.vec3),
         radius: wp.array2d(dtype=wp.float32),
         volume3: wp.array(dtype=wp.float64),
         denominator: wp.array(dtype=wp.float64),
     ):
-        """Gradients and the per-[frame, shell] sums of one measuring pass, two frames ``2**pair_shift``
-        apart per thread (:func:`frame_pair`). Launch 1-D, ``VolumeCorrector.measure_threads`` threads, block_dim
-        :data:`MEASURE_BLOCK_DIM`.
-
-        ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-        Writes ``g``; adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
-        and ``Σ w |g|²`` to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
-        ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge, the
-        clamp radius of the later steps.
-        """
-        pairs = points.shape[1] >> 1
-        c, h = chunk_and_pair(wp.tid(), pairs)
-        if h >= pairs:
-            return
-        fa = frame_pair(h, pair_shift)
-        fb = fa + (1 << pair_shift)
-        shell = chunk_shell[c]
-        o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
+        """Chunk ``c`` at frames ``fa`` and ``fb``: the gradients and the [frame, shell] sums (see :func:`measure`)."""
         wa = 0
         wb = 0
         if weight.shape[1] > 1:
             wa = fa
             wb = fb
+        shell = chunk_shell[c]
+        o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
         vol_a = wp.float64(0.0)
         vol_b = wp.float64(0.0)
         den_a = float(0.0)  # 64 terms of one chunk: float32 is ample for a step size
@@ -235,7 +272,101 @@ def _measure_kernel(write_radius: bool):
         wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
-    return wp.kernel(measure, name="measure_radius" if write_radius else "measure")
+    pair_func = wp.func(measure_pair, name="measure_radius_pair" if write_radius else "measure_pair")
+
+    def measure(
+        points: wp.array2d(dtype=wp.vec3),
+        weight: wp.array2d(dtype=wp.float32),
+        ring_offsets: wp.array(dtype=wp.int32),
+        ring: wp.array(dtype=wp.int32),
+        chunk_shell: wp.array(dtype=wp.int32),
+        origin: wp.array(dtype=wp.vec3d),
+        shell_count: int,
+        radius_fraction: float,
+        frame_offset: int,
+        frame_count: int,
+        pair_shift: int,
+        gradients: wp.array2d(dtype=wp.vec3),
+        radius: wp.array2d(dtype=wp.float32),
+        volume3: wp.array(dtype=wp.float64),
+        denominator: wp.array(dtype=wp.float64),
+    ):
+        """Gradients and the per-[frame, shell] sums of one measuring pass over frames ``frame_offset`` to
+        ``frame_offset + frame_count``, two frames ``2**pair_shift`` apart per thread (:func:`frame_pair`).
+        Launch 1-D, ``VolumeCorrector.measure_threads(frame_count)`` threads, block_dim :data:`MEASURE_BLOCK_DIM`.
+
+        ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
+        Writes ``g``; adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
+        and ``Σ w |g|²`` to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
+        ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge, the
+        clamp radius of the later steps.
+        """
+        pairs = frame_count >> 1
+        c, h = chunk_and_pair(wp.tid(), pairs)
+        if h < pairs:
+            fa = frame_offset + frame_pair(h, pair_shift)
+            pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
+                      shell_count, radius_fraction, gradients, radius, volume3, denominator)
+
+    def measure_and_step(
+        points: wp.array2d(dtype=wp.vec3),
+        weight: wp.array2d(dtype=wp.float32),
+        ring_offsets: wp.array(dtype=wp.int32),
+        ring: wp.array(dtype=wp.int32),
+        chunk_shell: wp.array(dtype=wp.int32),
+        origin: wp.array(dtype=wp.vec3d),
+        shell_count: int,
+        radius_fraction: float,
+        frame_offset: int,
+        frame_count: int,
+        pair_shift: int,
+        step_points: wp.array2d(dtype=wp.vec3),
+        coefficient: wp.array(dtype=wp.float64),
+        step_offset: int,
+        step_count: int,
+        measure_blocks: int,
+        step_blocks: int,
+        gradients: wp.array2d(dtype=wp.vec3),
+        radius: wp.array2d(dtype=wp.float32),
+        volume3: wp.array(dtype=wp.float64),
+        denominator: wp.array(dtype=wp.float64),
+        stepped: wp.array2d(dtype=wp.vec3),
+    ):
+        """:func:`measure` of frames ``frame_offset …`` and :func:`apply_step` of the other frames
+        ``step_offset … + step_count`` (``step_points`` → ``stepped``, which may be the same array) in one
+        launch of ``measure_blocks + step_blocks`` blocks of :data:`MEASURE_BLOCK_DIM` threads.
+
+        The two kinds of block alternate until the fewer run out, so every SM runs both at once: the
+        latency-bound measuring pass leaves DRAM bandwidth that the bandwidth-bound step uses. A step
+        thread moves 4 slots of one frame (``measure_blocks = measure_threads / 128``,
+        ``step_blocks = slots × step_count / 512``). The frame ranges must not overlap: the step reads the
+        gradients and radii the measuring blocks write, of its own frames."""
+        t = wp.tid()
+        b = t >> 7
+        both = wp.min(measure_blocks, step_blocks)
+        measuring = measure_blocks > step_blocks
+        index = b - both
+        if b < 2 * both:
+            measuring = (b & 1) == 0
+            index = b >> 1
+        lane = (index << 7) + (t & 127)
+        if measuring:
+            pairs = frame_count >> 1
+            c, h = chunk_and_pair(lane, pairs)
+            if h < pairs:
+                fa = frame_offset + frame_pair(h, pair_shift)
+                pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
+                          shell_count, radius_fraction, gradients, radius, volume3, denominator)
+        else:
+            warp = lane >> 5
+            columns = step_count >> 5
+            row = warp / columns
+            f = step_offset + ((warp - row * columns) << 5) + (lane & 31)
+            step_rows(row * STEP_ROWS, f, step_points, gradients, coefficient, weight, radius, chunk_shell,
+                      shell_count, stepped)
+
+    name = "measure_radius" if write_radius else "measure"
+    return wp.kernel(measure, name=name), wp.kernel(measure_and_step, name=name + "_and_step")
 
 
 @wp.kernel
@@ -246,15 +377,18 @@ def cap_terms(
     slot_loop: wp.array(dtype=wp.int32),
     chunk_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
+    frame_offset: int,
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
     """The virtual caps' sums of a measuring pass: boundary slot ``cap_slots[b]`` adds its terms to
-    ``loop_sum`` / ``loop_cross`` ([frames, loops]) at frame ``f``. Launch [boundary slots, frames].
+    ``loop_sum`` / ``loop_cross`` ([frames, loops]) at frame ``frame_offset + f``. Launch [boundary slots,
+    frames measured].
 
     A kernel of its own, not a branch of :func:`measure`: the float64 cap sums there held 28 more registers
     for every thread of every mesh (124 instead of 96 on sm_90), boundary or not."""
-    b, f = wp.tid()
+    b, t = wp.tid()
+    f = frame_offset + t
     s = cap_slots[b]
     add_cap_terms(loop_sum, loop_cross, f, slot_loop[s], points[s, f], points[loop_next[s], f],
                   origin[chunk_shell[s // CHUNK]])
@@ -264,8 +398,8 @@ def cap_terms(
 #: (:func:`chunk_and_pair`).
 MEASURE_BLOCK_DIM = 128
 
-measure = _measure_kernel(False)
-measure_radius = _measure_kernel(True)
+measure, measure_and_step = _measure_kernels(False)
+measure_radius, measure_radius_and_step = _measure_kernels(True)
 
 
 @wp.kernel
