@@ -108,7 +108,8 @@ def test_normals_and_gradient_match_oracle_and_finite_differences(device):
 def test_vertex_major_measure_matches_oracle(device):
     """The vertex-major measuring pass (fans, per-thread chunk sums): g = 1/6 Σ n_t and each shell's volume
     against the float64 oracle, on two shells (a cube and a bent 40-frame cylinder) with padding frames, for
-    the device's frame pairing and for pairs 4 frames apart (the CUDA pairing's shape, 32 apart, on any device)."""
+    the device's frame pairing and for pairs 4 frames apart (the CUDA pairing's shape, 32 apart, on any device);
+    and the volume-only last pass (``vm.volume``)."""
     import warp as wp
 
     from wvp.correction import VolumeCorrector
@@ -155,6 +156,14 @@ def test_vertex_major_measure_matches_oracle(device):
         # clamp radius: 0.5 × the shortest incident edge of each vertex
         r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex]
         np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-5)
+        # the volume-only last pass: each triangle once, the same 3 Vol
+        volume3.zero_()
+        wp.launch(vm.volume, dim=dt.triangle_slots.shape[0] // 2 * (-(-(padded // 2) // 32)),
+                  block_dim=vm.MEASURE_BLOCK_DIM,
+                  inputs=[x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, 0, padded, shift],
+                  outputs=[volume3], device=device)
+        np.testing.assert_allclose(volume3.numpy().reshape(padded, shells)[:40] / 3.0, oracle,
+                                   rtol=tol.float32_volume)
 
 
 def numpy_deformation_gradients(ref, pts, tris):

@@ -211,8 +211,9 @@ def _table(rows) -> str:
 def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=sys.stdout):
     """µs per frame of each pass of the vertex-major schedule (global method), launched one by one.
 
-    Three iterations are one ``measure_radius`` pass, three ``measure`` and three ``apply_step`` passes
-    (plus tiny ``step_control`` launches), so these explain ``wvp bench kernels``' figure for that schedule.
+    Three iterations are one ``measure_radius`` pass, two ``measure``, three ``apply_step`` and one
+    ``volume`` pass (plus tiny ``step_control`` launches); ``wvp bench kernels`` runs them on two halves of
+    the frames, each half's step in the same launch as the other half's measuring pass.
     Returns a list of row dicts (also printed as a Markdown table)."""
 
     from .correction import VolumeCorrector
@@ -226,9 +227,10 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
                                  max_frames=F, schedule="vertex", early_exit=False)
             x = vc.upload(bend)
             weight, stepped = vc.mask.reshape((vc.dt.slot_count, 1)), vc._view(vc.p_a, x.shape[1])
-            passes = {"measure_radius": partial(vc.launch_measure, x, weight, first=True),
-                      "measure": partial(vc.launch_measure, x, weight, first=False),
-                      "apply_step": partial(vc.launch_apply, x, weight, stepped)}
+            passes = {"measure_radius": partial(vc.launch_measure, x, weight, kind="radius"),
+                      "measure": partial(vc.launch_measure, x, weight),
+                      "apply_step": partial(vc.launch_apply, x, weight, stepped),
+                      "volume": partial(vc.launch_measure, x, weight, kind="volume")}
             vc.coefficient.fill_(1e-4)  # every cell steps
             for name, run in passes.items():
                 us = _time(run, repeat=repeat, device=dev) * 1e6 / F

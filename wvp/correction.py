@@ -328,7 +328,7 @@ class VolumeCorrector:
             if k > 0:  # the first step reads x and writes the work buffer; later steps are in place
                 self.launch_apply(points, weight, stepped)
                 points = stepped
-            self.launch_measure(points, weight, first=k == 0)
+            self.launch_measure(points, weight, kind=self._pass_kind(k))
             self._cap_terms(points, (0, F))
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1)
             if self._done():
@@ -347,7 +347,7 @@ class VolumeCorrector:
         last = self.iterations
 
         def measure(points, frames, real, k, *, step=None):
-            self.launch_measure(points, weight, first=k == 0, frames=frames, step=step)
+            self.launch_measure(points, weight, kind=self._pass_kind(k), frames=frames, step=step)
             self._cap_terms(points, real)
             self._control(F, k, volume_scale=1.0 / 3.0, use_loop_sums=1, frames=real, clear_flag=frames is a)
 
@@ -362,6 +362,11 @@ class VolumeCorrector:
             if self._done():  # A's last step, launched with B's pass, moved nothing
                 break
         return stepped
+
+    def _pass_kind(self, k: int) -> str:
+        """``launch_measure``'s kind for measuring pass ``k``: the last only measures the volume (its gradients
+        would never be used), the first also the clamp radii."""
+        return "volume" if k == self.iterations else "radius" if k == 0 else "gradients"
 
     def _cap_terms(self, points: wp.array, frames: tuple[int, int]) -> None:
         """The virtual caps' sums of frames ``frames = (first, count)`` (open shells only)."""
@@ -436,7 +441,7 @@ class VolumeCorrector:
         """First frame of the second half when a vertex-major batch of ``frames`` real frames (``padded`` in
         all) runs as two pipelined halves (``_iterate_pipelined``), else 0: from 128 padded frames, in whole
         warps, when both halves hold real frames."""
-        if padded < 128 or padded % 32:
+        if padded < 128 or padded % 32 or self.iterations == 0:
             return 0
         half = 64 * -(-padded // 128)
         return half if frames > half else 0
@@ -449,32 +454,45 @@ class VolumeCorrector:
             return 0
         return 5 if padded % 64 == 0 else 4
 
-    def launch_measure(self, points: wp.array, weight: wp.array, *, first: bool,
+    def launch_measure(self, points: wp.array, weight: wp.array, *, kind: str = "gradients",
                        frames: tuple[int, int] | None = None, step: tuple | None = None) -> None:
         """One vertex-major measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32
-        [slots, 1 or padded]): the gradients into the work buffer, on the ``first`` pass the clamp radii too,
-        and the [frame, shell] sums, of the frames ``frames = (first frame, count)`` (default: all).
+        [slots, 1 or padded]) of the frames ``frames = (first frame, count)`` (default: all). ``kind``:
+        ``"gradients"`` writes the gradients into the work buffer and adds the [frame, shell] volume and
+        denominator sums; ``"radius"`` (the first pass) also the clamp radii; ``"volume"`` (the last pass)
+        adds only the volumes, each triangle once.
 
         ``step = (source, out, (first frame, count))`` also steps those other frames, ``out = source +
         clamp(c w g)``, in the same launch (``vm.measure_and_step``; counts in whole warps)."""
-        padded = points.shape[1]
+        dt, padded = self.dt, points.shape[1]
         f0, n = frames if frames is not None else (0, padded)
-        inputs = [points, weight, self.dt.ring_offsets, self.dt.ring, self.chunk_shell, self.origin,
-                  self.topo.shell_count, tol.max_step_fraction, f0, n, self.pair_shift(n)]
-        outputs = [self._view(self.g_a, padded), self._view(self.radius, padded), self.volume_sum,
-                   self.denominator]
-        threads = self.measure_threads(n)
+        head = [f0, n, self.pair_shift(n)]
+        grads, radius = self._view(self.g_a, padded), self._view(self.radius, padded)
+        if kind == "volume":
+            threads = dt.triangle_slots.shape[0] // 2 * (-(-(n // 2) // 32))
+            inputs = [points, dt.triangle_slots, dt.triangle_block_shell, self.origin, self.topo.shell_count, *head]
+            kernels = (vm.volume, vm.volume_and_step)
+        else:
+            threads = self.measure_threads(n)
+            inputs = [points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin,
+                      self.topo.shell_count, tol.max_step_fraction, *head]
+            kernels = ((vm.measure_radius, vm.measure_radius_and_step) if kind == "radius"
+                       else (vm.measure, vm.measure_and_step))
         if step is None:
-            wp.launch(vm.measure_radius if first else vm.measure, dim=threads, inputs=inputs, outputs=outputs,
-                      block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
+            outputs = [self.volume_sum] if kind == "volume" else [grads, radius, self.volume_sum, self.denominator]
+            wp.launch(kernels[0], dim=threads, inputs=inputs, outputs=outputs, block_dim=vm.MEASURE_BLOCK_DIM,
+                      device=self.device)
             return
         source, out, (s0, sn) = step
-        measure_blocks = threads // vm.MEASURE_BLOCK_DIM
-        step_blocks = self.dt.slot_count * sn // (vm.MEASURE_BLOCK_DIM * int(vm.STEP_ROWS))
-        wp.launch(vm.measure_radius_and_step if first else vm.measure_and_step,
-                  dim=(measure_blocks + step_blocks) * vm.MEASURE_BLOCK_DIM,
-                  inputs=[*inputs, source, self.coefficient, s0, sn, measure_blocks, step_blocks],
-                  outputs=[*outputs, out], block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
+        blocks = (threads // vm.MEASURE_BLOCK_DIM, dt.slot_count * sn // (vm.MEASURE_BLOCK_DIM * int(vm.STEP_ROWS)))
+        if kind == "volume":
+            inputs += [weight, self.chunk_shell, grads, radius, source, self.coefficient, s0, sn, *blocks]
+            outputs = [self.volume_sum, out]
+        else:
+            inputs += [source, self.coefficient, s0, sn, *blocks]
+            outputs = [grads, radius, self.volume_sum, self.denominator, out]
+        wp.launch(kernels[1], dim=sum(blocks) * vm.MEASURE_BLOCK_DIM, inputs=inputs, outputs=outputs,
+                  block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
 
     def launch_apply(self, points: wp.array, weight: wp.array, out: wp.array,
                      frames: tuple[int, int] | None = None) -> None:
@@ -482,7 +500,7 @@ class VolumeCorrector:
         may be ``points``) of all frames, or of ``frames = (first frame, count)`` (a count in whole warps)."""
         padded = points.shape[1]
         if frames is not None:  # a fused launch with no measuring blocks
-            self.launch_measure(points, weight, first=False, frames=(0, 0), step=(points, out, frames))
+            self.launch_measure(points, weight, frames=(0, 0), step=(points, out, frames))
             return
         wp.launch(vm.apply_step, dim=points.shape,
                   inputs=[points, self._view(self.g_a, padded), self.coefficient, weight,

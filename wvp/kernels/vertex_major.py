@@ -178,6 +178,44 @@ def step_rows(
     out[i0 + 3, f] = p3
 
 
+@wp.func
+def block_role(t: int, measure_blocks: int, step_blocks: int):
+    """Role of thread ``t`` of a fused launch (:func:`measure_and_step`): ``(measuring, index)``, ``index``
+    the thread's place among the threads of its kind. Blocks of 128 alternate, measuring first, until the
+    fewer kind runs out; the rest are of the other kind."""
+    b = t >> 7
+    both = wp.min(measure_blocks, step_blocks)
+    measuring = measure_blocks > step_blocks
+    index = b - both
+    if b < 2 * both:
+        measuring = (b & 1) == 0
+        index = b >> 1
+    return measuring, (index << 7) + (t & 127)
+
+
+@wp.func
+def step_thread(
+    lane: int,
+    step_offset: int,
+    step_count: int,
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    coefficient: wp.array(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float32),
+    chunk_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+    out: wp.array2d(dtype=wp.vec3),
+):
+    """Step thread ``lane`` of a fused launch: :func:`step_rows` of 4 slots at one frame of ``step_offset …
+    + step_count`` (a warp is 32 consecutive frames)."""
+    warp = lane >> 5
+    columns = step_count >> 5
+    row = warp / columns
+    f = step_offset + ((warp - row * columns) << 5) + (lane & 31)
+    step_rows(row * STEP_ROWS, f, points, gradients, coefficient, weight, radius, chunk_shell, shell_count, out)
+
+
 def _measure_kernels(write_radius: bool):
     """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
     ring loop costs 14% of the pass on an H200): the pass alone, and the pass fused with a step."""
@@ -341,15 +379,7 @@ def _measure_kernels(write_radius: bool):
         thread moves 4 slots of one frame (``measure_blocks = measure_threads / 128``,
         ``step_blocks = slots × step_count / 512``). The frame ranges must not overlap: the step reads the
         gradients and radii the measuring blocks write, of its own frames."""
-        t = wp.tid()
-        b = t >> 7
-        both = wp.min(measure_blocks, step_blocks)
-        measuring = measure_blocks > step_blocks
-        index = b - both
-        if b < 2 * both:
-            measuring = (b & 1) == 0
-            index = b >> 1
-        lane = (index << 7) + (t & 127)
+        measuring, lane = block_role(wp.tid(), measure_blocks, step_blocks)
         if measuring:
             pairs = frame_count >> 1
             c, h = chunk_and_pair(lane, pairs)
@@ -358,15 +388,109 @@ def _measure_kernels(write_radius: bool):
                 pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
                           shell_count, radius_fraction, gradients, radius, volume3, denominator)
         else:
-            warp = lane >> 5
-            columns = step_count >> 5
-            row = warp / columns
-            f = step_offset + ((warp - row * columns) << 5) + (lane & 31)
-            step_rows(row * STEP_ROWS, f, step_points, gradients, coefficient, weight, radius, chunk_shell,
-                      shell_count, stepped)
+            step_thread(lane, step_offset, step_count, step_points, gradients, coefficient, weight, radius,
+                        chunk_shell, shell_count, stepped)
 
     name = "measure_radius" if write_radius else "measure"
     return wp.kernel(measure, name=name), wp.kernel(measure_and_step, name=name + "_and_step")
+
+
+@wp.func
+def triple(a: wp.vec3, b: wp.vec3, c: wp.vec3, o: wp.vec3) -> wp.float64:
+    """``(a - o) · (b - a) × (c - a)`` (6 × the tetrahedron's volume): the differences in float32, the
+    products in float64. All float32, one term a triangle errs by 1.8e-8 of the volume of a bent 24×30
+    cylinder; the measuring pass's three float32 terms a triangle (one per corner) by 5e-9."""
+    return wp.dot(wp.vec3d(a - o), wp.cross(wp.vec3d(b - a), wp.vec3d(c - a)))
+
+
+@wp.func
+def volume_pair(
+    c: int,
+    fa: int,
+    fb: int,
+    points: wp.array2d(dtype=wp.vec3),
+    triangles: wp.array(dtype=wp.vec3i),
+    triangle_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    volume3: wp.array(dtype=wp.float64),
+):
+    """Triangle chunk ``c`` (``CHUNK`` triangle slots) at frames ``fa`` and ``fb``: adds 3 × its real triangles'
+    volume, ``1/2 Σ (a - o) · (b - a) × (c - a)``, to ``volume3`` (virtual cap and padding rows, column 0
+    negative, are skipped: :func:`cap_terms` adds the caps)."""
+    shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
+    o = wp.vec3(origin[shell])
+    vol_a = wp.float64(0.0)
+    vol_b = wp.float64(0.0)
+    start = c * CHUNK
+    for k in range(start, start + CHUNK):
+        t = triangles[k]
+        if t[0] >= 0:
+            vol_a += triple(column(points, t[0], fa), column(points, t[1], fa), column(points, t[2], fa), o)
+            vol_b += triple(column(points, t[0], fb), column(points, t[1], fb), column(points, t[2], fb), o)
+    wp.atomic_add(volume3, fa * shell_count + shell, vol_a * wp.float64(0.5))
+    wp.atomic_add(volume3, fb * shell_count + shell, vol_b * wp.float64(0.5))
+
+
+@wp.kernel
+def volume(
+    points: wp.array2d(dtype=wp.vec3),
+    triangles: wp.array(dtype=wp.vec3i),
+    triangle_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    frame_offset: int,
+    frame_count: int,
+    pair_shift: int,
+    volume3: wp.array(dtype=wp.float64),
+):
+    """The last measuring pass, volume only: 3 Vol of the real triangles into ``volume3`` (as :func:`measure`),
+    each triangle once. Launch 1-D, ``VolumeCorrector.volume_threads(frame_count)`` threads, block_dim
+    :data:`MEASURE_BLOCK_DIM`; ``triangles`` vec3i [triangle slots] (``BlockLayout.triangle_slots``),
+    ``triangle_shell`` [triangle slots / 256]."""
+    pairs = frame_count >> 1
+    c, h = chunk_and_pair(wp.tid(), pairs)
+    if h < pairs:
+        fa = frame_offset + frame_pair(h, pair_shift)
+        volume_pair(c, fa, fa + (1 << pair_shift), points, triangles, triangle_shell, origin, shell_count, volume3)
+
+
+@wp.kernel
+def volume_and_step(
+    points: wp.array2d(dtype=wp.vec3),
+    triangles: wp.array(dtype=wp.vec3i),
+    triangle_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    frame_offset: int,
+    frame_count: int,
+    pair_shift: int,
+    weight: wp.array2d(dtype=wp.float32),
+    chunk_shell: wp.array(dtype=wp.int32),
+    gradients: wp.array2d(dtype=wp.vec3),
+    radius: wp.array2d(dtype=wp.float32),
+    step_points: wp.array2d(dtype=wp.vec3),
+    coefficient: wp.array(dtype=wp.float64),
+    step_offset: int,
+    step_count: int,
+    measure_blocks: int,
+    step_blocks: int,
+    volume3: wp.array(dtype=wp.float64),
+    stepped: wp.array2d(dtype=wp.vec3),
+):
+    """:func:`volume` of frames ``frame_offset …`` and the step of the other frames in one launch, as
+    :func:`measure_and_step`."""
+    measuring, lane = block_role(wp.tid(), measure_blocks, step_blocks)
+    if measuring:
+        pairs = frame_count >> 1
+        c, h = chunk_and_pair(lane, pairs)
+        if h < pairs:
+            fa = frame_offset + frame_pair(h, pair_shift)
+            volume_pair(c, fa, fa + (1 << pair_shift), points, triangles, triangle_shell, origin, shell_count,
+                        volume3)
+    else:
+        step_thread(lane, step_offset, step_count, step_points, gradients, coefficient, weight, radius,
+                    chunk_shell, shell_count, stepped)
 
 
 @wp.kernel
