@@ -240,6 +240,12 @@ def test_nan_input_names_the_frame(bent_cylinder):
         wvp.correct_points(frames[:, :10], topo)
 
 
+def step_tolerance(schedule: str, moved: float) -> float:
+    """Agreement of a schedule's points with the split schedule's: float32 rounding, and for the vertex-major
+    schedule, whose steps read float16 directions (relative rounding 4.9e-4), 1e-3 of the largest move."""
+    return max(1e-5, 1e-3 * moved) if schedule == "vertex" else 1e-5
+
+
 @pytest.mark.parametrize("method", ["global", "deformation"])
 def test_schedules_agree(device, bent_cylinder, method):
     """The vertex-major, split, fused and block-serial launch schedules give the same correction (float32
@@ -256,8 +262,9 @@ def test_schedules_agree(device, bent_cylinder, method):
         with pytest.raises(ValueError, match="frames=.* must be between"):
             vc.correct_slots(x, frames=x.shape[1 if vc.vertex_major else 0] + 1)
     ref_points, (ref_before, ref_after, _) = results["split"]
+    moved = np.abs(ref_points - vc.dt.to_slots(frames)).max()
     for schedule, (points, (before, after, iters)) in results.items():
-        np.testing.assert_allclose(points, ref_points, atol=1e-5, err_msg=schedule)
+        np.testing.assert_allclose(points, ref_points, atol=step_tolerance(schedule, moved), err_msg=schedule)
         # float64 ring sums agree to 1e-9; the vertex-major kernels sum float32 cross products
         np.testing.assert_allclose(before, ref_before, rtol=tol.float32_volume if schedule == "vertex" else 1e-9,
                                    err_msg=schedule)
@@ -351,6 +358,8 @@ def test_schedules_agree_on_an_open_shell(device):
     for schedule in SCHEDULES:
         vc = VolumeCorrector(topo, pts, device=device, max_frames=len(frames), schedule=schedule)
         out[schedule] = vc.correct(frames)
+    moved = np.abs(out["split"].points - frames).max()
     for schedule, res in out.items():
         assert res.relative_error.max() <= tol.volume, schedule
-        np.testing.assert_allclose(res.points, out["split"].points, atol=1e-5, err_msg=schedule)
+        np.testing.assert_allclose(res.points, out["split"].points, atol=step_tolerance(schedule, moved),
+                                   err_msg=schedule)

@@ -138,24 +138,25 @@ def test_vertex_major_measure_matches_oracle(device):
         np.minimum.at(shortest, (slice(None), topo.edges[:, k]), length)
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
     for shift in sorted({vc.pair_shift(padded), 2}):
-        grads = wp.zeros_like(x)
-        radius = wp.zeros(x.shape, dtype=wp.float32, device=device)
+        grads = wp.zeros(x.shape, dtype=wp.vec3h, device=device)
+        radius = wp.zeros(x.shape, dtype=wp.float16, device=device)
+        L = vc.length_scale  # stored: g / L², r / L in float16
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
         wp.launch(vm.measure_radius, dim=vc.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
                   inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, shells,
-                          0.5, 0, padded, shift],
+                          0.5 / L, 1.0 / L**2, 0, padded, shift],
                   outputs=[grads, radius, volume3, denominator], device=device)
         vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
         np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)
         den = denominator.numpy().reshape(padded, shells)[:40]
         np.testing.assert_allclose(den, oracle_den, rtol=1e-5)
-        g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex]  # [F, V, 3]
+        g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex].astype(np.float64) * L**2  # [F, V, 3]
         for f in (0, 17, 39):
-            np.testing.assert_allclose(g[f], g64[f], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(g[f], g64[f], rtol=1e-3, atol=1e-3 * np.abs(g64[f]).max())
         # clamp radius: 0.5 × the shortest incident edge of each vertex
-        r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex]
-        np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-5)
+        r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex].astype(np.float64) * L
+        np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-3)
         # the volume-only last pass: each triangle once, the same 3 Vol
         volume3.zero_()
         wp.launch(vm.volume, dim=dt.triangle_slots.shape[0] // 2 * (-(-(padded // 2) // 32)),

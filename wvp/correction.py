@@ -246,10 +246,17 @@ class VolumeCorrector:
         # vertex-major buffers are flat and viewed as [slots, padded frames of the chunk] per call
         shape = (F * S,) if self.vertex_major else (F, S)
         self.p_a = z(shape, wp.vec3)
-        self.g_a = z(shape, wp.vec3)
         self.p_b = z((F, S), wp.vec3) if ping_pong else None
         self.g_b = z((F, S), wp.vec3) if ping_pong else None
-        self.radius = z(shape, wp.float32)
+        # Vertex-major steps read their direction and clamp radius in float16, scaled to the rest pose's mean
+        # edge length L (g / L², r / L): a fifth of the bytes of the bandwidth-bound step. The volume sums and
+        # step sizes use the float32 gradients; only the direction and the clamp are rounded (≈ 5e-4).
+        self.g_a = z(shape, wp.vec3h if self.vertex_major else wp.vec3)
+        self.radius = z(shape, wp.float16 if self.vertex_major else wp.float32)
+        rest_slots = dt.to_slots(rest[None])[0]
+        edge = rest_slots[lay.slot_of_vertex[topo.edges[:, 0]]] - rest_slots[lay.slot_of_vertex[topo.edges[:, 1]]]
+        length = float(np.mean(np.linalg.norm(edge.astype(np.float64), axis=1))) if len(edge) else 0.0
+        self.length_scale = length if np.isfinite(length) and length > 0.0 else 1.0
         self.weight_vm = z(F * S, wp.float32) if self.vertex_major and method == "deformation" else None
         self.frame_major = z((F, S), wp.vec3) if self.vertex_major and method == "deformation" else None
         self.chunk_shell = wp.array(lay.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=device)
@@ -475,7 +482,8 @@ class VolumeCorrector:
         else:
             threads = self.measure_threads(n)
             inputs = [points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, self.origin,
-                      self.topo.shell_count, tol.max_step_fraction, *head]
+                      self.topo.shell_count, tol.max_step_fraction / self.length_scale,
+                      1.0 / self.length_scale**2, *head]
             kernels = ((vm.measure_radius, vm.measure_radius_and_step) if kind == "radius"
                        else (vm.measure, vm.measure_and_step))
         if step is None:
@@ -486,10 +494,11 @@ class VolumeCorrector:
         source, out, (s0, sn) = step
         blocks = (threads // vm.MEASURE_BLOCK_DIM, dt.slot_count * sn // (vm.MEASURE_BLOCK_DIM * int(vm.STEP_ROWS)))
         if kind == "volume":
-            inputs += [weight, self.chunk_shell, grads, radius, source, self.coefficient, s0, sn, *blocks]
+            inputs += [weight, self.chunk_shell, grads, radius, source, self.coefficient, s0, sn,
+                       self.length_scale, *blocks]
             outputs = [self.volume_sum, out]
         else:
-            inputs += [source, self.coefficient, s0, sn, *blocks]
+            inputs += [source, self.coefficient, s0, sn, self.length_scale, *blocks]
             outputs = [grads, radius, self.volume_sum, self.denominator, out]
         wp.launch(kernels[1], dim=sum(blocks) * vm.MEASURE_BLOCK_DIM, inputs=inputs, outputs=outputs,
                   block_dim=vm.MEASURE_BLOCK_DIM, device=self.device)
@@ -504,7 +513,8 @@ class VolumeCorrector:
             return
         wp.launch(vm.apply_step, dim=points.shape,
                   inputs=[points, self._view(self.g_a, padded), self.coefficient, weight,
-                          self._view(self.radius, padded), self.chunk_shell, self.topo.shell_count],
+                          self._view(self.radius, padded), self.chunk_shell, self.topo.shell_count,
+                          self.length_scale],
                   outputs=[out], device=self.device)
 
     def measure_threads(self, frames: int) -> int:

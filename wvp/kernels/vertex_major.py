@@ -128,6 +128,17 @@ def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.
     return n + cr, vol + wp.float64(wp.dot(po, cr))
 
 
+#: Largest finite float16: stored gradients and radii saturate there rather than overflow to inf.
+HALF_MAX = wp.constant(65504.0)
+
+
+@wp.func
+def half3(v: wp.vec3) -> wp.vec3h:
+    """``v`` in float16, each component saturated to ±``HALF_MAX``."""
+    return wp.vec3h(wp.float16(wp.clamp(v[0], -HALF_MAX, HALF_MAX)), wp.float16(wp.clamp(v[1], -HALF_MAX, HALF_MAX)),
+                    wp.float16(wp.clamp(v[2], -HALF_MAX, HALF_MAX)))
+
+
 #: Slots a step thread of :func:`measure_and_step` moves (:func:`step_rows`).
 STEP_ROWS = wp.constant(4)
 
@@ -137,41 +148,42 @@ def step_rows(
     i0: int,
     f: int,
     points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
-    radius: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float16),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    length_scale: float,
     out: wp.array2d(dtype=wp.vec3),
 ):
     """:func:`apply_step` of slots ``i0 … i0 + 3`` (one chunk) at frame ``f``, every load before the first
     store so that the four rows' reads are in flight together."""
-    step = wp.float32(coefficient[f * shell_count + chunk_shell[i0 // CHUNK]])
+    step = wp.float32(coefficient[f * shell_count + chunk_shell[i0 // CHUNK]]) * length_scale
     wf = 0
     if weight.shape[1] > 1:
         wf = f
     p0 = column(points, i0 + 0, f)
-    g0 = column(gradients, i0 + 0, f)
-    r0 = radius[i0 + 0, f]
+    g0 = wp.vec3(gradients[i0 + 0, f])
+    r0 = float(radius[i0 + 0, f])
     w0 = weight[i0 + 0, wf]
     p1 = column(points, i0 + 1, f)
-    g1 = column(gradients, i0 + 1, f)
-    r1 = radius[i0 + 1, f]
+    g1 = wp.vec3(gradients[i0 + 1, f])
+    r1 = float(radius[i0 + 1, f])
     w1 = weight[i0 + 1, wf]
     p2 = column(points, i0 + 2, f)
-    g2 = column(gradients, i0 + 2, f)
-    r2 = radius[i0 + 2, f]
+    g2 = wp.vec3(gradients[i0 + 2, f])
+    r2 = float(radius[i0 + 2, f])
     w2 = weight[i0 + 2, wf]
     p3 = column(points, i0 + 3, f)
-    g3 = column(gradients, i0 + 3, f)
-    r3 = radius[i0 + 3, f]
+    g3 = wp.vec3(gradients[i0 + 3, f])
+    r3 = float(radius[i0 + 3, f])
     w3 = weight[i0 + 3, wf]
     if step != 0.0:
-        p0 = p0 + clamped((step * w0) * g0, r0)
-        p1 = p1 + clamped((step * w1) * g1, r1)
-        p2 = p2 + clamped((step * w2) * g2, r2)
-        p3 = p3 + clamped((step * w3) * g3, r3)
+        p0 = p0 + length_scale * clamped((step * w0) * g0, r0)
+        p1 = p1 + length_scale * clamped((step * w1) * g1, r1)
+        p2 = p2 + length_scale * clamped((step * w2) * g2, r2)
+        p3 = p3 + length_scale * clamped((step * w3) * g3, r3)
     out[i0, f] = p0
     out[i0 + 1, f] = p1
     out[i0 + 2, f] = p2
@@ -199,12 +211,13 @@ def step_thread(
     step_offset: int,
     step_count: int,
     points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
-    radius: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float16),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    length_scale: float,
     out: wp.array2d(dtype=wp.vec3),
 ):
     """Step thread ``lane`` of a fused launch: :func:`step_rows` of 4 slots at one frame of ``step_offset …
@@ -213,7 +226,8 @@ def step_thread(
     columns = step_count >> 5
     row = warp / columns
     f = step_offset + ((warp - row * columns) << 5) + (lane & 31)
-    step_rows(row * STEP_ROWS, f, points, gradients, coefficient, weight, radius, chunk_shell, shell_count, out)
+    step_rows(row * STEP_ROWS, f, points, gradients, coefficient, weight, radius, chunk_shell, shell_count,
+              length_scale, out)
 
 
 def _measure_kernels(write_radius: bool):
@@ -232,8 +246,9 @@ def _measure_kernels(write_radius: bool):
         origin: wp.array(dtype=wp.vec3d),
         shell_count: int,
         radius_fraction: float,
-        gradients: wp.array2d(dtype=wp.vec3),
-        radius: wp.array2d(dtype=wp.float32),
+        gradient_scale: float,
+        gradients: wp.array2d(dtype=wp.vec3h),
+        radius: wp.array2d(dtype=wp.float16),
         volume3: wp.array(dtype=wp.float64),
         denominator: wp.array(dtype=wp.float64),
     ):
@@ -296,13 +311,13 @@ def _measure_kernels(write_radius: bool):
                         prev_b = qb
             ga = na * (1.0 / 6.0)
             gb = nb * (1.0 / 6.0)
-            gradients[i, fa] = ga
-            gradients[i, fb] = gb
+            gradients[i, fa] = half3(ga * gradient_scale)
+            gradients[i, fb] = half3(gb * gradient_scale)
             den_a += weight[i, wa] * wp.dot(ga, ga)
             den_b += weight[i, wb] * wp.dot(gb, gb)
             if wp.static(write_radius):
-                radius[i, fa] = radius_fraction * wp.sqrt(short_a)
-                radius[i, fb] = radius_fraction * wp.sqrt(short_b)
+                radius[i, fa] = wp.float16(wp.min(radius_fraction * wp.sqrt(short_a), HALF_MAX))
+                radius[i, fb] = wp.float16(wp.min(radius_fraction * wp.sqrt(short_b), HALF_MAX))
         cell = fa * shell_count + shell
         wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_a))
@@ -321,11 +336,12 @@ def _measure_kernels(write_radius: bool):
         origin: wp.array(dtype=wp.vec3d),
         shell_count: int,
         radius_fraction: float,
+        gradient_scale: float,
         frame_offset: int,
         frame_count: int,
         pair_shift: int,
-        gradients: wp.array2d(dtype=wp.vec3),
-        radius: wp.array2d(dtype=wp.float32),
+        gradients: wp.array2d(dtype=wp.vec3h),
+        radius: wp.array2d(dtype=wp.float16),
         volume3: wp.array(dtype=wp.float64),
         denominator: wp.array(dtype=wp.float64),
     ):
@@ -344,7 +360,7 @@ def _measure_kernels(write_radius: bool):
         if h < pairs:
             fa = frame_offset + frame_pair(h, pair_shift)
             pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
-                      shell_count, radius_fraction, gradients, radius, volume3, denominator)
+                      shell_count, radius_fraction, gradient_scale, gradients, radius, volume3, denominator)
 
     def measure_and_step(
         points: wp.array2d(dtype=wp.vec3),
@@ -355,6 +371,7 @@ def _measure_kernels(write_radius: bool):
         origin: wp.array(dtype=wp.vec3d),
         shell_count: int,
         radius_fraction: float,
+        gradient_scale: float,
         frame_offset: int,
         frame_count: int,
         pair_shift: int,
@@ -362,10 +379,11 @@ def _measure_kernels(write_radius: bool):
         coefficient: wp.array(dtype=wp.float64),
         step_offset: int,
         step_count: int,
+        length_scale: float,
         measure_blocks: int,
         step_blocks: int,
-        gradients: wp.array2d(dtype=wp.vec3),
-        radius: wp.array2d(dtype=wp.float32),
+        gradients: wp.array2d(dtype=wp.vec3h),
+        radius: wp.array2d(dtype=wp.float16),
         volume3: wp.array(dtype=wp.float64),
         denominator: wp.array(dtype=wp.float64),
         stepped: wp.array2d(dtype=wp.vec3),
@@ -386,10 +404,10 @@ def _measure_kernels(write_radius: bool):
             if h < pairs:
                 fa = frame_offset + frame_pair(h, pair_shift)
                 pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
-                          shell_count, radius_fraction, gradients, radius, volume3, denominator)
+                          shell_count, radius_fraction, gradient_scale, gradients, radius, volume3, denominator)
         else:
             step_thread(lane, step_offset, step_count, step_points, gradients, coefficient, weight, radius,
-                        chunk_shell, shell_count, stepped)
+                        chunk_shell, shell_count, length_scale, stepped)
 
     name = "measure_radius" if write_radius else "measure"
     return wp.kernel(measure, name=name), wp.kernel(measure_and_step, name=name + "_and_step")
@@ -467,12 +485,13 @@ def volume_and_step(
     pair_shift: int,
     weight: wp.array2d(dtype=wp.float32),
     chunk_shell: wp.array(dtype=wp.int32),
-    gradients: wp.array2d(dtype=wp.vec3),
-    radius: wp.array2d(dtype=wp.float32),
+    gradients: wp.array2d(dtype=wp.vec3h),
+    radius: wp.array2d(dtype=wp.float16),
     step_points: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
     step_offset: int,
     step_count: int,
+    length_scale: float,
     measure_blocks: int,
     step_blocks: int,
     volume3: wp.array(dtype=wp.float64),
@@ -490,7 +509,7 @@ def volume_and_step(
                         volume3)
     else:
         step_thread(lane, step_offset, step_count, step_points, gradients, coefficient, weight, radius,
-                    chunk_shell, shell_count, stepped)
+                    chunk_shell, shell_count, length_scale, stepped)
 
 
 @wp.kernel
@@ -529,25 +548,26 @@ measure_radius, measure_radius_and_step = _measure_kernels(True)
 @wp.kernel
 def apply_step(
     points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
-    radius: wp.array2d(dtype=wp.float32),
+    radius: wp.array2d(dtype=wp.float16),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    length_scale: float,
     points_out: wp.array2d(dtype=wp.vec3),
 ):
     """``points_out = p + u``, ``u = c w g`` with ``|u|`` clamped to the radius (may be in place).
     Launch [slots, padded frames], one element a thread (10 % faster on an H200 than a thread walking a
     chunk's 64 slots); arrays as in :func:`measure`."""
     i, f = wp.tid()
-    step = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]])
+    step = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
     wf = 0
     if weight.shape[1] > 1:
         wf = f
     p = points[i, f]
     if step != 0.0:
-        p = p + clamped((step * weight[i, wf]) * gradients[i, f], radius[i, f])
+        p = p + length_scale * clamped((step * weight[i, wf]) * wp.vec3(gradients[i, f]), float(radius[i, f]))
     points_out[i, f] = p
 
 
