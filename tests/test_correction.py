@@ -271,6 +271,25 @@ def test_schedules_agree(device, bent_cylinder, method):
         assert np.abs(after - ref_after).max() / ref_after.max() <= tol.volume, schedule
 
 
+@pytest.mark.parametrize("scale", [1e-3, 1e3])
+def test_vertex_major_float16_steps_are_scale_free(device, scale):
+    """The vertex-major steps' float16 directions and radii are scaled to the mesh's edge length: a bent
+    cylinder in millimetres or kilometres is corrected as at unit scale (no float16 underflow or overflow)."""
+    from wvp.correction import VolumeCorrector
+
+    pts, counts, idx = capped_cylinder(24, 30)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=6, angle=np.pi / 2, width=2.0, pivot="axis")
+    unit = VolumeCorrector(topo, pts, device=device, max_frames=6, schedule="vertex").correct(frames)
+    vc = VolumeCorrector(topo, pts * scale, device=device, max_frames=6, schedule="vertex")
+    scaled = vc.correct(frames * scale)
+    assert np.isclose(vc.length_scale, scale * VolumeCorrector(topo, pts, schedule="vertex").length_scale)
+    assert scaled.relative_error.max() <= tol.volume
+    np.testing.assert_array_equal(scaled.iterations, unit.iterations)
+    moved = np.abs(unit.points - frames).max()
+    np.testing.assert_allclose(scaled.points / scale, unit.points, atol=step_tolerance("vertex", moved))
+
+
 @pytest.mark.parametrize("method", ["global", "deformation"])
 @pytest.mark.parametrize("shell", ["closed", "open"])
 def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypatch):
