@@ -12,14 +12,27 @@ A block of :data:`MEASURE_BLOCK_DIM` threads is the four chunks of one 256-slot 
 frames (:func:`chunk_and_pair`): neighbouring chunks read many of the same point rows at about the same
 time, so those reads hit the SM's L1 (4 % faster than a block of two halves of one chunk on an H200).
 
-What bounds the pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue. It held
-124 registers a thread, so 16 warps an SM (25 % occupancy; 96 registers since the cap sums moved to
+What bounds the measuring pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue.
+It held 124 registers a thread, so 16 warps an SM (25 % occupancy; 96 registers since the cap sums moved to
 :func:`cap_terms`: 20 warps, 13 % faster on an H200); half their stalls wait on loads (L1 hit rate
 84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the points read and the
 gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
-a thread, a ``[slots, 3, frames]`` layout, software prefetch of later slots' rows and a closed-fan-only
-twin at 84 registers (6 blocks an SM: more L1 misses) were each slower or no faster on an H100 or H200
-(see the README).
+a thread, a ``[slots, 3, frames]`` layout, software prefetch of later slots' rows, a closed-fan-only
+twin at 84 registers (6 blocks an SM: more L1 misses) and a step fused into the measuring pass (each
+neighbour stepped on the fly) were each slower or no faster on an H100 or H200 (see the README).
+
+The step, in contrast, is bandwidth-bound, so three measures cut what it costs:
+
+- :func:`measure_and_step` runs one half of the frames' measuring pass and the other half's step in one
+  launch, their blocks alternating, so each SM has both kinds of work (``VolumeCorrector`` pipelines the
+  halves: 4 % faster on an H200 than one pass after the other);
+- the step reads its direction and clamp radius in float16 (:func:`half3`), scaled to the rest pose's mean
+  edge length ``L`` (``g / L²``, ``r / L``): 32 instead of 40 bytes a slot and frame, 6 % faster. The volume
+  and step-size sums use the float32 gradient; only the direction of a step is rounded (relative 4.9e-4),
+  so the volume after it is measured as exactly as before, and the corrected points differ from the
+  float32 schedules' by at most 1e-3 of the largest move (``tests/test_correction.py``);
+- the last measuring pass needs only the volume (:func:`volume`): each triangle once, a third of the cross
+  products, 0.79 instead of 1.21 µs a frame on an H100.
 
 The maths is that of :mod:`wvp.kernels.correction`: gradient ``g = 1/6 Σ_t n_t`` over the one-ring, volume
 by Euler's identity ``3 Vol = Σ_v (p_v - o) · g_v`` plus the virtual caps, step ``u = c w g`` clamped to
@@ -350,10 +363,11 @@ def _measure_kernels(write_radius: bool):
         Launch 1-D, ``VolumeCorrector.measure_threads(frame_count)`` threads, block_dim :data:`MEASURE_BLOCK_DIM`.
 
         ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-        Writes ``g``; adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]``
-        and ``Σ w |g|²`` to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
-        ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge, the
-        clamp radius of the later steps.
+        Writes ``gradient_scale × g`` in float16 (:func:`half3`; ``VolumeCorrector`` passes ``1 / L²``);
+        adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]`` and
+        ``Σ w |g|²`` (float32 ``g``) to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
+        ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge in
+        float16, the clamp radius of the later steps (``VolumeCorrector`` passes the fraction over ``L``).
         """
         pairs = frame_count >> 1
         c, h = chunk_and_pair(wp.tid(), pairs)
@@ -557,7 +571,8 @@ def apply_step(
     length_scale: float,
     points_out: wp.array2d(dtype=wp.vec3),
 ):
-    """``points_out = p + u``, ``u = c w g`` with ``|u|`` clamped to the radius (may be in place).
+    """``points_out = p + u``, ``u = c w g`` with ``|u|`` clamped to the radius (may be in place), from the
+    stored float16 ``g / L²`` and ``r / L`` (``length_scale = L``): ``u = L clamp((c L) w ĝ, r̂)``.
     Launch [slots, padded frames], one element a thread (10 % faster on an H200 than a thread walking a
     chunk's 64 slots); arrays as in :func:`measure`."""
     i, f = wp.tid()
