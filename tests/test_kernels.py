@@ -159,7 +159,7 @@ def test_vertex_major_measure_matches_oracle(device):
         np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-3)
         # the volume-only last pass: each triangle once, the same 3 Vol
         volume3.zero_()
-        wp.launch(vm.volume, dim=dt.triangle_slots.shape[0] // 2 * (-(-(padded // 2) // 32)),
+        wp.launch(vm.volume, dim=vc.volume_threads(padded),
                   block_dim=vm.MEASURE_BLOCK_DIM,
                   inputs=[x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, 0, padded, shift],
                   outputs=[volume3], device=device)

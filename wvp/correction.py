@@ -253,10 +253,7 @@ class VolumeCorrector:
         # step sizes use the float32 gradients; only the direction and the clamp are rounded (≈ 5e-4).
         self.g_a = z(shape, wp.vec3h if self.vertex_major else wp.vec3)
         self.radius = z(shape, wp.float16 if self.vertex_major else wp.float32)
-        rest_slots = dt.to_slots(rest[None])[0]
-        edge = rest_slots[lay.slot_of_vertex[topo.edges[:, 0]]] - rest_slots[lay.slot_of_vertex[topo.edges[:, 1]]]
-        length = float(np.mean(np.linalg.norm(edge.astype(np.float64), axis=1))) if len(edge) else 0.0
-        self.length_scale = length if np.isfinite(length) and length > 0.0 else 1.0
+        self.length_scale = _mean_edge_length(topo, rest) if self.vertex_major else 1.0
         self.weight_vm = z(F * S, wp.float32) if self.vertex_major and method == "deformation" else None
         self.frame_major = z((F, S), wp.vec3) if self.vertex_major and method == "deformation" else None
         self.chunk_shell = wp.array(lay.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=device)
@@ -476,8 +473,9 @@ class VolumeCorrector:
         head = [f0, n, self.pair_shift(n)]
         grads, radius = self._view(self.g_a, padded), self._view(self.radius, padded)
         if kind == "volume":
-            threads = dt.triangle_slots.shape[0] // 2 * (-(-(n // 2) // 32))
-            inputs = [points, dt.triangle_slots, dt.triangle_block_shell, self.origin, self.topo.shell_count, *head]
+            threads = self.volume_threads(n)
+            inputs = [points, dt.triangle_slots, dt.triangle_block_shell, self.origin, self.topo.shell_count,
+                      *head]
             kernels = (vm.volume, vm.volume_and_step)
         else:
             threads = self.measure_threads(n)
@@ -487,12 +485,14 @@ class VolumeCorrector:
             kernels = ((vm.measure_radius, vm.measure_radius_and_step) if kind == "radius"
                        else (vm.measure, vm.measure_and_step))
         if step is None:
-            outputs = [self.volume_sum] if kind == "volume" else [grads, radius, self.volume_sum, self.denominator]
+            outputs = ([self.volume_sum] if kind == "volume"
+                       else [grads, radius, self.volume_sum, self.denominator])
             wp.launch(kernels[0], dim=threads, inputs=inputs, outputs=outputs, block_dim=vm.MEASURE_BLOCK_DIM,
                       device=self.device)
             return
         source, out, (s0, sn) = step
-        blocks = (threads // vm.MEASURE_BLOCK_DIM, dt.slot_count * sn // (vm.MEASURE_BLOCK_DIM * int(vm.STEP_ROWS)))
+        step_threads = dt.slot_count // int(vm.STEP_ROWS) * sn
+        blocks = (threads // vm.MEASURE_BLOCK_DIM, step_threads // vm.MEASURE_BLOCK_DIM)
         if kind == "volume":
             inputs += [weight, self.chunk_shell, grads, radius, source, self.coefficient, s0, sn,
                        self.length_scale, *blocks]
@@ -521,6 +521,11 @@ class VolumeCorrector:
         """Threads of a vertex-major measuring launch over ``frames`` frames (``vm.chunk_and_pair``): two
         frames a thread, 32 frame pairs a warp, one warp per chunk of 64 slots."""
         return self.dt.slot_count // 2 * (-(-(frames // 2) // 32))
+
+    def volume_threads(self, frames: int) -> int:
+        """Threads of a ``vm.volume`` launch over ``frames`` frames: as :meth:`measure_threads`, one warp per
+        chunk of 64 triangle slots."""
+        return self.dt.triangle_slots.shape[0] // 2 * (-(-(frames // 2) // 32))
 
     def padded_frames(self, frames: int) -> int:
         """Frames of a vertex-major chunk of ``frames`` frames once padded to whole warps."""
@@ -750,6 +755,14 @@ def check_encloses_volume(volumes, points) -> None:
             f"degenerate: shell(s) {shells} enclose no volume in the rest pose "
             f"(< {tol.flat_volume:g} x bounding-box diagonal^3); nothing to preserve"
         )
+
+
+def _mean_edge_length(topo: Topology, rest: np.ndarray) -> float:
+    """Mean edge length of the welded rest pose (1.0 for a mesh without edges or of zero size): the scale of
+    the vertex-major schedule's float16 step directions and radii."""
+    ends = rest[topo.weld_representative[topo.edges]].astype(np.float64)  # [E, 2, 3]
+    length = float(np.mean(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1))) if len(ends) else 0.0
+    return length if np.isfinite(length) and length > 0.0 else 1.0
 
 
 def _count_degenerate(topo: Topology, reference: np.ndarray, min_area: float) -> int:

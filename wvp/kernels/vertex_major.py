@@ -123,14 +123,24 @@ def frame_pair(h: int, pair_shift: int):
 @wp.func
 def chunk_and_pair(t: int, pairs: int):
     """Chunk ``c`` and frame pair ``h`` of measuring thread ``t`` of a 1-D launch of
-    ``slots / 2 × ceil(pairs / 32)`` threads (``VolumeCorrector.measure_threads``): each group of four warps is the four
-    chunks of one 256-slot block for the same 32 pairs; consecutive groups step through the pairs, then the
-    blocks. ``h ≥ pairs`` past the last pair."""
+    ``rows / 2 × ceil(pairs / 32)`` threads (``VolumeCorrector.measure_threads``, ``volume_threads``): each
+    group of four warps is the four chunks of one 256-slot block for the same 32 pairs; consecutive groups
+    step through the pairs, then the blocks. ``h ≥ pairs`` past the last pair."""
     warp = t >> 5
     groups = (pairs + 31) >> 5
     group = warp >> 2
     block = group / groups
     return (block << 2) + (warp & 3), ((group - block * groups) << 5) + (t & 31)
+
+
+@wp.func
+def pass_thread(t: int, frame_offset: int, frame_count: int, pair_shift: int):
+    """``(c, fa, fb, active)`` of measuring thread ``t`` over frames ``frame_offset … + frame_count``: its
+    chunk, its two frames (:func:`chunk_and_pair`, :func:`frame_pair`), and whether it has a pair at all."""
+    pairs = frame_count >> 1
+    c, h = chunk_and_pair(t, pairs)
+    fa = frame_offset + frame_pair(h, pair_shift)
+    return c, fa, fa + (1 << pair_shift), h < pairs
 
 
 @wp.func
@@ -148,8 +158,16 @@ HALF_MAX = wp.constant(65504.0)
 @wp.func
 def half3(v: wp.vec3) -> wp.vec3h:
     """``v`` in float16, each component saturated to ±``HALF_MAX``."""
-    return wp.vec3h(wp.float16(wp.clamp(v[0], -HALF_MAX, HALF_MAX)), wp.float16(wp.clamp(v[1], -HALF_MAX, HALF_MAX)),
+    return wp.vec3h(wp.float16(wp.clamp(v[0], -HALF_MAX, HALF_MAX)),
+                    wp.float16(wp.clamp(v[1], -HALF_MAX, HALF_MAX)),
                     wp.float16(wp.clamp(v[2], -HALF_MAX, HALF_MAX)))
+
+
+@wp.func
+def stepped(p: wp.vec3, g: wp.vec3h, r: wp.float16, w: float, step: float, length_scale: float) -> wp.vec3:
+    """``p + u``, ``u = c w g`` clamped to the radius, from the stored float16 ``ĝ = g / L²`` and
+    ``r̂ = r / L`` and ``step = c L``: ``u = L clamp(step w ĝ, r̂)``."""
+    return p + length_scale * clamped((step * w) * wp.vec3(g), float(r))
 
 
 #: Slots a step thread of :func:`measure_and_step` moves (:func:`step_rows`).
@@ -177,26 +195,26 @@ def step_rows(
     if weight.shape[1] > 1:
         wf = f
     p0 = column(points, i0 + 0, f)
-    g0 = wp.vec3(gradients[i0 + 0, f])
-    r0 = float(radius[i0 + 0, f])
+    g0 = gradients[i0 + 0, f]
+    r0 = radius[i0 + 0, f]
     w0 = weight[i0 + 0, wf]
     p1 = column(points, i0 + 1, f)
-    g1 = wp.vec3(gradients[i0 + 1, f])
-    r1 = float(radius[i0 + 1, f])
+    g1 = gradients[i0 + 1, f]
+    r1 = radius[i0 + 1, f]
     w1 = weight[i0 + 1, wf]
     p2 = column(points, i0 + 2, f)
-    g2 = wp.vec3(gradients[i0 + 2, f])
-    r2 = float(radius[i0 + 2, f])
+    g2 = gradients[i0 + 2, f]
+    r2 = radius[i0 + 2, f]
     w2 = weight[i0 + 2, wf]
     p3 = column(points, i0 + 3, f)
-    g3 = wp.vec3(gradients[i0 + 3, f])
-    r3 = float(radius[i0 + 3, f])
+    g3 = gradients[i0 + 3, f]
+    r3 = radius[i0 + 3, f]
     w3 = weight[i0 + 3, wf]
     if step != 0.0:
-        p0 = p0 + length_scale * clamped((step * w0) * g0, r0)
-        p1 = p1 + length_scale * clamped((step * w1) * g1, r1)
-        p2 = p2 + length_scale * clamped((step * w2) * g2, r2)
-        p3 = p3 + length_scale * clamped((step * w3) * g3, r3)
+        p0 = stepped(p0, g0, r0, w0, step, length_scale)
+        p1 = stepped(p1, g1, r1, w1, step, length_scale)
+        p2 = stepped(p2, g2, r2, w2, step, length_scale)
+        p3 = stepped(p3, g3, r3, w3, step, length_scale)
     out[i0, f] = p0
     out[i0 + 1, f] = p1
     out[i0 + 2, f] = p2
@@ -265,7 +283,8 @@ def _measure_kernels(write_radius: bool):
         volume3: wp.array(dtype=wp.float64),
         denominator: wp.array(dtype=wp.float64),
     ):
-        """Chunk ``c`` at frames ``fa`` and ``fb``: the gradients and the [frame, shell] sums (see :func:`measure`)."""
+        """Chunk ``c`` at frames ``fa`` and ``fb``: the gradients and the [frame, shell] sums (see
+        :func:`measure`)."""
         wa = 0
         wb = 0
         if weight.shape[1] > 1:
@@ -360,21 +379,21 @@ def _measure_kernels(write_radius: bool):
     ):
         """Gradients and the per-[frame, shell] sums of one measuring pass over frames ``frame_offset`` to
         ``frame_offset + frame_count``, two frames ``2**pair_shift`` apart per thread (:func:`frame_pair`).
-        Launch 1-D, ``VolumeCorrector.measure_threads(frame_count)`` threads, block_dim :data:`MEASURE_BLOCK_DIM`.
+        Launch 1-D, ``VolumeCorrector.measure_threads(frame_count)`` threads, block_dim
+        :data:`MEASURE_BLOCK_DIM`.
 
-        ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
+        ``points``, ``gradients``, ``radius``: [slots, padded frames]; ``weight``: [slots, 1 or padded
+        frames].
         Writes ``gradient_scale × g`` in float16 (:func:`half3`; ``VolumeCorrector`` passes ``1 / L²``);
         adds ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]`` and
         ``Σ w |g|²`` (float32 ``g``) to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
         ``measure_radius`` (the first pass) also stores ``radius_fraction ×`` the shortest incident edge in
         float16, the clamp radius of the later steps (``VolumeCorrector`` passes the fraction over ``L``).
         """
-        pairs = frame_count >> 1
-        c, h = chunk_and_pair(wp.tid(), pairs)
-        if h < pairs:
-            fa = frame_offset + frame_pair(h, pair_shift)
-            pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
-                      shell_count, radius_fraction, gradient_scale, gradients, radius, volume3, denominator)
+        c, fa, fb, active = pass_thread(wp.tid(), frame_offset, frame_count, pair_shift)
+        if active:
+            pair_func(c, fa, fb, points, weight, ring_offsets, ring, chunk_shell, origin, shell_count,
+                      radius_fraction, gradient_scale, gradients, radius, volume3, denominator)
 
     def measure_and_step(
         points: wp.array2d(dtype=wp.vec3),
@@ -413,12 +432,10 @@ def _measure_kernels(write_radius: bool):
         gradients and radii the measuring blocks write, of its own frames."""
         measuring, lane = block_role(wp.tid(), measure_blocks, step_blocks)
         if measuring:
-            pairs = frame_count >> 1
-            c, h = chunk_and_pair(lane, pairs)
-            if h < pairs:
-                fa = frame_offset + frame_pair(h, pair_shift)
-                pair_func(c, fa, fa + (1 << pair_shift), points, weight, ring_offsets, ring, chunk_shell, origin,
-                          shell_count, radius_fraction, gradient_scale, gradients, radius, volume3, denominator)
+            c, fa, fb, active = pass_thread(lane, frame_offset, frame_count, pair_shift)
+            if active:
+                pair_func(c, fa, fb, points, weight, ring_offsets, ring, chunk_shell, origin, shell_count,
+                          radius_fraction, gradient_scale, gradients, radius, volume3, denominator)
         else:
             step_thread(lane, step_offset, step_count, step_points, gradients, coefficient, weight, radius,
                         chunk_shell, shell_count, length_scale, stepped)
@@ -447,9 +464,9 @@ def volume_pair(
     shell_count: int,
     volume3: wp.array(dtype=wp.float64),
 ):
-    """Triangle chunk ``c`` (``CHUNK`` triangle slots) at frames ``fa`` and ``fb``: adds 3 × its real triangles'
-    volume, ``1/2 Σ (a - o) · (b - a) × (c - a)``, to ``volume3`` (virtual cap and padding rows, column 0
-    negative, are skipped: :func:`cap_terms` adds the caps)."""
+    """Triangle chunk ``c`` (``CHUNK`` triangle slots) at frames ``fa`` and ``fb``: adds 3 × its real
+    triangles' volume, ``1/2 Σ (a - o) · (b - a) × (c - a)``, to ``volume3`` (virtual cap and padding rows,
+    column 0 negative, are skipped: :func:`cap_terms` adds the caps)."""
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
     o = wp.vec3(origin[shell])
     vol_a = wp.float64(0.0)
@@ -476,15 +493,13 @@ def volume(
     pair_shift: int,
     volume3: wp.array(dtype=wp.float64),
 ):
-    """The last measuring pass, volume only: 3 Vol of the real triangles into ``volume3`` (as :func:`measure`),
-    each triangle once. Launch 1-D, ``VolumeCorrector.volume_threads(frame_count)`` threads, block_dim
-    :data:`MEASURE_BLOCK_DIM`; ``triangles`` vec3i [triangle slots] (``BlockLayout.triangle_slots``),
-    ``triangle_shell`` [triangle slots / 256]."""
-    pairs = frame_count >> 1
-    c, h = chunk_and_pair(wp.tid(), pairs)
-    if h < pairs:
-        fa = frame_offset + frame_pair(h, pair_shift)
-        volume_pair(c, fa, fa + (1 << pair_shift), points, triangles, triangle_shell, origin, shell_count, volume3)
+    """The last measuring pass, volume only: 3 Vol of the real triangles into ``volume3`` (as
+    :func:`measure`), each triangle once. Launch 1-D, ``VolumeCorrector.volume_threads(frame_count)``
+    threads, block_dim :data:`MEASURE_BLOCK_DIM`; ``triangles`` vec3i [triangle slots]
+    (``BlockLayout.triangle_slots``), ``triangle_shell`` [triangle slots / 256]."""
+    c, fa, fb, active = pass_thread(wp.tid(), frame_offset, frame_count, pair_shift)
+    if active:
+        volume_pair(c, fa, fb, points, triangles, triangle_shell, origin, shell_count, volume3)
 
 
 @wp.kernel
@@ -515,12 +530,9 @@ def volume_and_step(
     :func:`measure_and_step`."""
     measuring, lane = block_role(wp.tid(), measure_blocks, step_blocks)
     if measuring:
-        pairs = frame_count >> 1
-        c, h = chunk_and_pair(lane, pairs)
-        if h < pairs:
-            fa = frame_offset + frame_pair(h, pair_shift)
-            volume_pair(c, fa, fa + (1 << pair_shift), points, triangles, triangle_shell, origin, shell_count,
-                        volume3)
+        c, fa, fb, active = pass_thread(lane, frame_offset, frame_count, pair_shift)
+        if active:
+            volume_pair(c, fa, fb, points, triangles, triangle_shell, origin, shell_count, volume3)
     else:
         step_thread(lane, step_offset, step_count, step_points, gradients, coefficient, weight, radius,
                     chunk_shell, shell_count, length_scale, stepped)
@@ -582,7 +594,7 @@ def apply_step(
         wf = f
     p = points[i, f]
     if step != 0.0:
-        p = p + length_scale * clamped((step * weight[i, wf]) * wp.vec3(gradients[i, f]), float(radius[i, f]))
+        p = stepped(p, gradients[i, f], radius[i, f], weight[i, wf], step, length_scale)
     points_out[i, f] = p
 
 
