@@ -342,8 +342,8 @@ class VolumeCorrector:
     def _iterate_pipelined(self, x: wp.array, stepped: wp.array, weight: wp.array, F: int, half: int) -> wp.array:
         """The vertex-major iteration on two halves of the frames, A = ``[0, half)`` and B = the rest, each
         half's step launched with the other half's measuring pass (``vm.measure_and_step``): A's pass k, then
-        B's pass k with A's step k + 1, then A's pass k + 1 with B's step k + 1, … The same launches, kernels
-        and results as the plain order, frame for frame; the measuring pass (latency-bound) and the step
+        B's pass k with A's step k + 1, then A's pass k + 1 with B's step k + 1, … Each frame gets the same
+        passes and results as in the plain order; the measuring pass (latency-bound) and the step
         (bandwidth-bound) share the SMs."""
         padded = x.shape[1]
         a, b = (0, half), (half, padded - half)
