@@ -61,8 +61,8 @@ def test_log_progress_lines(tmp_path, capsys):
         (["--mask", "/Root/Nope"], "prim /Root/Nope not found"),
         (["--mask", "/Root"], "prim /Root is a Xform, not a Mesh"),
         (["-f", "bad"], "invalid frame spec 'bad'"),
-        (["-f", "1:4", "--strict"], "open mesh"),
-        (["--reference", "99"], "--reference time code 99.0 is outside"),
+        (["-f", "48", "--strict"], "open mesh"),
+        (["--reference", "99"], "--reference time code 99.0 is not an authored time sample"),
     ],
     ids=["missing-prim", "non-mesh", "bad-framespec", "strict-open", "reference-out-of-range"],
 )

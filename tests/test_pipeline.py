@@ -286,7 +286,7 @@ def test_bad_frame_mid_stream_skips_mesh_and_discards_partial_output(tmp_path):
     assert status["/Root/Mesh"][0] == "skipped" and "time code" in status["/Root/Mesh"][1]
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
     assert layer.GetPrimAtPath("/Root/Mesh") is None and layer.GetPrimAtPath("/Root/Good") is not None
-    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Mesh cannot be corrected near time code"):
+    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Mesh cannot be corrected: time code 7.0: point 0 is NaN"):
         pipeline.correct_stage(path, tmp_path / "s.usda", device="cpu", chunk_frames=2, strict=True)
 
 

@@ -31,14 +31,15 @@ def test_frame_spec_invalid_is_a_clear_error():
 
 # ---- point caches -----------------------------------------------------------------------------------
 def test_point_cache_rest_pose_default_or_first_frame(tmp_path):
-    """A cache's rest pose is its default `points` value when authored, else None (first frame)."""
+    """A cache's rest pose is its default `points` value when authored, else its first authored sample."""
     path, _, rest = write_cache(tmp_path / "with_rest.usdc", rest=True)
     mesh = StageReader(path).meshes[0]
     assert mesh.rest_source == "default" and not mesh.skinned
     np.testing.assert_allclose(mesh.rest_points, rest.astype(np.float32))
     path2, _, _ = write_cache(tmp_path / "no_rest.usda", rest=False)
     mesh2 = StageReader(path2).meshes[0]
-    assert mesh2.rest_source == "first-frame" and mesh2.rest_points is None
+    assert mesh2.rest_source == "first-sample" and mesh2.rest_time_code == 1.0
+    np.testing.assert_array_equal(mesh2.rest_points, StageReader(path2).read(mesh2, [1.0])[0])
 
 
 def test_point_cache_reads_every_frame_exactly(tmp_path):
@@ -58,14 +59,16 @@ def test_non_integer_time_codes_are_kept_exactly(tmp_path):
     assert mesh.time_codes.tolist() == times
 
 
-def test_frame_spec_selects_and_interpolates(tmp_path):
-    """frames= picks those time codes (between samples USD interpolates linearly)."""
+def test_frame_spec_selects_authored_samples(tmp_path):
+    """frames= picks the authored time samples it names (a time between samples selects none: an error);
+    reading between samples still interpolates linearly."""
     path, frames, _ = write_cache(tmp_path / "c.usdc", frames=5)
-    reader = StageReader(path, frames=parse_frame_spec("2:4x2"))
+    reader = StageReader(path, frames="2:4x2")
     mesh = reader.meshes[0]
     np.testing.assert_array_equal(mesh.time_codes, [2, 4])
-    reader_half = StageReader(path, frames=[1.5])
-    got = reader_half.read(reader_half.meshes[0], [1.5])[0]
+    with pytest.raises(UsdPipelineError, match="no authored time samples in the frame range"):
+        StageReader(path, frames=[1.5])
+    got = reader.read(mesh, [1.5])[0]
     np.testing.assert_allclose(got, 0.5 * (frames[0] + frames[1]), rtol=1e-6, atol=1e-6)
 
 

@@ -1,7 +1,14 @@
 """The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo`` and ``bench``.
 
 ``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr and returns a
-non-zero exit status on failure (2: bad usage, 1: the input or a mesh could not be processed).
+non-zero exit status on failure. Exit statuses of ``wvp correct`` (and every command):
+
+- 0: done; skipped meshes are warnings (``--strict`` makes them failures).
+- 1: an error (one line on stderr: file, prim, time code); nothing was written, inputs untouched.
+- 2: bad usage (argparse).
+- 3: written, but a mesh did not converge (its worst volume error is above the tolerance and the float32
+  floor; a warning line names it and the report says ``"converged": false``). ``--strict`` turns it into 1.
+- 130: interrupted (SIGINT), 143: terminated (SIGTERM); temporary files are removed, nothing replaced.
 """
 
 from __future__ import annotations
@@ -20,6 +27,41 @@ DEMO_SCENE = "demo.usda"
 
 class CliError(Exception):
     """A user-facing error: printed as ``wvp: error: ...``, exit status 1."""
+
+
+#: Exit status of a run that wrote its output but left a mesh unconverged (see the module docstring).
+EXIT_NOT_CONVERGED = 3
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+
+class Terminated(BaseException):
+    """Raised in the main thread on SIGTERM, like KeyboardInterrupt on SIGINT, so clean-up runs."""
+
+
+def _install_signal_handlers() -> dict:
+    """SIGINT raises KeyboardInterrupt and SIGTERM raises :class:`Terminated` in the main thread, once:
+    a second signal during the clean-up is ignored, so the clean-up finishes and the exit status is
+    130 / 143 every time. Returns the previous handlers (for :func:`main` to restore)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    fired = []
+
+    def handler(signum, frame):
+        if fired:
+            return
+        fired.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return previous
 
 
 # ---- helpers ------------------------------------------------------------------------------------
@@ -189,6 +231,7 @@ def _cmd_correct(args) -> int:
             workers=args.workers,
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
+            rest=args.rest,
         )
     finally:
         progress.close()
@@ -201,6 +244,13 @@ def _cmd_correct(args) -> int:
         print(f"wrote {args.report}")
     if not args.flatten and report.written:
         print(f"open it with: usdview {report.written[0]}")
+    if report.not_converged:
+        print(
+            f"wvp: {len(report.not_converged)} mesh(es) did not converge (exit status {EXIT_NOT_CONVERGED}): "
+            + ", ".join(m.path for m in report.not_converged),
+            file=sys.stderr,
+        )
+        return EXIT_NOT_CONVERGED
     return 0
 
 
@@ -214,7 +264,7 @@ def _cmd_inspect(args) -> int:
     reader = usd_io.StageReader(
         args.input,
         mask=args.mask,
-        frames=None if args.frames is None else usd_io.parse_frame_spec(args.frames),
+        frames=args.frames,
     )
     stage = reader.stage
     print(
@@ -237,6 +287,10 @@ def _cmd_inspect(args) -> int:
     )
     rows = []
     for src in reader.meshes:
+        if src.problem is not None:
+            rows.append((src.path, "skel" if src.skinned else "cache", str(src.point_count),
+                         str(len(src.face_vertex_counts)), *["-"] * 6, "error", src.problem))
+            continue
         first = reader.read(src, src.time_codes[:1])[0]
         rest = src.rest_points if src.rest_points is not None else first
         try:
@@ -456,7 +510,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--frames",
         metavar="FRAMESPEC",
         default=None,
-        help="frames to correct, e.g. 1:100x2 (default: every authored time sample)",
+        help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
+        "authored time sample in the stage's range); the rest pose stays the shot's",
+    )
+    c.add_argument(
+        "--rest",
+        type=float,
+        metavar="FRAME",
+        default=None,
+        help="point caches: the authored time code whose points are the rest pose (default: the authored "
+        "default value, else the first authored sample)",
     )
     c.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths")
     c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default auto)")
@@ -523,7 +586,24 @@ def _version() -> str:
 
 
 def main(argv=None) -> int:
-    """Run the ``wvp`` command line; returns the exit status."""
+    """Run the ``wvp`` command line; returns the exit status (see the module docstring)."""
+    import signal
+
+    previous = _install_signal_handlers()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("wvp: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print("wvp: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _main(argv) -> int:
     # usdc inputs are read with pread instead of mmap: a long cache streamed once would otherwise stay
     # resident as mapped pages (RSS grows by the whole file). Takes effect when pxr is loaded by this
     # process (a Python caller that already opened usdc files keeps its setting).
@@ -537,10 +617,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] == "bench":
-        try:
-            return _cmd_bench(None, argv[1:])
-        except KeyboardInterrupt:
-            return 130
+        return _cmd_bench(None, argv[1:])
     args = parser.parse_args(argv)
     from .usd_io import UsdPipelineError
 
@@ -567,9 +644,6 @@ def main(argv=None) -> int:
     except (UsdPipelineError, ValueError, OSError) as exc:
         print(f"wvp: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("wvp: interrupted", file=sys.stderr)
-        return 130
     return 0
 
 

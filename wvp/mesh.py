@@ -15,7 +15,7 @@ import numpy as np
 
 from .tolerances import BLOCK_DIM, tol
 
-__all__ = ["Topology", "BlockLayout", "block_layout"]
+__all__ = ["BlockLayout", "Topology", "Winding", "block_layout", "consistent_winding"]
 
 
 def _as_int_array(values, name: str) -> np.ndarray:
@@ -214,7 +214,10 @@ class Topology:
             )
         if indices.min() < 0:
             pos = int(np.argmin(indices))
-            raise ValueError(f"negative point index {indices[pos]} at faceVertexIndices[{pos}]")
+            raise ValueError(
+                f"face {_face_of_index(counts, pos)}: negative point index {indices[pos]} at faceVertexIndices[{pos}]"
+            )
+        _check_index_bound(counts, indices, point_count if weld_points is None else len(weld_points))
         if weld_points is not None:
             weld_points = np.asarray(weld_points, dtype=np.float64)
             if weld_points.ndim != 2 or weld_points.shape[1] != 3:
@@ -227,7 +230,8 @@ class Topology:
         if indices.max() >= point_count:
             pos = int(np.argmax(indices))
             raise ValueError(
-                f"point index {indices[pos]} at faceVertexIndices[{pos}] is beyond the {point_count} points given"
+                f"face {_face_of_index(counts, pos)}: point index {indices[pos]} at faceVertexIndices[{pos}] "
+                f"is beyond the {point_count} points given"
             )
 
         used = np.zeros(point_count, dtype=bool)
@@ -318,6 +322,124 @@ class Topology:
             loop_shell=loop_shell,
             vertex_triangle_offsets=vertex_triangle_offsets,
             vertex_triangle_indices=vertex_triangle_indices,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Winding:
+    """How the faces of a topology are wound, shell by shell (see :func:`consistent_winding`).
+
+    Attributes:
+        face_vertex_indices: int32, the input indices with every face of ``flipped_faces`` reversed
+            (``v0 v1 .. vn-1`` -> ``v0 vn-1 .. v1``), so that every shell is wound consistently.
+        flipped_faces: int32 face ids reversed; in each shell the minority orientation is the one reversed.
+        reoriented_shells: shells that had faces wound against their neighbours.
+        nonorientable_shells: shells that cannot be wound consistently (a Möbius strip, a Klein bottle).
+    """
+
+    face_vertex_indices: np.ndarray
+    flipped_faces: np.ndarray
+    reoriented_shells: list
+    nonorientable_shells: list
+
+    @property
+    def consistent(self) -> bool:
+        """True when no face needed reversing and every shell is orientable."""
+        return not self.reoriented_shells and not self.nonorientable_shells
+
+
+def consistent_winding(topo: Topology) -> Winding:
+    """Check that neighbouring faces are wound consistently, shell by shell, and say how to fix it.
+
+    Two triangles sharing a manifold edge (exactly two incident triangles, ends not welded together) are
+    consistent when they run along it in opposite directions. Triangles are given a flip bit by a
+    breadth-first walk over such edges (bit of a neighbour = own bit XOR "same direction"); in every shell
+    the larger set of faces keeps its winding. A shell where the bits contradict each other is
+    non-orientable. Whether a consistent shell is inside out (negative volume) is a question about points
+    and is answered by its signed volume, not here.
+    """
+    tri = topo.triangles.astype(np.int64)
+    T = len(tri)
+    indices = topo.face_vertex_indices.astype(np.int32)
+    empty = Winding(indices, np.zeros(0, np.int32), [], [])
+    if T == 0:
+        return empty
+    directed = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    owner = np.tile(np.arange(T), 3)
+    real = directed[:, 0] != directed[:, 1]
+    directed, owner = directed[real], owner[real]
+    lo, hi = directed.min(axis=1), directed.max(axis=1)
+    key = lo * topo.vertex_count + hi
+    order = np.argsort(key, kind="stable")
+    key, owner, forward = key[order], owner[order], (directed[:, 0] < directed[:, 1])[order]
+    _, start, count = np.unique(key, return_index=True, return_counts=True)
+    pair = start[count == 2]
+    t1, t2 = owner[pair], owner[pair + 1]
+    same = forward[pair] == forward[pair + 1]  # both run the edge the same way: inconsistent
+    if not same.any():
+        return empty
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+    graph = coo_matrix((np.ones(len(t1)), (t1, t2)), shape=(T, T)).tocsr()
+    parity = {}
+    for a, b, s in zip(t1.tolist(), t2.tolist(), same.tolist()):
+        parity[(a, b)] = parity[(b, a)] = s
+    flip = np.zeros(T, dtype=bool)
+    _, comp = connected_components(graph, directed=False)
+    seeds = np.unique(comp, return_index=True)[1]
+    for seed in seeds:
+        visit, pred = breadth_first_order(graph, int(seed), directed=False, return_predecessors=True)
+        for node in visit[1:].tolist():
+            p = int(pred[node])
+            flip[node] = flip[p] ^ parity[(node, p)]
+    bad = same ^ flip[t1] ^ flip[t2]
+    nonorientable = sorted({int(s) for s in topo.shell_of_triangle[t1[bad]]})
+    face_flip = np.zeros(topo.face_count, dtype=bool)
+    face_flip[topo.triangle_face] = flip
+    # keep the majority of each shell's faces as they are
+    face_shell = np.full(topo.face_count, -1, dtype=np.int64)
+    face_shell[topo.triangle_face] = topo.shell_of_triangle
+    for shell in range(topo.shell_count):
+        in_shell = face_shell == shell
+        if 2 * np.count_nonzero(face_flip & in_shell) > np.count_nonzero(in_shell):
+            face_flip[in_shell] = ~face_flip[in_shell]
+    flipped = np.flatnonzero(face_flip).astype(np.int32)
+    fixed = indices.copy()
+    starts = np.concatenate([[0], np.cumsum(topo.face_vertex_counts)[:-1]])
+    for f in flipped.tolist():
+        a, n = int(starts[f]), int(topo.face_vertex_counts[f])
+        fixed[a + 1 : a + n] = fixed[a + 1 : a + n][::-1].copy()
+    reoriented = sorted({int(s) for s in face_shell[flipped]} - set(nonorientable))
+    return Winding(fixed, flipped, reoriented, nonorientable)
+
+
+#: Without ``point_count`` (or ``weld_points``) the point count is inferred as ``max index + 1``; an index
+#: beyond ``MAX_INFERRED_POINTS_PER_INDEX × len(indices) + MAX_INFERRED_POINTS_SLACK`` is refused instead of
+#: allocating per-point arrays for points no face can reach (an index of 2**40 would ask for 1 TiB).
+MAX_INFERRED_POINTS_PER_INDEX = 64
+MAX_INFERRED_POINTS_SLACK = 1 << 20
+#: USD point indices are int32.
+MAX_POINT_INDEX = (1 << 31) - 1
+
+
+def _face_of_index(counts: np.ndarray, position: int) -> int:
+    """The polygon that faceVertexIndices[position] belongs to."""
+    return int(np.searchsorted(np.cumsum(counts), position, side="right"))
+
+
+def _check_index_bound(counts: np.ndarray, indices: np.ndarray, point_count: int | None) -> None:
+    """Raise ValueError, before anything is allocated per point, for an index beyond int32 or, when the
+    point count is to be inferred, one far beyond what the faces can use (see MAX_INFERRED_POINTS_PER_INDEX)."""
+    pos = int(np.argmax(indices))
+    top = int(indices[pos])
+    limit = MAX_POINT_INDEX
+    if point_count is None:
+        limit = min(limit, MAX_INFERRED_POINTS_PER_INDEX * indices.size + MAX_INFERRED_POINTS_SLACK)
+    if top > limit:
+        raise ValueError(
+            f"face {_face_of_index(counts, pos)}: point index {top} at faceVertexIndices[{pos}] is absurd "
+            f"(above {limit}; pass point_count if the mesh really has that many points)"
         )
 
 

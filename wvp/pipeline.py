@@ -136,7 +136,18 @@ class MeshReport:
     welded_point_count: int = 0
     degenerate_triangles: int = 0
     rest_source: str = ""
+    rest_time_code: float | None = None
     skinned: bool = False
+    reoriented_shells: list = field(default_factory=list)
+    flipped_faces: list = field(default_factory=list)
+    nonorientable_shells: list = field(default_factory=list)
+    inside_out_shells: list = field(default_factory=list)
+    converged: bool | None = None
+    worst_relative_error: float = float("nan")
+    worst_time_code: float | None = None
+    tolerance: float = float("nan")
+    float32_floor: float = float("nan")
+    max_abs_coordinate: float = float("nan")
     time_codes: list = field(default_factory=list)
     volume_before: list = field(default_factory=list)
     volume_after: list = field(default_factory=list)
@@ -173,7 +184,18 @@ class MeshReport:
             "welded_point_count": self.welded_point_count,
             "degenerate_triangles": self.degenerate_triangles,
             "rest_source": self.rest_source,
+            "rest_time_code": self.rest_time_code,
             "skinned": self.skinned,
+            "winding": {
+                "reoriented_shells": [int(s) for s in self.reoriented_shells],
+                "flipped_faces": [int(f) for f in self.flipped_faces],
+                "inside_out_shells": [int(s) for s in self.inside_out_shells],
+            },
+            "converged": self.converged,
+            "worst_relative_error": float(self.worst_relative_error),
+            "worst_time_code": self.worst_time_code,
+            "tolerance": float(self.tolerance),
+            "float32_floor": float(self.float32_floor),
             "volume_target": float(self.volume_target),
             "max_relative_error_before": self.max_relative_error("before"),
             "max_relative_error_after": self.max_relative_error("after"),
@@ -198,6 +220,11 @@ class Report:
     def skipped(self) -> list:
         return [m for m in self.meshes if m.status != "corrected"]
 
+    @property
+    def not_converged(self) -> list:
+        """Corrected meshes whose worst error is above the tolerance and the float32 floor."""
+        return [m for m in self.meshes if m.status == "corrected" and m.converged is False]
+
     def to_dict(self) -> dict:
         return {
             "wvp_version": _version(),
@@ -211,11 +238,15 @@ class Report:
         }
 
     def write_json(self, path) -> Path:
-        """Write the report as JSON (temporary file, then rename)."""
+        """Write the report as JSON (temporary file, then rename; the temporary file goes on error)."""
         path = Path(path)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, allow_nan=True) + "\n")
-        os.replace(tmp, path)
+        try:
+            tmp.write_text(json.dumps(self.to_dict(), indent=2, allow_nan=True) + "\n")
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return path
 
 
@@ -312,27 +343,22 @@ def compute_normals(
 
 
 # ---- Python API -----------------------------------------------------------------------------------
-def _frames_arg(frames):
-    if frames is None:
-        return None
-    if isinstance(frames, str):
-        return _usd_io().parse_frame_spec(frames)
-    return np.asarray(frames, dtype=np.float64).ravel()
-
-
-def read_usd(path, *, mask=None, frames=None) -> list[AnimatedMesh]:
+def read_usd(path, *, mask=None, frames=None, rest=None) -> list[AnimatedMesh]:
     """Read every animated mesh of a USD file (or those in ``mask``) with all their frames.
 
     Args:
         path: ``.usd/.usda/.usdc/.usdz``.
         mask: prim paths (list, or a comma-separated string); each must be an animated Mesh.
-        frames: a FrameSpec string (``1:100x2``) or time codes; default every authored time sample of the
-            mesh's points within the stage's time range (skinned meshes: after UsdSkel.BakeSkinning).
+        frames: a FrameSpec string (``1:100x2``) or time codes, selecting authored time samples; default
+            every authored time sample of the mesh's points within the stage's time range (skinned meshes:
+            after UsdSkel.BakeSkinning). Frames beyond the authored samples are an error.
+        rest: a time code whose points are the rest pose of point caches (default: the authored default
+            value, else the first authored sample of the whole attribute).
     Returns a list of AnimatedMesh (points float32 [F, V, 3]).
     Raises wvp.usd_io.UsdPipelineError naming file, prim and time code.
     """
     io = _usd_io()
-    reader = io.StageReader(path, mask=mask, frames=_frames_arg(frames))
+    reader = io.StageReader(path, mask=mask, frames=frames, rest=rest)
     meshes = []
     for src in reader.meshes:
         meshes.append(_animated_from_source(reader, src, reader.read(src, src.time_codes)))
@@ -468,6 +494,7 @@ def correct_stage(
     workers: int | None = None,
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
+    rest=None,
 ) -> Report:
     """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
 
@@ -482,28 +509,76 @@ def correct_stage(
     nothing written). ``progress(path, done, total)`` is called after each chunk. Returns a
     :class:`Report`; ``report_path`` also writes it as JSON.
 
+    ``frames`` selects authored time samples (a FrameSpec, see :class:`wvp.usd_io.StageReader`); the rest
+    pose, and so the target volume, is the shot's whatever ``frames`` says: the bind pose of a skinned
+    mesh, else ``rest`` (a time code), else the authored default, else the first authored sample. At the
+    authored times not corrected the composed output shows the input unchanged.
+
+    Outputs: one run per output at a time (an OS lock, :class:`wvp.outputs.OutputLock`), temporary files
+    removed on any error or interrupt and left-overs of killed runs removed by the next, OUT and its layer
+    replaced together or not at all; ``report_path`` must differ from every input and output.
+    After correcting, each mesh's worst relative volume error is compared with the tolerance and with
+    the float32 floor (:func:`convergence`): a mesh that did not converge is a warning and
+    ``converged = False`` in its report (``strict``: an error, nothing written).
+
     Raises:
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
             over the input, changing point count ...), and with ``strict`` any mesh that cannot be corrected.
     """
-    io = _usd_io()
+    from . import outputs
+
     t_start = time.perf_counter()
+    _check_report_path(report_path, [in_path, out_path, _usd_io().override_path_for(out_path)])
+    with outputs.OutputLock(out_path):
+        outputs.remove_stale(out_path)
+        return _correct_stage_locked(
+            in_path, out_path, t_start=t_start, mask=mask, frames=frames, method=method, reference=reference,
+            mode=mode, iterations=iterations, tolerance=tolerance, device=device,
+            deformation_measure=deformation_measure, deformation_weighting=deformation_weighting, weld=weld,
+            normals=normals, flatten=flatten, strict=strict, report_path=report_path,
+            chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
+        )
+
+
+def _check_report_path(report_path, others) -> None:
+    """Refuse a ``report_path`` that is one of ``others`` (inputs, outputs) or a directory."""
+    if report_path is None:
+        return
+    real = os.path.realpath(report_path)
+    for other in others:
+        if real == os.path.realpath(other):
+            raise _usd_io().UsdPipelineError(
+                f"--report {report_path}: is {other}, an input or output of this run; choose another file"
+            )
+    if os.path.isdir(report_path):
+        raise _usd_io().UsdPipelineError(f"--report {report_path}: is a directory")
+
+
+def _correct_stage_locked(
+    in_path, out_path, *, t_start, mask, frames, method, reference, mode, iterations, tolerance, device,
+    deformation_measure, deformation_weighting, weld, normals, flatten, strict, report_path, chunk_frames,
+    workers, progress, log, rest,
+) -> Report:
+    """:func:`correct_stage` once the output's lock is held."""
+    io = _usd_io()
     log = log or (lambda msg: None)
-    reader = io.StageReader(in_path, mask=mask, frames=_frames_arg(frames))
+    reader = io.StageReader(in_path, mask=mask, frames=frames, rest=rest)
     t_open = time.perf_counter() - t_start
-    if not reader.meshes:
+    _check_report_path(report_path, sorted(reader.used_layer_paths()))
+    if not reader.meshes and not reader.skipped:
         raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
     writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
     prepared = {}
     if callable(device):
         # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
-        src = reader.meshes[0]
-        first, read_s = _timed_read(reader, src, np.asarray(src.time_codes[:1], dtype=np.float64))
-        try:
-            result = _mesh_topology(src, first, weld=weld, strict=strict)
-        except ValueError as exc:
-            result = exc
-        prepared[src.path] = (first, read_s, result)
+        src = reader.meshes[0] if reader.meshes else None
+        if src is not None and src.problem is None:
+            first, read_s = _timed_read(reader, src, np.asarray(src.time_codes[:1], dtype=np.float64))
+            try:
+                result = _mesh_topology(src, weld=weld, strict=strict)
+            except ValueError as exc:
+                result = exc
+            prepared[src.path] = (first, read_s, result)
         try:
             device = device()
         except BaseException:
@@ -521,8 +596,18 @@ def correct_stage(
         "flatten": flatten,
         "strict": strict,
         "chunk_frames": chunk_frames,
+        "frames": frames if frames is None or isinstance(frames, str) else [float(t) for t in np.ravel(frames)],
+        "rest": rest,
     }
     report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
+    for path, reason in reader.skipped:
+        if strict:
+            writer.abort()
+            raise io.UsdPipelineError(f"{in_path}: prim {path} cannot be corrected: {reason}")
+        report.meshes.append(MeshReport(path=path, status="skipped", reason=reason))
+        msg = f"{in_path}: prim {path} skipped: {reason}"
+        report.warnings.append(msg)
+        log(msg)
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     workers = default_workers(device) if workers is None else max(1, int(workers))
     if mode == "paper":
@@ -544,6 +629,15 @@ def correct_stage(
     sys.setswitchinterval(min(switch_interval, SWITCH_INTERVAL_S))
     try:
         for src in reader.meshes:
+            if src.problem is not None:
+                if strict:
+                    raise io.UsdPipelineError(f"{in_path}: prim {src.path} cannot be corrected: {src.problem}")
+                mesh_report = MeshReport(path=src.path, status="skipped", reason=src.problem)
+                report.meshes.append(mesh_report)
+                msg = f"{in_path}: prim {src.path} skipped: {src.problem}"
+                report.warnings.append(msg)
+                log(msg)
+                continue
             mesh_report = _correct_mesh_streamed(
                 io,
                 reader,
@@ -577,6 +671,10 @@ def correct_stage(
                 msg = f"{in_path}: prim {src.path} skipped: {mesh_report.reason}"
                 report.warnings.append(msg)
                 log(msg)
+                continue
+            for msg in _mesh_notes(in_path, mesh_report, strict=strict):
+                report.warnings.append(msg)
+                log(msg)
         if not any(m.status == "corrected" for m in report.meshes):
             raise io.UsdPipelineError(
                 f"{in_path}: no mesh could be corrected: "
@@ -599,6 +697,40 @@ def correct_stage(
     return report
 
 
+def _mesh_notes(in_path, mr: MeshReport, *, strict: bool) -> list[str]:
+    """Warnings about a corrected mesh: re-oriented and inside-out shells, and its convergence (see
+    :func:`convergence`). ``strict``: a mesh that did not converge raises UsdPipelineError."""
+    notes = []
+    where = f"{in_path}: prim {mr.path}"
+    if mr.reoriented_shells:
+        notes.append(
+            f"{where}: shell(s) {', '.join(map(str, mr.reoriented_shells))} had faces wound against their "
+            f"neighbours; {len(mr.flipped_faces)} face(s) re-oriented for the volume (the output's faces are "
+            "unchanged: fix the asset's winding)"
+        )
+    if mr.inside_out_shells:
+        notes.append(
+            f"{where}: shell(s) {', '.join(map(str, mr.inside_out_shells))} are inside out (negative rest "
+            "volume): their faces point inwards"
+        )
+    if mr.converged is False:
+        text = (
+            f"{where}: did not converge: worst relative volume error {mr.worst_relative_error:.3g} at time code "
+            f"{mr.worst_time_code!r} (tolerance {mr.tolerance:g}, float32 floor {mr.float32_floor:.2g}); "
+            "try more --iterations"
+        )
+        if strict:
+            raise _usd_io().UsdPipelineError(text)
+        notes.append(text)
+    elif mr.float32_floor > mr.tolerance and mr.worst_relative_error > mr.tolerance:
+        notes.append(
+            f"{where}: limited by float32 precision: worst relative volume error {mr.worst_relative_error:.3g} "
+            f"(tolerance {mr.tolerance:g}); float32 points cannot resolve better than about "
+            f"{mr.float32_floor:.2g} here (points up to {mr.max_abs_coordinate:.3g} from the origin)"
+        )
+    return notes
+
+
 def _timed_read(reader, src, time_codes):
     """``reader.read(src, time_codes)`` and the seconds it took."""
     t0 = time.perf_counter()
@@ -606,25 +738,121 @@ def _timed_read(reader, src, time_codes):
     return points, time.perf_counter() - t0
 
 
-def _mesh_topology(src, first, *, weld, strict):
-    """The topology of ``src`` (welded on its rest pose, else on ``first`` [1, V, 3]). NumPy only (SciPy's
-    k-d tree when there are seams to weld), no Warp. Raises ValueError for a mesh that cannot be corrected
-    (``strict``: also an open one)."""
-    rest = src.rest_points if src.rest_points is not None else first[0]
-    topo = build_topology(
-        src.face_vertex_counts,
-        src.face_vertex_indices,
-        orientation=src.orientation,
-        rest_points=rest,
-        weld=weld,
-        point_count=src.point_count,
-    )
+def surface_faces(face_vertex_counts, face_vertex_indices, hole_indices=None):
+    """``(counts, indices)`` of the faces that are surface: those listed in ``hole_indices`` (USD
+    ``holeIndices``) removed, so a mesh with holes is treated as open there."""
+    counts = np.asarray(face_vertex_counts)
+    indices = np.asarray(face_vertex_indices)
+    holes = np.asarray(hole_indices if hole_indices is not None else [], dtype=np.int64)
+    holes = holes[(holes >= 0) & (holes < len(counts))]
+    if not holes.size or np.any(counts < 0):
+        return counts, indices
+    keep = np.ones(len(counts), dtype=bool)
+    keep[holes] = False
+    return counts[keep], indices[np.repeat(keep, counts)]
+
+
+def _mesh_topology(src, *, weld, strict):
+    """``(topology, winding)`` of ``src``: hole faces left out, welded on its rest pose, every shell wound
+    consistently (:func:`wvp.mesh.consistent_winding`; the winding says what was re-oriented). NumPy only
+    (SciPy's k-d tree when there are seams to weld), no Warp. Raises ValueError for a mesh that cannot be
+    corrected, naming the face and the time code of the faces (``strict``: also an open one, or one
+    whose faces had to be re-oriented)."""
+    from .mesh import consistent_winding
+
+    at = f"faces at time code {float(src.time_codes[0])!r}"
+    counts, indices = surface_faces(src.face_vertex_counts, src.face_vertex_indices, src.hole_indices)
+    holes = len(src.face_vertex_counts) - len(counts)
+    try:
+        topo = build_topology(
+            counts,
+            indices,
+            orientation=src.orientation,
+            rest_points=src.rest_points,
+            weld=weld,
+            point_count=src.point_count,
+        )
+    except ValueError as exc:
+        raise ValueError(f"{at}: {exc}" + (f" (numbering without the {holes} hole faces)" if holes else "")) from None
+    winding = consistent_winding(topo)
+    if winding.nonorientable_shells:
+        raise ValueError(
+            f"{at}: shell(s) {', '.join(map(str, winding.nonorientable_shells))} cannot be wound consistently "
+            "(non-orientable surface); no volume to preserve"
+        )
+    if winding.reoriented_shells:
+        if strict:
+            raise ValueError(
+                f"{at}: faces {', '.join(map(str, winding.flipped_faces[:8]))}"
+                + (" ..." if len(winding.flipped_faces) > 8 else "")
+                + f" of shell(s) {', '.join(map(str, winding.reoriented_shells))} are wound against their "
+                "neighbours; --strict refuses to re-orient them"
+            )
+        topo = build_topology(
+            counts,
+            winding.face_vertex_indices,
+            orientation=src.orientation,
+            rest_points=src.rest_points,
+            weld=weld,
+            point_count=src.point_count,
+        )
     if strict and not topo.is_closed:
         raise ValueError(
             f"open mesh ({len(topo.open_shells)} open shell(s)); --strict refuses to close "
             "open meshes virtually"
         )
-    return topo
+    return topo, winding
+
+
+def float32_floor(rest_points, topo, *, max_abs_coordinate: float) -> np.ndarray:
+    """Per shell, the relative volume error float32 positions can resolve:
+    ``tol.float32_floor × max|p| × area / |volume|`` (float64 [shells]; see :class:`wvp.tolerances.Tolerances`)."""
+    wvp = _core()
+    rest = np.asarray(rest_points, dtype=np.float64)[topo.weld_representative]
+    a, b, c = (rest[topo.triangles[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    shell_area = np.bincount(topo.shell_of_triangle, weights=area, minlength=topo.shell_count)
+    volume = np.abs(np.asarray(wvp.signed_volume(np.asarray(rest_points, dtype=np.float64), topo)).reshape(-1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(volume > 0, wvp.tol.float32_floor * max_abs_coordinate * shell_area / volume, np.inf)
+
+
+def convergence(shell_error, shell_floor, tolerance) -> np.ndarray:
+    """bool [shells]: the worst relative error of each shell (over the frames) is at most
+    ``tol.convergence_slack × max(tolerance, float32 floor)``."""
+    bound = _core().tol.convergence_slack * np.maximum(float(tolerance), np.asarray(shell_floor))
+    return np.asarray(shell_error) <= bound
+
+
+def _default_tolerance() -> float:
+    """The core's default stop tolerance (the one a run without ``--tolerance`` uses)."""
+    import inspect
+
+    return float(inspect.signature(_core().correct_points).parameters["tolerance"].default)
+
+
+def _check_finite(time_codes, points) -> None:
+    """ValueError naming the authored time code and the point of the first NaN/Inf in ``points`` [n, V, 3]."""
+    finite = np.isfinite(points).all(axis=2)
+    if finite.all():
+        return
+    frame, point = (int(i[0]) for i in np.nonzero(~finite))
+    raise ValueError(f"time code {float(time_codes[frame])!r}: point {point} is NaN or Inf")
+
+
+def _settle(futures) -> None:
+    """Cancel and wait for every future, dropping its outcome (the error being raised is the one to
+    report; a cancelled future's CancelledError is a BaseException and must not replace it)."""
+    from concurrent.futures import CancelledError
+
+    for fut in futures:
+        if fut is None:
+            continue
+        fut.cancel()
+        try:
+            fut.result()
+        except (Exception, CancelledError):  # noqa: BLE001, S112 - the error in flight is the one to report
+            continue
 
 
 def _correct_mesh_streamed(
@@ -653,6 +881,7 @@ def _correct_mesh_streamed(
         point_count=src.point_count,
         face_count=len(src.face_vertex_counts),
         rest_source=src.rest_source,
+        rest_time_code=src.rest_time_code,
         skinned=src.skinned,
     )
     timings = {"read": 0.0, "correct": 0.0, "write": 0.0, "normals": 0.0}
@@ -675,11 +904,14 @@ def _correct_mesh_streamed(
              for k in range(min(len(chunks), workers + 1 + SETUP_READ_AHEAD))]
     rest = src.rest_points if src.rest_points is not None else first[0]
     try:
-        topo = _mesh_topology(src, first, weld=weld, strict=strict) if prepared is None else prepared_topology
-        if isinstance(topo, ValueError):
-            raise topo
+        setup = _mesh_topology(src, weld=weld, strict=strict) if prepared is None else prepared_topology
+        if isinstance(setup, ValueError):
+            raise setup
+        topo, winding = setup
         check_encloses_volume(rest, topo)
     except ValueError as exc:
+        for fut in reads:
+            fut.cancel()
         if strict:
             raise io.UsdPipelineError(f"{reader.path}: prim {src.path} cannot be corrected: {exc}") from None
         mr.status, mr.reason = "skipped", str(exc)
@@ -687,15 +919,21 @@ def _correct_mesh_streamed(
     mr.shell_count = int(topo.shell_count)
     mr.open_shells = list(topo.open_shells)
     mr.welded_point_count = int(topo.welded_point_count)
+    mr.reoriented_shells = list(winding.reoriented_shells)
+    mr.flipped_faces = [int(f) for f in winding.flipped_faces]
+    rest_volume = np.asarray(wvp.signed_volume(np.asarray(rest, dtype=np.float64), topo)).reshape(-1)
+    mr.inside_out_shells = [int(k) for k in np.flatnonzero(rest_volume < 0)]
 
-    # the deformation reference frame, when a time code was given
+    authored = src.authored_time_codes if src.authored_time_codes is not None else times
+    # the deformation reference frame, when a time code was given: any authored sample of the shot
     ref_frame = None
     if reference not in (None, "rest", "previous"):
-        if not times[0] <= float(reference) <= times[-1]:
+        match = io.select_authored(authored, [io.FrameRange(float(reference), float(reference))])
+        if not match.size:
             raise io.UsdPipelineError(
-                f"{reader.path}: prim {src.path}: --reference time code {float(reference)!r} is outside the "
-                f"frames being corrected ({float(times[0])!r} .. {float(times[-1])!r})")
-        ref_frame, dt = timed_read([float(reference)])
+                f"{reader.path}: prim {src.path}: --reference time code {float(reference)!r} is not an "
+                f"authored time sample ({float(authored[0])!r} .. {float(authored[-1])!r})")
+        ref_frame, dt = timed_read(match[:1])
         timings["read"] += dt
     core_reference = reference if reference in (None, "rest", "previous") else 0
     weld_map = topo.weld_map if weld else None
@@ -719,9 +957,19 @@ def _correct_mesh_streamed(
         for _ in range(pools["workers"]):
             free_correctors.put(wvp.VolumeCorrector(topo, rest, max_frames=chunk_frames, **options))
 
-    def correct_chunk(pts, lead):
-        """Runs on a correction worker: correct one chunk (with the frame before it) and its normals."""
+    def correct_chunk(chunk, pts, lead):
+        """Runs on a correction worker: correct one chunk (with the frame before it) and its normals.
+        Errors name the chunk's authored time codes."""
+        try:
+            return correct_chunk_at(pts, lead, chunk)
+        except ValueError as exc:
+            if str(exc).startswith("time code"):
+                raise
+            raise ValueError(f"time codes {float(chunk[0])!r}..{float(chunk[-1])!r}: {exc}") from None
+
+    def correct_chunk_at(pts, lead, chunk):
         t0 = time.perf_counter()
+        _check_finite(chunk, pts)
         if warp_device:
             corrector = free_correctors.get()  # exclusive while this chunk runs
             try:
@@ -747,7 +995,18 @@ def _correct_mesh_streamed(
     pending_write = None
     written_frames = 0
     previous_last = None
+    if core_reference == "previous":
+        # the pose-to-pose reference of the first frame is the authored INPUT frame before it, as in a
+        # run over the whole shot (so -f pieces give the frames of the whole run)
+        earlier = authored[authored < times[0]]
+        if earlier.size:
+            previous_last, dt = timed_read(earlier[-1:])
+            previous_last = previous_last[0]
+            timings["read"] += dt
     before, after, iters = [], [], []
+    frame_error = []  # [n] worst relative error over shells, per frame
+    shell_error = np.zeros(topo.shell_count)  # worst relative error per shell over the frames
+    max_abs = [float(np.max(np.abs(rest))) if len(rest) else 0.0]
     degenerate = 0
     begun = False
 
@@ -762,6 +1021,13 @@ def _correct_mesh_streamed(
         before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
         after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
         iters.append(np.asarray(res.iterations)[skip:])
+        target = np.asarray(res.target_volume, dtype=np.float64).reshape(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.abs(np.asarray(res.volume_after, dtype=np.float64)[skip:] / target - 1.0)
+        rel = np.where(np.isfinite(rel), rel, np.inf)
+        frame_error.append(rel.max(axis=1))
+        np.maximum(shell_error, rel.max(axis=0), out=shell_error)
+        max_abs[0] = max(max_abs[0], float(np.max(np.abs(out_pts))) if out_pts.size else 0.0)
         degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
         mr.volume_target = float(np.sum(res.target_volume))
         if pending_write is not None:
@@ -788,36 +1054,34 @@ def _correct_mesh_streamed(
                 elif ref_frame is not None:
                     lead = ref_frame[0]
                 previous_last = pts[-1]
-                inflight.append((chunk, correct_pool.submit(correct_chunk, pts, lead)))
+                inflight.append((chunk, correct_pool.submit(correct_chunk, chunk, pts, lead)))
                 while len(inflight) >= workers:
                     finish_oldest()
             while inflight:
                 finish_oldest()
-        except ValueError as exc:
-            first_bad = inflight[0][0][0] if inflight else times[0]
+        except ValueError as exc:  # the message names the authored time code(s)
             if strict:
-                raise io.UsdPipelineError(
-                    f"{reader.path}: prim {src.path} cannot be corrected near time code {float(first_bad)!r}: {exc}"
-                ) from None
-            mr.status, mr.reason = "skipped", f"time code {float(first_bad)!r}: {exc}"
+                raise io.UsdPipelineError(f"{reader.path}: prim {src.path} cannot be corrected: {exc}") from None
+            mr.status, mr.reason = "skipped", str(exc)
         if pending_write is not None:
             timings["write"] += pending_write.result()
             pending_write = None
     finally:
-        for _, fut in inflight:  # an error: let running chunks end before the layer is touched again
-            fut.cancel()
-            try:
-                fut.result()
-            except (ValueError, RuntimeError):
-                pass
-        for fut in reads:
-            if fut is not None:
-                fut.cancel()
-        if pending_write is not None:
-            pending_write.result()
+        # on an error: let running chunks and the last write end before the layer is touched again
+        _settle([fut for _, fut in inflight] + reads + [pending_write])
     if mr.status != "corrected":
         writer.discard_mesh(src)
         return mr
+    tolerance = core_options.get("tolerance")
+    mr.tolerance = float(tolerance) if tolerance is not None else _default_tolerance()
+    floors = float32_floor(rest, topo, max_abs_coordinate=max_abs[0])
+    errors = np.concatenate(frame_error)
+    worst = int(np.argmax(errors))
+    mr.worst_relative_error = float(errors[worst])
+    mr.worst_time_code = float(times[worst])
+    mr.float32_floor = float(np.max(floors))
+    mr.max_abs_coordinate = max_abs[0]
+    mr.converged = bool(np.all(convergence(shell_error, floors, mr.tolerance)))
     mr.time_codes = [float(t) for t in times]
     mr.volume_before = [float(v) for v in np.concatenate(before)]
     mr.volume_after = [float(v) for v in np.concatenate(after)]

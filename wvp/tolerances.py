@@ -24,6 +24,13 @@ class Tolerances:
             its min–max normalisation is 0 everywhere instead of amplified float32 noise.
         flat_volume: a shell whose rest volume is at most ``flat_volume × (bounding-box diagonal)³`` encloses
             nothing to preserve (a ground plane, a card): the USD pipeline skips such a mesh.
+        time_code: authored time samples within ``time_code`` (in time codes) of a requested frame or of the
+            stage's start/end belong to it: exporters write drifting codes such as ``5.0000004``.
+        convergence_slack: a corrected mesh has converged when its worst relative volume error is at most
+            ``convergence_slack × max(tolerance, float32 floor)`` (the stop test runs on float32 sums).
+        float32_floor: the relative volume error float32 positions can resolve on a shell, estimated as
+            ``float32_floor × max|p| × area / volume`` (half an ulp of the largest coordinate moving every
+            point across the surface): 1e6 from the origin it exceeds any tolerance.
     """
 
     weld: float = 1e-6
@@ -34,6 +41,9 @@ class Tolerances:
     float32_volume: float = 1e-8
     deformation_range: float = 1e-4
     flat_volume: float = 1e-6
+    time_code: float = 1e-4
+    convergence_slack: float = 10.0
+    float32_floor: float = 6e-8
 
 
 tol = Tolerances()

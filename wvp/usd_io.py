@@ -22,7 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt  # Tf.ErrorException is a RuntimeError
+from pxr import Gf, Pcp, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt  # Tf.ErrorException is a RuntimeError
+
+from .outputs import check_not_directory, replace_together, temporary_token
 
 __all__ = [
     "MeshSource",
@@ -78,6 +80,14 @@ class MeshSource:
         skel_root: path of the SkelRoot above a skinned mesh, else None.
         normals: authored normals, or None.
         has_velocities: ``velocities`` or ``accelerations`` are authored (they get blocked).
+        rest_time_code: the authored time code whose points are the rest pose (``first-sample`` and
+            ``frame`` rest sources), else None.
+        authored_time_codes: float64, every authored time sample of ``points`` (the whole attribute).
+        hole_indices: int32 face ids listed in ``holeIndices`` (not part of the surface).
+        spec_path: where the override is authored in the layer: ``path``, or the path inside the variant
+            that holds the mesh's points (``/Root{look=a}Mesh``), so each variant keeps its own input.
+        problem: why the mesh cannot be corrected (bad faces, time-varying topology), naming the time
+            code; None for a good mesh. The pipeline skips such a mesh (``--strict``: fails).
     """
 
     path: str
@@ -92,12 +102,86 @@ class MeshSource:
     skel_root: str | None = None
     normals: NormalsSource | None = None
     has_velocities: bool = False
+    rest_time_code: float | None = None
+    authored_time_codes: np.ndarray | None = None
+    hole_indices: np.ndarray | None = None
+    spec_path: str | None = None
+    problem: str | None = None
+
+    @property
+    def layer_path(self) -> str:
+        """The path the override layer authors this mesh at (see ``spec_path``)."""
+        return self.spec_path or self.path
 
 
 def override_path_for(out_path: str | os.PathLike) -> Path:
     """``shot.usda`` -> ``shot.wvp.usdc`` beside it: the sparse layer the root file sublayers."""
     out = Path(out_path)
     return out.with_name(out.stem + ".wvp.usdc")
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """One part of a FrameSpec: ``start:end x stride`` in time codes (a single frame has start == end)."""
+
+    start: float
+    end: float
+    stride: float = 1.0
+
+    def text(self) -> str:
+        if self.start == self.end:
+            return f"{self.start:g}"
+        return f"{self.start:g}:{self.end:g}" + (f"x{self.stride:g}" if self.stride != 1.0 else "")
+
+
+def parse_frame_ranges(spec) -> list[FrameRange]:
+    """A FrameSpec (``1:100x2``, ``101``, ``1:10,20:30``) -> its ranges, via
+    ``UsdUtils.TimeCodeRange.CreateFromFrameSpec``, without enumerating the frames (``1:100000000`` is
+    three numbers). Time codes (a sequence of numbers) become single-frame ranges. Raises
+    UsdPipelineError on a bad or empty spec."""
+    if not isinstance(spec, str):
+        times = np.asarray(spec, dtype=np.float64).ravel()
+        if times.size == 0:
+            raise UsdPipelineError("empty frame range")
+        if not np.all(np.isfinite(times)):
+            raise UsdPipelineError(f"frame time codes must be finite, got {times[~np.isfinite(times)][0]!r}")
+        return [FrameRange(float(t), float(t)) for t in np.unique(times)]
+    ranges = []
+    for part in str(spec).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
+        except RuntimeError as exc:  # Tf.ErrorException: message names the spec
+            raise UsdPipelineError(f"invalid frame spec {part!r}: {str(exc).strip()}") from None
+        if not rng.IsValid():
+            raise UsdPipelineError(f"invalid frame spec {part!r}")
+        start, end = rng.startTimeCode.GetValue(), rng.endTimeCode.GetValue()
+        stride = abs(float(rng.stride)) or 1.0
+        ranges.append(FrameRange(min(start, end), max(start, end), stride))
+    if not ranges:
+        raise UsdPipelineError(f"frame spec {spec!r} selects no frames (empty frame range)")
+    return ranges
+
+
+def select_authored(samples, ranges, *, eps: float | None = None) -> np.ndarray:
+    """The authored time codes among ``samples`` (float64, sorted) that ``ranges`` select, exactly as
+    authored: a stride-1 range takes every sample in ``[start - eps, end + eps]`` (sub-frames and drifting
+    codes such as ``5.0000004`` included); a longer stride or a single frame takes the samples within
+    ``eps`` of one of its frames. ``eps`` defaults to ``tol.time_code``."""
+    from .tolerances import tol
+
+    eps = tol.time_code if eps is None else float(eps)
+    samples = np.asarray(samples, dtype=np.float64)
+    keep = np.zeros(samples.shape, dtype=bool)
+    for r in ranges:
+        inside = (samples >= r.start - eps) & (samples <= r.end + eps)
+        if r.stride != 1.0 or r.start == r.end:
+            steps = (samples - r.start) / r.stride
+            inside &= np.abs(steps - np.round(steps)) * r.stride <= eps
+        keep |= inside
+    return samples[keep]
 
 
 def parse_frame_spec(spec: str) -> np.ndarray:
@@ -131,14 +215,19 @@ class StageReader:
         path: input file.
         mask: prim paths to process (each must be a ``UsdGeom.Mesh`` that is animated); None: every mesh
             whose points are time-sampled or that is bound to a skeleton.
-        frames: float64 time codes to read (from :func:`parse_frame_spec`); None: every authored time
-            sample of the mesh's points within the stage's start/end time codes (when authored).
+        frames: which authored time samples to read: a FrameSpec string, :class:`FrameRange` s or time
+            codes (see :func:`select_authored`); None: every authored time sample of the mesh's points
+            within the stage's start/end time codes (when authored, ± ``tol.time_code``). Frames beyond the
+            authored samples of a mesh are an error naming its authored range.
+        rest: a time code whose authored points are the rest pose of point caches (``--rest``); None:
+            the default ``points`` value when authored, else the first authored sample of the whole
+            attribute, whatever ``frames`` says. Skinned meshes always rest in their bind pose.
     Raises:
         UsdPipelineError: missing file, unreadable stage, missing/non-mesh/instance-proxy mask prim,
-            empty frame range, a point count that changes over time.
+            empty frame range or one outside the authored samples, a point count that changes over time.
     """
 
-    def __init__(self, path, *, mask=None, frames=None):
+    def __init__(self, path, *, mask=None, frames=None, rest=None):
         self.path = Path(path)
         self.warnings: list[str] = []
         if not self.path.is_file():
@@ -157,9 +246,16 @@ class StageReader:
         # saved: the input files (usdz archives included) stay byte-identical.
         self.session = self.stage.GetSessionLayer()
         self.stage.SetEditTarget(Usd.EditTarget(self.session))
-        self.frames = None if frames is None else np.asarray(frames, dtype=np.float64)
-        if self.frames is not None and self.frames.size == 0:
-            raise UsdPipelineError(f"{self.path}: empty frame range")
+        if frames is None or (isinstance(frames, list) and frames and isinstance(frames[0], FrameRange)):
+            self.frames = frames
+        else:
+            try:
+                self.frames = parse_frame_ranges(frames)
+            except UsdPipelineError as exc:
+                raise UsdPipelineError(f"{self.path}: {exc}") from None
+        self.rest_frame = None if rest is None else float(rest)
+        #: meshes found but not correctable as such: (prim path, reason), e.g. meshes inside instances
+        self.skipped: list[tuple[str, str]] = []
         mask_paths = self._parse_mask(mask)
         self._bake(mask_paths)
         self.meshes: list[MeshSource] = self._find_meshes(mask_paths)
@@ -255,6 +351,7 @@ class StageReader:
                     self.warnings.append(
                         f"{prim.GetPath()}: bound to a skeleton but not skinned (no SkelRoot?)"
                     )
+            prims += self._note_instanced_meshes({p.GetPath() for p in prims})
         else:
             prims = [self.stage.GetPrimAtPath(p) for p in mask_paths]
         meshes = []
@@ -262,62 +359,164 @@ class StageReader:
             meshes.append(self._describe(prim, explicit=mask_paths is not None))
         return [m for m in meshes if m is not None]
 
+    def _note_instanced_meshes(self, found) -> list:
+        """Animated meshes inside instances cannot be overridden through the instance: an instance's
+        prototype is composed from its source alone. A source on this stage's own layer stack (an
+        internal reference, inherit or specialize) is corrected there, where the override layer reaches
+        it, and every instance follows; any other is listed in ``skipped`` with the reason. Returns the
+        source prims to correct that ``found`` (prim paths) does not hold yet."""
+        sources = []
+        for prim in self.stage.Traverse(Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
+            if not prim.IsInstanceProxy() or not prim.IsA(UsdGeom.Mesh):
+                continue
+            if UsdGeom.Mesh(prim).GetPointsAttr().GetNumTimeSamples() == 0:
+                continue
+            instance = prim.GetParent()
+            while instance and not instance.IsInstance():
+                instance = instance.GetParent()
+            relative = prim.GetPath().MakeRelativePath(instance.GetPath())
+            source = None
+            root_stack = self.stage.GetPseudoRoot().GetPrimIndex().rootNode.layerStack
+            for arc in Usd.PrimCompositionQuery(instance).GetCompositionArcs():
+                node = arc.GetTargetNode()
+                if arc.GetArcType() == Pcp.ArcTypeRoot or node.layerStack != root_stack:
+                    continue
+                candidate = self.stage.GetPrimAtPath(node.path.AppendPath(relative))
+                if candidate and candidate.IsA(UsdGeom.Mesh) and not candidate.IsInstanceProxy():
+                    source = candidate
+                    break
+            if source is not None:  # on this stage's layer stack (a class, too): the override reaches it
+                if source.GetPath() not in found:
+                    found.add(source.GetPath())
+                    sources.append(source)
+                self.warnings.append(
+                    f"{prim.GetPath()}: inside instance {instance.GetPath()}; corrected through its "
+                    f"source {source.GetPath()}, which every instance shares"
+                )
+                continue
+            self.skipped.append((
+                str(prim.GetPath()),
+                (f"inside instance {instance.GetPath()}, whose prototype comes from another file; an "
+                 "override cannot reach into an instance (set instanceable = false on it, or correct the "
+                 "referenced asset)"),
+            ))
+        return sources
+
     def _stage_range(self):
         if self.stage.HasAuthoredTimeCodeRange():
             return self.stage.GetStartTimeCode(), self.stage.GetEndTimeCode()
         return None
+
+    def _select_times(self, path: str, samples: np.ndarray, *, explicit: bool) -> np.ndarray | None:
+        """The authored time samples of a mesh to correct (see the class docstring); None: skip it."""
+        from .tolerances import tol
+
+        eps = tol.time_code
+        if self.frames is None:
+            rng = self._stage_range()
+            times = samples
+            if rng is not None and samples.size:
+                times = samples[(samples >= rng[0] - eps) & (samples <= rng[1] + eps)]
+        else:
+            if samples.size == 0:
+                raise UsdPipelineError(f"{self.path}: prim {path} has no authored time samples (not animated?)")
+            lo, hi = float(samples[0]), float(samples[-1])
+            outside = [r for r in self.frames if r.start < lo - eps or r.end > hi + eps]
+            if outside:
+                raise UsdPipelineError(
+                    f"{self.path}: prim {path}: frames {','.join(r.text() for r in outside)} lie outside its "
+                    f"authored time samples {lo:.10g}..{hi:.10g} ({samples.size} samples)"
+                )
+            times = select_authored(samples, self.frames, eps=eps)
+        if times.size == 0:
+            if explicit or self.frames is not None:
+                raise UsdPipelineError(
+                    f"{self.path}: prim {path} has no authored time samples in the frame range "
+                    "(empty frame range; not animated?)"
+                )
+            self.warnings.append(f"{path}: no time samples in the stage's range, skipped")
+            return None
+        return times
+
+    def _rest_pose(self, path, points_attr, samples, *, skinned):
+        """(rest points float32 [V, 3], rest source, rest time code): the bind pose of a skinned mesh; for a
+        point cache the ``--rest`` frame, else the authored default, else the first authored sample."""
+        if skinned:
+            return _vt_to_numpy(points_attr.Get(Usd.TimeCode.Default())), "bind", None
+        if self.rest_frame is not None:
+            match = select_authored(samples, [FrameRange(self.rest_frame, self.rest_frame)])
+            if match.size == 0:
+                lo, hi = (f"{samples[0]:.10g}", f"{samples[-1]:.10g}") if samples.size else ("-", "-")
+                raise UsdPipelineError(
+                    f"{self.path}: prim {path}: --rest {self.rest_frame:g} is not an authored time sample "
+                    f"(authored {lo}..{hi})"
+                )
+            t = float(match[0])
+            return _vt_to_numpy(points_attr.Get(Usd.TimeCode(t))), "frame", t
+        rest = points_attr.Get(Usd.TimeCode.Default())
+        if rest is not None and len(rest) > 0:
+            return _vt_to_numpy(rest), "default", None
+        t = float(samples[0])
+        return _vt_to_numpy(points_attr.Get(Usd.TimeCode(t))), "first-sample", t
+
+    def _topology_problem(self, mesh, times) -> str | None:
+        """Why the faces of ``mesh`` cannot be used over ``times``: none, or topology that changes."""
+        for attr in (mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr(), mesh.GetHoleIndicesAttr()):
+            stamps = attr.GetTimeSamples()
+            if len(stamps) < 2:
+                continue
+            first = np.asarray(attr.Get(Usd.TimeCode(float(times[0]))))
+            for t in stamps:
+                value = np.asarray(attr.Get(Usd.TimeCode(t)))
+                if value.shape != first.shape or not np.array_equal(value, first):
+                    return (
+                        f"{attr.GetName()} is time-sampled and changes at time code {float(t)!r} (topology "
+                        "that changes over time); wvp needs a fixed topology"
+                    )
+        return None
+
+    def _spec_path(self, prim, points_attr) -> str:
+        """The mesh's path inside the variant that holds its strongest ``points`` opinion on this stage's
+        layer stack (``/Root{look=a}Mesh``), else its own path."""
+        stack = set(self.stage.GetLayerStack(includeSessionLayers=False))
+        for spec in points_attr.GetPropertyStack(Usd.TimeCode.EarliestTime()):
+            if spec.layer in stack:
+                prim_path = spec.path.GetPrimPath()
+                if prim_path.ContainsPrimVariantSelection():
+                    return str(prim_path)
+                break
+        return str(prim.GetPath())
 
     def _describe(self, prim, *, explicit: bool) -> MeshSource | None:
         mesh = UsdGeom.Mesh(prim)
         path = str(prim.GetPath())
         points_attr = mesh.GetPointsAttr()
         skinned = prim.GetPath() in self._skinned
-        if self.frames is not None:
-            times = self.frames
-        else:
-            samples = np.asarray(points_attr.GetTimeSamples(), dtype=np.float64)
-            rng = self._stage_range()
-            if rng is not None and samples.size:
-                inside = samples[(samples >= rng[0]) & (samples <= rng[1])]
-                samples = inside
-            times = samples
-        if times.size == 0:
-            if explicit:
-                raise UsdPipelineError(
-                    f"{self.path}: prim {path} has no time samples in the frame range "
-                    "(empty frame range; not animated?)"
-                )
-            self.warnings.append(f"{path}: no time samples in the stage's range, skipped")
+        samples = np.asarray(points_attr.GetTimeSamples(), dtype=np.float64)
+        times = self._select_times(path, samples, explicit=explicit)
+        if times is None:
             return None
         t0 = Usd.TimeCode(float(times[0]))
-        counts = mesh.GetFaceVertexCountsAttr().Get(t0)
-        indices = mesh.GetFaceVertexIndicesAttr().Get(t0)
-        if counts is None or indices is None or len(counts) == 0:
-            raise UsdPipelineError(f"{self.path}: prim {path} has no faces at time code {float(times[0])!r}")
-        counts = np.asarray(counts, dtype=np.int32)
-        indices = np.asarray(indices, dtype=np.int32)
-        rest = points_attr.Get(Usd.TimeCode.Default())
-        if skinned:
-            rest_source = "bind"
-        elif rest is not None and len(rest) > 0:
-            rest_source = "default"
-        else:
-            rest, rest_source = None, "first-frame"
-        rest_np = _vt_to_numpy(rest) if rest is not None else None
         first = points_attr.Get(t0)
         if first is None:
             raise UsdPipelineError(f"{self.path}: prim {path} has no points at time code {float(times[0])!r}")
         point_count = len(first)
-        if rest_np is not None and len(rest_np) != point_count:
+        rest_np, rest_source, rest_time = self._rest_pose(path, points_attr, samples, skinned=skinned)
+        if len(rest_np) != point_count:
             raise UsdPipelineError(
-                f"{self.path}: prim {path}: rest pose has {len(rest_np)} points but time code "
+                f"{self.path}: prim {path}: rest pose ({rest_source}) has {len(rest_np)} points but time code "
                 f"{float(times[0])!r} has {point_count}"
             )
-        if indices.size and (indices.max() >= point_count or indices.min() < 0):
-            raise UsdPipelineError(
-                f"{self.path}: prim {path}: faceVertexIndices reach {indices.max()} but there are "
-                f"{point_count} points"
-            )
+        counts = mesh.GetFaceVertexCountsAttr().Get(t0)
+        indices = mesh.GetFaceVertexIndicesAttr().Get(t0)
+        holes = mesh.GetHoleIndicesAttr().Get(t0)
+        problem = None
+        if counts is None or indices is None or len(counts) == 0:
+            problem = f"no faces at time code {float(times[0])!r}"
+        else:
+            problem = self._topology_problem(mesh, times)
+        counts = np.asarray(counts if counts is not None else [], dtype=np.int32)
+        indices = np.asarray(indices if indices is not None else [], dtype=np.int32)
         normals = None
         pv_api = UsdGeom.PrimvarsAPI(prim)
         pv = pv_api.GetPrimvar("normals")
@@ -344,6 +543,11 @@ class StageReader:
             else None,
             normals=normals,
             has_velocities=has_vel,
+            rest_time_code=rest_time,
+            authored_time_codes=samples,
+            hole_indices=np.asarray(holes if holes is not None else [], dtype=np.int32),
+            spec_path=self._spec_path(prim, points_attr),
+            problem=problem,
         )
 
     # ---- reading ---------------------------------------------------------------------------------
@@ -389,10 +593,19 @@ class OverrideWriter:
         flatten: write one standalone file instead of ``[X.wvp.usdc, X.usda]``.
         normals_mode: ``recompute`` (write the normals passed to :meth:`write_frames`), ``block`` (block
             authored normals), ``keep`` (leave them).
+        hold_input: author the input's own values at the authored times a mesh does not correct, so the
+            composed output equals the input there (see :meth:`_hold_input`); False for a chunk layer that
+            holds only its frames (a merge fills the rest).
     """
 
     def __init__(
-        self, reader: StageReader, out_path, *, flatten: bool = False, normals_mode: str = "recompute"
+        self,
+        reader: StageReader,
+        out_path,
+        *,
+        flatten: bool = False,
+        normals_mode: str = "recompute",
+        hold_input: bool = True,
     ):
         if normals_mode not in ("recompute", "block", "keep"):
             raise ValueError(f"normals_mode must be recompute, block or keep, got {normals_mode!r}")
@@ -400,6 +613,7 @@ class OverrideWriter:
         self.out_path = Path(out_path)
         self.flatten = bool(flatten)
         self.normals_mode = normals_mode
+        self.hold_input = bool(hold_input)
         if self.out_path.suffix.lower() not in (".usd", ".usda", ".usdc"):
             raise UsdPipelineError(
                 f"{self.out_path}: output must end in .usda, .usdc or .usd (usdz is read-only)"
@@ -415,15 +629,13 @@ class OverrideWriter:
         if not self.out_path.parent.exists():
             raise UsdPipelineError(f"{self.out_path.parent}: output directory does not exist")
         self._tmp_files: list[Path] = []
-        token = f".wvp-tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        token = temporary_token()
         if self.flatten:
             self.layer = Sdf.Layer.CreateAnonymous("wvp-override.usdc")
         else:
             tmp = self.override_path.with_name(self.override_path.stem + token + ".usdc")
             self._tmp_files.append(tmp)
-            self.layer = Sdf.Layer.CreateNew(str(tmp))
-            if self.layer is None:
-                raise UsdPipelineError(f"{tmp}: cannot create layer")
+            self.layer = _create_layer(tmp, self.override_path)
         self._token = token
         UsdUtils.CopyLayerMetadata(reader.stage.GetRootLayer(), self.layer, True, True)
         self.layer.comment = f"wvp volume correction of {reader.path.name} (over specs only)"
@@ -445,9 +657,10 @@ class OverrideWriter:
         return attr
 
     def begin_mesh(self, mesh: MeshSource) -> None:
-        """Create the ``over`` spec of ``mesh`` with blocked velocities/normals as configured."""
+        """Create the ``over`` spec of ``mesh`` with blocked velocities/normals as configured, holding the
+        input's own values at every authored time it does not correct (:meth:`_hold_input`)."""
         with Sdf.ChangeBlock():
-            prim_spec = self._prim_spec(mesh.path)
+            prim_spec = self._prim_spec(mesh.layer_path)
             self._attr_spec(prim_spec, "points", Sdf.ValueTypeNames.Point3fArray)
             self._attr_spec(prim_spec, "extent", Sdf.ValueTypeNames.Float3Array)
             if mesh.has_velocities:
@@ -466,20 +679,67 @@ class OverrideWriter:
                 if n.indexed:
                     idx = self._attr_spec(prim_spec, n.name + ":indices", Sdf.ValueTypeNames.IntArray)
                     idx.default = Sdf.ValueBlock()
+            if self.hold_input:
+                self._hold_input(mesh, prim_spec)
         self._written[mesh.path] = mesh
         if mesh.skinned and mesh.skel_root:
             self._skel_roots.add(mesh.skel_root)
 
+    def _hold_input(self, mesh: MeshSource, prim_spec) -> None:
+        """Keep the input unchanged wherever ``mesh`` is not corrected.
+
+        An attribute with time samples in this layer hides every weaker sample of it, and USD holds the
+        nearest sample outside them: an override holding only the corrected frames would show corrected
+        frame 3 over input frames 1-2. So every attribute this layer overrides (points, extent, normals,
+        blocked velocities) also gets, at each authored time of the input's ``points`` or of the attribute
+        itself that is not corrected, the input's own composed value there (a value block where it has
+        none), and blocked attributes get blocks at the corrected times. Nothing is added when every
+        authored sample is corrected."""
+        from .tolerances import tol
+
+        corrected = np.asarray(mesh.time_codes, dtype=np.float64)
+        authored = mesh.authored_time_codes if mesh.authored_time_codes is not None else corrected
+
+        def uncorrected(times):
+            """``times`` farther than tol.time_code from every corrected time code."""
+            times = np.asarray(times, dtype=np.float64)
+            if not times.size:
+                return times
+            pos = np.searchsorted(corrected, times)
+            below = corrected[np.clip(pos - 1, 0, len(corrected) - 1)]
+            above = corrected[np.clip(pos, 0, len(corrected) - 1)]
+            return times[np.minimum(np.abs(below - times), np.abs(above - times)) > tol.time_code]
+
+        prim = self.reader.stage.GetPrimAtPath(mesh.path)
+        base = Sdf.Path(mesh.layer_path)
+        frames_kept = uncorrected(authored)
+        for name, attr_spec in list(prim_spec.attributes.items()):
+            src = prim.GetAttribute(name)
+            keep = np.union1d(frames_kept, uncorrected(src.GetTimeSamples() if src else []))
+            if not keep.size:
+                continue
+            path = base.AppendProperty(name)
+            if isinstance(attr_spec.default, Sdf.ValueBlock):  # blocked: block the corrected frames only
+                attr_spec.ClearDefaultValue()
+                for t in corrected:
+                    self.layer.SetTimeSample(path, float(t), Sdf.ValueBlock())
+            for t in keep:
+                value = src.Get(Usd.TimeCode(float(t))) if src else None
+                if value is None and name == "extent":
+                    pts = prim.GetAttribute("points").Get(Usd.TimeCode(float(t)))
+                    value = UsdGeom.PointBased.ComputeExtent(pts) if pts is not None else None
+                self.layer.SetTimeSample(path, float(t), Sdf.ValueBlock() if value is None else value)
+
     def discard_mesh(self, mesh: MeshSource) -> None:
         """Remove what was authored for ``mesh`` (a mesh skipped half-way leaves nothing behind)."""
         self._written.pop(mesh.path, None)
-        spec = self.layer.GetPrimAtPath(mesh.path)
+        spec = self.layer.GetPrimAtPath(mesh.layer_path)
         if spec is None:
             return
         with Sdf.ChangeBlock():
             for attr in list(spec.attributes):
                 spec.RemoveProperty(attr)
-            path = Sdf.Path(mesh.path)
+            path = Sdf.Path(mesh.layer_path)
             while path != Sdf.Path.absoluteRootPath:
                 spec = self.layer.GetPrimAtPath(path)
                 if spec is None or spec.nameChildren or spec.properties or spec.typeName:
@@ -498,7 +758,7 @@ class OverrideWriter:
     def write_frames(self, mesh: MeshSource, time_codes, points, normals=None) -> None:
         """Author corrected ``points`` (float32 [n, V, 3]) and their extents at ``time_codes`` (float64, as
         read). ``normals``: float32 [n, N, 3] in the mesh's normals interpolation (recompute mode)."""
-        base = Sdf.Path(mesh.path)
+        base = Sdf.Path(mesh.layer_path)
         p_path = base.AppendProperty("points")
         e_path = base.AppendProperty("extent")
         n_path = base.AppendProperty(mesh.normals.name) if mesh.normals is not None else None
@@ -517,8 +777,7 @@ class OverrideWriter:
         self._unsaved_point_frames += points.shape[0] * points.shape[1]
         if not self.flatten and self._unsaved_point_frames >= SAVE_EVERY_POINT_FRAMES:
             # incremental save of the temporary usdc: values move from memory to the file
-            if not self.layer.Save():
-                raise UsdPipelineError(f"{self.override_path}: cannot save layer")
+            _save_layer(self.layer, self.override_path)
             self._unsaved_point_frames = 0
 
     def _copy_skel_overrides(self) -> None:
@@ -530,6 +789,7 @@ class OverrideWriter:
         for mesh in self._written.values():
             for name in ("points", "extent", "normals", "primvars:normals", "primvars:normals:indices"):
                 own.add(Sdf.Path(mesh.path).AppendProperty(name))
+                own.add(Sdf.Path(mesh.layer_path).AppendProperty(name))
         written = {Sdf.Path(p) for p in self._written}
         for root in sorted(self._skel_roots):
             root_path = Sdf.Path(root)
@@ -580,24 +840,20 @@ class OverrideWriter:
         return rel if rel.startswith("../") else "./" + rel
 
     def _commit_layers(self) -> list[Path]:
-        if not self.layer.Save():
-            raise UsdPipelineError(f"{self.override_path}: cannot save layer")
+        check_not_directory([self.out_path, self.override_path])
+        _save_layer(self.layer, self.override_path)
         tmp_override = self._tmp_files[0]
         root_tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
         self._tmp_files.append(root_tmp)
-        root = Sdf.Layer.CreateNew(str(root_tmp))
-        if root is None:
-            raise UsdPipelineError(f"{root_tmp}: cannot create layer")
+        root = _create_layer(root_tmp, self.out_path)
         UsdUtils.CopyLayerMetadata(self.reader.stage.GetRootLayer(), root, True, True)
         self._default_prim(root)
         self._fill_metadata(root)
         root.comment = "wvp: open this file; it layers the volume correction over the original"
         root.subLayerPaths.append("./" + self.override_path.name)
         root.subLayerPaths.append(self._source_asset_path(self.out_path.parent))
-        if not root.Save():
-            raise UsdPipelineError(f"{self.out_path}: cannot save layer")
-        os.replace(tmp_override, self.override_path)
-        os.replace(root_tmp, self.out_path)
+        _save_layer(root, self.out_path)
+        replace_together([(tmp_override, self.override_path), (root_tmp, self.out_path)])
         self._tmp_files.clear()
         return [self.out_path, self.override_path]
 
@@ -629,9 +885,14 @@ class OverrideWriter:
         flat = stage.Flatten()
         tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
         self._tmp_files.append(tmp)
-        if not flat.Export(str(tmp)):
+        check_not_directory([self.out_path])
+        try:
+            ok = flat.Export(str(tmp))
+        except RuntimeError as exc:
+            raise UsdPipelineError(f"{self.out_path}: cannot write: {_tf_message(exc)}") from None
+        if not ok:
             raise UsdPipelineError(f"{self.out_path}: cannot export flattened stage")
-        os.replace(tmp, self.out_path)
+        replace_together([(tmp, self.out_path)])
         self._tmp_files.clear()
         return self.out_path
 
@@ -643,6 +904,40 @@ class OverrideWriter:
             except FileNotFoundError:
                 pass
         self._tmp_files.clear()
+
+
+def _tf_message(exc: BaseException) -> str:
+    """The first message of a Tf.ErrorException, without the C++ location (one line)."""
+    for line in str(exc).splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        if " : '" in line:
+            line = line.split(" : '", 1)[1].rstrip("'")
+        return line
+    return type(exc).__name__
+
+
+def _create_layer(tmp: Path, final: Path):
+    """``Sdf.Layer.CreateNew(tmp)`` for the output ``final``; UsdPipelineError (one line) when it fails."""
+    try:
+        layer = Sdf.Layer.CreateNew(str(tmp))
+    except RuntimeError as exc:
+        raise UsdPipelineError(f"{final}: cannot write: {_tf_message(exc)}") from None
+    if layer is None:
+        raise UsdPipelineError(f"{final}: cannot write {tmp}")
+    return layer
+
+
+def _save_layer(layer, final: Path) -> None:
+    """``layer.Save()`` for the output ``final``; a full disk or a read-only directory becomes one
+    UsdPipelineError line naming the output."""
+    try:
+        ok = layer.Save()
+    except RuntimeError as exc:
+        raise UsdPipelineError(f"{final}: cannot write: {_tf_message(exc)}") from None
+    if not ok:
+        raise UsdPipelineError(f"{final}: cannot save layer")
 
 
 def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
