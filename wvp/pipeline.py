@@ -88,7 +88,8 @@ class AnimatedMesh:
         points: float32 [F, point_count, 3], in the mesh's local space (skinned meshes: after skinning).
         rest_points: float32 [point_count, 3] or None (UsdSkel bind pose / default ``points`` value);
             None means the first frame is the rest pose.
-        rest_source: ``bind``, ``default`` or ``first-frame``.
+        rest_source: ``bind``, ``default``, ``first-sample`` (the first authored sample of the whole
+            attribute), ``frame`` (``--rest``), or ``first-frame`` (built in memory: rest_points None).
         skinned: points come from UsdSkel skinning.
         source_file: the file the mesh was read from ("" when built in memory).
         normals_interpolation: interpolation of authored normals, or None when none are authored.
@@ -432,26 +433,32 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
 
 def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str = "recompute") -> list[Path]:
     """Write corrected meshes over ``source`` as ``OUT.wvp.usdc`` (over specs) + ``OUT.usda`` (or one
-    flattened file). Returns the paths written. Meshes must come from ``source`` (same prim paths)."""
+    flattened file), holding the output's lock (see :func:`correct_stage`). Returns the paths written.
+    Meshes must come from ``source`` (same prim paths, authored time codes); at the authored times they do
+    not hold the output shows the input."""
+    from . import outputs
+
     io = _usd_io()
     meshes = list(meshes)
-    reader = io.StageReader(
-        source,
-        mask=[m.path for m in meshes],
-        frames=np.unique(np.concatenate([m.time_codes for m in meshes])),
-    )
-    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
-    try:
-        by_path = {s.path: s for s in reader.meshes}
-        for m in meshes:
-            src = by_path[m.path]
-            writer.begin_mesh(src)
-            nrm = _normals_for(src, m.points, normals, weld_map=None)
-            writer.write_frames(src, m.time_codes, m.points, nrm)
-        return writer.commit()
-    except BaseException:
-        writer.abort()
-        raise
+    with outputs.OutputLock(out_path):
+        outputs.remove_stale(out_path)
+        reader = io.StageReader(
+            source,
+            mask=[m.path for m in meshes],
+            frames=np.unique(np.concatenate([m.time_codes for m in meshes])),
+        )
+        writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+        try:
+            by_path = {s.path: s for s in reader.meshes}
+            for m in meshes:
+                src = by_path[m.path]
+                writer.begin_mesh(src)
+                nrm = _normals_for(src, m.points, normals, weld_map=None)
+                writer.write_frames(src, m.time_codes, m.points, nrm)
+            return writer.commit()
+        except BaseException:
+            writer.abort()
+            raise
 
 
 def _normals_for(src, points, normals_mode, *, weld_map):

@@ -73,9 +73,10 @@ class MeshSource:
         orientation: ``rightHanded`` or ``leftHanded``.
         point_count: points per frame.
         time_codes: float64 [F] time codes to process, exactly as authored (no rounding).
-        rest_points: float32 [point_count, 3] or None; UsdSkel bind points, or the default ``points``
-            value of a point cache when authored.
-        rest_source: ``"bind"``, ``"default"`` or ``"first-frame"`` (rest_points is None).
+        rest_points: float32 [point_count, 3]: the UsdSkel bind points; for a point cache the ``--rest``
+            frame, else the default ``points`` value when authored, else the first authored sample of the
+            whole attribute (never the first frame of a selected range).
+        rest_source: ``"bind"``, ``"frame"``, ``"default"`` or ``"first-sample"``.
         skinned: points come from UsdSkel skinning (baked in the session layer).
         skel_root: path of the SkelRoot above a skinned mesh, else None.
         normals: authored normals, or None.
