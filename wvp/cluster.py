@@ -380,13 +380,16 @@ def _initial_seeds(k: int, graph: TriangleGraph, seeding: str, cluster_seed) -> 
         if graph.centroids is None:
             raise ValueError("farthest-point seeding needs the reference pose (triangle_graph(topo, reference_points))")
         p = graph.centroids[members]
-        first = int(np.argmax(np.einsum("ij,ij->i", p - p.mean(axis=0), p - p.mean(axis=0))))
-        chosen = [first]
-        dist = np.einsum("ij,ij->i", p - p[first], p - p[first])
+
+        def squared(q, p=p):
+            e = p - q
+            return np.einsum("ij,ij->i", e, e)
+
+        chosen = [int(np.argmax(squared(p.mean(axis=0))))]
+        dist = squared(p[chosen[0]])
         for _ in range(n - 1):
-            nxt = int(np.argmax(dist))
-            chosen.append(nxt)
-            np.minimum(dist, np.einsum("ij,ij->i", p - p[nxt], p - p[nxt]), out=dist)
+            chosen.append(int(np.argmax(dist)))
+            np.minimum(dist, squared(p[chosen[-1]]), out=dist)
         seeds.extend(members[chosen].tolist())
     return np.asarray(seeds, dtype=np.int64)
 
@@ -465,8 +468,11 @@ def variational_region_growing(graph: TriangleGraph, features, *, clusters: int,
     k = _check_count(clusters, graph)
     seeds = _initial_seeds(k, graph, seeding, cluster_seed)
     values = d[seeds].copy()
-    flat, bounds = graph.indices.tolist(), graph.offsets.tolist()
-    neighbours = [flat[bounds[i]:bounds[i + 1]] for i in range(T)]
+    if len(graph.indices) == 3 * T and np.all(np.diff(graph.offsets) == 3):  # closed manifold: 3 each
+        neighbours = graph.indices.reshape(T, 3).tolist()
+    else:
+        flat, bounds = graph.indices.tolist(), graph.offsets.tolist()
+        neighbours = [flat[bounds[i]:bounds[i + 1]] for i in range(T)]
     d_list = d.tolist()
     threshold = err * float(d.var())
     index = np.arange(T)
@@ -659,41 +665,40 @@ def cluster_volumes(points, topo: Topology, labels, count: int, *, mode: str = "
         raise ValueError(f"mode must be one of {VOLUME_MODES}, got {mode!r}")
     x = _frames64(points, topo)
     lab = np.asarray(labels, dtype=np.int64)
-    F = x.shape[0]
-    a, b, c = (x[:, topo.triangles[:, i]] for i in range(3))  # [F, T, 3]
-    out = np.zeros((F, count))
-    if mode == "paper":
-        prism = (a[..., 2] + b[..., 2] + c[..., 2]) * (
-            (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
-        ) / 6.0
-        for f in range(F):
-            out[f] = np.bincount(lab, weights=prism[f], minlength=count)
-        return out
-    if loops is None:
-        loops = cluster_loops(topo, lab, count)
-    n = np.bincount(lab, minlength=count)
-    centroid = (a + b + c) / 3.0
-    origin = np.stack([np.stack([np.bincount(lab, weights=centroid[f, :, i], minlength=count)
-                                 for i in range(3)], axis=1) for f in range(F)]) / n[None, :, None]
-    o = origin[:, lab]
-    cone = np.einsum("fti,fti->ft", a - o, np.cross(b - o, c - o)) / 6.0
-    for f in range(F):
-        out[f] = np.bincount(lab, weights=cone[f], minlength=count)
-    members = [(cl, loop) for cl, per in enumerate(loops) for loop in per]
-    if members:
-        member = np.concatenate([loop for _, loop in members]).astype(np.int64)
-        nxt = np.concatenate([np.roll(loop, -1) for _, loop in members]).astype(np.int64)
-        length = np.array([len(loop) for _, loop in members])
-        loop_of = np.repeat(np.arange(len(members)), length)
-        cl_of = np.array([cl for cl, _ in members], dtype=np.int64)[loop_of]
-        starts = np.concatenate([[0], np.cumsum(length)[:-1]])
-        centre = np.add.reduceat(x[:, member], starts, axis=1) / length[None, :, None]  # [F, loops, 3]
-        p = centre[:, loop_of] - origin[:, cl_of]
-        q = x[:, nxt] - origin[:, cl_of]
-        r = x[:, member] - origin[:, cl_of]
-        cap = np.einsum("fti,fti->ft", p, np.cross(q, r)) / 6.0  # fan (centroid, loop[i+1], loop[i])
-        for f in range(F):
-            out[f] += np.bincount(cl_of, weights=cap[f], minlength=count)
+    if lab.shape != (topo.triangle_count,) or (len(lab) and (lab.min() < 0 or lab.max() >= count)):
+        raise ValueError(f"labels must be [{topo.triangle_count}] cluster ids in [0, {count})")
+    tri = topo.triangles
+    out = np.zeros((x.shape[0], count))
+    if mode == "wvp":
+        if loops is None:
+            loops = cluster_loops(topo, lab, count)
+        members = [(c, loop) for c, per in enumerate(loops) for loop in per]
+        length = np.array([len(loop) for _, loop in members], dtype=np.int64)
+        if members:
+            member = np.concatenate([loop for _, loop in members]).astype(np.int64)
+            nxt = np.concatenate([np.roll(loop, -1) for _, loop in members]).astype(np.int64)
+            loop_of = np.repeat(np.arange(len(members)), length)
+            cap_cluster = np.array([c for c, _ in members], dtype=np.int64)[loop_of]
+            starts = np.concatenate([[0], np.cumsum(length)[:-1]])
+        size = np.maximum(np.bincount(lab, minlength=count), 1)
+    for f, xf in enumerate(x):  # one frame at a time: memory stays O(T)
+        a, b, c = xf[tri[:, 0]], xf[tri[:, 1]], xf[tri[:, 2]]
+        if mode == "paper":
+            prism = (a[:, 2] + b[:, 2] + c[:, 2]) * (
+                (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / 6.0
+            out[f] = np.bincount(lab, weights=prism, minlength=count)
+            continue
+        centroid = (a + b + c) / 3.0
+        origin = np.stack([np.bincount(lab, weights=centroid[:, i], minlength=count) for i in range(3)],
+                          axis=1) / size[:, None]
+        o = origin[lab]
+        cone = np.einsum("ti,ti->t", a - o, np.cross(b - o, c - o)) / 6.0
+        out[f] = np.bincount(lab, weights=cone, minlength=count)
+        if members:
+            centre = np.add.reduceat(xf[member], starts, axis=0) / length[:, None]
+            oc = origin[cap_cluster]
+            fan = np.einsum("ti,ti->t", centre[loop_of] - oc, np.cross(xf[nxt] - oc, xf[member] - oc)) / 6.0
+            out[f] += np.bincount(cap_cluster, weights=fan, minlength=count)  # (centroid, loop[i+1], loop[i])
     return out
 
 
