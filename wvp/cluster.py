@@ -225,8 +225,7 @@ def mean_deformation(reference_points, points, topo: Topology, *, measure: str =
                      chunk_frames: int = 16, device=None) -> np.ndarray:
     """Eq. 4.1 over ``points`` ([F, points, 3] array, or an iterable of such chunks), ``chunk_frames``
     frames at a time. Returns float64 [T]."""
-    if chunk_frames < 1:
-        raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}")
+    chunk_frames = _whole(chunk_frames, "chunk_frames", 1)
     acc = FeatureAccumulator(topo, reference_points, measure=measure, device=device)
     chunks = [points] if isinstance(points, np.ndarray) or hasattr(points, "numpy") else points
     for chunk in chunks:
