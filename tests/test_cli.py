@@ -59,12 +59,12 @@ def test_log_progress_lines(tmp_path, capsys):
     "extra,message",
     [
         (["--mask", "/Root/Nope"], "prim /Root/Nope not found"),
-        (["--mask", "/Root"], "prim /Root is a Xform, not a Mesh"),
+        (["--mask", "/Root", "--exclude", "/Root/Mesh"], "--exclude leaves no mesh of --mask to correct"),
         (["-f", "bad"], "invalid frame spec 'bad'"),
         (["-f", "1:4", "--strict"], "open mesh"),
         (["--reference", "99"], "--reference time code 99.0 is outside"),
     ],
-    ids=["missing-prim", "non-mesh", "bad-framespec", "strict-open", "reference-out-of-range"],
+    ids=["missing-prim", "all-excluded", "bad-framespec", "strict-open", "reference-out-of-range"],
 )
 def test_correct_errors_exit_1_with_message(tmp_path, capsys, extra, message):
     """Each user error exits 1 and prints `wvp: error:` with file/prim context; nothing is written."""

@@ -136,11 +136,18 @@ def test_mask_missing_prim(tmp_path):
         StageReader(path, mask="/Root/Nope")
 
 
-def test_mask_non_mesh_prim(tmp_path):
-    """A --mask path that is not a Mesh names its type."""
+def test_mask_prim_selects_meshes_beneath_and_exclude_removes_them(tmp_path):
+    """--mask on a non-mesh prim takes the animated meshes beneath it; one without any names its type;
+    --exclude removes meshes at or beneath its prims."""
     path, _, _ = write_cache(tmp_path / "c.usda")
-    with pytest.raises(UsdPipelineError, match=r"prim /Root is a Xform, not a Mesh"):
-        StageReader(path, mask="/Root")
+    assert [m.path for m in StageReader(path, mask="/Root").meshes] == ["/Root/Mesh"]
+    stage = Usd.Stage.Open(str(path))
+    stage.DefinePrim("/Empty", "Scope")
+    with pytest.raises(UsdPipelineError, match=r"prim /Empty \(Scope\) has no animated mesh beneath it"):
+        StageReader(stage, mask="/Empty")
+    assert StageReader(path, exclude="/Root").meshes == []
+    with pytest.raises(UsdPipelineError, match="--exclude leaves no mesh"):
+        StageReader(path, mask="/Root/Mesh", exclude="/Root")
 
 
 def test_mask_instance_proxy(tmp_path):

@@ -171,6 +171,10 @@ def _cmd_correct(args) -> int:
             args.input,
             args.output,
             mask=args.mask,
+            exclude=args.exclude,
+            weights=args.weights,
+            prefix=args.prefix,
+            qc=args.qc,
             frames=args.frames,
             method=args.method,
             reference=args.reference,
@@ -458,7 +462,31 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="frames to correct, e.g. 1:100x2 (default: every authored time sample)",
     )
-    c.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths")
+    c.add_argument(
+        "--mask",
+        metavar="PATHS",
+        default=None,
+        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it",
+    )
+    c.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone")
+    c.add_argument(
+        "--weights",
+        metavar="PRIMVAR",
+        default=None,
+        help="per-point weights in [0, 1] from this vertex primvar (e.g. wvp:weight); 0: the point does not move",
+    )
+    c.add_argument(
+        "--prefix",
+        metavar="SRC=DST",
+        action="append",
+        default=None,
+        help="move the override's prims from SRC to DST (repeatable), to sublayer it into a shot",
+    )
+    c.add_argument(
+        "--qc",
+        action="store_true",
+        help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map",
+    )
     c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default auto)")
     c.add_argument("--iterations", type=_positive_int, default=None)
     c.add_argument("--tolerance", type=_positive_float, default=None, help="relative volume error to stop at")
@@ -542,6 +570,8 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             return 130
     args = parser.parse_args(argv)
+    if args.command == "correct" and args.flatten and (args.qc or args.prefix):
+        parser.error("--flatten writes one standalone file: it cannot be combined with --qc or --prefix")
     from .usd_io import UsdPipelineError
 
     # The device starts up while the stage opens and the topology is built. Only after pxr is imported:

@@ -320,19 +320,21 @@ def _frames_arg(frames):
     return np.asarray(frames, dtype=np.float64).ravel()
 
 
-def read_usd(path, *, mask=None, frames=None) -> list[AnimatedMesh]:
+def read_usd(path, *, mask=None, exclude=None, frames=None) -> list[AnimatedMesh]:
     """Read every animated mesh of a USD file (or those in ``mask``) with all their frames.
 
     Args:
-        path: ``.usd/.usda/.usdc/.usdz``.
-        mask: prim paths (list, or a comma-separated string); each must be an animated Mesh.
+        path: ``.usd/.usda/.usdc/.usdz``, an Ar identifier, an ``Sdf.Layer`` or a ``Usd.Stage`` (read
+            through a stage of wvp's own: the user's stage and layers are not edited).
+        mask: prim paths (list, or a comma-separated string): a Mesh (it must be animated) or any prim
+            (the animated meshes beneath it); ``exclude``: prims whose meshes are left out.
         frames: a FrameSpec string (``1:100x2``) or time codes; default every authored time sample of the
             mesh's points within the stage's time range (skinned meshes: after UsdSkel.BakeSkinning).
     Returns a list of AnimatedMesh (points float32 [F, V, 3]).
     Raises wvp.usd_io.UsdPipelineError naming file, prim and time code.
     """
     io = _usd_io()
-    reader = io.StageReader(path, mask=mask, frames=_frames_arg(frames))
+    reader = io.StageReader(path, mask=mask, exclude=exclude, frames=_frames_arg(frames))
     meshes = []
     for src in reader.meshes:
         meshes.append(_animated_from_source(reader, src, reader.read(src, src.time_codes)))
@@ -446,10 +448,15 @@ ProgressCallback = Callable[[str, int, int], None]
 
 
 def correct_stage(
-    in_path,
-    out_path,
+    stage_or_path,
+    out=None,
     *,
+    layer=None,
     mask=None,
+    exclude=None,
+    weights=None,
+    prefix=None,
+    qc: bool = False,
     frames=None,
     method=None,
     reference="rest",
@@ -469,7 +476,22 @@ def correct_stage(
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Report:
-    """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
+    """Correct every animated mesh of ``stage_or_path`` and write ``out`` (what ``wvp correct`` runs) or
+    author the result into ``layer``.
+
+    ``stage_or_path``: a file path, an Ar identifier, an ``Sdf.Layer`` or a ``Usd.Stage`` (in memory or
+    opened; skinning is baked on a stage of wvp's own that shares its layers, see
+    :func:`wvp.usd_io.open_source`). ``out``: write ``OUT.usda`` + ``OUT.wvp.usdc`` (a stage's root layer
+    must then be a file). Without ``out``, the corrected samples (and the SkelRoot -> Xform overrides of
+    skinned meshes) are authored into ``layer``, by default the stage's edit target: an ``Sdf.Layer`` that
+    is not the stage's root layer (the stage is read with ``layer`` muted, so a loop that corrects one
+    frame a call into the same layer reads the input each time and gives the batch's samples bit for bit).
+    ``mask``: prim paths; a Mesh is itself, any other prim the animated meshes beneath it; ``exclude``
+    the opposite. ``weights``: a per-point primvar name (``wvp:weight`` or ``primvars:wvp:weight``, or
+    any painted map) in [0, 1], read on each mesh as its correction mask (0: the point does not move).
+    ``prefix``: ``["SRC=DST", ...]`` moves the override's prim paths (``Sdf.Path.ReplacePrefix``).
+    ``qc``: also author ``primvars:wvp:displacement`` and a ``primvars:displayColor`` heat map
+    (:class:`wvp.usd_io.QcWriter`; files: in ``OUT.wvp.qc.usdc``).
 
     Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
     thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
@@ -489,11 +511,11 @@ def correct_stage(
     io = _usd_io()
     t_start = time.perf_counter()
     log = log or (lambda msg: None)
-    reader = io.StageReader(in_path, mask=mask, frames=_frames_arg(frames))
+    reader, writer, mesh_weights = _open_stage_and_writer(
+        io, stage_or_path, out, layer=layer, mask=mask, exclude=exclude, frames=frames, flatten=flatten,
+        normals=normals, prefix=prefix, qc=qc, weights=weights)
+    in_path, out_path = reader.path, out
     t_open = time.perf_counter() - t_start
-    if not reader.meshes:
-        raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
-    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
     prepared = {}
     if callable(device):
         # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
@@ -521,8 +543,13 @@ def correct_stage(
         "flatten": flatten,
         "strict": strict,
         "chunk_frames": chunk_frames,
+        "weights": weights,
+        "exclude": exclude,
+        "prefix": list(prefix or []),
+        "qc": bool(qc),
     }
-    report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
+    report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
+                    options=options, warnings=list(reader.warnings))
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     workers = default_workers(device) if workers is None else max(1, int(workers))
     if mode == "paper":
@@ -569,6 +596,7 @@ def correct_stage(
                         "device": device,
                         "deformation_measure": deformation_measure,
                         "deformation_weighting": deformation_weighting,
+                        "mask": mesh_weights.get(src.path),
                     }
                 ),
             )
@@ -597,6 +625,47 @@ def correct_stage(
     if report_path is not None:
         report.write_json(report_path)
     return report
+
+
+def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, flatten, normals, prefix, qc,
+                           weights):
+    """The StageReader of ``source``, the writer of :func:`correct_stage` and the per-mesh ``weights``
+    ({path: float64 [V]}, empty without). The writer writes files for ``out``, else is a LayerWriter
+    into ``layer`` (default: the edit target of a stage ``source``), which the reader's stage mutes;
+    either is wrapped in a QcWriter for ``qc``. Every check runs before a file is created."""
+    if out is not None and layer is not None:
+        raise TypeError("correct_stage: pass out (files) or layer (author into a layer), not both")
+    mute = ()
+    if out is None:
+        if layer is None:
+            if not hasattr(source, "GetEditTarget"):
+                raise TypeError("correct_stage: out is required unless the input is a Usd.Stage or layer= is given")
+            layer = source.GetEditTarget().GetLayer()
+        mute = (layer.identifier,) if hasattr(layer, "identifier") else ()
+    reader = io.StageReader(source, mask=mask, exclude=exclude, frames=_frames_arg(frames), mute=mute)
+    if not reader.meshes:
+        raise io.UsdPipelineError(f"{reader.path}: no animated mesh found (nothing to correct)"
+                                  + (f" with layer {mute[0]} muted" if mute else ""))
+    mesh_weights = {src.path: reader.read_weights(src, weights) for src in reader.meshes} if weights else {}
+    prefixes = tuple(io.parse_prefixes(prefix))
+    if qc and flatten:
+        raise io.UsdPipelineError("--qc writes its own layer and cannot be combined with --flatten")
+    if out is None:
+        writer = io.LayerWriter(reader, layer, normals_mode=normals)
+    else:
+        if not Path(reader.path).is_file():
+            raise io.UsdPipelineError(
+                f"{reader.path}: an in-memory stage has no file for {out} to sublayer: pass layer= "
+                "(author into a layer) or save the stage first")
+        writer = io.OverrideWriter(reader, out, flatten=flatten, normals_mode=normals)
+    writer.prefixes = prefixes
+    if qc:
+        try:
+            writer = io.QcWriter(writer, reader, out_path=out)
+        except BaseException:
+            writer.abort()
+            raise
+    return reader, writer, mesh_weights
 
 
 def _timed_read(reader, src, time_codes):

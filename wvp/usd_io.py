@@ -25,11 +25,14 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt  # Tf.ErrorException is a RuntimeError
 
 __all__ = [
+    "LayerWriter",
     "MeshSource",
     "NormalsSource",
     "OverrideWriter",
+    "QcWriter",
     "StageReader",
     "UsdPipelineError",
+    "open_source",
     "override_path_for",
     "parse_frame_spec",
     "validate_stage",
@@ -138,21 +141,10 @@ class StageReader:
             empty frame range, a point count that changes over time.
     """
 
-    def __init__(self, path, *, mask=None, frames=None):
-        self.path = Path(path)
+    def __init__(self, path, *, mask=None, frames=None, exclude=None, mute=()):
         self.warnings: list[str] = []
-        if not self.path.is_file():
-            raise UsdPipelineError(f"{self.path}: no such file")
-        if self.path.suffix.lower() not in USD_EXTENSIONS:
-            raise UsdPipelineError(
-                f"{self.path}: not a USD file (expected one of {', '.join(USD_EXTENSIONS)})"
-            )
-        try:
-            self.stage = Usd.Stage.Open(str(self.path), Usd.Stage.LoadAll)
-        except RuntimeError as exc:
-            raise UsdPipelineError(f"{self.path}: cannot open stage: {str(exc).strip()}") from None
-        if self.stage is None:
-            raise UsdPipelineError(f"{self.path}: cannot open stage")
+        # path, Ar identifier, Usd.Stage or Sdf.Layer -> a stage of wvp's own (see open_source)
+        self.stage, self.path = open_source(path, mute=mute)
         # Every edit (the skinning bake) goes to the anonymous in-memory session layer, which is never
         # saved: the input files (usdz archives included) stay byte-identical.
         self.session = self.stage.GetSessionLayer()
@@ -161,22 +153,25 @@ class StageReader:
         if self.frames is not None and self.frames.size == 0:
             raise UsdPipelineError(f"{self.path}: empty frame range")
         mask_paths = self._parse_mask(mask)
+        self.exclude = self._parse_mask(exclude, flag="--exclude") if exclude is not None else []
         self._bake(mask_paths)
         self.meshes: list[MeshSource] = self._find_meshes(mask_paths)
 
     # ---- discovery -------------------------------------------------------------------------------
-    def _parse_mask(self, mask):
+    def _parse_mask(self, mask, *, flag="--mask"):
+        """Prim paths of ``mask`` (list or comma-separated string): any prim; a Mesh is taken itself, any
+        other prim stands for the animated meshes beneath it (as usdview's population mask)."""
         if mask is None:
             return None
         if isinstance(mask, str):
             mask = [m for m in mask.split(",")]
         paths = []
         for text in mask:
-            text = text.strip()
+            text = str(text).strip()
             if not text:
                 continue
             if not Sdf.Path.IsValidPathString(text) or not Sdf.Path(text).IsAbsolutePath():
-                raise UsdPipelineError(f"{self.path}: --mask entry {text!r} is not an absolute prim path")
+                raise UsdPipelineError(f"{self.path}: {flag} entry {text!r} is not an absolute prim path")
             prim = self.stage.GetPrimAtPath(text)
             if not prim:
                 raise UsdPipelineError(f"{self.path}: prim {text} not found")
@@ -185,13 +180,9 @@ class StageReader:
                     f"{self.path}: prim {text} is an instance proxy; wvp cannot author overrides inside "
                     "an instance (mask the prototype's source or de-instance it)"
                 )
-            if not prim.IsA(UsdGeom.Mesh):
-                raise UsdPipelineError(
-                    f"{self.path}: prim {text} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh"
-                )
             paths.append(prim.GetPath())
         if not paths:
-            raise UsdPipelineError(f"{self.path}: --mask is empty")
+            raise UsdPipelineError(f"{self.path}: {flag} is empty")
         return paths
 
     def _bake(self, mask_paths):
@@ -202,10 +193,15 @@ class StageReader:
         else:
             seen = set()
             for path in mask_paths:
-                root = UsdSkel.Root.Find(self.stage.GetPrimAtPath(path))
-                if root and root.GetPath() not in seen:
-                    seen.add(root.GetPath())
-                    roots.append(root)
+                prim = self.stage.GetPrimAtPath(path)
+                # the SkelRoot above the masked prim, and those beneath it
+                found = [UsdSkel.Root.Find(prim)] + [
+                    UsdSkel.Root(p) for p in Usd.PrimRange(prim) if p.IsA(UsdSkel.Root)
+                ]
+                for root in found:
+                    if root and root.GetPath() not in seen:
+                        seen.add(root.GetPath())
+                        roots.append(root)
         # A nested SkelRoot is baked with its outermost ancestor. Record the roots before baking: the bake
         # turns them into Xforms on the session layer.
         roots = [r for r in roots if not UsdSkel.Root.Find(r.GetPrim().GetParent())]
@@ -240,27 +236,48 @@ class StageReader:
         return found
 
     def _find_meshes(self, mask_paths) -> list[MeshSource]:
+        explicit: set = set()
         if mask_paths is None:
-            prims = []
-            for prim in self.stage.Traverse():
-                if not prim.IsA(UsdGeom.Mesh):
-                    continue
-                points = UsdGeom.Mesh(prim).GetPointsAttr()
-                if prim.GetPath() in self._skinned or points.GetNumTimeSamples() > 0:
-                    prims.append(prim)
-                elif (
-                    prim.HasAPI(UsdSkel.BindingAPI)
-                    and UsdSkel.BindingAPI(prim).GetSkeletonRel().HasAuthoredTargets()
-                ):
-                    self.warnings.append(
-                        f"{prim.GetPath()}: bound to a skeleton but not skinned (no SkelRoot?)"
-                    )
+            prims = self._animated_meshes(self.stage.Traverse())
         else:
-            prims = [self.stage.GetPrimAtPath(p) for p in mask_paths]
+            prims = []
+            for path in mask_paths:
+                prim = self.stage.GetPrimAtPath(path)
+                if prim.IsA(UsdGeom.Mesh):
+                    explicit.add(prim.GetPath())
+                    beneath = [prim]
+                else:
+                    beneath = self._animated_meshes(Usd.PrimRange(prim))
+                    if not beneath:
+                        raise UsdPipelineError(
+                            f"{self.path}: prim {path} ({prim.GetTypeName() or 'typeless prim'}) has no "
+                            "animated mesh beneath it"
+                        )
+                prims.extend(p for p in beneath if p not in prims)
+        prims = [p for p in prims if not any(p.GetPath().HasPrefix(e) for e in self.exclude)]
+        if mask_paths is not None and not prims:
+            raise UsdPipelineError(f"{self.path}: --exclude leaves no mesh of --mask to correct")
         meshes = []
         for prim in prims:
-            meshes.append(self._describe(prim, explicit=mask_paths is not None))
+            meshes.append(self._describe(prim, explicit=prim.GetPath() in explicit))
         return [m for m in meshes if m is not None]
+
+    def _animated_meshes(self, prims) -> list:
+        """The meshes of ``prims`` whose points are time-sampled or skinned (a bound mesh without a
+        SkelRoot is a warning)."""
+        found = []
+        for prim in prims:
+            if not prim.IsA(UsdGeom.Mesh):
+                continue
+            points = UsdGeom.Mesh(prim).GetPointsAttr()
+            if prim.GetPath() in self._skinned or points.GetNumTimeSamples() > 0:
+                found.append(prim)
+            elif (
+                prim.HasAPI(UsdSkel.BindingAPI)
+                and UsdSkel.BindingAPI(prim).GetSkeletonRel().HasAuthoredTargets()
+            ):
+                self.warnings.append(f"{prim.GetPath()}: bound to a skeleton but not skinned (no SkelRoot?)")
+        return found
 
     def _stage_range(self):
         if self.stage.HasAuthoredTimeCodeRange():
@@ -369,6 +386,44 @@ class StageReader:
             out[i] = np.asarray(value, dtype=np.float32).reshape(-1, 3)
         return out
 
+    def read_weights(self, mesh: MeshSource, name: str) -> np.ndarray:
+        """Per-point weights of ``mesh`` from its primvar ``name`` (``wvp:weight`` and
+        ``primvars:wvp:weight`` name the same one) at its first time code -> float64 [point_count] in
+        [0, 1] (indexed primvars are flattened).
+
+        Raises UsdPipelineError naming the file, prim and primvar when it is missing, not ``vertex`` /
+        ``varying``, not a scalar array, of the wrong length, or has a value outside [0, 1] (or NaN).
+        """
+        base = name.removeprefix("primvars:")
+        where = f"{self.path}: prim {mesh.path}: weights primvar primvars:{base}"
+        pv = UsdGeom.PrimvarsAPI(self.stage.GetPrimAtPath(mesh.path)).GetPrimvar(base)
+        if not pv or not pv.HasAuthoredValue():
+            raise UsdPipelineError(f"{where} not found")
+        interpolation = str(pv.GetInterpolation())
+        if interpolation not in ("vertex", "varying"):
+            raise UsdPipelineError(
+                f"{where} has {interpolation} interpolation; weights need vertex (one value per point)"
+            )
+        type_name = pv.GetTypeName()
+        if type_name.scalarType not in (Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Double,
+                                        Sdf.ValueTypeNames.Half) or not type_name.isArray:
+            raise UsdPipelineError(f"{where} is {type_name}; weights need float[] (one value per point)")
+        t0 = float(mesh.time_codes[0])
+        value = pv.ComputeFlattened(Usd.TimeCode(t0))
+        weights = np.asarray(value if value is not None else [], dtype=np.float64).reshape(-1)
+        if len(weights) != mesh.point_count:
+            raise UsdPipelineError(
+                f"{where} has {len(weights)} values at time code {t0!r} but the mesh has "
+                f"{mesh.point_count} points"
+            )
+        bad = np.flatnonzero(~((weights >= 0.0) & (weights <= 1.0)))
+        if bad.size:
+            raise UsdPipelineError(
+                f"{where}: value {float(weights[bad[0]])!r} at point {int(bad[0])} is outside [0, 1] "
+                f"({bad.size} such point(s))"
+            )
+        return weights
+
     def used_layer_paths(self) -> set[str]:
         """Real paths of every file layer the stage uses (the output must not replace any of them)."""
         paths = {os.path.realpath(self.path)}
@@ -390,6 +445,11 @@ class OverrideWriter:
         normals_mode: ``recompute`` (write the normals passed to :meth:`write_frames`), ``block`` (block
             authored normals), ``keep`` (leave them).
     """
+
+    #: ``(SRC, DST)`` prim path pairs the override's specs are moved by at commit (:func:`remap_prefixes`).
+    prefixes: tuple = ()
+    #: Layers the root file sublayers before the override (``./OUT.wvp.qc.usdc``; set by QcWriter).
+    extra_sublayers: tuple = ()
 
     def __init__(
         self, reader: StageReader, out_path, *, flatten: bool = False, normals_mode: str = "recompute"
@@ -563,6 +623,7 @@ class OverrideWriter:
         try:
             with Sdf.ChangeBlock():
                 self._copy_skel_overrides()
+            remap_prefixes(self.layer, self.prefixes)
             if self.flatten:
                 return [self._commit_flat()]
             return self._commit_layers()
@@ -592,6 +653,8 @@ class OverrideWriter:
         self._default_prim(root)
         self._fill_metadata(root)
         root.comment = "wvp: open this file; it layers the volume correction over the original"
+        for extra in self.extra_sublayers:  # the QC layer, strongest (QcWriter)
+            root.subLayerPaths.append(extra)
         root.subLayerPaths.append("./" + self.override_path.name)
         root.subLayerPaths.append(self._source_asset_path(self.out_path.parent))
         if not root.Save():
@@ -862,3 +925,288 @@ def write_skinned_bend(
         raise UsdPipelineError(f"{path}: cannot save layer")
     os.replace(tmp, path)
     return Path(path)
+
+
+# ---- stages a DCC session holds: sources, target layers, prefixes, QC ------------------------------
+def open_source(source, *, mute=()) -> tuple[Usd.Stage, Path]:
+    """A stage of wvp's own on ``source``, and the name errors give it.
+
+    Args:
+        source: a file path; an Ar identifier (an anonymous layer's ``anon:…``, a URI the resolver
+            knows); an ``Sdf.Layer`` (a stage on it); or a ``Usd.Stage``, in memory or opened: then a second
+            stage on the same root layer and resolver context, whose session layer is an anonymous layer of
+            wvp's that sublayers the user's session layer. Layers are shared, not copied, and wvp never
+            edits the user's stage or its layers (the skinning bake goes to wvp's session layer).
+        mute: identifiers of layers this stage ignores (the layer wvp authors into, so its own earlier
+            output, e.g. the previous frame of a per-frame loop, never reads back as input).
+    Raises UsdPipelineError: missing file, unknown identifier, unreadable stage, a muted root layer.
+    """
+    if isinstance(source, Usd.Stage):
+        root = source.GetRootLayer()
+        session = Sdf.Layer.CreateAnonymous("wvp-bake.usda")
+        if source.GetSessionLayer() is not None:
+            session.subLayerPaths.append(source.GetSessionLayer().identifier)
+        stage = Usd.Stage.Open(root, session, source.GetPathResolverContext(), Usd.Stage.LoadAll)
+        name = Path(root.realPath or root.identifier)
+    elif isinstance(source, Sdf.Layer):
+        stage = Usd.Stage.Open(source, Usd.Stage.LoadAll)
+        name = Path(source.realPath or source.identifier)
+    else:
+        name = Path(source)
+        text = os.fspath(source)
+        if name.is_file():
+            if name.suffix.lower() not in USD_EXTENSIONS:
+                raise UsdPipelineError(f"{name}: not a USD file (expected one of {', '.join(USD_EXTENSIONS)})")
+        elif not (Sdf.Layer.Find(text) or (not text.startswith("anon:") and _ar_resolves(text))):
+            raise UsdPipelineError(f"{name}: no such file")
+        try:
+            stage = Usd.Stage.Open(text, Usd.Stage.LoadAll)
+        except RuntimeError as exc:
+            raise UsdPipelineError(f"{name}: cannot open stage: {str(exc).strip()}") from None
+    if stage is None:
+        raise UsdPipelineError(f"{name}: cannot open stage")
+    for identifier in mute:
+        if identifier == stage.GetRootLayer().identifier:
+            raise UsdPipelineError(
+                f"{name}: layer {identifier} is the stage's root layer; wvp reads the stage with the layer it "
+                "authors into muted, and a root layer cannot be muted: pass layer= the session layer or a "
+                "sublayer (e.g. a new anonymous layer inserted in the root layer's subLayerPaths)"
+            )
+        stage.MuteLayer(identifier)
+    return stage, name
+
+
+def _ar_resolves(identifier: str) -> bool:
+    from pxr import Ar
+
+    try:
+        return bool(Ar.GetResolver().Resolve(identifier))
+    except RuntimeError:
+        return False
+
+
+def parse_prefixes(prefixes) -> list[tuple[Sdf.Path, Sdf.Path]]:
+    """``["SRC=DST", …]`` or ``[(src, dst), …]`` -> absolute prim path pairs; UsdPipelineError otherwise."""
+    pairs = []
+    for item in prefixes or ():
+        src, sep, dst = item.partition("=") if isinstance(item, str) else (item[0], "=", item[1])
+        ok = sep and all(Sdf.Path.IsValidPathString(str(p)) for p in (src, dst))
+        if not ok or not all(Sdf.Path(str(p)).IsAbsolutePath() and Sdf.Path(str(p)).IsPrimPath()
+                             for p in (src, dst)):
+            raise UsdPipelineError(f"--prefix {item!r}: expected SRC=DST, two absolute prim paths")
+        src, dst = Sdf.Path(str(src)), Sdf.Path(str(dst))
+        if dst.HasPrefix(src) or src.HasPrefix(dst):
+            raise UsdPipelineError(f"--prefix {src}={dst}: one path lies inside the other")
+        pairs.append((src, dst))
+    return pairs
+
+
+def remap_prefixes(layer: Sdf.Layer, prefixes) -> None:
+    """Move the specs of ``layer`` under each SRC to DST (``Sdf.Path.ReplacePrefix`` of every path, by a
+    namespace edit), DST's missing ancestors becoming ``over``s and SRC's emptied ones removed, so the
+    override can be sublayered into a shot that holds the asset under another prim."""
+    for src, dst in parse_prefixes(prefixes):
+        if layer.GetPrimAtPath(src) is None:
+            raise UsdPipelineError(f"--prefix {src}={dst}: the override has no prim at {src}")
+        if layer.GetPrimAtPath(dst) is not None:
+            raise UsdPipelineError(f"--prefix {src}={dst}: the override already has a prim at {dst}")
+        if dst.GetParentPath() != Sdf.Path.absoluteRootPath:
+            Sdf.CreatePrimInLayer(layer, dst.GetParentPath())
+        edit = Sdf.BatchNamespaceEdit()
+        edit.Add(Sdf.NamespaceEdit(src, dst))
+        if not layer.Apply(edit):
+            raise UsdPipelineError(f"--prefix {src}={dst}: cannot move {src} to {dst} in the override")
+        parent = src.GetParentPath()
+        while parent != Sdf.Path.absoluteRootPath:
+            spec = layer.GetPrimAtPath(parent)
+            if spec is None or spec.nameChildren or spec.properties or spec.typeName:
+                break
+            removal = Sdf.BatchNamespaceEdit()
+            removal.Add(Sdf.NamespaceEdit.Remove(parent))
+            layer.Apply(removal)
+            parent = parent.GetParentPath()
+        if layer.defaultPrim and Sdf.Path("/" + layer.defaultPrim) == src:
+            layer.defaultPrim = dst.GetPrefixes()[0].name
+
+
+def merge_layer(source: Sdf.Layer, target: Sdf.Layer) -> None:
+    """Author every opinion of ``source`` into ``target`` in one change block: missing prims as ``over``
+    (a typeName ``source`` sets is set), missing attributes and relationships copied whole, existing
+    attributes get ``source``'s metadata, default and time samples (a sample at the same time code is
+    replaced, others are kept: a per-frame loop accumulates its frames)."""
+    paths: list = []
+    source.Traverse(Sdf.Path.absoluteRootPath, paths.append)
+    with Sdf.ChangeBlock():
+        for path in sorted(paths, key=lambda p: p.pathElementCount):
+            spec = source.GetObjectAtPath(path)
+            if isinstance(spec, Sdf.PrimSpec):
+                dst = Sdf.CreatePrimInLayer(target, path)
+                if spec.typeName:
+                    dst.typeName = spec.typeName
+            elif isinstance(spec, (Sdf.AttributeSpec, Sdf.RelationshipSpec)):
+                existing = target.GetObjectAtPath(path)
+                if existing is None or isinstance(spec, Sdf.RelationshipSpec):
+                    if not Sdf.CopySpec(source, path, target, path):
+                        raise UsdPipelineError(f"{target.identifier}: cannot author {path}")
+                    continue
+                for key in spec.ListInfoKeys():
+                    if key not in ("timeSamples", "default", "typeName", "variability", "custom"):
+                        existing.SetInfo(key, spec.GetInfo(key))
+                if spec.HasDefaultValue():
+                    existing.default = spec.default
+                for t in source.ListTimeSamplesForPath(path):
+                    target.SetTimeSample(path, t, source.QueryTimeSample(path, t))
+    if source.defaultPrim and not target.defaultPrim and target.anonymous:
+        target.defaultPrim = source.defaultPrim
+
+
+class LayerWriter(OverrideWriter):
+    """:class:`OverrideWriter`'s authoring, into a layer the caller holds (a DCC session's edit target)
+    instead of files. Chunks go to an anonymous staging layer; :meth:`commit` merges it into ``target``
+    (:func:`merge_layer`), so a failure leaves ``target`` untouched. Nothing is saved."""
+
+    def __init__(self, reader: StageReader, target: Sdf.Layer, *, normals_mode: str = "recompute"):
+        if normals_mode not in ("recompute", "block", "keep"):
+            raise ValueError(f"normals_mode must be recompute, block or keep, got {normals_mode!r}")
+        if not isinstance(target, Sdf.Layer):
+            raise TypeError(f"layer must be an Sdf.Layer, got {type(target).__name__}")
+        self.reader, self.target = reader, target
+        self.target_name = target.identifier
+        self.out_path = self.override_path = None
+        self.flatten = True  # the staging layer is never saved incrementally
+        self.normals_mode = normals_mode
+        self._tmp_files, self._token = [], ""
+        self.layer = Sdf.Layer.CreateAnonymous("wvp-staging.usda")
+        self._written, self._skel_roots, self._unsaved_point_frames = {}, set(), 0
+
+    def commit(self) -> list:
+        with Sdf.ChangeBlock():
+            self._copy_skel_overrides()
+        remap_prefixes(self.layer, self.prefixes)
+        merge_layer(self.layer, self.target)
+        return [self.target.identifier]
+
+    def abort(self) -> None:
+        self.layer.Clear()
+
+
+def qc_path_for(out_path) -> Path:
+    """``shot.usda`` -> ``shot.wvp.qc.usdc`` beside it: the QC layer the root file sublayers first."""
+    out = Path(out_path)
+    return out.with_name(out.stem + ".wvp.qc.usdc")
+
+
+#: Name of the QC displacement primvar and the customData key of the heat map's scale.
+QC_DISPLACEMENT = "wvp:displacement"
+QC_HEAT_SCALE = "wvp:heatScale"
+
+
+class QcWriter:
+    """Wrap a writer and record, for every corrected frame, ``primvars:wvp:displacement`` (float per
+    point, vertex interpolation: ``|corrected − input|`` in stage units) and, at commit,
+    ``primvars:displayColor`` (vertex, :func:`wvp.qc.heat_colors` over 0 .. the mesh's largest
+    displacement, that scale stored as the primvar's customData ``wvp:heatScale``).
+
+    With ``out_path`` (files) they go to their own layer ``OUT.wvp.qc.usdc``, which ``OUT.usda``
+    sublayers first (mute it to hide them); without (a :class:`LayerWriter`), into its staging layer.
+    """
+
+    def __init__(self, inner, reader: StageReader, *, out_path=None):
+        self.inner, self.reader = inner, reader
+        self.path = self._tmp = None
+        if out_path is None:
+            self.layer = inner.layer
+        else:
+            self.path = qc_path_for(out_path)
+            self._tmp = self.path.with_name(self.path.stem + f".wvp-tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.usdc")
+            self.layer = Sdf.Layer.CreateNew(str(self._tmp))
+            if self.layer is None:
+                raise UsdPipelineError(f"{self._tmp}: cannot create layer")
+            UsdUtils.CopyLayerMetadata(reader.stage.GetRootLayer(), self.layer, True, True)
+            self.layer.comment = f"wvp QC of {reader.path.name}: displacement and its heat map (mute to hide)"
+        self._scale: dict[str, float] = {}
+        self.target_name = getattr(inner, "target_name", None)
+
+    def begin_mesh(self, mesh: MeshSource) -> None:
+        self.inner.begin_mesh(mesh)
+        with Sdf.ChangeBlock():
+            prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(mesh.path))
+            for name, type_name in ((QC_DISPLACEMENT, Sdf.ValueTypeNames.FloatArray),
+                                    ("displayColor", Sdf.ValueTypeNames.Color3fArray)):
+                attr = Sdf.AttributeSpec(prim, "primvars:" + name, type_name, Sdf.VariabilityVarying)
+                attr.SetInfo("interpolation", "vertex")
+        self._scale[mesh.path] = 0.0
+
+    def write_frames(self, mesh: MeshSource, time_codes, points, normals=None) -> None:
+        self.inner.write_frames(mesh, time_codes, points, normals)
+        before = self.reader.read(mesh, time_codes).astype(np.float64)
+        moved = np.linalg.norm(np.asarray(points, np.float64) - before, axis=2).astype(np.float32)
+        path = Sdf.Path(mesh.path).AppendProperty("primvars:" + QC_DISPLACEMENT)
+        with Sdf.ChangeBlock():
+            for t, frame in zip(time_codes, moved):
+                self.layer.SetTimeSample(path, float(t), Vt.FloatArray.FromNumpy(frame))
+        self._scale[mesh.path] = max(self._scale[mesh.path], float(moved.max(initial=0.0)))
+
+    def discard_mesh(self, mesh: MeshSource) -> None:
+        self.inner.discard_mesh(mesh)
+        self._scale.pop(mesh.path, None)
+        spec = self.layer.GetPrimAtPath(mesh.path)
+        if spec is not None:
+            for name in (QC_DISPLACEMENT, "displayColor"):
+                if "primvars:" + name in spec.properties:
+                    spec.RemoveProperty(spec.properties["primvars:" + name])
+
+    def _heat_map(self) -> None:
+        from .qc import heat_colors
+
+        with Sdf.ChangeBlock():
+            for mesh_path, scale in self._scale.items():
+                base = Sdf.Path(mesh_path)
+                d_path = base.AppendProperty("primvars:" + QC_DISPLACEMENT)
+                c_path = base.AppendProperty("primvars:displayColor")
+                self.layer.GetAttributeAtPath(c_path).SetInfo("customData", {QC_HEAT_SCALE: float(scale)})
+                for t in self.layer.ListTimeSamplesForPath(d_path):
+                    moved = np.asarray(self.layer.QueryTimeSample(d_path, t), dtype=np.float32)
+                    colors = heat_colors(moved, scale)
+                    self.layer.SetTimeSample(c_path, t, Vt.Vec3fArray.FromNumpy(colors))
+
+    def commit(self) -> list:
+        try:
+            self._heat_map()
+            if self.path is None:
+                return self.inner.commit()
+            remap_prefixes(self.layer, self.inner.prefixes)
+            if not self.layer.Save():
+                raise UsdPipelineError(f"{self.path}: cannot save layer")
+            self.inner.extra_sublayers = ("./" + self.path.name,)
+            written = self.inner.commit()
+            os.replace(self._tmp, self.path)
+            self._tmp = None
+            return [*written, self.path]
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        self.inner.abort()
+        if self._tmp is not None:
+            try:
+                self._tmp.unlink()
+            except FileNotFoundError:
+                pass
+            self._tmp = None
+
+
+def world_transforms(source, prim_paths, time_codes) -> tuple[str, dict]:
+    """The stage's up axis (``Y`` or ``Z``) and, per prim path, its local-to-world matrices at
+    ``time_codes`` -> float64 [F, 4, 4], row-vector convention (``world = [x y z 1] @ M``)."""
+    stage, _ = open_source(source)
+    out = {}
+    for path in prim_paths:
+        prim = stage.GetPrimAtPath(path)
+        if not prim:
+            raise UsdPipelineError(f"prim {path} not found")
+        xf = UsdGeom.Imageable(prim)
+        out[path] = np.stack([np.array(xf.ComputeLocalToWorldTransform(Usd.TimeCode(float(t))), dtype=np.float64)
+                              for t in time_codes])
+    return str(UsdGeom.GetStageUpAxis(stage)), out
