@@ -208,3 +208,36 @@ def test_prefix_remaps_the_override_into_a_shot(tmp_path, capsys):
         assert not np.array_equal(got, np.asarray(plain.GetPrimAtPath("/Root/Mesh").GetAttribute("points").Get(t)))
     rc = main(["correct", str(path), "-o", str(tmp_path / "p.usda"), "--device", "cpu", "--prefix", "/Nope=/X"])
     assert rc == 1 and "the override has no prim at /Nope" in capsys.readouterr().err
+
+
+def test_qc_layer_validates_and_heat_map_encodes_the_displacement(tmp_path, capsys):
+    """--qc writes OUT.wvp.qc.usdc, sublayered first by OUT.usda: primvars:wvp:displacement equals
+    |corrected − input| per point and frame, displayColor's heat ramp gives those lengths back
+    (red × wvp:heatScale), and `wvp check` (UsdValidation) passes."""
+    from wvp.qc import heat_values
+    from wvp.usd_io import QC_HEAT_SCALE
+
+    out = tmp_path / "o.usda"
+    assert main(["correct", str(DEMO), "-o", str(out), "--device", "cpu", "--qc"]) == 0
+    qc = tmp_path / "o.wvp.qc.usdc"
+    root = Sdf.Layer.FindOrOpen(str(out))
+    assert list(root.subLayerPaths)[:2] == ["./o.wvp.qc.usdc", "./o.wvp.usdc"]
+    assert main(["check", str(out), "--baseline", str(DEMO)]) == 0, capsys.readouterr().out
+    capsys.readouterr()
+    stage, source = Usd.Stage.Open(str(out)), wvp.read_usd(DEMO)
+    for mesh in source:
+        prim = stage.GetPrimAtPath(mesh.path)
+        disp = UsdGeom.PrimvarsAPI(prim).GetPrimvar("wvp:displacement")
+        color = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+        assert disp.GetInterpolation() == color.GetInterpolation() == "vertex"
+        scale = color.GetAttr().GetCustomDataByKey(QC_HEAT_SCALE)
+        largest = 0.0
+        for f, t in enumerate(mesh.time_codes):
+            corrected = np.asarray(prim.GetAttribute("points").Get(t), np.float64)
+            want = np.linalg.norm(corrected - mesh.points[f], axis=1)
+            got = np.asarray(disp.Get(t), np.float64)
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(heat_values(color.Get(t), scale), got, rtol=1e-6, atol=1e-6 * scale)
+            largest = max(largest, float(got.max()))
+        assert scale == pytest.approx(largest) and scale > 0
+    assert Sdf.Layer.FindOrOpen(str(qc)).GetPrimAtPath(DEMO_MESHES[1]) is not None

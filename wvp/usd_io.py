@@ -1096,7 +1096,7 @@ def qc_path_for(out_path) -> Path:
     return out.with_name(out.stem + ".wvp.qc.usdc")
 
 
-#: Name of the QC displacement primvar and the customData key of the heat map's scale.
+#: Name of the QC displacement primvar and the customData key path of the heat map's scale.
 QC_DISPLACEMENT = "wvp:displacement"
 QC_HEAT_SCALE = "wvp:heatScale"
 
@@ -1164,7 +1164,8 @@ class QcWriter:
                 base = Sdf.Path(mesh_path)
                 d_path = base.AppendProperty("primvars:" + QC_DISPLACEMENT)
                 c_path = base.AppendProperty("primvars:displayColor")
-                self.layer.GetAttributeAtPath(c_path).SetInfo("customData", {QC_HEAT_SCALE: float(scale)})
+                # nested: GetCustomDataByKey("wvp:heatScale") reads a key path
+                self.layer.GetAttributeAtPath(c_path).SetInfo("customData", {"wvp": {"heatScale": float(scale)}})
                 for t in self.layer.ListTimeSamplesForPath(d_path):
                     moved = np.asarray(self.layer.QueryTimeSample(d_path, t), dtype=np.float32)
                     colors = heat_colors(moved, scale)
