@@ -1,4 +1,4 @@
-"""Shared fixtures: the Warp devices to test on, the real assets in ../shared, small meshes."""
+"""Shared fixtures: the Warp devices to test on, the real assets in tests/assets, small meshes."""
 
 from pathlib import Path
 
@@ -8,8 +8,8 @@ import warp as wp
 
 wp.config.quiet = True
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-REAL = SHARED / "real"
+# Real assets travel with the tests (licence and credit files beside them, tests/assets/README.md).
+REAL = Path(__file__).resolve().parent / "assets"
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
 
@@ -21,10 +21,9 @@ def device(request):
 
 
 def real_asset(relative: str) -> Path:
-    """Path of a file under ../shared/real, or skip the test with the reason."""
+    """Path of a file under tests/assets; a missing asset fails the test (it is part of the clone)."""
     path = REAL / relative
-    if not path.exists():
-        pytest.skip(f"real asset {path} not present")
+    assert path.is_file(), f"real asset {path} missing from the clone"
     return path
 
 

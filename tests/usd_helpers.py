@@ -1,4 +1,4 @@
-"""Helpers of the USD/CLI tests: real assets in ../shared, small generated stages, file hashes."""
+"""Helpers of the USD/CLI tests: real assets (from conftest), small generated stages, file hashes."""
 
 from __future__ import annotations
 
@@ -6,18 +6,12 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
-import pytest
+from conftest import REAL
+from conftest import real_asset as real
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+__all__ = ["REAL", "REPO", "bent_cylinder", "digest", "real", "write_cache"]
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def real(relative: str) -> Path:
-    """A file under ../shared/real, or skip the test with the reason."""
-    path = REAL / relative
-    if not path.exists():
-        pytest.skip(f"real asset {path} not present (CI has ../shared beside the clone)")
-    return path
 
 
 def digest(paths) -> dict:
