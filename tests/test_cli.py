@@ -243,13 +243,13 @@ def test_check_missing_file_is_a_clean_error(tmp_path, capsys):
     assert f"{missing}: no such file" in err
 
 
-def test_bad_report_directory_fails_before_writing(tmp_path, capsys):
-    """`--report` into a directory that does not exist is refused before any output is written."""
+def test_missing_output_folders_are_created(tmp_path, capsys):
+    """`correct` creates missing folders of OUT and of --report, as `demo` does."""
     path, _, _ = write_cache(tmp_path / "in.usda")
-    out = tmp_path / "out.usda"
-    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "no" / "r.json")
-    assert rc == 1 and "report directory does not exist" in err
-    assert not out.exists() and not (tmp_path / "out.wvp.usdc").exists()
+    out = tmp_path / "new" / "deeper" / "out.usda"
+    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "rep" / "r.json")
+    assert rc == 0, err
+    assert out.is_file() and (out.parent / "out.wvp.usdc").is_file() and (tmp_path / "rep" / "r.json").is_file()
 
 
 def test_deformation_options_reach_the_core(tmp_path, capsys):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -207,11 +208,21 @@ def test_read_usd_frame_spec_and_mask(tmp_path):
     np.testing.assert_array_equal(mesh.points, frames[[1, 3, 5]])
 
 
+def _strict_json(path):
+    """Parse ``path`` as strict JSON: NaN, Infinity and -Infinity are refused."""
+
+    def refuse(token):
+        raise ValueError(f"{path}: non-standard JSON constant {token}")
+
+    return json.loads(Path(path).read_text(), parse_constant=refuse)
+
+
 def test_report_json_per_frame(tmp_path):
-    """--report JSON: per mesh and frame volume before/after/target and iterations, and stage timings."""
+    """--report JSON: per mesh and frame volume before/after/target, relative errors, iterations and
+    converged, and stage timings; frames converge at the recorded tolerance."""
     path, _, _ = write_cache(tmp_path / "c.usdc", frames=5)
     pipeline.correct_stage(path, tmp_path / "o.usda", device="cpu", report_path=tmp_path / "r.json")
-    data = json.loads((tmp_path / "r.json").read_text())
+    data = _strict_json(tmp_path / "r.json")
     (mesh,) = data["meshes"]
     assert len(mesh["frames"]) == 5
     assert set(mesh["frames"][0]) == {
@@ -219,10 +230,44 @@ def test_report_json_per_frame(tmp_path):
         "volume_before",
         "volume_after",
         "volume_target",
+        "relative_error_before",
+        "relative_error_after",
         "iterations",
+        "converged",
     }
     assert mesh["max_relative_error_after"] <= 1e-5 < mesh["max_relative_error_before"]
+    assert all(f["converged"] for f in mesh["frames"]), mesh["frames"]
+    assert all(f["relative_error_after"] <= data["options"]["tolerance"] for f in mesh["frames"])
     assert {"read", "correct", "write", "total"} <= set(data["timings_s"])
+
+
+def test_report_validates_against_its_schema_with_skipped_meshes(tmp_path):
+    """A run with a skipped (flat) mesh writes strict JSON (null, not NaN) that validates against the
+    shipped schema, with schema wvp.report/1 and every option resolved to a value (no None for a default)."""
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the dev extra")
+    good, _, _ = write_cache(tmp_path / "good.usdc", frames=4)
+    stage = Usd.Stage.Open(str(good))
+    m = UsdGeom.Mesh(stage.DefinePrim("/Root/Flat", "Mesh"))
+    m.CreateFaceVertexCountsAttr([4, 4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 3, 2, 1, 0])
+    for t in (1.0, 2.0):
+        m.CreatePointsAttr().Set([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], t)
+    stage.GetRootLayer().Save()
+    pipeline.correct_stage(good, tmp_path / "o.usda", device="cpu", method="deformation",
+                           report_path=tmp_path / "r.json")
+    data = _strict_json(tmp_path / "r.json")
+    jsonschema.Draft202012Validator.check_schema(pipeline.report_schema())
+    jsonschema.validate(data, pipeline.report_schema(), cls=jsonschema.Draft202012Validator)
+    assert data["schema"] == pipeline.REPORT_SCHEMA == "wvp.report/1"
+    skipped = [x for x in data["meshes"] if x["status"] == "skipped"]
+    assert [x["path"] for x in skipped] == ["/Root/Flat"] and skipped[0]["volume_target"] is None
+    options = data["options"]
+    assert options["method"] == "deformation" and options["mode"] == "wvp"
+    assert options["iterations"] == 8 and options["tolerance"] == 1e-7
+    assert (options["deformation_measure"], options["deformation_weighting"]) == ("frobenius", "complement")
+    assert options["source_path"] == "as-given" and options["mask"] is None and options["frames"] is None
+    required = pipeline.report_schema()["$defs"]["options"]["required"]
+    assert all(options[k] is not None for k in required if k not in ("mask", "frames", "chunk_frames"))
 
 
 def test_recomputed_normals_keep_interpolation(tmp_path):

@@ -194,11 +194,12 @@ def _write_identity(reader, out, **kw):
 
 
 def test_override_layer_holds_only_overs_and_sublayers_the_input(tmp_path):
-    """OUT.wvp.usdc has only `over` specs (points, extent); OUT.usda sublayers [override, input] with metadata."""
+    """OUT.wvp.usdc has only `over` specs (points, extent); OUT.usda sublayers [override, input] with metadata
+    (the input relative to OUT with source_path="relative"; an absolute input path stays absolute as given)."""
     path, frames, _ = write_cache(tmp_path / "in.usdc", fps=30.0)
     out = tmp_path / "out" / "shot.usda"
     out.parent.mkdir()
-    written = _write_identity(StageReader(path), out)
+    written = _write_identity(StageReader(path), out, source_path="relative")
     assert written == [out, out.with_name("shot.wvp.usdc")]
     layer = Sdf.Layer.FindOrOpen(str(written[1]))
     specifiers = []
@@ -210,6 +211,9 @@ def test_override_layer_holds_only_overs_and_sublayers_the_input(tmp_path):
     root = Sdf.Layer.FindOrOpen(str(out))
     assert list(root.subLayerPaths) == ["./shot.wvp.usdc", "../in.usdc"]
     assert root.timeCodesPerSecond == 30.0 and root.defaultPrim == "Root"
+    _write_identity(StageReader(path), out.with_name("given.usda"))
+    given = Sdf.Layer.FindOrOpen(str(out.with_name("given.usda")))
+    assert list(given.subLayerPaths)[1] == str(path)
     stage = Usd.Stage.Open(str(out))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh"))
     np.testing.assert_allclose(np.asarray(mesh.GetPointsAttr().Get(3.0)), frames[2] * 1.5, rtol=1e-6)

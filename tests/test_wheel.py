@@ -77,6 +77,11 @@ def test_wheel_contains_demo_scene(wheel):
     assert "wvp/demo_scenes/demo.usda" in set(zipfile.ZipFile(wheel).namelist())
 
 
+def test_wheel_contains_report_schema(wheel):
+    """The wheel ships the report's JSON Schema, which wvp.pipeline.report_schema() loads."""
+    assert "wvp/schemas/report-1.schema.json" in set(zipfile.ZipFile(wheel).namelist())
+
+
 def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
     """After pip install of the wheel into a fresh venv, wvp.cl loads the kernels from that install (through
     importlib.resources) and, when an OpenCL device is present, builds them and corrects a bent cylinder."""

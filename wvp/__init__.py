@@ -1,12 +1,14 @@
 """wvp: restore lost volume in animated meshes (deformation-based volume preservation).
 
 The public API. Importing wvp touches neither ``pxr`` nor ``pyopencl``: the USD functions load
-``wvp.pipeline`` (and usd-core) on first use, the OpenCL backend loads ``pyopencl`` when asked for.
+``wvp.pipeline`` (and usd-core) on first use, the OpenCL backend loads ``pyopencl`` when asked for. Nothing is printed on import or first use (Warp's
+banner, module loads and CUDA probe included) unless asked: ``wvp.set_verbose(True)`` or ``WVP_VERBOSE=1``.
 """
 
 from .correction import CorrectionResult, VolumeCorrector, correct_points
 from .geometry import deformation_gradients, deformation_weights, signed_volume, vertex_normals
 from .mesh import Topology
+from .runtime import set_verbose
 from .tolerances import tol
 
 __version__ = "0.1.0"
@@ -23,6 +25,7 @@ __all__ = [
     "CorrectionResult",
     "VolumeCorrector",
     "tol",
+    "set_verbose",
     *_PIPELINE_NAMES,
 ]
 

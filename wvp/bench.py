@@ -26,9 +26,14 @@ __all__ = ["main", "bench_kernels", "bench_methods", "bench_passes"]
 
 
 def _parse_sizes(text: str):
+    """``"32x100,128x600"`` -> [(32, 100), (128, 600)]; argparse type (a bad entry is a usage error)."""
     sizes = []
     for item in text.split(","):
-        seg, _, rings = item.lower().partition("x")
+        seg, _, rings = item.strip().lower().partition("x")
+        if not (seg.isdigit() and rings.isdigit() and int(seg) >= 3 and int(rings) >= 1):
+            raise argparse.ArgumentTypeError(
+                f"expected capped-cylinder sizes SEGMENTSxRINGS (segments >= 3, rings >= 1), got {item!r}"
+            )
         sizes.append((int(seg), int(rings)))
     return sizes
 
@@ -322,7 +327,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="wvp bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="suite", required=True)
     k = sub.add_parser("kernels", help="frames/s of the Warp correction kernels vs the atomic baseline")
-    k.add_argument("--sizes", default="32x100,128x402,128x600", help="capped cylinders SEGMENTSxRINGS,…")
+    k.add_argument("--sizes", type=_parse_sizes, default="32x100,128x402,128x600",
+                   help="capped cylinders SEGMENTSxRINGS,…")
     k.add_argument("--frames", type=int, default=None, help="frames per batch (default 512 on CUDA, 8 on CPU)")
     k.add_argument("--devices", default=None, help="comma-separated Warp devices (default: cpu and cuda:0)")
     k.add_argument("--iterations", type=int, default=3)
@@ -339,7 +345,7 @@ def main(argv=None) -> int:
     m.add_argument("--device", default="cpu")
     m.add_argument("--json", default=None)
     p = sub.add_parser("passes", help="µs per frame of each vertex-major pass (what limits `bench kernels`)")
-    p.add_argument("--sizes", default="128x600", help="capped cylinders SEGMENTSxRINGS,…")
+    p.add_argument("--sizes", type=_parse_sizes, default="128x600", help="capped cylinders SEGMENTSxRINGS,…")
     p.add_argument("--frames", type=int, default=None, help="frames per batch (default 512 on CUDA, 8 on CPU)")
     p.add_argument("--devices", default=None, help="comma-separated Warp devices (default: cpu and cuda:0)")
     p.add_argument("--repeat", type=int, default=20)
@@ -357,13 +363,13 @@ def main(argv=None) -> int:
         return int(run(argv[1:]) or 0)
     args = parser.parse_args(argv)
     if args.suite == "kernels":
-        rows = bench_kernels(sizes=_parse_sizes(args.sizes), frames=args.frames,
+        rows = bench_kernels(sizes=args.sizes, frames=args.frames,
                              devices=args.devices.split(",") if args.devices else None,
                              iterations=args.iterations, repeat=args.repeat, baseline=not args.no_baseline,
                              use_graph=not args.no_cuda_graph,
                              schedule=None if args.schedule == "auto" else args.schedule, threads=args.threads)
     elif args.suite == "passes":
-        rows = bench_passes(sizes=_parse_sizes(args.sizes), frames=args.frames, repeat=args.repeat,
+        rows = bench_passes(sizes=args.sizes, frames=args.frames, repeat=args.repeat,
                             devices=args.devices.split(",") if args.devices else None)
     else:
         rows = bench_methods(iterations=args.iterations, device=args.device)

@@ -1,13 +1,18 @@
 """The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo`` and ``bench``.
 
-``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr and returns a
-non-zero exit status on failure (2: bad usage, 1: the input or a mesh could not be processed).
+``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
+(``wvp: error: ...``, no traceback unless ``-v``) and returns a non-zero exit status on failure (2: bad
+usage, 1: the input or a mesh could not be processed). Every command takes ``-v`` (Warp's start-up and
+module-load messages, tracebacks of unexpected errors) and ``-q`` (nothing on stdout; warnings and errors
+still go to stderr).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
+import io
 import os
 import sys
 import time
@@ -31,9 +36,9 @@ def _warm_up() -> None:
     """Warp's device start-up (CUDA driver and context, ~0.3 s of mostly native calls), run while the main
     thread opens the stage and builds the first mesh's topology."""
     try:
-        import warp as wp
+        from .runtime import init_warp
 
-        wp.init()
+        init_warp()
     finally:
         _warp_ready.set()
 
@@ -60,9 +65,11 @@ def resolve_device(text: str | None) -> str:
     if text == "auto" or text.startswith("cuda"):
         import warp as wp
 
+        from .runtime import init_warp
+
         if _warp_ready is not None:
             _warp_ready.wait()
-        wp.init()  # returns at once after the warm-up's; raises here if that one failed
+        init_warp()  # returns at once after the warm-up's; raises here if that one failed
         if text == "auto":
             if wp.is_cuda_available():
                 return "cuda"
@@ -138,15 +145,18 @@ class _Progress:
             bar.close()
 
 
-def _print_correct_summary(report, out=sys.stdout) -> None:
+def _print_correct_summary(report, out=None) -> None:
+    """One line per mesh: counts, rest volume, worst relative volume error |V - V0| / |V0| before -> after
+    (scientific notation, as every relative error wvp prints)."""
+    out = out or sys.stdout
     for m in report.meshes:
         if m.status != "corrected":
             print(f"  {m.path}: SKIPPED ({m.reason})", file=out)
             continue
         print(
             f"  {m.path}: {m.point_count} points, {len(m.time_codes)} frames, rest volume {m.volume_target:.6g}; "
-            f"max volume error {100 * m.max_relative_error('before'):.3g}% -> "
-            f"{m.max_relative_error('after'):.2e} (relative)",
+            f"worst relative volume error {m.max_relative_error('before'):.2e} -> "
+            f"{m.max_relative_error('after'):.2e}",
             file=out,
         )
 
@@ -157,9 +167,6 @@ def _cmd_correct(args) -> int:
 
     if args.iterations is not None and args.iterations < 1:
         raise CliError("--iterations must be >= 1")
-    if args.report and not os.path.isdir(os.path.dirname(os.path.abspath(args.report))):
-        # checked before any work, so a bad --report leaves no corrected stage behind
-        raise CliError(f"--report {args.report}: report directory does not exist")
     text = (args.device or "auto").strip()
     if text == "cpu" or text.startswith("opencl"):
         device = resolve_device(text)
@@ -183,6 +190,7 @@ def _cmd_correct(args) -> int:
             weld=not args.no_weld,
             normals=args.normals,
             flatten=args.flatten,
+            source_path=args.source_path,
             strict=args.strict,
             report_path=args.report,
             chunk_frames=args.chunk_frames,
@@ -285,8 +293,8 @@ def _cmd_inspect(args) -> int:
                 str(topo.welded_point_count),
                 str(len(times)),
                 f"{times[0]:.10g}..{times[-1]:.10g}",
-                f"{100 * lo:+.3f}%",
-                f"{100 * hi:+.3f}%",
+                f"{lo:+.2e}",
+                f"{hi:+.2e}",
             )
         )
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
@@ -294,7 +302,7 @@ def _cmd_inspect(args) -> int:
     for row in rows:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)))
     print(
-        "(vol min/max: volume relative to the rest pose across the animation; welded: points merged at seams)"
+        "(vol min/max: relative volume change V / V0 - 1 across the animation; welded: points merged at seams)"
     )
     for w in reader.warnings:
         print(f"wvp: warning: {w}", file=sys.stderr)
@@ -377,23 +385,16 @@ def _cmd_demo(args) -> int:
     finally:
         progress.close()
     print(f"wvp demo: corrected {scene}")
-    print(
-        f"  {'mesh':32s} {'frames':>6s} {'rest volume':>12s} {'before (worst)':>15s} {'after (worst)':>14s}"
-    )
+    # worst relative volume error |V - V0| / |V0| over the frames, before and after, each at its own frame
+    print(f"  {'mesh':32s} {'frames':>6s} {'rest volume':>12s} {'worst rel. error before':>23s} "
+          f"{'after':>9s}")
     for m in report.meshes:
         if m.status != "corrected":
             print(f"  {m.path:32s} skipped: {m.reason}")
             continue
-        import numpy as np
-
-        before = np.asarray(m.volume_before)
-        after = np.asarray(m.volume_after)
-        worst = int(np.argmax(np.abs(before - m.volume_target)))
         print(
-            f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} {before[worst]:15.6f} "
-            f"{after[worst]:14.6f}   (time code {m.time_codes[worst]:g}: "
-            f"{100 * (before[worst] / m.volume_target - 1):+.2f}% -> "
-            f"{100 * (after[worst] / m.volume_target - 1):+.1e}%)"
+            f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} "
+            f"{m.max_relative_error('before'):23.2e} {m.max_relative_error('after'):9.2e}"
         )
     print(f"wrote {out} (open this one: usdview {out})")
     for p in report.written[1:]:
@@ -409,7 +410,38 @@ def _cmd_bench(args, rest) -> int:
 
 
 # ---- parser -------------------------------------------------------------------------------------
+def _core_default(name: str):
+    """The default of :func:`wvp.correct_points`'s option ``name`` (help texts show it; one home)."""
+    import inspect
+
+    from .correction import correct_points
+
+    return inspect.signature(correct_points).parameters[name].default
+
+
+def _common_options() -> argparse.ArgumentParser:
+    """``-v`` / ``-q``, shared by every command."""
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_mutually_exclusive_group()
+    group.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also show Warp's start-up banner, module loads and CUDA probe, and the traceback of an "
+        "unexpected error (default: off)",
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_true", help="nothing on stdout; warnings and errors still go to stderr"
+    )
+    return common
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .correction import DEFORMATION_DEFAULTS
+    from .pipeline import SOURCE_PATH_MODES
+
+    measure, weighting = DEFORMATION_DEFAULTS["wvp"]
+    common = [_common_options()]
     parser = argparse.ArgumentParser(
         prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
     )
@@ -419,37 +451,46 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser(
         "correct",
+        parents=common,
         help="correct a USD stage and write a non-destructive corrected layer",
         description="Correct every animated mesh of IN; write OUT (sublayers OUT.wvp.usdc over "
-        "IN) or, with --flatten, one standalone file.",
+        "IN) or, with --flatten, one standalone file. Missing output folders are created.",
     )
-    c.add_argument("input", metavar="IN")
+    c.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
     c.add_argument(
         "--method",
         choices=("global", "deformation"),
         default=None,
-        help="global (along normals) or deformation-weighted (default: the core's)",
+        help=f"global (along normals) or deformation-weighted (default: {_core_default('method')})",
     )
     c.add_argument(
         "--reference",
         type=_reference,
         default="rest",
         metavar="rest|previous|FRAME",
-        help="deformation reference: rest pose, previous frame, or a frame (time code)",
+        help="deformation reference: rest pose, previous frame, or a frame (time code) (default: rest)",
     )
-    c.add_argument("--mode", choices=("wvp", "paper"), default=None)
+    c.add_argument(
+        "--mode",
+        choices=("wvp", "paper"),
+        default=None,
+        help="wvp (exact weighted step, clamped) or paper (the thesis equations literally) "
+        f"(default: {_core_default('mode')})",
+    )
     c.add_argument(
         "--deformation-measure",
         choices=("frobenius", "strain"),
         default=None,
-        help="deformation method: ||Q||_F (thesis, default) or the rotation-free strain ||Q^T Q - I||_F",
+        help="deformation method: ||Q||_F (thesis) or the rotation-free strain ||Q^T Q - I||_F "
+        f"(default: {measure})",
     )
     c.add_argument(
         "--deformation-weighting",
         choices=("complement", "direct"),
         default=None,
-        help="deformation method: 1 - DGV (thesis, default) or DGV (with strain: correct where it deformed)",
+        help=f"deformation method: 1 - DGV (thesis) or DGV (with strain: correct where it deformed) "
+        f"(default: {weighting})",
     )
     c.add_argument(
         "-f",
@@ -458,23 +499,47 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="frames to correct, e.g. 1:100x2 (default: every authored time sample)",
     )
-    c.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths")
-    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default auto)")
-    c.add_argument("--iterations", type=_positive_int, default=None)
-    c.add_argument("--tolerance", type=_positive_float, default=None, help="relative volume error to stop at")
-    c.add_argument("--flatten", action="store_true", help="write one standalone flattened file")
+    c.add_argument(
+        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
+    )
+    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    c.add_argument(
+        "--iterations",
+        type=_positive_int,
+        default=None,
+        help=f"most correction steps per frame (default: {_core_default('iterations')})",
+    )
+    c.add_argument(
+        "--tolerance",
+        type=_positive_float,
+        default=None,
+        help=f"relative volume error a frame stops at (default: {_core_default('tolerance'):.0e})",
+    )
+    c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
+    c.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help="how OUT names IN in its sublayers: as typed (a relative path made relative to OUT's folder, "
+        "links kept), always relative, or absolute (default: as-given)",
+    )
     c.add_argument(
         "--normals",
         choices=("recompute", "block", "keep"),
         default="recompute",
-        help="what to do with authored normals (default recompute, same interpolation)",
+        help="what to do with authored normals (default: recompute, same interpolation)",
     )
-    c.add_argument("--no-weld", action="store_true", help="do not weld coincident points (seams)")
-    c.add_argument("--report", metavar="REPORT.json", default=None, help="write a JSON report")
+    c.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
+    c.add_argument(
+        "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
+    )
     c.add_argument(
         "--strict",
         action="store_true",
-        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it",
+        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it "
+        "(default: skip)",
     )
     c.add_argument(
         "--chunk-frames",
@@ -488,30 +553,60 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
-    c.add_argument("--log-progress", action="store_true", help="plain progress lines (farm logs)")
+    c.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
 
-    i = sub.add_parser("inspect", help="a table of the animated meshes of a stage")
-    i.add_argument("input", metavar="IN")
-    i.add_argument("--mask", metavar="PATHS", default=None)
-    i.add_argument("-f", "--frames", metavar="FRAMESPEC", default=None)
-    i.add_argument("--no-weld", action="store_true")
+    i = sub.add_parser(
+        "inspect",
+        parents=common,
+        help="a table of the animated meshes of a stage",
+        description="List every animated mesh of IN: points, faces, shells, open loops, welded seams, frames "
+        "and the volume range relative to the rest pose.",
+    )
+    i.add_argument("input", metavar="IN", help="a USD file or an Ar identifier")
+    i.add_argument(
+        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
+    )
+    i.add_argument(
+        "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
+    )
+    i.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
 
-    k = sub.add_parser("check", help="validate a stage with UsdValidation (non-zero exit on errors)")
-    k.add_argument("file", metavar="FILE")
+    k = sub.add_parser(
+        "check",
+        parents=common,
+        help="validate a stage with UsdValidation (non-zero exit on errors)",
+        description="Run every registered UsdValidation validator on FILE (no filter); exit 1 on an error, "
+        "0 with warnings only.",
+    )
+    k.add_argument("file", metavar="FILE", help="the USD file to validate")
     k.add_argument(
         "--baseline",
         metavar="IN",
         default=None,
-        help="the input stage: errors it has already are reported as inherited, not failures",
+        help="the input stage: errors it has already are reported as inherited, not failures (default: none)",
     )
 
-    d = sub.add_parser("demo", help="correct the bundled demo scene and write the result into a directory")
-    d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="default ./wvp-demo-out")
-    d.add_argument("--device", default="auto")
-    d.add_argument("--log-progress", action="store_true")
+    d = sub.add_parser(
+        "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
+    )
+    d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="created when missing (default: ./wvp-demo-out)")
+    d.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    d.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
 
     sub.add_parser(
-        "bench", help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache)", add_help=False
+        "bench",
+        help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
+        add_help=False,
     )
     return parser
 
@@ -522,55 +617,82 @@ def _version() -> str:
     return __version__
 
 
+VERBOSITY_FLAGS = {"-v": "verbose", "--verbose": "verbose", "-q": "quiet", "--quiet": "quiet"}
+
+
 def main(argv=None) -> int:
     """Run the ``wvp`` command line; returns the exit status."""
     # usdc inputs are read with pread instead of mmap: a long cache streamed once would otherwise stay
     # resident as mapped pages (RSS grows by the whole file). Takes effect when pxr is loaded by this
     # process (a Python caller that already opened usdc files keeps its setting).
     os.environ.setdefault("USDC_USE_PREAD", "1")
-    import warp as wp
-
-    # Warp's start-up banner and per-module load lines are noise on a command line (WVP_VERBOSE=1 keeps them).
-    if os.environ.get("WVP_VERBOSE") != "1":
-        wp.config.quiet = True
-        wp.config.log_level = wp.LOG_WARNING
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
     if argv and argv[0] == "bench":
-        try:
-            return _cmd_bench(None, argv[1:])
-        except KeyboardInterrupt:
-            return 130
+        # bench's own parser is kept as it is (its flags are stable); -v/-q are taken off here
+        flags = {VERBOSITY_FLAGS[a] for a in argv[1:] if a in VERBOSITY_FLAGS}
+        rest = [a for a in argv[1:] if a not in VERBOSITY_FLAGS]
+        return _run_guarded(lambda: _cmd_bench(None, rest), verbose="verbose" in flags, quiet="quiet" in flags)
+    parser = build_parser()
     args = parser.parse_args(argv)
-    from .usd_io import UsdPipelineError
+    return _run_guarded(lambda: _dispatch(parser, args), verbose=args.verbose, quiet=args.quiet)
 
+
+def _dispatch(parser, args) -> int:
     # The device starts up while the stage opens and the topology is built. Only after pxr is imported:
     # its libraries' static initialisers take the GIL while the dynamic loader's lock is held, so another
     # thread loading an extension module (which holds the GIL while it waits for that lock) at the same
     # time deadlocks the process.
+    from . import usd_io  # noqa: F401  (pxr first, see above)
+
     if args.command == "correct" and not (args.device == "cpu" or args.device.startswith("opencl")):
         start_warm_up()
+    if args.command == "correct":
+        return _cmd_correct(args)
+    if args.command == "inspect":
+        return _cmd_inspect(args)
+    if args.command == "check":
+        return _cmd_check(args)
+    if args.command == "demo":
+        return _cmd_demo(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
 
+
+def _run_guarded(command, *, verbose: bool, quiet: bool) -> int:
+    """Run ``command()`` with the verbosity set; every failure becomes one ``wvp: error:`` line on stderr
+    and exit status 1 (an unexpected one names its type; ``-v`` shows its traceback)."""
+    from . import runtime
+
+    runtime.set_verbose(verbose)
+    out = contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext()
     try:
-        if args.command == "correct":
-            return _cmd_correct(args)
-        if args.command == "inspect":
-            return _cmd_inspect(args)
-        if args.command == "check":
-            return _cmd_check(args)
-        if args.command == "demo":
-            return _cmd_demo(args)
-        parser.error(f"unknown command {args.command}")
-    except CliError as exc:
-        print(f"wvp: error: {exc}", file=sys.stderr)
-        return 1
-    except (UsdPipelineError, ValueError, OSError) as exc:
-        print(f"wvp: error: {exc}", file=sys.stderr)
-        return 1
+        with out:
+            return int(command() or 0)
     except KeyboardInterrupt:
         print("wvp: interrupted", file=sys.stderr)
         return 130
-    return 0
+    except SystemExit:
+        raise
+    except (CliError, ValueError, OSError) as exc:  # UsdPipelineError is a ValueError
+        if verbose:
+            raise
+        print(f"wvp: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # the user gets one line, not a traceback
+        if verbose:
+            raise
+        print(f"wvp: error: {type(exc).__name__}: {_one_line(exc)} (run with -v for the traceback)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line, pxr internals removed (:func:`wvp.usd_io.tf_message`)."""
+    text = str(exc)
+    if "Error in '" in text:
+        from .usd_io import tf_message
+
+        return tf_message(exc)
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import warp as wp
 from .kernels import deformation as dk
 from .kernels import volume as vk
 from .mesh import BlockLayout, Topology, block_layout
+from .runtime import init_warp
 from .tolerances import BLOCK_DIM, tol
 
 __all__ = [
@@ -34,7 +35,9 @@ def resolve_device(device=None, data=None) -> str:
 
     Raises:
         ValueError: unknown device string. RuntimeError: CUDA asked for but not available.
+    Starts Warp on first use, quietly (:func:`wvp.runtime.init_warp`).
     """
+    init_warp()
     if device is None:
         if isinstance(data, wp.array):
             return str(data.device)

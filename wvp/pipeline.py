@@ -25,6 +25,7 @@ import numpy as np
 
 
 __all__ = [
+    "REPORT_SCHEMA",
     "AnimatedMesh",
     "MeshReport",
     "Report",
@@ -33,8 +34,17 @@ __all__ = [
     "correct",
     "correct_stage",
     "read_usd",
+    "report_schema",
     "write_usd",
 ]
+
+#: The report format written by :meth:`Report.write_json`; its JSON Schema ships as
+#: ``wvp/schemas/report-1.schema.json`` (:func:`report_schema`). A breaking change bumps the number.
+REPORT_SCHEMA = "wvp.report/1"
+#: How OUT.usda names the input in its sublayers (``--source-path``): ``as-given`` (default: an absolute
+#: path or an Ar identifier as typed; a relative path rewritten relative to OUT's folder, lexically, so a
+#: linked folder stays the link), ``relative`` (always relative to OUT's folder) or ``absolute``.
+SOURCE_PATH_MODES = ("as-given", "relative", "absolute")
 
 #: Frames per streamed chunk in correct_stage at most; with ``chunk_frames=None`` a chunk holds about
 #: CHUNK_POINT_FRAMES point-frames, so memory stays bounded on dense meshes (the correction keeps a few
@@ -142,6 +152,8 @@ class MeshReport:
     volume_after: list = field(default_factory=list)
     volume_target: float = float("nan")
     iterations: list = field(default_factory=list)
+    converged: list = field(default_factory=list)
+    chunk_frames: int | None = None
     timings: dict = field(default_factory=dict)
 
     def max_relative_error(self, which: str = "after") -> float:
@@ -152,15 +164,29 @@ class MeshReport:
         return float(np.max(np.abs(values - self.volume_target)) / abs(self.volume_target))
 
     def to_dict(self) -> dict:
+        """The mesh's entry of a ``wvp.report/1`` report (strict JSON: non-finite numbers become None)."""
+        target = _json_number(self.volume_target)
+        converged = self.converged or [False] * len(self.time_codes)
+
+        def relative(volume):
+            if target is None or target == 0 or not np.isfinite(volume):
+                return None
+            return _json_number(abs(float(volume) - target) / abs(target))
+
         frames = [
             {
                 "time_code": float(t),
-                "volume_before": float(b),
-                "volume_after": float(a),
-                "volume_target": float(self.volume_target),
+                "volume_before": _json_number(b),
+                "volume_after": _json_number(a),
+                "volume_target": target,
+                "relative_error_before": relative(b),
+                "relative_error_after": relative(a),
                 "iterations": int(i),
+                "converged": bool(c),
             }
-            for t, b, a, i in zip(self.time_codes, self.volume_before, self.volume_after, self.iterations)
+            for t, b, a, i, c in zip(
+                self.time_codes, self.volume_before, self.volume_after, self.iterations, converged
+            )
         ]
         return {
             "path": self.path,
@@ -174,9 +200,10 @@ class MeshReport:
             "degenerate_triangles": self.degenerate_triangles,
             "rest_source": self.rest_source,
             "skinned": self.skinned,
-            "volume_target": float(self.volume_target),
-            "max_relative_error_before": self.max_relative_error("before"),
-            "max_relative_error_after": self.max_relative_error("after"),
+            "chunk_frames": self.chunk_frames,
+            "volume_target": target,
+            "max_relative_error_before": _json_number(self.max_relative_error("before")),
+            "max_relative_error_after": _json_number(self.max_relative_error("after")),
             "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
             "frames": frames,
         }
@@ -200,6 +227,7 @@ class Report:
 
     def to_dict(self) -> dict:
         return {
+            "schema": REPORT_SCHEMA,
             "wvp_version": _version(),
             "input": self.input,
             "output": self.output,
@@ -211,12 +239,28 @@ class Report:
         }
 
     def write_json(self, path) -> Path:
-        """Write the report as JSON (temporary file, then rename)."""
+        """Write the report as strict JSON (no NaN/Infinity; temporary file, then rename); the folder is
+        created when missing."""
         path = Path(path)
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, allow_nan=True) + "\n")
+        tmp.write_text(text)
         os.replace(tmp, path)
         return path
+
+
+def report_schema() -> dict:
+    """The JSON Schema (draft 2020-12) of :data:`REPORT_SCHEMA` reports, shipped with the package."""
+    from importlib import resources
+
+    return json.loads(resources.files("wvp").joinpath("schemas", "report-1.schema.json").read_text())
+
+
+def _json_number(value) -> float | None:
+    """``value`` as a float, or None when it is not finite (strict JSON has no NaN)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
 
 
 def _version() -> str:
@@ -404,9 +448,11 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
     return corrected
 
 
-def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str = "recompute") -> list[Path]:
+def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str = "recompute",
+              source_path: str = "as-given") -> list[Path]:
     """Write corrected meshes over ``source`` as ``OUT.wvp.usdc`` (over specs) + ``OUT.usda`` (or one
-    flattened file). Returns the paths written. Meshes must come from ``source`` (same prim paths)."""
+    flattened file). Returns the paths written. Meshes must come from ``source`` (same prim paths);
+    ``source_path`` as in :func:`correct_stage`."""
     io = _usd_io()
     meshes = list(meshes)
     reader = io.StageReader(
@@ -414,7 +460,7 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
         mask=[m.path for m in meshes],
         frames=np.unique(np.concatenate([m.time_codes for m in meshes])),
     )
-    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals, source_path=source_path)
     try:
         by_path = {s.path: s for s in reader.meshes}
         for m in meshes:
@@ -442,6 +488,42 @@ def _normals_for(src, points, normals_mode, *, weld_map):
 
 
 # ---- the streamed stage correction ----------------------------------------------------------------
+def effective_options(*, method, reference, mode, iterations, tolerance, device, deformation_measure,
+                      deformation_weighting, mask, frames, **pipeline_options) -> dict:
+    """Every option a stage correction runs with, defaults resolved to their values (the report's
+    ``options``): None in a correction option means :func:`wvp.correct_points`'s default, read from its
+    signature so the report cannot drift from the core; ``device`` None is the CPU (host data). The DG
+    measure and weighting are None with the global method, which does not use them."""
+    import inspect
+
+    from .correction import resolve_deformation_options
+
+    defaults = {k: p.default for k, p in inspect.signature(_core().correct_points).parameters.items()}
+    given = {"method": method, "mode": mode, "iterations": iterations, "tolerance": tolerance}
+    resolved = {k: defaults[k] if v is None else v for k, v in given.items()}
+    measure, weighting = resolve_deformation_options(resolved["mode"], deformation_measure, deformation_weighting)
+    if resolved["method"] != "deformation":
+        measure = weighting = None
+    if isinstance(mask, str):
+        mask = [m.strip() for m in mask.split(",") if m.strip()]
+    if frames is not None and not isinstance(frames, str):
+        frames = [float(t) for t in np.asarray(frames, dtype=np.float64).ravel()]
+    return {
+        "method": str(resolved["method"]),
+        "mode": str(resolved["mode"]),
+        "reference": "rest" if reference is None else reference if reference in ("rest", "previous")
+        else float(reference),
+        "iterations": int(resolved["iterations"]),
+        "tolerance": float(resolved["tolerance"]),
+        "deformation_measure": measure,
+        "deformation_weighting": weighting,
+        "device": "cpu" if device is None else str(device),
+        "mask": None if mask is None else [str(m) for m in mask],
+        "frames": frames,
+        **pipeline_options,
+    }
+
+
 ProgressCallback = Callable[[str, int, int], None]
 
 
@@ -462,6 +544,7 @@ def correct_stage(
     weld: bool = True,
     normals: str = "recompute",
     flatten: bool = False,
+    source_path: str = "as-given",
     strict: bool = False,
     report_path=None,
     chunk_frames: int | None = None,
@@ -478,7 +561,8 @@ def correct_stage(
     ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
     those of :func:`wvp.correct_points` (None: its default); ``device`` may also be a callable returning
     the device string, called once the stage is open and the first mesh's topology built (``wvp correct``
-    starts CUDA meanwhile). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
+    starts CUDA meanwhile). ``source_path``: how OUT names the input in its sublayers
+    (:data:`SOURCE_PATH_MODES`; default ``as-given``). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
     nothing written). ``progress(path, done, total)`` is called after each chunk. Returns a
     :class:`Report`; ``report_path`` also writes it as JSON.
 
@@ -493,7 +577,7 @@ def correct_stage(
     t_open = time.perf_counter() - t_start
     if not reader.meshes:
         raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
-    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals, source_path=source_path)
     prepared = {}
     if callable(device):
         # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
@@ -509,19 +593,24 @@ def correct_stage(
         except BaseException:
             writer.abort()
             raise
-    options = {
-        "method": method,
-        "reference": reference,
-        "mode": mode,
-        "iterations": iterations,
-        "tolerance": tolerance,
-        "device": device,
-        "weld": weld,
-        "normals": normals,
-        "flatten": flatten,
-        "strict": strict,
-        "chunk_frames": chunk_frames,
-    }
+    options = effective_options(
+        method=method,
+        reference=reference,
+        mode=mode,
+        iterations=iterations,
+        tolerance=tolerance,
+        device=device,
+        deformation_measure=deformation_measure,
+        deformation_weighting=deformation_weighting,
+        mask=mask,
+        frames=frames,
+        weld=weld,
+        normals=normals,
+        flatten=flatten,
+        strict=strict,
+        chunk_frames=chunk_frames,
+        source_path=writer.source_path_mode,
+    )
     report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     workers = default_workers(device) if workers is None else max(1, int(workers))
@@ -560,6 +649,7 @@ def correct_stage(
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 prepared=prepared.pop(src.path, None),
+                tolerance=options["tolerance"],
                 core_options=_correct_options(
                     {
                         "method": method,
@@ -642,10 +732,12 @@ def _correct_mesh_streamed(
     chunk_frames,
     progress,
     core_options,
+    tolerance,
     prepared=None,
 ) -> MeshReport:
     """Correct one mesh chunk by chunk. ``prepared``: ``(first frame, its read time, topology or the
-    ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them."""
+    ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them;
+    ``tolerance``: the effective relative tolerance a frame counts as converged at (the report)."""
     wvp = _core()
     times = np.asarray(src.time_codes, dtype=np.float64)
     mr = MeshReport(
@@ -654,6 +746,7 @@ def _correct_mesh_streamed(
         face_count=len(src.face_vertex_counts),
         rest_source=src.rest_source,
         skinned=src.skinned,
+        chunk_frames=int(chunk_frames),
     )
     timings = {"read": 0.0, "correct": 0.0, "write": 0.0, "normals": 0.0}
     mr.timings = timings
@@ -747,7 +840,7 @@ def _correct_mesh_streamed(
     pending_write = None
     written_frames = 0
     previous_last = None
-    before, after, iters = [], [], []
+    before, after, iters, converged = [], [], [], []
     degenerate = 0
     begun = False
 
@@ -762,6 +855,7 @@ def _correct_mesh_streamed(
         before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
         after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
         iters.append(np.asarray(res.iterations)[skip:])
+        converged.append(_converged(res, skip, tolerance))
         degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
         mr.volume_target = float(np.sum(res.target_volume))
         if pending_write is not None:
@@ -822,10 +916,19 @@ def _correct_mesh_streamed(
     mr.volume_before = [float(v) for v in np.concatenate(before)]
     mr.volume_after = [float(v) for v in np.concatenate(after)]
     mr.iterations = [int(i) for i in np.concatenate(iters)]
+    mr.converged = [bool(c) for c in np.concatenate(converged)]
     mr.degenerate_triangles = degenerate
     for key in ("read", "correct", "write"):
         totals[key] += timings[key]
     return mr
+
+
+def _converged(res, skip: int, tolerance: float) -> np.ndarray:
+    """bool [F]: every shell of each frame of ``res`` (from frame ``skip`` on) within ``tolerance`` of its
+    target, relative: ``|V - V⁰| <= tolerance · |V⁰|``."""
+    after = np.asarray(res.volume_after, dtype=np.float64)[skip:]
+    target = np.asarray(res.target_volume, dtype=np.float64)
+    return np.all(np.abs(after - target) <= tolerance * np.abs(target), axis=1)
 
 
 class _CallerExecutor:

@@ -17,12 +17,15 @@ This is the only wvp module that imports ``pxr``. It speaks NumPy to the rest of
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt  # Tf.ErrorException is a RuntimeError
+
+from .pipeline import SOURCE_PATH_MODES
 
 __all__ = [
     "MeshSource",
@@ -32,6 +35,8 @@ __all__ = [
     "UsdPipelineError",
     "override_path_for",
     "parse_frame_spec",
+    "source_asset_path",
+    "tf_message",
     "validate_stage",
     "write_point_cache",
     "write_skinned_bend",
@@ -111,13 +116,41 @@ def parse_frame_spec(spec: str) -> np.ndarray:
         try:
             rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
         except RuntimeError as exc:  # Tf.ErrorException: message names the spec
-            raise UsdPipelineError(f"invalid frame spec {part!r}: {str(exc).strip()}") from None
+            raise UsdPipelineError(f"invalid frame spec {part!r}: {tf_message(exc)}") from None
         if not rng.IsValid():
             raise UsdPipelineError(f"invalid frame spec {part!r}")
         times.extend(t.GetValue() for t in rng)
     if not times:
         raise UsdPipelineError(f"frame spec {spec!r} selects no frames (empty frame range)")
     return np.unique(np.asarray(times, dtype=np.float64))
+
+
+_TF_ERROR = re.compile(r"Error in '[^']*' at line \d+ in file [^:]*: '(.*?)'(?=\s*(?:Error in |$))", re.DOTALL)
+
+
+def tf_message(exc: BaseException) -> str:
+    """The user-facing text of a pxr error (``Tf.ErrorException``) on one line: the quoted messages only,
+    without pxr's internal function names, source files and line numbers; other errors as they are."""
+    text = str(exc).strip()
+    parts = [" ".join(m.split()) for m in _TF_ERROR.findall(text)]
+    return "; ".join(p for p in parts if p) or " ".join(text.split())
+
+
+def _ar_resolves(identifier: str) -> bool:
+    """True when the asset resolver finds ``identifier`` (search paths, package-relative paths, URIs)."""
+    from pxr import Ar
+
+    try:
+        return bool(str(Ar.GetResolver().Resolve(identifier)))
+    except RuntimeError:  # Tf.ErrorException from a resolver plugin
+        return False
+
+
+def _ar_extension(identifier: str) -> str:
+    """The file format extension of an asset path (of the packaged member for ``a.usdz[b.usdc]``)."""
+    from pxr import Ar
+
+    return str(Ar.GetResolver().GetExtension(identifier))
 
 
 def _vt_to_numpy(value) -> np.ndarray:
@@ -128,7 +161,8 @@ class StageReader:
     """Open a stage read-only, bake skinning into its session layer, and read animated meshes.
 
     Args:
-        path: input file.
+        path: input file, or an identifier Ar resolves (a search-path or package-relative
+            ``a.usdz[b.usdc]`` identifier, a URI of a registered resolver); kept as given in ``identifier``.
         mask: prim paths to process (each must be a ``UsdGeom.Mesh`` that is animated); None: every mesh
             whose points are time-sampled or that is bound to a skeleton.
         frames: float64 time codes to read (from :func:`parse_frame_spec`); None: every authored time
@@ -139,18 +173,19 @@ class StageReader:
     """
 
     def __init__(self, path, *, mask=None, frames=None):
+        self.identifier = str(path)
         self.path = Path(path)
         self.warnings: list[str] = []
-        if not self.path.is_file():
+        if not self.path.is_file() and not _ar_resolves(self.identifier):
             raise UsdPipelineError(f"{self.path}: no such file")
-        if self.path.suffix.lower() not in USD_EXTENSIONS:
+        if "." + _ar_extension(self.identifier).lower() not in USD_EXTENSIONS:
             raise UsdPipelineError(
                 f"{self.path}: not a USD file (expected one of {', '.join(USD_EXTENSIONS)})"
             )
         try:
-            self.stage = Usd.Stage.Open(str(self.path), Usd.Stage.LoadAll)
+            self.stage = Usd.Stage.Open(self.identifier, Usd.Stage.LoadAll)
         except RuntimeError as exc:
-            raise UsdPipelineError(f"{self.path}: cannot open stage: {str(exc).strip()}") from None
+            raise UsdPipelineError(f"{self.path}: cannot open stage: {tf_message(exc)}") from None
         if self.stage is None:
             raise UsdPipelineError(f"{self.path}: cannot open stage")
         # Every edit (the skinning bake) goes to the anonymous in-memory session layer, which is never
@@ -217,7 +252,7 @@ class StageReader:
                 ok = UsdSkel.BakeSkinning(root, interval)
             except RuntimeError as exc:
                 raise UsdPipelineError(
-                    f"{self.path}: skinning of {root.GetPath()} failed: {str(exc).strip()}"
+                    f"{self.path}: skinning of {root.GetPath()} failed: {tf_message(exc)}"
                 ) from None
             if not ok:
                 raise UsdPipelineError(f"{self.path}: skinning of {root.GetPath()} failed")
@@ -389,13 +424,23 @@ class OverrideWriter:
         flatten: write one standalone file instead of ``[X.wvp.usdc, X.usda]``.
         normals_mode: ``recompute`` (write the normals passed to :meth:`write_frames`), ``block`` (block
             authored normals), ``keep`` (leave them).
+        source_path: how the root file's sublayer names the input (``SOURCE_PATH_MODES``).
     """
 
     def __init__(
-        self, reader: StageReader, out_path, *, flatten: bool = False, normals_mode: str = "recompute"
+        self,
+        reader: StageReader,
+        out_path,
+        *,
+        flatten: bool = False,
+        normals_mode: str = "recompute",
+        source_path: str = "as-given",
     ):
         if normals_mode not in ("recompute", "block", "keep"):
             raise ValueError(f"normals_mode must be recompute, block or keep, got {normals_mode!r}")
+        if source_path not in SOURCE_PATH_MODES:
+            raise ValueError(f"source_path must be one of {', '.join(SOURCE_PATH_MODES)}, got {source_path!r}")
+        self.source_path_mode = source_path
         self.reader = reader
         self.out_path = Path(out_path)
         self.flatten = bool(flatten)
@@ -412,9 +457,8 @@ class OverrideWriter:
                 raise UsdPipelineError(
                     f"{target}: refusing to write over an input file of {reader.path} (choose another -o)"
                 )
-        if not self.out_path.parent.exists():
-            raise UsdPipelineError(f"{self.out_path.parent}: output directory does not exist")
         self._tmp_files: list[Path] = []
+        self._created_dirs = _make_parents(self.out_path.parent)
         token = f".wvp-tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         if self.flatten:
             self.layer = Sdf.Layer.CreateAnonymous("wvp-override.usdc")
@@ -571,13 +615,7 @@ class OverrideWriter:
             raise
 
     def _source_asset_path(self, relative_to: Path) -> str:
-        src = os.path.realpath(self.reader.path)
-        try:
-            rel = os.path.relpath(src, os.path.realpath(relative_to))
-        except ValueError:  # another drive on Windows
-            return src.replace(os.sep, "/")
-        rel = rel.replace(os.sep, "/")
-        return rel if rel.startswith("../") else "./" + rel
+        return source_asset_path(self.reader.identifier, relative_to, mode=self.source_path_mode)
 
     def _commit_layers(self) -> list[Path]:
         if not self.layer.Save():
@@ -624,7 +662,7 @@ class OverrideWriter:
         self._default_prim(composed)
         self._fill_metadata(composed)
         composed.subLayerPaths.append(self.layer.identifier)
-        composed.subLayerPaths.append(os.path.realpath(self.reader.path))
+        composed.subLayerPaths.append(self.reader.stage.GetRootLayer().identifier)
         stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
         flat = stage.Flatten()
         tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
@@ -636,13 +674,63 @@ class OverrideWriter:
         return self.out_path
 
     def abort(self) -> None:
-        """Remove temporary files; nothing at the final paths is touched."""
+        """Remove temporary files and the output folders this writer created; nothing at the final paths
+        is touched."""
         for tmp in self._tmp_files:
             try:
                 tmp.unlink()
             except FileNotFoundError:
                 pass
         self._tmp_files.clear()
+        for folder in reversed(self._created_dirs):
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (or gone): leave it
+                pass
+        self._created_dirs = []
+
+
+def _make_parents(folder: Path) -> list[Path]:
+    """Create ``folder`` and its missing parents (as ``wvp demo`` does); returns those created, outermost
+    first. Raises UsdPipelineError when it cannot."""
+    missing = []
+    probe = folder.absolute()
+    while not probe.exists():
+        missing.append(probe)
+        probe = probe.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsdPipelineError(f"{folder}: cannot create the output folder: {exc.strerror}") from None
+    return list(reversed(missing))
+
+
+def source_asset_path(given: str, relative_to, *, mode: str = "as-given") -> str:
+    """The asset path that names the input ``given`` (as the user typed it) in a layer saved in the folder
+    ``relative_to``, per ``mode`` (``SOURCE_PATH_MODES``). Paths are joined lexically, never through
+    ``realpath``: a folder reached through a link is written as the link, so the output keeps working where
+    the show is mounted elsewhere. A package-relative identifier (``a.usdz[b.usdc]``) has its package path
+    rewritten so; any other identifier that is not a file path (a URI, a search-path identifier Ar
+    resolves) is written unchanged."""
+    from pxr import Ar
+
+    given = str(given)
+    if Ar.IsPackageRelativePath(given):
+        outer, inner = Ar.SplitPackageRelativePathOuter(given)
+        return Ar.JoinPackageRelativePath(source_asset_path(outer, relative_to, mode=mode), inner)
+    if not os.path.isfile(given):
+        return given
+    if mode == "as-given" and os.path.isabs(given):
+        return given.replace(os.sep, "/")
+    absolute = os.path.abspath(given)
+    if mode == "absolute":
+        return absolute.replace(os.sep, "/")
+    try:
+        rel = os.path.relpath(absolute, os.path.abspath(relative_to))
+    except ValueError:  # another drive on Windows
+        return absolute.replace(os.sep, "/")
+    rel = rel.replace(os.sep, "/")
+    return rel if rel.startswith("../") else "./" + rel
 
 
 def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
@@ -660,7 +748,7 @@ def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
     try:
         stage = Usd.Stage.Open(str(path))
     except Tf.ErrorException as exc:
-        raise UsdPipelineError(f"{path}: cannot open stage: {str(exc).strip()}") from None
+        raise UsdPipelineError(f"{path}: cannot open stage: {tf_message(exc)}") from None
     if stage is None:
         raise UsdPipelineError(f"{path}: cannot open stage")
     registry = UsdValidation.ValidationRegistry()

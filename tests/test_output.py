@@ -1,0 +1,142 @@
+"""What a studio gets from `wvp correct`: portable sublayer paths, Ar identifiers, created output folders."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from usd_helpers import real, write_cache
+
+pytest.importorskip("pxr", reason="usd-core is not installed")
+from pxr import Sdf, Usd
+
+from wvp import pipeline
+from wvp.cli import main
+
+
+def _sublayers(path):
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    return list(layer.subLayerPaths)
+
+
+def test_linked_folder_input_is_sublayered_as_given_relative_to_out(tmp_path, monkeypatch):
+    """IN given through a linked folder (`assets` -> a storage folder) is sublayered by the path as given,
+    relative to OUT (`../assets/cube.usda`), not by its resolved real path; --source-path relative gives the
+    same, absolute the absolute path through the link; the output composes the corrected points."""
+    store = tmp_path / "store"
+    store.mkdir()
+    write_cache(store / "cube.usda", frames=3)
+    shot = tmp_path / "shot"
+    shot.mkdir()
+    os.symlink(store, shot / "assets", target_is_directory=True)
+    monkeypatch.chdir(shot)
+    assert main(["correct", "assets/cube.usda", "-o", "out/cube.usda", "--device", "cpu", "-q"]) == 0
+    assert _sublayers(shot / "out" / "cube.usda") == ["./cube.wvp.usdc", "../assets/cube.usda"]
+    assert main(["correct", "assets/cube.usda", "-o", "out/rel.usda", "--device", "cpu", "-q",
+                 "--source-path", "relative"]) == 0
+    assert _sublayers(shot / "out" / "rel.usda")[1] == "../assets/cube.usda"
+    assert main(["correct", "assets/cube.usda", "-o", "out/abs.usda", "--device", "cpu", "-q",
+                 "--source-path", "absolute"]) == 0
+    assert _sublayers(shot / "out" / "abs.usda")[1] == str(shot / "assets" / "cube.usda")
+    # the show mounted elsewhere: move the shot folder (link and all) and the output still composes
+    moved = tmp_path / "elsewhere"
+    os.rename(shot, moved)
+    stage = Usd.Stage.Open(str(moved / "out" / "cube.usda"))
+    points = stage.GetPrimAtPath("/Root/Mesh").GetAttribute("points")
+    assert points.GetNumTimeSamples() == 3 and stage.GetPrimAtPath("/Root/Mesh").GetTypeName() == "Mesh"
+
+
+def test_package_relative_identifier_is_accepted(tmp_path, monkeypatch):
+    """An Ar package-relative identifier (`RiggedSimple.usdz[member.usdc]`, not a file on disk) is read,
+    and sublayered with its package path made relative to OUT."""
+    src = real("usdwg/RiggedSimple.usdz")
+    monkeypatch.chdir(src.parent)
+    identifier = f"{src.name}[RiggedSimple.imported.usdc]"
+    out = tmp_path / "o" / "x.usda"
+    report = pipeline.correct_stage(identifier, out, device="cpu")
+    assert [m.status for m in report.meshes] == ["corrected"]
+    expected = os.path.relpath(src, out.parent).replace(os.sep, "/")
+    assert _sublayers(out)[1] == f"{expected}[RiggedSimple.imported.usdc]"
+    mesh = report.meshes[0]
+    stage = Usd.Stage.Open(str(out))
+    got = np.asarray(stage.GetPrimAtPath(mesh.path).GetAttribute("points").Get(mesh.time_codes[-1]))
+    assert got.shape == (mesh.point_count, 3)
+
+
+def _python(code: str, *args, cwd=None):
+    """Run ``python -c code args`` in a fresh interpreter (Warp not started yet); (rc, stdout, stderr)."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "WVP_VERBOSE"}
+    proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, check=False)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def test_api_prints_nothing_on_import_and_first_use():
+    """`import wvp` and a first correction print nothing (no Warp banner, module loads or CUDA probe);
+    wvp.set_verbose(True) brings Warp's start-up banner back."""
+    code = (
+        "import sys, wvp\n"
+        "from wvp import scenes\n"
+        "if sys.argv[1] == 'v': wvp.set_verbose(True)\n"
+        "p, c, i = scenes.capped_cylinder(8, 6)\n"
+        "t = wvp.Topology.from_faces(c, i)\n"
+        "wvp.correct_points(scenes.lbs_bend(p, frames=2), t, device='cpu')\n"
+    )
+    rc, out, err = _python(code, "q")
+    assert rc == 0 and out == "" and err == "", (out, err)
+    rc, out, err = _python(code, "v")
+    assert rc == 0 and "Warp" in out + err, (out, err)
+
+
+def test_cli_is_quiet_by_default_and_verbose_with_v(tmp_path):
+    """`wvp correct --device auto` prints no Warp banner and no native CUDA probe warning (the fallback
+    to the CPU is said once, in wvp's words); -v shows Warp's start-up; -q leaves stdout empty."""
+    src, _, _ = write_cache(tmp_path / "in.usda", frames=3)
+    run = "import sys; from wvp.cli import main; sys.exit(main(sys.argv[1:]))"
+    rc, out, err = _python(run, "correct", src, "-o", tmp_path / "a.usda", "--device", "auto")
+    assert rc == 0, err
+    assert "Warp" not in out + err, (out, err)
+    assert "worst relative volume error" in out
+    rc, out, err = _python(run, "correct", src, "-o", tmp_path / "b.usda", "--device", "cpu", "-v")
+    assert rc == 0 and "Warp" in out + err, (out, err)
+    rc, out, err = _python(run, "correct", src, "-o", tmp_path / "c.usda", "--device", "cpu", "-q")
+    assert rc == 0 and out == "" and (tmp_path / "c.usda").is_file(), (out, err)
+
+
+@pytest.mark.parametrize("command", ["correct", "inspect", "check", "demo"])
+def test_every_command_takes_v_and_q_and_shows_defaults(command, capsys):
+    """Each command accepts -v and -q, and every optional option's help line states its default."""
+    import argparse
+
+    from wvp.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    flags = {s for a in sub._actions for s in a.option_strings}
+    assert {"-v", "-q", "--verbose", "--quiet"} <= flags
+    for action in sub._actions:
+        if not action.option_strings or action.required or action.dest in ("help", "verbose", "quiet"):
+            continue
+        assert action.help and "default" in action.help, f"{command} {action.option_strings}: {action.help!r}"
+
+
+def test_errors_are_one_clean_line(tmp_path, capsys):
+    """A bad FrameSpec, an unreadable stage and `bench kernels --sizes 10` give one `wvp: error` / usage line
+    without pxr internals or a traceback."""
+    src, _, _ = write_cache(tmp_path / "in.usda", frames=3)
+    bad = tmp_path / "bad.usda"
+    bad.write_text('#usda 1.0\ndef Mesh "M" (\n')
+    for argv in (["correct", src, "-o", tmp_path / "o.usda", "-f", "1:x", "--device", "cpu"],
+                 ["inspect", bad], ["check", bad]):
+        rc = main(list(map(str, argv)))
+        out, err = capsys.readouterr()
+        assert rc == 1 and err.startswith("wvp: error: ") and err.count("\n") == 1, err
+        assert "pxrInternal" not in err and "Traceback" not in err and ".cpp" not in err, err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bench", "kernels", "--sizes", "10", "--devices", "cpu"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "SEGMENTSxRINGS" in err and "Traceback" not in err, err
