@@ -133,7 +133,7 @@ def test_errors_are_one_clean_line(tmp_path, capsys):
     for argv in (["correct", src, "-o", tmp_path / "o.usda", "-f", "1:x", "--device", "cpu"],
                  ["inspect", bad], ["check", bad]):
         rc = main(list(map(str, argv)))
-        out, err = capsys.readouterr()
+        err = capsys.readouterr().err
         assert rc == 1 and err.startswith("wvp: error: ") and err.count("\n") == 1, err
         assert "pxrInternal" not in err and "Traceback" not in err and ".cpp" not in err, err
     with pytest.raises(SystemExit) as exit_info:
