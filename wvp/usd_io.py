@@ -17,12 +17,15 @@ This is the only wvp module that imports ``pxr``. It speaks NumPy to the rest of
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdUtils, Vt  # Tf.ErrorException is a RuntimeError
+
+from .pipeline import SOURCE_PATH_MODES
 
 __all__ = [
     "LayerWriter",
@@ -35,6 +38,8 @@ __all__ = [
     "open_source",
     "override_path_for",
     "parse_frame_spec",
+    "source_asset_path",
+    "tf_message",
     "validate_stage",
     "write_point_cache",
     "write_skinned_bend",
@@ -114,13 +119,41 @@ def parse_frame_spec(spec: str) -> np.ndarray:
         try:
             rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
         except RuntimeError as exc:  # Tf.ErrorException: message names the spec
-            raise UsdPipelineError(f"invalid frame spec {part!r}: {str(exc).strip()}") from None
+            raise UsdPipelineError(f"invalid frame spec {part!r}: {tf_message(exc)}") from None
         if not rng.IsValid():
             raise UsdPipelineError(f"invalid frame spec {part!r}")
         times.extend(t.GetValue() for t in rng)
     if not times:
         raise UsdPipelineError(f"frame spec {spec!r} selects no frames (empty frame range)")
     return np.unique(np.asarray(times, dtype=np.float64))
+
+
+_TF_ERROR = re.compile(r"Error in '[^']*' at line \d+ in file [^:]*: '(.*?)'(?=\s*(?:Error in |$))", re.DOTALL)
+
+
+def tf_message(exc: BaseException) -> str:
+    """The user-facing text of a pxr error (``Tf.ErrorException``) on one line: the quoted messages only,
+    without pxr's internal function names, source files and line numbers; other errors as they are."""
+    text = str(exc).strip()
+    parts = [" ".join(m.split()) for m in _TF_ERROR.findall(text)]
+    return "; ".join(p for p in parts if p) or " ".join(text.split())
+
+
+def _ar_resolves(identifier: str) -> bool:
+    """True when the asset resolver finds ``identifier`` (search paths, package-relative paths, URIs)."""
+    from pxr import Ar
+
+    try:
+        return bool(str(Ar.GetResolver().Resolve(identifier)))
+    except RuntimeError:  # Tf.ErrorException from a resolver plugin
+        return False
+
+
+def _ar_extension(identifier: str) -> str:
+    """The file format extension of an asset path (of the packaged member for ``a.usdz[b.usdc]``)."""
+    from pxr import Ar
+
+    return str(Ar.GetResolver().GetExtension(identifier))
 
 
 def _vt_to_numpy(value) -> np.ndarray:
@@ -131,7 +164,8 @@ class StageReader:
     """Open a stage read-only, bake skinning into its session layer, and read animated meshes.
 
     Args:
-        path: input file.
+        path: input file, or an identifier Ar resolves (a search-path or package-relative
+            ``a.usdz[b.usdc]`` identifier, a URI of a registered resolver); kept as given in ``identifier``.
         mask: prim paths to process (each must be a ``UsdGeom.Mesh`` that is animated); None: every mesh
             whose points are time-sampled or that is bound to a skeleton.
         frames: float64 time codes to read (from :func:`parse_frame_spec`); None: every authored time
@@ -143,8 +177,9 @@ class StageReader:
 
     def __init__(self, path, *, mask=None, frames=None, exclude=None, mute=()):
         self.warnings: list[str] = []
-        # path, Ar identifier, Usd.Stage or Sdf.Layer -> a stage of wvp's own (see open_source)
-        self.stage, self.path = open_source(path, mute=mute)
+        # path, Ar identifier, Usd.Stage or Sdf.Layer -> a stage of wvp's own (see open_source);
+        # identifier: the input as given (a stage's: its root layer's file, else its identifier)
+        self.stage, self.path, self.identifier = open_source(path, mute=mute)
         # Every edit (the skinning bake) goes to the anonymous in-memory session layer, which is never
         # saved: the input files (usdz archives included) stay byte-identical.
         self.session = self.stage.GetSessionLayer()
@@ -213,7 +248,7 @@ class StageReader:
                 ok = UsdSkel.BakeSkinning(root, interval)
             except RuntimeError as exc:
                 raise UsdPipelineError(
-                    f"{self.path}: skinning of {root.GetPath()} failed: {str(exc).strip()}"
+                    f"{self.path}: skinning of {root.GetPath()} failed: {tf_message(exc)}"
                 ) from None
             if not ok:
                 raise UsdPipelineError(f"{self.path}: skinning of {root.GetPath()} failed")
@@ -444,6 +479,7 @@ class OverrideWriter:
         flatten: write one standalone file instead of ``[X.wvp.usdc, X.usda]``.
         normals_mode: ``recompute`` (write the normals passed to :meth:`write_frames`), ``block`` (block
             authored normals), ``keep`` (leave them).
+        source_path: how the root file's sublayer names the input (``SOURCE_PATH_MODES``).
     """
 
     #: ``(SRC, DST)`` prim path pairs the override's specs are moved by at commit (:func:`remap_prefixes`).
@@ -452,10 +488,19 @@ class OverrideWriter:
     extra_sublayers: tuple = ()
 
     def __init__(
-        self, reader: StageReader, out_path, *, flatten: bool = False, normals_mode: str = "recompute"
+        self,
+        reader: StageReader,
+        out_path,
+        *,
+        flatten: bool = False,
+        normals_mode: str = "recompute",
+        source_path: str = "as-given",
     ):
         if normals_mode not in ("recompute", "block", "keep"):
             raise ValueError(f"normals_mode must be recompute, block or keep, got {normals_mode!r}")
+        if source_path not in SOURCE_PATH_MODES:
+            raise ValueError(f"source_path must be one of {', '.join(SOURCE_PATH_MODES)}, got {source_path!r}")
+        self.source_path_mode = source_path
         self.reader = reader
         self.out_path = Path(out_path)
         self.flatten = bool(flatten)
@@ -472,9 +517,8 @@ class OverrideWriter:
                 raise UsdPipelineError(
                     f"{target}: refusing to write over an input file of {reader.path} (choose another -o)"
                 )
-        if not self.out_path.parent.exists():
-            raise UsdPipelineError(f"{self.out_path.parent}: output directory does not exist")
         self._tmp_files: list[Path] = []
+        self._created_dirs = _make_parents(self.out_path.parent)
         token = f".wvp-tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         if self.flatten:
             self.layer = Sdf.Layer.CreateAnonymous("wvp-override.usdc")
@@ -632,13 +676,7 @@ class OverrideWriter:
             raise
 
     def _source_asset_path(self, relative_to: Path) -> str:
-        src = os.path.realpath(self.reader.path)
-        try:
-            rel = os.path.relpath(src, os.path.realpath(relative_to))
-        except ValueError:  # another drive on Windows
-            return src.replace(os.sep, "/")
-        rel = rel.replace(os.sep, "/")
-        return rel if rel.startswith("../") else "./" + rel
+        return source_asset_path(self.reader.identifier, relative_to, mode=self.source_path_mode)
 
     def _commit_layers(self) -> list[Path]:
         if not self.layer.Save():
@@ -687,7 +725,7 @@ class OverrideWriter:
         self._default_prim(composed)
         self._fill_metadata(composed)
         composed.subLayerPaths.append(self.layer.identifier)
-        composed.subLayerPaths.append(os.path.realpath(self.reader.path))
+        composed.subLayerPaths.append(self.reader.stage.GetRootLayer().identifier)
         stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
         flat = stage.Flatten()
         tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
@@ -699,13 +737,63 @@ class OverrideWriter:
         return self.out_path
 
     def abort(self) -> None:
-        """Remove temporary files; nothing at the final paths is touched."""
+        """Remove temporary files and the output folders this writer created; nothing at the final paths
+        is touched."""
         for tmp in self._tmp_files:
             try:
                 tmp.unlink()
             except FileNotFoundError:
                 pass
         self._tmp_files.clear()
+        for folder in reversed(self._created_dirs):
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (or gone): leave it
+                pass
+        self._created_dirs = []
+
+
+def _make_parents(folder: Path) -> list[Path]:
+    """Create ``folder`` and its missing parents (as ``wvp demo`` does); returns those created, outermost
+    first. Raises UsdPipelineError when it cannot."""
+    missing = []
+    probe = folder.absolute()
+    while not probe.exists():
+        missing.append(probe)
+        probe = probe.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsdPipelineError(f"{folder}: cannot create the output folder: {exc.strerror}") from None
+    return list(reversed(missing))
+
+
+def source_asset_path(given: str, relative_to, *, mode: str = "as-given") -> str:
+    """The asset path that names the input ``given`` (as the user typed it) in a layer saved in the folder
+    ``relative_to``, per ``mode`` (``SOURCE_PATH_MODES``). Paths are joined lexically, never through
+    ``realpath``: a folder reached through a link is written as the link, so the output keeps working where
+    the show is mounted elsewhere. A package-relative identifier (``a.usdz[b.usdc]``) has its package path
+    rewritten so; any other identifier that is not a file path (a URI, a search-path identifier Ar
+    resolves) is written unchanged."""
+    from pxr import Ar
+
+    given = str(given)
+    if Ar.IsPackageRelativePath(given):
+        outer, inner = Ar.SplitPackageRelativePathOuter(given)
+        return Ar.JoinPackageRelativePath(source_asset_path(outer, relative_to, mode=mode), inner)
+    if not os.path.isfile(given):
+        return given
+    if mode == "as-given" and os.path.isabs(given):
+        return given.replace(os.sep, "/")
+    absolute = os.path.abspath(given)
+    if mode == "absolute":
+        return absolute.replace(os.sep, "/")
+    try:
+        rel = os.path.relpath(absolute, os.path.abspath(relative_to))
+    except ValueError:  # another drive on Windows
+        return absolute.replace(os.sep, "/")
+    rel = rel.replace(os.sep, "/")
+    return rel if rel.startswith("../") else "./" + rel
 
 
 def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
@@ -723,7 +811,7 @@ def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
     try:
         stage = Usd.Stage.Open(str(path))
     except Tf.ErrorException as exc:
-        raise UsdPipelineError(f"{path}: cannot open stage: {str(exc).strip()}") from None
+        raise UsdPipelineError(f"{path}: cannot open stage: {tf_message(exc)}") from None
     if stage is None:
         raise UsdPipelineError(f"{path}: cannot open stage")
     registry = UsdValidation.ValidationRegistry()
@@ -928,61 +1016,57 @@ def write_skinned_bend(
 
 
 # ---- stages a DCC session holds: sources, target layers, prefixes, QC ------------------------------
-def open_source(source, *, mute=()) -> tuple[Usd.Stage, Path]:
-    """A stage of wvp's own on ``source``, and the name errors give it.
+def open_source(source, *, mute=()) -> tuple[Usd.Stage, Path, str]:
+    """A stage of wvp's own on ``source``, the name errors give it and the identifier that names it.
 
     Args:
-        source: a file path; an Ar identifier (an anonymous layer's ``anon:…``, a URI the resolver
-            knows); an ``Sdf.Layer`` (a stage on it); or a ``Usd.Stage``, in memory or opened: then a second
-            stage on the same root layer and resolver context, whose session layer is an anonymous layer of
-            wvp's that sublayers the user's session layer. Layers are shared, not copied, and wvp never
-            edits the user's stage or its layers (the skinning bake goes to wvp's session layer).
+        source: a file path; an identifier Ar resolves (a search-path or package-relative
+            ``a.usdz[b.usdc]`` identifier, a URI of a registered resolver) or an anonymous layer's
+            ``anon:…``; an ``Sdf.Layer`` (a stage on it); or a ``Usd.Stage``, in memory or opened: then a
+            second stage on the same root layer and resolver context, whose session layer is an anonymous
+            layer of wvp's that sublayers the user's session layer. Layers are shared, not copied, and wvp
+            never edits the user's stage or its layers (the skinning bake goes to wvp's session layer).
         mute: identifiers of layers this stage ignores (the layer wvp authors into, so its own earlier
             output, e.g. the previous frame of a per-frame loop, never reads back as input).
+    Returns ``(stage, name, identifier)``: ``identifier`` is a path or identifier as given, for a stage or
+    layer its root layer's file (else its identifier).
     Raises UsdPipelineError: missing file, unknown identifier, unreadable stage, a muted root layer.
     """
-    if isinstance(source, Usd.Stage):
-        root = source.GetRootLayer()
-        session = Sdf.Layer.CreateAnonymous("wvp-bake.usda")
-        if source.GetSessionLayer() is not None:
-            session.subLayerPaths.append(source.GetSessionLayer().identifier)
-        stage = Usd.Stage.Open(root, session, source.GetPathResolverContext(), Usd.Stage.LoadAll)
-        name = Path(root.realPath or root.identifier)
-    elif isinstance(source, Sdf.Layer):
-        stage = Usd.Stage.Open(source, Usd.Stage.LoadAll)
-        name = Path(source.realPath or source.identifier)
+    if isinstance(source, (Usd.Stage, Sdf.Layer)):
+        root = source.GetRootLayer() if isinstance(source, Usd.Stage) else source
+        identifier = root.realPath or root.identifier
+        if isinstance(source, Usd.Stage):
+            session = Sdf.Layer.CreateAnonymous("wvp-bake.usda")
+            if source.GetSessionLayer() is not None:
+                session.subLayerPaths.append(source.GetSessionLayer().identifier)
+            stage = Usd.Stage.Open(root, session, source.GetPathResolverContext(), Usd.Stage.LoadAll)
+        else:
+            stage = Usd.Stage.Open(root, Usd.Stage.LoadAll)
+        name = Path(identifier)
     else:
+        identifier = os.fspath(source) if isinstance(source, os.PathLike) else str(source)
         name = Path(source)
-        text = os.fspath(source)
-        if name.is_file():
-            if name.suffix.lower() not in USD_EXTENSIONS:
+        anonymous = identifier.startswith("anon:") and Sdf.Layer.Find(identifier)
+        if not anonymous:
+            if not name.is_file() and not _ar_resolves(identifier):
+                raise UsdPipelineError(f"{name}: no such file")
+            if "." + _ar_extension(identifier).lower() not in USD_EXTENSIONS:
                 raise UsdPipelineError(f"{name}: not a USD file (expected one of {', '.join(USD_EXTENSIONS)})")
-        elif not (Sdf.Layer.Find(text) or (not text.startswith("anon:") and _ar_resolves(text))):
-            raise UsdPipelineError(f"{name}: no such file")
         try:
-            stage = Usd.Stage.Open(text, Usd.Stage.LoadAll)
+            stage = Usd.Stage.Open(identifier, Usd.Stage.LoadAll)
         except RuntimeError as exc:
-            raise UsdPipelineError(f"{name}: cannot open stage: {str(exc).strip()}") from None
+            raise UsdPipelineError(f"{name}: cannot open stage: {tf_message(exc)}") from None
     if stage is None:
         raise UsdPipelineError(f"{name}: cannot open stage")
-    for identifier in mute:
-        if identifier == stage.GetRootLayer().identifier:
+    for muted in mute:
+        if muted == stage.GetRootLayer().identifier:
             raise UsdPipelineError(
-                f"{name}: layer {identifier} is the stage's root layer; wvp reads the stage with the layer it "
+                f"{name}: layer {muted} is the stage's root layer; wvp reads the stage with the layer it "
                 "authors into muted, and a root layer cannot be muted: pass layer= the session layer or a "
-                "sublayer (e.g. a new anonymous layer inserted in the root layer's subLayerPaths)"
+                "layer the session layer sublayers"
             )
-        stage.MuteLayer(identifier)
-    return stage, name
-
-
-def _ar_resolves(identifier: str) -> bool:
-    from pxr import Ar
-
-    try:
-        return bool(Ar.GetResolver().Resolve(identifier))
-    except RuntimeError:
-        return False
+        stage.MuteLayer(muted)
+    return stage, name, identifier
 
 
 def parse_prefixes(prefixes) -> list[tuple[Sdf.Path, Sdf.Path]]:
@@ -1078,6 +1162,7 @@ class LayerWriter(OverrideWriter):
         self._tmp_files, self._token = [], ""
         self.layer = Sdf.Layer.CreateAnonymous("wvp-staging.usda")
         self._written, self._skel_roots, self._unsaved_point_frames = {}, set(), 0
+        self.source_path_mode = "as-given"  # no file names the input
 
     def commit(self) -> list:
         with Sdf.ChangeBlock():
@@ -1126,6 +1211,7 @@ class QcWriter:
             self.layer.comment = f"wvp QC of {reader.path.name}: displacement and its heat map (mute to hide)"
         self._scale: dict[str, float] = {}
         self.target_name = getattr(inner, "target_name", None)
+        self.source_path_mode = inner.source_path_mode
 
     def begin_mesh(self, mesh: MeshSource) -> None:
         self.inner.begin_mesh(mesh)
@@ -1201,7 +1287,7 @@ class QcWriter:
 def world_transforms(source, prim_paths, time_codes) -> tuple[str, dict]:
     """The stage's up axis (``Y`` or ``Z``) and, per prim path, its local-to-world matrices at
     ``time_codes`` -> float64 [F, 4, 4], row-vector convention (``world = [x y z 1] @ M``)."""
-    stage, _ = open_source(source)
+    stage = open_source(source)[0]
     out = {}
     for path in prim_paths:
         prim = stage.GetPrimAtPath(path)
