@@ -59,12 +59,12 @@ def test_log_progress_lines(tmp_path, capsys):
     "extra,message",
     [
         (["--mask", "/Root/Nope"], "prim /Root/Nope not found"),
-        (["--mask", "/Root"], "prim /Root is a Xform, not a Mesh"),
+        (["--mask", "/Root", "--exclude", "/Root/Mesh"], "--exclude leaves no mesh of --mask to correct"),
         (["-f", "bad"], "invalid frame spec 'bad'"),
         (["-f", "1:4", "--strict"], "open mesh"),
         (["--reference", "99"], "--reference time code 99.0 is outside"),
     ],
-    ids=["missing-prim", "non-mesh", "bad-framespec", "strict-open", "reference-out-of-range"],
+    ids=["missing-prim", "all-excluded", "bad-framespec", "strict-open", "reference-out-of-range"],
 )
 def test_correct_errors_exit_1_with_message(tmp_path, capsys, extra, message):
     """Each user error exits 1 and prints `wvp: error:` with file/prim context; nothing is written."""
@@ -243,13 +243,13 @@ def test_check_missing_file_is_a_clean_error(tmp_path, capsys):
     assert f"{missing}: no such file" in err
 
 
-def test_bad_report_directory_fails_before_writing(tmp_path, capsys):
-    """`--report` into a directory that does not exist is refused before any output is written."""
+def test_missing_output_folders_are_created(tmp_path, capsys):
+    """`correct` creates missing folders of OUT and of --report, as `demo` does."""
     path, _, _ = write_cache(tmp_path / "in.usda")
-    out = tmp_path / "out.usda"
-    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "no" / "r.json")
-    assert rc == 1 and "report directory does not exist" in err
-    assert not out.exists() and not (tmp_path / "out.wvp.usdc").exists()
+    out = tmp_path / "new" / "deeper" / "out.usda"
+    rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--report", tmp_path / "rep" / "r.json")
+    assert rc == 0, err
+    assert out.is_file() and (out.parent / "out.wvp.usdc").is_file() and (tmp_path / "rep" / "r.json").is_file()
 
 
 def test_deformation_options_reach_the_core(tmp_path, capsys):

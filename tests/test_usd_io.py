@@ -136,11 +136,18 @@ def test_mask_missing_prim(tmp_path):
         StageReader(path, mask="/Root/Nope")
 
 
-def test_mask_non_mesh_prim(tmp_path):
-    """A --mask path that is not a Mesh names its type."""
+def test_mask_prim_selects_meshes_beneath_and_exclude_removes_them(tmp_path):
+    """--mask on a non-mesh prim takes the animated meshes beneath it; one without any names its type;
+    --exclude removes meshes at or beneath its prims."""
     path, _, _ = write_cache(tmp_path / "c.usda")
-    with pytest.raises(UsdPipelineError, match=r"prim /Root is a Xform, not a Mesh"):
-        StageReader(path, mask="/Root")
+    assert [m.path for m in StageReader(path, mask="/Root").meshes] == ["/Root/Mesh"]
+    stage = Usd.Stage.Open(str(path))
+    stage.DefinePrim("/Empty", "Scope")
+    with pytest.raises(UsdPipelineError, match=r"prim /Empty \(Scope\) has no animated mesh beneath it"):
+        StageReader(stage, mask="/Empty")
+    assert StageReader(path, exclude="/Root").meshes == []
+    with pytest.raises(UsdPipelineError, match="--exclude leaves no mesh"):
+        StageReader(path, mask="/Root/Mesh", exclude="/Root")
 
 
 def test_mask_instance_proxy(tmp_path):
@@ -194,11 +201,12 @@ def _write_identity(reader, out, **kw):
 
 
 def test_override_layer_holds_only_overs_and_sublayers_the_input(tmp_path):
-    """OUT.wvp.usdc has only `over` specs (points, extent); OUT.usda sublayers [override, input] with metadata."""
+    """OUT.wvp.usdc has only `over` specs (points, extent); OUT.usda sublayers [override, input] with metadata
+    (the input relative to OUT with source_path="relative"; an absolute input path stays absolute as given)."""
     path, frames, _ = write_cache(tmp_path / "in.usdc", fps=30.0)
     out = tmp_path / "out" / "shot.usda"
     out.parent.mkdir()
-    written = _write_identity(StageReader(path), out)
+    written = _write_identity(StageReader(path), out, source_path="relative")
     assert written == [out, out.with_name("shot.wvp.usdc")]
     layer = Sdf.Layer.FindOrOpen(str(written[1]))
     specifiers = []
@@ -210,6 +218,9 @@ def test_override_layer_holds_only_overs_and_sublayers_the_input(tmp_path):
     root = Sdf.Layer.FindOrOpen(str(out))
     assert list(root.subLayerPaths) == ["./shot.wvp.usdc", "../in.usdc"]
     assert root.timeCodesPerSecond == 30.0 and root.defaultPrim == "Root"
+    _write_identity(StageReader(path), out.with_name("given.usda"))
+    given = Sdf.Layer.FindOrOpen(str(out.with_name("given.usda")))
+    assert list(given.subLayerPaths)[1] == str(path)
     stage = Usd.Stage.Open(str(out))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh"))
     np.testing.assert_allclose(np.asarray(mesh.GetPointsAttr().Get(3.0)), frames[2] * 1.5, rtol=1e-6)
