@@ -7,7 +7,7 @@ No ``pxr`` here: :mod:`wvp.usd_io` writes the layers under the temporary names t
   for the whole run; a second run fails at once with an :class:`OutputError` naming the holder (pid, host,
   start time, command line). The lock key is the stem, so ``shot.usda``, ``shot.usdc`` and their shared
   layer ``shot.wvp.usdc`` are one output.
-- Temporary files are ``shot[.wvp].wvp-tmp-<pid>-<hex>[.bak].<ext>`` beside the final ones. Whoever holds
+- Temporary files are ``shot[.wvp[.qc]].wvp-tmp-<pid>-<hex>[.bak].<ext>`` beside the final ones. Whoever holds
   the lock removes any left by a killed run (:func:`remove_stale`): no other writer of that output exists.
 - :func:`replace_together` renames a set of temporary files onto their final names so that either all
   of them are replaced or, on any error, every final file is as it was.
@@ -42,7 +42,7 @@ def _stem(out_path: Path) -> str:
 
 def _stale_pattern(out_path: Path) -> re.Pattern:
     stem = re.escape(_stem(out_path))
-    return re.compile(rf"^{stem}(?:\.wvp)?\.wvp-tmp-\d+-[0-9a-f]{{8}}(?:\.bak)?\.(?:usda|usdc|usd|json)$")
+    return re.compile(rf"^{stem}(?:\.wvp(?:\.qc)?)?\.wvp-tmp-\d+-[0-9a-f]{{8}}(?:\.bak)?\.(?:usda|usdc|usd|json)$")
 
 
 def remove_stale(out_path) -> list[Path]:
@@ -78,8 +78,21 @@ class OutputLock:
         self.out_path = Path(out_path)
         self.path = self.out_path.parent / f".{_stem(self.out_path)}.wvp.lock"
         self._fd: int | None = None
+        self._created: list[Path] = []
 
     def acquire(self) -> OutputLock:
+        """Take the lock, creating the output folder when missing (removed again on release when the run
+        left it empty)."""
+        folder = self.path.parent.absolute()
+        missing = []
+        while not folder.exists():
+            missing.append(folder)
+            folder = folder.parent
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"{self.out_path}: cannot create the output folder ({exc.strerror})") from None
+        self._created = list(reversed(missing))
         while True:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -120,6 +133,12 @@ class OutputLock:
             pass
         os.close(self._fd)  # closing drops the flock
         self._fd = None
+        for folder in reversed(self._created):
+            try:
+                folder.rmdir()
+            except OSError:  # not empty: the run wrote its output there
+                break
+        self._created = []
 
     def __enter__(self):
         return self.acquire()

@@ -25,6 +25,7 @@ import numpy as np
 
 
 __all__ = [
+    "REPORT_SCHEMA",
     "AnimatedMesh",
     "MeshReport",
     "Report",
@@ -33,8 +34,17 @@ __all__ = [
     "correct",
     "correct_stage",
     "read_usd",
+    "report_schema",
     "write_usd",
 ]
+
+#: The report format written by :meth:`Report.write_json`; its JSON Schema ships as
+#: ``wvp/schemas/report-1.schema.json`` (:func:`report_schema`). A breaking change bumps the number.
+REPORT_SCHEMA = "wvp.report/1"
+#: How OUT.usda names the input in its sublayers (``--source-path``): ``as-given`` (default: an absolute
+#: path or an Ar identifier as typed; a relative path rewritten relative to OUT's folder, lexically, so a
+#: linked folder stays the link), ``relative`` (always relative to OUT's folder) or ``absolute``.
+SOURCE_PATH_MODES = ("as-given", "relative", "absolute")
 
 #: Frames per streamed chunk in correct_stage at most; with ``chunk_frames=None`` a chunk holds about
 #: CHUNK_POINT_FRAMES point-frames, so memory stays bounded on dense meshes (the correction keeps a few
@@ -88,8 +98,7 @@ class AnimatedMesh:
         points: float32 [F, point_count, 3], in the mesh's local space (skinned meshes: after skinning).
         rest_points: float32 [point_count, 3] or None (UsdSkel bind pose / default ``points`` value);
             None means the first frame is the rest pose.
-        rest_source: ``bind``, ``default``, ``first-sample`` (the first authored sample of the whole
-            attribute), ``frame`` (``--rest``), or ``first-frame`` (built in memory: rest_points None).
+        rest_source: ``bind``, ``default`` or ``first-frame``.
         skinned: points come from UsdSkel skinning.
         source_file: the file the mesh was read from ("" when built in memory).
         normals_interpolation: interpolation of authored normals, or None when none are authored.
@@ -141,9 +150,8 @@ class MeshReport:
     skinned: bool = False
     reoriented_shells: list = field(default_factory=list)
     flipped_faces: list = field(default_factory=list)
-    nonorientable_shells: list = field(default_factory=list)
     inside_out_shells: list = field(default_factory=list)
-    converged: bool | None = None
+    mesh_converged: bool | None = None
     worst_relative_error: float = float("nan")
     worst_time_code: float | None = None
     tolerance: float = float("nan")
@@ -154,6 +162,8 @@ class MeshReport:
     volume_after: list = field(default_factory=list)
     volume_target: float = float("nan")
     iterations: list = field(default_factory=list)
+    converged: list = field(default_factory=list)
+    chunk_frames: int | None = None
     timings: dict = field(default_factory=dict)
 
     def max_relative_error(self, which: str = "after") -> float:
@@ -164,15 +174,29 @@ class MeshReport:
         return float(np.max(np.abs(values - self.volume_target)) / abs(self.volume_target))
 
     def to_dict(self) -> dict:
+        """The mesh's entry of a ``wvp.report/1`` report (strict JSON: non-finite numbers become None)."""
+        target = _json_number(self.volume_target)
+        converged = self.converged or [False] * len(self.time_codes)
+
+        def relative(volume):
+            if target is None or target == 0 or not np.isfinite(volume):
+                return None
+            return _json_number(abs(float(volume) - target) / abs(target))
+
         frames = [
             {
                 "time_code": float(t),
-                "volume_before": float(b),
-                "volume_after": float(a),
-                "volume_target": float(self.volume_target),
+                "volume_before": _json_number(b),
+                "volume_after": _json_number(a),
+                "volume_target": target,
+                "relative_error_before": relative(b),
+                "relative_error_after": relative(a),
                 "iterations": int(i),
+                "converged": bool(c),
             }
-            for t, b, a, i in zip(self.time_codes, self.volume_before, self.volume_after, self.iterations)
+            for t, b, a, i, c in zip(
+                self.time_codes, self.volume_before, self.volume_after, self.iterations, converged
+            )
         ]
         return {
             "path": self.path,
@@ -192,14 +216,15 @@ class MeshReport:
                 "flipped_faces": [int(f) for f in self.flipped_faces],
                 "inside_out_shells": [int(s) for s in self.inside_out_shells],
             },
-            "converged": self.converged,
-            "worst_relative_error": float(self.worst_relative_error),
+            "converged": self.mesh_converged,
+            "worst_relative_error": _json_number(self.worst_relative_error),
             "worst_time_code": self.worst_time_code,
-            "tolerance": float(self.tolerance),
-            "float32_floor": float(self.float32_floor),
-            "volume_target": float(self.volume_target),
-            "max_relative_error_before": self.max_relative_error("before"),
-            "max_relative_error_after": self.max_relative_error("after"),
+            "tolerance": _json_number(self.tolerance),
+            "float32_floor": _json_number(self.float32_floor),
+            "chunk_frames": self.chunk_frames,
+            "volume_target": target,
+            "max_relative_error_before": _json_number(self.max_relative_error("before")),
+            "max_relative_error_after": _json_number(self.max_relative_error("after")),
             "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
             "frames": frames,
         }
@@ -224,10 +249,11 @@ class Report:
     @property
     def not_converged(self) -> list:
         """Corrected meshes whose worst error is above the tolerance and the float32 floor."""
-        return [m for m in self.meshes if m.status == "corrected" and m.converged is False]
+        return [m for m in self.meshes if m.status == "corrected" and m.mesh_converged is False]
 
     def to_dict(self) -> dict:
         return {
+            "schema": REPORT_SCHEMA,
             "wvp_version": _version(),
             "input": self.input,
             "output": self.output,
@@ -239,16 +265,32 @@ class Report:
         }
 
     def write_json(self, path) -> Path:
-        """Write the report as JSON (temporary file, then rename; the temporary file goes on error)."""
+        """Write the report as strict JSON (no NaN/Infinity; temporary file, then rename); the folder is
+        created when missing."""
         path = Path(path)
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         try:
-            tmp.write_text(json.dumps(self.to_dict(), indent=2, allow_nan=True) + "\n")
+            tmp.write_text(text)
             os.replace(tmp, path)
-        except BaseException:
+        except BaseException:  # the temporary file goes on any error
             tmp.unlink(missing_ok=True)
             raise
         return path
+
+
+def report_schema() -> dict:
+    """The JSON Schema (draft 2020-12) of :data:`REPORT_SCHEMA` reports, shipped with the package."""
+    from importlib import resources
+
+    return json.loads(resources.files("wvp").joinpath("schemas", "report-1.schema.json").read_text())
+
+
+def _json_number(value) -> float | None:
+    """``value`` as a float, or None when it is not finite (strict JSON has no NaN)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
 
 
 def _version() -> str:
@@ -344,12 +386,14 @@ def compute_normals(
 
 
 # ---- Python API -----------------------------------------------------------------------------------
-def read_usd(path, *, mask=None, frames=None, rest=None) -> list[AnimatedMesh]:
+def read_usd(path, *, mask=None, exclude=None, frames=None, rest=None) -> list[AnimatedMesh]:
     """Read every animated mesh of a USD file (or those in ``mask``) with all their frames.
 
     Args:
-        path: ``.usd/.usda/.usdc/.usdz``.
-        mask: prim paths (list, or a comma-separated string); each must be an animated Mesh.
+        path: ``.usd/.usda/.usdc/.usdz``, an Ar identifier, an ``Sdf.Layer`` or a ``Usd.Stage`` (read
+            through a stage of wvp's own: the user's stage and layers are not edited).
+        mask: prim paths (list, or a comma-separated string): a Mesh (it must be animated) or any prim
+            (the animated meshes beneath it); ``exclude``: prims whose meshes are left out.
         frames: a FrameSpec string (``1:100x2``) or time codes, selecting authored time samples; default
             every authored time sample of the mesh's points within the stage's time range (skinned meshes:
             after UsdSkel.BakeSkinning). Frames beyond the authored samples are an error.
@@ -359,7 +403,7 @@ def read_usd(path, *, mask=None, frames=None, rest=None) -> list[AnimatedMesh]:
     Raises wvp.usd_io.UsdPipelineError naming file, prim and time code.
     """
     io = _usd_io()
-    reader = io.StageReader(path, mask=mask, frames=frames, rest=rest)
+    reader = io.StageReader(path, mask=mask, exclude=exclude, frames=frames, rest=rest)
     meshes = []
     for src in reader.meshes:
         meshes.append(_animated_from_source(reader, src, reader.read(src, src.time_codes)))
@@ -431,11 +475,12 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
     return corrected
 
 
-def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str = "recompute") -> list[Path]:
+def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str = "recompute",
+              source_path: str = "as-given") -> list[Path]:
     """Write corrected meshes over ``source`` as ``OUT.wvp.usdc`` (over specs) + ``OUT.usda`` (or one
-    flattened file), holding the output's lock (see :func:`correct_stage`). Returns the paths written.
-    Meshes must come from ``source`` (same prim paths, authored time codes); at the authored times they do
-    not hold the output shows the input."""
+    flattened file). Returns the paths written. Meshes must come from ``source`` (same prim paths);
+    ``source_path`` as in :func:`correct_stage`. Holds the output's lock (see :func:`correct_stage`);
+    at the authored times the meshes do not hold, the output shows the input."""
     from . import outputs
 
     io = _usd_io()
@@ -447,7 +492,8 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
             mask=[m.path for m in meshes],
             frames=np.unique(np.concatenate([m.time_codes for m in meshes])),
         )
-        writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+        writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals,
+                                   source_path=source_path)
         try:
             by_path = {s.path: s for s in reader.meshes}
             for m in meshes:
@@ -475,14 +521,55 @@ def _normals_for(src, points, normals_mode, *, weld_map):
 
 
 # ---- the streamed stage correction ----------------------------------------------------------------
+def effective_options(*, method, reference, mode, iterations, tolerance, device, deformation_measure,
+                      deformation_weighting, mask, frames, **pipeline_options) -> dict:
+    """Every option a stage correction runs with, defaults resolved to their values (the report's
+    ``options``): None in a correction option means :func:`wvp.correct_points`'s default, read from its
+    signature so the report cannot drift from the core; ``device`` None is the CPU (host data). The DG
+    measure and weighting are None with the global method, which does not use them."""
+    import inspect
+
+    from .correction import resolve_deformation_options
+
+    defaults = {k: p.default for k, p in inspect.signature(_core().correct_points).parameters.items()}
+    given = {"method": method, "mode": mode, "iterations": iterations, "tolerance": tolerance}
+    resolved = {k: defaults[k] if v is None else v for k, v in given.items()}
+    measure, weighting = resolve_deformation_options(resolved["mode"], deformation_measure, deformation_weighting)
+    if resolved["method"] != "deformation":
+        measure = weighting = None
+    if isinstance(mask, str):
+        mask = [m.strip() for m in mask.split(",") if m.strip()]
+    if frames is not None and not isinstance(frames, str):
+        frames = [float(t) for t in np.asarray(frames, dtype=np.float64).ravel()]
+    return {
+        "method": str(resolved["method"]),
+        "mode": str(resolved["mode"]),
+        "reference": "rest" if reference is None else reference if reference in ("rest", "previous")
+        else float(reference),
+        "iterations": int(resolved["iterations"]),
+        "tolerance": float(resolved["tolerance"]),
+        "deformation_measure": measure,
+        "deformation_weighting": weighting,
+        "device": "cpu" if device is None else str(device),
+        "mask": None if mask is None else [str(m) for m in mask],
+        "frames": frames,
+        **pipeline_options,
+    }
+
+
 ProgressCallback = Callable[[str, int, int], None]
 
 
 def correct_stage(
-    in_path,
-    out_path,
+    stage_or_path,
+    out=None,
     *,
+    layer=None,
     mask=None,
+    exclude=None,
+    weights=None,
+    prefix=None,
+    qc: bool = False,
     frames=None,
     method=None,
     reference="rest",
@@ -495,6 +582,7 @@ def correct_stage(
     weld: bool = True,
     normals: str = "recompute",
     flatten: bool = False,
+    source_path: str = "as-given",
     strict: bool = False,
     report_path=None,
     chunk_frames: int | None = None,
@@ -503,7 +591,22 @@ def correct_stage(
     log: Callable[[str], None] | None = None,
     rest=None,
 ) -> Report:
-    """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
+    """Correct every animated mesh of ``stage_or_path`` and write ``out`` (what ``wvp correct`` runs) or
+    author the result into ``layer``.
+
+    ``stage_or_path``: a file path, an Ar identifier, an ``Sdf.Layer`` or a ``Usd.Stage`` (in memory or
+    opened; skinning is baked on a stage of wvp's own that shares its layers, see
+    :func:`wvp.usd_io.open_source`). ``out``: write ``OUT.usda`` + ``OUT.wvp.usdc`` (a stage's root layer
+    must then be a file). Without ``out``, the corrected samples (and the SkelRoot -> Xform overrides of
+    skinned meshes) are authored into ``layer``, by default the stage's edit target: an ``Sdf.Layer`` that
+    is not the stage's root layer (the stage is read with ``layer`` muted, so a loop that corrects one
+    frame a call into the same layer reads the input each time and gives the batch's samples bit for bit).
+    ``mask``: prim paths; a Mesh is itself, any other prim the animated meshes beneath it; ``exclude``
+    the opposite. ``weights``: a per-point primvar name (``wvp:weight`` or ``primvars:wvp:weight``, or
+    any painted map) in [0, 1], read on each mesh as its correction mask (0: the point does not move).
+    ``prefix``: ``["SRC=DST", ...]`` moves the override's prim paths (``Sdf.Path.ReplacePrefix``).
+    ``qc``: also author ``primvars:wvp:displacement`` and a ``primvars:displayColor`` heat map
+    (:class:`wvp.usd_io.QcWriter`; files: in ``OUT.wvp.qc.usdc``).
 
     Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
     thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
@@ -512,7 +615,8 @@ def correct_stage(
     ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
     those of :func:`wvp.correct_points` (None: its default); ``device`` may also be a callable returning
     the device string, called once the stage is open and the first mesh's topology built (``wvp correct``
-    starts CUDA meanwhile). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
+    starts CUDA meanwhile). ``source_path``: how OUT names the input in its sublayers
+    (:data:`SOURCE_PATH_MODES`; default ``as-given``). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
     nothing written). ``progress(path, done, total)`` is called after each chunk. Returns a
     :class:`Report`; ``report_path`` also writes it as JSON.
 
@@ -532,17 +636,26 @@ def correct_stage(
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
             over the input, changing point count ...), and with ``strict`` any mesh that cannot be corrected.
     """
+    from contextlib import nullcontext
+
     from . import outputs
 
     t_start = time.perf_counter()
-    _check_report_path(report_path, [in_path, out_path, _usd_io().override_path_for(out_path)])
-    with outputs.OutputLock(out_path):
-        outputs.remove_stale(out_path)
+    if out is None:
+        lock = nullcontext()
+    else:
+        given = [stage_or_path] if isinstance(stage_or_path, (str, os.PathLike)) else []
+        _check_report_path(report_path, [*given, out, _usd_io().override_path_for(out)])
+        lock = outputs.OutputLock(out)
+    with lock:
+        if out is not None:
+            outputs.remove_stale(out)
         return _correct_stage_locked(
-            in_path, out_path, t_start=t_start, mask=mask, frames=frames, method=method, reference=reference,
-            mode=mode, iterations=iterations, tolerance=tolerance, device=device,
+            stage_or_path, out, t_start=t_start, layer=layer, mask=mask, exclude=exclude, weights=weights,
+            prefix=prefix, qc=qc, frames=frames, method=method, reference=reference, mode=mode,
+            iterations=iterations, tolerance=tolerance, device=device,
             deformation_measure=deformation_measure, deformation_weighting=deformation_weighting, weld=weld,
-            normals=normals, flatten=flatten, strict=strict, report_path=report_path,
+            normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
         )
 
@@ -562,19 +675,23 @@ def _check_report_path(report_path, others) -> None:
 
 
 def _correct_stage_locked(
-    in_path, out_path, *, t_start, mask, frames, method, reference, mode, iterations, tolerance, device,
-    deformation_measure, deformation_weighting, weld, normals, flatten, strict, report_path, chunk_frames,
-    workers, progress, log, rest,
+    stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, method, reference, mode,
+    iterations, tolerance, device, deformation_measure, deformation_weighting, weld, normals, flatten,
+    source_path, strict, report_path, chunk_frames, workers, progress, log, rest,
 ) -> Report:
     """:func:`correct_stage` once the output's lock is held."""
     io = _usd_io()
     log = log or (lambda msg: None)
-    reader = io.StageReader(in_path, mask=mask, frames=frames, rest=rest)
+    reader, writer, mesh_weights = _open_stage_and_writer(
+        io, stage_or_path, out, layer=layer, mask=mask, exclude=exclude, frames=frames, flatten=flatten,
+        normals=normals, prefix=prefix, qc=qc, weights=weights, source_path=source_path, rest=rest)
+    in_path, out_path = reader.identifier, out
     t_open = time.perf_counter() - t_start
-    _check_report_path(report_path, sorted(reader.used_layer_paths()))
-    if not reader.meshes and not reader.skipped:
-        raise io.UsdPipelineError(f"{in_path}: no animated mesh found (nothing to correct)")
-    writer = io.OverrideWriter(reader, out_path, flatten=flatten, normals_mode=normals)
+    try:
+        _check_report_path(report_path, sorted(reader.used_layer_paths()))
+    except BaseException:
+        writer.abort()
+        raise
     prepared = {}
     if callable(device):
         # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
@@ -591,22 +708,33 @@ def _correct_stage_locked(
         except BaseException:
             writer.abort()
             raise
-    options = {
-        "method": method,
-        "reference": reference,
-        "mode": mode,
-        "iterations": iterations,
-        "tolerance": tolerance,
-        "device": device,
-        "weld": weld,
-        "normals": normals,
-        "flatten": flatten,
-        "strict": strict,
-        "chunk_frames": chunk_frames,
-        "frames": frames if frames is None or isinstance(frames, str) else [float(t) for t in np.ravel(frames)],
-        "rest": rest,
-    }
-    report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
+    options = effective_options(
+        method=method,
+        reference=reference,
+        mode=mode,
+        iterations=iterations,
+        tolerance=tolerance,
+        device=device,
+        deformation_measure=deformation_measure,
+        deformation_weighting=deformation_weighting,
+        mask=mask,
+        frames=frames,
+        weld=weld,
+        normals=normals,
+        flatten=flatten,
+        strict=strict,
+        chunk_frames=chunk_frames,
+        source_path=writer.source_path_mode,
+        weights=weights,
+        exclude=None if exclude is None else [
+            str(e).strip() for e in (exclude.split(",") if isinstance(exclude, str) else exclude) if str(e).strip()],
+        prefix=[str(p) for p in prefix or []],
+        qc=bool(qc),
+        layer=None if out_path is not None else writer.target_name,
+        rest=None if rest is None else float(rest),
+    )
+    report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
+                    options=options, warnings=list(reader.warnings))
     for path, reason in reader.skipped:
         if strict:
             writer.abort()
@@ -661,6 +789,7 @@ def _correct_stage_locked(
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 prepared=prepared.pop(src.path, None),
+                tolerance=options["tolerance"],
                 core_options=_correct_options(
                     {
                         "method": method,
@@ -670,6 +799,7 @@ def _correct_stage_locked(
                         "device": device,
                         "deformation_measure": deformation_measure,
                         "deformation_weighting": deformation_weighting,
+                        "mask": mesh_weights.get(src.path),
                     }
                 ),
             )
@@ -720,7 +850,7 @@ def _mesh_notes(in_path, mr: MeshReport, *, strict: bool) -> list[str]:
             f"{where}: shell(s) {', '.join(map(str, mr.inside_out_shells))} are inside out (negative rest "
             "volume): their faces point inwards"
         )
-    if mr.converged is False:
+    if mr.mesh_converged is False:
         text = (
             f"{where}: did not converge: worst relative volume error {mr.worst_relative_error:.3g} at time code "
             f"{mr.worst_time_code!r} (tolerance {mr.tolerance:g}, float32 floor {mr.float32_floor:.2g}); "
@@ -736,6 +866,48 @@ def _mesh_notes(in_path, mr: MeshReport, *, strict: bool) -> list[str]:
             f"{mr.float32_floor:.2g} here (points up to {mr.max_abs_coordinate:.3g} from the origin)"
         )
     return notes
+
+
+def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, flatten, normals, prefix, qc,
+                           weights, source_path, rest=None):
+    """The StageReader of ``source``, the writer of :func:`correct_stage` and the per-mesh ``weights``
+    ({path: float64 [V]}, empty without). The writer writes files for ``out``, else is a LayerWriter
+    into ``layer`` (default: the edit target of a stage ``source``), which the reader's stage mutes;
+    either is wrapped in a QcWriter for ``qc``. Every check runs before a file is created."""
+    if out is not None and layer is not None:
+        raise TypeError("correct_stage: pass out (files) or layer (author into a layer), not both")
+    mute = ()
+    if out is None:
+        if layer is None:
+            if not hasattr(source, "GetEditTarget"):
+                raise TypeError("correct_stage: out is required unless the input is a Usd.Stage or layer= is given")
+            layer = source.GetEditTarget().GetLayer()
+        mute = (layer.identifier,) if hasattr(layer, "identifier") else ()
+    reader = io.StageReader(source, mask=mask, exclude=exclude, frames=frames, mute=mute, rest=rest)
+    if not reader.meshes and not reader.skipped:
+        raise io.UsdPipelineError(f"{reader.path}: no animated mesh found (nothing to correct)"
+                                  + (f" with layer {mute[0]} muted" if mute else ""))
+    mesh_weights = ({src.path: reader.read_weights(src, weights) for src in reader.meshes if src.problem is None}
+                    if weights else {})
+    prefixes = tuple(io.parse_prefixes(prefix))
+    if qc and flatten:
+        raise io.UsdPipelineError("--qc writes its own layer and cannot be combined with --flatten")
+    if out is None:
+        writer = io.LayerWriter(reader, layer, normals_mode=normals)
+    else:
+        if reader.stage.GetRootLayer().anonymous:
+            raise io.UsdPipelineError(
+                f"{reader.path}: an in-memory stage has no file for {out} to sublayer: pass layer= "
+                "(author into a layer) or save the stage first")
+        writer = io.OverrideWriter(reader, out, flatten=flatten, normals_mode=normals, source_path=source_path)
+    writer.prefixes = prefixes
+    if qc:
+        try:
+            writer = io.QcWriter(writer, reader, out_path=out)
+        except BaseException:
+            writer.abort()
+            raise
+    return reader, writer, mesh_weights
 
 
 def _timed_read(reader, src, time_codes):
@@ -831,13 +1003,6 @@ def convergence(shell_error, shell_floor, tolerance) -> np.ndarray:
     return np.asarray(shell_error) <= bound
 
 
-def _default_tolerance() -> float:
-    """The core's default stop tolerance (the one a run without ``--tolerance`` uses)."""
-    import inspect
-
-    return float(inspect.signature(_core().correct_points).parameters["tolerance"].default)
-
-
 def _check_finite(time_codes, points) -> None:
     """ValueError naming the authored time code and the point of the first NaN/Inf in ``points`` [n, V, 3]."""
     finite = np.isfinite(points).all(axis=2)
@@ -877,10 +1042,12 @@ def _correct_mesh_streamed(
     chunk_frames,
     progress,
     core_options,
+    tolerance,
     prepared=None,
 ) -> MeshReport:
     """Correct one mesh chunk by chunk. ``prepared``: ``(first frame, its read time, topology or the
-    ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them."""
+    ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them;
+    ``tolerance``: the effective relative tolerance a frame counts as converged at (the report)."""
     wvp = _core()
     times = np.asarray(src.time_codes, dtype=np.float64)
     mr = MeshReport(
@@ -890,6 +1057,7 @@ def _correct_mesh_streamed(
         rest_source=src.rest_source,
         rest_time_code=src.rest_time_code,
         skinned=src.skinned,
+        chunk_frames=int(chunk_frames),
     )
     timings = {"read": 0.0, "correct": 0.0, "write": 0.0, "normals": 0.0}
     mr.timings = timings
@@ -1010,7 +1178,7 @@ def _correct_mesh_streamed(
             previous_last, dt = timed_read(earlier[-1:])
             previous_last = previous_last[0]
             timings["read"] += dt
-    before, after, iters = [], [], []
+    before, after, iters, converged = [], [], [], []
     frame_error = []  # [n] worst relative error over shells, per frame
     shell_error = np.zeros(topo.shell_count)  # worst relative error per shell over the frames
     max_abs = [float(np.max(np.abs(rest))) if len(rest) else 0.0]
@@ -1028,6 +1196,7 @@ def _correct_mesh_streamed(
         before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
         after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
         iters.append(np.asarray(res.iterations)[skip:])
+        converged.append(_converged(res, skip, tolerance))
         target = np.asarray(res.target_volume, dtype=np.float64).reshape(-1)
         with np.errstate(divide="ignore", invalid="ignore"):
             rel = np.abs(np.asarray(res.volume_after, dtype=np.float64)[skip:] / target - 1.0)
@@ -1079,8 +1248,7 @@ def _correct_mesh_streamed(
     if mr.status != "corrected":
         writer.discard_mesh(src)
         return mr
-    tolerance = core_options.get("tolerance")
-    mr.tolerance = float(tolerance) if tolerance is not None else _default_tolerance()
+    mr.tolerance = float(tolerance)
     floors = float32_floor(rest, topo, max_abs_coordinate=max_abs[0])
     errors = np.concatenate(frame_error)
     worst = int(np.argmax(errors))
@@ -1088,15 +1256,24 @@ def _correct_mesh_streamed(
     mr.worst_time_code = float(times[worst])
     mr.float32_floor = float(np.max(floors))
     mr.max_abs_coordinate = max_abs[0]
-    mr.converged = bool(np.all(convergence(shell_error, floors, mr.tolerance)))
+    mr.mesh_converged = bool(np.all(convergence(shell_error, floors, mr.tolerance)))
     mr.time_codes = [float(t) for t in times]
     mr.volume_before = [float(v) for v in np.concatenate(before)]
     mr.volume_after = [float(v) for v in np.concatenate(after)]
     mr.iterations = [int(i) for i in np.concatenate(iters)]
+    mr.converged = [bool(c) for c in np.concatenate(converged)]
     mr.degenerate_triangles = degenerate
     for key in ("read", "correct", "write"):
         totals[key] += timings[key]
     return mr
+
+
+def _converged(res, skip: int, tolerance: float) -> np.ndarray:
+    """bool [F]: every shell of each frame of ``res`` (from frame ``skip`` on) within ``tolerance`` of its
+    target, relative: ``|V - V⁰| <= tolerance · |V⁰|``."""
+    after = np.asarray(res.volume_after, dtype=np.float64)[skip:]
+    target = np.asarray(res.target_volume, dtype=np.float64)
+    return np.all(np.abs(after - target) <= tolerance * np.abs(target), axis=1)
 
 
 class _CallerExecutor:
