@@ -354,7 +354,13 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("usd", help="end-to-end `wvp correct` on a generated 1,000-frame cache (see wvp.bench_usd)",
                    add_help=False)
+    sub.add_parser("batch", help="`wvp batch` on Dask, 1 vs 2 workers, vs a plain loop (see wvp.bench_batch)",
+                   add_help=False)
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "batch":
+        from .bench_batch import run
+
+        return int(run(argv[1:]) or 0)
     if argv and argv[0] in ("opencl", "usd"):
         if argv[0] == "opencl":
             from .bench_cl import run

@@ -244,6 +244,7 @@ def _cmd_correct(args) -> int:
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
             rest=args.rest,
+            layer_only=args.layer_only,
         )
     finally:
         progress.close()
@@ -264,6 +265,42 @@ def _cmd_correct(args) -> int:
         )
         return EXIT_NOT_CONVERGED
     return 0
+
+
+def _cmd_merge(args) -> int:
+    from . import farm
+
+    written = farm.merge(args.chunks, args.output, source_path=args.source_path)
+    print(f"wvp merge: stitched {len(args.chunks)} chunk layer(s)")
+    for path in written:
+        print(f"wrote {path}")
+    print(f"open it with: usdview {written[0]}")
+    return 0
+
+
+def _cmd_batch(args) -> int:
+    from . import farm
+
+    summary = farm.batch(
+        args.shots,
+        args.out_dir,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        chunk_frames=args.chunk_frames,
+        retries=args.retries,
+        device=args.device,
+        source_path=args.source_path,
+        method=args.method,
+        reference=args.reference,
+        mode=args.mode,
+        iterations=args.iterations,
+        tolerance=args.tolerance,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+    )
+    for shot in summary["shots"]:
+        print(f"  {shot['shot']}: {shot['status']}" + (f" -> {shot['output']}" if shot["output"] else ""))
+    print(f"wrote {Path(args.out_dir) / farm.SUMMARY_NAME}")
+    return farm.batch_exit_status(summary)
 
 
 def _cmd_inspect(args) -> int:
@@ -652,6 +689,64 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="plain progress lines for farm logs (default: a bar on a terminal)",
     )
+    c.add_argument(
+        "--layer-only",
+        action="store_true",
+        help="farm chunk job: write only the override layer for these frames at OUT (e.g. "
+        "shot.1001-1250.wvp.usdc), to be stitched by `wvp merge` (default: off)",
+    )
+
+    g = sub.add_parser(
+        "merge",
+        parents=common,
+        help="stitch the chunk layers of one shot into OUT.usda (sublayers OUT.wvp.usdc over the original)",
+        description="Stitch chunk layers written by `wvp correct --layer-only` (UsdUtils.StitchLayers; the "
+        "source's time codes per second and frame range kept) into OUT.wvp.usdc and write OUT.usda over the "
+        "original. The chunks must come from one shot with one set of options and tile its frames without "
+        "gaps or overlaps.",
+    )
+    g.add_argument("chunks", metavar="CHUNK", nargs="+", help="chunk layers of one shot")
+    g.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
+    g.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help="how OUT names the original (the chunks record its absolute path) (default: as-given)",
+    )
+
+    b = sub.add_parser(
+        "batch",
+        parents=common,
+        help="correct many shots on Dask distributed (needs wvp[dask])",
+        description="Split every SHOT into mesh x frame-range chunks, run them on a Dask LocalCluster (or "
+        "the cluster at --scheduler), retry failures, keep chunks already written, and merge each shot into "
+        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. Exit 0: all merged; 1: a chunk or merge "
+        "failed (the summary lists it); 3: merged, a mesh did not converge.",
+    )
+    b.add_argument("shots", metavar="SHOT", nargs="+", help="USD files or globs (quote globs)")
+    b.add_argument("--out-dir", metavar="DIR", required=True, help="where chunks, outputs and the summary go")
+    where = b.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, default=None,
+                       help="LocalCluster worker processes (default: CPU cores)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                       help="an existing Dask scheduler (dask-scheduler, dask-jobqueue, Kubernetes)")
+    b.add_argument("--chunk-frames", type=_positive_int, default=100,
+                   help="authored samples per chunk (default: 100)")
+    b.add_argument("--retries", type=int, default=2, help="tries again after a failure (default: 2)")
+    b.add_argument("--device", default="cpu",
+                   help="cpu|cuda|cuda:N on the workers; cuda tasks ask for resources GPU=1 (default: cpu)")
+    b.add_argument("--method", choices=("global", "deformation"), default=None,
+                   help=f"as for wvp correct (default: {_core_default('method')})")
+    b.add_argument("--reference", type=_reference, default="rest", metavar="rest|previous|FRAME",
+                   help="as for wvp correct (default: rest)")
+    b.add_argument("--mode", choices=("wvp", "paper"), default=None,
+                   help=f"as for wvp correct (default: {_core_default('mode')})")
+    b.add_argument("--iterations", type=_positive_int, default=None,
+                   help=f"as for wvp correct (default: {_core_default('iterations')})")
+    b.add_argument("--tolerance", type=_positive_float, default=None,
+                   help=f"as for wvp correct (default: {_core_default('tolerance')})")
+    b.add_argument("--source-path", choices=SOURCE_PATH_MODES, default="as-given",
+                   help="how DIR/<shot>.usda names the original (default: as-given)")
 
     i = sub.add_parser(
         "inspect",
@@ -745,6 +840,8 @@ def _main(argv) -> int:
         return _run_guarded(lambda: _cmd_bench(None, rest), verbose="verbose" in flags, quiet="quiet" in flags)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "correct" and args.layer_only and (args.flatten or args.qc or args.prefix):
+        parser.error("--layer-only writes one chunk layer: it cannot be combined with --flatten, --qc or --prefix")
     if args.command == "correct" and args.flatten and (args.qc or args.prefix):
         parser.error("--flatten writes one standalone file: it cannot be combined with --qc or --prefix")
     return _run_guarded(lambda: _dispatch(parser, args), verbose=args.verbose, quiet=args.quiet)
@@ -761,6 +858,10 @@ def _dispatch(parser, args) -> int:
         start_warm_up()
     if args.command == "correct":
         return _cmd_correct(args)
+    if args.command == "merge":
+        return _cmd_merge(args)
+    if args.command == "batch":
+        return _cmd_batch(args)
     if args.command == "inspect":
         return _cmd_inspect(args)
     if args.command == "check":

@@ -590,6 +590,7 @@ def correct_stage(
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
     rest=None,
+    layer_only: bool = False,
 ) -> Report:
     """Correct every animated mesh of ``stage_or_path`` and write ``out`` (what ``wvp correct`` runs) or
     author the result into ``layer``.
@@ -632,6 +633,10 @@ def correct_stage(
     the float32 floor (:func:`convergence`): a mesh that did not converge is a warning and
     ``converged = False`` in its report (``strict``: an error, nothing written).
 
+    ``layer_only``: write only the override layer, at ``out`` (a farm chunk job: ``wvp correct IN -f
+    1001:1250 --layer-only -o shot.1001-1250.wvp.usdc``), with a description of its source, options and
+    frames that ``wvp merge`` (:func:`wvp.farm.merge`) checks and stitches.
+
     Raises:
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
             over the input, changing point count ...), and with ``strict`` any mesh that cannot be corrected.
@@ -657,6 +662,7 @@ def correct_stage(
             deformation_measure=deformation_measure, deformation_weighting=deformation_weighting, weld=weld,
             normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
+            layer_only=layer_only,
         )
 
 
@@ -677,14 +683,15 @@ def _check_report_path(report_path, others) -> None:
 def _correct_stage_locked(
     stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, method, reference, mode,
     iterations, tolerance, device, deformation_measure, deformation_weighting, weld, normals, flatten,
-    source_path, strict, report_path, chunk_frames, workers, progress, log, rest,
+    source_path, strict, report_path, chunk_frames, workers, progress, log, rest, layer_only,
 ) -> Report:
     """:func:`correct_stage` once the output's lock is held."""
     io = _usd_io()
     log = log or (lambda msg: None)
     reader, writer, mesh_weights = _open_stage_and_writer(
         io, stage_or_path, out, layer=layer, mask=mask, exclude=exclude, frames=frames, flatten=flatten,
-        normals=normals, prefix=prefix, qc=qc, weights=weights, source_path=source_path, rest=rest)
+        normals=normals, prefix=prefix, qc=qc, weights=weights, source_path=source_path, rest=rest,
+        layer_only=layer_only)
     in_path, out_path = reader.identifier, out
     t_open = time.perf_counter() - t_start
     try:
@@ -732,6 +739,7 @@ def _correct_stage_locked(
         qc=bool(qc),
         layer=None if out_path is not None else writer.target_name,
         rest=None if rest is None else float(rest),
+        layer_only=bool(layer_only),
     )
     report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
                     options=options, warnings=list(reader.warnings))
@@ -818,6 +826,8 @@ def _correct_stage_locked(
                 + "; ".join(f"{m.path}: {m.reason}" for m in report.meshes)
             )
         t0 = time.perf_counter()
+        if layer_only:
+            writer.chunk_info = chunk_info(reader, report, frames)
         report.written = writer.commit()
         totals["save"] = time.perf_counter() - t0
     except BaseException:
@@ -868,8 +878,34 @@ def _mesh_notes(in_path, mr: MeshReport, *, strict: bool) -> list[str]:
     return notes
 
 
+#: The report options a chunk layer records and ``wvp merge`` requires to agree (they change the points).
+CHUNK_OPTIONS = ("method", "mode", "reference", "iterations", "tolerance", "deformation_measure",
+                 "deformation_weighting", "weld", "normals", "weights", "rest")
+
+
+def chunk_info(reader, report: Report, frames) -> dict:
+    """The description of a ``layer_only`` run stored in its layer (:func:`wvp.usd_io.read_chunk_info`):
+    the source (an absolute path for a file), the FrameSpec, the options of :data:`CHUNK_OPTIONS` and, per
+    corrected mesh, where it is authored and its time codes."""
+    io = _usd_io()
+    source = str(reader.identifier)
+    if os.path.isfile(source):
+        source = os.path.abspath(source)
+    by_path = {src.path: src for src in reader.meshes}
+    return {
+        "format": io.CHUNK_FORMAT,
+        "source": source,
+        "frames": frames if frames is None or isinstance(frames, str) else [float(t) for t in np.ravel(frames)],
+        "options": {k: report.options.get(k) for k in CHUNK_OPTIONS},
+        "meshes": {
+            m.path: {"spec_path": by_path[m.path].layer_path, "time_codes": [float(t) for t in m.time_codes]}
+            for m in report.meshes if m.status == "corrected"
+        },
+    }
+
+
 def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, flatten, normals, prefix, qc,
-                           weights, source_path, rest=None):
+                           weights, source_path, rest=None, layer_only=False):
     """The StageReader of ``source``, the writer of :func:`correct_stage` and the per-mesh ``weights``
     ({path: float64 [V]}, empty without). The writer writes files for ``out``, else is a LayerWriter
     into ``layer`` (default: the edit target of a stage ``source``), which the reader's stage mutes;
@@ -899,7 +935,10 @@ def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, fla
             raise io.UsdPipelineError(
                 f"{reader.path}: an in-memory stage has no file for {out} to sublayer: pass layer= "
                 "(author into a layer) or save the stage first")
-        writer = io.OverrideWriter(reader, out, flatten=flatten, normals_mode=normals, source_path=source_path)
+        if layer_only and (qc or prefix):
+            raise io.UsdPipelineError("--layer-only writes one chunk layer: it cannot be combined with --qc or --prefix")
+        writer = io.OverrideWriter(reader, out, flatten=flatten, normals_mode=normals, source_path=source_path,
+                                   layer_only=layer_only)
     writer.prefixes = prefixes
     if qc:
         try:

@@ -16,6 +16,7 @@ This is the only wvp module that imports ``pxr``. It speaks NumPy to the rest of
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import uuid
@@ -36,15 +37,22 @@ __all__ = [
     "QcWriter",
     "StageReader",
     "UsdPipelineError",
+    "merge_chunk_layers",
     "open_source",
     "override_path_for",
     "parse_frame_spec",
+    "read_chunk_info",
     "source_asset_path",
     "tf_message",
     "validate_stage",
     "write_point_cache",
     "write_skinned_bend",
 ]
+
+#: customLayerData key of a chunk layer's description (JSON text, :func:`read_chunk_info`).
+CHUNK_INFO_KEY = "wvp:chunk"
+#: Format tag of that description; a change that old merges cannot read bumps the number.
+CHUNK_FORMAT = "wvp.chunk/1"
 
 #: Extensions Usd.Stage.Open accepts that wvp reads.
 USD_EXTENSIONS = (".usd", ".usda", ".usdc", ".usdz")
@@ -703,6 +711,9 @@ class OverrideWriter:
             composed output equals the input there (see :meth:`_hold_input`); False for a chunk layer that
             holds only its frames (a merge fills the rest).
         source_path: how the root file's sublayer names the input (``SOURCE_PATH_MODES``).
+        layer_only: write only the override layer, at ``out_path`` itself (a farm chunk job,
+            ``wvp correct --layer-only``): no root file, no input held at other times; ``chunk_info``
+            (set before :meth:`commit`) is stored in its ``customLayerData`` for ``wvp merge``.
     """
 
     #: ``(SRC, DST)`` prim path pairs the override's specs are moved by at commit (:func:`remap_prefixes`).
@@ -719,6 +730,7 @@ class OverrideWriter:
         normals_mode: str = "recompute",
         hold_input: bool = True,
         source_path: str = "as-given",
+        layer_only: bool = False,
     ):
         if normals_mode not in ("recompute", "block", "keep"):
             raise ValueError(f"normals_mode must be recompute, block or keep, got {normals_mode!r}")
@@ -729,13 +741,17 @@ class OverrideWriter:
         self.out_path = Path(out_path)
         self.flatten = bool(flatten)
         self.normals_mode = normals_mode
-        self.hold_input = bool(hold_input)
+        self.layer_only = bool(layer_only)
+        self.hold_input = bool(hold_input) and not self.layer_only
+        self.chunk_info: dict | None = None
         if self.out_path.suffix.lower() not in (".usd", ".usda", ".usdc"):
             raise UsdPipelineError(
                 f"{self.out_path}: output must end in .usda, .usdc or .usd (usdz is read-only)"
             )
-        self.override_path = override_path_for(self.out_path)
-        targets = [self.out_path] if self.flatten else [self.out_path, self.override_path]
+        if self.layer_only and self.flatten:
+            raise UsdPipelineError("--layer-only writes the override layer alone; it cannot be --flatten-ed")
+        self.override_path = self.out_path if self.layer_only else override_path_for(self.out_path)
+        targets = [self.out_path] if self.flatten or self.layer_only else [self.out_path, self.override_path]
         used = reader.used_layer_paths()
         for target in targets:
             if os.path.realpath(target) in used:
@@ -748,7 +764,8 @@ class OverrideWriter:
         if self.flatten:
             self.layer = Sdf.Layer.CreateAnonymous("wvp-override.usdc")
         else:
-            tmp = self.override_path.with_name(self.override_path.stem + token + ".usdc")
+            suffix = self.override_path.suffix if self.layer_only else ".usdc"
+            tmp = self.override_path.with_name(self.override_path.stem + token + suffix)
             self._tmp_files.append(tmp)
             self.layer = _create_layer(tmp, self.override_path)
         self._token = token
@@ -941,6 +958,8 @@ class OverrideWriter:
             remap_prefixes(self.layer, self.prefixes)
             if self.flatten:
                 return [self._commit_flat()]
+            if self.layer_only:
+                return [self._commit_chunk()]
             return self._commit_layers()
         except BaseException:
             self.abort()
@@ -948,6 +967,18 @@ class OverrideWriter:
 
     def _source_asset_path(self, relative_to: Path) -> str:
         return source_asset_path(self.reader.identifier, relative_to, mode=self.source_path_mode)
+
+    def _commit_chunk(self) -> Path:
+        """The override layer alone at ``out_path``, with ``chunk_info`` in its customLayerData."""
+        check_not_directory([self.out_path])
+        if self.chunk_info is not None:
+            data = dict(self.layer.customLayerData)
+            data[CHUNK_INFO_KEY] = json.dumps(self.chunk_info)
+            self.layer.customLayerData = data
+        _save_layer(self.layer, self.out_path)
+        replace_together([(self._tmp_files[0], self.out_path)])
+        self._tmp_files.clear()
+        return self.out_path
 
     def _commit_layers(self) -> list[Path]:
         check_not_directory([self.out_path, self.override_path])
@@ -1470,6 +1501,93 @@ class LayerWriter(OverrideWriter):
 
     def abort(self) -> None:
         self.layer.Clear()
+
+
+def read_chunk_info(path) -> tuple[dict, Sdf.Layer]:
+    """The description a ``--layer-only`` run stored in the chunk layer ``path`` and the layer (opened
+    anonymously, so a re-written file is read afresh), checked: a wvp chunk of :data:`CHUNK_FORMAT` whose
+    every listed mesh has exactly its listed ``points`` samples.
+
+    The description: ``{"format", "source" (absolute path or identifier), "frames" (the FrameSpec),
+    "options" {...}, "meshes" {prim path: {"spec_path", "time_codes" [...]}}}``.
+    Raises UsdPipelineError naming the file when it is missing, unreadable, not a chunk or incomplete."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsdPipelineError(f"{path}: no such chunk layer")
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    except RuntimeError as exc:
+        raise UsdPipelineError(f"{path}: cannot open chunk layer: {tf_message(exc)}") from None
+    if layer is None:
+        raise UsdPipelineError(f"{path}: cannot open chunk layer")
+    text = layer.customLayerData.get(CHUNK_INFO_KEY)
+    if not text:
+        raise UsdPipelineError(f"{path}: not a wvp chunk layer (written by `wvp correct --layer-only`?)")
+    try:
+        info = json.loads(text)
+    except ValueError:
+        raise UsdPipelineError(f"{path}: unreadable chunk description") from None
+    if info.get("format") != CHUNK_FORMAT:
+        raise UsdPipelineError(f"{path}: chunk format {info.get('format')!r}, expected {CHUNK_FORMAT}")
+    for mesh, entry in info["meshes"].items():
+        points = Sdf.Path(entry["spec_path"]).AppendProperty("points")
+        authored = [float(t) for t in layer.ListTimeSamplesForPath(points)]
+        if authored != [float(t) for t in entry["time_codes"]]:
+            raise UsdPipelineError(
+                f"{path}: incomplete chunk: prim {mesh} holds {len(authored)} of its "
+                f"{len(entry['time_codes'])} frames"
+            )
+    return info, layer
+
+
+def merge_chunk_layers(chunks, out_path, *, source_path: str = "as-given", check_tiling=None) -> list[Path]:
+    """Stitch the chunk layers of one shot (``wvp correct --layer-only``) into ``OUT.wvp.usdc`` and write
+    ``OUT.usda`` sublayering it over the original, as ``wvp correct`` does for the whole shot.
+
+    Every chunk must come from one source with one set of options. ``check_tiling(coverage, authored)``
+    (:func:`wvp.farm.check_tiling`) refuses gaps and overlaps: ``coverage`` {mesh: [(chunk name, time
+    codes)]}, ``authored`` {mesh: float64 authored time codes of the source}. The layers are combined with
+    ``UsdUtils.StitchLayers`` into a layer carrying the source's metadata (time codes per second, frame
+    range); at the authored times no chunk holds, the input is held (see ``OverrideWriter._hold_input``).
+    Returns the paths written (``[OUT.usda, OUT.wvp.usdc]``)."""
+    loaded = [(Path(p), *read_chunk_info(p)) for p in chunks]
+    if not loaded:
+        raise UsdPipelineError("wvp merge: no chunk layers given")
+    first_path, first, _ = loaded[0]
+    for path, info, _ in loaded[1:]:
+        if info["source"] != first["source"]:
+            raise UsdPipelineError(
+                f"{path}: chunk of {info['source']}, but {first_path} is of {first['source']} (one shot per merge)")
+        for key in [*first["options"], *(k for k in info["options"] if k not in first["options"])]:
+            if info["options"].get(key) != first["options"].get(key):
+                raise UsdPipelineError(
+                    f"{path}: option {key} = {info['options'].get(key)!r} differs from {first_path}'s "
+                    f"{first['options'].get(key)!r}; chunks of one shot must share every option")
+    meshes = sorted({m for _, info, _ in loaded for m in info["meshes"]})
+    reader = StageReader(first["source"], mask=meshes, rest=first["options"].get("rest"))
+    coverage = {m: [(p.name, info["meshes"][m]["time_codes"]) for p, info, _ in loaded if m in info["meshes"]]
+                for m in meshes}
+    if check_tiling is not None:
+        check_tiling(coverage, {src.path: np.asarray(src.authored_time_codes) for src in reader.meshes})
+    writer = OverrideWriter(reader, out_path, normals_mode=first["options"].get("normals", "recompute"),
+                            source_path=source_path)
+    try:
+        for _, _, layer in loaded:
+            UsdUtils.StitchLayers(writer.layer, layer)
+        data = dict(writer.layer.customLayerData)
+        data.pop(CHUNK_INFO_KEY, None)
+        writer.layer.customLayerData = data
+        with Sdf.ChangeBlock():
+            for src in reader.meshes:
+                src.time_codes = np.unique(np.concatenate([np.asarray(t, np.float64) for _, t in coverage[src.path]]))
+                writer._written[src.path] = src
+                if src.skinned and src.skel_root:
+                    writer._skel_roots.add(src.skel_root)
+                writer._hold_input(src, writer.layer.GetPrimAtPath(src.layer_path))
+        return writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
 
 
 def qc_path_for(out_path) -> Path:

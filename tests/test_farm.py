@@ -1,0 +1,228 @@
+"""Issue 18, farm scale: `--layer-only` chunk jobs, `wvp merge`, and `wvp batch` on Dask distributed agree
+with `wvp correct` run over the whole shot; failures and killed workers end in complete layers or a clear
+report. Inputs stay byte-identical."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from usd_helpers import digest
+
+pytest.importorskip("pxr", reason="usd-core is not installed")
+from pxr import Sdf, Usd, Vt
+
+from wvp import farm, pipeline, scenes, usd_io
+from wvp.cli import main
+
+FRAMES = 200
+METHODS = {
+    "global": {"method": "global"},
+    "deformation": {"method": "deformation"},
+    "p2p": {"method": "deformation", "reference": "previous"},
+}
+
+
+def _points(path, times, prim="/Root/Mesh"):
+    stage = Usd.Stage.Open(str(path))
+    attr = stage.GetPrimAtPath(prim).GetAttribute("points")
+    return np.stack([np.asarray(attr.Get(Usd.TimeCode(float(t))), dtype=np.float64) for t in times])
+
+
+@pytest.fixture(scope="module")
+def shots(tmp_path_factory):
+    """Two generated 200-frame shots of a small (50-point) capped cylinder: an LBS bend and a twist."""
+    folder = tmp_path_factory.mktemp("shots")
+    pts, counts, idx = scenes.capped_cylinder(8, 6)
+    paths = []
+    for name, anim in (("bend", scenes.lbs_bend(pts, frames=FRAMES)), ("twist", scenes.lbs_twist(pts, frames=FRAMES))):
+        paths.append(usd_io.write_point_cache(folder / f"{name}.usda", np.asarray(anim, np.float32), counts, idx))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def whole(shots, tmp_path_factory):
+    """`wvp correct` over each whole shot, per method: {method: {shot name: composed points [F, V, 3]}}."""
+    folder = tmp_path_factory.mktemp("whole")
+    times = np.arange(1, FRAMES + 1, dtype=float)
+    out = {}
+    for key, options in METHODS.items():
+        out[key] = {}
+        for shot in shots:
+            target = folder / key / f"{farm.shot_name(shot)}.usda"
+            pipeline.correct_stage(shot, target, device="cpu", **options)
+            out[key][farm.shot_name(shot)] = _points(target, times)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A Dask LocalCluster of 2 worker processes (one thread each), shared by the batch tests."""
+    distributed = pytest.importorskip("distributed", reason="wvp[dask] is not installed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=logging.CRITICAL) as local:
+        yield local
+
+
+@pytest.mark.parametrize("key", list(METHODS))
+def test_batch_equals_whole(tmp_path, shots, whole, cluster, key):
+    """`wvp batch` of the two shots on 2 workers (mesh x 60-frame chunks) gives, per shot, the points of
+    `wvp correct` run whole to 1e-6, for global, deformation and P2P; a re-run keeps every chunk."""
+    before = digest(shots)
+    lines = []
+    summary = farm.batch(shots, tmp_path, scheduler=cluster.scheduler_address, chunk_frames=60,
+                         progress=lines.append, **METHODS[key])
+    assert farm.batch_exit_status(summary) == 0, summary
+    assert sum(ln.startswith("wvp batch: ") and " written in " in ln for ln in lines) == 8  # 4 chunks a shot
+    times = np.arange(1, FRAMES + 1, dtype=float)
+    for shot in summary["shots"]:
+        name = farm.shot_name(shot["shot"])
+        assert shot["output"] == str(tmp_path / f"{name}.usda")
+        np.testing.assert_allclose(_points(shot["output"], times), whole[key][name], atol=1e-6, rtol=0)
+    again = farm.batch(shots, tmp_path, scheduler=cluster.scheduler_address, chunk_frames=60, **METHODS[key])
+    assert {c["status"] for s in again["shots"] for c in s["chunks"]} == {"kept"}
+    assert json.loads((tmp_path / farm.SUMMARY_NAME).read_text())["shots"][0]["status"] == "merged"
+    assert digest(shots) == before
+
+
+@pytest.mark.parametrize("key", list(METHODS))
+def test_chunked_correct_then_merge_equals_whole(tmp_path, capsys, shots, whole, key):
+    """`wvp correct -f A:B --layer-only` pieces merged with `wvp merge` give the whole run's points to 1e-6;
+    the merged stage keeps the shot's time codes per second and frame range."""
+    shot = shots[1]
+    before = digest([shot])
+    flags = {"global": ["--method", "global"], "deformation": ["--method", "deformation"],
+             "p2p": ["--method", "deformation", "--reference", "previous"]}[key]
+    chunks = []
+    for spec in ("1:70", "71:140", "141:200"):
+        layer = tmp_path / f"twist.{spec.replace(':', '-')}.wvp.usdc"
+        rc = main(["correct", str(shot), "-f", spec, "--layer-only", "-o", str(layer), "--device", "cpu", *flags])
+        assert rc == 0
+        chunks.append(str(layer))
+    assert not (tmp_path / "twist.1-70.usda").exists()  # a chunk job writes its layer only
+    rc = main(["merge", *chunks, "-o", str(tmp_path / "m" / "twist.usda")])
+    out, _ = capsys.readouterr()
+    assert rc == 0 and "wrote" in out
+    merged = tmp_path / "m" / "twist.usda"
+    np.testing.assert_allclose(_points(merged, range(1, FRAMES + 1)), whole[key]["twist"], atol=1e-6, rtol=0)
+    stage = Usd.Stage.Open(str(merged))
+    assert (stage.GetTimeCodesPerSecond(), stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (24.0, 1.0, 200.0)
+    layer = Sdf.Layer.FindOrOpen(str(tmp_path / "m" / "twist.wvp.usdc"))
+    assert layer.timeCodesPerSecond == 24.0 and usd_io.CHUNK_INFO_KEY not in layer.customLayerData
+    assert digest([shot]) == before
+
+
+def test_merge_refuses_gaps_overlaps_and_mixed_chunks(tmp_path, capsys, shots):
+    """`wvp merge` names the gap, the overlap, the option that differs or the other source (exit 1) and
+    writes nothing."""
+    bend, twist = shots
+    before = digest(shots)
+
+    def chunk(shot, spec, *extra):
+        layer = tmp_path / f"{farm.shot_name(shot)}.{spec.replace(':', '-')}{'.x' if extra else ''}.wvp.usdc"
+        assert main(["correct", str(shot), "-f", spec, "--layer-only", "-o", str(layer), "--device", "cpu",
+                     *extra]) == 0
+        return str(layer)
+
+    a, b, c = chunk(bend, "1:100"), chunk(bend, "90:200"), chunk(bend, "111:200")
+    other, mixed = chunk(twist, "101:200"), chunk(bend, "101:200", "--method", "deformation")
+    capsys.readouterr()
+    cases = [([a, b], "overlap at time code 90.0"), ([a, c], "gap: 10 authored time code(s) 101.0..110.0"),
+             ([a, other], "one shot per merge"), ([a, mixed], "option method")]
+    for parts, message in cases:
+        rc = main(["merge", *parts, "-o", str(tmp_path / "o.usda")])
+        _, err = capsys.readouterr()
+        assert rc == 1 and message in err, err
+        assert not (tmp_path / "o.usda").exists() and not (tmp_path / "o.wvp.usdc").exists()
+    assert digest(shots) == before
+
+
+def test_killed_worker_still_writes_every_chunk(tmp_path, shots, whole):
+    """Killing one of 2 workers mid-run: Dask re-runs its task elsewhere; every chunk layer ends complete
+    (or, if one could not be, it is reported missing with shot and frames), never partial."""
+    distributed = pytest.importorskip("distributed", reason="wvp[dask] is not installed")
+    before = digest(shots)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=logging.CRITICAL) as local:
+        killed = []
+
+        def kill_one(done, total):
+            if not killed:
+                nanny = next(iter(local.workers.values()))
+                killed.append(nanny.process.process.pid)
+                os.kill(killed[0], signal.SIGKILL)
+
+        summary = farm.batch(shots, tmp_path, scheduler=local.scheduler_address, chunk_frames=20,
+                             on_chunk=kill_one, method="global")
+    assert killed
+    for shot in summary["shots"]:
+        for entry in shot["chunks"]:
+            if entry["status"] == "written":
+                usd_io.read_chunk_info(entry["layer"])  # complete, or it raises
+            else:
+                assert entry["status"] == "failed" and entry["frames"] and entry["error"]
+        if shot["status"] == "merged":
+            name = farm.shot_name(shot["shot"])
+            np.testing.assert_allclose(_points(shot["output"], range(1, FRAMES + 1)), whole["global"][name],
+                                       atol=1e-6, rtol=0)
+    leftovers = [p for p in tmp_path.rglob("*") if ".wvp-tmp-" in p.name]
+    assert leftovers == [] or all(summary["shots"][i]["status"] != "merged" for i in range(2))
+    assert digest(shots) == before
+
+
+def test_failed_chunk_is_reported_while_the_rest_finishes(tmp_path, shots, cluster):
+    """A chunk that cannot be corrected (a NaN at time code 150) is retried, then reported with its shot and
+    frames; its shot is not merged, the other shot is; a re-run after the fix redoes only what is missing."""
+    bad = tmp_path / "in" / "nan.usda"
+    bad.parent.mkdir()
+    layer = Sdf.Layer.FindOrOpen(str(shots[0]))
+    copy = Sdf.Layer.CreateNew(str(bad))
+    copy.TransferContent(layer)
+    frame = np.asarray(copy.QueryTimeSample("/Root/Mesh.points", 150.0), np.float32).copy()
+    frame[3] = np.nan
+    copy.SetTimeSample("/Root/Mesh.points", 150.0, Vt.Vec3fArray.FromNumpy(frame))
+    copy.Save()
+    before = digest([bad, shots[1]])
+    lines = []
+    summary = farm.batch([bad, shots[1]], tmp_path / "out", scheduler=cluster.scheduler_address, chunk_frames=100,
+                         retries=1, progress=lines.append, method="global")
+    status = {farm.shot_name(s["shot"]): s for s in summary["shots"]}
+    assert status["twist"]["status"] == "merged" and status["nan"]["status"] == "incomplete"
+    failed = [c for c in status["nan"]["chunks"] if c["status"] == "failed"]
+    assert [c["frames"] for c in failed] == ["101.0:200.0"] and "time code 150.0" in failed[0]["error"]
+    assert any("nan: not merged, 1 chunk(s) missing: /Root/Mesh frames 101.0:200.0" in ln for ln in lines), lines
+    assert farm.batch_exit_status(summary) == 1
+    assert digest([bad, shots[1]]) == before
+
+
+def test_batch_without_dask_says_how_to_install(tmp_path, shots, monkeypatch):
+    """Without `distributed`, `wvp batch` is one error naming the extra to install."""
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(usd_io.UsdPipelineError, match=r'pip install "wvp\[dask\]"'):
+        farm.batch(shots, tmp_path)
+
+
+def test_batch_command_on_a_local_cluster(tmp_path, shots, whole):
+    """`wvp batch SHOT... --out-dir DIR --workers 2` (its own LocalCluster) exits 0, writes DIR/<shot>.usda
+    per shot equal to the whole run and the JSON summary."""
+    pytest.importorskip("distributed", reason="wvp[dask] is not installed")
+    before = digest(shots)
+    proc = subprocess.run([sys.executable, "-m", "wvp.cli", "batch", *map(str, shots), "--out-dir", str(tmp_path),
+                           "--workers", "2", "--chunk-frames", "100", "--method", "global"],
+                          capture_output=True, text=True, timeout=600, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert "wvp batch: 4/4 chunks" in proc.stderr
+    summary = json.loads((tmp_path / farm.SUMMARY_NAME).read_text())
+    assert [s["status"] for s in summary["shots"]] == ["merged", "merged"]
+    for name in ("bend", "twist"):
+        np.testing.assert_allclose(_points(tmp_path / f"{name}.usda", range(1, FRAMES + 1)), whole["global"][name],
+                                   atol=1e-6, rtol=0)
+    assert Path(tmp_path / "bend").is_dir()
+    assert digest(shots) == before
