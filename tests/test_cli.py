@@ -152,16 +152,17 @@ def test_inspect_table(capsys):
         assert col in header
     row = next(ln for ln in out.splitlines() if "Cylinder_2" in ln).split()
     assert row[2] == "160" and row[7] == "64" and row[8] == "50"  # 160 points, 64 welded away, 50 frames
-    assert row[-2].startswith("-2.6") or row[-2].startswith("-2.7")
+    assert -2.8e-2 < float(row[-2]) < -2.6e-2, row  # vol min, relative, in scientific notation
 
 
 def test_check_clean_output_and_broken_stage(tmp_path, capsys):
-    """`wvp check` exits 0 on corrected bend_twist output (filtered skel noise said so), 1 on a broken stage."""
+    """`wvp check` (every validator, no filter) exits 0 with no error at all on corrected bend_twist output,
+    1 on a broken stage."""
     path = real("openusd/bend_twist_lbs.usda")
     out = tmp_path / "X.usda"
     assert _run(capsys, "correct", path, "-o", out, "--device", "cpu")[0] == 0
     rc, stdout, _ = _run(capsys, "check", out)
-    assert rc == 0 and "passed (0 error(s)" in stdout and "filtered" in stdout
+    assert rc == 0 and "passed (0 error(s), 0 warning(s))" in stdout and "filtered" not in stdout, stdout
     broken = Usd.Stage.CreateNew(str(tmp_path / "broken.usda"))
     broken.DefinePrim("/A").GetReferences().AddReference("./missing.usda")
     broken.GetRootLayer().Save()

@@ -140,3 +140,85 @@ def test_errors_are_one_clean_line(tmp_path, capsys):
         main(["bench", "kernels", "--sizes", "10", "--devices", "cpu"])
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "SEGMENTSxRINGS" in err and "Traceback" not in err, err
+
+
+def _usdz_with_validator_warning(folder):
+    """A usdz whose root layer sublayers a file outside the package: usdUtilsValidators:
+    PackageEncapsulationValidator reports a warning (not an error) for it."""
+    external, _, _ = write_cache(folder / "external.usda", frames=3)
+    root = Sdf.Layer.CreateNew(str(folder / "root.usda"))
+    root.subLayerPaths.append(str(external))
+    root.defaultPrim = "Root"
+    root.pseudoRoot.SetInfo("metersPerUnit", 1.0)
+    root.pseudoRoot.SetInfo("upAxis", "Z")
+    root.Save()
+    writer = Sdf.ZipFileWriter.CreateNew(str(folder / "warn.usdz"))
+    writer.AddFile(str(folder / "root.usda"), "root.usda")
+    writer.Save()
+    return folder / "warn.usdz"
+
+
+def test_check_shows_a_validator_warning_and_exits_0(tmp_path, capsys):
+    """`wvp check` on a usdz with a validator warning exits 0, shows the warning and counts it."""
+    usdz = _usdz_with_validator_warning(tmp_path)
+    rc = main(["check", str(usdz)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "warning [usdUtilsValidators:PackageEncapsulationValidator]" in out and "external.usda" in out, out
+    assert "passed (0 error(s), 1 warning(s))" in out, out
+
+
+@pytest.mark.parametrize("relative", ["openusd/bend_twist_lbs.usda", "usdwg/CesiumMan.usdz", "usdwg/RiggedSimple.usdz"])
+def test_skinned_outputs_validate_and_are_not_skinned_twice(tmp_path, relative):
+    """Stock UsdValidation (every validator, unfiltered) reports no error on the corrected bend_twist_lbs and
+    RiggedSimple, and on CesiumMan only the input's own material error; no UsdSkel validator complains; and
+    UsdSkel.BakeSkinning of the output moves no point of the corrected mesh."""
+    from pxr import Gf, UsdSkel
+
+    from wvp import usd_io
+
+    path = real(relative)
+    out = tmp_path / "o.usda"
+    report = pipeline.correct_stage(path, out, device="cpu")
+    errors, warnings = usd_io.validate_stage(out)
+    input_errors, _ = usd_io.validate_stage(path)
+    assert not [e for e in errors + warnings if "usdSkel" in e], errors + warnings
+    if relative.endswith("CesiumMan.usdz"):
+        assert len(errors) == 1 and "ShaderSdrCompliance" in errors[0], errors  # uvReader_st varname type
+        assert any("uvReader_st.inputs:varname" in e for e in input_errors), input_errors
+    else:
+        assert errors == [], errors
+    stage = Usd.Stage.Open(str(out))
+    mesh = stage.GetPrimAtPath(report.meshes[0].path)
+    times = report.meshes[0].time_codes
+    before = [np.asarray(mesh.GetAttribute("points").Get(t)) for t in times]
+    stage.SetEditTarget(stage.GetSessionLayer())
+    root = UsdSkel.Root.Find(mesh)
+    assert root and UsdSkel.BakeSkinning(root, Gf.Interval.GetFullInterval())
+    moved = max(float(np.abs(np.asarray(mesh.GetAttribute("points").Get(t)) - b).max()) for t, b in zip(times, before))
+    assert moved == 0.0, moved
+
+
+def test_tinyusdz_reads_the_output(tmp_path):
+    """TinyUSDZ (an independent USD reader, test-only) loads the sparse layer and the flattened usdc output:
+    it reads every corrected time sample (to its printing precision) and sees the joint primvars of the
+    corrected mesh blocked, so a reader binding from primvars finds no weights to skin with."""
+    tinyusdz = pytest.importorskip("tinyusdz", reason="tinyusdz (dev extra, Linux x86_64 wheels) not installed")
+    path = real("openusd/bend_twist_lbs.usda")
+    flat = tmp_path / "flat.usdc"
+    report = pipeline.correct_stage(path, flat, device="cpu", flatten=True)
+    pipeline.correct_stage(path, tmp_path / "o.usda", device="cpu")
+    mesh_path = report.meshes[0].path
+    stage = Usd.Stage.Open(str(flat))
+    pxr_points = stage.GetPrimAtPath(mesh_path).GetAttribute("points")
+    for layer in (flat, tmp_path / "o.wvp.usdc"):
+        prim = tinyusdz.load(str(layer)).get_prim_at_path(mesh_path)
+        samples = prim.get_attribute_timesamples("points")
+        assert [t for t, _ in samples] == report.meshes[0].time_codes
+        for t, value in samples[::17]:
+            text = value.to_string().replace("(", " ").replace(")", " ").replace("[", " ").replace("]", " ")
+            got = np.array([float(x) for x in text.replace(",", " ").split()]).reshape(-1, 3)
+            np.testing.assert_allclose(got, np.asarray(pxr_points.Get(t)), rtol=1e-6, atol=1e-6)
+        for name in ("primvars:skel:jointIndices", "primvars:skel:jointWeights"):
+            value = prim.get_attribute(name).value
+            assert not value.is_array and value.to_string() == "None", (layer, name, value.to_string()[:40])

@@ -10,10 +10,28 @@ import pytest
 from usd_helpers import REAL, digest, real, write_cache
 
 pytest.importorskip("pxr", reason="usd-core is not installed")
-from pxr import Sdf, Usd, UsdGeom, UsdSkel
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel
 
 import wvp
 from wvp import pipeline, usd_io
+
+
+def _bake_moves(out):
+    """Largest |ΔP| UsdSkel.BakeSkinning of the output stage gives any mesh's points at any of its time
+    samples (0: nothing is skinned a second time), and the number of SkelRoots baked."""
+    stage = Usd.Stage.Open(str(out))
+    meshes = [UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    before = {m.GetPath(): {t: np.asarray(m.GetPointsAttr().Get(t)) for t in m.GetPointsAttr().GetTimeSamples()}
+              for m in meshes}
+    stage.SetEditTarget(stage.GetSessionLayer())
+    roots = [UsdSkel.Root(p) for p in stage.Traverse() if p.IsA(UsdSkel.Root)]
+    for root in roots:
+        assert UsdSkel.BakeSkinning(root, Gf.Interval.GetFullInterval())
+    moved = 0.0
+    for m in meshes:
+        for t, p in before[m.GetPath()].items():
+            moved = max(moved, float(np.abs(np.asarray(m.GetPointsAttr().Get(t)) - p).max(initial=0.0)))
+    return moved, len(roots)
 
 
 def _all_real_files():
@@ -61,9 +79,9 @@ ACCEPTANCE = [
 @pytest.mark.parametrize("relative,mask,count", ACCEPTANCE, ids=[a[0].split("/")[-1] for a in ACCEPTANCE])
 def test_correct_stage_acceptance(tmp_path, relative, mask, count):
     """Issue 4 on real assets: every composed output frame within 1e-5 of the rest volume, time codes exactly
-    those of the input (the elephant's drifting ones included), no SkelRoot left above a skinned mesh (no
-    double skinning), an override layer of `over` specs only, no validation errors beyond the input's, and
-    every input file byte-identical afterwards."""
+    those of the input (the elephant's drifting ones included), the SkelRoot kept while UsdSkel baking the
+    output moves no point (no double skinning), an override layer of `over` specs only, no validation
+    errors beyond the input's (stock validators, unfiltered), and every input file byte-identical."""
     path = real(relative)
     before = digest(_all_real_files())
     out = tmp_path / "out.usda"
@@ -80,10 +98,13 @@ def test_correct_stage_acceptance(tmp_path, relative, mask, count):
         out_times = np.array([t for t in attr.GetTimeSamples() if t in set(mesh.time_codes.tolist())])
         assert out_times.tolist() == mesh.time_codes.tolist()  # exactly, bit for bit
         if mesh.skinned:
-            assert not UsdSkel.Root.Find(stage.GetPrimAtPath(mesh.path)), "SkelRoot left: would skin twice"
+            assert UsdSkel.Root.Find(stage.GetPrimAtPath(mesh.path)), "SkelRoot lost"
+    moved, roots = _bake_moves(out)
+    assert moved == 0.0, f"UsdSkel skins the corrected points again: moved by {moved}"
+    assert roots >= any(m.skinned for m in reader.meshes)
     assert _only_overs(usd_io.override_path_for(out))
-    errors, _, _ = usd_io.validate_stage(out)
-    base_errors, _, _ = usd_io.validate_stage(path)
+    errors, _ = usd_io.validate_stage(out)
+    base_errors, _ = usd_io.validate_stage(path)
     norm = lambda e, p: e.replace(str(p), "<stage>")
     new = {norm(e, out) for e in errors} - {norm(e, path) for e in base_errors}
     assert not new, new
@@ -92,7 +113,7 @@ def test_correct_stage_acceptance(tmp_path, relative, mask, count):
 
 def test_bend_twist_rest_frames_unchanged_and_check_clean(tmp_path):
     """bend_twist_lbs: frames 60 and 120 (rest pose) come out unchanged within 1e-6 and the output has no
-    validation error at all (skel binding noise of baked output is filtered, as documented)."""
+    validation error or warning at all from the stock validators (nothing filtered)."""
     path = real("openusd/bend_twist_lbs.usda")
     out = tmp_path / "X.usda"
     pipeline.correct_stage(path, out, device="cpu")
@@ -101,9 +122,7 @@ def test_bend_twist_rest_frames_unchanged_and_check_clean(tmp_path):
     pin = reader.read(mesh, [60.0, 120.0])
     pout, _ = _composed_points(out, mesh, [60.0, 120.0])
     np.testing.assert_allclose(pout, pin, atol=1e-6, rtol=0)
-    errors, _, filtered = usd_io.validate_stage(out)
-    assert errors == []
-    assert all("SkelBindingApi" in f for f in filtered)
+    assert usd_io.validate_stage(out) == ([], [])
 
 
 def test_rigid_motion_comes_out_unchanged(tmp_path):
@@ -335,23 +354,64 @@ def test_bad_frame_mid_stream_skips_mesh_and_discards_partial_output(tmp_path):
         pipeline.correct_stage(path, tmp_path / "s.usda", device="cpu", chunk_frames=2, strict=True)
 
 
-def test_mask_keeps_other_skinned_prims_baked(tmp_path):
-    """Masking one skinned mesh of a SkelRoot: the SkelRoot becomes an Xform, so the other skinned meshes
-    and rigidly bound prims get their baked (uncorrected) points and transforms: they still move as before."""
+def _baked(out):
+    """The output stage with UsdSkel.BakeSkinning run into its session layer (what a skinning viewer shows)."""
+    stage = Usd.Stage.Open(str(out))
+    stage.SetEditTarget(stage.GetSessionLayer())
+    for root in [UsdSkel.Root(p) for p in stage.Traverse() if p.IsA(UsdSkel.Root)]:
+        assert UsdSkel.BakeSkinning(root, Gf.Interval.GetFullInterval())
+    return stage
+
+
+def test_mask_keeps_other_skinned_prims_skinned(tmp_path):
+    """Masking one skinned mesh of a SkelRoot: the SkelRoot stays, the corrected mesh's binding is inert
+    (explicitly empty skel:skeleton, blocked joint primvars) and the other skinned meshes and rigidly bound
+    prims are still skinned live by UsdSkel: they move exactly as in the input."""
     path = real("openusd/bake_lbs.usda")
     out = tmp_path / "mask.usda"
     pipeline.correct_stage(path, out, mask="/Root/Mesh", device="cpu")
     reader = usd_io.StageReader(path)
     stage = Usd.Stage.Open(str(out))
-    assert stage.GetPrimAtPath("/Root").GetTypeName() == "Xform"
+    assert stage.GetPrimAtPath("/Root").GetTypeName() == "SkelRoot"
+    binding = UsdSkel.BindingAPI(stage.GetPrimAtPath("/Root/Mesh"))
+    assert binding.GetSkeletonRel().GetTargets() == [] and binding.GetSkeletonRel().HasAuthoredTargets()
+    assert not binding.GetJointIndicesAttr().HasAuthoredValue()
+    assert not binding.GetJointWeightsAttr().HasAuthoredValue()
+    baked = _baked(out)
     for mesh in reader.meshes:
         pin = reader.read(mesh, [10.0])[0]
-        pout = np.asarray(stage.GetPrimAtPath(mesh.path).GetAttribute("points").Get(10.0))
+        pout = np.asarray(baked.GetPrimAtPath(mesh.path).GetAttribute("points").Get(10.0))
         if mesh.path == "/Root/Mesh":
             assert np.abs(pout - pin).max() > 1e-4  # corrected
+            corrected = np.asarray(stage.GetPrimAtPath(mesh.path).GetAttribute("points").Get(10.0))
+            np.testing.assert_array_equal(pout, corrected)  # and not skinned again
         else:
-            np.testing.assert_array_equal(pout, pin)  # baked, untouched
+            np.testing.assert_allclose(pout, pin, atol=1e-6)  # skinned live, as in the input
     for path_ in ("/Root/Sphere", "/Root/Cube"):
         a = UsdGeom.Xformable(reader.stage.GetPrimAtPath(path_)).ComputeLocalToWorldTransform(10.0)
-        b = UsdGeom.Xformable(stage.GetPrimAtPath(path_)).ComputeLocalToWorldTransform(10.0)
-        assert a == b
+        b = UsdGeom.Xformable(baked.GetPrimAtPath(path_)).ComputeLocalToWorldTransform(10.0)
+        assert Gf.IsClose(a, b, 1e-9)
+
+
+def test_extents_hint_recomputed_where_the_input_has_one(tmp_path):
+    """bake_lbs's SkelRoot has an extentsHint: the output's hint at every corrected time code is
+    UsdGeom.ModelAPI.ComputeExtentsHint of what a skinning viewer shows (corrected meshes, the rest skinned
+    live), not the input's stale one."""
+    path = real("openusd/bake_lbs.usda")
+    out = tmp_path / "o.usda"
+    report = pipeline.correct_stage(path, out, device="cpu")
+    baked = _baked(out)
+    root = baked.GetPrimAtPath("/Root")
+    purposes = [UsdGeom.Tokens.default_, UsdGeom.Tokens.render, UsdGeom.Tokens.proxy, UsdGeom.Tokens.guide]
+    input_stage = Usd.Stage.Open(str(path))
+    stale = input_stage.GetPrimAtPath("/Root").GetAttribute("extentsHint")
+    output = Usd.Stage.Open(str(out))  # unbaked: a bake would author its own hint
+    hint = output.GetPrimAtPath("/Root").GetAttribute("extentsHint")
+    differs = 0
+    for t in report.meshes[0].time_codes:
+        cache = UsdGeom.BBoxCache(Usd.TimeCode(t), purposes, useExtentsHint=False)
+        expected = np.asarray(UsdGeom.ModelAPI(root).ComputeExtentsHint(cache))
+        got = np.asarray(hint.Get(t))
+        np.testing.assert_allclose(got, expected, atol=1e-6, err_msg=f"time code {t}")
+        differs += not np.allclose(got, np.asarray(stale.Get(t)), atol=1e-6)
+    assert differs > 0, "the correction moved no bound: the test shows nothing"

@@ -273,18 +273,25 @@ def test_velocities_and_normals_blocked(tmp_path):
 
 
 def test_skinned_output_is_not_skinned_twice(tmp_path):
-    """For a UsdSkel mesh the override turns the SkelRoot into an Xform (still an `over`): the composed
-    points are the written ones and UsdSkel finds nothing left to skin."""
+    """For a UsdSkel mesh the SkelRoot stays and the mesh's binding is made inert in `over` specs: the
+    composed points are the written ones and UsdSkel's skinning query finds no joint influences (the mesh is
+    explicitly unbound), so nothing is skinned a second time."""
     path = real("openusd/bend_twist_lbs.usda")
     reader = StageReader(path)
     out = tmp_path / "o.usda"
     _write_identity(reader, out)
     stage = Usd.Stage.Open(str(out))
     prim = stage.GetPrimAtPath("/Root/Mesh")
-    assert stage.GetPrimAtPath("/Root").GetTypeName() == "Xform"
-    assert not UsdSkel.Root.Find(prim)
+    assert stage.GetPrimAtPath("/Root").GetTypeName() == "SkelRoot"
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root.Find(prim)
+    cache.Populate(root, Usd.TraverseInstanceProxies())
+    bindings = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
+    targets = [q.GetPrim().GetPath() for b in bindings for q in b.GetSkinningTargets()]
+    assert prim.GetPath() not in targets, targets
     layer = Sdf.Layer.FindOrOpen(str(usd_io.override_path_for(out)))
-    assert layer.GetPrimAtPath("/Root").specifier == Sdf.SpecifierOver
+    assert layer.GetPrimAtPath("/Root/Mesh").specifier == Sdf.SpecifierOver
+    assert layer.GetPrimAtPath("/Root").typeName == ""  # no type change: still the input's SkelRoot
     expected = reader.read(reader.meshes[0], [30.0])[0] * 1.5
     np.testing.assert_allclose(np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(30.0)), expected, rtol=1e-6)
 
@@ -309,5 +316,5 @@ def test_validate_stage_reports_errors(tmp_path):
     stage.SetDefaultPrim(stage.GetPrimAtPath("/A"))
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.GetRootLayer().Save()
-    errors, _, _ = usd_io.validate_stage(tmp_path / "broken.usda")
+    errors, _ = usd_io.validate_stage(tmp_path / "broken.usda")
     assert any("missing.usda" in e for e in errors), errors

@@ -310,12 +310,14 @@ def _cmd_inspect(args) -> int:
 
 
 def _cmd_check(args) -> int:
+    """Every stock UsdValidation validator, unfiltered: exit 1 on an error the input (``--baseline``) does
+    not already have, 0 with warnings or inherited errors only."""
     from . import usd_io
 
-    errors, warnings, filtered = usd_io.validate_stage(args.file)
+    errors, warnings = usd_io.validate_stage(args.file)
     inherited = []
     if args.baseline:
-        base_errors, _, _ = usd_io.validate_stage(args.baseline)
+        base_errors, _ = usd_io.validate_stage(args.baseline)
         paths = (args.file, args.baseline)
         known = {_normalise(e, paths) for e in base_errors}
         inherited = [e for e in errors if _normalise(e, paths) in known]
@@ -326,19 +328,14 @@ def _cmd_check(args) -> int:
         print(f"inherited (also in {args.baseline}) {e}")
     for w in warnings:
         print(f"warning {w}")
-    if filtered:
-        print(
-            f"filtered {len(filtered)} UsdSkel binding error(s) that are expected on baked output "
-            "(SkelBindingAPI kept on meshes whose SkelRoot became an Xform, as UsdSkel.BakeSkinning leaves it):"
-        )
-        for f in filtered:
-            print(f"  filtered {f}")
     status = "FAILED" if errors else "passed"
     print(
         f"wvp check {args.file}: {status} ({len(errors)} error(s), {len(warnings)} warning(s)"
         + (f", {len(inherited)} inherited" if args.baseline else "")
         + ")"
     )
+    if errors and args.quiet:
+        print(f"wvp: error: {args.file}: {len(errors)} validation error(s)", file=sys.stderr)
     return 1 if errors else 0
 
 

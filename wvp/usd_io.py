@@ -8,9 +8,9 @@ This is the only wvp module that imports ``pxr``. It speaks NumPy to the rest of
   ``UsdAttribute.Get`` (references, value clips and layer offsets apply).
 - :class:`OverrideWriter` authors, with the Sdf API inside ``Sdf.ChangeBlock``, a layer of ``over`` specs
   only: corrected ``points`` and ``extent`` per time sample, recomputed (or blocked) normals, blocked
-  ``velocities``/``accelerations``, and for skinned meshes the baked overrides that stop a viewer from
-  skinning the corrected points a second time (the ``SkelRoot`` becomes an ``Xform``, as BakeSkinning
-  does). A small root layer sublayers ``[override, original]``. Files are written to a temporary name in
+  ``velocities``/``accelerations``, recomputed ``extentsHint`` where the input has one, and for skinned
+  meshes an inert binding that stops every reader from skinning the corrected points a second time while
+  the SkelRoot stays (validator-clean UsdSkel). A small root layer sublayers ``[override, original]``. Files are written to a temporary name in
   the output directory and renamed, so a failure never leaves a half-written output.
 """
 
@@ -472,7 +472,7 @@ class OverrideWriter:
         UsdUtils.CopyLayerMetadata(reader.stage.GetRootLayer(), self.layer, True, True)
         self.layer.comment = f"wvp volume correction of {reader.path.name} (over specs only)"
         self._written: dict[str, MeshSource] = {}
-        self._skel_roots: set[str] = set()
+        self._written_times: dict[str, list] = {}
         self._unsaved_point_frames = 0
 
     # ---- per-mesh authoring ----------------------------------------------------------------------
@@ -511,12 +511,12 @@ class OverrideWriter:
                     idx = self._attr_spec(prim_spec, n.name + ":indices", Sdf.ValueTypeNames.IntArray)
                     idx.default = Sdf.ValueBlock()
         self._written[mesh.path] = mesh
-        if mesh.skinned and mesh.skel_root:
-            self._skel_roots.add(mesh.skel_root)
+        self._written_times[mesh.path] = []
 
     def discard_mesh(self, mesh: MeshSource) -> None:
         """Remove what was authored for ``mesh`` (a mesh skipped half-way leaves nothing behind)."""
         self._written.pop(mesh.path, None)
+        self._written_times.pop(mesh.path, None)
         spec = self.layer.GetPrimAtPath(mesh.path)
         if spec is None:
             return
@@ -532,12 +532,6 @@ class OverrideWriter:
                 edit.Add(Sdf.NamespaceEdit.Remove(path))
                 self.layer.Apply(edit)
                 path = path.GetParentPath()
-        if (
-            mesh.skinned
-            and mesh.skel_root
-            and not any(m.skel_root == mesh.skel_root for m in self._written.values())
-        ):
-            self._skel_roots.discard(mesh.skel_root)
 
     def write_frames(self, mesh: MeshSource, time_codes, points, normals=None) -> None:
         """Author corrected ``points`` (float32 [n, V, 3]) and their extents at ``time_codes`` (float64, as
@@ -547,6 +541,7 @@ class OverrideWriter:
         e_path = base.AppendProperty("extent")
         n_path = base.AppendProperty(mesh.normals.name) if mesh.normals is not None else None
         points = np.ascontiguousarray(points, dtype=np.float32)
+        self._written_times[mesh.path].append(np.asarray(time_codes, dtype=np.float64))
         with Sdf.ChangeBlock():
             for i, t in enumerate(time_codes):
                 value = Vt.Vec3fArray.FromNumpy(points[i])
@@ -565,48 +560,83 @@ class OverrideWriter:
                 raise UsdPipelineError(f"{self.override_path}: cannot save layer")
             self._unsaved_point_frames = 0
 
-    def _copy_skel_overrides(self) -> None:
-        """For every SkelRoot above a written mesh, carry over what BakeSkinning authored (SkelRoot ->
-        Xform, baked points of skinned prims wvp did not correct, rigid xforms), as ``over`` specs, and
-        leave the corrected meshes' own attributes alone."""
+    def _make_bindings_inert(self) -> None:
+        """Make the skeleton binding of every corrected skinned mesh inert, so that no reader skins the
+        corrected (already posed) points a second time, while the stage stays valid UsdSkel:
+
+        - ``skel:skeleton`` gets an explicitly empty target list (UsdSkel: explicitly unbound; it also stops
+          a binding inherited from an ancestor);
+        - ``primvars:skel:jointIndices`` and ``primvars:skel:jointWeights`` are value-blocked, so a reader
+          that binds from the joint primvars alone finds no influences either;
+        - the SkelRoot stays a SkelRoot (the SkelBindingAPI validators require one above bound prims), so
+          prims wvp did not correct (other meshes, rigid transforms, curves) go on being skinned live.
+
+        With ``normals_mode="keep"`` the skinned normals UsdSkel.BakeSkinning computed are carried over, as
+        the mesh itself is no longer skinned."""
         session = self.reader.session
-        own = set()
         for mesh in self._written.values():
-            for name in ("points", "extent", "normals", "primvars:normals", "primvars:normals:indices"):
-                own.add(Sdf.Path(mesh.path).AppendProperty(name))
-        written = {Sdf.Path(p) for p in self._written}
-        for root in sorted(self._skel_roots):
-            root_path = Sdf.Path(root)
-            spec_paths: list = []
-            session.Traverse(root_path, spec_paths.append)
-            for path in sorted(spec_paths, key=lambda p: p.pathElementCount):
-                src = session.GetObjectAtPath(path)
-                if isinstance(src, Sdf.PrimSpec):
-                    dst = self._prim_spec(str(path))
-                    if src.typeName and str(src.typeName) != str(dst.typeName or ""):
-                        dst.typeName = src.typeName  # e.g. SkelRoot -> Xform, still an `over`
-                elif isinstance(src, Sdf.AttributeSpec):
-                    if path in own:
-                        continue
-                    if (
-                        self.normals_mode != "keep"
-                        and path.GetPrimPath() in written
-                        and path.name in ("normals", "primvars:normals")
-                    ):
-                        continue
-                    self._prim_spec(str(path.GetPrimPath()))
-                    if not Sdf.CopySpec(session, path, self.layer, path):
-                        raise UsdPipelineError(f"cannot copy baked skinning override {path}")
-            root_spec = self.layer.GetPrimAtPath(root_path)
-            if root_spec is not None and not root_spec.typeName:
-                root_spec.typeName = "Xform"
+            if not mesh.skinned:
+                continue
+            prim_spec = self._prim_spec(mesh.path)
+            rel = prim_spec.relationships.get("skel:skeleton")
+            if rel is None:
+                rel = Sdf.RelationshipSpec(prim_spec, "skel:skeleton", False)
+            rel.targetPathList.ClearEditsAndMakeExplicit()
+            for name, type_name in (
+                ("primvars:skel:jointIndices", Sdf.ValueTypeNames.IntArray),
+                ("primvars:skel:jointWeights", Sdf.ValueTypeNames.FloatArray),
+            ):
+                self._attr_spec(prim_spec, name, type_name).default = Sdf.ValueBlock()
+            if self.normals_mode == "keep" and mesh.normals is not None:
+                path = Sdf.Path(mesh.path).AppendProperty(mesh.normals.name)
+                if session.GetAttributeAtPath(path) is not None and not Sdf.CopySpec(
+                    session, path, self.layer, path
+                ):
+                    raise UsdPipelineError(f"cannot copy baked skinning normals {path}")
+
+    def _recompute_extents_hints(self) -> None:
+        """Author ``extentsHint`` (``UsdGeom.ModelAPI.ComputeExtentsHint``) at every corrected time code on
+        each prim above a corrected mesh whose input has an authored extentsHint, computed on the composed
+        output, so the hint bounds the corrected geometry. Prims wvp did not correct count as UsdSkel poses
+        them (the stage is composed as corrected layer, then the reader's baked session layer, then the
+        input), so a hint over skinned meshes and rigidly bound transforms covers their animation too."""
+        times_by_mesh = {path: np.unique(np.concatenate(t)) for path, t in self._written_times.items() if t}
+        if not times_by_mesh:
+            return
+        stage = self.reader.stage
+        hinted = {}
+        for mesh_path, times in times_by_mesh.items():
+            prim = stage.GetPrimAtPath(mesh_path).GetParent()
+            while prim and not prim.IsPseudoRoot():
+                attr = prim.GetAttribute(UsdGeom.Tokens.extentsHint)
+                if attr and attr.HasAuthoredValue():
+                    hinted.setdefault(prim.GetPath(), []).append(times)
+                prim = prim.GetParent()
+        if not hinted:
+            return
+        composed = Sdf.Layer.CreateAnonymous("wvp-extents.usda")
+        for layer in (self.layer, self.reader.session, self.reader.stage.GetRootLayer()):
+            composed.subLayerPaths.append(layer.identifier)
+        out_stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
+        purposes = [UsdGeom.Tokens.default_, UsdGeom.Tokens.render, UsdGeom.Tokens.proxy, UsdGeom.Tokens.guide]
+        cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), purposes, useExtentsHint=False)
+        for prim_path, time_lists in sorted(hinted.items()):
+            model = UsdGeom.ModelAPI(out_stage.GetPrimAtPath(prim_path))
+            attr_path = prim_path.AppendProperty(UsdGeom.Tokens.extentsHint)
+            self._attr_spec(
+                self._prim_spec(str(prim_path)), UsdGeom.Tokens.extentsHint, Sdf.ValueTypeNames.Float3Array
+            )
+            for t in np.unique(np.concatenate(time_lists)):
+                cache.SetTime(Usd.TimeCode(float(t)))
+                self.layer.SetTimeSample(attr_path, float(t), model.ComputeExtentsHint(cache))
 
     # ---- commit ----------------------------------------------------------------------------------
     def commit(self) -> list[Path]:
         """Write the files (temporary names, then rename). Returns the paths written."""
         try:
             with Sdf.ChangeBlock():
-                self._copy_skel_overrides()
+                self._make_bindings_inert()
+            self._recompute_extents_hints()
             if self.flatten:
                 return [self._commit_flat()]
             return self._commit_layers()
@@ -733,50 +763,50 @@ def source_asset_path(given: str, relative_to, *, mode: str = "as-given") -> str
     return rel if rel.startswith("../") else "./" + rel
 
 
-def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
-    """Run UsdValidation's registered validators on the stage at ``path``.
+def validate_stage(path) -> tuple[list[str], list[str]]:
+    """Run every registered UsdValidation validator on the stage at ``path``, with no filter.
 
-    Returns ``(errors, warnings, filtered)``: messages as ``"[validator] prim: message"``; ``filtered``
-    holds errors of UsdSkel validators that are known noise on baked output (a mesh keeps its
-    SkelBindingAPI after its SkelRoot became an Xform, which is exactly how UsdSkel.BakeSkinning leaves
-    a stage) and are not counted as errors.
+    Returns ``(errors, warnings)``: messages as ``"[validator] sites: message"``. ``errors`` are those of
+    type ``Error``; every other reported type (``Warn``, ``Info``, any a later usd-core adds) is a warning,
+    prefixed with its type when it is not ``Warn``.
+    Raises UsdPipelineError when the file is missing or the stage cannot be opened.
     """
-    from pxr import Tf, UsdValidation
+    from pxr import UsdValidation
 
-    if not os.path.isfile(str(path)):
+    if not os.path.isfile(str(path)) and not _ar_resolves(str(path)):
         raise UsdPipelineError(f"{path}: no such file")
     try:
         stage = Usd.Stage.Open(str(path))
-    except Tf.ErrorException as exc:
+    except RuntimeError as exc:  # Tf.ErrorException
         raise UsdPipelineError(f"{path}: cannot open stage: {tf_message(exc)}") from None
     if stage is None:
         raise UsdPipelineError(f"{path}: cannot open stage")
-    registry = UsdValidation.ValidationRegistry()
-    validators = registry.GetOrLoadAllValidators()
-    ctx = UsdValidation.ValidationContext(validators)
-    errors, warnings, filtered = [], [], []
-    for err in ctx.Validate(stage):
+    kinds = UsdValidation.ValidationErrorType
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors, warnings = [], []
+    for err in UsdValidation.ValidationContext(validators).Validate(stage):
         if err.HasNoError():
             continue
-        name = str(err.GetValidator().GetMetadata().name) if err.GetValidator() else str(err.GetName())
-        sites = ", ".join(str(s.GetPrim().GetPath()) for s in err.GetSites() if s.IsPrim()) or str(path)
-        text = f"[{name}] {sites}: {err.GetMessage()}"
+        validator = err.GetValidator()
+        name = str(validator.GetMetadata().name) if validator else str(err.GetName())
+        sites = ", ".join(_site_text(s) for s in err.GetSites()) or str(path)
+        text = f"[{name}] {sites}: {' '.join(str(err.GetMessage()).split())}"
         kind = err.GetType()
-        if kind == UsdValidation.ValidationErrorType.Error or kind == UsdValidation.ValidationErrorType.Fatal:
-            if _is_baked_skel_noise(name, err.GetMessage()):
-                filtered.append(text)
-            else:
-                errors.append(text)
-        else:
+        if kind == kinds.Error:
+            errors.append(text)
+        elif kind == kinds.Warn:
             warnings.append(text)
-    return errors, warnings, filtered
+        else:
+            warnings.append(f"({getattr(kind, 'displayName', kind)}) {text}")
+    return errors, warnings
 
 
-def _is_baked_skel_noise(validator_name: str, message: str) -> bool:
-    name = validator_name.lower()
-    return "usdskel" in name and (
-        "skelroot" in name.replace("_", "") or "skelbinding" in name.replace("_", "")
-    )
+def _site_text(site) -> str:
+    """Where a validation error is: the prim or property path, else the layer."""
+    if site.IsPrim() or site.IsProperty():
+        return str(site.GetPrim().GetPath() if site.IsPrim() else site.GetProperty().GetPath())
+    layer = site.GetLayer()
+    return str(layer.identifier) if layer else "stage"
 
 
 # ---- scene authoring (demo scene, benchmark caches) -----------------------------------------------
