@@ -107,7 +107,7 @@ def test_cli_is_quiet_by_default_and_verbose_with_v(tmp_path):
     assert rc == 0 and out == "" and (tmp_path / "c.usda").is_file(), (out, err)
 
 
-@pytest.mark.parametrize("command", ["correct", "inspect", "check", "demo"])
+@pytest.mark.parametrize("command", ["correct", "inspect", "check", "demo", "plot", "preview"])
 def test_every_command_takes_v_and_q_and_shows_defaults(command, capsys):
     """Each command accepts -v and -q, and every optional option's help line states its default."""
     import argparse

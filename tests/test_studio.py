@@ -74,20 +74,21 @@ def test_per_frame_loop_equals_batch():
     """Correcting one frame a call into the same layer (a Python LOP cooking frame by frame) gives the
     batch's samples bit for bit: the stage is read with the target muted, so earlier frames never feed
     back."""
-    stage = _in_memory_demo()
-    batch, loop = Sdf.Layer.CreateAnonymous("batch.usda"), Sdf.Layer.CreateAnonymous("loop.usda")
-    for layer in (batch, loop):
-        stage.GetSessionLayer().subLayerPaths.append(layer.identifier)
-    wvp.correct_stage(stage, layer=batch, device="cpu")
+    batch_stage, loop_stage = _in_memory_demo(), _in_memory_demo()
+    batch, loop = _new_sublayer(batch_stage, "batch.usda"), _new_sublayer(loop_stage, "loop.usda")
+    wvp.correct_stage(batch_stage, layer=batch, device="cpu")
     times = sorted(_samples(batch, DEMO_MESHES[0], "points"))
     for t in times:
-        wvp.correct_stage(stage, layer=loop, frames=[t], device="cpu")
+        wvp.correct_stage(loop_stage, layer=loop, frames=[t], device="cpu")
     for mesh in DEMO_MESHES:
         want, got = _samples(batch, mesh, "points"), _samples(loop, mesh, "points")
         # the cache has 24 samples; frames past them are corrected at the held pose, as a cook would
         assert set(want) <= set(got), mesh
         for t in want:
             assert np.array_equal(want[t], got[t]), (mesh, t)
+    moved = _samples(loop, DEMO_MESHES[1], "points")[24.0]  # the cache's rest pose is its frame 1, not t
+    assert not np.array_equal(moved, np.asarray(Sdf.Layer.FindOrOpen(str(DEMO)).QueryTimeSample(
+        Sdf.Path(DEMO_MESHES[1]).AppendProperty("points"), 24.0)))
 
 
 def test_stage_sources_identifier_layer_and_read_usd(tmp_path):
@@ -120,7 +121,8 @@ def _cache_with_weights(path, weights, *, interpolation="vertex", type_name=None
     path, frames, _ = write_cache(path, frames=6)
     stage = Usd.Stage.Open(str(path))
     mesh = stage.GetPrimAtPath("/Root/Mesh")
-    pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(name, type_name or Sdf.ValueTypeNames.FloatArray, interpolation)
+    api = UsdGeom.PrimvarsAPI(mesh)
+    pv = api.CreatePrimvar(name, type_name or Sdf.ValueTypeNames.FloatArray, interpolation)
     pv.Set(Vt.FloatArray([float(w) for w in weights]) if type_name is None else weights)
     stage.GetRootLayer().Save()
     return path, frames
@@ -147,7 +149,8 @@ def test_painted_weights_pin_points_and_restore_volume(tmp_path, capsys):
     mesh = wvp.read_usd(path)[0]
     topo = pipeline.build_topology(mesh.face_vertex_counts, mesh.face_vertex_indices, rest_points=rest)
     v0 = float(np.sum(wvp.signed_volume(rest, topo)))
-    vols = np.asarray(wvp.signed_volume(np.stack([corrected[t] for t in sorted(corrected)]), topo)).sum(axis=1)
+    every = np.stack([corrected[t] for t in sorted(corrected)])
+    vols = np.asarray(wvp.signed_volume(every, topo)).sum(axis=1)
     assert np.max(np.abs(vols / v0 - 1.0)) <= tol.volume, vols / v0 - 1.0
     layer = Sdf.Layer.CreateAnonymous("w.usda")
     wvp.correct_stage(path, layer=layer, weights="primvars:wvp:weight", device="cpu")
@@ -193,7 +196,7 @@ def test_prefix_remaps_the_override_into_a_shot(tmp_path, capsys):
     asset at /Shot/Hero it composes the corrected points there, leaving no orphan overs at /Root."""
     path, _, _ = write_cache(tmp_path / "asset.usda", frames=4)
     out = tmp_path / "o.usda"
-    assert main(["correct", str(path), "-o", str(out), "--device", "cpu", "--prefix", "/Root=/Shot/Hero"]) == 0
+    assert main(["correct", str(path), "-o", str(out), "--device=cpu", "--prefix", "/Root=/Shot/Hero"]) == 0
     capsys.readouterr()
     override = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
     assert override.GetPrimAtPath("/Root") is None and override.GetPrimAtPath("/Shot/Hero/Mesh")
@@ -205,9 +208,10 @@ def test_prefix_remaps_the_override_into_a_shot(tmp_path, capsys):
         got = np.asarray(shot.GetPrimAtPath("/Shot/Hero/Mesh").GetAttribute("points").Get(t))
         want = np.asarray(override.QueryTimeSample("/Shot/Hero/Mesh.points", t))
         assert np.array_equal(got, want)
-        assert not np.array_equal(got, np.asarray(plain.GetPrimAtPath("/Root/Mesh").GetAttribute("points").Get(t)))
-    rc = main(["correct", str(path), "-o", str(tmp_path / "p.usda"), "--device", "cpu", "--prefix", "/Nope=/X"])
-    assert rc == 1 and "the override has no prim at /Nope" in capsys.readouterr().err
+        uncorrected = plain.GetPrimAtPath("/Root/Mesh").GetAttribute("points").Get(t)
+        assert not np.array_equal(got, np.asarray(uncorrected))
+    rc = main(["correct", str(path), "-o", str(tmp_path / "p.usda"), "--device", "cpu", "--prefix", "/N=/X"])
+    assert rc == 1 and "the override has no prim at /N" in capsys.readouterr().err
 
 
 def test_qc_layer_validates_and_heat_map_encodes_the_displacement(tmp_path, capsys):

@@ -141,3 +141,9 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
     if "NO-OPENCL" in proc.stdout:
         pytest.skip(f"kernels found in the installed wheel; no OpenCL platform to run them: {proc.stdout}")
     assert proc.stdout.startswith("OK"), proc.stdout
+
+
+def test_wheel_contains_usdview_plugin(wheel):
+    """The wheel ships the usdview plugin with its plugInfo.json (PXR_PLUGINPATH_NAME points at it)."""
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert {"wvp/usdview/__init__.py", "wvp/usdview/plugInfo.json"} <= names

@@ -1,4 +1,4 @@
-"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo`` and ``bench``.
+"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview`` and ``bench``.
 
 ``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
 (``wvp: error: ...``, no traceback unless ``-v``) and returns a non-zero exit status on failure (2: bad
@@ -407,6 +407,27 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_picture(args) -> int:
+    """``wvp plot`` and ``wvp preview``: write a PNG, say where; a missing optional extra is a CliError."""
+    try:
+        if args.command == "plot":
+            from .plot import plot_report
+
+            path = plot_report(args.report, args.output, dpi=args.dpi)
+        else:
+            from .preview import render_strip
+
+            device = resolve_device(args.device)
+            if device.startswith("opencl"):
+                raise CliError("--device: wvp preview casts rays with Warp (cpu or cuda)")
+            path = render_strip(args.input, args.corrected, args.output, frames=args.frames, width=args.width,
+                                height=args.height, device=device)
+    except ImportError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_bench(args, rest) -> int:
     from . import bench  # the core engineer's benchmark driver; `wvp bench usd` reaches wvp.bench_usd
 
@@ -634,6 +655,36 @@ def build_parser() -> argparse.ArgumentParser:
         help="plain progress lines for farm logs (default: a bar on a terminal)",
     )
 
+    pl = sub.add_parser(
+        "plot",
+        parents=common,
+        help="draw volume before/after/target over time per mesh from a report (PNG; needs wvp[plot])",
+    )
+    pl.add_argument("report", metavar="REPORT.json")
+    pl.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG to write")
+    pl.add_argument("--dpi", type=_positive_int, default=100, help="resolution (default: 100)")
+
+    pv = sub.add_parser(
+        "preview",
+        parents=common,
+        help="render input | corrected | displacement heat map, headless (PNG; needs wvp[preview])",
+    )
+    pv.add_argument("input", metavar="IN")
+    pv.add_argument("corrected", metavar="OUT.usda")
+    pv.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG strip to write")
+    pv.add_argument(
+        "-f",
+        "--frames",
+        metavar="FRAMESPEC",
+        default=None,
+        help="one row per time code, e.g. 6,12,18 (default: the frame where a point moved most)",
+    )
+    pv.add_argument("--width", type=_positive_int, default=320, help="pixels of one panel (default: 320)")
+    pv.add_argument("--height", type=_positive_int, default=240, help="pixels of one panel (default: 240)")
+    pv.add_argument(
+        "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
+    )
+
     sub.add_parser(
         "bench",
         help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
@@ -687,6 +738,8 @@ def _dispatch(parser, args) -> int:
         return _cmd_check(args)
     if args.command == "demo":
         return _cmd_demo(args)
+    if args.command in ("plot", "preview"):
+        return _cmd_picture(args)
     parser.error(f"unknown command {args.command}")
     return 2
 

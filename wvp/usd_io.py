@@ -355,6 +355,15 @@ class StageReader:
             rest_source = "default"
         else:
             rest, rest_source = None, "first-frame"
+            if self.frames is not None:
+                # the animation's first frame, not the first one asked for: the rest pose (and so every
+                # corrected frame) does not depend on the frames chosen, e.g. one frame a call
+                samples = np.asarray(points_attr.GetTimeSamples(), dtype=np.float64)
+                rng = self._stage_range()
+                inside = samples[(samples >= rng[0]) & (samples <= rng[1])] if rng is not None else samples
+                first_sample = (inside if inside.size else samples)[:1]
+                if first_sample.size and first_sample[0] != times[0]:
+                    rest = points_attr.Get(Usd.TimeCode(float(first_sample[0])))
         rest_np = _vt_to_numpy(rest) if rest is not None else None
         first = points_attr.Get(t0)
         if first is None:
