@@ -266,3 +266,15 @@ def test_cluster_weights_and_influence_match_eq_4_4_and_4_5(cylinder, elbow):
             want[:, v] = means[:, cands] @ w
         want /= want.max(axis=1, keepdims=True)
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=mode)
+
+
+def test_feature_noise_below_the_resolution_changes_nothing(cylinder):
+    """Features that differ only below ``resolution`` (float32-level noise on rigid parts) grow the same
+    clusters as exactly constant features (every priority 0: breadth-first from the seeds)."""
+    pts, topo = cylinder
+    noisy = np.sqrt(3.0) + 1e-6 * np.random.default_rng(1).standard_normal(topo.triangle_count)
+    flat = np.full(topo.triangle_count, np.sqrt(3.0))
+    a = cl.build_clusters(topo, pts, noisy, clusters=14, max_rounds=1)
+    b = cl.build_clusters(topo, pts, flat, clusters=14, max_rounds=1)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    assert np.bincount(b.labels).min() > topo.triangle_count / 14 / 4, np.bincount(b.labels)

@@ -405,28 +405,24 @@ def _grow(neighbours: list, d: list, seeds: list, values: list, resolution: floa
     order = 0
     for j, s in enumerate(seeds):
         label[s] = j
-    for j, s in enumerate(seeds):
-        value = values[j]
-        for n in neighbours[s]:
-            if label[n] < 0 and last_tag[n] != j and queued[n] < QUEUE_LIMIT:
-                gap = d[n] - value
-                push(heap, (gap * gap if gap > resolution or -gap > resolution else 0.0, order, n, j))
-                order += 1
-                last_tag[n] = j
-                queued[n] += 1
-    while heap:
-        _, _, i, j = pop(heap)
-        if label[i] >= 0:
-            continue
-        label[i] = j
-        value = values[j]
-        for n in neighbours[i]:
-            if label[n] < 0 and last_tag[n] != j and queued[n] < QUEUE_LIMIT:
-                gap = d[n] - value
-                push(heap, (gap * gap if gap > resolution or -gap > resolution else 0.0, order, n, j))
-                order += 1
-                last_tag[n] = j
-                queued[n] += 1
+    joined = [(s, j) for j, s in enumerate(seeds)]  # assigned, neighbours not pushed yet
+    while joined:
+        for i, j in joined:
+            value = values[j]
+            for n in neighbours[i]:
+                if label[n] < 0 and last_tag[n] != j and queued[n] < QUEUE_LIMIT:
+                    gap = d[n] - value
+                    push(heap, (gap * gap if gap > resolution or -gap > resolution else 0.0, order, n, j))
+                    order += 1
+                    last_tag[n] = j
+                    queued[n] += 1
+        joined = []
+        while heap:
+            _, _, i, j = pop(heap)
+            if label[i] < 0:
+                label[i] = j
+                joined = [(i, j)]
+                break
     return label
 
 
