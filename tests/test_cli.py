@@ -61,8 +61,8 @@ def test_log_progress_lines(tmp_path, capsys):
         (["--mask", "/Root/Nope"], "prim /Root/Nope not found"),
         (["--mask", "/Root", "--exclude", "/Root/Mesh"], "--exclude leaves no mesh of --mask to correct"),
         (["-f", "bad"], "invalid frame spec 'bad'"),
-        (["-f", "1:4", "--strict"], "open mesh"),
-        (["--reference", "99"], "--reference time code 99.0 is outside"),
+        (["-f", "48", "--strict"], "open mesh"),
+        (["--reference", "99"], "--reference time code 99.0 is not an authored time sample"),
     ],
     ids=["missing-prim", "all-excluded", "bad-framespec", "strict-open", "reference-out-of-range"],
 )
