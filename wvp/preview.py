@@ -59,12 +59,15 @@ def _world(points, matrix) -> np.ndarray:
 
 
 def _pick_frame(inputs, corrected) -> float:
-    """The time code where some mesh moved most (largest single-point displacement)."""
-    best, best_t = -1.0, float(inputs[0].time_codes[0])
+    """The time code, among those every mesh has, where some mesh moved most (largest single-point
+    displacement); the first mesh's own when they share none."""
+    shared = inputs[0].time_codes
     for m in inputs:
+        shared = np.intersect1d(shared, np.intersect1d(m.time_codes, corrected[m.path].time_codes))
+    best, best_t = -1.0, float(inputs[0].time_codes[0])
+    for m in inputs if shared.size else inputs[:1]:
         fixed = corrected[m.path]
-        common = np.intersect1d(m.time_codes, fixed.time_codes)
-        for t in common:
+        for t in shared if shared.size else np.intersect1d(m.time_codes, fixed.time_codes):
             a = m.points[np.searchsorted(m.time_codes, t)]
             b = fixed.points[np.searchsorted(fixed.time_codes, t)]
             moved = float(np.max(np.linalg.norm(b.astype(np.float64) - a, axis=1)))
@@ -91,22 +94,28 @@ def render_strip(input_stage, corrected_stage, out, *, frames=None, width: int =
     from . import pipeline, usd_io
     from .kernels.render import cast_orthographic
     from .qc import heat_colors
+    from .runtime import init_warp
 
     Image, ImageDraw = _pillow()
+    init_warp()  # quiet unless verbose
     if frames is None:
         inputs = pipeline.read_usd(input_stage)
         corrected = {m.path: m for m in pipeline.read_usd(corrected_stage)}
         inputs = [m for m in inputs if m.path in corrected]
         if not inputs:
             raise ValueError(f"{input_stage} and {corrected_stage} share no animated mesh")
-        times = np.array([_pick_frame(inputs, corrected)])
-    else:
-        times = pipeline._frames_arg(frames)
-    inputs = pipeline.read_usd(input_stage, frames=times)
-    corrected = {m.path: m for m in pipeline.read_usd(corrected_stage, frames=times)}
+        frames = [_pick_frame(inputs, corrected)]
+    inputs = pipeline.read_usd(input_stage, frames=frames)
+    corrected = {m.path: m for m in pipeline.read_usd(corrected_stage, frames=frames)}
     inputs = [m for m in inputs if m.path in corrected]
     if not inputs:
         raise ValueError(f"{input_stage} and {corrected_stage} share no animated mesh")
+    times = inputs[0].time_codes  # the authored samples --frames selected, one row each
+    for m in inputs:
+        if len(m.time_codes) != len(times) or len(corrected[m.path].time_codes) != len(times):
+            raise ValueError(
+                f"{m.path} has {len(m.time_codes)} authored frame(s) in --frames {frames} but "
+                f"{inputs[0].path} has {len(times)}: choose frames every mesh has")
     up_axis, xforms = usd_io.world_transforms(input_stage, [m.path for m in inputs], times)
     triangles = [_triangles(m) for m in inputs]
     offsets = np.cumsum([0] + [m.point_count for m in inputs])
