@@ -1,10 +1,17 @@
-"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo`` and ``bench``.
+"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview`` and ``bench``.
 
 ``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
-(``wvp: error: ...``, no traceback unless ``-v``) and returns a non-zero exit status on failure (2: bad
-usage, 1: the input or a mesh could not be processed). Every command takes ``-v`` (Warp's start-up and
-module-load messages, tracebacks of unexpected errors) and ``-q`` (nothing on stdout; warnings and errors
-still go to stderr).
+(``wvp: error: ...``, no traceback unless ``-v``) and returns the exit status. Every command takes ``-v``
+(Warp's start-up and module-load messages, tracebacks of unexpected errors) and ``-q`` (nothing on stdout;
+warnings and errors still go to stderr). Exit statuses:
+
+- 0: done; skipped meshes are warnings (``--strict`` makes them failures).
+- 1: an error (one line on stderr: file, prim, time code); nothing was written, inputs untouched.
+- 2: bad usage (argparse).
+- 3: ``wvp correct`` wrote its output but a mesh did not converge (its worst volume error is above the
+  tolerance and the float32 floor; a warning line names it, the report says ``"converged": false``).
+  ``--strict`` turns it into 1.
+- 130: interrupted (SIGINT), 143: terminated (SIGTERM); temporary files are removed, nothing replaced.
 """
 
 from __future__ import annotations
@@ -25,6 +32,41 @@ DEMO_SCENE = "demo.usda"
 
 class CliError(Exception):
     """A user-facing error: printed as ``wvp: error: ...``, exit status 1."""
+
+
+#: Exit status of a run that wrote its output but left a mesh unconverged (see the module docstring).
+EXIT_NOT_CONVERGED = 3
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+
+class Terminated(BaseException):
+    """Raised in the main thread on SIGTERM, like KeyboardInterrupt on SIGINT, so clean-up runs."""
+
+
+def _install_signal_handlers() -> dict:
+    """SIGINT raises KeyboardInterrupt and SIGTERM raises :class:`Terminated` in the main thread, once:
+    a second signal during the clean-up is ignored, so the clean-up finishes and the exit status is
+    130 / 143 every time. Returns the previous handlers (for :func:`main` to restore)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    fired = []
+
+    def handler(signum, frame):
+        if fired:
+            return
+        fired.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return previous
 
 
 # ---- helpers ------------------------------------------------------------------------------------
@@ -178,6 +220,10 @@ def _cmd_correct(args) -> int:
             args.input,
             args.output,
             mask=args.mask,
+            exclude=args.exclude,
+            weights=args.weights,
+            prefix=args.prefix,
+            qc=args.qc,
             frames=args.frames,
             method=args.method,
             reference=args.reference,
@@ -197,6 +243,7 @@ def _cmd_correct(args) -> int:
             workers=args.workers,
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
+            rest=args.rest,
         )
     finally:
         progress.close()
@@ -209,6 +256,13 @@ def _cmd_correct(args) -> int:
         print(f"wrote {args.report}")
     if not args.flatten and report.written:
         print(f"open it with: usdview {report.written[0]}")
+    if report.not_converged:
+        print(
+            f"wvp: {len(report.not_converged)} mesh(es) did not converge (exit status {EXIT_NOT_CONVERGED}): "
+            + ", ".join(m.path for m in report.not_converged),
+            file=sys.stderr,
+        )
+        return EXIT_NOT_CONVERGED
     return 0
 
 
@@ -222,7 +276,7 @@ def _cmd_inspect(args) -> int:
     reader = usd_io.StageReader(
         args.input,
         mask=args.mask,
-        frames=None if args.frames is None else usd_io.parse_frame_spec(args.frames),
+        frames=args.frames,
     )
     stage = reader.stage
     print(
@@ -245,6 +299,10 @@ def _cmd_inspect(args) -> int:
     )
     rows = []
     for src in reader.meshes:
+        if src.problem is not None:
+            rows.append((src.path, "skel" if src.skinned else "cache", str(src.point_count),
+                         str(len(src.face_vertex_counts)), *["-"] * 6, "error", src.problem))
+            continue
         first = reader.read(src, src.time_codes[:1])[0]
         rest = src.rest_points if src.rest_points is not None else first
         try:
@@ -400,6 +458,27 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_picture(args) -> int:
+    """``wvp plot`` and ``wvp preview``: write a PNG, say where; a missing optional extra is a CliError."""
+    try:
+        if args.command == "plot":
+            from .plot import plot_report
+
+            path = plot_report(args.report, args.output, dpi=args.dpi)
+        else:
+            from .preview import render_strip
+
+            device = resolve_device(args.device)
+            if device.startswith("opencl"):
+                raise CliError("--device: wvp preview casts rays with Warp (cpu or cuda)")
+            path = render_strip(args.input, args.corrected, args.output, frames=args.frames, width=args.width,
+                                height=args.height, device=device)
+    except ImportError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_bench(args, rest) -> int:
     from . import bench  # the core engineer's benchmark driver; `wvp bench usd` reaches wvp.bench_usd
 
@@ -494,10 +573,46 @@ def build_parser() -> argparse.ArgumentParser:
         "--frames",
         metavar="FRAMESPEC",
         default=None,
-        help="frames to correct, e.g. 1:100x2 (default: every authored time sample)",
+        help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
+        "authored time sample in the stage's range); the rest pose stays the shot's",
     )
     c.add_argument(
-        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
+        "--rest",
+        type=float,
+        metavar="FRAME",
+        default=None,
+        help="point caches: the authored time code whose points are the rest pose (default: the authored "
+        "default value, else the first authored sample)",
+    )
+    c.add_argument(
+        "--mask",
+        metavar="PATHS",
+        default=None,
+        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
+        "(default: every animated mesh)",
+    )
+    c.add_argument(
+        "--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone (default: none)"
+    )
+    c.add_argument(
+        "--weights",
+        metavar="PRIMVAR",
+        default=None,
+        help="per-point weights in [0, 1] from this vertex primvar (e.g. wvp:weight; 0: the point does not "
+        "move); default: none",
+    )
+    c.add_argument(
+        "--prefix",
+        metavar="SRC=DST",
+        action="append",
+        default=None,
+        help="move the override's prims from SRC to DST (repeatable), to sublayer it into a shot "
+        "(default: none)",
+    )
+    c.add_argument(
+        "--qc",
+        action="store_true",
+        help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
     )
     c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
     c.add_argument(
@@ -600,6 +715,36 @@ def build_parser() -> argparse.ArgumentParser:
         help="plain progress lines for farm logs (default: a bar on a terminal)",
     )
 
+    pl = sub.add_parser(
+        "plot",
+        parents=common,
+        help="draw volume before/after/target over time per mesh from a report (PNG; needs wvp[plot])",
+    )
+    pl.add_argument("report", metavar="REPORT.json")
+    pl.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG to write")
+    pl.add_argument("--dpi", type=_positive_int, default=100, help="resolution (default: 100)")
+
+    pv = sub.add_parser(
+        "preview",
+        parents=common,
+        help="render input | corrected | displacement heat map, headless (PNG; needs wvp[preview])",
+    )
+    pv.add_argument("input", metavar="IN")
+    pv.add_argument("corrected", metavar="OUT.usda")
+    pv.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG strip to write")
+    pv.add_argument(
+        "-f",
+        "--frames",
+        metavar="FRAMESPEC",
+        default=None,
+        help="one row per time code, e.g. 6,12,18 (default: the frame where a point moved most)",
+    )
+    pv.add_argument("--width", type=_positive_int, default=320, help="pixels of one panel (default: 320)")
+    pv.add_argument("--height", type=_positive_int, default=240, help="pixels of one panel (default: 240)")
+    pv.add_argument(
+        "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
+    )
+
     sub.add_parser(
         "bench",
         help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
@@ -618,7 +763,24 @@ VERBOSITY_FLAGS = {"-v": "verbose", "--verbose": "verbose", "-q": "quiet", "--qu
 
 
 def main(argv=None) -> int:
-    """Run the ``wvp`` command line; returns the exit status."""
+    """Run the ``wvp`` command line; returns the exit status (see the module docstring)."""
+    import signal
+
+    previous = _install_signal_handlers()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("wvp: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print("wvp: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _main(argv) -> int:
     # usdc inputs are read with pread instead of mmap: a long cache streamed once would otherwise stay
     # resident as mapped pages (RSS grows by the whole file). Takes effect when pxr is loaded by this
     # process (a Python caller that already opened usdc files keeps its setting).
@@ -631,6 +793,8 @@ def main(argv=None) -> int:
         return _run_guarded(lambda: _cmd_bench(None, rest), verbose="verbose" in flags, quiet="quiet" in flags)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "correct" and args.flatten and (args.qc or args.prefix):
+        parser.error("--flatten writes one standalone file: it cannot be combined with --qc or --prefix")
     return _run_guarded(lambda: _dispatch(parser, args), verbose=args.verbose, quiet=args.quiet)
 
 
@@ -651,6 +815,8 @@ def _dispatch(parser, args) -> int:
         return _cmd_check(args)
     if args.command == "demo":
         return _cmd_demo(args)
+    if args.command in ("plot", "preview"):
+        return _cmd_picture(args)
     parser.error(f"unknown command {args.command}")
     return 2
 
@@ -667,7 +833,7 @@ def _run_guarded(command, *, verbose: bool, quiet: bool) -> int:
             return int(command() or 0)
     except KeyboardInterrupt:
         print("wvp: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except SystemExit:
         raise
     except (CliError, ValueError, OSError) as exc:  # UsdPipelineError is a ValueError
