@@ -222,3 +222,34 @@ def test_tinyusdz_reads_the_output(tmp_path):
         for name in ("primvars:skel:jointIndices", "primvars:skel:jointWeights"):
             value = prim.get_attribute(name).value
             assert not value.is_array and value.to_string() == "None", (layer, name, value.to_string()[:40])
+
+
+def test_flattened_output_opens_from_another_folder_with_every_asset_resolved(tmp_path, monkeypatch):
+    """--flatten rewrites the asset paths Stage.Flatten anchors to absolute ones relative to OUT
+    (UsdUtils.ModifyAssetPaths): after moving the show to another folder and opening the output from a third
+    working directory, every asset-valued attribute still resolves."""
+    from pxr import UsdShade
+
+    asset = tmp_path / "show" / "asset"
+    asset.mkdir(parents=True)
+    write_cache(asset / "geo.usda", frames=3)
+    (asset / "tex.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    stage = Usd.Stage.CreateNew(str(asset / "shot.usda"))
+    stage.GetRootLayer().subLayerPaths.append("./geo.usda")
+    tex = UsdShade.Shader.Define(stage, "/Root/Mat/Tex")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("./tex.png")
+    stage.GetRootLayer().Save()
+    out = tmp_path / "show" / "out" / "flat.usda"
+    assert main(["correct", str(asset / "shot.usda"), "-o", str(out), "--flatten", "--device", "cpu", "-q"]) == 0
+    os.rename(tmp_path / "show", tmp_path / "mounted-elsewhere")
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    moved = Usd.Stage.Open(str(tmp_path / "mounted-elsewhere" / "out" / "flat.usda"))
+    assets = [a for p in moved.Traverse() for a in p.GetAttributes() if a.GetTypeName() == Sdf.ValueTypeNames.Asset]
+    assert assets, "no asset-valued attribute: the test shows nothing"
+    for attr in assets:
+        value = attr.Get()
+        assert value.path == "../asset/tex.png" and value.resolvedPath, (attr.GetPath(), value)
+    assert moved.GetPrimAtPath("/Root/Mesh").GetAttribute("points").GetNumTimeSamples() == 3

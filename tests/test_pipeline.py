@@ -290,7 +290,7 @@ def test_report_validates_against_its_schema_with_skipped_meshes(tmp_path):
 
 
 def test_recomputed_normals_keep_interpolation(tmp_path):
-    """Authored faceVarying normals are recomputed per face corner for every corrected frame (unit length)."""
+    """Authored faceVarying normals are written per face corner for every corrected frame (unit length)."""
     path = real("openusd/bake_lbs.usda")
     out = tmp_path / "o.usda"
     pipeline.correct_stage(path, out, device="cpu", mask="/Root/MeshWithFaceVaryingNormals")

@@ -334,18 +334,27 @@ def compute_normals(
     interpolation="vertex",
     orientation="rightHanded",
     weld_map=None,
+    rest_points=None,
+    rest_normals=None,
 ) -> np.ndarray:
-    """Area-weighted normals of polygon frames, in a USD normals interpolation.
+    """Normals of polygon frames, in a USD normals interpolation.
 
     Args:
         points: float [F, V, 3] (or [V, 3]).
-        interpolation: ``vertex``/``varying`` -> [F, V, 3]; ``faceVarying`` -> [F, len(indices), 3] (the
-            smooth vertex normal at every face corner); ``uniform`` -> [F, face_count, 3];
-            ``constant`` -> [F, 1, 3].
+        interpolation: ``vertex``/``varying`` -> [F, V, 3], area-weighted smooth normals;
+            ``faceVarying`` -> [F, len(indices), 3]: with ``rest_points`` [V, 3] and ``rest_normals``
+            [len(indices), 3] (the authored corner normals of the rest pose) each corner's authored normal
+            rotated by its face's rotation from the rest pose (:mod:`wvp.normals`), so authored hard edges
+            stay hard; without them the smooth vertex normal at every corner; ``uniform`` ->
+            [F, face_count, 3]; ``constant`` -> [F, 1, 3].
         weld_map: int [V] input point -> welded vertex; split copies of a vertex (UV seams) then share
             one smooth normal, so seams do not show.
     Returns float32 unit normals (zero where undefined); ``leftHanded`` flips the winding.
     """
+    if interpolation == "faceVarying" and rest_points is not None and rest_normals is not None:
+        from .normals import carry_corner_normals
+
+        return carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_indices, rest_normals)
     pts = np.asarray(points, dtype=np.float64)
     single = pts.ndim == 2
     if single:
@@ -517,6 +526,8 @@ def _normals_for(src, points, normals_mode, *, weld_map):
         interpolation=src.normals.interpolation,
         orientation=src.orientation,
         weld_map=weld_map,
+        rest_points=src.rest_points,
+        rest_normals=src.rest_normals,
     )
 
 

@@ -87,6 +87,9 @@ class MeshSource:
         skinned: points come from UsdSkel skinning (baked in the session layer).
         skel_root: path of the SkelRoot above a skinned mesh, else None.
         normals: authored normals, or None.
+        rest_normals: float32 [N, 3], the authored normals of the rest pose in their interpolation, indexed
+            ones flattened (the default value, else the value at the rest or first time code); None when
+            there are none or their count does not match the interpolation.
         has_velocities: ``velocities`` or ``accelerations`` are authored (they get blocked).
         rest_time_code: the authored time code whose points are the rest pose (``first-sample`` and
             ``frame`` rest sources), else None.
@@ -109,6 +112,7 @@ class MeshSource:
     skinned: bool = False
     skel_root: str | None = None
     normals: NormalsSource | None = None
+    rest_normals: np.ndarray | None = None
     has_velocities: bool = False
     rest_time_code: float | None = None
     authored_time_codes: np.ndarray | None = None
@@ -610,6 +614,7 @@ class StageReader:
             if skinned and self._skinned[prim.GetPath()]
             else None,
             normals=normals,
+            rest_normals=self._rest_normals(prim, normals, rest_time, times[0], len(indices), point_count),
             has_velocities=has_vel,
             rest_time_code=rest_time,
             authored_time_codes=samples,
@@ -617,6 +622,30 @@ class StageReader:
             spec_path=self._spec_path(prim, points_attr),
             problem=problem,
         )
+
+    def _rest_normals(self, prim, normals, rest_time, first_time, corner_count, point_count):
+        """The authored normals of the rest pose (see ``MeshSource.rest_normals``), or None. A skinned mesh's
+        default value is its bind-pose normals (the bake only adds time samples)."""
+        if normals is None:
+            return None
+        expected = {"faceVarying": corner_count, "vertex": point_count, "varying": point_count}
+        if normals.interpolation not in expected:
+            return None
+        if normals.name == "primvars:normals":
+            pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
+            attr, read = pv.GetAttr(), pv.ComputeFlattened
+        else:
+            attr = UsdGeom.Mesh(prim).GetNormalsAttr()
+            read = attr.Get
+        candidates = [Usd.TimeCode.Default()] + [Usd.TimeCode(float(t)) for t in (rest_time, first_time) if t is not None]
+        for t in candidates:
+            if attr.Get(t) is None:
+                continue
+            value = read(t)
+            if value is not None and len(value) == expected[normals.interpolation]:
+                return _vt_to_numpy(value)
+            return None
+        return None
 
     # ---- reading ---------------------------------------------------------------------------------
     def read(self, mesh: MeshSource, time_codes) -> np.ndarray:
@@ -1025,6 +1054,7 @@ class OverrideWriter:
         composed.subLayerPaths.append(self.reader.stage.GetRootLayer().identifier)
         stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
         flat = stage.Flatten()
+        self._portable_asset_paths(flat)
         tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
         self._tmp_files.append(tmp)
         check_not_directory([self.out_path])
@@ -1037,6 +1067,22 @@ class OverrideWriter:
         replace_together([(tmp, self.out_path)])
         self._tmp_files.clear()
         return self.out_path
+
+    def _portable_asset_paths(self, flat) -> None:
+        """``Stage.Flatten`` anchors every asset path (textures, audio, ...) to an absolute path. Rewrite
+        each one that names a file relative to OUT's folder (lexically, links kept; ``source_path=
+        "absolute"`` leaves them absolute) with ``UsdUtils.ModifyAssetPaths``, so the flattened output and
+        its assets can move together (another mount point, another machine) and still resolve."""
+        if self.source_path_mode == "absolute":
+            return
+        folder = self.out_path.parent
+
+        def portable(asset_path: str) -> str:
+            if not os.path.isabs(asset_path.split("[", 1)[0]):
+                return asset_path
+            return source_asset_path(asset_path, folder, mode="relative")
+
+        UsdUtils.ModifyAssetPaths(flat, portable)
 
     def abort(self) -> None:
         """Remove temporary files and the output folders this writer created; nothing at the final paths
