@@ -1,4 +1,5 @@
-"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview`` and ``bench``.
+"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview``, ``scenes``
+and ``bench``.
 
 ``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
 (``wvp: error: ...``, no traceback unless ``-v``) and returns the exit status. Every command takes ``-v``
@@ -142,6 +143,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _frame_count(text: str) -> int:
+    value = _positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 frames (the rest pose and one more), got {text!r}")
     return value
 
 
@@ -482,6 +490,24 @@ def _cmd_picture(args) -> int:
     return 0
 
 
+def _cmd_scenes(args) -> int:
+    """``wvp scenes list`` / ``wvp scenes build NAME -o FILE``: the thesis's animated scenes (wvp.scenes)."""
+    from . import scenes
+
+    if args.scenes_command == "list":
+        print(f"{'scene':<22} {'model':<10} {'points':>7} {'triangles':>9}  motion")
+        for name, sc in scenes.SCENES.items():
+            _, segments, rings = scenes.THESIS_MODELS[sc.model]
+            print(f"{name:<22} {sc.model:<10} {segments * rings + 2:>7} {2 * segments * rings:>9}  "
+                  f"{sc.description}")
+        return 0
+    if args.name not in scenes.SCENES:
+        raise CliError(f"unknown scene {args.name!r} (`wvp scenes list` shows them)")
+    path = scenes.write_scene(args.name, args.output, frames=args.frames, fps=args.fps)
+    print(f"wrote {path} ({args.name}, {args.frames} frames, time codes 1..{args.frames})")
+    return 0
+
+
 def _cmd_bench(args, rest) -> int:
     from . import bench  # the core engineer's benchmark driver; `wvp bench usd` reaches wvp.bench_usd
 
@@ -748,6 +774,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
     )
 
+    sc = sub.add_parser(
+        "scenes",
+        parents=common,
+        help="the thesis's animated scenes: list them, or build one as a USD point cache",
+    )
+    sc_sub = sc.add_subparsers(dest="scenes_command", metavar="ACTION", required=True)
+    sc_sub.add_parser("list", parents=common, help="the scenes: model, points, triangles, motion")
+    sb = sc_sub.add_parser("build", parents=common, help="write one scene as a USD point cache")
+    sb.add_argument("name", metavar="NAME", help="a scene of `wvp scenes list`, e.g. cylinder1-bend")
+    sb.add_argument("-o", "--output", metavar="FILE", required=True, help="the USD file to write (.usdc/.usda)")
+    sb.add_argument("--frames", type=_frame_count, default=24, help="frames, rest pose first (default: 24)")
+    sb.add_argument("--fps", type=_positive_float, default=24.0, help="time codes per second (default: 24)")
+
     sub.add_parser(
         "bench",
         help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
@@ -820,6 +859,8 @@ def _dispatch(parser, args) -> int:
         return _cmd_demo(args)
     if args.command in ("plot", "preview"):
         return _cmd_picture(args)
+    if args.command == "scenes":
+        return _cmd_scenes(args)
     parser.error(f"unknown command {args.command}")
     return 2
 
