@@ -82,8 +82,8 @@ def test_per_frame_loop_equals_batch():
         wvp.correct_stage(loop_stage, layer=loop, frames=[t], device="cpu")
     for mesh in DEMO_MESHES:
         want, got = _samples(batch, mesh, "points"), _samples(loop, mesh, "points")
-        # the cache has 24 samples; frames past them are corrected at the held pose, as a cook would
-        assert set(want) <= set(got), mesh
+        # the cache has 24 samples; a call for a frame past them skips it (with a warning)
+        assert set(want) == set(got), mesh
         for t in want:
             assert np.array_equal(want[t], got[t]), (mesh, t)
     moved = _samples(loop, DEMO_MESHES[1], "points")[24.0]  # the cache's rest pose is its frame 1, not t
@@ -245,3 +245,14 @@ def test_qc_layer_validates_and_heat_map_encodes_the_displacement(tmp_path, caps
             largest = max(largest, float(got.max()))
         assert scale == pytest.approx(largest) and scale > 0
     assert Sdf.Layer.FindOrOpen(str(qc)).GetPrimAtPath(DEMO_MESHES[1]) is not None
+
+
+def test_qc_with_a_frame_subset_shows_no_displacement_at_held_frames(tmp_path, capsys):
+    """--qc with -f: at the authored frames not corrected (the input held there) the displacement is 0,
+    so the heat map does not hold a corrected frame's colours over them."""
+    path, _, _ = write_cache(tmp_path / "c.usda", frames=6)
+    out = tmp_path / "o.usda"
+    assert main(["correct", str(path), "-o", str(out), "--device", "cpu", "--qc", "-f", "4:6", "-q"]) == 0
+    stage = Usd.Stage.Open(str(out))
+    disp = stage.GetPrimAtPath("/Root/Mesh").GetAttribute("primvars:wvp:displacement")
+    assert np.max(np.asarray(disp.Get(2.0))) == 0.0 and np.max(np.asarray(disp.Get(5.0))) > 0.0

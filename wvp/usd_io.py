@@ -690,6 +690,20 @@ class StageReader:
         return paths
 
 
+def uncorrected_times(corrected, times) -> np.ndarray:
+    """The float64 ``times`` farther than tol.time_code from every one of the sorted ``corrected``."""
+    from .tolerances import tol
+
+    corrected = np.asarray(corrected, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if not times.size or not corrected.size:
+        return times
+    pos = np.searchsorted(corrected, times)
+    below = corrected[np.clip(pos - 1, 0, len(corrected) - 1)]
+    above = corrected[np.clip(pos, 0, len(corrected) - 1)]
+    return times[np.minimum(np.abs(below - times), np.abs(above - times)) > tol.time_code]
+
+
 class OverrideWriter:
     """Author the corrected frames as a sparse ``over``-only layer, then the root (or flattened) file.
 
@@ -810,20 +824,11 @@ class OverrideWriter:
         itself that is not corrected, the input's own composed value there (a value block where it has
         none), and blocked attributes get blocks at the corrected times. Nothing is added when every
         authored sample is corrected."""
-        from .tolerances import tol
-
         corrected = np.asarray(mesh.time_codes, dtype=np.float64)
         authored = mesh.authored_time_codes if mesh.authored_time_codes is not None else corrected
 
         def uncorrected(times):
-            """``times`` farther than tol.time_code from every corrected time code."""
-            times = np.asarray(times, dtype=np.float64)
-            if not times.size:
-                return times
-            pos = np.searchsorted(corrected, times)
-            below = corrected[np.clip(pos - 1, 0, len(corrected) - 1)]
-            above = corrected[np.clip(pos, 0, len(corrected) - 1)]
-            return times[np.minimum(np.abs(below - times), np.abs(above - times)) > tol.time_code]
+            return uncorrected_times(corrected, times)
 
         prim = self.reader.stage.GetPrimAtPath(mesh.path)
         base = Sdf.Path(mesh.layer_path)
@@ -1506,25 +1511,34 @@ class QcWriter:
                 raise UsdPipelineError(f"{self._tmp}: cannot create layer")
             UsdUtils.CopyLayerMetadata(reader.stage.GetRootLayer(), self.layer, True, True)
             self.layer.comment = f"wvp QC of {reader.path.name}: displacement and its heat map (mute to hide)"
-        self._scale: dict[str, float] = {}
+        self._scale: dict[str, float] = {}  # mesh path -> largest displacement so far
+        self._layer_paths: dict[str, str] = {}  # mesh path -> its spec path in the layer
         self.target_name = getattr(inner, "target_name", None)
         self.source_path_mode = inner.source_path_mode
 
     def begin_mesh(self, mesh: MeshSource) -> None:
+        """The QC primvars of ``mesh``; where the inner writer holds the input (authored times not
+        corrected), the displacement is 0 there."""
         self.inner.begin_mesh(mesh)
         with Sdf.ChangeBlock():
-            prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(mesh.path))
+            prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(mesh.layer_path))
             for name, type_name in ((QC_DISPLACEMENT, Sdf.ValueTypeNames.FloatArray),
                                     ("displayColor", Sdf.ValueTypeNames.Color3fArray)):
                 attr = Sdf.AttributeSpec(prim, "primvars:" + name, type_name, Sdf.VariabilityVarying)
                 attr.SetInfo("interpolation", "vertex")
+            if getattr(self.inner, "hold_input", False) and mesh.authored_time_codes is not None:
+                path = Sdf.Path(mesh.layer_path).AppendProperty("primvars:" + QC_DISPLACEMENT)
+                still = Vt.FloatArray.FromNumpy(np.zeros(mesh.point_count, dtype=np.float32))
+                for t in uncorrected_times(mesh.time_codes, mesh.authored_time_codes):
+                    self.layer.SetTimeSample(path, float(t), still)
         self._scale[mesh.path] = 0.0
+        self._layer_paths[mesh.path] = mesh.layer_path
 
     def write_frames(self, mesh: MeshSource, time_codes, points, normals=None) -> None:
         self.inner.write_frames(mesh, time_codes, points, normals)
         before = self.reader.read(mesh, time_codes).astype(np.float64)
         moved = np.linalg.norm(np.asarray(points, np.float64) - before, axis=2).astype(np.float32)
-        path = Sdf.Path(mesh.path).AppendProperty("primvars:" + QC_DISPLACEMENT)
+        path = Sdf.Path(mesh.layer_path).AppendProperty("primvars:" + QC_DISPLACEMENT)
         with Sdf.ChangeBlock():
             for t, frame in zip(time_codes, moved):
                 self.layer.SetTimeSample(path, float(t), Vt.FloatArray.FromNumpy(frame))
@@ -1533,7 +1547,7 @@ class QcWriter:
     def discard_mesh(self, mesh: MeshSource) -> None:
         self.inner.discard_mesh(mesh)
         self._scale.pop(mesh.path, None)
-        spec = self.layer.GetPrimAtPath(mesh.path)
+        spec = self.layer.GetPrimAtPath(mesh.layer_path)
         if spec is not None:
             for name in (QC_DISPLACEMENT, "displayColor"):
                 if "primvars:" + name in spec.properties:
@@ -1544,7 +1558,7 @@ class QcWriter:
 
         with Sdf.ChangeBlock():
             for mesh_path, scale in self._scale.items():
-                base = Sdf.Path(mesh_path)
+                base = Sdf.Path(self._layer_paths[mesh_path])
                 d_path = base.AppendProperty("primvars:" + QC_DISPLACEMENT)
                 c_path = base.AppendProperty("primvars:displayColor")
                 # nested: GetCustomDataByKey("wvp:heatScale") reads a key path
