@@ -248,9 +248,10 @@ def step_tolerance(schedule: str, moved: float) -> float:
 
 @pytest.mark.parametrize("method", ["global", "deformation"])
 def test_schedules_agree(device, bent_cylinder, method):
-    """The vertex-major, split, fused and block-serial launch schedules give the same correction (float32
+    """The vertex-major, split and block-serial launch schedules give the same correction (float32
     rounding)."""
-    from wvp.correction import SCHEDULES, VolumeCorrector
+    from wvp import VolumeCorrector
+    from wvp.core.schedules import SCHEDULES
 
     topo, pts, frames = bent_cylinder
     results = {}
@@ -260,7 +261,7 @@ def test_schedules_agree(device, bent_cylinder, method):
         out = vc.correct_slots(x, frames=len(frames))
         results[schedule] = (vc.download(out, len(frames)), vc.results(len(frames)))
         with pytest.raises(ValueError, match="frames=.* must be between"):
-            vc.correct_slots(x, frames=x.shape[1 if vc.vertex_major else 0] + 1)
+            vc.correct_slots(x, frames=x.shape[0 if vc.schedule.frame_major else 1] + 1)
     ref_points, (ref_before, ref_after, _) = results["split"]
     moved = np.abs(ref_points - vc.dt.to_slots(frames)).max()
     for schedule, (points, (before, after, iters)) in results.items():
@@ -275,7 +276,7 @@ def test_schedules_agree(device, bent_cylinder, method):
 def test_vertex_major_float16_steps_are_scale_free(device, scale):
     """The vertex-major steps' float16 directions and radii are scaled to the mesh's edge length: a bent
     cylinder in millimetres or kilometres is corrected as at unit scale (no float16 underflow or overflow)."""
-    from wvp.correction import VolumeCorrector
+    from wvp import VolumeCorrector
 
     pts, counts, idx = capped_cylinder(24, 30)
     topo = wvp.Topology.from_faces(counts, idx)
@@ -283,7 +284,7 @@ def test_vertex_major_float16_steps_are_scale_free(device, scale):
     unit = VolumeCorrector(topo, pts, device=device, max_frames=6, schedule="vertex").correct(frames)
     vc = VolumeCorrector(topo, pts * scale, device=device, max_frames=6, schedule="vertex")
     scaled = vc.correct(frames * scale)
-    assert np.isclose(vc.length_scale, scale * VolumeCorrector(topo, pts, schedule="vertex").length_scale)
+    assert np.isclose(vc.schedule.length_scale, scale * VolumeCorrector(topo, pts, schedule="vertex").schedule.length_scale)
     assert scaled.relative_error.max() <= tol.volume
     np.testing.assert_array_equal(scaled.iterations, unit.iterations)
     moved = np.abs(unit.points - frames).max()
@@ -297,7 +298,7 @@ def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypat
     measuring pass) give the plain launch order's points, volumes and iteration counts; on a closed and an
     open shell (cap sums per half), and for a batch that needs no step (the early exit after the first
     pass copies the second half's frames)."""
-    from wvp.correction import VolumeCorrector
+    from wvp import VolumeCorrector
 
     pts, counts, idx = capped_cylinder(24, 30)
     if shell == "open":
@@ -312,9 +313,9 @@ def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypat
         for pipelined in (True, False):
             vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=160, schedule="vertex")
             x = vc.upload(frames)
-            assert vc.pipeline_split(x.shape[1], 160) == 128
+            assert vc.schedule.pipeline_split(x.shape[1], 160) == 128
             if not pipelined:
-                monkeypatch.setattr(vc, "pipeline_split", lambda padded, count: 0)
+                monkeypatch.setattr(vc.schedule, "pipeline_split", lambda padded, count: 0)
             points = vc.download(vc.correct_slots(x, frames=160), 160)
             out[pipelined] = (points, *vc.results(160))
         (p1, before1, after1, it1), (p0, before0, after0, it0) = out[True], out[False]
@@ -367,7 +368,8 @@ def test_corrector_results_survive_the_next_chunk(bent_cylinder):
 
 def test_schedules_agree_on_an_open_shell(device):
     """Every schedule agrees on an uncapped tube too (the virtual cap sums of each)."""
-    from wvp.correction import SCHEDULES, VolumeCorrector
+    from wvp import VolumeCorrector
+    from wvp.core.schedules import SCHEDULES
 
     pts, counts, idx = capped_cylinder(24, 40)
     side = idx.reshape(-1, 3)[: 2 * 24 * 39]

@@ -112,7 +112,7 @@ def test_vertex_major_measure_matches_oracle(device):
     and the volume-only last pass (``vm.volume``)."""
     import warp as wp
 
-    from wvp.correction import VolumeCorrector
+    from wvp import VolumeCorrector
     from wvp.kernels import vertex_major as vm
 
     cube, cube_counts, cube_idx = unit_cube()
@@ -137,14 +137,14 @@ def test_vertex_major_measure_matches_oracle(device):
     for k in range(2):
         np.minimum.at(shortest, (slice(None), topo.edges[:, k]), length)
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
-    for shift in sorted({vc.pair_shift(padded), 2}):
+    for shift in sorted({vc.schedule.pair_shift(padded), 2}):
         grads = wp.zeros(x.shape, dtype=wp.vec3h, device=device)
         radius = wp.zeros(x.shape, dtype=wp.float16, device=device)
-        L = vc.length_scale  # stored: g / L², r / L in float16
+        L = vc.schedule.length_scale  # stored: g / L², r / L in float16
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
-        wp.launch(vm.measure_radius, dim=vc.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
-                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.chunk_shell, vc.origin, shells,
+        wp.launch(vm.measure_radius, dim=vc.schedule.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
+                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.schedule.chunk_shell, vc.origin, shells,
                           0.5 / L, 1.0 / L**2, 0, padded, shift],
                   outputs=[grads, radius, volume3, denominator], device=device)
         vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
@@ -159,7 +159,7 @@ def test_vertex_major_measure_matches_oracle(device):
         np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-3)
         # the volume-only last pass: each triangle once, the same 3 Vol
         volume3.zero_()
-        wp.launch(vm.volume, dim=vc.volume_threads(padded),
+        wp.launch(vm.volume, dim=vc.schedule.volume_threads(padded),
                   block_dim=vm.MEASURE_BLOCK_DIM,
                   inputs=[x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, 0, padded, shift],
                   outputs=[volume3], device=device)

@@ -4,7 +4,9 @@ The public API. Importing wvp touches neither ``pxr`` nor ``pyopencl``: the USD 
 ``wvp.pipeline`` (and usd-core) on first use, the OpenCL backend loads ``pyopencl`` when asked for.
 """
 
-from .correction import CorrectionResult, VolumeCorrector, correct_points
+from .core.corrector import CorrectionResult, VolumeCorrector
+from .core.settings import CorrectionSettings
+from .dispatch import correct_points
 from .geometry import deformation_gradients, deformation_weights, signed_volume, vertex_normals
 from .mesh import Topology
 from .tolerances import tol
@@ -21,6 +23,7 @@ __all__ = [
     "vertex_normals",
     "correct_points",
     "CorrectionResult",
+    "CorrectionSettings",
     "VolumeCorrector",
     "tol",
     *_PIPELINE_NAMES,

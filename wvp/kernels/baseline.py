@@ -2,12 +2,12 @@
 
 Volume: one float64 ``atomic_add`` per triangle into one address per frame (the reduction the fused kernels
 replace with block reductions); normals: per-triangle vec3 atomics into the vertices; denominator: one
-atomic per vertex into one address per frame. Same maths as ``correction.paper_update`` with w ≡ 1.
+atomic per vertex into one address per frame. The terms are those of :mod:`wvp.kernels.terms`.
 """
 
 import warp as wp
 
-from .volume import cone_volume
+from .terms import cone_volume, gradient
 
 
 @wp.kernel
@@ -34,7 +34,7 @@ def atomic_normals(
     f, t = wp.tid()
     tri = triangles[t]
     a = points[f, tri[0]]
-    n = wp.cross(points[f, tri[1]] - a, points[f, tri[2]] - a) / 6.0
+    n = gradient(wp.cross(points[f, tri[1]] - a, points[f, tri[2]] - a))
     wp.atomic_add(gradients, f, tri[0], n)
     wp.atomic_add(gradients, f, tri[1], n)
     wp.atomic_add(gradients, f, tri[2], n)

@@ -11,50 +11,14 @@ then the complement ``1 - DGV`` ("maximum deformation → minimum participation"
 
 import warp as wp
 
-MEASURE_FROBENIUS = wp.constant(0)
-MEASURE_STRAIN = wp.constant(1)
-
-
-@wp.func
-def triangle_frame(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.mat33:
-    """``[b - a, c - a, v4 - a]`` as columns, ``v4`` the Sumner–Popović fourth vertex (zero if degenerate)."""
-    e1 = b - a
-    e2 = c - a
-    n = wp.cross(e1, e2)
-    length = wp.length(n)
-    e3 = wp.vec3()
-    if length > 0.0:
-        e3 = n / wp.sqrt(length)
-    return wp.matrix_from_cols(e1, e2, e3)
-
-
-@wp.func
-def triangle_gradient(
-    reference: wp.array2d(dtype=wp.vec3),
-    points: wp.array2d(dtype=wp.vec3),
-    fr: int,
-    f: int,
-    tri: wp.vec3i,
-    min_area: float,
-) -> wp.mat33:
-    """``Q = Ṽ V⁻¹`` of one triangle (identity when the reference triangle is degenerate)."""
-    ra = reference[fr, tri[0]]
-    rb = reference[fr, tri[1]]
-    rc = reference[fr, tri[2]]
-    if wp.length(wp.cross(rb - ra, rc - ra)) <= min_area:
-        return wp.identity(n=3, dtype=float)
-    v = triangle_frame(ra, rb, rc)
-    vt = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]])
-    return vt * wp.inverse(v)
-
-
-@wp.func
-def deformation_measure(q: wp.mat33, measure: int) -> float:
-    """``‖Q‖_F`` or ``‖QᵀQ - I‖_F``."""
-    if measure == MEASURE_STRAIN:
-        e = wp.transpose(q) * q - wp.identity(n=3, dtype=float)
-        return wp.sqrt(wp.ddot(e, e))
-    return wp.sqrt(wp.ddot(q, q))
+from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
+    MEASURE_FROBENIUS,
+    MEASURE_STRAIN,
+    deformation_measure,
+    deformation_weight,
+    triangle_frame,
+    triangle_gradient,
+)
 
 
 @wp.kernel
@@ -225,12 +189,4 @@ def deformation_weights(
     [0, 1]. Launch [frames, slots].
     """
     f, i = wp.tid()
-    lo = frame_min[f]
-    hi = frame_max[f]
-    w = float(1.0)
-    if hi - lo > min_range:
-        x = wp.clamp((vertex_value[f, i] - lo) / (hi - lo), 0.0, 1.0)
-        w = x
-        if complement != 0:
-            w = 1.0 - x
-    weight[f, i] = w * mask[i]
+    weight[f, i] = deformation_weight(vertex_value[f, i], frame_min[f], frame_max[f], complement, min_range) * mask[i]

@@ -10,6 +10,7 @@ The one-ring comes from the slot incidence CSR: for slot ``a`` in triangle ``(a,
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
+from .terms import gradient
 
 BLOCK = wp.constant(BLOCK_DIM)
 
@@ -47,7 +48,7 @@ def vertex_normals(
     if length > 0.0:
         unit = n / length
     normals[f, i] = unit
-    gradients[f, i] = n / 6.0
+    gradients[f, i] = gradient(n)
 
 
 @wp.kernel
@@ -72,7 +73,7 @@ def paper_normals(
     unit = wp.vec3()
     if length > 0.0:
         unit = n / length
-    g = n / 6.0
+    g = gradient(n)
     ndg = wp.dot(unit, g)
     normals[f, i] = unit
     normal_dot_gradient[f, i] = ndg

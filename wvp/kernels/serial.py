@@ -4,7 +4,7 @@ Warp runs CPU kernels one thread after another, so a 2-D ``[frames, slots]`` lau
 set-up ~80 k times per frame and a gather recomputes every face normal three times. Here each thread walks
 a whole block (one shell, one frame), face normals are computed once and scattered (plain adds are safe:
 nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the fused kernels
-(``correction.fused_volume_step``): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
+(``correction.measure``; every formula from :mod:`wvp.kernels.terms`): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
 the caps ``1/3 (c_L - o)·A_L`` of open shells; step ``u = c w g`` clamped to ``radius``.
 Launch every kernel here as ``[frames, count / BLOCK_DIM]``. None uses tile operations: Warp's CPU tiles
 are not safe to run from two threads at once, and these kernels are what concurrent CPU workers launch.
@@ -12,9 +12,10 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import add_cap_terms, stepped_point
+from .correction import stepped_point
 from .deformation import incident_mean
 from .layout import displaced_point, gathered_point
+from .terms import add_cap_terms, clamp_radius, denominator_term, gradient
 from .volume import BLOCK
 
 
@@ -39,7 +40,7 @@ def serial_step(
     if weight.shape[0] > 1:
         wf = f
     for i in range(b * BLOCK, (b + 1) * BLOCK):
-        points_out[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c, 1)
+        points_out[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c)
         gradients[f, i] = wp.vec3()
         if first != 0:
             radius[f, i] = 1.0e30
@@ -69,7 +70,7 @@ def serial_scatter(
             pa = points[f, tri[0]]
             # n_t / 6 in float64 (edges are exact in float32), so the cone volume
             # (a - o)·((b - a) × (c - a)) / 6 keeps the digits the stop test needs.
-            nd = wp.cross(wp.vec3d(points[f, tri[1]] - pa), wp.vec3d(points[f, tri[2]] - pa)) / wp.float64(6.0)
+            nd = gradient(wp.cross(wp.vec3d(points[f, tri[1]] - pa), wp.vec3d(points[f, tri[2]] - pa)))
             n = wp.vec3(nd)
             gradients[f, tri[0]] = gradients[f, tri[0]] + n
             gradients[f, tri[1]] = gradients[f, tri[1]] + n
@@ -115,9 +116,9 @@ def serial_vertex_sums(
     acc = wp.float64(0.0)
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         g = gradients[f, i]
-        acc += wp.float64(weight[wf, i]) * wp.float64(wp.dot(g, g))
+        acc += wp.float64(denominator_term(weight[wf, i], g))
         if write_radius != 0:  # serial_scatter left the shortest squared incident edge here
-            radius[f, i] = radius_fraction * wp.sqrt(radius[f, i])
+            radius[f, i] = clamp_radius(radius[f, i], radius_fraction)
         nxt = loop_next[i]
         if nxt >= 0:
             add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], points[f, i], points[f, nxt], o)

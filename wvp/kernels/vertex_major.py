@@ -49,7 +49,7 @@ its instructions.
 import warp as wp
 
 from ..mesh import RING_START
-from .correction import add_cap_terms, clamped
+from .terms import add_cap_terms, clamp_radius, denominator_term, fan_triangle, gradient, step, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -143,14 +143,6 @@ def pass_thread(t: int, frame_offset: int, frame_count: int, pair_shift: int):
     return c, fa, fa + (1 << pair_shift), h < pairs
 
 
-@wp.func
-def fan_triangle(n: wp.vec3, vol: wp.float64, prev: wp.vec3, q: wp.vec3, po: wp.vec3):
-    """Add the fan triangle with edge vectors ``prev``, ``q`` (from its vertex ``a``): its normal
-    ``prev × q`` to ``n`` and ``(a - o) · (prev × q)`` (6 × the volume of its tetrahedron) to ``vol``."""
-    cr = wp.cross(prev, q)
-    return n + cr, vol + wp.float64(wp.dot(po, cr))
-
-
 #: Largest finite float16: stored gradients and radii saturate there rather than overflow to inf.
 HALF_MAX = wp.constant(65504.0)
 
@@ -164,10 +156,10 @@ def half3(v: wp.vec3) -> wp.vec3h:
 
 
 @wp.func
-def stepped(p: wp.vec3, g: wp.vec3h, r: wp.float16, w: float, step: float, length_scale: float) -> wp.vec3:
-    """``p + u``, ``u = c w g`` clamped to the radius, from the stored float16 ``ĝ = g / L²`` and
-    ``r̂ = r / L`` and ``step = c L``: ``u = L clamp(step w ĝ, r̂)``."""
-    return p + length_scale * clamped((step * w) * wp.vec3(g), float(r))
+def stepped(p: wp.vec3, g: wp.vec3h, r: wp.float16, w: float, step_size: float, length_scale: float) -> wp.vec3:
+    """``p + u``, ``u = c w g`` clamped to the radius (:func:`wvp.kernels.terms.step`), from the stored
+    float16 ``ĝ = g / L²`` and ``r̂ = r / L`` and ``step_size = c L``: ``u = L clamp(step_size w ĝ, r̂)``."""
+    return p + length_scale * step(step_size, w, wp.vec3(g), float(r))
 
 
 #: Slots a step thread of :func:`measure_and_step` moves (:func:`step_rows`).
@@ -190,7 +182,7 @@ def step_rows(
 ):
     """:func:`apply_step` of slots ``i0 … i0 + 3`` (one chunk) at frame ``f``, every load before the first
     store so that the four rows' reads are in flight together."""
-    step = wp.float32(coefficient[f * shell_count + chunk_shell[i0 // CHUNK]]) * length_scale
+    step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i0 // CHUNK]]) * length_scale
     wf = 0
     if weight.shape[1] > 1:
         wf = f
@@ -210,11 +202,11 @@ def step_rows(
     g3 = gradients[i0 + 3, f]
     r3 = radius[i0 + 3, f]
     w3 = weight[i0 + 3, wf]
-    if step != 0.0:
-        p0 = stepped(p0, g0, r0, w0, step, length_scale)
-        p1 = stepped(p1, g1, r1, w1, step, length_scale)
-        p2 = stepped(p2, g2, r2, w2, step, length_scale)
-        p3 = stepped(p3, g3, r3, w3, step, length_scale)
+    if step_size != 0.0:
+        p0 = stepped(p0, g0, r0, w0, step_size, length_scale)
+        p1 = stepped(p1, g1, r1, w1, step_size, length_scale)
+        p2 = stepped(p2, g2, r2, w2, step_size, length_scale)
+        p3 = stepped(p3, g3, r3, w3, step_size, length_scale)
     out[i0, f] = p0
     out[i0 + 1, f] = p1
     out[i0 + 2, f] = p2
@@ -341,15 +333,15 @@ def _measure_kernels(write_radius: bool):
                             short_b = wp.min(short_b, wp.length_sq(qb))
                         prev_a = qa
                         prev_b = qb
-            ga = na * (1.0 / 6.0)
-            gb = nb * (1.0 / 6.0)
+            ga = gradient(na)
+            gb = gradient(nb)
             gradients[i, fa] = half3(ga * gradient_scale)
             gradients[i, fb] = half3(gb * gradient_scale)
-            den_a += weight[i, wa] * wp.dot(ga, ga)
-            den_b += weight[i, wb] * wp.dot(gb, gb)
+            den_a += denominator_term(weight[i, wa], ga)
+            den_b += denominator_term(weight[i, wb], gb)
             if wp.static(write_radius):
-                radius[i, fa] = wp.float16(wp.min(radius_fraction * wp.sqrt(short_a), HALF_MAX))
-                radius[i, fb] = wp.float16(wp.min(radius_fraction * wp.sqrt(short_b), HALF_MAX))
+                radius[i, fa] = wp.float16(wp.min(clamp_radius(short_a, radius_fraction), HALF_MAX))
+                radius[i, fb] = wp.float16(wp.min(clamp_radius(short_b, radius_fraction), HALF_MAX))
         cell = fa * shell_count + shell
         wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_a))
@@ -445,14 +437,6 @@ def _measure_kernels(write_radius: bool):
 
 
 @wp.func
-def triple(a: wp.vec3, b: wp.vec3, c: wp.vec3, o: wp.vec3) -> wp.float64:
-    """``(a - o) · (b - a) × (c - a)`` (6 × the tetrahedron's volume): the differences in float32, the
-    products in float64. All float32, one term a triangle errs by 1.8e-8 of the volume of a bent 24×30
-    cylinder; the measuring pass's three float32 terms a triangle (one per corner) by 5e-9."""
-    return wp.dot(wp.vec3d(a - o), wp.cross(wp.vec3d(b - a), wp.vec3d(c - a)))
-
-
-@wp.func
 def volume_pair(
     c: int,
     fa: int,
@@ -475,8 +459,8 @@ def volume_pair(
     for k in range(start, start + CHUNK):
         t = triangles[k]
         if t[0] >= 0:
-            vol_a += triple(column(points, t[0], fa), column(points, t[1], fa), column(points, t[2], fa), o)
-            vol_b += triple(column(points, t[0], fb), column(points, t[1], fb), column(points, t[2], fb), o)
+            vol_a += triangle_volume6(column(points, t[0], fa), column(points, t[1], fa), column(points, t[2], fa), o)
+            vol_b += triangle_volume6(column(points, t[0], fb), column(points, t[1], fb), column(points, t[2], fb), o)
     wp.atomic_add(volume3, fa * shell_count + shell, vol_a * wp.float64(0.5))
     wp.atomic_add(volume3, fb * shell_count + shell, vol_b * wp.float64(0.5))
 
@@ -588,13 +572,13 @@ def apply_step(
     Launch [slots, padded frames], one element a thread (10 % faster on an H200 than a thread walking a
     chunk's 64 slots); arrays as in :func:`measure`."""
     i, f = wp.tid()
-    step = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
+    step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
     wf = 0
     if weight.shape[1] > 1:
         wf = f
     p = points[i, f]
-    if step != 0.0:
-        p = stepped(p, gradients[i, f], radius[i, f], weight[i, wf], step, length_scale)
+    if step_size != 0.0:
+        p = stepped(p, gradients[i, f], radius[i, f], weight[i, wf], step_size, length_scale)
     points_out[i, f] = p
 
 

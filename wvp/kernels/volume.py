@@ -8,29 +8,11 @@ slot is encoded as ``-(loop + 2)`` (see :class:`wvp.mesh.BlockLayout`).
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
+from .terms import cone_volume, prism_volume
 
 BLOCK = wp.constant(BLOCK_DIM)
 FORM_PRISM = wp.constant(0)
 FORM_CONE = wp.constant(1)
-
-
-@wp.func
-def prism_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> wp.float64:
-    """Thesis Eq. 2.1: the prism between the triangle and the xy plane,
-    ``1/6 (a_z + b_z + c_z) [(b_x - a_x)(c_y - a_y) - (c_x - a_x)(b_y - a_y)]``. Summed over a closed
-    surface it is the enclosed volume."""
-    return (
-        (a[2] + b[2] + c[2])
-        * ((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]))
-        / wp.float64(6.0)
-    )
-
-
-@wp.func
-def cone_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d) -> wp.float64:
-    """Divergence form: the signed tetrahedron ``1/6 (a-o)·((b-o)×(c-o))`` with apex ``o`` (a shell centroid,
-    so the float32 inputs keep their digits far from the world origin)."""
-    return wp.dot(a - o, wp.cross(b - o, c - o)) / wp.float64(6.0)
 
 
 @wp.func

@@ -1,6 +1,6 @@
 """The USD cache benchmark: end-to-end ``wvp correct`` on a generated long point cache, time and peak memory.
 
-``wvp bench usd`` (through :mod:`wvp.bench`) or ``python -m wvp.bench_usd`` generates (once, then reuses)
+``wvp bench usd`` (through :mod:`wvp.bench`) or ``python -m wvp.bench.usd`` generates (once, then reuses)
 a usdc point cache of the thesis's UHD cylinder — 128 segments × 600 rings, 76,802 points — bent by
 linear blend skinning over ``--frames`` frames (default 1,000), then runs, each in a fresh process so
 peak RSS is its own:
@@ -37,8 +37,8 @@ def generate_cache(
 
     Time codes 1..frames at 24 per second, rest pose as the default ``points`` value. Returns the path.
     """
-    from . import scenes
-    from .usd_io import write_point_cache
+    from .. import scenes
+    from ..usd_io import write_point_cache
 
     points, counts, indices = scenes.capped_cylinder(segments, rings)
     out = scenes.lbs_bend(points, frames=frames, angle=angle)
@@ -50,8 +50,8 @@ def generate_cache(
 def _io_only(cache: str, out: str, chunk_frames: int) -> None:
     """Read every frame and write it unchanged through the same reader/writer as wvp correct."""
     os.environ.setdefault("USDC_USE_PREAD", "1")  # as wvp.cli.main does
-    from .pipeline import auto_chunk_frames
-    from .usd_io import OverrideWriter, StageReader
+    from ..pipeline import auto_chunk_frames
+    from ..usd_io import OverrideWriter, StageReader
 
     reader = StageReader(cache)
     writer = OverrideWriter(reader, out)
@@ -140,7 +140,7 @@ def run(argv=None) -> int:
             print(warm["output_tail"], file=sys.stderr)
             return 1
         if not args.skip_io:
-            script = "import sys; from wvp.bench_usd import _io_only; _io_only(sys.argv[1], sys.argv[2], int(sys.argv[3]))"
+            script = "import sys; from wvp.bench.usd import _io_only; _io_only(sys.argv[1], sys.argv[2], int(sys.argv[3]))"
             io_run = _measure(
                 [py, "-c", script, str(cache), str(work / "io.usda"), str(args.chunk_frames or 0)]
             )

@@ -1,0 +1,462 @@
+"""Global and deformation-weighted volume correction (method §3–5): the corrector and its one loop.
+
+:class:`VolumeCorrector` allocates every shared buffer once for a chunk of frames, keeps the data on the
+device across iterations and chunks, and runs one loop (:meth:`VolumeCorrector.correct_slots`) over the
+passes of its schedule (:mod:`wvp.core.schedules`): pass ``k`` steps, measures and runs the stop test on
+the device (``step_control``); the only read-back in the loop is one int per pass, so it ends once every
+frame has converged (``early_exit``). :func:`correct_points` is the entry point for NumPy or Warp data.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from ..geometry import as_frames, device_topology, min_triangle_area, resolve_device
+from ..kernels import correction as ck
+from ..kernels import deformation as dk
+from ..kernels import layout as lk
+from ..kernels import normals as nk
+from ..kernels import serial as sk
+from ..kernels import terms as tk
+from ..kernels import vertex_major as vm
+from ..kernels import volume as vk
+from ..mesh import Topology
+from ..tolerances import BLOCK_DIM, tol
+from .schedules import SCHEDULES, FrameMajor, Paper, Serial, default_schedule
+from .settings import CorrectionSettings
+from .vertex_major import VertexMajor
+
+__all__ = ["CorrectionResult", "VolumeCorrector", "check_encloses_volume"]
+
+
+@dataclass
+class CorrectionResult:
+    """What :func:`wvp.correct_points` and :meth:`VolumeCorrector.correct` return.
+
+    Attributes:
+        points: float32 [F, point_count, 3], corrected, input point order (welded copies move together).
+        volume_before: float64 [F, shells], volume of the input frames.
+        volume_after: float64 [F, shells], volume after correction.
+        target_volume: float64 [shells], the rest-pose volume each shell is restored to.
+        iterations: int32 [F], correction steps taken per frame.
+        open_shells: shells closed virtually (boundary loops fanned to their centroids) for the volume.
+        degenerate_triangles: reference triangles without a deformation gradient (identity used); with
+            ``reference="previous"`` counted once per frame in which the previous frame's triangle is degenerate.
+        timings: seconds per stage (``upload``, ``setup``, ``iterate``, ``download``; summed over CPU workers).
+        settings: the :class:`CorrectionSettings` used.
+        device: the device that ran the correction.
+    """
+
+    points: np.ndarray
+    volume_before: np.ndarray
+    volume_after: np.ndarray
+    target_volume: np.ndarray
+    iterations: np.ndarray
+    open_shells: list = field(default_factory=list)
+    degenerate_triangles: int = 0
+    timings: dict = field(default_factory=dict)
+    settings: CorrectionSettings = field(default_factory=CorrectionSettings)
+    device: str = "cpu"
+
+    @property
+    def method(self) -> str:
+        return self.settings.method
+
+    @property
+    def mode(self) -> str:
+        return self.settings.mode
+
+    @property
+    def relative_error_before(self) -> np.ndarray:
+        """|V - V⁰| / |V⁰| of the input, float64 [F, shells]."""
+        return np.abs(self.volume_before - self.target_volume) / np.abs(self.target_volume)
+
+    @property
+    def relative_error(self) -> np.ndarray:
+        """|V - V⁰| / |V⁰| after correction, float64 [F, shells]."""
+        return np.abs(self.volume_after - self.target_volume) / np.abs(self.target_volume)
+
+
+def check_encloses_volume(volumes, points) -> None:
+    """Raise ValueError when a shell's rest volume is at most ``tol.flat_volume × (bounding-box diagonal)³``
+    of ``points`` [N, 3]: a ground plane or a card encloses nothing to preserve."""
+    volumes = np.asarray(volumes, dtype=np.float64).reshape(-1)
+    points = np.asarray(points, dtype=np.float64)
+    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
+    flat = np.flatnonzero(np.abs(volumes) <= tol.flat_volume * diag**3)
+    if diag == 0.0 or flat.size:
+        shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
+        raise ValueError(
+            f"degenerate: shell(s) {shells} enclose no volume in the rest pose "
+            f"(< {tol.flat_volume:g} x bounding-box diagonal^3); nothing to preserve"
+        )
+
+
+def count_degenerate(topo: Topology, reference: np.ndarray, min_area: float) -> int:
+    """Real triangles of ``reference`` [point_count, 3] whose doubled area is at most ``min_area``."""
+    ref = np.asarray(reference, dtype=np.float64)[topo.weld_representative]
+    a, b, c = (ref[topo.triangles[:, k]] for k in range(3))
+    return int(np.count_nonzero(np.linalg.norm(np.cross(b - a, c - a), axis=1) <= min_area))
+
+
+def mask_weights(mask, point_count: int) -> np.ndarray | None:
+    """``mask`` as float32 [point_count] in [0, 1] (None stays None); ``ValueError`` otherwise."""
+    if mask is None:
+        return None
+    m = np.asarray(mask, dtype=np.float32).reshape(-1)
+    if m.shape[0] != point_count or not np.all(np.isfinite(m)) or m.min() < 0 or m.max() > 1:
+        raise ValueError(f"mask must be {point_count} values in [0, 1]")
+    return m
+
+
+class VolumeCorrector:
+    """Corrects chunks of frames of one mesh on one Warp device; buffers are allocated once.
+
+    Args:
+        topo: mesh topology.
+        rest_points: float [point_count, 3], the pose whose shell volumes are the targets (and the DG
+            reference for ``reference="rest"``).
+        settings: the :class:`CorrectionSettings` (default: the defaults); ``options`` replace single fields
+            of it (``method="deformation"``, …). A numeric ``reference`` needs ``reference_points``.
+        reference_points: [point_count, 3] DG reference pose for a numeric ``settings.reference``.
+        mask: optional float [point_count] in [0, 1]: each vertex's share (0 = pinned).
+        device: Warp device string.
+        max_frames: frames per chunk (buffer size).
+        schedule: how the wvp iteration is launched (results agree to float32 rounding; see
+            :mod:`wvp.core.schedules`): ``"vertex"``, ``"split"`` or ``"serial"``; None: the device's
+            default (``default_schedule``). Paper mode has its own.
+        early_exit: after each pass read back one flag and stop once no frame steps again; off for
+            fixed-work timing and CUDA graphs.
+        cuda_graph: on CUDA, :meth:`correct` replays one captured graph per chunk size (gather, every pass
+            without early exit, scatter): passes after convergence step by zero, so the result is the same.
+    """
+
+    def __init__(self, topo: Topology, rest_points, *, settings: CorrectionSettings | None = None,
+                 reference_points=None, mask=None, device: str = "cpu", max_frames: int = 64,
+                 schedule: str | None = None, early_exit: bool = True, cuda_graph: bool = True, **options):
+        settings = CorrectionSettings.build(settings, **options)
+        if settings.fixed_reference and reference_points is None:
+            raise ValueError("a frame reference needs reference_points")
+        device = resolve_device(device)
+        # Load every kernel module now, on the constructing thread: correctors may then run on worker
+        # threads, and two threads must never load one module (nor run a tiled kernel) at once.
+        for module in (tk, vk, nk, ck, sk, dk, lk, vm):
+            wp.load_module(module, device=device)
+        schedule = schedule or default_schedule(device, topo.vertex_count)
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        self.topo, self.settings, self.device = topo, settings, device
+        self.early_exit, self.max_frames = bool(early_exit), int(max_frames)
+        self.cuda_graph = bool(cuda_graph) and device.startswith("cuda")
+        self._capturing = False
+        self._graphs: dict = {}  # (frames, has previous frame) -> CUDA graph of one correct() chunk
+        self.shell_count = topo.shell_count
+        dt = self.dt = device_topology(topo, device)
+        rest = as_frames(rest_points, topo.point_count, name="rest_points")[0]
+        self._setup_targets(rest, reference_points)
+        m = mask_weights(mask, topo.point_count)
+        mask_slots = np.ones(dt.slot_count, dtype=np.float32)
+        if m is not None:
+            mask_slots = np.where(dt.point_of_slot >= 0, m[np.maximum(dt.point_of_slot, 0)], 0.0).astype(np.float32)
+        self.mask = wp.array(mask_slots, dtype=wp.float32, device=device)
+        self.mask2d = self.mask.reshape((1, dt.slot_count))
+        self.frame_capacity = self.max_frames
+        if settings.mode == "paper":
+            self.schedule = Paper(self)
+        elif schedule == "vertex":
+            self.schedule = VertexMajor(self, rest)
+            self.frame_capacity = self.schedule.capacity  # its passes write the padding frames' sums too
+        else:
+            self.schedule = {"split": FrameMajor, "serial": Serial}[schedule](self)
+        self._allocate()
+
+    def _setup_targets(self, rest: np.ndarray, reference_points) -> None:
+        """Rest slots, shell origins, target volumes (checked), the DG reference and its inverses."""
+        topo, dt, device, s = self.topo, self.dt, self.device, self.settings
+        lay = dt.layout
+        self.rest_slots = dt.upload(rest[None])
+        self.origin = wp.array(dt.shell_centroids(rest), dtype=wp.vec3d, device=device)
+        form = vk.FORM_PRISM if s.mode == "paper" else vk.FORM_CONE
+        self.target_volume = dt.shell_volumes(self.rest_slots, self.origin, form=form)[0]
+        check_encloses_volume(self.target_volume, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
+        self.target = wp.array(self.target_volume, dtype=wp.float64, device=device)
+        self.min_area = min_triangle_area(topo, rest)
+        reference = rest
+        if s.fixed_reference:
+            reference = as_frames(reference_points, topo.point_count, name="reference_points")[0]
+        self.reference_slots = dt.upload(reference[None]) if s.fixed_reference else self.rest_slots
+        self.reference_inverse = None
+        self.degenerate_triangles = 0
+        if s.method == "deformation" and s.reference != "previous":
+            self.reference_inverse = wp.zeros(lay.triangle_slot_count, dtype=wp.mat33, device=device)
+            wp.launch(dk.reference_inverses, dim=lay.triangle_slot_count,
+                      inputs=[self.reference_slots, dt.triangle_slots, dt.triangle_of_slot, self.min_area],
+                      outputs=[self.reference_inverse], device=device)
+            self.degenerate_triangles = count_degenerate(topo, reference, self.min_area)
+
+    def _allocate(self) -> None:
+        """The buffers every schedule shares: [frame, shell] sums and control state, DG scratch."""
+        F, S, shells, dev = self.frame_capacity, self.dt.slot_count, self.shell_count, self.device
+        lay = self.dt.layout
+        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        deformation = self.settings.method == "deformation"
+        self.vertex_dg = z((F, S), wp.float32) if deformation else None
+        self.weight = z((F, S), wp.float32) if deformation else None
+        self.dg = z((F, lay.triangle_slot_count), wp.float32) if deformation else None
+        self.frame_min, self.frame_max = z(F, wp.float32), z(F, wp.float32)
+        self.degenerate_count = z(1, wp.int32)
+        cells = F * shells
+        self.volume_sum, self.denominator = z(cells, wp.float64), z(cells, wp.float64)
+        self.coefficient, self.previous_error = z(cells, wp.float64), z(cells, wp.float64)
+        self.active = z(cells, wp.int32)
+        self.no_step = z(cells, wp.float64)  # zero coefficient: a pass that only measures
+        self.any_active = z(1, wp.int32)
+        self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
+        self.iteration_count = z(F, wp.int32)
+        loops = max(self.topo.loop_count, 1)
+        self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
+        self._io = None  # input-order chunk buffers of correct(), allocated on first use
+        self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
+        self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count]
+
+    # -- the loop ----------------------------------------------------------------------------------------
+
+    def weights(self, x: wp.array, first_reference: wp.array) -> wp.array:
+        """[1 or F, slots] step weights of frame-major points ``x`` [F, slots]: the mask, times the DG
+        weights (method §5) for the deformation method."""
+        s = self.settings
+        if s.method != "deformation":
+            return self.mask2d
+        F, dt, dev = x.shape[0], self.dt, self.device
+        lay = dt.layout
+        measure = dk.MEASURE_STRAIN if s.deformation_measure == "strain" else dk.MEASURE_FROBENIUS
+        if s.reference == "previous":
+            wp.launch(dk.triangle_deformation, dim=(F, lay.triangle_slot_count),
+                      inputs=[self.reference_slots, first_reference, x, 1, dt.triangle_slots,
+                              dt.triangle_of_slot, self.min_area, measure],
+                      outputs=[self.dg[:F], self.degenerate_count], device=dev)
+        else:
+            wp.launch(dk.triangle_deformation_fixed, dim=(F, lay.triangle_slot_count),
+                      inputs=[x, dt.triangle_slots, dt.triangle_of_slot, self.reference_inverse, measure],
+                      outputs=[self.dg[:F]], device=dev)
+        self.frame_min.fill_(1.0e30)
+        self.frame_max.fill_(-1.0e30)
+        if self.schedule.name == "serial":
+            wp.launch(sk.serial_vertex_deformation, dim=(F, lay.slot_count // BLOCK_DIM),
+                      inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
+                      outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], device=dev)
+        else:
+            wp.launch(dk.vertex_deformation, dim=(F, lay.slot_count),
+                      inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
+                      outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM,
+                      device=dev)
+        complement = 1 if s.deformation_weighting == "complement" else 0
+        wp.launch(dk.deformation_weights, dim=(F, lay.slot_count),
+                  inputs=[self.vertex_dg[:F], self.frame_min, self.frame_max, complement, tol.deformation_range,
+                          self.mask],
+                  outputs=[self.weight[:F]], device=dev)
+        return self.weight[:F]
+
+    def control(self, F: int, k: int, *, schedule, frames: tuple[int, int] | None = None,
+                clear_flag: bool = True) -> None:
+        """The stop test (``step_control``) after measuring pass ``k`` of the frames ``frames = (first,
+        count)`` (default all ``F``); ``clear_flag=False`` keeps ``any_active`` set by an earlier call."""
+        shells, dt, s = self.shell_count, self.dt, self.settings
+        f0, n = frames if frames is not None else (0, F)
+        if clear_flag:
+            self.any_active.zero_()
+        cells = slice(f0 * shells, (f0 + n) * shells)
+        rows = slice(f0, f0 + n)
+        wp.launch(ck.step_control, dim=(n, shells),
+                  inputs=[self.volume_sum[cells], self.denominator[cells], schedule.volume_scale,
+                          self.loop_sum[rows], self.loop_cross[rows], dt.loop_offsets, dt.shell_loop_offsets,
+                          dt.loop_order, schedule.use_loop_sums, self.target, s.tolerance,
+                          1 if s.mode == "wvp" else 0, k, 1 if k == s.iterations else 0, shells],
+                  outputs=[self.active[cells], self.previous_error[cells], self.coefficient[cells],
+                           self.volume_now[cells], self.volume_first[cells], self.iteration_count[rows],
+                           self.any_active], device=self.device)
+
+    def _done(self) -> bool:
+        """True when the last ``step_control`` left no cell stepping (a 4-byte read-back; never when
+        ``early_exit`` is off, e.g. while a CUDA graph is captured)."""
+        return self.early_exit and not self._capturing and int(self.any_active.numpy()[0]) == 0
+
+    def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
+                      frames: int | None = None) -> wp.array:
+        """Correct a chunk already on the device in slot layout (see :meth:`upload`).
+
+        Args:
+            x: vec3 [F, slots] (vertex-major schedule: [slots, padded F]), F ≤ max_frames; left unchanged.
+            first_reference: vec3 [1, slots], the DG reference of the chunk's first frame for
+                ``reference="previous"`` (default: the rest pose).
+            frames: the chunk's frame count F when ``x`` holds padding frames (vertex-major).
+
+        Returns:
+            vec3 array shaped like ``x`` holding the corrected points (valid until the next call). Volumes
+            and iteration counts are in ``volume_first``, ``volume_now``, ``iteration_count`` (see
+            :meth:`results`).
+        """
+        sched = self.schedule
+        extent = x.shape[0 if sched.frame_major else 1]
+        F = int(frames) if frames is not None else extent
+        if not 1 <= F <= extent:
+            raise ValueError(f"frames={F} must be between 1 and the {extent} frames x holds")
+        if F > self.max_frames:
+            raise ValueError(f"chunk of {F} frames exceeds max_frames={self.max_frames}")
+        for buffer in (self.coefficient, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross,
+                       self.iteration_count):
+            buffer.zero_()
+        self.active.fill_(1)
+        self.previous_error.fill_(np.inf)
+        first_reference = first_reference if first_reference is not None else self.rest_slots
+        weight = None
+        if self.settings.method == "deformation":
+            frame_major = x if sched.frame_major else sched.frame_major_copy(x, F)
+            weight = self.weights(frame_major, first_reference)
+        elif sched.frame_major:
+            weight = self.mask2d
+        sched.begin(x, F, weight)
+        for k in range(self.settings.iterations + 1):
+            sched.run_pass(k)
+            if self._done():
+                break
+        return sched.points()
+
+    def results(self, F: int):
+        """Host copies of the last chunk's (volume_before [F, shells], volume_after, iterations [F]).
+
+        Copies, not views: on the CPU ``wp.array.numpy()`` aliases the buffer the next chunk overwrites."""
+        shells = self.shell_count
+        return (
+            self.volume_first.numpy()[: F * shells].reshape(F, shells).copy(),
+            self.volume_now.numpy()[: F * shells].reshape(F, shells).copy(),
+            self.iteration_count.numpy()[:F].copy(),
+        )
+
+    # -- host data ---------------------------------------------------------------------------------------
+
+    def upload(self, frames) -> wp.array:
+        """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
+        [slots, padded F] for the vertex-major schedule."""
+        slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
+        if self.schedule.frame_major:
+            return wp.array(slots, dtype=wp.vec3, device=self.device)
+        padded = np.zeros((slots.shape[1], self.schedule.padded_frames(len(slots)), 3), dtype=np.float32)
+        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
+        return wp.array(padded, dtype=wp.vec3, device=self.device)
+
+    def download(self, points: wp.array, frames: int) -> np.ndarray:
+        """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
+        :meth:`correct_slots` returns)."""
+        out = points.numpy()
+        return (out[:frames] if self.schedule.frame_major else np.swapaxes(out, 0, 1)[:frames]).copy()
+
+    def _correct_chunk(self, n: int, first_ref) -> None:
+        """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
+        displacements back into input order (device work only: no read-back when capturing)."""
+        dt, dev, topo, sched = self.dt, self.device, self.topo, self.schedule
+        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
+        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
+        serial = sched.name == "serial"
+        if not sched.frame_major:
+            slots = sched.view(slots, sched.padded_frames(n))
+            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+                      device=dev)
+        else:
+            slots = slots[:n]
+            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
+                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
+                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
+        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
+        if not sched.frame_major:  # [slots, frames] seen as [frames, slots]
+            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
+        if serial:
+            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
+        else:
+            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
+        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
+
+    def _stage_in(self, frames: np.ndarray, previous_frame) -> wp.array | None:
+        """Copy a chunk into the input-order device buffer (allocated on first use) and the pose-to-pose
+        reference of its first frame; returns that reference's slots (or None)."""
+        dt, dev, topo, n = self.dt, self.device, self.topo, frames.shape[0]
+        if self._io is None:
+            raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
+            if self.schedule.frame_major:
+                shape = (self.max_frames, dt.slot_count)
+            else:
+                shape = (self.schedule.capacity * dt.slot_count,)
+            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
+        raw = self._io[0][:n]
+        if dev.startswith("cuda"):
+            if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
+                self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
+                                              pinned=True) for _ in range(2))
+            np.copyto(self._pinned[0].numpy()[:n], frames)
+            wp.copy(raw, self._pinned[0][:n])
+        else:
+            raw.assign(frames)
+        if self.settings.reference != "previous" or previous_frame is None:
+            return None
+        if self._first_ref is None:
+            self._first_ref = wp.empty((1, dt.slot_count), dtype=wp.vec3, device=dev)
+        self._first_ref.assign(dt.to_slots(np.asarray(previous_frame, dtype=np.float32)[None]))
+        return self._first_ref
+
+    def correct(self, frames: np.ndarray, *, previous_frame: np.ndarray | None = None) -> CorrectionResult:
+        """Correct one chunk given in input point order, reusing this corrector's device buffers.
+
+        Args:
+            frames: [n, point_count, 3] (or one frame [point_count, 3]), n ≤ max_frames.
+            previous_frame: [point_count, 3], the input frame before ``frames[0]``: the pose-to-pose DG
+                reference of the chunk's first frame (default: the rest pose).
+
+        Returns:
+            :class:`CorrectionResult` of the chunk; ``timings`` holds this call's upload / iterate / download.
+
+        Raises:
+            ValueError: wrong shape, NaN/Inf (naming the frame of the chunk), more than ``max_frames``.
+        """
+        frames = as_frames(frames, self.topo.point_count)  # shape and NaN/Inf check, naming the frame
+        dev, n = self.device, frames.shape[0]
+        if n > self.max_frames:
+            raise ValueError(f"chunk of {n} frames exceeds max_frames={self.max_frames}")
+        t = time.perf_counter()
+        first_ref = self._stage_in(frames, previous_frame)
+        wp.synchronize_device(dev)
+        timings = {"upload": time.perf_counter() - t}
+        t = time.perf_counter()
+        if self.cuda_graph:
+            key = (n, first_ref is not None)
+            if key not in self._graphs:
+                self._capturing = True
+                try:
+                    with wp.ScopedCapture(device=dev) as capture:
+                        self._correct_chunk(n, first_ref)
+                finally:
+                    self._capturing = False
+                self._graphs[key] = capture.graph
+            wp.capture_launch(self._graphs[key])
+        else:
+            self._correct_chunk(n, first_ref)
+        wp.synchronize_device(dev)
+        timings["iterate"] = time.perf_counter() - t
+        t = time.perf_counter()
+        fixed = self._io[2][:n]
+        if dev.startswith("cuda"):
+            wp.copy(self._pinned[1][:n], fixed)
+            wp.synchronize_device(dev)
+            fixed = self._pinned[1][:n]
+        points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
+        before, after, iterations = self.results(n)
+        timings["download"] = time.perf_counter() - t
+        degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
+        return CorrectionResult(
+            points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
+            iterations=iterations, open_shells=self.topo.open_shells, degenerate_triangles=degenerate,
+            timings=timings, settings=self.settings, device=dev,
+        )

@@ -1,0 +1,211 @@
+"""Launch schedules of the correction: how one iteration's passes map onto a device.
+
+A schedule owns its array layout, its buffers and its launch geometry; :class:`wvp.core.corrector.
+VolumeCorrector` owns the shared sums, the stop test and the one loop that calls :meth:`Schedule.run_pass`
+for ``k = 0 … iterations`` until no frame steps again. Pass ``k`` moves the points by the step of pass
+``k - 1`` (none when ``k = 0``), measures the volume and gradient, and calls ``corrector.control`` (the stop
+test, ``step_control``) for the frames it measured. Every schedule computes the same correction (to float32
+rounding; the vertex-major step's float16 directions to 1e-3 of the largest move):
+
+- :class:`FrameMajor` (``"split"``): ``[frames, slots]`` arrays, a step pass then a measuring pass with block
+  reductions (:mod:`wvp.kernels.correction`); the CUDA default for small meshes.
+- :class:`Serial` (``"serial"``): the same on the CPU, one thread per block of 256 slots or triangles
+  (:mod:`wvp.kernels.serial`); the CPU default.
+- :class:`VertexMajor` (``"vertex"``): ``[slots, frames]`` arrays, a warp is 64 frames of one vertex
+  (:mod:`wvp.kernels.vertex_major`); the CUDA default from ``VERTEX_MAJOR_MIN_VERTICES`` vertices.
+- :class:`Paper` (``mode="paper"``): the thesis equations literally (prism volume, Eq. 2.3 / 3.4).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..kernels import correction as ck
+from ..kernels import normals as nk
+from ..kernels import serial as sk
+from ..kernels import vertex_major as vm
+from ..kernels import volume as vk
+from ..tolerances import BLOCK_DIM, tol
+
+SCHEDULES = ("vertex", "split", "serial")
+#: CUDA default: the vertex-major schedule from this many vertices on, the split one below (a small mesh
+#: gives too few [chunk, frame] threads; docs/performance.md).
+VERTEX_MAJOR_MIN_VERTICES = 16384
+
+
+def default_schedule(device: str, vertex_count: int) -> str:
+    """The schedule a corrector of ``vertex_count`` vertices uses on ``device`` when none is named."""
+    if device.startswith("cuda"):
+        return "vertex" if vertex_count >= VERTEX_MAJOR_MIN_VERTICES else "split"
+    return "serial"
+
+
+def _zeros(shape, dtype, device):
+    return wp.zeros(shape, dtype=dtype, device=device)
+
+
+class Schedule:
+    """The interface: buffers sized for ``capacity`` frames, ``begin`` a chunk, ``run_pass(k)``, ``points``.
+
+    Attributes:
+        name: the schedule's name (``SCHEDULES`` or ``"paper"``).
+        frame_major: True when chunk arrays are ``[frames, slots]`` (else ``[slots, padded frames]``).
+        frame_pad: chunk frame counts are padded to a multiple of this.
+        volume_scale: the factor that turns the measured volume sum into the volume (1/3 for Euler sums).
+        use_loop_sums: whether the virtual caps come from the measuring pass's loop sums.
+    """
+
+    name = ""
+    frame_major = True
+    frame_pad = 1
+    volume_scale = 1.0
+    use_loop_sums = 1
+
+    def __init__(self, corrector):
+        self.vc = corrector
+
+    def padded_frames(self, frames: int) -> int:
+        """Frames of a chunk of ``frames`` frames once padded (``frame_pad``)."""
+        return -(-int(frames) // self.frame_pad) * self.frame_pad
+
+    def begin(self, x: wp.array, frames: int, weight: wp.array) -> None:
+        """Start a chunk: ``x`` the input points (left unchanged), ``frames`` the real frames, ``weight``
+        float32 [1 or frames, slots] (frame-major; see :meth:`VolumeCorrector.weights`)."""
+        raise NotImplementedError
+
+    def run_pass(self, k: int) -> None:
+        """Pass ``k``: the step of pass ``k - 1`` (``k > 0``), the measuring pass, ``corrector.control``."""
+        raise NotImplementedError
+
+    def points(self) -> wp.array:
+        """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
+        raise NotImplementedError
+
+
+class FrameMajor(Schedule):
+    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` with block reductions."""
+
+    name = "split"
+    volume_scale = 1.0 / 3.0
+
+    def __init__(self, corrector):
+        super().__init__(corrector)
+        vc = corrector
+        F, S = vc.frame_capacity, vc.dt.slot_count
+        self.p_a = _zeros((F, S), wp.vec3, vc.device)
+        self.g_a = _zeros((F, S), wp.vec3, vc.device)
+        self.radius = _zeros((F, S), wp.float32, vc.device)
+
+    def begin(self, x, frames, weight):
+        self.x, self.F, self.weight, self.current = x, frames, weight, x
+
+    def run_pass(self, k):
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        if k > 0:  # the first step writes p_a; x is never written
+            wp.launch(ck.apply_step, dim=(F, dt.slot_count),
+                      inputs=[self.current, self.g_a[:F], vc.coefficient, self.weight, self.radius[:F],
+                              dt.block_shell, vc.shell_count],
+                      outputs=[self.p_a[:F]], device=vc.device)
+            self.current = self.p_a[:F]
+        wp.launch(ck.measure, dim=(F, dt.slot_count),
+                  inputs=[self.current, self.weight, 1 if k == 0 else 0, tol.max_step_fraction,
+                          dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, vc.origin, dt.loop_next,
+                          dt.slot_loop, vc.shell_count],
+                  outputs=[self.g_a[:F], self.radius[:F], vc.volume_sum, vc.denominator, vc.loop_sum,
+                           vc.loop_cross],
+                  block_dim=BLOCK_DIM, device=vc.device)
+        vc.control(F, k, schedule=self)
+
+    def points(self):
+        return self.current
+
+
+class Serial(Schedule):
+    """``"serial"``: block-serial step / scatter / vertex-sum passes (:mod:`wvp.kernels.serial`)."""
+
+    name = "serial"
+
+    def __init__(self, corrector):
+        super().__init__(corrector)
+        vc = corrector
+        F, S = vc.frame_capacity, vc.dt.slot_count
+        self.p_a = _zeros((F, S), wp.vec3, vc.device)
+        self.g_a = _zeros((F, S), wp.vec3, vc.device)
+        self.radius = _zeros((F, S), wp.float32, vc.device)
+
+    def begin(self, x, frames, weight):
+        self.x, self.F, self.weight = x, frames, weight
+
+    def run_pass(self, k):
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        lay, shells, dev = dt.layout, vc.shell_count, vc.device
+        points, grads, radius = self.p_a[:F], self.g_a[:F], self.radius[:F]
+        blocks = (F, lay.slot_count // BLOCK_DIM)
+        first = 1 if k == 0 else 0
+        # k = 0 copies the input (zero coefficient) and clears g and the radii; later passes step in place
+        wp.launch(sk.serial_step, dim=blocks,
+                  inputs=[self.x if k == 0 else points, grads, vc.no_step if k == 0 else vc.coefficient,
+                          self.weight, radius, dt.block_shell, shells, first],
+                  outputs=[points], device=dev)
+        wp.launch(sk.serial_scatter, dim=(F, lay.triangle_slot_count // BLOCK_DIM),
+                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, first],
+                  outputs=[grads, vc.volume_sum, radius], device=dev)
+        wp.launch(sk.serial_vertex_sums, dim=blocks,
+                  inputs=[points, grads, self.weight, first, tol.max_step_fraction, dt.block_shell, vc.origin,
+                          dt.loop_next, dt.slot_loop, shells],
+                  outputs=[radius, vc.denominator, vc.loop_sum, vc.loop_cross], device=dev)
+        vc.control(F, k, schedule=self)
+
+    def points(self):
+        return self.p_a[: self.F]
+
+
+class Paper(Schedule):
+    """``mode="paper"``: loop centroids, prism volumes, the thesis's normals and ⟨n, g⟩, Eq. 2.3 / 3.4."""
+
+    name = "paper"
+    use_loop_sums = 0
+
+    def __init__(self, corrector):
+        super().__init__(corrector)
+        vc = corrector
+        F, S = vc.frame_capacity, vc.dt.slot_count
+        self.p_a = _zeros((F, S), wp.vec3, vc.device)
+        self.normals = _zeros((F, S), wp.vec3, vc.device)
+        self.ndg = _zeros((F, S), wp.float32, vc.device)
+        self.centroids = _zeros((F, max(vc.topo.loop_count, 1)), wp.vec3, vc.device)
+
+    def begin(self, x, frames, weight):
+        self.F, self.weight = frames, weight
+        wp.copy(self.p_a[:frames], x)
+
+    def run_pass(self, k):
+        vc, dt, F, dev = self.vc, self.vc.dt, self.F, self.vc.device
+        lay, shells, points = dt.layout, vc.shell_count, self.p_a[:F]
+        if k > 0:
+            wp.launch(ck.paper_update, dim=(F, lay.slot_count),
+                      inputs=[points, self.normals[:F], self.ndg[:F], self.weight, vc.coefficient, dt.slot_shell,
+                              shells], device=dev)
+        if vc.topo.loop_count:
+            wp.launch(vk.loop_centroids, dim=(F, vc.topo.loop_count),
+                      inputs=[points, dt.loop_offsets, dt.loop_members], outputs=[self.centroids[:F]], device=dev)
+        wp.launch(vk.shell_volume_sums, dim=(F, lay.triangle_slot_count),
+                  inputs=[points, self.centroids[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin,
+                          vk.FORM_PRISM, shells],
+                  outputs=[vc.volume_sum], block_dim=BLOCK_DIM, device=dev)
+        wp.launch(nk.paper_normals, dim=(F, lay.slot_count),
+                  inputs=[points, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, shells],
+                  outputs=[self.normals[:F], self.ndg[:F], vc.denominator], block_dim=BLOCK_DIM, device=dev)
+        vc.control(F, k, schedule=self)
+
+    def points(self):
+        return self.p_a[: self.F]
+
+
+def _mean_edge_length(topo, rest: np.ndarray) -> float:
+    """Mean edge length of the welded rest pose (1.0 for a mesh without edges or of zero size): the scale of
+    the vertex-major schedule's float16 step directions and radii."""
+    ends = rest[topo.weld_representative[topo.edges]].astype(np.float64)  # [E, 2, 3]
+    length = float(np.mean(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1))) if len(ends) else 0.0
+    return length if np.isfinite(length) and length > 0.0 else 1.0

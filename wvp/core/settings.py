@@ -1,0 +1,157 @@
+"""The correction's options, once: a frozen, validated :class:`CorrectionSettings` and its command-line flags.
+
+Every entry point that corrects (``wvp.correct_points``, ``VolumeCorrector``, the USD pipeline, the OpenCL
+backend, ``wvp correct``) takes one ``CorrectionSettings``; the JSON report records it whole
+(:meth:`CorrectionSettings.to_dict`). The method behind each field is in ``docs/method.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import numbers
+from dataclasses import dataclass
+
+METHODS = ("global", "deformation")
+MODES = ("wvp", "paper")
+MEASURES = ("frobenius", "strain")
+WEIGHTINGS = ("complement", "direct")
+
+#: DG measure and weighting of each mode when not given: the thesis's ‖Q‖_F with complement weights in
+#: both (the strain measure weighted directly localises the correction but is an option: docs/method.md §5).
+DEFORMATION_DEFAULTS = {"wvp": ("frobenius", "complement"), "paper": ("frobenius", "complement")}
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class CorrectionSettings:
+    """What to correct and how; validated on construction (``ValueError`` naming the field).
+
+    Attributes:
+        method: ``"global"`` (along the volume gradient, method §4) or ``"deformation"`` (weighted by the
+            deformation gradient, §5).
+        mode: ``"wvp"`` (weighted Lagrange step, clamped, stops when the error stops falling) or
+            ``"paper"`` (the thesis equations literally: prism volume, Eq. 2.3 / 3.4).
+        reference: the deformation reference pose: ``"rest"``, ``"previous"`` (pose to pose) or a number,
+            the reference frame: a frame index for :func:`wvp.correct_points`, a time code for the USD
+            pipeline. The volume target is always the rest volume.
+        iterations: maximum correction steps per frame (≥ 0).
+        tolerance: a shell stops once ``|V - V⁰| / |V⁰| ≤ tolerance`` (≥ 0).
+        deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); None: the
+            default of ``mode`` (:data:`DEFORMATION_DEFAULTS`), resolved on construction.
+        deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
+    """
+
+    method: str = "global"
+    mode: str = "wvp"
+    reference: str | int | float = "rest"
+    iterations: int = 8
+    tolerance: float = 1e-7
+    deformation_measure: str | None = None
+    deformation_weighting: str | None = None
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        ref = self.reference
+        if not (ref in ("rest", "previous") or (isinstance(ref, numbers.Real) and not isinstance(ref, bool))):
+            raise ValueError(f"reference must be 'rest', 'previous' or a frame, got {ref!r}")
+        if not _is_int(self.iterations) or self.iterations < 0:
+            raise ValueError(f"iterations must be an integer >= 0, got {self.iterations!r}")
+        if not isinstance(self.tolerance, numbers.Real) or isinstance(self.tolerance, bool) or not self.tolerance >= 0:
+            raise ValueError(f"tolerance must be a number >= 0, got {self.tolerance!r}")
+        measure, weighting = DEFORMATION_DEFAULTS[self.mode]
+        object.__setattr__(self, "deformation_measure", self.deformation_measure or measure)
+        object.__setattr__(self, "deformation_weighting", self.deformation_weighting or weighting)
+        if self.deformation_measure not in MEASURES:
+            raise ValueError(f"deformation_measure must be one of {MEASURES}, got {self.deformation_measure!r}")
+        if self.deformation_weighting not in WEIGHTINGS:
+            raise ValueError(
+                f"deformation_weighting must be one of {WEIGHTINGS}, got {self.deformation_weighting!r}")
+        object.__setattr__(self, "iterations", int(self.iterations))
+        object.__setattr__(self, "tolerance", float(self.tolerance))
+
+    @classmethod
+    def build(cls, settings: CorrectionSettings | None = None, **options) -> CorrectionSettings:
+        """``settings`` (default: the defaults) with the given fields replaced; a None option keeps the
+        field. ``TypeError`` for a name that is no field."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(options) - names)
+        if unknown:
+            raise TypeError(f"unknown correction option(s): {', '.join(unknown)}")
+        given = {k: v for k, v in options.items() if v is not None}
+        if settings is None:
+            return cls(**given)
+        if not isinstance(settings, cls):
+            raise TypeError(f"settings must be a CorrectionSettings, got {type(settings).__name__}")
+        return dataclasses.replace(settings, **given) if given else settings
+
+    @property
+    def fixed_reference(self) -> bool:
+        """True when ``reference`` names a frame (not the rest pose nor the previous frame)."""
+        return self.reference not in ("rest", "previous")
+
+    def to_dict(self) -> dict:
+        """Every field, JSON-ready (what the report records)."""
+        return dataclasses.asdict(self)
+
+
+def _reference(text: str):
+    if text in ("rest", "previous"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected rest, previous or a frame (time code), got {text!r}") from None
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = True) -> None:
+    """Add the flags of every :class:`CorrectionSettings` field to ``parser`` (``--method``, ``--mode``,
+    ``--reference`` unless ``reference=False``, ``--iterations``, ``--tolerance``, ``--deformation-measure``,
+    ``--deformation-weighting``), defaults shown; read them back with :func:`settings_from_args`."""
+    d = CorrectionSettings()
+    parser.add_argument("--method", choices=METHODS, default=d.method,
+                        help="global (along the volume gradient) or deformation-weighted (default %(default)s)")
+    parser.add_argument("--mode", choices=MODES, default=d.mode,
+                        help="wvp (improved) or paper (the thesis equations literally; default %(default)s)")
+    if reference:
+        parser.add_argument("--reference", type=_reference, default=d.reference, metavar="rest|previous|FRAME",
+                            help="deformation reference: rest pose, previous frame, or a frame (time code); "
+                            "default %(default)s")
+    parser.add_argument("--iterations", type=_count, default=d.iterations,
+                        help="maximum correction steps per frame (default %(default)s)")
+    parser.add_argument("--tolerance", type=_positive, default=d.tolerance,
+                        help="relative volume error to stop at (default %(default)s)")
+    parser.add_argument("--deformation-measure", choices=MEASURES, default=None,
+                        help="deformation method: ||Q||_F (thesis) or the rotation-free strain ||Q^T Q - I||_F "
+                        "(default: the mode's, frobenius)")
+    parser.add_argument("--deformation-weighting", choices=WEIGHTINGS, default=None,
+                        help="deformation method: 1 - DGV (thesis) or DGV (with strain: correct where it "
+                        "deformed; default: the mode's, complement)")
+
+
+def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
+    """The :class:`CorrectionSettings` of flags added by :func:`add_correction_args`."""
+    return CorrectionSettings(
+        method=args.method, mode=args.mode, reference=getattr(args, "reference", "rest"),
+        iterations=args.iterations, tolerance=args.tolerance, deformation_measure=args.deformation_measure,
+        deformation_weighting=args.deformation_weighting)
