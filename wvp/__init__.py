@@ -10,8 +10,7 @@ from .dispatch import correct_points
 from .geometry import deformation_gradients, deformation_weights, signed_volume, vertex_normals
 from .mesh import Topology
 from .tolerances import tol
-
-__version__ = "0.1.0"
+from .version import __version__ as __version__
 
 _PIPELINE_NAMES = ("read_usd", "correct", "write_usd", "correct_stage", "AnimatedMesh", "Report")
 

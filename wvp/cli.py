@@ -78,31 +78,6 @@ def resolve_device(text: str | None) -> str:
     raise CliError(f"--device {text!r}: expected auto, cpu, cuda, cuda:N, opencl or opencl:P:D")
 
 
-def _reference(text: str):
-    if text in ("rest", "previous"):
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected rest, previous or a frame (time code), got {text!r}"
-        ) from None
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 class _Progress:
     """Per-mesh progress: a tqdm bar on stderr when it is a terminal, plain lines with --log-progress."""
 
@@ -154,9 +129,8 @@ def _print_correct_summary(report, out=sys.stdout) -> None:
 # ---- subcommands --------------------------------------------------------------------------------
 def _cmd_correct(args) -> int:
     from . import pipeline
+    from .core.settings import settings_from_args
 
-    if args.iterations is not None and args.iterations < 1:
-        raise CliError("--iterations must be >= 1")
     if args.report and not os.path.isdir(os.path.dirname(os.path.abspath(args.report))):
         # checked before any work, so a bad --report leaves no corrected stage behind
         raise CliError(f"--report {args.report}: report directory does not exist")
@@ -170,16 +144,10 @@ def _cmd_correct(args) -> int:
         report = pipeline.correct_stage(
             args.input,
             args.output,
+            settings=settings_from_args(args),
             mask=args.mask,
             frames=args.frames,
-            method=args.method,
-            reference=args.reference,
-            mode=args.mode,
-            iterations=args.iterations,
-            tolerance=args.tolerance,
             device=device,
-            deformation_measure=args.deformation_measure,
-            deformation_weighting=args.deformation_weighting,
             weld=not args.no_weld,
             normals=args.normals,
             flatten=args.flatten,
@@ -410,6 +378,8 @@ def _cmd_bench(args, rest) -> int:
 
 # ---- parser -------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
+    from .core.settings import add_correction_args, positive_int
+
     parser = argparse.ArgumentParser(
         prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
     )
@@ -425,32 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("input", metavar="IN")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
-    c.add_argument(
-        "--method",
-        choices=("global", "deformation"),
-        default=None,
-        help="global (along normals) or deformation-weighted (default: the core's)",
-    )
-    c.add_argument(
-        "--reference",
-        type=_reference,
-        default="rest",
-        metavar="rest|previous|FRAME",
-        help="deformation reference: rest pose, previous frame, or a frame (time code)",
-    )
-    c.add_argument("--mode", choices=("wvp", "paper"), default=None)
-    c.add_argument(
-        "--deformation-measure",
-        choices=("frobenius", "strain"),
-        default=None,
-        help="deformation method: ||Q||_F (thesis, default) or the rotation-free strain ||Q^T Q - I||_F",
-    )
-    c.add_argument(
-        "--deformation-weighting",
-        choices=("complement", "direct"),
-        default=None,
-        help="deformation method: 1 - DGV (thesis, default) or DGV (with strain: correct where it deformed)",
-    )
+    add_correction_args(c)
     c.add_argument(
         "-f",
         "--frames",
@@ -460,8 +405,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths")
     c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default auto)")
-    c.add_argument("--iterations", type=_positive_int, default=None)
-    c.add_argument("--tolerance", type=_positive_float, default=None, help="relative volume error to stop at")
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file")
     c.add_argument(
         "--normals",
@@ -478,13 +421,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--chunk-frames",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="frames per streamed chunk (default: about 1.5M point-frames, at most 64)",
     )
     c.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )

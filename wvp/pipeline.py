@@ -23,6 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .core.corrector import VolumeCorrector
+from .core.corrector import check_encloses_volume as _check_shell_volumes
+from .core.settings import CorrectionSettings
+from .dispatch import correct_points
+from .geometry import signed_volume
+from .mesh import Topology
+from .version import __version__
 
 __all__ = [
     "AnimatedMesh",
@@ -68,12 +75,6 @@ def _usd_io():
     from . import usd_io  # pxr is imported here, on first use only
 
     return usd_io
-
-
-def _core():
-    import wvp
-
-    return wvp
 
 
 @dataclass
@@ -220,7 +221,7 @@ class Report:
 
 
 def _version() -> str:
-    return getattr(_core(), "__version__", "unknown")
+    return __version__
 
 
 # ---- topology and normals -------------------------------------------------------------------------
@@ -234,8 +235,7 @@ def build_topology(
     point_count: int | None = None,
 ):
     """wvp.Topology of a USD mesh; with ``weld`` coincident rest points (glTF seams) become one vertex."""
-    wvp = _core()
-    return wvp.Topology.from_faces(
+    return Topology.from_faces(
         face_vertex_counts,
         face_vertex_indices,
         orientation=orientation,
@@ -246,10 +246,8 @@ def build_topology(
 
 def check_encloses_volume(rest_points, topo) -> None:
     """Raise ValueError when a shell of the rest pose encloses (almost) no volume (tol.flat_volume)."""
-    from .correction import check_encloses_volume as check
-
     rest = np.asarray(rest_points, dtype=np.float64)
-    check(_core().signed_volume(rest, topo), rest)
+    _check_shell_volumes(signed_volume(rest, topo), rest)
 
 
 def compute_normals(
@@ -355,27 +353,18 @@ def _animated_from_source(reader, src, points) -> AnimatedMesh:
     )
 
 
-def _correct_options(options: dict) -> dict:
-    """Split user options into correct_points keyword arguments (None means: core default)."""
-    allowed = ("method", "reference", "mode", "iterations", "tolerance", "device", "mask",
-               "deformation_measure", "deformation_weighting")
-    unknown = set(options) - set(allowed) - {"weld", "strict", "progress"}
-    if unknown:
-        raise TypeError(f"unknown correction option(s): {', '.join(sorted(unknown))}")
-    return {k: options[k] for k in allowed if options.get(k) is not None}
-
-
-def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
+def correct(animated_mesh: AnimatedMesh, *, settings: CorrectionSettings | None = None, device=None, mask=None,
+            weld: bool = True, strict: bool = False, **options) -> AnimatedMesh:
     """Volume-correct every frame of ``animated_mesh``; returns a new AnimatedMesh (input untouched).
 
-    Options (keyword-only): ``method`` (global|deformation), ``reference`` (rest|previous|frame index),
-    ``mode`` (wvp|paper), ``iterations``, ``tolerance``, ``device``, ``mask`` (per-point weights),
-    ``weld`` (default True), ``strict`` (open meshes are an error). The result's ``correction`` dict holds
-    ``volume_before``/``volume_after`` [F, shells], ``target_volume``, ``iterations``, ``timings``.
+    ``settings`` (:class:`wvp.CorrectionSettings`; ``options`` replace single fields of it, e.g.
+    ``method="deformation"``; a numeric ``reference`` is a frame index), ``device``, ``mask`` (per-point
+    weights), ``weld`` (coincident rest points are one vertex), ``strict`` (open meshes are an error).
+    The result's ``correction`` dict holds ``volume_before``/``volume_after`` [F, shells],
+    ``target_volume``, ``iterations``, ``timings``, ``settings``.
     Raises ValueError when the mesh cannot be corrected (degenerate topology, NaN points, open + strict).
     """
-    wvp = _core()
-    weld = options.get("weld", True)
+    settings = CorrectionSettings.build(settings, **options)
     m = animated_mesh
     topo = build_topology(
         m.face_vertex_counts,
@@ -385,11 +374,11 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
         weld=weld,
         point_count=m.point_count,
     )
-    if options.get("strict") and not topo.is_closed:
+    if strict and not topo.is_closed:
         raise ValueError(f"{m.path}: open mesh ({len(topo.open_shells)} open shell(s)) and strict is set")
     check_encloses_volume(m.reference_points, topo)
-    kwargs = _correct_options(options)
-    res = wvp.correct_points(m.points, topo, rest_points=m.reference_points, **kwargs)
+    res = correct_points(m.points, topo, settings=settings, rest_points=m.reference_points, device=device,
+                         mask=mask)
     corrected = replace(m, points=np.asarray(res.points, dtype=np.float32))
     corrected.correction = {
         "volume_before": np.asarray(res.volume_before),
@@ -400,6 +389,7 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
         "degenerate_triangles": int(res.degenerate_triangles),
         "timings": dict(res.timings),
         "welded_point_count": int(topo.welded_point_count),
+        "settings": settings.to_dict(),
     }
     return corrected
 
@@ -449,16 +439,10 @@ def correct_stage(
     in_path,
     out_path,
     *,
+    settings: CorrectionSettings | None = None,
     mask=None,
     frames=None,
-    method=None,
-    reference="rest",
-    mode=None,
-    iterations=None,
-    tolerance=None,
     device=None,
-    deformation_measure=None,
-    deformation_weighting=None,
     weld: bool = True,
     normals: str = "recompute",
     flatten: bool = False,
@@ -468,15 +452,16 @@ def correct_stage(
     workers: int | None = None,
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
+    **options,
 ) -> Report:
     """Correct every animated mesh of ``in_path`` and write ``out_path`` (what ``wvp correct`` runs).
 
     Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
     thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
-    one thread writes finished chunks in order. ``reference``: ``rest``, ``previous``
-    or a time code (number) whose input frame is the deformation reference. ``method``, ``mode``,
-    ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
-    those of :func:`wvp.correct_points` (None: its default); ``device`` may also be a callable returning
+    one thread writes finished chunks in order. ``settings``: the :class:`wvp.CorrectionSettings`
+    (``options`` replace single fields of it, e.g. ``method="deformation"``); a numeric ``reference`` is a
+    time code whose input frame is the deformation reference. ``device`` is that of
+    :func:`wvp.correct_points`, or a callable returning
     the device string, called once the stage is open and the first mesh's topology built (``wvp correct``
     starts CUDA meanwhile). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
     nothing written). ``progress(path, done, total)`` is called after each chunk. Returns a
@@ -486,6 +471,7 @@ def correct_stage(
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
             over the input, changing point count ...), and with ``strict`` any mesh that cannot be corrected.
     """
+    settings = CorrectionSettings.build(settings, **options)
     io = _usd_io()
     t_start = time.perf_counter()
     log = log or (lambda msg: None)
@@ -510,11 +496,7 @@ def correct_stage(
             writer.abort()
             raise
     options = {
-        "method": method,
-        "reference": reference,
-        "mode": mode,
-        "iterations": iterations,
-        "tolerance": tolerance,
+        "correction": settings.to_dict(),
         "device": device,
         "weld": weld,
         "normals": normals,
@@ -525,7 +507,7 @@ def correct_stage(
     report = Report(input=str(in_path), output=str(out_path), options=options, warnings=list(reader.warnings))
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     workers = default_workers(device) if workers is None else max(1, int(workers))
-    if mode == "paper":
+    if settings.mode == "paper":
         workers = 1  # paper mode's kernels use tile reductions, which Warp's CPU backend runs on one thread only
     pools = {
         "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
@@ -551,7 +533,6 @@ def correct_stage(
                 src,
                 pools,
                 totals,
-                reference=reference,
                 weld=weld,
                 strict=strict,
                 normals=normals,
@@ -560,17 +541,8 @@ def correct_stage(
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 prepared=prepared.pop(src.path, None),
-                core_options=_correct_options(
-                    {
-                        "method": method,
-                        "mode": mode,
-                        "iterations": iterations,
-                        "tolerance": tolerance,
-                        "device": device,
-                        "deformation_measure": deformation_measure,
-                        "deformation_weighting": deformation_weighting,
-                    }
-                ),
+                settings=settings,
+                device=device,
             )
             report.meshes.append(mesh_report)
             if mesh_report.status != "corrected":
@@ -635,19 +607,19 @@ def _correct_mesh_streamed(
     pools,
     totals,
     *,
-    reference,
+    settings,
+    device,
     weld,
     strict,
     normals,
     chunk_frames,
     progress,
-    core_options,
     prepared=None,
 ) -> MeshReport:
     """Correct one mesh chunk by chunk. ``prepared``: ``(first frame, its read time, topology or the
     ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them."""
-    wvp = _core()
     times = np.asarray(src.time_codes, dtype=np.float64)
+    reference = settings.reference
     mr = MeshReport(
         path=src.path,
         point_count=src.point_count,
@@ -697,27 +669,19 @@ def _correct_mesh_streamed(
                 f"frames being corrected ({float(times[0])!r} .. {float(times[-1])!r})")
         ref_frame, dt = timed_read([float(reference)])
         timings["read"] += dt
-    core_reference = reference if reference in (None, "rest", "previous") else 0
     weld_map = topo.weld_map if weld else None
-
-    kwargs = dict(core_options)
-    if core_reference is not None:
-        kwargs["reference"] = core_reference
 
     # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
     # once, reused chunk after chunk). OpenCL goes through correct_points with a lead frame.
     # They are built here, on the calling thread: their set-up launches tiled kernels, which Warp's CPU
     # backend cannot run from two threads at once.
-    warp_device = not str(kwargs.get("device") or "").startswith("opencl")
+    warp_device = not str(device or "").startswith("opencl")
     free_correctors: queue.SimpleQueue = queue.SimpleQueue()
     if warp_device:
-        options = {k: v for k, v in kwargs.items() if k != "reference"}
-        if ref_frame is not None:
-            options.update(reference="frame", reference_points=ref_frame[0])
-        else:
-            options["reference"] = core_reference or "rest"
+        reference_points = ref_frame[0] if ref_frame is not None else None
         for _ in range(pools["workers"]):
-            free_correctors.put(wvp.VolumeCorrector(topo, rest, max_frames=chunk_frames, **options))
+            free_correctors.put(VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points,
+                                                device=device, max_frames=chunk_frames))
 
     def correct_chunk(pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals."""
@@ -725,14 +689,16 @@ def _correct_mesh_streamed(
         if warp_device:
             corrector = free_correctors.get()  # exclusive while this chunk runs
             try:
-                res = corrector.correct(pts, previous_frame=lead if core_reference == "previous" else None)
+                res = corrector.correct(pts, previous_frame=lead if reference == "previous" else None)
             finally:
                 free_correctors.put(corrector)
             skip = 0
         else:
             batch = pts if lead is None else np.concatenate([lead[None], pts])
-            # threads=1: the stage already runs one correction worker per core over chunks
-            res = wvp.correct_points(batch, topo, rest_points=rest, threads=1, **kwargs)
+            # threads=1: the stage already runs one correction worker per core over chunks; a frame
+            # reference is the lead frame, index 0 of the batch
+            chunk_settings = replace(settings, reference=0) if settings.fixed_reference else settings
+            res = correct_points(batch, topo, settings=chunk_settings, rest_points=rest, device=device, threads=1)
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()
@@ -783,7 +749,7 @@ def _correct_mesh_streamed(
                 if len(reads) < len(chunks) and len(reads) <= k + workers + 1:
                     reads.append(read_pool.submit(timed_read, chunks[len(reads)]))
                 lead = None
-                if core_reference == "previous" and previous_last is not None:
+                if reference == "previous" and previous_last is not None:
                     lead = previous_last  # the previous INPUT frame: chunks stay independent
                 elif ref_frame is not None:
                     lead = ref_frame[0]

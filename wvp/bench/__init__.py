@@ -19,7 +19,7 @@ import sys
 from .kernels import _parse_sizes, bench_kernels, bench_passes
 from .methods import bench_methods
 
-__all__ = ["main", "bench_kernels", "bench_methods", "bench_passes"]
+__all__ = ["bench_kernels", "bench_methods", "bench_passes", "main"]
 
 
 def main(argv=None) -> int:

@@ -5,8 +5,6 @@ Benchmarks measure and print; they never assert. Every table says the device it 
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import sys

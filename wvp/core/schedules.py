@@ -24,7 +24,6 @@ import warp as wp
 from ..kernels import correction as ck
 from ..kernels import normals as nk
 from ..kernels import serial as sk
-from ..kernels import vertex_major as vm
 from ..kernels import volume as vk
 from ..tolerances import BLOCK_DIM, tol
 

@@ -110,7 +110,8 @@ def _reference(text: str):
         raise argparse.ArgumentTypeError(f"expected rest, previous or a frame (time code), got {text!r}") from None
 
 
-def _count(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: an integer ≥ 1."""
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
@@ -137,7 +138,7 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
         parser.add_argument("--reference", type=_reference, default=d.reference, metavar="rest|previous|FRAME",
                             help="deformation reference: rest pose, previous frame, or a frame (time code); "
                             "default %(default)s")
-    parser.add_argument("--iterations", type=_count, default=d.iterations,
+    parser.add_argument("--iterations", type=positive_int, default=d.iterations,
                         help="maximum correction steps per frame (default %(default)s)")
     parser.add_argument("--tolerance", type=_positive, default=d.tolerance,
                         help="relative volume error to stop at (default %(default)s)")

@@ -49,7 +49,15 @@ its instructions.
 import warp as wp
 
 from ..mesh import RING_START
-from .terms import add_cap_terms, clamp_radius, denominator_term, fan_triangle, gradient, step, triangle_volume6
+from .terms import (
+    add_cap_terms,
+    clamp_radius,
+    denominator_term,
+    fan_triangle,
+    gradient,
+    step,
+    triangle_volume6,
+)
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
