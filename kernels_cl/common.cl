@@ -2,7 +2,7 @@
  *
  * Warp twin: wvp/tolerances.py (BLOCK_DIM) and the float64 accumulators of the wvp/kernels modules.
  *
- * Build defines (set by wvp/cl.py):
+ * Build defines (set by wvp/opencl/):
  *   WVP_BLOCK  work-group size of every tiled reduction; each shell's vertex and triangle ranges are
  *              padded to a multiple of it, so one work-group never spans two shells.
  *   WVP_FP64   1 when the device has cl_khr_fp64: partial sums and shell totals are double.

@@ -121,13 +121,9 @@ kernel void apply_correction(global float4* points,
     if (paper) {
         float len = length(g.xyz);
         float3 n = len > 0.0f ? g.xyz / len : (float3)(0.0f);
-        u = (coef[fs] * weight[fv] * g.w) * n;
+        u = wvp_paper_step(coef[fs], weight[fv], g.w, n);
     } else {
-        u = (coef[fs] * weight[fv]) * g.xyz;
-        float ulen = length(u);
-        float r = radius[fv];
-        if (clamp && ulen > r)
-            u *= r / ulen;
+        u = clamp ? wvp_step(coef[fs], weight[fv], g.xyz, radius[fv]) : (coef[fs] * weight[fv]) * g.xyz;
     }
     points[fv] += (float4)(u, 0.0f);
 }

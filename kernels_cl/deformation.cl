@@ -45,34 +45,10 @@ kernel void triangle_dg(global const float4* reference,
     global const float4* r = reference + (size_t)f * ref_frame_stride * vp;
     global const float4* p = points + (size_t)f * vp;
     int i0 = tri[3 * t], i1 = tri[3 * t + 1], i2 = tri[3 * t + 2];
-    float3 e1 = r[i1].xyz - r[i0].xyz, e2 = r[i2].xyz - r[i0].xyz;
-    float3 c = cross(e1, e2);
-    float clen = length(c);
-    float3 q0 = (float3)(1.0f, 0.0f, 0.0f), q1 = (float3)(0.0f, 1.0f, 0.0f), q2 = (float3)(0.0f, 0.0f, 1.0f);
-    if (clen > degenerate_area) {
-        float3 e3 = c / sqrt(clen);
-        float inv_det = 1.0f / dot(e3, c);
-        float3 r0 = cross(e2, e3) * inv_det, r1 = cross(e3, e1) * inv_det, r2 = c * inv_det;
-        float3 d1 = p[i1].xyz - p[i0].xyz, d2 = p[i2].xyz - p[i0].xyz;
-        float3 dc = cross(d1, d2);
-        float dlen = length(dc);
-        float3 d3 = dlen > 0.0f ? dc / sqrt(dlen) : (float3)(0.0f);
-        /* Q = d1 r0^T + d2 r1^T + d3 r2^T; rows of Q: */
-        q0 = d1.x * r0 + d2.x * r1 + d3.x * r2;
-        q1 = d1.y * r0 + d2.y * r1 + d3.y * r2;
-        q2 = d1.z * r0 + d2.z * r1 + d3.z * r2;
-    }
-    float value;
-    if (measure == 1) {
-        /* E = Q^T Q - I; columns of Q are (q0.k, q1.k, q2.k) */
-        float3 c0 = (float3)(q0.x, q1.x, q2.x), c1 = (float3)(q0.y, q1.y, q2.y), c2 = (float3)(q0.z, q1.z, q2.z);
-        float e00 = dot(c0, c0) - 1.0f, e11 = dot(c1, c1) - 1.0f, e22 = dot(c2, c2) - 1.0f;
-        float e01 = dot(c0, c1), e02 = dot(c0, c2), e12 = dot(c1, c2);
-        value = sqrt(e00 * e00 + e11 * e11 + e22 * e22 + 2.0f * (e01 * e01 + e02 * e02 + e12 * e12));
-    } else {
-        value = sqrt(dot(q0, q0) + dot(q1, q1) + dot(q2, q2));
-    }
-    dg[(size_t)f * tp + t] = value;
+    float3 q0, q1, q2;
+    wvp_triangle_gradient(r[i0].xyz, r[i1].xyz, r[i2].xyz, p[i0].xyz, p[i1].xyz, p[i2].xyz, degenerate_area,
+                          &q0, &q1, &q2);
+    dg[(size_t)f * tp + t] = wvp_deformation_measure(q0, q1, q2, measure);
 }
 
 kernel void vertex_setup(global const float4* points,
@@ -105,13 +81,15 @@ kernel void vertex_setup(global const float4* points,
             int t = vt_triangles[k];
             for (int j = 0; j < 3; ++j) {
                 int w = tri[3 * t + j];
-                if (w != v)
-                    shortest = fmin(shortest, distance(pv, p[w].xyz));
+                if (w != v) {
+                    float3 e = p[w].xyz - pv;
+                    shortest = fmin(shortest, dot(e, e));
+                }
             }
             if (deformation)
                 dsum += dg[(size_t)f * tp + t];
         }
-        radius[fv] = end > begin ? max_step_fraction * shortest : 0.0f;
+        radius[fv] = end > begin ? wvp_clamp_radius(shortest, max_step_fraction) : 0.0f;
         if (deformation) {
             float mean = end > begin ? dsum / (float)(end - begin) : 0.0f;
             dgv[fv] = mean;
@@ -168,11 +146,7 @@ kernel void vertex_weights(global const float* dgv,
     float w = mask[v];
     if (deformation) {
         float2 m = minmax[f];
-        float range = m.y - m.x;
-        if (range > min_range) {
-            float x = clamp((dgv[fv] - m.x) / range, 0.0f, 1.0f);
-            w *= complement ? 1.0f - x : x;
-        }  /* a constant field carries no information: uniform weights (= mask), whatever the weighting */
+        w *= wvp_deformation_weight(dgv[fv], m.x, m.y, complement, min_range);
     }
     weight[fv] = w;
 }

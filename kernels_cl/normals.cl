@@ -40,12 +40,12 @@ kernel void vertex_gradients(global const float4* points,
             float3 a = p[tri[3 * t]].xyz, b = p[tri[3 * t + 1]].xyz, c = p[tri[3 * t + 2]].xyz;
             nsum += cross(b - a, c - a);
         }
-        float3 g = nsum * (1.0f / 6.0f);
+        float3 g = wvp_gradient(nsum);
         float len = length(nsum);
         float3 n = len > 0.0f ? nsum / len : (float3)(0.0f);
         float ng = dot(n, g);
         grad[fv] = (float4)(g, ng);
-        value = paper ? (acc_t)ng * (acc_t)ng : (acc_t)weight[fv] * (acc_t)dot(g, g);
+        value = paper ? (acc_t)ng * (acc_t)ng : wvp_denominator_term(weight[fv], g);
     }
     acc_t total = wvp_group_sum(scratch, value);
     if (get_local_id(0) == 0)

@@ -93,19 +93,6 @@ kernel void Correction(long n,
 
 /* ---------------- Part 2: wvp ---------------- */
 
-/* Evaluated in acc_t (double with cl_khr_fp64) from the float32 points, like the Warp twin. */
-acc_t wvp_triangle_volume(float4 fa, float4 fb, float4 fc, float4 fo, int paper)
-{
-    acc_t ax = fa.x, ay = fa.y, az = fa.z, bx = fb.x, by = fb.y, bz = fb.z, cx = fc.x, cy = fc.y, cz = fc.z;
-    if (paper)
-        return (az + bz + cz) * ((bx - ax) * (cy - ay) - (cx - ax) * (by - ay)) / (acc_t)6;
-    acc_t ox = fo.x, oy = fo.y, oz = fo.z;
-    ax -= ox; ay -= oy; az -= oz;
-    bx -= ox; by -= oy; bz -= oz;
-    cx -= ox; cy -= oy; cz -= oz;
-    return (ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)) / (acc_t)6;
-}
-
 kernel void volume_partials(global const float4* points,
                             global const int* tri,
                             global const int* tri_shell,
@@ -122,8 +109,9 @@ kernel void volume_partials(global const float4* points,
     acc_t value = 0;
     if (s >= 0) {
         global const float4* p = points + (size_t)f * vp;
-        value = wvp_triangle_volume(p[tri[3 * t]], p[tri[3 * t + 1]], p[tri[3 * t + 2]],
-                                           origin[s], paper);
+        acc3_t a = wvp_acc3(p[tri[3 * t]].xyz), b = wvp_acc3(p[tri[3 * t + 1]].xyz);
+        acc3_t c = wvp_acc3(p[tri[3 * t + 2]].xyz);
+        value = paper ? wvp_prism_volume(a, b, c) : wvp_cone_volume(a, b, c, wvp_acc3(origin[s].xyz));
     }
     acc_t total = wvp_group_sum(scratch, value);
     if (get_local_id(0) == 0)
@@ -155,21 +143,19 @@ kernel void cap_volumes(global const float4* points,
     acc_t vol = 0;
     if (paper) {
         /* Eq. 2.1 prism of every fan triangle (c, loop[i+1], loop[i]) */
-        for (int i = 0; i < n; ++i) {
-            acc3_t b = wvp_acc3(p[loop_vertices[begin + (i + 1) % n]].xyz);
-            acc3_t c = wvp_acc3(p[loop_vertices[begin + i]].xyz);
-            vol += (centre.z + b.z + c.z) * ((b.x - centre.x) * (c.y - centre.y) - (c.x - centre.x) * (b.y - centre.y));
-        }
-        vol /= (acc_t)6;
+        for (int i = 0; i < n; ++i)
+            vol += wvp_prism_volume(centre, wvp_acc3(p[loop_vertices[begin + (i + 1) % n]].xyz),
+                                    wvp_acc3(p[loop_vertices[begin + i]].xyz));
     } else {
-        /* (1/3)(c_L - o).A_L with A_L = 1/2 sum (b_{i+1} - o) x (b_i - o) */
-        acc3_t area = (acc3_t)((acc_t)0);
+        /* the fan's cone volume from the loop sums sum (b - o) and sum (b_{i+1} - o) x (b_i - o) */
+        acc3_t sum = (acc3_t)((acc_t)0), area = (acc3_t)((acc_t)0);
         for (int i = 0; i < n; ++i) {
             acc3_t bi = wvp_acc3(p[loop_vertices[begin + i]].xyz) - o;
             acc3_t bn = wvp_acc3(p[loop_vertices[begin + (i + 1) % n]].xyz) - o;
+            sum += bi;
             area += cross(bn, bi);
         }
-        vol = dot(centre - o, area) / (acc_t)6;
+        vol = wvp_cap_volume(sum, area, (acc_t)n);
     }
     caps[(size_t)f * loop_count + l] = vol;
 }

@@ -1,8 +1,8 @@
-"""OpenCL backend (wvp.cl, kernels_cl/): thesis kernels, wvp kernels and the correction against NumPy float64
+"""OpenCL backend (wvp.opencl, kernels_cl/): thesis kernels, wvp kernels and the correction against NumPy float64
 oracles, and parity with the Warp path.
 
 Skips (with the reason) when pyopencl or an OpenCL platform is missing. The program is built once per
-session (module-scoped fixture; wvp.cl caches it per device).
+session (module-scoped fixture; wvp.opencl caches it per device).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def _opencl_or_skip():
 def backend():
     """The built wvp program on the default OpenCL device (pocl's CPU device in CI)."""
     _opencl_or_skip()
-    from wvp import cl
+    from wvp import opencl as cl
 
     return cl.get_backend("opencl")
 
@@ -184,9 +184,10 @@ def oracle_dg(ref, x, topo, measure="frobenius"):
 def oracle_correct(points, topo, *, method, mode, iterations, tolerance, reference="rest", mask=None,
                    measure=None, weighting=None):
     """The contract's wvp/paper algorithm in float64 (host loop per frame); DG options default per mode."""
-    from wvp.correction import resolve_deformation_options
+    from wvp import CorrectionSettings
 
-    measure, weighting = resolve_deformation_options(mode, measure, weighting)
+    defaults = CorrectionSettings(mode=mode, deformation_measure=measure, deformation_weighting=weighting)
+    measure, weighting = defaults.deformation_measure, defaults.deformation_weighting
     paper = mode == "paper"
     pts = np.asarray(points, dtype=np.float64)
     welded = topo.weld(pts)
@@ -273,10 +274,10 @@ def bbox_diagonal(points):
 
 
 def test_kernel_sources_found_through_importlib_resources():
-    """Every kernels_cl file is found (installed wheel or source checkout) and holds the kernels wvp.cl launches."""
+    """Every kernels_cl file is found (installed wheel or source checkout) and holds the kernels wvp.opencl launches."""
     import importlib.resources
 
-    from wvp import cl
+    from wvp import opencl as cl
 
     text = cl.kernel_source()
     folder = importlib.resources.files("wvp.kernels_cl")
@@ -300,7 +301,7 @@ def test_kernel_sources_found_through_importlib_resources():
 
 def test_each_kernel_file_names_its_warp_twin():
     """Every .cl file opens with a header comment that names its Warp twin (STYLE: kernels as text files)."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     for name in cl.KERNEL_FILES:
         head = cl.kernel_source(name)[:3000]
@@ -308,14 +309,14 @@ def test_each_kernel_file_names_its_warp_twin():
 
 
 def test_import_wvp_does_not_import_pyopencl():
-    """`import wvp` and `import wvp.cl` leave pyopencl unimported (it is a soft dependency)."""
-    code = "import sys, wvp, wvp.cl; assert 'pyopencl' not in sys.modules, 'pyopencl imported'"
+    """`import wvp` and `import wvp.opencl` leave pyopencl unimported (it is a soft dependency)."""
+    code = "import sys, wvp, wvp.opencl; assert 'pyopencl' not in sys.modules, 'pyopencl imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_missing_pyopencl_names_the_install_extra(monkeypatch):
     """Without pyopencl, using the backend raises RuntimeError naming pip install "wvp[opencl]"."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     monkeypatch.setitem(sys.modules, "pyopencl", None)
     with pytest.raises(RuntimeError, match=r'pip install "wvp\[opencl\]"'):
@@ -325,7 +326,7 @@ def test_missing_pyopencl_names_the_install_extra(monkeypatch):
 def test_no_platform_names_the_install_extra(monkeypatch):
     """pyopencl present but no OpenCL platform: RuntimeError naming pip install "wvp[opencl]" and pocl."""
     pyopencl = pytest.importorskip("pyopencl", reason='pyopencl is not installed (pip install "wvp[opencl]")')
-    from wvp import cl
+    from wvp import opencl as cl
 
     def no_platform():
         raise pyopencl.LogicError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR")
@@ -337,7 +338,7 @@ def test_no_platform_names_the_install_extra(monkeypatch):
 
 def test_bad_device_strings_are_rejected(backend):
     """A malformed device string and an absent platform/device are ValueErrors that say what is present."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     with pytest.raises(ValueError, match="opencl:P:D"):
         cl.get_backend("opencl:x")
@@ -351,7 +352,7 @@ def test_program_is_opencl_1_1_c(backend, fp64):
     target (-cl-std=CL1.1)."""
     import pyopencl as cl
 
-    from wvp import cl as wcl
+    from wvp import opencl as wcl
 
     if fp64 and not backend.fp64:
         pytest.skip("the device has no cl_khr_fp64")
@@ -449,10 +450,10 @@ def test_thesis_correction_kernel_adds_u_below_n_only(backend):
 
 
 def _slots(backend, topo, welded):
-    from wvp import cl
+    from wvp.opencl.layout import cl_layout, to_slots
 
-    layout = cl._layout(topo, backend.block)
-    return layout, cl._to_slots(np.asarray(welded, dtype=np.float32), layout)
+    layout = cl_layout(topo, backend.block)
+    return layout, to_slots(np.asarray(welded, dtype=np.float32), layout)
 
 
 def test_vertex_gradient_kernel_matches_numpy(backend):
@@ -576,7 +577,7 @@ def scene():
 def test_correct_points_matches_float64_oracle(backend, scene, method, mode):
     """correct_points on OpenCL follows the contract algorithm: before/after volumes to 1e-6 relative and
     points to 1e-5 of the bounding-box diagonal of a float64 host oracle, on a closed and an open shell."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     topo, frames = scene
     res = cl.correct_points(frames, topo, method=method, mode=mode, iterations=3, tolerance=1e-9)
@@ -593,7 +594,7 @@ def test_correct_points_matches_float64_oracle(backend, scene, method, mode):
 def test_correction_restores_volume_to_tolerance(backend, scene):
     """The default wvp global correction brings every frame's shells to <= 1e-6 relative volume error
     while the LBS input had lost more than 1e-4."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     topo, frames = scene
     res = cl.correct_points(frames, topo)
@@ -606,7 +607,7 @@ def test_correction_restores_volume_to_tolerance(backend, scene):
 def test_previous_reference_and_mask(backend, scene):
     """reference="previous" (frame 0 against the rest pose) and a mask: matches the float64 oracle, and
     masked-out points do not move."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     topo, frames = scene
     mask = (frames[0, :, 0] < 2.0).astype(np.float32)  # the tube is masked out
@@ -630,7 +631,7 @@ def test_previous_reference_and_mask(backend, scene):
 def test_chunks_and_fp64_fallback_agree(backend, scene):
     """One frame per launch, and the float fallback of devices without cl_khr_fp64 (float partials, host
     float64 totals), give the same result as one launch for all frames."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     topo, frames = scene
     full = cl.correct_points(frames, topo, method="deformation", iterations=3, tolerance=1e-9)
@@ -650,7 +651,7 @@ def test_chunks_and_fp64_fallback_agree(backend, scene):
 def test_welded_copies_get_the_same_displacement(backend):
     """A seam-split cylinder (one ring duplicated) is welded: both copies move by the same displacement
     and the corrected shape equals that of the unsplit mesh."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     pts, tris = cylinder(16, 24)
     frames = bend(pts, 4)
@@ -675,7 +676,7 @@ def test_rigid_frame_deformation_weights_are_uniform(backend):
     """A rigidly moved, uniformly shrunk frame has a constant DG field (range <= tol.deformation_range):
     the deformation method then moves every vertex like the global method instead of amplifying float32
     noise into [0, 1] weights."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     pts, tris = cylinder(16, 24)
     topo = topology(pts, tris)
@@ -689,7 +690,7 @@ def test_rigid_frame_deformation_weights_are_uniform(backend):
 
 def test_nan_frame_is_named(backend, scene):
     """A NaN in the input points raises ValueError naming the frame index."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     topo, frames = scene
     bad = frames.copy()
@@ -703,7 +704,7 @@ def test_thesis_design_matches_improved_paper_path(backend, method):
     """thesis_correct_points (per-frame host loop, appendix-B kernels, host-side gradient and DG weights)
     lands on the improved path's paper-mode result for a closed cylinder, and the global one restores the
     volume."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     pts, tris = cylinder(32, 100)
     frames = bend(pts, 4)
@@ -740,7 +741,7 @@ def test_parity_with_warp_cpu(backend, scene, method, mode, reference, shape):
     """The same inputs through Warp ("cpu") and OpenCL agree (issue 3): a capped cylinder bent by two-bone
     LBS (wvp.scenes) and the closed + open two-shell mesh; volumes to 1e-6 relative, corrected points to
     1e-5 of the bounding-box diagonal, the same iteration counts within one."""
-    from wvp import cl
+    from wvp import opencl as cl
 
     correct = _warp_correct()
     if shape == "cylinder":
@@ -767,7 +768,7 @@ def test_parity_with_warp_rest_points_and_mask(backend, scene):
     the same result through Warp ("cpu") and OpenCL."""
     import warp as wp
 
-    from wvp import cl
+    from wvp import opencl as cl
 
     correct = _warp_correct()
     topo, frames = scene
@@ -783,8 +784,8 @@ def test_parity_with_warp_rest_points_and_mask(backend, scene):
 
 
 def test_core_dispatches_opencl_device(backend, scene):
-    """wvp.correct_points(..., device="opencl:0:0") runs this backend (same result as wvp.cl.correct_points)."""
-    from wvp import cl
+    """wvp.correct_points(..., device="opencl:0:0") runs this backend (same result as wvp.opencl.correct_points)."""
+    from wvp import opencl as cl
 
     correct = _warp_correct()
     topo, frames = scene
@@ -811,12 +812,12 @@ def test_core_dispatches_opencl_device(backend, scene):
 
 
 def test_bench_opencl_runs_every_path(backend, tmp_path, capsys):
-    """`wvp bench opencl` (bench_cl.run) on a tiny cylinder times the thesis design, the improved path and
+    """`wvp bench opencl` (wvp.bench.opencl.run) on a tiny cylinder times the thesis design, the improved path and
     Warp on the CPU, writes JSON records with frames/s, and reports the improved/thesis speed-up."""
     import json
 
     pytest.importorskip("wvp.scenes")
-    from wvp import bench_cl
+    from wvp.bench import opencl as bench_cl
 
     out = tmp_path / "bench.json"
     argv = ["opencl", "--sizes", "16x8", "--frames", "3", "--iterations", "2", "--warp-devices", "cpu"]

@@ -78,7 +78,7 @@ def test_wheel_contains_demo_scene(wheel):
 
 
 def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
-    """After pip install of the wheel into a fresh venv, wvp.cl loads the kernels from that install (through
+    """After pip install of the wheel into a fresh venv, wvp.opencl loads the kernels from that install (through
     importlib.resources) and, when an OpenCL device is present, builds them and corrects a bent cylinder."""
     env = tmp_path / "env"
     # PYTHONPATH (a checkout on it) would make pip see wvp as installed and python import the checkout
@@ -107,7 +107,7 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
         import sys
         sys.path.extend({deps!r})  # numpy, pyopencl, warp ... after the fresh env's own site-packages
         from pathlib import Path
-        import wvp, wvp.cl as cl
+        import wvp, wvp.opencl.runtime as cl
         env = Path({str(env)!r}).resolve()
         assert env in Path(wvp.__file__).resolve().parents, wvp.__file__
         folder = Path(str(cl._kernels_dir())).resolve()

@@ -126,14 +126,8 @@ class DeviceTopology:
         return wp.array(self.to_slots(frames), dtype=wp.vec3, device=self.device)
 
     def shell_centroids(self, frame: np.ndarray) -> np.ndarray:
-        """float64 [shells, 3]: mean position of each shell's vertices in one frame [point_count, 3]."""
-        topo = self.topo
-        welded = np.asarray(frame, dtype=np.float64)[topo.weld_representative]
-        used = topo.shell_of_vertex >= 0
-        sums = np.zeros((topo.shell_count, 3))
-        np.add.at(sums, topo.shell_of_vertex[used], welded[used])
-        counts = np.bincount(topo.shell_of_vertex[used], minlength=topo.shell_count)
-        return sums / counts[:, None]
+        """float64 [shells, 3]: :func:`shell_centroids` of one frame [point_count, 3]."""
+        return shell_centroids(self.topo, frame)
 
     def shell_volumes(self, slots: wp.array, origin: wp.array, *, form: int) -> np.ndarray:
         """float64 [F, shells] volumes of slot points (caps included) — one launch, host result."""
@@ -149,6 +143,17 @@ class DeviceTopology:
                   inputs=[slots, centroids, self.triangle_slots, self.triangle_block_shell, origin, form, shells],
                   outputs=[volume], block_dim=BLOCK_DIM, device=self.device)
         return volume.numpy().reshape(frames, shells)
+
+
+def shell_centroids(topo: Topology, frame: np.ndarray) -> np.ndarray:
+    """float64 [shells, 3]: the mean position of each shell's welded vertices in one frame [point_count, 3]
+    (the shell origins ``o`` of the volume terms)."""
+    welded = np.asarray(frame, dtype=np.float64)[topo.weld_representative]
+    used = topo.shell_of_vertex >= 0
+    sums = np.zeros((topo.shell_count, 3))
+    np.add.at(sums, topo.shell_of_vertex[used], welded[used])
+    counts = np.bincount(topo.shell_of_vertex[used], minlength=topo.shell_count)
+    return sums / counts[:, None]
 
 
 _DEVICE_TOPOLOGIES: "weakref.WeakKeyDictionary[Topology, dict]" = weakref.WeakKeyDictionary()

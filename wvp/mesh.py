@@ -479,7 +479,7 @@ def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> 
     return {"ring_offsets": offsets.astype(np.int32), "ring": ring.astype(np.int32)}
 
 
-def _padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
+def padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
     """Sort items by group and pad every group's run to a multiple of block_dim.
 
     Returns (item_of_slot with -1 padding, slot_of_item, group_of_slot)."""
@@ -500,7 +500,7 @@ def _padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
 def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
     """Map ``topo`` onto the padded slot layout used by every Warp kernel (see :class:`BlockLayout`)."""
     used = np.flatnonzero(topo.shell_of_vertex >= 0)
-    vslot_items, vslot_of_item, slot_shell = _padded_runs(topo.shell_of_vertex[used], topo.shell_count, block_dim)
+    vslot_items, vslot_of_item, slot_shell = padded_runs(topo.shell_of_vertex[used], topo.shell_count, block_dim)
     vertex_of_slot = np.where(vslot_items >= 0, used[np.maximum(vslot_items, 0)], -1).astype(np.int32)
     slot_of_vertex = np.full(topo.vertex_count, -1, dtype=np.int64)
     slot_of_vertex[used] = vslot_of_item
@@ -525,7 +525,7 @@ def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
         all_shell = np.concatenate([topo.shell_of_triangle, *cap_shell])
     else:
         all_rows, all_shell = tri_s, topo.shell_of_triangle
-    t_items, t_slot_of_item, t_slot_shell = _padded_runs(all_shell, topo.shell_count, block_dim)
+    t_items, t_slot_of_item, t_slot_shell = padded_runs(all_shell, topo.shell_count, block_dim)
     triangle_slots = np.full((len(t_items), 3), -1, dtype=np.int64)
     valid = t_items >= 0
     triangle_slots[valid] = all_rows[t_items[valid]]

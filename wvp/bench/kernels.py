@@ -132,7 +132,7 @@ class _AtomicBaseline:
 
 
 def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, baseline=True, use_graph=True,
-                  schedule=None, threads=1, out=sys.stdout):
+                  schedule=None, threads=1, out=None):
     """frames/s of the global and deformation methods, all frames batched, next to the atomic baseline.
 
     On the CPU ``threads`` correctors run concurrently on their own batches (as ``correct_points`` does);
@@ -186,7 +186,7 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
                       f"(max rel. error {err:.1e})" + (f", atomic baseline {base_fps:,.0f}" if "baseline_fps" in row
                                                         else ""), file=sys.stderr)
                 del vc, x
-    print(_table(rows), file=out)
+    print(_table(rows), file=out or sys.stdout)
     return rows
 
 
@@ -203,7 +203,7 @@ def _table(rows) -> str:
     return "\n".join(lines)
 
 
-def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=sys.stdout):
+def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=None):
     """µs per frame of each pass of the vertex-major schedule (global method), launched one by one.
 
     Three iterations are one ``measure_radius`` pass, two ``measure``, three ``apply_step`` and one
@@ -237,7 +237,7 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
     lines = ["| device | model | frames | pass | µs/frame |", "|---|---|---:|---|---:|"]
     lines += [f"| {r['device_name']} | {r['model']} | {r['frames']} | {r['pass']} | {r['us_per_frame']:.2f} |"
               for r in rows]
-    print("\n".join(lines), file=out)
+    print("\n".join(lines), file=out or sys.stdout)
     return rows
 
 

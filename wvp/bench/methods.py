@@ -21,7 +21,7 @@ METHOD_CONFIGS = [
 ]
 
 
-def bench_methods(*, iterations=8, device="cpu", out=sys.stdout):
+def bench_methods(*, iterations=8, device="cpu", out=None):
     """Quality per method and option on cylinders with a known answer.
 
     Scenes: the arc-pivot LBS bend (its volume-exact twin is :func:`wvp.scenes.analytic_bend`, so the RMS
@@ -78,8 +78,8 @@ def bench_methods(*, iterations=8, device="cpu", out=sys.stdout):
             f"{r['twist_far_motion']:.2e} | {r['fine_elbow_error']:.1e} |")
     print(f"input volume loss: arc bend {rows[0]['arc_error_before']:.2%}, elbow {rows[0]['elbow_error_before']:.2%}, "
           f"twist {rows[0]['twist_error_before']:.2%}; 32x100 cylinder, 7 frames, {iterations} iterations max",
-          file=out)
-    print("\n".join(lines), file=out)
+          file=out or sys.stdout)
+    print("\n".join(lines), file=out or sys.stdout)
     return rows
 
 

@@ -3,9 +3,9 @@
 Models: the thesis's capped cylinders LD 32x100, MD 64x201, HD 128x402, UHD 128x600 (3202 / 12866 / 51458
 / 76802 vertices), bent by two-bone linear blend skinning (``wvp.scenes.lbs_bend``). Paths:
 
-- ``thesis``: :func:`wvp.cl.thesis_correct_points` -- one frame at a time, host loop, the appendix-B
+- ``thesis``: :func:`wvp.opencl.thesis_correct_points` -- one frame at a time, host loop, the appendix-B
   one-work-group volume kernel read back every iteration, the correction vector computed on the host;
-- ``improved``: :func:`wvp.cl.correct_points` -- all frames of a chunk in one launch, data on the device,
+- ``improved``: :func:`wvp.opencl.correct_points` -- all frames of a chunk in one launch, data on the device,
   the stop test in a kernel (one int read back per iteration);
 - ``warp``: :func:`wvp.correct_points` on Warp's ``cpu`` and, when present, ``cuda:0``.
 
@@ -82,8 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _scene(segments: int, rings: int, frames: int):
-    from . import scenes
-    from .mesh import Topology
+    from .. import scenes
+    from ..mesh import Topology
 
     points, counts, indices = scenes.capped_cylinder(segments, rings)
     topo = Topology.from_faces(counts, indices, weld_points=points)
@@ -120,7 +120,7 @@ def run(argv=None) -> int:
     if argv and argv[0] == "opencl":
         argv = argv[1:]
     args = build_parser().parse_args(argv)
-    from . import cl
+    from .. import opencl as cl
 
     paths = [p.strip() for p in args.paths.split(",") if p.strip()]
     try:
@@ -134,10 +134,7 @@ def run(argv=None) -> int:
     warp_devs = _warp_devices(args.warp_devices) if "warp" in paths else []
     correct_warp = None
     if warp_devs:
-        try:
-            from . import correct_points as correct_warp
-        except ImportError:
-            from .correction import correct_points as correct_warp
+        from ..dispatch import correct_points as correct_warp
 
     jobs = []  # (path, device label, device kind, callable(topo, frames))
     common = {"method": args.method, "iterations": args.iterations, "tolerance": args.tolerance}
@@ -238,12 +235,11 @@ def run(argv=None) -> int:
 def _volume_error(points, topo, rest):
     """max |Vol/V0 - 1| of the corrected frames, float64 divergence form on the host (the same yardstick for
     every path; the thesis design's own float32 volume would flatter it)."""
-    from . import cl
+    from ..geometry import signed_volume
 
-    rep = np.asarray(topo.weld_representative)
-    origin = cl._shell_origins(rest[rep], topo)
-    target = cl._host_volumes(rest[rep], topo, origin, False)
-    return np.array([np.abs(cl._host_volumes(p[rep], topo, origin, False) / target - 1.0) for p in points])
+    target = signed_volume(rest, topo)[0]
+    return np.array([np.abs(signed_volume(np.concatenate([rest[None], p[None]]), topo)[1] / target - 1.0)
+                     for p in points])
 
 
 def _print_speedups(records):

@@ -1,0 +1,299 @@
+"""The correction's terms (wvp/kernels/terms.py and their twins in kernels_cl/terms.cl) against NumPy float64.
+
+One test per term: random inputs, the Warp term on every available device, the OpenCL term on the first
+OpenCL device (skipped, with the reason, when there is none), both compared with the float64 transcription.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from wvp.kernels import terms as tk
+
+RNG_SEED = 7
+N = 64
+#: float32 arithmetic on O(1) inputs, compared with float64 (relative, plus an absolute floor)
+RTOL, ATOL = 2e-5, 2e-6
+
+
+def _vec(rng, n=N, scale=1.0):
+    return (rng.standard_normal((n, 3)) * scale).astype(np.float32)
+
+
+# -- NumPy float64 oracles ------------------------------------------------------------------------------
+
+
+def np_prism(a, b, c):
+    return (a[:, 2] + b[:, 2] + c[:, 2]) * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                                            - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / 6.0
+
+
+def np_cone(a, b, c, o):
+    return np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)) / 6.0
+
+
+def np_clamped(u, r):
+    length = np.linalg.norm(u, axis=1)
+    return np.where((length > r)[:, None], u * (r / np.where(length > 0, length, 1))[:, None], u)
+
+
+def np_frame(a, b, c):
+    e1, e2 = b - a, c - a
+    n = np.cross(e1, e2)
+    e3 = n / np.sqrt(np.linalg.norm(n, axis=1))[:, None]
+    return np.stack([e1, e2, e3], axis=2)
+
+
+def np_measure(q, measure):
+    if measure == 1:
+        e = np.einsum("tki,tkj->tij", q, q) - np.eye(3)
+        return np.sqrt((e * e).sum(axis=(1, 2)))
+    return np.sqrt((q * q).sum(axis=(1, 2)))
+
+
+def np_weight(value, lo, hi, complement, min_range):
+    spread = hi - lo
+    x = np.clip((value - lo) / np.where(spread > min_range, spread, 1.0), 0.0, 1.0)
+    w = 1.0 - x if complement else x
+    return np.where(spread > min_range, w, 1.0)
+
+
+# -- Warp harness ---------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def _volume_terms(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), c: wp.array(dtype=wp.vec3),
+                  o: wp.array(dtype=wp.vec3), out: wp.array2d(dtype=wp.float64)):
+    i = wp.tid()
+    out[i, 0] = tk.prism_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.vec3d(c[i]))
+    out[i, 1] = tk.cone_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.vec3d(c[i]), wp.vec3d(o[i]))
+    out[i, 2] = tk.triangle_volume6(a[i], b[i], c[i], o[i]) / wp.float64(6.0)
+    n, vol = tk.fan_triangle(wp.vec3(), wp.float64(0.0), b[i] - a[i], c[i] - a[i], a[i] - o[i])
+    out[i, 3] = vol / wp.float64(6.0)
+    out[i, 4] = tk.cap_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.float64(3.0))
+    out[i, 5] = wp.float64(n[2])
+
+
+@wp.kernel
+def _step_terms(g: wp.array(dtype=wp.vec3), u: wp.array(dtype=wp.vec3), s: wp.array2d(dtype=wp.float32),
+                out: wp.array2d(dtype=wp.vec3), scalars: wp.array2d(dtype=wp.float32)):
+    i = wp.tid()
+    c, w, r, ndg = s[i, 0], s[i, 1], s[i, 2], s[i, 3]
+    out[i, 0] = tk.gradient(g[i])
+    out[i, 1] = tk.clamped(u[i], r)
+    out[i, 2] = tk.step(c, w, g[i], r)
+    out[i, 3] = tk.paper_step(c, w, ndg, u[i])
+    scalars[i, 0] = tk.denominator_term(w, g[i])
+    scalars[i, 1] = tk.clamp_radius(r * r, 0.5)
+    scalars[i, 2] = tk.deformation_weight(s[i, 4], s[i, 5], s[i, 6], 1, 1e-4)
+    scalars[i, 3] = tk.deformation_weight(s[i, 4], s[i, 5], s[i, 6], 0, 1e-4)
+
+
+@wp.kernel
+def _deformation_terms(ra: wp.array(dtype=wp.vec3), rb: wp.array(dtype=wp.vec3), rc: wp.array(dtype=wp.vec3),
+                       pa: wp.array(dtype=wp.vec3), pb: wp.array(dtype=wp.vec3), pc: wp.array(dtype=wp.vec3),
+                       q_out: wp.array(dtype=wp.mat33), measures: wp.array2d(dtype=wp.float32)):
+    i = wp.tid()
+    q = tk.triangle_frame(pa[i], pb[i], pc[i]) * wp.inverse(tk.triangle_frame(ra[i], rb[i], rc[i]))
+    q_out[i] = q
+    measures[i, 0] = tk.deformation_measure(q, tk.MEASURE_FROBENIUS)
+    measures[i, 1] = tk.deformation_measure(q, tk.MEASURE_STRAIN)
+
+
+def _inputs():
+    rng = np.random.default_rng(RNG_SEED)
+    a, b, c, o = (_vec(rng) for _ in range(4))
+    g, u = _vec(rng), _vec(rng)
+    s = np.stack([rng.uniform(-2, 2, N), rng.uniform(0, 1, N), rng.uniform(0.1, 2, N), rng.uniform(-1, 1, N),
+                  rng.uniform(0, 3, N), np.full(N, 0.5), np.where(np.arange(N) % 8 == 0, 0.5, 2.5)],
+                 axis=1).astype(np.float32)
+    return a, b, c, o, g, u, s
+
+
+def _oracle_steps(g, u, s):
+    c, w, r, ndg = (s[:, k].astype(np.float64) for k in range(4))
+    g64, u64 = g.astype(np.float64), u.astype(np.float64)
+    vectors = [g64 / 6.0, np_clamped(u64, r), np_clamped((c * w)[:, None] * g64, r), (c * w * ndg)[:, None] * u64]
+    scalars = [w * np.sum(g64 * g64, axis=1), 0.5 * r,
+               np_weight(s[:, 4], s[:, 5], s[:, 6], True, 1e-4), np_weight(s[:, 4], s[:, 5], s[:, 6], False, 1e-4)]
+    return vectors, scalars
+
+
+def _oracle_deformation(a, b, c, p):
+    q = np.einsum("tij,tjk->tik", np_frame(*(x.astype(np.float64) for x in p)),
+                  np.linalg.inv(np_frame(a.astype(np.float64), b.astype(np.float64), c.astype(np.float64))))
+    return q, np_measure(q, 0), np_measure(q, 1)
+
+
+def _deformed(a, b, c):
+    rng = np.random.default_rng(RNG_SEED + 1)
+    jitter = lambda x: (x + 0.2 * rng.standard_normal(x.shape)).astype(np.float32)  # noqa: E731
+    return jitter(a), jitter(b), jitter(c)
+
+
+def test_volume_terms_match_float64(device):
+    """prism (Eq. 2.1), cone, triangle_volume6 and fan_triangle (the tetrahedron 1/6 (a-o)·(b-a)×(c-a)),
+    cap_volume and the fan's normal sum, on random triangles."""
+    a, b, c, o = _inputs()[:4]
+    out = wp.zeros((N, 6), dtype=wp.float64, device=device)
+    arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in (a, b, c, o)]
+    wp.launch(_volume_terms, dim=N, inputs=arrays, outputs=[out], device=device)
+    got = out.numpy()
+    a64, b64, c64, o64 = (x.astype(np.float64) for x in (a, b, c, o))
+    cone = np_cone(a64, b64, c64, o64)
+    np.testing.assert_allclose(got[:, 0], np_prism(a64, b64, c64), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[:, 1], cone, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[:, 2], cone, rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(got[:, 3], cone, rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(got[:, 4], np.einsum("ij,ij->i", a64 / 3.0, b64) / 6.0, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[:, 5], np.cross(b64 - a64, c64 - a64)[:, 2], rtol=RTOL, atol=ATOL)
+
+
+def test_step_terms_match_float64(device):
+    """gradient, clamped, step (u = c w g clamped), paper_step (Eq. 2.3), denominator_term, clamp_radius
+    and deformation_weight (both weightings, a constant field gives 1)."""
+    _, _, _, _, g, u, s = _inputs()
+    out = wp.zeros((N, 4), dtype=wp.vec3, device=device)
+    scalars = wp.zeros((N, 4), dtype=wp.float32, device=device)
+    wp.launch(_step_terms, dim=N, inputs=[wp.array(g, dtype=wp.vec3, device=device),
+                                          wp.array(u, dtype=wp.vec3, device=device),
+                                          wp.array(s, dtype=wp.float32, device=device)],
+              outputs=[out, scalars], device=device)
+    vectors, expected = _oracle_steps(g, u, s)
+    for k, want in enumerate(vectors):
+        np.testing.assert_allclose(out.numpy()[:, k], want, rtol=RTOL, atol=ATOL, err_msg=f"vector term {k}")
+    for k, want in enumerate(expected):
+        np.testing.assert_allclose(scalars.numpy()[:, k], want, rtol=RTOL, atol=ATOL, err_msg=f"scalar term {k}")
+
+
+def test_deformation_terms_match_float64(device):
+    """triangle_frame / Q = Ṽ V⁻¹ (Eq. 3.1) and deformation_measure (‖Q‖_F, ‖QᵀQ − I‖_F) on random triangles."""
+    a, b, c = _inputs()[:3]
+    p = _deformed(a, b, c)
+    q_out = wp.zeros(N, dtype=wp.mat33, device=device)
+    measures = wp.zeros((N, 2), dtype=wp.float32, device=device)
+    arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in (a, b, c, *p)]
+    wp.launch(_deformation_terms, dim=N, inputs=arrays, outputs=[q_out, measures], device=device)
+    q, frob, strain = _oracle_deformation(a, b, c, p)
+    np.testing.assert_allclose(q_out.numpy(), q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
+    np.testing.assert_allclose(measures.numpy()[:, 0], frob, rtol=1e-3)
+    np.testing.assert_allclose(measures.numpy()[:, 1], strain, rtol=1e-3, atol=1e-3 * strain.max())
+
+
+# -- OpenCL twins (kernels_cl/terms.cl) -----------------------------------------------------------------
+
+_CL_TESTS = r"""
+kernel void volume_terms(global const float4* a, global const float4* b, global const float4* c,
+                         global const float4* o, global acc_t* out)
+{
+    int i = get_global_id(0);
+    acc3_t a3 = wvp_acc3(a[i].xyz), b3 = wvp_acc3(b[i].xyz), c3 = wvp_acc3(c[i].xyz), o3 = wvp_acc3(o[i].xyz);
+    out[3 * i] = wvp_prism_volume(a3, b3, c3);
+    out[3 * i + 1] = wvp_cone_volume(a3, b3, c3, o3);
+    out[3 * i + 2] = wvp_cap_volume(a3, b3, (acc_t)3);
+}
+
+kernel void step_terms(global const float4* g, global const float4* u, global const float* s,
+                       global float4* out, global float* scalars)
+{
+    int i = get_global_id(0);
+    global const float* si = s + 7 * i;
+    out[4 * i] = (float4)(wvp_gradient(g[i].xyz), 0.0f);
+    out[4 * i + 1] = (float4)(wvp_clamped(u[i].xyz, si[2]), 0.0f);
+    out[4 * i + 2] = (float4)(wvp_step(si[0], si[1], g[i].xyz, si[2]), 0.0f);
+    out[4 * i + 3] = (float4)(wvp_paper_step(si[0], si[1], si[3], u[i].xyz), 0.0f);
+    scalars[4 * i] = (float)wvp_denominator_term(si[1], g[i].xyz);
+    scalars[4 * i + 1] = wvp_clamp_radius(si[2] * si[2], 0.5f);
+    scalars[4 * i + 2] = wvp_deformation_weight(si[4], si[5], si[6], 1, 1e-4f);
+    scalars[4 * i + 3] = wvp_deformation_weight(si[4], si[5], si[6], 0, 1e-4f);
+}
+
+kernel void deformation_terms(global const float4* r, global const float4* p, global float* q_out,
+                              global float* measures)
+{
+    int i = get_global_id(0);
+    float3 q0, q1, q2;
+    wvp_triangle_gradient(r[3 * i].xyz, r[3 * i + 1].xyz, r[3 * i + 2].xyz, p[3 * i].xyz, p[3 * i + 1].xyz,
+                          p[3 * i + 2].xyz, 0.0f, &q0, &q1, &q2);
+    global float* q = q_out + 9 * i;
+    q[0] = q0.x; q[1] = q0.y; q[2] = q0.z; q[3] = q1.x; q[4] = q1.y; q[5] = q1.z; q[6] = q2.x; q[7] = q2.y;
+    q[8] = q2.z;
+    measures[2 * i] = wvp_deformation_measure(q0, q1, q2, 0);
+    measures[2 * i + 1] = wvp_deformation_measure(q0, q1, q2, 1);
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def cl_terms():
+    """The terms.cl program with the test kernels above, on the first OpenCL device (fp64 when present)."""
+    pyopencl = pytest.importorskip("pyopencl", reason='pyopencl is not installed (pip install "wvp[opencl]")')
+    from wvp import opencl
+
+    try:
+        backend = opencl.get_backend("opencl")
+    except RuntimeError as exc:
+        pytest.skip(f"no OpenCL device: {exc}")
+    source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_TESTS
+    options = [f"-DWVP_BLOCK={backend.block}", f"-DWVP_FP64={int(backend.fp64)}"]
+    program = pyopencl.Program(backend.context, source).build(options=options)
+    return pyopencl, backend, program
+
+
+def _cl_run(cl_terms, name, inputs, outputs):
+    cl, backend, program = cl_terms
+    mf = cl.mem_flags
+    bufs = [cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(x))
+            for x in inputs]
+    outs = [cl.Buffer(backend.context, mf.WRITE_ONLY, size=x.nbytes) for x in outputs]
+    getattr(program, name)(backend.queue, (N,), None, *bufs, *outs)
+    for host, buf in zip(outputs, outs):
+        cl.enqueue_copy(backend.queue, host, buf)
+    backend.queue.finish()
+
+
+def _f4(x):
+    return np.concatenate([x, np.zeros((len(x), 1), dtype=np.float32)], axis=1)
+
+
+def test_cl_volume_terms_match_float64(cl_terms):
+    """wvp_prism_volume, wvp_cone_volume, wvp_cap_volume (kernels_cl/terms.cl) against float64."""
+    a, b, c, o = _inputs()[:4]
+    acc = np.float64 if cl_terms[1].fp64 else np.float32
+    out = np.zeros(3 * N, dtype=acc)
+    _cl_run(cl_terms, "volume_terms", [_f4(x) for x in (a, b, c, o)], [out])
+    out = out.reshape(N, 3)
+    a64, b64, c64, o64 = (x.astype(np.float64) for x in (a, b, c, o))
+    rtol = 1e-12 if acc is np.float64 else RTOL
+    np.testing.assert_allclose(out[:, 0], np_prism(a64, b64, c64), rtol=rtol, atol=rtol)
+    np.testing.assert_allclose(out[:, 1], np_cone(a64, b64, c64, o64), rtol=rtol, atol=rtol)
+    np.testing.assert_allclose(out[:, 2], np.einsum("ij,ij->i", a64 / 3.0, b64) / 6.0, rtol=rtol, atol=rtol)
+
+
+def test_cl_step_terms_match_float64(cl_terms):
+    """wvp_gradient, wvp_clamped, wvp_step, wvp_paper_step, wvp_denominator_term, wvp_clamp_radius and
+    wvp_deformation_weight against float64 (the same oracle as the Warp terms)."""
+    _, _, _, _, g, u, s = _inputs()
+    out = np.zeros((N * 4, 4), dtype=np.float32)
+    scalars = np.zeros(N * 4, dtype=np.float32)
+    _cl_run(cl_terms, "step_terms", [_f4(g), _f4(u), s.ravel()], [out, scalars])
+    vectors, expected = _oracle_steps(g, u, s)
+    out, scalars = out.reshape(N, 4, 4)[:, :, :3], scalars.reshape(N, 4)
+    for k, want in enumerate(vectors):
+        np.testing.assert_allclose(out[:, k], want, rtol=RTOL, atol=ATOL, err_msg=f"vector term {k}")
+    for k, want in enumerate(expected):
+        np.testing.assert_allclose(scalars[:, k], want, rtol=RTOL, atol=ATOL, err_msg=f"scalar term {k}")
+
+
+def test_cl_deformation_terms_match_float64(cl_terms):
+    """wvp_triangle_gradient (Eq. 3.1) and wvp_deformation_measure against float64."""
+    a, b, c = _inputs()[:3]
+    p = _deformed(a, b, c)
+    r4 = _f4(np.stack([a, b, c], axis=1).reshape(-1, 3))
+    p4 = _f4(np.stack(p, axis=1).reshape(-1, 3))
+    q_out, measures = np.zeros(9 * N, dtype=np.float32), np.zeros(2 * N, dtype=np.float32)
+    _cl_run(cl_terms, "deformation_terms", [r4, p4], [q_out, measures])
+    q, frob, strain = _oracle_deformation(a, b, c, p)
+    np.testing.assert_allclose(q_out.reshape(N, 3, 3), q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
+    np.testing.assert_allclose(measures[0::2], frob, rtol=1e-3)
+    np.testing.assert_allclose(measures[1::2], strain, rtol=1e-3, atol=1e-3 * strain.max())
