@@ -1,5 +1,5 @@
 /* correction.cl -- the stop test, the Lagrange coefficient and the weighted correction
- * (SPEC §3-4; thesis Eq. 2.2-2.3, 3.4; contract "The wvp-mode algorithm").
+ * (docs/method.md §4-5; thesis Eq. 2.2-2.3, 3.4).
  *
  * Warp twins: wvp/kernels/correction.py step_control (shell_step), stepped_point / fused_volume_step
  * (wvp-mode update with the clamp) and paper_update (paper mode).

@@ -1,4 +1,4 @@
-/* deformation.cl -- deformation gradient, Frobenius weights and clamp radii (SPEC §4; thesis Eq. 3.1-3.3).
+/* deformation.cl -- deformation gradient, Frobenius weights and clamp radii (docs/method.md §5; thesis Eq. 3.1-3.3).
  *
  * Warp twins: wvp/kernels/deformation.py triangle_deformation (triangle_gradient, deformation_measure),
  * vertex_deformation and deformation_weights; the clamp radius is written by the first pass of

@@ -1,4 +1,4 @@
-/* normals.cl -- face normals, vertex normals and the volume gradient (SPEC §2; thesis §2.1.3, §2.3).
+/* normals.cl -- face normals, vertex normals and the volume gradient (docs/method.md §3; thesis §2.1.3, §2.3).
  *
  * Warp twin: wvp/kernels/normals.py paper_normals / ring_normal_sum (and the gradient pass of
  * wvp/kernels/correction.py fused_volume_step): one-ring sums, tiled |g|^2 denominators.

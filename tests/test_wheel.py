@@ -107,7 +107,7 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
         import sys
         sys.path.extend({deps!r})  # numpy, pyopencl, warp ... after the fresh env's own site-packages
         from pathlib import Path
-        import wvp, wvp.opencl.runtime as cl
+        import wvp, wvp.opencl as ocl, wvp.opencl.runtime as cl
         env = Path({str(env)!r}).resolve()
         assert env in Path(wvp.__file__).resolve().parents, wvp.__file__
         folder = Path(str(cl._kernels_dir())).resolve()
@@ -123,7 +123,7 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
         from wvp import scenes
         points, counts, indices = scenes.capped_cylinder(16, 24)
         topo = wvp.Topology.from_faces(counts, indices, weld_points=points)
-        res = cl.correct_points(scenes.lbs_bend(points, frames=3), topo, device="opencl")
+        res = ocl.correct_points(scenes.lbs_bend(points, frames=3), topo, device="opencl")
         err = np.abs(res.volume_after / res.target_volume - 1).max()
         assert err < 1e-6, err
         print("OK", folder)

@@ -168,7 +168,7 @@ def lbs_twist(points, *, frames: int = 16, angle: float = np.pi * 0.97, joint=No
 
 
 def analytic_bend(points, theta: float, *, joint=None, width=None):
-    """The volume-exact bend of SPEC §7: the joint region becomes a circular arc of angle ``theta``.
+    """The volume-exact bend of docs/method.md §6: the joint region becomes a circular arc of angle ``theta``.
 
     Cross-sections stay perpendicular to the arc (radius ``R = width / theta``); a point at bend-plane
     offset ``x`` lands at radius ``R - x``; beyond the arc the cylinder moves rigidly (the LBS bone-2

@@ -11,7 +11,7 @@ class Tolerances:
 
     Attributes:
         weld: points closer than ``weld * bounding-box diagonal`` on the reference pose are one vertex.
-        volume: relative volume error the wvp defaults aim for (SPEC §3: every frame ≤ 1e-6).
+        volume: relative volume error the wvp defaults aim for (docs/method.md §4: every frame ≤ 1e-6).
         max_step_fraction: one correction step moves a vertex at most this fraction of its shortest
             incident edge (in the input frame), so a bad gradient cannot fold the surface. 0.5: at 0.25 the
             strain-weighted method needs 5 steps on the 90° elbow and does not finish a 175° twist in 8.
