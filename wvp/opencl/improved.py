@@ -4,8 +4,9 @@
 tiny per-frame kernel (``shell_step``) that also runs the stop test, so the host reads back one int per
 iteration. The formulas are those of ``kernels_cl/terms.cl`` (the twins of :mod:`wvp.kernels.terms`); the
 host side reuses the Warp stack's validation (:func:`wvp.geometry.as_frames`,
-:func:`wvp.core.corrector.check_encloses_volume`, ``mask_weights``), its shell origins and target volumes
-(:func:`wvp.geometry.signed_volume`) and its layout builder (:mod:`wvp.opencl.layout`).
+:func:`wvp.core.corrector.check_encloses_volume`, ``mask_weights``), its shell origins
+(:func:`wvp.geometry.shell_centroids`) and its layout builder (:mod:`wvp.opencl.layout`); the targets are the
+rest pose's volumes measured by the same kernels as every frame.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from ..core.corrector import CorrectionResult, check_encloses_volume, count_degenerate, mask_weights
 from ..core.settings import CorrectionSettings
-from ..geometry import as_frames, min_triangle_area, shell_centroids, signed_volume
+from ..geometry import as_frames, min_triangle_area, shell_centroids
 from ..tolerances import tol
 from .layout import cl_layout, to_slots
 from .runtime import get_backend, pyopencl
@@ -45,7 +46,7 @@ def _reference_poses(settings: CorrectionSettings, pts: np.ndarray, rest: np.nda
 class _Chunked:
     """The device buffers of one call, sized for ``chunk`` frames, and the launches of one chunk."""
 
-    def __init__(self, be, topo, layout, settings, *, chunk, origin, target, mask, reference):
+    def __init__(self, be, topo, layout, settings, *, chunk, origin, mask, reference):
         cl = self.cl = pyopencl()
         self.be, self.topo, self.layout, self.s = be, topo, layout, settings
         self.queue, self.prg = be.queue, types.SimpleNamespace(**be.kernels)
@@ -72,7 +73,8 @@ class _Chunked:
         b.loop_off, b.loop_v, b.loop_s = const(layout.loop_offsets), const(layout.loop_vertices), const(layout.loop_shell)
         origin4 = np.zeros((self.shells, 4), dtype=np.float32)
         origin4[:, :3] = origin
-        b.origin, b.target = const(origin4), const(target.astype(acc))
+        b.origin = const(origin4)
+        self._const = const
         mask_slots = np.zeros(vp, dtype=np.float32)
         real = layout.vertex_of_slot >= 0
         mask_slots[real] = mask[layout.vertex_of_slot[real]]
@@ -92,6 +94,22 @@ class _Chunked:
         b.volume, b.volume0, b.prev = scratch(fc * shells, acc), scratch(fc * shells, acc), scratch(fc * shells, acc)
         b.active, b.coef = scratch(fc * shells, np.int32), scratch(fc * shells, np.float32)
         b.iters, b.any = scratch(fc, np.int32), scratch(1, np.int32)
+
+    def rest_volumes(self, rest_slots: np.ndarray) -> np.ndarray:
+        """float64 [shells] volumes of the rest pose [1, vp, 4], measured by the same kernels as every frame,
+        which then become the targets."""
+        cl, q, b = self.cl, self.queue, self.b
+        cl.enqueue_copy(q, b.points, rest_slots)
+        b.target = self._const(np.zeros(self.shells, dtype=self.acc))
+        self.measure(1)
+        self.control(1, -1)
+        volume = np.empty((1, self.shells), dtype=self.acc)
+        cl.enqueue_copy(q, volume, b.volume)
+        if not self.be.fp64:
+            volume = self._host_volumes(b.vol_part, b.caps, 1)
+        target = volume[0].astype(np.float64)
+        b.target = self._const(target.astype(self.acc))
+        return target
 
     def upload(self, slots: np.ndarray, reference_slots: np.ndarray | None) -> None:
         """The chunk's points [n, vp, 4] (and per-frame references) and a fresh stop-test state."""
@@ -213,8 +231,6 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
     rep = np.asarray(topo.weld_representative)
     welded = pts[:, rep]
     origin = shell_centroids(topo, rest)
-    target = signed_volume(rest, topo, form="prism" if settings.mode == "paper" else "divergence")[0]
-    check_encloses_volume(target, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
     m = mask_weights(mask, topo.point_count)
     mask_welded = np.ones(topo.vertex_count, dtype=np.float32) if m is None else m[rep]
     reference, degenerate, degenerate_area = None, 0, np.float32(0)
@@ -226,8 +242,9 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
     if chunk_frames is None:
         chunk_frames = CHUNK_BYTES // (layout.vp * 48 + layout.tp * 8 + 64)
     fc = int(max(1, min(frames, chunk_frames)))
-    run = _Chunked(be, topo, layout, settings, chunk=fc, origin=origin, target=target, mask=mask_welded,
-                   reference=reference)
+    run = _Chunked(be, topo, layout, settings, chunk=fc, origin=origin, mask=mask_welded, reference=reference)
+    target = run.rest_volumes(to_slots(rest[rep][None], layout))
+    check_encloses_volume(target, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
     timings = {"upload": 0.0, "setup": 0.0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(pts)
     before, after = np.empty((frames, topo.shell_count)), np.empty((frames, topo.shell_count))
