@@ -1,49 +1,36 @@
-"""Vertex-major correction kernels: the wvp iteration on ``[slots, frames]`` arrays (the CUDA schedule).
+"""Vertex-major correction kernels: the wvp iteration on ``[slots, frames]`` arrays (the CUDA schedule for
+large meshes; host side: :mod:`wvp.core.vertex_major`). The maths is that of :mod:`wvp.kernels.terms`
+(docs/method.md §2–4); this module only decides which thread computes what.
 
-Measuring thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for two frames ``s`` apart, ``fa`` and
-``fa + s`` with ``s = 2**pair_shift`` (:func:`frame_pair`): on CUDA ``s = 32``, so a warp is 64 frames of the
-same vertex, its one-ring loads are one broadcast (and serve two frames), each of its point loads reads 32
-consecutive ``vec3`` (three cache lines; adjacent frame pairs spread every load over six and, by Nsight
-Compute on an H100, kept the L1 twice as busy for the same time), its loops never diverge, and each thread
-sums its chunk's volume terms in registers — one float64 atomic per thread, chunk and frame into the
-``[frame, shell]`` cell, no block reduction. A chunk never straddles two shells because every shell's slot
-run is a multiple of 256 long (:class:`wvp.mesh.BlockLayout`); padded frame counts are multiples of ``2 s``.
-A block of :data:`MEASURE_BLOCK_DIM` threads is the four chunks of one 256-slot layout block for the same 64
-frames (:func:`chunk_and_pair`): neighbouring chunks read many of the same point rows at about the same
-time, so those reads hit the SM's L1 (4 % faster than a block of two halves of one chunk on an H200).
+Thread layout of a measuring pass. Thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for two frames
+``s`` apart, ``fa`` and ``fa + s`` with ``s = 2**pair_shift`` (:func:`frame_pair`); on CUDA ``s = 32``, so a
+warp is 64 frames of one vertex: its one-ring index loads are broadcasts serving two frames, each point load
+reads 32 consecutive ``vec3``, and its loops never diverge. Each thread sums its chunk's volume terms in
+registers and adds them with one float64 atomic per chunk and frame into the ``[frame, shell]`` cell. A
+chunk never straddles two shells because every shell's slot run is a multiple of 256 long
+(:class:`wvp.mesh.BlockLayout`); padded frame counts are multiples of ``2 s``. A block of
+:data:`MEASURE_BLOCK_DIM` threads is the four chunks of one 256-slot layout block for the same 64 frames
+(:func:`chunk_and_pair`), so neighbouring chunks' reads of the same point rows meet in the SM's L1.
 
-What bounds the measuring pass (Nsight Compute, H100, 128×600 × 512 frames): latency, not bandwidth or issue.
-It held 124 registers a thread, so 16 warps an SM (25 % occupancy; 96 registers since the cap sums moved to
-:func:`cap_terms`: 20 warps, 13 % faster on an H200); half their stalls wait on loads (L1 hit rate
-84–92 %), and each scheduler issues 0.44 instructions a cycle; DRAM moves just the points read and the
-gradients written (38 % of its bandwidth). Register caps (spills), smaller chunks, four frames
-a thread, a ``[slots, 3, frames]`` layout, software prefetch of later slots' rows, a closed-fan-only
-twin at 84 registers (6 blocks an SM: more L1 misses) and a step fused into the measuring pass (each
-neighbour stepped on the fly) were each slower or no faster on an H100 or H200 (see the README).
+Kernels:
 
-The step, in contrast, is bandwidth-bound, so three measures cut what it costs:
+- :func:`measure` / :func:`measure_radius`: gradients (stored in float16 as ``g / L²``, :func:`half3`), the
+  ``[frame, shell]`` sums ``Σ (p - o)·g`` (3 Vol, Euler's identity) and ``Σ w |g|²``; the first pass also
+  stores the clamp radii (``r / L``);
+- :func:`volume`: the last pass, volume only, each triangle once;
+- :func:`cap_terms`: the virtual caps' loop sums, a kernel apart so that the measuring passes do not carry
+  float64 cap registers for meshes without boundaries;
+- :func:`apply_step`: ``p + clamp(c w g)`` from the float16 direction and radius (the volume and step-size
+  sums use the float32 gradients, so only a step's direction and clamp are rounded, relative 4.9e-4);
+- :func:`measure_and_step` / :func:`volume_and_step`: one half of the frames measured and the other half
+  stepped in one launch, blocks alternating, so the latency-bound pass and the bandwidth-bound step share
+  the SMs.
 
-- :func:`measure_and_step` runs one half of the frames' measuring pass and the other half's step in one
-  launch, their blocks alternating, so each SM has both kinds of work (``VolumeCorrector`` pipelines the
-  halves: 4 % faster on an H200 than one pass after the other);
-- the step reads its direction and clamp radius in float16 (:func:`half3`), scaled to the rest pose's mean
-  edge length ``L`` (``g / L²``, ``r / L``): 32 instead of 40 bytes a slot and frame, 6 % faster. The volume
-  and step-size sums use the float32 gradient; only the direction of a step is rounded (relative 4.9e-4),
-  so the volume after it is measured as exactly as before, and the corrected points differ from the
-  float32 schedules' by at most 1e-3 of the largest move (``tests/test_correction.py``);
-- the last measuring pass needs only the volume (:func:`volume`): each triangle once, a third of the cross
-  products, 0.79 instead of 1.21 µs a frame on an H100.
-
-The maths is that of :mod:`wvp.kernels.correction`: gradient ``g = 1/6 Σ_t n_t`` over the one-ring, volume
-by Euler's identity ``3 Vol = Σ_v (p_v - o) · g_v`` plus the virtual caps, step ``u = c w g`` clamped to
-the radius. The ring comes as ordered fans (``BlockLayout.ring``): each neighbour is read once and
-triangle ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an interior vertex of a closed
-mesh is one closed fan, read without flags. Accuracy: edge vectors, cross products and each triangle's
-term ``(a - o)·n`` in float32, summed in float64. Summing a vertex's terms in float32 errs by 1.8e-8 of
-the volume on the regular 32×100 cylinder (its rings repeat the same rounding), one float32 dot
-``(a - o)·Σn`` by 9e-8 on 128×600 (1.1e-7 in float64: the float32 sum ``Σn`` errs); float64 sums
-leave the error of the float32 terms (≈ 5e-9), as a TwoSum-compensated float32 sum does, at a third of
-its instructions.
+The ring comes as ordered fans (``BlockLayout.ring``): each neighbour is read once and triangle
+``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an interior vertex of a closed mesh is one
+closed fan, read without flags. Accuracy: edge vectors, cross products and each triangle's term ``(a - o)·n``
+in float32, summed in float64: a volume is within ``tol.float32_volume`` of the float64 oracle. Design
+choices and their measurements: docs/performance.md.
 """
 
 import warp as wp
@@ -95,8 +82,7 @@ def transpose_weights(
 
 # Point and ring reads of the measuring pass's inner loop. Warp's own ``a[i, j]`` wraps negative indices and
 # widens each index to 64 bits on its own; these take indices that are non-negative by construction, so a read
-# is one 32×32→64-bit multiply-add of the row plus the thread's column offset (sm_90 SASS: 25 instead of 43
-# integer instructions in the 130 of two closed-fan neighbours).
+# is one 32×32→64-bit multiply-add of the row plus the thread's column offset.
 _COLUMN = """
     const char* row = reinterpret_cast<const char*>(points.data)
                       + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
@@ -261,9 +247,9 @@ def step_thread(
               length_scale, out)
 
 
-def _measure_kernels(write_radius: bool):
-    """The measuring pass, with or without the clamp radius (a compile-time choice: the radius test inside the
-    ring loop costs 14% of the pass on an H200): the pass alone, and the pass fused with a step."""
+def _measure_pair(write_radius: bool):
+    """The measuring pass of one chunk at two frames, with or without the clamp radius (a compile-time choice:
+    the radius test inside the ring loop costs time in every pass that does not need it)."""
 
     def measure_pair(
         c: int,
@@ -357,7 +343,13 @@ def _measure_kernels(write_radius: bool):
         wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
-    pair_func = wp.func(measure_pair, name="measure_radius_pair" if write_radius else "measure_pair")
+    return wp.func(measure_pair, name="measure_radius_pair" if write_radius else "measure_pair")
+
+
+def _measure_kernels(write_radius: bool):
+    """The measuring pass (:func:`_measure_pair`) alone, and fused with a step: ``(measure, measure_and_step)``
+    or, with ``write_radius``, ``(measure_radius, measure_radius_and_step)``."""
+    pair_func = _measure_pair(write_radius)
 
     def measure(
         points: wp.array2d(dtype=wp.vec3),
@@ -546,8 +538,8 @@ def cap_terms(
     ``loop_sum`` / ``loop_cross`` ([frames, loops]) at frame ``frame_offset + f``. Launch [boundary slots,
     frames measured].
 
-    A kernel of its own, not a branch of :func:`measure`: the float64 cap sums there held 28 more registers
-    for every thread of every mesh (124 instead of 96 on sm_90), boundary or not."""
+    A kernel of its own, not a branch of :func:`measure`: float64 cap sums there would hold registers in
+    every thread of every mesh, boundary or not."""
     b, t = wp.tid()
     f = frame_offset + t
     s = cap_slots[b]
@@ -577,8 +569,7 @@ def apply_step(
 ):
     """``points_out = p + u``, ``u = c w g`` with ``|u|`` clamped to the radius (may be in place), from the
     stored float16 ``g / L²`` and ``r / L`` (``length_scale = L``): ``u = L clamp((c L) w ĝ, r̂)``.
-    Launch [slots, padded frames], one element a thread (10 % faster on an H200 than a thread walking a
-    chunk's 64 slots); arrays as in :func:`measure`."""
+    Launch [slots, padded frames], one element a thread; arrays as in :func:`measure`."""
     i, f = wp.tid()
     step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
     wf = 0
