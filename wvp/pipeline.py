@@ -258,6 +258,7 @@ def compute_normals(
     interpolation="vertex",
     orientation="rightHanded",
     weld_map=None,
+    topology=None,
 ) -> np.ndarray:
     """Area-weighted normals of polygon frames, in a USD normals interpolation.
 
@@ -268,19 +269,19 @@ def compute_normals(
             ``constant`` -> [F, 1, 3].
         weld_map: int [V] input point -> welded vertex; split copies of a vertex (UV seams) then share
             one smooth normal, so seams do not show.
+        topology: the unwelded :class:`wvp.Topology` of these faces (``point_count`` = V), reused across
+            calls on the same mesh; built here when None.
     Returns float32 unit normals (zero where undefined); ``leftHanded`` flips the winding.
     """
     pts = np.asarray(points, dtype=np.float64)
     single = pts.ndim == 2
     if single:
         pts = pts[None]
-    from .mesh import Topology
-
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     idx = np.asarray(face_vertex_indices, dtype=np.int64)
     point_count = pts.shape[1]
     # the same fan triangulation (and leftHanded reversal) as the correction; no welding: point ids
-    topo = Topology.from_faces(counts, idx, orientation=orientation, point_count=point_count)
+    topo = topology or Topology.from_faces(counts, idx, orientation=orientation, point_count=point_count)
     a, b, c = topo.triangles.T
     tri_face = topo.triangle_face
     key = np.arange(point_count) if weld_map is None else np.asarray(weld_map, dtype=np.int64)
@@ -418,7 +419,7 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
         raise
 
 
-def _normals_for(src, points, normals_mode, *, weld_map):
+def _normals_for(src, points, normals_mode, *, weld_map, topology=None):
     if src.normals is None or normals_mode != "recompute":
         return None
     return compute_normals(
@@ -428,6 +429,7 @@ def _normals_for(src, points, normals_mode, *, weld_map):
         interpolation=src.normals.interpolation,
         orientation=src.orientation,
         weld_map=weld_map,
+        topology=topology,
     )
 
 
@@ -646,16 +648,22 @@ def _correct_mesh_streamed(
     reads = [read_pool.submit(timed_read, chunks[k])
              for k in range(min(len(chunks), workers + 1 + SETUP_READ_AHEAD))]
     rest = src.rest_points if src.rest_points is not None else first[0]
-    try:
-        topo = _mesh_topology(src, first, weld=weld, strict=strict) if prepared is None else prepared_topology
-        if isinstance(topo, ValueError):
-            raise topo
-        check_encloses_volume(rest, topo)
-    except ValueError as exc:
+    warp_device = not str(device or "").startswith("opencl")
+
+    def cannot_correct(exc: ValueError) -> MeshReport:
         if strict:
             raise io.UsdPipelineError(f"{reader.path}: prim {src.path} cannot be corrected: {exc}") from None
         mr.status, mr.reason = "skipped", str(exc)
         return mr
+
+    try:
+        topo = _mesh_topology(src, first, weld=weld, strict=strict) if prepared is None else prepared_topology
+        if isinstance(topo, ValueError):
+            raise topo
+        if not warp_device:  # a Warp corrector checks the rest volume itself, on its device
+            check_encloses_volume(rest, topo)
+    except ValueError as exc:
+        return cannot_correct(exc)
     mr.shell_count = int(topo.shell_count)
     mr.open_shells = list(topo.open_shells)
     mr.welded_point_count = int(topo.welded_point_count)
@@ -670,18 +678,25 @@ def _correct_mesh_streamed(
         ref_frame, dt = timed_read([float(reference)])
         timings["read"] += dt
     weld_map = topo.weld_map if weld else None
+    # the unwelded triangulation the normals are computed on, built once for every chunk
+    normals_topology = None
+    if src.normals is not None and normals == "recompute":
+        normals_topology = Topology.from_faces(src.face_vertex_counts, src.face_vertex_indices,
+                                               orientation=src.orientation, point_count=src.point_count)
 
     # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
-    # once, reused chunk after chunk). OpenCL goes through correct_points with a lead frame.
-    # They are built here, on the calling thread: their set-up launches tiled kernels, which Warp's CPU
-    # backend cannot run from two threads at once.
-    warp_device = not str(device or "").startswith("opencl")
+    # once, reused chunk after chunk; the device layout is shared). OpenCL goes through correct_points with
+    # a lead frame. They are built here, on the calling thread: their set-up launches tiled kernels, which
+    # Warp's CPU backend cannot run from two threads at once.
     free_correctors: queue.SimpleQueue = queue.SimpleQueue()
     if warp_device:
         reference_points = ref_frame[0] if ref_frame is not None else None
-        for _ in range(pools["workers"]):
-            free_correctors.put(VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points,
-                                                device=device, max_frames=chunk_frames))
+        try:
+            for _ in range(pools["workers"]):
+                free_correctors.put(VolumeCorrector(topo, rest, settings=settings, device=device,
+                                                    reference_points=reference_points, max_frames=chunk_frames))
+        except ValueError as exc:  # e.g. a shell that encloses no volume
+            return cannot_correct(exc)
 
     def correct_chunk(pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals."""
@@ -702,7 +717,7 @@ def _correct_mesh_streamed(
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()
-        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map)
+        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology)
         return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks

@@ -82,11 +82,8 @@ class Schedule:
         raise NotImplementedError
 
 
-class FrameMajor(Schedule):
-    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` with block reductions."""
-
-    name = "split"
-    volume_scale = 1.0 / 3.0
+class _FrameMajorBuffers(Schedule):
+    """A frame-major schedule's work buffers: points, gradients and clamp radii, ``[frames, slots]``."""
 
     def __init__(self, corrector):
         super().__init__(corrector)
@@ -95,6 +92,14 @@ class FrameMajor(Schedule):
         self.p_a = _zeros((F, S), wp.vec3, vc.device)
         self.g_a = _zeros((F, S), wp.vec3, vc.device)
         self.radius = _zeros((F, S), wp.float32, vc.device)
+
+
+class FrameMajor(_FrameMajorBuffers):
+    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` with block reductions."""
+
+    name = "split"
+    volume_scale = 1.0 / 3.0
+
 
     def begin(self, x, frames, weight):
         self.x, self.F, self.weight, self.current = x, frames, weight, x
@@ -120,18 +125,11 @@ class FrameMajor(Schedule):
         return self.current
 
 
-class Serial(Schedule):
+class Serial(_FrameMajorBuffers):
     """``"serial"``: block-serial step / scatter / vertex-sum passes (:mod:`wvp.kernels.serial`)."""
 
     name = "serial"
 
-    def __init__(self, corrector):
-        super().__init__(corrector)
-        vc = corrector
-        F, S = vc.frame_capacity, vc.dt.slot_count
-        self.p_a = _zeros((F, S), wp.vec3, vc.device)
-        self.g_a = _zeros((F, S), wp.vec3, vc.device)
-        self.radius = _zeros((F, S), wp.float32, vc.device)
 
     def begin(self, x, frames, weight):
         self.x, self.F, self.weight = x, frames, weight
