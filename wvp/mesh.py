@@ -201,34 +201,7 @@ class Topology:
         """
         counts = _as_int_array(face_vertex_counts, "face_vertex_counts")
         indices = _as_int_array(face_vertex_indices, "face_vertex_indices")
-        if orientation not in ("rightHanded", "leftHanded"):
-            raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
-        if counts.size == 0 or indices.size == 0:
-            raise ValueError("empty mesh: no faces")
-        bad = np.flatnonzero(counts < 3)
-        if bad.size:
-            raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
-        if counts.sum() != indices.size:
-            raise ValueError(
-                f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
-            )
-        if indices.min() < 0:
-            pos = int(np.argmin(indices))
-            raise ValueError(f"negative point index {indices[pos]} at faceVertexIndices[{pos}]")
-        if weld_points is not None:
-            weld_points = np.asarray(weld_points, dtype=np.float64)
-            if weld_points.ndim != 2 or weld_points.shape[1] != 3:
-                raise ValueError(f"weld_points must have shape [points, 3], got {weld_points.shape}")
-            if point_count is not None and point_count != len(weld_points):
-                raise ValueError(f"point_count {point_count} != len(weld_points) {len(weld_points)}")
-            point_count = len(weld_points)
-        if point_count is None:
-            point_count = int(indices.max()) + 1
-        if indices.max() >= point_count:
-            pos = int(np.argmax(indices))
-            raise ValueError(
-                f"point index {indices[pos]} at faceVertexIndices[{pos}] is beyond the {point_count} points given"
-            )
+        weld_points, point_count = _check_faces(counts, indices, orientation, weld_points, point_count)
 
         used = np.zeros(point_count, dtype=bool)
         used[indices] = True
@@ -270,19 +243,7 @@ class Topology:
         is_boundary &= directed[:, 0] != directed[:, 1]
         boundary_directed = directed[is_boundary]
 
-        # Shells: connected components over the triangles.
-        labels = _components(vertex_count, directed[:, 0], directed[:, 1])
-        vertex_used = np.zeros(vertex_count, dtype=bool)
-        vertex_used[triangles.ravel()] = True
-        # Renumber shells by their lowest vertex; unused vertices get -1.
-        used_labels = labels[vertex_used]
-        order = np.unique(used_labels, return_index=True)
-        first_vertex = np.flatnonzero(vertex_used)[order[1]]
-        shell_rank = np.argsort(np.argsort(first_vertex))
-        relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
-        relabel[order[0]] = shell_rank
-        shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
-        shell_count = int(len(order[0]))
+        shell_of_vertex, shell_count = _shells(vertex_count, directed, triangles)
         shell_of_triangle = shell_of_vertex[triangles[:, 0]].astype(np.int32)
 
         boundary_loops = _boundary_loops(boundary_directed)
@@ -319,6 +280,58 @@ class Topology:
             vertex_triangle_offsets=vertex_triangle_offsets,
             vertex_triangle_indices=vertex_triangle_indices,
         )
+
+
+def _check_faces(counts: np.ndarray, indices: np.ndarray, orientation: str, weld_points, point_count):
+    """Validate a polygon mesh's arrays for :meth:`Topology.from_faces`; returns ``(weld_points as float64 or
+    None, point_count)``. Raises ValueError naming the face or index at fault."""
+    if orientation not in ("rightHanded", "leftHanded"):
+        raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
+    if counts.size == 0 or indices.size == 0:
+        raise ValueError("empty mesh: no faces")
+    bad = np.flatnonzero(counts < 3)
+    if bad.size:
+        raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
+    if counts.sum() != indices.size:
+        raise ValueError(
+            f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
+        )
+    if indices.min() < 0:
+        pos = int(np.argmin(indices))
+        raise ValueError(f"negative point index {indices[pos]} at faceVertexIndices[{pos}]")
+    if weld_points is not None:
+        weld_points = np.asarray(weld_points, dtype=np.float64)
+        if weld_points.ndim != 2 or weld_points.shape[1] != 3:
+            raise ValueError(f"weld_points must have shape [points, 3], got {weld_points.shape}")
+        if point_count is not None and point_count != len(weld_points):
+            raise ValueError(f"point_count {point_count} != len(weld_points) {len(weld_points)}")
+        point_count = len(weld_points)
+    if point_count is None:
+        point_count = int(indices.max()) + 1
+    if indices.max() >= point_count:
+        pos = int(np.argmax(indices))
+        raise ValueError(
+            f"point index {indices[pos]} at faceVertexIndices[{pos}] is beyond the {point_count} points given"
+        )
+    return weld_points, point_count
+
+
+def _shells(vertex_count: int, directed: np.ndarray, triangles: np.ndarray):
+    """``(shell_of_vertex int32 [vertex_count], shell_count)``: connected components over the triangles'
+    edges, numbered by their lowest vertex; vertices in no triangle get -1."""
+    labels = _components(vertex_count, directed[:, 0], directed[:, 1])
+    vertex_used = np.zeros(vertex_count, dtype=bool)
+    vertex_used[triangles.ravel()] = True
+    # Renumber shells by their lowest vertex; unused vertices get -1.
+    used_labels = labels[vertex_used]
+    order = np.unique(used_labels, return_index=True)
+    first_vertex = np.flatnonzero(vertex_used)[order[1]]
+    shell_rank = np.argsort(np.argsort(first_vertex))
+    relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
+    relabel[order[0]] = shell_rank
+    shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
+    shell_count = int(len(order[0]))
+    return shell_of_vertex, shell_count
 
 
 def _boundary_loops(boundary_directed: np.ndarray) -> list:
