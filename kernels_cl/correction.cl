@@ -1,7 +1,7 @@
 /* correction.cl -- the stop test, the Lagrange coefficient and the weighted correction
  * (docs/method.md §4-5; thesis Eq. 2.2-2.3, 3.4).
  *
- * Warp twins: wvp/kernels/correction.py step_control (shell_step), stepped_point / fused_volume_step
+ * Warp twins: wvp/kernels/correction.py step_control (shell_step), stepped_point / apply_step
  * (wvp-mode update with the clamp) and paper_update (paper mode).
  *
  * shell_step: NDRange [frames]; one work-item per frame walks its shells (few), so the per-frame

@@ -2,7 +2,7 @@
  *
  * Warp twins: wvp/kernels/deformation.py triangle_deformation (triangle_gradient, deformation_measure),
  * vertex_deformation and deformation_weights; the clamp radius is written by the first pass of
- * wvp/kernels/correction.py fused_volume_step.
+ * wvp/kernels/correction.py measure; every formula from terms.cl (wvp/kernels/terms.py).
  *
  * triangle_dg: 2D NDRange (tp, frames). Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
  *   v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)   (likewise w4; Sumner & Popovic 2004)

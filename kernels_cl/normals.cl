@@ -1,7 +1,7 @@
 /* normals.cl -- face normals, vertex normals and the volume gradient (docs/method.md §3; thesis §2.1.3, §2.3).
  *
  * Warp twin: wvp/kernels/normals.py paper_normals / ring_normal_sum (and the gradient pass of
- * wvp/kernels/correction.py fused_volume_step): one-ring sums, tiled |g|^2 denominators.
+ * wvp/kernels/correction.py measure): one-ring sums, tiled |g|^2 denominators (terms from terms.cl).
  *
  *   n_t = (b-a) x (c-a)               (length = 2 * area; caps never contribute)
  *   g_v = 1/6 sum_{t containing v} n_t = dVol/dv

@@ -1,6 +1,6 @@
 """Baseline kernels for the benchmark only: a straight port of the thesis design, one atomic per element.
 
-Volume: one float64 ``atomic_add`` per triangle into one address per frame (the reduction the fused kernels
+Volume: one float64 ``atomic_add`` per triangle into one address per frame (the reduction the measuring kernels
 replace with block reductions); normals: per-triangle vec3 atomics into the vertices; denominator: one
 atomic per vertex into one address per frame. The terms are those of :mod:`wvp.kernels.terms`.
 """

@@ -3,7 +3,7 @@
 Warp runs CPU kernels one thread after another, so a 2-D ``[frames, slots]`` launch pays its per-thread
 set-up ~80 k times per frame and a gather recomputes every face normal three times. Here each thread walks
 a whole block (one shell, one frame), face normals are computed once and scattered (plain adds are safe:
-nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the fused kernels
+nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the frame-major kernels
 (``correction.measure``; every formula from :mod:`wvp.kernels.terms`): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
 the caps ``1/3 (c_L - o)·A_L`` of open shells; step ``u = c w g`` clamped to ``radius``.
 Launch every kernel here as ``[frames, count / BLOCK_DIM]``. None uses tile operations: Warp's CPU tiles
