@@ -1,7 +1,8 @@
 """wvp: restore lost volume in animated meshes (deformation-based volume preservation).
 
 The public API. Importing wvp touches neither ``pxr`` nor ``pyopencl``: the USD functions load
-``wvp.pipeline`` (and usd-core) on first use, the OpenCL backend loads ``pyopencl`` when asked for.
+``wvp.pipeline`` (and usd-core) on first use, the OpenCL backend loads ``pyopencl`` when asked for. Nothing is printed on import or first use (Warp's
+banner, module loads and CUDA probe included) unless asked: ``wvp.set_verbose(True)`` or ``WVP_VERBOSE=1``.
 """
 
 from .core.corrector import CorrectionResult, VolumeCorrector
@@ -9,6 +10,7 @@ from .core.settings import CorrectionSettings
 from .dispatch import correct_points
 from .geometry import deformation_gradients, deformation_weights, signed_volume, vertex_normals
 from .mesh import Topology
+from .runtime import set_verbose
 from .tolerances import tol
 from .version import __version__ as __version__
 
@@ -25,6 +27,7 @@ __all__ = [
     "CorrectionSettings",
     "VolumeCorrector",
     "tol",
+    "set_verbose",
     *_PIPELINE_NAMES,
 ]
 

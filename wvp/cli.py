@@ -1,13 +1,25 @@
 """The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo`` and ``bench``.
 
-``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr and returns a
-non-zero exit status on failure (2: bad usage, 1: the input or a mesh could not be processed).
+``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
+(``wvp: error: ...``, no traceback unless ``-v``) and returns the exit status. Every command takes ``-v``
+(Warp's start-up and module-load messages, tracebacks of unexpected errors) and ``-q`` (nothing on stdout;
+warnings and errors still go to stderr). Exit statuses:
+
+- 0: done; skipped meshes are warnings (``--strict`` makes them failures).
+- 1: an error (one line on stderr: file, prim, time code); nothing was written, inputs untouched.
+- 2: bad usage (argparse).
+- 3: ``wvp correct`` wrote its output but a mesh did not converge (its worst volume error is above the
+  tolerance and the float32 floor; a warning line names it, the report says ``"converged": false``).
+  ``--strict`` turns it into 1.
+- 130: interrupted (SIGINT), 143: terminated (SIGTERM); temporary files are removed, nothing replaced.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
+import io
 import os
 import sys
 import time
@@ -22,6 +34,41 @@ class CliError(Exception):
     """A user-facing error: printed as ``wvp: error: ...``, exit status 1."""
 
 
+#: Exit status of a run that wrote its output but left a mesh unconverged (see the module docstring).
+EXIT_NOT_CONVERGED = 3
+EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+
+class Terminated(BaseException):
+    """Raised in the main thread on SIGTERM, like KeyboardInterrupt on SIGINT, so clean-up runs."""
+
+
+def _install_signal_handlers() -> dict:
+    """SIGINT raises KeyboardInterrupt and SIGTERM raises :class:`Terminated` in the main thread, once:
+    a second signal during the clean-up is ignored, so the clean-up finishes and the exit status is
+    130 / 143 every time. Returns the previous handlers (for :func:`main` to restore)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    fired = []
+
+    def handler(signum, frame):
+        if fired:
+            return
+        fired.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return previous
+
+
 # ---- helpers ------------------------------------------------------------------------------------
 _warm_up_thread = None
 _warp_ready = None  # threading.Event, set once the warm-up thread's wp.init() returned (or failed)
@@ -31,9 +78,9 @@ def _warm_up() -> None:
     """Warp's device start-up (CUDA driver and context, ~0.3 s of mostly native calls), run while the main
     thread opens the stage and builds the first mesh's topology."""
     try:
-        import warp as wp
+        from .runtime import init_warp
 
-        wp.init()
+        init_warp()
     finally:
         _warp_ready.set()
 
@@ -60,9 +107,11 @@ def resolve_device(text: str | None) -> str:
     if text == "auto" or text.startswith("cuda"):
         import warp as wp
 
+        from .runtime import init_warp
+
         if _warp_ready is not None:
             _warp_ready.wait()
-        wp.init()  # returns at once after the warm-up's; raises here if that one failed
+        init_warp()  # returns at once after the warm-up's; raises here if that one failed
         if text == "auto":
             if wp.is_cuda_available():
                 return "cuda"
@@ -113,15 +162,18 @@ class _Progress:
             bar.close()
 
 
-def _print_correct_summary(report, out=sys.stdout) -> None:
+def _print_correct_summary(report, out=None) -> None:
+    """One line per mesh: counts, rest volume, worst relative volume error |V - V0| / |V0| before -> after
+    (scientific notation, as every relative error wvp prints)."""
+    out = out or sys.stdout
     for m in report.meshes:
         if m.status != "corrected":
             print(f"  {m.path}: SKIPPED ({m.reason})", file=out)
             continue
         print(
             f"  {m.path}: {m.point_count} points, {len(m.time_codes)} frames, rest volume {m.volume_target:.6g}; "
-            f"max volume error {100 * m.max_relative_error('before'):.3g}% -> "
-            f"{m.max_relative_error('after'):.2e} (relative)",
+            f"worst relative volume error {m.max_relative_error('before'):.2e} -> "
+            f"{m.max_relative_error('after'):.2e}",
             file=out,
         )
 
@@ -131,9 +183,6 @@ def _cmd_correct(args) -> int:
     from . import pipeline
     from .core.settings import settings_from_args
 
-    if args.report and not os.path.isdir(os.path.dirname(os.path.abspath(args.report))):
-        # checked before any work, so a bad --report leaves no corrected stage behind
-        raise CliError(f"--report {args.report}: report directory does not exist")
     text = (args.device or "auto").strip()
     if text == "cpu" or text.startswith("opencl"):
         device = resolve_device(text)
@@ -146,17 +195,23 @@ def _cmd_correct(args) -> int:
             args.output,
             settings=settings_from_args(args),
             mask=args.mask,
+            exclude=args.exclude,
+            weights=args.weights,
+            prefix=args.prefix,
+            qc=args.qc,
             frames=args.frames,
             device=device,
             weld=not args.no_weld,
             normals=args.normals,
             flatten=args.flatten,
+            source_path=args.source_path,
             strict=args.strict,
             report_path=args.report,
             chunk_frames=args.chunk_frames,
             workers=args.workers,
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
+            rest=args.rest,
         )
     finally:
         progress.close()
@@ -169,6 +224,13 @@ def _cmd_correct(args) -> int:
         print(f"wrote {args.report}")
     if not args.flatten and report.written:
         print(f"open it with: usdview {report.written[0]}")
+    if report.not_converged:
+        print(
+            f"wvp: {len(report.not_converged)} mesh(es) did not converge (exit status {EXIT_NOT_CONVERGED}): "
+            + ", ".join(m.path for m in report.not_converged),
+            file=sys.stderr,
+        )
+        return EXIT_NOT_CONVERGED
     return 0
 
 
@@ -182,7 +244,7 @@ def _cmd_inspect(args) -> int:
     reader = usd_io.StageReader(
         args.input,
         mask=args.mask,
-        frames=None if args.frames is None else usd_io.parse_frame_spec(args.frames),
+        frames=args.frames,
     )
     stage = reader.stage
     print(
@@ -205,6 +267,10 @@ def _cmd_inspect(args) -> int:
     )
     rows = []
     for src in reader.meshes:
+        if src.problem is not None:
+            rows.append((src.path, "skel" if src.skinned else "cache", str(src.point_count),
+                         str(len(src.face_vertex_counts)), *["-"] * 6, "error", src.problem))
+            continue
         first = reader.read(src, src.time_codes[:1])[0]
         rest = src.rest_points if src.rest_points is not None else first
         try:
@@ -253,8 +319,8 @@ def _cmd_inspect(args) -> int:
                 str(topo.welded_point_count),
                 str(len(times)),
                 f"{times[0]:.10g}..{times[-1]:.10g}",
-                f"{100 * lo:+.3f}%",
-                f"{100 * hi:+.3f}%",
+                f"{lo:+.2e}",
+                f"{hi:+.2e}",
             )
         )
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
@@ -262,7 +328,7 @@ def _cmd_inspect(args) -> int:
     for row in rows:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)))
     print(
-        "(vol min/max: volume relative to the rest pose across the animation; welded: points merged at seams)"
+        "(vol min/max: relative volume change V / V0 - 1 across the animation; welded: points merged at seams)"
     )
     for w in reader.warnings:
         print(f"wvp: warning: {w}", file=sys.stderr)
@@ -345,23 +411,16 @@ def _cmd_demo(args) -> int:
     finally:
         progress.close()
     print(f"wvp demo: corrected {scene}")
-    print(
-        f"  {'mesh':32s} {'frames':>6s} {'rest volume':>12s} {'before (worst)':>15s} {'after (worst)':>14s}"
-    )
+    # worst relative volume error |V - V0| / |V0| over the frames, before and after, each at its own frame
+    print(f"  {'mesh':32s} {'frames':>6s} {'rest volume':>12s} {'worst rel. error before':>23s} "
+          f"{'after':>9s}")
     for m in report.meshes:
         if m.status != "corrected":
             print(f"  {m.path:32s} skipped: {m.reason}")
             continue
-        import numpy as np
-
-        before = np.asarray(m.volume_before)
-        after = np.asarray(m.volume_after)
-        worst = int(np.argmax(np.abs(before - m.volume_target)))
         print(
-            f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} {before[worst]:15.6f} "
-            f"{after[worst]:14.6f}   (time code {m.time_codes[worst]:g}: "
-            f"{100 * (before[worst] / m.volume_target - 1):+.2f}% -> "
-            f"{100 * (after[worst] / m.volume_target - 1):+.1e}%)"
+            f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} "
+            f"{m.max_relative_error('before'):23.2e} {m.max_relative_error('after'):9.2e}"
         )
     print(f"wrote {out} (open this one: usdview {out})")
     for p in report.written[1:]:
@@ -371,7 +430,7 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_bench(args, rest) -> int:
-    from . import bench  # the core engineer's benchmark driver; `wvp bench usd` reaches wvp.bench_usd
+    from . import bench  # the benchmark suites (wvp.bench): kernels, passes, methods, opencl, usd, cluster
 
     return int(bench.main(list(rest)) or 0)
 
@@ -379,7 +438,9 @@ def _cmd_bench(args, rest) -> int:
 # ---- parser -------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     from .core.settings import add_correction_args, positive_int
+    from .pipeline import SOURCE_PATH_MODES
 
+    common = [_common_options()]
     parser = argparse.ArgumentParser(
         prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
     )
@@ -389,11 +450,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser(
         "correct",
+        parents=common,
         help="correct a USD stage and write a non-destructive corrected layer",
         description="Correct every animated mesh of IN; write OUT (sublayers OUT.wvp.usdc over "
-        "IN) or, with --flatten, one standalone file.",
+        "IN) or, with --flatten, one standalone file. Missing output folders are created.",
     )
-    c.add_argument("input", metavar="IN")
+    c.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
     add_correction_args(c)
     c.add_argument(
@@ -401,23 +463,73 @@ def build_parser() -> argparse.ArgumentParser:
         "--frames",
         metavar="FRAMESPEC",
         default=None,
-        help="frames to correct, e.g. 1:100x2 (default: every authored time sample)",
+        help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
+        "authored time sample in the stage's range); the rest pose stays the shot's",
     )
-    c.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths")
-    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default auto)")
-    c.add_argument("--flatten", action="store_true", help="write one standalone flattened file")
+    c.add_argument(
+        "--rest",
+        type=float,
+        metavar="FRAME",
+        default=None,
+        help="point caches: the authored time code whose points are the rest pose (default: the authored "
+        "default value, else the first authored sample)",
+    )
+    c.add_argument(
+        "--mask",
+        metavar="PATHS",
+        default=None,
+        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
+        "(default: every animated mesh)",
+    )
+    c.add_argument(
+        "--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone (default: none)"
+    )
+    c.add_argument(
+        "--weights",
+        metavar="PRIMVAR",
+        default=None,
+        help="per-point weights in [0, 1] from this vertex primvar (e.g. wvp:weight; 0: the point does not "
+        "move); default: none",
+    )
+    c.add_argument(
+        "--prefix",
+        metavar="SRC=DST",
+        action="append",
+        default=None,
+        help="move the override's prims from SRC to DST (repeatable), to sublayer it into a shot "
+        "(default: none)",
+    )
+    c.add_argument(
+        "--qc",
+        action="store_true",
+        help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
+    )
+    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
+    c.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help="how OUT names IN in its sublayers: as typed (a relative path made relative to OUT's folder, "
+        "links kept), always relative, or absolute (default: as-given)",
+    )
     c.add_argument(
         "--normals",
         choices=("recompute", "block", "keep"),
         default="recompute",
-        help="what to do with authored normals (default recompute, same interpolation)",
+        help="what to do with authored normals (default: recompute, same interpolation)",
     )
-    c.add_argument("--no-weld", action="store_true", help="do not weld coincident points (seams)")
-    c.add_argument("--report", metavar="REPORT.json", default=None, help="write a JSON report")
+    c.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
+    c.add_argument(
+        "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
+    )
     c.add_argument(
         "--strict",
         action="store_true",
-        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it",
+        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it "
+        "(default: skip)",
     )
     c.add_argument(
         "--chunk-frames",
@@ -431,30 +543,60 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
-    c.add_argument("--log-progress", action="store_true", help="plain progress lines (farm logs)")
+    c.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
 
-    i = sub.add_parser("inspect", help="a table of the animated meshes of a stage")
-    i.add_argument("input", metavar="IN")
-    i.add_argument("--mask", metavar="PATHS", default=None)
-    i.add_argument("-f", "--frames", metavar="FRAMESPEC", default=None)
-    i.add_argument("--no-weld", action="store_true")
+    i = sub.add_parser(
+        "inspect",
+        parents=common,
+        help="a table of the animated meshes of a stage",
+        description="List every animated mesh of IN: points, faces, shells, open loops, welded seams, frames "
+        "and the volume range relative to the rest pose.",
+    )
+    i.add_argument("input", metavar="IN", help="a USD file or an Ar identifier")
+    i.add_argument(
+        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
+    )
+    i.add_argument(
+        "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
+    )
+    i.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
 
-    k = sub.add_parser("check", help="validate a stage with UsdValidation (non-zero exit on errors)")
-    k.add_argument("file", metavar="FILE")
+    k = sub.add_parser(
+        "check",
+        parents=common,
+        help="validate a stage with UsdValidation (non-zero exit on errors)",
+        description="Run every registered UsdValidation validator on FILE (no filter); exit 1 on an error, "
+        "0 with warnings only.",
+    )
+    k.add_argument("file", metavar="FILE", help="the USD file to validate")
     k.add_argument(
         "--baseline",
         metavar="IN",
         default=None,
-        help="the input stage: errors it has already are reported as inherited, not failures",
+        help="the input stage: errors it has already are reported as inherited, not failures (default: none)",
     )
 
-    d = sub.add_parser("demo", help="correct the bundled demo scene and write the result into a directory")
-    d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="default ./wvp-demo-out")
-    d.add_argument("--device", default="auto")
-    d.add_argument("--log-progress", action="store_true")
+    d = sub.add_parser(
+        "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
+    )
+    d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="created when missing (default: ./wvp-demo-out)")
+    d.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    d.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
 
     sub.add_parser(
-        "bench", help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache)", add_help=False
+        "bench",
+        help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
+        add_help=False,
     )
     return parser
 
@@ -465,55 +607,101 @@ def _version() -> str:
     return __version__
 
 
+VERBOSITY_FLAGS = {"-v": "verbose", "--verbose": "verbose", "-q": "quiet", "--quiet": "quiet"}
+
+
 def main(argv=None) -> int:
-    """Run the ``wvp`` command line; returns the exit status."""
+    """Run the ``wvp`` command line; returns the exit status (see the module docstring)."""
+    import signal
+
+    previous = _install_signal_handlers()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("wvp: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Terminated:
+        print("wvp: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _main(argv) -> int:
     # usdc inputs are read with pread instead of mmap: a long cache streamed once would otherwise stay
     # resident as mapped pages (RSS grows by the whole file). Takes effect when pxr is loaded by this
     # process (a Python caller that already opened usdc files keeps its setting).
     os.environ.setdefault("USDC_USE_PREAD", "1")
-    import warp as wp
-
-    # Warp's start-up banner and per-module load lines are noise on a command line (WVP_VERBOSE=1 keeps them).
-    if os.environ.get("WVP_VERBOSE") != "1":
-        wp.config.quiet = True
-        wp.config.log_level = wp.LOG_WARNING
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
     if argv and argv[0] == "bench":
-        try:
-            return _cmd_bench(None, argv[1:])
-        except KeyboardInterrupt:
-            return 130
+        # bench's own parser is kept as it is (its flags are stable); -v/-q are taken off here
+        flags = {VERBOSITY_FLAGS[a] for a in argv[1:] if a in VERBOSITY_FLAGS}
+        rest = [a for a in argv[1:] if a not in VERBOSITY_FLAGS]
+        return _run_guarded(lambda: _cmd_bench(None, rest), verbose="verbose" in flags, quiet="quiet" in flags)
+    parser = build_parser()
     args = parser.parse_args(argv)
-    from .usd_io import UsdPipelineError
+    if args.command == "correct" and args.flatten and (args.qc or args.prefix):
+        parser.error("--flatten writes one standalone file: it cannot be combined with --qc or --prefix")
+    return _run_guarded(lambda: _dispatch(parser, args), verbose=args.verbose, quiet=args.quiet)
 
+
+def _dispatch(parser, args) -> int:
     # The device starts up while the stage opens and the topology is built. Only after pxr is imported:
     # its libraries' static initialisers take the GIL while the dynamic loader's lock is held, so another
     # thread loading an extension module (which holds the GIL while it waits for that lock) at the same
     # time deadlocks the process.
+    from . import usd_io  # noqa: F401  (pxr first, see above)
+
     if args.command == "correct" and not (args.device == "cpu" or args.device.startswith("opencl")):
         start_warm_up()
+    if args.command == "correct":
+        return _cmd_correct(args)
+    if args.command == "inspect":
+        return _cmd_inspect(args)
+    if args.command == "check":
+        return _cmd_check(args)
+    if args.command == "demo":
+        return _cmd_demo(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
 
+
+def _run_guarded(command, *, verbose: bool, quiet: bool) -> int:
+    """Run ``command()`` with the verbosity set; every failure becomes one ``wvp: error:`` line on stderr
+    and exit status 1 (an unexpected one names its type; ``-v`` shows its traceback)."""
+    from . import runtime
+
+    runtime.set_verbose(verbose)
+    out = contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext()
     try:
-        if args.command == "correct":
-            return _cmd_correct(args)
-        if args.command == "inspect":
-            return _cmd_inspect(args)
-        if args.command == "check":
-            return _cmd_check(args)
-        if args.command == "demo":
-            return _cmd_demo(args)
-        parser.error(f"unknown command {args.command}")
-    except CliError as exc:
-        print(f"wvp: error: {exc}", file=sys.stderr)
-        return 1
-    except (UsdPipelineError, ValueError, OSError) as exc:
-        print(f"wvp: error: {exc}", file=sys.stderr)
-        return 1
+        with out:
+            return int(command() or 0)
     except KeyboardInterrupt:
         print("wvp: interrupted", file=sys.stderr)
-        return 130
-    return 0
+        return EXIT_INTERRUPTED
+    except SystemExit:
+        raise
+    except (CliError, ValueError, OSError) as exc:  # UsdPipelineError is a ValueError
+        if verbose:
+            raise
+        print(f"wvp: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # the user gets one line, not a traceback
+        if verbose:
+            raise
+        print(f"wvp: error: {type(exc).__name__}: {_one_line(exc)} (run with -v for the traceback)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line, pxr internals removed (:func:`wvp.usd_io.tf_message`)."""
+    text = str(exc)
+    if "Error in '" in text:
+        from .usd_io import tf_message
+
+        return tf_message(exc)
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

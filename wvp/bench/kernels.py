@@ -5,6 +5,7 @@ Benchmarks measure and print; they never assert. Every table says the device it 
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import sys
@@ -18,9 +19,14 @@ __all__ = ["bench_kernels", "bench_passes"]
 
 
 def _parse_sizes(text: str):
+    """``"32x100,128x600"`` -> [(32, 100), (128, 600)]; argparse type (a bad entry is a usage error)."""
     sizes = []
     for item in text.split(","):
-        seg, _, rings = item.lower().partition("x")
+        seg, _, rings = item.strip().lower().partition("x")
+        if not (seg.isdigit() and rings.isdigit() and int(seg) >= 3 and int(rings) >= 1):
+            raise argparse.ArgumentTypeError(
+                f"expected capped-cylinder sizes SEGMENTSxRINGS (segments >= 3, rings >= 1), got {item!r}"
+            )
         sizes.append((int(seg), int(rings)))
     return sizes
 
