@@ -436,6 +436,23 @@ def _cmd_bench(args, rest) -> int:
 
 
 # ---- parser -------------------------------------------------------------------------------------
+def _common_options() -> argparse.ArgumentParser:
+    """``-v`` / ``-q``, shared by every command."""
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_mutually_exclusive_group()
+    group.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also show Warp's start-up banner, module loads and CUDA probe, and the traceback of an "
+        "unexpected error (default: off)",
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_true", help="nothing on stdout; warnings and errors still go to stderr"
+    )
+    return common
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .core.settings import add_correction_args, positive_int
     from .pipeline import SOURCE_PATH_MODES
