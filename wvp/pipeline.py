@@ -579,7 +579,7 @@ def correct_stage(
     ``stage_or_path``: a file path, an Ar identifier, an ``Sdf.Layer`` or a ``Usd.Stage`` (in memory or
     opened; skinning is baked on a stage of wvp's own that shares its layers, see
     :func:`wvp.usd_io.open_source`). ``out``: write ``OUT.usda`` + ``OUT.wvp.usdc`` (a stage's root layer
-    must then be a file). Without ``out``, the corrected samples (and the SkelRoot -> Xform overrides of
+    must then be a file). Without ``out``, the corrected samples (and the inert skeleton binding of
     skinned meshes) are authored into ``layer``, by default the stage's edit target: an ``Sdf.Layer`` that
     is not the stage's root layer (the stage is read with ``layer`` muted, so a loop that corrects one
     frame a call into the same layer reads the input each time and gives the batch's samples bit for bit).
