@@ -635,7 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("report", metavar="REPORT.json")
     pl.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG to write")
-    pl.add_argument("--dpi", type=_positive_int, default=100, help="resolution (default: 100)")
+    pl.add_argument("--dpi", type=positive_int, default=100, help="resolution (default: 100)")
 
     pv = sub.add_parser(
         "preview",
@@ -652,8 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="one row per time code, e.g. 6,12,18 (default: the frame where a point moved most)",
     )
-    pv.add_argument("--width", type=_positive_int, default=320, help="pixels of one panel (default: 320)")
-    pv.add_argument("--height", type=_positive_int, default=240, help="pixels of one panel (default: 240)")
+    pv.add_argument("--width", type=positive_int, default=320, help="pixels of one panel (default: 320)")
+    pv.add_argument("--height", type=positive_int, default=240, help="pixels of one panel (default: 240)")
     pv.add_argument(
         "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
     )
