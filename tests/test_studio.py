@@ -55,7 +55,9 @@ def test_in_memory_stage_matches_cli_and_leaves_other_layers_alone(tmp_path, cap
 
     assert report.written == [target.identifier] and report.output == target.identifier
     assert {lyr.identifier: lyr.ExportToString() for lyr in layers} == before
-    assert stage.GetPrimAtPath("/Demo/SkinnedBend").GetTypeName() == "Xform"
+    assert stage.GetPrimAtPath("/Demo/SkinnedBend").GetTypeName() == "SkelRoot"  # kept: validator-clean
+    skeleton_rel = stage.GetPrimAtPath("/Demo/SkinnedBend/Mesh").GetRelationship("skel:skeleton")
+    assert skeleton_rel.HasAuthoredTargets() and skeleton_rel.GetTargets() == []  # inert: not skinned twice
     assert [m.status for m in report.meshes] == ["corrected", "corrected"]
     assert max(m.max_relative_error() for m in report.meshes) <= tol.volume
 

@@ -5,13 +5,14 @@ The public API. Importing wvp touches neither ``pxr`` nor ``pyopencl``: the USD 
 banner, module loads and CUDA probe included) unless asked: ``wvp.set_verbose(True)`` or ``WVP_VERBOSE=1``.
 """
 
-from .correction import CorrectionResult, VolumeCorrector, correct_points
+from .core.corrector import CorrectionResult, VolumeCorrector
+from .core.settings import CorrectionSettings
+from .dispatch import correct_points
 from .geometry import deformation_gradients, deformation_weights, signed_volume, vertex_normals
 from .mesh import Topology
 from .runtime import set_verbose
 from .tolerances import tol
-
-__version__ = "0.1.0"
+from .version import __version__ as __version__
 
 _PIPELINE_NAMES = ("read_usd", "correct", "write_usd", "correct_stage", "AnimatedMesh", "Report")
 
@@ -23,6 +24,7 @@ __all__ = [
     "vertex_normals",
     "correct_points",
     "CorrectionResult",
+    "CorrectionSettings",
     "VolumeCorrector",
     "tol",
     "set_verbose",
