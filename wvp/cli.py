@@ -1,4 +1,5 @@
-"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview`` and ``bench``.
+"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview``, ``scenes``
+and ``bench``.
 
 ``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
 (``wvp: error: ...``, no traceback unless ``-v``) and returns the exit status. Every command takes ``-v``
@@ -127,31 +128,6 @@ def resolve_device(text: str | None) -> str:
     raise CliError(f"--device {text!r}: expected auto, cpu, cuda, cuda:N, opencl or opencl:P:D")
 
 
-def _reference(text: str):
-    if text in ("rest", "previous"):
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected rest, previous or a frame (time code), got {text!r}"
-        ) from None
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 class _Progress:
     """Per-mesh progress: a tqdm bar on stderr when it is a terminal, plain lines with --log-progress."""
 
@@ -206,9 +182,8 @@ def _print_correct_summary(report, out=None) -> None:
 # ---- subcommands --------------------------------------------------------------------------------
 def _cmd_correct(args) -> int:
     from . import pipeline
+    from .core.settings import settings_from_args
 
-    if args.iterations is not None and args.iterations < 1:
-        raise CliError("--iterations must be >= 1")
     text = (args.device or "auto").strip()
     if text == "cpu" or text.startswith("opencl"):
         device = resolve_device(text)
@@ -219,20 +194,14 @@ def _cmd_correct(args) -> int:
         report = pipeline.correct_stage(
             args.input,
             args.output,
+            settings=settings_from_args(args),
             mask=args.mask,
             exclude=args.exclude,
             weights=args.weights,
             prefix=args.prefix,
             qc=args.qc,
             frames=args.frames,
-            method=args.method,
-            reference=args.reference,
-            mode=args.mode,
-            iterations=args.iterations,
-            tolerance=args.tolerance,
             device=device,
-            deformation_measure=args.deformation_measure,
-            deformation_weighting=args.deformation_weighting,
             weld=not args.no_weld,
             normals=args.normals,
             flatten=args.flatten,
@@ -479,22 +448,41 @@ def _cmd_picture(args) -> int:
     return 0
 
 
+def _frame_count(text: str) -> int:
+    """argparse type of ``wvp scenes build --frames``: an integer >= 2 (the rest pose and one more)."""
+    from .core.settings import positive_int
+
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 frames (the rest pose and one more), got {text!r}")
+    return value
+
+
+def _cmd_scenes(args) -> int:
+    """``wvp scenes list`` / ``wvp scenes build NAME -o FILE``: the thesis's animated scenes (wvp.scenes)."""
+    from . import scenes
+
+    if args.scenes_command == "list":
+        print(f"{'scene':<22} {'model':<10} {'points':>7} {'triangles':>9}  motion")
+        for name, sc in scenes.SCENES.items():
+            _, segments, rings = scenes.THESIS_MODELS[sc.model]
+            print(f"{name:<22} {sc.model:<10} {segments * rings + 2:>7} {2 * segments * rings:>9}  "
+                  f"{sc.description}")
+        return 0
+    if args.name not in scenes.SCENES:
+        raise CliError(f"unknown scene {args.name!r} (`wvp scenes list` shows them)")
+    path = scenes.write_scene(args.name, args.output, frames=args.frames)
+    print(f"wrote {path} ({args.name}, {args.frames} frames, time codes 1..{args.frames})")
+    return 0
+
+
 def _cmd_bench(args, rest) -> int:
-    from . import bench  # the core engineer's benchmark driver; `wvp bench usd` reaches wvp.bench_usd
+    from . import bench  # the benchmark suites (wvp.bench): kernels, passes, methods, opencl, usd, cluster
 
     return int(bench.main(list(rest)) or 0)
 
 
 # ---- parser -------------------------------------------------------------------------------------
-def _core_default(name: str):
-    """The default of :func:`wvp.correct_points`'s option ``name`` (help texts show it; one home)."""
-    import inspect
-
-    from .correction import correct_points
-
-    return inspect.signature(correct_points).parameters[name].default
-
-
 def _common_options() -> argparse.ArgumentParser:
     """``-v`` / ``-q``, shared by every command."""
     common = argparse.ArgumentParser(add_help=False)
@@ -513,10 +501,9 @@ def _common_options() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .correction import DEFORMATION_DEFAULTS
+    from .core.settings import add_correction_args, positive_int
     from .pipeline import SOURCE_PATH_MODES
 
-    measure, weighting = DEFORMATION_DEFAULTS["wvp"]
     common = [_common_options()]
     parser = argparse.ArgumentParser(
         prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
@@ -534,40 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
-    c.add_argument(
-        "--method",
-        choices=("global", "deformation"),
-        default=None,
-        help=f"global (along normals) or deformation-weighted (default: {_core_default('method')})",
-    )
-    c.add_argument(
-        "--reference",
-        type=_reference,
-        default="rest",
-        metavar="rest|previous|FRAME",
-        help="deformation reference: rest pose, previous frame, or a frame (time code) (default: rest)",
-    )
-    c.add_argument(
-        "--mode",
-        choices=("wvp", "paper"),
-        default=None,
-        help="wvp (exact weighted step, clamped) or paper (the thesis equations literally) "
-        f"(default: {_core_default('mode')})",
-    )
-    c.add_argument(
-        "--deformation-measure",
-        choices=("frobenius", "strain"),
-        default=None,
-        help="deformation method: ||Q||_F (thesis) or the rotation-free strain ||Q^T Q - I||_F "
-        f"(default: {measure})",
-    )
-    c.add_argument(
-        "--deformation-weighting",
-        choices=("complement", "direct"),
-        default=None,
-        help=f"deformation method: 1 - DGV (thesis) or DGV (with strain: correct where it deformed) "
-        f"(default: {weighting})",
-    )
+    add_correction_args(c)
     c.add_argument(
         "-f",
         "--frames",
@@ -615,18 +569,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
     )
     c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
-    c.add_argument(
-        "--iterations",
-        type=_positive_int,
-        default=None,
-        help=f"most correction steps per frame (default: {_core_default('iterations')})",
-    )
-    c.add_argument(
-        "--tolerance",
-        type=_positive_float,
-        default=None,
-        help=f"relative volume error a frame stops at (default: {_core_default('tolerance'):.0e})",
-    )
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
     c.add_argument(
         "--source-path",
@@ -655,13 +597,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--chunk-frames",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="frames per streamed chunk (default: about 1.5M point-frames, at most 64)",
     )
     c.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
@@ -722,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("report", metavar="REPORT.json")
     pl.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG to write")
-    pl.add_argument("--dpi", type=_positive_int, default=100, help="resolution (default: 100)")
+    pl.add_argument("--dpi", type=positive_int, default=100, help="resolution (default: 100)")
 
     pv = sub.add_parser(
         "preview",
@@ -739,11 +681,24 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="one row per time code, e.g. 6,12,18 (default: the frame where a point moved most)",
     )
-    pv.add_argument("--width", type=_positive_int, default=320, help="pixels of one panel (default: 320)")
-    pv.add_argument("--height", type=_positive_int, default=240, help="pixels of one panel (default: 240)")
+    pv.add_argument("--width", type=positive_int, default=320, help="pixels of one panel (default: 320)")
+    pv.add_argument("--height", type=positive_int, default=240, help="pixels of one panel (default: 240)")
     pv.add_argument(
         "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
     )
+
+    sc = sub.add_parser(
+        "scenes",
+        parents=common,
+        help="the thesis's animated scenes: list them, or build one as a USD point cache",
+    )
+    sc_sub = sc.add_subparsers(dest="scenes_command", metavar="ACTION", required=True)
+    sc_sub.add_parser("list", parents=common, help="the scenes: model, points, triangles, motion")
+    sb = sc_sub.add_parser("build", parents=common, help="write one scene as a USD point cache")
+    sb.add_argument("name", metavar="NAME", help="a scene of `wvp scenes list`, e.g. cylinder1-bend")
+    sb.add_argument("-o", "--output", metavar="FILE", required=True, help="the USD file to write (.usdc/.usda)")
+    sb.add_argument("--frames", type=_frame_count, default=24,
+                    help="frames at time codes 1..N, 24 per second, the rest pose first (default: 24)")
 
     sub.add_parser(
         "bench",
@@ -817,6 +772,8 @@ def _dispatch(parser, args) -> int:
         return _cmd_demo(args)
     if args.command in ("plot", "preview"):
         return _cmd_picture(args)
+    if args.command == "scenes":
+        return _cmd_scenes(args)
     parser.error(f"unknown command {args.command}")
     return 2
 

@@ -23,6 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .core.corrector import VolumeCorrector
+from .core.corrector import check_encloses_volume as _check_shell_volumes
+from .core.settings import CorrectionSettings
+from .dispatch import correct_points
+from .geometry import signed_volume
+from .mesh import Topology
+from .tolerances import tol
+from .version import __version__
+
 
 __all__ = [
     "REPORT_SCHEMA",
@@ -78,12 +87,6 @@ def _usd_io():
     from . import usd_io  # pxr is imported here, on first use only
 
     return usd_io
-
-
-def _core():
-    import wvp
-
-    return wvp
 
 
 @dataclass
@@ -294,7 +297,7 @@ def _json_number(value) -> float | None:
 
 
 def _version() -> str:
-    return getattr(_core(), "__version__", "unknown")
+    return __version__
 
 
 # ---- topology and normals -------------------------------------------------------------------------
@@ -308,8 +311,7 @@ def build_topology(
     point_count: int | None = None,
 ):
     """wvp.Topology of a USD mesh; with ``weld`` coincident rest points (glTF seams) become one vertex."""
-    wvp = _core()
-    return wvp.Topology.from_faces(
+    return Topology.from_faces(
         face_vertex_counts,
         face_vertex_indices,
         orientation=orientation,
@@ -320,10 +322,8 @@ def build_topology(
 
 def check_encloses_volume(rest_points, topo) -> None:
     """Raise ValueError when a shell of the rest pose encloses (almost) no volume (tol.flat_volume)."""
-    from .correction import check_encloses_volume as check
-
     rest = np.asarray(rest_points, dtype=np.float64)
-    check(_core().signed_volume(rest, topo), rest)
+    _check_shell_volumes(signed_volume(rest, topo), rest)
 
 
 def compute_normals(
@@ -336,6 +336,7 @@ def compute_normals(
     weld_map=None,
     rest_points=None,
     rest_normals=None,
+    topology=None,
 ) -> np.ndarray:
     """Normals of polygon frames, in a USD normals interpolation.
 
@@ -349,6 +350,8 @@ def compute_normals(
             [F, face_count, 3]; ``constant`` -> [F, 1, 3].
         weld_map: int [V] input point -> welded vertex; split copies of a vertex (UV seams) then share
             one smooth normal, so seams do not show.
+        topology: the unwelded :class:`wvp.Topology` of these faces (``point_count`` = V), reused across
+            calls on the same mesh; built here when None.
     Returns float32 unit normals (zero where undefined); ``leftHanded`` flips the winding.
     """
     if interpolation == "faceVarying" and rest_points is not None and rest_normals is not None:
@@ -359,13 +362,11 @@ def compute_normals(
     single = pts.ndim == 2
     if single:
         pts = pts[None]
-    from .mesh import Topology
-
     counts = np.asarray(face_vertex_counts, dtype=np.int64)
     idx = np.asarray(face_vertex_indices, dtype=np.int64)
     point_count = pts.shape[1]
     # the same fan triangulation (and leftHanded reversal) as the correction; no welding: point ids
-    topo = Topology.from_faces(counts, idx, orientation=orientation, point_count=point_count)
+    topo = topology or Topology.from_faces(counts, idx, orientation=orientation, point_count=point_count)
     a, b, c = topo.triangles.T
     tri_face = topo.triangle_face
     key = np.arange(point_count) if weld_map is None else np.asarray(weld_map, dtype=np.int64)
@@ -435,27 +436,18 @@ def _animated_from_source(reader, src, points) -> AnimatedMesh:
     )
 
 
-def _correct_options(options: dict) -> dict:
-    """Split user options into correct_points keyword arguments (None means: core default)."""
-    allowed = ("method", "reference", "mode", "iterations", "tolerance", "device", "mask",
-               "deformation_measure", "deformation_weighting")
-    unknown = set(options) - set(allowed) - {"weld", "strict", "progress"}
-    if unknown:
-        raise TypeError(f"unknown correction option(s): {', '.join(sorted(unknown))}")
-    return {k: options[k] for k in allowed if options.get(k) is not None}
-
-
-def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
+def correct(animated_mesh: AnimatedMesh, *, settings: CorrectionSettings | None = None, device=None, mask=None,
+            weld: bool = True, strict: bool = False, **options) -> AnimatedMesh:
     """Volume-correct every frame of ``animated_mesh``; returns a new AnimatedMesh (input untouched).
 
-    Options (keyword-only): ``method`` (global|deformation), ``reference`` (rest|previous|frame index),
-    ``mode`` (wvp|paper), ``iterations``, ``tolerance``, ``device``, ``mask`` (per-point weights),
-    ``weld`` (default True), ``strict`` (open meshes are an error). The result's ``correction`` dict holds
-    ``volume_before``/``volume_after`` [F, shells], ``target_volume``, ``iterations``, ``timings``.
+    ``settings`` (:class:`wvp.CorrectionSettings`; ``options`` replace single fields of it, e.g.
+    ``method="deformation"``; a numeric ``reference`` is a frame index), ``device``, ``mask`` (per-point
+    weights), ``weld`` (coincident rest points are one vertex), ``strict`` (open meshes are an error).
+    The result's ``correction`` dict holds ``volume_before``/``volume_after`` [F, shells],
+    ``target_volume``, ``iterations``, ``timings``, ``settings``.
     Raises ValueError when the mesh cannot be corrected (degenerate topology, NaN points, open + strict).
     """
-    wvp = _core()
-    weld = options.get("weld", True)
+    settings = CorrectionSettings.build(settings, **options)
     m = animated_mesh
     topo = build_topology(
         m.face_vertex_counts,
@@ -465,11 +457,11 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
         weld=weld,
         point_count=m.point_count,
     )
-    if options.get("strict") and not topo.is_closed:
+    if strict and not topo.is_closed:
         raise ValueError(f"{m.path}: open mesh ({len(topo.open_shells)} open shell(s)) and strict is set")
     check_encloses_volume(m.reference_points, topo)
-    kwargs = _correct_options(options)
-    res = wvp.correct_points(m.points, topo, rest_points=m.reference_points, **kwargs)
+    res = correct_points(m.points, topo, settings=settings, rest_points=m.reference_points, device=device,
+                         mask=mask)
     corrected = replace(m, points=np.asarray(res.points, dtype=np.float32))
     corrected.correction = {
         "volume_before": np.asarray(res.volume_before),
@@ -480,6 +472,7 @@ def correct(animated_mesh: AnimatedMesh, **options) -> AnimatedMesh:
         "degenerate_triangles": int(res.degenerate_triangles),
         "timings": dict(res.timings),
         "welded_point_count": int(topo.welded_point_count),
+        "settings": settings.to_dict(),
     }
     return corrected
 
@@ -516,7 +509,7 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
             raise
 
 
-def _normals_for(src, points, normals_mode, *, weld_map):
+def _normals_for(src, points, normals_mode, *, weld_map, topology=None):
     if src.normals is None or normals_mode != "recompute":
         return None
     return compute_normals(
@@ -528,39 +521,33 @@ def _normals_for(src, points, normals_mode, *, weld_map):
         weld_map=weld_map,
         rest_points=src.rest_points,
         rest_normals=src.rest_normals,
+        topology=topology,
     )
 
 
 # ---- the streamed stage correction ----------------------------------------------------------------
-def effective_options(*, method, reference, mode, iterations, tolerance, device, deformation_measure,
-                      deformation_weighting, mask, frames, **pipeline_options) -> dict:
+def effective_options(*, settings: CorrectionSettings, device, mask, frames, **pipeline_options) -> dict:
     """Every option a stage correction runs with, defaults resolved to their values (the report's
-    ``options``): None in a correction option means :func:`wvp.correct_points`'s default, read from its
-    signature so the report cannot drift from the core; ``device`` None is the CPU (host data). The DG
-    measure and weighting are None with the global method, which does not use them."""
-    import inspect
-
-    from .correction import resolve_deformation_options
-
-    defaults = {k: p.default for k, p in inspect.signature(_core().correct_points).parameters.items()}
-    given = {"method": method, "mode": mode, "iterations": iterations, "tolerance": tolerance}
-    resolved = {k: defaults[k] if v is None else v for k, v in given.items()}
-    measure, weighting = resolve_deformation_options(resolved["mode"], deformation_measure, deformation_weighting)
-    if resolved["method"] != "deformation":
+    ``options``): the fields of ``settings`` (also recorded whole under ``correction``), ``device`` (None
+    is the CPU: host data). The DG measure and weighting are None with the global method, which does not
+    use them."""
+    measure, weighting = settings.deformation_measure, settings.deformation_weighting
+    if settings.method != "deformation":
         measure = weighting = None
     if isinstance(mask, str):
         mask = [m.strip() for m in mask.split(",") if m.strip()]
     if frames is not None and not isinstance(frames, str):
         frames = [float(t) for t in np.asarray(frames, dtype=np.float64).ravel()]
+    reference = settings.reference
     return {
-        "method": str(resolved["method"]),
-        "mode": str(resolved["mode"]),
-        "reference": "rest" if reference is None else reference if reference in ("rest", "previous")
-        else float(reference),
-        "iterations": int(resolved["iterations"]),
-        "tolerance": float(resolved["tolerance"]),
+        "method": settings.method,
+        "mode": settings.mode,
+        "reference": reference if reference in ("rest", "previous") else float(reference),
+        "iterations": settings.iterations,
+        "tolerance": settings.tolerance,
         "deformation_measure": measure,
         "deformation_weighting": weighting,
+        "correction": settings.to_dict(),
         "device": "cpu" if device is None else str(device),
         "mask": None if mask is None else [str(m) for m in mask],
         "frames": frames,
@@ -582,14 +569,8 @@ def correct_stage(
     prefix=None,
     qc: bool = False,
     frames=None,
-    method=None,
-    reference="rest",
-    mode=None,
-    iterations=None,
-    tolerance=None,
+    settings: CorrectionSettings | None = None,
     device=None,
-    deformation_measure=None,
-    deformation_weighting=None,
     weld: bool = True,
     normals: str = "recompute",
     flatten: bool = False,
@@ -601,6 +582,7 @@ def correct_stage(
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
     rest=None,
+    **options,
 ) -> Report:
     """Correct every animated mesh of ``stage_or_path`` and write ``out`` (what ``wvp correct`` runs) or
     author the result into ``layer``.
@@ -621,10 +603,10 @@ def correct_stage(
 
     Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
     thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
-    one thread writes finished chunks in order. ``reference``: ``rest``, ``previous``
-    or a time code (number) whose input frame is the deformation reference. ``method``, ``mode``,
-    ``iterations``, ``tolerance``, ``device``, ``deformation_measure`` and ``deformation_weighting`` are
-    those of :func:`wvp.correct_points` (None: its default); ``device`` may also be a callable returning
+    one thread writes finished chunks in order. ``settings``: the :class:`wvp.CorrectionSettings`
+    (``options`` replace single fields of it, e.g. ``method="deformation"``); a numeric ``reference`` is a
+    time code whose input frame is the deformation reference. ``device`` is that of
+    :func:`wvp.correct_points`, or a callable returning
     the device string, called once the stage is open and the first mesh's topology built (``wvp correct``
     starts CUDA meanwhile). ``source_path``: how OUT names the input in its sublayers
     (:data:`SOURCE_PATH_MODES`; default ``as-given``). A mesh that cannot be corrected is skipped and reported (``strict``: raised,
@@ -651,6 +633,7 @@ def correct_stage(
 
     from . import outputs
 
+    settings = CorrectionSettings.build(settings, **options)
     t_start = time.perf_counter()
     if out is None:
         lock = nullcontext()
@@ -663,9 +646,7 @@ def correct_stage(
             outputs.remove_stale(out)
         return _correct_stage_locked(
             stage_or_path, out, t_start=t_start, layer=layer, mask=mask, exclude=exclude, weights=weights,
-            prefix=prefix, qc=qc, frames=frames, method=method, reference=reference, mode=mode,
-            iterations=iterations, tolerance=tolerance, device=device,
-            deformation_measure=deformation_measure, deformation_weighting=deformation_weighting, weld=weld,
+            prefix=prefix, qc=qc, frames=frames, settings=settings, device=device, weld=weld,
             normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
         )
@@ -686,9 +667,8 @@ def _check_report_path(report_path, others) -> None:
 
 
 def _correct_stage_locked(
-    stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, method, reference, mode,
-    iterations, tolerance, device, deformation_measure, deformation_weighting, weld, normals, flatten,
-    source_path, strict, report_path, chunk_frames, workers, progress, log, rest,
+    stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, settings, device, weld,
+    normals, flatten, source_path, strict, report_path, chunk_frames, workers, progress, log, rest,
 ) -> Report:
     """:func:`correct_stage` once the output's lock is held."""
     io = _usd_io()
@@ -720,14 +700,8 @@ def _correct_stage_locked(
             writer.abort()
             raise
     options = effective_options(
-        method=method,
-        reference=reference,
-        mode=mode,
-        iterations=iterations,
-        tolerance=tolerance,
+        settings=settings,
         device=device,
-        deformation_measure=deformation_measure,
-        deformation_weighting=deformation_weighting,
         mask=mask,
         frames=frames,
         weld=weld,
@@ -756,7 +730,7 @@ def _correct_stage_locked(
         log(msg)
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     workers = default_workers(device) if workers is None else max(1, int(workers))
-    if mode == "paper":
+    if settings.mode == "paper":
         workers = 1  # paper mode's kernels use tile reductions, which Warp's CPU backend runs on one thread only
     pools = {
         "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
@@ -791,7 +765,9 @@ def _correct_stage_locked(
                 src,
                 pools,
                 totals,
-                reference=reference,
+                settings=settings,
+                device=device,
+                mask=mesh_weights.get(src.path),
                 weld=weld,
                 strict=strict,
                 normals=normals,
@@ -800,19 +776,6 @@ def _correct_stage_locked(
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 prepared=prepared.pop(src.path, None),
-                tolerance=options["tolerance"],
-                core_options=_correct_options(
-                    {
-                        "method": method,
-                        "mode": mode,
-                        "iterations": iterations,
-                        "tolerance": tolerance,
-                        "device": device,
-                        "deformation_measure": deformation_measure,
-                        "deformation_weighting": deformation_weighting,
-                        "mask": mesh_weights.get(src.path),
-                    }
-                ),
             )
             report.meshes.append(mesh_report)
             if mesh_report.status != "corrected":
@@ -997,20 +960,19 @@ def _mesh_topology(src, *, weld, strict):
 def float32_floor(rest_points, topo, *, max_abs_coordinate: float) -> np.ndarray:
     """Per shell, the relative volume error float32 positions can resolve:
     ``tol.float32_floor × max|p| × area / |volume|`` (float64 [shells]; see :class:`wvp.tolerances.Tolerances`)."""
-    wvp = _core()
     rest = np.asarray(rest_points, dtype=np.float64)[topo.weld_representative]
     a, b, c = (rest[topo.triangles[:, k]] for k in range(3))
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     shell_area = np.bincount(topo.shell_of_triangle, weights=area, minlength=topo.shell_count)
-    volume = np.abs(np.asarray(wvp.signed_volume(np.asarray(rest_points, dtype=np.float64), topo)).reshape(-1))
+    volume = np.abs(np.asarray(signed_volume(np.asarray(rest_points, dtype=np.float64), topo)).reshape(-1))
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(volume > 0, wvp.tol.float32_floor * max_abs_coordinate * shell_area / volume, np.inf)
+        return np.where(volume > 0, tol.float32_floor * max_abs_coordinate * shell_area / volume, np.inf)
 
 
 def convergence(shell_error, shell_floor, tolerance) -> np.ndarray:
     """bool [shells]: the worst relative error of each shell (over the frames) is at most
     ``tol.convergence_slack × max(tolerance, float32 floor)``."""
-    bound = _core().tol.convergence_slack * np.maximum(float(tolerance), np.asarray(shell_floor))
+    bound = tol.convergence_slack * np.maximum(float(tolerance), np.asarray(shell_floor))
     return np.asarray(shell_error) <= bound
 
 
@@ -1046,21 +1008,22 @@ def _correct_mesh_streamed(
     pools,
     totals,
     *,
-    reference,
+    settings,
+    device,
+    mask,
     weld,
     strict,
     normals,
     chunk_frames,
     progress,
-    core_options,
-    tolerance,
     prepared=None,
 ) -> MeshReport:
-    """Correct one mesh chunk by chunk. ``prepared``: ``(first frame, its read time, topology or the
-    ValueError of`` :func:`_mesh_topology` ``)`` when the caller has already read and built them;
-    ``tolerance``: the effective relative tolerance a frame counts as converged at (the report)."""
-    wvp = _core()
+    """Correct one mesh chunk by chunk with ``settings`` on ``device`` (``mask``: per-point weights or
+    None). ``prepared``: ``(first frame, its read time, topology or the ValueError of``
+    :func:`_mesh_topology` ``)`` when the caller has already read and built them. A frame counts as
+    converged at ``settings.tolerance`` (the report)."""
     times = np.asarray(src.time_codes, dtype=np.float64)
+    reference, tolerance = settings.reference, settings.tolerance
     mr = MeshReport(
         path=src.path,
         point_count=src.point_count,
@@ -1107,7 +1070,7 @@ def _correct_mesh_streamed(
     mr.welded_point_count = int(topo.welded_point_count)
     mr.reoriented_shells = list(winding.reoriented_shells)
     mr.flipped_faces = [int(f) for f in winding.flipped_faces]
-    rest_volume = np.asarray(wvp.signed_volume(np.asarray(rest, dtype=np.float64), topo)).reshape(-1)
+    rest_volume = np.asarray(signed_volume(np.asarray(rest, dtype=np.float64), topo)).reshape(-1)
     mr.inside_out_shells = [int(k) for k in np.flatnonzero(rest_volume < 0)]
 
     authored = src.authored_time_codes if src.authored_time_codes is not None else times
@@ -1121,27 +1084,24 @@ def _correct_mesh_streamed(
                 f"authored time sample ({float(authored[0])!r} .. {float(authored[-1])!r})")
         ref_frame, dt = timed_read(match[:1])
         timings["read"] += dt
-    core_reference = reference if reference in (None, "rest", "previous") else 0
     weld_map = topo.weld_map if weld else None
-
-    kwargs = dict(core_options)
-    if core_reference is not None:
-        kwargs["reference"] = core_reference
+    # the unwelded triangulation the normals are computed on, built once for every chunk
+    normals_topology = None
+    if src.normals is not None and normals == "recompute":
+        normals_topology = Topology.from_faces(src.face_vertex_counts, src.face_vertex_indices,
+                                               orientation=src.orientation, point_count=src.point_count)
 
     # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
-    # once, reused chunk after chunk). OpenCL goes through correct_points with a lead frame.
-    # They are built here, on the calling thread: their set-up launches tiled kernels, which Warp's CPU
-    # backend cannot run from two threads at once.
-    warp_device = not str(kwargs.get("device") or "").startswith("opencl")
+    # once, reused chunk after chunk; the device layout is shared). OpenCL goes through correct_points
+    # with a lead frame. They are built here, on the calling thread: their set-up launches tiled kernels,
+    # which Warp's CPU backend cannot run from two threads at once.
+    warp_device = not str(device or "").startswith("opencl")
     free_correctors: queue.SimpleQueue = queue.SimpleQueue()
     if warp_device:
-        options = {k: v for k, v in kwargs.items() if k != "reference"}
-        if ref_frame is not None:
-            options.update(reference="frame", reference_points=ref_frame[0])
-        else:
-            options["reference"] = core_reference or "rest"
+        reference_points = ref_frame[0] if ref_frame is not None else None
         for _ in range(pools["workers"]):
-            free_correctors.put(wvp.VolumeCorrector(topo, rest, max_frames=chunk_frames, **options))
+            free_correctors.put(VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points,
+                                                mask=mask, device=device, max_frames=chunk_frames))
 
     def correct_chunk(chunk, pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals.
@@ -1159,18 +1119,21 @@ def _correct_mesh_streamed(
         if warp_device:
             corrector = free_correctors.get()  # exclusive while this chunk runs
             try:
-                res = corrector.correct(pts, previous_frame=lead if core_reference == "previous" else None)
+                res = corrector.correct(pts, previous_frame=lead if reference == "previous" else None)
             finally:
                 free_correctors.put(corrector)
             skip = 0
         else:
             batch = pts if lead is None else np.concatenate([lead[None], pts])
-            # threads=1: the stage already runs one correction worker per core over chunks
-            res = wvp.correct_points(batch, topo, rest_points=rest, threads=1, **kwargs)
+            # threads=1: the stage already runs one correction worker per core over chunks; a frame
+            # reference is the lead frame, index 0 of the batch
+            chunk_settings = replace(settings, reference=0) if settings.fixed_reference else settings
+            res = correct_points(batch, topo, settings=chunk_settings, rest_points=rest, mask=mask, device=device,
+                                 threads=1)
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()
-        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map)
+        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology)
         return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
@@ -1181,7 +1144,7 @@ def _correct_mesh_streamed(
     pending_write = None
     written_frames = 0
     previous_last = None
-    if core_reference == "previous":
+    if reference == "previous":
         # the pose-to-pose reference of the first frame is the authored INPUT frame before it, as in a
         # run over the whole shot (so -f pieces give the frames of the whole run)
         earlier = authored[authored < times[0]]
@@ -1236,7 +1199,7 @@ def _correct_mesh_streamed(
                 if len(reads) < len(chunks) and len(reads) <= k + workers + 1:
                     reads.append(read_pool.submit(timed_read, chunks[len(reads)]))
                 lead = None
-                if core_reference == "previous" and previous_last is not None:
+                if reference == "previous" and previous_last is not None:
                     lead = previous_last  # the previous INPUT frame: chunks stay independent
                 elif ref_frame is not None:
                     lead = ref_frame[0]

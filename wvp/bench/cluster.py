@@ -1,6 +1,6 @@
 """The clustering benchmark: time and shape of the thesis Ch. 4 clusters (:mod:`wvp.cluster`) on the host.
 
-``python -m wvp.bench_cluster`` (to be reached as ``wvp bench cluster``) bends each capped cylinder of
+``wvp bench cluster`` (or ``python -m wvp.bench.cluster``) bends each capped cylinder of
 ``--sizes`` by the classic two-bone LBS elbow (or twists it) over ``--frames`` frames and times, best of
 ``--repeat``:
 
@@ -43,9 +43,9 @@ def bench_cluster(*, sizes=((128, 402),), clusters: int = 35, frames: int = 16, 
                   shot: str = "elbow", seeding: str = "farthest", repeat: int = 3, device: str = "cpu",
                   out=sys.stdout) -> list:
     """Run the benchmark (module docstring); returns one dict per size."""
-    from . import cluster as cl
-    from . import scenes
-    from .mesh import Topology
+    from .. import cluster as cl
+    from .. import scenes
+    from ..mesh import Topology
 
     rows = []
     for segments, rings in sizes:
@@ -92,11 +92,12 @@ def bench_cluster(*, sizes=((128, 402),), clusters: int = 35, frames: int = 16, 
 
 def main(argv=None) -> int:
     """``wvp bench cluster [options]``; returns the exit status."""
-    from .cluster import SEEDINGS
+    from ..cluster import SEEDINGS
+    from .kernels import _parse_sizes
 
     parser = argparse.ArgumentParser(prog="wvp bench cluster", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--sizes", default="128x402", help="capped cylinders SEGMENTSxRINGS,…")
+    parser.add_argument("--sizes", type=_parse_sizes, default="128x402", help="capped cylinders SEGMENTSxRINGS,…")
     parser.add_argument("--clusters", type=int, default=35, help="clusters k")
     parser.add_argument("--frames", type=int, default=16, help="frames of the shot")
     parser.add_argument("--chunk-frames", type=int, default=8, help="frames per Eq. 4.1 chunk")
@@ -106,11 +107,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu", help="Warp device of the Eq. 4.1 measure kernels")
     parser.add_argument("--json", default=None, help="also write the rows as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    sizes = []
-    for item in args.sizes.split(","):
-        seg, _, rings = item.lower().partition("x")
-        sizes.append((int(seg), int(rings)))
-    rows = bench_cluster(sizes=sizes, clusters=args.clusters, frames=args.frames, chunk_frames=args.chunk_frames,
+    rows = bench_cluster(sizes=args.sizes, clusters=args.clusters, frames=args.frames, chunk_frames=args.chunk_frames,
                          shot=args.shot, seeding=args.seeding, repeat=args.repeat, device=args.device)
     if args.json:
         with open(args.json, "w") as fh:
