@@ -1,7 +1,7 @@
 /* correction.cl -- the stop test, the Lagrange coefficient and the weighted correction
- * (SPEC §3-4; thesis Eq. 2.2-2.3, 3.4; contract "The wvp-mode algorithm").
+ * (docs/method.md §4-5; thesis Eq. 2.2-2.3, 3.4).
  *
- * Warp twins: wvp/kernels/correction.py step_control (shell_step), stepped_point / fused_volume_step
+ * Warp twins: wvp/kernels/correction.py step_control (shell_step), stepped_point / apply_step
  * (wvp-mode update with the clamp) and paper_update (paper mode).
  *
  * shell_step: NDRange [frames]; one work-item per frame walks its shells (few), so the per-frame
@@ -121,13 +121,9 @@ kernel void apply_correction(global float4* points,
     if (paper) {
         float len = length(g.xyz);
         float3 n = len > 0.0f ? g.xyz / len : (float3)(0.0f);
-        u = (coef[fs] * weight[fv] * g.w) * n;
+        u = wvp_paper_step(coef[fs], weight[fv], g.w, n);
     } else {
-        u = (coef[fs] * weight[fv]) * g.xyz;
-        float ulen = length(u);
-        float r = radius[fv];
-        if (clamp && ulen > r)
-            u *= r / ulen;
+        u = clamp ? wvp_step(coef[fs], weight[fv], g.xyz, radius[fv]) : (coef[fs] * weight[fv]) * g.xyz;
     }
     points[fv] += (float4)(u, 0.0f);
 }

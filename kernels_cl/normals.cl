@@ -1,7 +1,7 @@
-/* normals.cl -- face normals, vertex normals and the volume gradient (SPEC §2; thesis §2.1.3, §2.3).
+/* normals.cl -- face normals, vertex normals and the volume gradient (docs/method.md §3; thesis §2.1.3, §2.3).
  *
  * Warp twin: wvp/kernels/normals.py paper_normals / ring_normal_sum (and the gradient pass of
- * wvp/kernels/correction.py fused_volume_step): one-ring sums, tiled |g|^2 denominators.
+ * wvp/kernels/correction.py measure): one-ring sums, tiled |g|^2 denominators (terms from terms.cl).
  *
  *   n_t = (b-a) x (c-a)               (length = 2 * area; caps never contribute)
  *   g_v = 1/6 sum_{t containing v} n_t = dVol/dv
@@ -40,12 +40,12 @@ kernel void vertex_gradients(global const float4* points,
             float3 a = p[tri[3 * t]].xyz, b = p[tri[3 * t + 1]].xyz, c = p[tri[3 * t + 2]].xyz;
             nsum += cross(b - a, c - a);
         }
-        float3 g = nsum * (1.0f / 6.0f);
+        float3 g = wvp_gradient(nsum);
         float len = length(nsum);
         float3 n = len > 0.0f ? nsum / len : (float3)(0.0f);
         float ng = dot(n, g);
         grad[fv] = (float4)(g, ng);
-        value = paper ? (acc_t)ng * (acc_t)ng : (acc_t)weight[fv] * (acc_t)dot(g, g);
+        value = paper ? (acc_t)ng * (acc_t)ng : wvp_denominator_term(weight[fv], g);
     }
     acc_t total = wvp_group_sum(scratch, value);
     if (get_local_id(0) == 0)

@@ -83,7 +83,7 @@ def test_wheel_contains_report_schema(wheel):
 
 
 def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
-    """After pip install of the wheel into a fresh venv, wvp.cl loads the kernels from that install (through
+    """After pip install of the wheel into a fresh venv, wvp.opencl loads the kernels from that install (through
     importlib.resources) and, when an OpenCL device is present, builds them and corrects a bent cylinder."""
     env = tmp_path / "env"
     # PYTHONPATH (a checkout on it) would make pip see wvp as installed and python import the checkout
@@ -112,7 +112,7 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
         import sys
         sys.path.extend({deps!r})  # numpy, pyopencl, warp ... after the fresh env's own site-packages
         from pathlib import Path
-        import wvp, wvp.cl as cl
+        import wvp, wvp.opencl as ocl, wvp.opencl.runtime as cl
         env = Path({str(env)!r}).resolve()
         assert env in Path(wvp.__file__).resolve().parents, wvp.__file__
         folder = Path(str(cl._kernels_dir())).resolve()
@@ -128,7 +128,7 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
         from wvp import scenes
         points, counts, indices = scenes.capped_cylinder(16, 24)
         topo = wvp.Topology.from_faces(counts, indices, weld_points=points)
-        res = cl.correct_points(scenes.lbs_bend(points, frames=3), topo, device="opencl")
+        res = ocl.correct_points(scenes.lbs_bend(points, frames=3), topo, device="opencl")
         err = np.abs(res.volume_after / res.target_volume - 1).max()
         assert err < 1e-6, err
         print("OK", folder)
@@ -141,3 +141,9 @@ def test_installed_wheel_backend_finds_its_kernels(wheel, tmp_path):
     if "NO-OPENCL" in proc.stdout:
         pytest.skip(f"kernels found in the installed wheel; no OpenCL platform to run them: {proc.stdout}")
     assert proc.stdout.startswith("OK"), proc.stdout
+
+
+def test_wheel_contains_usdview_plugin(wheel):
+    """The wheel ships the usdview plugin with its plugInfo.json (PXR_PLUGINPATH_NAME points at it)."""
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert {"wvp/usdview/__init__.py", "wvp/usdview/plugInfo.json"} <= names

@@ -183,17 +183,21 @@ def run_chunk(task: ChunkTask, options: dict) -> dict:
 
 
 def resolved_options(**options) -> dict:
-    """The chunk options as the report records them (defaults resolved), for :func:`chunk_is_valid`."""
-    from .pipeline import effective_options
+    """The chunk options as the report records them (defaults resolved), for :func:`chunk_is_valid`:
+    ``options`` are those of :func:`wvp.pipeline.correct_stage` (CorrectionSettings fields, ``weld``,
+    ``normals``, ``weights``, ``rest``)."""
+    from .core.settings import CorrectionSettings
+    from .pipeline import CHUNK_OPTIONS, effective_options
 
-    keys = ("method", "reference", "mode", "iterations", "tolerance", "deformation_measure",
-            "deformation_weighting")
-    resolved = effective_options(device=None, mask=None, frames=None, **{k: options.get(k) for k in keys})
-    resolved.update(weld=options.get("weld", True), normals=options.get("normals", "recompute"),
-                    weights=options.get("weights"), rest=None if options.get("rest") is None else float(options["rest"]))
-    if options.get("reference") is None:
-        resolved["reference"] = "rest"
-    return resolved
+    pipeline_keys = {"weld": True, "normals": "recompute", "weights": None, "rest": None}
+    fields = {k: v for k, v in options.items() if k not in pipeline_keys}
+    resolved = effective_options(settings=CorrectionSettings.build(None, **fields), device=None, mask=None,
+                                 frames=None)
+    for key, default in pipeline_keys.items():
+        resolved[key] = options.get(key, default)
+    if resolved["rest"] is not None:
+        resolved["rest"] = float(resolved["rest"])
+    return {k: resolved.get(k) for k in CHUNK_OPTIONS}
 
 
 # ---- the Dask runner -------------------------------------------------------------------------------

@@ -201,38 +201,7 @@ class Topology:
         """
         counts = _as_int_array(face_vertex_counts, "face_vertex_counts")
         indices = _as_int_array(face_vertex_indices, "face_vertex_indices")
-        if orientation not in ("rightHanded", "leftHanded"):
-            raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
-        if counts.size == 0 or indices.size == 0:
-            raise ValueError("empty mesh: no faces")
-        bad = np.flatnonzero(counts < 3)
-        if bad.size:
-            raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
-        if counts.sum() != indices.size:
-            raise ValueError(
-                f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
-            )
-        if indices.min() < 0:
-            pos = int(np.argmin(indices))
-            raise ValueError(
-                f"face {_face_of_index(counts, pos)}: negative point index {indices[pos]} at faceVertexIndices[{pos}]"
-            )
-        _check_index_bound(counts, indices, point_count if weld_points is None else len(weld_points))
-        if weld_points is not None:
-            weld_points = np.asarray(weld_points, dtype=np.float64)
-            if weld_points.ndim != 2 or weld_points.shape[1] != 3:
-                raise ValueError(f"weld_points must have shape [points, 3], got {weld_points.shape}")
-            if point_count is not None and point_count != len(weld_points):
-                raise ValueError(f"point_count {point_count} != len(weld_points) {len(weld_points)}")
-            point_count = len(weld_points)
-        if point_count is None:
-            point_count = int(indices.max()) + 1
-        if indices.max() >= point_count:
-            pos = int(np.argmax(indices))
-            raise ValueError(
-                f"face {_face_of_index(counts, pos)}: point index {indices[pos]} at faceVertexIndices[{pos}] "
-                f"is beyond the {point_count} points given"
-            )
+        weld_points, point_count = _check_faces(counts, indices, orientation, weld_points, point_count)
 
         used = np.zeros(point_count, dtype=bool)
         used[indices] = True
@@ -274,19 +243,7 @@ class Topology:
         is_boundary &= directed[:, 0] != directed[:, 1]
         boundary_directed = directed[is_boundary]
 
-        # Shells: connected components over the triangles.
-        labels = _components(vertex_count, directed[:, 0], directed[:, 1])
-        vertex_used = np.zeros(vertex_count, dtype=bool)
-        vertex_used[triangles.ravel()] = True
-        # Renumber shells by their lowest vertex; unused vertices get -1.
-        used_labels = labels[vertex_used]
-        order = np.unique(used_labels, return_index=True)
-        first_vertex = np.flatnonzero(vertex_used)[order[1]]
-        shell_rank = np.argsort(np.argsort(first_vertex))
-        relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
-        relabel[order[0]] = shell_rank
-        shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
-        shell_count = int(len(order[0]))
+        shell_of_vertex, shell_count = _shells(vertex_count, directed, triangles)
         shell_of_triangle = shell_of_vertex[triangles[:, 0]].astype(np.int32)
 
         boundary_loops = _boundary_loops(boundary_directed)
@@ -441,6 +398,62 @@ def _check_index_bound(counts: np.ndarray, indices: np.ndarray, point_count: int
             f"face {_face_of_index(counts, pos)}: point index {top} at faceVertexIndices[{pos}] is absurd "
             f"(above {limit}; pass point_count if the mesh really has that many points)"
         )
+
+
+def _check_faces(counts: np.ndarray, indices: np.ndarray, orientation: str, weld_points, point_count):
+    """Validate a polygon mesh's arrays for :meth:`Topology.from_faces`; returns ``(weld_points as float64 or
+    None, point_count)``. Raises ValueError naming the face or index at fault."""
+    if orientation not in ("rightHanded", "leftHanded"):
+        raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
+    if counts.size == 0 or indices.size == 0:
+        raise ValueError("empty mesh: no faces")
+    bad = np.flatnonzero(counts < 3)
+    if bad.size:
+        raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
+    if counts.sum() != indices.size:
+        raise ValueError(
+            f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
+        )
+    if indices.min() < 0:
+        pos = int(np.argmin(indices))
+        raise ValueError(
+            f"face {_face_of_index(counts, pos)}: negative point index {indices[pos]} at faceVertexIndices[{pos}]"
+        )
+    _check_index_bound(counts, indices, point_count if weld_points is None else len(weld_points))
+    if weld_points is not None:
+        weld_points = np.asarray(weld_points, dtype=np.float64)
+        if weld_points.ndim != 2 or weld_points.shape[1] != 3:
+            raise ValueError(f"weld_points must have shape [points, 3], got {weld_points.shape}")
+        if point_count is not None and point_count != len(weld_points):
+            raise ValueError(f"point_count {point_count} != len(weld_points) {len(weld_points)}")
+        point_count = len(weld_points)
+    if point_count is None:
+        point_count = int(indices.max()) + 1
+    if indices.max() >= point_count:
+        pos = int(np.argmax(indices))
+        raise ValueError(
+            f"face {_face_of_index(counts, pos)}: point index {indices[pos]} at faceVertexIndices[{pos}] "
+            f"is beyond the {point_count} points given"
+        )
+    return weld_points, point_count
+
+
+def _shells(vertex_count: int, directed: np.ndarray, triangles: np.ndarray):
+    """``(shell_of_vertex int32 [vertex_count], shell_count)``: connected components over the triangles'
+    edges, numbered by their lowest vertex; vertices in no triangle get -1."""
+    labels = _components(vertex_count, directed[:, 0], directed[:, 1])
+    vertex_used = np.zeros(vertex_count, dtype=bool)
+    vertex_used[triangles.ravel()] = True
+    # Renumber shells by their lowest vertex; unused vertices get -1.
+    used_labels = labels[vertex_used]
+    order = np.unique(used_labels, return_index=True)
+    first_vertex = np.flatnonzero(vertex_used)[order[1]]
+    shell_rank = np.argsort(np.argsort(first_vertex))
+    relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
+    relabel[order[0]] = shell_rank
+    shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
+    shell_count = int(len(order[0]))
+    return shell_of_vertex, shell_count
 
 
 def _boundary_loops(boundary_directed: np.ndarray) -> list:
@@ -601,7 +614,7 @@ def _ring_fans(a: np.ndarray, b: np.ndarray, c: np.ndarray, slot_count: int) -> 
     return {"ring_offsets": offsets.astype(np.int32), "ring": ring.astype(np.int32)}
 
 
-def _padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
+def padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
     """Sort items by group and pad every group's run to a multiple of block_dim.
 
     Returns (item_of_slot with -1 padding, slot_of_item, group_of_slot)."""
@@ -622,7 +635,7 @@ def _padded_runs(group_of_item: np.ndarray, group_count: int, block_dim: int):
 def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
     """Map ``topo`` onto the padded slot layout used by every Warp kernel (see :class:`BlockLayout`)."""
     used = np.flatnonzero(topo.shell_of_vertex >= 0)
-    vslot_items, vslot_of_item, slot_shell = _padded_runs(topo.shell_of_vertex[used], topo.shell_count, block_dim)
+    vslot_items, vslot_of_item, slot_shell = padded_runs(topo.shell_of_vertex[used], topo.shell_count, block_dim)
     vertex_of_slot = np.where(vslot_items >= 0, used[np.maximum(vslot_items, 0)], -1).astype(np.int32)
     slot_of_vertex = np.full(topo.vertex_count, -1, dtype=np.int64)
     slot_of_vertex[used] = vslot_of_item
@@ -647,7 +660,7 @@ def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
         all_shell = np.concatenate([topo.shell_of_triangle, *cap_shell])
     else:
         all_rows, all_shell = tri_s, topo.shell_of_triangle
-    t_items, t_slot_of_item, t_slot_shell = _padded_runs(all_shell, topo.shell_count, block_dim)
+    t_items, t_slot_of_item, t_slot_shell = padded_runs(all_shell, topo.shell_count, block_dim)
     triangle_slots = np.full((len(t_items), 3), -1, dtype=np.int64)
     valid = t_items >= 0
     triangle_slots[valid] = all_rows[t_items[valid]]

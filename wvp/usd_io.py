@@ -8,9 +8,9 @@ This is the only wvp module that imports ``pxr``. It speaks NumPy to the rest of
   ``UsdAttribute.Get`` (references, value clips and layer offsets apply).
 - :class:`OverrideWriter` authors, with the Sdf API inside ``Sdf.ChangeBlock``, a layer of ``over`` specs
   only: corrected ``points`` and ``extent`` per time sample, recomputed (or blocked) normals, blocked
-  ``velocities``/``accelerations``, and for skinned meshes the baked overrides that stop a viewer from
-  skinning the corrected points a second time (the ``SkelRoot`` becomes an ``Xform``, as BakeSkinning
-  does). A small root layer sublayers ``[override, original]``. Files are written to a temporary name in
+  ``velocities``/``accelerations``, recomputed ``extentsHint`` where the input has one, and for skinned
+  meshes an inert binding that stops every reader from skinning the corrected points a second time while
+  the SkelRoot stays (validator-clean UsdSkel). A small root layer sublayers ``[override, original]``. Files are written to a temporary name in
   the output directory and renamed, so a failure never leaves a half-written output.
 """
 
@@ -95,6 +95,9 @@ class MeshSource:
         skinned: points come from UsdSkel skinning (baked in the session layer).
         skel_root: path of the SkelRoot above a skinned mesh, else None.
         normals: authored normals, or None.
+        rest_normals: float32 [N, 3], the authored normals of the rest pose in their interpolation, indexed
+            ones flattened (the default value, else the value at the rest or first time code); None when
+            there are none or their count does not match the interpolation.
         has_velocities: ``velocities`` or ``accelerations`` are authored (they get blocked).
         rest_time_code: the authored time code whose points are the rest pose (``first-sample`` and
             ``frame`` rest sources), else None.
@@ -117,6 +120,7 @@ class MeshSource:
     skinned: bool = False
     skel_root: str | None = None
     normals: NormalsSource | None = None
+    rest_normals: np.ndarray | None = None
     has_velocities: bool = False
     rest_time_code: float | None = None
     authored_time_codes: np.ndarray | None = None
@@ -618,6 +622,7 @@ class StageReader:
             if skinned and self._skinned[prim.GetPath()]
             else None,
             normals=normals,
+            rest_normals=self._rest_normals(prim, normals, rest_time, times[0], len(indices), point_count),
             has_velocities=has_vel,
             rest_time_code=rest_time,
             authored_time_codes=samples,
@@ -625,6 +630,30 @@ class StageReader:
             spec_path=self._spec_path(prim, points_attr),
             problem=problem,
         )
+
+    def _rest_normals(self, prim, normals, rest_time, first_time, corner_count, point_count):
+        """The authored normals of the rest pose (see ``MeshSource.rest_normals``), or None. A skinned mesh's
+        default value is its bind-pose normals (the bake only adds time samples)."""
+        if normals is None:
+            return None
+        expected = {"faceVarying": corner_count, "vertex": point_count, "varying": point_count}
+        if normals.interpolation not in expected:
+            return None
+        if normals.name == "primvars:normals":
+            pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
+            attr, read = pv.GetAttr(), pv.ComputeFlattened
+        else:
+            attr = UsdGeom.Mesh(prim).GetNormalsAttr()
+            read = attr.Get
+        candidates = [Usd.TimeCode.Default()] + [Usd.TimeCode(float(t)) for t in (rest_time, first_time) if t is not None]
+        for t in candidates:
+            if attr.Get(t) is None:
+                continue
+            value = read(t)
+            if value is not None and len(value) == expected[normals.interpolation]:
+                return _vt_to_numpy(value)
+            return None
+        return None
 
     # ---- reading ---------------------------------------------------------------------------------
     def read(self, mesh: MeshSource, time_codes) -> np.ndarray:
@@ -696,6 +725,20 @@ class StageReader:
                 # a usdz member resolves to "archive.usdz[member]"
                 paths.add(os.path.realpath(real.split("[", 1)[0]))
         return paths
+
+
+def uncorrected_times(corrected, times) -> np.ndarray:
+    """The float64 ``times`` farther than tol.time_code from every one of the sorted ``corrected``."""
+    from .tolerances import tol
+
+    corrected = np.asarray(corrected, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if not times.size or not corrected.size:
+        return times
+    pos = np.searchsorted(corrected, times)
+    below = corrected[np.clip(pos - 1, 0, len(corrected) - 1)]
+    above = corrected[np.clip(pos, 0, len(corrected) - 1)]
+    return times[np.minimum(np.abs(below - times), np.abs(above - times)) > tol.time_code]
 
 
 class OverrideWriter:
@@ -772,7 +815,7 @@ class OverrideWriter:
         UsdUtils.CopyLayerMetadata(reader.stage.GetRootLayer(), self.layer, True, True)
         self.layer.comment = f"wvp volume correction of {reader.path.name} (over specs only)"
         self._written: dict[str, MeshSource] = {}
-        self._skel_roots: set[str] = set()
+        self._written_times: dict[str, list] = {}
         self._unsaved_point_frames = 0
 
     # ---- per-mesh authoring ----------------------------------------------------------------------
@@ -814,8 +857,7 @@ class OverrideWriter:
             if self.hold_input:
                 self._hold_input(mesh, prim_spec)
         self._written[mesh.path] = mesh
-        if mesh.skinned and mesh.skel_root:
-            self._skel_roots.add(mesh.skel_root)
+        self._written_times[mesh.path] = []
 
     def _hold_input(self, mesh: MeshSource, prim_spec) -> None:
         """Keep the input unchanged wherever ``mesh`` is not corrected.
@@ -827,20 +869,11 @@ class OverrideWriter:
         itself that is not corrected, the input's own composed value there (a value block where it has
         none), and blocked attributes get blocks at the corrected times. Nothing is added when every
         authored sample is corrected."""
-        from .tolerances import tol
-
         corrected = np.asarray(mesh.time_codes, dtype=np.float64)
         authored = mesh.authored_time_codes if mesh.authored_time_codes is not None else corrected
 
         def uncorrected(times):
-            """``times`` farther than tol.time_code from every corrected time code."""
-            times = np.asarray(times, dtype=np.float64)
-            if not times.size:
-                return times
-            pos = np.searchsorted(corrected, times)
-            below = corrected[np.clip(pos - 1, 0, len(corrected) - 1)]
-            above = corrected[np.clip(pos, 0, len(corrected) - 1)]
-            return times[np.minimum(np.abs(below - times), np.abs(above - times)) > tol.time_code]
+            return uncorrected_times(corrected, times)
 
         prim = self.reader.stage.GetPrimAtPath(mesh.path)
         base = Sdf.Path(mesh.layer_path)
@@ -865,6 +898,7 @@ class OverrideWriter:
     def discard_mesh(self, mesh: MeshSource) -> None:
         """Remove what was authored for ``mesh`` (a mesh skipped half-way leaves nothing behind)."""
         self._written.pop(mesh.path, None)
+        self._written_times.pop(mesh.path, None)
         spec = self.layer.GetPrimAtPath(mesh.layer_path)
         if spec is None:
             return
@@ -880,12 +914,6 @@ class OverrideWriter:
                 edit.Add(Sdf.NamespaceEdit.Remove(path))
                 self.layer.Apply(edit)
                 path = path.GetParentPath()
-        if (
-            mesh.skinned
-            and mesh.skel_root
-            and not any(m.skel_root == mesh.skel_root for m in self._written.values())
-        ):
-            self._skel_roots.discard(mesh.skel_root)
 
     def write_frames(self, mesh: MeshSource, time_codes, points, normals=None) -> None:
         """Author corrected ``points`` (float32 [n, V, 3]) and their extents at ``time_codes`` (float64, as
@@ -895,6 +923,7 @@ class OverrideWriter:
         e_path = base.AppendProperty("extent")
         n_path = base.AppendProperty(mesh.normals.name) if mesh.normals is not None else None
         points = np.ascontiguousarray(points, dtype=np.float32)
+        self._written_times[mesh.path].append(np.asarray(time_codes, dtype=np.float64))
         with Sdf.ChangeBlock():
             for i, t in enumerate(time_codes):
                 value = Vt.Vec3fArray.FromNumpy(points[i])
@@ -912,49 +941,84 @@ class OverrideWriter:
             _save_layer(self.layer, self.override_path)
             self._unsaved_point_frames = 0
 
-    def _copy_skel_overrides(self) -> None:
-        """For every SkelRoot above a written mesh, carry over what BakeSkinning authored (SkelRoot ->
-        Xform, baked points of skinned prims wvp did not correct, rigid xforms), as ``over`` specs, and
-        leave the corrected meshes' own attributes alone."""
+    def _make_bindings_inert(self) -> None:
+        """Make the skeleton binding of every corrected skinned mesh inert, so that no reader skins the
+        corrected (already posed) points a second time, while the stage stays valid UsdSkel:
+
+        - ``skel:skeleton`` gets an explicitly empty target list (UsdSkel: explicitly unbound; it also stops
+          a binding inherited from an ancestor);
+        - ``primvars:skel:jointIndices`` and ``primvars:skel:jointWeights`` are value-blocked, so a reader
+          that binds from the joint primvars alone finds no influences either;
+        - the SkelRoot stays a SkelRoot (the SkelBindingAPI validators require one above bound prims), so
+          prims wvp did not correct (other meshes, rigid transforms, curves) go on being skinned live.
+
+        With ``normals_mode="keep"`` the skinned normals UsdSkel.BakeSkinning computed are carried over, as
+        the mesh itself is no longer skinned."""
         session = self.reader.session
-        own = set()
         for mesh in self._written.values():
-            for name in ("points", "extent", "normals", "primvars:normals", "primvars:normals:indices"):
-                own.add(Sdf.Path(mesh.path).AppendProperty(name))
-                own.add(Sdf.Path(mesh.layer_path).AppendProperty(name))
-        written = {Sdf.Path(p) for p in self._written}
-        for root in sorted(self._skel_roots):
-            root_path = Sdf.Path(root)
-            spec_paths: list = []
-            session.Traverse(root_path, spec_paths.append)
-            for path in sorted(spec_paths, key=lambda p: p.pathElementCount):
-                src = session.GetObjectAtPath(path)
-                if isinstance(src, Sdf.PrimSpec):
-                    dst = self._prim_spec(str(path))
-                    if src.typeName and str(src.typeName) != str(dst.typeName or ""):
-                        dst.typeName = src.typeName  # e.g. SkelRoot -> Xform, still an `over`
-                elif isinstance(src, Sdf.AttributeSpec):
-                    if path in own:
-                        continue
-                    if (
-                        self.normals_mode != "keep"
-                        and path.GetPrimPath() in written
-                        and path.name in ("normals", "primvars:normals")
-                    ):
-                        continue
-                    self._prim_spec(str(path.GetPrimPath()))
-                    if not Sdf.CopySpec(session, path, self.layer, path):
-                        raise UsdPipelineError(f"cannot copy baked skinning override {path}")
-            root_spec = self.layer.GetPrimAtPath(root_path)
-            if root_spec is not None and not root_spec.typeName:
-                root_spec.typeName = "Xform"
+            if not mesh.skinned:
+                continue
+            prim_spec = self._prim_spec(mesh.layer_path)
+            rel = prim_spec.relationships.get("skel:skeleton")
+            if rel is None:
+                rel = Sdf.RelationshipSpec(prim_spec, "skel:skeleton", False)
+            rel.targetPathList.ClearEditsAndMakeExplicit()
+            for name, type_name in (
+                ("primvars:skel:jointIndices", Sdf.ValueTypeNames.IntArray),
+                ("primvars:skel:jointWeights", Sdf.ValueTypeNames.FloatArray),
+            ):
+                self._attr_spec(prim_spec, name, type_name).default = Sdf.ValueBlock()
+            if self.normals_mode == "keep" and mesh.normals is not None:
+                path = Sdf.Path(mesh.path).AppendProperty(mesh.normals.name)
+                dst = Sdf.Path(mesh.layer_path).AppendProperty(mesh.normals.name)
+                if session.GetAttributeAtPath(path) is not None and not Sdf.CopySpec(
+                    session, path, self.layer, dst
+                ):
+                    raise UsdPipelineError(f"cannot copy baked skinning normals {path}")
+
+    def _recompute_extents_hints(self) -> None:
+        """Author ``extentsHint`` (``UsdGeom.ModelAPI.ComputeExtentsHint``) at every corrected time code on
+        each prim above a corrected mesh whose input has an authored extentsHint, computed on the composed
+        output, so the hint bounds the corrected geometry. Prims wvp did not correct count as UsdSkel poses
+        them (the stage is composed as corrected layer, then the reader's baked session layer, then the
+        input), so a hint over skinned meshes and rigidly bound transforms covers their animation too."""
+        times_by_mesh = {path: np.unique(np.concatenate(t)) for path, t in self._written_times.items() if t}
+        if not times_by_mesh:
+            return
+        stage = self.reader.stage
+        hinted = {}
+        for mesh_path, times in times_by_mesh.items():
+            prim = stage.GetPrimAtPath(mesh_path).GetParent()
+            while prim and not prim.IsPseudoRoot():
+                attr = prim.GetAttribute(UsdGeom.Tokens.extentsHint)
+                if attr and attr.HasAuthoredValue():
+                    hinted.setdefault(prim.GetPath(), []).append(times)
+                prim = prim.GetParent()
+        if not hinted:
+            return
+        composed = Sdf.Layer.CreateAnonymous("wvp-extents.usda")
+        for layer in (self.layer, self.reader.session, self.reader.stage.GetRootLayer()):
+            composed.subLayerPaths.append(layer.identifier)
+        out_stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
+        purposes = [UsdGeom.Tokens.default_, UsdGeom.Tokens.render, UsdGeom.Tokens.proxy, UsdGeom.Tokens.guide]
+        cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), purposes, useExtentsHint=False)
+        for prim_path, time_lists in sorted(hinted.items()):
+            model = UsdGeom.ModelAPI(out_stage.GetPrimAtPath(prim_path))
+            attr_path = prim_path.AppendProperty(UsdGeom.Tokens.extentsHint)
+            self._attr_spec(
+                self._prim_spec(str(prim_path)), UsdGeom.Tokens.extentsHint, Sdf.ValueTypeNames.Float3Array
+            )
+            for t in np.unique(np.concatenate(time_lists)):
+                cache.SetTime(Usd.TimeCode(float(t)))
+                self.layer.SetTimeSample(attr_path, float(t), model.ComputeExtentsHint(cache))
 
     # ---- commit ----------------------------------------------------------------------------------
     def commit(self) -> list[Path]:
         """Write the files (temporary names, then rename). Returns the paths written."""
         try:
             with Sdf.ChangeBlock():
-                self._copy_skel_overrides()
+                self._make_bindings_inert()
+            self._recompute_extents_hints()
             remap_prefixes(self.layer, self.prefixes)
             if self.flatten:
                 return [self._commit_flat()]
@@ -1026,6 +1090,7 @@ class OverrideWriter:
         composed.subLayerPaths.append(self.reader.stage.GetRootLayer().identifier)
         stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
         flat = stage.Flatten()
+        self._portable_asset_paths(flat)
         tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
         self._tmp_files.append(tmp)
         check_not_directory([self.out_path])
@@ -1038,6 +1103,22 @@ class OverrideWriter:
         replace_together([(tmp, self.out_path)])
         self._tmp_files.clear()
         return self.out_path
+
+    def _portable_asset_paths(self, flat) -> None:
+        """``Stage.Flatten`` anchors every asset path (textures, audio, ...) to an absolute path. Rewrite
+        each one that names a file relative to OUT's folder (lexically, links kept; ``source_path=
+        "absolute"`` leaves them absolute) with ``UsdUtils.ModifyAssetPaths``, so the flattened output and
+        its assets can move together (another mount point, another machine) and still resolve."""
+        if self.source_path_mode == "absolute":
+            return
+        folder = self.out_path.parent
+
+        def portable(asset_path: str) -> str:
+            if not os.path.isabs(asset_path.split("[", 1)[0]):
+                return asset_path
+            return source_asset_path(asset_path, folder, mode="relative")
+
+        UsdUtils.ModifyAssetPaths(flat, portable)
 
     def abort(self) -> None:
         """Remove temporary files and the output folders this writer created; nothing at the final paths
@@ -1121,50 +1202,50 @@ def _save_layer(layer, final: Path) -> None:
         raise UsdPipelineError(f"{final}: cannot save layer")
 
 
-def validate_stage(path) -> tuple[list[str], list[str], list[str]]:
-    """Run UsdValidation's registered validators on the stage at ``path``.
+def validate_stage(path) -> tuple[list[str], list[str]]:
+    """Run every registered UsdValidation validator on the stage at ``path``, with no filter.
 
-    Returns ``(errors, warnings, filtered)``: messages as ``"[validator] prim: message"``; ``filtered``
-    holds errors of UsdSkel validators that are known noise on baked output (a mesh keeps its
-    SkelBindingAPI after its SkelRoot became an Xform, which is exactly how UsdSkel.BakeSkinning leaves
-    a stage) and are not counted as errors.
+    Returns ``(errors, warnings)``: messages as ``"[validator] sites: message"``. ``errors`` are those of
+    type ``Error``; every other reported type (``Warn``, ``Info``, any a later usd-core adds) is a warning,
+    prefixed with its type when it is not ``Warn``.
+    Raises UsdPipelineError when the file is missing or the stage cannot be opened.
     """
-    from pxr import Tf, UsdValidation
+    from pxr import UsdValidation
 
-    if not os.path.isfile(str(path)):
+    if not os.path.isfile(str(path)) and not _ar_resolves(str(path)):
         raise UsdPipelineError(f"{path}: no such file")
     try:
         stage = Usd.Stage.Open(str(path))
-    except Tf.ErrorException as exc:
+    except RuntimeError as exc:  # Tf.ErrorException
         raise UsdPipelineError(f"{path}: cannot open stage: {tf_message(exc)}") from None
     if stage is None:
         raise UsdPipelineError(f"{path}: cannot open stage")
-    registry = UsdValidation.ValidationRegistry()
-    validators = registry.GetOrLoadAllValidators()
-    ctx = UsdValidation.ValidationContext(validators)
-    errors, warnings, filtered = [], [], []
-    for err in ctx.Validate(stage):
+    kinds = UsdValidation.ValidationErrorType
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors, warnings = [], []
+    for err in UsdValidation.ValidationContext(validators).Validate(stage):
         if err.HasNoError():
             continue
-        name = str(err.GetValidator().GetMetadata().name) if err.GetValidator() else str(err.GetName())
-        sites = ", ".join(str(s.GetPrim().GetPath()) for s in err.GetSites() if s.IsPrim()) or str(path)
-        text = f"[{name}] {sites}: {err.GetMessage()}"
+        validator = err.GetValidator()
+        name = str(validator.GetMetadata().name) if validator else str(err.GetName())
+        sites = ", ".join(_site_text(s) for s in err.GetSites()) or str(path)
+        text = f"[{name}] {sites}: {' '.join(str(err.GetMessage()).split())}"
         kind = err.GetType()
-        if kind == UsdValidation.ValidationErrorType.Error or kind == UsdValidation.ValidationErrorType.Fatal:
-            if _is_baked_skel_noise(name, err.GetMessage()):
-                filtered.append(text)
-            else:
-                errors.append(text)
-        else:
+        if kind == kinds.Error:
+            errors.append(text)
+        elif kind == kinds.Warn:
             warnings.append(text)
-    return errors, warnings, filtered
+        else:
+            warnings.append(f"({getattr(kind, 'displayName', kind)}) {text}")
+    return errors, warnings
 
 
-def _is_baked_skel_noise(validator_name: str, message: str) -> bool:
-    name = validator_name.lower()
-    return "usdskel" in name and (
-        "skelroot" in name.replace("_", "") or "skelbinding" in name.replace("_", "")
-    )
+def _site_text(site) -> str:
+    """Where a validation error is: the prim or property path, else the layer."""
+    if site.IsPrim() or site.IsProperty():
+        return str(site.GetPrim().GetPath() if site.IsPrim() else site.GetProperty().GetPath())
+    layer = site.GetLayer()
+    return str(layer.identifier) if layer else "stage"
 
 
 # ---- scene authoring (demo scene, benchmark caches) -----------------------------------------------
@@ -1486,7 +1567,7 @@ class LayerWriter(OverrideWriter):
         self.normals_mode = normals_mode
         self._tmp_files, self._token = [], ""
         self.layer = Sdf.Layer.CreateAnonymous("wvp-staging.usda")
-        self._written, self._skel_roots, self._unsaved_point_frames = {}, set(), 0
+        self._written, self._written_times, self._unsaved_point_frames = {}, {}, 0
         self.source_path_mode = "as-given"  # no file names the input
         # a layer a DCC cooks frame by frame: each call authors its own frames only (holding the input at
         # the others would overwrite the frames earlier calls corrected)
@@ -1494,7 +1575,8 @@ class LayerWriter(OverrideWriter):
 
     def commit(self) -> list:
         with Sdf.ChangeBlock():
-            self._copy_skel_overrides()
+            self._make_bindings_inert()
+        self._recompute_extents_hints()
         remap_prefixes(self.layer, self.prefixes)
         merge_layer(self.layer, self.target)
         return [self.target.identifier]
@@ -1624,25 +1706,34 @@ class QcWriter:
                 raise UsdPipelineError(f"{self._tmp}: cannot create layer")
             UsdUtils.CopyLayerMetadata(reader.stage.GetRootLayer(), self.layer, True, True)
             self.layer.comment = f"wvp QC of {reader.path.name}: displacement and its heat map (mute to hide)"
-        self._scale: dict[str, float] = {}
+        self._scale: dict[str, float] = {}  # mesh path -> largest displacement so far
+        self._layer_paths: dict[str, str] = {}  # mesh path -> its spec path in the layer
         self.target_name = getattr(inner, "target_name", None)
         self.source_path_mode = inner.source_path_mode
 
     def begin_mesh(self, mesh: MeshSource) -> None:
+        """The QC primvars of ``mesh``; where the inner writer holds the input (authored times not
+        corrected), the displacement is 0 there."""
         self.inner.begin_mesh(mesh)
         with Sdf.ChangeBlock():
-            prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(mesh.path))
+            prim = Sdf.CreatePrimInLayer(self.layer, Sdf.Path(mesh.layer_path))
             for name, type_name in ((QC_DISPLACEMENT, Sdf.ValueTypeNames.FloatArray),
                                     ("displayColor", Sdf.ValueTypeNames.Color3fArray)):
                 attr = Sdf.AttributeSpec(prim, "primvars:" + name, type_name, Sdf.VariabilityVarying)
                 attr.SetInfo("interpolation", "vertex")
+            if getattr(self.inner, "hold_input", False) and mesh.authored_time_codes is not None:
+                path = Sdf.Path(mesh.layer_path).AppendProperty("primvars:" + QC_DISPLACEMENT)
+                still = Vt.FloatArray.FromNumpy(np.zeros(mesh.point_count, dtype=np.float32))
+                for t in uncorrected_times(mesh.time_codes, mesh.authored_time_codes):
+                    self.layer.SetTimeSample(path, float(t), still)
         self._scale[mesh.path] = 0.0
+        self._layer_paths[mesh.path] = mesh.layer_path
 
     def write_frames(self, mesh: MeshSource, time_codes, points, normals=None) -> None:
         self.inner.write_frames(mesh, time_codes, points, normals)
         before = self.reader.read(mesh, time_codes).astype(np.float64)
         moved = np.linalg.norm(np.asarray(points, np.float64) - before, axis=2).astype(np.float32)
-        path = Sdf.Path(mesh.path).AppendProperty("primvars:" + QC_DISPLACEMENT)
+        path = Sdf.Path(mesh.layer_path).AppendProperty("primvars:" + QC_DISPLACEMENT)
         with Sdf.ChangeBlock():
             for t, frame in zip(time_codes, moved):
                 self.layer.SetTimeSample(path, float(t), Vt.FloatArray.FromNumpy(frame))
@@ -1651,7 +1742,7 @@ class QcWriter:
     def discard_mesh(self, mesh: MeshSource) -> None:
         self.inner.discard_mesh(mesh)
         self._scale.pop(mesh.path, None)
-        spec = self.layer.GetPrimAtPath(mesh.path)
+        spec = self.layer.GetPrimAtPath(mesh.layer_path)
         if spec is not None:
             for name in (QC_DISPLACEMENT, "displayColor"):
                 if "primvars:" + name in spec.properties:
@@ -1662,7 +1753,7 @@ class QcWriter:
 
         with Sdf.ChangeBlock():
             for mesh_path, scale in self._scale.items():
-                base = Sdf.Path(mesh_path)
+                base = Sdf.Path(self._layer_paths[mesh_path])
                 d_path = base.AppendProperty("primvars:" + QC_DISPLACEMENT)
                 c_path = base.AppendProperty("primvars:displayColor")
                 # nested: GetCustomDataByKey("wvp:heatScale") reads a key path

@@ -1,6 +1,6 @@
 """The farm benchmark: ``wvp batch`` on Dask distributed, 1 vs 2 workers, against a plain loop.
 
-``wvp bench batch`` (through :mod:`wvp.bench`) generates ``--shots`` point caches (default 8: capped
+``wvp bench batch`` (through :mod:`wvp.bench`) or ``python -m wvp.bench.batch`` generates ``--shots`` point caches (default 8: capped
 cylinders of ``--segments`` × ``--rings``, bent and twisted by LBS over ``--frames`` frames), then times,
 each from a cold output folder:
 
@@ -33,7 +33,7 @@ __all__ = ["build_parser", "generate_shots", "run"]
 
 def generate_shots(folder, *, shots: int, frames: int, segments: int, rings: int) -> list[Path]:
     """``shots`` caches in ``folder``: even ones an LBS bend, odd ones an LBS twist (time codes 1..frames)."""
-    from . import scenes, usd_io
+    from .. import scenes, usd_io
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -76,7 +76,7 @@ def _cluster_start_s(distributed, workers: int) -> float:
 def _warm_worker() -> None:
     import warp as wp
 
-    from . import pipeline, usd_io  # noqa: F401
+    from .. import pipeline, usd_io  # noqa: F401
 
     wp.config.quiet = True
     wp.init()
@@ -84,7 +84,7 @@ def _warm_worker() -> None:
 
 def run(argv=None) -> int:
     """Run the benchmark (see the module docstring); returns 0 when every shot was merged."""
-    from . import farm
+    from .. import farm
 
     args = build_parser().parse_args(argv)
     distributed = farm._distributed()
