@@ -172,8 +172,9 @@ def test_killed_worker_still_writes_every_chunk(tmp_path, shots, whole):
             name = farm.shot_name(shot["shot"])
             np.testing.assert_allclose(_points(shot["output"], range(1, FRAMES + 1)), whole["global"][name],
                                        atol=1e-6, rtol=0)
-    leftovers = [p for p in tmp_path.rglob("*") if ".wvp-tmp-" in p.name]
-    assert leftovers == [] or all(summary["shots"][i]["status"] != "merged" for i in range(2))
+    if all(c["status"] == "written" for s in summary["shots"] for c in s["chunks"]):
+        # a re-run of a killed chunk removes its temporary file before writing the layer
+        assert [p for p in tmp_path.rglob("*") if ".wvp-tmp-" in p.name] == []
     assert digest(shots) == before
 
 

@@ -359,6 +359,43 @@ def test_full_disk_is_one_line_exit_1(tmp_path):
     assert digest([path]) == before
 
 
+def _immutable(path, on: bool) -> bool:
+    """chattr +i / -i (root on ext4: even root cannot write there); False when not available."""
+    import shutil
+
+    if not shutil.which("chattr"):
+        return False
+    return subprocess.run(["chattr", "+i" if on else "-i", str(path)], capture_output=True, check=False).returncode == 0
+
+
+def test_permission_denied_is_one_line_and_keeps_the_pair(tmp_path, capsys):
+    """A folder nobody may write to (chattr +i: root too) is one `wvp: error:` line, exit 1, nothing written;
+    an OUT.usda that cannot be replaced leaves the previous OUT.usda + layer pair as it was."""
+    path, _, _ = write_cache(tmp_path / "in.usda", frames=4)
+    before = digest([path])
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    if not _immutable(locked, True):
+        pytest.skip("chattr +i is not available here")
+    try:
+        rc, _, err = _run(capsys, "correct", path, "-o", locked / "o.usda", "--device", "cpu")
+    finally:
+        _immutable(locked, False)
+    assert rc == 1 and err.startswith("wvp: error: ") and "Operation not permitted" in err, err
+    assert len(err.strip().splitlines()) == 1 and list(locked.iterdir()) == []
+    out = tmp_path / "o.usda"
+    assert _run(capsys, "correct", path, "-o", out, "--device", "cpu")[0] == 0
+    pair = digest([out, tmp_path / "o.wvp.usdc"])
+    _immutable(out, True)
+    try:
+        rc, _, err = _run(capsys, "correct", path, "-o", out, "--device", "cpu", "--method", "deformation")
+    finally:
+        _immutable(out, False)
+    assert rc == 1 and "Operation not permitted" in err and len(err.strip().splitlines()) == 1, err
+    assert digest([out, tmp_path / "o.wvp.usdc"]) == pair and _temporaries(tmp_path) == []
+    assert digest([path]) == before
+
+
 # ---- 5. honest results ------------------------------------------------------------------------------
 def _flip_quarter(counts, idx, seed=0):
     rng = np.random.default_rng(seed)

@@ -210,19 +210,20 @@ class ShotResult:
 
 
 def expand_shots(shots) -> list[str]:
-    """Files and globs -> file paths (sorted per glob); a missing file or an empty glob is an error; two
-    shots with one name (one ``DIR/<shot>.usda``) are an error."""
+    """Files and globs -> absolute file paths (sorted per glob; workers elsewhere need no common working
+    folder); a missing file or an empty glob is an error; two shots with one name (one
+    ``DIR/<shot>.usda``) are an error."""
     found = []
     for pattern in shots:
         if any(c in str(pattern) for c in "*?["):
             matches = sorted(glob.glob(str(pattern)))
             if not matches:
                 raise _pipeline_error()(f"{pattern}: no shot matches")
-            found.extend(matches)
+            found.extend(os.path.abspath(m) for m in matches)
         else:
             if not os.path.isfile(pattern):
                 raise _pipeline_error()(f"{pattern}: no such file")
-            found.append(str(pattern))
+            found.append(os.path.abspath(pattern))
     names: dict[str, str] = {}
     for shot in found:
         name = shot_name(shot)
@@ -274,7 +275,7 @@ def batch(
     distributed = _distributed()
     t_start = time.perf_counter()
     progress = progress or (lambda line: None)
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).absolute()
     out_dir.mkdir(parents=True, exist_ok=True)
     run_options = dict(options, device=device, workers=int(task_workers))
     want = resolved_options(**options)

@@ -763,6 +763,8 @@ class OverrideWriter:
     prefixes: tuple = ()
     #: Layers the root file sublayers before the override (``./OUT.wvp.qc.usdc``; set by QcWriter).
     extra_sublayers: tuple = ()
+    #: ``(temporary, final)`` files replaced together with OUT and its layer (the QC layer; set by QcWriter).
+    extra_moves: tuple = ()
 
     def __init__(
         self,
@@ -1060,7 +1062,7 @@ class OverrideWriter:
         root.subLayerPaths.append("./" + self.override_path.name)
         root.subLayerPaths.append(self._source_asset_path(self.out_path.parent))
         _save_layer(root, self.out_path)
-        replace_together([(tmp_override, self.override_path), (root_tmp, self.out_path)])
+        replace_together([*self.extra_moves, (tmp_override, self.override_path), (root_tmp, self.out_path)])
         self._tmp_files.clear()
         return [self.out_path, self.override_path]
 
@@ -1769,11 +1771,10 @@ class QcWriter:
             if self.path is None:
                 return self.inner.commit()
             remap_prefixes(self.layer, self.inner.prefixes)
-            if not self.layer.Save():
-                raise UsdPipelineError(f"{self.path}: cannot save layer")
+            _save_layer(self.layer, self.path)
             self.inner.extra_sublayers = ("./" + self.path.name,)
+            self.inner.extra_moves = ((self._tmp, self.path),)  # replaced with OUT and its layer, or none
             written = self.inner.commit()
-            os.replace(self._tmp, self.path)
             self._tmp = None
             return [*written, self.path]
         except BaseException:

@@ -9,9 +9,11 @@ each from a cold output folder:
 2. ``dask 1``: :func:`wvp.farm.batch` on a ``LocalCluster`` of 1 worker process;
 3. ``dask 2``: the same on 2 workers.
 
-It prints the wall times, the speed-up ``dask 1 / dask 2`` and the Dask path's overhead per task,
-``(dask 1 - loop) / tasks``, with and without the cluster's start (workers importing wvp and Warp, kernels
-loaded from the cache). Warp kernels are compiled by the loop first, so no timing includes compilation.
+Each cluster is started and its workers warmed (wvp, pxr and Warp imported, ``wp.init()``) before the
+clock starts; the start is printed apart. It prints the wall times, the speed-up ``dask 1 / dask 2`` (also
+with the starts) and the Dask path's overhead per task, ``(dask 1 - loop) / tasks``: scheduling, sending
+the task, opening the stage in the worker, the merge reading the chunk layers back. Warp kernels are
+compiled by the loop first, so no timing includes compilation.
 """
 
 from __future__ import annotations
@@ -64,15 +66,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _cluster_start_s(distributed, workers: int) -> float:
-    """Seconds to start a LocalCluster of ``workers`` processes and import wvp's pipeline on each."""
-    t0 = time.perf_counter()
-    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                  silence_logs=logging.CRITICAL) as cluster, distributed.Client(cluster) as client:
-        client.run(_warm_worker)
-    return time.perf_counter() - t0
-
-
 def _warm_worker() -> None:
     import warp as wp
 
@@ -115,30 +108,35 @@ def run(argv=None) -> int:
     figures["loop_s"] = time.perf_counter() - t0
     ok = True
     for workers in (int(w) for w in args.workers.split(",")):
-        start = _cluster_start_s(distributed, workers)
         out = fresh(f"dask{workers}")
         t0 = time.perf_counter()
-        summary = farm.batch(shots, out, workers=workers, chunk_frames=args.chunk_frames, device=args.device,
-                             **options)
-        figures[f"dask{workers}_s"] = time.perf_counter() - t0
-        figures[f"dask{workers}_start_s"] = start
+        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                      dashboard_address=None, silence_logs=logging.CRITICAL) as cluster:
+            with distributed.Client(cluster) as client:
+                client.run(_warm_worker)
+            figures[f"dask{workers}_start_s"] = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            summary = farm.batch(shots, out, scheduler=cluster.scheduler_address, chunk_frames=args.chunk_frames,
+                                 device=args.device, **options)
+            figures[f"dask{workers}_s"] = time.perf_counter() - t1
         ok = ok and farm.batch_exit_status(summary) in (0, 3)
     print(f"wvp bench batch: {args.shots} shots x {args.frames} frames x {figures['points']} points "
           f"({args.method}), {figures['tasks']} chunk tasks of {args.chunk_frames} frames, device {args.device}, "
           f"{os.cpu_count()} CPUs")
     print(f"  plain loop (this process)     {figures['loop_s']:7.2f} s")
     for workers in (int(w) for w in args.workers.split(",")):
-        print(f"  dask, {workers} worker(s)              {figures[f'dask{workers}_s']:7.2f} s   (cluster start "
+        print(f"  dask, {workers} warm worker(s)         {figures[f'dask{workers}_s']:7.2f} s   (+ cluster start "
               f"{figures[f'dask{workers}_start_s']:.2f} s)")
     if "dask1_s" in figures and "dask2_s" in figures:
         figures["speedup_1_to_2"] = figures["dask1_s"] / figures["dask2_s"]
-        print(f"  speed-up 1 -> 2 workers       {figures['speedup_1_to_2']:7.2f} x")
+        figures["speedup_1_to_2_with_start"] = (figures["dask1_s"] + figures["dask1_start_s"]) / (
+            figures["dask2_s"] + figures["dask2_start_s"])
+        print(f"  speed-up 1 -> 2 workers       {figures['speedup_1_to_2']:7.2f} x   "
+              f"({figures['speedup_1_to_2_with_start']:.2f} x with the cluster start)")
     if "dask1_s" in figures:
         figures["overhead_per_task_s"] = (figures["dask1_s"] - figures["loop_s"]) / figures["tasks"]
-        figures["overhead_per_task_without_start_s"] = (
-            figures["dask1_s"] - figures["dask1_start_s"] - figures["loop_s"]) / figures["tasks"]
         print(f"  Dask overhead per task        {1e3 * figures['overhead_per_task_s']:7.1f} ms   "
-              f"({1e3 * figures['overhead_per_task_without_start_s']:.1f} ms without the cluster start)")
+              "((dask, 1 warm worker - plain loop) / tasks)")
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     return 0 if ok else 1
