@@ -66,7 +66,7 @@ def whole(shots, tmp_path_factory):
 def cluster():
     """A Dask LocalCluster of 2 worker processes (one thread each), shared by the batch tests."""
     distributed = pytest.importorskip("distributed", reason="wvp[dask] is not installed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                                   silence_logs=logging.CRITICAL) as local:
         yield local
 
@@ -149,7 +149,7 @@ def test_killed_worker_still_writes_every_chunk(tmp_path, shots, whole):
     (or, if one could not be, it is reported missing with shot and frames), never partial."""
     distributed = pytest.importorskip("distributed", reason="wvp[dask] is not installed")
     before = digest(shots)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                                   silence_logs=logging.CRITICAL) as local:
         killed = []
 

@@ -340,7 +340,7 @@ def _run_tasks(distributed, tasks, run_options, *, workers, scheduler, retries, 
     if scheduler is None:
         cluster = distributed.LocalCluster(
             n_workers=int(workers or os.cpu_count() or 1), threads_per_worker=1, processes=True,
-            dashboard_address=None, resources=resources, silence_logs=logging.CRITICAL,
+            dashboard_address=":0", resources=resources, silence_logs=logging.CRITICAL,
         )
     client = distributed.Client(cluster if cluster is not None else scheduler)
     try:

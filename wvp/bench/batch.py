@@ -111,7 +111,7 @@ def run(argv=None) -> int:
         out = fresh(f"dask{workers}")
         t0 = time.perf_counter()
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      dashboard_address=None, silence_logs=logging.CRITICAL) as cluster:
+                                      dashboard_address=":0", silence_logs=logging.CRITICAL) as cluster:
             with distributed.Client(cluster) as client:
                 client.run(_warm_worker)
             figures[f"dask{workers}_start_s"] = time.perf_counter() - t0
