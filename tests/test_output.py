@@ -107,21 +107,25 @@ def test_cli_is_quiet_by_default_and_verbose_with_v(tmp_path):
     assert rc == 0 and out == "" and (tmp_path / "c.usda").is_file(), (out, err)
 
 
-@pytest.mark.parametrize("command", ["correct", "inspect", "check", "demo", "plot", "preview"])
-def test_every_command_takes_v_and_q_and_shows_defaults(command, capsys):
-    """Each command accepts -v and -q, and every optional option's help line states its default."""
+def test_every_command_takes_v_and_q_and_shows_defaults():
+    """Every command (bench forwards them itself) accepts -v and -q, and every optional option's help line
+    states its default."""
     import argparse
 
     from wvp.cli import build_parser
 
     parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
-    flags = {s for a in sub._actions for s in a.option_strings}
-    assert {"-v", "-q", "--verbose", "--quiet"} <= flags
-    for action in sub._actions:
-        if not action.option_strings or action.required or action.dest in ("help", "verbose", "quiet"):
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    assert {"correct", "inspect", "check", "demo", "plot", "preview"} <= set(commands)
+    for command, sub in commands.items():
+        if command == "bench":
             continue
-        assert action.help and "default" in action.help, f"{command} {action.option_strings}: {action.help!r}"
+        flags = {s for a in sub._actions for s in a.option_strings}
+        assert {"-v", "-q", "--verbose", "--quiet"} <= flags, command
+        for action in sub._actions:
+            if not action.option_strings or action.required or action.dest in ("help", "verbose", "quiet"):
+                continue
+            assert action.help and "default" in action.help, f"{command} {action.option_strings}: {action.help!r}"
 
 
 def test_errors_are_one_clean_line(tmp_path, capsys):
@@ -253,3 +257,44 @@ def test_flattened_output_opens_from_another_folder_with_every_asset_resolved(tm
         value = attr.Get()
         assert value.path == "../asset/tex.png" and value.resolvedPath, (attr.GetPath(), value)
     assert moved.GetPrimAtPath("/Root/Mesh").GetAttribute("points").GetNumTimeSamples() == 3
+
+
+def test_search_path_identifier_is_accepted_and_kept(tmp_path):
+    """An Ar search-path identifier (`cube.usda`, found through PXR_AR_DEFAULT_SEARCH_PATH, not in the
+    working directory) is read and sublayered unchanged, so the output resolves it the same way."""
+    store = tmp_path / "store"
+    store.mkdir()
+    write_cache(store / "cube.usda", frames=3)
+    work = tmp_path / "work"
+    work.mkdir()
+    code = (
+        "import os, sys\n"
+        "os.environ['PXR_AR_DEFAULT_SEARCH_PATH'] = sys.argv[1]\n"
+        "from wvp.cli import main\n"
+        "rc = main(['correct', 'cube.usda', '-o', 'out/x.usda', '--device', 'cpu', '-q'])\n"
+        "from pxr import Sdf, Usd\n"
+        "layer = Sdf.Layer.FindOrOpen('out/x.usda')\n"
+        "stage = Usd.Stage.Open('out/x.usda')\n"
+        "print(rc, list(layer.subLayerPaths), stage.GetPrimAtPath('/Root/Mesh').IsValid())\n"
+    )
+    rc, out, err = _python(code, store, cwd=work)
+    assert rc == 0 and out.split("\n")[0] == "0 ['./x.wvp.usdc', 'cube.usda'] True", (out, err)
+
+
+def test_failed_run_removes_the_output_folders_it_created(tmp_path):
+    """A run that fails after the writer started (--strict on a flat mesh) leaves no file and none of the
+    output folders it created behind."""
+    good, _, _ = write_cache(tmp_path / "good.usdc", frames=3)
+    stage = Usd.Stage.Open(str(good))
+    from pxr import UsdGeom
+
+    flat = UsdGeom.Mesh(stage.DefinePrim("/Root/Flat", "Mesh"))
+    flat.CreateFaceVertexCountsAttr([4, 4])
+    flat.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 3, 2, 1, 0])
+    for t in (1.0, 2.0):
+        flat.CreatePointsAttr().Set([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], t)
+    stage.GetRootLayer().Save()
+    out = tmp_path / "new" / "deeper" / "o.usda"
+    with pytest.raises(ValueError, match="/Root/Flat"):
+        pipeline.correct_stage(good, out, device="cpu", strict=True)
+    assert not (tmp_path / "new").exists()
