@@ -228,7 +228,7 @@ def test_qc_layer_validates_and_heat_map_encodes_the_displacement(tmp_path, caps
     qc = tmp_path / "o.wvp.qc.usdc"
     root = Sdf.Layer.FindOrOpen(str(out))
     assert list(root.subLayerPaths)[:2] == ["./o.wvp.qc.usdc", "./o.wvp.usdc"]
-    assert main(["check", str(out), "--baseline", str(DEMO)]) == 0, capsys.readouterr().out
+    assert main(["check", str(out)]) == 0, capsys.readouterr().out
     capsys.readouterr()
     stage, source = Usd.Stage.Open(str(out)), wvp.read_usd(DEMO)
     for mesh in source:
