@@ -1469,8 +1469,6 @@ def merge_layer(source: Sdf.Layer, target: Sdf.Layer) -> None:
                     existing.default = spec.default
                 for t in source.ListTimeSamplesForPath(path):
                     target.SetTimeSample(path, t, source.QueryTimeSample(path, t))
-    if source.defaultPrim and not target.defaultPrim and target.anonymous:
-        target.defaultPrim = source.defaultPrim
 
 
 class LayerWriter(OverrideWriter):
