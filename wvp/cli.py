@@ -1,4 +1,5 @@
-"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview`` and ``bench``.
+"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview``, ``scenes``
+and ``bench``.
 
 ``main(argv=None) -> int`` parses kebab-case flags with argparse, prints errors to stderr as one line
 (``wvp: error: ...``, no traceback unless ``-v``) and returns the exit status. Every command takes ``-v``
@@ -212,6 +213,7 @@ def _cmd_correct(args) -> int:
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
             rest=args.rest,
+            layer_only=args.layer_only,
         )
     finally:
         progress.close()
@@ -232,6 +234,39 @@ def _cmd_correct(args) -> int:
         )
         return EXIT_NOT_CONVERGED
     return 0
+
+
+def _cmd_merge(args) -> int:
+    from . import farm
+
+    written = farm.merge(args.chunks, args.output, source_path=args.source_path)
+    print(f"wvp merge: stitched {len(args.chunks)} chunk layer(s)")
+    for path in written:
+        print(f"wrote {path}")
+    print(f"open it with: usdview {written[0]}")
+    return 0
+
+
+def _cmd_batch(args) -> int:
+    from . import farm
+    from .core.settings import settings_from_args
+
+    summary = farm.batch(
+        args.shots,
+        args.out_dir,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        chunk_frames=args.chunk_frames,
+        retries=args.retries,
+        device=args.device,
+        source_path=args.source_path,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+        **settings_from_args(args).to_dict(),
+    )
+    for shot in summary["shots"]:
+        print(f"  {shot['shot']}: {shot['status']}" + (f" -> {shot['output']}" if shot["output"] else ""))
+    print(f"wrote {Path(args.out_dir) / farm.SUMMARY_NAME}")
+    return farm.batch_exit_status(summary)
 
 
 def _cmd_inspect(args) -> int:
@@ -447,6 +482,34 @@ def _cmd_picture(args) -> int:
     return 0
 
 
+def _frame_count(text: str) -> int:
+    """argparse type of ``wvp scenes build --frames``: an integer >= 2 (the rest pose and one more)."""
+    from .core.settings import positive_int
+
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 frames (the rest pose and one more), got {text!r}")
+    return value
+
+
+def _cmd_scenes(args) -> int:
+    """``wvp scenes list`` / ``wvp scenes build NAME -o FILE``: the thesis's animated scenes (wvp.scenes)."""
+    from . import scenes
+
+    if args.scenes_command == "list":
+        print(f"{'scene':<22} {'model':<10} {'points':>7} {'triangles':>9}  motion")
+        for name, sc in scenes.SCENES.items():
+            _, segments, rings = scenes.THESIS_MODELS[sc.model]
+            print(f"{name:<22} {sc.model:<10} {segments * rings + 2:>7} {2 * segments * rings:>9}  "
+                  f"{sc.description}")
+        return 0
+    if args.name not in scenes.SCENES:
+        raise CliError(f"unknown scene {args.name!r} (`wvp scenes list` shows them)")
+    path = scenes.write_scene(args.name, args.output, frames=args.frames)
+    print(f"wrote {path} ({args.name}, {args.frames} frames, time codes 1..{args.frames})")
+    return 0
+
+
 def _cmd_bench(args, rest) -> int:
     from . import bench  # the benchmark suites (wvp.bench): kernels, passes, methods, opencl, usd, cluster
 
@@ -583,6 +646,55 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="plain progress lines for farm logs (default: a bar on a terminal)",
     )
+    c.add_argument(
+        "--layer-only",
+        action="store_true",
+        help="farm chunk job: write only the override layer for these frames at OUT (e.g. "
+        "shot.1001-1250.wvp.usdc), to be stitched by `wvp merge` (default: off)",
+    )
+
+    g = sub.add_parser(
+        "merge",
+        parents=common,
+        help="stitch the chunk layers of one shot into OUT.usda (sublayers OUT.wvp.usdc over the original)",
+        description="Stitch chunk layers written by `wvp correct --layer-only` (UsdUtils.StitchLayers; the "
+        "source's time codes per second and frame range kept) into OUT.wvp.usdc and write OUT.usda over the "
+        "original. The chunks must come from one shot with one set of options and tile its frames without "
+        "gaps or overlaps.",
+    )
+    g.add_argument("chunks", metavar="CHUNK", nargs="+", help="chunk layers of one shot")
+    g.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
+    g.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help="how OUT names the original (the chunks record its absolute path) (default: as-given)",
+    )
+
+    b = sub.add_parser(
+        "batch",
+        parents=common,
+        help="correct many shots on Dask distributed (needs wvp[dask])",
+        description="Split every SHOT into mesh x frame-range chunks, run them on a Dask LocalCluster (or "
+        "the cluster at --scheduler), retry failures, keep chunks already written, and merge each shot into "
+        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. Exit 0: all merged; 1: a chunk or merge "
+        "failed (the summary lists it); 3: merged, a mesh did not converge.",
+    )
+    b.add_argument("shots", metavar="SHOT", nargs="+", help="USD files or globs (quote globs)")
+    b.add_argument("--out-dir", metavar="DIR", required=True, help="where chunks, outputs and the summary go")
+    where = b.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=positive_int, default=None,
+                       help="LocalCluster worker processes (default: CPU cores)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                       help="an existing Dask scheduler (dask-scheduler, dask-jobqueue, Kubernetes)")
+    b.add_argument("--chunk-frames", type=positive_int, default=100,
+                   help="authored samples per chunk (default: 100)")
+    b.add_argument("--retries", type=int, default=2, help="tries again after a failure (default: 2)")
+    b.add_argument("--device", default="cpu",
+                   help="cpu|cuda|cuda:N on the workers; cuda tasks ask for resources GPU=1 (default: cpu)")
+    add_correction_args(b)
+    b.add_argument("--source-path", choices=SOURCE_PATH_MODES, default="as-given",
+                   help="how DIR/<shot>.usda names the original (default: as-given)")
 
     i = sub.add_parser(
         "inspect",
@@ -658,6 +770,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
     )
 
+    sc = sub.add_parser(
+        "scenes",
+        parents=common,
+        help="the thesis's animated scenes: list them, or build one as a USD point cache",
+    )
+    sc_sub = sc.add_subparsers(dest="scenes_command", metavar="ACTION", required=True)
+    sc_sub.add_parser("list", parents=common, help="the scenes: model, points, triangles, motion")
+    sb = sc_sub.add_parser("build", parents=common, help="write one scene as a USD point cache")
+    sb.add_argument("name", metavar="NAME", help="a scene of `wvp scenes list`, e.g. cylinder1-bend")
+    sb.add_argument("-o", "--output", metavar="FILE", required=True, help="the USD file to write (.usdc/.usda)")
+    sb.add_argument("--frames", type=_frame_count, default=24,
+                    help="frames at time codes 1..N, 24 per second, the rest pose first (default: 24)")
+
     sub.add_parser(
         "bench",
         help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
@@ -706,6 +831,8 @@ def _main(argv) -> int:
         return _run_guarded(lambda: _cmd_bench(None, rest), verbose="verbose" in flags, quiet="quiet" in flags)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "correct" and args.layer_only and (args.flatten or args.qc or args.prefix):
+        parser.error("--layer-only writes one chunk layer: it cannot be combined with --flatten, --qc or --prefix")
     if args.command == "correct" and args.flatten and (args.qc or args.prefix):
         parser.error("--flatten writes one standalone file: it cannot be combined with --qc or --prefix")
     return _run_guarded(lambda: _dispatch(parser, args), verbose=args.verbose, quiet=args.quiet)
@@ -722,6 +849,10 @@ def _dispatch(parser, args) -> int:
         start_warm_up()
     if args.command == "correct":
         return _cmd_correct(args)
+    if args.command == "merge":
+        return _cmd_merge(args)
+    if args.command == "batch":
+        return _cmd_batch(args)
     if args.command == "inspect":
         return _cmd_inspect(args)
     if args.command == "check":
@@ -730,6 +861,8 @@ def _dispatch(parser, args) -> int:
         return _cmd_demo(args)
     if args.command in ("plot", "preview"):
         return _cmd_picture(args)
+    if args.command == "scenes":
+        return _cmd_scenes(args)
     parser.error(f"unknown command {args.command}")
     return 2
 
