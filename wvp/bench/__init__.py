@@ -8,6 +8,7 @@ Benchmarks measure and print; they never assert. Every table says the device it 
     wvp bench opencl …                   # see wvp.bench.opencl
     wvp bench usd …                      # see wvp.bench.usd
     wvp bench cluster …                  # see wvp.bench.cluster
+    wvp bench batch …                    # see wvp.bench.batch (wvp[dask])
 """
 
 from __future__ import annotations
@@ -57,7 +58,13 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("usd", help="end-to-end `wvp correct` on a generated 1,000-frame cache (see wvp.bench.usd)",
                    add_help=False)
+    sub.add_parser("batch", help="`wvp batch` on Dask, 1 vs 2 workers, vs a plain loop (see wvp.bench.batch)",
+                   add_help=False)
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "batch":
+        from .batch import run
+
+        return int(run(argv[1:]) or 0)
     if argv and argv[0] in ("opencl", "usd", "cluster"):
         if argv[0] == "opencl":
             from .opencl import run
