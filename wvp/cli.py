@@ -686,7 +686,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--workers", type=positive_int, default=None,
                        help="LocalCluster worker processes (default: CPU cores)")
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
-                       help="an existing Dask scheduler (dask-scheduler, dask-jobqueue, Kubernetes)")
+                       help="an existing Dask scheduler (dask-scheduler, dask-jobqueue, Kubernetes) "
+                       "(default: none, a LocalCluster)")
     b.add_argument("--chunk-frames", type=positive_int, default=100,
                    help="authored samples per chunk (default: 100)")
     b.add_argument("--retries", type=int, default=2, help="tries again after a failure (default: 2)")
