@@ -249,6 +249,20 @@ def test_signal_exits_cleanly_without_temporaries(tmp_path, long_cache, sig, cod
     assert digest([long_cache]) == before
 
 
+def test_a_swallowed_interrupt_still_ends_the_run(monkeypatch):
+    """pxr's module loader can swallow the KeyboardInterrupt the SIGINT handler raises: the next progress
+    call raises it again, and a command that returns anyway exits 130 (143 for SIGTERM)."""
+    from wvp import cli
+
+    monkeypatch.setattr(cli, "_SIGNALLED", [signal.SIGINT])
+    with pytest.raises(KeyboardInterrupt):
+        cli._Progress(log_lines=True)("/Root/Mesh", 1, 2)
+    assert cli._run_guarded(lambda: 0, verbose=False, quiet=False) == 130
+    monkeypatch.setattr(cli, "_SIGNALLED", [signal.SIGTERM])
+    with pytest.raises(cli.Terminated):
+        cli._run_guarded(lambda: 0, verbose=False, quiet=False)
+
+
 def test_stale_temporaries_are_removed_by_the_next_run(tmp_path, capsys):
     """Temporary files a killed run left beside OUT are removed by the next run of that output; other
     files are left alone."""

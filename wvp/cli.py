@@ -45,6 +45,17 @@ class Terminated(BaseException):
     """Raised in the main thread on SIGTERM, like KeyboardInterrupt on SIGINT, so clean-up runs."""
 
 
+#: The signal received by this run of :func:`main`, if any (see :func:`_install_signal_handlers`).
+_SIGNALLED: list = []
+
+
+def _signal_exception() -> BaseException:
+    """KeyboardInterrupt for SIGINT, :class:`Terminated` for SIGTERM (the signal in ``_SIGNALLED``)."""
+    import signal
+
+    return KeyboardInterrupt() if _SIGNALLED and _SIGNALLED[0] == signal.SIGINT else Terminated()
+
+
 def _install_signal_handlers() -> dict:
     """SIGINT raises KeyboardInterrupt and SIGTERM raises :class:`Terminated` in the main thread, once:
     a second signal during the clean-up is ignored, so the clean-up finishes and the exit status is
@@ -55,15 +66,13 @@ def _install_signal_handlers() -> dict:
     if threading.current_thread() is not threading.main_thread():
         return {}
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    fired = []
+    _SIGNALLED.clear()
 
     def handler(signum, frame):
-        if fired:
+        if _SIGNALLED:
             return
-        fired.append(signum)
-        if signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        raise Terminated
+        _SIGNALLED.append(signum)
+        raise _signal_exception()
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
@@ -139,6 +148,8 @@ class _Progress:
         self._t0 = time.perf_counter()
 
     def __call__(self, path: str, done: int, total: int) -> None:
+        if _SIGNALLED:  # an interrupt that a pxr module loader swallowed ends the run here
+            raise _signal_exception()
         if self.log_lines:
             pct = 100.0 * done / max(total, 1)
             print(
@@ -877,22 +888,34 @@ def _run_guarded(command, *, verbose: bool, quiet: bool) -> int:
     out = contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext()
     try:
         with out:
-            return int(command() or 0)
+            status = int(command() or 0)
+        if _SIGNALLED:  # interrupted, but something swallowed the exception: the run still says so
+            raise _signal_exception()
+        return status
     except KeyboardInterrupt:
         print("wvp: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except SystemExit:
         raise
-    except (CliError, ValueError, OSError) as exc:  # UsdPipelineError is a ValueError
-        if verbose:
-            raise
+    except Exception as exc:  # noqa: BLE001 - every failure becomes one line (or the interrupt it hides)
+        # The signal's exception raised inside a pxr callback (a layer traversal) comes back as another
+        # error: the run was interrupted all the same.
+        if _SIGNALLED:
+            raise _signal_exception() from None
+        return _report_error(exc, verbose=verbose)
+
+
+def _report_error(exc: Exception, *, verbose: bool) -> int:
+    """One ``wvp: error:`` line for ``exc`` (with ``-v``: its traceback instead); exit status 1. An error
+    that is not a user error (CliError, ValueError, OSError) names its type: the user gets one line, not a
+    traceback."""
+    if verbose:
+        raise exc
+    if isinstance(exc, (CliError, ValueError, OSError)):  # UsdPipelineError is a ValueError
         print(f"wvp: error: {_one_line(exc)}", file=sys.stderr)
-        return 1
-    except Exception as exc:  # the user gets one line, not a traceback
-        if verbose:
-            raise
+    else:
         print(f"wvp: error: {type(exc).__name__}: {_one_line(exc)} (run with -v for the traceback)", file=sys.stderr)
-        return 1
+    return 1
 
 
 def _one_line(exc: BaseException) -> str:
