@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+from wvp.runtime import init_warp
+
+init_warp()  # quietly: no banner or CUDA probe noise in test output
 
 # Real assets travel with the tests (licence and credit files beside them, tests/assets/README.md).
 REAL = Path(__file__).resolve().parent / "assets"

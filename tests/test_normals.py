@@ -7,7 +7,7 @@ import pytest
 from conftest import unit_cube
 from usd_helpers import real
 
-from wvp.normals import _Faces, carry_corner_normals, face_rotations
+from wvp.normals import CornerNormals, carry_corner_normals, face_rotations
 
 
 def _rotation(rx, ry, rz):
@@ -124,7 +124,7 @@ def test_corrected_stage_keeps_authored_hard_edges(tmp_path, case):
     assert report.meshes[0].status == "corrected" and report.meshes[0].max_relative_error("before") > 1e-3
     src = usd_io.StageReader(path, mask=mesh_path).meshes[0]
     authored = src.rest_normals if authored is None else authored
-    faces = _Faces(src.face_vertex_counts, src.face_vertex_indices)
+    corner_face = CornerNormals(src.rest_points, src.face_vertex_counts, src.face_vertex_indices).corner_face
     stage = Usd.Stage.Open(str(out))
     prim = stage.GetPrimAtPath(mesh_path)
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
@@ -136,7 +136,7 @@ def test_corrected_stage_keeps_authored_hard_edges(tmp_path, case):
         points = np.asarray(prim.GetAttribute("points").Get(t), np.float64)
         normals = np.asarray(primvar.ComputeFlattened(t) if case == "indexed-cube" else attr.Get(t), np.float64)
         fn = _face_normals(points, src.face_vertex_counts, src.face_vertex_indices)
-        worst = max(worst, float(_angles(normals, fn[faces.corner_face]).max()))
+        worst = max(worst, float(_angles(normals, fn[corner_face]).max()))
         if np.abs(points - src.rest_points).max() < 1e-6:  # the rest frame
             assert _angles(normals, authored).max() < 1.0
             rest_frames += 1

@@ -24,99 +24,146 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["carry_corner_normals", "face_rotations"]
+__all__ = ["CornerNormals", "carry_corner_normals", "face_rotations"]
 
-#: A face whose area normal is shorter than this fraction of its squared size (max corner offset²) is
-#: degenerate: its corners keep their rest normals.
+#: Frames rotated at once by :class:`CornerNormals` (bounds its float64 [frames, corners] temporaries).
+FRAMES_PER_BLOCK = 8
+#: A face whose area normal is shorter than this fraction of its rest size (sum of squared corner offsets
+#: from the rest centroid) is degenerate: its corners keep their rest normals.
 DEGENERATE_FACE = 1e-12
 
 
-def _tangent_frames(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit ``t1, t2`` [..., 3] with ``(t1, t2, n)`` right-handed orthonormal, for unit ``n`` [..., 3]."""
-    axis = np.zeros_like(normal)
-    use_y = np.abs(normal[..., 0]) > 0.9
-    axis[..., 0] = ~use_y
-    axis[..., 1] = use_y
-    t1 = np.cross(normal, axis)
-    t1 /= np.linalg.norm(t1, axis=-1, keepdims=True)
-    return t1, np.cross(normal, t1)
+def _unit(x, y, z, valid):
+    """(x, y, z) / |(x, y, z)| where ``valid``, else (0, 0, 1); components [..., n]."""
+    length = np.sqrt(x * x + y * y + z * z)
+    ok = valid & (length > 0)
+    inv = np.divide(1.0, length, out=np.zeros_like(length), where=ok)
+    return np.where(ok, x * inv, 0.0), np.where(ok, y * inv, 0.0), np.where(ok, z * inv, 1.0)
 
 
-class _Faces:
-    """Corner bookkeeping of a polygon topology: which face each corner belongs to, the next corner of
-    its face, and per-face sums over poses."""
+def _tangents(nx, ny, nz):
+    """Unit ``t1, t2`` (component triples) with ``(t1, t2, n)`` right-handed orthonormal, for unit ``n``:
+    ``t1 = n × x̂`` (``n × ŷ`` where n is near x̂), ``t2 = n × t1``."""
+    use_y = np.abs(nx) > 0.9
+    ax, ay = (~use_y).astype(np.float64), use_y.astype(np.float64)
+    t1x, t1y, t1z = -nz * ay, nz * ax, nx * ay - ny * ax  # n × (ax, ay, 0)
+    inv = 1.0 / np.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+    t1x, t1y, t1z = t1x * inv, t1y * inv, t1z * inv
+    return (t1x, t1y, t1z), (ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x)
 
-    def __init__(self, counts, indices):
-        self.counts = np.asarray(counts, dtype=np.int64)
-        self.indices = np.asarray(indices, dtype=np.int64)
-        self.face_count = len(self.counts)
-        self.corner_face = np.repeat(np.arange(self.face_count), self.counts)
-        start = np.repeat(np.cumsum(self.counts) - self.counts, self.counts)
+
+class CornerNormals:
+    """The rest-pose half of each face's rotation, computed once per mesh; calling it carries the rest
+    corner normals onto frames (module docstring). Internally arrays are corner- or face-major
+    (``[corners, frames]``, ``[faces, frames]``) and split into x, y, z components, so per-face sums are
+    ``np.add.reduceat`` over each face's consecutive corners and gathers copy whole rows.
+
+    Args:
+        rest_points: [V, 3] rest pose. face_vertex_counts, face_vertex_indices: USD polygon topology (any
+            winding: the rotation does not depend on it; every face has at least one corner).
+        rest_normals: [len(face_vertex_indices), 3] faceVarying normals of the rest pose, or None (then
+            only :meth:`rotations` is available).
+    """
+
+    def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, rest_normals=None):
+        self.counts = np.asarray(face_vertex_counts, dtype=np.int64)
+        if self.counts.size and self.counts.min() < 1:
+            raise ValueError(f"face {int(np.argmin(self.counts))} has no corners")
+        self.indices = np.asarray(face_vertex_indices, dtype=np.int64)
+        self.first = np.cumsum(self.counts) - self.counts
+        cf = self.corner_face = np.repeat(np.arange(len(self.counts)), self.counts)
         corner = np.arange(len(self.indices))
-        self.following = np.where(corner + 1 - start == np.repeat(self.counts, self.counts), start, corner + 1)
+        last = corner + 1 - self.first[cf] == self.counts[cf]
+        self.following = np.where(last, self.first[cf], corner + 1)
+        p = self._corners(np.asarray(rest_points, np.float64)[None])  # [corners, 1] each
+        centroid = [self.sum(c) / self.counts[:, None] for c in p]
+        d = [c - m[cf] for c, m in zip(p, centroid)]
+        self.size = self.sum(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        self.n0, self.ok0 = self._normal(p)
+        self.t1, self.t2 = _tangents(*self.n0)
+        # 2-D rest corner coordinates and (A Aᵀ)⁻¹ = (Σ a aᵀ)⁻¹ per face
+        self.a0 = sum(dk * tk[cf] for dk, tk in zip(d, self.t1))
+        self.a1 = sum(dk * tk[cf] for dk, tk in zip(d, self.t2))
+        s00, s01, s11 = self.sum(self.a0**2), self.sum(self.a0 * self.a1), self.sum(self.a1**2)
+        det = s00 * s11 - s01**2
+        self.invertible = det > 0
+        det = np.where(self.invertible, det, 1.0)
+        self.i00, self.i01, self.i11 = s11 / det, -s01 / det, s00 / det
+        if rest_normals is not None:  # each rest corner normal in its face's rest frame (t1, t2, n)
+            n = np.asarray(rest_normals, np.float64)
+            self.coefficients = [sum(n[:, k, None] * v[k][cf] for k in range(3)) for v in (self.t1, self.t2, self.n0)]
+
+    def _corners(self, frames):
+        """[F, V, 3] -> x, y, z of every corner, each [corners, F]."""
+        by_point = np.ascontiguousarray(np.moveaxis(frames, 0, -1))  # [V, 3, F]
+        corners = by_point[self.indices]
+        return [corners[:, k] for k in range(3)]
 
     def sum(self, values: np.ndarray) -> np.ndarray:
-        """[P, corners] -> [P, faces]: the sum over each face's corners, per pose."""
-        poses = values.shape[0]
-        keys = self.corner_face[None, :] + self.face_count * np.arange(poses)[:, None]
-        return np.bincount(keys.ravel(), weights=values.ravel(), minlength=poses * self.face_count).reshape(
-            poses, self.face_count)
+        """[corners, F] -> [faces, F]: the sum over each face's (consecutive) corners."""
+        return np.add.reduceat(values, self.first, axis=0)
 
-    def geometry(self, points: np.ndarray):
-        """Unit area normals [P, faces, 3], corner offsets from the centroid [P, corners, 3] and the
-        non-degenerate mask [P, faces], for ``points`` [P, V, 3] float64."""
-        corners = points[:, self.indices]
-        centroid = np.stack([self.sum(corners[..., k]) for k in range(3)], -1) / self.counts[:, None]
-        offsets = corners - centroid[:, self.corner_face]
-        cross = np.cross(offsets, offsets[:, self.following])  # Newell: twice the area normal, summed
-        area = np.stack([self.sum(cross[..., k]) for k in range(3)], -1)
-        length = np.linalg.norm(area, axis=-1)
-        size = self.sum(np.sum(offsets**2, axis=-1))
-        valid = length > DEGENERATE_FACE * size
-        normal = np.divide(area, length[..., None], out=np.zeros_like(area), where=valid[..., None])
-        normal[~valid] = (0.0, 0.0, 1.0)
-        return normal, offsets, valid
+    def _normal(self, p):
+        """Unit Newell normal ``Σ p_i × p_{i+1}`` of each face and its validity, from corner components."""
+        q = [c[self.following] for c in p]
+        area = [self.sum(p[1] * q[2] - p[2] * q[1]), self.sum(p[2] * q[0] - p[0] * q[2]),
+                self.sum(p[0] * q[1] - p[1] * q[0])]
+        length = np.sqrt(area[0] ** 2 + area[1] ** 2 + area[2] ** 2)
+        valid = length > DEGENERATE_FACE * self.size
+        return _unit(*area, valid), valid
+
+    def _images(self, frames):
+        """Images of the rest frame vectors ``t1, t2, n`` under each face's rotation: three component
+        triples of [faces, F] (a degenerate face keeps its rest frame: the identity)."""
+        cf = self.corner_face
+        p = self._corners(frames)
+        n1, ok1 = self._normal(p)
+        u1, u2 = _tangents(*n1)
+        # b = corner coordinates in the frame's tangent plane; Σ b aᵀ needs no centroid, as Σ a = 0
+        b0 = sum(pk * uk[cf] for pk, uk in zip(p, u1))
+        b1 = sum(pk * uk[cf] for pk, uk in zip(p, u2))
+        h00, h01, h10, h11 = (self.sum(b * a) for b in (b0, b1) for a in (self.a0, self.a1))
+        m00, m01 = h00 * self.i00 + h01 * self.i01, h00 * self.i01 + h01 * self.i11
+        m10, m11 = h10 * self.i00 + h11 * self.i01, h10 * self.i01 + h11 * self.i11
+        theta = np.arctan2(m10 - m01, m00 + m11)  # polar angle of M = H (A Aᵀ)⁻¹
+        c, s = np.cos(theta), np.sin(theta)
+        images = ([c * x + s * y for x, y in zip(u1, u2)], [c * y - s * x for x, y in zip(u1, u2)], list(n1))
+        keep = ~(self.ok0 & ok1 & self.invertible)
+        return [[np.where(keep, r, i) for r, i in zip(rest, image)]
+                for rest, image in zip((self.t1, self.t2, self.n0), images)]
+
+    def rotations(self, points) -> np.ndarray:
+        """float64 [F, faces, 3, 3] (or [faces, 3, 3]): ``R = Σ image ⊗ rest`` over the frame vectors."""
+        frames = np.asarray(points, dtype=np.float64)
+        single = frames.ndim == 2
+        images = self._images(frames[None] if single else frames)
+        rotation = sum(np.stack(image, -1)[..., :, None] * np.stack(rest, -1)[..., None, :]
+                       for image, rest in zip(images, (self.t1, self.t2, self.n0)))  # [faces, F, 3, 3]
+        rotation = np.moveaxis(rotation, 1, 0)
+        return rotation[0] if single else rotation
+
+    def __call__(self, points) -> np.ndarray:
+        """float32 [F, corners, 3] (or [corners, 3]) unit corner normals of ``points`` [F, V, 3] (zero
+        where the rest normal is zero)."""
+        frames = np.asarray(points)
+        single = frames.ndim == 2
+        frames = frames[None] if single else frames
+        cf = self.corner_face
+        out = np.empty((len(frames), len(cf), 3), dtype=np.float32)
+        for start in range(0, len(frames), FRAMES_PER_BLOCK):  # bounds the float64 temporaries
+            images = self._images(np.asarray(frames[start : start + FRAMES_PER_BLOCK], np.float64))
+            # R_f(c) · n_c = α R t1 + β R t2 + γ R n
+            n = [sum(k * image[axis][cf] for k, image in zip(self.coefficients, images)) for axis in range(3)]
+            length = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+            inv = np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)
+            out[start : start + length.shape[1]] = np.stack([x * inv for x in n], -1).transpose(1, 0, 2)
+        return out[0] if single else out
 
 
 def face_rotations(rest_points, points, face_vertex_counts, face_vertex_indices) -> np.ndarray:
-    """float64 [F, faces, 3, 3]: each face's rotation from the rest pose to each frame (module docstring).
-
-    Args:
-        rest_points: [V, 3] rest pose. points: [F, V, 3] (or [V, 3]) frames, same topology.
-        face_vertex_counts, face_vertex_indices: the USD polygon topology (any winding: the rotation does
-            not depend on it).
-    Degenerate faces (in either pose) get the identity.
-    """
-    faces = _Faces(face_vertex_counts, face_vertex_indices)
-    frames = np.asarray(points, dtype=np.float64)
-    single = frames.ndim == 2
-    frames = frames[None] if single else frames
-    n0, d0, ok0 = faces.geometry(np.asarray(rest_points, np.float64)[None])
-    n1, d1, ok1 = faces.geometry(frames)
-    t1a, t2a = _tangent_frames(n0)  # [1, faces, 3]
-    t1b, t2b = _tangent_frames(n1)  # [F, faces, 3]
-    cf = faces.corner_face
-    # 2-D corner coordinates in each pose's tangent frame
-    a0, a1 = np.sum(d0 * t1a[:, cf], -1), np.sum(d0 * t2a[:, cf], -1)  # [1, corners]
-    b0, b1 = np.sum(d1 * t1b[:, cf], -1), np.sum(d1 * t2b[:, cf], -1)  # [F, corners]
-    # M = H · (A Aᵀ)⁻¹, H = Σ b aᵀ, A Aᵀ = Σ a aᵀ (2×2 per face)
-    s00, s01, s11 = faces.sum(a0 * a0), faces.sum(a0 * a1), faces.sum(a1 * a1)
-    det = s00 * s11 - s01**2
-    invertible = det > 0
-    det = np.where(invertible, det, 1.0)
-    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-    h00, h01 = faces.sum(b0 * a0), faces.sum(b0 * a1)
-    h10, h11 = faces.sum(b1 * a0), faces.sum(b1 * a1)
-    m00, m01 = h00 * i00 + h01 * i01, h00 * i01 + h01 * i11
-    m10, m11 = h10 * i00 + h11 * i01, h10 * i01 + h11 * i11
-    theta = np.arctan2(m10 - m01, m00 + m11)
-    c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
-    # R = [t1' t2' n'] · diag(Rθ, 1) · [t1 t2 n]ᵀ
-    image_t1, image_t2 = c * t1b + s * t2b, -s * t1b + c * t2b
-    rotation = (image_t1[..., :, None] * t1a[..., None, :] + image_t2[..., :, None] * t2a[..., None, :]
-                + n1[..., :, None] * n0[..., None, :])
-    rotation[~(ok0 & ok1 & invertible)] = np.eye(3)
-    return rotation[0] if single else rotation
+    """float64 [F, faces, 3, 3] (or [faces, 3, 3]): each face's rotation from the rest pose to each frame
+    (module docstring); degenerate faces (in either pose) get the identity."""
+    return CornerNormals(rest_points, face_vertex_counts, face_vertex_indices).rotations(points)
 
 
 def carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_indices, rest_normals):
@@ -126,14 +173,6 @@ def carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_in
         rest_points: [V, 3]. points: [F, V, 3] or [V, 3].
         rest_normals: [len(face_vertex_indices), 3] faceVarying normals of the rest pose.
     Returns float32 [F, corners, 3] (or [corners, 3]) unit normals (zero where the rest normal is zero).
+    For many calls on one mesh build a :class:`CornerNormals` once instead.
     """
-    counts = np.asarray(face_vertex_counts, dtype=np.int64)
-    rotation = face_rotations(rest_points, points, counts, face_vertex_indices)
-    single = rotation.ndim == 3
-    rotation = rotation[None] if single else rotation
-    corner_face = np.repeat(np.arange(len(counts)), counts)
-    n = np.asarray(rest_normals, dtype=np.float64)
-    out = np.einsum("fcij,cj->fci", rotation[:, corner_face], n)  # R_f(c) · n_c
-    length = np.linalg.norm(out, axis=-1, keepdims=True)
-    out = np.divide(out, length, out=np.zeros_like(out), where=length > 0).astype(np.float32)
-    return out[0] if single else out
+    return CornerNormals(rest_points, face_vertex_counts, face_vertex_indices, rest_normals)(points)

@@ -357,7 +357,8 @@ def compute_normals(
     if interpolation == "faceVarying" and rest_points is not None and rest_normals is not None:
         from .normals import carry_corner_normals
 
-        return carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_indices, rest_normals)
+        return carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_indices,
+                                    rest_normals)
     pts = np.asarray(points, dtype=np.float64)
     single = pts.ndim == 2
     if single:
@@ -509,9 +510,24 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
             raise
 
 
-def _normals_for(src, points, normals_mode, *, weld_map, topology=None):
+def _corner_normals_for(src, normals_mode):
+    """A :class:`wvp.normals.CornerNormals` for ``src`` when its authored normals are faceVarying with
+    rest values and are recomputed, built once per mesh (the rest-pose half); else None."""
+    if (normals_mode != "recompute" or src.normals is None or src.normals.interpolation != "faceVarying"
+            or src.rest_normals is None or src.rest_points is None):
+        return None
+    from .normals import CornerNormals
+
+    return CornerNormals(src.rest_points, src.face_vertex_counts, src.face_vertex_indices, src.rest_normals)
+
+
+def _normals_for(src, points, normals_mode, *, weld_map, topology=None, corner_normals=None):
+    """The normals written for ``points`` of ``src`` (None: none are written); ``corner_normals`` from
+    :func:`_corner_normals_for` carries authored faceVarying normals (else :func:`compute_normals`)."""
     if src.normals is None or normals_mode != "recompute":
         return None
+    if corner_normals is not None:
+        return corner_normals(points)
     return compute_normals(
         points,
         src.face_vertex_counts,
@@ -1126,7 +1142,8 @@ def _correct_mesh_streamed(
     weld_map = topo.weld_map if weld else None
     # the unwelded triangulation the normals are computed on, built once for every chunk
     normals_topology = None
-    if src.normals is not None and normals == "recompute":
+    corner_normals = _corner_normals_for(src, normals)
+    if src.normals is not None and normals == "recompute" and corner_normals is None:
         normals_topology = Topology.from_faces(src.face_vertex_counts, src.face_vertex_indices,
                                                orientation=src.orientation, point_count=src.point_count)
 
@@ -1172,7 +1189,8 @@ def _correct_mesh_streamed(
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()
-        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology)
+        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology,
+                           corner_normals=corner_normals)
         return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks

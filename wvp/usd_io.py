@@ -10,8 +10,9 @@ This is the only wvp module that imports ``pxr``. It speaks NumPy to the rest of
   only: corrected ``points`` and ``extent`` per time sample, recomputed (or blocked) normals, blocked
   ``velocities``/``accelerations``, recomputed ``extentsHint`` where the input has one, and for skinned
   meshes an inert binding that stops every reader from skinning the corrected points a second time while
-  the SkelRoot stays (validator-clean UsdSkel). A small root layer sublayers ``[override, original]``. Files are written to a temporary name in
-  the output directory and renamed, so a failure never leaves a half-written output.
+  the SkelRoot stays (validator-clean UsdSkel). A small root layer sublayers ``[override, original]``.
+  Files are written to a temporary name in the output directory and renamed, so a failure never leaves a
+  half-written output.
 """
 
 from __future__ import annotations
@@ -645,7 +646,8 @@ class StageReader:
         else:
             attr = UsdGeom.Mesh(prim).GetNormalsAttr()
             read = attr.Get
-        candidates = [Usd.TimeCode.Default()] + [Usd.TimeCode(float(t)) for t in (rest_time, first_time) if t is not None]
+        candidates = [Usd.TimeCode.Default()]
+        candidates += [Usd.TimeCode(float(t)) for t in (rest_time, first_time) if t is not None]
         for t in candidates:
             if attr.Get(t) is None:
                 continue
@@ -1000,7 +1002,8 @@ class OverrideWriter:
         for layer in (self.layer, self.reader.session, self.reader.stage.GetRootLayer()):
             composed.subLayerPaths.append(layer.identifier)
         out_stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
-        purposes = [UsdGeom.Tokens.default_, UsdGeom.Tokens.render, UsdGeom.Tokens.proxy, UsdGeom.Tokens.guide]
+        tokens = UsdGeom.Tokens
+        purposes = [tokens.default_, tokens.render, tokens.proxy, tokens.guide]
         cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), purposes, useExtentsHint=False)
         for prim_path, time_lists in sorted(hinted.items()):
             model = UsdGeom.ModelAPI(out_stage.GetPrimAtPath(prim_path))
