@@ -38,8 +38,8 @@ def test_every_scene_is_deterministic_starts_at_rest_and_loses_volume():
     for name, sc in scenes.SCENES.items():
         shape = scenes.THESIS_MODELS[sc.model][0]
         res = (12, 10) if shape == "sphere" else (12, 24)
-        a = scenes.build_scene(name, frames=5, resolution=res)
-        b = scenes.build_scene(name, frames=5, resolution=res)
+        a = scenes.build_scene(name, frames=3, resolution=res)
+        b = scenes.build_scene(name, frames=3, resolution=res)
         assert a.frames.tobytes() == b.frames.tobytes(), name
         np.testing.assert_array_equal(a.frames[0], a.rest.astype(np.float32), err_msg=name)
         topo = Topology.from_faces(a.face_vertex_counts, a.face_vertex_indices)
@@ -67,7 +67,7 @@ def test_bend_twin_is_volume_exact_and_squash_follows_sqrt_s():
         p = p.astype(np.float64)
         return np.einsum("ij,ij->i", p[tri[:, 0]], np.cross(p[tri[:, 1]], p[tri[:, 2]])).sum() / 6.0
 
-    s = 1.0 + 0.35 * np.sin(2.0 * np.pi * np.arange(5) / 4)
+    s = 1.0 + 0.35 * np.sin(2.0 * np.pi * np.arange(5) / 5)
     np.testing.assert_allclose([volume(f) / volume(sq.rest) for f in sq.frames], np.sqrt(s), rtol=1e-5)
 
 

@@ -14,13 +14,14 @@ from pathlib import Path
 __all__ = ["plot_report"]
 
 
-def _matplotlib():
+def _matplotlib(needed_by: str = "wvp plot"):
+    """matplotlib's ``(Figure, FigureCanvasAgg)``; ImportError naming ``needed_by`` and the extra if missing."""
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError:
         raise ImportError(
-            "wvp plot needs matplotlib: pip install 'wvp[plot]' (or pip install matplotlib)"
+            f"{needed_by} needs matplotlib: pip install 'wvp[plot]' (or pip install matplotlib)"
         ) from None
     return Figure, FigureCanvasAgg
 

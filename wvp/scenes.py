@@ -278,14 +278,14 @@ def lbs_s_bend(points, *, frames: int = 16, angle: float = np.pi / 3, width=None
 
 def sphere_squash(points, *, frames: int = 16, amount: float = 0.35):
     """Squash-and-stretch of a sphere standing on its lowest point: heights scale by ``s = 1 + amount ·
-    sin(2π f / (frames - 1))`` (stretch, then squash, back to rest), widths by ``s^(-1/4)`` — the animator's
-    cheap approximation of the volume-keeping ``s^(-1/2)``, so the volume follows ``√s``. float32
-    [frames, V, 3]; frame 0 and the last frame are the rest pose."""
+    sin(2π f / frames)`` (one cycle: stretch, then squash), widths by ``s^(-1/4)`` — the animator's cheap
+    approximation of the volume-keeping ``s^(-1/2)``, so the volume follows ``√s``. float32 [frames, V, 3];
+    frame 0 is the rest pose."""
     points = np.asarray(points, dtype=np.float64)
     floor = points[:, 2].min()
     out = np.empty((frames, len(points), 3), dtype=np.float32)
     for f in range(frames):
-        s = 1.0 + amount * np.sin(2.0 * np.pi * f / max(frames - 1, 1))
+        s = 1.0 + amount * np.sin(2.0 * np.pi * f / frames)
         moved = points.copy()
         moved[:, :2] *= s ** -0.25
         moved[:, 2] = floor + s * (points[:, 2] - floor)
@@ -305,15 +305,15 @@ def _press_region(points, cone: float):
 def sphere_press(points, *, frames: int = 16, depth: float = 0.4, cone: float = np.radians(35.0)):
     """A ball pressed in by a finger at its top (+z): points within ``cone`` of the pole move inwards
     along their radius by ``d · (1 - (γ / cone)²)²`` (γ their angle from the pole; a smooth dent), with
-    ``d = depth · radius · sin(π f / (frames - 1))`` (in, then out). float32 [frames, V, 3]; frame 0 and
-    the last frame are the rest pose."""
+    ``d = depth · radius · sin(π f / frames)`` (in, then most of the way out). float32 [frames, V, 3];
+    frame 0 is the rest pose."""
     points = np.asarray(points, dtype=np.float64)
     gamma, radial = _press_region(points, cone)
     radius = 0.5 * (points[:, 2].max() - points[:, 2].min())
     profile = np.where(gamma < cone, (1.0 - (gamma / cone) ** 2) ** 2, 0.0)
     out = np.empty((frames, len(points), 3), dtype=np.float32)
     for f in range(frames):
-        d = depth * radius * np.sin(np.pi * f / max(frames - 1, 1))
+        d = depth * radius * np.sin(np.pi * f / frames)
         out[f] = points - (d * profile)[:, None] * radial
     return out
 

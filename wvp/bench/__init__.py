@@ -8,6 +8,7 @@ Benchmarks measure and print; they never assert. Every table says the device it 
     wvp bench opencl …                   # see wvp.bench.opencl
     wvp bench usd …                      # see wvp.bench.usd
     wvp bench cluster …                  # see wvp.bench.cluster
+    wvp bench thesis [--quick] --out DIR # the thesis's Ch. 5 with figures: see wvp.bench.thesis
 """
 
 from __future__ import annotations
@@ -57,12 +58,16 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("usd", help="end-to-end `wvp correct` on a generated 1,000-frame cache (see wvp.bench.usd)",
                    add_help=False)
+    sub.add_parser("thesis", help="the thesis's Ch. 5 figures with wvp's numbers: report.md, report.json, PNGs "
+                   "(see wvp.bench.thesis)", add_help=False)
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("opencl", "usd", "cluster"):
+    if argv and argv[0] in ("opencl", "usd", "cluster", "thesis"):
         if argv[0] == "opencl":
             from .opencl import run
         elif argv[0] == "cluster":
             from .cluster import main as run
+        elif argv[0] == "thesis":
+            from .thesis import main as run
         else:
             from .usd import run
         return int(run(argv[1:]) or 0)
