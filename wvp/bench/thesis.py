@@ -824,18 +824,23 @@ def run_thesis(out, *, profile: str = "full", devices=None, opencl_devices: str 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wvp bench thesis", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="wvp bench thesis",
+        description="The thesis's Chapter 5 redone with wvp's own numbers: DIR/report.md, DIR/report.json and "
+        "one PNG per figure (needs matplotlib: wvp[plot]; the rendered strips need Pillow: wvp[preview]).")
     size = p.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true",
-                      help="8 frames a scene, one timed call, MD for Fig. 5.9 (under 5 minutes on 2 CPU cores)")
+                      help="8 frames a scene, one timed call, MD for Fig. 5.9: under 5 minutes on 2 CPU cores "
+                      "(default: the full run, 24 frames a scene, 32 a timing, best of 3)")
     size.add_argument("--smoke", action="store_true",
                       help="tiny meshes and 3 frames: checks the machinery in seconds; not the thesis's numbers")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for report.md, report.json and the PNGs")
-    p.add_argument("--devices", default=None,
+    p.add_argument("--devices", default=None, metavar="LIST",
                    help="comma list of Warp devices (default: cpu, and cuda:0 when present)")
-    p.add_argument("--opencl-devices", default="all", help="'all' or a comma list of opencl:P:D")
-    p.add_argument("--no-preview", action="store_true", help="leave out the rendered strips (wvp preview)")
+    p.add_argument("--opencl-devices", default="all", metavar="LIST",
+                   help="'all' or a comma list of opencl:P:D (default: all)")
+    p.add_argument("--no-preview", action="store_true",
+                   help="leave out the rendered strips (default: a strip per Table 5.1 scene)")
     return p
 
 
