@@ -26,6 +26,7 @@ def test_every_figure_exists_or_says_why_not(smoke_report):
     out, report = smoke_report
     md = (out / "report.md").read_text()
     assert report["schema"] == thesis.SCHEMA
+    assert sorted(p.name for p in out.iterdir() if not p.name.endswith(".png")) == ["report.json", "report.md"]
     assert [f["key"] for f in report["figures"]] == [f.key for f in thesis.FIGURES]
     for fig in report["figures"]:
         if fig["key"] in ("fig5_4", "fig5_5", "fig5_6", "fig5_7"):

@@ -297,24 +297,28 @@ def measure_iterations(ctx: _Context) -> dict:
 
 def measure_previews(ctx: _Context) -> dict:
     """A strip per Table 5.1 scene: the scene written as a point cache, ``wvp correct`` (defaults) and
-    ``wvp preview`` of input | corrected | displacement."""
+    ``wvp preview`` of input | corrected | displacement. The USD files live in a temporary folder, removed
+    afterwards: only the PNGs stay in the output folder."""
+    import tempfile
+
     from .. import pipeline, scenes
     from ..preview import render_strip
 
-    folder = ctx.out / "scenes"
     rows = []
-    for name, sc in scenes.SCENES.items():
-        if sc.model not in TABLE_5_1:
-            continue
-        ctx.log(f"preview: {name}")
-        shape = scenes.THESIS_MODELS[sc.model][0]
-        res = None if ctx.profile.resolution is None else ctx.profile.resolution[shape]
-        src = scenes.write_scene(name, folder / f"{name}.usdc", frames=ctx.profile.frames, resolution=res)
-        fixed = folder / "corrected" / f"{name}.usda"
-        pipeline.correct_stage(src, fixed, device=ctx.devices[0])
-        png = render_strip(src, fixed, ctx.out / f"preview_{name}.png", width=ctx.profile.preview_size[0],
-                           height=ctx.profile.preview_size[1], device=ctx.devices[0])
-        rows.append({"scene": name, "file": png.name})
+    with tempfile.TemporaryDirectory(prefix="wvp-thesis-") as tmp:
+        for name, sc in scenes.SCENES.items():
+            if sc.model not in TABLE_5_1:
+                continue
+            ctx.log(f"preview: {name}")
+            shape = scenes.THESIS_MODELS[sc.model][0]
+            res = None if ctx.profile.resolution is None else ctx.profile.resolution[shape]
+            src = scenes.write_scene(name, Path(tmp) / f"{name}.usdc", frames=ctx.profile.frames, resolution=res)
+            fixed = Path(tmp) / "corrected" / f"{name}.usda"
+            pipeline.correct_stage(src, fixed, device=ctx.devices[0])
+            png = render_strip(src, fixed, ctx.out / f"preview_{name}.png", width=ctx.profile.preview_size[0],
+                               height=ctx.profile.preview_size[1], device=ctx.devices[0])
+            shrink_png(png)
+            rows.append({"scene": name, "file": png.name})
     return {"rows": rows}
 
 
@@ -399,9 +403,8 @@ def draw_fig5_3(fig, data):
         ax.plot(pts, [1e3 * r["volume"] for r in rows], "o-", label=f"volume ({dev})")
         for label in data["corrections"]:
             ax.plot(pts, [1e3 * r[label] for r in rows], "s--", label=f"correction {label} ({dev})")
-    ax.set_xscale("log")
+    _model_axis(ax, [{"vertices": r["points"], "model": r["model"]} for r in data["rows"]])
     ax.set_yscale("log")
-    ax.set_xlabel("points")
     ax.set_ylabel("ms per frame")
     ax.set_title("Fig. 5.3: volume computation vs whole correction", fontsize=9)
     ax.legend(fontsize=7)
@@ -510,7 +513,7 @@ def draw_truth(fig, data):
         return None if value is None or base is None else value - base
 
     _grouped_bars(ax2, groups, data["methods"][1:], change, log=False,
-                  ylabel="RMS distance − the input's (> 0: shape made worse)")
+                  ylabel="Δ RMS against the input (> 0: worse)")
     ax2.axhline(0.0, color="k", lw=0.6)
     ax2.set_title("Change against the uncorrected LBS input", fontsize=8)
     _legend(ax2)
@@ -675,8 +678,14 @@ def _md_section(fig: Figure, report: dict) -> list[str]:
                                         .get(col)) for m in data["methods"]] for s in scenes]
             lines += _table(["scene"] + data["methods"], rows)
             if fig.key == "truth":
-                rows = [[s["scene"]] + [fmt((_lookup(data["rows"], scene=s["scene"], method=m, device=dev) or {})
-                                            .get("truth_max")) for m in data["methods"]] for s in scenes]
+                def get(scene, m, key, dev=dev):
+                    return (_lookup(data["rows"], scene=scene, method=m, device=dev) or {}).get(key)
+
+                rows = [[s["scene"]] + [f"{get(s['scene'], m, 'truth_rms') - get(s['scene'], 'input', 'truth_rms'):+.1e}"
+                                        for m in data["methods"][1:]] for s in scenes]
+                lines += ["", "RMS distance minus the input's (> 0: the method moved the shape away from the truth):",
+                          "", *_table(["scene"] + data["methods"][1:], rows)]
+                rows = [[s["scene"]] + [fmt(get(s["scene"], m, "truth_max")) for m in data["methods"]] for s in scenes]
                 lines += ["", "Largest distance to the analytic bend:", "", *_table(["scene"] + data["methods"], rows)]
             if fig.key == "fig5_1":
                 rows = [[s["scene"]] + [fmt((_lookup(data["rows"], scene=s["scene"], method=m, device=dev) or {})
@@ -758,7 +767,18 @@ def draw_figures(report: dict, out: Path) -> None:
         mfig.tight_layout()
         tmp = out / f".{entry['file']}.tmp.png"
         Canvas(mfig).print_png(str(tmp))
+        shrink_png(tmp)
         os.replace(tmp, out / entry["file"])
+
+
+def shrink_png(path) -> None:
+    """Rewrite the PNG at ``path`` with an adaptive palette of 96 colours (figures and strips a third of
+    the size, so a report can be committed). Pillow comes with matplotlib."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=96, method=Image.Quantize.MEDIANCUT)
+    small.save(path, optimize=True)
 
 
 # ---- the run --------------------------------------------------------------------------------------------
