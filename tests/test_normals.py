@@ -7,7 +7,10 @@ import pytest
 from conftest import unit_cube
 from usd_helpers import real
 
-from wvp.normals import CornerNormals, carry_corner_normals, face_rotations
+from wvp.normals import carry_corner_normals
+
+#: Degrees two float32 unit normals may differ by from rounding alone (arccos near 1 resolves ~0.01°).
+FLOAT32_DEGREES = 0.05
 
 
 def _rotation(rx, ry, rz):
@@ -18,15 +21,34 @@ def _rotation(rx, ry, rz):
     return z @ y @ x
 
 
+def _faces(counts, indices):
+    start = np.cumsum(counts) - counts
+    return [np.asarray(indices[s : s + c]) for s, c in zip(start, counts)]
+
+
 def _face_normals(points, counts, indices):
     """float64 oracle: unit Newell normal of every polygon, [faces, 3]."""
-    out, start = [], 0
-    for c in counts:
-        p = points[indices[start : start + c]]
-        out.append(np.sum(np.cross(p, np.roll(p, -1, axis=0)), axis=0))
-        start += c
-    out = np.array(out)
+    out = np.array([np.sum(np.cross(points[f], np.roll(points[f], -1, axis=0)), axis=0)
+                    for f in _faces(counts, indices)])
     return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _oracle(rest, frame, counts, indices, rest_normals):
+    """float64 oracle, face by face: F = A' Aᵀ (A Aᵀ)⁻¹ with A = [corner offsets | unit normal] of the rest
+    pose and A' the frame's, R = polar(F) by SVD, n_c' = R n_c / |R n_c|."""
+    rest_fn, frame_fn = _face_normals(rest, counts, indices), _face_normals(frame, counts, indices)
+    out, corner = [], 0
+    for f, face in enumerate(_faces(counts, indices)):
+        a = np.c_[(rest[face] - rest[face].mean(0)).T, rest_fn[f]]
+        b = np.c_[(frame[face] - frame[face].mean(0)).T, frame_fn[f]]
+        deformation = b @ a.T @ np.linalg.inv(a @ a.T)
+        u, _, vt = np.linalg.svd(deformation)
+        r = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+        for _ in face:
+            n = r @ rest_normals[corner]
+            out.append(n / np.linalg.norm(n))
+            corner += 1
+    return np.array(out)
 
 
 def _angles(a, b):
@@ -35,35 +57,57 @@ def _angles(a, b):
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def test_rotations_rest_rigid_and_stretch():
-    """The rest pose gives the identity, a rigid motion its own rotation, a pure axis stretch the identity."""
+def _tilted_corner_normals(points, counts, indices):
+    """Corner normals 16.7° off their face normals, in a different direction per corner."""
+    fn = _face_normals(points, counts, indices)[np.repeat(np.arange(len(counts)), counts)]
+    return fn + 0.3 * np.roll(fn, 1, axis=1)
+
+
+def test_kernel_matches_the_polar_decomposition_oracle():
+    """On a cube under rigid motion, axis stretch, shear and a general affine map (faces stay planar) the
+    Warp kernel's normals equal the float64 SVD polar-decomposition oracle, for corner normals on and off
+    their face normals; the rest pose gives the authored normals back."""
     pts, counts, idx = unit_cube()
-    r = _rotation(0.3, -0.7, 1.1)
-    np.testing.assert_allclose(face_rotations(pts, pts, counts, idx), np.broadcast_to(np.eye(3), (6, 3, 3)),
-                               atol=1e-12)
-    np.testing.assert_allclose(face_rotations(pts, pts @ r.T + [1, 2, 3], counts, idx),
-                               np.broadcast_to(r, (6, 3, 3)), atol=1e-12)
-    np.testing.assert_allclose(face_rotations(pts, pts * [2.0, 0.5, 1.3], counts, idx),
-                               np.broadcast_to(np.eye(3), (6, 3, 3)), atol=1e-12)
+    rng = np.random.default_rng(7)
+    maps = [(_rotation(0.3, -0.7, 1.1), [1, 2, 3]), (np.diag([2.0, 0.5, 1.3]), [0, 0, 0]),
+            (np.array([[1, 0.5, 0.2], [0, 1, 0.3], [0, 0, 1]]), [0, 0, 0]),
+            (np.eye(3) + 0.4 * rng.standard_normal((3, 3)), [0.5, 0, 0])]
+    frames = np.stack([pts] + [pts @ m.T + np.asarray(s) for m, s in maps])
+    for rest_normals in (_face_normals(pts, counts, idx)[np.repeat(np.arange(6), 4)],
+                         _tilted_corner_normals(pts, counts, idx)):
+        got = carry_corner_normals(pts, frames, counts, idx, rest_normals)
+        unit = rest_normals / np.linalg.norm(rest_normals, axis=1, keepdims=True)
+        assert _angles(got[0], unit).max() < FLOAT32_DEGREES
+        for frame, normals in zip(frames[1:], got[1:]):
+            assert _angles(normals, _oracle(pts, frame, counts, idx, rest_normals)).max() < FLOAT32_DEGREES
 
 
 def test_face_normal_maps_onto_the_deformed_face_normal():
-    """Under shear and twist (non-planar quads) each face's own normal is carried onto the deformed face's
-    Newell normal, and a corner normal off the face normal keeps its angle to it."""
+    """Under a twist that bends the cube's side quads out of plane each face's own normal is carried onto
+    the deformed face's Newell normal, and a corner normal off its face normal keeps its angle to it."""
     pts, counts, idx = unit_cube()
-    shear = np.array([[1, 0.5, 0.2], [0, 1, 0.3], [0, 0, 1]])
     twisted = pts.copy()
     twisted[4:] = (pts[4:] - 0.5) @ _rotation(0, 0, 0.6).T + 0.5
     rest_fn = _face_normals(pts, counts, idx)
     corner_face = np.repeat(np.arange(6), 4)
-    tilted = rest_fn[corner_face] + 0.3 * np.roll(rest_fn[corner_face], 1, axis=1)  # 16.7° off its face
-    for frame in (pts @ shear.T, twisted):
-        fn = _face_normals(frame, counts, idx)
-        carried = carry_corner_normals(pts, frame, counts, idx, rest_fn[corner_face])
-        assert _angles(carried, fn[corner_face]).max() < 1e-3
-        off = carry_corner_normals(pts, frame, counts, idx, tilted)
-        np.testing.assert_allclose(_angles(off, fn[corner_face]), _angles(tilted, rest_fn[corner_face]),
-                                   atol=1e-3)
+    fn = _face_normals(twisted, counts, idx)
+    carried = carry_corner_normals(pts, twisted, counts, idx, rest_fn[corner_face])
+    assert _angles(carried, fn[corner_face]).max() < FLOAT32_DEGREES
+    tilted = _tilted_corner_normals(pts, counts, idx)
+    off = carry_corner_normals(pts, twisted, counts, idx, tilted)
+    np.testing.assert_allclose(_angles(off, fn[corner_face]), _angles(tilted, rest_fn[corner_face]),
+                               atol=FLOAT32_DEGREES)
+
+
+def test_degenerate_face_keeps_its_rest_normals():
+    """A face collapsed to a point in the frame keeps its rest corner normals; the others still rotate."""
+    pts, counts, idx = unit_cube()
+    frame = pts.copy()
+    frame[[0, 1, 2, 3]] = pts[[0, 1, 2, 3]].mean(0)  # the bottom face collapses
+    rest_normals = _face_normals(pts, counts, idx)[np.repeat(np.arange(6), 4)]
+    got = carry_corner_normals(pts, frame, counts, idx, rest_normals)
+    np.testing.assert_allclose(got[:4], rest_normals[:4], atol=1e-6)
+    assert np.isfinite(got).all()
 
 
 def _hard_cube_cache(path, *, indexed=False):
@@ -124,7 +168,7 @@ def test_corrected_stage_keeps_authored_hard_edges(tmp_path, case):
     assert report.meshes[0].status == "corrected" and report.meshes[0].max_relative_error("before") > 1e-3
     src = usd_io.StageReader(path, mask=mesh_path).meshes[0]
     authored = src.rest_normals if authored is None else authored
-    corner_face = CornerNormals(src.rest_points, src.face_vertex_counts, src.face_vertex_indices).corner_face
+    corner_face = np.repeat(np.arange(len(src.face_vertex_counts)), src.face_vertex_counts)
     stage = Usd.Stage.Open(str(out))
     prim = stage.GetPrimAtPath(mesh_path)
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")

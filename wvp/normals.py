@@ -9,7 +9,7 @@ the hard edges the artist authored (a cube's corners come out 54.7° off its fac
 ``t``, with the unit area normal mapped to the frame's unit area normal (for a triangle this is the exact
 deformation gradient). In each pose's tangent frame ``(t1, t2, n)`` it is ``diag(M, 1)``, ``M`` the 2×2
 in-plane map, so its polar part is ``R_f = [t1' t2' n'] · diag(R(θ), 1) · [t1 t2 n]ᵀ`` with
-``θ = atan2(M10 − M01, M00 + M11)``, closed form, no SVD. Consequences:
+``θ = atan2(M10 − M01, M00 + M11)``, closed form, no SVD (:mod:`wvp.kernels.corner_normals`). Consequences:
 
 - at the rest pose ``F = I``: the authored normals come back unchanged;
 - a rigid motion of a face rotates its normals with it; a face's own normal maps exactly onto the
@@ -18,152 +18,110 @@ in-plane map, so its polar part is ``R_f = [t1' t2' n'] · diag(R(θ), 1) · [t1
 - a face that is degenerate (zero area) in either pose keeps its corners' rest normals.
 
 Vertex normals are recomputed smooth (:func:`wvp.pipeline.compute_normals`); this module is for corners.
+:class:`CornerNormals` computes the rest-pose half once per mesh on the host and launches the kernel on
+the CPU for each batch of frames (the frames are host data; Warp's CPU kernels release the GIL, so the
+pipeline's correction workers carry their chunks' normals concurrently).
 """
 
 from __future__ import annotations
 
 import numpy as np
+import warp as wp
 
-__all__ = ["CornerNormals", "carry_corner_normals", "face_rotations"]
+from .kernels import corner_normals as ck
+from .runtime import init_warp
 
-#: Frames rotated at once by :class:`CornerNormals` (bounds its float64 [frames, corners] temporaries).
-FRAMES_PER_BLOCK = 8
+__all__ = ["CornerNormals", "carry_corner_normals"]
+
 #: A face whose area normal is shorter than this fraction of its rest size (sum of squared corner offsets
 #: from the rest centroid) is degenerate: its corners keep their rest normals.
 DEGENERATE_FACE = 1e-12
 
 
-def _unit(x, y, z, valid):
-    """(x, y, z) / |(x, y, z)| where ``valid``, else (0, 0, 1); components [..., n]."""
-    length = np.sqrt(x * x + y * y + z * z)
-    ok = valid & (length > 0)
-    inv = np.divide(1.0, length, out=np.zeros_like(length), where=ok)
-    return np.where(ok, x * inv, 0.0), np.where(ok, y * inv, 0.0), np.where(ok, z * inv, 1.0)
-
-
-def _tangents(nx, ny, nz):
-    """Unit ``t1, t2`` (component triples) with ``(t1, t2, n)`` right-handed orthonormal, for unit ``n``:
-    ``t1 = n × x̂`` (``n × ŷ`` where n is near x̂), ``t2 = n × t1``."""
-    use_y = np.abs(nx) > 0.9
-    ax, ay = (~use_y).astype(np.float64), use_y.astype(np.float64)
-    t1x, t1y, t1z = -nz * ay, nz * ax, nx * ay - ny * ax  # n × (ax, ay, 0)
-    inv = 1.0 / np.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
-    t1x, t1y, t1z = t1x * inv, t1y * inv, t1z * inv
-    return (t1x, t1y, t1z), (ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x)
+def _tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy twin of :func:`wvp.kernels.corner_normals.tangent_basis`: ``t1, t2`` [faces, 3] for unit
+    ``n`` [faces, 3] (host side, rest pose only)."""
+    axis = np.zeros_like(n)
+    use_y = np.abs(n[:, 0]) > 0.9
+    axis[:, 0], axis[:, 1] = ~use_y, use_y
+    t1 = np.cross(n, axis)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return t1, np.cross(n, t1)
 
 
 class CornerNormals:
-    """The rest-pose half of each face's rotation, computed once per mesh; calling it carries the rest
-    corner normals onto frames (module docstring). Internally arrays are corner- or face-major
-    (``[corners, frames]``, ``[faces, frames]``) and split into x, y, z components, so per-face sums are
-    ``np.add.reduceat`` over each face's consecutive corners and gathers copy whole rows.
+    """Carry a mesh's rest faceVarying normals onto frames (module docstring); the rest-pose half is
+    computed once, here, and kept on the CPU device.
 
     Args:
         rest_points: [V, 3] rest pose. face_vertex_counts, face_vertex_indices: USD polygon topology (any
-            winding: the rotation does not depend on it; every face has at least one corner).
-        rest_normals: [len(face_vertex_indices), 3] faceVarying normals of the rest pose, or None (then
-            only :meth:`rotations` is available).
+            winding; every face has at least one corner).
+        rest_normals: [len(face_vertex_indices), 3] faceVarying normals of the rest pose.
+    Raises ValueError for a face without corners or normals of the wrong length.
     """
 
-    def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, rest_normals=None):
-        self.counts = np.asarray(face_vertex_counts, dtype=np.int64)
-        if self.counts.size and self.counts.min() < 1:
-            raise ValueError(f"face {int(np.argmin(self.counts))} has no corners")
-        self.indices = np.asarray(face_vertex_indices, dtype=np.int64)
-        self.first = np.cumsum(self.counts) - self.counts
-        cf = self.corner_face = np.repeat(np.arange(len(self.counts)), self.counts)
-        corner = np.arange(len(self.indices))
-        last = corner + 1 - self.first[cf] == self.counts[cf]
-        self.following = np.where(last, self.first[cf], corner + 1)
-        p = self._corners(np.asarray(rest_points, np.float64)[None])  # [corners, 1] each
-        centroid = [self.sum(c) / self.counts[:, None] for c in p]
-        d = [c - m[cf] for c, m in zip(p, centroid)]
-        self.size = self.sum(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-        self.n0, self.ok0 = self._normal(p)
-        self.t1, self.t2 = _tangents(*self.n0)
-        # 2-D rest corner coordinates and (A Aᵀ)⁻¹ = (Σ a aᵀ)⁻¹ per face
-        self.a0 = sum(dk * tk[cf] for dk, tk in zip(d, self.t1))
-        self.a1 = sum(dk * tk[cf] for dk, tk in zip(d, self.t2))
-        s00, s01, s11 = self.sum(self.a0**2), self.sum(self.a0 * self.a1), self.sum(self.a1**2)
+    def __init__(self, rest_points, face_vertex_counts, face_vertex_indices, rest_normals):
+        counts = np.asarray(face_vertex_counts, dtype=np.int64)
+        indices = np.asarray(face_vertex_indices, dtype=np.int64)
+        if counts.size and counts.min() < 1:
+            raise ValueError(f"face {int(np.argmin(counts))} has no corners")
+        normals = np.asarray(rest_normals, dtype=np.float64)
+        if normals.shape != (len(indices), 3):
+            raise ValueError(f"rest normals must have shape [{len(indices)}, 3], got {normals.shape}")
+        first = np.cumsum(counts) - counts
+        corner_face = np.repeat(np.arange(len(counts)), counts)
+        rest = np.asarray(rest_points, dtype=np.float64)
+        corners = rest[indices]
+        centre = np.add.reduceat(corners, first, axis=0) / counts[:, None]
+        d = corners - centre[corner_face]
+        following = np.arange(len(indices)) + 1
+        last = following - first[corner_face] == counts[corner_face]
+        following[last] = first[corner_face][last]
+        area = np.add.reduceat(np.cross(d, d[following]), first, axis=0)
+        length = np.linalg.norm(area, axis=1)
+        size = np.add.reduceat(np.sum(d * d, axis=1), first, axis=0)
+        valid = length > DEGENERATE_FACE * size
+        n = np.where(valid[:, None], area / np.where(length > 0, length, 1.0)[:, None], (0.0, 0.0, 1.0))
+        t1, t2 = _tangent_basis(n)
+        a = np.stack([np.sum(d * t1[corner_face], 1), np.sum(d * t2[corner_face], 1)], 1)
+        s00, s01, s11 = (np.add.reduceat(x, first) for x in (a[:, 0] ** 2, a[:, 0] * a[:, 1], a[:, 1] ** 2))
         det = s00 * s11 - s01**2
-        self.invertible = det > 0
-        det = np.where(self.invertible, det, 1.0)
-        self.i00, self.i01, self.i11 = s11 / det, -s01 / det, s00 / det
-        if rest_normals is not None:  # each rest corner normal in its face's rest frame (t1, t2, n)
-            n = np.asarray(rest_normals, np.float64)
-            self.coefficients = [sum(n[:, k, None] * v[k][cf] for k in range(3)) for v in (self.t1, self.t2, self.n0)]
+        valid &= det > 0
+        det = np.where(valid, det, 1.0)
+        inverse = np.where(valid[:, None], np.stack([s11, -s01, s00], 1) / det[:, None], 0.0)
+        coefficients = np.stack([np.sum(normals * v[corner_face], 1) for v in (t1, t2, n)], 1)
+        init_warp()
+        self.device = "cpu"
+        wp.load_module(ck, device=self.device)  # compiled here, not by concurrent first launches
 
-    def _corners(self, frames):
-        """[F, V, 3] -> x, y, z of every corner, each [corners, F]."""
-        by_point = np.ascontiguousarray(np.moveaxis(frames, 0, -1))  # [V, 3, F]
-        corners = by_point[self.indices]
-        return [corners[:, k] for k in range(3)]
+        def on_device(values, dtype):
+            return wp.array(np.ascontiguousarray(values), dtype=dtype, device=self.device)
 
-    def sum(self, values: np.ndarray) -> np.ndarray:
-        """[corners, F] -> [faces, F]: the sum over each face's (consecutive) corners."""
-        return np.add.reduceat(values, self.first, axis=0)
-
-    def _normal(self, p):
-        """Unit Newell normal ``Σ p_i × p_{i+1}`` of each face and its validity, from corner components."""
-        q = [c[self.following] for c in p]
-        area = [self.sum(p[1] * q[2] - p[2] * q[1]), self.sum(p[2] * q[0] - p[0] * q[2]),
-                self.sum(p[0] * q[1] - p[1] * q[0])]
-        length = np.sqrt(area[0] ** 2 + area[1] ** 2 + area[2] ** 2)
-        valid = length > DEGENERATE_FACE * self.size
-        return _unit(*area, valid), valid
-
-    def _images(self, frames):
-        """Images of the rest frame vectors ``t1, t2, n`` under each face's rotation: three component
-        triples of [faces, F] (a degenerate face keeps its rest frame: the identity)."""
-        cf = self.corner_face
-        p = self._corners(frames)
-        n1, ok1 = self._normal(p)
-        u1, u2 = _tangents(*n1)
-        # b = corner coordinates in the frame's tangent plane; Σ b aᵀ needs no centroid, as Σ a = 0
-        b0 = sum(pk * uk[cf] for pk, uk in zip(p, u1))
-        b1 = sum(pk * uk[cf] for pk, uk in zip(p, u2))
-        h00, h01, h10, h11 = (self.sum(b * a) for b in (b0, b1) for a in (self.a0, self.a1))
-        m00, m01 = h00 * self.i00 + h01 * self.i01, h00 * self.i01 + h01 * self.i11
-        m10, m11 = h10 * self.i00 + h11 * self.i01, h10 * self.i01 + h11 * self.i11
-        theta = np.arctan2(m10 - m01, m00 + m11)  # polar angle of M = H (A Aᵀ)⁻¹
-        c, s = np.cos(theta), np.sin(theta)
-        images = ([c * x + s * y for x, y in zip(u1, u2)], [c * y - s * x for x, y in zip(u1, u2)], list(n1))
-        keep = ~(self.ok0 & ok1 & self.invertible)
-        return [[np.where(keep, r, i) for r, i in zip(rest, image)]
-                for rest, image in zip((self.t1, self.t2, self.n0), images)]
-
-    def rotations(self, points) -> np.ndarray:
-        """float64 [F, faces, 3, 3] (or [faces, 3, 3]): ``R = Σ image ⊗ rest`` over the frame vectors."""
-        frames = np.asarray(points, dtype=np.float64)
-        single = frames.ndim == 2
-        images = self._images(frames[None] if single else frames)
-        rotation = sum(np.stack(image, -1)[..., :, None] * np.stack(rest, -1)[..., None, :]
-                       for image, rest in zip(images, (self.t1, self.t2, self.n0)))  # [faces, F, 3, 3]
-        rotation = np.moveaxis(rotation, 1, 0)
-        return rotation[0] if single else rotation
+        self.corner_count, self.face_count = len(indices), len(counts)
+        self.inputs = [
+            on_device(indices.astype(np.int32), wp.int32),
+            on_device(first.astype(np.int32), wp.int32),
+            on_device(counts.astype(np.int32), wp.int32),
+            on_device(a.astype(np.float32), wp.vec2),
+            on_device(coefficients.astype(np.float32), wp.vec3),
+            on_device(inverse.astype(np.float32), wp.vec3),
+            on_device(np.stack([t1, t2, n], 2).astype(np.float32), wp.mat33),  # columns t1, t2, n
+            on_device(size.astype(np.float32), wp.float32),
+            float(DEGENERATE_FACE),
+        ]
 
     def __call__(self, points) -> np.ndarray:
-        """float32 [F, corners, 3] (or [corners, 3]) unit corner normals of ``points`` [F, V, 3] (zero
-        where the rest normal is zero)."""
-        frames = np.asarray(points)
+        """float32 [F, corners, 3] (or [corners, 3]) unit corner normals of ``points`` [F, V, 3] (or
+        [V, 3]); zero where the rest normal is zero."""
+        frames = np.asarray(points, dtype=np.float32)
         single = frames.ndim == 2
-        frames = frames[None] if single else frames
-        cf = self.corner_face
-        out = np.empty((len(frames), len(cf), 3), dtype=np.float32)
-        for start in range(0, len(frames), FRAMES_PER_BLOCK):  # bounds the float64 temporaries
-            images = self._images(np.asarray(frames[start : start + FRAMES_PER_BLOCK], np.float64))
-            # R_f(c) · n_c = α R t1 + β R t2 + γ R n
-            n = [sum(k * image[axis][cf] for k, image in zip(self.coefficients, images)) for axis in range(3)]
-            length = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
-            inv = np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)
-            out[start : start + length.shape[1]] = np.stack([x * inv for x in n], -1).transpose(1, 0, 2)
-        return out[0] if single else out
-
-
-def face_rotations(rest_points, points, face_vertex_counts, face_vertex_indices) -> np.ndarray:
-    """float64 [F, faces, 3, 3] (or [faces, 3, 3]): each face's rotation from the rest pose to each frame
-    (module docstring); degenerate faces (in either pose) get the identity."""
-    return CornerNormals(rest_points, face_vertex_counts, face_vertex_indices).rotations(points)
+        frames = np.ascontiguousarray(frames[None] if single else frames)
+        out = wp.empty((len(frames), self.corner_count), dtype=wp.vec3, device=self.device)
+        wp.launch(ck.carry_corner_normals, dim=(len(frames), self.face_count),
+                  inputs=[wp.array(frames, dtype=wp.vec3, device=self.device), *self.inputs], outputs=[out],
+                  device=self.device)
+        result = out.numpy()
+        return result[0] if single else result
 
 
 def carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_indices, rest_normals):
