@@ -1,0 +1,548 @@
+"""Kernels of the local method (thesis Ch. 4, method §7): per-cluster volumes, their Jacobian, Eq. 4.3–4.5
+and the per-frame cluster solve, batched over frames. Orchestration is :mod:`wvp.core.local`; the host
+reference of every formula is :mod:`wvp.cluster`.
+
+Layout: points, gradients and weights are frame-major ``[frames, slots]`` (the corrector's slot layout);
+per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``.
+Triangles come as one list of vertex-slot triples sorted by cluster (``tri_slots``, ``tri_cluster``).
+
+- cluster volume (§4.3): ``mode="wvp"``: the cones ``1/6 (a-o)·((b-o)×(c-o))`` to the cluster's rest centre
+  ``o`` plus the virtual caps over the cluster's boundary loops (each loop fanned to its centroid), the
+  volume of a closed surface, so independent of ``o`` and unchanged by a rigid motion of the cluster;
+  ``mode="paper"``: the thesis's prism (Eq. 2.1) summed over the cluster's triangles. The shell volume is
+  summed in the same launch (cones to the shell origin, or prisms).
+- step: cluster ``c`` moves the vertices it steps by ``u_v = t_c w_v g_v`` (``g_v`` the shell's volume
+  gradient, ``w_v`` the weight); ``J[a, c] = ∂Vol_a/∂t_c = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` with
+  ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic) for a triangle and, for a cap of loop ``L`` (``n`` members, sums
+  ``S = Σ (b-o)``, ``C = Σ (b_{i+1}-o)×(b_i-o)``, centroid ``m = S/n``),
+  ``∂(6 cap)/∂b_j = C/n + m × (b_{j+1} − b_{j−1})``.
+- solve (per frame): ``r_c = T_c − Vol_c`` (``T`` the frame's cluster targets, Eq. 4.3 applied), ``R_s`` the
+  shell's residual; ``t = J⁻¹ (r + λ s)`` with ``s`` the clusters' shares of their shell (``|ΔV_c|`` over the
+  shell's sum) and ``λ_s`` chosen so that the shell's linearised change ``Σ_c G_c t_c`` (``G_c = Σ w|g|²``
+  over the vertices ``c`` steps) equals ``R_s``: the shell-level constraint, absorbed by the clusters in
+  proportion to their change. ``solver="cluster"`` uses ``diag(J)``, ``"joint"`` the full ``k×k`` system
+  (LU with partial pivoting, float64). A cluster whose column of ``J`` is empty (it steps no vertex) is
+  left out: its change falls to the shell-level constraint. Paper mode: Eq. 4.2,
+  ``t_c = ΔV_c / Σ_{v∈c} |g_v|²`` (``⟨n_v, g_v⟩ n_v = g_v``), no shell-level term.
+"""
+
+import warp as wp
+
+from .normals import ring_normal_sum
+from .terms import cone_volume, gradient, prism_volume
+
+@wp.func
+def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) -> wp.float64:
+    """A triangle's volume term: the cone to ``o`` (wvp) or the thesis prism (``prism`` ≠ 0, Eq. 2.1)."""
+    if prism != 0:
+        return prism_volume(a, b, c)
+    return cone_volume(a, b, c, o)
+
+
+@wp.kernel
+def triangle_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    cluster_origin: wp.array(dtype=wp.vec3d),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_origin: wp.array(dtype=wp.vec3d),
+    prism: int,
+    volumes: int,
+    jacobian_on: int,
+    k: int,
+    shells: int,
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: adds triangle ``t``'s volume to its cluster and shell (``volumes``) and
+    its share of row ``cluster(t)`` of the Jacobian (``jacobian_on``; wvp mode only)."""
+    f, t = wp.tid()
+    a_cl = tri_cluster[t]
+    tri = tri_slots[t]
+    p0 = wp.vec3d(points[f, tri[0]])
+    p1 = wp.vec3d(points[f, tri[1]])
+    p2 = wp.vec3d(points[f, tri[2]])
+    o = cluster_origin[a_cl]
+    if volumes != 0:
+        s = cluster_shell[a_cl]
+        wp.atomic_add(cluster_volume, f * k + a_cl, volume_of(p0, p1, p2, o, prism))
+        wp.atomic_add(shell_volume, f * shells + s, volume_of(p0, p1, p2, shell_origin[s], prism))
+    if jacobian_on != 0:
+        r0 = p0 - o
+        r1 = p1 - o
+        r2 = p2 - o
+        row = f * k * k + a_cl * k
+        six = wp.float64(6.0)
+        for j in range(3):
+            v = tri[j]
+            c = step_owner[f, v]
+            if c >= 0:
+                d = wp.vec3d(gradients[f, v] * weight[f, v])
+                dv = wp.cross(r1, r2)
+                if j == 1:
+                    dv = wp.cross(r2, r0)
+                elif j == 2:
+                    dv = wp.cross(r0, r1)
+                wp.atomic_add(jacobian, row + c, wp.dot(dv, d) / six)
+
+
+@wp.kernel
+def loop_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    member_slot: wp.array(dtype=wp.int32),
+    member_next: wp.array(dtype=wp.int32),
+    member_loop: wp.array(dtype=wp.int32),
+    loop_owner: wp.array(dtype=wp.int32),
+    owner_origin: wp.array(dtype=wp.vec3d),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+):
+    """Launch [frames, loop members]: ``S_L += b − o``, ``C_L += (b_next − o) × (b − o)`` (float64, ``o`` the
+    loop owner's origin)."""
+    f, m = wp.tid()
+    loop = member_loop[m]
+    o = owner_origin[loop_owner[loop]]
+    b = wp.vec3d(points[f, member_slot[m]]) - o
+    nb = wp.vec3d(points[f, member_next[m]]) - o
+    wp.atomic_add(loop_sum, f, loop, b)
+    wp.atomic_add(loop_cross, f, loop, wp.cross(nb, b))
+
+
+@wp.kernel
+def cap_volumes(
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+    loop_offsets: wp.array(dtype=wp.int32),
+    loop_owner: wp.array(dtype=wp.int32),
+    owners: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, loops]: adds each virtual cap ``1/6 m · C`` to its owner's volume ``[frame * owners + owner]``."""
+    f, loop = wp.tid()
+    n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
+    wp.atomic_add(volume, f * owners + loop_owner[loop],
+                  wp.dot(loop_sum[f, loop] / n, loop_cross[f, loop]) / wp.float64(6.0))
+
+
+@wp.kernel
+def cap_jacobian(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    member_slot: wp.array(dtype=wp.int32),
+    member_next: wp.array(dtype=wp.int32),
+    member_prev: wp.array(dtype=wp.int32),
+    member_loop: wp.array(dtype=wp.int32),
+    loop_offsets: wp.array(dtype=wp.int32),
+    loop_owner: wp.array(dtype=wp.int32),
+    cluster_origin: wp.array(dtype=wp.vec3d),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+    k: int,
+    jacobian: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, cluster loop members]: the caps' share of the Jacobian,
+    ``J[a, c] += ⟨∂cap/∂b_j, w g⟩`` for member ``b_j`` of a loop of cluster ``a`` stepped by ``c``."""
+    f, m = wp.tid()
+    v = member_slot[m]
+    c = step_owner[f, v]
+    if c < 0:
+        return
+    loop = member_loop[m]
+    a_cl = loop_owner[loop]
+    o = cluster_origin[a_cl]
+    n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
+    centre = loop_sum[f, loop] / n
+    nb = wp.vec3d(points[f, member_next[m]]) - o
+    pb = wp.vec3d(points[f, member_prev[m]]) - o
+    dv = loop_cross[f, loop] / n + wp.cross(centre, nb - pb)
+    d = wp.vec3d(gradients[f, v] * weight[f, v])
+    wp.atomic_add(jacobian, f * k * k + a_cl * k + c, wp.dot(dv, d) / wp.float64(6.0))
+
+
+@wp.kernel
+def vertex_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    slot_owner: wp.array(dtype=wp.int32),
+    k: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, slots]: ``g_v = 1/6 Σ n_t``; ``G_c += w_v |g_v|²`` over the vertices ``c`` steps (the
+    shell volume's rate along cluster ``c``'s step); ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's
+    denominator, paper mode)."""
+    f, s = wp.tid()
+    g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
+    gradients[f, s] = g
+    gg = wp.float64(wp.dot(g, g))
+    c = step_owner[f, s]
+    if c >= 0:
+        wp.atomic_add(shell_rate, f * k + c, wp.float64(weight[f, s]) * gg)
+    o = slot_owner[s]
+    if o >= 0:
+        wp.atomic_add(paper_denominator, f * k + o, gg)
+
+
+@wp.kernel
+def apply_step(
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    k: int,
+    points: wp.array2d(dtype=wp.vec3),
+):
+    """Launch [frames, slots]: ``p_v += t_c w_v g_v``, ``c`` the cluster stepping ``v``."""
+    f, s = wp.tid()
+    c = step_owner[f, s]
+    if c >= 0:
+        points[f, s] = points[f, s] + gradients[f, s] * (weight[f, s] * float(step[f * k + c]))
+
+
+@wp.kernel
+def frame_targets(
+    rest_volume: wp.array(dtype=wp.float64),
+    cluster_volume: wp.array(dtype=wp.float64),
+    neighbour_offsets: wp.array(dtype=wp.int32),
+    neighbour_indices: wp.array(dtype=wp.int32),
+    cluster_shell: wp.array(dtype=wp.int32),
+    smooth: int,
+    k: int,
+    shells: int,
+    scratch: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+    change: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+):
+    """Launch [frames], on the input (first pass): ``ΔV_c = Vol_c(rest) − Vol_c``, then ``smooth`` Jacobi
+    rounds of Eq. 4.3 ``ΔV_c ← (Σ_{j∈N_c} ΔV_j + ΔV_c) / (|N_c| + 1)`` with each shell's total restored in
+    proportion to ``|ΔV_c|`` (equal shares where the shell smoothed to 0; :func:`wvp.cluster.
+    smooth_volume_changes`); writes the frame's cluster targets ``Vol_c + ΔV_c`` and shares
+    ``|ΔV_c| / Σ_{shell} |ΔV|`` (equal shares where the shell's sum is 0). ``scratch`` holds ``2 k`` per frame,
+    ``shell_sums`` ``3 × shells`` per frame."""
+    f = wp.tid()
+    base = f * k
+    for c in range(k):
+        change[base + c] = rest_volume[c] - cluster_volume[base + c]
+    sb = f * 3 * shells
+    for s in range(3 * shells):
+        shell_sums[sb + s] = wp.float64(0.0)
+    if smooth > 0:
+        for c in range(k):
+            wp.atomic_add(shell_sums, sb + cluster_shell[c], change[base + c])  # original totals
+        for _round in range(smooth):
+            for c in range(k):
+                acc = change[base + c]
+                for e in range(neighbour_offsets[c], neighbour_offsets[c + 1]):
+                    acc += change[base + neighbour_indices[e]]
+                scratch[2 * base + c] = acc / wp.float64(neighbour_offsets[c + 1] - neighbour_offsets[c] + 1)
+            for c in range(k):
+                change[base + c] = scratch[2 * base + c]
+        for c in range(k):
+            s = cluster_shell[c]
+            shell_sums[sb + s] = shell_sums[sb + s] - change[base + c]  # residual: original - smoothed
+            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + wp.abs(change[base + c])
+            shell_sums[sb + 2 * shells + s] = shell_sums[sb + 2 * shells + s] + wp.float64(1.0)
+        for c in range(k):
+            s = cluster_shell[c]
+            size = shell_sums[sb + shells + s]
+            part = wp.float64(1.0) / shell_sums[sb + 2 * shells + s]
+            if size > wp.float64(0.0):
+                part = wp.abs(change[base + c]) / size
+            change[base + c] = change[base + c] + shell_sums[sb + s] * part
+    for s in range(3 * shells):
+        shell_sums[sb + s] = wp.float64(0.0)
+    for c in range(k):
+        s = cluster_shell[c]
+        shell_sums[sb + s] = shell_sums[sb + s] + wp.abs(change[base + c])
+        shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + wp.float64(1.0)
+    for c in range(k):
+        s = cluster_shell[c]
+        target[base + c] = cluster_volume[base + c] + change[base + c]
+        size = shell_sums[sb + s]
+        part = wp.float64(1.0) / shell_sums[sb + shells + s]
+        if size > wp.float64(0.0):
+            part = wp.abs(change[base + c]) / size
+        share[base + c] = part
+
+
+@wp.kernel
+def step_owners(
+    slot_owner: wp.array(dtype=wp.int32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    triangle_cluster: wp.array(dtype=wp.int32),
+    change: wp.array(dtype=wp.float64),
+    least_change: int,
+    k: int,
+    step_owner: wp.array2d(dtype=wp.int32),
+):
+    """Launch [frames, slots]: the cluster whose step moves vertex ``v`` in this frame. ``least_change`` = 0:
+    the owner (the cluster holding most of its triangles, Eq. 4.2). Otherwise, among the clusters of its
+    triangles the one whose frame change ``|ΔV_c|`` is least (ties: the owner, then the lowest id), so a
+    vertex on the border of a cluster that did not change moves with that cluster — not at all."""
+    f, s = wp.tid()
+    best = slot_owner[s]
+    if best < 0 or least_change == 0:
+        step_owner[f, s] = best
+        return
+    value = wp.abs(change[f * k + best])
+    for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+        c = triangle_cluster[incidence_triangle[e]]
+        if c >= 0:
+            x = wp.abs(change[f * k + c])
+            if x < value or (x == value and c < best and best != slot_owner[s]):
+                best = c
+                value = x
+    step_owner[f, s] = best
+
+
+@wp.func
+def solve_in_place(jacobian: wp.array(dtype=wp.float64), base: int, k: int, rhs: wp.array(dtype=wp.float64),
+                   rb: int, count: int) -> int:
+    """LU with partial pivoting of the ``k×k`` block at ``jacobian[base:]`` (row-major, overwritten), then
+    ``count`` right-hand sides ``rhs[rb + r k : rb + (r + 1) k]`` solved in place. Returns 0 when a pivot
+    is 0 (the rows are then left partly eliminated)."""
+    for col in range(k):
+        piv = col
+        big = wp.abs(jacobian[base + col * k + col])
+        for r in range(col + 1, k):
+            x = wp.abs(jacobian[base + r * k + col])
+            if x > big:
+                big = x
+                piv = r
+        if big == wp.float64(0.0):
+            return 0
+        if piv != col:
+            for j in range(k):
+                tmp = jacobian[base + col * k + j]
+                jacobian[base + col * k + j] = jacobian[base + piv * k + j]
+                jacobian[base + piv * k + j] = tmp
+            for q in range(count):
+                tmp = rhs[rb + q * k + col]
+                rhs[rb + q * k + col] = rhs[rb + q * k + piv]
+                rhs[rb + q * k + piv] = tmp
+        inv = wp.float64(1.0) / jacobian[base + col * k + col]
+        for r in range(col + 1, k):
+            factor = jacobian[base + r * k + col] * inv
+            if factor != wp.float64(0.0):
+                for j in range(col + 1, k):
+                    jacobian[base + r * k + j] = jacobian[base + r * k + j] - factor * jacobian[base + col * k + j]
+                for q in range(count):
+                    rhs[rb + q * k + r] = rhs[rb + q * k + r] - factor * rhs[rb + q * k + col]
+    for q in range(count):
+        for ii in range(k):
+            r = k - 1 - ii
+            acc = rhs[rb + q * k + r]
+            for j in range(r + 1, k):
+                acc -= jacobian[base + r * k + j] * rhs[rb + q * k + j]
+            rhs[rb + q * k + r] = acc / jacobian[base + r * k + r]
+    return 1
+
+
+@wp.kernel
+def solve_frames(
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+    paper: int,
+    joint: int,
+    tolerance: wp.float64,
+    iterations: int,
+    pass_index: wp.array(dtype=wp.int32),
+    k: int,
+    shells: int,
+    rhs: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+    previous_error: wp.array(dtype=wp.float64),
+    step: wp.array(dtype=wp.float64),
+    error: wp.array(dtype=wp.float64),
+    shell_first: wp.array(dtype=wp.float64),
+    shell_now: wp.array(dtype=wp.float64),
+    iteration_count: wp.array(dtype=wp.int32),
+    any_active: wp.array(dtype=wp.int32),
+):
+    """Launch [frames], after the measuring pass ``pass_index[0]``: the stop test and the frame's steps ``t``.
+
+    The frame's error is the largest of its shells' ``|R_s| / |V⁰_s|`` and its clusters' ``|r_c + λ s_c| /
+    |V⁰_s|`` (the cluster residual left once the shell-level term is taken; paper: ``|r_c| / |V⁰_s|``). A
+    frame steps again while it exceeds ``tolerance``, passes remain and (wvp) it still falls; otherwise its
+    steps are 0. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames]
+    receives the frame's error."""
+    f = wp.tid()
+    p = pass_index[0]
+    base = f * k
+    sb = f * 3 * shells
+    for s in range(shells):
+        v = shell_volume[f * shells + s]
+        shell_now[f * shells + s] = v
+        if p == 0:
+            shell_first[f * shells + s] = v
+    # diagonal, or the joint system, applied to r (rhs[0:k]) and to the shares (rhs[k:2k])
+    rb = 2 * base
+    jb = f * k * k
+    top = wp.float64(0.0)
+    for c in range(k):
+        top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
+    for c in range(k):
+        r = target[base + c] - cluster_volume[base + c]
+        sc = share[base + c]
+        dead = paper == 0 and not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
+        if paper != 0:
+            dead = not (paper_denominator[base + c] > wp.float64(0.0))
+        if dead:  # steps no vertex: left to the shell-level term
+            r = wp.float64(0.0)
+            sc = wp.float64(0.0)
+            if joint != 0:
+                for j in range(k):
+                    jacobian[jb + c * k + j] = wp.float64(0.0)
+                    jacobian[jb + j * k + c] = wp.float64(0.0)
+                jacobian[jb + c * k + c] = wp.float64(1.0)
+        rhs[rb + c] = r
+        rhs[rb + k + c] = sc
+    solved = 1
+    if paper != 0:
+        for c in range(k):
+            d = paper_denominator[base + c]
+            if d > wp.float64(0.0):
+                rhs[rb + c] = rhs[rb + c] / d
+    elif joint != 0:
+        solved = solve_in_place(jacobian, jb, k, rhs, rb, 2)
+    if paper == 0 and (joint == 0 or solved == 0):
+        for c in range(k):
+            d = jacobian[jb + c * k + c]
+            if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
+                rhs[rb + c] = (target[base + c] - cluster_volume[base + c]) / d
+                rhs[rb + k + c] = share[base + c] / d
+            else:
+                rhs[rb + c] = wp.float64(0.0)
+                rhs[rb + k + c] = wp.float64(0.0)
+    # the shell-level term: λ_s = (R_s − Σ G y) / Σ G z
+    for s in range(3 * shells):
+        shell_sums[sb + s] = wp.float64(0.0)
+    if paper == 0:
+        for c in range(k):
+            s = cluster_shell[c]
+            g = shell_rate[base + c]
+            shell_sums[sb + s] = shell_sums[sb + s] + g * rhs[rb + c]
+            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + g * rhs[rb + k + c]
+        for s in range(shells):
+            lam = wp.float64(0.0)
+            den = shell_sums[sb + shells + s]
+            if den != wp.float64(0.0):
+                lam = (shell_target[s] - shell_volume[f * shells + s] - shell_sums[sb + s]) / den
+            shell_sums[sb + 2 * shells + s] = lam
+    worst = wp.float64(0.0)
+    for s in range(shells):
+        worst = wp.max(worst, wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s]))
+    for c in range(k):
+        s = cluster_shell[c]
+        r = target[base + c] - cluster_volume[base + c]
+        if paper == 0:
+            r = r + shell_sums[sb + 2 * shells + s] * share[base + c]
+        worst = wp.max(worst, wp.abs(r) / wp.abs(shell_target[s]))
+    error[f] = worst
+    active = p < iterations and worst > tolerance
+    if paper == 0 and not (worst < previous_error[f]):
+        active = False
+    previous_error[f] = worst
+    for c in range(k):
+        t = wp.float64(0.0)
+        if active:
+            t = rhs[rb + c]
+            if paper == 0:
+                t = t + shell_sums[sb + 2 * shells + cluster_shell[c]] * rhs[rb + k + c]
+        step[base + c] = t
+    if active:
+        iteration_count[f] = p + 1
+        wp.atomic_max(any_active, 0, 1)
+
+
+@wp.kernel
+def advance(pass_index: wp.array(dtype=wp.int32)):
+    """Launch 1: the next pass."""
+    pass_index[0] = pass_index[0] + 1
+
+
+# -- weights (Eq. 4.4, 4.5) -----------------------------------------------------------------------------
+
+
+@wp.kernel
+def cluster_weight_sums(
+    weight: wp.array2d(dtype=wp.float32),
+    slot_owner: wp.array(dtype=wp.int32),
+    k: int,
+    sums: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, slots]: per cluster the sum of its owned vertices' weights and their count (Eq. 4.4)."""
+    f, s = wp.tid()
+    c = slot_owner[s]
+    if c >= 0:
+        wp.atomic_add(sums, f * k + c, wp.float64(weight[f, s]))
+        wp.atomic_add(counts, f * k + c, wp.float64(1.0))
+
+
+@wp.kernel
+def blended_weights(
+    sums: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+    slot_owner: wp.array(dtype=wp.int32),
+    influence_offsets: wp.array(dtype=wp.int32),
+    influence_cluster: wp.array(dtype=wp.int32),
+    influence_weight: wp.array(dtype=wp.float64),
+    blend: int,
+    k: int,
+    out: wp.array2d(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+):
+    """Launch [frames, slots]: ``blend`` = 0: Eq. 4.4, the vertex takes its cluster's mean ``DGV_c``;
+    otherwise Eq. 4.5, ``Σ_i w_vi DGV_i`` over its influence list (then :func:`normalise_weights` by the
+    frame's largest value). A vertex without owner gets 0."""
+    f, s = wp.tid()
+    c = slot_owner[s]
+    value = float(0.0)
+    if c >= 0:
+        if blend == 0:
+            value = float(sums[f * k + c] / wp.max(counts[f * k + c], wp.float64(1.0)))
+        else:
+            acc = wp.float64(0.0)
+            for e in range(influence_offsets[s], influence_offsets[s + 1]):
+                i = influence_cluster[e]
+                acc += influence_weight[e] * sums[f * k + i] / wp.max(counts[f * k + i], wp.float64(1.0))
+            value = float(acc)
+            wp.atomic_max(frame_max, f, value)
+    out[f, s] = value
+
+
+@wp.kernel
+def normalise_weights(frame_max: wp.array(dtype=wp.float32), mask: wp.array(dtype=wp.float32), scale: int,
+                      out: wp.array2d(dtype=wp.float32)):
+    """Launch [frames, slots]: times the mask and, with ``scale`` (Eq. 4.5's "normalised to unity"),
+    divided by the frame's largest value (a frame whose largest value is 0 stays 0)."""
+    f, s = wp.tid()
+    value = out[f, s]
+    if scale != 0:
+        top = frame_max[f]
+        value = float(0.0)
+        if top > 0.0:
+            value = out[f, s] / top
+    out[f, s] = value * mask[s]
