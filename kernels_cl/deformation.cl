@@ -1,7 +1,7 @@
-/* deformation.cl -- deformation gradient, Frobenius weights and clamp radii (docs/method.md §5; thesis Eq. 3.1-3.3).
+/* deformation.cl -- deformation gradient and Frobenius weights (docs/method.md §5; thesis Eq. 3.1-3.3).
  *
  * Warp twins: wvp/kernels/deformation.py triangle_deformation (triangle_gradient, deformation_measure),
- * vertex_deformation and deformation_weights; the clamp radius is written by the first pass of
+ * vertex_deformation and deformation_weights (the measuring pass is
  * wvp/kernels/correction.py measure; every formula from terms.cl (wvp/kernels/terms.py).
  *
  * triangle_dg: 2D NDRange (tp, frames). Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
@@ -15,7 +15,6 @@
  *   tri_shell int [tp] (-1 padding); dg float [F, tp].
  *
  * vertex_setup: 2D NDRange (vp, frames), local (WVP_BLOCK, 1), on the INPUT frame.
- *   radius_v = max_step_fraction * shortest edge incident to v (edges of its incident triangles).
  *   deformation: DGV_v = sum_{t containing v} DG_t / |T_v| (Eq. 3.3), and per tile the (min, max) of
  *   DGV over real vertices with at least one triangle -> minmax_partials float2 [F, vp / WVP_BLOCK].
  * frame_minmax: NDRange [frames]; reduces the tiles to minmax float2 [F].
@@ -60,8 +59,6 @@ kernel void vertex_setup(global const float4* points,
                          int vp,
                          int tp,
                          int deformation,
-                         float max_step_fraction,
-                         global float* radius,
                          global float* dgv,
                          global float2* minmax_partials)
 {
@@ -73,23 +70,11 @@ kernel void vertex_setup(global const float4* points,
     size_t fv = (size_t)f * vp + v;
     float vmin = INFINITY, vmax = -INFINITY;
     if (vertex_shell[v] >= 0) {
-        global const float4* p = points + (size_t)f * vp;
-        float3 pv = p[v].xyz;
-        float shortest = INFINITY, dsum = 0.0f;
+        float dsum = 0.0f;
         int begin = vt_offsets[v], end = vt_offsets[v + 1];
-        for (int k = begin; k < end; ++k) {
-            int t = vt_triangles[k];
-            for (int j = 0; j < 3; ++j) {
-                int w = tri[3 * t + j];
-                if (w != v) {
-                    float3 e = p[w].xyz - pv;
-                    shortest = fmin(shortest, dot(e, e));
-                }
-            }
-            if (deformation)
-                dsum += dg[(size_t)f * tp + t];
-        }
-        radius[fv] = end > begin ? wvp_clamp_radius(shortest, max_step_fraction) : 0.0f;
+        if (deformation)
+            for (int k = begin; k < end; ++k)
+                dsum += dg[(size_t)f * tp + vt_triangles[k]];
         if (deformation) {
             float mean = end > begin ? dsum / (float)(end - begin) : 0.0f;
             dgv[fv] = mean;

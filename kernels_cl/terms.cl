@@ -38,23 +38,137 @@ acc_t wvp_denominator_term(float w, float3 g)
     return (acc_t)w * (acc_t)dot(g, g);
 }
 
-/* u shortened to length r when longer (the per-step safeguard). */
-float3 wvp_clamped(float3 u, float r)
+/* ---- the exact step (docs/method.md §4); in acc_t (double with cl_khr_fp64) ---- */
+
+#define WVP_HUGE ((acc_t)1e30)
+
+/* 6 x one triangle's volume coefficients along t d (points relative to the shell origin):
+ * det(a + t da, b + t db, c + t dc) = c0 + c1 t + c2 t^2 + c3 t^3; out = (c0, c1, c2, c3). */
+void wvp_cubic_triangle(acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db, acc3_t dc, acc_t* out)
 {
-    float length_u = length(u);
-    return length_u > r ? u * (r / length_u) : u;
+    acc3_t bc = cross(b, c), dbc = cross(db, c) + cross(b, dc), dbdc = cross(db, dc);
+    out[0] = dot(a, bc);
+    out[1] = dot(da, bc) + dot(a, dbc);
+    out[2] = dot(da, dbc) + dot(a, dbdc);
+    out[3] = dot(da, dbdc);
 }
 
-/* The wvp displacement u = c w g clamped to length r (c = dV / sum w |g|^2). */
-float3 wvp_step(float c, float w, float3 g, float r)
+/* 6 x a virtual cap's coefficients (c1, c2, c3) from its loop centroid m, its mean direction dm and the loop
+ * sums s0 = sum b_{i+1} x b_i, s1 = sum d_{i+1} x b_i + b_{i+1} x d_i, s2 = sum d_{i+1} x d_i. */
+void wvp_cubic_cap(acc3_t m, acc3_t dm, acc3_t s0, acc3_t s1, acc3_t s2, acc_t* out)
 {
-    return wvp_clamped((c * w) * g, r);
+    out[0] = dot(m, s1) + dot(dm, s0);
+    out[1] = dot(m, s2) + dot(dm, s1);
+    out[2] = dot(dm, s2);
 }
 
-/* The clamp radius fraction * sqrt(shortest_sq), shortest_sq the squared shortest incident edge. */
-float wvp_clamp_radius(float shortest_sq, float fraction)
+/* The largest negative (*neg) and smallest positive (*pos) real root of c0 + c1 t + c2 t^2 (-+WVP_HUGE: none). */
+void wvp_quadratic_roots(acc_t c0, acc_t c1, acc_t c2, acc_t* neg, acc_t* pos)
 {
-    return fraction * sqrt(shortest_sq);
+    *neg = -WVP_HUGE;
+    *pos = WVP_HUGE;
+    acc_t r[2];
+    int count = 0;
+    if (c2 == (acc_t)0) {
+        if (c1 != (acc_t)0) {
+            r[0] = -c0 / c1;
+            count = 1;
+        }
+    } else {
+        acc_t disc = c1 * c1 - (acc_t)4 * c2 * c0;
+        if (disc < (acc_t)0)
+            return;
+        acc_t sq = sqrt(disc);
+        acc_t q = (acc_t)-0.5 * (c1 + (c1 < (acc_t)0 ? -sq : sq));
+        r[0] = q / c2;
+        r[1] = q != (acc_t)0 ? c0 / q : r[0];
+        count = 2;
+    }
+    for (int i = 0; i < count; ++i) {
+        if (r[i] > (acc_t)0)
+            *pos = fmin(*pos, r[i]);
+        else if (r[i] < (acc_t)0)
+            *neg = fmax(*neg, r[i]);
+    }
+}
+
+/* The step sizes (*neg < 0 < *pos) at which the triangle's normal turns 90 degrees away from its input
+ * normal r = (rb - ra) x (rc - ra): the roots nearest 0 of q(t) = r . (e1 + t f1) x (e2 + t f2); no bound
+ * (-+WVP_HUGE) for a triangle already at 90 degrees or more. */
+void wvp_flip_bounds(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db,
+                     acc3_t dc, acc_t* neg, acc_t* pos)
+{
+    acc3_t e1 = b - a, e2 = c - a, f1 = db - da, f2 = dc - da;
+    acc3_t r = cross(rb - ra, rc - ra);
+    acc_t q0 = dot(r, cross(e1, e2));
+    if (!(q0 > (acc_t)0)) {
+        *neg = -WVP_HUGE;
+        *pos = WVP_HUGE;
+        return;
+    }
+    wvp_quadratic_roots(q0, dot(r, cross(e1, f2) + cross(f1, e2)), dot(r, cross(f1, f2)), neg, pos);
+}
+
+/* c1 x + c2 x^2 + c3 x^3 - target */
+acc_t wvp_cubic_value(acc_t c1, acc_t c2, acc_t c3, acc_t target, acc_t x)
+{
+    return ((c3 * x + c2) * x + c1) * x - target;
+}
+
+/* The first tau > 0 where c1 tau + c2 tau^2 + c3 tau^3 reaches target > 0 (c1 > 0), at most limit; the end of
+ * the rising part (or limit) when it never does. Newton's method inside a shrinking bracket. */
+acc_t wvp_first_root(acc_t c1, acc_t c2, acc_t c3, acc_t target, acc_t limit)
+{
+    acc_t neg, crit;
+    wvp_quadratic_roots(c1, (acc_t)2 * c2, (acc_t)3 * c3, &neg, &crit);
+    acc_t end = fmin(crit, limit);
+    if (end >= WVP_HUGE) {
+        end = target / c1;
+        for (int i = 0; i < 200 && wvp_cubic_value(c1, c2, c3, target, end) < (acc_t)0; ++i)
+            end *= (acc_t)2;
+    }
+    if (wvp_cubic_value(c1, c2, c3, target, end) < (acc_t)0)
+        return end;
+    acc_t lo = 0, hi = end, x = fmin(target / c1, end);
+    for (int i = 0; i < 64; ++i) {
+        acc_t fx = wvp_cubic_value(c1, c2, c3, target, x);
+        if (fx < (acc_t)0)
+            lo = x;
+        else
+            hi = x;
+        acc_t slope = ((acc_t)3 * c3 * x + (acc_t)2 * c2) * x + c1;
+        acc_t nx = (acc_t)0.5 * (lo + hi);
+        if (slope > (acc_t)0) {
+            nx = x - fx / slope;
+            if (!(nx > lo && nx < hi))
+                nx = (acc_t)0.5 * (lo + hi);
+        }
+        if (fabs(nx - x) <= (acc_t)1e-15 * fabs(x))
+            return nx;
+        x = nx;
+    }
+    return x;
+}
+
+/* The exact step size along d: the first root of a1 t + a2 t^2 + a3 t^3 = dv in the direction of dv, within
+ * margin x the no-flip bound on that side; 0 when dv = 0 or a1 <= 0. */
+acc_t wvp_exact_step(acc_t dv, acc_t a1, acc_t a2, acc_t a3, acc_t t_neg, acc_t t_pos, acc_t margin)
+{
+    if (dv == (acc_t)0 || !(a1 > (acc_t)0))
+        return 0;
+    if (dv > (acc_t)0)
+        return wvp_first_root(a1, a2, a3, dv, margin * t_pos);
+    return -wvp_first_root(a1, -a2, a3, -dv, -margin * t_neg);
+}
+
+/* How much of the linear step t_lin a triangle with no-flip bounds (t_neg, t_pos) allows its corners:
+ * min(1, margin * bound / |t_lin|), bound the one on the step's side. */
+float wvp_step_factor(acc_t t_neg, acc_t t_pos, acc_t t_lin, acc_t margin)
+{
+    acc_t bound = t_lin < (acc_t)0 ? -t_neg : t_pos;
+    if (t_lin == (acc_t)0 || margin * bound >= fabs(t_lin))
+        return 1.0f;
+    return (float)fmax(margin * bound / fabs(t_lin), (acc_t)0);
 }
 
 /* Thesis Eq. 2.3 / 3.4: u = p_v n_v, p_v = w_v dV <n_v, g_v> / sum <n_w, g_w>^2, c = dV / sum <n_w, g_w>^2. */

@@ -15,6 +15,7 @@ import types
 import numpy as np
 import pytest
 
+import wvp
 from wvp.tolerances import tol
 
 # --------------------------------------------------------------------------- fixtures and scenes
@@ -183,7 +184,9 @@ def oracle_dg(ref, x, topo, measure="frobenius"):
 
 def oracle_correct(points, topo, *, method, mode, iterations, tolerance, reference="rest", mask=None,
                    measure=None, weighting=None):
-    """The contract's wvp/paper algorithm in float64 (host loop per frame); DG options default per mode."""
+    """Paper mode (Eq. 2.3 / 3.4) in float64, a host loop per frame; DG options default per mode. (The wvp
+    mode's exact step is checked term by term in tests/test_terms.py and against the Warp core here.)"""
+    assert mode == "paper", "the float64 oracle transcribes paper mode"
     from wvp import CorrectionSettings
 
     defaults = CorrectionSettings(mode=mode, deformation_measure=measure, deformation_weighting=weighting)
@@ -219,23 +222,15 @@ def oracle_correct(points, topo, *, method, mode, iterations, tolerance, referen
                 w = mask_w.copy()
         else:
             w = mask_w.copy()
-        edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-        elen = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)
-        shortest = np.full(topo.vertex_count, np.inf)
-        np.minimum.at(shortest, edges[:, 0], elen)
-        np.minimum.at(shortest, edges[:, 1], elen)
-        radius = tol.max_step_fraction * shortest
         active = np.ones(shells, dtype=bool)
-        prev = np.full(shells, np.inf)
         for k in range(iterations):
             vol = oracle_volumes(x, topo, origin, paper)
             if k == 0:
                 before[f] = vol
             dv = target - vol
             err = np.abs(dv) / np.abs(target)
-            stop = (err <= tolerance) | ((not paper) & (k > 0) & (err >= prev))
+            stop = err <= tolerance
             active &= ~stop
-            prev = err
             if not active.any():
                 break
             g = oracle_gradient(x, topo)
@@ -247,14 +242,7 @@ def oracle_correct(points, topo, *, method, mode, iterations, tolerance, referen
                 if np.sum(w[vs] * gl[vs] ** 2) <= 0:
                     active[s] = False  # nothing can move: the shell is done
                     continue
-                if paper:
-                    u = (w[vs] * dv[s] * ng[vs] / np.sum(ng[vs] ** 2))[:, None] * n[vs]
-                else:
-                    u = (dv[s] / np.sum(w[vs] * gl[vs] ** 2)) * w[vs][:, None] * g[vs]
-                    ul = np.linalg.norm(u, axis=1)
-                    scale = np.where(ul > radius[vs], radius[vs] / np.where(ul > 0, ul, 1), 1.0)
-                    u *= scale[:, None]
-                x[vs] += u
+                x[vs] += (w[vs] * dv[s] * ng[vs] / np.sum(ng[vs] ** 2))[:, None] * n[vs]
             iters[f] += int(active.any())
         after[f] = oracle_volumes(x, topo, origin, paper)
         if iterations == 0:
@@ -575,13 +563,18 @@ def scene():
 
 @pytest.mark.parametrize("method,mode", CASES)
 def test_correct_points_matches_float64_oracle(backend, scene, method, mode):
-    """correct_points on OpenCL follows the contract algorithm: before/after volumes to 1e-6 relative and
-    points to 1e-5 of the bounding-box diagonal of a float64 host oracle, on a closed and an open shell."""
+    """correct_points on OpenCL follows the method: before/after volumes to 1e-6 relative and points to 1e-5
+    of the bounding-box diagonal of a float64 host oracle (paper mode) or of the Warp core (wvp mode's exact
+    step), on a closed and an open shell."""
     from wvp import opencl as cl
 
     topo, frames = scene
     res = cl.correct_points(frames, topo, method=method, mode=mode, iterations=3, tolerance=1e-9)
-    ref = oracle_correct(frames, topo, method=method, mode=mode, iterations=3, tolerance=1e-9)
+    if mode == "paper":
+        ref = oracle_correct(frames, topo, method=method, mode=mode, iterations=3, tolerance=1e-9)
+    else:  # the exact step: parity with the Warp core (its terms are checked against float64 in test_terms)
+        ref = wvp.correct_points(frames, topo, method=method, mode=mode, iterations=3, tolerance=1e-9,
+                                 device="cpu")
     np.testing.assert_allclose(res.target_volume, ref.target_volume, rtol=1e-7)
     np.testing.assert_allclose(res.volume_before, ref.volume_before, rtol=1e-6)
     np.testing.assert_allclose(res.volume_after, ref.volume_after, rtol=1e-6)
@@ -605,8 +598,8 @@ def test_correction_restores_volume_to_tolerance(backend, scene):
 
 
 def test_previous_reference_and_mask(backend, scene):
-    """reference="previous" (frame 0 against the rest pose) and a mask: matches the float64 oracle, and
-    masked-out points do not move."""
+    """reference="previous" (frame 0 against the rest pose) and a mask: matches the Warp core, and masked-out
+    points do not move."""
     from wvp import opencl as cl
 
     topo, frames = scene
@@ -614,16 +607,8 @@ def test_previous_reference_and_mask(backend, scene):
     res = cl.correct_points(
         frames, topo, method="deformation", reference="previous", mask=mask, iterations=3, tolerance=1e-9
     )
-    ref = oracle_correct(
-        frames,
-        topo,
-        method="deformation",
-        mode="wvp",
-        iterations=3,
-        tolerance=1e-9,
-        reference="previous",
-        mask=mask,
-    )
+    ref = wvp.correct_points(frames, topo, method="deformation", reference="previous", mask=mask, iterations=3,
+                             tolerance=1e-9, device="cpu")
     np.testing.assert_allclose(res.points, ref.points, atol=1e-5 * bbox_diagonal(frames))
     np.testing.assert_array_equal(res.points[:, mask == 0], frames[:, mask == 0])
 

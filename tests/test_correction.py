@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from conftest import numpy_triangle_volumes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import wvp
-from conftest import numpy_triangle_volumes
 from wvp.scenes import capped_cylinder, lbs_bend, lbs_twist, uv_sphere
 from wvp.tolerances import tol
 
@@ -293,11 +293,10 @@ def test_vertex_major_float16_steps_are_scale_free(device, scale):
 
 @pytest.mark.parametrize("method", ["global", "deformation"])
 @pytest.mark.parametrize("shell", ["closed", "open"])
-def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypatch):
-    """160 frames run as two pipelined halves (128 + 32 frames, each half's step launched with the other's
-    measuring pass) give the plain launch order's points, volumes and iteration counts; on a closed and an
-    open shell (cap sums per half), and for a batch that needs no step (the early exit after the first
-    pass copies the second half's frames)."""
+def test_early_exit_matches_fixed_passes(device, method, shell):
+    """The loop that stops once no frame steps (``wp.capture_while``, early_exit) and the fixed loop of every
+    pass give the same points, volumes and iteration counts, on a closed and an open shell (the caps' share
+    of the exact step), and for a batch that needs no step."""
     from wvp import VolumeCorrector
 
     pts, counts, idx = capped_cylinder(24, 30)
@@ -306,18 +305,14 @@ def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypat
         topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
     else:
         topo = wvp.Topology.from_faces(counts, idx)
-    bend = lbs_bend(pts, frames=160, angle=np.pi / 2, width=2.0, pivot="axis").astype(np.float32)
+    bend = lbs_bend(pts, frames=12, angle=np.pi / 2, width=2.0, pivot="axis").astype(np.float32)
     rest = np.broadcast_to(pts, bend.shape).astype(np.float32)
     for frames in (bend, rest):
         out = {}
-        for pipelined in (True, False):
-            vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=160, schedule="vertex")
-            x = vc.upload(frames)
-            assert vc.schedule.pipeline_split(x.shape[1], 160) == 128
-            if not pipelined:
-                monkeypatch.setattr(vc.schedule, "pipeline_split", lambda padded, count: 0)
-            points = vc.download(vc.correct_slots(x, frames=160), 160)
-            out[pipelined] = (points, *vc.results(160))
+        for early_exit in (True, False):
+            vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=12, early_exit=early_exit)
+            res = vc.correct(frames)
+            out[early_exit] = (res.points, res.volume_before, res.volume_after, res.iterations)
         (p1, before1, after1, it1), (p0, before0, after0, it0) = out[True], out[False]
         np.testing.assert_allclose(p1, p0, atol=1e-6)
         np.testing.assert_allclose(before1, before0, rtol=1e-12)
@@ -325,7 +320,7 @@ def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypat
         np.testing.assert_array_equal(it1, it0)
         if frames is rest:
             assert not it1.any()
-            np.testing.assert_array_equal(p1, vc.dt.to_slots(rest))
+            np.testing.assert_array_equal(p1, rest)
         else:
             assert it1[1:].min() >= 1  # frame 0 of the bend is the rest pose
 
@@ -333,7 +328,7 @@ def test_pipelined_halves_match_the_plain_order(device, method, shell, monkeypat
 @pytest.mark.parametrize("method", ["global", "deformation"])
 def test_fine_mesh_bend_restored_within_4_iterations(method):
     """The same 90° elbow on the 128×600 cylinder (76,802 points): ≤ 1e-6 within 4 iterations, so the
-    per-step edge clamp does not stall the defaults on a fine mesh."""
+    step's safeguard does not stall the defaults on a fine mesh."""
     pts, counts, idx = capped_cylinder(128, 600)
     topo = wvp.Topology.from_faces(counts, idx)
     frames = lbs_bend(pts, frames=3, angle=np.pi / 2, width=2.0, pivot="axis")

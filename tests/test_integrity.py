@@ -398,17 +398,18 @@ def test_inconsistent_winding_is_reoriented_or_refused(tmp_path, capsys):
 
 
 def test_not_converged_warns_and_exits_3(tmp_path, capsys):
-    """A mesh left far from its rest volume (one iteration on a 175° twist) is a warning, `"converged":
-    false` in the report and exit 3; `--strict` makes it exit 1 with nothing written."""
+    """A mesh left far from its rest volume (one paper-mode iteration on a 175° twist: the wvp mode's exact
+    step restores it in one) is a warning, `"converged": false` in the report and exit 3; `--strict` makes
+    it exit 1 with nothing written."""
     path, _, _, _ = _cylinder_cache(tmp_path / "c.usda", frames=6, twist=True)
     before = digest([path])
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cpu", "--iterations", "1",
-                      "--report", tmp_path / "r.json")
+                      "--mode", "paper", "--report", tmp_path / "r.json")
     assert rc == 3 and "did not converge" in err, err
     mesh = json.loads((tmp_path / "r.json").read_text())["meshes"][0]
     assert mesh["converged"] is False and mesh["worst_relative_error"] > 10 * mesh["tolerance"]
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "s.usda", "--device", "cpu", "--iterations", "1",
-                      "--strict")
+                      "--mode", "paper", "--strict")
     assert rc == 1 and "did not converge" in err and not (tmp_path / "s.usda").exists()
     rc, _, _ = _run(capsys, "correct", path, "-o", tmp_path / "g.usda", "--device", "cpu",
                     "--report", tmp_path / "g.json")

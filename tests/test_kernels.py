@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from conftest import numpy_triangle_volumes, unit_cube
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import wvp
-from conftest import numpy_triangle_volumes, unit_cube
 from wvp.scenes import capped_cylinder, lbs_bend, uv_sphere
 from wvp.tolerances import tol
 
@@ -106,10 +106,10 @@ def test_normals_and_gradient_match_oracle_and_finite_differences(device):
 
 
 def test_vertex_major_measure_matches_oracle(device):
-    """The vertex-major measuring pass (fans, per-thread chunk sums): g = 1/6 Σ n_t and each shell's volume
-    against the float64 oracle, on two shells (a cube and a bent 40-frame cylinder) with padding frames, for
-    the device's frame pairing and for pairs 4 frames apart (the CUDA pairing's shape, 32 apart, on any device);
-    and the volume-only last pass (``vm.volume``)."""
+    """The vertex-major measuring pass (fans, per-thread chunk sums): g = 1/6 Σ n_t, each shell's volume and
+    Σ |g|² against the float64 oracle, on two shells (a cube and a bent 40-frame cylinder) with padding frames,
+    for the device's frame pairing and for pairs 4 frames apart (the CUDA pairing's shape, 32 apart, on any
+    device)."""
     import warp as wp
 
     from wvp import VolumeCorrector
@@ -131,22 +131,16 @@ def test_vertex_major_measure_matches_oracle(device):
     g64 = np.stack([numpy_ring_sums(fr.astype(np.float64), tris, topo.vertex_count) / 6.0 for fr in frames])
     oracle_den = np.stack([np.bincount(topo.shell_of_vertex, weights=np.sum(gf**2, axis=1), minlength=shells)
                            for gf in g64])
-    edges = frames[:, topo.edges[:, 0]] - frames[:, topo.edges[:, 1]]
-    length = np.linalg.norm(edges.astype(np.float64), axis=2)
-    shortest = np.full((40, topo.vertex_count), np.inf)
-    for k in range(2):
-        np.minimum.at(shortest, (slice(None), topo.edges[:, k]), length)
+    L = vc.schedule.length_scale  # stored: g / L² in float16
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
     for shift in sorted({vc.schedule.pair_shift(padded), 2}):
         grads = wp.zeros(x.shape, dtype=wp.vec3h, device=device)
-        radius = wp.zeros(x.shape, dtype=wp.float16, device=device)
-        L = vc.schedule.length_scale  # stored: g / L², r / L in float16
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
-        wp.launch(vm.measure_radius, dim=vc.schedule.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
-                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.schedule.chunk_shell, vc.origin, shells,
-                          0.5 / L, 1.0 / L**2, 0, padded, shift],
-                  outputs=[grads, radius, volume3, denominator], device=device)
+        wp.launch(vm.measure, dim=vc.schedule.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
+                  inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.schedule.chunk_shell, vc.origin,
+                          shells, 1.0 / L**2, padded, shift],
+                  outputs=[grads, volume3, denominator], device=device)
         vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
         np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)
         den = denominator.numpy().reshape(padded, shells)[:40]
@@ -154,17 +148,6 @@ def test_vertex_major_measure_matches_oracle(device):
         g = vc.download(grads, 40)[:, dt.layout.slot_of_vertex].astype(np.float64) * L**2  # [F, V, 3]
         for f in (0, 17, 39):
             np.testing.assert_allclose(g[f], g64[f], rtol=1e-3, atol=1e-3 * np.abs(g64[f]).max())
-        # clamp radius: 0.5 × the shortest incident edge of each vertex
-        r = vc.download(radius, 40)[:, dt.layout.slot_of_vertex].astype(np.float64) * L
-        np.testing.assert_allclose(r, 0.5 * shortest, rtol=1e-3)
-        # the volume-only last pass: each triangle once, the same 3 Vol
-        volume3.zero_()
-        wp.launch(vm.volume, dim=vc.schedule.volume_threads(padded),
-                  block_dim=vm.MEASURE_BLOCK_DIM,
-                  inputs=[x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, 0, padded, shift],
-                  outputs=[volume3], device=device)
-        np.testing.assert_allclose(volume3.numpy().reshape(padded, shells)[:40] / 3.0, oracle,
-                                   rtol=tol.float32_volume)
 
 
 def numpy_deformation_gradients(ref, pts, tris):

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import real_asset, unit_cube
 
 import wvp
-from conftest import real_asset, unit_cube
 from wvp.mesh import block_layout
 from wvp.scenes import capped_cylinder
 from wvp.tolerances import BLOCK_DIM

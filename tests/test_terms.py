@@ -32,11 +32,6 @@ def np_cone(a, b, c, o):
     return np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)) / 6.0
 
 
-def np_clamped(u, r):
-    length = np.linalg.norm(u, axis=1)
-    return np.where((length > r)[:, None], u * (r / np.where(length > 0, length, 1))[:, None], u)
-
-
 def np_frame(a, b, c):
     e1, e2 = b - a, c - a
     n = np.cross(e1, e2)
@@ -67,7 +62,7 @@ def _volume_terms(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), c: wp.
     i = wp.tid()
     out[i, 0] = tk.prism_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.vec3d(c[i]))
     out[i, 1] = tk.cone_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.vec3d(c[i]), wp.vec3d(o[i]))
-    out[i, 2] = tk.triangle_volume6(a[i], b[i], c[i], o[i]) / wp.float64(6.0)
+    out[i, 2] = tk.cone_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.vec3d(c[i]), wp.vec3d(o[i]))
     n, vol = tk.fan_triangle(wp.vec3(), wp.float64(0.0), b[i] - a[i], c[i] - a[i], a[i] - o[i])
     out[i, 3] = vol / wp.float64(6.0)
     out[i, 4] = tk.cap_volume(wp.vec3d(a[i]), wp.vec3d(b[i]), wp.float64(3.0))
@@ -78,15 +73,12 @@ def _volume_terms(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), c: wp.
 def _step_terms(g: wp.array(dtype=wp.vec3), u: wp.array(dtype=wp.vec3), s: wp.array2d(dtype=wp.float32),
                 out: wp.array2d(dtype=wp.vec3), scalars: wp.array2d(dtype=wp.float32)):
     i = wp.tid()
-    c, w, r, ndg = s[i, 0], s[i, 1], s[i, 2], s[i, 3]
+    c, w, ndg = s[i, 0], s[i, 1], s[i, 3]
     out[i, 0] = tk.gradient(g[i])
-    out[i, 1] = tk.clamped(u[i], r)
-    out[i, 2] = tk.step(c, w, g[i], r)
-    out[i, 3] = tk.paper_step(c, w, ndg, u[i])
+    out[i, 1] = tk.paper_step(c, w, ndg, u[i])
     scalars[i, 0] = tk.denominator_term(w, g[i])
-    scalars[i, 1] = tk.clamp_radius(r * r, 0.5)
-    scalars[i, 2] = tk.deformation_weight(s[i, 4], s[i, 5], s[i, 6], 1, 1e-4)
-    scalars[i, 3] = tk.deformation_weight(s[i, 4], s[i, 5], s[i, 6], 0, 1e-4)
+    scalars[i, 1] = tk.deformation_weight(s[i, 4], s[i, 5], s[i, 6], 1, 1e-4)
+    scalars[i, 2] = tk.deformation_weight(s[i, 4], s[i, 5], s[i, 6], 0, 1e-4)
 
 
 @wp.kernel
@@ -111,11 +103,11 @@ def _inputs():
 
 
 def _oracle_steps(g, u, s):
-    c, w, r, ndg = (s[:, k].astype(np.float64) for k in range(4))
+    c, w, ndg = (s[:, k].astype(np.float64) for k in (0, 1, 3))
     g64, u64 = g.astype(np.float64), u.astype(np.float64)
-    vectors = [g64 / 6.0, np_clamped(u64, r), np_clamped((c * w)[:, None] * g64, r), (c * w * ndg)[:, None] * u64]
-    scalars = [w * np.sum(g64 * g64, axis=1), 0.5 * r,
-               np_weight(s[:, 4], s[:, 5], s[:, 6], True, 1e-4), np_weight(s[:, 4], s[:, 5], s[:, 6], False, 1e-4)]
+    vectors = [g64 / 6.0, (c * w * ndg)[:, None] * u64]
+    scalars = [w * np.sum(g64 * g64, axis=1), np_weight(s[:, 4], s[:, 5], s[:, 6], True, 1e-4),
+               np_weight(s[:, 4], s[:, 5], s[:, 6], False, 1e-4)]
     return vectors, scalars
 
 
@@ -132,7 +124,7 @@ def _deformed(a, b, c):
 
 
 def test_volume_terms_match_float64(device):
-    """prism (Eq. 2.1), cone, triangle_volume6 and fan_triangle (the tetrahedron 1/6 (a-o)·(b-a)×(c-a)),
+    """prism (Eq. 2.1), cone and fan_triangle (the tetrahedron 1/6 (a-o)·(b-a)×(c-a)),
     cap_volume and the fan's normal sum, on random triangles."""
     a, b, c, o = _inputs()[:4]
     out = wp.zeros((N, 6), dtype=wp.float64, device=device)
@@ -150,11 +142,11 @@ def test_volume_terms_match_float64(device):
 
 
 def test_step_terms_match_float64(device):
-    """gradient, clamped, step (u = c w g clamped), paper_step (Eq. 2.3), denominator_term, clamp_radius
-    and deformation_weight (both weightings, a constant field gives 1)."""
+    """gradient, paper_step (Eq. 2.3), denominator_term and deformation_weight (both weightings, a constant
+    field gives 1)."""
     _, _, _, _, g, u, s = _inputs()
-    out = wp.zeros((N, 4), dtype=wp.vec3, device=device)
-    scalars = wp.zeros((N, 4), dtype=wp.float32, device=device)
+    out = wp.zeros((N, 2), dtype=wp.vec3, device=device)
+    scalars = wp.zeros((N, 3), dtype=wp.float32, device=device)
     wp.launch(_step_terms, dim=N, inputs=[wp.array(g, dtype=wp.vec3, device=device),
                                           wp.array(u, dtype=wp.vec3, device=device),
                                           wp.array(s, dtype=wp.float32, device=device)],
@@ -198,14 +190,11 @@ kernel void step_terms(global const float4* g, global const float4* u, global co
 {
     int i = get_global_id(0);
     global const float* si = s + 7 * i;
-    out[4 * i] = (float4)(wvp_gradient(g[i].xyz), 0.0f);
-    out[4 * i + 1] = (float4)(wvp_clamped(u[i].xyz, si[2]), 0.0f);
-    out[4 * i + 2] = (float4)(wvp_step(si[0], si[1], g[i].xyz, si[2]), 0.0f);
-    out[4 * i + 3] = (float4)(wvp_paper_step(si[0], si[1], si[3], u[i].xyz), 0.0f);
-    scalars[4 * i] = (float)wvp_denominator_term(si[1], g[i].xyz);
-    scalars[4 * i + 1] = wvp_clamp_radius(si[2] * si[2], 0.5f);
-    scalars[4 * i + 2] = wvp_deformation_weight(si[4], si[5], si[6], 1, 1e-4f);
-    scalars[4 * i + 3] = wvp_deformation_weight(si[4], si[5], si[6], 0, 1e-4f);
+    out[2 * i] = (float4)(wvp_gradient(g[i].xyz), 0.0f);
+    out[2 * i + 1] = (float4)(wvp_paper_step(si[0], si[1], si[3], u[i].xyz), 0.0f);
+    scalars[3 * i] = (float)wvp_denominator_term(si[1], g[i].xyz);
+    scalars[3 * i + 1] = wvp_deformation_weight(si[4], si[5], si[6], 1, 1e-4f);
+    scalars[3 * i + 2] = wvp_deformation_weight(si[4], si[5], si[6], 0, 1e-4f);
 }
 
 kernel void deformation_terms(global const float4* r, global const float4* p, global float* q_out,
@@ -271,14 +260,14 @@ def test_cl_volume_terms_match_float64(cl_terms):
 
 
 def test_cl_step_terms_match_float64(cl_terms):
-    """wvp_gradient, wvp_clamped, wvp_step, wvp_paper_step, wvp_denominator_term, wvp_clamp_radius and
-    wvp_deformation_weight against float64 (the same oracle as the Warp terms)."""
+    """wvp_gradient, wvp_paper_step, wvp_denominator_term and wvp_deformation_weight against float64 (the
+    same oracle as the Warp terms)."""
     _, _, _, _, g, u, s = _inputs()
-    out = np.zeros((N * 4, 4), dtype=np.float32)
-    scalars = np.zeros(N * 4, dtype=np.float32)
+    out = np.zeros((N * 2, 4), dtype=np.float32)
+    scalars = np.zeros(N * 3, dtype=np.float32)
     _cl_run(cl_terms, "step_terms", [_f4(g), _f4(u), s.ravel()], [out, scalars])
     vectors, expected = _oracle_steps(g, u, s)
-    out, scalars = out.reshape(N, 4, 4)[:, :, :3], scalars.reshape(N, 4)
+    out, scalars = out.reshape(N, 2, 4)[:, :, :3], scalars.reshape(N, 3)
     for k, want in enumerate(vectors):
         np.testing.assert_allclose(out[:, k], want, rtol=RTOL, atol=ATOL, err_msg=f"vector term {k}")
     for k, want in enumerate(expected):
@@ -297,3 +286,159 @@ def test_cl_deformation_terms_match_float64(cl_terms):
     np.testing.assert_allclose(q_out.reshape(N, 3, 3), q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
     np.testing.assert_allclose(measures[0::2], frob, rtol=1e-3)
     np.testing.assert_allclose(measures[1::2], strain, rtol=1e-3, atol=1e-3 * strain.max())
+
+
+# -- the exact step (method §4) -------------------------------------------------------------------------
+
+
+def np_det_poly(a, b, c, da, db, dc):
+    """6 × the volume term's cubic ``det(a + t da, b + t db, c + t dc)`` by interpolation at four ``t``
+    (an oracle independent of the expanded formula): float64 [N, 4] coefficients ``c0 … c3``."""
+    ts = np.array([0.0, 1.0, -1.0, 2.0])
+    values = np.stack([np.einsum("ij,ij->i", a + t * da, np.cross(b + t * db, c + t * dc)) for t in ts], axis=1)
+    return np.linalg.solve(np.vander(ts, 4, increasing=True), values.T).T
+
+
+def np_flip_roots(ra, rb, rc, a, b, c, da, db, dc):
+    """(t⁻, t⁺) of ``r · n(t)`` by interpolation at three ``t`` and numpy.roots (±1e300 where none)."""
+    r = np.cross(rb - ra, rc - ra)
+    ts = np.array([0.0, 1.0, -1.0])
+    q = np.stack([np.einsum("ij,ij->i", r, np.cross((b + t * db) - (a + t * da), (c + t * dc) - (a + t * da)))
+                  for t in ts], axis=1)
+    coeff = np.linalg.solve(np.vander(ts, 3, increasing=True), q.T).T
+    out = np.tile([-1e300, 1e300], (len(a), 1))
+    for i, (q0, q1, q2) in enumerate(coeff):
+        if not q0 > 0:
+            continue
+        roots = [x.real for x in np.atleast_1d(np.roots([q2, q1, q0] if abs(q2) > 1e-300 else [q1, q0]))
+                 if abs(x.imag) <= 1e-9 * max(1.0, abs(x.real))]
+        pos, neg = [x for x in roots if x > 0], [x for x in roots if x < 0]
+        out[i] = (max(neg) if neg else -1e300, min(pos) if pos else 1e300)
+    return out
+
+
+def np_exact_step(dv, a1, a2, a3, t_neg, t_pos, margin):
+    """The first root of ``a₁t + a₂t² + a₃t³ = ΔV`` along the sign of ``ΔV`` before the first critical point
+    and within ``margin ×`` the bound, else that end (numpy.roots)."""
+    sign = 1.0 if dv > 0 else -1.0
+    limit = margin * (t_pos if dv > 0 else -t_neg)
+    c1, c2, c3, target = a1, sign * a2, a3, abs(dv)
+    crit = [x.real for x in np.atleast_1d(np.roots([3 * c3, 2 * c2, c1])) if abs(x.imag) < 1e-12 and x.real > 0]
+    end = min([limit, *crit])
+    roots = [x.real for x in np.roots([c3, c2, c1, -target]) if abs(x.imag) < 1e-9 and 0 < x.real <= end]
+    return sign * (min(roots) if roots else end)
+
+
+@wp.kernel
+def _exact_terms(a: wp.array(dtype=wp.vec3d), b: wp.array(dtype=wp.vec3d), c: wp.array(dtype=wp.vec3d),
+                 da: wp.array(dtype=wp.vec3d), db: wp.array(dtype=wp.vec3d), dc: wp.array(dtype=wp.vec3d),
+                 cubic: wp.array(dtype=wp.vec4d), bounds: wp.array(dtype=wp.vec2d), cap: wp.array(dtype=wp.vec3d)):
+    i = wp.tid()
+    cubic[i] = tk.cubic_triangle(a[i], b[i], c[i], da[i], db[i], dc[i])
+    bounds[i] = tk.flip_bounds(a[i], b[i], c[i], a[i], b[i], c[i], da[i], db[i], dc[i])
+    cap[i] = tk.cubic_cap(a[i], da[i], b[i], c[i], db[i])
+
+
+@wp.kernel
+def _solve_terms(coeff: wp.array2d(dtype=wp.float64), out: wp.array2d(dtype=wp.float64)):
+    i = wp.tid()
+    out[i, 0] = tk.exact_step(coeff[i, 0], coeff[i, 1], coeff[i, 2], coeff[i, 3], coeff[i, 4], coeff[i, 5],
+                              wp.float64(0.5))
+    out[i, 1] = wp.float64(tk.step_factor(coeff[i, 4], coeff[i, 5], coeff[i, 6], wp.float64(0.5)))
+
+
+def _exact_inputs():
+    rng = np.random.default_rng(RNG_SEED + 2)
+    a, b, c = (rng.standard_normal((N, 3)) for _ in range(3))
+    da, db, dc = (0.4 * rng.standard_normal((N, 3)) for _ in range(3))
+    coeff = np.stack([rng.uniform(-1, 1, N), rng.uniform(0.5, 2, N), rng.uniform(-1, 1, N), rng.uniform(-1, 1, N),
+                      -rng.uniform(0.2, 3, N), rng.uniform(0.2, 3, N), rng.uniform(-2, 2, N)], axis=1)
+    coeff[::7, 4:6] = (-1e300, 1e300)  # no bound
+    return (a, b, c, da, db, dc), coeff
+
+
+def test_exact_step_terms_match_float64(device):
+    """cubic_triangle against an interpolated float64 det(a + t da, …), cubic_cap against its expansion,
+    flip_bounds against numpy.roots of the interpolated r·n(t), exact_step against numpy.roots of the cubic,
+    and step_factor against its formula, on random inputs."""
+    (a, b, c, da, db, dc), coeff = _exact_inputs()
+    arrays = [wp.array(x, dtype=wp.vec3d, device=device) for x in (a, b, c, da, db, dc)]
+    cubic = wp.zeros(N, dtype=wp.vec4d, device=device)
+    bounds = wp.zeros(N, dtype=wp.vec2d, device=device)
+    cap = wp.zeros(N, dtype=wp.vec3d, device=device)
+    wp.launch(_exact_terms, dim=N, inputs=arrays, outputs=[cubic, bounds, cap], device=device)
+    np.testing.assert_allclose(cubic.numpy(), np_det_poly(a, b, c, da, db, dc), rtol=1e-9, atol=1e-9)
+    expected_cap = np.stack([np.einsum("ij,ij->i", a, c) + np.einsum("ij,ij->i", da, b),
+                             np.einsum("ij,ij->i", a, db) + np.einsum("ij,ij->i", da, c),
+                             np.einsum("ij,ij->i", da, db)], axis=1)
+    np.testing.assert_allclose(cap.numpy(), expected_cap, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(bounds.numpy(), np_flip_roots(a, b, c, a, b, c, da, db, dc), rtol=1e-7)
+    out = wp.zeros((N, 2), dtype=wp.float64, device=device)
+    wp.launch(_solve_terms, dim=N, inputs=[wp.array(coeff, dtype=wp.float64, device=device)], outputs=[out],
+              device=device)
+    step = np.array([np_exact_step(*row[:6], 0.5) for row in coeff])
+    np.testing.assert_allclose(out.numpy()[:, 0], step, rtol=1e-9, atol=1e-12)
+    bound = np.where(coeff[:, 6] < 0, -coeff[:, 4], coeff[:, 5])
+    factor = np.clip(0.5 * bound / np.abs(coeff[:, 6]), 0, 1)
+    np.testing.assert_allclose(out.numpy()[:, 1], factor, rtol=1e-6)
+
+
+_CL_EXACT = r"""
+kernel void exact_terms(global const double* v, global double* out)
+{
+    int i = get_global_id(0);
+    global const double* x = v + 18 * i;
+    double3 a = (double3)(x[0], x[1], x[2]), b = (double3)(x[3], x[4], x[5]), c = (double3)(x[6], x[7], x[8]);
+    double3 da = (double3)(x[9], x[10], x[11]), db = (double3)(x[12], x[13], x[14]);
+    double3 dc = (double3)(x[15], x[16], x[17]);
+    double cubic[4], cap[3], neg, pos;
+    wvp_cubic_triangle(a, b, c, da, db, dc, cubic);
+    wvp_flip_bounds(a, b, c, a, b, c, da, db, dc, &neg, &pos);
+    wvp_cubic_cap(a, da, b, c, db, cap);
+    global double* o = out + 9 * i;
+    for (int q = 0; q < 4; ++q)
+        o[q] = cubic[q];
+    o[4] = neg;
+    o[5] = pos;
+    for (int q = 0; q < 3; ++q)
+        o[6 + q] = cap[q];
+}
+
+kernel void solve_terms(global const double* coeff, global double* out)
+{
+    int i = get_global_id(0);
+    global const double* k = coeff + 7 * i;
+    out[2 * i] = wvp_exact_step(k[0], k[1], k[2], k[3], k[4], k[5], 0.5);
+    out[2 * i + 1] = wvp_step_factor(k[4], k[5], k[6], 0.5);
+}
+"""
+
+
+def test_cl_exact_step_terms_match_float64(cl_terms):
+    """The exact step's OpenCL twins (wvp_cubic_triangle, wvp_cubic_cap, wvp_flip_bounds, wvp_exact_step,
+    wvp_step_factor) against the same float64 oracles, on a device with cl_khr_fp64."""
+    cl, backend, _ = cl_terms
+    if not backend.fp64:
+        pytest.skip("the OpenCL device has no cl_khr_fp64")
+    from wvp import opencl
+
+    source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_EXACT
+    program = cl.Program(backend.context, source).build(options=[f"-DWVP_BLOCK={backend.block}", "-DWVP_FP64=1"])
+    (a, b, c, da, db, dc), coeff = _exact_inputs()
+    coeff = np.where(np.abs(coeff) >= 1e300, np.sign(coeff) * 1e30, coeff)  # OpenCL's "no bound" is 1e30
+    mf = cl.mem_flags
+    v = np.ascontiguousarray(np.concatenate([a, b, c, da, db, dc], axis=1))
+    out, solved = np.zeros(9 * N), np.zeros(2 * N)
+    bufs = [cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x) for x in (v, coeff.ravel())]
+    obufs = [cl.Buffer(backend.context, mf.WRITE_ONLY, size=x.nbytes) for x in (out, solved)]
+    program.exact_terms(backend.queue, (N,), None, bufs[0], obufs[0])
+    program.solve_terms(backend.queue, (N,), None, bufs[1], obufs[1])
+    cl.enqueue_copy(backend.queue, out, obufs[0])
+    cl.enqueue_copy(backend.queue, solved, obufs[1])
+    out, solved = out.reshape(N, 9), solved.reshape(N, 2)
+    np.testing.assert_allclose(out[:, :4], np_det_poly(a, b, c, da, db, dc), rtol=1e-9, atol=1e-9)
+    roots = np_flip_roots(a, b, c, a, b, c, da, db, dc)
+    np.testing.assert_allclose(out[:, 4:6], np.where(np.abs(roots) >= 1e300, np.sign(roots) * 1e30, roots),
+                               rtol=1e-7)
+    step = np.array([np_exact_step(*row[:6], 0.5) for row in coeff])
+    np.testing.assert_allclose(solved[:, 0], step, rtol=1e-9, atol=1e-12)

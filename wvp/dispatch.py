@@ -91,6 +91,7 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
     before = np.empty((F, topo.shell_count))
     after = np.empty((F, topo.shell_count))
     iters = np.zeros(F, dtype=np.int32)
+    floor = np.zeros((F, topo.shell_count))
     lock = threading.Lock()
     done = [0]
 
@@ -102,6 +103,7 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
             out[start:stop] = part.points
             before[start:stop], after[start:stop], iters[start:stop] = (
                 part.volume_before, part.volume_after, part.iterations)
+            floor[start:stop] = part.float32_floor
             with lock:
                 for key in spent:
                     spent[key] += part.timings[key]
@@ -121,6 +123,6 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
     degenerate = correctors[0].degenerate_triangles + sum(int(c.degenerate_count.numpy()[0]) for c in correctors)
     return CorrectionResult(
         points=out, volume_before=before, volume_after=after, target_volume=correctors[0].target_volume.copy(),
-        iterations=iters, open_shells=topo.open_shells, degenerate_triangles=degenerate, timings=timings,
+        iterations=iters, float32_floor=floor, open_shells=topo.open_shells, degenerate_triangles=degenerate, timings=timings,
         settings=settings, device=dev,
     )

@@ -32,7 +32,6 @@ from .mesh import Topology
 from .tolerances import tol
 from .version import __version__
 
-
 __all__ = [
     "REPORT_SCHEMA",
     "AnimatedMesh",

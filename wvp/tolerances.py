@@ -12,9 +12,9 @@ class Tolerances:
     Attributes:
         weld: points closer than ``weld * bounding-box diagonal`` on the reference pose are one vertex.
         volume: relative volume error the wvp defaults aim for (docs/method.md §4: every frame ≤ 1e-6).
-        max_step_fraction: one correction step moves a vertex at most this fraction of its shortest
-            incident edge (in the input frame), so a bad gradient cannot fold the surface. 0.5: at 0.25 the
-            strain-weighted method needs 5 steps on the 90° elbow and does not finish a 175° twist in 8.
+        flip_margin: the exact step (wvp mode) goes at most this fraction of the way to the step at which
+            some triangle's normal would turn 90° against the input (docs/method.md §4), so no step can
+            fold the surface; a uniform push is never held back.
         degenerate_area: a reference triangle whose doubled area is below ``degenerate_area * L²``
             (L = bounding-box diagonal) has no deformation gradient; the identity is used instead.
         float32_points: relative precision to expect from float32 positions (tests compare against it).
@@ -35,7 +35,7 @@ class Tolerances:
 
     weld: float = 1e-6
     volume: float = 1e-6
-    max_step_fraction: float = 0.5
+    flip_margin: float = 0.5
     degenerate_area: float = 1e-12
     float32_points: float = 2e-6
     float32_volume: float = 1e-8

@@ -212,10 +212,9 @@ def _table(rows) -> str:
 def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=None):
     """µs per frame of each pass of the vertex-major schedule (global method), launched one by one.
 
-    Three iterations are one ``measure_radius`` pass, two ``measure``, three ``apply_step`` and one
-    ``volume`` pass (plus tiny ``step_control`` launches); ``wvp bench kernels`` runs them on two halves of
-    the frames, each half's step in the same launch as the other half's measuring pass.
-    Returns a list of row dicts (also printed as a Markdown table)."""
+    One iteration is a ``measure`` pass, the exact step's ``cubic`` pass (the per-vertex flip factors, the
+    scaled directions, the cubic sums and the caps' share) and an ``apply_step`` (plus tiny ``step_control``
+    and ``solve_step`` launches). Returns a list of row dicts (also printed as a Markdown table)."""
 
     from ..core.corrector import VolumeCorrector
     from ..core.settings import CorrectionSettings
@@ -229,12 +228,13 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
                                  max_frames=F, schedule="vertex", early_exit=False)
             x = vc.upload(bend)
             sched = vc.schedule
-            weight, stepped = vc.mask.reshape((vc.dt.slot_count, 1)), sched.view(sched.p_a, x.shape[1])
-            passes = {"measure_radius": partial(sched.launch_measure, x, weight, kind="radius"),
-                      "measure": partial(sched.launch_measure, x, weight),
-                      "apply_step": partial(sched.launch_apply, x, weight, stepped),
-                      "volume": partial(sched.launch_measure, x, weight, kind="volume")}
+            sched.begin(x, F, None)
+            vc.active.fill_(1)
             vc.coefficient.fill_(1e-4)  # every cell steps
+            points, weight = sched.current, sched.weight
+            passes = {"measure": partial(sched.launch_measure, points, weight),
+                      "cubic": partial(sched.launch_cubic, points, weight, first=False),
+                      "apply_step": partial(sched.launch_apply, points, weight)}
             for name, run in passes.items():
                 us = _time(run, repeat=repeat, device=dev) * 1e6 / F
                 rows.append({"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",

@@ -43,6 +43,9 @@ class CorrectionResult:
         volume_after: float64 [F, shells], volume after correction.
         target_volume: float64 [shells], the rest-pose volume each shell is restored to.
         iterations: int32 [F], correction steps taken per frame.
+        float32_floor: float64 [F, shells], the relative volume error float32 rounding leaves at best,
+            ``ε₃₂ Σ_t |vol_t| / |V⁰|`` (docs/method.md §4); the stop test stops at ``max(tolerance, floor)``
+            (0 in paper mode, which has no floor).
         open_shells: shells closed virtually (boundary loops fanned to their centroids) for the volume.
         degenerate_triangles: reference triangles without a deformation gradient (identity used); with
             ``reference="previous"`` counted once per frame in which the previous frame's triangle is degenerate.
@@ -56,6 +59,7 @@ class CorrectionResult:
     volume_after: np.ndarray
     target_volume: np.ndarray
     iterations: np.ndarray
+    float32_floor: np.ndarray | None = None
     open_shells: list = field(default_factory=list)
     degenerate_triangles: int = 0
     timings: dict = field(default_factory=dict)
@@ -129,10 +133,13 @@ class VolumeCorrector:
         schedule: how the wvp iteration is launched (results agree to float32 rounding; see
             :mod:`wvp.core.schedules`): ``"vertex"``, ``"split"`` or ``"serial"``; None: the device's
             default (``default_schedule``). Paper mode has its own.
-        early_exit: after each pass read back one flag and stop once no frame steps again; off for
-            fixed-work timing and CUDA graphs.
-        cuda_graph: on CUDA, :meth:`correct` replays one captured graph per chunk size (gather, every pass
-            without early exit, scatter): passes after convergence step by zero, so the result is the same.
+        early_exit: stop once no frame steps again (``wp.capture_while`` on ``any_active``: a host read-back
+            per pass, or a conditional node inside a CUDA graph); off, every one of ``iterations`` passes runs
+            (fixed work for timing; a converged frame steps by zero).
+        cuda_graph: on CUDA, :meth:`correct` replays one captured graph per chunk size (gather, the passes,
+            scatter) instead of many launches and read-backs (what keeps the host thread from stalling behind
+            USD reader and writer threads). With ``early_exit`` it needs conditional graph nodes (CUDA 12.4+;
+            otherwise no graph is used).
     """
 
     def __init__(self, topo: Topology, rest_points, *, settings: CorrectionSettings | None = None,
@@ -151,8 +158,9 @@ class VolumeCorrector:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         self.topo, self.settings, self.device = topo, settings, device
         self.early_exit, self.max_frames = bool(early_exit), int(max_frames)
-        self.cuda_graph = bool(cuda_graph) and device.startswith("cuda")
-        self._capturing = False
+        # a graph loops over passes with a conditional node (CUDA 12.4+); without one, no graph
+        self.cuda_graph = bool(cuda_graph) and device.startswith("cuda") and (
+            not early_exit or wp.is_conditional_graph_supported())
         self._graphs: dict = {}  # (frames, has previous frame) -> CUDA graph of one correct() chunk
         self.shell_count = topo.shell_count
         dt = self.dt = device_topology(topo, device)
@@ -164,6 +172,10 @@ class VolumeCorrector:
             mask_slots = np.where(dt.point_of_slot >= 0, m[np.maximum(dt.point_of_slot, 0)], 0.0).astype(np.float32)
         self.mask = wp.array(mask_slots, dtype=wp.float32, device=device)
         self.mask2d = self.mask.reshape((1, dt.slot_count))
+        self.cap_slots = None  # the slots on a boundary loop: the virtual caps' sums are kernels of their own
+        if topo.loop_count:
+            self.cap_slots = wp.array(np.flatnonzero(dt.layout.loop_next >= 0).astype(np.int32), dtype=wp.int32,
+                                      device=device)
         self.frame_capacity = self.max_frames
         if settings.mode == "paper":
             self.schedule = Paper(self)
@@ -219,6 +231,13 @@ class VolumeCorrector:
         self.iteration_count = z(F, wp.int32)
         loops = max(self.topo.loop_count, 1)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
+        # the exact step: its cubic and no-flip bounds per cell, the caps' loop sums, the float32 floor
+        self.cubic_sum = z(cells * int(ck.CUBIC_TERMS), wp.float64)
+        self.bound_neg = wp.full(cells, -1.0e300, dtype=wp.float64, device=dev)
+        self.bound_pos = wp.full(cells, 1.0e300, dtype=wp.float64, device=dev)
+        self.cap_sums = z((F, loops, 5), wp.vec3d)
+        self.floor = z(cells, wp.float64)
+        self.pass_index = z(1, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
         self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count]
@@ -261,29 +280,46 @@ class VolumeCorrector:
                   outputs=[self.weight[:F]], device=dev)
         return self.weight[:F]
 
-    def control(self, F: int, k: int, *, schedule, frames: tuple[int, int] | None = None,
-                clear_flag: bool = True) -> None:
-        """The stop test (``step_control``) after measuring pass ``k`` of the frames ``frames = (first,
-        count)`` (default all ``F``); ``clear_flag=False`` keeps ``any_active`` set by an earlier call."""
+    def control(self, F: int, *, schedule) -> None:
+        """The stop test (``step_control``) after the measuring pass ``pass_index[0]`` of the ``F`` frames."""
         shells, dt, s = self.shell_count, self.dt, self.settings
-        f0, n = frames if frames is not None else (0, F)
-        if clear_flag:
-            self.any_active.zero_()
-        cells = slice(f0 * shells, (f0 + n) * shells)
-        rows = slice(f0, f0 + n)
-        wp.launch(ck.step_control, dim=(n, shells),
+        self.any_active.zero_()
+        cells = slice(0, F * shells)
+        wp.launch(ck.step_control, dim=(F, shells),
                   inputs=[self.volume_sum[cells], self.denominator[cells], schedule.volume_scale,
-                          self.loop_sum[rows], self.loop_cross[rows], dt.loop_offsets, dt.shell_loop_offsets,
-                          dt.loop_order, schedule.use_loop_sums, self.target, s.tolerance,
-                          1 if s.mode == "wvp" else 0, k, 1 if k == s.iterations else 0, shells],
+                          self.loop_sum[:F], self.loop_cross[:F], dt.loop_offsets, dt.shell_loop_offsets,
+                          dt.loop_order, schedule.use_loop_sums, self.target, s.tolerance, self.floor[cells],
+                          1 if s.mode == "wvp" else 0, self.pass_index, s.iterations, shells],
                   outputs=[self.active[cells], self.previous_error[cells], self.coefficient[cells],
-                           self.volume_now[cells], self.volume_first[cells], self.iteration_count[rows],
+                           self.volume_now[cells], self.volume_first[cells], self.iteration_count[:F],
                            self.any_active], device=self.device)
 
-    def _done(self) -> bool:
-        """True when the last ``step_control`` left no cell stepping (a 4-byte read-back; never when
-        ``early_exit`` is off, e.g. while a CUDA graph is captured)."""
-        return self.early_exit and not self._capturing and int(self.any_active.numpy()[0]) == 0
+    def cap_cubic(self, points: wp.array, gradients: wp.array, weight: wp.array, gradient_scale: float,
+                  frames: int) -> None:
+        """The caps' share of the exact step (``ck.cap_cubic``) for ``frames`` frames of [frame, slot]-indexed
+        ``points``, ``gradients`` (vec3 or vec3h) and ``weight``; nothing for closed meshes."""
+        if self.cap_slots is None:
+            return
+        dt = self.dt
+        wp.launch(ck.cap_cubic, dim=(self.cap_slots.shape[0], frames),
+                  inputs=[points, gradients, weight, gradient_scale, self.cap_slots, dt.loop_next, dt.slot_loop,
+                          dt.slot_shell, self.origin],
+                  outputs=[self.cap_sums], device=self.device)
+
+    def solve(self, F: int) -> None:
+        """The exact step sizes of the stepping cells of the ``F`` frames (``ck.solve_step``; after the
+        schedule's cubic pass), and on the first pass the float32 floors."""
+        dt = self.dt
+        wp.launch(ck.solve_step, dim=(F, self.shell_count),
+                  inputs=[self.volume_now, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
+                          self.cap_sums, dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, tol.flip_margin,
+                          self.pass_index, self.shell_count, self.active],
+                  outputs=[self.coefficient, self.floor], device=self.device)
+
+    def _next_pass(self) -> None:
+        """A pass after the first (the body of the loop, also inside a CUDA graph)."""
+        wp.launch(ck.advance_pass, dim=1, outputs=[self.pass_index], device=self.device)
+        self.schedule.run_pass(False)
 
     def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
                       frames: int | None = None) -> wp.array:
@@ -308,7 +344,7 @@ class VolumeCorrector:
         if F > self.max_frames:
             raise ValueError(f"chunk of {F} frames exceeds max_frames={self.max_frames}")
         for buffer in (self.coefficient, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross,
-                       self.iteration_count):
+                       self.iteration_count, self.floor, self.pass_index):
             buffer.zero_()
         self.active.fill_(1)
         self.previous_error.fill_(np.inf)
@@ -320,10 +356,12 @@ class VolumeCorrector:
         elif sched.frame_major:
             weight = self.mask2d
         sched.begin(x, F, weight)
-        for k in range(self.settings.iterations + 1):
-            sched.run_pass(k)
-            if self._done():
-                break
+        sched.run_pass(True)
+        if self.early_exit:  # until no frame steps again (a conditional node inside a CUDA graph)
+            wp.capture_while(self.any_active, self._next_pass)
+        else:  # fixed work: every pass runs, a converged frame steps by zero
+            for _ in range(self.settings.iterations):
+                self._next_pass()
         return sched.points()
 
     def results(self, F: int):
@@ -336,6 +374,10 @@ class VolumeCorrector:
             self.volume_now.numpy()[: F * shells].reshape(F, shells).copy(),
             self.iteration_count.numpy()[:F].copy(),
         )
+
+    def floors(self, F: int) -> np.ndarray:
+        """Host copy of the last chunk's float32 floors, float64 [F, shells] (relative; 0 in paper mode)."""
+        return self.floor.numpy()[: F * self.shell_count].reshape(F, self.shell_count).copy()
 
     # -- host data ---------------------------------------------------------------------------------------
 
@@ -433,12 +475,8 @@ class VolumeCorrector:
         if self.cuda_graph:
             key = (n, first_ref is not None)
             if key not in self._graphs:
-                self._capturing = True
-                try:
-                    with wp.ScopedCapture(device=dev) as capture:
-                        self._correct_chunk(n, first_ref)
-                finally:
-                    self._capturing = False
+                with wp.ScopedCapture(device=dev) as capture:
+                    self._correct_chunk(n, first_ref)
                 self._graphs[key] = capture.graph
             wp.capture_launch(self._graphs[key])
         else:
@@ -453,10 +491,12 @@ class VolumeCorrector:
             fixed = self._pinned[1][:n]
         points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
         before, after, iterations = self.results(n)
+        floor = self.floors(n)
         timings["download"] = time.perf_counter() - t
         degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
         return CorrectionResult(
             points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
-            iterations=iterations, open_shells=self.topo.open_shells, degenerate_triangles=degenerate,
+            iterations=iterations, float32_floor=floor, open_shells=self.topo.open_shells,
+            degenerate_triangles=degenerate,
             timings=timings, settings=self.settings, device=dev,
         )

@@ -2,10 +2,11 @@
 
 A schedule owns its array layout, its buffers and its launch geometry; :class:`wvp.core.corrector.
 VolumeCorrector` owns the shared sums, the stop test and the one loop that calls :meth:`Schedule.run_pass`
-for ``k = 0 … iterations`` until no frame steps again. Pass ``k`` moves the points by the step of pass
-``k - 1`` (none when ``k = 0``), measures the volume and gradient, and calls ``corrector.control`` (the stop
-test, ``step_control``) for the frames it measured. Every schedule computes the same correction (to float32
-rounding; the vertex-major step's float16 directions to 1e-3 of the largest move):
+until no frame steps again (or ``iterations`` passes ran). A pass moves the points by the step the previous
+pass solved for (none on the first), measures the volume and gradient, runs the stop test
+(``corrector.control``) and, in wvp mode, solves the next exact step (the schedule's cubic pass, then
+``corrector.solve``). Every schedule computes the same correction (to float32 rounding; the vertex-major
+step's float16 directions to 1e-3 of the largest move):
 
 - :class:`FrameMajor` (``"split"``): ``[frames, slots]`` arrays, a step pass then a measuring pass with block
   reductions (:mod:`wvp.kernels.correction`); the CUDA default for small meshes.
@@ -45,7 +46,7 @@ def _zeros(shape, dtype, device):
 
 
 class Schedule:
-    """The interface: buffers sized for ``capacity`` frames, ``begin`` a chunk, ``run_pass(k)``, ``points``.
+    """The interface: buffers sized for the corrector's frames, ``begin`` a chunk, ``run_pass``, ``points``.
 
     Attributes:
         name: the schedule's name (``SCHEDULES`` or ``"paper"``).
@@ -73,8 +74,9 @@ class Schedule:
         float32 [1 or frames, slots] (frame-major; see :meth:`VolumeCorrector.weights`)."""
         raise NotImplementedError
 
-    def run_pass(self, k: int) -> None:
-        """Pass ``k``: the step of pass ``k - 1`` (``k > 0``), the measuring pass, ``corrector.control``."""
+    def run_pass(self, first: bool) -> None:
+        """One pass: the step the previous pass solved for (none when ``first``), the measuring pass,
+        ``corrector.control`` and, in wvp mode, the next exact step (``corrector.solve``)."""
         raise NotImplementedError
 
     def points(self) -> wp.array:
@@ -83,7 +85,7 @@ class Schedule:
 
 
 class _FrameMajorBuffers(Schedule):
-    """A frame-major schedule's work buffers: points, gradients and clamp radii, ``[frames, slots]``."""
+    """A frame-major schedule's work buffers: points and gradients, ``[frames, slots]``."""
 
     def __init__(self, corrector):
         super().__init__(corrector)
@@ -91,71 +93,87 @@ class _FrameMajorBuffers(Schedule):
         F, S = vc.frame_capacity, vc.dt.slot_count
         self.p_a = _zeros((F, S), wp.vec3, vc.device)
         self.g_a = _zeros((F, S), wp.vec3, vc.device)
-        self.radius = _zeros((F, S), wp.float32, vc.device)
+        self.factor = wp.full((F, S), 1.0, dtype=wp.float32, device=vc.device)  # flip_factors' per-vertex minimum
+
+    def begin(self, x, frames, weight):
+        self.x, self.F, self.weight = x, frames, weight
+        wp.copy(self.p_a[:frames], x)
+
+    def points(self):
+        return self.p_a[: self.F]
+
+    def cap_cubic(self) -> None:
+        """The caps' share of the exact step (open shells only)."""
+        F = self.F
+        self.vc.cap_cubic(self.p_a[:F], self.g_a[:F], self.weight, 1.0, F)
 
 
 class FrameMajor(_FrameMajorBuffers):
-    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` with block reductions."""
+    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` and ``ck.cubic`` with block
+    reductions."""
 
     name = "split"
     volume_scale = 1.0 / 3.0
 
-
-    def begin(self, x, frames, weight):
-        self.x, self.F, self.weight, self.current = x, frames, weight, x
-
-    def run_pass(self, k):
+    def run_pass(self, first):
         vc, dt, F = self.vc, self.vc.dt, self.F
-        if k > 0:  # the first step writes p_a; x is never written
+        points, grads = self.p_a[:F], self.g_a[:F]
+        if not first:
             wp.launch(ck.apply_step, dim=(F, dt.slot_count),
-                      inputs=[self.current, self.g_a[:F], vc.coefficient, self.weight, self.radius[:F],
-                              dt.block_shell, vc.shell_count],
-                      outputs=[self.p_a[:F]], device=vc.device)
-            self.current = self.p_a[:F]
+                      inputs=[grads, vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
+                      outputs=[points], device=vc.device)
         wp.launch(ck.measure, dim=(F, dt.slot_count),
-                  inputs=[self.current, self.weight, 1 if k == 0 else 0, tol.max_step_fraction,
-                          dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, vc.origin, dt.loop_next,
-                          dt.slot_loop, vc.shell_count],
-                  outputs=[self.g_a[:F], self.radius[:F], vc.volume_sum, vc.denominator, vc.loop_sum,
-                           vc.loop_cross],
+                  inputs=[points, self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, vc.origin,
+                          dt.loop_next, dt.slot_loop, vc.shell_count],
+                  outputs=[grads, vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
                   block_dim=BLOCK_DIM, device=vc.device)
-        vc.control(F, k, schedule=self)
-
-    def points(self):
-        return self.current
+        vc.control(F, schedule=self)
+        wp.launch(ck.flip_factors, dim=(F, dt.layout.triangle_slot_count),
+                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.active,
+                          vc.coefficient, tol.flip_margin, vc.shell_count],
+                  outputs=[self.factor[:F]], device=vc.device)
+        wp.launch(ck.scale_directions, dim=(F, dt.slot_count), inputs=[self.factor[:F]], outputs=[grads],
+                  device=vc.device)
+        wp.launch(ck.cubic, dim=(F, dt.layout.triangle_slot_count),
+                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
+                          vc.origin, vc.active, 1 if first else 0, vc.shell_count],
+                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos], block_dim=BLOCK_DIM, device=vc.device)
+        self.cap_cubic()
+        vc.solve(F)
 
 
 class Serial(_FrameMajorBuffers):
-    """``"serial"``: block-serial step / scatter / vertex-sum passes (:mod:`wvp.kernels.serial`)."""
+    """``"serial"``: block-serial step / scatter / vertex-sum / cubic passes (:mod:`wvp.kernels.serial`)."""
 
     name = "serial"
 
-
-    def begin(self, x, frames, weight):
-        self.x, self.F, self.weight = x, frames, weight
-
-    def run_pass(self, k):
+    def run_pass(self, first):
         vc, dt, F = self.vc, self.vc.dt, self.F
         lay, shells, dev = dt.layout, vc.shell_count, vc.device
-        points, grads, radius = self.p_a[:F], self.g_a[:F], self.radius[:F]
+        points, grads = self.p_a[:F], self.g_a[:F]
         blocks = (F, lay.slot_count // BLOCK_DIM)
-        first = 1 if k == 0 else 0
-        # k = 0 copies the input (zero coefficient) and clears g and the radii; later passes step in place
-        wp.launch(sk.serial_step, dim=blocks,
-                  inputs=[self.x if k == 0 else points, grads, vc.no_step if k == 0 else vc.coefficient,
-                          self.weight, radius, dt.block_shell, shells, first],
+        triangle_blocks = (F, lay.triangle_slot_count // BLOCK_DIM)
+        # the step also clears g for the scatter (the first pass's coefficient is 0: a copy)
+        wp.launch(sk.serial_step, dim=blocks, inputs=[grads, vc.coefficient, self.weight, dt.block_shell, shells],
                   outputs=[points], device=dev)
-        wp.launch(sk.serial_scatter, dim=(F, lay.triangle_slot_count // BLOCK_DIM),
-                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, first],
-                  outputs=[grads, vc.volume_sum, radius], device=dev)
+        wp.launch(sk.serial_scatter, dim=triangle_blocks,
+                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells],
+                  outputs=[grads, vc.volume_sum], device=dev)
         wp.launch(sk.serial_vertex_sums, dim=blocks,
-                  inputs=[points, grads, self.weight, first, tol.max_step_fraction, dt.block_shell, vc.origin,
-                          dt.loop_next, dt.slot_loop, shells],
-                  outputs=[radius, vc.denominator, vc.loop_sum, vc.loop_cross], device=dev)
-        vc.control(F, k, schedule=self)
-
-    def points(self):
-        return self.p_a[: self.F]
+                  inputs=[points, grads, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, shells],
+                  outputs=[vc.denominator, vc.loop_sum, vc.loop_cross], device=dev)
+        vc.control(F, schedule=self)
+        wp.launch(sk.serial_flip_factors, dim=triangle_blocks,
+                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.active,
+                          vc.coefficient, tol.flip_margin, shells],
+                  outputs=[self.factor[:F]], device=dev)
+        wp.launch(sk.serial_scale_directions, dim=blocks, inputs=[self.factor[:F]], outputs=[grads], device=dev)
+        wp.launch(sk.serial_cubic, dim=triangle_blocks,
+                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin,
+                          vc.active, 1 if first else 0, shells],
+                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos], device=dev)
+        self.cap_cubic()
+        vc.solve(F)
 
 
 class Paper(Schedule):
@@ -177,10 +195,10 @@ class Paper(Schedule):
         self.F, self.weight = frames, weight
         wp.copy(self.p_a[:frames], x)
 
-    def run_pass(self, k):
+    def run_pass(self, first):
         vc, dt, F, dev = self.vc, self.vc.dt, self.F, self.vc.device
         lay, shells, points = dt.layout, vc.shell_count, self.p_a[:F]
-        if k > 0:
+        if not first:
             wp.launch(ck.paper_update, dim=(F, lay.slot_count),
                       inputs=[points, self.normals[:F], self.ndg[:F], self.weight, vc.coefficient, dt.slot_shell,
                               shells], device=dev)
@@ -194,7 +212,7 @@ class Paper(Schedule):
         wp.launch(nk.paper_normals, dim=(F, lay.slot_count),
                   inputs=[points, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, shells],
                   outputs=[self.normals[:F], self.ndg[:F], vc.denominator], block_dim=BLOCK_DIM, device=dev)
-        vc.control(F, k, schedule=self)
+        vc.control(F, schedule=self)
 
     def points(self):
         return self.p_a[: self.F]

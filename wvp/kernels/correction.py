@@ -1,21 +1,43 @@
-"""Frame-major correction kernels: the measuring pass, the stop test and the steps (method §3–4).
+"""Frame-major correction kernels: the measuring pass, the stop test, the exact step and the moves (method §3–4).
 
 Every formula comes from :mod:`wvp.kernels.terms`. ``measure`` is the frame-major measuring pass over
-``[frames, slots]``: each slot's gradient ``g = 1/6 Σ n_t`` from its one-ring, the clamp radius on the first
-pass, and per ``[frame, shell]`` the sums ``Σ (p - o)·g`` (= 3 Vol of the real triangles, Euler's identity for
-the degree-3 homogeneous volume: ``(a-o)·n_t = (b-o)·n_t = (c-o)·n_t``) and ``Σ w |g|²``, plus the virtual
-caps' loop sums. ``step_control`` turns the sums into the volume, the stop decision and the coefficient
-``c = ΔV / Σ w |g|²``; ``apply_step`` moves the points by ``u = c w g`` clamped (wvp mode) and
+``[frames, slots]``: each slot's gradient ``g = 1/6 Σ n_t`` from its one-ring and per ``[frame, shell]`` the
+sums ``Σ (p - o)·g`` (= 3 Vol of the real triangles, Euler's identity for the degree-3 homogeneous volume:
+``(a-o)·n_t = (b-o)·n_t = (c-o)·n_t``) and ``Σ w |g|²``, plus the virtual caps' loop sums. ``step_control``
+turns the sums into the volume and the stop decision; ``cubic`` accumulates the exact cubic of the volume along
+``d = w g`` with the no-flip bounds, ``cap_cubic`` the caps' share, and ``solve_step`` sets the step size ``t``
+(:func:`wvp.kernels.terms.exact_step`); ``apply_step`` moves the points by ``t d`` (wvp mode) and
 ``paper_update`` by the thesis's Eq. 2.3 / 3.4 step.
+
+A ``[frame, shell]`` cell ``f * shell_count + s`` indexes every per-cell array. ``pass_index[0]`` is the
+number of the current measuring pass (0 first), kept on the device so that a CUDA graph can loop over passes.
 """
+
+from typing import Any
 
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
 from .normals import BLOCK
-from .terms import add_cap_terms, cap_volume, clamp_radius, denominator_term, gradient, paper_step, step
+from .terms import (
+    FLOAT32_EPSILON,
+    add_cap_terms,
+    cap_volume,
+    cubic_cap,
+    cubic_triangle,
+    denominator_term,
+    exact_step,
+    flip_bounds,
+    gradient,
+    paper_step,
+    step_factor,
+)
 
 assert BLOCK_DIM == 256
+
+#: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
+#: coefficients along ``d``, float64).
+CUBIC_TERMS = wp.constant(4)
 
 
 @wp.func
@@ -23,25 +45,22 @@ def stepped_point(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
-    radius: wp.array2d(dtype=wp.float32),
     f: int,
     wf: int,
     j: int,
-    c: float,
+    t: float,
 ) -> wp.vec3:
-    """``p_j + u_j``, ``u_j`` the clamped step :func:`wvp.kernels.terms.step` (``p_j`` when ``c = 0``)."""
+    """``p_j + t w_j g_j`` (``p_j`` when ``t = 0``)."""
     p = points[f, j]
-    if c == 0.0:
+    if t == 0.0:
         return p
-    return p + step(c, weight[wf, j], gradients[f, j], radius[f, j])
+    return p + (t * weight[wf, j]) * gradients[f, j]
 
 
 @wp.kernel
 def measure(
     points: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
-    write_radius: int,
-    radius_fraction: float,
     incidence_offsets: wp.array(dtype=wp.int32),
     incidence_pairs: wp.array(dtype=wp.vec2i),
     block_shell: wp.array(dtype=wp.int32),
@@ -50,7 +69,6 @@ def measure(
     slot_loop: wp.array(dtype=wp.int32),
     shell_count: int,
     gradients: wp.array2d(dtype=wp.vec3),
-    radius: wp.array2d(dtype=wp.float32),
     volume3: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
     loop_sum: wp.array2d(dtype=wp.vec3d),
@@ -59,10 +77,8 @@ def measure(
     """One measuring pass for every frame at once. Launch ``[frames, slots]``, block_dim BLOCK_DIM.
 
     ``points`` vec3 [frames, slots]; ``weight`` [1 or frames, slots]. Writes the gradients ``g``; adds
-    ``Σ (p - o)·g`` (3 Vol of the real triangles), ``Σ w |g|²`` into the ``[frame * shell_count + shell]``
-    cells and the per-[frame, loop] cap sums. With ``write_radius`` (the first pass) it also stores the clamp
-    radius ``radius_fraction ×`` the shortest incident edge. The ring sum is float64, so the Euler-identity
-    volume is as exact as a triangle sum.
+    ``Σ (p - o)·g`` (3 Vol of the real triangles), ``Σ w |g|²`` into the cells and the per-[frame, loop] cap
+    sums. The ring sum is float64, so the Euler-identity volume is as exact as a triangle sum.
     """
     f, i = wp.tid()
     shell = block_shell[i // BLOCK]
@@ -71,16 +87,11 @@ def measure(
         wf = f
     p = points[f, i]
     n = wp.vec3d()
-    shortest = float(1.0e30)
     begin = incidence_offsets[i]
     end = incidence_offsets[i + 1]
     for k in range(begin, end):
         pair = incidence_pairs[k]
-        eb = points[f, pair[0]] - p
-        ec = points[f, pair[1]] - p
-        n += wp.cross(wp.vec3d(eb), wp.vec3d(ec))
-        if write_radius != 0:
-            shortest = wp.min(shortest, wp.min(wp.length_sq(eb), wp.length_sq(ec)))
+        n += wp.cross(wp.vec3d(points[f, pair[0]] - p), wp.vec3d(points[f, pair[1]] - p))
     g = gradient(n)
     gradients[f, i] = wp.vec3(g)
     vol_term = wp.float64(0.0)
@@ -89,14 +100,173 @@ def measure(
         o = origin[shell]
         vol_term = wp.dot(wp.vec3d(p) - o, g)
         den_term = denominator_term(wp.float64(weight[wf, i]), g)
-        if write_radius != 0:
-            radius[f, i] = clamp_radius(shortest, radius_fraction)
         nxt = loop_next[i]
         if nxt >= 0:
             add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], p, points[f, nxt], o)
     cell = f * shell_count + shell
     wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(vol_term)), offset=cell)
     wp.tile_atomic_add(denominator, wp.tile_sum(wp.tile(den_term)), offset=cell)
+
+
+@wp.func
+def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
+                        ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d):
+    """One triangle's share of its shell's exact step: ``(c₁, c₂, c₃, |c₀|)`` (:func:`cubic_triangle`, points
+    relative to ``o``) and its no-flip bounds ``(t⁻, t⁺)`` against the input triangle ``ra rb rc``
+    (:func:`flip_bounds`)."""
+    a = wp.vec3d(pa) - o
+    b = wp.vec3d(pb) - o
+    c = wp.vec3d(pc) - o
+    va = wp.vec3d(da)
+    vb = wp.vec3d(db)
+    vc = wp.vec3d(dc)
+    cubic = cubic_triangle(a, b, c, va, vb, vc)
+    bounds = flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), a, b, c, va, vb, vc)
+    return wp.vec4d(cubic[1], cubic[2], cubic[3], wp.abs(cubic[0])), bounds
+
+
+@wp.kernel
+def cubic(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    reference: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    every_frame: int,
+    shell_count: int,
+    cubic_sum: wp.array(dtype=wp.float64),
+    bound_neg: wp.array(dtype=wp.float64),
+    bound_pos: wp.array(dtype=wp.float64),
+):
+    """The exact step's sums over the real triangles along ``d = w g``: ``cubic_sum[cell] += (c₁, c₂, c₃,
+    Σ|c₀|)`` (block-reduced) and the cell's no-flip bounds (``bound_neg`` max, ``bound_pos`` min), for the
+    cells that step (every cell with ``every_frame``, the first pass, which also yields the float32 floor).
+    ``reference``: the input points [frames, slots]. Launch ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
+    f, t = wp.tid()
+    shell = triangle_block_shell[t // BLOCK]
+    cell = f * shell_count + shell
+    terms = wp.vec4d()
+    bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    tri = triangle_slots[t]
+    if tri[0] >= 0 and (every_frame != 0 or active[cell] != 0):
+        wf = 0
+        if weight.shape[0] > 1:
+            wf = f
+        ia = tri[0]
+        ib = tri[1]
+        ic = tri[2]
+        terms, bounds = triangle_step_terms(
+            points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
+            weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
+            reference[f, ib], reference[f, ic], origin[shell])
+    base = cell * CUBIC_TERMS
+    wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[0])), offset=base)
+    wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[1])), offset=base + 1)
+    wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[2])), offset=base + 2)
+    wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[3])), offset=base + 3)
+    low = wp.tile_max(wp.tile(bounds[0]))
+    high = wp.tile_min(wp.tile(bounds[1]))
+    if t % wp.block_dim() == 0:
+        wp.atomic_max(bound_neg, cell, low[0])
+        wp.atomic_min(bound_pos, cell, high[0])
+
+
+@wp.kernel
+def cap_cubic(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=Any),
+    weight: wp.array2d(dtype=wp.float32),
+    gradient_scale: float,
+    cap_slots: wp.array(dtype=wp.int32),
+    loop_next: wp.array(dtype=wp.int32),
+    slot_loop: wp.array(dtype=wp.int32),
+    slot_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    cap_sums: wp.array3d(dtype=wp.vec3d),
+):
+    """The caps' loop sums of the exact step along ``d = gradient_scale · w g``: for boundary slot
+    ``cap_slots[k]`` at frame ``f``, ``cap_sums[f, loop] += (b − o, d, b_{i+1} × b_i,
+    d_{i+1} × b_i + b_{i+1} × d_i, d_{i+1} × d_i)`` (points relative to ``o``). Arrays are indexed
+    ``[frame, slot]`` (the vertex-major schedule passes transposed views); ``gradients`` vec3 or vec3h,
+    ``weight`` [1 or frames, slots]. Launch ``[boundary slots, frames]``."""
+    k, f = wp.tid()
+    s = cap_slots[k]
+    nxt = loop_next[s]
+    loop = slot_loop[s]
+    o = origin[slot_shell[s]]
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    b = wp.vec3d(points[f, s]) - o
+    bn = wp.vec3d(points[f, nxt]) - o
+    d = wp.vec3d(wp.vec3(gradients[f, s]) * (gradient_scale * weight[wf, s]))
+    dn = wp.vec3d(wp.vec3(gradients[f, nxt]) * (gradient_scale * weight[wf, nxt]))
+    wp.atomic_add(cap_sums, f, loop, 0, b)
+    wp.atomic_add(cap_sums, f, loop, 1, d)
+    wp.atomic_add(cap_sums, f, loop, 2, wp.cross(bn, b))
+    wp.atomic_add(cap_sums, f, loop, 3, wp.cross(dn, b) + wp.cross(bn, d))
+    wp.atomic_add(cap_sums, f, loop, 4, wp.cross(dn, d))
+
+
+@wp.func
+def triangle_bounds(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
+                    ra: wp.vec3, rb: wp.vec3, rc: wp.vec3) -> wp.vec2d:
+    """:func:`wvp.kernels.terms.flip_bounds` of one triangle from float32 points and directions."""
+    a = wp.vec3d(pa)
+    return flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), wp.vec3d(0.0), wp.vec3d(pb) - a,
+                       wp.vec3d(pc) - a, wp.vec3d(da), wp.vec3d(db), wp.vec3d(dc))
+
+
+@wp.kernel
+def flip_factors(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    reference: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    margin: wp.float64,
+    shell_count: int,
+    factor: wp.array2d(dtype=wp.float32),
+):
+    """Per stepping cell, each real triangle lowers its corners' ``factor`` [frames, slots] (1 before) to
+    :func:`wvp.kernels.terms.step_factor` of its bounds along ``d = w g`` for the linear step
+    ``coefficient[cell]``. Launch ``[frames, triangle slots]``."""
+    f, t = wp.tid()
+    tri = triangle_slots[t]
+    cell = f * shell_count + triangle_block_shell[t // BLOCK]
+    if tri[0] < 0 or active[cell] == 0:
+        return
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    ia = tri[0]
+    ib = tri[1]
+    ic = tri[2]
+    bounds = triangle_bounds(points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
+                             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
+                             reference[f, ia], reference[f, ib], reference[f, ic])
+    phi = step_factor(bounds[0], bounds[1], coefficient[cell], margin)
+    if phi < 1.0:
+        wp.atomic_min(factor, f, ia, phi)
+        wp.atomic_min(factor, f, ib, phi)
+        wp.atomic_min(factor, f, ic, phi)
+
+
+@wp.kernel
+def scale_directions(factor: wp.array2d(dtype=wp.float32), gradients: wp.array2d(dtype=wp.vec3)):
+    """``g *= factor`` and ``factor = 1`` again [frames, slots]: the step direction becomes ``factor · w g``.
+    Launch [frames, slots]."""
+    f, i = wp.tid()
+    s = factor[f, i]
+    if s < 1.0:
+        gradients[f, i] = gradients[f, i] * s
+        factor[f, i] = 1.0
 
 
 @wp.kernel
@@ -112,27 +282,30 @@ def step_control(
     use_loop_sums: int,
     target: wp.array(dtype=wp.float64),
     tolerance: wp.float64,
+    floor: wp.array(dtype=wp.float64),
     stall_stop: int,
-    k: int,
-    last: int,
+    pass_index: wp.array(dtype=wp.int32),
+    iterations: int,
     shell_count: int,
     active: wp.array(dtype=wp.int32),
     previous_error: wp.array(dtype=wp.float64),
     coefficient: wp.array(dtype=wp.float64),
     volume_now: wp.array(dtype=wp.float64),
     volume_first: wp.array(dtype=wp.float64),
-    iterations: wp.array(dtype=wp.int32),
+    iteration_count: wp.array(dtype=wp.int32),
     any_active: wp.array(dtype=wp.int32),
 ):
-    """Per [frame, shell]: finish the volume, decide whether to step again, and set ``c = ΔV / denominator``.
+    """Per [frame, shell]: finish the volume of measuring pass ``k = pass_index[0]`` and decide whether to
+    step again; for paper mode (``stall_stop = 0``) also set its ``c = ΔV / denominator``.
 
-    Launch ``[frames, shells]`` after each measuring pass ``k``. ``Vol = volume_scale · volume_sum`` plus, with
-    ``use_loop_sums``, the cap volumes ``1/3 (Σ(b - o) / L) · (1/2 Σ b_{i+1} × b_i)``. A shell stops at
-    ``|ΔV| / |V⁰| ≤ tolerance``, on the last pass, when the denominator vanishes, or (``stall_stop``) when
-    the error did not fall. It zeroes the accumulators it read, ready for the next pass, and sets
-    ``any_active[0] = 1`` while some cell will step again (the host may stop iterating when it stays 0).
+    Launch ``[frames, shells]``. ``Vol = volume_scale · volume_sum`` plus, with ``use_loop_sums``, the cap
+    volumes ``1/3 (Σ(b - o) / L) · (1/2 Σ b_{i+1} × b_i)``. A shell stops at
+    ``|ΔV| / |V⁰| ≤ max(tolerance, floor)``, on pass ``iterations``, when the denominator vanishes, or
+    (``stall_stop``, wvp mode) when the error did not fall. It zeroes the accumulators it read and sets
+    ``any_active[0] = 1`` while some cell will step again (the host or a graph loop stops when it stays 0).
     """
     f, s = wp.tid()
+    k = pass_index[0]
     cell = f * shell_count + s
     vol = volume_sum[cell] * volume_scale
     if use_loop_sums != 0:
@@ -152,18 +325,77 @@ def step_control(
     err = wp.abs(dv) / wp.abs(target[s])
     act = active[cell]
     if act != 0:
-        if err <= tolerance or last != 0 or den <= wp.float64(0.0):
+        if err <= wp.max(tolerance, floor[cell]) or k >= iterations or den <= wp.float64(0.0):
             act = 0
         if stall_stop != 0 and k > 0 and err >= previous_error[cell]:
             act = 0
     c = wp.float64(0.0)
     if act != 0:
         c = dv / den
-        wp.atomic_max(iterations, f, k + 1)
+        wp.atomic_max(iteration_count, f, k + 1)
         any_active[0] = 1
     coefficient[cell] = c
     active[cell] = act
     previous_error[cell] = err
+
+
+@wp.kernel
+def solve_step(
+    volume_now: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    cubic_sum: wp.array(dtype=wp.float64),
+    bound_neg: wp.array(dtype=wp.float64),
+    bound_pos: wp.array(dtype=wp.float64),
+    cap_sums: wp.array3d(dtype=wp.vec3d),
+    loop_offsets: wp.array(dtype=wp.int32),
+    shell_loop_offsets: wp.array(dtype=wp.int32),
+    loop_order: wp.array(dtype=wp.int32),
+    margin: wp.float64,
+    pass_index: wp.array(dtype=wp.int32),
+    shell_count: int,
+    active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    floor: wp.array(dtype=wp.float64),
+):
+    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``): the step size ``t`` of a stepping cell
+    (:func:`wvp.kernels.terms.exact_step` on ``V(t) = V + a₁t + a₂t² + a₃t³``, ``aᵢ = cᵢ / 6``, caps
+    included), 0 otherwise, into ``coefficient``; on the first pass (``pass_index[0] = 0``) the cell's float32
+    floor ``ε₃₂ Σ|terms| / |V⁰|``. Clears the sums it read. Launch ``[frames, shells]``."""
+    f, s = wp.tid()
+    cell = f * shell_count + s
+    base = cell * CUBIC_TERMS
+    c1 = cubic_sum[base]
+    c2 = cubic_sum[base + 1]
+    c3 = cubic_sum[base + 2]
+    magnitude = cubic_sum[base + 3]
+    for q in range(shell_loop_offsets[s], shell_loop_offsets[s + 1]):
+        loop = loop_order[q]
+        count = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
+        cap = cubic_cap(cap_sums[f, loop, 0] / count, cap_sums[f, loop, 1] / count, cap_sums[f, loop, 2],
+                        cap_sums[f, loop, 3], cap_sums[f, loop, 4])
+        c1 += cap[0]
+        c2 += cap[1]
+        c3 += cap[2]
+        for j in range(5):
+            cap_sums[f, loop, j] = wp.vec3d()
+    for q in range(4):
+        cubic_sum[base + q] = wp.float64(0.0)
+    if pass_index[0] == 0:
+        floor[cell] = wp.float64(FLOAT32_EPSILON) * magnitude / (wp.float64(6.0) * wp.abs(target[s]))
+    t = wp.float64(0.0)
+    if active[cell] != 0:
+        sixth = wp.float64(1.0) / wp.float64(6.0)
+        t = exact_step(target[s] - volume_now[cell], c1 * sixth, c2 * sixth, c3 * sixth, bound_neg[cell],
+                       bound_pos[cell], margin)
+    coefficient[cell] = t
+    bound_neg[cell] = wp.float64(-1.0e300)
+    bound_pos[cell] = wp.float64(1.0e300)
+
+
+@wp.kernel
+def advance_pass(pass_index: wp.array(dtype=wp.int32)):
+    """``pass_index[0] += 1``: the next measuring pass. Launch ``1``."""
+    pass_index[0] = pass_index[0] + 1
 
 
 @wp.kernel
@@ -187,19 +419,21 @@ def paper_update(
 
 @wp.kernel
 def apply_step(
-    points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
-    radius: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
     shell_count: int,
-    points_out: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points_out = p + u``, ``u = c w g`` clamped (may be in place). Launch [frames, slots]."""
+    """``points += t w g`` in place (``t`` the cell's step size). Launch [frames, slots]."""
     f, i = wp.tid()
     wf = 0
     if weight.shape[0] > 1:
         wf = f
-    c = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
-    points_out[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c)
+    t = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
+    points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
+
+
+wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3)})
+wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3h)})

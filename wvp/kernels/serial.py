@@ -5,45 +5,38 @@ set-up ~80 k times per frame and a gather recomputes every face normal three tim
 a whole block (one shell, one frame), face normals are computed once and scattered (plain adds are safe:
 nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the frame-major kernels
 (``correction.measure``; every formula from :mod:`wvp.kernels.terms`): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
-the caps ``1/3 (c_L - o)·A_L`` of open shells; step ``u = c w g`` clamped to ``radius``.
+the caps ``1/3 (c_L - o)·A_L`` of open shells; the exact step's sums (``serial_cubic``); step ``u = t w g``.
 Launch every kernel here as ``[frames, count / BLOCK_DIM]``. None uses tile operations: Warp's CPU tiles
 are not safe to run from two threads at once, and these kernels are what concurrent CPU workers launch.
 """
 
 import warp as wp
 
-from .correction import stepped_point
+from .correction import CUBIC_TERMS, stepped_point, triangle_bounds, triangle_step_terms
 from .deformation import incident_mean
 from .layout import displaced_point, gathered_point
-from .terms import add_cap_terms, clamp_radius, denominator_term, gradient
+from .terms import add_cap_terms, denominator_term, gradient, step_factor
 from .volume import BLOCK
 
 
 @wp.kernel
 def serial_step(
-    points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
-    radius: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
     shell_count: int,
-    first: int,
-    points_out: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points_out = p + u`` (clamped; may be in place) for the block's slots, then clear ``g`` for the
-    next scatter. ``first`` (a zero coefficient): the copy of the input, and the squared clamp radii set to
-    +inf for ``serial_scatter`` to lower."""
+    """``points += t w g`` in place for the block's slots, then clear ``g`` for the next scatter."""
     f, b = wp.tid()
-    c = wp.float32(coefficient[f * shell_count + block_shell[b]])
+    t = wp.float32(coefficient[f * shell_count + block_shell[b]])
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     for i in range(b * BLOCK, (b + 1) * BLOCK):
-        points_out[f, i] = stepped_point(points, gradients, weight, radius, f, wf, i, c)
+        points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
         gradients[f, i] = wp.vec3()
-        if first != 0:
-            radius[f, i] = 1.0e30
 
 
 @wp.kernel
@@ -53,13 +46,11 @@ def serial_scatter(
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     shell_count: int,
-    write_radius: int,
     gradients: wp.array2d(dtype=wp.vec3),
     volume: wp.array(dtype=wp.float64),
-    radius: wp.array2d(dtype=wp.float32),
 ):
-    """``g_v += n_t / 6`` for the corners of the block's real triangles; one atomic adds their volume.
-    With ``write_radius`` each corner's ``radius`` is lowered to its shortest squared incident edge."""
+    """``g_v += n_t / 6`` for the corners of the block's real triangles (``gradients`` cleared before); one
+    atomic adds their volume."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
     o = origin[shell]
@@ -76,15 +67,6 @@ def serial_scatter(
             gradients[f, tri[1]] = gradients[f, tri[1]] + n
             gradients[f, tri[2]] = gradients[f, tri[2]] + n
             acc += wp.dot(wp.vec3d(pa) - o, nd)
-            if write_radius != 0:
-                pb = points[f, tri[1]]
-                pc = points[f, tri[2]]
-                ab = wp.length_sq(pb - pa)
-                bc = wp.length_sq(pc - pb)
-                ca = wp.length_sq(pa - pc)
-                radius[f, tri[0]] = wp.min(radius[f, tri[0]], wp.min(ab, ca))
-                radius[f, tri[1]] = wp.min(radius[f, tri[1]], wp.min(ab, bc))
-                radius[f, tri[2]] = wp.min(radius[f, tri[2]], wp.min(bc, ca))
     wp.atomic_add(volume, f * shell_count + shell, acc)
 
 
@@ -93,20 +75,16 @@ def serial_vertex_sums(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
-    write_radius: int,
-    radius_fraction: float,
     block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     loop_next: wp.array(dtype=wp.int32),
     slot_loop: wp.array(dtype=wp.int32),
     shell_count: int,
-    radius: wp.array2d(dtype=wp.float32),
     denominator: wp.array(dtype=wp.float64),
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
-    """Block sums of ``w |g|²``, the loop sums of boundary slots, and (first pass) the clamp radii from the
-    squared shortest edges ``serial_scatter`` found."""
+    """Block sums of ``w |g|²`` and the loop sums of boundary slots."""
     f, b = wp.tid()
     shell = block_shell[b]
     o = origin[shell]
@@ -117,12 +95,109 @@ def serial_vertex_sums(
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         g = gradients[f, i]
         acc += wp.float64(denominator_term(weight[wf, i], g))
-        if write_radius != 0:  # serial_scatter left the shortest squared incident edge here
-            radius[f, i] = clamp_radius(radius[f, i], radius_fraction)
         nxt = loop_next[i]
         if nxt >= 0:
             add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], points[f, i], points[f, nxt], o)
     wp.atomic_add(denominator, f * shell_count + shell, acc)
+
+
+@wp.kernel
+def serial_cubic(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    reference: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    every_frame: int,
+    shell_count: int,
+    cubic_sum: wp.array(dtype=wp.float64),
+    bound_neg: wp.array(dtype=wp.float64),
+    bound_pos: wp.array(dtype=wp.float64),
+):
+    """``correction.cubic`` for the block's triangles: one thread a block, one atomic per sum."""
+    f, b = wp.tid()
+    shell = triangle_block_shell[b]
+    cell = f * shell_count + shell
+    if every_frame == 0 and active[cell] == 0:
+        return
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    o = origin[shell]
+    acc = wp.vec4d()
+    low = wp.float64(-1.0e300)
+    high = wp.float64(1.0e300)
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            ia = tri[0]
+            ib = tri[1]
+            ic = tri[2]
+            terms, bounds = triangle_step_terms(
+                points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
+                weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
+                reference[f, ib], reference[f, ic], o)
+            acc += terms
+            low = wp.max(low, bounds[0])
+            high = wp.min(high, bounds[1])
+    base = cell * CUBIC_TERMS
+    for q in range(4):
+        wp.atomic_add(cubic_sum, base + q, acc[q])
+    wp.atomic_max(bound_neg, cell, low)
+    wp.atomic_min(bound_pos, cell, high)
+
+
+@wp.kernel
+def serial_flip_factors(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    reference: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    margin: wp.float64,
+    shell_count: int,
+    factor: wp.array2d(dtype=wp.float32),
+):
+    """``correction.flip_factors`` for the block's triangles."""
+    f, b = wp.tid()
+    cell = f * shell_count + triangle_block_shell[b]
+    if active[cell] == 0:
+        return
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    t_lin = coefficient[cell]
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            ia = tri[0]
+            ib = tri[1]
+            ic = tri[2]
+            bounds = triangle_bounds(points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
+                                     weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
+                                     reference[f, ia], reference[f, ib], reference[f, ic])
+            phi = step_factor(bounds[0], bounds[1], t_lin, margin)
+            if phi < 1.0:
+                wp.atomic_min(factor, f, ia, phi)
+                wp.atomic_min(factor, f, ib, phi)
+                wp.atomic_min(factor, f, ic, phi)
+
+
+@wp.kernel
+def serial_scale_directions(factor: wp.array2d(dtype=wp.float32), gradients: wp.array2d(dtype=wp.vec3)):
+    """``correction.scale_directions`` for the block's slots."""
+    f, b = wp.tid()
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        s = factor[f, i]
+        if s < 1.0:
+            gradients[f, i] = gradients[f, i] * s
+            factor[f, i] = 1.0
 
 
 @wp.kernel

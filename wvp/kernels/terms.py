@@ -9,12 +9,12 @@ volume); ``o`` is the shell's origin (its rest centroid, so float32 points keep 
 the points' units, volumes in units³; DG values are dimensionless.
 
 - volume (§2 of the method): the signed tetrahedron ``1/6 (a - o) · ((b - a) × (c - a))`` (:func:`cone_volume`,
-  :func:`triangle_volume6`, :func:`fan_triangle`), the thesis prism (:func:`prism_volume`, Eq. 2.1) and the
+  :func:`fan_triangle`), the thesis prism (:func:`prism_volume`, Eq. 2.1) and the
   virtual caps of open shells (:func:`add_cap_terms`, :func:`cap_volume`);
 - gradient (§3): ``g_v = 1/6 Σ_{t∋v} n_t``, ``n_t = (b - a) × (c - a)`` (:func:`gradient`);
-- step (§4): ``u_v = c w_v g_v`` with ``c = ΔV / Σ w |g|²`` (:func:`step`, :func:`denominator_term`), its
-  length clamped to ``r_v`` (:func:`clamped`), ``r_v = fraction × shortest incident edge``
-  (:func:`clamp_radius`); the thesis's Eq. 2.3 / 3.4 step (:func:`paper_step`);
+- step (§4): the direction ``d_v = w_v g_v``, the exact cubic ``V(t) = V + a₁t + a₂t² + a₃t³`` of the
+  volume along it (:func:`cubic_triangle`, :func:`cubic_cap`), its first root (:func:`first_root`) and the
+  no-flip bound (:func:`flip_bounds`); the thesis's Eq. 2.3 / 3.4 step (:func:`paper_step`);
 - deformation (§5): the triangle frame and ``Q = Ṽ V⁻¹`` (:func:`triangle_frame`, :func:`triangle_gradient`,
   Eq. 3.1), its measure (:func:`deformation_measure`, Eq. 3.2), and the min–max weight
   (:func:`deformation_weight`).
@@ -23,6 +23,8 @@ the points' units, volumes in units³; DG values are dimensionless.
 import warp as wp
 
 MEASURE_FROBENIUS = wp.constant(0)
+#: The float32 machine epsilon ``2⁻²³``: the relative rounding of one float32 operation is at most half of it.
+FLOAT32_EPSILON = wp.constant(1.1920928955078125e-07)
 MEASURE_STRAIN = wp.constant(1)
 
 
@@ -45,13 +47,6 @@ def prism_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> wp.float64:
 def cone_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d) -> wp.float64:
     """The signed tetrahedron ``1/6 (a-o)·((b-o)×(c-o))`` with apex ``o``, all in float64."""
     return wp.dot(a - o, wp.cross(b - o, c - o)) / wp.float64(6.0)
-
-
-@wp.func
-def triangle_volume6(a: wp.vec3, b: wp.vec3, c: wp.vec3, o: wp.vec3) -> wp.float64:
-    """``(a - o) · (b - a) × (c - a)`` (6 × the tetrahedron's volume) from float32 points: the differences in
-    float32 (exact enough: they are edges), the products in float64."""
-    return wp.dot(wp.vec3d(a - o), wp.cross(wp.vec3d(b - a), wp.vec3d(c - a)))
 
 
 @wp.func
@@ -116,32 +111,175 @@ def denominator_term(w: wp.float64, g: wp.vec3d) -> wp.float64:  # noqa: F811  (
 
 
 @wp.func
-def clamped(u: wp.vec3, r: float) -> wp.vec3:
-    """``u`` shortened to length ``r`` when longer (the per-step safeguard)."""
-    length = wp.length(u)
-    if length > r:
-        return u * (r / length)
-    return u
-
-
-@wp.func
-def step(c: float, w: float, g: wp.vec3, r: float) -> wp.vec3:
-    """The wvp displacement ``u = c w g``, clamped to length ``r``: the weighted least-norm solution of the
-    linearised constraint ``Σ ⟨g_v, u_v⟩ = ΔV`` for ``c = ΔV / Σ w |g|²``."""
-    return clamped((c * w) * g, r)
-
-
-@wp.func
-def clamp_radius(shortest_sq: float, fraction: float) -> float:
-    """The clamp radius ``fraction × √shortest_sq``, ``shortest_sq`` the squared shortest incident edge."""
-    return fraction * wp.sqrt(shortest_sq)
-
-
-@wp.func
 def paper_step(c: float, w: float, normal_dot_gradient: float, n: wp.vec3) -> wp.vec3:
     """Thesis Eq. 2.3 / 3.4: ``u = p_v n_v``, ``p_v = w_v ΔV ⟨n_v, g_v⟩ / Σ ⟨n_w, g_w⟩²`` with
     ``c = ΔV / Σ ⟨n_w, g_w⟩²`` (the denominator unweighted, as printed)."""
     return (c * w * normal_dot_gradient) * n
+
+
+# -- the exact step (method §4) -------------------------------------------------------------------------
+
+
+@wp.func
+def cubic_triangle(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d) -> wp.vec4d:
+    """6 × the coefficients of one triangle's volume term along ``t·d``: with points relative to the shell
+    origin, ``det(a + t da, b + t db, c + t dc) = c₀ + c₁t + c₂t² + c₃t³`` (``det(x, y, z) = x · y × z``);
+    returns ``(c₀, c₁, c₂, c₃)`` in float64."""
+    bc = wp.cross(b, c)
+    dbc = wp.cross(db, c) + wp.cross(b, dc)
+    dbdc = wp.cross(db, dc)
+    return wp.vec4d(wp.dot(a, bc), wp.dot(da, bc) + wp.dot(a, dbc), wp.dot(da, dbc) + wp.dot(a, dbdc),
+                    wp.dot(da, dbdc))
+
+
+@wp.func
+def cubic_cap(m: wp.vec3d, dm: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d, s2: wp.vec3d) -> wp.vec3d:
+    """6 × the coefficients ``(c₁, c₂, c₃)`` of a virtual cap along ``t·d``: the fan of ``(m, b_{i+1}, b_i)``
+    around the loop centroid ``m`` (moving by the mean ``dm`` of the loop's directions), from the loop sums
+    ``s0 = Σ b_{i+1} × b_i``, ``s1 = Σ d_{i+1} × b_i + b_{i+1} × d_i``, ``s2 = Σ d_{i+1} × d_i`` (points
+    relative to the shell origin): ``(m + t dm) · (s0 + t s1 + t² s2)``."""
+    return wp.vec3d(wp.dot(m, s1) + wp.dot(dm, s0), wp.dot(m, s2) + wp.dot(dm, s1), wp.dot(dm, s2))
+
+
+@wp.func
+def quadratic_roots(c0: wp.float64, c1: wp.float64, c2: wp.float64) -> wp.vec2d:
+    """The largest negative and the smallest positive real root of ``c0 + c1 t + c2 t²`` (``∓1e300`` where
+    there is none), by the cancellation-free formula."""
+    neg = wp.float64(-1.0e300)
+    pos = wp.float64(1.0e300)
+    if c2 == wp.float64(0.0):
+        if c1 != wp.float64(0.0):
+            r = -c0 / c1
+            if r > wp.float64(0.0):
+                pos = r
+            elif r < wp.float64(0.0):
+                neg = r
+        return wp.vec2d(neg, pos)
+    disc = c1 * c1 - wp.float64(4.0) * c2 * c0
+    if disc < wp.float64(0.0):
+        return wp.vec2d(neg, pos)
+    sq = wp.sqrt(disc)
+    q = wp.float64(-0.5) * (c1 + wp.sign(c1) * sq)
+    if c1 == wp.float64(0.0):
+        q = wp.float64(-0.5) * sq
+    r1 = q / c2
+    r2 = r1
+    if q != wp.float64(0.0):
+        r2 = c0 / q
+    for r in range(2):
+        root = r1
+        if r == 1:
+            root = r2
+        if root > wp.float64(0.0):
+            pos = wp.min(pos, root)
+        elif root < wp.float64(0.0):
+            neg = wp.max(neg, root)
+    return wp.vec2d(neg, pos)
+
+
+@wp.func
+def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
+                da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d) -> wp.vec2d:
+    """The step sizes ``(t⁻ < 0 < t⁺)`` at which the triangle's normal turns 90° away from its input normal.
+
+    The normal along ``t·d`` is ``n(t) = (e₁ + t f₁) × (e₂ + t f₂) = n₀ + t m₁ + t² m₂`` (``e`` the edges,
+    ``f`` their changes), so its dot with the input normal ``r`` is the quadratic
+    ``q(t) = r·n₀ + t r·m₁ + t² r·m₂``; ``t⁻, t⁺`` are its roots nearest 0 (``∓1e300`` when there is none).
+    A triangle already turned by 90° or more (``q(0) ≤ 0``: degenerate in the input, or folded there) sets
+    no bound. Proof sketch of the safeguard: ``q`` is continuous and ``q(0) > 0``; it has no root in
+    ``(t⁻, t⁺)``, so every step ``t`` strictly inside keeps ``r·n(t) > 0``; steps start where the previous one
+    ended, so by induction no triangle's normal ever turns 90° against the input. A uniform push along the
+    normals of a convex surface only grows its triangles (``q`` increases for ``t > 0``): it is never held
+    back, while a sharp change of ``d`` across an edge shears the triangle and is."""
+    e1 = b - a
+    e2 = c - a
+    f1 = db - da
+    f2 = dc - da
+    r = wp.cross(rb - ra, rc - ra)
+    q0 = wp.dot(r, wp.cross(e1, e2))
+    if not (q0 > wp.float64(0.0)):
+        return wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    q1 = wp.dot(r, wp.cross(e1, f2) + wp.cross(f1, e2))
+    q2 = wp.dot(r, wp.cross(f1, f2))
+    return quadratic_roots(q0, q1, q2)
+
+
+@wp.func
+def cubic_value(c1: wp.float64, c2: wp.float64, c3: wp.float64, target: wp.float64, x: wp.float64) -> wp.float64:
+    """``c₁x + c₂x² + c₃x³ − target`` (Horner)."""
+    return ((c3 * x + c2) * x + c1) * x - target
+
+
+@wp.func
+def first_root(c1: wp.float64, c2: wp.float64, c3: wp.float64, target: wp.float64, limit: wp.float64) -> wp.float64:
+    """The first ``τ > 0`` where ``f(τ) = c₁τ + c₂τ² + c₃τ³`` reaches ``target > 0`` (``c₁ > 0``), at most
+    ``limit``.
+
+    ``f`` rises from 0 until its first critical point ``τ_c``; if ``f`` does not reach ``target`` before
+    ``min(τ_c, limit)`` that end is returned (the most volume the direction can give, or the safeguard's
+    bound); otherwise the root, where ``f`` is monotone, by Newton's method kept inside a shrinking bracket
+    (bisection when a step leaves it)."""
+    crit = quadratic_roots(c1, wp.float64(2.0) * c2, wp.float64(3.0) * c3)[1]
+    end = wp.min(crit, limit)
+    if end >= wp.float64(1.0e300):  # f increases without bound: find a finite bracket
+        end = target / c1
+        for _ in range(200):
+            if cubic_value(c1, c2, c3, target, end) >= wp.float64(0.0):
+                break
+            end = end * wp.float64(2.0)
+    if cubic_value(c1, c2, c3, target, end) < wp.float64(0.0):
+        return end
+    lo = wp.float64(0.0)
+    hi = end
+    x = wp.min(target / c1, end)
+    for _ in range(64):
+        fx = cubic_value(c1, c2, c3, target, x)
+        if fx < wp.float64(0.0):
+            lo = x
+        else:
+            hi = x
+        slope = (wp.float64(3.0) * c3 * x + wp.float64(2.0) * c2) * x + c1
+        nx = wp.float64(0.5) * (lo + hi)
+        if slope > wp.float64(0.0):
+            nx = x - fx / slope
+            if not (nx > lo and nx < hi):
+                nx = wp.float64(0.5) * (lo + hi)
+        if wp.abs(nx - x) <= wp.float64(1.0e-15) * wp.abs(x):
+            return nx
+        x = nx
+    return x
+
+
+@wp.func
+def exact_step(dv: wp.float64, a1: wp.float64, a2: wp.float64, a3: wp.float64, t_neg: wp.float64,
+               t_pos: wp.float64, margin: wp.float64) -> wp.float64:
+    """The step size ``t`` along ``d`` that restores the volume: the first root of
+    ``a₁t + a₂t² + a₃t³ = ΔV`` in the direction of ``ΔV`` (``a₁ = Σ w|g|² > 0``), kept within ``margin ×`` the
+    no-flip bound on that side (:func:`flip_bounds`). 0 when ``ΔV = 0`` or ``a₁ ≤ 0``."""
+    if dv == wp.float64(0.0) or not (a1 > wp.float64(0.0)):
+        return wp.float64(0.0)
+    sign = wp.float64(1.0)
+    limit = margin * t_pos
+    if dv < wp.float64(0.0):
+        sign = wp.float64(-1.0)
+        limit = -margin * t_neg
+    return sign * first_root(a1, sign * a2, a3, wp.abs(dv), limit)
+
+
+@wp.func
+def step_factor(t_neg: wp.float64, t_pos: wp.float64, t_lin: wp.float64, margin: wp.float64) -> float:
+    """How much of a step ``t_lin`` (the linear estimate ``ΔV / Σ w|g|²``) a triangle with no-flip bounds
+    ``(t⁻, t⁺)`` allows its corners: ``min(1, margin · bound / |t_lin|)``, ``bound`` the one on the step's
+    side. The corrector scales each vertex's direction by the least factor of its triangles before it solves
+    the exact step, so that a few sliver triangles (a collapsed crease) do not hold the whole shell back; the
+    exact step along the scaled directions is then bounded again (:func:`flip_bounds`), which keeps the
+    guarantee."""
+    bound = t_pos
+    if t_lin < wp.float64(0.0):
+        bound = -t_neg
+    if t_lin == wp.float64(0.0) or margin * bound >= wp.abs(t_lin):
+        return 1.0
+    return float(wp.max(margin * bound / wp.abs(t_lin), wp.float64(0.0)))
 
 
 # -- deformation ----------------------------------------------------------------------------------------

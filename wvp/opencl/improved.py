@@ -83,8 +83,9 @@ class _Chunked:
         b.ref_shared = const(to_slots(reference, layout)) if self.deformation and self.shared_reference else None
         fc, shells = chunk, self.shells
         b.points, b.grad = scratch(fc * vp * 4, np.float32), scratch(fc * vp * 4, np.float32)
+        b.input = scratch(fc * vp * 4, np.float32)  # the input points: the no-flip bounds' reference
         b.ref = scratch(fc * vp * 4, np.float32) if self.deformation and b.ref_shared is None else None
-        b.weight, b.radius, b.dgv = (scratch(fc * vp, np.float32) for _ in range(3))
+        b.weight, b.factor, b.dgv = (scratch(fc * vp, np.float32) for _ in range(3))
         b.dg = scratch(fc * tp, np.float32) if self.deformation else scratch(1, np.float32)
         b.mm_part, b.mm = scratch(fc * self.vt * 2, np.float32), scratch(fc * 2, np.float32)
         b.vol_part, b.s_part = scratch(fc * self.tt, acc), scratch(fc * self.vt, acc)
@@ -94,6 +95,8 @@ class _Chunked:
         b.volume, b.volume0, b.prev = scratch(fc * shells, acc), scratch(fc * shells, acc), scratch(fc * shells, acc)
         b.active, b.coef = scratch(fc * shells, np.int32), scratch(fc * shells, np.float32)
         b.iters, b.any = scratch(fc, np.int32), scratch(1, np.int32)
+        b.cubic_part, b.bound_part = scratch(fc * self.tt * 4, acc), scratch(fc * self.tt * 2, acc)
+        b.caps_cubic, b.floor = scratch(fc * max(self.loops, 1) * 3, acc), scratch(fc * shells, acc)
 
     def rest_volumes(self, rest_slots: np.ndarray) -> np.ndarray:
         """float64 [shells] volumes of the rest pose [1, vp, 4], measured by the same kernels as every frame,
@@ -115,6 +118,8 @@ class _Chunked:
         """The chunk's points [n, vp, 4] (and per-frame references) and a fresh stop-test state."""
         cl, q, b, n = self.cl, self.queue, self.b, len(slots)
         cl.enqueue_copy(q, b.points, slots)
+        cl.enqueue_copy(q, b.input, slots)
+        cl.enqueue_copy(q, b.floor, np.zeros(n * self.shells, dtype=self.acc))
         if b.ref is not None:
             cl.enqueue_copy(q, b.ref, reference_slots)
         cl.enqueue_copy(q, b.active, np.ones(n * self.shells, dtype=np.int32))
@@ -132,7 +137,7 @@ class _Chunked:
             prg.triangle_dg(q, (tp, n), None, ref_buf, i32(ref_stride), b.points, b.tri, b.tri_shell, i32(vp),
                             i32(tp), degenerate_area, i32(s.deformation_measure == "strain"), b.dg)
         prg.vertex_setup(q, (vp, n), local2, b.points, b.tri, b.vt_off, b.vt_tri, b.vshell, b.dg, i32(vp), i32(tp),
-                         i32(self.deformation), f32(tol.max_step_fraction), b.radius, b.dgv, b.mm_part)
+                         i32(self.deformation), b.dgv, b.mm_part)
         if self.deformation:
             prg.frame_minmax(q, (n,), None, b.mm_part, i32(self.vt), b.mm)
         prg.vertex_weights(q, (vp, n), None, b.dgv, b.mm, b.mask, b.vshell, i32(vp), i32(self.deformation),
@@ -153,8 +158,26 @@ class _Chunked:
         b, i32 = self.b, np.int32
         self.prg.shell_step(self.queue, (n,), None, b.vol_part, b.caps, b.s_part, b.stt, b.svt, b.loop_s, b.target,
                             i32(self.shells), i32(self.tt), i32(self.vt), i32(self.loops), i32(k), i32(self.paper),
-                            np.float32(self.s.tolerance), b.volume, b.volume0, b.prev, b.active, b.coef, b.iters,
-                            b.any)
+                            np.float32(self.s.tolerance), b.floor, b.volume, b.volume0, b.prev, b.active, b.coef,
+                            b.iters, b.any)
+
+    def exact_step(self, n: int, k: int) -> None:
+        """wvp mode, after ``control``: the per-vertex flip factors and scaled directions, the cubic sums (every
+        frame on the first pass, which also gives the floors), the caps' share, and ``shell_solve``."""
+        prg, q, b, lay, i32, f32 = self.prg, self.queue, self.b, self.layout, np.int32, np.float32
+        margin = f32(tol.flip_margin)
+        prg.vertex_factors(q, (lay.vp, n), None, b.points, b.input, b.grad, b.weight, b.tri, b.vt_off, b.vt_tri,
+                           b.vshell, b.coef, b.active, i32(self.shells), i32(lay.vp), margin, b.factor)
+        prg.scale_directions(q, (lay.vp, n), None, b.factor, b.grad)
+        prg.cubic_partials(q, (lay.tp, n), (self.be.block, 1), b.points, b.input, b.grad, b.weight, b.tri,
+                           b.tri_shell, b.origin, b.active, i32(self.shells), i32(lay.vp), i32(lay.tp),
+                           i32(k == 0), b.cubic_part, b.bound_part)
+        if self.loops:
+            prg.cap_cubic(q, (self.loops, n), None, b.points, b.grad, b.weight, b.loop_off, b.loop_v, b.loop_s,
+                          b.origin, i32(lay.vp), i32(self.loops), b.caps_cubic)
+        prg.shell_solve(q, (n,), None, b.cubic_part, b.bound_part, b.caps_cubic, b.stt, b.loop_s, b.target,
+                        b.volume, b.active, i32(self.shells), i32(self.tt), i32(self.loops), i32(k), margin,
+                        b.coef, b.floor)
 
     def iterate(self, n: int) -> None:
         """Up to ``iterations`` passes (measure, gradients, stop test, step), then the final measurement."""
@@ -171,8 +194,10 @@ class _Chunked:
                                  i32(lay.vp), i32(self.paper), b.grad, b.s_part)
             cl.enqueue_copy(q, b.any, zero_int, is_blocking=False)
             self.control(n, k)
-            prg.apply_correction(q, (lay.vp, n), None, b.points, b.grad, b.weight, b.radius, b.vshell, b.coef,
-                                 b.active, i32(self.shells), i32(lay.vp), i32(self.paper), i32(not self.paper))
+            if not self.paper:
+                self.exact_step(n, k)
+            prg.apply_correction(q, (lay.vp, n), None, b.points, b.grad, b.weight, b.vshell, b.coef, b.active,
+                                 i32(self.shells), i32(lay.vp), i32(self.paper))
             cl.enqueue_copy(q, any_host, b.any)  # the stop test's only read-back: one int
             if not any_host[0]:
                 break
@@ -196,7 +221,8 @@ class _Chunked:
         return out
 
     def download(self, slots: np.ndarray):
-        """The corrected points into ``slots`` [n, vp, 4]; returns (volume_first, volume_after, iterations)."""
+        """The corrected points into ``slots`` [n, vp, 4]; returns (volume_first, volume_after, iterations,
+        float32 floors)."""
         cl, q, b, n = self.cl, self.queue, self.b, len(slots)
         cl.enqueue_copy(q, slots, b.points)
         after, first = np.empty((n, self.shells), dtype=self.acc), np.empty((n, self.shells), dtype=self.acc)
@@ -204,12 +230,14 @@ class _Chunked:
         cl.enqueue_copy(q, after, b.volume)
         cl.enqueue_copy(q, first, b.volume0)
         cl.enqueue_copy(q, iters, b.iters)
+        floor = np.empty((n, self.shells), dtype=self.acc)
+        cl.enqueue_copy(q, floor, b.floor)
         if not self.be.fp64:
             after = self._host_volumes(b.vol_part, b.caps, n)
             first = self._host_volumes(b.vol_part0, b.caps0, n) if self.s.iterations > 0 else after
         elif self.s.iterations <= 0:
             first = after
-        return first, after, iters
+        return first, after, iters, floor.astype(np.float64)
 
 
 def correct_points(points, topo, *, settings: CorrectionSettings | None = None, rest_points=None, mask=None,
@@ -249,6 +277,7 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
     out = np.empty_like(pts)
     before, after = np.empty((frames, topo.shell_count)), np.empty((frames, topo.shell_count))
     iterations = np.zeros(frames, dtype=np.int32)
+    floors = np.zeros((frames, topo.shell_count))
     slot_of_point = layout.slot_of_vertex[np.asarray(topo.weld_map)]
     moved = np.flatnonzero(slot_of_point >= 0)
     rep_of_point = rep[np.asarray(topo.weld_map)]
@@ -263,7 +292,7 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
         t2 = time.perf_counter()
         run.iterate(n)
         t3 = time.perf_counter()
-        first, last, iters = run.download(slots)
+        first, last, iters, floors[start: start + n] = run.download(slots)
         # every input point moves by its welded vertex's displacement (unused points stay)
         chunk = out[start: start + n]
         chunk[:] = pts[start: start + n]
@@ -277,5 +306,6 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
     timings["total"] = time.perf_counter() - t_start
     return CorrectionResult(
         points=out, volume_before=before, volume_after=after, target_volume=target, iterations=iterations,
+        float32_floor=floors,
         open_shells=[int(s) for s in np.flatnonzero(~np.asarray(topo.shell_closed))],
         degenerate_triangles=int(degenerate), timings=timings, settings=settings, device=be.device_name)
