@@ -269,7 +269,7 @@ def test_deformation_options_reach_the_core(tmp_path, capsys):
 
 
 def test_bench_passes_times_each_vertex_major_pass(tmp_path, capsys):
-    """`wvp bench passes` times the three vertex-major passes on a small cylinder and writes JSON rows."""
+    """`wvp bench passes` times the four vertex-major passes on a small cylinder and writes JSON rows."""
     import json
 
     from wvp import bench
@@ -278,6 +278,6 @@ def test_bench_passes_times_each_vertex_major_pass(tmp_path, capsys):
     assert bench.main(["passes", "--devices", "cpu", "--sizes", "16x8", "--frames", "4", "--repeat", "1",
                        "--json", str(out)]) == 0
     rows = json.loads(out.read_text())
-    assert [r["pass"] for r in rows] == ["measure", "cubic", "apply_step"]
+    assert [r["pass"] for r in rows] == ["measure", "volume", "cubic", "apply_step"]
     assert all(r["us_per_frame"] > 0 and r["frames"] == 4 for r in rows)
     assert "| measure |" in capsys.readouterr().out

@@ -58,10 +58,11 @@ def device_cubic(points, topo, d, device):
     x = vc.upload(points[None])
     grads = wp.array(dt.to_slots(d[None].astype(np.float32)), dtype=wp.vec3, device=device)
     weight = wp.ones((1, dt.slot_count), dtype=wp.float32, device=device)
+    factor = wp.ones((1, dt.slot_count), dtype=wp.float32, device=device)
     wp.launch(ck.cubic, dim=(1, dt.layout.triangle_slot_count),
-              inputs=[x, grads, weight, x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, 1,
-                      shells],
-              outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos], block_dim=256, device=device)
+              inputs=[x, grads, weight, x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
+                      vc.coefficient, 0, 1, shells],
+              outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, factor, vc.flagged], block_dim=256, device=device)
     vc.cap_cubic(x, grads, weight, 1.0, 1)
     sums = vc.cubic_sum.numpy()[: 4 * shells].reshape(shells, 4)[:, :3].copy()
     caps = vc.cap_sums.numpy()[0]

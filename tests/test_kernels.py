@@ -139,7 +139,7 @@ def test_vertex_major_measure_matches_oracle(device):
         denominator = wp.zeros_like(volume3)
         wp.launch(vm.measure, dim=vc.schedule.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
                   inputs=[x, vc.mask.reshape((S, 1)), dt.ring_offsets, dt.ring, vc.schedule.chunk_shell, vc.origin,
-                          shells, 1.0 / L**2, padded, shift],
+                          shells, 1.0 / L**2, padded, shift, vc.active],
                   outputs=[grads, volume3, denominator], device=device)
         vol = volume3.numpy().reshape(padded, shells)[:40] / 3.0
         np.testing.assert_allclose(vol, oracle, rtol=tol.float32_volume)

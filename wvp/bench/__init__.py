@@ -32,7 +32,9 @@ def main(argv=None) -> int:
                    help="capped cylinders SEGMENTSxRINGS,…")
     k.add_argument("--frames", type=int, default=None, help="frames per batch (default 512 on CUDA, 8 on CPU)")
     k.add_argument("--devices", default=None, help="comma-separated Warp devices (default: cpu and cuda:0)")
-    k.add_argument("--iterations", type=int, default=3)
+    k.add_argument("--iterations", type=int, default=3, help="passes of the fixed-work figure (default 3)")
+    k.add_argument("--to-accuracy", type=float, default=1e-6, metavar="TOL",
+                   help="also time until every frame is within TOL (at most 8 iterations); 0: skip (default 1e-6)")
     k.add_argument("--repeat", type=int, default=5)
     k.add_argument("--no-baseline", action="store_true", help="skip the per-triangle-atomic baseline")
     k.add_argument("--no-cuda-graph", action="store_true", help="launch kernels one by one instead of a graph")
@@ -70,7 +72,8 @@ def main(argv=None) -> int:
     if args.suite == "kernels":
         rows = bench_kernels(sizes=args.sizes, frames=args.frames,
                              devices=args.devices.split(",") if args.devices else None,
-                             iterations=args.iterations, repeat=args.repeat, baseline=not args.no_baseline,
+                             iterations=args.iterations, accuracy=args.to_accuracy, repeat=args.repeat,
+                             baseline=not args.no_baseline,
                              use_graph=not args.no_cuda_graph,
                              schedule=None if args.schedule == "auto" else args.schedule, threads=args.threads)
     elif args.suite == "passes":

@@ -105,7 +105,9 @@ class _AtomicBaseline:
         self.volume, self.den, self.coef = z(wp.float64), z(wp.float64), z(wp.float64)
         self.prev, self.now, self.first = z(wp.float64), z(wp.float64), z(wp.float64)
         self.active, self.iters = z(wp.int32), z(wp.int32)
+        self.floor = z(wp.float64)  # the baseline has no float32 floor
         self.flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.pass_index = wp.zeros(1, dtype=wp.int32, device=dev)
 
     def __call__(self, x):
         import warp as wp
@@ -118,6 +120,7 @@ class _AtomicBaseline:
         wp.copy(self.points, x)
         self.active.fill_(1)
         self.grads.zero_()
+        self.pass_index.zero_()
         iterations = c.settings.iterations
         for k in range(iterations + 1):
             wp.launch(bk.atomic_volume, dim=(F, len(c.topo.triangles)),
@@ -128,24 +131,59 @@ class _AtomicBaseline:
                       device=dev)
             wp.launch(ck.step_control, dim=(F, 1),
                       inputs=[self.volume, self.den, 1.0, c.loop_sum, c.loop_cross, dt.loop_offsets,
-                              dt.shell_loop_offsets, dt.loop_order, 0, c.target, c.settings.tolerance, 0, k,
-                              1 if k == iterations else 0, 1],
+                              dt.shell_loop_offsets, dt.loop_order, 0, c.target, c.settings.tolerance, self.floor, 0,
+                              self.pass_index, iterations, 1],
                       outputs=[self.active, self.prev, self.coef, self.now, self.first, self.iters, self.flag],
                       device=dev)
+            wp.launch(ck.advance_pass, dim=1, outputs=[self.pass_index], device=dev)
             wp.launch(bk.atomic_update, dim=(F, dt.slot_count), inputs=[self.points, self.grads, self.coef],
                       device=dev)
         return self.points
 
 
-def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, baseline=True, use_graph=True,
-                  schedule=None, threads=1, out=None):
+def _time_corrector(topo, pts, bend, *, settings, dev, schedule, early_exit, threads, repeat, use_graph):
+    """Seconds per batch of one corrector (or ``threads`` concurrent ones on the CPU, each on its own batch, as
+    ``correct_points`` runs), and the first corrector."""
+    from ..core.corrector import VolumeCorrector
+
+    F = len(bend)
+    vc = VolumeCorrector(topo, pts, settings=settings, device=dev, max_frames=F, schedule=schedule,
+                         early_exit=early_exit)
+    x = vc.upload(bend)
+    if early_exit and dev.startswith("cuda"):
+        import warp as wp
+
+        use_graph = use_graph and wp.is_conditional_graph_supported()  # the loop is a conditional node
+    run = _graph_or_plain(lambda: vc.correct_slots(x, frames=F), dev, use_graph)
+    # tile reductions (split) cannot run from two CPU threads: only serial is threaded
+    workers = threads if dev == "cpu" and vc.schedule.name == "serial" else 1
+    pool = None
+    if workers > 1:
+        extra = [VolumeCorrector(topo, pts, settings=settings, device=dev, max_frames=F, schedule=schedule,
+                                 early_exit=early_exit) for _ in range(workers - 1)]
+        batches = [(vc, x)] + [(c, c.upload(bend)) for c in extra]
+        pool = ThreadPoolExecutor(max_workers=workers)
+
+        def run():
+            return [f.result() for f in [pool.submit(c.correct_slots, b, frames=F) for c, b in batches]]
+
+    seconds = _time(run, repeat=repeat, device=dev) / workers
+    if pool is not None:
+        pool.shutdown()
+    return seconds, workers, vc
+
+
+def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, accuracy=1e-6, repeat=5, baseline=True,
+                  use_graph=True, schedule=None, threads=1, out=None):
     """frames/s of the global and deformation methods, all frames batched, next to the atomic baseline.
 
-    On the CPU ``threads`` correctors run concurrently on their own batches (as ``correct_points`` does);
-    the baseline always runs on one thread.
+    Two figures per method: ``iterations`` passes of fixed work (tolerance 0, every pass runs), and, unless
+    ``accuracy`` is 0 or None, the time until every frame is within ``accuracy`` (at most 8 iterations; the
+    loop stops once no frame steps, inside a CUDA graph too), with the iterations that took. On the CPU
+    ``threads`` correctors run concurrently on their own batches (as ``correct_points`` does); the baseline
+    always runs on one thread.
 
     Returns a list of row dicts (also printed as a Markdown table)."""
-    from ..core.corrector import VolumeCorrector
     from ..core.settings import CorrectionSettings
 
     rows = []
@@ -153,68 +191,60 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, repeat=5, b
         for seg, rings in sizes:
             pts, topo, bend = _bent_cylinder(seg, rings, frames, dev)
             F = len(bend)
-            base_fps = None
             for method in ("global", "deformation"):
-                settings = CorrectionSettings(method=method, iterations=iterations, tolerance=0.0)
-                vc = VolumeCorrector(topo, pts, settings=settings, device=dev, max_frames=F, schedule=schedule,
-                                     early_exit=False)
-                x = vc.upload(bend)
-                run = _graph_or_plain(lambda vc=vc, x=x: vc.correct_slots(x, frames=F), dev, use_graph)
-                # tile reductions (split) cannot run from two CPU threads: only serial is threaded
-                workers = threads if dev == "cpu" and vc.schedule.name == "serial" else 1
-                pool = None
-                if workers > 1:
-                    # as correct_points does on the CPU: one corrector per thread, each on its own batch
-                    extra = [VolumeCorrector(topo, pts, settings=settings, device=dev, max_frames=F,
-                                             schedule=schedule, early_exit=False)
-                             for _ in range(workers - 1)]
-                    batches = [(vc, x)] + [(c, c.upload(bend)) for c in extra]
-                    pool = ThreadPoolExecutor(max_workers=workers)
-                    run = lambda: [f.result() for f in [pool.submit(c.correct_slots, b, frames=F)  # noqa: E731
-                                                        for c, b in batches]]
-                seconds = _time(run, repeat=repeat, device=dev) / workers
-                if pool is not None:
-                    pool.shutdown()
-                _, after, _ = vc.results(F)
-                err = float(np.max(np.abs(after - vc.target_volume) / np.abs(vc.target_volume)))
-                row = {"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
-                       "vertices": len(pts), "triangles": topo.triangle_count, "frames": F, "method": method,
-                       "iterations": iterations, "schedule": vc.schedule.name, "threads": workers, "seconds": seconds,
-                       "fps": F / seconds, "max_rel_error": err}
-                if baseline and method == "global":
-                    bl = _AtomicBaseline(vc, F)
-                    frame_major = vc.dt.upload(bend)  # the baseline reads [frames, slots]
-                    brun = _graph_or_plain(lambda bl=bl, x=frame_major: bl(x), dev, use_graph)
-                    base_fps = F / _time(brun, repeat=repeat, device=dev)
-                    row["baseline_fps"] = base_fps
-                rows.append(row)
-                print(f"  {dev} {seg}x{rings} {method}: {F / seconds:,.0f} frames/s "
-                      f"(max rel. error {err:.1e})" + (f", atomic baseline {base_fps:,.0f}" if "baseline_fps" in row
-                                                        else ""), file=sys.stderr)
-                del vc, x
+                runs = [("fixed", CorrectionSettings(method=method, iterations=iterations, tolerance=0.0), False)]
+                if accuracy:
+                    runs.append(("accuracy", CorrectionSettings(method=method, iterations=8, tolerance=accuracy),
+                                 True))
+                for stop, settings, early_exit in runs:
+                    seconds, workers, vc = _time_corrector(
+                        topo, pts, bend, settings=settings, dev=dev, schedule=schedule, early_exit=early_exit,
+                        threads=threads, repeat=repeat, use_graph=use_graph)
+                    _, after, used = vc.results(F)
+                    err = float(np.max(np.abs(after - vc.target_volume) / np.abs(vc.target_volume)))
+                    row = {"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
+                           "vertices": len(pts), "triangles": topo.triangle_count, "frames": F, "method": method,
+                           "stop": f"{iterations} iterations" if stop == "fixed" else f"<= {accuracy:g}",
+                           "iterations": settings.iterations, "mean_iterations": float(used.mean()),
+                           "max_iterations": int(used.max()), "schedule": vc.schedule.name, "threads": workers,
+                           "seconds": seconds, "fps": F / seconds, "max_rel_error": err}
+                    if baseline and method == "global" and stop == "fixed":
+                        bl = _AtomicBaseline(vc, F)
+                        frame_major = vc.dt.upload(bend)  # the baseline reads [frames, slots]
+                        brun = _graph_or_plain(lambda bl=bl, x=frame_major: bl(x), dev, use_graph)
+                        row["baseline_fps"] = F / _time(brun, repeat=repeat, device=dev)
+                    rows.append(row)
+                    print(f"  {dev} {seg}x{rings} {method} ({row['stop']}): {F / seconds:,.0f} frames/s, "
+                          f"max rel. error {err:.1e}, iterations {used.mean():.2f} (max {used.max()})"
+                          + (f", atomic baseline {row['baseline_fps']:,.0f}" if "baseline_fps" in row else ""),
+                          file=sys.stderr)
+                    del vc
     print(_table(rows), file=out or sys.stdout)
     return rows
 
 
 def _table(rows) -> str:
-    lines = ["| device | model | vertices | triangles | frames | method | schedule | threads | frames/s | "
-             "atomic baseline frames/s | speed-up |", "|---|---|---:|---:|---:|---|---|---:|---:|---:|---:|"]
+    lines = ["| device | model | vertices | triangles | frames | method | stop | iterations (mean / max) | "
+             "schedule | threads | frames/s | max rel. error | atomic baseline frames/s | speed-up |",
+             "|---|---|---:|---:|---:|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         base = r.get("baseline_fps")
         base_text = "" if base is None else f"{base:,.0f}"
         speedup = "" if base is None else f"{r['fps'] / base:.1f}×"
         lines.append(
             f"| {r['device_name']} | {r['model']} | {r['vertices']:,} | {r['triangles']:,} | {r['frames']} | "
-            f"{r['method']} | {r['schedule']} | {r['threads']} | {r['fps']:,.0f} | {base_text} | {speedup} |")
+            f"{r['method']} | {r['stop']} | {r['mean_iterations']:.2f} / {r['max_iterations']} | {r['schedule']} | "
+            f"{r['threads']} | {r['fps']:,.0f} | {r['max_rel_error']:.1e} | {base_text} | {speedup} |")
     return "\n".join(lines)
 
 
 def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, out=None):
     """µs per frame of each pass of the vertex-major schedule (global method), launched one by one.
 
-    One iteration is a ``measure`` pass, the exact step's ``cubic`` pass (the per-vertex flip factors, the
-    scaled directions, the cubic sums and the caps' share) and an ``apply_step`` (plus tiny ``step_control``
-    and ``solve_step`` launches). Returns a list of row dicts (also printed as a Markdown table)."""
+    The first pass is a ``measure`` pass and the exact step's ``cubic`` pass (stage 0: the cubic sums, the
+    no-flip bounds and the safeguard's factors); every later one an ``apply_step``, a ``volume`` pass and, for
+    the frames that step again, the same two (plus tiny ``step_control``, ``linear_step`` and ``solve_step``
+    launches). Returns a list of row dicts (also printed as a Markdown table)."""
 
     from ..core.corrector import VolumeCorrector
     from ..core.settings import CorrectionSettings
@@ -233,7 +263,8 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             vc.coefficient.fill_(1e-4)  # every cell steps
             points, weight = sched.current, sched.weight
             passes = {"measure": partial(sched.launch_measure, points, weight),
-                      "cubic": partial(sched.launch_cubic, points, weight, first=False),
+                      "volume": sched.measure_volume,
+                      "cubic": partial(sched.launch_cubic, 0, False),
                       "apply_step": partial(sched.launch_apply, points, weight)}
             for name, run in passes.items():
                 us = _time(run, repeat=repeat, device=dev) * 1e6 / F

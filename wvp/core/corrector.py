@@ -237,6 +237,7 @@ class VolumeCorrector:
         self.bound_pos = wp.full(cells, 1.0e300, dtype=wp.float64, device=dev)
         self.cap_sums = z((F, loops, 5), wp.vec3d)
         self.floor = z(cells, wp.float64)
+        self.flagged = z(cells, wp.int32)  # cells whose directions the safeguard scaled this pass
         self.pass_index = z(1, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
@@ -306,6 +307,50 @@ class VolumeCorrector:
                           dt.slot_shell, self.origin],
                   outputs=[self.cap_sums], device=self.device)
 
+    def wvp_pass(self, schedule, first: bool) -> None:
+        """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients
+        and the volume at once; a later one moves the points by the step the previous pass solved for and
+        checks the volume alone, and only the cells that step again (the stop test decides) measure their
+        gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
+        F = schedule.F
+        if first:
+            schedule.measure()
+            self.control(F, schedule=schedule)
+        else:
+            schedule.step()
+            schedule.measure_volume()
+            self.control(F, schedule=schedule)
+            schedule.measure()  # the stepping cells only; their volume sums are not needed
+            for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
+                buffer.zero_()
+        wp.launch(ck.linear_step, dim=(F, self.shell_count),
+                  inputs=[self.volume_now, self.target, self.denominator, self.shell_count],
+                  outputs=[self.active, self.coefficient], device=self.device)
+        self.exact_step(F, schedule=schedule, first=first)
+
+    def cap_volume_terms(self, points: wp.array, frames: int) -> None:
+        """The virtual caps' volume sums (``ck.cap_volume_terms``) of ``frames`` frames of [frame, slot]-indexed
+        ``points``; nothing for closed meshes."""
+        if self.cap_slots is None or frames == 0:
+            return
+        dt = self.dt
+        wp.launch(ck.cap_volume_terms, dim=(self.cap_slots.shape[0], frames),
+                  inputs=[points, self.cap_slots, dt.loop_next, dt.slot_loop, dt.slot_shell, self.origin],
+                  outputs=[self.loop_sum, self.loop_cross], device=self.device)
+
+    def exact_step(self, F: int, *, schedule, first: bool) -> None:
+        """The exact step of the stepping cells (wvp mode), after the stop test: the schedule's cubic stage 0
+        (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors where a sliver would hold the
+        linear step back), the scaled directions, stage 1 again along them for the flagged cells, the caps'
+        share, then the step sizes (:meth:`solve`)."""
+        schedule.launch_cubic(0, first)
+        schedule.launch_scale()
+        wp.launch(ck.reset_flagged, dim=F * self.shell_count,
+                  inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
+        schedule.launch_cubic(1, first)
+        schedule.cap_cubic()
+        self.solve(F)
+
     def solve(self, F: int) -> None:
         """The exact step sizes of the stepping cells of the ``F`` frames (``ck.solve_step``; after the
         schedule's cubic pass), and on the first pass the float32 floors."""
@@ -314,7 +359,7 @@ class VolumeCorrector:
                   inputs=[self.volume_now, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
                           self.cap_sums, dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, tol.flip_margin,
                           self.pass_index, self.shell_count, self.active],
-                  outputs=[self.coefficient, self.floor], device=self.device)
+                  outputs=[self.coefficient, self.floor, self.flagged], device=self.device)
 
     def _next_pass(self) -> None:
         """A pass after the first (the body of the loop, also inside a CUDA graph)."""

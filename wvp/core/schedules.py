@@ -26,7 +26,7 @@ from ..kernels import correction as ck
 from ..kernels import normals as nk
 from ..kernels import serial as sk
 from ..kernels import volume as vk
-from ..tolerances import BLOCK_DIM, tol
+from ..tolerances import BLOCK_DIM
 
 SCHEDULES = ("vertex", "split", "serial")
 #: CUDA default: the vertex-major schedule from this many vertices on, the split one below (a small mesh
@@ -59,7 +59,7 @@ class Schedule:
     name = ""
     frame_major = True
     frame_pad = 1
-    volume_scale = 1.0
+    volume_scale = 1.0 / 3.0
     use_loop_sums = 1
 
     def __init__(self, corrector):
@@ -76,8 +76,10 @@ class Schedule:
 
     def run_pass(self, first: bool) -> None:
         """One pass: the step the previous pass solved for (none when ``first``), the measuring pass,
-        ``corrector.control`` and, in wvp mode, the next exact step (``corrector.solve``)."""
-        raise NotImplementedError
+        ``corrector.control`` and, in wvp mode, the next exact step. The wvp schedules share
+        :meth:`VolumeCorrector.wvp_pass` and implement its parts (``step``, ``measure``, ``measure_volume``,
+        ``launch_cubic``, ``launch_scale``, ``cap_cubic``)."""
+        self.vc.wvp_pass(self, first)
 
     def points(self) -> wp.array:
         """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
@@ -85,7 +87,7 @@ class Schedule:
 
 
 class _FrameMajorBuffers(Schedule):
-    """A frame-major schedule's work buffers: points and gradients, ``[frames, slots]``."""
+    """A frame-major wvp schedule's work buffers: points, gradients and flip factors, ``[frames, slots]``."""
 
     def __init__(self, corrector):
         super().__init__(corrector)
@@ -93,7 +95,7 @@ class _FrameMajorBuffers(Schedule):
         F, S = vc.frame_capacity, vc.dt.slot_count
         self.p_a = _zeros((F, S), wp.vec3, vc.device)
         self.g_a = _zeros((F, S), wp.vec3, vc.device)
-        self.factor = wp.full((F, S), 1.0, dtype=wp.float32, device=vc.device)  # flip_factors' per-vertex minimum
+        self.factor = wp.full((F, S), 1.0, dtype=wp.float32, device=vc.device)  # the cubic's per-vertex minimum
 
     def begin(self, x, frames, weight):
         self.x, self.F, self.weight = x, frames, weight
@@ -107,79 +109,117 @@ class _FrameMajorBuffers(Schedule):
         F = self.F
         self.vc.cap_cubic(self.p_a[:F], self.g_a[:F], self.weight, 1.0, F)
 
+    def cap_volume(self) -> None:
+        """The caps' volume sums of a volume-only pass (open shells only)."""
+        self.vc.cap_volume_terms(self.p_a[: self.F], self.F)
+
+    def cubic_inputs(self, stage: int, first: bool) -> list:
+        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage``."""
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        return [self.p_a[:F], self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
+                vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
+
+    def cubic_outputs(self) -> list:
+        vc = self.vc
+        return [vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.factor[: self.F], vc.flagged]
+
 
 class FrameMajor(_FrameMajorBuffers):
-    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` and ``ck.cubic`` with block
+    """``"split"``: ``ck.apply_step``, then ``ck.measure`` / ``ck.volume`` and ``ck.cubic`` with block
     reductions."""
 
     name = "split"
-    volume_scale = 1.0 / 3.0
 
-    def run_pass(self, first):
+    def step(self) -> None:
+        vc, F = self.vc, self.F
+        wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count),
+                  inputs=[self.g_a[:F], vc.coefficient, self.weight, vc.dt.block_shell, vc.shell_count],
+                  outputs=[self.p_a[:F]], device=vc.device)
+
+    def measure(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        points, grads = self.p_a[:F], self.g_a[:F]
-        if not first:
-            wp.launch(ck.apply_step, dim=(F, dt.slot_count),
-                      inputs=[grads, vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
-                      outputs=[points], device=vc.device)
         wp.launch(ck.measure, dim=(F, dt.slot_count),
-                  inputs=[points, self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, vc.origin,
-                          dt.loop_next, dt.slot_loop, vc.shell_count],
-                  outputs=[grads, vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
+                  inputs=[self.p_a[:F], self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell,
+                          vc.origin, dt.loop_next, dt.slot_loop, vc.active, vc.shell_count],
+                  outputs=[self.g_a[:F], vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
                   block_dim=BLOCK_DIM, device=vc.device)
-        vc.control(F, schedule=self)
-        wp.launch(ck.flip_factors, dim=(F, dt.layout.triangle_slot_count),
-                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.active,
-                          vc.coefficient, tol.flip_margin, vc.shell_count],
-                  outputs=[self.factor[:F]], device=vc.device)
-        wp.launch(ck.scale_directions, dim=(F, dt.slot_count), inputs=[self.factor[:F]], outputs=[grads],
-                  device=vc.device)
-        wp.launch(ck.cubic, dim=(F, dt.layout.triangle_slot_count),
-                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
-                          vc.origin, vc.active, 1 if first else 0, vc.shell_count],
-                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos], block_dim=BLOCK_DIM, device=vc.device)
-        self.cap_cubic()
-        vc.solve(F)
+
+    def measure_volume(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(ck.volume, dim=(F, dt.layout.triangle_slot_count),
+                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], block_dim=BLOCK_DIM, device=vc.device)
+        self.cap_volume()
+
+    def launch_cubic(self, stage: int, first: bool) -> None:
+        """A ``ck.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(ck.cubic, dim=(F, dt.layout.triangle_slot_count), inputs=self.cubic_inputs(stage, first),
+                  outputs=self.cubic_outputs(), block_dim=BLOCK_DIM, device=vc.device)
+
+    def launch_scale(self) -> None:
+        """The directions scaled by the factors stage 0 lowered."""
+        vc, F = self.vc, self.F
+        wp.launch(ck.scale_directions, dim=(F, vc.dt.slot_count), inputs=[self.factor[:F]],
+                  outputs=[self.g_a[:F]], device=vc.device)
 
 
 class Serial(_FrameMajorBuffers):
-    """``"serial"``: block-serial step / scatter / vertex-sum / cubic passes (:mod:`wvp.kernels.serial`)."""
+    """``"serial"``: the block-serial kernels of :mod:`wvp.kernels.serial`, one CPU thread a block."""
 
     name = "serial"
+    volume_scale = 1.0  # the scatter and the volume pass sum the volume itself
 
-    def run_pass(self, first):
+    def begin(self, x, frames, weight):
+        super().begin(x, frames, weight)
+        self.g_a[:frames].zero_()  # the scatter adds into it (the steps clear it afterwards)
+
+    def blocks(self, count: int) -> tuple:
+        return (self.F, count // BLOCK_DIM)
+
+    def step(self) -> None:
+        # the step also clears g for the scatter
         vc, dt, F = self.vc, self.vc.dt, self.F
-        lay, shells, dev = dt.layout, vc.shell_count, vc.device
-        points, grads = self.p_a[:F], self.g_a[:F]
-        blocks = (F, lay.slot_count // BLOCK_DIM)
-        triangle_blocks = (F, lay.triangle_slot_count // BLOCK_DIM)
-        # the step also clears g for the scatter (the first pass's coefficient is 0: a copy)
-        wp.launch(sk.serial_step, dim=blocks, inputs=[grads, vc.coefficient, self.weight, dt.block_shell, shells],
-                  outputs=[points], device=dev)
-        wp.launch(sk.serial_scatter, dim=triangle_blocks,
-                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells],
-                  outputs=[grads, vc.volume_sum], device=dev)
-        wp.launch(sk.serial_vertex_sums, dim=blocks,
-                  inputs=[points, grads, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, shells],
-                  outputs=[vc.denominator, vc.loop_sum, vc.loop_cross], device=dev)
-        vc.control(F, schedule=self)
-        wp.launch(sk.serial_flip_factors, dim=triangle_blocks,
-                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.active,
-                          vc.coefficient, tol.flip_margin, shells],
-                  outputs=[self.factor[:F]], device=dev)
-        wp.launch(sk.serial_scale_directions, dim=blocks, inputs=[self.factor[:F]], outputs=[grads], device=dev)
-        wp.launch(sk.serial_cubic, dim=triangle_blocks,
-                  inputs=[points, grads, self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin,
-                          vc.active, 1 if first else 0, shells],
-                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos], device=dev)
-        self.cap_cubic()
-        vc.solve(F)
+        wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
+                  inputs=[self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
+                  outputs=[self.p_a[:F]], device=vc.device)
+
+    def measure(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        points, grads, shells = self.p_a[:F], self.g_a[:F], vc.shell_count
+        wp.launch(sk.serial_scatter, dim=self.blocks(dt.layout.triangle_slot_count),
+                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells],
+                  outputs=[grads, vc.volume_sum], device=vc.device)
+        wp.launch(sk.serial_vertex_sums, dim=self.blocks(dt.slot_count),
+                  inputs=[points, grads, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop,
+                          vc.active, shells],
+                  outputs=[vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
+
+    def measure_volume(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
+                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], device=vc.device)
+        self.cap_volume()
+
+    def launch_cubic(self, stage: int, first: bool) -> None:
+        """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
+        vc = self.vc
+        wp.launch(sk.serial_cubic, dim=self.blocks(vc.dt.layout.triangle_slot_count),
+                  inputs=self.cubic_inputs(stage, first), outputs=self.cubic_outputs(), device=vc.device)
+
+    def launch_scale(self) -> None:
+        """The directions scaled by the factors stage 0 lowered."""
+        vc, F = self.vc, self.F
+        wp.launch(sk.serial_scale_directions, dim=self.blocks(vc.dt.slot_count), inputs=[self.factor[:F]],
+                  outputs=[self.g_a[:F]], device=vc.device)
 
 
 class Paper(Schedule):
     """``mode="paper"``: loop centroids, prism volumes, the thesis's normals and ⟨n, g⟩, Eq. 2.3 / 3.4."""
 
     name = "paper"
+    volume_scale = 1.0
     use_loop_sums = 0
 
     def __init__(self, corrector):

@@ -14,7 +14,6 @@ import numpy as np
 import warp as wp
 
 from ..kernels import vertex_major as vm
-from ..tolerances import tol
 from .schedules import Schedule, _mean_edge_length, _zeros
 
 
@@ -64,14 +63,15 @@ class VertexMajor(Schedule):
     # -- launches ----------------------------------------------------------------------------------------
 
     def launch_measure(self, points: wp.array, weight: wp.array) -> None:
-        """One measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32 [slots, 1 or padded]):
-        the float16 directions and the [frame, shell] volume and denominator sums."""
+        """One measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32 [slots, 1 or padded])
+        of the stepping cells: the float16 directions and the [frame, shell] volume and denominator sums."""
         vc, dt, padded = self.vc, self.vc.dt, points.shape[1]
         wp.launch(vm.measure, dim=self.measure_threads(padded),
                   inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, vc.origin, vc.shell_count,
-                          1.0 / self.length_scale**2, padded, self.pair_shift(padded)],
+                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.active],
                   outputs=[self.view(self.g_a, padded), vc.volume_sum, vc.denominator],
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
+        vc.cap_volume_terms(points.transpose((1, 0)), self.F)
 
     def launch_apply(self, points: wp.array, weight: wp.array) -> None:
         """One step ``points += t d`` in place (arrays as in :meth:`launch_measure`)."""
@@ -81,32 +81,40 @@ class VertexMajor(Schedule):
                           self.length_scale],
                   outputs=[points], device=vc.device)
 
-    def launch_cubic(self, points: wp.array, weight: wp.array, *, first: bool) -> None:
-        """The per-vertex flip factors and the scaled directions (``vm.flip_factors``, ``vm.scale_directions``),
-        then the exact step's sums over the triangles (``vm.cubic``) and the caps' (``ck.cap_cubic``)."""
-        vc, dt, padded = self.vc, self.vc.dt, points.shape[1]
-        grads, factor = self.view(self.g_a, padded), self.view(self.factor, padded)
-        chunks = dt.triangle_slots.shape[0] // int(vm.CHUNK)
-        wp.launch(vm.flip_factors, dim=(chunks, padded),
-                  inputs=[points, grads, weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.active,
-                          vc.coefficient, tol.flip_margin, vc.shell_count, self.length_scale**2],
-                  outputs=[factor], device=vc.device)
-        wp.launch(vm.scale_directions, dim=factor.shape, inputs=[factor], outputs=[grads], device=vc.device)
-        wp.launch(vm.cubic, dim=(chunks, padded),
-                  inputs=[points, grads, weight, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin,
-                          vc.active, 1 if first else 0, vc.shell_count, self.length_scale**2],
-                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos], device=vc.device)
-        vc.cap_cubic(points.transpose((1, 0)), grads.transpose((1, 0)), weight.transpose((1, 0)),
-                     self.length_scale**2, padded)
+    def step(self) -> None:
+        self.launch_apply(self.current, self.weight)
 
-    def cap_terms(self, points: wp.array, frames: int) -> None:
-        """The virtual caps' volume sums of the first ``frames`` frames (open shells only)."""
-        vc = self.vc
-        if vc.cap_slots is not None and frames > 0:
-            wp.launch(vm.cap_terms, dim=(vc.cap_slots.shape[0], frames),
-                      inputs=[points, vc.cap_slots, vc.dt.loop_next, vc.dt.slot_loop, self.chunk_shell,
-                              vc.origin, 0],
-                      outputs=[vc.loop_sum, vc.loop_cross], device=vc.device)
+    def measure(self) -> None:
+        self.launch_measure(self.current, self.weight)
+
+    def measure_volume(self) -> None:
+        vc, dt, padded = self.vc, self.vc.dt, self.padded
+        wp.launch(vm.volume, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
+                  inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], device=vc.device)
+        vc.cap_volume_terms(self.current.transpose((1, 0)), self.F)
+
+    def launch_cubic(self, stage: int, first: bool) -> None:
+        """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
+        vc, dt, padded = self.vc, self.vc.dt, self.padded
+        wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
+                  inputs=[self.current, self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
+                          dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
+                          vc.shell_count, self.length_scale**2],
+                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
+                  device=vc.device)
+
+    def launch_scale(self) -> None:
+        """The directions scaled by the factors stage 0 lowered."""
+        factor = self.view(self.factor, self.padded)
+        wp.launch(vm.scale_directions, dim=factor.shape, inputs=[factor],
+                  outputs=[self.view(self.g_a, self.padded)], device=self.vc.device)
+
+    def cap_cubic(self) -> None:
+        """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
+        grads = self.view(self.g_a, self.padded)
+        self.vc.cap_cubic(self.current.transpose((1, 0)), grads.transpose((1, 0)), self.weight.transpose((1, 0)),
+                          self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
 
@@ -128,16 +136,6 @@ class VertexMajor(Schedule):
         wp.launch(vm.frame_major_points, dim=(frames, self.vc.dt.slot_count), inputs=[x], outputs=[out],
                   device=self.vc.device)
         return out
-
-    def run_pass(self, first):
-        vc, F = self.vc, self.F
-        if not first:
-            self.launch_apply(self.current, self.weight)
-        self.launch_measure(self.current, self.weight)
-        self.cap_terms(self.current, F)
-        vc.control(F, schedule=self)
-        self.launch_cubic(self.current, self.weight, first=first)
-        vc.solve(F)
 
     def points(self):
         return self.current

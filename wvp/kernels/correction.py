@@ -17,12 +17,13 @@ from typing import Any
 
 import warp as wp
 
-from ..tolerances import BLOCK_DIM
+from ..tolerances import BLOCK_DIM, tol
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
     add_cap_terms,
     cap_volume,
+    triangle_volume6,
     cubic_cap,
     cubic_triangle,
     denominator_term,
@@ -34,6 +35,9 @@ from .terms import (
 )
 
 assert BLOCK_DIM == 256
+
+#: The safeguard's margin (``tol.flip_margin``): a factor of the way to the step that would fold a triangle.
+FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
 
 #: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
 #: coefficients along ``d``, float64).
@@ -67,6 +71,7 @@ def measure(
     origin: wp.array(dtype=wp.vec3d),
     loop_next: wp.array(dtype=wp.int32),
     slot_loop: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     shell_count: int,
     gradients: wp.array2d(dtype=wp.vec3),
     volume3: wp.array(dtype=wp.float64),
@@ -78,10 +83,12 @@ def measure(
 
     ``points`` vec3 [frames, slots]; ``weight`` [1 or frames, slots]. Writes the gradients ``g``; adds
     ``Σ (p - o)·g`` (3 Vol of the real triangles), ``Σ w |g|²`` into the cells and the per-[frame, loop] cap
-    sums. The ring sum is float64, so the Euler-identity volume is as exact as a triangle sum.
+    sums; cells with ``active = 0`` are skipped. The ring sum is float64, so the Euler-identity volume is as
+    exact as a triangle sum.
     """
     f, i = wp.tid()
     shell = block_shell[i // BLOCK]
+    cell = f * shell_count + shell
     wf = 0
     if weight.shape[0] > 1:
         wf = f
@@ -89,6 +96,8 @@ def measure(
     n = wp.vec3d()
     begin = incidence_offsets[i]
     end = incidence_offsets[i + 1]
+    if active[cell] == 0:
+        end = begin
     for k in range(begin, end):
         pair = incidence_pairs[k]
         n += wp.cross(wp.vec3d(points[f, pair[0]] - p), wp.vec3d(points[f, pair[1]] - p))
@@ -103,17 +112,17 @@ def measure(
         nxt = loop_next[i]
         if nxt >= 0:
             add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], p, points[f, nxt], o)
-    cell = f * shell_count + shell
     wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(vol_term)), offset=cell)
     wp.tile_atomic_add(denominator, wp.tile_sum(wp.tile(den_term)), offset=cell)
 
 
 @wp.func
 def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
-                        ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d):
-    """One triangle's share of its shell's exact step: ``(c₁, c₂, c₃, |c₀|)`` (:func:`cubic_triangle`, points
-    relative to ``o``) and its no-flip bounds ``(t⁻, t⁺)`` against the input triangle ``ra rb rc``
-    (:func:`flip_bounds`)."""
+                        ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64):
+    """One triangle's share of its shell's exact step along ``d``: ``(c₁, c₂, c₃, |c₀|)``
+    (:func:`cubic_triangle`, points relative to ``o``); for a ``stepping`` shell also its no-flip bounds
+    ``(t⁻, t⁺)`` against the input triangle ``ra rb rc`` (:func:`flip_bounds`) and the factor they allow its
+    corners for the linear step ``t_lin`` (:func:`step_factor`); ``(∓1e300)`` and 1 otherwise."""
     a = wp.vec3d(pa) - o
     b = wp.vec3d(pb) - o
     c = wp.vec3d(pc) - o
@@ -121,8 +130,33 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     vb = wp.vec3d(db)
     vc = wp.vec3d(dc)
     cubic = cubic_triangle(a, b, c, va, vb, vc)
-    bounds = flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), a, b, c, va, vb, vc)
-    return wp.vec4d(cubic[1], cubic[2], cubic[3], wp.abs(cubic[0])), bounds
+    bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    phi = float(1.0)
+    if stepping != 0:
+        bounds = flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), a, b, c, va, vb, vc)
+        phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
+    return wp.vec4d(cubic[1], cubic[2], cubic[3], wp.abs(cubic[0])), bounds, phi
+
+
+@wp.func
+def stage_cell(stage: int, every_frame: int, active: wp.array(dtype=wp.int32), flagged: wp.array(dtype=wp.int32),
+               cell: int):
+    """Whether a cubic launch of ``stage`` covers ``cell`` and whether that cell steps: stage 0 every
+    stepping cell (and with ``every_frame`` every cell: the first pass's floors), stage 1 the cells whose
+    directions stage 0 scaled."""
+    if stage == 0:
+        return every_frame != 0 or active[cell] != 0, active[cell]
+    return flagged[cell] != 0, 1
+
+
+@wp.func
+def lower_factors(factor: wp.array2d(dtype=wp.float32), flagged: wp.array(dtype=wp.int32), f: int, cell: int,
+                  ia: int, ib: int, ic: int, phi: float):
+    """Stage 0: lower the three corners' factors [frames, slots] to ``phi`` and flag the cell."""
+    wp.atomic_min(factor, f, ia, phi)
+    wp.atomic_min(factor, f, ib, phi)
+    wp.atomic_min(factor, f, ic, phi)
+    flagged[cell] = 1
 
 
 @wp.kernel
@@ -135,33 +169,45 @@ def cubic(
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    stage: int,
     every_frame: int,
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
     bound_pos: wp.array(dtype=wp.float64),
+    factor: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
 ):
     """The exact step's sums over the real triangles along ``d = w g``: ``cubic_sum[cell] += (c₁, c₂, c₃,
-    Σ|c₀|)`` (block-reduced) and the cell's no-flip bounds (``bound_neg`` max, ``bound_pos`` min), for the
-    cells that step (every cell with ``every_frame``, the first pass, which also yields the float32 floor).
-    ``reference``: the input points [frames, slots]. Launch ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
+    Σ|c₀|)`` (block-reduced) and the cell's no-flip bounds (``bound_neg`` max, ``bound_pos`` min).
+
+    Stage 0 (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
+    triangles that would hold the linear step ``coefficient[cell]`` back and flags their cell; the host then
+    scales those directions (``scale_directions``), clears the flagged cells' sums (``reset_flagged``) and
+    runs stage 1 on them. ``reference``: the input points [frames, slots]. Launch
+    ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
     f, t = wp.tid()
     shell = triangle_block_shell[t // BLOCK]
     cell = f * shell_count + shell
     terms = wp.vec4d()
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     tri = triangle_slots[t]
-    if tri[0] >= 0 and (every_frame != 0 or active[cell] != 0):
+    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    if tri[0] >= 0 and covered:
         wf = 0
         if weight.shape[0] > 1:
             wf = f
         ia = tri[0]
         ib = tri[1]
         ic = tri[2]
-        terms, bounds = triangle_step_terms(
+        phi = float(1.0)
+        terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
-            reference[f, ib], reference[f, ic], origin[shell])
+            reference[f, ib], reference[f, ic], origin[shell], stepping, coefficient[cell])
+        if stage == 0 and phi < 1.0:
+            lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS
     wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[0])), offset=base)
     wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[1])), offset=base + 1)
@@ -172,6 +218,23 @@ def cubic(
     if t % wp.block_dim() == 0:
         wp.atomic_max(bound_neg, cell, low[0])
         wp.atomic_min(bound_pos, cell, high[0])
+
+
+@wp.kernel
+def reset_flagged(
+    flagged: wp.array(dtype=wp.int32),
+    cubic_sum: wp.array(dtype=wp.float64),
+    bound_neg: wp.array(dtype=wp.float64),
+    bound_pos: wp.array(dtype=wp.float64),
+):
+    """Clear the cubic sums and bounds of the flagged cells before stage 1 accumulates them again along the
+    scaled directions. Launch ``[cells]``."""
+    cell = wp.tid()
+    if flagged[cell] != 0:
+        for q in range(4):
+            cubic_sum[cell * CUBIC_TERMS + q] = wp.float64(0.0)
+        bound_neg[cell] = wp.float64(-1.0e300)
+        bound_pos[cell] = wp.float64(1.0e300)
 
 
 @wp.kernel
@@ -211,62 +274,82 @@ def cap_cubic(
     wp.atomic_add(cap_sums, f, loop, 4, wp.cross(dn, d))
 
 
-@wp.func
-def triangle_bounds(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
-                    ra: wp.vec3, rb: wp.vec3, rc: wp.vec3) -> wp.vec2d:
-    """:func:`wvp.kernels.terms.flip_bounds` of one triangle from float32 points and directions."""
-    a = wp.vec3d(pa)
-    return flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), wp.vec3d(0.0), wp.vec3d(pb) - a,
-                       wp.vec3d(pc) - a, wp.vec3d(da), wp.vec3d(db), wp.vec3d(dc))
-
-
-@wp.kernel
-def flip_factors(
-    points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
-    reference: wp.array2d(dtype=wp.vec3),
-    triangle_slots: wp.array(dtype=wp.vec3i),
-    triangle_block_shell: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    coefficient: wp.array(dtype=wp.float64),
-    margin: wp.float64,
-    shell_count: int,
-    factor: wp.array2d(dtype=wp.float32),
-):
-    """Per stepping cell, each real triangle lowers its corners' ``factor`` [frames, slots] (1 before) to
-    :func:`wvp.kernels.terms.step_factor` of its bounds along ``d = w g`` for the linear step
-    ``coefficient[cell]``. Launch ``[frames, triangle slots]``."""
-    f, t = wp.tid()
-    tri = triangle_slots[t]
-    cell = f * shell_count + triangle_block_shell[t // BLOCK]
-    if tri[0] < 0 or active[cell] == 0:
-        return
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
-    ia = tri[0]
-    ib = tri[1]
-    ic = tri[2]
-    bounds = triangle_bounds(points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
-                             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                             reference[f, ia], reference[f, ib], reference[f, ic])
-    phi = step_factor(bounds[0], bounds[1], coefficient[cell], margin)
-    if phi < 1.0:
-        wp.atomic_min(factor, f, ia, phi)
-        wp.atomic_min(factor, f, ib, phi)
-        wp.atomic_min(factor, f, ic, phi)
-
-
 @wp.kernel
 def scale_directions(factor: wp.array2d(dtype=wp.float32), gradients: wp.array2d(dtype=wp.vec3)):
-    """``g *= factor`` and ``factor = 1`` again [frames, slots]: the step direction becomes ``factor · w g``.
-    Launch [frames, slots]."""
+    """``g *= factor`` and ``factor = 1`` again [frames, slots] (the factors stage 0 of ``cubic`` lowered): the
+    step direction becomes ``factor · w g``. Launch [frames, slots]."""
     f, i = wp.tid()
     s = factor[f, i]
     if s < 1.0:
         gradients[f, i] = gradients[f, i] * s
         factor[f, i] = 1.0
+
+
+@wp.kernel
+def volume(
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    volume3: wp.array(dtype=wp.float64),
+):
+    """A volume-only measuring pass (the passes after a step): ``volume3[cell] += 3 Vol`` of the real
+    triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)`` (block-reduced; ``cap_volume_terms`` adds the caps). Launch
+    ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
+    f, t = wp.tid()
+    shell = triangle_block_shell[t // BLOCK]
+    tri = triangle_slots[t]
+    v = wp.float64(0.0)
+    if tri[0] >= 0:
+        o = wp.vec3(origin[shell])
+        v = triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o) * wp.float64(0.5)
+    wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(v)), offset=f * shell_count + shell)
+
+
+@wp.kernel
+def cap_volume_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    cap_slots: wp.array(dtype=wp.int32),
+    loop_next: wp.array(dtype=wp.int32),
+    slot_loop: wp.array(dtype=wp.int32),
+    slot_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+):
+    """The virtual caps' volume sums of a measuring pass (:func:`add_cap_terms`) for boundary slot
+    ``cap_slots[k]`` at frame ``f``; ``points`` indexed [frame, slot] (the vertex-major schedule passes a
+    transposed view). Launch ``[boundary slots, frames]``."""
+    k, f = wp.tid()
+    s = cap_slots[k]
+    add_cap_terms(loop_sum, loop_cross, f, slot_loop[s], points[f, s], points[f, loop_next[s]],
+                  origin[slot_shell[s]])
+
+
+@wp.kernel
+def linear_step(
+    volume_now: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    denominator: wp.array(dtype=wp.float64),
+    shell_count: int,
+    active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+):
+    """wvp mode, after the stepping cells' gradients: ``coefficient = ΔV / Σ w |g|²`` (the linear step, which
+    the safeguard's factors are measured against); a cell with nothing to move (``Σ w |g|² ≤ 0``) stops.
+    Clears the denominator. Launch ``[frames, shells]``."""
+    f, s = wp.tid()
+    cell = f * shell_count + s
+    den = denominator[cell]
+    denominator[cell] = wp.float64(0.0)
+    c = wp.float64(0.0)
+    if active[cell] != 0:
+        if den > wp.float64(0.0):
+            c = (target[s] - volume_now[cell]) / den
+        else:
+            active[cell] = 0
+    coefficient[cell] = c
 
 
 @wp.kernel
@@ -296,7 +379,8 @@ def step_control(
     any_active: wp.array(dtype=wp.int32),
 ):
     """Per [frame, shell]: finish the volume of measuring pass ``k = pass_index[0]`` and decide whether to
-    step again; for paper mode (``stall_stop = 0``) also set its ``c = ΔV / denominator``.
+    step again; for paper mode (``stall_stop = 0``) also set its ``c = ΔV / denominator`` and stop a cell
+    whose denominator vanished (wvp mode: ``linear_step``).
 
     Launch ``[frames, shells]``. ``Vol = volume_scale · volume_sum`` plus, with ``use_loop_sums``, the cap
     volumes ``1/3 (Σ(b - o) / L) · (1/2 Σ b_{i+1} × b_i)``. A shell stops at
@@ -317,7 +401,8 @@ def step_control(
             loop_cross[f, loop] = wp.vec3d()
     volume_sum[cell] = wp.float64(0.0)
     den = denominator[cell]
-    denominator[cell] = wp.float64(0.0)
+    if stall_stop == 0:  # wvp mode: linear_step reads and clears it
+        denominator[cell] = wp.float64(0.0)
     volume_now[cell] = vol
     if k == 0:
         volume_first[cell] = vol
@@ -325,13 +410,16 @@ def step_control(
     err = wp.abs(dv) / wp.abs(target[s])
     act = active[cell]
     if act != 0:
-        if err <= wp.max(tolerance, floor[cell]) or k >= iterations or den <= wp.float64(0.0):
+        if err <= wp.max(tolerance, floor[cell]) or k >= iterations:
+            act = 0
+        if stall_stop == 0 and den <= wp.float64(0.0):  # paper mode; wvp checks it in linear_step
             act = 0
         if stall_stop != 0 and k > 0 and err >= previous_error[cell]:
             act = 0
     c = wp.float64(0.0)
     if act != 0:
-        c = dv / den
+        if stall_stop == 0:
+            c = dv / den
         wp.atomic_max(iteration_count, f, k + 1)
         any_active[0] = 1
     coefficient[cell] = c
@@ -356,8 +444,9 @@ def solve_step(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     floor: wp.array(dtype=wp.float64),
+    flagged: wp.array(dtype=wp.int32),
 ):
-    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``): the step size ``t`` of a stepping cell
+    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``; clears the cell's flag): the step size ``t`` of a stepping cell
     (:func:`wvp.kernels.terms.exact_step` on ``V(t) = V + a₁t + a₂t² + a₃t³``, ``aᵢ = cᵢ / 6``, caps
     included), 0 otherwise, into ``coefficient``; on the first pass (``pass_index[0] = 0``) the cell's float32
     floor ``ε₃₂ Σ|terms| / |V⁰|``. Clears the sums it read. Launch ``[frames, shells]``."""
@@ -390,6 +479,7 @@ def solve_step(
     coefficient[cell] = t
     bound_neg[cell] = wp.float64(-1.0e300)
     bound_pos[cell] = wp.float64(1.0e300)
+    flagged[cell] = 0
 
 
 @wp.kernel

@@ -12,10 +12,10 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import CUBIC_TERMS, stepped_point, triangle_bounds, triangle_step_terms
+from .correction import CUBIC_TERMS, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import incident_mean
 from .layout import displaced_point, gathered_point
-from .terms import add_cap_terms, denominator_term, gradient, step_factor
+from .terms import add_cap_terms, denominator_term, gradient, triangle_volume6
 from .volume import BLOCK
 
 
@@ -45,14 +45,17 @@ def serial_scatter(
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
     shell_count: int,
     gradients: wp.array2d(dtype=wp.vec3),
     volume: wp.array(dtype=wp.float64),
 ):
     """``g_v += n_t / 6`` for the corners of the block's real triangles (``gradients`` cleared before); one
-    atomic adds their volume."""
+    atomic adds their volume. Blocks of inactive cells are skipped."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
+    if active[f * shell_count + shell] == 0:
+        return
     o = origin[shell]
     acc = wp.float64(0.0)
     for t in range(b * BLOCK, (b + 1) * BLOCK):
@@ -79,14 +82,17 @@ def serial_vertex_sums(
     origin: wp.array(dtype=wp.vec3d),
     loop_next: wp.array(dtype=wp.int32),
     slot_loop: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     shell_count: int,
     denominator: wp.array(dtype=wp.float64),
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
-    """Block sums of ``w |g|²`` and the loop sums of boundary slots."""
+    """Block sums of ``w |g|²`` and the loop sums of boundary slots (blocks of inactive cells skipped)."""
     f, b = wp.tid()
     shell = block_shell[b]
+    if active[f * shell_count + shell] == 0:
+        return
     o = origin[shell]
     wf = 0
     if weight.shape[0] > 1:
@@ -102,6 +108,28 @@ def serial_vertex_sums(
 
 
 @wp.kernel
+def serial_volume(
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """The volume-only pass for the block's triangles: ``volume[cell] += Vol`` of its real triangles (one
+    atomic; the same scale as ``serial_scatter``, unlike the frame-major ``correction.volume``'s 3 Vol)."""
+    f, b = wp.tid()
+    shell = triangle_block_shell[b]
+    o = wp.vec3(origin[shell])
+    acc = wp.float64(0.0)
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            acc += triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o)
+    wp.atomic_add(volume, f * shell_count + shell, acc / wp.float64(6.0))
+
+
+@wp.kernel
 def serial_cubic(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
@@ -111,22 +139,28 @@ def serial_cubic(
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    stage: int,
     every_frame: int,
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
     bound_pos: wp.array(dtype=wp.float64),
+    factor: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
 ):
     """``correction.cubic`` for the block's triangles: one thread a block, one atomic per sum."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
     cell = f * shell_count + shell
-    if every_frame == 0 and active[cell] == 0:
+    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    if not covered:
         return
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     o = origin[shell]
+    t_lin = coefficient[cell]
     acc = wp.vec4d()
     low = wp.float64(-1.0e300)
     high = wp.float64(1.0e300)
@@ -136,57 +170,20 @@ def serial_cubic(
             ia = tri[0]
             ib = tri[1]
             ic = tri[2]
-            terms, bounds = triangle_step_terms(
+            terms, bounds, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
-                reference[f, ib], reference[f, ic], o)
+                reference[f, ib], reference[f, ic], o, stepping, t_lin)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
+            if stage == 0 and phi < 1.0:
+                lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS
     for q in range(4):
         wp.atomic_add(cubic_sum, base + q, acc[q])
     wp.atomic_max(bound_neg, cell, low)
     wp.atomic_min(bound_pos, cell, high)
-
-
-@wp.kernel
-def serial_flip_factors(
-    points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
-    reference: wp.array2d(dtype=wp.vec3),
-    triangle_slots: wp.array(dtype=wp.vec3i),
-    triangle_block_shell: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    coefficient: wp.array(dtype=wp.float64),
-    margin: wp.float64,
-    shell_count: int,
-    factor: wp.array2d(dtype=wp.float32),
-):
-    """``correction.flip_factors`` for the block's triangles."""
-    f, b = wp.tid()
-    cell = f * shell_count + triangle_block_shell[b]
-    if active[cell] == 0:
-        return
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
-    t_lin = coefficient[cell]
-    for t in range(b * BLOCK, (b + 1) * BLOCK):
-        tri = triangle_slots[t]
-        if tri[0] >= 0:
-            ia = tri[0]
-            ib = tri[1]
-            ic = tri[2]
-            bounds = triangle_bounds(points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
-                                     weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                                     reference[f, ia], reference[f, ib], reference[f, ic])
-            phi = step_factor(bounds[0], bounds[1], t_lin, margin)
-            if phi < 1.0:
-                wp.atomic_min(factor, f, ia, phi)
-                wp.atomic_min(factor, f, ib, phi)
-                wp.atomic_min(factor, f, ic, phi)
 
 
 @wp.kernel

@@ -9,7 +9,7 @@ volume); ``o`` is the shell's origin (its rest centroid, so float32 points keep 
 the points' units, volumes in units³; DG values are dimensionless.
 
 - volume (§2 of the method): the signed tetrahedron ``1/6 (a - o) · ((b - a) × (c - a))`` (:func:`cone_volume`,
-  :func:`fan_triangle`), the thesis prism (:func:`prism_volume`, Eq. 2.1) and the
+  :func:`triangle_volume6`, :func:`fan_triangle`), the thesis prism (:func:`prism_volume`, Eq. 2.1) and the
   virtual caps of open shells (:func:`add_cap_terms`, :func:`cap_volume`);
 - gradient (§3): ``g_v = 1/6 Σ_{t∋v} n_t``, ``n_t = (b - a) × (c - a)`` (:func:`gradient`);
 - step (§4): the direction ``d_v = w_v g_v``, the exact cubic ``V(t) = V + a₁t + a₂t² + a₃t³`` of the
@@ -47,6 +47,13 @@ def prism_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> wp.float64:
 def cone_volume(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d) -> wp.float64:
     """The signed tetrahedron ``1/6 (a-o)·((b-o)×(c-o))`` with apex ``o``, all in float64."""
     return wp.dot(a - o, wp.cross(b - o, c - o)) / wp.float64(6.0)
+
+
+@wp.func
+def triangle_volume6(a: wp.vec3, b: wp.vec3, c: wp.vec3, o: wp.vec3) -> wp.float64:
+    """``(a - o) · (b - a) × (c - a)`` (6 × the tetrahedron's volume) from float32 points: the differences in
+    float32 (exact enough: they are edges), the products in float64."""
+    return wp.dot(wp.vec3d(a - o), wp.cross(wp.vec3d(b - a), wp.vec3d(c - a)))
 
 
 @wp.func

@@ -16,8 +16,9 @@ Kernels:
 
 - :func:`measure`: gradients (stored in float16 as ``g / L²``, :func:`half3`), the ``[frame, shell]`` sums
   ``Σ (p - o)·g`` (3 Vol, Euler's identity) and ``Σ w |g|²``;
-- :func:`cap_terms`: the virtual caps' loop sums, a kernel apart so that the measuring pass does not carry
-  float64 cap registers for meshes without boundaries;
+- :func:`volume`: the volume-only pass that checks a step (the gradients follow only for frames that step
+  again); the virtual caps' loop sums are ``correction.cap_volume_terms``, a kernel apart so that the
+  measuring pass does not carry float64 cap registers for meshes without boundaries;
 - :func:`cubic`: the exact step's sums over the triangles along the stored direction ``d = L² w ĝ`` (the
   direction :func:`apply_step` moves along, rounding included, so the step restores the volume it solved
   for), and the no-flip bounds; one thread a chunk of 64 triangle slots and a frame;
@@ -33,8 +34,8 @@ choices and their measurements: docs/performance.md.
 import warp as wp
 
 from ..mesh import RING_START
-from .correction import CUBIC_TERMS, triangle_bounds, triangle_step_terms
-from .terms import add_cap_terms, denominator_term, fan_triangle, gradient, step_factor
+from .correction import CUBIC_TERMS, stage_cell, triangle_step_terms
+from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -232,6 +233,7 @@ def measure(
     gradient_scale: float,
     frame_count: int,
     pair_shift: int,
+    active: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3h),
     volume3: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
@@ -243,10 +245,14 @@ def measure(
     ``points``, ``gradients``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
     Writes ``gradient_scale × g`` in float16 (:func:`half3`; the host passes ``1 / L²``); adds
     ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]`` and ``Σ w |g|²``
-    (float32 ``g``) to ``denominator`` (:func:`cap_terms` adds the virtual caps' sums).
+    (float32 ``g``) to ``denominator`` (``correction.cap_volume_terms`` adds the virtual caps' sums). A thread
+    whose two frames' cells are both inactive does nothing.
     """
-    c, fa, fb, active = pass_thread(wp.tid(), 0, frame_count, pair_shift)
-    if active:
+    c, fa, fb, has_pair = pass_thread(wp.tid(), 0, frame_count, pair_shift)
+    if has_pair:
+        shell = chunk_shell[c]
+        if active[fa * shell_count + shell] == 0 and active[fb * shell_count + shell] == 0:
+            return  # both frames converged: nothing to measure
         measure_pair(c, fa, fb, points, weight, ring_offsets, ring, chunk_shell, origin, shell_count,
                      gradient_scale, gradients, volume3, denominator)
 
@@ -261,26 +267,33 @@ def cubic(
     triangle_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    stage: int,
     every_frame: int,
     shell_count: int,
     gradient_scale: float,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
     bound_pos: wp.array(dtype=wp.float64),
+    factor: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
 ):
-    """``correction.cubic`` on [slots, padded frames] arrays: triangle chunk ``c`` (``CHUNK`` triangle slots,
-    ``BlockLayout.triangle_slots``) at frame ``f``, directions ``d = gradient_scale · w ĝ`` (the host passes
-    ``L²``), ``reference`` the input points. One atomic per sum, chunk and frame. Launch
-    ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive frames)."""
+    """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too): triangle chunk ``c``
+    (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
+    ``d = gradient_scale · w ĝ`` (the host passes ``L²``), ``reference`` the input points. One atomic per sum,
+    chunk and frame. Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive
+    frames)."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
     cell = f * shell_count + shell
-    if every_frame == 0 and active[cell] == 0:
+    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    if not covered:
         return
     wf = 0
     if weight.shape[1] > 1:
         wf = f
     o = origin[shell]
+    t_lin = coefficient[cell]
     acc = wp.vec4d()
     low = wp.float64(-1.0e300)
     high = wp.float64(1.0e300)
@@ -291,65 +304,25 @@ def cubic(
             ia = tri[0]
             ib = tri[1]
             ic = tri[2]
-            terms, bounds = triangle_step_terms(
+            terms, bounds, phi = triangle_step_terms(
                 column(points, ia, f), column(points, ib, f), column(points, ic, f),
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o)
+                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o, stepping, t_lin)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
+            if stage == 0 and phi < 1.0:
+                wp.atomic_min(factor, ia, f, phi)
+                wp.atomic_min(factor, ib, f, phi)
+                wp.atomic_min(factor, ic, f, phi)
+                flagged[cell] = 1
     base = cell * CUBIC_TERMS
     for q in range(4):
         wp.atomic_add(cubic_sum, base + q, acc[q])
     wp.atomic_max(bound_neg, cell, low)
     wp.atomic_min(bound_pos, cell, high)
-
-
-@wp.kernel
-def flip_factors(
-    points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3h),
-    weight: wp.array2d(dtype=wp.float32),
-    reference: wp.array2d(dtype=wp.vec3),
-    triangles: wp.array(dtype=wp.vec3i),
-    triangle_shell: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    coefficient: wp.array(dtype=wp.float64),
-    margin: wp.float64,
-    shell_count: int,
-    gradient_scale: float,
-    factor: wp.array2d(dtype=wp.float32),
-):
-    """``correction.flip_factors`` on [slots, padded frames] arrays (``factor`` too), directions as in
-    :func:`cubic`. Launch ``[triangle slots / CHUNK, padded frames]``."""
-    c, f = wp.tid()
-    cell = f * shell_count + triangle_shell[c >> 2]
-    if active[cell] == 0:
-        return
-    wf = 0
-    if weight.shape[1] > 1:
-        wf = f
-    t_lin = coefficient[cell]
-    start = c * CHUNK
-    for k in range(start, start + CHUNK):
-        tri = triangles[k]
-        if tri[0] >= 0:
-            ia = tri[0]
-            ib = tri[1]
-            ic = tri[2]
-            bounds = triangle_bounds(
-                column(points, ia, f), column(points, ib, f), column(points, ic, f),
-                wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
-                wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
-                wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f))
-            phi = step_factor(bounds[0], bounds[1], t_lin, margin)
-            if phi < 1.0:
-                wp.atomic_min(factor, ia, f, phi)
-                wp.atomic_min(factor, ib, f, phi)
-                wp.atomic_min(factor, ic, f, phi)
 
 
 @wp.kernel
@@ -363,28 +336,26 @@ def scale_directions(factor: wp.array2d(dtype=wp.float32), gradients: wp.array2d
 
 
 @wp.kernel
-def cap_terms(
+def volume(
     points: wp.array2d(dtype=wp.vec3),
-    cap_slots: wp.array(dtype=wp.int32),
-    loop_next: wp.array(dtype=wp.int32),
-    slot_loop: wp.array(dtype=wp.int32),
-    chunk_shell: wp.array(dtype=wp.int32),
+    triangles: wp.array(dtype=wp.vec3i),
+    triangle_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
-    frame_offset: int,
-    loop_sum: wp.array2d(dtype=wp.vec3d),
-    loop_cross: wp.array2d(dtype=wp.vec3d),
+    shell_count: int,
+    volume3: wp.array(dtype=wp.float64),
 ):
-    """The virtual caps' sums of a measuring pass: boundary slot ``cap_slots[b]`` adds its terms to
-    ``loop_sum`` / ``loop_cross`` ([frames, loops]) at frame ``frame_offset + f``. Launch [boundary slots,
-    frames measured].
-
-    A kernel of its own, not a branch of :func:`measure`: float64 cap sums there would hold registers in
-    every thread of every mesh, boundary or not."""
-    b, t = wp.tid()
-    f = frame_offset + t
-    s = cap_slots[b]
-    add_cap_terms(loop_sum, loop_cross, f, slot_loop[s], points[s, f], points[loop_next[s], f],
-                  origin[chunk_shell[s // CHUNK]])
+    """``correction.volume`` on [slots, padded frames] points: triangle chunk ``c`` at frame ``f`` adds 3 × its
+    real triangles' volume (one atomic). Launch ``[triangle slots / CHUNK, padded frames]``."""
+    c, f = wp.tid()
+    shell = triangle_shell[c >> 2]
+    o = wp.vec3(origin[shell])
+    acc = wp.float64(0.0)
+    start = c * CHUNK
+    for k in range(start, start + CHUNK):
+        t = triangles[k]
+        if t[0] >= 0:
+            acc += triangle_volume6(column(points, t[0], f), column(points, t[1], f), column(points, t[2], f), o)
+    wp.atomic_add(volume3, f * shell_count + shell, acc * wp.float64(0.5))
 
 
 #: Threads per block of the measuring passes: four warps, the four chunks of one 256-slot block
