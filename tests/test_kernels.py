@@ -132,6 +132,7 @@ def test_vertex_major_measure_matches_oracle(device):
     oracle_den = np.stack([np.bincount(topo.shell_of_vertex, weights=np.sum(gf**2, axis=1), minlength=shells)
                            for gf in g64])
     L = vc.schedule.length_scale  # stored: g / L² in float16
+    vc.active.fill_(1)  # every cell measures
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
     for shift in sorted({vc.schedule.pair_shift(padded), 2}):
         grads = wp.zeros(x.shape, dtype=wp.vec3h, device=device)
