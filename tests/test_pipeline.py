@@ -237,8 +237,8 @@ def _strict_json(path):
 
 
 def test_report_json_per_frame(tmp_path):
-    """--report JSON: per mesh and frame volume before/after/target, relative errors, iterations and
-    converged, and stage timings; frames converge at the recorded tolerance."""
+    """--report JSON: per mesh and frame volume before/after/target, relative errors, iterations, the float32
+    floor (at most 1e-6) and converged, and stage timings; frames converge at the recorded tolerance."""
     path, _, _ = write_cache(tmp_path / "c.usdc", frames=5)
     pipeline.correct_stage(path, tmp_path / "o.usda", device="cpu", report_path=tmp_path / "r.json")
     data = _strict_json(tmp_path / "r.json")
@@ -253,7 +253,9 @@ def test_report_json_per_frame(tmp_path):
         "relative_error_after",
         "iterations",
         "converged",
+        "float32_floor",
     }
+    assert all(0 < f["float32_floor"] <= 1e-6 for f in mesh["frames"]), mesh["frames"]
     assert mesh["max_relative_error_after"] <= 1e-5 < mesh["max_relative_error_before"]
     assert all(f["converged"] for f in mesh["frames"]), mesh["frames"]
     assert all(f["relative_error_after"] <= data["options"]["tolerance"] for f in mesh["frames"])

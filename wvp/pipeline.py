@@ -165,6 +165,7 @@ class MeshReport:
     volume_target: float = float("nan")
     iterations: list = field(default_factory=list)
     converged: list = field(default_factory=list)
+    stop_floors: list = field(default_factory=list)  # per frame: the stop test's float32 floor (worst shell)
     chunk_frames: int | None = None
     timings: dict = field(default_factory=dict)
 
@@ -195,9 +196,11 @@ class MeshReport:
                 "relative_error_after": relative(a),
                 "iterations": int(i),
                 "converged": bool(c),
+                "float32_floor": None if fl is None else _json_number(fl),
             }
-            for t, b, a, i, c in zip(
-                self.time_codes, self.volume_before, self.volume_after, self.iterations, converged
+            for t, b, a, i, c, fl in zip(
+                self.time_codes, self.volume_before, self.volume_after, self.iterations, converged,
+                self.stop_floors or [None] * len(self.time_codes)
             )
         ]
         return {
@@ -1140,7 +1143,7 @@ def _correct_mesh_streamed(
             previous_last, dt = timed_read(earlier[-1:])
             previous_last = previous_last[0]
             timings["read"] += dt
-    before, after, iters, converged = [], [], [], []
+    before, after, iters, converged, stop_floors = [], [], [], [], []
     frame_error = []  # [n] worst relative error over shells, per frame
     shell_error = np.zeros(topo.shell_count)  # worst relative error per shell over the frames
     max_abs = [float(np.max(np.abs(rest))) if len(rest) else 0.0]
@@ -1158,6 +1161,7 @@ def _correct_mesh_streamed(
         before.append(np.asarray(res.volume_before)[skip:].sum(axis=1))
         after.append(np.asarray(res.volume_after)[skip:].sum(axis=1))
         iters.append(np.asarray(res.iterations)[skip:])
+        stop_floors.append(np.asarray(res.float32_floor).max(axis=1)[skip:])
         converged.append(_converged(res, skip, tolerance))
         target = np.asarray(res.target_volume, dtype=np.float64).reshape(-1)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -1223,6 +1227,7 @@ def _correct_mesh_streamed(
     mr.volume_before = [float(v) for v in np.concatenate(before)]
     mr.volume_after = [float(v) for v in np.concatenate(after)]
     mr.iterations = [int(i) for i in np.concatenate(iters)]
+    mr.stop_floors = [float(v) for v in np.concatenate(stop_floors)]
     mr.converged = [bool(c) for c in np.concatenate(converged)]
     mr.degenerate_triangles = degenerate
     for key in ("read", "correct", "write"):
