@@ -21,7 +21,6 @@ from ..kernels import deformation as dk
 from ..kernels import layout as lk
 from ..kernels import normals as nk
 from ..kernels import serial as sk
-from ..kernels import terms as tk
 from ..kernels import vertex_major as vm
 from ..kernels import volume as vk
 from ..mesh import Topology
@@ -151,7 +150,7 @@ class VolumeCorrector:
         device = resolve_device(device)
         # Load every kernel module now, on the constructing thread: correctors may then run on worker
         # threads, and two threads must never load one module (nor run a tiled kernel) at once.
-        for module in (tk, vk, nk, ck, sk, dk, lk, vm):
+        for module in (vk, nk, ck, sk, dk, lk, vm):
             wp.load_module(module, device=device)
         schedule = schedule or default_schedule(device, topo.vertex_count)
         if schedule not in SCHEDULES:
