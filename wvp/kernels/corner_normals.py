@@ -9,7 +9,7 @@ For face ``f`` of frame ``t`` with corners ``p_j`` (centroid ``c``), unit area n
     R t1 = cos θ u1 + sin θ u2,  R t2 = cos θ u2 − sin θ u1,  R n = n'
 
 ``a_j`` are the rest corner coordinates in the rest basis ``(t1, t2, n)`` and ``(Σ a aᵀ)⁻¹`` their inverse,
-both computed once on the host. A corner's rest normal ``α t1 + β t2 + γ n`` becomes
+both computed once per mesh by :func:`rest_half`. A corner's rest normal ``α t1 + β t2 + γ n`` becomes
 ``α R t1 + β R t2 + γ R n``: at the rest pose the authored normal, under a rigid motion its rotation, and a
 face's own normal maps exactly onto ``n'``. A face degenerate in either pose (area below
 ``degenerate × Σ_j |a_j|²``, or a singular ``Σ a aᵀ``) keeps its rest normals. Winding does not matter:
@@ -29,6 +29,74 @@ def tangent_basis(n: wp.vec3) -> wp.mat33:
     t1 = wp.normalize(wp.cross(n, axis))
     t2 = wp.cross(n, t1)
     return wp.mat33(t1[0], t2[0], n[0], t1[1], t2[1], n[1], t1[2], t2[2], n[2])
+
+
+@wp.func
+def face_centre_and_area(points: wp.array2d(dtype=wp.vec3), corner_point: wp.array(dtype=wp.int32),
+                         t: int, first: int, count: int):
+    """Centroid ``c`` of a face's corners in frame ``t`` and ``Σ (p_j − c) × (p_{j+1} − c)`` (twice the
+    area normal, in the corner winding)."""
+    centre = wp.vec3()
+    for j in range(count):
+        centre += points[t, corner_point[first + j]]
+    centre = centre / float(count)
+    area = wp.vec3()
+    for j in range(count):
+        following = j + 1
+        if following == count:
+            following = 0
+        area += wp.cross(points[t, corner_point[first + j]] - centre,
+                         points[t, corner_point[first + following]] - centre)
+    return centre, area
+
+
+@wp.kernel
+def rest_half(
+    rest_points: wp.array2d(dtype=wp.vec3),
+    corner_point: wp.array(dtype=wp.int32),
+    face_first: wp.array(dtype=wp.int32),
+    face_corners: wp.array(dtype=wp.int32),
+    rest_normals: wp.array(dtype=wp.vec3),
+    degenerate: float,
+    rest_coordinates: wp.array(dtype=wp.vec2),
+    rest_coefficients: wp.array(dtype=wp.vec3),
+    rest_inverse: wp.array(dtype=wp.vec3),
+    rest_basis: wp.array(dtype=wp.mat33),
+    rest_size: wp.array(dtype=wp.float32),
+):
+    """The rest-pose inputs of :func:`carry_corner_normals` (its docstring) from ``rest_points`` [1, V] and
+    the authored corner normals [corners]. A degenerate face (area below ``degenerate × Σ|a_j|²``, or a
+    singular ``Σ a aᵀ``) gets a zero ``rest_inverse``. Launch [faces]."""
+    face = wp.tid()
+    first = face_first[face]
+    count = face_corners[face]
+    centre, area = face_centre_and_area(rest_points, corner_point, 0, first, count)
+    size = float(0.0)
+    for j in range(count):
+        d = rest_points[0, corner_point[first + j]] - centre
+        size += wp.dot(d, d)
+    length = wp.length(area)
+    n = wp.vec3(0.0, 0.0, 1.0)
+    if length > degenerate * size:
+        n = area / length
+    basis = tangent_basis(n)
+    t1 = wp.vec3(basis[0, 0], basis[1, 0], basis[2, 0])
+    t2 = wp.vec3(basis[0, 1], basis[1, 1], basis[2, 1])
+    s = wp.mat22()
+    for j in range(count):
+        d = rest_points[0, corner_point[first + j]] - centre
+        a = wp.vec2(wp.dot(d, t1), wp.dot(d, t2))
+        rest_coordinates[first + j] = a
+        s += wp.outer(a, a)
+        normal = rest_normals[first + j]
+        rest_coefficients[first + j] = wp.vec3(wp.dot(normal, t1), wp.dot(normal, t2), wp.dot(normal, n))
+    det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+    inverse = wp.vec3()
+    if length > degenerate * size and det > 0.0:
+        inverse = wp.vec3(s[1, 1] / det, -s[0, 1] / det, s[0, 0] / det)
+    rest_inverse[face] = inverse
+    rest_basis[face] = basis
+    rest_size[face] = size
 
 
 @wp.kernel
@@ -56,17 +124,7 @@ def carry_corner_normals(
     t, face = wp.tid()
     first = face_first[face]
     count = face_corners[face]
-    centre = wp.vec3()
-    for j in range(count):
-        centre += points[t, corner_point[first + j]]
-    centre = centre / float(count)
-    area = wp.vec3()
-    for j in range(count):
-        following = j + 1
-        if following == count:
-            following = 0
-        area += wp.cross(points[t, corner_point[first + j]] - centre,
-                         points[t, corner_point[first + following]] - centre)
+    centre, area = face_centre_and_area(points, corner_point, t, first, count)
     inverse = rest_inverse[face]
     images = rest_basis[face]  # R = I: degenerate faces keep their rest normals
     length = wp.length(area)
