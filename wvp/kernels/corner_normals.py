@@ -71,7 +71,7 @@ def rest_half(
     first = face_first[face]
     count = face_corners[face]
     centre, area = face_centre_and_area(rest_points, corner_point, 0, first, count)
-    size = float(0.0)
+    size = wp.float32(0.0)
     for j in range(count):
         d = rest_points[0, corner_point[first + j]] - centre
         size += wp.dot(d, d)
