@@ -110,9 +110,8 @@ ACCURACY = 1e-6  # the time-to-accuracy target: worst relative volume error
 class _Context:
     """What the sections share: the profile, the output folder, devices, built scenes, progress."""
 
-    def __init__(self, profile: Profile, out: Path, devices, opencl_devices: str, preview: bool, log):
-        self.profile, self.out, self.devices, self.opencl_devices = profile, out, devices, opencl_devices
-        self.preview, self.log = preview, log
+    def __init__(self, profile: Profile, out: Path, devices, opencl_devices: str, log):
+        self.profile, self.out, self.devices, self.opencl_devices, self.log = profile, out, devices, opencl_devices, log
         self._scenes: dict = {}
         self._topologies: dict = {}
 
@@ -739,7 +738,9 @@ def write_markdown(report: dict, path: Path, command: str) -> None:
     ]
     for fig in FIGURES:
         lines += _md_section(fig, report)
-    lines += ["## Rendered strips (`wvp preview`): input | corrected | displacement", ""]
+    lines += ["## Rendered strips (`wvp preview`): input | corrected | displacement", "",
+              ("Each Table 5.1 scene corrected by `wvp correct` at its defaults (global, wvp mode), at the time "
+               "code where a point moved most."), ""]
     previews = report["data"].get("previews")
     if previews is None:
         lines += [f"**Not produced**: {report['previews_reason']}.", ""]
@@ -808,7 +809,7 @@ def run_thesis(out, *, profile: str = "full", devices=None, opencl_devices: str 
     t0 = time.perf_counter()
     say = log or (lambda msg: print(f"wvp bench thesis: {time.perf_counter() - t0:6.1f} s  {msg}",
                                     file=sys.stderr, flush=True))
-    ctx = _Context(PROFILES[profile], out, list(devices), opencl_devices, preview, say)
+    ctx = _Context(PROFILES[profile], out, list(devices), opencl_devices, say)
     data, figures = {}, []
     for fig in FIGURES:
         if fig.measure is None:
