@@ -287,12 +287,15 @@ def test_report_validates_against_its_schema_with_skipped_meshes(tmp_path):
     assert options["iterations"] == 8 and options["tolerance"] == 1e-7
     assert (options["deformation_measure"], options["deformation_weighting"]) == ("frobenius", "complement")
     assert options["source_path"] == "as-given" and options["mask"] is None and options["frames"] is None
+    assert options["correction"] == {"method": "deformation", "mode": "wvp", "reference": "rest", "iterations": 8,
+                                     "tolerance": 1e-7, "deformation_measure": "frobenius",
+                                     "deformation_weighting": "complement"}
     required = pipeline.report_schema()["$defs"]["options"]["required"]
     assert all(options[k] is not None for k in required if k not in ("mask", "frames", "chunk_frames"))
 
 
 def test_recomputed_normals_keep_interpolation(tmp_path):
-    """Authored faceVarying normals are recomputed per face corner for every corrected frame (unit length)."""
+    """Authored faceVarying normals are written per face corner for every corrected frame (unit length)."""
     path = real("openusd/bake_lbs.usda")
     out = tmp_path / "o.usda"
     pipeline.correct_stage(path, out, device="cpu", mask="/Root/MeshWithFaceVaryingNormals")

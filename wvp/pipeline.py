@@ -336,21 +336,31 @@ def compute_normals(
     interpolation="vertex",
     orientation="rightHanded",
     weld_map=None,
+    rest_points=None,
+    rest_normals=None,
     topology=None,
 ) -> np.ndarray:
-    """Area-weighted normals of polygon frames, in a USD normals interpolation.
+    """Normals of polygon frames, in a USD normals interpolation.
 
     Args:
         points: float [F, V, 3] (or [V, 3]).
-        interpolation: ``vertex``/``varying`` -> [F, V, 3]; ``faceVarying`` -> [F, len(indices), 3] (the
-            smooth vertex normal at every face corner); ``uniform`` -> [F, face_count, 3];
-            ``constant`` -> [F, 1, 3].
+        interpolation: ``vertex``/``varying`` -> [F, V, 3], area-weighted smooth normals;
+            ``faceVarying`` -> [F, len(indices), 3]: with ``rest_points`` [V, 3] and ``rest_normals``
+            [len(indices), 3] (the authored corner normals of the rest pose) each corner's authored normal
+            rotated by its face's rotation from the rest pose (:mod:`wvp.normals`), so authored hard edges
+            stay hard; without them the smooth vertex normal at every corner; ``uniform`` ->
+            [F, face_count, 3]; ``constant`` -> [F, 1, 3].
         weld_map: int [V] input point -> welded vertex; split copies of a vertex (UV seams) then share
             one smooth normal, so seams do not show.
         topology: the unwelded :class:`wvp.Topology` of these faces (``point_count`` = V), reused across
             calls on the same mesh; built here when None.
     Returns float32 unit normals (zero where undefined); ``leftHanded`` flips the winding.
     """
+    if interpolation == "faceVarying" and rest_points is not None and rest_normals is not None:
+        from .normals import carry_corner_normals
+
+        return carry_corner_normals(rest_points, points, face_vertex_counts, face_vertex_indices,
+                                    rest_normals)
     pts = np.asarray(points, dtype=np.float64)
     single = pts.ndim == 2
     if single:
@@ -502,9 +512,24 @@ def write_usd(meshes, out_path, *, source, flatten: bool = False, normals: str =
             raise
 
 
-def _normals_for(src, points, normals_mode, *, weld_map, topology=None):
+def _corner_normals_for(src, normals_mode):
+    """A :class:`wvp.normals.CornerNormals` for ``src`` when its authored normals are faceVarying with
+    rest values and are recomputed, built once per mesh (the rest-pose half); else None."""
+    if (normals_mode != "recompute" or src.normals is None or src.normals.interpolation != "faceVarying"
+            or src.rest_normals is None or src.rest_points is None):
+        return None
+    from .normals import CornerNormals
+
+    return CornerNormals(src.rest_points, src.face_vertex_counts, src.face_vertex_indices, src.rest_normals)
+
+
+def _normals_for(src, points, normals_mode, *, weld_map, topology=None, corner_normals=None):
+    """The normals written for ``points`` of ``src`` (None: none are written); ``corner_normals`` from
+    :func:`_corner_normals_for` carries authored faceVarying normals (else :func:`compute_normals`)."""
     if src.normals is None or normals_mode != "recompute":
         return None
+    if corner_normals is not None:
+        return corner_normals(points)
     return compute_normals(
         points,
         src.face_vertex_counts,
@@ -512,6 +537,8 @@ def _normals_for(src, points, normals_mode, *, weld_map, topology=None):
         interpolation=src.normals.interpolation,
         orientation=src.orientation,
         weld_map=weld_map,
+        rest_points=src.rest_points,
+        rest_normals=src.rest_normals,
         topology=topology,
     )
 
@@ -573,6 +600,7 @@ def correct_stage(
     progress: ProgressCallback | None = None,
     log: Callable[[str], None] | None = None,
     rest=None,
+    layer_only: bool = False,
     **options,
 ) -> Report:
     """Correct every animated mesh of ``stage_or_path`` and write ``out`` (what ``wvp correct`` runs) or
@@ -616,6 +644,10 @@ def correct_stage(
     the float32 floor (:func:`convergence`): a mesh that did not converge is a warning and
     ``converged = False`` in its report (``strict``: an error, nothing written).
 
+    ``layer_only``: write only the override layer, at ``out`` (a farm chunk job: ``wvp correct IN -f
+    1001:1250 --layer-only -o shot.1001-1250.wvp.usdc``), with a description of its source, options and
+    frames that ``wvp merge`` (:func:`wvp.farm.merge`) checks and stitches.
+
     Raises:
         wvp.usd_io.UsdPipelineError: input/output problems (missing prim, empty range, refusing to write
             over the input, changing point count ...), and with ``strict`` any mesh that cannot be corrected.
@@ -640,6 +672,7 @@ def correct_stage(
             prefix=prefix, qc=qc, frames=frames, settings=settings, device=device, weld=weld,
             normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
+            layer_only=layer_only,
         )
 
 
@@ -659,14 +692,15 @@ def _check_report_path(report_path, others) -> None:
 
 def _correct_stage_locked(
     stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, settings, device, weld,
-    normals, flatten, source_path, strict, report_path, chunk_frames, workers, progress, log, rest,
+    normals, flatten, source_path, strict, report_path, chunk_frames, workers, progress, log, rest, layer_only,
 ) -> Report:
     """:func:`correct_stage` once the output's lock is held."""
     io = _usd_io()
     log = log or (lambda msg: None)
     reader, writer, mesh_weights = _open_stage_and_writer(
         io, stage_or_path, out, layer=layer, mask=mask, exclude=exclude, frames=frames, flatten=flatten,
-        normals=normals, prefix=prefix, qc=qc, weights=weights, source_path=source_path, rest=rest)
+        normals=normals, prefix=prefix, qc=qc, weights=weights, source_path=source_path, rest=rest,
+        layer_only=layer_only)
     in_path, out_path = reader.identifier, out
     t_open = time.perf_counter() - t_start
     try:
@@ -708,6 +742,7 @@ def _correct_stage_locked(
         qc=bool(qc),
         layer=None if out_path is not None else writer.target_name,
         rest=None if rest is None else float(rest),
+        layer_only=bool(layer_only),
     )
     report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
                     options=options, warnings=list(reader.warnings))
@@ -783,6 +818,8 @@ def _correct_stage_locked(
                 + "; ".join(f"{m.path}: {m.reason}" for m in report.meshes)
             )
         t0 = time.perf_counter()
+        if layer_only:
+            writer.chunk_info = chunk_info(reader, report, frames)
         report.written = writer.commit()
         totals["save"] = time.perf_counter() - t0
     except BaseException:
@@ -833,8 +870,34 @@ def _mesh_notes(in_path, mr: MeshReport, *, strict: bool) -> list[str]:
     return notes
 
 
+#: The report options a chunk layer records and ``wvp merge`` requires to agree (they change the points).
+CHUNK_OPTIONS = ("method", "mode", "reference", "iterations", "tolerance", "deformation_measure",
+                 "deformation_weighting", "weld", "normals", "weights", "rest")
+
+
+def chunk_info(reader, report: Report, frames) -> dict:
+    """The description of a ``layer_only`` run stored in its layer (:func:`wvp.usd_io.read_chunk_info`):
+    the source (an absolute path for a file), the FrameSpec, the options of :data:`CHUNK_OPTIONS` and, per
+    corrected mesh, where it is authored and its time codes."""
+    io = _usd_io()
+    source = str(reader.identifier)
+    if os.path.isfile(source):
+        source = os.path.abspath(source)
+    by_path = {src.path: src for src in reader.meshes}
+    return {
+        "format": io.CHUNK_FORMAT,
+        "source": source,
+        "frames": frames if frames is None or isinstance(frames, str) else [float(t) for t in np.ravel(frames)],
+        "options": {k: report.options.get(k) for k in CHUNK_OPTIONS},
+        "meshes": {
+            m.path: {"spec_path": by_path[m.path].layer_path, "time_codes": [float(t) for t in m.time_codes]}
+            for m in report.meshes if m.status == "corrected"
+        },
+    }
+
+
 def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, flatten, normals, prefix, qc,
-                           weights, source_path, rest=None):
+                           weights, source_path, rest=None, layer_only=False):
     """The StageReader of ``source``, the writer of :func:`correct_stage` and the per-mesh ``weights``
     ({path: float64 [V]}, empty without). The writer writes files for ``out``, else is a LayerWriter
     into ``layer`` (default: the edit target of a stage ``source``), which the reader's stage mutes;
@@ -864,7 +927,10 @@ def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, fla
             raise io.UsdPipelineError(
                 f"{reader.path}: an in-memory stage has no file for {out} to sublayer: pass layer= "
                 "(author into a layer) or save the stage first")
-        writer = io.OverrideWriter(reader, out, flatten=flatten, normals_mode=normals, source_path=source_path)
+        if layer_only and (qc or prefix):
+            raise io.UsdPipelineError("--layer-only writes one chunk layer: it cannot be combined with --qc or --prefix")
+        writer = io.OverrideWriter(reader, out, flatten=flatten, normals_mode=normals, source_path=source_path,
+                                   layer_only=layer_only)
     writer.prefixes = prefixes
     if qc:
         try:
@@ -1078,7 +1144,8 @@ def _correct_mesh_streamed(
     weld_map = topo.weld_map if weld else None
     # the unwelded triangulation the normals are computed on, built once for every chunk
     normals_topology = None
-    if src.normals is not None and normals == "recompute":
+    corner_normals = _corner_normals_for(src, normals)
+    if src.normals is not None and normals == "recompute" and corner_normals is None:
         normals_topology = Topology.from_faces(src.face_vertex_counts, src.face_vertex_indices,
                                                orientation=src.orientation, point_count=src.point_count)
 
@@ -1124,7 +1191,8 @@ def _correct_mesh_streamed(
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
         t1 = time.perf_counter()
-        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology)
+        nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology,
+                           corner_normals=corner_normals)
         return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
