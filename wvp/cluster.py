@@ -132,6 +132,7 @@ __all__ = [
     "cluster_weights_at_vertices",
     "influence_weights",
     "mean_deformation",
+    "shot_clusters",
     "smooth_volume_changes",
     "triangle_graph",
     "variational_region_growing",
@@ -834,3 +835,22 @@ def blend_weights(cluster_values, influence) -> np.ndarray:
     out = np.stack([np.bincount(vtx, weights=weight * row[cand], minlength=V) for row in vals])
     top = out.max(axis=1, keepdims=True)
     return np.where(top > 0, out / np.where(top > 0, top, 1.0), 0.0)
+
+
+def shot_clusters(topo: Topology, reference_points, frames, *, settings=None, chunk_frames: int = 16,
+                  device=None) -> Clusters:
+    """The clusters of ``method="local"`` for one shot, computed once per mesh: Eq. 4.1 over ``frames``
+    ([F, points, 3], or an iterable of such chunks, streamed ``chunk_frames`` at a time) against
+    ``reference_points`` with the settings' deformation measure, then :func:`build_clusters` with its
+    ``clusters``, ``seeding`` and ``cluster_seed``.
+
+    Args:
+        settings: a :class:`wvp.CorrectionSettings` (default: the defaults).
+    """
+    from .core.settings import CorrectionSettings
+
+    s = settings if settings is not None else CorrectionSettings()
+    d = mean_deformation(reference_points, frames, topo, measure=s.deformation_measure, chunk_frames=chunk_frames,
+                         device=device)
+    return build_clusters(topo, reference_points, d, clusters=s.clusters, seeding=s.seeding,
+                          cluster_seed=s.cluster_seed)

@@ -84,13 +84,21 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
     chunk = max(1, min(chunk, F))
     starts = list(range(0, F, chunk))
     workers = min(workers, len(starts))
+    clusters = None
+    if settings.method == "local":  # once per mesh, from the whole shot; every chunk shares them
+        from .cluster import shot_clusters
+
+        clusters = shot_clusters(topo, ref_points if ref_points is not None else rest, frames, settings=settings,
+                                 device=dev)
     correctors = [VolumeCorrector(topo, rest, settings=settings, reference_points=ref_points, mask=mask,
-                                  device=dev, max_frames=chunk) for _ in range(workers)]
+                                  device=dev, max_frames=chunk, clusters=clusters) for _ in range(workers)]
     timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(frames)
     before = np.empty((F, topo.shell_count))
     after = np.empty((F, topo.shell_count))
     iters = np.zeros(F, dtype=np.int32)
+    k = clusters.count if clusters is not None else 0
+    cluster_before, cluster_after, cluster_assigned = np.empty((F, k)), np.empty((F, k)), np.empty((F, k))
     floor = np.zeros((F, topo.shell_count))
     lock = threading.Lock()
     done = [0]
@@ -103,6 +111,9 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
             out[start:stop] = part.points
             before[start:stop], after[start:stop], iters[start:stop] = (
                 part.volume_before, part.volume_after, part.iterations)
+            if clusters is not None:
+                cluster_before[start:stop], cluster_after[start:stop], cluster_assigned[start:stop] = (
+                    part.cluster_volume_before, part.cluster_volume_after, part.cluster_assigned_volume)
             floor[start:stop] = part.float32_floor
             with lock:
                 for key in spent:
@@ -125,4 +136,8 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
         points=out, volume_before=before, volume_after=after, target_volume=correctors[0].target_volume.copy(),
         iterations=iters, float32_floor=floor, open_shells=topo.open_shells, degenerate_triangles=degenerate, timings=timings,
         settings=settings, device=dev,
+        **({"clusters": clusters, "cluster_volume_before": cluster_before, "cluster_volume_after": cluster_after,
+            "cluster_assigned_volume": cluster_assigned,
+            "cluster_target_volume": correctors[0].schedule.rest_cluster_volume.copy()} if clusters is not None
+           else {}),
     )

@@ -51,6 +51,13 @@ class CorrectionResult:
         timings: seconds per stage (``upload``, ``setup``, ``iterate``, ``download``; summed over CPU workers).
         settings: the :class:`CorrectionSettings` used.
         device: the device that ran the correction.
+        clusters: ``method="local"``: the :class:`wvp.cluster.Clusters` used (else None).
+        cluster_volume_before, cluster_volume_after: ``method="local"``: float64 [F, k], every cluster's
+            volume (wvp: closed by virtual caps; paper: prisms) of the input and after correction.
+        cluster_target_volume: float64 [k], the clusters' rest volumes.
+        cluster_assigned_volume: float64 [F, k], the volume each cluster was restored to: its rest volume
+            minus its Eq. 4.3-smoothed change, plus its share (in proportion to ``|ΔV_c|``) of the shell-level
+            constraint that keeps the shell exact where the cluster volumes do not add up to it.
     """
 
     points: np.ndarray
@@ -64,6 +71,11 @@ class CorrectionResult:
     timings: dict = field(default_factory=dict)
     settings: CorrectionSettings = field(default_factory=CorrectionSettings)
     device: str = "cpu"
+    clusters: object = None
+    cluster_volume_before: np.ndarray | None = None
+    cluster_volume_after: np.ndarray | None = None
+    cluster_target_volume: np.ndarray | None = None
+    cluster_assigned_volume: np.ndarray | None = None
 
     @property
     def method(self) -> str:
@@ -82,6 +94,15 @@ class CorrectionResult:
     def relative_error(self) -> np.ndarray:
         """|V - V⁰| / |V⁰| after correction, float64 [F, shells]."""
         return np.abs(self.volume_after - self.target_volume) / np.abs(self.target_volume)
+
+    @property
+    def cluster_error(self) -> np.ndarray | None:
+        """``method="local"``: every cluster's ``|V_c − A_c| / |V⁰_s|`` after correction (``A_c`` its assigned
+        volume, ``s`` its shell), float64 [F, k]; None otherwise."""
+        if self.cluster_volume_after is None:
+            return None
+        shell = np.abs(self.target_volume)[self.clusters.shell]
+        return np.abs(self.cluster_volume_after - self.cluster_assigned_volume) / shell
 
 
 def check_encloses_volume(volumes, points) -> None:
@@ -139,11 +160,15 @@ class VolumeCorrector:
             scatter) instead of many launches and read-backs (what keeps the host thread from stalling behind
             USD reader and writer threads). With ``early_exit`` it needs conditional graph nodes (CUDA 12.4+;
             otherwise no graph is used).
+        clusters: the mesh's :class:`wvp.cluster.Clusters` for ``method="local"`` (computed once per mesh,
+            e.g. :func:`wvp.cluster.shot_clusters`, and shared by every corrector and chunk); its own
+            schedule (:class:`wvp.core.local.Local`) replaces ``schedule``.
     """
 
     def __init__(self, topo: Topology, rest_points, *, settings: CorrectionSettings | None = None,
                  reference_points=None, mask=None, device: str = "cpu", max_frames: int = 64,
-                 schedule: str | None = None, early_exit: bool = True, cuda_graph: bool = True, **options):
+                 schedule: str | None = None, early_exit: bool = True, cuda_graph: bool = True, clusters=None,
+                 **options):
         settings = CorrectionSettings.build(settings, **options)
         if settings.fixed_reference and reference_points is None:
             raise ValueError("a frame reference needs reference_points")
@@ -152,6 +177,10 @@ class VolumeCorrector:
         # threads, and two threads must never load one module (nor run a tiled kernel) at once.
         for module in (vk, nk, ck, sk, dk, lk, vm):
             wp.load_module(module, device=device)
+        if settings.method == "local":
+            from ..kernels import cluster as clk
+
+            wp.load_module(clk, device=device)
         schedule = schedule or default_schedule(device, topo.vertex_count)
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
@@ -176,7 +205,9 @@ class VolumeCorrector:
             self.cap_slots = wp.array(np.flatnonzero(dt.layout.loop_next >= 0).astype(np.int32), dtype=wp.int32,
                                       device=device)
         self.frame_capacity = self.max_frames
-        if settings.mode == "paper":
+        if settings.method == "local":
+            self.schedule = None  # built after the shared buffers (below)
+        elif settings.mode == "paper":
             self.schedule = Paper(self)
         elif schedule == "vertex":
             self.schedule = VertexMajor(self, rest)
@@ -184,6 +215,10 @@ class VolumeCorrector:
         else:
             self.schedule = {"split": FrameMajor, "serial": Serial}[schedule](self)
         self._allocate()
+        if settings.method == "local":
+            from .local import Local
+
+            self.schedule = Local(self, clusters, rest)
 
     def _setup_targets(self, rest: np.ndarray, reference_points) -> None:
         """Rest slots, shell origins, target volumes (checked), the DG reference and its inverses."""
@@ -202,7 +237,7 @@ class VolumeCorrector:
         self.reference_slots = dt.upload(reference[None]) if s.fixed_reference else self.rest_slots
         self.reference_inverse = None
         self.degenerate_triangles = 0
-        if s.method == "deformation" and s.reference != "previous":
+        if s.deformation_weights and s.reference != "previous":
             self.reference_inverse = wp.zeros(lay.triangle_slot_count, dtype=wp.mat33, device=device)
             wp.launch(dk.reference_inverses, dim=lay.triangle_slot_count,
                       inputs=[self.reference_slots, dt.triangle_slots, dt.triangle_of_slot, self.min_area],
@@ -214,7 +249,7 @@ class VolumeCorrector:
         F, S, shells, dev = self.frame_capacity, self.dt.slot_count, self.shell_count, self.device
         lay = self.dt.layout
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
-        deformation = self.settings.method == "deformation"
+        deformation = self.settings.deformation_weights
         self.vertex_dg = z((F, S), wp.float32) if deformation else None
         self.weight = z((F, S), wp.float32) if deformation else None
         self.dg = z((F, lay.triangle_slot_count), wp.float32) if deformation else None
@@ -248,7 +283,7 @@ class VolumeCorrector:
         """[1 or F, slots] step weights of frame-major points ``x`` [F, slots]: the mask, times the DG
         weights (method §5) for the deformation method."""
         s = self.settings
-        if s.method != "deformation":
+        if not s.deformation_weights:
             return self.mask2d
         F, dt, dev = x.shape[0], self.dt, self.device
         lay = dt.layout
@@ -264,7 +299,8 @@ class VolumeCorrector:
                       outputs=[self.dg[:F]], device=dev)
         self.frame_min.fill_(1.0e30)
         self.frame_max.fill_(-1.0e30)
-        if self.schedule.name == "serial":
+        # the block-serial twin on the CPU (the tiled kernel must not run from two CPU worker threads at once)
+        if self.schedule.name == "serial" or (self.schedule.name == "local" and self.device == "cpu"):
             wp.launch(sk.serial_vertex_deformation, dim=(F, lay.slot_count // BLOCK_DIM),
                       inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
                       outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], device=dev)
@@ -394,7 +430,7 @@ class VolumeCorrector:
         self.previous_error.fill_(np.inf)
         first_reference = first_reference if first_reference is not None else self.rest_slots
         weight = None
-        if self.settings.method == "deformation":
+        if self.settings.deformation_weights:
             frame_major = x if sched.frame_major else sched.frame_major_copy(x, F)
             weight = self.weights(frame_major, first_reference)
         elif sched.frame_major:
@@ -538,9 +574,15 @@ class VolumeCorrector:
         floor = self.floors(n)
         timings["download"] = time.perf_counter() - t
         degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
+        local = {}
+        if self.settings.method == "local":
+            before_c, after_c, assigned = self.schedule.cluster_results(n)
+            local = {"clusters": self.schedule.clusters, "cluster_volume_before": before_c,
+                     "cluster_volume_after": after_c, "cluster_assigned_volume": assigned,
+                     "cluster_target_volume": self.schedule.rest_cluster_volume.copy()}
         return CorrectionResult(
             points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
             iterations=iterations, float32_floor=floor, open_shells=self.topo.open_shells,
             degenerate_triangles=degenerate,
-            timings=timings, settings=self.settings, device=dev,
+            timings=timings, settings=self.settings, device=dev, **local,
         )

@@ -12,14 +12,22 @@ import dataclasses
 import numbers
 from dataclasses import dataclass
 
-METHODS = ("global", "deformation")
+from ..cluster import SEEDINGS
+
+METHODS = ("global", "deformation", "local")
 MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
 WEIGHTINGS = ("complement", "direct")
+INFLUENCES = ("none", "cluster", "paper", "falloff")
+SOLVERS = ("joint", "cluster")
 
 #: DG measure and weighting of each mode when not given: the thesis's ‖Q‖_F with complement weights in
 #: both (the strain measure weighted directly localises the correction but is an option: docs/method.md §5).
 DEFORMATION_DEFAULTS = {"wvp": ("frobenius", "complement"), "paper": ("frobenius", "complement")}
+#: The same for ``method="local"``: in wvp mode the rotation-free strain weighted directly, so a cluster's
+#: step goes where it deformed and a cluster part that only moved rigidly stays put (``wvp bench local``);
+#: paper mode keeps the thesis's.
+LOCAL_DEFAULTS = {"wvp": ("strain", "direct"), "paper": ("frobenius", "complement")}
 
 
 def _is_int(value) -> bool:
@@ -41,8 +49,18 @@ class CorrectionSettings:
         iterations: maximum correction steps per frame (≥ 0).
         tolerance: a shell stops once ``|V - V⁰| / |V⁰| ≤ tolerance`` (≥ 0).
         deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); None: the
-            default of ``mode`` (:data:`DEFORMATION_DEFAULTS`), resolved on construction.
+            default of ``mode`` (:data:`DEFORMATION_DEFAULTS`; :data:`LOCAL_DEFAULTS` for ``method="local"``),
+            resolved on construction.
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
+        clusters: ``k``, the deformation clusters of ``method="local"`` (thesis Ch. 4; ≥ 1, at least one
+            per edge-connected shell, at most the triangles).
+        smooth: ``S``, Eq. 4.3 smoothing rounds of the clusters' ΔV (≥ 0; the thesis used 0 and 2).
+        influence: the local method's step weights: ``"none"`` (each vertex's DGV, Eq. 4.2), ``"cluster"``
+            (the cluster's mean, Eq. 4.4), ``"paper"`` or ``"falloff"`` (the §4.4 influence spheres, Eq. 4.5).
+        seeding: the clusters' VRG seeds: ``"farthest"`` (deterministic) or ``"random"`` (the thesis).
+        cluster_seed: the random generator's seed of ``seeding="random"`` (≥ 0).
+        solver: ``"joint"`` (all clusters at once: the ``k×k`` system of how every cluster's step changes
+            every cluster's volume, beyond the thesis) or ``"cluster"`` (each cluster's own step, the thesis).
     """
 
     method: str = "global"
@@ -52,6 +70,12 @@ class CorrectionSettings:
     tolerance: float = 1e-7
     deformation_measure: str | None = None
     deformation_weighting: str | None = None
+    clusters: int = 14
+    smooth: int = 0
+    influence: str = "none"
+    seeding: str = "farthest"
+    cluster_seed: int = 0
+    solver: str = "joint"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -65,7 +89,7 @@ class CorrectionSettings:
             raise ValueError(f"iterations must be an integer >= 0, got {self.iterations!r}")
         if not isinstance(self.tolerance, numbers.Real) or isinstance(self.tolerance, bool) or not self.tolerance >= 0:
             raise ValueError(f"tolerance must be a number >= 0, got {self.tolerance!r}")
-        measure, weighting = DEFORMATION_DEFAULTS[self.mode]
+        measure, weighting = (LOCAL_DEFAULTS if self.method == "local" else DEFORMATION_DEFAULTS)[self.mode]
         object.__setattr__(self, "deformation_measure", self.deformation_measure or measure)
         object.__setattr__(self, "deformation_weighting", self.deformation_weighting or weighting)
         if self.deformation_measure not in MEASURES:
@@ -73,6 +97,14 @@ class CorrectionSettings:
         if self.deformation_weighting not in WEIGHTINGS:
             raise ValueError(
                 f"deformation_weighting must be one of {WEIGHTINGS}, got {self.deformation_weighting!r}")
+        for name, low in (("clusters", 1), ("smooth", 0), ("cluster_seed", 0)):
+            value = getattr(self, name)
+            if not _is_int(value) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        for name, choices in (("influence", INFLUENCES), ("seeding", SEEDINGS), ("solver", SOLVERS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         object.__setattr__(self, "iterations", int(self.iterations))
         object.__setattr__(self, "tolerance", float(self.tolerance))
 
@@ -90,6 +122,11 @@ class CorrectionSettings:
         if not isinstance(settings, cls):
             raise TypeError(f"settings must be a CorrectionSettings, got {type(settings).__name__}")
         return dataclasses.replace(settings, **given) if given else settings
+
+    @property
+    def deformation_weights(self) -> bool:
+        """True when the step weights come from the deformation gradient (``deformation``, ``local``)."""
+        return self.method in ("deformation", "local")
 
     @property
     def fixed_reference(self) -> bool:
@@ -118,6 +155,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def _whole(text: str) -> int:
+    """argparse type: an integer ≥ 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 def _positive(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -128,10 +173,12 @@ def _positive(text: str) -> float:
 def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = True) -> None:
     """Add the flags of every :class:`CorrectionSettings` field to ``parser`` (``--method``, ``--mode``,
     ``--reference`` unless ``reference=False``, ``--iterations``, ``--tolerance``, ``--deformation-measure``,
-    ``--deformation-weighting``), defaults shown; read them back with :func:`settings_from_args`."""
+    ``--deformation-weighting``, and the local method's ``--clusters``, ``--smooth``, ``--influence``,
+    ``--seeding``, ``--cluster-seed``, ``--solver``), defaults shown; read them back with :func:`settings_from_args`."""
     d = CorrectionSettings()
     parser.add_argument("--method", choices=METHODS, default=d.method,
-                        help="global (along the volume gradient) or deformation-weighted (default %(default)s)")
+                        help="global (along the volume gradient), deformation-weighted, or local (per deformation "
+                        "cluster, thesis ch. 4; default %(default)s)")
     parser.add_argument("--mode", choices=MODES, default=d.mode,
                         help="wvp (improved) or paper (the thesis equations literally; default %(default)s)")
     if reference:
@@ -144,10 +191,23 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
                         help="relative volume error to stop at (default %(default)s)")
     parser.add_argument("--deformation-measure", choices=MEASURES, default=None,
                         help="deformation method: ||Q||_F (thesis) or the rotation-free strain ||Q^T Q - I||_F "
-                        "(default: the mode's, frobenius)")
+                        "(default: the mode's, frobenius; local wvp: strain)")
     parser.add_argument("--deformation-weighting", choices=WEIGHTINGS, default=None,
                         help="deformation method: 1 - DGV (thesis) or DGV (with strain: correct where it "
-                        "deformed; default: the mode's, complement)")
+                        "deformed; default: the mode's, complement; local wvp: direct)")
+    parser.add_argument("--clusters", type=positive_int, default=d.clusters,
+                        help="local method: deformation clusters k (default %(default)s)")
+    parser.add_argument("--smooth", type=_whole, default=d.smooth,
+                        help="local method: Eq. 4.3 smoothing rounds of the clusters' volume change (default %(default)s)")
+    parser.add_argument("--influence", choices=INFLUENCES, default=d.influence,
+                        help="local method: step weights: none (DGV), cluster (Eq. 4.4), paper or falloff "
+                        "(influence spheres, Eq. 4.5; default %(default)s)")
+    parser.add_argument("--seeding", choices=SEEDINGS, default=d.seeding,
+                        help="local method: cluster seeds, farthest-point or random (default %(default)s)")
+    parser.add_argument("--cluster-seed", type=_whole, default=d.cluster_seed,
+                        help="local method: seed of --seeding random (default %(default)s)")
+    parser.add_argument("--solver", choices=SOLVERS, default=d.solver,
+                        help="local method: the joint k x k solve, or each cluster's own step (thesis; default %(default)s)")
 
 
 def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
@@ -155,4 +215,5 @@ def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
     return CorrectionSettings(
         method=args.method, mode=args.mode, reference=getattr(args, "reference", "rest"),
         iterations=args.iterations, tolerance=args.tolerance, deformation_measure=args.deformation_measure,
-        deformation_weighting=args.deformation_weighting)
+        deformation_weighting=args.deformation_weighting, clusters=args.clusters, smooth=args.smooth,
+        influence=args.influence, seeding=args.seeding, cluster_seed=args.cluster_seed, solver=args.solver)

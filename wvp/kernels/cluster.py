@@ -6,16 +6,16 @@ Layout: points, gradients and weights are frame-major ``[frames, slots]`` (the c
 per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``.
 Triangles come as one list of vertex-slot triples sorted by cluster (``tri_slots``, ``tri_cluster``).
 
-- cluster volume (§4.3): ``mode="wvp"``: the cones ``1/6 (a-o)·((b-o)×(c-o))`` to the cluster's rest centre
-  ``o`` plus the virtual caps over the cluster's boundary loops (each loop fanned to its centroid), the
-  volume of a closed surface, so independent of ``o`` and unchanged by a rigid motion of the cluster;
-  ``mode="paper"``: the thesis's prism (Eq. 2.1) summed over the cluster's triangles. The shell volume is
-  summed in the same launch (cones to the shell origin, or prisms).
+- cluster volume (§4.3): ``mode="wvp"``: the cones ``1/6 (a-o_c)·((b-o_c)×(c-o_c))`` of the cluster's
+  triangles to its apex ``o_c``: in the rest pose the shell's rest centroid (so the rest cluster volumes
+  add up to the shell volume), in a frame that point carried by the cluster's best-fit rigid motion
+  (:func:`apexes`), so a cluster that moves rigidly keeps its volume; ``mode="paper"``: the thesis's prism
+  (Eq. 2.1) summed over the cluster's triangles. The shell volume (cones to the shell origin, or prisms,
+  plus the virtual caps of open shells) is summed in the same launch.
 - step: cluster ``c`` moves the vertices it steps by ``u_v = t_c w_v g_v`` (``g_v`` the shell's volume
   gradient, ``w_v`` the weight); ``J[a, c] = ∂Vol_a/∂t_c = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` with
-  ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic) for a triangle and, for a cap of loop ``L`` (``n`` members, sums
-  ``S = Σ (b-o)``, ``C = Σ (b_{i+1}-o)×(b_i-o)``, centroid ``m = S/n``),
-  ``∂(6 cap)/∂b_j = C/n + m × (b_{j+1} − b_{j−1})``.
+  ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), the apex held where it is (it moves with the cluster's mean
+  motion, a lower-order term the iteration absorbs).
 - solve (per frame): ``r_c = T_c − Vol_c`` (``T`` the frame's cluster targets, Eq. 4.3 applied), ``R_s`` the
   shell's residual; ``t = J⁻¹ (r + λ s)`` with ``s`` the clusters' shares of their shell (``|ΔV_c|`` over the
   shell's sum) and ``λ_s`` chosen so that the shell's linearised change ``Σ_c G_c t_c`` (``G_c = Σ w|g|²``
@@ -29,7 +29,15 @@ Triangles come as one list of vertex-slot triples sorted by cluster (``tri_slots
 import warp as wp
 
 from .normals import ring_normal_sum
-from .terms import cone_volume, gradient, prism_volume
+from .terms import cone_volume, flip_bounds, gradient, prism_volume
+
+#: Most times a frame's step that raised its error is halved before the frame falls back (``solve_frames``).
+MAX_HALVINGS = wp.constant(2)
+#: A pass that leaves more than this fraction of the merit has stalled: the frame falls back to the
+#: shell-level step (``solve_frames``).
+STALL = wp.constant(wp.float64(0.25))
+#: The shell-level fallback steps the clusters holding more than this share of their shell's change.
+FALLBACK_SHARE = wp.constant(wp.float64(1.0e-3))
 
 @wp.func
 def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) -> wp.float64:
@@ -47,7 +55,6 @@ def triangle_terms(
     step_owner: wp.array2d(dtype=wp.int32),
     tri_slots: wp.array(dtype=wp.vec3i),
     tri_cluster: wp.array(dtype=wp.int32),
-    cluster_origin: wp.array(dtype=wp.vec3d),
     cluster_shell: wp.array(dtype=wp.int32),
     shell_origin: wp.array(dtype=wp.vec3d),
     prism: int,
@@ -59,19 +66,21 @@ def triangle_terms(
     shell_volume: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, triangles]: adds triangle ``t``'s volume to its cluster and shell (``volumes``) and
-    its share of row ``cluster(t)`` of the Jacobian (``jacobian_on``; wvp mode only)."""
+    """Launch [frames, triangles]: adds triangle ``t``'s volume term (cone to its shell's origin, or prism) to
+    its cluster and shell (``volumes``) and its share of row ``cluster(t)`` of the Jacobian (``jacobian_on``;
+    wvp mode only)."""
     f, t = wp.tid()
     a_cl = tri_cluster[t]
     tri = tri_slots[t]
     p0 = wp.vec3d(points[f, tri[0]])
     p1 = wp.vec3d(points[f, tri[1]])
     p2 = wp.vec3d(points[f, tri[2]])
-    o = cluster_origin[a_cl]
+    s = cluster_shell[a_cl]
+    o = shell_origin[s]
     if volumes != 0:
-        s = cluster_shell[a_cl]
-        wp.atomic_add(cluster_volume, f * k + a_cl, volume_of(p0, p1, p2, o, prism))
-        wp.atomic_add(shell_volume, f * shells + s, volume_of(p0, p1, p2, shell_origin[s], prism))
+        vol = volume_of(p0, p1, p2, o, prism)
+        wp.atomic_add(cluster_volume, f * k + a_cl, vol)
+        wp.atomic_add(shell_volume, f * shells + s, vol)
     if jacobian_on != 0:
         r0 = p0 - o
         r1 = p1 - o
@@ -89,6 +98,24 @@ def triangle_terms(
                 elif j == 2:
                     dv = wp.cross(r0, r1)
                 wp.atomic_add(jacobian, row + c, wp.dot(dv, d) / six)
+
+
+@wp.kernel
+def rigid_volumes(
+    points: wp.array2d(dtype=wp.vec3),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    apex: wp.array(dtype=wp.vec3d),
+    k: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: each cluster's rigid-invariant volume, the cones of its triangles to its
+    apex of :func:`apexes` (§4.3's per-cluster volume in wvp mode)."""
+    f, t = wp.tid()
+    c = tri_cluster[t]
+    tri = tri_slots[t]
+    wp.atomic_add(volume, f * k + c, cone_volume(wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
+                                                 wp.vec3d(points[f, tri[2]]), apex[f * k + c]))
 
 
 @wp.kernel
@@ -130,40 +157,51 @@ def cap_volumes(
 
 
 @wp.kernel
-def cap_jacobian(
+def fit_sums(
     points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
-    step_owner: wp.array2d(dtype=wp.int32),
     member_slot: wp.array(dtype=wp.int32),
-    member_next: wp.array(dtype=wp.int32),
-    member_prev: wp.array(dtype=wp.int32),
-    member_loop: wp.array(dtype=wp.int32),
-    loop_offsets: wp.array(dtype=wp.int32),
-    loop_owner: wp.array(dtype=wp.int32),
-    cluster_origin: wp.array(dtype=wp.vec3d),
-    loop_sum: wp.array2d(dtype=wp.vec3d),
-    loop_cross: wp.array2d(dtype=wp.vec3d),
+    member_cluster: wp.array(dtype=wp.int32),
+    member_rest: wp.array(dtype=wp.vec3d),
     k: int,
-    jacobian: wp.array(dtype=wp.float64),
+    position_sum: wp.array(dtype=wp.vec3d),
+    covariance: wp.array(dtype=wp.mat33d),
 ):
-    """Launch [frames, cluster loop members]: the caps' share of the Jacobian,
-    ``J[a, c] += ⟨∂cap/∂b_j, w g⟩`` for member ``b_j`` of a loop of cluster ``a`` stepped by ``c``."""
+    """Launch [frames, members] over the (cluster, vertex) pairs of every cluster's triangles:
+    ``Σ x`` and ``H = Σ r xᵀ`` per cluster (``r = x⁰ − μ⁰_c``, the rest offset from the cluster's rest centre),
+    the sums of the cluster's best-fit rigid motion (:func:`apexes`)."""
     f, m = wp.tid()
-    v = member_slot[m]
-    c = step_owner[f, v]
-    if c < 0:
-        return
-    loop = member_loop[m]
-    a_cl = loop_owner[loop]
-    o = cluster_origin[a_cl]
-    n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
-    centre = loop_sum[f, loop] / n
-    nb = wp.vec3d(points[f, member_next[m]]) - o
-    pb = wp.vec3d(points[f, member_prev[m]]) - o
-    dv = loop_cross[f, loop] / n + wp.cross(centre, nb - pb)
-    d = wp.vec3d(gradients[f, v] * weight[f, v])
-    wp.atomic_add(jacobian, f * k * k + a_cl * k + c, wp.dot(dv, d) / wp.float64(6.0))
+    c = member_cluster[m]
+    x = wp.vec3d(points[f, member_slot[m]])
+    wp.atomic_add(position_sum, f * k + c, x)
+    wp.atomic_add(covariance, f * k + c, wp.outer(member_rest[m], x))
+
+
+@wp.kernel
+def apexes(
+    position_sum: wp.array(dtype=wp.vec3d),
+    covariance: wp.array(dtype=wp.mat33d),
+    member_count: wp.array(dtype=wp.float64),
+    rest_centre: wp.array(dtype=wp.vec3d),
+    rest_apex: wp.array(dtype=wp.vec3d),
+    k: int,
+    apex: wp.array(dtype=wp.vec3d),
+):
+    """Launch [frames, k]: the apex of cluster ``c``'s cones in this frame, ``μ_c + R_c (a⁰_c − μ⁰_c)``, with
+    ``(R_c, μ_c)`` the least-squares rigid motion of its vertices from the rest pose (Kabsch: ``H = U Σ Vᵀ``,
+    ``R = V diag(1, 1, det(V Uᵀ)) Uᵀ``; float32 SVD). A cluster that moves rigidly carries its apex along
+    exactly, so its volume does not change."""
+    f, c = wp.tid()
+    i = f * k + c
+    mu = position_sum[i] / member_count[c]
+    h = covariance[i]
+    u = wp.mat33()
+    sv = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(wp.mat33(h), u, sv, v)
+    d = wp.determinant(v * wp.transpose(u))
+    fix = wp.mat33(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, wp.sign(d))
+    r = v * fix * wp.transpose(u)
+    apex[i] = mu + wp.mat33d(r) * (rest_apex[c] - rest_centre[c])
 
 
 @wp.kernel
@@ -195,25 +233,104 @@ def vertex_terms(
 
 
 @wp.kernel
+def step_bounds(
+    input_points: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_slot_id: wp.array(dtype=wp.int32),
+    k: int,
+    bound: wp.array2d(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: the no-flip safeguard's bound (method §4): triangle ``t``'s ``t⁺`` of
+    :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's
+    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none)."""
+    f, t = wp.tid()
+    tri = tri_slots[t]
+    d0 = wp.vec3d()
+    d1 = wp.vec3d()
+    d2 = wp.vec3d()
+    for j in range(3):
+        v = tri[j]
+        c = step_owner[f, v]
+        d = wp.vec3d()
+        if c >= 0:
+            d = wp.vec3d(gradients[f, v] * weight[f, v]) * step[f * k + c]
+        if j == 0:
+            d0 = d
+        elif j == 1:
+            d1 = d
+        else:
+            d2 = d
+    b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
+                    wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
+                    wp.vec3d(points[f, tri[2]]), d0, d1, d2)
+    bound[f, tri_slot_id[t]] = b[1]
+
+
+@wp.kernel
+def scaled_weights(
+    weight: wp.array2d(dtype=wp.float32),
+    bound: wp.array2d(dtype=wp.float64),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    margin: wp.float64,
+    scaled: wp.array2d(dtype=wp.float32),
+):
+    """Launch [frames, slots]: ``w'_v = φ_v w_v``, the no-flip factor ``φ_v = min(1, margin · min_{t∋v} t⁺_t)``
+    of :func:`step_bounds`: a sliver or a fold holds back its own corners, not the frame; the step is then
+    solved again along the scaled directions."""
+    f, s = wp.tid()
+    phi = wp.float64(1.0)
+    for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+        phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+    scaled[f, s] = weight[f, s] * float(phi)
+
+
+@wp.kernel
 def apply_step(
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
     step_owner: wp.array2d(dtype=wp.int32),
     step: wp.array(dtype=wp.float64),
+    bound: wp.array2d(dtype=wp.float64),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    retry: wp.array(dtype=wp.int32),
+    margin: wp.float64,
     k: int,
     points: wp.array2d(dtype=wp.vec3),
+    base: wp.array2d(dtype=wp.vec3),
 ):
-    """Launch [frames, slots]: ``p_v += t_c w_v g_v``, ``c`` the cluster stepping ``v``."""
+    """Launch [frames, slots]. A frame whose last step raised its error (``retry``) goes back half way to the
+    pose it stepped from, ``p = (p + base) / 2``; any other keeps ``base = p`` and steps
+    ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v``, with the vertex's factor
+    ``φ_v = min(1, margin · min_{t∋v} t⁺_t)`` (:func:`step_bounds`), so that a sliver or a fold holds back its
+    own corners, not the frame; the next pass solves again for what is left."""
     f, s = wp.tid()
+    if retry[f] != 0:
+        points[f, s] = (points[f, s] + base[f, s]) * 0.5
+        return
+    p = points[f, s]
+    base[f, s] = p
     c = step_owner[f, s]
     if c >= 0:
-        points[f, s] = points[f, s] + gradients[f, s] * (weight[f, s] * float(step[f * k + c]))
+        phi = wp.float64(1.0)
+        for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+            phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+        points[f, s] = p + gradients[f, s] * (weight[f, s] * float(phi * step[f * k + c]))
 
 
 @wp.kernel
 def frame_targets(
     rest_volume: wp.array(dtype=wp.float64),
+    measured_volume: wp.array(dtype=wp.float64),
     cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
     neighbour_offsets: wp.array(dtype=wp.int32),
     neighbour_indices: wp.array(dtype=wp.int32),
     cluster_shell: wp.array(dtype=wp.int32),
@@ -226,56 +343,54 @@ def frame_targets(
     target: wp.array(dtype=wp.float64),
     share: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames], on the input (first pass): ``ΔV_c = Vol_c(rest) − Vol_c``, then ``smooth`` Jacobi
-    rounds of Eq. 4.3 ``ΔV_c ← (Σ_{j∈N_c} ΔV_j + ΔV_c) / (|N_c| + 1)`` with each shell's total restored in
-    proportion to ``|ΔV_c|`` (equal shares where the shell smoothed to 0; :func:`wvp.cluster.
-    smooth_volume_changes`); writes the frame's cluster targets ``Vol_c + ΔV_c`` and shares
-    ``|ΔV_c| / Σ_{shell} |ΔV|`` (equal shares where the shell's sum is 0). ``scratch`` holds ``2 k`` per frame,
-    ``shell_sums`` ``3 × shells`` per frame."""
+    """Launch [frames], on the input (first pass): each cluster's volume change and target.
+
+    1. ``ΔV_c = Vol_c(rest) − Vol_c`` of the §4.3 per-cluster volume ``measured_volume`` (wvp: rigid-invariant,
+       :func:`rigid_volumes`; paper: the prisms);
+    2. ``smooth`` Jacobi rounds of Eq. 4.3, ``ΔV_c ← (Σ_{j∈N_c} ΔV_j + ΔV_c) / (|N_c| + 1)``;
+    3. the shell-level constraint: what the shell must still gain, ``R_s = (V⁰_s − V_s) − Σ_{c∈s} ΔV_c``
+       (smoothing's change of the total and the clusters' volumes not adding up to the shell's), shared in
+       proportion to ``|ΔV_c|`` (equal shares where the shell's ``Σ |ΔV|`` is 0), ``ΔV_c += R_s |ΔV_c| / Σ |ΔV|``:
+       the changes add up to the shell's exactly and a cluster that did not change gets none.
+
+    ``change`` receives ``ΔV_c``, ``share`` the proportions and ``target`` ``cluster_volume + ΔV_c`` (the additive
+    cluster volume of :func:`triangle_terms`, which the correction restores). ``scratch`` holds ``2 k`` per
+    frame, ``shell_sums`` ``3 × shells``."""
     f = wp.tid()
     base = f * k
-    for c in range(k):
-        change[base + c] = rest_volume[c] - cluster_volume[base + c]
     sb = f * 3 * shells
-    for s in range(3 * shells):
-        shell_sums[sb + s] = wp.float64(0.0)
-    if smooth > 0:
-        for c in range(k):
-            wp.atomic_add(shell_sums, sb + cluster_shell[c], change[base + c])  # original totals
-        for _round in range(smooth):
-            for c in range(k):
-                acc = change[base + c]
-                for e in range(neighbour_offsets[c], neighbour_offsets[c + 1]):
-                    acc += change[base + neighbour_indices[e]]
-                scratch[2 * base + c] = acc / wp.float64(neighbour_offsets[c + 1] - neighbour_offsets[c] + 1)
-            for c in range(k):
-                change[base + c] = scratch[2 * base + c]
-        for c in range(k):
-            s = cluster_shell[c]
-            shell_sums[sb + s] = shell_sums[sb + s] - change[base + c]  # residual: original - smoothed
-            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + wp.abs(change[base + c])
-            shell_sums[sb + 2 * shells + s] = shell_sums[sb + 2 * shells + s] + wp.float64(1.0)
-        for c in range(k):
-            s = cluster_shell[c]
-            size = shell_sums[sb + shells + s]
-            part = wp.float64(1.0) / shell_sums[sb + 2 * shells + s]
-            if size > wp.float64(0.0):
-                part = wp.abs(change[base + c]) / size
-            change[base + c] = change[base + c] + shell_sums[sb + s] * part
-    for s in range(3 * shells):
-        shell_sums[sb + s] = wp.float64(0.0)
     for c in range(k):
         s = cluster_shell[c]
-        shell_sums[sb + s] = shell_sums[sb + s] + wp.abs(change[base + c])
-        shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + wp.float64(1.0)
+        dv = rest_volume[c] - measured_volume[base + c]
+        if dv * (shell_target[s] - shell_volume[f * shells + s]) < wp.float64(0.0):
+            dv = wp.float64(0.0)  # against the shell's change: not put back (see above)
+        change[base + c] = dv
+    for _round in range(smooth):
+        for c in range(k):
+            acc = change[base + c]
+            for e in range(neighbour_offsets[c], neighbour_offsets[c + 1]):
+                acc += change[base + neighbour_indices[e]]
+            scratch[2 * base + c] = acc / wp.float64(neighbour_offsets[c + 1] - neighbour_offsets[c] + 1)
+        for c in range(k):
+            change[base + c] = scratch[2 * base + c]
+    for s in range(shells):
+        shell_sums[sb + s] = shell_target[s] - shell_volume[f * shells + s]
+        shell_sums[sb + shells + s] = wp.float64(0.0)
+        shell_sums[sb + 2 * shells + s] = wp.float64(0.0)
     for c in range(k):
         s = cluster_shell[c]
-        target[base + c] = cluster_volume[base + c] + change[base + c]
-        size = shell_sums[sb + s]
-        part = wp.float64(1.0) / shell_sums[sb + shells + s]
+        shell_sums[sb + s] = shell_sums[sb + s] - change[base + c]
+        shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + wp.abs(change[base + c])
+        shell_sums[sb + 2 * shells + s] = shell_sums[sb + 2 * shells + s] + wp.float64(1.0)
+    for c in range(k):
+        s = cluster_shell[c]
+        size = shell_sums[sb + shells + s]
+        part = wp.float64(1.0) / shell_sums[sb + 2 * shells + s]
         if size > wp.float64(0.0):
             part = wp.abs(change[base + c]) / size
         share[base + c] = part
+        change[base + c] = change[base + c] + shell_sums[sb + s] * part
+        target[base + c] = cluster_volume[base + c] + change[base + c]
 
 
 @wp.kernel
@@ -352,6 +467,15 @@ def solve_in_place(jacobian: wp.array(dtype=wp.float64), base: int, k: int, rhs:
     return 1
 
 
+@wp.func
+def changed(share: wp.float64) -> wp.float64:
+    """1 for a cluster with more than ``FALLBACK_SHARE`` of its shell's change, else 0 (the fallback steps
+    those alike; a rigid cluster's float32 noise stays below it)."""
+    if share > FALLBACK_SHARE:
+        return wp.float64(1.0)
+    return wp.float64(0.0)
+
+
 @wp.kernel
 def solve_frames(
     cluster_volume: wp.array(dtype=wp.float64),
@@ -365,6 +489,7 @@ def solve_frames(
     jacobian: wp.array(dtype=wp.float64),
     paper: int,
     joint: int,
+    resolve: int,
     tolerance: wp.float64,
     iterations: int,
     pass_index: wp.array(dtype=wp.int32),
@@ -375,6 +500,11 @@ def solve_frames(
     previous_error: wp.array(dtype=wp.float64),
     step: wp.array(dtype=wp.float64),
     error: wp.array(dtype=wp.float64),
+    assigned: wp.array(dtype=wp.float64),
+    retry: wp.array(dtype=wp.int32),
+    halvings: wp.array(dtype=wp.int32),
+    stepping: wp.array(dtype=wp.int32),
+    fallback: wp.array(dtype=wp.int32),
     shell_first: wp.array(dtype=wp.float64),
     shell_now: wp.array(dtype=wp.float64),
     iteration_count: wp.array(dtype=wp.int32),
@@ -384,9 +514,17 @@ def solve_frames(
 
     The frame's error is the largest of its shells' ``|R_s| / |V⁰_s|`` and its clusters' ``|r_c + λ s_c| /
     |V⁰_s|`` (the cluster residual left once the shell-level term is taken; paper: ``|r_c| / |V⁰_s|``). A
-    frame steps again while it exceeds ``tolerance``, passes remain and (wvp) it still falls; otherwise its
-    steps are 0. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames]
-    receives the frame's error."""
+    frame steps again while it exceeds ``tolerance`` and passes remain; in wvp mode a step that did not
+    lower the merit (the sum of the squared relative errors, which a Newton step lowers) is halved instead
+    (``retry``: back half way, at most ``MAX_HALVINGS`` times); a frame whose merit no longer falls by a
+    factor ``1 / STALL`` a pass, or whose halvings ran out, falls back to the shell-level step alone:
+    ``t_c = λ_s`` for every cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them
+    (``fallback``: its clusters' targets are out of reach from there; its shells are still restored, and the
+    clusters that did not change still do not move). A frame
+    that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
+    stepping on (no stop test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the
+    scaled ones. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
+    shell-level term, ``T_c + λ s_c``."""
     f = wp.tid()
     p = pass_index[0]
     base = f * k
@@ -450,28 +588,96 @@ def solve_frames(
             if den != wp.float64(0.0):
                 lam = (shell_target[s] - shell_volume[f * shells + s] - shell_sums[sb + s]) / den
             shell_sums[sb + 2 * shells + s] = lam
+    shell_only = fallback[f] != 0
+    if resolve != 0:
+        if stepping[f] == 0 or retry[f] != 0:
+            return
+        if shell_only:
+            for s in range(shells):
+                shell_sums[sb + s] = wp.float64(0.0)
+            for c in range(k):
+                s = cluster_shell[c]
+                shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
+        for c in range(k):
+            t = wp.float64(0.0)
+            s = cluster_shell[c]
+            if shell_only:
+                if shell_sums[sb + s] > wp.float64(0.0):
+                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
+            else:
+                t = rhs[rb + c]
+                if paper == 0:
+                    t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + k + c]
+            step[base + c] = t
+        return
     worst = wp.float64(0.0)
+    merit = wp.float64(0.0)
     for s in range(shells):
-        worst = wp.max(worst, wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s]))
+        e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
+        worst = wp.max(worst, e)
+        merit += e * e
     for c in range(k):
         s = cluster_shell[c]
         r = target[base + c] - cluster_volume[base + c]
         if paper == 0:
             r = r + shell_sums[sb + 2 * shells + s] * share[base + c]
-        worst = wp.max(worst, wp.abs(r) / wp.abs(shell_target[s]))
+        assigned[base + c] = cluster_volume[base + c] + r
+        e = wp.abs(r) / wp.abs(shell_target[s])
+        if not shell_only:
+            worst = wp.max(worst, e)
+            merit += e * e
     error[f] = worst
+    rose = p > 0 and not (merit < previous_error[f])
+    retry[f] = 0
+    if p > 0 and stepping[f] == 0:  # stopped earlier: stays as it is
+        for c in range(k):
+            step[base + c] = wp.float64(0.0)
+        return
+    if paper == 0 and rose and p < iterations and halvings[f] < MAX_HALVINGS:
+        retry[f] = 1  # back half way towards the pose the step left (apply_step)
+        halvings[f] = halvings[f] + 1
+        stepping[f] = 1
+        iteration_count[f] = p + 1
+        wp.atomic_max(any_active, 0, 1)
+        return
+    stalled = paper == 0 and not shell_only and p > 0 and (rose or merit > STALL * previous_error[f])
+    if stalled and p < iterations:  # the clusters' targets are out of reach from here: the shell-level step
+        shell_only = True
+        fallback[f] = 1
+        rose = False
+        merit = wp.float64(0.0)
+        worst = wp.float64(0.0)
+        for s in range(shells):
+            e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
+            merit += e * e
+            worst = wp.max(worst, e)
+    halvings[f] = 0
     active = p < iterations and worst > tolerance
-    if paper == 0 and not (worst < previous_error[f]):
+    if paper == 0 and rose:
         active = False
-    previous_error[f] = worst
+    else:
+        previous_error[f] = merit
+    if shell_only:  # t_c = λ_s s_c, λ_s = R_s / Σ_{c∈s} s_c G_c
+        for s in range(shells):
+            shell_sums[sb + s] = wp.float64(0.0)
+        for c in range(k):
+            s = cluster_shell[c]
+            shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
     for c in range(k):
         t = wp.float64(0.0)
         if active:
-            t = rhs[rb + c]
-            if paper == 0:
-                t = t + shell_sums[sb + 2 * shells + cluster_shell[c]] * rhs[rb + k + c]
+            if shell_only:
+                s = cluster_shell[c]
+                if shell_sums[sb + s] > wp.float64(0.0):
+                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
+            else:
+                t = rhs[rb + c]
+                if paper == 0:
+                    t = t + shell_sums[sb + 2 * shells + cluster_shell[c]] * rhs[rb + k + c]
         step[base + c] = t
+    stepping[f] = 0
     if active:
+        stepping[f] = 1
         iteration_count[f] = p + 1
         wp.atomic_max(any_active, 0, 1)
 
@@ -519,7 +725,7 @@ def blended_weights(
     frame's largest value). A vertex without owner gets 0."""
     f, s = wp.tid()
     c = slot_owner[s]
-    value = float(0.0)
+    value = 0.0
     if c >= 0:
         if blend == 0:
             value = float(sums[f * k + c] / wp.max(counts[f * k + c], wp.float64(1.0)))
@@ -542,7 +748,7 @@ def normalise_weights(frame_max: wp.array(dtype=wp.float32), mask: wp.array(dtyp
     value = out[f, s]
     if scale != 0:
         top = frame_max[f]
-        value = float(0.0)
+        value = 0.0
         if top > 0.0:
             value = out[f, s] / top
     out[f, s] = value * mask[s]

@@ -249,8 +249,11 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
     default: as many frames as fit in ``CHUNK_BYTES``), and ``force_no_fp64``: run the float fallback of
     devices without ``cl_khr_fp64`` (tests). Returns a :class:`wvp.CorrectionResult`.
     """
-    be = get_backend(device, force_no_fp64=force_no_fp64)
     settings = CorrectionSettings.build(settings, **options)
+    if settings.method == "local":
+        raise ValueError("method='local' is not implemented on the OpenCL backend: use a Warp device "
+                         "(device='cpu' or 'cuda')")
+    be = get_backend(device, force_no_fp64=force_no_fp64)
     t_start = time.perf_counter()
     pts = as_frames(points, topo.point_count)
     frames = len(pts)

@@ -1,0 +1,192 @@
+"""The local method (thesis Ch. 4, ``method="local"``): what it restores, where it moves points, and its
+device terms against NumPy float64 transcriptions."""
+
+import numpy as np
+import pytest
+
+import wvp
+from wvp import cluster as cl
+from wvp import scenes
+from wvp.core.corrector import VolumeCorrector
+
+JOINT = 4.0  # the classic elbow's joint, the middle of its joint region (scenes.bend_rig on a length-8 cylinder)
+
+
+@pytest.fixture(scope="module")
+def elbow():
+    pts, counts, idx = scenes.capped_cylinder(32, 48)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    return pts, topo, scenes.lbs_bend(pts, frames=7, pivot="axis")
+
+
+def _far(points):
+    """Vertices more than 2.5 radii (radius 1) from the joint."""
+    return np.abs(np.asarray(points)[:, 2] - JOINT) > 2.5
+
+
+@pytest.mark.parametrize("solver", ["joint", "cluster"])
+def test_elbow_is_restored_per_cluster_and_stays_local(elbow, solver):
+    """Classic elbow, 14 clusters, S = 0: every shell within 1e-6, every cluster within 1e-5 of its assigned
+    volume, and the vertices more than 2.5 radii from the joint move < 1e-5 × radius, where the global
+    method moves them visibly (> 1e-3)."""
+    pts, topo, frames = elbow
+    res = wvp.correct_points(frames, topo, method="local", clusters=14, solver=solver)
+    far = _far(pts)
+    moved = np.linalg.norm(res.points - frames, axis=-1)
+    assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=1)
+    assert res.cluster_error.max() <= 1e-5, res.cluster_error.max(axis=1)
+    assert moved[:, far].max() < 1e-5, moved[:, far].max()
+    global_moved = np.linalg.norm(wvp.correct_points(frames, topo).points - frames, axis=-1)
+    assert global_moved[:, far].max() > 1e-3, global_moved[:, far].max()
+    assert res.clusters.count == 14 and res.cluster_volume_after.shape == (7, 14)
+
+
+def test_deterministic_for_a_fixed_seed(elbow):
+    """The same settings (random seeding, a fixed cluster_seed) give the same clusters and points."""
+    _, topo, frames = elbow
+    a = wvp.correct_points(frames, topo, method="local", seeding="random", cluster_seed=3)
+    b = wvp.correct_points(frames, topo, method="local", seeding="random", cluster_seed=3)
+    np.testing.assert_array_equal(a.clusters.labels, b.clusters.labels)
+    np.testing.assert_array_equal(a.points, b.points)
+
+
+def _quad_cylinder(segments=32, rings=48, length=8.0):
+    """A cylinder of quads along +z with an n-gon cap at each end (radius 1)."""
+    theta = 2 * np.pi * np.arange(segments) / segments
+    ring = np.stack([np.cos(theta), np.sin(theta), np.zeros(segments)], 1)
+    pts = np.concatenate([ring + [0, 0, z] for z in np.linspace(0, length, rings)])
+    i, j = np.meshgrid(np.arange(segments), np.arange(rings - 1))
+    a = (j * segments + i).ravel()
+    b = (j * segments + (i + 1) % segments).ravel()
+    quads = np.stack([a, b, b + segments, a + segments], 1)
+    bottom = np.arange(segments)[::-1]
+    top = (rings - 1) * segments + np.arange(segments)
+    counts = [4] * len(quads) + [segments, segments]
+    return pts, np.array(counts), np.concatenate([quads.ravel(), bottom, top])
+
+
+def test_quad_mesh_with_a_static_second_shell():
+    """A quad cylinder bent by the elbow next to a static box (a second shell): both shells within 1e-6,
+    the box does not move, the far ends of the cylinder move < 1e-4 × radius (3.9e-5 measured: the 45° and
+    90° frames fall back to the shell-level step, their clusters are not all within 1e-5, and take up to 32
+    passes)."""
+    pts, counts, idx = _quad_cylinder()
+    box = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) + [4.0, 0.0, 0.0]
+    box_faces = np.array([[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]])
+    n = len(pts)
+    all_pts = np.concatenate([pts, box])
+    topo = wvp.Topology.from_faces(np.concatenate([counts, [4] * 6]), np.concatenate([idx, (box_faces + n).ravel()]),
+                                   weld_points=all_pts)
+    assert topo.shell_count == 2
+    bent = scenes.lbs_bend(pts, frames=5, pivot="axis")
+    frames = np.concatenate([bent, np.broadcast_to(box.astype(np.float32), (5, 8, 3))], axis=1)
+    res = wvp.correct_points(frames, topo, method="local", clusters=14, iterations=32)
+    moved = np.linalg.norm(res.points - frames, axis=-1)
+    assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=0)
+    assert moved[:, n:].max() < 1e-6, moved[:, n:].max()
+    assert moved[:, :n][:, _far(pts)].max() < 1e-4, moved[:, :n][:, _far(pts)].max()
+
+
+def _corrector(frames, topo, pts, **options):
+    """A local corrector after the first (measuring) pass only: its buffers hold the input's terms."""
+    settings = wvp.CorrectionSettings(method="local", iterations=0, **options)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    return vc, vc.correct(frames)
+
+
+def _rigid_volumes(points, topo, rest, labels, k, centres, apex):
+    """NumPy float64: every cluster's cones to its apex carried by its Kabsch fit from the rest pose."""
+    x = np.asarray(points, np.float64)[:, topo.weld_representative]
+    out = np.zeros((len(x), k))
+    for c in range(k):
+        tri = topo.triangles[labels == c]
+        members = np.unique(tri)
+        rest_offset = rest[members] - centres[c]
+        for f, xf in enumerate(x):
+            mu = xf[members].mean(axis=0)
+            u, _, vt = np.linalg.svd(rest_offset.T @ xf[members])
+            r = vt.T @ np.diag([1, 1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+            o = mu + r @ (apex[c] - centres[c])
+            a, b, cc = (xf[tri[:, i]] - o for i in range(3))
+            out[f, c] = np.einsum("ij,ij->i", a, np.cross(b, cc)).sum() / 6.0
+    return out
+
+
+def test_cluster_volumes_and_targets_match_numpy(elbow):
+    """The first pass's terms against float64 transcriptions: the additive cluster volumes (cones to the shell
+    origin), the rigid-invariant §4.3 volumes (cones to the Kabsch-carried apex; a rigid bone cluster keeps
+    its volume), and the frame targets: changes against the shell's dropped, Eq. 4.3 with S = 2, then the
+    shell-level rest shared by |ΔV_c|."""
+    pts, topo, frames = elbow
+    vc, res = _corrector(frames, topo, pts, smooth=2)
+    sch, C = vc.schedule, res.clusters
+    k, F = C.count, len(frames)
+    origin = vc.origin.numpy()[0]
+    x = frames.astype(np.float64)[:, topo.weld_representative]
+    a, b, c = (x[:, topo.triangles[:, i]] - origin for i in range(3))
+    cones = np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0
+    additive = np.stack([np.bincount(C.labels, weights=row, minlength=k) for row in cones])
+    np.testing.assert_allclose(res.cluster_volume_before, additive, rtol=0, atol=1e-9 * np.abs(additive).max())
+    rigid = _rigid_volumes(frames, topo, pts[topo.weld_representative], C.labels, k, C.centres, np.repeat(origin[None], k, 0))
+    measured = sch.measured.numpy()[: F * k].reshape(F, k)
+    np.testing.assert_allclose(measured, rigid, rtol=0, atol=2e-6 * np.abs(rigid).max())
+    rest_rigid = sch.rest_cluster_volume
+    bone = (C.centres[:, 2] > 6.6) | (C.centres[:, 2] < 1.4)  # clusters of one bone only
+    assert bone.any()
+    assert np.abs(rest_rigid[bone] - measured[:, bone]).max() < 1e-6 * abs(res.target_volume[0])
+    # changes against the shell's are not put back; Eq. 4.3 (S = 2); the shell's rest in proportion to |ΔV|
+    shell_change = res.target_volume[0] - res.volume_before[:, 0]
+    dv = rest_rigid - measured
+    dv = np.where(dv * shell_change[:, None] < 0, 0.0, dv)
+    degree = np.diff(C.neighbour_offsets)
+    for _ in range(2):
+        dv = np.stack([(dv[:, j] + dv[:, C.neighbours(j)].sum(axis=1)) / (degree[j] + 1) for j in range(k)], 1)
+    rest_of_shell = shell_change - dv.sum(axis=1)
+    share = np.abs(dv) / np.abs(dv).sum(axis=1, keepdims=True)
+    expected = dv + rest_of_shell[:, None] * share
+    change = sch.change.numpy()[: F * k].reshape(F, k)
+    np.testing.assert_allclose(change[1:], expected[1:], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(change.sum(axis=1), shell_change, atol=1e-9)
+
+
+@pytest.mark.parametrize("influence", ["cluster", "falloff", "paper"])
+def test_influence_weights_match_eq_4_4_and_4_5(elbow, influence):
+    """The step weights of each influence mode against wvp.cluster's float64 Eq. 4.4 / 4.5 (and the DG
+    weights of influence="none" as their input)."""
+    pts, topo, frames = elbow
+    none, _ = _corrector(frames, topo, pts, influence="none")
+    vc, res = _corrector(frames, topo, pts, influence=influence)
+    lay = vc.dt.layout
+    used = lay.slot_of_vertex >= 0
+    slot = lay.slot_of_vertex[used]
+    dgv = np.zeros((len(frames), topo.vertex_count))
+    dgv[:, used] = none.schedule.w.numpy()[: len(frames), slot]
+    C = res.clusters
+    means = cl.cluster_mean_weights(dgv, C.vertex_cluster, C.count)
+    if influence == "cluster":
+        expected = cl.cluster_weights_at_vertices(means, C.vertex_cluster)
+    else:
+        rest32 = pts.astype(np.float32).astype(np.float64)  # the corrector's rest pose is float32
+        inf = cl.influence_weights(rest32[topo.weld_representative], C.vertex_cluster, C.centres, C.radii,
+                                   C.neighbour_offsets, C.neighbour_indices, mode=influence)
+        expected = cl.blend_weights(means, inf)
+    got = vc.schedule.w.numpy()[: len(frames)][:, slot]
+    np.testing.assert_allclose(got, expected[:, used], rtol=1e-5, atol=1e-6)
+
+
+def test_bad_arguments_are_rejected(elbow):
+    """k < 1, S < 0, unknown influence / solver / seeding, k > triangles, a corrector without clusters, and
+    the OpenCL backend are clear errors."""
+    pts, topo, frames = elbow
+    for options, text in (({"clusters": 0}, "clusters"), ({"smooth": -1}, "smooth"), ({"influence": "x"}, "influence"),
+                          ({"solver": "x"}, "solver"), ({"seeding": "x"}, "seeding"),
+                          ({"cluster_seed": -2}, "cluster_seed")):
+        with pytest.raises(ValueError, match=text):
+            wvp.CorrectionSettings(method="local", **options)
+    with pytest.raises(ValueError, match="must not exceed the number of triangles"):
+        wvp.correct_points(frames[:2], topo, method="local", clusters=topo.triangle_count + 1)
+    with pytest.raises(TypeError, match="needs the mesh's clusters"):
+        VolumeCorrector(topo, pts, method="local")
+    with pytest.raises(ValueError, match="OpenCL"):
+        wvp.correct_points(frames[:2], topo, method="local", device="opencl")

@@ -1,0 +1,317 @@
+"""The local method's schedule (thesis Ch. 4, method §7): per-cluster volumes restored, behind the one loop.
+
+:class:`Local` is the :class:`wvp.core.schedules.Schedule` of ``method="local"``. The clusters
+(:class:`wvp.cluster.Clusters`) are computed once per mesh and given to the corrector; this schedule turns
+them into device arrays once, and every chunk reuses them. A pass (kernels in :mod:`wvp.kernels.cluster`):
+
+1. (after the first) the step the previous pass solved for, ``p_v += t_c w_v g_v``;
+2. the shell gradient ``g_v``, the cluster and shell volumes (wvp: cones to an apex that follows the
+   cluster's best-fit rigid motion; paper: prisms), and (wvp) the Jacobian ``J`` of the cluster volumes
+   with respect to the clusters' steps;
+3. on the first pass, the frame's cluster targets: ``ΔV_c`` of the input smoothed by Eq. 4.3 (shell totals
+   restored) added to the input's cluster volumes, and the clusters' shares of the shell-level term; and
+   which cluster steps each vertex (wvp: the least-changed cluster among those of its triangles, so a
+   cluster that did not change never moves, not even on its border; paper: its owner, the cluster holding
+   most of its triangles);
+4. the stop test and the next steps (per frame, on the device: ``diag(J)`` or the joint ``k×k`` solve, then
+   the shell-level term; see :mod:`wvp.kernels.cluster`).
+
+The step weights ``w_v`` are the deformation weights of the settings (measure, weighting, mask), then per
+``influence``: ``"none"`` as they are (Eq. 4.2's ``DGV_v``), ``"cluster"`` the cluster's mean (Eq. 4.4),
+``"paper"`` / ``"falloff"`` the §4.4 blend of the cluster means over each vertex's influence spheres
+(Eq. 4.5, normalised by the frame's largest value), times the mask again.
+
+Errors: a cluster's volume error is measured against its shell's rest volume (``|ΔV_c| / |V⁰_s|``), so a
+small or flat cluster does not dominate; the frame's stop test is that of :func:`kernels.cluster.solve_frames`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .. import cluster as cl
+from ..kernels import cluster as clk
+from ..tolerances import tol
+from .schedules import Schedule
+
+__all__ = ["Local"]
+
+class _Loops:
+    """The open shells' boundary loops on the device (their virtual caps close the shell volume)."""
+
+    def __init__(self, topo, slot_of_vertex, origins: wp.array, frames: int, device: str):
+        loops = [slot_of_vertex[np.asarray(loop, dtype=np.int64)] for loop in topo.boundary_loops]
+        self.loop_count = len(loops)
+        self.member_count = int(sum(len(loop) for loop in loops))
+        cat = lambda parts: np.concatenate(parts).astype(np.int32) if parts else np.zeros(1, np.int32)
+        a = lambda x: wp.array(x, dtype=wp.int32, device=device)
+        self.slot = a(cat(loops))
+        self.next = a(cat([np.roll(loop, -1) for loop in loops]))
+        self.loop = a(cat([np.full(len(loop), i) for i, loop in enumerate(loops)]))
+        self.offsets = a(np.concatenate([[0], np.cumsum([len(loop) for loop in loops])]).astype(np.int32))
+        self.owner = a(np.asarray(topo.loop_shell, dtype=np.int32) if loops else np.zeros(1, np.int32))
+        self.origin = origins
+        n = max(self.loop_count, 1)
+        self.sum = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
+        self.cross = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
+
+    def volumes(self, points: wp.array, F: int, owners: int, volume: wp.array, device: str) -> None:
+        """Add the caps of ``F`` frames of ``points`` to ``volume`` [frame * owners + owner]."""
+        if not self.loop_count:
+            return
+        self.sum.zero_()
+        self.cross.zero_()
+        wp.launch(clk.loop_sums, dim=(F, self.member_count),
+                  inputs=[points, self.slot, self.next, self.loop, self.owner, self.origin],
+                  outputs=[self.sum, self.cross], device=device)
+        wp.launch(clk.cap_volumes, dim=(F, self.loop_count),
+                  inputs=[self.sum, self.cross, self.offsets, self.owner, owners], outputs=[volume], device=device)
+
+
+class Local(Schedule):
+    """``method="local"`` (module docstring). ``clusters``: the mesh's :class:`wvp.cluster.Clusters`."""
+
+    name = "local"
+
+    def __init__(self, corrector, clusters: cl.Clusters, rest: np.ndarray):
+        super().__init__(corrector)
+        vc, s = corrector, corrector.settings
+        topo, dt, dev = vc.topo, vc.dt, vc.device
+        lay = dt.layout
+        if not isinstance(clusters, cl.Clusters):
+            raise TypeError("method='local' needs the mesh's clusters (wvp.cluster.shot_clusters)")
+        if clusters.labels.shape != (topo.triangle_count,):
+            raise ValueError(f"clusters label {clusters.labels.shape[0]} triangles, the mesh has {topo.triangle_count}")
+        self.clusters = clusters
+        self.paper = s.mode == "paper"
+        self.joint = s.solver == "joint"
+        k = self.k = clusters.count
+        F, S, shells = vc.frame_capacity, dt.slot_count, vc.shell_count
+        i32 = lambda x: wp.array(np.asarray(x, dtype=np.int32), dtype=wp.int32, device=dev)
+        labels = clusters.labels.astype(np.int64)
+        tos = lay.triangle_of_slot.astype(np.int64)
+        real = np.flatnonzero(tos >= 0)
+        tri_cluster = labels[tos[real]]
+        order = np.argsort(tri_cluster, kind="stable")  # one cluster's triangles together: fewer atomic clashes
+        self.triangle_count = len(real)
+        self.tri_slots = wp.array(lay.triangle_slots[real][order].astype(np.int32), dtype=wp.vec3i, device=dev)
+        self.tri_cluster = i32(tri_cluster[order])
+        self.tri_slot_id = i32(real[order])
+        self.triangle_cluster = i32(np.where(tos >= 0, labels[np.maximum(tos, 0)], -1))
+        vos = lay.vertex_of_slot.astype(np.int64)
+        owner = np.where(vos >= 0, clusters.vertex_cluster[np.maximum(vos, 0)], -1)
+        self.slot_owner = i32(owner)
+        self.cluster_shell = i32(clusters.shell)
+        self.neighbour_offsets = i32(clusters.neighbour_offsets)
+        self.neighbour_indices = i32(clusters.neighbour_indices if len(clusters.neighbour_indices) else [0])
+        # the apex of each cluster's cones: the shell's rest centroid, carried by the cluster's rigid fit
+        welded = np.asarray(rest, dtype=np.float64)[topo.weld_representative]
+        key = np.unique(np.repeat(labels, 3) * topo.vertex_count + topo.triangles.ravel().astype(np.int64))
+        member_cluster, member_vertex = key // topo.vertex_count, key % topo.vertex_count
+        self.member_slot = i32(lay.slot_of_vertex[member_vertex])
+        self.member_cluster = i32(member_cluster)
+        self.member_rest = wp.array(welded[member_vertex] - clusters.centres[member_cluster], dtype=wp.vec3d,
+                                    device=dev)
+        self.member_total = len(key)
+        self.member_count = wp.array(np.bincount(member_cluster, minlength=k).astype(np.float64), dtype=wp.float64,
+                                     device=dev)
+        self.rest_centre = wp.array(clusters.centres, dtype=wp.vec3d, device=dev)
+        self.rest_apex = wp.array(vc.origin.numpy()[clusters.shell], dtype=wp.vec3d, device=dev)
+        self.shell_loops = _Loops(topo, lay.slot_of_vertex.astype(np.int64), vc.origin, F, dev)
+        self.influence = s.influence
+        if s.influence in ("paper", "falloff"):
+            offsets, cand, weight = cl.influence_weights(
+                welded, clusters.vertex_cluster, clusters.centres, clusters.radii, clusters.neighbour_offsets,
+                clusters.neighbour_indices, mode=s.influence)
+            counts = np.where(vos >= 0, np.diff(offsets)[np.maximum(vos, 0)], 0)
+            slot_offsets = np.concatenate([[0], np.cumsum(counts)])
+            starts = np.where(vos >= 0, offsets[:-1][np.maximum(vos, 0)], 0)
+            pick = np.repeat(starts - slot_offsets[:-1], counts) + np.arange(int(counts.sum()))
+            self.influence_offsets = i32(slot_offsets)
+            self.influence_cluster = i32(cand[pick] if len(pick) else [0])
+            self.influence_weight = wp.array(weight[pick] if len(pick) else [0.0], dtype=wp.float64, device=dev)
+        z = lambda shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=dev)
+        self.p, self.base = z((F, S), wp.vec3), z((F, S), wp.vec3)
+        self.retry, self.halvings, self.stepping, self.fallback = (z(F, wp.int32) for _ in range(4))
+        self.g = z((F, S), wp.vec3)
+        self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
+        self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
+        self.cluster_volume, self.cluster_first = z(F * k), z(F * k)
+        self.apex, self.position_sum = z(F * k, wp.vec3d), z(F * k, wp.vec3d)
+        self.covariance = z(F * k, wp.mat33d)
+        self.measured = z(F * k)
+        self.shell_volume = z(F * shells)
+        self.jacobian = z(F * k * k) if not self.paper else z(1)
+        self.rate, self.paper_denominator = z(F * k), z(F * k)
+        self.change, self.target, self.share, self.step = z(F * k), z(F * k), z(F * k), z(F * k)
+        self.rhs = z(2 * F * k)
+        self.shell_sums = z(3 * F * shells)
+        self.error, self.previous_error = z(F), z(F)
+        self.bound = wp.full((F, lay.triangle_slot_count), 1.0e300, dtype=wp.float64, device=dev)
+        self.assigned = z(F * k)
+        self.weight_sums, self.weight_counts = z(F * k), z(F * k)
+        self.frame_max = z(F, wp.float32)
+        # the rest pose's volumes: the shells' targets and the clusters' own (§4.3) rest volumes
+        rest_slots = vc.rest_slots
+        self._volumes(rest_slots, 1, self.cluster_volume, self.shell_volume)
+        self.shell_target_volume = self.shell_volume.numpy()[:shells].copy()
+        self.shell_target = wp.array(self.shell_target_volume, dtype=wp.float64, device=dev)
+        self.rest_cluster_volume = self._measured(rest_slots, 1, self.measured).numpy()[:k].copy()
+        self.rest_target = wp.array(self.rest_cluster_volume, dtype=wp.float64, device=dev)
+
+    # -- the parts of a pass ----------------------------------------------------------------------------
+
+    def _volumes(self, points: wp.array, F: int, cluster_volume: wp.array, shell_volume: wp.array) -> None:
+        """The additive cluster volumes and the shell volumes of ``F`` frames of ``points``."""
+        vc, dev = self.vc, self.vc.device
+        cluster_volume.zero_()
+        shell_volume.zero_()
+        wp.launch(clk.triangle_terms, dim=(F, self.triangle_count),
+                  inputs=[points, self.g, self.w, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
+                          vc.origin, 1 if self.paper else 0, 1, 0, self.k, vc.shell_count],
+                  outputs=[cluster_volume, shell_volume, self.jacobian], device=dev)
+        self.shell_loops.volumes(points, F, vc.shell_count, shell_volume, dev)
+
+    def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
+        """The §4.3 per-cluster volumes of ``F`` frames of ``points``: wvp: the rigid-invariant cones to the
+        clusters' apexes, into ``volume``; paper: the prisms, which :meth:`_volumes` already summed."""
+        if self.paper:
+            return self.cluster_volume
+        dev, k = self.vc.device, self.k
+        self.position_sum.zero_()
+        self.covariance.zero_()
+        volume.zero_()
+        wp.launch(clk.fit_sums, dim=(F, self.member_total),
+                  inputs=[points, self.member_slot, self.member_cluster, self.member_rest, k],
+                  outputs=[self.position_sum, self.covariance], device=dev)
+        wp.launch(clk.apexes, dim=(F, k),
+                  inputs=[self.position_sum, self.covariance, self.member_count, self.rest_centre, self.rest_apex, k],
+                  outputs=[self.apex], device=dev)
+        wp.launch(clk.rigid_volumes, dim=(F, self.triangle_count),
+                  inputs=[points, self.tri_slots, self.tri_cluster, self.apex, k], outputs=[volume], device=dev)
+        return volume
+
+    def _jacobian(self, weight: wp.array) -> None:
+        """The triangles' shares of ``J`` along ``weight`` (wvp mode; after the gradients)."""
+        vc, dev, F = self.vc, self.vc.device, self.F
+        wp.launch(clk.triangle_terms, dim=(F, self.triangle_count),
+                  inputs=[self.p[:F], self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster,
+                          self.cluster_shell, vc.origin, 0, 0, 1, self.k, vc.shell_count],
+                  outputs=[self.cluster_volume, self.shell_volume, self.jacobian], device=dev)
+
+    def _vertex_terms(self, weight: wp.array) -> None:
+        """The gradients, the shell rates ``G`` along ``weight``, Eq. 4.2's denominators."""
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        self.rate.zero_()
+        self.paper_denominator.zero_()
+        wp.launch(clk.vertex_terms, dim=(F, dt.slot_count),
+                  inputs=[self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner,
+                          self.slot_owner, self.k],
+                  outputs=[self.g, self.rate, self.paper_denominator], device=vc.device)
+
+    def _weights(self, weight: wp.array) -> None:
+        """``self.w`` [F, slots] from the deformation weights ``weight`` (module docstring)."""
+        vc, dev, F, S = self.vc, self.vc.device, self.F, self.vc.dt.slot_count
+        if self.influence == "none":
+            wp.copy(self.w[:F], weight)
+            return
+        self.weight_sums.zero_()
+        self.weight_counts.zero_()
+        wp.launch(clk.cluster_weight_sums, dim=(F, S), inputs=[weight, self.slot_owner, self.k],
+                  outputs=[self.weight_sums, self.weight_counts], device=dev)
+        blend = 0 if self.influence == "cluster" else 1
+        self.frame_max.zero_()
+        if blend:
+            inputs = [self.influence_offsets, self.influence_cluster, self.influence_weight]
+        else:
+            inputs = [self.slot_owner, self.slot_owner, wp.zeros(1, dtype=wp.float64, device=dev)]
+        wp.launch(clk.blended_weights, dim=(F, S),
+                  inputs=[self.weight_sums, self.weight_counts, self.slot_owner, *inputs, blend, self.k],
+                  outputs=[self.w[:F], self.frame_max], device=dev)
+        wp.launch(clk.normalise_weights, dim=(F, S), inputs=[self.frame_max, vc.mask, blend], outputs=[self.w[:F]],
+                  device=dev)
+
+    # -- the Schedule interface -------------------------------------------------------------------------
+
+    def begin(self, x, frames, weight):
+        self.F, self.x = frames, x
+        wp.copy(self.p[:frames], x)
+        self._weights(weight)
+        wp.copy(self.w_step, self.w)
+        self.previous_error.fill_(np.inf)
+        for buffer in (self.step, self.retry, self.halvings, self.stepping, self.fallback):
+            buffer.zero_()
+
+    def _solve(self, resolve: int) -> None:
+        vc, F, k = self.vc, self.F, self.k
+        wp.launch(clk.solve_frames, dim=F,
+                  inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
+                          self.cluster_shell, self.rate, self.paper_denominator, self.jacobian,
+                          1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),
+                          vc.settings.iterations, vc.pass_index, k, vc.shell_count],
+                  outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
+                           self.retry, self.halvings, self.stepping, self.fallback, vc.volume_first, vc.volume_now,
+                           vc.iteration_count, vc.any_active], device=vc.device)
+
+    def _bounds(self, weight: wp.array) -> None:
+        """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v``."""
+        F = self.F
+        wp.launch(clk.step_bounds, dim=(F, self.triangle_count),
+                  inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
+                          self.tri_slot_id, self.k],
+                  outputs=[self.bound], device=self.vc.device)
+
+    def run_pass(self, first):
+        vc, dt, dev, F, k = self.vc, self.vc.dt, self.vc.device, self.F, self.k
+        points = self.p[:F]
+        if not first:  # the step solved for last pass (or, for a frame that rose, half way back)
+            self._bounds(self.w_step)
+            wp.launch(clk.apply_step, dim=(F, dt.slot_count),
+                      inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
+                              dt.incidence_triangle, self.retry, tol.flip_margin, k],
+                      outputs=[points, self.base], device=dev)
+        if not self.paper:
+            self.jacobian.zero_()
+        if first:
+            self._volumes(points, F, self.cluster_volume, self.shell_volume)
+            wp.copy(self.cluster_first, self.cluster_volume)
+            measured = self._measured(points, F, self.measured)
+            wp.launch(clk.frame_targets, dim=F,
+                      inputs=[self.rest_target, measured, self.cluster_volume, self.shell_volume, self.shell_target,
+                              self.neighbour_offsets, self.neighbour_indices, self.cluster_shell, vc.settings.smooth,
+                              k, vc.shell_count],
+                      outputs=[self.rhs, self.shell_sums, self.change, self.target, self.share], device=dev)
+            wp.launch(clk.step_owners, dim=(F, dt.slot_count),
+                      inputs=[self.slot_owner, dt.incidence_offsets, dt.incidence_triangle, self.triangle_cluster,
+                              self.change, 0 if self.paper else 1, k],
+                      outputs=[self.step_owner], device=dev)
+            self._vertex_terms(self.w)
+        else:
+            self._vertex_terms(self.w)
+            self._volumes(points, F, self.cluster_volume, self.shell_volume)
+        if not self.paper:
+            self._jacobian(self.w)
+        vc.any_active.zero_()
+        self._solve(0)
+        if self.paper:
+            return
+        # the no-flip safeguard: scale the directions where the step would fold a triangle, solve again
+        self._bounds(self.w)
+        wp.launch(clk.scaled_weights, dim=(F, dt.slot_count),
+                  inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin],
+                  outputs=[self.w_step[:F]], device=dev)
+        self.jacobian.zero_()
+        self._vertex_terms(self.w_step)
+        self._jacobian(self.w_step)
+        self._solve(1)
+
+    def points(self):
+        return self.p[: self.F]
+
+    def cluster_results(self, F: int):
+        """Host copies of the last chunk's per-cluster volumes ``(before, after, assigned target)``, float64
+        [F, k] each (the target with the cluster's share of the shell-level term)."""
+        k = self.k
+        return tuple(a.numpy()[: F * k].reshape(F, k).copy() for a in (self.cluster_first, self.cluster_volume,
+                                                                        self.assigned))
