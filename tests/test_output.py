@@ -298,3 +298,25 @@ def test_failed_run_removes_the_output_folders_it_created(tmp_path):
     with pytest.raises(ValueError, match="/Root/Flat"):
         pipeline.correct_stage(good, out, device="cpu", strict=True)
     assert not (tmp_path / "new").exists()
+
+
+def test_flattened_skinned_output_stays_explicitly_unbound(tmp_path):
+    """--flatten keeps the corrected mesh's skel:skeleton explicitly empty (Stage.Flatten alone drops the
+    opinion, which would let an ancestor's binding through): validator-clean, and UsdSkel baking the
+    flattened file moves no point."""
+    from pxr import Gf, UsdSkel
+
+    from wvp import usd_io
+
+    out = tmp_path / "flat.usda"
+    report = pipeline.correct_stage(real("openusd/bend_twist_lbs.usda"), out, device="cpu", flatten=True)
+    stage = Usd.Stage.Open(str(out))
+    mesh = stage.GetPrimAtPath(report.meshes[0].path)
+    rel = mesh.GetRelationship("skel:skeleton")
+    assert rel.HasAuthoredTargets() and rel.GetTargets() == []
+    assert usd_io.validate_stage(out) == ([], [])
+    attr = mesh.GetAttribute("points")
+    before = {t: np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()}
+    stage.SetEditTarget(stage.GetSessionLayer())
+    assert UsdSkel.BakeSkinning(UsdSkel.Root.Find(mesh), Gf.Interval.GetFullInterval())
+    assert max(float(np.abs(np.asarray(attr.Get(t)) - p).max()) for t, p in before.items()) == 0.0

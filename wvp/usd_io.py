@@ -1096,6 +1096,7 @@ class OverrideWriter:
         stage = Usd.Stage.Open(composed, Usd.Stage.LoadAll)
         flat = stage.Flatten()
         self._portable_asset_paths(flat)
+        self._keep_explicit_unbinding(flat)
         tmp = self.out_path.with_name(self.out_path.stem + self._token + self.out_path.suffix)
         self._tmp_files.append(tmp)
         check_not_directory([self.out_path])
@@ -1108,6 +1109,16 @@ class OverrideWriter:
         replace_together([(tmp, self.out_path)])
         self._tmp_files.clear()
         return self.out_path
+
+    def _keep_explicit_unbinding(self, flat) -> None:
+        """``Stage.Flatten`` writes the explicitly empty ``skel:skeleton`` of :meth:`_make_bindings_inert`
+        as a relationship without opinion, which would let a binding inherited from an ancestor through;
+        make it explicitly empty again in the flattened layer."""
+        for mesh in self._written.values():
+            if mesh.skinned:
+                rel = flat.GetRelationshipAtPath(Sdf.Path(mesh.path).AppendProperty("skel:skeleton"))
+                if rel is not None:
+                    rel.targetPathList.ClearEditsAndMakeExplicit()
 
     def _portable_asset_paths(self, flat) -> None:
         """``Stage.Flatten`` anchors every asset path (textures, audio, ...) to an absolute path. Rewrite
