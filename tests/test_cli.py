@@ -200,9 +200,9 @@ def test_demo_from_any_cwd(tmp_path, capsys, monkeypatch):
 
 def test_demo_generates_scene_when_not_shipped(tmp_path, capsys, monkeypatch):
     """Without the committed scene (a wheel without package data), demo generates the same stage."""
-    from wvp import cli
+    from wvp.cli import scenes
 
-    monkeypatch.setattr(cli, "demo_scene_path", lambda: None)
+    monkeypatch.setattr(scenes, "demo_scene_path", lambda: None)
     rc, out, _ = _run(capsys, "demo", "-o", tmp_path / "d", "--device", "cpu")
     assert rc == 0 and "generated" in out
     assert (tmp_path / "d" / "input" / "demo.usda").exists() and (tmp_path / "d" / "demo.usda").exists()

@@ -9,6 +9,7 @@ from scipy.sparse.csgraph import connected_components
 import wvp
 from wvp import cluster as cl
 from wvp import scenes
+from wvp.cluster import build as cl_build
 
 SEGMENTS, RINGS = 32, 48
 
@@ -143,13 +144,13 @@ def test_cluster_graph_owners_centres_and_radii(cylinder):
     pts, topo = cylinder
     labels = _bands(topo)
     graph = cl.triangle_graph(topo, pts)
-    offsets, indices = cl._cluster_graph(graph, labels, 3)
+    offsets, indices = cl_build._cluster_graph(graph, labels, 3)
     assert [indices[offsets[c]:offsets[c + 1]].tolist() for c in range(3)] == [[1], [0, 2], [1]]
     owner = cl.vertex_clusters(topo, labels, 3)
     ring12 = np.arange(12 * SEGMENTS, 13 * SEGMENTS)  # ring 12: rows 11 (band 0) and 12 (band 1)
     assert np.all(owner[ring12] == 0), owner[ring12]
     assert np.all(owner[ring12 + SEGMENTS] == 1)
-    centres, radii = cl._spheres(topo, pts[topo.weld_representative], labels, 3)
+    centres, radii = cl_build._spheres(topo, pts[topo.weld_representative], labels, 3)
     for c in range(3):
         verts = np.unique(topo.triangles[labels == c])
         want = pts[verts].mean(axis=0)

@@ -19,7 +19,7 @@ from usd_helpers import digest
 pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Sdf, Usd, Vt
 
-from wvp import farm, pipeline, scenes, usd_io
+from wvp import farm, pipeline, scenes, usd
 from wvp.cli import main
 
 FRAMES = 200
@@ -43,7 +43,7 @@ def shots(tmp_path_factory):
     pts, counts, idx = scenes.capped_cylinder(8, 6)
     paths = []
     for name, anim in (("bend", scenes.lbs_bend(pts, frames=FRAMES)), ("twist", scenes.lbs_twist(pts, frames=FRAMES))):
-        paths.append(usd_io.write_point_cache(folder / f"{name}.usda", np.asarray(anim, np.float32), counts, idx))
+        paths.append(usd.write_point_cache(folder / f"{name}.usda", np.asarray(anim, np.float32), counts, idx))
     return paths
 
 
@@ -115,7 +115,7 @@ def test_chunked_correct_then_merge_equals_whole(tmp_path, capsys, shots, whole,
     stage = Usd.Stage.Open(str(merged))
     assert (stage.GetTimeCodesPerSecond(), stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (24.0, 1.0, 200.0)
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "m" / "twist.wvp.usdc"))
-    assert layer.timeCodesPerSecond == 24.0 and usd_io.CHUNK_INFO_KEY not in layer.customLayerData
+    assert layer.timeCodesPerSecond == 24.0 and usd.CHUNK_INFO_KEY not in layer.customLayerData
     assert digest([shot]) == before
 
 
@@ -165,7 +165,7 @@ def test_killed_worker_still_writes_every_chunk(tmp_path, shots, whole):
     for shot in summary["shots"]:
         for entry in shot["chunks"]:
             if entry["status"] == "written":
-                usd_io.read_chunk_info(entry["layer"])  # complete, or it raises
+                usd.read_chunk_info(entry["layer"])  # complete, or it raises
             else:
                 assert entry["status"] == "failed" and entry["frames"] and entry["error"]
         if shot["status"] == "merged":
@@ -206,7 +206,7 @@ def test_failed_chunk_is_reported_while_the_rest_finishes(tmp_path, shots, clust
 def test_batch_without_dask_says_how_to_install(tmp_path, shots, monkeypatch):
     """Without `distributed`, `wvp batch` is one error naming the extra to install."""
     monkeypatch.setitem(sys.modules, "distributed", None)
-    with pytest.raises(usd_io.UsdPipelineError, match=r'pip install "wvp\[dask\]"'):
+    with pytest.raises(usd.UsdPipelineError, match=r'pip install "wvp\[dask\]"'):
         farm.batch(shots, tmp_path)
 
 

@@ -19,7 +19,7 @@ pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 import wvp
-from wvp import pipeline, scenes, usd_io
+from wvp import pipeline, scenes, usd
 from wvp.cli import main
 
 WVP = [sys.executable, "-m", "wvp.cli"]
@@ -50,7 +50,7 @@ def _cylinder_cache(path, *, frames, twist=False, offset=0.0, time_codes=None, *
     pts, counts, idx = scenes.capped_cylinder(8, 6)
     anim = (scenes.lbs_twist if twist else scenes.lbs_bend)(pts, frames=frames)
     anim = np.asarray(anim, dtype=np.float32) + np.float32(offset)
-    usd_io.write_point_cache(path, anim, counts, idx, time_codes=time_codes, **kw)
+    usd.write_point_cache(path, anim, counts, idx, time_codes=time_codes, **kw)
     return Path(path), anim, counts, idx
 
 
@@ -172,7 +172,7 @@ def long_cache(tmp_path_factory):
     path = tmp_path_factory.mktemp("long") / "long.usdc"
     pts, counts, idx = scenes.capped_cylinder(8, 6)
     anim = np.asarray(scenes.lbs_bend(pts, frames=2000), dtype=np.float32)
-    usd_io.write_point_cache(path, anim, counts, idx)
+    usd.write_point_cache(path, anim, counts, idx)
     return path
 
 
@@ -252,15 +252,19 @@ def test_signal_exits_cleanly_without_temporaries(tmp_path, long_cache, sig, cod
 def test_a_swallowed_interrupt_still_ends_the_run(monkeypatch):
     """pxr's module loader can swallow the KeyboardInterrupt the SIGINT handler raises: the next progress
     call raises it again, and a command that returns anyway exits 130 (143 for SIGTERM)."""
-    from wvp import cli
+    from wvp.cli import correct, guard
 
-    monkeypatch.setattr(cli, "_SIGNALLED", [signal.SIGINT])
+    def signalled(signum):  # the list both modules read (guard owns it)
+        monkeypatch.setattr(guard, "_SIGNALLED", [signum])
+        monkeypatch.setattr(correct, "_SIGNALLED", guard._SIGNALLED)
+
+    signalled(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt):
-        cli._Progress(log_lines=True)("/Root/Mesh", 1, 2)
-    assert cli._run_guarded(lambda: 0, verbose=False, quiet=False) == 130
-    monkeypatch.setattr(cli, "_SIGNALLED", [signal.SIGTERM])
-    with pytest.raises(cli.Terminated):
-        cli._run_guarded(lambda: 0, verbose=False, quiet=False)
+        correct._Progress(log_lines=True)("/Root/Mesh", 1, 2)
+    assert guard._run_guarded(lambda: 0, verbose=False, quiet=False) == 130
+    signalled(signal.SIGTERM)
+    with pytest.raises(guard.Terminated):
+        guard._run_guarded(lambda: 0, verbose=False, quiet=False)
 
 
 def test_stale_temporaries_are_removed_by_the_next_run(tmp_path, capsys):
@@ -313,7 +317,7 @@ def test_nan_message_names_the_authored_time_code(tmp_path):
     stage.GetPrimAtPath("/Root/Mesh").GetAttribute("points").Set(Vt.Vec3fArray.FromNumpy(bad), 150.0)
     stage.GetRootLayer().Save()
     before = digest([path])
-    with pytest.raises(usd_io.UsdPipelineError, match=r"time code 150\.0: point 7 is NaN or Inf"):
+    with pytest.raises(usd.UsdPipelineError, match=r"time code 150\.0: point 7 is NaN or Inf"):
         pipeline.correct_stage(path, tmp_path / "o.usda", device="cpu", strict=True)
     assert digest([path]) == before
 
@@ -428,7 +432,7 @@ def test_inconsistent_winding_is_reoriented_or_refused(tmp_path, capsys):
     pts, counts, idx = scenes.capped_cylinder(8, 6)
     anim = np.asarray(scenes.lbs_bend(pts, frames=6), dtype=np.float32)
     bad, flipped = _flip_quarter(counts, idx)
-    path = usd_io.write_point_cache(tmp_path / "c.usda", anim, counts, bad)
+    path = usd.write_point_cache(tmp_path / "c.usda", anim, counts, bad)
     before = digest([path])
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cpu",
                       "--report", tmp_path / "r.json")
@@ -441,7 +445,7 @@ def test_inconsistent_winding_is_reoriented_or_refused(tmp_path, capsys):
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "s.usda", "--device", "cpu", "--strict")
     assert rc == 1 and "wound against their neighbours" in err, err
     reversed_all = np.concatenate([np.r_[f[0], f[1:][::-1]] for f in np.split(idx, np.cumsum(counts)[:-1])])
-    inside_out = usd_io.write_point_cache(tmp_path / "inv.usda", anim, counts, reversed_all)
+    inside_out = usd.write_point_cache(tmp_path / "inv.usda", anim, counts, reversed_all)
     report = pipeline.correct_stage(inside_out, tmp_path / "i.usda", device="cpu")
     assert report.meshes[0].inside_out_shells == [0]
     assert any("inside out" in w for w in report.warnings)
@@ -503,7 +507,7 @@ def test_one_bad_mesh_is_skipped(tmp_path, capsys, case, message):
         idx[15] = -1
     else:
         counts, idx = counts[:0], idx[:0]
-    bad = usd_io.write_point_cache(tmp_path / "bad.usda", anim, counts, idx, prim_path="/Root/Bad")
+    bad = usd.write_point_cache(tmp_path / "bad.usda", anim, counts, idx, prim_path="/Root/Bad")
     stage = Usd.Stage.Open(str(path))
     stage.GetRootLayer().subLayerPaths.append("./bad.usda")
     stage.GetRootLayer().Save()
@@ -609,7 +613,7 @@ def test_hole_faces_are_left_out(tmp_path):
     virtually for the volume)."""
     pts, counts, idx = scenes.capped_cylinder(8, 6)
     anim = np.asarray(scenes.lbs_bend(pts, frames=4), dtype=np.float32)
-    path = usd_io.write_point_cache(tmp_path / "h.usda", anim, counts, idx)
+    path = usd.write_point_cache(tmp_path / "h.usda", anim, counts, idx)
     stage = Usd.Stage.Open(str(path))
     holes = np.arange(len(counts) - 8, len(counts), dtype=np.int32)  # the last cap's fan
     UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh")).CreateHoleIndicesAttr(Vt.IntArray.FromNumpy(holes))
@@ -633,7 +637,7 @@ def test_time_varying_topology_is_skipped(tmp_path, capsys):
     path, _, _ = write_cache(tmp_path / "good.usda", frames=4, prim_path="/Root/Good")
     pts, counts, idx = scenes.capped_cylinder(8, 6)
     anim = np.asarray(scenes.lbs_bend(pts, frames=4), dtype=np.float32)
-    tv = usd_io.write_point_cache(tmp_path / "tv.usda", anim, counts, idx, prim_path="/Root/Topo")
+    tv = usd.write_point_cache(tmp_path / "tv.usda", anim, counts, idx, prim_path="/Root/Topo")
     stage = Usd.Stage.Open(str(tv))
     attr = UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Topo")).GetFaceVertexIndicesAttr()
     attr.Set(Vt.IntArray.FromNumpy(idx.astype(np.int32)), 1.0)

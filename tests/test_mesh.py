@@ -5,8 +5,8 @@ import pytest
 from conftest import real_asset, unit_cube
 
 import wvp
-from wvp.mesh import block_layout
 from wvp.scenes import capped_cylinder
+from wvp.slots import block_layout
 from wvp.tolerances import BLOCK_DIM
 
 
@@ -124,7 +124,7 @@ def test_cesium_man_is_closed_after_welding():
 
 def _ring_triangles(lay):
     """The (slot, q_k, q_k+1) triangles the ordered fans of ``lay.ring`` stand for, as a sorted list."""
-    from wvp.mesh import RING_START
+    from wvp.slots import RING_START
 
     out = []
     for a in range(lay.slot_count):
@@ -146,7 +146,7 @@ def test_ring_fans_hold_every_incident_triangle_once(case):
     """The ordered fans list each slot's incident triangles exactly once, with their winding, on closed,
     open and non-manifold meshes; an interior vertex of a closed mesh is one closed fan of valence
     unflagged entries, so each neighbour is read once; other slots start with a flagged entry."""
-    from wvp.mesh import RING_START
+    from wvp.slots import RING_START
 
     if case == "cylinder":
         _, counts, idx = capped_cylinder(16, 6)

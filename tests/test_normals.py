@@ -155,7 +155,7 @@ def test_corrected_stage_keeps_authored_hard_edges(tmp_path, case):
     normal stays within 2° of its corrected face's normal (the smooth recompute was 54.7° / 46° off)."""
     from pxr import Usd, UsdGeom
 
-    from wvp import pipeline, usd_io
+    from wvp import pipeline, usd
 
     if case.endswith("cube"):
         path, mesh_path = tmp_path / "cube.usda", "/Root/Cube"
@@ -166,7 +166,7 @@ def test_corrected_stage_keeps_authored_hard_edges(tmp_path, case):
     out = tmp_path / "o.usda"
     report = pipeline.correct_stage(path, out, device="cpu", mask=mesh_path)
     assert report.meshes[0].status == "corrected" and report.meshes[0].max_relative_error("before") > 1e-3
-    src = usd_io.StageReader(path, mask=mesh_path).meshes[0]
+    src = usd.StageReader(path, mask=mesh_path).meshes[0]
     authored = src.rest_normals if authored is None else authored
     corner_face = np.repeat(np.arange(len(src.face_vertex_counts)), src.face_vertex_counts)
     stage = Usd.Stage.Open(str(out))

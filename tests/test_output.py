@@ -179,13 +179,13 @@ def test_skinned_outputs_validate_and_are_not_skinned_twice(tmp_path, relative):
     UsdSkel.BakeSkinning of the output moves no point of the corrected mesh."""
     from pxr import Gf, UsdSkel
 
-    from wvp import usd_io
+    from wvp import usd
 
     path = real(relative)
     out = tmp_path / "o.usda"
     report = pipeline.correct_stage(path, out, device="cpu")
-    errors, warnings = usd_io.validate_stage(out)
-    input_errors, _ = usd_io.validate_stage(path)
+    errors, warnings = usd.validate_stage(out)
+    input_errors, _ = usd.validate_stage(path)
     assert not [e for e in errors + warnings if "usdSkel" in e], errors + warnings
     if relative.endswith("CesiumMan.usdz"):
         assert len(errors) == 1 and "ShaderSdrCompliance" in errors[0], errors  # uvReader_st varname type
@@ -306,7 +306,7 @@ def test_flattened_skinned_output_stays_explicitly_unbound(tmp_path):
     flattened file moves no point."""
     from pxr import Gf, UsdSkel
 
-    from wvp import usd_io
+    from wvp import usd
 
     out = tmp_path / "flat.usda"
     report = pipeline.correct_stage(real("openusd/bend_twist_lbs.usda"), out, device="cpu", flatten=True)
@@ -314,7 +314,7 @@ def test_flattened_skinned_output_stays_explicitly_unbound(tmp_path):
     mesh = stage.GetPrimAtPath(report.meshes[0].path)
     rel = mesh.GetRelationship("skel:skeleton")
     assert rel.HasAuthoredTargets() and rel.GetTargets() == []
-    assert usd_io.validate_stage(out) == ([], [])
+    assert usd.validate_stage(out) == ([], [])
     attr = mesh.GetAttribute("points")
     before = {t: np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()}
     stage.SetEditTarget(stage.GetSessionLayer())

@@ -13,7 +13,7 @@ pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel
 
 import wvp
-from wvp import pipeline, usd_io
+from wvp import pipeline, usd
 
 
 def _bake_moves(out):
@@ -87,7 +87,7 @@ def test_correct_stage_acceptance(tmp_path, relative, mask, count):
     out = tmp_path / "out.usda"
     report = pipeline.correct_stage(path, out, mask=mask, device="cpu", report_path=tmp_path / "r.json")
     assert [m.status for m in report.meshes] == ["corrected"] * count, report.warnings
-    reader = usd_io.StageReader(path, mask=mask)
+    reader = usd.StageReader(path, mask=mask)
     for mesh in reader.meshes:
         pin = reader.read(mesh, mesh.time_codes)
         rest = mesh.rest_points if mesh.rest_points is not None else pin[0]
@@ -102,9 +102,9 @@ def test_correct_stage_acceptance(tmp_path, relative, mask, count):
     moved, roots = _bake_moves(out)
     assert moved == 0.0, f"UsdSkel skins the corrected points again: moved by {moved}"
     assert roots >= any(m.skinned for m in reader.meshes)
-    assert _only_overs(usd_io.override_path_for(out))
-    errors, _ = usd_io.validate_stage(out)
-    base_errors, _ = usd_io.validate_stage(path)
+    assert _only_overs(usd.override_path_for(out))
+    errors, _ = usd.validate_stage(out)
+    base_errors, _ = usd.validate_stage(path)
     norm = lambda e, p: e.replace(str(p), "<stage>")
     new = {norm(e, out) for e in errors} - {norm(e, path) for e in base_errors}
     assert not new, new
@@ -117,12 +117,12 @@ def test_bend_twist_rest_frames_unchanged_and_check_clean(tmp_path):
     path = real("openusd/bend_twist_lbs.usda")
     out = tmp_path / "X.usda"
     pipeline.correct_stage(path, out, device="cpu")
-    reader = usd_io.StageReader(path)
+    reader = usd.StageReader(path)
     mesh = reader.meshes[0]
     pin = reader.read(mesh, [60.0, 120.0])
     pout, _ = _composed_points(out, mesh, [60.0, 120.0])
     np.testing.assert_allclose(pout, pin, atol=1e-6, rtol=0)
-    assert usd_io.validate_stage(out) == ([], [])
+    assert usd.validate_stage(out) == ([], [])
 
 
 def test_rigid_motion_comes_out_unchanged(tmp_path):
@@ -130,7 +130,7 @@ def test_rigid_motion_comes_out_unchanged(tmp_path):
     path = real("openusd/animated_top.usd")
     out = tmp_path / "top.usda"
     report = pipeline.correct_stage(path, out, device="cpu")
-    reader = usd_io.StageReader(path)
+    reader = usd.StageReader(path)
     for mesh in reader.meshes:
         pin = reader.read(mesh, mesh.time_codes)
         pout, _ = _composed_points(out, mesh, mesh.time_codes)
@@ -155,7 +155,7 @@ def test_degenerate_mesh_is_skipped_and_reported(tmp_path):
     assert "degenerate" in report.meshes[1].reason and any("/Root/Flat" in w for w in report.warnings)
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
     assert layer.GetPrimAtPath("/Root/Flat") is None
-    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Flat"):
+    with pytest.raises(usd.UsdPipelineError, match="/Root/Flat"):
         pipeline.correct_stage(good, tmp_path / "o2.usda", device="cpu", strict=True)
     assert not (tmp_path / "o2.usda").exists() and not (tmp_path / "o2.wvp.usdc").exists()
 
@@ -182,7 +182,7 @@ def test_device_callable_resolved_after_first_topology(tmp_path):
     for t in (1.0, 2.0):
         m.CreatePointsAttr().Set([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, t)], t)
     stage.GetRootLayer().Save()
-    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Open.*open mesh"):
+    with pytest.raises(usd.UsdPipelineError, match="/Root/Open.*open mesh"):
         pipeline.correct_stage(tmp_path / "open.usda", tmp_path / "c.usda", device=device, strict=True)
     assert not (tmp_path / "c.usda").exists() and not (tmp_path / "c.wvp.usdc").exists()
 
@@ -197,7 +197,7 @@ def test_streaming_chunks_match_one_batch(tmp_path, reference):
         pipeline.correct_stage(
             path, out, device="cpu", method="deformation", reference=reference, chunk_frames=chunk
         )
-        mesh = usd_io.StageReader(path).meshes[0]
+        mesh = usd.StageReader(path).meshes[0]
         outs.append(_composed_points(out, mesh, mesh.time_codes)[0])
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6, atol=1e-6)
 
@@ -327,7 +327,7 @@ def test_compute_normals_cube():
 def test_concurrent_workers_match_serial(tmp_path):
     """Two correction workers on small chunks give exactly the single-worker result, chunks in order."""
     path, _, _ = write_cache(tmp_path / "c.usdc", frames=9)
-    mesh = usd_io.StageReader(path).meshes[0]
+    mesh = usd.StageReader(path).meshes[0]
     outs = []
     for workers in (1, 2):
         out = tmp_path / f"w{workers}.usda"
@@ -355,7 +355,7 @@ def test_bad_frame_mid_stream_skips_mesh_and_discards_partial_output(tmp_path):
     assert status["/Root/Mesh"][0] == "skipped" and "time code" in status["/Root/Mesh"][1]
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
     assert layer.GetPrimAtPath("/Root/Mesh") is None and layer.GetPrimAtPath("/Root/Good") is not None
-    with pytest.raises(usd_io.UsdPipelineError, match="/Root/Mesh cannot be corrected: time code 7.0: point 0 is NaN"):
+    with pytest.raises(usd.UsdPipelineError, match="/Root/Mesh cannot be corrected: time code 7.0: point 0 is NaN"):
         pipeline.correct_stage(path, tmp_path / "s.usda", device="cpu", chunk_frames=2, strict=True)
 
 
@@ -375,7 +375,7 @@ def test_mask_keeps_other_skinned_prims_skinned(tmp_path):
     path = real("openusd/bake_lbs.usda")
     out = tmp_path / "mask.usda"
     pipeline.correct_stage(path, out, mask="/Root/Mesh", device="cpu")
-    reader = usd_io.StageReader(path)
+    reader = usd.StageReader(path)
     stage = Usd.Stage.Open(str(out))
     assert stage.GetPrimAtPath("/Root").GetTypeName() == "SkelRoot"
     binding = UsdSkel.BindingAPI(stage.GetPrimAtPath("/Root/Mesh"))

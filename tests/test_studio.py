@@ -13,7 +13,7 @@ import wvp
 from wvp import pipeline
 from wvp.cli import main
 from wvp.tolerances import tol
-from wvp.usd_io import UsdPipelineError
+from wvp.usd import UsdPipelineError
 
 DEMO = REPO / "scenes" / "demo.usda"
 DEMO_MESHES = ("/Demo/SkinnedBend/Mesh", "/Demo/TwistCache")
@@ -221,7 +221,7 @@ def test_qc_layer_validates_and_heat_map_encodes_the_displacement(tmp_path, caps
     |corrected − input| per point and frame, displayColor's heat ramp gives those lengths back
     (red × wvp:heatScale), and `wvp check` (UsdValidation) passes."""
     from wvp.qc import heat_values
-    from wvp.usd_io import QC_HEAT_SCALE
+    from wvp.usd import QC_HEAT_SCALE
 
     out = tmp_path / "o.usda"
     assert main(["correct", str(DEMO), "-o", str(out), "--device", "cpu", "--qc"]) == 0

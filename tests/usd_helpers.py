@@ -29,7 +29,7 @@ def bent_cylinder(frames: int = 6, segments: int = 8, rings: int = 6):
 
 def write_cache(path, *, frames: int = 6, time_codes=None, rest: bool = False, prim_path="/Root/Mesh", **kw):
     """Write a small bent-cylinder point cache; returns (path, frames, rest points)."""
-    from wvp.usd_io import write_point_cache
+    from wvp.usd import write_point_cache
 
     pts_f, rest_pts, counts, idx = bent_cylinder(frames)
     write_point_cache(

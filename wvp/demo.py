@@ -32,7 +32,7 @@ def bend_motions(frames: int = 48, angle: float = np.radians(100.0), *, joint: f
 
 def make_demo(path) -> Path:
     """Write the demo stage to ``path`` (see the module docstring); returns the path."""
-    from .usd_io import write_skinned_bend
+    from .usd import write_skinned_bend
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

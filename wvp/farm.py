@@ -46,7 +46,7 @@ class ChunkFailed(RuntimeError):
 
 
 def _pipeline_error():
-    from .usd_io import UsdPipelineError
+    from .usd import UsdPipelineError
 
     return UsdPipelineError
 
@@ -87,12 +87,12 @@ def check_tiling(coverage: dict, authored: dict) -> None:
 def merge(chunks, out_path, *, source_path: str = "as-given") -> list[Path]:
     """Stitch chunk layers of one shot into ``OUT.usda`` + ``OUT.wvp.usdc`` (what ``wvp merge`` runs),
     holding the output's lock (:class:`wvp.outputs.OutputLock`); see
-    :func:`wvp.usd_io.merge_chunk_layers`. Raises TilingError or UsdPipelineError naming the chunk."""
-    from . import outputs, usd_io
+    :func:`wvp.usd.merge_chunk_layers`. Raises TilingError or UsdPipelineError naming the chunk."""
+    from . import outputs, usd
 
     with outputs.OutputLock(out_path):
         outputs.remove_stale(out_path)
-        return usd_io.merge_chunk_layers(chunks, out_path, source_path=source_path, check_tiling=check_tiling)
+        return usd.merge_chunk_layers(chunks, out_path, source_path=source_path, check_tiling=check_tiling)
 
 
 # ---- planning and running chunks ------------------------------------------------------------------
@@ -124,7 +124,7 @@ def plan_shot(shot, out_dir, *, chunk_frames: int = DEFAULT_CHUNK_FRAMES, mask=N
     """The :class:`ChunkTask` s of ``shot``: every animated mesh's authored time samples (in ``frames``,
     else the stage's range) in runs of ``chunk_frames``, each written to
     ``out_dir/<shot>/<mesh>.<first>-<last>.wvp.usdc``."""
-    from .usd_io import StageReader
+    from .usd import StageReader
 
     if int(chunk_frames) < 1:
         raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames!r}")
@@ -144,7 +144,7 @@ def plan_shot(shot, out_dir, *, chunk_frames: int = DEFAULT_CHUNK_FRAMES, mask=N
 def chunk_is_valid(task: ChunkTask, options: dict) -> bool:
     """True when ``task.layer`` is a complete chunk of this shot, mesh, frames and options (re-runs skip it)."""
     from .pipeline import CHUNK_OPTIONS
-    from .usd_io import UsdPipelineError, read_chunk_info
+    from .usd import UsdPipelineError, read_chunk_info
 
     try:
         info, _ = read_chunk_info(task.layer)

@@ -14,8 +14,9 @@ import warp as wp
 
 from .kernels import deformation as dk
 from .kernels import volume as vk
-from .mesh import BlockLayout, Topology, block_layout
+from .mesh import Topology
 from .runtime import init_warp
+from .slots import BlockLayout, block_layout
 from .tolerances import BLOCK_DIM, tol
 
 __all__ = [

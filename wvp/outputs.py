@@ -1,6 +1,6 @@
 """The files one run writes: a lock per output, temporary names, stale clean-up, replacing files together.
 
-No ``pxr`` here: :mod:`wvp.usd_io` writes the layers under the temporary names this module hands out, and
+No ``pxr`` here: :mod:`wvp.usd` writes the layers under the temporary names this module hands out, and
 :func:`replace_together` moves them into place. The contract, for an output ``DIR/shot.usda``:
 
 - One writer at a time: :class:`OutputLock` holds an OS-level lock (``flock``) on ``DIR/.shot.wvp.lock``
@@ -24,7 +24,12 @@ import sys
 import uuid
 from pathlib import Path
 
-__all__ = ["OutputError", "OutputLock", "remove_stale", "replace_together", "temporary_token"]
+__all__ = ["SOURCE_PATH_MODES", "OutputError", "OutputLock", "remove_stale", "replace_together", "temporary_token"]
+
+#: How OUT.usda names the input in its sublayers (``--source-path``): ``as-given`` (default: an absolute
+#: path or an Ar identifier as typed; a relative path rewritten relative to OUT's folder, lexically, so a
+#: linked folder stays the link), ``relative`` (always relative to OUT's folder) or ``absolute``.
+SOURCE_PATH_MODES = ("as-given", "relative", "absolute")
 
 
 class OutputError(ValueError):

@@ -91,7 +91,7 @@ def render_strip(input_stage, corrected_stage, out, *, frames=None, width: int =
     """
     import warp as wp
 
-    from . import pipeline, usd_io
+    from . import pipeline, usd
     from .kernels.render import cast_orthographic
     from .qc import heat_colors
     from .runtime import init_warp
@@ -116,7 +116,7 @@ def render_strip(input_stage, corrected_stage, out, *, frames=None, width: int =
             raise ValueError(
                 f"{m.path} has {len(m.time_codes)} authored frame(s) in --frames {frames} but "
                 f"{inputs[0].path} has {len(times)}: choose frames every mesh has")
-    up_axis, xforms = usd_io.world_transforms(input_stage, [m.path for m in inputs], times)
+    up_axis, xforms = usd.world_transforms(input_stage, [m.path for m in inputs], times)
     triangles = [_triangles(m) for m in inputs]
     offsets = np.cumsum([0] + [m.point_count for m in inputs])
     indices = np.concatenate([tri + off for tri, off in zip(triangles, offsets)]).astype(np.int32).ravel()

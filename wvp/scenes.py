@@ -439,7 +439,7 @@ def write_scene(name: str, path, *, frames: int = 24, fps: float = 24.0,
     """Build scene ``name`` (:func:`build_scene`) and write it as a USD point cache at ``path``: the mesh
     ``/<Model>/Mesh`` with time-sampled ``points`` and ``extent`` at time codes ``1..frames`` and the rest
     pose as the default ``points`` value. Written to a temporary file and renamed. Returns the path."""
-    from .usd_io import write_point_cache
+    from .usd import write_point_cache
 
     data = build_scene(name, frames=frames, resolution=resolution)
     root = data.scene.model[0].upper() + data.scene.model[1:]

@@ -35,7 +35,7 @@ __all__ = ["build_parser", "generate_shots", "run"]
 
 def generate_shots(folder, *, shots: int, frames: int, segments: int, rings: int) -> list[Path]:
     """``shots`` caches in ``folder``: even ones an LBS bend, odd ones an LBS twist (time codes 1..frames)."""
-    from .. import scenes, usd_io
+    from .. import scenes, usd
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -45,7 +45,7 @@ def generate_shots(folder, *, shots: int, frames: int, segments: int, rings: int
         path = folder / f"shot{k:02d}_{segments}x{rings}_{frames}f.usdc"
         if not path.exists():
             motion = scenes.lbs_bend if k % 2 == 0 else scenes.lbs_twist
-            usd_io.write_point_cache(path, np.asarray(motion(pts, frames=frames), np.float32), counts, idx)
+            usd.write_point_cache(path, np.asarray(motion(pts, frames=frames), np.float32), counts, idx)
         paths.append(path)
     return paths
 
@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _warm_worker() -> None:
     import warp as wp
 
-    from .. import pipeline, usd_io  # noqa: F401
+    from .. import pipeline, usd  # noqa: F401
 
     wp.config.quiet = True
     wp.init()

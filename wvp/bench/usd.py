@@ -38,7 +38,7 @@ def generate_cache(
     Time codes 1..frames at 24 per second, rest pose as the default ``points`` value. Returns the path.
     """
     from .. import scenes
-    from ..usd_io import write_point_cache
+    from ..usd import write_point_cache
 
     points, counts, indices = scenes.capped_cylinder(segments, rings)
     out = scenes.lbs_bend(points, frames=frames, angle=angle)
@@ -51,7 +51,7 @@ def _io_only(cache: str, out: str, chunk_frames: int) -> None:
     """Read every frame and write it unchanged through the same reader/writer as wvp correct."""
     os.environ.setdefault("USDC_USE_PREAD", "1")  # as wvp.cli.main does
     from ..pipeline import auto_chunk_frames
-    from ..usd_io import OverrideWriter, StageReader
+    from ..usd import OverrideWriter, StageReader
 
     reader = StageReader(cache)
     writer = OverrideWriter(reader, out)

@@ -8,7 +8,7 @@ warp is 64 frames of one vertex: its one-ring index loads are broadcasts serving
 reads 32 consecutive ``vec3``, and its loops never diverge. Each thread sums its chunk's volume terms in
 registers and adds them with one float64 atomic per chunk and frame into the ``[frame, shell]`` cell. A
 chunk never straddles two shells because every shell's slot run is a multiple of 256 long
-(:class:`wvp.mesh.BlockLayout`); padded frame counts are multiples of ``2 s``. A block of
+(:class:`wvp.slots.BlockLayout`); padded frame counts are multiples of ``2 s``. A block of
 :data:`MEASURE_BLOCK_DIM` threads is the four chunks of one 256-slot layout block for the same 64 frames
 (:func:`chunk_and_pair`), so neighbouring chunks' reads of the same point rows meet in the SM's L1.
 
@@ -33,7 +33,7 @@ choices and their measurements: docs/performance.md.
 
 import warp as wp
 
-from ..mesh import RING_START
+from ..slots import RING_START
 from .correction import CUBIC_TERMS, stage_cell, triangle_step_terms
 from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
 

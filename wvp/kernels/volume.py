@@ -2,7 +2,7 @@
 
 Winding: a triangle ``(a, b, c)`` is counter-clockwise seen from outside, so a closed shell has positive
 volume. Open shells are closed virtually by cap triangles ``(centroid, loop[i+1], loop[i])`` whose first
-slot is encoded as ``-(loop + 2)`` (see :class:`wvp.mesh.BlockLayout`).
+slot is encoded as ``-(loop + 2)`` (see :class:`wvp.slots.BlockLayout`).
 """
 
 import warp as wp

@@ -1,4 +1,4 @@
-"""The OpenCL kernels' padded slot layout of a topology, built on :func:`wvp.mesh.padded_runs` (the Warp
+"""The OpenCL kernels' padded slot layout of a topology, built on :func:`wvp.slots.padded_runs` (the Warp
 layout's own builder): vertices and real triangles sorted by shell, each shell's run padded to a multiple of
 the work-group size, so a work-group never spans two shells (see the ``kernels_cl`` headers)."""
 
@@ -9,7 +9,8 @@ import weakref
 
 import numpy as np
 
-from ..mesh import Topology, padded_runs
+from ..mesh import Topology
+from ..slots import padded_runs
 
 __all__ = ["ClLayout", "cl_layout", "to_slots"]
 

@@ -7,7 +7,7 @@ changes (File ▸ Save Overrides As… keeps the result): "Correct volume" the c
 displacement" those and the QC primvars, whose ``displayColor`` heat map usdview draws.
 
 Like every usdview plugin this package imports ``pxr`` (the one exception to wvp's rule that only
-:mod:`wvp.usd_io` does). Without usdview (usd-core ships none) a stand-in base class of the same TfType
+:mod:`wvp.usd` does). Without usdview (usd-core ships none) a stand-in base class of the same TfType
 name keeps the module importable, so the plugin registers and runs headless in the tests.
 """
 

@@ -1,4 +1,4 @@
-"""wvp.usd_io: reading animated / skinned stages, FrameSpecs, error cases, and the sparse override writer."""
+"""wvp.usd: reading animated / skinned stages, FrameSpecs, error cases, and the sparse override writer."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from usd_helpers import digest, real, write_cache
 pxr = pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
-from wvp import usd_io
-from wvp.usd_io import OverrideWriter, StageReader, UsdPipelineError, parse_frame_spec
+from wvp import usd
+from wvp.usd import OverrideWriter, StageReader, UsdPipelineError, parse_frame_spec
 
 
 # ---- FrameSpec --------------------------------------------------------------------------------------
@@ -257,7 +257,7 @@ def test_failure_leaves_no_output(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(usd_io.OverrideWriter, "_commit_layers", boom)
+    monkeypatch.setattr(usd.OverrideWriter, "_commit_layers", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         writer.commit()
     assert list(out.parent.iterdir()) == []
@@ -299,7 +299,7 @@ def test_skinned_output_is_not_skinned_twice(tmp_path):
     bindings = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
     targets = [q.GetPrim().GetPath() for b in bindings for q in b.GetSkinningTargets()]
     assert prim.GetPath() not in targets, targets
-    layer = Sdf.Layer.FindOrOpen(str(usd_io.override_path_for(out)))
+    layer = Sdf.Layer.FindOrOpen(str(usd.override_path_for(out)))
     assert layer.GetPrimAtPath("/Root/Mesh").specifier == Sdf.SpecifierOver
     assert layer.GetPrimAtPath("/Root").typeName == ""  # no type change: still the input's SkelRoot
     expected = reader.read(reader.meshes[0], [30.0])[0] * 1.5
@@ -326,5 +326,5 @@ def test_validate_stage_reports_errors(tmp_path):
     stage.SetDefaultPrim(stage.GetPrimAtPath("/A"))
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.GetRootLayer().Save()
-    errors, _ = usd_io.validate_stage(tmp_path / "broken.usda")
+    errors, _ = usd.validate_stage(tmp_path / "broken.usda")
     assert any("missing.usda" in e for e in errors), errors

@@ -1,0 +1,7 @@
+"""``python -m wvp.bench.thesis``: the same as ``wvp bench thesis``."""
+
+import sys
+
+from . import main
+
+sys.exit(main())

@@ -1,0 +1,297 @@
+"""What the report measures: run profiles, the methods compared, and one measuring function per section."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA = "wvp.bench.thesis/1"
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How much work a run does. ``frames``: frames per scene (quality and frames/s); ``timing_frames``:
+    frames per model in the OpenCL / time-to-accuracy / iteration sweeps; ``repeat``: timed calls, the
+    fastest counts; ``sizes``: the ``wvp bench opencl`` models; ``sweep_model``: the model of Fig. 5.9;
+    ``resolution``: replace every model's resolution (``{"cylinder": (s, r), "sphere": (s, r)}``), for
+    the smoke run only; ``preview_size``: pixels of one preview panel."""
+
+    name: str
+    frames: int
+    timing_frames: int
+    repeat: int
+    iterations: tuple[int, ...]
+    sizes: str = "LD,MD,HD,UHD"
+    sweep_model: str = "HD"
+    resolution: dict | None = None
+    preview_size: tuple[int, int] = (240, 180)
+
+
+PROFILES = {
+    "full": Profile("full", frames=24, timing_frames=32, repeat=3, iterations=(1, 2, 3, 4, 6, 8, 12, 16)),
+    "quick": Profile("quick", frames=8, timing_frames=8, repeat=1, iterations=(1, 2, 4, 8), sweep_model="MD"),
+    "smoke": Profile("smoke", frames=3, timing_frames=3, repeat=1, iterations=(1, 3), sizes="12x16,16x24",
+                     sweep_model="LD", resolution={"cylinder": (12, 24), "sphere": (12, 10)},
+                     preview_size=(64, 48)),
+}
+
+
+@dataclass(frozen=True)
+class Method:
+    """One configuration of :func:`wvp.correct_points` (``options``), shown as ``label``."""
+
+    label: str
+    options: dict = field(default_factory=dict)
+
+
+#: Every method of the package, as Figs. 5.1–5.2 compare them (the thesis: input, normals, DG rest, DG P2P).
+METHODS = [
+    Method("global · paper", {"method": "global", "mode": "paper"}),
+    Method("global · wvp", {"method": "global", "mode": "wvp"}),
+    Method("DG rest · paper", {"method": "deformation", "mode": "paper", "reference": "rest"}),
+    Method("DG rest · wvp", {"method": "deformation", "mode": "wvp", "reference": "rest"}),
+    Method("DG P2P · paper", {"method": "deformation", "mode": "paper", "reference": "previous"}),
+    Method("DG P2P · wvp", {"method": "deformation", "mode": "wvp", "reference": "previous"}),
+    Method("DG rest · wvp · strain/direct", {"method": "deformation", "mode": "wvp", "reference": "rest",
+                                              "deformation_measure": "strain", "deformation_weighting": "direct"}),
+]
+
+
+#: Scenes of Table 5.1 (one per model and motion): the quality figures' previews.
+TABLE_5_1 = ("multi", "cylinder1", "sphere", "cylinder2")
+
+
+ACCURACY = 1e-6  # the time-to-accuracy target: worst relative volume error
+
+
+# ---- the run context --------------------------------------------------------------------------------
+class _Context:
+    """What the sections share: the profile, the output folder, devices, built scenes, progress."""
+
+    def __init__(self, profile: Profile, out: Path, devices, opencl_devices: str, log):
+        self.profile, self.out, self.devices, self.opencl_devices, self.log = profile, out, devices, opencl_devices, log
+        self._scenes: dict = {}
+        self._topologies: dict = {}
+
+    def scene(self, name: str):
+        """``(SceneData, Topology)`` of scene ``name`` at this profile's frames and resolution (cached)."""
+        from ... import scenes
+        from ...mesh import Topology
+
+        if name not in self._scenes:
+            shape = scenes.THESIS_MODELS[scenes.SCENES[name].model][0]
+            res = None if self.profile.resolution is None else self.profile.resolution[shape]
+            data = scenes.build_scene(name, frames=self.profile.frames, resolution=res)
+            key = (scenes.SCENES[name].model, res)
+            if key not in self._topologies:
+                self._topologies[key] = Topology.from_faces(data.face_vertex_counts, data.face_vertex_indices)
+            self._scenes[name] = (data, self._topologies[key])
+        return self._scenes[name]
+
+    def model_scene(self, model: str) -> str:
+        """The first scene of ``model`` (its bend where it has one)."""
+        from ... import scenes
+
+        return next(n for n, s in scenes.SCENES.items() if s.model == model)
+
+
+def _best_seconds(call, repeat: int) -> tuple[float, object]:
+    """``(fastest seconds, last result)`` of ``repeat`` calls of ``call()``, after one warm-up call."""
+    call()
+    best, result = math.inf, None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        result = call()
+        best = min(best, time.perf_counter() - t0)
+    return best, result
+
+
+def _rms(a, b, rows=None) -> float:
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if rows is not None:
+        d = d[:, rows]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=-1)))) if d.size else math.nan
+
+
+def _largest(a, b, rows=None) -> float:
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if rows is not None:
+        d = d[:, rows]
+    return float(np.sqrt(np.sum(d * d, axis=-1)).max()) if d.size else math.nan
+
+
+# ---- sections: measure --------------------------------------------------------------------------------
+def measure_methods(ctx: _Context) -> dict:
+    """Figs. 5.1, 5.2, where the volume went and shape against truth: every scene × method on each Warp
+    device (quality from the first device; frames/s from each)."""
+    from ... import correct_points, scenes
+
+    rows = []
+    for name in scenes.SCENES:
+        data, topo = ctx.scene(name)
+        ctx.log(f"methods: {name} ({len(data.rest)} points, {len(data.frames)} frames)")
+        outside = ~data.deforming
+        before = None
+        for dev_index, dev in enumerate(ctx.devices):
+            for m in METHODS:
+                seconds, res = _best_seconds(
+                    lambda m=m, dev=dev: correct_points(data.frames, topo, device=dev, **m.options),  # noqa: B023
+                    ctx.profile.repeat)
+                row = {"scene": name, "device": dev, "method": m.label, "seconds": seconds,
+                       "fps": len(data.frames) / seconds}
+                if dev_index == 0:
+                    before = float(res.relative_error_before.max())
+                    row.update(
+                        error=float(res.relative_error.max()), iterations=float(res.iterations[1:].mean()),
+                        far_rms=_rms(res.points, data.frames, outside) if outside.any() else None,
+                        far_max=_largest(res.points, data.frames, outside) if outside.any() else None,
+                        truth_rms=None if data.truth is None else _rms(res.points, data.truth),
+                        truth_max=None if data.truth is None else _largest(res.points, data.truth))
+                rows.append(row)
+        inputs = {"scene": name, "device": ctx.devices[0], "method": "input", "error": before,
+                  "far_rms": 0.0 if outside.any() else None, "far_max": 0.0 if outside.any() else None,
+                  "truth_rms": None if data.truth is None else _rms(data.frames, data.truth),
+                  "truth_max": None if data.truth is None else _largest(data.frames, data.truth)}
+        rows.insert(len(rows) - len(METHODS) * len(ctx.devices), inputs)
+    scene_rows = []
+    for name, sc in scenes.SCENES.items():
+        data, topo = ctx.scene(name)
+        scene_rows.append({"scene": name, "model": sc.model, "motion": sc.motion, "points": len(data.rest),
+                           "triangles": int(topo.triangle_count), "frames": len(data.frames),
+                           "deforming_points": int(data.deforming.sum()), "description": sc.description})
+    return {"scenes": scene_rows, "rows": rows, "methods": ["input"] + [m.label for m in METHODS],
+            "settings": "package defaults: iterations 8, tolerance 1e-7"}
+
+
+def measure_volume_vs_correction(ctx: _Context) -> dict:
+    """Fig. 5.3: seconds per frame of a volume computation (:func:`wvp.signed_volume`, every frame in one
+    call) and of a whole correction (``global · wvp`` and ``DG rest · wvp`` at the defaults), per model."""
+    import wvp
+
+    from ... import scenes
+
+    rows = []
+    for model in scenes.THESIS_MODELS:
+        if model == "cylinder2":
+            continue  # the same mesh as HD
+        data, topo = ctx.scene(ctx.model_scene(model))
+        for dev in ctx.devices:
+            ctx.log(f"volume vs correction: {model} on {dev}")
+            frames = len(data.frames)
+            t_vol, _ = _best_seconds(lambda d=data, t=topo, dev=dev: wvp.signed_volume(d.frames, t, device=dev),
+                                     ctx.profile.repeat)
+            row = {"model": model, "points": len(data.rest), "device": dev, "volume": t_vol / frames}
+            for m in (METHODS[1], METHODS[3]):
+                t_cor, _ = _best_seconds(
+                    lambda d=data, t=topo, dev=dev, m=m: wvp.correct_points(d.frames, t, device=dev, **m.options),
+                    ctx.profile.repeat)
+                row[m.label] = t_cor / frames
+            rows.append(row)
+    return {"rows": rows, "corrections": [METHODS[1].label, METHODS[3].label]}
+
+
+def _bench_opencl(ctx: _Context, extra: list[str]) -> list[dict]:
+    """Records of ``wvp bench opencl`` (:mod:`wvp.bench.opencl`) on this profile's sizes and devices."""
+    from ..opencl import run
+
+    warp = ",".join(ctx.devices) if ctx.devices else "none"
+    argv = ["--sizes", ctx.profile.sizes, "--frames", str(ctx.profile.timing_frames), "--repeat",
+            str(ctx.profile.repeat), "--warp-devices", warp, "--opencl-devices", ctx.opencl_devices, *extra]
+    path = ctx.out / f".bench-opencl-{os.getpid()}.json"
+    log = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            status = run([*argv, "--json", str(path)])
+        if status != 0 or not path.exists():
+            ctx.log(f"wvp bench opencl {' '.join(argv)}: nothing ran ({log.getvalue().strip()[-200:]})")
+            return []
+        records = json.loads(path.read_text())["records"]
+    finally:
+        path.unlink(missing_ok=True)
+    for rec in records:
+        rec["argv"] = "wvp bench opencl " + " ".join(argv)
+    return records
+
+
+def measure_opencl(ctx: _Context) -> dict:
+    """Figs. 5.8 and 5.10: ``wvp bench opencl`` at its defaults (paper mode, 3 fixed steps) over LD–UHD."""
+    ctx.log(f"wvp bench opencl over {ctx.profile.sizes}")
+    records = _bench_opencl(ctx, ["--iterations", "3"])
+    return {"records": records, "settings": "paper mode, global, 3 steps per frame, tolerance 0"}
+
+
+def measure_accuracy(ctx: _Context) -> dict:
+    """Time to accuracy: frames/s of each backend with the stop test at 1e-6 (at most 16 steps), and
+    whether every frame ended ≤ 1e-6 (float64 host volumes, the same yardstick for every path)."""
+    ctx.log(f"time to accuracy over {ctx.profile.sizes}")
+    records = _bench_opencl(ctx, ["--mode", "wvp", "--tolerance", f"{ACCURACY:g}", "--iterations", "16"])
+    for rec in records:
+        rec["reached"] = rec.get("max_rel_error") is not None and rec["max_rel_error"] <= ACCURACY
+    return {"records": records, "target": ACCURACY,
+            "settings": "wvp mode (the thesis design: paper), stop at 1e-6, at most 16 steps"}
+
+
+def measure_iterations(ctx: _Context) -> dict:
+    """Fig. 5.9: frames/s and worst error against the iteration budget, tolerance 0 (every step runs,
+    but wvp mode still stops a frame whose error stopped falling: the mean iterations say so)."""
+    from ... import correct_points
+
+    name = ctx.model_scene(ctx.profile.sweep_model)
+    data, topo = ctx.scene(name)
+    rows = []
+    for dev in ctx.devices:
+        for m in (METHODS[0], METHODS[1], METHODS[3]):
+            ctx.log(f"iterations: {m.label} on {dev}")
+            for k in ctx.profile.iterations:
+                seconds, res = _best_seconds(
+                    lambda m=m, dev=dev, k=k: correct_points(data.frames, topo, device=dev, iterations=k,
+                                                             tolerance=0.0, **m.options), ctx.profile.repeat)
+                rows.append({"device": dev, "method": m.label, "iterations": k, "fps": len(data.frames) / seconds,
+                             "iterations_mean": float(res.iterations[1:].mean()),
+                             "error": float(res.relative_error.max())})
+    return {"scene": name, "points": len(data.rest), "frames": len(data.frames), "rows": rows}
+
+
+def measure_previews(ctx: _Context) -> dict:
+    """A strip per Table 5.1 scene: the scene written as a point cache, ``wvp correct`` (defaults) and
+    ``wvp preview`` of input | corrected | displacement. The USD files live in a temporary folder, removed
+    afterwards: only the PNGs stay in the output folder."""
+    import tempfile
+
+    from ... import pipeline, scenes
+    from ...preview import render_strip
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="wvp-thesis-") as tmp:
+        for name, sc in scenes.SCENES.items():
+            if sc.model not in TABLE_5_1:
+                continue
+            ctx.log(f"preview: {name}")
+            shape = scenes.THESIS_MODELS[sc.model][0]
+            res = None if ctx.profile.resolution is None else ctx.profile.resolution[shape]
+            src = scenes.write_scene(name, Path(tmp) / f"{name}.usdc", frames=ctx.profile.frames, resolution=res)
+            fixed = Path(tmp) / "corrected" / f"{name}.usda"
+            pipeline.correct_stage(src, fixed, device=ctx.devices[0])
+            png = render_strip(src, fixed, ctx.out / f"preview_{name}.png", width=ctx.profile.preview_size[0],
+                               height=ctx.profile.preview_size[1], device=ctx.devices[0])
+            shrink_png(png)
+            rows.append({"scene": name, "file": png.name})
+    return {"rows": rows}
+
+
+def shrink_png(path) -> None:
+    """Rewrite the PNG at ``path`` with an adaptive palette of 96 colours (figures and strips a third of
+    the size, so a report can be committed). Pillow comes with matplotlib."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=96, method=Image.Quantize.MEDIANCUT)
+    small.save(path, optimize=True)

@@ -1,0 +1,289 @@
+"""The argument parser: every command's flags, kebab-case, with defaults shown in ``--help``."""
+
+from __future__ import annotations
+
+import argparse
+
+from .scenes import _frame_count
+
+
+# ---- parser -------------------------------------------------------------------------------------
+def _common_options() -> argparse.ArgumentParser:
+    """``-v`` / ``-q``, shared by every command."""
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_mutually_exclusive_group()
+    group.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also show Warp's start-up banner, module loads and CUDA probe, and the traceback of an "
+        "unexpected error (default: off)",
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_true", help="nothing on stdout; warnings and errors still go to stderr"
+    )
+    return common
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from ..core.settings import add_correction_args, positive_int
+    from ..outputs import SOURCE_PATH_MODES
+
+    common = [_common_options()]
+    parser = argparse.ArgumentParser(
+        prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
+    )
+    parser.add_argument("--version", action="version", version=f"wvp {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    c = sub.add_parser(
+        "correct",
+        parents=common,
+        help="correct a USD stage and write a non-destructive corrected layer",
+        description="Correct every animated mesh of IN; write OUT (sublayers OUT.wvp.usdc over "
+        "IN) or, with --flatten, one standalone file. Missing output folders are created.",
+    )
+    c.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
+    c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
+    add_correction_args(c)
+    c.add_argument(
+        "-f",
+        "--frames",
+        metavar="FRAMESPEC",
+        default=None,
+        help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
+        "authored time sample in the stage's range); the rest pose stays the shot's",
+    )
+    c.add_argument(
+        "--rest",
+        type=float,
+        metavar="FRAME",
+        default=None,
+        help="point caches: the authored time code whose points are the rest pose (default: the authored "
+        "default value, else the first authored sample)",
+    )
+    c.add_argument(
+        "--mask",
+        metavar="PATHS",
+        default=None,
+        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
+        "(default: every animated mesh)",
+    )
+    c.add_argument(
+        "--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone (default: none)"
+    )
+    c.add_argument(
+        "--weights",
+        metavar="PRIMVAR",
+        default=None,
+        help="per-point weights in [0, 1] from this vertex primvar (e.g. wvp:weight; 0: the point does not "
+        "move); default: none",
+    )
+    c.add_argument(
+        "--prefix",
+        metavar="SRC=DST",
+        action="append",
+        default=None,
+        help="move the override's prims from SRC to DST (repeatable), to sublayer it into a shot "
+        "(default: none)",
+    )
+    c.add_argument(
+        "--qc",
+        action="store_true",
+        help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
+    )
+    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
+    c.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help="how OUT names IN in its sublayers: as typed (a relative path made relative to OUT's folder, "
+        "links kept), always relative, or absolute (default: as-given)",
+    )
+    c.add_argument(
+        "--normals",
+        choices=("recompute", "block", "keep"),
+        default="recompute",
+        help="what to do with authored normals (default: recompute, same interpolation)",
+    )
+    c.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
+    c.add_argument(
+        "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
+    )
+    c.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it "
+        "(default: skip)",
+    )
+    c.add_argument(
+        "--chunk-frames",
+        type=positive_int,
+        default=None,
+        help="frames per streamed chunk (default: about 1.5M point-frames, at most 64)",
+    )
+    c.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
+    )
+    c.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
+    c.add_argument(
+        "--layer-only",
+        action="store_true",
+        help="farm chunk job: write only the override layer for these frames at OUT (e.g. "
+        "shot.1001-1250.wvp.usdc), to be stitched by `wvp merge` (default: off)",
+    )
+
+    g = sub.add_parser(
+        "merge",
+        parents=common,
+        help="stitch the chunk layers of one shot into OUT.usda (sublayers OUT.wvp.usdc over the original)",
+        description="Stitch chunk layers written by `wvp correct --layer-only` (UsdUtils.StitchLayers; the "
+        "source's time codes per second and frame range kept) into OUT.wvp.usdc and write OUT.usda over the "
+        "original. The chunks must come from one shot with one set of options and tile its frames without "
+        "gaps or overlaps.",
+    )
+    g.add_argument("chunks", metavar="CHUNK", nargs="+", help="chunk layers of one shot")
+    g.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
+    g.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help="how OUT names the original (the chunks record its absolute path) (default: as-given)",
+    )
+
+    b = sub.add_parser(
+        "batch",
+        parents=common,
+        help="correct many shots on Dask distributed (needs wvp[dask])",
+        description="Split every SHOT into mesh x frame-range chunks, run them on a Dask LocalCluster (or "
+        "the cluster at --scheduler), retry failures, keep chunks already written, and merge each shot into "
+        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. Exit 0: all merged; 1: a chunk or merge "
+        "failed (the summary lists it); 3: merged, a mesh did not converge.",
+    )
+    b.add_argument("shots", metavar="SHOT", nargs="+", help="USD files or globs (quote globs)")
+    b.add_argument("--out-dir", metavar="DIR", required=True, help="where chunks, outputs and the summary go")
+    where = b.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=positive_int, default=None,
+                       help="LocalCluster worker processes (default: CPU cores)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                       help="an existing Dask scheduler (dask-scheduler, dask-jobqueue, Kubernetes) "
+                       "(default: none, a LocalCluster)")
+    b.add_argument("--chunk-frames", type=positive_int, default=100,
+                   help="authored samples per chunk (default: 100)")
+    b.add_argument("--retries", type=int, default=2, help="tries again after a failure (default: 2)")
+    b.add_argument("--device", default="cpu",
+                   help="cpu|cuda|cuda:N on the workers; cuda tasks ask for resources GPU=1 (default: cpu)")
+    add_correction_args(b)
+    b.add_argument("--source-path", choices=SOURCE_PATH_MODES, default="as-given",
+                   help="how DIR/<shot>.usda names the original (default: as-given)")
+
+    i = sub.add_parser(
+        "inspect",
+        parents=common,
+        help="a table of the animated meshes of a stage",
+        description="List every animated mesh of IN: points, faces, shells, open loops, welded seams, frames "
+        "and the volume range relative to the rest pose.",
+    )
+    i.add_argument("input", metavar="IN", help="a USD file or an Ar identifier")
+    i.add_argument(
+        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
+    )
+    i.add_argument(
+        "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
+    )
+    i.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
+
+    k = sub.add_parser(
+        "check",
+        parents=common,
+        help="validate a stage with UsdValidation (non-zero exit on errors)",
+        description="Run every registered UsdValidation validator on FILE (no filter); exit 1 on an error, "
+        "0 with warnings only.",
+    )
+    k.add_argument("file", metavar="FILE", help="the USD file to validate")
+    k.add_argument(
+        "--baseline",
+        metavar="IN",
+        default=None,
+        help="the input stage: errors it has already are reported as inherited, not failures (default: none)",
+    )
+
+    d = sub.add_parser(
+        "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
+    )
+    d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="created when missing (default: ./wvp-demo-out)")
+    d.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    d.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
+
+    pl = sub.add_parser(
+        "plot",
+        parents=common,
+        help="draw volume before/after/target over time per mesh from a report (PNG; needs wvp[plot])",
+    )
+    pl.add_argument("report", metavar="REPORT.json")
+    pl.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG to write")
+    pl.add_argument("--dpi", type=positive_int, default=100, help="resolution (default: 100)")
+
+    pv = sub.add_parser(
+        "preview",
+        parents=common,
+        help="render input | corrected | displacement heat map, headless (PNG; needs wvp[preview])",
+    )
+    pv.add_argument("input", metavar="IN")
+    pv.add_argument("corrected", metavar="OUT.usda")
+    pv.add_argument("-o", "--output", metavar="PNG", required=True, help="the PNG strip to write")
+    pv.add_argument(
+        "-f",
+        "--frames",
+        metavar="FRAMESPEC",
+        default=None,
+        help="one row per time code, e.g. 6,12,18 (default: the frame where a point moved most)",
+    )
+    pv.add_argument("--width", type=positive_int, default=320, help="pixels of one panel (default: 320)")
+    pv.add_argument("--height", type=positive_int, default=240, help="pixels of one panel (default: 240)")
+    pv.add_argument(
+        "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
+    )
+
+    sc = sub.add_parser(
+        "scenes",
+        parents=common,
+        help="the thesis's animated scenes: list them, or build one as a USD point cache",
+    )
+    sc_sub = sc.add_subparsers(dest="scenes_command", metavar="ACTION", required=True)
+    sc_sub.add_parser("list", parents=common, help="the scenes: model, points, triangles, motion")
+    sb = sc_sub.add_parser("build", parents=common, help="write one scene as a USD point cache")
+    sb.add_argument("name", metavar="NAME", help="a scene of `wvp scenes list`, e.g. cylinder1-bend")
+    sb.add_argument("-o", "--output", metavar="FILE", required=True, help="the USD file to write (.usdc/.usda)")
+    sb.add_argument("--frames", type=_frame_count, default=24,
+                    help="frames at time codes 1..N, 24 per second, the rest pose first (default: 24)")
+
+    sub.add_parser(
+        "bench",
+        help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
+        add_help=False,
+    )
+    return parser
+
+
+def _version() -> str:
+    from .. import __version__
+
+    return __version__

@@ -1,0 +1,124 @@
+"""Clusters of one mesh: VRG labels with their vertex owners, neighbour graph and bounding spheres."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..mesh import Topology
+from .vrg import (
+    DEFAULT_ERR,
+    DEFAULT_MAX_ROUNDS,
+    TriangleGraph,
+    _owners,
+    _welded_reference,
+    triangle_graph,
+    variational_region_growing,
+)
+
+
+@dataclass(frozen=True, eq=False)
+class Clusters:
+    """The clusters of one mesh and the per-cluster arrays Ch. 4 needs (built once, reused per chunk).
+
+    Attributes:
+        count: ``k``.
+        labels: int32 [T], cluster of every triangle.
+        seeds: int32 [k], seed triangles after the last update; values: float64 [k], ``D_j``.
+        rounds, stop: VRG rounds kept and what ended them (see :func:`variational_region_growing`).
+        shell: int32 [k], topology shell of each cluster.
+        triangle_counts: int32 [k].
+        neighbour_offsets: int32 [k + 1], neighbour_indices: int32 [nnz]: the cluster graph (CSR, sorted).
+        vertex_cluster: int32 [vertex_count], owner cluster of each welded vertex (-1: no triangle).
+        vertex_counts: int32 [k], vertices each cluster owns.
+        centres: float64 [k, 3], radii: float64 [k]: influence spheres on the reference pose.
+    """
+
+    count: int
+    labels: np.ndarray
+    seeds: np.ndarray
+    values: np.ndarray
+    rounds: int
+    stop: str
+    shell: np.ndarray
+    triangle_counts: np.ndarray
+    neighbour_offsets: np.ndarray
+    neighbour_indices: np.ndarray
+    vertex_cluster: np.ndarray
+    vertex_counts: np.ndarray
+    centres: np.ndarray
+    radii: np.ndarray
+
+    def neighbours(self, c: int) -> np.ndarray:
+        """int32 [n]: the clusters sharing an edge with cluster ``c``."""
+        return self.neighbour_indices[self.neighbour_offsets[c]:self.neighbour_offsets[c + 1]]
+
+
+def vertex_clusters(topo: Topology, labels, count: int) -> np.ndarray:
+    """int32 [vertex_count]: the cluster holding most of each vertex's triangles (ties: lowest id; -1 for
+    a vertex no triangle uses)."""
+    return _owners(topo.triangles, topo.vertex_count, labels, count)
+
+
+def _cluster_graph(graph: TriangleGraph, labels: np.ndarray, k: int):
+    a = labels[graph.pairs[:, 0]].astype(np.int64)
+    b = labels[graph.pairs[:, 1]].astype(np.int64)
+    cross = a != b
+    key = np.unique(np.concatenate([a[cross] * k + b[cross], b[cross] * k + a[cross]]))
+    rows, cols = key // k, key % k
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=k))])
+    return offsets.astype(np.int32), cols.astype(np.int32)
+
+
+def _spheres(topo: Topology, welded: np.ndarray, labels: np.ndarray, k: int):
+    key = np.unique(np.repeat(labels.astype(np.int64), 3) * topo.vertex_count + topo.triangles.ravel())
+    c, v = key // topo.vertex_count, key % topo.vertex_count
+    n = np.bincount(c, minlength=k)
+    centres = np.stack([np.bincount(c, weights=welded[v, a], minlength=k) for a in range(3)], axis=1) / n[:, None]
+    dist = np.linalg.norm(welded[v] - centres[c], axis=1)
+    radii = np.zeros(k)
+    np.maximum.at(radii, c, dist)
+    return centres, radii
+
+
+def build_clusters(topo: Topology, reference_points, features, *, clusters: int, seeding: str = "farthest",
+                   cluster_seed=0, err: float = DEFAULT_ERR, max_rounds: int = DEFAULT_MAX_ROUNDS,
+                   graph: TriangleGraph | None = None) -> Clusters:
+    """Cluster ``topo`` by the Eq. 4.1 features with VRG and derive the cluster graph, vertex owners,
+    centres and radii (see the module docstring for every rule).
+
+    Args:
+        topo: the mesh topology.
+        reference_points: [points, 3] reference pose, input point order (seeding, centres, radii).
+        features: float [T], ``d`` (e.g. :func:`mean_deformation`).
+        clusters, seeding, cluster_seed, err, max_rounds: as :func:`variational_region_growing`.
+        graph: a prebuilt :func:`triangle_graph` of ``topo`` (with centroids), to reuse across calls.
+
+    Raises:
+        ValueError: ``clusters`` < 1, > triangles or < edge-connected shells; bad features, seeding,
+            err or max_rounds; reference points of the wrong shape or not finite.
+    """
+    welded = _welded_reference(topo, reference_points)
+    if graph is None:
+        graph = triangle_graph(topo, reference_points)
+    elif graph.centroids is None:
+        graph = TriangleGraph(graph.offsets, graph.indices, graph.pairs, graph.component,
+                              graph.component_count, welded[topo.triangles].mean(axis=1), graph.triangles,
+                              graph.vertex_count)
+    labels, seeds, values, rounds, stop = variational_region_growing(
+        graph, features, clusters=clusters, seeding=seeding, cluster_seed=cluster_seed, err=err,
+        max_rounds=max_rounds)
+    k = len(seeds)
+    lab = labels.astype(np.int64)
+    offsets, indices = _cluster_graph(graph, lab, k)
+    owner = vertex_clusters(topo, lab, k)
+    centres, radii = _spheres(topo, welded, lab, k)
+    return Clusters(
+        count=k, labels=labels, seeds=seeds, values=values, rounds=rounds, stop=stop,
+        shell=topo.shell_of_triangle[seeds].astype(np.int32),
+        triangle_counts=np.bincount(lab, minlength=k).astype(np.int32),
+        neighbour_offsets=offsets, neighbour_indices=indices, vertex_cluster=owner,
+        vertex_counts=np.bincount(owner[owner >= 0], minlength=k).astype(np.int32),
+        centres=centres, radii=radii,
+    )
