@@ -357,6 +357,21 @@ def test_bad_frame_mid_stream_skips_mesh_and_discards_partial_output(tmp_path):
         pipeline.correct_stage(path, tmp_path / "s.usda", device="cpu", chunk_frames=2, strict=True)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_chunk_checks_name_the_point_and_match_numpy(bad):
+    """The per-chunk checks of the streamed correction: a NaN, +Inf or -Inf anywhere names its time code and
+    point; the chunk's max |coordinate| is NumPy's max(abs(...)) (NaN when a value is NaN)."""
+    rng = np.random.default_rng(7)
+    chunk = rng.normal(scale=50.0, size=(3, 40, 3)).astype(np.float32)
+    times = np.array([11.0, 12.0, 13.0])
+    pipeline._check_finite(times, chunk)  # finite: no error
+    assert pipeline._max_abs(chunk) == float(np.max(np.abs(chunk)))
+    chunk[1, 17, 2] = bad
+    with pytest.raises(ValueError, match=r"^time code 12\.0: point 17 is NaN or Inf$"):
+        pipeline._check_finite(times, chunk)
+    np.testing.assert_equal(pipeline._max_abs(chunk), float(np.max(np.abs(chunk))))
+
+
 def _baked(out):
     """The output stage with UsdSkel.BakeSkinning run into its session layer (what a skinning viewer shows)."""
     stage = Usd.Stage.Open(str(out))

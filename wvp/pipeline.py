@@ -1017,11 +1017,20 @@ def convergence(shell_error, shell_floor, tolerance) -> np.ndarray:
 
 def _check_finite(time_codes, points) -> None:
     """ValueError naming the authored time code and the point of the first NaN/Inf in ``points`` [n, V, 3]."""
-    finite = np.isfinite(points).all(axis=2)
-    if finite.all():
+    # NaN propagates through min and max, and an Inf is one of them: two passes without a temporary decide;
+    # the per-point mask is built only to name the bad point
+    if points.size == 0 or (np.isfinite(points.min()) and np.isfinite(points.max())):
         return
+    finite = np.isfinite(points).all(axis=2)
     frame, point = (int(i[0]) for i in np.nonzero(~finite))
     raise ValueError(f"time code {float(time_codes[frame])!r}: point {point} is NaN or Inf")
+
+
+def _max_abs(points) -> float:
+    """max |coordinate| of ``points`` (0.0 when empty; NaN when any is NaN), as ``max(-min, max)``: no
+    temporary the size of ``points``."""
+    points = np.asarray(points)
+    return float(np.maximum(-points.min(), points.max())) if points.size else 0.0
 
 
 def _settle(futures) -> None:
@@ -1171,9 +1180,12 @@ def _correct_mesh_streamed(
                                  threads=1)
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
+        # the chunk's max |coordinate| (the float32 floor's scale), here on the worker rather than on the
+        # thread that hands chunks on
+        chunk_max_abs = _max_abs(out_pts)
         t1 = time.perf_counter()
         nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology)
-        return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
+        return res, skip, out_pts, nrm, chunk_max_abs, t1 - t0, time.perf_counter() - t1
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
     # concurrently (Warp CPU kernels release the GIL, so two chunks use two cores), one writer thread
@@ -1194,14 +1206,14 @@ def _correct_mesh_streamed(
     before, after, iters, converged = [], [], [], []
     frame_error = []  # [n] worst relative error over shells, per frame
     shell_error = np.zeros(topo.shell_count)  # worst relative error per shell over the frames
-    max_abs = [float(np.max(np.abs(rest))) if len(rest) else 0.0]
+    max_abs = [_max_abs(rest)]
     degenerate = 0
     begun = False
 
     def finish_oldest():
         nonlocal pending_write, written_frames, degenerate, begun
         chunk, fut = inflight.pop(0)
-        res, skip, out_pts, nrm, dt_correct, dt_normals = fut.result()
+        res, skip, out_pts, nrm, chunk_max_abs, dt_correct, dt_normals = fut.result()
         timings["correct"] += dt_correct
         timings["normals"] += dt_normals
         for name, value in getattr(res, "timings", {}).items():
@@ -1216,7 +1228,7 @@ def _correct_mesh_streamed(
         rel = np.where(np.isfinite(rel), rel, np.inf)
         frame_error.append(rel.max(axis=1))
         np.maximum(shell_error, rel.max(axis=0), out=shell_error)
-        max_abs[0] = max(max_abs[0], float(np.max(np.abs(out_pts))) if out_pts.size else 0.0)
+        max_abs[0] = max(max_abs[0], chunk_max_abs)
         degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
         mr.volume_target = float(np.sum(res.target_volume))
         if pending_write is not None:
