@@ -1170,17 +1170,20 @@ def _correct_mesh_streamed(
 
     def correct_chunk(chunk, pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals.
-        Errors name the chunk's authored time codes."""
+        Errors name the chunk's authored time codes; NaN/Inf points also the time code and point."""
         try:
             return correct_chunk_at(pts, lead, chunk)
         except ValueError as exc:
             if str(exc).startswith("time code"):
                 raise
-            raise ValueError(f"time codes {float(chunk[0])!r}..{float(chunk[-1])!r}: {exc}") from None
+            error = exc
+        # The correction refuses NaN/Inf input before any work (as_frames), naming only the frame of the
+        # batch; find the time code and point only then, so a chunk is scanned for them once, not twice.
+        _check_finite(chunk, pts)
+        raise ValueError(f"time codes {float(chunk[0])!r}..{float(chunk[-1])!r}: {error}") from None
 
     def correct_chunk_at(pts, lead, chunk):
         t0 = time.perf_counter()
-        _check_finite(chunk, pts)
         if warp_device:
             corrector = free_correctors.get()  # exclusive while this chunk runs
             try:
