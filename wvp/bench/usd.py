@@ -113,8 +113,13 @@ def run(argv=None) -> int:
         "cpu_count": os.cpu_count(),
     }
     if not cache.exists():
+        # in a child process: the generator holds the whole shot in memory, and a child forked from a
+        # process that large would report its size as the measured runs' peak RSS
         t0 = time.perf_counter()
-        generate_cache(cache, frames=args.frames, segments=args.segments, rings=args.rings)
+        script = ("import sys; from wvp.bench.usd import generate_cache; a = sys.argv; "
+                  "generate_cache(a[1], frames=int(a[2]), segments=int(a[3]), rings=int(a[4]))")
+        subprocess.run([sys.executable, "-c", script, str(cache), str(args.frames), str(args.segments),
+                        str(args.rings)], check=True)
         figures["generate_s"] = time.perf_counter() - t0
         print(f"generated {cache} in {figures['generate_s']:.1f} s", flush=True)
     figures["cache_bytes"] = cache.stat().st_size
@@ -168,6 +173,9 @@ def run(argv=None) -> int:
             mesh = report["meshes"][0]
             figures["max_relative_error_before"] = mesh["max_relative_error_before"]
             figures["max_relative_error_after"] = mesh["max_relative_error_after"]
+            iterations = [f["iterations"] for f in mesh["frames"]]
+            figures["mean_iterations"] = float(np.mean(iterations))
+            figures["max_iterations"] = int(np.max(iterations))
             figures["mesh_timings_s"] = mesh["timings_s"]
     finally:
         if not args.keep:
@@ -201,7 +209,8 @@ def _print(fig: dict) -> None:
         t = fig["stage_timings_s"]
         print("  stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
         print(
-            f"  volume error: before {fig['max_relative_error_before']:.3g}, after {fig['max_relative_error_after']:.3g}"
+            f"  volume error: before {fig['max_relative_error_before']:.3g}, after {fig['max_relative_error_after']:.3g}; "
+            f"iterations per frame {fig['mean_iterations']:.2f} (max {fig['max_iterations']})"
         )
     print(f"  command: {fig['correct']['command']}")
 
