@@ -42,15 +42,26 @@ acc_t wvp_denominator_term(float w, float3 g)
 
 #define WVP_HUGE ((acc_t)1e30)
 
+/* The triangle's normal along t d as a polynomial n(t) = (e1 + t f1) x (e2 + t f2) = n0 + t m1 + t^2 m2. */
+void wvp_normal_motion(acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db, acc3_t dc, acc3_t* n0, acc3_t* m1,
+                       acc3_t* m2)
+{
+    acc3_t e1 = b - a, e2 = c - a, f1 = db - da, f2 = dc - da;
+    *n0 = cross(e1, e2);
+    *m1 = cross(e1, f2) + cross(f1, e2);
+    *m2 = cross(f1, f2);
+}
+
 /* 6 x one triangle's volume coefficients along t d (points relative to the shell origin):
- * det(a + t da, b + t db, c + t dc) = c0 + c1 t + c2 t^2 + c3 t^3; out = (c0, c1, c2, c3). */
+ * det(a + t da, b + t db, c + t dc) = (a + t da) . n(t) = c0 + c1 t + c2 t^2 + c3 t^3; out = (c0, c1, c2, c3). */
 void wvp_cubic_triangle(acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db, acc3_t dc, acc_t* out)
 {
-    acc3_t bc = cross(b, c), dbc = cross(db, c) + cross(b, dc), dbdc = cross(db, dc);
-    out[0] = dot(a, bc);
-    out[1] = dot(da, bc) + dot(a, dbc);
-    out[2] = dot(da, dbc) + dot(a, dbdc);
-    out[3] = dot(da, dbdc);
+    acc3_t n0, m1, m2;
+    wvp_normal_motion(a, b, c, da, db, dc, &n0, &m1, &m2);
+    out[0] = dot(a, n0);
+    out[1] = dot(a, m1) + dot(da, n0);
+    out[2] = dot(a, m2) + dot(da, m1);
+    out[3] = dot(da, m2);
 }
 
 /* 6 x a virtual cap's coefficients (c1, c2, c3) from its loop centroid m, its mean direction dm and the loop
@@ -98,15 +109,16 @@ void wvp_quadratic_roots(acc_t c0, acc_t c1, acc_t c2, acc_t* neg, acc_t* pos)
 void wvp_flip_bounds(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db,
                      acc3_t dc, acc_t* neg, acc_t* pos)
 {
-    acc3_t e1 = b - a, e2 = c - a, f1 = db - da, f2 = dc - da;
+    acc3_t n0, m1, m2;
+    wvp_normal_motion(a, b, c, da, db, dc, &n0, &m1, &m2);
     acc3_t r = cross(rb - ra, rc - ra);
-    acc_t q0 = dot(r, cross(e1, e2));
+    acc_t q0 = dot(r, n0);
     if (!(q0 > (acc_t)0)) {
         *neg = -WVP_HUGE;
         *pos = WVP_HUGE;
         return;
     }
-    wvp_quadratic_roots(q0, dot(r, cross(e1, f2) + cross(f1, e2)), dot(r, cross(f1, f2)), neg, pos);
+    wvp_quadratic_roots(q0, dot(r, m1), dot(r, m2), neg, pos);
 }
 
 /* c1 x + c2 x^2 + c3 x^3 - target */

@@ -22,16 +22,17 @@ from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
     add_cap_terms,
+    bounds_from_motion,
     cap_volume,
-    triangle_volume6,
     cubic_cap,
-    cubic_triangle,
+    cubic_from_motion,
     denominator_term,
     exact_step,
-    flip_bounds,
     gradient,
+    normal_motion,
     paper_step,
     step_factor,
+    triangle_volume6,
 )
 
 assert BLOCK_DIM == 256
@@ -124,16 +125,14 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     ``(t⁻, t⁺)`` against the input triangle ``ra rb rc`` (:func:`flip_bounds`) and the factor they allow its
     corners for the linear step ``t_lin`` (:func:`step_factor`); ``(∓1e300)`` and 1 otherwise."""
     a = wp.vec3d(pa) - o
-    b = wp.vec3d(pb) - o
-    c = wp.vec3d(pc) - o
     va = wp.vec3d(da)
-    vb = wp.vec3d(db)
-    vc = wp.vec3d(dc)
-    cubic = cubic_triangle(a, b, c, va, vb, vc)
+    n0, m1, m2 = normal_motion(a, wp.vec3d(pb) - o, wp.vec3d(pc) - o, va, wp.vec3d(db), wp.vec3d(dc))
+    cubic = cubic_from_motion(a, va, n0, m1, m2)
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = float(1.0)
     if stepping != 0:
-        bounds = flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), a, b, c, va, vb, vc)
+        r = wp.vec3d(wp.cross(rb - ra, rc - ra))
+        bounds = bounds_from_motion(r, n0, m1, m2)
         phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(cubic[1], cubic[2], cubic[3], wp.abs(cubic[0])), bounds, phi
 

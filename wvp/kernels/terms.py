@@ -128,15 +128,30 @@ def paper_step(c: float, w: float, normal_dot_gradient: float, n: wp.vec3) -> wp
 
 
 @wp.func
+def normal_motion(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d):
+    """The triangle's normal along ``t·d`` as a polynomial: ``n(t) = (e₁ + t f₁) × (e₂ + t f₂) = n₀ + t m₁ +
+    t² m₂`` with edges ``e₁ = b - a``, ``e₂ = c - a`` and their changes ``f``; returns ``(n₀, m₁, m₂)``."""
+    e1 = b - a
+    e2 = c - a
+    f1 = db - da
+    f2 = dc - da
+    return wp.cross(e1, e2), wp.cross(e1, f2) + wp.cross(f1, e2), wp.cross(f1, f2)
+
+
+@wp.func
+def cubic_from_motion(a: wp.vec3d, da: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) -> wp.vec4d:
+    """``det(a + t da, b + t db, c + t dc) = (a + t da) · n(t)`` expanded: ``(a·n₀, a·m₁ + da·n₀,
+    a·m₂ + da·m₁, da·m₂)``."""
+    return wp.vec4d(wp.dot(a, n0), wp.dot(a, m1) + wp.dot(da, n0), wp.dot(a, m2) + wp.dot(da, m1), wp.dot(da, m2))
+
+
+@wp.func
 def cubic_triangle(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d) -> wp.vec4d:
     """6 × the coefficients of one triangle's volume term along ``t·d``: with points relative to the shell
     origin, ``det(a + t da, b + t db, c + t dc) = c₀ + c₁t + c₂t² + c₃t³`` (``det(x, y, z) = x · y × z``);
-    returns ``(c₀, c₁, c₂, c₃)`` in float64."""
-    bc = wp.cross(b, c)
-    dbc = wp.cross(db, c) + wp.cross(b, dc)
-    dbdc = wp.cross(db, dc)
-    return wp.vec4d(wp.dot(a, bc), wp.dot(da, bc) + wp.dot(a, dbc), wp.dot(da, dbc) + wp.dot(a, dbdc),
-                    wp.dot(da, dbdc))
+    returns ``(c₀, c₁, c₂, c₃)`` in float64 (:func:`normal_motion`, :func:`cubic_from_motion`)."""
+    n0, m1, m2 = normal_motion(a, b, c, da, db, dc)
+    return cubic_from_motion(a, da, n0, m1, m2)
 
 
 @wp.func
@@ -185,6 +200,15 @@ def quadratic_roots(c0: wp.float64, c1: wp.float64, c2: wp.float64) -> wp.vec2d:
 
 
 @wp.func
+def bounds_from_motion(r: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) -> wp.vec2d:
+    """:func:`flip_bounds` from the input normal ``r`` and the normal's polynomial (:func:`normal_motion`)."""
+    q0 = wp.dot(r, n0)
+    if not (q0 > wp.float64(0.0)):
+        return wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    return quadratic_roots(q0, wp.dot(r, m1), wp.dot(r, m2))
+
+
+@wp.func
 def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
                 da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d) -> wp.vec2d:
     """The step sizes ``(t⁻ < 0 < t⁺)`` at which the triangle's normal turns 90° away from its input normal.
@@ -198,17 +222,8 @@ def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec
     ended, so by induction no triangle's normal ever turns 90° against the input. A uniform push along the
     normals of a convex surface only grows its triangles (``q`` increases for ``t > 0``): it is never held
     back, while a sharp change of ``d`` across an edge shears the triangle and is."""
-    e1 = b - a
-    e2 = c - a
-    f1 = db - da
-    f2 = dc - da
-    r = wp.cross(rb - ra, rc - ra)
-    q0 = wp.dot(r, wp.cross(e1, e2))
-    if not (q0 > wp.float64(0.0)):
-        return wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
-    q1 = wp.dot(r, wp.cross(e1, f2) + wp.cross(f1, e2))
-    q2 = wp.dot(r, wp.cross(f1, f2))
-    return quadratic_roots(q0, q1, q2)
+    n0, m1, m2 = normal_motion(a, b, c, da, db, dc)
+    return bounds_from_motion(wp.cross(rb - ra, rc - ra), n0, m1, m2)
 
 
 @wp.func
