@@ -121,20 +121,22 @@ def measure(
 def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
                         ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64):
     """One triangle's share of its shell's exact step along ``d``: ``(c₁, c₂, c₃, |c₀|)``
-    (:func:`cubic_triangle`, points relative to ``o``); for a ``stepping`` shell also its no-flip bounds
+    (:func:`cubic_triangle`, points relative to ``o``; each triangle's terms in float32, as the measuring
+    passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip bounds
     ``(t⁻, t⁺)`` against the input triangle ``ra rb rc`` (:func:`flip_bounds`) and the factor they allow its
     corners for the linear step ``t_lin`` (:func:`step_factor`); ``(∓1e300)`` and 1 otherwise."""
-    a = wp.vec3d(pa) - o
-    va = wp.vec3d(da)
-    n0, m1, m2 = normal_motion(a, wp.vec3d(pb) - o, wp.vec3d(pc) - o, va, wp.vec3d(db), wp.vec3d(dc))
-    cubic = cubic_from_motion(a, va, n0, m1, m2)
+    o32 = wp.vec3(o)
+    a = pa - o32
+    n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
+    cubic = cubic_from_motion(a, da, n0, m1, m2)
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = float(1.0)
     if stepping != 0:
-        r = wp.vec3d(wp.cross(rb - ra, rc - ra))
-        bounds = bounds_from_motion(r, n0, m1, m2)
+        r = wp.cross(rb - ra, rc - ra)
+        bounds = bounds_from_motion(wp.vec3d(r), wp.vec3d(n0), wp.vec3d(m1), wp.vec3d(m2))
         phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
-    return wp.vec4d(cubic[1], cubic[2], cubic[3], wp.abs(cubic[0])), bounds, phi
+    return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
+                    wp.float64(wp.abs(cubic[0]))), bounds, phi
 
 
 @wp.func

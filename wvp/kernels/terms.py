@@ -139,10 +139,26 @@ def normal_motion(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, da: wp.vec3d, db: wp.ve
 
 
 @wp.func
+def normal_motion(a: wp.vec3, b: wp.vec3, c: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3):  # noqa: F811
+    """:func:`normal_motion` in float32 (the kernels' per-triangle terms, summed in float64)."""
+    e1 = b - a
+    e2 = c - a
+    f1 = db - da
+    f2 = dc - da
+    return wp.cross(e1, e2), wp.cross(e1, f2) + wp.cross(f1, e2), wp.cross(f1, f2)
+
+
+@wp.func
 def cubic_from_motion(a: wp.vec3d, da: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) -> wp.vec4d:
     """``det(a + t da, b + t db, c + t dc) = (a + t da) · n(t)`` expanded: ``(a·n₀, a·m₁ + da·n₀,
     a·m₂ + da·m₁, da·m₂)``."""
     return wp.vec4d(wp.dot(a, n0), wp.dot(a, m1) + wp.dot(da, n0), wp.dot(a, m2) + wp.dot(da, m1), wp.dot(da, m2))
+
+
+@wp.func
+def cubic_from_motion(a: wp.vec3, da: wp.vec3, n0: wp.vec3, m1: wp.vec3, m2: wp.vec3) -> wp.vec4:  # noqa: F811
+    """:func:`cubic_from_motion` in float32."""
+    return wp.vec4(wp.dot(a, n0), wp.dot(a, m1) + wp.dot(da, n0), wp.dot(a, m2) + wp.dot(da, m1), wp.dot(da, m2))
 
 
 @wp.func
