@@ -2,10 +2,11 @@
 
 A schedule owns its array layout, its buffers and its launch geometry; :class:`wvp.core.corrector.
 VolumeCorrector` owns the shared sums, the stop test and the one loop that calls :meth:`Schedule.run_pass`
-for ``k = 0 … iterations`` until no frame steps again. Pass ``k`` moves the points by the step of pass
-``k - 1`` (none when ``k = 0``), measures the volume and gradient, and calls ``corrector.control`` (the stop
-test, ``step_control``) for the frames it measured. Every schedule computes the same correction (to float32
-rounding; the vertex-major step's float16 directions to 1e-3 of the largest move):
+until no frame steps again (or ``iterations`` passes ran). A pass moves the points by the step the previous
+pass solved for (none on the first), measures the volume and gradient, runs the stop test
+(``corrector.control``) and, in wvp mode, solves the next exact step (the schedule's cubic pass, then
+``corrector.solve``). Every schedule computes the same correction (to float32 rounding; the vertex-major
+step's float16 directions to 1e-3 of the largest move):
 
 - :class:`FrameMajor` (``"split"``): ``[frames, slots]`` arrays, a step pass then a measuring pass with block
   reductions (:mod:`wvp.kernels.correction`); the CUDA default for small meshes.
@@ -25,7 +26,7 @@ from ..kernels import correction as ck
 from ..kernels import normals as nk
 from ..kernels import serial as sk
 from ..kernels import volume as vk
-from ..tolerances import BLOCK_DIM, tol
+from ..tolerances import BLOCK_DIM
 
 SCHEDULES = ("vertex", "split", "serial")
 #: CUDA default: the vertex-major schedule from this many vertices on, the split one below (a small mesh
@@ -45,7 +46,7 @@ def _zeros(shape, dtype, device):
 
 
 class Schedule:
-    """The interface: buffers sized for ``capacity`` frames, ``begin`` a chunk, ``run_pass(k)``, ``points``.
+    """The interface: buffers sized for the corrector's frames, ``begin`` a chunk, ``run_pass``, ``points``.
 
     Attributes:
         name: the schedule's name (``SCHEDULES`` or ``"paper"``).
@@ -58,7 +59,7 @@ class Schedule:
     name = ""
     frame_major = True
     frame_pad = 1
-    volume_scale = 1.0
+    volume_scale = 1.0 / 3.0
     use_loop_sums = 1
 
     def __init__(self, corrector):
@@ -73,9 +74,12 @@ class Schedule:
         float32 [1 or frames, slots] (frame-major; see :meth:`VolumeCorrector.weights`)."""
         raise NotImplementedError
 
-    def run_pass(self, k: int) -> None:
-        """Pass ``k``: the step of pass ``k - 1`` (``k > 0``), the measuring pass, ``corrector.control``."""
-        raise NotImplementedError
+    def run_pass(self, first: bool) -> None:
+        """One pass: the step the previous pass solved for (none when ``first``), the measuring pass,
+        ``corrector.control`` and, in wvp mode, the next exact step. The wvp schedules share
+        :meth:`VolumeCorrector.wvp_pass` and implement its parts (``step``, ``measure``, ``measure_volume``,
+        ``launch_cubic``, ``launch_scale``, ``cap_cubic``)."""
+        self.vc.wvp_pass(self, first)
 
     def points(self) -> wp.array:
         """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
@@ -83,7 +87,7 @@ class Schedule:
 
 
 class _FrameMajorBuffers(Schedule):
-    """A frame-major schedule's work buffers: points, gradients and clamp radii, ``[frames, slots]``."""
+    """A frame-major wvp schedule's work buffers: points, gradients and flip factors, ``[frames, slots]``."""
 
     def __init__(self, corrector):
         super().__init__(corrector)
@@ -91,77 +95,131 @@ class _FrameMajorBuffers(Schedule):
         F, S = vc.frame_capacity, vc.dt.slot_count
         self.p_a = _zeros((F, S), wp.vec3, vc.device)
         self.g_a = _zeros((F, S), wp.vec3, vc.device)
-        self.radius = _zeros((F, S), wp.float32, vc.device)
-
-
-class FrameMajor(_FrameMajorBuffers):
-    """``"split"``: a step pass (``ck.apply_step``), then ``ck.measure`` with block reductions."""
-
-    name = "split"
-    volume_scale = 1.0 / 3.0
-
-
-    def begin(self, x, frames, weight):
-        self.x, self.F, self.weight, self.current = x, frames, weight, x
-
-    def run_pass(self, k):
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        if k > 0:  # the first step writes p_a; x is never written
-            wp.launch(ck.apply_step, dim=(F, dt.slot_count),
-                      inputs=[self.current, self.g_a[:F], vc.coefficient, self.weight, self.radius[:F],
-                              dt.block_shell, vc.shell_count],
-                      outputs=[self.p_a[:F]], device=vc.device)
-            self.current = self.p_a[:F]
-        wp.launch(ck.measure, dim=(F, dt.slot_count),
-                  inputs=[self.current, self.weight, 1 if k == 0 else 0, tol.max_step_fraction,
-                          dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, vc.origin, dt.loop_next,
-                          dt.slot_loop, vc.shell_count],
-                  outputs=[self.g_a[:F], self.radius[:F], vc.volume_sum, vc.denominator, vc.loop_sum,
-                           vc.loop_cross],
-                  block_dim=BLOCK_DIM, device=vc.device)
-        vc.control(F, k, schedule=self)
-
-    def points(self):
-        return self.current
-
-
-class Serial(_FrameMajorBuffers):
-    """``"serial"``: block-serial step / scatter / vertex-sum passes (:mod:`wvp.kernels.serial`)."""
-
-    name = "serial"
-
+        self.factor = wp.full((F, S), 1.0, dtype=wp.float32, device=vc.device)  # the cubic's per-vertex minimum
 
     def begin(self, x, frames, weight):
         self.x, self.F, self.weight = x, frames, weight
-
-    def run_pass(self, k):
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        lay, shells, dev = dt.layout, vc.shell_count, vc.device
-        points, grads, radius = self.p_a[:F], self.g_a[:F], self.radius[:F]
-        blocks = (F, lay.slot_count // BLOCK_DIM)
-        first = 1 if k == 0 else 0
-        # k = 0 copies the input (zero coefficient) and clears g and the radii; later passes step in place
-        wp.launch(sk.serial_step, dim=blocks,
-                  inputs=[self.x if k == 0 else points, grads, vc.no_step if k == 0 else vc.coefficient,
-                          self.weight, radius, dt.block_shell, shells, first],
-                  outputs=[points], device=dev)
-        wp.launch(sk.serial_scatter, dim=(F, lay.triangle_slot_count // BLOCK_DIM),
-                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, shells, first],
-                  outputs=[grads, vc.volume_sum, radius], device=dev)
-        wp.launch(sk.serial_vertex_sums, dim=blocks,
-                  inputs=[points, grads, self.weight, first, tol.max_step_fraction, dt.block_shell, vc.origin,
-                          dt.loop_next, dt.slot_loop, shells],
-                  outputs=[radius, vc.denominator, vc.loop_sum, vc.loop_cross], device=dev)
-        vc.control(F, k, schedule=self)
+        wp.copy(self.p_a[:frames], x)
 
     def points(self):
         return self.p_a[: self.F]
+
+    def cap_cubic(self) -> None:
+        """The caps' share of the exact step (open shells only)."""
+        F = self.F
+        self.vc.cap_cubic(self.p_a[:F], self.g_a[:F], self.weight, 1.0, F)
+
+    def cap_volume(self) -> None:
+        """The caps' volume sums of a volume-only pass (open shells only)."""
+        self.vc.cap_volume_terms(self.p_a[: self.F], self.F)
+
+    def cubic_inputs(self, stage: int, first: bool) -> list:
+        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage``."""
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        return [self.p_a[:F], self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
+                vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
+
+    def cubic_outputs(self) -> list:
+        vc = self.vc
+        return [vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.factor[: self.F], vc.flagged]
+
+
+class FrameMajor(_FrameMajorBuffers):
+    """``"split"``: ``ck.apply_step``, then ``ck.measure`` / ``ck.volume`` and ``ck.cubic`` with block
+    reductions."""
+
+    name = "split"
+
+    def step(self) -> None:
+        vc, F = self.vc, self.F
+        wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count),
+                  inputs=[self.g_a[:F], vc.coefficient, self.weight, vc.dt.block_shell, vc.shell_count],
+                  outputs=[self.p_a[:F]], device=vc.device)
+
+    def measure(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(ck.measure, dim=(F, dt.slot_count),
+                  inputs=[self.p_a[:F], self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell,
+                          vc.origin, dt.loop_next, dt.slot_loop, vc.active, vc.shell_count],
+                  outputs=[self.g_a[:F], vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
+                  block_dim=BLOCK_DIM, device=vc.device)
+
+    def measure_volume(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(ck.volume, dim=(F, dt.layout.triangle_slot_count),
+                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], block_dim=BLOCK_DIM, device=vc.device)
+        self.cap_volume()
+
+    def launch_cubic(self, stage: int, first: bool) -> None:
+        """A ``ck.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(ck.cubic, dim=(F, dt.layout.triangle_slot_count), inputs=self.cubic_inputs(stage, first),
+                  outputs=self.cubic_outputs(), block_dim=BLOCK_DIM, device=vc.device)
+
+    def launch_scale(self) -> None:
+        """The directions scaled by the factors stage 0 lowered."""
+        vc, F = self.vc, self.F
+        wp.launch(ck.scale_directions, dim=(F, vc.dt.slot_count), inputs=[self.factor[:F]],
+                  outputs=[self.g_a[:F]], device=vc.device)
+
+
+class Serial(_FrameMajorBuffers):
+    """``"serial"``: the block-serial kernels of :mod:`wvp.kernels.serial`, one CPU thread a block."""
+
+    name = "serial"
+    volume_scale = 1.0  # the scatter and the volume pass sum the volume itself
+
+    def begin(self, x, frames, weight):
+        super().begin(x, frames, weight)
+        self.g_a[:frames].zero_()  # the scatter adds into it (the steps clear it afterwards)
+
+    def blocks(self, count: int) -> tuple:
+        return (self.F, count // BLOCK_DIM)
+
+    def step(self) -> None:
+        # the step also clears g for the scatter
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
+                  inputs=[self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
+                  outputs=[self.p_a[:F]], device=vc.device)
+
+    def measure(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        points, grads, shells = self.p_a[:F], self.g_a[:F], vc.shell_count
+        wp.launch(sk.serial_scatter, dim=self.blocks(dt.layout.triangle_slot_count),
+                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells],
+                  outputs=[grads, vc.volume_sum], device=vc.device)
+        wp.launch(sk.serial_vertex_sums, dim=self.blocks(dt.slot_count),
+                  inputs=[points, grads, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop,
+                          vc.active, shells],
+                  outputs=[vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
+
+    def measure_volume(self) -> None:
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
+                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], device=vc.device)
+        self.cap_volume()
+
+    def launch_cubic(self, stage: int, first: bool) -> None:
+        """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
+        vc = self.vc
+        wp.launch(sk.serial_cubic, dim=self.blocks(vc.dt.layout.triangle_slot_count),
+                  inputs=self.cubic_inputs(stage, first), outputs=self.cubic_outputs(), device=vc.device)
+
+    def launch_scale(self) -> None:
+        """The directions scaled by the factors stage 0 lowered."""
+        vc, F = self.vc, self.F
+        wp.launch(sk.serial_scale_directions, dim=self.blocks(vc.dt.slot_count), inputs=[self.factor[:F]],
+                  outputs=[self.g_a[:F]], device=vc.device)
 
 
 class Paper(Schedule):
     """``mode="paper"``: loop centroids, prism volumes, the thesis's normals and ⟨n, g⟩, Eq. 2.3 / 3.4."""
 
     name = "paper"
+    volume_scale = 1.0
     use_loop_sums = 0
 
     def __init__(self, corrector):
@@ -177,10 +235,10 @@ class Paper(Schedule):
         self.F, self.weight = frames, weight
         wp.copy(self.p_a[:frames], x)
 
-    def run_pass(self, k):
+    def run_pass(self, first):
         vc, dt, F, dev = self.vc, self.vc.dt, self.F, self.vc.device
         lay, shells, points = dt.layout, vc.shell_count, self.p_a[:F]
-        if k > 0:
+        if not first:
             wp.launch(ck.paper_update, dim=(F, lay.slot_count),
                       inputs=[points, self.normals[:F], self.ndg[:F], self.weight, vc.coefficient, dt.slot_shell,
                               shells], device=dev)
@@ -194,7 +252,7 @@ class Paper(Schedule):
         wp.launch(nk.paper_normals, dim=(F, lay.slot_count),
                   inputs=[points, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell, shells],
                   outputs=[self.normals[:F], self.ndg[:F], vc.denominator], block_dim=BLOCK_DIM, device=dev)
-        vc.control(F, k, schedule=self)
+        vc.control(F, schedule=self)
 
     def points(self):
         return self.p_a[: self.F]
