@@ -224,11 +224,20 @@ def convergence(shell_error, shell_floor, tolerance) -> np.ndarray:
 
 def _check_finite(time_codes, points) -> None:
     """ValueError naming the authored time code and the point of the first NaN/Inf in ``points`` [n, V, 3]."""
-    finite = np.isfinite(points).all(axis=2)
-    if finite.all():
+    # NaN propagates through min and max, and an Inf is one of them: two passes without a temporary decide;
+    # the per-point mask is built only to name the bad point
+    if points.size == 0 or (np.isfinite(points.min()) and np.isfinite(points.max())):
         return
+    finite = np.isfinite(points).all(axis=2)
     frame, point = (int(i[0]) for i in np.nonzero(~finite))
     raise ValueError(f"time code {float(time_codes[frame])!r}: point {point} is NaN or Inf")
+
+
+def _max_abs(points) -> float:
+    """max |coordinate| of ``points`` (0.0 when empty; NaN when any is NaN), as ``max(-min, max)``: no
+    temporary the size of ``points``."""
+    points = np.asarray(points)
+    return float(np.maximum(-points.min(), points.max())) if points.size else 0.0
 
 
 def _converged(res, skip: int, tolerance: float) -> np.ndarray:

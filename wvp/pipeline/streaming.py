@@ -18,6 +18,7 @@ from .prepare import (
     _check_finite,
     _converged,
     _corner_normals_for,
+    _max_abs,
     _mesh_topology,
     _normals_for,
     check_encloses_volume,
@@ -188,17 +189,20 @@ def _correct_mesh_streamed(
 
     def correct_chunk(chunk, pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals.
-        Errors name the chunk's authored time codes."""
+        Errors name the chunk's authored time codes; NaN/Inf points also the time code and point."""
         try:
             return correct_chunk_at(pts, lead, chunk)
         except ValueError as exc:
             if str(exc).startswith("time code"):
                 raise
-            raise ValueError(f"time codes {float(chunk[0])!r}..{float(chunk[-1])!r}: {exc}") from None
+            error = exc
+        # The correction refuses NaN/Inf input before any work (as_frames), naming only the frame of the
+        # batch; find the time code and point only then, so a chunk is scanned for them once, not twice.
+        _check_finite(chunk, pts)
+        raise ValueError(f"time codes {float(chunk[0])!r}..{float(chunk[-1])!r}: {error}") from None
 
     def correct_chunk_at(pts, lead, chunk):
         t0 = time.perf_counter()
-        _check_finite(chunk, pts)
         if warp_device:
             corrector = free_correctors.get()  # exclusive while this chunk runs
             try:
@@ -215,10 +219,13 @@ def _correct_mesh_streamed(
                                  threads=1)
             skip = 0 if lead is None else 1
         out_pts = np.asarray(res.points, dtype=np.float32)[skip:]
+        # the chunk's max |coordinate| (the float32 floor's scale), here on the worker rather than on the
+        # thread that hands chunks on
+        chunk_max_abs = _max_abs(out_pts)
         t1 = time.perf_counter()
         nrm = _normals_for(src, out_pts, normals, weld_map=weld_map, topology=normals_topology,
                            corner_normals=corner_normals)
-        return res, skip, out_pts, nrm, t1 - t0, time.perf_counter() - t1
+        return res, skip, out_pts, nrm, chunk_max_abs, t1 - t0, time.perf_counter() - t1
 
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
     # concurrently (Warp CPU kernels release the GIL, so two chunks use two cores), one writer thread
@@ -239,14 +246,14 @@ def _correct_mesh_streamed(
     before, after, iters, converged, stop_floors = [], [], [], [], []
     frame_error = []  # [n] worst relative error over shells, per frame
     shell_error = np.zeros(topo.shell_count)  # worst relative error per shell over the frames
-    max_abs = [float(np.max(np.abs(rest))) if len(rest) else 0.0]
+    max_abs = [_max_abs(rest)]
     degenerate = 0
     begun = False
 
     def finish_oldest():
         nonlocal pending_write, written_frames, degenerate, begun
         chunk, fut = inflight.pop(0)
-        res, skip, out_pts, nrm, dt_correct, dt_normals = fut.result()
+        res, skip, out_pts, nrm, chunk_max_abs, dt_correct, dt_normals = fut.result()
         timings["correct"] += dt_correct
         timings["normals"] += dt_normals
         for name, value in getattr(res, "timings", {}).items():
@@ -262,7 +269,7 @@ def _correct_mesh_streamed(
         rel = np.where(np.isfinite(rel), rel, np.inf)
         frame_error.append(rel.max(axis=1))
         np.maximum(shell_error, rel.max(axis=0), out=shell_error)
-        max_abs[0] = max(max_abs[0], float(np.max(np.abs(out_pts))) if out_pts.size else 0.0)
+        max_abs[0] = max(max_abs[0], chunk_max_abs)
         degenerate = max(degenerate, int(getattr(res, "degenerate_triangles", 0)))
         mr.volume_target = float(np.sum(res.target_volume))
         if pending_write is not None:
