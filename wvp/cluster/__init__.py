@@ -105,8 +105,9 @@ largest ``DGV_v`` (a scale, not a min–max shift: a shift would give the least 
 weight everywhere and leave its ``ΔV_c`` unrestorable); a frame whose largest value is 0 stays 0.
 """
 
-from .build import Clusters, build_clusters, shot_clusters, vertex_clusters
+from .build import Clusters, build_clusters, clusters_from_labels, shot_clusters, vertex_clusters
 from .features import FeatureAccumulator, mean_deformation
+from .files import read_clusters, write_clusters
 from .influence import (
     INFLUENCE_MODES,
     blend_weights,
@@ -137,11 +138,14 @@ __all__ = [
     "cluster_volume_change",
     "cluster_volumes",
     "cluster_weights_at_vertices",
+    "clusters_from_labels",
     "influence_weights",
     "mean_deformation",
+    "read_clusters",
     "shot_clusters",
     "smooth_volume_changes",
     "triangle_graph",
     "variational_region_growing",
     "vertex_clusters",
+    "write_clusters",
 ]

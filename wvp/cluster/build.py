@@ -109,8 +109,31 @@ def build_clusters(topo: Topology, reference_points, features, *, clusters: int,
     labels, seeds, values, rounds, stop = variational_region_growing(
         graph, features, clusters=clusters, seeding=seeding, cluster_seed=cluster_seed, err=err,
         max_rounds=max_rounds)
+    return clusters_from_labels(topo, reference_points, labels, seeds=seeds, values=values, rounds=rounds,
+                                stop=stop, graph=graph)
+
+
+def clusters_from_labels(topo: Topology, reference_points, labels, *, seeds, values, rounds: int, stop: str,
+                         graph: TriangleGraph | None = None) -> Clusters:
+    """The :class:`Clusters` of given VRG results (``labels`` int [T], ``seeds`` int [k], ``values`` float
+    [k]): the cluster graph, vertex owners, centres and radii derived as :func:`build_clusters` does (a
+    clusters file read back, :mod:`wvp.cluster.files`).
+
+    Raises:
+        ValueError: labels of the wrong length, out of ``[0, k)``, or a cluster without triangles.
+    """
+    welded = _welded_reference(topo, reference_points)
+    seeds = np.asarray(seeds, dtype=np.int32)
     k = len(seeds)
-    lab = labels.astype(np.int64)
+    lab = np.asarray(labels, dtype=np.int64)
+    if lab.shape != (topo.triangle_count,) or (k and (lab.min() < 0 or lab.max() >= k)):
+        raise ValueError(f"labels must be {topo.triangle_count} cluster ids in [0, {k})")
+    if np.bincount(lab, minlength=k).min(initial=1) == 0:
+        raise ValueError("every cluster needs at least one triangle")
+    if graph is None:
+        graph = triangle_graph(topo)
+    labels = lab.astype(np.int32)
+    values = np.asarray(values, dtype=np.float64)
     offsets, indices = _cluster_graph(graph, lab, k)
     owner = vertex_clusters(topo, lab, k)
     centres, radii = _spheres(topo, welded, lab, k)

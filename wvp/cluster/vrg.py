@@ -8,11 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.settings import SEEDINGS
 from ..mesh import Topology
 from ..tolerances import tol
-
-SEEDINGS = ("farthest", "random")
-
 
 #: VRG stops when the mean squared seed-to-mean distance falls below ``DEFAULT_ERR × var(d)``.
 DEFAULT_ERR = 1e-2

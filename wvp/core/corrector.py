@@ -179,8 +179,10 @@ class VolumeCorrector:
             wp.load_module(module, device=device)
         if settings.method == "local":
             from ..kernels import cluster as clk
+            from ..kernels import cluster_solve as csk
 
             wp.load_module(clk, device=device)
+            wp.load_module(csk, device=device)
         schedule = schedule or default_schedule(device, topo.vertex_count)
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")

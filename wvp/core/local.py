@@ -32,6 +32,7 @@ import warp as wp
 
 from .. import cluster as cl
 from ..kernels import cluster as clk
+from ..kernels import cluster_solve as csk
 from ..tolerances import tol
 from .schedules import Schedule
 
@@ -245,7 +246,7 @@ class Local(Schedule):
 
     def _solve(self, resolve: int) -> None:
         vc, F, k = self.vc, self.F, self.k
-        wp.launch(clk.solve_frames, dim=F,
+        wp.launch(csk.solve_frames, dim=F,
                   inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
                           self.cluster_shell, self.rate, self.paper_denominator, self.jacobian,
                           1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),

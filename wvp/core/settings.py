@@ -12,14 +12,14 @@ import dataclasses
 import numbers
 from dataclasses import dataclass
 
-from ..cluster import SEEDINGS
-
 METHODS = ("global", "deformation", "local")
 MODES = ("wvp", "paper")
 MEASURES = ("frobenius", "strain")
 WEIGHTINGS = ("complement", "direct")
 INFLUENCES = ("none", "cluster", "paper", "falloff")
 SOLVERS = ("joint", "cluster")
+#: The VRG seedings of the local method's clusters (:mod:`wvp.cluster`).
+SEEDINGS = ("farthest", "random")
 
 #: DG measure and weighting of each mode when not given: the thesis's ‖Q‖_F with complement weights in
 #: both (the strain measure weighted directly localises the correction but is an option: docs/method.md §5).

@@ -1,29 +1,25 @@
-"""Kernels of the local method (thesis Ch. 4, method §7): per-cluster volumes, their Jacobian, Eq. 4.3–4.5
-and the per-frame cluster solve, batched over frames. Orchestration is :mod:`wvp.core.local`; the host
-reference of every formula is :mod:`wvp.cluster`.
+"""Kernels of the local method (thesis Ch. 4, method §7): per-cluster volumes, their Jacobian, the frame
+targets (Eq. 4.3), the step owners, the no-flip safeguard and the step, Eq. 4.4–4.5 weights, batched over
+frames. The per-frame solve is :mod:`wvp.kernels.cluster_solve`; orchestration :mod:`wvp.core.local`; the
+host reference of the clusters and of Eq. 4.3–4.5 is :mod:`wvp.cluster`.
 
 Layout: points, gradients and weights are frame-major ``[frames, slots]`` (the corrector's slot layout);
 per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``.
 Triangles come as one list of vertex-slot triples sorted by cluster (``tri_slots``, ``tri_cluster``).
 
-- cluster volume (§4.3): ``mode="wvp"``: the cones ``1/6 (a-o_c)·((b-o_c)×(c-o_c))`` of the cluster's
-  triangles to its apex ``o_c``: in the rest pose the shell's rest centroid (so the rest cluster volumes
-  add up to the shell volume), in a frame that point carried by the cluster's best-fit rigid motion
-  (:func:`apexes`), so a cluster that moves rigidly keeps its volume; ``mode="paper"``: the thesis's prism
-  (Eq. 2.1) summed over the cluster's triangles. The shell volume (cones to the shell origin, or prisms,
-  plus the virtual caps of open shells) is summed in the same launch.
-- step: cluster ``c`` moves the vertices it steps by ``u_v = t_c w_v g_v`` (``g_v`` the shell's volume
-  gradient, ``w_v`` the weight); ``J[a, c] = ∂Vol_a/∂t_c = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` with
-  ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), the apex held where it is (it moves with the cluster's mean
-  motion, a lower-order term the iteration absorbs).
-- solve (per frame): ``r_c = T_c − Vol_c`` (``T`` the frame's cluster targets, Eq. 4.3 applied), ``R_s`` the
-  shell's residual; ``t = J⁻¹ (r + λ s)`` with ``s`` the clusters' shares of their shell (``|ΔV_c|`` over the
-  shell's sum) and ``λ_s`` chosen so that the shell's linearised change ``Σ_c G_c t_c`` (``G_c = Σ w|g|²``
-  over the vertices ``c`` steps) equals ``R_s``: the shell-level constraint, absorbed by the clusters in
-  proportion to their change. ``solver="cluster"`` uses ``diag(J)``, ``"joint"`` the full ``k×k`` system
-  (LU with partial pivoting, float64). A cluster whose column of ``J`` is empty (it steps no vertex) is
-  left out: its change falls to the shell-level constraint. Paper mode: Eq. 4.2,
-  ``t_c = ΔV_c / Σ_{v∈c} |g_v|²`` (``⟨n_v, g_v⟩ n_v = g_v``), no shell-level term.
+Two volumes per cluster:
+
+- the **additive** volume (:func:`triangle_terms`): the cones of the cluster's triangles to its shell's
+  origin (paper: the thesis prisms, Eq. 2.1). They add up to the shell's volume (open shells: plus the
+  virtual caps), so restoring them restores the shell; this is what the correction solves for.
+- the **rigid-invariant** volume (§4.3's per-cluster volume in wvp mode, :func:`rigid_volumes`): the cones
+  to an apex that is the shell's rest centroid in the rest pose and is carried by the cluster's best-fit
+  rigid motion in a frame (:func:`apexes`), so a cluster that only moves keeps it. Its change
+  ``ΔV_c`` says how much volume cluster ``c`` lost (:func:`frame_targets`).
+
+The step: cluster ``c`` moves the vertices it steps (:func:`step_owners`) by ``u_v = t_c w_v g_v`` (``g_v`` the
+shell's volume gradient, ``w_v`` the weight); ``J[a, c] = ∂Vol_a/∂t_c = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v,
+w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the additive volumes.
 """
 
 import warp as wp
@@ -31,13 +27,6 @@ import warp as wp
 from .normals import ring_normal_sum
 from .terms import cone_volume, flip_bounds, gradient, prism_volume
 
-#: Most times a frame's step that raised its error is halved before the frame falls back (``solve_frames``).
-MAX_HALVINGS = wp.constant(2)
-#: A pass that leaves more than this fraction of the merit has stalled: the frame falls back to the
-#: shell-level step (``solve_frames``).
-STALL = wp.constant(wp.float64(0.25))
-#: The shell-level fallback steps the clusters holding more than this share of their shell's change.
-FALLBACK_SHARE = wp.constant(wp.float64(1.0e-3))
 
 @wp.func
 def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) -> wp.float64:
@@ -422,270 +411,6 @@ def step_owners(
                 best = c
                 value = x
     step_owner[f, s] = best
-
-
-@wp.func
-def solve_in_place(jacobian: wp.array(dtype=wp.float64), base: int, k: int, rhs: wp.array(dtype=wp.float64),
-                   rb: int, count: int) -> int:
-    """LU with partial pivoting of the ``k×k`` block at ``jacobian[base:]`` (row-major, overwritten), then
-    ``count`` right-hand sides ``rhs[rb + r k : rb + (r + 1) k]`` solved in place. Returns 0 when a pivot
-    is 0 (the rows are then left partly eliminated)."""
-    for col in range(k):
-        piv = col
-        big = wp.abs(jacobian[base + col * k + col])
-        for r in range(col + 1, k):
-            x = wp.abs(jacobian[base + r * k + col])
-            if x > big:
-                big = x
-                piv = r
-        if big == wp.float64(0.0):
-            return 0
-        if piv != col:
-            for j in range(k):
-                tmp = jacobian[base + col * k + j]
-                jacobian[base + col * k + j] = jacobian[base + piv * k + j]
-                jacobian[base + piv * k + j] = tmp
-            for q in range(count):
-                tmp = rhs[rb + q * k + col]
-                rhs[rb + q * k + col] = rhs[rb + q * k + piv]
-                rhs[rb + q * k + piv] = tmp
-        inv = wp.float64(1.0) / jacobian[base + col * k + col]
-        for r in range(col + 1, k):
-            factor = jacobian[base + r * k + col] * inv
-            if factor != wp.float64(0.0):
-                for j in range(col + 1, k):
-                    jacobian[base + r * k + j] = jacobian[base + r * k + j] - factor * jacobian[base + col * k + j]
-                for q in range(count):
-                    rhs[rb + q * k + r] = rhs[rb + q * k + r] - factor * rhs[rb + q * k + col]
-    for q in range(count):
-        for ii in range(k):
-            r = k - 1 - ii
-            acc = rhs[rb + q * k + r]
-            for j in range(r + 1, k):
-                acc -= jacobian[base + r * k + j] * rhs[rb + q * k + j]
-            rhs[rb + q * k + r] = acc / jacobian[base + r * k + r]
-    return 1
-
-
-@wp.func
-def changed(share: wp.float64) -> wp.float64:
-    """1 for a cluster with more than ``FALLBACK_SHARE`` of its shell's change, else 0 (the fallback steps
-    those alike; a rigid cluster's float32 noise stays below it)."""
-    if share > FALLBACK_SHARE:
-        return wp.float64(1.0)
-    return wp.float64(0.0)
-
-
-@wp.kernel
-def solve_frames(
-    cluster_volume: wp.array(dtype=wp.float64),
-    shell_volume: wp.array(dtype=wp.float64),
-    target: wp.array(dtype=wp.float64),
-    share: wp.array(dtype=wp.float64),
-    shell_target: wp.array(dtype=wp.float64),
-    cluster_shell: wp.array(dtype=wp.int32),
-    shell_rate: wp.array(dtype=wp.float64),
-    paper_denominator: wp.array(dtype=wp.float64),
-    jacobian: wp.array(dtype=wp.float64),
-    paper: int,
-    joint: int,
-    resolve: int,
-    tolerance: wp.float64,
-    iterations: int,
-    pass_index: wp.array(dtype=wp.int32),
-    k: int,
-    shells: int,
-    rhs: wp.array(dtype=wp.float64),
-    shell_sums: wp.array(dtype=wp.float64),
-    previous_error: wp.array(dtype=wp.float64),
-    step: wp.array(dtype=wp.float64),
-    error: wp.array(dtype=wp.float64),
-    assigned: wp.array(dtype=wp.float64),
-    retry: wp.array(dtype=wp.int32),
-    halvings: wp.array(dtype=wp.int32),
-    stepping: wp.array(dtype=wp.int32),
-    fallback: wp.array(dtype=wp.int32),
-    shell_first: wp.array(dtype=wp.float64),
-    shell_now: wp.array(dtype=wp.float64),
-    iteration_count: wp.array(dtype=wp.int32),
-    any_active: wp.array(dtype=wp.int32),
-):
-    """Launch [frames], after the measuring pass ``pass_index[0]``: the stop test and the frame's steps ``t``.
-
-    The frame's error is the largest of its shells' ``|R_s| / |V⁰_s|`` and its clusters' ``|r_c + λ s_c| /
-    |V⁰_s|`` (the cluster residual left once the shell-level term is taken; paper: ``|r_c| / |V⁰_s|``). A
-    frame steps again while it exceeds ``tolerance`` and passes remain; in wvp mode a step that did not
-    lower the merit (the sum of the squared relative errors, which a Newton step lowers) is halved instead
-    (``retry``: back half way, at most ``MAX_HALVINGS`` times); a frame whose merit no longer falls by a
-    factor ``1 / STALL`` a pass, or whose halvings ran out, falls back to the shell-level step alone:
-    ``t_c = λ_s`` for every cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them
-    (``fallback``: its clusters' targets are out of reach from there; its shells are still restored, and the
-    clusters that did not change still do not move). A frame
-    that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
-    stepping on (no stop test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the
-    scaled ones. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
-    shell-level term, ``T_c + λ s_c``."""
-    f = wp.tid()
-    p = pass_index[0]
-    base = f * k
-    sb = f * 3 * shells
-    for s in range(shells):
-        v = shell_volume[f * shells + s]
-        shell_now[f * shells + s] = v
-        if p == 0:
-            shell_first[f * shells + s] = v
-    # diagonal, or the joint system, applied to r (rhs[0:k]) and to the shares (rhs[k:2k])
-    rb = 2 * base
-    jb = f * k * k
-    top = wp.float64(0.0)
-    for c in range(k):
-        top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
-    for c in range(k):
-        r = target[base + c] - cluster_volume[base + c]
-        sc = share[base + c]
-        dead = paper == 0 and not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
-        if paper != 0:
-            dead = not (paper_denominator[base + c] > wp.float64(0.0))
-        if dead:  # steps no vertex: left to the shell-level term
-            r = wp.float64(0.0)
-            sc = wp.float64(0.0)
-            if joint != 0:
-                for j in range(k):
-                    jacobian[jb + c * k + j] = wp.float64(0.0)
-                    jacobian[jb + j * k + c] = wp.float64(0.0)
-                jacobian[jb + c * k + c] = wp.float64(1.0)
-        rhs[rb + c] = r
-        rhs[rb + k + c] = sc
-    solved = 1
-    if paper != 0:
-        for c in range(k):
-            d = paper_denominator[base + c]
-            if d > wp.float64(0.0):
-                rhs[rb + c] = rhs[rb + c] / d
-    elif joint != 0:
-        solved = solve_in_place(jacobian, jb, k, rhs, rb, 2)
-    if paper == 0 and (joint == 0 or solved == 0):
-        for c in range(k):
-            d = jacobian[jb + c * k + c]
-            if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
-                rhs[rb + c] = (target[base + c] - cluster_volume[base + c]) / d
-                rhs[rb + k + c] = share[base + c] / d
-            else:
-                rhs[rb + c] = wp.float64(0.0)
-                rhs[rb + k + c] = wp.float64(0.0)
-    # the shell-level term: λ_s = (R_s − Σ G y) / Σ G z
-    for s in range(3 * shells):
-        shell_sums[sb + s] = wp.float64(0.0)
-    if paper == 0:
-        for c in range(k):
-            s = cluster_shell[c]
-            g = shell_rate[base + c]
-            shell_sums[sb + s] = shell_sums[sb + s] + g * rhs[rb + c]
-            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + g * rhs[rb + k + c]
-        for s in range(shells):
-            lam = wp.float64(0.0)
-            den = shell_sums[sb + shells + s]
-            if den != wp.float64(0.0):
-                lam = (shell_target[s] - shell_volume[f * shells + s] - shell_sums[sb + s]) / den
-            shell_sums[sb + 2 * shells + s] = lam
-    shell_only = fallback[f] != 0
-    if resolve != 0:
-        if stepping[f] == 0 or retry[f] != 0:
-            return
-        if shell_only:
-            for s in range(shells):
-                shell_sums[sb + s] = wp.float64(0.0)
-            for c in range(k):
-                s = cluster_shell[c]
-                shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
-        for c in range(k):
-            t = wp.float64(0.0)
-            s = cluster_shell[c]
-            if shell_only:
-                if shell_sums[sb + s] > wp.float64(0.0):
-                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
-            else:
-                t = rhs[rb + c]
-                if paper == 0:
-                    t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + k + c]
-            step[base + c] = t
-        return
-    worst = wp.float64(0.0)
-    merit = wp.float64(0.0)
-    for s in range(shells):
-        e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
-        worst = wp.max(worst, e)
-        merit += e * e
-    for c in range(k):
-        s = cluster_shell[c]
-        r = target[base + c] - cluster_volume[base + c]
-        if paper == 0:
-            r = r + shell_sums[sb + 2 * shells + s] * share[base + c]
-        assigned[base + c] = cluster_volume[base + c] + r
-        e = wp.abs(r) / wp.abs(shell_target[s])
-        if not shell_only:
-            worst = wp.max(worst, e)
-            merit += e * e
-    error[f] = worst
-    rose = p > 0 and not (merit < previous_error[f])
-    retry[f] = 0
-    if p > 0 and stepping[f] == 0:  # stopped earlier: stays as it is
-        for c in range(k):
-            step[base + c] = wp.float64(0.0)
-        return
-    if paper == 0 and rose and p < iterations and halvings[f] < MAX_HALVINGS:
-        retry[f] = 1  # back half way towards the pose the step left (apply_step)
-        halvings[f] = halvings[f] + 1
-        stepping[f] = 1
-        iteration_count[f] = p + 1
-        wp.atomic_max(any_active, 0, 1)
-        return
-    stalled = paper == 0 and not shell_only and p > 0 and (rose or merit > STALL * previous_error[f])
-    if stalled and p < iterations:  # the clusters' targets are out of reach from here: the shell-level step
-        shell_only = True
-        fallback[f] = 1
-        rose = False
-        merit = wp.float64(0.0)
-        worst = wp.float64(0.0)
-        for s in range(shells):
-            e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
-            merit += e * e
-            worst = wp.max(worst, e)
-    halvings[f] = 0
-    active = p < iterations and worst > tolerance
-    if paper == 0 and rose:
-        active = False
-    else:
-        previous_error[f] = merit
-    if shell_only:  # t_c = λ_s s_c, λ_s = R_s / Σ_{c∈s} s_c G_c
-        for s in range(shells):
-            shell_sums[sb + s] = wp.float64(0.0)
-        for c in range(k):
-            s = cluster_shell[c]
-            shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
-    for c in range(k):
-        t = wp.float64(0.0)
-        if active:
-            if shell_only:
-                s = cluster_shell[c]
-                if shell_sums[sb + s] > wp.float64(0.0):
-                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
-            else:
-                t = rhs[rb + c]
-                if paper == 0:
-                    t = t + shell_sums[sb + 2 * shells + cluster_shell[c]] * rhs[rb + k + c]
-        step[base + c] = t
-    stepping[f] = 0
-    if active:
-        stepping[f] = 1
-        iteration_count[f] = p + 1
-        wp.atomic_max(any_active, 0, 1)
-
-
-@wp.kernel
-def advance(pass_index: wp.array(dtype=wp.int32)):
-    """Launch 1: the next pass."""
-    pass_index[0] = pass_index[0] + 1
 
 
 # -- weights (Eq. 4.4, 4.5) -----------------------------------------------------------------------------
