@@ -190,3 +190,34 @@ def test_bad_arguments_are_rejected(elbow):
         VolumeCorrector(topo, pts, method="local")
     with pytest.raises(ValueError, match="OpenCL"):
         wvp.correct_points(frames[:2], topo, method="local", device="opencl")
+
+
+def test_stage_report_and_clusters_file(tmp_path):
+    """wvp.correct_stage with method local: the report validates against the shipped schema and carries the
+    labels and each frame's cluster volumes; a run of part of the frames with the whole run's clusters file
+    (a farm chunk) uses the same clusters and gives the same points as the whole run."""
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the dev extra")
+    from wvp import pipeline
+
+    src = scenes.write_scene("multi-s-bend", tmp_path / "shot.usdc", frames=6)
+    whole = pipeline.correct_stage(src, tmp_path / "whole.usda", device="cpu", method="local", clusters=14,
+                                   report_path=tmp_path / "r.json")
+    import json
+
+    data = json.loads((tmp_path / "r.json").read_text())
+    jsonschema.validate(data, pipeline.report_schema(), cls=jsonschema.Draft202012Validator)
+    mesh = data["meshes"][0]
+    assert mesh["clusters"]["count"] == 14 and len(mesh["clusters"]["labels"]) == 2 * 32 * 48
+    assert len(mesh["frames"][0]["cluster_volume_after"]) == 14
+    assert mesh["max_relative_error_after"] <= 1e-6
+    m = whole.meshes[0]
+    cl.write_clusters(tmp_path / "c.json", {m.path: m.clusters})
+    part = pipeline.correct_stage(src, tmp_path / "part.usda", device="cpu", method="local", clusters=14,
+                                  frames="4:6", clusters_from=tmp_path / "c.json")
+    np.testing.assert_array_equal(part.meshes[0].clusters.labels, m.clusters.labels)
+    a = pipeline.read_usd(str(tmp_path / "whole.usda"))[0]
+    b = pipeline.read_usd(str(tmp_path / "part.usda"))[0]
+    fa = {float(t): p for t, p in zip(a.time_codes, a.points)}
+    for t, p in zip(b.time_codes, b.points):
+        if t >= 4:
+            np.testing.assert_allclose(p, fa[float(t)], atol=1e-6)

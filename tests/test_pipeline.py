@@ -289,7 +289,9 @@ def test_report_validates_against_its_schema_with_skipped_meshes(tmp_path):
     assert options["source_path"] == "as-given" and options["mask"] is None and options["frames"] is None
     assert options["correction"] == {"method": "deformation", "mode": "wvp", "reference": "rest", "iterations": 8,
                                      "tolerance": 1e-7, "deformation_measure": "frobenius",
-                                     "deformation_weighting": "complement"}
+                                     "deformation_weighting": "complement", "clusters": 14, "smooth": 0,
+                                     "influence": "none", "seeding": "farthest", "cluster_seed": 0,
+                                     "solver": "joint"}
     required = pipeline.report_schema()["$defs"]["options"]["required"]
     assert all(options[k] is not None for k in required if k not in ("mask", "frames", "chunk_frames"))
 

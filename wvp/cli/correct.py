@@ -98,6 +98,7 @@ def _cmd_correct(args) -> int:
             progress=progress,
             log=lambda msg: print(f"wvp: warning: {msg}", file=sys.stderr),
             rest=args.rest,
+            clusters_from=args.clusters_from,
             layer_only=args.layer_only,
         )
     finally:

@@ -138,6 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="plain progress lines for farm logs (default: a bar on a terminal)",
     )
     c.add_argument(
+        "--clusters-from",
+        metavar="CLUSTERS.json",
+        default=None,
+        help="--method local: the clusters of `wvp cluster` (farm chunks then agree with the whole shot); "
+        "default: each mesh's clusters from its whole shot",
+    )
+    c.add_argument(
         "--layer-only",
         action="store_true",
         help="farm chunk job: write only the override layer for these frames at OUT (e.g. "

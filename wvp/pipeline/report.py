@@ -51,6 +51,10 @@ class MeshReport:
     stop_floors: list = field(default_factory=list)  # per frame: the stop test's float32 floor (worst shell)
     chunk_frames: int | None = None
     timings: dict = field(default_factory=dict)
+    clusters: object = None  # method local: the mesh's wvp.cluster.Clusters
+    face_labels: object = None  # method local: int [faces], the cluster of each authored face
+    cluster_target: object = None  # method local: float64 [k], the clusters' rest volumes
+    cluster_frames: list = field(default_factory=list)  # method local: per frame (before, after, assigned) [k]
 
     def max_relative_error(self, which: str = "after") -> float:
         """max |V_f - V_target| / |V_target| over the frames (``which``: ``before`` or ``after``)."""
@@ -115,7 +119,27 @@ class MeshReport:
             "max_relative_error_after": _json_number(self.max_relative_error("after")),
             "timings_s": {k: round(float(v), 6) for k, v in self.timings.items()},
             "frames": frames,
+            **self._clusters_dict(frames),
         }
+
+    def _clusters_dict(self, frames: list) -> dict:
+        """The ``clusters`` entry of a local-method mesh (and each frame's cluster volumes, added to
+        ``frames``); nothing for the other methods."""
+        if self.clusters is None:
+            return {}
+        def numbers(values):
+            return [_json_number(v) for v in values]
+
+        for frame, (before, after, assigned) in zip(frames, self.cluster_frames):
+            frame["cluster_volume_before"] = numbers(before)
+            frame["cluster_volume_after"] = numbers(after)
+            frame["cluster_volume_assigned"] = numbers(assigned)
+        c = self.clusters
+        return {"clusters": {
+            "count": int(c.count), "labels": c.labels.astype(int).tolist(),
+            "face_labels": np.asarray(self.face_labels).astype(int).tolist(), "shell": c.shell.astype(int).tolist(),
+            "rounds": int(c.rounds), "stop": str(c.stop), "volume_target": numbers(self.cluster_target),
+        }}
 
 
 @dataclass

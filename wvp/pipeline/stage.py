@@ -31,7 +31,7 @@ def effective_options(*, settings: CorrectionSettings, device, mask, frames, **p
     is the CPU: host data). The DG measure and weighting are None with the global method, which does not
     use them."""
     measure, weighting = settings.deformation_measure, settings.deformation_weighting
-    if settings.method != "deformation":
+    if not settings.deformation_weights:
         measure = weighting = None
     if isinstance(mask, str):
         mask = [m.strip() for m in mask.split(",") if m.strip()]
@@ -82,6 +82,7 @@ def correct_stage(
     log: Callable[[str], None] | None = None,
     rest=None,
     layer_only: bool = False,
+    clusters_from=None,
     **options,
 ) -> Report:
     """Correct every animated mesh of ``stage_or_path`` and write ``out`` (what ``wvp correct`` runs) or
@@ -125,6 +126,10 @@ def correct_stage(
     the float32 floor (:func:`convergence`): a mesh that did not converge is a warning and
     ``converged = False`` in its report (``strict``: an error, nothing written).
 
+    ``clusters_from``: ``method="local"``, a clusters file (``wvp cluster``, :mod:`wvp.cluster.files`) or its
+    read entries: the meshes it names use those clusters (farm chunks then agree with the whole); any other
+    mesh gets the clusters of its whole shot.
+
     ``layer_only``: write only the override layer, at ``out`` (a farm chunk job: ``wvp correct IN -f
     1001:1250 --layer-only -o shot.1001-1250.wvp.usdc``), with a description of its source, options and
     frames that ``wvp merge`` (:func:`wvp.farm.merge`) checks and stitches.
@@ -153,7 +158,7 @@ def correct_stage(
             prefix=prefix, qc=qc, frames=frames, settings=settings, device=device, weld=weld,
             normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
-            layer_only=layer_only,
+            layer_only=layer_only, clusters_from=clusters_from,
         )
 
 
@@ -174,6 +179,7 @@ def _check_report_path(report_path, others) -> None:
 def _correct_stage_locked(
     stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, settings, device, weld,
     normals, flatten, source_path, strict, report_path, chunk_frames, workers, progress, log, rest, layer_only,
+    clusters_from=None,
 ) -> Report:
     """:func:`correct_stage` once the output's lock is held."""
     io = _usd()
@@ -224,6 +230,7 @@ def _correct_stage_locked(
         layer=None if out_path is not None else writer.target_name,
         rest=None if rest is None else float(rest),
         layer_only=bool(layer_only),
+        clusters_from=None if clusters_from is None or isinstance(clusters_from, dict) else str(clusters_from),
     )
     report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
                     options=options, warnings=list(reader.warnings))
@@ -236,6 +243,15 @@ def _correct_stage_locked(
         report.warnings.append(msg)
         log(msg)
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
+    cluster_entries = clusters_from
+    if clusters_from is not None and not isinstance(clusters_from, dict):
+        from ..cluster import read_clusters
+
+        try:
+            cluster_entries = read_clusters(clusters_from)
+        except ValueError as exc:
+            writer.abort()
+            raise io.UsdPipelineError(str(exc)) from None
     workers = default_workers(device) if workers is None else max(1, int(workers))
     if settings.mode == "paper":
         workers = 1  # paper mode's kernels use tile reductions, which Warp's CPU backend runs on one thread only
@@ -283,6 +299,7 @@ def _correct_stage_locked(
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 prepared=prepared.pop(src.path, None),
+                clusters_from=cluster_entries,
             )
             report.meshes.append(mesh_report)
             if mesh_report.status != "corrected":

@@ -100,11 +100,14 @@ def _correct_mesh_streamed(
     chunk_frames,
     progress,
     prepared=None,
+    clusters_from=None,
 ) -> MeshReport:
     """Correct one mesh chunk by chunk with ``settings`` on ``device`` (``mask``: per-point weights or
     None). ``prepared``: ``(first frame, its read time, topology or the ValueError of``
     :func:`_mesh_topology` ``)`` when the caller has already read and built them. A frame counts as
-    converged at ``settings.tolerance`` (the report)."""
+    converged at ``settings.tolerance`` (the report). ``clusters_from``: ``method="local"``, the entries of a
+    clusters file (:func:`wvp.cluster.read_clusters`); a mesh not in it gets the clusters of its whole shot
+    (:func:`_shot_clusters`)."""
     times = np.asarray(src.time_codes, dtype=np.float64)
     reference, tolerance = settings.reference, settings.tolerance
     mr = MeshReport(
@@ -180,12 +183,24 @@ def _correct_mesh_streamed(
     # with a lead frame. They are built here, on the calling thread: their set-up launches tiled kernels,
     # which Warp's CPU backend cannot run from two threads at once.
     warp_device = not str(device or "").startswith("opencl")
+    clusters = None
+    if settings.method == "local":
+        if not warp_device:
+            raise io.UsdPipelineError("method local is not implemented on the OpenCL backend: use a Warp device "
+                                      "(--device cpu or cuda)")
+        clusters = _shot_clusters(io, reader, src, topo, rest, settings, authored, timed_read, timings, chunk_frames,
+                                  device, clusters_from)
+        mr.clusters = clusters
+        mr.face_labels = _face_labels(topo, clusters)
     free_correctors: queue.SimpleQueue = queue.SimpleQueue()
     if warp_device:
         reference_points = ref_frame[0] if ref_frame is not None else None
         for _ in range(pools["workers"]):
-            free_correctors.put(VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points,
-                                                mask=mask, device=device, max_frames=chunk_frames))
+            corrector = VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points, mask=mask,
+                                        device=device, max_frames=chunk_frames, clusters=clusters)
+            if clusters is not None:
+                mr.cluster_target = corrector.schedule.rest_cluster_volume.copy()
+            free_correctors.put(corrector)
 
     def correct_chunk(chunk, pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals.
@@ -263,6 +278,9 @@ def _correct_mesh_streamed(
         iters.append(np.asarray(res.iterations)[skip:])
         stop_floors.append(np.asarray(res.float32_floor).max(axis=1)[skip:])
         converged.append(_converged(res, skip, tolerance))
+        if res.cluster_volume_after is not None:
+            mr.cluster_frames.extend(zip(res.cluster_volume_before[skip:], res.cluster_volume_after[skip:],
+                                         res.cluster_assigned_volume[skip:]))
         target = np.asarray(res.target_volume, dtype=np.float64).reshape(-1)
         with np.errstate(divide="ignore", invalid="ignore"):
             rel = np.abs(np.asarray(res.volume_after, dtype=np.float64)[skip:] / target - 1.0)
@@ -348,6 +366,41 @@ class _CallerExecutor:
 
     def shutdown(self, wait: bool = True) -> None:
         return None
+
+
+def _shot_clusters(io, reader, src, topo, rest, settings, authored, timed_read, timings, chunk_frames, device,
+                   clusters_from):
+    """The mesh's clusters for ``method="local"``, once per mesh: from the clusters file's entry for the prim
+    (checked against the mesh), else Eq. 4.1 streamed over every authored sample of the shot (not only the
+    frames being corrected, so that farm chunks agree with the whole) against the shot's rest pose."""
+    from .. import cluster as cl
+
+    entry = (clusters_from or {}).get(src.path)
+    if entry is not None:
+        if int(entry["triangle_count"]) != topo.triangle_count:
+            raise io.UsdPipelineError(
+                f"{reader.path}: prim {src.path}: the clusters file has {entry['triangle_count']} triangles, the "
+                f"mesh {topo.triangle_count} (written for another mesh or --no-weld setting?)")
+        return cl.clusters_from_labels(topo, rest, entry["labels"], seeds=entry["seeds"], values=entry["values"],
+                                       rounds=entry["rounds"], stop=entry["stop"])
+    acc = cl.FeatureAccumulator(topo, rest, measure=settings.deformation_measure, device=device)
+    for start in range(0, len(authored), chunk_frames):
+        pts, dt = timed_read(np.asarray(authored[start:start + chunk_frames], dtype=np.float64))
+        timings["read"] += dt
+        acc.add(pts)
+    try:
+        return cl.build_clusters(topo, rest, acc.mean(), clusters=settings.clusters, seeding=settings.seeding,
+                                 cluster_seed=settings.cluster_seed)
+    except ValueError as exc:
+        raise io.UsdPipelineError(f"{reader.path}: prim {src.path}: {exc}") from None
+
+
+def _face_labels(topo, clusters) -> np.ndarray:
+    """int32 [faces]: the cluster of each authored face, that of its first triangle (-1: no triangle)."""
+    labels = np.full(topo.face_count, -1, dtype=np.int32)
+    first = np.unique(topo.triangle_face, return_index=True)
+    labels[first[0]] = clusters.labels[first[1]]
+    return labels
 
 
 def _timed_write(writer, src, chunk, points, normals) -> float:
