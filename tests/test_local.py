@@ -143,7 +143,8 @@ def test_cluster_volumes_and_targets_match_numpy(elbow):
     for _ in range(2):
         dv = np.stack([(dv[:, j] + dv[:, C.neighbours(j)].sum(axis=1)) / (degree[j] + 1) for j in range(k)], 1)
     rest_of_shell = shell_change - dv.sum(axis=1)
-    share = np.abs(dv) / np.abs(dv).sum(axis=1, keepdims=True)
+    total = np.abs(dv).sum(axis=1, keepdims=True)
+    share = np.where(total > 0, np.abs(dv) / np.where(total > 0, total, 1.0), 1.0 / k)
     expected = dv + rest_of_shell[:, None] * share
     change = sch.change.numpy()[: F * k].reshape(F, k)
     np.testing.assert_allclose(change[1:], expected[1:], rtol=1e-6, atol=1e-9)

@@ -8,6 +8,7 @@ Benchmarks measure and print; they never assert. Every table says the device it 
     wvp bench opencl …                   # see wvp.bench.opencl
     wvp bench usd …                      # see wvp.bench.usd
     wvp bench cluster …                  # see wvp.bench.cluster
+    wvp bench local …                    # see wvp.bench.local
     wvp bench batch …                    # see wvp.bench.batch (wvp[dask])
     wvp bench thesis [--quick] --out DIR # the thesis's Ch. 5 with figures: see wvp.bench.thesis
 """
@@ -59,6 +60,8 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("cluster", help="deformation clusters: features, clustering and ΔV times (see wvp.bench.cluster)",
                    add_help=False)
+    sub.add_parser("local", help="the local method vs global and deformation: errors, far motion, seams, frames/s "
+                   "(see wvp.bench.local)", add_help=False)
     sub.add_parser("usd", help="end-to-end `wvp correct` on a generated 1,000-frame cache (see wvp.bench.usd)",
                    add_help=False)
     sub.add_parser("batch", help="`wvp batch` on Dask, 1 vs 2 workers, vs a plain loop (see wvp.bench.batch)",
@@ -70,11 +73,13 @@ def main(argv=None) -> int:
         from .batch import run
 
         return int(run(argv[1:]) or 0)
-    if argv and argv[0] in ("opencl", "usd", "cluster", "thesis"):
+    if argv and argv[0] in ("opencl", "usd", "cluster", "local", "thesis"):
         if argv[0] == "opencl":
             from .opencl import run
         elif argv[0] == "cluster":
             from .cluster import main as run
+        elif argv[0] == "local":
+            from .local import main as run
         elif argv[0] == "thesis":
             from .thesis import main as run
         else:

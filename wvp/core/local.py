@@ -34,7 +34,10 @@ from .. import cluster as cl
 from ..kernels import cluster as clk
 from ..kernels import cluster_solve as csk
 from ..tolerances import tol
-from .schedules import Schedule
+from .schedules import Schedule, _mean_edge_length
+
+#: No vertex moves more than this many mean rest edge lengths in one pass (the trust region of a step).
+STEP_CAP_EDGES = 2.0
 
 __all__ = ["Local"]
 
@@ -119,6 +122,7 @@ class Local(Schedule):
                                      device=dev)
         self.rest_centre = wp.array(clusters.centres, dtype=wp.vec3d, device=dev)
         self.rest_apex = wp.array(vc.origin.numpy()[clusters.shell], dtype=wp.vec3d, device=dev)
+        self.step_cap = STEP_CAP_EDGES * _mean_edge_length(topo, np.asarray(rest, dtype=np.float64))
         self.shell_loops = _Loops(topo, lay.slot_of_vertex.astype(np.int64), vc.origin, F, dev)
         self.influence = s.influence
         if s.influence in ("paper", "falloff"):
@@ -270,7 +274,7 @@ class Local(Schedule):
             self._bounds(self.w_step)
             wp.launch(clk.apply_step, dim=(F, dt.slot_count),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
-                              dt.incidence_triangle, self.retry, tol.flip_margin, k],
+                              dt.incidence_triangle, self.retry, tol.flip_margin, self.step_cap, k],
                       outputs=[points, self.base], device=dev)
         if not self.paper:
             self.jacobian.zero_()

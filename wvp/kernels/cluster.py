@@ -290,6 +290,7 @@ def apply_step(
     incidence_triangle: wp.array(dtype=wp.int32),
     retry: wp.array(dtype=wp.int32),
     margin: wp.float64,
+    cap: float,
     k: int,
     points: wp.array2d(dtype=wp.vec3),
     base: wp.array2d(dtype=wp.vec3),
@@ -298,7 +299,8 @@ def apply_step(
     pose it stepped from, ``p = (p + base) / 2``; any other keeps ``base = p`` and steps
     ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v``, with the vertex's factor
     ``φ_v = min(1, margin · min_{t∋v} t⁺_t)`` (:func:`step_bounds`), so that a sliver or a fold holds back its
-    own corners, not the frame; the next pass solves again for what is left."""
+    own corners, not the frame; and no vertex moves more than ``cap`` in one pass (a trust region: where the
+    linearisation is far off, the next pass solves again from closer)."""
     f, s = wp.tid()
     if retry[f] != 0:
         points[f, s] = (points[f, s] + base[f, s]) * 0.5
@@ -310,7 +312,11 @@ def apply_step(
         phi = wp.float64(1.0)
         for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
             phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
-        points[f, s] = p + gradients[f, s] * (weight[f, s] * float(phi * step[f * k + c]))
+        u = gradients[f, s] * (weight[f, s] * float(phi * step[f * k + c]))
+        length = wp.length(u)
+        if length > cap:
+            u = u * (cap / length)
+        points[f, s] = p + u
 
 
 @wp.kernel
