@@ -23,7 +23,7 @@ def bent_cylinder():
 @pytest.mark.parametrize("method", ["global", "deformation"])
 def test_bend_restored_to_1e6_within_4_iterations(device, bent_cylinder, method):
     """Every frame of the LBS 90° bend ends within 1e-6 of the rest volume in at most 4 iterations."""
-    topo, pts, frames = bent_cylinder
+    topo, _pts, frames = bent_cylinder
     res = wvp.correct_points(frames, topo, method=method, mode="wvp", device=device)
     assert res.relative_error_before.max() > 0.03, "the input should have lost volume"
     assert res.relative_error.max() <= tol.volume, f"errors {res.relative_error.ravel()}"
@@ -136,7 +136,7 @@ def test_each_shell_keeps_its_own_volume():
 
 def test_open_shell_corrected_and_reported():
     """An uncapped bent tube is closed virtually, corrected to its rest volume, and reported open."""
-    pts, counts, idx = capped_cylinder(24, 40)
+    pts, _counts, idx = capped_cylinder(24, 40)
     side = idx.reshape(-1, 3)[: 2 * 24 * 39]
     topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
     frames = lbs_bend(pts, frames=4, angle=np.pi / 2, width=2.0, pivot="axis")
@@ -176,7 +176,7 @@ def test_welded_copies_move_together():
 
 def test_chunks_and_previous_reference_are_seamless(bent_cylinder):
     """Chunked processing gives the same result as one batch, pose-to-pose reference included."""
-    topo, pts, frames = bent_cylinder
+    topo, _pts, frames = bent_cylinder
     for reference in ("previous", "rest", 3):
         whole = wvp.correct_points(frames, topo, method="deformation", reference=reference)
         parts = wvp.correct_points(frames, topo, method="deformation", reference=reference, chunk_frames=2)
@@ -222,14 +222,14 @@ def test_warp_array_input():
 )
 def test_bad_options_raise(bent_cylinder, kwargs, message):
     """Bad options raise ValueError saying what is wrong."""
-    topo, pts, frames = bent_cylinder
+    topo, _pts, frames = bent_cylinder
     with pytest.raises(ValueError, match=message):
         wvp.correct_points(frames, topo, **kwargs)
 
 
 def test_nan_input_names_the_frame(bent_cylinder):
     """NaN or Inf in the input raises ValueError naming the first bad frame; the input is untouched."""
-    topo, pts, frames = bent_cylinder
+    topo, _pts, frames = bent_cylinder
     bad = frames.copy()
     bad[5, 10, 1] = np.nan
     keep = bad.copy()
@@ -339,7 +339,7 @@ def test_fine_mesh_bend_restored_within_4_iterations(method):
 @pytest.mark.parametrize("method, reference", [("global", "rest"), ("deformation", "rest"), ("deformation", "previous")])
 def test_cpu_workers_give_the_single_thread_result(bent_cylinder, method, reference):
     """CPU workers correcting chunks concurrently (threads=2) give bit-identical results to one thread."""
-    topo, pts, frames = bent_cylinder
+    topo, _pts, frames = bent_cylinder
     one = wvp.correct_points(frames, topo, method=method, reference=reference, threads=1, chunk_frames=3)
     two = wvp.correct_points(frames, topo, method=method, reference=reference, threads=2, chunk_frames=3)
     np.testing.assert_array_equal(one.points, two.points)
@@ -366,7 +366,7 @@ def test_schedules_agree_on_an_open_shell(device):
     from wvp import VolumeCorrector
     from wvp.core.schedules import SCHEDULES
 
-    pts, counts, idx = capped_cylinder(24, 40)
+    pts, _counts, idx = capped_cylinder(24, 40)
     side = idx.reshape(-1, 3)[: 2 * 24 * 39]
     topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
     frames = lbs_bend(pts, frames=4, angle=np.pi / 2, width=2.0, pivot="axis")

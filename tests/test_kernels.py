@@ -95,7 +95,7 @@ def test_normals_and_gradient_match_oracle_and_finite_differences(device):
     np.testing.assert_allclose(grads[0], ring / 6.0, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(normals[0], ring / np.linalg.norm(ring, axis=1, keepdims=True), atol=1e-5)
     h = 1e-4
-    vol = lambda p: numpy_triangle_volumes(p[None], topo.triangles).sum()  # noqa: E731
+    vol = lambda p: numpy_triangle_volumes(p[None], topo.triangles).sum()
     for v in (0, 17, len(pts) - 1):
         for axis in range(3):
             plus, minus = frame.copy(), frame.copy()

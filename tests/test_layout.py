@@ -1,4 +1,4 @@
-"""The package's shape stays readable: module, function and class sizes, one-line module purposes, and no
+"""The package's shape stays readable: module, function and class sizes, module purposes, and no
 import cycle among wvp modules (issue 11). Static (ast only): nothing is imported or run."""
 
 from __future__ import annotations
@@ -71,4 +71,15 @@ def test_modules_stay_small_and_state_their_purpose():
         doc = ast.get_docstring(tree)
         if not doc or not doc.strip():
             problems.append(f"{name}: no module docstring stating its responsibility")
+    assert not problems, "\n".join(problems)
+
+
+def test_functions_and_classes_stay_small():
+    problems = []
+    for name, (_, tree) in _modules().items():
+        for node in ast.walk(tree):
+            limit = {ast.FunctionDef: MAX_FUNCTION_LINES, ast.AsyncFunctionDef: MAX_FUNCTION_LINES,
+                     ast.ClassDef: MAX_CLASS_LINES}.get(type(node))
+            if limit is not None and node.end_lineno - node.lineno + 1 > limit:
+                problems.append(f"{name}.{node.name}: {node.end_lineno - node.lineno + 1} lines > {limit}")
     assert not problems, "\n".join(problems)

@@ -27,7 +27,7 @@ def test_left_handed_reverses_winding():
 
 def test_cube_edges_shells_closed():
     """A triangulated cube has 18 edges, one closed shell, no boundary and no non-manifold edge."""
-    pts, counts, idx = unit_cube()
+    _pts, counts, idx = unit_cube()
     topo = wvp.Topology.from_faces(counts, idx)
     assert len(topo.edges) == 18
     assert topo.shell_count == 1 and topo.is_closed
@@ -37,7 +37,7 @@ def test_cube_edges_shells_closed():
 
 def test_two_shells_numbered_by_lowest_vertex():
     """Two disjoint cubes are two shells, numbered in vertex order."""
-    pts, counts, idx = unit_cube()
+    _pts, counts, idx = unit_cube()
     topo = wvp.Topology.from_faces(np.r_[counts, counts], np.r_[idx + 8, idx])
     assert topo.shell_count == 2
     np.testing.assert_array_equal(topo.shell_of_vertex, [0] * 8 + [1] * 8)
@@ -45,7 +45,7 @@ def test_two_shells_numbered_by_lowest_vertex():
 
 def test_open_cylinder_has_two_oriented_loops():
     """A cylinder without caps has two boundary loops, each following its boundary edges' direction."""
-    pts, counts, idx = capped_cylinder(8, 3)
+    _pts, _counts, idx = capped_cylinder(8, 3)
     tris = idx.reshape(-1, 3)
     side = tris[: 2 * 8 * 2]
     topo = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel())
@@ -94,8 +94,8 @@ def test_bad_topology_raises(counts, indices, kwargs, message):
 
 def test_block_layout_blocks_lie_in_one_shell():
     """Every shell's slots and triangle slots are whole blocks; every vertex and triangle has a slot."""
-    pts, counts, idx = unit_cube()
-    big, bc, bi = capped_cylinder(32, 20)
+    _pts, counts, idx = unit_cube()
+    _big, bc, bi = capped_cylinder(32, 20)
     topo = wvp.Topology.from_faces(np.r_[counts, bc], np.r_[idx, bi + 8])
     lay = block_layout(topo)
     assert lay.slot_count % BLOCK_DIM == 0 and lay.triangle_slot_count % BLOCK_DIM == 0
@@ -159,7 +159,7 @@ def test_ring_fans_hold_every_incident_triangle_once(case):
     elif case == "fan of an n-gon":
         counts, idx = [40], np.arange(40)
     else:
-        cube_pts, counts, idx = unit_cube()
+        _cube_pts, counts, idx = unit_cube()
         _, cc, ci = capped_cylinder(8, 3)
         counts, idx = np.r_[counts, cc], np.r_[idx, ci + 8]
     topo = wvp.Topology.from_faces(counts, idx)

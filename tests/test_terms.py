@@ -119,7 +119,7 @@ def _oracle_deformation(a, b, c, p):
 
 def _deformed(a, b, c):
     rng = np.random.default_rng(RNG_SEED + 1)
-    jitter = lambda x: (x + 0.2 * rng.standard_normal(x.shape)).astype(np.float32)  # noqa: E731
+    jitter = lambda x: (x + 0.2 * rng.standard_normal(x.shape)).astype(np.float32)
     return jitter(a), jitter(b), jitter(c)
 
 

@@ -26,18 +26,23 @@ _LAZY = {
 }
 
 __all__ = [
-    "Topology",
-    "signed_volume",
-    "deformation_gradients",
-    "deformation_weights",
-    "vertex_normals",
-    "correct_points",
+    "AnimatedMesh",
     "CorrectionResult",
     "CorrectionSettings",
+    "Report",
+    "Topology",
     "VolumeCorrector",
-    "tol",
+    "correct",
+    "correct_points",
+    "correct_stage",
+    "deformation_gradients",
+    "deformation_weights",
+    "read_usd",
     "set_verbose",
-    *_PIPELINE_NAMES,
+    "signed_volume",
+    "tol",
+    "vertex_normals",
+    "write_usd",
 ]
 
 

@@ -60,7 +60,7 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
         return opencl.correct_points(points, topo, settings=settings, rest_points=rest_points, mask=mask,
                                      device=device, chunk_frames=chunk_frames, progress=progress)
     if not isinstance(topo, Topology):
-        raise ValueError(f"topo must be a wvp.Topology, got {type(topo).__name__}")
+        raise ValueError(f"topo must be a wvp.Topology, got {type(topo).__name__}")  # noqa: TRY004
     _check_count("chunk_frames", chunk_frames)
     _check_count("threads", threads)
     dev = resolve_device(device, points)

@@ -20,13 +20,13 @@ from .slots import BlockLayout, block_layout
 from .tolerances import BLOCK_DIM, tol
 
 __all__ = [
-    "signed_volume",
+    "DeviceTopology",
+    "as_frames",
     "deformation_gradients",
     "deformation_weights",
-    "vertex_normals",
     "resolve_device",
-    "as_frames",
-    "DeviceTopology",
+    "signed_volume",
+    "vertex_normals",
 ]
 
 
@@ -160,7 +160,7 @@ def shell_centroids(topo: Topology, frame: np.ndarray) -> np.ndarray:
     return sums / counts[:, None]
 
 
-_DEVICE_TOPOLOGIES: "weakref.WeakKeyDictionary[Topology, dict]" = weakref.WeakKeyDictionary()
+_DEVICE_TOPOLOGIES: weakref.WeakKeyDictionary[Topology, dict] = weakref.WeakKeyDictionary()
 
 
 def device_topology(topo: Topology, device: str) -> DeviceTopology:

@@ -23,9 +23,8 @@ def _as_int_array(values, name: str) -> np.ndarray:
     arr = np.asarray(values)
     if arr.ndim != 1:
         arr = arr.reshape(-1)
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        if not np.all(np.equal(np.mod(arr, 1), 0)):
-            raise ValueError(f"{name} must hold integers")
+    if arr.size and not np.issubdtype(arr.dtype, np.integer) and not np.all(np.equal(np.mod(arr, 1), 0)):
+        raise ValueError(f"{name} must hold integers")
     return arr.astype(np.int64)
 
 
@@ -185,7 +184,7 @@ class Topology:
         orientation: str = "rightHanded",
         weld_points=None,
         point_count: int | None = None,
-    ) -> "Topology":
+    ) -> Topology:
         """Build the topology of a polygon mesh given as USD ``faceVertexCounts`` / ``faceVertexIndices``.
 
         Args:
@@ -264,7 +263,7 @@ class Topology:
             weld_map=weld_map.astype(np.int32),
             weld_representative=reps.astype(np.int32),
             welded_point_count=welded_point_count,
-            face_count=int(len(counts)),
+            face_count=len(counts),
             face_vertex_counts=counts.astype(np.int32),
             face_vertex_indices=indices.astype(np.int32),
             orientation=orientation,
@@ -457,7 +456,7 @@ def _shells(vertex_count: int, directed: np.ndarray, triangles: np.ndarray):
     relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
     relabel[order[0]] = shell_rank
     shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
-    shell_count = int(len(order[0]))
+    shell_count = len(order[0])
     return shell_of_vertex, shell_count
 
 

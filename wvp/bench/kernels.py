@@ -101,7 +101,7 @@ class _AtomicBaseline:
         self.origin = wp.vec3d(*corrector.origin.numpy()[0])
         self.points = wp.zeros((frames, dt.slot_count), dtype=wp.vec3, device=dev)
         self.grads = wp.zeros_like(self.points)
-        z = lambda dtype: wp.zeros(frames, dtype=dtype, device=dev)  # noqa: E731
+        z = lambda dtype: wp.zeros(frames, dtype=dtype, device=dev)
         self.volume, self.den, self.coef = z(wp.float64), z(wp.float64), z(wp.float64)
         self.prev, self.now, self.first = z(wp.float64), z(wp.float64), z(wp.float64)
         self.active, self.iters = z(wp.int32), z(wp.int32)
@@ -224,8 +224,8 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, accuracy=1e
 
 
 def _table(rows) -> str:
-    lines = ["| device | model | vertices | triangles | frames | method | stop | iterations (mean / max) | "
-             "schedule | threads | frames/s | max rel. error | atomic baseline frames/s | speed-up |",
+    lines = [("| device | model | vertices | triangles | frames | method | stop | iterations (mean / max) | "
+             "schedule | threads | frames/s | max rel. error | atomic baseline frames/s | speed-up |"),
              "|---|---|---:|---:|---:|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         base = r.get("baseline_fps")

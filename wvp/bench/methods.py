@@ -76,7 +76,7 @@ def bench_methods(*, iterations=8, device="cpu", out=None):
     nothing deformed) and, for the arc bend, the RMS distance to the analytic bend (LBS input in brackets)."""
     from ..dispatch import correct_points
 
-    rms = lambda a, b: float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))  # noqa: E731
+    rms = lambda a, b: float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
     rows = []
     scenes = _scenes()
     for method, mode, measure, weighting in METHOD_CONFIGS:
@@ -92,8 +92,8 @@ def bench_methods(*, iterations=8, device="cpu", out=None):
             if truth is not None:
                 row["rms_to_analytic"], row["rms_input"] = rms(res.points, truth), rms(frames, truth)
             rows.append(row)
-    lines = ["| method | mode | DG measure | weighting | scene | input error | vol. error | iterations (mean / max) | "
-             "max normal turn | motion away from joint | RMS to analytic (LBS input) |",
+    lines = [("| method | mode | DG measure | weighting | scene | input error | vol. error | iterations (mean / max) | "
+             "max normal turn | motion away from joint | RMS to analytic (LBS input) |"),
              "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         dg = r["method"] == "deformation"

@@ -26,9 +26,7 @@ def _common_options() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
-
+    """The ``wvp`` parser: one sub-parser per command, each taking ``-v`` / ``-q``."""
     common = [_common_options()]
     parser = argparse.ArgumentParser(
         prog="wvp", description="Restore lost volume in animated meshes (USD in, sparse corrected USD out)."
@@ -36,6 +34,29 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"wvp {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+
+    _add_correct(sub, common)
+    _add_farm(sub, common)
+    _add_inspection(sub, common)
+    _add_scenes(sub, common)
+    sub.add_parser(
+        "bench",
+        help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
+        add_help=False,
+    )
+    return parser
+
+
+def _version() -> str:
+    from .. import __version__
+
+    return __version__
+
+
+def _add_correct(sub, common) -> None:
+    """``wvp correct``."""
+    from ..core.settings import add_correction_args, positive_int
+    from ..outputs import SOURCE_PATH_MODES
 
     c = sub.add_parser(
         "correct",
@@ -144,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
         "shot.1001-1250.wvp.usdc), to be stitched by `wvp merge` (default: off)",
     )
 
+
+def _add_farm(sub, common) -> None:
+    """``wvp merge`` and ``wvp batch``."""
+    from ..core.settings import add_correction_args, positive_int
+    from ..outputs import SOURCE_PATH_MODES
+
     g = sub.add_parser(
         "merge",
         parents=common,
@@ -188,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--source-path", choices=SOURCE_PATH_MODES, default="as-given",
                    help="how DIR/<shot>.usda names the original (default: as-given)")
 
+
+def _add_inspection(sub, common) -> None:
+    """``wvp inspect`` and ``wvp check``."""
     i = sub.add_parser(
         "inspect",
         parents=common,
@@ -220,6 +250,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the input stage: errors it has already are reported as inherited, not failures (default: none)",
     )
+
+
+def _add_scenes(sub, common) -> None:
+    """``wvp demo``, ``wvp plot``, ``wvp preview`` and ``wvp scenes``."""
+    from ..core.settings import positive_int
 
     d = sub.add_parser(
         "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
@@ -274,16 +309,3 @@ def build_parser() -> argparse.ArgumentParser:
     sb.add_argument("-o", "--output", metavar="FILE", required=True, help="the USD file to write (.usdc/.usda)")
     sb.add_argument("--frames", type=_frame_count, default=24,
                     help="frames at time codes 1..N, 24 per second, the rest pose first (default: 24)")
-
-    sub.add_parser(
-        "bench",
-        help="benchmarks (forwarded to wvp.bench; `wvp bench usd` for the USD cache; -v/-q as everywhere)",
-        add_help=False,
-    )
-    return parser
-
-
-def _version() -> str:
-    from .. import __version__
-
-    return __version__

@@ -25,8 +25,10 @@ from ..kernels import vertex_major as vm
 from ..kernels import volume as vk
 from ..mesh import Topology
 from ..tolerances import BLOCK_DIM, tol
+from .passes import _Passes
 from .schedules import SCHEDULES, FrameMajor, Paper, Serial, default_schedule
 from .settings import CorrectionSettings
+from .transfer import _Transfer
 from .vertex_major import VertexMajor
 
 __all__ = ["CorrectionResult", "VolumeCorrector", "check_encloses_volume"]
@@ -116,7 +118,7 @@ def mask_weights(mask, point_count: int) -> np.ndarray | None:
     return m
 
 
-class VolumeCorrector:
+class VolumeCorrector(_Transfer, _Passes):
     """Corrects chunks of frames of one mesh on one Warp device; buffers are allocated once.
 
     Args:
@@ -213,7 +215,7 @@ class VolumeCorrector:
         """The buffers every schedule shares: [frame, shell] sums and control state, DG scratch."""
         F, S, shells, dev = self.frame_capacity, self.dt.slot_count, self.shell_count, self.device
         lay = self.dt.layout
-        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
         deformation = self.settings.method == "deformation"
         self.vertex_dg = z((F, S), wp.float32) if deformation else None
         self.weight = z((F, S), wp.float32) if deformation else None
@@ -280,91 +282,6 @@ class VolumeCorrector:
                   outputs=[self.weight[:F]], device=dev)
         return self.weight[:F]
 
-    def control(self, F: int, *, schedule) -> None:
-        """The stop test (``step_control``) after the measuring pass ``pass_index[0]`` of the ``F`` frames."""
-        shells, dt, s = self.shell_count, self.dt, self.settings
-        self.any_active.zero_()
-        cells = slice(0, F * shells)
-        wp.launch(ck.step_control, dim=(F, shells),
-                  inputs=[self.volume_sum[cells], self.denominator[cells], schedule.volume_scale,
-                          self.loop_sum[:F], self.loop_cross[:F], dt.loop_offsets, dt.shell_loop_offsets,
-                          dt.loop_order, schedule.use_loop_sums, self.target, s.tolerance, self.floor[cells],
-                          1 if s.mode == "wvp" else 0, self.pass_index, s.iterations, shells],
-                  outputs=[self.active[cells], self.previous_error[cells], self.coefficient[cells],
-                           self.volume_now[cells], self.volume_first[cells], self.iteration_count[:F],
-                           self.any_active], device=self.device)
-
-    def cap_cubic(self, points: wp.array, gradients: wp.array, weight: wp.array, gradient_scale: float,
-                  frames: int) -> None:
-        """The caps' share of the exact step (``ck.cap_cubic``) for ``frames`` frames of [frame, slot]-indexed
-        ``points``, ``gradients`` (vec3 or vec3h) and ``weight``; nothing for closed meshes."""
-        if self.cap_slots is None:
-            return
-        dt = self.dt
-        wp.launch(ck.cap_cubic, dim=(self.cap_slots.shape[0], frames),
-                  inputs=[points, gradients, weight, gradient_scale, self.cap_slots, dt.loop_next, dt.slot_loop,
-                          dt.slot_shell, self.origin],
-                  outputs=[self.cap_sums], device=self.device)
-
-    def wvp_pass(self, schedule, first: bool) -> None:
-        """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients
-        and the volume at once; a later one moves the points by the step the previous pass solved for and
-        checks the volume alone, and only the cells that step again (the stop test decides) measure their
-        gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
-        F = schedule.F
-        if first:
-            schedule.measure()
-            self.control(F, schedule=schedule)
-        else:
-            schedule.step()
-            schedule.measure_volume()
-            self.control(F, schedule=schedule)
-            schedule.measure()  # the stepping cells only; their volume sums are not needed
-            for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
-                buffer.zero_()
-        wp.launch(ck.linear_step, dim=(F, self.shell_count),
-                  inputs=[self.volume_now, self.target, self.denominator, self.shell_count],
-                  outputs=[self.active, self.coefficient], device=self.device)
-        self.exact_step(F, schedule=schedule, first=first)
-
-    def cap_volume_terms(self, points: wp.array, frames: int) -> None:
-        """The virtual caps' volume sums (``ck.cap_volume_terms``) of ``frames`` frames of [frame, slot]-indexed
-        ``points``; nothing for closed meshes."""
-        if self.cap_slots is None or frames == 0:
-            return
-        dt = self.dt
-        wp.launch(ck.cap_volume_terms, dim=(self.cap_slots.shape[0], frames),
-                  inputs=[points, self.cap_slots, dt.loop_next, dt.slot_loop, dt.slot_shell, self.origin],
-                  outputs=[self.loop_sum, self.loop_cross], device=self.device)
-
-    def exact_step(self, F: int, *, schedule, first: bool) -> None:
-        """The exact step of the stepping cells (wvp mode), after the stop test: the schedule's cubic stage 0
-        (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors where a sliver would hold the
-        linear step back), the scaled directions, stage 1 again along them for the flagged cells, the caps'
-        share, then the step sizes (:meth:`solve`)."""
-        schedule.launch_cubic(0, first)
-        schedule.launch_scale()
-        wp.launch(ck.reset_flagged, dim=F * self.shell_count,
-                  inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
-        schedule.launch_cubic(1, first)
-        schedule.cap_cubic()
-        self.solve(F)
-
-    def solve(self, F: int) -> None:
-        """The exact step sizes of the stepping cells of the ``F`` frames (``ck.solve_step``; after the
-        schedule's cubic pass), and on the first pass the float32 floors."""
-        dt = self.dt
-        wp.launch(ck.solve_step, dim=(F, self.shell_count),
-                  inputs=[self.volume_now, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
-                          self.cap_sums, dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, tol.flip_margin,
-                          self.pass_index, self.shell_count, self.active],
-                  outputs=[self.coefficient, self.floor, self.flagged], device=self.device)
-
-    def _next_pass(self) -> None:
-        """A pass after the first (the body of the loop, also inside a CUDA graph)."""
-        wp.launch(ck.advance_pass, dim=1, outputs=[self.pass_index], device=self.device)
-        self.schedule.run_pass(False)
-
     def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
                       frames: int | None = None) -> wp.array:
         """Correct a chunk already on the device in slot layout (see :meth:`upload`).
@@ -408,90 +325,7 @@ class VolumeCorrector:
                 self._next_pass()
         return sched.points()
 
-    def results(self, F: int):
-        """Host copies of the last chunk's (volume_before [F, shells], volume_after, iterations [F]).
-
-        Copies, not views: on the CPU ``wp.array.numpy()`` aliases the buffer the next chunk overwrites."""
-        shells = self.shell_count
-        return (
-            self.volume_first.numpy()[: F * shells].reshape(F, shells).copy(),
-            self.volume_now.numpy()[: F * shells].reshape(F, shells).copy(),
-            self.iteration_count.numpy()[:F].copy(),
-        )
-
-    def floors(self, F: int) -> np.ndarray:
-        """Host copy of the last chunk's float32 floors, float64 [F, shells] (relative; 0 in paper mode)."""
-        return self.floor.numpy()[: F * self.shell_count].reshape(F, self.shell_count).copy()
-
     # -- host data ---------------------------------------------------------------------------------------
-
-    def upload(self, frames) -> wp.array:
-        """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
-        [slots, padded F] for the vertex-major schedule."""
-        slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
-        if self.schedule.frame_major:
-            return wp.array(slots, dtype=wp.vec3, device=self.device)
-        padded = np.zeros((slots.shape[1], self.schedule.padded_frames(len(slots)), 3), dtype=np.float32)
-        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
-        return wp.array(padded, dtype=wp.vec3, device=self.device)
-
-    def download(self, points: wp.array, frames: int) -> np.ndarray:
-        """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
-        :meth:`correct_slots` returns)."""
-        out = points.numpy()
-        return (out[:frames] if self.schedule.frame_major else np.swapaxes(out, 0, 1)[:frames]).copy()
-
-    def _correct_chunk(self, n: int, first_ref) -> None:
-        """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
-        displacements back into input order (device work only: no read-back when capturing)."""
-        dt, dev, topo, sched = self.dt, self.device, self.topo, self.schedule
-        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
-        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
-        serial = sched.name == "serial"
-        if not sched.frame_major:
-            slots = sched.view(slots, sched.padded_frames(n))
-            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
-                      device=dev)
-        else:
-            slots = slots[:n]
-            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
-                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
-                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
-        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
-        if not sched.frame_major:  # [slots, frames] seen as [frames, slots]
-            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
-        if serial:
-            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
-        else:
-            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
-        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
-
-    def _stage_in(self, frames: np.ndarray, previous_frame) -> wp.array | None:
-        """Copy a chunk into the input-order device buffer (allocated on first use) and the pose-to-pose
-        reference of its first frame; returns that reference's slots (or None)."""
-        dt, dev, topo, n = self.dt, self.device, self.topo, frames.shape[0]
-        if self._io is None:
-            raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
-            if self.schedule.frame_major:
-                shape = (self.max_frames, dt.slot_count)
-            else:
-                shape = (self.schedule.capacity * dt.slot_count,)
-            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
-        raw = self._io[0][:n]
-        if dev.startswith("cuda"):
-            if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
-                self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
-                                              pinned=True) for _ in range(2))
-            np.copyto(self._pinned[0].numpy()[:n], frames)
-            wp.copy(raw, self._pinned[0][:n])
-        else:
-            raw.assign(frames)
-        if self.settings.reference != "previous" or previous_frame is None:
-            return None
-        if self._first_ref is None:
-            self._first_ref = wp.empty((1, dt.slot_count), dtype=wp.vec3, device=dev)
-        self._first_ref.assign(dt.to_slots(np.asarray(previous_frame, dtype=np.float32)[None]))
-        return self._first_ref
 
     def correct(self, frames: np.ndarray, *, previous_frame: np.ndarray | None = None) -> CorrectionResult:
         """Correct one chunk given in input point order, reusing this corrector's device buffers.

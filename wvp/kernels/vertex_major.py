@@ -89,13 +89,11 @@ _ENTRY = """
 @wp.func_native(_COLUMN)
 def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
     """``points[j, f]`` for ``j, f ≥ 0`` (no negative-index wrap)."""
-    ...
 
 
 @wp.func_native(_ENTRY)
 def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
     """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
-    ...
 
 
 @wp.func

@@ -189,22 +189,7 @@ def _correct_stage_locked(
     except BaseException:
         writer.abort()
         raise
-    prepared = {}
-    if callable(device):
-        # While the device starts up elsewhere: the first mesh's first frame and topology (no Warp here)
-        src = reader.meshes[0] if reader.meshes else None
-        if src is not None and src.problem is None:
-            first, read_s = _timed_read(reader, src, np.asarray(src.time_codes[:1], dtype=np.float64))
-            try:
-                result = _mesh_topology(src, weld=weld, strict=strict)
-            except ValueError as exc:
-                result = exc
-            prepared[src.path] = (first, read_s, result)
-        try:
-            device = device()
-        except BaseException:
-            writer.abort()
-            raise
+    device, prepared = _resolve_device(reader, writer, device, weld=weld, strict=strict)
     options = effective_options(
         settings=settings,
         device=device,
@@ -236,19 +221,8 @@ def _correct_stage_locked(
         report.warnings.append(msg)
         log(msg)
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
-    workers = default_workers(device) if workers is None else max(1, int(workers))
-    if settings.mode == "paper":
-        workers = 1  # paper mode's kernels use tile reductions, which Warp's CPU backend runs on one thread only
-    pools = {
-        "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
-        "write": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-write"),
-        # one worker: correct on the calling thread (the thread that owns the CUDA context / ScopedDevice)
-        "correct": _CallerExecutor()
-        if workers == 1
-        else ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wvp-correct"),
-        "workers": workers,
-    }
-    options["workers"] = workers
+    pools = _thread_pools(device, workers, settings)
+    options["workers"] = workers = pools["workers"]
     # The reader and writer threads run long GIL-holding USD calls; the correction thread releases the GIL
     # on every launch and copy. At Python's default 5 ms switch interval each of those hand-backs can wait
     # 5 ms (a GPU chunk of 19 frames spent 46 ms so on an H200); 0.5 ms bounds the wait.
@@ -315,6 +289,45 @@ def _correct_stage_locked(
     if report_path is not None:
         report.write_json(report_path)
     return report
+
+
+def _resolve_device(reader, writer, device, *, weld, strict):
+    """``(device, prepared)``: ``device`` itself, or when it is a callable (the device starts up elsewhere)
+    its result, with the first mesh's first frame and topology read meanwhile (no Warp here): ``prepared``
+    maps that mesh's path to ``(first points, read seconds, topology or its ValueError)``. Aborts
+    ``writer`` when the callable raises."""
+    prepared = {}
+    if callable(device):
+        src = reader.meshes[0] if reader.meshes else None
+        if src is not None and src.problem is None:
+            first, read_s = _timed_read(reader, src, np.asarray(src.time_codes[:1], dtype=np.float64))
+            try:
+                result = _mesh_topology(src, weld=weld, strict=strict)
+            except ValueError as exc:
+                result = exc
+            prepared[src.path] = (first, read_s, result)
+        try:
+            device = device()
+        except BaseException:
+            writer.abort()
+            raise
+    return device, prepared
+
+
+def _thread_pools(device, workers, settings) -> dict:
+    """The reader, writer and correction executors of a run, and ``"workers"``: chunks corrected at once."""
+    workers = default_workers(device) if workers is None else max(1, int(workers))
+    if settings.mode == "paper":
+        workers = 1  # paper mode's kernels use tile reductions, which Warp's CPU backend runs on one thread only
+    return {
+        "read": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-read"),
+        "write": ThreadPoolExecutor(max_workers=1, thread_name_prefix="wvp-write"),
+        # one worker: correct on the calling thread (the thread that owns the CUDA context / ScopedDevice)
+        "correct": _CallerExecutor()
+        if workers == 1
+        else ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wvp-correct"),
+        "workers": workers,
+    }
 
 
 #: The report options a chunk layer records and ``wvp merge`` requires to agree (they change the points).

@@ -175,6 +175,30 @@ def _correct_mesh_streamed(
         normals_topology = Topology.from_faces(src.face_vertex_counts, src.face_vertex_indices,
                                                orientation=src.orientation, point_count=src.point_count)
 
+    correct_chunk = _chunk_corrector(topo, rest, settings, ref_frame=ref_frame, mask=mask, device=device,
+                                     workers=pools["workers"], chunk_frames=chunk_frames, src=src, normals=normals,
+                                     weld_map=weld_map, normals_topology=normals_topology,
+                                     corner_normals=corner_normals)
+
+    stream = _run_chunks(io, reader, writer, src, pools, mr, chunks=chunks, reads=reads, times=times,
+                         authored=authored, reference=reference, ref_frame=ref_frame, tolerance=tolerance,
+                         rest=rest, topo=topo, strict=strict, progress=progress, timed_read=timed_read,
+                         correct_chunk=correct_chunk)
+    if mr.status != "corrected":
+        writer.discard_mesh(src)
+        return mr
+    _summarise(mr, stream, times=times, rest=rest, topo=topo, tolerance=tolerance)
+    for key in ("read", "correct", "write"):
+        totals[key] += timings[key]
+    return mr
+
+
+def _chunk_corrector(topo, rest, settings, *, ref_frame, mask, device, workers, chunk_frames, src, normals,
+                     weld_map, normals_topology, corner_normals):
+    """``correct_chunk(chunk, pts, lead)`` for one mesh: corrects a chunk's points [n, V, 3] (``lead``: the
+    frame before it, or None) on a correction worker and computes its normals; returns ``(result, skip,
+    points, normals, max |coordinate|, correct seconds, normals seconds)``."""
+    reference = settings.reference
     # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
     # once, reused chunk after chunk; the device layout is shared). OpenCL goes through correct_points
     # with a lead frame. They are built here, on the calling thread: their set-up launches tiled kernels,
@@ -183,7 +207,7 @@ def _correct_mesh_streamed(
     free_correctors: queue.SimpleQueue = queue.SimpleQueue()
     if warp_device:
         reference_points = ref_frame[0] if ref_frame is not None else None
-        for _ in range(pools["workers"]):
+        for _ in range(workers):
             free_correctors.put(VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points,
                                                 mask=mask, device=device, max_frames=chunk_frames))
 
@@ -227,6 +251,16 @@ def _correct_mesh_streamed(
                            corner_normals=corner_normals)
         return res, skip, out_pts, nrm, chunk_max_abs, t1 - t0, time.perf_counter() - t1
 
+    return correct_chunk
+
+
+def _run_chunks(io, reader, writer, src, pools, mr, *, chunks, reads, times, authored, reference, ref_frame,
+                tolerance, rest, topo, strict, progress, timed_read, correct_chunk) -> dict:
+    """Read, correct and write ``chunks`` (time codes) of ``src`` through ``pools``, in order; ``reads``:
+    the futures of the chunks already being read. A chunk's ValueError skips the mesh (``mr.status``;
+    raised with ``strict``). Returns the per-frame results :func:`_summarise` reports."""
+    timings = mr.timings
+    read_pool, workers = pools["read"], pools["workers"]
     # Pipeline: one reader thread keeps `workers` chunks read ahead, `workers` threads correct chunks
     # concurrently (Warp CPU kernels release the GIL, so two chunks use two cores), one writer thread
     # authors finished chunks in order. At most ~2 * workers + SETUP_READ_AHEAD chunks are in memory at once.
@@ -311,28 +345,30 @@ def _correct_mesh_streamed(
     finally:
         # on an error: let running chunks and the last write end before the layer is touched again
         _settle([fut for _, fut in inflight] + reads + [pending_write])
-    if mr.status != "corrected":
-        writer.discard_mesh(src)
-        return mr
+    return {"before": before, "after": after, "iterations": iters, "converged": converged,
+            "stop_floors": stop_floors, "frame_error": frame_error, "shell_error": shell_error,
+            "max_abs": max_abs[0], "degenerate": degenerate}
+
+
+def _summarise(mr, stream, *, times, rest, topo, tolerance) -> None:
+    """Fill ``mr`` from the per-frame results of :func:`_run_chunks`: worst error, float32 floor, convergence,
+    volumes, iterations."""
     mr.tolerance = float(tolerance)
-    floors = float32_floor(rest, topo, max_abs_coordinate=max_abs[0])
-    errors = np.concatenate(frame_error)
+    floors = float32_floor(rest, topo, max_abs_coordinate=stream["max_abs"])
+    errors = np.concatenate(stream["frame_error"])
     worst = int(np.argmax(errors))
     mr.worst_relative_error = float(errors[worst])
     mr.worst_time_code = float(times[worst])
     mr.float32_floor = float(np.max(floors))
-    mr.max_abs_coordinate = max_abs[0]
-    mr.mesh_converged = bool(np.all(convergence(shell_error, floors, mr.tolerance)))
+    mr.max_abs_coordinate = stream["max_abs"]
+    mr.mesh_converged = bool(np.all(convergence(stream["shell_error"], floors, mr.tolerance)))
     mr.time_codes = [float(t) for t in times]
-    mr.volume_before = [float(v) for v in np.concatenate(before)]
-    mr.volume_after = [float(v) for v in np.concatenate(after)]
-    mr.iterations = [int(i) for i in np.concatenate(iters)]
-    mr.stop_floors = [float(v) for v in np.concatenate(stop_floors)]
-    mr.converged = [bool(c) for c in np.concatenate(converged)]
-    mr.degenerate_triangles = degenerate
-    for key in ("read", "correct", "write"):
-        totals[key] += timings[key]
-    return mr
+    mr.volume_before = [float(v) for v in np.concatenate(stream["before"])]
+    mr.volume_after = [float(v) for v in np.concatenate(stream["after"])]
+    mr.iterations = [int(i) for i in np.concatenate(stream["iterations"])]
+    mr.stop_floors = [float(v) for v in np.concatenate(stream["stop_floors"])]
+    mr.converged = [bool(c) for c in np.concatenate(stream["converged"])]
+    mr.degenerate_triangles = stream["degenerate"]
 
 
 class _CallerExecutor:

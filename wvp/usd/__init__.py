@@ -23,13 +23,14 @@ imports it by nature). It speaks NumPy to the rest of wvp:
 from .authoring import write_point_cache, write_skinned_bend
 from .check import validate_stage
 from .chunks import merge_chunk_layers, read_chunk_info
+from .commit import CHUNK_FORMAT, CHUNK_INFO_KEY
 from .errors import UsdPipelineError, tf_message
 from .frames import FrameRange, parse_frame_spec, select_authored
 from .layers import parse_prefixes
 from .paths import override_path_for, source_asset_path
 from .qc import QC_HEAT_SCALE, QcWriter
 from .reader import MeshSource, NormalsSource, StageReader, open_source
-from .writer import CHUNK_FORMAT, CHUNK_INFO_KEY, LayerWriter, OverrideWriter
+from .writer import LayerWriter, OverrideWriter
 from .xforms import world_transforms
 
 __all__ = [

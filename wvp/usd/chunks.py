@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, UsdUtils  # Tf.ErrorException is a RuntimeError
 
+from .commit import CHUNK_FORMAT, CHUNK_INFO_KEY
 from .errors import UsdPipelineError, tf_message
 from .reader import StageReader
-from .writer import CHUNK_FORMAT, CHUNK_INFO_KEY, OverrideWriter
+from .writer import OverrideWriter
 
 
 def read_chunk_info(path) -> tuple[dict, Sdf.Layer]:

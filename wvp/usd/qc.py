@@ -8,12 +8,12 @@ import uuid
 import numpy as np
 from pxr import Sdf, UsdUtils, Vt  # Tf.ErrorException is a RuntimeError
 
+from .commit import _save_layer
 from .errors import UsdPipelineError
 from .frames import uncorrected_times
 from .layers import remap_prefixes
 from .paths import qc_path_for
 from .reader import MeshSource, StageReader
-from .writer import _save_layer
 
 #: Name of the QC displacement primvar and the customData key path of the heat map's scale.
 QC_DISPLACEMENT = "wvp:displacement"
