@@ -140,6 +140,17 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
 
 
 @wp.func
+def add_cubic(cubic_sum: wp.array(dtype=wp.float64), bound_neg: wp.array(dtype=wp.float64),
+              bound_pos: wp.array(dtype=wp.float64), cell: int, acc: wp.vec4d, low: wp.float64, high: wp.float64):
+    """Add one thread's cubic sums ``acc`` and bounds ``(low, high)`` to its cell (one atomic each)."""
+    base = cell * CUBIC_TERMS
+    for q in range(4):
+        wp.atomic_add(cubic_sum, base + q, acc[q])
+    wp.atomic_max(bound_neg, cell, low)
+    wp.atomic_min(bound_pos, cell, high)
+
+
+@wp.func
 def stage_cell(stage: int, every_frame: int, active: wp.array(dtype=wp.int32), flagged: wp.array(dtype=wp.int32),
                cell: int):
     """Whether a cubic launch of ``stage`` covers ``cell`` and whether that cell steps: stage 0 every

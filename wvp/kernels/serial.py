@@ -12,7 +12,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import CUBIC_TERMS, lower_factors, stage_cell, stepped_point, triangle_step_terms
+from .correction import add_cubic, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import incident_mean
 from .layout import displaced_point, gathered_point
 from .terms import add_cap_terms, denominator_term, gradient, triangle_volume6
@@ -179,11 +179,7 @@ def serial_cubic(
             high = wp.min(high, bounds[1])
             if stage == 0 and phi < 1.0:
                 lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
-    base = cell * CUBIC_TERMS
-    for q in range(4):
-        wp.atomic_add(cubic_sum, base + q, acc[q])
-    wp.atomic_max(bound_neg, cell, low)
-    wp.atomic_min(bound_pos, cell, high)
+    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, low, high)
 
 
 @wp.kernel

@@ -20,6 +20,8 @@ the points' units, volumes in units³; DG values are dimensionless.
   (:func:`deformation_weight`).
 """
 
+from typing import Any
+
 import warp as wp
 
 MEASURE_FROBENIUS = wp.constant(0)
@@ -128,9 +130,10 @@ def paper_step(c: float, w: float, normal_dot_gradient: float, n: wp.vec3) -> wp
 
 
 @wp.func
-def normal_motion(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d):
+def normal_motion(a: Any, b: Any, c: Any, da: Any, db: Any, dc: Any):
     """The triangle's normal along ``t·d`` as a polynomial: ``n(t) = (e₁ + t f₁) × (e₂ + t f₂) = n₀ + t m₁ +
-    t² m₂`` with edges ``e₁ = b - a``, ``e₂ = c - a`` and their changes ``f``; returns ``(n₀, m₁, m₂)``."""
+    t² m₂`` with edges ``e₁ = b - a``, ``e₂ = c - a`` and their changes ``f``; returns ``(n₀, m₁, m₂)``
+    (float32 or float64 vectors, as given: the kernels form float32 terms and sum them in float64)."""
     e1 = b - a
     e2 = c - a
     f1 = db - da
@@ -139,26 +142,10 @@ def normal_motion(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, da: wp.vec3d, db: wp.ve
 
 
 @wp.func
-def normal_motion(a: wp.vec3, b: wp.vec3, c: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3):  # noqa: F811
-    """:func:`normal_motion` in float32 (the kernels' per-triangle terms, summed in float64)."""
-    e1 = b - a
-    e2 = c - a
-    f1 = db - da
-    f2 = dc - da
-    return wp.cross(e1, e2), wp.cross(e1, f2) + wp.cross(f1, e2), wp.cross(f1, f2)
-
-
-@wp.func
-def cubic_from_motion(a: wp.vec3d, da: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) -> wp.vec4d:
-    """``det(a + t da, b + t db, c + t dc) = (a + t da) · n(t)`` expanded: ``(a·n₀, a·m₁ + da·n₀,
-    a·m₂ + da·m₁, da·m₂)``."""
-    return wp.vec4d(wp.dot(a, n0), wp.dot(a, m1) + wp.dot(da, n0), wp.dot(a, m2) + wp.dot(da, m1), wp.dot(da, m2))
-
-
-@wp.func
-def cubic_from_motion(a: wp.vec3, da: wp.vec3, n0: wp.vec3, m1: wp.vec3, m2: wp.vec3) -> wp.vec4:  # noqa: F811
-    """:func:`cubic_from_motion` in float32."""
-    return wp.vec4(wp.dot(a, n0), wp.dot(a, m1) + wp.dot(da, n0), wp.dot(a, m2) + wp.dot(da, m1), wp.dot(da, m2))
+def cubic_from_motion(a: Any, da: Any, n0: Any, m1: Any, m2: Any):
+    """``det(a + t da, b + t db, c + t dc) = (a + t da) · n(t)`` expanded: the 4-vector ``(a·n₀,
+    a·m₁ + da·n₀, a·m₂ + da·m₁, da·m₂)`` (of the inputs' precision)."""
+    return wp.vector(wp.dot(a, n0), wp.dot(a, m1) + wp.dot(da, n0), wp.dot(a, m2) + wp.dot(da, m1), wp.dot(da, m2))
 
 
 @wp.func

@@ -34,7 +34,7 @@ choices and their measurements: docs/performance.md.
 import warp as wp
 
 from ..mesh import RING_START
-from .correction import CUBIC_TERMS, stage_cell, triangle_step_terms
+from .correction import add_cubic, stage_cell, triangle_step_terms
 from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
@@ -318,11 +318,7 @@ def cubic(
                 wp.atomic_min(factor, ib, f, phi)
                 wp.atomic_min(factor, ic, f, phi)
                 flagged[cell] = 1
-    base = cell * CUBIC_TERMS
-    for q in range(4):
-        wp.atomic_add(cubic_sum, base + q, acc[q])
-    wp.atomic_max(bound_neg, cell, low)
-    wp.atomic_min(bound_pos, cell, high)
+    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, low, high)
 
 
 @wp.kernel
