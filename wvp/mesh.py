@@ -401,8 +401,8 @@ def _check_index_bound(counts: np.ndarray, indices: np.ndarray, point_count: int
 
 
 def _check_faces(counts: np.ndarray, indices: np.ndarray, orientation: str, weld_points, point_count):
-    """Validate a polygon mesh's arrays for :meth:`Topology.from_faces`; returns ``(weld_points as float64 or
-    None, point_count)``. Raises ValueError naming the face or index at fault."""
+    """Validate :meth:`Topology.from_faces`'s arrays (ValueError naming the face or index at fault); returns
+    ``(weld_points as float64 or None, point_count)``."""
     if orientation not in ("rightHanded", "leftHanded"):
         raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
     if counts.size == 0 or indices.size == 0:
@@ -411,9 +411,7 @@ def _check_faces(counts: np.ndarray, indices: np.ndarray, orientation: str, weld
     if bad.size:
         raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
     if counts.sum() != indices.size:
-        raise ValueError(
-            f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
-        )
+        raise ValueError(f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries")
     if indices.min() < 0:
         pos = int(np.argmin(indices))
         raise ValueError(
@@ -451,9 +449,7 @@ def _shells(vertex_count: int, directed: np.ndarray, triangles: np.ndarray):
     shell_rank = np.argsort(np.argsort(first_vertex))
     relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
     relabel[order[0]] = shell_rank
-    shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
-    shell_count = int(len(order[0]))
-    return shell_of_vertex, shell_count
+    return np.where(vertex_used, relabel[labels], -1).astype(np.int32), int(len(order[0]))
 
 
 def _boundary_loops(boundary_directed: np.ndarray) -> list:

@@ -116,7 +116,134 @@ def mask_weights(mask, point_count: int) -> np.ndarray | None:
     return m
 
 
-class VolumeCorrector:
+class _ChunkIO:
+    """The input-order side of :class:`VolumeCorrector`: host data in and out of its slot layout, a chunk
+    staged (page-locked on CUDA), gathered into slots, corrected, scattered back, and the CUDA graph of a
+    chunk size. Expects the corrector's ``dt``, ``topo``, ``schedule``, ``device``, ``max_frames``,
+    ``settings``, ``cuda_graph`` and result buffers."""
+
+    def upload(self, frames) -> wp.array:
+        """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
+        [slots, padded F] for the vertex-major schedule."""
+        slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
+        if self.schedule.frame_major:
+            return wp.array(slots, dtype=wp.vec3, device=self.device)
+        padded = np.zeros((slots.shape[1], self.schedule.padded_frames(len(slots)), 3), dtype=np.float32)
+        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
+        return wp.array(padded, dtype=wp.vec3, device=self.device)
+
+    def download(self, points: wp.array, frames: int) -> np.ndarray:
+        """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
+        :meth:`correct_slots` returns)."""
+        out = points.numpy()
+        return (out[:frames] if self.schedule.frame_major else np.swapaxes(out, 0, 1)[:frames]).copy()
+
+    def _correct_chunk(self, n: int, first_ref) -> None:
+        """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
+        displacements back into input order (device work only: no read-back when capturing)."""
+        dt, dev, topo, sched = self.dt, self.device, self.topo, self.schedule
+        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
+        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
+        serial = sched.name == "serial"
+        if not sched.frame_major:
+            slots = sched.view(slots, sched.padded_frames(n))
+            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+                      device=dev)
+        else:
+            slots = slots[:n]
+            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
+                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
+                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
+        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
+        if not sched.frame_major:  # [slots, frames] seen as [frames, slots]
+            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
+        if serial:
+            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
+        else:
+            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
+        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
+
+    def _stage_in(self, frames: np.ndarray, previous_frame) -> wp.array | None:
+        """Copy a chunk into the input-order device buffer (allocated on first use) and the pose-to-pose
+        reference of its first frame; returns that reference's slots (or None)."""
+        dt, dev, topo, n = self.dt, self.device, self.topo, frames.shape[0]
+        if self._io is None:
+            raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
+            if self.schedule.frame_major:
+                shape = (self.max_frames, dt.slot_count)
+            else:
+                shape = (self.schedule.capacity * dt.slot_count,)
+            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
+        raw = self._io[0][:n]
+        if dev.startswith("cuda"):
+            if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
+                self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
+                                              pinned=True) for _ in range(2))
+            np.copyto(self._pinned[0].numpy()[:n], frames)
+            wp.copy(raw, self._pinned[0][:n])
+        else:
+            raw.assign(frames)
+        if self.settings.reference != "previous" or previous_frame is None:
+            return None
+        if self._first_ref is None:
+            self._first_ref = wp.empty((1, dt.slot_count), dtype=wp.vec3, device=dev)
+        self._first_ref.assign(dt.to_slots(np.asarray(previous_frame, dtype=np.float32)[None]))
+        return self._first_ref
+
+    def correct(self, frames: np.ndarray, *, previous_frame: np.ndarray | None = None) -> CorrectionResult:
+        """Correct one chunk given in input point order, reusing this corrector's device buffers.
+
+        Args:
+            frames: [n, point_count, 3] (or one frame [point_count, 3]), n ≤ max_frames.
+            previous_frame: [point_count, 3], the input frame before ``frames[0]``: the pose-to-pose DG
+                reference of the chunk's first frame (default: the rest pose).
+
+        Returns:
+            :class:`CorrectionResult` of the chunk; ``timings`` holds this call's upload / iterate / download.
+
+        Raises:
+            ValueError: wrong shape, NaN/Inf (naming the frame of the chunk), more than ``max_frames``.
+        """
+        frames = as_frames(frames, self.topo.point_count)  # shape and NaN/Inf check, naming the frame
+        dev, n = self.device, frames.shape[0]
+        if n > self.max_frames:
+            raise ValueError(f"chunk of {n} frames exceeds max_frames={self.max_frames}")
+        t = time.perf_counter()
+        first_ref = self._stage_in(frames, previous_frame)
+        wp.synchronize_device(dev)
+        timings = {"upload": time.perf_counter() - t}
+        t = time.perf_counter()
+        if self.cuda_graph:
+            key = (n, first_ref is not None)
+            if key not in self._graphs:
+                with wp.ScopedCapture(device=dev) as capture:
+                    self._correct_chunk(n, first_ref)
+                self._graphs[key] = capture.graph
+            wp.capture_launch(self._graphs[key])
+        else:
+            self._correct_chunk(n, first_ref)
+        wp.synchronize_device(dev)
+        timings["iterate"] = time.perf_counter() - t
+        t = time.perf_counter()
+        fixed = self._io[2][:n]
+        if dev.startswith("cuda"):
+            wp.copy(self._pinned[1][:n], fixed)
+            wp.synchronize_device(dev)
+            fixed = self._pinned[1][:n]
+        points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
+        before, after, iterations = self.results(n)
+        floor = self.floors(n)
+        timings["download"] = time.perf_counter() - t
+        degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
+        return CorrectionResult(
+            points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
+            iterations=iterations, float32_floor=floor, open_shells=self.topo.open_shells,
+            degenerate_triangles=degenerate,
+            timings=timings, settings=self.settings, device=dev,
+        )
+
+
+class VolumeCorrector(_ChunkIO):
     """Corrects chunks of frames of one mesh on one Warp device; buffers are allocated once.
 
     Args:
@@ -424,123 +551,3 @@ class VolumeCorrector:
         return self.floor.numpy()[: F * self.shell_count].reshape(F, self.shell_count).copy()
 
     # -- host data ---------------------------------------------------------------------------------------
-
-    def upload(self, frames) -> wp.array:
-        """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
-        [slots, padded F] for the vertex-major schedule."""
-        slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
-        if self.schedule.frame_major:
-            return wp.array(slots, dtype=wp.vec3, device=self.device)
-        padded = np.zeros((slots.shape[1], self.schedule.padded_frames(len(slots)), 3), dtype=np.float32)
-        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
-        return wp.array(padded, dtype=wp.vec3, device=self.device)
-
-    def download(self, points: wp.array, frames: int) -> np.ndarray:
-        """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
-        :meth:`correct_slots` returns)."""
-        out = points.numpy()
-        return (out[:frames] if self.schedule.frame_major else np.swapaxes(out, 0, 1)[:frames]).copy()
-
-    def _correct_chunk(self, n: int, first_ref) -> None:
-        """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
-        displacements back into input order (device work only: no read-back when capturing)."""
-        dt, dev, topo, sched = self.dt, self.device, self.topo, self.schedule
-        raw, slots, fixed = self._io[0][:n], self._io[1], self._io[2][:n]
-        # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
-        serial = sched.name == "serial"
-        if not sched.frame_major:
-            slots = sched.view(slots, sched.padded_frames(n))
-            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
-                      device=dev)
-        else:
-            slots = slots[:n]
-            wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
-                      dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
-                      inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
-        result = self.correct_slots(slots, first_reference=first_ref, frames=n)
-        if not sched.frame_major:  # [slots, frames] seen as [frames, slots]
-            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
-        if serial:
-            scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
-        else:
-            scatter, dim = lk.scatter_displacement, (n, topo.point_count)
-        wp.launch(scatter, dim=dim, inputs=[raw, slots, result, dt.slot_of_point_device], outputs=[fixed], device=dev)
-
-    def _stage_in(self, frames: np.ndarray, previous_frame) -> wp.array | None:
-        """Copy a chunk into the input-order device buffer (allocated on first use) and the pose-to-pose
-        reference of its first frame; returns that reference's slots (or None)."""
-        dt, dev, topo, n = self.dt, self.device, self.topo, frames.shape[0]
-        if self._io is None:
-            raw = wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device=dev)
-            if self.schedule.frame_major:
-                shape = (self.max_frames, dt.slot_count)
-            else:
-                shape = (self.schedule.capacity * dt.slot_count,)
-            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
-        raw = self._io[0][:n]
-        if dev.startswith("cuda"):
-            if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
-                self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
-                                              pinned=True) for _ in range(2))
-            np.copyto(self._pinned[0].numpy()[:n], frames)
-            wp.copy(raw, self._pinned[0][:n])
-        else:
-            raw.assign(frames)
-        if self.settings.reference != "previous" or previous_frame is None:
-            return None
-        if self._first_ref is None:
-            self._first_ref = wp.empty((1, dt.slot_count), dtype=wp.vec3, device=dev)
-        self._first_ref.assign(dt.to_slots(np.asarray(previous_frame, dtype=np.float32)[None]))
-        return self._first_ref
-
-    def correct(self, frames: np.ndarray, *, previous_frame: np.ndarray | None = None) -> CorrectionResult:
-        """Correct one chunk given in input point order, reusing this corrector's device buffers.
-
-        Args:
-            frames: [n, point_count, 3] (or one frame [point_count, 3]), n ≤ max_frames.
-            previous_frame: [point_count, 3], the input frame before ``frames[0]``: the pose-to-pose DG
-                reference of the chunk's first frame (default: the rest pose).
-
-        Returns:
-            :class:`CorrectionResult` of the chunk; ``timings`` holds this call's upload / iterate / download.
-
-        Raises:
-            ValueError: wrong shape, NaN/Inf (naming the frame of the chunk), more than ``max_frames``.
-        """
-        frames = as_frames(frames, self.topo.point_count)  # shape and NaN/Inf check, naming the frame
-        dev, n = self.device, frames.shape[0]
-        if n > self.max_frames:
-            raise ValueError(f"chunk of {n} frames exceeds max_frames={self.max_frames}")
-        t = time.perf_counter()
-        first_ref = self._stage_in(frames, previous_frame)
-        wp.synchronize_device(dev)
-        timings = {"upload": time.perf_counter() - t}
-        t = time.perf_counter()
-        if self.cuda_graph:
-            key = (n, first_ref is not None)
-            if key not in self._graphs:
-                with wp.ScopedCapture(device=dev) as capture:
-                    self._correct_chunk(n, first_ref)
-                self._graphs[key] = capture.graph
-            wp.capture_launch(self._graphs[key])
-        else:
-            self._correct_chunk(n, first_ref)
-        wp.synchronize_device(dev)
-        timings["iterate"] = time.perf_counter() - t
-        t = time.perf_counter()
-        fixed = self._io[2][:n]
-        if dev.startswith("cuda"):
-            wp.copy(self._pinned[1][:n], fixed)
-            wp.synchronize_device(dev)
-            fixed = self._pinned[1][:n]
-        points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
-        before, after, iterations = self.results(n)
-        floor = self.floors(n)
-        timings["download"] = time.perf_counter() - t
-        degenerate = self.degenerate_triangles + int(self.degenerate_count.numpy()[0])
-        return CorrectionResult(
-            points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
-            iterations=iterations, float32_floor=floor, open_shells=self.topo.open_shells,
-            degenerate_triangles=degenerate,
-            timings=timings, settings=self.settings, device=dev,
-        )
