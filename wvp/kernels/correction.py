@@ -22,7 +22,6 @@ from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
     add_cap_terms,
-    bounds_from_motion,
     cap_volume,
     cubic_cap,
     cubic_from_motion,
@@ -31,6 +30,7 @@ from .terms import (
     gradient,
     normal_motion,
     paper_step,
+    side_bound,
     step_factor,
     triangle_volume6,
 )
@@ -119,12 +119,15 @@ def measure(
 
 @wp.func
 def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
-                        ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64):
+                        ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64,
+                        same_as_input: int):
     """One triangle's share of its shell's exact step along ``d``: ``(c₁, c₂, c₃, |c₀|)``
     (:func:`cubic_triangle`, points relative to ``o``; each triangle's terms in float32, as the measuring
     passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip bounds
     ``(t⁻, t⁺)`` against the input triangle ``ra rb rc`` (:func:`flip_bounds`) and the factor they allow its
-    corners for the linear step ``t_lin`` (:func:`step_factor`); ``(∓1e300)`` and 1 otherwise."""
+    corners for the linear step ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`);
+    ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the first pass), so its normal is
+    the reference's."""
     o32 = wp.vec3(o)
     a = pa - o32
     n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
@@ -132,8 +135,11 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = float(1.0)
     if stepping != 0:
-        r = wp.cross(rb - ra, rc - ra)
-        bounds = bounds_from_motion(wp.vec3d(r), wp.vec3d(n0), wp.vec3d(m1), wp.vec3d(m2))
+        r = n0  # the first pass measures the input itself
+        if not same_as_input:
+            r = wp.cross(rb - ra, rc - ra)
+        side = float(wp.sign(t_lin))
+        bounds = side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), side)
         phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), bounds, phi
@@ -217,7 +223,7 @@ def cubic(
         terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
-            reference[f, ib], reference[f, ic], origin[shell], stepping, coefficient[cell])
+            reference[f, ib], reference[f, ic], origin[shell], stepping, coefficient[cell], every_frame)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS

@@ -212,6 +212,21 @@ def bounds_from_motion(r: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) ->
 
 
 @wp.func
+def side_bound(q0: float, q1: float, q2: float, side: float) -> wp.vec2d:
+    """:func:`flip_bounds` on the one side ``side = ±1`` a step goes, from the quadratic ``q(t) = q0 + q1 t +
+    q2 t²`` (float32 dots): ``(-1e300, t⁺)`` or ``(t⁻, 1e300)``. Where ``q`` cannot fall on that side
+    (``side·q1 ≥ 0`` and ``q2 ≥ 0``, a growing triangle) there is no bound and no root is solved for."""
+    none = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    b = side * q1
+    if not (q0 > 0.0) or side == 0.0 or (b >= 0.0 and q2 >= 0.0):
+        return none
+    tau = quadratic_roots(wp.float64(q0), wp.float64(b), wp.float64(q2))[1]
+    if side > 0.0:
+        return wp.vec2d(wp.float64(-1.0e300), tau)
+    return wp.vec2d(-tau, wp.float64(1.0e300))
+
+
+@wp.func
 def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
                 da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d) -> wp.vec2d:
     """The step sizes ``(t⁻ < 0 < t⁺)`` at which the triangle's normal turns 90° away from its input normal.

@@ -309,7 +309,7 @@ def cubic(
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o, stepping, t_lin)
+                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
