@@ -180,7 +180,8 @@ class _Chunked:
                         b.coef, b.floor)
 
     def iterate(self, n: int) -> None:
-        """Up to ``iterations`` passes (measure, gradients, stop test, step), then the final measurement."""
+        """Up to ``iterations`` passes (measure, gradients, stop test, step); the last measurement is the one at
+        which every frame stopped, else one after the last step."""
         cl, prg, q, b, lay, i32 = self.cl, self.prg, self.queue, self.b, self.layout, np.int32
         zero_int, any_host = np.zeros(1, dtype=np.int32), np.zeros(1, dtype=np.int32)
         local2 = (self.be.block, 1)  # dimension 0 = vertices/triangles: coalesced, legal where dim 1 is 1 wide
@@ -194,13 +195,14 @@ class _Chunked:
                                  i32(lay.vp), i32(self.paper), b.grad, b.s_part)
             cl.enqueue_copy(q, b.any, zero_int, is_blocking=False)
             self.control(n, k)
+            cl.enqueue_copy(q, any_host, b.any)  # the stop test's only read-back: one int
+            if not any_host[0]:  # every frame stopped: this measurement is the final one
+                q.finish()
+                return
             if not self.paper:
                 self.exact_step(n, k)
             prg.apply_correction(q, (lay.vp, n), None, b.points, b.grad, b.weight, b.vshell, b.coef, b.active,
                                  i32(self.shells), i32(lay.vp), i32(self.paper))
-            cl.enqueue_copy(q, any_host, b.any)  # the stop test's only read-back: one int
-            if not any_host[0]:
-                break
         self.measure(n)
         self.control(n, -1)
         q.finish()
