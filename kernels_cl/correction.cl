@@ -137,45 +137,27 @@ acc3_t wvp_direction(global const float4* grad, global const float* weight, size
     return wvp_acc3(weight[fv] * grad[fv].xyz);
 }
 
-/* vertex_factors: 2D NDRange (vp, frames). Each vertex of a stepping shell takes the least step_factor of its
- * triangles' no-flip bounds along d = w g for the linear step coef (Warp twin: correction.flip_factors);
- * factor float [F, vp] (1 elsewhere). */
-kernel void vertex_factors(global const float4* points,
-                           global const float4* reference,
-                           global const float4* grad,
-                           global const float* weight,
-                           global const int* tri,
+/* vertex_factors: 2D NDRange (vp, frames), after cubic_partials stage 0. Each vertex of a flagged shell takes the
+ * least factor of its triangles (tri_factor float [F, tp], written by stage 0), 1 elsewhere (Warp twin: the
+ * factor lowering of correction.cubic); factor float [F, vp]. */
+kernel void vertex_factors(global const float* tri_factor,
                            global const int* vt_offsets,
                            global const int* vt_triangles,
                            global const int* vertex_shell,
-                           global const float* coef,
-                           global const int* active,
+                           global const int* flagged,
                            int shell_count,
                            int vp,
-                           float margin,
+                           int tp,
                            global float* factor)
 {
     int v = get_global_id(0);
     int f = get_global_id(1);
-    size_t fv = (size_t)f * vp + v;
     int s = vertex_shell[v];
     float phi = 1.0f;
-    if (s >= 0 && active[(size_t)f * shell_count + s]) {
-        global const float4* p = points + (size_t)f * vp;
-        global const float4* r = reference + (size_t)f * vp;
-        size_t base = (size_t)f * vp;
-        for (int k = vt_offsets[v]; k < vt_offsets[v + 1]; ++k) {
-            int t = vt_triangles[k];
-            int i0 = tri[3 * t], i1 = tri[3 * t + 1], i2 = tri[3 * t + 2];
-            acc_t neg, pos;
-            wvp_flip_bounds(wvp_acc3(r[i0].xyz), wvp_acc3(r[i1].xyz), wvp_acc3(r[i2].xyz), (acc3_t)((acc_t)0),
-                            wvp_acc3(p[i1].xyz - p[i0].xyz), wvp_acc3(p[i2].xyz - p[i0].xyz),
-                            wvp_direction(grad, weight, base + i0), wvp_direction(grad, weight, base + i1),
-                            wvp_direction(grad, weight, base + i2), &neg, &pos);
-            phi = fmin(phi, wvp_step_factor(neg, pos, (acc_t)coef[(size_t)f * shell_count + s], (acc_t)margin));
-        }
-    }
-    factor[fv] = phi;
+    if (s >= 0 && flagged[(size_t)f * shell_count + s])
+        for (int k = vt_offsets[v]; k < vt_offsets[v + 1]; ++k)
+            phi = fmin(phi, tri_factor[(size_t)f * tp + vt_triangles[k]]);
+    factor[(size_t)f * vp + v] = phi;
 }
 
 /* scale_directions: 2D NDRange (vp, frames): g *= factor (Warp twin: correction.scale_directions). */
@@ -187,10 +169,13 @@ kernel void scale_directions(global const float* factor, global float4* grad)
         grad[fv] = (float4)(grad[fv].xyz * phi, grad[fv].w);
 }
 
-/* cubic_partials: 2D NDRange (tp, frames), local (WVP_BLOCK, 1). Per triangle tile of a stepping shell (every
- * shell with every_frame, the first pass), the sums of wvp_cubic_triangle (c1, c2, c3, |c0|) and the least
- * no-flip bounds along d = w g: partials acc_t [F, tt, 4], bounds acc_t [F, tt, 2] (Warp twin:
- * correction.cubic). */
+/* cubic_partials: 2D NDRange (tp, frames), local (WVP_BLOCK, 1). Per triangle tile, the sums of
+ * wvp_cubic_triangle (c1, c2, c3, |c0|) and the least no-flip bounds along d = w g: partials acc_t [F, tt, 4],
+ * bounds acc_t [F, tt, 2] (Warp twin: correction.cubic). Stage 0 covers the stepping shells (every shell with
+ * every_frame, the first pass, for the floors) and writes each triangle's factor wvp_step_factor for the
+ * linear step coef into tri_factor float [F, tp], flagging a shell (flagged int [F, shells]) where one is
+ * below 1; stage 1 recomputes the flagged shells' tiles along the scaled directions (a work-group is one
+ * shell: the others keep stage 0's). */
 kernel void cubic_partials(global const float4* points,
                            global const float4* reference,
                            global const float4* grad,
@@ -199,12 +184,17 @@ kernel void cubic_partials(global const float4* points,
                            global const int* tri_shell,
                            global const float4* origin,
                            global const int* active,
+                           global const float* coef,
                            int shell_count,
                            int vp,
                            int tp,
                            int every_frame,
+                           int stage,
+                           float margin,
                            global acc_t* partials,
-                           global acc_t* bounds)
+                           global acc_t* bounds,
+                           global float* tri_factor,
+                           global int* flagged)
 {
     local acc_t scratch[WVP_BLOCK];
     local acc_t lo[WVP_BLOCK];
@@ -212,10 +202,16 @@ kernel void cubic_partials(global const float4* points,
     int t = get_global_id(0);
     int f = get_global_id(1);
     int lid = get_local_id(0);
+    int group_shell = tri_shell[get_group_id(0) * WVP_BLOCK];  /* padding rows: -1, a group is one shell */
     int s = tri_shell[t];
+    if (stage == 1 && (group_shell < 0 || !flagged[(size_t)f * shell_count + group_shell]))
+        return;  /* uniform across the work-group */
     acc_t terms[4] = {0, 0, 0, 0};
     acc_t neg = -WVP_HUGE, pos = WVP_HUGE;
-    if (s >= 0 && (every_frame || active[(size_t)f * shell_count + s])) {
+    float phi = 1.0f;
+    size_t fs = (size_t)f * shell_count + (s < 0 ? 0 : s);
+    int stepping = s >= 0 && active[fs];
+    if (s >= 0 && (every_frame || stepping)) {
         global const float4* p = points + (size_t)f * vp;
         global const float4* r = reference + (size_t)f * vp;
         size_t base = (size_t)f * vp;
@@ -230,8 +226,16 @@ kernel void cubic_partials(global const float4* points,
         terms[1] = cubic[2];
         terms[2] = cubic[3];
         terms[3] = fabs(cubic[0]);
-        wvp_flip_bounds(wvp_acc3(r[i0].xyz), wvp_acc3(r[i1].xyz), wvp_acc3(r[i2].xyz), a, b, c, da, db, dc, &neg,
-                        &pos);
+        if (stepping) {
+            wvp_flip_bounds(wvp_acc3(r[i0].xyz), wvp_acc3(r[i1].xyz), wvp_acc3(r[i2].xyz), a, b, c, da, db, dc, &neg,
+                            &pos);
+            phi = wvp_step_factor(neg, pos, (acc_t)coef[fs], (acc_t)margin);
+        }
+    }
+    if (stage == 0) {
+        tri_factor[(size_t)f * tp + t] = phi;
+        if (phi < 1.0f)
+            flagged[fs] = 1;
     }
     size_t tile = (size_t)f * (tp / WVP_BLOCK) + get_group_id(0);
     for (int q = 0; q < 4; ++q) {
@@ -312,7 +316,8 @@ kernel void shell_solve(global const acc_t* partials,
                         int iteration,
                         float margin,
                         global float* coef,
-                        global acc_t* floor)
+                        global acc_t* floor,
+                        global int* flagged)
 {
     int f = get_global_id(0);
     for (int s = 0; s < shell_count; ++s) {
@@ -337,5 +342,6 @@ kernel void shell_solve(global const acc_t* partials,
             t = (float)wvp_exact_step(target[s] - volume[fs], c[0] / (acc_t)6, c[1] / (acc_t)6, c[2] / (acc_t)6,
                                       neg, pos, (acc_t)margin);
         coef[fs] = t;
+        flagged[fs] = 0;
     }
 }

@@ -97,6 +97,8 @@ class _Chunked:
         b.iters, b.any = scratch(fc, np.int32), scratch(1, np.int32)
         b.cubic_part, b.bound_part = scratch(fc * self.tt * 4, acc), scratch(fc * self.tt * 2, acc)
         b.caps_cubic, b.floor = scratch(fc * max(self.loops, 1) * 3, acc), scratch(fc * shells, acc)
+        b.tri_factor, b.flagged = scratch(fc * tp, np.float32), scratch(fc * shells, np.int32)
+        cl.enqueue_copy(self.queue, b.flagged, np.zeros(fc * shells, dtype=np.int32))  # shell_solve keeps it 0
 
     def rest_volumes(self, rest_slots: np.ndarray) -> np.ndarray:
         """float64 [shells] volumes of the rest pose [1, vp, 4], measured by the same kernels as every frame,
@@ -162,22 +164,25 @@ class _Chunked:
                             b.iters, b.any)
 
     def exact_step(self, n: int, k: int) -> None:
-        """wvp mode, after ``control``: the per-vertex flip factors and scaled directions, the cubic sums (every
-        frame on the first pass, which also gives the floors), the caps' share, and ``shell_solve``."""
+        """wvp mode, after ``control``: the cubic sums, bounds and per-triangle factors (stage 0; every frame on
+        the first pass, which also gives the floors), the flagged shells' per-vertex factors and scaled
+        directions, stage 1 along them, the caps' share, and ``shell_solve``."""
         prg, q, b, lay, i32, f32 = self.prg, self.queue, self.b, self.layout, np.int32, np.float32
         margin = f32(tol.flip_margin)
-        prg.vertex_factors(q, (lay.vp, n), None, b.points, b.input, b.grad, b.weight, b.tri, b.vt_off, b.vt_tri,
-                           b.vshell, b.coef, b.active, i32(self.shells), i32(lay.vp), margin, b.factor)
-        prg.scale_directions(q, (lay.vp, n), None, b.factor, b.grad)
-        prg.cubic_partials(q, (lay.tp, n), (self.be.block, 1), b.points, b.input, b.grad, b.weight, b.tri,
-                           b.tri_shell, b.origin, b.active, i32(self.shells), i32(lay.vp), i32(lay.tp),
-                           i32(k == 0), b.cubic_part, b.bound_part)
+        for stage in (0, 1):
+            prg.cubic_partials(q, (lay.tp, n), (self.be.block, 1), b.points, b.input, b.grad, b.weight, b.tri,
+                               b.tri_shell, b.origin, b.active, b.coef, i32(self.shells), i32(lay.vp), i32(lay.tp),
+                               i32(k == 0), i32(stage), margin, b.cubic_part, b.bound_part, b.tri_factor, b.flagged)
+            if stage == 0:
+                prg.vertex_factors(q, (lay.vp, n), None, b.tri_factor, b.vt_off, b.vt_tri, b.vshell, b.flagged,
+                                   i32(self.shells), i32(lay.vp), i32(lay.tp), b.factor)
+                prg.scale_directions(q, (lay.vp, n), None, b.factor, b.grad)
         if self.loops:
             prg.cap_cubic(q, (self.loops, n), None, b.points, b.grad, b.weight, b.loop_off, b.loop_v, b.loop_s,
                           b.origin, i32(lay.vp), i32(self.loops), b.caps_cubic)
         prg.shell_solve(q, (n,), None, b.cubic_part, b.bound_part, b.caps_cubic, b.stt, b.loop_s, b.target,
                         b.volume, b.active, i32(self.shells), i32(self.tt), i32(self.loops), i32(k), margin,
-                        b.coef, b.floor)
+                        b.coef, b.floor, b.flagged)
 
     def iterate(self, n: int) -> None:
         """Up to ``iterations`` passes (measure, gradients, stop test, step); the last measurement is the one at
