@@ -23,9 +23,8 @@ def _as_int_array(values, name: str) -> np.ndarray:
     arr = np.asarray(values)
     if arr.ndim != 1:
         arr = arr.reshape(-1)
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        if not np.all(np.equal(np.mod(arr, 1), 0)):
-            raise ValueError(f"{name} must hold integers")
+    if arr.size and not np.issubdtype(arr.dtype, np.integer) and not np.all(np.equal(np.mod(arr, 1), 0)):
+        raise ValueError(f"{name} must hold integers")
     return arr.astype(np.int64)
 
 
@@ -185,7 +184,7 @@ class Topology:
         orientation: str = "rightHanded",
         weld_points=None,
         point_count: int | None = None,
-    ) -> "Topology":
+    ) -> Topology:
         """Build the topology of a polygon mesh given as USD ``faceVertexCounts`` / ``faceVertexIndices``.
 
         Args:
@@ -264,7 +263,7 @@ class Topology:
             weld_map=weld_map.astype(np.int32),
             weld_representative=reps.astype(np.int32),
             welded_point_count=welded_point_count,
-            face_count=int(len(counts)),
+            face_count=len(counts),
             face_vertex_counts=counts.astype(np.int32),
             face_vertex_indices=indices.astype(np.int32),
             orientation=orientation,
@@ -406,8 +405,8 @@ def _check_index_bound(counts: np.ndarray, indices: np.ndarray, point_count: int
 
 
 def _check_faces(counts: np.ndarray, indices: np.ndarray, orientation: str, weld_points, point_count):
-    """Validate a polygon mesh's arrays for :meth:`Topology.from_faces`; returns ``(weld_points as float64 or
-    None, point_count)``. Raises ValueError naming the face or index at fault."""
+    """Validate :meth:`Topology.from_faces`'s arrays (ValueError naming the face or index at fault); returns
+    ``(weld_points as float64 or None, point_count)``."""
     if orientation not in ("rightHanded", "leftHanded"):
         raise ValueError(f"orientation must be 'rightHanded' or 'leftHanded', got {orientation!r}")
     if counts.size == 0 or indices.size == 0:
@@ -416,9 +415,7 @@ def _check_faces(counts: np.ndarray, indices: np.ndarray, orientation: str, weld
     if bad.size:
         raise ValueError(f"face {bad[0]} has {counts[bad[0]]} vertices (a face needs at least 3)")
     if counts.sum() != indices.size:
-        raise ValueError(
-            f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries"
-        )
+        raise ValueError(f"faceVertexCounts add up to {counts.sum()} but faceVertexIndices has {indices.size} entries")
     if indices.min() < 0:
         pos = int(np.argmin(indices))
         raise ValueError(
@@ -456,9 +453,7 @@ def _shells(vertex_count: int, directed: np.ndarray, triangles: np.ndarray):
     shell_rank = np.argsort(np.argsort(first_vertex))
     relabel = np.full(labels.max() + 1, -1, dtype=np.int64)
     relabel[order[0]] = shell_rank
-    shell_of_vertex = np.where(vertex_used, relabel[labels], -1).astype(np.int32)
-    shell_count = int(len(order[0]))
-    return shell_of_vertex, shell_count
+    return np.where(vertex_used, relabel[labels], -1).astype(np.int32), len(order[0])
 
 
 def _boundary_loops(boundary_directed: np.ndarray) -> list:
