@@ -65,6 +65,130 @@ def changed(share: wp.float64) -> wp.float64:
     return wp.float64(0.0)
 
 
+@wp.func
+def solve_system(
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+    paper: int,
+    joint: int,
+    f: int,
+    k: int,
+    shells: int,
+    rhs: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+):
+    """Frame ``f``'s steps before the shell-level term, ``y = J⁻¹ r`` into ``rhs[2fk : 2fk + k]`` and
+    ``z = J⁻¹ s`` after them (diagonal or joint; paper: Eq. 4.2's ``r_c / Σ |g|²``), and ``λ_s`` into
+    ``shell_sums[3 f shells + 2 shells + s]``: ``t = y + λ z``."""
+    base = f * k
+    sb = f * 3 * shells
+    rb = 2 * base
+    jb = f * k * k
+    # diagonal, or the joint system, applied to r (rhs[0:k]) and to the shares (rhs[k:2k])
+    top = wp.float64(0.0)
+    for c in range(k):
+        top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
+    for c in range(k):
+        r = target[base + c] - cluster_volume[base + c]
+        sc = share[base + c]
+        dead = paper == 0 and not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
+        if paper != 0:
+            dead = not (paper_denominator[base + c] > wp.float64(0.0))
+        if dead:  # steps no vertex: left to the shell-level term
+            r = wp.float64(0.0)
+            sc = wp.float64(0.0)
+            if joint != 0:
+                for j in range(k):
+                    jacobian[jb + c * k + j] = wp.float64(0.0)
+                    jacobian[jb + j * k + c] = wp.float64(0.0)
+                jacobian[jb + c * k + c] = wp.float64(1.0)
+        rhs[rb + c] = r
+        rhs[rb + k + c] = sc
+    solved = 1
+    if paper != 0:
+        for c in range(k):
+            d = paper_denominator[base + c]
+            if d > wp.float64(0.0):
+                rhs[rb + c] = rhs[rb + c] / d
+    elif joint != 0:
+        solved = solve_in_place(jacobian, jb, k, rhs, rb, 2)
+    if paper == 0 and (joint == 0 or solved == 0):
+        for c in range(k):
+            d = jacobian[jb + c * k + c]
+            if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
+                rhs[rb + c] = (target[base + c] - cluster_volume[base + c]) / d
+                rhs[rb + k + c] = share[base + c] / d
+            else:
+                rhs[rb + c] = wp.float64(0.0)
+                rhs[rb + k + c] = wp.float64(0.0)
+    # the shell-level term: λ_s = (R_s − Σ G y) / Σ G z
+    for s in range(3 * shells):
+        shell_sums[sb + s] = wp.float64(0.0)
+    if paper == 0:
+        for c in range(k):
+            s = cluster_shell[c]
+            g = shell_rate[base + c]
+            shell_sums[sb + s] = shell_sums[sb + s] + g * rhs[rb + c]
+            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + g * rhs[rb + k + c]
+        for s in range(shells):
+            lam = wp.float64(0.0)
+            den = shell_sums[sb + shells + s]
+            if den != wp.float64(0.0):
+                lam = (shell_target[s] - shell_volume[f * shells + s] - shell_sums[sb + s]) / den
+            shell_sums[sb + 2 * shells + s] = lam
+    return 0
+
+
+@wp.func
+def write_steps(
+    active: bool,
+    shell_only: bool,
+    shell_volume: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper: int,
+    f: int,
+    k: int,
+    shells: int,
+    rhs: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+    step: wp.array(dtype=wp.float64),
+):
+    """Frame ``f``'s steps ``t_c`` (0 unless ``active``): ``y + λ z`` of :func:`solve_system`, or on the
+    shell-level fallback ``t_c = λ_s`` for the clusters of :func:`changed`, ``λ_s = R_s / Σ G_c`` over them."""
+    base = f * k
+    sb = f * 3 * shells
+    rb = 2 * base
+    if shell_only:
+        for s in range(shells):
+            shell_sums[sb + s] = wp.float64(0.0)
+        for c in range(k):
+            s = cluster_shell[c]
+            shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
+    for c in range(k):
+        t = wp.float64(0.0)
+        s = cluster_shell[c]
+        if active:
+            if shell_only:
+                if shell_sums[sb + s] > wp.float64(0.0):
+                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
+            else:
+                t = rhs[rb + c]
+                if paper == 0:
+                    t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + k + c]
+        step[base + c] = t
+    return 0
+
+
 @wp.kernel
 def solve_frames(
     cluster_volume: wp.array(dtype=wp.float64),
@@ -123,81 +247,14 @@ def solve_frames(
         shell_now[f * shells + s] = v
         if p == 0:
             shell_first[f * shells + s] = v
-    # diagonal, or the joint system, applied to r (rhs[0:k]) and to the shares (rhs[k:2k])
-    rb = 2 * base
-    jb = f * k * k
-    top = wp.float64(0.0)
-    for c in range(k):
-        top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
-    for c in range(k):
-        r = target[base + c] - cluster_volume[base + c]
-        sc = share[base + c]
-        dead = paper == 0 and not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
-        if paper != 0:
-            dead = not (paper_denominator[base + c] > wp.float64(0.0))
-        if dead:  # steps no vertex: left to the shell-level term
-            r = wp.float64(0.0)
-            sc = wp.float64(0.0)
-            if joint != 0:
-                for j in range(k):
-                    jacobian[jb + c * k + j] = wp.float64(0.0)
-                    jacobian[jb + j * k + c] = wp.float64(0.0)
-                jacobian[jb + c * k + c] = wp.float64(1.0)
-        rhs[rb + c] = r
-        rhs[rb + k + c] = sc
-    solved = 1
-    if paper != 0:
-        for c in range(k):
-            d = paper_denominator[base + c]
-            if d > wp.float64(0.0):
-                rhs[rb + c] = rhs[rb + c] / d
-    elif joint != 0:
-        solved = solve_in_place(jacobian, jb, k, rhs, rb, 2)
-    if paper == 0 and (joint == 0 or solved == 0):
-        for c in range(k):
-            d = jacobian[jb + c * k + c]
-            if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
-                rhs[rb + c] = (target[base + c] - cluster_volume[base + c]) / d
-                rhs[rb + k + c] = share[base + c] / d
-            else:
-                rhs[rb + c] = wp.float64(0.0)
-                rhs[rb + k + c] = wp.float64(0.0)
-    # the shell-level term: λ_s = (R_s − Σ G y) / Σ G z
-    for s in range(3 * shells):
-        shell_sums[sb + s] = wp.float64(0.0)
-    if paper == 0:
-        for c in range(k):
-            s = cluster_shell[c]
-            g = shell_rate[base + c]
-            shell_sums[sb + s] = shell_sums[sb + s] + g * rhs[rb + c]
-            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + g * rhs[rb + k + c]
-        for s in range(shells):
-            lam = wp.float64(0.0)
-            den = shell_sums[sb + shells + s]
-            if den != wp.float64(0.0):
-                lam = (shell_target[s] - shell_volume[f * shells + s] - shell_sums[sb + s]) / den
-            shell_sums[sb + 2 * shells + s] = lam
+    solve_system(cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
+                 paper_denominator, jacobian, paper, joint, f, k, shells, rhs, shell_sums)
     shell_only = fallback[f] != 0
     if resolve != 0:
         if stepping[f] == 0 or retry[f] != 0:
             return
-        if shell_only:
-            for s in range(shells):
-                shell_sums[sb + s] = wp.float64(0.0)
-            for c in range(k):
-                s = cluster_shell[c]
-                shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
-        for c in range(k):
-            t = wp.float64(0.0)
-            s = cluster_shell[c]
-            if shell_only:
-                if shell_sums[sb + s] > wp.float64(0.0):
-                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
-            else:
-                t = rhs[rb + c]
-                if paper == 0:
-                    t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + k + c]
-            step[base + c] = t
+        write_steps(True, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
+                    shells, rhs, shell_sums, step)
         return
     worst = wp.float64(0.0)
     merit = wp.float64(0.0)
@@ -246,24 +303,8 @@ def solve_frames(
         active = False
     else:
         previous_error[f] = merit
-    if shell_only:  # t_c = λ_s s_c, λ_s = R_s / Σ_{c∈s} s_c G_c
-        for s in range(shells):
-            shell_sums[sb + s] = wp.float64(0.0)
-        for c in range(k):
-            s = cluster_shell[c]
-            shell_sums[sb + s] = shell_sums[sb + s] + changed(share[base + c]) * shell_rate[base + c]
-    for c in range(k):
-        t = wp.float64(0.0)
-        if active:
-            if shell_only:
-                s = cluster_shell[c]
-                if shell_sums[sb + s] > wp.float64(0.0):
-                    t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
-            else:
-                t = rhs[rb + c]
-                if paper == 0:
-                    t = t + shell_sums[sb + 2 * shells + cluster_shell[c]] * rhs[rb + k + c]
-        step[base + c] = t
+    write_steps(active, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
+                shells, rhs, shell_sums, step)
     stepping[f] = 0
     if active:
         stepping[f] = 1

@@ -158,8 +158,21 @@ def correct_stage(
             prefix=prefix, qc=qc, frames=frames, settings=settings, device=device, weld=weld,
             normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
-            layer_only=layer_only, clusters_from=clusters_from,
+            layer_only=layer_only, clusters_from=_cluster_entries(clusters_from),
         )
+
+
+def _cluster_entries(clusters_from) -> tuple:
+    """``(file name or None, entries or None)`` of ``correct_stage``'s ``clusters_from``: a clusters file is
+    read here, before anything is written (a dict is taken as read entries)."""
+    if clusters_from is None or isinstance(clusters_from, dict):
+        return None, clusters_from
+    from ..cluster import read_clusters
+
+    try:
+        return str(clusters_from), read_clusters(clusters_from)
+    except ValueError as exc:
+        raise _usd().UsdPipelineError(str(exc)) from None
 
 
 def _check_report_path(report_path, others) -> None:
@@ -177,9 +190,8 @@ def _check_report_path(report_path, others) -> None:
 
 
 def _correct_stage_locked(
-    stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, settings, device, weld,
-    normals, flatten, source_path, strict, report_path, chunk_frames, workers, progress, log, rest, layer_only,
-    clusters_from=None,
+    stage_or_path, out, *, t_start, layer, mask, exclude, weights, prefix, qc, frames, settings, device, weld, normals,
+    flatten, source_path, strict, report_path, chunk_frames, workers, progress, log, rest, layer_only, clusters_from,
 ) -> Report:
     """:func:`correct_stage` once the output's lock is held."""
     io = _usd()
@@ -215,7 +227,7 @@ def _correct_stage_locked(
         layer=None if out_path is not None else writer.target_name,
         rest=None if rest is None else float(rest),
         layer_only=bool(layer_only),
-        clusters_from=None if clusters_from is None or isinstance(clusters_from, dict) else str(clusters_from),
+        clusters_from=clusters_from[0],
     )
     report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
                     options=options, warnings=list(reader.warnings))
@@ -228,15 +240,6 @@ def _correct_stage_locked(
         report.warnings.append(msg)
         log(msg)
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
-    cluster_entries = clusters_from
-    if clusters_from is not None and not isinstance(clusters_from, dict):
-        from ..cluster import read_clusters
-
-        try:
-            cluster_entries = read_clusters(clusters_from)
-        except ValueError as exc:
-            writer.abort()
-            raise io.UsdPipelineError(str(exc)) from None
     pools = _thread_pools(device, workers, settings)
     options["workers"] = workers = pools["workers"]
     # The reader and writer threads run long GIL-holding USD calls; the correction thread releases the GIL
@@ -273,7 +276,7 @@ def _correct_stage_locked(
                 if chunk_frames is None
                 else max(1, int(chunk_frames)),
                 prepared=prepared.pop(src.path, None),
-                clusters_from=cluster_entries,
+                clusters_from=clusters_from[1],
             )
             report.meshes.append(mesh_report)
             if mesh_report.status != "corrected":
