@@ -222,3 +222,22 @@ def test_stage_report_and_clusters_file(tmp_path):
     for t, p in zip(b.time_codes, b.points):
         if t >= 4:
             np.testing.assert_allclose(p, fa[float(t)], atol=1e-6)
+
+
+def test_cli_cluster_then_a_farm_chunk(tmp_path):
+    """`wvp cluster IN -o clusters.json` then `wvp correct --method local --clusters-from clusters.json -f 4:6
+    --layer-only`: the chunk job runs on the whole shot's clusters; bad local flags are usage errors (2)."""
+    from wvp import cluster as clusters_module
+    from wvp.cli import main
+
+    src = scenes.write_scene("multi-s-bend", tmp_path / "shot.usdc", frames=6)
+    assert main(["cluster", str(src), "-o", str(tmp_path / "c.json"), "--clusters", "14", "-q"]) == 0
+    entries = clusters_module.read_clusters(tmp_path / "c.json")
+    assert list(entries) == ["/Multi/Mesh"] and entries["/Multi/Mesh"]["count"] == 14
+    assert main(["correct", str(src), "-o", str(tmp_path / "chunk.wvp.usdc"), "--method", "local", "--clusters",
+                 "14", "--clusters-from", str(tmp_path / "c.json"), "-f", "4:6", "--layer-only", "--device", "cpu",
+                 "-q"]) == 0
+    assert (tmp_path / "chunk.wvp.usdc").exists()
+    with pytest.raises(SystemExit) as exit_info:
+        main(["correct", str(src), "-o", str(tmp_path / "x.usda"), "--method", "local", "--smooth", "-1"])
+    assert exit_info.value.code == 2

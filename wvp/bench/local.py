@@ -113,7 +113,7 @@ def _row(label, res, cache, topo, clusters, far, radius, fps) -> dict:
 
 def bench_local(*, frames: int = 8, iterations: int = 8, device: str = "cpu", repeat: int = 1,
                 models=MODELS, sweep=SWEEP, sweep_model: str = "cylinder2", sizes=None, clusters: int | None = None,
-                out=sys.stdout) -> dict:
+                solver: str = "joint", out=sys.stdout) -> dict:
     """Run the benchmark (module docstring); returns ``{"models": rows, "sweep": rows}`` or, with ``sizes``,
     ``{"sizes": rows}``."""
     from ..cluster import shot_clusters
@@ -122,14 +122,14 @@ def bench_local(*, frames: int = 8, iterations: int = 8, device: str = "cpu", re
     if sizes:
         rows = []
         k = clusters or 35
-        settings = CorrectionSettings(method="local", clusters=k, iterations=iterations)
+        settings = CorrectionSettings(method="local", clusters=k, iterations=iterations, solver=solver)
         for size in sizes:
             pts, topo, cache, far, radius = _shot(None, size, frames)
             c = shot_clusters(topo, pts, cache, settings=settings, device=device)
             res, fps = _run(pts, topo, cache, settings=settings, clusters=c, device=device, repeat=repeat)
             rows.append({"size": f"{size[0]}x{size[1]}", "triangles": topo.triangle_count, "clusters": k,
                          "frames": frames, **_row("local", res, cache, topo, c, far, radius, fps)})
-            print(f"{size[0]}x{size[1]} elbow, {k} clusters, {frames} frames on {device}: "
+            print(f"{size[0]}x{size[1]} elbow, {k} clusters, {solver} solve, {frames} frames on {device}: "
                   f"{fps:,.0f} frames/s, worst shell error {rows[-1]['shell_error']:.2e}, worst cluster error "
                   f"{rows[-1]['cluster_error']:.2e}, mean iterations {rows[-1]['iterations']:.1f}", file=out)
         return {"sizes": rows}
@@ -188,6 +188,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", type=_parse_sizes, default=None,
                         help="only these elbow cylinders SEGMENTSxRINGS,… (throughput rows; e.g. 128x600)")
     parser.add_argument("--clusters", type=int, default=None, help="clusters k (default: the model's, 35 for --sizes)")
+    parser.add_argument("--solver", choices=["joint", "cluster"], default="joint",
+                        help="the --sizes rows' solve (the tables run both)")
     parser.add_argument("--json", default=None, help="also write the rows as JSON")
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     frames = args.frames or (512 if args.device.startswith("cuda") else 8)
@@ -196,7 +198,7 @@ def main(argv=None) -> int:
     sweep = [int(k) for k in args.sweep.split(",") if k]
     result = bench_local(frames=frames, iterations=args.iterations, device=args.device, repeat=args.repeat,
                          models=models, sweep=sweep, sweep_model=args.sweep_model, sizes=args.sizes,
-                         clusters=args.clusters)
+                         clusters=args.clusters, solver=args.solver)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)

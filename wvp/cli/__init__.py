@@ -1,7 +1,7 @@
-"""The ``wvp`` command line: ``correct``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview``, ``scenes``
+"""The ``wvp`` command line: ``correct``, ``cluster``, ``inspect``, ``check``, ``demo``, ``plot``, ``preview``, ``scenes``
 and ``bench``.
 
-One module per command group: :mod:`.correct` (correct, merge, batch), :mod:`.inspection` (inspect,
+One module per command group: :mod:`.correct` (correct, cluster, merge, batch), :mod:`.inspection` (inspect,
 check), :mod:`.scenes` (demo, scenes, plot, preview), :mod:`.bench`; :mod:`.parser` builds the parser,
 :mod:`.guard` runs a command (signals, one-line errors), :mod:`.device` resolves ``--device``.
 
@@ -25,7 +25,7 @@ import os
 import sys
 
 from .bench import _cmd_bench
-from .correct import _cmd_batch, _cmd_correct, _cmd_merge
+from .correct import _cmd_batch, _cmd_cluster, _cmd_correct, _cmd_merge
 from .device import resolve_device, start_warm_up
 from .guard import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, _install_signal_handlers, _run_guarded
 from .inspection import _cmd_check, _cmd_inspect
@@ -89,6 +89,8 @@ def _dispatch(parser, args) -> int:
         return _cmd_correct(args)
     if args.command == "merge":
         return _cmd_merge(args)
+    if args.command == "cluster":
+        return _cmd_cluster(args)
     if args.command == "batch":
         return _cmd_batch(args)
     if args.command == "inspect":

@@ -65,6 +65,20 @@ def _print_correct_summary(report, out=None) -> None:
 
 
 # ---- subcommands --------------------------------------------------------------------------------
+def _cmd_cluster(args) -> int:
+    from .. import pipeline
+    from ..core.settings import settings_from_args
+
+    found = pipeline.stage_clusters(args.input, args.output, mask=args.mask, exclude=args.exclude,
+                                    settings=settings_from_args(args), device=resolve_device(args.device),
+                                    weld=not args.no_weld, rest=args.rest)
+    for path, c in found.items():
+        print(f"  {path}: {c.count} clusters ({c.rounds} VRG round(s), {c.stop}), "
+              f"{int(c.triangle_counts.min())}..{int(c.triangle_counts.max())} triangles each")
+    print(f"wrote {args.output}")
+    return 0
+
+
 def _cmd_correct(args) -> int:
     from .. import pipeline
     from ..core.settings import settings_from_args

@@ -178,6 +178,27 @@ def _add_farm(sub, common) -> None:
     from ..core.settings import add_correction_args, positive_int
     from ..outputs import SOURCE_PATH_MODES
 
+    cl = sub.add_parser(
+        "cluster",
+        parents=common,
+        help="the local method's clusters of every animated mesh, from the whole shot, as JSON (for "
+        "`wvp correct --method local --clusters-from`)",
+        description="Compute the deformation clusters (thesis ch. 4) of every animated mesh of IN from all its "
+        "authored samples and write them to OUT.json, so that farm chunks (wvp correct -f ... --layer-only "
+        "--clusters-from OUT.json) use the clusters of the whole shot.",
+    )
+    cl.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
+    cl.add_argument("-o", "--output", metavar="CLUSTERS.json", required=True, help="the clusters file to write")
+    add_correction_args(cl, reference=False)
+    cl.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated prim paths (default: every "
+                    "animated mesh)")
+    cl.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims left out (default: none)")
+    cl.add_argument("--rest", type=float, metavar="FRAME", default=None,
+                    help="point caches: the authored time code of the rest pose (default: as wvp correct)")
+    cl.add_argument("--no-weld", action="store_true", help="do not weld coincident points (default: weld; use "
+                    "the same setting as wvp correct)")
+    cl.add_argument("--device", default="cpu", help="Warp device of the Eq. 4.1 measure (default: cpu)")
+
     g = sub.add_parser(
         "merge",
         parents=common,

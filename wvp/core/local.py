@@ -230,7 +230,7 @@ class Local(Schedule):
         if blend:
             inputs = [self.influence_offsets, self.influence_cluster, self.influence_weight]
         else:
-            inputs = [self.slot_owner, self.slot_owner, wp.zeros(1, dtype=wp.float64, device=dev)]
+            inputs = [self.slot_owner, self.slot_owner, self.weight_sums]  # unused by Eq. 4.4
         wp.launch(clk.blended_weights, dim=(F, S),
                   inputs=[self.weight_sums, self.weight_counts, self.slot_owner, *inputs, blend, self.k],
                   outputs=[self.w[:F], self.frame_max], device=dev)

@@ -13,7 +13,7 @@ first use, so ``import wvp`` stays light.
 from .animation import AnimatedMesh, correct, read_usd, write_usd
 from .prepare import build_topology, compute_normals, surface_faces
 from .report import REPORT_SCHEMA, MeshReport, Report, report_schema
-from .stage import CHUNK_OPTIONS, correct_stage, effective_options
+from .stage import CHUNK_OPTIONS, correct_stage, effective_options, stage_clusters
 from .streaming import auto_chunk_frames, default_workers
 
 __all__ = [
@@ -31,6 +31,7 @@ __all__ = [
     "effective_options",
     "read_usd",
     "report_schema",
+    "stage_clusters",
     "surface_faces",
     "write_usd",
 ]

@@ -18,6 +18,7 @@ from .streaming import (
     SWITCH_INTERVAL_S,
     _CallerExecutor,
     _correct_mesh_streamed,
+    _shot_clusters,
     _timed_read,
     auto_chunk_frames,
     default_workers,
@@ -419,3 +420,41 @@ def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, fla
             writer.abort()
             raise
     return reader, writer, mesh_weights
+
+
+def stage_clusters(stage_or_path, clusters_path, *, mask=None, exclude=None, settings: CorrectionSettings | None = None,
+                   device=None, weld: bool = True, rest=None, chunk_frames: int = 16, **options) -> dict:
+    """``wvp cluster``: the ``method="local"`` clusters of every animated mesh of ``stage_or_path``, each from its
+    whole shot (as :func:`correct_stage` computes them: Eq. 4.1 streamed over every authored sample against
+    the rest pose, then VRG with the settings' ``clusters``, ``seeding``, ``cluster_seed`` and measure),
+    written to ``clusters_path`` (:func:`wvp.cluster.write_clusters`) for ``correct_stage(clusters_from=...)``:
+    farm chunks then agree with the whole. Returns ``{prim path: Clusters}``; a mesh the reader cannot
+    correct (its ``problem``) is left out.
+
+    Raises:
+        wvp.usd.UsdPipelineError: no animated mesh, or a mesh whose clusters cannot be built (naming it).
+    """
+    from ..cluster import write_clusters
+
+    io = _usd()
+    settings = CorrectionSettings.build(settings, **options)
+    reader = io.StageReader(stage_or_path, mask=mask, exclude=exclude, rest=rest)
+    if not reader.meshes:
+        raise io.UsdPipelineError(f"{reader.path}: no animated mesh found (nothing to cluster)")
+    found, faces, timings = {}, {}, {"read": 0.0}
+    for src in reader.meshes:
+        if src.problem is not None:
+            continue
+        try:
+            topo, _ = _mesh_topology(src, weld=weld, strict=False)
+        except ValueError as exc:
+            raise io.UsdPipelineError(f"{reader.path}: prim {src.path}: {exc}") from None
+        authored = src.authored_time_codes if src.authored_time_codes is not None else src.time_codes
+        def timed_read(tc, src=src):
+            return _timed_read(reader, src, tc)
+        rest_points = src.rest_points if src.rest_points is not None else timed_read(authored[:1])[0][0]
+        found[src.path] = _shot_clusters(io, reader, src, topo, rest_points, settings, authored, timed_read, timings,
+                                         chunk_frames, device, None)
+        faces[src.path] = len(src.face_vertex_counts)
+    write_clusters(clusters_path, found, settings=settings, face_counts=faces)
+    return found
