@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..core.settings import add_correction_args, positive_int
+from ..outputs import SOURCE_PATH_MODES
 from .scenes import _frame_count
 
 
@@ -23,6 +25,25 @@ def _common_options() -> argparse.ArgumentParser:
         "-q", "--quiet", action="store_true", help="nothing on stdout; warnings and errors still go to stderr"
     )
     return common
+
+
+def _add_device(parser) -> None:
+    """``--device`` of the commands that correct on any backend (default: auto)."""
+    parser.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+
+
+def _add_log_progress(parser) -> None:
+    parser.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
+
+
+def _add_no_weld(parser) -> None:
+    parser.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,9 +76,6 @@ def _version() -> str:
 
 def _add_correct(sub, common) -> None:
     """``wvp correct``."""
-    from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
-
     c = sub.add_parser(
         "correct",
         parents=common,
@@ -114,7 +132,7 @@ def _add_correct(sub, common) -> None:
         action="store_true",
         help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
     )
-    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    _add_device(c)
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
     c.add_argument(
         "--source-path",
@@ -129,9 +147,7 @@ def _add_correct(sub, common) -> None:
         default="recompute",
         help="what to do with authored normals (default: recompute, same interpolation)",
     )
-    c.add_argument(
-        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
-    )
+    _add_no_weld(c)
     c.add_argument(
         "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
     )
@@ -153,11 +169,7 @@ def _add_correct(sub, common) -> None:
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
-    c.add_argument(
-        "--log-progress",
-        action="store_true",
-        help="plain progress lines for farm logs (default: a bar on a terminal)",
-    )
+    _add_log_progress(c)
     c.add_argument(
         "--layer-only",
         action="store_true",
@@ -168,9 +180,6 @@ def _add_correct(sub, common) -> None:
 
 def _add_farm(sub, common) -> None:
     """``wvp merge`` and ``wvp batch``."""
-    from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
-
     g = sub.add_parser(
         "merge",
         parents=common,
@@ -232,9 +241,7 @@ def _add_inspection(sub, common) -> None:
     i.add_argument(
         "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
     )
-    i.add_argument(
-        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
-    )
+    _add_no_weld(i)
 
     k = sub.add_parser(
         "check",
@@ -254,18 +261,12 @@ def _add_inspection(sub, common) -> None:
 
 def _add_scenes(sub, common) -> None:
     """``wvp demo``, ``wvp plot``, ``wvp preview`` and ``wvp scenes``."""
-    from ..core.settings import positive_int
-
     d = sub.add_parser(
         "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
     )
     d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="created when missing (default: ./wvp-demo-out)")
-    d.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
-    d.add_argument(
-        "--log-progress",
-        action="store_true",
-        help="plain progress lines for farm logs (default: a bar on a terminal)",
-    )
+    _add_device(d)
+    _add_log_progress(d)
 
     pl = sub.add_parser(
         "plot",

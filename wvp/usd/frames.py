@@ -24,6 +24,22 @@ class FrameRange:
         return f"{self.start:g}:{self.end:g}" + (f"x{self.stride:g}" if self.stride != 1.0 else "")
 
 
+def _time_code_ranges(spec):
+    """The ``UsdUtils.TimeCodeRange`` of each comma-separated part of the FrameSpec ``spec`` (empty parts
+    skipped). Raises UsdPipelineError naming a part that is not a valid FrameSpec."""
+    for part in str(spec).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
+        except RuntimeError as exc:  # Tf.ErrorException: message names the spec
+            raise UsdPipelineError(f"invalid frame spec {part!r}: {tf_message(exc)}") from None
+        if not rng.IsValid():
+            raise UsdPipelineError(f"invalid frame spec {part!r}")
+        yield rng
+
+
 def parse_frame_ranges(spec) -> list[FrameRange]:
     """A FrameSpec (``1:100x2``, ``101``, ``1:10,20:30``) -> its ranges, via
     ``UsdUtils.TimeCodeRange.CreateFromFrameSpec``, without enumerating the frames (``1:100000000`` is
@@ -37,16 +53,7 @@ def parse_frame_ranges(spec) -> list[FrameRange]:
             raise UsdPipelineError(f"frame time codes must be finite, got {times[~np.isfinite(times)][0]!r}")
         return [FrameRange(float(t), float(t)) for t in np.unique(times)]
     ranges = []
-    for part in str(spec).split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
-        except RuntimeError as exc:  # Tf.ErrorException: message names the spec
-            raise UsdPipelineError(f"invalid frame spec {part!r}: {tf_message(exc)}") from None
-        if not rng.IsValid():
-            raise UsdPipelineError(f"invalid frame spec {part!r}")
+    for rng in _time_code_ranges(spec):
         start, end = rng.startTimeCode.GetValue(), rng.endTimeCode.GetValue()
         stride = abs(float(rng.stride)) or 1.0
         ranges.append(FrameRange(min(start, end), max(start, end), stride))
@@ -78,16 +85,7 @@ def parse_frame_spec(spec: str) -> np.ndarray:
     """A FrameSpec (``1:100x2``, ``101``, ``1:10,20:30``) -> float64 time codes, via
     ``UsdUtils.TimeCodeRange.CreateFromFrameSpec``. Raises UsdPipelineError on a bad or empty spec."""
     times: list[float] = []
-    for part in str(spec).split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
-        except RuntimeError as exc:  # Tf.ErrorException: message names the spec
-            raise UsdPipelineError(f"invalid frame spec {part!r}: {tf_message(exc)}") from None
-        if not rng.IsValid():
-            raise UsdPipelineError(f"invalid frame spec {part!r}")
+    for rng in _time_code_ranges(spec):
         times.extend(t.GetValue() for t in rng)
     if not times:
         raise UsdPipelineError(f"frame spec {spec!r} selects no frames (empty frame range)")
