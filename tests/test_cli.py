@@ -142,6 +142,33 @@ def test_explicit_cuda_without_gpu_is_an_error(tmp_path, capsys):
     assert rc == 0 and err.count("falling back to --device cpu") == 1
 
 
+@pytest.mark.parametrize(
+    "flag,value,message",
+    [("--tolerance", "abc", "expected a positive number, got 'abc'"),
+     ("--tolerance", "-1", "expected a positive number, got '-1'"),
+     ("--iterations", "abc", "expected a positive integer, got 'abc'"),
+     ("--iterations", "1.5", "expected a positive integer, got '1.5'")],
+)
+def test_numeric_flags_say_what_they_expect(capsys, flag, value, message):
+    """A bad --tolerance / --iterations is a usage error (exit 2) saying what the flag expects, not
+    argparse's "invalid _positive value"."""
+    with pytest.raises(SystemExit) as exc:
+        main(["correct", "x.usda", "-o", "y.usda", flag, value])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and f"argument {flag}: {message}" in err, err
+    assert "invalid" not in err, err
+
+
+def test_absent_opencl_device_is_an_error_up_front(tmp_path, capsys):
+    """--device opencl:9:9 (no such device) exits 1 with one line naming the flag, before any mesh is read:
+    no mesh is skipped for it and nothing is written."""
+    path, _, _ = write_cache(tmp_path / "in.usdc", frames=3)
+    rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "opencl:9:9")
+    assert rc == 1 and err.startswith("wvp: error: --device opencl:9:9: ") and len(err.splitlines()) == 1, err
+    assert "skipped" not in err and ("absent" in err or "pyopencl" in err), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.usdc"]
+
+
 def test_inspect_table(capsys):
     """`wvp inspect` prints one row per mesh with points, faces, shells, welded seams, frames and volume range."""
     path = real("usdwg/RiggedSimple.usdz")
@@ -266,6 +293,46 @@ def test_deformation_options_reach_the_core(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         _run(capsys, "correct", path, "-o", tmp_path / "o2.usda", "--deformation-measure", "bogus")
     assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
+def test_bench_best_of_times_the_fastest_call(monkeypatch):
+    """wvp.bench.best_of, the one best-of-N timer of every suite: the fastest of `repeat` timed calls (at
+    least one), after one untimed call with warm_up, and the last call's result."""
+    from wvp import bench
+
+    ticks = iter([0.0, 5.0, 10.0, 12.0, 20.0, 24.0])  # three calls of 5, 2 and 4 s
+    monkeypatch.setattr(bench, "time", types.SimpleNamespace(perf_counter=lambda: next(ticks)))
+    calls = []
+    seconds, result = bench.best_of(lambda: calls.append(len(calls)) or len(calls), 3, warm_up=True)
+    assert (seconds, result, len(calls)) == (2.0, 4, 4), (seconds, result, calls)
+    ticks = iter([0.0, 1.5])
+    assert bench.best_of(lambda: "once", 0) == (1.5, "once")
+
+
+def test_bench_usd_runs_one_correct_command_line(tmp_path, monkeypatch, capsys):
+    """`wvp bench usd` builds its warm-up and measured `wvp correct` command lines in one place: the same
+    interpreter, cache and device; the measured one adds --report, --log-progress and --chunk-frames."""
+    from wvp.bench import usd as bench_usd
+
+    (tmp_path / "cylinder_8x6_3f.usdc").write_bytes(b"")  # the cache it would generate: present, so reused
+    commands = []
+
+    def measure(cmd):
+        commands.append(cmd)
+        return {"command": " ".join(cmd), "wall_s": 1.0, "peak_rss_bytes": 0, "rc": 0 if len(commands) == 1 else 5,
+                "output_tail": ""}
+
+    monkeypatch.setattr(bench_usd, "_measure", measure)
+    rc = bench_usd.run(["--frames", "3", "--segments", "8", "--rings", "6", "--device", "cpu", "--skip-io",
+                        "--cache-dir", str(tmp_path), "--chunk-frames", "2"])
+    capsys.readouterr()
+    assert rc == 1 and len(commands) == 2, commands
+    warm, run = commands
+    cache = str(tmp_path / "cylinder_8x6_3f.usdc")
+    assert warm[:5] == run[:5] == [sys.executable, "-m", "wvp.cli", "correct", cache], commands
+    assert warm[5] == run[5] == "-o" and warm[7:] == ["--device", "cpu", "-f", "1:2"], warm
+    assert run[7:9] == ["--device", "cpu"] and run[-3:] == ["--log-progress", "--chunk-frames", "2"], run
+    assert "--report" in run
 
 
 def test_bench_passes_times_each_vertex_major_pass(tmp_path, capsys):

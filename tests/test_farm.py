@@ -145,36 +145,40 @@ def test_merge_refuses_gaps_overlaps_and_mixed_chunks(tmp_path, capsys, shots):
 
 
 def test_killed_worker_still_writes_every_chunk(tmp_path, shots, whole):
-    """Killing one of 2 workers mid-run: Dask re-runs its task elsewhere; every chunk layer ends complete
-    (or, if one could not be, it is reported missing with shot and frames), never partial."""
+    """Killing one of 2 workers while it runs a chunk: Dask re-runs that task elsewhere, so every chunk is
+    written complete, every shot is merged and equals the whole run, and no temporary file is left."""
     distributed = pytest.importorskip("distributed", reason="wvp[dask] is not installed")
     before = digest(shots)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                                   silence_logs=logging.CRITICAL) as local:
         killed = []
 
-        def kill_one(done, total):
-            if not killed:
-                nanny = next(iter(local.workers.values()))
-                killed.append(nanny.process.process.pid)
-                os.kill(killed[0], signal.SIGKILL)
+        def kill_a_busy_worker(done, total):
+            """After a chunk finishes, SIGKILL the first worker the scheduler has a task running on."""
+            if killed:
+                return
+            state = local.scheduler.workers
+            for nanny in local.workers.values():
+                busy = state.get(nanny.worker_address)
+                if busy is not None and busy.processing:
+                    killed.append((nanny.process.process.pid, sorted(t.key for t in busy.processing)))
+                    os.kill(killed[0][0], signal.SIGKILL)
+                    return
 
         summary = farm.batch(shots, tmp_path, scheduler=local.scheduler_address, chunk_frames=20,
-                             on_chunk=kill_one, method="global")
-    assert killed
+                             on_chunk=kill_a_busy_worker, method="global")
+    assert killed, "no worker was busy when a chunk finished"
+    chunks = [c for s in summary["shots"] for c in s["chunks"]]
+    assert len(chunks) == 20 and {c["status"] for c in chunks} == {"written"}, (killed, chunks)
+    for entry in chunks:
+        usd.read_chunk_info(entry["layer"])  # complete, or it raises
+    assert [s["status"] for s in summary["shots"]] == ["merged", "merged"], (killed, summary["shots"])
     for shot in summary["shots"]:
-        for entry in shot["chunks"]:
-            if entry["status"] == "written":
-                usd.read_chunk_info(entry["layer"])  # complete, or it raises
-            else:
-                assert entry["status"] == "failed" and entry["frames"] and entry["error"]
-        if shot["status"] == "merged":
-            name = farm.shot_name(shot["shot"])
-            np.testing.assert_allclose(_points(shot["output"], range(1, FRAMES + 1)), whole["global"][name],
-                                       atol=1e-6, rtol=0)
-    if all(c["status"] == "written" for s in summary["shots"] for c in s["chunks"]):
-        # a re-run of a killed chunk removes its temporary file before writing the layer
-        assert [p for p in tmp_path.rglob("*") if ".wvp-tmp-" in p.name] == []
+        name = farm.shot_name(shot["shot"])
+        np.testing.assert_allclose(_points(shot["output"], range(1, FRAMES + 1)), whole["global"][name],
+                                   atol=1e-6, rtol=0)
+    # a re-run of a killed chunk removes its temporary file before writing the layer
+    assert [p for p in tmp_path.rglob("*") if ".wvp-tmp-" in p.name] == []
     assert digest(shots) == before
 
 

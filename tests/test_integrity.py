@@ -109,15 +109,30 @@ def test_outside_the_range_the_output_is_the_input(tmp_path):
 
 
 @pytest.mark.parametrize("spec", ["500:600", "40:60", "1:100000000"])
-def test_frames_outside_the_authored_samples_are_an_error(tmp_path, capsys, spec):
-    """`-f` beyond the authored samples is an error naming the authored range, at once (no 1e8 frames
-    enumerated); nothing is written."""
+def test_frames_outside_the_authored_samples_are_an_error(tmp_path, capsys, monkeypatch, spec):
+    """`-f` beyond the authored samples is an error naming the authored range, and the FrameSpec is never
+    enumerated frame by frame (`1:100000000` would be a list of 1e8 time codes); nothing is written."""
+    from wvp.usd import frames
+
+    class _Unlisted:
+        """A TimeCodeRange that refuses to be iterated (listing its frames)."""
+
+        def __init__(self, rng):
+            self._rng = rng
+
+        def __getattr__(self, name):
+            return getattr(self._rng, name)
+
+        def __iter__(self):
+            raise AssertionError(f"FrameSpec {spec!r} enumerated frame by frame")
+
+    real = frames.UsdUtils.TimeCodeRange.CreateFromFrameSpec
+    stand_in = type("TimeCodeRange", (), {"CreateFromFrameSpec": staticmethod(lambda t: _Unlisted(real(t)))})
+    monkeypatch.setattr(frames, "UsdUtils", type("UsdUtils", (), {"TimeCodeRange": stand_in}))
     path, _, _, _ = _cylinder_cache(tmp_path / "c.usda", frames=48)
     before = digest([path])
-    t0 = time.perf_counter()
     rc, _, err = _run(capsys, "correct", path, "-o", tmp_path / "o.usda", "--device", "cpu", "-f", spec)
     assert rc == 1 and "authored time samples 1..48" in err, err
-    assert time.perf_counter() - t0 < 60  # not a timing assert on speed: 1e8 frames would never end
     assert not (tmp_path / "o.usda").exists()
     assert digest([path]) == before
 
@@ -201,27 +216,61 @@ def _slow_run(cache, out):
             "--method", "deformation", "--reference", "previous", "--log-progress"]
 
 
+_HOLD_LOCK = (
+    "import sys\n"
+    "from wvp.outputs import OutputLock\n"
+    "with OutputLock(sys.argv[1]):\n"
+    "    print('locked', flush=True)\n"
+    "    sys.stdin.readline()\n"
+)
+
+
+def _lock_holder(out) -> subprocess.Popen:
+    """A real process holding ``OutputLock(out)`` until a line arrives on its stdin (or it is killed)."""
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(out)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    if holder.stdout.readline().strip() != "locked":
+        holder.kill()
+        holder.communicate(timeout=60)
+        pytest.fail("the helper process never took the lock")
+    return holder
+
+
 def test_second_writer_fails_at_once_naming_the_holder(tmp_path, long_cache):
-    """Two real processes writing one output: the second fails at once (exit 1) naming the holder's pid;
-    the first finishes and its output is complete."""
+    """While another real process holds the output's lock (and waits on its stdin until we are done), a
+    `wvp correct` to that output fails (exit 1) naming the holder's pid and writes nothing."""
     before = digest([long_cache])
     out = tmp_path / "o.usda"
-    first, log1 = _start(_slow_run(long_cache, out), tmp_path, "first")
+    holder = _lock_holder(out)
     try:
-        assert _wait_for_line(log1, "frames (", first), "the first run never started correcting"
         second = subprocess.run([*WVP, "correct", str(long_cache), "-o", str(out), "--device", "cpu"],
                                 capture_output=True, text=True, timeout=300, check=False)
         assert second.returncode == 1, second.stderr
-        assert "another wvp run is writing this output" in second.stderr
-        assert f"pid {first.pid}" in second.stderr, second.stderr
-        assert first.wait(timeout=600) == 0
+        assert "another wvp run is writing this output" in second.stderr, second.stderr
+        assert f"pid {holder.pid}" in second.stderr, second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1, second.stderr
+        assert sorted(p.name for p in tmp_path.iterdir()) == [".o.wvp.lock"]  # the holder's, nothing else
     finally:
-        if first.poll() is None:
-            first.kill()
-        log1.close()
+        holder.communicate("done\n", timeout=60)
+    assert holder.returncode == 0
+    assert digest([long_cache]) == before
+
+
+def test_a_run_after_a_killed_holder_finishes_complete(tmp_path, capsys, long_cache):
+    """A holder killed while it held the lock leaves its lock file; the next `wvp correct` takes the lock
+    (the OS dropped the holder's), writes every one of the 2,000 samples, and leaves no lock or temporary
+    file."""
+    before = digest([long_cache])
+    out = tmp_path / "o.usda"
+    holder = _lock_holder(out)
+    holder.kill()
+    holder.communicate(timeout=60)
+    assert (tmp_path / ".o.wvp.lock").exists()
+    rc, _, err = _run(capsys, "correct", long_cache, "-o", out, "--device", "cpu", "-q")
+    assert rc == 0, err
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "o.wvp.usdc"))
     assert len(layer.ListTimeSamplesForPath("/Root/Mesh.points")) == 2000
-    assert _temporaries(tmp_path) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o.usda", "o.wvp.usdc"]
     assert digest([long_cache]) == before
 
 

@@ -51,6 +51,24 @@ def test_plot_writes_a_volume_png(corrected_demo, tmp_path, capsys):
     assert red.sum() > 200, red.sum()
 
 
+@pytest.mark.parametrize("name", ["bad.json", "not-a-report.json", "demo.usda", "missing.json"])
+def test_plot_of_a_file_that_is_no_report_is_one_line(tmp_path, capsys, name):
+    """`wvp plot` of broken JSON, JSON of something else, a USD stage or a missing file exits 1 with one
+    line naming the file and saying it is not a readable wvp report; no PNG is written."""
+    path = tmp_path / name
+    if name == "bad.json":
+        path.write_text("{bad")
+    elif name == "not-a-report.json":
+        path.write_text('[{"meshes": []}]')
+    elif name == "demo.usda":
+        path.write_bytes(DEMO.read_bytes())
+    rc = main(["plot", str(path), "-o", str(tmp_path / "v.png")])
+    err = capsys.readouterr().err
+    assert rc == 1 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"wvp: error: {path}: not a readable wvp report ("), err
+    assert not (tmp_path / "v.png").exists()
+
+
 def test_preview_strip_shows_the_correction(corrected_demo, tmp_path, capsys):
     """`wvp preview IN OUT -o strip.png --frames 12,24` renders rows × (input | corrected | heat map):
     the size is 3·width × rows·height, the input and corrected panels differ where the mesh moved (below

@@ -62,6 +62,18 @@ def wheel(tmp_path_factory) -> Path:
     return found
 
 
+def test_dev_extra_holds_the_build_requirements():
+    """Every `[build-system] requires` package is in the `dev` extra, so `pip install -e ".[dev]"` gives the
+    offline build above what it needs (a Python >= 3.12 venv has no setuptools of its own)."""
+    tomllib = pytest.importorskip("tomllib", reason="tomllib needs Python >= 3.11")
+    from packaging.requirements import Requirement
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    needed = {Requirement(r).name.lower() for r in meta["build-system"]["requires"]}
+    dev = {Requirement(r).name.lower() for r in meta["project"]["optional-dependencies"]["dev"]}
+    assert needed <= dev, f"missing from the dev extra: {sorted(needed - dev)}"
+
+
 def test_wheel_contains_kernels_cl(wheel):
     """The wheel holds wvp/kernels_cl/__init__.py and every .cl file of the checkout."""
     names = set(zipfile.ZipFile(wheel).namelist())

@@ -11,7 +11,7 @@ import math
 import os
 from pathlib import Path
 
-__all__ = ["plot_report"]
+__all__ = ["plot_report", "read_report"]
 
 
 def _matplotlib(needed_by: str = "wvp plot"):
@@ -26,14 +26,35 @@ def _matplotlib(needed_by: str = "wvp plot"):
     return Figure, FigureCanvasAgg
 
 
+def read_report(path) -> dict:
+    """The report JSON at ``path`` (what ``wvp correct --report`` writes). Raises ValueError, one line
+    naming the file, when it cannot be read, is not JSON or is not a wvp report (no ``schema`` of the
+    form ``wvp.report/N``)."""
+    from .pipeline.report import REPORT_SCHEMA
+
+    family = REPORT_SCHEMA.rsplit("/", 1)[0] + "/"
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        reason = f"not JSON: {' '.join(str(exc).split())}"
+    else:
+        if isinstance(data, dict) and str(data.get("schema", "")).startswith(family):
+            return data
+        reason = f"no \"schema\": \"{REPORT_SCHEMA}\" in it"
+    raise ValueError(f"{path}: not a readable wvp report ({reason}; write one with wvp correct --report)")
+
+
 def plot_report(report, out, *, dpi: int = 100) -> Path:
     """Draw ``report`` (a report JSON path, or its dict) to the PNG ``out``; returns the path.
 
     One panel per corrected mesh: volume per time code before (red) and after (blue) correction, and the
     rest (target) volume (dashed), with the worst relative error before and after in the title. The PNG
-    is written to a temporary name and renamed. Raises ValueError for a report without corrected meshes.
+    is written to a temporary name and renamed. Raises ValueError (one line naming the file) for a file
+    that is not a readable wvp report (:func:`read_report`) or a report without corrected meshes.
     """
-    data = report if isinstance(report, dict) else json.loads(Path(report).read_text())
+    data = report if isinstance(report, dict) else read_report(report)
     meshes = [m for m in data.get("meshes", []) if m.get("status") == "corrected" and m.get("frames")]
     if not meshes:
         raise ValueError(f"{report if not isinstance(report, dict) else 'report'}: no corrected mesh to plot")

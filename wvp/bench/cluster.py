@@ -22,21 +22,12 @@ import json
 import os
 import platform
 import sys
-import time
 
 import numpy as np
 
+from . import best_of
+
 __all__ = ["bench_cluster", "main"]
-
-
-def _best(run, repeat: int):
-    """``(best seconds, last result)`` of ``repeat`` calls of ``run()``."""
-    best, result = float("inf"), None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        result = run()
-        best = min(best, time.perf_counter() - t)
-    return best, result
 
 
 def bench_cluster(*, sizes=((128, 402),), clusters: int = 35, frames: int = 16, chunk_frames: int = 8,
@@ -56,20 +47,20 @@ def bench_cluster(*, sizes=((128, 402),), clusters: int = 35, frames: int = 16, 
         else:
             cache = scenes.lbs_twist(pts, frames=frames)
         cl.mean_deformation(pts, cache[:1], topo, device=device)  # load the kernels before timing
-        t_feat, d = _best(lambda: cl.mean_deformation(pts, cache, topo, chunk_frames=chunk_frames,  # noqa: B023
+        t_feat, d = best_of(lambda: cl.mean_deformation(pts, cache, topo, chunk_frames=chunk_frames,  # noqa: B023
                                                       device=device), repeat)
 
         def clustering():
             graph = cl.triangle_graph(topo, pts)  # noqa: B023
             return cl.build_clusters(topo, pts, d, clusters=clusters, seeding=seeding, graph=graph)  # noqa: B023
 
-        t_clu, c = _best(clustering, repeat)
+        t_clu, c = best_of(clustering, repeat)
 
         def volumes():
             loops = cl.cluster_loops(topo, c.labels, c.count)  # noqa: B023
             return cl.cluster_volume_change(pts, cache, topo, c.labels, c.count, loops=loops)  # noqa: B023
 
-        t_vol, dv = _best(volumes, repeat)
+        t_vol, dv = best_of(volumes, repeat)
         rows.append({
             "size": f"{segments}x{rings}", "triangles": topo.triangle_count, "clusters": c.count, "shot": shot,
             "frames": frames, "seeding": seeding, "features_s": t_feat, "clustering_s": t_clu, "volumes_s": t_vol,

@@ -20,9 +20,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 
 import numpy as np
+
+from . import best_of
 
 __all__ = ["MODELS", "main", "run"]
 
@@ -103,15 +104,6 @@ def _warp_devices(spec: str) -> list[str]:
     except Exception as exc:  # noqa: BLE001 - a benchmark reports what it cannot run
         print(f"wvp bench opencl: Warp unavailable ({exc})", file=sys.stderr)
         return []
-
-
-def _time(call, repeat: int):
-    best, result = np.inf, None
-    for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        result = call()
-        best = min(best, time.perf_counter() - t0)
-    return best, result
 
 
 def run(argv=None) -> int:
@@ -202,7 +194,7 @@ def run(argv=None) -> int:
             }
             try:
                 call(topo, frames[:2])  # warm-up: program build / module load, buffers
-                seconds, res = _time(lambda c=call, t=topo, f=frames: c(t, f), args.repeat)
+                seconds, res = best_of(lambda c=call, t=topo, f=frames: c(t, f), args.repeat)
                 err = _volume_error(res.points, topo, frames[0])
                 rec.update(
                     seconds=seconds,

@@ -83,6 +83,11 @@ def _measure(cmd: list[str]) -> dict:
     }
 
 
+def correct_command(cache, out, *, device: str, extra=()) -> list[str]:
+    """The ``wvp correct CACHE -o OUT --device D [extra...]`` command line, run by this interpreter."""
+    return [sys.executable, "-m", "wvp.cli", "correct", str(cache), "-o", str(out), "--device", device, *extra]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wvp bench usd", description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=1000, help="frames in the generated cache (default 1000)")
@@ -123,49 +128,22 @@ def run(argv=None) -> int:
         figures["generate_s"] = time.perf_counter() - t0
         print(f"generated {cache} in {figures['generate_s']:.1f} s", flush=True)
     figures["cache_bytes"] = cache.stat().st_size
-    py = sys.executable
     work = Path(tempfile.mkdtemp(prefix="wvp-bench-out-", dir=cache_dir))
     try:
-        warm = _measure(
-            [
-                py,
-                "-m",
-                "wvp.cli",
-                "correct",
-                str(cache),
-                "-o",
-                str(work / "warm.usda"),
-                "--device",
-                args.device,
-                "-f",
-                "1:2",
-            ]
-        )
+        warm = _measure(correct_command(cache, work / "warm.usda", device=args.device, extra=["-f", "1:2"]))
         if warm["rc"] != 0:
             print(warm["output_tail"], file=sys.stderr)
             return 1
         if not args.skip_io:
             script = "import sys; from wvp.bench.usd import _io_only; _io_only(sys.argv[1], sys.argv[2], int(sys.argv[3]))"
             io_run = _measure(
-                [py, "-c", script, str(cache), str(work / "io.usda"), str(args.chunk_frames or 0)]
+                [sys.executable, "-c", script, str(cache), str(work / "io.usda"), str(args.chunk_frames or 0)]
             )
             figures["io"] = io_run
-        cmd = [
-            py,
-            "-m",
-            "wvp.cli",
-            "correct",
-            str(cache),
-            "-o",
-            str(work / "out.usda"),
-            "--device",
-            args.device,
-            "--report",
-            str(work / "report.json"),
-            "--log-progress",
-        ]
+        extra = ["--report", str(work / "report.json"), "--log-progress"]
         if args.chunk_frames:
-            cmd += ["--chunk-frames", str(args.chunk_frames)]
+            extra += ["--chunk-frames", str(args.chunk_frames)]
+        cmd = correct_command(cache, work / "out.usda", device=args.device, extra=extra)
         figures["correct"] = _measure(cmd)
         if figures["correct"]["rc"] == 0:
             report = json.loads((work / "report.json").read_text())

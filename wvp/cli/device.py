@@ -39,9 +39,18 @@ def start_warm_up() -> None:
 
 def resolve_device(text: str | None) -> str:
     """``auto`` -> ``cuda`` when Warp sees a CUDA device, else ``cpu`` (said once on stderr); an explicit
-    ``cuda[:N]`` that is absent is an error; ``cpu`` and ``opencl[:P:D]`` pass through."""
+    ``cuda[:N]`` or ``opencl[:P:D]`` that is absent is an error, before any input is read; ``cpu`` passes
+    through."""
     text = (text or "auto").strip()
-    if text == "cpu" or text.startswith("opencl"):
+    if text == "cpu":
+        return text
+    if text.startswith("opencl"):
+        from ..opencl.runtime import device_name
+
+        try:
+            device_name(text)
+        except (RuntimeError, ValueError) as exc:
+            raise CliError(f"--device {text}: {' '.join(str(exc).split())}") from None
         return text
     if text == "auto" or text.startswith("cuda"):
         import warp as wp

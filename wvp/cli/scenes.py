@@ -76,9 +76,9 @@ def _cmd_picture(args) -> int:
         else:
             from ..preview import render_strip
 
-            device = resolve_device(args.device)
-            if device.startswith("opencl"):
+            if (args.device or "auto").strip().startswith("opencl"):
                 raise CliError("--device: wvp preview casts rays with Warp (cpu or cuda)")
+            device = resolve_device(args.device)
             path = render_strip(args.input, args.corrected, args.output, frames=args.frames, width=args.width,
                                 height=args.height, device=device)
     except ImportError as exc:

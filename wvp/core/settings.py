@@ -33,7 +33,9 @@ class CorrectionSettings:
     Attributes:
         method: ``"global"`` (along the volume gradient, method §4) or ``"deformation"`` (weighted by the
             deformation gradient, §5).
-        mode: ``"wvp"`` (weighted Lagrange step, clamped, stops when the error stops falling) or
+        mode: ``"wvp"`` (the exact step: each shell's cubic ``V(t)`` along the weighted gradient solved
+            for the rest volume, under a safeguard that keeps every triangle's normal within 90° of the
+            input's; stops at ``max(tolerance, float32 floor)`` or when the error stops falling) or
             ``"paper"`` (the thesis equations literally: prism volume, Eq. 2.3 / 3.4).
         reference: the deformation reference pose: ``"rest"``, ``"previous"`` (pose to pose) or a number,
             the reference frame: a frame index for :func:`wvp.correct_points`, a time code for the USD
@@ -111,16 +113,23 @@ def _reference(text: str):
 
 
 def positive_int(text: str) -> int:
-    """argparse type: an integer ≥ 1."""
-    value = int(text)
+    """argparse type: an integer ≥ 1 (ArgumentTypeError, with the text, otherwise)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
 
 
 def _positive(text: str) -> float:
-    value = float(text)
-    if not value > 0:
+    """argparse type: a finite number > 0 (ArgumentTypeError, with the text, otherwise)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..tolerances import BLOCK_DIM
 
-__all__ = ["Backend", "devices", "get_backend", "kernel_source", "pyopencl"]
+__all__ = ["Backend", "device_name", "devices", "get_backend", "kernel_source", "pyopencl"]
 
 INSTALL_HINT = 'pip install "wvp[opencl]"'
 
@@ -109,6 +109,14 @@ def devices() -> list[dict]:
             }
         )
     return out
+
+
+def device_name(device="opencl") -> str:
+    """The ``"opencl:P:D"`` that ``device`` (``"opencl"`` or ``"opencl:P:D"``) names, checked against the
+    devices present. Raises ValueError for a malformed or absent device (listing those present),
+    RuntimeError without pyopencl or an OpenCL platform."""
+    p, d = _parse_device(device)
+    return f"opencl:{p}:{d}"
 
 
 def _parse_device(device) -> tuple[int, int]:

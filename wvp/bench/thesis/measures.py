@@ -7,11 +7,12 @@ import io
 import json
 import math
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .. import best_of
 
 SCHEMA = "wvp.bench.thesis/1"
 
@@ -103,17 +104,6 @@ class _Context:
         return next(n for n, s in scenes.SCENES.items() if s.model == model)
 
 
-def _best_seconds(call, repeat: int) -> tuple[float, object]:
-    """``(fastest seconds, last result)`` of ``repeat`` calls of ``call()``, after one warm-up call."""
-    call()
-    best, result = math.inf, None
-    for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        result = call()
-        best = min(best, time.perf_counter() - t0)
-    return best, result
-
-
 def _rms(a, b, rows=None) -> float:
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     if rows is not None:
@@ -142,9 +132,9 @@ def measure_methods(ctx: _Context) -> dict:
         before = None
         for dev_index, dev in enumerate(ctx.devices):
             for m in METHODS:
-                seconds, res = _best_seconds(
+                seconds, res = best_of(
                     lambda m=m, dev=dev: correct_points(data.frames, topo, device=dev, **m.options),  # noqa: B023
-                    ctx.profile.repeat)
+                    ctx.profile.repeat, warm_up=True)
                 row = {"scene": name, "device": dev, "method": m.label, "seconds": seconds,
                        "fps": len(data.frames) / seconds}
                 if dev_index == 0:
@@ -186,13 +176,13 @@ def measure_volume_vs_correction(ctx: _Context) -> dict:
         for dev in ctx.devices:
             ctx.log(f"volume vs correction: {model} on {dev}")
             frames = len(data.frames)
-            t_vol, _ = _best_seconds(lambda d=data, t=topo, dev=dev: wvp.signed_volume(d.frames, t, device=dev),
-                                     ctx.profile.repeat)
+            t_vol, _ = best_of(lambda d=data, t=topo, dev=dev: wvp.signed_volume(d.frames, t, device=dev),
+                               ctx.profile.repeat, warm_up=True)
             row = {"model": model, "points": len(data.rest), "device": dev, "volume": t_vol / frames}
             for m in (METHODS[1], METHODS[3]):
-                t_cor, _ = _best_seconds(
+                t_cor, _ = best_of(
                     lambda d=data, t=topo, dev=dev, m=m: wvp.correct_points(d.frames, t, device=dev, **m.options),
-                    ctx.profile.repeat)
+                    ctx.profile.repeat, warm_up=True)
                 row[m.label] = t_cor / frames
             rows.append(row)
     return {"rows": rows, "corrections": [METHODS[1].label, METHODS[3].label]}
@@ -251,9 +241,10 @@ def measure_iterations(ctx: _Context) -> dict:
         for m in (METHODS[0], METHODS[1], METHODS[3]):
             ctx.log(f"iterations: {m.label} on {dev}")
             for k in ctx.profile.iterations:
-                seconds, res = _best_seconds(
+                seconds, res = best_of(
                     lambda m=m, dev=dev, k=k: correct_points(data.frames, topo, device=dev, iterations=k,
-                                                             tolerance=0.0, **m.options), ctx.profile.repeat)
+                                                             tolerance=0.0, **m.options),
+                    ctx.profile.repeat, warm_up=True)
                 rows.append({"device": dev, "method": m.label, "iterations": k, "fps": len(data.frames) / seconds,
                              "iterations_mean": float(res.iterations[1:].mean()),
                              "error": float(res.relative_error.max())})
