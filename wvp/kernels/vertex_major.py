@@ -34,7 +34,7 @@ choices and their measurements: docs/performance.md.
 import warp as wp
 
 from ..slots import RING_START
-from .correction import CUBIC_TERMS, stage_cell, triangle_step_terms
+from .correction import add_cubic, stage_cell, triangle_step_terms
 from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
@@ -89,13 +89,11 @@ _ENTRY = """
 @wp.func_native(_COLUMN)
 def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
     """``points[j, f]`` for ``j, f ≥ 0`` (no negative-index wrap)."""
-    ...
 
 
 @wp.func_native(_ENTRY)
 def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
     """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
-    ...
 
 
 @wp.func
@@ -309,7 +307,7 @@ def cubic(
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o, stepping, t_lin)
+                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
@@ -318,11 +316,7 @@ def cubic(
                 wp.atomic_min(factor, ib, f, phi)
                 wp.atomic_min(factor, ic, f, phi)
                 flagged[cell] = 1
-    base = cell * CUBIC_TERMS
-    for q in range(4):
-        wp.atomic_add(cubic_sum, base + q, acc[q])
-    wp.atomic_max(bound_neg, cell, low)
-    wp.atomic_min(bound_pos, cell, high)
+    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, low, high)
 
 
 @wp.kernel
