@@ -299,9 +299,10 @@ def test_bench_best_of_times_the_fastest_call(monkeypatch):
     """wvp.bench.best_of, the one best-of-N timer of every suite: the fastest of `repeat` timed calls (at
     least one), after one untimed call with warm_up, and the last call's result."""
     from wvp import bench
+    from wvp.bench import timing
 
     ticks = iter([0.0, 5.0, 10.0, 12.0, 20.0, 24.0])  # three calls of 5, 2 and 4 s
-    monkeypatch.setattr(bench, "time", types.SimpleNamespace(perf_counter=lambda: next(ticks)))
+    monkeypatch.setattr(timing, "time", types.SimpleNamespace(perf_counter=lambda: next(ticks)))
     calls = []
     seconds, result = bench.best_of(lambda: calls.append(len(calls)) or len(calls), 3, warm_up=True)
     assert (seconds, result, len(calls)) == (2.0, 4, 4), (seconds, result, calls)

@@ -16,30 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
-import time
 
 from .kernels import _parse_sizes, bench_kernels, bench_passes
 from .methods import bench_methods
+from .timing import best_of
 
 __all__ = ["bench_kernels", "bench_methods", "bench_passes", "best_of", "main"]
-
-
-def best_of(call, repeat: int, *, warm_up: bool = False) -> tuple[float, object]:
-    """``(fastest wall-clock seconds, last result)`` of ``max(1, repeat)`` calls of ``call()``, after one
-    untimed call when ``warm_up`` (a program build, a module load). ``call`` must finish its device work
-    before it returns (a result read back to the host), or the time is only the launch."""
-    if warm_up:
-        call()
-    best, result = math.inf, None
-    for _ in range(max(1, int(repeat))):
-        t0 = time.perf_counter()
-        result = call()
-        best = min(best, time.perf_counter() - t0)
-    return best, result
-
 
 
 def main(argv=None) -> int:

@@ -25,7 +25,7 @@ import sys
 
 import numpy as np
 
-from . import best_of
+from .timing import best_of
 
 __all__ = ["bench_cluster", "main"]
 

@@ -23,7 +23,7 @@ import sys
 
 import numpy as np
 
-from . import best_of
+from .timing import best_of
 
 __all__ = ["MODELS", "main", "run"]
 

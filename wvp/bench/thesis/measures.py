@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import best_of
+from ..timing import best_of
 
 SCHEMA = "wvp.bench.thesis/1"
 
