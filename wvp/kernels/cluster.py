@@ -1,0 +1,485 @@
+"""Kernels of the local method (thesis Ch. 4, method §7): per-cluster volumes, their Jacobian, the frame
+targets (Eq. 4.3), the step owners, the no-flip safeguard and the step, Eq. 4.4–4.5 weights, batched over
+frames. The per-frame solve is :mod:`wvp.kernels.cluster_solve`; orchestration :mod:`wvp.core.local`; the
+host reference of the clusters and of Eq. 4.3–4.5 is :mod:`wvp.cluster`.
+
+Layout: points, gradients and weights are frame-major ``[frames, slots]`` (the corrector's slot layout);
+per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``.
+Triangles come as one list of vertex-slot triples sorted by cluster (``tri_slots``, ``tri_cluster``).
+
+Two volumes per cluster:
+
+- the **additive** volume (:func:`triangle_terms`): the cones of the cluster's triangles to its shell's
+  origin (paper: the thesis prisms, Eq. 2.1). They add up to the shell's volume (open shells: plus the
+  virtual caps), so restoring them restores the shell; this is what the correction solves for.
+- the **rigid-invariant** volume (§4.3's per-cluster volume in wvp mode, :func:`rigid_volumes`): the cones
+  to an apex that is the shell's rest centroid in the rest pose and is carried by the cluster's best-fit
+  rigid motion in a frame (:func:`apexes`), so a cluster that only moves keeps it. Its change
+  ``ΔV_c`` says how much volume cluster ``c`` lost (:func:`frame_targets`).
+
+The step: cluster ``c`` moves the vertices it steps (:func:`step_owners`) by ``u_v = t_c w_v g_v`` (``g_v`` the
+shell's volume gradient, ``w_v`` the weight); ``J[a, c] = ∂Vol_a/∂t_c = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v,
+w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the additive volumes.
+"""
+
+import warp as wp
+
+from .normals import ring_normal_sum
+from .terms import cone_volume, flip_bounds, gradient, prism_volume
+
+
+@wp.func
+def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) -> wp.float64:
+    """A triangle's volume term: the cone to ``o`` (wvp) or the thesis prism (``prism`` ≠ 0, Eq. 2.1)."""
+    if prism != 0:
+        return prism_volume(a, b, c)
+    return cone_volume(a, b, c, o)
+
+
+@wp.kernel
+def triangle_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_origin: wp.array(dtype=wp.vec3d),
+    prism: int,
+    volumes: int,
+    jacobian_on: int,
+    k: int,
+    shells: int,
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: adds triangle ``t``'s volume term (cone to its shell's origin, or prism) to
+    its cluster and shell (``volumes``) and its share of row ``cluster(t)`` of the Jacobian (``jacobian_on``;
+    wvp mode only)."""
+    f, t = wp.tid()
+    a_cl = tri_cluster[t]
+    tri = tri_slots[t]
+    p0 = wp.vec3d(points[f, tri[0]])
+    p1 = wp.vec3d(points[f, tri[1]])
+    p2 = wp.vec3d(points[f, tri[2]])
+    s = cluster_shell[a_cl]
+    o = shell_origin[s]
+    if volumes != 0:
+        vol = volume_of(p0, p1, p2, o, prism)
+        wp.atomic_add(cluster_volume, f * k + a_cl, vol)
+        wp.atomic_add(shell_volume, f * shells + s, vol)
+    if jacobian_on != 0:
+        r0 = p0 - o
+        r1 = p1 - o
+        r2 = p2 - o
+        row = f * k * k + a_cl * k
+        six = wp.float64(6.0)
+        for j in range(3):
+            v = tri[j]
+            c = step_owner[f, v]
+            if c >= 0:
+                d = wp.vec3d(gradients[f, v] * weight[f, v])
+                dv = wp.cross(r1, r2)
+                if j == 1:
+                    dv = wp.cross(r2, r0)
+                elif j == 2:
+                    dv = wp.cross(r0, r1)
+                wp.atomic_add(jacobian, row + c, wp.dot(dv, d) / six)
+
+
+@wp.kernel
+def rigid_volumes(
+    points: wp.array2d(dtype=wp.vec3),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    apex: wp.array(dtype=wp.vec3d),
+    k: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: each cluster's rigid-invariant volume, the cones of its triangles to its
+    apex of :func:`apexes` (§4.3's per-cluster volume in wvp mode)."""
+    f, t = wp.tid()
+    c = tri_cluster[t]
+    tri = tri_slots[t]
+    wp.atomic_add(volume, f * k + c, cone_volume(wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
+                                                 wp.vec3d(points[f, tri[2]]), apex[f * k + c]))
+
+
+@wp.kernel
+def loop_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    member_slot: wp.array(dtype=wp.int32),
+    member_next: wp.array(dtype=wp.int32),
+    member_loop: wp.array(dtype=wp.int32),
+    loop_owner: wp.array(dtype=wp.int32),
+    owner_origin: wp.array(dtype=wp.vec3d),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+):
+    """Launch [frames, loop members]: ``S_L += b − o``, ``C_L += (b_next − o) × (b − o)`` (float64, ``o`` the
+    loop owner's origin)."""
+    f, m = wp.tid()
+    loop = member_loop[m]
+    o = owner_origin[loop_owner[loop]]
+    b = wp.vec3d(points[f, member_slot[m]]) - o
+    nb = wp.vec3d(points[f, member_next[m]]) - o
+    wp.atomic_add(loop_sum, f, loop, b)
+    wp.atomic_add(loop_cross, f, loop, wp.cross(nb, b))
+
+
+@wp.kernel
+def cap_volumes(
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+    loop_offsets: wp.array(dtype=wp.int32),
+    loop_owner: wp.array(dtype=wp.int32),
+    owners: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, loops]: adds each virtual cap ``1/6 m · C`` to its owner's volume ``[frame * owners + owner]``."""
+    f, loop = wp.tid()
+    n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
+    wp.atomic_add(volume, f * owners + loop_owner[loop],
+                  wp.dot(loop_sum[f, loop] / n, loop_cross[f, loop]) / wp.float64(6.0))
+
+
+@wp.kernel
+def fit_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    member_slot: wp.array(dtype=wp.int32),
+    member_cluster: wp.array(dtype=wp.int32),
+    member_rest: wp.array(dtype=wp.vec3d),
+    k: int,
+    position_sum: wp.array(dtype=wp.vec3d),
+    covariance: wp.array(dtype=wp.mat33d),
+):
+    """Launch [frames, members] over the (cluster, vertex) pairs of every cluster's triangles:
+    ``Σ x`` and ``H = Σ r xᵀ`` per cluster (``r = x⁰ − μ⁰_c``, the rest offset from the cluster's rest centre),
+    the sums of the cluster's best-fit rigid motion (:func:`apexes`)."""
+    f, m = wp.tid()
+    c = member_cluster[m]
+    x = wp.vec3d(points[f, member_slot[m]])
+    wp.atomic_add(position_sum, f * k + c, x)
+    wp.atomic_add(covariance, f * k + c, wp.outer(member_rest[m], x))
+
+
+@wp.kernel
+def apexes(
+    position_sum: wp.array(dtype=wp.vec3d),
+    covariance: wp.array(dtype=wp.mat33d),
+    member_count: wp.array(dtype=wp.float64),
+    rest_centre: wp.array(dtype=wp.vec3d),
+    rest_apex: wp.array(dtype=wp.vec3d),
+    k: int,
+    apex: wp.array(dtype=wp.vec3d),
+):
+    """Launch [frames, k]: the apex of cluster ``c``'s cones in this frame, ``μ_c + R_c (a⁰_c − μ⁰_c)``, with
+    ``(R_c, μ_c)`` the least-squares rigid motion of its vertices from the rest pose (Kabsch: ``H = U Σ Vᵀ``,
+    ``R = V diag(1, 1, det(V Uᵀ)) Uᵀ``; float32 SVD). A cluster that moves rigidly carries its apex along
+    exactly, so its volume does not change."""
+    f, c = wp.tid()
+    i = f * k + c
+    mu = position_sum[i] / member_count[c]
+    h = covariance[i]
+    u = wp.mat33()
+    sv = wp.vec3()
+    v = wp.mat33()
+    wp.svd3(wp.mat33(h), u, sv, v)
+    d = wp.determinant(v * wp.transpose(u))
+    fix = wp.mat33(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, wp.sign(d))
+    r = v * fix * wp.transpose(u)
+    apex[i] = mu + wp.mat33d(r) * (rest_apex[c] - rest_centre[c])
+
+
+@wp.kernel
+def vertex_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    slot_owner: wp.array(dtype=wp.int32),
+    k: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, slots]: ``g_v = 1/6 Σ n_t``; ``G_c += w_v |g_v|²`` over the vertices ``c`` steps (the
+    shell volume's rate along cluster ``c``'s step); ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's
+    denominator, paper mode)."""
+    f, s = wp.tid()
+    g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
+    gradients[f, s] = g
+    gg = wp.float64(wp.dot(g, g))
+    c = step_owner[f, s]
+    if c >= 0:
+        wp.atomic_add(shell_rate, f * k + c, wp.float64(weight[f, s]) * gg)
+    o = slot_owner[s]
+    if o >= 0:
+        wp.atomic_add(paper_denominator, f * k + o, gg)
+
+
+@wp.kernel
+def step_bounds(
+    input_points: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_slot_id: wp.array(dtype=wp.int32),
+    k: int,
+    bound: wp.array2d(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: the no-flip safeguard's bound (method §4): triangle ``t``'s ``t⁺`` of
+    :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's
+    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none)."""
+    f, t = wp.tid()
+    tri = tri_slots[t]
+    d0 = wp.vec3d()
+    d1 = wp.vec3d()
+    d2 = wp.vec3d()
+    for j in range(3):
+        v = tri[j]
+        c = step_owner[f, v]
+        d = wp.vec3d()
+        if c >= 0:
+            d = wp.vec3d(gradients[f, v] * weight[f, v]) * step[f * k + c]
+        if j == 0:
+            d0 = d
+        elif j == 1:
+            d1 = d
+        else:
+            d2 = d
+    b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
+                    wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
+                    wp.vec3d(points[f, tri[2]]), d0, d1, d2)
+    bound[f, tri_slot_id[t]] = b[1]
+
+
+@wp.kernel
+def scaled_weights(
+    weight: wp.array2d(dtype=wp.float32),
+    bound: wp.array2d(dtype=wp.float64),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    margin: wp.float64,
+    scaled: wp.array2d(dtype=wp.float32),
+):
+    """Launch [frames, slots]: ``w'_v = φ_v w_v``, the no-flip factor ``φ_v = min(1, margin · min_{t∋v} t⁺_t)``
+    of :func:`step_bounds`: a sliver or a fold holds back its own corners, not the frame; the step is then
+    solved again along the scaled directions."""
+    f, s = wp.tid()
+    phi = wp.float64(1.0)
+    for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+        phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+    scaled[f, s] = weight[f, s] * float(phi)
+
+
+@wp.kernel
+def apply_step(
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    bound: wp.array2d(dtype=wp.float64),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    retry: wp.array(dtype=wp.int32),
+    margin: wp.float64,
+    cap: float,
+    k: int,
+    points: wp.array2d(dtype=wp.vec3),
+    base: wp.array2d(dtype=wp.vec3),
+):
+    """Launch [frames, slots]. A frame whose last step raised its error (``retry``) goes back half way to the
+    pose it stepped from, ``p = (p + base) / 2``; any other keeps ``base = p`` and steps
+    ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v``, with the vertex's factor
+    ``φ_v = min(1, margin · min_{t∋v} t⁺_t)`` (:func:`step_bounds`), so that a sliver or a fold holds back its
+    own corners, not the frame; and no vertex moves more than ``cap`` in one pass (a trust region: where the
+    linearisation is far off, the next pass solves again from closer)."""
+    f, s = wp.tid()
+    if retry[f] != 0:
+        points[f, s] = (points[f, s] + base[f, s]) * 0.5
+        return
+    p = points[f, s]
+    base[f, s] = p
+    c = step_owner[f, s]
+    if c >= 0:
+        phi = wp.float64(1.0)
+        for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+            phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+        u = gradients[f, s] * (weight[f, s] * float(phi * step[f * k + c]))
+        length = wp.length(u)
+        if length > cap:
+            u = u * (cap / length)
+        points[f, s] = p + u
+
+
+@wp.kernel
+def frame_targets(
+    rest_volume: wp.array(dtype=wp.float64),
+    measured_volume: wp.array(dtype=wp.float64),
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
+    neighbour_offsets: wp.array(dtype=wp.int32),
+    neighbour_indices: wp.array(dtype=wp.int32),
+    cluster_shell: wp.array(dtype=wp.int32),
+    smooth: int,
+    k: int,
+    shells: int,
+    scratch: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+    change: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+):
+    """Launch [frames], on the input (first pass): each cluster's volume change and target.
+
+    1. ``ΔV_c = Vol_c(rest) − Vol_c`` of the §4.3 per-cluster volume ``measured_volume`` (wvp: rigid-invariant,
+       :func:`rigid_volumes`; paper: the prisms);
+    2. ``smooth`` Jacobi rounds of Eq. 4.3, ``ΔV_c ← (Σ_{j∈N_c} ΔV_j + ΔV_c) / (|N_c| + 1)``;
+    3. the shell-level constraint: what the shell must still gain, ``R_s = (V⁰_s − V_s) − Σ_{c∈s} ΔV_c``
+       (smoothing's change of the total and the clusters' volumes not adding up to the shell's), shared in
+       proportion to ``|ΔV_c|`` (equal shares where the shell's ``Σ |ΔV|`` is 0), ``ΔV_c += R_s |ΔV_c| / Σ |ΔV|``:
+       the changes add up to the shell's exactly and a cluster that did not change gets none.
+
+    ``change`` receives ``ΔV_c``, ``share`` the proportions and ``target`` ``cluster_volume + ΔV_c`` (the additive
+    cluster volume of :func:`triangle_terms`, which the correction restores). ``scratch`` holds ``2 k`` per
+    frame, ``shell_sums`` ``3 × shells``."""
+    f = wp.tid()
+    base = f * k
+    sb = f * 3 * shells
+    for c in range(k):
+        s = cluster_shell[c]
+        dv = rest_volume[c] - measured_volume[base + c]
+        if dv * (shell_target[s] - shell_volume[f * shells + s]) < wp.float64(0.0):
+            dv = wp.float64(0.0)  # against the shell's change: not put back (see above)
+        change[base + c] = dv
+    for _round in range(smooth):
+        for c in range(k):
+            acc = change[base + c]
+            for e in range(neighbour_offsets[c], neighbour_offsets[c + 1]):
+                acc += change[base + neighbour_indices[e]]
+            scratch[2 * base + c] = acc / wp.float64(neighbour_offsets[c + 1] - neighbour_offsets[c] + 1)
+        for c in range(k):
+            change[base + c] = scratch[2 * base + c]
+    for s in range(shells):
+        shell_sums[sb + s] = shell_target[s] - shell_volume[f * shells + s]
+        shell_sums[sb + shells + s] = wp.float64(0.0)
+        shell_sums[sb + 2 * shells + s] = wp.float64(0.0)
+    for c in range(k):
+        s = cluster_shell[c]
+        shell_sums[sb + s] = shell_sums[sb + s] - change[base + c]
+        shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + wp.abs(change[base + c])
+        shell_sums[sb + 2 * shells + s] = shell_sums[sb + 2 * shells + s] + wp.float64(1.0)
+    for c in range(k):
+        s = cluster_shell[c]
+        size = shell_sums[sb + shells + s]
+        part = wp.float64(1.0) / shell_sums[sb + 2 * shells + s]
+        if size > wp.float64(0.0):
+            part = wp.abs(change[base + c]) / size
+        share[base + c] = part
+        change[base + c] = change[base + c] + shell_sums[sb + s] * part
+        target[base + c] = cluster_volume[base + c] + change[base + c]
+
+
+@wp.kernel
+def step_owners(
+    slot_owner: wp.array(dtype=wp.int32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    triangle_cluster: wp.array(dtype=wp.int32),
+    change: wp.array(dtype=wp.float64),
+    least_change: int,
+    k: int,
+    step_owner: wp.array2d(dtype=wp.int32),
+):
+    """Launch [frames, slots]: the cluster whose step moves vertex ``v`` in this frame. ``least_change`` = 0:
+    the owner (the cluster holding most of its triangles, Eq. 4.2). Otherwise, among the clusters of its
+    triangles the one whose frame change ``|ΔV_c|`` is least (ties: the owner, then the lowest id), so a
+    vertex on the border of a cluster that did not change moves with that cluster — not at all."""
+    f, s = wp.tid()
+    best = slot_owner[s]
+    if best < 0 or least_change == 0:
+        step_owner[f, s] = best
+        return
+    value = wp.abs(change[f * k + best])
+    for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+        c = triangle_cluster[incidence_triangle[e]]
+        if c >= 0:
+            x = wp.abs(change[f * k + c])
+            if x < value or (x == value and c < best and best != slot_owner[s]):
+                best = c
+                value = x
+    step_owner[f, s] = best
+
+
+# -- weights (Eq. 4.4, 4.5) -----------------------------------------------------------------------------
+
+
+@wp.kernel
+def cluster_weight_sums(
+    weight: wp.array2d(dtype=wp.float32),
+    slot_owner: wp.array(dtype=wp.int32),
+    k: int,
+    sums: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, slots]: per cluster the sum of its owned vertices' weights and their count (Eq. 4.4)."""
+    f, s = wp.tid()
+    c = slot_owner[s]
+    if c >= 0:
+        wp.atomic_add(sums, f * k + c, wp.float64(weight[f, s]))
+        wp.atomic_add(counts, f * k + c, wp.float64(1.0))
+
+
+@wp.kernel
+def blended_weights(
+    sums: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+    slot_owner: wp.array(dtype=wp.int32),
+    influence_offsets: wp.array(dtype=wp.int32),
+    influence_cluster: wp.array(dtype=wp.int32),
+    influence_weight: wp.array(dtype=wp.float64),
+    blend: int,
+    k: int,
+    out: wp.array2d(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+):
+    """Launch [frames, slots]: ``blend`` = 0: Eq. 4.4, the vertex takes its cluster's mean ``DGV_c``;
+    otherwise Eq. 4.5, ``Σ_i w_vi DGV_i`` over its influence list (then :func:`normalise_weights` by the
+    frame's largest value). A vertex without owner gets 0."""
+    f, s = wp.tid()
+    c = slot_owner[s]
+    value = 0.0
+    if c >= 0:
+        if blend == 0:
+            value = float(sums[f * k + c] / wp.max(counts[f * k + c], wp.float64(1.0)))
+        else:
+            acc = wp.float64(0.0)
+            for e in range(influence_offsets[s], influence_offsets[s + 1]):
+                i = influence_cluster[e]
+                acc += influence_weight[e] * sums[f * k + i] / wp.max(counts[f * k + i], wp.float64(1.0))
+            value = float(acc)
+            wp.atomic_max(frame_max, f, value)
+    out[f, s] = value
+
+
+@wp.kernel
+def normalise_weights(frame_max: wp.array(dtype=wp.float32), mask: wp.array(dtype=wp.float32), scale: int,
+                      out: wp.array2d(dtype=wp.float32)):
+    """Launch [frames, slots]: times the mask and, with ``scale`` (Eq. 4.5's "normalised to unity"),
+    divided by the frame's largest value (a frame whose largest value is 0 stays 0)."""
+    f, s = wp.tid()
+    value = out[f, s]
+    if scale != 0:
+        top = frame_max[f]
+        value = 0.0
+        if top > 0.0:
+            value = out[f, s] / top
+    out[f, s] = value * mask[s]
