@@ -22,8 +22,9 @@ import sys
 
 from .kernels import _parse_sizes, bench_kernels, bench_passes
 from .methods import bench_methods
+from .timing import best_of
 
-__all__ = ["bench_kernels", "bench_methods", "bench_passes", "main"]
+__all__ = ["bench_kernels", "bench_methods", "bench_passes", "best_of", "main"]
 
 
 def main(argv=None) -> int:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..core.settings import add_correction_args, positive_int
+from ..outputs import SOURCE_PATH_MODES
 from .scenes import _frame_count
 
 
@@ -25,6 +27,25 @@ def _common_options() -> argparse.ArgumentParser:
     return common
 
 
+def _add_device(parser) -> None:
+    """``--device`` of the commands that correct on any backend (default: auto)."""
+    parser.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+
+
+def _add_log_progress(parser) -> None:
+    parser.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
+
+
+def _add_no_weld(parser) -> None:
+    parser.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``wvp`` parser: one sub-parser per command, each taking ``-v`` / ``-q``."""
     common = [_common_options()]
@@ -36,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     _add_correct(sub, common)
+    _add_cluster(sub, common)
     _add_farm(sub, common)
     _add_inspection(sub, common)
     _add_scenes(sub, common)
@@ -55,9 +77,6 @@ def _version() -> str:
 
 def _add_correct(sub, common) -> None:
     """``wvp correct``."""
-    from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
-
     c = sub.add_parser(
         "correct",
         parents=common,
@@ -114,7 +133,7 @@ def _add_correct(sub, common) -> None:
         action="store_true",
         help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
     )
-    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    _add_device(c)
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
     c.add_argument(
         "--source-path",
@@ -129,9 +148,7 @@ def _add_correct(sub, common) -> None:
         default="recompute",
         help="what to do with authored normals (default: recompute, same interpolation)",
     )
-    c.add_argument(
-        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
-    )
+    _add_no_weld(c)
     c.add_argument(
         "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
     )
@@ -153,11 +170,7 @@ def _add_correct(sub, common) -> None:
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
-    c.add_argument(
-        "--log-progress",
-        action="store_true",
-        help="plain progress lines for farm logs (default: a bar on a terminal)",
-    )
+    _add_log_progress(c)
     c.add_argument(
         "--clusters-from",
         metavar="CLUSTERS.json",
@@ -173,10 +186,9 @@ def _add_correct(sub, common) -> None:
     )
 
 
-def _add_farm(sub, common) -> None:
-    """``wvp merge`` and ``wvp batch``."""
-    from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
+def _add_cluster(sub, common) -> None:
+    """``wvp cluster``: the local method's clusters of a shot, for ``wvp correct --clusters-from``."""
+    from ..core.settings import add_correction_args
 
     cl = sub.add_parser(
         "cluster",
@@ -195,10 +207,12 @@ def _add_farm(sub, common) -> None:
     cl.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims left out (default: none)")
     cl.add_argument("--rest", type=float, metavar="FRAME", default=None,
                     help="point caches: the authored time code of the rest pose (default: as wvp correct)")
-    cl.add_argument("--no-weld", action="store_true", help="do not weld coincident points (default: weld; use "
-                    "the same setting as wvp correct)")
+    _add_no_weld(cl)
     cl.add_argument("--device", default="cpu", help="Warp device of the Eq. 4.1 measure (default: cpu)")
 
+
+def _add_farm(sub, common) -> None:
+    """``wvp merge`` and ``wvp batch``."""
     g = sub.add_parser(
         "merge",
         parents=common,
@@ -260,9 +274,7 @@ def _add_inspection(sub, common) -> None:
     i.add_argument(
         "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
     )
-    i.add_argument(
-        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
-    )
+    _add_no_weld(i)
 
     k = sub.add_parser(
         "check",
@@ -282,18 +294,12 @@ def _add_inspection(sub, common) -> None:
 
 def _add_scenes(sub, common) -> None:
     """``wvp demo``, ``wvp plot``, ``wvp preview`` and ``wvp scenes``."""
-    from ..core.settings import positive_int
-
     d = sub.add_parser(
         "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
     )
     d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="created when missing (default: ./wvp-demo-out)")
-    d.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
-    d.add_argument(
-        "--log-progress",
-        action="store_true",
-        help="plain progress lines for farm logs (default: a bar on a terminal)",
-    )
+    _add_device(d)
+    _add_log_progress(d)
 
     pl = sub.add_parser(
         "plot",
