@@ -241,3 +241,37 @@ def test_cli_cluster_then_a_farm_chunk(tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         main(["correct", str(src), "-o", str(tmp_path / "x.usda"), "--method", "local", "--smooth", "-1"])
     assert exit_info.value.code == 2
+
+
+def test_display_writes_the_clusters_and_the_weights(tmp_path):
+    """`--display cluster` puts primvars:wvp:cluster (uniform, one per authored face, the report's face labels)
+    and a matching uniform displayColor in the QC layer, `--display weight` the step weights per point and
+    frame; without --method local either is a usage error."""
+    from pxr import Usd, UsdGeom
+
+    from wvp.cli import main
+
+    src = scenes.write_scene("multi-s-bend", tmp_path / "shot.usdc", frames=4)
+    out = tmp_path / "o.usda"
+    assert main(["correct", str(src), "-o", str(out), "--method", "local", "--display", "cluster", "--device", "cpu",
+                 "--report", str(tmp_path / "r.json"), "-q"]) == 0
+    import json
+
+    mesh = json.loads((tmp_path / "r.json").read_text())["meshes"][0]
+    labels = mesh["clusters"]["face_labels"]
+    stage = Usd.Stage.Open(str(out))
+    prim = stage.GetPrimAtPath(mesh["path"])
+    cluster = UsdGeom.PrimvarsAPI(prim).GetPrimvar("wvp:cluster")
+    color = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    assert cluster.GetInterpolation() == "uniform" and color.GetInterpolation() == "uniform"
+    assert list(cluster.Get()) == labels and len(color.Get()) == len(labels) == 32 * 48 * 2
+    assert main(["correct", str(src), "-o", str(tmp_path / "w.usda"), "--method", "local", "--display", "weight",
+                 "--device", "cpu", "-q"]) == 0
+    weighted = Usd.Stage.Open(str(tmp_path / "w.usda"))
+    weight = UsdGeom.PrimvarsAPI(weighted.GetPrimAtPath(mesh["path"])).GetPrimvar("wvp:weight")
+    assert weight.GetInterpolation() == "vertex" and len(weight.GetAttr().GetTimeSamples()) == 4
+    values = np.asarray(weight.Get(4.0))
+    assert values.shape == (1538,) and 0.0 <= values.min() and values.max() <= 1.0 and values.max() > 0.5
+    with pytest.raises(SystemExit) as exit_info:
+        main(["correct", str(src), "-o", str(out), "--display", "cluster"])
+    assert exit_info.value.code == 2

@@ -69,10 +69,14 @@ def _main(argv) -> int:
         return _run_guarded(lambda: _cmd_bench(None, rest), verbose="verbose" in flags, quiet="quiet" in flags)
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "correct" and args.layer_only and (args.flatten or args.qc or args.prefix):
-        parser.error("--layer-only writes one chunk layer: it cannot be combined with --flatten, --qc or --prefix")
-    if args.command == "correct" and args.flatten and (args.qc or args.prefix):
-        parser.error("--flatten writes one standalone file: it cannot be combined with --qc or --prefix")
+    qc = args.command == "correct" and (args.qc or args.display)
+    if args.command == "correct" and args.layer_only and (args.flatten or qc or args.prefix):
+        parser.error("--layer-only writes one chunk layer: it cannot be combined with --flatten, --qc, --display "
+                     "or --prefix")
+    if args.command == "correct" and args.flatten and (qc or args.prefix):
+        parser.error("--flatten writes one standalone file: it cannot be combined with --qc, --display or --prefix")
+    if args.command == "correct" and args.display in ("cluster", "weight") and args.method != "local":
+        parser.error(f"--display {args.display} shows the {args.display}s of --method local")
     return _run_guarded(lambda: _dispatch(parser, args), verbose=args.verbose, quiet=args.quiet)
 
 

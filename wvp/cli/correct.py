@@ -98,7 +98,7 @@ def _cmd_correct(args) -> int:
             exclude=args.exclude,
             weights=args.weights,
             prefix=args.prefix,
-            qc=args.qc,
+            qc=args.display or args.qc,
             frames=args.frames,
             device=device,
             weld=not args.no_weld,

@@ -133,6 +133,14 @@ def _add_correct(sub, common) -> None:
         action="store_true",
         help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
     )
+    c.add_argument(
+        "--display",
+        choices=("displacement", "cluster", "weight"),
+        default=None,
+        help="write OUT.wvp.qc.usdc showing this: the displacement heat map (as --qc) or, with --method local, "
+        "primvars:wvp:cluster per face or primvars:wvp:weight per point, each with its displayColor "
+        "(default: none)",
+    )
     _add_device(c)
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
     c.add_argument(

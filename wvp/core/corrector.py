@@ -56,6 +56,8 @@ class CorrectionResult:
             additive volume (cones to its shell's rest centroid; paper: prisms) of the input and after
             correction.
         cluster_target_volume: float64 [k], the clusters' rest volumes.
+        step_weights: ``method="local"``: float32 [F, point_count], every point's step weight (the deformation
+            weight after the ``influence`` mode), what ``--display weight`` shows.
         cluster_assigned_volume: float64 [F, k], the volume each cluster was restored to: its input volume
             plus its own Eq. 4.3-smoothed loss and its share (in proportion to ``|ΔV_c|``) of the shell-level
             constraint that keeps the shell exact (wvp.kernels.cluster.frame_targets).
@@ -77,6 +79,7 @@ class CorrectionResult:
     cluster_volume_after: np.ndarray | None = None
     cluster_target_volume: np.ndarray | None = None
     cluster_assigned_volume: np.ndarray | None = None
+    step_weights: np.ndarray | None = None
 
     @property
     def method(self) -> str:
@@ -262,7 +265,8 @@ class _ChunkIO:
             before_c, after_c, assigned = self.schedule.cluster_results(n)
             local = {"clusters": self.schedule.clusters, "cluster_volume_before": before_c,
                      "cluster_volume_after": after_c, "cluster_assigned_volume": assigned,
-                     "cluster_target_volume": self.schedule.rest_cluster_volume.copy()}
+                     "cluster_target_volume": self.schedule.rest_cluster_volume.copy(),
+                     "step_weights": self.schedule.step_weights(n)}
         return CorrectionResult(
             points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
             iterations=iterations, float32_floor=floor, open_shells=self.topo.open_shells,

@@ -314,6 +314,14 @@ class Local(Schedule):
     def points(self):
         return self.p[: self.F]
 
+    def step_weights(self, F: int) -> np.ndarray:
+        """Host copy of the last chunk's step weights ``w_v`` (after ``influence``), float32 [F, point_count] in
+        input point order (0 for a point in no triangle)."""
+        slot = self.vc.dt.slot_of_point
+        w = self.w.numpy()[:F][:, np.maximum(slot, 0)]
+        w[:, slot < 0] = 0.0
+        return w.astype(np.float32)
+
     def cluster_results(self, F: int):
         """Host copies of the last chunk's per-cluster volumes ``(before, after, assigned target)``, float64
         [F, k] each (the target with the cluster's share of the shell-level term)."""

@@ -67,7 +67,7 @@ def correct_stage(
     exclude=None,
     weights=None,
     prefix=None,
-    qc: bool = False,
+    qc: bool | str = False,
     frames=None,
     settings: CorrectionSettings | None = None,
     device=None,
@@ -101,7 +101,9 @@ def correct_stage(
     any painted map) in [0, 1], read on each mesh as its correction mask (0: the point does not move).
     ``prefix``: ``["SRC=DST", ...]`` moves the override's prim paths (``Sdf.Path.ReplacePrefix``).
     ``qc``: also author ``primvars:wvp:displacement`` and a ``primvars:displayColor`` heat map
-    (:class:`wvp.usd.QcWriter`; files: in ``OUT.wvp.qc.usdc``).
+    (:class:`wvp.usd.QcWriter`; files: in ``OUT.wvp.qc.usdc``); ``qc="cluster"`` (``method="local"``): the
+    cluster of every face, ``primvars:wvp:cluster``, and its ``displayColor`` instead (``"displacement"`` is
+    ``True``).
 
     Frames stream through in chunks of ``chunk_frames`` (None: :func:`auto_chunk_frames` per mesh): one
     thread reads ahead, ``workers`` threads correct chunks concurrently (None: :func:`default_workers`),
@@ -225,6 +227,7 @@ def _correct_stage_locked(
             str(e).strip() for e in (exclude.split(",") if isinstance(exclude, str) else exclude) if str(e).strip()],
         prefix=[str(p) for p in prefix or []],
         qc=bool(qc),
+        display=(qc if isinstance(qc, str) else "displacement") if qc else None,
         layer=None if out_path is not None else writer.target_name,
         rest=None if rest is None else float(rest),
         layer_only=bool(layer_only),
@@ -415,7 +418,8 @@ def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, fla
     writer.prefixes = prefixes
     if qc:
         try:
-            writer = io.QcWriter(writer, reader, out_path=out)
+            writer = io.QcWriter(writer, reader, out_path=out,
+                                 display=qc if isinstance(qc, str) else "displacement")
         except BaseException:
             writer.abort()
             raise

@@ -187,6 +187,8 @@ def _correct_mesh_streamed(
                                   device, clusters_from)
         mr.clusters = clusters
         mr.face_labels = _face_labels(topo, clusters)
+        if hasattr(writer, "set_face_labels"):  # a QC layer showing the clusters
+            writer.set_face_labels(src, mr.face_labels)
     correct_chunk = _chunk_corrector(topo, rest, settings, ref_frame=ref_frame, mask=mask, device=device,
                                      workers=pools["workers"], chunk_frames=chunk_frames, src=src, normals=normals,
                                      weld_map=weld_map, normals_topology=normals_topology,
@@ -328,7 +330,8 @@ def _run_chunks(io, reader, writer, src, pools, mr, *, chunks, reads, times, aut
         if not begun:
             writer.begin_mesh(src)
             begun = True
-        pending_write = write_pool.submit(_timed_write, writer, src, chunk, out_pts, nrm)
+        pending_write = write_pool.submit(_timed_write, writer, src, chunk, out_pts, nrm,
+                                          None if res.step_weights is None else res.step_weights[skip:])
         written_frames += len(chunk)
         if progress is not None:
             progress(src.path, written_frames, len(times))
@@ -438,7 +441,9 @@ def _face_labels(topo, clusters) -> np.ndarray:
     return labels
 
 
-def _timed_write(writer, src, chunk, points, normals) -> float:
+def _timed_write(writer, src, chunk, points, normals, weights=None) -> float:
     t0 = time.perf_counter()
     writer.write_frames(src, chunk, points, normals)
+    if weights is not None and hasattr(writer, "write_weights"):  # a QC layer showing the step weights
+        writer.write_weights(src, chunk, weights)
     return time.perf_counter() - t0
