@@ -165,6 +165,11 @@ def correct_stage(
         )
 
 
+def _display(qc) -> str | None:
+    """What ``correct_stage``'s ``qc`` shows: a display name as given, ``"displacement"`` for True, else None."""
+    return (qc if isinstance(qc, str) else "displacement") if qc else None
+
+
 def _cluster_entries(clusters_from) -> tuple:
     """``(file name or None, entries or None)`` of ``correct_stage``'s ``clusters_from``: a clusters file is
     read here, before anything is written (a dict is taken as read entries)."""
@@ -226,8 +231,7 @@ def _correct_stage_locked(
         exclude=None if exclude is None else [
             str(e).strip() for e in (exclude.split(",") if isinstance(exclude, str) else exclude) if str(e).strip()],
         prefix=[str(p) for p in prefix or []],
-        qc=bool(qc),
-        display=(qc if isinstance(qc, str) else "displacement") if qc else None,
+        qc=bool(qc), display=_display(qc),
         layer=None if out_path is not None else writer.target_name,
         rest=None if rest is None else float(rest),
         layer_only=bool(layer_only),
@@ -418,8 +422,7 @@ def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, fla
     writer.prefixes = prefixes
     if qc:
         try:
-            writer = io.QcWriter(writer, reader, out_path=out,
-                                 display=qc if isinstance(qc, str) else "displacement")
+            writer = io.QcWriter(writer, reader, out_path=out, display=_display(qc))
         except BaseException:
             writer.abort()
             raise

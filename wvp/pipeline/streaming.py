@@ -180,15 +180,8 @@ def _correct_mesh_streamed(
 
     clusters = None
     if settings.method == "local":
-        if str(device or "").startswith("opencl"):
-            raise io.UsdPipelineError("method local is not implemented on the OpenCL backend: use a Warp device "
-                                      "(--device cpu or cuda)")
-        clusters = _shot_clusters(io, reader, src, topo, rest, settings, authored, timed_read, timings, chunk_frames,
-                                  device, clusters_from)
-        mr.clusters = clusters
-        mr.face_labels = _face_labels(topo, clusters)
-        if hasattr(writer, "set_face_labels"):  # a QC layer showing the clusters
-            writer.set_face_labels(src, mr.face_labels)
+        clusters = _local_clusters(io, reader, writer, src, mr, topo, rest, settings, authored, timed_read, timings,
+                                   chunk_frames, device, clusters_from)
     correct_chunk = _chunk_corrector(topo, rest, settings, ref_frame=ref_frame, mask=mask, device=device,
                                      workers=pools["workers"], chunk_frames=chunk_frames, src=src, normals=normals,
                                      weld_map=weld_map, normals_topology=normals_topology,
@@ -431,6 +424,22 @@ def _shot_clusters(io, reader, src, topo, rest, settings, authored, timed_read, 
                                  cluster_seed=settings.cluster_seed)
     except ValueError as exc:
         raise io.UsdPipelineError(f"{reader.path}: prim {src.path}: {exc}") from None
+
+
+def _local_clusters(io, reader, writer, src, mr, topo, rest, settings, authored, timed_read, timings, chunk_frames,
+                    device, clusters_from):
+    """``method="local"``: the mesh's clusters (:func:`_shot_clusters`), recorded in its report ``mr`` and
+    handed to a QC layer that shows them; OpenCL is refused."""
+    if str(device or "").startswith("opencl"):
+        raise io.UsdPipelineError("method local is not implemented on the OpenCL backend: use a Warp device "
+                                  "(--device cpu or cuda)")
+    clusters = _shot_clusters(io, reader, src, topo, rest, settings, authored, timed_read, timings, chunk_frames,
+                              device, clusters_from)
+    mr.clusters = clusters
+    mr.face_labels = _face_labels(topo, clusters)
+    if hasattr(writer, "set_face_labels"):  # a QC layer showing the clusters
+        writer.set_face_labels(src, mr.face_labels)
+    return clusters
 
 
 def _face_labels(topo, clusters) -> np.ndarray:
