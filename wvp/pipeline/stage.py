@@ -360,7 +360,7 @@ def _thread_pools(device, workers, settings) -> dict:
 
 #: The report options a chunk layer records and ``wvp merge`` requires to agree (they change the points).
 CHUNK_OPTIONS = ("method", "mode", "reference", "iterations", "tolerance", "deformation_measure",
-                 "deformation_weighting", "weld", "normals", "weights", "rest")
+                 "deformation_weighting", "correction", "weld", "normals", "weights", "rest")
 
 
 def chunk_info(reader, report: Report, frames) -> dict:
