@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from usd_helpers import digest
+from usd_helpers import bake_moves, digest, real
 
 pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Sdf, Usd, Vt
@@ -142,6 +142,64 @@ def test_merge_refuses_gaps_overlaps_and_mixed_chunks(tmp_path, capsys, shots):
         assert rc == 1 and message in err, err
         assert not (tmp_path / "o.usda").exists() and not (tmp_path / "o.wvp.usdc").exists()
     assert digest(shots) == before
+
+
+def _assert_inert_and_whole(merged, whole_out, mesh="/Root/Mesh"):
+    """``merged`` composes to ``whole_out``'s points at every time code, the skinned mesh's binding is inert
+    (skel:skeleton explicitly empty, joint primvars value-blocked) and UsdSkel baking moves no point."""
+    stage = Usd.Stage.Open(str(merged))
+    prim = stage.GetPrimAtPath(mesh)
+    for name in ("primvars:skel:jointIndices", "primvars:skel:jointWeights"):
+        attr = prim.GetAttribute(name)
+        assert attr and attr.Get() is None and not attr.HasAuthoredValue(), f"{name} not blocked"
+    assert prim.GetRelationship("skel:skeleton").GetTargets() == []
+    whole = Usd.Stage.Open(str(whole_out))
+    times = whole.GetPrimAtPath(mesh).GetAttribute("points").GetTimeSamples()
+    np.testing.assert_allclose(_points(merged, times, mesh), _points(whole_out, times, mesh), atol=1e-6, rtol=0)
+    moved, roots = bake_moves(merged)
+    assert roots >= 1 and moved == 0.0, f"UsdSkel skins the merged output again: moved by {moved}"
+
+
+@pytest.fixture(scope="module")
+def skinned_whole(tmp_path_factory):
+    """OpenUSD's bend_twist_lbs (a UsdSkel rig, 120 frames) corrected whole by `wvp correct`: (shot, OUT)."""
+    shot = real("openusd/bend_twist_lbs.usda")
+    out = tmp_path_factory.mktemp("skinned") / "whole.usda"
+    pipeline.correct_stage(shot, out, device="cpu")
+    return shot, out
+
+
+def test_merge_of_skinned_chunks_keeps_the_binding_inert(tmp_path, capsys, skinned_whole):
+    """`wvp correct -f … --layer-only` chunks of a UsdSkel shot merged by `wvp merge` (exit 0) equal the
+    whole run, with the joint primvars blocked and nothing skinned a second time by UsdSkel baking."""
+    shot, whole_out = skinned_whole
+    before = digest([shot])
+    chunks = []
+    for spec in ("1:60", "61:120"):
+        layer = tmp_path / f"lbs.{spec.replace(':', '-')}.wvp.usdc"
+        assert main(["correct", str(shot), "-f", spec, "--layer-only", "-o", str(layer), "--device", "cpu"]) == 0
+        chunks.append(str(layer))
+    rc = main(["merge", *chunks, "-o", str(tmp_path / "m" / "lbs.usda")])
+    _, err = capsys.readouterr()
+    assert rc == 0, err
+    _assert_inert_and_whole(tmp_path / "m" / "lbs.usda", whole_out)
+    assert digest([shot]) == before
+
+
+def test_batch_of_a_skinned_shot_keeps_the_binding_inert(tmp_path, cluster, skinned_whole):
+    """`wvp batch` of a UsdSkel shot (60-frame chunks on 2 workers) merges it (exit 0) into the whole
+    run's points, with the joint primvars blocked and nothing skinned a second time."""
+    shot, whole_out = skinned_whole
+    source = tmp_path / "in" / "lbs.usda"  # the shot's own folder: batch names the output after the file
+    source.parent.mkdir()
+    source.write_bytes(shot.read_bytes())
+    lines = []
+    summary = farm.batch([source], tmp_path / "out", scheduler=cluster.scheduler_address, chunk_frames=60,
+                         progress=lines.append)
+    assert farm.batch_exit_status(summary) == 0, lines
+    (result,) = summary["shots"]
+    assert result["status"] == "merged" and len(result["chunks"]) == 2, lines
+    _assert_inert_and_whole(result["output"], whole_out)
 
 
 def test_killed_worker_still_writes_every_chunk(tmp_path, shots, whole):

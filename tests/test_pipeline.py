@@ -7,31 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from usd_helpers import REAL, digest, real, write_cache
+from usd_helpers import REAL, bake_moves, digest, real, write_cache
 
 pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel
 
 import wvp
 from wvp import pipeline, usd
-
-
-def _bake_moves(out):
-    """Largest |ΔP| UsdSkel.BakeSkinning of the output stage gives any mesh's points at any of its time
-    samples (0: nothing is skinned a second time), and the number of SkelRoots baked."""
-    stage = Usd.Stage.Open(str(out))
-    meshes = [UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
-    before = {m.GetPath(): {t: np.asarray(m.GetPointsAttr().Get(t)) for t in m.GetPointsAttr().GetTimeSamples()}
-              for m in meshes}
-    stage.SetEditTarget(stage.GetSessionLayer())
-    roots = [UsdSkel.Root(p) for p in stage.Traverse() if p.IsA(UsdSkel.Root)]
-    for root in roots:
-        assert UsdSkel.BakeSkinning(root, Gf.Interval.GetFullInterval())
-    moved = 0.0
-    for m in meshes:
-        for t, p in before[m.GetPath()].items():
-            moved = max(moved, float(np.abs(np.asarray(m.GetPointsAttr().Get(t)) - p).max(initial=0.0)))
-    return moved, len(roots)
 
 
 def _all_real_files():
@@ -99,7 +81,7 @@ def test_correct_stage_acceptance(tmp_path, relative, mask, count):
         assert out_times.tolist() == mesh.time_codes.tolist()  # exactly, bit for bit
         if mesh.skinned:
             assert UsdSkel.Root.Find(stage.GetPrimAtPath(mesh.path)), "SkelRoot lost"
-    moved, roots = _bake_moves(out)
+    moved, roots = bake_moves(out)
     assert moved == 0.0, f"UsdSkel skins the corrected points again: moved by {moved}"
     assert roots >= any(m.skinned for m in reader.meshes)
     assert _only_overs(usd.override_path_for(out))

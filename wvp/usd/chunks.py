@@ -59,7 +59,7 @@ def merge_chunk_layers(chunks, out_path, *, source_path: str = "as-given", check
     (:func:`wvp.farm.check_tiling`) refuses gaps and overlaps: ``coverage`` {mesh: [(chunk name, time
     codes)]}, ``authored`` {mesh: float64 authored time codes of the source}. The layers are combined with
     ``UsdUtils.StitchLayers`` into a layer carrying the source's metadata (time codes per second, frame
-    range); at the authored times no chunk holds, the input is held (see ``OverrideWriter._hold_input``).
+    range); at the authored times no chunk holds, the input is held (``OverrideWriter.adopt``).
     Returns the paths written (``[OUT.usda, OUT.wvp.usdc]``)."""
     loaded = [(Path(p), *read_chunk_info(p)) for p in chunks]
     if not loaded:
@@ -88,13 +88,9 @@ def merge_chunk_layers(chunks, out_path, *, source_path: str = "as-given", check
         data = dict(writer.layer.customLayerData)
         data.pop(CHUNK_INFO_KEY, None)
         writer.layer.customLayerData = data
-        with Sdf.ChangeBlock():
-            for src in reader.meshes:
-                src.time_codes = np.unique(np.concatenate([np.asarray(t, np.float64) for _, t in coverage[src.path]]))
-                writer._written[src.path] = src
-                if src.skinned and src.skel_root:
-                    writer._skel_roots.add(src.skel_root)
-                writer._hold_input(src, writer.layer.GetPrimAtPath(src.layer_path))
+        for src in reader.meshes:
+            src.time_codes = np.unique(np.concatenate([np.asarray(t, np.float64) for _, t in coverage[src.path]]))
+            writer.adopt(src)
         return writer.commit()
     except BaseException:
         writer.abort()

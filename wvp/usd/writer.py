@@ -142,6 +142,20 @@ class OverrideWriter(_LayerFiles):
         self._written[mesh.path] = mesh
         self._written_times[mesh.path] = []
 
+    def adopt(self, mesh: MeshSource) -> None:
+        """Take ``mesh`` as written, its overrides already in :attr:`layer` (chunk layers stitched into it:
+        ``wvp merge``); ``mesh.time_codes`` are the times they correct. Holds the input at the mesh's other
+        authored times (:meth:`_hold_input`, when this writer holds input), and :meth:`commit` makes its
+        skeleton binding inert as for a mesh written here."""
+        prim_spec = self.layer.GetPrimAtPath(mesh.layer_path)
+        if prim_spec is None:
+            raise UsdPipelineError(f"prim {mesh.path}: nothing authored at {mesh.layer_path} to adopt")
+        self._written[mesh.path] = mesh
+        self._written_times.setdefault(mesh.path, [])
+        if self.hold_input:
+            with Sdf.ChangeBlock():
+                self._hold_input(mesh, prim_spec)
+
     def _hold_input(self, mesh: MeshSource, prim_spec) -> None:
         """Keep the input unchanged wherever ``mesh`` is not corrected.
 
