@@ -501,6 +501,39 @@ def test_inconsistent_winding_is_reoriented_or_refused(tmp_path, capsys):
     assert digest([path]) == before
 
 
+def test_python_api_corrects_the_topology_wvp_correct_builds(tmp_path):
+    """`wvp.correct()` builds the topology `wvp correct` does: a quarter of the faces flipped is
+    re-oriented for the volume (recorded in `correction`, refused with strict) so the true volume is
+    restored, and `read_usd` carries `holeIndices`, whose faces are left out (the mesh is open there)."""
+    pts, counts, idx = scenes.capped_cylinder(8, 6)
+    anim = np.asarray(scenes.lbs_bend(pts, frames=6), dtype=np.float32)
+    bad, flipped = _flip_quarter(counts, idx)
+    mesh = wvp.AnimatedMesh(path="/Root/Mesh", face_vertex_counts=counts, face_vertex_indices=bad,
+                            orientation="rightHanded", time_codes=np.arange(1.0, 7.0), points=anim)
+    fixed = wvp.correct(mesh, device="cpu")
+    rest_volume = _volume(anim[:1].astype(np.float64), counts, idx)[0]
+    err = np.abs(_volume(fixed.points.astype(np.float64), counts, idx) / rest_volume - 1)
+    assert err.max() <= 1e-6, f"true volume error {err.max():.3g} after wvp.correct"
+    assert fixed.correction["reoriented_shells"] == [0]
+    assert fixed.correction["flipped_faces"] == flipped.tolist()
+    assert fixed.correction["inside_out_shells"] == []
+    with pytest.raises(ValueError, match=r"/Root/Mesh: .*wound against their neighbours"):
+        wvp.correct(mesh, device="cpu", strict=True)
+
+    path = usd.write_point_cache(tmp_path / "h.usda", anim, counts, idx)
+    stage = Usd.Stage.Open(str(path))
+    holes = np.arange(len(counts) - 8, len(counts), dtype=np.int32)  # the last cap's fan
+    UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh")).CreateHoleIndicesAttr(Vt.IntArray.FromNumpy(holes))
+    stage.GetRootLayer().Save()
+    (read,) = wvp.read_usd(path)
+    np.testing.assert_array_equal(read.hole_indices, holes)
+    fixed = wvp.correct(read, device="cpu")
+    assert fixed.correction["open_shells"] == [0]
+    topo = wvp.Topology.from_faces(*pipeline.surface_faces(counts, idx, holes), weld_points=pts)
+    vol = np.asarray(wvp.signed_volume(fixed.points, topo)).sum(axis=1)
+    np.testing.assert_allclose(vol, float(np.sum(wvp.signed_volume(anim[0].astype(np.float64), topo))), rtol=1e-6)
+
+
 def test_not_converged_warns_and_exits_3(tmp_path, capsys):
     """A mesh left far from its rest volume (one paper-mode iteration on a 175° twist: the wvp mode's exact
     step restores it in one) is a warning, `"converged": false` in the report and exit 3; `--strict` makes

@@ -9,7 +9,8 @@ import numpy as np
 
 from ..core.settings import CorrectionSettings
 from ..dispatch import correct_points
-from .prepare import _normals_for, build_topology, check_encloses_volume
+from ..geometry import signed_volume
+from .prepare import _mesh_topology, _normals_for, check_encloses_volume
 
 
 def _usd():
@@ -34,7 +35,9 @@ class AnimatedMesh:
         skinned: points come from UsdSkel skinning.
         source_file: the file the mesh was read from ("" when built in memory).
         normals_interpolation: interpolation of authored normals, or None when none are authored.
-        correction: filled by :func:`correct`: volumes before/after/target, iterations, timings.
+        hole_indices: int32 ids of the faces listed in ``holeIndices`` (not surface: the mesh is open
+            there), or None for none.
+        correction: filled by :func:`correct`: volumes before/after/target, iterations, winding, timings.
     """
 
     path: str
@@ -48,6 +51,7 @@ class AnimatedMesh:
     skinned: bool = False
     source_file: str = ""
     normals_interpolation: str | None = None
+    hole_indices: np.ndarray | None = None
     correction: dict | None = None
 
     @property
@@ -102,6 +106,7 @@ def _animated_from_source(reader, src, points) -> AnimatedMesh:
         skinned=src.skinned,
         source_file=str(reader.path),
         normals_interpolation=src.normals.interpolation if src.normals is not None else None,
+        hole_indices=src.hole_indices,
     )
 
 
@@ -111,26 +116,26 @@ def correct(animated_mesh: AnimatedMesh, *, settings: CorrectionSettings | None 
 
     ``settings`` (:class:`wvp.CorrectionSettings`; ``options`` replace single fields of it, e.g.
     ``method="deformation"``; a numeric ``reference`` is a frame index), ``device``, ``mask`` (per-point
-    weights), ``weld`` (coincident rest points are one vertex), ``strict`` (open meshes are an error).
+    weights), ``weld`` (coincident rest points are one vertex), ``strict`` (an open mesh, or one with
+    faces wound against their neighbours, is an error). The topology is the one ``wvp correct`` builds:
+    ``hole_indices`` faces left out, each shell wound consistently (faces wound against their neighbours
+    are re-oriented for the volume).
     The result's ``correction`` dict holds ``volume_before``/``volume_after`` [F, shells],
-    ``target_volume``, ``iterations``, ``timings``, ``settings``.
-    Raises ValueError when the mesh cannot be corrected (degenerate topology, NaN points, open + strict).
+    ``target_volume``, ``iterations``, the winding (``reoriented_shells``, ``flipped_faces``,
+    ``inside_out_shells``), ``timings``, ``settings``.
+    Raises ValueError naming the prim when the mesh cannot be corrected (degenerate or non-orientable
+    topology, NaN points, open or mis-wound + strict).
     """
     settings = CorrectionSettings.build(settings, **options)
     m = animated_mesh
-    topo = build_topology(
-        m.face_vertex_counts,
-        m.face_vertex_indices,
-        orientation=m.orientation,
-        rest_points=m.reference_points,
-        weld=weld,
-        point_count=m.point_count,
-    )
-    if strict and not topo.is_closed:
-        raise ValueError(f"{m.path}: open mesh ({len(topo.open_shells)} open shell(s)) and strict is set")
-    check_encloses_volume(m.reference_points, topo)
+    try:
+        topo, winding = _mesh_topology(m, weld=weld, strict=strict, rest_points=m.reference_points)
+        check_encloses_volume(m.reference_points, topo)
+    except ValueError as exc:
+        raise ValueError(f"{m.path}: {exc}") from None
     res = correct_points(m.points, topo, settings=settings, rest_points=m.reference_points, device=device,
                          mask=mask)
+    rest_volume = np.asarray(signed_volume(np.asarray(m.reference_points, dtype=np.float64), topo)).reshape(-1)
     corrected = replace(m, points=np.asarray(res.points, dtype=np.float32))
     corrected.correction = {
         "volume_before": np.asarray(res.volume_before),
@@ -139,6 +144,9 @@ def correct(animated_mesh: AnimatedMesh, *, settings: CorrectionSettings | None 
         "iterations": np.asarray(res.iterations),
         "open_shells": list(res.open_shells),
         "degenerate_triangles": int(res.degenerate_triangles),
+        "reoriented_shells": [int(k) for k in winding.reoriented_shells],
+        "flipped_faces": [int(f) for f in winding.flipped_faces],
+        "inside_out_shells": [int(k) for k in np.flatnonzero(rest_volume < 0)],
         "timings": dict(res.timings),
         "welded_point_count": int(topo.welded_point_count),
         "settings": settings.to_dict(),

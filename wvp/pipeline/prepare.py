@@ -151,14 +151,16 @@ def surface_faces(face_vertex_counts, face_vertex_indices, hole_indices=None):
     return counts[keep], indices[np.repeat(keep, counts)]
 
 
-def _mesh_topology(src, *, weld, strict):
-    """``(topology, winding)`` of ``src``: hole faces left out, welded on its rest pose, every shell wound
+def _mesh_topology(src, *, weld, strict, rest_points=None):
+    """``(topology, winding)`` of ``src`` (a :class:`wvp.usd.MeshSource` or an :class:`AnimatedMesh`):
+    hole faces left out, welded on ``rest_points`` (default ``src.rest_points``), every shell wound
     consistently (:func:`wvp.mesh.consistent_winding`; the winding says what was re-oriented). NumPy only
     (SciPy's k-d tree when there are seams to weld), no Warp. Raises ValueError for a mesh that cannot be
     corrected, naming the face and the time code of the faces (``strict``: also an open one, or one
     whose faces had to be re-oriented)."""
     from ..mesh import consistent_winding
 
+    rest_points = src.rest_points if rest_points is None else rest_points
     at = f"faces at time code {float(src.time_codes[0])!r}"
     counts, indices = surface_faces(src.face_vertex_counts, src.face_vertex_indices, src.hole_indices)
     holes = len(src.face_vertex_counts) - len(counts)
@@ -167,7 +169,7 @@ def _mesh_topology(src, *, weld, strict):
             counts,
             indices,
             orientation=src.orientation,
-            rest_points=src.rest_points,
+            rest_points=rest_points,
             weld=weld,
             point_count=src.point_count,
         )
@@ -191,7 +193,7 @@ def _mesh_topology(src, *, weld, strict):
             counts,
             winding.face_vertex_indices,
             orientation=src.orientation,
-            rest_points=src.rest_points,
+            rest_points=rest_points,
             weld=weld,
             point_count=src.point_count,
         )
