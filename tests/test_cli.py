@@ -8,7 +8,7 @@ import types
 
 import numpy as np
 import pytest
-from usd_helpers import real, write_cache
+from usd_helpers import REPO, real, write_cache
 
 pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Usd, UsdGeom
@@ -79,6 +79,19 @@ def test_correct_errors_exit_1_with_message(tmp_path, capsys, extra, message):
     if "-f" not in extra or "--strict" in extra:
         assert str(path) in err
     assert not out.exists() and not (tmp_path / "o.wvp.usdc").exists()
+
+
+@pytest.mark.parametrize("quiet", [[], ["-q"]], ids=["plain", "quiet"])
+def test_reader_warnings_are_printed_on_stderr(tmp_path, capsys, quiet):
+    """What the reader notices (here: -f 20:30 lies partly outside the demo's 24-frame point cache) is a
+    `wvp: warning:` line on stderr, also with -q (which silences stdout only), not only in the report."""
+    rc, out, err = _run(capsys, "correct", REPO / "scenes" / "demo.usda", "-f", "20:30", "-o", tmp_path / "o.usda",
+                        "--device", "cpu", *quiet)
+    assert rc == 0, err
+    line = ("wvp: warning: /Demo/TwistCache: frames 20:30 lie partly outside its authored time samples 1..24; "
+            "corrected at its samples only")
+    assert err.count(line) == 1, err
+    assert (out == "") == bool(quiet), out
 
 
 def test_correct_refuses_to_overwrite_input(tmp_path, capsys):

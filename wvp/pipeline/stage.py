@@ -231,6 +231,8 @@ def _correct_stage_locked(
     )
     report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
                     options=options, warnings=list(reader.warnings))
+    for msg in reader.warnings:  # what the reader noticed (frames partly outside a mesh's samples, ...)
+        log(msg)
     for path, reason in reader.skipped:
         if strict:
             writer.abort()
