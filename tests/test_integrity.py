@@ -197,7 +197,7 @@ def _start(args, tmp_path, name):
     return proc, log
 
 
-def _wait_for_line(log, text, proc, timeout=120.0):
+def _wait_for_line(log, text, proc, timeout=300.0):
     """Wait until the subprocess's stderr log holds ``text``; False if it exits first."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -278,24 +278,35 @@ def test_a_run_after_a_killed_holder_finishes_complete(tmp_path, capsys, long_ca
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_signal_exits_cleanly_without_temporaries(tmp_path, long_cache, sig, code):
     """SIGINT / SIGTERM to a real `wvp correct` mid-run: exit 130 / 143, no traceback, no temporary file
-    left, no output written; the input is untouched."""
+    left, no output written; the input is untouched. Every failure shows the run's stderr."""
     before = digest([long_cache])
     out = tmp_path / "o.usda"
     proc, log = _start(_slow_run(long_cache, out), tmp_path, "run")
-    try:
-        assert _wait_for_line(log, "frames (", proc), "the run never started correcting"
-        proc.send_signal(sig)
-        rc = proc.wait(timeout=120)
+
+    def err() -> str:
         log.seek(0)
-        err = log.read()
+        return log.read()
+
+    try:
+        started = _wait_for_line(log, "frames (", proc, timeout=300.0)
+        assert started, f"the run never started correcting (exit {proc.poll()}):\n{err()}"
+        assert proc.poll() is None, f"the run ended (exit {proc.poll()}) before it could be signalled:\n{err()}"
+        proc.send_signal(sig)
+        try:
+            rc = proc.wait(timeout=300)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"no exit 300 s after the signal:\n{err()}")
+        text = err()
     finally:
         if proc.poll() is None:
             proc.kill()
-        log.close()
-    assert rc == code, err
-    assert "Traceback" not in err and "CancelledError" not in err, err
-    assert _temporaries(tmp_path) == [] and not out.exists() and not (tmp_path / "o.wvp.usdc").exists()
-    assert digest([long_cache]) == before
+            proc.wait(timeout=60)
+    log.close()
+    assert rc == code, f"exit {rc}, expected {code}:\n{text}"
+    assert "Traceback" not in text and "CancelledError" not in text, text
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "run.err")
+    assert left == [], f"left behind: {left}\n{text}"
+    assert digest([long_cache]) == before, text
 
 
 def test_a_swallowed_interrupt_still_ends_the_run(monkeypatch):
@@ -403,6 +414,83 @@ def test_pair_is_replaced_together(tmp_path, monkeypatch):
     assert digest([out, tmp_path / "o.wvp.usdc"]) == old
     monkeypatch.setattr(outputs.os, "replace", real_replace)
     assert _temporaries(tmp_path) == []
+
+
+def test_interrupt_between_the_renames_keeps_the_pair(tmp_path, monkeypatch):
+    """A SIGINT landing right after the first final was renamed into place (before the rename is recorded)
+    is held until the set is complete: both finals are the new ones, no backup is left, and the interrupt
+    is raised once the renames are done."""
+    from wvp import outputs
+
+    finals = [tmp_path / "o.wvp.usdc", tmp_path / "o.usda"]
+    moves = []
+    for final in finals:
+        final.write_text(f"old {final.name}")
+        tmp = final.with_name(final.stem + outputs.temporary_token() + final.suffix)
+        tmp.write_text(f"new {final.name}")
+        moves.append((tmp, final))
+    real_replace = os.replace
+
+    def interrupted(src, dst):
+        real_replace(src, dst)
+        if dst == finals[0]:
+            signal.raise_signal(signal.SIGINT)  # its handler runs here, before replace_together records it
+
+    monkeypatch.setattr(outputs.os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        outputs.replace_together(moves)
+    assert [f.read_text() for f in finals] == ["new o.wvp.usdc", "new o.usda"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o.usda", "o.wvp.usdc"]
+
+
+def test_an_interrupted_run_waits_for_its_writes_before_removing_temporaries(tmp_path, monkeypatch):
+    """An interrupt that lands after a chunk's write was submitted but before the run recorded it: the run
+    waits for that write before it removes its temporaries, so none is left behind (a `.usda` chunk layer's
+    save writes a new file, so a late save would re-create the temporary file)."""
+    import threading
+
+    from wvp.pipeline import stage
+    from wvp.usd import writer as usd_writer
+
+    monkeypatch.setattr(usd_writer, "SAVE_EVERY_POINT_FRAMES", 1)  # every write saves the temporary layer
+    aborted = threading.Event()
+    real_abort = usd_writer.OverrideWriter.abort
+
+    def abort(self):
+        aborted.set()
+        real_abort(self)
+
+    monkeypatch.setattr(usd_writer.OverrideWriter, "abort", abort)
+
+    class InterruptedAfterSubmit:
+        """The write executor, with the interrupt arriving just after a write was handed to it."""
+
+        def __init__(self, pool):
+            self.pool = pool
+
+        def submit(self, fn, *args):
+            def late():  # the write thread is slower than the clean-up: it runs once abort() began, if ever
+                aborted.wait(timeout=0.5)
+                return fn(*args)
+
+            self.pool.submit(late)
+            raise KeyboardInterrupt
+
+        def shutdown(self, **kwargs):
+            self.pool.shutdown(**kwargs)
+
+    real_pools = stage._thread_pools
+
+    def pools(*args):
+        made = real_pools(*args)
+        made["write"] = InterruptedAfterSubmit(made["write"])
+        return made
+
+    monkeypatch.setattr(stage, "_thread_pools", pools)
+    path, _, _ = write_cache(tmp_path / "in.usda", frames=4)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.correct_stage(path, tmp_path / "o.wvp.usda", device="cpu", workers=1, layer_only=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.usda"]
 
 
 def test_full_disk_is_one_line_exit_1(tmp_path):

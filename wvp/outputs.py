@@ -10,17 +10,21 @@ No ``pxr`` here: :mod:`wvp.usd` writes the layers under the temporary names this
 - Temporary files are ``shot[.wvp[.qc]].wvp-tmp-<pid>-<hex>[.bak].<ext>`` beside the final ones. Whoever holds
   the lock removes any left by a killed run (:func:`remove_stale`): no other writer of that output exists.
 - :func:`replace_together` renames a set of temporary files onto their final names so that either all
-  of them are replaced or, on any error, every final file is as it was.
+  of them are replaced or, on any error, every final file is as it was; a SIGINT or SIGTERM meanwhile is
+  delivered once it is done.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import os
 import re
 import shutil
+import signal
 import socket
 import sys
+import threading
 import uuid
 from pathlib import Path
 
@@ -183,12 +187,39 @@ def check_not_directory(paths) -> None:
             raise OutputError(f"{path}: is a directory; choose another -o (nothing was written)")
 
 
+@contextlib.contextmanager
+def signals_held():
+    """Hold SIGINT and SIGTERM while the block runs, then deliver them (``signal.raise_signal``) to the
+    handlers that were in place, so a Ctrl-C cannot land between two steps that must happen together.
+    Only the main thread is ever interrupted by a Python signal handler; elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    wanted = [signal.SIGINT, signal.SIGTERM]
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum)) for sig in wanted}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        for sig in dict.fromkeys(caught):
+            signal.raise_signal(sig)
+
+
 def replace_together(moves) -> None:
     """Rename every ``(temporary, final)`` pair of ``moves``: all finals are replaced, or none.
 
     Existing finals are kept as ``.bak`` hard links (copies where links are not supported) until every
     rename succeeded; on an error the finals already replaced are restored (or removed when they did
-    not exist before) and the error propagates. The temporary files are consumed on success."""
+    not exist before) and the error propagates. The temporary files are consumed on success. SIGINT and
+    SIGTERM are held meanwhile (:func:`signals_held`) and delivered once the finals are all replaced (or
+    all restored): a signal cannot split the set."""
+    with signals_held():
+        _replace_together(moves)
+
+
+def _replace_together(moves) -> None:
     moves = [(Path(t), Path(f)) for t, f in moves]
     check_not_directory(f for _, f in moves)
     done: list[tuple[Path, Path | None]] = []

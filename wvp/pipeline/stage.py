@@ -300,11 +300,15 @@ def _correct_stage_locked(
         report.written = writer.commit()
         totals["save"] = time.perf_counter() - t0
     except BaseException:
-        writer.abort()
+        # Every submitted read and write ends before the temporaries go: a write still running (one a
+        # signal kept out of the streaming loop's bookkeeping) saves the layer and would re-create them.
+        try:
+            _shut_down(pools, cancel=True)
+        finally:
+            writer.abort()
         raise
     finally:
-        for key in ("read", "write", "correct"):
-            pools[key].shutdown(wait=True)
+        _shut_down(pools)
         sys.setswitchinterval(switch_interval)
     totals["total"] = time.perf_counter() - t_start
     report.timings = totals
@@ -334,6 +338,13 @@ def _resolve_device(reader, writer, device, *, weld, strict):
             writer.abort()
             raise
     return device, prepared
+
+
+def _shut_down(pools, *, cancel: bool = False) -> None:
+    """Shut the read, write and correction executors of :func:`_thread_pools` down, waiting for the calls
+    running on them (``cancel``: the queued ones are dropped). Calling it again does nothing."""
+    for key in ("read", "write", "correct"):
+        pools[key].shutdown(wait=True, cancel_futures=cancel)
 
 
 def _thread_pools(device, workers, settings) -> dict:

@@ -399,7 +399,7 @@ class _CallerExecutor:
             fut.set_exception(exc)
         return fut
 
-    def shutdown(self, wait: bool = True) -> None:
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         return None
 
 
