@@ -10,23 +10,40 @@ pxr = pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
 from wvp import usd
-from wvp.usd import OverrideWriter, StageReader, UsdPipelineError, parse_frame_spec
+from wvp.usd import (
+    FrameRange,
+    OverrideWriter,
+    StageReader,
+    UsdPipelineError,
+    parse_frame_ranges,
+    select_authored,
+)
 
 
 # ---- FrameSpec --------------------------------------------------------------------------------------
 def test_frame_spec_strides_and_lists():
-    """FrameSpecs go through UsdUtils.TimeCodeRange: strides, single frames and comma lists."""
-    np.testing.assert_array_equal(parse_frame_spec("1:10x2"), [1, 3, 5, 7, 9])
-    np.testing.assert_array_equal(parse_frame_spec("1:3,7"), [1, 2, 3, 7])
-    np.testing.assert_array_equal(parse_frame_spec("101"), [101])
+    """FrameSpecs go through UsdUtils.TimeCodeRange into ranges (never a list of frames): strides, single
+    frames and comma lists; select_authored picks the authored samples they name; time codes given as
+    numbers become single-frame ranges."""
+    assert parse_frame_ranges("1:10x2") == [FrameRange(1.0, 10.0, 2.0)]
+    assert parse_frame_ranges("1:3,7") == [FrameRange(1.0, 3.0), FrameRange(7.0, 7.0)]
+    assert parse_frame_ranges("101") == [FrameRange(101.0, 101.0)]
+    assert parse_frame_ranges("1:100000000") == [FrameRange(1.0, 1e8)]
+    assert parse_frame_ranges([3.0, 1.0, 3.0]) == [FrameRange(1.0, 1.0), FrameRange(3.0, 3.0)]
+    samples = np.arange(1.0, 11.0)
+    np.testing.assert_array_equal(select_authored(samples, parse_frame_ranges("1:10x2")), [1, 3, 5, 7, 9])
+    np.testing.assert_array_equal(select_authored(samples, parse_frame_ranges("1:3,7")), [1, 2, 3, 7])
+    np.testing.assert_array_equal(select_authored(np.r_[samples, 101.0], parse_frame_ranges("101")), [101])
 
 
 def test_frame_spec_invalid_is_a_clear_error():
     """A malformed FrameSpec raises UsdPipelineError quoting the spec."""
     with pytest.raises(UsdPipelineError, match="invalid frame spec 'bad'"):
-        parse_frame_spec("bad")
+        parse_frame_ranges("bad")
     with pytest.raises(UsdPipelineError, match="empty frame range"):
-        parse_frame_spec(" , ")
+        parse_frame_ranges(" , ")
+    with pytest.raises(UsdPipelineError, match="empty frame range"):
+        parse_frame_ranges([])
 
 
 # ---- point caches -----------------------------------------------------------------------------------

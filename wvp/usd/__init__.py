@@ -25,7 +25,7 @@ from .check import validate_stage
 from .chunks import merge_chunk_layers, read_chunk_info
 from .commit import CHUNK_FORMAT, CHUNK_INFO_KEY
 from .errors import UsdPipelineError, tf_message
-from .frames import FrameRange, parse_frame_spec, select_authored
+from .frames import FrameRange, parse_frame_ranges, select_authored
 from .layers import parse_prefixes
 from .paths import override_path_for, source_asset_path
 from .qc import QC_HEAT_SCALE, QcWriter
@@ -48,7 +48,7 @@ __all__ = [
     "merge_chunk_layers",
     "open_source",
     "override_path_for",
-    "parse_frame_spec",
+    "parse_frame_ranges",
     "parse_prefixes",
     "read_chunk_info",
     "select_authored",

@@ -74,26 +74,6 @@ def select_authored(samples, ranges, *, eps: float | None = None) -> np.ndarray:
     return samples[keep]
 
 
-def parse_frame_spec(spec: str) -> np.ndarray:
-    """A FrameSpec (``1:100x2``, ``101``, ``1:10,20:30``) -> float64 time codes, via
-    ``UsdUtils.TimeCodeRange.CreateFromFrameSpec``. Raises UsdPipelineError on a bad or empty spec."""
-    times: list[float] = []
-    for part in str(spec).split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            rng = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
-        except RuntimeError as exc:  # Tf.ErrorException: message names the spec
-            raise UsdPipelineError(f"invalid frame spec {part!r}: {tf_message(exc)}") from None
-        if not rng.IsValid():
-            raise UsdPipelineError(f"invalid frame spec {part!r}")
-        times.extend(t.GetValue() for t in rng)
-    if not times:
-        raise UsdPipelineError(f"frame spec {spec!r} selects no frames (empty frame range)")
-    return np.unique(np.asarray(times, dtype=np.float64))
-
-
 def uncorrected_times(corrected, times) -> np.ndarray:
     """The float64 ``times`` farther than tol.time_code from every one of the sorted ``corrected``."""
     from ..tolerances import tol
