@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from usd_helpers import real, write_cache
+from usd_helpers import REPO, real, write_cache
 
 pytest.importorskip("pxr", reason="usd-core is not installed")
 from pxr import Sdf, Usd
@@ -126,6 +126,25 @@ def test_every_command_takes_v_and_q_and_shows_defaults():
             if not action.option_strings or action.required or action.dest in ("help", "verbose", "quiet"):
                 continue
             assert action.help and "default" in action.help, f"{command} {action.option_strings}: {action.help!r}"
+
+
+def test_shared_options_are_declared_once():
+    """An option several commands take (--device, --source-path, --log-progress, --mask, --no-weld) is
+    declared in one place in wvp/cli (one helper, one signature), yet every command that takes it has it."""
+    import argparse
+
+    from wvp.cli import build_parser
+
+    source = "\n".join(p.read_text() for p in sorted((REPO / "wvp" / "cli").glob("*.py")))
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    takes = {"--device": {"correct", "batch", "demo", "preview"}, "--source-path": {"correct", "merge", "batch"},
+             "--log-progress": {"correct", "demo"}, "--mask": {"correct", "inspect"},
+             "--no-weld": {"correct", "inspect"}}
+    for flag, expected in takes.items():
+        count = source.count(f'"{flag}"')
+        assert count == 1, f"{flag} is declared {count} times in wvp/cli"
+        having = {name for name, sub in commands.items() if any(flag in a.option_strings for a in sub._actions)}
+        assert expected <= having, (flag, having)
 
 
 def test_errors_are_one_clean_line(tmp_path, capsys):

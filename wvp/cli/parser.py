@@ -25,6 +25,53 @@ def _common_options() -> argparse.ArgumentParser:
     return common
 
 
+# ---- options several commands take: each declared here once ------------------------------------------
+#: What ``--device`` names on a command that corrects (``wvp correct``, ``wvp demo``).
+CORRECT_DEVICES = "auto|cpu|cuda|cuda:N|opencl|opencl:P:D"
+
+
+def _add_device(parser, *, default: str = "auto", devices: str = CORRECT_DEVICES, where: str = "") -> None:
+    """``--device`` (resolved by :func:`wvp.cli.device.resolve_device`): ``devices`` it takes, ``where``
+    the work runs when that needs saying."""
+    parser.add_argument("--device", default=default,
+                        help=f"{devices}{' ' + where if where else ''} (default: %(default)s)")
+
+
+def _add_source_path(parser, *, out: str = "OUT", source: str = "IN") -> None:
+    """``--source-path``: how the written root file ``out`` names the input ``source`` in its sublayers."""
+    from ..outputs import SOURCE_PATH_MODES
+
+    parser.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help=f"how {out} names {source} in its sublayers: as typed (a relative path made relative to {out}'s "
+        "folder, links kept), always relative, or absolute (default: %(default)s)",
+    )
+
+
+def _add_log_progress(parser) -> None:
+    """``--log-progress``: plain progress lines instead of a bar."""
+    parser.add_argument("--log-progress", action="store_true",
+                        help="plain progress lines for farm logs (default: a bar on a terminal)")
+
+
+def _add_mesh_selection(parser, *, frames_help: str) -> None:
+    """``--mask``, ``-f/--frames`` and ``--no-weld``: which meshes and authored samples a command reads,
+    and whether seams are welded (``wvp correct``, ``wvp inspect``)."""
+    parser.add_argument(
+        "--mask",
+        metavar="PATHS",
+        default=None,
+        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
+        "(default: every animated mesh)",
+    )
+    parser.add_argument("-f", "--frames", metavar="FRAMESPEC", default=None, help=frames_help)
+    parser.add_argument(
+        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``wvp`` parser: one sub-parser per command, each taking ``-v`` / ``-q``."""
     common = [_common_options()]
@@ -56,7 +103,6 @@ def _version() -> str:
 def _add_correct(sub, common) -> None:
     """``wvp correct``."""
     from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
 
     c = sub.add_parser(
         "correct",
@@ -68,12 +114,9 @@ def _add_correct(sub, common) -> None:
     c.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
     add_correction_args(c)
-    c.add_argument(
-        "-f",
-        "--frames",
-        metavar="FRAMESPEC",
-        default=None,
-        help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
+    _add_mesh_selection(
+        c,
+        frames_help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
         "authored time sample in the stage's range); the rest pose stays the shot's",
     )
     c.add_argument(
@@ -83,13 +126,6 @@ def _add_correct(sub, common) -> None:
         default=None,
         help="point caches: the authored time code whose points are the rest pose (default: the authored "
         "default value, else the first authored sample)",
-    )
-    c.add_argument(
-        "--mask",
-        metavar="PATHS",
-        default=None,
-        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
-        "(default: every animated mesh)",
     )
     c.add_argument(
         "--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone (default: none)"
@@ -114,23 +150,14 @@ def _add_correct(sub, common) -> None:
         action="store_true",
         help="also write OUT.wvp.qc.usdc: primvars:wvp:displacement and a displayColor heat map (default: off)",
     )
-    c.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+    _add_device(c)
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
-    c.add_argument(
-        "--source-path",
-        choices=SOURCE_PATH_MODES,
-        default="as-given",
-        help="how OUT names IN in its sublayers: as typed (a relative path made relative to OUT's folder, "
-        "links kept), always relative, or absolute (default: as-given)",
-    )
+    _add_source_path(c)
     c.add_argument(
         "--normals",
         choices=("recompute", "block", "keep"),
         default="recompute",
         help="what to do with authored normals (default: recompute, same interpolation)",
-    )
-    c.add_argument(
-        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
     )
     c.add_argument(
         "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
@@ -153,11 +180,7 @@ def _add_correct(sub, common) -> None:
         default=None,
         help="chunks corrected concurrently (default: CPU cores up to 4 on cpu, 1 on a GPU)",
     )
-    c.add_argument(
-        "--log-progress",
-        action="store_true",
-        help="plain progress lines for farm logs (default: a bar on a terminal)",
-    )
+    _add_log_progress(c)
     c.add_argument(
         "--clusters-from",
         metavar="CLUSTERS.json",
@@ -176,7 +199,6 @@ def _add_correct(sub, common) -> None:
 def _add_farm(sub, common) -> None:
     """``wvp merge`` and ``wvp batch``."""
     from ..core.settings import add_correction_args, positive_int
-    from ..outputs import SOURCE_PATH_MODES
 
     g = sub.add_parser(
         "merge",
@@ -189,12 +211,7 @@ def _add_farm(sub, common) -> None:
     )
     g.add_argument("chunks", metavar="CHUNK", nargs="+", help="chunk layers of one shot")
     g.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
-    g.add_argument(
-        "--source-path",
-        choices=SOURCE_PATH_MODES,
-        default="as-given",
-        help="how OUT names the original (the chunks record its absolute path) (default: as-given)",
-    )
+    _add_source_path(g, source="the original")
 
     b = sub.add_parser(
         "batch",
@@ -216,11 +233,10 @@ def _add_farm(sub, common) -> None:
     b.add_argument("--chunk-frames", type=positive_int, default=100,
                    help="authored samples per chunk (default: 100)")
     b.add_argument("--retries", type=int, default=2, help="tries again after a failure (default: 2)")
-    b.add_argument("--device", default="cpu",
-                   help="cpu|cuda|cuda:N on the workers; cuda tasks ask for resources GPU=1 (default: cpu)")
+    _add_device(b, default="cpu", devices="cpu|cuda|cuda:N",
+                where="on the workers; cuda tasks ask for resources GPU=1")
     add_correction_args(b)
-    b.add_argument("--source-path", choices=SOURCE_PATH_MODES, default="as-given",
-                   help="how DIR/<shot>.usda names the original (default: as-given)")
+    _add_source_path(b, out="DIR/<shot>.usda", source="the original")
 
 
 def _add_inspection(sub, common) -> None:
@@ -233,15 +249,8 @@ def _add_inspection(sub, common) -> None:
         "and the volume range relative to the rest pose.",
     )
     i.add_argument("input", metavar="IN", help="a USD file or an Ar identifier")
-    i.add_argument(
-        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
-    )
-    i.add_argument(
-        "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
-    )
-    i.add_argument(
-        "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
-    )
+    _add_mesh_selection(i, frames_help="authored time samples to measure, e.g. 1:100x2 (default: every authored "
+                        "time sample in the stage's range)")
 
     k = sub.add_parser(
         "check",
@@ -267,12 +276,8 @@ def _add_scenes(sub, common) -> None:
         "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
     )
     d.add_argument("-o", "--output-dir", default="wvp-demo-out", help="created when missing (default: ./wvp-demo-out)")
-    d.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
-    d.add_argument(
-        "--log-progress",
-        action="store_true",
-        help="plain progress lines for farm logs (default: a bar on a terminal)",
-    )
+    _add_device(d)
+    _add_log_progress(d)
 
     pl = sub.add_parser(
         "plot",
@@ -300,9 +305,7 @@ def _add_scenes(sub, common) -> None:
     )
     pv.add_argument("--width", type=positive_int, default=320, help="pixels of one panel (default: 320)")
     pv.add_argument("--height", type=positive_int, default=240, help="pixels of one panel (default: 240)")
-    pv.add_argument(
-        "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
-    )
+    _add_device(pv, default="cpu", devices="cpu|cuda|cuda:N", where="(the Warp device that casts the rays)")
 
     sc = sub.add_parser(
         "scenes",
