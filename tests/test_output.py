@@ -137,9 +137,9 @@ def test_shared_options_are_declared_once():
 
     source = "\n".join(p.read_text() for p in sorted((REPO / "wvp" / "cli").glob("*.py")))
     commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
-    takes = {"--device": {"correct", "batch", "demo", "preview"}, "--source-path": {"correct", "merge", "batch"},
-             "--log-progress": {"correct", "demo"}, "--mask": {"correct", "inspect"},
-             "--no-weld": {"correct", "inspect"}}
+    takes = {"--device": {"correct", "cluster", "batch", "demo", "preview"},
+             "--source-path": {"correct", "merge", "batch"}, "--log-progress": {"correct", "demo"},
+             "--mask": {"correct", "cluster", "inspect"}, "--no-weld": {"correct", "cluster", "inspect"}}
     for flag, expected in takes.items():
         count = source.count(f'"{flag}"')
         assert count == 1, f"{flag} is declared {count} times in wvp/cli"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..core.settings import add_correction_args, positive_int
+from ..outputs import SOURCE_PATH_MODES
 from .scenes import _frame_count
 
 
@@ -26,21 +28,19 @@ def _common_options() -> argparse.ArgumentParser:
 
 
 # ---- options several commands take: each declared here once ------------------------------------------
-#: What ``--device`` names on a command that corrects (``wvp correct``, ``wvp demo``).
+#: What ``--device`` names on a command that corrects on any backend (``wvp correct``, ``wvp demo``).
 CORRECT_DEVICES = "auto|cpu|cuda|cuda:N|opencl|opencl:P:D"
 
 
 def _add_device(parser, *, default: str = "auto", devices: str = CORRECT_DEVICES, where: str = "") -> None:
-    """``--device`` (resolved by :func:`wvp.cli.device.resolve_device`): ``devices`` it takes, ``where``
-    the work runs when that needs saying."""
+    """``--device`` (resolved by :func:`wvp.cli.device.resolve_device`): the ``devices`` it takes, and
+    ``where`` the work runs when that needs saying."""
     parser.add_argument("--device", default=default,
                         help=f"{devices}{' ' + where if where else ''} (default: %(default)s)")
 
 
 def _add_source_path(parser, *, out: str = "OUT", source: str = "IN") -> None:
     """``--source-path``: how the written root file ``out`` names the input ``source`` in its sublayers."""
-    from ..outputs import SOURCE_PATH_MODES
-
     parser.add_argument(
         "--source-path",
         choices=SOURCE_PATH_MODES,
@@ -52,13 +52,15 @@ def _add_source_path(parser, *, out: str = "OUT", source: str = "IN") -> None:
 
 def _add_log_progress(parser) -> None:
     """``--log-progress``: plain progress lines instead of a bar."""
-    parser.add_argument("--log-progress", action="store_true",
-                        help="plain progress lines for farm logs (default: a bar on a terminal)")
+    parser.add_argument(
+        "--log-progress",
+        action="store_true",
+        help="plain progress lines for farm logs (default: a bar on a terminal)",
+    )
 
 
-def _add_mesh_selection(parser, *, frames_help: str) -> None:
-    """``--mask``, ``-f/--frames`` and ``--no-weld``: which meshes and authored samples a command reads,
-    and whether seams are welded (``wvp correct``, ``wvp inspect``)."""
+def _add_mask(parser) -> None:
+    """``--mask``: the meshes a command reads."""
     parser.add_argument(
         "--mask",
         metavar="PATHS",
@@ -66,7 +68,10 @@ def _add_mesh_selection(parser, *, frames_help: str) -> None:
         help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
         "(default: every animated mesh)",
     )
-    parser.add_argument("-f", "--frames", metavar="FRAMESPEC", default=None, help=frames_help)
+
+
+def _add_no_weld(parser) -> None:
+    """``--no-weld``: coincident points stay separate vertices."""
     parser.add_argument(
         "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
     )
@@ -83,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     _add_correct(sub, common)
+    _add_cluster(sub, common)
     _add_farm(sub, common)
     _add_inspection(sub, common)
     _add_scenes(sub, common)
@@ -102,8 +108,6 @@ def _version() -> str:
 
 def _add_correct(sub, common) -> None:
     """``wvp correct``."""
-    from ..core.settings import add_correction_args, positive_int
-
     c = sub.add_parser(
         "correct",
         parents=common,
@@ -114,9 +118,12 @@ def _add_correct(sub, common) -> None:
     c.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     c.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
     add_correction_args(c)
-    _add_mesh_selection(
-        c,
-        frames_help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
+    c.add_argument(
+        "-f",
+        "--frames",
+        metavar="FRAMESPEC",
+        default=None,
+        help="authored time samples to correct, e.g. 1:100x2, within the authored ones (default: every "
         "authored time sample in the stage's range); the rest pose stays the shot's",
     )
     c.add_argument(
@@ -127,6 +134,7 @@ def _add_correct(sub, common) -> None:
         help="point caches: the authored time code whose points are the rest pose (default: the authored "
         "default value, else the first authored sample)",
     )
+    _add_mask(c)
     c.add_argument(
         "--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone (default: none)"
     )
@@ -159,6 +167,7 @@ def _add_correct(sub, common) -> None:
         default="recompute",
         help="what to do with authored normals (default: recompute, same interpolation)",
     )
+    _add_no_weld(c)
     c.add_argument(
         "--report", metavar="REPORT.json", default=None, help="write a JSON report (default: none)"
     )
@@ -196,10 +205,32 @@ def _add_correct(sub, common) -> None:
     )
 
 
+def _add_cluster(sub, common) -> None:
+    """``wvp cluster``: the local method's clusters of a shot, for ``wvp correct --clusters-from``."""
+    from ..core.settings import add_correction_args
+
+    cl = sub.add_parser(
+        "cluster",
+        parents=common,
+        help="the local method's clusters of every animated mesh, from the whole shot, as JSON (for "
+        "`wvp correct --method local --clusters-from`)",
+        description="Compute the deformation clusters (thesis ch. 4) of every animated mesh of IN from all its "
+        "authored samples and write them to OUT.json, so that farm chunks (wvp correct -f ... --layer-only "
+        "--clusters-from OUT.json) use the clusters of the whole shot.",
+    )
+    cl.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
+    cl.add_argument("-o", "--output", metavar="CLUSTERS.json", required=True, help="the clusters file to write")
+    add_correction_args(cl, reference=False)
+    _add_mask(cl)
+    cl.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims left out (default: none)")
+    cl.add_argument("--rest", type=float, metavar="FRAME", default=None,
+                    help="point caches: the authored time code of the rest pose (default: as wvp correct)")
+    _add_no_weld(cl)
+    _add_device(cl, default="cpu", devices="cpu|cuda|cuda:N", where="(the Warp device of the Eq. 4.1 measure)")
+
+
 def _add_farm(sub, common) -> None:
     """``wvp merge`` and ``wvp batch``."""
-    from ..core.settings import add_correction_args, positive_int
-
     g = sub.add_parser(
         "merge",
         parents=common,
@@ -249,8 +280,11 @@ def _add_inspection(sub, common) -> None:
         "and the volume range relative to the rest pose.",
     )
     i.add_argument("input", metavar="IN", help="a USD file or an Ar identifier")
-    _add_mesh_selection(i, frames_help="authored time samples to measure, e.g. 1:100x2 (default: every authored "
-                        "time sample in the stage's range)")
+    _add_mask(i)
+    i.add_argument(
+        "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
+    )
+    _add_no_weld(i)
 
     k = sub.add_parser(
         "check",
@@ -270,8 +304,6 @@ def _add_inspection(sub, common) -> None:
 
 def _add_scenes(sub, common) -> None:
     """``wvp demo``, ``wvp plot``, ``wvp preview`` and ``wvp scenes``."""
-    from ..core.settings import positive_int
-
     d = sub.add_parser(
         "demo", parents=common, help="correct the bundled demo scene and write the result into a directory"
     )
