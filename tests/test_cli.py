@@ -31,8 +31,43 @@ def test_correct_writes_layers_and_report(tmp_path, capsys):
     )
     assert rc == 0
     assert out.exists() and (tmp_path / "out.wvp.usdc").exists()
-    assert f"wrote {out}" in stdout and "usdview" in stdout
+    assert f"wrote {out}" in stdout and f"look at it with: wvp inspect {out}; wvp preview {path} {out}" in stdout
     assert json.loads((tmp_path / "r.json").read_text())["meshes"][0]["path"] == "/Root/Mesh"
+
+
+def test_how_to_look_names_usdview_only_when_installed_and_nothing_for_chunks(tmp_path, capsys, monkeypatch):
+    """The closing hint suggests usdview only where it is on PATH (usd-core ships none); a --layer-only
+    chunk gets no hint at all (it is for `wvp merge`, not to be opened)."""
+    import shutil
+
+    path, _, _ = write_cache(tmp_path / "in.usdc", frames=4)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    rc, stdout, _ = _run(capsys, "correct", path, "-o", tmp_path / "a.usda", "--device", "cpu")
+    assert rc == 0 and "look at it with: wvp inspect" in stdout and "; usdview" not in stdout, stdout
+    monkeypatch.setattr(shutil, "which", lambda name: f"/opt/usd/bin/{name}")
+    rc, stdout, _ = _run(capsys, "correct", path, "-o", tmp_path / "b.usda", "--device", "cpu")
+    assert rc == 0 and f"; usdview {tmp_path / 'b.usda'}" in stdout, stdout
+    rc, stdout, _ = _run(capsys, "correct", path, "-o", tmp_path / "c.wvp.usdc", "--device", "cpu", "--layer-only")
+    assert rc == 0 and "look at it" not in stdout, stdout
+
+
+def test_settings_docs_describe_the_exact_step():
+    """CorrectionSettings's docstring describes wvp mode as the exact step the core runs (docs/method.md
+    §4), not the clamped step it replaced."""
+    from wvp import CorrectionSettings
+
+    doc = " ".join(CorrectionSettings.__doc__.split())
+    assert "exact step" in doc and "clamped" not in doc, doc
+
+
+def test_strict_help_names_every_refusal(capsys):
+    """`wvp correct --help` says what --strict refuses: open, degenerate, mis-wound and unconverged meshes,
+    as the README does."""
+    with pytest.raises(SystemExit):
+        main(["correct", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    strict = text[text.rindex("--strict"):][:300]  # its help, after the usage line
+    assert all(word in strict for word in ("open", "degenerate", "mis-wound", "converge")), strict
 
 
 def test_log_progress_lines(tmp_path, capsys):

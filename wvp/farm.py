@@ -9,8 +9,9 @@ stitches the chunk layers, refusing gaps and overlaps, and writes ``OUT.usda`` o
 distributed (a ``LocalCluster`` or a scheduler address) and merges each shot.
 
 Tasks carry paths, prim paths, FrameSpecs and options only (USD objects do not pickle). Dask is the
-optional extra ``wvp[dask]``: only :func:`batch` imports it. The local method's clusters are not built yet,
-so there is no ``--clusters-from`` here: every method a chunk runs today is per frame.
+optional extra ``wvp[dask]``: only :func:`batch` imports it. With ``method="local"`` a chunk computes its
+mesh's clusters from every authored sample of the shot, as a whole run does, so the chunks agree
+(``wvp cluster`` + ``wvp correct --clusters-from`` compute them once for a queue's chunks instead).
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -62,6 +63,17 @@ def _print_correct_summary(report, out=None) -> None:
             f"{m.max_relative_error('after'):.2e}",
             file=out,
         )
+
+
+def _look_hint(out, *, source=None) -> str:
+    """The line saying how to look at the written stage ``out``: ``wvp inspect``, ``wvp preview`` against
+    ``source`` when given, and usdview only where it is installed (the usd-core wheel ships none)."""
+    ways = [f"wvp inspect {out}"]
+    if source is not None:
+        ways.append(f"wvp preview {source} {out} -o preview.png")
+    if shutil.which("usdview"):
+        ways.append(f"usdview {out}")
+    return "look at it with: " + "; ".join(ways)
 
 
 # ---- subcommands --------------------------------------------------------------------------------
@@ -124,8 +136,8 @@ def _cmd_correct(args) -> int:
         print(f"wrote {path}")
     if args.report:
         print(f"wrote {args.report}")
-    if not args.flatten and report.written:
-        print(f"open it with: usdview {report.written[0]}")
+    if report.written and not args.layer_only:  # a chunk layer is for `wvp merge`, not to be looked at
+        print(_look_hint(report.written[0], source=args.input))
     if report.not_converged:
         print(
             f"wvp: {len(report.not_converged)} mesh(es) did not converge (exit status {EXIT_NOT_CONVERGED}): "
@@ -143,7 +155,7 @@ def _cmd_merge(args) -> int:
     print(f"wvp merge: stitched {len(args.chunks)} chunk layer(s)")
     for path in written:
         print(f"wrote {path}")
-    print(f"open it with: usdview {written[0]}")
+    print(_look_hint(written[0]))
     return 0
 
 

@@ -174,8 +174,8 @@ def _add_correct(sub, common) -> None:
     c.add_argument(
         "--strict",
         action="store_true",
-        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it "
-        "(default: skip)",
+        help="fail (exit 1, nothing written) on a mesh that cannot be corrected (open, degenerate, "
+        "mis-wound) or did not converge, instead of skipping it or warning (default: skip and warn)",
     )
     c.add_argument(
         "--chunk-frames",

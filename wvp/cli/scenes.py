@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .correct import _Progress
+from .correct import _look_hint, _Progress
 from .device import resolve_device
 from .guard import CliError
 
@@ -59,10 +59,11 @@ def _cmd_demo(args) -> int:
             f"  {m.path:32s} {len(m.time_codes):6d} {m.volume_target:12.6f} "
             f"{m.max_relative_error('before'):23.2e} {m.max_relative_error('after'):9.2e}"
         )
-    print(f"wrote {out} (open this one: usdview {out})")
+    print(f"wrote {out} (open this one)")
     for p in report.written[1:]:
         print(f"wrote {p} (the sparse corrected layer)")
     print(f"wrote {report_path}")
+    print(_look_hint(out, source=scene))
     return 0
 
 
