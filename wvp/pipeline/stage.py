@@ -231,17 +231,20 @@ def _correct_stage_locked(
         clusters_from=clusters_from[0],
     )
     report = Report(input=str(in_path), output=str(out_path if out_path is not None else writer.target_name),
-                    options=options, warnings=list(reader.warnings))
-    for msg in reader.warnings:  # what the reader noticed (frames partly outside a mesh's samples, ...)
+                    options=options)
+
+    def note(msg):  # a warning: in the report and to the caller's log (wvp correct: stderr)
+        report.warnings.append(msg)
         log(msg)
+
+    for msg in reader.warnings:  # what the reader noticed (frames partly outside a mesh's samples, ...)
+        note(msg)
     for path, reason in reader.skipped:
         if strict:
             writer.abort()
             raise io.UsdPipelineError(f"{in_path}: prim {path} cannot be corrected: {reason}")
         report.meshes.append(MeshReport(path=path, status="skipped", reason=reason))
-        msg = f"{in_path}: prim {path} skipped: {reason}"
-        report.warnings.append(msg)
-        log(msg)
+        note(f"{in_path}: prim {path} skipped: {reason}")
     totals = {"open_and_bake": t_open, "read": 0.0, "correct": 0.0, "write": 0.0}
     pools = _thread_pools(device, workers, settings)
     options["workers"] = workers = pools["workers"]
@@ -255,11 +258,8 @@ def _correct_stage_locked(
             if src.problem is not None:
                 if strict:
                     raise io.UsdPipelineError(f"{in_path}: prim {src.path} cannot be corrected: {src.problem}")
-                mesh_report = MeshReport(path=src.path, status="skipped", reason=src.problem)
-                report.meshes.append(mesh_report)
-                msg = f"{in_path}: prim {src.path} skipped: {src.problem}"
-                report.warnings.append(msg)
-                log(msg)
+                report.meshes.append(MeshReport(path=src.path, status="skipped", reason=src.problem))
+                note(f"{in_path}: prim {src.path} skipped: {src.problem}")
                 continue
             mesh_report = _correct_mesh_streamed(
                 io,
@@ -283,13 +283,10 @@ def _correct_stage_locked(
             )
             report.meshes.append(mesh_report)
             if mesh_report.status != "corrected":
-                msg = f"{in_path}: prim {src.path} skipped: {mesh_report.reason}"
-                report.warnings.append(msg)
-                log(msg)
+                note(f"{in_path}: prim {src.path} skipped: {mesh_report.reason}")
                 continue
             for msg in _mesh_notes(in_path, mesh_report, strict=strict):
-                report.warnings.append(msg)
-                log(msg)
+                note(msg)
         if not any(m.status == "corrected" for m in report.meshes):
             raise io.UsdPipelineError(
                 f"{in_path}: no mesh could be corrected: "
@@ -301,12 +298,7 @@ def _correct_stage_locked(
         report.written = writer.commit()
         totals["save"] = time.perf_counter() - t0
     except BaseException:
-        # Every submitted read and write ends before the temporaries go: a write still running (one a
-        # signal kept out of the streaming loop's bookkeeping) saves the layer and would re-create them.
-        try:
-            _shut_down(pools, cancel=True)
-        finally:
-            writer.abort()
+        _abort(writer, pools)
         raise
     finally:
         _shut_down(pools)
@@ -339,6 +331,15 @@ def _resolve_device(reader, writer, device, *, weld, strict):
             writer.abort()
             raise
     return device, prepared
+
+
+def _abort(writer, pools) -> None:
+    """Remove ``writer``'s temporaries once every submitted read and write has ended: a write still running
+    (one a signal kept out of the streaming loop's bookkeeping) saves the layer and would re-create them."""
+    try:
+        _shut_down(pools, cancel=True)
+    finally:
+        writer.abort()
 
 
 def _shut_down(pools, *, cancel: bool = False) -> None:
