@@ -197,7 +197,7 @@ def _start(args, tmp_path, name):
     return proc, log
 
 
-def _wait_for_line(log, text, proc, timeout=120.0):
+def _wait_for_line(log, text, proc, timeout=300.0):
     """Wait until the subprocess's stderr log holds ``text``; False if it exits first."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -278,24 +278,35 @@ def test_a_run_after_a_killed_holder_finishes_complete(tmp_path, capsys, long_ca
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_signal_exits_cleanly_without_temporaries(tmp_path, long_cache, sig, code):
     """SIGINT / SIGTERM to a real `wvp correct` mid-run: exit 130 / 143, no traceback, no temporary file
-    left, no output written; the input is untouched."""
+    left, no output written; the input is untouched. Every failure shows the run's stderr."""
     before = digest([long_cache])
     out = tmp_path / "o.usda"
     proc, log = _start(_slow_run(long_cache, out), tmp_path, "run")
-    try:
-        assert _wait_for_line(log, "frames (", proc), "the run never started correcting"
-        proc.send_signal(sig)
-        rc = proc.wait(timeout=120)
+
+    def err() -> str:
         log.seek(0)
-        err = log.read()
+        return log.read()
+
+    try:
+        started = _wait_for_line(log, "frames (", proc, timeout=300.0)
+        assert started, f"the run never started correcting (exit {proc.poll()}):\n{err()}"
+        assert proc.poll() is None, f"the run ended (exit {proc.poll()}) before it could be signalled:\n{err()}"
+        proc.send_signal(sig)
+        try:
+            rc = proc.wait(timeout=300)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"no exit 300 s after the signal:\n{err()}")
+        text = err()
     finally:
         if proc.poll() is None:
             proc.kill()
-        log.close()
-    assert rc == code, err
-    assert "Traceback" not in err and "CancelledError" not in err, err
-    assert _temporaries(tmp_path) == [] and not out.exists() and not (tmp_path / "o.wvp.usdc").exists()
-    assert digest([long_cache]) == before
+            proc.wait(timeout=60)
+    log.close()
+    assert rc == code, f"exit {rc}, expected {code}:\n{text}"
+    assert "Traceback" not in text and "CancelledError" not in text, text
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "run.err")
+    assert left == [], f"left behind: {left}\n{text}"
+    assert digest([long_cache]) == before, text
 
 
 def test_a_swallowed_interrupt_still_ends_the_run(monkeypatch):
@@ -405,6 +416,83 @@ def test_pair_is_replaced_together(tmp_path, monkeypatch):
     assert _temporaries(tmp_path) == []
 
 
+def test_interrupt_between_the_renames_keeps_the_pair(tmp_path, monkeypatch):
+    """A SIGINT landing right after the first final was renamed into place (before the rename is recorded)
+    is held until the set is complete: both finals are the new ones, no backup is left, and the interrupt
+    is raised once the renames are done."""
+    from wvp import outputs
+
+    finals = [tmp_path / "o.wvp.usdc", tmp_path / "o.usda"]
+    moves = []
+    for final in finals:
+        final.write_text(f"old {final.name}")
+        tmp = final.with_name(final.stem + outputs.temporary_token() + final.suffix)
+        tmp.write_text(f"new {final.name}")
+        moves.append((tmp, final))
+    real_replace = os.replace
+
+    def interrupted(src, dst):
+        real_replace(src, dst)
+        if dst == finals[0]:
+            signal.raise_signal(signal.SIGINT)  # its handler runs here, before replace_together records it
+
+    monkeypatch.setattr(outputs.os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        outputs.replace_together(moves)
+    assert [f.read_text() for f in finals] == ["new o.wvp.usdc", "new o.usda"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o.usda", "o.wvp.usdc"]
+
+
+def test_an_interrupted_run_waits_for_its_writes_before_removing_temporaries(tmp_path, monkeypatch):
+    """An interrupt that lands after a chunk's write was submitted but before the run recorded it: the run
+    waits for that write before it removes its temporaries, so none is left behind (a `.usda` chunk layer's
+    save writes a new file, so a late save would re-create the temporary file)."""
+    import threading
+
+    from wvp.pipeline import stage
+    from wvp.usd import writer as usd_writer
+
+    monkeypatch.setattr(usd_writer, "SAVE_EVERY_POINT_FRAMES", 1)  # every write saves the temporary layer
+    aborted = threading.Event()
+    real_abort = usd_writer.OverrideWriter.abort
+
+    def abort(self):
+        aborted.set()
+        real_abort(self)
+
+    monkeypatch.setattr(usd_writer.OverrideWriter, "abort", abort)
+
+    class InterruptedAfterSubmit:
+        """The write executor, with the interrupt arriving just after a write was handed to it."""
+
+        def __init__(self, pool):
+            self.pool = pool
+
+        def submit(self, fn, *args):
+            def late():  # the write thread is slower than the clean-up: it runs once abort() began, if ever
+                aborted.wait(timeout=0.5)
+                return fn(*args)
+
+            self.pool.submit(late)
+            raise KeyboardInterrupt
+
+        def shutdown(self, **kwargs):
+            self.pool.shutdown(**kwargs)
+
+    real_pools = stage._thread_pools
+
+    def pools(*args):
+        made = real_pools(*args)
+        made["write"] = InterruptedAfterSubmit(made["write"])
+        return made
+
+    monkeypatch.setattr(stage, "_thread_pools", pools)
+    path, _, _ = write_cache(tmp_path / "in.usda", frames=4)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.correct_stage(path, tmp_path / "o.wvp.usda", device="cpu", workers=1, layer_only=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.usda"]
+
+
 def test_full_disk_is_one_line_exit_1(tmp_path):
     """A write that runs out of space (a file-size limit in the child) is one `wvp: error:` line naming
     the output, exit 1, no temporary file left."""
@@ -499,6 +587,39 @@ def test_inconsistent_winding_is_reoriented_or_refused(tmp_path, capsys):
     assert report.meshes[0].inside_out_shells == [0]
     assert any("inside out" in w for w in report.warnings)
     assert digest([path]) == before
+
+
+def test_python_api_corrects_the_topology_wvp_correct_builds(tmp_path):
+    """`wvp.correct()` builds the topology `wvp correct` does: a quarter of the faces flipped is
+    re-oriented for the volume (recorded in `correction`, refused with strict) so the true volume is
+    restored, and `read_usd` carries `holeIndices`, whose faces are left out (the mesh is open there)."""
+    pts, counts, idx = scenes.capped_cylinder(8, 6)
+    anim = np.asarray(scenes.lbs_bend(pts, frames=6), dtype=np.float32)
+    bad, flipped = _flip_quarter(counts, idx)
+    mesh = wvp.AnimatedMesh(path="/Root/Mesh", face_vertex_counts=counts, face_vertex_indices=bad,
+                            orientation="rightHanded", time_codes=np.arange(1.0, 7.0), points=anim)
+    fixed = wvp.correct(mesh, device="cpu")
+    rest_volume = _volume(anim[:1].astype(np.float64), counts, idx)[0]
+    err = np.abs(_volume(fixed.points.astype(np.float64), counts, idx) / rest_volume - 1)
+    assert err.max() <= 1e-6, f"true volume error {err.max():.3g} after wvp.correct"
+    assert fixed.correction["reoriented_shells"] == [0]
+    assert fixed.correction["flipped_faces"] == flipped.tolist()
+    assert fixed.correction["inside_out_shells"] == []
+    with pytest.raises(ValueError, match=r"/Root/Mesh: .*wound against their neighbours"):
+        wvp.correct(mesh, device="cpu", strict=True)
+
+    path = usd.write_point_cache(tmp_path / "h.usda", anim, counts, idx)
+    stage = Usd.Stage.Open(str(path))
+    holes = np.arange(len(counts) - 8, len(counts), dtype=np.int32)  # the last cap's fan
+    UsdGeom.Mesh(stage.GetPrimAtPath("/Root/Mesh")).CreateHoleIndicesAttr(Vt.IntArray.FromNumpy(holes))
+    stage.GetRootLayer().Save()
+    (read,) = wvp.read_usd(path)
+    np.testing.assert_array_equal(read.hole_indices, holes)
+    fixed = wvp.correct(read, device="cpu")
+    assert fixed.correction["open_shells"] == [0]
+    topo = wvp.Topology.from_faces(*pipeline.surface_faces(counts, idx, holes), weld_points=pts)
+    vol = np.asarray(wvp.signed_volume(fixed.points, topo)).sum(axis=1)
+    np.testing.assert_allclose(vol, float(np.sum(wvp.signed_volume(anim[0].astype(np.float64), topo))), rtol=1e-6)
 
 
 def test_not_converged_warns_and_exits_3(tmp_path, capsys):

@@ -27,12 +27,31 @@ def _common_options() -> argparse.ArgumentParser:
     return common
 
 
-def _add_device(parser) -> None:
-    """``--device`` of the commands that correct on any backend (default: auto)."""
-    parser.add_argument("--device", default="auto", help="auto|cpu|cuda|cuda:N|opencl|opencl:P:D (default: auto)")
+# ---- options several commands take: each declared here once ------------------------------------------
+#: What ``--device`` names on a command that corrects on any backend (``wvp correct``, ``wvp demo``).
+CORRECT_DEVICES = "auto|cpu|cuda|cuda:N|opencl|opencl:P:D"
+
+
+def _add_device(parser, *, default: str = "auto", devices: str = CORRECT_DEVICES, where: str = "") -> None:
+    """``--device`` (resolved by :func:`wvp.cli.device.resolve_device`): the ``devices`` it takes, and
+    ``where`` the work runs when that needs saying."""
+    parser.add_argument("--device", default=default,
+                        help=f"{devices}{' ' + where if where else ''} (default: %(default)s)")
+
+
+def _add_source_path(parser, *, out: str = "OUT", source: str = "IN") -> None:
+    """``--source-path``: how the written root file ``out`` names the input ``source`` in its sublayers."""
+    parser.add_argument(
+        "--source-path",
+        choices=SOURCE_PATH_MODES,
+        default="as-given",
+        help=f"how {out} names {source} in its sublayers: as typed (a relative path made relative to {out}'s "
+        "folder, links kept), always relative, or absolute (default: %(default)s)",
+    )
 
 
 def _add_log_progress(parser) -> None:
+    """``--log-progress``: plain progress lines instead of a bar."""
     parser.add_argument(
         "--log-progress",
         action="store_true",
@@ -40,7 +59,19 @@ def _add_log_progress(parser) -> None:
     )
 
 
+def _add_mask(parser) -> None:
+    """``--mask``: the meshes a command reads."""
+    parser.add_argument(
+        "--mask",
+        metavar="PATHS",
+        default=None,
+        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
+        "(default: every animated mesh)",
+    )
+
+
 def _add_no_weld(parser) -> None:
+    """``--no-weld``: coincident points stay separate vertices."""
     parser.add_argument(
         "--no-weld", action="store_true", help="do not weld coincident points (seams) (default: weld)"
     )
@@ -103,13 +134,7 @@ def _add_correct(sub, common) -> None:
         help="point caches: the authored time code whose points are the rest pose (default: the authored "
         "default value, else the first authored sample)",
     )
-    c.add_argument(
-        "--mask",
-        metavar="PATHS",
-        default=None,
-        help="comma-separated prim paths: a mesh, or any prim for the animated meshes beneath it "
-        "(default: every animated mesh)",
-    )
+    _add_mask(c)
     c.add_argument(
         "--exclude", metavar="PATHS", default=None, help="comma-separated prims whose meshes are left alone (default: none)"
     )
@@ -143,13 +168,7 @@ def _add_correct(sub, common) -> None:
     )
     _add_device(c)
     c.add_argument("--flatten", action="store_true", help="write one standalone flattened file (default: off)")
-    c.add_argument(
-        "--source-path",
-        choices=SOURCE_PATH_MODES,
-        default="as-given",
-        help="how OUT names IN in its sublayers: as typed (a relative path made relative to OUT's folder, "
-        "links kept), always relative, or absolute (default: as-given)",
-    )
+    _add_source_path(c)
     c.add_argument(
         "--normals",
         choices=("recompute", "block", "keep"),
@@ -163,8 +182,8 @@ def _add_correct(sub, common) -> None:
     c.add_argument(
         "--strict",
         action="store_true",
-        help="fail on any mesh that cannot be corrected (open or degenerate) instead of skipping it "
-        "(default: skip)",
+        help="fail (exit 1, nothing written) on a mesh that cannot be corrected (open, degenerate, "
+        "mis-wound) or did not converge, instead of skipping it or warning (default: skip and warn)",
     )
     c.add_argument(
         "--chunk-frames",
@@ -210,13 +229,12 @@ def _add_cluster(sub, common) -> None:
     cl.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     cl.add_argument("-o", "--output", metavar="CLUSTERS.json", required=True, help="the clusters file to write")
     add_correction_args(cl, reference=False)
-    cl.add_argument("--mask", metavar="PATHS", default=None, help="comma-separated prim paths (default: every "
-                    "animated mesh)")
+    _add_mask(cl)
     cl.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims left out (default: none)")
     cl.add_argument("--rest", type=float, metavar="FRAME", default=None,
                     help="point caches: the authored time code of the rest pose (default: as wvp correct)")
     _add_no_weld(cl)
-    cl.add_argument("--device", default="cpu", help="Warp device of the Eq. 4.1 measure (default: cpu)")
+    _add_device(cl, default="cpu", devices="cpu|cuda|cuda:N", where="(the Warp device of the Eq. 4.1 measure)")
 
 
 def _add_farm(sub, common) -> None:
@@ -232,12 +250,7 @@ def _add_farm(sub, common) -> None:
     )
     g.add_argument("chunks", metavar="CHUNK", nargs="+", help="chunk layers of one shot")
     g.add_argument("-o", "--output", metavar="OUT", required=True, help="the file to open (e.g. shot.usda)")
-    g.add_argument(
-        "--source-path",
-        choices=SOURCE_PATH_MODES,
-        default="as-given",
-        help="how OUT names the original (the chunks record its absolute path) (default: as-given)",
-    )
+    _add_source_path(g, source="the original")
 
     b = sub.add_parser(
         "batch",
@@ -259,11 +272,10 @@ def _add_farm(sub, common) -> None:
     b.add_argument("--chunk-frames", type=positive_int, default=100,
                    help="authored samples per chunk (default: 100)")
     b.add_argument("--retries", type=int, default=2, help="tries again after a failure (default: 2)")
-    b.add_argument("--device", default="cpu",
-                   help="cpu|cuda|cuda:N on the workers; cuda tasks ask for resources GPU=1 (default: cpu)")
+    _add_device(b, default="cpu", devices="cpu|cuda|cuda:N",
+                where="on the workers; cuda tasks ask for resources GPU=1")
     add_correction_args(b)
-    b.add_argument("--source-path", choices=SOURCE_PATH_MODES, default="as-given",
-                   help="how DIR/<shot>.usda names the original (default: as-given)")
+    _add_source_path(b, out="DIR/<shot>.usda", source="the original")
 
 
 def _add_inspection(sub, common) -> None:
@@ -276,9 +288,7 @@ def _add_inspection(sub, common) -> None:
         "and the volume range relative to the rest pose.",
     )
     i.add_argument("input", metavar="IN", help="a USD file or an Ar identifier")
-    i.add_argument(
-        "--mask", metavar="PATHS", default=None, help="comma-separated mesh prim paths (default: every animated mesh)"
-    )
+    _add_mask(i)
     i.add_argument(
         "-f", "--frames", metavar="FRAMESPEC", default=None, help="frames to measure (default: every authored time sample)"
     )
@@ -335,9 +345,7 @@ def _add_scenes(sub, common) -> None:
     )
     pv.add_argument("--width", type=positive_int, default=320, help="pixels of one panel (default: 320)")
     pv.add_argument("--height", type=positive_int, default=240, help="pixels of one panel (default: 240)")
-    pv.add_argument(
-        "--device", default="cpu", help="Warp device that casts the rays: cpu|cuda[:N] (default: cpu)"
-    )
+    _add_device(pv, default="cpu", devices="cpu|cuda|cuda:N", where="(the Warp device that casts the rays)")
 
     sc = sub.add_parser(
         "scenes",
