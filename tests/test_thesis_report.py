@@ -20,19 +20,14 @@ def smoke_report(tmp_path_factory):
 
 
 def test_every_figure_exists_or_says_why_not(smoke_report):
-    """Every figure of FIGURES is in report.json; a produced one is a non-empty PNG that report.md shows,
-    one not produced (Figs. 5.4–5.7, the local method) has a reason that report.md states; every Table
-    5.1 scene has its rendered strip."""
+    """Every figure of FIGURES is in report.json, produced (Figs. 5.4–5.7 of the local method too), as a
+    non-empty PNG that report.md shows; every Table 5.1 scene has its rendered strip."""
     out, report = smoke_report
     md = (out / "report.md").read_text()
     assert report["schema"] == thesis.SCHEMA
     assert sorted(p.name for p in out.iterdir() if not p.name.endswith(".png")) == ["report.json", "report.md"]
     assert [f["key"] for f in report["figures"]] == [f.key for f in thesis.FIGURES]
     for fig in report["figures"]:
-        if fig["key"] in ("fig5_4", "fig5_5", "fig5_6", "fig5_7"):
-            assert fig["status"] == "not-produced" and "local method" in fig["reason"]
-            assert fig["reason"] in md
-            continue
         assert fig["status"] == "done", fig
         png = out / fig["file"]
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 2000, png
@@ -70,6 +65,36 @@ def test_report_numbers_agree_with_the_json_and_the_scenes(smoke_report):
     env = report["environment"]
     assert env["versions"]["warp-lang"] and env["warp_devices"]["cpu"]
     assert env["commit"] is None or env["commit"] in md
+
+
+def test_local_figures_agree_with_the_json(smoke_report):
+    """Figs. 5.4–5.7: every cluster count of the sweep and every local variant × mode × model has a row
+    (global DG P2P first), report.md prints the JSON's numbers, and wvp mode's local variants reach the
+    tolerance on the smoke model."""
+    from wvp.bench.local import CONFIGS, SWEEP
+
+    out, report = smoke_report
+    md = (out / "report.md").read_text()
+    sweep = report["data"]["clusters"]
+    assert sorted({(r["mode"], r["clusters"]) for r in sweep["rows"]}) == sorted(
+        (m, k) for m in thesis.MODES for k in SWEEP)
+    for r in sweep["rows"]:
+        assert r["fps"] > 0 and r["cluster_seconds"] > 0
+        assert np.isclose(r["fps"] * r["seconds_per_frame"], 1.0)
+        assert f"| {r['device']} | {r['mode']} | {r['clusters']} | {r['cluster_seconds']:.3f} | " \
+               f"{thesis.fmt(r['seconds_per_frame'], 'ms')} | {thesis.fmt(r['fps'], 'f')} |" in md
+    local = report["data"]["local"]
+    assert local["variants"][0] == "DG P2P"
+    assert len(local["variants"]) == 1 + sum(o["method"] == "local" for _, o in CONFIGS)
+    for m in local["models"]:
+        rows = [r for r in local["rows"] if r["model"] == m["model"] and r["device"] == "cpu"]
+        assert len(rows) == len(local["variants"]) * len(thesis.MODES)
+        for r in rows:
+            line = f"| {r['variant']} | {r['mode']} | {thesis.fmt(r['shell_error'])} | {thesis.fmt(r['cluster_error'])}"
+            assert line in md, line
+            assert r["seam"] >= 0 and (r["far_motion"] is None) == (not m["joint"])
+            if r["mode"] == "wvp" and r["variant"] != "DG P2P":
+                assert r["shell_error"] <= 1e-6, r
 
 
 def test_missing_matplotlib_is_one_line_naming_the_extra(tmp_path, monkeypatch, capsys):

@@ -229,3 +229,129 @@ def _matplotlib():
     from ...plot import _matplotlib as load
 
     return load(needed_by="wvp bench thesis")
+
+
+# ---- the local method (Figs. 5.4–5.7) --------------------------------------------------------------------
+_MODE_STYLE = {"paper": ("s--", "C1"), "wvp": ("o-", "C0")}
+
+
+def draw_fig5_4(fig, data):
+    ax, ax2 = fig.subplots(1, 2, squeeze=False)[0]
+    for dev in dict.fromkeys(r["device"] for r in data["rows"]):
+        for mode, (style, color) in _MODE_STYLE.items():
+            rows = [r for r in data["rows"] if r["device"] == dev and r["mode"] == mode]
+            if not rows:
+                continue
+            ks = [r["clusters"] for r in rows]
+            label = f"local · {mode} ({dev})"
+            ax.plot(ks, [1e3 * r["seconds_per_frame"] for r in rows], style, color=color, label=label)
+            ref = _lookup(data["reference"], device=dev, mode=mode)
+            ax.axhline(1e3 * ref["seconds_per_frame"], color=color, lw=0.8, ls=":",
+                       label=f"{data['reference_label']} · {mode} ({dev})")
+            ax2.plot(ks, [r["cluster_seconds"] for r in rows], style, color=color, label=label)
+    ax.set_ylabel("ms per corrected frame")
+    ax.set_yscale("log")
+    ax2.set_ylabel("s to build the clusters (once per shot)")
+    for a in (ax, ax2):
+        a.set_xlabel("clusters")
+        a.set_xscale("log")
+        a.set_xticks(sorted({r["clusters"] for r in data["rows"]}))
+        a.set_xticklabels([str(k) for k in sorted({r["clusters"] for r in data["rows"]})])
+        a.minorticks_off()
+        a.grid(alpha=0.3)
+        a.legend(fontsize=6)
+    fig.suptitle(f"Fig. 5.4: time vs clusters ({data['model']}, {data['points']:,} points, "
+                 f"{data['frames']} frames; local S=0, joint solve)", fontsize=9)
+
+
+def draw_fig5_5(fig, data):
+    ax, ax2 = fig.subplots(1, 2, squeeze=False)[0]
+    for dev in dict.fromkeys(r["device"] for r in data["rows"]):
+        for mode, (style, color) in _MODE_STYLE.items():
+            rows = [r for r in data["rows"] if r["device"] == dev and r["mode"] == mode]
+            if not rows:
+                continue
+            ks = [r["clusters"] for r in rows]
+            ax.plot(ks, [r["fps"] for r in rows], style, color=color, label=f"local · {mode} ({dev})")
+            ref = _lookup(data["reference"], device=dev, mode=mode)
+            ax.axhline(ref["fps"], color=color, lw=0.8, ls=":", label=f"{data['reference_label']} · {mode} ({dev})")
+            ax2.plot(ks, [max(r["shell_error"], _FLOOR) for r in rows], style, color=color,
+                     label=f"local · {mode} ({dev})")
+    ax.set_ylabel("frames/s")
+    ax.set_yscale("log")
+    ax2.set_ylabel("worst relative shell volume error")
+    ax2.set_yscale("log")
+    ax2.axhline(1e-4, color="k", lw=0.6, ls=":")
+    for a in (ax, ax2):
+        a.set_xlabel("clusters")
+        a.set_xscale("log")
+        a.set_xticks(sorted({r["clusters"] for r in data["rows"]}))
+        a.set_xticklabels([str(k) for k in sorted({r["clusters"] for r in data["rows"]})])
+        a.minorticks_off()
+        a.grid(alpha=0.3)
+        a.legend(fontsize=6)
+    fig.suptitle(f"Fig. 5.5: frames/s and error vs clusters ({data['model']}, {data['points']:,} points; "
+                 "dotted: global DG P2P)", fontsize=9)
+
+
+def _variant_bars(ax, data, model, key, dev, *, log=True):
+    """Bars of ``key`` per local variant of ``model``: paper and wvp mode side by side."""
+    x = np.arange(len(data["variants"]))
+    for k, mode in enumerate(data["modes"]):
+        vals = [(_lookup(data["rows"], model=model, device=dev, variant=v, mode=mode) or {}).get(key)
+                for v in data["variants"]]
+        mask = np.array([v is not None for v in vals], dtype=bool)
+        ys = np.array([max(v, _FLOOR) if log else v for v in vals if v is not None])
+        ax.bar(x[mask] + (k - 0.5) * 0.4, ys, 0.4, label=f"{mode} mode", color=_MODE_STYLE[mode][1])
+    ax.set_xticks(x)
+    ax.set_xticklabels(data["variants"], rotation=60, ha="right", fontsize=5)
+    if log:
+        ax.set_yscale("log")
+    ax.grid(axis="y", alpha=0.3)
+    ax.tick_params(axis="y", labelsize=6)
+
+
+def draw_fig5_6(fig, data):
+    models = data["models"]
+    dev = data["rows"][0]["device"]
+    metrics = (("shell_error", "worst shell error"), ("far_motion", "far motion (radii)"), ("seam", "seam (radii)"))
+    axes = fig.subplots(len(metrics), len(models), squeeze=False)
+    for j, m in enumerate(models):
+        for i, (key, label) in enumerate(metrics):
+            ax = axes[i, j]
+            if key == "far_motion" and not m["joint"]:
+                ax.text(0.5, 0.5, "no joint: no far region", ha="center", va="center", fontsize=7,
+                        transform=ax.transAxes)
+                ax.set_xticks([])
+                ax.set_yticks([])
+            else:
+                _variant_bars(ax, data, m["model"], key, dev)
+            if key == "shell_error":
+                ax.axhline(1e-4, color="k", lw=0.6, ls=":")
+                ax.set_title(f"{m['model']} ({m['clusters']} clusters)", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(label, fontsize=7)
+            if i < len(metrics) - 1:
+                ax.set_xticklabels([])
+    axes[0, 0].legend(fontsize=6)
+    fig.suptitle("Fig. 5.6: local variants against global DG P2P (first bar pair): error, motion away from "
+                 f"the joint, seam ({dev})", fontsize=9)
+
+
+def draw_fig5_7(fig, data):
+    models = data["models"]
+    devices = list(dict.fromkeys(r["device"] for r in data["rows"]))
+    axes = fig.subplots(len(devices), len(models), squeeze=False)
+    for i, dev in enumerate(devices):
+        for j, m in enumerate(models):
+            ax = axes[i, j]
+            _variant_bars(ax, data, m["model"], "fps", dev)
+            if i == 0:
+                ax.set_title(f"{m['model']} ({m['clusters']} clusters)", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f"frames/s ({dev})", fontsize=7)
+            if i < len(devices) - 1:
+                ax.set_xticklabels([])
+    axes[0, 0].legend(fontsize=6)
+    fig.suptitle("Fig. 5.7: frames/s of the local variants and global DG P2P (first bar pair; no rendering)",
+                 fontsize=9)

@@ -23,7 +23,9 @@ class Profile:
     frames per model in the OpenCL / time-to-accuracy / iteration sweeps; ``repeat``: timed calls, the
     fastest counts; ``sizes``: the ``wvp bench opencl`` models; ``sweep_model``: the model of Fig. 5.9;
     ``resolution``: replace every model's resolution (``{"cylinder": (s, r), "sphere": (s, r)}``), for
-    the smoke run only; ``preview_size``: pixels of one preview panel."""
+    the smoke run only; ``preview_size``: pixels of one preview panel; ``local_models``: the ``(model,
+    clusters)`` of Figs. 5.6–5.7 and ``local_frames`` their frames (and of Figs. 5.4–5.5);
+    ``cluster_model``: the model of Figs. 5.4–5.5."""
 
     name: str
     frames: int
@@ -34,14 +36,18 @@ class Profile:
     sweep_model: str = "HD"
     resolution: dict | None = None
     preview_size: tuple[int, int] = (240, 180)
+    local_models: tuple = (("multi", 14), ("cylinder1", 14), ("sphere", 35), ("cylinder2", 35))
+    local_frames: int = 8
+    cluster_model: str = "cylinder2"
 
 
 PROFILES = {
     "full": Profile("full", frames=24, timing_frames=32, repeat=3, iterations=(1, 2, 3, 4, 6, 8, 12, 16)),
-    "quick": Profile("quick", frames=8, timing_frames=8, repeat=1, iterations=(1, 2, 4, 8), sweep_model="MD"),
+    "quick": Profile("quick", frames=8, timing_frames=8, repeat=1, iterations=(1, 2, 4, 8), sweep_model="MD",
+                     local_frames=4, cluster_model="cylinder1"),
     "smoke": Profile("smoke", frames=3, timing_frames=3, repeat=1, iterations=(1, 3), sizes="12x16,16x24",
                      sweep_model="LD", resolution={"cylinder": (12, 24), "sphere": (12, 10)},
-                     preview_size=(64, 48)),
+                     preview_size=(64, 48), local_models=(("multi", 14),), local_frames=3, cluster_model="multi"),
 }
 
 
@@ -71,6 +77,13 @@ TABLE_5_1 = ("multi", "cylinder1", "sphere", "cylinder2")
 
 
 ACCURACY = 1e-6  # the time-to-accuracy target: worst relative volume error
+
+#: The modes of the local-method figures, side by side (the thesis's equations, then wvp's exact step).
+MODES = ("paper", "wvp")
+
+#: Figs. 5.6–5.7's baseline, global DG P2P (what the thesis compares them with), then every local row of
+#: ``wvp bench local`` (:data:`wvp.bench.local.CONFIGS`), each in both :data:`MODES`.
+LOCAL_BASELINE = ("DG P2P", {"method": "deformation", "reference": "previous"})
 
 
 # ---- the run context --------------------------------------------------------------------------------
@@ -249,6 +262,85 @@ def measure_iterations(ctx: _Context) -> dict:
                              "iterations_mean": float(res.iterations[1:].mean()),
                              "error": float(res.relative_error.max())})
     return {"scene": name, "points": len(data.rest), "frames": len(data.frames), "rows": rows}
+
+
+def _local_variants() -> list[tuple[str, dict]]:
+    """``(label, options)`` of Figs. 5.6–5.7 without the mode: :data:`LOCAL_BASELINE`, then the local
+    rows of :data:`wvp.bench.local.CONFIGS` (their ``local`` prefix dropped)."""
+    from ..local import CONFIGS
+
+    return [LOCAL_BASELINE] + [(label.removeprefix("local "), opts) for label, opts in CONFIGS
+                               if opts["method"] == "local"]
+
+
+def measure_local(ctx: _Context) -> dict:
+    """Figs. 5.6–5.7: every local variant and global DG P2P, in both modes, on each ``local_models`` model
+    (``wvp bench local``'s shots: the cylinders bent at the two-bone elbow, the sphere squashed), at the
+    package defaults (8 iterations, tolerance 1e-7). The clusters are computed once per model (wvp mode's
+    measure, as ``wvp bench local`` does), so every row's seam is measured on the same cluster borders.
+    Quality (``wvp bench local``'s ``_row``: shell error, cluster error, far motion and seam in radii)
+    from the first device; frames/s from each."""
+    from ...cluster import shot_clusters
+    from ...core.settings import CorrectionSettings
+    from .. import local
+
+    models, rows = [], []
+    for model, k in ctx.profile.local_models:
+        pts, topo, cache, far, radius = local._shot(model, None, ctx.profile.local_frames)
+        base = CorrectionSettings(method="local", clusters=k)
+        for dev_index, dev in enumerate(ctx.devices):
+            ctx.log(f"local variants: {model} ({k} clusters) on {dev}")
+            clusters = shot_clusters(topo, pts, cache, settings=base, device=dev)
+            for variant, opts in _local_variants():
+                for mode in MODES:
+                    settings = (CorrectionSettings.build(base, mode=mode, **opts) if opts["method"] == "local"
+                                else CorrectionSettings(mode=mode, **opts))
+                    res, fps = local._run(pts, topo, cache, settings=settings, clusters=clusters, device=dev,
+                                          repeat=ctx.profile.repeat)
+                    row = {"model": model, "device": dev, "variant": variant, "mode": mode, "fps": fps}
+                    if dev_index == 0:
+                        row.update(local._row(variant, res, cache, topo, clusters, far, radius, fps))
+                        del row["config"], row["frames_per_s"]
+                    rows.append(row)
+        models.append({"model": model, "clusters": k, "points": len(pts), "triangles": int(topo.triangle_count),
+                       "frames": len(cache), "joint": far is not None})
+    return {"models": models, "variants": [v for v, _ in _local_variants()], "modes": list(MODES), "rows": rows,
+            "settings": "package defaults: iterations 8, tolerance 1e-7; far motion and seam in radii"}
+
+
+def measure_clusters(ctx: _Context) -> dict:
+    """Figs. 5.4–5.5: time and frames/s of the local method (S=0, no influence, joint solve) against the
+    number of clusters (:data:`wvp.bench.local.SWEEP`) on ``cluster_model``, in both modes, on each device:
+    seconds to build the clusters (Eq. 4.1 and region growing, once per shot; one timed call) and per
+    corrected frame, with
+    global DG P2P's seconds per frame as the line to beat."""
+    from ...cluster import shot_clusters
+    from ...core.settings import CorrectionSettings
+    from .. import local
+
+    model = ctx.profile.cluster_model
+    pts, topo, cache, _, _ = local._shot(model, None, ctx.profile.local_frames)
+    rows, reference = [], []
+    for dev in ctx.devices:
+        ctx.log(f"clusters: {model} on {dev}")
+        for mode in MODES:
+            settings = CorrectionSettings(mode=mode, **LOCAL_BASELINE[1])
+            _, fps = local._run(pts, topo, cache, settings=settings, clusters=None, device=dev,
+                                repeat=ctx.profile.repeat)
+            reference.append({"device": dev, "mode": mode, "fps": fps, "seconds_per_frame": 1.0 / fps})
+            for k in local.SWEEP:
+                settings = CorrectionSettings(method="local", clusters=k, mode=mode)
+                seconds, clusters = best_of(
+                    lambda s=settings, dev=dev: shot_clusters(topo, pts, cache, settings=s, device=dev),
+                    1, warm_up=k == local.SWEEP[0])
+                res, fps = local._run(pts, topo, cache, settings=settings, clusters=clusters, device=dev,
+                                      repeat=ctx.profile.repeat)
+                rows.append({"device": dev, "mode": mode, "clusters": k, "cluster_seconds": seconds,
+                             "seconds_per_frame": 1.0 / fps, "fps": fps,
+                             "shell_error": float(res.relative_error.max()),
+                             "iterations": float(np.mean(res.iterations[1:])) if len(res.iterations) > 1 else 0.0})
+    return {"model": model, "points": len(pts), "triangles": int(topo.triangle_count), "frames": len(cache),
+            "rows": rows, "reference": reference, "reference_label": f"{LOCAL_BASELINE[0]} (global)"}
 
 
 def measure_previews(ctx: _Context) -> dict:

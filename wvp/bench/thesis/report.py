@@ -24,6 +24,10 @@ from .figures import (
     draw_fig5_1,
     draw_fig5_2,
     draw_fig5_3,
+    draw_fig5_4,
+    draw_fig5_5,
+    draw_fig5_6,
+    draw_fig5_7,
     draw_fig5_8,
     draw_fig5_9,
     draw_fig5_10,
@@ -36,7 +40,9 @@ from .measures import (
     SCHEMA,
     _Context,
     measure_accuracy,
+    measure_clusters,
     measure_iterations,
+    measure_local,
     measure_methods,
     measure_opencl,
     measure_previews,
@@ -61,9 +67,6 @@ class Figure:
     size: tuple = (10, 4)
 
 
-_LOCAL = "needs the thesis's local method (Ch. 4: clusters, issue 13), which wvp does not have yet"
-
-
 FIGURES = [
     Figure("fig5_1", "Volume error per scene and method", "Fig. 5.1: volume error per model for the input, "
            "normals, DG rest and DG P2P (log axis 1e-1 … 1e-4)", "methods", measure_methods, draw_fig5_1),
@@ -71,11 +74,15 @@ FIGURES = [
            "included (GTX 560)", "methods", measure_methods, draw_fig5_2, size=(10, 6)),
     Figure("fig5_3", "Volume computation vs correction", "Fig. 5.3: time of the volume computation against "
            "the correction", "volume_vs_correction", measure_volume_vs_correction, draw_fig5_3, size=(7, 4.5)),
-    Figure("fig5_4", "Time vs clusters", "Fig. 5.4: time against clusters (15 … 120)", "local", reason=_LOCAL),
-    Figure("fig5_5", "Frames/s vs clusters", "Fig. 5.5: frames/s against clusters", "local", reason=_LOCAL),
-    Figure("fig5_6", "Local variants: volume error", "Fig. 5.6: local variants (14 / 35 clusters, smooth "
-           "factor 0 and 2, distance metric) against global DG P2P", "local", reason=_LOCAL),
-    Figure("fig5_7", "Local variants: frames/s", "Fig. 5.7: the same variants' frames/s", "local", reason=_LOCAL),
+    Figure("fig5_4", "Time vs clusters", "Fig. 5.4: time against clusters (15 … 120)", "clusters",
+           measure_clusters, draw_fig5_4, size=(10, 4)),
+    Figure("fig5_5", "Frames/s vs clusters", "Fig. 5.5: frames/s against clusters", "clusters",
+           measure_clusters, draw_fig5_5, size=(10, 4)),
+    Figure("fig5_6", "Local variants: error, far motion, seam", "Fig. 5.6: local variants (14 / 35 clusters, "
+           "smooth factor 0 and 2, distance metric) against global DG P2P", "local", measure_local, draw_fig5_6,
+           size=(13, 8)),
+    Figure("fig5_7", "Local variants: frames/s", "Fig. 5.7: the same variants' frames/s", "local", measure_local,
+           draw_fig5_7, size=(13, 3.5)),
     Figure("fig5_8", "OpenCL CPU vs OpenCL GPU vs CPU over LD–UHD", "Fig. 5.8: OpenCL on the CPU, on the GPU "
            "and the CPU implementation over LD–UHD", "opencl", measure_opencl, draw_fig5_8, size=(7, 4.5)),
     Figure("fig5_9", "Frames/s vs iterations", "Fig. 5.9: frames/s against the number of iterations",
@@ -218,6 +225,36 @@ def _md_section(fig: Figure, report: dict) -> list[str]:
                             + (["≤ 1e-6"] if fig.data == "accuracy" else []), rows)
         if data["records"]:
             lines += ["", f"Command: `{data['records'][0]['argv']}`."]
+    elif fig.data == "clusters":
+        lines += [(f"{data['model']}, {data['points']:,} points, {data['frames']} frames; local S=0, no "
+                   "influence, joint solve."), ""]
+        rows = [[r["device"], r["mode"], r["clusters"], f"{r['cluster_seconds']:.3f}", fmt(r["seconds_per_frame"], "ms"),
+                 fmt(r["fps"], "f"), fmt(r["shell_error"]), f"{r['iterations']:.2f}"] for r in data["rows"]]
+        rows += [[r["device"], r["mode"], data["reference_label"], "–", fmt(r["seconds_per_frame"], "ms"),
+                  fmt(r["fps"], "f"), "–", "–"] for r in data["reference"]]
+        lines += _table(["device", "mode", "clusters", "clustering s", "ms/frame", "frames/s", "worst shell error",
+                         "mean iterations"], rows)
+    elif fig.data == "local":
+        dev = data["rows"][0]["device"]
+        for m in data["models"]:
+            lines += ["", f"{m['model']}: {m['points']:,} points, {m['clusters']} clusters, {m['frames']} frames.", ""]
+            rows = []
+            for v in data["variants"]:
+                for mode in data["modes"]:
+                    r = _lookup(data["rows"], model=m["model"], device=dev, variant=v, mode=mode)
+                    if fig.key == "fig5_6":
+                        rows.append([v, mode, fmt(r["shell_error"]), fmt(r["cluster_error"]), fmt(r["far_motion"]),
+                                     fmt(r["seam"]), f"{r['iterations']:.2f}"])
+                    else:
+                        rows.append([v, mode] + [fmt((_lookup(data["rows"], model=m["model"], device=d, variant=v,
+                                                              mode=mode) or {}).get("fps"), "f")
+                                                 for d in dict.fromkeys(x["device"] for x in data["rows"])])
+            if fig.key == "fig5_6":
+                lines += _table(["variant", "mode", "shell error", "cluster error", "far motion (radii)",
+                                 "seam (radii)", "mean iterations"], rows)
+            else:
+                lines += _table(["variant", "mode"] + [f"frames/s ({d})" for d in
+                                                       dict.fromkeys(x["device"] for x in data["rows"])], rows)
     elif fig.data == "iterations":
         rows = [[r["device"], r["method"], r["iterations"], fmt(r["fps"], "f"), f"{r['iterations_mean']:.2f}",
                  fmt(r["error"])] for r in data["rows"]]
@@ -238,7 +275,7 @@ def write_markdown(report: dict, path: Path, command: str) -> None:
         "- versions: " + ", ".join(f"{k} {v}" for k, v in env["versions"].items() if v), "",
         ("Frames/s include upload, setup, iterations and download of the points, never rendering (the "
          "thesis's frames/s included rendering on a GTX 560). Relative volume errors are |V − V0| / |V0| of "
-         "the worst frame. Figures 5.4–5.7 are not produced: they need the local method (see below)."), "",
+         "the worst frame."), "",
         "## Scenes", "",
         *_table(["scene", "model", "points", "triangles", "frames", "deforming points", "motion"],
                 [[s["scene"], s["model"], s["points"], s["triangles"], s["frames"], s["deforming_points"],
