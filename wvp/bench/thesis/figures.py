@@ -304,7 +304,7 @@ def _variant_bars(ax, data, model, key, dev, *, log=True):
         ys = np.array([max(v, _FLOOR) if log else v for v in vals if v is not None])
         ax.bar(x[mask] + (k - 0.5) * 0.4, ys, 0.4, label=f"{mode} mode", color=_MODE_STYLE[mode][1])
     ax.set_xticks(x)
-    ax.set_xticklabels(data["variants"], rotation=60, ha="right", fontsize=5)
+    ax.set_xticklabels(data["variants"], rotation=60, ha="right", fontsize=6)
     if log:
         ax.set_yscale("log")
     ax.grid(axis="y", alpha=0.3)
