@@ -811,3 +811,17 @@ def test_bench_opencl_runs_every_path(backend, tmp_path, capsys):
     assert {r["path"] for r in records} == {"thesis", "improved", "warp"}
     assert all("error" not in r and r["fps"] > 0 and r["max_rel_error"] < 1e-5 for r in records), records
     assert "improved/thesis" in capsys.readouterr().out
+
+
+def test_select_devices_by_id_type_all_and_none():
+    """`--opencl-devices`: 'all' keeps every device, a comma list keeps those named by id or type, 'none'
+    (or a name that matches nothing) keeps none."""
+    from wvp.opencl import select_devices
+
+    found = [{"device": "opencl:0:0", "type": "cpu"}, {"device": "opencl:1:0", "type": "gpu"},
+             {"device": "opencl:1:1", "type": "gpu"}]
+    assert select_devices(found, "all") == found
+    assert select_devices(found, "gpu") == found[1:]
+    assert select_devices(found, "opencl:0:0, opencl:1:1") == [found[0], found[2]]
+    assert select_devices(found, "cpu,opencl:1:0") == found[:2]
+    assert select_devices(found, "none") == []

@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop tolerance (default 0: every frame runs --iterations steps)",
     )
     p.add_argument("--paths", default="thesis,improved,warp", help="comma list of thesis,improved,warp")
-    p.add_argument("--opencl-devices", default="all", help="'all' or a comma list of opencl:P:D")
+    p.add_argument("--opencl-devices", default="all",
+                   help="'all', 'none', or a comma list of opencl:P:D and device types (cpu, gpu)")
     p.add_argument(
         "--warp-devices", default="auto", help="'auto' (cpu, cuda:0 when present), 'none' or a list"
     )
@@ -120,9 +121,7 @@ def run(argv=None) -> int:
     except RuntimeError as exc:
         print(f"wvp bench opencl: {exc}", file=sys.stderr)
         ocl = []
-    if args.opencl_devices != "all":
-        wanted = {d.strip() for d in args.opencl_devices.split(",")}
-        ocl = [d for d in ocl if d["device"] in wanted]
+    ocl = cl.select_devices(ocl, args.opencl_devices)
     warp_devs = _warp_devices(args.warp_devices) if "warp" in paths else []
     correct_warp = None
     if warp_devs:

@@ -11,7 +11,7 @@ it. Devices are ``"opencl"`` (the first GPU of any platform, else the first devi
 """
 
 from .improved import CHUNK_BYTES, correct_points
-from .runtime import INSTALL_HINT, KERNEL_FILES, Backend, devices, get_backend, kernel_source
+from .runtime import INSTALL_HINT, KERNEL_FILES, Backend, devices, get_backend, kernel_source, select_devices
 from .thesis import thesis_correct_points
 
 __all__ = [
@@ -23,5 +23,6 @@ __all__ = [
     "devices",
     "get_backend",
     "kernel_source",
+    "select_devices",
     "thesis_correct_points",
 ]

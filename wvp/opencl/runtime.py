@@ -111,6 +111,16 @@ def devices() -> list[dict]:
     return out
 
 
+def select_devices(found: list[dict], spec: str) -> list[dict]:
+    """The entries of ``found`` (as :func:`devices` returns them) that ``spec`` names: ``"all"``, or a comma
+    list of ``opencl:P:D`` and device types (``cpu``, ``gpu``); a name that matches nothing selects nothing
+    (``"none"`` selects no device)."""
+    if spec == "all":
+        return list(found)
+    wanted = {d.strip() for d in spec.split(",")}
+    return [d for d in found if d["device"] in wanted or d["type"] in wanted]
+
+
 def device_name(device="opencl") -> str:
     """The ``"opencl:P:D"`` that ``device`` (``"opencl"`` or ``"opencl:P:D"``) names, checked against the
     devices present. Raises ValueError for a malformed or absent device (listing those present),

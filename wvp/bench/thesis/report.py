@@ -326,15 +326,14 @@ def run_thesis(out, *, profile: str = "full", devices=None, opencl_devices: str 
     init_warp()
     if devices is None:
         devices = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+    from ...opencl import select_devices
+
     try:
         from ...opencl import devices as opencl_list
 
-        opencl = opencl_list()
+        opencl = select_devices(opencl_list(), opencl_devices)
     except (ImportError, RuntimeError):
         opencl = []
-    if opencl_devices != "all":
-        wanted = {d.strip() for d in opencl_devices.split(",")}
-        opencl = [d for d in opencl if d["device"] in wanted]
     t0 = time.perf_counter()
     say = log or (lambda msg: print(f"wvp bench thesis: {time.perf_counter() - t0:6.1f} s  {msg}",
                                     file=sys.stderr, flush=True))
@@ -388,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", default=None, metavar="LIST",
                    help="comma list of Warp devices (default: cpu, and cuda:0 when present)")
     p.add_argument("--opencl-devices", default="all", metavar="LIST",
-                   help="'all' or a comma list of opencl:P:D (default: all)")
+                   help="'all', 'none', or a comma list of opencl:P:D and device types (cpu, gpu) (default: all)")
     p.add_argument("--no-preview", action="store_true",
                    help="leave out the rendered strips (default: a strip per Table 5.1 scene)")
     return p
