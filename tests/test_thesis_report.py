@@ -93,6 +93,8 @@ def test_local_figures_agree_with_the_json(smoke_report):
             line = f"| {r['variant']} | {r['mode']} | {thesis.fmt(r['shell_error'])} | {thesis.fmt(r['cluster_error'])}"
             assert line in md, line
             assert r["seam"] >= 0 and (r["far_motion"] is None) == (not m["joint"])
+            if r["mode"] == "paper" and r["variant"] != "DG P2P":
+                assert r["solver"] == "cluster", r  # paper mode has no joint solve
             if r["mode"] == "wvp" and r["variant"] != "DG P2P":
                 assert r["shell_error"] <= 1e-6, r
 

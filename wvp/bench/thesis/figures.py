@@ -261,7 +261,7 @@ def draw_fig5_4(fig, data):
         a.grid(alpha=0.3)
         a.legend(fontsize=6)
     fig.suptitle(f"Fig. 5.4: time vs clusters ({data['model']}, {data['points']:,} points, "
-                 f"{data['frames']} frames; local S=0, joint solve)", fontsize=9)
+                 f"{data['frames']} frames; local S=0; wvp: joint solve, paper: per cluster)", fontsize=9)
 
 
 def draw_fig5_5(fig, data):

@@ -273,6 +273,18 @@ def _local_variants() -> list[tuple[str, dict]]:
                                if opts["method"] == "local"]
 
 
+def _settings(base, mode: str, options: dict):
+    """The :class:`wvp.CorrectionSettings` of one variant row: ``base`` (``method="local"``, its clusters)
+    with ``options`` in ``mode``. Paper mode has only Eq. 4.2's own step per cluster (the joint solve is
+    wvp mode's; ``solver`` changes nothing in the paper step), so its local rows run ``solver="cluster"``."""
+    from ...core.settings import CorrectionSettings
+
+    if options["method"] != "local":
+        return CorrectionSettings(mode=mode, **options)
+    return CorrectionSettings.build(base, **{"mode": mode, **options, **({"solver": "cluster"} if mode == "paper"
+                                                                          else {})})
+
+
 def measure_local(ctx: _Context) -> dict:
     """Figs. 5.6–5.7: every local variant and global DG P2P, in both modes, on each ``local_models`` model
     (``wvp bench local``'s shots: the cylinders bent at the two-bone elbow, the sphere squashed), at the
@@ -293,11 +305,11 @@ def measure_local(ctx: _Context) -> dict:
             clusters = shot_clusters(topo, pts, cache, settings=base, device=dev)
             for variant, opts in _local_variants():
                 for mode in MODES:
-                    settings = (CorrectionSettings.build(base, mode=mode, **opts) if opts["method"] == "local"
-                                else CorrectionSettings(mode=mode, **opts))
+                    settings = _settings(base, mode, opts)
                     res, fps = local._run(pts, topo, cache, settings=settings, clusters=clusters, device=dev,
                                           repeat=ctx.profile.repeat)
-                    row = {"model": model, "device": dev, "variant": variant, "mode": mode, "fps": fps}
+                    row = {"model": model, "device": dev, "variant": variant, "mode": mode, "fps": fps,
+                           "solver": settings.solver if settings.method == "local" else None}
                     if dev_index == 0:
                         row.update(local._row(variant, res, cache, topo, clusters, far, radius, fps))
                         del row["config"], row["frames_per_s"]
@@ -309,7 +321,8 @@ def measure_local(ctx: _Context) -> dict:
 
 
 def measure_clusters(ctx: _Context) -> dict:
-    """Figs. 5.4–5.5: time and frames/s of the local method (S=0, no influence, joint solve) against the
+    """Figs. 5.4–5.5: time and frames/s of the local method (S=0, no influence; the joint solve in wvp
+    mode, paper mode's per-cluster step, :func:`_settings`) against the
     number of clusters (:data:`wvp.bench.local.SWEEP`) on ``cluster_model``, in both modes, on each device:
     seconds to build the clusters (Eq. 4.1 and region growing, once per shot; one timed call) and per
     corrected frame, with
@@ -329,13 +342,14 @@ def measure_clusters(ctx: _Context) -> dict:
                                 repeat=ctx.profile.repeat)
             reference.append({"device": dev, "mode": mode, "fps": fps, "seconds_per_frame": 1.0 / fps})
             for k in local.SWEEP:
-                settings = CorrectionSettings(method="local", clusters=k, mode=mode)
+                settings = _settings(CorrectionSettings(method="local", clusters=k), mode, {"method": "local"})
                 seconds, clusters = best_of(
                     lambda s=settings, dev=dev: shot_clusters(topo, pts, cache, settings=s, device=dev),
                     1, warm_up=k == local.SWEEP[0])
                 res, fps = local._run(pts, topo, cache, settings=settings, clusters=clusters, device=dev,
                                       repeat=ctx.profile.repeat)
-                rows.append({"device": dev, "mode": mode, "clusters": k, "cluster_seconds": seconds,
+                rows.append({"device": dev, "mode": mode, "solver": settings.solver, "clusters": k,
+                             "cluster_seconds": seconds,
                              "seconds_per_frame": 1.0 / fps, "fps": fps,
                              "shell_error": float(res.relative_error.max()),
                              "iterations": float(np.mean(res.iterations[1:])) if len(res.iterations) > 1 else 0.0})

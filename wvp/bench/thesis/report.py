@@ -227,7 +227,7 @@ def _md_section(fig: Figure, report: dict) -> list[str]:
             lines += ["", f"Command: `{data['records'][0]['argv']}`."]
     elif fig.data == "clusters":
         lines += [(f"{data['model']}, {data['points']:,} points, {data['frames']} frames; local S=0, no "
-                   "influence, joint solve."), ""]
+                   "influence; wvp mode's joint solve, paper mode's per-cluster step (Eq. 4.2)."), ""]
         rows = [[r["device"], r["mode"], r["clusters"], f"{r['cluster_seconds']:.3f}", fmt(r["seconds_per_frame"], "ms"),
                  fmt(r["fps"], "f"), fmt(r["shell_error"]), f"{r['iterations']:.2f}"] for r in data["rows"]]
         rows += [[r["device"], r["mode"], data["reference_label"], "–", fmt(r["seconds_per_frame"], "ms"),
@@ -236,6 +236,8 @@ def _md_section(fig: Figure, report: dict) -> list[str]:
                          "mean iterations"], rows)
     elif fig.data == "local":
         dev = data["rows"][0]["device"]
+        lines += [("Paper mode has only Eq. 4.2's per-cluster step (the joint solve is wvp mode's): its local rows "
+                   "run `solver=\"cluster\"`, so its per-cluster and joint rows are the same computation."), ""]
         for m in data["models"]:
             lines += ["", f"{m['model']}: {m['points']:,} points, {m['clusters']} clusters, {m['frames']} frames.", ""]
             rows = []
