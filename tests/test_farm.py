@@ -289,3 +289,89 @@ def test_batch_command_on_a_local_cluster(tmp_path, shots, whole):
                                    atol=1e-6, rtol=0)
     assert Path(tmp_path / "bend").is_dir()
     assert digest(shots) == before
+
+
+@pytest.fixture(scope="module")
+def whole_local(shots, tmp_path_factory):
+    """`wvp correct --method local` over each whole shot: {shot name: (OUT, composed points [F, V, 3], report)}."""
+    folder = tmp_path_factory.mktemp("whole-local")
+    out = {}
+    for shot in shots:
+        target = folder / f"{farm.shot_name(shot)}.usda"
+        report = pipeline.correct_stage(shot, target, device="cpu", method="local")
+        out[farm.shot_name(shot)] = (target, _points(target, range(1, FRAMES + 1)), report)
+    return out
+
+
+def test_batch_local_computes_clusters_once_per_shot(tmp_path, shots, whole_local, cluster):
+    """`wvp batch --method local` on 2 workers: one clusters task per shot writes DIR/<shot>/clusters.json
+    (the whole run's clusters) before the shot's chunks, which read it; the merged shots equal `wvp correct
+    --method local` run whole to 1e-6; a re-run keeps the clusters file and every chunk."""
+    from wvp import cluster as clusters_module
+
+    before = digest(shots)
+    lines = []
+    summary = farm.batch(shots, tmp_path, scheduler=cluster.scheduler_address, chunk_frames=60,
+                         progress=lines.append, method="local")
+    # exit 3 where the whole run does not converge either (the local method on the 50-point bend)
+    expected = 0 if all(r.meshes[0].mesh_converged for _, _, r in whole_local.values()) else 3
+    assert farm.batch_exit_status(summary) == expected, lines
+    assert {s["status"] for s in summary["shots"]} == {"merged"}, lines
+    for shot in summary["shots"]:
+        name = farm.shot_name(shot["shot"])
+        _, points, report = whole_local[name]
+        path = tmp_path / name / farm.CLUSTERS_NAME
+        assert shot["clusters"]["status"] == "written" and shot["clusters"]["path"] == str(path)
+        assert any(ln.startswith(f"wvp batch: {Path(shot['shot']).name} clusters written in ") for ln in lines), lines
+        doc = clusters_module.read_clusters_file(path)
+        assert doc["source"] == shot["shot"]
+        np.testing.assert_array_equal(doc["meshes"]["/Root/Mesh"]["labels"], report.meshes[0].clusters.labels)
+        np.testing.assert_allclose(_points(shot["output"], range(1, FRAMES + 1)), points, atol=1e-6, rtol=0)
+    again = farm.batch(shots, tmp_path, scheduler=cluster.scheduler_address, chunk_frames=60, method="local")
+    assert [s["clusters"]["status"] for s in again["shots"]] == ["kept", "kept"]
+    assert {c["status"] for s in again["shots"] for c in s["chunks"]} == {"kept"}
+    # other local settings: the clusters file and the chunks are redone, not kept
+    other = farm.batch(shots[:1], tmp_path, scheduler=cluster.scheduler_address, chunk_frames=60, method="local",
+                       clusters=6)
+    assert other["shots"][0]["clusters"]["status"] == "written"
+    assert {c["status"] for c in other["shots"][0]["chunks"]} == {"written"}
+    assert clusters_module.read_clusters(tmp_path / "bend" / farm.CLUSTERS_NAME)["/Root/Mesh"]["count"] == 6
+    assert digest(shots) == before
+
+
+@pytest.mark.parametrize("name", ["bend", "twist"])
+def test_local_chunks_on_the_shots_clusters_merge_to_the_whole(tmp_path, capsys, shots, whole_local, name):
+    """`wvp cluster IN -o clusters.json`, then `wvp correct --method local -f A:B --layer-only --clusters-from
+    clusters.json` pieces merged by `wvp merge` equal the whole local run to 1e-6; the local method is
+    deterministic for one clusters file: a chunk run twice, and the whole run on the file, give the same
+    points bit for bit."""
+    shot = {farm.shot_name(s): s for s in shots}[name]
+    target, points, _ = whole_local[name]
+    before = digest([shot])
+    clusters = tmp_path / "clusters.json"
+    assert main(["cluster", str(shot), "-o", str(clusters), "-q"]) == 0
+    chunks = []
+    for spec in ("1:70", "71:140", "141:200", "71:140"):
+        layer = tmp_path / f"{name}.{spec.replace(':', '-')}.{len(chunks)}.wvp.usdc"
+        rc = main(["correct", str(shot), "-f", spec, "--layer-only", "-o", str(layer), "--device", "cpu",
+                   "--method", "local", "--clusters-from", str(clusters), "-q"])
+        assert rc in (0, 3)  # 3: not converged, as the whole bend run (the merge below checks the points)
+        chunks.append(layer)
+    capsys.readouterr()
+    # a clusters file of other local settings (or of another method) is refused, naming the setting
+    assert main(["correct", str(shot), "-f", "1:70", "--layer-only", "-o", str(tmp_path / "x.wvp.usdc"), "--device",
+                 "cpu", "--method", "local", "--clusters", "6", "--clusters-from", str(clusters)]) == 1
+    assert "computed with clusters 14, this run uses 6" in capsys.readouterr().err
+    assert main(["cluster", str(shot), "-o", str(tmp_path / "g.json"), "--method", "global"]) == 1
+    assert "method 'local'" in capsys.readouterr().err
+    assert not (tmp_path / "x.wvp.usdc").exists() and not (tmp_path / "g.json").exists()
+    assert main(["merge", *map(str, chunks[:3]), "-o", str(tmp_path / "m" / f"{name}.usda")]) == 0
+    np.testing.assert_allclose(_points(tmp_path / "m" / f"{name}.usda", range(1, FRAMES + 1)), points, atol=1e-6, rtol=0)
+    twice = [Sdf.Layer.FindOrOpen(str(c)) for c in (chunks[1], chunks[3])]
+    for t in range(71, 141):
+        a, b = (np.asarray(layer.QueryTimeSample("/Root/Mesh.points", float(t))) for layer in twice)
+        np.testing.assert_array_equal(a, b)
+    again = pipeline.correct_stage(shot, tmp_path / "again.usda", device="cpu", method="local", clusters_from=clusters)
+    assert again.meshes[0].clusters.count == 14
+    np.testing.assert_array_equal(_points(tmp_path / "again.usda", range(1, FRAMES + 1)), _points(target, range(1, FRAMES + 1)))
+    assert digest([shot]) == before

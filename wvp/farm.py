@@ -8,10 +8,14 @@ stitches the chunk layers, refusing gaps and overlaps, and writes ``OUT.usda`` o
 :func:`batch` (``wvp batch``) plans mesh × frame-range chunks of many shots, runs them on Dask
 distributed (a ``LocalCluster`` or a scheduler address) and merges each shot.
 
+With ``method="local"`` every mesh's clusters come from all authored samples of the shot, as in a whole
+run, so the chunks agree with it. A chunk without a clusters file computes them itself (each chunk reads
+the whole shot); a queue computes them once, ``wvp cluster IN -o clusters.json``, and passes
+``--clusters-from clusters.json`` to every chunk; :func:`batch` does so with a clusters task per shot
+(:class:`ClusterTask`, ``DIR/<shot>/clusters.json``) that runs before that shot's chunks.
+
 Tasks carry paths, prim paths, FrameSpecs and options only (USD objects do not pickle). Dask is the
-optional extra ``wvp[dask]``: only :func:`batch` imports it. With ``method="local"`` a chunk computes its
-mesh's clusters from every authored sample of the shot, as a whole run does, so the chunks agree
-(``wvp cluster`` + ``wvp correct --clusters-from`` compute them once for a queue's chunks instead).
+optional extra ``wvp[dask]``: only :func:`batch` imports it.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ChunkTask", "TilingError", "batch", "check_tiling", "merge", "plan_shot", "run_chunk"]
+__all__ = ["ChunkTask", "ClusterTask", "TilingError", "batch", "check_tiling", "merge", "plan_shot", "run_chunk",
+           "run_clusters"]
 
 #: Authored samples per chunk of `wvp batch` unless ``chunk_frames`` says otherwise.
 DEFAULT_CHUNK_FRAMES = 100
@@ -35,6 +40,10 @@ DEFAULT_CHUNK_FRAMES = 100
 DEFAULT_RETRIES = 2
 #: The file `wvp batch` writes its JSON summary to, in the output folder.
 SUMMARY_NAME = "wvp-batch.json"
+#: The clusters file of a shot's ``method="local"`` chunks, in the shot's chunk folder ``DIR/<shot>/``.
+CLUSTERS_NAME = "clusters.json"
+#: The options of :func:`wvp.pipeline.correct_stage` that are not CorrectionSettings fields, and their defaults.
+PIPELINE_DEFAULTS = {"weld": True, "normals": "recompute", "weights": None, "rest": None}
 
 
 class TilingError(ValueError):
@@ -161,17 +170,18 @@ def chunk_is_valid(task: ChunkTask, options: dict) -> bool:
     )
 
 
-def run_chunk(task: ChunkTask, options: dict) -> dict:
+def run_chunk(task: ChunkTask, options: dict, clusters_from=None) -> dict:
     """Run one chunk job (on a worker): ``correct_stage(shot, layer, mask=mesh, frames=..., layer_only=True,
-    **options)``. Returns ``{"seconds", "converged", "worst_relative_error"}``; raises when the mesh could
-    not be corrected in these frames (so the task fails and is retried, then reported)."""
+    clusters_from=clusters_from, **options)`` (``clusters_from``: ``method="local"``, the shot's clusters
+    file). Returns ``{"seconds", "converged", "worst_relative_error"}``; raises when the mesh could not be
+    corrected in these frames (so the task fails and is retried, then reported)."""
     from .pipeline import correct_stage
 
     t0 = time.perf_counter()
     error = None
     try:
         report = correct_stage(task.shot, task.layer, mask=[task.mesh], frames=task.frames, layer_only=True,
-                               **options)
+                               clusters_from=clusters_from, **options)
     except Exception as exc:  # noqa: BLE001 - sent back as text: the chain may hold unpicklable pxr errors
         error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
     if error is not None:
@@ -183,6 +193,60 @@ def run_chunk(task: ChunkTask, options: dict) -> dict:
             "worst_relative_error": mesh.worst_relative_error}
 
 
+@dataclass(frozen=True)
+class ClusterTask:
+    """The ``method="local"`` clusters of every animated mesh of one shot, from all its authored samples
+    (``wvp cluster SHOT -o path``): one task per shot, before its chunks, which read ``path``."""
+
+    shot: str
+    path: str  # the clusters file it writes: DIR/<shot>/clusters.json
+
+    def describe(self) -> str:
+        return f"{Path(self.shot).name} clusters"
+
+
+def plan_clusters(shot, out_dir) -> ClusterTask:
+    """The :class:`ClusterTask` of ``shot``: its clusters file next to its chunk layers."""
+    return ClusterTask(str(shot), str(Path(out_dir) / shot_name(shot) / CLUSTERS_NAME))
+
+
+def clusters_are_valid(task: ClusterTask, settings: dict) -> bool:
+    """True when ``task.path`` is a clusters file of this shot computed with these CorrectionSettings
+    (``settings``: their ``to_dict()``); re-runs keep it."""
+    from .cluster import read_clusters_file
+
+    try:
+        doc = read_clusters_file(task.path)
+    except ValueError:
+        return False
+    return doc["source"] == os.path.abspath(task.shot) and doc["settings"] == json.loads(json.dumps(settings))
+
+
+def run_clusters(task: ClusterTask, options: dict) -> dict:
+    """Run one clusters job (on a worker): :func:`wvp.pipeline.stage_clusters` of the whole shot into
+    ``task.path`` (written atomically). ``options``: those of a chunk (CorrectionSettings fields, ``device``,
+    ``weld``, ``rest``; the others do not change the clusters). Returns ``{"seconds", "meshes": {prim: k}}``;
+    raises :class:`ChunkFailed` naming the shot when the clusters cannot be built."""
+    from dataclasses import fields as dataclass_fields
+
+    from .core.settings import CorrectionSettings
+    from .pipeline import stage_clusters
+
+    names = {f.name for f in dataclass_fields(CorrectionSettings)}
+    fields = {k: v for k, v in options.items() if k in names}
+    t0 = time.perf_counter()
+    error = None
+    try:
+        found = stage_clusters(task.shot, task.path, device=options.get("device"),
+                               weld=options.get("weld", PIPELINE_DEFAULTS["weld"]), rest=options.get("rest"),
+                               **fields)
+    except Exception as exc:  # noqa: BLE001 - sent back as text (see run_chunk)
+        error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    if error is not None:
+        raise ChunkFailed(f"{task.describe()}: {error}")
+    return {"seconds": time.perf_counter() - t0, "meshes": {path: int(c.count) for path, c in found.items()}}
+
+
 def resolved_options(**options) -> dict:
     """The chunk options as the report records them (defaults resolved), for :func:`chunk_is_valid`:
     ``options`` are those of :func:`wvp.pipeline.correct_stage` (CorrectionSettings fields, ``weld``,
@@ -190,7 +254,7 @@ def resolved_options(**options) -> dict:
     from .core.settings import CorrectionSettings
     from .pipeline import CHUNK_OPTIONS, effective_options
 
-    pipeline_keys = {"weld": True, "normals": "recompute", "weights": None, "rest": None}
+    pipeline_keys = PIPELINE_DEFAULTS
     fields = {k: v for k, v in options.items() if k not in pipeline_keys}
     resolved = effective_options(settings=CorrectionSettings.build(None, **fields), device=None, mask=None,
                                  frames=None)
@@ -208,6 +272,7 @@ class ShotResult:
     output: str | None = None
     chunks: list = field(default_factory=list)
     status: str = "pending"  # merged | incomplete | failed
+    clusters: dict | None = None  # method local: {"path", "status": kept | written | failed | not needed, ...}
 
 
 def expand_shots(shots) -> list[str]:
@@ -267,7 +332,11 @@ def batch(
     cluster at ``scheduler`` (``tcp://HOST:PORT``: ``dask-scheduler`` / ``dask-worker``, dask-jobqueue,
     Kubernetes). On a CUDA ``device`` every task asks for ``resources={"GPU": 1}`` (start workers with
     ``--resources GPU=1``; a LocalCluster gets one GPU slot per worker). A failed task is retried
-    ``retries`` times, then reported with its shot and frames while the others finish. ``progress(line)``
+    ``retries`` times, then reported with its shot and frames while the others finish. With
+    ``method="local"`` a shot's clusters are one task of their own (:func:`run_clusters`, written to
+    ``out_dir/<shot>/clusters.json`` and kept by a re-run like a chunk) that runs before the shot's chunks,
+    which all read them (``clusters_from``), so they agree with a whole run; when it fails, the shot's
+    chunks are reported failed with its error. ``progress(line)``
     gets one line per finished chunk; ``on_chunk(done, total)`` is called after each (tests use it). Every
     shot whose chunks are all there is merged into ``out_dir/<shot>.usda`` (:func:`merge`); the summary,
     also written to ``out_dir/wvp-batch.json``, lists every chunk's status and every shot's output.
@@ -280,10 +349,11 @@ def batch(
     out_dir.mkdir(parents=True, exist_ok=True)
     run_options = dict(options, device=device, workers=int(task_workers))
     want = resolved_options(**options)
-    results, tasks = [], []
+    results, tasks, cluster_tasks = [], [], []
     for shot in expand_shots(shots):
         result = ShotResult(shot=shot)
         results.append(result)
+        todo = []
         for task in plan_shot(shot, out_dir, chunk_frames=chunk_frames):
             Path(task.layer).parent.mkdir(parents=True, exist_ok=True)
             entry = {"mesh": task.mesh, "frames": task.frames, "layer": task.layer, "status": "pending"}
@@ -291,14 +361,25 @@ def batch(
             if chunk_is_valid(task, want):
                 entry["status"] = "kept"
             else:
-                tasks.append((task, entry))
+                todo.append((task, entry))
+        if want["method"] == "local":
+            ctask = plan_clusters(shot, out_dir)
+            result.clusters = {"path": ctask.path, "status": "pending"}
+            if clusters_are_valid(ctask, want["correction"]):
+                result.clusters["status"] = "kept"
+            elif not todo:
+                result.clusters["status"] = "not needed"  # every chunk kept
+            else:
+                cluster_tasks.append((ctask, result.clusters, todo))
+                continue
+        tasks.extend((task, entry, result.clusters and result.clusters["path"]) for task, entry in todo)
     total = sum(len(r.chunks) for r in results)
-    done = total - len(tasks)
+    done = total - len(tasks) - sum(len(todo) for _, _, todo in cluster_tasks)
     if done:
         progress(f"wvp batch: {done}/{total} chunks already written and valid, kept")
-    if tasks:
-        _run_tasks(distributed, tasks, run_options, workers=workers, scheduler=scheduler, retries=retries,
-                   device=device, progress=progress, on_chunk=on_chunk, done=done, total=total)
+    if tasks or cluster_tasks:
+        _run_tasks(distributed, tasks, cluster_tasks, run_options, workers=workers, scheduler=scheduler,
+                   retries=retries, device=device, progress=progress, on_chunk=on_chunk, done=done, total=total)
     for result in results:
         missing = [c for c in result.chunks if c["status"] not in ("written", "kept")]
         if missing:
@@ -325,16 +406,19 @@ def batch(
         "options": want,
         "wall_s": round(time.perf_counter() - t_start, 3),
         "shots": [
-            {"shot": r.shot, "status": r.status, "output": r.output, "chunks": r.chunks} for r in results
+            {"shot": r.shot, "status": r.status, "output": r.output, "chunks": r.chunks,
+             **({"clusters": r.clusters} if r.clusters is not None else {})} for r in results
         ],
     }
     (out_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def _run_tasks(distributed, tasks, run_options, *, workers, scheduler, retries, device, progress, on_chunk,
-               done, total) -> None:
-    """Submit every ``(task, summary entry)`` to the cluster and fill in the entries as they finish."""
+def _run_tasks(distributed, tasks, cluster_tasks, run_options, *, workers, scheduler, retries, device, progress,
+               on_chunk, done, total) -> None:
+    """Run the chunk tasks ``(task, summary entry, clusters file or None)`` and the clusters tasks
+    ``(ClusterTask, clusters entry, [(chunk task, entry)])`` on the cluster, filling in the entries as they
+    finish; a clusters task's chunks are submitted once it has written the file (or failed with it)."""
     cluster = None
     gpu = str(device).startswith("cuda")
     resources = {"GPU": 1} if gpu else None
@@ -344,27 +428,62 @@ def _run_tasks(distributed, tasks, run_options, *, workers, scheduler, retries, 
             dashboard_address=":0", resources=resources, silence_logs=logging.CRITICAL,
         )
     client = distributed.Client(cluster if cluster is not None else scheduler)
+    tries = f"after {int(retries) + 1} tries"
+
+    def error_text(exc):
+        text = " ".join(str(exc).split())
+        return text if isinstance(exc, ChunkFailed) else f"{type(exc).__name__}: {text}"
+
+    def finished(task, line):
+        nonlocal done
+        done += 1
+        progress(f"wvp batch: {done}/{total} chunks: {task.describe()} {line}")
+        if on_chunk is not None:
+            on_chunk(done, total)
+
     try:
         futures = {}
-        for task, entry in tasks:
-            fut = client.submit(run_chunk, task, run_options, retries=int(retries), resources=resources, pure=False)
-            futures[fut] = (task, entry)
-        for fut in distributed.as_completed(futures):
-            task, entry = futures[fut]
+        pending = distributed.as_completed()
+
+        def submit(function, *args, what):
+            fut = client.submit(function, *args, retries=int(retries), resources=resources, pure=False)
+            futures[fut] = what
+            pending.add(fut)
+
+        for ctask, centry, todo in cluster_tasks:
+            submit(run_clusters, ctask, run_options, what=(ctask, centry, todo))
+        for task, entry, clusters_from in tasks:
+            submit(run_chunk, task, run_options, clusters_from, what=(task, entry))
+        for fut in pending:
+            what = futures.pop(fut)
             try:
                 value = fut.result()
             except Exception as exc:  # noqa: BLE001 - reported per chunk, the others go on
-                text = " ".join(str(exc).split())
-                entry.update(status="failed", error=text if isinstance(exc, ChunkFailed) else f"{type(exc).__name__}: {text}")
-                line = f"FAILED after {int(retries) + 1} tries: {entry['error']}"
+                error = error_text(exc)
+            else:
+                error = None
+            if isinstance(what[0], ClusterTask):
+                ctask, centry, todo = what
+                if error is None:
+                    centry.update(status="written", seconds=round(value["seconds"], 3), meshes=value["meshes"])
+                    progress(f"wvp batch: {ctask.describe()} written in {value['seconds']:.2f} s: {ctask.path}")
+                    for task, entry in todo:
+                        submit(run_chunk, task, run_options, ctask.path, what=(task, entry))
+                    continue
+                centry.update(status="failed", error=error)
+                progress(f"wvp batch: {ctask.describe()} FAILED {tries}: {error}")
+                for task, entry in todo:
+                    entry.update(status="failed", error=f"no clusters: {error}")
+                    finished(task, "not run: its shot's clusters failed")
+                continue
+            task, entry = what
+            if error is not None:
+                entry.update(status="failed", error=error)
+                finished(task, f"FAILED {tries}: {error}")
             else:
                 entry.update(status="written", seconds=round(value["seconds"], 3),
                              converged=value["converged"], worst_relative_error=value["worst_relative_error"])
-                line = f"written in {value['seconds']:.2f} s"
-            done += 1
-            progress(f"wvp batch: {done}/{total} chunks: {task.describe()} {line}")
-            if on_chunk is not None:
-                on_chunk(done, total)
+                finished(task, f"written in {value['seconds']:.2f} s")
     finally:
         client.close()
         if cluster is not None:

@@ -229,6 +229,7 @@ def _add_cluster(sub, common) -> None:
     cl.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     cl.add_argument("-o", "--output", metavar="CLUSTERS.json", required=True, help="the clusters file to write")
     add_correction_args(cl, reference=False)
+    cl.set_defaults(method="local")  # the clusters and their measure are the local method's
     _add_mask(cl)
     cl.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims left out (default: none)")
     cl.add_argument("--rest", type=float, metavar="FRAME", default=None,

@@ -107,7 +107,7 @@ weight everywhere and leave its ``ΔV_c`` unrestorable); a frame whose largest v
 
 from .build import Clusters, build_clusters, clusters_from_labels, shot_clusters, vertex_clusters
 from .features import FeatureAccumulator, mean_deformation
-from .files import read_clusters, write_clusters
+from .files import read_clusters, read_clusters_file, write_clusters
 from .influence import (
     INFLUENCE_MODES,
     blend_weights,
@@ -142,6 +142,7 @@ __all__ = [
     "influence_weights",
     "mean_deformation",
     "read_clusters",
+    "read_clusters_file",
     "shot_clusters",
     "smooth_volume_changes",
     "triangle_graph",

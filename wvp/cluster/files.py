@@ -6,9 +6,12 @@
 and face counts; everything else (:class:`wvp.cluster.Clusters`) is derived again from the mesh's rest
 pose (:func:`wvp.cluster.clusters_from_labels`). Format ``wvp.clusters/1``::
 
-    {"schema": "wvp.clusters/1", "settings": {the CorrectionSettings}, "meshes": {PATH: {
+    {"schema": "wvp.clusters/1", "settings": {the CorrectionSettings}, "source": FILE or null, "meshes": {PATH: {
         "triangle_count": T, "face_count": N, "count": k, "labels": [T ints], "seeds": [k], "values": [k],
         "rounds": r, "stop": "..."}}}
+
+``source``: the absolute path of the shot the clusters were computed from (``wvp cluster`` writes it;
+``wvp batch`` keeps a clusters file only for its own shot and settings).
 """
 
 from __future__ import annotations
@@ -21,12 +24,13 @@ import numpy as np
 
 SCHEMA = "wvp.clusters/1"
 
-__all__ = ["SCHEMA", "read_clusters", "write_clusters"]
+__all__ = ["SCHEMA", "read_clusters", "read_clusters_file", "write_clusters"]
 
 
-def write_clusters(path, clusters: dict, *, settings=None, face_counts: dict | None = None) -> None:
+def write_clusters(path, clusters: dict, *, settings=None, face_counts: dict | None = None, source=None) -> None:
     """Write ``clusters`` (``{prim path: Clusters}``) to ``path`` atomically (a temporary file renamed).
-    ``face_counts``: ``{prim path: authored face count}``, checked again on reading."""
+    ``face_counts``: ``{prim path: authored face count}``, checked again on reading; ``source``: the shot's
+    file (recorded as an absolute path)."""
     meshes = {}
     for prim, c in clusters.items():
         meshes[str(prim)] = {
@@ -34,7 +38,8 @@ def write_clusters(path, clusters: dict, *, settings=None, face_counts: dict | N
             "count": int(c.count), "labels": c.labels.astype(int).tolist(), "seeds": c.seeds.astype(int).tolist(),
             "values": [float(v) for v in c.values], "rounds": int(c.rounds), "stop": str(c.stop),
         }
-    doc = {"schema": SCHEMA, "settings": settings.to_dict() if settings is not None else None, "meshes": meshes}
+    doc = {"schema": SCHEMA, "settings": settings.to_dict() if settings is not None else None,
+           "source": None if source is None else os.path.abspath(source), "meshes": meshes}
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".clusters-", suffix=".json", dir=folder)
     try:
@@ -53,6 +58,16 @@ def read_clusters(path) -> dict:
     Raises:
         ValueError: not a ``wvp.clusters/1`` file (naming the file and what is wrong).
     """
+    return read_clusters_file(path)["meshes"]
+
+
+def read_clusters_file(path) -> dict:
+    """The whole document of a clusters file: ``schema``, ``settings`` and ``source`` (None when not
+    recorded) and ``meshes`` as :func:`read_clusters` returns them.
+
+    Raises:
+        ValueError: not a ``wvp.clusters/1`` file (naming the file and what is wrong).
+    """
     try:
         with open(path) as fh:
             doc = json.load(fh)
@@ -67,4 +82,5 @@ def read_clusters(path) -> dict:
         entry["labels"] = np.asarray(entry["labels"], dtype=np.int32)
         entry["seeds"] = np.asarray(entry["seeds"], dtype=np.int32)
         entry["values"] = np.asarray(entry["values"], dtype=np.float64)
-    return doc["meshes"]
+    doc.setdefault("source", None)
+    return doc

@@ -161,7 +161,7 @@ def correct_stage(
             prefix=prefix, qc=qc, frames=frames, settings=settings, device=device, weld=weld,
             normals=normals, flatten=flatten, source_path=source_path, strict=strict, report_path=report_path,
             chunk_frames=chunk_frames, workers=workers, progress=progress, log=log, rest=rest,
-            layer_only=layer_only, clusters_from=_cluster_entries(clusters_from),
+            layer_only=layer_only, clusters_from=_cluster_entries(clusters_from, settings),
         )
 
 
@@ -170,17 +170,35 @@ def _display(qc) -> str | None:
     return (qc if isinstance(qc, str) else "displacement") if qc else None
 
 
-def _cluster_entries(clusters_from) -> tuple:
+#: The CorrectionSettings fields that decide the local method's clusters (``cluster_seed`` only with
+#: ``seeding="random"``): a clusters file must have been computed with this run's.
+CLUSTER_FIELDS = ("clusters", "seeding", "cluster_seed", "deformation_measure")
+
+
+def _cluster_entries(clusters_from, settings: CorrectionSettings) -> tuple:
     """``(file name or None, entries or None)`` of ``correct_stage``'s ``clusters_from``: a clusters file is
-    read here, before anything is written (a dict is taken as read entries)."""
+    read here, before anything is written (a dict is taken as read entries). With ``method="local"`` a file
+    that records other :data:`CLUSTER_FIELDS` than ``settings`` is refused (its clusters would not be this
+    run's, so chunks would not agree with the whole)."""
     if clusters_from is None or isinstance(clusters_from, dict):
         return None, clusters_from
-    from ..cluster import read_clusters
+    from ..cluster import read_clusters_file
 
     try:
-        return str(clusters_from), read_clusters(clusters_from)
+        doc = read_clusters_file(clusters_from)
     except ValueError as exc:
         raise _usd().UsdPipelineError(str(exc)) from None
+    recorded = doc["settings"]
+    if settings.method == "local" and recorded is not None:
+        wanted = settings.to_dict()
+        for name in CLUSTER_FIELDS:
+            if name == "cluster_seed" and wanted["seeding"] != "random":
+                continue
+            if recorded.get(name) != wanted[name]:
+                raise _usd().UsdPipelineError(
+                    f"--clusters-from {clusters_from}: computed with {name} {recorded.get(name)!r}, this run uses "
+                    f"{wanted[name]!r}: run wvp cluster with this run's local settings")
+    return str(clusters_from), doc["meshes"]
 
 
 def _check_report_path(report_path, others) -> None:
@@ -445,7 +463,8 @@ def _open_stage_and_writer(io, source, out, *, layer, mask, exclude, frames, fla
 
 def stage_clusters(stage_or_path, clusters_path, *, mask=None, exclude=None, settings: CorrectionSettings | None = None,
                    device=None, weld: bool = True, rest=None, chunk_frames: int = 16, **options) -> dict:
-    """``wvp cluster``: the ``method="local"`` clusters of every animated mesh of ``stage_or_path``, each from its
+    """``wvp cluster``: the ``method="local"`` clusters of every animated mesh of ``stage_or_path`` (``settings``
+    and ``options`` default to ``method="local"``; another method is a ValueError), each from its
     whole shot (as :func:`correct_stage` computes them: Eq. 4.1 streamed over every authored sample against
     the rest pose, then VRG with the settings' ``clusters``, ``seeding``, ``cluster_seed`` and measure),
     written to ``clusters_path`` (:func:`wvp.cluster.write_clusters`) for ``correct_stage(clusters_from=...)``:
@@ -458,7 +477,11 @@ def stage_clusters(stage_or_path, clusters_path, *, mask=None, exclude=None, set
     from ..cluster import write_clusters
 
     io = _usd()
+    if settings is None:
+        options.setdefault("method", "local")
     settings = CorrectionSettings.build(settings, **options)
+    if settings.method != "local":  # the measure's default is the method's: clusters must be local's
+        raise ValueError(f"stage_clusters: the clusters of method 'local', got settings of method {settings.method!r}")
     reader = io.StageReader(stage_or_path, mask=mask, exclude=exclude, rest=rest)
     if not reader.meshes:
         raise io.UsdPipelineError(f"{reader.path}: no animated mesh found (nothing to cluster)")
@@ -477,5 +500,7 @@ def stage_clusters(stage_or_path, clusters_path, *, mask=None, exclude=None, set
         found[src.path] = _shot_clusters(io, reader, src, topo, rest_points, settings, authored, timed_read, timings,
                                          chunk_frames, device, None)
         faces[src.path] = len(src.face_vertex_counts)
-    write_clusters(clusters_path, found, settings=settings, face_counts=faces)
+    source = str(reader.identifier)
+    write_clusters(clusters_path, found, settings=settings, face_counts=faces,
+                   source=source if os.path.isfile(source) else None)
     return found
