@@ -375,3 +375,50 @@ def test_local_chunks_on_the_shots_clusters_merge_to_the_whole(tmp_path, capsys,
     assert again.meshes[0].clusters.count == 14
     np.testing.assert_array_equal(_points(tmp_path / "again.usda", range(1, FRAMES + 1)), _points(target, range(1, FRAMES + 1)))
     assert digest([shot]) == before
+
+
+def _hint_shot(path, frames=20):
+    """A 50-point bend cylinder under /Root whose input authors /Root's extentsHint at every frame."""
+    from pxr import UsdGeom
+
+    pts, counts, idx = scenes.capped_cylinder(8, 6)
+    usd.write_point_cache(path, np.asarray(scenes.lbs_bend(pts, frames=frames), np.float32), counts, idx)
+    stage = Usd.Stage.Open(str(path))
+    model = UsdGeom.ModelAPI.Apply(stage.GetPrimAtPath("/Root"))
+    cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), [UsdGeom.Tokens.default_], useExtentsHint=False)
+    for t in range(1, frames + 1):
+        cache.SetTime(Usd.TimeCode(t))
+        model.SetExtentsHint(model.ComputeExtentsHint(cache), Usd.TimeCode(t))
+    stage.Save()
+    return path
+
+
+def _assert_hints_bound_the_output(out, frames=20):
+    """At every authored time code, /Root's composed extentsHint in ``out`` is the bound of the composed
+    (corrected or held) geometry at that time, not a value held from the nearest corrected frame."""
+    from pxr import UsdGeom
+
+    stage = Usd.Stage.Open(str(out))
+    model = UsdGeom.ModelAPI(stage.GetPrimAtPath("/Root"))
+    cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), [UsdGeom.Tokens.default_], useExtentsHint=False)
+    for t in range(1, frames + 1):
+        cache.SetTime(Usd.TimeCode(t))
+        np.testing.assert_allclose(np.asarray(model.GetExtentsHintAttr().Get(Usd.TimeCode(t))),
+                                   np.asarray(model.ComputeExtentsHint(cache)), atol=1e-6, rtol=0,
+                                   err_msg=f"{out}: /Root extentsHint at time code {t}")
+
+
+def test_extents_hints_outside_the_corrected_frames(tmp_path):
+    """A `-f` run and a merge of chunks that tile part of the shot: the ancestor's extentsHint bounds the
+    composed output at every authored time, inside and outside the corrected frames."""
+    shot = _hint_shot(tmp_path / "hint.usda")
+    before = digest([shot])
+    assert main(["correct", str(shot), "-f", "5:8", "-o", str(tmp_path / "range.usda"), "--device", "cpu", "-q"]) == 0
+    _assert_hints_bound_the_output(tmp_path / "range.usda")
+    chunks = []
+    for spec in ("5:8", "9:12"):
+        chunks.append(str(tmp_path / f"hint.{spec.replace(':', '-')}.wvp.usdc"))
+        assert main(["correct", str(shot), "-f", spec, "--layer-only", "-o", chunks[-1], "--device", "cpu", "-q"]) == 0
+    assert main(["merge", *chunks, "-o", str(tmp_path / "m" / "hint.usda"), "-q"]) == 0
+    _assert_hints_bound_the_output(tmp_path / "m" / "hint.usda")
+    assert digest([shot]) == before

@@ -146,12 +146,12 @@ class OverrideWriter(_LayerFiles):
         """Take ``mesh`` as written, its overrides already in :attr:`layer` (chunk layers stitched into it:
         ``wvp merge``); ``mesh.time_codes`` are the times they correct. Holds the input at the mesh's other
         authored times (:meth:`_hold_input`, when this writer holds input), and :meth:`commit` makes its
-        skeleton binding inert as for a mesh written here."""
+        skeleton binding inert and recomputes the extentsHints above it as for a mesh written here."""
         prim_spec = self.layer.GetPrimAtPath(mesh.layer_path)
         if prim_spec is None:
             raise UsdPipelineError(f"prim {mesh.path}: nothing authored at {mesh.layer_path} to adopt")
         self._written[mesh.path] = mesh
-        self._written_times.setdefault(mesh.path, [])
+        self._written_times[mesh.path] = [np.asarray(mesh.time_codes, dtype=np.float64)]  # hints recomputed there
         if self.hold_input:
             with Sdf.ChangeBlock():
                 self._hold_input(mesh, prim_spec)
@@ -278,18 +278,28 @@ class OverrideWriter(_LayerFiles):
         each prim above a corrected mesh whose input has an authored extentsHint, computed on the composed
         output, so the hint bounds the corrected geometry. Prims wvp did not correct count as UsdSkel poses
         them (the stage is composed as corrected layer, then the reader's baked session layer, then the
-        input), so a hint over skinned meshes and rigidly bound transforms covers their animation too."""
+        input), so a hint over skinned meshes and rigidly bound transforms covers their animation too.
+
+        A writer that holds the input (:attr:`hold_input`: a ``-f`` run, a merge) also authors the hint at
+        the meshes' other authored times and at the input hint's own samples: the hint's samples here hide
+        the input's, and USD would otherwise hold the nearest corrected frame's hint outside the corrected
+        frames. A chunk layer (or a LayerWriter) authors its corrected times only; ``wvp merge`` recomputes
+        the hints of the stitched shot."""
         times_by_mesh = {path: np.unique(np.concatenate(t)) for path, t in self._written_times.items() if t}
         if not times_by_mesh:
             return
         stage = self.reader.stage
         hinted = {}
         for mesh_path, times in times_by_mesh.items():
+            mesh = self._written.get(mesh_path)
+            if self.hold_input and mesh is not None and mesh.authored_time_codes is not None:
+                times = np.union1d(times, np.asarray(mesh.authored_time_codes, dtype=np.float64))
             prim = stage.GetPrimAtPath(mesh_path).GetParent()
             while prim and not prim.IsPseudoRoot():
                 attr = prim.GetAttribute(UsdGeom.Tokens.extentsHint)
                 if attr and attr.HasAuthoredValue():
-                    hinted.setdefault(prim.GetPath(), []).append(times)
+                    own = np.asarray(attr.GetTimeSamples() if self.hold_input else [], dtype=np.float64)
+                    hinted.setdefault(prim.GetPath(), []).extend([times, own])
                 prim = prim.GetParent()
         if not hinted:
             return
