@@ -259,7 +259,9 @@ def _add_farm(sub, common) -> None:
         help="correct many shots on Dask distributed (needs wvp[dask])",
         description="Split every SHOT into mesh x frame-range chunks, run them on a Dask LocalCluster (or "
         "the cluster at --scheduler), retry failures, keep chunks already written, and merge each shot into "
-        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. Exit 0: all merged; 1: a chunk or merge "
+        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. --method local: one clusters task per "
+        "shot (DIR/<shot>/clusters.json, `wvp cluster`) runs before its chunks, which all read it. Exit 0: all "
+        "merged; 1: a chunk or merge "
         "failed (the summary lists it); 3: merged, a mesh did not converge.",
     )
     b.add_argument("shots", metavar="SHOT", nargs="+", help="USD files or globs (quote globs)")
