@@ -229,6 +229,7 @@ def _add_cluster(sub, common) -> None:
     cl.add_argument("input", metavar="IN", help="a USD file (.usd/.usda/.usdc/.usdz) or an Ar identifier")
     cl.add_argument("-o", "--output", metavar="CLUSTERS.json", required=True, help="the clusters file to write")
     add_correction_args(cl, reference=False)
+    cl.set_defaults(method="local")  # the clusters and their measure are the local method's
     _add_mask(cl)
     cl.add_argument("--exclude", metavar="PATHS", default=None, help="comma-separated prims left out (default: none)")
     cl.add_argument("--rest", type=float, metavar="FRAME", default=None,
@@ -258,7 +259,9 @@ def _add_farm(sub, common) -> None:
         help="correct many shots on Dask distributed (needs wvp[dask])",
         description="Split every SHOT into mesh x frame-range chunks, run them on a Dask LocalCluster (or "
         "the cluster at --scheduler), retry failures, keep chunks already written, and merge each shot into "
-        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. Exit 0: all merged; 1: a chunk or merge "
+        "DIR/<shot>.usda; a JSON summary goes to DIR/wvp-batch.json. --method local: one clusters task per "
+        "shot (DIR/<shot>/clusters.json, `wvp cluster`) runs before its chunks, which all read it. Exit 0: all "
+        "merged; 1: a chunk or merge "
         "failed (the summary lists it); 3: merged, a mesh did not converge.",
     )
     b.add_argument("shots", metavar="SHOT", nargs="+", help="USD files or globs (quote globs)")
