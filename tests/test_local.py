@@ -3,11 +3,13 @@ device terms against NumPy float64 transcriptions."""
 
 import numpy as np
 import pytest
+import warp as wp
 
 import wvp
 from wvp import cluster as cl
 from wvp import scenes
 from wvp.core.corrector import VolumeCorrector
+from wvp.kernels import cluster_solve as csk
 
 JOINT = 4.0  # the classic elbow's joint, the middle of its joint region (scenes.bend_rig on a length-8 cylinder)
 
@@ -149,6 +151,37 @@ def test_cluster_volumes_and_targets_match_numpy(elbow):
     change = sch.change.numpy()[: F * k].reshape(F, k)
     np.testing.assert_allclose(change[1:], expected[1:], rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(change.sum(axis=1), shell_change, atol=1e-9)
+
+
+@pytest.mark.parametrize("joint", [1, 0])
+def test_paper_step_leaves_the_jacobian_placeholder_alone(joint):
+    """Paper mode, a dead cluster (Eq. 4.2's denominator 0), ``joint`` on or off: ``solve_frames`` takes
+    Eq. 4.2's ``t_c = ΔV_c / Σ |g|²`` per cluster (0 for the dead one) and never touches the Jacobian, which
+    the local schedule allocates as one element in paper mode: a guard after that element stays as it was
+    (the joint path once wrote the dead cluster's row and column there, corrupting the heap)."""
+    F, k, shells, dev = 2, 3, 1, "cpu"
+    rng = np.random.default_rng(7)
+    volume = rng.uniform(1.0, 2.0, (F, k))
+    target = volume + rng.uniform(0.1, 0.2, (F, k))
+    denominator = rng.uniform(0.5, 1.5, (F, k))
+    denominator[:, 1] = 0.0  # cluster 1 steps no vertex
+    a = lambda x, dtype=wp.float64: wp.array(np.ravel(x), dtype=dtype, device=dev)
+    guarded = wp.full(1 + F * k * k, 7.0, dtype=wp.float64, device=dev)
+    jacobian = guarded[:1]  # the paper-mode allocation; guarded[1:] is past its end
+    step = wp.zeros(F * k, dtype=wp.float64, device=dev)
+    i32 = lambda n: wp.zeros(n, dtype=wp.int32, device=dev)
+    shell_volume = a(volume.sum(axis=1))
+    wp.launch(csk.solve_frames, dim=F,
+              inputs=[a(volume), shell_volume, a(target), a(np.full((F, k), 1.0 / k)), a([target.sum(axis=1).max()]),
+                      a(np.zeros(k), wp.int32), a(np.zeros((F, k))), a(denominator), jacobian, 1, joint, 0, 0.0, 8,
+                      i32(1), k, shells],
+              outputs=[a(np.zeros(2 * F * k)), a(np.zeros(3 * F * shells)), a(np.full(F, np.inf)), step,
+                       a(np.zeros(F)), a(np.zeros(F * k)), i32(F), i32(F), i32(F), i32(F), a(np.zeros(F * shells)),
+                       a(np.zeros(F * shells)), i32(F), i32(1)],
+              device=dev)
+    expected = np.where(denominator > 0, (target - volume) / np.where(denominator > 0, denominator, 1.0), 0.0)
+    np.testing.assert_allclose(step.numpy().reshape(F, k), expected, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(guarded.numpy(), np.full(1 + F * k * k, 7.0))
 
 
 @pytest.mark.parametrize("influence", ["cluster", "falloff", "paper"])

@@ -89,7 +89,9 @@ class Local(Schedule):
             raise ValueError(f"clusters label {clusters.labels.shape[0]} triangles, the mesh has {topo.triangle_count}")
         self.clusters = clusters
         self.paper = s.mode == "paper"
-        self.joint = s.solver == "joint"
+        # the effective solver: the paper step is Eq. 4.2's per cluster, so paper mode never solves jointly
+        # (and allocates no Jacobian: solve_frames leaves it untouched there)
+        self.joint = s.solver == "joint" and not self.paper
         k = self.k = clusters.count
         F, S, shells = vc.frame_capacity, dt.slot_count, vc.shell_count
         i32 = lambda x: wp.array(np.asarray(x, dtype=np.int32), dtype=wp.int32, device=dev)

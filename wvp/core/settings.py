@@ -62,7 +62,8 @@ class CorrectionSettings:
         seeding: the clusters' VRG seeds: ``"farthest"`` (deterministic) or ``"random"`` (the thesis).
         cluster_seed: the random generator's seed of ``seeding="random"`` (≥ 0).
         solver: ``"joint"`` (all clusters at once: the ``k×k`` system of how every cluster's step changes
-            every cluster's volume, beyond the thesis) or ``"cluster"`` (each cluster's own step, the thesis).
+            every cluster's volume, beyond the thesis) or ``"cluster"`` (each cluster's own step, the thesis); wvp
+            mode only: ``mode="paper"`` always takes Eq. 4.2's own step per cluster, whichever is given.
     """
 
     method: str = "global"
@@ -216,7 +217,8 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
     parser.add_argument("--cluster-seed", type=_whole, default=d.cluster_seed,
                         help="local method: seed of --seeding random (default %(default)s)")
     parser.add_argument("--solver", choices=SOLVERS, default=d.solver,
-                        help="local method: the joint k x k solve, or each cluster's own step (thesis; default %(default)s)")
+                        help="local method, wvp mode: the joint k x k solve, or each cluster's own step (thesis; "
+                        "paper mode always steps per cluster; default %(default)s)")
 
 
 def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:

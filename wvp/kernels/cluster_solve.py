@@ -86,25 +86,32 @@ def solve_system(
 ):
     """Frame ``f``'s steps before the shell-level term, ``y = J⁻¹ r`` into ``rhs[2fk : 2fk + k]`` and
     ``z = J⁻¹ s`` after them (diagonal or joint; paper: Eq. 4.2's ``r_c / Σ |g|²``), and ``λ_s`` into
-    ``shell_sums[3 f shells + 2 shells + s]``: ``t = y + λ z``."""
+    ``shell_sums[3 f shells + 2 shells + s]``: ``t = y + λ z``.
+
+    ``jacobian`` [frames k k] is read (and, joint, overwritten) in wvp mode only: in paper mode (``paper != 0``)
+    it is never touched, whatever ``joint`` says, so it may be a placeholder of any length (Eq. 4.2 is each
+    cluster's own step; the paper step has no joint solve)."""
     base = f * k
     sb = f * 3 * shells
     rb = 2 * base
     jb = f * k * k
     # diagonal, or the joint system, applied to r (rhs[0:k]) and to the shares (rhs[k:2k])
     top = wp.float64(0.0)
-    for c in range(k):
-        top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
+    if paper == 0:
+        for c in range(k):
+            top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
     for c in range(k):
         r = target[base + c] - cluster_volume[base + c]
         sc = share[base + c]
-        dead = paper == 0 and not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
+        dead = False
         if paper != 0:
             dead = not (paper_denominator[base + c] > wp.float64(0.0))
+        else:
+            dead = not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
         if dead:  # steps no vertex: left to the shell-level term
             r = wp.float64(0.0)
             sc = wp.float64(0.0)
-            if joint != 0:
+            if paper == 0 and joint != 0:
                 for j in range(k):
                     jacobian[jb + c * k + j] = wp.float64(0.0)
                     jacobian[jb + j * k + c] = wp.float64(0.0)
