@@ -339,6 +339,21 @@ def test_batch_local_computes_clusters_once_per_shot(tmp_path, shots, whole_loca
     assert digest(shots) == before
 
 
+def test_batch_local_failed_clusters_fail_their_shot(tmp_path, shots, cluster):
+    """A clusters task that cannot build the clusters (more clusters than triangles) is reported with its
+    shot; that shot's chunks are reported failed with its error, not run, and the shot is not merged."""
+    lines = []
+    summary = farm.batch(shots[:1], tmp_path, scheduler=cluster.scheduler_address, chunk_frames=100, retries=0,
+                         progress=lines.append, method="local", clusters=1000)
+    (shot,) = summary["shots"]
+    assert shot["status"] == "incomplete" and shot["clusters"]["status"] == "failed"
+    assert "must not exceed the number of triangles" in shot["clusters"]["error"]
+    assert [c["status"] for c in shot["chunks"]] == ["failed", "failed"]
+    assert all(c["error"].startswith("no clusters: bend.usda clusters: ") for c in shot["chunks"])
+    assert any("bend.usda clusters FAILED after 1 tries" in ln for ln in lines), lines
+    assert not (tmp_path / "bend" / farm.CLUSTERS_NAME).exists() and farm.batch_exit_status(summary) == 1
+
+
 @pytest.mark.parametrize("name", ["bend", "twist"])
 def test_local_chunks_on_the_shots_clusters_merge_to_the_whole(tmp_path, capsys, shots, whole_local, name):
     """`wvp cluster IN -o clusters.json`, then `wvp correct --method local -f A:B --layer-only --clusters-from

@@ -5,7 +5,8 @@ cylinders of ``--segments`` × ``--rings``, bent and twisted by LBS over ``--fra
 each from a cold output folder:
 
 1. ``loop``: the same chunk jobs and merges as ``wvp batch``, one after the other in this process
-   (:func:`wvp.farm.run_chunk`, :func:`wvp.farm.merge`): the work without Dask;
+   (:func:`wvp.farm.run_chunk`, :func:`wvp.farm.merge`; ``--method local``: each shot's clusters task,
+   :func:`wvp.farm.run_clusters`, before its chunks): the work without Dask;
 2. ``dask 1``: :func:`wvp.farm.batch` on a ``LocalCluster`` of 1 worker process;
 3. ``dask 2``: the same on 2 workers.
 
@@ -57,8 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--segments", type=int, default=32, help="cylinder segments (default 32)")
     p.add_argument("--rings", type=int, default=100, help="cylinder rings (default 100)")
     p.add_argument("--chunk-frames", type=int, default=100, help="frames per chunk task (default 100)")
-    p.add_argument("--method", choices=("global", "deformation"), default="deformation",
-                   help="correction method (default deformation)")
+    p.add_argument("--method", choices=("global", "deformation", "local"), default="deformation",
+                   help="correction method (default deformation; local: one clusters task per shot first)")
     p.add_argument("--device", default="cpu", help="device of the chunk tasks (default cpu)")
     p.add_argument("--workers", default="1,2", help="LocalCluster sizes to time (default 1,2)")
     p.add_argument("--cache-dir", default=None, help="where the shots live (default: $TMPDIR/wvp-bench-batch)")
@@ -98,13 +99,20 @@ def run(argv=None) -> int:
     out = fresh("loop")
     t0 = time.perf_counter()
     tasks = [t for shot in shots for t in farm.plan_shot(shot, out, chunk_frames=args.chunk_frames)]
+    run_options = dict(options, device=args.device, workers=1)
+    clusters = {}
     for task in tasks:
         Path(task.layer).parent.mkdir(parents=True, exist_ok=True)
-        farm.run_chunk(task, dict(options, device=args.device, workers=1))
+        if args.method == "local" and task.shot not in clusters:  # as wvp batch: the shot's clusters first
+            ctask = farm.plan_clusters(task.shot, out)
+            farm.run_clusters(ctask, run_options)
+            clusters[task.shot] = ctask.path
+        farm.run_chunk(task, run_options, clusters.get(task.shot))
     for shot in shots:
         layers = [t.layer for t in tasks if t.shot == str(shot)]
         farm.merge(layers, out / f"{farm.shot_name(shot)}.usda")
-    figures["tasks"] = len(tasks)
+    figures["tasks"] = len(tasks) + len(clusters)  # chunk tasks, and with --method local a clusters task a shot
+    figures["clusters_tasks"] = len(clusters)
     figures["loop_s"] = time.perf_counter() - t0
     ok = True
     for workers in (int(w) for w in args.workers.split(",")):
@@ -121,7 +129,8 @@ def run(argv=None) -> int:
             figures[f"dask{workers}_s"] = time.perf_counter() - t1
         ok = ok and farm.batch_exit_status(summary) in (0, 3)
     print(f"wvp bench batch: {args.shots} shots x {args.frames} frames x {figures['points']} points "
-          f"({args.method}), {figures['tasks']} chunk tasks of {args.chunk_frames} frames, device {args.device}, "
+          f"({args.method}), {len(tasks)} chunk tasks of {args.chunk_frames} frames"
+          + (f" + {len(clusters)} clusters tasks" if clusters else "") + f", device {args.device}, "
           f"{os.cpu_count()} CPUs")
     print(f"  plain loop (this process)     {figures['loop_s']:7.2f} s")
     for workers in (int(w) for w in args.workers.split(",")):
