@@ -252,16 +252,22 @@ def draw_fig5_4(fig, data):
     ax.set_ylabel("ms per corrected frame")
     ax.set_yscale("log")
     ax2.set_ylabel("s to build the clusters (once per shot)")
-    for a in (ax, ax2):
+    _cluster_axes((ax, ax2), data["rows"])
+    fig.suptitle(f"Fig. 5.4: time vs clusters ({data['model']}, {data['points']:,} points, "
+                 f"{data['frames']} frames; local S=0; wvp: joint solve, paper: per cluster)", fontsize=9)
+
+
+def _cluster_axes(axes, rows):
+    """Figs. 5.4–5.5: a log cluster-count x axis ticked at the swept counts, grid and legend, on each axis."""
+    ks = sorted({r["clusters"] for r in rows})
+    for a in axes:
         a.set_xlabel("clusters")
         a.set_xscale("log")
-        a.set_xticks(sorted({r["clusters"] for r in data["rows"]}))
-        a.set_xticklabels([str(k) for k in sorted({r["clusters"] for r in data["rows"]})])
+        a.set_xticks(ks)
+        a.set_xticklabels([str(k) for k in ks])
         a.minorticks_off()
         a.grid(alpha=0.3)
         a.legend(fontsize=6)
-    fig.suptitle(f"Fig. 5.4: time vs clusters ({data['model']}, {data['points']:,} points, "
-                 f"{data['frames']} frames; local S=0; wvp: joint solve, paper: per cluster)", fontsize=9)
 
 
 def draw_fig5_5(fig, data):
@@ -282,14 +288,7 @@ def draw_fig5_5(fig, data):
     ax2.set_ylabel("worst relative shell volume error")
     ax2.set_yscale("log")
     ax2.axhline(1e-4, color="k", lw=0.6, ls=":")
-    for a in (ax, ax2):
-        a.set_xlabel("clusters")
-        a.set_xscale("log")
-        a.set_xticks(sorted({r["clusters"] for r in data["rows"]}))
-        a.set_xticklabels([str(k) for k in sorted({r["clusters"] for r in data["rows"]})])
-        a.minorticks_off()
-        a.grid(alpha=0.3)
-        a.legend(fontsize=6)
+    _cluster_axes((ax, ax2), data["rows"])
     fig.suptitle(f"Fig. 5.5: frames/s and error vs clusters ({data['model']}, {data['points']:,} points; "
                  "dotted: global DG P2P)", fontsize=9)
 
