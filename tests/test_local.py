@@ -9,7 +9,9 @@ import wvp
 from wvp import cluster as cl
 from wvp import scenes
 from wvp.core.corrector import VolumeCorrector
+from wvp.kernels import cluster_blocks as cbk
 from wvp.kernels import cluster_solve as csk
+from wvp.tolerances import BLOCK_DIM
 
 JOINT = 4.0  # the classic elbow's joint, the middle of its joint region (scenes.bend_rig on a length-8 cylinder)
 
@@ -151,6 +153,103 @@ def test_cluster_volumes_and_targets_match_numpy(elbow):
     change = sch.change.numpy()[: F * k].reshape(F, k)
     np.testing.assert_allclose(change[1:], expected[1:], rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(change.sum(axis=1), shell_change, atol=1e-9)
+
+
+def _block_sums(sch, kind, F, name, count, inputs, shapes):
+    """Launch ``cluster_blocks.<kind>_<name>`` on the CPU into fresh float64 outputs (``(dtype, length)``s)."""
+    outs = [wp.zeros(n, dtype=dtype, device="cpu") for dtype, n in shapes]
+    if kind == "tile":
+        wp.launch(getattr(cbk, "tile_" + name), dim=(F, count), inputs=inputs, outputs=outs, block_dim=BLOCK_DIM,
+                  device="cpu")
+    else:
+        wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outs,
+                  device="cpu")
+    return [o.numpy().copy() for o in outs]
+
+
+@pytest.mark.parametrize("kind", ["tile", "serial"])
+def test_block_sums_match_numpy(elbow, kind):
+    """The block-reduced sums (tiled: CUDA's kernels, run here on the CPU; serial: the CPU's) against float64
+    transcriptions from the same points, gradients, weights and step owners: the additive cluster and shell
+    volumes, every entry of the Jacobian ``J[a, c] = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` (border
+    triangles add off-diagonal entries), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
+    denominators; the rigid volumes and fit sums against the other kernel."""
+    pts, topo, frames = elbow
+    vc, res = _corrector(frames, topo, pts)
+    sch, C, lay = vc.schedule, res.clusters, vc.dt.layout
+    k, F, shells = C.count, len(frames), vc.shell_count
+    p32, w32, owner = sch.p.numpy()[:F].copy(), sch.w_step.numpy()[:F].copy(), sch.step_owner.numpy()[:F].copy()
+    g32 = sch.g.numpy()[:F].copy()
+    assert (owner != C.vertex_cluster[np.maximum(lay.vertex_of_slot, 0)][None]).any()  # border steps exist
+    p, g, w = p32.astype(np.float64), g32.astype(np.float64), w32.astype(np.float64)
+    tos = lay.triangle_of_slot
+    tri = lay.triangle_slots[tos >= 0]
+    lab = C.labels[tos[tos >= 0]]
+    o = vc.origin.numpy()[C.shell[lab]]
+    r = [p[:, tri[:, j]] - o for j in range(3)]
+    vol = np.einsum("fti,fti->ft", r[0], np.cross(r[1], r[2])) / 6.0
+    volume = np.stack([np.bincount(lab, weights=row, minlength=k) for row in vol])
+    jac = np.zeros((F, k, k))
+    for j in range(3):
+        c = owner[:, tri[:, j]]
+        d = (w32[:, tri[:, j], None] * g32[:, tri[:, j]]).astype(np.float64)  # w g in float32, as the kernel
+        term = np.einsum("fti,fti->ft", np.cross(r[(j + 1) % 3], r[(j + 2) % 3]), d) / 6.0
+        f_idx = np.broadcast_to(np.arange(F)[:, None], c.shape)
+        keep = c >= 0
+        np.add.at(jac, (f_idx[keep], np.broadcast_to(lab, c.shape)[keep], c[keep]), term[keep])
+    args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
+            vc.origin, 0, 1, 1, k, shells]
+    cv, sv, jv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
+                             [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k)])
+    np.testing.assert_allclose(cv.reshape(F, k), volume, rtol=0, atol=1e-12 * np.abs(volume).max())
+    np.testing.assert_allclose(sv.reshape(F, shells)[:, 0], volume.sum(axis=1), rtol=1e-13)
+    assert np.count_nonzero(jac * (1 - np.eye(k))) > 0
+    np.testing.assert_allclose(jv.reshape(F, k, k), jac, rtol=0, atol=1e-12 * np.abs(jac).max())
+    # gradients, rates along w_step, Eq. 4.2's denominators (denominators on)
+    normal = np.cross(r[1] - r[0], r[2] - r[0])
+    grad = np.zeros_like(p)
+    for j in range(3):
+        for f in range(F):
+            np.add.at(grad[f], tri[:, j], normal[f] / 6.0)
+    slot_owner = sch.slot_owner.numpy()
+    gg = np.einsum("fsi,fsi->fs", grad, grad)
+    rate = np.stack([np.bincount(owner[f][owner[f] >= 0], weights=(w[f] * gg[f])[owner[f] >= 0], minlength=k)
+                     for f in range(F)])
+    den = np.stack([np.bincount(slot_owner[slot_owner >= 0], weights=gg[f][slot_owner >= 0], minlength=k)
+                    for f in range(F)])
+    g_out = wp.zeros_like(sch.g)
+    args = [sch.p[:F], vc.dt.incidence_offsets, vc.dt.incidence_pairs, sch.w_step, sch.step_owner, sch.vertex_slot,
+            sch.vertex_cluster, 1, k, g_out]
+    rv, dv = _vertex_sums(sch, kind, F, args, k)
+    np.testing.assert_allclose(g_out.numpy()[:F], grad, rtol=0, atol=1e-5 * np.abs(grad).max())
+    np.testing.assert_allclose(rv.reshape(F, k), rate, rtol=1e-5)
+    np.testing.assert_allclose(dv.reshape(F, k), den, rtol=1e-5)
+    # the rigid volumes and the fit sums: the tiled and the serial kernel agree
+    sums = {}
+    for variant in ("tile", "serial"):
+        sums[variant] = (
+            _block_sums(sch, variant, F, "rigid_volumes", sch.triangle_count,
+                        [sch.p[:F], sch.tri_slots, sch.tri_cluster, sch.apex, k], [(wp.float64, F * k)])[0],
+            *_block_sums(sch, variant, F, "fit_sums", sch.member_total,
+                         [sch.p[:F], sch.member_slot, sch.member_cluster, sch.member_rest, k],
+                         [(wp.vec3d, F * k), (wp.mat33d, F * k)]))
+    for a, b in zip(sums["tile"], sums["serial"]):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+    np.testing.assert_allclose(sums[kind][0].reshape(F, k), sch.measured.numpy()[: F * k].reshape(F, k),
+                               rtol=0, atol=1e-12 * np.abs(sums[kind][0]).max())
+
+
+def _vertex_sums(sch, kind, F, args, k):
+    """``cluster_blocks.<kind>_vertex_terms`` on the CPU: ``(shell rates, denominators)`` float64 [F k]."""
+    rate, den = wp.zeros(F * k, dtype=wp.float64, device="cpu"), wp.zeros(F * k, dtype=wp.float64, device="cpu")
+    count = sch.vertex_count
+    if kind == "tile":
+        wp.launch(cbk.tile_vertex_terms, dim=(F, count), inputs=args[:-1], outputs=[args[-1], rate, den],
+                  block_dim=BLOCK_DIM, device="cpu")
+    else:
+        wp.launch(cbk.serial_vertex_terms, dim=(F, count // BLOCK_DIM), inputs=args[:-1],
+                  outputs=[args[-1], rate, den], device="cpu")
+    return rate.numpy().copy(), den.numpy().copy()
 
 
 @pytest.mark.parametrize("joint", [1, 0])

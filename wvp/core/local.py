@@ -32,14 +32,32 @@ import warp as wp
 
 from .. import cluster as cl
 from ..kernels import cluster as clk
+from ..kernels import cluster_blocks as cbk
 from ..kernels import cluster_solve as csk
-from ..tolerances import tol
+from ..tolerances import BLOCK_DIM, tol
 from .schedules import Schedule, _mean_edge_length
 
 #: No vertex moves more than this many mean rest edge lengths in one pass (the trust region of a step).
 STEP_CAP_EDGES = 2.0
 
-__all__ = ["Local"]
+__all__ = ["Local", "cluster_blocks"]
+
+
+def cluster_blocks(cluster: np.ndarray, k: int, block: int = BLOCK_DIM) -> tuple[np.ndarray, np.ndarray]:
+    """The block layout of :mod:`wvp.kernels.cluster_blocks` for entries whose clusters are ``cluster``
+    (int [n], each in [0, k)): ``(entry, entry_cluster)``, int64 [m] each, ``m`` a multiple of ``block``: the
+    entries sorted by cluster (stable), each cluster's run padded to a multiple of ``block`` with entry -1
+    (a cluster without entries takes no block), so every block of ``block`` holds one cluster."""
+    cluster = np.asarray(cluster, dtype=np.int64)
+    order = np.argsort(cluster, kind="stable")
+    counts = np.bincount(cluster, minlength=k)
+    padded = -(-counts // block) * block
+    entry = np.full(int(padded.sum()), -1, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(padded)[:-1]])
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(len(cluster)) - np.repeat(first, counts)  # position within its cluster's run
+    entry[np.repeat(starts, counts) + rank] = order
+    return entry, np.repeat(np.arange(k), padded)
 
 class _Loops:
     """The open shells' boundary loops on the device (their virtual caps close the shell volume)."""
@@ -88,6 +106,7 @@ class Local(Schedule):
         if clusters.labels.shape != (topo.triangle_count,):
             raise ValueError(f"clusters label {clusters.labels.shape[0]} triangles, the mesh has {topo.triangle_count}")
         self.clusters = clusters
+        wp.load_module(cbk, device=dev)  # on the constructing thread, as the corrector loads the others
         self.paper = s.mode == "paper"
         # the effective solver: the paper step is Eq. 4.2's per cluster, so paper mode never solves jointly
         # (and allocates no Jacobian: solve_frames leaves it untouched there)
@@ -98,16 +117,24 @@ class Local(Schedule):
         labels = clusters.labels.astype(np.int64)
         tos = lay.triangle_of_slot.astype(np.int64)
         real = np.flatnonzero(tos >= 0)
-        tri_cluster = labels[tos[real]]
-        order = np.argsort(tri_cluster, kind="stable")  # one cluster's triangles together: fewer atomic clashes
-        self.triangle_count = len(real)
-        self.tri_slots = wp.array(lay.triangle_slots[real][order].astype(np.int32), dtype=wp.vec3i, device=dev)
-        self.tri_cluster = i32(tri_cluster[order])
-        self.tri_slot_id = i32(real[order])
+        # every per-cluster sum runs over blocks of one cluster's entries (module docstring of cluster_blocks)
+        self.tiled = dev.startswith("cuda")
+        entry, entry_cluster = cluster_blocks(labels[tos[real]], k)
+        pad = entry < 0
+        self.triangle_count = len(entry)
+        tri = np.where(pad[:, None], -1, lay.triangle_slots[real[np.maximum(entry, 0)]])
+        self.tri_slots = wp.array(tri.astype(np.int32), dtype=wp.vec3i, device=dev)
+        self.tri_cluster = i32(entry_cluster)
+        self.tri_slot_id = i32(np.where(pad, -1, real[np.maximum(entry, 0)]))
         self.triangle_cluster = i32(np.where(tos >= 0, labels[np.maximum(tos, 0)], -1))
         vos = lay.vertex_of_slot.astype(np.int64)
         owner = np.where(vos >= 0, clusters.vertex_cluster[np.maximum(vos, 0)], -1)
         self.slot_owner = i32(owner)
+        owned = np.flatnonzero(owner >= 0)
+        entry, entry_cluster = cluster_blocks(owner[owned], k)
+        self.vertex_count = len(entry)
+        self.vertex_slot = i32(np.where(entry < 0, -1, owned[np.maximum(entry, 0)]))
+        self.vertex_cluster = i32(entry_cluster)
         self.cluster_shell = i32(clusters.shell)
         self.neighbour_offsets = i32(clusters.neighbour_offsets)
         self.neighbour_indices = i32(clusters.neighbour_indices if len(clusters.neighbour_indices) else [0])
@@ -115,11 +142,13 @@ class Local(Schedule):
         welded = np.asarray(rest, dtype=np.float64)[topo.weld_representative]
         key = np.unique(np.repeat(labels, 3) * topo.vertex_count + topo.triangles.ravel().astype(np.int64))
         member_cluster, member_vertex = key // topo.vertex_count, key % topo.vertex_count
-        self.member_slot = i32(lay.slot_of_vertex[member_vertex])
-        self.member_cluster = i32(member_cluster)
-        self.member_rest = wp.array(welded[member_vertex] - clusters.centres[member_cluster], dtype=wp.vec3d,
-                                    device=dev)
-        self.member_total = len(key)
+        entry, entry_cluster = cluster_blocks(member_cluster, k)
+        member = np.maximum(entry, 0)
+        self.member_slot = i32(np.where(entry < 0, -1, lay.slot_of_vertex[member_vertex[member]]))
+        self.member_cluster = i32(entry_cluster)
+        self.member_rest = wp.array(welded[member_vertex[member]] - clusters.centres[member_cluster[member]],
+                                    dtype=wp.vec3d, device=dev)
+        self.member_total = len(entry)
         self.member_count = wp.array(np.bincount(member_cluster, minlength=k).astype(np.float64), dtype=wp.float64,
                                      device=dev)
         self.rest_centre = wp.array(clusters.centres, dtype=wp.vec3d, device=dev)
@@ -169,15 +198,25 @@ class Local(Schedule):
 
     # -- the parts of a pass ----------------------------------------------------------------------------
 
+    def _sum(self, name: str, F: int, count: int, inputs: list, outputs: list) -> None:
+        """Launch the block-reduced sum ``name`` of :mod:`wvp.kernels.cluster_blocks` over ``F`` frames of
+        ``count`` padded entries: the tiled kernel on CUDA, the block-serial one on the CPU."""
+        if self.tiled:
+            wp.launch(getattr(cbk, "tile_" + name), dim=(F, count), inputs=inputs, outputs=outputs,
+                      block_dim=BLOCK_DIM, device=self.vc.device)
+        else:
+            wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
+                      device=self.vc.device)
+
     def _volumes(self, points: wp.array, F: int, cluster_volume: wp.array, shell_volume: wp.array) -> None:
         """The additive cluster volumes and the shell volumes of ``F`` frames of ``points``."""
         vc, dev = self.vc, self.vc.device
         cluster_volume.zero_()
         shell_volume.zero_()
-        wp.launch(clk.triangle_terms, dim=(F, self.triangle_count),
-                  inputs=[points, self.g, self.w, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                          vc.origin, 1 if self.paper else 0, 1, 0, self.k, vc.shell_count],
-                  outputs=[cluster_volume, shell_volume, self.jacobian], device=dev)
+        self._sum("triangle_terms", F, self.triangle_count,
+                  [points, self.g, self.w, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
+                   vc.origin, 1 if self.paper else 0, 1, 0, self.k, vc.shell_count],
+                  [cluster_volume, shell_volume, self.jacobian])
         self.shell_loops.volumes(points, F, vc.shell_count, shell_volume, dev)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
@@ -189,33 +228,33 @@ class Local(Schedule):
         self.position_sum.zero_()
         self.covariance.zero_()
         volume.zero_()
-        wp.launch(clk.fit_sums, dim=(F, self.member_total),
-                  inputs=[points, self.member_slot, self.member_cluster, self.member_rest, k],
-                  outputs=[self.position_sum, self.covariance], device=dev)
+        self._sum("fit_sums", F, self.member_total,
+                  [points, self.member_slot, self.member_cluster, self.member_rest, k],
+                  [self.position_sum, self.covariance])
         wp.launch(clk.apexes, dim=(F, k),
                   inputs=[self.position_sum, self.covariance, self.member_count, self.rest_centre, self.rest_apex, k],
                   outputs=[self.apex], device=dev)
-        wp.launch(clk.rigid_volumes, dim=(F, self.triangle_count),
-                  inputs=[points, self.tri_slots, self.tri_cluster, self.apex, k], outputs=[volume], device=dev)
+        self._sum("rigid_volumes", F, self.triangle_count,
+                  [points, self.tri_slots, self.tri_cluster, self.apex, k], [volume])
         return volume
 
     def _jacobian(self, weight: wp.array) -> None:
         """The triangles' shares of ``J`` along ``weight`` (wvp mode; after the gradients)."""
-        vc, dev, F = self.vc, self.vc.device, self.F
-        wp.launch(clk.triangle_terms, dim=(F, self.triangle_count),
-                  inputs=[self.p[:F], self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster,
-                          self.cluster_shell, vc.origin, 0, 0, 1, self.k, vc.shell_count],
-                  outputs=[self.cluster_volume, self.shell_volume, self.jacobian], device=dev)
+        vc, F = self.vc, self.F
+        self._sum("triangle_terms", F, self.triangle_count,
+                  [self.p[:F], self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
+                   vc.origin, 0, 0, 1, self.k, vc.shell_count],
+                  [self.cluster_volume, self.shell_volume, self.jacobian])
 
     def _vertex_terms(self, weight: wp.array) -> None:
         """The gradients, the shell rates ``G`` along ``weight``, Eq. 4.2's denominators."""
-        vc, dt, F = self.vc, self.vc.dt, self.F
+        dt, F = self.vc.dt, self.F
         self.rate.zero_()
         self.paper_denominator.zero_()
-        wp.launch(clk.vertex_terms, dim=(F, dt.slot_count),
-                  inputs=[self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner,
-                          self.slot_owner, self.k],
-                  outputs=[self.g, self.rate, self.paper_denominator], device=vc.device)
+        self._sum("vertex_terms", F, self.vertex_count,
+                  [self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner, self.vertex_slot,
+                   self.vertex_cluster, 1 if self.paper else 0, self.k],
+                  [self.g, self.rate, self.paper_denominator])
 
     def _weights(self, weight: wp.array) -> None:
         """``self.w`` [F, slots] from the deformation weights ``weight`` (module docstring)."""

@@ -1,18 +1,20 @@
-"""Kernels of the local method (thesis Ch. 4, method §7): per-cluster volumes, their Jacobian, the frame
-targets (Eq. 4.3), the step owners, the no-flip safeguard and the step, Eq. 4.4–4.5 weights, batched over
-frames. The per-frame solve is :mod:`wvp.kernels.cluster_solve`; orchestration :mod:`wvp.core.local`; the
-host reference of the clusters and of Eq. 4.3–4.5 is :mod:`wvp.cluster`.
+"""Kernels of the local method (thesis Ch. 4, method §7): the clusters' apexes, the frame targets (Eq. 4.3),
+the step owners, the no-flip safeguard and the step, Eq. 4.4–4.5 weights, batched over frames. The
+per-cluster sums (volumes, their Jacobian, the shell rates, the rigid fits) are block-reduced in
+:mod:`wvp.kernels.cluster_blocks`; the per-frame solve is :mod:`wvp.kernels.cluster_solve`; orchestration
+:mod:`wvp.core.local`; the host reference of the clusters and of Eq. 4.3–4.5 is :mod:`wvp.cluster`.
 
 Layout: points, gradients and weights are frame-major ``[frames, slots]`` (the corrector's slot layout);
 per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``.
-Triangles come as one list of vertex-slot triples sorted by cluster (``tri_slots``, ``tri_cluster``).
+Triangles come as one list of vertex-slot triples sorted by cluster in blocks of one cluster each
+(``tri_slots``, ``tri_cluster``; a padding entry is ``(-1, -1, -1)``, see :mod:`wvp.kernels.cluster_blocks`).
 
 Two volumes per cluster:
 
-- the **additive** volume (:func:`triangle_terms`): the cones of the cluster's triangles to its shell's
+- the **additive** volume (``cluster_blocks.tile_triangle_terms``): the cones of the cluster's triangles to its shell's
   origin (paper: the thesis prisms, Eq. 2.1). They add up to the shell's volume (open shells: plus the
   virtual caps), so restoring them restores the shell; this is what the correction solves for.
-- the **rigid-invariant** volume (§4.3's per-cluster volume in wvp mode, :func:`rigid_volumes`): the cones
+- the **rigid-invariant** volume (§4.3's per-cluster volume in wvp mode, ``cluster_blocks.tile_rigid_volumes``): the cones
   to an apex that is the shell's rest centroid in the rest pose and is carried by the cluster's best-fit
   rigid motion in a frame (:func:`apexes`), so a cluster that only moves keeps it. Its change
   ``ΔV_c`` says how much volume cluster ``c`` lost (:func:`frame_targets`).
@@ -24,8 +26,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from .normals import ring_normal_sum
-from .terms import cone_volume, flip_bounds, gradient, prism_volume
+from .terms import cone_volume, flip_bounds, prism_volume
 
 
 @wp.func
@@ -34,77 +35,6 @@ def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) ->
     if prism != 0:
         return prism_volume(a, b, c)
     return cone_volume(a, b, c, o)
-
-
-@wp.kernel
-def triangle_terms(
-    points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
-    step_owner: wp.array2d(dtype=wp.int32),
-    tri_slots: wp.array(dtype=wp.vec3i),
-    tri_cluster: wp.array(dtype=wp.int32),
-    cluster_shell: wp.array(dtype=wp.int32),
-    shell_origin: wp.array(dtype=wp.vec3d),
-    prism: int,
-    volumes: int,
-    jacobian_on: int,
-    k: int,
-    shells: int,
-    cluster_volume: wp.array(dtype=wp.float64),
-    shell_volume: wp.array(dtype=wp.float64),
-    jacobian: wp.array(dtype=wp.float64),
-):
-    """Launch [frames, triangles]: adds triangle ``t``'s volume term (cone to its shell's origin, or prism) to
-    its cluster and shell (``volumes``) and its share of row ``cluster(t)`` of the Jacobian (``jacobian_on``;
-    wvp mode only)."""
-    f, t = wp.tid()
-    a_cl = tri_cluster[t]
-    tri = tri_slots[t]
-    p0 = wp.vec3d(points[f, tri[0]])
-    p1 = wp.vec3d(points[f, tri[1]])
-    p2 = wp.vec3d(points[f, tri[2]])
-    s = cluster_shell[a_cl]
-    o = shell_origin[s]
-    if volumes != 0:
-        vol = volume_of(p0, p1, p2, o, prism)
-        wp.atomic_add(cluster_volume, f * k + a_cl, vol)
-        wp.atomic_add(shell_volume, f * shells + s, vol)
-    if jacobian_on != 0:
-        r0 = p0 - o
-        r1 = p1 - o
-        r2 = p2 - o
-        row = f * k * k + a_cl * k
-        six = wp.float64(6.0)
-        for j in range(3):
-            v = tri[j]
-            c = step_owner[f, v]
-            if c >= 0:
-                d = wp.vec3d(gradients[f, v] * weight[f, v])
-                dv = wp.cross(r1, r2)
-                if j == 1:
-                    dv = wp.cross(r2, r0)
-                elif j == 2:
-                    dv = wp.cross(r0, r1)
-                wp.atomic_add(jacobian, row + c, wp.dot(dv, d) / six)
-
-
-@wp.kernel
-def rigid_volumes(
-    points: wp.array2d(dtype=wp.vec3),
-    tri_slots: wp.array(dtype=wp.vec3i),
-    tri_cluster: wp.array(dtype=wp.int32),
-    apex: wp.array(dtype=wp.vec3d),
-    k: int,
-    volume: wp.array(dtype=wp.float64),
-):
-    """Launch [frames, triangles]: each cluster's rigid-invariant volume, the cones of its triangles to its
-    apex of :func:`apexes` (§4.3's per-cluster volume in wvp mode)."""
-    f, t = wp.tid()
-    c = tri_cluster[t]
-    tri = tri_slots[t]
-    wp.atomic_add(volume, f * k + c, cone_volume(wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
-                                                 wp.vec3d(points[f, tri[2]]), apex[f * k + c]))
 
 
 @wp.kernel
@@ -146,26 +76,6 @@ def cap_volumes(
 
 
 @wp.kernel
-def fit_sums(
-    points: wp.array2d(dtype=wp.vec3),
-    member_slot: wp.array(dtype=wp.int32),
-    member_cluster: wp.array(dtype=wp.int32),
-    member_rest: wp.array(dtype=wp.vec3d),
-    k: int,
-    position_sum: wp.array(dtype=wp.vec3d),
-    covariance: wp.array(dtype=wp.mat33d),
-):
-    """Launch [frames, members] over the (cluster, vertex) pairs of every cluster's triangles:
-    ``Σ x`` and ``H = Σ r xᵀ`` per cluster (``r = x⁰ − μ⁰_c``, the rest offset from the cluster's rest centre),
-    the sums of the cluster's best-fit rigid motion (:func:`apexes`)."""
-    f, m = wp.tid()
-    c = member_cluster[m]
-    x = wp.vec3d(points[f, member_slot[m]])
-    wp.atomic_add(position_sum, f * k + c, x)
-    wp.atomic_add(covariance, f * k + c, wp.outer(member_rest[m], x))
-
-
-@wp.kernel
 def apexes(
     position_sum: wp.array(dtype=wp.vec3d),
     covariance: wp.array(dtype=wp.mat33d),
@@ -194,34 +104,6 @@ def apexes(
 
 
 @wp.kernel
-def vertex_terms(
-    points: wp.array2d(dtype=wp.vec3),
-    incidence_offsets: wp.array(dtype=wp.int32),
-    incidence_pairs: wp.array(dtype=wp.vec2i),
-    weight: wp.array2d(dtype=wp.float32),
-    step_owner: wp.array2d(dtype=wp.int32),
-    slot_owner: wp.array(dtype=wp.int32),
-    k: int,
-    gradients: wp.array2d(dtype=wp.vec3),
-    shell_rate: wp.array(dtype=wp.float64),
-    paper_denominator: wp.array(dtype=wp.float64),
-):
-    """Launch [frames, slots]: ``g_v = 1/6 Σ n_t``; ``G_c += w_v |g_v|²`` over the vertices ``c`` steps (the
-    shell volume's rate along cluster ``c``'s step); ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's
-    denominator, paper mode)."""
-    f, s = wp.tid()
-    g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
-    gradients[f, s] = g
-    gg = wp.float64(wp.dot(g, g))
-    c = step_owner[f, s]
-    if c >= 0:
-        wp.atomic_add(shell_rate, f * k + c, wp.float64(weight[f, s]) * gg)
-    o = slot_owner[s]
-    if o >= 0:
-        wp.atomic_add(paper_denominator, f * k + o, gg)
-
-
-@wp.kernel
 def step_bounds(
     input_points: wp.array2d(dtype=wp.vec3),
     points: wp.array2d(dtype=wp.vec3),
@@ -239,6 +121,8 @@ def step_bounds(
     normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none)."""
     f, t = wp.tid()
     tri = tri_slots[t]
+    if tri[0] < 0:  # padding of the cluster blocks
+        return
     d0 = wp.vec3d()
     d1 = wp.vec3d()
     d2 = wp.vec3d()
@@ -341,7 +225,7 @@ def frame_targets(
     """Launch [frames], on the input (first pass): each cluster's volume change and target.
 
     1. ``ΔV_c = Vol_c(rest) − Vol_c`` of the §4.3 per-cluster volume ``measured_volume`` (wvp: rigid-invariant,
-       :func:`rigid_volumes`; paper: the prisms);
+       ``cluster_blocks.tile_rigid_volumes``; paper: the prisms);
     2. ``smooth`` Jacobi rounds of Eq. 4.3, ``ΔV_c ← (Σ_{j∈N_c} ΔV_j + ΔV_c) / (|N_c| + 1)``;
     3. the shell-level constraint: what the shell must still gain, ``R_s = (V⁰_s − V_s) − Σ_{c∈s} ΔV_c``
        (smoothing's change of the total and the clusters' volumes not adding up to the shell's), shared in
@@ -349,7 +233,7 @@ def frame_targets(
        the changes add up to the shell's exactly and a cluster that did not change gets none.
 
     ``change`` receives ``ΔV_c``, ``share`` the proportions and ``target`` ``cluster_volume + ΔV_c`` (the additive
-    cluster volume of :func:`triangle_terms`, which the correction restores). ``scratch`` holds ``2 k`` per
+    cluster volume of ``cluster_blocks.tile_triangle_terms``, which the correction restores). ``scratch`` holds ``2 k`` per
     frame, ``shell_sums`` ``3 × shells``."""
     f = wp.tid()
     base = f * k

@@ -1,0 +1,346 @@
+"""The local method's per-cluster sums, block-reduced (method §7; orchestration :mod:`wvp.core.local`).
+
+Layout (``wvp.core.local.cluster_blocks``): the entries of a sum (triangles, vertex slots, (cluster, vertex)
+members) are sorted by cluster and each cluster's run is padded to a multiple of ``BLOCK_DIM``, so every
+block of ``BLOCK_DIM`` entries belongs to one cluster (``*_cluster[entry]``, padding included); a padding
+entry has index -1 and adds 0. Every sum has two kernels with the same maths:
+
+- ``tile_*``: launch ``[frames, entries]``, block_dim ``BLOCK_DIM`` (CUDA): a thread per entry, then one
+  ``tile_sum`` + ``tile_atomic_add`` per block and sum, instead of one contended float64 atomic per entry;
+- ``serial_*``: launch ``[frames, entries / BLOCK_DIM]`` (CPU): a thread walks one block, one atomic per
+  block and sum. No tile operations: CPU workers launch these concurrently.
+
+Terms that do not belong to the block's cluster go out in per-entry atomics: the Jacobian's off-diagonal
+entries of a border triangle's corners stepped by another cluster, and the shell rate of a border vertex
+stepped by another cluster than its owner; they are few and spread over many addresses.
+
+Sums (``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``, as in
+:mod:`wvp.kernels.cluster`):
+
+- :func:`tile_triangle_terms`: the additive cluster and shell volumes and ``J[a, c] = Σ_{v stepped by c}
+  ⟨∂Vol_a/∂p_v, w_v g_v⟩``, ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic);
+- :func:`tile_vertex_terms`: ``g_v = 1/6 Σ n_t``, ``G_c = Σ_{v stepped by c} w_v |g_v|²`` and (paper) Eq. 4.2's
+  ``Σ_{v∈c} |g_v|²``;
+- :func:`tile_rigid_volumes`: the cones to the clusters' apexes (§4.3's rigid-invariant volume);
+- :func:`tile_fit_sums`: ``Σ x`` and ``H = Σ r xᵀ`` of the clusters' best-fit rigid motions.
+"""
+
+import warp as wp
+
+from ..tolerances import BLOCK_DIM
+from .cluster import volume_of
+from .normals import ring_normal_sum
+from .terms import cone_volume, gradient
+
+BLOCK = wp.constant(BLOCK_DIM)
+
+
+@wp.func
+def triangle_entry(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    tri: wp.vec3i,
+    a: int,
+    o: wp.vec3d,
+    prism: int,
+    volumes: int,
+    jacobian_on: int,
+    f: int,
+    k: int,
+    jacobian: wp.array(dtype=wp.float64),
+) -> wp.vec2d:
+    """Triangle ``tri`` of cluster ``a`` in frame ``f``: ``(its volume term (volumes), its share of J[a, a]
+    (jacobian_on))``; its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here."""
+    p0 = wp.vec3d(points[f, tri[0]])
+    p1 = wp.vec3d(points[f, tri[1]])
+    p2 = wp.vec3d(points[f, tri[2]])
+    vol = wp.float64(0.0)
+    diag = wp.float64(0.0)
+    if volumes != 0:
+        vol = volume_of(p0, p1, p2, o, prism)
+    if jacobian_on != 0:
+        r0 = p0 - o
+        r1 = p1 - o
+        r2 = p2 - o
+        six = wp.float64(6.0)
+        for j in range(3):
+            v = tri[j]
+            c = step_owner[f, v]
+            if c >= 0:
+                d = wp.vec3d(gradients[f, v] * weight[f, v])
+                dv = wp.cross(r1, r2)
+                if j == 1:
+                    dv = wp.cross(r2, r0)
+                elif j == 2:
+                    dv = wp.cross(r0, r1)
+                term = wp.dot(dv, d) / six
+                if c == a:
+                    diag += term
+                else:
+                    wp.atomic_add(jacobian, f * k * k + a * k + c, term)
+    return wp.vec2d(vol, diag)
+
+
+@wp.kernel
+def tile_triangle_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_origin: wp.array(dtype=wp.vec3d),
+    prism: int,
+    volumes: int,
+    jacobian_on: int,
+    k: int,
+    shells: int,
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's triangles
+    (cone to its shell's origin, or prism) to its cluster and shell (``volumes``) and their shares of row
+    ``a`` of the Jacobian (``jacobian_on``; wvp mode only)."""
+    f, t = wp.tid()
+    a = tri_cluster[t]
+    s = cluster_shell[a]
+    tri = tri_slots[t]
+    term = wp.vec2d()
+    if tri[0] >= 0:
+        term = triangle_entry(points, gradients, weight, step_owner, tri, a, shell_origin[s], prism, volumes,
+                              jacobian_on, f, k, jacobian)
+    vol = term[0]
+    diag = term[1]
+    if volumes != 0:
+        total = wp.tile_sum(wp.tile(vol))
+        wp.tile_atomic_add(cluster_volume, total, offset=f * k + a)
+        wp.tile_atomic_add(shell_volume, total, offset=f * shells + s)
+    if jacobian_on != 0:
+        wp.tile_atomic_add(jacobian, wp.tile_sum(wp.tile(diag)), offset=f * k * k + a * k + a)
+
+
+@wp.kernel
+def serial_triangle_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_origin: wp.array(dtype=wp.vec3d),
+    prism: int,
+    volumes: int,
+    jacobian_on: int,
+    k: int,
+    shells: int,
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+):
+    """:func:`tile_triangle_terms` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
+    f, b = wp.tid()
+    a = tri_cluster[b * BLOCK]
+    s = cluster_shell[a]
+    o = shell_origin[s]
+    acc = wp.vec2d()
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = tri_slots[t]
+        if tri[0] >= 0:
+            acc += triangle_entry(points, gradients, weight, step_owner, tri, a, o, prism, volumes, jacobian_on,
+                                  f, k, jacobian)
+    if volumes != 0:
+        wp.atomic_add(cluster_volume, f * k + a, acc[0])
+        wp.atomic_add(shell_volume, f * shells + s, acc[0])
+    if jacobian_on != 0:
+        wp.atomic_add(jacobian, f * k * k + a * k + a, acc[1])
+
+
+@wp.func
+def vertex_entry(
+    points: wp.array2d(dtype=wp.vec3),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    f: int,
+    s: int,
+    owner: int,
+    k: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+    shell_rate: wp.array(dtype=wp.float64),
+) -> wp.vec2d:
+    """Slot ``s`` (owned by cluster ``owner``) in frame ``f``: writes ``g_v``; returns ``(w_v |g_v|² if
+    ``owner`` steps it, |g_v|²)``; the rate of a vertex another cluster steps is added to ``shell_rate`` here."""
+    g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
+    gradients[f, s] = g
+    gg = wp.float64(wp.dot(g, g))
+    c = step_owner[f, s]
+    rate = wp.float64(0.0)
+    if c == owner:
+        rate = wp.float64(weight[f, s]) * gg
+    elif c >= 0:
+        wp.atomic_add(shell_rate, f * k + c, wp.float64(weight[f, s]) * gg)
+    return wp.vec2d(rate, gg)
+
+
+@wp.kernel
+def tile_vertex_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    vertex_slot: wp.array(dtype=wp.int32),
+    vertex_cluster: wp.array(dtype=wp.int32),
+    denominators: int,
+    k: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, padded vertices], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t``; ``G_c += w_v |g_v|²`` over
+    the vertices ``c`` steps (the shell volume's rate along cluster ``c``'s step); with ``denominators``
+    (paper mode) ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's denominator)."""
+    f, i = wp.tid()
+    c = vertex_cluster[i]
+    s = vertex_slot[i]
+    term = wp.vec2d()
+    if s >= 0:
+        term = vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, k, gradients,
+                            shell_rate)
+    rate = term[0]
+    gg = term[1]
+    wp.tile_atomic_add(shell_rate, wp.tile_sum(wp.tile(rate)), offset=f * k + c)
+    if denominators != 0:
+        wp.tile_atomic_add(paper_denominator, wp.tile_sum(wp.tile(gg)), offset=f * k + c)
+
+
+@wp.kernel
+def serial_vertex_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    vertex_slot: wp.array(dtype=wp.int32),
+    vertex_cluster: wp.array(dtype=wp.int32),
+    denominators: int,
+    k: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+):
+    """:func:`tile_vertex_terms` for the CPU: launch [frames, padded vertices / BLOCK_DIM]."""
+    f, b = wp.tid()
+    c = vertex_cluster[b * BLOCK]
+    acc = wp.vec2d()
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        s = vertex_slot[i]
+        if s >= 0:
+            acc += vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, k,
+                                gradients, shell_rate)
+    wp.atomic_add(shell_rate, f * k + c, acc[0])
+    if denominators != 0:
+        wp.atomic_add(paper_denominator, f * k + c, acc[1])
+
+
+@wp.func
+def rigid_entry(points: wp.array2d(dtype=wp.vec3), tri: wp.vec3i, apex: wp.vec3d, f: int) -> wp.float64:
+    """The cone of triangle ``tri`` of frame ``f`` to ``apex``."""
+    return cone_volume(wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]), wp.vec3d(points[f, tri[2]]), apex)
+
+
+@wp.kernel
+def tile_rigid_volumes(
+    points: wp.array2d(dtype=wp.vec3),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    apex: wp.array(dtype=wp.vec3d),
+    k: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, padded triangles], block_dim BLOCK_DIM: each cluster's rigid-invariant volume, the cones
+    of its triangles to its apex of :func:`wvp.kernels.cluster.apexes` (§4.3's per-cluster volume, wvp mode)."""
+    f, t = wp.tid()
+    c = tri_cluster[t]
+    tri = tri_slots[t]
+    v = wp.float64(0.0)
+    if tri[0] >= 0:
+        v = rigid_entry(points, tri, apex[f * k + c], f)
+    wp.tile_atomic_add(volume, wp.tile_sum(wp.tile(v)), offset=f * k + c)
+
+
+@wp.kernel
+def serial_rigid_volumes(
+    points: wp.array2d(dtype=wp.vec3),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_cluster: wp.array(dtype=wp.int32),
+    apex: wp.array(dtype=wp.vec3d),
+    k: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """:func:`tile_rigid_volumes` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
+    f, b = wp.tid()
+    c = tri_cluster[b * BLOCK]
+    a = apex[f * k + c]
+    acc = wp.float64(0.0)
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = tri_slots[t]
+        if tri[0] >= 0:
+            acc += rigid_entry(points, tri, a, f)
+    wp.atomic_add(volume, f * k + c, acc)
+
+
+@wp.kernel
+def tile_fit_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    member_slot: wp.array(dtype=wp.int32),
+    member_cluster: wp.array(dtype=wp.int32),
+    member_rest: wp.array(dtype=wp.vec3d),
+    k: int,
+    position_sum: wp.array(dtype=wp.vec3d),
+    covariance: wp.array(dtype=wp.mat33d),
+):
+    """Launch [frames, padded members], block_dim BLOCK_DIM, over the (cluster, vertex) pairs of every
+    cluster's triangles: ``Σ x`` and ``H = Σ r xᵀ`` per cluster (``r = x⁰ − μ⁰_c``, the rest offset from the
+    cluster's rest centre), the sums of the cluster's best-fit rigid motion."""
+    f, m = wp.tid()
+    c = member_cluster[m]
+    s = member_slot[m]
+    x = wp.vec3d()
+    h = wp.mat33d()
+    if s >= 0:
+        x = wp.vec3d(points[f, s])
+        h = wp.outer(member_rest[m], x)
+    wp.tile_atomic_add(position_sum, wp.tile_sum(wp.tile(x, preserve_type=True)), offset=f * k + c)
+    wp.tile_atomic_add(covariance, wp.tile_sum(wp.tile(h, preserve_type=True)), offset=f * k + c)
+
+
+@wp.kernel
+def serial_fit_sums(
+    points: wp.array2d(dtype=wp.vec3),
+    member_slot: wp.array(dtype=wp.int32),
+    member_cluster: wp.array(dtype=wp.int32),
+    member_rest: wp.array(dtype=wp.vec3d),
+    k: int,
+    position_sum: wp.array(dtype=wp.vec3d),
+    covariance: wp.array(dtype=wp.mat33d),
+):
+    """:func:`tile_fit_sums` for the CPU: launch [frames, padded members / BLOCK_DIM]."""
+    f, b = wp.tid()
+    c = member_cluster[b * BLOCK]
+    x_sum = wp.vec3d()
+    h_sum = wp.mat33d()
+    for m in range(b * BLOCK, (b + 1) * BLOCK):
+        s = member_slot[m]
+        if s >= 0:
+            x = wp.vec3d(points[f, s])
+            x_sum += x
+            h_sum += wp.outer(member_rest[m], x)
+    wp.atomic_add(position_sum, f * k + c, x_sum)
+    wp.atomic_add(covariance, f * k + c, h_sum)
