@@ -91,6 +91,34 @@ def test_quad_mesh_with_a_static_second_shell():
     assert moved[:, :n][:, _far(pts)].max() < 1e-4, moved[:, :n][:, _far(pts)].max()
 
 
+@pytest.mark.parametrize("shape", ["closed", "open"])
+def test_a_frame_that_stops_early_keeps_its_results(elbow, shape):
+    """Frames that stop at different passes, corrected in one chunk, give each frame exactly what it gives
+    alone: a stopped frame is not measured again (its sums, error and assigned volumes stay as its last stop
+    test left them) while the others step on. ``open``: a tube without caps, whose virtual caps are added to
+    the shell volume per pass."""
+    if shape == "closed":
+        pts, topo, frames = elbow
+    else:
+        pts, counts, idx = _quad_cylinder()
+        n_cap = 2 * len(pts) // 48  # the two n-gon caps close the tube: drop them
+        topo = wvp.Topology.from_faces(counts[:-2], idx[:-n_cap], weld_points=pts)
+        assert topo.loop_count == 2
+        frames = scenes.lbs_bend(pts, frames=7, pivot="axis")
+    settings = wvp.CorrectionSettings(method="local", clusters=14, smooth=2)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    batch = vc.correct(frames)
+    assert len(np.unique(batch.iterations[1:])) > 1, batch.iterations  # they stop at different passes
+    for f in range(len(frames)):
+        alone = vc.correct(frames[f:f + 1])
+        assert alone.iterations[0] == batch.iterations[f]
+        np.testing.assert_array_equal(alone.points[0], batch.points[f])
+        np.testing.assert_array_equal(alone.volume_after[0], batch.volume_after[f])
+        np.testing.assert_array_equal(alone.cluster_volume_after[0], batch.cluster_volume_after[f])
+        np.testing.assert_array_equal(alone.cluster_assigned_volume[0], batch.cluster_assigned_volume[f])
+
+
 def _corrector(frames, topo, pts, **options):
     """A local corrector after the first (measuring) pass only: its buffers hold the input's terms."""
     settings = wvp.CorrectionSettings(method="local", iterations=0, **options)
@@ -180,8 +208,9 @@ def test_block_sums_match_numpy(elbow, kind):
     k, F, shells = C.count, len(frames), vc.shell_count
     p32, w32, owner = sch.p.numpy()[:F].copy(), sch.w_step.numpy()[:F].copy(), sch.step_owner.numpy()[:F].copy()
     g32 = sch.g.numpy()[:F].copy()
+    assert vc.pass_index.numpy()[0] == 0  # every frame is worked on
     assert (owner != C.vertex_cluster[np.maximum(lay.vertex_of_slot, 0)][None]).any()  # border steps exist
-    p, g, w = p32.astype(np.float64), g32.astype(np.float64), w32.astype(np.float64)
+    p, w = p32.astype(np.float64), w32.astype(np.float64)
     tos = lay.triangle_of_slot
     tri = lay.triangle_slots[tos >= 0]
     lab = C.labels[tos[tos >= 0]]
@@ -198,7 +227,7 @@ def test_block_sums_match_numpy(elbow, kind):
         keep = c >= 0
         np.add.at(jac, (f_idx[keep], np.broadcast_to(lab, c.shape)[keep], c[keep]), term[keep])
     args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
-            vc.origin, 0, 1, 1, k, shells]
+            vc.origin, 0, 1, 1, k, shells, sch.stepping, vc.pass_index]
     cv, sv, jv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
                              [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k)])
     np.testing.assert_allclose(cv.reshape(F, k), volume, rtol=0, atol=1e-12 * np.abs(volume).max())
@@ -219,7 +248,7 @@ def test_block_sums_match_numpy(elbow, kind):
                     for f in range(F)])
     g_out = wp.zeros_like(sch.g)
     args = [sch.p[:F], vc.dt.incidence_offsets, vc.dt.incidence_pairs, sch.w_step, sch.step_owner, sch.vertex_slot,
-            sch.vertex_cluster, 1, k, g_out]
+            sch.vertex_cluster, 1, k, sch.stepping, vc.pass_index, g_out]
     rv, dv = _vertex_sums(sch, kind, F, args, k)
     np.testing.assert_allclose(g_out.numpy()[:F], grad, rtol=0, atol=1e-5 * np.abs(grad).max())
     np.testing.assert_allclose(rv.reshape(F, k), rate, rtol=1e-5)

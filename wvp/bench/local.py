@@ -20,7 +20,9 @@ Two tables (or, with ``--sizes``, one row per capped cylinder for a throughput r
 2. frames/s against the number of clusters (15, 20, 25, 40, 70, 120; the thesis's figure) on one model.
 
 ``--sizes 128x600 --clusters 35 --frames 512 --device cuda:0`` runs only that case (the elbow, the default
-local settings) and prints frames/s and the worst shell error: the GPU target of the issue. Benchmarks
+local settings) and prints frames/s end to end (``correct``: host staging and transfers included) and of the
+kernels alone (``correct_slots`` replayed as a CUDA graph, what ``wvp bench kernels`` reports for the global
+method), and the worst shell error: the GPU target of the issue. Benchmarks
 measure and print; they never assert.
 """
 
@@ -73,8 +75,10 @@ def _shot(model: str | None, size: tuple | None, frames: int):
     return pts, topo, cache, np.abs(pts[:, 2] - (joint + 0.5 * width)) > 2.5, 1.0
 
 
-def _run(pts, topo, cache, *, settings, clusters, device, repeat):
-    """The corrected chunk and frames/s (best of ``repeat`` after a warm-up call)."""
+def _run(pts, topo, cache, *, settings, clusters, device, repeat, corrector=None):
+    """The corrected chunk and frames/s of :meth:`VolumeCorrector.correct` (end to end: staging, upload,
+    the passes, download, the cluster results; best of ``repeat`` after a warm-up call). ``corrector``: a list
+    that receives the corrector."""
     from ..core.corrector import VolumeCorrector
 
     vc = VolumeCorrector(topo, pts, settings=settings, device=device, max_frames=len(cache),
@@ -85,7 +89,21 @@ def _run(pts, topo, cache, *, settings, clusters, device, repeat):
         t = time.perf_counter()
         res = vc.correct(cache)
         best = min(best, time.perf_counter() - t)
+    if corrector is not None:
+        corrector.append(vc)
     return res, len(cache) / best
+
+
+def _kernel_fps(vc, cache, *, device, repeat) -> float:
+    """frames/s of the device work alone: :meth:`VolumeCorrector.correct_slots` on the uploaded chunk,
+    replayed as a CUDA graph where the corrector uses one (median of ``max(repeat, 3)``; as ``wvp bench
+    kernels`` times the global method)."""
+    from .kernels import _graph_or_plain, _time
+
+    F = len(cache)
+    x = vc.upload(cache)
+    run = _graph_or_plain(lambda: vc.correct_slots(x, frames=F), device, vc.cuda_graph)
+    return F / _time(run, repeat=max(repeat, 3), device=device)
 
 
 def _seam(displacement, topo, clusters) -> float:
@@ -126,12 +144,18 @@ def bench_local(*, frames: int = 8, iterations: int = 8, device: str = "cpu", re
         for size in sizes:
             pts, topo, cache, far, radius = _shot(None, size, frames)
             c = shot_clusters(topo, pts, cache, settings=settings, device=device)
-            res, fps = _run(pts, topo, cache, settings=settings, clusters=c, device=device, repeat=repeat)
+            made = []
+            res, fps = _run(pts, topo, cache, settings=settings, clusters=c, device=device, repeat=repeat,
+                            corrector=made)
+            device_fps = _kernel_fps(made[0], cache, device=device, repeat=repeat)
             rows.append({"size": f"{size[0]}x{size[1]}", "triangles": topo.triangle_count, "clusters": k,
-                         "frames": frames, **_row("local", res, cache, topo, c, far, radius, fps)})
+                         "frames": frames, **_row("local", res, cache, topo, c, far, radius, fps),
+                         "kernel_frames_per_s": device_fps})
             print(f"{size[0]}x{size[1]} elbow, {k} clusters, {solver} solve, {frames} frames on {device}: "
-                  f"{fps:,.0f} frames/s, worst shell error {rows[-1]['shell_error']:.2e}, worst cluster error "
-                  f"{rows[-1]['cluster_error']:.2e}, mean iterations {rows[-1]['iterations']:.1f}", file=out)
+                  f"{fps:,.0f} frames/s end to end, {device_fps:,.0f} frames/s kernels (correct_slots"
+                  f"{', CUDA graph' if device.startswith('cuda') else ''}), worst shell error "
+                  f"{rows[-1]['shell_error']:.2e}, worst cluster error {rows[-1]['cluster_error']:.2e}, "
+                  f"mean iterations {rows[-1]['iterations']:.1f}, most {int(res.iterations.max())}", file=out)
         return {"sizes": rows}
     result = {"models": [], "sweep": []}
     for model, k in models:

@@ -78,8 +78,10 @@ class _Loops:
         self.sum = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
         self.cross = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
 
-    def volumes(self, points: wp.array, F: int, owners: int, volume: wp.array, device: str) -> None:
-        """Add the caps of ``F`` frames of ``points`` to ``volume`` [frame * owners + owner]."""
+    def volumes(self, points: wp.array, F: int, owners: int, volume: wp.array, stepping: wp.array,
+                pass_index: wp.array, device: str) -> None:
+        """Add the caps of ``F`` frames of ``points`` to ``volume`` [frame * owners + owner] (the frames of
+        ``clk.frame_live``)."""
         if not self.loop_count:
             return
         self.sum.zero_()
@@ -88,7 +90,8 @@ class _Loops:
                   inputs=[points, self.slot, self.next, self.loop, self.owner, self.origin],
                   outputs=[self.sum, self.cross], device=device)
         wp.launch(clk.cap_volumes, dim=(F, self.loop_count),
-                  inputs=[self.sum, self.cross, self.offsets, self.owner, owners], outputs=[volume], device=device)
+                  inputs=[self.sum, self.cross, self.offsets, self.owner, owners, stepping, pass_index],
+                  outputs=[volume], device=device)
 
 
 class Local(Schedule):
@@ -208,16 +211,26 @@ class Local(Schedule):
             wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
                       device=self.vc.device)
 
+    def _clear(self, F: int, volumes: bool) -> None:
+        """Zero the sums a pass accumulates (``clk.clear_sums``; with ``volumes`` the additive cluster and shell
+        volumes too) for the frames worked on this pass (``clk.frame_live``: a frame that stopped keeps its
+        last sums)."""
+        vc, k, shells = self.vc, self.k, self.vc.shell_count
+        jacobian_on = 0 if self.paper else 1
+        wp.launch(clk.clear_sums, dim=(F, max(k * k * jacobian_on, k, shells)),
+                  inputs=[self.stepping, vc.pass_index, k, shells, 1 if volumes else 0, jacobian_on],
+                  outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator],
+                  device=vc.device)
+
     def _volumes(self, points: wp.array, F: int, cluster_volume: wp.array, shell_volume: wp.array) -> None:
-        """The additive cluster volumes and the shell volumes of ``F`` frames of ``points``."""
-        vc, dev = self.vc, self.vc.device
-        cluster_volume.zero_()
-        shell_volume.zero_()
+        """Add the additive cluster volumes and the shell volumes of ``F`` frames of ``points`` (cleared before,
+        :meth:`_clear`)."""
+        vc = self.vc
         self._sum("triangle_terms", F, self.triangle_count,
                   [points, self.g, self.w, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                   vc.origin, 1 if self.paper else 0, 1, 0, self.k, vc.shell_count],
+                   vc.origin, 1 if self.paper else 0, 1, 0, self.k, vc.shell_count, self.stepping, vc.pass_index],
                   [cluster_volume, shell_volume, self.jacobian])
-        self.shell_loops.volumes(points, F, vc.shell_count, shell_volume, dev)
+        self.shell_loops.volumes(points, F, vc.shell_count, shell_volume, self.stepping, vc.pass_index, vc.device)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
         """The §4.3 per-cluster volumes of ``F`` frames of ``points``: wvp: the rigid-invariant cones to the
@@ -243,17 +256,16 @@ class Local(Schedule):
         vc, F = self.vc, self.F
         self._sum("triangle_terms", F, self.triangle_count,
                   [self.p[:F], self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                   vc.origin, 0, 0, 1, self.k, vc.shell_count],
+                   vc.origin, 0, 0, 1, self.k, vc.shell_count, self.stepping, vc.pass_index],
                   [self.cluster_volume, self.shell_volume, self.jacobian])
 
     def _vertex_terms(self, weight: wp.array) -> None:
-        """The gradients, the shell rates ``G`` along ``weight``, Eq. 4.2's denominators."""
+        """The gradients; add the shell rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before,
+        :meth:`_clear`)."""
         dt, F = self.vc.dt, self.F
-        self.rate.zero_()
-        self.paper_denominator.zero_()
         self._sum("vertex_terms", F, self.vertex_count,
                   [self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner, self.vertex_slot,
-                   self.vertex_cluster, 1 if self.paper else 0, self.k],
+                   self.vertex_cluster, 1 if self.paper else 0, self.k, self.stepping, self.vc.pass_index],
                   [self.g, self.rate, self.paper_denominator])
 
     def _weights(self, weight: wp.array) -> None:
@@ -305,7 +317,7 @@ class Local(Schedule):
         F = self.F
         wp.launch(clk.step_bounds, dim=(F, self.triangle_count),
                   inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
-                          self.tri_slot_id, self.k],
+                          self.tri_slot_id, self.k, self.stepping, self.vc.pass_index],
                   outputs=[self.bound], device=self.vc.device)
 
     def run_pass(self, first):
@@ -315,10 +327,10 @@ class Local(Schedule):
             self._bounds(self.w_step)
             wp.launch(clk.apply_step, dim=(F, dt.slot_count),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
-                              dt.incidence_triangle, self.retry, tol.flip_margin, self.step_cap, k],
+                              dt.incidence_triangle, self.retry, tol.flip_margin, self.step_cap, k, self.stepping,
+                              vc.pass_index],
                       outputs=[points, self.base], device=dev)
-        if not self.paper:
-            self.jacobian.zero_()
+        self._clear(F, True)
         if first:
             self._volumes(points, F, self.cluster_volume, self.shell_volume)
             wp.copy(self.cluster_first, self.cluster_volume)
@@ -345,9 +357,10 @@ class Local(Schedule):
         # the no-flip safeguard: scale the directions where the step would fold a triangle, solve again
         self._bounds(self.w)
         wp.launch(clk.scaled_weights, dim=(F, dt.slot_count),
-                  inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin],
+                  inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin,
+                          self.stepping, vc.pass_index],
                   outputs=[self.w_step[:F]], device=dev)
-        self.jacobian.zero_()
+        self._clear(F, False)
         self._vertex_terms(self.w_step)
         self._jacobian(self.w_step)
         self._solve(1)

@@ -37,6 +37,46 @@ def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) ->
     return cone_volume(a, b, c, o)
 
 
+@wp.func
+def frame_live(stepping: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp.int32), f: int) -> bool:
+    """Frame ``f`` is worked on in this pass: the first pass, or it steps again (``stepping``, set by the last
+    stop test, :func:`wvp.kernels.cluster_solve.solve_frames`). A frame that stopped does not move again, so its
+    sums, error and assigned volumes stay as its last stop test left them."""
+    return pass_index[0] == 0 or stepping[f] != 0
+
+
+@wp.kernel
+def clear_sums(
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    k: int,
+    shells: int,
+    volumes: int,
+    jacobian_on: int,
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, max(k k (jacobian_on), k, shells)]: zero the sums a pass accumulates for the frames of
+    :func:`frame_live`: the shell rates and Eq. 4.2's denominators, the Jacobian (``jacobian_on``: wvp mode;
+    in paper mode it is a placeholder) and, with ``volumes``, the additive cluster and the shell volumes."""
+    f, i = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
+    zero = wp.float64(0.0)
+    if jacobian_on != 0 and i < k * k:
+        jacobian[f * k * k + i] = zero
+    if i < k:
+        shell_rate[f * k + i] = zero
+        paper_denominator[f * k + i] = zero
+        if volumes != 0:
+            cluster_volume[f * k + i] = zero
+    if volumes != 0 and i < shells:
+        shell_volume[f * shells + i] = zero
+
+
 @wp.kernel
 def loop_sums(
     points: wp.array2d(dtype=wp.vec3),
@@ -66,10 +106,15 @@ def cap_volumes(
     loop_offsets: wp.array(dtype=wp.int32),
     loop_owner: wp.array(dtype=wp.int32),
     owners: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     volume: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, loops]: adds each virtual cap ``1/6 m · C`` to its owner's volume ``[frame * owners + owner]``."""
+    """Launch [frames, loops]: adds each virtual cap ``1/6 m · C`` to its owner's volume ``[frame * owners + owner]``
+    (the frames of :func:`frame_live`)."""
     f, loop = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
     wp.atomic_add(volume, f * owners + loop_owner[loop],
                   wp.dot(loop_sum[f, loop] / n, loop_cross[f, loop]) / wp.float64(6.0))
@@ -114,14 +159,17 @@ def step_bounds(
     tri_slots: wp.array(dtype=wp.vec3i),
     tri_slot_id: wp.array(dtype=wp.int32),
     k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     bound: wp.array2d(dtype=wp.float64),
 ):
     """Launch [frames, triangles]: the no-flip safeguard's bound (method §4): triangle ``t``'s ``t⁺`` of
     :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's
-    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none)."""
+    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none); the frames of
+    :func:`frame_live` only."""
     f, t = wp.tid()
     tri = tri_slots[t]
-    if tri[0] < 0:  # padding of the cluster blocks
+    if tri[0] < 0 or not frame_live(stepping, pass_index, f):  # padding of the cluster blocks, a stopped frame
         return
     d0 = wp.vec3d()
     d1 = wp.vec3d()
@@ -151,12 +199,16 @@ def scaled_weights(
     incidence_offsets: wp.array(dtype=wp.int32),
     incidence_triangle: wp.array(dtype=wp.int32),
     margin: wp.float64,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     scaled: wp.array2d(dtype=wp.float32),
 ):
     """Launch [frames, slots]: ``w'_v = φ_v w_v``, the no-flip factor ``φ_v = min(1, margin · min_{t∋v} t⁺_t)``
     of :func:`step_bounds`: a sliver or a fold holds back its own corners, not the frame; the step is then
-    solved again along the scaled directions."""
+    solved again along the scaled directions. The frames of :func:`frame_live` only."""
     f, s = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     phi = wp.float64(1.0)
     for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
         phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
@@ -176,6 +228,8 @@ def apply_step(
     margin: wp.float64,
     cap: float,
     k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     points: wp.array2d(dtype=wp.vec3),
     base: wp.array2d(dtype=wp.vec3),
 ):
@@ -184,8 +238,11 @@ def apply_step(
     ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v``, with the vertex's factor
     ``φ_v = min(1, margin · min_{t∋v} t⁺_t)`` (:func:`step_bounds`), so that a sliver or a fold holds back its
     own corners, not the frame; and no vertex moves more than ``cap`` in one pass (a trust region: where the
-    linearisation is far off, the next pass solves again from closer)."""
+    linearisation is far off, the next pass solves again from closer). A frame that stopped
+    (:func:`frame_live`) stays as it is (its step is 0)."""
     f, s = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     if retry[f] != 0:
         points[f, s] = (points[f, s] + base[f, s]) * 0.5
         return

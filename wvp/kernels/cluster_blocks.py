@@ -28,7 +28,7 @@ Sums (``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``,
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from .cluster import volume_of
+from .cluster import frame_live, volume_of
 from .normals import ring_normal_sum
 from .terms import cone_volume, gradient
 
@@ -98,14 +98,19 @@ def tile_triangle_terms(
     jacobian_on: int,
     k: int,
     shells: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     cluster_volume: wp.array(dtype=wp.float64),
     shell_volume: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's triangles
     (cone to its shell's origin, or prism) to its cluster and shell (``volumes``) and their shares of row
-    ``a`` of the Jacobian (``jacobian_on``; wvp mode only)."""
+    ``a`` of the Jacobian (``jacobian_on``; wvp mode only). The frames of
+    :func:`wvp.kernels.cluster.frame_live` only (a block is one frame: the branch is uniform)."""
     f, t = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     a = tri_cluster[t]
     s = cluster_shell[a]
     tri = tri_slots[t]
@@ -138,12 +143,16 @@ def serial_triangle_terms(
     jacobian_on: int,
     k: int,
     shells: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     cluster_volume: wp.array(dtype=wp.float64),
     shell_volume: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
 ):
     """:func:`tile_triangle_terms` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
     f, b = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     a = tri_cluster[b * BLOCK]
     s = cluster_shell[a]
     o = shell_origin[s]
@@ -199,14 +208,19 @@ def tile_vertex_terms(
     vertex_cluster: wp.array(dtype=wp.int32),
     denominators: int,
     k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3),
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, padded vertices], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t``; ``G_c += w_v |g_v|²`` over
     the vertices ``c`` steps (the shell volume's rate along cluster ``c``'s step); with ``denominators``
-    (paper mode) ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's denominator)."""
+    (paper mode) ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of
+    :func:`wvp.kernels.cluster.frame_live` only."""
     f, i = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     c = vertex_cluster[i]
     s = vertex_slot[i]
     term = wp.vec2d()
@@ -231,12 +245,16 @@ def serial_vertex_terms(
     vertex_cluster: wp.array(dtype=wp.int32),
     denominators: int,
     k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3),
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
 ):
     """:func:`tile_vertex_terms` for the CPU: launch [frames, padded vertices / BLOCK_DIM]."""
     f, b = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
     c = vertex_cluster[b * BLOCK]
     acc = wp.vec2d()
     for i in range(b * BLOCK, (b + 1) * BLOCK):

@@ -247,6 +247,8 @@ def solve_frames(
     shell-level term, ``T_c + λ s_c``."""
     f = wp.tid()
     p = pass_index[0]
+    if p > 0 and stepping[f] == 0:  # stopped earlier: stays as it is (its sums were not measured again)
+        return
     base = f * k
     sb = f * 3 * shells
     for s in range(shells):
@@ -282,10 +284,6 @@ def solve_frames(
     error[f] = worst
     rose = p > 0 and not (merit < previous_error[f])
     retry[f] = 0
-    if p > 0 and stepping[f] == 0:  # stopped earlier: stays as it is
-        for c in range(k):
-            step[base + c] = wp.float64(0.0)
-        return
     if paper == 0 and rose and p < iterations and halvings[f] < MAX_HALVINGS:
         retry[f] = 1  # back half way towards the pose the step left (apply_step)
         halvings[f] = halvings[f] + 1
