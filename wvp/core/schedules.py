@@ -211,8 +211,9 @@ class Serial(_FrameMajorBuffers):
     def launch_scale(self) -> None:
         """The directions scaled by the factors stage 0 lowered."""
         vc, F = self.vc, self.F
-        wp.launch(sk.serial_scale_directions, dim=self.blocks(vc.dt.slot_count), inputs=[self.factor[:F]],
-                  outputs=[self.g_a[:F]], device=vc.device)
+        wp.launch(sk.serial_scale_directions, dim=self.blocks(vc.dt.slot_count),
+                  inputs=[self.factor[:F], vc.flagged, vc.dt.block_shell, vc.shell_count], outputs=[self.g_a[:F]],
+                  device=vc.device)
 
 
 class Paper(Schedule):

@@ -118,16 +118,30 @@ def measure(
 
 
 @wp.func
+def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
+                 needed: int) -> wp.vec3:
+    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` ([frames, slots]
+    when ``frame_major``, else [slots, frames]), read only when ``needed`` (a stepping cell after the first
+    pass) and zero otherwise: the first pass's cubic reads no reference points."""
+    if needed == 0:
+        return wp.vec3()
+    if frame_major != 0:
+        ra = reference[f, ia]
+        return wp.cross(reference[f, ib] - ra, reference[f, ic] - ra)
+    ra = reference[ia, f]
+    return wp.cross(reference[ib, f] - ra, reference[ic, f] - ra)
+
+
+@wp.func
 def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
-                        ra: wp.vec3, rb: wp.vec3, rc: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64,
-                        same_as_input: int):
+                        r: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64, same_as_input: int):
     """One triangle's share of its shell's exact step along ``d``: ``(c₁, c₂, c₃, |c₀|)``
     (:func:`cubic_triangle`, points relative to ``o``; each triangle's terms in float32, as the measuring
     passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip bounds
-    ``(t⁻, t⁺)`` against the input triangle ``ra rb rc`` (:func:`flip_bounds`) and the factor they allow its
+    ``(t⁻, t⁺)`` against the input triangle's normal ``r`` (:func:`input_normal`; :func:`flip_bounds`) and the factor they allow its
     corners for the linear step ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`);
     ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the first pass), so its normal is
-    the reference's."""
+    the reference's and ``r`` is not read."""
     o32 = wp.vec3(o)
     a = pa - o32
     n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
@@ -135,11 +149,11 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = float(1.0)
     if stepping != 0:
-        r = n0  # the first pass measures the input itself
-        if not same_as_input:
-            r = wp.cross(rb - ra, rc - ra)
+        rn = r
+        if same_as_input:
+            rn = n0  # the first pass measures the input itself
         side = float(wp.sign(t_lin))
-        bounds = side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), side)
+        bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side)
         phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), bounds, phi
@@ -222,8 +236,9 @@ def cubic(
         phi = float(1.0)
         terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
-            weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
-            reference[f, ib], reference[f, ic], origin[shell], stepping, coefficient[cell], every_frame)
+            weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
+            input_normal(reference, 1, f, ia, ib, ic, stepping * (1 - every_frame)), origin[shell], stepping,
+            coefficient[cell], every_frame)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS

@@ -12,7 +12,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import add_cubic, lower_factors, stage_cell, stepped_point, triangle_step_terms
+from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import incident_mean
 from .layout import displaced_point, gathered_point
 from .terms import add_cap_terms, denominator_term, gradient, triangle_volume6
@@ -172,8 +172,9 @@ def serial_cubic(
             ic = tri[2]
             terms, bounds, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
-                weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic], reference[f, ia],
-                reference[f, ib], reference[f, ic], o, stepping, t_lin, every_frame)
+                weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
+                input_normal(reference, 1, f, ia, ib, ic, stepping * (1 - every_frame)), o, stepping, t_lin,
+                every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
@@ -183,9 +184,18 @@ def serial_cubic(
 
 
 @wp.kernel
-def serial_scale_directions(factor: wp.array2d(dtype=wp.float32), gradients: wp.array2d(dtype=wp.vec3)):
-    """``correction.scale_directions`` for the block's slots."""
+def serial_scale_directions(
+    factor: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
+    block_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+):
+    """``correction.scale_directions`` for the block's slots; blocks of cells stage 0 did not flag (no factor
+    lowered) are skipped."""
     f, b = wp.tid()
+    if flagged[f * shell_count + block_shell[b]] == 0:
+        return
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         s = factor[f, i]
         if s < 1.0:

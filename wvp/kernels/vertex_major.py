@@ -34,7 +34,7 @@ choices and their measurements: docs/performance.md.
 import warp as wp
 
 from ..slots import RING_START
-from .correction import add_cubic, stage_cell, triangle_step_terms
+from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
 from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
@@ -307,7 +307,7 @@ def cubic(
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                column(reference, ia, f), column(reference, ib, f), column(reference, ic, f), o, stepping, t_lin, every_frame)
+                input_normal(reference, 0, f, ia, ib, ic, stepping * (1 - every_frame)), o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
