@@ -163,3 +163,34 @@ def test_float32_floor_is_small_and_honoured(device):
         assert res.iterations.max() <= 3, res.iterations
         assert np.all(res.relative_error <= 2 * np.maximum(res.float32_floor, tol.float32_volume)), (
             res.relative_error, res.float32_floor)
+
+
+def test_schedules_agree_where_the_safeguard_scales_directions(device):
+    """A squash to 30 % with a 137° bend under strain / direct weights: stage 0 flags the cell (a sliver
+    would hold the linear step back), the schedule scales the flagged cell's directions and stage 1 solves
+    again; every schedule gives the same points (float32 rounding; float16 directions for vertex-major)."""
+    from wvp.core.schedules import SCHEDULES
+
+    pts = _CYLINDER[0]
+    frames = lbs_bend(pts, frames=2, angle=2.4, width=2.0, pivot="axis")[1:].astype(np.float64)
+    mid = frames[..., 2].mean()
+    frames[..., 2] = mid + (frames[..., 2] - mid) * 0.3
+    out, flagged = {}, {}
+    for schedule in SCHEDULES:
+        vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device=device, max_frames=1, schedule=schedule,
+                                 method="deformation", deformation_measure="strain", deformation_weighting="direct")
+        scale, seen = vc.schedule.launch_scale, []
+
+        def counting(scale=scale, vc=vc, seen=seen):
+            seen.append(int(vc.flagged.numpy().sum()))
+            scale()
+
+        vc.schedule.launch_scale = counting
+        res = vc.correct(frames)
+        assert res.relative_error.max() <= tol.volume, schedule
+        out[schedule], flagged[schedule] = res.points, seen
+    assert all(max(seen) > 0 for seen in flagged.values()), flagged
+    moved = np.abs(out["split"] - frames).max()
+    for schedule, points in out.items():
+        np.testing.assert_allclose(points, out["split"], atol=max(1e-5, 1e-3 * moved) if schedule == "vertex"
+                                   else 1e-5 * max(1.0, moved), err_msg=schedule)

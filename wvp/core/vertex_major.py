@@ -107,8 +107,10 @@ class VertexMajor(Schedule):
     def launch_scale(self) -> None:
         """The directions scaled by the factors stage 0 lowered."""
         factor = self.view(self.factor, self.padded)
-        wp.launch(vm.scale_directions, dim=factor.shape, inputs=[factor],
-                  outputs=[self.view(self.g_a, self.padded)], device=self.vc.device)
+        vc = self.vc
+        wp.launch(vm.scale_directions, dim=factor.shape,
+                  inputs=[factor, vc.flagged, vc.dt.block_shell, vc.shell_count],
+                  outputs=[self.view(self.g_a, self.padded)], device=vc.device)
 
     def cap_cubic(self) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
