@@ -160,8 +160,9 @@ class FrameMajor(_FrameMajorBuffers):
     def launch_scale(self) -> None:
         """The directions scaled by the factors stage 0 lowered."""
         vc, F = self.vc, self.F
-        wp.launch(ck.scale_directions, dim=(F, vc.dt.slot_count), inputs=[self.factor[:F]],
-                  outputs=[self.g_a[:F]], device=vc.device)
+        wp.launch(ck.scale_directions, dim=(F, vc.dt.slot_count),
+                  inputs=[self.factor[:F], vc.flagged, vc.dt.block_shell, vc.shell_count], outputs=[self.g_a[:F]],
+                  device=vc.device)
 
 
 class Serial(_FrameMajorBuffers):

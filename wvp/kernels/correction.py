@@ -308,10 +308,19 @@ def cap_cubic(
 
 
 @wp.kernel
-def scale_directions(factor: wp.array2d(dtype=wp.float32), gradients: wp.array2d(dtype=wp.vec3)):
-    """``g *= factor`` and ``factor = 1`` again [frames, slots] (the factors stage 0 of ``cubic`` lowered): the
-    step direction becomes ``factor · w g``. Launch [frames, slots]."""
+def scale_directions(
+    factor: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
+    block_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+):
+    """``g *= factor`` and ``factor = 1`` again [frames, slots] (the factors stage 0 of ``cubic`` lowered, only
+    in the cells it flagged; the others read no factor): the step direction becomes ``factor · w g``. Launch
+    [frames, slots]."""
     f, i = wp.tid()
+    if flagged[f * shell_count + block_shell[i // BLOCK]] == 0:
+        return
     s = factor[f, i]
     if s < 1.0:
         gradients[f, i] = gradients[f, i] * s
