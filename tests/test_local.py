@@ -119,6 +119,26 @@ def test_a_frame_that_stops_early_keeps_its_results(elbow, shape):
         np.testing.assert_array_equal(alone.cluster_assigned_volume[0], batch.cluster_assigned_volume[f])
 
 
+def test_a_frame_that_falls_back_is_measured_against_its_targets():
+    """The per-cluster (diagonal) solve on the 32×100 elbow with 35 clusters: a frame that falls back to the
+    shell-level step takes no cluster step, so its clusters' assigned volumes are their targets ``T_c`` (not
+    ``T_c + λ s_c`` with the ``λ`` of the diagonal solve it does not take) and its shell is still restored."""
+    pts, counts, idx = scenes.capped_cylinder(32, 100)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    frames = scenes.lbs_bend(pts, frames=9, pivot="axis")
+    settings = wvp.CorrectionSettings(method="local", clusters=35, solver="cluster")
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    res = vc.correct(frames)
+    sch, k = vc.schedule, clusters.count
+    fell = np.flatnonzero(sch.fallback.numpy()[: len(frames)])
+    assert len(fell), "no frame fell back"
+    target = sch.target.numpy()[: len(frames) * k].reshape(-1, k)
+    np.testing.assert_array_equal(res.cluster_assigned_volume[fell], target[fell])
+    assert res.relative_error[fell].max() <= 1e-6
+    assert res.cluster_error[fell].max() < 0.05, res.cluster_error[fell].max(axis=1)
+
+
 def _corrector(frames, topo, pts, **options):
     """A local corrector after the first (measuring) pass only: its buffers hold the input's terms."""
     settings = wvp.CorrectionSettings(method="local", iterations=0, **options)

@@ -244,7 +244,8 @@ def solve_frames(
     that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
     stepping on (no stop test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the
     scaled ones. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
-    shell-level term, ``T_c + λ s_c``."""
+    shell-level term, ``T_c + λ s_c`` (``λ`` of the step solved; a frame that fell back takes no such step,
+    so its clusters are assigned their targets ``T_c``)."""
     f = wp.tid()
     p = pass_index[0]
     if p > 0 and stepping[f] == 0:  # stopped earlier: stays as it is (its sums were not measured again)
@@ -274,7 +275,7 @@ def solve_frames(
     for c in range(k):
         s = cluster_shell[c]
         r = target[base + c] - cluster_volume[base + c]
-        if paper == 0:
+        if paper == 0 and not shell_only:
             r = r + shell_sums[sb + 2 * shells + s] * share[base + c]
         assigned[base + c] = cluster_volume[base + c] + r
         e = wp.abs(r) / wp.abs(shell_target[s])
@@ -295,6 +296,8 @@ def solve_frames(
     if stalled and p < iterations:  # the clusters' targets are out of reach from here: the shell-level step
         shell_only = True
         fallback[f] = 1
+        for c in range(k):  # the joint or diagonal step is no longer taken: its λ_s is not assigned
+            assigned[base + c] = target[base + c]
         rose = False
         merit = wp.float64(0.0)
         worst = wp.float64(0.0)
