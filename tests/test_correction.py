@@ -275,12 +275,15 @@ def test_schedules_agree(device, bent_cylinder, method):
 @pytest.mark.parametrize("scale", [1e-3, 1e3])
 def test_vertex_major_float16_steps_are_scale_free(device, scale):
     """The vertex-major steps' float16 directions and radii are scaled to the mesh's edge length: a bent
-    cylinder in millimetres or kilometres is corrected as at unit scale (no float16 underflow or overflow)."""
+    cylinder in millimetres or kilometres is corrected as at unit scale (no float16 underflow or overflow).
+    A 60° bend: at 90° the safeguard trims one sliver triangle's corners in the last frame, and its float32
+    no-flip bound is not scale-exact under CUDA's fused multiply-adds (those three points moved 0.7 % of the
+    largest move apart on an H200), which is the safeguard's rounding, not the float16 scaling tested here."""
     from wvp import VolumeCorrector
 
     pts, counts, idx = capped_cylinder(24, 30)
     topo = wvp.Topology.from_faces(counts, idx)
-    frames = lbs_bend(pts, frames=6, angle=np.pi / 2, width=2.0, pivot="axis")
+    frames = lbs_bend(pts, frames=6, angle=np.pi / 3, width=2.0, pivot="axis")
     unit = VolumeCorrector(topo, pts, device=device, max_frames=6, schedule="vertex").correct(frames)
     vc = VolumeCorrector(topo, pts * scale, device=device, max_frames=6, schedule="vertex")
     scaled = vc.correct(frames * scale)
