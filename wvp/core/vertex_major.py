@@ -108,8 +108,8 @@ class VertexMajor(Schedule):
         """The directions scaled by the factors stage 0 lowered."""
         factor = self.view(self.factor, self.padded)
         vc = self.vc
-        wp.launch(vm.scale_directions, dim=factor.shape,
-                  inputs=[factor, vc.flagged, vc.dt.block_shell, vc.shell_count],
+        wp.launch(vm.scale_directions, dim=(factor.shape[0] // int(vm.CHUNK), factor.shape[1]),
+                  inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count],
                   outputs=[self.view(self.g_a, self.padded)], device=vc.device)
 
     def cap_cubic(self) -> None:

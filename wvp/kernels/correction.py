@@ -162,12 +162,16 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
 @wp.func
 def add_cubic(cubic_sum: wp.array(dtype=wp.float64), bound_neg: wp.array(dtype=wp.float64),
               bound_pos: wp.array(dtype=wp.float64), cell: int, acc: wp.vec4d, low: wp.float64, high: wp.float64):
-    """Add one thread's cubic sums ``acc`` and bounds ``(low, high)`` to its cell (one atomic each)."""
+    """Add one thread's cubic sums ``acc`` and bounds ``(low, high)`` to its cell (one atomic each; none for a
+    bound the thread did not find, ``∓1e300``, the value the cell starts from: most threads bound nothing,
+    and a float64 atomic max / min is a compare-and-swap loop that thousands of threads would contend for)."""
     base = cell * CUBIC_TERMS
     for q in range(4):
         wp.atomic_add(cubic_sum, base + q, acc[q])
-    wp.atomic_max(bound_neg, cell, low)
-    wp.atomic_min(bound_pos, cell, high)
+    if low > wp.float64(-1.0e300):
+        wp.atomic_max(bound_neg, cell, low)
+    if high < wp.float64(1.0e300):
+        wp.atomic_min(bound_pos, cell, high)
 
 
 @wp.func

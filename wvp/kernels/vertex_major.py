@@ -36,7 +36,6 @@ import warp as wp
 from ..slots import RING_START
 from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
 from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
-from .volume import BLOCK
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -324,20 +323,23 @@ def cubic(
 def scale_directions(
     factor: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
-    block_shell: wp.array(dtype=wp.int32),
+    chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
     gradients: wp.array2d(dtype=wp.vec3h),
 ):
     """``ĝ *= factor`` and ``factor = 1`` again, [slots, padded frames], for the cells stage 0 flagged (no
-    other factor was lowered; the others read no factor). Launch [slots, padded frames]."""
-    i, f = wp.tid()
-    cell = f * shell_count + block_shell[i // BLOCK]
+    other factor was lowered): chunk ``c`` of ``CHUNK`` slots at frame ``f``; a thread of an unflagged cell
+    reads nothing else. Launch [slots / CHUNK, padded frames] (consecutive threads are consecutive frames)."""
+    c, f = wp.tid()
+    cell = f * shell_count + chunk_shell[c]
     if cell >= flagged.shape[0] or flagged[cell] == 0:
         return
-    s = factor[i, f]
-    if s < 1.0:
-        gradients[i, f] = half3(wp.vec3(gradients[i, f]) * s)
-        factor[i, f] = 1.0
+    start = c * CHUNK
+    for i in range(start, start + CHUNK):
+        s = factor[i, f]
+        if s < 1.0:
+            gradients[i, f] = half3(wp.vec3(gradients[i, f]) * s)
+            factor[i, f] = 1.0
 
 
 @wp.kernel
