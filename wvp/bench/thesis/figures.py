@@ -128,6 +128,10 @@ def stage_shares(rec) -> dict:
     return {s: (v / total if total > 0 else 0.0) for s, v in t.items()}
 
 
+#: One colour per stage name in both panels of Fig. 5.10 (``upload`` and ``download`` are in both).
+STAGE_COLORS = {s: f"C{k}" for k, s in enumerate(dict.fromkeys(STAGES_THESIS + STAGES_OTHER))}
+
+
 def draw_fig5_10(fig, data):
     recs = [r for r in data["records"] if r.get("timings") and r["path"] in ("thesis", "improved")]
     axes = fig.subplots(1, 2, squeeze=False)[0]
@@ -137,7 +141,7 @@ def draw_fig5_10(fig, data):
         bottom = np.zeros(len(rows))
         for s in stages:
             share = np.array([stage_shares(r)[s] for r in rows])
-            ax.bar(range(len(rows)), share, bottom=bottom, label=s)
+            ax.bar(range(len(rows)), share, bottom=bottom, label=s, color=STAGE_COLORS[s])
             bottom += share
         ax.set_xticks(range(len(rows)))
         ax.set_xticklabels(labels, fontsize=6)

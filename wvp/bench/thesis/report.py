@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .figures import (
+    STAGES_OTHER,
     STAGES_THESIS,
     _lookup,
     _matplotlib,
@@ -213,9 +214,11 @@ def _md_section(fig: Figure, report: dict) -> list[str]:
                                                                            data["corrections"]], rows)
     elif fig.data in ("opencl", "accuracy"):
         if fig.key == "fig5_10":
-            rows = [[r["model"], r["path"], r["device"]] + [f"{100 * v:.0f} %" for v in stage_shares(r).values()]
-                    for r in data["records"] if r.get("timings") and r["path"] == "thesis"]
-            lines += _table(["model", "path", "device", *STAGES_THESIS], rows)
+            for path, stages in (("thesis", STAGES_THESIS), ("improved", STAGES_OTHER)):
+                rows = [[r["model"], r["path"], r["device"]] + [f"{100 * v:.0f} %" for v in stage_shares(r).values()]
+                        for r in data["records"] if r.get("timings") and r["path"] == path]
+                if rows:
+                    lines += ["", *_table(["model", "path", "device", *stages], rows)]
         else:
             rows = [[r["model"], r["vertices"], r["path"], r["device_label"], fmt(r.get("fps"), "f"),
                      fmt(r.get("max_rel_error"))] + ([("yes" if r["reached"] else "**no**")]
