@@ -240,8 +240,7 @@ def solve_frames(
     factor ``1 / STALL`` a pass, or whose halvings ran out, falls back to the shell-level step alone:
     ``t_c = λ_s`` for every cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them
     (``fallback``: its clusters' targets are out of reach from there; its shells are still restored, and the
-    clusters that did not change still do not move). A frame
-    that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
+    clusters that did not change still do not move). A frame that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
     stepping on (no stop test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the
     scaled ones. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
     shell-level term, ``T_c + λ s_c`` (``λ`` of the step solved; a frame that fell back takes no such step,
