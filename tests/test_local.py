@@ -253,7 +253,8 @@ def test_block_sums_match_numpy(elbow, kind):
     np.testing.assert_allclose(cv.reshape(F, k), volume, rtol=0, atol=1e-12 * np.abs(volume).max())
     np.testing.assert_allclose(sv.reshape(F, shells)[:, 0], volume.sum(axis=1), rtol=1e-13)
     assert np.count_nonzero(jac * (1 - np.eye(k))) > 0
-    np.testing.assert_allclose(jv.reshape(F, k, k), jac, rtol=0, atol=1e-12 * np.abs(jac).max())
+    jv = jv.reshape(k, k, F).transpose(2, 0, 1)  # frame-minor: J[a, c] of frame f at (a k + c) F + f
+    np.testing.assert_allclose(jv, jac, rtol=0, atol=1e-12 * np.abs(jac).max())
     # gradients, rates along w_step, Eq. 4.2's denominators (denominators on)
     normal = np.cross(r[1] - r[0], r[2] - r[0])
     grad = np.zeros_like(p)

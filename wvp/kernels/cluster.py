@@ -5,7 +5,8 @@ per-cluster sums (volumes, their Jacobian, the shell rates, the rigid fits) are 
 :mod:`wvp.core.local`; the host reference of the clusters and of Eq. 4.3–4.5 is :mod:`wvp.cluster`.
 
 Layout: points, gradients and weights are frame-major ``[frames, slots]`` (the corrector's slot layout);
-per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``.
+per-cluster sums are flat ``[frame * k + c]`` float64, the Jacobian frame-minor ``[(a * k + c) * frames + frame]``
+(:mod:`wvp.kernels.cluster_solve`).
 Triangles come as one list of vertex-slot triples sorted by cluster in blocks of one cluster each
 (``tri_slots``, ``tri_cluster``; a padding entry is ``(-1, -1, -1)``, see :mod:`wvp.kernels.cluster_blocks`).
 
@@ -67,7 +68,7 @@ def clear_sums(
         return
     zero = wp.float64(0.0)
     if jacobian_on != 0 and i < k * k:
-        jacobian[f * k * k + i] = zero
+        jacobian[i * (jacobian.shape[0] // (k * k)) + f] = zero  # frame-minor (cluster_solve)
     if i < k:
         shell_rate[f * k + i] = zero
         paper_denominator[f * k + i] = zero

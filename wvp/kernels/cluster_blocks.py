@@ -14,8 +14,7 @@ Terms that do not belong to the block's cluster go out in per-entry atomics: the
 entries of a border triangle's corners stepped by another cluster, and the shell rate of a border vertex
 stepped by another cluster than its owner; they are few and spread over many addresses.
 
-Sums (``[frame * k + c]`` float64, the Jacobian ``[frame * k * k + a * k + c]``, as in
-:mod:`wvp.kernels.cluster`):
+Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jacobian_entry``):
 
 - :func:`tile_triangle_terms`: the additive cluster and shell volumes and ``J[a, c] = Σ_{v stepped by c}
   ⟨∂Vol_a/∂p_v, w_v g_v⟩``, ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic);
@@ -29,6 +28,7 @@ import warp as wp
 
 from ..tolerances import BLOCK_DIM
 from .cluster import frame_live, volume_of
+from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import cone_volume, gradient
 
@@ -79,7 +79,7 @@ def triangle_entry(
                 if c == a:
                     diag += term
                 else:
-                    wp.atomic_add(jacobian, f * k * k + a * k + c, term)
+                    wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, c), term)
     return wp.vec2d(vol, diag)
 
 
@@ -125,7 +125,7 @@ def tile_triangle_terms(
         wp.tile_atomic_add(cluster_volume, total, offset=f * k + a)
         wp.tile_atomic_add(shell_volume, total, offset=f * shells + s)
     if jacobian_on != 0:
-        wp.tile_atomic_add(jacobian, wp.tile_sum(wp.tile(diag)), offset=f * k * k + a * k + a)
+        wp.tile_atomic_add(jacobian, wp.tile_sum(wp.tile(diag)), offset=jacobian_entry(jacobian, k, f, a, a))
 
 
 @wp.kernel
@@ -166,7 +166,7 @@ def serial_triangle_terms(
         wp.atomic_add(cluster_volume, f * k + a, acc[0])
         wp.atomic_add(shell_volume, f * shells + s, acc[0])
     if jacobian_on != 0:
-        wp.atomic_add(jacobian, f * k * k + a * k + a, acc[1])
+        wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, a), acc[1])
 
 
 @wp.func

@@ -1,6 +1,11 @@
 """The local method's per-frame solve (method §7; orchestration :mod:`wvp.core.local`, the terms it solves
 with :mod:`wvp.kernels.cluster`): the stop test, the diagonal or joint ``k×k`` step (LU with partial pivoting,
-float64, one thread per frame), the shell-level term, halving and the shell-level fallback."""
+float64, one thread per frame), the shell-level term, halving and the shell-level fallback.
+
+Layout of the Jacobian and of the solve's right-hand sides: frame-minor, ``J[a, c]`` of frame ``f`` at
+``jacobian[(a k + c) n + f]`` and entry ``i < 2k`` of its ``rhs`` at ``rhs[i n + f]``, ``n`` the frame capacity
+(``rhs.shape[0] / 2k``, ``jacobian.shape[0] / k²``): the threads of a warp, consecutive frames, read and
+write consecutive addresses in every step of the elimination (:func:`jacobian_entry`)."""
 
 import warp as wp
 
@@ -14,16 +19,23 @@ FALLBACK_SHARE = wp.constant(wp.float64(1.0e-3))
 
 
 @wp.func
-def solve_in_place(jacobian: wp.array(dtype=wp.float64), base: int, k: int, rhs: wp.array(dtype=wp.float64),
-                   rb: int, count: int) -> int:
-    """LU with partial pivoting of the ``k×k`` block at ``jacobian[base:]`` (row-major, overwritten), then
-    ``count`` right-hand sides ``rhs[rb + r k : rb + (r + 1) k]`` solved in place. Returns 0 when a pivot
-    is 0 (the rows are then left partly eliminated)."""
+def jacobian_entry(jacobian: wp.array(dtype=wp.float64), k: int, f: int, a: int, c: int) -> int:
+    """The index of frame ``f``'s ``J[a, c]`` in ``jacobian`` (frame-minor, module docstring)."""
+    return (a * k + c) * (jacobian.shape[0] // (k * k)) + f
+
+
+@wp.func
+def solve_in_place(jacobian: wp.array(dtype=wp.float64), base: int, n: int, k: int,
+                   rhs: wp.array(dtype=wp.float64), rb: int, count: int) -> int:
+    """LU with partial pivoting of the ``k×k`` matrix ``A[r, c] = jacobian[base + (r k + c) n]`` (overwritten),
+    then ``count`` right-hand sides ``b_q[r] = rhs[rb + (q k + r) n]`` solved in place (``n``: the frame
+    stride of the layout, module docstring). Returns 0 when a pivot is 0 (the rows are then left partly
+    eliminated)."""
     for col in range(k):
         piv = col
-        big = wp.abs(jacobian[base + col * k + col])
+        big = wp.abs(jacobian[base + (col * k + col) * n])
         for r in range(col + 1, k):
-            x = wp.abs(jacobian[base + r * k + col])
+            x = wp.abs(jacobian[base + (r * k + col) * n])
             if x > big:
                 big = x
                 piv = r
@@ -31,28 +43,29 @@ def solve_in_place(jacobian: wp.array(dtype=wp.float64), base: int, k: int, rhs:
             return 0
         if piv != col:
             for j in range(k):
-                tmp = jacobian[base + col * k + j]
-                jacobian[base + col * k + j] = jacobian[base + piv * k + j]
-                jacobian[base + piv * k + j] = tmp
+                tmp = jacobian[base + (col * k + j) * n]
+                jacobian[base + (col * k + j) * n] = jacobian[base + (piv * k + j) * n]
+                jacobian[base + (piv * k + j) * n] = tmp
             for q in range(count):
-                tmp = rhs[rb + q * k + col]
-                rhs[rb + q * k + col] = rhs[rb + q * k + piv]
-                rhs[rb + q * k + piv] = tmp
-        inv = wp.float64(1.0) / jacobian[base + col * k + col]
+                tmp = rhs[rb + (q * k + col) * n]
+                rhs[rb + (q * k + col) * n] = rhs[rb + (q * k + piv) * n]
+                rhs[rb + (q * k + piv) * n] = tmp
+        inv = wp.float64(1.0) / jacobian[base + (col * k + col) * n]
         for r in range(col + 1, k):
-            factor = jacobian[base + r * k + col] * inv
+            factor = jacobian[base + (r * k + col) * n] * inv
             if factor != wp.float64(0.0):
                 for j in range(col + 1, k):
-                    jacobian[base + r * k + j] = jacobian[base + r * k + j] - factor * jacobian[base + col * k + j]
+                    jacobian[base + (r * k + j) * n] = (jacobian[base + (r * k + j) * n]
+                                                        - factor * jacobian[base + (col * k + j) * n])
                 for q in range(count):
-                    rhs[rb + q * k + r] = rhs[rb + q * k + r] - factor * rhs[rb + q * k + col]
+                    rhs[rb + (q * k + r) * n] = rhs[rb + (q * k + r) * n] - factor * rhs[rb + (q * k + col) * n]
     for q in range(count):
         for ii in range(k):
             r = k - 1 - ii
-            acc = rhs[rb + q * k + r]
+            acc = rhs[rb + (q * k + r) * n]
             for j in range(r + 1, k):
-                acc -= jacobian[base + r * k + j] * rhs[rb + q * k + j]
-            rhs[rb + q * k + r] = acc / jacobian[base + r * k + r]
+                acc -= jacobian[base + (r * k + j) * n] * rhs[rb + (q * k + j) * n]
+            rhs[rb + (q * k + r) * n] = acc / jacobian[base + (r * k + r) * n]
     return 1
 
 
@@ -84,8 +97,8 @@ def solve_system(
     rhs: wp.array(dtype=wp.float64),
     shell_sums: wp.array(dtype=wp.float64),
 ):
-    """Frame ``f``'s steps before the shell-level term, ``y = J⁻¹ r`` into ``rhs[2fk : 2fk + k]`` and
-    ``z = J⁻¹ s`` after them (diagonal or joint; paper: Eq. 4.2's ``r_c / Σ |g|²``), and ``λ_s`` into
+    """Frame ``f``'s steps before the shell-level term, ``y = J⁻¹ r`` into its ``rhs`` entries ``0 … k−1`` and
+    ``z = J⁻¹ s`` into ``k … 2k−1`` (diagonal or joint; paper: Eq. 4.2's ``r_c / Σ |g|²``), and ``λ_s`` into
     ``shell_sums[3 f shells + 2 shells + s]``: ``t = y + λ z``.
 
     ``jacobian`` [frames k k] is read (and, joint, overwritten) in wvp mode only: in paper mode (``paper != 0``)
@@ -93,13 +106,14 @@ def solve_system(
     cluster's own step; the paper step has no joint solve)."""
     base = f * k
     sb = f * 3 * shells
-    rb = 2 * base
-    jb = f * k * k
-    # diagonal, or the joint system, applied to r (rhs[0:k]) and to the shares (rhs[k:2k])
+    n = rhs.shape[0] // (2 * k)  # frame-minor (module docstring)
+    rb = f
+    jb = f
+    # diagonal, or the joint system, applied to r (rhs entries 0 … k−1) and to the shares (k … 2k−1)
     top = wp.float64(0.0)
     if paper == 0:
         for c in range(k):
-            top = wp.max(top, wp.abs(jacobian[jb + c * k + c]))
+            top = wp.max(top, wp.abs(jacobian[jb + (c * k + c) * n]))
     for c in range(k):
         r = target[base + c] - cluster_volume[base + c]
         sc = share[base + c]
@@ -107,34 +121,34 @@ def solve_system(
         if paper != 0:
             dead = not (paper_denominator[base + c] > wp.float64(0.0))
         else:
-            dead = not (wp.abs(jacobian[jb + c * k + c]) > wp.float64(1.0e-12) * top)
+            dead = not (wp.abs(jacobian[jb + (c * k + c) * n]) > wp.float64(1.0e-12) * top)
         if dead:  # steps no vertex: left to the shell-level term
             r = wp.float64(0.0)
             sc = wp.float64(0.0)
             if paper == 0 and joint != 0:
                 for j in range(k):
-                    jacobian[jb + c * k + j] = wp.float64(0.0)
-                    jacobian[jb + j * k + c] = wp.float64(0.0)
-                jacobian[jb + c * k + c] = wp.float64(1.0)
-        rhs[rb + c] = r
-        rhs[rb + k + c] = sc
+                    jacobian[jb + (c * k + j) * n] = wp.float64(0.0)
+                    jacobian[jb + (j * k + c) * n] = wp.float64(0.0)
+                jacobian[jb + (c * k + c) * n] = wp.float64(1.0)
+        rhs[rb + c * n] = r
+        rhs[rb + (k + c) * n] = sc
     solved = 1
     if paper != 0:
         for c in range(k):
             d = paper_denominator[base + c]
             if d > wp.float64(0.0):
-                rhs[rb + c] = rhs[rb + c] / d
+                rhs[rb + c * n] = rhs[rb + c * n] / d
     elif joint != 0:
-        solved = solve_in_place(jacobian, jb, k, rhs, rb, 2)
+        solved = solve_in_place(jacobian, jb, n, k, rhs, rb, 2)
     if paper == 0 and (joint == 0 or solved == 0):
         for c in range(k):
-            d = jacobian[jb + c * k + c]
+            d = jacobian[jb + (c * k + c) * n]
             if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
-                rhs[rb + c] = (target[base + c] - cluster_volume[base + c]) / d
-                rhs[rb + k + c] = share[base + c] / d
+                rhs[rb + c * n] = (target[base + c] - cluster_volume[base + c]) / d
+                rhs[rb + (k + c) * n] = share[base + c] / d
             else:
-                rhs[rb + c] = wp.float64(0.0)
-                rhs[rb + k + c] = wp.float64(0.0)
+                rhs[rb + c * n] = wp.float64(0.0)
+                rhs[rb + (k + c) * n] = wp.float64(0.0)
     # the shell-level term: λ_s = (R_s − Σ G y) / Σ G z
     for s in range(3 * shells):
         shell_sums[sb + s] = wp.float64(0.0)
@@ -142,8 +156,8 @@ def solve_system(
         for c in range(k):
             s = cluster_shell[c]
             g = shell_rate[base + c]
-            shell_sums[sb + s] = shell_sums[sb + s] + g * rhs[rb + c]
-            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + g * rhs[rb + k + c]
+            shell_sums[sb + s] = shell_sums[sb + s] + g * rhs[rb + c * n]
+            shell_sums[sb + shells + s] = shell_sums[sb + shells + s] + g * rhs[rb + (k + c) * n]
         for s in range(shells):
             lam = wp.float64(0.0)
             den = shell_sums[sb + shells + s]
@@ -174,7 +188,8 @@ def write_steps(
     shell-level fallback ``t_c = λ_s`` for the clusters of :func:`changed`, ``λ_s = R_s / Σ G_c`` over them."""
     base = f * k
     sb = f * 3 * shells
-    rb = 2 * base
+    n = rhs.shape[0] // (2 * k)
+    rb = f
     if shell_only:
         for s in range(shells):
             shell_sums[sb + s] = wp.float64(0.0)
@@ -189,9 +204,9 @@ def write_steps(
                 if shell_sums[sb + s] > wp.float64(0.0):
                     t = changed(share[base + c]) * (shell_target[s] - shell_volume[f * shells + s]) / shell_sums[sb + s]
             else:
-                t = rhs[rb + c]
+                t = rhs[rb + c * n]
                 if paper == 0:
-                    t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + k + c]
+                    t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + (k + c) * n]
         step[base + c] = t
     return 0
 
