@@ -287,6 +287,15 @@ def test_block_sums_match_numpy(elbow, kind):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
     np.testing.assert_allclose(sums[kind][0].reshape(F, k), sch.measured.numpy()[: F * k].reshape(F, k),
                                rtol=0, atol=1e-12 * np.abs(sums[kind][0]).max())
+    # Eq. 4.4's per-cluster weight sums and counts, Eq. 4.5's per-frame largest value
+    ws, wc = _block_sums(sch, kind, F, "weight_sums", sch.vertex_count,
+                         [sch.w_step, sch.vertex_slot, sch.vertex_cluster, k], [(wp.float64, F * k)] * 2)
+    own = slot_owner >= 0
+    np.testing.assert_allclose(ws.reshape(F, k), np.stack([np.bincount(slot_owner[own], weights=w[f][own],
+                                                                       minlength=k) for f in range(F)]), rtol=1e-12)
+    np.testing.assert_array_equal(wc.reshape(F, k), np.broadcast_to(np.bincount(slot_owner[own], minlength=k), (F, k)))
+    (top,) = _block_sums(sch, kind, F, "frame_max", vc.dt.slot_count, [sch.w_step[:F]], [(wp.float32, F)])
+    np.testing.assert_array_equal(top, w32.max(axis=1))
 
 
 def _vertex_sums(sch, kind, F, args, k):

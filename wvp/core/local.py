@@ -276,17 +276,19 @@ class Local(Schedule):
             return
         self.weight_sums.zero_()
         self.weight_counts.zero_()
-        wp.launch(clk.cluster_weight_sums, dim=(F, S), inputs=[weight, self.slot_owner, self.k],
-                  outputs=[self.weight_sums, self.weight_counts], device=dev)
+        self._sum("weight_sums", F, self.vertex_count, [weight, self.vertex_slot, self.vertex_cluster, self.k],
+                  [self.weight_sums, self.weight_counts])
         blend = 0 if self.influence == "cluster" else 1
-        self.frame_max.zero_()
         if blend:
             inputs = [self.influence_offsets, self.influence_cluster, self.influence_weight]
         else:
             inputs = [self.slot_owner, self.slot_owner, self.weight_sums]  # unused by Eq. 4.4
         wp.launch(clk.blended_weights, dim=(F, S),
                   inputs=[self.weight_sums, self.weight_counts, self.slot_owner, *inputs, blend, self.k],
-                  outputs=[self.w[:F], self.frame_max], device=dev)
+                  outputs=[self.w[:F]], device=dev)
+        self.frame_max.zero_()
+        if blend:  # the frame's largest value (weights are >= 0), one atomic per block
+            self._sum("frame_max", F, S, [self.w[:F]], [self.frame_max])
         wp.launch(clk.normalise_weights, dim=(F, S), inputs=[self.frame_max, vc.mask, blend], outputs=[self.w[:F]],
                   device=dev)
 

@@ -365,22 +365,6 @@ def step_owners(
 
 
 @wp.kernel
-def cluster_weight_sums(
-    weight: wp.array2d(dtype=wp.float32),
-    slot_owner: wp.array(dtype=wp.int32),
-    k: int,
-    sums: wp.array(dtype=wp.float64),
-    counts: wp.array(dtype=wp.float64),
-):
-    """Launch [frames, slots]: per cluster the sum of its owned vertices' weights and their count (Eq. 4.4)."""
-    f, s = wp.tid()
-    c = slot_owner[s]
-    if c >= 0:
-        wp.atomic_add(sums, f * k + c, wp.float64(weight[f, s]))
-        wp.atomic_add(counts, f * k + c, wp.float64(1.0))
-
-
-@wp.kernel
 def blended_weights(
     sums: wp.array(dtype=wp.float64),
     counts: wp.array(dtype=wp.float64),
@@ -391,11 +375,11 @@ def blended_weights(
     blend: int,
     k: int,
     out: wp.array2d(dtype=wp.float32),
-    frame_max: wp.array(dtype=wp.float32),
 ):
-    """Launch [frames, slots]: ``blend`` = 0: Eq. 4.4, the vertex takes its cluster's mean ``DGV_c``;
-    otherwise Eq. 4.5, ``Σ_i w_vi DGV_i`` over its influence list (then :func:`normalise_weights` by the
-    frame's largest value). A vertex without owner gets 0."""
+    """Launch [frames, slots]: ``blend`` = 0: Eq. 4.4, the vertex takes its cluster's mean ``DGV_c``
+    (``sums`` and ``counts`` of ``cluster_blocks.tile_weight_sums``); otherwise Eq. 4.5, ``Σ_i w_vi DGV_i`` over
+    its influence list (then :func:`normalise_weights` by the frame's largest value,
+    ``cluster_blocks.tile_frame_max``). A vertex without owner gets 0."""
     f, s = wp.tid()
     c = slot_owner[s]
     value = 0.0
@@ -408,7 +392,6 @@ def blended_weights(
                 i = influence_cluster[e]
                 acc += influence_weight[e] * sums[f * k + i] / wp.max(counts[f * k + i], wp.float64(1.0))
             value = float(acc)
-            wp.atomic_max(frame_max, f, value)
     out[f, s] = value
 
 

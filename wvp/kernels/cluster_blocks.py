@@ -362,3 +362,70 @@ def serial_fit_sums(
             h_sum += wp.outer(member_rest[m], x)
     wp.atomic_add(position_sum, f * k + c, x_sum)
     wp.atomic_add(covariance, f * k + c, h_sum)
+
+
+@wp.kernel
+def tile_weight_sums(
+    weight: wp.array2d(dtype=wp.float32),
+    vertex_slot: wp.array(dtype=wp.int32),
+    vertex_cluster: wp.array(dtype=wp.int32),
+    k: int,
+    sums: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, padded vertices], block_dim BLOCK_DIM: per cluster the sum of its owned vertices'
+    weights and their count (Eq. 4.4's mean ``DGV_c``)."""
+    f, i = wp.tid()
+    c = vertex_cluster[i]
+    s = vertex_slot[i]
+    w = wp.float64(0.0)
+    n = wp.float64(0.0)
+    if s >= 0:
+        w = wp.float64(weight[f, s])
+        n = wp.float64(1.0)
+    wp.tile_atomic_add(sums, wp.tile_sum(wp.tile(w)), offset=f * k + c)
+    wp.tile_atomic_add(counts, wp.tile_sum(wp.tile(n)), offset=f * k + c)
+
+
+@wp.kernel
+def serial_weight_sums(
+    weight: wp.array2d(dtype=wp.float32),
+    vertex_slot: wp.array(dtype=wp.int32),
+    vertex_cluster: wp.array(dtype=wp.int32),
+    k: int,
+    sums: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+):
+    """:func:`tile_weight_sums` for the CPU: launch [frames, padded vertices / BLOCK_DIM]."""
+    f, b = wp.tid()
+    c = vertex_cluster[b * BLOCK]
+    w = wp.float64(0.0)
+    n = wp.float64(0.0)
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        s = vertex_slot[i]
+        if s >= 0:
+            w += wp.float64(weight[f, s])
+            n += wp.float64(1.0)
+    wp.atomic_add(sums, f * k + c, w)
+    wp.atomic_add(counts, f * k + c, n)
+
+
+@wp.kernel
+def tile_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(dtype=wp.float32)):
+    """Launch [frames, slots], block_dim BLOCK_DIM (slots a multiple of it): ``frame_max[f] = max(frame_max[f],
+    max_s values[f, s])``, one atomic per block (Eq. 4.5's normalisation)."""
+    f, s = wp.tid()
+    v = values[f, s]
+    top = wp.tile_max(wp.tile(v))
+    if s % wp.block_dim() == 0:
+        wp.atomic_max(frame_max, f, top[0])
+
+
+@wp.kernel
+def serial_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(dtype=wp.float32)):
+    """:func:`tile_frame_max` for the CPU: launch [frames, slots / BLOCK_DIM]."""
+    f, b = wp.tid()
+    top = values[f, b * BLOCK]
+    for s in range(b * BLOCK + 1, (b + 1) * BLOCK):
+        top = wp.max(top, values[f, s])
+    wp.atomic_max(frame_max, f, top)
