@@ -428,19 +428,24 @@ class VolumeCorrector(_ChunkIO):
         F, dt, dev = x.shape[0], self.dt, self.device
         lay = dt.layout
         measure = dk.MEASURE_STRAIN if s.deformation_measure == "strain" else dk.MEASURE_FROBENIUS
+        # block-serial twins on the CPU: one thread a block of slots (Warp's CPU threads run one after another;
+        # and the tiled kernel must not run from two CPU worker threads at once)
+        serial = self.schedule.name == "serial" or (self.schedule.name == "local" and self.device == "cpu")
         if s.reference == "previous":
             wp.launch(dk.triangle_deformation, dim=(F, lay.triangle_slot_count),
                       inputs=[self.reference_slots, first_reference, x, 1, dt.triangle_slots,
                               dt.triangle_of_slot, self.min_area, measure],
                       outputs=[self.dg[:F], self.degenerate_count], device=dev)
         else:
-            wp.launch(dk.triangle_deformation_fixed, dim=(F, lay.triangle_slot_count),
+            kernel, dim = dk.triangle_deformation_fixed, (F, lay.triangle_slot_count)
+            if serial:
+                kernel, dim = sk.serial_triangle_deformation_fixed, (F, lay.triangle_slot_count // BLOCK_DIM)
+            wp.launch(kernel, dim=dim,
                       inputs=[x, dt.triangle_slots, dt.triangle_of_slot, self.reference_inverse, measure],
                       outputs=[self.dg[:F]], device=dev)
         self.frame_min.fill_(1.0e30)
         self.frame_max.fill_(-1.0e30)
-        # the block-serial twin on the CPU (the tiled kernel must not run from two CPU worker threads at once)
-        if self.schedule.name == "serial" or (self.schedule.name == "local" and self.device == "cpu"):
+        if serial:
             wp.launch(sk.serial_vertex_deformation, dim=(F, lay.slot_count // BLOCK_DIM),
                       inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
                       outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], device=dev)
@@ -450,7 +455,10 @@ class VolumeCorrector(_ChunkIO):
                       outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM,
                       device=dev)
         complement = 1 if s.deformation_weighting == "complement" else 0
-        wp.launch(dk.deformation_weights, dim=(F, lay.slot_count),
+        kernel, dim = dk.deformation_weights, (F, lay.slot_count)
+        if serial:
+            kernel, dim = sk.serial_deformation_weights, (F, lay.slot_count // BLOCK_DIM)
+        wp.launch(kernel, dim=dim,
                   inputs=[self.vertex_dg[:F], self.frame_min, self.frame_max, complement, tol.deformation_range,
                           self.mask],
                   outputs=[self.weight[:F]], device=dev)

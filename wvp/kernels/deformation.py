@@ -64,6 +64,16 @@ def reference_inverses(
         inverse[t] = wp.inverse(triangle_frame(ra, rb, rc))
 
 
+@wp.func
+def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
+    """DG of triangle ``tri`` at frame ``f`` against a fixed reference whose ``V⁻¹`` is ``inv`` (the zero
+    matrix: a degenerate reference triangle, whose ``Q`` is the identity)."""
+    q = wp.identity(n=3, dtype=float)
+    if wp.ddot(inv, inv) > 0.0:
+        q = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]]) * inv
+    return deformation_measure(q, measure)
+
+
 @wp.kernel
 def triangle_deformation_fixed(
     points: wp.array2d(dtype=wp.vec3),
@@ -74,17 +84,12 @@ def triangle_deformation_fixed(
     deformation: wp.array2d(dtype=wp.float32),
 ):
     """deformation[f, t] = DG_t against a fixed reference whose ``V⁻¹`` is precomputed
-    (``reference_inverses``). Launch [frames, triangle_slots]."""
+    (``reference_inverses``; :func:`fixed_deformation`), 0 for padding slots. Launch [frames, triangle_slots]."""
     f, t = wp.tid()
     if triangle_of_slot[t] < 0:
         deformation[f, t] = 0.0
         return
-    inv = inverse[t]
-    q = wp.identity(n=3, dtype=float)
-    if wp.ddot(inv, inv) > 0.0:
-        tri = triangle_slots[t]
-        q = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]]) * inv
-    deformation[f, t] = deformation_measure(q, measure)
+    deformation[f, t] = fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
 
 
 @wp.kernel

@@ -13,9 +13,9 @@ are not safe to run from two threads at once, and these kernels are what concurr
 import warp as wp
 
 from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
-from .deformation import incident_mean
+from .deformation import fixed_deformation, incident_mean
 from .layout import displaced_point, gathered_point
-from .terms import add_cap_terms, denominator_term, gradient, triangle_volume6
+from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
 from .volume import BLOCK
 
 
@@ -225,6 +225,42 @@ def serial_vertex_deformation(
             hi = wp.max(hi, mean)
     wp.atomic_min(frame_min, f, lo)
     wp.atomic_max(frame_max, f, hi)
+
+
+@wp.kernel
+def serial_triangle_deformation_fixed(
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
+    inverse: wp.array(dtype=wp.mat33),
+    measure: int,
+    deformation: wp.array2d(dtype=wp.float32),
+):
+    """``deformation.triangle_deformation_fixed`` for the block's triangle slots."""
+    f, b = wp.tid()
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        value = float(0.0)
+        if triangle_of_slot[t] >= 0:
+            value = fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
+        deformation[f, t] = value
+
+
+@wp.kernel
+def serial_deformation_weights(
+    vertex_value: wp.array2d(dtype=wp.float32),
+    frame_min: wp.array(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+    complement: int,
+    min_range: float,
+    mask: wp.array(dtype=wp.float32),
+    weight: wp.array2d(dtype=wp.float32),
+):
+    """``deformation.deformation_weights`` for the block's slots."""
+    f, b = wp.tid()
+    lo = frame_min[f]
+    hi = frame_max[f]
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        weight[f, i] = deformation_weight(vertex_value[f, i], lo, hi, complement, min_range) * mask[i]
 
 
 @wp.kernel
