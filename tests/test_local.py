@@ -269,7 +269,7 @@ def test_block_sums_match_numpy(elbow, kind):
                     for f in range(F)])
     g_out = wp.zeros_like(sch.g)
     args = [sch.p[:F], vc.dt.incidence_offsets, vc.dt.incidence_pairs, sch.w_step, sch.step_owner, sch.vertex_slot,
-            sch.vertex_cluster, 1, k, sch.stepping, vc.pass_index, g_out]
+            sch.vertex_cluster, 1, 1, k, sch.stepping, vc.pass_index, g_out]
     rv, dv = _vertex_sums(sch, kind, F, args, k)
     np.testing.assert_allclose(g_out.numpy()[:F], grad, rtol=0, atol=1e-5 * np.abs(grad).max())
     np.testing.assert_allclose(rv.reshape(F, k), rate, rtol=1e-5)

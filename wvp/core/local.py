@@ -193,7 +193,7 @@ class Local(Schedule):
         self.frame_max = z(F, wp.float32)
         # the rest pose's volumes: the shells' targets and the clusters' own (§4.3) rest volumes
         rest_slots = vc.rest_slots
-        self._volumes(rest_slots, 1, self.cluster_volume, self.shell_volume)
+        self._triangle_terms(rest_slots, 1, self.w, volumes=True, jacobian=False)
         self.shell_target_volume = self.shell_volume.numpy()[:shells].copy()
         self.shell_target = wp.array(self.shell_target_volume, dtype=wp.float64, device=dev)
         self.rest_cluster_volume = self._measured(rest_slots, 1, self.measured).numpy()[:k].copy()
@@ -222,19 +222,23 @@ class Local(Schedule):
                   outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator],
                   device=vc.device)
 
-    def _volumes(self, points: wp.array, F: int, cluster_volume: wp.array, shell_volume: wp.array) -> None:
-        """Add the additive cluster volumes and the shell volumes of ``F`` frames of ``points`` (cleared before,
-        :meth:`_clear`)."""
+    def _triangle_terms(self, points: wp.array, F: int, weight: wp.array, *, volumes: bool, jacobian: bool) -> None:
+        """Add, for ``F`` frames of ``points`` (cleared before, :meth:`_clear`): with ``volumes`` the additive
+        cluster volumes and the shell volumes (caps included), with ``jacobian`` the triangles' shares of ``J``
+        along ``weight`` (wvp mode; after the gradients); one pass over the triangles for both."""
         vc = self.vc
         self._sum("triangle_terms", F, self.triangle_count,
-                  [points, self.g, self.w, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                   vc.origin, 1 if self.paper else 0, 1, 0, self.k, vc.shell_count, self.stepping, vc.pass_index],
-                  [cluster_volume, shell_volume, self.jacobian])
-        self.shell_loops.volumes(points, F, vc.shell_count, shell_volume, self.stepping, vc.pass_index, vc.device)
+                  [points, self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
+                   vc.origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
+                   self.stepping, vc.pass_index],
+                  [self.cluster_volume, self.shell_volume, self.jacobian])
+        if volumes:
+            self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, self.stepping, vc.pass_index,
+                                     vc.device)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
         """The §4.3 per-cluster volumes of ``F`` frames of ``points``: wvp: the rigid-invariant cones to the
-        clusters' apexes, into ``volume``; paper: the prisms, which :meth:`_volumes` already summed."""
+        clusters' apexes, into ``volume``; paper: the prisms, which :meth:`_triangle_terms` already summed."""
         if self.paper:
             return self.cluster_volume
         dev, k = self.vc.device, self.k
@@ -251,21 +255,14 @@ class Local(Schedule):
                   [points, self.tri_slots, self.tri_cluster, self.apex, k], [volume])
         return volume
 
-    def _jacobian(self, weight: wp.array) -> None:
-        """The triangles' shares of ``J`` along ``weight`` (wvp mode; after the gradients)."""
-        vc, F = self.vc, self.F
-        self._sum("triangle_terms", F, self.triangle_count,
-                  [self.p[:F], self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                   vc.origin, 0, 0, 1, self.k, vc.shell_count, self.stepping, vc.pass_index],
-                  [self.cluster_volume, self.shell_volume, self.jacobian])
-
-    def _vertex_terms(self, weight: wp.array) -> None:
-        """The gradients; add the shell rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before,
-        :meth:`_clear`)."""
+    def _vertex_terms(self, weight: wp.array, *, measure: bool = True) -> None:
+        """The gradients (``measure``; else those of the points as they are, measured before); add the shell
+        rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before, :meth:`_clear`)."""
         dt, F = self.vc.dt, self.F
         self._sum("vertex_terms", F, self.vertex_count,
                   [self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner, self.vertex_slot,
-                   self.vertex_cluster, 1 if self.paper else 0, self.k, self.stepping, self.vc.pass_index],
+                   self.vertex_cluster, 1 if self.paper else 0, int(measure), self.k, self.stepping,
+                   self.vc.pass_index],
                   [self.g, self.rate, self.paper_denominator])
 
     def _weights(self, weight: wp.array) -> None:
@@ -334,7 +331,7 @@ class Local(Schedule):
                       outputs=[points, self.base], device=dev)
         self._clear(F, True)
         if first:
-            self._volumes(points, F, self.cluster_volume, self.shell_volume)
+            self._triangle_terms(points, F, self.w, volumes=True, jacobian=False)
             wp.copy(self.cluster_first, self.cluster_volume)
             measured = self._measured(points, F, self.measured)
             wp.launch(clk.frame_targets, dim=F,
@@ -347,11 +344,11 @@ class Local(Schedule):
                               self.change, 0 if self.paper else 1, k],
                       outputs=[self.step_owner], device=dev)
             self._vertex_terms(self.w)
+            if not self.paper:
+                self._triangle_terms(points, F, self.w, volumes=False, jacobian=True)
         else:
             self._vertex_terms(self.w)
-            self._volumes(points, F, self.cluster_volume, self.shell_volume)
-        if not self.paper:
-            self._jacobian(self.w)
+            self._triangle_terms(points, F, self.w, volumes=True, jacobian=not self.paper)
         vc.any_active.zero_()
         self._solve(0)
         if self.paper:
@@ -363,8 +360,8 @@ class Local(Schedule):
                           self.stepping, vc.pass_index],
                   outputs=[self.w_step[:F]], device=dev)
         self._clear(F, False)
-        self._vertex_terms(self.w_step)
-        self._jacobian(self.w_step)
+        self._vertex_terms(self.w_step, measure=False)  # the points did not move since the gradients
+        self._triangle_terms(points, F, self.w_step, volumes=False, jacobian=True)
         self._solve(1)
 
     def points(self):

@@ -179,14 +179,18 @@ def vertex_entry(
     f: int,
     s: int,
     owner: int,
+    measure: int,
     k: int,
     gradients: wp.array2d(dtype=wp.vec3),
     shell_rate: wp.array(dtype=wp.float64),
 ) -> wp.vec2d:
-    """Slot ``s`` (owned by cluster ``owner``) in frame ``f``: writes ``g_v``; returns ``(w_v |g_v|² if
-    ``owner`` steps it, |g_v|²)``; the rate of a vertex another cluster steps is added to ``shell_rate`` here."""
-    g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
-    gradients[f, s] = g
+    """Slot ``s`` (owned by cluster ``owner``) in frame ``f``: ``g_v`` (``measure``: from the one-ring, written;
+    else read); returns ``(w_v |g_v|² if ``owner`` steps it, |g_v|²)``; the rate of a vertex another cluster
+    steps is added to ``shell_rate`` here."""
+    g = gradients[f, s]
+    if measure != 0:
+        g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
+        gradients[f, s] = g
     gg = wp.float64(wp.dot(g, g))
     c = step_owner[f, s]
     rate = wp.float64(0.0)
@@ -207,6 +211,7 @@ def tile_vertex_terms(
     vertex_slot: wp.array(dtype=wp.int32),
     vertex_cluster: wp.array(dtype=wp.int32),
     denominators: int,
+    measure: int,
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
@@ -214,7 +219,8 @@ def tile_vertex_terms(
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, padded vertices], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t``; ``G_c += w_v |g_v|²`` over
+    """Launch [frames, padded vertices], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t`` (``measure``; else the
+    gradients as they are); ``G_c += w_v |g_v|²`` over
     the vertices ``c`` steps (the shell volume's rate along cluster ``c``'s step); with ``denominators``
     (paper mode) ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of
     :func:`wvp.kernels.cluster.frame_live` only."""
@@ -225,8 +231,8 @@ def tile_vertex_terms(
     s = vertex_slot[i]
     term = wp.vec2d()
     if s >= 0:
-        term = vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, k, gradients,
-                            shell_rate)
+        term = vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, measure, k,
+                            gradients, shell_rate)
     rate = term[0]
     gg = term[1]
     wp.tile_atomic_add(shell_rate, wp.tile_sum(wp.tile(rate)), offset=f * k + c)
@@ -244,6 +250,7 @@ def serial_vertex_terms(
     vertex_slot: wp.array(dtype=wp.int32),
     vertex_cluster: wp.array(dtype=wp.int32),
     denominators: int,
+    measure: int,
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
@@ -260,8 +267,8 @@ def serial_vertex_terms(
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         s = vertex_slot[i]
         if s >= 0:
-            acc += vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, k,
-                                gradients, shell_rate)
+            acc += vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, measure,
+                                k, gradients, shell_rate)
     wp.atomic_add(shell_rate, f * k + c, acc[0])
     if denominators != 0:
         wp.atomic_add(paper_denominator, f * k + c, acc[1])
