@@ -173,6 +173,9 @@ class Local(Schedule):
         z = lambda shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=dev)
         self.p, self.base = z((F, S), wp.vec3), z((F, S), wp.vec3)
         self.retry, self.halvings, self.stepping, self.fallback = (z(F, wp.int32) for _ in range(4))
+        # the resolve works on the frames whose directions the safeguard scaled (``clk.scaled_weights``): they
+        # are its "stepping" frames, with a pass index that is never 0 (``clk.frame_live``'s first-pass clause)
+        self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
         self.g = z((F, S), wp.vec3)
         self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
         self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
@@ -211,18 +214,23 @@ class Local(Schedule):
             wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
                       device=self.vc.device)
 
-    def _clear(self, F: int, volumes: bool) -> None:
+    def _clear(self, F: int, volumes: bool, live: tuple = ()) -> None:
         """Zero the sums a pass accumulates (``clk.clear_sums``; with ``volumes`` the additive cluster and shell
         volumes too) for the frames worked on this pass (``clk.frame_live``: a frame that stopped keeps its
-        last sums)."""
+        last sums; ``live``: another (stepping, pass index) pair, see ``rescaled``)."""
         vc, k, shells = self.vc, self.k, self.vc.shell_count
         jacobian_on = 0 if self.paper else 1
         wp.launch(clk.clear_sums, dim=(F, max(k * k * jacobian_on, k, shells)),
-                  inputs=[self.stepping, vc.pass_index, k, shells, 1 if volumes else 0, jacobian_on],
+                  inputs=[*(live or self._live()), k, shells, 1 if volumes else 0, jacobian_on],
                   outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator],
                   device=vc.device)
 
-    def _triangle_terms(self, points: wp.array, F: int, weight: wp.array, *, volumes: bool, jacobian: bool) -> None:
+    def _live(self) -> tuple:
+        """The (stepping, pass index) pair of ``clk.frame_live`` for the frames a pass works on."""
+        return self.stepping, self.vc.pass_index
+
+    def _triangle_terms(self, points: wp.array, F: int, weight: wp.array, *, volumes: bool, jacobian: bool,
+                        live: tuple = ()) -> None:
         """Add, for ``F`` frames of ``points`` (cleared before, :meth:`_clear`): with ``volumes`` the additive
         cluster volumes and the shell volumes (caps included), with ``jacobian`` the triangles' shares of ``J``
         along ``weight`` (wvp mode; after the gradients); one pass over the triangles for both."""
@@ -230,7 +238,7 @@ class Local(Schedule):
         self._sum("triangle_terms", F, self.triangle_count,
                   [points, self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
                    vc.origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
-                   self.stepping, vc.pass_index],
+                   *(live or self._live())],
                   [self.cluster_volume, self.shell_volume, self.jacobian])
         if volumes:
             self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, self.stepping, vc.pass_index,
@@ -255,14 +263,13 @@ class Local(Schedule):
                   [points, self.tri_slots, self.tri_cluster, self.apex, k], [volume])
         return volume
 
-    def _vertex_terms(self, weight: wp.array, *, measure: bool = True) -> None:
+    def _vertex_terms(self, weight: wp.array, *, measure: bool = True, live: tuple = ()) -> None:
         """The gradients (``measure``; else those of the points as they are, measured before); add the shell
         rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before, :meth:`_clear`)."""
         dt, F = self.vc.dt, self.F
         self._sum("vertex_terms", F, self.vertex_count,
                   [self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner, self.vertex_slot,
-                   self.vertex_cluster, 1 if self.paper else 0, int(measure), self.k, self.stepping,
-                   self.vc.pass_index],
+                   self.vertex_cluster, 1 if self.paper else 0, int(measure), self.k, *(live or self._live())],
                   [self.g, self.rate, self.paper_denominator])
 
     def _weights(self, weight: wp.array) -> None:
@@ -301,6 +308,7 @@ class Local(Schedule):
             buffer.zero_()
 
     def _solve(self, resolve: int) -> None:
+        """The stop test and the steps (``resolve``: the steps again, for the frames of ``rescaled``)."""
         vc, F, k = self.vc, self.F, self.k
         wp.launch(csk.solve_frames, dim=F,
                   inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
@@ -308,7 +316,8 @@ class Local(Schedule):
                           1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),
                           vc.settings.iterations, vc.pass_index, k, vc.shell_count],
                   outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
-                           self.retry, self.halvings, self.stepping, self.fallback, vc.volume_first, vc.volume_now,
+                           self.retry, self.halvings, self.rescaled if resolve else self.stepping, self.fallback,
+                           vc.volume_first, vc.volume_now,
                            vc.iteration_count, vc.any_active], device=vc.device)
 
     def _bounds(self, weight: wp.array) -> None:
@@ -355,13 +364,15 @@ class Local(Schedule):
             return
         # the no-flip safeguard: scale the directions where the step would fold a triangle, solve again
         self._bounds(self.w)
+        self.rescaled.zero_()
         wp.launch(clk.scaled_weights, dim=(F, dt.slot_count),
                   inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin,
                           self.stepping, vc.pass_index],
-                  outputs=[self.w_step[:F]], device=dev)
-        self._clear(F, False)
-        self._vertex_terms(self.w_step, measure=False)  # the points did not move since the gradients
-        self._triangle_terms(points, F, self.w_step, volumes=False, jacobian=True)
+                  outputs=[self.w_step[:F], self.rescaled], device=dev)
+        live = (self.rescaled, self.later_pass)
+        self._clear(F, False, live)
+        self._vertex_terms(self.w_step, measure=False, live=live)  # the points did not move since the gradients
+        self._triangle_terms(points, F, self.w_step, volumes=False, jacobian=True, live=live)
         self._solve(1)
 
     def points(self):

@@ -203,17 +203,24 @@ def scaled_weights(
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     scaled: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
 ):
     """Launch [frames, slots]: ``w'_v = φ_v w_v``, the no-flip factor ``φ_v = min(1, margin · min_{t∋v} t⁺_t)``
     of :func:`step_bounds`: a sliver or a fold holds back its own corners, not the frame; the step is then
-    solved again along the scaled directions. The frames of :func:`frame_live` only."""
+    solved again along the scaled directions. The frames of :func:`frame_live` only; ``flagged[f] = 1`` (zeroed
+    before) for a frame stepping on whose directions changed: only those need the step solved again (for the
+    others ``w' = w`` bitwise, so the step solved along ``w`` stands)."""
     f, s = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
     phi = wp.float64(1.0)
     for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
         phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
-    scaled[f, s] = weight[f, s] * float(phi)
+    w = weight[f, s]
+    value = w * float(phi)
+    scaled[f, s] = value
+    if value != w and stepping[f] != 0:
+        flagged[f] = 1  # every writer writes 1
 
 
 @wp.kernel

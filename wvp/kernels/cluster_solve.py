@@ -257,12 +257,12 @@ def solve_frames(
     (``fallback``: its clusters' targets are out of reach from there; its shells are still restored, and the
     clusters that did not change still do not move). A frame that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
     stepping on (no stop test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the
-    scaled ones. ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
+    scaled ones (``stepping``: the frames to resolve). ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
     shell-level term, ``T_c + λ s_c`` (``λ`` of the step solved; a frame that fell back takes no such step,
     so its clusters are assigned their targets ``T_c``)."""
     f = wp.tid()
     p = pass_index[0]
-    if p > 0 and stepping[f] == 0:  # stopped earlier: stays as it is (its sums were not measured again)
+    if (p > 0 or resolve != 0) and stepping[f] == 0:  # stopped earlier (or, resolving, not to resolve): as it is
         return
     base = f * k
     sb = f * 3 * shells
