@@ -166,11 +166,20 @@ def step_bounds(
 ):
     """Launch [frames, triangles]: the no-flip safeguard's bound (method §4): triangle ``t``'s ``t⁺`` of
     :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's
-    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none); the frames of
-    :func:`frame_live` only."""
+    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none: also, without
+    solving, when no corner moves, ``d = 0``, where the quadratic is constant); the frames of :func:`frame_live`
+    only."""
     f, t = wp.tid()
     tri = tri_slots[t]
     if tri[0] < 0 or not frame_live(stepping, pass_index, f):  # padding of the cluster blocks, a stopped frame
+        return
+    still = True
+    for j in range(3):
+        c = step_owner[f, tri[j]]
+        if c >= 0 and step[f * k + c] != wp.float64(0.0):
+            still = False
+    if still:  # most of a shot's clusters take no step
+        bound[f, tri_slot_id[t]] = wp.float64(1.0e300)
         return
     d0 = wp.vec3d()
     d1 = wp.vec3d()
@@ -258,10 +267,12 @@ def apply_step(
     base[f, s] = p
     c = step_owner[f, s]
     if c >= 0:
+        t = step[f * k + c]
         phi = wp.float64(1.0)
-        for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
-            phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
-        u = gradients[f, s] * (weight[f, s] * float(phi * step[f * k + c]))
+        if t != wp.float64(0.0):  # (a vertex that takes no step needs no factor)
+            for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+                phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+        u = gradients[f, s] * (weight[f, s] * float(phi * t))
         length = wp.length(u)
         if length > cap:
             u = u * (cap / length)
