@@ -120,13 +120,14 @@ def test_a_frame_that_stops_early_keeps_its_results(elbow, shape):
 
 
 def test_a_frame_that_falls_back_is_measured_against_its_targets():
-    """The per-cluster (diagonal) solve on the 32×100 elbow with 35 clusters: a frame that falls back to the
-    shell-level step takes no cluster step, so its clusters' assigned volumes are their targets ``T_c`` (not
-    ``T_c + λ s_c`` with the ``λ`` of the diagonal solve it does not take) and its shell is still restored."""
-    pts, counts, idx = scenes.capped_cylinder(32, 100)
+    """The per-cluster (diagonal) solve on the classic 32×48 elbow with 14 clusters: a frame that falls back to
+    the shell-level step takes no cluster step, so its clusters' assigned volumes are their targets ``T_c``
+    (not ``T_c + λ s_c`` with the ``λ`` of the diagonal solve it does not take) and its shell is still
+    restored."""
+    pts, counts, idx = scenes.capped_cylinder(32, 48)
     topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
-    frames = scenes.lbs_bend(pts, frames=9, pivot="axis")
-    settings = wvp.CorrectionSettings(method="local", clusters=35, solver="cluster")
+    frames = scenes.lbs_bend(pts, frames=7, pivot="axis")
+    settings = wvp.CorrectionSettings(method="local", clusters=14, solver="cluster")
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     res = vc.correct(frames)
@@ -147,28 +148,10 @@ def _corrector(frames, topo, pts, **options):
     return vc, vc.correct(frames)
 
 
-def _rigid_volumes(points, topo, rest, labels, k, centres, apex):
-    """NumPy float64: every cluster's cones to its apex carried by its Kabsch fit from the rest pose."""
-    x = np.asarray(points, np.float64)[:, topo.weld_representative]
-    out = np.zeros((len(x), k))
-    for c in range(k):
-        tri = topo.triangles[labels == c]
-        members = np.unique(tri)
-        rest_offset = rest[members] - centres[c]
-        for f, xf in enumerate(x):
-            mu = xf[members].mean(axis=0)
-            u, _, vt = np.linalg.svd(rest_offset.T @ xf[members])
-            r = vt.T @ np.diag([1, 1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
-            o = mu + r @ (apex[c] - centres[c])
-            a, b, cc = (xf[tri[:, i]] - o for i in range(3))
-            out[f, c] = np.einsum("ij,ij->i", a, np.cross(b, cc)).sum() / 6.0
-    return out
-
-
 def test_cluster_volumes_and_targets_match_numpy(elbow):
     """The first pass's terms against float64 transcriptions: the additive cluster volumes (cones to the shell
-    origin), the rigid-invariant §4.3 volumes (cones to the Kabsch-carried apex; a rigid bone cluster keeps
-    its volume), and the frame targets: changes against the shell's dropped, Eq. 4.3 with S = 2, then the
+    origin), the §4.3 volumes (each cluster closed by its virtual caps, the host's ``cluster_volumes`` in
+    mode "wvp"; a rigid bone cluster keeps its volume), and the frame targets: changes against the shell's dropped, Eq. 4.3 with S = 2, then the
     shell-level rest shared by |ΔV_c|."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts, smooth=2)
@@ -180,10 +163,13 @@ def test_cluster_volumes_and_targets_match_numpy(elbow):
     cones = np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0
     additive = np.stack([np.bincount(C.labels, weights=row, minlength=k) for row in cones])
     np.testing.assert_allclose(res.cluster_volume_before, additive, rtol=0, atol=1e-9 * np.abs(additive).max())
-    rigid = _rigid_volumes(frames, topo, pts[topo.weld_representative], C.labels, k, C.centres, np.repeat(origin[None], k, 0))
+    capped = cl.cluster_volumes(frames, topo, C.labels, k, mode="wvp")
     measured = sch.measured.numpy()[: F * k].reshape(F, k)
-    np.testing.assert_allclose(measured, rigid, rtol=0, atol=2e-6 * np.abs(rigid).max())
+    np.testing.assert_allclose(measured, capped, rtol=0, atol=1e-9 * np.abs(capped).max())
     rest_rigid = sch.rest_cluster_volume
+    rest32 = pts.astype(np.float32)  # the corrector's rest pose is float32
+    np.testing.assert_allclose(rest_rigid, cl.cluster_volumes(rest32, topo, C.labels, k, mode="wvp")[0], rtol=0,
+                               atol=1e-9 * np.abs(capped).max())
     bone = (C.centres[:, 2] > 6.6) | (C.centres[:, 2] < 1.4)  # clusters of one bone only
     assert bone.any()
     assert np.abs(rest_rigid[bone] - measured[:, bone]).max() < 1e-6 * abs(res.target_volume[0])
@@ -221,7 +207,7 @@ def test_block_sums_match_numpy(elbow, kind):
     transcriptions from the same points, gradients, weights and step owners: the additive cluster and shell
     volumes, every entry of the Jacobian ``J[a, c] = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` (border
     triangles add off-diagonal entries), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
-    denominators; the rigid volumes and fit sums against the other kernel."""
+    denominators, Eq. 4.4's weight sums and Eq. 4.5's largest value."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts)
     sch, C, lay = vc.schedule, res.clusters, vc.dt.layout
@@ -274,19 +260,6 @@ def test_block_sums_match_numpy(elbow, kind):
     np.testing.assert_allclose(g_out.numpy()[:F], grad, rtol=0, atol=1e-5 * np.abs(grad).max())
     np.testing.assert_allclose(rv.reshape(F, k), rate, rtol=1e-5)
     np.testing.assert_allclose(dv.reshape(F, k), den, rtol=1e-5)
-    # the rigid volumes and the fit sums: the tiled and the serial kernel agree
-    sums = {}
-    for variant in ("tile", "serial"):
-        sums[variant] = (
-            _block_sums(sch, variant, F, "rigid_volumes", sch.triangle_count,
-                        [sch.p[:F], sch.tri_slots, sch.tri_cluster, sch.apex, k], [(wp.float64, F * k)])[0],
-            *_block_sums(sch, variant, F, "fit_sums", sch.member_total,
-                         [sch.p[:F], sch.member_slot, sch.member_cluster, sch.member_rest, k],
-                         [(wp.vec3d, F * k), (wp.mat33d, F * k)]))
-    for a, b in zip(sums["tile"], sums["serial"]):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
-    np.testing.assert_allclose(sums[kind][0].reshape(F, k), sch.measured.numpy()[: F * k].reshape(F, k),
-                               rtol=0, atol=1e-12 * np.abs(sums[kind][0]).max())
     # Eq. 4.4's per-cluster weight sums and counts, Eq. 4.5's per-frame largest value
     ws, wc = _block_sums(sch, kind, F, "weight_sums", sch.vertex_count,
                          [sch.w_step, sch.vertex_slot, sch.vertex_cluster, k], [(wp.float64, F * k)] * 2)

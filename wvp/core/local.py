@@ -5,10 +5,11 @@
 them into device arrays once, and every chunk reuses them. A pass (kernels in :mod:`wvp.kernels.cluster`):
 
 1. (after the first) the step the previous pass solved for, ``p_v += t_c w_v g_v``;
-2. the shell gradient ``g_v``, the cluster and shell volumes (wvp: cones to an apex that follows the
-   cluster's best-fit rigid motion; paper: prisms), and (wvp) the Jacobian ``J`` of the cluster volumes
-   with respect to the clusters' steps;
-3. on the first pass, the frame's cluster targets: ``ΔV_c`` of the input smoothed by Eq. 4.3 (shell totals
+2. the shell gradient ``g_v``, the additive cluster volumes (wvp: cones to the shell's origin; paper:
+   prisms) and the shell volumes, and (wvp) the Jacobian ``J`` of the cluster volumes with respect to the
+   clusters' steps;
+3. on the first pass, the frame's cluster targets: ``ΔV_c`` of the input (wvp: of each cluster closed by the
+   virtual caps of its boundary loops; paper: of the prisms) smoothed by Eq. 4.3 (shell totals
    restored) added to the input's cluster volumes, and the clusters' shares of the shell-level term; and
    which cluster steps each vertex (wvp: the least-changed cluster among those of its triangles, so a
    cluster that did not change never moves, not even on its border; paper: its owner, the cluster holding
@@ -60,10 +61,13 @@ def cluster_blocks(cluster: np.ndarray, k: int, block: int = BLOCK_DIM) -> tuple
     return entry, np.repeat(np.arange(k), padded)
 
 class _Loops:
-    """The open shells' boundary loops on the device (their virtual caps close the shell volume)."""
+    """Closed boundary loops on the device, each capped by the fan to its centroid (the virtual caps): the
+    open shells' loops, whose caps close the shell volume, and (wvp) every cluster's loops, whose caps close
+    the cluster (§4.3's per-cluster volume)."""
 
-    def __init__(self, topo, slot_of_vertex, origins: wp.array, frames: int, device: str):
-        loops = [slot_of_vertex[np.asarray(loop, dtype=np.int64)] for loop in topo.boundary_loops]
+    def __init__(self, loops: list, owner, origins: wp.array, frames: int, device: str):
+        """``loops``: slot arrays, each running as its owner's triangles do; ``owner`` [len(loops)]: the index
+        of each loop's owner (shell or cluster) into ``origins`` and into the volumes it adds to."""
         self.loop_count = len(loops)
         self.member_count = int(sum(len(loop) for loop in loops))
         cat = lambda parts: np.concatenate(parts).astype(np.int32) if parts else np.zeros(1, np.int32)
@@ -72,7 +76,7 @@ class _Loops:
         self.next = a(cat([np.roll(loop, -1) for loop in loops]))
         self.loop = a(cat([np.full(len(loop), i) for i, loop in enumerate(loops)]))
         self.offsets = a(np.concatenate([[0], np.cumsum([len(loop) for loop in loops])]).astype(np.int32))
-        self.owner = a(np.asarray(topo.loop_shell, dtype=np.int32) if loops else np.zeros(1, np.int32))
+        self.owner = a(np.asarray(owner, dtype=np.int32) if loops else np.zeros(1, np.int32))
         self.origin = origins
         n = max(self.loop_count, 1)
         self.sum = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
@@ -141,23 +145,19 @@ class Local(Schedule):
         self.cluster_shell = i32(clusters.shell)
         self.neighbour_offsets = i32(clusters.neighbour_offsets)
         self.neighbour_indices = i32(clusters.neighbour_indices if len(clusters.neighbour_indices) else [0])
-        # the apex of each cluster's cones: the shell's rest centroid, carried by the cluster's rigid fit
         welded = np.asarray(rest, dtype=np.float64)[topo.weld_representative]
-        key = np.unique(np.repeat(labels, 3) * topo.vertex_count + topo.triangles.ravel().astype(np.int64))
-        member_cluster, member_vertex = key // topo.vertex_count, key % topo.vertex_count
-        entry, entry_cluster = cluster_blocks(member_cluster, k)
-        member = np.maximum(entry, 0)
-        self.member_slot = i32(np.where(entry < 0, -1, lay.slot_of_vertex[member_vertex[member]]))
-        self.member_cluster = i32(entry_cluster)
-        self.member_rest = wp.array(welded[member_vertex[member]] - clusters.centres[member_cluster[member]],
-                                    dtype=wp.vec3d, device=dev)
-        self.member_total = len(entry)
-        self.member_count = wp.array(np.bincount(member_cluster, minlength=k).astype(np.float64), dtype=wp.float64,
-                                     device=dev)
-        self.rest_centre = wp.array(clusters.centres, dtype=wp.vec3d, device=dev)
-        self.rest_apex = wp.array(vc.origin.numpy()[clusters.shell], dtype=wp.vec3d, device=dev)
+        slot_of_vertex = lay.slot_of_vertex.astype(np.int64)
+        self.shell_loops = _Loops([slot_of_vertex[np.asarray(loop, dtype=np.int64)] for loop in topo.boundary_loops],
+                                  topo.loop_shell, vc.origin, F, dev)
+        # §4.3 (wvp): every cluster closed by the caps of its boundary loops, cones to its shell's origin
+        self.cluster_loops = None
+        if not self.paper:
+            per = cl.cluster_loops(topo, labels, k)
+            loops = [(c, loop) for c, mine in enumerate(per) for loop in mine]
+            self.cluster_loops = _Loops([slot_of_vertex[np.asarray(loop, dtype=np.int64)] for _, loop in loops],
+                                        [c for c, _ in loops], wp.array(vc.origin.numpy()[clusters.shell],
+                                                                        dtype=wp.vec3d, device=dev), F, dev)
         self.step_cap = STEP_CAP_EDGES * _mean_edge_length(topo, np.asarray(rest, dtype=np.float64))
-        self.shell_loops = _Loops(topo, lay.slot_of_vertex.astype(np.int64), vc.origin, F, dev)
         self.influence = s.influence
         if s.influence in ("paper", "falloff"):
             offsets, cand, weight = cl.influence_weights(
@@ -180,8 +180,6 @@ class Local(Schedule):
         self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
         self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
         self.cluster_volume, self.cluster_first = z(F * k), z(F * k)
-        self.apex, self.position_sum = z(F * k, wp.vec3d), z(F * k, wp.vec3d)
-        self.covariance = z(F * k, wp.mat33d)
         self.measured = z(F * k)
         self.shell_volume = z(F * shells)
         self.jacobian = z(F * k * k) if not self.paper else z(1)
@@ -245,22 +243,14 @@ class Local(Schedule):
                                      vc.device)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
-        """The §4.3 per-cluster volumes of ``F`` frames of ``points``: wvp: the rigid-invariant cones to the
-        clusters' apexes, into ``volume``; paper: the prisms, which :meth:`_triangle_terms` already summed."""
+        """The §4.3 per-cluster volumes of ``F`` frames of ``points``, after :meth:`_triangle_terms` summed the
+        additive ones: wvp: each cluster closed by its virtual caps (the additive cones plus the caps' cones to
+        the same origin: the volume of a closed surface, so a cluster that only moved keeps it), into
+        ``volume``; paper: the prisms, the additive volumes themselves."""
         if self.paper:
             return self.cluster_volume
-        dev, k = self.vc.device, self.k
-        self.position_sum.zero_()
-        self.covariance.zero_()
-        volume.zero_()
-        self._sum("fit_sums", F, self.member_total,
-                  [points, self.member_slot, self.member_cluster, self.member_rest, k],
-                  [self.position_sum, self.covariance])
-        wp.launch(clk.apexes, dim=(F, k),
-                  inputs=[self.position_sum, self.covariance, self.member_count, self.rest_centre, self.rest_apex, k],
-                  outputs=[self.apex], device=dev)
-        self._sum("rigid_volumes", F, self.triangle_count,
-                  [points, self.tri_slots, self.tri_cluster, self.apex, k], [volume])
+        wp.copy(volume, self.cluster_volume, count=F * self.k)
+        self.cluster_loops.volumes(points, F, self.k, volume, self.stepping, self.vc.pass_index, self.vc.device)
         return volume
 
     def _vertex_terms(self, weight: wp.array, *, measure: bool = True, live: tuple = ()) -> None:

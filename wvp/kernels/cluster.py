@@ -1,6 +1,6 @@
-"""Kernels of the local method (thesis Ch. 4, method §7): the clusters' apexes, the frame targets (Eq. 4.3),
-the step owners, the no-flip safeguard and the step, Eq. 4.4–4.5 weights, batched over frames. The
-per-cluster sums (volumes, their Jacobian, the shell rates, the rigid fits) are block-reduced in
+"""Kernels of the local method (thesis Ch. 4, method §7): the virtual caps of open shells and of clusters, the
+frame targets (Eq. 4.3), the step owners, the no-flip safeguard and the step, Eq. 4.4–4.5 weights, batched
+over frames. The per-cluster sums (volumes, their Jacobian, the shell rates) are block-reduced in
 :mod:`wvp.kernels.cluster_blocks`; the per-frame solve is :mod:`wvp.kernels.cluster_solve`; orchestration
 :mod:`wvp.core.local`; the host reference of the clusters and of Eq. 4.3–4.5 is :mod:`wvp.cluster`.
 
@@ -15,10 +15,11 @@ Two volumes per cluster:
 - the **additive** volume (``cluster_blocks.tile_triangle_terms``): the cones of the cluster's triangles to its shell's
   origin (paper: the thesis prisms, Eq. 2.1). They add up to the shell's volume (open shells: plus the
   virtual caps), so restoring them restores the shell; this is what the correction solves for.
-- the **rigid-invariant** volume (§4.3's per-cluster volume in wvp mode, ``cluster_blocks.tile_rigid_volumes``): the cones
-  to an apex that is the shell's rest centroid in the rest pose and is carried by the cluster's best-fit
-  rigid motion in a frame (:func:`apexes`), so a cluster that only moves keeps it. Its change
-  ``ΔV_c`` says how much volume cluster ``c`` lost (:func:`frame_targets`).
+- the **closed** volume (§4.3's per-cluster volume in wvp mode): the additive cones plus those of the
+  virtual caps of the cluster's boundary loops (each fanned to its centroid, :func:`loop_sums` and
+  :func:`cap_volumes`), to the same origin: the volume of a closed surface, so it does not depend on the
+  origin and a cluster that only moves keeps it (the device twin of ``wvp.cluster.cluster_volumes`` in mode
+  ``"wvp"``). Its change ``ΔV_c`` says how much volume cluster ``c`` lost (:func:`frame_targets`).
 
 The step: cluster ``c`` moves the vertices it steps (:func:`step_owners`) by ``u_v = t_c w_v g_v`` (``g_v`` the
 shell's volume gradient, ``w_v`` the weight); ``J[a, c] = ∂Vol_a/∂t_c = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v,
@@ -119,34 +120,6 @@ def cap_volumes(
     n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
     wp.atomic_add(volume, f * owners + loop_owner[loop],
                   wp.dot(loop_sum[f, loop] / n, loop_cross[f, loop]) / wp.float64(6.0))
-
-
-@wp.kernel
-def apexes(
-    position_sum: wp.array(dtype=wp.vec3d),
-    covariance: wp.array(dtype=wp.mat33d),
-    member_count: wp.array(dtype=wp.float64),
-    rest_centre: wp.array(dtype=wp.vec3d),
-    rest_apex: wp.array(dtype=wp.vec3d),
-    k: int,
-    apex: wp.array(dtype=wp.vec3d),
-):
-    """Launch [frames, k]: the apex of cluster ``c``'s cones in this frame, ``μ_c + R_c (a⁰_c − μ⁰_c)``, with
-    ``(R_c, μ_c)`` the least-squares rigid motion of its vertices from the rest pose (Kabsch: ``H = U Σ Vᵀ``,
-    ``R = V diag(1, 1, det(V Uᵀ)) Uᵀ``; float32 SVD). A cluster that moves rigidly carries its apex along
-    exactly, so its volume does not change."""
-    f, c = wp.tid()
-    i = f * k + c
-    mu = position_sum[i] / member_count[c]
-    h = covariance[i]
-    u = wp.mat33()
-    sv = wp.vec3()
-    v = wp.mat33()
-    wp.svd3(wp.mat33(h), u, sv, v)
-    d = wp.determinant(v * wp.transpose(u))
-    fix = wp.mat33(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, wp.sign(d))
-    r = v * fix * wp.transpose(u)
-    apex[i] = mu + wp.mat33d(r) * (rest_apex[c] - rest_centre[c])
 
 
 @wp.kernel
@@ -300,8 +273,8 @@ def frame_targets(
 ):
     """Launch [frames], on the input (first pass): each cluster's volume change and target.
 
-    1. ``ΔV_c = Vol_c(rest) − Vol_c`` of the §4.3 per-cluster volume ``measured_volume`` (wvp: rigid-invariant,
-       ``cluster_blocks.tile_rigid_volumes``; paper: the prisms);
+    1. ``ΔV_c = Vol_c(rest) − Vol_c`` of the §4.3 per-cluster volume ``measured_volume`` (wvp: closed by the
+       cluster's virtual caps, module docstring; paper: the prisms);
     2. ``smooth`` Jacobi rounds of Eq. 4.3, ``ΔV_c ← (Σ_{j∈N_c} ΔV_j + ΔV_c) / (|N_c| + 1)``;
     3. the shell-level constraint: what the shell must still gain, ``R_s = (V⁰_s − V_s) − Σ_{c∈s} ΔV_c``
        (smoothing's change of the total and the clusters' volumes not adding up to the shell's), shared in

@@ -20,8 +20,8 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
   ⟨∂Vol_a/∂p_v, w_v g_v⟩``, ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic);
 - :func:`tile_vertex_terms`: ``g_v = 1/6 Σ n_t``, ``G_c = Σ_{v stepped by c} w_v |g_v|²`` and (paper) Eq. 4.2's
   ``Σ_{v∈c} |g_v|²``;
-- :func:`tile_rigid_volumes`: the cones to the clusters' apexes (§4.3's rigid-invariant volume);
-- :func:`tile_fit_sums`: ``Σ x`` and ``H = Σ r xᵀ`` of the clusters' best-fit rigid motions.
+- :func:`tile_weight_sums` and :func:`tile_frame_max`: Eq. 4.4's per-cluster weight sums, Eq. 4.5's largest
+  weight.
 """
 
 import warp as wp
@@ -30,7 +30,7 @@ from ..tolerances import BLOCK_DIM
 from .cluster import frame_live, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
-from .terms import cone_volume, gradient
+from .terms import gradient
 
 BLOCK = wp.constant(BLOCK_DIM)
 
@@ -272,103 +272,6 @@ def serial_vertex_terms(
     wp.atomic_add(shell_rate, f * k + c, acc[0])
     if denominators != 0:
         wp.atomic_add(paper_denominator, f * k + c, acc[1])
-
-
-@wp.func
-def rigid_entry(points: wp.array2d(dtype=wp.vec3), tri: wp.vec3i, apex: wp.vec3d, f: int) -> wp.float64:
-    """The cone of triangle ``tri`` of frame ``f`` to ``apex``."""
-    return cone_volume(wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]), wp.vec3d(points[f, tri[2]]), apex)
-
-
-@wp.kernel
-def tile_rigid_volumes(
-    points: wp.array2d(dtype=wp.vec3),
-    tri_slots: wp.array(dtype=wp.vec3i),
-    tri_cluster: wp.array(dtype=wp.int32),
-    apex: wp.array(dtype=wp.vec3d),
-    k: int,
-    volume: wp.array(dtype=wp.float64),
-):
-    """Launch [frames, padded triangles], block_dim BLOCK_DIM: each cluster's rigid-invariant volume, the cones
-    of its triangles to its apex of :func:`wvp.kernels.cluster.apexes` (§4.3's per-cluster volume, wvp mode)."""
-    f, t = wp.tid()
-    c = tri_cluster[t]
-    tri = tri_slots[t]
-    v = wp.float64(0.0)
-    if tri[0] >= 0:
-        v = rigid_entry(points, tri, apex[f * k + c], f)
-    wp.tile_atomic_add(volume, wp.tile_sum(wp.tile(v)), offset=f * k + c)
-
-
-@wp.kernel
-def serial_rigid_volumes(
-    points: wp.array2d(dtype=wp.vec3),
-    tri_slots: wp.array(dtype=wp.vec3i),
-    tri_cluster: wp.array(dtype=wp.int32),
-    apex: wp.array(dtype=wp.vec3d),
-    k: int,
-    volume: wp.array(dtype=wp.float64),
-):
-    """:func:`tile_rigid_volumes` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
-    f, b = wp.tid()
-    c = tri_cluster[b * BLOCK]
-    a = apex[f * k + c]
-    acc = wp.float64(0.0)
-    for t in range(b * BLOCK, (b + 1) * BLOCK):
-        tri = tri_slots[t]
-        if tri[0] >= 0:
-            acc += rigid_entry(points, tri, a, f)
-    wp.atomic_add(volume, f * k + c, acc)
-
-
-@wp.kernel
-def tile_fit_sums(
-    points: wp.array2d(dtype=wp.vec3),
-    member_slot: wp.array(dtype=wp.int32),
-    member_cluster: wp.array(dtype=wp.int32),
-    member_rest: wp.array(dtype=wp.vec3d),
-    k: int,
-    position_sum: wp.array(dtype=wp.vec3d),
-    covariance: wp.array(dtype=wp.mat33d),
-):
-    """Launch [frames, padded members], block_dim BLOCK_DIM, over the (cluster, vertex) pairs of every
-    cluster's triangles: ``Σ x`` and ``H = Σ r xᵀ`` per cluster (``r = x⁰ − μ⁰_c``, the rest offset from the
-    cluster's rest centre), the sums of the cluster's best-fit rigid motion."""
-    f, m = wp.tid()
-    c = member_cluster[m]
-    s = member_slot[m]
-    x = wp.vec3d()
-    h = wp.mat33d()
-    if s >= 0:
-        x = wp.vec3d(points[f, s])
-        h = wp.outer(member_rest[m], x)
-    wp.tile_atomic_add(position_sum, wp.tile_sum(wp.tile(x, preserve_type=True)), offset=f * k + c)
-    wp.tile_atomic_add(covariance, wp.tile_sum(wp.tile(h, preserve_type=True)), offset=f * k + c)
-
-
-@wp.kernel
-def serial_fit_sums(
-    points: wp.array2d(dtype=wp.vec3),
-    member_slot: wp.array(dtype=wp.int32),
-    member_cluster: wp.array(dtype=wp.int32),
-    member_rest: wp.array(dtype=wp.vec3d),
-    k: int,
-    position_sum: wp.array(dtype=wp.vec3d),
-    covariance: wp.array(dtype=wp.mat33d),
-):
-    """:func:`tile_fit_sums` for the CPU: launch [frames, padded members / BLOCK_DIM]."""
-    f, b = wp.tid()
-    c = member_cluster[b * BLOCK]
-    x_sum = wp.vec3d()
-    h_sum = wp.mat33d()
-    for m in range(b * BLOCK, (b + 1) * BLOCK):
-        s = member_slot[m]
-        if s >= 0:
-            x = wp.vec3d(points[f, s])
-            x_sum += x
-            h_sum += wp.outer(member_rest[m], x)
-    wp.atomic_add(position_sum, f * k + c, x_sum)
-    wp.atomic_add(covariance, f * k + c, h_sum)
 
 
 @wp.kernel
