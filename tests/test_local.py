@@ -70,10 +70,10 @@ def _quad_cylinder(segments=32, rings=48, length=8.0):
 
 
 def test_quad_mesh_with_a_static_second_shell():
-    """A quad cylinder bent by the elbow next to a static box (a second shell): both shells within 1e-6,
-    the box does not move, the far ends of the cylinder move < 1e-4 × radius (3.9e-5 measured: the 45° and
-    90° frames fall back to the shell-level step, their clusters are not all within 1e-5, and take up to 32
-    passes)."""
+    """A quad cylinder (n-gon caps) bent by the elbow next to a static box (a second shell), 14 clusters,
+    S = 0: both shells within 1e-6, every cluster within 1e-5 of its assigned volume with no frame falling
+    back to the shell-level step, the box does not move, and the far ends of the cylinder move < 1e-5 ×
+    radius, where the global method moves them visibly (> 1e-3)."""
     pts, counts, idx = _quad_cylinder()
     box = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) + [4.0, 0.0, 0.0]
     box_faces = np.array([[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]])
@@ -84,11 +84,19 @@ def test_quad_mesh_with_a_static_second_shell():
     assert topo.shell_count == 2
     bent = scenes.lbs_bend(pts, frames=5, pivot="axis")
     frames = np.concatenate([bent, np.broadcast_to(box.astype(np.float32), (5, 8, 3))], axis=1)
-    res = wvp.correct_points(frames, topo, method="local", clusters=14, iterations=32)
+    settings = wvp.CorrectionSettings(method="local", clusters=14)
+    clusters = cl.shot_clusters(topo, all_pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, all_pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    res = vc.correct(frames)
     moved = np.linalg.norm(res.points - frames, axis=-1)
+    far = _far(pts)
     assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=0)
+    assert not vc.schedule.fallback.numpy()[: len(frames)].any(), vc.schedule.fallback.numpy()[: len(frames)]
+    assert res.cluster_error.max() <= 1e-5, res.cluster_error.max(axis=1)
     assert moved[:, n:].max() < 1e-6, moved[:, n:].max()
-    assert moved[:, :n][:, _far(pts)].max() < 1e-4, moved[:, :n][:, _far(pts)].max()
+    assert moved[:, :n][:, far].max() < 1e-5, moved[:, :n][:, far].max()
+    global_moved = np.linalg.norm(wvp.correct_points(frames, topo).points - frames, axis=-1)
+    assert global_moved[:, :n][:, far].max() > 1e-3, global_moved[:, :n][:, far].max()
 
 
 @pytest.mark.parametrize("shape", ["closed", "open"])
@@ -305,10 +313,10 @@ def test_paper_step_leaves_the_jacobian_placeholder_alone(joint):
     wp.launch(csk.solve_frames, dim=F,
               inputs=[a(volume), shell_volume, a(target), a(np.full((F, k), 1.0 / k)), a([target.sum(axis=1).max()]),
                       a(np.zeros(k), wp.int32), a(np.zeros((F, k))), a(denominator), jacobian, 1, joint, 0, 0.0, 8,
-                      i32(1), k, shells],
+                      i32(1), a(np.ones(F)), k, shells],
               outputs=[a(np.zeros(2 * F * k)), a(np.zeros(3 * F * shells)), a(np.full(F, np.inf)), step,
                        a(np.zeros(F)), a(np.zeros(F * k)), i32(F), i32(F), i32(F), i32(F), a(np.zeros(F * shells)),
-                       a(np.zeros(F * shells)), i32(F), i32(1)],
+                       a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F)],
               device=dev)
     expected = np.where(denominator > 0, (target - volume) / np.where(denominator > 0, denominator, 1.0), 0.0)
     np.testing.assert_allclose(step.numpy().reshape(F, k), expected, rtol=1e-12, atol=0)

@@ -38,7 +38,9 @@ from ..kernels import cluster_solve as csk
 from ..tolerances import BLOCK_DIM, tol
 from .schedules import Schedule, _mean_edge_length
 
-#: No vertex moves more than this many mean rest edge lengths in one pass (the trust region of a step).
+#: No vertex moves more than this many mean rest edge lengths in one pass (the trust region of a step: each
+#: vertex's move clipped to it, ``clk.apply_step``; in wvp mode, once a clipped step raised a frame's error,
+#: its whole step scaled down to a trust radius that starts there, ``clk.trust_region``).
 STEP_CAP_EDGES = 2.0
 
 __all__ = ["Local", "cluster_blocks"]
@@ -172,7 +174,7 @@ class Local(Schedule):
             self.influence_weight = wp.array(weight[pick] if len(pick) else [0.0], dtype=wp.float64, device=dev)
         z = lambda shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=dev)
         self.p, self.base = z((F, S), wp.vec3), z((F, S), wp.vec3)
-        self.retry, self.halvings, self.stepping, self.fallback = (z(F, wp.int32) for _ in range(4))
+        self.retry, self.halvings, self.stepping, self.fallback, self.whole = (z(F, wp.int32) for _ in range(5))
         # the resolve works on the frames whose directions the safeguard scaled (``clk.scaled_weights``): they
         # are its "stepping" frames, with a pass index that is never 0 (``clk.frame_live``'s first-pass clause)
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
@@ -187,11 +189,11 @@ class Local(Schedule):
         self.change, self.target, self.share, self.step = z(F * k), z(F * k), z(F * k), z(F * k)
         self.rhs = z(2 * F * k)
         self.shell_sums = z(3 * F * shells)
-        self.error, self.previous_error = z(F), z(F)
+        self.error, self.previous_error, self.damping, self.radius = z(F), z(F), z(F), z(F)
         self.bound = wp.full((F, lay.triangle_slot_count), 1.0e300, dtype=wp.float64, device=dev)
         self.assigned = z(F * k)
         self.weight_sums, self.weight_counts = z(F * k), z(F * k)
-        self.frame_max = z(F, wp.float32)
+        self.frame_max, self.longest = z(F, wp.float32), z(F, wp.float32)
         # the rest pose's volumes: the shells' targets and the clusters' own (§4.3) rest volumes
         rest_slots = vc.rest_slots
         self._triangle_terms(rest_slots, 1, self.w, volumes=True, jacobian=False)
@@ -294,7 +296,9 @@ class Local(Schedule):
         self._weights(weight)
         wp.copy(self.w_step, self.w)
         self.previous_error.fill_(np.inf)
-        for buffer in (self.step, self.retry, self.halvings, self.stepping, self.fallback):
+        self.damping.fill_(1.0)
+        self.radius.fill_(self.step_cap)
+        for buffer in (self.step, self.retry, self.halvings, self.stepping, self.fallback, self.whole):
             buffer.zero_()
 
     def _solve(self, resolve: int) -> None:
@@ -304,11 +308,11 @@ class Local(Schedule):
                   inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
                           self.cluster_shell, self.rate, self.paper_denominator, self.jacobian,
                           1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),
-                          vc.settings.iterations, vc.pass_index, k, vc.shell_count],
+                          vc.settings.iterations, vc.pass_index, self.damping, k, vc.shell_count],
                   outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
                            self.retry, self.halvings, self.rescaled if resolve else self.stepping, self.fallback,
                            vc.volume_first, vc.volume_now,
-                           vc.iteration_count, vc.any_active], device=vc.device)
+                           vc.iteration_count, vc.any_active, self.radius, self.whole], device=vc.device)
 
     def _bounds(self, weight: wp.array) -> None:
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v``."""
@@ -322,11 +326,18 @@ class Local(Schedule):
         vc, dt, dev, F, k = self.vc, self.vc.dt, self.vc.device, self.F, self.k
         points = self.p[:F]
         if not first:  # the step solved for last pass (or, for a frame that rose, half way back)
+            if not self.paper:  # wvp: the trust region scales a frame's cluster step as a whole
+                self.longest.zero_()
+                wp.launch(clk.longest_steps, dim=(F, dt.slot_count),
+                          inputs=[self.g, self.w_step, self.step_owner, self.step, self.retry, k, self.stepping,
+                                  vc.pass_index], outputs=[self.longest], device=dev)
+                wp.launch(clk.trust_region, dim=(F, k), inputs=[self.longest, self.retry, self.whole, self.radius, k],
+                          outputs=[self.step, self.damping], device=dev)
             self._bounds(self.w_step)
             wp.launch(clk.apply_step, dim=(F, dt.slot_count),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
-                              dt.incidence_triangle, self.retry, tol.flip_margin, self.step_cap, k, self.stepping,
-                              vc.pass_index],
+                              dt.incidence_triangle, self.retry, tol.flip_margin,
+                              self.step_cap, self.whole, k, self.stepping, vc.pass_index],
                       outputs=[points, self.base], device=dev)
         self._clear(F, True)
         if first:

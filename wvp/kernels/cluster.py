@@ -175,6 +175,17 @@ def step_bounds(
     bound[f, tri_slot_id[t]] = b[1]
 
 
+@wp.func
+def vertex_factor(bound: wp.array2d(dtype=wp.float64), incidence_offsets: wp.array(dtype=wp.int32),
+                  incidence_triangle: wp.array(dtype=wp.int32), margin: wp.float64, f: int, s: int) -> wp.float64:
+    """The no-flip factor of vertex slot ``s`` in frame ``f``, ``φ_v = min(1, margin · min_{t∋v} t⁺_t)`` of the
+    bounds of :func:`step_bounds`: a sliver or a fold holds back its own corners, not the frame."""
+    phi = wp.float64(1.0)
+    for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+        phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+    return phi
+
+
 @wp.kernel
 def scaled_weights(
     weight: wp.array2d(dtype=wp.float32),
@@ -187,22 +198,74 @@ def scaled_weights(
     scaled: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """Launch [frames, slots]: ``w'_v = φ_v w_v``, the no-flip factor ``φ_v = min(1, margin · min_{t∋v} t⁺_t)``
-    of :func:`step_bounds`: a sliver or a fold holds back its own corners, not the frame; the step is then
-    solved again along the scaled directions. The frames of :func:`frame_live` only; ``flagged[f] = 1`` (zeroed
-    before) for a frame stepping on whose directions changed: only those need the step solved again (for the
-    others ``w' = w`` bitwise, so the step solved along ``w`` stands)."""
+    """Launch [frames, slots]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of :func:`step_bounds`); the step is
+    then solved again along the scaled directions. The frames of :func:`frame_live` only; ``flagged[f] = 1``
+    (zeroed before) for a frame stepping on whose directions changed: only those need the step solved again
+    (for the others ``w' = w`` bitwise, so the step solved along ``w`` stands)."""
     f, s = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
-    phi = wp.float64(1.0)
-    for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
-        phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+    phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
     w = weight[f, s]
     value = w * float(phi)
     scaled[f, s] = value
     if value != w and stepping[f] != 0:
         flagged[f] = 1  # every writer writes 1
+
+
+@wp.kernel
+def longest_steps(
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    retry: wp.array(dtype=wp.int32),
+    k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    longest: wp.array(dtype=wp.float32),
+):
+    """Launch [frames, slots]: ``longest[f]`` (zeroed before) = the largest ``|t_c w_v g_v|`` of the frame's
+    step, ``c`` the cluster stepping ``v`` (the frames of :func:`frame_live` that step, not those going back,
+    ``retry``), for :func:`trust_region`."""
+    f, s = wp.tid()
+    if not frame_live(stepping, pass_index, f) or retry[f] != 0:
+        return
+    c = step_owner[f, s]
+    if c < 0:
+        return
+    length = wp.length(gradients[f, s] * weight[f, s]) * float(wp.abs(step[f * k + c]))
+    if length > 0.0:
+        wp.atomic_max(longest, f, length)
+
+
+@wp.kernel
+def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.int32),
+                 whole: wp.array(dtype=wp.int32), radius: wp.array(dtype=wp.float64), k: int,
+                 step: wp.array(dtype=wp.float64), damping: wp.array(dtype=wp.float64)):
+    """Launch [frames, k] (wvp mode): for a frame that scales its step as a whole (``whole`` = 1, set by
+    :func:`wvp.kernels.cluster_solve.solve_frames` once a clipped step raised its error) the trust region
+    ``t_c ← α_f t_c``, ``α_f = min(1, radius[f] / longest[f])`` (:func:`longest_steps`): no vertex moves more
+    than the frame's trust radius in one pass, and the step keeps the direction it was solved along (a
+    per-vertex clip, :func:`apply_step`, bends it, and a step that is not the solved one need not lower the
+    error however short). Before :func:`step_bounds`, so the no-flip bounds are those of the step taken.
+    ``damping[f]`` receives ``α_f`` (1 for a frame that clips; halved for a frame going back half way,
+    ``retry`` = 1), for the stall test; a frame that clips gets ``whole[f]`` = -1 where its step is long
+    enough to be clipped (``longest`` beyond the radius, which is the clip length then), else 0."""
+    f, c = wp.tid()
+    if retry[f] != 0:
+        if c == 0 and retry[f] == 1:
+            damping[f] = damping[f] * wp.float64(0.5)
+        return
+    alpha = wp.float64(1.0)
+    top = wp.float64(longest[f])
+    if whole[f] > 0 and top > radius[f]:
+        alpha = radius[f] / top
+        step[f * k + c] = step[f * k + c] * alpha
+    if c == 0:
+        damping[f] = alpha
+        if whole[f] <= 0:  # clipping: -1 where this step's clip can act (some vertex would move beyond)
+            whole[f] = wp.where(top > radius[f], -1, 0)
 
 
 @wp.kernel
@@ -217,6 +280,7 @@ def apply_step(
     retry: wp.array(dtype=wp.int32),
     margin: wp.float64,
     cap: float,
+    whole: wp.array(dtype=wp.int32),
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
@@ -224,14 +288,18 @@ def apply_step(
     base: wp.array2d(dtype=wp.vec3),
 ):
     """Launch [frames, slots]. A frame whose last step raised its error (``retry``) goes back half way to the
-    pose it stepped from, ``p = (p + base) / 2``; any other keeps ``base = p`` and steps
-    ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v``, with the vertex's factor
-    ``φ_v = min(1, margin · min_{t∋v} t⁺_t)`` (:func:`step_bounds`), so that a sliver or a fold holds back its
-    own corners, not the frame; and no vertex moves more than ``cap`` in one pass (a trust region: where the
-    linearisation is far off, the next pass solves again from closer). A frame that stopped
+    pose it stepped from, ``p = (p + base) / 2`` (``retry`` = 2: all the way, ``p = base``, to step again
+    scaled as a whole); any other keeps ``base = p`` and steps
+    ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v`` and ``φ_v`` the vertex's no-flip factor
+    (:func:`vertex_factor`), so that a sliver or a fold holds back its own corners, not the frame. The trust
+    region: each vertex's move is clipped to ``cap``, unless the frame scales its step as a whole
+    (``whole`` = 1, wvp mode only: :func:`trust_region` scaled it before). A frame that stopped
     (:func:`frame_live`) stays as it is (its step is 0)."""
     f, s = wp.tid()
     if not frame_live(stepping, pass_index, f):
+        return
+    if retry[f] == 2:
+        points[f, s] = base[f, s]
         return
     if retry[f] != 0:
         points[f, s] = (points[f, s] + base[f, s]) * 0.5
@@ -243,11 +311,10 @@ def apply_step(
         t = step[f * k + c]
         phi = wp.float64(1.0)
         if t != wp.float64(0.0):  # (a vertex that takes no step needs no factor)
-            for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
-                phi = wp.min(phi, margin * bound[f, incidence_triangle[e]])
+            phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
         u = gradients[f, s] * (weight[f, s] * float(phi * t))
         length = wp.length(u)
-        if length > cap:
+        if whole[f] <= 0 and length > cap:
             u = u * (cap / length)
         points[f, s] = p + u
 

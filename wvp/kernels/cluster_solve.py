@@ -11,11 +11,51 @@ import warp as wp
 
 #: Most times a frame's step that raised its error is halved before the frame falls back (``solve_frames``).
 MAX_HALVINGS = wp.constant(2)
-#: A pass that leaves more than this fraction of the merit has stalled: the frame falls back to the
-#: shell-level step (``solve_frames``).
+#: A full step that leaves more than this fraction of the merit has stalled (a shorter one: ``stall_limit``):
+#: the frame falls back to the shell-level step (``solve_frames``).
 STALL = wp.constant(wp.float64(0.25))
 #: The shell-level fallback steps the clusters holding more than this share of their shell's change.
 FALLBACK_SHARE = wp.constant(wp.float64(1.0e-3))
+
+
+@wp.func
+def stall_limit(alpha: wp.float64) -> wp.float64:
+    """The most of its merit a frame may keep after a step of ``alpha`` (the fraction of the solved step the
+    trust region let it take, ``kernels.cluster.trust_region``) without having stalled. The linear model
+    predicts ``(1 − α)²`` of the merit left; a step must achieve ``1 − STALL`` of the predicted decrease:
+    ``1 − (1 − STALL)(1 − (1 − α)²)``, which is ``STALL`` for a full step and tends to 1 (any decrease of
+    order ``α``) for a short one."""
+    a = wp.min(wp.max(alpha, wp.float64(0.0)), wp.float64(1.0))
+    kept = (wp.float64(1.0) - a) * (wp.float64(1.0) - a)
+    return wp.float64(1.0) - (wp.float64(1.0) - STALL) * (wp.float64(1.0) - kept)
+
+
+@wp.func
+def shell_merit(shell_volume: wp.array(dtype=wp.float64), shell_target: wp.array(dtype=wp.float64), f: int,
+                shells: int) -> wp.vec2d:
+    """Frame ``f``'s largest relative shell error ``|R_s| / |V⁰_s|`` and the sum of their squares."""
+    worst = wp.float64(0.0)
+    merit = wp.float64(0.0)
+    for s in range(shells):
+        e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
+        worst = wp.max(worst, e)
+        merit += e * e
+    return wp.vec2d(worst, merit)
+
+
+@wp.func
+def step_back(whole: wp.array(dtype=wp.int32), halvings: wp.array(dtype=wp.int32),
+              radius: wp.array(dtype=wp.float64), f: int) -> int:
+    """Frame ``f``'s step raised its merit: the ``retry`` code of ``kernels.cluster.apply_step``. A step that
+    was clipped per vertex (``whole`` = -1, ``kernels.cluster.trust_region``): 2, all the way back, to retake
+    it scaled as a whole, as every step from there on (``whole`` = 1); else 1, back half way (one more of
+    ``halvings``), with half the trust ``radius``."""
+    if whole[f] < 0:
+        whole[f] = 1
+        return 2
+    halvings[f] = halvings[f] + 1
+    radius[f] = radius[f] * wp.float64(0.5)
+    return 1
 
 
 @wp.func
@@ -228,6 +268,7 @@ def solve_frames(
     tolerance: wp.float64,
     iterations: int,
     pass_index: wp.array(dtype=wp.int32),
+    damping: wp.array(dtype=wp.float64),
     k: int,
     shells: int,
     rhs: wp.array(dtype=wp.float64),
@@ -244,22 +285,25 @@ def solve_frames(
     shell_now: wp.array(dtype=wp.float64),
     iteration_count: wp.array(dtype=wp.int32),
     any_active: wp.array(dtype=wp.int32),
+    radius: wp.array(dtype=wp.float64),
+    whole: wp.array(dtype=wp.int32),
 ):
     """Launch [frames], after the measuring pass ``pass_index[0]``: the stop test and the frame's steps ``t``.
 
     The frame's error is the largest of its shells' ``|R_s| / |V⁰_s|`` and its clusters' ``|r_c + λ s_c| /
-    |V⁰_s|`` (the cluster residual left once the shell-level term is taken; paper: ``|r_c| / |V⁰_s|``). A
-    frame steps again while it exceeds ``tolerance`` and passes remain; in wvp mode a step that did not
-    lower the merit (the sum of the squared relative errors, which a Newton step lowers) is halved instead
-    (``retry``: back half way, at most ``MAX_HALVINGS`` times); a frame whose merit no longer falls by a
-    factor ``1 / STALL`` a pass, or whose halvings ran out, falls back to the shell-level step alone:
-    ``t_c = λ_s`` for every cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them
-    (``fallback``: its clusters' targets are out of reach from there; its shells are still restored, and the
-    clusters that did not change still do not move). A frame that stops steps by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames
-    stepping on (no stop test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the
-    scaled ones (``stepping``: the frames to resolve). ``rhs`` holds ``2 k`` and ``shell_sums`` ``3 × shells`` per frame; ``error`` [frames] receives the frame's error, ``assigned`` [frames * k] each cluster's target with its share of the
-    shell-level term, ``T_c + λ s_c`` (``λ`` of the step solved; a frame that fell back takes no such step,
-    so its clusters are assigned their targets ``T_c``)."""
+    |V⁰_s|`` (paper: ``|r_c| / |V⁰_s|``). A frame steps again while it exceeds ``tolerance`` and passes
+    remain; in wvp mode a step that did not lower the merit (the sum of the squared relative errors) is
+    halved instead (``retry``: back half way, at most ``MAX_HALVINGS`` times); a frame whose merit fell by
+    less than :func:`stall_limit` asks (``damping``: the fraction of the solved step it took), or whose
+    halvings ran out, falls back to the shell-level step alone (the first step that raised it, clipped per
+    vertex, is instead retaken from where it began scaled as a whole, ``whole``; ``radius``: that trust
+    radius, halved with a step, doubled after a shortened step that did what the model said): ``t_c = λ_s`` for every cluster with a share
+    ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them (``fallback``: its shells are still restored,
+    and the clusters that did not change still do not move). A frame that stops steps by 0 from then on
+    (``stepping``). ``resolve``: only the steps again, for the frames stepping on (no stop test): after the
+    no-flip factors scaled the directions, ``J`` and ``G`` along the scaled ones (``stepping``: the frames
+    to resolve). ``rhs``: ``2 k`` a frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]: the frame's error;
+    ``assigned`` [frames * k]: ``T_c + λ s_c`` (a frame that fell back: ``T_c``, it takes no such step)."""
     f = wp.tid()
     p = pass_index[0]
     if (p > 0 or resolve != 0) and stepping[f] == 0:  # stopped earlier (or, resolving, not to resolve): as it is
@@ -280,12 +324,9 @@ def solve_frames(
         write_steps(True, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
                     shells, rhs, shell_sums, step)
         return
-    worst = wp.float64(0.0)
-    merit = wp.float64(0.0)
-    for s in range(shells):
-        e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
-        worst = wp.max(worst, e)
-        merit += e * e
+    sm = shell_merit(shell_volume, shell_target, f, shells)
+    worst = sm[0]
+    merit = sm[1]
     for c in range(k):
         s = cluster_shell[c]
         r = target[base + c] - cluster_volume[base + c]
@@ -297,28 +338,27 @@ def solve_frames(
             worst = wp.max(worst, e)
             merit += e * e
     error[f] = worst
-    rose = p > 0 and not (merit < previous_error[f])
+    fresh = retry[f] == 2  # back where the clipped step began: nothing to compare with yet
+    rose = p > 0 and not fresh and not (merit < previous_error[f])
     retry[f] = 0
-    if paper == 0 and rose and p < iterations and halvings[f] < MAX_HALVINGS:
-        retry[f] = 1  # back half way towards the pose the step left (apply_step)
-        halvings[f] = halvings[f] + 1
+    if paper == 0 and rose and p < iterations and (whole[f] < 0 or halvings[f] < MAX_HALVINGS):
+        retry[f] = step_back(whole, halvings, radius, f)
         stepping[f] = 1
         iteration_count[f] = p + 1
         wp.atomic_max(any_active, 0, 1)
         return
-    stalled = paper == 0 and not shell_only and p > 0 and (rose or merit > STALL * previous_error[f])
+    stalled = paper == 0 and not (shell_only or fresh) and p > 0 and merit > stall_limit(damping[f]) * previous_error[f]
+    if paper == 0 and p > 0 and not (stalled or rose or fresh) and damping[f] < wp.float64(1.0):
+        radius[f] = radius[f] * wp.float64(2.0)  # a shortened step did what the model said: trust it further
     if stalled and p < iterations:  # the clusters' targets are out of reach from here: the shell-level step
         shell_only = True
         fallback[f] = 1
         for c in range(k):  # the joint or diagonal step is no longer taken: its λ_s is not assigned
             assigned[base + c] = target[base + c]
         rose = False
-        merit = wp.float64(0.0)
-        worst = wp.float64(0.0)
-        for s in range(shells):
-            e = wp.abs(shell_target[s] - shell_volume[f * shells + s]) / wp.abs(shell_target[s])
-            merit += e * e
-            worst = wp.max(worst, e)
+        sm = shell_merit(shell_volume, shell_target, f, shells)
+        worst = sm[0]
+        merit = sm[1]
     halvings[f] = 0
     active = p < iterations and worst > tolerance
     if paper == 0 and rose:
