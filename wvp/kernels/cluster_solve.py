@@ -45,12 +45,14 @@ def shell_merit(shell_volume: wp.array(dtype=wp.float64), shell_target: wp.array
 
 @wp.func
 def step_back(whole: wp.array(dtype=wp.int32), halvings: wp.array(dtype=wp.int32),
-              radius: wp.array(dtype=wp.float64), f: int) -> int:
-    """Frame ``f``'s step raised its merit: the ``retry`` code of ``kernels.cluster.apply_step``. A step that
-    was clipped per vertex (``whole`` = -1, ``kernels.cluster.trust_region``): 2, all the way back, to retake
-    it scaled as a whole, as every step from there on (``whole`` = 1); else 1, back half way (one more of
-    ``halvings``), with half the trust ``radius``."""
-    if whole[f] < 0:
+              radius: wp.array(dtype=wp.float64), joint: int, f: int) -> int:
+    """Frame ``f``'s step raised its merit: the ``retry`` code of ``kernels.cluster.apply_step``. A joint step
+    (``joint``: the Newton step of the cluster system, which lowers the merit to first order along the
+    direction it was solved along) that was clipped per vertex (``whole`` = -1,
+    ``kernels.cluster.trust_region``): 2, all the way back, to retake it scaled as a whole, as every step
+    from there on (``whole`` = 1); else 1, back half way (one more of ``halvings``), with half the trust
+    ``radius`` (the diagonal solve's steps have no such direction: they keep the clip and the halving)."""
+    if whole[f] < 0 and joint != 0:
         whole[f] = 1
         return 2
     halvings[f] = halvings[f] + 1
@@ -341,8 +343,8 @@ def solve_frames(
     fresh = retry[f] == 2  # back where the clipped step began: nothing to compare with yet
     rose = p > 0 and not fresh and not (merit < previous_error[f])
     retry[f] = 0
-    if paper == 0 and rose and p < iterations and (whole[f] < 0 or halvings[f] < MAX_HALVINGS):
-        retry[f] = step_back(whole, halvings, radius, f)
+    if paper == 0 and rose and p < iterations and ((whole[f] < 0 and joint != 0) or halvings[f] < MAX_HALVINGS):
+        retry[f] = step_back(whole, halvings, radius, joint, f)
         stepping[f] = 1
         iteration_count[f] = p + 1
         wp.atomic_max(any_active, 0, 1)
