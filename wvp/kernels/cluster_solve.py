@@ -31,22 +31,6 @@ def stall_limit(alpha: wp.float64) -> wp.float64:
 
 
 @wp.func
-def has_stalled(exempt: bool, rose: bool, joint: int, merit: wp.float64, previous: wp.float64,
-                damping: wp.array(dtype=wp.float64), whole: wp.array(dtype=wp.int32), f: int) -> bool:
-    """Frame ``f``'s step left more of its merit than :func:`stall_limit` allows (``exempt``: paper mode, the
-    shell-level step, the first pass, a frame just back where a step began). A joint step that the
-    per-vertex clip held back (``whole`` = -1) and that still lowered the merit has not stalled: the clip,
-    not the targets, fell short; the frame goes on scaling its whole step (``whole`` = 1), judged against
-    the fraction it takes."""
-    if exempt or not (merit > stall_limit(damping[f]) * previous):
-        return False
-    if whole[f] < 0 and joint != 0 and not rose:
-        whole[f] = 1
-        return False
-    return True
-
-
-@wp.func
 def shell_merit(shell_volume: wp.array(dtype=wp.float64), shell_target: wp.array(dtype=wp.float64), f: int,
                 shells: int) -> wp.vec2d:
     """Frame ``f``'s largest relative shell error ``|R_s| / |V⁰_s|`` and the sum of their squares."""
@@ -365,7 +349,7 @@ def solve_frames(
         iteration_count[f] = p + 1
         wp.atomic_max(any_active, 0, 1)
         return
-    stalled = has_stalled(paper != 0 or shell_only or fresh or p == 0, rose, joint, merit, previous_error[f], damping, whole, f)
+    stalled = paper == 0 and not (shell_only or fresh) and p > 0 and merit > stall_limit(damping[f]) * previous_error[f]
     if paper == 0 and p > 0 and not (stalled or rose or fresh) and damping[f] < wp.float64(1.0):
         radius[f] = radius[f] * wp.float64(2.0)  # a shortened step did what the model said: trust it further
     if stalled and p < iterations:  # the clusters' targets are out of reach from here: the shell-level step
