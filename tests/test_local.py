@@ -148,6 +148,23 @@ def test_a_frame_that_falls_back_is_measured_against_its_targets():
     assert res.cluster_error[fell].max() < 0.05, res.cluster_error[fell].max(axis=1)
 
 
+def test_a_frame_that_falls_back_late_still_restores_its_shell():
+    """The joint solve on an 8-frame 32×96 elbow with 14 clusters and the default 8 passes: a frame whose
+    step raises its merit with no more than ``csk.SHELL_PASSES`` passes left switches to the shell-level
+    step at once instead of halving that step (``csk.past_deadline``; halved, it fell back with no pass
+    left, shell error 1e-4), so every frame's shell, that one's included, ends within 1e-6."""
+    pts, counts, idx = scenes.capped_cylinder(32, 96)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    frames = scenes.lbs_bend(pts, frames=8, pivot="axis")
+    settings = wvp.CorrectionSettings(method="local", clusters=14)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    res = vc.correct(frames)
+    fell = np.flatnonzero(vc.schedule.fallback.numpy()[: len(frames)])
+    assert len(fell), "no frame fell back"
+    assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=1)
+
+
 def _corrector(frames, topo, pts, **options):
     """A local corrector after the first (measuring) pass only: its buffers hold the input's terms."""
     settings = wvp.CorrectionSettings(method="local", iterations=0, **options)

@@ -14,6 +14,10 @@ MAX_HALVINGS = wp.constant(2)
 #: A full step that leaves more than this fraction of the merit has stalled (a shorter one: ``stall_limit``):
 #: the frame falls back to the shell-level step (``solve_frames``).
 STALL = wp.constant(wp.float64(0.25))
+#: Passes a frame of the joint solve keeps for the shell-level step: with this many steps left, a frame whose
+#: cluster step is not on course to converge switches to it (``past_deadline``), and before then a step held
+#: back by the per-vertex clip that lowered the merit has not stalled (``has_stalled``).
+SHELL_PASSES = wp.constant(3)
 #: The shell-level fallback steps the clusters holding more than this share of their shell's change.
 FALLBACK_SHARE = wp.constant(wp.float64(1.0e-3))
 
@@ -28,6 +32,46 @@ def stall_limit(alpha: wp.float64) -> wp.float64:
     a = wp.min(wp.max(alpha, wp.float64(0.0)), wp.float64(1.0))
     kept = (wp.float64(1.0) - a) * (wp.float64(1.0) - a)
     return wp.float64(1.0) - (wp.float64(1.0) - STALL) * (wp.float64(1.0) - kept)
+
+
+@wp.func
+def past_deadline(converged: bool, rose: bool, fresh: bool, left: int, damping: wp.array(dtype=wp.float64),
+                  whole: wp.array(dtype=wp.int32), f: int) -> bool:
+    """Whether frame ``f`` of the joint solve (wvp mode, on its cluster step, after the first pass), not
+    ``converged``, must switch to the shell-level step now, ``left`` steps before the last pass (this
+    one's included). Only once no more than ``SHELL_PASSES`` are left (before that :func:`has_stalled`
+    decides), and then when its last step raised the merit (``rose``: it is not halved), is ``fresh``
+    (back where a clipped step began, to retake it scaled), was clipped per vertex (``whole`` = -1), or
+    was scaled by ``α = damping < 1`` where the passes left do not allow ``d = ⌈log₂ 1/α⌉`` passes to
+    reach a full step (the trust radius at most doubles a pass) and one full step more (``d + 1 > left``):
+    a shortened step restores neither the clusters nor the shell, and the shell-level step gets the
+    passes left."""
+    if converged or left > SHELL_PASSES:
+        return False
+    if rose or fresh or whole[f] < 0:
+        return True
+    if not (damping[f] < wp.float64(1.0)):
+        return False
+    d = int(wp.ceil(wp.log2(wp.float64(1.0) / wp.max(damping[f], wp.float64(1.0e-30)))))
+    return d + 1 > left
+
+
+@wp.func
+def has_stalled(exempt: bool, fresh: bool, rose: bool, joint: int, left: int, merit: wp.float64,
+                previous: wp.float64, damping: wp.array(dtype=wp.float64), whole: wp.array(dtype=wp.int32),
+                f: int) -> bool:
+    """Frame ``f``'s step left more of its merit than :func:`stall_limit` allows (``exempt``: paper mode,
+    the shell-level step, the first pass; ``fresh``: back where a step began, nothing to compare with
+    yet). A joint step that the per-vertex clip held back (``whole`` = -1) and that still lowered the merit
+    (not ``rose``) while more than ``SHELL_PASSES`` steps are ``left`` has not stalled: the clip, not the
+    targets, fell short; the frame goes on scaling its whole step (``whole`` = 1), judged against the
+    fraction it takes (and by :func:`past_deadline`)."""
+    if exempt or fresh or not (merit > stall_limit(damping[f]) * previous):
+        return False
+    if whole[f] < 0 and joint != 0 and not rose and left > SHELL_PASSES:
+        whole[f] = 1
+        return False
+    return True
 
 
 @wp.func
@@ -58,6 +102,17 @@ def step_back(whole: wp.array(dtype=wp.int32), halvings: wp.array(dtype=wp.int32
     halvings[f] = halvings[f] + 1
     radius[f] = radius[f] * wp.float64(0.5)
     return 1
+
+
+@wp.func
+def steps_again(go: bool, stepping: wp.array(dtype=wp.int32), iteration_count: wp.array(dtype=wp.int32),
+                any_active: wp.array(dtype=wp.int32), f: int, p: int):
+    """Whether frame ``f`` takes a step after pass ``p`` (``go``) into ``stepping``; if it does, it has taken
+    ``p + 1`` and a frame is active."""
+    stepping[f] = wp.where(go, 1, 0)
+    if go:
+        iteration_count[f] = p + 1
+        wp.atomic_max(any_active, 0, 1)
 
 
 @wp.func
@@ -296,15 +351,16 @@ def solve_frames(
     |V⁰_s|`` (paper: ``|r_c| / |V⁰_s|``). A frame steps again while it exceeds ``tolerance`` and passes
     remain; in wvp mode a step that did not lower the merit (the sum of the squared relative errors) is
     halved instead (``retry``: back half way, at most ``MAX_HALVINGS`` times); a frame whose merit fell by
-    less than :func:`stall_limit` asks (``damping``: the fraction of the solved step it took), or whose
-    halvings ran out, falls back to the shell-level step alone (the first step that raised it, clipped per
-    vertex, is instead retaken from where it began scaled as a whole, ``whole``; ``radius``: that trust
-    radius, halved with a step, doubled after a shortened step that did what the model said): ``t_c = λ_s`` for every cluster with a share
-    ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them (``fallback``: its shells are still restored,
-    and the clusters that did not change still do not move). A frame that stops steps by 0 from then on
-    (``stepping``). ``resolve``: only the steps again, for the frames stepping on (no stop test): after the
-    no-flip factors scaled the directions, ``J`` and ``G`` along the scaled ones (``stepping``: the frames
-    to resolve). ``rhs``: ``2 k`` a frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]: the frame's error;
+    less than :func:`stall_limit` asks (``damping``: the fraction of the solved step it took; the exception
+    of :func:`has_stalled`), whose halvings ran out, or (joint solve) that :func:`past_deadline` sends
+    there falls back to the shell-level step alone (the first step that raised it, clipped per vertex, is
+    instead retaken from where it began scaled as a whole, ``whole``; ``radius``: that trust radius, halved
+    with a step, doubled after a shortened step that did what the model said): ``t_c = λ_s`` for every
+    cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them (``fallback``: its shells
+    are still restored, and the clusters that did not change still do not move). A frame that stops steps
+    by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames stepping on (no stop
+    test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the scaled ones
+    (``stepping``: the frames to resolve). ``rhs``: ``2 k`` a frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]: the frame's error;
     ``assigned`` [frames * k]: ``T_c + λ s_c`` (a frame that fell back: ``T_c``, it takes no such step)."""
     f = wp.tid()
     p = pass_index[0]
@@ -343,13 +399,15 @@ def solve_frames(
     fresh = retry[f] == 2  # back where the clipped step began: nothing to compare with yet
     rose = p > 0 and not fresh and not (merit < previous_error[f])
     retry[f] = 0
-    if paper == 0 and rose and p < iterations and ((whole[f] < 0 and joint != 0) or halvings[f] < MAX_HALVINGS):
+    late = paper == 0 and joint != 0 and not shell_only and p > 0 and past_deadline(
+        not (worst > tolerance), rose, fresh, iterations - p, damping, whole, f)
+    if (paper == 0 and rose and not late and p < iterations
+            and ((whole[f] < 0 and joint != 0) or halvings[f] < MAX_HALVINGS)):
         retry[f] = step_back(whole, halvings, radius, joint, f)
-        stepping[f] = 1
-        iteration_count[f] = p + 1
-        wp.atomic_max(any_active, 0, 1)
+        steps_again(True, stepping, iteration_count, any_active, f, p)
         return
-    stalled = paper == 0 and not (shell_only or fresh) and p > 0 and merit > stall_limit(damping[f]) * previous_error[f]
+    stalled = late or has_stalled(paper != 0 or shell_only or p == 0, fresh, rose, joint, iterations - p, merit,
+                                  previous_error[f], damping, whole, f)
     if paper == 0 and p > 0 and not (stalled or rose or fresh) and damping[f] < wp.float64(1.0):
         radius[f] = radius[f] * wp.float64(2.0)  # a shortened step did what the model said: trust it further
     if stalled and p < iterations:  # the clusters' targets are out of reach from here: the shell-level step
@@ -369,8 +427,4 @@ def solve_frames(
         previous_error[f] = merit
     write_steps(active, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
                 shells, rhs, shell_sums, step)
-    stepping[f] = 0
-    if active:
-        stepping[f] = 1
-        iteration_count[f] = p + 1
-        wp.atomic_max(any_active, 0, 1)
+    steps_again(active, stepping, iteration_count, any_active, f, p)
