@@ -41,9 +41,12 @@ def _grouped_bars(ax, groups, series, value, *, log=True, ylabel=""):
 def _model_axis(ax, records):
     """A log x axis of points, ticked at the models of ``records`` by name."""
     ticks = {r["vertices"]: r["model"] for r in records}
+    values = sorted(ticks)
+    # a tick within 1.5× of the one before is labelled two lines lower, so neighbours do not overlap
+    labels = [("\n\n" if k and v < 1.5 * values[k - 1] else "") + f"{ticks[v]}\n{v:,}" for k, v in enumerate(values)]
     ax.set_xscale("log")
-    ax.set_xticks(sorted(ticks))
-    ax.set_xticklabels([f"{ticks[v]}\n{v:,}" for v in sorted(ticks)], fontsize=7)
+    ax.set_xticks(values)
+    ax.set_xticklabels(labels, fontsize=7)
     ax.minorticks_off()
     ax.set_xlabel("model (points)")
 

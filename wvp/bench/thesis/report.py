@@ -125,6 +125,10 @@ def environment(devices, opencl: list) -> dict:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             versions[dist] = None
+    if versions["wvp"] is None:  # run from a source tree that is not installed: the tree's own version
+        from ...version import __version__ as tree_version
+
+        versions["wvp"] = tree_version
     root = Path(__file__).resolve().parent.parent.parent
     commit, dirty = None, None
     with contextlib.suppress(OSError, subprocess.SubprocessError):
@@ -228,6 +232,8 @@ def _md_section(fig: Figure, report: dict) -> list[str]:
                             + (["≤ 1e-6"] if fig.data == "accuracy" else []), rows)
         if data["records"]:
             lines += ["", f"Command: `{data['records'][0]['argv']}`."]
+    elif fig.data == "clusters" and fig.key == "fig5_5":
+        lines += ["The same runs as Fig. 5.4: its table holds the numbers (frames/s and worst shell error)."]
     elif fig.data == "clusters":
         lines += [(f"{data['model']}, {data['points']:,} points, {data['frames']} frames; local S=0, no "
                    "influence; wvp mode's joint solve, paper mode's per-cluster step (Eq. 4.2)."), ""]
