@@ -382,3 +382,11 @@ def test_schedules_agree_on_an_open_shell(device):
         assert res.relative_error.max() <= tol.volume, schedule
         np.testing.assert_allclose(res.points, out["split"].points, atol=step_tolerance(schedule, moved),
                                    err_msg=schedule)
+
+
+def test_paper_mode_resolves_the_solver_it_runs():
+    """``mode="paper"`` has only Eq. 4.2's per-cluster step: its settings (and so every report) say
+    ``solver="cluster"`` whichever was asked; wvp mode keeps the one given."""
+    assert wvp.CorrectionSettings(method="local", mode="paper", solver="joint").solver == "cluster"
+    assert wvp.CorrectionSettings(method="local", solver="joint").solver == "joint"
+    assert wvp.CorrectionSettings(method="local", solver="cluster").solver == "cluster"

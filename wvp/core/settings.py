@@ -63,7 +63,8 @@ class CorrectionSettings:
         cluster_seed: the random generator's seed of ``seeding="random"`` (≥ 0).
         solver: ``"joint"`` (all clusters at once: the ``k×k`` system of how every cluster's step changes
             every cluster's volume, beyond the thesis) or ``"cluster"`` (each cluster's own step, the thesis); wvp
-            mode only: ``mode="paper"`` always takes Eq. 4.2's own step per cluster, whichever is given.
+            mode only: ``mode="paper"`` always takes Eq. 4.2's own step per cluster, so its solver resolves to
+            ``"cluster"`` on construction whichever is given (what a report records is what ran).
     """
 
     method: str = "global"
@@ -108,6 +109,8 @@ class CorrectionSettings:
         for name, choices in (("influence", INFLUENCES), ("seeding", SEEDINGS), ("solver", SOLVERS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        if self.mode == "paper":
+            object.__setattr__(self, "solver", "cluster")  # Eq. 4.2's step per cluster: paper mode has no other
         object.__setattr__(self, "iterations", int(self.iterations))
         object.__setattr__(self, "tolerance", float(self.tolerance))
 
