@@ -119,11 +119,12 @@ def measure(
 
 @wp.func
 def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
-                 needed: int) -> wp.vec3:
+                 stepping: int, same_as_input: int) -> wp.vec3:
     """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` ([frames, slots]
-    when ``frame_major``, else [slots, frames]), read only when ``needed`` (a stepping cell after the first
-    pass) and zero otherwise: the first pass's cubic reads no reference points."""
-    if needed == 0:
+    when ``frame_major``, else [slots, frames]) for :func:`triangle_step_terms`: read only for a ``stepping``
+    cell whose points are not the input (``same_as_input`` 0: after the first pass), zero otherwise, so the
+    first pass's cubic reads no reference points."""
+    if stepping == 0 or same_as_input != 0:
         return wp.vec3()
     if frame_major != 0:
         ra = reference[f, ia]
@@ -241,7 +242,7 @@ def cubic(
         terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-            input_normal(reference, 1, f, ia, ib, ic, stepping * (1 - every_frame)), origin[shell], stepping,
+            input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), origin[shell], stepping,
             coefficient[cell], every_frame)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)

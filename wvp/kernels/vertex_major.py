@@ -307,7 +307,7 @@ def cubic(
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                input_normal(reference, 0, f, ia, ib, ic, stepping * (1 - every_frame)), o, stepping, t_lin, every_frame)
+                input_normal(reference, 0, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
