@@ -1,6 +1,8 @@
 """The local method (thesis Ch. 4, ``method="local"``): what it restores, where it moves points, and its
 device terms against NumPy float64 transcriptions."""
 
+import argparse
+
 import numpy as np
 import pytest
 import warp as wp
@@ -9,6 +11,8 @@ import wvp
 from wvp import cluster as cl
 from wvp import scenes
 from wvp.core.corrector import VolumeCorrector
+from wvp.core.settings import add_correction_args, settings_from_args
+from wvp.kernels import cluster as clk
 from wvp.kernels import cluster_blocks as cbk
 from wvp.kernels import cluster_solve as csk
 from wvp.tolerances import BLOCK_DIM
@@ -149,20 +153,68 @@ def test_a_frame_that_falls_back_is_measured_against_its_targets():
 
 
 def test_a_frame_that_falls_back_late_still_restores_its_shell():
-    """The joint solve on an 8-frame 32×96 elbow with 14 clusters and the default 8 passes: a frame whose
+    """The joint solve on an 8-frame 32×96 elbow with 14 clusters and 8 passes: a frame whose
     step raises its merit with no more than ``csk.SHELL_PASSES`` passes left switches to the shell-level
     step at once instead of halving that step (``csk.past_deadline``; halved, it fell back with no pass
     left, shell error 1e-4), so every frame's shell, that one's included, ends within 1e-6."""
     pts, counts, idx = scenes.capped_cylinder(32, 96)
     topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
     frames = scenes.lbs_bend(pts, frames=8, pivot="axis")
-    settings = wvp.CorrectionSettings(method="local", clusters=14)
+    settings = wvp.CorrectionSettings(method="local", clusters=14, iterations=8)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     res = vc.correct(frames)
     fell = np.flatnonzero(vc.schedule.fallback.numpy()[: len(frames)])
     assert len(fell), "no frame fell back"
     assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=1)
+
+
+def test_the_shell_level_step_is_not_clipped():
+    """``clk.apply_step``: a cluster step's move is clipped to ``cap``; the same move of a frame on the
+    shell-level fallback is not (bounded by the no-flip factors alone, here 1: no incident triangle)."""
+    dev = "cpu"
+    a = lambda x, dtype: wp.array(np.asarray(x), dtype=dtype, device=dev)
+    g = a([[[1.0, 0.0, 0.0]], [[1.0, 0.0, 0.0]]], wp.vec3)
+    ones = lambda dtype: a([[1], [1]], dtype)
+    points, base = a(np.zeros((2, 1, 3)), wp.vec3), a(np.zeros((2, 1, 3)), wp.vec3)
+    wp.launch(clk.apply_step, dim=(2, 1),
+              inputs=[g, ones(wp.float32), a([[0], [0]], wp.int32), a([2.0, 2.0], wp.float64),
+                      a(np.full((2, 1), 1e300), wp.float64), a([0, 0], wp.int32), a([0], wp.int32),
+                      a([0, 0], wp.int32), 1.0, 0.5, a([0, 0], wp.int32), a([0, 1], wp.int32), 1,
+                      a([1, 1], wp.int32), a([1], wp.int32)], outputs=[points, base], device=dev)
+    np.testing.assert_allclose(points.numpy()[:, 0, 0], [0.5, 2.0])
+
+
+def test_a_fine_mesh_restores_every_shell_with_the_default_passes():
+    """The 128×600 elbow, 8 frames, 35 clusters, the default passes (16 for the local method): the frames that
+    cannot restore every cluster fall back to the shell-level step in their last passes, and every shell ends
+    within 1e-6 (with 8 passes the last frames ended at 1e-5 to 1e-4), the far ends staying put."""
+    pts, counts, idx = scenes.capped_cylinder(128, 600)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    frames = scenes.lbs_bend(pts, frames=8, pivot="axis")
+    settings = wvp.CorrectionSettings(method="local", clusters=35)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    res = vc.correct(frames)
+    assert vc.schedule.fallback.numpy()[: len(frames)].any(), "no frame fell back"
+    assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=1)
+    _, joint, width = scenes.bend_rig(pts)
+    far = np.abs(pts[:, 2] - (joint + 0.5 * width)) > 2.5
+    moved = np.linalg.norm(res.points - frames, axis=-1)
+    assert moved[:, far].max() < 1e-5, moved[:, far].max()
+
+
+def test_local_passes_default_to_more_than_the_global_methods():
+    """``iterations`` None resolves per method: 8, and 16 for the local method (its fallback frames' budget);
+    an explicit value is kept; the CLI's default is None, so ``--method local`` gets 16."""
+    assert wvp.CorrectionSettings().iterations == 8
+    assert wvp.CorrectionSettings(method="deformation").iterations == 8
+    assert wvp.CorrectionSettings(method="local").iterations == 16
+    assert wvp.CorrectionSettings(method="local", iterations=3).iterations == 3
+    parser = argparse.ArgumentParser()
+    add_correction_args(parser)
+    assert settings_from_args(parser.parse_args(["--method", "local"])).iterations == 16
+    assert settings_from_args(parser.parse_args([])).iterations == 8
 
 
 def _corrector(frames, topo, pts, **options):

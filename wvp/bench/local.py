@@ -129,7 +129,7 @@ def _row(label, res, cache, topo, clusters, far, radius, fps) -> dict:
     }
 
 
-def bench_local(*, frames: int = 8, iterations: int = 8, device: str = "cpu", repeat: int = 1,
+def bench_local(*, frames: int = 8, iterations: int | None = None, device: str = "cpu", repeat: int = 1,
                 models=MODELS, sweep=SWEEP, sweep_model: str = "cylinder2", sizes=None, clusters: int | None = None,
                 solver: str = "joint", out=sys.stdout) -> dict:
     """Run the benchmark (module docstring); returns ``{"models": rows, "sweep": rows}`` or, with ``sizes``,
@@ -163,7 +163,8 @@ def bench_local(*, frames: int = 8, iterations: int = 8, device: str = "cpu", re
         base = CorrectionSettings(method="local", clusters=clusters or k, iterations=iterations)
         c = shot_clusters(topo, pts, cache, settings=base, device=device)
         print(f"\n{model} ({topo.triangle_count:,} triangles), {c.count} clusters, {frames} frames, "
-              f"{iterations} iterations at most, {device}", file=out)
+              f"{base.iterations} iterations at most (global and deformation: "
+              f"{CorrectionSettings(iterations=iterations).iterations}), {device}", file=out)
         print("| method | shell error | cluster error | far motion (radii) | seam (radii) | iterations | frames/s |",
               file=out)
         print("|---|---:|---:|---:|---:|---:|---:|", file=out)
@@ -201,7 +202,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="wvp bench local", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--frames", type=int, default=None, help="frames of the shot (default 512 on CUDA, 8 else)")
-    parser.add_argument("--iterations", type=int, default=8, help="most passes per frame")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="most passes per frame (default: the package's, 16 for local, 8 for global and "
+                        "deformation)")
     parser.add_argument("--device", default="cpu", help="Warp device (cpu, cuda:0)")
     parser.add_argument("--repeat", type=int, default=1, help="timed calls per row (the best is kept)")
     parser.add_argument("--models", default=",".join(m for m, _ in MODELS),

@@ -38,9 +38,10 @@ from ..kernels import cluster_solve as csk
 from ..tolerances import BLOCK_DIM, tol
 from .schedules import Schedule, _mean_edge_length
 
-#: No vertex moves more than this many mean rest edge lengths in one pass (the trust region of a step: each
-#: vertex's move clipped to it, ``clk.apply_step``; in wvp mode, once a clipped step raised a frame's error,
-#: its whole step scaled down to a trust radius that starts there, ``clk.trust_region``).
+#: No vertex moves more than this many mean rest edge lengths in one pass of a cluster step (the trust region:
+#: each vertex's move clipped to it, ``clk.apply_step``; in wvp mode, once a clipped step raised a frame's
+#: error, its whole step scaled down to a trust radius that starts there, ``clk.trust_region``). The
+#: shell-level fallback's step is not clipped.
 STEP_CAP_EDGES = 2.0
 
 __all__ = ["Local", "cluster_blocks"]
@@ -331,13 +332,14 @@ class Local(Schedule):
                 wp.launch(clk.longest_steps, dim=(F, dt.slot_count),
                           inputs=[self.g, self.w_step, self.step_owner, self.step, self.retry, k, self.stepping,
                                   vc.pass_index], outputs=[self.longest], device=dev)
-                wp.launch(clk.trust_region, dim=(F, k), inputs=[self.longest, self.retry, self.whole, self.radius, k],
+                wp.launch(clk.trust_region, dim=(F, k),
+                          inputs=[self.longest, self.retry, self.whole, self.radius, self.fallback, k],
                           outputs=[self.step, self.damping], device=dev)
             self._bounds(self.w_step)
             wp.launch(clk.apply_step, dim=(F, dt.slot_count),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
                               dt.incidence_triangle, self.retry, tol.flip_margin,
-                              self.step_cap, self.whole, k, self.stepping, vc.pass_index],
+                              self.step_cap, self.whole, self.fallback, k, self.stepping, vc.pass_index],
                       outputs=[points, self.base], device=dev)
         self._clear(F, True)
         if first:

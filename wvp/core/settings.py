@@ -28,6 +28,10 @@ DEFORMATION_DEFAULTS = {"wvp": ("frobenius", "complement"), "paper": ("frobenius
 #: step goes where it deformed and a cluster part that only moved rigidly stays put (``wvp bench local``);
 #: paper mode keeps the thesis's.
 LOCAL_DEFAULTS = {"wvp": ("strain", "direct"), "paper": ("frobenius", "complement")}
+#: Most passes per frame when none is given: 8, and 16 for ``method="local"``, whose frames that cannot restore
+#: every cluster take the shell-level step in their last passes (a frame stops once it meets the tolerance,
+#: so the budget costs only the frames that need it; docs/performance.md, "Local method accuracy").
+ITERATIONS, LOCAL_ITERATIONS = 8, 16
 
 
 def _is_int(value) -> bool:
@@ -48,7 +52,8 @@ class CorrectionSettings:
         reference: the deformation reference pose: ``"rest"``, ``"previous"`` (pose to pose) or a number,
             the reference frame: a frame index for :func:`wvp.correct_points`, a time code for the USD
             pipeline. The volume target is always the rest volume.
-        iterations: maximum correction steps per frame (≥ 0).
+        iterations: maximum correction steps per frame (≥ 0); None: :data:`ITERATIONS`, or
+            :data:`LOCAL_ITERATIONS` for ``method="local"``, resolved on construction.
         tolerance: a shell stops once ``|V - V⁰| / |V⁰| ≤ tolerance`` (≥ 0).
         deformation_measure: ``"frobenius"`` (‖Q‖_F, Eq. 3.2) or ``"strain"`` (‖QᵀQ − I‖_F); None: the
             default of ``mode`` (:data:`DEFORMATION_DEFAULTS`; :data:`LOCAL_DEFAULTS` for ``method="local"``),
@@ -70,7 +75,7 @@ class CorrectionSettings:
     method: str = "global"
     mode: str = "wvp"
     reference: str | int | float = "rest"
-    iterations: int = 8
+    iterations: int | None = None
     tolerance: float = 1e-7
     deformation_measure: str | None = None
     deformation_weighting: str | None = None
@@ -89,6 +94,8 @@ class CorrectionSettings:
         ref = self.reference
         if not (ref in ("rest", "previous") or (isinstance(ref, numbers.Real) and not isinstance(ref, bool))):
             raise ValueError(f"reference must be 'rest', 'previous' or a frame, got {ref!r}")
+        if self.iterations is None:
+            object.__setattr__(self, "iterations", LOCAL_ITERATIONS if self.method == "local" else ITERATIONS)
         if not _is_int(self.iterations) or self.iterations < 0:
             raise ValueError(f"iterations must be an integer >= 0, got {self.iterations!r}")
         if not isinstance(self.tolerance, numbers.Real) or isinstance(self.tolerance, bool) or not self.tolerance >= 0:
@@ -198,8 +205,9 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
         parser.add_argument("--reference", type=_reference, default=d.reference, metavar="rest|previous|FRAME",
                             help="deformation reference: rest pose, previous frame, or a frame (time code); "
                             "default %(default)s")
-    parser.add_argument("--iterations", type=positive_int, default=d.iterations,
-                        help="maximum correction steps per frame (default %(default)s)")
+    parser.add_argument("--iterations", type=positive_int, default=None,
+                        help=f"maximum correction steps per frame (default {ITERATIONS}; {LOCAL_ITERATIONS} for "
+                        "--method local)")
     parser.add_argument("--tolerance", type=_positive, default=d.tolerance,
                         help="relative volume error to stop at (default %(default)s)")
     parser.add_argument("--deformation-measure", choices=MEASURES, default=None,

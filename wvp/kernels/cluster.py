@@ -241,7 +241,8 @@ def longest_steps(
 
 @wp.kernel
 def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.int32),
-                 whole: wp.array(dtype=wp.int32), radius: wp.array(dtype=wp.float64), k: int,
+                 whole: wp.array(dtype=wp.int32), radius: wp.array(dtype=wp.float64),
+                 fallback: wp.array(dtype=wp.int32), k: int,
                  step: wp.array(dtype=wp.float64), damping: wp.array(dtype=wp.float64)):
     """Launch [frames, k] (wvp mode): for a frame that scales its step as a whole (``whole`` = 1, set by
     :func:`wvp.kernels.cluster_solve.solve_frames` once a clipped step raised its error) the trust region
@@ -249,7 +250,9 @@ def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.i
     than the frame's trust radius in one pass, and the step keeps the direction it was solved along (a
     per-vertex clip, :func:`apply_step`, bends it, and a step that is not the solved one need not lower the
     error however short). Before :func:`step_bounds`, so the no-flip bounds are those of the step taken.
-    ``damping[f]`` receives ``α_f`` (1 for a frame that clips; halved for a frame going back half way,
+    A frame on the shell-level fallback (``fallback``) is not scaled: its step is the shell's own linear step,
+    bounded by the no-flip factors alone, as the global method's. ``damping[f]`` receives ``α_f`` (1 for a
+    frame that clips; halved for a frame going back half way,
     ``retry`` = 1), for the stall test; a frame that clips gets ``whole[f]`` = -1 where its step is long
     enough to be clipped (``longest`` beyond the radius, which is the clip length then), else 0."""
     f, c = wp.tid()
@@ -259,7 +262,7 @@ def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.i
         return
     alpha = wp.float64(1.0)
     top = wp.float64(longest[f])
-    if whole[f] > 0 and top > radius[f]:
+    if whole[f] > 0 and top > radius[f] and fallback[f] == 0:
         alpha = radius[f] / top
         step[f * k + c] = step[f * k + c] * alpha
     if c == 0:
@@ -281,6 +284,7 @@ def apply_step(
     margin: wp.float64,
     cap: float,
     whole: wp.array(dtype=wp.int32),
+    fallback: wp.array(dtype=wp.int32),
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
@@ -293,7 +297,9 @@ def apply_step(
     ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v`` and ``φ_v`` the vertex's no-flip factor
     (:func:`vertex_factor`), so that a sliver or a fold holds back its own corners, not the frame. The trust
     region: each vertex's move is clipped to ``cap``, unless the frame scales its step as a whole
-    (``whole`` = 1, wvp mode only: :func:`trust_region` scaled it before). A frame that stopped
+    (``whole`` = 1, wvp mode only: :func:`trust_region` scaled it before) or is on the shell-level fallback
+    (``fallback``: like the global method's step, bounded by the no-flip factors alone, so a shell whose
+    restoration needs moves of many edge lengths gets there in a few passes on any mesh resolution). A frame that stopped
     (:func:`frame_live`) stays as it is (its step is 0)."""
     f, s = wp.tid()
     if not frame_live(stepping, pass_index, f):
@@ -314,7 +320,7 @@ def apply_step(
             phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
         u = gradients[f, s] * (weight[f, s] * float(phi * t))
         length = wp.length(u)
-        if whole[f] <= 0 and length > cap:
+        if whole[f] <= 0 and fallback[f] == 0 and length > cap:
             u = u * (cap / length)
         points[f, s] = p + u
 
