@@ -278,6 +278,29 @@ def _block_sums(sch, kind, F, name, count, inputs, shapes):
     return [o.numpy().copy() for o in outs]
 
 
+def test_step_bounds_kernels_agree(elbow):
+    """The no-flip bounds of ``clk.step_bounds`` (a thread per triangle, CUDA's) and ``clk.serial_step_bounds``
+    (a thread per block, the CPU's) are bitwise equal along the same steps, a cluster with no step setting
+    none on its triangles, and some triangles get a finite bound."""
+    pts, topo, frames = elbow
+    vc, res = _corrector(frames, topo, pts)
+    sch, F, k = vc.schedule, len(frames), res.clusters.count
+    rng = np.random.default_rng(3)
+    steps = rng.normal(scale=2e3, size=(F, k)) * (rng.random((F, k)) < 0.7)
+    sch.step.assign(steps.ravel())
+    sch.stepping.fill_(1)
+    out = []
+    for kernel, count in ((clk.step_bounds, sch.triangle_count), (clk.serial_step_bounds, sch.triangle_count // BLOCK_DIM)):
+        sch.bound.fill_(-1.0)
+        wp.launch(kernel, dim=(F, count), inputs=[sch.x, sch.p[:F], sch.g, sch.w, sch.step_owner, sch.step,
+                                                  sch.tri_slots, sch.tri_slot_id, k, sch.stepping, vc.pass_index],
+                  outputs=[sch.bound], device=vc.device)
+        out.append(sch.bound.numpy()[:F].copy())
+    np.testing.assert_array_equal(out[0], out[1])
+    real = vc.dt.layout.triangle_of_slot >= 0
+    assert (out[0][:, real] < 1e300).any() and (out[0][:, real] == 1e300).any()
+
+
 @pytest.mark.parametrize("kind", ["tile", "serial"])
 def test_block_sums_match_numpy(elbow, kind):
     """The block-reduced sums (tiled: CUDA's kernels, run here on the CPU; serial: the CPU's) against float64

@@ -318,7 +318,9 @@ class Local(Schedule):
     def _bounds(self, weight: wp.array) -> None:
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v``."""
         F = self.F
-        wp.launch(clk.step_bounds, dim=(F, self.triangle_count),
+        kernel, dim = (clk.step_bounds, (F, self.triangle_count)) if self.tiled else \
+            (clk.serial_step_bounds, (F, self.triangle_count // BLOCK_DIM))
+        wp.launch(kernel, dim=dim,
                   inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
                           self.tri_slot_id, self.k, self.stepping, self.vc.pass_index],
                   outputs=[self.bound], device=self.vc.device)

@@ -29,6 +29,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 import warp as wp
 
 from .terms import cone_volume, flip_bounds, prism_volume
+from .volume import BLOCK
 
 
 @wp.func
@@ -122,38 +123,29 @@ def cap_volumes(
                   wp.dot(loop_sum[f, loop] / n, loop_cross[f, loop]) / wp.float64(6.0))
 
 
-@wp.kernel
-def step_bounds(
+@wp.func
+def triangle_bound(
     input_points: wp.array2d(dtype=wp.vec3),
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
     step_owner: wp.array2d(dtype=wp.int32),
     step: wp.array(dtype=wp.float64),
-    tri_slots: wp.array(dtype=wp.vec3i),
-    tri_slot_id: wp.array(dtype=wp.int32),
+    tri: wp.vec3i,
     k: int,
-    stepping: wp.array(dtype=wp.int32),
-    pass_index: wp.array(dtype=wp.int32),
-    bound: wp.array2d(dtype=wp.float64),
-):
-    """Launch [frames, triangles]: the no-flip safeguard's bound (method §4): triangle ``t``'s ``t⁺`` of
-    :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's
-    normals as reference), into ``bound[f, triangle slot]`` (``1e300`` when it sets none: also, without
-    solving, when no corner moves, ``d = 0``, where the quadratic is constant); the frames of :func:`frame_live`
-    only."""
-    f, t = wp.tid()
-    tri = tri_slots[t]
-    if tri[0] < 0 or not frame_live(stepping, pass_index, f):  # padding of the cluster blocks, a stopped frame
-        return
+    f: int,
+) -> wp.float64:
+    """The no-flip safeguard's bound (method §4) of triangle ``tri`` in frame ``f``: ``t⁺`` of
+    :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's normals
+    as reference); ``1e300`` when it sets none (also, without solving, when no corner moves, ``d = 0``, where
+    the quadratic is constant: most of a shot's clusters take no step)."""
     still = True
     for j in range(3):
         c = step_owner[f, tri[j]]
         if c >= 0 and step[f * k + c] != wp.float64(0.0):
             still = False
-    if still:  # most of a shot's clusters take no step
-        bound[f, tri_slot_id[t]] = wp.float64(1.0e300)
-        return
+    if still:
+        return wp.float64(1.0e300)
     d0 = wp.vec3d()
     d1 = wp.vec3d()
     d2 = wp.vec3d()
@@ -172,7 +164,58 @@ def step_bounds(
     b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
                     wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
                     wp.vec3d(points[f, tri[2]]), d0, d1, d2)
-    bound[f, tri_slot_id[t]] = b[1]
+    return b[1]
+
+
+@wp.kernel
+def step_bounds(
+    input_points: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_slot_id: wp.array(dtype=wp.int32),
+    k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    bound: wp.array2d(dtype=wp.float64),
+):
+    """Launch [frames, triangles]: :func:`triangle_bound` of every triangle into ``bound[f, triangle slot]``;
+    the frames of :func:`frame_live` only."""
+    f, t = wp.tid()
+    tri = tri_slots[t]
+    if tri[0] < 0 or not frame_live(stepping, pass_index, f):  # padding of the cluster blocks, a stopped frame
+        return
+    bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step, tri, k, f)
+
+
+@wp.kernel
+def serial_step_bounds(
+    input_points: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    tri_slots: wp.array(dtype=wp.vec3i),
+    tri_slot_id: wp.array(dtype=wp.int32),
+    k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    bound: wp.array2d(dtype=wp.float64),
+):
+    """:func:`step_bounds` for the CPU: launch [frames, triangles / BLOCK_DIM], a thread walks one block (Warp
+    runs CPU threads one after another: one set-up per block, not per triangle)."""
+    f, b = wp.tid()
+    if not frame_live(stepping, pass_index, f):
+        return
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = tri_slots[t]
+        if tri[0] >= 0:
+            bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step,
+                                                      tri, k, f)
 
 
 @wp.func
