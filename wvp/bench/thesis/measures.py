@@ -288,7 +288,7 @@ def _settings(base, mode: str, options: dict):
 def measure_local(ctx: _Context) -> dict:
     """Figs. 5.6–5.7: every local variant and global DG P2P, in both modes, on each ``local_models`` model
     (``wvp bench local``'s shots: the cylinders bent at the two-bone elbow, the sphere squashed), at the
-    package defaults (8 iterations, tolerance 1e-7). The clusters are computed once per model (wvp mode's
+    package defaults (16 passes for the local rows, 8 for global DG P2P; tolerance 1e-7). The clusters are computed once per model (wvp mode's
     measure, as ``wvp bench local`` does), so every row's seam is measured on the same cluster borders.
     Quality (``wvp bench local``'s ``_row``: shell error, cluster error, far motion and seam in radii)
     from the first device; frames/s from each."""
