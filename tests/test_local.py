@@ -369,6 +369,21 @@ def test_block_sums_match_numpy(elbow, kind):
     np.testing.assert_array_equal(wc.reshape(F, k), np.broadcast_to(np.bincount(slot_owner[own], minlength=k), (F, k)))
     (top,) = _block_sums(sch, kind, F, "frame_max", vc.dt.slot_count, [sch.w_step[:F]], [(wp.float32, F)])
     np.testing.assert_array_equal(top, w32.max(axis=1))
+    # the trust region's longest move of each frame, max_v |t_c w_v g_v| over the stepped vertices (0 for a
+    # frame going back half way, retry)
+    steps = np.random.default_rng(5).normal(size=(F, k))
+    retry = np.zeros(F, dtype=np.int32)
+    retry[-1] = 1
+    sch.step.assign(steps.ravel())
+    sch.retry.assign(retry)
+    (longest,) = _block_sums(sch, kind, F, "longest_steps", vc.dt.slot_count,
+                             [sch.g, sch.w_step, sch.step_owner, sch.step, sch.retry, k, sch.stepping, vc.pass_index],
+                             [(wp.float32, F)])
+    move = np.linalg.norm(g32.astype(np.float64) * w[..., None], axis=-1)
+    move = np.where(owner >= 0, move * np.abs(np.take_along_axis(steps, np.maximum(owner, 0), axis=1)), 0.0)
+    np.testing.assert_allclose(longest, np.where(retry != 0, 0.0, move.max(axis=1)), rtol=1e-6)
+    assert longest[:-1].min() > 0.0
+    sch.retry.zero_()
 
 
 def _vertex_sums(sch, kind, F, args, k):

@@ -313,7 +313,8 @@ class Local(Schedule):
                   outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
                            self.retry, self.halvings, self.rescaled if resolve else self.stepping, self.fallback,
                            vc.volume_first, vc.volume_now,
-                           vc.iteration_count, vc.any_active, self.radius, self.whole], device=vc.device)
+                           vc.iteration_count, vc.any_active, self.radius, self.whole],
+                  block_dim=csk.SOLVE_BLOCK_DIM, device=vc.device)
 
     def _bounds(self, weight: wp.array) -> None:
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v``."""
@@ -331,9 +332,9 @@ class Local(Schedule):
         if not first:  # the step solved for last pass (or, for a frame that rose, half way back)
             if not self.paper:  # wvp: the trust region scales a frame's cluster step as a whole
                 self.longest.zero_()
-                wp.launch(clk.longest_steps, dim=(F, dt.slot_count),
-                          inputs=[self.g, self.w_step, self.step_owner, self.step, self.retry, k, self.stepping,
-                                  vc.pass_index], outputs=[self.longest], device=dev)
+                self._sum("longest_steps", F, dt.slot_count,
+                          [self.g, self.w_step, self.step_owner, self.step, self.retry, k, self.stepping, vc.pass_index],
+                          [self.longest])
                 wp.launch(clk.trust_region, dim=(F, k),
                           inputs=[self.longest, self.retry, self.whole, self.radius, self.fallback, k],
                           outputs=[self.step, self.damping], device=dev)

@@ -256,8 +256,8 @@ def scaled_weights(
         flagged[f] = 1  # every writer writes 1
 
 
-@wp.kernel
-def longest_steps(
+@wp.func
+def step_length(
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
     step_owner: wp.array2d(dtype=wp.int32),
@@ -266,20 +266,19 @@ def longest_steps(
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    longest: wp.array(dtype=wp.float32),
-):
-    """Launch [frames, slots]: ``longest[f]`` (zeroed before) = the largest ``|t_c w_v g_v|`` of the frame's
-    step, ``c`` the cluster stepping ``v`` (the frames of :func:`frame_live` that step, not those going back,
-    ``retry``), for :func:`trust_region`."""
-    f, s = wp.tid()
+    f: int,
+    s: int,
+) -> float:
+    """``|t_c w_v g_v|`` of vertex slot ``s`` in frame ``f``, ``c`` the cluster stepping it (0 for a vertex no
+    cluster steps, and in a frame :func:`frame_live` leaves out or that goes back, ``retry``): what
+    ``wvp.kernels.cluster_blocks``' ``longest_steps`` reduce to the frame's longest move, for
+    :func:`trust_region`."""
     if not frame_live(stepping, pass_index, f) or retry[f] != 0:
-        return
+        return 0.0
     c = step_owner[f, s]
     if c < 0:
-        return
-    length = wp.length(gradients[f, s] * weight[f, s]) * float(wp.abs(step[f * k + c]))
-    if length > 0.0:
-        wp.atomic_max(longest, f, length)
+        return 0.0
+    return wp.length(gradients[f, s] * weight[f, s]) * float(wp.abs(step[f * k + c]))
 
 
 @wp.kernel
@@ -289,7 +288,7 @@ def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.i
                  step: wp.array(dtype=wp.float64), damping: wp.array(dtype=wp.float64)):
     """Launch [frames, k] (wvp mode): for a frame that scales its step as a whole (``whole`` = 1, set by
     :func:`wvp.kernels.cluster_solve.solve_frames` once a clipped step raised its error) the trust region
-    ``t_c ← α_f t_c``, ``α_f = min(1, radius[f] / longest[f])`` (:func:`longest_steps`): no vertex moves more
+    ``t_c ← α_f t_c``, ``α_f = min(1, radius[f] / longest[f])`` (``wvp.kernels.cluster_blocks``' ``longest_steps``): no vertex moves more
     than the frame's trust radius in one pass, and the step keeps the direction it was solved along (a
     per-vertex clip, :func:`apply_step`, bends it, and a step that is not the solved one need not lower the
     error however short). Before :func:`step_bounds`, so the no-flip bounds are those of the step taken.

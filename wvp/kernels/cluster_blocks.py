@@ -21,13 +21,15 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 - :func:`tile_vertex_terms`: ``g_v = 1/6 Σ n_t``, ``G_c = Σ_{v stepped by c} w_v |g_v|²`` and (paper) Eq. 4.2's
   ``Σ_{v∈c} |g_v|²``;
 - :func:`tile_weight_sums` and :func:`tile_frame_max`: Eq. 4.4's per-cluster weight sums, Eq. 4.5's largest
-  weight.
+  weight;
+- :func:`tile_longest_steps`: the frame's longest vertex move (the trust region's, ``kernels.cluster.
+  trust_region``; a per-frame maximum, not a per-cluster sum: entries are the frame's vertex slots).
 """
 
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from .cluster import frame_live, volume_of
+from .cluster import frame_live, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import gradient
@@ -339,3 +341,50 @@ def serial_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(d
     for s in range(b * BLOCK + 1, (b + 1) * BLOCK):
         top = wp.max(top, values[f, s])
     wp.atomic_max(frame_max, f, top)
+
+
+@wp.kernel
+def tile_longest_steps(
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    retry: wp.array(dtype=wp.int32),
+    k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    longest: wp.array(dtype=wp.float32),
+):
+    """Launch [frames, slots], block_dim BLOCK_DIM (slots a multiple of it): ``longest[f]`` (zeroed before) =
+    the largest :func:`wvp.kernels.cluster.step_length` of the frame, one atomic per block (a block is one
+    frame: the early return is uniform)."""
+    f, s = wp.tid()
+    if not frame_live(stepping, pass_index, f) or retry[f] != 0:
+        return
+    top = wp.tile_max(wp.tile(step_length(gradients, weight, step_owner, step, retry, k, stepping, pass_index,
+                                          f, s)))
+    if s % wp.block_dim() == 0 and top[0] > 0.0:
+        wp.atomic_max(longest, f, top[0])
+
+
+@wp.kernel
+def serial_longest_steps(
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    retry: wp.array(dtype=wp.int32),
+    k: int,
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    longest: wp.array(dtype=wp.float32),
+):
+    """:func:`tile_longest_steps` for the CPU: launch [frames, slots / BLOCK_DIM]."""
+    f, b = wp.tid()
+    if not frame_live(stepping, pass_index, f) or retry[f] != 0:
+        return
+    top = float(0.0)
+    for s in range(b * BLOCK, (b + 1) * BLOCK):
+        top = wp.max(top, step_length(gradients, weight, step_owner, step, retry, k, stepping, pass_index, f, s))
+    if top > 0.0:
+        wp.atomic_max(longest, f, top)
