@@ -554,3 +554,65 @@ def test_display_writes_the_clusters_and_the_weights(tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         main(["correct", str(src), "-o", str(out), "--display", "cluster"])
     assert exit_info.value.code == 2
+
+
+def test_bounds_measured_again_only_where_the_step_changed(monkeypatch):
+    """A later pass measures the no-flip bounds again only for the frames whose step or directions changed
+    since the safeguard measured them (resolved along scaled directions, or scaled by the trust region):
+    the corrected points are bitwise those of measuring every stepping frame again, on a fine elbow whose
+    big bends scale their steps as a whole (``whole`` = 1)."""
+    from wvp.core import local as lc
+
+    pts, counts, idx = scenes.capped_cylinder(64, 200)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    frames = scenes.lbs_bend(pts, frames=6, pivot="axis")[2:]
+    settings = wvp.CorrectionSettings(method="local", clusters=35, tolerance=1e-6)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    wholes = []
+
+    def run(every_frame: bool):
+        vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+        original = lc.Local._bounds
+
+        def bounds(self, weight, live=()):
+            wholes.append(self.whole.numpy()[: self.F].max())
+            original(self, weight, () if every_frame else live)
+
+        monkeypatch.setattr(lc.Local, "_bounds", bounds)
+        res = vc.correct(frames)
+        monkeypatch.setattr(lc.Local, "_bounds", original)
+        return res
+
+    fresh, skipped = run(True), run(False)
+    assert max(wholes) == 1  # the trust region scaled a step (the case the skip must not miss)
+    np.testing.assert_array_equal(skipped.points, fresh.points)
+    np.testing.assert_array_equal(skipped.iterations, fresh.iterations)
+    assert fresh.relative_error.max() < 1e-6
+
+
+def test_trust_region_scales_whole_steps_and_marks_them():
+    """``clk.trust_region`` (wvp mode): a frame that scales its step as a whole (``whole`` = 1) and whose longest
+    move exceeds its radius takes ``α = radius / longest`` on every cluster and is marked (its no-flip bounds
+    are measured again); a frame within its radius, one that clips (``whole`` = 0; it gets -1 where the clip
+    can act), one on the shell-level fallback and one going back (``retry``, damping halved) keep their steps
+    and are not marked."""
+    k, dev = 2, "cpu"
+    longest = np.array([4.0, 0.5, 4.0, 4.0, 4.0], dtype=np.float32)
+    whole = np.array([1, 1, 0, 1, 1], dtype=np.int32)
+    fallback = np.array([0, 0, 0, 1, 0], dtype=np.int32)
+    retry = np.array([0, 0, 0, 0, 1], dtype=np.int32)
+    F = len(longest)
+    steps = np.arange(1.0, 1.0 + F * k).reshape(F, k)
+    a = lambda x, dtype: wp.array(np.ravel(x), dtype=dtype, device=dev)
+    step, damping = a(steps, wp.float64), a(np.ones(F), wp.float64)
+    whole_a, marked = a(whole, wp.int32), wp.zeros(F, dtype=wp.int32, device=dev)
+    wp.launch(clk.trust_region, dim=(F, k),
+              inputs=[a(longest, wp.float32), a(retry, wp.int32), whole_a, a(np.ones(F), wp.float64),
+                      a(fallback, wp.int32), k],
+              outputs=[step, damping, marked], device=dev)
+    expect = steps.copy()
+    expect[0] *= 1.0 / 4.0
+    np.testing.assert_allclose(step.numpy().reshape(F, k), expect, rtol=1e-15)
+    np.testing.assert_array_equal(marked.numpy(), [1, 0, 0, 0, 0])
+    np.testing.assert_allclose(damping.numpy(), [0.25, 1.0, 1.0, 1.0, 0.5])
+    np.testing.assert_array_equal(whole_a.numpy(), [1, 1, -1, 1, 1])

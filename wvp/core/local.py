@@ -316,14 +316,15 @@ class Local(Schedule):
                            vc.iteration_count, vc.any_active, self.radius, self.whole],
                   block_dim=csk.SOLVE_BLOCK_DIM, device=vc.device)
 
-    def _bounds(self, weight: wp.array) -> None:
-        """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v``."""
+    def _bounds(self, weight: wp.array, live: tuple = ()) -> None:
+        """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v`` (the frames of
+        ``clk.frame_live``; ``live``: another (stepping, pass index) pair, see :meth:`run_pass`)."""
         F = self.F
         kernel, dim = (clk.step_bounds, (F, self.triangle_count)) if self.tiled else \
             (clk.serial_step_bounds, (F, self.triangle_count // BLOCK_DIM))
         wp.launch(kernel, dim=dim,
                   inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
-                          self.tri_slot_id, self.k, self.stepping, self.vc.pass_index],
+                          self.tri_slot_id, self.k, *(live or self._live())],
                   outputs=[self.bound], device=self.vc.device)
 
     def run_pass(self, first):
@@ -337,8 +338,10 @@ class Local(Schedule):
                           [self.longest])
                 wp.launch(clk.trust_region, dim=(F, k),
                           inputs=[self.longest, self.retry, self.whole, self.radius, self.fallback, k],
-                          outputs=[self.step, self.damping], device=dev)
-            self._bounds(self.w_step)
+                          outputs=[self.step, self.damping, self.rescaled], device=dev)
+            # wvp: the bounds of the last safeguard round stand for a frame whose step and directions have not
+            # changed since (``rescaled``: resolved in that round, or scaled by the trust region just now)
+            self._bounds(self.w_step, () if self.paper else (self.rescaled, self.later_pass))
             wp.launch(clk.apply_step, dim=(F, dt.slot_count),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
                               dt.incidence_triangle, self.retry, tol.flip_margin,

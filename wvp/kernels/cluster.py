@@ -285,18 +285,22 @@ def step_length(
 def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.int32),
                  whole: wp.array(dtype=wp.int32), radius: wp.array(dtype=wp.float64),
                  fallback: wp.array(dtype=wp.int32), k: int,
-                 step: wp.array(dtype=wp.float64), damping: wp.array(dtype=wp.float64)):
+                 step: wp.array(dtype=wp.float64), damping: wp.array(dtype=wp.float64),
+                 scaled: wp.array(dtype=wp.int32)):
     """Launch [frames, k] (wvp mode): for a frame that scales its step as a whole (``whole`` = 1, set by
     :func:`wvp.kernels.cluster_solve.solve_frames` once a clipped step raised its error) the trust region
-    ``t_c ← α_f t_c``, ``α_f = min(1, radius[f] / longest[f])`` (``wvp.kernels.cluster_blocks``' ``longest_steps``): no vertex moves more
-    than the frame's trust radius in one pass, and the step keeps the direction it was solved along (a
-    per-vertex clip, :func:`apply_step`, bends it, and a step that is not the solved one need not lower the
-    error however short). Before :func:`step_bounds`, so the no-flip bounds are those of the step taken.
+    ``t_c ← α_f t_c``, ``α_f = min(1, radius[f] / longest[f])`` (``wvp.kernels.cluster_blocks``'
+    ``longest_steps``): no vertex moves more than the frame's trust radius in one pass, and the step keeps
+    the direction it was solved along (a per-vertex clip, :func:`apply_step`, bends it, and a step that is
+    not the solved one need not lower the error however short). Before :func:`step_bounds`, so the no-flip
+    bounds are those of the step taken.
     A frame on the shell-level fallback (``fallback``) is not scaled: its step is the shell's own linear step,
     bounded by the no-flip factors alone, as the global method's. ``damping[f]`` receives ``α_f`` (1 for a
     frame that clips; halved for a frame going back half way,
     ``retry`` = 1), for the stall test; a frame that clips gets ``whole[f]`` = -1 where its step is long
-    enough to be clipped (``longest`` beyond the radius, which is the clip length then), else 0."""
+    enough to be clipped (``longest`` beyond the radius, which is the clip length then), else 0. A frame
+    whose step it scales gets ``scaled[f]`` = 1: the no-flip bounds measured along the unscaled step no
+    longer stand (``wvp.core.local.Local.run_pass`` measures them again for those frames only)."""
     f, c = wp.tid()
     if retry[f] != 0:
         if c == 0 and retry[f] == 1:
@@ -307,6 +311,8 @@ def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.i
     if whole[f] > 0 and top > radius[f] and fallback[f] == 0:
         alpha = radius[f] / top
         step[f * k + c] = step[f * k + c] * alpha
+        if c == 0:
+            scaled[f] = 1  # its no-flip bounds are those of the longer step: measured again
     if c == 0:
         damping[f] = alpha
         if whole[f] <= 0:  # clipping: -1 where this step's clip can act (some vertex would move beyond)
