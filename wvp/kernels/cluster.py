@@ -262,19 +262,14 @@ def step_length(
     weight: wp.array2d(dtype=wp.float32),
     step_owner: wp.array2d(dtype=wp.int32),
     step: wp.array(dtype=wp.float64),
-    retry: wp.array(dtype=wp.int32),
     k: int,
-    stepping: wp.array(dtype=wp.int32),
-    pass_index: wp.array(dtype=wp.int32),
     f: int,
     s: int,
 ) -> float:
     """``|t_c w_v g_v|`` of vertex slot ``s`` in frame ``f``, ``c`` the cluster stepping it (0 for a vertex no
-    cluster steps, and in a frame :func:`frame_live` leaves out or that goes back, ``retry``): what
-    ``wvp.kernels.cluster_blocks``' ``longest_steps`` reduce to the frame's longest move, for
-    :func:`trust_region`."""
-    if not frame_live(stepping, pass_index, f) or retry[f] != 0:
-        return 0.0
+    cluster steps): what ``wvp.kernels.cluster_blocks``' ``longest_steps`` reduce to the frame's longest move,
+    for :func:`trust_region` (they skip the frames :func:`frame_live` leaves out and those going back,
+    ``retry``)."""
     c = step_owner[f, s]
     if c < 0:
         return 0.0

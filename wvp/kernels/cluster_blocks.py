@@ -361,8 +361,7 @@ def tile_longest_steps(
     f, s = wp.tid()
     if not frame_live(stepping, pass_index, f) or retry[f] != 0:
         return
-    top = wp.tile_max(wp.tile(step_length(gradients, weight, step_owner, step, retry, k, stepping, pass_index,
-                                          f, s)))
+    top = wp.tile_max(wp.tile(step_length(gradients, weight, step_owner, step, k, f, s)))
     if s % wp.block_dim() == 0 and top[0] > 0.0:
         wp.atomic_max(longest, f, top[0])
 
@@ -385,6 +384,6 @@ def serial_longest_steps(
         return
     top = float(0.0)
     for s in range(b * BLOCK, (b + 1) * BLOCK):
-        top = wp.max(top, step_length(gradients, weight, step_owner, step, retry, k, stepping, pass_index, f, s))
+        top = wp.max(top, step_length(gradients, weight, step_owner, step, k, f, s))
     if top > 0.0:
         wp.atomic_max(longest, f, top)

@@ -22,7 +22,7 @@ SHELL_PASSES = wp.constant(3)
 FALLBACK_SHARE = wp.constant(wp.float64(1.0e-3))
 #: Threads a block of :func:`solve_frames` on CUDA. A thread is one frame's serial float64 LU, bound by the
 #: latency of its loads: small blocks spread a chunk's frames over more SMs and their L1 caches
-#: (docs/performance.md, "Local method throughput").
+#: (docs/performance.md, "Local method on an H100").
 SOLVE_BLOCK_DIM = 8
 
 
