@@ -324,6 +324,24 @@ def test_no_platform_names_the_install_extra(monkeypatch):
         cl.correct_points(np.zeros((1, 3, 3), dtype=np.float32), None, device="opencl")
 
 
+def test_a_device_that_cannot_compile_is_left_out_with_one_warning(backend, monkeypatch):
+    """A device whose compiler fails on a one-line kernel (a pocl whose LLVM does not know the CPU) is left
+    out of the listing with one RuntimeWarning naming it and the error; with none left, the install hint."""
+    from wvp.opencl import runtime
+
+    def broken(platform_name, device_name, device):
+        return "error: unknown target CPU 'generic'"
+
+    monkeypatch.setattr(runtime, "_probe", broken)
+    monkeypatch.setattr(runtime, "_WARNED", set())
+    warned = pytest.warns(RuntimeWarning, match=r"cannot compile a kernel \(error: unknown target CPU 'generic'\)")
+    with warned as rec, pytest.raises(RuntimeError, match=r"no OpenCL device found.*pocl"):
+        runtime.devices()
+    with pytest.raises(RuntimeError, match="no OpenCL device found"):
+        runtime.devices()
+    assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == len(runtime._WARNED) >= 1
+
+
 def test_bad_device_strings_are_rejected(backend):
     """A malformed device string and an absent platform/device are ValueErrors that say what is present."""
     from wvp import opencl as cl

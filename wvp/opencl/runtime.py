@@ -2,7 +2,9 @@
 
 Devices are named ``"opencl"`` (the first GPU of any platform, else the first device) or ``"opencl:P:D"``
 (device ``D`` of platform ``P``, as listed by :func:`devices`). One program (every ``kernels_cl`` file) is
-built per device and cached (:func:`get_backend`).
+built per device and cached (:func:`get_backend`). A device whose compiler cannot build a one-line kernel is
+left out of every listing, with one warning naming it and the compiler's error (e.g. a pocl whose LLVM does
+not know the host CPU: "unknown target CPU 'generic'").
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import importlib
 import importlib.resources
 import importlib.util
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -85,13 +88,42 @@ def _all_devices():
         except cl.Error:
             devs = []
         for d, dev in enumerate(devs):
-            found.append((p, d, platform, dev))
+            if _compiles(platform, dev):
+                found.append((p, d, platform, dev))
     if not found:
         raise RuntimeError(
             f"no OpenCL device found; install a driver (NVIDIA, AMD, Intel) or pocl: {INSTALL_HINT} and, "
             "for a CPU runtime, pip install pocl-binary-distribution"
         )
     return found
+
+
+_PROBE = "__kernel void wvp_probe(__global float *a) { a[get_global_id(0)] *= 2.0f; }"
+
+
+@functools.cache
+def _probe(platform_name: str, device_name: str, device) -> str | None:
+    cl = pyopencl()
+    try:
+        cl.Program(cl.Context([device]), _PROBE).build()
+    except (cl.Error, RuntimeError) as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if "error" in ln.lower() and ln.strip()]
+        return lines[-1] if lines else str(exc).strip().splitlines()[0]
+    return None
+
+
+def _compiles(platform, device) -> bool:
+    """False (with one warning per device and process) when ``device`` cannot build a one-line kernel."""
+    name, plat = device.name.strip(), f"{platform.name.strip()}, {platform.version.split('  ')[0].strip()}"
+    failure = _probe(plat, name, device)
+    if failure is not None and (plat, name) not in _WARNED:
+        _WARNED.add((plat, name))
+        warnings.warn(f"OpenCL device {name!r} ({plat}) cannot compile a kernel ({failure}); it is left out",
+                      RuntimeWarning, stacklevel=3)
+    return failure is None
+
+
+_WARNED: set = set()
 
 
 def devices() -> list[dict]:
