@@ -36,6 +36,36 @@ def _bands(topo):
     return np.concatenate([labels, np.zeros(SEGMENTS, int), np.full(SEGMENTS, 2)])
 
 
+def test_enclaves_merge_into_their_hosts(cylinder):
+    """``merge_enclaves``: a cluster with exactly one neighbour, whose neighbour has two or more, joins it
+    (the caps cut from their bands and a patch inside the middle band: the three bands come back,
+    renumbered in order, hosts keeping their seeds, values the mean feature of the merged triangles); a
+    shell of two clusters keeps both; ``enclaves="keep"`` leaves VRG's clusters as grown."""
+    pts, topo = cylinder
+    bands = _bands(topo)
+    side = SEGMENTS * (RINGS - 1)
+    row = np.concatenate([np.arange(side) // SEGMENTS] * 2)
+    column = np.concatenate([np.arange(side) % SEGMENTS] * 2)
+    labels = bands.copy()
+    labels[2 * side:2 * side + SEGMENTS] = 3  # bottom cap, inside nothing but band 0's loop
+    labels[2 * side + SEGMENTS:] = 4  # top cap
+    labels[:2 * side][(row >= 18) & (row <= 20) & (column >= 4) & (column <= 7)] = 5  # patch in band 1
+    seeds = np.array([np.flatnonzero(labels == c)[0] for c in range(6)])
+    d = np.random.default_rng(3).random(topo.triangle_count)
+    graph = cl.triangle_graph(topo)
+    merged, kept_seeds, values = cl.merge_enclaves(graph, labels, seeds, d)
+    np.testing.assert_array_equal(merged, bands)
+    np.testing.assert_array_equal(kept_seeds, seeds[:3])
+    np.testing.assert_allclose(values, [d[bands == c].mean() for c in range(3)], rtol=1e-12)
+    halves = np.where(np.concatenate([row, np.zeros(SEGMENTS, int), np.full(SEGMENTS, RINGS)]) < RINGS // 2, 0, 1)
+    two, _, _ = cl.merge_enclaves(graph, halves, [0, len(halves) - 1], d)
+    np.testing.assert_array_equal(two, halves)
+    with pytest.raises(ValueError, match="enclaves must be one of"):
+        cl.build_clusters(topo, pts, d, clusters=3, enclaves="drop")
+    assert wvp.CorrectionSettings(method="local").enclaves == "merge"
+    assert wvp.CorrectionSettings(method="local", mode="paper").enclaves == "keep"
+
+
 def _tet_volume(x, triangles):
     """Σ (1/6) a·(b×c) over ``triangles`` of float64 points ``x`` [V, 3]."""
     a, b, c = (x[triangles[:, i]] for i in range(3))

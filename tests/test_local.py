@@ -131,16 +131,23 @@ def test_a_frame_that_stops_early_keeps_its_results(elbow, shape):
         np.testing.assert_array_equal(alone.cluster_assigned_volume[0], batch.cluster_assigned_volume[f])
 
 
+def _vrg_clusters(topo, pts, frames, settings):
+    """VRG's clusters with their enclaves kept (``enclaves="keep"``): the lens on the inside of a bend that
+    makes big-bend frames fall back to the shell-level step (wvp mode merges it into its host)."""
+    d = cl.mean_deformation(pts, frames, topo, measure=settings.deformation_measure)
+    return cl.build_clusters(topo, pts, d, clusters=settings.clusters, enclaves="keep")
+
+
 def test_a_frame_that_falls_back_is_measured_against_its_targets():
     """The per-cluster (diagonal) solve on the classic 32×48 elbow with 14 clusters: a frame that falls back to
     the shell-level step takes no cluster step, so its clusters' assigned volumes are their targets ``T_c``
     (not ``T_c + λ s_c`` with the ``λ`` of the diagonal solve it does not take) and its shell is still
-    restored."""
+    restored. VRG's enclaves kept (:func:`_vrg_clusters`), so that frames fall back."""
     pts, counts, idx = scenes.capped_cylinder(32, 48)
     topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
     frames = scenes.lbs_bend(pts, frames=7, pivot="axis")
     settings = wvp.CorrectionSettings(method="local", clusters=14, solver="cluster")
-    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    clusters = _vrg_clusters(topo, pts, frames, settings)
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     res = vc.correct(frames)
     sch, k = vc.schedule, clusters.count
@@ -156,12 +163,13 @@ def test_a_frame_that_falls_back_late_still_restores_its_shell():
     """The joint solve on an 8-frame 32×96 elbow with 14 clusters and 8 passes: a frame whose
     step raises its merit with no more than ``csk.SHELL_PASSES`` passes left switches to the shell-level
     step at once instead of halving that step (``csk.past_deadline``; halved, it fell back with no pass
-    left, shell error 1e-4), so every frame's shell, that one's included, ends within 1e-6."""
+    left, shell error 1e-4), so every frame's shell, that one's included, ends within 1e-6. VRG's enclaves
+    kept (:func:`_vrg_clusters`), so that frames fall back."""
     pts, counts, idx = scenes.capped_cylinder(32, 96)
     topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
     frames = scenes.lbs_bend(pts, frames=8, pivot="axis")
     settings = wvp.CorrectionSettings(method="local", clusters=14, iterations=8)
-    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    clusters = _vrg_clusters(topo, pts, frames, settings)
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     res = vc.correct(frames)
     fell = np.flatnonzero(vc.schedule.fallback.numpy()[: len(frames)])
@@ -185,19 +193,21 @@ def test_the_shell_level_step_is_not_clipped():
     np.testing.assert_allclose(points.numpy()[:, 0, 0], [0.5, 2.0])
 
 
-def test_a_fine_mesh_restores_every_shell_with_the_default_passes():
-    """The 128×600 elbow, 8 frames, 35 clusters, the default passes (16 for the local method): the frames that
-    cannot restore every cluster fall back to the shell-level step in their last passes, and every shell ends
-    within 1e-6 (with 8 passes the last frames ended at 1e-5 to 1e-4), the far ends staying put."""
+def test_a_fine_mesh_restores_every_shell_and_cluster_with_the_default_passes():
+    """The 128×600 elbow, 8 frames, 35 clusters asked for, the defaults: VRG grows three enclaves inside the
+    bend's cluster, merged into it (32 clusters), and then every shell and every cluster ends within 1e-5
+    (shells 1e-6), the far ends staying put. With the enclaves kept, three frames fell back to the
+    shell-level step and their worst cluster ended at 6e-3 (:func:`_vrg_clusters`)."""
     pts, counts, idx = scenes.capped_cylinder(128, 600)
     topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
     frames = scenes.lbs_bend(pts, frames=8, pivot="axis")
     settings = wvp.CorrectionSettings(method="local", clusters=35)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    assert clusters.count == 32
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     res = vc.correct(frames)
-    assert vc.schedule.fallback.numpy()[: len(frames)].any(), "no frame fell back"
     assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=1)
+    assert res.cluster_error.max() <= 1e-5, res.cluster_error.max(axis=1)
     _, joint, width = scenes.bend_rig(pts)
     far = np.abs(pts[:, 2] - (joint + 0.5 * width)) > 2.5
     moved = np.linalg.norm(res.points - frames, axis=-1)

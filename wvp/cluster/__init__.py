@@ -65,6 +65,12 @@ then in seed order.
 triangle of ``b`` (CSR ``neighbour_offsets`` / ``neighbour_indices``, sorted). Neighbours always lie in
 one shell.
 
+**Enclaves (wvp mode).** :func:`merge_enclaves`: a cluster with exactly one neighbour, whose neighbour
+has two or more, is merged into that neighbour (one round on the cluster graph; renumbered in order, hosts
+keep their seeds, values the mean ``d`` of the merged triangles). Its volume closed by a virtual cap is a
+thin lens that no step of its own restores (docs/method.md §7). ``build_clusters(enclaves="merge")``;
+``CorrectionSettings.enclaves`` is ``"merge"`` in wvp mode and ``"keep"`` in paper mode.
+
 **Vertex → cluster.** A vertex belongs to the cluster holding most of its triangles (ties: lowest
 cluster id); a vertex no triangle uses gets -1. A cluster can own no vertex (a thin strip whose vertices
 all lean to bigger neighbours): ``Clusters.vertex_counts`` says so.
@@ -105,7 +111,15 @@ largest ``DGV_v`` (a scale, not a min–max shift: a shift would give the least 
 weight everywhere and leave its ``ΔV_c`` unrestorable); a frame whose largest value is 0 stays 0.
 """
 
-from .build import Clusters, build_clusters, clusters_from_labels, shot_clusters, vertex_clusters
+from .build import (
+    ENCLAVES,
+    Clusters,
+    build_clusters,
+    clusters_from_labels,
+    merge_enclaves,
+    shot_clusters,
+    vertex_clusters,
+)
 from .features import FeatureAccumulator, mean_deformation
 from .files import read_clusters, read_clusters_file, write_clusters
 from .influence import (
@@ -125,6 +139,7 @@ from .volumes import (
 from .vrg import SEEDINGS, TriangleGraph, triangle_graph, variational_region_growing
 
 __all__ = [
+    "ENCLAVES",
     "INFLUENCE_MODES",
     "SEEDINGS",
     "VOLUME_MODES",
@@ -141,6 +156,7 @@ __all__ = [
     "clusters_from_labels",
     "influence_weights",
     "mean_deformation",
+    "merge_enclaves",
     "read_clusters",
     "read_clusters_file",
     "shot_clusters",

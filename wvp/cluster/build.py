@@ -17,6 +17,9 @@ from .vrg import (
     variational_region_growing,
 )
 
+#: What :func:`build_clusters` does with enclaves (:func:`merge_enclaves`).
+ENCLAVES = ("keep", "merge")
+
 
 @dataclass(frozen=True, eq=False)
 class Clusters:
@@ -82,9 +85,39 @@ def _spheres(topo: Topology, welded: np.ndarray, labels: np.ndarray, k: int):
     return centres, radii
 
 
+def merge_enclaves(graph: TriangleGraph, labels, seeds, features):
+    """Merge every enclave into the cluster around it: ``(labels int32 [T], seeds int32 [k'], values float64
+    [k'])`` with ``k' = k − enclaves``, the clusters renumbered in their order, a host keeping its seed and
+    taking the mean ``d`` of its merged triangles as its value.
+
+    An enclave is a cluster with exactly one neighbour (its host) whose host has at least two: a disk of
+    the surface inside another cluster, such as the lens VRG grows on the inside of a bend. Closed by a
+    virtual cap over its one boundary loop, its volume is a thin lens that a push along its own normals
+    translates rather than fills, so it responds to no step of its own (docs/method.md §7, "Enclaves").
+    One round on the VRG cluster graph: a chain of one-neighbour clusters is not collapsed, and a shell of
+    two clusters keeps both.
+    """
+    lab = np.asarray(labels, dtype=np.int64)
+    k = len(seeds)
+    offsets, indices = _cluster_graph(graph, lab, k)
+    degree = np.diff(offsets)
+    host = np.arange(k)
+    lonely = np.flatnonzero(degree == 1)
+    single = indices[offsets[lonely]]
+    enclave = lonely[degree[single] >= 2]
+    host[enclave] = indices[offsets[enclave]]
+    kept = np.flatnonzero(host == np.arange(k))
+    renumber = np.full(k, -1, dtype=np.int64)
+    renumber[kept] = np.arange(len(kept))
+    merged = renumber[host[lab]]
+    d = np.asarray(features, dtype=np.float64)
+    values = np.bincount(merged, weights=d, minlength=len(kept)) / np.bincount(merged, minlength=len(kept))
+    return merged.astype(np.int32), np.asarray(seeds, dtype=np.int32)[kept], values
+
+
 def build_clusters(topo: Topology, reference_points, features, *, clusters: int, seeding: str = "farthest",
                    cluster_seed=0, err: float = DEFAULT_ERR, max_rounds: int = DEFAULT_MAX_ROUNDS,
-                   graph: TriangleGraph | None = None) -> Clusters:
+                   enclaves: str = "keep", graph: TriangleGraph | None = None) -> Clusters:
     """Cluster ``topo`` by the Eq. 4.1 features with VRG and derive the cluster graph, vertex owners,
     centres and radii (see the module docstring for every rule).
 
@@ -93,12 +126,16 @@ def build_clusters(topo: Topology, reference_points, features, *, clusters: int,
         reference_points: [points, 3] reference pose, input point order (seeding, centres, radii).
         features: float [T], ``d`` (e.g. :func:`mean_deformation`).
         clusters, seeding, cluster_seed, err, max_rounds: as :func:`variational_region_growing`.
+        enclaves: ``"keep"`` VRG's ``k`` clusters as grown (the thesis), or ``"merge"`` each enclave into its
+            host (:func:`merge_enclaves`; ``CorrectionSettings.enclaves``: wvp mode's choice), leaving fewer.
         graph: a prebuilt :func:`triangle_graph` of ``topo`` (with centroids), to reuse across calls.
 
     Raises:
         ValueError: ``clusters`` < 1, > triangles or < edge-connected shells; bad features, seeding,
-            err or max_rounds; reference points of the wrong shape or not finite.
+            err, max_rounds or enclaves; reference points of the wrong shape or not finite.
     """
+    if enclaves not in ENCLAVES:
+        raise ValueError(f"enclaves must be one of {ENCLAVES}, got {enclaves!r}")
     welded = _welded_reference(topo, reference_points)
     if graph is None:
         graph = triangle_graph(topo, reference_points)
@@ -109,6 +146,8 @@ def build_clusters(topo: Topology, reference_points, features, *, clusters: int,
     labels, seeds, values, rounds, stop = variational_region_growing(
         graph, features, clusters=clusters, seeding=seeding, cluster_seed=cluster_seed, err=err,
         max_rounds=max_rounds)
+    if enclaves == "merge":
+        labels, seeds, values = merge_enclaves(graph, labels, seeds, features)
     return clusters_from_labels(topo, reference_points, labels, seeds=seeds, values=values, rounds=rounds,
                                 stop=stop, graph=graph)
 
@@ -164,4 +203,4 @@ def shot_clusters(topo: Topology, reference_points, frames, *, settings=None, ch
     d = mean_deformation(reference_points, frames, topo, measure=s.deformation_measure, chunk_frames=chunk_frames,
                          device=device)
     return build_clusters(topo, reference_points, d, clusters=s.clusters, seeding=s.seeding,
-                          cluster_seed=s.cluster_seed)
+                          cluster_seed=s.cluster_seed, enclaves=s.enclaves)

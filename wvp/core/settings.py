@@ -60,7 +60,8 @@ class CorrectionSettings:
             resolved on construction.
         deformation_weighting: ``"complement"`` (1 − DGV, the thesis) or ``"direct"`` (DGV); None likewise.
         clusters: ``k``, the deformation clusters of ``method="local"`` (thesis Ch. 4; ≥ 1, at least one
-            per edge-connected shell, at most the triangles).
+            per edge-connected shell, at most the triangles): VRG's seeds; wvp mode merges enclaves into their
+            hosts (:attr:`enclaves`), so fewer clusters may remain.
         smooth: ``S``, Eq. 4.3 smoothing rounds of the clusters' ΔV (≥ 0; the thesis used 0 and 2).
         influence: the local method's step weights: ``"none"`` (each vertex's DGV, Eq. 4.2), ``"cluster"``
             (the cluster's mean, Eq. 4.4), ``"paper"`` or ``"falloff"`` (the §4.4 influence spheres, Eq. 4.5).
@@ -142,6 +143,12 @@ class CorrectionSettings:
         return self.method in ("deformation", "local")
 
     @property
+    def enclaves(self) -> str:
+        """What the local method's clustering does with enclaves (:func:`wvp.cluster.merge_enclaves`):
+        ``"merge"`` in wvp mode, whose cluster volumes are capped; ``"keep"`` VRG's clusters in paper mode."""
+        return "keep" if self.mode == "paper" else "merge"
+
+    @property
     def fixed_reference(self) -> bool:
         """True when ``reference`` names a frame (not the rest pose nor the previous frame)."""
         return self.reference not in ("rest", "previous")
@@ -217,7 +224,8 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
                         help="deformation method: 1 - DGV (thesis) or DGV (with strain: correct where it "
                         "deformed; default: the mode's, complement; local wvp: direct)")
     parser.add_argument("--clusters", type=positive_int, default=d.clusters,
-                        help="local method: deformation clusters k (default %(default)s)")
+                        help="local method: deformation clusters k, VRG's seeds (wvp mode merges a cluster enclosed by "
+                        "one other into it, so fewer may remain; default %(default)s)")
     parser.add_argument("--smooth", type=_whole, default=d.smooth,
                         help="local method: Eq. 4.3 smoothing rounds of the clusters' volume change (default %(default)s)")
     parser.add_argument("--influence", choices=INFLUENCES, default=d.influence,

@@ -421,7 +421,7 @@ def _shot_clusters(io, reader, src, topo, rest, settings, authored, timed_read, 
         acc.add(pts)
     try:
         return cl.build_clusters(topo, rest, acc.mean(), clusters=settings.clusters, seeding=settings.seeding,
-                                 cluster_seed=settings.cluster_seed)
+                                 cluster_seed=settings.cluster_seed, enclaves=settings.enclaves)
     except ValueError as exc:
         raise io.UsdPipelineError(f"{reader.path}: prim {src.path}: {exc}") from None
 
