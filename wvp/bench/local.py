@@ -148,10 +148,12 @@ def bench_local(*, frames: int = 8, iterations: int | None = None, device: str =
             res, fps = _run(pts, topo, cache, settings=settings, clusters=c, device=device, repeat=repeat,
                             corrector=made)
             device_fps = _kernel_fps(made[0], cache, device=device, repeat=repeat)
-            rows.append({"size": f"{size[0]}x{size[1]}", "triangles": topo.triangle_count, "clusters": k,
+            rows.append({"size": f"{size[0]}x{size[1]}", "triangles": topo.triangle_count, "clusters": c.count,
+                         "clusters_asked": k,
                          "frames": frames, **_row("local", res, cache, topo, c, far, radius, fps),
                          "kernel_frames_per_s": device_fps})
-            print(f"{size[0]}x{size[1]} elbow, {k} clusters, {solver} solve, {frames} frames on {device}: "
+            print(f"{size[0]}x{size[1]} elbow, {c.count} clusters ({k} asked), {solver} solve, {frames} frames on "
+                  f"{device}: "
                   f"{fps:,.0f} frames/s end to end, {device_fps:,.0f} frames/s kernels (correct_slots"
                   f"{', CUDA graph' if device.startswith('cuda') else ''}), worst shell error "
                   f"{rows[-1]['shell_error']:.2e}, worst cluster error {rows[-1]['cluster_error']:.2e}, "
@@ -182,15 +184,16 @@ def bench_local(*, frames: int = 8, iterations: int | None = None, device: str =
         pts, topo, cache, far, radius = _shot(sweep_model, None, frames)
         print(f"\nframes/s vs clusters: {sweep_model} ({topo.triangle_count:,} triangles), local S=0 joint, "
               f"{frames} frames, {device}", file=out)
-        print("| clusters | frames/s | shell error | cluster error | iterations |", file=out)
-        print("|---:|---:|---:|---:|---:|", file=out)
+        print("| clusters asked | kept | frames/s | shell error | cluster error | iterations |", file=out)
+        print("|---:|---:|---:|---:|---:|---:|", file=out)
         for k in sweep:
             settings = CorrectionSettings(method="local", clusters=k, iterations=iterations)
             c = shot_clusters(topo, pts, cache, settings=settings, device=device)
             res, fps = _run(pts, topo, cache, settings=settings, clusters=c, device=device, repeat=repeat)
-            row = {"model": sweep_model, "clusters": k, **_row("local", res, cache, topo, c, far, radius, fps)}
+            row = {"model": sweep_model, "clusters": c.count, "clusters_asked": k,
+                   **_row("local", res, cache, topo, c, far, radius, fps)}
             result["sweep"].append(row)
-            print(f"| {k} | {fps:,.0f} | {row['shell_error']:.1e} | {row['cluster_error']:.1e} | "
+            print(f"| {k} | {c.count} | {fps:,.0f} | {row['shell_error']:.1e} | {row['cluster_error']:.1e} | "
                   f"{row['iterations']:.1f} |", file=out)
     return result
 
