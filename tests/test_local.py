@@ -215,15 +215,15 @@ def test_a_fine_mesh_restores_every_shell_and_cluster_with_the_default_passes():
 
 
 def test_local_passes_default_to_more_than_the_global_methods():
-    """``iterations`` None resolves per method: 8, and 16 for the local method (its fallback frames' budget);
-    an explicit value is kept; the CLI's default is None, so ``--method local`` gets 16."""
+    """``iterations`` None resolves per method: 8, and 24 for the local method (its fallback frames' budget);
+    an explicit value is kept; the CLI's default is None, so ``--method local`` gets 24."""
     assert wvp.CorrectionSettings().iterations == 8
     assert wvp.CorrectionSettings(method="deformation").iterations == 8
-    assert wvp.CorrectionSettings(method="local").iterations == 16
+    assert wvp.CorrectionSettings(method="local").iterations == 24
     assert wvp.CorrectionSettings(method="local", iterations=3).iterations == 3
     parser = argparse.ArgumentParser()
     add_correction_args(parser)
-    assert settings_from_args(parser.parse_args(["--method", "local"])).iterations == 16
+    assert settings_from_args(parser.parse_args(["--method", "local"])).iterations == 24
     assert settings_from_args(parser.parse_args([])).iterations == 8
 
 

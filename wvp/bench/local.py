@@ -206,7 +206,7 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--frames", type=int, default=None, help="frames of the shot (default 512 on CUDA, 8 else)")
     parser.add_argument("--iterations", type=int, default=None,
-                        help="most passes per frame (default: the package's, 16 for local, 8 for global and "
+                        help="most passes per frame (default: the package's, 24 for local, 8 for global and "
                         "deformation)")
     parser.add_argument("--device", default="cpu", help="Warp device (cpu, cuda:0)")
     parser.add_argument("--repeat", type=int, default=1, help="timed calls per row (the best is kept)")

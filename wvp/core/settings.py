@@ -28,10 +28,11 @@ DEFORMATION_DEFAULTS = {"wvp": ("frobenius", "complement"), "paper": ("frobenius
 #: step goes where it deformed and a cluster part that only moved rigidly stays put (``wvp bench local``);
 #: paper mode keeps the thesis's.
 LOCAL_DEFAULTS = {"wvp": ("strain", "direct"), "paper": ("frobenius", "complement")}
-#: Most passes per frame when none is given: 8, and 16 for ``method="local"``, whose frames that cannot restore
+#: Most passes per frame when none is given: 8, and 24 for ``method="local"``, whose frames that cannot restore
 #: every cluster take the shell-level step in their last passes (a frame stops once it meets the tolerance,
-#: so the budget costs only the frames that need it; docs/performance.md, "Local method accuracy").
-ITERATIONS, LOCAL_ITERATIONS = 8, 16
+#: so the budget costs only the frames that need it; with 16, one frame of Cylinder 2's 512 at 40 clusters
+#: ended at 2.2e-6, restored at pass 20; docs/performance.md, "Local method accuracy").
+ITERATIONS, LOCAL_ITERATIONS = 8, 24
 
 
 def _is_int(value) -> bool:

@@ -288,8 +288,8 @@ def _settings(base, mode: str, options: dict):
 def measure_local(ctx: _Context) -> dict:
     """Figs. 5.6–5.7: every local variant and global DG P2P, in both modes, on each ``local_models`` model
     (``wvp bench local``'s shots: the cylinders bent at the two-bone elbow, the sphere squashed), at the
-    package defaults (16 passes for the local rows, 8 for global DG P2P; tolerance 1e-7). The clusters are computed once per model (wvp mode's
-    measure, as ``wvp bench local`` does), so every row's seam is measured on the same cluster borders.
+    package defaults (24 passes for the local rows, 8 for global DG P2P; tolerance 1e-7). The clusters are computed once per model (wvp mode's
+    measure and enclave merge, as ``wvp bench local`` does), so every row's seam is measured on the same cluster borders.
     Quality (``wvp bench local``'s ``_row``: shell error, cluster error, far motion and seam in radii)
     from the first device; frames/s from each."""
     from ...cluster import shot_clusters
