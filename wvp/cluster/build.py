@@ -191,7 +191,7 @@ def shot_clusters(topo: Topology, reference_points, frames, *, settings=None, ch
     """The clusters of ``method="local"`` for one shot, computed once per mesh: Eq. 4.1 over ``frames``
     ([F, points, 3], or an iterable of such chunks, streamed ``chunk_frames`` at a time) against
     ``reference_points`` with the settings' deformation measure, then :func:`build_clusters` with its
-    ``clusters``, ``seeding`` and ``cluster_seed``.
+    ``clusters``, ``seeding``, ``cluster_seed`` and ``enclaves``.
 
     Args:
         settings: a :class:`wvp.CorrectionSettings` (default: the defaults).
