@@ -532,6 +532,19 @@ def test_cli_cluster_then_a_farm_chunk(tmp_path):
     assert exit_info.value.code == 2
 
 
+def test_cli_cluster_says_how_many_enclaves_it_merged(tmp_path, capsys):
+    """`wvp cluster` on the squashed sphere with 35 clusters asked: VRG's two polar caps are enclaves, merged
+    in wvp mode (33 kept, the line says so); paper mode keeps all 35."""
+    from wvp.cli import main
+
+    src = scenes.write_scene("sphere-squash", tmp_path / "shot.usdc", frames=4)
+    assert main(["cluster", str(src), "-o", str(tmp_path / "c.json"), "--clusters", "35"]) == 0
+    assert "33 clusters of 35 asked, 2 enclave(s) merged" in capsys.readouterr().out
+    assert main(["cluster", str(src), "-o", str(tmp_path / "p.json"), "--clusters", "35", "--mode", "paper"]) == 0
+    out = capsys.readouterr().out
+    assert "35 clusters (" in out and "asked" not in out
+
+
 def test_display_writes_the_clusters_and_the_weights(tmp_path):
     """`--display cluster` puts primvars:wvp:cluster (uniform, one per authored face, the report's face labels)
     and a matching uniform displayColor in the QC layer, `--display weight` the step weights per point and

@@ -81,11 +81,14 @@ def _cmd_cluster(args) -> int:
     from .. import pipeline
     from ..core.settings import settings_from_args
 
+    settings = settings_from_args(args)
     found = pipeline.stage_clusters(args.input, args.output, mask=args.mask, exclude=args.exclude,
-                                    settings=settings_from_args(args), device=resolve_device(args.device),
+                                    settings=settings, device=resolve_device(args.device),
                                     weld=not args.no_weld, rest=args.rest)
     for path, c in found.items():
-        print(f"  {path}: {c.count} clusters ({c.rounds} VRG round(s), {c.stop}), "
+        merged = settings.clusters - c.count
+        asked = f" of {settings.clusters} asked, {merged} enclave(s) merged" if merged > 0 else ""
+        print(f"  {path}: {c.count} clusters{asked} ({c.rounds} VRG round(s), {c.stop}), "
               f"{int(c.triangle_counts.min())}..{int(c.triangle_counts.max())} triangles each")
     print(f"wrote {args.output}")
     return 0
