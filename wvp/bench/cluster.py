@@ -5,8 +5,8 @@
 ``--repeat``:
 
 1. ``features``: Eq. 4.1 streamed over the shot, ``--chunk-frames`` frames at a time (Warp, ``--device``);
-2. ``clustering``: the triangle graph plus :func:`wvp.cluster.build_clusters` (VRG, cluster graph, vertex
-   owners, centres, radii) — the figure the issue's target (≤ 1 s for 102,912 triangles and 35 clusters
+2. ``clustering``: the triangle graph plus :func:`wvp.cluster.build_clusters` (VRG, wvp mode's enclave
+   merge, cluster graph, vertex owners, centres, radii) — the figure the issue's target (≤ 1 s for 102,912 triangles and 35 clusters
    on the 2-core CPU) is about;
 3. ``volumes``: the clusters' virtual-cap loops and ``ΔV_c`` (mode ``wvp``) of every frame.
 
@@ -52,7 +52,8 @@ def bench_cluster(*, sizes=((128, 402),), clusters: int = 35, frames: int = 16, 
 
         def clustering():
             graph = cl.triangle_graph(topo, pts)  # noqa: B023
-            return cl.build_clusters(topo, pts, d, clusters=clusters, seeding=seeding, graph=graph)  # noqa: B023
+            return cl.build_clusters(topo, pts, d, clusters=clusters, seeding=seeding, enclaves="merge",  # noqa: B023
+                                     graph=graph)
 
         t_clu, c = best_of(clustering, repeat)
 
