@@ -37,33 +37,60 @@ def _bands(topo):
 
 
 def test_enclaves_merge_into_their_hosts(cylinder):
-    """``merge_enclaves``: a cluster with exactly one neighbour, whose neighbour has two or more, joins it
-    (the caps cut from their bands and a patch inside the middle band: the three bands come back,
-    renumbered in order, hosts keeping their seeds, values the mean feature of the merged triangles); a
-    shell of two clusters keeps both; ``enclaves="keep"`` leaves VRG's clusters as grown."""
+    """``merge_enclaves``: a one-neighbour cluster whose neighbour has two or more and whose capped volume does
+    not answer a push along its normals (a lens) joins it: the flat caps cut from their bands and two patches
+    inside the middle band come back to the three bands, renumbered in order (the first patch is cluster 0),
+    hosts keeping their seeds, values the mean feature of the merged triangles. The bands themselves, a chain
+    whose end bands (with their caps) are cups, stay three; a shell of two clusters keeps both; a bad
+    ``enclaves`` is rejected, and the settings' choice is wvp mode's "merge", paper mode's "keep"."""
     pts, topo = cylinder
     bands = _bands(topo)
     side = SEGMENTS * (RINGS - 1)
     row = np.concatenate([np.arange(side) // SEGMENTS] * 2)
     column = np.concatenate([np.arange(side) % SEGMENTS] * 2)
-    labels = bands.copy()
-    labels[2 * side:2 * side + SEGMENTS] = 3  # bottom cap, inside nothing but band 0's loop
-    labels[2 * side + SEGMENTS:] = 4  # top cap
-    labels[:2 * side][(row >= 18) & (row <= 20) & (column >= 4) & (column <= 7)] = 5  # patch in band 1
-    seeds = np.array([np.flatnonzero(labels == c)[0] for c in range(6)])
+    labels = bands + 1  # bands 1, 2, 3
+    labels[2 * side:2 * side + SEGMENTS] = 4  # bottom cap: a flat disk, inside band 1's loop
+    labels[2 * side + SEGMENTS:] = 5  # top cap
+    patch = np.zeros(topo.triangle_count, bool)
+    patch[:2 * side] = (row >= 18) & (row <= 20) & (column >= 4) & (column <= 7)
+    labels[patch] = 0  # a patch of band 2 spanning π/4: a lens
+    second = np.zeros(topo.triangle_count, bool)
+    second[:2 * side] = (row >= 24) & (row <= 26) & (column >= 20) & (column <= 23)
+    labels[second] = 6  # another in the same host
+    seeds = np.array([np.flatnonzero(labels == c)[0] for c in range(7)])
     d = np.random.default_rng(3).random(topo.triangle_count)
     graph = cl.triangle_graph(topo)
-    merged, kept_seeds, values = cl.merge_enclaves(graph, labels, seeds, d)
+    merged, kept_seeds, values = cl.merge_enclaves(topo, pts, graph, labels, seeds, d)
     np.testing.assert_array_equal(merged, bands)
-    np.testing.assert_array_equal(kept_seeds, seeds[:3])
+    np.testing.assert_array_equal(kept_seeds, seeds[1:4])
     np.testing.assert_allclose(values, [d[bands == c].mean() for c in range(3)], rtol=1e-12)
+    chain, _, _ = cl.merge_enclaves(topo, pts, graph, bands, seeds[1:4], d)
+    np.testing.assert_array_equal(chain, bands)
     halves = np.where(np.concatenate([row, np.zeros(SEGMENTS, int), np.full(SEGMENTS, RINGS)]) < RINGS // 2, 0, 1)
-    two, _, _ = cl.merge_enclaves(graph, halves, [0, len(halves) - 1], d)
+    two, _, _ = cl.merge_enclaves(topo, pts, graph, halves, [0, len(halves) - 1], d)
     np.testing.assert_array_equal(two, halves)
     with pytest.raises(ValueError, match="enclaves must be one of"):
         cl.build_clusters(topo, pts, d, clusters=3, enclaves="drop")
     assert wvp.CorrectionSettings(method="local").enclaves == "merge"
     assert wvp.CorrectionSettings(method="local", mode="paper").enclaves == "keep"
+
+
+def test_a_limbs_ends_are_not_enclaves(cylinder, elbow):
+    """The 32×96 elbow with 4 clusters and the local method's strain features: the two limbs have one neighbour
+    each but are cups (their capped volume answers a push), so all four stay (the topological rule alone
+    merged both, leaving 2). The 32×48 elbow with 3 clusters and the Frobenius features of 6 frames: its two
+    small clusters are lens-like, but merging both would leave the shell one cluster (the global method), so
+    none is merged."""
+    pts, topo = cylinder
+    _, d_frobenius = elbow
+    assert cl.build_clusters(topo, pts, d_frobenius, clusters=3, enclaves="merge").count == 3
+    long, counts, idx = scenes.capped_cylinder(32, 96)  # 4 clusters: merging both limbs would leave 2
+    long_topo = wvp.Topology.from_faces(counts, idx, weld_points=long)
+    strain = cl.mean_deformation(long, scenes.lbs_bend(long, frames=8, pivot="axis"), long_topo, measure="strain")
+    kept = cl.build_clusters(long_topo, long, strain, clusters=4, enclaves="keep")
+    limbs = cl.build_clusters(long_topo, long, strain, clusters=4, enclaves="merge")
+    assert limbs.count == 4 and np.diff(kept.neighbour_offsets).tolist().count(1) == 2
+    np.testing.assert_array_equal(limbs.labels, kept.labels)
 
 
 def _tet_volume(x, triangles):

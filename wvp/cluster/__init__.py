@@ -66,9 +66,11 @@ triangle of ``b`` (CSR ``neighbour_offsets`` / ``neighbour_indices``, sorted). N
 one shell.
 
 **Enclaves (wvp mode).** :func:`merge_enclaves`: a cluster with exactly one neighbour, whose neighbour
-has two or more, is merged into that neighbour (one round on the cluster graph; renumbered in order, hosts
-keep their seeds, values the mean ``d`` of the merged triangles). Its volume closed by a virtual cap is a
-thin lens that no step of its own restores (docs/method.md §7). ``build_clusters(enclaves="merge")``;
+has two or more and whose capped volume answers a push along its normals with less than half its area (a
+lens, not a cup such as a limb's end), is merged into that neighbour, unless its shell would be left with
+one cluster (one round on the cluster graph; renumbered in order, hosts keep their seeds, values the mean
+``d`` of the merged triangles). Its volume closed by a virtual cap is a thin lens that no step of its own
+restores (docs/method.md §7). ``build_clusters(enclaves="merge")``;
 ``CorrectionSettings.enclaves`` is ``"merge"`` in wvp mode and ``"keep"`` in paper mode.
 
 **Vertex → cluster.** A vertex belongs to the cluster holding most of its triangles (ties: lowest

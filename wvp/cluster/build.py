@@ -85,17 +85,53 @@ def _spheres(topo: Topology, welded: np.ndarray, labels: np.ndarray, k: int):
     return centres, radii
 
 
-def merge_enclaves(graph: TriangleGraph, labels, seeds, features):
+#: An enclave candidate (one neighbour) is merged when a push of the surface along its unit normals changes
+#: the cluster's capped volume by less than this fraction of (its area × the push) (:func:`merge_enclaves`).
+ENCLAVE_RESPONSE = 0.5
+
+
+def _capped_responses(topo: Topology, welded: np.ndarray, labels: np.ndarray, candidates) -> np.ndarray:
+    """float64 [len(candidates)]: for each cluster, ``(dVol_c / dδ) / area_c`` on the reference pose, where
+    every vertex moves by ``δ`` along its unit (area-weighted) normal and ``Vol_c`` is the cluster closed by
+    its virtual caps (:func:`wvp.cluster.cluster_volumes`, a central difference). A closed surface or a cup
+    whose loop's cap moves in its own plane answers 1; a disk whose cap moves with it (a lens) answers near 0
+    (a patch of a cylinder's side spanning ``θ`` radians: ``1 − sin θ / θ``)."""
+    from .volumes import cluster_volumes
+
+    tri = topo.triangles
+    n_t = np.cross(welded[tri[:, 1]] - welded[tri[:, 0]], welded[tri[:, 2]] - welded[tri[:, 0]])
+    normal = np.zeros_like(welded)
+    for i in range(3):
+        np.add.at(normal, tri[:, i], n_t)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    x, push = welded[topo.weld_map], normal[topo.weld_map]
+    out = np.zeros(len(candidates))
+    for i, c in enumerate(candidates):
+        mine = labels == c
+        area = 0.5 * float(np.linalg.norm(n_t[mine], axis=1).sum())
+        sub = tri[mine]
+        loops = list(Topology.from_faces(np.full(len(sub), 3), sub.ravel(), point_count=topo.vertex_count)
+                     .boundary_loops)
+        step = 1e-4 * np.sqrt(area)
+        vol = cluster_volumes(np.stack([x + step * push, x - step * push]), topo, np.where(mine, 0, 1), 2,
+                              loops=[loops, []])[:, 0]
+        out[i] = (vol[0] - vol[1]) / (2.0 * step) / area if area > 0 else 0.0
+    return out
+
+
+def merge_enclaves(topo: Topology, reference_points, graph: TriangleGraph, labels, seeds, features):
     """Merge every enclave into the cluster around it: ``(labels int32 [T], seeds int32 [k'], values float64
     [k'])`` with ``k' = k − enclaves``, the clusters renumbered in their order, a host keeping its seed and
     taking the mean ``d`` of its merged triangles as its value.
 
-    An enclave is a cluster with exactly one neighbour (its host) whose host has at least two: a disk of
-    the surface inside another cluster, such as the lens VRG grows on the inside of a bend. Closed by a
-    virtual cap over its one boundary loop, its volume is a thin lens that a push along its own normals
-    translates rather than fills, so it responds to no step of its own (docs/method.md §7, "Enclaves").
-    One round on the VRG cluster graph: a chain of one-neighbour clusters is not collapsed, and a shell of
-    two clusters keeps both.
+    An enclave is a cluster with exactly one neighbour (its host), whose host has at least two, and whose
+    capped volume does not answer a push along its own normals: less than :data:`ENCLAVE_RESPONSE` of its
+    area (:func:`_capped_responses`, on the reference pose). That is a disk of the surface whose virtual cap
+    over its one boundary loop moves with it, so its volume is a thin lens that no step of its own restores
+    (docs/method.md §7, "Enclaves"): the lens VRG grows on the inside of a bend (0.05–0.34 on the 128×600
+    elbow), a flat or polar cap (0–0.06). A limb's end, a cup, answers about 1 (0.97–0.99 on the thesis
+    elbows) and is kept. One round on the VRG cluster graph; a shell (edge-connected component) that would be
+    left with one cluster merges none.
     """
     lab = np.asarray(labels, dtype=np.int64)
     k = len(seeds)
@@ -103,9 +139,16 @@ def merge_enclaves(graph: TriangleGraph, labels, seeds, features):
     degree = np.diff(offsets)
     host = np.arange(k)
     lonely = np.flatnonzero(degree == 1)
-    single = indices[offsets[lonely]]
-    enclave = lonely[degree[single] >= 2]
-    host[enclave] = indices[offsets[enclave]]
+    candidates = lonely[degree[indices[offsets[lonely]]] >= 2]
+    if len(candidates):
+        welded = _welded_reference(topo, reference_points)
+        enclave = candidates[_capped_responses(topo, welded, lab, candidates) < ENCLAVE_RESPONSE]
+        # a shell keeps two clusters at least: where merging would leave it one, it merges none
+        component = np.asarray(graph.component, dtype=np.int64)[np.asarray(seeds, dtype=np.int64)]
+        left = np.bincount(component, minlength=graph.component_count) - np.bincount(
+            component[enclave], minlength=graph.component_count)
+        enclave = enclave[left[component[enclave]] >= 2]
+        host[enclave] = indices[offsets[enclave]]
     kept = np.flatnonzero(host == np.arange(k))
     renumber = np.full(k, -1, dtype=np.int64)
     renumber[kept] = np.arange(len(kept))
@@ -147,7 +190,7 @@ def build_clusters(topo: Topology, reference_points, features, *, clusters: int,
         graph, features, clusters=clusters, seeding=seeding, cluster_seed=cluster_seed, err=err,
         max_rounds=max_rounds)
     if enclaves == "merge":
-        labels, seeds, values = merge_enclaves(graph, labels, seeds, features)
+        labels, seeds, values = merge_enclaves(topo, reference_points, graph, labels, seeds, features)
     return clusters_from_labels(topo, reference_points, labels, seeds=seeds, values=values, rounds=rounds,
                                 stop=stop, graph=graph)
 
