@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import types
+import warnings
 
 import numpy as np
 import pytest
@@ -337,8 +338,11 @@ def test_a_device_that_cannot_compile_is_left_out_with_one_warning(backend, monk
     warned = pytest.warns(RuntimeWarning, match=r"cannot compile a kernel \(error: unknown target CPU 'generic'\)")
     with warned as rec, pytest.raises(RuntimeError, match=r"no OpenCL device found.*pocl"):
         runtime.devices()
-    with pytest.raises(RuntimeError, match="no OpenCL device found"):
-        runtime.devices()
+    with warnings.catch_warnings(record=True) as again:
+        warnings.simplefilter("always")
+        with pytest.raises(RuntimeError, match="no OpenCL device found"):
+            runtime.devices()
+    assert not [w for w in again if issubclass(w.category, RuntimeWarning)]  # once per device and process
     assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == len(runtime._WARNED) >= 1
 
 

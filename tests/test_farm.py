@@ -339,6 +339,29 @@ def test_batch_local_computes_clusters_once_per_shot(tmp_path, shots, whole_loca
     assert digest(shots) == before
 
 
+def test_a_clusters_file_without_the_enclave_rule_is_computed_again(tmp_path):
+    """``farm.clusters_are_valid``: a clusters file of this shot and settings is kept; one written before the
+    file recorded what the clustering did with enclaves (no ``enclaves``), or with the other rule, is not."""
+    from wvp import Topology
+    from wvp import cluster as cl
+    from wvp.core.settings import CorrectionSettings
+
+    pts, counts, idx = scenes.capped_cylinder(16, 8)
+    topo = Topology.from_faces(counts, idx, weld_points=pts)
+    c = cl.build_clusters(topo, pts, np.zeros(topo.triangle_count), clusters=2)
+    shot, path = tmp_path / "shot.usda", tmp_path / "clusters.json"
+    settings = CorrectionSettings(method="local", clusters=2)
+    cl.write_clusters(path, {"/Mesh": c}, settings=settings, source=shot)
+    task = farm.ClusterTask(str(shot), str(path))
+    assert farm.clusters_are_valid(task, settings.to_dict())
+    doc = json.loads(path.read_text())
+    assert doc["enclaves"] == "merge"
+    for stale in (None, "keep"):
+        doc["enclaves"] = stale
+        path.write_text(json.dumps(doc))
+        assert not farm.clusters_are_valid(task, settings.to_dict())
+
+
 def test_batch_local_failed_clusters_fail_their_shot(tmp_path, shots, cluster):
     """A clusters task that cannot build the clusters (more clusters than triangles) is reported with its
     shot; that shot's chunks are reported failed with its error, not run, and the shot is not merged."""
@@ -377,6 +400,10 @@ def test_local_chunks_on_the_shots_clusters_merge_to_the_whole(tmp_path, capsys,
     assert main(["correct", str(shot), "-f", "1:70", "--layer-only", "-o", str(tmp_path / "x.wvp.usdc"), "--device",
                  "cpu", "--method", "local", "--clusters", "6", "--clusters-from", str(clusters)]) == 1
     assert "computed with clusters 14, this run uses 6" in capsys.readouterr().err
+    assert main(["correct", str(shot), "-f", "1:70", "--layer-only", "-o", str(tmp_path / "x.wvp.usdc"), "--device",
+                 "cpu", "--method", "local", "--mode", "paper", "--deformation-measure", "strain", "--clusters-from",
+                 str(clusters)]) == 1
+    assert "computed with mode 'wvp', this run uses 'paper'" in capsys.readouterr().err
     assert main(["cluster", str(shot), "-o", str(tmp_path / "g.json"), "--method", "global"]) == 1
     assert "method 'local'" in capsys.readouterr().err
     assert not (tmp_path / "x.wvp.usdc").exists() and not (tmp_path / "g.json").exists()

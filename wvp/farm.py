@@ -214,12 +214,14 @@ def clusters_are_valid(task: ClusterTask, settings: dict) -> bool:
     """True when ``task.path`` is a clusters file of this shot computed with these CorrectionSettings
     (``settings``: their ``to_dict()``); re-runs keep it."""
     from .cluster import read_clusters_file
+    from .core.settings import CorrectionSettings
 
     try:
         doc = read_clusters_file(task.path)
     except ValueError:
         return False
-    return doc["source"] == os.path.abspath(task.shot) and doc["settings"] == json.loads(json.dumps(settings))
+    return (doc["source"] == os.path.abspath(task.shot) and doc["settings"] == json.loads(json.dumps(settings))
+            and doc["enclaves"] == CorrectionSettings(**settings).enclaves)
 
 
 def run_clusters(task: ClusterTask, options: dict) -> dict:

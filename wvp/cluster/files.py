@@ -6,12 +6,15 @@
 and face counts; everything else (:class:`wvp.cluster.Clusters`) is derived again from the mesh's rest
 pose (:func:`wvp.cluster.clusters_from_labels`). Format ``wvp.clusters/1``::
 
-    {"schema": "wvp.clusters/1", "settings": {the CorrectionSettings}, "source": FILE or null, "meshes": {PATH: {
+    {"schema": "wvp.clusters/1", "settings": {the CorrectionSettings}, "enclaves": "merge" | "keep" | null,
+     "source": FILE or null, "meshes": {PATH: {
         "triangle_count": T, "face_count": N, "count": k, "labels": [T ints], "seeds": [k], "values": [k],
         "rounds": r, "stop": "..."}}}
 
 ``source``: the absolute path of the shot the clusters were computed from (``wvp cluster`` writes it;
-``wvp batch`` keeps a clusters file only for its own shot and settings).
+``wvp batch`` keeps a clusters file only for its own shot and settings). ``enclaves``: what the clustering did
+with enclaves (``CorrectionSettings.enclaves``; absent, read as None, in files written before it was
+recorded, which ``wvp batch`` computes again).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ def write_clusters(path, clusters: dict, *, settings=None, face_counts: dict | N
             "values": [float(v) for v in c.values], "rounds": int(c.rounds), "stop": str(c.stop),
         }
     doc = {"schema": SCHEMA, "settings": settings.to_dict() if settings is not None else None,
+           "enclaves": settings.enclaves if settings is not None else None,
            "source": None if source is None else os.path.abspath(source), "meshes": meshes}
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".clusters-", suffix=".json", dir=folder)
@@ -83,4 +87,5 @@ def read_clusters_file(path) -> dict:
         entry["seeds"] = np.asarray(entry["seeds"], dtype=np.int32)
         entry["values"] = np.asarray(entry["values"], dtype=np.float64)
     doc.setdefault("source", None)
+    doc.setdefault("enclaves", None)
     return doc

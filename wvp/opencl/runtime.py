@@ -103,9 +103,15 @@ _PROBE = "__kernel void wvp_probe(__global float *a) { a[get_global_id(0)] *= 2.
 
 @functools.cache
 def _probe(platform_name: str, device_name: str, device) -> str | None:
+    """The compiler's error for the one-line probe kernel on ``device``, or None when it builds (or when no
+    context can be made now, a condition that may pass: the device stays listed, as without the probe)."""
     cl = pyopencl()
     try:
-        cl.Program(cl.Context([device]), _PROBE).build()
+        context = cl.Context([device])
+    except cl.Error:
+        return None
+    try:
+        cl.Program(context, _PROBE).build()
     except (cl.Error, RuntimeError) as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if "error" in ln.lower() and ln.strip()]
         return lines[-1] if lines else str(exc).strip().splitlines()[0]
@@ -119,7 +125,7 @@ def _compiles(platform, device) -> bool:
     if failure is not None and (plat, name) not in _WARNED:
         _WARNED.add((plat, name))
         warnings.warn(f"OpenCL device {name!r} ({plat}) cannot compile a kernel ({failure}); it is left out",
-                      RuntimeWarning, stacklevel=3)
+                      RuntimeWarning, stacklevel=4)
     return failure is None
 
 

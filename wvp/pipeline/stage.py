@@ -171,8 +171,9 @@ def _display(qc) -> str | None:
 
 
 #: The CorrectionSettings fields that decide the local method's clusters (``cluster_seed`` only with
-#: ``seeding="random"``): a clusters file must have been computed with this run's.
-CLUSTER_FIELDS = ("clusters", "seeding", "cluster_seed", "deformation_measure")
+#: ``seeding="random"``; ``mode`` decides whether enclaves are merged): a clusters file must have been computed
+#: with this run's.
+CLUSTER_FIELDS = ("clusters", "seeding", "cluster_seed", "deformation_measure", "mode")
 
 
 def _cluster_entries(clusters_from, settings: CorrectionSettings) -> tuple:

@@ -314,10 +314,12 @@ def measure_local(ctx: _Context) -> dict:
                         row.update(local._row(variant, res, cache, topo, clusters, far, radius, fps))
                         del row["config"], row["frames_per_s"]
                     rows.append(row)
-        models.append({"model": model, "clusters": k, "points": len(pts), "triangles": int(topo.triangle_count),
+        models.append({"model": model, "clusters": k, "clusters_kept": int(clusters.count), "points": len(pts),
+                       "triangles": int(topo.triangle_count),
                        "frames": len(cache), "joint": far is not None})
     return {"models": models, "variants": [v for v, _ in _local_variants()], "modes": list(MODES), "rows": rows,
-            "settings": "package defaults: iterations 8, tolerance 1e-7; far motion and seam in radii"}
+            "settings": "package defaults: iterations 24 (local) and 8 (global DG P2P), tolerance 1e-7; far motion "
+                        "and seam in radii"}
 
 
 def measure_clusters(ctx: _Context) -> dict:
