@@ -330,20 +330,24 @@ def test_a_device_that_cannot_compile_is_left_out_with_one_warning(backend, monk
     out of the listing with one RuntimeWarning naming it and the error; with none left, the install hint."""
     from wvp.opencl import runtime
 
-    def broken(platform_name, device_name, device):
+    def broken(device):
         return "error: unknown target CPU 'generic'"
 
     monkeypatch.setattr(runtime, "_probe", broken)
-    monkeypatch.setattr(runtime, "_WARNED", set())
-    warned = pytest.warns(RuntimeWarning, match=r"cannot compile a kernel \(error: unknown target CPU 'generic'\)")
-    with warned as rec, pytest.raises(RuntimeError, match=r"no OpenCL device found.*pocl"):
-        runtime.devices()
-    with warnings.catch_warnings(record=True) as again:
-        warnings.simplefilter("always")
-        with pytest.raises(RuntimeError, match="no OpenCL device found"):
+    runtime._compiles.cache_clear()
+    try:
+        warned = pytest.warns(RuntimeWarning, match=r"cannot compile a kernel \(error: unknown target CPU 'generic'\)")
+        with warned as rec, pytest.raises(RuntimeError, match=r"no OpenCL device found.*pocl"):
             runtime.devices()
-    assert not [w for w in again if issubclass(w.category, RuntimeWarning)]  # once per device and process
-    assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == len(runtime._WARNED) >= 1
+        with warnings.catch_warnings(record=True) as again:
+            warnings.simplefilter("always")
+            with pytest.raises(RuntimeError, match="no OpenCL device found"):
+                runtime.devices()
+        assert not [w for w in again if issubclass(w.category, RuntimeWarning)]  # once per device and process
+        probed = runtime._compiles.cache_info().currsize
+    finally:
+        runtime._compiles.cache_clear()  # the real probe's answers for the tests after this one
+    assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == probed >= 1
 
 
 def test_bad_device_strings_are_rejected(backend):

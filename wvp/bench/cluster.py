@@ -6,8 +6,8 @@
 
 1. ``features``: Eq. 4.1 streamed over the shot, ``--chunk-frames`` frames at a time (Warp, ``--device``);
 2. ``clustering``: the triangle graph plus :func:`wvp.cluster.build_clusters` (VRG, wvp mode's enclave
-   merge, cluster graph, vertex owners, centres, radii) — the figure the issue's target (≤ 1 s for 102,912 triangles and 35 clusters
-   on the 2-core CPU) is about;
+   merge, cluster graph, vertex owners, centres, radii) — the figure the issue's target (≤ 1 s for 102,912
+   triangles and 35 clusters on the 2-core CPU) is about;
 3. ``volumes``: the clusters' virtual-cap loops and ``ΔV_c`` (mode ``wvp``) of every frame.
 
 It prints one row per size: the times, the VRG rounds kept and why they stopped, the smallest and

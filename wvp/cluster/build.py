@@ -90,31 +90,28 @@ def _spheres(topo: Topology, welded: np.ndarray, labels: np.ndarray, k: int):
 ENCLAVE_RESPONSE = 0.5
 
 
-def _capped_responses(topo: Topology, welded: np.ndarray, labels: np.ndarray, candidates) -> np.ndarray:
+def _capped_responses(topo: Topology, reference_points, labels: np.ndarray, candidates) -> np.ndarray:
     """float64 [len(candidates)]: for each cluster, ``(dVol_c / dδ) / area_c`` on the reference pose, where
-    every vertex moves by ``δ`` along its unit (area-weighted) normal and ``Vol_c`` is the cluster closed by
-    its virtual caps (:func:`wvp.cluster.cluster_volumes`, a central difference). A closed surface or a cup
-    whose loop's cap moves in its own plane answers 1; a disk whose cap moves with it (a lens) answers near 0
-    (a patch of a cylinder's side spanning ``θ`` radians: ``1 − sin θ / θ``)."""
-    from .volumes import cluster_volumes
+    every vertex moves by ``δ`` along its unit normal (:func:`wvp.geometry.vertex_normals`) and ``Vol_c`` is the
+    cluster closed by its virtual caps (:func:`wvp.cluster.cluster_volumes`, a central difference). A closed
+    surface or a cup whose loop's cap moves in its own plane answers 1; a disk whose cap moves with it (a lens)
+    answers near 0 (a patch of a cylinder's side spanning ``θ`` radians: ``1 − sin θ / θ``)."""
+    from ..geometry import vertex_normals
+    from .volumes import cluster_loops, cluster_volumes
 
+    welded = _welded_reference(topo, reference_points)
     tri = topo.triangles
-    n_t = np.cross(welded[tri[:, 1]] - welded[tri[:, 0]], welded[tri[:, 2]] - welded[tri[:, 0]])
-    normal = np.zeros_like(welded)
-    for i in range(3):
-        np.add.at(normal, tri[:, i], n_t)
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-    x, push = welded[topo.weld_map], normal[topo.weld_map]
+    double_area = np.linalg.norm(np.cross(welded[tri[:, 1]] - welded[tri[:, 0]], welded[tri[:, 2]] - welded[tri[:, 0]]),
+                                 axis=1)
+    x = welded[topo.weld_map]
+    push = vertex_normals(x, topo)[0][0].astype(np.float64)[topo.weld_map]
     out = np.zeros(len(candidates))
     for i, c in enumerate(candidates):
-        mine = labels == c
-        area = 0.5 * float(np.linalg.norm(n_t[mine], axis=1).sum())
-        sub = tri[mine]
-        loops = list(Topology.from_faces(np.full(len(sub), 3), sub.ravel(), point_count=topo.vertex_count)
-                     .boundary_loops)
+        alone = np.where(labels == c, 0, 1)  # the candidate as cluster 0; only its loops are needed
+        area = 0.5 * float(double_area[alone == 0].sum())
         step = 1e-4 * np.sqrt(area)
-        vol = cluster_volumes(np.stack([x + step * push, x - step * push]), topo, np.where(mine, 0, 1), 2,
-                              loops=[loops, []])[:, 0]
+        vol = cluster_volumes(np.stack([x + step * push, x - step * push]), topo, alone, 2,
+                              loops=[cluster_loops(topo, alone, 1)[0], []])[:, 0]
         out[i] = (vol[0] - vol[1]) / (2.0 * step) / area if area > 0 else 0.0
     return out
 
@@ -141,8 +138,7 @@ def merge_enclaves(topo: Topology, reference_points, graph: TriangleGraph, label
     lonely = np.flatnonzero(degree == 1)
     candidates = lonely[degree[indices[offsets[lonely]]] >= 2]
     if len(candidates):
-        welded = _welded_reference(topo, reference_points)
-        enclave = candidates[_capped_responses(topo, welded, lab, candidates) < ENCLAVE_RESPONSE]
+        enclave = candidates[_capped_responses(topo, reference_points, lab, candidates) < ENCLAVE_RESPONSE]
         # a shell keeps two clusters at least: where merging would leave it one, it merges none
         component = np.asarray(graph.component, dtype=np.int64)[np.asarray(seeds, dtype=np.int64)]
         left = np.bincount(component, minlength=graph.component_count) - np.bincount(

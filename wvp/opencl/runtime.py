@@ -101,8 +101,7 @@ def _all_devices():
 _PROBE = "__kernel void wvp_probe(__global float *a) { a[get_global_id(0)] *= 2.0f; }"
 
 
-@functools.cache
-def _probe(platform_name: str, device_name: str, device) -> str | None:
+def _probe(device) -> str | None:
     """The compiler's error for the one-line probe kernel on ``device``, or None when it builds (or when no
     context can be made now, a condition that may pass: the device stays listed, as without the probe)."""
     cl = pyopencl()
@@ -118,18 +117,16 @@ def _probe(platform_name: str, device_name: str, device) -> str | None:
     return None
 
 
+@functools.cache
 def _compiles(platform, device) -> bool:
-    """False (with one warning per device and process) when ``device`` cannot build a one-line kernel."""
-    name, plat = device.name.strip(), f"{platform.name.strip()}, {platform.version.split('  ')[0].strip()}"
-    failure = _probe(plat, name, device)
-    if failure is not None and (plat, name) not in _WARNED:
-        _WARNED.add((plat, name))
-        warnings.warn(f"OpenCL device {name!r} ({plat}) cannot compile a kernel ({failure}); it is left out",
-                      RuntimeWarning, stacklevel=4)
+    """False (with one warning: the answer is kept per device and process) when ``device`` cannot build a
+    one-line kernel (:func:`_probe`)."""
+    failure = _probe(device)
+    if failure is not None:
+        plat = f"{platform.name.strip()}, {platform.version.split('  ')[0].strip()}"
+        warnings.warn(f"OpenCL device {device.name.strip()!r} ({plat}) cannot compile a kernel ({failure}); it is "
+                      "left out", RuntimeWarning, stacklevel=4)
     return failure is None
-
-
-_WARNED: set = set()
 
 
 def devices() -> list[dict]:
