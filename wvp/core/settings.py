@@ -18,6 +18,7 @@ MEASURES = ("frobenius", "strain")
 WEIGHTINGS = ("complement", "direct")
 INFLUENCES = ("none", "cluster", "paper", "falloff")
 SOLVERS = ("joint", "cluster")
+STEPS = ("exact", "line")
 #: The VRG seedings of the local method's clusters (:mod:`wvp.cluster`).
 SEEDINGS = ("farthest", "random")
 
@@ -72,6 +73,10 @@ class CorrectionSettings:
             every cluster's volume, beyond the thesis) or ``"cluster"`` (each cluster's own step, the thesis); wvp
             mode only: ``mode="paper"`` always takes Eq. 4.2's own step per cluster, so its solver resolves to
             ``"cluster"`` on construction whichever is given (what a report records is what ran).
+        step: how the global and deformation methods reach a step along their first direction (wvp mode):
+            ``"exact"`` (the cubic pass: the exact step, its safeguard bounds solved before the move) or
+            ``"line"`` (the line step: trial moves along the direction whose volumes fit the cubic, each
+            checked for folds as it moves; back to the exact step where one folds). docs/method.md §4.
     """
 
     method: str = "global"
@@ -87,6 +92,7 @@ class CorrectionSettings:
     seeding: str = "farthest"
     cluster_seed: int = 0
     solver: str = "joint"
+    step: str = "exact"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -115,7 +121,8 @@ class CorrectionSettings:
             if not _is_int(value) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
             object.__setattr__(self, name, int(value))
-        for name, choices in (("influence", INFLUENCES), ("seeding", SEEDINGS), ("solver", SOLVERS)):
+        for name, choices in (("influence", INFLUENCES), ("seeding", SEEDINGS), ("solver", SOLVERS),
+                              ("step", STEPS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         if self.mode == "paper":

@@ -64,14 +64,14 @@ class VertexMajor(Schedule):
 
     def launch_measure(self, points: wp.array, weight: wp.array) -> None:
         """One measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32 [slots, 1 or padded])
-        of the stepping cells: the float16 directions and the [frame, shell] volume and denominator sums."""
+        of the gated cells: the float16 directions and the [frame, shell] volume and denominator sums."""
         vc, dt, padded = self.vc, self.vc.dt, points.shape[1]
         wp.launch(vm.measure, dim=self.measure_threads(padded),
                   inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, vc.origin, vc.shell_count,
-                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.active],
+                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.measure_gate],
                   outputs=[self.view(self.g_a, padded), vc.volume_sum, vc.denominator],
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
-        vc.cap_volume_terms(points.transpose((1, 0)), self.F)
+        self.cap_volume_terms(points.transpose((1, 0)), self.F)
 
     def launch_apply(self, points: wp.array, weight: wp.array) -> None:
         """One step ``points += t d`` in place (arrays as in :meth:`launch_measure`)."""
@@ -84,22 +84,32 @@ class VertexMajor(Schedule):
     def step(self) -> None:
         self.launch_apply(self.current, self.weight)
 
-    def measure(self) -> None:
-        self.launch_measure(self.current, self.weight)
+    def measure(self, first: bool) -> None:
+        self.launch_measure(self.x if first else self.current, self.weight)
+
+    def line_step(self) -> None:
+        """The line step (``vm.line_step``): the line cells' points from the input, their volume and folds."""
+        vc, dt, padded = self.vc, self.vc.dt, self.padded
+        wp.launch(vm.line_step, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
+                  inputs=[self.x, self.view(self.g_a, padded), self.weight, dt.triangle_slots, dt.triangle_owner,
+                          dt.triangle_block_shell, vc.origin, vc.active, vc.line, vc.line_coefficient, vc.pass_index,
+                          vc.shell_count, self.length_scale],
+                  outputs=[self.current, vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
 
     def measure_volume(self) -> None:
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.volume, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, vc.line,
+                          vc.shell_count],
                   outputs=[vc.volume_sum], device=vc.device)
-        vc.cap_volume_terms(self.current.transpose((1, 0)), self.F)
+        self.cap_volume_terms(self.current.transpose((1, 0)), self.F)
 
-    def launch_cubic(self, stage: int, first: bool) -> None:
+    def launch_cubic(self, stage: int) -> None:
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
                   inputs=[self.current, self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
-                          dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
+                          dt.triangle_block_shell, vc.origin, vc.gate, vc.coefficient, stage, vc.line,
                           vc.shell_count, self.length_scale**2],
                   outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
                   device=vc.device)
@@ -115,7 +125,8 @@ class VertexMajor(Schedule):
     def cap_cubic(self) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
         grads = self.view(self.g_a, self.padded)
-        self.vc.cap_cubic(self.current.transpose((1, 0)), grads.transpose((1, 0)), self.weight.transpose((1, 0)),
+        self.cap_cubic_sums(self.current.transpose((1, 0)), self.x.transpose((1, 0)), grads.transpose((1, 0)),
+                          self.weight.transpose((1, 0)),
                           self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
@@ -125,7 +136,6 @@ class VertexMajor(Schedule):
         vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[1]
         self.x, self.F, self.padded = x, frames, padded
         self.current = self.view(self.p_a, padded)
-        wp.copy(self.current, x)
         self.weight = vc.mask.reshape((S, 1))
         if weight is not None:
             self.weight = self.view(self.weight_vm, padded)

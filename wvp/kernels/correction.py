@@ -18,6 +18,7 @@ from typing import Any
 import warp as wp
 
 from ..tolerances import BLOCK_DIM, tol
+from .line import LINE_FALLBACK, incremental_cell
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
@@ -103,7 +104,8 @@ def measure(
         pair = incidence_pairs[k]
         n += wp.cross(wp.vec3d(points[f, pair[0]] - p), wp.vec3d(points[f, pair[1]] - p))
     g = gradient(n)
-    gradients[f, i] = wp.vec3(g)
+    if end > begin:  # a skipped cell's directions stay (a line step goes on along them)
+        gradients[f, i] = wp.vec3(g)
     vol_term = wp.float64(0.0)
     den_term = wp.float64(0.0)
     if end > begin:
@@ -176,14 +178,27 @@ def add_cubic(cubic_sum: wp.array(dtype=wp.float64), bound_neg: wp.array(dtype=w
 
 
 @wp.func
-def stage_cell(stage: int, every_frame: int, active: wp.array(dtype=wp.int32), flagged: wp.array(dtype=wp.int32),
-               cell: int):
-    """Whether a cubic launch of ``stage`` covers ``cell`` and whether that cell steps: stage 0 every
-    stepping cell (and with ``every_frame`` every cell: the first pass's floors), stage 1 the cells whose
-    directions stage 0 scaled."""
+def stage_cell(stage: int, line: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
+               flagged: wp.array(dtype=wp.int32), cell: int):
+    """``(covered, from_input)`` of ``cell`` in a cubic launch of ``stage``: stage 0 covers the cells that solve
+    an exact step this pass (``active``, the corrector's ``gate``), stage 1 the cells whose directions stage 0
+    scaled; ``from_input`` is 1 for a ``LINE_FALLBACK`` cell, whose step is solved at the input points."""
+    from_input = wp.int32(0)
+    if line[cell] == LINE_FALLBACK:
+        from_input = 1
     if stage == 0:
-        return every_frame != 0 or active[cell] != 0, active[cell]
-    return flagged[cell] != 0, 1
+        return active[cell] != 0, from_input
+    return flagged[cell] != 0, from_input
+
+
+@wp.func
+def corner(points: wp.array2d(dtype=wp.vec3), reference: wp.array2d(dtype=wp.vec3), from_input: int, f: int,
+           j: int) -> wp.vec3:
+    """Slot ``j`` at frame ``f`` of [frames, slots] ``points``, or of the input ``reference`` when
+    ``from_input``."""
+    if from_input != 0:
+        return reference[f, j]
+    return points[f, j]
 
 
 @wp.func
@@ -208,7 +223,7 @@ def cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    every_frame: int,
+    line: wp.array(dtype=wp.int32),
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -219,7 +234,8 @@ def cubic(
     """The exact step's sums over the real triangles along ``d = w g``: ``cubic_sum[cell] += (c₁, c₂, c₃,
     Σ|c₀|)`` (block-reduced) and the cell's no-flip bounds (``bound_neg`` max, ``bound_pos`` min).
 
-    Stage 0 (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
+    A ``LINE_FALLBACK`` cell's sums are taken at the input ``reference`` (its step is solved there, the
+    input being its own normals' reference). Stage 0 (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
     triangles that would hold the linear step ``coefficient[cell]`` back and flags their cell; the host then
     scales those directions (``scale_directions``), clears the flagged cells' sums (``reset_flagged``) and
     runs stage 1 on them. ``reference``: the input points [frames, slots]. Launch
@@ -230,7 +246,7 @@ def cubic(
     terms = wp.vec4d()
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     tri = triangle_slots[t]
-    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    covered, from_input = stage_cell(stage, line, active, flagged, cell)
     if tri[0] >= 0 and covered:
         wf = 0
         if weight.shape[0] > 1:
@@ -240,10 +256,11 @@ def cubic(
         ic = tri[2]
         phi = float(1.0)
         terms, bounds, phi = triangle_step_terms(
-            points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
+            corner(points, reference, from_input, f, ia), corner(points, reference, from_input, f, ib),
+            corner(points, reference, from_input, f, ic), weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-            input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), origin[shell], stepping,
-            coefficient[cell], every_frame)
+            input_normal(reference, 1, f, ia, ib, ic, 1, from_input), origin[shell], 1, coefficient[cell],
+            from_input)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS
@@ -278,6 +295,7 @@ def reset_flagged(
 @wp.kernel
 def cap_cubic(
     points: wp.array2d(dtype=wp.vec3),
+    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=Any),
     weight: wp.array2d(dtype=wp.float32),
     gradient_scale: float,
@@ -286,23 +304,30 @@ def cap_cubic(
     slot_loop: wp.array(dtype=wp.int32),
     slot_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
+    line: wp.array(dtype=wp.int32),
+    shell_count: int,
     cap_sums: wp.array3d(dtype=wp.vec3d),
 ):
     """The caps' loop sums of the exact step along ``d = gradient_scale · w g``: for boundary slot
     ``cap_slots[k]`` at frame ``f``, ``cap_sums[f, loop] += (b − o, d, b_{i+1} × b_i,
     d_{i+1} × b_i + b_{i+1} × d_i, d_{i+1} × d_i)`` (points relative to ``o``). Arrays are indexed
     ``[frame, slot]`` (the vertex-major schedule passes transposed views); ``gradients`` vec3 or vec3h,
-    ``weight`` [1 or frames, slots]. Launch ``[boundary slots, frames]``."""
+    ``weight`` [1 or frames, slots]; a ``LINE_FALLBACK`` cell's sums at the input ``reference``. Launch
+    ``[boundary slots, frames]``."""
     k, f = wp.tid()
     s = cap_slots[k]
     nxt = loop_next[s]
     loop = slot_loop[s]
-    o = origin[slot_shell[s]]
+    shell = slot_shell[s]
+    o = origin[shell]
     wf = 0
     if weight.shape[0] > 1:
         wf = f
-    b = wp.vec3d(points[f, s]) - o
-    bn = wp.vec3d(points[f, nxt]) - o
+    from_input = wp.int32(0)
+    if line[f * shell_count + shell] == LINE_FALLBACK:
+        from_input = 1
+    b = wp.vec3d(corner(points, reference, from_input, f, s)) - o
+    bn = wp.vec3d(corner(points, reference, from_input, f, nxt)) - o
     d = wp.vec3d(wp.vec3(gradients[f, s]) * (gradient_scale * weight[wf, s]))
     dn = wp.vec3d(wp.vec3(gradients[f, nxt]) * (gradient_scale * weight[wf, nxt]))
     wp.atomic_add(cap_sums, f, loop, 0, b)
@@ -338,17 +363,20 @@ def volume(
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
     shell_count: int,
     volume3: wp.array(dtype=wp.float64),
 ):
     """A volume-only measuring pass (the passes after a step): ``volume3[cell] += 3 Vol`` of the real
-    triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)`` (block-reduced; ``cap_volume_terms`` adds the caps). Launch
-    ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
+    triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)`` (block-reduced; ``cap_volume_terms`` adds the caps), for the
+    cells that stepped by ``apply_step`` (:func:`incremental_cell`). Launch ``[frames, triangle slots]``,
+    block_dim BLOCK_DIM."""
     f, t = wp.tid()
     shell = triangle_block_shell[t // BLOCK]
     tri = triangle_slots[t]
     v = wp.float64(0.0)
-    if tri[0] >= 0:
+    if tri[0] >= 0 and incremental_cell(active, line, f * shell_count + shell):
         o = wp.vec3(origin[shell])
         v = triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o) * wp.float64(0.5)
     wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(v)), offset=f * shell_count + shell)
@@ -376,26 +404,30 @@ def cap_volume_terms(
 
 @wp.kernel
 def linear_step(
-    volume_now: wp.array(dtype=wp.float64),
+    step_volume: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
+    gate: wp.array(dtype=wp.int32),
     shell_count: int,
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
 ):
-    """wvp mode, after the stepping cells' gradients: ``coefficient = ΔV / Σ w |g|²`` (the linear step, which
-    the safeguard's factors are measured against); a cell with nothing to move (``Σ w |g|² ≤ 0``) stops.
-    Clears the denominator. Launch ``[frames, shells]``."""
+    """wvp mode, for the cells that solve an exact step this pass (``gate``), after their gradients:
+    ``coefficient = ΔV / Σ w |g|²`` (the linear step, which the safeguard's factors are measured against;
+    ``ΔV`` from ``step_volume``, the volume where the step is solved); a cell with nothing to move
+    (``Σ w |g|² ≤ 0``) stops. Clears the denominator. Launch ``[frames, shells]``."""
     f, s = wp.tid()
     cell = f * shell_count + s
     den = denominator[cell]
     denominator[cell] = wp.float64(0.0)
+    if gate[cell] == 0:
+        return
     c = wp.float64(0.0)
-    if active[cell] != 0:
-        if den > wp.float64(0.0):
-            c = (target[s] - volume_now[cell]) / den
-        else:
-            active[cell] = 0
+    if den > wp.float64(0.0):
+        c = (target[s] - step_volume[cell]) / den
+    else:
+        active[cell] = 0
+        gate[cell] = 0
     coefficient[cell] = c
 
 
@@ -412,7 +444,7 @@ def step_control(
     use_loop_sums: int,
     target: wp.array(dtype=wp.float64),
     tolerance: wp.float64,
-    floor: wp.array(dtype=wp.float64),
+    floor_sum: wp.array(dtype=wp.float64),
     stall_stop: int,
     pass_index: wp.array(dtype=wp.int32),
     iterations: int,
@@ -424,6 +456,7 @@ def step_control(
     volume_first: wp.array(dtype=wp.float64),
     iteration_count: wp.array(dtype=wp.int32),
     any_active: wp.array(dtype=wp.int32),
+    floor: wp.array(dtype=wp.float64),
 ):
     """Per [frame, shell]: finish the volume of measuring pass ``k = pass_index[0]`` and decide whether to
     step again; for paper mode (``stall_stop = 0``) also set its ``c = ΔV / denominator`` and stop a cell
@@ -432,8 +465,11 @@ def step_control(
     Launch ``[frames, shells]``. ``Vol = volume_scale · volume_sum`` plus, with ``use_loop_sums``, the cap
     volumes ``1/3 (Σ(b - o) / L) · (1/2 Σ b_{i+1} × b_i)``. A shell stops at
     ``|ΔV| / |V⁰| ≤ max(tolerance, floor)``, on pass ``iterations``, when the denominator vanishes, or
-    (``stall_stop``, wvp mode) when the error did not fall. It zeroes the accumulators it read and sets
-    ``any_active[0] = 1`` while some cell will step again (the host or a graph loop stops when it stays 0).
+    (``stall_stop``, wvp mode) when the error did not fall. Only a cell measured this pass (every cell on the
+    first, then the cells that stepped: ``active``) takes the new volume; on pass 1 the cell's float32 floor
+    ``ε₃₂ Σ|6 vol_t| / (6 |V⁰|)`` comes from ``floor_sum`` (the first line step sums it for every cell). It
+    zeroes the accumulators it read and sets ``any_active[0] = 1`` while some cell will step again (the host
+    or a graph loop stops when it stays 0).
     """
     f, s = wp.tid()
     k = pass_index[0]
@@ -447,15 +483,21 @@ def step_control(
             loop_sum[f, loop] = wp.vec3d()
             loop_cross[f, loop] = wp.vec3d()
     volume_sum[cell] = wp.float64(0.0)
+    if k == 1:
+        floor[cell] = wp.float64(FLOAT32_EPSILON) * floor_sum[cell] / (wp.float64(6.0) * wp.abs(target[s]))
+    floor_sum[cell] = wp.float64(0.0)
     den = denominator[cell]
     if stall_stop == 0:  # wvp mode: linear_step reads and clears it
         denominator[cell] = wp.float64(0.0)
-    volume_now[cell] = vol
+    act = active[cell]
+    if k == 0 or act != 0:
+        volume_now[cell] = vol
+    else:
+        vol = volume_now[cell]
     if k == 0:
         volume_first[cell] = vol
     dv = target[s] - vol
     err = wp.abs(dv) / wp.abs(target[s])
-    act = active[cell]
     if act != 0:
         if err <= wp.max(tolerance, floor[cell]) or k >= iterations:
             act = 0
@@ -476,7 +518,7 @@ def step_control(
 
 @wp.kernel
 def solve_step(
-    volume_now: wp.array(dtype=wp.float64),
+    step_volume: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -486,24 +528,24 @@ def solve_step(
     shell_loop_offsets: wp.array(dtype=wp.int32),
     loop_order: wp.array(dtype=wp.int32),
     margin: wp.float64,
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
-    active: wp.array(dtype=wp.int32),
+    gate: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
-    floor: wp.array(dtype=wp.float64),
+    line_coefficient: wp.array(dtype=wp.float64),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``; clears the cell's flag): the step size ``t`` of a stepping cell
-    (:func:`wvp.kernels.terms.exact_step` on ``V(t) = V + a₁t + a₂t² + a₃t³``, ``aᵢ = cᵢ / 6``, caps
-    included), 0 otherwise, into ``coefficient``; on the first pass (``pass_index[0] = 0``) the cell's float32
-    floor ``ε₃₂ Σ|terms| / |V⁰|``. Clears the sums it read. Launch ``[frames, shells]``."""
+    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``; clears the cell's flag): the step size ``t`` of a
+    cell that solves an exact step this pass (``gate``; :func:`wvp.kernels.terms.exact_step` on
+    ``V(t) = V + a₁t + a₂t² + a₃t³``, ``V`` from ``step_volume``, ``aᵢ = cᵢ / 6``, caps included) into
+    ``coefficient``, or for a ``LINE_FALLBACK`` cell (solved at the input) into ``line_coefficient``; the other
+    cells keep theirs. Clears the sums it read. Launch ``[frames, shells]``."""
     f, s = wp.tid()
     cell = f * shell_count + s
     base = cell * CUBIC_TERMS
     c1 = cubic_sum[base]
     c2 = cubic_sum[base + 1]
     c3 = cubic_sum[base + 2]
-    magnitude = cubic_sum[base + 3]
     for q in range(shell_loop_offsets[s], shell_loop_offsets[s + 1]):
         loop = loop_order[q]
         count = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
@@ -516,14 +558,15 @@ def solve_step(
             cap_sums[f, loop, j] = wp.vec3d()
     for q in range(4):
         cubic_sum[base + q] = wp.float64(0.0)
-    if pass_index[0] == 0:
-        floor[cell] = wp.float64(FLOAT32_EPSILON) * magnitude / (wp.float64(6.0) * wp.abs(target[s]))
-    t = wp.float64(0.0)
-    if active[cell] != 0:
+    if gate[cell] != 0:
         sixth = wp.float64(1.0) / wp.float64(6.0)
-        t = exact_step(target[s] - volume_now[cell], c1 * sixth, c2 * sixth, c3 * sixth, bound_neg[cell],
+        t = exact_step(target[s] - step_volume[cell], c1 * sixth, c2 * sixth, c3 * sixth, bound_neg[cell],
                        bound_pos[cell], margin)
-    coefficient[cell] = t
+        if line[cell] == LINE_FALLBACK:
+            line_coefficient[cell] = t
+            coefficient[cell] = wp.float64(0.0)
+        else:
+            coefficient[cell] = t
     bound_neg[cell] = wp.float64(-1.0e300)
     bound_pos[cell] = wp.float64(1.0e300)
     flagged[cell] = 0

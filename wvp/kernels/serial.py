@@ -12,10 +12,19 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
+from .correction import (
+    add_cubic,
+    corner,
+    input_normal,
+    lower_factors,
+    stage_cell,
+    stepped_point,
+    triangle_step_terms,
+)
 from .deformation import fixed_deformation, incident_mean
 from .layout import displaced_point, gathered_point
-from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
+from .line import LINE_REACH, incremental_cell, line_cell, line_point
+from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, line_folds, triangle_volume6
 from .volume import BLOCK
 
 
@@ -28,14 +37,30 @@ def serial_step(
     shell_count: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points += t w g`` in place for the block's slots, then clear ``g`` for the next scatter."""
+    """``points += t w g`` in place for the block's slots (a block whose ``t`` is 0 is left alone)."""
     f, b = wp.tid()
     t = wp.float32(coefficient[f * shell_count + block_shell[b]])
+    if t == 0.0:
+        return
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
+
+
+@wp.kernel
+def serial_clear_gradients(
+    active: wp.array(dtype=wp.int32),
+    block_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+    gradients: wp.array2d(dtype=wp.vec3),
+):
+    """``g = 0`` for the block's slots of the cells about to be measured (``serial_scatter`` adds into it)."""
+    f, b = wp.tid()
+    if active[f * shell_count + block_shell[b]] == 0:
+        return
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
         gradients[f, i] = wp.vec3()
 
 
@@ -113,13 +138,18 @@ def serial_volume(
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
     shell_count: int,
     volume: wp.array(dtype=wp.float64),
 ):
-    """The volume-only pass for the block's triangles: ``volume[cell] += Vol`` of its real triangles (one
-    atomic; the same scale as ``serial_scatter``, unlike the frame-major ``correction.volume``'s 3 Vol)."""
+    """The volume-only pass for the block's triangles of the cells ``apply_step`` moved
+    (``line.incremental_cell``): ``volume[cell] += Vol`` of its real triangles (one atomic; the same
+    scale as ``serial_scatter``, unlike the frame-major ``correction.volume``'s 3 Vol)."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
+    if not incremental_cell(active, line, f * shell_count + shell):
+        return
     o = wp.vec3(origin[shell])
     acc = wp.float64(0.0)
     for t in range(b * BLOCK, (b + 1) * BLOCK):
@@ -127,6 +157,81 @@ def serial_volume(
         if tri[0] >= 0:
             acc += triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o)
     wp.atomic_add(volume, f * shell_count + shell, acc / wp.float64(6.0))
+
+
+@wp.kernel
+def serial_step_from_input(
+    reference: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    block_shell: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
+    line_coefficient: wp.array(dtype=wp.float64),
+    pass_index: wp.array(dtype=wp.int32),
+    shell_count: int,
+    points: wp.array2d(dtype=wp.vec3),
+):
+    """The moving half of ``line.line_step`` for the block's slots: ``points = x + t w g`` from the input
+    ``reference`` for the cells ``line.line_cell`` names (one slot at a time, where the triangle-major fused
+    pass recomputes every slot at each of its corners: cheaper on a serial CPU)."""
+    f, b = wp.tid()
+    cell = f * shell_count + block_shell[b]
+    if line_cell(active, line, pass_index[0], cell) == 0:
+        return
+    wf = 0
+    if weight.shape[0] > 1:
+        wf = f
+    t = wp.float32(line_coefficient[cell])
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        points[f, i] = line_point(reference[f, i], weight[wf, i] * gradients[f, i], t)
+
+
+@wp.kernel
+def serial_line_volume(
+    reference: wp.array2d(dtype=wp.vec3),
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    shell_count: int,
+    volume: wp.array(dtype=wp.float64),
+    floor_sum: wp.array(dtype=wp.float64),
+    folds: wp.array(dtype=wp.int32),
+):
+    """The measuring half of ``line.line_step`` for the block's triangles, after ``serial_step_from_input``:
+    ``volume`` += Vol (the scale of ``serial_scatter``), ``floor_sum`` += Σ |6 vol_t| and the folds against the
+    input ``reference`` (one atomic per sum)."""
+    f, b = wp.tid()
+    shell = triangle_block_shell[b]
+    cell = f * shell_count + shell
+    todo = line_cell(active, line, pass_index[0], cell)
+    if todo == 0:
+        return
+    o = wp.vec3(origin[shell])
+    acc = wp.float64(0.0)
+    mag = wp.float64(0.0)
+    count = wp.int32(0)
+    for k in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[k]
+        if tri[0] >= 0:
+            pa = points[f, tri[0]]
+            pb = points[f, tri[1]]
+            pc = points[f, tri[2]]
+            vol6 = triangle_volume6(pa, pb, pc, o)
+            acc += vol6
+            mag += wp.abs(vol6)
+            if todo == 3:
+                count += line_folds(reference[f, tri[0]], reference[f, tri[1]], reference[f, tri[2]], pa, pb, pc,
+                                    LINE_REACH)
+    wp.atomic_add(floor_sum, cell, mag)
+    if todo >= 2:
+        wp.atomic_add(volume, cell, acc / wp.float64(6.0))
+        if count > 0:
+            wp.atomic_add(folds, cell, count)
 
 
 @wp.kernel
@@ -141,7 +246,7 @@ def serial_cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    every_frame: int,
+    line: wp.array(dtype=wp.int32),
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -153,7 +258,7 @@ def serial_cubic(
     f, b = wp.tid()
     shell = triangle_block_shell[b]
     cell = f * shell_count + shell
-    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    covered, from_input = stage_cell(stage, line, active, flagged, cell)
     if not covered:
         return
     wf = 0
@@ -171,10 +276,10 @@ def serial_cubic(
             ib = tri[1]
             ic = tri[2]
             terms, bounds, phi = triangle_step_terms(
-                points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
+                corner(points, reference, from_input, f, ia), corner(points, reference, from_input, f, ib),
+                corner(points, reference, from_input, f, ic), weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
-                every_frame)
+                input_normal(reference, 1, f, ia, ib, ic, 1, from_input), o, 1, t_lin, from_input)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
