@@ -209,7 +209,7 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
     """Add the flags of every :class:`CorrectionSettings` field to ``parser`` (``--method``, ``--mode``,
     ``--reference`` unless ``reference=False``, ``--iterations``, ``--tolerance``, ``--deformation-measure``,
     ``--deformation-weighting``, and the local method's ``--clusters``, ``--smooth``, ``--influence``,
-    ``--seeding``, ``--cluster-seed``, ``--solver``), defaults shown; read them back with :func:`settings_from_args`."""
+    ``--seeding``, ``--cluster-seed``, ``--solver``, and ``--step``), defaults shown; read them back with :func:`settings_from_args`."""
     d = CorrectionSettings()
     parser.add_argument("--method", choices=METHODS, default=d.method,
                         help="global (along the volume gradient), deformation-weighted, or local (per deformation "
@@ -246,6 +246,9 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
     parser.add_argument("--solver", choices=SOLVERS, default=d.solver,
                         help="local method, wvp mode: the joint k x k solve, or each cluster's own step (thesis; "
                         "paper mode always steps per cluster; default %(default)s)")
+    parser.add_argument("--step", choices=STEPS, default=d.step,
+                        help="global and deformation methods, wvp mode: the exact step (the cubic pass) or the line "
+                        "step (trial moves whose volumes fit the cubic, checked for folds; default %(default)s)")
 
 
 def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
@@ -254,4 +257,5 @@ def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
         method=args.method, mode=args.mode, reference=getattr(args, "reference", "rest"),
         iterations=args.iterations, tolerance=args.tolerance, deformation_measure=args.deformation_measure,
         deformation_weighting=args.deformation_weighting, clusters=args.clusters, smooth=args.smooth,
-        influence=args.influence, seeding=args.seeding, cluster_seed=args.cluster_seed, solver=args.solver)
+        influence=args.influence, seeding=args.seeding, cluster_seed=args.cluster_seed, solver=args.solver,
+        step=args.step)
