@@ -394,6 +394,6 @@ def test_bench_passes_times_each_vertex_major_pass(tmp_path, capsys):
     assert bench.main(["passes", "--devices", "cpu", "--sizes", "16x8", "--frames", "4", "--repeat", "1",
                        "--json", str(out)]) == 0
     rows = json.loads(out.read_text())
-    assert [r["pass"] for r in rows] == ["measure", "line_step", "volume", "cubic", "apply_step"]
+    assert [r["pass"] for r in rows] == ["measure", "volume", "cubic", "apply_step"]
     assert all(r["us_per_frame"] > 0 and r["frames"] == 4 for r in rows)
     assert "| measure |" in capsys.readouterr().out

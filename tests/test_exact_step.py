@@ -62,9 +62,9 @@ def device_cubic(points, topo, d, device):
     vc.gate.fill_(1)
     wp.launch(ck.cubic, dim=(1, dt.layout.triangle_slot_count),
               inputs=[x, grads, weight, x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.gate,
-                      vc.coefficient, 0, vc.line, shells],
+                      vc.coefficient, 0, 1, shells],
               outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, factor, vc.flagged], block_dim=256, device=device)
-    vc.schedule.cap_cubic_sums(x, x, grads, weight, 1.0, 1)
+    vc.schedule.cap_cubic_sums(x, grads, weight, 1.0, 1)
     sums = vc.cubic_sum.numpy()[: 4 * shells].reshape(shells, 4)[:, :3].copy()
     caps = vc.cap_sums.numpy()[0]
     for loop, s in enumerate(topo.loop_shell):

@@ -1,19 +1,18 @@
 """The line step (``step="line"``, method §4): trial moves along the first direction whose volumes fit the
-cubic, the fold test of each trial, the fallback to the exact step, and the slot owners of the fused pass."""
+cubic, the fold test of each trial, and the return to the input and the exact step when one folds."""
 
 import numpy as np
 import pytest
 import warp as wp
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_exact_step import _CYLINDER, _CYLINDER_TOPO, max_normal_turn, two_shells
+from test_exact_step import _CYLINDER, _CYLINDER_TOPO, max_normal_turn
 
 import wvp
 from wvp.core.schedules import SCHEDULES
 from wvp.kernels import line as ln
 from wvp.kernels import terms as tk
 from wvp.scenes import capped_cylinder, lbs_bend
-from wvp.slots import block_layout
 from wvp.tolerances import tol
 
 
@@ -21,22 +20,6 @@ def bent(segments=32, rings=100, frames=8):
     pts, counts, idx = capped_cylinder(segments, rings)
     return pts, wvp.Topology.from_faces(counts, idx), lbs_bend(pts, frames=frames, angle=np.pi / 2, width=2.0,
                                                                pivot="axis")
-
-
-def test_every_slot_of_a_real_triangle_has_one_owner():
-    """The fused line pass writes each slot once: the owner bits of the real triangles cover every slot that a
-    real triangle uses exactly once, and nothing else."""
-    for topo in (bent(16, 12, 2)[1], two_shells(True)[1]):
-        lay = block_layout(topo)
-        real = lay.triangle_slots[:, 0] >= 0
-        assert not np.any(lay.triangle_owner[~real])
-        owned = np.zeros(lay.slot_count, dtype=np.int64)
-        for k in np.flatnonzero(real):
-            for c in range(3):
-                if lay.triangle_owner[k] & (1 << c):
-                    owned[lay.triangle_slots[k, c]] += 1
-        used = np.unique(lay.triangle_slots[real])
-        assert np.all(owned[used] == 1) and owned.sum() == len(used)
 
 
 @wp.kernel
@@ -141,7 +124,7 @@ def test_line_step_never_folds_a_triangle(squash, angle, method, weighting):
 
 
 def test_a_folding_trial_falls_back_to_the_exact_step(device):
-    """A squash to 30 % with a 137° bend under strain / direct weights folds the first trial: the frame goes
+    """A squash to 30 % with a 137° bend under strain / direct weights folds the first trial: the frame moves
     back to the input, takes the exact step there, and ends where the exact step does."""
     pts = _CYLINDER[0]
     frames = lbs_bend(pts, frames=2, angle=2.4, width=2.0, pivot="axis")[1:].astype(np.float64)
@@ -150,19 +133,20 @@ def test_a_folding_trial_falls_back_to_the_exact_step(device):
     out = {}
     for step in ("exact", "line"):
         vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device=device, max_frames=1, step=step, method="deformation",
-                                 deformation_measure="strain", deformation_weighting="direct")
+                                 deformation_measure="strain", deformation_weighting="direct", cuda_graph=False)
         folds = []
-        control = vc.step_pass
+        wvp_pass = vc.wvp_pass
 
-        def counting(schedule, vc=vc, control=control, folds=folds):
-            control(schedule)
-            folds.append(int(vc.line.numpy()[0]))
+        def counting(schedule, first, vc=vc, wvp_pass=wvp_pass, folds=folds):
+            wvp_pass(schedule, first)
+            if not first:
+                folds.append(int(vc.line.numpy()[0]))
 
-        vc.step_pass = counting
+        vc.wvp_pass = counting
         out[step] = vc.correct(frames)
         assert out[step].relative_error.max() <= tol.volume, step
         if step == "line":
-            assert folds[0] == int(ln.LINE_FALLBACK), folds
-    assert out["line"].iterations[0] == out["exact"].iterations[0] + 1
+            assert folds[0] == int(ln.LINE_INPUT), folds
+    assert out["line"].iterations[0] == out["exact"].iterations[0] + 2  # the trial, the move back
     moved = np.abs(out["exact"].points - frames).max()
     np.testing.assert_allclose(out["line"].points, out["exact"].points, atol=1e-3 * moved)

@@ -101,7 +101,6 @@ class DeviceTopology:
         self.slot_shell = wp.array(lay.slot_shell, dtype=wp.int32, device=dev)
         self.triangle_slots = wp.array(lay.triangle_slots, dtype=wp.vec3i, device=dev)
         self.triangle_of_slot = wp.array(lay.triangle_of_slot, dtype=wp.int32, device=dev)
-        self.triangle_owner = wp.array(lay.triangle_owner, dtype=wp.int32, device=dev)
         self.triangle_block_shell = wp.array(lay.triangle_block_shell, dtype=wp.int32, device=dev)
         self.loop_next = wp.array(lay.loop_next, dtype=wp.int32, device=dev)
         self.slot_loop = wp.array(lay.slot_loop, dtype=wp.int32, device=dev)

@@ -34,9 +34,6 @@ class BlockLayout:
         triangle_slots: int32 [triangle_slot_count, 3]: vertex slots; a virtual cap triangle has
             ``-(loop + 2)`` in column 0 (its loop's centroid); padding rows are all -1.
         triangle_of_slot: int32 [triangle_slot_count], index into ``Topology.triangles`` or -1.
-        triangle_owner: int32 [triangle_slot_count], bits 1, 2, 4: the corners whose slot this triangle slot
-            writes in a pass that steps the points triangle by triangle (the line step): every slot of a real
-            triangle is owned by exactly one corner, its first in triangle-slot order.
         ring_offsets: int32 [slot_count + 1]; ring int32 [entries]: the slot's one-ring as ordered fans,
             each neighbour read once. A slot that is one closed fan lists its neighbours ``q_0 .. q_{m-1}``
             (no flag; triangles ``(a, q_{k-1}, q_k)``, ``q_{-1} = q_{m-1}``). Any other slot (boundary,
@@ -61,7 +58,6 @@ class BlockLayout:
     incidence_triangle: np.ndarray
     triangle_slots: np.ndarray
     triangle_of_slot: np.ndarray
-    triangle_owner: np.ndarray
     triangle_block_shell: np.ndarray
     ring_offsets: np.ndarray
     ring: np.ndarray
@@ -203,12 +199,6 @@ def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
     valid = t_items >= 0
     triangle_slots[valid] = all_rows[t_items[valid]]
     triangle_of_slot = np.where(valid & (t_items < len(tri)), t_items, -1)
-    # Each slot's owner: the first real (triangle slot, corner) that holds it.
-    real = np.flatnonzero(triangle_slots[:, 0] >= 0)
-    corner_slot = triangle_slots[real].reshape(-1)
-    _, first = np.unique(corner_slot, return_index=True)
-    triangle_owner = np.zeros(len(triangle_slots), dtype=np.int64)
-    np.add.at(triangle_owner, real[first // 3], 1 << (first % 3))
 
     # Incidence in slot space: for corner a of triangle (a, b, c) the pair (b, c).
     rot = np.concatenate([tri_s, tri_s[:, [1, 2, 0]], tri_s[:, [2, 0, 1]]])
@@ -237,7 +227,6 @@ def block_layout(topo: Topology, *, block_dim: int = BLOCK_DIM) -> BlockLayout:
         **_ring_fans(rot[:, 0], rot[:, 1], rot[:, 2], len(vertex_of_slot)),
         triangle_slots=triangle_slots.astype(np.int32),
         triangle_of_slot=triangle_of_slot.astype(np.int32),
-        triangle_owner=triangle_owner.astype(np.int32),
         triangle_block_shell=t_slot_shell[::block_dim].astype(np.int32),
         loop_next=loop_next.astype(np.int32),
         slot_loop=slot_loop.astype(np.int32),

@@ -270,14 +270,12 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             wp.copy(sched.current, x)
             vc.active.fill_(1)
             vc.gate.fill_(1)
-            vc.measure_gate.fill_(1)
             vc.coefficient.fill_(1e-4)  # every cell steps
             vc.line_coefficient.fill_(1e-4)
             points, weight = sched.current, sched.weight
             passes = {"measure": partial(sched.launch_measure, points, weight),
-                      "line_step": sched.line_step,
                       "volume": sched.measure_volume,
-                      "cubic": partial(sched.launch_cubic, 0),
+                      "cubic": partial(sched.launch_cubic, 0, False),
                       "apply_step": partial(sched.launch_apply, points, weight)}
             for name, run in passes.items():
                 us = _time(run, repeat=repeat, device=dev) * 1e6 / F

@@ -412,15 +412,14 @@ class VolumeCorrector(_ChunkIO):
         self.bound_pos = wp.full(cells, 1.0e300, dtype=wp.float64, device=dev)
         self.cap_sums = z((F, loops, 5), wp.vec3d)
         self.floor = z(cells, wp.float64)
-        self.floor_sum = z(cells, wp.float64)  # Σ |6 vol_t| of the first line step, for the floor
+        self.floor_sum = z(cells, wp.float64)  # Σ |6 vol_t| of the first move, for the floor
         self.flagged = z(cells, wp.int32)  # cells whose directions the safeguard scaled this pass
         self.pass_index = z(1, wp.int32)
         # the line step (ln.line_control documents each)
         self.line, self.line_steps, self.folds = z(cells, wp.int32), z(cells, wp.int32), z(cells, wp.int32)
-        self.line_a1, self.line_coefficient = z(cells, wp.float64), z(cells, wp.float64)
+        self.line_a1, self.line_coefficient, self.line_safe = (z(cells, wp.float64) for _ in range(3))
         self.line_trials = z((cells, 2), wp.vec2d)
-        self.gate, self.measure_gate, self.stepped = z(cells, wp.int32), z(cells, wp.int32), z(cells, wp.int32)
-        self.step_volume = z(cells, wp.float64)
+        self.gate, self.stepped = z(cells, wp.int32), z(cells, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
         self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count]
@@ -492,64 +491,50 @@ class VolumeCorrector(_ChunkIO):
         The first measures the gradients and the volume of the input at once, runs the stop test and decides
         how each cell leaves the input along that first direction (``ln.line_start``): by the exact step
         solved there now (``step="exact"``) or by the line step's first trial (``step="line"``). A later one
-        moves the points: the cells that step from the input in a pass that also measures their volume (and,
-        for a line trial, checks that no triangle folds: ``schedule.line_step``), the others by the exact step
-        they solved for, then their volume alone; then the stop test and the line step's next move
+        moves the points (``schedule.step``: from the input, or from where they are), measures the moved cells'
+        volume (and a line trial's folds), runs the stop test and decides each cell's next move
         (``ln.line_control``). The cells it gates (``gate``) measure their gradients and solve an exact step:
         the linear step, the safeguard and the cubic (:meth:`exact_step`)."""
-        F, dev, shells = schedule.F, self.device, self.shell_count
-        s = self.settings
+        F, dev, shells, s = schedule.F, self.device, self.shell_count, self.settings
         if first:
             schedule.measure(first=True)
             self.control(F, schedule=schedule)
             wp.launch(ln.line_start, dim=(F, shells),
                       inputs=[self.volume_now, self.target, self.denominator, 1 if s.step == "line" else 0, shells],
                       outputs=[self.active, self.gate, self.line, self.line_a1, self.line_steps,
-                               self.line_coefficient, self.step_volume, self.any_active], device=dev)
-            if s.step == "line":
-                return
+                               self.line_coefficient, self.line_safe, self.any_active], device=dev)
         else:
-            self.step_pass(schedule)
-        self.solve_pass(schedule)
-
-    def step_pass(self, schedule) -> None:
-        """The moving half of a wvp pass after the first: the line and exact steps, their volumes, the stop
-        test and the line step's next move (see :meth:`wvp_pass`)."""
-        F, dev, shells, s = schedule.F, self.device, self.shell_count, self.settings
-        wp.copy(self.stepped, self.active)
-        schedule.line_step()
-        schedule.step()
-        schedule.measure_volume()
-        self.control(F, schedule=schedule)
-        wp.launch(ln.line_control, dim=(F, shells),
-                  inputs=[self.volume_now, self.volume_first, self.target, s.tolerance, self.floor, tol.flip_margin,
-                          self.pass_index, s.iterations, shells, self.line_a1, self.stepped],
-                  outputs=[self.folds, self.line_trials, self.active, self.line, self.line_steps,
-                           self.line_coefficient, self.denominator, self.step_volume, self.gate,
-                           self.measure_gate, self.previous_error, self.iteration_count, self.any_active], device=dev)
-        schedule.measure(first=False)  # the gated cells only; their volume sums are not needed
-        for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
-            buffer.zero_()
-
-    def solve_pass(self, schedule) -> None:
-        """The gated cells' exact step: the linear step, then :meth:`exact_step`."""
-        F, shells = schedule.F, self.shell_count
+            wp.copy(self.stepped, self.active)
+            schedule.step()
+            schedule.measure_volume()
+            self.control(F, schedule=schedule)
+            wp.launch(ln.line_control, dim=(F, shells),
+                      inputs=[self.volume_now, self.volume_first, self.target, s.tolerance, self.floor,
+                              tol.flip_margin, self.pass_index, s.iterations, shells, self.line_a1, self.stepped],
+                      outputs=[self.folds, self.line_trials, self.active, self.line, self.line_steps,
+                               self.line_coefficient, self.line_safe, self.gate, self.previous_error,
+                               self.iteration_count, self.any_active], device=dev)
+            schedule.measure(first=False)  # the gated cells only; their volume sums are not needed
+            for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
+                buffer.zero_()
+        if first and s.step == "line":
+            return  # no cell solves an exact step on the line step's first pass
         wp.launch(ck.linear_step, dim=(F, shells),
-                  inputs=[self.step_volume, self.target, self.denominator, self.gate, shells],
-                  outputs=[self.active, self.coefficient], device=self.device)
-        self.exact_step(F, schedule=schedule)
+                  inputs=[self.volume_now, self.target, self.denominator, self.gate, shells],
+                  outputs=[self.active, self.coefficient], device=dev)
+        self.exact_step(F, schedule=schedule, first=first)
 
-    def exact_step(self, F: int, *, schedule) -> None:
+    def exact_step(self, F: int, *, schedule, first: bool) -> None:
         """The exact step of the gated cells (wvp mode), after the stop test: the schedule's cubic stage 0
         (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors where a sliver would hold the
         linear step back), the scaled directions, stage 1 again along them for the flagged cells, the caps'
-        share, then the step sizes (:meth:`solve`)."""
-        schedule.launch_cubic(0)
+        share, then the step sizes (:meth:`solve`); at the input on the first pass."""
+        schedule.launch_cubic(0, first)
         schedule.launch_scale()
         wp.launch(ck.reset_flagged, dim=F * self.shell_count,
                   inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
-        schedule.launch_cubic(1)
-        schedule.cap_cubic()
+        schedule.launch_cubic(1, first)
+        schedule.cap_cubic(first)
         self.solve(F)
 
     def solve(self, F: int) -> None:
@@ -557,7 +542,7 @@ class VolumeCorrector(_ChunkIO):
         cubic pass)."""
         dt = self.dt
         wp.launch(ck.solve_step, dim=(F, self.shell_count),
-                  inputs=[self.step_volume, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
+                  inputs=[self.volume_now, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
                           self.cap_sums, dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, tol.flip_margin,
                           self.shell_count, self.gate, self.line],
                   outputs=[self.coefficient, self.line_coefficient, self.flagged], device=self.device)
@@ -593,7 +578,7 @@ class VolumeCorrector(_ChunkIO):
                        self.iteration_count, self.floor, self.floor_sum, self.folds, self.pass_index):
             buffer.zero_()
         self.active.fill_(1)
-        self.measure_gate.fill_(1)  # the first pass measures every cell
+        self.gate.fill_(1)  # the first pass measures every cell
         self.previous_error.fill_(np.inf)
         first_reference = first_reference if first_reference is not None else self.rest_slots
         weight = None

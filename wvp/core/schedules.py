@@ -23,7 +23,6 @@ import numpy as np
 import warp as wp
 
 from ..kernels import correction as ck
-from ..kernels import line as ln
 from ..kernels import normals as nk
 from ..kernels import serial as sk
 from ..kernels import volume as vk
@@ -78,28 +77,26 @@ class Schedule:
     def run_pass(self, first: bool) -> None:
         """One pass: the step the previous pass solved for (none when ``first``), the measuring pass,
         ``corrector.control`` and, in wvp mode, the next move. The wvp schedules share
-        :meth:`VolumeCorrector.wvp_pass` and implement its parts (``line_step``, ``step``, ``measure``,
-        ``measure_volume``, ``launch_cubic``, ``launch_scale``, ``cap_cubic``); they do not copy the input
-        before the first pass: it is measured where it lies, and the first line step writes every frame's
-        points."""
+        :meth:`VolumeCorrector.wvp_pass` and implement its parts (``step``, ``measure``, ``measure_volume``,
+        ``launch_cubic``, ``launch_scale``, ``cap_cubic``); they do not copy the input before the first pass:
+        it is measured where it lies, and the first move writes every frame's points from it."""
         self.vc.wvp_pass(self, first)
 
     def points(self) -> wp.array:
         """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
         raise NotImplementedError
 
-    def cap_cubic_sums(self, points: wp.array, reference: wp.array, gradients: wp.array, weight: wp.array,
-                  gradient_scale: float, frames: int) -> None:
+    def cap_cubic_sums(self, points: wp.array, gradients: wp.array, weight: wp.array, gradient_scale: float,
+                       frames: int) -> None:
         """The caps' share of the exact step (``ck.cap_cubic``) for ``frames`` frames of [frame, slot]-indexed
-        ``points`` (and the input ``reference``, where a ``LINE_FALLBACK`` cell solves), ``gradients`` (vec3 or
-        vec3h) and ``weight``; nothing for closed meshes."""
+        ``points``, ``gradients`` (vec3 or vec3h) and ``weight``; nothing for closed meshes."""
         vc = self.vc
         if vc.cap_slots is None:
             return
         dt = vc.dt
         wp.launch(ck.cap_cubic, dim=(vc.cap_slots.shape[0], frames),
-                  inputs=[points, reference, gradients, weight, gradient_scale, vc.cap_slots, dt.loop_next,
-                          dt.slot_loop, dt.slot_shell, vc.origin, vc.line, vc.shell_count],
+                  inputs=[points, gradients, weight, gradient_scale, vc.cap_slots, dt.loop_next, dt.slot_loop,
+                          dt.slot_shell, vc.origin],
                   outputs=[vc.cap_sums], device=vc.device)
 
     def cap_volume_terms(self, points: wp.array, frames: int) -> None:
@@ -135,30 +132,33 @@ class _FrameMajorBuffers(Schedule):
         """The points a measuring pass reads: the input on the first pass, else the stepped points."""
         return self.x if first else self.p_a[: self.F]
 
-    def line_inputs(self) -> list:
-        """The inputs of a line-step launch (``ln.line_step``)."""
+    def step_inputs(self) -> list:
+        """The inputs of a move (``ck.apply_step``, ``sk.serial_step``)."""
         vc, dt, F = self.vc, self.vc.dt, self.F
-        return [self.x, self.g_a[:F], self.weight, dt.triangle_slots, dt.triangle_owner, dt.triangle_block_shell,
-                vc.origin, vc.active, vc.line, vc.line_coefficient, vc.pass_index, vc.shell_count]
+        return [self.x, self.g_a[:F], vc.coefficient, vc.line_coefficient, self.weight, dt.block_shell, vc.active,
+                vc.line, vc.pass_index, vc.shell_count]
 
-    def line_outputs(self) -> list:
-        vc = self.vc
-        return [self.p_a[: self.F], vc.volume_sum, vc.floor_sum, vc.folds]
+    def volume_inputs(self) -> list:
+        """The inputs of a volume pass after a move (``ck.volume``, ``sk.serial_volume``)."""
+        vc, dt = self.vc, self.vc.dt
+        return [self.p_a[: self.F], self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, vc.line,
+                vc.line_coefficient, vc.line_safe, vc.pass_index, vc.shell_count]
 
-    def cap_cubic(self) -> None:
+    def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (open shells only)."""
         F = self.F
-        self.cap_cubic_sums(self.p_a[:F], self.x, self.g_a[:F], self.weight, 1.0, F)
+        self.cap_cubic_sums(self.source(first), self.g_a[:F], self.weight, 1.0, F)
 
     def cap_volume(self) -> None:
         """The caps' volume sums of a volume-only pass (open shells only)."""
         self.cap_volume_terms(self.p_a[: self.F], self.F)
 
-    def cubic_inputs(self, stage: int) -> list:
-        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage``."""
+    def cubic_inputs(self, stage: int, first: bool) -> list:
+        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage`` (at the input on the
+        first pass)."""
         vc, dt, F = self.vc, self.vc.dt, self.F
-        return [self.p_a[:F], self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
-                vc.origin, vc.gate, vc.coefficient, stage, vc.line, vc.shell_count]
+        return [self.source(first), self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
+                vc.origin, vc.gate, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
 
     def cubic_outputs(self) -> list:
         vc = self.vc
@@ -173,35 +173,27 @@ class FrameMajor(_FrameMajorBuffers):
 
     def step(self) -> None:
         vc, F = self.vc, self.F
-        wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count),
-                  inputs=[self.g_a[:F], vc.coefficient, self.weight, vc.dt.block_shell, vc.shell_count],
-                  outputs=[self.p_a[:F]], device=vc.device)
-
-    def line_step(self) -> None:
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(ln.line_step, dim=(F, dt.layout.triangle_slot_count), inputs=self.line_inputs(),
-                  outputs=self.line_outputs(), block_dim=BLOCK_DIM, device=vc.device)
+        wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count), inputs=self.step_inputs(), outputs=[self.p_a[:F]],
+                  device=vc.device)
 
     def measure(self, first: bool) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         wp.launch(ck.measure, dim=(F, dt.slot_count),
                   inputs=[self.source(first), self.weight, dt.incidence_offsets, dt.incidence_pairs,
-                          dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, vc.measure_gate, vc.shell_count],
+                          dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, vc.gate, vc.shell_count],
                   outputs=[self.g_a[:F], vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
                   block_dim=BLOCK_DIM, device=vc.device)
 
     def measure_volume(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(ck.volume, dim=(F, dt.layout.triangle_slot_count),
-                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, vc.line,
-                          vc.shell_count],
-                  outputs=[vc.volume_sum], block_dim=BLOCK_DIM, device=vc.device)
+        wp.launch(ck.volume, dim=(F, dt.layout.triangle_slot_count), inputs=self.volume_inputs(),
+                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], block_dim=BLOCK_DIM, device=vc.device)
         self.cap_volume()
 
-    def launch_cubic(self, stage: int) -> None:
+    def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``ck.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(ck.cubic, dim=(F, dt.layout.triangle_slot_count), inputs=self.cubic_inputs(stage),
+        wp.launch(ck.cubic, dim=(F, dt.layout.triangle_slot_count), inputs=self.cubic_inputs(stage, first),
                   outputs=self.cubic_outputs(), block_dim=BLOCK_DIM, device=vc.device)
 
     def launch_scale(self) -> None:
@@ -221,50 +213,35 @@ class Serial(_FrameMajorBuffers):
     def blocks(self, count: int) -> tuple:
         return (self.F, count // BLOCK_DIM)
 
-    def line_step(self) -> None:
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        pass_state = [vc.active, vc.line]
-        wp.launch(sk.serial_step_from_input, dim=self.blocks(dt.slot_count),
-                  inputs=[self.x, self.g_a[:F], self.weight, dt.block_shell, *pass_state, vc.line_coefficient,
-                          vc.pass_index, vc.shell_count],
-                  outputs=[self.p_a[:F]], device=vc.device)
-        wp.launch(sk.serial_line_volume, dim=self.blocks(dt.layout.triangle_slot_count),
-                  inputs=[self.x, self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, *pass_state,
-                          vc.pass_index, vc.shell_count],
-                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
-
     def step(self) -> None:
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
-                  inputs=[self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
+        vc, F = self.vc, self.F
+        wp.launch(sk.serial_step, dim=self.blocks(vc.dt.slot_count), inputs=self.step_inputs(),
                   outputs=[self.p_a[:F]], device=vc.device)
 
     def measure(self, first: bool) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         points, grads, shells = self.source(first), self.g_a[:F], vc.shell_count
         wp.launch(sk.serial_clear_gradients, dim=self.blocks(dt.slot_count),
-                  inputs=[vc.measure_gate, dt.block_shell, shells], outputs=[grads], device=vc.device)
+                  inputs=[vc.gate, dt.block_shell, shells], outputs=[grads], device=vc.device)
         wp.launch(sk.serial_scatter, dim=self.blocks(dt.layout.triangle_slot_count),
-                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.measure_gate, shells],
+                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.gate, shells],
                   outputs=[grads, vc.volume_sum], device=vc.device)
         wp.launch(sk.serial_vertex_sums, dim=self.blocks(dt.slot_count),
                   inputs=[points, grads, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop,
-                          vc.measure_gate, shells],
+                          vc.gate, shells],
                   outputs=[vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
 
     def measure_volume(self) -> None:
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
-                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, vc.line,
-                          vc.shell_count],
-                  outputs=[vc.volume_sum], device=vc.device)
+        vc, dt = self.vc, self.vc.dt
+        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count), inputs=self.volume_inputs(),
+                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
         self.cap_volume()
 
-    def launch_cubic(self, stage: int) -> None:
+    def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc = self.vc
         wp.launch(sk.serial_cubic, dim=self.blocks(vc.dt.layout.triangle_slot_count),
-                  inputs=self.cubic_inputs(stage), outputs=self.cubic_outputs(), device=vc.device)
+                  inputs=self.cubic_inputs(stage, first), outputs=self.cubic_outputs(), device=vc.device)
 
     def launch_scale(self) -> None:
         """The directions scaled by the factors stage 0 lowered."""

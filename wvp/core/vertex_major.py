@@ -68,48 +68,43 @@ class VertexMajor(Schedule):
         vc, dt, padded = self.vc, self.vc.dt, points.shape[1]
         wp.launch(vm.measure, dim=self.measure_threads(padded),
                   inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, vc.origin, vc.shell_count,
-                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.measure_gate],
+                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.gate],
                   outputs=[self.view(self.g_a, padded), vc.volume_sum, vc.denominator],
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
         self.cap_volume_terms(points.transpose((1, 0)), self.F)
 
     def launch_apply(self, points: wp.array, weight: wp.array) -> None:
-        """One step ``points += t d`` in place (arrays as in :meth:`launch_measure`)."""
+        """One move of ``points`` (arrays as in :meth:`launch_measure`): from the input or in place."""
         vc, padded = self.vc, points.shape[1]
         wp.launch(vm.apply_step, dim=points.shape,
-                  inputs=[self.view(self.g_a, padded), vc.coefficient, weight, self.chunk_shell, vc.shell_count,
-                          self.length_scale],
+                  inputs=[self.x, self.view(self.g_a, padded), vc.coefficient, vc.line_coefficient, weight,
+                          self.chunk_shell, vc.active, vc.line, vc.pass_index, vc.shell_count, self.length_scale],
                   outputs=[points], device=vc.device)
 
     def step(self) -> None:
         self.launch_apply(self.current, self.weight)
 
     def measure(self, first: bool) -> None:
-        self.launch_measure(self.x if first else self.current, self.weight)
+        self.launch_measure(self.source(first), self.weight)
 
-    def line_step(self) -> None:
-        """The line step (``vm.line_step``): the line cells' points from the input, their volume and folds."""
-        vc, dt, padded = self.vc, self.vc.dt, self.padded
-        wp.launch(vm.line_step, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.x, self.view(self.g_a, padded), self.weight, dt.triangle_slots, dt.triangle_owner,
-                          dt.triangle_block_shell, vc.origin, vc.active, vc.line, vc.line_coefficient, vc.pass_index,
-                          vc.shell_count, self.length_scale],
-                  outputs=[self.current, vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
+    def source(self, first: bool) -> wp.array:
+        """The points a pass reads: the input on the first pass, else the moved points."""
+        return self.x if first else self.current
 
     def measure_volume(self) -> None:
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.volume, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, vc.line,
-                          vc.shell_count],
-                  outputs=[vc.volume_sum], device=vc.device)
+                  inputs=[self.current, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
+                          vc.line, vc.line_coefficient, vc.line_safe, vc.pass_index, vc.shell_count],
+                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
         self.cap_volume_terms(self.current.transpose((1, 0)), self.F)
 
-    def launch_cubic(self, stage: int) -> None:
+    def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.current, self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
-                          dt.triangle_block_shell, vc.origin, vc.gate, vc.coefficient, stage, vc.line,
+                  inputs=[self.source(first), self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
+                          dt.triangle_block_shell, vc.origin, vc.gate, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
                   outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
                   device=vc.device)
@@ -122,12 +117,11 @@ class VertexMajor(Schedule):
                   inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count],
                   outputs=[self.view(self.g_a, self.padded)], device=vc.device)
 
-    def cap_cubic(self) -> None:
+    def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
         grads = self.view(self.g_a, self.padded)
-        self.cap_cubic_sums(self.current.transpose((1, 0)), self.x.transpose((1, 0)), grads.transpose((1, 0)),
-                          self.weight.transpose((1, 0)),
-                          self.length_scale**2, self.padded)
+        self.cap_cubic_sums(self.source(first).transpose((1, 0)), grads.transpose((1, 0)),
+                            self.weight.transpose((1, 0)), self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
 

@@ -18,7 +18,7 @@ from typing import Any
 import warp as wp
 
 from ..tolerances import BLOCK_DIM, tol
-from .line import LINE_FALLBACK, incremental_cell
+from .line import LINE_INPUT, LINE_REACH, measured_cell, move_from_input
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
@@ -29,6 +29,7 @@ from .terms import (
     denominator_term,
     exact_step,
     gradient,
+    line_folds,
     normal_motion,
     paper_step,
     side_bound,
@@ -44,23 +45,6 @@ FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
 #: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
 #: coefficients along ``d``, float64).
 CUBIC_TERMS = wp.constant(4)
-
-
-@wp.func
-def stepped_point(
-    points: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
-    f: int,
-    wf: int,
-    j: int,
-    t: float,
-) -> wp.vec3:
-    """``p_j + t w_j g_j`` (``p_j`` when ``t = 0``)."""
-    p = points[f, j]
-    if t == 0.0:
-        return p
-    return p + (t * weight[wf, j]) * gradients[f, j]
 
 
 @wp.kernel
@@ -178,27 +162,12 @@ def add_cubic(cubic_sum: wp.array(dtype=wp.float64), bound_neg: wp.array(dtype=w
 
 
 @wp.func
-def stage_cell(stage: int, line: wp.array(dtype=wp.int32), active: wp.array(dtype=wp.int32),
-               flagged: wp.array(dtype=wp.int32), cell: int):
-    """``(covered, from_input)`` of ``cell`` in a cubic launch of ``stage``: stage 0 covers the cells that solve
-    an exact step this pass (``active``, the corrector's ``gate``), stage 1 the cells whose directions stage 0
-    scaled; ``from_input`` is 1 for a ``LINE_FALLBACK`` cell, whose step is solved at the input points."""
-    from_input = wp.int32(0)
-    if line[cell] == LINE_FALLBACK:
-        from_input = 1
+def stage_cell(stage: int, active: wp.array(dtype=wp.int32), flagged: wp.array(dtype=wp.int32), cell: int) -> bool:
+    """Whether a cubic launch of ``stage`` covers ``cell``: stage 0 the cells that solve an exact step this pass
+    (``active``, the corrector's ``gate``), stage 1 the cells whose directions stage 0 scaled."""
     if stage == 0:
-        return active[cell] != 0, from_input
-    return flagged[cell] != 0, from_input
-
-
-@wp.func
-def corner(points: wp.array2d(dtype=wp.vec3), reference: wp.array2d(dtype=wp.vec3), from_input: int, f: int,
-           j: int) -> wp.vec3:
-    """Slot ``j`` at frame ``f`` of [frames, slots] ``points``, or of the input ``reference`` when
-    ``from_input``."""
-    if from_input != 0:
-        return reference[f, j]
-    return points[f, j]
+        return active[cell] != 0
+    return flagged[cell] != 0
 
 
 @wp.func
@@ -223,7 +192,7 @@ def cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    line: wp.array(dtype=wp.int32),
+    at_input: int,
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -234,8 +203,8 @@ def cubic(
     """The exact step's sums over the real triangles along ``d = w g``: ``cubic_sum[cell] += (c₁, c₂, c₃,
     Σ|c₀|)`` (block-reduced) and the cell's no-flip bounds (``bound_neg`` max, ``bound_pos`` min).
 
-    A ``LINE_FALLBACK`` cell's sums are taken at the input ``reference`` (its step is solved there, the
-    input being its own normals' reference). Stage 0 (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
+    ``at_input``: ``points`` are the input (the first pass), the normals' reference. Stage 0
+    (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
     triangles that would hold the linear step ``coefficient[cell]`` back and flags their cell; the host then
     scales those directions (``scale_directions``), clears the flagged cells' sums (``reset_flagged``) and
     runs stage 1 on them. ``reference``: the input points [frames, slots]. Launch
@@ -246,8 +215,7 @@ def cubic(
     terms = wp.vec4d()
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     tri = triangle_slots[t]
-    covered, from_input = stage_cell(stage, line, active, flagged, cell)
-    if tri[0] >= 0 and covered:
+    if tri[0] >= 0 and stage_cell(stage, active, flagged, cell):
         wf = 0
         if weight.shape[0] > 1:
             wf = f
@@ -256,11 +224,9 @@ def cubic(
         ic = tri[2]
         phi = float(1.0)
         terms, bounds, phi = triangle_step_terms(
-            corner(points, reference, from_input, f, ia), corner(points, reference, from_input, f, ib),
-            corner(points, reference, from_input, f, ic), weight[wf, ia] * gradients[f, ia],
+            points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-            input_normal(reference, 1, f, ia, ib, ic, 1, from_input), origin[shell], 1, coefficient[cell],
-            from_input)
+            input_normal(reference, 1, f, ia, ib, ic, 1, at_input), origin[shell], 1, coefficient[cell], at_input)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS
@@ -295,7 +261,6 @@ def reset_flagged(
 @wp.kernel
 def cap_cubic(
     points: wp.array2d(dtype=wp.vec3),
-    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=Any),
     weight: wp.array2d(dtype=wp.float32),
     gradient_scale: float,
@@ -304,30 +269,23 @@ def cap_cubic(
     slot_loop: wp.array(dtype=wp.int32),
     slot_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
-    line: wp.array(dtype=wp.int32),
-    shell_count: int,
     cap_sums: wp.array3d(dtype=wp.vec3d),
 ):
     """The caps' loop sums of the exact step along ``d = gradient_scale · w g``: for boundary slot
     ``cap_slots[k]`` at frame ``f``, ``cap_sums[f, loop] += (b − o, d, b_{i+1} × b_i,
     d_{i+1} × b_i + b_{i+1} × d_i, d_{i+1} × d_i)`` (points relative to ``o``). Arrays are indexed
     ``[frame, slot]`` (the vertex-major schedule passes transposed views); ``gradients`` vec3 or vec3h,
-    ``weight`` [1 or frames, slots]; a ``LINE_FALLBACK`` cell's sums at the input ``reference``. Launch
-    ``[boundary slots, frames]``."""
+    ``weight`` [1 or frames, slots]. Launch ``[boundary slots, frames]``."""
     k, f = wp.tid()
     s = cap_slots[k]
     nxt = loop_next[s]
     loop = slot_loop[s]
-    shell = slot_shell[s]
-    o = origin[shell]
+    o = origin[slot_shell[s]]
     wf = 0
     if weight.shape[0] > 1:
         wf = f
-    from_input = wp.int32(0)
-    if line[f * shell_count + shell] == LINE_FALLBACK:
-        from_input = 1
-    b = wp.vec3d(corner(points, reference, from_input, f, s)) - o
-    bn = wp.vec3d(corner(points, reference, from_input, f, nxt)) - o
+    b = wp.vec3d(points[f, s]) - o
+    bn = wp.vec3d(points[f, nxt]) - o
     d = wp.vec3d(wp.vec3(gradients[f, s]) * (gradient_scale * weight[wf, s]))
     dn = wp.vec3d(wp.vec3(gradients[f, nxt]) * (gradient_scale * weight[wf, nxt]))
     wp.atomic_add(cap_sums, f, loop, 0, b)
@@ -360,26 +318,46 @@ def scale_directions(
 @wp.kernel
 def volume(
     points: wp.array2d(dtype=wp.vec3),
+    reference: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     active: wp.array(dtype=wp.int32),
     line: wp.array(dtype=wp.int32),
+    line_coefficient: wp.array(dtype=wp.float64),
+    line_safe: wp.array(dtype=wp.float64),
+    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     volume3: wp.array(dtype=wp.float64),
+    floor_sum: wp.array(dtype=wp.float64),
+    folds: wp.array(dtype=wp.int32),
 ):
-    """A volume-only measuring pass (the passes after a step): ``volume3[cell] += 3 Vol`` of the real
-    triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)`` (block-reduced; ``cap_volume_terms`` adds the caps), for the
-    cells that stepped by ``apply_step`` (:func:`incremental_cell`). Launch ``[frames, triangle slots]``,
-    block_dim BLOCK_DIM."""
+    """The volume-only pass after a move, for the cells :func:`wvp.kernels.line.measured_cell` names:
+    ``volume3[cell] += 3 Vol`` of the real triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)``, and on the first move
+    ``floor_sum`` += ``Σ |(a - o)·(b - a) × (c - a)|`` (both block-reduced; ``cap_volume_terms`` adds the caps), and for a line
+    trial the triangles that fold against the input ``reference`` (:func:`wvp.kernels.terms.line_folds`).
+    Launch ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
     f, t = wp.tid()
     shell = triangle_block_shell[t // BLOCK]
+    cell = f * shell_count + shell
     tri = triangle_slots[t]
     v = wp.float64(0.0)
-    if tri[0] >= 0 and incremental_cell(active, line, f * shell_count + shell):
-        o = wp.vec3(origin[shell])
-        v = triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o) * wp.float64(0.5)
-    wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(v)), offset=f * shell_count + shell)
+    m = wp.float64(0.0)
+    how = measured_cell(active, line, line_coefficient, line_safe, pass_index[0], cell)
+    if tri[0] >= 0 and how != 0:
+        pa = points[f, tri[0]]
+        pb = points[f, tri[1]]
+        pc = points[f, tri[2]]
+        v6 = triangle_volume6(pa, pb, pc, wp.vec3(origin[shell]))
+        m = wp.abs(v6)
+        if how >= 2:
+            v = v6 * wp.float64(0.5)
+        if how == 3 and line_folds(reference[f, tri[0]], reference[f, tri[1]], reference[f, tri[2]], pa, pb, pc,
+                                   LINE_REACH) != 0:
+            wp.atomic_add(folds, cell, 1)
+    wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(v)), offset=cell)
+    if pass_index[0] == 1:  # the floor: the first move's terms
+        wp.tile_atomic_add(floor_sum, wp.tile_sum(wp.tile(m)), offset=cell)
 
 
 @wp.kernel
@@ -404,7 +382,7 @@ def cap_volume_terms(
 
 @wp.kernel
 def linear_step(
-    step_volume: wp.array(dtype=wp.float64),
+    volume_now: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
     gate: wp.array(dtype=wp.int32),
@@ -414,7 +392,7 @@ def linear_step(
 ):
     """wvp mode, for the cells that solve an exact step this pass (``gate``), after their gradients:
     ``coefficient = ΔV / Σ w |g|²`` (the linear step, which the safeguard's factors are measured against;
-    ``ΔV`` from ``step_volume``, the volume where the step is solved); a cell with nothing to move
+    ``ΔV`` from ``volume_now``); a cell with nothing to move
     (``Σ w |g|² ≤ 0``) stops. Clears the denominator. Launch ``[frames, shells]``."""
     f, s = wp.tid()
     cell = f * shell_count + s
@@ -424,7 +402,7 @@ def linear_step(
         return
     c = wp.float64(0.0)
     if den > wp.float64(0.0):
-        c = (target[s] - step_volume[cell]) / den
+        c = (target[s] - volume_now[cell]) / den
     else:
         active[cell] = 0
         gate[cell] = 0
@@ -518,7 +496,7 @@ def step_control(
 
 @wp.kernel
 def solve_step(
-    step_volume: wp.array(dtype=wp.float64),
+    volume_now: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -537,8 +515,8 @@ def solve_step(
 ):
     """Per [frame, shell] after ``cubic`` (and ``cap_cubic``; clears the cell's flag): the step size ``t`` of a
     cell that solves an exact step this pass (``gate``; :func:`wvp.kernels.terms.exact_step` on
-    ``V(t) = V + a₁t + a₂t² + a₃t³``, ``V`` from ``step_volume``, ``aᵢ = cᵢ / 6``, caps included) into
-    ``coefficient``, or for a ``LINE_FALLBACK`` cell (solved at the input) into ``line_coefficient``; the other
+    ``V(t) = V + a₁t + a₂t² + a₃t³``, ``aᵢ = cᵢ / 6``, caps included) into
+    ``coefficient``, or for a ``LINE_INPUT`` cell (solved at the input, the first pass) into ``line_coefficient``; the other
     cells keep theirs. Clears the sums it read. Launch ``[frames, shells]``."""
     f, s = wp.tid()
     cell = f * shell_count + s
@@ -560,9 +538,9 @@ def solve_step(
         cubic_sum[base + q] = wp.float64(0.0)
     if gate[cell] != 0:
         sixth = wp.float64(1.0) / wp.float64(6.0)
-        t = exact_step(target[s] - step_volume[cell], c1 * sixth, c2 * sixth, c3 * sixth, bound_neg[cell],
+        t = exact_step(target[s] - volume_now[cell], c1 * sixth, c2 * sixth, c3 * sixth, bound_neg[cell],
                        bound_pos[cell], margin)
-        if line[cell] == LINE_FALLBACK:
+        if line[cell] == LINE_INPUT:
             line_coefficient[cell] = t
             coefficient[cell] = wp.float64(0.0)
         else:
@@ -597,22 +575,41 @@ def paper_update(
     points[f, i] = points[f, i] + paper_step(c, weight[wf, i], normal_dot_gradient[f, i], normals[f, i])
 
 
+@wp.func
+def moved_point(x: wp.vec3, p: wp.vec3, d: wp.vec3, how: int, line_t: wp.float64, t: wp.float64) -> wp.vec3:
+    """A slot's point after a move (:func:`wvp.kernels.line.move_from_input`'s ``how``): ``x + t d`` from the
+    input ``x`` by ``line_t``, else ``p + t d`` from where it is (``p`` when ``t = 0``), ``d = w g``."""
+    if how != 0:
+        return x + wp.float32(line_t) * d
+    if t == wp.float64(0.0):
+        return p
+    return p + wp.float32(t) * d
+
+
 @wp.kernel
 def apply_step(
+    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
+    line_coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points += t w g`` in place (``t`` the cell's step size). Launch [frames, slots]."""
+    """Move the points (:func:`moved_point`): a cell that moves from the input ``reference`` to ``x + t w g``
+    (``t = line_coefficient``), any other by ``t = coefficient`` in place. Launch [frames, slots]."""
     f, i = wp.tid()
     wf = 0
     if weight.shape[0] > 1:
         wf = f
-    t = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
-    points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
+    cell = f * shell_count + block_shell[i // BLOCK]
+    how = move_from_input(active, line, pass_index[0], cell)
+    points[f, i] = moved_point(reference[f, i], points[f, i], weight[wf, i] * gradients[f, i], how,
+                               line_coefficient[cell], coefficient[cell])
 
 
 wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3)})

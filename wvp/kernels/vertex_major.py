@@ -35,7 +35,7 @@ import warp as wp
 
 from ..slots import RING_START
 from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
-from .line import LINE_REACH, incremental_cell, line_cell
+from .line import LINE_REACH, measured_cell, move_from_input
 from .terms import denominator_term, fan_triangle, gradient, line_folds, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
@@ -152,15 +152,14 @@ def measure_pair(
     origin: wp.array(dtype=wp.vec3d),
     shell_count: int,
     gradient_scale: float,
+    active: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3h),
     volume3: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
-    use_a: bool,
-    use_b: bool,
 ):
     """Chunk ``c`` at frames ``fa`` and ``fb``: the gradients and the [frame, shell] sums (see
-    :func:`measure`), written for the frames whose cell is measured (``use_a``, ``use_b``): a skipped frame's
-    directions and sums stay."""
+    :func:`measure`), written for the frames whose cell is measured (``active``, read after the ring walk so
+    that it holds no register through it): a skipped frame's directions and sums stay."""
     wa = 0
     wb = 0
     if weight.shape[1] > 1:
@@ -211,18 +210,18 @@ def measure_pair(
                     prev_b = qb
         ga = gradient(na)
         gb = gradient(nb)
-        if use_a:
+        if active[fa * shell_count + shell] != 0:
             gradients[i, fa] = half3(ga * gradient_scale)
-        if use_b:
+        if active[fb * shell_count + shell] != 0:
             gradients[i, fb] = half3(gb * gradient_scale)
         den_a += denominator_term(weight[i, wa], ga)
         den_b += denominator_term(weight[i, wb], gb)
-    if use_a:
-        cell = fa * shell_count + shell
+    cell = fa * shell_count + shell
+    if active[cell] != 0:
         wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_a))
-    if use_b:
-        cell = fb * shell_count + shell
+    cell = fb * shell_count + shell
+    if active[cell] != 0:
         wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
         wp.atomic_add(denominator, cell, wp.float64(den_b))
 
@@ -257,12 +256,10 @@ def measure(
     c, fa, fb, has_pair = pass_thread(wp.tid(), 0, frame_count, pair_shift)
     if has_pair:
         shell = chunk_shell[c]
-        use_a = active[fa * shell_count + shell] != 0
-        use_b = active[fb * shell_count + shell] != 0
-        if not (use_a or use_b):
+        if active[fa * shell_count + shell] == 0 and active[fb * shell_count + shell] == 0:
             return  # neither frame is measured
         measure_pair(c, fa, fb, points, weight, ring_offsets, ring, chunk_shell, origin, shell_count,
-                     gradient_scale, gradients, volume3, denominator, use_a, use_b)
+                     gradient_scale, active, gradients, volume3, denominator)
 
 
 @wp.kernel
@@ -277,7 +274,7 @@ def cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    line: wp.array(dtype=wp.int32),
+    at_input: int,
     shell_count: int,
     gradient_scale: float,
     cubic_sum: wp.array(dtype=wp.float64),
@@ -286,8 +283,7 @@ def cubic(
     factor: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too; a ``LINE_FALLBACK`` cell's sums at
-    the input ``reference``): triangle chunk ``c``
+    """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too): triangle chunk ``c``
     (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
     ``d = gradient_scale · w ĝ`` (the host passes ``L²``), ``reference`` the input points. One atomic per sum,
     chunk and frame. Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive
@@ -295,8 +291,7 @@ def cubic(
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
     cell = f * shell_count + shell
-    covered, from_input = stage_cell(stage, line, active, flagged, cell)
-    if not covered:
+    if not stage_cell(stage, active, flagged, cell):
         return
     wf = 0
     if weight.shape[1] > 1:
@@ -313,19 +308,12 @@ def cubic(
             ia = tri[0]
             ib = tri[1]
             ic = tri[2]
-            pa = column(points, ia, f)
-            pb = column(points, ib, f)
-            pc = column(points, ic, f)
-            if from_input != 0:
-                pa = column(reference, ia, f)
-                pb = column(reference, ib, f)
-                pc = column(reference, ic, f)
             terms, bounds, phi = triangle_step_terms(
-                pa, pb, pc,
+                column(points, ia, f), column(points, ib, f), column(points, ic, f),
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                input_normal(reference, 0, f, ia, ib, ic, 1, from_input), o, 1, t_lin, from_input)
+                input_normal(reference, 0, f, ia, ib, ic, 1, at_input), o, 1, t_lin, at_input)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
@@ -363,104 +351,54 @@ def scale_directions(
 @wp.kernel
 def volume(
     points: wp.array2d(dtype=wp.vec3),
-    triangles: wp.array(dtype=wp.vec3i),
-    triangle_shell: wp.array(dtype=wp.int32),
-    origin: wp.array(dtype=wp.vec3d),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    shell_count: int,
-    volume3: wp.array(dtype=wp.float64),
-):
-    """``correction.volume`` on [slots, padded frames] points: triangle chunk ``c`` at frame ``f`` adds 3 × its
-    real triangles' volume (one atomic), for the cells ``apply_step`` moved (``line.incremental_cell``).
-    Launch ``[triangle slots / CHUNK, padded frames]``."""
-    c, f = wp.tid()
-    shell = triangle_shell[c >> 2]
-    if not incremental_cell(active, line, f * shell_count + shell):
-        return
-    o = wp.vec3(origin[shell])
-    acc = wp.float64(0.0)
-    start = c * CHUNK
-    for k in range(start, start + CHUNK):
-        t = triangles[k]
-        if t[0] >= 0:
-            acc += triangle_volume6(column(points, t[0], f), column(points, t[1], f), column(points, t[2], f), o)
-    wp.atomic_add(volume3, f * shell_count + shell, acc * wp.float64(0.5))
-
-
-@wp.func
-def line_point_half(x: wp.vec3, g: wp.vec3h, w: float, step_size: float, length_scale: float) -> wp.vec3:
-    """``x + t d`` with ``d = L² w ĝ``, formed as :func:`apply_step` forms its move (``step_size = t L``)."""
-    return x + length_scale * ((step_size * w) * wp.vec3(g))
-
-
-@wp.kernel
-def line_step(
     reference: wp.array2d(dtype=wp.vec3),
-    gradients: wp.array2d(dtype=wp.vec3h),
-    weight: wp.array2d(dtype=wp.float32),
     triangles: wp.array(dtype=wp.vec3i),
-    triangle_owner: wp.array(dtype=wp.int32),
     triangle_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     active: wp.array(dtype=wp.int32),
     line: wp.array(dtype=wp.int32),
     line_coefficient: wp.array(dtype=wp.float64),
+    line_safe: wp.array(dtype=wp.float64),
     pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
-    length_scale: float,
-    points: wp.array2d(dtype=wp.vec3),
     volume3: wp.array(dtype=wp.float64),
     floor_sum: wp.array(dtype=wp.float64),
     folds: wp.array(dtype=wp.int32),
 ):
-    """``line.line_step`` on [slots, padded frames] arrays: triangle chunk ``c`` at frame ``f`` writes
-    the corners it owns at ``x + t d`` (:func:`line_point_half`) and adds 3 × its stepped triangles' volume, their
-    ``Σ |6 vol_t|`` and their folds (one atomic each). Launch ``[triangle slots / CHUNK, padded frames]``."""
+    """``correction.volume`` on [slots, padded frames] arrays: triangle chunk ``c`` at frame ``f`` adds 3 × its
+    real triangles' volume, their ``Σ |6 vol_t|`` and a line trial's folds (one atomic each). Launch
+    ``[triangle slots / CHUNK, padded frames]``."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]
     cell = f * shell_count + shell
-    todo = line_cell(active, line, pass_index[0], cell)
-    if todo == 0:
+    how = measured_cell(active, line, line_coefficient, line_safe, pass_index[0], cell)
+    if how == 0:
         return
-    wf = 0
-    if weight.shape[1] > 1:
-        wf = f
+    first_move = pass_index[0] == 1
     o = wp.vec3(origin[shell])
-    step_size = wp.float32(line_coefficient[cell]) * length_scale
     acc = wp.float64(0.0)
     mag = wp.float64(0.0)
     count = wp.int32(0)
     start = c * CHUNK
     for k in range(start, start + CHUNK):
-        tri = triangles[k]
-        if tri[0] >= 0:
-            ia = tri[0]
-            ib = tri[1]
-            ic = tri[2]
-            xa = column(reference, ia, f)
-            xb = column(reference, ib, f)
-            xc = column(reference, ic, f)
-            pa = line_point_half(xa, gradients[ia, f], weight[ia, wf], step_size, length_scale)
-            pb = line_point_half(xb, gradients[ib, f], weight[ib, wf], step_size, length_scale)
-            pc = line_point_half(xc, gradients[ic, f], weight[ic, wf], step_size, length_scale)
-            own = triangle_owner[k]
-            if own & 1:
-                points[ia, f] = pa
-            if own & 2:
-                points[ib, f] = pb
-            if own & 4:
-                points[ic, f] = pc
-            vol6 = triangle_volume6(pa, pb, pc, o)
-            acc += vol6
-            mag += wp.abs(vol6)
-            if todo == 3:
-                count += line_folds(xa, xb, xc, pa, pb, pc, LINE_REACH)
-    wp.atomic_add(floor_sum, cell, mag)
-    if todo >= 2:
+        t = triangles[k]
+        if t[0] >= 0:
+            pa = column(points, t[0], f)
+            pb = column(points, t[1], f)
+            pc = column(points, t[2], f)
+            v6 = triangle_volume6(pa, pb, pc, o)
+            acc += v6
+            if first_move:
+                mag += wp.abs(v6)
+            if how == 3:
+                count += line_folds(column(reference, t[0], f), column(reference, t[1], f),
+                                    column(reference, t[2], f), pa, pb, pc, LINE_REACH)
+    if first_move:  # the floor: the first move's terms
+        wp.atomic_add(floor_sum, cell, mag)
+    if how >= 2:
         wp.atomic_add(volume3, cell, acc * wp.float64(0.5))
-        if count > 0:
-            wp.atomic_add(folds, cell, count)
+    if count > 0:
+        wp.atomic_add(folds, cell, count)
 
 
 #: Threads per block of the measuring passes: four warps, the four chunks of one 256-slot block
@@ -470,24 +408,38 @@ MEASURE_BLOCK_DIM = 128
 
 @wp.kernel
 def apply_step(
+    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
+    line_coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     chunk_shell: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    line: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     length_scale: float,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points += t d`` in place, ``d = L² w ĝ`` from the stored float16 ``ĝ = g / L²``
-    (``length_scale = L``), computed as ``L ((t L) w ĝ)``. Launch [slots, padded frames], one element a
-    thread; arrays as in :func:`measure`."""
+    """``correction.apply_step`` on [slots, padded frames] arrays, ``d = L² w ĝ`` from the stored float16
+    ``ĝ = g / L²`` (``length_scale = L``), the move computed as ``L ((t L) w ĝ)``: to ``x + t d`` from the input
+    ``reference``, or ``points += t d`` in place. Launch [slots, padded frames], one element a thread."""
     i, f = wp.tid()
-    step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
+    cell = f * shell_count + chunk_shell[i // CHUNK]
+    how = move_from_input(active, line, pass_index[0], cell)
+    t = coefficient[cell]
+    if how != 0:
+        t = line_coefficient[cell]
+    elif t == wp.float64(0.0):
+        return
     wf = 0
     if weight.shape[1] > 1:
         wf = f
-    if step_size != 0.0:
-        points[i, f] = points[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
+    move = length_scale * ((wp.float32(t) * length_scale * weight[i, wf]) * wp.vec3(gradients[i, f]))
+    if how != 0:
+        points[i, f] = reference[i, f] + move
+    else:
+        points[i, f] = points[i, f] + move
 
 
 @wp.kernel
