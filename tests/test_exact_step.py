@@ -59,12 +59,11 @@ def device_cubic(points, topo, d, device):
     grads = wp.array(dt.to_slots(d[None].astype(np.float32)), dtype=wp.vec3, device=device)
     weight = wp.ones((1, dt.slot_count), dtype=wp.float32, device=device)
     factor = wp.ones((1, dt.slot_count), dtype=wp.float32, device=device)
-    vc.gate.fill_(1)
     wp.launch(ck.cubic, dim=(1, dt.layout.triangle_slot_count),
-              inputs=[x, grads, weight, x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.gate,
+              inputs=[x, grads, weight, x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
                       vc.coefficient, 0, 1, shells],
               outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, factor, vc.flagged], block_dim=256, device=device)
-    vc.schedule.cap_cubic_sums(x, grads, weight, 1.0, 1)
+    vc.cap_cubic(x, grads, weight, 1.0, 1)
     sums = vc.cubic_sum.numpy()[: 4 * shells].reshape(shells, 4)[:, :3].copy()
     caps = vc.cap_sums.numpy()[0]
     for loop, s in enumerate(topo.loop_shell):

@@ -273,7 +273,7 @@ def test_report_validates_against_its_schema_with_skipped_meshes(tmp_path):
                                      "tolerance": 1e-7, "deformation_measure": "frobenius",
                                      "deformation_weighting": "complement", "clusters": 14, "smooth": 0,
                                      "influence": "none", "seeding": "farthest", "cluster_seed": 0,
-                                     "solver": "joint", "step": "exact"}
+                                     "solver": "joint"}
     required = pipeline.report_schema()["$defs"]["options"]["required"]
     assert all(options[k] is not None for k in required if k not in ("mask", "frames", "chunk_frames"))
 

@@ -40,9 +40,6 @@ def main(argv=None) -> int:
     k.add_argument("--to-accuracy", type=float, default=1e-6, metavar="TOL",
                    help="also time until every frame is within TOL (at most 8 iterations); 0: skip (default 1e-6)")
     k.add_argument("--repeat", type=int, default=5)
-    k.add_argument("--steps", default="exact,line",
-                   help="the wvp steps to time to accuracy, comma-separated: exact, line (default both; the "
-                        "fixed-work figure takes the first)")
     k.add_argument("--no-baseline", action="store_true", help="skip the per-triangle-atomic baseline")
     k.add_argument("--no-cuda-graph", action="store_true", help="launch kernels one by one instead of a graph")
     k.add_argument("--schedule", choices=["auto", "vertex", "split", "serial"], default="auto",
@@ -96,8 +93,7 @@ def main(argv=None) -> int:
                              iterations=args.iterations, accuracy=args.to_accuracy, repeat=args.repeat,
                              baseline=not args.no_baseline,
                              use_graph=not args.no_cuda_graph,
-                             schedule=None if args.schedule == "auto" else args.schedule, threads=args.threads,
-                             steps=tuple(args.steps.split(",")))
+                             schedule=None if args.schedule == "auto" else args.schedule, threads=args.threads)
     elif args.suite == "passes":
         rows = bench_passes(sizes=args.sizes, frames=args.frames, repeat=args.repeat,
                             devices=args.devices.split(",") if args.devices else None)

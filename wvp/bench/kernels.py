@@ -106,7 +106,6 @@ class _AtomicBaseline:
         self.prev, self.now, self.first = z(wp.float64), z(wp.float64), z(wp.float64)
         self.active, self.iters = z(wp.int32), z(wp.int32)
         self.floor = z(wp.float64)  # the baseline has no float32 floor
-        self.floor_sum = z(wp.float64)
         self.flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self.pass_index = wp.zeros(1, dtype=wp.int32, device=dev)
 
@@ -132,10 +131,9 @@ class _AtomicBaseline:
                       device=dev)
             wp.launch(ck.step_control, dim=(F, 1),
                       inputs=[self.volume, self.den, 1.0, c.loop_sum, c.loop_cross, dt.loop_offsets,
-                              dt.shell_loop_offsets, dt.loop_order, 0, c.target, c.settings.tolerance, self.floor_sum,
-                              0, self.pass_index, iterations, 1],
-                      outputs=[self.active, self.prev, self.coef, self.now, self.first, self.iters, self.flag,
-                               self.floor],
+                              dt.shell_loop_offsets, dt.loop_order, 0, c.target, c.settings.tolerance, self.floor, 0,
+                              self.pass_index, iterations, 1],
+                      outputs=[self.active, self.prev, self.coef, self.now, self.first, self.iters, self.flag],
                       device=dev)
             wp.launch(ck.advance_pass, dim=1, outputs=[self.pass_index], device=dev)
             wp.launch(bk.atomic_update, dim=(F, dt.slot_count), inputs=[self.points, self.grads, self.coef],
@@ -176,13 +174,12 @@ def _time_corrector(topo, pts, bend, *, settings, dev, schedule, early_exit, thr
 
 
 def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, accuracy=1e-6, repeat=5, baseline=True,
-                  use_graph=True, schedule=None, threads=1, steps=("exact",), out=None):
+                  use_graph=True, schedule=None, threads=1, out=None):
     """frames/s of the global and deformation methods, all frames batched, next to the atomic baseline.
 
     Two figures per method: ``iterations`` passes of fixed work (tolerance 0, every pass runs), and, unless
     ``accuracy`` is 0 or None, the time until every frame is within ``accuracy`` (at most 8 iterations; the
-    loop stops once no frame steps, inside a CUDA graph too), with the iterations that took, for each of
-    ``steps`` (``CorrectionSettings.step``; the fixed-work figure takes the first). On the CPU
+    loop stops once no frame steps, inside a CUDA graph too), with the iterations that took. On the CPU
     ``threads`` correctors run concurrently on their own batches (as ``correct_points`` does); the baseline
     always runs on one thread.
 
@@ -195,11 +192,10 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, accuracy=1e
             pts, topo, bend = _bent_cylinder(seg, rings, frames, dev)
             F = len(bend)
             for method in ("global", "deformation"):
-                runs = [("fixed", CorrectionSettings(method=method, iterations=iterations, tolerance=0.0,
-                                                     step=steps[0]), False)]
+                runs = [("fixed", CorrectionSettings(method=method, iterations=iterations, tolerance=0.0), False)]
                 if accuracy:
-                    runs += [("accuracy", CorrectionSettings(method=method, iterations=8, tolerance=accuracy,
-                                                             step=step), True) for step in steps]
+                    runs.append(("accuracy", CorrectionSettings(method=method, iterations=8, tolerance=accuracy),
+                                 True))
                 for stop, settings, early_exit in runs:
                     seconds, workers, vc = _time_corrector(
                         topo, pts, bend, settings=settings, dev=dev, schedule=schedule, early_exit=early_exit,
@@ -209,7 +205,6 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, accuracy=1e
                     row = {"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",
                            "vertices": len(pts), "triangles": topo.triangle_count, "frames": F, "method": method,
                            "stop": f"{iterations} iterations" if stop == "fixed" else f"<= {accuracy:g}",
-                           "step": settings.step,
                            "iterations": settings.iterations, "mean_iterations": float(used.mean()),
                            "max_iterations": int(used.max()), "schedule": vc.schedule.name, "threads": workers,
                            "seconds": seconds, "fps": F / seconds, "max_rel_error": err}
@@ -219,8 +214,7 @@ def bench_kernels(*, sizes, frames=None, devices=None, iterations=3, accuracy=1e
                         brun = _graph_or_plain(lambda bl=bl, x=frame_major: bl(x), dev, use_graph)
                         row["baseline_fps"] = F / _time(brun, repeat=repeat, device=dev)
                     rows.append(row)
-                    print(f"  {dev} {seg}x{rings} {method} ({row['stop']}, {settings.step} step): "
-                          f"{F / seconds:,.0f} frames/s, "
+                    print(f"  {dev} {seg}x{rings} {method} ({row['stop']}): {F / seconds:,.0f} frames/s, "
                           f"max rel. error {err:.1e}, iterations {used.mean():.2f} (max {used.max()})"
                           + (f", atomic baseline {row['baseline_fps']:,.0f}" if "baseline_fps" in row else ""),
                           file=sys.stderr)
@@ -239,7 +233,7 @@ def _table(rows) -> str:
         speedup = "" if base is None else f"{r['fps'] / base:.1f}×"
         lines.append(
             f"| {r['device_name']} | {r['model']} | {r['vertices']:,} | {r['triangles']:,} | {r['frames']} | "
-            f"{r['method']} | {r['stop']}, {r.get('step', 'exact')} step | {r['mean_iterations']:.2f} / {r['max_iterations']} | {r['schedule']} | "
+            f"{r['method']} | {r['stop']} | {r['mean_iterations']:.2f} / {r['max_iterations']} | {r['schedule']} | "
             f"{r['threads']} | {r['fps']:,.0f} | {r['max_rel_error']:.1e} | {base_text} | {speedup} |")
     return "\n".join(lines)
 
@@ -251,8 +245,6 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
     no-flip bounds and the safeguard's factors); every later one an ``apply_step``, a ``volume`` pass and, for
     the frames that step again, the same two (plus tiny ``step_control``, ``linear_step`` and ``solve_step``
     launches). Returns a list of row dicts (also printed as a Markdown table)."""
-
-    import warp as wp
 
     from ..core.corrector import VolumeCorrector
     from ..core.settings import CorrectionSettings
@@ -267,11 +259,8 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             x = vc.upload(bend)
             sched = vc.schedule
             sched.begin(x, F, None)
-            wp.copy(sched.current, x)
             vc.active.fill_(1)
-            vc.gate.fill_(1)
             vc.coefficient.fill_(1e-4)  # every cell steps
-            vc.line_coefficient.fill_(1e-4)
             points, weight = sched.current, sched.weight
             passes = {"measure": partial(sched.launch_measure, points, weight),
                       "volume": sched.measure_volume,

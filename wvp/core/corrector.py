@@ -19,7 +19,6 @@ from ..geometry import as_frames, device_topology, min_triangle_area, resolve_de
 from ..kernels import correction as ck
 from ..kernels import deformation as dk
 from ..kernels import layout as lk
-from ..kernels import line as ln
 from ..kernels import normals as nk
 from ..kernels import serial as sk
 from ..kernels import vertex_major as vm
@@ -314,7 +313,7 @@ class VolumeCorrector(_ChunkIO):
         device = resolve_device(device)
         # Load every kernel module now, on the constructing thread: correctors may then run on worker
         # threads, and two threads must never load one module (nor run a tiled kernel) at once.
-        for module in (vk, nk, ln, ck, sk, dk, lk, vm):
+        for module in (vk, nk, ck, sk, dk, lk, vm):
             wp.load_module(module, device=device)
         if settings.method == "local":
             from ..kernels import cluster as clk
@@ -412,14 +411,8 @@ class VolumeCorrector(_ChunkIO):
         self.bound_pos = wp.full(cells, 1.0e300, dtype=wp.float64, device=dev)
         self.cap_sums = z((F, loops, 5), wp.vec3d)
         self.floor = z(cells, wp.float64)
-        self.floor_sum = z(cells, wp.float64)  # Σ |6 vol_t| of the first move, for the floor
         self.flagged = z(cells, wp.int32)  # cells whose directions the safeguard scaled this pass
         self.pass_index = z(1, wp.int32)
-        # the line step (ln.line_control documents each)
-        self.line, self.line_steps, self.folds = z(cells, wp.int32), z(cells, wp.int32), z(cells, wp.int32)
-        self.line_a1, self.line_coefficient, self.line_safe = (z(cells, wp.float64) for _ in range(3))
-        self.line_trials = z((cells, 2), wp.vec2d)
-        self.gate, self.stepped = z(cells, wp.int32), z(cells, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
         self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count]
@@ -479,73 +472,77 @@ class VolumeCorrector(_ChunkIO):
         wp.launch(ck.step_control, dim=(F, shells),
                   inputs=[self.volume_sum[cells], self.denominator[cells], schedule.volume_scale,
                           self.loop_sum[:F], self.loop_cross[:F], dt.loop_offsets, dt.shell_loop_offsets,
-                          dt.loop_order, schedule.use_loop_sums, self.target, s.tolerance, self.floor_sum[cells],
+                          dt.loop_order, schedule.use_loop_sums, self.target, s.tolerance, self.floor[cells],
                           1 if s.mode == "wvp" else 0, self.pass_index, s.iterations, shells],
                   outputs=[self.active[cells], self.previous_error[cells], self.coefficient[cells],
                            self.volume_now[cells], self.volume_first[cells], self.iteration_count[:F],
-                           self.any_active, self.floor[cells]], device=self.device)
+                           self.any_active], device=self.device)
+
+    def cap_cubic(self, points: wp.array, gradients: wp.array, weight: wp.array, gradient_scale: float,
+                  frames: int) -> None:
+        """The caps' share of the exact step (``ck.cap_cubic``) for ``frames`` frames of [frame, slot]-indexed
+        ``points``, ``gradients`` (vec3 or vec3h) and ``weight``; nothing for closed meshes."""
+        if self.cap_slots is None:
+            return
+        dt = self.dt
+        wp.launch(ck.cap_cubic, dim=(self.cap_slots.shape[0], frames),
+                  inputs=[points, gradients, weight, gradient_scale, self.cap_slots, dt.loop_next, dt.slot_loop,
+                          dt.slot_shell, self.origin],
+                  outputs=[self.cap_sums], device=self.device)
 
     def wvp_pass(self, schedule, first: bool) -> None:
-        """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames (method §4).
-
-        The first measures the gradients and the volume of the input at once, runs the stop test and decides
-        how each cell leaves the input along that first direction (``ln.line_start``): by the exact step
-        solved there now (``step="exact"``) or by the line step's first trial (``step="line"``). A later one
-        moves the points (``schedule.step``: from the input, or from where they are), measures the moved cells'
-        volume (and a line trial's folds), runs the stop test and decides each cell's next move
-        (``ln.line_control``). The cells it gates (``gate``) measure their gradients and solve an exact step:
-        the linear step, the safeguard and the cubic (:meth:`exact_step`)."""
-        F, dev, shells, s = schedule.F, self.device, self.shell_count, self.settings
+        """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients
+        and the volume at once; a later one moves the points by the step the previous pass solved for and
+        checks the volume alone, and only the cells that step again (the stop test decides) measure their
+        gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
+        F = schedule.F
         if first:
-            schedule.measure(first=True)
+            schedule.measure()
             self.control(F, schedule=schedule)
-            wp.launch(ln.line_start, dim=(F, shells),
-                      inputs=[self.volume_now, self.target, self.denominator, 1 if s.step == "line" else 0, shells],
-                      outputs=[self.active, self.gate, self.line, self.line_a1, self.line_steps,
-                               self.line_coefficient, self.line_safe, self.any_active], device=dev)
         else:
-            wp.copy(self.stepped, self.active)
             schedule.step()
             schedule.measure_volume()
             self.control(F, schedule=schedule)
-            wp.launch(ln.line_control, dim=(F, shells),
-                      inputs=[self.volume_now, self.volume_first, self.target, s.tolerance, self.floor,
-                              tol.flip_margin, self.pass_index, s.iterations, shells, self.line_a1, self.stepped],
-                      outputs=[self.folds, self.line_trials, self.active, self.line, self.line_steps,
-                               self.line_coefficient, self.line_safe, self.gate, self.previous_error,
-                               self.iteration_count, self.any_active], device=dev)
-            schedule.measure(first=False)  # the gated cells only; their volume sums are not needed
+            schedule.measure()  # the stepping cells only; their volume sums are not needed
             for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
                 buffer.zero_()
-        if first and s.step == "line":
-            return  # no cell solves an exact step on the line step's first pass
-        wp.launch(ck.linear_step, dim=(F, shells),
-                  inputs=[self.volume_now, self.target, self.denominator, self.gate, shells],
-                  outputs=[self.active, self.coefficient], device=dev)
+        wp.launch(ck.linear_step, dim=(F, self.shell_count),
+                  inputs=[self.volume_now, self.target, self.denominator, self.shell_count],
+                  outputs=[self.active, self.coefficient], device=self.device)
         self.exact_step(F, schedule=schedule, first=first)
 
+    def cap_volume_terms(self, points: wp.array, frames: int) -> None:
+        """The virtual caps' volume sums (``ck.cap_volume_terms``) of ``frames`` frames of [frame, slot]-indexed
+        ``points``; nothing for closed meshes."""
+        if self.cap_slots is None or frames == 0:
+            return
+        dt = self.dt
+        wp.launch(ck.cap_volume_terms, dim=(self.cap_slots.shape[0], frames),
+                  inputs=[points, self.cap_slots, dt.loop_next, dt.slot_loop, dt.slot_shell, self.origin],
+                  outputs=[self.loop_sum, self.loop_cross], device=self.device)
+
     def exact_step(self, F: int, *, schedule, first: bool) -> None:
-        """The exact step of the gated cells (wvp mode), after the stop test: the schedule's cubic stage 0
+        """The exact step of the stepping cells (wvp mode), after the stop test: the schedule's cubic stage 0
         (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors where a sliver would hold the
         linear step back), the scaled directions, stage 1 again along them for the flagged cells, the caps'
-        share, then the step sizes (:meth:`solve`); at the input on the first pass."""
+        share, then the step sizes (:meth:`solve`)."""
         schedule.launch_cubic(0, first)
         schedule.launch_scale()
         wp.launch(ck.reset_flagged, dim=F * self.shell_count,
                   inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
         schedule.launch_cubic(1, first)
-        schedule.cap_cubic(first)
+        schedule.cap_cubic()
         self.solve(F)
 
     def solve(self, F: int) -> None:
-        """The exact step sizes of the gated cells of the ``F`` frames (``ck.solve_step``; after the schedule's
-        cubic pass)."""
+        """The exact step sizes of the stepping cells of the ``F`` frames (``ck.solve_step``; after the
+        schedule's cubic pass), and on the first pass the float32 floors."""
         dt = self.dt
         wp.launch(ck.solve_step, dim=(F, self.shell_count),
                   inputs=[self.volume_now, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
                           self.cap_sums, dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, tol.flip_margin,
-                          self.shell_count, self.gate, self.line],
-                  outputs=[self.coefficient, self.line_coefficient, self.flagged], device=self.device)
+                          self.pass_index, self.shell_count, self.active],
+                  outputs=[self.coefficient, self.floor, self.flagged], device=self.device)
 
     def _next_pass(self) -> None:
         """A pass after the first (the body of the loop, also inside a CUDA graph)."""
@@ -575,10 +572,9 @@ class VolumeCorrector(_ChunkIO):
         if F > self.max_frames:
             raise ValueError(f"chunk of {F} frames exceeds max_frames={self.max_frames}")
         for buffer in (self.coefficient, self.volume_sum, self.denominator, self.loop_sum, self.loop_cross,
-                       self.iteration_count, self.floor, self.floor_sum, self.folds, self.pass_index):
+                       self.iteration_count, self.floor, self.pass_index):
             buffer.zero_()
         self.active.fill_(1)
-        self.gate.fill_(1)  # the first pass measures every cell
         self.previous_error.fill_(np.inf)
         first_reference = first_reference if first_reference is not None else self.rest_slots
         weight = None
@@ -591,8 +587,8 @@ class VolumeCorrector(_ChunkIO):
         sched.run_pass(True)
         if self.early_exit:  # until no frame steps again (a conditional node inside a CUDA graph)
             wp.capture_while(self.any_active, self._next_pass)
-        else:  # fixed work: every pass runs, a converged frame steps by zero (at least one: see ln.line_start)
-            for _ in range(max(self.settings.iterations, 1)):
+        else:  # fixed work: every pass runs, a converged frame steps by zero
+            for _ in range(self.settings.iterations):
                 self._next_pass()
         return sched.points()
 

@@ -76,39 +76,14 @@ class Schedule:
 
     def run_pass(self, first: bool) -> None:
         """One pass: the step the previous pass solved for (none when ``first``), the measuring pass,
-        ``corrector.control`` and, in wvp mode, the next move. The wvp schedules share
+        ``corrector.control`` and, in wvp mode, the next exact step. The wvp schedules share
         :meth:`VolumeCorrector.wvp_pass` and implement its parts (``step``, ``measure``, ``measure_volume``,
-        ``launch_cubic``, ``launch_scale``, ``cap_cubic``); they do not copy the input before the first pass:
-        it is measured where it lies, and the first move writes every frame's points from it."""
+        ``launch_cubic``, ``launch_scale``, ``cap_cubic``)."""
         self.vc.wvp_pass(self, first)
 
     def points(self) -> wp.array:
         """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
         raise NotImplementedError
-
-    def cap_cubic_sums(self, points: wp.array, gradients: wp.array, weight: wp.array, gradient_scale: float,
-                       frames: int) -> None:
-        """The caps' share of the exact step (``ck.cap_cubic``) for ``frames`` frames of [frame, slot]-indexed
-        ``points``, ``gradients`` (vec3 or vec3h) and ``weight``; nothing for closed meshes."""
-        vc = self.vc
-        if vc.cap_slots is None:
-            return
-        dt = vc.dt
-        wp.launch(ck.cap_cubic, dim=(vc.cap_slots.shape[0], frames),
-                  inputs=[points, gradients, weight, gradient_scale, vc.cap_slots, dt.loop_next, dt.slot_loop,
-                          dt.slot_shell, vc.origin],
-                  outputs=[vc.cap_sums], device=vc.device)
-
-    def cap_volume_terms(self, points: wp.array, frames: int) -> None:
-        """The virtual caps' volume sums (``ck.cap_volume_terms``) of ``frames`` frames of [frame, slot]-indexed
-        ``points``; nothing for closed meshes."""
-        vc = self.vc
-        if vc.cap_slots is None or frames == 0:
-            return
-        dt = vc.dt
-        wp.launch(ck.cap_volume_terms, dim=(vc.cap_slots.shape[0], frames),
-                  inputs=[points, vc.cap_slots, dt.loop_next, dt.slot_loop, dt.slot_shell, vc.origin],
-                  outputs=[vc.loop_sum, vc.loop_cross], device=vc.device)
 
 
 class _FrameMajorBuffers(Schedule):
@@ -124,41 +99,25 @@ class _FrameMajorBuffers(Schedule):
 
     def begin(self, x, frames, weight):
         self.x, self.F, self.weight = x, frames, weight
+        wp.copy(self.p_a[:frames], x)
 
     def points(self):
         return self.p_a[: self.F]
 
-    def source(self, first: bool) -> wp.array:
-        """The points a measuring pass reads: the input on the first pass, else the stepped points."""
-        return self.x if first else self.p_a[: self.F]
-
-    def step_inputs(self) -> list:
-        """The inputs of a move (``ck.apply_step``, ``sk.serial_step``)."""
-        vc, dt, F = self.vc, self.vc.dt, self.F
-        return [self.x, self.g_a[:F], vc.coefficient, vc.line_coefficient, self.weight, dt.block_shell, vc.active,
-                vc.line, vc.pass_index, vc.shell_count]
-
-    def volume_inputs(self) -> list:
-        """The inputs of a volume pass after a move (``ck.volume``, ``sk.serial_volume``)."""
-        vc, dt = self.vc, self.vc.dt
-        return [self.p_a[: self.F], self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, vc.line,
-                vc.line_coefficient, vc.line_safe, vc.pass_index, vc.shell_count]
-
-    def cap_cubic(self, first: bool) -> None:
+    def cap_cubic(self) -> None:
         """The caps' share of the exact step (open shells only)."""
         F = self.F
-        self.cap_cubic_sums(self.source(first), self.g_a[:F], self.weight, 1.0, F)
+        self.vc.cap_cubic(self.p_a[:F], self.g_a[:F], self.weight, 1.0, F)
 
     def cap_volume(self) -> None:
         """The caps' volume sums of a volume-only pass (open shells only)."""
-        self.cap_volume_terms(self.p_a[: self.F], self.F)
+        self.vc.cap_volume_terms(self.p_a[: self.F], self.F)
 
     def cubic_inputs(self, stage: int, first: bool) -> list:
-        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage`` (at the input on the
-        first pass)."""
+        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage``."""
         vc, dt, F = self.vc, self.vc.dt, self.F
-        return [self.source(first), self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
-                vc.origin, vc.gate, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
+        return [self.p_a[:F], self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
+                vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
 
     def cubic_outputs(self) -> list:
         vc = self.vc
@@ -173,21 +132,23 @@ class FrameMajor(_FrameMajorBuffers):
 
     def step(self) -> None:
         vc, F = self.vc, self.F
-        wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count), inputs=self.step_inputs(), outputs=[self.p_a[:F]],
-                  device=vc.device)
+        wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count),
+                  inputs=[self.g_a[:F], vc.coefficient, self.weight, vc.dt.block_shell, vc.shell_count],
+                  outputs=[self.p_a[:F]], device=vc.device)
 
-    def measure(self, first: bool) -> None:
+    def measure(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         wp.launch(ck.measure, dim=(F, dt.slot_count),
-                  inputs=[self.source(first), self.weight, dt.incidence_offsets, dt.incidence_pairs,
-                          dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, vc.gate, vc.shell_count],
+                  inputs=[self.p_a[:F], self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell,
+                          vc.origin, dt.loop_next, dt.slot_loop, vc.active, vc.shell_count],
                   outputs=[self.g_a[:F], vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
                   block_dim=BLOCK_DIM, device=vc.device)
 
     def measure_volume(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(ck.volume, dim=(F, dt.layout.triangle_slot_count), inputs=self.volume_inputs(),
-                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], block_dim=BLOCK_DIM, device=vc.device)
+        wp.launch(ck.volume, dim=(F, dt.layout.triangle_slot_count),
+                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], block_dim=BLOCK_DIM, device=vc.device)
         self.cap_volume()
 
     def launch_cubic(self, stage: int, first: bool) -> None:
@@ -210,31 +171,36 @@ class Serial(_FrameMajorBuffers):
     name = "serial"
     volume_scale = 1.0  # the scatter and the volume pass sum the volume itself
 
+    def begin(self, x, frames, weight):
+        super().begin(x, frames, weight)
+        self.g_a[:frames].zero_()  # the scatter adds into it (the steps clear it afterwards)
+
     def blocks(self, count: int) -> tuple:
         return (self.F, count // BLOCK_DIM)
 
     def step(self) -> None:
-        vc, F = self.vc, self.F
-        wp.launch(sk.serial_step, dim=self.blocks(vc.dt.slot_count), inputs=self.step_inputs(),
+        # the step also clears g for the scatter
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
+                  inputs=[self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
                   outputs=[self.p_a[:F]], device=vc.device)
 
-    def measure(self, first: bool) -> None:
+    def measure(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        points, grads, shells = self.source(first), self.g_a[:F], vc.shell_count
-        wp.launch(sk.serial_clear_gradients, dim=self.blocks(dt.slot_count),
-                  inputs=[vc.gate, dt.block_shell, shells], outputs=[grads], device=vc.device)
+        points, grads, shells = self.p_a[:F], self.g_a[:F], vc.shell_count
         wp.launch(sk.serial_scatter, dim=self.blocks(dt.layout.triangle_slot_count),
-                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.gate, shells],
+                  inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells],
                   outputs=[grads, vc.volume_sum], device=vc.device)
         wp.launch(sk.serial_vertex_sums, dim=self.blocks(dt.slot_count),
                   inputs=[points, grads, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop,
-                          vc.gate, shells],
+                          vc.active, shells],
                   outputs=[vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
 
     def measure_volume(self) -> None:
-        vc, dt = self.vc, self.vc.dt
-        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count), inputs=self.volume_inputs(),
-                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
+        vc, dt, F = self.vc, self.vc.dt, self.F
+        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
+                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], device=vc.device)
         self.cap_volume()
 
     def launch_cubic(self, stage: int, first: bool) -> None:

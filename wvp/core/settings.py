@@ -18,7 +18,6 @@ MEASURES = ("frobenius", "strain")
 WEIGHTINGS = ("complement", "direct")
 INFLUENCES = ("none", "cluster", "paper", "falloff")
 SOLVERS = ("joint", "cluster")
-STEPS = ("exact", "line")
 #: The VRG seedings of the local method's clusters (:mod:`wvp.cluster`).
 SEEDINGS = ("farthest", "random")
 
@@ -73,10 +72,6 @@ class CorrectionSettings:
             every cluster's volume, beyond the thesis) or ``"cluster"`` (each cluster's own step, the thesis); wvp
             mode only: ``mode="paper"`` always takes Eq. 4.2's own step per cluster, so its solver resolves to
             ``"cluster"`` on construction whichever is given (what a report records is what ran).
-        step: how the global and deformation methods reach a step along their first direction (wvp mode):
-            ``"exact"`` (the cubic pass: the exact step, its safeguard bounds solved before the move) or
-            ``"line"`` (the line step: trial moves along the direction whose volumes fit the cubic, each
-            checked for folds as it moves; back to the exact step where one folds). docs/method.md §4.
     """
 
     method: str = "global"
@@ -92,7 +87,6 @@ class CorrectionSettings:
     seeding: str = "farthest"
     cluster_seed: int = 0
     solver: str = "joint"
-    step: str = "exact"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -121,8 +115,7 @@ class CorrectionSettings:
             if not _is_int(value) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
             object.__setattr__(self, name, int(value))
-        for name, choices in (("influence", INFLUENCES), ("seeding", SEEDINGS), ("solver", SOLVERS),
-                              ("step", STEPS)):
+        for name, choices in (("influence", INFLUENCES), ("seeding", SEEDINGS), ("solver", SOLVERS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         if self.mode == "paper":
@@ -209,7 +202,7 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
     """Add the flags of every :class:`CorrectionSettings` field to ``parser`` (``--method``, ``--mode``,
     ``--reference`` unless ``reference=False``, ``--iterations``, ``--tolerance``, ``--deformation-measure``,
     ``--deformation-weighting``, and the local method's ``--clusters``, ``--smooth``, ``--influence``,
-    ``--seeding``, ``--cluster-seed``, ``--solver``, and ``--step``), defaults shown; read them back with :func:`settings_from_args`."""
+    ``--seeding``, ``--cluster-seed``, ``--solver``), defaults shown; read them back with :func:`settings_from_args`."""
     d = CorrectionSettings()
     parser.add_argument("--method", choices=METHODS, default=d.method,
                         help="global (along the volume gradient), deformation-weighted, or local (per deformation "
@@ -246,9 +239,6 @@ def add_correction_args(parser: argparse.ArgumentParser, *, reference: bool = Tr
     parser.add_argument("--solver", choices=SOLVERS, default=d.solver,
                         help="local method, wvp mode: the joint k x k solve, or each cluster's own step (thesis; "
                         "paper mode always steps per cluster; default %(default)s)")
-    parser.add_argument("--step", choices=STEPS, default=d.step,
-                        help="global and deformation methods, wvp mode: the exact step (the cubic pass) or the line "
-                        "step (trial moves whose volumes fit the cubic, checked for folds; default %(default)s)")
 
 
 def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
@@ -257,5 +247,4 @@ def settings_from_args(args: argparse.Namespace) -> CorrectionSettings:
         method=args.method, mode=args.mode, reference=getattr(args, "reference", "rest"),
         iterations=args.iterations, tolerance=args.tolerance, deformation_measure=args.deformation_measure,
         deformation_weighting=args.deformation_weighting, clusters=args.clusters, smooth=args.smooth,
-        influence=args.influence, seeding=args.seeding, cluster_seed=args.cluster_seed, solver=args.solver,
-        step=args.step)
+        influence=args.influence, seeding=args.seeding, cluster_seed=args.cluster_seed, solver=args.solver)

@@ -64,47 +64,42 @@ class VertexMajor(Schedule):
 
     def launch_measure(self, points: wp.array, weight: wp.array) -> None:
         """One measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32 [slots, 1 or padded])
-        of the gated cells: the float16 directions and the [frame, shell] volume and denominator sums."""
+        of the stepping cells: the float16 directions and the [frame, shell] volume and denominator sums."""
         vc, dt, padded = self.vc, self.vc.dt, points.shape[1]
         wp.launch(vm.measure, dim=self.measure_threads(padded),
                   inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, vc.origin, vc.shell_count,
-                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.gate],
+                          1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.active],
                   outputs=[self.view(self.g_a, padded), vc.volume_sum, vc.denominator],
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
-        self.cap_volume_terms(points.transpose((1, 0)), self.F)
+        vc.cap_volume_terms(points.transpose((1, 0)), self.F)
 
     def launch_apply(self, points: wp.array, weight: wp.array) -> None:
-        """One move of ``points`` (arrays as in :meth:`launch_measure`): from the input or in place."""
+        """One step ``points += t d`` in place (arrays as in :meth:`launch_measure`)."""
         vc, padded = self.vc, points.shape[1]
         wp.launch(vm.apply_step, dim=points.shape,
-                  inputs=[self.x, self.view(self.g_a, padded), vc.coefficient, vc.line_coefficient, weight,
-                          self.chunk_shell, vc.active, vc.line, vc.pass_index, vc.shell_count, self.length_scale],
+                  inputs=[self.view(self.g_a, padded), vc.coefficient, weight, self.chunk_shell, vc.shell_count,
+                          self.length_scale],
                   outputs=[points], device=vc.device)
 
     def step(self) -> None:
         self.launch_apply(self.current, self.weight)
 
-    def measure(self, first: bool) -> None:
-        self.launch_measure(self.source(first), self.weight)
-
-    def source(self, first: bool) -> wp.array:
-        """The points a pass reads: the input on the first pass, else the moved points."""
-        return self.x if first else self.current
+    def measure(self) -> None:
+        self.launch_measure(self.current, self.weight)
 
     def measure_volume(self) -> None:
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.volume, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.current, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
-                          vc.line, vc.line_coefficient, vc.line_safe, vc.pass_index, vc.shell_count],
-                  outputs=[vc.volume_sum, vc.floor_sum, vc.folds], device=vc.device)
-        self.cap_volume_terms(self.current.transpose((1, 0)), self.F)
+                  inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                  outputs=[vc.volume_sum], device=vc.device)
+        vc.cap_volume_terms(self.current.transpose((1, 0)), self.F)
 
     def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.source(first), self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
-                          dt.triangle_block_shell, vc.origin, vc.gate, vc.coefficient, stage, 1 if first else 0,
+                  inputs=[self.current, self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
+                          dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
                   outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
                   device=vc.device)
@@ -117,11 +112,11 @@ class VertexMajor(Schedule):
                   inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count],
                   outputs=[self.view(self.g_a, self.padded)], device=vc.device)
 
-    def cap_cubic(self, first: bool) -> None:
+    def cap_cubic(self) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
         grads = self.view(self.g_a, self.padded)
-        self.cap_cubic_sums(self.source(first).transpose((1, 0)), grads.transpose((1, 0)),
-                            self.weight.transpose((1, 0)), self.length_scale**2, self.padded)
+        self.vc.cap_cubic(self.current.transpose((1, 0)), grads.transpose((1, 0)), self.weight.transpose((1, 0)),
+                          self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
 
@@ -130,6 +125,7 @@ class VertexMajor(Schedule):
         vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[1]
         self.x, self.F, self.padded = x, frames, padded
         self.current = self.view(self.p_a, padded)
+        wp.copy(self.current, x)
         self.weight = vc.mask.reshape((S, 1))
         if weight is not None:
             self.weight = self.view(self.weight_vm, padded)

@@ -18,7 +18,6 @@ from typing import Any
 import warp as wp
 
 from ..tolerances import BLOCK_DIM, tol
-from .line import LINE_INPUT, LINE_REACH, measured_cell, move_from_input
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
@@ -29,7 +28,6 @@ from .terms import (
     denominator_term,
     exact_step,
     gradient,
-    line_folds,
     normal_motion,
     paper_step,
     side_bound,
@@ -45,6 +43,23 @@ FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
 #: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
 #: coefficients along ``d``, float64).
 CUBIC_TERMS = wp.constant(4)
+
+
+@wp.func
+def stepped_point(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    f: int,
+    wf: int,
+    j: int,
+    t: float,
+) -> wp.vec3:
+    """``p_j + t w_j g_j`` (``p_j`` when ``t = 0``)."""
+    p = points[f, j]
+    if t == 0.0:
+        return p
+    return p + (t * weight[wf, j]) * gradients[f, j]
 
 
 @wp.kernel
@@ -88,8 +103,7 @@ def measure(
         pair = incidence_pairs[k]
         n += wp.cross(wp.vec3d(points[f, pair[0]] - p), wp.vec3d(points[f, pair[1]] - p))
     g = gradient(n)
-    if end > begin:  # a skipped cell's directions stay (a line step goes on along them)
-        gradients[f, i] = wp.vec3(g)
+    gradients[f, i] = wp.vec3(g)
     vol_term = wp.float64(0.0)
     den_term = wp.float64(0.0)
     if end > begin:
@@ -162,12 +176,14 @@ def add_cubic(cubic_sum: wp.array(dtype=wp.float64), bound_neg: wp.array(dtype=w
 
 
 @wp.func
-def stage_cell(stage: int, active: wp.array(dtype=wp.int32), flagged: wp.array(dtype=wp.int32), cell: int) -> bool:
-    """Whether a cubic launch of ``stage`` covers ``cell``: stage 0 the cells that solve an exact step this pass
-    (``active``, the corrector's ``gate``), stage 1 the cells whose directions stage 0 scaled."""
+def stage_cell(stage: int, every_frame: int, active: wp.array(dtype=wp.int32), flagged: wp.array(dtype=wp.int32),
+               cell: int):
+    """Whether a cubic launch of ``stage`` covers ``cell`` and whether that cell steps: stage 0 every
+    stepping cell (and with ``every_frame`` every cell: the first pass's floors), stage 1 the cells whose
+    directions stage 0 scaled."""
     if stage == 0:
-        return active[cell] != 0
-    return flagged[cell] != 0
+        return every_frame != 0 or active[cell] != 0, active[cell]
+    return flagged[cell] != 0, 1
 
 
 @wp.func
@@ -192,7 +208,7 @@ def cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    at_input: int,
+    every_frame: int,
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -203,8 +219,7 @@ def cubic(
     """The exact step's sums over the real triangles along ``d = w g``: ``cubic_sum[cell] += (c₁, c₂, c₃,
     Σ|c₀|)`` (block-reduced) and the cell's no-flip bounds (``bound_neg`` max, ``bound_pos`` min).
 
-    ``at_input``: ``points`` are the input (the first pass), the normals' reference. Stage 0
-    (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
+    Stage 0 (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
     triangles that would hold the linear step ``coefficient[cell]`` back and flags their cell; the host then
     scales those directions (``scale_directions``), clears the flagged cells' sums (``reset_flagged``) and
     runs stage 1 on them. ``reference``: the input points [frames, slots]. Launch
@@ -215,7 +230,8 @@ def cubic(
     terms = wp.vec4d()
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     tri = triangle_slots[t]
-    if tri[0] >= 0 and stage_cell(stage, active, flagged, cell):
+    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    if tri[0] >= 0 and covered:
         wf = 0
         if weight.shape[0] > 1:
             wf = f
@@ -226,7 +242,8 @@ def cubic(
         terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-            input_normal(reference, 1, f, ia, ib, ic, 1, at_input), origin[shell], 1, coefficient[cell], at_input)
+            input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), origin[shell], stepping,
+            coefficient[cell], every_frame)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS
@@ -318,46 +335,23 @@ def scale_directions(
 @wp.kernel
 def volume(
     points: wp.array2d(dtype=wp.vec3),
-    reference: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    line_coefficient: wp.array(dtype=wp.float64),
-    line_safe: wp.array(dtype=wp.float64),
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     volume3: wp.array(dtype=wp.float64),
-    floor_sum: wp.array(dtype=wp.float64),
-    folds: wp.array(dtype=wp.int32),
 ):
-    """The volume-only pass after a move, for the cells :func:`wvp.kernels.line.measured_cell` names:
-    ``volume3[cell] += 3 Vol`` of the real triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)``, and on the first move
-    ``floor_sum`` += ``Σ |(a - o)·(b - a) × (c - a)|`` (both block-reduced; ``cap_volume_terms`` adds the caps), and for a line
-    trial the triangles that fold against the input ``reference`` (:func:`wvp.kernels.terms.line_folds`).
-    Launch ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
+    """A volume-only measuring pass (the passes after a step): ``volume3[cell] += 3 Vol`` of the real
+    triangles, ``1/2 Σ (a - o)·(b - a) × (c - a)`` (block-reduced; ``cap_volume_terms`` adds the caps). Launch
+    ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
     f, t = wp.tid()
     shell = triangle_block_shell[t // BLOCK]
-    cell = f * shell_count + shell
     tri = triangle_slots[t]
     v = wp.float64(0.0)
-    m = wp.float64(0.0)
-    how = measured_cell(active, line, line_coefficient, line_safe, pass_index[0], cell)
-    if tri[0] >= 0 and how != 0:
-        pa = points[f, tri[0]]
-        pb = points[f, tri[1]]
-        pc = points[f, tri[2]]
-        v6 = triangle_volume6(pa, pb, pc, wp.vec3(origin[shell]))
-        m = wp.abs(v6)
-        if how >= 2:
-            v = v6 * wp.float64(0.5)
-        if how == 3 and line_folds(reference[f, tri[0]], reference[f, tri[1]], reference[f, tri[2]], pa, pb, pc,
-                                   LINE_REACH) != 0:
-            wp.atomic_add(folds, cell, 1)
-    wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(v)), offset=cell)
-    if pass_index[0] == 1:  # the floor: the first move's terms
-        wp.tile_atomic_add(floor_sum, wp.tile_sum(wp.tile(m)), offset=cell)
+    if tri[0] >= 0:
+        o = wp.vec3(origin[shell])
+        v = triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o) * wp.float64(0.5)
+    wp.tile_atomic_add(volume3, wp.tile_sum(wp.tile(v)), offset=f * shell_count + shell)
 
 
 @wp.kernel
@@ -385,27 +379,23 @@ def linear_step(
     volume_now: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
-    gate: wp.array(dtype=wp.int32),
     shell_count: int,
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
 ):
-    """wvp mode, for the cells that solve an exact step this pass (``gate``), after their gradients:
-    ``coefficient = ΔV / Σ w |g|²`` (the linear step, which the safeguard's factors are measured against;
-    ``ΔV`` from ``volume_now``); a cell with nothing to move
-    (``Σ w |g|² ≤ 0``) stops. Clears the denominator. Launch ``[frames, shells]``."""
+    """wvp mode, after the stepping cells' gradients: ``coefficient = ΔV / Σ w |g|²`` (the linear step, which
+    the safeguard's factors are measured against); a cell with nothing to move (``Σ w |g|² ≤ 0``) stops.
+    Clears the denominator. Launch ``[frames, shells]``."""
     f, s = wp.tid()
     cell = f * shell_count + s
     den = denominator[cell]
     denominator[cell] = wp.float64(0.0)
-    if gate[cell] == 0:
-        return
     c = wp.float64(0.0)
-    if den > wp.float64(0.0):
-        c = (target[s] - volume_now[cell]) / den
-    else:
-        active[cell] = 0
-        gate[cell] = 0
+    if active[cell] != 0:
+        if den > wp.float64(0.0):
+            c = (target[s] - volume_now[cell]) / den
+        else:
+            active[cell] = 0
     coefficient[cell] = c
 
 
@@ -422,7 +412,7 @@ def step_control(
     use_loop_sums: int,
     target: wp.array(dtype=wp.float64),
     tolerance: wp.float64,
-    floor_sum: wp.array(dtype=wp.float64),
+    floor: wp.array(dtype=wp.float64),
     stall_stop: int,
     pass_index: wp.array(dtype=wp.int32),
     iterations: int,
@@ -434,7 +424,6 @@ def step_control(
     volume_first: wp.array(dtype=wp.float64),
     iteration_count: wp.array(dtype=wp.int32),
     any_active: wp.array(dtype=wp.int32),
-    floor: wp.array(dtype=wp.float64),
 ):
     """Per [frame, shell]: finish the volume of measuring pass ``k = pass_index[0]`` and decide whether to
     step again; for paper mode (``stall_stop = 0``) also set its ``c = ΔV / denominator`` and stop a cell
@@ -443,11 +432,8 @@ def step_control(
     Launch ``[frames, shells]``. ``Vol = volume_scale · volume_sum`` plus, with ``use_loop_sums``, the cap
     volumes ``1/3 (Σ(b - o) / L) · (1/2 Σ b_{i+1} × b_i)``. A shell stops at
     ``|ΔV| / |V⁰| ≤ max(tolerance, floor)``, on pass ``iterations``, when the denominator vanishes, or
-    (``stall_stop``, wvp mode) when the error did not fall. Only a cell measured this pass (every cell on the
-    first, then the cells that stepped: ``active``) takes the new volume; on pass 1 the cell's float32 floor
-    ``ε₃₂ Σ|6 vol_t| / (6 |V⁰|)`` comes from ``floor_sum`` (the first line step sums it for every cell). It
-    zeroes the accumulators it read and sets ``any_active[0] = 1`` while some cell will step again (the host
-    or a graph loop stops when it stays 0).
+    (``stall_stop``, wvp mode) when the error did not fall. It zeroes the accumulators it read and sets
+    ``any_active[0] = 1`` while some cell will step again (the host or a graph loop stops when it stays 0).
     """
     f, s = wp.tid()
     k = pass_index[0]
@@ -461,21 +447,15 @@ def step_control(
             loop_sum[f, loop] = wp.vec3d()
             loop_cross[f, loop] = wp.vec3d()
     volume_sum[cell] = wp.float64(0.0)
-    if k == 1:
-        floor[cell] = wp.float64(FLOAT32_EPSILON) * floor_sum[cell] / (wp.float64(6.0) * wp.abs(target[s]))
-    floor_sum[cell] = wp.float64(0.0)
     den = denominator[cell]
     if stall_stop == 0:  # wvp mode: linear_step reads and clears it
         denominator[cell] = wp.float64(0.0)
-    act = active[cell]
-    if k == 0 or act != 0:
-        volume_now[cell] = vol
-    else:
-        vol = volume_now[cell]
+    volume_now[cell] = vol
     if k == 0:
         volume_first[cell] = vol
     dv = target[s] - vol
     err = wp.abs(dv) / wp.abs(target[s])
+    act = active[cell]
     if act != 0:
         if err <= wp.max(tolerance, floor[cell]) or k >= iterations:
             act = 0
@@ -506,24 +486,24 @@ def solve_step(
     shell_loop_offsets: wp.array(dtype=wp.int32),
     loop_order: wp.array(dtype=wp.int32),
     margin: wp.float64,
+    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
-    gate: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
-    line_coefficient: wp.array(dtype=wp.float64),
+    floor: wp.array(dtype=wp.float64),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``; clears the cell's flag): the step size ``t`` of a
-    cell that solves an exact step this pass (``gate``; :func:`wvp.kernels.terms.exact_step` on
-    ``V(t) = V + a₁t + a₂t² + a₃t³``, ``aᵢ = cᵢ / 6``, caps included) into
-    ``coefficient``, or for a ``LINE_INPUT`` cell (solved at the input, the first pass) into ``line_coefficient``; the other
-    cells keep theirs. Clears the sums it read. Launch ``[frames, shells]``."""
+    """Per [frame, shell] after ``cubic`` (and ``cap_cubic``; clears the cell's flag): the step size ``t`` of a stepping cell
+    (:func:`wvp.kernels.terms.exact_step` on ``V(t) = V + a₁t + a₂t² + a₃t³``, ``aᵢ = cᵢ / 6``, caps
+    included), 0 otherwise, into ``coefficient``; on the first pass (``pass_index[0] = 0``) the cell's float32
+    floor ``ε₃₂ Σ|terms| / |V⁰|``. Clears the sums it read. Launch ``[frames, shells]``."""
     f, s = wp.tid()
     cell = f * shell_count + s
     base = cell * CUBIC_TERMS
     c1 = cubic_sum[base]
     c2 = cubic_sum[base + 1]
     c3 = cubic_sum[base + 2]
+    magnitude = cubic_sum[base + 3]
     for q in range(shell_loop_offsets[s], shell_loop_offsets[s + 1]):
         loop = loop_order[q]
         count = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
@@ -536,15 +516,14 @@ def solve_step(
             cap_sums[f, loop, j] = wp.vec3d()
     for q in range(4):
         cubic_sum[base + q] = wp.float64(0.0)
-    if gate[cell] != 0:
+    if pass_index[0] == 0:
+        floor[cell] = wp.float64(FLOAT32_EPSILON) * magnitude / (wp.float64(6.0) * wp.abs(target[s]))
+    t = wp.float64(0.0)
+    if active[cell] != 0:
         sixth = wp.float64(1.0) / wp.float64(6.0)
         t = exact_step(target[s] - volume_now[cell], c1 * sixth, c2 * sixth, c3 * sixth, bound_neg[cell],
                        bound_pos[cell], margin)
-        if line[cell] == LINE_INPUT:
-            line_coefficient[cell] = t
-            coefficient[cell] = wp.float64(0.0)
-        else:
-            coefficient[cell] = t
+    coefficient[cell] = t
     bound_neg[cell] = wp.float64(-1.0e300)
     bound_pos[cell] = wp.float64(1.0e300)
     flagged[cell] = 0
@@ -575,41 +554,22 @@ def paper_update(
     points[f, i] = points[f, i] + paper_step(c, weight[wf, i], normal_dot_gradient[f, i], normals[f, i])
 
 
-@wp.func
-def moved_point(x: wp.vec3, p: wp.vec3, d: wp.vec3, how: int, line_t: wp.float64, t: wp.float64) -> wp.vec3:
-    """A slot's point after a move (:func:`wvp.kernels.line.move_from_input`'s ``how``): ``x + t d`` from the
-    input ``x`` by ``line_t``, else ``p + t d`` from where it is (``p`` when ``t = 0``), ``d = w g``."""
-    if how != 0:
-        return x + wp.float32(line_t) * d
-    if t == wp.float64(0.0):
-        return p
-    return p + wp.float32(t) * d
-
-
 @wp.kernel
 def apply_step(
-    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
-    line_coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """Move the points (:func:`moved_point`): a cell that moves from the input ``reference`` to ``x + t w g``
-    (``t = line_coefficient``), any other by ``t = coefficient`` in place. Launch [frames, slots]."""
+    """``points += t w g`` in place (``t`` the cell's step size). Launch [frames, slots]."""
     f, i = wp.tid()
     wf = 0
     if weight.shape[0] > 1:
         wf = f
-    cell = f * shell_count + block_shell[i // BLOCK]
-    how = move_from_input(active, line, pass_index[0], cell)
-    points[f, i] = moved_point(reference[f, i], points[f, i], weight[wf, i] * gradients[f, i], how,
-                               line_coefficient[cell], coefficient[cell])
+    t = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
+    points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
 
 
 wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3)})

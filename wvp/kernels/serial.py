@@ -12,55 +12,30 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import add_cubic, input_normal, lower_factors, moved_point, stage_cell, triangle_step_terms
+from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import fixed_deformation, incident_mean
 from .layout import displaced_point, gathered_point
-from .line import LINE_REACH, measured_cell, move_from_input
-from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, line_folds, triangle_volume6
+from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
 from .volume import BLOCK
 
 
 @wp.kernel
 def serial_step(
-    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
-    line_coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``correction.apply_step`` for the block's slots (a block that does not move is left alone)."""
+    """``points += t w g`` in place for the block's slots, then clear ``g`` for the next scatter."""
     f, b = wp.tid()
-    cell = f * shell_count + block_shell[b]
-    how = move_from_input(active, line, pass_index[0], cell)
-    t = coefficient[cell]
-    if how == 0 and t == wp.float64(0.0):
-        return
-    line_t = line_coefficient[cell]
+    t = wp.float32(coefficient[f * shell_count + block_shell[b]])
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     for i in range(b * BLOCK, (b + 1) * BLOCK):
-        points[f, i] = moved_point(reference[f, i], points[f, i], weight[wf, i] * gradients[f, i], how, line_t, t)
-
-
-@wp.kernel
-def serial_clear_gradients(
-    active: wp.array(dtype=wp.int32),
-    block_shell: wp.array(dtype=wp.int32),
-    shell_count: int,
-    gradients: wp.array2d(dtype=wp.vec3),
-):
-    """``g = 0`` for the block's slots of the cells about to be measured (``serial_scatter`` adds into it)."""
-    f, b = wp.tid()
-    if active[f * shell_count + block_shell[b]] == 0:
-        return
-    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
         gradients[f, i] = wp.vec3()
 
 
@@ -135,52 +110,23 @@ def serial_vertex_sums(
 @wp.kernel
 def serial_volume(
     points: wp.array2d(dtype=wp.vec3),
-    reference: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    line_coefficient: wp.array(dtype=wp.float64),
-    line_safe: wp.array(dtype=wp.float64),
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     volume: wp.array(dtype=wp.float64),
-    floor_sum: wp.array(dtype=wp.float64),
-    folds: wp.array(dtype=wp.int32),
 ):
-    """``correction.volume`` for the block's triangles (``volume[cell] += Vol``, the scale of ``serial_scatter``
-    unlike the frame-major 3 Vol; one atomic per sum)."""
+    """The volume-only pass for the block's triangles: ``volume[cell] += Vol`` of its real triangles (one
+    atomic; the same scale as ``serial_scatter``, unlike the frame-major ``correction.volume``'s 3 Vol)."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
-    cell = f * shell_count + shell
-    how = measured_cell(active, line, line_coefficient, line_safe, pass_index[0], cell)
-    if how == 0:
-        return
-    first_move = pass_index[0] == 1
     o = wp.vec3(origin[shell])
     acc = wp.float64(0.0)
-    mag = wp.float64(0.0)
-    count = wp.int32(0)
-    for k in range(b * BLOCK, (b + 1) * BLOCK):
-        tri = triangle_slots[k]
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
         if tri[0] >= 0:
-            pa = points[f, tri[0]]
-            pb = points[f, tri[1]]
-            pc = points[f, tri[2]]
-            v6 = triangle_volume6(pa, pb, pc, o)
-            acc += v6
-            if first_move:
-                mag += wp.abs(v6)
-            if how == 3:
-                count += line_folds(reference[f, tri[0]], reference[f, tri[1]], reference[f, tri[2]], pa, pb, pc,
-                                    LINE_REACH)
-    if first_move:  # the floor: the first move's terms
-        wp.atomic_add(floor_sum, cell, mag)
-    if how >= 2:
-        wp.atomic_add(volume, cell, acc / wp.float64(6.0))
-    if count > 0:
-        wp.atomic_add(folds, cell, count)
+            acc += triangle_volume6(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], o)
+    wp.atomic_add(volume, f * shell_count + shell, acc / wp.float64(6.0))
 
 
 @wp.kernel
@@ -195,7 +141,7 @@ def serial_cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    at_input: int,
+    every_frame: int,
     shell_count: int,
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
@@ -207,7 +153,8 @@ def serial_cubic(
     f, b = wp.tid()
     shell = triangle_block_shell[b]
     cell = f * shell_count + shell
-    if not stage_cell(stage, active, flagged, cell):
+    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    if not covered:
         return
     wf = 0
     if weight.shape[0] > 1:
@@ -226,7 +173,8 @@ def serial_cubic(
             terms, bounds, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                input_normal(reference, 1, f, ia, ib, ic, 1, at_input), o, 1, t_lin, at_input)
+                input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
+                every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])

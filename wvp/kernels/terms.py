@@ -245,41 +245,6 @@ def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec
 
 
 @wp.func
-def dips_to_zero(q0: float, q1: float, qs: float, s: float) -> int:
-    """1 when the quadratic ``Q`` through ``Q(0) = q0 > 0``, ``Q(1) = q1``, ``Q(s) = qs`` (``s > 1``) reaches 0
-    somewhere in ``(0, s]``, else 0 (float32): ``Q(σ) = q0 + Bσ + Cσ²`` with
-    ``C = (qs − q0 − s (q1 − q0)) / (s² − s)``, ``B = q1 − q0 − C``; it reaches 0 at an end, or at its
-    minimum ``σ* = −B / 2C`` when that lies inside and ``q0 − B² / 4C ≤ 0``."""
-    if q1 <= 0.0 or qs <= 0.0:
-        return 1
-    c = (qs - q0 - s * (q1 - q0)) / (s * s - s)
-    b = q1 - q0 - c
-    if c > 0.0 and b < 0.0 and -b < 2.0 * c * s and q0 * 4.0 * c <= b * b:
-        return 1
-    return 0
-
-
-@wp.func
-def line_folds(xa: wp.vec3, xb: wp.vec3, xc: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, reach: float) -> int:
-    """1 when a triangle moved from the input ``x`` to ``p = x + t d`` (the line step, method §4) turns its
-    normal 90° against its input normal ``r = (x_b − x_a) × (x_c − x_a)`` anywhere on the way to ``reach ×``
-    the step (``reach = 1 / tol.flip_margin``), else 0: the a-posteriori form of :func:`flip_bounds`' bound.
-    Along ``x + τ d`` the dot ``q(τ) = r · n(τ)`` is a quadratic in ``τ``, fixed by its values at
-    ``τ = 0, t, reach·t`` (:func:`dips_to_zero`). A triangle degenerate or folded in the input
-    (``q(0) ≤ 0``) never counts, as it sets no bound there."""
-    ea = xb - xa
-    eb = xc - xa
-    r = wp.cross(ea, eb)
-    q0 = wp.dot(r, r)
-    if not (q0 > 0.0):
-        return 0
-    e1 = pb - pa
-    e2 = pc - pa
-    far = wp.cross(ea + reach * (e1 - ea), eb + reach * (e2 - eb))
-    return dips_to_zero(q0, wp.dot(r, wp.cross(e1, e2)), wp.dot(r, far), reach)
-
-
-@wp.func
 def cubic_value(c1: wp.float64, c2: wp.float64, c3: wp.float64, target: wp.float64, x: wp.float64) -> wp.float64:
     """``c₁x + c₂x² + c₃x³ − target`` (Horner)."""
     return ((c3 * x + c2) * x + c1) * x - target

@@ -35,8 +35,7 @@ import warp as wp
 
 from ..slots import RING_START
 from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
-from .line import LINE_REACH, measured_cell, move_from_input
-from .terms import denominator_term, fan_triangle, gradient, line_folds, triangle_volume6
+from .terms import denominator_term, fan_triangle, gradient, triangle_volume6
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -152,14 +151,12 @@ def measure_pair(
     origin: wp.array(dtype=wp.vec3d),
     shell_count: int,
     gradient_scale: float,
-    active: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3h),
     volume3: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
 ):
     """Chunk ``c`` at frames ``fa`` and ``fb``: the gradients and the [frame, shell] sums (see
-    :func:`measure`), written for the frames whose cell is measured (``active``, read after the ring walk so
-    that it holds no register through it): a skipped frame's directions and sums stay."""
+    :func:`measure`)."""
     wa = 0
     wb = 0
     if weight.shape[1] > 1:
@@ -210,20 +207,16 @@ def measure_pair(
                     prev_b = qb
         ga = gradient(na)
         gb = gradient(nb)
-        if active[fa * shell_count + shell] != 0:
-            gradients[i, fa] = half3(ga * gradient_scale)
-        if active[fb * shell_count + shell] != 0:
-            gradients[i, fb] = half3(gb * gradient_scale)
+        gradients[i, fa] = half3(ga * gradient_scale)
+        gradients[i, fb] = half3(gb * gradient_scale)
         den_a += denominator_term(weight[i, wa], ga)
         den_b += denominator_term(weight[i, wb], gb)
     cell = fa * shell_count + shell
-    if active[cell] != 0:
-        wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
-        wp.atomic_add(denominator, cell, wp.float64(den_a))
+    wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
+    wp.atomic_add(denominator, cell, wp.float64(den_a))
     cell = fb * shell_count + shell
-    if active[cell] != 0:
-        wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
-        wp.atomic_add(denominator, cell, wp.float64(den_b))
+    wp.atomic_add(volume3, cell, vol_b / wp.float64(6.0))
+    wp.atomic_add(denominator, cell, wp.float64(den_b))
 
 
 @wp.kernel
@@ -257,9 +250,9 @@ def measure(
     if has_pair:
         shell = chunk_shell[c]
         if active[fa * shell_count + shell] == 0 and active[fb * shell_count + shell] == 0:
-            return  # neither frame is measured
+            return  # both frames converged: nothing to measure
         measure_pair(c, fa, fb, points, weight, ring_offsets, ring, chunk_shell, origin, shell_count,
-                     gradient_scale, active, gradients, volume3, denominator)
+                     gradient_scale, gradients, volume3, denominator)
 
 
 @wp.kernel
@@ -274,7 +267,7 @@ def cubic(
     active: wp.array(dtype=wp.int32),
     coefficient: wp.array(dtype=wp.float64),
     stage: int,
-    at_input: int,
+    every_frame: int,
     shell_count: int,
     gradient_scale: float,
     cubic_sum: wp.array(dtype=wp.float64),
@@ -291,7 +284,8 @@ def cubic(
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
     cell = f * shell_count + shell
-    if not stage_cell(stage, active, flagged, cell):
+    covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
+    if not covered:
         return
     wf = 0
     if weight.shape[1] > 1:
@@ -313,7 +307,7 @@ def cubic(
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                input_normal(reference, 0, f, ia, ib, ic, 1, at_input), o, 1, t_lin, at_input)
+                input_normal(reference, 0, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
@@ -351,54 +345,24 @@ def scale_directions(
 @wp.kernel
 def volume(
     points: wp.array2d(dtype=wp.vec3),
-    reference: wp.array2d(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.vec3i),
     triangle_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    line_coefficient: wp.array(dtype=wp.float64),
-    line_safe: wp.array(dtype=wp.float64),
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     volume3: wp.array(dtype=wp.float64),
-    floor_sum: wp.array(dtype=wp.float64),
-    folds: wp.array(dtype=wp.int32),
 ):
-    """``correction.volume`` on [slots, padded frames] arrays: triangle chunk ``c`` at frame ``f`` adds 3 × its
-    real triangles' volume, their ``Σ |6 vol_t|`` and a line trial's folds (one atomic each). Launch
-    ``[triangle slots / CHUNK, padded frames]``."""
+    """``correction.volume`` on [slots, padded frames] points: triangle chunk ``c`` at frame ``f`` adds 3 × its
+    real triangles' volume (one atomic). Launch ``[triangle slots / CHUNK, padded frames]``."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]
-    cell = f * shell_count + shell
-    how = measured_cell(active, line, line_coefficient, line_safe, pass_index[0], cell)
-    if how == 0:
-        return
-    first_move = pass_index[0] == 1
     o = wp.vec3(origin[shell])
     acc = wp.float64(0.0)
-    mag = wp.float64(0.0)
-    count = wp.int32(0)
     start = c * CHUNK
     for k in range(start, start + CHUNK):
         t = triangles[k]
         if t[0] >= 0:
-            pa = column(points, t[0], f)
-            pb = column(points, t[1], f)
-            pc = column(points, t[2], f)
-            v6 = triangle_volume6(pa, pb, pc, o)
-            acc += v6
-            if first_move:
-                mag += wp.abs(v6)
-            if how == 3:
-                count += line_folds(column(reference, t[0], f), column(reference, t[1], f),
-                                    column(reference, t[2], f), pa, pb, pc, LINE_REACH)
-    if first_move:  # the floor: the first move's terms
-        wp.atomic_add(floor_sum, cell, mag)
-    if how >= 2:
-        wp.atomic_add(volume3, cell, acc * wp.float64(0.5))
-    if count > 0:
-        wp.atomic_add(folds, cell, count)
+            acc += triangle_volume6(column(points, t[0], f), column(points, t[1], f), column(points, t[2], f), o)
+    wp.atomic_add(volume3, f * shell_count + shell, acc * wp.float64(0.5))
 
 
 #: Threads per block of the measuring passes: four warps, the four chunks of one 256-slot block
@@ -408,38 +372,24 @@ MEASURE_BLOCK_DIM = 128
 
 @wp.kernel
 def apply_step(
-    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
-    line_coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     chunk_shell: wp.array(dtype=wp.int32),
-    active: wp.array(dtype=wp.int32),
-    line: wp.array(dtype=wp.int32),
-    pass_index: wp.array(dtype=wp.int32),
     shell_count: int,
     length_scale: float,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``correction.apply_step`` on [slots, padded frames] arrays, ``d = L² w ĝ`` from the stored float16
-    ``ĝ = g / L²`` (``length_scale = L``), the move computed as ``L ((t L) w ĝ)``: to ``x + t d`` from the input
-    ``reference``, or ``points += t d`` in place. Launch [slots, padded frames], one element a thread."""
+    """``points += t d`` in place, ``d = L² w ĝ`` from the stored float16 ``ĝ = g / L²``
+    (``length_scale = L``), computed as ``L ((t L) w ĝ)``. Launch [slots, padded frames], one element a
+    thread; arrays as in :func:`measure`."""
     i, f = wp.tid()
-    cell = f * shell_count + chunk_shell[i // CHUNK]
-    how = move_from_input(active, line, pass_index[0], cell)
-    t = coefficient[cell]
-    if how != 0:
-        t = line_coefficient[cell]
-    elif t == wp.float64(0.0):
-        return
+    step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
     wf = 0
     if weight.shape[1] > 1:
         wf = f
-    move = length_scale * ((wp.float32(t) * length_scale * weight[i, wf]) * wp.vec3(gradients[i, f]))
-    if how != 0:
-        points[i, f] = reference[i, f] + move
-    else:
-        points[i, f] = points[i, f] + move
+    if step_size != 0.0:
+        points[i, f] = points[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
 
 
 @wp.kernel
