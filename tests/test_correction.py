@@ -90,6 +90,28 @@ def test_rest_frames_unchanged_and_ordered(bent_cylinder):
     np.testing.assert_array_equal(res.points[-1], frames[0])
 
 
+@pytest.mark.parametrize("early_exit", [True, False])
+def test_a_chunk_with_nothing_to_correct_comes_back_as_given(device, bent_cylinder, early_exit):
+    """The wvp schedules do not copy the input before the first pass; their first move writes every frame's
+    points from it. A chunk of rest frames (no frame steps), and any chunk with ``iterations=0``, comes back
+    exactly as given on every schedule, reused after a chunk that did move."""
+    from wvp import VolumeCorrector
+    from wvp.core.schedules import SCHEDULES
+
+    topo, pts, frames = bent_cylinder
+    rest = np.repeat(pts[None], len(frames), axis=0).astype(np.float32)
+    for schedule in SCHEDULES:
+        vc = VolumeCorrector(topo, pts, device=device, max_frames=len(frames), schedule=schedule,
+                             early_exit=early_exit)
+        assert vc.correct(frames).relative_error.max() <= tol.volume
+        res = vc.correct(rest)
+        np.testing.assert_array_equal(res.points, rest, err_msg=schedule)
+        assert not res.iterations.any() and res.float32_floor.min() > 0.0
+        still = VolumeCorrector(topo, pts, device=device, max_frames=len(frames), schedule=schedule,
+                                early_exit=early_exit, iterations=0).correct(frames)
+        np.testing.assert_array_equal(still.points, frames.astype(np.float32), err_msg=schedule)
+
+
 @settings(max_examples=8, deadline=None)
 @given(scale=st.floats(0.9, 1.1))
 def test_uniform_shrink_is_restored(scale):

@@ -246,6 +246,8 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
     the frames that step again, the same two (plus tiny ``step_control``, ``linear_step`` and ``solve_step``
     launches). Returns a list of row dicts (also printed as a Markdown table)."""
 
+    import warp as wp
+
     from ..core.corrector import VolumeCorrector
     from ..core.settings import CorrectionSettings
 
@@ -259,6 +261,7 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             x = vc.upload(bend)
             sched = vc.schedule
             sched.begin(x, F, None)
+            wp.copy(sched.current, x)  # the corrector's first move would write them
             vc.active.fill_(1)
             vc.coefficient.fill_(1e-4)  # every cell steps
             points, weight = sched.current, sched.weight

@@ -490,20 +490,21 @@ class VolumeCorrector(_ChunkIO):
                           dt.slot_shell, self.origin],
                   outputs=[self.cap_sums], device=self.device)
 
-    def wvp_pass(self, schedule, first: bool) -> None:
+    def wvp_pass(self, schedule, first: bool, *, from_input: bool = False) -> None:
         """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients
-        and the volume at once; a later one moves the points by the step the previous pass solved for and
-        checks the volume alone, and only the cells that step again (the stop test decides) measure their
-        gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
+        and the volume of the input at once; a later one moves the points by the step the previous pass solved
+        for (the second from the input, ``from_input``: it writes every frame's points, as the input is not
+        copied first) and checks the volume alone, and only the cells that step again (the stop test decides)
+        measure their gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
         F = schedule.F
         if first:
-            schedule.measure()
+            schedule.measure(first)
             self.control(F, schedule=schedule)
         else:
-            schedule.step()
+            schedule.step(from_input)
             schedule.measure_volume()
             self.control(F, schedule=schedule)
-            schedule.measure()  # the stepping cells only; their volume sums are not needed
+            schedule.measure(first)  # the stepping cells only; their volume sums are not needed
             for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
                 buffer.zero_()
         wp.launch(ck.linear_step, dim=(F, self.shell_count),
@@ -531,7 +532,7 @@ class VolumeCorrector(_ChunkIO):
         wp.launch(ck.reset_flagged, dim=F * self.shell_count,
                   inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
         schedule.launch_cubic(1, first)
-        schedule.cap_cubic()
+        schedule.cap_cubic(first)
         self.solve(F)
 
     def solve(self, F: int) -> None:
@@ -544,10 +545,14 @@ class VolumeCorrector(_ChunkIO):
                           self.pass_index, self.shell_count, self.active],
                   outputs=[self.coefficient, self.floor, self.flagged], device=self.device)
 
-    def _next_pass(self) -> None:
-        """A pass after the first (the body of the loop, also inside a CUDA graph)."""
+    def _next_pass(self, from_input: bool = False) -> None:
+        """A pass after the first (the body of the loop, also inside a CUDA graph; ``from_input``: the second
+        pass of a schedule that ``moves_from_input``)."""
         wp.launch(ck.advance_pass, dim=1, outputs=[self.pass_index], device=self.device)
-        self.schedule.run_pass(False)
+        if from_input:
+            self.schedule.run_pass(False, from_input=True)
+        else:
+            self.schedule.run_pass(False)
 
     def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
                       frames: int | None = None) -> wp.array:
@@ -585,10 +590,14 @@ class VolumeCorrector(_ChunkIO):
             weight = self.mask2d
         sched.begin(x, F, weight)
         sched.run_pass(True)
+        passes = self.settings.iterations
+        if sched.moves_from_input:  # its first move writes the points from the input: it always runs
+            self._next_pass(from_input=True)
+            passes -= 1
         if self.early_exit:  # until no frame steps again (a conditional node inside a CUDA graph)
             wp.capture_while(self.any_active, self._next_pass)
         else:  # fixed work: every pass runs, a converged frame steps by zero
-            for _ in range(self.settings.iterations):
+            for _ in range(passes):
                 self._next_pass()
         return sched.points()
 

@@ -54,6 +54,9 @@ class Schedule:
         frame_pad: chunk frame counts are padded to a multiple of this.
         volume_scale: the factor that turns the measured volume sum into the volume (1/3 for Euler sums).
         use_loop_sums: whether the virtual caps come from the measuring pass's loop sums.
+        moves_from_input: the schedule does not copy the input before the first pass: that pass reads the
+            input itself, and the corrector always runs a second, whose move writes every frame's points from
+            the input (``step(from_input=True)``).
     """
 
     name = ""
@@ -61,6 +64,7 @@ class Schedule:
     frame_pad = 1
     volume_scale = 1.0 / 3.0
     use_loop_sums = 1
+    moves_from_input = False
 
     def __init__(self, corrector):
         self.vc = corrector
@@ -74,12 +78,12 @@ class Schedule:
         float32 [1 or frames, slots] (frame-major; see :meth:`VolumeCorrector.weights`)."""
         raise NotImplementedError
 
-    def run_pass(self, first: bool) -> None:
-        """One pass: the step the previous pass solved for (none when ``first``), the measuring pass,
-        ``corrector.control`` and, in wvp mode, the next exact step. The wvp schedules share
-        :meth:`VolumeCorrector.wvp_pass` and implement its parts (``step``, ``measure``, ``measure_volume``,
-        ``launch_cubic``, ``launch_scale``, ``cap_cubic``)."""
-        self.vc.wvp_pass(self, first)
+    def run_pass(self, first: bool, from_input: bool = False) -> None:
+        """One pass: the step the previous pass solved for (none when ``first``; from the input with
+        ``from_input``, see ``moves_from_input``), the measuring pass, ``corrector.control`` and, in wvp mode,
+        the next exact step. The wvp schedules share :meth:`VolumeCorrector.wvp_pass` and implement its parts
+        (``step``, ``measure``, ``measure_volume``, ``launch_cubic``, ``launch_scale``, ``cap_cubic``)."""
+        self.vc.wvp_pass(self, first, from_input=from_input)
 
     def points(self) -> wp.array:
         """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
@@ -88,6 +92,8 @@ class Schedule:
 
 class _FrameMajorBuffers(Schedule):
     """A frame-major wvp schedule's work buffers: points, gradients and flip factors, ``[frames, slots]``."""
+
+    moves_from_input = True
 
     def __init__(self, corrector):
         super().__init__(corrector)
@@ -99,15 +105,19 @@ class _FrameMajorBuffers(Schedule):
 
     def begin(self, x, frames, weight):
         self.x, self.F, self.weight = x, frames, weight
-        wp.copy(self.p_a[:frames], x)
 
     def points(self):
         return self.p_a[: self.F]
 
-    def cap_cubic(self) -> None:
+    def source(self, first: bool) -> wp.array:
+        """The points a pass reads: the input on the first pass (nothing is copied before it), else the moved
+        points."""
+        return self.x if first else self.p_a[: self.F]
+
+    def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (open shells only)."""
         F = self.F
-        self.vc.cap_cubic(self.p_a[:F], self.g_a[:F], self.weight, 1.0, F)
+        self.vc.cap_cubic(self.source(first), self.g_a[:F], self.weight, 1.0, F)
 
     def cap_volume(self) -> None:
         """The caps' volume sums of a volume-only pass (open shells only)."""
@@ -116,7 +126,7 @@ class _FrameMajorBuffers(Schedule):
     def cubic_inputs(self, stage: int, first: bool) -> list:
         """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage``."""
         vc, dt, F = self.vc, self.vc.dt, self.F
-        return [self.p_a[:F], self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
+        return [self.source(first), self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
                 vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
 
     def cubic_outputs(self) -> list:
@@ -130,16 +140,17 @@ class FrameMajor(_FrameMajorBuffers):
 
     name = "split"
 
-    def step(self) -> None:
+    def step(self, from_input: bool) -> None:
         vc, F = self.vc, self.F
         wp.launch(ck.apply_step, dim=(F, vc.dt.slot_count),
-                  inputs=[self.g_a[:F], vc.coefficient, self.weight, vc.dt.block_shell, vc.shell_count],
+                  inputs=[self.x, self.g_a[:F], vc.coefficient, self.weight, vc.dt.block_shell, vc.shell_count,
+                          1 if from_input else 0],
                   outputs=[self.p_a[:F]], device=vc.device)
 
-    def measure(self) -> None:
+    def measure(self, first: bool) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         wp.launch(ck.measure, dim=(F, dt.slot_count),
-                  inputs=[self.p_a[:F], self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell,
+                  inputs=[self.source(first), self.weight, dt.incidence_offsets, dt.incidence_pairs, dt.block_shell,
                           vc.origin, dt.loop_next, dt.slot_loop, vc.active, vc.shell_count],
                   outputs=[self.g_a[:F], vc.volume_sum, vc.denominator, vc.loop_sum, vc.loop_cross],
                   block_dim=BLOCK_DIM, device=vc.device)
@@ -178,16 +189,17 @@ class Serial(_FrameMajorBuffers):
     def blocks(self, count: int) -> tuple:
         return (self.F, count // BLOCK_DIM)
 
-    def step(self) -> None:
+    def step(self, from_input: bool) -> None:
         # the step also clears g for the scatter
         vc, dt, F = self.vc, self.vc.dt, self.F
         wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
-                  inputs=[self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count],
+                  inputs=[self.x, self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count,
+                          1 if from_input else 0],
                   outputs=[self.p_a[:F]], device=vc.device)
 
-    def measure(self) -> None:
+    def measure(self, first: bool) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        points, grads, shells = self.p_a[:F], self.g_a[:F], vc.shell_count
+        points, grads, shells = self.source(first), self.g_a[:F], vc.shell_count
         wp.launch(sk.serial_scatter, dim=self.blocks(dt.layout.triangle_slot_count),
                   inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells],
                   outputs=[grads, vc.volume_sum], device=vc.device)

@@ -23,6 +23,7 @@ class VertexMajor(Schedule):
     name = "vertex"
     frame_major = False
     volume_scale = 1.0 / 3.0
+    moves_from_input = True
 
     def __init__(self, corrector, rest: np.ndarray):
         super().__init__(corrector)
@@ -73,19 +74,25 @@ class VertexMajor(Schedule):
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
         vc.cap_volume_terms(points.transpose((1, 0)), self.F)
 
-    def launch_apply(self, points: wp.array, weight: wp.array) -> None:
-        """One step ``points += t d`` in place (arrays as in :meth:`launch_measure`)."""
+    def launch_apply(self, points: wp.array, weight: wp.array, from_input: bool = False) -> None:
+        """One step ``points += t d`` in place, or ``points = x + t d`` from the input (arrays as in
+        :meth:`launch_measure`)."""
         vc, padded = self.vc, points.shape[1]
         wp.launch(vm.apply_step, dim=points.shape,
-                  inputs=[self.view(self.g_a, padded), vc.coefficient, weight, self.chunk_shell, vc.shell_count,
-                          self.length_scale],
+                  inputs=[self.x, self.view(self.g_a, padded), vc.coefficient, weight, self.chunk_shell,
+                          vc.shell_count, self.length_scale, 1 if from_input else 0],
                   outputs=[points], device=vc.device)
 
-    def step(self) -> None:
-        self.launch_apply(self.current, self.weight)
+    def step(self, from_input: bool) -> None:
+        self.launch_apply(self.current, self.weight, from_input)
 
-    def measure(self) -> None:
-        self.launch_measure(self.current, self.weight)
+    def source(self, first: bool) -> wp.array:
+        """The points a pass reads: the input on the first pass (nothing is copied before it), else the moved
+        points."""
+        return self.x if first else self.current
+
+    def measure(self, first: bool) -> None:
+        self.launch_measure(self.source(first), self.weight)
 
     def measure_volume(self) -> None:
         vc, dt, padded = self.vc, self.vc.dt, self.padded
@@ -98,7 +105,7 @@ class VertexMajor(Schedule):
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.current, self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
+                  inputs=[self.source(first), self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
                           dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
                   outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
@@ -112,11 +119,11 @@ class VertexMajor(Schedule):
                   inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count],
                   outputs=[self.view(self.g_a, self.padded)], device=vc.device)
 
-    def cap_cubic(self) -> None:
+    def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
         grads = self.view(self.g_a, self.padded)
-        self.vc.cap_cubic(self.current.transpose((1, 0)), grads.transpose((1, 0)), self.weight.transpose((1, 0)),
-                          self.length_scale**2, self.padded)
+        self.vc.cap_cubic(self.source(first).transpose((1, 0)), grads.transpose((1, 0)),
+                          self.weight.transpose((1, 0)), self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
 
@@ -125,7 +132,6 @@ class VertexMajor(Schedule):
         vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[1]
         self.x, self.F, self.padded = x, frames, padded
         self.current = self.view(self.p_a, padded)
-        wp.copy(self.current, x)
         self.weight = vc.mask.reshape((S, 1))
         if weight is not None:
             self.weight = self.view(self.weight_vm, padded)

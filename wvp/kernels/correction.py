@@ -556,20 +556,27 @@ def paper_update(
 
 @wp.kernel
 def apply_step(
+    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    from_input: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points += t w g`` in place (``t`` the cell's step size). Launch [frames, slots]."""
+    """``points += t w g`` in place (``t`` the cell's step size), or with ``from_input`` (the first move)
+    ``points = x + t w g`` from the input ``reference`` ``x``, every slot written: the input is not copied
+    before the first pass. Launch [frames, slots]."""
     f, i = wp.tid()
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     t = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
-    points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
+    if from_input != 0:
+        points[f, i] = stepped_point(reference, gradients, weight, f, wf, i, t)
+    else:
+        points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
 
 
 wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3)})

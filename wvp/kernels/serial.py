@@ -21,21 +21,27 @@ from .volume import BLOCK
 
 @wp.kernel
 def serial_step(
+    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     block_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    from_input: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points += t w g`` in place for the block's slots, then clear ``g`` for the next scatter."""
+    """``correction.apply_step`` for the block's slots (in place, or from the input ``reference`` with
+    ``from_input``), then clear ``g`` for the next scatter."""
     f, b = wp.tid()
     t = wp.float32(coefficient[f * shell_count + block_shell[b]])
     wf = 0
     if weight.shape[0] > 1:
         wf = f
     for i in range(b * BLOCK, (b + 1) * BLOCK):
-        points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
+        if from_input != 0:
+            points[f, i] = stepped_point(reference, gradients, weight, f, wf, i, t)
+        else:
+            points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
         gradients[f, i] = wp.vec3()
 
 

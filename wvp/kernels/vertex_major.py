@@ -372,23 +372,28 @@ MEASURE_BLOCK_DIM = 128
 
 @wp.kernel
 def apply_step(
+    reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
     length_scale: float,
+    from_input: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
     """``points += t d`` in place, ``d = L² w ĝ`` from the stored float16 ``ĝ = g / L²``
-    (``length_scale = L``), computed as ``L ((t L) w ĝ)``. Launch [slots, padded frames], one element a
-    thread; arrays as in :func:`measure`."""
+    (``length_scale = L``), computed as ``L ((t L) w ĝ)``; with ``from_input`` (the first move)
+    ``points = x + t d`` from the input ``reference`` ``x``, every element written (the input is not copied
+    before the first pass). Launch [slots, padded frames], one element a thread; arrays as in :func:`measure`."""
     i, f = wp.tid()
     step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
     wf = 0
     if weight.shape[1] > 1:
         wf = f
-    if step_size != 0.0:
+    if from_input != 0:
+        points[i, f] = reference[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
+    elif step_size != 0.0:
         points[i, f] = points[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
 
 
