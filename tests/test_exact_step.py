@@ -194,3 +194,31 @@ def test_schedules_agree_where_the_safeguard_scales_directions(device):
     for schedule, points in out.items():
         np.testing.assert_allclose(points, out["split"], atol=max(1e-5, 1e-3 * moved) if schedule == "vertex"
                                    else 1e-5 * max(1.0, moved), err_msg=schedule)
+
+
+def test_serial_stage_one_recomputes_only_the_changed_blocks():
+    """The block-serial cubic's stage 1 adds the kept stage-0 sums of the triangle blocks no scaled direction
+    touches and recomputes the others: on a scene where the safeguard scales directions, the correction is
+    bit for bit the one that recomputes every block, and it did reuse some."""
+    pts = _CYLINDER[0]
+    frames = lbs_bend(pts, frames=2, angle=2.4, width=2.0, pivot="axis")[1:].astype(np.float64)
+    mid = frames[..., 2].mean()
+    frames[..., 2] = mid + (frames[..., 2] - mid) * 0.3
+    out, kept = {}, {}
+    for every in (False, True):
+        vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device="cpu", max_frames=1, schedule="serial",
+                                 method="deformation", deformation_measure="strain", deformation_weighting="direct")
+        sched, scale, seen = vc.schedule, vc.schedule.launch_scale, []
+
+        def scaling(sched=sched, scale=scale, every=every, seen=seen):
+            scale()
+            changed = sched.changed.numpy()
+            seen.append((int(changed.sum()), changed.size))
+            if every:
+                sched.changed.fill_(1)
+
+        sched.launch_scale = scaling
+        out[every] = vc.correct(frames).points
+        kept[every] = seen
+    assert any(0 < n < size for n, size in kept[False]), kept
+    np.testing.assert_array_equal(out[False], out[True])

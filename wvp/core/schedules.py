@@ -182,6 +182,15 @@ class Serial(_FrameMajorBuffers):
     name = "serial"
     volume_scale = 1.0  # the scatter and the volume pass sum the volume itself
 
+    def __init__(self, corrector):
+        super().__init__(corrector)
+        vc = corrector
+        shape = (vc.frame_capacity, vc.dt.layout.triangle_slot_count // BLOCK_DIM)
+        # serial_cubic's stage-0 sums per triangle block, kept for the blocks its stage 1 need not recompute
+        self.block_sums = _zeros(shape, wp.vec4d, vc.device)
+        self.block_bounds = _zeros(shape, wp.vec2d, vc.device)
+        self.changed = _zeros(shape, wp.int32, vc.device)
+
     def begin(self, x, frames, weight):
         super().begin(x, frames, weight)
         self.g_a[:frames].zero_()  # the scatter adds into it (the steps clear it afterwards)
@@ -218,15 +227,20 @@ class Serial(_FrameMajorBuffers):
     def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc = self.vc
+        F = self.F
         wp.launch(sk.serial_cubic, dim=self.blocks(vc.dt.layout.triangle_slot_count),
-                  inputs=self.cubic_inputs(stage, first), outputs=self.cubic_outputs(), device=vc.device)
+                  inputs=self.cubic_inputs(stage, first),
+                  outputs=[*self.cubic_outputs(), self.block_sums[:F], self.block_bounds[:F], self.changed[:F]],
+                  device=vc.device)
 
     def launch_scale(self) -> None:
         """The directions scaled by the factors stage 0 lowered."""
         vc, F = self.vc, self.F
-        wp.launch(sk.serial_scale_directions, dim=self.blocks(vc.dt.slot_count),
-                  inputs=[self.factor[:F], vc.flagged, vc.dt.block_shell, vc.shell_count], outputs=[self.g_a[:F]],
-                  device=vc.device)
+        dt = vc.dt
+        wp.launch(sk.serial_scale_directions, dim=self.blocks(dt.slot_count),
+                  inputs=[self.factor[:F], vc.flagged, dt.block_shell, dt.incidence_offsets, dt.incidence_triangle,
+                          vc.shell_count],
+                  outputs=[self.g_a[:F], self.changed[:F]], device=vc.device)
 
 
 class Paper(Schedule):

@@ -154,14 +154,26 @@ def serial_cubic(
     bound_pos: wp.array(dtype=wp.float64),
     factor: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
+    block_sums: wp.array2d(dtype=wp.vec4d),
+    block_bounds: wp.array2d(dtype=wp.vec2d),
+    changed: wp.array2d(dtype=wp.int32),
 ):
-    """``correction.cubic`` for the block's triangles: one thread a block, one atomic per sum."""
+    """``correction.cubic`` for the block's triangles: one thread a block, one atomic per sum. Stage 0 keeps
+    the block's sums and bounds (``block_sums``, ``block_bounds`` [frames, blocks]); stage 1 recomputes only the
+    blocks with a corner whose direction the safeguard scaled (``changed``, set by ``serial_scale_directions``
+    and cleared here) and adds the kept sums of the others, which are the same."""
     f, b = wp.tid()
     shell = triangle_block_shell[b]
     cell = f * shell_count + shell
     covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
     if not covered:
         return
+    if stage == 1:
+        if changed[f, b] == 0:
+            kept = block_bounds[f, b]
+            add_cubic(cubic_sum, bound_neg, bound_pos, cell, block_sums[f, b], kept[0], kept[1])
+            return
+        changed[f, b] = 0
     wf = 0
     if weight.shape[0] > 1:
         wf = f
@@ -186,6 +198,9 @@ def serial_cubic(
             high = wp.min(high, bounds[1])
             if stage == 0 and phi < 1.0:
                 lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
+    if stage == 0:
+        block_sums[f, b] = acc
+        block_bounds[f, b] = wp.vec2d(low, high)
     add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, low, high)
 
 
@@ -194,11 +209,15 @@ def serial_scale_directions(
     factor: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
     block_shell: wp.array(dtype=wp.int32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
     shell_count: int,
     gradients: wp.array2d(dtype=wp.vec3),
+    changed: wp.array2d(dtype=wp.int32),
 ):
     """``correction.scale_directions`` for the block's slots; blocks of cells stage 0 did not flag (no factor
-    lowered) are skipped."""
+    lowered) are skipped. Marks the triangle blocks of each scaled slot's triangles ``changed`` (the blocks
+    ``serial_cubic``'s stage 1 recomputes)."""
     f, b = wp.tid()
     if flagged[f * shell_count + block_shell[b]] == 0:
         return
@@ -207,6 +226,8 @@ def serial_scale_directions(
         if s < 1.0:
             gradients[f, i] = gradients[f, i] * s
             factor[f, i] = 1.0
+            for k in range(incidence_offsets[i], incidence_offsets[i + 1]):
+                changed[f, incidence_triangle[k] // BLOCK] = 1
 
 
 @wp.kernel
