@@ -59,6 +59,7 @@ def device_cubic(points, topo, d, device):
     grads = wp.array(dt.to_slots(d[None].astype(np.float32)), dtype=wp.vec3, device=device)
     weight = wp.ones((1, dt.slot_count), dtype=wp.float32, device=device)
     factor = wp.ones((1, dt.slot_count), dtype=wp.float32, device=device)
+    vc.active.fill_(1)  # stepping cells: the whole cubic (a cell that does not step sums |c₀| alone)
     wp.launch(ck.cubic, dim=(1, dt.layout.triangle_slot_count),
               inputs=[x, grads, weight, x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
                       vc.coefficient, 0, 1, shells],
@@ -222,3 +223,21 @@ def test_serial_stage_one_recomputes_only_the_changed_blocks():
         kept[every] = seen
     assert any(0 < n < size for n, size in kept[False]), kept
     np.testing.assert_array_equal(out[False], out[True])
+
+
+def test_float32_floor_of_frames_that_step_and_frames_that_do_not(device):
+    """The float32 floor ``ε₃₂ Σ_t |vol_t| / |V⁰|`` (real triangles) is the same formula whether the first
+    pass solves the frame's step (the whole cubic) or the frame needs none (its ``|c₀|`` alone): both against
+    a NumPy float64 transcription."""
+    points, topo = two_shells(True)
+    frames = np.stack([points, points * 1.02]).astype(np.float32)
+    res = wvp.correct_points(frames, topo, rest_points=points, device=device)
+    assert res.iterations.tolist() == [0, 1]
+    p = frames.astype(np.float64)[:, topo.weld_representative]
+    rest = points[topo.weld_representative]
+    origin = np.stack([rest[topo.shell_of_vertex == s].mean(axis=0) for s in range(topo.shell_count)])
+    tri, o = topo.triangles, origin[topo.shell_of_triangle]
+    for f in range(2):
+        terms = np.abs(np.einsum("ij,ij->i", p[f, tri[:, 0]] - o, np.cross(p[f, tri[:, 1]] - o, p[f, tri[:, 2]] - o)))
+        want = 2.0**-23 * np.bincount(topo.shell_of_triangle, weights=terms) / 6.0 / np.abs(res.target_volume)
+        np.testing.assert_allclose(res.float32_floor[f], want, rtol=1e-5, err_msg=f"frame {f}")

@@ -142,20 +142,23 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     ``(t⁻, t⁺)`` against the input triangle's normal ``r`` (:func:`input_normal`; :func:`flip_bounds`) and the factor they allow its
     corners for the linear step ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`);
     ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the first pass), so its normal is
-    the reference's and ``r`` is not read."""
+    the reference's and ``r`` is not read. A cell that does not step (the first pass covers every cell for
+    its float32 floor) needs ``|c₀|`` alone, formed as below, and gets only that."""
     o32 = wp.vec3(o)
     a = pa - o32
-    n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
-    cubic = cubic_from_motion(a, da, n0, m1, m2)
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = float(1.0)
-    if stepping != 0:
-        rn = r
-        if same_as_input:
-            rn = n0  # the first pass measures the input itself
-        side = float(wp.sign(t_lin))
-        bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side)
-        phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
+    if stepping == 0:
+        c0 = wp.dot(a, wp.cross((pb - o32) - a, (pc - o32) - a))
+        return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(wp.abs(c0))), bounds, phi
+    n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
+    cubic = cubic_from_motion(a, da, n0, m1, m2)
+    rn = r
+    if same_as_input:
+        rn = n0  # the first pass measures the input itself
+    side = float(wp.sign(t_lin))
+    bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side)
+    phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), bounds, phi
 
