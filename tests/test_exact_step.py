@@ -178,8 +178,10 @@ def test_schedules_agree_where_the_safeguard_scales_directions(device):
     frames[..., 2] = mid + (frames[..., 2] - mid) * 0.3
     out, flagged = {}, {}
     for schedule in SCHEDULES:
+        # no CUDA graph: the hook reads the flags back, which a graph capture cannot do
         vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device=device, max_frames=1, schedule=schedule,
-                                 method="deformation", deformation_measure="strain", deformation_weighting="direct")
+                                 method="deformation", deformation_measure="strain", deformation_weighting="direct",
+                                 cuda_graph=False)
         scale, seen = vc.schedule.launch_scale, []
 
         def counting(scale=scale, vc=vc, seen=seen):

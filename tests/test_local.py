@@ -316,7 +316,7 @@ def test_block_sums_match_numpy(elbow, kind):
     """The block-reduced sums (tiled: CUDA's kernels, run here on the CPU; serial: the CPU's) against float64
     transcriptions from the same points, gradients, weights and step owners: the additive cluster and shell
     volumes, every entry of the Jacobian ``J[a, c] = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` (border
-    triangles add off-diagonal entries), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
+    triangles add off-diagonal entries; float32 terms, to their rounding), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
     denominators, Eq. 4.4's weight sums and Eq. 4.5's largest value."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts)
@@ -334,14 +334,18 @@ def test_block_sums_match_numpy(elbow, kind):
     r = [p[:, tri[:, j]] - o for j in range(3)]
     vol = np.einsum("fti,fti->ft", r[0], np.cross(r[1], r[2])) / 6.0
     volume = np.stack([np.bincount(lab, weights=row, minlength=k) for row in vol])
-    jac = np.zeros((F, k, k))
+    jac, jac_abs = np.zeros((F, k, k)), np.zeros((F, k, k))
     for j in range(3):
         c = owner[:, tri[:, j]]
         d = (w32[:, tri[:, j], None] * g32[:, tri[:, j]]).astype(np.float64)  # w g in float32, as the kernel
         term = np.einsum("fti,fti->ft", np.cross(r[(j + 1) % 3], r[(j + 2) % 3]), d) / 6.0
         f_idx = np.broadcast_to(np.arange(F)[:, None], c.shape)
         keep = c >= 0
-        np.add.at(jac, (f_idx[keep], np.broadcast_to(lab, c.shape)[keep], c[keep]), term[keep])
+        at = (f_idx[keep], np.broadcast_to(lab, c.shape)[keep], c[keep])
+        np.add.at(jac, at, term[keep])
+        size = (np.linalg.norm(r[(j + 1) % 3], axis=-1) * np.linalg.norm(r[(j + 2) % 3], axis=-1)
+                * np.linalg.norm(d, axis=-1) / 6.0)  # what a float32 term's rounding is relative to
+        np.add.at(jac_abs, at, size[keep])
     args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
             vc.origin, 0, 1, 1, k, shells, sch.stepping, vc.pass_index]
     cv, sv, jv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
@@ -350,7 +354,8 @@ def test_block_sums_match_numpy(elbow, kind):
     np.testing.assert_allclose(sv.reshape(F, shells)[:, 0], volume.sum(axis=1), rtol=1e-13)
     assert np.count_nonzero(jac * (1 - np.eye(k))) > 0
     jv = jv.reshape(k, k, F).transpose(2, 0, 1)  # frame-minor: J[a, c] of frame f at (a k + c) F + f
-    np.testing.assert_allclose(jv, jac, rtol=0, atol=1e-12 * np.abs(jac).max())
+    # the Jacobian's terms are float32 (summed in float64): each within a few float32 ulps of |r₁||r₂||d| / 6
+    assert np.all(np.abs(jv - jac) <= 8 * np.finfo(np.float32).eps * jac_abs + 1e-300), np.abs(jv - jac).max()
     # gradients, rates along w_step, Eq. 4.2's denominators (denominators on)
     normal = np.cross(r[1] - r[0], r[2] - r[0])
     grad = np.zeros_like(p)

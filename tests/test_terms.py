@@ -383,6 +383,43 @@ def test_exact_step_terms_match_float64(device):
     np.testing.assert_allclose(out.numpy()[:, 1], factor, rtol=1e-6)
 
 
+@wp.kernel
+def _side_bounds(q: wp.array2d(dtype=wp.float32), out: wp.array(dtype=wp.vec2d)):
+    i = wp.tid()
+    out[i] = tk.side_bound(q[i, 0], q[i, 1], q[i, 2], q[i, 3])
+
+
+def test_side_bound_float32_root_matches_float64_at_every_scale(device):
+    """side_bound's float32 root against the float64 roots of the same float32 quadratics, on quadratics of
+    every scale a mesh gives (coefficients 1e-24 … 1e12: slivers to large triangles) and every sign pattern,
+    with the step on either side: the same side, the same bound or none, within 8 float32 ulps."""
+    rng = np.random.default_rng(RNG_SEED + 5)
+    n = 4096
+    scale = 10.0 ** rng.uniform(-24, 12, n)
+    t_scale = 10.0 ** rng.uniform(-4, 4, n)  # where the roots lie, in step units
+    q = np.stack([scale * rng.uniform(0.1, 1, n), scale / t_scale * rng.uniform(-2, 2, n),
+                  scale / t_scale**2 * rng.uniform(-2, 2, n), rng.choice([-1.0, 1.0], n)], axis=1)
+    q[::11, 2] = 0.0  # linear
+    q[5::13, 1] = 0.0  # no linear term
+    q[7::17, 0] *= -1  # already folded: no bound
+    q = q.astype(np.float32)
+    out = wp.zeros(n, dtype=wp.vec2d, device=device)
+    wp.launch(_side_bounds, dim=n, inputs=[wp.array(q, dtype=wp.float32, device=device)], outputs=[out],
+              device=device)
+    got = out.numpy()
+    q0, q1, q2, side = (q[:, j].astype(np.float64) for j in range(4))
+    for i in range(n):
+        expected = np.array([-1e300, 1e300])
+        if q0[i] > 0:
+            roots = np.roots([q2[i], side[i] * q1[i], q0[i]]) if q2[i] != 0 else (
+                np.roots([side[i] * q1[i], q0[i]]) if q1[i] != 0 else np.array([]))
+            real = roots[np.abs(roots.imag) <= 1e-9 * np.abs(roots)].real
+            real = real[real > 0]
+            if len(real):
+                expected[0 if side[i] < 0 else 1] = side[i] * real.min()
+        np.testing.assert_allclose(got[i], expected, rtol=8 * np.finfo(np.float32).eps, err_msg=str(q[i]))
+
+
 _CL_EXACT = r"""
 kernel void exact_terms(global const double* v, global double* out)
 {

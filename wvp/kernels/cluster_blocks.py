@@ -54,30 +54,31 @@ def triangle_entry(
     jacobian: wp.array(dtype=wp.float64),
 ) -> wp.vec2d:
     """Triangle ``tri`` of cluster ``a`` in frame ``f``: ``(its volume term (volumes), its share of J[a, a]
-    (jacobian_on))``; its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here."""
-    p0 = wp.vec3d(points[f, tri[0]])
-    p1 = wp.vec3d(points[f, tri[1]])
-    p2 = wp.vec3d(points[f, tri[2]])
+    (jacobian_on))``; its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here. The volume term in
+    float64; the Jacobian's terms (derivatives the solve only needs to a relative 1e-6) in float32, as the
+    global method's cubic pass forms its terms."""
+    q0 = points[f, tri[0]]
+    q1 = points[f, tri[1]]
+    q2 = points[f, tri[2]]
     vol = wp.float64(0.0)
     diag = wp.float64(0.0)
     if volumes != 0:
-        vol = volume_of(p0, p1, p2, o, prism)
+        vol = volume_of(wp.vec3d(q0), wp.vec3d(q1), wp.vec3d(q2), o, prism)
     if jacobian_on != 0:
-        r0 = p0 - o
-        r1 = p1 - o
-        r2 = p2 - o
-        six = wp.float64(6.0)
+        o32 = wp.vec3(o)
+        r0 = q0 - o32
+        r1 = q1 - o32
+        r2 = q2 - o32
         for j in range(3):
             v = tri[j]
             c = step_owner[f, v]
             if c >= 0:
-                d = wp.vec3d(gradients[f, v] * weight[f, v])
                 dv = wp.cross(r1, r2)
                 if j == 1:
                     dv = wp.cross(r2, r0)
                 elif j == 2:
                     dv = wp.cross(r0, r1)
-                term = wp.dot(dv, d) / six
+                term = wp.float64(wp.dot(dv, gradients[f, v] * weight[f, v])) / wp.float64(6.0)
                 if c == a:
                     diag += term
                 else:

@@ -215,15 +215,37 @@ def bounds_from_motion(r: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) ->
 def side_bound(q0: float, q1: float, q2: float, side: float) -> wp.vec2d:
     """:func:`flip_bounds` on the one side ``side = ±1`` a step goes, from the quadratic ``q(t) = q0 + q1 t +
     q2 t²`` (float32 dots): ``(-1e300, t⁺)`` or ``(t⁻, 1e300)``. Where ``q`` cannot fall on that side
-    (``side·q1 ≥ 0`` and ``q2 ≥ 0``, a growing triangle) there is no bound and no root is solved for."""
+    (``side·q1 ≥ 0`` and ``q2 ≥ 0``, a growing triangle) there is no bound and no root is solved for.
+
+    The root is solved in float32 (the dots' own precision; float64 division and square root cost a GPU
+    several times as much): with ``b = side·q1`` and ``q0 > 0`` the first root on that side is
+    ``2 q0 / (|b| + √(b² − 4 q0 q2))`` when ``b < 0`` (none when the discriminant is negative) and
+    ``(b + √(b² − 4 q0 q2)) / (2 |q2|)`` when ``b ≥ 0 > q2``: both free of cancellation. The discriminant is
+    formed as ``m² ((|b|/m)² − (2h/m)² sign q2)``, ``h = √q0 √|q2|``, ``m = max(|b|, 2h)``, so no square
+    under- or overflows float32 (a sliver's ``q0`` is ~1e-20 on a unit-sized mesh). Relative error a few
+    float32 ulps, against the safeguard's margin of ``1/2``."""
     none = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     b = side * q1
     if not (q0 > 0.0) or side == 0.0 or (b >= 0.0 and q2 >= 0.0):
         return none
-    tau = quadratic_roots(wp.float64(q0), wp.float64(b), wp.float64(q2))[1]
+    h2 = 2.0 * wp.sqrt(q0) * wp.sqrt(wp.abs(q2))
+    m = wp.max(wp.abs(b), h2)
+    u = wp.abs(b) / m
+    v = h2 / m
+    disc = u * u - wp.sign(q2) * v * v
+    if q2 == 0.0:
+        disc = u * u
+    if disc < 0.0:
+        return none
+    sq = m * wp.sqrt(disc)
+    tau = float(0.0)
+    if b < 0.0:
+        tau = 2.0 * q0 / (wp.abs(b) + sq)
+    else:
+        tau = (b + sq) / (2.0 * wp.abs(q2))
     if side > 0.0:
-        return wp.vec2d(wp.float64(-1.0e300), tau)
-    return wp.vec2d(-tau, wp.float64(1.0e300))
+        return wp.vec2d(wp.float64(-1.0e300), wp.float64(tau))
+    return wp.vec2d(wp.float64(-tau), wp.float64(1.0e300))
 
 
 @wp.func
@@ -317,9 +339,10 @@ def step_factor(t_neg: wp.float64, t_pos: wp.float64, t_lin: wp.float64, margin:
     bound = t_pos
     if t_lin < wp.float64(0.0):
         bound = -t_neg
-    if t_lin == wp.float64(0.0) or margin * bound >= wp.abs(t_lin):
+    allowed = margin * bound
+    if t_lin == wp.float64(0.0) or allowed >= wp.abs(t_lin):
         return 1.0
-    return float(wp.max(margin * bound / wp.abs(t_lin), wp.float64(0.0)))
+    return wp.max(float(allowed) / float(wp.abs(t_lin)), 0.0)  # in [0, 1): float32 is exact enough
 
 
 # -- deformation ----------------------------------------------------------------------------------------
