@@ -212,37 +212,39 @@ def bounds_from_motion(r: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) ->
 
 
 @wp.func
+def first_positive_root(q0: float, b: float, q2: float) -> float:
+    """The first root ``τ > 0`` of ``q0 + b τ + q2 τ²`` for ``q0 > 0`` and ``b < 0`` or ``q2 < 0``, in float32
+    (:func:`side_bound`), or -1 where there is none."""
+    scale = 1.0 / wp.max(wp.max(q0, 1.0e-30), wp.max(wp.abs(b), wp.abs(q2)))
+    c0 = q0 * scale
+    c1 = b * scale
+    c2 = q2 * scale
+    disc = c1 * c1 - 4.0 * c0 * c2
+    if disc < 0.0:
+        return -1.0
+    sq = wp.sqrt(disc)
+    return wp.where(c1 < 0.0, 2.0 * c0, c1 + sq) / wp.where(c1 < 0.0, sq - c1, -2.0 * c2)
+
+
+@wp.func
 def side_bound(q0: float, q1: float, q2: float, side: float) -> wp.vec2d:
     """:func:`flip_bounds` on the one side ``side = ±1`` a step goes, from the quadratic ``q(t) = q0 + q1 t +
     q2 t²`` (float32 dots): ``(-1e300, t⁺)`` or ``(t⁻, 1e300)``. Where ``q`` cannot fall on that side
     (``side·q1 ≥ 0`` and ``q2 ≥ 0``, a growing triangle) there is no bound and no root is solved for.
 
     The root is solved in float32 (the dots' own precision; float64 division and square root cost a GPU
-    several times as much): with ``b = side·q1`` and ``q0 > 0`` the first root on that side is
-    ``2 q0 / (|b| + √(b² − 4 q0 q2))`` when ``b < 0`` (none when the discriminant is negative) and
-    ``(b + √(b² − 4 q0 q2)) / (2 |q2|)`` when ``b ≥ 0 > q2``: both free of cancellation. The discriminant is
-    formed as ``m² ((|b|/m)² − (2h/m)² sign q2)``, ``h = √q0 √|q2|``, ``m = max(|b|, 2h)``, so no square
-    under- or overflows float32 (a sliver's ``q0`` is ~1e-20 on a unit-sized mesh). Relative error a few
-    float32 ulps, against the safeguard's margin of ``1/2``."""
+    several times as much), on the coefficients divided by the largest of ``q0, |b|, |q2|`` (``b = side·q1``;
+    at least 1e-30; the roots are unchanged, and no square under- or overflows float32: a sliver's ``q0`` is
+    ~1e-20 on a unit-sized mesh). With ``q0 > 0`` the first root on that side is ``2 q0 / (|b| + √(b² − 4 q0 q2))`` when
+    ``b < 0`` (none when the discriminant is negative) and ``(b + √(b² − 4 q0 q2)) / (2 |q2|)`` when
+    ``b ≥ 0 > q2``: both free of cancellation, a few float32 ulps against the safeguard's margin of 1/2."""
     none = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     b = side * q1
     if not (q0 > 0.0) or side == 0.0 or (b >= 0.0 and q2 >= 0.0):
         return none
-    h2 = 2.0 * wp.sqrt(q0) * wp.sqrt(wp.abs(q2))
-    m = wp.max(wp.abs(b), h2)
-    u = wp.abs(b) / m
-    v = h2 / m
-    disc = u * u - wp.sign(q2) * v * v
-    if q2 == 0.0:
-        disc = u * u
-    if disc < 0.0:
+    tau = first_positive_root(q0, b, q2)
+    if tau < 0.0:
         return none
-    sq = m * wp.sqrt(disc)
-    tau = float(0.0)
-    if b < 0.0:
-        tau = 2.0 * q0 / (wp.abs(b) + sq)
-    else:
-        tau = (b + sq) / (2.0 * wp.abs(q2))
     if side > 0.0:
         return wp.vec2d(wp.float64(-1.0e300), wp.float64(tau))
     return wp.vec2d(wp.float64(-tau), wp.float64(1.0e300))
