@@ -341,10 +341,9 @@ def step_factor(t_neg: wp.float64, t_pos: wp.float64, t_lin: wp.float64, margin:
     bound = t_pos
     if t_lin < wp.float64(0.0):
         bound = -t_neg
-    allowed = margin * bound
-    if t_lin == wp.float64(0.0) or allowed >= wp.abs(t_lin):
+    if t_lin == wp.float64(0.0) or margin * bound >= wp.abs(t_lin):
         return 1.0
-    return wp.max(float(allowed) / float(wp.abs(t_lin)), 0.0)  # in [0, 1): float32 is exact enough
+    return float(wp.max(margin * bound / wp.abs(t_lin), wp.float64(0.0)))
 
 
 # -- deformation ----------------------------------------------------------------------------------------
