@@ -28,7 +28,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from .terms import cone_volume, normal_motion, prism_volume, side_bound
+from .terms import cone_volume, flip_bounds, prism_volume
 from .volume import BLOCK
 
 
@@ -137,9 +137,8 @@ def triangle_bound(
 ) -> wp.float64:
     """The no-flip safeguard's bound (method §4) of triangle ``tri`` in frame ``f``: ``t⁺`` of
     :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's normals
-    as reference), from float32 terms and the float32 root of :func:`wvp.kernels.terms.side_bound`; ``1e300``
-    when it sets none (also, without solving, when no corner moves, ``d = 0``, where the quadratic is
-    constant: most of a shot's clusters take no step)."""
+    as reference); ``1e300`` when it sets none (also, without solving, when no corner moves, ``d = 0``, where
+    the quadratic is constant: most of a shot's clusters take no step)."""
     still = True
     for j in range(3):
         c = step_owner[f, tri[j]]
@@ -147,26 +146,25 @@ def triangle_bound(
             still = False
     if still:
         return wp.float64(1.0e300)
-    d0 = wp.vec3()
-    d1 = wp.vec3()
-    d2 = wp.vec3()
+    d0 = wp.vec3d()
+    d1 = wp.vec3d()
+    d2 = wp.vec3d()
     for j in range(3):
         v = tri[j]
         c = step_owner[f, v]
-        d = wp.vec3()
+        d = wp.vec3d()
         if c >= 0:
-            d = gradients[f, v] * (weight[f, v] * wp.float32(step[f * k + c]))
+            d = wp.vec3d(gradients[f, v] * weight[f, v]) * step[f * k + c]
         if j == 0:
             d0 = d
         elif j == 1:
             d1 = d
         else:
             d2 = d
-    # float32 terms, as the global method's cubic pass (``terms.side_bound``): the step is t = 1 along d
-    ra = input_points[f, tri[0]]
-    r = wp.cross(input_points[f, tri[1]] - ra, input_points[f, tri[2]] - ra)
-    n0, m1, m2 = normal_motion(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], d0, d1, d2)
-    return side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0)[1]
+    b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
+                    wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
+                    wp.vec3d(points[f, tri[2]]), d0, d1, d2)
+    return b[1]
 
 
 @wp.kernel
