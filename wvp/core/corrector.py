@@ -549,10 +549,7 @@ class VolumeCorrector(_ChunkIO):
         """A pass after the first (the body of the loop, also inside a CUDA graph; ``from_input``: the second
         pass of a schedule that ``moves_from_input``)."""
         wp.launch(ck.advance_pass, dim=1, outputs=[self.pass_index], device=self.device)
-        if from_input:
-            self.schedule.run_pass(False, from_input=True)
-        else:
-            self.schedule.run_pass(False)
+        self.schedule.run_pass(False, from_input=from_input)
 
     def correct_slots(self, x: wp.array, *, first_reference: wp.array | None = None,
                       frames: int | None = None) -> wp.array:

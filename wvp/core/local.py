@@ -327,7 +327,7 @@ class Local(Schedule):
                           self.tri_slot_id, self.k, *(live or self._live())],
                   outputs=[self.bound], device=self.vc.device)
 
-    def run_pass(self, first):
+    def run_pass(self, first, from_input=False):  # copies the input in begin: never from_input
         vc, dt, dev, F, k = self.vc, self.vc.dt, self.vc.device, self.F, self.k
         points = self.p[:F]
         if not first:  # the step solved for last pass (or, for a frame that rose, half way back)

@@ -263,7 +263,7 @@ class Paper(Schedule):
         self.F, self.weight = frames, weight
         wp.copy(self.p_a[:frames], x)
 
-    def run_pass(self, first):
+    def run_pass(self, first, from_input=False):  # copies the input in begin: never from_input
         vc, dt, F, dev = self.vc, self.vc.dt, self.F, self.vc.device
         lay, shells, points = dt.layout, vc.shell_count, self.p_a[:F]
         if not first:
