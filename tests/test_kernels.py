@@ -124,7 +124,7 @@ def test_vertex_major_measure_matches_oracle(device):
     vc = VolumeCorrector(topo, points, device=device, max_frames=40, schedule="vertex")
     dt, S, shells = vc.dt, vc.dt.slot_count, topo.shell_count
     x = vc.upload(frames)
-    padded = x.shape[1]
+    padded = x.shape[2]  # planes [3, slots, padded frames]
     tris = topo.triangles
     oracle = np.stack([np.bincount(topo.shell_of_triangle, weights=v, minlength=shells)
                        for v in numpy_triangle_volumes(frames, tris)])
@@ -135,7 +135,7 @@ def test_vertex_major_measure_matches_oracle(device):
     vc.active.fill_(1)  # every cell measures
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
     for shift in sorted({vc.schedule.pair_shift(padded), 2}):
-        grads = wp.zeros(x.shape, dtype=wp.vec3h, device=device)
+        grads = wp.zeros(x.shape, dtype=wp.float16, device=device)
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
         wp.launch(vm.measure, dim=vc.schedule.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,
@@ -198,6 +198,33 @@ def test_deformation_weights_match_oracle(device, measure):
     for weighting in ("complement", "direct"):  # a constant field carries no information: uniform weights
         rigid = wvp.deformation_weights(pts, pts + 1.0, topo, measure=measure, weighting=weighting, device=device)[0]
         np.testing.assert_array_equal(rigid, np.ones_like(rigid), err_msg=weighting)
+
+
+@pytest.mark.parametrize("reference, measure, weighting", [("rest", "frobenius", "complement"),
+                                                         ("rest", "strain", "direct"),
+                                                         ("previous", "frobenius", "complement")])
+def test_vertex_major_deformation_weights_equal_frame_major(device, reference, measure, weighting):
+    """The vertex-major schedule's deformation weights (its own DG kernels against a fixed reference, the
+    frame-major ones on a copy pose to pose) equal the split schedule's, on 7 frames padded to the device's
+    frame pairs, with a mask; the padding frames get 0."""
+    from wvp import VolumeCorrector
+
+    pts, counts, idx = capped_cylinder(16, 20)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=7, angle=1.4, width=2.0, pivot="axis").astype(np.float32)
+    mask = np.linspace(0.2, 1.0, len(pts))
+    kw = {"method": "deformation", "reference": reference, "deformation_measure": measure,
+          "deformation_weighting": weighting, "mask": mask, "device": device, "max_frames": 7}
+    out = {}
+    for schedule in ("split", "vertex"):
+        vc = VolumeCorrector(topo, pts, schedule=schedule, **kw)
+        weight = vc.schedule.deformation_weights(vc.upload(frames), 7, vc.rest_slots)
+        out[schedule] = weight.numpy()
+    vertex, split = out["vertex"], out["split"]  # [slots, padded frames] and [frames, slots]
+    assert vertex.shape[1] >= 7 and split.shape == (7, vertex.shape[0])
+    np.testing.assert_allclose(vertex[:, :7].T, split, rtol=1e-6, atol=1e-6)
+    assert np.all(vertex[:, 7:] == 0.0)
+    assert np.ptp(split) > 0.5  # the bend gives a real range of weights
 
 
 def test_degenerate_reference_triangle_gives_identity(device):

@@ -149,19 +149,21 @@ class _ChunkIO:
 
     def upload(self, frames) -> wp.array:
         """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
-        [slots, padded F] for the vertex-major schedule."""
+        float32 planes [3, slots, padded F] for the vertex-major schedule."""
         slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
         if self.schedule.frame_major:
             return wp.array(slots, dtype=wp.vec3, device=self.device)
-        padded = np.zeros((slots.shape[1], self.schedule.padded_frames(len(slots)), 3), dtype=np.float32)
-        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
-        return wp.array(padded, dtype=wp.vec3, device=self.device)
+        planes = np.zeros((3, slots.shape[1], self.schedule.padded_frames(len(slots))), dtype=np.float32)
+        planes[:, :, : len(slots)] = slots.transpose(2, 1, 0)
+        return wp.array(planes, dtype=wp.float32, device=self.device)
 
     def download(self, points: wp.array, frames: int) -> np.ndarray:
         """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
-        :meth:`correct_slots` returns)."""
+        :meth:`correct_slots` returns; vertex-major vectors are planes [3, slots, frames])."""
         out = points.numpy()
-        return (out[:frames] if self.schedule.frame_major else np.swapaxes(out, 0, 1)[:frames]).copy()
+        if self.schedule.frame_major:
+            return out[:frames].copy()
+        return (out.transpose(2, 1, 0) if out.ndim == 3 else np.swapaxes(out, 0, 1))[:frames].copy()
 
     def _correct_chunk(self, n: int, first_ref) -> None:
         """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
@@ -171,8 +173,8 @@ class _ChunkIO:
         # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
         serial = sched.name == "serial"
         if not sched.frame_major:
-            slots = sched.view(slots, sched.padded_frames(n))
-            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+            slots = sched.planes(slots, sched.padded_frames(n))
+            wp.launch(vm.gather_points, dim=slots.shape[1:], inputs=[raw, dt.point_of_slot_device], outputs=[slots],
                       device=dev)
         else:
             slots = slots[:n]
@@ -180,8 +182,8 @@ class _ChunkIO:
                       dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
                       inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
         result = self.correct_slots(slots, first_reference=first_ref, frames=n)
-        if not sched.frame_major:  # [slots, frames] seen as [frames, slots]
-            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
+        if not sched.frame_major:  # planes [3, slots, frames] seen as [3, frames, slots]
+            slots, result = sched.frames_view(slots), sched.frames_view(result)
         if serial:
             scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
         else:
@@ -197,8 +199,9 @@ class _ChunkIO:
             if self.schedule.frame_major:
                 shape = (self.max_frames, dt.slot_count)
             else:
-                shape = (self.schedule.capacity * dt.slot_count,)
-            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
+                shape = (3 * self.schedule.capacity * dt.slot_count,)
+            dtype = wp.vec3 if self.schedule.frame_major else wp.float32
+            self._io = (raw, wp.empty(shape, dtype=dtype, device=dev), wp.empty_like(raw))
         raw = self._io[0][:n]
         if dev.startswith("cuda"):
             if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
@@ -371,6 +374,9 @@ class VolumeCorrector(_ChunkIO):
         check_encloses_volume(self.target_volume, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
         self.target = wp.array(self.target_volume, dtype=wp.float64, device=device)
         self.min_area = min_triangle_area(topo, rest)
+        #: the DG kernels' measure and weighting codes (deformation method)
+        self.measure_code = dk.MEASURE_STRAIN if s.deformation_measure == "strain" else dk.MEASURE_FROBENIUS
+        self.complement = 1 if s.deformation_weighting == "complement" else 0
         reference = rest
         if s.fixed_reference:
             reference = as_frames(reference_points, topo.point_count, name="reference_points")[0]
@@ -427,7 +433,7 @@ class VolumeCorrector(_ChunkIO):
             return self.mask2d
         F, dt, dev = x.shape[0], self.dt, self.device
         lay = dt.layout
-        measure = dk.MEASURE_STRAIN if s.deformation_measure == "strain" else dk.MEASURE_FROBENIUS
+        measure = self.measure_code
         # block-serial twins on the CPU: one thread a block of slots (Warp's CPU threads run one after another;
         # and the tiled kernel must not run from two CPU worker threads at once)
         serial = self.schedule.name == "serial" or (self.schedule.name == "local" and self.device == "cpu")
@@ -454,7 +460,7 @@ class VolumeCorrector(_ChunkIO):
                       inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
                       outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], block_dim=BLOCK_DIM,
                       device=dev)
-        complement = 1 if s.deformation_weighting == "complement" else 0
+        complement = self.complement
         kernel, dim = dk.deformation_weights, (F, lay.slot_count)
         if serial:
             kernel, dim = sk.serial_deformation_weights, (F, lay.slot_count // BLOCK_DIM)
@@ -556,7 +562,8 @@ class VolumeCorrector(_ChunkIO):
         """Correct a chunk already on the device in slot layout (see :meth:`upload`).
 
         Args:
-            x: vec3 [F, slots] (vertex-major schedule: [slots, padded F]), F ≤ max_frames; left unchanged.
+            x: vec3 [F, slots] (vertex-major schedule: float32 planes [3, slots, padded F]), F ≤ max_frames;
+                left unchanged.
             first_reference: vec3 [1, slots], the DG reference of the chunk's first frame for
                 ``reference="previous"`` (default: the rest pose).
             frames: the chunk's frame count F when ``x`` holds padding frames (vertex-major).
@@ -567,7 +574,7 @@ class VolumeCorrector(_ChunkIO):
             :meth:`results`).
         """
         sched = self.schedule
-        extent = x.shape[0 if sched.frame_major else 1]
+        extent = x.shape[0 if sched.frame_major else 2]
         F = int(frames) if frames is not None else extent
         if not 1 <= F <= extent:
             raise ValueError(f"frames={F} must be between 1 and the {extent} frames x holds")
@@ -581,8 +588,7 @@ class VolumeCorrector(_ChunkIO):
         first_reference = first_reference if first_reference is not None else self.rest_slots
         weight = None
         if self.settings.deformation_weights:
-            frame_major = x if sched.frame_major else sched.frame_major_copy(x, F)
-            weight = self.weights(frame_major, first_reference)
+            weight = sched.deformation_weights(x, F, first_reference)
         elif sched.frame_major:
             weight = self.mask2d
         sched.begin(x, F, weight)

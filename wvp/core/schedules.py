@@ -78,6 +78,11 @@ class Schedule:
         float32 [1 or frames, slots] (frame-major; see :meth:`VolumeCorrector.weights`)."""
         raise NotImplementedError
 
+    def deformation_weights(self, x: wp.array, frames: int, first_reference: wp.array) -> wp.array:
+        """The deformation method's weights of the chunk ``x`` in the layout :meth:`begin` takes (frame-major
+        here: :meth:`VolumeCorrector.weights`)."""
+        return self.vc.weights(x, first_reference)
+
     def run_pass(self, first: bool, from_input: bool = False) -> None:
         """One pass: the step the previous pass solved for (none when ``first``; from the input with
         ``from_input``, see ``moves_from_input``), the measuring pass, ``corrector.control`` and, in wvp mode,

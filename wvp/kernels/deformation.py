@@ -9,8 +9,11 @@ Vertex value: the mean over incident triangles (Eq. 3.3); weights: min–max ove
 then the complement ``1 - DGV`` ("maximum deformation → minimum participation") or the direct value.
 """
 
+from typing import Any
+
 import warp as wp
 
+from .layout import point_at
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
     MEASURE_STRAIN,
@@ -65,12 +68,13 @@ def reference_inverses(
 
 
 @wp.func
-def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
+def fixed_deformation(points: Any, f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
     """DG of triangle ``tri`` at frame ``f`` against a fixed reference whose ``V⁻¹`` is ``inv`` (the zero
-    matrix: a degenerate reference triangle, whose ``Q`` is the identity)."""
+    matrix: a degenerate reference triangle, whose ``Q`` is the identity); ``points`` indexed ``[frame, slot]``
+    in either slot layout (:func:`wvp.kernels.layout.point_at`)."""
     q = wp.identity(n=3, dtype=float)
     if wp.ddot(inv, inv) > 0.0:
-        q = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]]) * inv
+        q = triangle_frame(point_at(points, f, tri[0]), point_at(points, f, tri[1]), point_at(points, f, tri[2])) * inv
     return deformation_measure(q, measure)
 
 
@@ -147,6 +151,32 @@ def incident_mean(
     for k in range(begin, end):
         acc += deformation[f, incidence_triangle[k]]
     return acc / float(end - begin)
+
+
+@wp.func
+def block_deformation(
+    deformation: wp.array2d(dtype=wp.float32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    vertex_value: wp.array2d(dtype=wp.float32),
+    frame_min: wp.array(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+    f: int,
+    begin: int,
+    end: int,
+):
+    """DGV_v (Eq. 3.3) of slots ``begin … end`` at frame ``f`` (``[frame, slot]``-indexed arrays, transposed
+    views included), and one atomic min / max of them into the frame's range."""
+    lo = float(1.0e30)
+    hi = float(-1.0e30)
+    for i in range(begin, end):
+        if incidence_offsets[i + 1] > incidence_offsets[i]:
+            mean = incident_mean(deformation, incidence_offsets, incidence_triangle, f, i)
+            vertex_value[f, i] = mean
+            lo = wp.min(lo, mean)
+            hi = wp.max(hi, mean)
+    wp.atomic_min(frame_min, f, lo)
+    wp.atomic_max(frame_max, f, hi)
 
 
 @wp.kernel

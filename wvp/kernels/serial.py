@@ -13,7 +13,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 import warp as wp
 
 from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
-from .deformation import fixed_deformation, incident_mean
+from .deformation import block_deformation, fixed_deformation
 from .layout import displaced_point, gathered_point
 from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
 from .volume import BLOCK
@@ -191,7 +191,7 @@ def serial_cubic(
             terms, bounds, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
+                input_normal(reference, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
                 every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
@@ -242,16 +242,8 @@ def serial_vertex_deformation(
     """``deformation.vertex_deformation`` for the block's slots: DGV_v = mean DG_t (Eq. 3.3), and one
     atomic min / max per block. No tile operations, so CPU workers may run it concurrently."""
     f, b = wp.tid()
-    lo = float(1.0e30)
-    hi = float(-1.0e30)
-    for i in range(b * BLOCK, (b + 1) * BLOCK):
-        if incidence_offsets[i + 1] > incidence_offsets[i]:
-            mean = incident_mean(deformation, incidence_offsets, incidence_triangle, f, i)
-            vertex_value[f, i] = mean
-            lo = wp.min(lo, mean)
-            hi = wp.max(hi, mean)
-    wp.atomic_min(frame_min, f, lo)
-    wp.atomic_max(frame_max, f, hi)
+    block_deformation(deformation, incidence_offsets, incidence_triangle, vertex_value, frame_min, frame_max, f,
+                      b * BLOCK, (b + 1) * BLOCK)
 
 
 @wp.kernel
