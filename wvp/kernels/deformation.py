@@ -78,6 +78,15 @@ def fixed_deformation(points: Any, f: int, tri: wp.vec3i, inv: wp.mat33, measure
     return deformation_measure(q, measure)
 
 
+@wp.func
+def slot_deformation(points: Any, triangle_slots: wp.array(dtype=wp.vec3i), triangle_of_slot: wp.array(dtype=wp.int32),
+                     inverse: wp.array(dtype=wp.mat33), measure: int, f: int, t: int) -> float:
+    """:func:`fixed_deformation` of triangle slot ``t`` at frame ``f``; 0 for a padding slot."""
+    if triangle_of_slot[t] < 0:
+        return 0.0
+    return fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
+
+
 @wp.kernel
 def triangle_deformation_fixed(
     points: wp.array2d(dtype=wp.vec3),
@@ -90,10 +99,7 @@ def triangle_deformation_fixed(
     """deformation[f, t] = DG_t against a fixed reference whose ``V⁻¹`` is precomputed
     (``reference_inverses``; :func:`fixed_deformation`), 0 for padding slots. Launch [frames, triangle_slots]."""
     f, t = wp.tid()
-    if triangle_of_slot[t] < 0:
-        deformation[f, t] = 0.0
-        return
-    deformation[f, t] = fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
+    deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
 
 
 @wp.kernel

@@ -13,7 +13,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 import warp as wp
 
 from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
-from .deformation import block_deformation, fixed_deformation
+from .deformation import block_deformation, slot_deformation
 from .layout import displaced_point, gathered_point
 from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
 from .volume import BLOCK
@@ -258,10 +258,7 @@ def serial_triangle_deformation_fixed(
     """``deformation.triangle_deformation_fixed`` for the block's triangle slots."""
     f, b = wp.tid()
     for t in range(b * BLOCK, (b + 1) * BLOCK):
-        value = float(0.0)
-        if triangle_of_slot[t] >= 0:
-            value = fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
-        deformation[f, t] = value
+        deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
 
 
 @wp.kernel

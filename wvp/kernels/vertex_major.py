@@ -46,7 +46,7 @@ import warp as wp
 
 from ..slots import RING_START
 from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
-from .deformation import block_deformation, fixed_deformation
+from .deformation import block_deformation, slot_deformation
 from .terms import deformation_weight, denominator_term, fan_triangle, gradient, triangle_volume6
 from .volume import BLOCK
 
@@ -449,7 +449,7 @@ def frame_major_points(
 
 
 # -- deformation weights against a fixed reference, consecutive threads on consecutive frames ----------------
-# The maths is deformation.fixed_deformation / block_deformation and terms.deformation_weight; the DG arrays
+# The maths is deformation.slot_deformation / block_deformation and terms.deformation_weight; the DG arrays
 # are vertex-major ([triangle slots or slots, padded frames]) and reach those functions as transposed views.
 
 
@@ -466,10 +466,7 @@ def triangle_deformation(
     ``deformation[f, t]`` (a ``[frames, triangle slots]`` view of a vertex-major array) is DG_t at frame ``f``,
     0 for padding slots. Launch [triangle slots, padded frames]."""
     t, f = wp.tid()
-    value = float(0.0)
-    if triangle_of_slot[t] >= 0:
-        value = fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
-    deformation[f, t] = value
+    deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
 
 
 @wp.kernel
