@@ -93,7 +93,7 @@ class VertexMajor(Schedule):
         """One step ``points += t d`` in place, or ``points = x + t d`` from the input (arrays as in
         :meth:`launch_measure`)."""
         vc, padded = self.vc, points.shape[2]
-        wp.launch(vm.apply_step, dim=points.shape[1:],
+        wp.launch(vm.apply_step, dim=(vc.dt.slot_count, padded),
                   inputs=[self.x, self.planes(self.g_a, padded), vc.coefficient, weight, self.chunk_shell,
                           vc.shell_count, self.length_scale, 1 if from_input else 0],
                   outputs=[points], device=vc.device)
