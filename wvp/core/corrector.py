@@ -174,8 +174,8 @@ class _ChunkIO:
         serial = sched.name == "serial"
         if not sched.frame_major:
             slots = sched.planes(slots, sched.padded_frames(n))
-            wp.launch(vm.gather_points, dim=(dt.slot_count, slots.shape[2]), inputs=[raw, dt.point_of_slot_device], outputs=[slots],
-                      device=dev)
+            wp.launch(vm.gather_points, dim=(dt.slot_count, slots.shape[2]), inputs=[raw, dt.point_of_slot_device],
+                      outputs=[slots], device=dev)
         else:
             slots = slots[:n]
             wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
