@@ -283,7 +283,7 @@ def test_schedules_agree(device, bent_cylinder, method):
         out = vc.correct_slots(x, frames=len(frames))
         results[schedule] = (vc.download(out, len(frames)), vc.results(len(frames)))
         with pytest.raises(ValueError, match="frames=.* must be between"):
-            vc.correct_slots(x, frames=x.shape[0 if vc.schedule.frame_major else 2] + 1)
+            vc.correct_slots(x, frames=x.shape[0 if vc.schedule.frame_major else 1] + 1)
     ref_points, (ref_before, ref_after, _) = results["split"]
     moved = np.abs(ref_points - vc.dt.to_slots(frames)).max()
     for schedule, (points, (before, after, iters)) in results.items():

@@ -124,7 +124,7 @@ def test_vertex_major_measure_matches_oracle(device):
     vc = VolumeCorrector(topo, points, device=device, max_frames=40, schedule="vertex")
     dt, S, shells = vc.dt, vc.dt.slot_count, topo.shell_count
     x = vc.upload(frames)
-    padded = x.shape[2]  # planes [3, slots, padded frames]
+    padded = x.shape[1]
     tris = topo.triangles
     oracle = np.stack([np.bincount(topo.shell_of_triangle, weights=v, minlength=shells)
                        for v in numpy_triangle_volumes(frames, tris)])
@@ -135,7 +135,7 @@ def test_vertex_major_measure_matches_oracle(device):
     vc.active.fill_(1)  # every cell measures
     # the device's frame pairing, and pairs 4 frames apart (runs of 8: 40 frames are 5 runs)
     for shift in sorted({vc.schedule.pair_shift(padded), 2}):
-        grads = wp.zeros(x.shape, dtype=wp.float16, device=device)
+        grads = wp.zeros(x.shape, dtype=wp.vec3h, device=device)
         volume3 = wp.zeros(padded * shells, dtype=wp.float64, device=device)
         denominator = wp.zeros_like(volume3)
         wp.launch(vm.measure, dim=vc.schedule.measure_threads(padded), block_dim=vm.MEASURE_BLOCK_DIM,

@@ -149,21 +149,19 @@ class _ChunkIO:
 
     def upload(self, frames) -> wp.array:
         """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
-        float32 planes [3, slots, padded F] for the vertex-major schedule."""
+        [slots, padded F] for the vertex-major schedule."""
         slots = self.dt.to_slots(as_frames(frames, self.topo.point_count))
         if self.schedule.frame_major:
             return wp.array(slots, dtype=wp.vec3, device=self.device)
-        planes = np.zeros((3, slots.shape[1], self.schedule.padded_frames(len(slots))), dtype=np.float32)
-        planes[:, :, : len(slots)] = slots.transpose(2, 1, 0)
-        return wp.array(planes, dtype=wp.float32, device=self.device)
+        padded = np.zeros((slots.shape[1], self.schedule.padded_frames(len(slots)), 3), dtype=np.float32)
+        padded[:, : len(slots)] = slots.transpose(1, 0, 2)
+        return wp.array(padded, dtype=wp.vec3, device=self.device)
 
     def download(self, points: wp.array, frames: int) -> np.ndarray:
         """Host copy [frames, slots, …] of a per-slot array in this corrector's layout (e.g. the points
-        :meth:`correct_slots` returns; vertex-major vectors are planes [3, slots, frames])."""
+        :meth:`correct_slots` returns)."""
         out = points.numpy()
-        if self.schedule.frame_major:
-            return out[:frames].copy()
-        return (out.transpose(2, 1, 0) if out.ndim == 3 else np.swapaxes(out, 0, 1))[:frames].copy()
+        return (out[:frames] if self.schedule.frame_major else np.swapaxes(out, 0, 1)[:frames]).copy()
 
     def _correct_chunk(self, n: int, first_ref) -> None:
         """Gather the ``n`` frames of the input-order buffer into slots, correct them, scatter the
@@ -173,17 +171,17 @@ class _ChunkIO:
         # On the CPU, block-serial twins (one thread per 256 elements) spare Warp's per-thread launch cost.
         serial = sched.name == "serial"
         if not sched.frame_major:
-            slots = sched.planes(slots, sched.padded_frames(n))
-            wp.launch(vm.gather_points, dim=(dt.slot_count, slots.shape[2]), inputs=[raw, dt.point_of_slot_device],
-                      outputs=[slots], device=dev)
+            slots = sched.view(slots, sched.padded_frames(n))
+            wp.launch(vm.gather_points, dim=slots.shape, inputs=[raw, dt.point_of_slot_device], outputs=[slots],
+                      device=dev)
         else:
             slots = slots[:n]
             wp.launch(sk.serial_gather_slots if serial else lk.gather_slots,
                       dim=(n, dt.slot_count // BLOCK_DIM) if serial else (n, dt.slot_count),
                       inputs=[raw, dt.point_of_slot_device], outputs=[slots], device=dev)
         result = self.correct_slots(slots, first_reference=first_ref, frames=n)
-        if not sched.frame_major:  # planes [3, slots, frames] seen as [3, frames, slots]
-            slots, result = sched.frames_view(slots), sched.frames_view(result)
+        if not sched.frame_major:  # [slots, frames] seen as [frames, slots]
+            slots, result = slots.transpose((1, 0)), result.transpose((1, 0))
         if serial:
             scatter, dim = sk.serial_scatter_displacement, (n, -(-topo.point_count // BLOCK_DIM))
         else:
@@ -199,9 +197,8 @@ class _ChunkIO:
             if self.schedule.frame_major:
                 shape = (self.max_frames, dt.slot_count)
             else:
-                shape = (3 * self.schedule.capacity * dt.slot_count,)
-            dtype = wp.vec3 if self.schedule.frame_major else wp.float32
-            self._io = (raw, wp.empty(shape, dtype=dtype, device=dev), wp.empty_like(raw))
+                shape = (self.schedule.capacity * dt.slot_count,)
+            self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
         raw = self._io[0][:n]
         if dev.startswith("cuda"):
             if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
@@ -562,8 +559,7 @@ class VolumeCorrector(_ChunkIO):
         """Correct a chunk already on the device in slot layout (see :meth:`upload`).
 
         Args:
-            x: vec3 [F, slots] (vertex-major schedule: float32 planes [3, slots, padded F]), F ≤ max_frames;
-                left unchanged.
+            x: vec3 [F, slots] (vertex-major schedule: [slots, padded F]), F ≤ max_frames; left unchanged.
             first_reference: vec3 [1, slots], the DG reference of the chunk's first frame for
                 ``reference="previous"`` (default: the rest pose).
             frames: the chunk's frame count F when ``x`` holds padding frames (vertex-major).
@@ -574,7 +570,7 @@ class VolumeCorrector(_ChunkIO):
             :meth:`results`).
         """
         sched = self.schedule
-        extent = x.shape[0 if sched.frame_major else 2]
+        extent = x.shape[0 if sched.frame_major else 1]
         F = int(frames) if frames is not None else extent
         if not 1 <= F <= extent:
             raise ValueError(f"frames={F} must be between 1 and the {extent} frames x holds")

@@ -1,10 +1,8 @@
 """The vertex-major schedule (``"vertex"``): the wvp iteration on ``[slots, frames]`` arrays, the CUDA default
 for large meshes. Its kernels and their thread layout are in :mod:`wvp.kernels.vertex_major`.
 
-Points and directions are component planes ``[3, slots, padded frames]``, weights and factors ``[slots,
-padded frames]`` (frames padded to whole warps on CUDA, to pairs on the CPU; padding frames hold zeros and
-never step); kernels shared with the frame-major schedules get the planes' transposed view ``[3, frames,
-slots]``. The measuring pass stores the step direction in float16, scaled to the
+Arrays are ``[slots, padded frames]`` (frames padded to whole warps on CUDA, to pairs on the CPU; padding
+frames hold zeros and never step). The measuring pass stores the step direction in float16, scaled to the
 rest pose's mean edge length ``L`` (``g / L²``); the volume and the denominator use the float32 gradients,
 and the cubic pass reads the stored direction, so the exact step solves for the direction the points move
 along, rounding included.
@@ -35,8 +33,8 @@ class VertexMajor(Schedule):
         self.frame_pad = 32 if self.cuda else 2
         F, S, dev = self.padded_frames(vc.max_frames), vc.dt.slot_count, vc.device
         self.capacity = F
-        self.p_a = _zeros(3 * F * S, wp.float32, dev)  # flat, viewed as planes [3, slots, padded] per chunk
-        self.g_a = _zeros(3 * F * S, wp.float16, dev)
+        self.p_a = _zeros(F * S, wp.vec3, dev)  # flat, viewed as [slots, padded frames] per chunk
+        self.g_a = _zeros(F * S, wp.vec3h, dev)
         self.factor = wp.full(F * S, 1.0, dtype=wp.float32, device=dev)  # flip_factors' per-vertex minimum
         self.length_scale = _mean_edge_length(vc.topo, rest)
         deformation = vc.settings.method == "deformation"
@@ -48,24 +46,14 @@ class VertexMajor(Schedule):
     # -- launch geometry ---------------------------------------------------------------------------------
 
     def view(self, flat: wp.array, padded: int) -> wp.array:
-        """A flat vertex-major scalar buffer seen as [slots, padded]."""
+        """A flat vertex-major buffer seen as [slots, padded]."""
         S = self.vc.dt.slot_count
         return flat[: S * padded].reshape((S, padded))
-
-    def planes(self, flat: wp.array, padded: int) -> wp.array:
-        """A flat vertex-major vector buffer seen as planes [3, slots, padded]."""
-        S = self.vc.dt.slot_count
-        return flat[: 3 * S * padded].reshape((3, S, padded))
-
-    @staticmethod
-    def frames_view(planes: wp.array) -> wp.array:
-        """Planes [3, slots, frames] seen as [3, frames, slots] (``layout.point_at``)."""
-        return planes.transpose((0, 2, 1))
 
     def pair_shift(self, padded: int) -> int:
         """``log2`` of the distance between the two frames of a measuring thread (``vm.frame_pair``): 32 frames
         apart on CUDA (16 when ``padded`` is an odd number of warps), so each point load of a warp is 32
-        consecutive floats of each plane; adjacent frames on the CPU."""
+        consecutive ``vec3``; adjacent frames on the CPU."""
         if not self.cuda:
             return 0
         return 5 if padded % 64 == 0 else 4
@@ -78,23 +66,22 @@ class VertexMajor(Schedule):
     # -- launches ----------------------------------------------------------------------------------------
 
     def launch_measure(self, points: wp.array, weight: wp.array) -> None:
-        """One measuring pass over ``points`` (planes [3, slots, padded]; ``weight`` float32 [slots, 1 or
-        padded]) of the stepping cells: the float16 directions and the [frame, shell] volume and denominator
-        sums."""
-        vc, dt, padded = self.vc, self.vc.dt, points.shape[2]
+        """One measuring pass over ``points`` (vec3 [slots, padded]; ``weight`` float32 [slots, 1 or padded])
+        of the stepping cells: the float16 directions and the [frame, shell] volume and denominator sums."""
+        vc, dt, padded = self.vc, self.vc.dt, points.shape[1]
         wp.launch(vm.measure, dim=self.measure_threads(padded),
                   inputs=[points, weight, dt.ring_offsets, dt.ring, self.chunk_shell, vc.origin, vc.shell_count,
                           1.0 / self.length_scale**2, padded, self.pair_shift(padded), vc.active],
-                  outputs=[self.planes(self.g_a, padded), vc.volume_sum, vc.denominator],
+                  outputs=[self.view(self.g_a, padded), vc.volume_sum, vc.denominator],
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
-        vc.cap_volume_terms(self.frames_view(points), self.F)
+        vc.cap_volume_terms(points.transpose((1, 0)), self.F)
 
     def launch_apply(self, points: wp.array, weight: wp.array, from_input: bool = False) -> None:
         """One step ``points += t d`` in place, or ``points = x + t d`` from the input (arrays as in
         :meth:`launch_measure`)."""
-        vc, padded = self.vc, points.shape[2]
-        wp.launch(vm.apply_step, dim=(vc.dt.slot_count, padded),
-                  inputs=[self.x, self.planes(self.g_a, padded), vc.coefficient, weight, self.chunk_shell,
+        vc, padded = self.vc, points.shape[1]
+        wp.launch(vm.apply_step, dim=points.shape,
+                  inputs=[self.x, self.view(self.g_a, padded), vc.coefficient, weight, self.chunk_shell,
                           vc.shell_count, self.length_scale, 1 if from_input else 0],
                   outputs=[points], device=vc.device)
 
@@ -114,14 +101,13 @@ class VertexMajor(Schedule):
         wp.launch(vm.volume, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
                   inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
                   outputs=[vc.volume_sum], device=vc.device)
-        vc.cap_volume_terms(self.frames_view(self.current), self.F)
+        vc.cap_volume_terms(self.current.transpose((1, 0)), self.F)
 
     def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.source(first), self.planes(self.g_a, padded), self.weight, self.frames_view(self.x),
-                          dt.triangle_slots,
+                  inputs=[self.source(first), self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
                           dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
                   outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
@@ -133,31 +119,32 @@ class VertexMajor(Schedule):
         vc = self.vc
         wp.launch(vm.scale_directions, dim=(factor.shape[0] // int(vm.CHUNK), factor.shape[1]),
                   inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count],
-                  outputs=[self.planes(self.g_a, self.padded)], device=vc.device)
+                  outputs=[self.view(self.g_a, self.padded)], device=vc.device)
 
     def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
-        grads = self.planes(self.g_a, self.padded)
-        self.vc.cap_cubic(self.frames_view(self.source(first)), self.frames_view(grads),
+        grads = self.view(self.g_a, self.padded)
+        self.vc.cap_cubic(self.source(first).transpose((1, 0)), grads.transpose((1, 0)),
                           self.weight.transpose((1, 0)), self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
 
     def deformation_weights(self, x: wp.array, frames: int, first_reference: wp.array) -> wp.array:
-        """The deformation method's weights [slots, padded] of the planes ``x`` (0 for padding frames): against a
-        fixed reference by the vertex-major DG kernels; pose to pose (``reference="previous"``) by the
+        """The deformation method's weights [slots, padded] of ``x`` [slots, padded] (0 for padding frames):
+        against a fixed reference by the vertex-major DG kernels; pose to pose (``reference="previous"``) by the
         corrector's frame-major ones on a frame-major copy, transposed."""
-        vc, dt, padded = self.vc, self.vc.dt, x.shape[2]
-        S, T, dev, s = dt.slot_count, dt.layout.triangle_slot_count, vc.device, vc.settings
+        vc, dt, padded = self.vc, self.vc.dt, x.shape[1]
+        S, T, dev = dt.slot_count, dt.layout.triangle_slot_count, vc.device
         weight = self.view(self.weight_vm, padded)
-        if s.reference == "previous":
+        if vc.settings.reference == "previous":
             frame_major = vc.weights(self.frame_major_copy(x, frames), first_reference)
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[frame_major], outputs=[weight], device=dev)
             return weight
+        # the corrector's DG buffers ([capacity, …]) seen vertex-major; the kernels take their [frames, …] views
         dg = vc.dg.flatten()[: T * padded].reshape((T, padded))
         vertex_dg = vc.vertex_dg.flatten()[: S * padded].reshape((S, padded))
         wp.launch(vm.triangle_deformation, dim=(T, padded),
-                  inputs=[self.frames_view(x), dt.triangle_slots, dt.triangle_of_slot, vc.reference_inverse,
+                  inputs=[x.transpose((1, 0)), dt.triangle_slots, dt.triangle_of_slot, vc.reference_inverse,
                           vc.measure_code],
                   outputs=[dg.transpose((1, 0))], device=dev)
         vc.frame_min.fill_(1.0e30)
@@ -172,16 +159,15 @@ class VertexMajor(Schedule):
         return weight
 
     def begin(self, x, frames, weight):
-        """``x`` planes [3, slots, padded]; ``weight`` the weights [slots, padded]
-        (:meth:`deformation_weights`), or None (the mask)."""
-        vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[2]
+        """``x`` vec3 [slots, padded]; ``weight`` the weights [slots, padded] (:meth:`deformation_weights`),
+        or None (the mask)."""
+        vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[1]
         self.x, self.F, self.padded = x, frames, padded
-        self.current = self.planes(self.p_a, padded)
+        self.current = self.view(self.p_a, padded)
         self.weight = vc.mask.reshape((S, 1)) if weight is None else weight
 
     def frame_major_copy(self, x: wp.array, frames: int) -> wp.array:
-        """``x`` planes [3, slots, padded] as the frame-major [frames, slots] copy the deformation-gradient
-        kernels read."""
+        """``x`` [slots, padded] as the frame-major [frames, slots] copy the deformation-gradient kernels read."""
         out = self.frame_major_points[:frames]
         wp.launch(vm.frame_major_points, dim=(frames, self.vc.dt.slot_count), inputs=[x], outputs=[out],
                   device=self.vc.device)

@@ -18,7 +18,6 @@ from typing import Any
 import warp as wp
 
 from ..tolerances import BLOCK_DIM, tol
-from .layout import point_at
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
@@ -119,16 +118,19 @@ def measure(
 
 
 @wp.func
-def input_normal(reference: Any, f: int, ia: int, ib: int, ic: int, stepping: int, same_as_input: int) -> wp.vec3:
-    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` (indexed
-    ``[frame, slot]`` in either slot layout, :func:`wvp.kernels.layout.point_at`) for
-    :func:`triangle_step_terms`: read only for a ``stepping`` cell whose points are not the input
-    (``same_as_input`` 0: after the first pass), zero otherwise, so the first pass's cubic reads no reference
-    points."""
+def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
+                 stepping: int, same_as_input: int) -> wp.vec3:
+    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` ([frames, slots]
+    when ``frame_major``, else [slots, frames]) for :func:`triangle_step_terms`: read only for a ``stepping``
+    cell whose points are not the input (``same_as_input`` 0: after the first pass), zero otherwise, so the
+    first pass's cubic reads no reference points."""
     if stepping == 0 or same_as_input != 0:
         return wp.vec3()
-    ra = point_at(reference, f, ia)
-    return wp.cross(point_at(reference, f, ib) - ra, point_at(reference, f, ic) - ra)
+    if frame_major != 0:
+        ra = reference[f, ia]
+        return wp.cross(reference[f, ib] - ra, reference[f, ic] - ra)
+    ra = reference[ia, f]
+    return wp.cross(reference[ib, f] - ra, reference[ic, f] - ra)
 
 
 @wp.func
@@ -243,7 +245,7 @@ def cubic(
         terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-            input_normal(reference, f, ia, ib, ic, stepping, every_frame), origin[shell], stepping,
+            input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), origin[shell], stepping,
             coefficient[cell], every_frame)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
@@ -278,8 +280,8 @@ def reset_flagged(
 
 @wp.kernel
 def cap_cubic(
-    points: Any,
-    gradients: Any,
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=Any),
     weight: wp.array2d(dtype=wp.float32),
     gradient_scale: float,
     cap_slots: wp.array(dtype=wp.int32),
@@ -292,8 +294,8 @@ def cap_cubic(
     """The caps' loop sums of the exact step along ``d = gradient_scale · w g``: for boundary slot
     ``cap_slots[k]`` at frame ``f``, ``cap_sums[f, loop] += (b − o, d, b_{i+1} × b_i,
     d_{i+1} × b_i + b_{i+1} × d_i, d_{i+1} × d_i)`` (points relative to ``o``). Arrays are indexed
-    ``[frame, slot]`` in either slot layout (:func:`wvp.kernels.layout.point_at`; the vertex-major schedule
-    passes transposed views), ``weight`` [1 or frames, slots]. Launch ``[boundary slots, frames]``."""
+    ``[frame, slot]`` (the vertex-major schedule passes transposed views); ``gradients`` vec3 or vec3h,
+    ``weight`` [1 or frames, slots]. Launch ``[boundary slots, frames]``."""
     k, f = wp.tid()
     s = cap_slots[k]
     nxt = loop_next[s]
@@ -302,10 +304,10 @@ def cap_cubic(
     wf = 0
     if weight.shape[0] > 1:
         wf = f
-    b = wp.vec3d(point_at(points, f, s)) - o
-    bn = wp.vec3d(point_at(points, f, nxt)) - o
-    d = wp.vec3d(point_at(gradients, f, s) * (gradient_scale * weight[wf, s]))
-    dn = wp.vec3d(point_at(gradients, f, nxt) * (gradient_scale * weight[wf, nxt]))
+    b = wp.vec3d(points[f, s]) - o
+    bn = wp.vec3d(points[f, nxt]) - o
+    d = wp.vec3d(wp.vec3(gradients[f, s]) * (gradient_scale * weight[wf, s]))
+    dn = wp.vec3d(wp.vec3(gradients[f, nxt]) * (gradient_scale * weight[wf, nxt]))
     wp.atomic_add(cap_sums, f, loop, 0, b)
     wp.atomic_add(cap_sums, f, loop, 1, d)
     wp.atomic_add(cap_sums, f, loop, 2, wp.cross(bn, b))
@@ -357,7 +359,7 @@ def volume(
 
 @wp.kernel
 def cap_volume_terms(
-    points: Any,
+    points: wp.array2d(dtype=wp.vec3),
     cap_slots: wp.array(dtype=wp.int32),
     loop_next: wp.array(dtype=wp.int32),
     slot_loop: wp.array(dtype=wp.int32),
@@ -367,11 +369,11 @@ def cap_volume_terms(
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
     """The virtual caps' volume sums of a measuring pass (:func:`add_cap_terms`) for boundary slot
-    ``cap_slots[k]`` at frame ``f``; ``points`` indexed [frame, slot] in either slot layout
-    (:func:`wvp.kernels.layout.point_at`; the vertex-major schedule passes a transposed view). Launch ``[boundary slots, frames]``."""
+    ``cap_slots[k]`` at frame ``f``; ``points`` indexed [frame, slot] (the vertex-major schedule passes a
+    transposed view). Launch ``[boundary slots, frames]``."""
     k, f = wp.tid()
     s = cap_slots[k]
-    add_cap_terms(loop_sum, loop_cross, f, slot_loop[s], point_at(points, f, s), point_at(points, f, loop_next[s]),
+    add_cap_terms(loop_sum, loop_cross, f, slot_loop[s], points[f, s], points[f, loop_next[s]],
                   origin[slot_shell[s]])
 
 
@@ -580,9 +582,5 @@ def apply_step(
         points[f, i] = stepped_point(points, gradients, weight, f, wf, i, t)
 
 
-# The two slot layouts (``layout.point_at``): frame-major vec3, and the vertex-major planes' [3, frames, slots]
-# views.
-for _points, _directions in ((wp.array2d(dtype=wp.vec3), wp.array2d(dtype=wp.vec3)),
-                             (wp.array3d(dtype=wp.float32), wp.array3d(dtype=wp.float16))):
-    wp.overload(cap_cubic, {"points": _points, "gradients": _directions})
-    wp.overload(cap_volume_terms, {"points": _points})
+wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3)})
+wp.overload(cap_cubic, {"gradients": wp.array2d(dtype=wp.vec3h)})

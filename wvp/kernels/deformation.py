@@ -9,11 +9,8 @@ Vertex value: the mean over incident triangles (Eq. 3.3); weights: min–max ove
 then the complement ``1 - DGV`` ("maximum deformation → minimum participation") or the direct value.
 """
 
-from typing import Any
-
 import warp as wp
 
-from .layout import point_at
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
     MEASURE_STRAIN,
@@ -68,19 +65,26 @@ def reference_inverses(
 
 
 @wp.func
-def fixed_deformation(points: Any, f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
+def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
     """DG of triangle ``tri`` at frame ``f`` against a fixed reference whose ``V⁻¹`` is ``inv`` (the zero
-    matrix: a degenerate reference triangle, whose ``Q`` is the identity); ``points`` indexed ``[frame, slot]``
-    in either slot layout (:func:`wvp.kernels.layout.point_at`)."""
+    matrix: a degenerate reference triangle, whose ``Q`` is the identity); ``points`` [frames, slots] (a
+    transposed view of vertex-major points too)."""
     q = wp.identity(n=3, dtype=float)
     if wp.ddot(inv, inv) > 0.0:
-        q = triangle_frame(point_at(points, f, tri[0]), point_at(points, f, tri[1]), point_at(points, f, tri[2])) * inv
+        q = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]]) * inv
     return deformation_measure(q, measure)
 
 
 @wp.func
-def slot_deformation(points: Any, triangle_slots: wp.array(dtype=wp.vec3i), triangle_of_slot: wp.array(dtype=wp.int32),
-                     inverse: wp.array(dtype=wp.mat33), measure: int, f: int, t: int) -> float:
+def slot_deformation(
+    points: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
+    inverse: wp.array(dtype=wp.mat33),
+    measure: int,
+    f: int,
+    t: int,
+) -> float:
     """:func:`fixed_deformation` of triangle slot ``t`` at frame ``f``; 0 for a padding slot."""
     if triangle_of_slot[t] < 0:
         return 0.0

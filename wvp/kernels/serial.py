@@ -191,7 +191,7 @@ def serial_cubic(
             terms, bounds, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                input_normal(reference, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
+                input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
                 every_frame)
             acc += terms
             low = wp.max(low, bounds[0])

@@ -2,18 +2,10 @@
 large meshes; host side: :mod:`wvp.core.vertex_major`). The maths is that of :mod:`wvp.kernels.terms`
 (docs/method.md §2–4); this module only decides which thread computes what.
 
-Layout. Points and directions are component planes, ``[3, slots, padded frames]`` (float32 points, float16
-directions; weights and factors ``[slots, padded frames]``), so the 32 threads of a warp reading one
-component of one slot for 32 consecutive frames read 128 consecutive bytes: one L1 wavefront, where ``vec3``
-elements (12 bytes apart) take three per component. :func:`column` and :func:`direction` read an element,
-:func:`put_point` and :func:`put_direction` write one; kernels shared with the frame-major schedules (the
-caps, the scatter, ``correction.input_normal``) read the planes' transposed view ``[3, frames, slots]``
-through :func:`wvp.kernels.layout.point_at`.
-
 Thread layout of a measuring pass. Thread ``(c, h)`` walks the ``CHUNK`` slots of chunk ``c`` for two frames
 ``s`` apart, ``fa`` and ``fa + s`` with ``s = 2**pair_shift`` (:func:`frame_pair`); on CUDA ``s = 32``, so a
 warp is 64 frames of one vertex: its one-ring index loads are broadcasts serving two frames, each point load
-reads 32 consecutive floats of each plane, and its loops never diverge. Each thread sums its chunk's volume terms in
+reads 32 consecutive ``vec3``, and its loops never diverge. Each thread sums its chunk's volume terms in
 registers and adds them with one float64 atomic per chunk and frame into the ``[frame, shell]`` cell. A
 chunk never straddles two shells because every shell's slot run is a multiple of 256 long
 (:class:`wvp.slots.BlockLayout`); padded frame counts are multiples of ``2 s``. A block of
@@ -22,7 +14,7 @@ chunk never straddles two shells because every shell's slot run is a multiple of
 
 Kernels:
 
-- :func:`measure`: gradients (stored in float16 as ``g / L²``, :func:`put_direction`), the ``[frame, shell]`` sums
+- :func:`measure`: gradients (stored in float16 as ``g / L²``, :func:`half3`), the ``[frame, shell]`` sums
   ``Σ (p - o)·g`` (3 Vol, Euler's identity) and ``Σ w |g|²``;
 - :func:`volume`: the volume-only pass that checks a step (the gradients follow only for frames that step
   again); the virtual caps' loop sums are ``correction.cap_volume_terms``, a kernel apart so that the
@@ -59,16 +51,16 @@ RING_INDEX = wp.constant(RING_START - 1)
 def gather_points(
     points: wp.array2d(dtype=wp.vec3),
     point_of_slot: wp.array(dtype=wp.int32),
-    slots: wp.array3d(dtype=wp.float32),
+    slots: wp.array2d(dtype=wp.vec3),
 ):
-    """Slot ``s`` at frame ``f`` of the planes ``slots`` is ``points[f, point_of_slot[s]]`` (zero for a padding
-    slot or frame ≥ points' frames). Launch [slots, padded frames]."""
+    """``slots[s, f] = points[f, point_of_slot[s]]`` (zero for a padding slot or frame ≥ points' frames).
+    Launch [slots, padded frames]."""
     s, f = wp.tid()
     p = point_of_slot[s]
     value = wp.vec3()
     if p >= 0 and f < points.shape[0]:
         value = points[f, p]
-    put_point(slots, s, f, value)
+    slots[s, f] = value
 
 
 @wp.kernel
@@ -84,25 +76,14 @@ def transpose_weights(
     out[s, f] = value
 
 
-# Point, direction and ring reads of the inner loops. Warp's own ``a[i, j]`` wraps negative indices and
+# Point and ring reads of the measuring pass's inner loop. Warp's own ``a[i, j]`` wraps negative indices and
 # widens each index to 64 bits on its own; these take indices that are non-negative by construction, so a read
-# is one 32×32→64-bit multiply-add of the row plus the thread's column offset, and a plane stride apart.
+# is one 32×32→64-bit multiply-add of the row plus the thread's column offset.
 _COLUMN = """
-    const char* at = reinterpret_cast<const char*>(points.data)
-                     + size_t(unsigned(j)) * size_t(unsigned(points.strides[1]))
-                     + size_t(unsigned(f)) * size_t(unsigned(points.strides[2]));
-    const size_t plane = size_t(unsigned(points.strides[0]));
-    return wp::vec3(*reinterpret_cast<const float*>(at), *reinterpret_cast<const float*>(at + plane),
-                    *reinterpret_cast<const float*>(at + 2 * plane));
-"""
-_DIRECTION = """
-    const char* at = reinterpret_cast<const char*>(gradients.data)
-                     + size_t(unsigned(j)) * size_t(unsigned(gradients.strides[1]))
-                     + size_t(unsigned(f)) * size_t(unsigned(gradients.strides[2]));
-    const size_t plane = size_t(unsigned(gradients.strides[0]));
-    return wp::vec3(wp::half_to_float(*reinterpret_cast<const wp::half*>(at)),
-                    wp::half_to_float(*reinterpret_cast<const wp::half*>(at + plane)),
-                    wp::half_to_float(*reinterpret_cast<const wp::half*>(at + 2 * plane)));
+    const char* row = reinterpret_cast<const char*>(points.data)
+                      + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
+    const size_t col = size_t(unsigned(f)) * size_t(unsigned(points.strides[1]));
+    return *reinterpret_cast<const wp::vec3*>(row + col);
 """
 _ENTRY = """
     const char* base = reinterpret_cast<const char*>(values.data);
@@ -111,26 +92,13 @@ _ENTRY = """
 
 
 @wp.func_native(_COLUMN)
-def column(points: wp.array3d(dtype=wp.float32), j: int, f: int) -> wp.vec3:
-    """Slot ``j`` at frame ``f`` of float32 planes ``[3, slots, frames]``, for ``j, f ≥ 0``."""
-
-
-@wp.func_native(_DIRECTION)
-def direction(gradients: wp.array3d(dtype=wp.float16), j: int, f: int) -> wp.vec3:
-    """Slot ``j`` at frame ``f`` of float16 planes ``[3, slots, frames]`` in float32, for ``j, f ≥ 0``."""
+def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
+    """``points[j, f]`` for ``j, f ≥ 0`` (no negative-index wrap)."""
 
 
 @wp.func_native(_ENTRY)
 def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
     """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
-
-
-@wp.func
-def put_point(points: wp.array3d(dtype=wp.float32), j: int, f: int, v: wp.vec3):
-    """Slot ``j`` at frame ``f`` of float32 planes set to ``v``."""
-    points[0, j, f] = v[0]
-    points[1, j, f] = v[1]
-    points[2, j, f] = v[2]
 
 
 @wp.func
@@ -168,11 +136,11 @@ HALF_MAX = wp.constant(65504.0)
 
 
 @wp.func
-def put_direction(gradients: wp.array3d(dtype=wp.float16), j: int, f: int, v: wp.vec3):
-    """Slot ``j`` at frame ``f`` of float16 planes set to ``v``, each component saturated to ±``HALF_MAX``."""
-    gradients[0, j, f] = wp.float16(wp.clamp(v[0], -HALF_MAX, HALF_MAX))
-    gradients[1, j, f] = wp.float16(wp.clamp(v[1], -HALF_MAX, HALF_MAX))
-    gradients[2, j, f] = wp.float16(wp.clamp(v[2], -HALF_MAX, HALF_MAX))
+def half3(v: wp.vec3) -> wp.vec3h:
+    """``v`` in float16, each component saturated to ±``HALF_MAX``."""
+    return wp.vec3h(wp.float16(wp.clamp(v[0], -HALF_MAX, HALF_MAX)),
+                    wp.float16(wp.clamp(v[1], -HALF_MAX, HALF_MAX)),
+                    wp.float16(wp.clamp(v[2], -HALF_MAX, HALF_MAX)))
 
 
 @wp.func
@@ -180,7 +148,7 @@ def measure_pair(
     c: int,
     fa: int,
     fb: int,
-    points: wp.array3d(dtype=wp.float32),
+    points: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
     ring_offsets: wp.array(dtype=wp.int32),
     ring: wp.array(dtype=wp.int32),
@@ -188,7 +156,7 @@ def measure_pair(
     origin: wp.array(dtype=wp.vec3d),
     shell_count: int,
     gradient_scale: float,
-    gradients: wp.array3d(dtype=wp.float16),
+    gradients: wp.array2d(dtype=wp.vec3h),
     volume3: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
 ):
@@ -244,8 +212,8 @@ def measure_pair(
                     prev_b = qb
         ga = gradient(na)
         gb = gradient(nb)
-        put_direction(gradients, i, fa, ga * gradient_scale)
-        put_direction(gradients, i, fb, gb * gradient_scale)
+        gradients[i, fa] = half3(ga * gradient_scale)
+        gradients[i, fb] = half3(gb * gradient_scale)
         den_a += denominator_term(weight[i, wa], ga)
         den_b += denominator_term(weight[i, wb], gb)
     cell = fa * shell_count + shell
@@ -258,7 +226,7 @@ def measure_pair(
 
 @wp.kernel
 def measure(
-    points: wp.array3d(dtype=wp.float32),
+    points: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
     ring_offsets: wp.array(dtype=wp.int32),
     ring: wp.array(dtype=wp.int32),
@@ -269,7 +237,7 @@ def measure(
     frame_count: int,
     pair_shift: int,
     active: wp.array(dtype=wp.int32),
-    gradients: wp.array3d(dtype=wp.float16),
+    gradients: wp.array2d(dtype=wp.vec3h),
     volume3: wp.array(dtype=wp.float64),
     denominator: wp.array(dtype=wp.float64),
 ):
@@ -277,8 +245,8 @@ def measure(
     frames ``2**pair_shift`` apart per thread (:func:`frame_pair`). Launch 1-D,
     ``VertexMajor.measure_threads(frame_count)`` threads, block_dim :data:`MEASURE_BLOCK_DIM`.
 
-    ``points``, ``gradients``: planes [3, slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-    Writes ``gradient_scale × g`` in float16 (:func:`put_direction`; the host passes ``1 / L²``); adds
+    ``points``, ``gradients``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
+    Writes ``gradient_scale × g`` in float16 (:func:`half3`; the host passes ``1 / L²``); adds
     ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]`` and ``Σ w |g|²``
     (float32 ``g``) to ``denominator`` (``correction.cap_volume_terms`` adds the virtual caps' sums). A thread
     whose two frames' cells are both inactive does nothing.
@@ -294,10 +262,10 @@ def measure(
 
 @wp.kernel
 def cubic(
-    points: wp.array3d(dtype=wp.float32),
-    gradients: wp.array3d(dtype=wp.float16),
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3h),
     weight: wp.array2d(dtype=wp.float32),
-    reference: wp.array3d(dtype=wp.float32),
+    reference: wp.array2d(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.vec3i),
     triangle_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
@@ -313,10 +281,9 @@ def cubic(
     factor: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """``correction.cubic`` on planes [3, slots, padded frames] (``weight``, ``factor`` [slots, padded frames]):
-    triangle chunk ``c`` (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
-    ``d = gradient_scale · w ĝ`` (the host passes ``L²``), ``reference`` the input points' planes seen as
-    ``[3, frames, slots]`` (:func:`wvp.kernels.layout.point_at`). One atomic per sum,
+    """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too): triangle chunk ``c``
+    (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
+    ``d = gradient_scale · w ĝ`` (the host passes ``L²``), ``reference`` the input points. One atomic per sum,
     chunk and frame. Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive
     frames)."""
     c, f = wp.tid()
@@ -342,10 +309,10 @@ def cubic(
             ic = tri[2]
             terms, bounds, phi = triangle_step_terms(
                 column(points, ia, f), column(points, ib, f), column(points, ic, f),
-                direction(gradients, ia, f) * (gradient_scale * weight[ia, wf]),
-                direction(gradients, ib, f) * (gradient_scale * weight[ib, wf]),
-                direction(gradients, ic, f) * (gradient_scale * weight[ic, wf]),
-                input_normal(reference, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin, every_frame)
+                wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
+                wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
+                wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
+                input_normal(reference, 0, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
@@ -363,9 +330,9 @@ def scale_directions(
     flagged: wp.array(dtype=wp.int32),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
-    gradients: wp.array3d(dtype=wp.float16),
+    gradients: wp.array2d(dtype=wp.vec3h),
 ):
-    """``ĝ *= factor`` and ``factor = 1`` again (planes, and ``factor`` [slots, padded frames]) for the cells stage 0 flagged (no
+    """``ĝ *= factor`` and ``factor = 1`` again, [slots, padded frames], for the cells stage 0 flagged (no
     other factor was lowered): chunk ``c`` of ``CHUNK`` slots at frame ``f``; a thread of an unflagged cell
     reads nothing else. Launch [slots / CHUNK, padded frames] (consecutive threads are consecutive frames)."""
     c, f = wp.tid()
@@ -376,20 +343,20 @@ def scale_directions(
     for i in range(start, start + CHUNK):
         s = factor[i, f]
         if s < 1.0:
-            put_direction(gradients, i, f, direction(gradients, i, f) * s)
+            gradients[i, f] = half3(wp.vec3(gradients[i, f]) * s)
             factor[i, f] = 1.0
 
 
 @wp.kernel
 def volume(
-    points: wp.array3d(dtype=wp.float32),
+    points: wp.array2d(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.vec3i),
     triangle_shell: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     shell_count: int,
     volume3: wp.array(dtype=wp.float64),
 ):
-    """``correction.volume`` on point planes [3, slots, padded frames]: triangle chunk ``c`` at frame ``f`` adds 3 × its
+    """``correction.volume`` on [slots, padded frames] points: triangle chunk ``c`` at frame ``f`` adds 3 × its
     real triangles' volume (one atomic). Launch ``[triangle slots / CHUNK, padded frames]``."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]
@@ -410,15 +377,15 @@ MEASURE_BLOCK_DIM = 128
 
 @wp.kernel
 def apply_step(
-    reference: wp.array3d(dtype=wp.float32),
-    gradients: wp.array3d(dtype=wp.float16),
+    reference: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
     weight: wp.array2d(dtype=wp.float32),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
     length_scale: float,
     from_input: int,
-    points: wp.array3d(dtype=wp.float32),
+    points: wp.array2d(dtype=wp.vec3),
 ):
     """``points += t d`` in place, ``d = L² w ĝ`` from the stored float16 ``ĝ = g / L²``
     (``length_scale = L``), computed as ``L ((t L) w ĝ)``; with ``from_input`` (the first move)
@@ -430,41 +397,38 @@ def apply_step(
     if weight.shape[1] > 1:
         wf = f
     if from_input != 0:
-        put_point(points, i, f, column(reference, i, f)
-                  + length_scale * ((step_size * weight[i, wf]) * direction(gradients, i, f)))
+        points[i, f] = reference[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
     elif step_size != 0.0:
-        put_point(points, i, f, column(points, i, f)
-                  + length_scale * ((step_size * weight[i, wf]) * direction(gradients, i, f)))
+        points[i, f] = points[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
 
 
 @wp.kernel
 def frame_major_points(
-    slots: wp.array3d(dtype=wp.float32),
+    slots: wp.array2d(dtype=wp.vec3),
     out: wp.array2d(dtype=wp.vec3),
 ):
-    """``out[f, s]`` = slot ``s`` at frame ``f`` of the planes ``slots``: the frame-major copy the
-    deformation-gradient kernels read. Launch [frames, slots]."""
+    """``out[f, s] = slots[s, f]``: the frame-major copy the deformation-gradient kernels read.
+    Launch [frames, slots]."""
     f, s = wp.tid()
-    out[f, s] = column(slots, s, f)
+    out[f, s] = slots[s, f]
 
 
 # -- deformation weights against a fixed reference, consecutive threads on consecutive frames ----------------
-# The maths is deformation.slot_deformation / block_deformation and terms.deformation_weight; the DG arrays
-# are vertex-major ([triangle slots or slots, padded frames]) and reach those functions as transposed views.
+# The maths is deformation.slot_deformation / block_deformation and terms.deformation_weight; the vertex-major
+# arrays ([slots or triangle slots, padded frames]) reach those functions as transposed views [frames, …].
 
 
 @wp.kernel
 def triangle_deformation(
-    points: wp.array3d(dtype=wp.float32),
+    points: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_of_slot: wp.array(dtype=wp.int32),
     inverse: wp.array(dtype=wp.mat33),
     measure: int,
     deformation: wp.array2d(dtype=wp.float32),
 ):
-    """``deformation.triangle_deformation_fixed`` on point planes seen as ``[3, frames, slots]``:
-    ``deformation[f, t]`` (a ``[frames, triangle slots]`` view of a vertex-major array) is DG_t at frame ``f``,
-    0 for padding slots. Launch [triangle slots, padded frames]."""
+    """``deformation.triangle_deformation_fixed`` with ``points`` and ``deformation`` the ``[frames, …]`` views
+    of vertex-major arrays: DG_t at frame ``f``, 0 for padding slots. Launch [triangle slots, padded frames]."""
     t, f = wp.tid()
     deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
 
