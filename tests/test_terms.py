@@ -386,7 +386,7 @@ def test_exact_step_terms_match_float64(device):
 @wp.kernel
 def _side_bounds(q: wp.array2d(dtype=wp.float32), out: wp.array(dtype=wp.vec2d)):
     i = wp.tid()
-    out[i] = tk.side_bound(q[i, 0], q[i, 1], q[i, 2], q[i, 3])
+    out[i] = tk.side_bound(q[i, 0], q[i, 1], q[i, 2], q[i, 3], q[i, 4])
 
 
 def test_side_bound_float32_root_matches_float64_at_every_scale(device):
@@ -397,27 +397,70 @@ def test_side_bound_float32_root_matches_float64_at_every_scale(device):
     n = 4096
     scale = 10.0 ** rng.uniform(-24, 12, n)
     t_scale = 10.0 ** rng.uniform(-4, 4, n)  # where the roots lie, in step units
-    q = np.stack([scale * rng.uniform(0.1, 1, n), scale / t_scale * rng.uniform(-2, 2, n),
-                  scale / t_scale**2 * rng.uniform(-2, 2, n), rng.choice([-1.0, 1.0], n)], axis=1)
-    q[::11, 2] = 0.0  # linear
-    q[5::13, 1] = 0.0  # no linear term
-    q[7::17, 0] *= -1  # already folded: no bound
-    q = q.astype(np.float32)
+    q = _random_quadratics(rng, n, scale, t_scale, horizon=np.zeros(n))
     out = wp.zeros(n, dtype=wp.vec2d, device=device)
     wp.launch(_side_bounds, dim=n, inputs=[wp.array(q, dtype=wp.float32, device=device)], outputs=[out],
               device=device)
     got = out.numpy()
-    q0, q1, q2, side = (q[:, j].astype(np.float64) for j in range(4))
     for i in range(n):
         expected = np.array([-1e300, 1e300])
-        if q0[i] > 0:
-            roots = np.roots([q2[i], side[i] * q1[i], q0[i]]) if q2[i] != 0 else (
-                np.roots([side[i] * q1[i], q0[i]]) if q1[i] != 0 else np.array([]))
-            real = roots[np.abs(roots.imag) <= 1e-9 * np.abs(roots)].real
-            real = real[real > 0]
-            if len(real):
-                expected[0 if side[i] < 0 else 1] = side[i] * real.min()
+        root = _first_root(q[i])
+        if root is not None:
+            expected[0 if q[i, 3] < 0 else 1] = q[i, 3] * root
         np.testing.assert_allclose(got[i], expected, rtol=8 * np.finfo(np.float32).eps, err_msg=str(q[i]))
+
+
+def _random_quadratics(rng, n, scale, t_scale, *, horizon):
+    """float32 rows ``(q0, q1, q2, side, horizon)``: every sign pattern, linear ones, no linear term, folded."""
+    q = np.stack([scale * rng.uniform(0.1, 1, n), scale / t_scale * rng.uniform(-2, 2, n),
+                  scale / t_scale**2 * rng.uniform(-2, 2, n), rng.choice([-1.0, 1.0], n), horizon], axis=1)
+    q[::11, 2] = 0.0  # linear
+    q[5::13, 1] = 0.0  # no linear term
+    q[7::17, 0] *= -1  # already folded: no bound
+    return q.astype(np.float32)
+
+
+def _first_root(row):
+    """The float64 first root ``τ > 0`` of ``q0 + side·q1 τ + q2 τ²`` for ``q0 > 0`` (None where there is none)."""
+    q0, q1, q2, side = (float(v) for v in row[:4])
+    if not q0 > 0:
+        return None
+    roots = np.roots([q2, side * q1, q0]) if q2 != 0 else (np.roots([side * q1, q0]) if q1 != 0 else np.array([]))
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.abs(roots)].real
+    real = real[real > 0]
+    return real.min() if len(real) else None
+
+
+def test_side_bound_horizon_is_never_past_the_root(device):
+    """With a horizon ``h``, side_bound gives ``h`` where the cheap proof holds and the root otherwise: the
+    bound is never farther than the float64 root (the no-flip guarantee), it is the root itself (8 float32 ulps)
+    wherever the root lies within ``h / 4``, and most far roots are spared (the horizon is returned)."""
+    rng = np.random.default_rng(RNG_SEED + 6)
+    n = 4096
+    scale = 10.0 ** rng.uniform(-24, 12, n)
+    t_scale = 10.0 ** rng.uniform(-4, 4, n)
+    q = _random_quadratics(rng, n, scale, t_scale, horizon=t_scale * 10.0 ** rng.uniform(-2, 2, n))
+    out = wp.zeros(n, dtype=wp.vec2d, device=device)
+    wp.launch(_side_bounds, dim=n, inputs=[wp.array(q, dtype=wp.float32, device=device)], outputs=[out],
+              device=device)
+    got = out.numpy()
+    eps = 8 * np.finfo(np.float32).eps
+    spared = far = 0
+    for i in range(n):
+        side, h, root = float(q[i, 3]), float(q[i, 4]), _first_root(q[i])
+        bound = got[i, 0 if side < 0 else 1] * side
+        other = got[i, 1 if side < 0 else 0] * side
+        assert other == -1e300, q[i]  # nothing on the other side
+        if root is None:
+            assert bound in (1e300, np.float32(h)), q[i]  # no root: none, or the horizon (still safe)
+            continue
+        assert bound <= root * (1 + eps), q[i]  # never past the root
+        if root <= h / 4:
+            np.testing.assert_allclose(bound, root, rtol=eps, err_msg=str(q[i]))
+        if root > 4 * h:
+            far += 1
+            spared += bound == np.float32(h)
+    assert far > 500 and spared > 0.5 * far, (far, spared)
 
 
 _CL_EXACT = r"""

@@ -15,6 +15,9 @@ class Tolerances:
         flip_margin: the exact step (wvp mode) goes at most this fraction of the way to the step at which
             some triangle's normal would turn 90° against the input (docs/method.md §4), so no step can
             fold the surface; a uniform push is never held back.
+        flip_horizon: a triangle that provably cannot turn 90° within this many linear steps (a lower bound
+            of its quadratic, no root solved) reports the horizon as its no-flip bound, so one pass's exact
+            step goes at most ``flip_margin × flip_horizon`` linear steps on its account.
         degenerate_area: a reference triangle whose doubled area is below ``degenerate_area * L²``
             (L = bounding-box diagonal) has no deformation gradient; the identity is used instead.
         float32_points: relative precision to expect from float32 positions (tests compare against it).
@@ -36,6 +39,7 @@ class Tolerances:
     weld: float = 1e-6
     volume: float = 1e-6
     flip_margin: float = 0.5
+    flip_horizon: float = 16.0
     degenerate_area: float = 1e-12
     float32_points: float = 2e-6
     float32_volume: float = 1e-8

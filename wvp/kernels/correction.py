@@ -39,6 +39,7 @@ assert BLOCK_DIM == 256
 
 #: The safeguard's margin (``tol.flip_margin``): a factor of the way to the step that would fold a triangle.
 FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
+FLIP_HORIZON = wp.constant(wp.float64(tol.flip_horizon))
 
 #: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
 #: coefficients along ``d``, float64).
@@ -140,7 +141,8 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     (:func:`cubic_triangle`, points relative to ``o``; each triangle's terms in float32, as the measuring
     passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip bounds
     ``(t⁻, t⁺)`` against the input triangle's normal ``r`` (:func:`input_normal`; :func:`flip_bounds`) and the factor they allow its
-    corners for the linear step ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`);
+    corners for the linear step ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`,
+    its horizon ``tol.flip_horizon × |t_lin|``);
     ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the first pass), so its normal is
     the reference's and ``r`` is not read. A cell that does not step (the first pass covers every cell for
     its float32 floor) needs ``|c₀|`` alone, formed as below, and gets only that."""
@@ -157,7 +159,8 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     if same_as_input:
         rn = n0  # the first pass measures the input itself
     side = float(wp.sign(t_lin))
-    bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side)
+    horizon = float(FLIP_HORIZON * wp.abs(t_lin))  # linear steps a cheap proof of no flip may cover
+    bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side, horizon)
     phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), bounds, phi

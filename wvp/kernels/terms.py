@@ -227,10 +227,17 @@ def first_positive_root(q0: float, b: float, q2: float) -> float:
 
 
 @wp.func
-def side_bound(q0: float, q1: float, q2: float, side: float) -> wp.vec2d:
+def side_bound(q0: float, q1: float, q2: float, side: float, horizon: float) -> wp.vec2d:
     """:func:`flip_bounds` on the one side ``side = ±1`` a step goes, from the quadratic ``q(t) = q0 + q1 t +
     q2 t²`` (float32 dots): ``(-1e300, t⁺)`` or ``(t⁻, 1e300)``. Where ``q`` cannot fall on that side
     (``side·q1 ≥ 0`` and ``q2 ≥ 0``, a growing triangle) there is no bound and no root is solved for.
+
+    Horizon: with ``h = horizon > 0``, a triangle whose ``q`` provably stays positive up to ``h`` on that side
+    gets ``h`` as its bound, and no root is solved. The proof is ``q(τ) ≥ q0 − β τ − γ τ² ≥ q0 − β h − γ h²``
+    for ``0 ≤ τ ≤ h``, with ``β = max(−b, 0)`` and ``γ = max(−q2, 0)``; it is required to exceed half of
+    ``q0``, so float32 rounding cannot fake it. ``h`` is no farther than the root, so the guarantee holds. On a
+    cylinder, ``q2`` of most triangles is float32 noise of either sign, and their roots lie thousands of linear
+    steps away (docs/performance.md).
 
     The root is solved in float32 (the dots' own precision; float64 division and square root cost a GPU
     several times as much), on the coefficients divided by the largest of ``q0, |b|, |q2|`` (``b = side·q1``;
@@ -242,7 +249,9 @@ def side_bound(q0: float, q1: float, q2: float, side: float) -> wp.vec2d:
     b = side * q1
     if not (q0 > 0.0) or side == 0.0 or (b >= 0.0 and q2 >= 0.0):
         return none
-    tau = first_positive_root(q0, b, q2)
+    tau = horizon
+    if not (horizon > 0.0 and 2.0 * (wp.max(-b, 0.0) * horizon + wp.max(-q2, 0.0) * horizon * horizon) < q0):
+        tau = first_positive_root(q0, b, q2)
     if tau < 0.0:
         return none
     if side > 0.0:
