@@ -39,6 +39,8 @@ assert BLOCK_DIM == 256
 
 #: The safeguard's margin (``tol.flip_margin``): a factor of the way to the step that would fold a triangle.
 FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
+#: The safeguard's horizon (``tol.flip_horizon``), in linear steps: no root is solved for a triangle that
+#: provably cannot fold within it (``terms.side_bound``).
 FLIP_HORIZON = wp.constant(wp.float64(tol.flip_horizon))
 
 #: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
