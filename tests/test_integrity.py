@@ -309,6 +309,37 @@ def test_signal_exits_cleanly_without_temporaries(tmp_path, long_cache, sig, cod
     assert digest([long_cache]) == before, text
 
 
+def test_an_interrupt_inside_a_finalizer_prints_nothing(monkeypatch):
+    """A signal landing in a finalizer (a Warp array's ``__del__``: Python prints what it raises as "Exception
+    ignored in …" with a traceback) is silent during a signalled run, which still exits 130; any other
+    exception raised in a finalizer still reaches the previous hook, and the hook is put back afterwards."""
+    from wvp.cli import guard
+
+    class Finalised:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def __del__(self):
+            raise self.exc
+
+    before = sys.unraisablehook
+    previous = guard._install_signal_handlers()
+    outer = guard._PREVIOUS_UNRAISABLE[0]
+    seen = []
+    try:
+        guard._PREVIOUS_UNRAISABLE[0] = lambda unraisable: seen.append(type(unraisable.exc_value))
+        monkeypatch.setattr(guard, "_SIGNALLED", [signal.SIGINT])
+        Finalised(KeyboardInterrupt())  # collected at once: its __del__ raises into sys.unraisablehook
+        assert seen == []
+        Finalised(RuntimeError("not the signal"))
+        assert seen == [RuntimeError]
+        assert guard._run_guarded(lambda: 0, verbose=False, quiet=False) == 130
+    finally:
+        guard._PREVIOUS_UNRAISABLE[0] = outer
+        guard.restore_signal_handlers(previous)
+    assert sys.unraisablehook is before
+
+
 def test_a_swallowed_interrupt_still_ends_the_run(monkeypatch):
     """pxr's module loader can swallow the KeyboardInterrupt the SIGINT handler raises: the next progress
     call raises it again, and a command that returns anyway exits 130 (143 for SIGTERM)."""

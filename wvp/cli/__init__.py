@@ -27,7 +27,14 @@ import sys
 from .bench import _cmd_bench
 from .correct import _cmd_batch, _cmd_cluster, _cmd_correct, _cmd_merge
 from .device import resolve_device, start_warm_up
-from .guard import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, _install_signal_handlers, _run_guarded
+from .guard import (
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    Terminated,
+    _install_signal_handlers,
+    _run_guarded,
+    restore_signal_handlers,
+)
 from .inspection import _cmd_check, _cmd_inspect
 from .parser import build_parser
 from .scenes import _cmd_demo, _cmd_picture, _cmd_scenes, demo_scene_path
@@ -40,8 +47,6 @@ VERBOSITY_FLAGS = {"-v": "verbose", "--verbose": "verbose", "-q": "quiet", "--qu
 
 def main(argv=None) -> int:
     """Run the ``wvp`` command line; returns the exit status (see the module docstring)."""
-    import signal
-
     previous = _install_signal_handlers()
     try:
         return _main(argv)
@@ -52,8 +57,7 @@ def main(argv=None) -> int:
         print("wvp: terminated", file=sys.stderr)
         return EXIT_TERMINATED
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_signal_handlers(previous)
 
 
 def _main(argv) -> int:

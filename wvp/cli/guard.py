@@ -36,10 +36,24 @@ def _signal_exception() -> BaseException:
     return KeyboardInterrupt() if _SIGNALLED and _SIGNALLED[0] == signal.SIGINT else Terminated()
 
 
+def _quiet_unraisable(unraisable) -> None:
+    """``sys.unraisablehook`` while a run is guarded: the signal's exception raised inside a finalizer (a
+    Warp array's ``__del__``, where Python only prints it) stays silent, since the run raises it again at its
+    next progress call or when the command returns; anything else goes to the previous hook."""
+    if _SIGNALLED and isinstance(unraisable.exc_value, (KeyboardInterrupt, Terminated)):
+        return
+    _PREVIOUS_UNRAISABLE[0](unraisable)
+
+
+#: The ``sys.unraisablehook`` that :func:`_install_signal_handlers` replaced.
+_PREVIOUS_UNRAISABLE: list = [sys.unraisablehook]
+
+
 def _install_signal_handlers() -> dict:
     """SIGINT raises KeyboardInterrupt and SIGTERM raises :class:`Terminated` in the main thread, once:
     a second signal during the clean-up is ignored, so the clean-up finishes and the exit status is
-    130 / 143 every time. Returns the previous handlers (for :func:`main` to restore)."""
+    130 / 143 every time; a signal that lands in a finalizer prints nothing (:func:`_quiet_unraisable`).
+    Returns the previous handlers (for :func:`restore_signal_handlers`)."""
     import signal
     import threading
 
@@ -47,6 +61,8 @@ def _install_signal_handlers() -> dict:
         return {}
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     _SIGNALLED.clear()
+    _PREVIOUS_UNRAISABLE[0] = sys.unraisablehook
+    sys.unraisablehook = _quiet_unraisable
 
     def handler(signum, frame):
         if _SIGNALLED:
@@ -57,6 +73,16 @@ def _install_signal_handlers() -> dict:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return previous
+
+
+def restore_signal_handlers(previous: dict) -> None:
+    """Put back what :func:`_install_signal_handlers` replaced (``previous``: its return value)."""
+    import signal
+
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+    if previous:
+        sys.unraisablehook = _PREVIOUS_UNRAISABLE[0]
 
 
 def _run_guarded(command, *, verbose: bool, quiet: bool) -> int:
