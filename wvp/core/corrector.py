@@ -394,7 +394,9 @@ class VolumeCorrector(_ChunkIO):
         z = lambda shape, dtype: wp.zeros(shape, dtype=dtype, device=dev)
         deformation = self.settings.deformation_weights
         self.vertex_dg = z((F, S), wp.float32) if deformation else None
-        self.weight = z((F, S), wp.float32) if deformation else None
+        # the frame-major weights of weights(); the vertex-major schedule needs them only pose to pose
+        frame_major_weights = self.schedule is None or self.schedule.frame_major_weights  # None: local, built later
+        self.weight = z((F, S), wp.float32) if deformation and frame_major_weights else None
         self.dg = z((F, lay.triangle_slot_count), wp.float32) if deformation else None
         self.frame_min, self.frame_max = z(F, wp.float32), z(F, wp.float32)
         self.degenerate_count = z(1, wp.int32)

@@ -57,6 +57,8 @@ class Schedule:
         moves_from_input: the schedule does not copy the input before the first pass: that pass reads the
             input itself, and the corrector always runs a second, whose move writes every frame's points from
             the input (``step(from_input=True)``).
+        frame_major_weights: the deformation weights go through :meth:`VolumeCorrector.weights` (its
+            ``[frames, slots]`` buffers).
     """
 
     name = ""
@@ -65,6 +67,7 @@ class Schedule:
     volume_scale = 1.0 / 3.0
     use_loop_sums = 1
     moves_from_input = False
+    frame_major_weights = True
 
     def __init__(self, corrector):
         self.vc = corrector

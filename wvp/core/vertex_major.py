@@ -39,8 +39,9 @@ class VertexMajor(Schedule):
         self.length_scale = _mean_edge_length(vc.topo, rest)
         deformation = vc.settings.method == "deformation"
         self.weight_vm = _zeros(F * S, wp.float32, dev) if deformation else None
-        pose_to_pose = deformation and vc.settings.reference == "previous"  # its DG kernels are frame-major
-        self.frame_major_points = _zeros((F, S), wp.vec3, dev) if pose_to_pose else None
+        # against a fixed reference the DG kernels are vertex-major; pose to pose they are the frame-major ones
+        self.frame_major_weights = vc.settings.reference == "previous"
+        self.frame_major_points = _zeros((F, S), wp.vec3, dev) if deformation and self.frame_major_weights else None
         self.chunk_shell = wp.array(vc.dt.layout.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=dev)
 
     # -- launch geometry ---------------------------------------------------------------------------------
@@ -136,7 +137,7 @@ class VertexMajor(Schedule):
         vc, dt, padded = self.vc, self.vc.dt, x.shape[1]
         S, T, dev = dt.slot_count, dt.layout.triangle_slot_count, vc.device
         weight = self.view(self.weight_vm, padded)
-        if vc.settings.reference == "previous":
+        if self.frame_major_weights:
             frame_major = vc.weights(self.frame_major_copy(x, frames), first_reference)
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[frame_major], outputs=[weight], device=dev)
             return weight
