@@ -78,12 +78,12 @@ def triangle_entry(
                     dv = wp.cross(r2, r0)
                 elif j == 2:
                     dv = wp.cross(r0, r1)
-                term = wp.float64(wp.dot(dv, gradients[f, v] * weight[f, v])) / wp.float64(6.0)
+                term = wp.float64(wp.dot(dv, gradients[f, v] * weight[f, v]))  # 6 x the share
                 if c == a:
                     diag += term
                 else:
-                    wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, c), term)
-    return wp.vec2d(vol, diag)
+                    wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, c), term / wp.float64(6.0))
+    return wp.vec2d(vol, diag / wp.float64(6.0))
 
 
 @wp.kernel
