@@ -189,7 +189,7 @@ def test_the_shell_level_step_is_not_clipped():
               inputs=[g, ones(wp.float32), a([[0], [0]], wp.int32), a([2.0, 2.0], wp.float64),
                       a(np.full((2, 1), 1e300), wp.float64), a([0, 0], wp.int32), a([0], wp.int32),
                       a([0, 0], wp.int32), 1.0, 0.5, a([0, 0], wp.int32), a([0, 1], wp.int32), 1,
-                      a([1, 1], wp.int32), a([1], wp.int32), 0], outputs=[points, base], device=dev)
+                      a([1, 1], wp.int32), a([1], wp.int32)], outputs=[points, base], device=dev)
     np.testing.assert_allclose(points.numpy()[:, 0, 0], [0.5, 2.0])
 
 
@@ -225,29 +225,6 @@ def test_local_passes_default_to_more_than_the_global_methods():
     add_correction_args(parser)
     assert settings_from_args(parser.parse_args(["--method", "local"])).iterations == 24
     assert settings_from_args(parser.parse_args([])).iterations == 8
-
-
-@pytest.mark.parametrize("mode, influence, solver", [("wvp", "none", "joint"), ("wvp", "falloff", "cluster"),
-                                                     ("wvp", "cluster", "joint"), ("paper", "paper", "cluster")])
-def test_vertex_major_buffers_give_the_same_correction(elbow, mode, influence, solver):
-    """``schedule="vertex"``: the local schedule's buffers stored ``[entries, frames]`` (viewed ``[frames,
-    entries]``) and its kernels launched in frame order give, on the CPU (same order of every sum), the
-    frame-major correction bitwise: points, errors, passes, step weights and cluster volumes."""
-    pts, topo, frames = elbow
-    settings = wvp.CorrectionSettings(method="local", clusters=14, smooth=2, mode=mode, influence=influence,
-                                      solver=solver)
-    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
-    got = []
-    for schedule in (None, "vertex"):
-        vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames),
-                             schedule=schedule)
-        assert (vc.schedule.x_in is not None) == (schedule == "vertex")
-        res = vc.correct(frames)
-        got.append([res.points, res.relative_error, res.iterations, vc.schedule.step_weights(len(frames)),
-                    *vc.schedule.cluster_results(len(frames))])
-    assert got[0][2].max() > 1  # some frame took more than one pass
-    for a, b in zip(*got):
-        np.testing.assert_array_equal(a, b)
 
 
 def _corrector(frames, topo, pts, **options):
@@ -299,29 +276,21 @@ def test_cluster_volumes_and_targets_match_numpy(elbow):
     np.testing.assert_allclose(change.sum(axis=1), shell_change, atol=1e-9)
 
 
-def _serial_launch(kernel, kind, F, n, inputs, outputs):
-    """Launch a block-serial or per-slot kernel over ``F`` frames of ``n``: ``kind`` "serial" as ``[F, n]``,
-    "vertex" as ``[n, F]`` with ``frame_minor`` (``clk.thread_frame``: the same values, threads in frame order)."""
-    minor = 1 if kind == "vertex" else 0
-    wp.launch(kernel, dim=(n, F) if minor else (F, n), inputs=[*inputs, minor], outputs=outputs, device="cpu")
-
-
 def _block_sums(sch, kind, F, name, count, inputs, shapes):
-    """Launch ``cluster_blocks.<kind>_<name>`` on the CPU into fresh float64 outputs (``(dtype, length)``s);
-    ``kind`` "vertex": the serial kernel in frame order (:func:`_serial_launch`)."""
+    """Launch ``cluster_blocks.<kind>_<name>`` on the CPU into fresh float64 outputs (``(dtype, length)``s)."""
     outs = [wp.zeros(n, dtype=dtype, device="cpu") for dtype, n in shapes]
     if kind == "tile":
         wp.launch(getattr(cbk, "tile_" + name), dim=(F, count), inputs=inputs, outputs=outs, block_dim=BLOCK_DIM,
                   device="cpu")
     else:
-        _serial_launch(getattr(cbk, "serial_" + name), kind, F, count // BLOCK_DIM, inputs, outs)
+        wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outs,
+                  device="cpu")
     return [o.numpy().copy() for o in outs]
 
 
 def test_step_bounds_kernels_agree(elbow):
     """The no-flip bounds of ``clk.step_bounds`` (a thread per triangle, CUDA's) and ``clk.serial_step_bounds``
-    (a thread per block, the CPU's, and the same launched in frame order as the vertex-major buffers do) are
-    bitwise equal along the same steps, a cluster with no step setting
+    (a thread per block, the CPU's) are bitwise equal along the same steps, a cluster with no step setting
     none on its triangles, and some triangles get a finite bound."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts)
@@ -331,26 +300,20 @@ def test_step_bounds_kernels_agree(elbow):
     sch.step.assign(steps.ravel())
     sch.stepping.fill_(1)
     out = []
-    inputs = [sch.x, sch.p[:F], sch.g, sch.w, sch.step_owner, sch.step, sch.tri_slots, sch.tri_slot_id, k,
-              sch.stepping, vc.pass_index]
-    for kind in ("tile", "serial", "vertex"):
+    for kernel, count in ((clk.step_bounds, sch.triangle_count), (clk.serial_step_bounds, sch.triangle_count // BLOCK_DIM)):
         sch.bound.fill_(-1.0)
-        if kind == "tile":
-            wp.launch(clk.step_bounds, dim=(F, sch.triangle_count), inputs=inputs, outputs=[sch.bound],
-                      device=vc.device)
-        else:
-            _serial_launch(clk.serial_step_bounds, kind, F, sch.triangle_count // BLOCK_DIM, inputs, [sch.bound])
+        wp.launch(kernel, dim=(F, count), inputs=[sch.x, sch.p[:F], sch.g, sch.w, sch.step_owner, sch.step,
+                                                  sch.tri_slots, sch.tri_slot_id, k, sch.stepping, vc.pass_index],
+                  outputs=[sch.bound], device=vc.device)
         out.append(sch.bound.numpy()[:F].copy())
     np.testing.assert_array_equal(out[0], out[1])
-    np.testing.assert_array_equal(out[0], out[2])
     real = vc.dt.layout.triangle_of_slot >= 0
     assert (out[0][:, real] < 1e300).any() and (out[0][:, real] == 1e300).any()
 
 
-@pytest.mark.parametrize("kind", ["tile", "serial", "vertex"])
+@pytest.mark.parametrize("kind", ["tile", "serial"])
 def test_block_sums_match_numpy(elbow, kind):
-    """The block-reduced sums (tiled: CUDA's kernels, run here on the CPU; serial: the CPU's; vertex: the
-    serial kernels with threads in frame order, as the vertex-major buffers launch them) against float64
+    """The block-reduced sums (tiled: CUDA's kernels, run here on the CPU; serial: the CPU's) against float64
     transcriptions from the same points, gradients, weights and step owners: the additive cluster and shell
     volumes, every entry of the Jacobian ``J[a, c] = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` (border
     triangles add off-diagonal entries; float32 terms, to their rounding), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
@@ -446,7 +409,8 @@ def _vertex_sums(sch, kind, F, args, k):
         wp.launch(cbk.tile_vertex_terms, dim=(F, count), inputs=args[:-1], outputs=[args[-1], rate, den],
                   block_dim=BLOCK_DIM, device="cpu")
     else:
-        _serial_launch(cbk.serial_vertex_terms, kind, F, count // BLOCK_DIM, args[:-1], [args[-1], rate, den])
+        wp.launch(cbk.serial_vertex_terms, dim=(F, count // BLOCK_DIM), inputs=args[:-1],
+                  outputs=[args[-1], rate, den], device="cpu")
     return rate.numpy().copy(), den.numpy().copy()
 
 

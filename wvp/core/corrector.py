@@ -300,8 +300,7 @@ class VolumeCorrector(_ChunkIO):
             otherwise no graph is used).
         clusters: the mesh's :class:`wvp.cluster.Clusters` for ``method="local"`` (computed once per mesh,
             e.g. :func:`wvp.cluster.shot_clusters`, and shared by every corrector and chunk); its own
-            schedule (:class:`wvp.core.local.Local`) replaces ``schedule``: ``"vertex"`` named explicitly
-            gives it vertex-major buffers (``Local``'s ``vertex_major``), anything else frame-major ones.
+            schedule (:class:`wvp.core.local.Local`) replaces ``schedule``.
     """
 
     def __init__(self, topo: Topology, rest_points, *, settings: CorrectionSettings | None = None,
@@ -322,7 +321,6 @@ class VolumeCorrector(_ChunkIO):
 
             wp.load_module(clk, device=device)
             wp.load_module(csk, device=device)
-        named = schedule
         schedule = schedule or default_schedule(device, topo.vertex_count)
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
@@ -360,7 +358,7 @@ class VolumeCorrector(_ChunkIO):
         if settings.method == "local":
             from .local import Local
 
-            self.schedule = Local(self, clusters, rest, vertex_major=named == "vertex")
+            self.schedule = Local(self, clusters, rest)
 
     def _setup_targets(self, rest: np.ndarray, reference_points) -> None:
         """Rest slots, shell origins, target volumes (checked), the DG reference and its inverses."""

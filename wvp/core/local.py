@@ -86,15 +86,15 @@ class _Loops:
         self.cross = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
 
     def volumes(self, points: wp.array, F: int, owners: int, volume: wp.array, stepping: wp.array,
-                pass_index: wp.array, device: str, frame_minor: int) -> None:
+                pass_index: wp.array, device: str) -> None:
         """Add the caps of ``F`` frames of ``points`` to ``volume`` [frame * owners + owner] (the frames of
-        ``clk.frame_live``; ``frame_minor``: ``clk.thread_frame``)."""
+        ``clk.frame_live``)."""
         if not self.loop_count:
             return
         self.sum.zero_()
         self.cross.zero_()
-        wp.launch(clk.loop_sums, dim=(self.member_count, F) if frame_minor else (F, self.member_count),
-                  inputs=[points, self.slot, self.next, self.loop, self.owner, self.origin, frame_minor],
+        wp.launch(clk.loop_sums, dim=(F, self.member_count),
+                  inputs=[points, self.slot, self.next, self.loop, self.owner, self.origin],
                   outputs=[self.sum, self.cross], device=device)
         wp.launch(clk.cap_volumes, dim=(F, self.loop_count),
                   inputs=[self.sum, self.cross, self.offsets, self.owner, owners, stepping, pass_index],
@@ -102,19 +102,11 @@ class _Loops:
 
 
 class Local(Schedule):
-    """``method="local"`` (module docstring). ``clusters``: the mesh's :class:`wvp.cluster.Clusters`.
-
-    ``vertex_major``: the per-frame buffers (points, gradients, weights, step owners, bounds) are stored
-    ``[n, frames]`` and seen as ``[frames, n]`` views, so every kernel indexes them as ``[frame, entry]``
-    either way; the per-cluster sums and the per-vertex passes then run block-serial with consecutive threads
-    on consecutive frames (``kernels.cluster.thread_frame``), which read consecutive addresses, and no tile
-    reductions. Off (the default), the buffers are ``[frames, n]``, the sums are tile-reduced on CUDA and
-    block-serial on the CPU. Results agree to float64 rounding of the sums (on the CPU, where both layouts
-    add in the same order, bitwise)."""
+    """``method="local"`` (module docstring). ``clusters``: the mesh's :class:`wvp.cluster.Clusters`."""
 
     name = "local"
 
-    def __init__(self, corrector, clusters: cl.Clusters, rest: np.ndarray, *, vertex_major: bool = False):
+    def __init__(self, corrector, clusters: cl.Clusters, rest: np.ndarray):
         super().__init__(corrector)
         vc, s = corrector, corrector.settings
         topo, dt, dev = vc.topo, vc.dt, vc.device
@@ -136,8 +128,7 @@ class Local(Schedule):
         tos = lay.triangle_of_slot.astype(np.int64)
         real = np.flatnonzero(tos >= 0)
         # every per-cluster sum runs over blocks of one cluster's entries (module docstring of cluster_blocks)
-        self.frame_minor = 1 if vertex_major else 0
-        self.tiled = dev.startswith("cuda") and not vertex_major
+        self.tiled = dev.startswith("cuda")
         entry, entry_cluster = cluster_blocks(labels[tos[real]], k)
         pad = entry < 0
         self.triangle_count = len(entry)
@@ -183,22 +174,14 @@ class Local(Schedule):
             self.influence_cluster = i32(cand[pick] if len(pick) else [0])
             self.influence_weight = wp.array(weight[pick] if len(pick) else [0.0], dtype=wp.float64, device=dev)
         z = lambda shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=dev)
-
-        def by_frame(n: int, dtype, fill=0):
-            """A [F, n] buffer: vertex-major, a [frames, n] view of [n, frames] storage (class docstring)."""
-            shape = (n, F) if vertex_major else (F, n)
-            a = wp.zeros(shape, dtype=dtype, device=dev) if fill == 0 else wp.full(shape, fill, dtype=dtype, device=dev)
-            return a.transpose() if vertex_major else a
-
-        self.p, self.base = by_frame(S, wp.vec3), by_frame(S, wp.vec3)
-        self.x_in = by_frame(S, wp.vec3) if vertex_major else None  # the input, in the same layout
+        self.p, self.base = z((F, S), wp.vec3), z((F, S), wp.vec3)
         self.retry, self.halvings, self.stepping, self.fallback, self.whole = (z(F, wp.int32) for _ in range(5))
         # the resolve works on the frames whose directions the safeguard scaled (``clk.scaled_weights``): they
         # are its "stepping" frames, with a pass index that is never 0 (``clk.frame_live``'s first-pass clause)
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
-        self.g = by_frame(S, wp.vec3)
-        self.w, self.w_step = by_frame(S, wp.float32), by_frame(S, wp.float32)
-        self.step_owner = by_frame(S, wp.int32, -1)
+        self.g = z((F, S), wp.vec3)
+        self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
+        self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
         self.cluster_volume, self.cluster_first = z(F * k), z(F * k)
         self.measured = z(F * k)
         self.shell_volume = z(F * shells)
@@ -208,7 +191,7 @@ class Local(Schedule):
         self.rhs = z(2 * F * k)
         self.shell_sums = z(3 * F * shells)
         self.error, self.previous_error, self.damping, self.radius = z(F), z(F), z(F), z(F)
-        self.bound = by_frame(lay.triangle_slot_count, wp.float64, 1.0e300)
+        self.bound = wp.full((F, lay.triangle_slot_count), 1.0e300, dtype=wp.float64, device=dev)
         self.assigned = z(F * k)
         self.weight_sums, self.weight_counts = z(F * k), z(F * k)
         self.frame_max, self.longest = z(F, wp.float32), z(F, wp.float32)
@@ -224,18 +207,13 @@ class Local(Schedule):
 
     def _sum(self, name: str, F: int, count: int, inputs: list, outputs: list) -> None:
         """Launch the block-reduced sum ``name`` of :mod:`wvp.kernels.cluster_blocks` over ``F`` frames of
-        ``count`` padded entries: the tiled kernel on CUDA, the block-serial one on the CPU and vertex-major."""
+        ``count`` padded entries: the tiled kernel on CUDA, the block-serial one on the CPU."""
         if self.tiled:
             wp.launch(getattr(cbk, "tile_" + name), dim=(F, count), inputs=inputs, outputs=outputs,
                       block_dim=BLOCK_DIM, device=self.vc.device)
         else:
-            wp.launch(getattr(cbk, "serial_" + name), dim=self._dims(F, count // BLOCK_DIM),
-                      inputs=[*inputs, self.frame_minor], outputs=outputs, device=self.vc.device)
-
-    def _dims(self, F: int, n: int) -> tuple:
-        """The launch of ``F`` frames of ``n`` entries: ``(F, n)``, vertex-major ``(n, F)``
-        (``kernels.cluster.thread_frame``)."""
-        return (n, F) if self.frame_minor else (F, n)
+            wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
+                      device=self.vc.device)
 
     def _clear(self, F: int, volumes: bool, live: tuple = ()) -> None:
         """Zero the sums a pass accumulates (``clk.clear_sums``; with ``volumes`` the additive cluster and shell
@@ -265,7 +243,7 @@ class Local(Schedule):
                   [self.cluster_volume, self.shell_volume, self.jacobian])
         if volumes:
             self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, self.stepping, vc.pass_index,
-                                     vc.device, self.frame_minor)
+                                     vc.device)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
         """The §4.3 per-cluster volumes of ``F`` frames of ``points``, after :meth:`_triangle_terms` summed the
@@ -275,8 +253,7 @@ class Local(Schedule):
         if self.paper:
             return self.cluster_volume
         wp.copy(volume, self.cluster_volume, count=F * self.k)
-        self.cluster_loops.volumes(points, F, self.k, volume, self.stepping, self.vc.pass_index, self.vc.device,
-                                   self.frame_minor)
+        self.cluster_loops.volumes(points, F, self.k, volume, self.stepping, self.vc.pass_index, self.vc.device)
         return volume
 
     def _vertex_terms(self, weight: wp.array, *, measure: bool = True, live: tuple = ()) -> None:
@@ -303,23 +280,19 @@ class Local(Schedule):
             inputs = [self.influence_offsets, self.influence_cluster, self.influence_weight]
         else:
             inputs = [self.slot_owner, self.slot_owner, self.weight_sums]  # unused by Eq. 4.4
-        wp.launch(clk.blended_weights, dim=self._dims(F, S),
-                  inputs=[self.weight_sums, self.weight_counts, self.slot_owner, *inputs, blend, self.k,
-                          self.frame_minor],
+        wp.launch(clk.blended_weights, dim=(F, S),
+                  inputs=[self.weight_sums, self.weight_counts, self.slot_owner, *inputs, blend, self.k],
                   outputs=[self.w[:F]], device=dev)
         self.frame_max.zero_()
         if blend:  # the frame's largest value (weights are >= 0), one atomic per block
             self._sum("frame_max", F, S, [self.w[:F]], [self.frame_max])
-        wp.launch(clk.normalise_weights, dim=self._dims(F, S), inputs=[self.frame_max, vc.mask, blend, self.frame_minor],
-                  outputs=[self.w[:F]], device=dev)
+        wp.launch(clk.normalise_weights, dim=(F, S), inputs=[self.frame_max, vc.mask, blend], outputs=[self.w[:F]],
+                  device=dev)
 
     # -- the Schedule interface -------------------------------------------------------------------------
 
     def begin(self, x, frames, weight):
         self.F, self.x = frames, x
-        if self.x_in is not None:  # the no-flip bounds read the input in the buffers' layout
-            self.x = self.x_in[:frames]
-            wp.copy(self.x, x)
         wp.copy(self.p[:frames], x)
         self._weights(weight)
         wp.copy(self.w_step, self.w)
@@ -347,14 +320,12 @@ class Local(Schedule):
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v`` (the frames of
         ``clk.frame_live``; ``live``: another (stepping, pass index) pair, see :meth:`run_pass`)."""
         F = self.F
-        inputs = [self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots, self.tri_slot_id,
-                  self.k, *(live or self._live())]
-        if self.tiled:
-            wp.launch(clk.step_bounds, dim=(F, self.triangle_count), inputs=inputs, outputs=[self.bound],
-                      device=self.vc.device)
-        else:
-            wp.launch(clk.serial_step_bounds, dim=self._dims(F, self.triangle_count // BLOCK_DIM),
-                      inputs=[*inputs, self.frame_minor], outputs=[self.bound], device=self.vc.device)
+        kernel, dim = (clk.step_bounds, (F, self.triangle_count)) if self.tiled else \
+            (clk.serial_step_bounds, (F, self.triangle_count // BLOCK_DIM))
+        wp.launch(kernel, dim=dim,
+                  inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
+                          self.tri_slot_id, self.k, *(live or self._live())],
+                  outputs=[self.bound], device=self.vc.device)
 
     def run_pass(self, first, from_input=False):  # copies the input in begin: never from_input
         vc, dt, dev, F, k = self.vc, self.vc.dt, self.vc.device, self.F, self.k
@@ -371,11 +342,10 @@ class Local(Schedule):
             # wvp: the bounds of the last safeguard round stand for a frame whose step and directions have not
             # changed since (``rescaled``: resolved in that round, or scaled by the trust region just now)
             self._bounds(self.w_step, () if self.paper else (self.rescaled, self.later_pass))
-            wp.launch(clk.apply_step, dim=self._dims(F, dt.slot_count),
+            wp.launch(clk.apply_step, dim=(F, dt.slot_count),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
                               dt.incidence_triangle, self.retry, tol.flip_margin,
-                              self.step_cap, self.whole, self.fallback, k, self.stepping, vc.pass_index,
-                              self.frame_minor],
+                              self.step_cap, self.whole, self.fallback, k, self.stepping, vc.pass_index],
                       outputs=[points, self.base], device=dev)
         self._clear(F, True)
         if first:
@@ -387,9 +357,9 @@ class Local(Schedule):
                               self.neighbour_offsets, self.neighbour_indices, self.cluster_shell, vc.settings.smooth,
                               k, vc.shell_count],
                       outputs=[self.rhs, self.shell_sums, self.change, self.target, self.share], device=dev)
-            wp.launch(clk.step_owners, dim=self._dims(F, dt.slot_count),
+            wp.launch(clk.step_owners, dim=(F, dt.slot_count),
                       inputs=[self.slot_owner, dt.incidence_offsets, dt.incidence_triangle, self.triangle_cluster,
-                              self.change, 0 if self.paper else 1, k, self.frame_minor],
+                              self.change, 0 if self.paper else 1, k],
                       outputs=[self.step_owner], device=dev)
             self._vertex_terms(self.w)
             if not self.paper:
@@ -404,9 +374,9 @@ class Local(Schedule):
         # the no-flip safeguard: scale the directions where the step would fold a triangle, solve again
         self._bounds(self.w)
         self.rescaled.zero_()
-        wp.launch(clk.scaled_weights, dim=self._dims(F, dt.slot_count),
+        wp.launch(clk.scaled_weights, dim=(F, dt.slot_count),
                   inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin,
-                          self.stepping, vc.pass_index, self.frame_minor],
+                          self.stepping, vc.pass_index],
                   outputs=[self.w_step[:F], self.rescaled], device=dev)
         live = (self.rescaled, self.later_pass)
         self._clear(F, False, live)

@@ -48,18 +48,6 @@ def frame_live(stepping: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp
     return pass_index[0] == 0 or stepping[f] != 0
 
 
-@wp.func
-def thread_frame(i: int, j: int, frame_minor: int) -> wp.vec2i:
-    """``(frame, entry)`` of thread ``(i, j)``: the launch is ``[frames, n]``, or with ``frame_minor``
-    ``[n, frames]``: consecutive threads on consecutive frames, which read consecutive addresses of the
-    local schedule's vertex-major buffers (``[n, frames]`` storage seen as ``[frames, n]``,
-    :class:`wvp.core.local.Local`). Either launch computes the same values; only the memory order of the
-    threads differs."""
-    if frame_minor != 0:
-        return wp.vec2i(j, i)
-    return wp.vec2i(i, j)
-
-
 @wp.kernel
 def clear_sums(
     stepping: wp.array(dtype=wp.int32),
@@ -100,16 +88,12 @@ def loop_sums(
     member_loop: wp.array(dtype=wp.int32),
     loop_owner: wp.array(dtype=wp.int32),
     owner_origin: wp.array(dtype=wp.vec3d),
-    frame_minor: int,
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
-    """Launch [frames, loop members] (:func:`thread_frame`): ``S_L += b − o``, ``C_L += (b_next − o) × (b − o)`` (float64, ``o`` the
+    """Launch [frames, loop members]: ``S_L += b − o``, ``C_L += (b_next − o) × (b − o)`` (float64, ``o`` the
     loop owner's origin)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    m = fe[1]
+    f, m = wp.tid()
     loop = member_loop[m]
     o = owner_origin[loop_owner[loop]]
     b = wp.vec3d(points[f, member_slot[m]]) - o
@@ -220,15 +204,11 @@ def serial_step_bounds(
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    frame_minor: int,
     bound: wp.array2d(dtype=wp.float64),
 ):
-    """:func:`step_bounds` for the CPU: launch [frames, triangles / BLOCK_DIM] (:func:`thread_frame`; also on CUDA for the vertex-major buffers), a thread walks one block (Warp
+    """:func:`step_bounds` for the CPU: launch [frames, triangles / BLOCK_DIM], a thread walks one block (Warp
     runs CPU threads one after another: one set-up per block, not per triangle)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    b = fe[1]
+    f, b = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
     for t in range(b * BLOCK, (b + 1) * BLOCK):
@@ -258,18 +238,14 @@ def scaled_weights(
     margin: wp.float64,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    frame_minor: int,
     scaled: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """Launch [frames, slots] (:func:`thread_frame`): ``w'_v = φ_v w_v`` (:func:`vertex_factor` of :func:`step_bounds`); the step is
+    """Launch [frames, slots]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of :func:`step_bounds`); the step is
     then solved again along the scaled directions. The frames of :func:`frame_live` only; ``flagged[f] = 1``
     (zeroed before) for a frame stepping on whose directions changed: only those need the step solved again
     (for the others ``w' = w`` bitwise, so the step solved along ``w`` stands)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    s = fe[1]
+    f, s = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
     phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
@@ -355,11 +331,10 @@ def apply_step(
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    frame_minor: int,
     points: wp.array2d(dtype=wp.vec3),
     base: wp.array2d(dtype=wp.vec3),
 ):
-    """Launch [frames, slots] (:func:`thread_frame`). A frame whose last step raised its error (``retry``) goes back half way to the
+    """Launch [frames, slots]. A frame whose last step raised its error (``retry``) goes back half way to the
     pose it stepped from, ``p = (p + base) / 2`` (``retry`` = 2: all the way, ``p = base``, to step again
     scaled as a whole); any other keeps ``base = p`` and steps
     ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v`` and ``φ_v`` the vertex's no-flip factor
@@ -369,10 +344,7 @@ def apply_step(
     (``fallback``: like the global method's step, bounded by the no-flip factors alone, so a shell whose
     restoration needs moves of many edge lengths gets there in a few passes on any mesh resolution). A frame that stopped
     (:func:`frame_live`) stays as it is (its step is 0)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    s = fe[1]
+    f, s = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
     if retry[f] == 2:
@@ -474,17 +446,13 @@ def step_owners(
     change: wp.array(dtype=wp.float64),
     least_change: int,
     k: int,
-    frame_minor: int,
     step_owner: wp.array2d(dtype=wp.int32),
 ):
-    """Launch [frames, slots] (:func:`thread_frame`): the cluster whose step moves vertex ``v`` in this frame. ``least_change`` = 0:
+    """Launch [frames, slots]: the cluster whose step moves vertex ``v`` in this frame. ``least_change`` = 0:
     the owner (the cluster holding most of its triangles, Eq. 4.2). Otherwise, among the clusters of its
     triangles the one whose frame change ``|ΔV_c|`` is least (ties: the owner, then the lowest id), so a
     vertex on the border of a cluster that did not change moves with that cluster — not at all."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    s = fe[1]
+    f, s = wp.tid()
     best = slot_owner[s]
     if best < 0 or least_change == 0:
         step_owner[f, s] = best
@@ -513,17 +481,13 @@ def blended_weights(
     influence_weight: wp.array(dtype=wp.float64),
     blend: int,
     k: int,
-    frame_minor: int,
     out: wp.array2d(dtype=wp.float32),
 ):
-    """Launch [frames, slots] (:func:`thread_frame`): ``blend`` = 0: Eq. 4.4, the vertex takes its cluster's mean ``DGV_c``
+    """Launch [frames, slots]: ``blend`` = 0: Eq. 4.4, the vertex takes its cluster's mean ``DGV_c``
     (``sums`` and ``counts`` of ``cluster_blocks.tile_weight_sums``); otherwise Eq. 4.5, ``Σ_i w_vi DGV_i`` over
     its influence list (then :func:`normalise_weights` by the frame's largest value,
     ``cluster_blocks.tile_frame_max``). A vertex without owner gets 0."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    s = fe[1]
+    f, s = wp.tid()
     c = slot_owner[s]
     value = 0.0
     if c >= 0:
@@ -540,13 +504,10 @@ def blended_weights(
 
 @wp.kernel
 def normalise_weights(frame_max: wp.array(dtype=wp.float32), mask: wp.array(dtype=wp.float32), scale: int,
-                      frame_minor: int, out: wp.array2d(dtype=wp.float32)):
-    """Launch [frames, slots] (:func:`thread_frame`): times the mask and, with ``scale`` (Eq. 4.5's "normalised to unity"),
+                      out: wp.array2d(dtype=wp.float32)):
+    """Launch [frames, slots]: times the mask and, with ``scale`` (Eq. 4.5's "normalised to unity"),
     divided by the frame's largest value (a frame whose largest value is 0 stays 0)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    s = fe[1]
+    f, s = wp.tid()
     value = out[f, s]
     if scale != 0:
         top = frame_max[f]

@@ -29,7 +29,7 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from .cluster import frame_live, step_length, thread_frame, volume_of
+from .cluster import frame_live, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import gradient
@@ -148,17 +148,12 @@ def serial_triangle_terms(
     shells: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    frame_minor: int,
     cluster_volume: wp.array(dtype=wp.float64),
     shell_volume: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
 ):
-    """:func:`tile_triangle_terms` for the CPU, and on CUDA for the vertex-major buffers: launch [frames, padded triangles / BLOCK_DIM]
-    (:func:`wvp.kernels.cluster.thread_frame`)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    b = fe[1]
+    """:func:`tile_triangle_terms` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
+    f, b = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
     a = tri_cluster[b * BLOCK]
@@ -262,17 +257,12 @@ def serial_vertex_terms(
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    frame_minor: int,
     gradients: wp.array2d(dtype=wp.vec3),
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
 ):
-    """:func:`tile_vertex_terms` for the CPU, and on CUDA for the vertex-major buffers: launch [frames, padded vertices / BLOCK_DIM]
-    (:func:`wvp.kernels.cluster.thread_frame`)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    b = fe[1]
+    """:func:`tile_vertex_terms` for the CPU: launch [frames, padded vertices / BLOCK_DIM]."""
+    f, b = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
     c = vertex_cluster[b * BLOCK]
@@ -316,16 +306,11 @@ def serial_weight_sums(
     vertex_slot: wp.array(dtype=wp.int32),
     vertex_cluster: wp.array(dtype=wp.int32),
     k: int,
-    frame_minor: int,
     sums: wp.array(dtype=wp.float64),
     counts: wp.array(dtype=wp.float64),
 ):
-    """:func:`tile_weight_sums` for the CPU, and on CUDA for the vertex-major buffers: launch [frames, padded vertices / BLOCK_DIM]
-    (:func:`wvp.kernels.cluster.thread_frame`)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    b = fe[1]
+    """:func:`tile_weight_sums` for the CPU: launch [frames, padded vertices / BLOCK_DIM]."""
+    f, b = wp.tid()
     c = vertex_cluster[b * BLOCK]
     w = wp.float64(0.0)
     n = wp.float64(0.0)
@@ -350,13 +335,9 @@ def tile_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(dty
 
 
 @wp.kernel
-def serial_frame_max(values: wp.array2d(dtype=wp.float32), frame_minor: int, frame_max: wp.array(dtype=wp.float32)):
-    """:func:`tile_frame_max` for the CPU, and on CUDA for the vertex-major buffers: launch [frames, slots /
-    BLOCK_DIM] (:func:`wvp.kernels.cluster.thread_frame`)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    b = fe[1]
+def serial_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(dtype=wp.float32)):
+    """:func:`tile_frame_max` for the CPU: launch [frames, slots / BLOCK_DIM]."""
+    f, b = wp.tid()
     top = values[f, b * BLOCK]
     for s in range(b * BLOCK + 1, (b + 1) * BLOCK):
         top = wp.max(top, values[f, s])
@@ -396,15 +377,10 @@ def serial_longest_steps(
     k: int,
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
-    frame_minor: int,
     longest: wp.array(dtype=wp.float32),
 ):
-    """:func:`tile_longest_steps` for the CPU, and on CUDA for the vertex-major buffers: launch [frames, slots / BLOCK_DIM]
-    (:func:`wvp.kernels.cluster.thread_frame`)."""
-    ti, tj = wp.tid()
-    fe = thread_frame(ti, tj, frame_minor)
-    f = fe[0]
-    b = fe[1]
+    """:func:`tile_longest_steps` for the CPU: launch [frames, slots / BLOCK_DIM]."""
+    f, b = wp.tid()
     if not frame_live(stepping, pass_index, f) or retry[f] != 0:
         return
     top = float(0.0)
