@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..kernels import deformation as dk
 from ..kernels import vertex_major as vm
 from ..tolerances import tol
 from .schedules import Schedule, _mean_edge_length, _zeros
@@ -150,7 +151,7 @@ class VertexMajor(Schedule):
                   outputs=[dg.transpose((1, 0))], device=dev)
         vc.frame_min.fill_(1.0e30)
         vc.frame_max.fill_(-1.0e30)
-        wp.launch(vm.vertex_deformation, dim=(S // int(vm.BLOCK), padded),
+        wp.launch(dk.block_vertex_deformation, dim=(S // int(dk.BLOCK), padded),
                   inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle],
                   outputs=[vertex_dg.transpose((1, 0)), vc.frame_min, vc.frame_max], device=dev)
         wp.launch(vm.deformation_weights, dim=(S, padded),

@@ -11,6 +11,7 @@ then the complement ``1 - DGV`` ("maximum deformation → minimum participation"
 
 import warp as wp
 
+from ..tolerances import BLOCK_DIM
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
     MEASURE_STRAIN,
@@ -62,6 +63,10 @@ def reference_inverses(
     rc = reference[0, tri[2]]
     if wp.length(wp.cross(rb - ra, rc - ra)) > min_area:
         inverse[t] = wp.inverse(triangle_frame(ra, rb, rc))
+
+
+#: Slots a thread of :func:`block_vertex_deformation` walks.
+BLOCK = wp.constant(BLOCK_DIM)
 
 
 @wp.func
@@ -163,23 +168,24 @@ def incident_mean(
     return acc / float(end - begin)
 
 
-@wp.func
-def block_deformation(
+@wp.kernel
+def block_vertex_deformation(
     deformation: wp.array2d(dtype=wp.float32),
     incidence_offsets: wp.array(dtype=wp.int32),
     incidence_triangle: wp.array(dtype=wp.int32),
     vertex_value: wp.array2d(dtype=wp.float32),
     frame_min: wp.array(dtype=wp.float32),
     frame_max: wp.array(dtype=wp.float32),
-    f: int,
-    begin: int,
-    end: int,
 ):
-    """DGV_v (Eq. 3.3) of slots ``begin … end`` at frame ``f`` (``[frame, slot]``-indexed arrays, transposed
-    views included), and one atomic min / max of them into the frame's range."""
+    """:func:`vertex_deformation` with one thread walking the 256-slot block ``b`` at frame ``f``: DGV_v (Eq. 3.3)
+    and one atomic min / max a thread into the frame's range. No tile operations: it is the CPU's
+    block-serial launch (concurrent workers may run it) and the vertex-major schedule's (consecutive threads
+    on consecutive frames, on ``[frames, …]`` views of its arrays). Launch [slots / BLOCK_DIM, frames];
+    ``frame_min``, ``frame_max`` start at ±1e30."""
+    b, f = wp.tid()
     lo = float(1.0e30)
     hi = float(-1.0e30)
-    for i in range(begin, end):
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
         if incidence_offsets[i + 1] > incidence_offsets[i]:
             mean = incident_mean(deformation, incidence_offsets, incidence_triangle, f, i)
             vertex_value[f, i] = mean

@@ -13,7 +13,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 import warp as wp
 
 from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
-from .deformation import block_deformation, slot_deformation
+from .deformation import slot_deformation
 from .layout import displaced_point, gathered_point
 from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
 from .volume import BLOCK
@@ -228,22 +228,6 @@ def serial_scale_directions(
             factor[f, i] = 1.0
             for k in range(incidence_offsets[i], incidence_offsets[i + 1]):
                 changed[f, incidence_triangle[k] // BLOCK] = 1
-
-
-@wp.kernel
-def serial_vertex_deformation(
-    deformation: wp.array2d(dtype=wp.float32),
-    incidence_offsets: wp.array(dtype=wp.int32),
-    incidence_triangle: wp.array(dtype=wp.int32),
-    vertex_value: wp.array2d(dtype=wp.float32),
-    frame_min: wp.array(dtype=wp.float32),
-    frame_max: wp.array(dtype=wp.float32),
-):
-    """``deformation.vertex_deformation`` for the block's slots: DGV_v = mean DG_t (Eq. 3.3), and one
-    atomic min / max per block. No tile operations, so CPU workers may run it concurrently."""
-    f, b = wp.tid()
-    block_deformation(deformation, incidence_offsets, incidence_triangle, vertex_value, frame_min, frame_max, f,
-                      b * BLOCK, (b + 1) * BLOCK)
 
 
 @wp.kernel

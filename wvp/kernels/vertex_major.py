@@ -23,9 +23,9 @@ Kernels:
   direction :func:`apply_step` moves along, rounding included, so the step restores the volume it solved
   for), and the no-flip bounds; one thread a chunk of 64 triangle slots and a frame;
 - :func:`apply_step`: ``p + t d``;
-- :func:`triangle_deformation`, :func:`vertex_deformation`, :func:`deformation_weights`: the deformation
-  method's weights against a fixed reference, vertex-major (no frame-major copy of the points, no transpose of
-  the weights).
+- :func:`triangle_deformation`, :func:`deformation_weights` (with ``deformation.block_vertex_deformation``
+  between them): the deformation method's weights against a fixed reference, vertex-major (no frame-major
+  copy of the points, no transpose of the weights).
 
 The ring comes as ordered fans (``BlockLayout.ring``): each neighbour is read once and triangle
 ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an interior vertex of a closed mesh is one
@@ -38,9 +38,8 @@ import warp as wp
 
 from ..slots import RING_START
 from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
-from .deformation import block_deformation, slot_deformation
+from .deformation import slot_deformation
 from .terms import deformation_weight, denominator_term, fan_triangle, gradient, triangle_volume6
-from .volume import BLOCK
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -414,8 +413,9 @@ def frame_major_points(
 
 
 # -- deformation weights against a fixed reference, consecutive threads on consecutive frames ----------------
-# The maths is deformation.slot_deformation / block_deformation and terms.deformation_weight; the vertex-major
-# arrays ([slots or triangle slots, padded frames]) reach those functions as transposed views [frames, …].
+# The maths is deformation.slot_deformation and terms.deformation_weight (the vertex means are
+# deformation.block_vertex_deformation itself); the vertex-major arrays ([slots or triangle slots, padded
+# frames]) reach them as transposed views [frames, …].
 
 
 @wp.kernel
@@ -431,23 +431,6 @@ def triangle_deformation(
     of vertex-major arrays: DG_t at frame ``f``, 0 for padding slots. Launch [triangle slots, padded frames]."""
     t, f = wp.tid()
     deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
-
-
-@wp.kernel
-def vertex_deformation(
-    deformation: wp.array2d(dtype=wp.float32),
-    incidence_offsets: wp.array(dtype=wp.int32),
-    incidence_triangle: wp.array(dtype=wp.int32),
-    vertex_value: wp.array2d(dtype=wp.float32),
-    frame_min: wp.array(dtype=wp.float32),
-    frame_max: wp.array(dtype=wp.float32),
-):
-    """``deformation.vertex_deformation`` (Eq. 3.3 and each frame's range) for 256-slot block ``b`` at frame
-    ``f``, on ``[frames, …]`` views of vertex-major arrays; one atomic min / max a thread. Launch
-    [slots / 256, padded frames]; ``frame_min``, ``frame_max`` start at ±1e30."""
-    b, f = wp.tid()
-    block_deformation(deformation, incidence_offsets, incidence_triangle, vertex_value, frame_min, frame_max, f,
-                      b * BLOCK, (b + 1) * BLOCK)
 
 
 @wp.kernel
