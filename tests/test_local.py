@@ -15,7 +15,7 @@ from wvp.core.settings import add_correction_args, settings_from_args
 from wvp.kernels import cluster as clk
 from wvp.kernels import cluster_blocks as cbk
 from wvp.kernels import cluster_solve as csk
-from wvp.tolerances import BLOCK_DIM
+from wvp.tolerances import BLOCK_DIM, tol
 
 JOINT = 4.0  # the classic elbow's joint, the middle of its joint region (scenes.bend_rig on a length-8 cylinder)
 
@@ -289,9 +289,10 @@ def _block_sums(sch, kind, F, name, count, inputs, shapes):
 
 
 def test_step_bounds_kernels_agree(elbow):
-    """The no-flip bounds of ``clk.step_bounds`` (a thread per triangle, CUDA's) and ``clk.serial_step_bounds``
-    (a thread per block, the CPU's) are bitwise equal along the same steps, a cluster with no step setting
-    none on its triangles, and some triangles get a finite bound."""
+    """The no-flip bounds of ``clk.step_bounds`` (a thread per triangle, CUDA's: the quadratic in float32 with
+    the horizon) and ``clk.serial_step_bounds`` (a thread per block, the CPU's: float64) along the same steps:
+    the same triangles get no bound (a cluster with no step sets none), a float32 bound is the float64 one to
+    float32 rounding, and where it is the horizon the float64 root lies no nearer."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts)
     sch, F, k = vc.schedule, len(frames), res.clusters.count
@@ -306,9 +307,26 @@ def test_step_bounds_kernels_agree(elbow):
                                                   sch.tri_slots, sch.tri_slot_id, k, sch.stepping, vc.pass_index],
                   outputs=[sch.bound], device=vc.device)
         out.append(sch.bound.numpy()[:F].copy())
-    np.testing.assert_array_equal(out[0], out[1])
+    single, double = out
     real = vc.dt.layout.triangle_of_slot >= 0
-    assert (out[0][:, real] < 1e300).any() and (out[0][:, real] == 1e300).any()
+    single, double = single[:, real], double[:, real]
+    assert (single > 0).all() and (double > 0).all()
+    horizon = float(tol.flip_horizon)
+    at_horizon = single == np.float32(horizon)
+    solved = (single < 1e300) & ~at_horizon
+    assert ((single[double == 1e300] == 1e300) | at_horizon[double == 1e300]).all()
+    assert (double[single == 1e300] >= horizon).all()  # none in float32: none, or far, in float64
+    assert (double[at_horizon] >= horizon * (1 - 1e-5)).all()
+    np.testing.assert_allclose(single[solved], double[solved], rtol=1e-4)
+    unbounded_by_step = np.zeros_like(single, dtype=bool)
+    for f in range(F):  # every triangle all of whose corners' clusters take no step: no bound in either
+        owner = sch.step_owner.numpy()[f]
+        moving = np.concatenate([steps[f] != 0, [False]])[np.where(owner >= 0, owner, k)]
+        tri = vc.dt.layout.triangle_slots[real]
+        unbounded_by_step[f] = ~moving[tri].any(axis=1)
+    assert unbounded_by_step.any() and (single[unbounded_by_step] == 1e300).all()
+    assert (double[unbounded_by_step] == 1e300).all()
+    assert solved.any() and at_horizon.any() and (single == 1e300).any()
 
 
 @pytest.mark.parametrize("kind", ["tile", "serial"])

@@ -28,8 +28,12 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from .terms import cone_volume, flip_bounds, prism_volume
+from ..tolerances import tol
+from .terms import cone_volume, flip_bounds, normal_motion, prism_volume, side_bound
 from .volume import BLOCK
+
+#: The float32 no-flip bounds' horizon in steps (:func:`triangle_bound`), the global method's.
+LOCAL_HORIZON = wp.constant(float(tol.flip_horizon))
 
 
 @wp.func
@@ -134,11 +138,18 @@ def triangle_bound(
     tri: wp.vec3i,
     k: int,
     f: int,
+    single: int,
 ) -> wp.float64:
     """The no-flip safeguard's bound (method §4) of triangle ``tri`` in frame ``f``: ``t⁺`` of
     :func:`wvp.kernels.terms.flip_bounds` along the frame's step ``d_v = t_c w_v g_v`` (the input pose's normals
     as reference); ``1e300`` when it sets none (also, without solving, when no corner moves, ``d = 0``, where
-    the quadratic is constant: most of a shot's clusters take no step)."""
+    the quadratic is constant: most of a shot's clusters take no step).
+
+    ``single``: the quadratic in float32 with the global method's horizon (:func:`wvp.kernels.terms.side_bound`,
+    ``tol.flip_horizon`` steps: a triangle proven safe that far gets that bound), as the CUDA kernel
+    :func:`step_bounds` uses it (float64 division and square root are slow there); else in float64, as the
+    CPU's :func:`serial_step_bounds` does (float32 products of a tiny cluster step are denormals, which an
+    x86 CPU runs many times slower: docs/performance.md)."""
     still = True
     for j in range(3):
         c = step_owner[f, tri[j]]
@@ -161,6 +172,12 @@ def triangle_bound(
             d1 = d
         else:
             d2 = d
+    if single != 0:
+        ra = input_points[f, tri[0]]
+        r = wp.cross(input_points[f, tri[1]] - ra, input_points[f, tri[2]] - ra)
+        n0, m1, m2 = normal_motion(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], wp.vec3(d0),
+                                   wp.vec3(d1), wp.vec3(d2))
+        return side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0, LOCAL_HORIZON)[1]
     b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
                     wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
                     wp.vec3d(points[f, tri[2]]), d0, d1, d2)
@@ -188,7 +205,8 @@ def step_bounds(
     tri = tri_slots[t]
     if tri[0] < 0 or not frame_live(stepping, pass_index, f):  # padding of the cluster blocks, a stopped frame
         return
-    bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step, tri, k, f)
+    bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step, tri, k, f,
+                                              1)
 
 
 @wp.kernel
@@ -215,7 +233,7 @@ def serial_step_bounds(
         tri = tri_slots[t]
         if tri[0] >= 0:
             bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step,
-                                                      tri, k, f)
+                                                      tri, k, f, 0)
 
 
 @wp.func
