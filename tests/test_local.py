@@ -280,8 +280,8 @@ def _block_sums(sch, kind, F, name, count, inputs, shapes):
     """Launch ``cluster_blocks.<kind>_<name>`` on the CPU into fresh float64 outputs (``(dtype, length)``s)."""
     outs = [wp.zeros(n, dtype=dtype, device="cpu") for dtype, n in shapes]
     if kind == "tile":
-        wp.launch(getattr(cbk, "tile_" + name), dim=(F, count), inputs=inputs, outputs=outs, block_dim=BLOCK_DIM,
-                  device="cpu")
+        wp.launch(getattr(cbk, "tile_" + name), dim=(F, cbk.tile_threads(name, count)), inputs=inputs,
+                  outputs=outs, block_dim=BLOCK_DIM, device="cpu")
     else:
         wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outs,
                   device="cpu")
@@ -289,8 +289,9 @@ def _block_sums(sch, kind, F, name, count, inputs, shapes):
 
 
 def test_step_bounds_kernels_agree(elbow):
-    """The no-flip bounds of ``clk.step_bounds`` (a thread per triangle, CUDA's: the quadratic in float32 with
-    the horizon) and ``clk.serial_step_bounds`` (a thread per block, the CPU's: float64) along the same steps:
+    """The no-flip bounds of ``clk.step_bounds`` (a thread per triangle of each of ``GROUP`` blocks, CUDA's: the
+    quadratic in float32 with the horizon) and ``clk.serial_step_bounds`` (a thread per block, the CPU's:
+    float64) along the same steps:
     the same triangles get no bound (a cluster with no step sets none), a float32 bound is the float64 one to
     float32 rounding, and where it is the horizon the float64 root lies no nearer."""
     pts, topo, frames = elbow
@@ -301,7 +302,8 @@ def test_step_bounds_kernels_agree(elbow):
     sch.step.assign(steps.ravel())
     sch.stepping.fill_(1)
     out = []
-    for kernel, count in ((clk.step_bounds, sch.triangle_count), (clk.serial_step_bounds, sch.triangle_count // BLOCK_DIM)):
+    for kernel, count in ((clk.step_bounds, clk.grouped_threads(sch.triangle_count)),
+                          (clk.serial_step_bounds, sch.triangle_count // BLOCK_DIM)):
         sch.bound.fill_(-1.0)
         wp.launch(kernel, dim=(F, count), inputs=[sch.x, sch.p[:F], sch.g, sch.w, sch.step_owner, sch.step,
                                                   sch.tri_slots, sch.tri_slot_id, k, sch.stepping, vc.pass_index],
@@ -424,7 +426,7 @@ def _vertex_sums(sch, kind, F, args, k):
     rate, den = wp.zeros(F * k, dtype=wp.float64, device="cpu"), wp.zeros(F * k, dtype=wp.float64, device="cpu")
     count = sch.vertex_count
     if kind == "tile":
-        wp.launch(cbk.tile_vertex_terms, dim=(F, count), inputs=args[:-1], outputs=[args[-1], rate, den],
+        wp.launch(cbk.tile_vertex_terms, dim=(F, cbk.tile_threads("vertex_terms", count)), inputs=args[:-1], outputs=[args[-1], rate, den],
                   block_dim=BLOCK_DIM, device="cpu")
     else:
         wp.launch(cbk.serial_vertex_terms, dim=(F, count // BLOCK_DIM), inputs=args[:-1],

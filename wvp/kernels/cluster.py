@@ -28,7 +28,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from ..tolerances import tol
+from ..tolerances import BLOCK_DIM, tol
 from .terms import cone_volume, flip_bounds, normal_motion, prism_volume, side_bound
 from .volume import BLOCK
 
@@ -42,6 +42,31 @@ def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) ->
     if prism != 0:
         return prism_volume(a, b, c)
     return cone_volume(a, b, c, o)
+
+
+#: Entry blocks (of ``BLOCK_DIM`` triangles or slots) a CUDA block of a per-pass kernel walks, one after another
+#: (:func:`grouped_entry`; here and in :mod:`wvp.kernels.cluster_blocks`): a launch covers every frame, and the
+#: blocks of a frame that stopped return at once, but each still has to be scheduled; fewer, longer blocks make
+#: the late passes, where few frames are live, cheaper.
+GROUP = wp.constant(4)
+
+
+def grouped_threads(entries: int) -> int:
+    """Threads per frame of a launch over ``entries`` (a multiple of ``BLOCK_DIM``) entries whose threads take
+    :func:`grouped_entry`: one CUDA block of ``BLOCK_DIM`` threads per ``GROUP`` entry blocks."""
+    blocks = entries // BLOCK_DIM
+    return -(-blocks // int(GROUP)) * BLOCK_DIM
+
+
+@wp.func
+def grouped_entry(i: int, j: int, entries: int) -> int:
+    """The entry thread ``i`` (its index along the entries of a ``grouped_threads`` launch) takes in the ``j``-th of
+    its block's ``GROUP`` entry blocks, or -1 past the last block (the same for the whole CUDA block, so the
+    tile operations after it stay uniform)."""
+    b = (i // BLOCK) * GROUP + j
+    if b * BLOCK >= entries:
+        return -1
+    return b * BLOCK + i % BLOCK
 
 
 @wp.func
@@ -199,14 +224,18 @@ def step_bounds(
     pass_index: wp.array(dtype=wp.int32),
     bound: wp.array2d(dtype=wp.float64),
 ):
-    """Launch [frames, triangles]: :func:`triangle_bound` of every triangle into ``bound[f, triangle slot]``;
-    the frames of :func:`frame_live` only."""
-    f, t = wp.tid()
-    tri = tri_slots[t]
-    if tri[0] < 0 or not frame_live(stepping, pass_index, f):  # padding of the cluster blocks, a stopped frame
+    """Launch [frames, grouped_threads(triangles)] (CUDA): :func:`triangle_bound` of every triangle into
+    ``bound[f, triangle slot]``, in float32; the frames of :func:`frame_live` only."""
+    f, i = wp.tid()
+    if not frame_live(stepping, pass_index, f):  # a stopped frame
         return
-    bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step, tri, k, f,
-                                              1)
+    for j in range(GROUP):
+        t = grouped_entry(i, j, tri_slots.shape[0])
+        if t >= 0:
+            tri = tri_slots[t]
+            if tri[0] >= 0:  # not padding of the cluster blocks
+                bound[f, tri_slot_id[t]] = triangle_bound(input_points, points, gradients, weight, step_owner, step,
+                                                          tri, k, f, 1)
 
 
 @wp.kernel
@@ -259,19 +288,22 @@ def scaled_weights(
     scaled: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """Launch [frames, slots]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of :func:`step_bounds`); the step is
+    """Launch [frames, grouped_threads(slots)]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of :func:`step_bounds`); the step is
     then solved again along the scaled directions. The frames of :func:`frame_live` only; ``flagged[f] = 1``
     (zeroed before) for a frame stepping on whose directions changed: only those need the step solved again
     (for the others ``w' = w`` bitwise, so the step solved along ``w`` stands)."""
-    f, s = wp.tid()
+    f, i = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
-    phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
-    w = weight[f, s]
-    value = w * float(phi)
-    scaled[f, s] = value
-    if value != w and stepping[f] != 0:
-        flagged[f] = 1  # every writer writes 1
+    for j in range(GROUP):
+        s = grouped_entry(i, j, weight.shape[1])
+        if s >= 0:
+            phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
+            w = weight[f, s]
+            value = w * float(phi)
+            scaled[f, s] = value
+            if value != w and stepping[f] != 0:
+                flagged[f] = 1  # every writer writes 1
 
 
 @wp.func
@@ -352,7 +384,7 @@ def apply_step(
     points: wp.array2d(dtype=wp.vec3),
     base: wp.array2d(dtype=wp.vec3),
 ):
-    """Launch [frames, slots]. A frame whose last step raised its error (``retry``) goes back half way to the
+    """Launch [frames, grouped_threads(slots)]. A frame whose last step raised its error (``retry``) goes back half way to the
     pose it stepped from, ``p = (p + base) / 2`` (``retry`` = 2: all the way, ``p = base``, to step again
     scaled as a whole); any other keeps ``base = p`` and steps
     ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v`` and ``φ_v`` the vertex's no-flip factor
@@ -362,28 +394,31 @@ def apply_step(
     (``fallback``: like the global method's step, bounded by the no-flip factors alone, so a shell whose
     restoration needs moves of many edge lengths gets there in a few passes on any mesh resolution). A frame that stopped
     (:func:`frame_live`) stays as it is (its step is 0)."""
-    f, s = wp.tid()
+    f, i = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
-    if retry[f] == 2:
-        points[f, s] = base[f, s]
-        return
-    if retry[f] != 0:
-        points[f, s] = (points[f, s] + base[f, s]) * 0.5
-        return
-    p = points[f, s]
-    base[f, s] = p
-    c = step_owner[f, s]
-    if c >= 0:
-        t = step[f * k + c]
-        phi = wp.float64(1.0)
-        if t != wp.float64(0.0):  # (a vertex that takes no step needs no factor)
-            phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
-        u = gradients[f, s] * (weight[f, s] * float(phi * t))
-        length = wp.length(u)
-        if whole[f] <= 0 and fallback[f] == 0 and length > cap:
-            u = u * (cap / length)
-        points[f, s] = p + u
+    back = retry[f]
+    for j in range(GROUP):
+        s = grouped_entry(i, j, points.shape[1])
+        if s >= 0:
+            if back == 2:
+                points[f, s] = base[f, s]
+            elif back != 0:
+                points[f, s] = (points[f, s] + base[f, s]) * 0.5
+            else:
+                p = points[f, s]
+                base[f, s] = p
+                c = step_owner[f, s]
+                if c >= 0:
+                    t = step[f * k + c]
+                    phi = wp.float64(1.0)
+                    if t != wp.float64(0.0):  # (a vertex that takes no step needs no factor)
+                        phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
+                    u = gradients[f, s] * (weight[f, s] * float(phi * t))
+                    length = wp.length(u)
+                    if whole[f] <= 0 and fallback[f] == 0 and length > cap:
+                        u = u * (cap / length)
+                    points[f, s] = p + u
 
 
 @wp.kernel

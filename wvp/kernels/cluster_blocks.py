@@ -5,8 +5,11 @@ members) are sorted by cluster and each cluster's run is padded to a multiple of
 block of ``BLOCK_DIM`` entries belongs to one cluster (``*_cluster[entry]``, padding included); a padding
 entry has index -1 and adds 0. Every sum has two kernels with the same maths:
 
-- ``tile_*``: launch ``[frames, entries]``, block_dim ``BLOCK_DIM`` (CUDA): a thread per entry, then one
-  ``tile_sum`` + ``tile_atomic_add`` per block and sum, instead of one contended float64 atomic per entry;
+- ``tile_*``: launch ``[frames, cluster.grouped_threads(entries)]``, block_dim ``BLOCK_DIM`` (CUDA): a CUDA block walks
+  ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a thread per entry of each, then one
+  ``tile_sum`` + ``tile_atomic_add`` per entry block and sum, instead of one contended float64 atomic per entry;
+  :func:`tile_triangle_terms` alone takes one entry block a CUDA block (launch ``[frames, entries]``), since
+  walking four made its passes over live frames twice as slow (docs/performance.md);
 - ``serial_*``: launch ``[frames, entries / BLOCK_DIM]`` (CPU): a thread walks one block, one atomic per
   block and sum. No tile operations: CPU workers launch these concurrently.
 
@@ -29,12 +32,17 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from .cluster import frame_live, step_length, volume_of
+from .cluster import GROUP, frame_live, grouped_entry, grouped_threads, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import gradient
 
 BLOCK = wp.constant(BLOCK_DIM)
+
+
+def tile_threads(name: str, entries: int) -> int:
+    """Threads per frame of the launch of ``tile_<name>`` over ``entries`` padded entries (module docstring)."""
+    return entries if name == "triangle_terms" else grouped_threads(entries)
 
 
 @wp.func
@@ -222,7 +230,7 @@ def tile_vertex_terms(
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, padded vertices], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t`` (``measure``; else the
+    """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t`` (``measure``; else the
     gradients as they are); ``G_c += w_v |g_v|²`` over
     the vertices ``c`` steps (the shell volume's rate along cluster ``c``'s step); with ``denominators``
     (paper mode) ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of
@@ -230,17 +238,20 @@ def tile_vertex_terms(
     f, i = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
-    c = vertex_cluster[i]
-    s = vertex_slot[i]
-    term = wp.vec2d()
-    if s >= 0:
-        term = vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, measure, k,
-                            gradients, shell_rate)
-    rate = term[0]
-    gg = term[1]
-    wp.tile_atomic_add(shell_rate, wp.tile_sum(wp.tile(rate)), offset=f * k + c)
-    if denominators != 0:
-        wp.tile_atomic_add(paper_denominator, wp.tile_sum(wp.tile(gg)), offset=f * k + c)
+    for j in range(GROUP):
+        e = grouped_entry(i, j, vertex_slot.shape[0])
+        if e >= 0:
+            c = vertex_cluster[e]
+            s = vertex_slot[e]
+            term = wp.vec2d()
+            if s >= 0:
+                term = vertex_entry(points, incidence_offsets, incidence_pairs, weight, step_owner, f, s, c, measure,
+                                    k, gradients, shell_rate)
+            rate = term[0]
+            gg = term[1]
+            wp.tile_atomic_add(shell_rate, wp.tile_sum(wp.tile(rate)), offset=f * k + c)
+            if denominators != 0:
+                wp.tile_atomic_add(paper_denominator, wp.tile_sum(wp.tile(gg)), offset=f * k + c)
 
 
 @wp.kernel
@@ -286,18 +297,21 @@ def tile_weight_sums(
     sums: wp.array(dtype=wp.float64),
     counts: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, padded vertices], block_dim BLOCK_DIM: per cluster the sum of its owned vertices'
+    """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: per cluster the sum of its owned vertices'
     weights and their count (Eq. 4.4's mean ``DGV_c``)."""
     f, i = wp.tid()
-    c = vertex_cluster[i]
-    s = vertex_slot[i]
-    w = wp.float64(0.0)
-    n = wp.float64(0.0)
-    if s >= 0:
-        w = wp.float64(weight[f, s])
-        n = wp.float64(1.0)
-    wp.tile_atomic_add(sums, wp.tile_sum(wp.tile(w)), offset=f * k + c)
-    wp.tile_atomic_add(counts, wp.tile_sum(wp.tile(n)), offset=f * k + c)
+    for j in range(GROUP):
+        e = grouped_entry(i, j, vertex_slot.shape[0])
+        if e >= 0:
+            c = vertex_cluster[e]
+            s = vertex_slot[e]
+            w = wp.float64(0.0)
+            n = wp.float64(0.0)
+            if s >= 0:
+                w = wp.float64(weight[f, s])
+                n = wp.float64(1.0)
+            wp.tile_atomic_add(sums, wp.tile_sum(wp.tile(w)), offset=f * k + c)
+            wp.tile_atomic_add(counts, wp.tile_sum(wp.tile(n)), offset=f * k + c)
 
 
 @wp.kernel
@@ -325,13 +339,16 @@ def serial_weight_sums(
 
 @wp.kernel
 def tile_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(dtype=wp.float32)):
-    """Launch [frames, slots], block_dim BLOCK_DIM (slots a multiple of it): ``frame_max[f] = max(frame_max[f],
+    """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``frame_max[f] = max(frame_max[f],
     max_s values[f, s])``, one atomic per block (Eq. 4.5's normalisation)."""
-    f, s = wp.tid()
-    v = values[f, s]
-    top = wp.tile_max(wp.tile(v))
-    if s % wp.block_dim() == 0:
-        wp.atomic_max(frame_max, f, top[0])
+    f, i = wp.tid()
+    for j in range(GROUP):
+        s = grouped_entry(i, j, values.shape[1])
+        if s >= 0:
+            v = values[f, s]
+            top = wp.tile_max(wp.tile(v))
+            if s % wp.block_dim() == 0:
+                wp.atomic_max(frame_max, f, top[0])
 
 
 @wp.kernel
@@ -356,15 +373,18 @@ def tile_longest_steps(
     pass_index: wp.array(dtype=wp.int32),
     longest: wp.array(dtype=wp.float32),
 ):
-    """Launch [frames, slots], block_dim BLOCK_DIM (slots a multiple of it): ``longest[f]`` (zeroed before) =
+    """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``longest[f]`` (zeroed before) =
     the largest :func:`wvp.kernels.cluster.step_length` of the frame, one atomic per block (a block is one
     frame: the early return is uniform)."""
-    f, s = wp.tid()
+    f, i = wp.tid()
     if not frame_live(stepping, pass_index, f) or retry[f] != 0:
         return
-    top = wp.tile_max(wp.tile(step_length(gradients, weight, step_owner, step, k, f, s)))
-    if s % wp.block_dim() == 0 and top[0] > 0.0:
-        wp.atomic_max(longest, f, top[0])
+    for j in range(GROUP):
+        s = grouped_entry(i, j, gradients.shape[1])
+        if s >= 0:
+            top = wp.tile_max(wp.tile(step_length(gradients, weight, step_owner, step, k, f, s)))
+            if s % wp.block_dim() == 0 and top[0] > 0.0:
+                wp.atomic_max(longest, f, top[0])
 
 
 @wp.kernel
