@@ -664,3 +664,29 @@ def test_trust_region_scales_whole_steps_and_marks_them():
     np.testing.assert_array_equal(marked.numpy(), [1, 0, 0, 0, 0])
     np.testing.assert_allclose(damping.numpy(), [0.25, 1.0, 1.0, 1.0, 0.5])
     np.testing.assert_array_equal(whole_a.numpy(), [1, 1, -1, 1, 1])
+
+
+def test_step_weights_gathered_only_when_asked(elbow, tmp_path, monkeypatch):
+    """A local corrector built with ``step_weights=False`` returns no step weights (the same points); the
+    pipeline gathers them only for a QC layer that shows them (``--display weight``)."""
+    pts, topo, frames = elbow
+    settings = wvp.CorrectionSettings(method="local")
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    kept, dropped = (VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames),
+                                     step_weights=keep).correct(frames) for keep in (True, False))
+    assert kept.step_weights.shape == (len(frames), len(pts)) and dropped.step_weights is None
+    np.testing.assert_array_equal(kept.points, dropped.points)
+
+    from wvp.cli import main
+    from wvp.core.local import Local
+
+    calls = []
+    gather = Local.step_weights
+    monkeypatch.setattr(Local, "step_weights", lambda self, F: calls.append(F) or gather(self, F))
+    src = scenes.write_scene("multi-s-bend", tmp_path / "shot.usdc", frames=4)
+    for display, gathered in ((None, False), ("cluster", False), ("weight", True)):
+        calls.clear()
+        args = ["correct", str(src), "-o", str(tmp_path / f"{display}.usda"), "--method", "local", "--device", "cpu",
+                "-q"] + (["--display", display] if display else [])
+        assert main(args) == 0
+        assert bool(calls) == gathered, display

@@ -57,7 +57,8 @@ class CorrectionResult:
             correction.
         cluster_target_volume: float64 [k], the clusters' rest volumes.
         step_weights: ``method="local"``: float32 [F, point_count], every point's step weight (the deformation
-            weight after the ``influence`` mode), what ``--display weight`` shows.
+            weight after the ``influence`` mode), what ``--display weight`` shows (None from a corrector built
+            with ``step_weights=False``).
         cluster_assigned_volume: float64 [F, k], the volume each cluster was restored to: its input volume
             plus its own Eq. 4.3-smoothed loss and its share (in proportion to ``|ΔV_c|``) of the shell-level
             constraint that keeps the shell exact (wvp.kernels.cluster.frame_targets).
@@ -266,7 +267,7 @@ class _ChunkIO:
             local = {"clusters": self.schedule.clusters, "cluster_volume_before": before_c,
                      "cluster_volume_after": after_c, "cluster_assigned_volume": assigned,
                      "cluster_target_volume": self.schedule.rest_cluster_volume.copy(),
-                     "step_weights": self.schedule.step_weights(n)}
+                     "step_weights": self.schedule.step_weights(n) if self.keep_step_weights else None}
         return CorrectionResult(
             points=points, volume_before=before, volume_after=after, target_volume=self.target_volume.copy(),
             iterations=iterations, float32_floor=floor, open_shells=self.topo.open_shells,
@@ -301,12 +302,15 @@ class VolumeCorrector(_ChunkIO):
         clusters: the mesh's :class:`wvp.cluster.Clusters` for ``method="local"`` (computed once per mesh,
             e.g. :func:`wvp.cluster.shot_clusters`, and shared by every corrector and chunk); its own
             schedule (:class:`wvp.core.local.Local`) replaces ``schedule``.
+        step_weights: ``method="local"``: return every chunk's step weights (``CorrectionResult.step_weights``,
+            a host gather of float32 [frames, points]); off, that field is None (the pipeline keeps them only
+            for ``--display weight``).
     """
 
     def __init__(self, topo: Topology, rest_points, *, settings: CorrectionSettings | None = None,
                  reference_points=None, mask=None, device: str = "cpu", max_frames: int = 64,
                  schedule: str | None = None, early_exit: bool = True, cuda_graph: bool = True, clusters=None,
-                 **options):
+                 step_weights: bool = True, **options):
         settings = CorrectionSettings.build(settings, **options)
         if settings.fixed_reference and reference_points is None:
             raise ValueError("a frame reference needs reference_points")
@@ -326,6 +330,7 @@ class VolumeCorrector(_ChunkIO):
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         self.topo, self.settings, self.device = topo, settings, device
         self.early_exit, self.max_frames = bool(early_exit), int(max_frames)
+        self.keep_step_weights = bool(step_weights)
         # a graph loops over passes with a conditional node (CUDA 12.4+); without one, no graph
         self.cuda_graph = bool(cuda_graph) and device.startswith("cuda") and (
             not early_exit or wp.is_conditional_graph_supported())

@@ -185,7 +185,8 @@ def _correct_mesh_streamed(
     correct_chunk = _chunk_corrector(topo, rest, settings, ref_frame=ref_frame, mask=mask, device=device,
                                      workers=pools["workers"], chunk_frames=chunk_frames, src=src, normals=normals,
                                      weld_map=weld_map, normals_topology=normals_topology,
-                                     corner_normals=corner_normals, clusters=clusters)
+                                     corner_normals=corner_normals, clusters=clusters,
+                                     step_weights=getattr(writer, "display", None) == "weight")
 
     stream = _run_chunks(io, reader, writer, src, pools, mr, chunks=chunks, reads=reads, times=times,
                          authored=authored, reference=reference, ref_frame=ref_frame, tolerance=tolerance,
@@ -201,11 +202,12 @@ def _correct_mesh_streamed(
 
 
 def _chunk_corrector(topo, rest, settings, *, ref_frame, mask, device, workers, chunk_frames, src, normals,
-                     weld_map, normals_topology, corner_normals, clusters=None):
+                     weld_map, normals_topology, corner_normals, clusters=None, step_weights=False):
     """``correct_chunk(chunk, pts, lead)`` for one mesh: corrects a chunk's points [n, V, 3] (``lead``: the
     frame before it, or None) on a correction worker and computes its normals; returns ``(result, skip,
     points, normals, max |coordinate|, correct seconds, normals seconds)``. ``clusters``: the mesh's, for
-    ``method="local"``."""
+    ``method="local"``; ``step_weights``: the results carry the local method's step weights (a QC layer
+    showing them)."""
     reference = settings.reference
     # Warp devices: each correction worker keeps one VolumeCorrector for this mesh (buffers allocated
     # once, reused chunk after chunk; the device layout is shared). OpenCL goes through correct_points
@@ -217,7 +219,8 @@ def _chunk_corrector(topo, rest, settings, *, ref_frame, mask, device, workers, 
         reference_points = ref_frame[0] if ref_frame is not None else None
         for _ in range(workers):
             free_correctors.put(VolumeCorrector(topo, rest, settings=settings, reference_points=reference_points,
-                                                mask=mask, device=device, max_frames=chunk_frames, clusters=clusters))
+                                                mask=mask, device=device, max_frames=chunk_frames, clusters=clusters,
+                                                step_weights=step_weights))
 
     def correct_chunk(chunk, pts, lead):
         """Runs on a correction worker: correct one chunk (with the frame before it) and its normals.
