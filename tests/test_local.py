@@ -11,6 +11,7 @@ import wvp
 from wvp import cluster as cl
 from wvp import scenes
 from wvp.core.corrector import VolumeCorrector
+from wvp.core.local import grouped_threads, tile_threads
 from wvp.core.settings import add_correction_args, settings_from_args
 from wvp.kernels import cluster as clk
 from wvp.kernels import cluster_blocks as cbk
@@ -280,7 +281,7 @@ def _block_sums(sch, kind, F, name, count, inputs, shapes):
     """Launch ``cluster_blocks.<kind>_<name>`` on the CPU into fresh float64 outputs (``(dtype, length)``s)."""
     outs = [wp.zeros(n, dtype=dtype, device="cpu") for dtype, n in shapes]
     if kind == "tile":
-        wp.launch(getattr(cbk, "tile_" + name), dim=(F, cbk.tile_threads(name, count)), inputs=inputs,
+        wp.launch(getattr(cbk, "tile_" + name), dim=(F, tile_threads(name, count)), inputs=inputs,
                   outputs=outs, block_dim=BLOCK_DIM, device="cpu")
     else:
         wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outs,
@@ -302,7 +303,7 @@ def test_step_bounds_kernels_agree(elbow):
     sch.step.assign(steps.ravel())
     sch.stepping.fill_(1)
     out = []
-    for kernel, count in ((clk.step_bounds, clk.grouped_threads(sch.triangle_count)),
+    for kernel, count in ((clk.step_bounds, grouped_threads(sch.triangle_count)),
                           (clk.serial_step_bounds, sch.triangle_count // BLOCK_DIM)):
         sch.bound.fill_(-1.0)
         wp.launch(kernel, dim=(F, count), inputs=[sch.x, sch.p[:F], sch.g, sch.w, sch.step_owner, sch.step,
@@ -426,7 +427,7 @@ def _vertex_sums(sch, kind, F, args, k):
     rate, den = wp.zeros(F * k, dtype=wp.float64, device="cpu"), wp.zeros(F * k, dtype=wp.float64, device="cpu")
     count = sch.vertex_count
     if kind == "tile":
-        wp.launch(cbk.tile_vertex_terms, dim=(F, cbk.tile_threads("vertex_terms", count)), inputs=args[:-1], outputs=[args[-1], rate, den],
+        wp.launch(cbk.tile_vertex_terms, dim=(F, tile_threads("vertex_terms", count)), inputs=args[:-1], outputs=[args[-1], rate, den],
                   block_dim=BLOCK_DIM, device="cpu")
     else:
         wp.launch(cbk.serial_vertex_terms, dim=(F, count // BLOCK_DIM), inputs=args[:-1],

@@ -44,7 +44,20 @@ from .schedules import Schedule, _mean_edge_length
 #: shell-level fallback's step is not clipped.
 STEP_CAP_EDGES = 2.0
 
-__all__ = ["Local", "cluster_blocks"]
+__all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_threads"]
+
+
+def grouped_threads(entries: int) -> int:
+    """Threads per frame of a launch over ``entries`` (a multiple of ``BLOCK_DIM``) entries whose threads take
+    ``clk.grouped_entry``: one CUDA block of ``BLOCK_DIM`` threads per ``clk.GROUP`` entry blocks."""
+    blocks = entries // BLOCK_DIM
+    return -(-blocks // int(clk.GROUP)) * BLOCK_DIM
+
+
+def tile_threads(name: str, entries: int) -> int:
+    """Threads per frame of the launch of ``cluster_blocks.tile_<name>`` over ``entries`` padded entries: the
+    triangle sums take one entry block a CUDA block, the others ``clk.GROUP`` (that module's docstring)."""
+    return entries if name == "triangle_terms" else grouped_threads(entries)
 
 
 def cluster_blocks(cluster: np.ndarray, k: int, block: int = BLOCK_DIM) -> tuple[np.ndarray, np.ndarray]:
@@ -209,7 +222,7 @@ class Local(Schedule):
         """Launch the block-reduced sum ``name`` of :mod:`wvp.kernels.cluster_blocks` over ``F`` frames of
         ``count`` padded entries: the tiled kernel on CUDA, the block-serial one on the CPU."""
         if self.tiled:
-            wp.launch(getattr(cbk, "tile_" + name), dim=(F, cbk.tile_threads(name, count)), inputs=inputs,
+            wp.launch(getattr(cbk, "tile_" + name), dim=(F, tile_threads(name, count)), inputs=inputs,
                       outputs=outputs, block_dim=BLOCK_DIM, device=self.vc.device)
         else:
             wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
@@ -320,7 +333,7 @@ class Local(Schedule):
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v`` (the frames of
         ``clk.frame_live``; ``live``: another (stepping, pass index) pair, see :meth:`run_pass`)."""
         F = self.F
-        kernel, dim = (clk.step_bounds, (F, clk.grouped_threads(self.triangle_count))) if self.tiled else \
+        kernel, dim = (clk.step_bounds, (F, grouped_threads(self.triangle_count))) if self.tiled else \
             (clk.serial_step_bounds, (F, self.triangle_count // BLOCK_DIM))
         wp.launch(kernel, dim=dim,
                   inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
@@ -342,7 +355,7 @@ class Local(Schedule):
             # wvp: the bounds of the last safeguard round stand for a frame whose step and directions have not
             # changed since (``rescaled``: resolved in that round, or scaled by the trust region just now)
             self._bounds(self.w_step, () if self.paper else (self.rescaled, self.later_pass))
-            wp.launch(clk.apply_step, dim=(F, clk.grouped_threads(dt.slot_count)),
+            wp.launch(clk.apply_step, dim=(F, grouped_threads(dt.slot_count)),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
                               dt.incidence_triangle, self.retry, tol.flip_margin,
                               self.step_cap, self.whole, self.fallback, k, self.stepping, vc.pass_index],
@@ -374,7 +387,7 @@ class Local(Schedule):
         # the no-flip safeguard: scale the directions where the step would fold a triangle, solve again
         self._bounds(self.w)
         self.rescaled.zero_()
-        wp.launch(clk.scaled_weights, dim=(F, clk.grouped_threads(dt.slot_count)),
+        wp.launch(clk.scaled_weights, dim=(F, grouped_threads(dt.slot_count)),
                   inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin,
                           self.stepping, vc.pass_index],
                   outputs=[self.w_step[:F], self.rescaled], device=dev)

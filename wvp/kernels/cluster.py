@@ -28,7 +28,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from ..tolerances import BLOCK_DIM, tol
+from ..tolerances import tol
 from .terms import cone_volume, flip_bounds, normal_motion, prism_volume, side_bound
 from .volume import BLOCK
 
@@ -51,17 +51,10 @@ def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) ->
 GROUP = wp.constant(4)
 
 
-def grouped_threads(entries: int) -> int:
-    """Threads per frame of a launch over ``entries`` (a multiple of ``BLOCK_DIM``) entries whose threads take
-    :func:`grouped_entry`: one CUDA block of ``BLOCK_DIM`` threads per ``GROUP`` entry blocks."""
-    blocks = entries // BLOCK_DIM
-    return -(-blocks // int(GROUP)) * BLOCK_DIM
-
-
 @wp.func
 def grouped_entry(i: int, j: int, entries: int) -> int:
-    """The entry thread ``i`` (its index along the entries of a ``grouped_threads`` launch) takes in the ``j``-th of
-    its block's ``GROUP`` entry blocks, or -1 past the last block (the same for the whole CUDA block, so the
+    """The entry thread ``i`` (its index along the entries of a ``grouped_threads`` launch, :mod:`wvp.core.local`)
+    takes in the ``j``-th of its block's ``GROUP`` entry blocks, or -1 past the last block (the same for the whole CUDA block, so the
     tile operations after it stay uniform)."""
     b = (i // BLOCK) * GROUP + j
     if b * BLOCK >= entries:

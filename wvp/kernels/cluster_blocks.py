@@ -5,8 +5,8 @@ members) are sorted by cluster and each cluster's run is padded to a multiple of
 block of ``BLOCK_DIM`` entries belongs to one cluster (``*_cluster[entry]``, padding included); a padding
 entry has index -1 and adds 0. Every sum has two kernels with the same maths:
 
-- ``tile_*``: launch ``[frames, cluster.grouped_threads(entries)]``, block_dim ``BLOCK_DIM`` (CUDA): a CUDA block walks
-  ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a thread per entry of each, then one
+- ``tile_*``: launch ``[frames, tile_threads(name, entries)]`` (:mod:`wvp.core.local`), block_dim ``BLOCK_DIM``
+  (CUDA): a CUDA block walks ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a thread per entry of each, then one
   ``tile_sum`` + ``tile_atomic_add`` per entry block and sum, instead of one contended float64 atomic per entry;
   :func:`tile_triangle_terms` alone takes one entry block a CUDA block (launch ``[frames, entries]``), since
   walking four made its passes over live frames twice as slow (docs/performance.md);
@@ -32,17 +32,12 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from .cluster import GROUP, frame_live, grouped_entry, grouped_threads, step_length, volume_of
+from .cluster import GROUP, frame_live, grouped_entry, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import gradient
 
 BLOCK = wp.constant(BLOCK_DIM)
-
-
-def tile_threads(name: str, entries: int) -> int:
-    """Threads per frame of the launch of ``tile_<name>`` over ``entries`` padded entries (module docstring)."""
-    return entries if name == "triangle_terms" else grouped_threads(entries)
 
 
 @wp.func
