@@ -427,8 +427,8 @@ def _vertex_sums(sch, kind, F, args, k):
     rate, den = wp.zeros(F * k, dtype=wp.float64, device="cpu"), wp.zeros(F * k, dtype=wp.float64, device="cpu")
     count = sch.vertex_count
     if kind == "tile":
-        wp.launch(cbk.tile_vertex_terms, dim=(F, tile_threads("vertex_terms", count)), inputs=args[:-1], outputs=[args[-1], rate, den],
-                  block_dim=BLOCK_DIM, device="cpu")
+        wp.launch(cbk.tile_vertex_terms, dim=(F, tile_threads("vertex_terms", count)), inputs=args[:-1],
+                  outputs=[args[-1], rate, den], block_dim=BLOCK_DIM, device="cpu")
     else:
         wp.launch(cbk.serial_vertex_terms, dim=(F, count // BLOCK_DIM), inputs=args[:-1],
                   outputs=[args[-1], rate, den], device="cpu")

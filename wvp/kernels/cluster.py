@@ -53,9 +53,9 @@ GROUP = wp.constant(4)
 
 @wp.func
 def grouped_entry(i: int, j: int, entries: int) -> int:
-    """The entry thread ``i`` (its index along the entries of a ``grouped_threads`` launch, :mod:`wvp.core.local`)
-    takes in the ``j``-th of its block's ``GROUP`` entry blocks, or -1 past the last block (the same for the whole CUDA block, so the
-    tile operations after it stay uniform)."""
+    """The entry thread ``i`` (its index along the entries of a ``grouped_threads`` launch,
+    :mod:`wvp.core.local`) takes in the ``j``-th of its block's ``GROUP`` entry blocks, or -1 past the last
+    block (the same for the whole CUDA block, so the tile operations after it stay uniform)."""
     b = (i // BLOCK) * GROUP + j
     if b * BLOCK >= entries:
         return -1
@@ -281,10 +281,11 @@ def scaled_weights(
     scaled: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
 ):
-    """Launch [frames, grouped_threads(slots)]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of :func:`step_bounds`); the step is
-    then solved again along the scaled directions. The frames of :func:`frame_live` only; ``flagged[f] = 1``
-    (zeroed before) for a frame stepping on whose directions changed: only those need the step solved again
-    (for the others ``w' = w`` bitwise, so the step solved along ``w`` stands)."""
+    """Launch [frames, grouped_threads(slots)]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of
+    :func:`step_bounds`); the step is then solved again along the scaled directions. The frames of
+    :func:`frame_live` only; ``flagged[f] = 1`` (zeroed before) for a frame stepping on whose directions
+    changed: only those need the step solved again (for the others ``w' = w`` bitwise, so the step solved
+    along ``w`` stands)."""
     f, i = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
@@ -377,16 +378,16 @@ def apply_step(
     points: wp.array2d(dtype=wp.vec3),
     base: wp.array2d(dtype=wp.vec3),
 ):
-    """Launch [frames, grouped_threads(slots)]. A frame whose last step raised its error (``retry``) goes back half way to the
-    pose it stepped from, ``p = (p + base) / 2`` (``retry`` = 2: all the way, ``p = base``, to step again
-    scaled as a whole); any other keeps ``base = p`` and steps
-    ``p_v += φ_v t_c w_v g_v``, ``c`` the cluster stepping ``v`` and ``φ_v`` the vertex's no-flip factor
-    (:func:`vertex_factor`), so that a sliver or a fold holds back its own corners, not the frame. The trust
-    region: each vertex's move is clipped to ``cap``, unless the frame scales its step as a whole
-    (``whole`` = 1, wvp mode only: :func:`trust_region` scaled it before) or is on the shell-level fallback
-    (``fallback``: like the global method's step, bounded by the no-flip factors alone, so a shell whose
-    restoration needs moves of many edge lengths gets there in a few passes on any mesh resolution). A frame that stopped
-    (:func:`frame_live`) stays as it is (its step is 0)."""
+    """Launch [frames, grouped_threads(slots)]. A frame whose last step raised its error (``retry``) goes back
+    half way to the pose it stepped from, ``p = (p + base) / 2`` (``retry`` = 2: all the way, ``p = base``, to
+    step again scaled as a whole); any other keeps ``base = p`` and steps ``p_v += φ_v t_c w_v g_v``, ``c``
+    the cluster stepping ``v`` and ``φ_v`` the vertex's no-flip factor (:func:`vertex_factor`), so that a
+    sliver or a fold holds back its own corners, not the frame. The trust region: each vertex's move is
+    clipped to ``cap``, unless the frame scales its step as a whole (``whole`` = 1, wvp mode only:
+    :func:`trust_region` scaled it before) or is on the shell-level fallback (``fallback``: like the global
+    method's step, bounded by the no-flip factors alone, so a shell whose restoration needs moves of many edge
+    lengths gets there in a few passes on any mesh resolution). A frame that stopped (:func:`frame_live`)
+    stays as it is (its step is 0)."""
     f, i = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return

@@ -5,11 +5,12 @@ members) are sorted by cluster and each cluster's run is padded to a multiple of
 block of ``BLOCK_DIM`` entries belongs to one cluster (``*_cluster[entry]``, padding included); a padding
 entry has index -1 and adds 0. Every sum has two kernels with the same maths:
 
-- ``tile_*``: launch ``[frames, tile_threads(name, entries)]`` (:mod:`wvp.core.local`), block_dim ``BLOCK_DIM``
-  (CUDA): a CUDA block walks ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a thread per entry of each, then one
-  ``tile_sum`` + ``tile_atomic_add`` per entry block and sum, instead of one contended float64 atomic per entry;
-  :func:`tile_triangle_terms` alone takes one entry block a CUDA block (launch ``[frames, entries]``), since
-  walking four made its passes over live frames twice as slow (docs/performance.md);
+- ``tile_*``: launch ``[frames, tile_threads(name, entries)]`` (:mod:`wvp.core.local`), block_dim
+  ``BLOCK_DIM`` (CUDA): a CUDA block walks ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a
+  thread per entry of each, then one ``tile_sum`` + ``tile_atomic_add`` per entry block and sum, instead of
+  one contended float64 atomic per entry; :func:`tile_triangle_terms` alone takes one entry block a CUDA block
+  (launch ``[frames, entries]``), since walking four made its passes over live frames twice as slow
+  (docs/performance.md);
 - ``serial_*``: launch ``[frames, entries / BLOCK_DIM]`` (CPU): a thread walks one block, one atomic per
   block and sum. No tile operations: CPU workers launch these concurrently.
 
@@ -225,11 +226,11 @@ def tile_vertex_terms(
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t`` (``measure``; else the
-    gradients as they are); ``G_c += w_v |g_v|²`` over
-    the vertices ``c`` steps (the shell volume's rate along cluster ``c``'s step); with ``denominators``
-    (paper mode) ``Σ_{v∈c} |g_v|²`` over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of
-    :func:`wvp.kernels.cluster.frame_live` only."""
+    """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t``
+    (``measure``; else the gradients as they are); ``G_c += w_v |g_v|²`` over the vertices ``c`` steps (the
+    shell volume's rate along cluster ``c``'s step); with ``denominators`` (paper mode) ``Σ_{v∈c} |g_v|²``
+    over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of :func:`wvp.kernels.cluster.frame_live`
+    only."""
     f, i = wp.tid()
     if not frame_live(stepping, pass_index, f):
         return
@@ -292,8 +293,8 @@ def tile_weight_sums(
     sums: wp.array(dtype=wp.float64),
     counts: wp.array(dtype=wp.float64),
 ):
-    """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: per cluster the sum of its owned vertices'
-    weights and their count (Eq. 4.4's mean ``DGV_c``)."""
+    """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: per cluster the sum of its
+    owned vertices' weights and their count (Eq. 4.4's mean ``DGV_c``)."""
     f, i = wp.tid()
     for j in range(GROUP):
         e = grouped_entry(i, j, vertex_slot.shape[0])
@@ -334,8 +335,8 @@ def serial_weight_sums(
 
 @wp.kernel
 def tile_frame_max(values: wp.array2d(dtype=wp.float32), frame_max: wp.array(dtype=wp.float32)):
-    """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``frame_max[f] = max(frame_max[f],
-    max_s values[f, s])``, one atomic per block (Eq. 4.5's normalisation)."""
+    """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``frame_max[f] =
+    max(frame_max[f], max_s values[f, s])``, one atomic per block (Eq. 4.5's normalisation)."""
     f, i = wp.tid()
     for j in range(GROUP):
         s = grouped_entry(i, j, values.shape[1])
@@ -368,9 +369,9 @@ def tile_longest_steps(
     pass_index: wp.array(dtype=wp.int32),
     longest: wp.array(dtype=wp.float32),
 ):
-    """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``longest[f]`` (zeroed before) =
-    the largest :func:`wvp.kernels.cluster.step_length` of the frame, one atomic per block (a block is one
-    frame: the early return is uniform)."""
+    """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``longest[f]``
+    (zeroed before) = the largest :func:`wvp.kernels.cluster.step_length` of the frame, one atomic per block
+    (a block is one frame: the early return is uniform)."""
     f, i = wp.tid()
     if not frame_live(stepping, pass_index, f) or retry[f] != 0:
         return
