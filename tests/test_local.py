@@ -691,3 +691,24 @@ def test_step_weights_gathered_only_when_asked(elbow, tmp_path, monkeypatch):
                 "-q"] + (["--display", display] if display else [])
         assert main(args) == 0
         assert bool(calls) == gathered, display
+
+
+@pytest.mark.parametrize("solver", ["joint", "cluster"])
+def test_cuda_kernels_give_the_cpu_correction(elbow, device, solver):
+    """The CUDA path of the local method (tile sums, the grouped per-pass launches, the float32 no-flip bounds
+    with their horizon) against the CPU's (block-serial sums, float64 bounds) on the elbow: on the CPU by
+    forcing that path (``tiled``), on CUDA as it runs. Same passes, every shell within 1e-6 and every cluster
+    within 1e-5 as the must-show asks, points within float32 rounding of the moves."""
+    pts, topo, frames = elbow
+    settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    cpu = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames)).correct(frames)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames), device=device)
+    if device == "cpu":
+        assert not vc.schedule.tiled
+        vc.schedule.tiled = True  # the CUDA kernels, run here one after another
+    res = vc.correct(frames)
+    np.testing.assert_array_equal(res.iterations, cpu.iterations)
+    assert res.relative_error.max() <= 1e-6 and res.cluster_error.max() <= 1e-5
+    moved = np.abs(cpu.points - frames).max()
+    np.testing.assert_allclose(res.points, cpu.points, atol=1e-5 * moved)
