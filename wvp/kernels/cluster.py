@@ -28,12 +28,9 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from ..tolerances import tol
+from .correction import FLIP_HORIZON
 from .terms import cone_volume, flip_bounds, normal_motion, prism_volume, side_bound
 from .volume import BLOCK
-
-#: The float32 no-flip bounds' horizon in steps (:func:`triangle_bound`), the global method's.
-LOCAL_HORIZON = wp.constant(float(tol.flip_horizon))
 
 
 @wp.func
@@ -195,7 +192,7 @@ def triangle_bound(
         r = wp.cross(input_points[f, tri[1]] - ra, input_points[f, tri[2]] - ra)
         n0, m1, m2 = normal_motion(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], wp.vec3(d0),
                                    wp.vec3(d1), wp.vec3(d2))
-        return side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0, LOCAL_HORIZON)[1]
+        return side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0, float(FLIP_HORIZON))[1]
     b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
                     wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
                     wp.vec3d(points[f, tri[2]]), d0, d1, d2)
