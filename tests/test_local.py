@@ -459,7 +459,7 @@ def test_paper_step_leaves_the_jacobian_placeholder_alone(joint):
                       i32(1), a(np.ones(F)), k, shells],
               outputs=[a(np.zeros(2 * F * k)), a(np.zeros(3 * F * shells)), a(np.full(F, np.inf)), step,
                        a(np.zeros(F)), a(np.zeros(F * k)), i32(F), i32(F), i32(F), i32(F), a(np.zeros(F * shells)),
-                       a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F)],
+                       a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F), 0, i32(F), a(np.zeros(F))],
               device=dev)
     expected = np.where(denominator > 0, (target - volume) / np.where(denominator > 0, denominator, 1.0), 0.0)
     np.testing.assert_allclose(step.numpy().reshape(F, k), expected, rtol=1e-12, atol=0)
@@ -707,8 +707,47 @@ def test_cuda_kernels_give_the_cpu_correction(elbow, device, solver):
     if device == "cpu":
         assert not vc.schedule.tiled
         vc.schedule.tiled = True  # the CUDA kernels, run here one after another
+        vc.schedule.tile_solve = solver == "joint" and csk.HAS_TILE_LU
     res = vc.correct(frames)
     np.testing.assert_array_equal(res.iterations, cpu.iterations)
     assert res.relative_error.max() <= 1e-6 and res.cluster_error.max() <= 1e-5
     moved = np.abs(cpu.points - frames).max()
     np.testing.assert_allclose(res.points, cpu.points, atol=1e-5 * moved)
+
+
+@pytest.mark.skipif(not csk.HAS_TILE_LU, reason="wp.tile_lu needs Warp 1.20")
+def test_cooperative_joint_solve_matches_the_serial_one(elbow):
+    """CUDA's joint solve, ``solve_frames`` stage 1, ``tile_joint_solve`` (a block per frame, ``wp.tile_lu``)
+    and stage 2, gives the corrections of the one-thread LU of stage 0: run here on the CPU (one worker), the
+    same passes and errors and points to float64 rounding. The kernel alone: random systems against NumPy,
+    and a singular one reported unsolved with its right-hand sides left as they were."""
+    pts, topo, frames = elbow
+    settings = wvp.CorrectionSettings(method="local")
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    out = []
+    for tile_solve in (False, True):
+        vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+        vc.schedule.tile_solve = tile_solve
+        out.append(vc.correct(frames))
+    serial, tiled = out
+    np.testing.assert_array_equal(tiled.iterations, serial.iterations)
+    np.testing.assert_allclose(tiled.points, serial.points, atol=1e-9)
+    np.testing.assert_allclose(tiled.cluster_volume_after, serial.cluster_volume_after, rtol=1e-9)
+    assert tiled.relative_error.max() <= tol.volume and tiled.iterations.max() > 1
+
+    k, F = 5, 4
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(F, k, k))
+    A[3, 2] = 0.0  # frame 3 singular
+    b = rng.normal(size=(F, 2, k))
+    jac = wp.array(np.ascontiguousarray(A.reshape(F, k * k).T), dtype=wp.float64, device="cpu")
+    rhs = wp.array(np.ascontiguousarray(b.reshape(F, 2 * k).T), dtype=wp.float64, device="cpu")
+    solved = wp.zeros(F, dtype=wp.int32, device="cpu")
+    threads = csk.SOLVE_TILE_THREADS
+    wp.launch(csk.tile_joint_solve(k), dim=(F, threads), inputs=[jac, wp.ones(F, dtype=wp.int32, device="cpu"),
+              wp.zeros(1, dtype=wp.int32, device="cpu"), 0], outputs=[rhs, solved], block_dim=threads, device="cpu")
+    x = rhs.numpy().T.reshape(F, 2, k)
+    np.testing.assert_array_equal(solved.numpy(), [1, 1, 1, 0])
+    for f in range(3):
+        np.testing.assert_allclose(x[f], np.linalg.solve(A[f], b[f].T).T, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(x[3], b[3])

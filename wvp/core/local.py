@@ -202,6 +202,9 @@ class Local(Schedule):
         self.rate, self.paper_denominator = z(F * k), z(F * k)
         self.change, self.target, self.share, self.step = z(F * k), z(F * k), z(F * k), z(F * k)
         self.rhs = z(2 * F * k)
+        # CUDA's joint solve: a block per frame (csk.tile_joint_solve) between solve_frames' two stages
+        self.tile_solve = self.tiled and self.joint and not self.paper and csk.HAS_TILE_LU
+        self.solved, self.diagonal_top = z(F, wp.int32), z(F)
         self.shell_sums = z(3 * F * shells)
         self.error, self.previous_error, self.damping, self.radius = z(F), z(F), z(F), z(F)
         self.bound = wp.full((F, lay.triangle_slot_count), 1.0e300, dtype=wp.float64, device=dev)
@@ -316,18 +319,33 @@ class Local(Schedule):
             buffer.zero_()
 
     def _solve(self, resolve: int) -> None:
-        """The stop test and the steps (``resolve``: the steps again, for the frames of ``rescaled``)."""
+        """The stop test and the steps (``resolve``: the steps again, for the frames of ``rescaled``): one
+        ``csk.solve_frames`` launch, or with ``tile_solve`` its two stages around ``csk.tile_joint_solve``."""
         vc, F, k = self.vc, self.F, self.k
-        wp.launch(csk.solve_frames, dim=F,
-                  inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
-                          self.cluster_shell, self.rate, self.paper_denominator, self.jacobian,
-                          1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),
-                          vc.settings.iterations, vc.pass_index, self.damping, k, vc.shell_count],
-                  outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
-                           self.retry, self.halvings, self.rescaled if resolve else self.stepping, self.fallback,
-                           vc.volume_first, vc.volume_now,
-                           vc.iteration_count, vc.any_active, self.radius, self.whole],
-                  block_dim=csk.SOLVE_BLOCK_DIM, device=vc.device)
+        stepping = self.rescaled if resolve else self.stepping
+
+        def solve_frames(stage: int) -> None:
+            wp.launch(csk.solve_frames, dim=F,
+                      inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
+                              self.cluster_shell, self.rate, self.paper_denominator, self.jacobian,
+                              1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),
+                              vc.settings.iterations, vc.pass_index, self.damping, k, vc.shell_count],
+                      outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
+                               self.retry, self.halvings, stepping, self.fallback, vc.volume_first, vc.volume_now,
+                               vc.iteration_count, vc.any_active, self.radius, self.whole, stage, self.solved,
+                               self.diagonal_top],
+                      block_dim=csk.SOLVE_BLOCK_DIM, device=vc.device)
+
+        if not self.tile_solve:
+            solve_frames(0)
+            return
+        n = self.rhs.shape[0] // (2 * k)
+        solve_frames(1)
+        threads = csk.SOLVE_TILE_THREADS
+        wp.launch(csk.tile_joint_solve(k), dim=(F, threads),
+                  inputs=[self.jacobian.reshape((k * k, n)), stepping, vc.pass_index, resolve],
+                  outputs=[self.rhs.reshape((2 * k, n)), self.solved], block_dim=threads, device=vc.device)
+        solve_frames(2)
 
     def _bounds(self, weight: wp.array, live: tuple = ()) -> None:
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v`` (the frames of

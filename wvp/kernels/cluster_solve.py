@@ -1,6 +1,7 @@
 """The local method's per-frame solve (method §7; orchestration :mod:`wvp.core.local`, the terms it solves
 with :mod:`wvp.kernels.cluster`): the stop test, the diagonal or joint ``k×k`` step (LU with partial pivoting,
-float64, one thread per frame), the shell-level term, halving and the shell-level fallback.
+float64: one thread per frame on the CPU, a block per frame on CUDA, :func:`tile_joint_solve`), the
+shell-level term, halving and the shell-level fallback.
 
 Layout of the Jacobian and of the solve's right-hand sides: frame-minor, ``J[a, c]`` of frame ``f`` at
 ``jacobian[(a k + c) n + f]`` and entry ``i < 2k`` of its ``rhs`` at ``rhs[i n + f]``, ``n`` the frame capacity
@@ -180,37 +181,31 @@ def changed(share: wp.float64) -> wp.float64:
 
 
 @wp.func
-def solve_system(
+def prepare_system(
     cluster_volume: wp.array(dtype=wp.float64),
-    shell_volume: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
     share: wp.array(dtype=wp.float64),
-    shell_target: wp.array(dtype=wp.float64),
-    cluster_shell: wp.array(dtype=wp.int32),
-    shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
     paper: int,
     joint: int,
     f: int,
     k: int,
-    shells: int,
     rhs: wp.array(dtype=wp.float64),
-    shell_sums: wp.array(dtype=wp.float64),
-):
-    """Frame ``f``'s steps before the shell-level term, ``y = J⁻¹ r`` into its ``rhs`` entries ``0 … k−1`` and
-    ``z = J⁻¹ s`` into ``k … 2k−1`` (diagonal or joint; paper: Eq. 4.2's ``r_c / Σ |g|²``), and ``λ_s`` into
-    ``shell_sums[3 f shells + 2 shells + s]``: ``t = y + λ z``.
+) -> wp.float64:
+    """Frame ``f``'s system before its solve: the right-hand sides ``r`` (rhs entries ``0 … k−1``) and the shares
+    ``s`` (``k … 2k−1``), a dead cluster's (one that steps no vertex) zeroed and, joint, its row and column of
+    ``J`` made the identity's; returns the largest ``|J_cc|`` (0 in paper mode). Then the joint solve
+    (:func:`solve_in_place` or :func:`tile_joint_solve`) turns them into ``y = J⁻¹ r`` and ``z = J⁻¹ s``, and
+    :func:`finish_system` does the rest: ``t = y + λ z``.
 
-    ``jacobian`` [frames k k] is read (and, joint, overwritten) in wvp mode only: in paper mode (``paper != 0``)
+    ``jacobian`` [frames k k] is read (and, joint, written) in wvp mode only: in paper mode (``paper != 0``)
     it is never touched, whatever ``joint`` says, so it may be a placeholder of any length (Eq. 4.2 is each
     cluster's own step; the paper step has no joint solve)."""
     base = f * k
-    sb = f * 3 * shells
     n = rhs.shape[0] // (2 * k)  # frame-minor (module docstring)
     rb = f
     jb = f
-    # diagonal, or the joint system, applied to r (rhs entries 0 … k−1) and to the shares (k … 2k−1)
     top = wp.float64(0.0)
     if paper == 0:
         for c in range(k):
@@ -233,14 +228,44 @@ def solve_system(
                 jacobian[jb + (c * k + c) * n] = wp.float64(1.0)
         rhs[rb + c * n] = r
         rhs[rb + (k + c) * n] = sc
-    solved = 1
+    return top
+
+
+@wp.func
+def finish_system(
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+    paper: int,
+    joint: int,
+    solved: int,
+    top: wp.float64,
+    f: int,
+    k: int,
+    shells: int,
+    rhs: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+):
+    """Frame ``f``'s steps before the shell-level term, after :func:`prepare_system` and the joint solve
+    (``solved``: it succeeded; 0 on a zero pivot, then the diagonal solve; ``top``: what
+    :func:`prepare_system` returned): paper mode's Eq. 4.2 (``r_c / Σ |g|²``), the diagonal solve, and ``λ_s``
+    into ``shell_sums[3 f shells + 2 shells + s]``, ``λ_s = (R_s − Σ G y) / Σ G z``."""
+    base = f * k
+    sb = f * 3 * shells
+    n = rhs.shape[0] // (2 * k)
+    rb = f
+    jb = f
     if paper != 0:
         for c in range(k):
             d = paper_denominator[base + c]
             if d > wp.float64(0.0):
                 rhs[rb + c * n] = rhs[rb + c * n] / d
-    elif joint != 0:
-        solved = solve_in_place(jacobian, jb, n, k, rhs, rb, 2)
     if paper == 0 and (joint == 0 or solved == 0):
         for c in range(k):
             d = jacobian[jb + (c * k + c) * n]
@@ -285,7 +310,7 @@ def write_steps(
     shell_sums: wp.array(dtype=wp.float64),
     step: wp.array(dtype=wp.float64),
 ):
-    """Frame ``f``'s steps ``t_c`` (0 unless ``active``): ``y + λ z`` of :func:`solve_system`, or on the
+    """Frame ``f``'s steps ``t_c`` (0 unless ``active``): ``y + λ z`` of :func:`finish_system`, or on the
     shell-level fallback ``t_c = λ_s`` for the clusters of :func:`changed`, ``λ_s = R_s / Σ G_c`` over them."""
     base = f * k
     sb = f * 3 * shells
@@ -310,6 +335,59 @@ def write_steps(
                     t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + (k + c) * n]
         step[base + c] = t
     return 0
+
+
+@wp.func
+def frame_system(
+    stage: int,
+    cluster_volume: wp.array(dtype=wp.float64),
+    shell_volume: wp.array(dtype=wp.float64),
+    target: wp.array(dtype=wp.float64),
+    share: wp.array(dtype=wp.float64),
+    shell_target: wp.array(dtype=wp.float64),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_rate: wp.array(dtype=wp.float64),
+    paper_denominator: wp.array(dtype=wp.float64),
+    jacobian: wp.array(dtype=wp.float64),
+    paper: int,
+    joint: int,
+    p: int,
+    f: int,
+    k: int,
+    shells: int,
+    rhs: wp.array(dtype=wp.float64),
+    shell_sums: wp.array(dtype=wp.float64),
+    shell_first: wp.array(dtype=wp.float64),
+    shell_now: wp.array(dtype=wp.float64),
+    solved: wp.array(dtype=wp.int32),
+    diagonal_top: wp.array(dtype=wp.float64),
+) -> int:
+    """Frame ``f``'s system and its solve for :func:`solve_frames` (pass ``p``): its shells' volumes recorded
+    (``shell_now``, and on pass 0 ``shell_first``), :func:`prepare_system`, the joint solve, :func:`finish_system`.
+    ``stage`` 0 does it all, the joint system solved by one thread (:func:`solve_in_place`); stages 1 and 2
+    are the halves around :func:`tile_joint_solve` (CUDA, joint, wvp mode): stage 1 builds the system and keeps
+    its largest ``|J_cc|`` in ``diagonal_top`` [frames], stage 2 reads whether the cooperative solve
+    succeeded (``solved`` [frames]) and goes on from there. Returns 0 after stage 1, else 1."""
+    top = wp.float64(0.0)
+    if stage != 2:
+        for s in range(shells):
+            v = shell_volume[f * shells + s]
+            shell_now[f * shells + s] = v
+            if p == 0:
+                shell_first[f * shells + s] = v
+        top = prepare_system(cluster_volume, target, share, paper_denominator, jacobian, paper, joint, f, k, rhs)
+        if stage == 1:
+            diagonal_top[f] = top
+            return 0
+    ok = 1
+    if stage == 2:
+        ok = solved[f]
+        top = diagonal_top[f]
+    elif paper == 0 and joint != 0:
+        ok = solve_in_place(jacobian, f, rhs.shape[0] // (2 * k), k, rhs, f, 2)
+    finish_system(cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
+                  paper_denominator, jacobian, paper, joint, ok, top, f, k, shells, rhs, shell_sums)
+    return 1
 
 
 @wp.kernel
@@ -348,6 +426,9 @@ def solve_frames(
     any_active: wp.array(dtype=wp.int32),
     radius: wp.array(dtype=wp.float64),
     whole: wp.array(dtype=wp.int32),
+    stage: int,
+    solved: wp.array(dtype=wp.int32),
+    diagonal_top: wp.array(dtype=wp.float64),
 ):
     """Launch [frames], after the measuring pass ``pass_index[0]``: the stop test and the frame's steps ``t``.
 
@@ -365,20 +446,18 @@ def solve_frames(
     by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames stepping on (no stop
     test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the scaled ones
     (``stepping``: the frames to resolve). ``rhs``: ``2 k`` a frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]: the frame's error;
-    ``assigned`` [frames * k]: ``T_c + λ s_c`` (a frame that fell back: ``T_c``, it takes no such step)."""
+    ``assigned`` [frames * k]: ``T_c + λ s_c`` (a frame that fell back: ``T_c``, it takes no such step).
+    ``stage``, ``solved``, ``diagonal_top``: the joint solve, by a thread or a block a frame (:func:`frame_system`)."""
     f = wp.tid()
     p = pass_index[0]
     if (p > 0 or resolve != 0) and stepping[f] == 0:  # stopped earlier (or, resolving, not to resolve): as it is
         return
+    if frame_system(stage, cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
+                    paper_denominator, jacobian, paper, joint, p, f, k, shells, rhs, shell_sums, shell_first,
+                    shell_now, solved, diagonal_top) == 0:
+        return
     base = f * k
     sb = f * 3 * shells
-    for s in range(shells):
-        v = shell_volume[f * shells + s]
-        shell_now[f * shells + s] = v
-        if p == 0:
-            shell_first[f * shells + s] = v
-    solve_system(cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
-                 paper_denominator, jacobian, paper, joint, f, k, shells, rhs, shell_sums)
     shell_only = fallback[f] != 0
     if resolve != 0:
         if stepping[f] == 0 or retry[f] != 0:
@@ -432,3 +511,81 @@ def solve_frames(
     write_steps(active, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
                 shells, rhs, shell_sums, step)
     steps_again(active, stepping, iteration_count, any_active, f, p)
+
+
+_TILE_SOLVES: dict = {}
+#: ``wp.tile_lu`` came with Warp 1.20; with an older Warp the CUDA joint solve stays one thread a frame.
+HAS_TILE_LU = tuple(int(x) for x in wp.__version__.split(".")[:2]) >= (1, 20)
+
+
+def tile_joint_solve(k: int):
+    """The joint solve of :func:`solve_frames` for ``k`` clusters as a cooperative kernel (one kernel per ``k``,
+    built once): a CUDA block per frame, ``wp.tile_lu`` (partial pivoting, float64) of its ``J`` in shared
+    memory, then the two right-hand sides ``r``, ``s`` of :func:`prepare_system` solved in place, each thread
+    substituting in its own registers (the factors are shared; lane 0 writes). Between ``solve_frames``'
+    stages 1 and 2; on CUDA a frame's serial LU (:func:`solve_in_place`) is bound by load latency, one frame a
+    thread, so a launch lasted as long as one frame's LU however few frames were live.
+
+    Launch ``[frames, SOLVE_TILE_THREADS]``, block_dim ``SOLVE_TILE_THREADS``, with ``jacobian`` and ``rhs``
+    seen as ``[k k, n]`` and ``[2 k, n]`` (frame-minor, module docstring); ``stepping`` and ``resolve`` as for
+    :func:`solve_frames`. ``solved[f]``: 1, or 0 where a pivot is exactly zero (the right-hand sides are then
+    left as they were, for the diagonal solve)."""
+    kernel = _TILE_SOLVES.get(k)
+    if kernel is None:
+        kernel = _TILE_SOLVES[k] = _tile_joint_solve(int(k))
+    return kernel
+
+
+#: Threads a frame of :func:`tile_joint_solve` (two warps).
+SOLVE_TILE_THREADS = 64
+
+
+def _tile_joint_solve(K: int):
+    KK = K * K
+    column = wp.types.vector(length=K, dtype=wp.float64)
+
+    @wp.kernel(module="unique")
+    def joint_solve(
+        jacobian: wp.array2d(dtype=wp.float64),
+        stepping: wp.array(dtype=wp.int32),
+        pass_index: wp.array(dtype=wp.int32),
+        resolve: int,
+        rhs: wp.array2d(dtype=wp.float64),
+        solved: wp.array(dtype=wp.int32),
+    ):
+        f, lane = wp.tid()
+        if (pass_index[0] > 0 or resolve != 0) and stepping[f] == 0:  # as solve_frames (uniform per block)
+            return
+        a = wp.tile_load(jacobian, shape=(KK, 1), offset=(0, f), storage="shared")
+        lu, pivots, info = wp.tile_lu(wp.tile_reshape(a, shape=(K, K)))
+        ok = 0
+        if info[0] == 0:
+            ok = 1
+        for q in range(2):
+            y = column()
+            for i in range(K):
+                y[i] = rhs[q * K + i, f]
+            for i in range(K):  # the row swaps, in order
+                piv = pivots[i]
+                if piv != i:
+                    tmp = y[i]
+                    y[i] = y[piv]
+                    y[piv] = tmp
+            for i in range(K):  # L (unit diagonal, not stored)
+                acc = y[i]
+                for j in range(i):
+                    acc -= lu[i, j] * y[j]
+                y[i] = acc
+            for ii in range(K):  # U
+                i = K - 1 - ii
+                acc = y[i]
+                for j in range(i + 1, K):
+                    acc -= lu[i, j] * y[j]
+                y[i] = acc / lu[i, i]
+            if lane == 0 and ok != 0:
+                for i in range(K):
+                    rhs[q * K + i, f] = y[i]
+        if lane == 0:
+            solved[f] = ok
+
+    return joint_solve
