@@ -190,7 +190,7 @@ def test_the_shell_level_step_is_not_clipped():
               inputs=[g, ones(wp.float32), a([[0], [0]], wp.int32), a([2.0, 2.0], wp.float64),
                       a(np.full((2, 1), 1e300), wp.float64), a([0, 0], wp.int32), a([0], wp.int32),
                       a([0, 0], wp.int32), 1.0, 0.5, a([0, 0], wp.int32), a([0, 1], wp.int32), 1,
-                      a([1, 1], wp.int32), a([1], wp.int32)], outputs=[points, base], device=dev)
+                      a([0, 1], wp.int32), a([1, 1], wp.int32), a([1], wp.int32)], outputs=[points, base], device=dev)
     np.testing.assert_allclose(points.numpy()[:, 0, 0], [0.5, 2.0])
 
 
@@ -307,7 +307,7 @@ def test_step_bounds_kernels_agree(elbow):
                           (clk.serial_step_bounds, sch.triangle_count // BLOCK_DIM)):
         sch.bound.fill_(-1.0)
         wp.launch(kernel, dim=(F, count), inputs=[sch.x, sch.p[:F], sch.g, sch.w, sch.step_owner, sch.step,
-                                                  sch.tri_slots, sch.tri_slot_id, k, sch.stepping, vc.pass_index],
+                                                  sch.tri_slots, sch.tri_slot_id, k, *sch._live()],
                   outputs=[sch.bound], device=vc.device)
         out.append(sch.bound.numpy()[:F].copy())
     single, double = out
@@ -368,7 +368,7 @@ def test_block_sums_match_numpy(elbow, kind):
                 * np.linalg.norm(d, axis=-1) / 6.0)  # what a float32 term's rounding is relative to
         np.add.at(jac_abs, at, size[keep])
     args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
-            vc.origin, 0, 1, 1, k, shells, sch.stepping, vc.pass_index]
+            vc.origin, 0, 1, 1, k, shells, *sch._live()]
     cv, sv, jv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
                              [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k)])
     np.testing.assert_allclose(cv.reshape(F, k), volume, rtol=0, atol=1e-12 * np.abs(volume).max())
@@ -391,7 +391,7 @@ def test_block_sums_match_numpy(elbow, kind):
                     for f in range(F)])
     g_out = wp.zeros_like(sch.g)
     args = [sch.p[:F], vc.dt.incidence_offsets, vc.dt.incidence_pairs, sch.w_step, sch.step_owner, sch.vertex_slot,
-            sch.vertex_cluster, 1, 1, k, sch.stepping, vc.pass_index, g_out]
+            sch.vertex_cluster, 1, 1, k, *sch._live(), g_out]
     rv, dv = _vertex_sums(sch, kind, F, args, k)
     np.testing.assert_allclose(g_out.numpy()[:F], grad, rtol=0, atol=1e-5 * np.abs(grad).max())
     np.testing.assert_allclose(rv.reshape(F, k), rate, rtol=1e-5)
@@ -413,7 +413,7 @@ def test_block_sums_match_numpy(elbow, kind):
     sch.step.assign(steps.ravel())
     sch.retry.assign(retry)
     (longest,) = _block_sums(sch, kind, F, "longest_steps", vc.dt.slot_count,
-                             [sch.g, sch.w_step, sch.step_owner, sch.step, sch.retry, k, sch.stepping, vc.pass_index],
+                             [sch.g, sch.w_step, sch.step_owner, sch.step, sch.retry, k, *sch._live()],
                              [(wp.float32, F)])
     move = np.linalg.norm(g32.astype(np.float64) * w[..., None], axis=-1)
     move = np.where(owner >= 0, move * np.abs(np.take_along_axis(steps, np.maximum(owner, 0), axis=1)), 0.0)
@@ -751,3 +751,32 @@ def test_cooperative_joint_solve_matches_the_serial_one(elbow):
     for f in range(3):
         np.testing.assert_allclose(x[f], np.linalg.solve(A[f], b[f].T).T, rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(x[3], b[3])
+
+
+@pytest.mark.parametrize("solver", ["joint", "cluster"])
+def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, device, solver):
+    """Once no more than ``compact_frames`` frames step again, the passes left launch over a list of those
+    frames (``_FrameList.passes``, ``clk.list_frames``, ``clk.live_frame``): the same passes and
+    the same points, bitwise, as the launches over every frame. Forced here on the 7-frame elbow with a
+    list of 3 (CUDA's default is 128 of larger chunks); on the CPU through CUDA's kernels (``tiled``)."""
+    pts, topo, frames = elbow
+    settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    out, lists = [], []
+    for compact in (0, 3):
+        vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames), device=device)
+        sch = vc.schedule
+        if device == "cpu":
+            sch.tiled = True
+            sch.tile_solve = solver == "joint" and csk.HAS_TILE_LU
+        sch.live_list.capacity = compact
+        out.append(vc.correct(frames))
+        lists.append(sch.live_list.frames.numpy()[:len(frames)].copy())
+    full, compacted = out
+    np.testing.assert_array_equal(lists[0], np.arange(len(frames)))
+    listed = lists[1][lists[1] >= 0]
+    assert 0 < len(listed) <= 3 and (lists[1][len(listed):] == -1).all()  # the compacted loop ran
+    assert (full.iterations[listed] > full.iterations.min()).all()  # on the frames that took the most passes
+    np.testing.assert_array_equal(compacted.iterations, full.iterations)
+    np.testing.assert_array_equal(compacted.points, full.points)
+    np.testing.assert_array_equal(compacted.cluster_volume_after, full.cluster_volume_after)

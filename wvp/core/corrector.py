@@ -601,7 +601,7 @@ class VolumeCorrector(_ChunkIO):
             self._next_pass(from_input=True)
             passes -= 1
         if self.early_exit:  # until no frame steps again (a conditional node inside a CUDA graph)
-            wp.capture_while(self.any_active, self._next_pass)
+            sched.passes_until_stopped(self._next_pass)
         else:  # fixed work: every pass runs, a converged frame steps by zero
             for _ in range(passes):
                 self._next_pass()

@@ -44,6 +44,11 @@ from .schedules import Schedule, _mean_edge_length
 #: shell-level fallback's step is not clipped.
 STEP_CAP_EDGES = 2.0
 
+#: CUDA: once no more than this many frames of a chunk step again, the passes left launch over a list of those
+#: frames (``clk.list_frames``) instead of every frame of the chunk: a stopped frame's blocks return at once but
+#: each still has to be scheduled, and the late passes keep a few dozen of 512 frames live.
+COMPACT_FRAMES = 128
+
 __all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_threads"]
 
 
@@ -98,20 +103,66 @@ class _Loops:
         self.sum = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
         self.cross = wp.zeros((frames, n), dtype=wp.vec3d, device=device)
 
-    def volumes(self, points: wp.array, F: int, owners: int, volume: wp.array, stepping: wp.array,
-                pass_index: wp.array, device: str) -> None:
-        """Add the caps of ``F`` frames of ``points`` to ``volume`` [frame * owners + owner] (the frames of
-        ``clk.frame_live``)."""
+    def volumes(self, points: wp.array, L: int, owners: int, volume: wp.array, live: tuple, device: str) -> None:
+        """Add the caps of ``points`` to ``volume`` [frame * owners + owner] for the frames of ``clk.live_frame``
+        (``live``: its (frames, stepping, pass index); ``L`` the launch's frame entries)."""
         if not self.loop_count:
             return
         self.sum.zero_()
         self.cross.zero_()
-        wp.launch(clk.loop_sums, dim=(F, self.member_count),
-                  inputs=[points, self.slot, self.next, self.loop, self.owner, self.origin],
+        wp.launch(clk.loop_sums, dim=(L, self.member_count),
+                  inputs=[points, self.slot, self.next, self.loop, self.owner, self.origin, *live],
                   outputs=[self.sum, self.cross], device=device)
-        wp.launch(clk.cap_volumes, dim=(F, self.loop_count),
-                  inputs=[self.sum, self.cross, self.offsets, self.owner, owners, stepping, pass_index],
+        wp.launch(clk.cap_volumes, dim=(L, self.loop_count),
+                  inputs=[self.sum, self.cross, self.offsets, self.owner, owners, *live],
                   outputs=[volume], device=device)
+
+
+class _FrameList:
+    """The frame list of the per-pass launches (``clk.live_frame``): every frame of the chunk in order, or, once
+    no more than ``capacity`` frames step again (CUDA; 0: never), those frames, and ``entries`` frame entries a
+    launch instead of the chunk's frames."""
+
+    def __init__(self, frames: int, capacity: int, device: str):
+        self.every = wp.array(np.arange(frames, dtype=np.int32), dtype=wp.int32, device=device)
+        self.frames = wp.clone(self.every)
+        self.count, self.many = (wp.zeros(1, dtype=wp.int32, device=device) for _ in range(2))
+        self.capacity, self.entries, self.device = capacity, frames, device
+
+    def begin(self, F: int) -> None:
+        """A chunk of ``F`` frames starts on every frame."""
+        wp.copy(self.frames, self.every)
+        self.entries = F
+
+    def passes(self, stepping: wp.array, any_active: wp.array, F: int, next_pass) -> None:
+        """The passes after the first until no frame steps again (``any_active``). With ``0 < capacity < F``
+        in two loops: passes over every frame while more than ``capacity`` step again (``stepping``), then
+        (``clk.list_frames``) the passes left over a list of the frames still stepping, ``capacity`` frame
+        entries a launch. The frames' results are those of one loop: a frame's work does not depend on where
+        in a launch it runs."""
+        C, dev = self.capacity, self.device
+        if not 0 < C < F:
+            wp.capture_while(any_active, next_pass)
+            return
+
+        def count():
+            wp.launch(clk.count_frames, dim=F, inputs=[stepping], outputs=[self.count], device=dev)
+            wp.launch(clk.fewer_frames, dim=1, inputs=[any_active, C], outputs=[self.count, self.many], device=dev)
+
+        def counted_pass():
+            next_pass()
+            count()
+
+        self.count.zero_()
+        count()
+        wp.capture_while(self.many, counted_pass)
+        self.frames.fill_(-1)
+        wp.launch(clk.list_frames, dim=F, inputs=[stepping], outputs=[self.count, self.frames], device=dev)
+        self.entries = C
+        try:
+            wp.capture_while(any_active, next_pass)
+        finally:
+            self.entries = F
 
 
 class Local(Schedule):
@@ -192,6 +243,7 @@ class Local(Schedule):
         # the resolve works on the frames whose directions the safeguard scaled (``clk.scaled_weights``): they
         # are its "stepping" frames, with a pass index that is never 0 (``clk.frame_live``'s first-pass clause)
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
+        self.live_list = _FrameList(F, COMPACT_FRAMES if self.tiled else 0, dev)
         self.g = z((F, S), wp.vec3)
         self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
         self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
@@ -231,20 +283,22 @@ class Local(Schedule):
             wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
                       device=self.vc.device)
 
-    def _clear(self, F: int, volumes: bool, live: tuple = ()) -> None:
+    def _clear(self, volumes: bool, live: tuple = ()) -> None:
         """Zero the sums a pass accumulates (``clk.clear_sums``; with ``volumes`` the additive cluster and shell
-        volumes too) for the frames worked on this pass (``clk.frame_live``: a frame that stopped keeps its
-        last sums; ``live``: another (stepping, pass index) pair, see ``rescaled``)."""
+        volumes too) for the frames worked on this pass (``clk.live_frame``: a frame that stopped keeps its
+        last sums; ``live``: another :meth:`_live`, see ``rescaled``)."""
         vc, k, shells = self.vc, self.k, self.vc.shell_count
         jacobian_on = 0 if self.paper else 1
-        wp.launch(clk.clear_sums, dim=(F, max(k * k * jacobian_on, k, shells)),
+        wp.launch(clk.clear_sums, dim=(self.live_list.entries, max(k * k * jacobian_on, k, shells)),
                   inputs=[*(live or self._live()), k, shells, 1 if volumes else 0, jacobian_on],
                   outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator],
                   device=vc.device)
 
-    def _live(self) -> tuple:
-        """The (stepping, pass index) pair of ``clk.frame_live`` for the frames a pass works on."""
-        return self.stepping, self.vc.pass_index
+    def _live(self, stepping: wp.array | None = None, pass_index: wp.array | None = None) -> tuple:
+        """The (frames, stepping, pass index) of ``clk.live_frame`` for the frames a pass works on (or, given,
+        another stepping and pass index: see ``rescaled``)."""
+        return (self.live_list.frames, self.stepping if stepping is None else stepping,
+                self.vc.pass_index if pass_index is None else pass_index)
 
     def _triangle_terms(self, points: wp.array, F: int, weight: wp.array, *, volumes: bool, jacobian: bool,
                         live: tuple = ()) -> None:
@@ -258,8 +312,7 @@ class Local(Schedule):
                    *(live or self._live())],
                   [self.cluster_volume, self.shell_volume, self.jacobian])
         if volumes:
-            self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, self.stepping, vc.pass_index,
-                                     vc.device)
+            self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, live or self._live(), vc.device)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
         """The §4.3 per-cluster volumes of ``F`` frames of ``points``, after :meth:`_triangle_terms` summed the
@@ -269,14 +322,14 @@ class Local(Schedule):
         if self.paper:
             return self.cluster_volume
         wp.copy(volume, self.cluster_volume, count=F * self.k)
-        self.cluster_loops.volumes(points, F, self.k, volume, self.stepping, self.vc.pass_index, self.vc.device)
+        self.cluster_loops.volumes(points, F, self.k, volume, self._live(), self.vc.device)
         return volume
 
     def _vertex_terms(self, weight: wp.array, *, measure: bool = True, live: tuple = ()) -> None:
         """The gradients (``measure``; else those of the points as they are, measured before); add the shell
         rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before, :meth:`_clear`)."""
         dt, F = self.vc.dt, self.F
-        self._sum("vertex_terms", F, self.vertex_count,
+        self._sum("vertex_terms", self.live_list.entries, self.vertex_count,
                   [self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner, self.vertex_slot,
                    self.vertex_cluster, 1 if self.paper else 0, int(measure), self.k, *(live or self._live())],
                   [self.g, self.rate, self.paper_denominator])
@@ -309,6 +362,7 @@ class Local(Schedule):
 
     def begin(self, x, frames, weight):
         self.F, self.x = frames, x
+        self.live_list.begin(frames)
         wp.copy(self.p[:frames], x)
         self._weights(weight)
         wp.copy(self.w_step, self.w)
@@ -317,6 +371,11 @@ class Local(Schedule):
         self.radius.fill_(self.step_cap)
         for buffer in (self.step, self.retry, self.halvings, self.stepping, self.fallback, self.whole):
             buffer.zero_()
+
+    def passes_until_stopped(self, next_pass) -> None:
+        """As :meth:`Schedule.passes_until_stopped`, the late passes on a compacted frame list
+        (:meth:`_FrameList.passes`)."""
+        self.live_list.passes(self.stepping, self.vc.any_active, self.F, next_pass)
 
     def _solve(self, resolve: int) -> None:
         """The stop test and the steps (``resolve``: the steps again, for the frames of ``rescaled``): one
@@ -349,36 +408,36 @@ class Local(Schedule):
 
     def _bounds(self, weight: wp.array, live: tuple = ()) -> None:
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v`` (the frames of
-        ``clk.frame_live``; ``live``: another (stepping, pass index) pair, see :meth:`run_pass`)."""
-        F = self.F
-        kernel, dim = (clk.step_bounds, (F, grouped_threads(self.triangle_count))) if self.tiled else \
-            (clk.serial_step_bounds, (F, self.triangle_count // BLOCK_DIM))
+        ``clk.live_frame``; ``live``: another :meth:`_live`, see :meth:`run_pass`)."""
+        F, L = self.F, self.live_list.entries
+        kernel, dim = (clk.step_bounds, (L, grouped_threads(self.triangle_count))) if self.tiled else \
+            (clk.serial_step_bounds, (L, self.triangle_count // BLOCK_DIM))
         wp.launch(kernel, dim=dim,
                   inputs=[self.x, self.p[:F], self.g, weight, self.step_owner, self.step, self.tri_slots,
                           self.tri_slot_id, self.k, *(live or self._live())],
                   outputs=[self.bound], device=self.vc.device)
 
     def run_pass(self, first, from_input=False):  # copies the input in begin: never from_input
-        vc, dt, dev, F, k = self.vc, self.vc.dt, self.vc.device, self.F, self.k
+        vc, dt, dev, F, L, k = self.vc, self.vc.dt, self.vc.device, self.F, self.live_list.entries, self.k
         points = self.p[:F]
         if not first:  # the step solved for last pass (or, for a frame that rose, half way back)
             if not self.paper:  # wvp: the trust region scales a frame's cluster step as a whole
                 self.longest.zero_()
-                self._sum("longest_steps", F, dt.slot_count,
-                          [self.g, self.w_step, self.step_owner, self.step, self.retry, k, self.stepping, vc.pass_index],
+                self._sum("longest_steps", L, dt.slot_count,
+                          [self.g, self.w_step, self.step_owner, self.step, self.retry, k, *self._live()],
                           [self.longest])
                 wp.launch(clk.trust_region, dim=(F, k),
                           inputs=[self.longest, self.retry, self.whole, self.radius, self.fallback, k],
                           outputs=[self.step, self.damping, self.rescaled], device=dev)
             # wvp: the bounds of the last safeguard round stand for a frame whose step and directions have not
             # changed since (``rescaled``: resolved in that round, or scaled by the trust region just now)
-            self._bounds(self.w_step, () if self.paper else (self.rescaled, self.later_pass))
-            wp.launch(clk.apply_step, dim=(F, grouped_threads(dt.slot_count)),
+            self._bounds(self.w_step, () if self.paper else self._live(self.rescaled, self.later_pass))
+            wp.launch(clk.apply_step, dim=(L, grouped_threads(dt.slot_count)),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
                               dt.incidence_triangle, self.retry, tol.flip_margin,
-                              self.step_cap, self.whole, self.fallback, k, self.stepping, vc.pass_index],
+                              self.step_cap, self.whole, self.fallback, k, *self._live()],
                       outputs=[points, self.base], device=dev)
-        self._clear(F, True)
+        self._clear(True)
         if first:
             self._triangle_terms(points, F, self.w, volumes=True, jacobian=False)
             wp.copy(self.cluster_first, self.cluster_volume)
@@ -397,7 +456,7 @@ class Local(Schedule):
                 self._triangle_terms(points, F, self.w, volumes=False, jacobian=True)
         else:
             self._vertex_terms(self.w)
-            self._triangle_terms(points, F, self.w, volumes=True, jacobian=not self.paper)
+            self._triangle_terms(points, L, self.w, volumes=True, jacobian=not self.paper)
         vc.any_active.zero_()
         self._solve(0)
         if self.paper:
@@ -405,14 +464,14 @@ class Local(Schedule):
         # the no-flip safeguard: scale the directions where the step would fold a triangle, solve again
         self._bounds(self.w)
         self.rescaled.zero_()
-        wp.launch(clk.scaled_weights, dim=(F, grouped_threads(dt.slot_count)),
+        wp.launch(clk.scaled_weights, dim=(L, grouped_threads(dt.slot_count)),
                   inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin,
-                          self.stepping, vc.pass_index],
+                          *self._live()],
                   outputs=[self.w_step[:F], self.rescaled], device=dev)
-        live = (self.rescaled, self.later_pass)
-        self._clear(F, False, live)
+        live = self._live(self.rescaled, self.later_pass)
+        self._clear(False, live)
         self._vertex_terms(self.w_step, measure=False, live=live)  # the points did not move since the gradients
-        self._triangle_terms(points, F, self.w_step, volumes=False, jacobian=True, live=live)
+        self._triangle_terms(points, L, self.w_step, volumes=False, jacobian=True, live=live)
         self._solve(1)
 
     def points(self):

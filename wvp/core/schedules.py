@@ -93,6 +93,11 @@ class Schedule:
         (``step``, ``measure``, ``measure_volume``, ``launch_cubic``, ``launch_scale``, ``cap_cubic``)."""
         self.vc.wvp_pass(self, first, from_input=from_input)
 
+    def passes_until_stopped(self, next_pass) -> None:
+        """The passes after the first until no frame steps again (``corrector.any_active``; a conditional node
+        inside a CUDA graph): ``next_pass()`` runs one."""
+        wp.capture_while(self.vc.any_active, next_pass)
+
     def points(self) -> wp.array:
         """The corrected points of the chunk, shaped like ``x`` (valid until the next chunk)."""
         raise NotImplementedError

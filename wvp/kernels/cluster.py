@@ -67,8 +67,54 @@ def frame_live(stepping: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp
     return pass_index[0] == 0 or stepping[f] != 0
 
 
+
+@wp.func
+def live_frame(frames: wp.array(dtype=wp.int32), stepping: wp.array(dtype=wp.int32),
+               pass_index: wp.array(dtype=wp.int32), fj: int) -> int:
+    """The frame a per-pass launch's frame entry ``fj`` works on, or -1: ``frames[fj]`` (the launch's frame
+    list, :func:`list_frames`: every frame in order, or the frames still stepping, -1 past them) where
+    :func:`frame_live`."""
+    f = frames[fj]
+    if f < 0:  # past the list's end (stepping[-1] is not to be read)
+        return -1
+    if frame_live(stepping, pass_index, f):
+        return f
+    return -1
+
+
+@wp.kernel
+def count_frames(stepping: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32)):
+    """Launch [frames]: ``count[0] +=`` the frames stepping again (zeroed before, by :func:`fewer_frames`)."""
+    f = wp.tid()
+    if stepping[f] != 0:
+        wp.atomic_add(count, 0, 1)
+
+
+@wp.kernel
+def fewer_frames(any_active: wp.array(dtype=wp.int32), capacity: int, count: wp.array(dtype=wp.int32),
+                 many: wp.array(dtype=wp.int32)):
+    """Launch [1], after :func:`count_frames`: ``many[0] = 1`` while some frame steps again and more than
+    ``capacity`` do (the passes on every frame go on), else 0 (the rest run on a compacted list); zeroes
+    ``count``."""
+    many[0] = 0
+    if any_active[0] != 0 and count[0] > capacity:
+        many[0] = 1
+    count[0] = 0
+
+
+@wp.kernel
+def list_frames(stepping: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
+                frames: wp.array(dtype=wp.int32)):
+    """Launch [frames]: append each frame stepping again to ``frames`` (filled with -1 and ``count`` zeroed
+    before; in no particular order: the frames' work is independent, so the result does not depend on it).
+    A frame that stopped never steps again, so the list covers every later pass."""
+    f = wp.tid()
+    if stepping[f] != 0:
+        frames[wp.atomic_add(count, 0, 1)] = f
+
 @wp.kernel
 def clear_sums(
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     k: int,
@@ -82,10 +128,11 @@ def clear_sums(
     paper_denominator: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, max(k k (jacobian_on), k, shells)]: zero the sums a pass accumulates for the frames of
-    :func:`frame_live`: the shell rates and Eq. 4.2's denominators, the Jacobian (``jacobian_on``: wvp mode;
+    :func:`live_frame`: the shell rates and Eq. 4.2's denominators, the Jacobian (``jacobian_on``: wvp mode;
     in paper mode it is a placeholder) and, with ``volumes``, the additive cluster and the shell volumes."""
-    f, i = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     zero = wp.float64(0.0)
     if jacobian_on != 0 and i < k * k:
@@ -107,12 +154,18 @@ def loop_sums(
     member_loop: wp.array(dtype=wp.int32),
     loop_owner: wp.array(dtype=wp.int32),
     owner_origin: wp.array(dtype=wp.vec3d),
+    frames: wp.array(dtype=wp.int32),
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
     """Launch [frames, loop members]: ``S_L += b − o``, ``C_L += (b_next − o) × (b − o)`` (float64, ``o`` the
-    loop owner's origin)."""
-    f, m = wp.tid()
+    loop owner's origin), the frames of :func:`live_frame`."""
+    fj, m = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
+        return
     loop = member_loop[m]
     o = owner_origin[loop_owner[loop]]
     b = wp.vec3d(points[f, member_slot[m]]) - o
@@ -128,14 +181,16 @@ def cap_volumes(
     loop_offsets: wp.array(dtype=wp.int32),
     loop_owner: wp.array(dtype=wp.int32),
     owners: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     volume: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, loops]: adds each virtual cap ``1/6 m · C`` to its owner's volume ``[frame * owners + owner]``
-    (the frames of :func:`frame_live`)."""
-    f, loop = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    (the frames of :func:`live_frame`)."""
+    fj, loop = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     n = wp.float64(loop_offsets[loop + 1] - loop_offsets[loop])
     wp.atomic_add(volume, f * owners + loop_owner[loop],
@@ -210,14 +265,16 @@ def step_bounds(
     tri_slots: wp.array(dtype=wp.vec3i),
     tri_slot_id: wp.array(dtype=wp.int32),
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     bound: wp.array2d(dtype=wp.float64),
 ):
     """Launch [frames, grouped_threads(triangles)] (CUDA): :func:`triangle_bound` of every triangle into
-    ``bound[f, triangle slot]``, in float32; the frames of :func:`frame_live` only."""
-    f, i = wp.tid()
-    if not frame_live(stepping, pass_index, f):  # a stopped frame
+    ``bound[f, triangle slot]``, in float32; the frames of :func:`live_frame` only."""
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:  # a stopped frame
         return
     for j in range(GROUP):
         t = grouped_entry(i, j, tri_slots.shape[0])
@@ -239,14 +296,16 @@ def serial_step_bounds(
     tri_slots: wp.array(dtype=wp.vec3i),
     tri_slot_id: wp.array(dtype=wp.int32),
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     bound: wp.array2d(dtype=wp.float64),
 ):
     """:func:`step_bounds` for the CPU: launch [frames, triangles / BLOCK_DIM], a thread walks one block (Warp
     runs CPU threads one after another: one set-up per block, not per triangle)."""
-    f, b = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, b = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     for t in range(b * BLOCK, (b + 1) * BLOCK):
         tri = tri_slots[t]
@@ -273,6 +332,7 @@ def scaled_weights(
     incidence_offsets: wp.array(dtype=wp.int32),
     incidence_triangle: wp.array(dtype=wp.int32),
     margin: wp.float64,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     scaled: wp.array2d(dtype=wp.float32),
@@ -280,11 +340,12 @@ def scaled_weights(
 ):
     """Launch [frames, grouped_threads(slots)]: ``w'_v = φ_v w_v`` (:func:`vertex_factor` of
     :func:`step_bounds`); the step is then solved again along the scaled directions. The frames of
-    :func:`frame_live` only; ``flagged[f] = 1`` (zeroed before) for a frame stepping on whose directions
+    :func:`live_frame` only; ``flagged[f] = 1`` (zeroed before) for a frame stepping on whose directions
     changed: only those need the step solved again (for the others ``w' = w`` bitwise, so the step solved
     along ``w`` stands)."""
-    f, i = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     for j in range(GROUP):
         s = grouped_entry(i, j, weight.shape[1])
@@ -309,7 +370,7 @@ def step_length(
 ) -> float:
     """``|t_c w_v g_v|`` of vertex slot ``s`` in frame ``f``, ``c`` the cluster stepping it (0 for a vertex no
     cluster steps): what ``wvp.kernels.cluster_blocks``' ``longest_steps`` reduce to the frame's longest move,
-    for :func:`trust_region` (they skip the frames :func:`frame_live` leaves out and those going back,
+    for :func:`trust_region` (they skip the frames :func:`live_frame` leaves out and those going back,
     ``retry``)."""
     c = step_owner[f, s]
     if c < 0:
@@ -370,6 +431,7 @@ def apply_step(
     whole: wp.array(dtype=wp.int32),
     fallback: wp.array(dtype=wp.int32),
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     points: wp.array2d(dtype=wp.vec3),
@@ -383,10 +445,11 @@ def apply_step(
     clipped to ``cap``, unless the frame scales its step as a whole (``whole`` = 1, wvp mode only:
     :func:`trust_region` scaled it before) or is on the shell-level fallback (``fallback``: like the global
     method's step, bounded by the no-flip factors alone, so a shell whose restoration needs moves of many edge
-    lengths gets there in a few passes on any mesh resolution). A frame that stopped (:func:`frame_live`)
+    lengths gets there in a few passes on any mesh resolution). A frame that stopped (:func:`live_frame`)
     stays as it is (its step is 0)."""
-    f, i = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     back = retry[f]
     for j in range(GROUP):

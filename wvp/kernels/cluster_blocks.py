@@ -33,7 +33,7 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from .cluster import GROUP, frame_live, grouped_entry, step_length, volume_of
+from .cluster import GROUP, grouped_entry, live_frame, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import gradient
@@ -105,6 +105,7 @@ def tile_triangle_terms(
     jacobian_on: int,
     k: int,
     shells: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     cluster_volume: wp.array(dtype=wp.float64),
@@ -114,9 +115,10 @@ def tile_triangle_terms(
     """Launch [frames, padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's triangles
     (cone to its shell's origin, or prism) to its cluster and shell (``volumes``) and their shares of row
     ``a`` of the Jacobian (``jacobian_on``; wvp mode only). The frames of
-    :func:`wvp.kernels.cluster.frame_live` only (a block is one frame: the branch is uniform)."""
-    f, t = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    :func:`wvp.kernels.cluster.live_frame` only (a block is one frame: the branch is uniform)."""
+    fj, t = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     a = tri_cluster[t]
     s = cluster_shell[a]
@@ -150,6 +152,7 @@ def serial_triangle_terms(
     jacobian_on: int,
     k: int,
     shells: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     cluster_volume: wp.array(dtype=wp.float64),
@@ -157,8 +160,9 @@ def serial_triangle_terms(
     jacobian: wp.array(dtype=wp.float64),
 ):
     """:func:`tile_triangle_terms` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
-    f, b = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, b = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     a = tri_cluster[b * BLOCK]
     s = cluster_shell[a]
@@ -220,6 +224,7 @@ def tile_vertex_terms(
     denominators: int,
     measure: int,
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3),
@@ -229,10 +234,11 @@ def tile_vertex_terms(
     """Launch [frames, grouped_threads(padded vertices)], block_dim BLOCK_DIM: ``g_v = 1/6 Σ n_t``
     (``measure``; else the gradients as they are); ``G_c += w_v |g_v|²`` over the vertices ``c`` steps (the
     shell volume's rate along cluster ``c``'s step); with ``denominators`` (paper mode) ``Σ_{v∈c} |g_v|²``
-    over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of :func:`wvp.kernels.cluster.frame_live`
+    over the vertices ``c`` owns (Eq. 4.2's denominator). The frames of :func:`wvp.kernels.cluster.live_frame`
     only."""
-    f, i = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     for j in range(GROUP):
         e = grouped_entry(i, j, vertex_slot.shape[0])
@@ -262,6 +268,7 @@ def serial_vertex_terms(
     denominators: int,
     measure: int,
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3),
@@ -269,8 +276,9 @@ def serial_vertex_terms(
     paper_denominator: wp.array(dtype=wp.float64),
 ):
     """:func:`tile_vertex_terms` for the CPU: launch [frames, padded vertices / BLOCK_DIM]."""
-    f, b = wp.tid()
-    if not frame_live(stepping, pass_index, f):
+    fj, b = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     c = vertex_cluster[b * BLOCK]
     acc = wp.vec2d()
@@ -365,6 +373,7 @@ def tile_longest_steps(
     step: wp.array(dtype=wp.float64),
     retry: wp.array(dtype=wp.int32),
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     longest: wp.array(dtype=wp.float32),
@@ -372,8 +381,11 @@ def tile_longest_steps(
     """Launch [frames, grouped_threads(slots)], block_dim BLOCK_DIM (slots a multiple of it): ``longest[f]``
     (zeroed before) = the largest :func:`wvp.kernels.cluster.step_length` of the frame, one atomic per block
     (a block is one frame: the early return is uniform)."""
-    f, i = wp.tid()
-    if not frame_live(stepping, pass_index, f) or retry[f] != 0:
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
+        return
+    if retry[f] != 0:
         return
     for j in range(GROUP):
         s = grouped_entry(i, j, gradients.shape[1])
@@ -391,13 +403,17 @@ def serial_longest_steps(
     step: wp.array(dtype=wp.float64),
     retry: wp.array(dtype=wp.int32),
     k: int,
+    frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
     longest: wp.array(dtype=wp.float32),
 ):
     """:func:`tile_longest_steps` for the CPU: launch [frames, slots / BLOCK_DIM]."""
-    f, b = wp.tid()
-    if not frame_live(stepping, pass_index, f) or retry[f] != 0:
+    fj, b = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
+        return
+    if retry[f] != 0:
         return
     top = float(0.0)
     for s in range(b * BLOCK, (b + 1) * BLOCK):
