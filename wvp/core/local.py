@@ -449,7 +449,8 @@ class Local(Schedule):
                       outputs=[self.rhs, self.shell_sums, self.change, self.target, self.share], device=dev)
             wp.launch(clk.step_owners, dim=(F, dt.slot_count),
                       inputs=[self.slot_owner, dt.incidence_offsets, dt.incidence_triangle, self.triangle_cluster,
-                              self.change, 0 if self.paper else 1, k],
+                              self.change, self.cluster_shell, self.shell_target, float(vc.settings.tolerance),
+                              0 if self.paper else 1, k],
                       outputs=[self.step_owner], device=dev)
             self._vertex_terms(self.w)
             if not self.paper:

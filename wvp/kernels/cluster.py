@@ -551,25 +551,32 @@ def step_owners(
     incidence_triangle: wp.array(dtype=wp.int32),
     triangle_cluster: wp.array(dtype=wp.int32),
     change: wp.array(dtype=wp.float64),
+    cluster_shell: wp.array(dtype=wp.int32),
+    shell_target: wp.array(dtype=wp.float64),
+    tolerance: wp.float64,
     least_change: int,
     k: int,
     step_owner: wp.array2d(dtype=wp.int32),
 ):
     """Launch [frames, slots]: the cluster whose step moves vertex ``v`` in this frame. ``least_change`` = 0:
     the owner (the cluster holding most of its triangles, Eq. 4.2). Otherwise, among the clusters of its
-    triangles the one whose frame change ``|ΔV_c|`` is least (ties: the owner, then the lowest id), so a
-    vertex on the border of a cluster that did not change moves with that cluster — not at all."""
+    triangles the one whose frame change ``|ΔV_c|`` is least, so a vertex on the border of a cluster that did
+    not change moves with that cluster — not at all. Changes within ``tolerance × |V⁰_s|`` of each other (the
+    stop test's resolution; ``shell_target`` [shells] the rest volumes) count as equal, and a tie goes to the
+    owner, then the lowest id: the two clusters of a symmetric pose change alike, and float32 rounding (which
+    differs between CPU and CUDA) must not pick between them."""
     f, s = wp.tid()
     best = slot_owner[s]
     if best < 0 or least_change == 0:
         step_owner[f, s] = best
         return
+    margin = tolerance * wp.abs(shell_target[cluster_shell[best]])
     value = wp.abs(change[f * k + best])
     for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
         c = triangle_cluster[incidence_triangle[e]]
         if c >= 0:
             x = wp.abs(change[f * k + c])
-            if x < value or (x == value and c < best and best != slot_owner[s]):
+            if x < value - margin or (x <= value + margin and c < best and best != slot_owner[s]):
                 best = c
                 value = x
     step_owner[f, s] = best
