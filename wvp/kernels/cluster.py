@@ -42,9 +42,9 @@ def volume_of(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, o: wp.vec3d, prism: int) ->
 
 
 #: Entry blocks (of ``BLOCK_DIM`` triangles or slots) a CUDA block of a per-pass kernel walks, one after another
-#: (:func:`grouped_entry`; here and in :mod:`wvp.kernels.cluster_blocks`): a launch covers every frame, and the
-#: blocks of a frame that stopped return at once, but each still has to be scheduled; fewer, longer blocks make
-#: the late passes, where few frames are live, cheaper.
+#: (:func:`grouped_entry`; here and in :mod:`wvp.kernels.cluster_blocks`): a launch covers every frame of its
+#: frame list (:func:`live_frame`), and the blocks of a frame that stopped return at once, but each still has to
+#: be scheduled; fewer, longer blocks make the passes where few frames are live cheaper.
 GROUP = wp.constant(4)
 
 
