@@ -370,7 +370,7 @@ def test_program_is_opencl_1_1_c(backend, fp64):
 
     if fp64 and not backend.fp64:
         pytest.skip("the device has no cl_khr_fp64")
-    options = ["-cl-std=CL1.1", f"-DWVP_FP64={fp64}", f"-DWVP_BLOCK={backend.block}"]
+    options = ["-cl-std=CL1.1", *wcl.build_options(backend.block, bool(fp64))]
     program = cl.Program(backend.context, wcl.kernel_source()).build(options=options)
     assert {k.function_name for k in program.all_kernels()} >= {
         "VolumeComputation",

@@ -810,3 +810,23 @@ def test_step_owner_ties_go_to_the_owner():
                       device=dev), i32([0, 0]), wp.array([2.0], dtype=wp.float64, device=dev), 1e-6, 1, 2],
               outputs=[out], device=dev)
     np.testing.assert_array_equal(out.numpy()[:, 0], [1, 0, 1, 1])
+
+
+def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(elbow):
+    """The correction is continuous in its input: the 7-frame elbow with half its coordinates moved by one
+    float32 ulp is corrected to within 5e-4 of the largest move (4.7e-5 here, in the slightly bent frames,
+    whose min–max weights amplify rounding). Before collapsed input triangles set no no-flip bound
+    (``terms.resolved_normal``), a triangle the bend collapsed got a bound against its rounding's direction
+    in one run and none in the other: 7.8e-3 apart."""
+    pts, topo, frames = elbow
+    frames = frames.astype(np.float32)
+    settings = wvp.CorrectionSettings(method="local", clusters=14)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    rng = np.random.default_rng(0)
+    nudged = frames.copy()
+    pick = rng.random(nudged.shape) < 0.5
+    nudged[pick] = np.nextafter(nudged[pick], np.where(rng.random(pick.sum()) < 0.5, np.inf, -np.inf).astype(np.float32))
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
+    base = vc.correct(frames).points.copy()
+    moved = vc.correct(nudged)
+    assert np.abs(moved.points - base).max() <= 5e-4 * np.abs(base - frames).max()

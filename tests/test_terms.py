@@ -224,8 +224,7 @@ def cl_terms():
     except RuntimeError as exc:
         pytest.skip(f"no OpenCL device: {exc}")
     source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_TESTS
-    options = [f"-DWVP_BLOCK={backend.block}", f"-DWVP_FP64={int(backend.fp64)}"]
-    program = pyopencl.Program(backend.context, source).build(options=options)
+    program = pyopencl.Program(backend.context, source).build(options=opencl.build_options(backend.block, backend.fp64))
     return pyopencl, backend, program
 
 
@@ -503,7 +502,7 @@ def test_cl_exact_step_terms_match_float64(cl_terms):
     from wvp import opencl
 
     source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_EXACT
-    program = cl.Program(backend.context, source).build(options=[f"-DWVP_BLOCK={backend.block}", "-DWVP_FP64=1"])
+    program = cl.Program(backend.context, source).build(options=opencl.build_options(backend.block, True))
     (a, b, c, da, db, dc), coeff = _exact_inputs()
     coeff = np.where(np.abs(coeff) >= 1e300, np.sign(coeff) * 1e30, coeff)  # OpenCL's "no bound" is 1e30
     mf = cl.mem_flags
@@ -522,3 +521,62 @@ def test_cl_exact_step_terms_match_float64(cl_terms):
                                rtol=1e-7)
     step = np.array([np_exact_step(*row[:6], 0.5) for row in coeff])
     np.testing.assert_allclose(solved[:, 0], step, rtol=1e-9, atol=1e-12)
+
+
+def _collapsed_and_thin():
+    """Two input triangles whose third corner moves down through the first edge (``dc = (0, -1, 0)``): one
+    collapsed to float32 rounding (``c`` 1 ulp off ``b``), one thin but resolved (``c`` 1e-4 off): its normal
+    turns 90° at ``t = 1e-4``."""
+    a, b = np.array([1.0, 1.0, 0.0]), np.array([1.2, 1.0, 0.0])
+    c = np.stack([b + [0.0, float(np.spacing(np.float32(1.0))), 0.0], b + [0.0, 1e-4, 0.0]])
+    rows = lambda x: np.repeat(np.asarray(x, dtype=np.float64)[None], 2, axis=0)
+    return rows(a), rows(b), c, rows([0.0, 0.0, 0.0]), rows([0.0, 0.0, 0.0]), rows([0.0, -1.0, 0.0])
+
+
+@wp.kernel
+def _resolved32(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), c: wp.array(dtype=wp.vec3),
+                out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    out[i] = tk.resolved_normal(wp.cross(b[i] - a[i], c[i] - a[i]), a[i], b[i], c[i])
+
+
+def test_a_collapsed_input_triangle_sets_no_bound(device):
+    """``resolved_normal``: an input triangle whose normal is float32 rounding (``tol.normal_resolution``) has
+    none, so the no-flip bound (``flip_bounds``, its OpenCL twin) sets it no bound and a bound against a
+    random direction cannot hold its corners back; a thin triangle that float32 resolves keeps its bound.
+    Its float32 overload (the global method's and the CUDA local bounds') the same way."""
+    a, b, c, da, db, dc = _collapsed_and_thin()
+    arr = lambda x, t: wp.array(x.astype(np.float64 if t is wp.vec3d else np.float32), dtype=t, device=device)
+    cubic = wp.zeros(2, dtype=wp.vec4d, device=device)
+    bounds, cap = wp.zeros(2, dtype=wp.vec2d, device=device), wp.zeros(2, dtype=wp.vec3d, device=device)
+    wp.launch(_exact_terms, dim=2, inputs=[arr(x, wp.vec3d) for x in (a, b, c, da, db, dc)],
+              outputs=[cubic, bounds, cap], device=device)
+    got = bounds.numpy()
+    np.testing.assert_array_equal(got[0], [-1e300, 1e300])
+    np.testing.assert_allclose(got[1, 1], 1e-4, rtol=1e-6)
+    out = wp.zeros(2, dtype=wp.vec3, device=device)
+    wp.launch(_resolved32, dim=2, inputs=[arr(x, wp.vec3) for x in (a, b, c)], outputs=[out], device=device)
+    n = out.numpy()
+    assert not n[0].any() and n[1][2] > 0
+
+
+def test_cl_a_collapsed_input_triangle_sets_no_bound(cl_terms):
+    """The OpenCL twin (``wvp_resolved_normal`` in ``wvp_flip_bounds``) on the same two triangles."""
+    a, b, c, da, db, dc = _collapsed_and_thin()
+    cl, backend, _ = cl_terms
+    if not backend.fp64:
+        pytest.skip("the OpenCL device has no cl_khr_fp64")
+    from wvp import opencl
+
+    source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_EXACT
+    program = cl.Program(backend.context, source).build(options=opencl.build_options(backend.block, True))
+    mf = cl.mem_flags
+    v = np.ascontiguousarray(np.concatenate([a, b, c, da, db, dc], axis=1))
+    res = np.zeros(9 * 2)
+    vbuf = cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=v)
+    obuf = cl.Buffer(backend.context, mf.WRITE_ONLY, size=res.nbytes)
+    program.exact_terms(backend.queue, (2,), None, vbuf, obuf)
+    cl.enqueue_copy(backend.queue, res, obuf)
+    res = res.reshape(2, 9)
+    np.testing.assert_array_equal(res[0, 4:6], [-1e30, 1e30])
+    np.testing.assert_allclose(res[1, 5], 1e-4, rtol=1e-6)

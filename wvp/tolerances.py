@@ -31,6 +31,11 @@ class Tolerances:
             stage's start/end belong to it: exporters write drifting codes such as ``5.0000004``.
         convergence_slack: a corrected mesh has converged when its worst relative volume error is at most
             ``convergence_slack × max(tolerance, float32 floor)`` (the stop test runs on float32 sums).
+        normal_resolution: an input triangle's normal ``n = (b − a) × (c − a)`` is float32 rounding when
+            ``|n|² ≤ (normal_resolution · m)² · 2 (|b − a|² + |c − a|²)``, ``m`` its largest coordinate (a few
+            ulps of the coordinates, carried through the cross product): a triangle the deformer collapsed,
+            whose normal points wherever the rounding does. The no-flip safeguard then sets it no bound, as it
+            sets none for a triangle already folded (docs/method.md §4).
         float32_floor: the relative volume error float32 positions can resolve on a shell, estimated as
             ``float32_floor × max|p| × area / volume`` (half an ulp of the largest coordinate moving every
             point across the surface): 1e6 from the origin it exceeds any tolerance.
@@ -48,6 +53,7 @@ class Tolerances:
     time_code: float = 1e-4
     convergence_slack: float = 10.0
     float32_floor: float = 6e-8
+    normal_resolution: float = 4.8e-7
 
 
 tol = Tolerances()

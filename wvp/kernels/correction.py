@@ -30,6 +30,7 @@ from .terms import (
     gradient,
     normal_motion,
     paper_step,
+    resolved_normal,
     side_bound,
     step_factor,
     triangle_volume6,
@@ -123,7 +124,8 @@ def measure(
 @wp.func
 def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
                  stepping: int, same_as_input: int) -> wp.vec3:
-    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` ([frames, slots]
+    """The input triangle's normal ``(rb - ra) × (rc - ra)`` (:func:`resolved_normal`: 0 where float32 rounding is
+    all it holds) at frame ``f`` from ``reference`` ([frames, slots]
     when ``frame_major``, else [slots, frames]) for :func:`triangle_step_terms`: read only for a ``stepping``
     cell whose points are not the input (``same_as_input`` 0: after the first pass), zero otherwise, so the
     first pass's cubic reads no reference points."""
@@ -131,9 +133,13 @@ def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int,
         return wp.vec3()
     if frame_major != 0:
         ra = reference[f, ia]
-        return wp.cross(reference[f, ib] - ra, reference[f, ic] - ra)
+        rb = reference[f, ib]
+        rc = reference[f, ic]
+        return resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc)
     ra = reference[ia, f]
-    return wp.cross(reference[ib, f] - ra, reference[ic, f] - ra)
+    rb = reference[ib, f]
+    rc = reference[ic, f]
+    return resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc)
 
 
 @wp.func
@@ -159,7 +165,7 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     cubic = cubic_from_motion(a, da, n0, m1, m2)
     rn = r
     if same_as_input:
-        rn = n0  # the first pass measures the input itself
+        rn = resolved_normal(n0, pa, pb, pc)  # the first pass measures the input itself
     side = float(wp.sign(t_lin))
     horizon = float(FLIP_HORIZON * wp.abs(t_lin))  # linear steps a cheap proof of no flip may cover
     bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side, horizon)

@@ -24,6 +24,8 @@ from typing import Any
 
 import warp as wp
 
+from ..tolerances import tol
+
 MEASURE_FROBENIUS = wp.constant(0)
 #: The float32 machine epsilon ``2⁻²³``: the relative rounding of one float32 operation is at most half of it.
 FLOAT32_EPSILON = wp.constant(1.1920928955078125e-07)
@@ -259,6 +261,37 @@ def side_bound(q0: float, q1: float, q2: float, side: float, horizon: float) -> 
     return wp.vec2d(wp.float64(-tau), wp.float64(1.0e300))
 
 
+#: ``tol.normal_resolution``: below it an input triangle's normal is float32 rounding (:func:`resolved_normal`).
+NORMAL_RESOLUTION = wp.constant(tol.normal_resolution)
+
+
+@wp.func
+def resolved_normal(n: wp.vec3, ra: wp.vec3, rb: wp.vec3, rc: wp.vec3) -> wp.vec3:
+    """The input triangle ``(ra, rb, rc)``'s normal ``n = (rb − ra) × (rc − ra)`` as the no-flip safeguard
+    takes it: 0 where the float32 coordinates cannot resolve it, ``|n|² ≤ (NORMAL_RESOLUTION · m)² · 2 (|rb −
+    ra|² + |rc − ra|²)`` with ``m`` the largest ``|coordinate|`` (a triangle the deformer collapsed, e.g. on
+    the inside of a deep bend, whose direction is the rounding's: a bound against it would hold its
+    corners back at random). A zero normal sets no bound (:func:`bounds_from_motion`, :func:`side_bound`:
+    ``q0 = 0``), as a folded triangle sets none."""
+    e1 = rb - ra
+    e2 = rc - ra
+    m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc))) * float(NORMAL_RESOLUTION)
+    if wp.dot(n, n) <= m * m * 2.0 * (wp.dot(e1, e1) + wp.dot(e2, e2)):
+        return wp.vec3()
+    return n
+
+
+@wp.func
+def resolved_normal(n: wp.vec3d, ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d) -> wp.vec3d:  # noqa: F811 (a Warp overload)
+    """:func:`resolved_normal` in float64 (the coordinates are float32 data all the same)."""
+    e1 = rb - ra
+    e2 = rc - ra
+    m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc))) * wp.float64(NORMAL_RESOLUTION)
+    if wp.dot(n, n) <= m * m * wp.float64(2.0) * (wp.dot(e1, e1) + wp.dot(e2, e2)):
+        return wp.vec3d()
+    return n
+
+
 @wp.func
 def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
                 da: wp.vec3d, db: wp.vec3d, dc: wp.vec3d) -> wp.vec2d:
@@ -274,7 +307,7 @@ def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec
     normals of a convex surface only grows its triangles (``q`` increases for ``t > 0``): it is never held
     back, while a sharp change of ``d`` across an edge shears the triangle and is."""
     n0, m1, m2 = normal_motion(a, b, c, da, db, dc)
-    return bounds_from_motion(wp.cross(rb - ra, rc - ra), n0, m1, m2)
+    return bounds_from_motion(resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc), n0, m1, m2)
 
 
 @wp.func

@@ -11,7 +11,16 @@ it. Devices are ``"opencl"`` (the first GPU of any platform, else the first devi
 """
 
 from .improved import CHUNK_BYTES, correct_points
-from .runtime import INSTALL_HINT, KERNEL_FILES, Backend, devices, get_backend, kernel_source, select_devices
+from .runtime import (
+    INSTALL_HINT,
+    KERNEL_FILES,
+    Backend,
+    build_options,
+    devices,
+    get_backend,
+    kernel_source,
+    select_devices,
+)
 from .thesis import thesis_correct_points
 
 __all__ = [
@@ -19,6 +28,7 @@ __all__ = [
     "INSTALL_HINT",
     "KERNEL_FILES",
     "Backend",
+    "build_options",
     "correct_points",
     "devices",
     "get_backend",

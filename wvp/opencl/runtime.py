@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..tolerances import BLOCK_DIM
+from ..tolerances import BLOCK_DIM, tol
 
-__all__ = ["Backend", "device_name", "devices", "get_backend", "kernel_source", "pyopencl"]
+__all__ = ["Backend", "build_options", "device_name", "devices", "get_backend", "kernel_source", "pyopencl"]
 
 INSTALL_HINT = 'pip install "wvp[opencl]"'
 
@@ -199,6 +199,12 @@ class Backend:
         return np.float64 if self.fp64 else np.float32
 
 
+def build_options(block: int, fp64: bool) -> list[str]:
+    """The compiler options of the kernels_cl sources: the work-group size ``block``, float64 accumulation
+    (``fp64``) and the tolerances the kernels read (``tol.normal_resolution``)."""
+    return [f"-DWVP_BLOCK={block}", f"-DWVP_FP64={int(fp64)}", f"-DWVP_NORMAL_RESOLUTION={tol.normal_resolution!r}"]
+
+
 @functools.cache
 def _backend(p: int, d: int, force_no_fp64: bool) -> Backend:
     cl = pyopencl()
@@ -209,8 +215,7 @@ def _backend(p: int, d: int, force_no_fp64: bool) -> Backend:
         block //= 2
     context = cl.Context([dev])
     queue = cl.CommandQueue(context)
-    options = [f"-DWVP_BLOCK={block}", f"-DWVP_FP64={int(fp64)}"]
-    program = cl.Program(context, kernel_source()).build(options=options)
+    program = cl.Program(context, kernel_source()).build(options=build_options(block, fp64))
     kernels = {k.function_name: k for k in program.all_kernels()}
     return Backend(f"opencl:{p}:{d}", context, queue, program, fp64, block, kernels)
 
