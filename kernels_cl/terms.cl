@@ -103,29 +103,27 @@ void wvp_quadratic_roots(acc_t c0, acc_t c1, acc_t c2, acc_t* neg, acc_t* pos)
     }
 }
 
-/* The input triangle's normal n = (rb - ra) x (rc - ra), or 0 where its float32 coordinates cannot resolve it:
- * |n|^2 <= (WVP_NORMAL_RESOLUTION m)^2 2 (|rb - ra|^2 + |rc - ra|^2), m the largest |coordinate| (a triangle the
- * deformer collapsed; tol.normal_resolution). A zero normal sets no bound. */
-acc3_t wvp_resolved_normal(acc3_t n, acc3_t ra, acc3_t rb, acc3_t rc)
+/* Whether the input triangle's normal n = (rb - ra) x (rc - ra) is more than float32 rounding:
+ * |n|^2 > (WVP_NORMAL_RESOLUTION m)^2 2 (|rb - ra|^2 + |rc - ra|^2), m the largest |coordinate|
+ * (tol.normal_resolution). A triangle the deformer collapsed is not, and sets no bound. */
+int wvp_normal_resolved(acc3_t n, acc3_t ra, acc3_t rb, acc3_t rc)
 {
     acc3_t e1 = rb - ra, e2 = rc - ra;
     acc3_t aa = fabs(ra), ab = fabs(rb), ac = fabs(rc);
     acc_t m = fmax(fmax(fmax(fmax(aa.x, aa.y), fmax(aa.z, ab.x)), fmax(ab.y, ab.z)), fmax(fmax(ac.x, ac.y), ac.z))
               * (acc_t)WVP_NORMAL_RESOLUTION;
-    if (dot(n, n) <= m * m * (acc_t)2 * (dot(e1, e1) + dot(e2, e2)))
-        return (acc3_t)((acc_t)0, (acc_t)0, (acc_t)0);
-    return n;
+    return dot(n, n) > m * m * (acc_t)2 * (dot(e1, e1) + dot(e2, e2));
 }
 
 /* The step sizes (*neg < 0 < *pos) at which the triangle's normal turns 90 degrees away from its input
- * normal r = (rb - ra) x (rc - ra) (wvp_resolved_normal): the roots nearest 0 of q(t) = r . (e1 + t f1) x
+ * normal r = (rb - ra) x (rc - ra) (wvp_normal_resolved): the roots nearest 0 of q(t) = r . (e1 + t f1) x
  * (e2 + t f2); no bound (-+WVP_HUGE) for a triangle already at 90 degrees or more, or collapsed in the input. */
 void wvp_flip_bounds(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db,
                      acc3_t dc, acc_t* neg, acc_t* pos)
 {
     acc3_t n0, m1, m2;
     wvp_normal_motion(a, b, c, da, db, dc, &n0, &m1, &m2);
-    acc3_t r = wvp_resolved_normal(cross(rb - ra, rc - ra), ra, rb, rc);
+    acc3_t r = cross(rb - ra, rc - ra);
     acc_t q0 = dot(r, n0);
     if (!(q0 > (acc_t)0)) {
         *neg = -WVP_HUGE;
@@ -133,6 +131,10 @@ void wvp_flip_bounds(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, acc3_t
         return;
     }
     wvp_quadratic_roots(q0, dot(r, m1), dot(r, m2), neg, pos);
+    if ((*neg > -WVP_HUGE || *pos < WVP_HUGE) && !wvp_normal_resolved(r, ra, rb, rc)) {
+        *neg = -WVP_HUGE;
+        *pos = WVP_HUGE;
+    }
 }
 
 /* c1 x + c2 x^2 + c3 x^3 - target */

@@ -243,3 +243,21 @@ def test_float32_floor_of_frames_that_step_and_frames_that_do_not(device):
         terms = np.abs(np.einsum("ij,ij->i", p[f, tri[:, 0]] - o, np.cross(p[f, tri[:, 1]] - o, p[f, tri[:, 2]] - o)))
         want = 2.0**-23 * np.bincount(topo.shell_of_triangle, weights=terms) / 6.0 / np.abs(res.target_volume)
         np.testing.assert_allclose(res.float32_floor[f], want, rtol=1e-5, err_msg=f"frame {f}")
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(method):
+    """The 7-frame LBS elbow (32×48) with half its coordinates moved by one float32 ulp is corrected to within
+    2e-5 of the largest move (9.5e-7 here). The deepest bend collapses a triangle to float32 rounding: before
+    such a triangle set no no-flip bound (``terms.normal_resolved``), it got one against its rounding's
+    direction, or none, at random: 4.6e-4 apart."""
+    pts, counts, idx = capped_cylinder(32, 48)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    frames = lbs_bend(pts, frames=7, pivot="axis").astype(np.float32)
+    rng = np.random.default_rng(0)
+    nudged = frames.copy()
+    pick = rng.random(nudged.shape) < 0.5
+    nudged[pick] = np.nextafter(nudged[pick], np.where(rng.random(pick.sum()) < 0.5, np.inf, -np.inf).astype(np.float32))
+    vc = wvp.VolumeCorrector(topo, pts, settings=wvp.CorrectionSettings(method=method), max_frames=len(frames))
+    base = vc.correct(frames).points.copy()
+    assert np.abs(vc.correct(nudged).points - base).max() <= 2e-5 * np.abs(base - frames).max()

@@ -698,13 +698,10 @@ def test_cuda_kernels_give_the_cpu_correction(elbow, device, solver):
     """The CUDA path of the local method (tile sums, the grouped per-pass launches, the float32 no-flip bounds
     with their horizon) against the CPU's (block-serial sums, float64 bounds) on the elbow: on the CPU by
     forcing that path (``tiled``), on CUDA as it runs. Same passes, every shell within 1e-6 and every cluster
-    within 1e-5 as the must-show asks, points within float32 rounding of the moves (1e-5 of the largest).
-    On CUDA, whose float32 arithmetic rounds otherwise (contracted multiply-adds), 99 % of the coordinates
-    within 1e-4 of the largest move and all within 2.5 %: on an H100 and an H200 alike, 60 of 32,298
-    coordinates of the last frame (the deepest bend) were up to 7.8e-3 apart, with moves up to 0.38, the
-    same passes and both corrections within the must-show. The vertices' clusters were the same
-    (``clk.step_owners``' ties); which of the safeguard's decisions (halving, the trust radius) went the
-    other way is not diagnosed (docs/performance.md)."""
+    within 1e-5 as the must-show asks, points within float32 rounding of the moves (1e-5 of the largest;
+    on CUDA, whose float32 arithmetic rounds otherwise, 1e-4: on an H100 at 275e8ab frames 1–3 were 4e-6 to
+    9e-6 apart, the rest 2.4e-7, with moves up to 0.38). Before collapsed input triangles set no no-flip bound
+    (``terms.normal_resolved``), the last frame was 7.8e-3 apart there."""
     pts, topo, frames = elbow
     settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
@@ -718,11 +715,7 @@ def test_cuda_kernels_give_the_cpu_correction(elbow, device, solver):
     np.testing.assert_array_equal(res.iterations, cpu.iterations)
     assert res.relative_error.max() <= 1e-6 and res.cluster_error.max() <= 1e-5
     moved = np.abs(cpu.points - frames).max()
-    if device == "cpu":
-        np.testing.assert_allclose(res.points, cpu.points, atol=1e-5 * moved)
-    else:
-        apart = np.abs(res.points - cpu.points)
-        assert np.mean(apart > 1e-4 * moved) <= 0.01 and apart.max() <= 0.025 * moved, (apart.max(), moved)
+    np.testing.assert_allclose(res.points, cpu.points, atol=(1e-5 if device == "cpu" else 1e-4) * moved)
 
 
 @pytest.mark.skipif(not csk.HAS_TILE_LU, reason="wp.tile_lu needs Warp 1.20")
@@ -816,7 +809,7 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(elbow):
     """The correction is continuous in its input: the 7-frame elbow with half its coordinates moved by one
     float32 ulp is corrected to within 5e-4 of the largest move (4.7e-5 here, in the slightly bent frames,
     whose min–max weights amplify rounding). Before collapsed input triangles set no no-flip bound
-    (``terms.resolved_normal``), a triangle the bend collapsed got a bound against its rounding's direction
+    (``terms.normal_resolved``), a triangle the bend collapsed got a bound against its rounding's direction
     in one run and none in the other: 7.8e-3 apart."""
     pts, topo, frames = elbow
     frames = frames.astype(np.float32)

@@ -535,13 +535,13 @@ def _collapsed_and_thin():
 
 @wp.kernel
 def _resolved32(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), c: wp.array(dtype=wp.vec3),
-                out: wp.array(dtype=wp.vec3)):
+                out: wp.array(dtype=wp.int32)):
     i = wp.tid()
-    out[i] = tk.resolved_normal(wp.cross(b[i] - a[i], c[i] - a[i]), a[i], b[i], c[i])
+    out[i] = wp.where(tk.normal_resolved(wp.cross(b[i] - a[i], c[i] - a[i]), a[i], b[i], c[i]), 1, 0)
 
 
 def test_a_collapsed_input_triangle_sets_no_bound(device):
-    """``resolved_normal``: an input triangle whose normal is float32 rounding (``tol.normal_resolution``) has
+    """``normal_resolved``: an input triangle whose normal is float32 rounding (``tol.normal_resolution``) has
     none, so the no-flip bound (``flip_bounds``, its OpenCL twin) sets it no bound and a bound against a
     random direction cannot hold its corners back; a thin triangle that float32 resolves keeps its bound.
     Its float32 overload (the global method's and the CUDA local bounds') the same way."""
@@ -554,14 +554,13 @@ def test_a_collapsed_input_triangle_sets_no_bound(device):
     got = bounds.numpy()
     np.testing.assert_array_equal(got[0], [-1e300, 1e300])
     np.testing.assert_allclose(got[1, 1], 1e-4, rtol=1e-6)
-    out = wp.zeros(2, dtype=wp.vec3, device=device)
+    out = wp.zeros(2, dtype=wp.int32, device=device)
     wp.launch(_resolved32, dim=2, inputs=[arr(x, wp.vec3) for x in (a, b, c)], outputs=[out], device=device)
-    n = out.numpy()
-    assert not n[0].any() and n[1][2] > 0
+    np.testing.assert_array_equal(out.numpy(), [0, 1])
 
 
 def test_cl_a_collapsed_input_triangle_sets_no_bound(cl_terms):
-    """The OpenCL twin (``wvp_resolved_normal`` in ``wvp_flip_bounds``) on the same two triangles."""
+    """The OpenCL twin (``wvp_normal_resolved`` in ``wvp_flip_bounds``) on the same two triangles."""
     a, b, c, da, db, dc = _collapsed_and_thin()
     cl, backend, _ = cl_terms
     if not backend.fp64:

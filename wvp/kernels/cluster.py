@@ -29,7 +29,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 import warp as wp
 
 from .correction import FLIP_HORIZON
-from .terms import cone_volume, flip_bounds, normal_motion, prism_volume, resolved_normal, side_bound
+from .terms import cone_volume, flip_bounds, normal_motion, normal_resolved, prism_volume, side_bound
 from .volume import BLOCK
 
 
@@ -246,10 +246,14 @@ def triangle_bound(
         ra = input_points[f, tri[0]]
         rb = input_points[f, tri[1]]
         rc = input_points[f, tri[2]]
-        r = resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc)
+        r = wp.cross(rb - ra, rc - ra)
         n0, m1, m2 = normal_motion(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], wp.vec3(d0),
                                    wp.vec3(d1), wp.vec3(d2))
-        return side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0, float(FLIP_HORIZON))[1]
+        bound = side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0, float(FLIP_HORIZON))[1]
+        if bound < wp.float64(FLIP_HORIZON):  # noqa: SIM102 (Warp evaluates both operands of `and`)
+            if not normal_resolved(r, ra, rb, rc):  # collapsed in the input: no bound
+                return wp.float64(1.0e300)
+        return bound
     b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
                     wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
                     wp.vec3d(points[f, tri[2]]), d0, d1, d2)

@@ -29,8 +29,8 @@ from .terms import (
     exact_step,
     gradient,
     normal_motion,
+    normal_resolved,
     paper_step,
-    resolved_normal,
     side_bound,
     step_factor,
     triangle_volume6,
@@ -124,8 +124,7 @@ def measure(
 @wp.func
 def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
                  stepping: int, same_as_input: int) -> wp.vec3:
-    """The input triangle's normal ``(rb - ra) × (rc - ra)`` (:func:`resolved_normal`: 0 where float32 rounding is
-    all it holds) at frame ``f`` from ``reference`` ([frames, slots]
+    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` ([frames, slots]
     when ``frame_major``, else [slots, frames]) for :func:`triangle_step_terms`: read only for a ``stepping``
     cell whose points are not the input (``same_as_input`` 0: after the first pass), zero otherwise, so the
     first pass's cubic reads no reference points."""
@@ -133,13 +132,9 @@ def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int,
         return wp.vec3()
     if frame_major != 0:
         ra = reference[f, ia]
-        rb = reference[f, ib]
-        rc = reference[f, ic]
-        return resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc)
+        return wp.cross(reference[f, ib] - ra, reference[f, ic] - ra)
     ra = reference[ia, f]
-    rb = reference[ib, f]
-    rc = reference[ic, f]
-    return resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc)
+    return wp.cross(reference[ib, f] - ra, reference[ic, f] - ra)
 
 
 @wp.func
@@ -165,10 +160,14 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     cubic = cubic_from_motion(a, da, n0, m1, m2)
     rn = r
     if same_as_input:
-        rn = resolved_normal(n0, pa, pb, pc)  # the first pass measures the input itself
+        rn = n0  # the first pass measures the input itself
     side = float(wp.sign(t_lin))
     horizon = float(FLIP_HORIZON * wp.abs(t_lin))  # linear steps a cheap proof of no flip may cover
     bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side, horizon)
+    # a bound nearer than the horizon: a real one? (nested: Warp evaluates both operands of `and`)
+    if wp.min(-bounds[0], bounds[1]) < wp.float64(horizon):  # noqa: SIM102
+        if not normal_resolved(rn, pa, pb, pc):  # collapsed in the input (the points stand in for it)
+            bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), bounds, phi

@@ -261,35 +261,31 @@ def side_bound(q0: float, q1: float, q2: float, side: float, horizon: float) -> 
     return wp.vec2d(wp.float64(-tau), wp.float64(1.0e300))
 
 
-#: ``tol.normal_resolution``: below it an input triangle's normal is float32 rounding (:func:`resolved_normal`).
+#: ``tol.normal_resolution``: below it an input triangle's normal is float32 rounding (:func:`normal_resolved`).
 NORMAL_RESOLUTION = wp.constant(tol.normal_resolution)
 
 
 @wp.func
-def resolved_normal(n: wp.vec3, ra: wp.vec3, rb: wp.vec3, rc: wp.vec3) -> wp.vec3:
-    """The input triangle ``(ra, rb, rc)``'s normal ``n = (rb − ra) × (rc − ra)`` as the no-flip safeguard
-    takes it: 0 where the float32 coordinates cannot resolve it, ``|n|² ≤ (NORMAL_RESOLUTION · m)² · 2 (|rb −
-    ra|² + |rc − ra|²)`` with ``m`` the largest ``|coordinate|`` (a triangle the deformer collapsed, e.g. on
-    the inside of a deep bend, whose direction is the rounding's: a bound against it would hold its
-    corners back at random). A zero normal sets no bound (:func:`bounds_from_motion`, :func:`side_bound`:
-    ``q0 = 0``), as a folded triangle sets none."""
+def normal_resolved(n: wp.vec3, ra: wp.vec3, rb: wp.vec3, rc: wp.vec3) -> bool:
+    """Whether the input triangle ``(ra, rb, rc)``'s normal ``n = (rb − ra) × (rc − ra)`` is more than float32
+    rounding: ``|n|² > (NORMAL_RESOLUTION · m)² · 2 (|rb − ra|² + |rc − ra|²)``, ``m`` the largest
+    ``|coordinate|``. Where it is not (a triangle the deformer collapsed, e.g. on the inside of a deep bend),
+    its direction is the rounding's, and a no-flip bound against it would hold its corners back at random:
+    such a triangle sets no bound, as a folded one sets none. The bound functions test it only where they
+    found a bound (it is rare, and the test is not free on a GPU)."""
     e1 = rb - ra
     e2 = rc - ra
     m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc))) * float(NORMAL_RESOLUTION)
-    if wp.dot(n, n) <= m * m * 2.0 * (wp.dot(e1, e1) + wp.dot(e2, e2)):
-        return wp.vec3()
-    return n
+    return wp.dot(n, n) > m * m * 2.0 * (wp.dot(e1, e1) + wp.dot(e2, e2))
 
 
 @wp.func
-def resolved_normal(n: wp.vec3d, ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d) -> wp.vec3d:  # noqa: F811 (a Warp overload)
-    """:func:`resolved_normal` in float64 (the coordinates are float32 data all the same)."""
+def normal_resolved(n: wp.vec3d, ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d) -> bool:  # noqa: F811 (a Warp overload)
+    """:func:`normal_resolved` in float64 (the coordinates are float32 data all the same)."""
     e1 = rb - ra
     e2 = rc - ra
     m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc))) * wp.float64(NORMAL_RESOLUTION)
-    if wp.dot(n, n) <= m * m * wp.float64(2.0) * (wp.dot(e1, e1) + wp.dot(e2, e2)):
-        return wp.vec3d()
-    return n
+    return wp.dot(n, n) > m * m * wp.float64(2.0) * (wp.dot(e1, e1) + wp.dot(e2, e2))
 
 
 @wp.func
@@ -307,7 +303,12 @@ def flip_bounds(ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d, a: wp.vec3d, b: wp.vec
     normals of a convex surface only grows its triangles (``q`` increases for ``t > 0``): it is never held
     back, while a sharp change of ``d`` across an edge shears the triangle and is."""
     n0, m1, m2 = normal_motion(a, b, c, da, db, dc)
-    return bounds_from_motion(resolved_normal(wp.cross(rb - ra, rc - ra), ra, rb, rc), n0, m1, m2)
+    r = wp.cross(rb - ra, rc - ra)
+    bounds = bounds_from_motion(r, n0, m1, m2)
+    if bounds[0] > wp.float64(-1.0e300) or bounds[1] < wp.float64(1.0e300):  # noqa: SIM102 (Warp evaluates both operands of `and`)
+        if not normal_resolved(r, ra, rb, rc):  # collapsed in the input: no bound
+            return wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    return bounds
 
 
 @wp.func
