@@ -766,7 +766,7 @@ def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, d
     pts, topo, frames = elbow
     settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
-    out, lists = [], []
+    out, listed = [], []
     for compact in (0, 3):
         vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames), device=device)
         sch = vc.schedule
@@ -775,12 +775,11 @@ def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, d
             sch.tile_solve = solver == "joint" and csk.HAS_TILE_LU
         sch.live_list.capacity = compact
         out.append(vc.correct(frames))
-        lists.append(sch.live_list.frames.numpy()[:len(frames)].copy())
+        listed.append(int(sch.live_list.count.numpy()[0]))  # the frames clk.list_frames listed, 0 if it did not run
+        np.testing.assert_array_equal(sch.live_list.frames.numpy(), np.arange(len(frames)))  # every frame again
     full, compacted = out
-    np.testing.assert_array_equal(lists[0], np.arange(len(frames)))
-    listed = lists[1][lists[1] >= 0]
-    assert 0 < len(listed) <= 3 and (lists[1][len(listed):] == -1).all()  # the compacted loop ran
-    assert (full.iterations[listed] > full.iterations.min()).all()  # on the frames that took the most passes
+    # the compacted loop ran, on the frames that took the most passes (0, 2, 2, 2, 3, 3, 3 here)
+    assert listed == [0, np.count_nonzero(full.iterations == full.iterations.max())] and 0 < listed[1] <= 3
     np.testing.assert_array_equal(compacted.iterations, full.iterations)
     if device == "cpu":
         np.testing.assert_array_equal(compacted.points, full.points)
@@ -803,6 +802,14 @@ def test_step_owner_ties_go_to_the_owner():
                       device=dev), i32([0, 0]), wp.array([2.0], dtype=wp.float64, device=dev), 1e-6, 1, 2],
               outputs=[out], device=dev)
     np.testing.assert_array_equal(out.numpy()[:, 0], [1, 0, 1, 1])
+    # whatever order a vertex's triangles come in: clusters 1 and 2 both within the margin (1e-3) of the least
+    # change, the owner 0 not: the lower id, for both vertices (their triangles listed 2, 1 and 1, 2)
+    out = wp.zeros((1, 2), dtype=wp.int32, device=dev)
+    wp.launch(clk.step_owners, dim=(1, 2),
+              inputs=[i32([0, 0]), i32([0, 2, 4]), i32([0, 1, 1, 0]), i32([2, 1]),
+                      wp.array([10e-3, 9.8e-3, 8.9e-3], dtype=wp.float64, device=dev), i32([0, 0, 0]),
+                      wp.array([1.0], dtype=wp.float64, device=dev), 1e-3, 1, 3], outputs=[out], device=dev)
+    np.testing.assert_array_equal(out.numpy()[0], [1, 1])
 
 
 def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(elbow):

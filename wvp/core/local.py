@@ -163,6 +163,7 @@ class _FrameList:
             wp.capture_while(any_active, next_pass)
         finally:
             self.entries = F
+        wp.copy(self.frames, self.every)  # every frame again, for what reads the list between chunks
 
 
 class Local(Schedule):
@@ -255,7 +256,8 @@ class Local(Schedule):
         self.change, self.target, self.share, self.step = z(F * k), z(F * k), z(F * k), z(F * k)
         self.rhs = z(2 * F * k)
         # CUDA's joint solve: a block per frame (csk.tile_joint_solve) between solve_frames' two stages
-        self.tile_solve = self.tiled and self.joint and not self.paper and csk.HAS_TILE_LU
+        self.tile_solve = (self.tiled and self.joint and not self.paper and csk.HAS_TILE_LU
+                           and k <= csk.TILE_SOLVE_MAX_CLUSTERS)
         self.solved, self.diagonal_top = z(F, wp.int32), z(F)
         self.shell_sums = z(3 * F * shells)
         self.error, self.previous_error, self.damping, self.radius = z(F), z(F), z(F), z(F)

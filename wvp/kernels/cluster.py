@@ -565,26 +565,31 @@ def step_owners(
     step_owner: wp.array2d(dtype=wp.int32),
 ):
     """Launch [frames, slots]: the cluster whose step moves vertex ``v`` in this frame. ``least_change`` = 0:
-    the owner (the cluster holding most of its triangles, Eq. 4.2). Otherwise, among the clusters of its
-    triangles the one whose frame change ``|ΔV_c|`` is least, so a vertex on the border of a cluster that did
-    not change moves with that cluster — not at all. Changes within ``tolerance × |V⁰_s|`` of each other (the
-    stop test's resolution; ``shell_target`` [shells] the rest volumes) count as equal, and a tie goes to the
-    owner, then the lowest id: the two clusters of a symmetric pose change alike, and float32 rounding (which
-    differs between CPU and CUDA) must not pick between them."""
+    the owner (the cluster holding most of its triangles, Eq. 4.2). Otherwise the least-changed of the clusters
+    of its triangles (frame change ``|ΔV_c|``), so a vertex on the border of a cluster that did not change moves
+    with that cluster — not at all. Changes within ``tolerance × |V⁰_s|`` of the least (the stop test's
+    resolution; ``shell_target`` [shells] the rest volumes) count as least too: of those, the owner, else the
+    lowest id, whatever order the triangles come in. The two clusters of a symmetric pose change alike, and
+    float32 rounding (which differs between CPU and CUDA) must not pick between them."""
     f, s = wp.tid()
-    best = slot_owner[s]
-    if best < 0 or least_change == 0:
-        step_owner[f, s] = best
+    owner = slot_owner[s]
+    if owner < 0 or least_change == 0:
+        step_owner[f, s] = owner
         return
-    margin = tolerance * wp.abs(shell_target[cluster_shell[best]])
-    value = wp.abs(change[f * k + best])
+    least = wp.abs(change[f * k + owner])
     for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
         c = triangle_cluster[incidence_triangle[e]]
         if c >= 0:
-            x = wp.abs(change[f * k + c])
-            if x < value - margin or (x <= value + margin and c < best and best != slot_owner[s]):
-                best = c
-                value = x
+            least = wp.min(least, wp.abs(change[f * k + c]))
+    within = least + tolerance * wp.abs(shell_target[cluster_shell[owner]])
+    best = owner
+    if wp.abs(change[f * k + owner]) > within:
+        best = k
+        for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+            c = triangle_cluster[incidence_triangle[e]]
+            if c >= 0 and c < best:  # noqa: SIM102 (Warp evaluates both operands of `and`: change[-k..])
+                if wp.abs(change[f * k + c]) <= within:
+                    best = c
     step_owner[f, s] = best
 
 

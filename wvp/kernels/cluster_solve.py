@@ -367,7 +367,10 @@ def frame_system(
     ``stage`` 0 does it all, the joint system solved by one thread (:func:`solve_in_place`); stages 1 and 2
     are the halves around :func:`tile_joint_solve` (CUDA, joint, wvp mode): stage 1 builds the system and keeps
     its largest ``|J_cc|`` in ``diagonal_top`` [frames], stage 2 reads whether the cooperative solve
-    succeeded (``solved`` [frames]) and goes on from there. Returns 0 after stage 1, else 1."""
+    succeeded (``solved`` [frames]) and goes on from there. Returns 0 after stage 1, else 1. On an exactly zero
+    pivot both fall back to the diagonal solve, but the one-thread LU has by then eliminated part of ``J`` in
+    place, and its diagonal is the partly eliminated one, where the cooperative solve's ``J`` is as built: on
+    such a (rare: a dead cluster's row and column are the identity's) system CPU and CUDA steps differ."""
     top = wp.float64(0.0)
     if stage != 2:
         for s in range(shells):
@@ -538,6 +541,10 @@ def tile_joint_solve(k: int):
 
 #: Threads a frame of :func:`tile_joint_solve` (two warps).
 SOLVE_TILE_THREADS = 64
+#: The most clusters :func:`tile_joint_solve` takes: a frame's ``J`` and its factors (``k×k`` float64 each) sit in
+#: one block's shared memory, 2·48²·8 B = 36 KB, within the 48 KB a CUDA block has without opting in to more.
+#: Beyond it the joint solve stays one thread a frame (only k = 32 is measured on a GPU).
+TILE_SOLVE_MAX_CLUSTERS = 48
 
 
 def _tile_joint_solve(K: int):
