@@ -459,7 +459,7 @@ def test_paper_step_leaves_the_jacobian_placeholder_alone(joint):
                       i32(1), a(np.ones(F)), k, shells],
               outputs=[a(np.zeros(2 * F * k)), a(np.zeros(3 * F * shells)), a(np.full(F, np.inf)), step,
                        a(np.zeros(F)), a(np.zeros(F * k)), i32(F), i32(F), i32(F), i32(F), a(np.zeros(F * shells)),
-                       a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F), 0, i32(F), a(np.zeros(F))],
+                       a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F), 0, i32(F), a(np.zeros(F * k))],
               device=dev)
     expected = np.where(denominator > 0, (target - volume) / np.where(denominator > 0, denominator, 1.0), 0.0)
     np.testing.assert_allclose(step.numpy().reshape(F, k), expected, rtol=1e-12, atol=0)
@@ -830,3 +830,41 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(elbow):
     base = vc.correct(frames).points.copy()
     moved = vc.correct(nudged)
     assert np.abs(moved.points - base).max() <= 5e-4 * np.abs(base - frames).max()
+
+
+@pytest.mark.skipif(not csk.HAS_TILE_LU, reason="wp.tile_lu needs Warp 1.20")
+def test_both_joint_solves_fall_back_alike_on_a_singular_system():
+    """A joint system with two equal rows (no dead cluster): the one-thread LU (``solve_frames`` stage 0) and
+    the cooperative one (stages 1 and 2 around ``tile_joint_solve``) both fail on the zero pivot and take the
+    diagonal solve on ``J``'s diagonal as measured, ``y_c = r_c / J_cc``, ``z_c = s_c / J_cc`` (stage 0 once
+    divided by the diagonal its elimination had left), so they give the same steps."""
+    F, k, shells, dev = 1, 3, 1, "cpu"
+    a = lambda x, dtype=wp.float64: wp.array(np.ravel(np.asarray(x, dtype=np.float64 if dtype is wp.float64 else np.int32)),
+                                             dtype=dtype, device=dev)
+    J = np.array([[2.0, 1.0, 1.0], [0.5, 3.0, 0.2], [2.0, 1.0, 1.0]])
+    volume, target, share = np.array([1.0, 1.2, 0.9]), np.array([1.1, 1.25, 1.0]), np.array([0.2, 0.5, 0.3])
+    runs = []
+    for stages in ((0,), (1, "tile", 2)):
+        i32 = lambda n: wp.zeros(n, dtype=wp.int32, device=dev)
+        jac, rhs, step, solved = a(J.ravel()), a(np.zeros(2 * k)), a(np.zeros(k)), i32(F)
+        state = [a(np.zeros(3 * shells)), a(np.full(F, np.inf)), step, a(np.zeros(F)), a(np.zeros(k)), i32(F),
+                 i32(F), i32(F), i32(F), a(np.zeros(shells)), a(np.zeros(shells)), i32(F), i32(1), a(np.ones(F)),
+                 i32(F)]
+        diagonal = a(np.zeros(k))
+        for stage in stages:
+            if stage == "tile":
+                wp.launch(csk.tile_joint_solve(k), dim=(F, csk.SOLVE_TILE_THREADS),
+                          inputs=[jac.reshape((k * k, F)), state[7], i32(1), 0], outputs=[rhs.reshape((2 * k, F)), solved],
+                          block_dim=csk.SOLVE_TILE_THREADS, device=dev)
+                continue
+            wp.launch(csk.solve_frames, dim=F,
+                      inputs=[a(volume), a([volume.sum()]), a(target), a(share), a([target.sum()]), a(np.zeros(k), wp.int32),
+                              a(np.ones(k)), a(np.zeros(k)), jac, 0, 1, 0, 0.0, 8, i32(1), a(np.ones(F)), k, shells],
+                      outputs=[rhs, *state, stage, solved, diagonal], device=dev)
+        runs.append((step.numpy().copy(), solved.numpy()[0], diagonal.numpy().copy()))
+    (serial, _, d0), (tiled, ok, d1) = runs
+    assert ok == 0  # the cooperative solve reported the zero pivot
+    np.testing.assert_array_equal(d0, np.diag(J))
+    np.testing.assert_array_equal(d1, np.diag(J))
+    np.testing.assert_allclose(tiled, serial, rtol=1e-14, atol=0)
+    assert np.abs(serial).min() > 0  # every cluster steps: none divided by an eliminated zero

@@ -258,7 +258,7 @@ class Local(Schedule):
         # CUDA's joint solve: a block per frame (csk.tile_joint_solve) between solve_frames' two stages
         self.tile_solve = (self.tiled and self.joint and not self.paper and csk.HAS_TILE_LU
                            and k <= csk.TILE_SOLVE_MAX_CLUSTERS)
-        self.solved, self.diagonal_top = z(F, wp.int32), z(F)
+        self.solved, self.diagonal = z(F, wp.int32), z(F * k)
         self.shell_sums = z(3 * F * shells)
         self.error, self.previous_error, self.damping, self.radius = z(F), z(F), z(F), z(F)
         self.bound = wp.full((F, lay.triangle_slot_count), 1.0e300, dtype=wp.float64, device=dev)
@@ -394,7 +394,7 @@ class Local(Schedule):
                       outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
                                self.retry, self.halvings, stepping, self.fallback, vc.volume_first, vc.volume_now,
                                vc.iteration_count, vc.any_active, self.radius, self.whole, stage, self.solved,
-                               self.diagonal_top],
+                               self.diagonal],
                       block_dim=csk.SOLVE_BLOCK_DIM, device=vc.device)
 
         if not self.tile_solve:

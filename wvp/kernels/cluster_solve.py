@@ -192,10 +192,12 @@ def prepare_system(
     f: int,
     k: int,
     rhs: wp.array(dtype=wp.float64),
+    diagonal: wp.array(dtype=wp.float64),
 ) -> wp.float64:
     """Frame ``f``'s system before its solve: the right-hand sides ``r`` (rhs entries ``0 … k−1``) and the shares
     ``s`` (``k … 2k−1``), a dead cluster's (one that steps no vertex) zeroed and, joint, its row and column of
-    ``J`` made the identity's; returns the largest ``|J_cc|`` (0 in paper mode). Then the joint solve
+    ``J`` made the identity's; returns the largest ``|J_cc|`` (0 in paper mode), and keeps ``J``'s diagonal as
+    measured in ``diagonal`` [frames k] (wvp mode) for :func:`finish_system`'s diagonal solve. Then the joint solve
     (:func:`solve_in_place` or :func:`tile_joint_solve`) turns them into ``y = J⁻¹ r`` and ``z = J⁻¹ s``, and
     :func:`finish_system` does the rest: ``t = y + λ z``.
 
@@ -209,7 +211,9 @@ def prepare_system(
     top = wp.float64(0.0)
     if paper == 0:
         for c in range(k):
-            top = wp.max(top, wp.abs(jacobian[jb + (c * k + c) * n]))
+            d = jacobian[jb + (c * k + c) * n]
+            diagonal[base + c] = d
+            top = wp.max(top, wp.abs(d))
     for c in range(k):
         r = target[base + c] - cluster_volume[base + c]
         sc = share[base + c]
@@ -241,7 +245,6 @@ def finish_system(
     cluster_shell: wp.array(dtype=wp.int32),
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
-    jacobian: wp.array(dtype=wp.float64),
     paper: int,
     joint: int,
     solved: int,
@@ -251,16 +254,17 @@ def finish_system(
     shells: int,
     rhs: wp.array(dtype=wp.float64),
     shell_sums: wp.array(dtype=wp.float64),
+    diagonal: wp.array(dtype=wp.float64),
 ):
     """Frame ``f``'s steps before the shell-level term, after :func:`prepare_system` and the joint solve
-    (``solved``: it succeeded; 0 on a zero pivot, then the diagonal solve; ``top``: what
-    :func:`prepare_system` returned): paper mode's Eq. 4.2 (``r_c / Σ |g|²``), the diagonal solve, and ``λ_s``
-    into ``shell_sums[3 f shells + 2 shells + s]``, ``λ_s = (R_s − Σ G y) / Σ G z``."""
+    (``solved``: it succeeded; 0 on a zero pivot, then the diagonal solve on ``J``'s diagonal as measured,
+    ``diagonal``, whichever solve failed; ``top``: what :func:`prepare_system` returned): paper mode's
+    Eq. 4.2 (``r_c / Σ |g|²``), the diagonal solve, and ``λ_s`` into ``shell_sums[3 f shells + 2 shells + s]``,
+    ``λ_s = (R_s − Σ G y) / Σ G z``."""
     base = f * k
     sb = f * 3 * shells
     n = rhs.shape[0] // (2 * k)
     rb = f
-    jb = f
     if paper != 0:
         for c in range(k):
             d = paper_denominator[base + c]
@@ -268,7 +272,7 @@ def finish_system(
                 rhs[rb + c * n] = rhs[rb + c * n] / d
     if paper == 0 and (joint == 0 or solved == 0):
         for c in range(k):
-            d = jacobian[jb + (c * k + c) * n]
+            d = diagonal[base + c]
             if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
                 rhs[rb + c * n] = (target[base + c] - cluster_volume[base + c]) / d
                 rhs[rb + (k + c) * n] = share[base + c] / d
@@ -360,17 +364,16 @@ def frame_system(
     shell_first: wp.array(dtype=wp.float64),
     shell_now: wp.array(dtype=wp.float64),
     solved: wp.array(dtype=wp.int32),
-    diagonal_top: wp.array(dtype=wp.float64),
+    diagonal: wp.array(dtype=wp.float64),
 ) -> int:
     """Frame ``f``'s system and its solve for :func:`solve_frames` (pass ``p``): its shells' volumes recorded
     (``shell_now``, and on pass 0 ``shell_first``), :func:`prepare_system`, the joint solve, :func:`finish_system`.
     ``stage`` 0 does it all, the joint system solved by one thread (:func:`solve_in_place`); stages 1 and 2
-    are the halves around :func:`tile_joint_solve` (CUDA, joint, wvp mode): stage 1 builds the system and keeps
-    its largest ``|J_cc|`` in ``diagonal_top`` [frames], stage 2 reads whether the cooperative solve
-    succeeded (``solved`` [frames]) and goes on from there. Returns 0 after stage 1, else 1. On an exactly zero
-    pivot both fall back to the diagonal solve, but the one-thread LU has by then eliminated part of ``J`` in
-    place, and its diagonal is the partly eliminated one, where the cooperative solve's ``J`` is as built: on
-    such a (rare: a dead cluster's row and column are the identity's) system CPU and CUDA steps differ."""
+    are the halves around :func:`tile_joint_solve` (CUDA, joint, wvp mode): stage 1 builds the system (its
+    diagonal as measured in ``diagonal`` [frames k]), stage 2 reads whether the cooperative solve succeeded
+    (``solved`` [frames]) and goes on from there. Returns 0 after stage 1, else 1. On an exactly zero pivot
+    both fall back to the diagonal solve on that measured diagonal (the one-thread LU has by then eliminated
+    part of ``J`` in place), so the two give the same steps."""
     top = wp.float64(0.0)
     if stage != 2:
         for s in range(shells):
@@ -378,18 +381,19 @@ def frame_system(
             shell_now[f * shells + s] = v
             if p == 0:
                 shell_first[f * shells + s] = v
-        top = prepare_system(cluster_volume, target, share, paper_denominator, jacobian, paper, joint, f, k, rhs)
+        top = prepare_system(cluster_volume, target, share, paper_denominator, jacobian, paper, joint, f, k, rhs,
+                             diagonal)
         if stage == 1:
-            diagonal_top[f] = top
             return 0
     ok = 1
     if stage == 2:
         ok = solved[f]
-        top = diagonal_top[f]
+        for c in range(k):
+            top = wp.max(top, wp.abs(diagonal[f * k + c]))
     elif paper == 0 and joint != 0:
         ok = solve_in_place(jacobian, f, rhs.shape[0] // (2 * k), k, rhs, f, 2)
     finish_system(cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
-                  paper_denominator, jacobian, paper, joint, ok, top, f, k, shells, rhs, shell_sums)
+                  paper_denominator, paper, joint, ok, top, f, k, shells, rhs, shell_sums, diagonal)
     return 1
 
 
@@ -431,7 +435,7 @@ def solve_frames(
     whole: wp.array(dtype=wp.int32),
     stage: int,
     solved: wp.array(dtype=wp.int32),
-    diagonal_top: wp.array(dtype=wp.float64),
+    diagonal: wp.array(dtype=wp.float64),
 ):
     """Launch [frames], after the measuring pass ``pass_index[0]``: the stop test and the frame's steps ``t``.
 
@@ -450,14 +454,14 @@ def solve_frames(
     test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the scaled ones
     (``stepping``: the frames to resolve). ``rhs``: ``2 k`` a frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]: the frame's error;
     ``assigned`` [frames * k]: ``T_c + λ s_c`` (a frame that fell back: ``T_c``, it takes no such step).
-    ``stage``, ``solved``, ``diagonal_top``: the joint solve, by a thread or a block a frame (:func:`frame_system`)."""
+    ``stage``, ``solved``, ``diagonal``: the joint solve, by a thread or a block a frame (:func:`frame_system`)."""
     f = wp.tid()
     p = pass_index[0]
     if (p > 0 or resolve != 0) and stepping[f] == 0:  # stopped earlier (or, resolving, not to resolve): as it is
         return
     if frame_system(stage, cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
                     paper_denominator, jacobian, paper, joint, p, f, k, shells, rhs, shell_sums, shell_first,
-                    shell_now, solved, diagonal_top) == 0:
+                    shell_now, solved, diagonal) == 0:
         return
     base = f * k
     sb = f * 3 * shells
