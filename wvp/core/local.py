@@ -130,8 +130,7 @@ class _FrameList:
         self.capacity, self.entries, self.device = capacity, frames, device
 
     def begin(self, F: int) -> None:
-        """A chunk of ``F`` frames starts on every frame."""
-        wp.copy(self.frames, self.every)
+        """A chunk of ``F`` frames starts on every frame (the list is every frame but inside :meth:`passes`)."""
         self.entries = F
 
     def passes(self, stepping: wp.array, any_active: wp.array, F: int, next_pass) -> None:
@@ -163,7 +162,7 @@ class _FrameList:
             wp.capture_while(any_active, next_pass)
         finally:
             self.entries = F
-        wp.copy(self.frames, self.every)  # every frame again, for what reads the list between chunks
+            wp.copy(self.frames, self.every)  # every frame again: the next chunk, and what reads it between
 
 
 class Local(Schedule):
@@ -242,7 +241,7 @@ class Local(Schedule):
         self.p, self.base = z((F, S), wp.vec3), z((F, S), wp.vec3)
         self.retry, self.halvings, self.stepping, self.fallback, self.whole = (z(F, wp.int32) for _ in range(5))
         # the resolve works on the frames whose directions the safeguard scaled (``clk.scaled_weights``): they
-        # are its "stepping" frames, with a pass index that is never 0 (``clk.frame_live``'s first-pass clause)
+        # are its "stepping" frames, with a pass index that is never 0 (``clk.live_frame``'s first-pass clause)
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
         self.live_list = _FrameList(F, COMPACT_FRAMES if self.tiled else 0, dev)
         self.g = z((F, S), wp.vec3)

@@ -60,24 +60,17 @@ def grouped_entry(i: int, j: int, entries: int) -> int:
 
 
 @wp.func
-def frame_live(stepping: wp.array(dtype=wp.int32), pass_index: wp.array(dtype=wp.int32), f: int) -> bool:
-    """Frame ``f`` is worked on in this pass: the first pass, or it steps again (``stepping``, set by the last
-    stop test, :func:`wvp.kernels.cluster_solve.solve_frames`). A frame that stopped does not move again, so its
-    sums, error and assigned volumes stay as its last stop test left them."""
-    return pass_index[0] == 0 or stepping[f] != 0
-
-
-
-@wp.func
 def live_frame(frames: wp.array(dtype=wp.int32), stepping: wp.array(dtype=wp.int32),
                pass_index: wp.array(dtype=wp.int32), fj: int) -> int:
-    """The frame a per-pass launch's frame entry ``fj`` works on, or -1: ``frames[fj]`` (the launch's frame
-    list, :func:`list_frames`: every frame in order, or the frames still stepping, -1 past them) where
-    :func:`frame_live`."""
+    """The frame a per-pass launch's frame entry ``fj`` works on, or -1: ``f = frames[fj]`` (the launch's frame
+    list, :func:`list_frames`: every frame in order, or the frames still stepping, -1 past them) where it is
+    worked on in this pass: the first pass, or it steps again (``stepping``, set by the last stop test,
+    :func:`wvp.kernels.cluster_solve.solve_frames`). A frame that stopped does not move again, so its sums,
+    error and assigned volumes stay as its last stop test left them."""
     f = frames[fj]
     if f < 0:  # past the list's end (stepping[-1] is not to be read)
         return -1
-    if frame_live(stepping, pass_index, f):
+    if pass_index[0] == 0 or stepping[f] != 0:
         return f
     return -1
 
@@ -111,6 +104,7 @@ def list_frames(stepping: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int
     f = wp.tid()
     if stepping[f] != 0:
         frames[wp.atomic_add(count, 0, 1)] = f
+
 
 @wp.kernel
 def clear_sums(

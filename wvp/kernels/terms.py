@@ -266,26 +266,19 @@ NORMAL_RESOLUTION = wp.constant(tol.normal_resolution)
 
 
 @wp.func
-def normal_resolved(n: wp.vec3, ra: wp.vec3, rb: wp.vec3, rc: wp.vec3) -> bool:
+def normal_resolved(n: Any, ra: Any, rb: Any, rc: Any) -> bool:
     """Whether the input triangle ``(ra, rb, rc)``'s normal ``n = (rb − ra) × (rc − ra)`` is more than float32
     rounding: ``|n|² > (NORMAL_RESOLUTION · m)² · 2 (|rb − ra|² + |rc − ra|²)``, ``m`` the largest
     ``|coordinate|``. Where it is not (a triangle the deformer collapsed, e.g. on the inside of a deep bend),
     its direction is the rounding's, and a no-flip bound against it would hold its corners back at random:
     such a triangle sets no bound, as a folded one sets none. The bound functions test it only where they
-    found a bound (it is rare, and the test is not free on a GPU)."""
+    found a bound (it is rare, and the test is not free on a GPU). ``vec3`` or ``vec3d`` (the coordinates are
+    float32 data all the same), in that precision."""
     e1 = rb - ra
     e2 = rc - ra
-    m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc))) * float(NORMAL_RESOLUTION)
-    return wp.dot(n, n) > m * m * 2.0 * (wp.dot(e1, e1) + wp.dot(e2, e2))
-
-
-@wp.func
-def normal_resolved(n: wp.vec3d, ra: wp.vec3d, rb: wp.vec3d, rc: wp.vec3d) -> bool:  # noqa: F811 (a Warp overload)
-    """:func:`normal_resolved` in float64 (the coordinates are float32 data all the same)."""
-    e1 = rb - ra
-    e2 = rc - ra
-    m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc))) * wp.float64(NORMAL_RESOLUTION)
-    return wp.dot(n, n) > m * m * wp.float64(2.0) * (wp.dot(e1, e1) + wp.dot(e2, e2))
+    m = wp.max(wp.max(wp.max(wp.abs(ra)), wp.max(wp.abs(rb))), wp.max(wp.abs(rc)))
+    m = m * type(m)(NORMAL_RESOLUTION)
+    return wp.dot(n, n) > m * m * type(m)(2.0) * (wp.dot(e1, e1) + wp.dot(e2, e2))
 
 
 @wp.func
