@@ -33,6 +33,7 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
+from . import occupancy_kernel
 from .cluster import GROUP, grouped_entry, live_frame, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
@@ -90,7 +91,7 @@ def triangle_entry(
     return wp.vec2d(vol, diag / wp.float64(6.0))
 
 
-@wp.kernel
+@occupancy_kernel(4)  # at most 64 registers a thread
 def tile_triangle_terms(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),

@@ -122,33 +122,55 @@ def measure(
 
 
 @wp.func
+def input_point(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, i: int) -> wp.vec3:
+    """Input point ``i`` at frame ``f`` of ``reference`` ([frames, slots] when ``frame_major``, else [slots,
+    frames])."""
+    if frame_major != 0:
+        return reference[f, i]
+    return reference[i, f]
+
+
+@wp.func
 def input_normal(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
                  stepping: int, same_as_input: int) -> wp.vec3:
-    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` from ``reference`` ([frames, slots]
-    when ``frame_major``, else [slots, frames]) for :func:`triangle_step_terms`: read only for a ``stepping``
-    cell whose points are not the input (``same_as_input`` 0: after the first pass), zero otherwise, so the
-    first pass's cubic reads no reference points."""
+    """The input triangle's normal ``(rb - ra) × (rc - ra)`` at frame ``f`` (:func:`input_point`) for
+    :func:`triangle_step_terms`: read only for a ``stepping`` cell whose points are not the input
+    (``same_as_input`` 0: after the first pass), zero otherwise, so the first pass's cubic reads no reference
+    points."""
     if stepping == 0 or same_as_input != 0:
         return wp.vec3()
-    if frame_major != 0:
-        ra = reference[f, ia]
-        return wp.cross(reference[f, ib] - ra, reference[f, ic] - ra)
-    ra = reference[ia, f]
-    return wp.cross(reference[ib, f] - ra, reference[ic, f] - ra)
+    ra = input_point(reference, frame_major, f, ia)
+    return wp.cross(input_point(reference, frame_major, f, ib) - ra, input_point(reference, frame_major, f, ic) - ra)
+
+
+@wp.func
+def input_resolved(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int,
+                   ic: int) -> bool:
+    """:func:`wvp.kernels.terms.normal_resolved` of the input triangle ``(ia, ib, ic)`` at frame ``f``, read
+    from ``reference`` (:func:`input_point`). :func:`triangle_step_terms` calls it only where it found a bound,
+    so the input points are loaded there, and no register holds them through the rest of the triangle's
+    terms."""
+    ra = input_point(reference, frame_major, f, ia)
+    rb = input_point(reference, frame_major, f, ib)
+    rc = input_point(reference, frame_major, f, ic)
+    return normal_resolved(wp.cross(rb - ra, rc - ra), ra, rb, rc)
 
 
 @wp.func
 def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
-                        r: wp.vec3, o: wp.vec3d, stepping: int, t_lin: wp.float64, same_as_input: int):
+                        reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
+                        o: wp.vec3d, stepping: int, t_lin: wp.float64, same_as_input: int):
     """One triangle's share of its shell's exact step along ``d``: ``(c₁, c₂, c₃, |c₀|)``
     (:func:`cubic_triangle`, points relative to ``o``; each triangle's terms in float32, as the measuring
     passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip bounds
-    ``(t⁻, t⁺)`` against the input triangle's normal ``r`` (:func:`input_normal`; :func:`flip_bounds`) and the factor they allow its
-    corners for the linear step ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`,
-    its horizon ``tol.flip_horizon × |t_lin|``);
-    ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the first pass), so its normal is
-    the reference's and ``r`` is not read. A cell that does not step (the first pass covers every cell for
-    its float32 floor) needs ``|c₀|`` alone, formed as below, and gets only that."""
+    ``(t⁻, t⁺)`` against the input triangle's normal (:func:`input_normal`: triangle ``(ia, ib, ic)`` of
+    ``reference`` at frame ``f``; :func:`flip_bounds`) and the factor they allow its corners for the linear step
+    ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`, its horizon
+    ``tol.flip_horizon × |t_lin|``; a bound nearer than that only where the input triangle is resolved,
+    :func:`input_resolved`); ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the
+    first pass), so its normal is the reference's and ``reference`` is read only for the resolution test. A
+    cell that does not step (the first pass covers every cell for its float32 floor) needs ``|c₀|`` alone,
+    formed as below, and gets only that."""
     o32 = wp.vec3(o)
     a = pa - o32
     bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
@@ -158,7 +180,7 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
         return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(wp.abs(c0))), bounds, phi
     n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
     cubic = cubic_from_motion(a, da, n0, m1, m2)
-    rn = r
+    rn = input_normal(reference, frame_major, f, ia, ib, ic, stepping, same_as_input)
     if same_as_input:
         rn = n0  # the first pass measures the input itself
     side = float(wp.sign(t_lin))
@@ -166,7 +188,7 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side, horizon)
     # a bound nearer than the horizon: a real one? (nested: Warp evaluates both operands of `and`)
     if wp.min(-bounds[0], bounds[1]) < wp.float64(horizon):  # noqa: SIM102
-        if not normal_resolved(rn, pa, pb, pc):  # collapsed in the input (the points stand in for it)
+        if not input_resolved(reference, frame_major, f, ia, ib, ic):  # collapsed in the input
             bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
@@ -255,8 +277,7 @@ def cubic(
         terms, bounds, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-            input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), origin[shell], stepping,
-            coefficient[cell], every_frame)
+            reference, 1, f, ia, ib, ic, origin[shell], stepping, coefficient[cell], every_frame)
         if stage == 0 and phi < 1.0:
             lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
     base = cell * CUBIC_TERMS

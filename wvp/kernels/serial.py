@@ -12,7 +12,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
-from .correction import add_cubic, input_normal, lower_factors, stage_cell, stepped_point, triangle_step_terms
+from .correction import add_cubic, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import slot_deformation
 from .layout import displaced_point, gathered_point
 from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
@@ -191,8 +191,7 @@ def serial_cubic(
             terms, bounds, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
-                input_normal(reference, 1, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin,
-                every_frame)
+                reference, 1, f, ia, ib, ic, o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])

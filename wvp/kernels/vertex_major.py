@@ -37,7 +37,8 @@ choices and their measurements: docs/performance.md.
 import warp as wp
 
 from ..slots import RING_START
-from .correction import add_cubic, input_normal, stage_cell, triangle_step_terms
+from . import occupancy_kernel
+from .correction import add_cubic, stage_cell, triangle_step_terms
 from .deformation import slot_deformation
 from .terms import deformation_weight, denominator_term, fan_triangle, gradient, triangle_volume6
 
@@ -259,7 +260,7 @@ def measure(
                      gradient_scale, gradients, volume3, denominator)
 
 
-@wp.kernel
+@occupancy_kernel(4)  # at most 64 registers a thread
 def cubic(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3h),
@@ -311,7 +312,7 @@ def cubic(
                 wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
                 wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
                 wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
-                input_normal(reference, 0, f, ia, ib, ic, stepping, every_frame), o, stepping, t_lin, every_frame)
+                reference, 0, f, ia, ib, ic, o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
             high = wp.min(high, bounds[1])
