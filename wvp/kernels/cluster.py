@@ -28,6 +28,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
+from . import occupancy_kernel
 from .correction import FLIP_HORIZON
 from .terms import cone_volume, flip_bounds, normal_motion, normal_resolved, prism_volume, side_bound
 from .volume import BLOCK
@@ -254,7 +255,7 @@ def triangle_bound(
     return b[1]
 
 
-@wp.kernel
+@occupancy_kernel(5)  # at most 51 registers a thread
 def step_bounds(
     input_points: wp.array2d(dtype=wp.vec3),
     points: wp.array2d(dtype=wp.vec3),
@@ -416,7 +417,7 @@ def trust_region(longest: wp.array(dtype=wp.float32), retry: wp.array(dtype=wp.i
             whole[f] = wp.where(top > radius[f], -1, 0)
 
 
-@wp.kernel
+@occupancy_kernel(5)  # at most 51 registers a thread
 def apply_step(
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),

@@ -91,7 +91,7 @@ def triangle_entry(
     return wp.vec2d(vol, diag / wp.float64(6.0))
 
 
-@occupancy_kernel(4)  # at most 64 registers a thread
+@occupancy_kernel(5)  # at most 51 registers a thread
 def tile_triangle_terms(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
