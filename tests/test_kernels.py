@@ -234,3 +234,25 @@ def test_degenerate_reference_triangle_gives_identity(device):
     q = wvp.deformation_gradients(pts, pts * 2.0, topo, device=device)
     np.testing.assert_allclose(q[0, 0], np.eye(3), atol=1e-6)
     np.testing.assert_allclose(q[0, 1], 2.0 * np.eye(3), atol=1e-5)
+
+
+def test_register_bench_sees_the_occupancy_bounds():
+    """``wvp bench registers`` (NVRTC, no GPU): every kernel of ``vertex_major`` is listed, ``vm.cubic`` keeps to
+    the 64 registers of ``occupancy_kernel(4)`` (76 without it), and the blocks-an-SM arithmetic."""
+    import warp as wp
+
+    from wvp.bench.registers import bench_registers, blocks_per_sm
+    from wvp.kernels import vertex_major as vm
+
+    assert [blocks_per_sm(r) for r in (94, 80, 76, 64, 48)] == [2, 3, 3, 4, 5]
+    assert blocks_per_sm(96, threads=128) == 5 and (blocks_per_sm(32), blocks_per_sm(32, arch=89)) == (8, 6)
+    if "launch_bounds" not in __import__("inspect").signature(wp.kernel).parameters:
+        pytest.skip("this Warp has no launch_bounds")
+    try:
+        rows = bench_registers(modules=["vertex_major"], arch=90)
+    except RuntimeError as exc:
+        pytest.skip(str(exc))  # a Warp built without CUDA
+    by_kernel = {r["kernel"]: r for r in rows}
+    assert set(by_kernel) == {k.key for k in vars(vm).values() if isinstance(k, wp.Kernel)}
+    assert by_kernel["cubic"]["registers"] <= 64 and by_kernel["cubic"]["blocks_per_sm"] == 4
+    assert all(r["registers"] > 0 and r["local_bytes"] >= 0 for r in rows)

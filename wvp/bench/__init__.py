@@ -11,6 +11,7 @@ Benchmarks measure and print; they never assert. Every table says the device it 
     wvp bench local …                    # see wvp.bench.local
     wvp bench batch …                    # see wvp.bench.batch (wvp[dask])
     wvp bench thesis [--quick] --out DIR # the thesis's Ch. 5 with figures: see wvp.bench.thesis
+    wvp bench registers [--arch 90]      # registers / local memory of every CUDA kernel, no GPU needed
 """
 
 from __future__ import annotations
@@ -69,12 +70,14 @@ def main(argv=None) -> int:
                    add_help=False)
     sub.add_parser("thesis", help="the thesis's Ch. 5 figures with wvp's numbers: report.md, report.json, PNGs "
                    "(see wvp.bench.thesis)", add_help=False)
+    sub.add_parser("registers", help="registers and local memory a thread of every CUDA kernel, compiled with "
+                   "NVRTC, no GPU needed (see wvp.bench.registers)", add_help=False)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "batch":
         from .batch import run
 
         return int(run(argv[1:]) or 0)
-    if argv and argv[0] in ("opencl", "usd", "cluster", "local", "thesis"):
+    if argv and argv[0] in ("opencl", "usd", "cluster", "local", "thesis", "registers"):
         if argv[0] == "opencl":
             from .opencl import run
         elif argv[0] == "cluster":
@@ -83,6 +86,8 @@ def main(argv=None) -> int:
             from .local import main as run
         elif argv[0] == "thesis":
             from .thesis import main as run
+        elif argv[0] == "registers":
+            from .registers import main as run
         else:
             from .usd import run
         return int(run(argv[1:]) or 0)
