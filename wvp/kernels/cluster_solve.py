@@ -181,6 +181,14 @@ def changed(share: wp.float64) -> wp.float64:
 
 
 @wp.func
+def steps_a_vertex(d: wp.float64, top: wp.float64) -> bool:
+    """Whether a cluster whose ``J_cc`` is ``d`` steps any vertex (wvp mode): ``|d| > 1e-12 · top``, ``top`` the
+    frame's largest ``|J_cc|`` (none does when every ``J_cc`` is 0). Else it is dead, left to the shell-level
+    term."""
+    return wp.abs(d) > wp.float64(1.0e-12) * top
+
+
+@wp.func
 def prepare_system(
     cluster_volume: wp.array(dtype=wp.float64),
     target: wp.array(dtype=wp.float64),
@@ -193,11 +201,11 @@ def prepare_system(
     k: int,
     rhs: wp.array(dtype=wp.float64),
     diagonal: wp.array(dtype=wp.float64),
-) -> wp.float64:
+):
     """Frame ``f``'s system before its solve: the right-hand sides ``r`` (rhs entries ``0 … k−1``) and the shares
     ``s`` (``k … 2k−1``), a dead cluster's (one that steps no vertex) zeroed and, joint, its row and column of
-    ``J`` made the identity's; returns the largest ``|J_cc|`` (0 in paper mode), and keeps ``J``'s diagonal as
-    measured in ``diagonal`` [frames k] (wvp mode) for :func:`finish_system`'s diagonal solve. Then the joint solve
+    ``J`` made the identity's; keeps ``J``'s diagonal as measured in ``diagonal`` [frames k] (wvp mode) for
+    :func:`finish_system`'s diagonal solve. Then the joint solve
     (:func:`solve_in_place` or :func:`tile_joint_solve`) turns them into ``y = J⁻¹ r`` and ``z = J⁻¹ s``, and
     :func:`finish_system` does the rest: ``t = y + λ z``.
 
@@ -221,7 +229,7 @@ def prepare_system(
         if paper != 0:
             dead = not (paper_denominator[base + c] > wp.float64(0.0))
         else:
-            dead = not (wp.abs(jacobian[jb + (c * k + c) * n]) > wp.float64(1.0e-12) * top)
+            dead = not steps_a_vertex(diagonal[base + c], top)
         if dead:  # steps no vertex: left to the shell-level term
             r = wp.float64(0.0)
             sc = wp.float64(0.0)
@@ -232,7 +240,6 @@ def prepare_system(
                 jacobian[jb + (c * k + c) * n] = wp.float64(1.0)
         rhs[rb + c * n] = r
         rhs[rb + (k + c) * n] = sc
-    return top
 
 
 @wp.func
@@ -248,7 +255,6 @@ def finish_system(
     paper: int,
     joint: int,
     solved: int,
-    top: wp.float64,
     f: int,
     k: int,
     shells: int,
@@ -258,7 +264,7 @@ def finish_system(
 ):
     """Frame ``f``'s steps before the shell-level term, after :func:`prepare_system` and the joint solve
     (``solved``: it succeeded; 0 on a zero pivot, then the diagonal solve on ``J``'s diagonal as measured,
-    ``diagonal``, whichever solve failed; ``top``: what :func:`prepare_system` returned): paper mode's
+    ``diagonal``, whichever solve failed; a dead cluster, :func:`steps_a_vertex`, takes no step): paper mode's
     Eq. 4.2 (``r_c / Σ |g|²``), the diagonal solve, and ``λ_s`` into ``shell_sums[3 f shells + 2 shells + s]``,
     ``λ_s = (R_s − Σ G y) / Σ G z``."""
     base = f * k
@@ -271,9 +277,12 @@ def finish_system(
             if d > wp.float64(0.0):
                 rhs[rb + c * n] = rhs[rb + c * n] / d
     if paper == 0 and (joint == 0 or solved == 0):
+        top = wp.float64(0.0)
+        for c in range(k):
+            top = wp.max(top, wp.abs(diagonal[base + c]))
         for c in range(k):
             d = diagonal[base + c]
-            if wp.abs(d) > wp.float64(1.0e-12) * top and d != wp.float64(0.0):
+            if steps_a_vertex(d, top):
                 rhs[rb + c * n] = (target[base + c] - cluster_volume[base + c]) / d
                 rhs[rb + (k + c) * n] = share[base + c] / d
             else:
@@ -374,26 +383,22 @@ def frame_system(
     (``solved`` [frames]) and goes on from there. Returns 0 after stage 1, else 1. On an exactly zero pivot
     both fall back to the diagonal solve on that measured diagonal (the one-thread LU has by then eliminated
     part of ``J`` in place), so the two give the same steps."""
-    top = wp.float64(0.0)
     if stage != 2:
         for s in range(shells):
             v = shell_volume[f * shells + s]
             shell_now[f * shells + s] = v
             if p == 0:
                 shell_first[f * shells + s] = v
-        top = prepare_system(cluster_volume, target, share, paper_denominator, jacobian, paper, joint, f, k, rhs,
-                             diagonal)
+        prepare_system(cluster_volume, target, share, paper_denominator, jacobian, paper, joint, f, k, rhs, diagonal)
         if stage == 1:
             return 0
     ok = 1
     if stage == 2:
         ok = solved[f]
-        for c in range(k):
-            top = wp.max(top, wp.abs(diagonal[f * k + c]))
     elif paper == 0 and joint != 0:
         ok = solve_in_place(jacobian, f, rhs.shape[0] // (2 * k), k, rhs, f, 2)
     finish_system(cluster_volume, shell_volume, target, share, shell_target, cluster_shell, shell_rate,
-                  paper_denominator, paper, joint, ok, top, f, k, shells, rhs, shell_sums, diagonal)
+                  paper_denominator, paper, joint, ok, f, k, shells, rhs, shell_sums, diagonal)
     return 1
 
 
