@@ -246,6 +246,8 @@ def test_register_bench_sees_the_occupancy_bounds():
 
     assert [blocks_per_sm(r) for r in (94, 80, 76, 64, 48)] == [2, 3, 3, 4, 5]
     assert blocks_per_sm(96, threads=128) == 5 and (blocks_per_sm(32), blocks_per_sm(32, arch=89)) == (8, 6)
+    with pytest.raises(RuntimeError, match="no module nope in wvp.kernels"):
+        bench_registers(modules=["nope"])
     if "launch_bounds" not in __import__("inspect").signature(wp.kernel).parameters:
         pytest.skip("this Warp has no launch_bounds")
     try:

@@ -84,13 +84,18 @@ def _kernel_modules() -> list[str]:
 def bench_registers(*, modules=None, arch: int = 90) -> list[dict]:
     """One row per CUDA kernel (forward) of ``modules`` (names in :mod:`wvp.kernels`; default all):
     ``module, kernel, registers, local_bytes, blocks_per_sm`` (of 256 threads), compiled for ``arch``.
-    Raises RuntimeError where this Warp cannot compile CUDA."""
+    Raises RuntimeError for a name that is not such a module, and where this Warp cannot compile CUDA."""
     import warp as wp
 
+    known = _kernel_modules()
+    unknown = sorted(set(modules or ()) - set(known))
+    if unknown:
+        raise RuntimeError(f"wvp bench registers: no module {', '.join(unknown)} in wvp.kernels "
+                           f"(its modules: {', '.join(known)})")
     wp.init()
     rows = []
     with tempfile.TemporaryDirectory(prefix="wvp-registers-") as tmp:
-        for name in modules or _kernel_modules():
+        for name in modules or known:
             module = importlib.import_module(f"wvp.kernels.{name}")
             if not any(isinstance(v, wp.Kernel) for v in vars(module).values()):
                 continue  # device functions only (terms, …)
