@@ -41,3 +41,13 @@ def numpy_triangle_volumes(points, tris):
     p = np.asarray(points, np.float64)
     a, b, c = p[:, tris[:, 0]], p[:, tris[:, 1]], p[:, tris[:, 2]]
     return np.einsum("fti,fti->ft", a, np.cross(b, c)) / 6.0
+
+
+def one_ulp_nudge(frames, seed=0):
+    """float32 ``frames`` with about half of their coordinates moved by one float32 ulp, up or down at random
+    (a change below the input's resolution, for continuity tests)."""
+    rng = np.random.default_rng(seed)
+    nudged = frames.copy()
+    pick = rng.random(nudged.shape) < 0.5
+    nudged[pick] = np.nextafter(nudged[pick], np.where(rng.random(pick.sum()) < 0.5, np.inf, -np.inf).astype(np.float32))
+    return nudged

@@ -4,6 +4,7 @@ safeguard and the float32 floor, against NumPy float64 on closed and open meshes
 import numpy as np
 import pytest
 import warp as wp
+from conftest import one_ulp_nudge
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -254,10 +255,7 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(method):
     pts, counts, idx = capped_cylinder(32, 48)
     topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
     frames = lbs_bend(pts, frames=7, pivot="axis").astype(np.float32)
-    rng = np.random.default_rng(0)
-    nudged = frames.copy()
-    pick = rng.random(nudged.shape) < 0.5
-    nudged[pick] = np.nextafter(nudged[pick], np.where(rng.random(pick.sum()) < 0.5, np.inf, -np.inf).astype(np.float32))
+    nudged = one_ulp_nudge(frames)
     vc = wvp.VolumeCorrector(topo, pts, settings=wvp.CorrectionSettings(method=method), max_frames=len(frames))
     base = vc.correct(frames).points.copy()
     assert np.abs(vc.correct(nudged).points - base).max() <= 2e-5 * np.abs(base - frames).max()

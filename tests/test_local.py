@@ -6,6 +6,7 @@ import argparse
 import numpy as np
 import pytest
 import warp as wp
+from conftest import one_ulp_nudge
 
 import wvp
 from wvp import cluster as cl
@@ -822,10 +823,7 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(elbow):
     frames = frames.astype(np.float32)
     settings = wvp.CorrectionSettings(method="local", clusters=14)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
-    rng = np.random.default_rng(0)
-    nudged = frames.copy()
-    pick = rng.random(nudged.shape) < 0.5
-    nudged[pick] = np.nextafter(nudged[pick], np.where(rng.random(pick.sum()) < 0.5, np.inf, -np.inf).astype(np.float32))
+    nudged = one_ulp_nudge(frames)
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     base = vc.correct(frames).points.copy()
     moved = vc.correct(nudged)
