@@ -151,6 +151,22 @@ def test_vertex_major_measure_matches_oracle(device):
             np.testing.assert_allclose(g[f], g64[f], rtol=1e-3, atol=1e-3 * np.abs(g64[f]).max())
 
 
+def test_vertex_major_rejects_a_strided_chunk(device):
+    """The vertex-major cubic pass reads its arrays by one element index (``kernels.access``): a chunk that is a
+    strided view is a clear error, not a misread."""
+    import warp as wp
+
+    from wvp import VolumeCorrector
+
+    pts, counts, idx = capped_cylinder(8, 6)
+    topo = wvp.Topology.from_faces(counts, idx)
+    vc = VolumeCorrector(topo, pts, device=device, max_frames=4, schedule="vertex")
+    x = vc.upload(np.broadcast_to(pts, (4, len(pts), 3)))
+    wide = wp.zeros((x.shape[0], 2 * x.shape[1]), dtype=wp.vec3, device=device)
+    with pytest.raises(ValueError, match="contiguous"):
+        vc.correct_slots(wide[:, : x.shape[1]], frames=4)
+
+
 def numpy_deformation_gradients(ref, pts, tris):
     def frames(p):
         e1 = p[tris[:, 1]] - p[tris[:, 0]]

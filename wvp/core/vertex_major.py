@@ -34,6 +34,9 @@ class VertexMajor(Schedule):
         self.frame_pad = 32 if self.cuda else 2
         F, S, dev = self.padded_frames(vc.max_frames), vc.dt.slot_count, vc.device
         self.capacity = F
+        if F * S >= 2**31:  # the cubic pass indexes its [slots, padded frames] arrays with int32 (kernels/access.py)
+            raise ValueError(f"max_frames={vc.max_frames} gives {F * S:,} elements per buffer on {S:,} slots, "
+                             f"more than the vertex-major schedule's 2**31 - 1: use a smaller max_frames")
         self.p_a = _zeros(F * S, wp.vec3, dev)  # flat, viewed as [slots, padded frames] per chunk
         self.g_a = _zeros(F * S, wp.vec3h, dev)
         self.factor = wp.full(F * S, 1.0, dtype=wp.float32, device=dev)  # flip_factors' per-vertex minimum
@@ -164,6 +167,8 @@ class VertexMajor(Schedule):
         """``x`` vec3 [slots, padded]; ``weight`` the weights [slots, padded] (:meth:`deformation_weights`),
         or None (the mask)."""
         vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[1]
+        if not x.is_contiguous:
+            raise ValueError(f"x must be a contiguous [slots, padded frames] array (got strides {x.strides})")
         self.x, self.F, self.padded = x, frames, padded
         self.current = self.view(self.p_a, padded)
         self.weight = vc.mask.reshape((S, 1)) if weight is None else weight

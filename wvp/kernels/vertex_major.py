@@ -38,6 +38,7 @@ import warp as wp
 
 from ..slots import RING_START
 from . import occupancy_kernel
+from .access import element, float_at, half3_at, vec3_at
 from .correction import add_cubic, stage_cell, triangle_step_terms
 from .deformation import slot_deformation
 from .terms import deformation_weight, denominator_term, fan_triangle, gradient, triangle_volume6
@@ -284,8 +285,9 @@ def cubic(
     """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too): triangle chunk ``c``
     (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
     ``d = gradient_scale · w ĝ`` (the host passes ``L²``), ``reference`` the input points. One atomic per sum,
-    chunk and frame. Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive
-    frames)."""
+    chunk and frame. ``points``, ``gradients`` and ``weight`` must be contiguous: a corner's three reads share
+    one element index (:mod:`wvp.kernels.access`). Launch ``[triangle slots / CHUNK, padded frames]``
+    (consecutive threads are consecutive frames)."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
     cell = f * shell_count + shell
@@ -300,6 +302,8 @@ def cubic(
     acc = wp.vec4d()
     low = wp.float64(-1.0e300)
     high = wp.float64(1.0e300)
+    frames = points.shape[1]
+    weight_frames = weight.shape[1]
     start = c * CHUNK
     for k in range(start, start + CHUNK):
         tri = triangles[k]
@@ -307,11 +311,14 @@ def cubic(
             ia = tri[0]
             ib = tri[1]
             ic = tri[2]
+            ea = element(ia, f, frames)
+            eb = element(ib, f, frames)
+            ec = element(ic, f, frames)
             terms, bounds, phi = triangle_step_terms(
-                column(points, ia, f), column(points, ib, f), column(points, ic, f),
-                wp.vec3(gradients[ia, f]) * (gradient_scale * weight[ia, wf]),
-                wp.vec3(gradients[ib, f]) * (gradient_scale * weight[ib, wf]),
-                wp.vec3(gradients[ic, f]) * (gradient_scale * weight[ic, wf]),
+                vec3_at(points, ea), vec3_at(points, eb), vec3_at(points, ec),
+                wp.vec3(half3_at(gradients, ea)) * (gradient_scale * float_at(weight, element(ia, wf, weight_frames))),
+                wp.vec3(half3_at(gradients, eb)) * (gradient_scale * float_at(weight, element(ib, wf, weight_frames))),
+                wp.vec3(half3_at(gradients, ec)) * (gradient_scale * float_at(weight, element(ic, wf, weight_frames))),
                 reference, 0, f, ia, ib, ic, o, stepping, t_lin, every_frame)
             acc += terms
             low = wp.max(low, bounds[0])
