@@ -343,7 +343,12 @@ def _solve_terms(coeff: wp.array2d(dtype=wp.float64), out: wp.array2d(dtype=wp.f
     i = wp.tid()
     out[i, 0] = tk.exact_step(coeff[i, 0], coeff[i, 1], coeff[i, 2], coeff[i, 3], coeff[i, 4], coeff[i, 5],
                               wp.float64(0.5))
-    out[i, 1] = wp.float64(tk.step_factor(coeff[i, 4], coeff[i, 5], coeff[i, 6], wp.float64(0.5)))
+    reach = float(tk.NO_REACH)  # the bound on the step's side, as a float32 reach
+    if coeff[i, 6] > wp.float64(0.0) and coeff[i, 5] < wp.float64(1.0e300):
+        reach = float(coeff[i, 5])
+    elif coeff[i, 6] < wp.float64(0.0) and coeff[i, 4] > wp.float64(-1.0e300):
+        reach = float(-coeff[i, 4])
+    out[i, 1] = wp.float64(tk.reach_factor(reach, coeff[i, 6], 0.5))
 
 
 def _exact_inputs():
@@ -359,7 +364,7 @@ def _exact_inputs():
 def test_exact_step_terms_match_float64(device):
     """cubic_triangle against an interpolated float64 det(a + t da, …), cubic_cap against its expansion,
     flip_bounds against numpy.roots of the interpolated r·n(t), exact_step against numpy.roots of the cubic,
-    and step_factor against its formula, on random inputs."""
+    and reach_factor against its formula, on random inputs."""
     (a, b, c, da, db, dc), coeff = _exact_inputs()
     arrays = [wp.array(x, dtype=wp.vec3d, device=device) for x in (a, b, c, da, db, dc)]
     cubic = wp.zeros(N, dtype=wp.vec4d, device=device)

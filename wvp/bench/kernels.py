@@ -268,7 +268,7 @@ def bench_passes(*, sizes=((128, 600),), frames=None, devices=None, repeat=20, o
             passes = {"measure": partial(sched.launch_measure, points, weight),
                       "volume": sched.measure_volume,
                       "cubic": partial(sched.launch_cubic, 0, False),
-                      "apply_step": partial(sched.launch_apply, points, weight)}
+                      "apply_step": partial(sched.launch_apply, points)}
             for name, run in passes.items():
                 us = _time(run, repeat=repeat, device=dev) * 1e6 / F
                 rows.append({"device": dev, "device_name": _device_name(dev), "model": f"{seg}x{rings}",

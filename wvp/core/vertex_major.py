@@ -3,7 +3,8 @@ for large meshes. Its kernels and their thread layout are in :mod:`wvp.kernels.v
 
 Arrays are ``[slots, padded frames]`` (frames padded to whole warps on CUDA, to pairs on the CPU; padding
 frames hold zeros and never step). The measuring pass stores the step direction in float16, scaled to the
-rest pose's mean edge length ``L`` (``g / L²``); the volume and the denominator use the float32 gradients,
+rest pose's mean edge length ``L`` and weighted (``w g / L²``), so the later passes read no weights; the
+volume and the denominator use the float32 gradients,
 and the cubic pass reads the stored direction, so the exact step solves for the direction the points move
 along, rounding included.
 """
@@ -46,6 +47,7 @@ class VertexMajor(Schedule):
         # against a fixed reference the DG kernels are vertex-major; pose to pose they are the frame-major ones
         self.frame_major_weights = vc.settings.reference == "previous"
         self.frame_major_points = _zeros((F, S), wp.vec3, dev) if deformation and self.frame_major_weights else None
+        self.unit_weight = wp.full((1, S), 1.0, dtype=wp.float32, device=dev)
         self.chunk_shell = wp.array(vc.dt.layout.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=dev)
 
     # -- launch geometry ---------------------------------------------------------------------------------
@@ -81,17 +83,17 @@ class VertexMajor(Schedule):
                   block_dim=vm.MEASURE_BLOCK_DIM, device=vc.device)
         vc.cap_volume_terms(points.transpose((1, 0)), self.F)
 
-    def launch_apply(self, points: wp.array, weight: wp.array, from_input: bool = False) -> None:
-        """One step ``points += t d`` in place, or ``points = x + t d`` from the input (arrays as in
-        :meth:`launch_measure`)."""
+    def launch_apply(self, points: wp.array, from_input: bool = False) -> None:
+        """One step ``points += t d`` in place, or ``points = x + t d`` from the input (``points`` as in
+        :meth:`launch_measure`; the stored directions carry the weights)."""
         vc, padded = self.vc, points.shape[1]
         wp.launch(vm.apply_step, dim=points.shape,
-                  inputs=[self.x, self.view(self.g_a, padded), vc.coefficient, weight, self.chunk_shell,
+                  inputs=[self.x, self.view(self.g_a, padded), vc.coefficient, self.chunk_shell,
                           vc.shell_count, self.length_scale, 1 if from_input else 0],
                   outputs=[points], device=vc.device)
 
     def step(self, from_input: bool) -> None:
-        self.launch_apply(self.current, self.weight, from_input)
+        self.launch_apply(self.current, from_input)
 
     def source(self, first: bool) -> wp.array:
         """The points a pass reads: the input on the first pass (nothing is copied before it), else the moved
@@ -112,7 +114,7 @@ class VertexMajor(Schedule):
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
         wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
-                  inputs=[self.source(first), self.view(self.g_a, padded), self.weight, self.x, dt.triangle_slots,
+                  inputs=[self.source(first), self.view(self.g_a, padded), self.x, dt.triangle_slots,
                           dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
                   outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
@@ -128,9 +130,9 @@ class VertexMajor(Schedule):
 
     def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
-        grads = self.view(self.g_a, self.padded)
-        self.vc.cap_cubic(self.source(first).transpose((1, 0)), grads.transpose((1, 0)),
-                          self.weight.transpose((1, 0)), self.length_scale**2, self.padded)
+        grads = self.view(self.g_a, self.padded)  # the weights are in them: unit weights here
+        self.vc.cap_cubic(self.source(first).transpose((1, 0)), grads.transpose((1, 0)), self.unit_weight,
+                          self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
 

@@ -30,6 +30,11 @@ def float_at(values: wp.array2d(dtype=wp.float32), e: int) -> float:
     """Element ``e`` (row-major) of the contiguous ``values``."""
 
 
+@wp.func_native(_READ.format(t="wp::vec3i"))
+def vec3i_at(values: wp.array(dtype=wp.vec3i), e: int) -> wp.vec3i:
+    """Element ``e`` of the contiguous 1-D ``values`` (a triangle's three slots)."""
+
+
 @wp.func
 def element(row: int, column: int, columns: int) -> int:
     """``row · columns + column``: the element index of ``(row, column)`` in a contiguous ``[·, columns]``

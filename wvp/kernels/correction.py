@@ -21,6 +21,7 @@ from ..tolerances import BLOCK_DIM, tol
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
+    NO_REACH,
     add_cap_terms,
     cap_volume,
     cubic_cap,
@@ -31,8 +32,9 @@ from .terms import (
     normal_motion,
     normal_resolved,
     paper_step,
-    side_bound,
-    step_factor,
+    reach_bounds,
+    reach_factor,
+    side_reach,
     triangle_volume6,
 )
 
@@ -40,8 +42,10 @@ assert BLOCK_DIM == 256
 
 #: The safeguard's margin (``tol.flip_margin``): a factor of the way to the step that would fold a triangle.
 FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
+#: The same margin in float32, for the per-triangle factors (``terms.reach_factor``).
+FLIP_MARGIN32 = wp.constant(float(tol.flip_margin))
 #: The safeguard's horizon (``tol.flip_horizon``), in linear steps: no root is solved for a triangle that
-#: provably cannot fold within it (``terms.side_bound``).
+#: provably cannot fold within it (``terms.side_reach``).
 FLIP_HORIZON = wp.constant(wp.float64(tol.flip_horizon))
 
 #: The exact step's sums per cell, ``cubic_sum[4 cell + q]``: ``(c₁, c₂, c₃, Σ|c₀|)`` (6 × the volume's
@@ -162,37 +166,37 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
                         o: wp.vec3d, stepping: int, t_lin: wp.float64, same_as_input: int):
     """One triangle's share of its shell's exact step along ``d``: ``(c₁, c₂, c₃, |c₀|)``
     (:func:`cubic_triangle`, points relative to ``o``; each triangle's terms in float32, as the measuring
-    passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip bounds
-    ``(t⁻, t⁺)`` against the input triangle's normal (:func:`input_normal`: triangle ``(ia, ib, ic)`` of
-    ``reference`` at frame ``f``; :func:`flip_bounds`) and the factor they allow its corners for the linear step
-    ``t_lin`` (:func:`step_factor`), on the step's side only (:func:`side_bound`, its horizon
-    ``tol.flip_horizon × |t_lin|``; a bound nearer than that only where the input triangle is resolved,
-    :func:`input_resolved`); ``(∓1e300)`` and 1 otherwise. ``same_as_input``: the points are the input (the
-    first pass), so its normal is the reference's and ``reference`` is read only for the resolution test. A
-    cell that does not step (the first pass covers every cell for its float32 floor) needs ``|c₀|`` alone,
-    formed as below, and gets only that."""
+    passes' volume terms, for the kernels to sum in float64); for a ``stepping`` shell also its no-flip reach
+    on the step's side (the side of the linear step ``t_lin``; :func:`side_reach`, its horizon
+    ``tol.flip_horizon × |t_lin|``) against the input triangle's normal (:func:`input_normal`: triangle
+    ``(ia, ib, ic)`` of ``reference`` at frame ``f``), a reach nearer than the horizon only where the input
+    triangle is resolved (:func:`input_resolved`), and the factor it allows its corners (:func:`reach_factor`);
+    ``NO_REACH`` and 1 otherwise. A thread keeps the least reach of its triangles and turns it into the cell's
+    bounds once (:func:`reach_bounds`). ``same_as_input``: the points are the input (the first pass), so its
+    normal is the reference's and ``reference`` is read only for the resolution test. A cell that does not step
+    (the first pass covers every cell for its float32 floor) needs ``|c₀|`` alone, formed as below, and gets
+    only that."""
     o32 = wp.vec3(o)
     a = pa - o32
-    bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    reach = float(NO_REACH)
     phi = float(1.0)
     if stepping == 0:
         c0 = wp.dot(a, wp.cross((pb - o32) - a, (pc - o32) - a))
-        return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(wp.abs(c0))), bounds, phi
+        return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(wp.abs(c0))), reach, phi
     n0, m1, m2 = normal_motion(a, pb - o32, pc - o32, da, db, dc)
     cubic = cubic_from_motion(a, da, n0, m1, m2)
     rn = input_normal(reference, frame_major, f, ia, ib, ic, stepping, same_as_input)
     if same_as_input:
         rn = n0  # the first pass measures the input itself
-    side = float(wp.sign(t_lin))
     horizon = float(FLIP_HORIZON * wp.abs(t_lin))  # linear steps a cheap proof of no flip may cover
-    bounds = side_bound(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), side, horizon)
-    # a bound nearer than the horizon: a real one? (nested: Warp evaluates both operands of `and`)
-    if wp.min(-bounds[0], bounds[1]) < wp.float64(horizon):  # noqa: SIM102
+    reach = side_reach(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), float(wp.sign(t_lin)), horizon)
+    # a reach nearer than the horizon: a real one? (nested: Warp evaluates both operands of `and`)
+    if reach < horizon:  # noqa: SIM102
         if not input_resolved(reference, frame_major, f, ia, ib, ic):  # collapsed in the input
-            bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
-    phi = step_factor(bounds[0], bounds[1], t_lin, FLIP_MARGIN)
+            reach = float(NO_REACH)
+    phi = reach_factor(reach, t_lin, FLIP_MARGIN32)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
-                    wp.float64(wp.abs(cubic[0]))), bounds, phi
+                    wp.float64(wp.abs(cubic[0]))), reach, phi
 
 
 @wp.func
@@ -263,7 +267,7 @@ def cubic(
     shell = triangle_block_shell[t // BLOCK]
     cell = f * shell_count + shell
     terms = wp.vec4d()
-    bounds = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
+    reach = float(NO_REACH)
     tri = triangle_slots[t]
     covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
     if tri[0] >= 0 and covered:
@@ -274,7 +278,7 @@ def cubic(
         ib = tri[1]
         ic = tri[2]
         phi = float(1.0)
-        terms, bounds, phi = triangle_step_terms(
+        terms, reach, phi = triangle_step_terms(
             points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
             weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
             reference, 1, f, ia, ib, ic, origin[shell], stepping, coefficient[cell], every_frame)
@@ -285,6 +289,7 @@ def cubic(
     wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[1])), offset=base + 1)
     wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[2])), offset=base + 2)
     wp.tile_atomic_add(cubic_sum, wp.tile_sum(wp.tile(terms[3])), offset=base + 3)
+    bounds = reach_bounds(reach, float(wp.sign(coefficient[cell])))
     low = wp.tile_max(wp.tile(bounds[0]))
     high = wp.tile_min(wp.tile(bounds[1]))
     if t % wp.block_dim() == 0:

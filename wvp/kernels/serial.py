@@ -15,7 +15,15 @@ import warp as wp
 from .correction import add_cubic, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import slot_deformation
 from .layout import displaced_point, gathered_point
-from .terms import add_cap_terms, deformation_weight, denominator_term, gradient, triangle_volume6
+from .terms import (
+    NO_REACH,
+    add_cap_terms,
+    deformation_weight,
+    denominator_term,
+    gradient,
+    reach_bounds,
+    triangle_volume6,
+)
 from .volume import BLOCK
 
 
@@ -180,27 +188,26 @@ def serial_cubic(
     o = origin[shell]
     t_lin = coefficient[cell]
     acc = wp.vec4d()
-    low = wp.float64(-1.0e300)
-    high = wp.float64(1.0e300)
+    reach = float(NO_REACH)
     for t in range(b * BLOCK, (b + 1) * BLOCK):
         tri = triangle_slots[t]
         if tri[0] >= 0:
             ia = tri[0]
             ib = tri[1]
             ic = tri[2]
-            terms, bounds, phi = triangle_step_terms(
+            terms, tri_reach, phi = triangle_step_terms(
                 points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
                 weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
                 reference, 1, f, ia, ib, ic, o, stepping, t_lin, every_frame)
             acc += terms
-            low = wp.max(low, bounds[0])
-            high = wp.min(high, bounds[1])
+            reach = wp.min(reach, tri_reach)
             if stage == 0 and phi < 1.0:
                 lower_factors(factor, flagged, f, cell, ia, ib, ic, phi)
+    bounds = reach_bounds(reach, float(wp.sign(t_lin)))
     if stage == 0:
         block_sums[f, b] = acc
-        block_bounds[f, b] = wp.vec2d(low, high)
-    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, low, high)
+        block_bounds[f, b] = bounds
+    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, bounds[0], bounds[1])
 
 
 @wp.kernel

@@ -228,10 +228,15 @@ def first_positive_root(q0: float, b: float, q2: float) -> float:
     return wp.where(c1 < 0.0, 2.0 * c0, c1 + sq) / wp.where(c1 < 0.0, sq - c1, -2.0 * c2)
 
 
+#: A one-sided reach (:func:`side_reach`) that bounds nothing: farther than any step, and finite in float32.
+NO_REACH = wp.constant(3.0e38)
+
+
 @wp.func
-def side_bound(q0: float, q1: float, q2: float, side: float, horizon: float) -> wp.vec2d:
+def side_reach(q0: float, q1: float, q2: float, side: float, horizon: float) -> float:
     """:func:`flip_bounds` on the one side ``side = ±1`` a step goes, from the quadratic ``q(t) = q0 + q1 t +
-    q2 t²`` (float32 dots): ``(-1e300, t⁺)`` or ``(t⁻, 1e300)``. Where ``q`` cannot fall on that side
+    q2 t²`` (float32 dots), as the reach ``τ ≥ 0`` along that side: the bound is ``t⁺ = τ`` (``side > 0``) or
+    ``t⁻ = −τ`` (:func:`reach_bounds`); ``NO_REACH`` for none. Where ``q`` cannot fall on that side
     (``side·q1 ≥ 0`` and ``q2 ≥ 0``, a growing triangle) there is no bound and no root is solved for.
 
     Horizon: with ``h = horizon > 0``, a triangle whose ``q`` provably stays positive up to ``h`` on that side
@@ -247,18 +252,32 @@ def side_bound(q0: float, q1: float, q2: float, side: float, horizon: float) -> 
     ~1e-20 on a unit-sized mesh). With ``q0 > 0`` the first root on that side is ``2 q0 / (|b| + √(b² − 4 q0 q2))`` when
     ``b < 0`` (none when the discriminant is negative) and ``(b + √(b² − 4 q0 q2)) / (2 |q2|)`` when
     ``b ≥ 0 > q2``: both free of cancellation, a few float32 ulps against the safeguard's margin of 1/2."""
-    none = wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     b = side * q1
     if not (q0 > 0.0) or side == 0.0 or (b >= 0.0 and q2 >= 0.0):
-        return none
+        return NO_REACH
     tau = horizon
     if not (horizon > 0.0 and 2.0 * (wp.max(-b, 0.0) * horizon + wp.max(-q2, 0.0) * horizon * horizon) < q0):
         tau = first_positive_root(q0, b, q2)
     if tau < 0.0:
-        return none
+        return NO_REACH
+    return tau
+
+
+@wp.func
+def reach_bounds(reach: float, side: float) -> wp.vec2d:
+    """A reach along ``side`` (:func:`side_reach`; the least over a thread's triangles) as the two-sided
+    bounds of :func:`flip_bounds`: ``(-1e300, τ)`` or ``(−τ, 1e300)``, and ``(∓1e300)`` for ``NO_REACH``."""
+    if reach >= NO_REACH or side == 0.0:
+        return wp.vec2d(wp.float64(-1.0e300), wp.float64(1.0e300))
     if side > 0.0:
-        return wp.vec2d(wp.float64(-1.0e300), wp.float64(tau))
-    return wp.vec2d(wp.float64(-tau), wp.float64(1.0e300))
+        return wp.vec2d(wp.float64(-1.0e300), wp.float64(reach))
+    return wp.vec2d(wp.float64(-reach), wp.float64(1.0e300))
+
+
+@wp.func
+def side_bound(q0: float, q1: float, q2: float, side: float, horizon: float) -> wp.vec2d:
+    """:func:`side_reach` as the two-sided bounds ``(t⁻, t⁺)`` (:func:`reach_bounds`)."""
+    return reach_bounds(side_reach(q0, q1, q2, side, horizon), side)
 
 
 #: ``tol.normal_resolution``: below it an input triangle's normal is float32 rounding (:func:`normal_resolved`).
@@ -367,19 +386,17 @@ def exact_step(dv: wp.float64, a1: wp.float64, a2: wp.float64, a3: wp.float64, t
 
 
 @wp.func
-def step_factor(t_neg: wp.float64, t_pos: wp.float64, t_lin: wp.float64, margin: wp.float64) -> float:
-    """How much of a step ``t_lin`` (the linear estimate ``ΔV / Σ w|g|²``) a triangle with no-flip bounds
-    ``(t⁻, t⁺)`` allows its corners: ``min(1, margin · bound / |t_lin|)``, ``bound`` the one on the step's
-    side. The corrector scales each vertex's direction by the least factor of its triangles before it solves
-    the exact step, so that a few sliver triangles (a collapsed crease) do not hold the whole shell back; the
-    exact step along the scaled directions is then bounded again (:func:`flip_bounds`), which keeps the
-    guarantee."""
-    bound = t_pos
-    if t_lin < wp.float64(0.0):
-        bound = -t_neg
-    if t_lin == wp.float64(0.0) or margin * bound >= wp.abs(t_lin):
+def reach_factor(reach: float, t_lin: wp.float64, margin: float) -> float:
+    """How much of a step ``t_lin`` (the linear estimate ``ΔV / Σ w|g|²``) a triangle whose no-flip reach on the
+    step's side is ``reach`` (:func:`side_reach`) allows its corners: ``min(1, margin · reach / |t_lin|)``, in
+    float32 (the reach's own precision). The corrector scales each vertex's direction by the least factor of
+    its triangles before it solves the exact step, so that a few sliver triangles (a collapsed crease) do not
+    hold the whole shell back; the exact step along the scaled directions is then bounded again
+    (:func:`flip_bounds`), which keeps the guarantee."""
+    step = float(wp.abs(t_lin))
+    if t_lin == wp.float64(0.0) or margin * reach >= step:
         return 1.0
-    return float(wp.max(margin * bound / wp.abs(t_lin), wp.float64(0.0)))
+    return wp.max(margin * reach / step, 0.0)
 
 
 # -- deformation ----------------------------------------------------------------------------------------

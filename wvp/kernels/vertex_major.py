@@ -14,12 +14,13 @@ chunk never straddles two shells because every shell's slot run is a multiple of
 
 Kernels:
 
-- :func:`measure`: gradients (stored in float16 as ``g / L²``, :func:`half3`), the ``[frame, shell]`` sums
+- :func:`measure`: gradients (stored weighted in float16 as ``ĝ = w g / L²``, :func:`half3`), the
+  ``[frame, shell]`` sums
   ``Σ (p - o)·g`` (3 Vol, Euler's identity) and ``Σ w |g|²``;
 - :func:`volume`: the volume-only pass that checks a step (the gradients follow only for frames that step
   again); the virtual caps' loop sums are ``correction.cap_volume_terms``, a kernel apart so that the
   measuring pass does not carry float64 cap registers for meshes without boundaries;
-- :func:`cubic`: the exact step's sums over the triangles along the stored direction ``d = L² w ĝ`` (the
+- :func:`cubic`: the exact step's sums over the triangles along the stored direction ``d = L² ĝ`` (the
   direction :func:`apply_step` moves along, rounding included, so the step restores the volume it solved
   for), and the no-flip bounds; one thread a chunk of 64 triangle slots and a frame;
 - :func:`apply_step`: ``p + t d``;
@@ -38,10 +39,18 @@ import warp as wp
 
 from ..slots import RING_START
 from . import occupancy_kernel
-from .access import element, float_at, half3_at, vec3_at
+from .access import element, half3_at, vec3_at, vec3i_at
 from .correction import add_cubic, stage_cell, triangle_step_terms
 from .deformation import slot_deformation
-from .terms import deformation_weight, denominator_term, fan_triangle, gradient, triangle_volume6
+from .terms import (
+    NO_REACH,
+    deformation_weight,
+    denominator_term,
+    fan_triangle,
+    gradient,
+    reach_bounds,
+    triangle_volume6,
+)
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)
@@ -213,10 +222,12 @@ def measure_pair(
                     prev_b = qb
         ga = gradient(na)
         gb = gradient(nb)
-        gradients[i, fa] = half3(ga * gradient_scale)
-        gradients[i, fb] = half3(gb * gradient_scale)
-        den_a += denominator_term(weight[i, wa], ga)
-        den_b += denominator_term(weight[i, wb], gb)
+        w_a = weight[i, wa]
+        w_b = weight[i, wb]
+        gradients[i, fa] = half3(ga * (gradient_scale * w_a))
+        gradients[i, fb] = half3(gb * (gradient_scale * w_b))
+        den_a += denominator_term(w_a, ga)
+        den_b += denominator_term(w_b, gb)
     cell = fa * shell_count + shell
     wp.atomic_add(volume3, cell, vol_a / wp.float64(6.0))
     wp.atomic_add(denominator, cell, wp.float64(den_a))
@@ -247,7 +258,8 @@ def measure(
     ``VertexMajor.measure_threads(frame_count)`` threads, block_dim :data:`MEASURE_BLOCK_DIM`.
 
     ``points``, ``gradients``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
-    Writes ``gradient_scale × g`` in float16 (:func:`half3`; the host passes ``1 / L²``); adds
+    Writes the weighted direction ``gradient_scale × w g`` in float16 (:func:`half3`; the host passes
+    ``1 / L²``), which :func:`cubic` and :func:`apply_step` read without the weights; adds
     ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]`` and ``Σ w |g|²``
     (float32 ``g``) to ``denominator`` (``correction.cap_volume_terms`` adds the virtual caps' sums). A thread
     whose two frames' cells are both inactive does nothing.
@@ -265,7 +277,6 @@ def measure(
 def cubic(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3h),
-    weight: wp.array2d(dtype=wp.float32),
     reference: wp.array2d(dtype=wp.vec3),
     triangles: wp.array(dtype=wp.vec3i),
     triangle_shell: wp.array(dtype=wp.int32),
@@ -284,9 +295,9 @@ def cubic(
 ):
     """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too): triangle chunk ``c``
     (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
-    ``d = gradient_scale · w ĝ`` (the host passes ``L²``), ``reference`` the input points. One atomic per sum,
-    chunk and frame. ``points``, ``gradients`` and ``weight`` must be contiguous: a corner's three reads share
-    one element index (:mod:`wvp.kernels.access`). Launch ``[triangle slots / CHUNK, padded frames]``
+    ``d = gradient_scale · ĝ`` from the stored weighted ``ĝ = w g / L²`` (the host passes ``L²``),
+    ``reference`` the input points. One atomic per sum, chunk and frame. ``points`` and ``gradients`` must be
+    contiguous: a corner's two reads share one element index (:mod:`wvp.kernels.access`). Launch ``[triangle slots / CHUNK, padded frames]``
     (consecutive threads are consecutive frames)."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
@@ -294,19 +305,14 @@ def cubic(
     covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
     if not covered:
         return
-    wf = 0
-    if weight.shape[1] > 1:
-        wf = f
     o = origin[shell]
     t_lin = coefficient[cell]
     acc = wp.vec4d()
-    low = wp.float64(-1.0e300)
-    high = wp.float64(1.0e300)
+    reach = float(NO_REACH)
     frames = points.shape[1]
-    weight_frames = weight.shape[1]
     start = c * CHUNK
     for k in range(start, start + CHUNK):
-        tri = triangles[k]
+        tri = vec3i_at(triangles, k)
         if tri[0] >= 0:
             ia = tri[0]
             ib = tri[1]
@@ -314,21 +320,21 @@ def cubic(
             ea = element(ia, f, frames)
             eb = element(ib, f, frames)
             ec = element(ic, f, frames)
-            terms, bounds, phi = triangle_step_terms(
+            terms, tri_reach, phi = triangle_step_terms(
                 vec3_at(points, ea), vec3_at(points, eb), vec3_at(points, ec),
-                wp.vec3(half3_at(gradients, ea)) * (gradient_scale * float_at(weight, element(ia, wf, weight_frames))),
-                wp.vec3(half3_at(gradients, eb)) * (gradient_scale * float_at(weight, element(ib, wf, weight_frames))),
-                wp.vec3(half3_at(gradients, ec)) * (gradient_scale * float_at(weight, element(ic, wf, weight_frames))),
+                wp.vec3(half3_at(gradients, ea)) * gradient_scale,
+                wp.vec3(half3_at(gradients, eb)) * gradient_scale,
+                wp.vec3(half3_at(gradients, ec)) * gradient_scale,
                 reference, 0, f, ia, ib, ic, o, stepping, t_lin, every_frame)
             acc += terms
-            low = wp.max(low, bounds[0])
-            high = wp.min(high, bounds[1])
+            reach = wp.min(reach, tri_reach)
             if stage == 0 and phi < 1.0:
                 wp.atomic_min(factor, ia, f, phi)
                 wp.atomic_min(factor, ib, f, phi)
                 wp.atomic_min(factor, ic, f, phi)
                 flagged[cell] = 1
-    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, low, high)
+    bounds = reach_bounds(reach, float(wp.sign(t_lin)))
+    add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, bounds[0], bounds[1])
 
 
 @wp.kernel
@@ -387,26 +393,22 @@ def apply_step(
     reference: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3h),
     coefficient: wp.array(dtype=wp.float64),
-    weight: wp.array2d(dtype=wp.float32),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
     length_scale: float,
     from_input: int,
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """``points += t d`` in place, ``d = L² w ĝ`` from the stored float16 ``ĝ = g / L²``
-    (``length_scale = L``), computed as ``L ((t L) w ĝ)``; with ``from_input`` (the first move)
+    """``points += t d`` in place, ``d = L² ĝ`` from the stored weighted float16 ``ĝ = w g / L²``
+    (``length_scale = L``), computed as ``L ((t L) ĝ)``; with ``from_input`` (the first move)
     ``points = x + t d`` from the input ``reference`` ``x``, every element written (the input is not copied
     before the first pass). Launch [slots, padded frames], one element a thread; arrays as in :func:`measure`."""
     i, f = wp.tid()
     step_size = wp.float32(coefficient[f * shell_count + chunk_shell[i // CHUNK]]) * length_scale
-    wf = 0
-    if weight.shape[1] > 1:
-        wf = f
     if from_input != 0:
-        points[i, f] = reference[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
+        points[i, f] = reference[i, f] + length_scale * (step_size * wp.vec3(gradients[i, f]))
     elif step_size != 0.0:
-        points[i, f] = points[i, f] + length_scale * ((step_size * weight[i, wf]) * wp.vec3(gradients[i, f]))
+        points[i, f] = points[i, f] + length_scale * (step_size * wp.vec3(gradients[i, f]))
 
 
 @wp.kernel
