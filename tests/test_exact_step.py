@@ -200,17 +200,18 @@ def test_schedules_agree_where_the_safeguard_scales_directions(device):
                                    else 1e-5 * max(1.0, moved), err_msg=schedule)
 
 
-def test_serial_stage_one_recomputes_only_the_changed_blocks():
-    """The block-serial cubic's stage 1 adds the kept stage-0 sums of the triangle blocks no scaled direction
-    touches and recomputes the others: on a scene where the safeguard scales directions, the correction is
-    bit for bit the one that recomputes every block, and it did reuse some."""
+@pytest.mark.parametrize("schedule", ["serial", "vertex"])
+def test_stage_one_recomputes_only_the_changed_blocks(schedule):
+    """The block-serial and the vertex-major cubic's stage 1 add the kept stage-0 sums of the triangle blocks
+    (chunks) no scaled direction touches and recompute the others: on a scene where the safeguard scales
+    directions, the correction is bit for bit the one that recomputes every block, and it did reuse some."""
     pts = _CYLINDER[0]
     frames = lbs_bend(pts, frames=2, angle=2.4, width=2.0, pivot="axis")[1:].astype(np.float64)
     mid = frames[..., 2].mean()
     frames[..., 2] = mid + (frames[..., 2] - mid) * 0.3
     out, kept = {}, {}
     for every in (False, True):
-        vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device="cpu", max_frames=1, schedule="serial",
+        vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device="cpu", max_frames=1, schedule=schedule,
                                  method="deformation", deformation_measure="strain", deformation_weighting="direct")
         sched, scale, seen = vc.schedule, vc.schedule.launch_scale, []
 

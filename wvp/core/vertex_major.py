@@ -48,6 +48,10 @@ class VertexMajor(Schedule):
         self.frame_major_weights = vc.settings.reference == "previous"
         self.frame_major_points = _zeros((F, S), wp.vec3, dev) if deformation and self.frame_major_weights else None
         self.unit_weight = wp.full((1, S), 1.0, dtype=wp.float32, device=dev)
+        chunks = vc.dt.layout.triangle_slot_count // int(vm.CHUNK)  # vm.cubic's kept sums, stage 0 to stage 1
+        self.chunk_sums = _zeros(F * chunks, wp.vec4d, dev)
+        self.chunk_reach = _zeros(F * chunks, wp.float32, dev)
+        self.changed = _zeros(F * chunks, wp.int32, dev)
         self.chunk_shell = wp.array(vc.dt.layout.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=dev)
 
     # -- launch geometry ---------------------------------------------------------------------------------
@@ -56,6 +60,11 @@ class VertexMajor(Schedule):
         """A flat vertex-major buffer seen as [slots, padded]."""
         S = self.vc.dt.slot_count
         return flat[: S * padded].reshape((S, padded))
+
+    def chunk_view(self, flat: wp.array) -> wp.array:
+        """A flat per-triangle-chunk buffer seen as [triangle chunks, padded frames] for the chunk."""
+        chunks = self.vc.dt.layout.triangle_slot_count // int(vm.CHUNK)
+        return flat[: chunks * self.padded].reshape((chunks, self.padded))
 
     def pair_shift(self, padded: int) -> int:
         """``log2`` of the distance between the two frames of a measuring thread (``vm.frame_pair``): 32 frames
@@ -117,7 +126,9 @@ class VertexMajor(Schedule):
                   inputs=[self.source(first), self.view(self.g_a, padded), self.x, dt.triangle_slots,
                           dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
-                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged],
+                  outputs=[vc.cubic_sum, vc.bound_neg, vc.bound_pos, self.view(self.factor, padded), vc.flagged,
+                           self.chunk_view(self.chunk_sums), self.chunk_view(self.chunk_reach),
+                           self.chunk_view(self.changed)],
                   device=vc.device)
 
     def launch_scale(self) -> None:
@@ -125,8 +136,9 @@ class VertexMajor(Schedule):
         factor = self.view(self.factor, self.padded)
         vc = self.vc
         wp.launch(vm.scale_directions, dim=(factor.shape[0] // int(vm.CHUNK), factor.shape[1]),
-                  inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count],
-                  outputs=[self.view(self.g_a, self.padded)], device=vc.device)
+                  inputs=[factor, vc.flagged, self.chunk_shell, vc.shell_count, vc.dt.incidence_offsets,
+                          vc.dt.incidence_triangle],
+                  outputs=[self.view(self.g_a, self.padded), self.chunk_view(self.changed)], device=vc.device)
 
     def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
@@ -140,7 +152,7 @@ class VertexMajor(Schedule):
         """The deformation method's weights [slots, padded] of ``x`` [slots, padded] (0 for padding frames):
         against a fixed reference by the vertex-major DG kernels; pose to pose (``reference="previous"``) by the
         corrector's frame-major ones on a frame-major copy, transposed."""
-        vc, dt, padded = self.vc, self.vc.dt, x.shape[1]
+        vc, dt, padded = self.vc, self.vc.dt, _contiguous(x).shape[1]
         S, T, dev = dt.slot_count, dt.layout.triangle_slot_count, vc.device
         weight = self.view(self.weight_vm, padded)
         if self.frame_major_weights:
@@ -150,10 +162,9 @@ class VertexMajor(Schedule):
         # the corrector's DG buffers ([capacity, …]) seen vertex-major; the kernels take their [frames, …] views
         dg = vc.dg.flatten()[: T * padded].reshape((T, padded))
         vertex_dg = vc.vertex_dg.flatten()[: S * padded].reshape((S, padded))
-        wp.launch(vm.triangle_deformation, dim=(T, padded),
-                  inputs=[x.transpose((1, 0)), dt.triangle_slots, dt.triangle_of_slot, vc.reference_inverse,
-                          vc.measure_code],
-                  outputs=[dg.transpose((1, 0))], device=dev)
+        wp.launch(vm.triangle_deformation, dim=(T // int(vm.CHUNK), padded),
+                  inputs=[x, dt.triangle_slots, dt.triangle_of_slot, vc.reference_inverse, vc.measure_code],
+                  outputs=[dg], device=dev)
         vc.frame_min.fill_(1.0e30)
         vc.frame_max.fill_(-1.0e30)
         wp.launch(dk.block_vertex_deformation, dim=(S // int(dk.BLOCK), padded),
@@ -168,9 +179,7 @@ class VertexMajor(Schedule):
     def begin(self, x, frames, weight):
         """``x`` vec3 [slots, padded]; ``weight`` the weights [slots, padded] (:meth:`deformation_weights`),
         or None (the mask)."""
-        vc, S, padded = self.vc, self.vc.dt.slot_count, x.shape[1]
-        if not x.is_contiguous:
-            raise ValueError(f"x must be a contiguous [slots, padded frames] array (got strides {x.strides})")
+        vc, S, padded = self.vc, self.vc.dt.slot_count, _contiguous(x).shape[1]
         self.x, self.F, self.padded = x, frames, padded
         self.current = self.view(self.p_a, padded)
         self.weight = vc.mask.reshape((S, 1)) if weight is None else weight
@@ -184,3 +193,11 @@ class VertexMajor(Schedule):
 
     def points(self):
         return self.current
+
+
+def _contiguous(x: wp.array) -> wp.array:
+    """``x`` itself, once checked contiguous: the cubic and deformation passes read a chunk by element index
+    (:mod:`wvp.kernels.access`)."""
+    if not x.is_contiguous:
+        raise ValueError(f"x must be a contiguous [slots, padded frames] array (got strides {x.strides})")
+    return x

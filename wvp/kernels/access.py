@@ -1,18 +1,53 @@
-"""Raw element reads for the hot loops of the triangle passes (device functions only).
+"""Raw element reads (and one write) for the hot loops (device functions only).
 
 Warp's ``a[i, j]`` wraps negative indices and widens each index to 64 bits on its own, with each array's
-strides, so a loop that reads three arrays of one shape at the same ``(row, column)`` pays for three address
-computations. These read element ``e = row · a.shape[1] + column`` of a **contiguous** 2-D array: the caller
-forms ``e`` once (an int32 below 2**31, which the schedules check when they allocate) and each read is one
-multiply-add of ``e`` by the element size onto the array's base. The indices must be non-negative and in
-bounds; nothing here checks them.
+strides, so a loop that reads several arrays of one shape at the same ``(row, column)`` pays for as many
+address computations. Two kinds of read here, both for indices that are non-negative and in bounds by
+construction (nothing checks them):
+
+- strided (:func:`column`, :func:`entry`, :func:`float_ij`): any array, one 32×32→64-bit multiply-add per
+  index onto the array's base;
+- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`vec3i_at`, :func:`store_float`): element
+  ``e = row · a.shape[1] + column`` (:func:`element`) of a **contiguous** array, so reads of several arrays
+  at one ``(row, column)`` share ``e`` and each is one multiply-add of ``e`` by the element size onto the
+  base (``e`` an int32 below 2**31, which the schedules check when they allocate).
 """
 
 import warp as wp
 
+_COLUMN = """
+    const char* row = reinterpret_cast<const char*>(points.data)
+                      + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
+    const size_t col = size_t(unsigned(f)) * size_t(unsigned(points.strides[1]));
+    return *reinterpret_cast<const wp::vec3*>(row + col);
+"""
+_ENTRY = """
+    const char* base = reinterpret_cast<const char*>(values.data);
+    return *reinterpret_cast<const int*>(base + size_t(unsigned(k)) * size_t(unsigned(values.strides[0])));
+"""
+_FLOAT_IJ = """
+    const char* base = reinterpret_cast<const char*>(values.data);
+    return *reinterpret_cast<const float*>(base + size_t(unsigned(i)) * size_t(unsigned(values.strides[0]))
+                                           + size_t(unsigned(j)) * size_t(unsigned(values.strides[1])));
+"""
 _READ = """
     return reinterpret_cast<const {t}*>(values.data)[size_t(unsigned(e))];
 """
+
+
+@wp.func_native(_COLUMN)
+def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
+    """``points[j, f]`` for ``j, f ≥ 0`` (no negative-index wrap)."""
+
+
+@wp.func_native(_ENTRY)
+def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
+    """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
+
+
+@wp.func_native(_FLOAT_IJ)
+def float_ij(values: wp.array2d(dtype=wp.float32), i: int, j: int) -> float:
+    """``values[i, j]`` for ``i, j ≥ 0`` (no negative-index wrap; any strides, a transposed view too)."""
 
 
 @wp.func_native(_READ.format(t="wp::vec3"))
@@ -25,14 +60,16 @@ def half3_at(values: wp.array2d(dtype=wp.vec3h), e: int) -> wp.vec3h:
     """Element ``e`` (row-major) of the contiguous ``values``."""
 
 
-@wp.func_native(_READ.format(t="float"))
-def float_at(values: wp.array2d(dtype=wp.float32), e: int) -> float:
-    """Element ``e`` (row-major) of the contiguous ``values``."""
-
-
 @wp.func_native(_READ.format(t="wp::vec3i"))
 def vec3i_at(values: wp.array(dtype=wp.vec3i), e: int) -> wp.vec3i:
     """Element ``e`` of the contiguous 1-D ``values`` (a triangle's three slots)."""
+
+
+@wp.func_native("""
+    reinterpret_cast<float*>(values.data)[size_t(unsigned(e))] = value;
+""")
+def store_float(values: wp.array2d(dtype=wp.float32), e: int, value: float):
+    """Write ``value`` to element ``e`` (row-major) of the contiguous ``values``."""
 
 
 @wp.func

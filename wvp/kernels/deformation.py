@@ -12,6 +12,7 @@ then the complement ``1 - DGV`` ("maximum deformation → minimum participation"
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
+from .access import entry, float_ij
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
     MEASURE_STRAIN,
@@ -70,14 +71,19 @@ BLOCK = wp.constant(BLOCK_DIM)
 
 
 @wp.func
-def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
-    """DG of triangle ``tri`` at frame ``f`` against a fixed reference whose ``V⁻¹`` is ``inv`` (the zero
-    matrix: a degenerate reference triangle, whose ``Q`` is the identity); ``points`` [frames, slots] (a
-    transposed view of vertex-major points too)."""
+def corner_deformation(a: wp.vec3, b: wp.vec3, c: wp.vec3, inv: wp.mat33, measure: int) -> float:
+    """DG of the triangle ``(a, b, c)`` against a fixed reference whose ``V⁻¹`` is ``inv`` (the zero matrix: a
+    degenerate reference triangle, whose ``Q`` is the identity)."""
     q = wp.identity(n=3, dtype=float)
     if wp.ddot(inv, inv) > 0.0:
-        q = triangle_frame(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]]) * inv
+        q = triangle_frame(a, b, c) * inv
     return deformation_measure(q, measure)
+
+
+@wp.func
+def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
+    """:func:`corner_deformation` of triangle ``tri`` at frame ``f`` of ``points`` [frames, slots]."""
+    return corner_deformation(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], inv, measure)
 
 
 @wp.func
@@ -160,11 +166,11 @@ def incident_mean(
     i: int,
 ) -> float:
     """Eq. 3.3: mean of DG_t over the triangles of slot ``i`` (which must have at least one)."""
-    begin = incidence_offsets[i]
-    end = incidence_offsets[i + 1]
+    begin = entry(incidence_offsets, i)
+    end = entry(incidence_offsets, i + 1)
     acc = float(0.0)
     for k in range(begin, end):
-        acc += deformation[f, incidence_triangle[k]]
+        acc += float_ij(deformation, f, entry(incidence_triangle, k))
     return acc / float(end - begin)
 
 

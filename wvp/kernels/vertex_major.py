@@ -39,9 +39,9 @@ import warp as wp
 
 from ..slots import RING_START
 from . import occupancy_kernel
-from .access import element, half3_at, vec3_at, vec3i_at
+from .access import column, element, entry, half3_at, store_float, vec3_at, vec3i_at
 from .correction import add_cubic, stage_cell, triangle_step_terms
-from .deformation import slot_deformation
+from .deformation import corner_deformation
 from .terms import (
     NO_REACH,
     deformation_weight,
@@ -84,31 +84,6 @@ def transpose_weights(
     if f < weight.shape[0]:
         value = weight[f, s]
     out[s, f] = value
-
-
-# Point and ring reads of the measuring pass's inner loop. Warp's own ``a[i, j]`` wraps negative indices and
-# widens each index to 64 bits on its own; these take indices that are non-negative by construction, so a read
-# is one 32×32→64-bit multiply-add of the row plus the thread's column offset.
-_COLUMN = """
-    const char* row = reinterpret_cast<const char*>(points.data)
-                      + size_t(unsigned(j)) * size_t(unsigned(points.strides[0]));
-    const size_t col = size_t(unsigned(f)) * size_t(unsigned(points.strides[1]));
-    return *reinterpret_cast<const wp::vec3*>(row + col);
-"""
-_ENTRY = """
-    const char* base = reinterpret_cast<const char*>(values.data);
-    return *reinterpret_cast<const int*>(base + size_t(unsigned(k)) * size_t(unsigned(values.strides[0])));
-"""
-
-
-@wp.func_native(_COLUMN)
-def column(points: wp.array2d(dtype=wp.vec3), j: int, f: int) -> wp.vec3:
-    """``points[j, f]`` for ``j, f ≥ 0`` (no negative-index wrap)."""
-
-
-@wp.func_native(_ENTRY)
-def entry(values: wp.array(dtype=wp.int32), k: int) -> int:
-    """``values[k]`` for ``k ≥ 0`` (no negative-index wrap)."""
 
 
 @wp.func
@@ -292,19 +267,33 @@ def cubic(
     bound_pos: wp.array(dtype=wp.float64),
     factor: wp.array2d(dtype=wp.float32),
     flagged: wp.array(dtype=wp.int32),
+    chunk_sums: wp.array2d(dtype=wp.vec4d),
+    chunk_reach: wp.array2d(dtype=wp.float32),
+    changed: wp.array2d(dtype=wp.int32),
 ):
     """``correction.cubic`` on [slots, padded frames] arrays (``factor`` too): triangle chunk ``c``
     (``CHUNK`` triangle slots, ``BlockLayout.triangle_slots``) at frame ``f``, directions
     ``d = gradient_scale · ĝ`` from the stored weighted ``ĝ = w g / L²`` (the host passes ``L²``),
     ``reference`` the input points. One atomic per sum, chunk and frame. ``points`` and ``gradients`` must be
-    contiguous: a corner's two reads share one element index (:mod:`wvp.kernels.access`). Launch ``[triangle slots / CHUNK, padded frames]``
-    (consecutive threads are consecutive frames)."""
+    contiguous: a corner's two reads share one element index (:mod:`wvp.kernels.access`).
+
+    Stage 0 keeps each chunk's sums and reach (``chunk_sums``, ``chunk_reach`` [triangle chunks, padded
+    frames]); stage 1 recomputes only the chunks with a corner whose direction the safeguard scaled
+    (``changed``, set by :func:`scale_directions` and cleared here) and adds the kept sums of the others,
+    which are the same. Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive
+    frames)."""
     c, f = wp.tid()
     shell = triangle_shell[c >> 2]  # 4 chunks to a 256-triangle block
     cell = f * shell_count + shell
     covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
     if not covered:
         return
+    if stage == 1:
+        if changed[c, f] == 0:
+            kept = reach_bounds(chunk_reach[c, f], float(wp.sign(coefficient[cell])))
+            add_cubic(cubic_sum, bound_neg, bound_pos, cell, chunk_sums[c, f], kept[0], kept[1])
+            return
+        changed[c, f] = 0
     o = origin[shell]
     t_lin = coefficient[cell]
     acc = wp.vec4d()
@@ -333,6 +322,9 @@ def cubic(
                 wp.atomic_min(factor, ib, f, phi)
                 wp.atomic_min(factor, ic, f, phi)
                 flagged[cell] = 1
+    if stage == 0:
+        chunk_sums[c, f] = acc
+        chunk_reach[c, f] = reach
     bounds = reach_bounds(reach, float(wp.sign(t_lin)))
     add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, bounds[0], bounds[1])
 
@@ -343,11 +335,16 @@ def scale_directions(
     flagged: wp.array(dtype=wp.int32),
     chunk_shell: wp.array(dtype=wp.int32),
     shell_count: int,
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
     gradients: wp.array2d(dtype=wp.vec3h),
+    changed: wp.array2d(dtype=wp.int32),
 ):
     """``ĝ *= factor`` and ``factor = 1`` again, [slots, padded frames], for the cells stage 0 flagged (no
     other factor was lowered): chunk ``c`` of ``CHUNK`` slots at frame ``f``; a thread of an unflagged cell
-    reads nothing else. Launch [slots / CHUNK, padded frames] (consecutive threads are consecutive frames)."""
+    reads nothing else. Marks the triangle chunks of each scaled slot's triangles ``changed`` [triangle
+    chunks, padded frames] (the chunks :func:`cubic`'s stage 1 recomputes). Launch [slots / CHUNK, padded
+    frames] (consecutive threads are consecutive frames)."""
     c, f = wp.tid()
     cell = f * shell_count + chunk_shell[c]
     if cell >= flagged.shape[0] or flagged[cell] == 0:
@@ -358,6 +355,8 @@ def scale_directions(
         if s < 1.0:
             gradients[i, f] = half3(wp.vec3(gradients[i, f]) * s)
             factor[i, f] = 1.0
+            for k in range(incidence_offsets[i], incidence_offsets[i + 1]):
+                changed[incidence_triangle[k] // CHUNK, f] = 1
 
 
 @wp.kernel
@@ -423,9 +422,9 @@ def frame_major_points(
 
 
 # -- deformation weights against a fixed reference, consecutive threads on consecutive frames ----------------
-# The maths is deformation.slot_deformation and terms.deformation_weight (the vertex means are
-# deformation.block_vertex_deformation itself); the vertex-major arrays ([slots or triangle slots, padded
-# frames]) reach them as transposed views [frames, …].
+# The maths is deformation.corner_deformation and terms.deformation_weight (the vertex means are
+# deformation.block_vertex_deformation itself, which reads the vertex-major arrays ([slots or triangle slots,
+# padded frames]) as transposed views [frames, …]).
 
 
 @wp.kernel
@@ -437,10 +436,20 @@ def triangle_deformation(
     measure: int,
     deformation: wp.array2d(dtype=wp.float32),
 ):
-    """``deformation.triangle_deformation_fixed`` with ``points`` and ``deformation`` the ``[frames, …]`` views
-    of vertex-major arrays: DG_t at frame ``f``, 0 for padding slots. Launch [triangle slots, padded frames]."""
-    t, f = wp.tid()
-    deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
+    """``deformation.triangle_deformation_fixed`` on vertex-major arrays: ``deformation[t, f]`` = DG_t at frame
+    ``f`` (0 for padding and cap slots) for the ``CHUNK`` triangle slots of chunk ``c``; ``points`` [slots,
+    padded frames] and ``deformation`` [triangle slots, padded frames], both contiguous (:mod:`.access`).
+    Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive frames)."""
+    c, f = wp.tid()
+    frames = points.shape[1]
+    for t in range(c * CHUNK, (c + 1) * CHUNK):
+        value = float(0.0)
+        if triangle_of_slot[t] >= 0:
+            tri = vec3i_at(triangle_slots, t)
+            value = corner_deformation(vec3_at(points, element(tri[0], f, frames)),
+                                       vec3_at(points, element(tri[1], f, frames)),
+                                       vec3_at(points, element(tri[2], f, frames)), inverse[t], measure)
+        store_float(deformation, element(t, f, deformation.shape[1]), value)
 
 
 @wp.kernel
