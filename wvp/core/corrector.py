@@ -457,7 +457,7 @@ class VolumeCorrector(_ChunkIO):
         self.frame_max.fill_(-1.0e30)
         if serial:
             wp.launch(dk.block_vertex_deformation, dim=(lay.slot_count // BLOCK_DIM, F),
-                      inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle],
+                      inputs=[self.dg[:F], dt.incidence_offsets, dt.incidence_triangle, BLOCK_DIM],
                       outputs=[self.vertex_dg[:F], self.frame_min, self.frame_max], device=dev)
         else:
             wp.launch(dk.vertex_deformation, dim=(F, lay.slot_count),

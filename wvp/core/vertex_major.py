@@ -167,8 +167,8 @@ class VertexMajor(Schedule):
                   outputs=[dg], device=dev)
         vc.frame_min.fill_(1.0e30)
         vc.frame_max.fill_(-1.0e30)
-        wp.launch(dk.block_vertex_deformation, dim=(S // int(dk.BLOCK), padded),
-                  inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle],
+        wp.launch(dk.block_vertex_deformation, dim=(S // int(vm.CHUNK), padded),
+                  inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle, int(vm.CHUNK)],
                   outputs=[vertex_dg.transpose((1, 0)), vc.frame_min, vc.frame_max], device=dev)
         wp.launch(vm.deformation_weights, dim=(S, padded),
                   inputs=[vertex_dg, vc.frame_min, vc.frame_max, vc.complement, tol.deformation_range, vc.mask,

@@ -11,7 +11,6 @@ then the complement ``1 - DGV`` ("maximum deformation → minimum participation"
 
 import warp as wp
 
-from ..tolerances import BLOCK_DIM
 from .access import entry, float_ij
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
@@ -64,10 +63,6 @@ def reference_inverses(
     rc = reference[0, tri[2]]
     if wp.length(wp.cross(rb - ra, rc - ra)) > min_area:
         inverse[t] = wp.inverse(triangle_frame(ra, rb, rc))
-
-
-#: Slots a thread of :func:`block_vertex_deformation` walks.
-BLOCK = wp.constant(BLOCK_DIM)
 
 
 @wp.func
@@ -179,19 +174,21 @@ def block_vertex_deformation(
     deformation: wp.array2d(dtype=wp.float32),
     incidence_offsets: wp.array(dtype=wp.int32),
     incidence_triangle: wp.array(dtype=wp.int32),
+    span: int,
     vertex_value: wp.array2d(dtype=wp.float32),
     frame_min: wp.array(dtype=wp.float32),
     frame_max: wp.array(dtype=wp.float32),
 ):
-    """:func:`vertex_deformation` with one thread walking the 256-slot block ``b`` at frame ``f``: DGV_v (Eq. 3.3)
-    and one atomic min / max a thread into the frame's range. No tile operations: it is the CPU's
-    block-serial launch (concurrent workers may run it) and the vertex-major schedule's (consecutive threads
-    on consecutive frames, on ``[frames, …]`` views of its arrays). Launch [slots / BLOCK_DIM, frames];
+    """:func:`vertex_deformation` with one thread walking the ``span`` slots ``b · span …`` at frame ``f`` (a
+    divisor of 256; the CPU walks a block of 256, CUDA a chunk of 64): DGV_v (Eq. 3.3) and one atomic min /
+    max a thread into the frame's range. No tile operations: it is the CPU's block-serial launch (concurrent
+    workers may run it) and the vertex-major schedule's (consecutive threads on consecutive frames, on
+    ``[frames, …]`` views of its arrays). Launch [slots / span, frames];
     ``frame_min``, ``frame_max`` start at ±1e30."""
     b, f = wp.tid()
     lo = float(1.0e30)
     hi = float(-1.0e30)
-    for i in range(b * BLOCK, (b + 1) * BLOCK):
+    for i in range(b * span, (b + 1) * span):
         if incidence_offsets[i + 1] > incidence_offsets[i]:
             mean = incident_mean(deformation, incidence_offsets, incidence_triangle, f, i)
             vertex_value[f, i] = mean
