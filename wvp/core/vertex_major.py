@@ -170,7 +170,7 @@ class VertexMajor(Schedule):
         wp.launch(dk.block_vertex_deformation, dim=(S // int(vm.CHUNK), padded),
                   inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle, int(vm.CHUNK)],
                   outputs=[vertex_dg.transpose((1, 0)), vc.frame_min, vc.frame_max], device=dev)
-        wp.launch(vm.deformation_weights, dim=(S, padded),
+        wp.launch(vm.deformation_weights, dim=(S // int(vm.CHUNK), padded),
                   inputs=[vertex_dg, vc.frame_min, vc.frame_max, vc.complement, tol.deformation_range, vc.mask,
                           frames],
                   outputs=[weight], device=dev)

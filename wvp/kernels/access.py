@@ -7,10 +7,11 @@ construction (nothing checks them):
 
 - strided (:func:`column`, :func:`entry`, :func:`float_ij`): any array, one 32×32→64-bit multiply-add per
   index onto the array's base;
-- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`vec3i_at`, :func:`store_float`): element
-  ``e = row · a.shape[1] + column`` (:func:`element`) of a **contiguous** array, so reads of several arrays
-  at one ``(row, column)`` share ``e`` and each is one multiply-add of ``e`` by the element size onto the
-  base (``e`` an int32 below 2**31, which the schedules check when they allocate).
+- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`float_at`, :func:`vec3i_at`,
+  :func:`store_float`, :func:`store_half3`): element ``e = row · a.shape[1] + column`` (:func:`element`) of
+  a **contiguous** array, so reads of several arrays at one ``(row, column)`` share ``e`` and each is one
+  multiply-add of ``e`` by the element size onto the base (``e`` an int32 below 2**31, which the schedules
+  check when they allocate).
 """
 
 import warp as wp
@@ -60,6 +61,11 @@ def half3_at(values: wp.array2d(dtype=wp.vec3h), e: int) -> wp.vec3h:
     """Element ``e`` (row-major) of the contiguous ``values``."""
 
 
+@wp.func_native(_READ.format(t="float"))
+def float_at(values: wp.array2d(dtype=wp.float32), e: int) -> float:
+    """Element ``e`` (row-major) of the contiguous ``values``."""
+
+
 @wp.func_native(_READ.format(t="wp::vec3i"))
 def vec3i_at(values: wp.array(dtype=wp.vec3i), e: int) -> wp.vec3i:
     """Element ``e`` of the contiguous 1-D ``values`` (a triangle's three slots)."""
@@ -69,6 +75,13 @@ def vec3i_at(values: wp.array(dtype=wp.vec3i), e: int) -> wp.vec3i:
     reinterpret_cast<float*>(values.data)[size_t(unsigned(e))] = value;
 """)
 def store_float(values: wp.array2d(dtype=wp.float32), e: int, value: float):
+    """Write ``value`` to element ``e`` (row-major) of the contiguous ``values``."""
+
+
+@wp.func_native("""
+    reinterpret_cast<wp::vec3h*>(values.data)[size_t(unsigned(e))] = value;
+""")
+def store_half3(values: wp.array2d(dtype=wp.vec3h), e: int, value: wp.vec3h):
     """Write ``value`` to element ``e`` (row-major) of the contiguous ``values``."""
 
 

@@ -39,7 +39,18 @@ import warp as wp
 
 from ..slots import RING_START
 from . import occupancy_kernel
-from .access import column, element, entry, half3_at, store_float, vec3_at, vec3i_at
+from .access import (
+    column,
+    element,
+    entry,
+    float_at,
+    float_ij,
+    half3_at,
+    store_float,
+    store_half3,
+    vec3_at,
+    vec3i_at,
+)
 from .correction import add_cubic, stage_cell, triangle_step_terms
 from .deformation import corner_deformation
 from .terms import (
@@ -153,6 +164,7 @@ def measure_pair(
         wa = fa
         wb = fb
     shell = chunk_shell[c]
+    frames = gradients.shape[1]
     o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
     vol_a = wp.float64(0.0)
     vol_b = wp.float64(0.0)
@@ -197,10 +209,10 @@ def measure_pair(
                     prev_b = qb
         ga = gradient(na)
         gb = gradient(nb)
-        w_a = weight[i, wa]
-        w_b = weight[i, wb]
-        gradients[i, fa] = half3(ga * (gradient_scale * w_a))
-        gradients[i, fb] = half3(gb * (gradient_scale * w_b))
+        w_a = float_ij(weight, i, wa)
+        w_b = float_ij(weight, i, wb)
+        store_half3(gradients, element(i, fa, frames), half3(ga * (gradient_scale * w_a)))
+        store_half3(gradients, element(i, fb, frames), half3(gb * (gradient_scale * w_b)))
         den_a += denominator_term(w_a, ga)
         den_b += denominator_term(w_b, gb)
     cell = fa * shell_count + shell
@@ -234,7 +246,8 @@ def measure(
 
     ``points``, ``gradients``: [slots, padded frames]; ``weight``: [slots, 1 or padded frames].
     Writes the weighted direction ``gradient_scale × w g`` in float16 (:func:`half3`; the host passes
-    ``1 / L²``), which :func:`cubic` and :func:`apply_step` read without the weights; adds
+    ``1 / L²``; ``gradients`` contiguous), which :func:`cubic` and :func:`apply_step` read without the
+    weights; adds
     ``Σ (p - o)·g`` (3 Vol of the real triangles) to ``volume3[f * shell_count + s]`` and ``Σ w |g|²``
     (float32 ``g``) to ``denominator`` (``correction.cap_volume_terms`` adds the virtual caps' sums). A thread
     whose two frames' cells are both inactive does nothing.
@@ -463,10 +476,19 @@ def deformation_weights(
     frame_count: int,
     weight: wp.array2d(dtype=wp.float32),
 ):
-    """``deformation.deformation_weights`` on [slots, padded frames] arrays, 0 for the padding frames
-    ``f ≥ frame_count``. Launch [slots, padded frames]."""
-    i, f = wp.tid()
-    value = float(0.0)
+    """``deformation.deformation_weights`` on contiguous [slots, padded frames] arrays for the ``CHUNK`` slots
+    of chunk ``c`` at frame ``f``, 0 for the padding frames ``f ≥ frame_count``. Launch [slots / CHUNK, padded
+    frames] (consecutive threads are consecutive frames)."""
+    c, f = wp.tid()
+    frames = weight.shape[1]
+    lo = float(0.0)
+    hi = float(0.0)
     if f < frame_count:
-        value = deformation_weight(vertex_value[i, f], frame_min[f], frame_max[f], complement, min_range) * mask[i]
-    weight[i, f] = value
+        lo = frame_min[f]
+        hi = frame_max[f]
+    for i in range(c * CHUNK, (c + 1) * CHUNK):
+        e = element(i, f, frames)
+        value = float(0.0)
+        if f < frame_count:
+            value = deformation_weight(float_at(vertex_value, e), lo, hi, complement, min_range) * mask[i]
+        store_float(weight, e, value)
