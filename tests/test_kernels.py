@@ -152,8 +152,9 @@ def test_vertex_major_measure_matches_oracle(device):
 
 
 def test_vertex_major_rejects_a_strided_chunk(device):
-    """The vertex-major cubic pass reads its arrays by one element index (``kernels.access``): a chunk that is a
-    strided view is a clear error, not a misread."""
+    """The vertex-major passes read their arrays by one int32 element index (``kernels.access``): a chunk that
+    is a strided view, or a capacity of 2**31 elements or more, is a clear error (before any buffer is
+    allocated), not a misread."""
     import warp as wp
 
     from wvp import VolumeCorrector
@@ -165,6 +166,8 @@ def test_vertex_major_rejects_a_strided_chunk(device):
     wide = wp.zeros((x.shape[0], 2 * x.shape[1]), dtype=wp.vec3, device=device)
     with pytest.raises(ValueError, match="contiguous"):
         vc.correct_slots(wide[:, : x.shape[1]], frames=4)
+    with pytest.raises(ValueError, match="smaller max_frames"):
+        VolumeCorrector(topo, pts, device=device, max_frames=2**26, schedule="vertex")
 
 
 def numpy_deformation_gradients(ref, pts, tris):

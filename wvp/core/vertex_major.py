@@ -35,9 +35,10 @@ class VertexMajor(Schedule):
         self.frame_pad = 32 if self.cuda else 2
         F, S, dev = self.padded_frames(vc.max_frames), vc.dt.slot_count, vc.device
         self.capacity = F
-        if F * S >= 2**31:  # the cubic pass indexes its [slots, padded frames] arrays with int32 (kernels/access.py)
-            raise ValueError(f"max_frames={vc.max_frames} gives {F * S:,} elements per buffer on {S:,} slots, "
-                             f"more than the vertex-major schedule's 2**31 - 1: use a smaller max_frames")
+        rows = max(S, vc.dt.layout.triangle_slot_count)
+        if F * rows >= 2**31:  # its passes index [slots or triangle slots, padded frames] with int32 (access.py)
+            raise ValueError(f"max_frames={vc.max_frames} gives {F * rows:,} elements per buffer on {rows:,} "
+                             f"slots, more than the vertex-major schedule's 2**31 - 1: use a smaller max_frames")
         self.p_a = _zeros(F * S, wp.vec3, dev)  # flat, viewed as [slots, padded frames] per chunk
         self.g_a = _zeros(F * S, wp.vec3h, dev)
         self.factor = wp.full(F * S, 1.0, dtype=wp.float32, device=dev)  # flip_factors' per-vertex minimum

@@ -40,10 +40,9 @@ from .terms import (
 
 assert BLOCK_DIM == 256
 
-#: The safeguard's margin (``tol.flip_margin``): a factor of the way to the step that would fold a triangle.
-FLIP_MARGIN = wp.constant(wp.float64(tol.flip_margin))
-#: The same margin in float32, for the per-triangle factors (``terms.reach_factor``).
-FLIP_MARGIN32 = wp.constant(float(tol.flip_margin))
+#: The safeguard's margin (``tol.flip_margin``): a factor of the way to the step that would fold a triangle
+#: (float32, as the per-triangle factors of ``terms.reach_factor``).
+FLIP_MARGIN = wp.constant(float(tol.flip_margin))
 #: The safeguard's horizon (``tol.flip_horizon``), in linear steps: no root is solved for a triangle that
 #: provably cannot fold within it (``terms.side_reach``).
 FLIP_HORIZON = wp.constant(wp.float64(tol.flip_horizon))
@@ -194,7 +193,7 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     if reach < horizon:  # noqa: SIM102
         if not input_resolved(reference, frame_major, f, ia, ib, ic):  # collapsed in the input
             reach = float(NO_REACH)
-    phi = reach_factor(reach, t_lin, FLIP_MARGIN32)
+    phi = reach_factor(reach, t_lin, FLIP_MARGIN)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), reach, phi
 
