@@ -216,7 +216,7 @@ def bounds_from_motion(r: wp.vec3d, n0: wp.vec3d, m1: wp.vec3d, m2: wp.vec3d) ->
 @wp.func
 def first_positive_root(q0: float, b: float, q2: float) -> float:
     """The first root ``τ > 0`` of ``q0 + b τ + q2 τ²`` for ``q0 > 0`` and ``b < 0`` or ``q2 < 0``, in float32
-    (:func:`side_bound`), or -1 where there is none."""
+    (:func:`side_reach`), or -1 where there is none."""
     scale = 1.0 / wp.max(wp.max(q0, 1.0e-30), wp.max(wp.abs(b), wp.abs(q2)))
     c0 = q0 * scale
     c1 = b * scale
