@@ -151,6 +151,54 @@ def test_vertex_major_measure_matches_oracle(device):
             np.testing.assert_allclose(g[f], g64[f], rtol=1e-3, atol=1e-3 * np.abs(g64[f]).max())
 
 
+def test_raw_reads_match_warp_indexing(device):
+    """``wvp.kernels.access``: the strided reads (``column``, ``entry``, ``float_ij``, on a transposed view
+    too) and the element-index reads and writes of contiguous arrays (``vec3_at``, ``half3_at``, ``float_at``,
+    ``vec3i_at``, ``store_float``, ``store_half3``) give what Warp's own indexing gives, at every element of
+    random arrays."""
+    import warp as wp
+
+    from wvp.kernels import access
+
+    @wp.kernel
+    def reads(p: wp.array2d(dtype=wp.vec3), h: wp.array2d(dtype=wp.vec3h), v: wp.array2d(dtype=wp.float32),
+              vt: wp.array2d(dtype=wp.float32), k: wp.array(dtype=wp.int32), t: wp.array(dtype=wp.vec3i),
+              bad: wp.array(dtype=wp.int32), fo: wp.array2d(dtype=wp.float32), ho: wp.array2d(dtype=wp.vec3h)):
+        i, j = wp.tid()
+        e = access.element(i, j, p.shape[1])
+        n = wp.int32(0)
+        if wp.length_sq(access.column(p, i, j) - p[i, j]) + wp.length_sq(access.vec3_at(p, e) - p[i, j]) != 0.0:
+            n += 1
+        if wp.length_sq(wp.vec3(access.half3_at(h, e)) - wp.vec3(h[i, j])) != 0.0:
+            n += 2
+        if access.float_at(v, e) != v[i, j] or access.float_ij(vt, j, i) != vt[j, i]:
+            n += 4
+        tri = access.vec3i_at(t, e)
+        if access.entry(k, e) != k[e] or tri[0] != t[e][0] or tri[1] != t[e][1] or tri[2] != t[e][2]:
+            n += 8
+        access.store_float(fo, e, v[i, j])
+        access.store_half3(ho, e, h[i, j])
+        if n != 0:
+            wp.atomic_add(bad, 0, n)
+
+    rng = np.random.default_rng(5)
+    rows, cols = 7, 12
+    p = wp.array(rng.normal(size=(rows, cols, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    h = wp.array(rng.normal(size=(rows, cols, 3)).astype(np.float16), dtype=wp.vec3h, device=device)
+    v_host = rng.normal(size=(rows, cols)).astype(np.float32)
+    v = wp.array(v_host, dtype=wp.float32, device=device)
+    k = wp.array(rng.integers(0, 1000, rows * cols).astype(np.int32), dtype=wp.int32, device=device)
+    t = wp.array(rng.integers(0, 1000, (rows * cols, 3)).astype(np.int32), dtype=wp.vec3i, device=device)
+    bad = wp.zeros(1, dtype=wp.int32, device=device)
+    fo = wp.zeros((rows, cols), dtype=wp.float32, device=device)
+    ho = wp.zeros((rows, cols), dtype=wp.vec3h, device=device)
+    wp.launch(reads, dim=(rows, cols), inputs=[p, h, v, v.transpose((1, 0)), k, t], outputs=[bad, fo, ho],
+              device=device)
+    assert bad.numpy()[0] == 0
+    np.testing.assert_array_equal(fo.numpy(), v_host)
+    np.testing.assert_array_equal(ho.numpy(), h.numpy())
+
+
 def test_vertex_major_rejects_a_strided_chunk(device):
     """The vertex-major passes read their arrays by one int32 element index (``kernels.access``): a chunk that
     is a strided view, or a capacity of 2**31 elements or more, is a clear error (before any buffer is
