@@ -49,8 +49,9 @@ class VertexMajor(Schedule):
         self.frame_major_weights = vc.settings.reference == "previous"
         self.frame_major_points = _zeros((F, S), wp.vec3, dev) if deformation and self.frame_major_weights else None
         self.unit_weight = wp.full((1, S), 1.0, dtype=wp.float32, device=dev)
-        chunks = vc.dt.layout.triangle_slot_count // int(vm.CHUNK)  # vm.cubic's kept sums, stage 0 to stage 1
-        self.chunk_sums = _zeros(F * chunks, wp.vec4d, dev)
+        # the triangle passes' threads: a chunk of vm.CHUNK triangle slots and a frame each
+        self.triangle_chunks = chunks = vc.dt.layout.triangle_slot_count // int(vm.CHUNK)
+        self.chunk_sums = _zeros(F * chunks, wp.vec4d, dev)  # vm.cubic's kept sums, stage 0 to stage 1
         self.chunk_reach = _zeros(F * chunks, wp.float32, dev)
         self.changed = _zeros(F * chunks, wp.int32, dev)
         self.chunk_shell = wp.array(vc.dt.layout.slot_shell[:: int(vm.CHUNK)], dtype=wp.int32, device=dev)
@@ -64,8 +65,7 @@ class VertexMajor(Schedule):
 
     def chunk_view(self, flat: wp.array) -> wp.array:
         """A flat per-triangle-chunk buffer seen as [triangle chunks, padded frames] for the chunk."""
-        chunks = self.vc.dt.layout.triangle_slot_count // int(vm.CHUNK)
-        return flat[: chunks * self.padded].reshape((chunks, self.padded))
+        return flat[: self.triangle_chunks * self.padded].reshape((self.triangle_chunks, self.padded))
 
     def pair_shift(self, padded: int) -> int:
         """``log2`` of the distance between the two frames of a measuring thread (``vm.frame_pair``): 32 frames
@@ -115,7 +115,7 @@ class VertexMajor(Schedule):
 
     def measure_volume(self) -> None:
         vc, dt, padded = self.vc, self.vc.dt, self.padded
-        wp.launch(vm.volume, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
+        wp.launch(vm.volume, dim=(self.triangle_chunks, padded),
                   inputs=[self.current, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
                   outputs=[vc.volume_sum], device=vc.device)
         vc.cap_volume_terms(self.current.transpose((1, 0)), self.F)
@@ -123,7 +123,7 @@ class VertexMajor(Schedule):
     def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``vm.cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
         vc, dt, padded = self.vc, self.vc.dt, self.padded
-        wp.launch(vm.cubic, dim=(dt.triangle_slots.shape[0] // int(vm.CHUNK), padded),
+        wp.launch(vm.cubic, dim=(self.triangle_chunks, padded),
                   inputs=[self.source(first), self.view(self.g_a, padded), self.x, dt.triangle_slots,
                           dt.triangle_block_shell, vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0,
                           vc.shell_count, self.length_scale**2],
@@ -163,7 +163,7 @@ class VertexMajor(Schedule):
         # the corrector's DG buffers ([capacity, …]) seen vertex-major; the kernels take their [frames, …] views
         dg = vc.dg.flatten()[: T * padded].reshape((T, padded))
         vertex_dg = vc.vertex_dg.flatten()[: S * padded].reshape((S, padded))
-        wp.launch(vm.triangle_deformation, dim=(T // int(vm.CHUNK), padded),
+        wp.launch(vm.triangle_deformation, dim=(self.triangle_chunks, padded),
                   inputs=[x, dt.triangle_slots, dt.triangle_of_slot, vc.reference_inverse, vc.measure_code],
                   outputs=[dg], device=dev)
         vc.frame_min.fill_(1.0e30)
