@@ -1,13 +1,14 @@
 /* deformation.cl -- deformation gradient and Frobenius weights (docs/method.md §5; thesis Eq. 3.1-3.3).
  *
- * Warp twins: wvp/kernels/deformation.py triangle_deformation (triangle_gradient, deformation_measure),
+ * Warp twins: wvp/kernels/deformation.py triangle_deformation (reference_metric, metric_deformation),
  * vertex_deformation and deformation_weights (the measuring pass is
  * wvp/kernels/correction.py measure; every formula from terms.cl (wvp/kernels/terms.py).
  *
  * triangle_dg: 2D NDRange (tp, frames). Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
  *   v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)   (likewise w4; Sumner & Popovic 2004)
  *   V = [v2-v1, v3-v1, v4-v1] (columns), W likewise, Q = W V^-1 (Eq. 3.1), DG_t = ||Q||_F (Eq. 3.2).
- *   V^-1 by rows: (e2 x e3, e3 x e1, e1 x e2) / det V, det V = |e1 x e2|^(3/2).
+ *   Q is never formed: the measures come from the frames' Gram matrices (wvp_reference_metric,
+ *   wvp_metric_deformation; docs/method.md §5).
  *   measure 0: ||Q||_F (Eq. 3.2, paper); measure 1: the rotation-free strain ||Q^T Q - I||_F (wvp).
  *   A degenerate reference triangle (|e1 x e2| <= degenerate_area) has no Q: the identity is used.
  *   Buffers: reference float4 [Fr, vp] read at frame f * ref_frame_stride (0: one shared reference,
@@ -44,10 +45,8 @@ kernel void triangle_dg(global const float4* reference,
     global const float4* r = reference + (size_t)f * ref_frame_stride * vp;
     global const float4* p = points + (size_t)f * vp;
     int i0 = tri[3 * t], i1 = tri[3 * t + 1], i2 = tri[3 * t + 2];
-    float3 q0, q1, q2;
-    wvp_triangle_gradient(r[i0].xyz, r[i1].xyz, r[i2].xyz, p[i0].xyz, p[i1].xyz, p[i2].xyz, degenerate_area,
-                          &q0, &q1, &q2);
-    dg[(size_t)f * tp + t] = wvp_deformation_measure(q0, q1, q2, measure);
+    float4 metric = wvp_reference_metric(r[i0].xyz, r[i1].xyz, r[i2].xyz, degenerate_area);
+    dg[(size_t)f * tp + t] = wvp_metric_deformation(p[i0].xyz, p[i1].xyz, p[i2].xyz, metric, measure);
 }
 
 kernel void vertex_setup(global const float4* points,

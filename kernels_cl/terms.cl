@@ -205,42 +205,36 @@ float3 wvp_paper_step(float c, float w, float normal_dot_gradient, float3 n)
     return (c * w * normal_dot_gradient) * n;
 }
 
-/* Eq. 3.1: the rows q0, q1, q2 of Q = V~ V^-1 with V = [b - a, c - a, n / sqrt|n|] (Sumner-Popovic fourth
- * vertex); the identity when the reference triangle's doubled area |n| is at most min_area. */
-void wvp_triangle_gradient(float3 ra, float3 rb, float3 rc, float3 pa, float3 pb, float3 pc, float min_area,
-                           float3* q0, float3* q1, float3* q2)
+/* What wvp_metric_deformation needs of a reference triangle (a, b, c): (H00, H01, H11, 1 / s0), H the inverse
+ * of the edge Gram matrix [[e1.e1, e1.e2], [e1.e2, e2.e2]] (e1 = b - a, e2 = c - a), s0 = |e1 x e2| (its
+ * determinant is s0^2); zero when the doubled area s0 is at most min_area (degenerate: Q is the identity). */
+float4 wvp_reference_metric(float3 a, float3 b, float3 c, float min_area)
 {
-    float3 e1 = rb - ra, e2 = rc - ra;
-    float3 c = cross(e1, e2);
-    float clen = length(c);
-    *q0 = (float3)(1.0f, 0.0f, 0.0f);
-    *q1 = (float3)(0.0f, 1.0f, 0.0f);
-    *q2 = (float3)(0.0f, 0.0f, 1.0f);
-    if (!(clen > min_area))
-        return;
-    float3 e3 = c / sqrt(clen);
-    float inv_det = 1.0f / dot(e3, c);
-    float3 r0 = cross(e2, e3) * inv_det, r1 = cross(e3, e1) * inv_det, r2 = c * inv_det;
-    float3 d1 = pb - pa, d2 = pc - pa;
-    float3 dc = cross(d1, d2);
-    float dlen = length(dc);
-    float3 d3 = dlen > 0.0f ? dc / sqrt(dlen) : (float3)(0.0f);
-    /* Q = d1 r0^T + d2 r1^T + d3 r2^T, by rows */
-    *q0 = d1.x * r0 + d2.x * r1 + d3.x * r2;
-    *q1 = d1.y * r0 + d2.y * r1 + d3.y * r2;
-    *q2 = d1.z * r0 + d2.z * r1 + d3.z * r2;
+    float3 e1 = b - a, e2 = c - a;
+    float s = length(cross(e1, e2));
+    if (!(s > min_area))
+        return (float4)(0.0f);
+    float inv = 1.0f / (s * s);
+    return (float4)(dot(e2, e2) * inv, -dot(e1, e2) * inv, dot(e1, e1) * inv, 1.0f / s);
 }
 
-/* Eq. 3.2 ||Q||_F (measure 0) or the rotation-free strain ||Q^T Q - I||_F (measure 1), Q given by rows. */
-float wvp_deformation_measure(float3 q0, float3 q1, float3 q2, int measure)
+/* Eq. 3.2 ||Q||_F (measure 0) or the rotation-free strain ||Q^T Q - I||_F (measure 1) of Q = V~ V^-1 (Eq. 3.1)
+ * for the triangle (a, b, c) against the reference of metric, from the frames' block-diagonal Gram matrices:
+ * M = G (G0)^-1 = [[G2 H, 0], [0, s / s0]], ||Q||^2 = tr M, ||Q^T Q - I||^2 = tr((M - I)^2), clamped at 0. */
+float wvp_metric_deformation(float3 a, float3 b, float3 c, float4 metric, int measure)
 {
+    if (metric.w == 0.0f)
+        return measure == 1 ? 0.0f : sqrt(3.0f);
+    float3 e1 = b - a, e2 = c - a;
+    float g00 = dot(e1, e1), g01 = dot(e1, e2), g11 = dot(e2, e2);
+    float sigma = length(cross(e1, e2)) * metric.w;
+    float m00 = g00 * metric.x + g01 * metric.y, m11 = g01 * metric.y + g11 * metric.z;
     if (measure == 1) {
-        float3 c0 = (float3)(q0.x, q1.x, q2.x), c1 = (float3)(q0.y, q1.y, q2.y), c2 = (float3)(q0.z, q1.z, q2.z);
-        float e00 = dot(c0, c0) - 1.0f, e11 = dot(c1, c1) - 1.0f, e22 = dot(c2, c2) - 1.0f;
-        float e01 = dot(c0, c1), e02 = dot(c0, c2), e12 = dot(c1, c2);
-        return sqrt(e00 * e00 + e11 * e11 + e22 * e22 + 2.0f * (e01 * e01 + e02 * e02 + e12 * e12));
+        float m01 = g00 * metric.y + g01 * metric.z, m10 = g01 * metric.x + g11 * metric.y;
+        float d0 = m00 - 1.0f, d1 = m11 - 1.0f, d2 = sigma - 1.0f;
+        return sqrt(fmax(d0 * d0 + d1 * d1 + 2.0f * m01 * m10 + d2 * d2, 0.0f));
     }
-    return sqrt(dot(q0, q0) + dot(q1, q1) + dot(q2, q2));
+    return sqrt(fmax(m00 + m11 + sigma, 0.0f));
 }
 
 /* A vertex's weight from its DG value: x = (value - lo) / (hi - lo) clamped to [0, 1], then 1 - x

@@ -295,7 +295,8 @@ def test_step_bounds_kernels_agree(elbow):
     quadratic in float32 with the horizon) and ``clk.serial_step_bounds`` (a thread per block, the CPU's:
     float64) along the same steps:
     the same triangles get no bound (a cluster with no step sets none), a float32 bound is the float64 one to
-    float32 rounding, and where it is the horizon the float64 root lies no nearer."""
+    the float32 root's rounding (99 % within 2e-5, every one within the √ε₃₂ of a double root), and where it is
+    the horizon the float64 root lies no nearer."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts)
     sch, F, k = vc.schedule, len(frames), res.clusters.count
@@ -321,7 +322,11 @@ def test_step_bounds_kernels_agree(elbow):
     assert ((single[double == 1e300] == 1e300) | at_horizon[double == 1e300]).all()
     assert (double[single == 1e300] >= horizon).all()  # none in float32: none, or far, in float64
     assert (double[at_horizon] >= horizon * (1 - 1e-5)).all()
-    np.testing.assert_allclose(single[solved], double[solved], rtol=1e-4)
+    # a root of the float32 quadratic carries its coefficients' rounding divided by its slope: a few ulps for a
+    # simple root, up to √ε₃₂ relative near a double root (b² ≈ 4 q0 q2), which random steps produce
+    rel = np.abs(single[solved] - double[solved]) / np.abs(double[solved])
+    assert rel.max() < 4.0 * np.sqrt(np.finfo(np.float32).eps), rel.max()
+    assert np.quantile(rel, 0.99) < 2e-5, np.quantile(rel, 0.99)
     unbounded_by_step = np.zeros_like(single, dtype=bool)
     for f in range(F):  # every triangle all of whose corners' clusters take no step: no bound in either
         owner = sch.step_owner.numpy()[f]

@@ -86,10 +86,10 @@ def _deformation_terms(ra: wp.array(dtype=wp.vec3), rb: wp.array(dtype=wp.vec3),
                        pa: wp.array(dtype=wp.vec3), pb: wp.array(dtype=wp.vec3), pc: wp.array(dtype=wp.vec3),
                        q_out: wp.array(dtype=wp.mat33), measures: wp.array2d(dtype=wp.float32)):
     i = wp.tid()
-    q = tk.triangle_frame(pa[i], pb[i], pc[i]) * wp.inverse(tk.triangle_frame(ra[i], rb[i], rc[i]))
-    q_out[i] = q
-    measures[i, 0] = tk.deformation_measure(q, tk.MEASURE_FROBENIUS)
-    measures[i, 1] = tk.deformation_measure(q, tk.MEASURE_STRAIN)
+    q_out[i] = tk.triangle_frame(pa[i], pb[i], pc[i]) * wp.inverse(tk.triangle_frame(ra[i], rb[i], rc[i]))
+    metric = tk.reference_metric(ra[i], rb[i], rc[i], 1.0e-6)
+    measures[i, 0] = tk.metric_deformation(pa[i], pb[i], pc[i], metric, tk.MEASURE_FROBENIUS)
+    measures[i, 1] = tk.metric_deformation(pa[i], pb[i], pc[i], metric, tk.MEASURE_STRAIN)
 
 
 def _inputs():
@@ -117,10 +117,37 @@ def _oracle_deformation(a, b, c, p):
     return q, np_measure(q, 0), np_measure(q, 1)
 
 
+#: the deformation tests' rows: random reference triangles jittered, then RIGID rows moved rigidly (strain 0),
+#: then DEGENERATE rows with a zero-area reference (Q is the identity: ‖Q‖_F = √3, strain 0)
+RIGID, DEGENERATE = slice(N - 12, N - 4), slice(N - 4, N)
+
+
 def _deformed(a, b, c):
+    """The reference triangles (a, b, c), made degenerate in the DEGENERATE rows, and their deformed copies."""
     rng = np.random.default_rng(RNG_SEED + 1)
     jitter = lambda x: (x + 0.2 * rng.standard_normal(x.shape)).astype(np.float32)
-    return jitter(a), jitter(b), jitter(c)
+    a, b, c = a.copy(), b.copy(), c.copy()
+    b[DEGENERATE] = a[DEGENERATE]
+    c[DEGENERATE] = a[DEGENERATE]
+    p = [jitter(a), jitter(b), jitter(c)]
+    angle = 0.9
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    for k, x in enumerate((a, b, c)):
+        p[k][RIGID] = (x[RIGID].astype(np.float64) @ rot.T + [0.5, -1.0, 2.0]).astype(np.float32)
+    return (a, b, c), tuple(p)
+
+
+def _check_deformation(q_got, frobenius, strain, reference, p):
+    """Q (unless None) of the regular rows and both measures of every row against the float64 oracle."""
+    regular = np.arange(N) < DEGENERATE.start
+    q, frob, strn = _oracle_deformation(*(x[regular] for x in reference), [x[regular] for x in p])
+    if q_got is not None:
+        np.testing.assert_allclose(q_got[regular], q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
+    np.testing.assert_allclose(frobenius[regular], frob, rtol=1e-3)
+    np.testing.assert_allclose(strain[regular], strn, rtol=1e-3, atol=1e-3 * strn.max())
+    assert np.all(strain[RIGID] < 1e-5), strain[RIGID]
+    np.testing.assert_allclose(frobenius[DEGENERATE], np.sqrt(3.0), rtol=1e-6)
+    np.testing.assert_array_equal(strain[DEGENERATE], 0.0)
 
 
 def test_volume_terms_match_float64(device):
@@ -159,17 +186,14 @@ def test_step_terms_match_float64(device):
 
 
 def test_deformation_terms_match_float64(device):
-    """triangle_frame / Q = Ṽ V⁻¹ (Eq. 3.1) and deformation_measure (‖Q‖_F, ‖QᵀQ − I‖_F) on random triangles."""
-    a, b, c = _inputs()[:3]
-    p = _deformed(a, b, c)
+    """triangle_frame / Q = Ṽ V⁻¹ (Eq. 3.1), and reference_metric / metric_deformation (‖Q‖_F, ‖QᵀQ − I‖_F
+    from the Gram matrices) against ‖·‖ of the float64 Q: random, rigidly moved and degenerate triangles."""
+    reference, p = _deformed(*_inputs()[:3])
     q_out = wp.zeros(N, dtype=wp.mat33, device=device)
     measures = wp.zeros((N, 2), dtype=wp.float32, device=device)
-    arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in (a, b, c, *p)]
+    arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in (*reference, *p)]
     wp.launch(_deformation_terms, dim=N, inputs=arrays, outputs=[q_out, measures], device=device)
-    q, frob, strain = _oracle_deformation(a, b, c, p)
-    np.testing.assert_allclose(q_out.numpy(), q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
-    np.testing.assert_allclose(measures.numpy()[:, 0], frob, rtol=1e-3)
-    np.testing.assert_allclose(measures.numpy()[:, 1], strain, rtol=1e-3, atol=1e-3 * strain.max())
+    _check_deformation(q_out.numpy(), measures.numpy()[:, 0], measures.numpy()[:, 1], reference, p)
 
 
 # -- OpenCL twins (kernels_cl/terms.cl) -----------------------------------------------------------------
@@ -197,18 +221,12 @@ kernel void step_terms(global const float4* g, global const float4* u, global co
     scalars[3 * i + 2] = wvp_deformation_weight(si[4], si[5], si[6], 0, 1e-4f);
 }
 
-kernel void deformation_terms(global const float4* r, global const float4* p, global float* q_out,
-                              global float* measures)
+kernel void deformation_terms(global const float4* r, global const float4* p, global float* measures)
 {
     int i = get_global_id(0);
-    float3 q0, q1, q2;
-    wvp_triangle_gradient(r[3 * i].xyz, r[3 * i + 1].xyz, r[3 * i + 2].xyz, p[3 * i].xyz, p[3 * i + 1].xyz,
-                          p[3 * i + 2].xyz, 0.0f, &q0, &q1, &q2);
-    global float* q = q_out + 9 * i;
-    q[0] = q0.x; q[1] = q0.y; q[2] = q0.z; q[3] = q1.x; q[4] = q1.y; q[5] = q1.z; q[6] = q2.x; q[7] = q2.y;
-    q[8] = q2.z;
-    measures[2 * i] = wvp_deformation_measure(q0, q1, q2, 0);
-    measures[2 * i + 1] = wvp_deformation_measure(q0, q1, q2, 1);
+    float4 metric = wvp_reference_metric(r[3 * i].xyz, r[3 * i + 1].xyz, r[3 * i + 2].xyz, 1e-6f);
+    measures[2 * i] = wvp_metric_deformation(p[3 * i].xyz, p[3 * i + 1].xyz, p[3 * i + 2].xyz, metric, 0);
+    measures[2 * i + 1] = wvp_metric_deformation(p[3 * i].xyz, p[3 * i + 1].xyz, p[3 * i + 2].xyz, metric, 1);
 }
 """
 
@@ -274,17 +292,13 @@ def test_cl_step_terms_match_float64(cl_terms):
 
 
 def test_cl_deformation_terms_match_float64(cl_terms):
-    """wvp_triangle_gradient (Eq. 3.1) and wvp_deformation_measure against float64."""
-    a, b, c = _inputs()[:3]
-    p = _deformed(a, b, c)
-    r4 = _f4(np.stack([a, b, c], axis=1).reshape(-1, 3))
+    """wvp_reference_metric and wvp_metric_deformation (‖Q‖_F, ‖QᵀQ − I‖_F, Eq. 3.1–3.2) against float64."""
+    reference, p = _deformed(*_inputs()[:3])
+    r4 = _f4(np.stack(reference, axis=1).reshape(-1, 3))
     p4 = _f4(np.stack(p, axis=1).reshape(-1, 3))
-    q_out, measures = np.zeros(9 * N, dtype=np.float32), np.zeros(2 * N, dtype=np.float32)
-    _cl_run(cl_terms, "deformation_terms", [r4, p4], [q_out, measures])
-    q, frob, strain = _oracle_deformation(a, b, c, p)
-    np.testing.assert_allclose(q_out.reshape(N, 3, 3), q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
-    np.testing.assert_allclose(measures[0::2], frob, rtol=1e-3)
-    np.testing.assert_allclose(measures[1::2], strain, rtol=1e-3, atol=1e-3 * strain.max())
+    measures = np.zeros(2 * N, dtype=np.float32)
+    _cl_run(cl_terms, "deformation_terms", [r4, p4], [measures])
+    _check_deformation(None, measures[0::2], measures[1::2], reference, p)
 
 
 # -- the exact step (method §4) -------------------------------------------------------------------------

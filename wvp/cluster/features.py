@@ -12,7 +12,7 @@ class FeatureAccumulator:
     """Streamed Eq. 4.1: the per-triangle mean over frames of the DG measure against a fixed reference.
 
     Feed frame chunks with :meth:`add` (any chunk sizes, in any order); :meth:`mean` returns
-    ``d`` float64 [T]. Only a float64 sum [T] and the reference inverses stay between chunks.
+    ``d`` float64 [T]. Only a float64 sum [T] and the reference metrics stay between chunks.
 
     Args:
         topo: the mesh topology.
@@ -36,11 +36,11 @@ class FeatureAccumulator:
             raise ValueError(f"reference_points must be one pose, got {ref.shape[0]} frames")
         self._dt = device_topology(topo, self.device)
         lay = self._dt.layout
-        self._inverse = wp.zeros(lay.triangle_slot_count, dtype=wp.mat33, device=self.device)
-        wp.launch(dk.reference_inverses, dim=lay.triangle_slot_count,
+        self._metric = wp.zeros(lay.triangle_slot_count, dtype=wp.vec4, device=self.device)
+        wp.launch(dk.reference_metrics, dim=lay.triangle_slot_count,
                   inputs=[self._dt.upload(ref), self._dt.triangle_slots, self._dt.triangle_of_slot,
                           min_triangle_area(topo, ref[0])],
-                  outputs=[self._inverse], device=self.device)
+                  outputs=[self._metric], device=self.device)
         self._code = dk.MEASURE_STRAIN if measure == "strain" else dk.MEASURE_FROBENIUS
         real = lay.triangle_of_slot >= 0
         self._real_slots = np.flatnonzero(real)
@@ -63,7 +63,7 @@ class FeatureAccumulator:
         dt = self._dt
         measure = wp.zeros((arr.shape[0], dt.layout.triangle_slot_count), dtype=wp.float32, device=self.device)
         wp.launch(dk.triangle_deformation_fixed, dim=measure.shape,
-                  inputs=[dt.upload(arr), dt.triangle_slots, dt.triangle_of_slot, self._inverse, self._code],
+                  inputs=[dt.upload(arr), dt.triangle_slots, dt.triangle_of_slot, self._metric, self._code],
                   outputs=[measure], device=self.device)
         per_slot = measure.numpy()[:, self._real_slots].sum(axis=0, dtype=np.float64)
         np.add.at(self._sum, self._triangle, per_slot)

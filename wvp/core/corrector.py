@@ -366,7 +366,7 @@ class VolumeCorrector(_ChunkIO):
             self.schedule = Local(self, clusters, rest)
 
     def _setup_targets(self, rest: np.ndarray, reference_points) -> None:
-        """Rest slots, shell origins, target volumes (checked), the DG reference and its inverses."""
+        """Rest slots, shell origins, target volumes (checked), the DG reference and its triangles' metrics."""
         topo, dt, device, s = self.topo, self.dt, self.device, self.settings
         lay = dt.layout
         self.rest_slots = dt.upload(rest[None])
@@ -383,13 +383,13 @@ class VolumeCorrector(_ChunkIO):
         if s.fixed_reference:
             reference = as_frames(reference_points, topo.point_count, name="reference_points")[0]
         self.reference_slots = dt.upload(reference[None]) if s.fixed_reference else self.rest_slots
-        self.reference_inverse = None
+        self.reference_metric = None
         self.degenerate_triangles = 0
         if s.deformation_weights and s.reference != "previous":
-            self.reference_inverse = wp.zeros(lay.triangle_slot_count, dtype=wp.mat33, device=device)
-            wp.launch(dk.reference_inverses, dim=lay.triangle_slot_count,
+            self.reference_metric = wp.zeros(lay.triangle_slot_count, dtype=wp.vec4, device=device)
+            wp.launch(dk.reference_metrics, dim=lay.triangle_slot_count,
                       inputs=[self.reference_slots, dt.triangle_slots, dt.triangle_of_slot, self.min_area],
-                      outputs=[self.reference_inverse], device=device)
+                      outputs=[self.reference_metric], device=device)
             self.degenerate_triangles = count_degenerate(topo, reference, self.min_area)
 
     def _allocate(self) -> None:
@@ -451,7 +451,7 @@ class VolumeCorrector(_ChunkIO):
             if serial:
                 kernel, dim = sk.serial_triangle_deformation_fixed, (F, lay.triangle_slot_count // BLOCK_DIM)
             wp.launch(kernel, dim=dim,
-                      inputs=[x, dt.triangle_slots, dt.triangle_of_slot, self.reference_inverse, measure],
+                      inputs=[x, dt.triangle_slots, dt.triangle_of_slot, self.reference_metric, measure],
                       outputs=[self.dg[:F]], device=dev)
         self.frame_min.fill_(1.0e30)
         self.frame_max.fill_(-1.0e30)

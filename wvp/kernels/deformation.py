@@ -15,9 +15,9 @@ from .access import entry, float_ij
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
     MEASURE_STRAIN,
-    deformation_measure,
     deformation_weight,
-    triangle_frame,
+    metric_deformation,
+    reference_metric,
     triangle_gradient,
 )
 
@@ -44,41 +44,30 @@ def triangle_gradients(
 
 
 @wp.kernel
-def reference_inverses(
+def reference_metrics(
     reference: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_of_slot: wp.array(dtype=wp.int32),
     min_area: float,
-    inverse: wp.array(dtype=wp.mat33),
+    metric: wp.array(dtype=wp.vec4),
 ):
-    """inverse[t] = V⁻¹ of the reference triangle (frame 0 of ``reference``), computed once; the zero
-    matrix marks a degenerate (or padding / cap) triangle, whose Q is the identity. Launch [triangle_slots]."""
+    """metric[t] = :func:`~wvp.kernels.terms.reference_metric` of the reference triangle (frame 0 of
+    ``reference``), computed once; the zero vector marks a degenerate (or padding / cap) triangle, whose Q is
+    the identity. Launch [triangle_slots]."""
     t = wp.tid()
-    inverse[t] = wp.mat33()
+    metric[t] = wp.vec4()
     if triangle_of_slot[t] < 0:
         return
     tri = triangle_slots[t]
-    ra = reference[0, tri[0]]
-    rb = reference[0, tri[1]]
-    rc = reference[0, tri[2]]
-    if wp.length(wp.cross(rb - ra, rc - ra)) > min_area:
-        inverse[t] = wp.inverse(triangle_frame(ra, rb, rc))
+    metric[t] = reference_metric(reference[0, tri[0]], reference[0, tri[1]], reference[0, tri[2]], min_area)
 
 
 @wp.func
-def corner_deformation(a: wp.vec3, b: wp.vec3, c: wp.vec3, inv: wp.mat33, measure: int) -> float:
-    """DG of the triangle ``(a, b, c)`` against a fixed reference whose ``V⁻¹`` is ``inv`` (the zero matrix: a
-    degenerate reference triangle, whose ``Q`` is the identity)."""
-    q = wp.identity(n=3, dtype=float)
-    if wp.ddot(inv, inv) > 0.0:
-        q = triangle_frame(a, b, c) * inv
-    return deformation_measure(q, measure)
-
-
-@wp.func
-def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, inv: wp.mat33, measure: int) -> float:
-    """:func:`corner_deformation` of triangle ``tri`` at frame ``f`` of ``points`` [frames, slots]."""
-    return corner_deformation(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], inv, measure)
+def fixed_deformation(points: wp.array2d(dtype=wp.vec3), f: int, tri: wp.vec3i, metric: wp.vec4,
+                      measure: int) -> float:
+    """:func:`~wvp.kernels.terms.metric_deformation` of triangle ``tri`` at frame ``f`` of ``points``
+    [frames, slots]."""
+    return metric_deformation(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], metric, measure)
 
 
 @wp.func
@@ -86,7 +75,7 @@ def slot_deformation(
     points: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_of_slot: wp.array(dtype=wp.int32),
-    inverse: wp.array(dtype=wp.mat33),
+    metric: wp.array(dtype=wp.vec4),
     measure: int,
     f: int,
     t: int,
@@ -94,7 +83,7 @@ def slot_deformation(
     """:func:`fixed_deformation` of triangle slot ``t`` at frame ``f``; 0 for a padding slot."""
     if triangle_of_slot[t] < 0:
         return 0.0
-    return fixed_deformation(points, f, triangle_slots[t], inverse[t], measure)
+    return fixed_deformation(points, f, triangle_slots[t], metric[t], measure)
 
 
 @wp.kernel
@@ -102,14 +91,14 @@ def triangle_deformation_fixed(
     points: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_of_slot: wp.array(dtype=wp.int32),
-    inverse: wp.array(dtype=wp.mat33),
+    metric: wp.array(dtype=wp.vec4),
     measure: int,
     deformation: wp.array2d(dtype=wp.float32),
 ):
-    """deformation[f, t] = DG_t against a fixed reference whose ``V⁻¹`` is precomputed
-    (``reference_inverses``; :func:`fixed_deformation`), 0 for padding slots. Launch [frames, triangle_slots]."""
+    """deformation[f, t] = DG_t against a fixed reference whose metric is precomputed (:func:`reference_metrics`;
+    :func:`fixed_deformation`), 0 for padding slots. Launch [frames, triangle_slots]."""
     f, t = wp.tid()
-    deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
+    deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, metric, measure, f, t)
 
 
 @wp.kernel
@@ -135,21 +124,22 @@ def triangle_deformation(
         deformation[f, t] = 0.0
         return
     tri = triangle_slots[t]
-    q = wp.identity(n=3, dtype=float)
+    ra = reference[0, tri[0]]
+    rb = reference[0, tri[1]]
+    rc = reference[0, tri[2]]
     if previous != 0:
+        ra = first_reference[0, tri[0]]
+        rb = first_reference[0, tri[1]]
+        rc = first_reference[0, tri[2]]
         if f > 0:
-            q = triangle_gradient(points, points, f - 1, f, tri, min_area)
             ra = points[f - 1, tri[0]]
-            if wp.length(wp.cross(points[f - 1, tri[1]] - ra, points[f - 1, tri[2]] - ra)) <= min_area:
-                wp.atomic_add(degenerate_count, 0, 1)
-        else:
-            q = triangle_gradient(first_reference, points, 0, f, tri, min_area)
-            ra = first_reference[0, tri[0]]
-            if wp.length(wp.cross(first_reference[0, tri[1]] - ra, first_reference[0, tri[2]] - ra)) <= min_area:
-                wp.atomic_add(degenerate_count, 0, 1)
-    else:
-        q = triangle_gradient(reference, points, 0, f, tri, min_area)
-    deformation[f, t] = deformation_measure(q, measure)
+            rb = points[f - 1, tri[1]]
+            rc = points[f - 1, tri[2]]
+    metric = reference_metric(ra, rb, rc, min_area)
+    if previous != 0 and metric[3] == 0.0:
+        wp.atomic_add(degenerate_count, 0, 1)
+    deformation[f, t] = metric_deformation(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], metric,
+                                           measure)
 
 
 @wp.func

@@ -241,14 +241,14 @@ def serial_triangle_deformation_fixed(
     points: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_of_slot: wp.array(dtype=wp.int32),
-    inverse: wp.array(dtype=wp.mat33),
+    metric: wp.array(dtype=wp.vec4),
     measure: int,
     deformation: wp.array2d(dtype=wp.float32),
 ):
     """``deformation.triangle_deformation_fixed`` for the block's triangle slots."""
     f, b = wp.tid()
     for t in range(b * BLOCK, (b + 1) * BLOCK):
-        deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, inverse, measure, f, t)
+        deformation[f, t] = slot_deformation(points, triangle_slots, triangle_of_slot, metric, measure, f, t)
 
 
 @wp.kernel

@@ -16,8 +16,8 @@ the points' units, volumes in units³; DG values are dimensionless.
   volume along it (:func:`cubic_triangle`, :func:`cubic_cap`), its first root (:func:`first_root`) and the
   no-flip bound (:func:`flip_bounds`); the thesis's Eq. 2.3 / 3.4 step (:func:`paper_step`);
 - deformation (§5): the triangle frame and ``Q = Ṽ V⁻¹`` (:func:`triangle_frame`, :func:`triangle_gradient`,
-  Eq. 3.1), its measure (:func:`deformation_measure`, Eq. 3.2), and the min–max weight
-  (:func:`deformation_weight`).
+  Eq. 3.1), its measure from the frames' Gram matrices (:func:`reference_metric`, :func:`metric_deformation`,
+  Eq. 3.2), and the min–max weight (:func:`deformation_weight`).
 """
 
 from typing import Any
@@ -438,13 +438,52 @@ def triangle_gradient(
 
 
 @wp.func
-def deformation_measure(q: wp.mat33, measure: int) -> float:
-    """Eq. 3.2 ``‖Q‖_F`` (``MEASURE_FROBENIUS``) or the rotation-free strain ``‖QᵀQ - I‖_F``
-    (``MEASURE_STRAIN``, 0 for a rigid motion)."""
+def reference_metric(a: wp.vec3, b: wp.vec3, c: wp.vec3, min_area: float) -> wp.vec4:
+    """What :func:`metric_deformation` needs of a reference triangle ``(a, b, c)``: ``(H₀₀, H₀₁, H₁₁, 1 / s₀)``,
+    ``H`` the inverse of the edge Gram matrix ``[[e₁·e₁, e₁·e₂], [e₁·e₂, e₂·e₂]]`` (``e₁ = b − a``,
+    ``e₂ = c − a``) and ``s₀ = |e₁ × e₂|``, whose determinant is ``s₀²``. The zero vector when the doubled
+    area ``s₀`` is at most ``min_area``: a degenerate reference, whose ``Q`` is the identity."""
+    e1 = b - a
+    e2 = c - a
+    s = wp.length(wp.cross(e1, e2))
+    metric = wp.vec4()
+    if s > min_area:
+        inv = 1.0 / (s * s)
+        metric = wp.vec4(wp.dot(e2, e2) * inv, -wp.dot(e1, e2) * inv, wp.dot(e1, e1) * inv, 1.0 / s)
+    return metric
+
+
+@wp.func
+def metric_deformation(a: wp.vec3, b: wp.vec3, c: wp.vec3, metric: wp.vec4, measure: int) -> float:
+    """Eq. 3.2 ``‖Q‖_F`` (``MEASURE_FROBENIUS``) or the rotation-free strain ``‖QᵀQ − I‖_F`` (``MEASURE_STRAIN``,
+    0 for a rigid motion) of ``Q = Ṽ V⁻¹`` (Eq. 3.1) for the triangle ``(a, b, c)`` against the reference of
+    ``metric`` (:func:`reference_metric`), without forming ``Q``.
+
+    The frames' Gram matrices are block diagonal, ``ṼᵀṼ = G = [[G₂, 0], [0, s]]`` with ``G₂`` the edges'
+    2×2 Gram matrix and ``s = |e₁ × e₂|`` (the fourth column ``n / √|n|`` is normal to both edges and has
+    squared length ``|n|``), and ``VᵀV = G⁰`` likewise, so with ``M = G (G⁰)⁻¹ = [[G₂H, 0], [0, s / s₀]]``:
+    ``‖Q‖²_F = tr(QᵀQ) = tr M`` and ``‖QᵀQ − I‖²_F = tr((M − I)²)`` (``QᵀQ − I = V⁻ᵀ(G − G⁰)V⁻¹`` and
+    ``V⁻¹V⁻ᵀ = (G⁰)⁻¹``). Both are clamped at 0 against rounding before the square root."""
+    if metric[3] == 0.0:  # a degenerate reference: Q = I
+        if measure == MEASURE_STRAIN:
+            return 0.0
+        return wp.sqrt(3.0)
+    e1 = b - a
+    e2 = c - a
+    g00 = wp.dot(e1, e1)
+    g01 = wp.dot(e1, e2)
+    g11 = wp.dot(e2, e2)
+    sigma = wp.length(wp.cross(e1, e2)) * metric[3]
+    m00 = g00 * metric[0] + g01 * metric[1]
+    m11 = g01 * metric[1] + g11 * metric[2]
     if measure == MEASURE_STRAIN:
-        e = wp.transpose(q) * q - wp.identity(n=3, dtype=float)
-        return wp.sqrt(wp.ddot(e, e))
-    return wp.sqrt(wp.ddot(q, q))
+        m01 = g00 * metric[1] + g01 * metric[2]
+        m10 = g01 * metric[0] + g11 * metric[1]
+        d0 = m00 - 1.0
+        d1 = m11 - 1.0
+        d2 = sigma - 1.0
+        return wp.sqrt(wp.max(d0 * d0 + d1 * d1 + 2.0 * m01 * m10 + d2 * d2, 0.0))
+    return wp.sqrt(wp.max(m00 + m11 + sigma, 0.0))
 
 
 @wp.func
