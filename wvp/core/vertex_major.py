@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..kernels import deformation as dk
 from ..kernels import vertex_major as vm
 from ..tolerances import tol
 from .schedules import Schedule, _mean_edge_length, _zeros
@@ -153,19 +154,23 @@ class VertexMajor(Schedule):
         against a fixed reference by the vertex-major DG kernels; pose to pose (``reference="previous"``) by the
         corrector's frame-major ones on a frame-major copy, transposed."""
         vc, dt, padded = self.vc, self.vc.dt, _contiguous(x).shape[1]
-        S, dev = dt.slot_count, vc.device
+        S, T, dev = dt.slot_count, dt.layout.triangle_slot_count, vc.device
         weight = self.view(self.weight_vm, padded)
         if self.frame_major_weights:
             frame_major = vc.weights(self.frame_major_copy(x, frames), first_reference)
             wp.launch(vm.transpose_weights, dim=(S, padded), inputs=[frame_major], outputs=[weight], device=dev)
             return weight
-        vertex_dg = vc.vertex_dg.flatten()[: S * padded].reshape((S, padded))  # the corrector's, vertex-major
+        # the corrector's DG buffers ([capacity, …]) seen vertex-major; the kernels take their [frames, …] views
+        dg = vc.dg.flatten()[: T * padded].reshape((T, padded))
+        vertex_dg = vc.vertex_dg.flatten()[: S * padded].reshape((S, padded))
+        wp.launch(vm.triangle_deformation, dim=(self.triangle_chunks, padded),
+                  inputs=[x, dt.triangle_slots, dt.triangle_of_slot, vc.reference_metric, vc.measure_code],
+                  outputs=[dg], device=dev)
         vc.frame_min.fill_(1.0e30)
         vc.frame_max.fill_(-1.0e30)
-        wp.launch(vm.vertex_deformation, dim=(S // int(vm.CHUNK), padded),
-                  inputs=[x, dt.triangle_slots, vc.reference_metric, dt.incidence_offsets, dt.incidence_triangle,
-                          vc.measure_code],
-                  outputs=[vertex_dg, vc.frame_min, vc.frame_max], device=dev)
+        wp.launch(dk.block_vertex_deformation, dim=(S // int(vm.CHUNK), padded),
+                  inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle, int(vm.CHUNK)],
+                  outputs=[vertex_dg.transpose((1, 0)), vc.frame_min, vc.frame_max], device=dev)
         wp.launch(vm.deformation_weights, dim=(S // int(vm.CHUNK), padded),
                   inputs=[vertex_dg, vc.frame_min, vc.frame_max, vc.complement, tol.deformation_range, vc.mask,
                           frames],

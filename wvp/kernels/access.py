@@ -7,7 +7,7 @@ construction (nothing checks them):
 
 - strided (:func:`column`, :func:`entry`, :func:`float_ij`): any array, one 32×32→64-bit multiply-add per
   index onto the array's base;
-- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`float_at`, :func:`vec3i_at`, :func:`vec4_at`,
+- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`float_at`, :func:`vec3i_at`,
   :func:`store_float`, :func:`store_half3`): element ``e = row · a.shape[1] + column`` (:func:`element`) of
   a **contiguous** array, so reads of several arrays at one ``(row, column)`` share ``e`` and each is one
   multiply-add of ``e`` by the element size onto the base (``e`` an int32 below 2**31, which the schedules
@@ -69,11 +69,6 @@ def float_at(values: wp.array2d(dtype=wp.float32), e: int) -> float:
 @wp.func_native(_READ.format(t="wp::vec3i"))
 def vec3i_at(values: wp.array(dtype=wp.vec3i), e: int) -> wp.vec3i:
     """Element ``e`` of the contiguous 1-D ``values`` (a triangle's three slots)."""
-
-
-@wp.func_native(_READ.format(t="wp::vec4"))
-def vec4_at(values: wp.array(dtype=wp.vec4), e: int) -> wp.vec4:
-    """Element ``e`` of the contiguous 1-D ``values`` (a triangle's reference metric)."""
 
 
 @wp.func_native("""

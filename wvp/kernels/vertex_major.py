@@ -24,9 +24,9 @@ Kernels:
   direction :func:`apply_step` moves along, rounding included, so the step restores the volume it solved
   for), and the no-flip bounds; one thread a chunk of 64 triangle slots and a frame;
 - :func:`apply_step`: ``p + t d``;
-- :func:`vertex_deformation`, :func:`deformation_weights`: the deformation method's weights against a fixed
-  reference, vertex-major (no frame-major copy of the points, no transpose of the weights, no per-triangle
-  array).
+- :func:`triangle_deformation`, :func:`deformation_weights` (with ``deformation.block_vertex_deformation``
+  between them): the deformation method's weights against a fixed reference, vertex-major (no frame-major
+  copy of the points, no transpose of the weights).
 
 The ring comes as ordered fans (``BlockLayout.ring``): each neighbour is read once and triangle
 ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an interior vertex of a closed mesh is one
@@ -50,7 +50,6 @@ from .access import (
     store_half3,
     vec3_at,
     vec3i_at,
-    vec4_at,
 )
 from .correction import add_cubic, stage_cell, triangle_step_terms
 from .terms import (
@@ -436,52 +435,34 @@ def frame_major_points(
 
 
 # -- deformation weights against a fixed reference, consecutive threads on consecutive frames ----------------
-# The maths is terms.metric_deformation and terms.deformation_weight.
+# The maths is terms.metric_deformation and terms.deformation_weight (the vertex means are
+# deformation.block_vertex_deformation itself, which reads the vertex-major arrays ([slots or triangle slots,
+# padded frames]) as transposed views [frames, …]).
 
 
 @wp.kernel
-def vertex_deformation(
+def triangle_deformation(
     points: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_of_slot: wp.array(dtype=wp.int32),
     metric: wp.array(dtype=wp.vec4),
-    incidence_offsets: wp.array(dtype=wp.int32),
-    incidence_triangle: wp.array(dtype=wp.int32),
     measure: int,
-    vertex_value: wp.array2d(dtype=wp.float32),
-    frame_min: wp.array(dtype=wp.float32),
-    frame_max: wp.array(dtype=wp.float32),
+    deformation: wp.array2d(dtype=wp.float32),
 ):
-    """DGV_v (Eq. 3.3) of the ``CHUNK`` slots of chunk ``c`` at frame ``f`` straight from the points: each
-    incident triangle's DG (:func:`~wvp.kernels.terms.metric_deformation` against its reference ``metric``,
-    ``deformation.reference_metrics``) computed where it is used, so no per-triangle array is written or
-    gathered (a triangle is measured once per corner, in the same order and by the same formula as
-    ``deformation.triangle_deformation_fixed`` then ``deformation.block_vertex_deformation``); 0 for a slot
-    without triangles. One atomic min / max a thread into the frame's range. ``points``, ``vertex_value``
-    contiguous [slots, padded frames] (:mod:`.access`); ``frame_min``, ``frame_max`` start at ±1e30. Launch
-    ``[slots / CHUNK, padded frames]`` (consecutive threads are consecutive frames)."""
+    """``deformation.triangle_deformation_fixed`` on vertex-major arrays: ``deformation[t, f]`` = DG_t at frame
+    ``f`` (0 for padding and cap slots) for the ``CHUNK`` triangle slots of chunk ``c``; ``points`` [slots,
+    padded frames] and ``deformation`` [triangle slots, padded frames], both contiguous (:mod:`.access`).
+    Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive frames)."""
     c, f = wp.tid()
     frames = points.shape[1]
-    lo = float(1.0e30)
-    hi = float(-1.0e30)
-    end = entry(incidence_offsets, c * CHUNK)
-    for i in range(c * CHUNK, (c + 1) * CHUNK):
-        begin = end
-        end = entry(incidence_offsets, i + 1)
+    for t in range(c * CHUNK, (c + 1) * CHUNK):
         value = float(0.0)
-        if end > begin:
-            acc = float(0.0)
-            for k in range(begin, end):
-                t = entry(incidence_triangle, k)
-                tri = vec3i_at(triangle_slots, t)
-                acc += metric_deformation(vec3_at(points, element(tri[0], f, frames)),
-                                          vec3_at(points, element(tri[1], f, frames)),
-                                          vec3_at(points, element(tri[2], f, frames)), vec4_at(metric, t), measure)
-            value = acc / float(end - begin)
-            lo = wp.min(lo, value)
-            hi = wp.max(hi, value)
-        store_float(vertex_value, element(i, f, frames), value)
-    wp.atomic_min(frame_min, f, lo)
-    wp.atomic_max(frame_max, f, hi)
+        if triangle_of_slot[t] >= 0:
+            tri = vec3i_at(triangle_slots, t)
+            value = metric_deformation(vec3_at(points, element(tri[0], f, frames)),
+                                       vec3_at(points, element(tri[1], f, frames)),
+                                       vec3_at(points, element(tri[2], f, frames)), metric[t], measure)
+        store_float(deformation, element(t, f, deformation.shape[1]), value)
 
 
 @wp.kernel
