@@ -14,7 +14,6 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..kernels import deformation as dk
 from ..kernels import vertex_major as vm
 from ..tolerances import tol
 from .schedules import Schedule, _mean_edge_length, _zeros
@@ -163,14 +162,15 @@ class VertexMajor(Schedule):
         # the corrector's DG buffers ([capacity, …]) seen vertex-major; the kernels take their [frames, …] views
         dg = vc.dg.flatten()[: T * padded].reshape((T, padded))
         vertex_dg = vc.vertex_dg.flatten()[: S * padded].reshape((S, padded))
-        wp.launch(vm.triangle_deformation, dim=(self.triangle_chunks, padded),
-                  inputs=[x, dt.triangle_slots, dt.triangle_of_slot, vc.reference_metric, vc.measure_code],
+        shift = self.pair_shift(padded)
+        wp.launch(vm.triangle_deformation, dim=(self.triangle_chunks, padded // 2),
+                  inputs=[x, dt.triangle_slots, dt.triangle_of_slot, vc.reference_metric, vc.measure_code, shift],
                   outputs=[dg], device=dev)
         vc.frame_min.fill_(1.0e30)
         vc.frame_max.fill_(-1.0e30)
-        wp.launch(dk.block_vertex_deformation, dim=(S // int(vm.CHUNK), padded),
-                  inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle, int(vm.CHUNK)],
-                  outputs=[vertex_dg.transpose((1, 0)), vc.frame_min, vc.frame_max], device=dev)
+        wp.launch(vm.vertex_deformation, dim=(S // int(vm.CHUNK), padded // 2),
+                  inputs=[dg.transpose((1, 0)), dt.incidence_offsets, dt.incidence_triangle, shift],
+                  outputs=[vertex_dg, vc.frame_min, vc.frame_max], device=dev)
         wp.launch(vm.deformation_weights, dim=(S // int(vm.CHUNK), padded),
                   inputs=[vertex_dg, vc.frame_min, vc.frame_max, vc.complement, tol.deformation_range, vc.mask,
                           frames],

@@ -143,6 +143,30 @@ def triangle_deformation(
 
 
 @wp.func
+def incident_means(
+    deformation: wp.array2d(dtype=wp.float32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    fa: int,
+    fb: int,
+    i: int,
+) -> wp.vec2:
+    """Eq. 3.3: the means of DG_t over the triangles of slot ``i`` (which must have at least one) at frames
+    ``fa`` and ``fb`` of ``deformation`` [frames, triangle slots] (any strides: the vertex-major schedule passes
+    a transposed view)."""
+    begin = entry(incidence_offsets, i)
+    end = entry(incidence_offsets, i + 1)
+    acc_a = float(0.0)
+    acc_b = float(0.0)
+    for k in range(begin, end):
+        t = entry(incidence_triangle, k)
+        acc_a += float_ij(deformation, fa, t)
+        acc_b += float_ij(deformation, fb, t)
+    count = float(end - begin)
+    return wp.vec2(acc_a / count, acc_b / count)
+
+
+@wp.func
 def incident_mean(
     deformation: wp.array2d(dtype=wp.float32),
     incidence_offsets: wp.array(dtype=wp.int32),
@@ -150,13 +174,8 @@ def incident_mean(
     f: int,
     i: int,
 ) -> float:
-    """Eq. 3.3: mean of DG_t over the triangles of slot ``i`` (which must have at least one)."""
-    begin = entry(incidence_offsets, i)
-    end = entry(incidence_offsets, i + 1)
-    acc = float(0.0)
-    for k in range(begin, end):
-        acc += float_ij(deformation, f, entry(incidence_triangle, k))
-    return acc / float(end - begin)
+    """:func:`incident_means` of slot ``i`` at the one frame ``f``."""
+    return incident_means(deformation, incidence_offsets, incidence_triangle, f, f, i)[0]
 
 
 @wp.kernel

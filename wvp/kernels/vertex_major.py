@@ -24,9 +24,9 @@ Kernels:
   direction :func:`apply_step` moves along, rounding included, so the step restores the volume it solved
   for), and the no-flip bounds; one thread a chunk of 64 triangle slots and a frame;
 - :func:`apply_step`: ``p + t d``;
-- :func:`triangle_deformation`, :func:`deformation_weights` (with ``deformation.block_vertex_deformation``
-  between them): the deformation method's weights against a fixed reference, vertex-major (no frame-major
-  copy of the points, no transpose of the weights).
+- :func:`triangle_deformation`, :func:`vertex_deformation`, :func:`deformation_weights`: the deformation
+  method's weights against a fixed reference, vertex-major (no frame-major copy of the points, no transpose of
+  the weights).
 
 The ring comes as ordered fans (``BlockLayout.ring``): each neighbour is read once and triangle
 ``(a, q_k, q_{k+1})`` has normal ``(q_k - a) × (q_{k+1} - a)``; an interior vertex of a closed mesh is one
@@ -52,6 +52,7 @@ from .access import (
     vec3i_at,
 )
 from .correction import add_cubic, stage_cell, triangle_step_terms
+from .deformation import incident_means
 from .terms import (
     NO_REACH,
     deformation_weight,
@@ -435,9 +436,8 @@ def frame_major_points(
 
 
 # -- deformation weights against a fixed reference, consecutive threads on consecutive frames ----------------
-# The maths is terms.metric_deformation and terms.deformation_weight (the vertex means are
-# deformation.block_vertex_deformation itself, which reads the vertex-major arrays ([slots or triangle slots,
-# padded frames]) as transposed views [frames, …]).
+# The maths is terms.metric_deformation, deformation.incident_means and terms.deformation_weight; the triangle
+# pass and the vertex means take two frames a thread, as the measuring pass does.
 
 
 @wp.kernel
@@ -447,22 +447,72 @@ def triangle_deformation(
     triangle_of_slot: wp.array(dtype=wp.int32),
     metric: wp.array(dtype=wp.vec4),
     measure: int,
+    pair_shift: int,
     deformation: wp.array2d(dtype=wp.float32),
 ):
     """``deformation.triangle_deformation_fixed`` on vertex-major arrays: ``deformation[t, f]`` = DG_t at frame
-    ``f`` (0 for padding and cap slots) for the ``CHUNK`` triangle slots of chunk ``c``; ``points`` [slots,
-    padded frames] and ``deformation`` [triangle slots, padded frames], both contiguous (:mod:`.access`).
-    Launch ``[triangle slots / CHUNK, padded frames]`` (consecutive threads are consecutive frames)."""
-    c, f = wp.tid()
+    ``f`` (0 for padding and cap slots) for the ``CHUNK`` triangle slots of chunk ``c`` at the frame pair ``h``
+    (:func:`frame_pair`: two frames ``2**pair_shift`` apart, whose loads are in flight together); ``points``
+    [slots, padded frames] and ``deformation`` [triangle slots, padded frames], both contiguous
+    (:mod:`.access`). Launch ``[triangle slots / CHUNK, padded frames / 2]`` (consecutive threads are
+    consecutive frames)."""
+    c, h = wp.tid()
     frames = points.shape[1]
+    fa = frame_pair(h, pair_shift)
+    fb = fa + (1 << pair_shift)
     for t in range(c * CHUNK, (c + 1) * CHUNK):
-        value = float(0.0)
+        value_a = float(0.0)
+        value_b = float(0.0)
         if triangle_of_slot[t] >= 0:
             tri = vec3i_at(triangle_slots, t)
-            value = metric_deformation(vec3_at(points, element(tri[0], f, frames)),
-                                       vec3_at(points, element(tri[1], f, frames)),
-                                       vec3_at(points, element(tri[2], f, frames)), metric[t], measure)
-        store_float(deformation, element(t, f, deformation.shape[1]), value)
+            m = metric[t]
+            value_a = metric_deformation(vec3_at(points, element(tri[0], fa, frames)),
+                                         vec3_at(points, element(tri[1], fa, frames)),
+                                         vec3_at(points, element(tri[2], fa, frames)), m, measure)
+            value_b = metric_deformation(vec3_at(points, element(tri[0], fb, frames)),
+                                         vec3_at(points, element(tri[1], fb, frames)),
+                                         vec3_at(points, element(tri[2], fb, frames)), m, measure)
+        store_float(deformation, element(t, fa, frames), value_a)
+        store_float(deformation, element(t, fb, frames), value_b)
+
+
+@wp.kernel
+def vertex_deformation(
+    deformation: wp.array2d(dtype=wp.float32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    pair_shift: int,
+    vertex_value: wp.array2d(dtype=wp.float32),
+    frame_min: wp.array(dtype=wp.float32),
+    frame_max: wp.array(dtype=wp.float32),
+):
+    """``deformation.block_vertex_deformation`` on vertex-major arrays: DGV_v (Eq. 3.3,
+    ``deformation.incident_means``) of the ``CHUNK`` slots of chunk ``c`` at the frame pair ``h``
+    (:func:`frame_pair`), and one atomic min / max a thread and frame into the frame's range (slots without
+    triangles are left alone). ``deformation`` the [padded frames, triangle slots] view of the triangle pass's
+    [triangle slots, padded frames] array; ``vertex_value`` [slots, padded frames], contiguous; ``frame_min``,
+    ``frame_max`` start at ±1e30. Launch ``[slots / CHUNK, padded frames / 2]``."""
+    c, h = wp.tid()
+    fa = frame_pair(h, pair_shift)
+    fb = fa + (1 << pair_shift)
+    frames = vertex_value.shape[1]
+    lo_a = float(1.0e30)
+    hi_a = float(-1.0e30)
+    lo_b = float(1.0e30)
+    hi_b = float(-1.0e30)
+    for i in range(c * CHUNK, (c + 1) * CHUNK):
+        if entry(incidence_offsets, i + 1) > entry(incidence_offsets, i):
+            means = incident_means(deformation, incidence_offsets, incidence_triangle, fa, fb, i)
+            store_float(vertex_value, element(i, fa, frames), means[0])
+            store_float(vertex_value, element(i, fb, frames), means[1])
+            lo_a = wp.min(lo_a, means[0])
+            hi_a = wp.max(hi_a, means[0])
+            lo_b = wp.min(lo_b, means[1])
+            hi_b = wp.max(hi_b, means[1])
+    wp.atomic_min(frame_min, fa, lo_a)
+    wp.atomic_max(frame_max, fa, hi_a)
+    wp.atomic_min(frame_min, fb, lo_b)
+    wp.atomic_max(frame_max, fb, hi_b)
 
 
 @wp.kernel
