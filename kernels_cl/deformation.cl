@@ -7,8 +7,8 @@
  * triangle_dg: 2D NDRange (tp, frames). Per triangle, reference v1 v2 v3 and deformed w1 w2 w3:
  *   v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)   (likewise w4; Sumner & Popovic 2004)
  *   V = [v2-v1, v3-v1, v4-v1] (columns), W likewise, Q = W V^-1 (Eq. 3.1), DG_t = ||Q||_F (Eq. 3.2).
- *   Q is never formed: the measures come from the frames' Gram matrices (wvp_reference_metric,
- *   wvp_metric_deformation; docs/method.md §5).
+ *   Q is never formed: the measures come from the deformed edges mapped through the reference's triangle
+ *   factor (wvp_reference_metric, wvp_metric_deformation; docs/method.md §5).
  *   measure 0: ||Q||_F (Eq. 3.2, paper); measure 1: the rotation-free strain ||Q^T Q - I||_F (wvp).
  *   A degenerate reference triangle (|e1 x e2| <= degenerate_area) has no Q: the identity is used.
  *   Buffers: reference float4 [Fr, vp] read at frame f * ref_frame_stride (0: one shared reference,

@@ -205,36 +205,38 @@ float3 wvp_paper_step(float c, float w, float normal_dot_gradient, float3 n)
     return (c * w * normal_dot_gradient) * n;
 }
 
-/* What wvp_metric_deformation needs of a reference triangle (a, b, c): (H00, H01, H11, 1 / s0), H the inverse
- * of the edge Gram matrix [[e1.e1, e1.e2], [e1.e2, e2.e2]] (e1 = b - a, e2 = c - a), s0 = |e1 x e2| (its
- * determinant is s0^2); zero when the doubled area s0 is at most min_area (degenerate: Q is the identity). */
+/* What wvp_metric_deformation needs of a reference triangle (a, b, c): (k0, k1, k2, 1 / s0), the inverse
+ * R^-1 = [[k0, k1], [0, k2]] of the triangle factor of its edges [e1, e2] = U R (e1 = b - a, e2 = c - a, U
+ * orthonormal): k0 = 1 / |e1|, k1 = -(e1.e2) / (|e1| s0), k2 = |e1| / s0, s0 = |e1 x e2|; formed in acc_t
+ * (double where the device has it) and rounded once; zero when s0 is at most min_area (degenerate: Q = I). */
 float4 wvp_reference_metric(float3 a, float3 b, float3 c, float min_area)
 {
-    float3 e1 = b - a, e2 = c - a;
-    float s = length(cross(e1, e2));
-    if (!(s > min_area))
+    acc3_t e1 = wvp_acc3(b) - wvp_acc3(a), e2 = wvp_acc3(c) - wvp_acc3(a);
+    acc_t s = length(cross(e1, e2));
+    if (!(s > (acc_t)min_area))
         return (float4)(0.0f);
-    float inv = 1.0f / (s * s);
-    return (float4)(dot(e2, e2) * inv, -dot(e1, e2) * inv, dot(e1, e1) * inv, 1.0f / s);
+    acc_t l1 = length(e1);
+    return (float4)((float)((acc_t)1 / l1), (float)(-dot(e1, e2) / (l1 * s)), (float)(l1 / s),
+                    (float)((acc_t)1 / s));
 }
 
 /* Eq. 3.2 ||Q||_F (measure 0) or the rotation-free strain ||Q^T Q - I||_F (measure 1) of Q = V~ V^-1 (Eq. 3.1)
- * for the triangle (a, b, c) against the reference of metric, from the frames' block-diagonal Gram matrices:
- * M = G (G0)^-1 = [[G2 H, 0], [0, s / s0]], ||Q||^2 = tr M, ||Q^T Q - I||^2 = tr((M - I)^2), clamped at 0. */
+ * for the triangle (a, b, c) against the reference of metric, without forming Q: with [f1, f2] = [e1~, e2~] R^-1
+ * and sigma = |e1~ x e2~| / s0, ||Q||^2 = |f1|^2 + |f2|^2 + sigma and ||Q^T Q - I||^2 = (|f1|^2 - 1)^2
+ * + 2 (f1.f2)^2 + (|f2|^2 - 1)^2 + (sigma - 1)^2. */
 float wvp_metric_deformation(float3 a, float3 b, float3 c, float4 metric, int measure)
 {
     if (metric.w == 0.0f)
         return measure == 1 ? 0.0f : sqrt(3.0f);
     float3 e1 = b - a, e2 = c - a;
-    float g00 = dot(e1, e1), g01 = dot(e1, e2), g11 = dot(e2, e2);
+    float3 f1 = e1 * metric.x, f2 = e1 * metric.y + e2 * metric.z;
+    float g11 = dot(f1, f1), g12 = dot(f1, f2), g22 = dot(f2, f2);
     float sigma = length(cross(e1, e2)) * metric.w;
-    float m00 = g00 * metric.x + g01 * metric.y, m11 = g01 * metric.y + g11 * metric.z;
     if (measure == 1) {
-        float m01 = g00 * metric.y + g01 * metric.z, m10 = g01 * metric.x + g11 * metric.y;
-        float d0 = m00 - 1.0f, d1 = m11 - 1.0f, d2 = sigma - 1.0f;
-        return sqrt(fmax(d0 * d0 + d1 * d1 + 2.0f * m01 * m10 + d2 * d2, 0.0f));
+        float d1 = g11 - 1.0f, d2 = g22 - 1.0f, d3 = sigma - 1.0f;
+        return sqrt(d1 * d1 + 2.0f * g12 * g12 + d2 * d2 + d3 * d3);
     }
-    return sqrt(fmax(m00 + m11 + sigma, 0.0f));
+    return sqrt(g11 + g22 + sigma);
 }
 
 /* A vertex's weight from its DG value: x = (value - lo) / (hi - lo) clamped to [0, 1], then 1 - x

@@ -117,9 +117,10 @@ def _oracle_deformation(a, b, c, p):
     return q, np_measure(q, 0), np_measure(q, 1)
 
 
-#: the deformation tests' rows: random reference triangles jittered, then RIGID rows moved rigidly (strain 0),
-#: then DEGENERATE rows with a zero-area reference (Q is the identity: ‖Q‖_F = √3, strain 0)
-RIGID, DEGENERATE = slice(N - 12, N - 4), slice(N - 4, N)
+#: the deformation tests' rows: random reference triangles jittered, then RIGID rows moved rigidly (strain 0), the
+#: last SLIVERS of them slivers (height 1e-3 of their base), then DEGENERATE rows with a zero-area reference (Q is
+#: the identity: ‖Q‖_F = √3, strain 0)
+RIGID, SLIVERS, DEGENERATE = slice(N - 16, N - 4), slice(N - 8, N - 4), slice(N - 4, N)
 
 
 def _deformed(a, b, c):
@@ -127,6 +128,10 @@ def _deformed(a, b, c):
     rng = np.random.default_rng(RNG_SEED + 1)
     jitter = lambda x: (x + 0.2 * rng.standard_normal(x.shape)).astype(np.float32)
     a, b, c = a.copy(), b.copy(), c.copy()
+    base = (b[SLIVERS] - a[SLIVERS]).astype(np.float64)
+    across = np.cross(base, rng.standard_normal(base.shape))
+    across *= 1e-3 * np.linalg.norm(base, axis=1, keepdims=True) / np.linalg.norm(across, axis=1, keepdims=True)
+    c[SLIVERS] = (a[SLIVERS] + 0.4 * base + across).astype(np.float32)
     b[DEGENERATE] = a[DEGENERATE]
     c[DEGENERATE] = a[DEGENERATE]
     p = [jitter(a), jitter(b), jitter(c)]
@@ -145,7 +150,9 @@ def _check_deformation(q_got, frobenius, strain, reference, p):
         np.testing.assert_allclose(q_got[regular], q, rtol=1e-3, atol=1e-3 * np.abs(q).max())
     np.testing.assert_allclose(frobenius[regular], frob, rtol=1e-3)
     np.testing.assert_allclose(strain[regular], strn, rtol=1e-3, atol=1e-3 * strn.max())
-    assert np.all(strain[RIGID] < 1e-5), strain[RIGID]
+    assert np.all(strain[RIGID][: SLIVERS.start - RIGID.start] < 1e-5), strain[RIGID]
+    # a sliver's strain carries the float32 rounding of its points times cond(R) ~ 1e3, not cond(R)² ~ 1e6
+    assert np.all(strain[SLIVERS] < 2e-3), strain[SLIVERS]
     np.testing.assert_allclose(frobenius[DEGENERATE], np.sqrt(3.0), rtol=1e-6)
     np.testing.assert_array_equal(strain[DEGENERATE], 0.0)
 

@@ -16,8 +16,7 @@ the points' units, volumes in units³; DG values are dimensionless.
   volume along it (:func:`cubic_triangle`, :func:`cubic_cap`), its first root (:func:`first_root`) and the
   no-flip bound (:func:`flip_bounds`); the thesis's Eq. 2.3 / 3.4 step (:func:`paper_step`);
 - deformation (§5): the triangle frame and ``Q = Ṽ V⁻¹`` (:func:`triangle_frame`, :func:`triangle_gradient`,
-  Eq. 3.1), its measure from the frames' Gram matrices (:func:`reference_metric`, :func:`metric_deformation`,
-  Eq. 3.2), and the min–max weight (:func:`deformation_weight`).
+  Eq. 3.1), its measure without forming ``Q`` (:func:`reference_metric`, :func:`metric_deformation`, Eq. 3.2), and the min–max weight (:func:`deformation_weight`).
 """
 
 from typing import Any
@@ -439,17 +438,19 @@ def triangle_gradient(
 
 @wp.func
 def reference_metric(a: wp.vec3, b: wp.vec3, c: wp.vec3, min_area: float) -> wp.vec4:
-    """What :func:`metric_deformation` needs of a reference triangle ``(a, b, c)``: ``(H₀₀, H₀₁, H₁₁, 1 / s₀)``,
-    ``H`` the inverse of the edge Gram matrix ``[[e₁·e₁, e₁·e₂], [e₁·e₂, e₂·e₂]]`` (``e₁ = b − a``,
-    ``e₂ = c − a``) and ``s₀ = |e₁ × e₂|``, whose determinant is ``s₀²``. The zero vector when the doubled
-    area ``s₀`` is at most ``min_area``: a degenerate reference, whose ``Q`` is the identity."""
-    e1 = b - a
-    e2 = c - a
+    """What :func:`metric_deformation` needs of a reference triangle ``(a, b, c)``: ``(k₀, k₁, k₂, 1 / s₀)``,
+    the inverse ``R⁻¹ = [[k₀, k₁], [0, k₂]]`` of the triangle factor of its edges ``[e₁, e₂] = U R``
+    (``e₁ = b − a``, ``e₂ = c − a``, ``U`` orthonormal): ``k₀ = 1 / |e₁|``, ``k₁ = −(e₁·e₂) / (|e₁| s₀)``,
+    ``k₂ = |e₁| / s₀``, with ``s₀ = |e₁ × e₂|``; formed in float64 and rounded once. The zero vector when the
+    doubled area ``s₀`` is at most ``min_area``: a degenerate reference, whose ``Q`` is the identity."""
+    e1 = wp.vec3d(b) - wp.vec3d(a)
+    e2 = wp.vec3d(c) - wp.vec3d(a)
     s = wp.length(wp.cross(e1, e2))
     metric = wp.vec4()
-    if s > min_area:
-        inv = 1.0 / (s * s)
-        metric = wp.vec4(wp.dot(e2, e2) * inv, -wp.dot(e1, e2) * inv, wp.dot(e1, e1) * inv, 1.0 / s)
+    if s > wp.float64(min_area):
+        l1 = wp.length(e1)
+        metric = wp.vec4(float(wp.float64(1.0) / l1), float(-wp.dot(e1, e2) / (l1 * s)), float(l1 / s),
+                         float(wp.float64(1.0) / s))
     return metric
 
 
@@ -459,31 +460,31 @@ def metric_deformation(a: wp.vec3, b: wp.vec3, c: wp.vec3, metric: wp.vec4, meas
     0 for a rigid motion) of ``Q = Ṽ V⁻¹`` (Eq. 3.1) for the triangle ``(a, b, c)`` against the reference of
     ``metric`` (:func:`reference_metric`), without forming ``Q``.
 
-    The frames' Gram matrices are block diagonal, ``ṼᵀṼ = G = [[G₂, 0], [0, s]]`` with ``G₂`` the edges'
-    2×2 Gram matrix and ``s = |e₁ × e₂|`` (the fourth column ``n / √|n|`` is normal to both edges and has
-    squared length ``|n|``), and ``VᵀV = G⁰`` likewise, so with ``M = G (G⁰)⁻¹ = [[G₂H, 0], [0, s / s₀]]``:
-    ``‖Q‖²_F = tr(QᵀQ) = tr M`` and ``‖QᵀQ − I‖²_F = tr((M − I)²)`` (``QᵀQ − I = V⁻ᵀ(G − G⁰)V⁻¹`` and
-    ``V⁻¹V⁻ᵀ = (G⁰)⁻¹``). Both are clamped at 0 against rounding before the square root."""
+    With the reference's edges ``[e₁, e₂] = U R`` and ``n̂`` its unit normal, ``V = [U, n̂] diag(R, √s₀)`` and
+    ``[U, n̂]`` is orthogonal, so ``Q`` is ``W = [f₁, f₂, ñ / √(s s₀)]`` in an orthonormal frame, with
+    ``[f₁, f₂] = [ẽ₁, ẽ₂] R⁻¹`` the deformed images of ``U`` and ``s = |ẽ₁ × ẽ₂|``; the third column is normal to
+    the first two and has squared length ``σ = s / s₀``. Hence ``‖Q‖²_F = |f₁|² + |f₂|² + σ`` and
+    ``‖QᵀQ − I‖²_F = (|f₁|² − 1)² + 2 (f₁·f₂)² + (|f₂|² − 1)² + (σ − 1)²``: a sum of squares whose float32
+    rounding grows with the reference's condition ``cond(R)``, as ``Ṽ V⁻¹``'s does (a Gram-matrix form,
+    ``cond(R)²``, made slivers' strain noise visible far from a joint)."""
     if metric[3] == 0.0:  # a degenerate reference: Q = I
         if measure == MEASURE_STRAIN:
             return 0.0
         return wp.sqrt(3.0)
     e1 = b - a
     e2 = c - a
-    g00 = wp.dot(e1, e1)
-    g01 = wp.dot(e1, e2)
-    g11 = wp.dot(e2, e2)
+    f1 = e1 * metric[0]
+    f2 = e1 * metric[1] + e2 * metric[2]
+    g11 = wp.dot(f1, f1)
+    g12 = wp.dot(f1, f2)
+    g22 = wp.dot(f2, f2)
     sigma = wp.length(wp.cross(e1, e2)) * metric[3]
-    m00 = g00 * metric[0] + g01 * metric[1]
-    m11 = g01 * metric[1] + g11 * metric[2]
     if measure == MEASURE_STRAIN:
-        m01 = g00 * metric[1] + g01 * metric[2]
-        m10 = g01 * metric[0] + g11 * metric[1]
-        d0 = m00 - 1.0
-        d1 = m11 - 1.0
-        d2 = sigma - 1.0
-        return wp.sqrt(wp.max(d0 * d0 + d1 * d1 + 2.0 * m01 * m10 + d2 * d2, 0.0))
-    return wp.sqrt(wp.max(m00 + m11 + sigma, 0.0))
+        d1 = g11 - 1.0
+        d2 = g22 - 1.0
+        d3 = sigma - 1.0
+        return wp.sqrt(d1 * d1 + 2.0 * g12 * g12 + d2 * d2 + d3 * d3)
+    return wp.sqrt(g11 + g22 + sigma)
 
 
 @wp.func
