@@ -67,9 +67,9 @@ class VertexMajor(Schedule):
         return flat[: self.triangle_chunks * self.padded].reshape((self.triangle_chunks, self.padded))
 
     def pair_shift(self, padded: int) -> int:
-        """``log2`` of the distance between the two frames of a measuring thread (``vm.frame_pair``): 32 frames
-        apart on CUDA (16 when ``padded`` is an odd number of warps), so each point load of a warp is 32
-        consecutive ``vec3``; adjacent frames on the CPU."""
+        """``log2`` of the distance between the two frames of a thread of the measuring pass and of the DG passes
+        (``vm.frame_pair``): 32 frames apart on CUDA (16 when ``padded`` is an odd number of warps), so each
+        point load of a warp is 32 consecutive ``vec3``; adjacent frames on the CPU."""
         if not self.cuda:
             return 0
         return 5 if padded % 64 == 0 else 4
