@@ -137,7 +137,7 @@ class _FrameMajorBuffers(Schedule):
         self.vc.cap_volume_terms(self.p_a[: self.F], self.F)
 
     def cubic_inputs(self, stage: int, first: bool) -> list:
-        """The inputs of a cubic launch (``ck.cubic``, ``sk.serial_cubic``) of ``stage``."""
+        """The inputs of a ``ck.cubic`` launch of ``stage``."""
         vc, dt, F = self.vc, self.vc.dt, self.F
         return [self.source(first), self.g_a[:F], self.weight, self.x, dt.triangle_slots, dt.triangle_block_shell,
                 vc.origin, vc.active, vc.coefficient, stage, 1 if first else 0, vc.shell_count]
@@ -199,6 +199,9 @@ class Serial(_FrameMajorBuffers):
         super().__init__(corrector)
         vc = corrector
         shape = (vc.frame_capacity, vc.dt.layout.triangle_slot_count // BLOCK_DIM)
+        # the measuring pass stores the weighted directions w g (sk.serial_vertex_sums): the move and the caps
+        # read them with unit weights, the cubic with none
+        self.unit_weight = wp.full((1, vc.dt.slot_count), 1.0, dtype=wp.float32, device=vc.device)
         # serial_cubic's stage-0 sums per triangle block, kept for the blocks its stage 1 need not recompute
         self.block_sums = _zeros(shape, wp.vec4d, vc.device)
         self.block_bounds = _zeros(shape, wp.vec2d, vc.device)
@@ -215,7 +218,7 @@ class Serial(_FrameMajorBuffers):
         # the step also clears g for the scatter
         vc, dt, F = self.vc, self.vc.dt, self.F
         wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
-                  inputs=[self.x, self.g_a[:F], vc.coefficient, self.weight, dt.block_shell, vc.shell_count,
+                  inputs=[self.x, self.g_a[:F], vc.coefficient, self.unit_weight, dt.block_shell, vc.shell_count,
                           1 if from_input else 0],
                   outputs=[self.p_a[:F]], device=vc.device)
 
@@ -236,6 +239,17 @@ class Serial(_FrameMajorBuffers):
                   inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
                   outputs=[vc.volume_sum], device=vc.device)
         self.cap_volume()
+
+    def cubic_inputs(self, stage: int, first: bool) -> list:
+        """``sk.serial_cubic``'s inputs: the frame-major cubic's less the weights, which the stored directions
+        carry."""
+        inputs = super().cubic_inputs(stage, first)
+        return inputs[:2] + inputs[3:]
+
+    def cap_cubic(self, first: bool) -> None:
+        """The caps' share of the exact step (open shells only), along the stored weighted directions."""
+        F = self.F
+        self.vc.cap_cubic(self.source(first), self.g_a[:F], self.unit_weight, 1.0, F)
 
     def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""

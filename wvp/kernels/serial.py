@@ -102,7 +102,9 @@ def serial_vertex_sums(
     loop_sum: wp.array2d(dtype=wp.vec3d),
     loop_cross: wp.array2d(dtype=wp.vec3d),
 ):
-    """Block sums of ``w |g|²`` and the loop sums of boundary slots (blocks of inactive cells skipped)."""
+    """Block sums of ``w |g|²`` and the loop sums of boundary slots, then ``g ← w g`` in place: the direction
+    :func:`serial_cubic`, :func:`serial_step` and the caps read with no weights (blocks of inactive cells
+    skipped)."""
     f, b = wp.tid()
     shell = block_shell[b]
     if active[f * shell_count + shell] == 0:
@@ -114,7 +116,9 @@ def serial_vertex_sums(
     acc = wp.float64(0.0)
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         g = gradients[f, i]
-        acc += wp.float64(denominator_term(weight[wf, i], g))
+        w = weight[wf, i]
+        acc += wp.float64(denominator_term(w, g))
+        gradients[f, i] = w * g
         nxt = loop_next[i]
         if nxt >= 0:
             add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], points[f, i], points[f, nxt], o)
@@ -147,7 +151,6 @@ def serial_volume(
 def serial_cubic(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
-    weight: wp.array2d(dtype=wp.float32),
     reference: wp.array2d(dtype=wp.vec3),
     triangle_slots: wp.array(dtype=wp.vec3i),
     triangle_block_shell: wp.array(dtype=wp.int32),
@@ -166,7 +169,8 @@ def serial_cubic(
     block_bounds: wp.array2d(dtype=wp.vec2d),
     changed: wp.array2d(dtype=wp.int32),
 ):
-    """``correction.cubic`` for the block's triangles: one thread a block, one atomic per sum. Stage 0 keeps
+    """``correction.cubic`` for the block's triangles along the weighted directions ``gradients`` (``w g``,
+    :func:`serial_vertex_sums`): one thread a block, one atomic per sum. Stage 0 keeps
     the block's sums and bounds (``block_sums``, ``block_bounds`` [frames, blocks]); stage 1 recomputes only the
     blocks with a corner whose direction the safeguard scaled (``changed``, set by ``serial_scale_directions``
     and cleared here) and adds the kept sums of the others, which are the same."""
@@ -182,9 +186,6 @@ def serial_cubic(
             add_cubic(cubic_sum, bound_neg, bound_pos, cell, block_sums[f, b], kept[0], kept[1])
             return
         changed[f, b] = 0
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
     o = origin[shell]
     t_lin = coefficient[cell]
     acc = wp.vec4d()
@@ -196,8 +197,7 @@ def serial_cubic(
             ib = tri[1]
             ic = tri[2]
             terms, tri_reach, phi = triangle_step_terms(
-                points[f, ia], points[f, ib], points[f, ic], weight[wf, ia] * gradients[f, ia],
-                weight[wf, ib] * gradients[f, ib], weight[wf, ic] * gradients[f, ic],
+                points[f, ia], points[f, ib], points[f, ic], gradients[f, ia], gradients[f, ib], gradients[f, ic],
                 reference, 1, f, ia, ib, ic, o, stepping, t_lin, every_frame)
             acc += terms
             reach = wp.min(reach, tri_reach)
