@@ -5,7 +5,8 @@ set-up ~80 k times per frame and a gather recomputes every face normal three tim
 a whole block (one shell, one frame), face normals are computed once and scattered (plain adds are safe:
 nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the frame-major kernels
 (``correction.measure``; every formula from :mod:`wvp.kernels.terms`): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
-the caps ``1/3 (c_L - o)·A_L`` of open shells; the exact step's sums (``serial_cubic``); step ``u = t w g``.
+the caps ``1/3 (c_L - o)·A_L`` of open shells; the exact step's sums (``serial_cubic``); step ``u = t w g``,
+with ``w g`` stored by the measuring pass (``serial_vertex_sums``) for the cubic, the move and the caps.
 Launch every kernel here as ``[frames, count / BLOCK_DIM]``. None uses tile operations: Warp's CPU tiles
 are not safe to run from two threads at once, and these kernels are what concurrent CPU workers launch.
 """
