@@ -359,10 +359,11 @@ def test_a_swallowed_interrupt_still_ends_the_run(monkeypatch):
 
 
 def test_stale_temporaries_are_removed_by_the_next_run(tmp_path, capsys):
-    """Temporary files a killed run left beside OUT are removed by the next run of that output; other
-    files are left alone."""
+    """Temporary files a killed run left beside OUT (OpenUSD's sibling temporary of one of ours too) are
+    removed by the next run of that output; other files are left alone."""
     path, _, _ = write_cache(tmp_path / "in.usda", frames=4)
-    stale = [tmp_path / "o.wvp.wvp-tmp-999999-deadbeef.usdc", tmp_path / "o.wvp-tmp-999999-0badf00d.usda"]
+    stale = [tmp_path / "o.wvp.wvp-tmp-999999-deadbeef.usdc", tmp_path / "o.wvp-tmp-999999-0badf00d.usda",
+             tmp_path / "o.wvp.wvp-tmp-999999-deadbeef.8YozgO"]  # OpenUSD's own temporary, killed mid-save
     for p in stale:
         p.write_text("left by a killed run")
     keep = tmp_path / "other.wvp.wvp-tmp-999999-deadbeef.usdc"

@@ -7,8 +7,9 @@ No ``pxr`` here: :mod:`wvp.usd` writes the layers under the temporary names this
   for the whole run; a second run fails at once with an :class:`OutputError` naming the holder (pid, host,
   start time, command line). The lock key is the stem, so ``shot.usda``, ``shot.usdc`` and their shared
   layer ``shot.wvp.usdc`` are one output.
-- Temporary files are ``shot[.wvp[.qc]].wvp-tmp-<pid>-<hex>[.bak].<ext>`` beside the final ones. Whoever holds
-  the lock removes any left by a killed run (:func:`remove_stale`): no other writer of that output exists.
+- Temporary files are ``shot[.wvp[.qc]].wvp-tmp-<pid>-<hex>[.bak].<ext>`` beside the final ones (and, while
+  OpenUSD saves one, its own sibling ``….wvp-tmp-<pid>-<hex>.<6 characters>``). Whoever holds the lock removes
+  any left by a killed run (:func:`remove_stale`): no other writer of that output exists.
 - :func:`replace_together` renames a set of temporary files onto their final names so that either all
   of them are replaced or, on any error, every final file is as it was; a SIGINT or SIGTERM meanwhile is
   delivered once it is done.
@@ -50,8 +51,12 @@ def _stem(out_path: Path) -> str:
 
 
 def _stale_pattern(out_path: Path) -> re.Pattern:
+    """Our temporary names for ``out_path``, and OpenUSD's sibling temporaries of them: a layer saved as
+    ``X.wvp-tmp-<pid>-<hex>.usdc`` is first written to ``X.wvp-tmp-<pid>-<hex>.<6 random characters>``
+    (``TfSafeOutputFile``), which a run killed while saving leaves behind."""
     stem = re.escape(_stem(out_path))
-    return re.compile(rf"^{stem}(?:\.wvp(?:\.qc)?)?\.wvp-tmp-\d+-[0-9a-f]{{8}}(?:\.bak)?\.(?:usda|usdc|usd|json)$")
+    return re.compile(rf"^{stem}(?:\.wvp(?:\.qc)?)?\.wvp-tmp-\d+-[0-9a-f]{{8}}(?:\.bak)?"
+                      rf"\.(?:usda|usdc|usd|json|[A-Za-z0-9]{{6}})$")
 
 
 def remove_stale(out_path) -> list[Path]:
