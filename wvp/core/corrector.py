@@ -345,6 +345,8 @@ class VolumeCorrector(_ChunkIO):
             mask_slots = np.where(dt.point_of_slot >= 0, m[np.maximum(dt.point_of_slot, 0)], 0.0).astype(np.float32)
         self.mask = wp.array(mask_slots, dtype=wp.float32, device=device)
         self.mask2d = self.mask.reshape((1, dt.slot_count))
+        #: [1, slots] ones: the weights of passes whose stored directions already carry them (w g)
+        self.unit_weight = wp.full((1, dt.slot_count), 1.0, dtype=wp.float32, device=device)
         self.cap_slots = None  # the slots on a boundary loop: the virtual caps' sums are kernels of their own
         if topo.loop_count:
             self.cap_slots = wp.array(np.flatnonzero(dt.layout.loop_next >= 0).astype(np.int32), dtype=wp.int32,

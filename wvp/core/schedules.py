@@ -199,9 +199,6 @@ class Serial(_FrameMajorBuffers):
         super().__init__(corrector)
         vc = corrector
         shape = (vc.frame_capacity, vc.dt.layout.triangle_slot_count // BLOCK_DIM)
-        # the measuring pass stores the weighted directions w g (sk.serial_vertex_sums): the move and the caps
-        # read them with unit weights, the cubic with none
-        self.unit_weight = wp.full((1, vc.dt.slot_count), 1.0, dtype=wp.float32, device=vc.device)
         # serial_cubic's stage-0 sums per triangle block, kept for the blocks its stage 1 need not recompute
         self.block_sums = _zeros(shape, wp.vec4d, vc.device)
         self.block_bounds = _zeros(shape, wp.vec2d, vc.device)
@@ -215,10 +212,11 @@ class Serial(_FrameMajorBuffers):
         return (self.F, count // BLOCK_DIM)
 
     def step(self, from_input: bool) -> None:
-        # the step also clears g for the scatter
+        # the step also clears g for the scatter; the stored directions carry the weights
+        # (sk.serial_vertex_sums), so it reads unit weights
         vc, dt, F = self.vc, self.vc.dt, self.F
         wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
-                  inputs=[self.x, self.g_a[:F], vc.coefficient, self.unit_weight, dt.block_shell, vc.shell_count,
+                  inputs=[self.x, self.g_a[:F], vc.coefficient, vc.unit_weight, dt.block_shell, vc.shell_count,
                           1 if from_input else 0],
                   outputs=[self.p_a[:F]], device=vc.device)
 
@@ -249,7 +247,7 @@ class Serial(_FrameMajorBuffers):
     def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (open shells only), along the stored weighted directions."""
         F = self.F
-        self.vc.cap_cubic(self.source(first), self.g_a[:F], self.unit_weight, 1.0, F)
+        self.vc.cap_cubic(self.source(first), self.g_a[:F], self.vc.unit_weight, 1.0, F)
 
     def launch_cubic(self, stage: int, first: bool) -> None:
         """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""

@@ -47,7 +47,6 @@ class VertexMajor(Schedule):
         # against a fixed reference the DG kernels are vertex-major; pose to pose they are the frame-major ones
         self.frame_major_weights = vc.settings.reference == "previous"
         self.frame_major_points = _zeros((F, S), wp.vec3, dev) if deformation and self.frame_major_weights else None
-        self.unit_weight = wp.full((1, S), 1.0, dtype=wp.float32, device=dev)
         # the triangle passes' threads: a chunk of vm.CHUNK triangle slots and a frame each
         self.triangle_chunks = chunks = vc.dt.layout.triangle_slot_count // int(vm.CHUNK)
         self.chunk_sums = _zeros(F * chunks, wp.vec4d, dev)  # vm.cubic's kept sums, stage 0 to stage 1
@@ -143,7 +142,7 @@ class VertexMajor(Schedule):
     def cap_cubic(self, first: bool) -> None:
         """The caps' share of the exact step (``ck.cap_cubic`` on transposed views)."""
         grads = self.view(self.g_a, self.padded)  # the weights are in them: unit weights here
-        self.vc.cap_cubic(self.source(first).transpose((1, 0)), grads.transpose((1, 0)), self.unit_weight,
+        self.vc.cap_cubic(self.source(first).transpose((1, 0)), grads.transpose((1, 0)), self.vc.unit_weight,
                           self.length_scale**2, self.padded)
 
     # -- the chunk ---------------------------------------------------------------------------------------
