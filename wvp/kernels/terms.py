@@ -16,7 +16,8 @@ the points' units, volumes in units³; DG values are dimensionless.
   volume along it (:func:`cubic_triangle`, :func:`cubic_cap`), its first root (:func:`first_root`) and the
   no-flip bound (:func:`flip_bounds`); the thesis's Eq. 2.3 / 3.4 step (:func:`paper_step`);
 - deformation (§5): the triangle frame and ``Q = Ṽ V⁻¹`` (:func:`triangle_frame`, :func:`triangle_gradient`,
-  Eq. 3.1), its measure without forming ``Q`` (:func:`reference_metric`, :func:`metric_deformation`, Eq. 3.2), and the min–max weight (:func:`deformation_weight`).
+  Eq. 3.1), its measure without forming ``Q`` (:func:`reference_metric`, :func:`metric_deformation`,
+  Eq. 3.2), and the min–max weight (:func:`deformation_weight`).
 """
 
 from typing import Any
