@@ -170,12 +170,12 @@ kernel void scale_directions(global const float* factor, global float4* grad)
 }
 
 /* cubic_partials: 2D NDRange (tp, frames), local (WVP_BLOCK, 1). Per triangle tile, the sums of
- * wvp_cubic_triangle (c1, c2, c3, |c0|) and the least no-flip bounds along d = w g: partials acc_t [F, tt, 4],
- * bounds acc_t [F, tt, 2] (Warp twin: correction.cubic). Stage 0 covers the stepping shells (every shell with
- * every_frame, the first pass, for the floors) and writes each triangle's factor wvp_step_factor for the
- * linear step coef into tri_factor float [F, tp], flagging a shell (flagged int [F, shells]) where one is
- * below 1; stage 1 recomputes the flagged shells' tiles along the scaled directions (a work-group is one
- * shell: the others keep stage 0's). */
+ * wvp_cubic_triangle (c1, c2, c3, |c0|) and the no-flip bounds along d = w g: partials acc_t [F, tt, 4], bounds
+ * acc_t [F, tt, 2] (the tile's least wvp_triangle_reach on the side of the linear step coef, as wvp_reach_bounds;
+ * Warp twin: correction.cubic). Stage 0 covers the stepping shells (every shell with every_frame, the first pass,
+ * for the floors) and writes each triangle's factor wvp_reach_factor for coef into tri_factor float [F, tp],
+ * flagging a shell (flagged int [F, shells]) where one is below 1; stage 1 recomputes the flagged shells' tiles
+ * along the scaled directions (a work-group is one shell: the others keep stage 0's). */
 kernel void cubic_partials(global const float4* points,
                            global const float4* reference,
                            global const float4* grad,
@@ -197,8 +197,7 @@ kernel void cubic_partials(global const float4* points,
                            global int* flagged)
 {
     local acc_t scratch[WVP_BLOCK];
-    local acc_t lo[WVP_BLOCK];
-    local acc_t hi[WVP_BLOCK];
+    local float least[WVP_BLOCK];
     int t = get_global_id(0);
     int f = get_global_id(1);
     int lid = get_local_id(0);
@@ -207,7 +206,7 @@ kernel void cubic_partials(global const float4* points,
     if (stage == 1 && (group_shell < 0 || !flagged[(size_t)f * shell_count + group_shell]))
         return;  /* uniform across the work-group */
     acc_t terms[4] = {0, 0, 0, 0};
-    acc_t neg = -WVP_HUGE, pos = WVP_HUGE;
+    float reach = WVP_NO_REACH;
     float phi = 1.0f;
     size_t fs = (size_t)f * shell_count + (s < 0 ? 0 : s);
     int stepping = s >= 0 && active[fs];
@@ -227,9 +226,9 @@ kernel void cubic_partials(global const float4* points,
         terms[2] = cubic[3];
         terms[3] = fabs(cubic[0]);
         if (stepping) {
-            wvp_flip_bounds(wvp_acc3(r[i0].xyz), wvp_acc3(r[i1].xyz), wvp_acc3(r[i2].xyz), a, b, c, da, db, dc, &neg,
-                            &pos);
-            phi = wvp_step_factor(neg, pos, (acc_t)coef[fs], (acc_t)margin);
+            reach = wvp_triangle_reach(wvp_acc3(r[i0].xyz), wvp_acc3(r[i1].xyz), wvp_acc3(r[i2].xyz), a, b, c, da, db,
+                                       dc, (acc_t)coef[fs]);
+            phi = wvp_reach_factor(reach, (acc_t)coef[fs], margin);
         }
     }
     if (stage == 0) {
@@ -244,19 +243,19 @@ kernel void cubic_partials(global const float4* points,
             partials[4 * tile + q] = total;
         barrier(CLK_LOCAL_MEM_FENCE);
     }
-    lo[lid] = neg;
-    hi[lid] = pos;
+    least[lid] = reach;
     barrier(CLK_LOCAL_MEM_FENCE);
     for (int w = WVP_BLOCK / 2; w > 0; w >>= 1) {
-        if (lid < w) {
-            lo[lid] = fmax(lo[lid], lo[lid + w]);
-            hi[lid] = fmin(hi[lid], hi[lid + w]);
-        }
+        if (lid < w)
+            least[lid] = fmin(least[lid], least[lid + w]);
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0) {
-        bounds[2 * tile] = lo[0];
-        bounds[2 * tile + 1] = hi[0];
+        float c = coef[(size_t)f * shell_count + (group_shell < 0 ? 0 : group_shell)];
+        acc_t neg, pos;
+        wvp_reach_bounds(least[0], c > 0.0f ? 1.0f : (c < 0.0f ? -1.0f : 0.0f), &neg, &pos);
+        bounds[2 * tile] = neg;
+        bounds[2 * tile + 1] = pos;
     }
 }
 

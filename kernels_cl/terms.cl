@@ -41,6 +41,8 @@ acc_t wvp_denominator_term(float w, float3 g)
 /* ---- the exact step (docs/method.md §4); in acc_t (double with cl_khr_fp64) ---- */
 
 #define WVP_HUGE ((acc_t)1e30)
+/* A one-sided reach that bounds nothing: farther than any step, finite in float (Warp twin: terms.NO_REACH). */
+#define WVP_NO_REACH 3.0e38f
 
 /* The triangle's normal along t d as a polynomial n(t) = (e1 + t f1) x (e2 + t f2) = n0 + t m1 + t^2 m2. */
 void wvp_normal_motion(acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db, acc3_t dc, acc3_t* n0, acc3_t* m1,
@@ -115,26 +117,68 @@ int wvp_normal_resolved(acc3_t n, acc3_t ra, acc3_t rb, acc3_t rc)
     return dot(n, n) > m * m * (acc_t)2 * (dot(e1, e1) + dot(e2, e2));
 }
 
-/* The step sizes (*neg < 0 < *pos) at which the triangle's normal turns 90 degrees away from its input
- * normal r = (rb - ra) x (rc - ra) (wvp_normal_resolved): the roots nearest 0 of q(t) = r . (e1 + t f1) x
- * (e2 + t f2); no bound (-+WVP_HUGE) for a triangle already at 90 degrees or more, or collapsed in the input. */
-void wvp_flip_bounds(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db,
-                     acc3_t dc, acc_t* neg, acc_t* pos)
+/* The first root tau > 0 of q0 + b tau + q2 tau^2 for q0 > 0 and b < 0 or q2 < 0, in float, or -1 where there
+ * is none: the coefficients scaled by the largest of q0, |b|, |q2| (at least 1e-30), then the cancellation-free
+ * formula (Warp twin: terms.first_positive_root). */
+float wvp_first_positive_root(float q0, float b, float q2)
+{
+    float scale = 1.0f / fmax(fmax(q0, 1.0e-30f), fmax(fabs(b), fabs(q2)));
+    float c0 = q0 * scale, c1 = b * scale, c2 = q2 * scale;
+    float disc = c1 * c1 - 4.0f * c0 * c2;
+    if (disc < 0.0f)
+        return -1.0f;
+    float sq = sqrt(disc);
+    return (c1 < 0.0f ? 2.0f * c0 : c1 + sq) / (c1 < 0.0f ? sq - c1 : -2.0f * c2);
+}
+
+/* The no-flip reach tau >= 0 on the one side (+-1) a step goes, from q(t) = q0 + q1 t + q2 t^2 (in float):
+ * WVP_NO_REACH where q cannot fall on that side (side q1 >= 0 and q2 >= 0), where q0 <= 0 (already at 90 degrees
+ * or more) or where there is no root; the horizon h itself where q provably stays above q0 / 2 up to h
+ * (2 (max(-side q1, 0) h + max(-q2, 0) h^2) < q0), so no root is solved; else the first root (Warp twin:
+ * terms.side_reach, whose docstring has the proof). */
+float wvp_side_reach(float q0, float q1, float q2, float side, float horizon)
+{
+    float b = side * q1;
+    if (!(q0 > 0.0f) || side == 0.0f || (b >= 0.0f && q2 >= 0.0f))
+        return WVP_NO_REACH;
+    float tau = horizon;
+    if (!(horizon > 0.0f && 2.0f * (fmax(-b, 0.0f) * horizon + fmax(-q2, 0.0f) * horizon * horizon) < q0))
+        tau = wvp_first_positive_root(q0, b, q2);
+    return tau < 0.0f ? WVP_NO_REACH : tau;
+}
+
+/* A reach along side (the least over a work-group's triangles) as two-sided bounds *neg < 0 < *pos, the one on
+ * the other side -+WVP_HUGE, both for WVP_NO_REACH (Warp twin: terms.reach_bounds). */
+void wvp_reach_bounds(float reach, float side, acc_t* neg, acc_t* pos)
+{
+    *neg = -WVP_HUGE;
+    *pos = WVP_HUGE;
+    if (reach >= WVP_NO_REACH || side == 0.0f)
+        return;
+    if (side > 0.0f)
+        *pos = (acc_t)reach;
+    else
+        *neg = -(acc_t)reach;
+}
+
+/* A stepping triangle's no-flip reach on the side of the linear step t_lin (Warp twin: the reach of
+ * correction.triangle_step_terms): wvp_side_reach of q(t) = r . n(t), r = (rb - ra) x (rc - ra) the input
+ * normal, n(t) = n0 + t m1 + t^2 m2 the normal along t d (wvp_normal_motion of the points relative to the
+ * shell origin), the horizon WVP_FLIP_HORIZON |t_lin| (tol.flip_horizon); the dots in acc_t, the reach in
+ * float. A reach nearer than the horizon only where the input triangle is resolved (wvp_normal_resolved): a
+ * collapsed one sets none. */
+float wvp_triangle_reach(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, acc3_t c, acc3_t da, acc3_t db,
+                         acc3_t dc, acc_t t_lin)
 {
     acc3_t n0, m1, m2;
     wvp_normal_motion(a, b, c, da, db, dc, &n0, &m1, &m2);
     acc3_t r = cross(rb - ra, rc - ra);
-    acc_t q0 = dot(r, n0);
-    if (!(q0 > (acc_t)0)) {
-        *neg = -WVP_HUGE;
-        *pos = WVP_HUGE;
-        return;
-    }
-    wvp_quadratic_roots(q0, dot(r, m1), dot(r, m2), neg, pos);
-    if ((*neg > -WVP_HUGE || *pos < WVP_HUGE) && !wvp_normal_resolved(r, ra, rb, rc)) {
-        *neg = -WVP_HUGE;
-        *pos = WVP_HUGE;
-    }
+    float side = t_lin > (acc_t)0 ? 1.0f : (t_lin < (acc_t)0 ? -1.0f : 0.0f);
+    float horizon = (float)((acc_t)WVP_FLIP_HORIZON * fabs(t_lin));
+    float reach = wvp_side_reach((float)dot(r, n0), (float)dot(r, m1), (float)dot(r, m2), side, horizon);
+    if (reach < horizon && !wvp_normal_resolved(r, ra, rb, rc))
+        reach = WVP_NO_REACH;
+    return reach;
 }
 
 /* c1 x + c2 x^2 + c3 x^3 - target */
@@ -189,14 +233,15 @@ acc_t wvp_exact_step(acc_t dv, acc_t a1, acc_t a2, acc_t a3, acc_t t_neg, acc_t 
     return -wvp_first_root(a1, -a2, a3, -dv, -margin * t_neg);
 }
 
-/* How much of the linear step t_lin a triangle with no-flip bounds (t_neg, t_pos) allows its corners:
- * min(1, margin * bound / |t_lin|), bound the one on the step's side. */
-float wvp_step_factor(acc_t t_neg, acc_t t_pos, acc_t t_lin, acc_t margin)
+/* How much of the linear step t_lin a triangle whose no-flip reach on the step's side is reach
+ * (wvp_triangle_reach) allows its corners: min(1, margin reach / |t_lin|), in float (Warp twin:
+ * terms.reach_factor). */
+float wvp_reach_factor(float reach, acc_t t_lin, float margin)
 {
-    acc_t bound = t_lin < (acc_t)0 ? -t_neg : t_pos;
-    if (t_lin == (acc_t)0 || margin * bound >= fabs(t_lin))
+    float step = (float)fabs(t_lin);
+    if (t_lin == (acc_t)0 || margin * reach >= step)
         return 1.0f;
-    return (float)fmax(margin * bound / fabs(t_lin), (acc_t)0);
+    return fmax(margin * reach / step, 0.0f);
 }
 
 /* Thesis Eq. 2.3 / 3.4: u = p_v n_v, p_v = w_v dV <n_v, g_v> / sum <n_w, g_w>^2, c = dV / sum <n_w, g_w>^2. */

@@ -460,24 +460,37 @@ def test_side_bound_horizon_is_never_past_the_root(device):
     """With a horizon ``h``, side_bound gives ``h`` where the cheap proof holds and the root otherwise: the
     bound is never farther than the float64 root (the no-flip guarantee), it is the root itself (8 float32 ulps)
     wherever the root lies within ``h / 4``, and most far roots are spared (the horizon is returned)."""
-    rng = np.random.default_rng(RNG_SEED + 6)
-    n = 4096
-    scale = 10.0 ** rng.uniform(-24, 12, n)
-    t_scale = 10.0 ** rng.uniform(-4, 4, n)
-    q = _random_quadratics(rng, n, scale, t_scale, horizon=t_scale * 10.0 ** rng.uniform(-2, 2, n))
+    q = _horizon_quadratics()
+    n = len(q)
     out = wp.zeros(n, dtype=wp.vec2d, device=device)
     wp.launch(_side_bounds, dim=n, inputs=[wp.array(q, dtype=wp.float32, device=device)], outputs=[out],
               device=device)
     got = out.numpy()
+    side = q[:, 3].astype(np.float64)
+    other = np.where(side < 0, got[:, 1], got[:, 0]) * side
+    assert (other == -1e300).all()  # nothing on the other side
+    reach = np.where(side < 0, got[:, 0], got[:, 1]) * side
+    _check_reaches(q, np.where(reach >= 1e300, np.inf, reach))
+
+
+def _horizon_quadratics():
+    rng = np.random.default_rng(RNG_SEED + 6)
+    n = 4096
+    scale = 10.0 ** rng.uniform(-24, 12, n)
+    t_scale = 10.0 ** rng.uniform(-4, 4, n)
+    return _random_quadratics(rng, n, scale, t_scale, horizon=t_scale * 10.0 ** rng.uniform(-2, 2, n))
+
+
+def _check_reaches(q, reach):
+    """The horizon test's contract for the reaches ``reach`` [n] (inf: none) of the rows ``q`` (Warp and OpenCL
+    alike): never past the float64 root, the root itself (8 float32 ulps) within ``h / 4``, the horizon for
+    most far roots, and with no root none or the horizon."""
     eps = 8 * np.finfo(np.float32).eps
     spared = far = 0
-    for i in range(n):
-        side, h, root = float(q[i, 3]), float(q[i, 4]), _first_root(q[i])
-        bound = got[i, 0 if side < 0 else 1] * side
-        other = got[i, 1 if side < 0 else 0] * side
-        assert other == -1e300, q[i]  # nothing on the other side
+    for i in range(len(q)):
+        h, root, bound = float(q[i, 4]), _first_root(q[i]), float(reach[i])
         if root is None:
-            assert bound in (1e300, np.float32(h)), q[i]  # no root: none, or the horizon (still safe)
+            assert bound in (np.inf, np.float32(h)), q[i]  # no root: none, or the horizon (still safe)
             continue
         assert bound <= root * (1 + eps), q[i]  # never past the root
         if root <= h / 4:
@@ -496,17 +509,15 @@ kernel void exact_terms(global const double* v, global double* out)
     double3 a = (double3)(x[0], x[1], x[2]), b = (double3)(x[3], x[4], x[5]), c = (double3)(x[6], x[7], x[8]);
     double3 da = (double3)(x[9], x[10], x[11]), db = (double3)(x[12], x[13], x[14]);
     double3 dc = (double3)(x[15], x[16], x[17]);
-    double cubic[4], cap[3], neg, pos;
+    double cubic[4], cap[3];
     wvp_cubic_triangle(a, b, c, da, db, dc, cubic);
-    wvp_flip_bounds(a, b, c, a, b, c, da, db, dc, &neg, &pos);
     wvp_cubic_cap(a, da, b, c, db, cap);
-    global double* o = out + 9 * i;
+    global double* o = out + 8 * i;
     for (int q = 0; q < 4; ++q)
         o[q] = cubic[q];
-    o[4] = neg;
-    o[5] = pos;
     for (int q = 0; q < 3; ++q)
-        o[6 + q] = cap[q];
+        o[4 + q] = cap[q];
+    o[7] = wvp_triangle_reach(a, b, c, a, b, c, da, db, dc, 1e-3);  /* a linear step of 1e-3 */
 }
 
 kernel void solve_terms(global const double* coeff, global double* out)
@@ -514,39 +525,79 @@ kernel void solve_terms(global const double* coeff, global double* out)
     int i = get_global_id(0);
     global const double* k = coeff + 7 * i;
     out[2 * i] = wvp_exact_step(k[0], k[1], k[2], k[3], k[4], k[5], 0.5);
-    out[2 * i + 1] = wvp_step_factor(k[4], k[5], k[6], 0.5);
+    float reach = WVP_NO_REACH;  /* the bound on the step's side, as a float reach */
+    if (k[6] > 0.0 && k[5] < WVP_HUGE)
+        reach = (float)k[5];
+    else if (k[6] < 0.0 && k[4] > -WVP_HUGE)
+        reach = (float)-k[4];
+    out[2 * i + 1] = wvp_reach_factor(reach, k[6], 0.5f);
+}
+
+kernel void side_reaches(global const float* q, global float* out)
+{
+    int i = get_global_id(0);
+    global const float* r = q + 5 * i;
+    out[i] = wvp_side_reach(r[0], r[1], r[2], r[3], r[4]);
 }
 """
 
 
-def test_cl_exact_step_terms_match_float64(cl_terms):
-    """The exact step's OpenCL twins (wvp_cubic_triangle, wvp_cubic_cap, wvp_flip_bounds, wvp_exact_step,
-    wvp_step_factor) against the same float64 oracles, on a device with cl_khr_fp64."""
+def _cl_exact_program(cl_terms):
     cl, backend, _ = cl_terms
     if not backend.fp64:
         pytest.skip("the OpenCL device has no cl_khr_fp64")
     from wvp import opencl
 
     source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_EXACT
-    program = cl.Program(backend.context, source).build(options=opencl.build_options(backend.block, True))
+    return cl.Program(backend.context, source).build(options=opencl.build_options(backend.block, True))
+
+
+def _cl_exact_terms(cl_terms, program, rows):
+    """``exact_terms`` on the triangles ``rows`` = (a, b, c, da, db, dc) [n, 3] each: [n, 8]."""
+    cl, backend, _ = cl_terms
+    mf = cl.mem_flags
+    v = np.ascontiguousarray(np.concatenate(rows, axis=1), dtype=np.float64)
+    out = np.zeros(8 * len(v))
+    vbuf = cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=v)
+    obuf = cl.Buffer(backend.context, mf.WRITE_ONLY, size=out.nbytes)
+    program.exact_terms(backend.queue, (len(v),), None, vbuf, obuf)
+    cl.enqueue_copy(backend.queue, out, obuf)
+    return out.reshape(len(v), 8)
+
+
+def test_cl_exact_step_terms_match_float64(cl_terms):
+    """The exact step's OpenCL twins (wvp_cubic_triangle, wvp_cubic_cap, wvp_exact_step, wvp_reach_factor)
+    against the same float64 oracles as the Warp terms, and wvp_side_reach against the horizon test's contract
+    on the same quadratics, on a device with cl_khr_fp64."""
+    cl, backend, _ = cl_terms
+    program = _cl_exact_program(cl_terms)
     (a, b, c, da, db, dc), coeff = _exact_inputs()
+    out = _cl_exact_terms(cl_terms, program, (a, b, c, da, db, dc))
+    np.testing.assert_allclose(out[:, :4], np_det_poly(a, b, c, da, db, dc), rtol=1e-9, atol=1e-9)
+    expected_cap = np.stack([np.einsum("ij,ij->i", a, c) + np.einsum("ij,ij->i", da, b),
+                             np.einsum("ij,ij->i", a, db) + np.einsum("ij,ij->i", da, c),
+                             np.einsum("ij,ij->i", da, db)], axis=1)
+    np.testing.assert_allclose(out[:, 4:7], expected_cap, rtol=1e-12, atol=1e-12)
     coeff = np.where(np.abs(coeff) >= 1e300, np.sign(coeff) * 1e30, coeff)  # OpenCL's "no bound" is 1e30
     mf = cl.mem_flags
-    v = np.ascontiguousarray(np.concatenate([a, b, c, da, db, dc], axis=1))
-    out, solved = np.zeros(9 * N), np.zeros(2 * N)
-    bufs = [cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x) for x in (v, coeff.ravel())]
-    obufs = [cl.Buffer(backend.context, mf.WRITE_ONLY, size=x.nbytes) for x in (out, solved)]
-    program.exact_terms(backend.queue, (N,), None, bufs[0], obufs[0])
-    program.solve_terms(backend.queue, (N,), None, bufs[1], obufs[1])
-    cl.enqueue_copy(backend.queue, out, obufs[0])
-    cl.enqueue_copy(backend.queue, solved, obufs[1])
-    out, solved = out.reshape(N, 9), solved.reshape(N, 2)
-    np.testing.assert_allclose(out[:, :4], np_det_poly(a, b, c, da, db, dc), rtol=1e-9, atol=1e-9)
-    roots = np_flip_roots(a, b, c, a, b, c, da, db, dc)
-    np.testing.assert_allclose(out[:, 4:6], np.where(np.abs(roots) >= 1e300, np.sign(roots) * 1e30, roots),
-                               rtol=1e-7)
+    solved = np.zeros(2 * N)
+    cbuf = cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(coeff.ravel()))
+    sbuf = cl.Buffer(backend.context, mf.WRITE_ONLY, size=solved.nbytes)
+    program.solve_terms(backend.queue, (N,), None, cbuf, sbuf)
+    cl.enqueue_copy(backend.queue, solved, sbuf)
+    solved = solved.reshape(N, 2)
     step = np.array([np_exact_step(*row[:6], 0.5) for row in coeff])
     np.testing.assert_allclose(solved[:, 0], step, rtol=1e-9, atol=1e-12)
+    bound = np.where(coeff[:, 6] < 0, -coeff[:, 4], coeff[:, 5])
+    factor = np.clip(0.5 * bound / np.abs(coeff[:, 6]), 0, 1)
+    np.testing.assert_allclose(solved[:, 1], factor, rtol=1e-6)
+    q = _horizon_quadratics()
+    reach = np.zeros(len(q), dtype=np.float32)
+    qbuf = cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(q.ravel()))
+    rbuf = cl.Buffer(backend.context, mf.WRITE_ONLY, size=reach.nbytes)
+    program.side_reaches(backend.queue, (len(q),), None, qbuf, rbuf)
+    cl.enqueue_copy(backend.queue, reach, rbuf)
+    _check_reaches(q, np.where(reach >= np.float32(3e38), np.inf, reach.astype(np.float64)))
 
 
 def _collapsed_and_thin():
@@ -586,22 +637,9 @@ def test_a_collapsed_input_triangle_sets_no_bound(device):
 
 
 def test_cl_a_collapsed_input_triangle_sets_no_bound(cl_terms):
-    """The OpenCL twin (``wvp_normal_resolved`` in ``wvp_flip_bounds``) on the same two triangles."""
-    a, b, c, da, db, dc = _collapsed_and_thin()
-    cl, backend, _ = cl_terms
-    if not backend.fp64:
-        pytest.skip("the OpenCL device has no cl_khr_fp64")
-    from wvp import opencl
-
-    source = opencl.kernel_source("common.cl") + opencl.kernel_source("terms.cl") + _CL_EXACT
-    program = cl.Program(backend.context, source).build(options=opencl.build_options(backend.block, True))
-    mf = cl.mem_flags
-    v = np.ascontiguousarray(np.concatenate([a, b, c, da, db, dc], axis=1))
-    res = np.zeros(9 * 2)
-    vbuf = cl.Buffer(backend.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=v)
-    obuf = cl.Buffer(backend.context, mf.WRITE_ONLY, size=res.nbytes)
-    program.exact_terms(backend.queue, (2,), None, vbuf, obuf)
-    cl.enqueue_copy(backend.queue, res, obuf)
-    res = res.reshape(2, 9)
-    np.testing.assert_array_equal(res[0, 4:6], [-1e30, 1e30])
-    np.testing.assert_allclose(res[1, 5], 1e-4, rtol=1e-6)
+    """The OpenCL twin (``wvp_normal_resolved`` in ``wvp_triangle_reach``, the reach of the cubic pass) on the
+    same two triangles, with a linear step of 1e-3 (a horizon of ``16e-3``, past the thin one's root)."""
+    program = _cl_exact_program(cl_terms)
+    res = _cl_exact_terms(cl_terms, program, _collapsed_and_thin())
+    assert res[0, 7] == np.float32(3e38)  # WVP_NO_REACH
+    np.testing.assert_allclose(res[1, 7], 1e-4, rtol=1e-5)

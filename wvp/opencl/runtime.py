@@ -201,8 +201,9 @@ class Backend:
 
 def build_options(block: int, fp64: bool) -> list[str]:
     """The compiler options of the kernels_cl sources: the work-group size ``block``, float64 accumulation
-    (``fp64``) and the tolerances the kernels read (``tol.normal_resolution``)."""
-    return [f"-DWVP_BLOCK={block}", f"-DWVP_FP64={int(fp64)}", f"-DWVP_NORMAL_RESOLUTION={tol.normal_resolution!r}"]
+    (``fp64``) and the tolerances the kernels read (``tol.normal_resolution``, ``tol.flip_horizon``)."""
+    return [f"-DWVP_BLOCK={block}", f"-DWVP_FP64={int(fp64)}", f"-DWVP_NORMAL_RESOLUTION={tol.normal_resolution!r}",
+            f"-DWVP_FLIP_HORIZON={float(tol.flip_horizon)!r}"]
 
 
 @functools.cache
