@@ -514,6 +514,23 @@ def test_bad_arguments_are_rejected(elbow):
         wvp.correct_points(frames[:2], topo, method="local", device="opencl")
 
 
+def test_local_chunks_are_contiguous_and_int32_indexable(elbow):
+    """The triangle sums and the no-flip bounds read ``[frames, slots]`` by int32 element index
+    (``wvp.kernels.access``): a strided chunk and a ``max_frames`` past 2**31 elements are clear errors, not
+    misreads."""
+    pts, topo, frames = elbow
+    settings = wvp.CorrectionSettings(method="local", clusters=6)
+    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
+    vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, device="cpu", max_frames=4)
+    x = vc.upload(frames[:4])
+    wide = wp.zeros((x.shape[0], 2 * x.shape[1]), dtype=wp.vec3, device="cpu")
+    wp.copy(wide, x)
+    with pytest.raises(ValueError, match="contiguous"):
+        vc.correct_slots(wide[:, : x.shape[1]], frames=4)
+    with pytest.raises(ValueError, match="smaller max_frames"):
+        VolumeCorrector(topo, pts, settings=settings, clusters=clusters, device="cpu", max_frames=2**26)
+
+
 def test_stage_report_and_clusters_file(tmp_path):
     """wvp.correct_stage with method local: the report validates against the shipped schema and carries the
     labels and each frame's cluster volumes; a run of part of the frames with the whole run's clusters file

@@ -353,6 +353,9 @@ class VolumeCorrector(_ChunkIO):
                                       device=device)
         self.frame_capacity = self.max_frames
         if settings.method == "local":
+            from .local import Local
+
+            Local.check_capacity(self.frame_capacity, dt.slot_count)
             self.schedule = None  # built after the shared buffers (below)
         elif settings.mode == "paper":
             self.schedule = Paper(self)
@@ -363,8 +366,6 @@ class VolumeCorrector(_ChunkIO):
             self.schedule = {"split": FrameMajor, "serial": Serial}[schedule](self)
         self._allocate()
         if settings.method == "local":
-            from .local import Local
-
             self.schedule = Local(self, clusters, rest)
 
     def _setup_targets(self, rest: np.ndarray, reference_points) -> None:

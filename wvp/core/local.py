@@ -36,7 +36,7 @@ from ..kernels import cluster as clk
 from ..kernels import cluster_blocks as cbk
 from ..kernels import cluster_solve as csk
 from ..tolerances import BLOCK_DIM, tol
-from .schedules import Schedule, _mean_edge_length
+from .schedules import Schedule, _contiguous, _mean_edge_length
 
 #: No vertex moves more than this many mean rest edge lengths in one pass of a cluster step (the trust region:
 #: each vertex's move clipped to it, ``clk.apply_step``; in wvp mode, once a clipped step raised a frame's
@@ -169,6 +169,14 @@ class Local(Schedule):
     """``method="local"`` (module docstring). ``clusters``: the mesh's :class:`wvp.cluster.Clusters`."""
 
     name = "local"
+
+    @staticmethod
+    def check_capacity(frames: int, slots: int) -> None:
+        """Raise before anything is allocated where ``[frames, slots]`` has more elements than the int32
+        element index of the triangle sums and bounds (:mod:`wvp.kernels.access`) reaches."""
+        if frames * slots >= 2**31:
+            raise ValueError(f"max_frames={frames} gives {frames * slots:,} elements per buffer on {slots:,} slots, "
+                             f"more than the local method's 2**31 - 1: use a smaller max_frames")
 
     def __init__(self, corrector, clusters: cl.Clusters, rest: np.ndarray):
         super().__init__(corrector)
@@ -362,7 +370,7 @@ class Local(Schedule):
     # -- the Schedule interface -------------------------------------------------------------------------
 
     def begin(self, x, frames, weight):
-        self.F, self.x = frames, x
+        self.F, self.x = frames, _contiguous(x, "[frames, slots]")
         self.live_list.begin(frames)
         wp.copy(self.p[:frames], x)
         self._weights(weight)

@@ -311,6 +311,14 @@ class Paper(Schedule):
         return self.p_a[: self.F]
 
 
+def _contiguous(x: wp.array, layout: str) -> wp.array:
+    """``x`` itself, once checked contiguous: the kernels that read a chunk by element index
+    (:mod:`wvp.kernels.access`) need it; ``layout`` names the shape for the message."""
+    if not x.is_contiguous:
+        raise ValueError(f"x must be a contiguous {layout} array (got strides {x.strides})")
+    return x
+
+
 def _mean_edge_length(topo, rest: np.ndarray) -> float:
     """Mean edge length of the welded rest pose (1.0 for a mesh without edges or of zero size): the scale of
     the vertex-major schedule's float16 step directions and radii."""

@@ -16,7 +16,7 @@ import warp as wp
 
 from ..kernels import vertex_major as vm
 from ..tolerances import tol
-from .schedules import Schedule, _mean_edge_length, _zeros
+from .schedules import Schedule, _contiguous, _mean_edge_length, _zeros
 
 
 class VertexMajor(Schedule):
@@ -151,7 +151,7 @@ class VertexMajor(Schedule):
         """The deformation method's weights [slots, padded] of ``x`` [slots, padded] (0 for padding frames):
         against a fixed reference by the vertex-major DG kernels; pose to pose (``reference="previous"``) by the
         corrector's frame-major ones on a frame-major copy, transposed."""
-        vc, dt, padded = self.vc, self.vc.dt, _contiguous(x).shape[1]
+        vc, dt, padded = self.vc, self.vc.dt, _contiguous(x, "[slots, padded frames]").shape[1]
         S, T, dev = dt.slot_count, dt.layout.triangle_slot_count, vc.device
         weight = self.view(self.weight_vm, padded)
         if self.frame_major_weights:
@@ -179,7 +179,7 @@ class VertexMajor(Schedule):
     def begin(self, x, frames, weight):
         """``x`` vec3 [slots, padded]; ``weight`` the weights [slots, padded] (:meth:`deformation_weights`),
         or None (the mask)."""
-        vc, S, padded = self.vc, self.vc.dt.slot_count, _contiguous(x).shape[1]
+        vc, S, padded = self.vc, self.vc.dt.slot_count, _contiguous(x, "[slots, padded frames]").shape[1]
         self.x, self.F, self.padded = x, frames, padded
         self.current = self.view(self.p_a, padded)
         self.weight = vc.mask.reshape((S, 1)) if weight is None else weight
@@ -193,11 +193,3 @@ class VertexMajor(Schedule):
 
     def points(self):
         return self.current
-
-
-def _contiguous(x: wp.array) -> wp.array:
-    """``x`` itself, once checked contiguous: the cubic and deformation passes read a chunk by element index
-    (:mod:`wvp.kernels.access`)."""
-    if not x.is_contiguous:
-        raise ValueError(f"x must be a contiguous [slots, padded frames] array (got strides {x.strides})")
-    return x

@@ -7,7 +7,7 @@ construction (nothing checks them):
 
 - strided (:func:`column`, :func:`entry`, :func:`float_ij`): any array, one 32×32→64-bit multiply-add per
   index onto the array's base;
-- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`float_at`, :func:`vec3i_at`,
+- by element index (:func:`vec3_at`, :func:`half3_at`, :func:`float_at`, :func:`int_at`, :func:`vec3i_at`,
   :func:`store_float`, :func:`store_half3`): element ``e = row · a.shape[1] + column`` (:func:`element`) of
   a **contiguous** array, so reads of several arrays at one ``(row, column)`` share ``e`` and each is one
   multiply-add of ``e`` by the element size onto the base (``e`` an int32 below 2**31, which the schedules
@@ -63,6 +63,11 @@ def half3_at(values: wp.array2d(dtype=wp.vec3h), e: int) -> wp.vec3h:
 
 @wp.func_native(_READ.format(t="float"))
 def float_at(values: wp.array2d(dtype=wp.float32), e: int) -> float:
+    """Element ``e`` (row-major) of the contiguous ``values``."""
+
+
+@wp.func_native(_READ.format(t="int"))
+def int_at(values: wp.array2d(dtype=wp.int32), e: int) -> int:
     """Element ``e`` (row-major) of the contiguous ``values``."""
 
 

@@ -29,6 +29,7 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 import warp as wp
 
 from . import occupancy_kernel
+from .access import float_at, int_at, vec3_at
 from .correction import FLIP_HORIZON
 from .terms import cone_volume, flip_bounds, normal_motion, normal_resolved, prism_volume, side_bound
 from .volume import BLOCK
@@ -214,44 +215,45 @@ def triangle_bound(
     ``tol.flip_horizon`` steps: a triangle proven safe that far gets that bound), as the CUDA kernel
     :func:`step_bounds` uses it (float64 division and square root are slow there); else in float64, as the
     CPU's :func:`serial_step_bounds` does (float32 products of a tiny cluster step are denormals, which an
-    x86 CPU runs many times slower: docs/performance.md)."""
-    still = True
-    for j in range(3):
-        c = step_owner[f, tri[j]]
-        if c >= 0 and step[f * k + c] != wp.float64(0.0):
-            still = False
-    if still:
-        return wp.float64(1.0e300)
+    x86 CPU runs many times slower: docs/performance.md). Reads by element index (:mod:`wvp.kernels.access`):
+    the schedule's ``[frames, slots]`` arrays are contiguous with the same slots."""
+    row = f * points.shape[1]  # every [frames, slots] array here is contiguous with the same slots
     d0 = wp.vec3d()
     d1 = wp.vec3d()
     d2 = wp.vec3d()
+    still = True
     for j in range(3):
         v = tri[j]
-        c = step_owner[f, v]
+        c = int_at(step_owner, row + v)
         d = wp.vec3d()
         if c >= 0:
-            d = wp.vec3d(gradients[f, v] * weight[f, v]) * step[f * k + c]
+            t = step[f * k + c]
+            if t != wp.float64(0.0):
+                still = False
+            d = wp.vec3d(vec3_at(gradients, row + v) * float_at(weight, row + v)) * t
         if j == 0:
             d0 = d
         elif j == 1:
             d1 = d
         else:
             d2 = d
+    if still:
+        return wp.float64(1.0e300)
+    ra = vec3_at(input_points, row + tri[0])
+    rb = vec3_at(input_points, row + tri[1])
+    rc = vec3_at(input_points, row + tri[2])
+    pa = vec3_at(points, row + tri[0])
+    pb = vec3_at(points, row + tri[1])
+    pc = vec3_at(points, row + tri[2])
     if single != 0:
-        ra = input_points[f, tri[0]]
-        rb = input_points[f, tri[1]]
-        rc = input_points[f, tri[2]]
         r = wp.cross(rb - ra, rc - ra)
-        n0, m1, m2 = normal_motion(points[f, tri[0]], points[f, tri[1]], points[f, tri[2]], wp.vec3(d0),
-                                   wp.vec3(d1), wp.vec3(d2))
+        n0, m1, m2 = normal_motion(pa, pb, pc, wp.vec3(d0), wp.vec3(d1), wp.vec3(d2))
         bound = side_bound(wp.dot(r, n0), wp.dot(r, m1), wp.dot(r, m2), 1.0, float(FLIP_HORIZON))[1]
         if bound < wp.float64(FLIP_HORIZON):  # noqa: SIM102 (Warp evaluates both operands of `and`)
             if not normal_resolved(r, ra, rb, rc):  # collapsed in the input: no bound
                 return wp.float64(1.0e300)
         return bound
-    b = flip_bounds(wp.vec3d(input_points[f, tri[0]]), wp.vec3d(input_points[f, tri[1]]),
-                    wp.vec3d(input_points[f, tri[2]]), wp.vec3d(points[f, tri[0]]), wp.vec3d(points[f, tri[1]]),
-                    wp.vec3d(points[f, tri[2]]), d0, d1, d2)
+    b = flip_bounds(wp.vec3d(ra), wp.vec3d(rb), wp.vec3d(rc), wp.vec3d(pa), wp.vec3d(pb), wp.vec3d(pc), d0, d1, d2)
     return b[1]
 
 

@@ -34,6 +34,7 @@ import warp as wp
 
 from ..tolerances import BLOCK_DIM
 from . import occupancy_kernel
+from .access import float_at, int_at, vec3_at
 from .cluster import GROUP, grouped_entry, live_frame, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
@@ -61,10 +62,12 @@ def triangle_entry(
     """Triangle ``tri`` of cluster ``a`` in frame ``f``: ``(its volume term (volumes), its share of J[a, a]
     (jacobian_on))``; its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here. The volume term in
     float64; the Jacobian's terms (derivatives the solve only needs to a relative 1e-6) in float32, as the
-    global method's cubic pass forms its terms."""
-    q0 = points[f, tri[0]]
-    q1 = points[f, tri[1]]
-    q2 = points[f, tri[2]]
+    global method's cubic pass forms its terms. Reads by element index (:mod:`wvp.kernels.access`): the
+    schedule's ``[frames, slots]`` arrays are contiguous with the same slots."""
+    row = f * points.shape[1]  # every [frames, slots] array here is contiguous with the same slots
+    q0 = vec3_at(points, row + tri[0])
+    q1 = vec3_at(points, row + tri[1])
+    q2 = vec3_at(points, row + tri[2])
     vol = wp.float64(0.0)
     diag = wp.float64(0.0)
     if volumes != 0:
@@ -76,14 +79,14 @@ def triangle_entry(
         r2 = q2 - o32
         for j in range(3):
             v = tri[j]
-            c = step_owner[f, v]
+            c = int_at(step_owner, row + v)
             if c >= 0:
                 dv = wp.cross(r1, r2)
                 if j == 1:
                     dv = wp.cross(r2, r0)
                 elif j == 2:
                     dv = wp.cross(r0, r1)
-                term = wp.float64(wp.dot(dv, gradients[f, v] * weight[f, v]))  # 6 x the share
+                term = wp.float64(wp.dot(dv, vec3_at(gradients, row + v) * float_at(weight, row + v)))  # 6 x
                 if c == a:
                     diag += term
                 else:
