@@ -38,11 +38,13 @@ def _far(points):
 def test_elbow_is_restored_per_cluster_and_stays_local(elbow, solver):
     """Classic elbow, 14 clusters, S = 0: every shell within 1e-6, every cluster within 1e-5 of its assigned
     volume, and the vertices more than 2.5 radii from the joint move < 1e-5 × radius, where the global
-    method moves them visibly (> 1e-3)."""
+    method moves them visibly (> 1e-3). Each frame in at most two steps: each cluster's step solved on its own
+    cubic (``cluster_solve.curved_correction``; the linear model alone took 2–3)."""
     pts, topo, frames = elbow
     res = wvp.correct_points(frames, topo, method="local", clusters=14, solver=solver)
     far = _far(pts)
     moved = np.linalg.norm(res.points - frames, axis=-1)
+    assert res.iterations[1:].max() <= 2, res.iterations
     assert res.relative_error.max() <= 1e-6, res.relative_error.max(axis=1)
     assert res.cluster_error.max() <= 1e-5, res.cluster_error.max(axis=1)
     assert moved[:, far].max() < 1e-5, moved[:, far].max()
@@ -119,7 +121,9 @@ def test_a_frame_that_stops_early_keeps_its_results(elbow, shape):
         topo = wvp.Topology.from_faces(counts[:-2], idx[:-n_cap], weld_points=pts)
         assert topo.loop_count == 2
         frames = scenes.lbs_bend(pts, frames=7, pivot="axis")
-    settings = wvp.CorrectionSettings(method="local", clusters=14, smooth=2)
+    # a tolerance tighter than the default, so that the frames stop at different passes (at the default the
+    # exact cluster steps restore every frame of these elbows in the same number)
+    settings = wvp.CorrectionSettings(method="local", clusters=14, smooth=2, tolerance=1e-8)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
     vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
     batch = vc.correct(frames)
@@ -343,7 +347,8 @@ def test_block_sums_match_numpy(elbow, kind):
     """The block-reduced sums (tiled: CUDA's kernels, run here on the CPU; serial: the CPU's) against float64
     transcriptions from the same points, gradients, weights and step owners: the additive cluster and shell
     volumes, every entry of the Jacobian ``J[a, c] = Σ_{v stepped by c} ⟨∂Vol_a/∂p_v, w_v g_v⟩`` (border
-    triangles add off-diagonal entries; float32 terms, to their rounding), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
+    triangles add off-diagonal entries; float32 terms, to their rounding), each cluster's ``t_a²``, ``t_a³``
+    coefficients along its own step (``curvature``), the gradients ``g_v = 1/6 Σ n_t``, the shell rates ``G_c`` and Eq. 4.2's
     denominators, Eq. 4.4's weight sums and Eq. 4.5's largest value."""
     pts, topo, frames = elbow
     vc, res = _corrector(frames, topo, pts)
@@ -375,14 +380,28 @@ def test_block_sums_match_numpy(elbow, kind):
         np.add.at(jac_abs, at, size[keep])
     args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
             vc.origin, 0, 1, 1, k, shells, *sch._live()]
-    cv, sv, jv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
-                             [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k)])
+    cv, sv, jv, hv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
+                                 [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k),
+                                  (wp.float64, 2 * F * k)])
     np.testing.assert_allclose(cv.reshape(F, k), volume, rtol=0, atol=1e-12 * np.abs(volume).max())
     np.testing.assert_allclose(sv.reshape(F, shells)[:, 0], volume.sum(axis=1), rtol=1e-13)
     assert np.count_nonzero(jac * (1 - np.eye(k))) > 0
     jv = jv.reshape(k, k, F).transpose(2, 0, 1)  # frame-minor: J[a, c] of frame f at (a k + c) F + f
     # the Jacobian's terms are float32 (summed in float64): each within a few float32 ulps of |r₁||r₂||d| / 6
     assert np.all(np.abs(jv - jac) <= 8 * np.finfo(np.float32).eps * jac_abs + 1e-300), np.abs(jv - jac).max()
+    # the t_a², t_a³ coefficients of each cluster's volume along its own step: each triangle of cluster a with
+    # the directions of the corners a steps (the others' 0), det(r + t e) expanded (float32 terms: to 1e-5 of
+    # each and 1e-7 of the frame's largest)
+    e = [np.where((owner[:, tri[:, j]] == lab)[..., None],
+                  (w32[:, tri[:, j], None] * g32[:, tri[:, j]]).astype(np.float64), 0.0) for j in range(3)]
+    det = lambda x, y, z: np.einsum("fti,fti->ft", x, np.cross(y, z))
+    per = lambda v: np.stack([np.bincount(lab, weights=row, minlength=k) for row in v])
+    c2 = per(det(e[0], e[1], r[2]) + det(e[0], r[1], e[2]) + det(r[0], e[1], e[2])) / 6.0
+    c3 = per(det(e[0], e[1], e[2])) / 6.0
+    hv = hv.reshape(F, k, 2)
+    for got, want in ((hv[..., 0], c2), (hv[..., 1], c3)):
+        assert np.abs(want).max() > 0
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7 * np.abs(want).max())
     # gradients, rates along w_step, Eq. 4.2's denominators (denominators on)
     normal = np.cross(r[1] - r[0], r[2] - r[0])
     grad = np.zeros_like(p)
@@ -461,8 +480,8 @@ def test_paper_step_leaves_the_jacobian_placeholder_alone(joint):
     shell_volume = a(volume.sum(axis=1))
     wp.launch(csk.solve_frames, dim=F,
               inputs=[a(volume), shell_volume, a(target), a(np.full((F, k), 1.0 / k)), a([target.sum(axis=1).max()]),
-                      a(np.zeros(k), wp.int32), a(np.zeros((F, k))), a(denominator), jacobian, 1, joint, 0, 0.0, 8,
-                      i32(1), a(np.ones(F)), k, shells],
+                      a(np.zeros(k), wp.int32), a(np.zeros((F, k))), a(denominator), jacobian, a(np.zeros(2 * F * k)), 1,
+                      joint, 0, 0.0, 8, i32(1), a(np.ones(F)), k, shells],
               outputs=[a(np.zeros(2 * F * k)), a(np.zeros(3 * F * shells)), a(np.full(F, np.inf)), step,
                        a(np.zeros(F)), a(np.zeros(F * k)), i32(F), i32(F), i32(F), i32(F), a(np.zeros(F * shells)),
                        a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F), 0, i32(F), a(np.zeros(F * k))],
@@ -742,13 +761,56 @@ def test_cuda_kernels_give_the_cpu_correction(elbow, device, solver):
 
 
 @pytest.mark.skipif(not csk.HAS_TILE_LU, reason="wp.tile_lu needs Warp 1.20")
+@wp.kernel
+def _curved(rows: wp.array2d(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    i = wp.tid()
+    out[i] = csk.curved_correction(rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3])
+
+
+def test_curved_correction_is_the_cubic_root_nearest_the_linear_step():
+    """``curved_correction``: the change ``δ`` of a linear step ``t`` that makes ``d δ + h2 (t + δ)² + h3 (t +
+    δ)³ = 0`` (a cluster's own cubic), against ``numpy.roots``, on random clusters whose curvature moves the
+    step by up to the limit; 0 past ``CURVED_LIMIT`` of the step, for no step or no slope."""
+    rng = np.random.default_rng(5)
+    n = 512
+    d = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-6, 2, n)
+    t = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-4, 1, n)
+    rel = rng.uniform(-0.08, 0.08, n)  # h2 t² ≈ rel · d t: a change of about rel of the step
+    h2 = rel * d / t
+    h3 = rng.uniform(-0.02, 0.02, n) * d / t**2
+    rows = np.stack([d, h2, h3, t], axis=1)
+    rows[:8] = [[1.0, 0.0, 0.0, 1.0], [0.0, 1.0, 0.0, 1.0], [1.0, 1.0, 0.0, 0.0], [1.0, 0.5, 0.0, 1.0],
+                [1.0, -0.3, 0.0, 1.0], [2.0, 0.0, 0.1, -1.0], [1.0, 10.0, 0.0, 1.0], [-1.0, 0.05, 0.0, 2.0]]
+    out = wp.zeros(n, dtype=wp.float64, device="cpu")
+    wp.launch(_curved, dim=n, inputs=[wp.array(rows, dtype=wp.float64, device="cpu")], outputs=[out], device="cpu")
+    got = out.numpy()
+    limit = float(csk.CURVED_LIMIT)
+    for i, (di, a2, a3, ti) in enumerate(rows):
+        if di == 0 or ti == 0:
+            assert got[i] == 0
+            continue
+        # d δ + h2 (t + δ)² + h3 (t + δ)³ in δ: h3 δ³ + (3 h3 t + h2) δ² + (3 h3 t² + 2 h2 t + d) δ + h2 t² + h3 t³
+        roots = np.roots([a3, 3 * a3 * ti + a2, 3 * a3 * ti**2 + 2 * a2 * ti + di, a2 * ti**2 + a3 * ti**3])
+        real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
+        if not len(real):  # the cubic does not reach the target: no correction
+            assert got[i] == 0, rows[i]
+            continue
+        near = real[np.argmin(np.abs(real))]
+        if abs(near) > limit * abs(ti) * (1 + 1e-6):
+            assert got[i] == 0, rows[i]
+        elif abs(near) < limit * abs(ti) * (1 - 1e-3):
+            np.testing.assert_allclose(got[i], near, rtol=1e-9, atol=1e-15 * abs(ti), err_msg=str(rows[i]))
+    assert got[0] == 0 and got[2] == 0 and got[3] == 0 and got[4] == 0  # none; no step; past the limit (δ ≈ -0.27); no root
+    assert np.count_nonzero(got[8:]) > 0.9 * (n - 8)
+
+
 def test_cooperative_joint_solve_matches_the_serial_one(elbow):
     """CUDA's joint solve, ``solve_frames`` stage 1, ``tile_joint_solve`` (a block per frame, ``wp.tile_lu``)
     and stage 2, gives the corrections of the one-thread LU of stage 0: run here on the CPU (one worker), the
     same passes and errors and points to float64 rounding. The kernel alone: random systems against NumPy,
     and a singular one reported unsolved with its right-hand sides left as they were."""
     pts, topo, frames = elbow
-    settings = wvp.CorrectionSettings(method="local")
+    settings = wvp.CorrectionSettings(method="local", tolerance=1e-8)  # tighter than the default: a second pass
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
     out = []
     for tile_solve in (False, True):
@@ -787,7 +849,8 @@ def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, d
     float atomics add in no fixed order). Forced here on the 7-frame elbow with a list of 3 (CUDA's default
     is 128 of larger chunks); on the CPU through CUDA's kernels (``tiled``)."""
     pts, topo, frames = elbow
-    settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver)
+    # tighter than the default, at which every frame of this elbow stops after one step
+    settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver, tolerance=1e-8)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
     out, listed = [], []
     for compact in (0, 3):
@@ -801,7 +864,7 @@ def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, d
         listed.append(int(sch.live_list.count.numpy()[0]))  # the frames clk.list_frames listed, 0 if it did not run
         np.testing.assert_array_equal(sch.live_list.frames.numpy(), np.arange(len(frames)))  # every frame again
     full, compacted = out
-    # the compacted loop ran, on the frames that took the most passes (0, 2, 2, 2, 3, 3, 3 here)
+    # the compacted loop ran, on the frames that took the most passes (0, 1, 1, 1, 1, 2, 1 here)
     assert listed == [0, np.count_nonzero(full.iterations == full.iterations.max())] and 0 < listed[1] <= 3
     np.testing.assert_array_equal(compacted.iterations, full.iterations)
     if device == "cpu":
@@ -879,7 +942,8 @@ def test_both_joint_solves_fall_back_alike_on_a_singular_system():
                 continue
             wp.launch(csk.solve_frames, dim=F,
                       inputs=[a(volume), a([volume.sum()]), a(target), a(share), a([target.sum()]), a(np.zeros(k), wp.int32),
-                              a(np.ones(k)), a(np.zeros(k)), jac, 0, 1, 0, 0.0, 8, i32(1), a(np.ones(F)), k, shells],
+                              a(np.ones(k)), a(np.zeros(k)), jac, a(np.zeros(2 * F * k)), 0, 1, 0, 0.0, 8, i32(1),
+                              a(np.ones(F)), k, shells],
                       outputs=[rhs, *state, stage, solved, diagonal], device=dev)
         runs.append((step.numpy().copy(), solved.numpy()[0], diagonal.numpy().copy()))
     (serial, _, d0), (tiled, ok, d1) = runs

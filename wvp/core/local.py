@@ -15,7 +15,8 @@ them into device arrays once, and every chunk reuses them. A pass (kernels in :m
    cluster that did not change never moves, not even on its border; paper: its owner, the cluster holding
    most of its triangles);
 4. the stop test and the next steps (per frame, on the device: ``diag(J)`` or the joint ``k×k`` solve, then
-   the shell-level term; see :mod:`wvp.kernels.cluster`).
+   the shell-level term, then each cluster's own cubic, ``curvature``, summed with ``J``; see
+   :mod:`wvp.kernels.cluster_solve`).
 
 The step weights ``w_v`` are the deformation weights of the settings (measure, weighting, mask), then per
 ``influence``: ``"none"`` as they are (Eq. 4.2's ``DGV_v``), ``"cluster"`` the cluster's mean (Eq. 4.4),
@@ -260,6 +261,7 @@ class Local(Schedule):
         self.shell_volume = z(F * shells)
         self.jacobian = z(F * k * k) if not self.paper else z(1)
         self.rate, self.paper_denominator = z(F * k), z(F * k)
+        self.curvature = z(2 * F * k)  # per cluster: the t_c^2, t_c^3 coefficients of its volume along its own step
         self.change, self.target, self.share, self.step = z(F * k), z(F * k), z(F * k), z(F * k)
         self.rhs = z(2 * F * k)
         # CUDA's joint solve: a block per frame (csk.tile_joint_solve) between solve_frames' two stages
@@ -300,7 +302,8 @@ class Local(Schedule):
         jacobian_on = 0 if self.paper else 1
         wp.launch(clk.clear_sums, dim=(self.live_list.entries, max(k * k * jacobian_on, k, shells)),
                   inputs=[*(live or self._live()), k, shells, 1 if volumes else 0, jacobian_on],
-                  outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator],
+                  outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator,
+                           self.curvature],
                   device=vc.device)
 
     def _live(self, stepping: wp.array | None = None, pass_index: wp.array | None = None) -> tuple:
@@ -319,7 +322,7 @@ class Local(Schedule):
                   [points, self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
                    vc.origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
                    *(live or self._live())],
-                  [self.cluster_volume, self.shell_volume, self.jacobian])
+                  [self.cluster_volume, self.shell_volume, self.jacobian, self.curvature])
         if volumes:
             self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, live or self._live(), vc.device)
 
@@ -396,7 +399,8 @@ class Local(Schedule):
             wp.launch(csk.solve_frames, dim=F,
                       inputs=[self.cluster_volume, self.shell_volume, self.target, self.share, self.shell_target,
                               self.cluster_shell, self.rate, self.paper_denominator, self.jacobian,
-                              1 if self.paper else 0, 1 if self.joint else 0, resolve, float(vc.settings.tolerance),
+                              self.curvature, 1 if self.paper else 0, 1 if self.joint else 0, resolve,
+                              float(vc.settings.tolerance),
                               vc.settings.iterations, vc.pass_index, self.damping, k, vc.shell_count],
                       outputs=[self.rhs, self.shell_sums, self.previous_error, self.step, self.error, self.assigned,
                                self.retry, self.halvings, stepping, self.fallback, vc.volume_first, vc.volume_now,

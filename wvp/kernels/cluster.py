@@ -122,10 +122,11 @@ def clear_sums(
     jacobian: wp.array(dtype=wp.float64),
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
+    curvature: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, max(k k (jacobian_on), k, shells)]: zero the sums a pass accumulates for the frames of
-    :func:`live_frame`: the shell rates and Eq. 4.2's denominators, the Jacobian (``jacobian_on``: wvp mode;
-    in paper mode it is a placeholder) and, with ``volumes``, the additive cluster and the shell volumes."""
+    :func:`live_frame`: the shell rates and Eq. 4.2's denominators, the Jacobian and the clusters' own cubic
+    coefficients ``curvature`` (``jacobian_on``: wvp mode; in paper mode the Jacobian is a placeholder) and, with ``volumes``, the additive cluster and the shell volumes."""
     fj, i = wp.tid()
     f = live_frame(frames, stepping, pass_index, fj)
     if f < 0:
@@ -136,6 +137,9 @@ def clear_sums(
     if i < k:
         shell_rate[f * k + i] = zero
         paper_denominator[f * k + i] = zero
+        if jacobian_on != 0:
+            curvature[2 * (f * k + i)] = zero
+            curvature[2 * (f * k + i) + 1] = zero
         if volumes != 0:
             cluster_volume[f * k + i] = zero
     if volumes != 0 and i < shells:

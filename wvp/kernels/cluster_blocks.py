@@ -21,7 +21,9 @@ stepped by another cluster than its owner; they are few and spread over many add
 Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jacobian_entry``):
 
 - :func:`tile_triangle_terms`: the additive cluster and shell volumes and ``J[a, c] = Σ_{v stepped by c}
-  ⟨∂Vol_a/∂p_v, w_v g_v⟩``, ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic);
+  ⟨∂Vol_a/∂p_v, w_v g_v⟩``, ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), and each cluster's ``t_a²``, ``t_a³``
+  coefficients along its own step (``curvature[2 (frame k + a) + 0, 1]``: its triangles along the directions
+  of the corners ``a`` steps, :func:`wvp.kernels.terms.cubic_from_motion`);
 - :func:`tile_vertex_terms`: ``g_v = 1/6 Σ n_t``, ``G_c = Σ_{v stepped by c} w_v |g_v|²`` and (paper) Eq. 4.2's
   ``Σ_{v∈c} |g_v|²``;
 - :func:`tile_weight_sums` and :func:`tile_frame_max`: Eq. 4.4's per-cluster weight sums, Eq. 4.5's largest
@@ -38,7 +40,7 @@ from .access import float_at, int_at, vec3_at
 from .cluster import GROUP, grouped_entry, live_frame, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
-from .terms import gradient
+from .terms import cubic_from_motion, gradient, normal_motion
 
 BLOCK = wp.constant(BLOCK_DIM)
 
@@ -58,9 +60,11 @@ def triangle_entry(
     f: int,
     k: int,
     jacobian: wp.array(dtype=wp.float64),
-) -> wp.vec2d:
-    """Triangle ``tri`` of cluster ``a`` in frame ``f``: ``(its volume term (volumes), its share of J[a, a]
-    (jacobian_on))``; its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here. The volume term in
+) -> wp.vec4d:
+    """Triangle ``tri`` of cluster ``a`` in frame ``f``: ``(its volume term (volumes), its share of J[a, a], of
+    the t_a² and of the t_a³ coefficient of cluster a's volume along a's step (jacobian_on))``, the last two
+    with the directions of the corners ``a`` steps (the others' 0: a border triangle's mixed terms are left
+    out); its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here. The volume term in
     float64; the Jacobian's terms (derivatives the solve only needs to a relative 1e-6) in float32, as the
     global method's cubic pass forms its terms. Reads by element index (:mod:`wvp.kernels.access`): the
     schedule's ``[frames, slots]`` arrays are contiguous with the same slots."""
@@ -70,6 +74,7 @@ def triangle_entry(
     q2 = vec3_at(points, row + tri[2])
     vol = wp.float64(0.0)
     diag = wp.float64(0.0)
+    curve = wp.vec3()
     if volumes != 0:
         vol = volume_of(wp.vec3d(q0), wp.vec3d(q1), wp.vec3d(q2), o, prism)
     if jacobian_on != 0:
@@ -77,6 +82,10 @@ def triangle_entry(
         r0 = q0 - o32
         r1 = q1 - o32
         r2 = q2 - o32
+        own0 = wp.vec3()
+        own1 = wp.vec3()
+        own2 = wp.vec3()
+        mine = wp.int32(0)
         for j in range(3):
             v = tri[j]
             c = int_at(step_owner, row + v)
@@ -86,12 +95,25 @@ def triangle_entry(
                     dv = wp.cross(r2, r0)
                 elif j == 2:
                     dv = wp.cross(r0, r1)
-                term = wp.float64(wp.dot(dv, vec3_at(gradients, row + v) * float_at(weight, row + v)))  # 6 x
+                d = vec3_at(gradients, row + v) * float_at(weight, row + v)
+                term = wp.float64(wp.dot(dv, d))  # 6 x the share
                 if c == a:
                     diag += term
+                    mine = 1
+                    if j == 0:
+                        own0 = d
+                    elif j == 1:
+                        own1 = d
+                    else:
+                        own2 = d
                 else:
                     wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, c), term / wp.float64(6.0))
-    return wp.vec2d(vol, diag / wp.float64(6.0))
+        if mine != 0:  # the t_a^2, t_a^3 terms of the triangle along its own cluster's step
+            n0, m1, m2 = normal_motion(r0, r1, r2, own0, own1, own2)
+            cubic = cubic_from_motion(r0, own0, n0, m1, m2)
+            curve = wp.vec3(cubic[2], cubic[3], 0.0)
+    return wp.vec4d(vol, diag / wp.float64(6.0), wp.float64(curve[0]) / wp.float64(6.0),
+                    wp.float64(curve[1]) / wp.float64(6.0))
 
 
 @occupancy_kernel(5)  # at most 51 registers a thread
@@ -115,10 +137,11 @@ def tile_triangle_terms(
     cluster_volume: wp.array(dtype=wp.float64),
     shell_volume: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
+    curvature: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's triangles
     (cone to its shell's origin, or prism) to its cluster and shell (``volumes``) and their shares of row
-    ``a`` of the Jacobian (``jacobian_on``; wvp mode only). The frames of
+    ``a`` of the Jacobian and of ``a``'s own cubic, ``curvature`` (``jacobian_on``; wvp mode only). The frames of
     :func:`wvp.kernels.cluster.live_frame` only (a block is one frame: the branch is uniform)."""
     fj, t = wp.tid()
     f = live_frame(frames, stepping, pass_index, fj)
@@ -127,7 +150,7 @@ def tile_triangle_terms(
     a = tri_cluster[t]
     s = cluster_shell[a]
     tri = tri_slots[t]
-    term = wp.vec2d()
+    term = wp.vec4d()
     if tri[0] >= 0:
         term = triangle_entry(points, gradients, weight, step_owner, tri, a, shell_origin[s], prism, volumes,
                               jacobian_on, f, k, jacobian)
@@ -139,6 +162,8 @@ def tile_triangle_terms(
         wp.tile_atomic_add(shell_volume, total, offset=f * shells + s)
     if jacobian_on != 0:
         wp.tile_atomic_add(jacobian, wp.tile_sum(wp.tile(diag)), offset=jacobian_entry(jacobian, k, f, a, a))
+        wp.tile_atomic_add(curvature, wp.tile_sum(wp.tile(term[2])), offset=2 * (f * k + a))
+        wp.tile_atomic_add(curvature, wp.tile_sum(wp.tile(term[3])), offset=2 * (f * k + a) + 1)
 
 
 @wp.kernel
@@ -162,6 +187,7 @@ def serial_triangle_terms(
     cluster_volume: wp.array(dtype=wp.float64),
     shell_volume: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
+    curvature: wp.array(dtype=wp.float64),
 ):
     """:func:`tile_triangle_terms` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
     fj, b = wp.tid()
@@ -171,7 +197,7 @@ def serial_triangle_terms(
     a = tri_cluster[b * BLOCK]
     s = cluster_shell[a]
     o = shell_origin[s]
-    acc = wp.vec2d()
+    acc = wp.vec4d()
     for t in range(b * BLOCK, (b + 1) * BLOCK):
         tri = tri_slots[t]
         if tri[0] >= 0:
@@ -182,6 +208,8 @@ def serial_triangle_terms(
         wp.atomic_add(shell_volume, f * shells + s, acc[0])
     if jacobian_on != 0:
         wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, a), acc[1])
+        wp.atomic_add(curvature, 2 * (f * k + a), acc[2])
+        wp.atomic_add(curvature, 2 * (f * k + a) + 1, acc[3])
 
 
 @wp.func

@@ -306,6 +306,31 @@ def finish_system(
     return 0
 
 
+#: The largest change of a cluster's linear step its own cubic may make (:func:`curved_correction`).
+CURVED_LIMIT = wp.constant(wp.float64(0.1))
+
+
+@wp.func
+def curved_correction(d: wp.float64, h2: wp.float64, h3: wp.float64, t: wp.float64) -> wp.float64:
+    """The change ``δ`` of a cluster's linear step ``t`` that its own cubic asks: the root nearest 0 of ``d δ +
+    h2 (t + δ)² + h3 (t + δ)³ = 0`` (``d = J_cc``; ``h2``, ``h3`` the cluster volume's ``t_c²``, ``t_c³``
+    coefficients along its own step), by Newton from 0; 0 where the slope changes sign on the way or
+    ``|δ| > |t| / 2`` (the model is then no better than the linear one)."""
+    if d == wp.float64(0.0) or t == wp.float64(0.0):
+        return wp.float64(0.0)
+    x = wp.float64(0.0)
+    for _ in range(4):
+        u = t + x
+        value = d * x + h2 * u * u + h3 * u * u * u
+        slope = d + wp.float64(2.0) * h2 * u + wp.float64(3.0) * h3 * u * u
+        if not (slope * d > wp.float64(0.0)):
+            return wp.float64(0.0)
+        x = x - value / slope
+    if wp.abs(x) > CURVED_LIMIT * wp.abs(t):
+        return wp.float64(0.0)
+    return x
+
+
 @wp.func
 def write_steps(
     active: bool,
@@ -321,6 +346,8 @@ def write_steps(
     shells: int,
     rhs: wp.array(dtype=wp.float64),
     shell_sums: wp.array(dtype=wp.float64),
+    curvature: wp.array(dtype=wp.float64),
+    diagonal: wp.array(dtype=wp.float64),
     step: wp.array(dtype=wp.float64),
 ):
     """Frame ``f``'s steps ``t_c`` (0 unless ``active``): ``y + λ z`` of :func:`finish_system`, or on the
@@ -346,6 +373,8 @@ def write_steps(
                 t = rhs[rb + c * n]
                 if paper == 0:
                     t = t + shell_sums[sb + 2 * shells + s] * rhs[rb + (k + c) * n]
+                    t = t + curved_correction(diagonal[base + c], curvature[2 * (base + c)],
+                                              curvature[2 * (base + c) + 1], t)
         step[base + c] = t
     return 0
 
@@ -413,6 +442,7 @@ def solve_frames(
     shell_rate: wp.array(dtype=wp.float64),
     paper_denominator: wp.array(dtype=wp.float64),
     jacobian: wp.array(dtype=wp.float64),
+    curvature: wp.array(dtype=wp.float64),
     paper: int,
     joint: int,
     resolve: int,
@@ -453,13 +483,12 @@ def solve_frames(
     there falls back to the shell-level step alone (the first step that raised it, clipped per vertex, is
     instead retaken from where it began scaled as a whole, ``whole``; ``radius``: that trust radius, halved
     with a step, doubled after a shortened step that did what the model said): ``t_c = λ_s`` for every
-    cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them (``fallback``: its shells
-    are still restored, and the clusters that did not change still do not move). A frame that stops steps
-    by 0 from then on (``stepping``). ``resolve``: only the steps again, for the frames stepping on (no stop
-    test): after the no-flip factors scaled the directions, ``J`` and ``G`` along the scaled ones
-    (``stepping``: the frames to resolve). ``rhs``: ``2 k`` a frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]: the frame's error;
-    ``assigned`` [frames * k]: ``T_c + λ s_c`` (a frame that fell back: ``T_c``, it takes no such step).
-    ``stage``, ``solved``, ``diagonal``: the joint solve, by a thread or a block a frame (:func:`frame_system`)."""
+    cluster with a share ``s_c > FALLBACK_SHARE``, ``λ_s = R_s / Σ G_c`` over them (``fallback``; the clusters
+    that did not change still do not move). A stopped frame steps by 0 (``stepping``). ``resolve``: the steps
+    alone, for the frames stepping on, along the directions the no-flip factors scaled (``J``, ``G`` and each
+    cluster's own cubic ``curvature``, :func:`curved_correction`, measured along them). ``rhs``: ``2 k`` a
+    frame, ``shell_sums``: ``3 × shells``; ``error`` [frames]; ``assigned`` [frames * k]: ``T_c + λ s_c``
+    (fallen back: ``T_c``). ``stage``, ``solved``, ``diagonal``: the joint solve (:func:`frame_system`)."""
     f = wp.tid()
     p = pass_index[0]
     if (p > 0 or resolve != 0) and stepping[f] == 0:  # stopped earlier (or, resolving, not to resolve): as it is
@@ -475,7 +504,7 @@ def solve_frames(
         if stepping[f] == 0 or retry[f] != 0:
             return
         write_steps(True, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
-                    shells, rhs, shell_sums, step)
+                    shells, rhs, shell_sums, curvature, diagonal, step)
         return
     sm = shell_merit(shell_volume, shell_target, f, shells)
     worst = sm[0]
@@ -521,7 +550,7 @@ def solve_frames(
     else:
         previous_error[f] = merit
     write_steps(active, shell_only, shell_volume, share, shell_target, cluster_shell, shell_rate, paper, f, k,
-                shells, rhs, shell_sums, step)
+                shells, rhs, shell_sums, curvature, diagonal, step)
     steps_again(active, stepping, iteration_count, any_active, f, p)
 
 
