@@ -251,9 +251,9 @@ kernel void cubic_partials(global const float4* points,
         barrier(CLK_LOCAL_MEM_FENCE);
     }
     if (lid == 0) {
-        float c = coef[(size_t)f * shell_count + (group_shell < 0 ? 0 : group_shell)];
         acc_t neg, pos;
-        wvp_reach_bounds(least[0], c > 0.0f ? 1.0f : (c < 0.0f ? -1.0f : 0.0f), &neg, &pos);
+        wvp_reach_bounds(least[0], sign(coef[(size_t)f * shell_count + (group_shell < 0 ? 0 : group_shell)]), &neg,
+                         &pos);
         bounds[2 * tile] = neg;
         bounds[2 * tile + 1] = pos;
     }

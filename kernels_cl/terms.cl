@@ -173,7 +173,7 @@ float wvp_triangle_reach(acc3_t ra, acc3_t rb, acc3_t rc, acc3_t a, acc3_t b, ac
     acc3_t n0, m1, m2;
     wvp_normal_motion(a, b, c, da, db, dc, &n0, &m1, &m2);
     acc3_t r = cross(rb - ra, rc - ra);
-    float side = t_lin > (acc_t)0 ? 1.0f : (t_lin < (acc_t)0 ? -1.0f : 0.0f);
+    float side = sign((float)t_lin);
     float horizon = (float)((acc_t)WVP_FLIP_HORIZON * fabs(t_lin));
     float reach = wvp_side_reach((float)dot(r, n0), (float)dot(r, m1), (float)dot(r, m2), side, horizon);
     if (reach < horizon && !wvp_normal_resolved(r, ra, rb, rc))

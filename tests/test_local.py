@@ -480,8 +480,8 @@ def test_paper_step_leaves_the_jacobian_placeholder_alone(joint):
     shell_volume = a(volume.sum(axis=1))
     wp.launch(csk.solve_frames, dim=F,
               inputs=[a(volume), shell_volume, a(target), a(np.full((F, k), 1.0 / k)), a([target.sum(axis=1).max()]),
-                      a(np.zeros(k), wp.int32), a(np.zeros((F, k))), a(denominator), jacobian, a(np.zeros(2 * F * k)), 1,
-                      joint, 0, 0.0, 8, i32(1), a(np.ones(F)), k, shells],
+                      a(np.zeros(k), wp.int32), a(np.zeros((F, k))), a(denominator), jacobian,
+                      a(np.zeros(2 * F * k)), 1, joint, 0, 0.0, 8, i32(1), a(np.ones(F)), k, shells],
               outputs=[a(np.zeros(2 * F * k)), a(np.zeros(3 * F * shells)), a(np.full(F, np.inf)), step,
                        a(np.zeros(F)), a(np.zeros(F * k)), i32(F), i32(F), i32(F), i32(F), a(np.zeros(F * shells)),
                        a(np.zeros(F * shells)), i32(F), i32(1), a(np.ones(F)), i32(F), 0, i32(F), a(np.zeros(F * k))],
@@ -800,7 +800,8 @@ def test_curved_correction_is_the_cubic_root_nearest_the_linear_step():
             assert got[i] == 0, rows[i]
         elif abs(near) < limit * abs(ti) * (1 - 1e-3):
             np.testing.assert_allclose(got[i], near, rtol=1e-9, atol=1e-15 * abs(ti), err_msg=str(rows[i]))
-    assert got[0] == 0 and got[2] == 0 and got[3] == 0 and got[4] == 0  # none; no step; past the limit (δ ≈ -0.27); no root
+    # no curvature; no step; past the limit (δ ≈ -0.27); no real root
+    assert got[0] == 0 and got[2] == 0 and got[3] == 0 and got[4] == 0
     assert np.count_nonzero(got[8:]) > 0.9 * (n - 8)
 
 

@@ -25,7 +25,7 @@ from ..kernels import vertex_major as vm
 from ..kernels import volume as vk
 from ..mesh import Topology
 from ..tolerances import BLOCK_DIM, tol
-from .schedules import SCHEDULES, FrameMajor, Paper, Serial, default_schedule
+from .schedules import SCHEDULES, FrameMajor, Paper, Serial, _check_capacity, default_schedule
 from .settings import CorrectionSettings
 from .vertex_major import VertexMajor
 
@@ -353,9 +353,8 @@ class VolumeCorrector(_ChunkIO):
                                       device=device)
         self.frame_capacity = self.max_frames
         if settings.method == "local":
-            from .local import Local
-
-            Local.check_capacity(self.frame_capacity, dt.slot_count)
+            # its triangle sums and bounds read [frames, slots] by int32 element index: checked before allocating
+            _check_capacity(self.max_frames, self.frame_capacity, dt.slot_count, "local method")
             self.schedule = None  # built after the shared buffers (below)
         elif settings.mode == "paper":
             self.schedule = Paper(self)
@@ -366,6 +365,8 @@ class VolumeCorrector(_ChunkIO):
             self.schedule = {"split": FrameMajor, "serial": Serial}[schedule](self)
         self._allocate()
         if settings.method == "local":
+            from .local import Local
+
             self.schedule = Local(self, clusters, rest)
 
     def _setup_targets(self, rest: np.ndarray, reference_points) -> None:

@@ -171,14 +171,6 @@ class Local(Schedule):
 
     name = "local"
 
-    @staticmethod
-    def check_capacity(frames: int, slots: int) -> None:
-        """Raise before anything is allocated where ``[frames, slots]`` has more elements than the int32
-        element index of the triangle sums and bounds (:mod:`wvp.kernels.access`) reaches."""
-        if frames * slots >= 2**31:
-            raise ValueError(f"max_frames={frames} gives {frames * slots:,} elements per buffer on {slots:,} slots, "
-                             f"more than the local method's 2**31 - 1: use a smaller max_frames")
-
     def __init__(self, corrector, clusters: cl.Clusters, rest: np.ndarray):
         super().__init__(corrector)
         vc, s = corrector, corrector.settings

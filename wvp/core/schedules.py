@@ -311,6 +311,14 @@ class Paper(Schedule):
         return self.p_a[: self.F]
 
 
+def _check_capacity(max_frames: int, frames: int, rows: int, schedule: str) -> None:
+    """Raise before anything is allocated where a ``[frames, rows]`` buffer (``frames`` as the schedule pads
+    ``max_frames``) has more elements than the int32 element index of :mod:`wvp.kernels.access` reaches."""
+    if frames * rows >= 2**31:
+        raise ValueError(f"max_frames={max_frames} gives {frames * rows:,} elements per buffer on {rows:,} rows, "
+                         f"more than the {schedule}'s 2**31 - 1: use a smaller max_frames")
+
+
 def _contiguous(x: wp.array, layout: str) -> wp.array:
     """``x`` itself, once checked contiguous: the kernels that read a chunk by element index
     (:mod:`wvp.kernels.access`) need it; ``layout`` names the shape for the message."""

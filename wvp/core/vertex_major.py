@@ -16,7 +16,7 @@ import warp as wp
 
 from ..kernels import vertex_major as vm
 from ..tolerances import tol
-from .schedules import Schedule, _contiguous, _mean_edge_length, _zeros
+from .schedules import Schedule, _check_capacity, _contiguous, _mean_edge_length, _zeros
 
 
 class VertexMajor(Schedule):
@@ -35,9 +35,7 @@ class VertexMajor(Schedule):
         F, S, dev = self.padded_frames(vc.max_frames), vc.dt.slot_count, vc.device
         self.capacity = F
         rows = max(S, vc.dt.layout.triangle_slot_count)
-        if F * rows >= 2**31:  # its passes index [slots or triangle slots, padded frames] with int32 (access.py)
-            raise ValueError(f"max_frames={vc.max_frames} gives {F * rows:,} elements per buffer on {rows:,} "
-                             f"slots, more than the vertex-major schedule's 2**31 - 1: use a smaller max_frames")
+        _check_capacity(vc.max_frames, F, rows, "vertex-major schedule")  # [slots or triangle slots, padded frames]
         self.p_a = _zeros(F * S, wp.vec3, dev)  # flat, viewed as [slots, padded frames] per chunk
         self.g_a = _zeros(F * S, wp.vec3h, dev)
         self.factor = wp.full(F * S, 1.0, dtype=wp.float32, device=dev)  # flip_factors' per-vertex minimum

@@ -126,7 +126,8 @@ def clear_sums(
 ):
     """Launch [frames, max(k k (jacobian_on), k, shells)]: zero the sums a pass accumulates for the frames of
     :func:`live_frame`: the shell rates and Eq. 4.2's denominators, the Jacobian and the clusters' own cubic
-    coefficients ``curvature`` (``jacobian_on``: wvp mode; in paper mode the Jacobian is a placeholder) and, with ``volumes``, the additive cluster and the shell volumes."""
+    coefficients ``curvature`` (``jacobian_on``: wvp mode; in paper mode the Jacobian is a placeholder) and,
+    with ``volumes``, the additive cluster and the shell volumes."""
     fj, i = wp.tid()
     f = live_frame(frames, stepping, pass_index, fj)
     if f < 0:

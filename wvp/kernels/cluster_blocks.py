@@ -74,7 +74,8 @@ def triangle_entry(
     q2 = vec3_at(points, row + tri[2])
     vol = wp.float64(0.0)
     diag = wp.float64(0.0)
-    curve = wp.vec3()
+    c2 = wp.float64(0.0)
+    c3 = wp.float64(0.0)
     if volumes != 0:
         vol = volume_of(wp.vec3d(q0), wp.vec3d(q1), wp.vec3d(q2), o, prism)
     if jacobian_on != 0:
@@ -111,9 +112,9 @@ def triangle_entry(
         if mine != 0:  # the t_a^2, t_a^3 terms of the triangle along its own cluster's step
             n0, m1, m2 = normal_motion(r0, r1, r2, own0, own1, own2)
             cubic = cubic_from_motion(r0, own0, n0, m1, m2)
-            curve = wp.vec3(cubic[2], cubic[3], 0.0)
-    return wp.vec4d(vol, diag / wp.float64(6.0), wp.float64(curve[0]) / wp.float64(6.0),
-                    wp.float64(curve[1]) / wp.float64(6.0))
+            c2 = wp.float64(cubic[2])
+            c3 = wp.float64(cubic[3])
+    return wp.vec4d(vol, diag / wp.float64(6.0), c2 / wp.float64(6.0), c3 / wp.float64(6.0))
 
 
 @occupancy_kernel(5)  # at most 51 registers a thread

@@ -314,8 +314,8 @@ CURVED_LIMIT = wp.constant(wp.float64(0.1))
 def curved_correction(d: wp.float64, h2: wp.float64, h3: wp.float64, t: wp.float64) -> wp.float64:
     """The change ``δ`` of a cluster's linear step ``t`` that its own cubic asks: the root nearest 0 of ``d δ +
     h2 (t + δ)² + h3 (t + δ)³ = 0`` (``d = J_cc``; ``h2``, ``h3`` the cluster volume's ``t_c²``, ``t_c³``
-    coefficients along its own step), by Newton from 0; 0 where the slope changes sign on the way or
-    ``|δ| > |t| / 2`` (the model is then no better than the linear one)."""
+    coefficients along its own step), by Newton from 0 (four iterations); 0 where the slope changes sign on the
+    way or ``|δ| > CURVED_LIMIT · |t|`` (the curvature is then too strong for the model to be trusted)."""
     if d == wp.float64(0.0) or t == wp.float64(0.0):
         return wp.float64(0.0)
     x = wp.float64(0.0)
