@@ -379,7 +379,7 @@ def test_block_sums_match_numpy(elbow, kind):
                 * np.linalg.norm(d, axis=-1) / 6.0)  # what a float32 term's rounding is relative to
         np.add.at(jac_abs, at, size[keep])
     args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
-            vc.origin, 0, 1, 1, k, shells, *sch._live()]
+            sch.cluster_origin, 0, 1, 1, k, shells, *sch._live()]
     cv, sv, jv, hv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
                                  [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k),
                                   (wp.float64, 2 * F * k)])
@@ -844,23 +844,24 @@ def test_cooperative_joint_solve_matches_the_serial_one(elbow):
 
 @pytest.mark.parametrize("solver", ["joint", "cluster"])
 def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, device, solver):
-    """Once no more than ``compact_frames`` frames step again, the passes left launch over a list of those
-    frames (``_FrameList.passes``, ``clk.list_frames``, ``clk.live_frame``): the same passes and
-    the same points as the launches over every frame: bitwise on the CPU, to float32 rounding on CUDA (whose
-    float atomics add in no fixed order). Forced here on the 7-frame elbow with a list of 3 (CUDA's default
-    is 128 of larger chunks); on the CPU through CUDA's kernels (``tiled``)."""
+    """Once no more than a capacity's frames step again, the passes left launch over a list of those frames,
+    shorter again at each smaller capacity (``_FrameList.passes``, ``clk.list_frames``, ``clk.live_frame``):
+    the same passes and the same points as the launches over every frame: bitwise on the CPU, to float32
+    rounding on CUDA (whose float atomics add in no fixed order). Forced here on the 7-frame elbow with lists
+    of 5 then 3 (CUDA's default: ``local.COMPACT_FRAMES`` of larger chunks); on the CPU through CUDA's kernels
+    (``tiled``)."""
     pts, topo, frames = elbow
     # tighter than the default, at which every frame of this elbow stops after one step
     settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver, tolerance=1e-8)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
     out, listed = [], []
-    for compact in (0, 3):
+    for compact in ((), (5, 3)):
         vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames), device=device)
         sch = vc.schedule
         if device == "cpu":
             sch.tiled = True
             sch.tile_solve = solver == "joint" and csk.HAS_TILE_LU
-        sch.live_list.capacity = compact
+        sch.live_list.capacities = compact
         out.append(vc.correct(frames))
         listed.append(int(sch.live_list.count.numpy()[0]))  # the frames clk.list_frames listed, 0 if it did not run
         np.testing.assert_array_equal(sch.live_list.frames.numpy(), np.arange(len(frames)))  # every frame again

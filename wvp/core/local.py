@@ -45,10 +45,11 @@ from .schedules import Schedule, _contiguous, _mean_edge_length
 #: shell-level fallback's step is not clipped.
 STEP_CAP_EDGES = 2.0
 
-#: CUDA: once no more than this many frames of a chunk step again, the passes left launch over a list of those
-#: frames (``clk.list_frames``) instead of every frame of the chunk: a stopped frame's blocks return at once but
-#: each still has to be scheduled, and the late passes keep a few dozen of 512 frames live.
-COMPACT_FRAMES = 128
+#: CUDA: once no more than ``COMPACT_FRAMES[0]`` frames of a chunk step again, the passes left launch over a
+#: list of those frames (``clk.list_frames``) instead of every frame of the chunk, and over a shorter list again
+#: at each smaller capacity: a stopped frame's blocks return at once but each still has to be scheduled, and the
+#: late passes keep a few dozen of 512 frames live.
+COMPACT_FRAMES = (256, 128, 64, 32)
 
 __all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_threads"]
 
@@ -121,45 +122,44 @@ class _Loops:
 
 class _FrameList:
     """The frame list of the per-pass launches (``clk.live_frame``): every frame of the chunk in order, or, once
-    no more than ``capacity`` frames step again (CUDA; 0: never), those frames, and ``entries`` frame entries a
-    launch instead of the chunk's frames."""
+    no more than ``capacity`` of ``capacities`` (descending; CUDA; empty: never) frames step again, those
+    frames, and ``entries = capacity`` frame entries a launch instead of the chunk's frames."""
 
-    def __init__(self, frames: int, capacity: int, device: str):
+    def __init__(self, frames: int, capacities: tuple, device: str):
         self.every = wp.array(np.arange(frames, dtype=np.int32), dtype=wp.int32, device=device)
         self.frames = wp.clone(self.every)
         self.count, self.many = (wp.zeros(1, dtype=wp.int32, device=device) for _ in range(2))
-        self.capacity, self.entries, self.device = capacity, frames, device
+        self.capacities, self.entries, self.device = tuple(capacities), frames, device
 
     def begin(self, F: int) -> None:
         """A chunk of ``F`` frames starts on every frame (the list is every frame but inside :meth:`passes`)."""
         self.entries = F
 
     def passes(self, stepping: wp.array, any_active: wp.array, F: int, next_pass) -> None:
-        """The passes after the first until no frame steps again (``any_active``). With ``0 < capacity < F``
-        in two loops: passes over every frame while more than ``capacity`` step again (``stepping``), then
-        (``clk.list_frames``) the passes left over a list of the frames still stepping, ``capacity`` frame
+        """The passes after the first until no frame steps again (``any_active``), in one loop per capacity
+        below ``F`` and a last one: passes over the current list while more than the next capacity ``C`` frames
+        step again (``stepping``), then (``clk.list_frames``) a list of the frames still stepping, ``C`` frame
         entries a launch. The frames' results are those of one loop: a frame's work does not depend on where
         in a launch it runs."""
-        C, dev = self.capacity, self.device
-        if not 0 < C < F:
-            wp.capture_while(any_active, next_pass)
-            return
-
-        def count():
-            wp.launch(clk.count_frames, dim=F, inputs=[stepping], outputs=[self.count], device=dev)
-            wp.launch(clk.fewer_frames, dim=1, inputs=[any_active, C], outputs=[self.count, self.many], device=dev)
-
-        def counted_pass():
-            next_pass()
-            count()
-
-        self.count.zero_()
-        count()
-        wp.capture_while(self.many, counted_pass)
-        self.frames.fill_(-1)
-        wp.launch(clk.list_frames, dim=F, inputs=[stepping], outputs=[self.count, self.frames], device=dev)
-        self.entries = C
+        dev = self.device
         try:
+            for C in (C for C in self.capacities if 0 < C < F):
+
+                def count(C=C):
+                    wp.launch(clk.count_frames, dim=F, inputs=[stepping], outputs=[self.count], device=dev)
+                    wp.launch(clk.fewer_frames, dim=1, inputs=[any_active, C], outputs=[self.count, self.many],
+                              device=dev)
+
+                def counted_pass(count=count):
+                    next_pass()
+                    count()
+
+                self.count.zero_()
+                count()
+                wp.capture_while(self.many, counted_pass)
+                self.frames.fill_(-1)
+                wp.launch(clk.list_frames, dim=F, inputs=[stepping], outputs=[self.count, self.frames], device=dev)
+                self.entries = C
             wp.capture_while(any_active, next_pass)
         finally:
             self.entries = F
@@ -217,14 +217,15 @@ class Local(Schedule):
         slot_of_vertex = lay.slot_of_vertex.astype(np.int64)
         self.shell_loops = _Loops([slot_of_vertex[np.asarray(loop, dtype=np.int64)] for loop in topo.boundary_loops],
                                   topo.loop_shell, vc.origin, F, dev)
-        # §4.3 (wvp): every cluster closed by the caps of its boundary loops, cones to its shell's origin
+        # each cluster's shell's origin, which its cones (triangle sums and caps) go to
+        self.cluster_origin = wp.array(vc.origin.numpy()[clusters.shell], dtype=wp.vec3d, device=dev)
+        # §4.3 (wvp): every cluster closed by the caps of its boundary loops
         self.cluster_loops = None
         if not self.paper:
             per = cl.cluster_loops(topo, labels, k)
             loops = [(c, loop) for c, mine in enumerate(per) for loop in mine]
             self.cluster_loops = _Loops([slot_of_vertex[np.asarray(loop, dtype=np.int64)] for _, loop in loops],
-                                        [c for c, _ in loops], wp.array(vc.origin.numpy()[clusters.shell],
-                                                                        dtype=wp.vec3d, device=dev), F, dev)
+                                        [c for c, _ in loops], self.cluster_origin, F, dev)
         self.step_cap = STEP_CAP_EDGES * _mean_edge_length(topo, np.asarray(rest, dtype=np.float64))
         self.influence = s.influence
         if s.influence in ("paper", "falloff"):
@@ -244,7 +245,7 @@ class Local(Schedule):
         # the resolve works on the frames whose directions the safeguard scaled (``clk.scaled_weights``): they
         # are its "stepping" frames, with a pass index that is never 0 (``clk.live_frame``'s first-pass clause)
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
-        self.live_list = _FrameList(F, COMPACT_FRAMES if self.tiled else 0, dev)
+        self.live_list = _FrameList(F, COMPACT_FRAMES if self.tiled else (), dev)
         self.g = z((F, S), wp.vec3)
         self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
         self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
@@ -312,7 +313,7 @@ class Local(Schedule):
         vc = self.vc
         self._sum("triangle_terms", F, self.triangle_count,
                   [points, self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                   vc.origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
+                   self.cluster_origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
                    *(live or self._live())],
                   [self.cluster_volume, self.shell_volume, self.jacobian, self.curvature])
         if volumes:

@@ -199,6 +199,15 @@ def cap_volumes(
 
 
 @wp.func
+def corner_step(step: wp.array(dtype=wp.float64), f: int, k: int, c: int) -> wp.float64:
+    """The step ``t_c`` of frame ``f`` of the cluster ``c`` stepping a corner; 0 for a corner no cluster
+    steps (``c < 0``)."""
+    if c < 0:
+        return wp.float64(0.0)
+    return step[f * k + c]
+
+
+@wp.func
 def triangle_bound(
     input_points: wp.array2d(dtype=wp.vec3),
     points: wp.array2d(dtype=wp.vec3),
@@ -223,27 +232,18 @@ def triangle_bound(
     x86 CPU runs many times slower: docs/performance.md). Reads by element index (:mod:`wvp.kernels.access`):
     the schedule's ``[frames, slots]`` arrays are contiguous with the same slots."""
     row = f * points.shape[1]  # every [frames, slots] array here is contiguous with the same slots
-    d0 = wp.vec3d()
-    d1 = wp.vec3d()
-    d2 = wp.vec3d()
-    still = True
-    for j in range(3):
-        v = tri[j]
-        c = int_at(step_owner, row + v)
-        d = wp.vec3d()
-        if c >= 0:
-            t = step[f * k + c]
-            if t != wp.float64(0.0):
-                still = False
-            d = wp.vec3d(vec3_at(gradients, row + v) * float_at(weight, row + v)) * t
-        if j == 0:
-            d0 = d
-        elif j == 1:
-            d1 = d
-        else:
-            d2 = d
-    if still:
+    # the corners' steps first; past them, every read at once (none waits on another)
+    c0 = int_at(step_owner, row + tri[0])
+    c1 = int_at(step_owner, row + tri[1])
+    c2 = int_at(step_owner, row + tri[2])
+    t0 = corner_step(step, f, k, c0)
+    t1 = corner_step(step, f, k, c1)
+    t2 = corner_step(step, f, k, c2)
+    if t0 == wp.float64(0.0) and t1 == wp.float64(0.0) and t2 == wp.float64(0.0):
         return wp.float64(1.0e300)
+    d0 = wp.vec3d(vec3_at(gradients, row + tri[0]) * float_at(weight, row + tri[0])) * t0
+    d1 = wp.vec3d(vec3_at(gradients, row + tri[1]) * float_at(weight, row + tri[1])) * t1
+    d2 = wp.vec3d(vec3_at(gradients, row + tri[2]) * float_at(weight, row + tri[2])) * t2
     ra = vec3_at(input_points, row + tri[0])
     rb = vec3_at(input_points, row + tri[1])
     rc = vec3_at(input_points, row + tri[2])
@@ -467,20 +467,24 @@ def apply_step(
                 points[f, s] = base[f, s]
             elif back != 0:
                 points[f, s] = (points[f, s] + base[f, s]) * 0.5
-            else:
+            else:  # the reads first, the writes last (a read after a write waits for it)
                 p = points[f, s]
-                base[f, s] = p
                 c = step_owner[f, s]
+                g = gradients[f, s]
+                w = weight[f, s]
+                q = p
                 if c >= 0:
                     t = step[f * k + c]
                     phi = wp.float64(1.0)
                     if t != wp.float64(0.0):  # (a vertex that takes no step needs no factor)
                         phi = vertex_factor(bound, incidence_offsets, incidence_triangle, margin, f, s)
-                    u = gradients[f, s] * (weight[f, s] * float(phi * t))
+                    u = g * (w * float(phi * t))
                     length = wp.length(u)
                     if whole[f] <= 0 and fallback[f] == 0 and length > cap:
                         u = u * (cap / length)
-                    points[f, s] = p + u
+                    q = p + u
+                base[f, s] = p
+                points[f, s] = q
 
 
 @wp.kernel

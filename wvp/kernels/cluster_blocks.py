@@ -10,7 +10,8 @@ entry has index -1 and adds 0. Every sum has two kernels with the same maths:
   thread per entry of each, then one ``tile_sum`` + ``tile_atomic_add`` per entry block and sum, instead of
   one contended float64 atomic per entry; :func:`tile_triangle_terms` alone takes one entry block a CUDA block
   (launch ``[frames, entries]``), since walking four made its passes over live frames twice as slow
-  (docs/performance.md);
+  (docs/performance.md), and reduces its four sums in one ``vec4d`` ``tile_sum`` (each reduction
+  synchronises the block);
 - ``serial_*``: launch ``[frames, entries / BLOCK_DIM]`` (CPU): a thread walks one block, one atomic per
   block and sum. No tile operations: CPU workers launch these concurrently.
 
@@ -69,6 +70,7 @@ def triangle_entry(
     global method's cubic pass forms its terms. Reads by element index (:mod:`wvp.kernels.access`): the
     schedule's ``[frames, slots]`` arrays are contiguous with the same slots."""
     row = f * points.shape[1]  # every [frames, slots] array here is contiguous with the same slots
+    # every read first (none waits on another, nor on an atomic: the kernel is bound by their latency)
     q0 = vec3_at(points, row + tri[0])
     q1 = vec3_at(points, row + tri[1])
     q2 = vec3_at(points, row + tri[2])
@@ -79,45 +81,68 @@ def triangle_entry(
     if volumes != 0:
         vol = volume_of(wp.vec3d(q0), wp.vec3d(q1), wp.vec3d(q2), o, prism)
     if jacobian_on != 0:
+        own0 = int_at(step_owner, row + tri[0])
+        own1 = int_at(step_owner, row + tri[1])
+        own2 = int_at(step_owner, row + tri[2])
+        d0 = vec3_at(gradients, row + tri[0]) * float_at(weight, row + tri[0])
+        d1 = vec3_at(gradients, row + tri[1]) * float_at(weight, row + tri[1])
+        d2 = vec3_at(gradients, row + tri[2]) * float_at(weight, row + tri[2])
         o32 = wp.vec3(o)
         r0 = q0 - o32
         r1 = q1 - o32
         r2 = q2 - o32
-        own0 = wp.vec3()
-        own1 = wp.vec3()
-        own2 = wp.vec3()
-        mine = wp.int32(0)
-        for j in range(3):
-            v = tri[j]
-            c = int_at(step_owner, row + v)
-            if c >= 0:
-                dv = wp.cross(r1, r2)
-                if j == 1:
-                    dv = wp.cross(r2, r0)
-                elif j == 2:
-                    dv = wp.cross(r0, r1)
-                d = vec3_at(gradients, row + v) * float_at(weight, row + v)
-                term = wp.float64(wp.dot(dv, d))  # 6 x the share
-                if c == a:
-                    diag += term
-                    mine = 1
-                    if j == 0:
-                        own0 = d
-                    elif j == 1:
-                        own1 = d
-                    else:
-                        own2 = d
-                else:
-                    wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, c), term / wp.float64(6.0))
-        if mine != 0:  # the t_a^2, t_a^3 terms of the triangle along its own cluster's step
-            n0, m1, m2 = normal_motion(r0, r1, r2, own0, own1, own2)
-            cubic = cubic_from_motion(r0, own0, n0, m1, m2)
+        # 6 x each corner's share: ∂(6 vol)/∂corner = the cross product of the other two (cyclic), along d
+        t0 = wp.float64(wp.dot(wp.cross(r1, r2), d0))
+        t1 = wp.float64(wp.dot(wp.cross(r2, r0), d1))
+        t2 = wp.float64(wp.dot(wp.cross(r0, r1), d2))
+        e0 = wp.vec3()
+        e1 = wp.vec3()
+        e2 = wp.vec3()
+        if own0 == a:
+            diag += t0
+            e0 = d0
+        if own1 == a:
+            diag += t1
+            e1 = d1
+        if own2 == a:
+            diag += t2
+            e2 = d2
+        if own0 == a or own1 == a or own2 == a:  # the t_a^2, t_a^3 terms of the triangle along a's own step
+            n0, m1, m2 = normal_motion(r0, r1, r2, e0, e1, e2)
+            cubic = cubic_from_motion(r0, e0, n0, m1, m2)
             c2 = wp.float64(cubic[2])
             c3 = wp.float64(cubic[3])
+        if own0 >= 0 and own0 != a:
+            wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, own0), t0 / wp.float64(6.0))
+        if own1 >= 0 and own1 != a:
+            wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, own1), t1 / wp.float64(6.0))
+        if own2 >= 0 and own2 != a:
+            wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, own2), t2 / wp.float64(6.0))
     return wp.vec4d(vol, diag / wp.float64(6.0), c2 / wp.float64(6.0), c3 / wp.float64(6.0))
 
 
-@occupancy_kernel(5)  # at most 51 registers a thread
+@wp.func
+def part_0(v: wp.vec4d) -> wp.float64:
+    """``v[0]`` (for ``wp.tile_map``; likewise ``part_1``..``part_3``)."""
+    return v[0]
+
+
+@wp.func
+def part_1(v: wp.vec4d) -> wp.float64:
+    return v[1]
+
+
+@wp.func
+def part_2(v: wp.vec4d) -> wp.float64:
+    return v[2]
+
+
+@wp.func
+def part_3(v: wp.vec4d) -> wp.float64:
+    return v[3]
+
+
+@occupancy_kernel(4)  # at most 64 registers a thread
 def tile_triangle_terms(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
@@ -126,7 +151,7 @@ def tile_triangle_terms(
     tri_slots: wp.array(dtype=wp.vec3i),
     tri_cluster: wp.array(dtype=wp.int32),
     cluster_shell: wp.array(dtype=wp.int32),
-    shell_origin: wp.array(dtype=wp.vec3d),
+    cluster_origin: wp.array(dtype=wp.vec3d),
     prism: int,
     volumes: int,
     jacobian_on: int,
@@ -141,30 +166,34 @@ def tile_triangle_terms(
     curvature: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's triangles
-    (cone to its shell's origin, or prism) to its cluster and shell (``volumes``) and their shares of row
-    ``a`` of the Jacobian and of ``a``'s own cubic, ``curvature`` (``jacobian_on``; wvp mode only). The frames of
-    :func:`wvp.kernels.cluster.live_frame` only (a block is one frame: the branch is uniform)."""
+    (cone to its shell's origin, ``cluster_origin[a]`` for the block's cluster ``a``, or prism) to its cluster
+    and shell (``volumes``) and their shares of row ``a`` of the Jacobian and of ``a``'s own cubic,
+    ``curvature`` (``jacobian_on``; wvp mode only). The frames of :func:`wvp.kernels.cluster.live_frame` only
+    (a block is one frame: the branch is uniform)."""
     fj, t = wp.tid()
+    tri = tri_slots[t]  # read with the frame list: neither waits on the other
+    a = tri_cluster[t]
     f = live_frame(frames, stepping, pass_index, fj)
     if f < 0:
         return
-    a = tri_cluster[t]
     s = cluster_shell[a]
-    tri = tri_slots[t]
     term = wp.vec4d()
     if tri[0] >= 0:
-        term = triangle_entry(points, gradients, weight, step_owner, tri, a, shell_origin[s], prism, volumes,
+        term = triangle_entry(points, gradients, weight, step_owner, tri, a, cluster_origin[a], prism, volumes,
                               jacobian_on, f, k, jacobian)
-    vol = term[0]
-    diag = term[1]
-    if volumes != 0:
-        total = wp.tile_sum(wp.tile(vol))
+    if jacobian_on == 0:
+        total = wp.tile_sum(wp.tile(term[0]))
         wp.tile_atomic_add(cluster_volume, total, offset=f * k + a)
         wp.tile_atomic_add(shell_volume, total, offset=f * shells + s)
-    if jacobian_on != 0:
-        wp.tile_atomic_add(jacobian, wp.tile_sum(wp.tile(diag)), offset=jacobian_entry(jacobian, k, f, a, a))
-        wp.tile_atomic_add(curvature, wp.tile_sum(wp.tile(term[2])), offset=2 * (f * k + a))
-        wp.tile_atomic_add(curvature, wp.tile_sum(wp.tile(term[3])), offset=2 * (f * k + a) + 1)
+        return
+    # one block reduction of the four sums; each part added by the thread holding the sum (no broadcast)
+    sums = wp.tile_sum(wp.tile(term, preserve_type=True))
+    if volumes != 0:
+        wp.tile_atomic_add(cluster_volume, wp.tile_map(part_0, sums), offset=f * k + a)
+        wp.tile_atomic_add(shell_volume, wp.tile_map(part_0, sums), offset=f * shells + s)
+    wp.tile_atomic_add(jacobian, wp.tile_map(part_1, sums), offset=jacobian_entry(jacobian, k, f, a, a))
+    wp.tile_atomic_add(curvature, wp.tile_map(part_2, sums), offset=2 * (f * k + a))
+    wp.tile_atomic_add(curvature, wp.tile_map(part_3, sums), offset=2 * (f * k + a) + 1)
 
 
 @wp.kernel
@@ -176,7 +205,7 @@ def serial_triangle_terms(
     tri_slots: wp.array(dtype=wp.vec3i),
     tri_cluster: wp.array(dtype=wp.int32),
     cluster_shell: wp.array(dtype=wp.int32),
-    shell_origin: wp.array(dtype=wp.vec3d),
+    cluster_origin: wp.array(dtype=wp.vec3d),
     prism: int,
     volumes: int,
     jacobian_on: int,
@@ -197,7 +226,7 @@ def serial_triangle_terms(
         return
     a = tri_cluster[b * BLOCK]
     s = cluster_shell[a]
-    o = shell_origin[s]
+    o = cluster_origin[a]
     acc = wp.vec4d()
     for t in range(b * BLOCK, (b + 1) * BLOCK):
         tri = tri_slots[t]
@@ -231,17 +260,18 @@ def vertex_entry(
     """Slot ``s`` (owned by cluster ``owner``) in frame ``f``: ``g_v`` (``measure``: from the one-ring, written;
     else read); returns ``(w_v |g_v|² if ``owner`` steps it, |g_v|²)``; the rate of a vertex another cluster
     steps is added to ``shell_rate`` here."""
+    c = step_owner[f, s]  # the reads before the gradient's write (a read after a write waits for it)
+    w = weight[f, s]
     g = gradients[f, s]
     if measure != 0:
         g = gradient(ring_normal_sum(points, incidence_offsets, incidence_pairs, f, s))
         gradients[f, s] = g
     gg = wp.float64(wp.dot(g, g))
-    c = step_owner[f, s]
     rate = wp.float64(0.0)
     if c == owner:
-        rate = wp.float64(weight[f, s]) * gg
+        rate = wp.float64(w) * gg
     elif c >= 0:
-        wp.atomic_add(shell_rate, f * k + c, wp.float64(weight[f, s]) * gg)
+        wp.atomic_add(shell_rate, f * k + c, wp.float64(w) * gg)
     return wp.vec2d(rate, gg)
 
 
