@@ -189,8 +189,9 @@ def tile_triangle_terms(
     # one block reduction of the four sums; each part added by the thread holding the sum (no broadcast)
     sums = wp.tile_sum(wp.tile(term, preserve_type=True))
     if volumes != 0:
-        wp.tile_atomic_add(cluster_volume, wp.tile_map(part_0, sums), offset=f * k + a)
-        wp.tile_atomic_add(shell_volume, wp.tile_map(part_0, sums), offset=f * shells + s)
+        vol = wp.tile_map(part_0, sums)
+        wp.tile_atomic_add(cluster_volume, vol, offset=f * k + a)
+        wp.tile_atomic_add(shell_volume, vol, offset=f * shells + s)
     wp.tile_atomic_add(jacobian, wp.tile_map(part_1, sums), offset=jacobian_entry(jacobian, k, f, a, a))
     wp.tile_atomic_add(curvature, wp.tile_map(part_2, sums), offset=2 * (f * k + a))
     wp.tile_atomic_add(curvature, wp.tile_map(part_3, sums), offset=2 * (f * k + a) + 1)
