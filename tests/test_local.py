@@ -447,6 +447,58 @@ def test_block_sums_match_numpy(elbow, kind):
     sch.retry.zero_()
 
 
+def test_rescaled_terms_are_the_sums_along_the_scaled_weights(elbow):
+    """``cbk.rescaled_terms`` turns the sums along ``w`` (J, the shell rates G, each cluster's own cubic) into those
+    along the safeguard's scaled weights ``w'`` from the scaled vertices alone: the same as summing along ``w'``
+    again, to the order of the float64 additions, with scaled vertices on cluster borders, one scaled to 0 and
+    the frames ``live_frame`` leaves out untouched."""
+    pts, topo, frames = elbow
+    vc, res = _corrector(frames, topo, pts)
+    sch, F, k, shells, dt = vc.schedule, len(frames), res.clusters.count, vc.shell_count, vc.dt
+    w = sch.w.numpy()[:F].copy()
+    owner = sch.step_owner.numpy()[:F]
+    rng = np.random.default_rng(11)
+    factor = np.where(rng.random(w.shape) < 0.05, rng.uniform(0.0, 1.0, w.shape), 1.0).astype(np.float32)
+    factor[:, np.flatnonzero(owner[0] >= 0)[0]] = 0.0
+    scaled = wp.array(w * factor, dtype=wp.float32, device="cpu")
+    changed = (w * factor != w) & (owner >= 0)
+    tri = dt.layout.triangle_slots[dt.layout.triangle_of_slot >= 0]
+    lab = res.clusters.labels[dt.layout.triangle_of_slot[dt.layout.triangle_of_slot >= 0]]
+    assert (changed[:, tri] & (owner[:, tri] != lab[None, :, None])).any()  # a border corner stepped by another
+    stepping = np.ones(F, dtype=np.int32)
+    stepping[1] = 0
+    sch.stepping.assign(stepping)
+    later = wp.ones(1, dtype=wp.int32, device="cpu")
+    live = (sch.live_list.frames, sch.stepping, later)
+
+    def sums(weight):
+        """J, G and the curvature along ``weight`` of the stepping frames (the serial kernels)."""
+        _, _, jv, hv = _block_sums(sch, "serial", F, "triangle_terms", sch.triangle_count,
+                                   [sch.p[:F], sch.g, weight, sch.step_owner, sch.tri_slots, sch.tri_cluster,
+                                    sch.cluster_shell, sch.cluster_origin, 0, 0, 1, k, shells, *live],
+                                   [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k),
+                                    (wp.float64, 2 * F * k)])
+        rv, _ = _vertex_sums(sch, "serial", F, [sch.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight,
+                                                sch.step_owner, sch.vertex_slot, sch.vertex_cluster, 0, 0, k, *live,
+                                                sch.g], k)
+        return jv, rv, hv
+
+    jac, rate, curv = (wp.array(v, dtype=wp.float64, device="cpu") for v in sums(sch.w))
+    wp.launch(cbk.rescaled_terms, dim=(F, grouped_threads(dt.slot_count)),
+              inputs=[sch.p[:F], sch.g, sch.w, scaled, sch.step_owner, dt.incidence_offsets, dt.incidence_pairs,
+                      dt.incidence_triangle, dt.triangle_slots, sch.triangle_cluster, sch.cluster_origin, k, *live],
+              outputs=[jac, rate, curv], device="cpu")
+    want = sums(scaled)
+    before = sums(sch.w)
+    for got, expect, old, size in zip((jac.numpy(), rate.numpy(), curv.numpy()), want, before, (k * k, k, 2 * k)):
+        by_frame = lambda v, size=size: v.reshape(-1, F).T if size == k * k else v.reshape(F, -1)
+        got, expect, old = by_frame(got), by_frame(expect), by_frame(old)
+        live_rows = stepping != 0
+        assert np.abs(expect[live_rows] - old[live_rows]).max() > 1e-6 * np.abs(expect).max()  # the scaling shows
+        np.testing.assert_allclose(got[live_rows], expect[live_rows], rtol=0, atol=1e-13 * np.abs(expect).max())
+        np.testing.assert_array_equal(got[~live_rows], old[~live_rows])
+
+
 def _vertex_sums(sch, kind, F, args, k):
     """``cluster_blocks.<kind>_vertex_terms`` on the CPU: ``(shell rates, denominators)`` float64 [F k]."""
     rate, den = wp.zeros(F * k, dtype=wp.float64, device="cpu"), wp.zeros(F * k, dtype=wp.float64, device="cpu")

@@ -253,6 +253,8 @@ class Local(Schedule):
         self.measured = z(F * k)
         self.shell_volume = z(F * shells)
         self.jacobian = z(F * k * k) if not self.paper else z(1)
+        # J as the triangle sums left it (a solve factors it in place): where the resolve starts from
+        self.jacobian_kept = z(F * k * k) if not self.paper else None
         self.rate, self.paper_denominator = z(F * k), z(F * k)
         self.curvature = z(2 * F * k)  # per cluster: the t_c^2, t_c^3 coefficients of its volume along its own step
         self.change, self.target, self.share, self.step = z(F * k), z(F * k), z(F * k), z(F * k)
@@ -465,6 +467,8 @@ class Local(Schedule):
             self._vertex_terms(self.w)
             self._triangle_terms(points, L, self.w, volumes=True, jacobian=not self.paper)
         vc.any_active.zero_()
+        if not self.paper:
+            wp.copy(self.jacobian_kept, self.jacobian)
         self._solve(0)
         if self.paper:
             return
@@ -475,10 +479,14 @@ class Local(Schedule):
                   inputs=[self.w, self.bound, dt.incidence_offsets, dt.incidence_triangle, tol.flip_margin,
                           *self._live()],
                   outputs=[self.w_step[:F], self.rescaled], device=dev)
-        live = self._live(self.rescaled, self.later_pass)
-        self._clear(False, live)
-        self._vertex_terms(self.w_step, measure=False, live=live)  # the points did not move since the gradients
-        self._triangle_terms(points, L, self.w_step, volumes=False, jacobian=True, live=live)
+        # the sums along the scaled weights from those along w and the scaled vertices' terms (the points did
+        # not move since the gradients)
+        wp.copy(self.jacobian, self.jacobian_kept)
+        wp.launch(cbk.rescaled_terms, dim=(L, grouped_threads(dt.slot_count)),
+                  inputs=[points, self.g, self.w, self.w_step, self.step_owner, dt.incidence_offsets,
+                          dt.incidence_pairs, dt.incidence_triangle, dt.triangle_slots, self.triangle_cluster,
+                          self.cluster_origin, k, *self._live(self.rescaled, self.later_pass)],
+                  outputs=[self.jacobian, self.rate, self.curvature], device=dev)
         self._solve(1)
 
     def points(self):

@@ -3,7 +3,7 @@
 Layout (``wvp.core.local.cluster_blocks``): the entries of a sum (triangles, vertex slots, (cluster, vertex)
 members) are sorted by cluster and each cluster's run is padded to a multiple of ``BLOCK_DIM``, so every
 block of ``BLOCK_DIM`` entries belongs to one cluster (``*_cluster[entry]``, padding included); a padding
-entry has index -1 and adds 0. Every sum has two kernels with the same maths:
+entry has index -1 and adds 0. Every block-reduced sum has two kernels with the same maths:
 
 - ``tile_*``: launch ``[frames, tile_threads(name, entries)]`` (:mod:`wvp.core.local`), block_dim
   ``BLOCK_DIM`` (CUDA): a CUDA block walks ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a
@@ -30,7 +30,10 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 - :func:`tile_weight_sums` and :func:`tile_frame_max`: Eq. 4.4's per-cluster weight sums, Eq. 4.5's largest
   weight;
 - :func:`tile_longest_steps`: the frame's longest vertex move (the trust region's, ``kernels.cluster.
-  trust_region``; a per-frame maximum, not a per-cluster sum: entries are the frame's vertex slots).
+  trust_region``; a per-frame maximum, not a per-cluster sum: entries are the frame's vertex slots);
+- :func:`rescaled_terms` (one kernel for the CPU and CUDA: per-entry atomics, no blocks): the sums of
+  :func:`tile_triangle_terms` and :func:`tile_vertex_terms` along the safeguard's scaled weights, from those
+  along the weights and the terms of the scaled vertices alone.
 """
 
 import warp as wp
@@ -44,6 +47,23 @@ from .normals import ring_normal_sum
 from .terms import cubic_from_motion, gradient, normal_motion
 
 BLOCK = wp.constant(BLOCK_DIM)
+
+
+@wp.func
+def corner_share(r_next: wp.vec3, r_last: wp.vec3, d: wp.vec3) -> wp.float64:
+    """6 × a corner's share of its triangle's volume rate along the corner's direction ``d``: ``∂(6 vol)/∂corner ·
+    d``, the cross product of the other two corners (``r_next``, ``r_last``, in the triangle's cyclic order,
+    relative to the cone's origin) with ``d``, in float32."""
+    return wp.float64(wp.dot(wp.cross(r_next, r_last), d))
+
+
+@wp.func
+def own_cubic(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3, e0: wp.vec3, e1: wp.vec3, e2: wp.vec3) -> wp.vec2d:
+    """6 × a triangle's ``t²`` and ``t³`` coefficients of its volume along ``e`` (the directions of the corners
+    its cluster steps, 0 at the others): :func:`wvp.kernels.terms.cubic_from_motion`, in float32."""
+    n0, m1, m2 = normal_motion(r0, r1, r2, e0, e1, e2)
+    cubic = cubic_from_motion(r0, e0, n0, m1, m2)
+    return wp.vec2d(wp.float64(cubic[2]), wp.float64(cubic[3]))
 
 
 @wp.func
@@ -91,10 +111,9 @@ def triangle_entry(
         r0 = q0 - o32
         r1 = q1 - o32
         r2 = q2 - o32
-        # 6 x each corner's share: ∂(6 vol)/∂corner = the cross product of the other two (cyclic), along d
-        t0 = wp.float64(wp.dot(wp.cross(r1, r2), d0))
-        t1 = wp.float64(wp.dot(wp.cross(r2, r0), d1))
-        t2 = wp.float64(wp.dot(wp.cross(r0, r1), d2))
+        t0 = corner_share(r1, r2, d0)
+        t1 = corner_share(r2, r0, d1)
+        t2 = corner_share(r0, r1, d2)
         e0 = wp.vec3()
         e1 = wp.vec3()
         e2 = wp.vec3()
@@ -108,10 +127,9 @@ def triangle_entry(
             diag += t2
             e2 = d2
         if own0 == a or own1 == a or own2 == a:  # the t_a^2, t_a^3 terms of the triangle along a's own step
-            n0, m1, m2 = normal_motion(r0, r1, r2, e0, e1, e2)
-            cubic = cubic_from_motion(r0, e0, n0, m1, m2)
-            c2 = wp.float64(cubic[2])
-            c3 = wp.float64(cubic[3])
+            own = own_cubic(r0, r1, r2, e0, e1, e2)
+            c2 = own[0]
+            c3 = own[1]
         if own0 >= 0 and own0 != a:
             wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, own0), t0 / wp.float64(6.0))
         if own1 >= 0 and own1 != a:
@@ -241,6 +259,94 @@ def serial_triangle_terms(
         wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, a), acc[1])
         wp.atomic_add(curvature, 2 * (f * k + a), acc[2])
         wp.atomic_add(curvature, 2 * (f * k + a) + 1, acc[3])
+
+
+@wp.func
+def scaled_direction(gradients: wp.array2d(dtype=wp.vec3), weight: wp.array2d(dtype=wp.float32),
+                     step_owner: wp.array2d(dtype=wp.int32), f: int, s: int, a: int) -> wp.vec3:
+    """``w_v g_v`` of slot ``s`` in frame ``f`` if cluster ``a`` steps it, else 0: the direction
+    :func:`triangle_entry` gives a corner in ``a``'s own cubic."""
+    if step_owner[f, s] == a:
+        return gradients[f, s] * weight[f, s]
+    return wp.vec3()
+
+
+@wp.kernel
+def rescaled_terms(
+    points: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    scaled: wp.array2d(dtype=wp.float32),
+    step_owner: wp.array2d(dtype=wp.int32),
+    incidence_offsets: wp.array(dtype=wp.int32),
+    incidence_pairs: wp.array(dtype=wp.vec2i),
+    incidence_triangle: wp.array(dtype=wp.int32),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_cluster: wp.array(dtype=wp.int32),
+    cluster_origin: wp.array(dtype=wp.vec3d),
+    k: int,
+    frames: wp.array(dtype=wp.int32),
+    stepping: wp.array(dtype=wp.int32),
+    pass_index: wp.array(dtype=wp.int32),
+    jacobian: wp.array(dtype=wp.float64),
+    shell_rate: wp.array(dtype=wp.float64),
+    curvature: wp.array(dtype=wp.float64),
+):
+    """Launch [frames, grouped_threads(slots)] (CPU and CUDA: no tile operations): turns a pass's sums along
+    ``weight`` into those along ``scaled`` (the safeguard's weights, ``kernels.cluster.scaled_weights``; the
+    points and gradients unchanged), ``J`` as the triangle sums left it (before a solve factored it), ``G`` and
+    the curvature, by the terms of the vertices whose weight was scaled only (a few per cent of a frame's):
+    for such a vertex ``v`` stepped by ``c``, ``G_c += (w'_v − w_v) |g_v|²`` and, over its triangles ``t`` (of
+    cluster ``a``), ``J[a, c] +=`` its corner's share along ``w'_v g_v`` less that along ``w_v g_v``; and a
+    triangle of ``a`` with a scaled corner that ``a`` steps changes ``a``'s own cubic, added once, by the first
+    such corner. Each term is the float32 term :func:`tile_triangle_terms` and :func:`tile_vertex_terms` form,
+    so the sums are those of summing along ``scaled`` again up to the order of their float64 additions. The
+    frames of :func:`wvp.kernels.cluster.live_frame` only."""
+    fj, i = wp.tid()
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
+        return
+    row = f * points.shape[1]
+    for j in range(GROUP):
+        s = grouped_entry(i, j, weight.shape[1])
+        if s < 0:
+            continue
+        c = step_owner[f, s]
+        w = weight[f, s]
+        w_scaled = scaled[f, s]
+        if c < 0 or w_scaled == w:
+            continue
+        g = gradients[f, s]
+        gg = wp.float64(wp.dot(g, g))
+        wp.atomic_add(shell_rate, f * k + c, wp.float64(w_scaled) * gg - wp.float64(w) * gg)
+        for e in range(incidence_offsets[s], incidence_offsets[s + 1]):
+            tri_slot = incidence_triangle[e]
+            a = triangle_cluster[tri_slot]
+            pair = incidence_pairs[e]  # the other two corners in the triangle's cyclic order
+            o32 = wp.vec3(cluster_origin[a])
+            r_next = vec3_at(points, row + pair[0]) - o32
+            r_last = vec3_at(points, row + pair[1]) - o32
+            share = corner_share(r_next, r_last, g * w_scaled) - corner_share(r_next, r_last, g * w)
+            wp.atomic_add(jacobian, jacobian_entry(jacobian, k, f, a, c), share / wp.float64(6.0))
+            if c == a:  # a's own cubic changes: taken once, by the triangle's first corner a steps and scaled
+                tri = triangle_slots[tri_slot]
+                lead = -1
+                for m in range(3):
+                    v = tri[m]
+                    if lead < 0 and step_owner[f, v] == a and scaled[f, v] != weight[f, v]:
+                        lead = v
+                if lead == s:
+                    r0 = vec3_at(points, row + tri[0]) - o32
+                    r1 = vec3_at(points, row + tri[1]) - o32
+                    r2 = vec3_at(points, row + tri[2]) - o32
+                    after = own_cubic(r0, r1, r2, scaled_direction(gradients, scaled, step_owner, f, tri[0], a),
+                                      scaled_direction(gradients, scaled, step_owner, f, tri[1], a),
+                                      scaled_direction(gradients, scaled, step_owner, f, tri[2], a))
+                    before = own_cubic(r0, r1, r2, scaled_direction(gradients, weight, step_owner, f, tri[0], a),
+                                       scaled_direction(gradients, weight, step_owner, f, tri[1], a),
+                                       scaled_direction(gradients, weight, step_owner, f, tri[2], a))
+                    wp.atomic_add(curvature, 2 * (f * k + a), (after[0] - before[0]) / wp.float64(6.0))
+                    wp.atomic_add(curvature, 2 * (f * k + a) + 1, (after[1] - before[1]) / wp.float64(6.0))
 
 
 @wp.func
