@@ -12,6 +12,10 @@ import warp as wp
 
 from ..tolerances import BLOCK_DIM
 
+#: The module options of every kernel module here (``wp.set_module_options(KERNEL_OPTIONS)`` after its imports):
+#: no adjoint kernels, since nothing in wvp differentiates through them, so a cold start compiles half the code.
+KERNEL_OPTIONS = {"enable_backward": False}
+
 
 def occupancy_kernel(blocks: int):
     """``@wp.kernel`` whose CUDA build must fit ``blocks`` blocks of ``BLOCK_DIM`` threads on a multiprocessor

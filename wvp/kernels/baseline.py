@@ -7,7 +7,10 @@ atomic per vertex into one address per frame. The terms are those of :mod:`wvp.k
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
 from .terms import cone_volume, gradient
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 
 @wp.kernel

@@ -28,11 +28,13 @@ w_v g_v⟩`` with ``∂(6 vol_t)/∂a = (b-o)×(c-o)`` (cyclic), exact for the a
 
 import warp as wp
 
-from . import occupancy_kernel
+from . import KERNEL_OPTIONS, occupancy_kernel
 from .access import float_at, int_at, vec3_at
 from .correction import FLIP_HORIZON
 from .terms import cone_volume, flip_bounds, normal_motion, normal_resolved, prism_volume, side_bound
 from .volume import BLOCK
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 
 @wp.func

@@ -39,12 +39,14 @@ Sums (``[frame * k + c]`` float64; the Jacobian frame-minor, ``cluster_solve.jac
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
-from . import occupancy_kernel
+from . import KERNEL_OPTIONS, occupancy_kernel
 from .access import float_at, int_at, vec3_at
 from .cluster import GROUP, grouped_entry, live_frame, step_length, volume_of
 from .cluster_solve import jacobian_entry
 from .normals import ring_normal_sum
 from .terms import cubic_from_motion, gradient, normal_motion
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 BLOCK = wp.constant(BLOCK_DIM)
 

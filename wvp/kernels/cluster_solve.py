@@ -10,6 +10,10 @@ write consecutive addresses in every step of the elimination (:func:`jacobian_en
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
+
+wp.set_module_options(KERNEL_OPTIONS)
+
 #: Most times a frame's step that raised its error is halved before the frame falls back (``solve_frames``).
 MAX_HALVINGS = wp.constant(2)
 #: A full step that leaves more than this fraction of the merit has stalled (a shorter one: ``stall_limit``):
@@ -589,7 +593,7 @@ def _tile_joint_solve(K: int):
     KK = K * K
     column = wp.types.vector(length=K, dtype=wp.float64)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", module_options=KERNEL_OPTIONS)
     def joint_solve(
         jacobian: wp.array2d(dtype=wp.float64),
         stepping: wp.array(dtype=wp.int32),

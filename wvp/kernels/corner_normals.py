@@ -18,6 +18,10 @@ rest and frame normals come from the same corner order.
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
+
+wp.set_module_options(KERNEL_OPTIONS)
+
 
 @wp.func
 def tangent_basis(n: wp.vec3) -> wp.mat33:

@@ -18,6 +18,7 @@ from typing import Any
 import warp as wp
 
 from ..tolerances import BLOCK_DIM, tol
+from . import KERNEL_OPTIONS
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
@@ -37,6 +38,8 @@ from .terms import (
     side_reach,
     triangle_volume6,
 )
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 assert BLOCK_DIM == 256
 

@@ -11,6 +11,7 @@ then the complement ``1 - DGV`` ("maximum deformation → minimum participation"
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
 from .access import entry, float_ij
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
@@ -20,6 +21,8 @@ from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     reference_metric,
     triangle_gradient,
 )
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 
 @wp.kernel

@@ -7,6 +7,10 @@ copy of a welded vertex gets the same displacement; a point in no triangle (slot
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
+
+wp.set_module_options(KERNEL_OPTIONS)
+
 
 @wp.func
 def gathered_point(points: wp.array2d(dtype=wp.vec3), point_of_slot: wp.array(dtype=wp.int32), f: int, s: int):

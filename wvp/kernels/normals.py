@@ -10,7 +10,10 @@ The one-ring comes from the slot incidence CSR: for slot ``a`` in triangle ``(a,
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
+from . import KERNEL_OPTIONS
 from .terms import gradient
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 BLOCK = wp.constant(BLOCK_DIM)
 

@@ -10,6 +10,10 @@ barycentrics in Warp's convention, ``u·v₀ + v·v₁ + (1 − u − v)·v₂``
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
+
+wp.set_module_options(KERNEL_OPTIONS)
+
 
 @wp.kernel
 def cast_orthographic(

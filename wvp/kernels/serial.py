@@ -13,6 +13,7 @@ are not safe to run from two threads at once, and these kernels are what concurr
 
 import warp as wp
 
+from . import KERNEL_OPTIONS
 from .correction import add_cubic, lower_factors, stage_cell, stepped_point, triangle_step_terms
 from .deformation import slot_deformation
 from .layout import displaced_point, gathered_point
@@ -26,6 +27,8 @@ from .terms import (
     triangle_volume6,
 )
 from .volume import BLOCK
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 
 @wp.kernel

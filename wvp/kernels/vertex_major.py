@@ -38,7 +38,7 @@ choices and their measurements: docs/performance.md.
 import warp as wp
 
 from ..slots import RING_START
-from . import occupancy_kernel
+from . import KERNEL_OPTIONS, occupancy_kernel
 from .access import (
     column,
     element,
@@ -63,6 +63,8 @@ from .terms import (
     reach_bounds,
     triangle_volume6,
 )
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 #: Slots per thread (a divisor of 256, so chunks never straddle a shell).
 CHUNK = wp.constant(64)

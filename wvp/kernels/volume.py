@@ -8,7 +8,10 @@ slot is encoded as ``-(loop + 2)`` (see :class:`wvp.slots.BlockLayout`).
 import warp as wp
 
 from ..tolerances import BLOCK_DIM
+from . import KERNEL_OPTIONS
 from .terms import cone_volume, prism_volume
+
+wp.set_module_options(KERNEL_OPTIONS)
 
 BLOCK = wp.constant(BLOCK_DIM)
 FORM_PRISM = wp.constant(0)
