@@ -12,7 +12,7 @@ import wvp
 from wvp import cluster as cl
 from wvp import scenes
 from wvp.core.corrector import VolumeCorrector
-from wvp.core.local import grouped_threads, tile_frames, tile_threads
+from wvp.core.local import grouped_threads, tile_threads
 from wvp.core.settings import add_correction_args, settings_from_args
 from wvp.kernels import cluster as clk
 from wvp.kernels import cluster_blocks as cbk
@@ -286,7 +286,7 @@ def _block_sums(sch, kind, F, name, count, inputs, shapes):
     """Launch ``cluster_blocks.<kind>_<name>`` on the CPU into fresh float64 outputs (``(dtype, length)``s)."""
     outs = [wp.zeros(n, dtype=dtype, device="cpu") for dtype, n in shapes]
     if kind == "tile":
-        wp.launch(getattr(cbk, "tile_" + name), dim=(tile_frames(name, F), tile_threads(name, count)), inputs=inputs,
+        wp.launch(getattr(cbk, "tile_" + name), dim=(F, tile_threads(name, count)), inputs=inputs,
                   outputs=outs, block_dim=BLOCK_DIM, device="cpu")
     else:
         wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outs,
@@ -379,7 +379,7 @@ def test_block_sums_match_numpy(elbow, kind):
                 * np.linalg.norm(d, axis=-1) / 6.0)  # what a float32 term's rounding is relative to
         np.add.at(jac_abs, at, size[keep])
     args = [sch.p[:F], sch.g, sch.w_step, sch.step_owner, sch.tri_slots, sch.tri_cluster, sch.cluster_shell,
-            sch.cluster_origin, 0, 1, 1, k, shells, F, *sch._live()]
+            sch.cluster_origin, 0, 1, 1, k, shells, *sch._live()]
     cv, sv, jv, hv = _block_sums(sch, kind, F, "triangle_terms", sch.triangle_count, args,
                                  [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k),
                                   (wp.float64, 2 * F * k)])
@@ -475,7 +475,7 @@ def test_rescaled_terms_are_the_sums_along_the_scaled_weights(elbow):
         """J, G and the curvature along ``weight`` of the stepping frames (the serial kernels)."""
         _, _, jv, hv = _block_sums(sch, "serial", F, "triangle_terms", sch.triangle_count,
                                    [sch.p[:F], sch.g, weight, sch.step_owner, sch.tri_slots, sch.tri_cluster,
-                                    sch.cluster_shell, sch.cluster_origin, 0, 0, 1, k, shells, F, *live],
+                                    sch.cluster_shell, sch.cluster_origin, 0, 0, 1, k, shells, *live],
                                    [(wp.float64, F * k), (wp.float64, F * shells), (wp.float64, F * k * k),
                                     (wp.float64, 2 * F * k)])
         rv, _ = _vertex_sums(sch, "serial", F, [sch.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight,

@@ -51,7 +51,7 @@ STEP_CAP_EDGES = 2.0
 #: late passes keep a few dozen of 512 frames live.
 COMPACT_FRAMES = (256, 128, 64, 32)
 
-__all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_frames", "tile_threads"]
+__all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_threads"]
 
 
 def grouped_threads(entries: int) -> int:
@@ -65,12 +65,6 @@ def tile_threads(name: str, entries: int) -> int:
     """Threads per frame of the launch of ``cluster_blocks.tile_<name>`` over ``entries`` padded entries: the
     triangle sums take one entry block a CUDA block, the others ``clk.GROUP`` (that module's docstring)."""
     return entries if name == "triangle_terms" else grouped_threads(entries)
-
-
-def tile_frames(name: str, frames: int) -> int:
-    """The first launch dimension of ``cluster_blocks.tile_<name>`` over ``frames`` frame entries: the triangle
-    sums take two a thread, the others one."""
-    return -(-frames // 2) if name == "triangle_terms" else frames
 
 
 def cluster_blocks(cluster: np.ndarray, k: int, block: int = BLOCK_DIM) -> tuple[np.ndarray, np.ndarray]:
@@ -289,7 +283,7 @@ class Local(Schedule):
         """Launch the block-reduced sum ``name`` of :mod:`wvp.kernels.cluster_blocks` over ``F`` frames of
         ``count`` padded entries: the tiled kernel on CUDA, the block-serial one on the CPU."""
         if self.tiled:
-            wp.launch(getattr(cbk, "tile_" + name), dim=(tile_frames(name, F), tile_threads(name, count)), inputs=inputs,
+            wp.launch(getattr(cbk, "tile_" + name), dim=(F, tile_threads(name, count)), inputs=inputs,
                       outputs=outputs, block_dim=BLOCK_DIM, device=self.vc.device)
         else:
             wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
@@ -321,7 +315,7 @@ class Local(Schedule):
         vc = self.vc
         self._sum("triangle_terms", F, self.triangle_count,
                   [points, self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
-                   self.cluster_origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count, F,
+                   self.cluster_origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
                    *(live or self._live())],
                   [self.cluster_volume, self.shell_volume, self.jacobian, self.curvature])
         if volumes:

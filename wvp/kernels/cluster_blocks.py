@@ -9,9 +9,9 @@ entry has index -1 and adds 0. Every block-reduced sum has two kernels with the 
   ``BLOCK_DIM`` (CUDA): a CUDA block walks ``GROUP`` entry blocks one after another (:func:`grouped_entry`), a
   thread per entry of each, then one ``tile_sum`` + ``tile_atomic_add`` per entry block and sum, instead of
   one contended float64 atomic per entry; :func:`tile_triangle_terms` alone takes one entry block a CUDA block
-  and two frames a thread (launch ``[frames / 2, entries]``), since walking four entry blocks made its passes
-  over live frames twice as slow (docs/performance.md), and reduces its four sums in one ``vec4d``
-  ``tile_sum`` a frame (each reduction synchronises the block);
+  (launch ``[frames, entries]``), since walking four made its passes over live frames twice as slow
+  (docs/performance.md), and reduces its four sums in one ``vec4d`` ``tile_sum`` (each reduction
+  synchronises the block);
 - ``serial_*``: launch ``[frames, entries / BLOCK_DIM]`` (CPU): a thread walks one block, one atomic per
   block and sum. No tile operations: CPU workers launch these concurrently.
 
@@ -68,51 +68,13 @@ def own_cubic(r0: wp.vec3, r1: wp.vec3, r2: wp.vec3, e0: wp.vec3, e1: wp.vec3, e
     return wp.vec2d(wp.float64(cubic[2]), wp.float64(cubic[3]))
 
 
-@wp.struct
-class TriangleReads:
-    """A triangle's reads in one frame (:func:`triangle_reads`): its corners' points and, with the Jacobian
-    on, their step owners and weighted directions ``w g``."""
-
-    q0: wp.vec3
-    q1: wp.vec3
-    q2: wp.vec3
-    own: wp.vec3i
-    d0: wp.vec3
-    d1: wp.vec3
-    d2: wp.vec3
-
-
 @wp.func
-def triangle_reads(
+def triangle_entry(
     points: wp.array2d(dtype=wp.vec3),
     gradients: wp.array2d(dtype=wp.vec3),
     weight: wp.array2d(dtype=wp.float32),
     step_owner: wp.array2d(dtype=wp.int32),
     tri: wp.vec3i,
-    jacobian_on: int,
-    f: int,
-) -> TriangleReads:
-    """What :func:`triangle_sums` needs of triangle ``tri`` in frame ``f``, every read issued before any is
-    used (none waits on another: the triangle sums are bound by the latency of their reads). Reads by element
-    index (:mod:`wvp.kernels.access`): the schedule's ``[frames, slots]`` arrays are contiguous with the same
-    slots."""
-    row = f * points.shape[1]
-    r = TriangleReads()
-    r.q0 = vec3_at(points, row + tri[0])
-    r.q1 = vec3_at(points, row + tri[1])
-    r.q2 = vec3_at(points, row + tri[2])
-    if jacobian_on != 0:
-        r.own = wp.vec3i(int_at(step_owner, row + tri[0]), int_at(step_owner, row + tri[1]),
-                         int_at(step_owner, row + tri[2]))
-        r.d0 = vec3_at(gradients, row + tri[0]) * float_at(weight, row + tri[0])
-        r.d1 = vec3_at(gradients, row + tri[1]) * float_at(weight, row + tri[1])
-        r.d2 = vec3_at(gradients, row + tri[2]) * float_at(weight, row + tri[2])
-    return r
-
-
-@wp.func
-def triangle_sums(
-    r: TriangleReads,
     a: int,
     o: wp.vec3d,
     prism: int,
@@ -122,41 +84,50 @@ def triangle_sums(
     k: int,
     jacobian: wp.array(dtype=wp.float64),
 ) -> wp.vec4d:
-    """Triangle ``r`` (:func:`triangle_reads`) of cluster ``a`` in frame ``f``: ``(its volume term (volumes),
-    its share of J[a, a], of the t_a² and of the t_a³ coefficient of cluster a's volume along a's step
-    (jacobian_on))``, the last two with the directions of the corners ``a`` steps (the others' 0: a border
-    triangle's mixed terms are left out); its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian``
-    here. The volume term in float64; the Jacobian's terms (derivatives the solve only needs to a relative
-    1e-6) in float32, as the global method's cubic pass forms its terms."""
+    """Triangle ``tri`` of cluster ``a`` in frame ``f``: ``(its volume term (volumes), its share of J[a, a], of
+    the t_a² and of the t_a³ coefficient of cluster a's volume along a's step (jacobian_on))``, the last two
+    with the directions of the corners ``a`` steps (the others' 0: a border triangle's mixed terms are left
+    out); its shares of ``J[a, c]``, ``c ≠ a``, are added to ``jacobian`` here. The volume term in
+    float64; the Jacobian's terms (derivatives the solve only needs to a relative 1e-6) in float32, as the
+    global method's cubic pass forms its terms. Reads by element index (:mod:`wvp.kernels.access`): the
+    schedule's ``[frames, slots]`` arrays are contiguous with the same slots."""
+    row = f * points.shape[1]  # every [frames, slots] array here is contiguous with the same slots
+    # every read first (none waits on another, nor on an atomic: the kernel is bound by their latency)
+    q0 = vec3_at(points, row + tri[0])
+    q1 = vec3_at(points, row + tri[1])
+    q2 = vec3_at(points, row + tri[2])
     vol = wp.float64(0.0)
     diag = wp.float64(0.0)
     c2 = wp.float64(0.0)
     c3 = wp.float64(0.0)
     if volumes != 0:
-        vol = volume_of(wp.vec3d(r.q0), wp.vec3d(r.q1), wp.vec3d(r.q2), o, prism)
+        vol = volume_of(wp.vec3d(q0), wp.vec3d(q1), wp.vec3d(q2), o, prism)
     if jacobian_on != 0:
-        own0 = r.own[0]
-        own1 = r.own[1]
-        own2 = r.own[2]
+        own0 = int_at(step_owner, row + tri[0])
+        own1 = int_at(step_owner, row + tri[1])
+        own2 = int_at(step_owner, row + tri[2])
+        d0 = vec3_at(gradients, row + tri[0]) * float_at(weight, row + tri[0])
+        d1 = vec3_at(gradients, row + tri[1]) * float_at(weight, row + tri[1])
+        d2 = vec3_at(gradients, row + tri[2]) * float_at(weight, row + tri[2])
         o32 = wp.vec3(o)
-        r0 = r.q0 - o32
-        r1 = r.q1 - o32
-        r2 = r.q2 - o32
-        t0 = corner_share(r1, r2, r.d0)
-        t1 = corner_share(r2, r0, r.d1)
-        t2 = corner_share(r0, r1, r.d2)
+        r0 = q0 - o32
+        r1 = q1 - o32
+        r2 = q2 - o32
+        t0 = corner_share(r1, r2, d0)
+        t1 = corner_share(r2, r0, d1)
+        t2 = corner_share(r0, r1, d2)
         e0 = wp.vec3()
         e1 = wp.vec3()
         e2 = wp.vec3()
         if own0 == a:
             diag += t0
-            e0 = r.d0
+            e0 = d0
         if own1 == a:
             diag += t1
-            e1 = r.d1
+            e1 = d1
         if own2 == a:
             diag += t2
-            e2 = r.d2
+            e2 = d2
         if own0 == a or own1 == a or own2 == a:  # the t_a^2, t_a^3 terms of the triangle along a's own step
             own = own_cubic(r0, r1, r2, e0, e1, e2)
             c2 = own[0]
@@ -191,28 +162,6 @@ def part_3(v: wp.vec4d) -> wp.float64:
     return v[3]
 
 
-@wp.func
-def add_block_sums(term: wp.vec4d, f: int, a: int, s: int, k: int, shells: int, volumes: int, jacobian_on: int,
-                   cluster_volume: wp.array(dtype=wp.float64), shell_volume: wp.array(dtype=wp.float64),
-                   jacobian: wp.array(dtype=wp.float64), curvature: wp.array(dtype=wp.float64)):
-    """:func:`tile_triangle_terms`' block reduction of frame ``f``'s sums ``term`` (every thread of the block
-    calls it) into the cells of cluster ``a`` and shell ``s``."""
-    if jacobian_on == 0:
-        total = wp.tile_sum(wp.tile(term[0]))
-        wp.tile_atomic_add(cluster_volume, total, offset=f * k + a)
-        wp.tile_atomic_add(shell_volume, total, offset=f * shells + s)
-        return
-    # one block reduction of the four sums; each part added by the thread holding the sum (no broadcast)
-    sums = wp.tile_sum(wp.tile(term, preserve_type=True))
-    if volumes != 0:
-        vol = wp.tile_map(part_0, sums)
-        wp.tile_atomic_add(cluster_volume, vol, offset=f * k + a)
-        wp.tile_atomic_add(shell_volume, vol, offset=f * shells + s)
-    wp.tile_atomic_add(jacobian, wp.tile_map(part_1, sums), offset=jacobian_entry(jacobian, k, f, a, a))
-    wp.tile_atomic_add(curvature, wp.tile_map(part_2, sums), offset=2 * (f * k + a))
-    wp.tile_atomic_add(curvature, wp.tile_map(part_3, sums), offset=2 * (f * k + a) + 1)
-
-
 @occupancy_kernel(4)  # at most 64 registers a thread
 def tile_triangle_terms(
     points: wp.array2d(dtype=wp.vec3),
@@ -228,7 +177,6 @@ def tile_triangle_terms(
     jacobian_on: int,
     k: int,
     shells: int,
-    entries: int,
     frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
@@ -237,42 +185,36 @@ def tile_triangle_terms(
     jacobian: wp.array(dtype=wp.float64),
     curvature: wp.array(dtype=wp.float64),
 ):
-    """Launch [ceil(entries / 2), padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's
-    triangles (cone to its shell's origin, ``cluster_origin[a]`` for the block's cluster ``a``, or prism) to
-    its cluster and shell (``volumes``) and their shares of row ``a`` of the Jacobian and of ``a``'s own cubic,
-    ``curvature`` (``jacobian_on``; wvp mode only), for two of the launch's ``entries`` frame entries a
-    thread, ``2 j`` and ``2 j + 1``: both frames' reads are in flight together. The frames of
-    :func:`wvp.kernels.cluster.live_frame` only (a block is one pair of entries: the branches are uniform)."""
+    """Launch [frames, padded triangles], block_dim BLOCK_DIM: adds the volume terms of the block's triangles
+    (cone to its shell's origin, ``cluster_origin[a]`` for the block's cluster ``a``, or prism) to its cluster
+    and shell (``volumes``) and their shares of row ``a`` of the Jacobian and of ``a``'s own cubic,
+    ``curvature`` (``jacobian_on``; wvp mode only). The frames of :func:`wvp.kernels.cluster.live_frame` only
+    (a block is one frame: the branch is uniform)."""
     fj, t = wp.tid()
     tri = tri_slots[t]  # read with the frame list: neither waits on the other
     a = tri_cluster[t]
-    f0 = live_frame(frames, stepping, pass_index, 2 * fj)
-    f1 = -1
-    if 2 * fj + 1 < entries:
-        f1 = live_frame(frames, stepping, pass_index, 2 * fj + 1)
-    if f0 < 0 and f1 < 0:
+    f = live_frame(frames, stepping, pass_index, fj)
+    if f < 0:
         return
     s = cluster_shell[a]
-    o = cluster_origin[a]
-    term0 = wp.vec4d()
-    term1 = wp.vec4d()
+    term = wp.vec4d()
     if tri[0] >= 0:
-        reads0 = TriangleReads()
-        reads1 = TriangleReads()
-        if f0 >= 0:
-            reads0 = triangle_reads(points, gradients, weight, step_owner, tri, jacobian_on, f0)
-        if f1 >= 0:
-            reads1 = triangle_reads(points, gradients, weight, step_owner, tri, jacobian_on, f1)
-        if f0 >= 0:
-            term0 = triangle_sums(reads0, a, o, prism, volumes, jacobian_on, f0, k, jacobian)
-        if f1 >= 0:
-            term1 = triangle_sums(reads1, a, o, prism, volumes, jacobian_on, f1, k, jacobian)
-    if f0 >= 0:
-        add_block_sums(term0, f0, a, s, k, shells, volumes, jacobian_on, cluster_volume, shell_volume, jacobian,
-                       curvature)
-    if f1 >= 0:
-        add_block_sums(term1, f1, a, s, k, shells, volumes, jacobian_on, cluster_volume, shell_volume, jacobian,
-                       curvature)
+        term = triangle_entry(points, gradients, weight, step_owner, tri, a, cluster_origin[a], prism, volumes,
+                              jacobian_on, f, k, jacobian)
+    if jacobian_on == 0:
+        total = wp.tile_sum(wp.tile(term[0]))
+        wp.tile_atomic_add(cluster_volume, total, offset=f * k + a)
+        wp.tile_atomic_add(shell_volume, total, offset=f * shells + s)
+        return
+    # one block reduction of the four sums; each part added by the thread holding the sum (no broadcast)
+    sums = wp.tile_sum(wp.tile(term, preserve_type=True))
+    if volumes != 0:
+        vol = wp.tile_map(part_0, sums)
+        wp.tile_atomic_add(cluster_volume, vol, offset=f * k + a)
+        wp.tile_atomic_add(shell_volume, vol, offset=f * shells + s)
+    wp.tile_atomic_add(jacobian, wp.tile_map(part_1, sums), offset=jacobian_entry(jacobian, k, f, a, a))
+    wp.tile_atomic_add(curvature, wp.tile_map(part_2, sums), offset=2 * (f * k + a))
+    wp.tile_atomic_add(curvature, wp.tile_map(part_3, sums), offset=2 * (f * k + a) + 1)
 
 
 @wp.kernel
@@ -290,7 +232,6 @@ def serial_triangle_terms(
     jacobian_on: int,
     k: int,
     shells: int,
-    entries: int,
     frames: wp.array(dtype=wp.int32),
     stepping: wp.array(dtype=wp.int32),
     pass_index: wp.array(dtype=wp.int32),
@@ -299,8 +240,7 @@ def serial_triangle_terms(
     jacobian: wp.array(dtype=wp.float64),
     curvature: wp.array(dtype=wp.float64),
 ):
-    """:func:`tile_triangle_terms` for the CPU: launch [entries, padded triangles / BLOCK_DIM], a frame entry a
-    thread."""
+    """:func:`tile_triangle_terms` for the CPU: launch [frames, padded triangles / BLOCK_DIM]."""
     fj, b = wp.tid()
     f = live_frame(frames, stepping, pass_index, fj)
     if f < 0:
@@ -312,8 +252,8 @@ def serial_triangle_terms(
     for t in range(b * BLOCK, (b + 1) * BLOCK):
         tri = tri_slots[t]
         if tri[0] >= 0:
-            acc += triangle_sums(triangle_reads(points, gradients, weight, step_owner, tri, jacobian_on, f), a, o,
-                                 prism, volumes, jacobian_on, f, k, jacobian)
+            acc += triangle_entry(points, gradients, weight, step_owner, tri, a, o, prism, volumes, jacobian_on,
+                                  f, k, jacobian)
     if volumes != 0:
         wp.atomic_add(cluster_volume, f * k + a, acc[0])
         wp.atomic_add(shell_volume, f * shells + s, acc[0])
@@ -327,7 +267,7 @@ def serial_triangle_terms(
 def scaled_direction(gradients: wp.array2d(dtype=wp.vec3), weight: wp.array2d(dtype=wp.float32),
                      step_owner: wp.array2d(dtype=wp.int32), f: int, s: int, a: int) -> wp.vec3:
     """``w_v g_v`` of slot ``s`` in frame ``f`` if cluster ``a`` steps it, else 0: the direction
-    :func:`triangle_sums` gives a corner in ``a``'s own cubic."""
+    :func:`triangle_entry` gives a corner in ``a``'s own cubic."""
     if step_owner[f, s] == a:
         return gradients[f, s] * weight[f, s]
     return wp.vec3()
