@@ -289,14 +289,14 @@ class Local(Schedule):
             wp.launch(getattr(cbk, "serial_" + name), dim=(F, count // BLOCK_DIM), inputs=inputs, outputs=outputs,
                       device=self.vc.device)
 
-    def _clear(self, volumes: bool, live: tuple = ()) -> None:
-        """Zero the sums a pass accumulates (``clk.clear_sums``; with ``volumes`` the additive cluster and shell
-        volumes too) for the frames worked on this pass (``clk.live_frame``: a frame that stopped keeps its
-        last sums; ``live``: another :meth:`_live`, see ``rescaled``)."""
+    def _clear(self) -> None:
+        """Zero the sums a pass accumulates (``clk.clear_sums``: the volumes, rates, denominators, ``J`` and the
+        curvature) for the frames worked on this pass (``clk.live_frame``: a frame that stopped keeps its last
+        sums)."""
         vc, k, shells = self.vc, self.k, self.vc.shell_count
         jacobian_on = 0 if self.paper else 1
         wp.launch(clk.clear_sums, dim=(self.live_list.entries, max(k * k * jacobian_on, k, shells)),
-                  inputs=[*(live or self._live()), k, shells, 1 if volumes else 0, jacobian_on],
+                  inputs=[*self._live(), k, shells, jacobian_on],
                   outputs=[self.cluster_volume, self.shell_volume, self.jacobian, self.rate, self.paper_denominator,
                            self.curvature],
                   device=vc.device)
@@ -307,8 +307,7 @@ class Local(Schedule):
         return (self.live_list.frames, self.stepping if stepping is None else stepping,
                 self.vc.pass_index if pass_index is None else pass_index)
 
-    def _triangle_terms(self, points: wp.array, F: int, weight: wp.array, *, volumes: bool, jacobian: bool,
-                        live: tuple = ()) -> None:
+    def _triangle_terms(self, points: wp.array, F: int, weight: wp.array, *, volumes: bool, jacobian: bool) -> None:
         """Add, for ``F`` frames of ``points`` (cleared before, :meth:`_clear`): with ``volumes`` the additive
         cluster volumes and the shell volumes (caps included), with ``jacobian`` the triangles' shares of ``J``
         along ``weight`` (wvp mode; after the gradients); one pass over the triangles for both."""
@@ -316,10 +315,10 @@ class Local(Schedule):
         self._sum("triangle_terms", F, self.triangle_count,
                   [points, self.g, weight, self.step_owner, self.tri_slots, self.tri_cluster, self.cluster_shell,
                    self.cluster_origin, 1 if self.paper else 0, int(volumes), int(jacobian), self.k, vc.shell_count,
-                   *(live or self._live())],
+                   *self._live()],
                   [self.cluster_volume, self.shell_volume, self.jacobian, self.curvature])
         if volumes:
-            self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, live or self._live(), vc.device)
+            self.shell_loops.volumes(points, F, vc.shell_count, self.shell_volume, self._live(), vc.device)
 
     def _measured(self, points: wp.array, F: int, volume: wp.array) -> wp.array:
         """The §4.3 per-cluster volumes of ``F`` frames of ``points``, after :meth:`_triangle_terms` summed the
@@ -332,13 +331,13 @@ class Local(Schedule):
         self.cluster_loops.volumes(points, F, self.k, volume, self._live(), self.vc.device)
         return volume
 
-    def _vertex_terms(self, weight: wp.array, *, measure: bool = True, live: tuple = ()) -> None:
-        """The gradients (``measure``; else those of the points as they are, measured before); add the shell
-        rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before, :meth:`_clear`)."""
+    def _vertex_terms(self, weight: wp.array) -> None:
+        """The gradients; add the shell rates ``G`` along ``weight``, Eq. 4.2's denominators (cleared before,
+        :meth:`_clear`)."""
         dt, F = self.vc.dt, self.F
         self._sum("vertex_terms", self.live_list.entries, self.vertex_count,
                   [self.p[:F], dt.incidence_offsets, dt.incidence_pairs, weight, self.step_owner, self.vertex_slot,
-                   self.vertex_cluster, 1 if self.paper else 0, int(measure), self.k, *(live or self._live())],
+                   self.vertex_cluster, 1 if self.paper else 0, 1, self.k, *self._live()],
                   [self.g, self.rate, self.paper_denominator])
 
     def _weights(self, weight: wp.array) -> None:
@@ -445,7 +444,7 @@ class Local(Schedule):
                               dt.incidence_triangle, self.retry, tol.flip_margin,
                               self.step_cap, self.whole, self.fallback, k, *self._live()],
                       outputs=[points, self.base], device=dev)
-        self._clear(True)
+        self._clear()
         if first:
             self._triangle_terms(points, F, self.w, volumes=True, jacobian=False)
             wp.copy(self.cluster_first, self.cluster_volume)

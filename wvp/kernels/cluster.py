@@ -117,7 +117,6 @@ def clear_sums(
     pass_index: wp.array(dtype=wp.int32),
     k: int,
     shells: int,
-    volumes: int,
     jacobian_on: int,
     cluster_volume: wp.array(dtype=wp.float64),
     shell_volume: wp.array(dtype=wp.float64),
@@ -127,9 +126,9 @@ def clear_sums(
     curvature: wp.array(dtype=wp.float64),
 ):
     """Launch [frames, max(k k (jacobian_on), k, shells)]: zero the sums a pass accumulates for the frames of
-    :func:`live_frame`: the shell rates and Eq. 4.2's denominators, the Jacobian and the clusters' own cubic
-    coefficients ``curvature`` (``jacobian_on``: wvp mode; in paper mode the Jacobian is a placeholder) and,
-    with ``volumes``, the additive cluster and the shell volumes."""
+    :func:`live_frame`: the additive cluster and the shell volumes, the shell rates and Eq. 4.2's
+    denominators, and the Jacobian and the clusters' own cubic coefficients ``curvature`` (``jacobian_on``: wvp
+    mode; in paper mode the Jacobian is a placeholder)."""
     fj, i = wp.tid()
     f = live_frame(frames, stepping, pass_index, fj)
     if f < 0:
@@ -143,9 +142,8 @@ def clear_sums(
         if jacobian_on != 0:
             curvature[2 * (f * k + i)] = zero
             curvature[2 * (f * k + i) + 1] = zero
-        if volumes != 0:
-            cluster_volume[f * k + i] = zero
-    if volumes != 0 and i < shells:
+        cluster_volume[f * k + i] = zero
+    if i < shells:
         shell_volume[f * shells + i] = zero
 
 
