@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import wvp
-from wvp.scenes import capped_cylinder, lbs_bend, lbs_twist, uv_sphere
+from wvp.scenes import capped_cylinder, lbs_bend, lbs_twist, sphere_press, uv_sphere
 from wvp.tolerances import tol
 
 
@@ -314,6 +314,49 @@ def test_vertex_major_float16_steps_are_scale_free(device, scale):
     np.testing.assert_array_equal(scaled.iterations, unit.iterations)
     moved = np.abs(unit.points - frames).max()
     np.testing.assert_allclose(scaled.points / scale, unit.points, atol=step_tolerance("vertex", moved))
+
+
+@pytest.mark.parametrize("schedule", ["serial", "split", "vertex"])
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_a_pass_where_no_cell_steps_again_launches_nothing_more(device, schedule, method, monkeypatch):
+    """A later pass whose stop test leaves no cell stepping (``any_active`` 0) skips the gradients, the linear
+    and the exact step (``wp.capture_if``; the stop test set every step to 0): the same points, volumes,
+    iterations and floors as launching them, with the early exit and with every pass run (the next pass moves
+    by those zero steps), while fewer ``linear_step`` launches run."""
+    from wvp import VolumeCorrector
+    from wvp.core import corrector as cmod
+    from wvp.kernels import correction as ck
+
+    pts, counts, idx = uv_sphere(32, 24)
+    topo = wvp.Topology.from_faces(counts, idx, weld_points=pts)
+    press = sphere_press(pts, frames=6).astype(np.float32)  # the deformation method steps twice on two frames
+    launches = {}
+    real_launch, real_if = cmod.wp.launch, cmod.wp.capture_if
+
+    def counting(kernel, *args, **kwargs):
+        if kernel is ck.linear_step:
+            launches[key] = launches.get(key, 0) + 1
+        return real_launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(cmod.wp, "launch", counting)
+    for early_exit in (True, False):
+        out = {}
+        for skip in (True, False):
+            key = (early_exit, skip)
+            if not skip:  # both branches' launches: the step-again branch whatever the condition
+                monkeypatch.setattr(cmod.wp, "capture_if", lambda condition, on_true: on_true())
+            vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=6, schedule=schedule,
+                                 early_exit=early_exit)
+            res = vc.correct(press)
+            monkeypatch.setattr(cmod.wp, "capture_if", real_if)
+            out[skip] = res
+        np.testing.assert_array_equal(out[True].points, out[False].points)
+        np.testing.assert_array_equal(out[True].volume_after, out[False].volume_after)
+        np.testing.assert_array_equal(out[True].iterations, out[False].iterations)
+        np.testing.assert_array_equal(out[True].float32_floor, out[False].float32_floor)
+        assert out[True].relative_error.max() <= 1e-6
+        assert out[True].iterations.max() == (1 if method == "global" else 2)
+        assert launches[(early_exit, True)] < launches[(early_exit, False)]
 
 
 @pytest.mark.parametrize("method", ["global", "deformation"])

@@ -505,26 +505,27 @@ class VolumeCorrector(_ChunkIO):
                   outputs=[self.cap_sums], device=self.device)
 
     def wvp_pass(self, schedule, first: bool, *, from_input: bool = False) -> None:
-        """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients
-        and the volume of the input at once; a later one moves the points by the step the previous pass solved
-        for (the second from the input, ``from_input``: it writes every frame's points, as the input is not
-        copied first) and checks the volume alone, and only the cells that step again (the stop test decides)
-        measure their gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
+        """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients and
+        the volume of the input at once; a later one moves the points by the step the previous pass solved for
+        (the second from the input, ``from_input``: it writes every frame's points, as the input is not copied
+        first), checks the volume alone and, where cells step again (``any_active``, the stop test; a conditional
+        node inside a CUDA graph: a pass where none does launches nothing more, as the stop test set every step
+        to 0), measures their gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
         F = schedule.F
         if first:
             schedule.measure(first)
             self.control(F, schedule=schedule)
-        else:
-            schedule.step(from_input)
-            schedule.measure_volume()
-            self.control(F, schedule=schedule)
+            self.exact_step(F, schedule=schedule, first=first)
+            return
+        schedule.step(from_input)
+        schedule.measure_volume()
+        self.control(F, schedule=schedule)
+        def step_again() -> None:
             schedule.measure(first)  # the stepping cells only; their volume sums are not needed
             for buffer in (self.volume_sum, self.loop_sum, self.loop_cross):
                 buffer.zero_()
-        wp.launch(ck.linear_step, dim=(F, self.shell_count),
-                  inputs=[self.volume_now, self.target, self.denominator, self.shell_count],
-                  outputs=[self.active, self.coefficient], device=self.device)
-        self.exact_step(F, schedule=schedule, first=first)
+            self.exact_step(F, schedule=schedule, first=first)
+        wp.capture_if(self.any_active, on_true=step_again)
 
     def cap_volume_terms(self, points: wp.array, frames: int) -> None:
         """The virtual caps' volume sums (``ck.cap_volume_terms``) of ``frames`` frames of [frame, slot]-indexed
@@ -537,22 +538,20 @@ class VolumeCorrector(_ChunkIO):
                   outputs=[self.loop_sum, self.loop_cross], device=self.device)
 
     def exact_step(self, F: int, *, schedule, first: bool) -> None:
-        """The exact step of the stepping cells (wvp mode), after the stop test: the schedule's cubic stage 0
-        (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors where a sliver would hold the
-        linear step back), the scaled directions, stage 1 again along them for the flagged cells, the caps'
-        share, then the step sizes (:meth:`solve`)."""
+        """The step of the stepping cells (wvp mode), after the stop test: the linear step (``ck.linear_step``),
+        the schedule's cubic stage 0 (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors
+        where a sliver would hold the linear step back), the scaled directions, stage 1 again along them for the
+        flagged cells, the caps' share, then the exact step sizes."""
+        wp.launch(ck.linear_step, dim=(F, self.shell_count),
+                  inputs=[self.volume_now, self.target, self.denominator, self.shell_count],
+                  outputs=[self.active, self.coefficient], device=self.device)
         schedule.launch_cubic(0, first)
         schedule.launch_scale()
         wp.launch(ck.reset_flagged, dim=F * self.shell_count,
                   inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
         schedule.launch_cubic(1, first)
         schedule.cap_cubic(first)
-        self.solve(F)
-
-    def solve(self, F: int) -> None:
-        """The exact step sizes of the stepping cells of the ``F`` frames (``ck.solve_step``; after the
-        schedule's cubic pass), and on the first pass the float32 floors."""
-        dt = self.dt
+        dt = self.dt  # the exact step sizes (``ck.solve_step``), and on the first pass the float32 floors
         wp.launch(ck.solve_step, dim=(F, self.shell_count),
                   inputs=[self.volume_now, self.target, self.cubic_sum, self.bound_neg, self.bound_pos,
                           self.cap_sums, dt.loop_offsets, dt.shell_loop_offsets, dt.loop_order, tol.flip_margin,
