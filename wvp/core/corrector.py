@@ -414,10 +414,9 @@ class VolumeCorrector(_ChunkIO):
         self.coefficient, self.previous_error = z(cells, wp.float64), z(cells, wp.float64)
         self.active = z(cells, wp.int32)
         self.no_step = z(cells, wp.float64)  # zero coefficient: a pass that only measures
-        self.any_active = z(1, wp.int32)
+        self.any_active, self.any_flagged = z(1, wp.int32), z(1, wp.int32)
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
-        self.iteration_count = z(F, wp.int32)
-        loops = max(self.topo.loop_count, 1)
+        self.iteration_count, loops = z(F, wp.int32), max(self.topo.loop_count, 1)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
         # the exact step: its cubic and no-flip bounds per cell, the caps' loop sums, the float32 floor
         self.cubic_sum = z(cells * int(ck.CUBIC_TERMS), wp.float64)
@@ -540,16 +539,19 @@ class VolumeCorrector(_ChunkIO):
     def exact_step(self, F: int, *, schedule, first: bool) -> None:
         """The step of the stepping cells (wvp mode), after the stop test: the linear step (``ck.linear_step``),
         the schedule's cubic stage 0 (the cubic along ``d = w g``, the no-flip bounds, and per-vertex factors
-        where a sliver would hold the linear step back), the scaled directions, stage 1 again along them for the
-        flagged cells, the caps' share, then the exact step sizes."""
+        where a sliver would hold the linear step back), where it flagged cells (a conditional node inside a
+        CUDA graph) their scaled directions and stage 1 along them, the caps' share, then the step sizes."""
         wp.launch(ck.linear_step, dim=(F, self.shell_count),
                   inputs=[self.volume_now, self.target, self.denominator, self.shell_count],
                   outputs=[self.active, self.coefficient], device=self.device)
         schedule.launch_cubic(0, first)
-        schedule.launch_scale()
-        wp.launch(ck.reset_flagged, dim=F * self.shell_count,
-                  inputs=[self.flagged, self.cubic_sum, self.bound_neg, self.bound_pos], device=self.device)
-        schedule.launch_cubic(1, first)
+        self.any_flagged.zero_()
+        wp.launch(ck.reset_flagged, dim=F * self.shell_count, inputs=[self.flagged],
+                  outputs=[self.cubic_sum, self.bound_neg, self.bound_pos, self.any_flagged], device=self.device)
+        def rescaled() -> None:
+            schedule.launch_scale()
+            schedule.launch_cubic(1, first)
+        wp.capture_if(self.any_flagged, on_true=rescaled)
         schedule.cap_cubic(first)
         dt = self.dt  # the exact step sizes (``ck.solve_step``), and on the first pass the float32 floors
         wp.launch(ck.solve_step, dim=(F, self.shell_count),

@@ -262,7 +262,7 @@ def cubic(
 
     Stage 0 (:func:`stage_cell`) also lowers the per-vertex ``factor`` [frames, slots] of the corners of
     triangles that would hold the linear step ``coefficient[cell]`` back and flags their cell; the host then
-    scales those directions (``scale_directions``), clears the flagged cells' sums (``reset_flagged``) and
+    clears the flagged cells' sums (``reset_flagged``), scales those directions (``scale_directions``) and
     runs stage 1 on them. ``reference``: the input points [frames, slots]. Launch
     ``[frames, triangle slots]``, block_dim BLOCK_DIM."""
     f, t = wp.tid()
@@ -305,15 +305,18 @@ def reset_flagged(
     cubic_sum: wp.array(dtype=wp.float64),
     bound_neg: wp.array(dtype=wp.float64),
     bound_pos: wp.array(dtype=wp.float64),
+    any_flagged: wp.array(dtype=wp.int32),
 ):
     """Clear the cubic sums and bounds of the flagged cells before stage 1 accumulates them again along the
-    scaled directions. Launch ``[cells]``."""
+    scaled directions, and set ``any_flagged[0] = 1`` (zeroed before) where some cell is flagged: the
+    scaled directions and stage 1 run only then. Launch ``[cells]``, after stage 0."""
     cell = wp.tid()
     if flagged[cell] != 0:
         for q in range(4):
             cubic_sum[cell * CUBIC_TERMS + q] = wp.float64(0.0)
         bound_neg[cell] = wp.float64(-1.0e300)
         bound_pos[cell] = wp.float64(1.0e300)
+        any_flagged[0] = 1
 
 
 @wp.kernel
