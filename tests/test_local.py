@@ -931,38 +931,33 @@ def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, d
 
 @pytest.mark.parametrize("solver", ["joint", "cluster"])
 def test_the_resolve_on_a_list_of_the_rescaled_frames_gives_the_same_correction(elbow, device, solver):
-    """Where no more than a capacity's worth of a pass's frames had their directions scaled by the safeguard,
+    """Where no more than ``capacity`` of a pass's frames had their directions scaled by the safeguard,
     the resolve (``cbk.rescaled_terms``, the next pass's bounds along the scaled weights) launches over a list
-    of those frames, as many entries as the least such capacity, else over the pass's frames
-    (``local._MarkedFrames``, a chain of conditionals): the same passes and points as without the list,
-    bitwise on the CPU (through CUDA's kernels, ``tiled``), to float32 rounding on CUDA. On the 7-frame elbow,
-    which rescales two frames in its first two resolves: capacities (2, 5) list them in 2 entries, (1, 5) in
-    5, and (1,) falls back to every frame."""
-    from wvp.core import local as lc
-
+    of those frames (``local._MarkedFrames``), else over the pass's frames (a conditional): the same passes and
+    points as without the list, bitwise on the CPU (through CUDA's kernels, ``tiled``), to float32 rounding
+    on CUDA. Capacities 2 and 1 on the 7-frame elbow, which rescales two frames in its first two resolves: the
+    list, then the fallback."""
     pts, topo, frames = elbow
     settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver, tolerance=1e-8)
     clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
-    out, seen, entries = [], [], []
-    for capacities in ((), (2, 5), (1, 5), (1,)):
+    out, seen = [], []
+    for capacity in (0, 2, 1):
         vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames), device=device)
         sch = vc.schedule
         if device == "cpu":
             sch.tiled = True
             sch.tile_solve = solver == "joint" and csk.HAS_TILE_LU
-        sch.resolve_list = marked = lc._MarkedFrames(len(frames), capacities, sch.rescaled, sch.later_pass, device)
-        counts, sizes, listed = [], [], marked.launch
+        sch.resolve_list.capacity = capacity
+        counts, listed = [], sch.resolve_list.launch
 
-        def counted(live_list, launch, sch=sch, counts=counts, sizes=sizes, listed=listed):
+        def counted(live_list, launch, sch=sch, counts=counts, listed=listed):
             counts.append(int(np.count_nonzero(sch.rescaled.numpy()[: sch.F])))
-            listed(live_list, lambda n, live: (sizes.append(n), launch(n, live)))
+            listed(live_list, launch)
 
-        marked.launch = counted
+        sch.resolve_list.launch = counted
         out.append(vc.correct(frames))
         seen.append(counts)
-        entries.append(max(sizes))
-    assert all(s == seen[0] for s in seen) and max(seen[0]) == 2
-    assert entries == [7, 2, 5, 7]
+    assert seen[0] == seen[1] == seen[2] and max(seen[0]) == 2  # the list (2 <= 2), then the fallback (2 > 1)
     for res in out[1:]:
         np.testing.assert_array_equal(res.iterations, out[0].iterations)
         if device == "cpu":

@@ -50,10 +50,11 @@ STEP_CAP_EDGES = 2.0
 #: at each smaller capacity: a stopped frame's blocks return at once but each still has to be scheduled, and the
 #: late passes keep a few dozen of 512 frames live.
 COMPACT_FRAMES = (256, 128, 64, 32)
-#: The safeguard's resolve (``cbk.rescaled_terms``, and the next pass's no-flip bounds along the scaled weights)
-#: works on the frames whose directions the safeguard scaled (a third to most of a pass's frames on the bent
-#: cylinder): over a list of them at these capacities too (:class:`_MarkedFrames`).
 
+#: CUDA: the safeguard's resolve (``cbk.rescaled_terms``, and the next pass's no-flip bounds along the scaled
+#: weights) works on the frames whose directions the safeguard scaled, a few dozen of a 512-frame chunk; where
+#: no more than this many of the pass's frames are, it launches over a list of them (:class:`_MarkedFrames`).
+RESOLVE_FRAMES = 64
 
 __all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_threads"]
 
@@ -172,47 +173,35 @@ class _FrameList:
 
 
 class _MarkedFrames:
-    """Launches over the frames of a pass's frame list (:class:`_FrameList`) that an array marks: over that list
-    or, where no more than a capacity of ``capacities`` (CUDA; empty: never) of its frames are marked, over a
-    list of those frames alone, as many frame entries a launch as the least such capacity: each block of a
-    frame that returns at once still has to be scheduled."""
+    """Launches over the frames of a pass's frame list (:class:`_FrameList`) that an array marks: over that list,
+    or, where no more than ``capacity`` (CUDA; 0: never) of its frames are marked, over a list of those frames
+    alone, ``capacity`` frame entries a launch: each block of a frame that returns at once still has to be
+    scheduled."""
 
-    def __init__(self, frames: int, capacities: tuple, marked: wp.array, pass_index: wp.array, device: str):
+    def __init__(self, frames: int, capacity: int, marked: wp.array, pass_index: wp.array, device: str):
         """``marked`` int32 [frames]: the frames to work on (nonzero); ``pass_index`` the ``clk.live_frame`` pass
         index the launches take (never 0 here, so ``marked`` alone decides)."""
-        self.capacities = tuple(sorted(capacities))
-        self.marked, self.pass_index, self.device = marked, pass_index, device
+        self.capacity, self.marked, self.pass_index, self.device = capacity, marked, pass_index, device
         self.frames = wp.full(frames, -1, dtype=wp.int32, device=device)
-        self.count = wp.zeros(1, dtype=wp.int32, device=device)
-        self.capacity_array = wp.array(np.asarray(self.capacities or (0,), dtype=np.int32), device=device)
-        self.over = wp.zeros(len(self.capacity_array), dtype=wp.int32, device=device)
+        # zeroed by clk.fewer_frames after each listing
+        self.count, self.many = (wp.zeros(1, dtype=wp.int32, device=device) for _ in range(2))
 
     def launch(self, live_list: _FrameList, launch) -> None:
         """``launch(entries, live)``, ``live`` the (frames, stepping, pass index) of ``clk.live_frame`` for the
-        frames of ``live_list`` that are marked: over that list, or over a list of the marked frames
-        (``clk.list_frames``) of the least capacity below the list's that holds them (the choice a chain of
-        conditional nodes inside a CUDA graph). The frames' results are the same either way."""
-        L, marked, pass_index, dev = live_list.entries, self.marked, self.pass_index, self.device
+        frames of ``live_list`` that are marked: over that list or over the marked frames (``clk.list_frames``;
+        the choice a conditional node inside a CUDA graph). The frames' results are the same either way."""
+        L, C, marked, pass_index = live_list.entries, self.capacity, self.marked, self.pass_index
         every = (live_list.frames, marked, pass_index)
-        levels = [C for C in self.capacities if C < L]
-        if not levels:
+        if not 0 < C < L:
             launch(L, every)
             return
         self.frames.fill_(-1)
-        self.count.zero_()
         wp.launch(clk.list_frames, dim=L, inputs=[live_list.frames, marked], outputs=[self.count, self.frames],
-                  device=dev)
-        wp.launch(clk.over_capacities, dim=len(levels), inputs=[self.count, self.capacity_array],
-                  outputs=[self.over], device=dev)
+                  device=self.device)
+        wp.launch(clk.fewer_frames, dim=1, inputs=[pass_index, C], outputs=[self.count, self.many],
+                  device=self.device)
         listed = (self.frames, marked, pass_index)
-
-        def level(i: int) -> None:
-            if i == len(levels):
-                launch(L, every)
-                return
-            wp.capture_if(self.over[i : i + 1], on_true=lambda: level(i + 1), on_false=lambda: launch(levels[i], listed))
-
-        level(0)
+        wp.capture_if(self.many, on_true=lambda: launch(L, every), on_false=lambda: launch(C, listed))
 
 
 class Local(Schedule):
@@ -296,7 +285,7 @@ class Local(Schedule):
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
         self.live_list = _FrameList(F, COMPACT_FRAMES if self.tiled else (), dev)
         # the resolve's launches: over the frames of ``rescaled`` (with a pass index that is never 0)
-        self.resolve_list = _MarkedFrames(F, COMPACT_FRAMES if self.tiled else (), self.rescaled, self.later_pass, dev)
+        self.resolve_list = _MarkedFrames(F, RESOLVE_FRAMES if self.tiled else 0, self.rescaled, self.later_pass, dev)
         self.g = z((F, S), wp.vec3)
         self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
         self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)

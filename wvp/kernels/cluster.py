@@ -90,9 +90,9 @@ def count_frames(stepping: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.in
 @wp.kernel
 def fewer_frames(any_active: wp.array(dtype=wp.int32), capacity: int, count: wp.array(dtype=wp.int32),
                  many: wp.array(dtype=wp.int32)):
-    """Launch [1], after :func:`count_frames`: ``many[0] = 1`` while some frame steps again and more than
-    ``capacity`` do (the passes on every frame go on), else 0 (the rest run on a compacted list); zeroes
-    ``count``."""
+    """Launch [1], after :func:`count_frames` or :func:`list_frames`: ``many[0] = 1`` while some frame steps
+    again (``any_active``; an array holding 1 tests the count alone) and more than ``capacity`` frames were
+    counted, else 0 (the work goes on a compacted list); zeroes ``count``, which both count into."""
     many[0] = 0
     if any_active[0] != 0 and count[0] > capacity:
         many[0] = 1
@@ -110,16 +110,6 @@ def list_frames(source: wp.array(dtype=wp.int32), stepping: wp.array(dtype=wp.in
     if f >= 0:  # noqa: SIM102 (nested: Warp evaluates both operands of `and`, and stepping[-1] is not to be read)
         if stepping[f] != 0:
             frames[wp.atomic_add(count, 0, 1)] = f
-
-
-@wp.kernel
-def over_capacities(count: wp.array(dtype=wp.int32), capacities: wp.array(dtype=wp.int32),
-                    over: wp.array(dtype=wp.int32)):
-    """Launch [capacities], after :func:`list_frames`: ``over[i] = 1`` where it listed more than
-    ``capacities[i]`` frames (``count``), else 0: the conditions of the launches over a list of that many frame
-    entries (``wvp.core.local._MarkedFrames``)."""
-    i = wp.tid()
-    over[i] = wp.where(count[0] > capacities[i], 1, 0)
 
 
 @wp.kernel
