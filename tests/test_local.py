@@ -717,9 +717,9 @@ def test_bounds_measured_again_only_where_the_step_changed(monkeypatch):
         vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames))
         original = lc.Local._bounds
 
-        def bounds(self, weight, entries=0, live=()):
+        def bounds(self, weight, live=()):
             wholes.append(self.whole.numpy()[: self.F].max())
-            original(self, weight, *((0, ()) if every_frame else (entries, live)))
+            original(self, weight, () if every_frame else live)
 
         monkeypatch.setattr(lc.Local, "_bounds", bounds)
         res = vc.correct(frames)
@@ -927,43 +927,6 @@ def test_late_passes_on_a_compacted_frame_list_give_the_same_correction(elbow, d
     else:
         np.testing.assert_allclose(compacted.points, full.points, atol=1e-6 * np.abs(full.points - frames).max())
         np.testing.assert_allclose(compacted.cluster_volume_after, full.cluster_volume_after, rtol=1e-9)
-
-
-@pytest.mark.parametrize("solver", ["joint", "cluster"])
-def test_the_resolve_on_a_list_of_the_rescaled_frames_gives_the_same_correction(elbow, device, solver):
-    """Where no more than ``capacity`` of a pass's frames had their directions scaled by the safeguard,
-    the resolve (``cbk.rescaled_terms``, the next pass's bounds along the scaled weights) launches over a list
-    of those frames (``local._MarkedFrames``), else over the pass's frames (a conditional): the same passes and
-    points as without the list, bitwise on the CPU (through CUDA's kernels, ``tiled``), to float32 rounding
-    on CUDA. Capacities 2 and 1 on the 7-frame elbow, which rescales two frames in its first two resolves: the
-    list, then the fallback."""
-    pts, topo, frames = elbow
-    settings = wvp.CorrectionSettings(method="local", clusters=14, solver=solver, tolerance=1e-8)
-    clusters = cl.shot_clusters(topo, pts, frames, settings=settings)
-    out, seen = [], []
-    for capacity in (0, 2, 1):
-        vc = VolumeCorrector(topo, pts, settings=settings, clusters=clusters, max_frames=len(frames), device=device)
-        sch = vc.schedule
-        if device == "cpu":
-            sch.tiled = True
-            sch.tile_solve = solver == "joint" and csk.HAS_TILE_LU
-        sch.resolve_list.capacity = capacity
-        counts, listed = [], sch.resolve_list.launch
-
-        def counted(live_list, launch, sch=sch, counts=counts, listed=listed):
-            counts.append(int(np.count_nonzero(sch.rescaled.numpy()[: sch.F])))
-            listed(live_list, launch)
-
-        sch.resolve_list.launch = counted
-        out.append(vc.correct(frames))
-        seen.append(counts)
-    assert seen[0] == seen[1] == seen[2] and max(seen[0]) == 2  # the list (2 <= 2), then the fallback (2 > 1)
-    for res in out[1:]:
-        np.testing.assert_array_equal(res.iterations, out[0].iterations)
-        if device == "cpu":
-            np.testing.assert_array_equal(res.points, out[0].points)
-        else:
-            np.testing.assert_allclose(res.points, out[0].points, atol=1e-6 * np.abs(out[0].points - frames).max())
 
 
 def test_step_owner_ties_go_to_the_owner():

@@ -51,11 +51,6 @@ STEP_CAP_EDGES = 2.0
 #: late passes keep a few dozen of 512 frames live.
 COMPACT_FRAMES = (256, 128, 64, 32)
 
-#: CUDA: the safeguard's resolve (``cbk.rescaled_terms``, and the next pass's no-flip bounds along the scaled
-#: weights) works on the frames whose directions the safeguard scaled, a few dozen of a 512-frame chunk; where
-#: no more than this many of the pass's frames are, it launches over a list of them (:class:`_MarkedFrames`).
-RESOLVE_FRAMES = 64
-
 __all__ = ["Local", "cluster_blocks", "grouped_threads", "tile_threads"]
 
 
@@ -163,45 +158,12 @@ class _FrameList:
                 count()
                 wp.capture_while(self.many, counted_pass)
                 self.frames.fill_(-1)
-                wp.launch(clk.list_frames, dim=F, inputs=[self.every, stepping], outputs=[self.count, self.frames],
-                          device=dev)
+                wp.launch(clk.list_frames, dim=F, inputs=[stepping], outputs=[self.count, self.frames], device=dev)
                 self.entries = C
             wp.capture_while(any_active, next_pass)
         finally:
             self.entries = F
             wp.copy(self.frames, self.every)  # every frame again: the next chunk, and what reads it between
-
-
-class _MarkedFrames:
-    """Launches over the frames of a pass's frame list (:class:`_FrameList`) that an array marks: over that list,
-    or, where no more than ``capacity`` (CUDA; 0: never) of its frames are marked, over a list of those frames
-    alone, ``capacity`` frame entries a launch: each block of a frame that returns at once still has to be
-    scheduled."""
-
-    def __init__(self, frames: int, capacity: int, marked: wp.array, pass_index: wp.array, device: str):
-        """``marked`` int32 [frames]: the frames to work on (nonzero); ``pass_index`` the ``clk.live_frame`` pass
-        index the launches take (never 0 here, so ``marked`` alone decides)."""
-        self.capacity, self.marked, self.pass_index, self.device = capacity, marked, pass_index, device
-        self.frames = wp.full(frames, -1, dtype=wp.int32, device=device)
-        # zeroed by clk.fewer_frames after each listing
-        self.count, self.many = (wp.zeros(1, dtype=wp.int32, device=device) for _ in range(2))
-
-    def launch(self, live_list: _FrameList, launch) -> None:
-        """``launch(entries, live)``, ``live`` the (frames, stepping, pass index) of ``clk.live_frame`` for the
-        frames of ``live_list`` that are marked: over that list or over the marked frames (``clk.list_frames``;
-        the choice a conditional node inside a CUDA graph). The frames' results are the same either way."""
-        L, C, marked, pass_index = live_list.entries, self.capacity, self.marked, self.pass_index
-        every = (live_list.frames, marked, pass_index)
-        if not 0 < C < L:
-            launch(L, every)
-            return
-        self.frames.fill_(-1)
-        wp.launch(clk.list_frames, dim=L, inputs=[live_list.frames, marked], outputs=[self.count, self.frames],
-                  device=self.device)
-        wp.launch(clk.fewer_frames, dim=1, inputs=[pass_index, C], outputs=[self.count, self.many],
-                  device=self.device)
-        listed = (self.frames, marked, pass_index)
-        wp.capture_if(self.many, on_true=lambda: launch(L, every), on_false=lambda: launch(C, listed))
 
 
 class Local(Schedule):
@@ -284,8 +246,6 @@ class Local(Schedule):
         # are its "stepping" frames, with a pass index that is never 0 (``clk.live_frame``'s first-pass clause)
         self.rescaled, self.later_pass = z(F, wp.int32), wp.ones(1, dtype=wp.int32, device=dev)
         self.live_list = _FrameList(F, COMPACT_FRAMES if self.tiled else (), dev)
-        # the resolve's launches: over the frames of ``rescaled`` (with a pass index that is never 0)
-        self.resolve_list = _MarkedFrames(F, RESOLVE_FRAMES if self.tiled else 0, self.rescaled, self.later_pass, dev)
         self.g = z((F, S), wp.vec3)
         self.w, self.w_step = z((F, S), wp.float32), z((F, S), wp.float32)
         self.step_owner = wp.full((F, S), -1, dtype=wp.int32, device=dev)
@@ -453,10 +413,10 @@ class Local(Schedule):
                   outputs=[self.rhs.reshape((2 * k, n)), self.solved], block_dim=threads, device=vc.device)
         solve_frames(2)
 
-    def _bounds(self, weight: wp.array, entries: int = 0, live: tuple = ()) -> None:
+    def _bounds(self, weight: wp.array, live: tuple = ()) -> None:
         """The no-flip bounds of every triangle along the frames' steps ``t_c weight_v g_v`` (the frames of
-        ``clk.live_frame``; ``entries``, ``live``: another launch's, :class:`_MarkedFrames`)."""
-        F, L = self.F, entries or self.live_list.entries
+        ``clk.live_frame``; ``live``: another :meth:`_live`, see :meth:`run_pass`)."""
+        F, L = self.F, self.live_list.entries
         kernel, dim = (clk.step_bounds, (L, grouped_threads(self.triangle_count))) if self.tiled else \
             (clk.serial_step_bounds, (L, self.triangle_count // BLOCK_DIM))
         wp.launch(kernel, dim=dim,
@@ -478,10 +438,7 @@ class Local(Schedule):
                           outputs=[self.step, self.damping, self.rescaled], device=dev)
             # wvp: the bounds of the last safeguard round stand for a frame whose step and directions have not
             # changed since (``rescaled``: resolved in that round, or scaled by the trust region just now)
-            if self.paper:
-                self._bounds(self.w_step)
-            else:
-                self.resolve_list.launch(self.live_list, lambda entries, live: self._bounds(self.w_step, entries, live))
+            self._bounds(self.w_step, () if self.paper else self._live(self.rescaled, self.later_pass))
             wp.launch(clk.apply_step, dim=(L, grouped_threads(dt.slot_count)),
                       inputs=[self.g, self.w_step, self.step_owner, self.step, self.bound, dt.incidence_offsets,
                               dt.incidence_triangle, self.retry, tol.flip_margin,
@@ -524,11 +481,11 @@ class Local(Schedule):
         # the sums along the scaled weights from those along w and the scaled vertices' terms (the points did
         # not move since the gradients)
         wp.copy(self.jacobian, self.jacobian_kept)
-        self.resolve_list.launch(self.live_list, lambda entries, live: wp.launch(
-            cbk.rescaled_terms, dim=(entries, grouped_threads(dt.slot_count)),
-            inputs=[points, self.g, self.w, self.w_step, self.step_owner, dt.incidence_offsets, dt.incidence_pairs,
-                    dt.incidence_triangle, dt.triangle_slots, self.triangle_cluster, self.cluster_origin, k, *live],
-            outputs=[self.jacobian, self.rate, self.curvature], device=dev))
+        wp.launch(cbk.rescaled_terms, dim=(L, grouped_threads(dt.slot_count)),
+                  inputs=[points, self.g, self.w, self.w_step, self.step_owner, dt.incidence_offsets,
+                          dt.incidence_pairs, dt.incidence_triangle, dt.triangle_slots, self.triangle_cluster,
+                          self.cluster_origin, k, *self._live(self.rescaled, self.later_pass)],
+                  outputs=[self.jacobian, self.rate, self.curvature], device=dev)
         self._solve(1)
 
     def points(self):

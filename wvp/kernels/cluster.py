@@ -90,9 +90,9 @@ def count_frames(stepping: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.in
 @wp.kernel
 def fewer_frames(any_active: wp.array(dtype=wp.int32), capacity: int, count: wp.array(dtype=wp.int32),
                  many: wp.array(dtype=wp.int32)):
-    """Launch [1], after :func:`count_frames` or :func:`list_frames`: ``many[0] = 1`` while some frame steps
-    again (``any_active``; an array holding 1 tests the count alone) and more than ``capacity`` frames were
-    counted, else 0 (the work goes on a compacted list); zeroes ``count``, which both count into."""
+    """Launch [1], after :func:`count_frames`: ``many[0] = 1`` while some frame steps again and more than
+    ``capacity`` do (the passes on every frame go on), else 0 (the rest run on a compacted list); zeroes
+    ``count``."""
     many[0] = 0
     if any_active[0] != 0 and count[0] > capacity:
         many[0] = 1
@@ -100,16 +100,14 @@ def fewer_frames(any_active: wp.array(dtype=wp.int32), capacity: int, count: wp.
 
 
 @wp.kernel
-def list_frames(source: wp.array(dtype=wp.int32), stepping: wp.array(dtype=wp.int32),
-                count: wp.array(dtype=wp.int32), frames: wp.array(dtype=wp.int32)):
-    """Launch [source entries]: append each frame of the frame list ``source`` (-1 past its end) that
-    ``stepping`` marks to ``frames`` (filled with -1 and ``count`` zeroed before; in no particular order: the
-    frames' work is independent, so the result does not depend on it). Listing the frames stepping again from
-    every frame: a frame that stopped never steps again, so the list covers every later pass."""
-    f = source[wp.tid()]
-    if f >= 0:  # noqa: SIM102 (nested: Warp evaluates both operands of `and`, and stepping[-1] is not to be read)
-        if stepping[f] != 0:
-            frames[wp.atomic_add(count, 0, 1)] = f
+def list_frames(stepping: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
+                frames: wp.array(dtype=wp.int32)):
+    """Launch [frames]: append each frame stepping again to ``frames`` (filled with -1 and ``count`` zeroed
+    before; in no particular order: the frames' work is independent, so the result does not depend on it).
+    A frame that stopped never steps again, so the list covers every later pass."""
+    f = wp.tid()
+    if stepping[f] != 0:
+        frames[wp.atomic_add(count, 0, 1)] = f
 
 
 @wp.kernel
