@@ -321,8 +321,8 @@ def test_vertex_major_float16_steps_are_scale_free(device, scale):
 def test_a_pass_where_no_cell_steps_again_launches_nothing_more(device, schedule, method, monkeypatch):
     """A later pass whose stop test leaves no cell stepping (``any_active`` 0) skips the gradients, the linear
     and the exact step (``wp.capture_if``; the stop test set every step to 0): the same points, volumes,
-    iterations and floors as launching them, with the early exit and with every pass run (the next pass moves
-    by those zero steps), while fewer ``linear_step`` launches run. The same comparison covers the other skip
+    iterations and floors as launching them (bitwise on the CPU, to float rounding on CUDA), with the early exit
+    and with every pass run (the next pass moves by those zero steps), while fewer ``linear_step`` launches run. The same comparison covers the other skip
     (``wp.capture_if`` on ``any_flagged``): where stage 0 flagged no cell, no scaled directions or stage 1."""
     from wvp import VolumeCorrector
     from wvp.core import corrector as cmod
@@ -346,15 +346,22 @@ def test_a_pass_where_no_cell_steps_again_launches_nothing_more(device, schedule
             key = (early_exit, skip)
             if not skip:  # both branches' launches: the step-again branch whatever the condition
                 monkeypatch.setattr(cmod.wp, "capture_if", lambda condition, on_true: on_true())
+            # plain launches: a graph's capture runs both branches' callbacks (it records the conditional)
             vc = VolumeCorrector(topo, pts, method=method, device=device, max_frames=6, schedule=schedule,
-                                 early_exit=early_exit)
+                                 early_exit=early_exit, cuda_graph=False)
             res = vc.correct(press)
             monkeypatch.setattr(cmod.wp, "capture_if", real_if)
             out[skip] = res
-        np.testing.assert_array_equal(out[True].points, out[False].points)
-        np.testing.assert_array_equal(out[True].volume_after, out[False].volume_after)
         np.testing.assert_array_equal(out[True].iterations, out[False].iterations)
-        np.testing.assert_array_equal(out[True].float32_floor, out[False].float32_floor)
+        if device == "cpu":
+            np.testing.assert_array_equal(out[True].points, out[False].points)
+            np.testing.assert_array_equal(out[True].volume_after, out[False].volume_after)
+            np.testing.assert_array_equal(out[True].float32_floor, out[False].float32_floor)
+        else:  # CUDA's float atomics add in no fixed order
+            moved = np.abs(out[False].points - press).max()
+            np.testing.assert_allclose(out[True].points, out[False].points, atol=1e-6 * moved)
+            np.testing.assert_allclose(out[True].volume_after, out[False].volume_after, rtol=1e-9)
+            np.testing.assert_allclose(out[True].float32_floor, out[False].float32_floor, rtol=1e-6)
         assert out[True].relative_error.max() <= 1e-6
         assert out[True].iterations.max() == (1 if method == "global" else 2)
         assert launches[(early_exit, True)] < launches[(early_exit, False)]
