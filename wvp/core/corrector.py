@@ -413,10 +413,10 @@ class VolumeCorrector(_ChunkIO):
         self.volume_sum, self.denominator = z(cells, wp.float64), z(cells, wp.float64)
         self.coefficient, self.previous_error = z(cells, wp.float64), z(cells, wp.float64)
         self.active = z(cells, wp.int32)
-        self.no_step = z(cells, wp.float64)  # zero coefficient: a pass that only measures
         self.any_active, self.any_flagged = z(1, wp.int32), z(1, wp.int32)
         self.volume_now, self.volume_first = z(cells, wp.float64), z(cells, wp.float64)
-        self.iteration_count, loops = z(F, wp.int32), max(self.topo.loop_count, 1)
+        self.iteration_count = z(F, wp.int32)
+        loops = max(self.topo.loop_count, 1)
         self.loop_sum, self.loop_cross = z((F, loops), wp.vec3d), z((F, loops), wp.vec3d)
         # the exact step: its cubic and no-flip bounds per cell, the caps' loop sums, the float32 floor
         self.cubic_sum = z(cells * int(ck.CUBIC_TERMS), wp.float64)
@@ -506,10 +506,9 @@ class VolumeCorrector(_ChunkIO):
     def wvp_pass(self, schedule, first: bool, *, from_input: bool = False) -> None:
         """One wvp-mode pass of ``schedule`` over the chunk's ``F`` frames. The first measures the gradients and
         the volume of the input at once; a later one moves the points by the step the previous pass solved for
-        (the second from the input, ``from_input``: it writes every frame's points, as the input is not copied
-        first), checks the volume alone and, where cells step again (``any_active``, the stop test; a conditional
-        node inside a CUDA graph: a pass where none does launches nothing more, as the stop test set every step
-        to 0), measures their gradients. Then the linear step, the safeguard and the exact step (:meth:`exact_step`)."""
+        (the second from the input, ``from_input``, writing every frame's points), checks the volume alone and
+        measures the gradients of the cells that step again: none where no cell does (``any_active``, a
+        conditional node inside a CUDA graph; the stop test set every step to 0). Then :meth:`exact_step`."""
         F = schedule.F
         if first:
             schedule.measure(first)
