@@ -357,10 +357,11 @@ def test_a_pass_where_no_cell_steps_again_launches_nothing_more(device, schedule
             np.testing.assert_array_equal(out[True].points, out[False].points)
             np.testing.assert_array_equal(out[True].volume_after, out[False].volume_after)
             np.testing.assert_array_equal(out[True].float32_floor, out[False].float32_floor)
-        else:  # CUDA's float atomics add in no fixed order
+        else:  # CUDA's float atomics add in no fixed order (the serial scatter's gradients too): the steps differ
+            # by float32 rounding, the volumes they reach by the float32 volume's own
             moved = np.abs(out[False].points - press).max()
             np.testing.assert_allclose(out[True].points, out[False].points, atol=1e-6 * moved)
-            np.testing.assert_allclose(out[True].volume_after, out[False].volume_after, rtol=1e-9)
+            np.testing.assert_allclose(out[True].volume_after, out[False].volume_after, rtol=tol.float32_volume)
             np.testing.assert_allclose(out[True].float32_floor, out[False].float32_floor, rtol=1e-6)
         assert out[True].relative_error.max() <= 1e-6
         assert out[True].iterations.max() == (1 if method == "global" else 2)

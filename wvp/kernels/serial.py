@@ -2,8 +2,9 @@
 
 Warp runs CPU kernels one thread after another, so a 2-D ``[frames, slots]`` launch pays its per-thread
 set-up ~80 k times per frame and a gather recomputes every face normal three times. Here each thread walks
-a whole block (one shell, one frame), face normals are computed once and scattered (plain adds are safe:
-nothing runs concurrently), and the block's sums go out in one atomic. Same maths as the frame-major kernels
+a whole block (one shell, one frame), face normals are computed once and scattered (``wp.atomic_add``: a plain
+add on the CPU, where nothing runs concurrently; a real atomic where these kernels run on CUDA, whose blocks
+share the slots along their borders), and the block's sums go out in one atomic. Same maths as the frame-major kernels
 (``correction.measure``; every formula from :mod:`wvp.kernels.terms`): ``g_v = 1/6 Σ n_t``; volume = Σ cone volumes to the shell origin plus
 the caps ``1/3 (c_L - o)·A_L`` of open shells; the exact step's sums (``serial_cubic``); step ``u = t w g``,
 with ``w g`` stored by the measuring pass (``serial_vertex_sums``) for the cubic, the move and the caps.
@@ -84,9 +85,9 @@ def serial_scatter(
             # (a - o)·((b - a) × (c - a)) / 6 keeps the digits the stop test needs.
             nd = gradient(wp.cross(wp.vec3d(points[f, tri[1]] - pa), wp.vec3d(points[f, tri[2]] - pa)))
             n = wp.vec3(nd)
-            gradients[f, tri[0]] = gradients[f, tri[0]] + n
-            gradients[f, tri[1]] = gradients[f, tri[1]] + n
-            gradients[f, tri[2]] = gradients[f, tri[2]] + n
+            wp.atomic_add(gradients, f, tri[0], n)  # another block may hold the slot's other triangles
+            wp.atomic_add(gradients, f, tri[1], n)
+            wp.atomic_add(gradients, f, tri[2], n)
             acc += wp.dot(wp.vec3d(pa) - o, nd)
     wp.atomic_add(volume, f * shell_count + shell, acc)
 
