@@ -469,8 +469,14 @@ def test_interrupt_between_the_renames_keeps_the_pair(tmp_path, monkeypatch):
             signal.raise_signal(signal.SIGINT)  # its handler runs here, before replace_together records it
 
     monkeypatch.setattr(outputs.os, "replace", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        outputs.replace_together(moves)
+    # Python's own SIGINT handler, as in a terminal: pytest started as a background job inherits SIGINT
+    # ignored, and signals_held rightly delivers the held signal to the handler it found
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            outputs.replace_together(moves)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert [f.read_text() for f in finals] == ["new o.wvp.usdc", "new o.usda"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o.usda", "o.wvp.usdc"]
 
