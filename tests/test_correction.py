@@ -368,6 +368,37 @@ def test_a_pass_where_no_cell_steps_again_launches_nothing_more(device, schedule
         assert launches[(early_exit, True)] < launches[(early_exit, False)]
 
 
+@pytest.mark.parametrize("schedule", ["split", "vertex"])
+def test_a_replayed_graph_of_fixed_passes_reports_the_volume_of_its_points(device, schedule):
+    """``correct_slots`` with fixed passes (no early exit), captured as a CUDA graph and replayed twice (as
+    ``wvp bench kernels`` times it): the volumes it reports are those of the points it returns (a float64
+    NumPy volume of them, within each frame's float32 floor), as a plain call's are. Issue 12's first device runs
+    printed a relative error of 2.3 for such a replay of the split schedule. CUDA only (graphs)."""
+    import warp as wp
+
+    from wvp import VolumeCorrector
+
+    if not device.startswith("cuda"):
+        pytest.skip("CUDA graphs")
+    pts, counts, idx = capped_cylinder(32, 100)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=64, angle=np.pi / 2, width=2.0, pivot="axis").astype(np.float32)
+    settings = wvp.CorrectionSettings(iterations=3, tolerance=0.0)
+    vc = VolumeCorrector(topo, pts, settings=settings, device=device, max_frames=len(frames), schedule=schedule,
+                         early_exit=False)
+    x = vc.upload(frames)
+    vc.correct_slots(x, frames=len(frames))  # load the modules before the capture
+    with wp.ScopedCapture(device=device) as capture:
+        out = vc.correct_slots(x, frames=len(frames))
+    for _ in range(2):
+        wp.capture_launch(capture.graph)
+    _, after, _ = vc.results(len(frames))
+    points = vc.download(out, len(frames))[:, vc.dt.slot_of_point]
+    volume = numpy_triangle_volumes(points[:, topo.weld_representative], topo.triangles).sum(axis=1)
+    np.testing.assert_array_less(np.abs(after[:, 0] - volume), vc.floors(len(frames))[:, 0] * np.abs(volume))
+    assert np.abs(after[:, 0] - vc.target_volume[0]).max() / abs(vc.target_volume[0]) <= tol.volume
+
+
 @pytest.mark.parametrize("method", ["global", "deformation"])
 @pytest.mark.parametrize("shell", ["closed", "open"])
 def test_early_exit_matches_fixed_passes(device, method, shell):
