@@ -222,3 +222,21 @@ def test_weld_broad_phase_never_misses_a_pair(seed):
     spread, _, _ = capped_cylinder(32, 10)
     assert not _may_have_close_pairs(spread, 1e-6 * 10.0)
     assert _may_have_close_pairs(np.r_[spread, spread[5:6]], 1e-6)
+
+
+def test_bounding_box_by_columns_matches_numpy():
+    """``mesh.bounding_box`` / ``bounding_diagonal`` (one column at a time) against NumPy's ``min(axis=0)``,
+    for all rows, an index array and a boolean mask; None / 0.0 for no row."""
+    from wvp.mesh import bounding_box, bounding_diagonal
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(1000, 3)) * [1.0, 10.0, 0.1] + [5.0, -2.0, 0.0]
+    index = rng.choice(1000, 37, replace=False)
+    mask = rng.random(1000) < 0.2
+    for rows, ref in ((None, points), (index, points[index]), (mask, points[mask])):
+        lo, hi = bounding_box(points, rows)
+        np.testing.assert_array_equal(lo, ref.min(axis=0))
+        np.testing.assert_array_equal(hi, ref.max(axis=0))
+        assert bounding_diagonal(points, rows) == float(np.linalg.norm(ref.max(axis=0) - ref.min(axis=0)))
+    assert bounding_box(points, np.zeros(1000, dtype=bool)) is None
+    assert bounding_diagonal(points[:0]) == 0.0

@@ -14,7 +14,7 @@ import warp as wp
 
 from .kernels import deformation as dk
 from .kernels import volume as vk
-from .mesh import Topology
+from .mesh import Topology, bounding_diagonal
 from .runtime import init_warp
 from .slots import BlockLayout, block_layout
 from .tolerances import BLOCK_DIM, tol
@@ -152,11 +152,11 @@ class DeviceTopology:
 def shell_centroids(topo: Topology, frame: np.ndarray) -> np.ndarray:
     """float64 [shells, 3]: the mean position of each shell's welded vertices in one frame [point_count, 3]
     (the shell origins ``o`` of the volume terms)."""
-    welded = np.asarray(frame, dtype=np.float64)[topo.weld_representative]
     used = topo.shell_of_vertex >= 0
-    sums = np.zeros((topo.shell_count, 3))
-    np.add.at(sums, topo.shell_of_vertex[used], welded[used])
-    counts = np.bincount(topo.shell_of_vertex[used], minlength=topo.shell_count)
+    shell = topo.shell_of_vertex[used]
+    points = np.asarray(frame, dtype=np.float64)[topo.weld_representative[used]]
+    sums = np.stack([np.bincount(shell, weights=points[:, k], minlength=topo.shell_count) for k in range(3)], axis=1)
+    counts = np.bincount(shell, minlength=topo.shell_count)
     return sums / counts[:, None]
 
 
@@ -224,8 +224,7 @@ def deformation_gradients(reference_points, points, topo: Topology, *, device=No
 
 def min_triangle_area(topo: Topology, reference: np.ndarray) -> float:
     """Doubled-area threshold under which a reference triangle counts as degenerate."""
-    used = reference[topo.weld_representative]
-    diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0))) or 1.0
+    diag = bounding_diagonal(reference, topo.weld_representative) or 1.0
     return float(tol.degenerate_area * diag * diag)
 
 

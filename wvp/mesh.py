@@ -56,6 +56,22 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 _CELL_LIMIT = (1 << 21) - 3
 
 
+def bounding_box(points: np.ndarray, rows=None) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lo, hi)``, float64 [3]: the axis-aligned bounds of ``points`` [N, 3] (of its ``rows`` when given:
+    an index or boolean array), reduced one column at a time (NumPy's ``min(axis=0)`` over an [N, 3] array is
+    an order of magnitude slower); None when there is no row."""
+    cols = [points[:, k] if rows is None else points[rows, k] for k in range(3)]
+    if cols[0].size == 0:
+        return None
+    return np.array([float(c.min()) for c in cols]), np.array([float(c.max()) for c in cols])
+
+
+def bounding_diagonal(points: np.ndarray, rows=None) -> float:
+    """The length of the diagonal of :func:`bounding_box`; 0.0 when there is no row."""
+    box = bounding_box(points, rows)
+    return 0.0 if box is None else float(np.linalg.norm(box[1] - box[0]))
+
+
 def _may_have_close_pairs(points: np.ndarray, tolerance: float) -> bool:
     """False only when no two of ``points`` [N, 3] lie within ``tolerance`` of each other: two such points
     share a cell of size ``tolerance`` or lie in neighbouring ones, so every point alone in its cell with
@@ -210,8 +226,7 @@ class Topology:
         if weld_points is not None:
             if not np.all(np.isfinite(weld_points[used])):
                 raise ValueError("weld_points contain NaN or Inf")
-            lo, hi = weld_points[used].min(axis=0), weld_points[used].max(axis=0)
-            diag = float(np.linalg.norm(hi - lo)) or 1.0
+            diag = bounding_diagonal(weld_points, used) or 1.0
             rep = _weld_map(weld_points, used, tol.weld * diag)
         else:
             rep = np.arange(point_count, dtype=np.int64)

@@ -23,7 +23,7 @@ from ..kernels import normals as nk
 from ..kernels import serial as sk
 from ..kernels import vertex_major as vm
 from ..kernels import volume as vk
-from ..mesh import Topology
+from ..mesh import Topology, bounding_diagonal
 from ..tolerances import BLOCK_DIM, tol
 from .schedules import SCHEDULES, FrameMajor, Paper, Serial, _check_capacity, default_schedule
 from .settings import CorrectionSettings
@@ -110,12 +110,11 @@ class CorrectionResult:
         return np.abs(self.cluster_volume_after - self.cluster_assigned_volume) / shell
 
 
-def check_encloses_volume(volumes, points) -> None:
+def check_encloses_volume(volumes, points, rows=None) -> None:
     """Raise ValueError when a shell's rest volume is at most ``tol.flat_volume × (bounding-box diagonal)³``
-    of ``points`` [N, 3]: a ground plane or a card encloses nothing to preserve."""
+    of ``points`` [N, 3] (its ``rows`` when given): a ground plane or a card encloses nothing to preserve."""
     volumes = np.asarray(volumes, dtype=np.float64).reshape(-1)
-    points = np.asarray(points, dtype=np.float64)
-    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
+    diag = bounding_diagonal(np.asarray(points, dtype=np.float64), rows)
     flat = np.flatnonzero(np.abs(volumes) <= tol.flat_volume * diag**3)
     if diag == 0.0 or flat.size:
         shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
@@ -127,9 +126,12 @@ def check_encloses_volume(volumes, points) -> None:
 
 def count_degenerate(topo: Topology, reference: np.ndarray, min_area: float) -> int:
     """Real triangles of ``reference`` [point_count, 3] whose doubled area is at most ``min_area``."""
-    ref = np.asarray(reference, dtype=np.float64)[topo.weld_representative]
-    a, b, c = (ref[topo.triangles[:, k]] for k in range(3))
-    return int(np.count_nonzero(np.linalg.norm(np.cross(b - a, c - a), axis=1) <= min_area))
+    cols = np.asarray(reference, dtype=np.float64)[topo.weld_representative].T  # by coordinate: 1-D gathers
+    tri = topo.triangles.T
+    e1 = [cols[k][tri[1]] - cols[k][tri[0]] for k in range(3)]
+    e2 = [cols[k][tri[2]] - cols[k][tri[0]] for k in range(3)]
+    nx, ny, nz = (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
+    return int(np.count_nonzero(np.sqrt(nx * nx + ny * ny + nz * nz) <= min_area))
 
 
 def mask_weights(mask, point_count: int) -> np.ndarray | None:
@@ -377,7 +379,7 @@ class VolumeCorrector(_ChunkIO):
         self.origin = wp.array(dt.shell_centroids(rest), dtype=wp.vec3d, device=device)
         form = vk.FORM_PRISM if s.mode == "paper" else vk.FORM_CONE
         self.target_volume = dt.shell_volumes(self.rest_slots, self.origin, form=form)[0]
-        check_encloses_volume(self.target_volume, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
+        check_encloses_volume(self.target_volume, rest, topo.shell_of_vertex[topo.weld_map] >= 0)
         self.target = wp.array(self.target_volume, dtype=wp.float64, device=device)
         self.min_area = min_triangle_area(topo, rest)
         #: the DG kernels' measure and weighting codes (deformation method)

@@ -282,7 +282,7 @@ def correct_points(points, topo, *, settings: CorrectionSettings | None = None, 
     fc = int(max(1, min(frames, chunk_frames)))
     run = _Chunked(be, topo, layout, settings, chunk=fc, origin=origin, mask=mask_welded, reference=reference)
     target = run.rest_volumes(to_slots(rest[rep][None], layout))
-    check_encloses_volume(target, rest[topo.shell_of_vertex[topo.weld_map] >= 0])
+    check_encloses_volume(target, rest, topo.shell_of_vertex[topo.weld_map] >= 0)
     timings = {"upload": 0.0, "setup": 0.0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(pts)
     before, after = np.empty((frames, topo.shell_count)), np.empty((frames, topo.shell_count))

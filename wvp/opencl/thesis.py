@@ -15,6 +15,7 @@ import numpy as np
 from ..core.corrector import CorrectionResult
 from ..core.settings import CorrectionSettings
 from ..geometry import as_frames
+from ..mesh import bounding_diagonal
 from ..tolerances import tol
 from .runtime import get_backend, pyopencl
 
@@ -34,7 +35,7 @@ def _host_dg_weights(reference: np.ndarray, frame: np.ndarray, topo) -> np.ndarr
 
     v_ref, area2 = frames_of(reference.astype(np.float32))
     v_def, _ = frames_of(frame.astype(np.float32))
-    diag = float(np.linalg.norm(reference.max(axis=0) - reference.min(axis=0))) or 1.0
+    diag = bounding_diagonal(reference) or 1.0
     ok = area2 > tol.degenerate_area * diag * diag
     # V^-1 by rows (e2 x e3, e3 x e1, e1 x e2) / det, no LAPACK (its idle threads slow the OpenCL runtime)
     e1, e2, e3 = v_ref[:, :, 0], v_ref[:, :, 1], v_ref[:, :, 2]
