@@ -240,3 +240,22 @@ def test_bounding_box_by_columns_matches_numpy():
         assert bounding_diagonal(points, rows) == float(np.linalg.norm(ref.max(axis=0) - ref.min(axis=0)))
     assert bounding_box(points, np.zeros(1000, dtype=bool)) is None
     assert bounding_diagonal(points[:0]) == 0.0
+
+
+def test_doubled_areas_are_numpys_cross_product_norms():
+    """``mesh.doubled_areas`` (a coordinate at a time) gives the same floats as ``np.linalg.norm(np.cross(…))``,
+    on a jittered cylinder at three scales, collapsed triangles included (0)."""
+    from wvp.mesh import doubled_areas
+
+    pts, counts, idx = capped_cylinder(16, 12)
+    topo = wvp.Topology.from_faces(counts, idx)
+    tri = topo.triangles
+    rng = np.random.default_rng(4)
+    for scale in (1e-3, 1.0, 1e3):
+        welded = ((pts + rng.normal(size=pts.shape) * 0.01) * scale + 3.0)[topo.weld_representative]
+        welded[tri[0]] = welded[tri[0, 0]]  # one triangle collapsed to a point
+        want = np.linalg.norm(np.cross(welded[tri[:, 1]] - welded[tri[:, 0]], welded[tri[:, 2]] - welded[tri[:, 0]]),
+                              axis=1)
+        got = doubled_areas(tri, welded)
+        np.testing.assert_array_equal(got, want)
+        assert got[0] == 0.0

@@ -72,6 +72,17 @@ def bounding_diagonal(points: np.ndarray, rows=None) -> float:
     return 0.0 if box is None else float(np.linalg.norm(box[1] - box[0]))
 
 
+def doubled_areas(triangles: np.ndarray, welded: np.ndarray) -> np.ndarray:
+    """float64 [T]: ``|(b − a) × (c − a)|`` of each triangle (int [T, 3] into ``welded`` [vertex_count, 3]),
+    formed a coordinate at a time (1-D gathers; the same floats as ``np.linalg.norm(np.cross(…), axis=1)``)."""
+    cols = np.asarray(welded, dtype=np.float64).T
+    tri = np.asarray(triangles).T
+    e1 = [cols[k][tri[1]] - cols[k][tri[0]] for k in range(3)]
+    e2 = [cols[k][tri[2]] - cols[k][tri[0]] for k in range(3)]
+    nx, ny, nz = (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
+    return np.sqrt(nx * nx + ny * ny + nz * nz)
+
+
 def _may_have_close_pairs(points: np.ndarray, tolerance: float) -> bool:
     """False only when no two of ``points`` [N, 3] lie within ``tolerance`` of each other: two such points
     share a cell of size ``tolerance`` or lie in neighbouring ones, so every point alone in its cell with

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..mesh import Topology
+from ..mesh import Topology, doubled_areas
 from .vrg import (
     DEFAULT_ERR,
     DEFAULT_MAX_ROUNDS,
@@ -100,9 +100,7 @@ def _capped_responses(topo: Topology, reference_points, labels: np.ndarray, cand
     from .volumes import cluster_loops, cluster_volumes
 
     welded = _welded_reference(topo, reference_points)
-    tri = topo.triangles
-    double_area = np.linalg.norm(np.cross(welded[tri[:, 1]] - welded[tri[:, 0]], welded[tri[:, 2]] - welded[tri[:, 0]]),
-                                 axis=1)
+    double_area = doubled_areas(topo.triangles, welded)
     x = welded[topo.weld_map]
     push = vertex_normals(x, topo)[0][0].astype(np.float64)[topo.weld_map]
     out = np.zeros(len(candidates))

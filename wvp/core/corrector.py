@@ -23,7 +23,7 @@ from ..kernels import normals as nk
 from ..kernels import serial as sk
 from ..kernels import vertex_major as vm
 from ..kernels import volume as vk
-from ..mesh import Topology, bounding_diagonal
+from ..mesh import Topology, bounding_diagonal, doubled_areas
 from ..tolerances import BLOCK_DIM, tol
 from .schedules import SCHEDULES, FrameMajor, Paper, Serial, _check_capacity, default_schedule
 from .settings import CorrectionSettings
@@ -114,7 +114,7 @@ def check_encloses_volume(volumes, points, rows=None) -> None:
     """Raise ValueError when a shell's rest volume is at most ``tol.flat_volume × (bounding-box diagonal)³``
     of ``points`` [N, 3] (its ``rows`` when given): a ground plane or a card encloses nothing to preserve."""
     volumes = np.asarray(volumes, dtype=np.float64).reshape(-1)
-    diag = bounding_diagonal(np.asarray(points, dtype=np.float64), rows)
+    diag = bounding_diagonal(np.asarray(points), rows)
     flat = np.flatnonzero(np.abs(volumes) <= tol.flat_volume * diag**3)
     if diag == 0.0 or flat.size:
         shells = ", ".join(f"{int(s)} ({volumes[s]:.3g})" for s in flat[:5])
@@ -126,12 +126,8 @@ def check_encloses_volume(volumes, points, rows=None) -> None:
 
 def count_degenerate(topo: Topology, reference: np.ndarray, min_area: float) -> int:
     """Real triangles of ``reference`` [point_count, 3] whose doubled area is at most ``min_area``."""
-    cols = np.asarray(reference, dtype=np.float64)[topo.weld_representative].T  # by coordinate: 1-D gathers
-    tri = topo.triangles.T
-    e1 = [cols[k][tri[1]] - cols[k][tri[0]] for k in range(3)]
-    e2 = [cols[k][tri[2]] - cols[k][tri[0]] for k in range(3)]
-    nx, ny, nz = (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
-    return int(np.count_nonzero(np.sqrt(nx * nx + ny * ny + nz * nz) <= min_area))
+    welded = np.asarray(reference, dtype=np.float64)[topo.weld_representative]
+    return int(np.count_nonzero(doubled_areas(topo.triangles, welded) <= min_area))
 
 
 def mask_weights(mask, point_count: int) -> np.ndarray | None:

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..core.corrector import check_encloses_volume as _check_shell_volumes
 from ..geometry import signed_volume
-from ..mesh import Topology
+from ..mesh import Topology, doubled_areas
 from ..tolerances import tol
 
 
@@ -208,9 +208,7 @@ def _mesh_topology(src, *, weld, strict, rest_points=None):
 def float32_floor(rest_points, topo, *, max_abs_coordinate: float) -> np.ndarray:
     """Per shell, the relative volume error float32 positions can resolve:
     ``tol.float32_floor × max|p| × area / |volume|`` (float64 [shells]; see :class:`wvp.tolerances.Tolerances`)."""
-    rest = np.asarray(rest_points, dtype=np.float64)[topo.weld_representative]
-    a, b, c = (rest[topo.triangles[:, k]] for k in range(3))
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    area = 0.5 * doubled_areas(topo.triangles, np.asarray(rest_points, dtype=np.float64)[topo.weld_representative])
     shell_area = np.bincount(topo.shell_of_triangle, weights=area, minlength=topo.shell_count)
     volume = np.abs(np.asarray(signed_volume(np.asarray(rest_points, dtype=np.float64), topo)).reshape(-1))
     with np.errstate(divide="ignore", invalid="ignore"):
