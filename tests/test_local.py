@@ -876,22 +876,28 @@ def test_cooperative_joint_solve_matches_the_serial_one(elbow):
     np.testing.assert_allclose(tiled.cluster_volume_after, serial.cluster_volume_after, rtol=1e-9)
     assert tiled.relative_error.max() <= tol.volume and tiled.iterations.max() > 1
 
-    k, F = 5, 4
-    rng = np.random.default_rng(11)
-    A = rng.normal(size=(F, k, k))
-    A[3, 2] = 0.0  # frame 3 singular
-    b = rng.normal(size=(F, 2, k))
-    jac = wp.array(np.ascontiguousarray(A.reshape(F, k * k).T), dtype=wp.float64, device="cpu")
-    rhs = wp.array(np.ascontiguousarray(b.reshape(F, 2 * k).T), dtype=wp.float64, device="cpu")
-    solved = wp.zeros(F, dtype=wp.int32, device="cpu")
-    threads = csk.SOLVE_TILE_THREADS
-    wp.launch(csk.tile_joint_solve(k), dim=(F, threads), inputs=[jac, wp.ones(F, dtype=wp.int32, device="cpu"),
-              wp.zeros(1, dtype=wp.int32, device="cpu"), 0], outputs=[rhs, solved], block_dim=threads, device="cpu")
-    x = rhs.numpy().T.reshape(F, 2, k)
-    np.testing.assert_array_equal(solved.numpy(), [1, 1, 1, 0])
-    for f in range(3):
-        np.testing.assert_allclose(x[f], np.linalg.solve(A[f], b[f].T).T, rtol=1e-10, atol=1e-12)
-    np.testing.assert_array_equal(x[3], b[3])
+    for k in (5, 64):  # 64: beyond the 48 KB a CUDA block has without opting in to more shared memory
+        F = 4
+        rng = np.random.default_rng(11)
+        A = rng.normal(size=(F, k, k)) + np.eye(k) * np.sqrt(k)
+        A[3, 2] = 0.0  # frame 3 singular
+        b = rng.normal(size=(F, 2, k))
+        jac = wp.array(np.ascontiguousarray(A.reshape(F, k * k).T), dtype=wp.float64, device="cpu")
+        rhs = wp.array(np.ascontiguousarray(b.reshape(F, 2 * k).T), dtype=wp.float64, device="cpu")
+        solved = wp.zeros(F, dtype=wp.int32, device="cpu")
+        threads = csk.SOLVE_TILE_THREADS
+        wp.launch(csk.tile_joint_solve(k), dim=(F, threads), inputs=[jac, wp.ones(F, dtype=wp.int32, device="cpu"),
+                  wp.zeros(1, dtype=wp.int32, device="cpu"), 0], outputs=[rhs, solved], block_dim=threads,
+                  device="cpu")
+        x = rhs.numpy().T.reshape(F, 2, k)
+        np.testing.assert_array_equal(solved.numpy(), [1, 1, 1, 0])
+        for f in range(3):
+            np.testing.assert_allclose(x[f], np.linalg.solve(A[f], b[f].T).T, rtol=1e-10, atol=1e-12)
+        np.testing.assert_array_equal(x[3], b[3])
+    assert csk.tile_solve_fits(120, "cpu")
+    # 227 KB a block (an H100 or H200's opt-in): up to 119 clusters; 48 KB (no opt-in): up to 48
+    assert csk.tile_solve_bytes(119) <= 227 * 1024 < csk.tile_solve_bytes(120)
+    assert csk.tile_solve_bytes(48) <= 48 * 1024 < csk.tile_solve_bytes(55)
 
 
 @pytest.mark.parametrize("solver", ["joint", "cluster"])

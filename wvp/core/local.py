@@ -261,7 +261,7 @@ class Local(Schedule):
         self.rhs = z(2 * F * k)
         # CUDA's joint solve: a block per frame (csk.tile_joint_solve) between solve_frames' two stages
         self.tile_solve = (self.tiled and self.joint and not self.paper and csk.HAS_TILE_LU
-                           and k <= csk.TILE_SOLVE_MAX_CLUSTERS)
+                           and csk.tile_solve_fits(k, dev))
         self.solved, self.diagonal = z(F, wp.int32), z(F * k)
         self.shell_sums = z(3 * F * shells)
         self.error, self.previous_error, self.damping, self.radius = z(F), z(F), z(F), z(F)

@@ -583,10 +583,25 @@ def tile_joint_solve(k: int):
 
 #: Threads a frame of :func:`tile_joint_solve` (two warps).
 SOLVE_TILE_THREADS = 64
-#: The most clusters :func:`tile_joint_solve` takes: a frame's ``J`` and its factors (``k×k`` float64 each) sit in
-#: one block's shared memory, 2·48²·8 B = 36 KB, within the 48 KB a CUDA block has without opting in to more.
-#: Beyond it the joint solve stays one thread a frame (only k = 32 is measured on a GPU).
-TILE_SOLVE_MAX_CLUSTERS = 48
+#: Shared memory :func:`tile_solve_fits` leaves beside a frame's two ``k×k`` float64 tiles (the pivots, ``info``
+#: and the tiles' alignment).
+TILE_SOLVE_SLACK = 2048
+
+
+def tile_solve_fits(k: int, device) -> bool:
+    """Whether :func:`tile_joint_solve` for ``k`` clusters fits one block on ``device``: a frame's ``J`` and its
+    LU factors (``k×k`` float64 each, ``16 k²`` bytes) plus :data:`TILE_SOLVE_SLACK` within the device's opt-in
+    shared memory per block, which Warp configures for the kernel (227 KB on an H100 or H200: up to k = 119;
+    48 KB without the opt-in). Always True on the CPU, whose tiles live in ordinary memory. Where it is False the
+    joint solve stays one thread a frame."""
+    dev = wp.get_device(device)
+    return not dev.is_cuda or tile_solve_bytes(k) <= dev.max_shared_memory_per_block
+
+
+def tile_solve_bytes(k: int) -> int:
+    """Shared memory a block of :func:`tile_joint_solve` is allowed for ``k`` clusters (bytes): ``J`` and its
+    factors, the pivots and :data:`TILE_SOLVE_SLACK`."""
+    return 16 * k * k + 4 * k + TILE_SOLVE_SLACK
 
 
 def _tile_joint_solve(K: int):
