@@ -259,3 +259,17 @@ def test_doubled_areas_are_numpys_cross_product_norms():
         got = doubled_areas(tri, welded)
         np.testing.assert_array_equal(got, want)
         assert got[0] == 0.0
+
+
+def test_mean_edge_length_is_numpys_norm_mean():
+    """``mesh.mean_edge_length`` (a coordinate at a time, welded) gives the float of NumPy's norm over the
+    [E, 3] edge vectors, float32 and float64 points; 1.0 where every point coincides."""
+    from wvp.mesh import mean_edge_length
+
+    pts, counts, idx = capped_cylinder(16, 12)
+    topo = wvp.Topology.from_faces(counts, idx)
+    rng = np.random.default_rng(5)
+    for points in (pts * 7.0 + rng.normal(size=pts.shape) * 0.01, (pts * 1e-3).astype(np.float32)):
+        ends = points[topo.weld_representative[topo.edges]].astype(np.float64)
+        assert mean_edge_length(topo, points) == float(np.mean(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)))
+    assert mean_edge_length(topo, np.zeros_like(pts)) == 1.0

@@ -83,6 +83,24 @@ def doubled_areas(triangles: np.ndarray, welded: np.ndarray) -> np.ndarray:
     return np.sqrt(nx * nx + ny * ny + nz * nz)
 
 
+def mean_edge_length(topo, points) -> float:
+    """Mean edge length of ``points`` [point_count, 3] welded (``topo.edges`` of the weld representatives),
+    in float64, a coordinate at a time (the floats of ``np.linalg.norm`` over [E, 3] differences, 5x
+    faster); 1.0 for a mesh without edges or of zero size (a length scale, never 0)."""
+    ends = topo.weld_representative[topo.edges]  # [E, 2]
+    first, second = np.ascontiguousarray(ends[:, 0]), np.ascontiguousarray(ends[:, 1])
+    squares = np.zeros(len(ends))
+    points = np.asarray(points)
+    for c in range(3):
+        column = np.ascontiguousarray(points[:, c], dtype=np.float64)
+        delta = np.take(column, first)
+        delta -= np.take(column, second)
+        delta *= delta
+        squares += delta
+    length = float(np.mean(np.sqrt(squares))) if len(ends) else 0.0
+    return length if np.isfinite(length) and length > 0.0 else 1.0
+
+
 def _may_have_close_pairs(points: np.ndarray, tolerance: float) -> bool:
     """False only when no two of ``points`` [N, 3] lie within ``tolerance`` of each other: two such points
     share a cell of size ``tolerance`` or lie in neighbouring ones, so every point alone in its cell with

@@ -199,10 +199,13 @@ class _ChunkIO:
                 shape = (self.schedule.capacity * dt.slot_count,)
             self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
         raw = self._io[0][:n]
-        if dev.startswith("cuda"):
-            if self._pinned is None:  # page-locked staging (pageable copies are several times slower)
-                self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
-                                              pinned=True) for _ in range(2))
+        if self._pinned is None and self._staged and dev.startswith("cuda"):
+            # page-locked staging from the second chunk on: its copies are several times faster than pageable
+            # ones, but allocating it costs more than one chunk's pageable copies (a one-chunk call keeps them)
+            self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
+                                          pinned=True) for _ in range(2))
+        self._staged += 1
+        if self._pinned is not None:
             np.copyto(self._pinned[0].numpy()[:n], frames)
             wp.copy(raw, self._pinned[0][:n])
         else:
@@ -250,11 +253,13 @@ class _ChunkIO:
         timings["iterate"] = time.perf_counter() - t
         t = time.perf_counter()
         fixed = self._io[2][:n]
-        if dev.startswith("cuda"):
+        if self._pinned is not None:
             wp.copy(self._pinned[1][:n], fixed)
             wp.synchronize_device(dev)
             fixed = self._pinned[1][:n]
-        points = fixed.numpy().copy()  # a copy: the buffer is reused by the next chunk (a view on the CPU)
+        points = fixed.numpy()
+        if fixed.device.is_cpu:  # a view of the buffer (CPU or page-locked), which the next chunk reuses
+            points = points.copy()
         before, after, iterations = self.results(n)
         floor = self.floors(n)
         timings["download"] = time.perf_counter() - t
@@ -426,7 +431,8 @@ class VolumeCorrector(_ChunkIO):
         self.pass_index = z(1, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
-        self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count]
+        self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count], from chunk 2 on
+        self._staged = 0  # chunks correct() has staged
 
     # -- the loop ----------------------------------------------------------------------------------------
 

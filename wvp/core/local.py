@@ -36,8 +36,9 @@ from .. import cluster as cl
 from ..kernels import cluster as clk
 from ..kernels import cluster_blocks as cbk
 from ..kernels import cluster_solve as csk
+from ..mesh import mean_edge_length
 from ..tolerances import BLOCK_DIM, tol
-from .schedules import Schedule, _contiguous, _mean_edge_length
+from .schedules import Schedule, _contiguous
 
 #: No vertex moves more than this many mean rest edge lengths in one pass of a cluster step (the trust region:
 #: each vertex's move clipped to it, ``clk.apply_step``; in wvp mode, once a clipped step raised a frame's
@@ -226,7 +227,7 @@ class Local(Schedule):
             loops = [(c, loop) for c, mine in enumerate(per) for loop in mine]
             self.cluster_loops = _Loops([slot_of_vertex[np.asarray(loop, dtype=np.int64)] for _, loop in loops],
                                         [c for c, _ in loops], self.cluster_origin, F, dev)
-        self.step_cap = STEP_CAP_EDGES * _mean_edge_length(topo, np.asarray(rest, dtype=np.float64))
+        self.step_cap = STEP_CAP_EDGES * mean_edge_length(topo, rest)
         self.influence = s.influence
         if s.influence in ("paper", "falloff"):
             offsets, cand, weight = cl.influence_weights(

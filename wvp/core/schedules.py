@@ -19,7 +19,6 @@ step's float16 directions to 1e-3 of the largest move):
 
 from __future__ import annotations
 
-import numpy as np
 import warp as wp
 
 from ..kernels import correction as ck
@@ -325,11 +324,3 @@ def _contiguous(x: wp.array, layout: str) -> wp.array:
     if not x.is_contiguous:
         raise ValueError(f"x must be a contiguous {layout} array (got strides {x.strides})")
     return x
-
-
-def _mean_edge_length(topo, rest: np.ndarray) -> float:
-    """Mean edge length of the welded rest pose (1.0 for a mesh without edges or of zero size): the scale of
-    the vertex-major schedule's float16 step directions and radii."""
-    ends = rest[topo.weld_representative[topo.edges]].astype(np.float64)  # [E, 2, 3]
-    length = float(np.mean(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1))) if len(ends) else 0.0
-    return length if np.isfinite(length) and length > 0.0 else 1.0

@@ -15,8 +15,9 @@ import numpy as np
 import warp as wp
 
 from ..kernels import vertex_major as vm
+from ..mesh import mean_edge_length
 from ..tolerances import tol
-from .schedules import Schedule, _check_capacity, _contiguous, _mean_edge_length, _zeros
+from .schedules import Schedule, _check_capacity, _contiguous, _zeros
 
 
 class VertexMajor(Schedule):
@@ -39,7 +40,7 @@ class VertexMajor(Schedule):
         self.p_a = _zeros(F * S, wp.vec3, dev)  # flat, viewed as [slots, padded frames] per chunk
         self.g_a = _zeros(F * S, wp.vec3h, dev)
         self.factor = wp.full(F * S, 1.0, dtype=wp.float32, device=dev)  # flip_factors' per-vertex minimum
-        self.length_scale = _mean_edge_length(vc.topo, rest)
+        self.length_scale = mean_edge_length(vc.topo, rest)  # the scale of the float16 directions and radii
         deformation = vc.settings.method == "deformation"
         self.weight_vm = _zeros(F * S, wp.float32, dev) if deformation else None
         # against a fixed reference the DG kernels are vertex-major; pose to pose they are the frame-major ones
