@@ -495,3 +495,31 @@ def test_paper_mode_resolves_the_solver_it_runs():
     assert wvp.CorrectionSettings(method="local", mode="paper", solver="joint").solver == "cluster"
     assert wvp.CorrectionSettings(method="local", solver="joint").solver == "joint"
     assert wvp.CorrectionSettings(method="local", solver="cluster").solver == "cluster"
+
+
+def test_one_chunk_correctors_skip_pinned_staging_and_graphs(monkeypatch):
+    """``correct_points`` builds its correctors with page-locked staging and a CUDA graph only where a
+    corrector runs more than one chunk (both cost more to set up than one chunk saves); the results do not
+    depend on it."""
+    from wvp import dispatch
+
+    pts, counts, idx = capped_cylinder(8, 6)
+    topo = wvp.Topology.from_faces(counts, idx)
+    frames = lbs_bend(pts, frames=6).astype(np.float32)
+    seen = []
+    real = dispatch.VolumeCorrector
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs["pinned"], kwargs["cuda_graph"]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(dispatch, "VolumeCorrector", spy)
+    one = wvp.correct_points(frames, topo, threads=1)
+    assert seen == [(False, False)]
+    seen.clear()
+    many = wvp.correct_points(frames, topo, threads=1, chunk_frames=2)
+    assert seen == [(True, True)]
+    seen.clear()
+    wvp.correct_points(frames, topo, threads=3, chunk_frames=2)  # three workers, a chunk each
+    assert seen == [(False, False)] * 3
+    np.testing.assert_array_equal(one.points, many.points)

@@ -90,8 +90,11 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
 
         clusters = shot_clusters(topo, ref_points if ref_points is not None else rest, frames, settings=settings,
                                  device=dev)
+    # a corrector that runs one chunk skips what pays off only over several: page-locked staging and a CUDA graph
+    repeated = len(starts) > workers
     correctors = [VolumeCorrector(topo, rest, settings=settings, reference_points=ref_points, mask=mask,
-                                  device=dev, max_frames=chunk, clusters=clusters) for _ in range(workers)]
+                                  device=dev, max_frames=chunk, clusters=clusters, pinned=repeated,
+                                  cuda_graph=repeated) for _ in range(workers)]
     timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(frames)
     before = np.empty((F, topo.shell_count))

@@ -142,9 +142,9 @@ def mask_weights(mask, point_count: int) -> np.ndarray | None:
 
 class _ChunkIO:
     """The input-order side of :class:`VolumeCorrector`: host data in and out of its slot layout, a chunk
-    staged (page-locked on CUDA), gathered into slots, corrected, scattered back, and the CUDA graph of a
+    staged (page-locked on CUDA with ``pinned``), gathered into slots, corrected, scattered back, and the CUDA graph of a
     chunk size. Expects the corrector's ``dt``, ``topo``, ``schedule``, ``device``, ``max_frames``,
-    ``settings``, ``cuda_graph`` and result buffers."""
+    ``settings``, ``cuda_graph``, ``pinned`` and result buffers."""
 
     def upload(self, frames) -> wp.array:
         """[F, point_count, 3] frames -> the device array :meth:`correct_slots` takes: vec3 [F, slots], or
@@ -199,12 +199,9 @@ class _ChunkIO:
                 shape = (self.schedule.capacity * dt.slot_count,)
             self._io = (raw, wp.empty(shape, dtype=wp.vec3, device=dev), wp.empty_like(raw))
         raw = self._io[0][:n]
-        if self._pinned is None and self._staged and dev.startswith("cuda"):
-            # page-locked staging from the second chunk on: its copies are several times faster than pageable
-            # ones, but allocating it costs more than one chunk's pageable copies (a one-chunk call keeps them)
+        if self._pinned is None and self.pinned and dev.startswith("cuda"):
             self._pinned = tuple(wp.empty((self.max_frames, topo.point_count), dtype=wp.vec3, device="cpu",
                                           pinned=True) for _ in range(2))
-        self._staged += 1
         if self._pinned is not None:
             np.copyto(self._pinned[0].numpy()[:n], frames)
             wp.copy(raw, self._pinned[0][:n])
@@ -302,6 +299,7 @@ class VolumeCorrector(_ChunkIO):
             scatter) instead of many launches and read-backs (what keeps the host thread from stalling behind
             USD reader and writer threads). With ``early_exit`` it needs conditional graph nodes (CUDA 12.4+;
             otherwise no graph is used).
+        pinned: on CUDA, stage chunks page-locked (faster copies, but the allocation outweighs one chunk's).
         clusters: the mesh's :class:`wvp.cluster.Clusters` for ``method="local"`` (computed once per mesh,
             e.g. :func:`wvp.cluster.shot_clusters`, and shared by every corrector and chunk); its own
             schedule (:class:`wvp.core.local.Local`) replaces ``schedule``.
@@ -312,8 +310,8 @@ class VolumeCorrector(_ChunkIO):
 
     def __init__(self, topo: Topology, rest_points, *, settings: CorrectionSettings | None = None,
                  reference_points=None, mask=None, device: str = "cpu", max_frames: int = 64,
-                 schedule: str | None = None, early_exit: bool = True, cuda_graph: bool = True, clusters=None,
-                 step_weights: bool = True, **options):
+                 schedule: str | None = None, early_exit: bool = True, cuda_graph: bool = True, pinned: bool = True,
+                 clusters=None, step_weights: bool = True, **options):
         settings = CorrectionSettings.build(settings, **options)
         if settings.fixed_reference and reference_points is None:
             raise ValueError("a frame reference needs reference_points")
@@ -332,7 +330,7 @@ class VolumeCorrector(_ChunkIO):
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         self.topo, self.settings, self.device = topo, settings, device
-        self.early_exit, self.max_frames = bool(early_exit), int(max_frames)
+        self.early_exit, self.max_frames, self.pinned = bool(early_exit), int(max_frames), bool(pinned)
         self.keep_step_weights = bool(step_weights)
         # a graph loops over passes with a conditional node (CUDA 12.4+); without one, no graph
         self.cuda_graph = bool(cuda_graph) and device.startswith("cuda") and (
@@ -431,8 +429,7 @@ class VolumeCorrector(_ChunkIO):
         self.pass_index = z(1, wp.int32)
         self._io = None  # input-order chunk buffers of correct(), allocated on first use
         self._first_ref = None  # [1, slots] pose-to-pose reference of a chunk's first frame
-        self._pinned = None  # CUDA: page-locked host buffers (in, out) [max_frames, point_count], from chunk 2 on
-        self._staged = 0  # chunks correct() has staged
+        self._pinned = None  # CUDA with ``pinned``: page-locked host buffers (in, out) [max_frames, point_count]
 
     # -- the loop ----------------------------------------------------------------------------------------
 
