@@ -142,8 +142,8 @@ def mask_weights(mask, point_count: int) -> np.ndarray | None:
 
 class _ChunkIO:
     """The input-order side of :class:`VolumeCorrector`: host data in and out of its slot layout, a chunk
-    staged (page-locked on CUDA with ``pinned``), gathered into slots, corrected, scattered back, and the CUDA graph of a
-    chunk size. Expects the corrector's ``dt``, ``topo``, ``schedule``, ``device``, ``max_frames``,
+    staged (page-locked on CUDA with ``pinned``), gathered into slots, corrected, scattered back, and the CUDA
+    graph of a chunk size. Expects the corrector's ``dt``, ``topo``, ``schedule``, ``device``, ``max_frames``,
     ``settings``, ``cuda_graph``, ``pinned`` and result buffers."""
 
     def upload(self, frames) -> wp.array:
