@@ -167,6 +167,19 @@ def test_float32_floor_is_small_and_honoured(device):
             res.relative_error, res.float32_floor)
 
 
+def _count_flagged(vc) -> list:
+    """A list that receives, at each launch of the corrector's direction scaling, the cells flagged for it (the
+    corrector must run without a CUDA graph: this reads the flags back)."""
+    scale, seen = vc.schedule.launch_scale, []
+
+    def counting():
+        seen.append(int(vc.flagged.numpy().sum()))
+        scale()
+
+    vc.schedule.launch_scale = counting
+    return seen
+
+
 def test_schedules_agree_where_the_safeguard_scales_directions(device):
     """A squash to 30 % with a 137° bend under strain / direct weights: stage 0 flags the cell (a sliver
     would hold the linear step back), the schedule scales the flagged cell's directions and stage 1 solves
@@ -183,13 +196,7 @@ def test_schedules_agree_where_the_safeguard_scales_directions(device):
         vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device=device, max_frames=1, schedule=schedule,
                                  method="deformation", deformation_measure="strain", deformation_weighting="direct",
                                  cuda_graph=False)
-        scale, seen = vc.schedule.launch_scale, []
-
-        def counting(scale=scale, vc=vc, seen=seen):
-            seen.append(int(vc.flagged.numpy().sum()))
-            scale()
-
-        vc.schedule.launch_scale = counting
+        seen = _count_flagged(vc)
         res = vc.correct(frames)
         assert res.relative_error.max() <= tol.volume, schedule
         out[schedule], flagged[schedule] = res.points, seen
@@ -260,3 +267,43 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(method):
     vc = wvp.VolumeCorrector(topo, pts, settings=wvp.CorrectionSettings(method=method), max_frames=len(frames))
     base = vc.correct(frames).points.copy()
     assert np.abs(vc.correct(nudged).points - base).max() <= 2e-5 * np.abs(base - frames).max()
+
+
+@pytest.mark.parametrize("method", ["global", "deformation"])
+def test_the_cpu_lane_kernels_give_the_frame_by_frame_correction(method):
+    """On the CPU the block-serial schedule's cubic stage 0 and volume check take four frames a thread
+    (``serial_cubic_lanes``, ``serial_volume_lanes``): the same points, volumes, passes and floors bit for bit
+    as the frame-by-frame kernels, with frames that do not fill the last lane group, a rest frame that does
+    not step, and (a squash to 30 % with a 137° bend; the deformation method under strain / direct weights)
+    the safeguard scaling directions and passes after the first (against the input's normals)."""
+    pts = _CYLINDER[0]
+    bend = lbs_bend(pts, frames=6, angle=2.4, width=2.0, pivot="axis").astype(np.float64)
+    squash = bend.copy()
+    mid = squash[..., 2].mean()
+    squash[..., 2] = mid + (squash[..., 2] - mid) * 0.3
+    options = {"deformation_measure": "strain", "deformation_weighting": "direct"} if method == "deformation" else {}
+    for frames, extra in ((bend, {}), (squash[1:], options)):
+        out, flagged = [], []
+        for lanes in (False, True):
+            vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device="cpu", max_frames=len(frames), schedule="serial",
+                                     method=method, **extra)
+            assert vc.schedule.lanes is not None
+            if not lanes:
+                vc.schedule.lanes = None
+            seen = _count_flagged(vc)
+            res = vc.correct(frames)
+            # the last pass's cubic sums and no-flip bounds, and stage 0's kept block sums and bounds
+            res.kept = [a.numpy().copy() for a in (vc.cubic_sum, vc.bound_neg, vc.bound_pos, vc.schedule.block_sums,
+                                                   vc.schedule.block_bounds)]
+            out.append(res)
+            flagged.append(seen)
+        plain, lane = out
+        for a, b in zip(lane.kept, plain.kept):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(lane.points, plain.points)
+        np.testing.assert_array_equal(lane.volume_after, plain.volume_after)
+        np.testing.assert_array_equal(lane.iterations, plain.iterations)
+        np.testing.assert_array_equal(lane.float32_floor, plain.float32_floor)
+        assert flagged[0] == flagged[1]
+    if method == "deformation":  # the squash
+        assert plain.iterations.max() >= 2 and max(flagged[1]) > 0, (plain.iterations, flagged)

@@ -202,6 +202,12 @@ class Serial(_FrameMajorBuffers):
         self.block_sums = _zeros(shape, wp.vec4d, vc.device)
         self.block_bounds = _zeros(shape, wp.vec2d, vc.device)
         self.changed = _zeros(shape, wp.int32, vc.device)
+        # on the CPU, stage 0 of the cubic takes sk.LANES frames a thread (its vector units), from the points
+        # and directions copied into lanes: [groups, slots] per coordinate
+        self.lanes = None
+        if vc.device == "cpu":
+            groups = -(-vc.frame_capacity // int(sk.LANES))
+            self.lanes = [_zeros((groups, vc.dt.slot_count), wp.vec4, vc.device) for _ in range(6)]
 
     def begin(self, x, frames, weight):
         super().begin(x, frames, weight)
@@ -232,10 +238,26 @@ class Serial(_FrameMajorBuffers):
 
     def measure_volume(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
-                  inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
-                  outputs=[vc.volume_sum], device=vc.device)
+        if self.lanes is not None:  # LANES frames a thread: the same volumes bit for bit
+            wp.launch(sk.serial_volume_lanes, dim=(-(-F // int(sk.LANES)), dt.layout.triangle_slot_count // BLOCK_DIM),
+                      inputs=[*self.to_lanes(self.p_a[:F], 0), dt.triangle_slots, dt.triangle_block_shell, vc.origin,
+                              vc.shell_count, F],
+                      outputs=[vc.volume_sum], device=vc.device)
+        else:
+            wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
+                      inputs=[self.p_a[:F], dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.shell_count],
+                      outputs=[vc.volume_sum], device=vc.device)
         self.cap_volume()
+
+    def to_lanes(self, values: wp.array, first: int) -> list:
+        """``values`` [F, slots] copied into the lane buffers ``first .. first + 2`` (``sk.serial_lanes``);
+        returns their views of the chunk's frame groups."""
+        vc, F = self.vc, self.F
+        groups = -(-F // int(sk.LANES))
+        out = [a[:groups] for a in self.lanes[first:first + 3]]
+        wp.launch(sk.serial_lanes, dim=(groups, vc.dt.slot_count // BLOCK_DIM), inputs=[values, F], outputs=out,
+                  device=vc.device)
+        return out
 
     def cubic_inputs(self, stage: int, first: bool) -> list:
         """``sk.serial_cubic``'s inputs: the frame-major cubic's less the weights, which the stored directions
@@ -249,9 +271,18 @@ class Serial(_FrameMajorBuffers):
         self.vc.cap_cubic(self.source(first), self.g_a[:F], self.vc.unit_weight, 1.0, F)
 
     def launch_cubic(self, stage: int, first: bool) -> None:
-        """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`)."""
+        """A ``sk.serial_cubic`` launch of ``stage`` (see :meth:`VolumeCorrector.exact_step`); on the CPU, stage
+        0 is ``sk.serial_cubic_lanes`` (the same sums bit for bit)."""
         vc = self.vc
         F = self.F
+        if stage == 0 and self.lanes is not None:
+            dt, groups = vc.dt, -(-F // int(sk.LANES))
+            lanes = self.to_lanes(self.source(first), 0) + self.to_lanes(self.g_a[:F], 3)
+            wp.launch(sk.serial_cubic_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
+                      inputs=[*lanes, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
+                              vc.coefficient, 1 if first else 0, vc.shell_count, F],
+                      outputs=[*self.cubic_outputs(), self.block_sums[:F], self.block_bounds[:F]], device=vc.device)
+            return
         wp.launch(sk.serial_cubic, dim=self.blocks(vc.dt.layout.triangle_slot_count),
                   inputs=self.cubic_inputs(stage, first),
                   outputs=[*self.cubic_outputs(), self.block_sums[:F], self.block_bounds[:F], self.changed[:F]],

@@ -163,6 +163,23 @@ def input_resolved(reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: in
 
 
 @wp.func
+def step_reach(q0: float, q1: float, q2: float, t_lin: wp.float64, reference: wp.array2d(dtype=wp.vec3),
+               frame_major: int, f: int, ia: int, ib: int, ic: int):
+    """:func:`triangle_step_terms`' safeguard for a stepping cell, from the quadratic ``q0 + q1 t + q2 t²`` of
+    the triangle's normal against its input normal: ``(reach, phi)``, the no-flip reach on the side of
+    ``t_lin`` (:func:`side_reach`, horizon ``tol.flip_horizon × |t_lin|``; a reach nearer than the horizon
+    only where the input triangle is resolved, :func:`input_resolved`) and the factor it allows its corners
+    (:func:`reach_factor`)."""
+    horizon = float(FLIP_HORIZON * wp.abs(t_lin))  # linear steps a cheap proof of no flip may cover
+    reach = side_reach(q0, q1, q2, float(wp.sign(t_lin)), horizon)
+    # a reach nearer than the horizon: a real one? (nested: Warp evaluates both operands of `and`)
+    if reach < horizon:  # noqa: SIM102
+        if not input_resolved(reference, frame_major, f, ia, ib, ic):  # collapsed in the input
+            reach = float(NO_REACH)
+    return reach, reach_factor(reach, t_lin, FLIP_MARGIN)
+
+
+@wp.func
 def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: wp.vec3, dc: wp.vec3,
                         reference: wp.array2d(dtype=wp.vec3), frame_major: int, f: int, ia: int, ib: int, ic: int,
                         o: wp.vec3d, stepping: int, t_lin: wp.float64, same_as_input: int):
@@ -190,15 +207,11 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
     rn = input_normal(reference, frame_major, f, ia, ib, ic, stepping, same_as_input)
     if same_as_input:
         rn = n0  # the first pass measures the input itself
-    horizon = float(FLIP_HORIZON * wp.abs(t_lin))  # linear steps a cheap proof of no flip may cover
-    reach = side_reach(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), float(wp.sign(t_lin)), horizon)
-    # a reach nearer than the horizon: a real one? (nested: Warp evaluates both operands of `and`)
-    if reach < horizon:  # noqa: SIM102
-        if not input_resolved(reference, frame_major, f, ia, ib, ic):  # collapsed in the input
-            reach = float(NO_REACH)
-    phi = reach_factor(reach, t_lin, FLIP_MARGIN)
+    reach, phi = step_reach(wp.dot(rn, n0), wp.dot(rn, m1), wp.dot(rn, m2), t_lin, reference, frame_major, f,
+                            ia, ib, ic)
     return wp.vec4d(wp.float64(cubic[1]), wp.float64(cubic[2]), wp.float64(cubic[3]),
                     wp.float64(wp.abs(cubic[0]))), reach, phi
+
 
 
 @wp.func

@@ -12,10 +12,22 @@ Launch every kernel here as ``[frames, count / BLOCK_DIM]``. None uses tile oper
 are not safe to run from two threads at once, and these kernels are what concurrent CPU workers launch.
 """
 
+from typing import Any
+
 import warp as wp
 
 from . import KERNEL_OPTIONS
-from .correction import add_cubic, lower_factors, stage_cell, stepped_point, triangle_step_terms
+from .correction import (
+    FLIP_HORIZON,
+    FLIP_MARGIN,
+    add_cubic,
+    input_normal,
+    lower_factors,
+    stage_cell,
+    step_reach,
+    stepped_point,
+    triangle_step_terms,
+)
 from .deformation import slot_deformation
 from .layout import displaced_point, gathered_point
 from .terms import (
@@ -25,6 +37,7 @@ from .terms import (
     denominator_term,
     gradient,
     reach_bounds,
+    reach_factor,
     triangle_volume6,
 )
 from .volume import BLOCK
@@ -213,6 +226,208 @@ def serial_cubic(
         block_sums[f, b] = acc
         block_bounds[f, b] = bounds
     add_cubic(cubic_sum, bound_neg, bound_pos, cell, acc, bounds[0], bounds[1])
+
+
+#: Frames a thread of the lane kernels carries, one in each lane of a ``vec4`` (:func:`serial_lanes`).
+LANES = 4
+
+
+@wp.kernel
+def serial_lanes(
+    values: wp.array2d(dtype=wp.vec3),
+    frames: int,
+    x: wp.array2d(dtype=wp.vec4),
+    y: wp.array2d(dtype=wp.vec4),
+    z: wp.array2d(dtype=wp.vec4),
+):
+    """[frames, slots] vectors (points or directions) as lanes for the lane kernels: one [groups, slots] array
+    of ``vec4`` per coordinate, lane ``k`` of group ``g`` frame ``LANES g + k`` (0 past the last frame).
+    Launch ``[groups, slots / BLOCK]``."""
+    g, b = wp.tid()
+    for s in range(b * BLOCK, (b + 1) * BLOCK):
+        u, v, w = wp.vec4(), wp.vec4(), wp.vec4()
+        for k in range(LANES):
+            f = g * LANES + k
+            if f < frames:
+                p = values[f, s]
+                u[k] = p[0]
+                v[k] = p[1]
+                w[k] = p[2]
+        x[g, s] = u
+        y[g, s] = v
+        z[g, s] = w
+
+
+@wp.func
+def lane_cross(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any):
+    """``wp.cross`` of two vectors a lane each (coordinates as ``vec4`` or ``vec4d`` lanes), the same
+    operations in the same order lane by lane."""
+    return (wp.cw_mul(ay, bz) - wp.cw_mul(az, by), wp.cw_mul(az, bx) - wp.cw_mul(ax, bz),
+            wp.cw_mul(ax, by) - wp.cw_mul(ay, bx))
+
+
+@wp.func
+def lane_dot(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any):
+    """``wp.dot`` lane by lane (:func:`lane_cross`)."""
+    return wp.cw_mul(ax, bx) + wp.cw_mul(ay, by) + wp.cw_mul(az, bz)
+
+
+@wp.kernel
+def serial_volume_lanes(
+    px: wp.array2d(dtype=wp.vec4),
+    py: wp.array2d(dtype=wp.vec4),
+    pz: wp.array2d(dtype=wp.vec4),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    shell_count: int,
+    frames: int,
+    volume: wp.array(dtype=wp.float64),
+):
+    """:func:`serial_volume` for ``LANES`` frames a thread, from the lanes of :func:`serial_lanes`:
+    :func:`wvp.kernels.terms.triangle_volume6` formed once for the four frames, the same operations in the
+    same order, so the same volumes bit for bit (tested). Launch ``[groups, triangle slots / BLOCK]``."""
+    g, b = wp.tid()
+    shell = triangle_block_shell[b]
+    o = wp.vec3(origin[shell])
+    ox, oy, oz = wp.vec4(o[0]), wp.vec4(o[1]), wp.vec4(o[2])
+    acc = wp.vec4d()
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            ia = tri[0]
+            ib = tri[1]
+            ic = tri[2]
+            ax, ay, az = px[g, ia], py[g, ia], pz[g, ia]
+            nx, ny, nz = lane_cross(wp.vec4d(px[g, ib] - ax), wp.vec4d(py[g, ib] - ay), wp.vec4d(pz[g, ib] - az),
+                                    wp.vec4d(px[g, ic] - ax), wp.vec4d(py[g, ic] - ay), wp.vec4d(pz[g, ic] - az))
+            acc += lane_dot(wp.vec4d(ax - ox), wp.vec4d(ay - oy), wp.vec4d(az - oz), nx, ny, nz)
+    for k in range(LANES):
+        f = g * LANES + k
+        if f < frames:
+            wp.atomic_add(volume, f * shell_count + shell, acc[k] / wp.float64(6.0))
+
+
+@wp.kernel
+def serial_cubic_lanes(
+    px: wp.array2d(dtype=wp.vec4),
+    py: wp.array2d(dtype=wp.vec4),
+    pz: wp.array2d(dtype=wp.vec4),
+    gx: wp.array2d(dtype=wp.vec4),
+    gy: wp.array2d(dtype=wp.vec4),
+    gz: wp.array2d(dtype=wp.vec4),
+    reference: wp.array2d(dtype=wp.vec3),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    coefficient: wp.array(dtype=wp.float64),
+    every_frame: int,
+    shell_count: int,
+    frames: int,
+    cubic_sum: wp.array(dtype=wp.float64),
+    bound_neg: wp.array(dtype=wp.float64),
+    bound_pos: wp.array(dtype=wp.float64),
+    factor: wp.array2d(dtype=wp.float32),
+    flagged: wp.array(dtype=wp.int32),
+    block_sums: wp.array2d(dtype=wp.vec4d),
+    block_bounds: wp.array2d(dtype=wp.vec2d),
+):
+    """Stage 0 of :func:`serial_cubic` for ``LANES`` frames a thread, from the lanes of :func:`serial_lanes`:
+    a triangle's normal motion and cubic (:func:`wvp.kernels.terms.normal_motion`,
+    :func:`~wvp.kernels.terms.cubic_from_motion`) formed once for the four frames (the CPU's vector units do
+    the four at once), the safeguard (:func:`wvp.kernels.correction.step_reach`) lane by lane. The same
+    operations in the same order as :func:`serial_cubic` frame by frame, so the same sums, bounds, factors and
+    flags bit for bit (tested). Launch ``[groups, triangle slots / BLOCK]``."""
+    g, b = wp.tid()
+    shell = triangle_block_shell[b]
+    covered, step, t_lin = wp.vec4i(), wp.vec4(), wp.vec4d()
+    side, horizon, phi_horizon, phi_none = wp.vec4(), wp.vec4(), wp.vec4(1.0), wp.vec4(1.0)
+    for k in range(LANES):
+        f = g * LANES + k
+        if f < frames:
+            cover, stepping = stage_cell(0, every_frame, active, flagged, f * shell_count + shell)
+            if cover:
+                covered[k] = 1
+                t_lin[k] = coefficient[f * shell_count + shell]
+                if stepping != 0:
+                    step[k] = 1.0
+                # step_reach's per-cell values, and its factors where side_reach screens or finds no fall
+                side[k] = float(wp.sign(t_lin[k]))
+                horizon[k] = float(FLIP_HORIZON * wp.abs(t_lin[k]))
+                phi_horizon[k] = reach_factor(horizon[k], t_lin[k], FLIP_MARGIN)
+                phi_none[k] = reach_factor(float(NO_REACH), t_lin[k], FLIP_MARGIN)
+    zero = wp.vec4()
+    if covered[0] + covered[1] + covered[2] + covered[3] == 0:
+        return
+    any_step = step[0] + step[1] + step[2] + step[3] > 0.0
+    o = wp.vec3(origin[shell])
+    ox, oy, oz = wp.vec4(o[0]), wp.vec4(o[1]), wp.vec4(o[2])
+    s0, s1, s2, s3 = wp.vec4d(), wp.vec4d(), wp.vec4d(), wp.vec4d()
+    reach = wp.vec4(NO_REACH)
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            ia, ib, ic = tri[0], tri[1], tri[2]
+            ax, ay, az = px[g, ia] - ox, py[g, ia] - oy, pz[g, ia] - oz
+            e1x, e1y, e1z = (px[g, ib] - ox) - ax, (py[g, ib] - oy) - ay, (pz[g, ib] - oz) - az
+            e2x, e2y, e2z = (px[g, ic] - ox) - ax, (py[g, ic] - oy) - ay, (pz[g, ic] - oz) - az
+            n0x, n0y, n0z = lane_cross(e1x, e1y, e1z, e2x, e2y, e2z)
+            c0 = lane_dot(ax, ay, az, n0x, n0y, n0z)
+            s0 += wp.vec4d(wp.abs(c0))
+            if any_step:
+                dax, day, daz = gx[g, ia], gy[g, ia], gz[g, ia]
+                f1x, f1y, f1z = gx[g, ib] - dax, gy[g, ib] - day, gz[g, ib] - daz
+                f2x, f2y, f2z = gx[g, ic] - dax, gy[g, ic] - day, gz[g, ic] - daz
+                ux, uy, uz = lane_cross(e1x, e1y, e1z, f2x, f2y, f2z)
+                wx, wy, wz = lane_cross(f1x, f1y, f1z, e2x, e2y, e2z)
+                m1x, m1y, m1z = ux + wx, uy + wy, uz + wz
+                m2x, m2y, m2z = lane_cross(f1x, f1y, f1z, f2x, f2y, f2z)
+                c1 = lane_dot(ax, ay, az, m1x, m1y, m1z) + lane_dot(dax, day, daz, n0x, n0y, n0z)
+                c2 = lane_dot(ax, ay, az, m2x, m2y, m2z) + lane_dot(dax, day, daz, m1x, m1y, m1z)
+                c3 = lane_dot(dax, day, daz, m2x, m2y, m2z)
+                s1 += wp.vec4d(wp.cw_mul(c1, step))  # a lane that does not step adds ±0
+                s2 += wp.vec4d(wp.cw_mul(c2, step))
+                s3 += wp.vec4d(wp.cw_mul(c3, step))
+                rx, ry, rz = wp.vec4(n0x), wp.vec4(n0y), wp.vec4(n0z)  # the first pass measures the input itself
+                if every_frame == 0:
+                    for k in range(LANES):
+                        if step[k] > 0.0:
+                            r = input_normal(reference, 1, g * LANES + k, ia, ib, ic, 1, 0)
+                            rx[k] = r[0]
+                            ry[k] = r[1]
+                            rz[k] = r[2]
+                q0 = lane_dot(rx, ry, rz, n0x, n0y, n0z)
+                q1 = lane_dot(rx, ry, rz, m1x, m1y, m1z)
+                q2 = lane_dot(rx, ry, rz, m2x, m2y, m2z)
+                # side_reach's screen lane by lane (b = side q1: a triangle that provably stays positive
+                # up to the horizon), so that only the rest solve the root
+                fall = wp.cw_mul(side, q1)
+                screen = 2.0 * (wp.cw_mul(wp.max(-fall, zero), horizon)
+                                + wp.cw_mul(wp.cw_mul(wp.max(-q2, zero), horizon), horizon))
+                for k in range(LANES):
+                    if step[k] > 0.0:
+                        tri_reach = float(NO_REACH)
+                        phi = phi_none[k]
+                        if q0[k] > 0.0 and side[k] != 0.0 and (fall[k] < 0.0 or q2[k] < 0.0):  # it can fall
+                            if horizon[k] > 0.0 and screen[k] < q0[k]:
+                                tri_reach = horizon[k]
+                                phi = phi_horizon[k]
+                            else:
+                                tri_reach, phi = step_reach(q0[k], q1[k], q2[k], t_lin[k], reference, 1,
+                                                            g * LANES + k, ia, ib, ic)
+                        reach[k] = wp.min(reach[k], tri_reach)
+                        if phi < 1.0:
+                            f = g * LANES + k
+                            lower_factors(factor, flagged, f, f * shell_count + shell, ia, ib, ic, phi)
+    for k in range(LANES):
+        if covered[k] != 0:
+            f = g * LANES + k
+            acc = wp.vec4d(s1[k], s2[k], s3[k], s0[k])
+            bounds = reach_bounds(reach[k], float(wp.sign(t_lin[k])))
+            block_sums[f, b] = acc
+            block_bounds[f, b] = bounds
+            add_cubic(cubic_sum, bound_neg, bound_pos, f * shell_count + shell, acc, bounds[0], bounds[1])
 
 
 @wp.kernel
