@@ -271,21 +271,25 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(method):
 
 @pytest.mark.parametrize("method", ["global", "deformation"])
 def test_the_cpu_lane_kernels_give_the_frame_by_frame_correction(method):
-    """On the CPU the block-serial schedule's cubic stage 0 and volume check take four frames a thread
-    (``serial_cubic_lanes``, ``serial_volume_lanes``): the same points, volumes, passes and floors bit for bit
-    as the frame-by-frame kernels, with frames that do not fill the last lane group, a rest frame that does
-    not step, and (a squash to 30 % with a 137° bend; the deformation method under strain / direct weights)
-    the safeguard scaling directions and passes after the first (against the input's normals)."""
+    """On the CPU the block-serial schedule's measuring pass, cubic stage 0 and volume check take four frames
+    a thread (``serial_scatter_lanes``, ``serial_vertex_sums_lanes``, ``serial_cubic_lanes``,
+    ``serial_volume_lanes``): the same points, volumes, passes, floors, cubic sums and bounds bit for bit as
+    the frame-by-frame kernels, with frames that do not fill the last lane group, a rest frame that does not
+    step, an open shell (its loop sums), and, on a squash to 30 % with a 137° bend (the deformation method
+    under strain / direct weights), the safeguard scaling directions and passes after the first."""
     pts = _CYLINDER[0]
     bend = lbs_bend(pts, frames=6, angle=2.4, width=2.0, pivot="axis").astype(np.float64)
     squash = bend.copy()
     mid = squash[..., 2].mean()
     squash[..., 2] = mid + (squash[..., 2] - mid) * 0.3
     options = {"deformation_measure": "strain", "deformation_weighting": "direct"} if method == "deformation" else {}
-    for frames, extra in ((bend, {}), (squash[1:], options)):
+    side = _CYLINDER[2].reshape(-1, 3)[: 2 * 16 * 23]  # the tube without its caps: an open shell's loop sums
+    tube = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
+    for topo, frames, extra in ((tube, bend[:5], {}), (_CYLINDER_TOPO, bend, {}),
+                                (_CYLINDER_TOPO, squash[1:], options)):
         out, flagged = [], []
         for lanes in (False, True):
-            vc = wvp.VolumeCorrector(_CYLINDER_TOPO, pts, device="cpu", max_frames=len(frames), schedule="serial",
+            vc = wvp.VolumeCorrector(topo, pts, device="cpu", max_frames=len(frames), schedule="serial",
                                      method=method, **extra)
             assert vc.schedule.lanes is not None
             if not lanes:

@@ -228,6 +228,20 @@ class Serial(_FrameMajorBuffers):
     def measure(self, first: bool) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         points, grads, shells = self.source(first), self.g_a[:F], vc.shell_count
+        if self.lanes is not None:  # LANES frames a thread: the same sums bit for bit; the cubic reads the lanes
+            groups = -(-F // int(sk.LANES))
+            lanes = self.to_lanes(points, 0)
+            gradient_lanes = [a[:groups] for a in self.lanes[3:]]
+            for a in gradient_lanes:
+                a.zero_()
+            wp.launch(sk.serial_scatter_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
+                      inputs=[*lanes, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells, F],
+                      outputs=[*gradient_lanes, vc.volume_sum], device=vc.device)
+            wp.launch(sk.serial_vertex_sums_lanes, dim=(groups, dt.slot_count // BLOCK_DIM),
+                      inputs=[points, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, vc.active,
+                              shells, F],
+                      outputs=[*gradient_lanes, grads, vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
+            return
         wp.launch(sk.serial_scatter, dim=self.blocks(dt.layout.triangle_slot_count),
                   inputs=[points, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells],
                   outputs=[grads, vc.volume_sum], device=vc.device)
@@ -277,7 +291,7 @@ class Serial(_FrameMajorBuffers):
         F = self.F
         if stage == 0 and self.lanes is not None:
             dt, groups = vc.dt, -(-F // int(sk.LANES))
-            lanes = self.to_lanes(self.source(first), 0) + self.to_lanes(self.g_a[:F], 3)
+            lanes = [a[:groups] for a in self.lanes]  # the measuring pass's points and directions
             wp.launch(sk.serial_cubic_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
                       inputs=[*lanes, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
                               vc.coefficient, 1 if first else 0, vc.shell_count, F],

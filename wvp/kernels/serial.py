@@ -273,6 +273,122 @@ def lane_dot(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any):
 
 
 @wp.kernel
+def serial_scatter_lanes(
+    px: wp.array2d(dtype=wp.vec4),
+    py: wp.array2d(dtype=wp.vec4),
+    pz: wp.array2d(dtype=wp.vec4),
+    triangle_slots: wp.array(dtype=wp.vec3i),
+    triangle_block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    active: wp.array(dtype=wp.int32),
+    shell_count: int,
+    frames: int,
+    gx: wp.array2d(dtype=wp.vec4),
+    gy: wp.array2d(dtype=wp.vec4),
+    gz: wp.array2d(dtype=wp.vec4),
+    volume: wp.array(dtype=wp.float64),
+):
+    """:func:`serial_scatter` for ``LANES`` frames a thread, from the lanes of :func:`serial_lanes`, into the
+    gradient lanes ``gx, gy, gz`` (cleared before; a lane whose cell is inactive adds ±0, so its gradients
+    stay 0 as the frame-by-frame kernel leaves them): the same operations in the same order, so the same
+    gradients and volumes bit for bit (tested). Launch ``[groups, triangle slots / BLOCK]``."""
+    g, b = wp.tid()
+    shell = triangle_block_shell[b]
+    live = wp.vec4()
+    for k in range(LANES):
+        f = g * LANES + k
+        if f < frames:  # noqa: SIM102 (Warp evaluates both operands of `and`: no read past the last frame)
+            if active[f * shell_count + shell] != 0:
+                live[k] = 1.0
+    if live[0] + live[1] + live[2] + live[3] == 0.0:
+        return
+    o = origin[shell]
+    ox, oy, oz = wp.vec4d(o[0]), wp.vec4d(o[1]), wp.vec4d(o[2])
+    acc = wp.vec4d()
+    for t in range(b * BLOCK, (b + 1) * BLOCK):
+        tri = triangle_slots[t]
+        if tri[0] >= 0:
+            ia = tri[0]
+            ib = tri[1]
+            ic = tri[2]
+            ax, ay, az = px[g, ia], py[g, ia], pz[g, ia]
+            nx, ny, nz = lane_cross(wp.vec4d(px[g, ib] - ax), wp.vec4d(py[g, ib] - ay), wp.vec4d(pz[g, ib] - az),
+                                    wp.vec4d(px[g, ic] - ax), wp.vec4d(py[g, ic] - ay), wp.vec4d(pz[g, ic] - az))
+            nx, ny, nz = nx / wp.float64(6.0), ny / wp.float64(6.0), nz / wp.float64(6.0)  # terms.gradient
+            ux, uy, uz = wp.cw_mul(wp.vec4(nx), live), wp.cw_mul(wp.vec4(ny), live), wp.cw_mul(wp.vec4(nz), live)
+            for i in range(3):
+                slot = tri[i]
+                gx[g, slot] = gx[g, slot] + ux
+                gy[g, slot] = gy[g, slot] + uy
+                gz[g, slot] = gz[g, slot] + uz
+            acc += lane_dot(wp.vec4d(ax) - ox, wp.vec4d(ay) - oy, wp.vec4d(az) - oz, nx, ny, nz)
+    for k in range(LANES):
+        if live[k] > 0.0:
+            wp.atomic_add(volume, (g * LANES + k) * shell_count + shell, acc[k])
+
+
+@wp.kernel
+def serial_vertex_sums_lanes(
+    points: wp.array2d(dtype=wp.vec3),
+    weight: wp.array2d(dtype=wp.float32),
+    block_shell: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    loop_next: wp.array(dtype=wp.int32),
+    slot_loop: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    shell_count: int,
+    frames: int,
+    gx: wp.array2d(dtype=wp.vec4),
+    gy: wp.array2d(dtype=wp.vec4),
+    gz: wp.array2d(dtype=wp.vec4),
+    gradients: wp.array2d(dtype=wp.vec3),
+    denominator: wp.array(dtype=wp.float64),
+    loop_sum: wp.array2d(dtype=wp.vec3d),
+    loop_cross: wp.array2d(dtype=wp.vec3d),
+):
+    """:func:`serial_vertex_sums` from the gradient lanes of :func:`serial_scatter_lanes`, lane by lane: the
+    same sums, and ``w g`` both into ``gradients`` [frames, slots] (the move, the caps and stage 1 read it)
+    and back into the lanes (:func:`serial_cubic_lanes` reads them). Launch ``[groups, slots / BLOCK]``."""
+    g, b = wp.tid()
+    shell = block_shell[b]
+    live = wp.vec4i()
+    for k in range(LANES):
+        f = g * LANES + k
+        if f < frames:  # noqa: SIM102 (as in serial_scatter_lanes)
+            if active[f * shell_count + shell] != 0:
+                live[k] = 1
+    if live[0] + live[1] + live[2] + live[3] == 0:
+        return
+    o = origin[shell]
+    acc = wp.vec4d()
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        u, v, w = gx[g, i], gy[g, i], gz[g, i]
+        nxt = loop_next[i]
+        for k in range(LANES):
+            if live[k] != 0:
+                f = g * LANES + k
+                wf = 0
+                if weight.shape[0] > 1:
+                    wf = f
+                grad = wp.vec3(u[k], v[k], w[k])
+                wt = weight[wf, i]
+                acc[k] = acc[k] + wp.float64(denominator_term(wt, grad))
+                grad = wt * grad
+                gradients[f, i] = grad
+                u[k] = grad[0]
+                v[k] = grad[1]
+                w[k] = grad[2]
+                if nxt >= 0:
+                    add_cap_terms(loop_sum, loop_cross, f, slot_loop[i], points[f, i], points[f, nxt], o)
+        gx[g, i] = u
+        gy[g, i] = v
+        gz[g, i] = w
+    for k in range(LANES):
+        if live[k] != 0:
+            wp.atomic_add(denominator, (g * LANES + k) * shell_count + shell, acc[k])
+
+
+@wp.kernel
 def serial_volume_lanes(
     px: wp.array2d(dtype=wp.vec4),
     py: wp.array2d(dtype=wp.vec4),
