@@ -275,7 +275,7 @@ def test_the_cpu_lane_kernels_give_the_frame_by_frame_correction(method):
     a thread (``serial_scatter_lanes``, ``serial_vertex_sums_lanes``, ``serial_cubic_lanes``,
     ``serial_volume_lanes``): the same points, volumes, passes, floors, cubic sums and bounds bit for bit as
     the frame-by-frame kernels, with frames that do not fill the last lane group, a rest frame that does not
-    step, an open shell (its loop sums), and, on a squash to 30 % with a 137° bend (the deformation method
+    step, an open shell (its loop sums), a static second shell, and, on a squash to 30 % with a 137° bend (the deformation method
     under strain / direct weights), the safeguard scaling directions and passes after the first."""
     pts = _CYLINDER[0]
     bend = lbs_bend(pts, frames=6, angle=2.4, width=2.0, pivot="axis").astype(np.float64)
@@ -285,11 +285,16 @@ def test_the_cpu_lane_kernels_give_the_frame_by_frame_correction(method):
     options = {"deformation_measure": "strain", "deformation_weighting": "direct"} if method == "deformation" else {}
     side = _CYLINDER[2].reshape(-1, 3)[: 2 * 16 * 23]  # the tube without its caps: an open shell's loop sums
     tube = wvp.Topology.from_faces(np.full(len(side), 3), side.ravel(), point_count=len(pts))
-    for topo, frames, extra in ((tube, bend[:5], {}), (_CYLINDER_TOPO, bend, {}),
-                                (_CYLINDER_TOPO, squash[1:], options)):
+    # two shells, the second static: its cells never step (the lanes of inactive cells)
+    counts, idx = _CYLINDER[1], _CYLINDER[2]
+    pair = wvp.Topology.from_faces(np.concatenate([counts, counts]), np.concatenate([idx, idx + len(pts)]))
+    pair_frames = np.concatenate([bend, np.broadcast_to(pts + [5.0, 0.0, 0.0], bend.shape)], axis=1)
+    cases = ((tube, pts, bend[:5], {}), (_CYLINDER_TOPO, pts, bend, {}), (_CYLINDER_TOPO, pts, squash[1:], options),
+             (pair, pair_frames[0], pair_frames, {}))
+    for topo, rest, frames, extra in cases:
         out, flagged = [], []
         for lanes in (False, True):
-            vc = wvp.VolumeCorrector(topo, pts, device="cpu", max_frames=len(frames), schedule="serial",
+            vc = wvp.VolumeCorrector(topo, rest, device="cpu", max_frames=len(frames), schedule="serial",
                                      method=method, **extra)
             assert vc.schedule.lanes is not None
             if not lanes:
@@ -309,5 +314,8 @@ def test_the_cpu_lane_kernels_give_the_frame_by_frame_correction(method):
         np.testing.assert_array_equal(lane.iterations, plain.iterations)
         np.testing.assert_array_equal(lane.float32_floor, plain.float32_floor)
         assert flagged[0] == flagged[1]
-    if method == "deformation":  # the squash
-        assert plain.iterations.max() >= 2 and max(flagged[1]) > 0, (plain.iterations, flagged)
+        if method == "deformation" and extra is options:  # the squash
+            assert plain.iterations.max() >= 2 and max(flagged[1]) > 0, (plain.iterations, flagged)
+        if topo is pair:
+            static = pair_frames[:, len(pts):].astype(np.float32)
+            assert plain.iterations.max() >= 1 and np.array_equal(plain.points[:, len(pts):], static)
