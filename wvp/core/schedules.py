@@ -220,6 +220,13 @@ class Serial(_FrameMajorBuffers):
         # the step also clears g for the scatter; the stored directions carry the weights
         # (sk.serial_vertex_sums), so it reads unit weights
         vc, dt, F = self.vc, self.vc.dt, self.F
+        if self.lanes is not None:  # and the moved points' lanes, which the volume check reads
+            groups = -(-F // int(sk.LANES))
+            wp.launch(sk.serial_step_lanes, dim=(groups, dt.slot_count // BLOCK_DIM),
+                      inputs=[self.x, self.g_a[:F], vc.coefficient, vc.unit_weight, dt.block_shell, vc.shell_count,
+                              1 if from_input else 0, F],
+                      outputs=[self.p_a[:F], *[a[:groups] for a in self.lanes[:3]]], device=vc.device)
+            return
         wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
                   inputs=[self.x, self.g_a[:F], vc.coefficient, vc.unit_weight, dt.block_shell, vc.shell_count,
                           1 if from_input else 0],
@@ -252,10 +259,11 @@ class Serial(_FrameMajorBuffers):
 
     def measure_volume(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
-        if self.lanes is not None:  # LANES frames a thread: the same volumes bit for bit
-            wp.launch(sk.serial_volume_lanes, dim=(-(-F // int(sk.LANES)), dt.layout.triangle_slot_count // BLOCK_DIM),
-                      inputs=[*self.to_lanes(self.p_a[:F], 0), dt.triangle_slots, dt.triangle_block_shell, vc.origin,
-                              vc.shell_count, F],
+        if self.lanes is not None:  # LANES frames a thread, the lanes the move wrote: the same volumes bit for bit
+            groups = -(-F // int(sk.LANES))
+            wp.launch(sk.serial_volume_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
+                      inputs=[*[a[:groups] for a in self.lanes[:3]], dt.triangle_slots, dt.triangle_block_shell,
+                              vc.origin, vc.shell_count, F],
                       outputs=[vc.volume_sum], device=vc.device)
         else:
             wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),

@@ -277,6 +277,52 @@ def lane_dot(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any):
 
 
 @wp.kernel
+def serial_step_lanes(
+    reference: wp.array2d(dtype=wp.vec3),
+    gradients: wp.array2d(dtype=wp.vec3),
+    coefficient: wp.array(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float32),
+    block_shell: wp.array(dtype=wp.int32),
+    shell_count: int,
+    from_input: int,
+    frames: int,
+    points: wp.array2d(dtype=wp.vec3),
+    px: wp.array2d(dtype=wp.vec4),
+    py: wp.array2d(dtype=wp.vec4),
+    pz: wp.array2d(dtype=wp.vec4),
+):
+    """:func:`serial_step` for ``LANES`` frames a thread, lane by lane (the same points), that also writes the
+    moved points' lanes (:func:`serial_lanes`) for the volume check. Launch ``[groups, slots / BLOCK]``."""
+    g, b = wp.tid()
+    t = wp.vec4()
+    for k in range(LANES):
+        f = g * LANES + k
+        if f < frames:
+            t[k] = wp.float32(coefficient[f * shell_count + block_shell[b]])
+    for i in range(b * BLOCK, (b + 1) * BLOCK):
+        x, y, z = wp.vec4(), wp.vec4(), wp.vec4()
+        for k in range(LANES):
+            f = g * LANES + k
+            if f < frames:
+                wf = 0
+                if weight.shape[0] > 1:
+                    wf = f
+                p = wp.vec3()
+                if from_input != 0:
+                    p = stepped_point(reference, gradients, weight, f, wf, i, t[k])
+                else:
+                    p = stepped_point(points, gradients, weight, f, wf, i, t[k])
+                points[f, i] = p
+                gradients[f, i] = wp.vec3()
+                x[k] = p[0]
+                y[k] = p[1]
+                z[k] = p[2]
+        px[g, i] = x
+        py[g, i] = y
+        pz[g, i] = z
+
+
+@wp.kernel
 def serial_scatter_lanes(
     px: wp.array2d(dtype=wp.vec4),
     py: wp.array2d(dtype=wp.vec4),
