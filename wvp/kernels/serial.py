@@ -9,8 +9,9 @@ share the slots along their borders), and the block's sums go out in one atomic.
 the caps ``1/3 (c_L - o)·A_L`` of open shells; the exact step's sums (``serial_cubic``); step ``u = t w g``,
 with ``w g`` stored by the measuring pass (``serial_vertex_sums``) for the cubic, the move and the caps.
 Launch every kernel here as ``[frames, count / BLOCK_DIM]``, except the lane kernels (``*_lanes``): on the CPU
-the measuring pass, the cubic's stage 0 and the volume check take ``LANES`` frames a thread, each coordinate a
-``vec4`` over frames (``serial_lanes`` copies [frames, slots] vectors into that layout), so that the CPU's
+the measuring pass, the cubic's stage 0, the move and the volume check take ``LANES`` frames a thread, each
+coordinate a ``vec4`` over frames (``serial_lanes`` copies [frames, slots] vectors into that layout; the move
+writes the moved points' lanes itself), so that the CPU's
 vector units form four frames' terms at once; they run the frame-by-frame kernels' operations in the same
 order, lane by lane, and give the same floats. None uses tile operations: Warp's CPU tiles are not safe to run
 from two threads at once, and these kernels are what concurrent CPU workers launch.
