@@ -11,9 +11,8 @@ with ``w g`` stored by the measuring pass (``serial_vertex_sums``) for the cubic
 Launch every kernel here as ``[frames, count / BLOCK_DIM]``, except the lane kernels (``*_lanes``): on the CPU
 the measuring pass, the cubic's stage 0, the move and the volume check take ``LANES`` frames a thread, each
 coordinate a ``vec4`` over frames (``serial_lanes`` copies [frames, slots] vectors into that layout; the move
-writes the moved points' lanes itself), so that the CPU's
-vector units form four frames' terms at once; they run the frame-by-frame kernels' operations in the same
-order, lane by lane, and give the same floats. None uses tile operations: Warp's CPU tiles are not safe to run
+writes the moved points' lanes itself), so that the CPU's vector units form four frames' terms at once; they
+run the frame-by-frame kernels' operations in the same order, lane by lane, and give the same floats. None uses tile operations: Warp's CPU tiles are not safe to run
 from two threads at once, and these kernels are what concurrent CPU workers launch.
 """
 
