@@ -202,8 +202,8 @@ class Serial(_FrameMajorBuffers):
         self.block_sums = _zeros(shape, wp.vec4d, vc.device)
         self.block_bounds = _zeros(shape, wp.vec2d, vc.device)
         self.changed = _zeros(shape, wp.int32, vc.device)
-        # on the CPU, stage 0 of the cubic takes sk.LANES frames a thread (its vector units), from the points
-        # and directions copied into lanes: [groups, slots] per coordinate
+        # on the CPU the measuring pass, the cubic's stage 0, the move and the check take sk.LANES frames a thread
+        # (its vector units): points (0-2) and directions (3-5) as lanes, [groups, slots] per coordinate
         self.lanes = None
         if vc.device == "cpu":
             groups = -(-vc.frame_capacity // int(sk.LANES))
@@ -221,11 +221,10 @@ class Serial(_FrameMajorBuffers):
         # (sk.serial_vertex_sums), so it reads unit weights
         vc, dt, F = self.vc, self.vc.dt, self.F
         if self.lanes is not None:  # and the moved points' lanes, which the volume check reads
-            groups = -(-F // int(sk.LANES))
-            wp.launch(sk.serial_step_lanes, dim=(groups, dt.slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_step_lanes, dim=(self.groups(), dt.slot_count // BLOCK_DIM),
                       inputs=[self.x, self.g_a[:F], vc.coefficient, vc.unit_weight, dt.block_shell, vc.shell_count,
                               1 if from_input else 0, F],
-                      outputs=[self.p_a[:F], *[a[:groups] for a in self.lanes[:3]]], device=vc.device)
+                      outputs=[self.p_a[:F], *self.lane_views(0, 3)], device=vc.device)
             return
         wp.launch(sk.serial_step, dim=self.blocks(dt.slot_count),
                   inputs=[self.x, self.g_a[:F], vc.coefficient, vc.unit_weight, dt.block_shell, vc.shell_count,
@@ -236,15 +235,13 @@ class Serial(_FrameMajorBuffers):
         vc, dt, F = self.vc, self.vc.dt, self.F
         points, grads, shells = self.source(first), self.g_a[:F], vc.shell_count
         if self.lanes is not None:  # LANES frames a thread: the same sums bit for bit; the cubic reads the lanes
-            groups = -(-F // int(sk.LANES))
-            lanes = self.to_lanes(points, 0)
-            gradient_lanes = [a[:groups] for a in self.lanes[3:]]
+            lanes, gradient_lanes = self.to_lanes(points, 0), self.lane_views(3, 6)
             for a in gradient_lanes:
                 a.zero_()
-            wp.launch(sk.serial_scatter_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_scatter_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
                       inputs=[*lanes, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells, F],
                       outputs=[*gradient_lanes, vc.volume_sum], device=vc.device)
-            wp.launch(sk.serial_vertex_sums_lanes, dim=(groups, dt.slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_vertex_sums_lanes, dim=(self.groups(), dt.slot_count // BLOCK_DIM),
                       inputs=[points, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, vc.active,
                               shells, F],
                       outputs=[*gradient_lanes, grads, vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
@@ -260,10 +257,9 @@ class Serial(_FrameMajorBuffers):
     def measure_volume(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         if self.lanes is not None:  # LANES frames a thread, the lanes the move wrote: the same volumes bit for bit
-            groups = -(-F // int(sk.LANES))
-            wp.launch(sk.serial_volume_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
-                      inputs=[*[a[:groups] for a in self.lanes[:3]], dt.triangle_slots, dt.triangle_block_shell,
-                              vc.origin, vc.shell_count, F],
+            wp.launch(sk.serial_volume_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
+                      inputs=[*self.lane_views(0, 3), dt.triangle_slots, dt.triangle_block_shell, vc.origin,
+                              vc.shell_count, F],
                       outputs=[vc.volume_sum], device=vc.device)
         else:
             wp.launch(sk.serial_volume, dim=self.blocks(dt.layout.triangle_slot_count),
@@ -271,14 +267,20 @@ class Serial(_FrameMajorBuffers):
                       outputs=[vc.volume_sum], device=vc.device)
         self.cap_volume()
 
+    def groups(self) -> int:
+        """The chunk's groups of ``sk.LANES`` frames (the last one part-filled)."""
+        return -(-self.F // int(sk.LANES))
+
+    def lane_views(self, start: int, stop: int) -> list:
+        """The lane buffers ``start .. stop - 1`` seen over the chunk's frame groups."""
+        return [a[: self.groups()] for a in self.lanes[start:stop]]
+
     def to_lanes(self, values: wp.array, first: int) -> list:
         """``values`` [F, slots] copied into the lane buffers ``first .. first + 2`` (``sk.serial_lanes``);
-        returns their views of the chunk's frame groups."""
-        vc, F = self.vc, self.F
-        groups = -(-F // int(sk.LANES))
-        out = [a[:groups] for a in self.lanes[first:first + 3]]
-        wp.launch(sk.serial_lanes, dim=(groups, vc.dt.slot_count // BLOCK_DIM), inputs=[values, F], outputs=out,
-                  device=vc.device)
+        returns their :meth:`lane_views`."""
+        out = self.lane_views(first, first + 3)
+        wp.launch(sk.serial_lanes, dim=(self.groups(), self.vc.dt.slot_count // BLOCK_DIM), inputs=[values, self.F],
+                  outputs=out, device=self.vc.device)
         return out
 
     def cubic_inputs(self, stage: int, first: bool) -> list:
@@ -298,10 +300,9 @@ class Serial(_FrameMajorBuffers):
         vc = self.vc
         F = self.F
         if stage == 0 and self.lanes is not None:
-            dt, groups = vc.dt, -(-F // int(sk.LANES))
-            lanes = [a[:groups] for a in self.lanes]  # the measuring pass's points and directions
-            wp.launch(sk.serial_cubic_lanes, dim=(groups, dt.layout.triangle_slot_count // BLOCK_DIM),
-                      inputs=[*lanes, self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
+            dt = vc.dt  # the measuring pass's points and directions, as lanes
+            wp.launch(sk.serial_cubic_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
+                      inputs=[*self.lane_views(0, 6), self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
                               vc.coefficient, 1 if first else 0, vc.shell_count, F],
                       outputs=[*self.cubic_outputs(), self.block_sums[:F], self.block_bounds[:F]], device=vc.device)
             return
