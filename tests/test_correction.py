@@ -322,8 +322,9 @@ def test_a_pass_where_no_cell_steps_again_launches_nothing_more(device, schedule
     """A later pass whose stop test leaves no cell stepping (``any_active`` 0) skips the gradients, the linear
     and the exact step (``wp.capture_if``; the stop test set every step to 0): the same points, volumes,
     iterations and floors as launching them (bitwise on the CPU, to float rounding on CUDA), with the early exit
-    and with every pass run (the next pass moves by those zero steps), while fewer ``linear_step`` launches run. The same comparison covers the other skip
-    (``wp.capture_if`` on ``any_flagged``): where stage 0 flagged no cell, no scaled directions or stage 1."""
+    and with every pass run (the next pass moves by those zero steps), while fewer ``linear_step`` launches run.
+    The same comparison covers the other skip (``wp.capture_if`` on ``any_flagged``): where stage 0 flagged no
+    cell, no scaled directions or stage 1."""
     from wvp import VolumeCorrector
     from wvp.core import corrector as cmod
     from wvp.kernels import correction as ck

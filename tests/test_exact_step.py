@@ -273,10 +273,11 @@ def test_a_one_ulp_change_of_the_input_barely_moves_the_correction(method):
 def test_the_cpu_lane_kernels_give_the_frame_by_frame_correction(method):
     """On the CPU the block-serial schedule's measuring pass, cubic stage 0, move and volume check take four
     frames a thread (``serial_scatter_lanes``, ``serial_vertex_sums_lanes``, ``serial_cubic_lanes``,
-    ``serial_step_lanes``, ``serial_volume_lanes``): the same points, volumes, passes, floors, cubic sums and bounds bit for bit as
-    the frame-by-frame kernels, with frames that do not fill the last lane group, a rest frame that does not
-    step, an open shell (its loop sums), a static second shell, and, on a squash to 30 % with a 137° bend (the deformation method
-    under strain / direct weights), the safeguard scaling directions and passes after the first."""
+    ``serial_step_lanes``, ``serial_volume_lanes``): the same points, volumes, passes, floors, cubic sums and
+    bounds bit for bit as the frame-by-frame kernels, with frames that do not fill the last lane group, a rest
+    frame that does not step, an open shell (its loop sums), a static second shell, and, on a squash to 30 %
+    with a 137° bend (the deformation method under strain / direct weights), the safeguard scaling directions
+    and passes after the first."""
     pts = _CYLINDER[0]
     bend = lbs_bend(pts, frames=6, angle=2.4, width=2.0, pivot="axis").astype(np.float64)
     squash = bend.copy()

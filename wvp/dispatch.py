@@ -97,7 +97,6 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
                                   cuda_graph=repeated) for _ in range(workers)]
     timings = {"upload": 0.0, "setup": time.perf_counter() - t0, "iterate": 0.0, "download": 0.0}
     out = np.empty_like(frames) if len(starts) > 1 else None  # one chunk: its own array is the result, uncopied
-    whole = []
     before, after = np.empty((F, topo.shell_count)), np.empty((F, topo.shell_count))
     iters = np.zeros(F, dtype=np.int32)
     k = clusters.count if clusters is not None else 0
@@ -107,12 +106,13 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
     done = [0]
 
     def run(worker: VolumeCorrector, chunk_starts):
+        nonlocal out
         spent = {"upload": 0.0, "iterate": 0.0, "download": 0.0}
         for start in chunk_starts:
             stop = min(start + chunk, F)
             part = worker.correct(frames[start:stop], previous_frame=frames[start - 1] if start > 0 else None)
             if out is None:
-                whole.append(part.points)
+                out = part.points
             else:
                 out[start:stop] = part.points
             before[start:stop], after[start:stop], iters[start:stop] = (
@@ -139,7 +139,7 @@ def correct_points(points, topo: Topology, *, settings: CorrectionSettings | Non
                 future.result()
     degenerate = correctors[0].degenerate_triangles + sum(int(c.degenerate_count.numpy()[0]) for c in correctors)
     return CorrectionResult(
-        points=whole[0] if out is None else out, volume_before=before, volume_after=after, target_volume=correctors[0].target_volume.copy(),
+        points=out, volume_before=before, volume_after=after, target_volume=correctors[0].target_volume.copy(),
         iterations=iters, float32_floor=floor, open_shells=topo.open_shells, degenerate_triangles=degenerate, timings=timings,
         settings=settings, device=dev,
         **({"clusters": clusters, "cluster_volume_before": cluster_before, "cluster_volume_after": cluster_after,

@@ -235,7 +235,9 @@ class Serial(_FrameMajorBuffers):
         vc, dt, F = self.vc, self.vc.dt, self.F
         points, grads, shells = self.source(first), self.g_a[:F], vc.shell_count
         if self.lanes is not None:  # LANES frames a thread: the same sums bit for bit; the cubic reads the lanes
-            lanes, gradient_lanes = self.to_lanes(points, 0), self.lane_views(3, 6)
+            # after the first pass the points are the moved ones, whose lanes the move wrote
+            lanes = self.to_lanes(points, 0) if first else self.lane_views(0, 3)
+            gradient_lanes = self.lane_views(3, 6)
             for a in gradient_lanes:
                 a.zero_()
             wp.launch(sk.serial_scatter_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
@@ -302,8 +304,8 @@ class Serial(_FrameMajorBuffers):
         if stage == 0 and self.lanes is not None:
             dt = vc.dt  # the measuring pass's points and directions, as lanes
             wp.launch(sk.serial_cubic_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
-                      inputs=[*self.lane_views(0, 6), self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active,
-                              vc.coefficient, 1 if first else 0, vc.shell_count, F],
+                      inputs=[*self.lane_views(0, 6), self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin,
+                              vc.active, vc.coefficient, 1 if first else 0, vc.shell_count, F],
                       outputs=[*self.cubic_outputs(), self.block_sums[:F], self.block_bounds[:F]], device=vc.device)
             return
         wp.launch(sk.serial_cubic, dim=self.blocks(vc.dt.layout.triangle_slot_count),

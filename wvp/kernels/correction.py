@@ -213,7 +213,6 @@ def triangle_step_terms(pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, da: wp.vec3, db: 
                     wp.float64(wp.abs(cubic[0]))), reach, phi
 
 
-
 @wp.func
 def add_cubic(cubic_sum: wp.array(dtype=wp.float64), bound_neg: wp.array(dtype=wp.float64),
               bound_pos: wp.array(dtype=wp.float64), cell: int, acc: wp.vec4d, low: wp.float64, high: wp.float64):

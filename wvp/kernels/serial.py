@@ -12,8 +12,9 @@ Launch every kernel here as ``[frames, count / BLOCK_DIM]``, except the lane ker
 the measuring pass, the cubic's stage 0, the move and the volume check take ``LANES`` frames a thread, each
 coordinate a ``vec4`` over frames (``serial_lanes`` copies [frames, slots] vectors into that layout; the move
 writes the moved points' lanes itself), so that the CPU's vector units form four frames' terms at once; they
-run the frame-by-frame kernels' operations in the same order, lane by lane, and give the same floats. None uses tile operations: Warp's CPU tiles are not safe to run
-from two threads at once, and these kernels are what concurrent CPU workers launch.
+run the frame-by-frame kernels' operations in the same order, lane by lane, and give the same floats. None uses
+tile operations: Warp's CPU tiles are not safe to run from two threads at once, and these kernels are what
+concurrent CPU workers launch.
 """
 
 from typing import Any
@@ -263,6 +264,19 @@ def serial_lanes(
 
 
 @wp.func
+def live_lanes(active: wp.array(dtype=wp.int32), frames: int, g: int, shell_count: int, shell: int) -> wp.vec4:
+    """1 in each lane of group ``g`` whose frame exists and whose cell of ``shell`` is ``active``, else 0: the
+    lanes the measuring pass works on (the frame-by-frame kernels skip the blocks of inactive cells)."""
+    live = wp.vec4()
+    for k in range(LANES):
+        f = g * LANES + k
+        if f < frames:  # noqa: SIM102 (Warp evaluates both operands of `and`: no read past the last frame)
+            if active[f * shell_count + shell] != 0:
+                live[k] = 1.0
+    return live
+
+
+@wp.func
 def lane_cross(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any):
     """``wp.cross`` of two vectors a lane each (coordinates as ``vec4`` or ``vec4d`` lanes), the same
     operations in the same order lane by lane."""
@@ -344,13 +358,8 @@ def serial_scatter_lanes(
     gradients and volumes bit for bit (tested). Launch ``[groups, triangle slots / BLOCK]``."""
     g, b = wp.tid()
     shell = triangle_block_shell[b]
-    live = wp.vec4()
-    for k in range(LANES):
-        f = g * LANES + k
-        if f < frames:  # noqa: SIM102 (Warp evaluates both operands of `and`: no read past the last frame)
-            if active[f * shell_count + shell] != 0:
-                live[k] = 1.0
-    if live[0] + live[1] + live[2] + live[3] == 0.0:
+    live = live_lanes(active, frames, g, shell_count, shell)
+    if wp.max(live) == 0.0:
         return
     o = origin[shell]
     ox, oy, oz = wp.vec4d(o[0]), wp.vec4d(o[1]), wp.vec4d(o[2])
@@ -401,13 +410,8 @@ def serial_vertex_sums_lanes(
     and back into the lanes (:func:`serial_cubic_lanes` reads them). Launch ``[groups, slots / BLOCK]``."""
     g, b = wp.tid()
     shell = block_shell[b]
-    live = wp.vec4i()
-    for k in range(LANES):
-        f = g * LANES + k
-        if f < frames:  # noqa: SIM102 (as in serial_scatter_lanes)
-            if active[f * shell_count + shell] != 0:
-                live[k] = 1
-    if live[0] + live[1] + live[2] + live[3] == 0:
+    live = live_lanes(active, frames, g, shell_count, shell)
+    if wp.max(live) == 0.0:
         return
     o = origin[shell]
     acc = wp.vec4d()
@@ -415,7 +419,7 @@ def serial_vertex_sums_lanes(
         u, v, w = gx[g, i], gy[g, i], gz[g, i]
         nxt = loop_next[i]
         for k in range(LANES):
-            if live[k] != 0:
+            if live[k] > 0.0:
                 f = g * LANES + k
                 wf = 0
                 if weight.shape[0] > 1:
@@ -434,7 +438,7 @@ def serial_vertex_sums_lanes(
         gy[g, i] = v
         gz[g, i] = w
     for k in range(LANES):
-        if live[k] != 0:
+        if live[k] > 0.0:
             wp.atomic_add(denominator, (g * LANES + k) * shell_count + shell, acc[k])
 
 
