@@ -95,3 +95,13 @@ def element(row: int, column: int, columns: int) -> int:
     """``row · columns + column``: the element index of ``(row, column)`` in a contiguous ``[·, columns]``
     array (int32: the schedules keep their buffers below 2**31 elements)."""
     return row * columns + column
+
+
+@wp.func
+def frame_index(frame_count: int, f: int) -> int:
+    """Frame ``f``'s index along an axis of ``frame_count`` entries that holds either one entry a frame or a
+    single entry shared by every frame (``frame_count`` 1: weights or a reference pose that the shot does not
+    change): ``f``, or 0 for the shared entry."""
+    if frame_count > 1:
+        return f
+    return 0

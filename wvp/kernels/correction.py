@@ -19,6 +19,7 @@ import warp as wp
 
 from ..tolerances import BLOCK_DIM, tol
 from . import KERNEL_OPTIONS
+from .access import frame_index
 from .normals import BLOCK
 from .terms import (
     FLOAT32_EPSILON,
@@ -100,9 +101,7 @@ def measure(
     f, i = wp.tid()
     shell = block_shell[i // BLOCK]
     cell = f * shell_count + shell
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
+    wf = frame_index(weight.shape[0], f)
     p = points[f, i]
     n = wp.vec3d()
     begin = incidence_offsets[i]
@@ -285,9 +284,7 @@ def cubic(
     tri = triangle_slots[t]
     covered, stepping = stage_cell(stage, every_frame, active, flagged, cell)
     if tri[0] >= 0 and covered:
-        wf = 0
-        if weight.shape[0] > 1:
-            wf = f
+        wf = frame_index(weight.shape[0], f)
         ia = tri[0]
         ib = tri[1]
         ic = tri[2]
@@ -354,9 +351,7 @@ def cap_cubic(
     nxt = loop_next[s]
     loop = slot_loop[s]
     o = origin[slot_shell[s]]
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
+    wf = frame_index(weight.shape[0], f)
     b = wp.vec3d(points[f, s]) - o
     bn = wp.vec3d(points[f, nxt]) - o
     d = wp.vec3d(wp.vec3(gradients[f, s]) * (gradient_scale * weight[wf, s]))
@@ -603,9 +598,7 @@ def paper_update(
 ):
     """Thesis Eq. 2.3 / 3.4: ``p_v = w_v ΔV ⟨n_v, g_v⟩ / Σ ⟨n_w, g_w⟩²``, ``v += p_v n_v``. Launch [frames, slots]."""
     f, i = wp.tid()
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
+    wf = frame_index(weight.shape[0], f)
     c = wp.float32(coefficient[f * shell_count + slot_shell[i]])
     points[f, i] = points[f, i] + paper_step(c, weight[wf, i], normal_dot_gradient[f, i], normals[f, i])
 
@@ -625,9 +618,7 @@ def apply_step(
     ``points = x + t w g`` from the input ``reference`` ``x``, every slot written: the input is not copied
     before the first pass. Launch [frames, slots]."""
     f, i = wp.tid()
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
+    wf = frame_index(weight.shape[0], f)
     t = wp.float32(coefficient[f * shell_count + block_shell[i // BLOCK]])
     if from_input != 0:
         points[f, i] = stepped_point(reference, gradients, weight, f, wf, i, t)

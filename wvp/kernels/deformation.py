@@ -12,7 +12,7 @@ then the complement ``1 - DGV`` ("maximum deformation → minimum participation"
 import warp as wp
 
 from . import KERNEL_OPTIONS
-from .access import entry, float_ij
+from .access import entry, float_ij, frame_index
 from .terms import (  # noqa: F401  (MEASURE_* re-exported for the host)
     MEASURE_FROBENIUS,
     MEASURE_STRAIN,
@@ -40,9 +40,7 @@ def triangle_gradients(
     out = triangle_of_slot[t]
     if out < 0:
         return
-    fr = 0
-    if reference.shape[0] > 1:
-        fr = f
+    fr = frame_index(reference.shape[0], f)
     gradients[f, out] = triangle_gradient(reference, points, fr, f, triangle_slots[t], min_area)
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import warp as wp
 
 from . import KERNEL_OPTIONS
+from .access import frame_index
 from .correction import (
     FLIP_HORIZON,
     FLIP_MARGIN,
@@ -65,9 +66,7 @@ def serial_step(
     ``from_input``), then clear ``g`` for the next scatter."""
     f, b = wp.tid()
     t = wp.float32(coefficient[f * shell_count + block_shell[b]])
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
+    wf = frame_index(weight.shape[0], f)
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         if from_input != 0:
             points[f, i] = stepped_point(reference, gradients, weight, f, wf, i, t)
@@ -133,9 +132,7 @@ def serial_vertex_sums(
     if active[f * shell_count + shell] == 0:
         return
     o = origin[shell]
-    wf = 0
-    if weight.shape[0] > 1:
-        wf = f
+    wf = frame_index(weight.shape[0], f)
     acc = wp.float64(0.0)
     for i in range(b * BLOCK, (b + 1) * BLOCK):
         g = gradients[f, i]
@@ -318,9 +315,7 @@ def serial_step_lanes(
         for k in range(LANES):
             f = g * LANES + k
             if f < frames:
-                wf = 0
-                if weight.shape[0] > 1:
-                    wf = f
+                wf = frame_index(weight.shape[0], f)
                 p = wp.vec3()
                 if from_input != 0:
                     p = stepped_point(reference, gradients, weight, f, wf, i, t[k])
@@ -421,9 +416,7 @@ def serial_vertex_sums_lanes(
         for k in range(LANES):
             if live[k] > 0.0:
                 f = g * LANES + k
-                wf = 0
-                if weight.shape[0] > 1:
-                    wf = f
+                wf = frame_index(weight.shape[0], f)
                 grad = wp.vec3(u[k], v[k], w[k])
                 wt = weight[wf, i]
                 acc[k] = acc[k] + wp.float64(denominator_term(wt, grad))

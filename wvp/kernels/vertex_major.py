@@ -45,6 +45,7 @@ from .access import (
     entry,
     float_at,
     float_ij,
+    frame_index,
     half3_at,
     store_float,
     store_half3,
@@ -161,11 +162,8 @@ def measure_pair(
 ):
     """Chunk ``c`` at frames ``fa`` and ``fb``: the gradients and the [frame, shell] sums (see
     :func:`measure`)."""
-    wa = 0
-    wb = 0
-    if weight.shape[1] > 1:
-        wa = fa
-        wb = fb
+    wa = frame_index(weight.shape[1], fa)
+    wb = frame_index(weight.shape[1], fb)
     shell = chunk_shell[c]
     frames = gradients.shape[1]
     o = wp.vec3(origin[shell])  # one origin for every term of the shell, caps included
