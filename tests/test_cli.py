@@ -298,6 +298,19 @@ def test_demo_scene_matches_generator(tmp_path):
         np.testing.assert_allclose(np.asarray(pa.Get(12.0)), np.asarray(pb.Get(12.0)), atol=1e-5)
 
 
+def test_demo_scene_found_in_a_source_checkout_without_install(monkeypatch):
+    """With no installed ``wvp.demo_scenes`` (the tree on PYTHONPATH), the demo stage is the checkout's scenes/."""
+    from importlib import resources
+
+    from wvp.cli import demo_scene_path
+
+    def missing(name):
+        raise ModuleNotFoundError(name)
+
+    monkeypatch.setattr(resources, "files", missing)
+    assert demo_scene_path() == (REPO / "scenes" / "demo.usda").resolve()
+
+
 def test_bench_forwards_argv(monkeypatch):
     """`wvp bench ...` hands the remaining argv to wvp.bench.main unchanged and returns its status."""
     seen = {}

@@ -23,7 +23,7 @@ def demo_scene_path() -> Path | None:
             return Path(str(candidate))
     except (ModuleNotFoundError, TypeError, FileNotFoundError):
         pass
-    candidate = Path(__file__).resolve().parent.parent / "scenes" / DEMO_SCENE
+    candidate = Path(__file__).resolve().parents[2] / "scenes" / DEMO_SCENE
     return candidate if candidate.is_file() else None
 
 
