@@ -206,8 +206,8 @@ class Serial(_FrameMajorBuffers):
         # (its vector units): points (0-2) and directions (3-5) as lanes, [groups, slots] per coordinate
         self.lanes = None
         if vc.device == "cpu":
-            groups = -(-vc.frame_capacity // int(sk.LANES))
-            self.lanes = [_zeros((groups, vc.dt.slot_count), wp.vec4, vc.device) for _ in range(6)]
+            self.lanes = [_zeros((_lane_groups(vc.frame_capacity), vc.dt.slot_count), wp.vec4, vc.device)
+                          for _ in range(6)]
 
     def begin(self, x, frames, weight):
         super().begin(x, frames, weight)
@@ -216,12 +216,16 @@ class Serial(_FrameMajorBuffers):
     def blocks(self, count: int) -> tuple:
         return (self.F, count // BLOCK_DIM)
 
+    def lane_blocks(self, count: int) -> tuple:
+        """The lane kernels' launch over ``count`` slots: [frame groups, blocks] (:meth:`blocks` for lanes)."""
+        return (self.groups(), count // BLOCK_DIM)
+
     def step(self, from_input: bool) -> None:
         # the step also clears g for the scatter; the stored directions carry the weights
         # (sk.serial_vertex_sums), so it reads unit weights
         vc, dt, F = self.vc, self.vc.dt, self.F
         if self.lanes is not None:  # and the moved points' lanes, which the volume check reads
-            wp.launch(sk.serial_step_lanes, dim=(self.groups(), dt.slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_step_lanes, dim=self.lane_blocks(dt.slot_count),
                       inputs=[self.x, self.g_a[:F], vc.coefficient, vc.unit_weight, dt.block_shell, vc.shell_count,
                               1 if from_input else 0, F],
                       outputs=[self.p_a[:F], *self.lane_views(0, 3)], device=vc.device)
@@ -240,10 +244,10 @@ class Serial(_FrameMajorBuffers):
             gradient_lanes = self.lane_views(3, 6)
             for a in gradient_lanes:
                 a.zero_()
-            wp.launch(sk.serial_scatter_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_scatter_lanes, dim=self.lane_blocks(dt.layout.triangle_slot_count),
                       inputs=[*lanes, dt.triangle_slots, dt.triangle_block_shell, vc.origin, vc.active, shells, F],
                       outputs=[*gradient_lanes, vc.volume_sum], device=vc.device)
-            wp.launch(sk.serial_vertex_sums_lanes, dim=(self.groups(), dt.slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_vertex_sums_lanes, dim=self.lane_blocks(dt.slot_count),
                       inputs=[points, self.weight, dt.block_shell, vc.origin, dt.loop_next, dt.slot_loop, vc.active,
                               shells, F],
                       outputs=[*gradient_lanes, grads, vc.denominator, vc.loop_sum, vc.loop_cross], device=vc.device)
@@ -259,7 +263,7 @@ class Serial(_FrameMajorBuffers):
     def measure_volume(self) -> None:
         vc, dt, F = self.vc, self.vc.dt, self.F
         if self.lanes is not None:  # LANES frames a thread, the lanes the move wrote: the same volumes bit for bit
-            wp.launch(sk.serial_volume_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_volume_lanes, dim=self.lane_blocks(dt.layout.triangle_slot_count),
                       inputs=[*self.lane_views(0, 3), dt.triangle_slots, dt.triangle_block_shell, vc.origin,
                               vc.shell_count, F],
                       outputs=[vc.volume_sum], device=vc.device)
@@ -271,7 +275,7 @@ class Serial(_FrameMajorBuffers):
 
     def groups(self) -> int:
         """The chunk's groups of ``sk.LANES`` frames (the last one part-filled)."""
-        return -(-self.F // int(sk.LANES))
+        return _lane_groups(self.F)
 
     def lane_views(self, start: int, stop: int) -> list:
         """The lane buffers ``start .. stop - 1`` seen over the chunk's frame groups."""
@@ -281,7 +285,7 @@ class Serial(_FrameMajorBuffers):
         """``values`` [F, slots] copied into the lane buffers ``first .. first + 2`` (``sk.serial_lanes``);
         returns their :meth:`lane_views`."""
         out = self.lane_views(first, first + 3)
-        wp.launch(sk.serial_lanes, dim=(self.groups(), self.vc.dt.slot_count // BLOCK_DIM), inputs=[values, self.F],
+        wp.launch(sk.serial_lanes, dim=self.lane_blocks(self.vc.dt.slot_count), inputs=[values, self.F],
                   outputs=out, device=self.vc.device)
         return out
 
@@ -303,7 +307,7 @@ class Serial(_FrameMajorBuffers):
         F = self.F
         if stage == 0 and self.lanes is not None:
             dt = vc.dt  # the measuring pass's points and directions, as lanes
-            wp.launch(sk.serial_cubic_lanes, dim=(self.groups(), dt.layout.triangle_slot_count // BLOCK_DIM),
+            wp.launch(sk.serial_cubic_lanes, dim=self.lane_blocks(dt.layout.triangle_slot_count),
                       inputs=[*self.lane_views(0, 6), self.x, dt.triangle_slots, dt.triangle_block_shell, vc.origin,
                               vc.active, vc.coefficient, 1 if first else 0, vc.shell_count, F],
                       outputs=[*self.cubic_outputs(), self.block_sums[:F], self.block_bounds[:F]], device=vc.device)
@@ -372,6 +376,11 @@ def _check_capacity(max_frames: int, frames: int, rows: int, schedule: str) -> N
     if frames * rows >= 2**31:
         raise ValueError(f"max_frames={max_frames} gives {frames * rows:,} elements per buffer on {rows:,} rows, "
                          f"more than the {schedule}'s 2**31 - 1: use a smaller max_frames")
+
+
+def _lane_groups(frames: int) -> int:
+    """Groups of ``sk.LANES`` frames that hold ``frames`` (the last one part-filled)."""
+    return -(-int(frames) // int(sk.LANES))
 
 
 def _contiguous(x: wp.array, layout: str) -> wp.array:

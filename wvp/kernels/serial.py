@@ -287,6 +287,17 @@ def lane_dot(ax: Any, ay: Any, az: Any, bx: Any, by: Any, bz: Any):
     return wp.cw_mul(ax, bx) + wp.cw_mul(ay, by) + wp.cw_mul(az, bz)
 
 
+@wp.func
+def lane_doubled_normal(px: wp.array2d(dtype=wp.vec4), py: wp.array2d(dtype=wp.vec4), pz: wp.array2d(dtype=wp.vec4),
+                        g: int, ia: int, ib: int, ic: int):
+    """``(b − a) × (c − a)`` of triangle ``(ia, ib, ic)`` for the frames of group ``g`` (lanes of
+    :func:`serial_lanes`), float64 lanes from float32 edges: the doubled normal of :func:`serial_scatter` and
+    :func:`wvp.kernels.terms.triangle_volume6`, the same operations lane by lane."""
+    ax, ay, az = px[g, ia], py[g, ia], pz[g, ia]
+    return lane_cross(wp.vec4d(px[g, ib] - ax), wp.vec4d(py[g, ib] - ay), wp.vec4d(pz[g, ib] - az),
+                      wp.vec4d(px[g, ic] - ax), wp.vec4d(py[g, ic] - ay), wp.vec4d(pz[g, ic] - az))
+
+
 @wp.kernel
 def serial_step_lanes(
     reference: wp.array2d(dtype=wp.vec3),
@@ -366,8 +377,7 @@ def serial_scatter_lanes(
             ib = tri[1]
             ic = tri[2]
             ax, ay, az = px[g, ia], py[g, ia], pz[g, ia]
-            nx, ny, nz = lane_cross(wp.vec4d(px[g, ib] - ax), wp.vec4d(py[g, ib] - ay), wp.vec4d(pz[g, ib] - az),
-                                    wp.vec4d(px[g, ic] - ax), wp.vec4d(py[g, ic] - ay), wp.vec4d(pz[g, ic] - az))
+            nx, ny, nz = lane_doubled_normal(px, py, pz, g, ia, ib, ic)
             nx, ny, nz = nx / wp.float64(6.0), ny / wp.float64(6.0), nz / wp.float64(6.0)  # terms.gradient
             ux, uy, uz = wp.cw_mul(wp.vec4(nx), live), wp.cw_mul(wp.vec4(ny), live), wp.cw_mul(wp.vec4(nz), live)
             for i in range(3):
@@ -462,8 +472,7 @@ def serial_volume_lanes(
             ib = tri[1]
             ic = tri[2]
             ax, ay, az = px[g, ia], py[g, ia], pz[g, ia]
-            nx, ny, nz = lane_cross(wp.vec4d(px[g, ib] - ax), wp.vec4d(py[g, ib] - ay), wp.vec4d(pz[g, ib] - az),
-                                    wp.vec4d(px[g, ic] - ax), wp.vec4d(py[g, ic] - ay), wp.vec4d(pz[g, ic] - az))
+            nx, ny, nz = lane_doubled_normal(px, py, pz, g, ia, ib, ic)
             acc += lane_dot(wp.vec4d(ax - ox), wp.vec4d(ay - oy), wp.vec4d(az - oz), nx, ny, nz)
     for k in range(LANES):
         f = g * LANES + k
